@@ -1,0 +1,173 @@
+"""The ``osp-pyro`` command line.
+
+Subcommands: ``data`` (dataset summary), ``evaluate`` (Table-I-style
+metrics per method), ``predict`` (weighted samples to a file), ``fit``
+(parameters to JSON), ``plot`` (figures), ``bench`` (speed; last line JSON).
+Every subcommand is a thin wrapper: the work is in the modules it names.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+
+BENCHES = {
+    "data": "inference.bench:bench_data",
+    "model": "inference.bench:bench_model",
+    "fit": "inference.bench:bench_fit",
+    "predict": "inference.bench:bench_predict",
+    "svi": "inference.bench:bench_svi",
+}
+
+
+def call(target: str, *args, **kwargs):
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)(*args, **kwargs)
+
+
+def add_data_args(p: argparse.ArgumentParser, required: bool = False) -> None:
+    p.add_argument("--data", default=None, required=required,
+                   help="dataset file or folder (default: the 10 Hz DUT copy under $OSP_DATA_DIR)")
+    p.add_argument("--format", default=None, choices=["tt", "dut", "vci", "ind"],
+                   help="tt (original 10 Hz), dut (native DUT, correct vehicle timing), vci (filtered CSV), ind")
+    p.add_argument("--fps", type=float, default=None, help="native frame rate (vci format)")
+
+
+def load_windows(args, quiet: bool = False):
+    """Windows of ``--data`` (default: the 10 Hz DUT copy), with what was excluded printed to stderr."""
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    path = Path(args.data) if args.data else dut_10hz_path()
+    fmt = args.format or "tt"
+    windows = make_windows(load(path, fmt, args.fps))
+    if not quiet and len(windows.exclusions):
+        ex = windows.exclusions.groupby(["agent_type", "reason"])["n_agents"].sum()
+        for (kind, reason), n in ex.items():
+            print(f"excluded: {n} {kind}(s): {reason}", file=sys.stderr)
+    return windows
+
+
+def cmd_data(args) -> None:
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    t0 = time.perf_counter()
+    path = Path(args.data) if args.data else dut_10hz_path()
+    table = load(path, args.format or "tt", args.fps)
+    windows = make_windows(table)
+    seconds = time.perf_counter() - t0
+    counts = table.groupby("agent_type")["agent_id"].size()
+    agents = table.groupby(["clip", "agent_type"])["agent_id"].nunique().groupby("agent_type").sum()
+    out = {"path": str(path), "format": args.format or "tt", "clips_loaded": int(table["clip"].nunique()),
+           **{f"{k}s": int(v) for k, v in agents.items()}, **{f"{k}_rows": int(v) for k, v in counts.items()},
+           **windows.summary(), "seconds": round(seconds, 3)}
+    exclusions = [{"agent_type": r.agent_type, "n_agents": int(r.n_agents), "reason": r.reason}
+                  for r in windows.exclusions.groupby(["agent_type", "reason"], as_index=False)["n_agents"].sum().itertuples()]
+    for k, v in out.items():
+        print(f"{k:42s} {v}")
+    for e in exclusions:
+        print(f"excluded: {e['n_agents']} {e['agent_type']}(s): {e['reason']}")
+    if args.json:
+        print(json.dumps({**out, "excluded": exclusions}))
+
+
+def cmd_evaluate(args) -> None:
+    from osp_pyro.params import get_params
+    from .evaluate import evaluate, format_table
+    from .predict import PredictConfig
+    windows = load_windows(args)
+    params = get_params(args.params) if args.params else None
+    options = json.loads(args.options) if args.options else {}
+    config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
+    methods = [m.strip() for m in args.method.split(",") if m.strip()]
+    subsets = [s.strip() for s in args.subset.split(",")]
+    df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
+                  progress=not args.no_progress)
+    print(format_table(df))
+    if args.paper_compat:
+        print("note: --paper-compat reproduces the original evaluation defect (single-sample weights sum to 2)")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    df.to_csv(out, index=False)
+    print(f"wrote {out}")
+
+
+def cmd_bench(args) -> None:
+    result = call(BENCHES[args.what], args)
+    for k, v in result.items():
+        print(f"{k:36s} {v}")
+    print(json.dumps(result))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="osp-pyro", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("data", help="summarise a dataset: clips, agents, windows, exclusions")
+    add_data_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object last")
+    p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV)")
+    add_data_args(p)
+    p.add_argument("--method", default="cv", help="comma-separated: cv, cv-recent, kalman-cv, osp, osp-av, osp-no-vehicles")
+    p.add_argument("--params", default=None, help="anderson2020-ind | anderson2020-dut | FILE.json")
+    p.add_argument("--paper-compat", action="store_true",
+                   help="reproduce the original code: its sampler heuristics and its metric defect")
+    p.add_argument("--subset", default="all", help="comma-separated: all, interacting, non-interacting")
+    p.add_argument("--samples", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--options", default=None, help='method options as JSON, e.g. \'{"m": 10}\'')
+    p.add_argument("--chunk-size", type=int, default=2048)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", default="outputs/results.csv")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("predict", help="weighted future samples for every pedestrian-window")
+    add_data_args(p)
+    p.add_argument("--params", default=None, help="preset or JSON (default: fitted on the embedded scene)")
+    p.add_argument("--method", default="osp")
+    p.add_argument("--samples", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--paper-compat", action="store_true")
+    p.add_argument("--out", default=None, help="predictions.parquet or .csv (default outputs/predictions.csv)")
+    p.set_defaults(func=lambda a: call("inference.predict_cmd:cmd_predict", a))
+
+    p = sub.add_parser("fit", help="fit u, beta, sigma_v and write them as JSON")
+    add_data_args(p)
+    p.add_argument("--method", default="block-descent", choices=["block-descent", "svi-map", "svi-normal"])
+    p.add_argument("--clips", default=None, help="comma-separated clip names to fit on (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--restarts", type=int, default=None)
+    p.add_argument("--out", default="outputs/params.json")
+    p.set_defaults(func=lambda a: call("inference.fit_cmd:cmd_fit", a))
+
+    p = sub.add_parser("plot", help="figures to PNG files")
+    p.add_argument("what", nargs="?", default="all")
+    add_data_args(p)
+    p.add_argument("--params", default=None)
+    p.add_argument("--out", default="outputs/figures")
+    p.set_defaults(func=lambda a: call("inference.plot_cmd:cmd_plot", a))
+
+    p = sub.add_parser("bench", help="speed benchmarks; the last line printed is one JSON object")
+    p.add_argument("what", choices=sorted(BENCHES))
+    p.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--quick", action="store_true", help="a small subset, for smoke tests")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from osp_pyro.data import DataError
+    try:
+        args.func(args)
+    except (DataError, ValueError, FileNotFoundError) as e:
+        print(f"osp-pyro {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""Evaluation: run methods chunk by chunk over the same windows and tabulate the metrics per subset."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
+from .metrics import WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics
+from .predict import PredictConfig, get_predictor
+from .subsets import subset_mask
+
+CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "nll", "nll_sigma",
+               "ade", "fde", "eade", "efde", "min_ade", "min_fde", "seconds"]
+
+
+@dataclass
+class MethodResult:
+    method: str
+    metrics: WindowMetrics
+    deterministic: bool
+    seconds: float
+    info: dict
+
+
+def run_method(name: str, windows: Windows, params: OSPParams | None, config: PredictConfig,
+               chunk_size: int = 2048, progress: bool = True) -> MethodResult:
+    """Predict every window of ``windows`` with method ``name`` and keep the per-window metrics."""
+    predictor, cfg, needs_params = get_predictor(name, config)
+    if needs_params and params is None:
+        raise ValueError(f"method {name} needs --params (a preset or a JSON file)")
+    parts, info, k = [], {}, 1
+    t0 = time.perf_counter()
+    for chunk in tqdm(list(windows.chunks(chunk_size)), desc=name, disable=not progress, leave=False):
+        pred = predictor(chunk, params, cfg)
+        k = pred.weights.shape[1]
+        parts.append(window_metrics(pred.samples, pred.weights, chunk.future, paper_compat=config.paper_compat))
+        for key, value in pred.info.items():
+            if isinstance(value, (int, float)):
+                info[key] = info.get(key, 0) + value
+    return MethodResult(name, concat_metrics(parts), k == 1, time.perf_counter() - t0, info)
+
+
+def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = None,
+             config: PredictConfig = PredictConfig(), subsets=("all",), chunk_size: int = 2048,
+             progress: bool = True) -> pd.DataFrame:
+    """One row per method, subset and horizon (columns ``CSV_COLUMNS``)."""
+    masks = {s: subset_mask(windows, s, params) for s in subsets}
+    rows = []
+    for name in methods:
+        res = run_method(name, windows, params, config, chunk_size, progress)
+        for subset, mask in masks.items():
+            if not mask.any():
+                continue
+            m = select_metrics(res.metrics, mask.nonzero().squeeze(-1))
+            for row in summarize(m, dt=windows.dt, deterministic=res.deterministic):
+                rows.append({"method": name, "subset": subset, **row, "seconds": round(res.seconds, 3)})
+    return pd.DataFrame(rows, columns=CSV_COLUMNS)
+
+
+def format_table(df: pd.DataFrame) -> str:
+    """A Table-I-like text table: rows horizon, columns E[d]/RMSE per method (and subset)."""
+    lines = []
+    for (subset, method), g in df.groupby(["subset", "method"], sort=False):
+        lines.append(f"{method} [{subset}, n={int(g['n'].iloc[0])}]")
+        lines.append("  t(s)   E[d]   RMSE  meanD    NLL")
+        for _, r in g.iterrows():
+            lines.append(f"  {r.horizon_s:4.1f}  {r.ed:5.3f}  {r.rmse:5.3f}  {r.mean_d:5.3f}  {r.nll:6.3f}")
+        r = g.iloc[0]
+        lines.append(f"  ADE {r.ade:.3f} FDE {r.fde:.3f} E[ADE] {r.eade:.3f} E[FDE] {r.efde:.3f} "
+                     f"minADE {r.min_ade:.3f} minFDE {r.min_fde:.3f}  ({r.seconds:.1f} s)")
+    return "\n".join(lines)

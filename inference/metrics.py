@@ -1,0 +1,146 @@
+"""Metrics for weighted trajectory samples, per pedestrian-window, at the paper's horizons.
+
+Shapes: samples ``[B, K, T, 2]``, weights ``[B, K]`` (each row sums to 1),
+truth ``[B, T, 2]``. The paper's metrics are taken *at* t = 1..5 s (steps
+10, 20, ..., 50), not averaged over time:
+
+    E[d_t]  = mean_i sum_k w_ik |xhat_ikt - x_it|
+    RMSE_t  = sqrt(mean_i sum_k w_ik |xhat_ikt - x_it|^2)
+
+``paper_compat=True`` reproduces the original evaluation code's defect: a
+single-sample (deterministic) prediction gets a weight row of two ones, so
+its E[d] is doubled and its RMSE multiplied by sqrt(2). It is a defect, kept
+only to show that the paper's Table I can be reproduced.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+HORIZON_STEPS = (10, 20, 30, 40, 50)     # 1..5 s at 10 Hz, 1-based predicted steps
+
+
+def validate_weights(weights: Tensor, atol: float = 1e-6) -> Tensor:
+    """Raise unless every weight is finite, non-negative and each row sums to 1."""
+    if not torch.isfinite(weights).all():
+        raise ValueError(f"weights: {int((~torch.isfinite(weights)).sum())} non-finite entries")
+    if (weights < 0).any():
+        raise ValueError("weights: negative entries")
+    err = (weights.sum(-1) - 1).abs().max()
+    if err > atol:
+        raise ValueError(f"weights: rows must sum to 1 (worst deviation {float(err):.2e})")
+    return weights
+
+
+def compat_weights(weights: Tensor) -> Tensor:
+    """The original code's weights: single-sample predictions get a row of two ones (sum 2)."""
+    return weights * 2.0 if weights.shape[-1] == 1 else weights
+
+
+@dataclass
+class WindowMetrics:
+    """Per pedestrian-window metric values at the horizons (H = len(horizons))."""
+    ed: Tensor        # [B, H] expected distance sum_k w_k |xhat_k - x|
+    se: Tensor        # [B, H] expected squared distance (RMSE is sqrt of its mean)
+    mean_d: Tensor    # [B, H] distance of the weighted mean prediction
+    ade: Tensor       # [B]    ADE over the whole horizon of the weighted mean
+    fde: Tensor       # [B]    FDE of the weighted mean
+    eade: Tensor      # [B]    expected ADE, sum_k w_k ADE_k
+    efde: Tensor      # [B]    expected FDE
+    min_ade: Tensor   # [B]    best of K samples
+    min_fde: Tensor   # [B]
+    nll: Tensor       # [B, H] negative log density of the truth under the KDE (nats); NaN for K = 1
+
+
+def kde_bandwidth(samples: Tensor, weights: Tensor) -> Tensor:
+    """Scott's rule for a 2-D isotropic Gaussian KDE with weighted samples: [B, T].
+
+    h = sigma * n_eff^(-1/6), sigma the weighted per-axis standard deviation
+    averaged over axes, n_eff = 1 / sum w^2; floored at 1 cm so that collapsed
+    sample sets stay finite.
+    """
+    mean = (weights[..., None, None] * samples).sum(1, keepdim=True)
+    var = (weights[..., None, None] * (samples - mean) ** 2).sum(1).mean(-1)      # [B, T]
+    n_eff = 1.0 / (weights**2).sum(-1, keepdim=True)
+    return (var.sqrt() * n_eff ** (-1 / 6)).clamp_min(0.01)
+
+
+def kde_nll(samples: Tensor, weights: Tensor, truth: Tensor) -> Tensor:
+    """-log of the weighted Gaussian KDE density at the truth, [B, T]."""
+    h = kde_bandwidth(samples, weights)                                           # [B, T]
+    sq = ((samples - truth[:, None]) ** 2).sum(-1)                                # [B, K, T]
+    log_k = -sq / (2 * h[:, None] ** 2) - torch.log(2 * math.pi * h[:, None] ** 2)
+    return -torch.logsumexp(log_k + weights.clamp_min(1e-300).log()[..., None], dim=1)
+
+
+def gaussian_nll(pred: Tensor, truth: Tensor, sigma: Tensor) -> Tensor:
+    """-log N(truth; pred, sigma^2 I_2) for a deterministic prediction [B, T, 2], sigma [T]: [B, T]."""
+    sq = ((pred - truth) ** 2).sum(-1)
+    return sq / (2 * sigma**2) + torch.log(2 * math.pi * sigma**2)
+
+
+def best_gaussian_sigma(se: Tensor) -> Tensor:
+    """The maximum-likelihood isotropic spread of a deterministic predictor: sqrt(mean |err|^2 / 2), [H]."""
+    return (se.mean(0) / 2).sqrt()
+
+
+def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HORIZON_STEPS,
+                   paper_compat: bool = False) -> WindowMetrics:
+    """All metrics for one batch; weights validated (then doubled for single samples with ``paper_compat``)."""
+    validate_weights(weights)
+    w = compat_weights(weights) if paper_compat else weights
+    idx = torch.tensor([h - 1 for h in horizons])
+    dist = (samples - truth[:, None]).norm(dim=-1)                # [B, K, T]
+    wd = w[..., None]
+    mean_pred = (weights[..., None, None] * samples).sum(1)       # [B, T, 2]
+    mean_dist = (mean_pred - truth).norm(dim=-1)                  # [B, T]
+    nll = (kde_nll(samples, weights, truth)[:, idx] if samples.shape[1] > 1
+           else torch.full((len(truth), len(idx)), float("nan"), dtype=truth.dtype))
+    return WindowMetrics(
+        ed=(wd * dist).sum(1)[:, idx],
+        se=(wd * dist**2).sum(1)[:, idx],
+        mean_d=mean_dist[:, idx],
+        ade=mean_dist.mean(-1),
+        fde=mean_dist[:, -1],
+        eade=(w * dist.mean(-1)).sum(1),
+        efde=(w * dist[..., -1]).sum(1),
+        min_ade=dist.mean(-1).min(1).values,
+        min_fde=dist[..., -1].min(1).values,
+        nll=nll,
+    )
+
+
+def concat_metrics(parts: list[WindowMetrics]) -> WindowMetrics:
+    return WindowMetrics(**{k: torch.cat([getattr(p, k) for p in parts]) for k in WindowMetrics.__dataclass_fields__})
+
+
+def select_metrics(m: WindowMetrics, idx: Tensor) -> WindowMetrics:
+    return WindowMetrics(**{k: getattr(m, k)[idx] for k in WindowMetrics.__dataclass_fields__})
+
+
+def summarize(m: WindowMetrics, horizons=HORIZON_STEPS, dt: float = 0.1, deterministic: bool = False) -> list[dict]:
+    """One row per horizon: n, ed, rmse, and the other metrics averaged over pedestrian-windows.
+
+    For a deterministic predictor the NLL is that of an isotropic Gaussian
+    around it with the best-fitting spread per horizon (fitted on these very
+    windows: a favourable figure for the baseline), and ``nll_sigma`` says which.
+    """
+    if deterministic:
+        sigma = best_gaussian_sigma(m.se)
+        nll = (m.se / (2 * sigma**2) + torch.log(2 * math.pi * sigma**2)).mean(0)
+    else:
+        sigma = torch.full((len(horizons),), float("nan"))
+        nll = m.nll.mean(0)
+    rows = []
+    for j, h in enumerate(horizons):
+        rows.append({
+            "horizon_s": round(h * dt, 6), "n": int(m.ed.shape[0]),
+            "ed": float(m.ed[:, j].mean()), "rmse": float(m.se[:, j].mean().sqrt()),
+            "mean_d": float(m.mean_d[:, j].mean()), "nll": float(nll[j]), "nll_sigma": float(sigma[j]),
+            "ade": float(m.ade.mean()), "fde": float(m.fde.mean()), "eade": float(m.eade.mean()),
+            "efde": float(m.efde.mean()), "min_ade": float(m.min_ade.mean()), "min_fde": float(m.min_fde.mean()),
+        })
+    return rows

@@ -1,0 +1,62 @@
+"""The prediction interface every method implements, and the registry of methods.
+
+A predictor maps a batch of pedestrian-windows to weighted future samples::
+
+    predictor(windows: Windows, params: OSPParams | None, config: PredictConfig) -> Prediction
+
+with ``samples`` [B, K, n_pred, 2] and ``weights`` [B, K] summing to 1 per
+row. Deterministic methods return K = 1. Methods are looked up by name
+(``METHODS``) and imported lazily, so the CLI starts fast.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+from torch import Tensor
+
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
+
+
+@dataclass
+class Prediction:
+    samples: Tensor                 # [B, K, n_pred, 2]
+    weights: Tensor                 # [B, K], rows sum to 1
+    ess: Tensor | None = None       # [B] effective sample size of the weights
+    info: dict = field(default_factory=dict)   # method-specific diagnostics (counts, flags)
+
+
+@dataclass(frozen=True)
+class PredictConfig:
+    n_samples: int = 100
+    seed: int = 0
+    vehicles: str = "cv"            # "cv": extrapolated at constant velocity; "true": given (the AV scenario)
+    paper_compat: bool = False      # the original code's sampler heuristics (see importance_compat.py)
+    options: dict = field(default_factory=dict)
+
+    def with_options(self, **options) -> "PredictConfig":
+        return replace(self, options={**self.options, **options})
+
+
+Predictor = Callable[[Windows, "OSPParams | None", PredictConfig], Prediction]
+
+# name -> ("module:function", config overrides, needs params)
+METHODS: dict[str, tuple[str, dict, bool]] = {
+    "cv": ("inference.baselines:predict_cv", {}, False),
+    "cv-recent": ("inference.baselines:predict_cv_recent", {}, False),
+    "kalman-cv": ("inference.baselines:predict_kalman_cv", {}, False),
+    "osp": ("inference.importance:predict_osp", {}, True),
+    "osp-av": ("inference.importance:predict_osp", {"vehicles": "true"}, True),
+    "osp-no-vehicles": ("inference.importance:predict_osp", {"vehicles": "none"}, True),
+}
+
+
+def get_predictor(name: str, config: PredictConfig) -> tuple[Predictor, PredictConfig, bool]:
+    """(function, config with the method's overrides, whether it needs parameters)."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; expected one of {sorted(METHODS)}")
+    target, overrides, needs_params = METHODS[name]
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func), replace(config, **overrides), needs_params

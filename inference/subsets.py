@@ -1,0 +1,47 @@
+"""Standard subsets of pedestrian-windows, shared by every table.
+
+"interacting": at some predicted step a moving vehicle has the pedestrian in
+its candidate set R_t (the model's own rule, ``osp_pyro.geometry.candidates``)
+evaluated on the *true* future positions and their one-step velocities, with
+the vehicles' true future. It describes the windows, not a method, so every
+method is scored on the same windows.
+"""
+from __future__ import annotations
+
+import torch
+
+from osp_pyro.data import Windows
+from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
+from osp_pyro.params import OSPParams
+
+SUBSETS = ("all", "interacting", "non-interacting")
+
+
+def interacting(windows: Windows, params: OSPParams | None = None) -> torch.Tensor:
+    """[B] bool: some moving vehicle has the pedestrian among its candidates at some predicted step."""
+    params = params or OSPParams()
+    n_obs = windows.n_obs
+    path = torch.cat([windows.observed[:, -1:], windows.future], 1)           # [B, 1 + n_pred, 2]
+    x = path[:, :-1]                                                          # position before each step
+    v = (path[:, 1:] - path[:, :-1]) / windows.dt                              # velocity of each step
+    out = torch.zeros(len(windows), dtype=torch.bool)
+    for chunk_start in range(0, len(windows), 8192):
+        sl = slice(chunk_start, chunk_start + 8192)
+        veh = windows.vehicles[windows.scene[sl]]                             # [b, V, L, 2]
+        mask = windows.vehicle_mask[windows.scene[sl]]                        # [b, V]
+        y = veh[:, :, n_obs - 1:-1]                                           # vehicle at the same frames as x
+        y_v = vehicle_velocities(veh, windows.dt)[:, :, n_obs - 1:-1]
+        frame = vehicle_frame(x[sl, None], v[sl, None], y, y_v)
+        cand = candidates(frame, mask[..., None], l=params.l, u_max=params.u_max)
+        out[sl] = cand.flatten(1).any(-1)
+    return out
+
+
+def subset_mask(windows: Windows, name: str, params: OSPParams | None = None) -> torch.Tensor:
+    if name == "all":
+        return torch.ones(len(windows), dtype=torch.bool)
+    if name == "interacting":
+        return interacting(windows, params)
+    if name == "non-interacting":
+        return ~interacting(windows, params)
+    raise ValueError(f"unknown subset {name!r}; expected one of {SUBSETS}")

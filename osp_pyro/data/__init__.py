@@ -1,0 +1,49 @@
+"""Data layer: loaders for every supported format into one canonical table, and the evaluation windows."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pandas as pd
+
+from .dut import DUT_FPS, load_dut
+from .ind import load_ind
+from .table import COLUMNS, DataError, validate
+from .tt import load_tt
+from .vci import load_vci
+from .windows import Windows, make_windows
+
+FORMATS = ("tt", "dut", "vci", "ind")
+
+
+def data_root() -> Path:
+    """``$OSP_DATA_DIR``, default ``../shared/data`` relative to the project root."""
+    default = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+    return Path(os.environ.get("OSP_DATA_DIR", default)).resolve()
+
+
+def dut_10hz_path() -> Path:
+    """The 10 Hz DUT copy shipped with the original code (vehicle timing quirk included)."""
+    return data_root() / "osp_sample_data" / "tt_format" / "10hz" / "dut"
+
+
+def load(path: str | Path, format: str = "tt", fps: float | None = None) -> pd.DataFrame:
+    """Any supported dataset as the canonical 10 Hz table (``table.py``)."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"file {path}: does not exist")
+    if format == "tt":
+        return load_tt(path)
+    if format == "dut":
+        return load_dut(path, fps=DUT_FPS if fps is None else fps)
+    if format == "vci":
+        if fps is None:
+            raise DataError(f"file {path}: the vci format needs --fps (DUT is {DUT_FPS}, CITR 29.97)")
+        return load_vci(path, fps)
+    if format == "ind":
+        return load_ind(path)
+    raise DataError(f"file {path}: unknown format {format!r}; expected one of {FORMATS}")
+
+
+__all__ = ["COLUMNS", "DataError", "FORMATS", "Windows", "data_root", "dut_10hz_path", "load", "make_windows",
+           "validate", "load_tt", "load_dut", "load_vci", "load_ind"]

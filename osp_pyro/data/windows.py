@@ -1,0 +1,173 @@
+"""The paper's evaluation windows as batched tensors.
+
+Protocol (``method_notes.md``): a window starts at every 10 Hz frame
+(stride 1) and spans ``n_obs + n_pred`` = 30 + 50 frames. An agent takes part
+only if it is present in all 80 frames; a window counts if it has at least
+one such pedestrian. Vehicles that move slower than ``min_vehicle_speed``
+(0.5 m/s) in every *observed* frame of the window are dropped (masked), as in
+the original code (its counts, 1463 windows with a moving vehicle and 55,939
+pedestrian-windows, come out only with the observed frames: no look-ahead). On the 10 Hz DUT copy this gives 1979 windows, 69,909
+pedestrian-windows and 1004 distinct pedestrians.
+
+Pedestrian-windows index into per-window ("scene") vehicle arrays, so the
+vehicles of a scene are stored once however many pedestrians share it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import Tensor
+
+from .table import DT
+
+
+@dataclass(frozen=True)
+class Windows:
+    observed: Tensor       # [B, n_obs, 2]   pedestrian positions, m
+    future: Tensor         # [B, n_pred, 2]  ground truth
+    scene: Tensor          # [B] long        row of the scene arrays below
+    vehicles: Tensor       # [W, V, n_obs + n_pred, 2] vehicle positions (zeros where padded)
+    vehicle_mask: Tensor   # [W, V] bool     present in all frames and moving while observed
+    index: pd.DataFrame    # B rows: clip, start_frame, agent_id, scene
+    scenes: pd.DataFrame   # W rows: clip, start_frame, n_pedestrians, n_vehicles, n_vehicles_stationary
+    exclusions: pd.DataFrame = field(default_factory=pd.DataFrame)  # clip, agent_type, n_agents, n_pairs, reason
+    dt: float = DT
+
+    @property
+    def n_obs(self) -> int:
+        return self.observed.shape[1]
+
+    @property
+    def n_pred(self) -> int:
+        return self.future.shape[1]
+
+    def __len__(self) -> int:
+        return self.observed.shape[0]
+
+    def select(self, idx) -> "Windows":
+        """The pedestrian-windows ``idx`` (index tensor, array or boolean mask); scene arrays are shared."""
+        idx = torch.as_tensor(idx)
+        if idx.dtype == torch.bool:
+            idx = idx.nonzero().squeeze(-1)
+        return replace(self, observed=self.observed[idx], future=self.future[idx], scene=self.scene[idx],
+                       index=self.index.iloc[idx.numpy()].reset_index(drop=True))
+
+    def chunks(self, size: int):
+        """Consecutive chunks of at most ``size`` pedestrian-windows."""
+        for start in range(0, len(self), size):
+            yield self.select(torch.arange(start, min(start + size, len(self))))
+
+    def vehicle_tracks(self) -> tuple[Tensor, Tensor]:
+        """Per pedestrian-window vehicle positions [B, V, n_obs + n_pred, 2] and mask [B, V]."""
+        return self.vehicles[self.scene], self.vehicle_mask[self.scene]
+
+    def summary(self) -> dict:
+        """Counts for reports (``osp-pyro data``)."""
+        moving = self.vehicle_mask.any(-1)
+        has_moving = moving[self.scene]
+        return {
+            "clips": int(self.index["clip"].nunique()),
+            "windows": int(len(self.scenes)),
+            "pedestrian_windows": int(len(self)),
+            "distinct_pedestrians": int(self.index.groupby(["clip", "agent_id"]).ngroups),
+            "windows_with_vehicle": int(((self.scenes["n_vehicles"] + self.scenes["n_vehicles_stationary"]) > 0).sum()),
+            "windows_with_moving_vehicle": int(moving.sum()),
+            "pedestrian_windows_with_moving_vehicle": int(has_moving.sum()),
+            "max_vehicles_per_window": int(self.vehicle_mask.shape[1]),
+        }
+
+
+def track_spans(table: pd.DataFrame) -> pd.DataFrame:
+    """First and last frame of every agent of one clip (tracks have no gaps: validated on load)."""
+    g = table.groupby("agent_id", sort=True)
+    return pd.DataFrame({"first": g["frame"].min(), "last": g["frame"].max(), "type": g["agent_type"].first()})
+
+
+def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride: int = 1,
+                 min_vehicle_speed: float = 0.5) -> Windows:
+    """Every window of the protocol, for all clips of a canonical table."""
+    length = n_obs + n_pred
+    peds, ped_pos, scene_rows, veh_blocks, exclusions = [], [], [], [], []
+    for clip, ct in table.groupby("clip", sort=True):
+        spans = track_spans(ct)
+        f_min = int(ct["frame"].min())
+        n_frames = int(ct["frame"].max()) - f_min + 1
+        ids = spans.index.to_numpy()
+        row_of = pd.Series(np.arange(len(ids)), index=ids)
+        dense = np.full((len(ids), n_frames, 2), np.nan)
+        dense[row_of[ct["agent_id"]].to_numpy(), ct["frame"].to_numpy() - f_min] = ct[["x", "y"]].to_numpy()
+        first = spans["first"].to_numpy() - f_min
+        last = spans["last"].to_numpy() - f_min
+        is_ped = (spans["type"] == "pedestrian").to_numpy()
+        is_veh = (spans["type"] == "vehicle").to_numpy()
+
+        # Each pedestrian contributes the starts s with first <= s and s + length - 1 <= last.
+        n_starts = np.where(is_ped, np.maximum(last - first - length + 2, 0), 0)
+        n_starts = (n_starts + stride - 1) // stride
+        agent = np.repeat(np.arange(len(ids)), n_starts)
+        offset = np.arange(n_starts.sum()) - np.repeat(np.cumsum(n_starts) - n_starts, n_starts)
+        start = first[agent] + stride * offset
+        short = is_ped & (n_starts == 0)
+        if short.any():
+            exclusions.append({"clip": clip, "agent_type": "pedestrian", "n_agents": int(short.sum()),
+                               "reason": f"track shorter than {length} frames ({length * DT:.1f} s): in no window"})
+        if (spans["type"] == "bicycle").any():
+            exclusions.append({"clip": clip, "agent_type": "bicycle", "n_agents": int((spans["type"] == "bicycle").sum()),
+                               "reason": "bicycles are neither pedestrians nor vehicles in OSP: ignored"})
+        if len(start) == 0:
+            continue
+        starts = np.unique(start)
+        frames = starts[:, None] + np.arange(length)                    # [W_c, L]
+        # Vehicles present in all frames of a window, and moving in at least one observed frame.
+        veh = np.flatnonzero(is_veh)
+        present = (first[veh][None, :] <= starts[:, None]) & (last[veh][None, :] >= starts[:, None] + length - 1)
+        vpos = dense[veh][:, frames] if len(veh) else np.zeros((0, len(starts), length, 2))  # [Vc, W_c, L, 2]
+        vpos = np.transpose(vpos, (1, 0, 2, 3))                          # [W_c, Vc, L, 2]
+        speed = np.linalg.norm(np.diff(vpos[:, :, :n_obs], axis=2), axis=-1) / DT
+        moving = present & (np.nan_to_num(speed, nan=0.0) > min_vehicle_speed).any(-1)
+        stationary = present & ~moving
+        vpos = np.where(moving[..., None, None], vpos, 0.0)
+        scene_base = sum(len(b[0]) for b in veh_blocks)
+        veh_blocks.append((vpos, moving))
+        w_of = np.searchsorted(starts, start)
+        peds.append(pd.DataFrame({"clip": clip, "start_frame": start + f_min, "agent_id": ids[agent],
+                                  "scene": scene_base + w_of}))
+        ped_pos.append(dense[agent[:, None], start[:, None] + np.arange(length)])
+        scene_rows.append(pd.DataFrame({"clip": clip, "start_frame": starts + f_min,
+                                        "n_pedestrians": np.bincount(w_of, minlength=len(starts)),
+                                        "n_vehicles": moving.sum(1), "n_vehicles_stationary": stationary.sum(1)}))
+        n_stat = int(stationary.sum())
+        if n_stat:
+            exclusions.append({"clip": clip, "agent_type": "vehicle", "n_agents": int(stationary.any(0).sum()),
+                               "n_pairs": n_stat,
+                               "reason": f"slower than {min_vehicle_speed} m/s in every observed frame of a window: "
+                                         "dropped from those windows"})
+
+    if not peds:
+        raise ValueError(f"no pedestrian is present in {length} consecutive frames: no windows")
+    v_max = max(b[0].shape[1] for b in veh_blocks)
+    # Put each scene's moving vehicles first, then pad to the largest count.
+    vehicles, masks = [], []
+    for vpos, moving in veh_blocks:
+        order = np.argsort(~moving, axis=1, kind="stable")
+        vpos = np.take_along_axis(vpos, order[:, :, None, None], axis=1)
+        moving = np.take_along_axis(moving, order, axis=1)
+        pad = v_max - vpos.shape[1]
+        vehicles.append(np.pad(vpos, ((0, 0), (0, pad), (0, 0), (0, 0))))
+        masks.append(np.pad(moving, ((0, 0), (0, pad))))
+    v_used = max(int(m.sum(1).max()) if m.size else 0 for m in masks)
+    positions = np.concatenate(ped_pos)
+    index = pd.concat(peds, ignore_index=True)
+    return Windows(
+        observed=torch.from_numpy(np.ascontiguousarray(positions[:, :n_obs])),
+        future=torch.from_numpy(np.ascontiguousarray(positions[:, n_obs:])),
+        scene=torch.tensor(index["scene"].to_numpy(np.int64)),
+        vehicles=torch.from_numpy(np.ascontiguousarray(np.concatenate(vehicles)[:, :v_used])),
+        vehicle_mask=torch.from_numpy(np.concatenate(masks)[:, :v_used]),
+        index=index,
+        scenes=pd.concat(scene_rows, ignore_index=True),
+        exclusions=pd.DataFrame(exclusions, columns=["clip", "agent_type", "n_agents", "n_pairs", "reason"]),
+    )

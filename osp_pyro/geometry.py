@@ -1,0 +1,103 @@
+"""Pedestrian-vehicle geometry: the vehicle frame, the candidate set R_t, and the risk features (tau, d).
+
+Everything broadcasts: pedestrian tensors ``[..., 2]`` against vehicle tensors
+``[..., 2]`` (typically pedestrians x samples x vehicles x time), with a
+vehicle ``mask`` for padded or dropped vehicles.
+
+Conventions (``method_notes.md``):
+
+* vehicle frame: ``x_par`` along the vehicle velocity, ``x_perp`` across it,
+  signed so that ``x_perp <= 0`` means the pedestrian's desired velocity points
+  toward the vehicle's line (the paper's ``v^T z < 0``);
+* candidates: ``x_par >= -l`` (l = 2 m in fitting; 0 in the original
+  predictor), ``-u_max <= x_perp <= 0``, and a moving vehicle;
+* tau = -p.w / max(|w|^2, eps_v) with p = x_ped - x_veh, w = v_ped - v_veh;
+  d^2 = |p|^2 - (p.w)^2 / max(|w|^2, eps_v); if tau < 0 (moving apart)
+  tau = d = 100; both floored at 1e-5 before log10.
+
+Degenerate cases give finite, documented values, never NaN:
+
+* a vehicle slower than ``min_speed`` has no heading: never a candidate, and
+  its frame is (x_par, x_perp) = (0, +inf-free large value ``FAR``);
+* a pedestrian exactly on the vehicle's line (x_perp = 0) is a candidate if
+  in front, whatever its velocity (it is in the vehicle's path);
+* a stationary pedestrian (v = 0) off the line is not moving toward it: not a
+  candidate;
+* zero relative velocity: |w|^2 is floored at eps_v = 1e-3, so tau = 0 and
+  d = |p| (then clipped to the grid).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+FAR = 100.0          # tau and d of vehicles moving apart, and x_perp of vehicles with no heading
+EPS_V = 1e-3         # floor on |relative velocity|^2, (m/s)^2
+FLOOR = 1e-5         # floor on tau and d before log10
+
+
+class VehicleFrame(NamedTuple):
+    x_par: Tensor     # [...] longitudinal coordinate, m (>= 0 in front of the vehicle)
+    x_perp: Tensor    # [...] signed lateral coordinate, m (<= 0: moving toward the vehicle's line)
+    has_heading: Tensor  # [...] bool, vehicle moving fast enough to define its frame
+
+
+def vehicle_frame(x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, min_speed: float = 1e-6) -> VehicleFrame:
+    """Pedestrian position ``x`` and desired velocity ``v`` in the frame of vehicle (``y``, ``y_v``)."""
+    speed = y_v.norm(dim=-1)
+    has_heading = speed > min_speed
+    heading = y_v / speed.clamp_min(min_speed).unsqueeze(-1)
+    normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
+    p = x - y
+    x_par = (p * heading).sum(-1)
+    lateral = (p * normal).sum(-1)
+    # Moving toward the line: lateral offset and lateral velocity of opposite signs (or on the line).
+    toward = (lateral * (v * normal).sum(-1)) < 0
+    x_perp = torch.where(toward | (lateral == 0), -lateral.abs(), lateral.abs())
+    x_perp = torch.where(has_heading, x_perp, torch.full_like(x_perp, FAR))
+    return VehicleFrame(torch.where(has_heading, x_par, torch.zeros_like(x_par)), x_perp, has_heading)
+
+
+def candidates(frame: VehicleFrame, mask: Tensor | None = None, l: float = 2.0, u_max: float = 6.0) -> Tensor:
+    """The candidate set R_t as a boolean tensor over vehicles: [...]."""
+    in_set = frame.has_heading & (frame.x_par >= -l) & (frame.x_perp <= 0) & (frame.x_perp >= -u_max)
+    return in_set if mask is None else in_set & mask
+
+
+class RiskFeatures(NamedTuple):
+    log_tau: Tensor   # [...] log10 time to closest approach, s (not yet clipped to the grid)
+    log_d: Tensor     # [...] log10 distance at closest approach, m
+
+
+def risk_features(x: Tensor, v: Tensor, y: Tensor, y_v: Tensor) -> RiskFeatures:
+    """log10 of the time ``tau`` and distance ``d`` of closest approach under constant velocities."""
+    p = x - y
+    w = v - y_v
+    w2 = (w * w).sum(-1).clamp_min(EPS_V)
+    pw = (p * w).sum(-1)
+    tau = -pw / w2
+    d2 = ((p * p).sum(-1) - pw * pw / w2).clamp_min(0.0)
+    apart = tau < 0
+    tau = torch.where(apart, torch.full_like(tau, FAR), tau)
+    d = torch.where(apart, torch.full_like(d2, FAR), d2.sqrt())
+    return RiskFeatures(tau.clamp_min(FLOOR).log10(), d.clamp_min(FLOOR).log10())
+
+
+def vehicle_velocities(positions: Tensor, dt: float) -> Tensor:
+    """One-step velocities of vehicle tracks [..., T, 2]; the first frame repeats the second's."""
+    vel = (positions[..., 1:, :] - positions[..., :-1, :]) / dt
+    return torch.cat([vel[..., :1, :], vel], -2)
+
+
+def extrapolate_vehicles(positions: Tensor, n_obs: int, dt: float) -> Tensor:
+    """Constant-velocity future of vehicles from the last observed one-step difference (the paper's default).
+
+    ``positions`` [..., T, 2] with T >= n_obs; returns [..., T, 2] with the observed part kept.
+    """
+    last = positions[..., n_obs - 1, :]
+    vel = (last - positions[..., n_obs - 2, :]) / dt
+    steps = torch.arange(1, positions.shape[-2] - n_obs + 1, dtype=positions.dtype, device=positions.device)
+    future = last.unsqueeze(-2) + steps.unsqueeze(-1) * (vel * dt).unsqueeze(-2)
+    return torch.cat([positions[..., :n_obs, :], future], -2)

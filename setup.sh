@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# One command sets up: a virtual environment in .venv/ with the CPU build of torch and every extra.
+set -euo pipefail
+cd "$(dirname "$0")"
+python3 -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]"
+.venv/bin/python -m ipykernel install --sys-prefix --name python3 >/dev/null
+echo "set up: .venv/ ready; try .venv/bin/osp-pyro --help"
