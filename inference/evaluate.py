@@ -38,7 +38,8 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
     for chunk in tqdm(list(windows.chunks(chunk_size)), desc=name, disable=not progress, leave=False):
         pred = predictor(chunk, params, cfg)
         k = pred.weights.shape[1]
-        parts.append(window_metrics(pred.samples, pred.weights, chunk.future, paper_compat=config.paper_compat))
+        parts.append(window_metrics(pred.samples, pred.weights, chunk.future, paper_compat=config.paper_compat,
+                                    single_sample=pred.single_sample))
         for key, value in pred.info.items():
             if isinstance(value, (int, float)):
                 info[key] = info.get(key, 0) + value

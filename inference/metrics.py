@@ -35,9 +35,17 @@ def validate_weights(weights: Tensor, atol: float = 1e-6) -> Tensor:
     return weights
 
 
-def compat_weights(weights: Tensor) -> Tensor:
-    """The original code's weights: single-sample predictions get a row of two ones (sum 2)."""
-    return weights * 2.0 if weights.shape[-1] == 1 else weights
+def compat_weights(weights: Tensor, single_sample: Tensor | None = None) -> Tensor:
+    """The original code's weights: single-sample predictions get a row of two ones (sum 2).
+
+    ``single_sample`` [B] marks windows predicted deterministically inside a sampled batch
+    (the original OSP falls back to CV on windows without vehicles); K = 1 means all of them.
+    """
+    if weights.shape[-1] == 1:
+        return weights * 2.0
+    if single_sample is None:
+        return weights
+    return torch.where(single_sample[:, None], weights * 2.0, weights)
 
 
 @dataclass
@@ -88,10 +96,10 @@ def best_gaussian_sigma(se: Tensor) -> Tensor:
 
 
 def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HORIZON_STEPS,
-                   paper_compat: bool = False) -> WindowMetrics:
+                   paper_compat: bool = False, single_sample: Tensor | None = None) -> WindowMetrics:
     """All metrics for one batch; weights validated (then doubled for single samples with ``paper_compat``)."""
     validate_weights(weights)
-    w = compat_weights(weights) if paper_compat else weights
+    w = compat_weights(weights, single_sample) if paper_compat else weights
     idx = torch.tensor([h - 1 for h in horizons])
     dist = (samples - truth[:, None]).norm(dim=-1)                # [B, K, T]
     wd = w[..., None]

@@ -25,6 +25,7 @@ class Prediction:
     samples: Tensor                 # [B, K, n_pred, 2]
     weights: Tensor                 # [B, K], rows sum to 1
     ess: Tensor | None = None       # [B] effective sample size of the weights
+    single_sample: Tensor | None = None  # [B] bool: window predicted deterministically (K copies of one path)
     info: dict = field(default_factory=dict)   # method-specific diagnostics (counts, flags)
 
 
