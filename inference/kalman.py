@@ -47,12 +47,13 @@ are scalar per axis, so the update divides by the innovation variance instead of
 inverting a matrix.
 
 Shapes: ``B`` pedestrians, ``T`` frames, ``2`` axes (x, y), ``n`` state dimension,
-``S`` posterior samples.  Internally the two axes are an extra batch dimension and the
-recursion runs time-major (``[T, B, 2, ...]``) so that each step touches contiguous
-memory; the loop over time is in Python, everything else is vectorised.  When ``Q``,
-``R`` and the prior covariance are the same for both axes (the usual case) the
-covariance recursion -- which never depends on the data, only on the mask -- is run once
-and shared by the axes (an axis dimension of size 1, expanded on output).
+``S`` posterior samples.  The two axes are an extra batch dimension.  The loop over time
+is in Python; everything else is vectorised.  Internally the recursions use a
+time-major, batch-last layout (vectors ``[T, n, 2, B]``, matrices ``[T, n, n, 2, B]``) so
+that each step is a handful of long contiguous elementwise ops and tiny GEMMs rather than
+a batched matmul over millions of 2x2 matrices.  When ``Q``, ``R`` and the prior
+covariance are the same for both axes (the usual case) the covariance recursion -- which
+never depends on the data, only on the mask -- is run once and shared by the axes.
 
 Speed note: the per-step work is many small batched 2x2 products, which PyTorch's
 intra-op threading does not help and sometimes hurts; ``torch.set_num_threads(1)`` is
@@ -242,9 +243,9 @@ def finite_difference_velocities(
 # --------------------------------------------------------------------------------------
 # Results
 # --------------------------------------------------------------------------------------
-# Result tensors are read-only views of the time-major buffers used by the recursion
-# (and, for covariances shared by the two axes, expanded views); call .contiguous()
-# before writing into them or using .view().
+# Result tensors are permuted views of the buffers used by the recursion (covariances
+# shared by the two axes are, in addition, expanded views): treat them as read-only and
+# call .contiguous() before writing into them or using .view().
 
 
 @dataclass
@@ -282,18 +283,103 @@ class SigmaVFit:
 
 
 # --------------------------------------------------------------------------------------
+# Small-matrix algebra in the batch-last layout
+# --------------------------------------------------------------------------------------
+# Inside the recursions a vector is [n, ..., B] and a matrix is [n, n, ..., B]: the small
+# state indices come first and the big batch last, so every elementwise op runs over long
+# contiguous rows.  (Batched [B, n, n] matmuls on 2x2 matrices are several times slower:
+# the per-matrix overhead dominates.)  The helpers below contract the leading indices;
+# extra leading dimensions of x (e.g. samples) broadcast.
+
+
+def _matvec(M: Tensor, x: Tensor) -> Tensor:
+    """(M x)_i = sum_k M_ik x_k.   M [n, k, *b], x [..., k, *b] -> [..., n, *b]."""
+    return (M * x.unsqueeze(-M.dim())).sum(-M.dim() + 1)
+
+
+def _matmul(A: Tensor, B: Tensor) -> Tensor:
+    """(A B)_ij = sum_k A_ik B_kj.   A [n, k, *b], B [k, m, *b] -> [n, m, *b]."""
+    return (A.unsqueeze(2) * B.unsqueeze(0)).sum(1)
+
+
+def _mT(A: Tensor) -> Tensor:
+    return A.transpose(0, 1)
+
+
+def _sym(A: Tensor) -> Tensor:
+    return 0.5 * (A + _mT(A))
+
+
+def _const_lmul(M: Tensor, X: Tensor) -> Tensor:
+    """M X for a constant (unbatched) M [r, n] and X [n, *rest]: one GEMM."""
+    return (M @ X.reshape(X.shape[0], -1)).reshape((M.shape[0],) + X.shape[1:])
+
+
+def _const_congruence(FkronF: Tensor, P: Tensor) -> Tensor:
+    """F P F^T via vec(F P F^T) = (F kron F) vec(P) (row-major vec): one GEMM."""
+    return (FkronF @ P.reshape(FkronF.shape[0], -1)).reshape(P.shape)
+
+
+def _solve_spd(A: Tensor, G: Tensor) -> Tensor:
+    """A^{-1} G for batched symmetric positive-definite A [n, n, *b], G [n, m, *b].
+
+    n = 1 and 2 (the two OSP designs) are written out; larger n falls back to LAPACK.
+    """
+    n = A.shape[0]
+    if n == 1:
+        return G / A
+    if n == 2:
+        a, b, d = A[0, 0], A[0, 1], A[1, 1]
+        inv = torch.stack([torch.stack([d, -b]), torch.stack([-b, a])]) / (a * d - b * b)
+        return _matmul(inv, G)
+    perm = tuple(range(2, A.dim())) + (0, 1)
+    inv_perm = (A.dim() - 2, A.dim() - 1) + tuple(range(A.dim() - 2))
+    return torch.linalg.solve(A.permute(perm), G.permute(perm)).permute(inv_perm)
+
+
+def _psd_sqrt(C: Tensor) -> Tensor:
+    """L with L L^T = C for symmetric PSD C [n, n, *b], tolerating exact singularity.
+
+    The backward-sampling conditional Cov(s_t | s_{t+1}) of the position-velocity model
+    is singular (x_{t+1} = x_t + v_t dt holds exactly), so plain Cholesky would fail.
+    For n = 2 this is Cholesky with the pivots clamped at 0 (a PSD matrix with a = 0 has
+    b = 0, so dropping b / sqrt(a) there is exact); otherwise an eigendecomposition.
+    """
+    n = C.shape[0]
+    if n == 1:
+        return C.clamp_min(0.0).sqrt()
+    if n == 2:
+        a, b, d = C[0, 0].clamp_min(0.0), C[0, 1], C[1, 1]
+        l11 = a.sqrt()
+        l21 = torch.where(a > 0, b / l11, 0.0)
+        l22 = (d - l21**2).clamp_min(0.0).sqrt()
+        zero = torch.zeros_like(l11)
+        return torch.stack([torch.stack([l11, zero]), torch.stack([l21, l22])])
+    perm = tuple(range(2, C.dim())) + (0, 1)
+    inv_perm = (C.dim() - 2, C.dim() - 1) + tuple(range(C.dim() - 2))
+    evals, evecs = torch.linalg.eigh(C.permute(perm))
+    return (evecs * evals.clamp_min(0.0).sqrt()[..., None, :]).permute(inv_perm)
+
+
+def _to_internal_matrix(X: Tensor) -> Tensor:
+    """User [..., n, n] broadcastable to [B, 2, n, n]  ->  [n, n, A|1, B|1]."""
+    X = X.reshape((1,) * (4 - X.dim()) + X.shape)
+    return X.permute(2, 3, 1, 0).contiguous()
+
+
+# --------------------------------------------------------------------------------------
 # The one filter
 # --------------------------------------------------------------------------------------
 
 
 @dataclass
-class _TimeMajor:
+class _History:
     """Filter output in the recursion's own layout; A = model.covariance_axes()."""
 
-    mean: Tensor  # [T, B, 2, n]
-    cov: Tensor  # [T, B, A, n, n]
-    pred_mean: Tensor  # [T, B, 2, n]
-    pred_cov: Tensor  # [T, B, A, n, n]
+    mean: Tensor  # [T, n, 2, B]
+    cov: Tensor  # [T, n, n, A, B]
+    pred_mean: Tensor  # [T, n, 2, B]
+    pred_cov: Tensor  # [T, n, n, A, B]
     log_likelihood: Tensor  # [B]
 
 
@@ -314,65 +400,63 @@ def _first_observed(obs: Tensor, mask: Tensor) -> Tensor:
     return torch.where(mask.any(dim=1)[:, None], value, 0.0)
 
 
-def _sym(P: Tensor) -> Tensor:
-    return 0.5 * (P + P.mT)
-
-
 def _run_filter(
     model: LinearGaussianModel, obs: Tensor, mask: Tensor, keep_history: bool
-) -> tuple[Tensor, _TimeMajor | None]:
-    """Forward pass.  Returns (log_likelihood [B], time-major history or None).
+) -> tuple[Tensor, _History | None]:
+    """Forward pass.  Returns (log_likelihood [B], batch-last history or None).
 
     Predict:  m- = F m,  P- = F P F^T + Q             (skipped at t = 1: the prior)
-    Update (only where observed):
-        S = H P- H^T + R,  K = P- H^T / S,  e = y - H m-
-        m = m- + K e,      P = (I - K H) P- (I - K H)^T + K R K^T   (Joseph form)
+    Update (only where observed), with a scalar observation per axis:
+        S = H P- H^T + R,   k = P- H^T / S,   e = y - H m-
+        m = m- + k e,       P = P- - S k k^T
         log p(y_t | y_{1:t-1}) = -1/2 (log 2 pi S + e^2 / S)
+    The covariance update is the rank-one downdate, symmetric by construction; with the
+    optimal gain it equals the Joseph form, and S >= R > 0 so nothing is ill-conditioned.
     """
     B, T = _check_inputs(obs, mask)
     n, A = model.state_dim, model.covariance_axes()
-    F, Ft, h = model.F, model.F.mT, model.H[0]
-    eye = torch.eye(n, dtype=_DTYPE)
+    F, h = model.F, model.H  # h [1, n]
+    FkronF = torch.kron(F, F)
 
-    # Masked frames may hold NaN; zero them so they cannot leak through torch.where.
-    y = torch.where(mask[..., None], obs, 0.0).transpose(0, 1).contiguous()  # [T, B, 2]
-    observed = mask.transpose(0, 1).contiguous()  # [T, B]
-    R = torch.broadcast_to(model.R, (B, T, A)).transpose(0, 1)  # [T, B, A]
-    Q = torch.broadcast_to(model.Q, (B, A, n, n))
+    # Masked frames may hold NaN; zero them so nothing can leak through torch.where.
+    y = torch.where(mask[..., None], obs, 0.0).permute(1, 2, 0).contiguous()  # [T, 2, B]
+    observed = mask.T.contiguous()  # [T, B]: broadcasts against [..., B] for free
+    R = model.R.reshape((1,) * (3 - model.R.dim()) + model.R.shape)
+    R = R.permute(1, 2, 0).contiguous()  # [T|1, A|1, B|1]
+    Q = _to_internal_matrix(model.Q)  # [n, n, A|1, B|1]
 
-    m = model.prior_mean + _first_observed(obs, mask)[..., None] * model.prior_obs_gain  # [B, 2, n]
-    P = torch.broadcast_to(model.prior_cov, (B, A, n, n))
+    y_first = _first_observed(obs, mask).T  # [2, B]
+    m = model.prior_mean[:, None, None] + model.prior_obs_gain[:, None, None] * y_first  # [n, 2, B]
+    P = torch.broadcast_to(_to_internal_matrix(model.prior_cov), (n, n, A, B))
     log_lik = obs.new_zeros(B)
 
     hist = None
     if keep_history:
-        hist = _TimeMajor(
-            mean=obs.new_empty(T, B, NUM_AXES, n),
-            cov=obs.new_empty(T, B, A, n, n),
-            pred_mean=obs.new_empty(T, B, NUM_AXES, n),
-            pred_cov=obs.new_empty(T, B, A, n, n),
+        hist = _History(
+            mean=obs.new_empty(T, n, NUM_AXES, B),
+            cov=obs.new_empty(T, n, n, A, B),
+            pred_mean=obs.new_empty(T, n, NUM_AXES, B),
+            pred_cov=obs.new_empty(T, n, n, A, B),
             log_likelihood=log_lik,
         )
 
     for t in range(T):
         if t > 0:
-            m = m @ Ft
-            P = F @ P @ Ft + Q
+            m = _const_lmul(F, m)
+            P = _const_congruence(FkronF, P) + Q
         if hist is not None:
             hist.pred_mean[t] = m
             hist.pred_cov[t] = P
 
-        PHt = P @ h  # [B, A, n]
-        S = PHt @ h + R[t]  # [B, A]  innovation variance (scalar observation)
-        K = PHt / S[..., None]  # [B, A, n]
-        e = y[t] - m @ h  # [B, 2]  innovation
-        I_KH = eye - K[..., :, None] * h  # [B, A, n, n]
-        P_upd = I_KH @ P @ I_KH.mT + R[t][..., None, None] * (K[..., :, None] * K[..., None, :])
+        PHt = _const_lmul(h, P)[0]  # [n, A, B]  (P symmetric: H P = (P H^T)^T)
+        S = _const_lmul(h, PHt)[0] + R[min(t, R.shape[0] - 1)]  # [A, B]
+        e = y[t] - _const_lmul(h, m)[0]  # [2, B]
+        k = PHt / S  # [n, A, B]
 
         o = observed[t]  # [B]
-        m = torch.where(o[:, None, None], m + K * e[..., None], m)
-        P = torch.where(o[:, None, None, None], P_upd, P)
-        log_lik = log_lik + torch.where(o[:, None], -0.5 * (_LOG_2PI + S.log() + e**2 / S), 0.0).sum(-1)
+        m = torch.where(o, m + k * e, m)
+        P = torch.where(o, P - PHt.unsqueeze(1) * k.unsqueeze(0), P)
+        log_lik = log_lik + torch.where(o, -0.5 * (_LOG_2PI + S.log() + e**2 / S), 0.0).sum(0)
 
         if hist is not None:
             hist.mean[t] = m
@@ -383,14 +467,15 @@ def _run_filter(
     return log_lik, hist
 
 
-def _batch_major(x: Tensor, axes_dim: int = 2) -> Tensor:
-    """[T, B, ...] -> [B, T, ...], expanding a shared (size-1) axis dimension to 2."""
-    x = x.transpose(0, 1)
-    if x.shape[axes_dim] != NUM_AXES:
-        shape = list(x.shape)
-        shape[axes_dim] = NUM_AXES
-        x = x.expand(shape)
-    return x
+def _vectors_out(x: Tensor) -> Tensor:
+    """[T, n, 2, B] -> [B, T, 2, n] (a view)."""
+    return x.permute(3, 0, 2, 1)
+
+
+def _matrices_out(x: Tensor) -> Tensor:
+    """[T, n, n, A, B] -> [B, T, 2, n, n] (a view; a shared axis is expanded)."""
+    x = x.permute(4, 0, 3, 1, 2)
+    return x.expand(x.shape[:2] + (NUM_AXES,) + x.shape[3:])
 
 
 def kalman_filter(model: LinearGaussianModel, obs: Tensor, mask: Tensor) -> FilterResult:
@@ -402,16 +487,16 @@ def kalman_filter(model: LinearGaussianModel, obs: Tensor, mask: Tensor) -> Filt
     _, f = _run_filter(model, obs, mask, keep_history=True)
     assert f is not None
     return FilterResult(
-        mean=_batch_major(f.mean),
-        cov=_batch_major(f.cov),
-        pred_mean=_batch_major(f.pred_mean),
-        pred_cov=_batch_major(f.pred_cov),
+        mean=_vectors_out(f.mean),
+        cov=_matrices_out(f.cov),
+        pred_mean=_vectors_out(f.pred_mean),
+        pred_cov=_matrices_out(f.pred_cov),
         log_likelihood=f.log_likelihood,
     )
 
 
 def marginal_log_likelihood(model: LinearGaussianModel, obs: Tensor, mask: Tensor) -> Tensor:
-    """[B] exact log p(observed frames); same as the filter's but stores nothing (O(B) memory)."""
+    """[B] exact log p(observed frames); the filter's value without storing any history."""
     log_lik, _ = _run_filter(model, obs, mask, keep_history=False)
     return log_lik
 
@@ -421,66 +506,31 @@ def marginal_log_likelihood(model: LinearGaussianModel, obs: Tensor, mask: Tenso
 # --------------------------------------------------------------------------------------
 
 
-def _solve_spd(A: Tensor, B: Tensor) -> Tensor:
-    """A^{-1} B for batched symmetric positive-definite A [..., n, n].
-
-    n = 1 and 2 are written out: batched LAPACK calls on millions of tiny matrices cost
-    far more than the arithmetic.
-    """
-    n = A.shape[-1]
-    if n == 1:
-        return B / A
-    if n == 2:
-        a, b, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 1]
-        det = (a * d - b * b)[..., None, None]
-        adj = torch.stack([torch.stack([d, -b], -1), torch.stack([-b, a], -1)], -2)
-        return adj @ B / det
-    return torch.linalg.solve(A, B)
+def _smoother_gain(F: Tensor, P_filt: Tensor, P_pred_next: Tensor) -> Tensor:
+    """J_t = P_t F^T (P-_{t+1})^{-1}, computed as (P-^{-1} F P_t)^T (both symmetric)."""
+    return _mT(_solve_spd(P_pred_next, _const_lmul(F, P_filt)))
 
 
-def _smoother_gain(P_filt: Tensor, P_pred_next: Tensor, F: Tensor) -> Tensor:
-    """J_t = P_t F^T (P-_{t+1})^{-1}, computed as (P-^{-1} F P_t)^T since both are symmetric."""
-    return _solve_spd(P_pred_next, F @ P_filt).mT
+def _run_smoother(model: LinearGaussianModel, f: _History) -> tuple[Tensor, Tensor, Tensor]:
+    """RTS backward pass on a filter history.
 
-
-def _psd_sqrt(C: Tensor) -> Tensor:
-    """L with L L^T = C for symmetric PSD C, tolerating exact singularity.
-
-    The backward-sampling conditional Cov(s_t | s_{t+1}) of the position-velocity model
-    is singular (x_{t+1} = x_t + v_t dt holds exactly), so Cholesky would fail.
-    """
-    if C.shape[-1] == 1:
-        return C.clamp_min(0.0).sqrt()
-    evals, evecs = torch.linalg.eigh(C)
-    return evecs * evals.clamp_min(0.0).sqrt()[..., None, :]
-
-
-def _mv(M: Tensor, x: Tensor) -> Tensor:
-    """Batched matrix-vector product M x with broadcasting: [..., n, k] x [..., k]."""
-    return (M @ x[..., None])[..., 0]
-
-
-def _run_smoother(model: LinearGaussianModel, f: _TimeMajor) -> tuple[Tensor, Tensor, Tensor]:
-    """RTS backward pass on a time-major filter history.
-
-        J_t  = P_t F^T (P-_{t+1})^{-1}
+        J_t   = P_t F^T (P-_{t+1})^{-1}
         m^s_t = m_t + J_t (m^s_{t+1} - m-_{t+1})
         P^s_t = P_t + J_t (P^s_{t+1} - P-_{t+1}) J_t^T
         Cov(s_{t+1}, s_t | all) = P^s_{t+1} J_t^T
 
-    Returns time-major (mean [T, B, 2, n], cov [T, B, A, n, n], cross [T-1, B, A, n, n]).
+    Returns batch-last (mean [T, n, 2, B], cov [T, n, n, A, B], cross [T-1, n, n, A, B]).
     """
     T = f.mean.shape[0]
-    F = model.F
     mean, cov = torch.empty_like(f.mean), torch.empty_like(f.cov)
     cross = f.cov.new_empty((max(T - 1, 0),) + f.cov.shape[1:])
     ms, Ps = f.mean[T - 1], f.cov[T - 1]
     mean[T - 1], cov[T - 1] = ms, Ps
     for t in range(T - 2, -1, -1):
-        J = _smoother_gain(f.cov[t], f.pred_cov[t + 1], F)
-        cross[t] = Ps @ J.mT
-        ms = f.mean[t] + _mv(J, ms - f.pred_mean[t + 1])
-        Ps = _sym(f.cov[t] + J @ (Ps - f.pred_cov[t + 1]) @ J.mT)
+        J = _smoother_gain(model.F, f.cov[t], f.pred_cov[t + 1])
+        cross[t] = _matmul(Ps, _mT(J))
+        ms = f.mean[t] + _matvec(J, ms - f.pred_mean[t + 1])
+        Ps = _sym(f.cov[t] + _matmul(_matmul(J, Ps - f.pred_cov[t + 1]), _mT(J)))
         mean[t], cov[t] = ms, Ps
     return mean, cov, cross
 
@@ -491,9 +541,9 @@ def rts_smoother(model: LinearGaussianModel, obs: Tensor, mask: Tensor) -> Smoot
     assert f is not None
     mean, cov, cross = _run_smoother(model, f)
     return SmootherResult(
-        mean=_batch_major(mean),
-        cov=_batch_major(cov),
-        cross_cov=_batch_major(cross),
+        mean=_vectors_out(mean),
+        cov=_matrices_out(cov),
+        cross_cov=_matrices_out(cross),
         log_likelihood=f.log_likelihood,
     )
 
@@ -514,21 +564,20 @@ def sample_posterior(
     """
     _, f = _run_filter(model, obs, mask, keep_history=True)
     assert f is not None
-    T, B, _, n = f.mean.shape
-    F = model.F
-    out = obs.new_empty(T, num_samples, B, NUM_AXES, n)
+    T, n, _, B = f.mean.shape
+    out = obs.new_empty(T, num_samples, n, NUM_AXES, B)
 
     def noise() -> Tensor:
-        return torch.randn(num_samples, B, NUM_AXES, n, dtype=_DTYPE, generator=generator)
+        return torch.randn(num_samples, n, NUM_AXES, B, dtype=_DTYPE, generator=generator)
 
-    s = f.mean[T - 1] + _mv(_psd_sqrt(f.cov[T - 1]), noise())
+    s = f.mean[T - 1] + _matvec(_psd_sqrt(f.cov[T - 1]), noise())  # [S, n, 2, B]
     out[T - 1] = s
     for t in range(T - 2, -1, -1):
-        J = _smoother_gain(f.cov[t], f.pred_cov[t + 1], F)
-        cond_cov = _sym(f.cov[t] - J @ F @ f.cov[t])
-        s = f.mean[t] + _mv(J, s - f.pred_mean[t + 1]) + _mv(_psd_sqrt(cond_cov), noise())
+        J = _smoother_gain(model.F, f.cov[t], f.pred_cov[t + 1])
+        cond_cov = _sym(f.cov[t] - _matmul(J, _const_lmul(model.F, f.cov[t])))
+        s = f.mean[t] + _matvec(J, s - f.pred_mean[t + 1]) + _matvec(_psd_sqrt(cond_cov), noise())
         out[t] = s
-    return out.permute(1, 2, 0, 3, 4)
+    return out.permute(1, 4, 0, 3, 2)
 
 
 # --------------------------------------------------------------------------------------
@@ -612,17 +661,17 @@ def _em_sigma_v_update(model: LinearGaussianModel, obs: Tensor, mask: Tensor) ->
     _, f = _run_filter(model, obs, mask, keep_history=True)
     assert f is not None
     mean, cov, cross = _run_smoother(model, f)
-    v, vv = 1, (1, 1)
-    dm = mean[1:, ..., v] - mean[:-1, ..., v]  # [T-1, B, 2]
-    var = cov[1:, ..., vv[0], vv[1]] + cov[:-1, ..., vv[0], vv[1]] - 2.0 * cross[..., vv[0], vv[1]]
-    e_dv2 = dm**2 + var  # [T-1, B, 2] (var broadcasts over a shared axis dim)
+    v = 1  # index of the velocity in the state (x, v)
+    dm = mean[1:, v] - mean[:-1, v]  # [T-1, 2, B]
+    var = cov[1:, v, v] + cov[:-1, v, v] - 2.0 * cross[:, v, v]  # [T-1, A, B]
+    e_dv2 = dm**2 + var  # [T-1, 2, B]
     T = obs.shape[1]
     t_next = torch.arange(1, T)[:, None]  # transition into frame t_next
     counted = (t_next <= _last_observed(mask)[None, :]).to(_DTYPE)  # [T-1, B]
     n_terms = NUM_AXES * counted.sum()
     if n_terms == 0:
         raise ValueError("no pedestrian has a transition before its last observed frame")
-    sigma_v2 = (e_dv2 * counted[..., None]).sum() / n_terms
+    sigma_v2 = (e_dv2 * counted[:, None, :]).sum() / n_terms
     return math.sqrt(sigma_v2.item()), f.log_likelihood.sum().item()
 
 

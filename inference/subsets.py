@@ -1,10 +1,11 @@
 """Standard subsets of pedestrian-windows, shared by every table.
 
-"interacting": at some predicted step a moving vehicle has the pedestrian in
-its candidate set R_t (the model's own rule, ``osp_pyro.geometry.candidates``)
+"interacting": at some predicted step a vehicle moving faster than
+``params.min_vehicle_speed`` (0.5 m/s) has the pedestrian in its candidate set R_t (the model's own rule, ``osp_pyro.geometry.candidates``)
 evaluated on the *true* future positions and their one-step velocities, with
 the vehicles' true future. It describes the windows, not a method, so every
-method is scored on the same windows.
+method is scored on the same windows. On the 10 Hz DUT copy it flags 33.7 % of
+the pedestrian-windows (the method notes' rough flag: 33.5 %).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def interacting(windows: Windows, params: OSPParams | None = None) -> torch.Tens
         mask = windows.vehicle_mask[windows.scene[sl]]                        # [b, V]
         y = veh[:, :, n_obs - 1:-1]                                           # vehicle at the same frames as x
         y_v = vehicle_velocities(veh, windows.dt)[:, :, n_obs - 1:-1]
-        frame = vehicle_frame(x[sl, None], v[sl, None], y, y_v)
+        frame = vehicle_frame(x[sl, None], v[sl, None], y, y_v, min_speed=params.min_vehicle_speed)
         cand = candidates(frame, mask[..., None], l=params.l, u_max=params.u_max)
         out[sl] = cand.flatten(1).any(-1)
     return out

@@ -18,7 +18,8 @@ Conventions (``method_notes.md``):
 Degenerate cases give finite, documented values, never NaN:
 
 * a vehicle slower than ``min_speed`` has no heading: never a candidate, and
-  its frame is (x_par, x_perp) = (0, +inf-free large value ``FAR``);
+  its frame is (x_par, x_perp) = (0, ``FAR``); the model passes
+  ``OSPParams.min_vehicle_speed`` = 0.5 m/s (a stopped car has no path to cross);
 * a pedestrian exactly on the vehicle's line (x_perp = 0) is a candidate if
   in front, whatever its velocity (it is in the vehicle's path);
 * a stationary pedestrian (v = 0) off the line is not moving toward it: not a

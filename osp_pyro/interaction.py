@@ -53,7 +53,7 @@ def interaction(x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, mask: Tensor, para
         u = pu if u is None else u
         beta = pb if beta is None else beta
     x, v = x.unsqueeze(-2), v.unsqueeze(-2)                           # broadcast against vehicles
-    frame = vehicle_frame(x, v, y, y_v)
+    frame = vehicle_frame(x, v, y, y_v, min_speed=params.min_vehicle_speed)
     cand = candidates(frame, mask, l=params.l if l is None else l, u_max=params.u_max)
     feats = risk_features(x, v, y, y_v)
     logit = continue_logit(feats.log_tau, feats.log_d, beta, params.grid_lo, params.grid_hi)  # beta . z

@@ -41,6 +41,7 @@ class OSPParams:
     dt: float = 0.1                              # s
     u_max: float = 6.0                           # m, range of f_u and of the candidate set
     l: float = 2.0                               # m, vehicle half length (candidates have x_par >= -l)
+    min_vehicle_speed: float = 0.5               # m/s, a slower vehicle has no path to cross: never a candidate
     grid_lo: float = 0.0                         # log10 units, range of the f_beta grid
     grid_hi: float = 1.6
     alpha_u: float = 1 / 20**2                   # prior strength, -log p(u) = alpha_u |u|^2

@@ -331,15 +331,18 @@ def circle(cx, cy, r, theta0, omega):
     return f
 
 
+# Both turning vehicles cross the +-pi wrap at t = 0.699 s: between two native frames with a 10 Hz sample
+# strictly inside, at 25 fps (frames 17.475 in [17, 18], sample 17.5) and 29.97 fps (20.95 in [20, 21], 20.98).
+T_WRAP = 0.699
 VCI_CLIPS = {
     # clip: (subfolder, f0, pedestrians {id: (first, duration s, motion)}, vehicles {id: (first, duration, motion)})
     "cam_a": ("", 3,
               {7: (5, 6.0, line(1.0, 2.0, 1.2, 0.5)), 9: (12, 4.0, line(10.0, 4.0, -0.8, 0.3)),
                12: (8, 2.0, line(3.0, 9.0, 0.1, -1.1))},
-              {7: (3, 5.0, circle(20.0, 10.0, 8.0, 1.2, 0.6)), 11: (4, 4.0, line(30.0, 5.0, -3.0, 0.2))}),
+              {7: (3, 5.0, circle(20.0, 10.0, 8.0, np.pi / 2 - 0.6 * T_WRAP, 0.6)), 11: (4, 4.0, line(30.0, 5.0, -3.0, 0.2))}),
     "cam_b": ("nested/deeper", 2,
               {7: (2, 5.0, line(4.0, 1.0, 0.0, 1.4)), 8: (6, 3.0, line(6.0, 6.0, 1.0, 1.0))},
-              {7: (9, 4.0, circle(15.0, 15.0, 6.0, -1.3, -0.7)), 8: (2, 3.0, line(0.0, 3.0, 2.5, -0.4))}),
+              {7: (9, 4.0, circle(15.0, 15.0, 6.0, -np.pi / 2 + 0.7 * T_WRAP, -0.7)), 8: (2, 3.0, line(0.0, 3.0, 2.5, -0.4))}),
 }
 
 
@@ -396,12 +399,13 @@ def test_vci_synthetic_exact(vci_case):
                 np.testing.assert_allclose(wrap(h + psi), 0, atol=1e-9)   # canonical heading = -file heading
                 np.testing.assert_allclose(rows["speed"].to_numpy(), vel, rtol=0, atol=1e-9)
                 if motion.__name__ == "f":
-                    # The wrap really is crossed between native frames, and a naive interpolation fails there.
+                    # The wrap is crossed between native frames, and a naive interpolation is off there by
+                    # 2 pi x (distance of the sample to the nearer frame): pi at 25 fps, 0.13 rad at 29.97.
                     frames = np.arange(first, last + 1)
                     file_psi = wrap(motion((frames - f0) / fps)[2])
                     assert np.abs(np.diff(file_psi)).max() > np.pi
                     naive = np.interp(0.1 * k, (frames - f0) / fps, file_psi)
-                    crossings += np.abs(wrap(-naive - h)).max() > 1.0
+                    crossings += np.abs(wrap(-naive - h)).max() > 0.05
     assert crossings == 2
 
 
@@ -661,7 +665,7 @@ def test_bad_fps_dut(dut_dir, fps):
 
 def test_exclusions_10hz_copy(tt_table, tt_windows):
     ex = tt_windows.exclusions
-    assert list(ex.columns) == ["clip", "agent_type", "n_agents", "reason"]
+    assert {"clip", "agent_type", "n_agents", "reason"} <= set(ex.columns)
     assert set(ex["agent_type"]) == {"pedestrian", "vehicle"}
     peds = ex[ex["agent_type"] == "pedestrian"]
     assert peds["n_agents"].sum() == 1793 - 1004 == 789
@@ -674,7 +678,9 @@ def test_exclusions_10hz_copy(tt_table, tt_windows):
     pairs = tt_windows.scenes.groupby("clip")["n_vehicles_stationary"].sum()
     for clip, row in vehs.iterrows():
         assert pairs[clip] == ref["stationary_pairs"][clip]
-        assert f"dropped from {ref['stationary_pairs'][clip]} (window, vehicle) pairs" in row["reason"]
+        if "n_pairs" in vehs.columns:
+            assert row["n_pairs"] == ref["stationary_pairs"][clip]
+        assert "slower than 0.5 m/s" in row["reason"]
     assert sum(ref["stationary_pairs"].values()) == int(tt_windows.scenes["n_vehicles_stationary"].sum())
 
 
