@@ -76,5 +76,5 @@ def mixture(inter: Interaction) -> tuple[Tensor, Tensor]:
     log_cont = torch.logsumexp(inter.log_attention + inter.log_continue, -1, keepdim=True)
     log_cont = torch.where(inter.any_candidate.unsqueeze(-1), log_cont, torch.zeros_like(log_cont))
     log_w = torch.cat([log_yield, log_cont], -1)
-    factor = torch.cat([inter.influence, torch.ones_like(inter.influence[..., :1])], -1)
+    factor = torch.cat([inter.influence, inter.influence.new_ones((*inter.influence.shape[:-1], 1))], -1)  # V may be 0
     return log_w, factor

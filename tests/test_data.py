@@ -59,6 +59,11 @@ def tt_windows(tt_table):
 
 
 @pytest.fixture(scope="session")
+def tt_reference(tt_table):
+    return reference_windows(tt_table)
+
+
+@pytest.fixture(scope="session")
 def dut_dir(data_root):
     return data_root / "dut"
 
@@ -125,7 +130,7 @@ def reference_windows(table, min_speed=0.5):
 
 # --------------------------------------------------------------------------- 1. window counts, 10 Hz copy
 
-def test_window_counts_10hz_copy(tt_table, tt_windows):
+def test_window_counts_10hz_copy(tt_reference, tt_windows):
     s = tt_windows.summary()
     assert s["windows"] == 1979
     assert s["pedestrian_windows"] == 69_909
@@ -135,7 +140,7 @@ def test_window_counts_10hz_copy(tt_table, tt_windows):
     assert s["pedestrian_windows_with_moving_vehicle"] == 55_939
     assert len(tt_windows) == 69_909 and len(tt_windows.scenes) == 1979
     # The same numbers from plain loops over the table.
-    ref = reference_windows(tt_table)
+    ref = tt_reference
     assert (ref["windows"], ref["ped_windows"], ref["peds"]) == (1979, 69_909, 1004)
     assert (ref["with_vehicle"], ref["with_moving"], ref["ped_windows_with_moving"]) == (1757, 1463, 55_939)
     # Scene table is consistent with the pedestrian-window index.
@@ -324,17 +329,18 @@ def line(x0, y0, vx, vy):
 
 def circle(cx, cy, r, theta0, omega):
     """Turning vehicle; heading = direction of motion = theta + sign(omega) pi / 2 (wrapped in the file)."""
-    def f(t):
+    def arc(t):
         th = theta0 + omega * t
         return (cx + r * np.cos(th), cy + r * np.sin(th), th + math.copysign(np.pi / 2, omega),
                 np.full_like(t, abs(r * omega)))
-    return f
+    return arc
 
 
 # Both turning vehicles cross the +-pi wrap at t = 0.699 s: between two native frames with a 10 Hz sample
 # strictly inside, at 25 fps (frames 17.475 in [17, 18], sample 17.5) and 29.97 fps (20.95 in [20, 21], 20.98).
 T_WRAP = 0.699
 VCI_CLIPS = {
+    # f0 (the clip's time base) is a vehicle's first frame in cam_a, a pedestrian's in cam_b.
     # clip: (subfolder, f0, pedestrians {id: (first, duration s, motion)}, vehicles {id: (first, duration, motion)})
     "cam_a": ("", 3,
               {7: (5, 6.0, line(1.0, 2.0, 1.2, 0.5)), 9: (12, 4.0, line(10.0, 4.0, -0.8, 0.3)),
@@ -342,7 +348,7 @@ VCI_CLIPS = {
               {7: (3, 5.0, circle(20.0, 10.0, 8.0, np.pi / 2 - 0.6 * T_WRAP, 0.6)), 11: (4, 4.0, line(30.0, 5.0, -3.0, 0.2))}),
     "cam_b": ("nested/deeper", 2,
               {7: (2, 5.0, line(4.0, 1.0, 0.0, 1.4)), 8: (6, 3.0, line(6.0, 6.0, 1.0, 1.0))},
-              {7: (9, 4.0, circle(15.0, 15.0, 6.0, -np.pi / 2 + 0.7 * T_WRAP, -0.7)), 8: (2, 3.0, line(0.0, 3.0, 2.5, -0.4))}),
+              {7: (9, 4.0, circle(15.0, 15.0, 6.0, -np.pi / 2 + 0.7 * T_WRAP, -0.7)), 8: (4, 3.0, line(0.0, 3.0, 2.5, -0.4))}),
 }
 
 
@@ -384,10 +390,16 @@ def test_vci_synthetic_exact(vci_case):
                 np.testing.assert_array_equal(rows["frame"].to_numpy(), k, err_msg=f"{clip} {kind} {aid}")
                 np.testing.assert_allclose(rows["t"].to_numpy(), 0.1 * k, atol=1e-12)
                 x, y, psi, vel = motion(0.1 * k)                          # analytic, at t = 0.1 k on the clip base
-                if kind == "pedestrian" or motion.__name__ != "f":       # straight lines: exact
+                if motion.__name__ != "arc":       # straight lines: exact
                     np.testing.assert_allclose(rows["x"].to_numpy(), x, rtol=0, atol=1e-9)
                     np.testing.assert_allclose(rows["y"].to_numpy(), -y, rtol=0, atol=1e-9)
-                else:                                                     # arc: chord error R (w dt)^2 / 8
+                else:   # arc: exact linear interpolation of the samples, chord error R (w dt)^2 / 8 from the circle
+                    frames = np.arange(first, last + 1)
+                    fx, fy, _, _ = motion((frames - f0) / fps)
+                    np.testing.assert_allclose(rows["x"].to_numpy(), np.interp(0.1 * k, (frames - f0) / fps, fx),
+                                               rtol=0, atol=1e-9)
+                    np.testing.assert_allclose(rows["y"].to_numpy(), -np.interp(0.1 * k, (frames - f0) / fps, fy),
+                                               rtol=0, atol=1e-9)
                     np.testing.assert_allclose(rows["x"].to_numpy(), x, rtol=0, atol=2e-3)
                     np.testing.assert_allclose(rows["y"].to_numpy(), -y, rtol=0, atol=2e-3)
                 if kind == "pedestrian":
@@ -398,7 +410,7 @@ def test_vci_synthetic_exact(vci_case):
                 assert (h >= -np.pi).all() and (h < np.pi).all()
                 np.testing.assert_allclose(wrap(h + psi), 0, atol=1e-9)   # canonical heading = -file heading
                 np.testing.assert_allclose(rows["speed"].to_numpy(), vel, rtol=0, atol=1e-9)
-                if motion.__name__ == "f":
+                if motion.__name__ == "arc":
                     # The wrap is crossed between native frames, and a naive interpolation is off there by
                     # 2 pi x (distance of the sample to the nearer frame): pi at 25 fps, 0.13 rad at 29.97.
                     frames = np.arange(first, last + 1)
@@ -422,7 +434,7 @@ def test_vci_single_file_and_ids(vci_case):
 
 IND_TRACKS = {
     # trackId: (class, first frame, last frame, x0, y0, vx, vy, heading0 deg, heading rate deg/s)
-    0: ("car", 0, 300, 5.0, -3.0, 4.0, 1.0, 350.0, 8.0),        # heading crosses 360 -> 0
+    0: ("car", 0, 300, 5.0, -3.0, 4.0, 1.0, 350.0, 10 / 1.29),  # heading crosses 360 -> 0 at t = 1.29 s
     1: ("truck_bus", 20, 270, 40.0, 10.0, -2.0, 0.0, 180.0, 0.0),
     2: ("pedestrian", 10, 280, 15.0, 2.0, 1.3, -0.4, 90.0, 0.0),
     3: ("bicycle", 0, 300, 0.0, 1.0, 5.0, 0.1, 1.0, 0.0),
@@ -483,8 +495,13 @@ def test_ind_synthetic(tmp_path):
             np.testing.assert_allclose(rows["speed"].to_numpy(), math.hypot(spec[5], spec[6]), atol=1e-9)
         else:
             assert rows["heading"].isna().all() and rows["speed"].isna().all()
-    car = agent_rows(table, "ind_07", 0)["heading"].to_numpy()
-    assert car.min() < -np.pi + 0.5 or (car > 0).any() and (car < 0.5).any()  # wrap region covered
+    # The car's heading wraps between frames 32 and 33 (t = 1.29 s) and the 10 Hz sample at frame 32.5 lies
+    # between them: interpolating the file's degrees naively would be off by about pi there.
+    car = agent_rows(table, "ind_07", 0)
+    frames = np.arange(0, 301)
+    file_deg = ind_motion(IND_TRACKS[0], frames / IND_FPS)[2]
+    naive = np.deg2rad(np.interp(0.1 * car["frame"].to_numpy(), frames / IND_FPS, file_deg))
+    assert np.abs(wrap(naive - car["heading"].to_numpy())).max() > 3.0
 
     w = make_windows(table)
     assert set(w.index["agent_id"]) == {2}                          # the bicycle is not a pedestrian
@@ -663,13 +680,13 @@ def test_bad_fps_dut(dut_dir, fps):
 
 # --------------------------------------------------------------------------- 6. nothing dropped silently
 
-def test_exclusions_10hz_copy(tt_table, tt_windows):
+def test_exclusions_10hz_copy(tt_reference, tt_windows):
     ex = tt_windows.exclusions
     assert {"clip", "agent_type", "n_agents", "reason"} <= set(ex.columns)
     assert set(ex["agent_type"]) == {"pedestrian", "vehicle"}
     peds = ex[ex["agent_type"] == "pedestrian"]
     assert peds["n_agents"].sum() == 1793 - 1004 == 789
-    ref = reference_windows(tt_table)
+    ref = tt_reference
     assert peds.set_index("clip")["n_agents"].to_dict() == {c: n for c, n in ref["short"].items() if n}
     assert peds["reason"].str.contains("shorter than 80 frames").all()
     vehs = ex[ex["agent_type"] == "vehicle"].set_index("clip")
@@ -710,11 +727,15 @@ def test_window_tensors(tt_table, tt_windows):
     vt, vm = w.vehicle_tracks()
     assert vt.shape == (B, V, LENGTH, 2) and vm.shape == (B, V)
 
-    by_agent = {key: g.set_index("frame") for key, g in tt_table.groupby(["clip", "agent_id"])}
-    vehicles_of = {clip: [a for (c, a), g in by_agent.items() if c == clip and g["agent_type"].iloc[0] == "vehicle"]
-                   for clip in tt_table["clip"].unique()}
     rng = np.random.default_rng(0)
     picks = rng.choice(B, size=25, replace=False)
+    picked = set(zip(w.index["clip"].iloc[picks], w.index["agent_id"].iloc[picks]))
+    sub = tt_table[tt_table["clip"].isin(w.index["clip"].iloc[picks])]
+    keep = (sub["agent_type"] == "vehicle") | pd.Series(list(zip(sub["clip"], sub["agent_id"])), index=sub.index).isin(picked)
+    sub = sub[keep]
+    by_agent = {key: g.set_index("frame") for key, g in sub.groupby(["clip", "agent_id"])}
+    vehicles_of = {clip: [a for (c, a), g in by_agent.items() if c == clip and g["agent_type"].iloc[0] == "vehicle"]
+                   for clip in sub["clip"].unique()}
     for i in picks:
         clip, start, aid = w.index.loc[i, ["clip", "start_frame", "agent_id"]]
         rows = by_agent[(clip, aid)]

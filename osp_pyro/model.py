@@ -1,0 +1,405 @@
+"""The OSP generative model (Anderson et al. 2020, Sec. III-B) as a Pyro model over a batch of pedestrian-windows.
+
+The story, per pedestrian (``docs/design.md`` fixes the indices)
+-----------------------------------------------------------------
+Frames ``t = 0 .. T-1`` with ``T = T_obs + n_free``: the first ``T_obs`` frames
+are observed positions ``xhat_t``, the remaining ``n_free`` are free (simulated).
+The transition from frame t-1 to frame t uses the state at t-1 and the
+vehicles at t-1::
+
+    v_0 ~ N(0, 2^2 I)                                              (broad prior, m/s)
+    r_t ~ p(r_t = i | x_{t-1}, v_{t-1}) = softmax_{i in R_t} risk^i   (attention)
+    q_t ~ p(q_t = 0 | r_t = i) = sigmoid(risk^i)                    (0 = yield, 1 = continue)
+    g_t = 1 if q_t = 1 else f_u(x_perp^{r_t}_{t-1})                  (fraction of v kept)
+    x_t = x_{t-1} + g_t v_{t-1} dt                                   (paper eq. 3)
+    v_t ~ N(v_{t-1}, sigma_v^2 I)                                    (desired-velocity random walk)
+
+with ``risk^i = f_beta(log10 tau^i_{t-1}, log10 d^i_{t-1}) = -beta . z^i`` and the
+candidate set ``R_t`` of ``geometry.candidates``. All of that (one step of the
+decision model) is :func:`osp_pyro.interaction.interaction`; this module only
+turns it into Pyro sample sites.
+
+Observation model (the paper's anchored pseudo-likelihood, design.md):
+
+* observed steps ``1 <= t < T_obs``: ``xhat_t ~ N(xhat_{t-1} + g_t v_{t-1} dt, sigma_x^2 I)``,
+  with the geometry (candidates, risk, f_u) evaluated at the *observed* ``xhat_{t-1}``;
+* free steps ``t >= T_obs``: ``x_t = x_{t-1} + g_t v_{t-1} dt`` (a ``pyro.deterministic``
+  site ``x_t``), starting from ``x_{T_obs-1} = xhat_{T_obs-1}``.
+
+Sites (``B`` pedestrians in plate ``"pedestrians"`` at dim -1, ``V`` vehicles)
+------------------------------------------------------------------------------
+=============  ==========================  ============================================
+site           value shape (no enum)       meaning
+=============  ==========================  ============================================
+``u``          [n_u]                       only if ``"u" in sample_params``
+``beta``       [1 + n_b^2]                 only if ``"beta" in sample_params``
+``sigma_v``    []                          only if ``"sigma_v" in sample_params``
+``v_0``        [B, 2]                      ``N(0, 2^2 I)``, ``to_event(1)``
+``r_t``        [B] long in 0..V            attention; ``V`` = "none" (R_t empty), t = 1..T-1
+``q_t``        [B] float in {0, 1}         1 = continue, 0 = yield, t = 1..T-1
+``xhat_t``     [B, 2] observed             t = 1..T_obs-1
+``x_t``        [B, 2] deterministic        t = T_obs..T-1
+``v_t``        [B, 2]                      t = 1..T-2 (the last velocity is never used)
+=============  ==========================  ============================================
+
+With ``num_samples=K`` (or an outer ``pyro.plate(..., dim=-2)``) every local site
+gains a leading ``[K]``.
+
+Three ways to run the one transition
+------------------------------------
+:func:`transition` is written once and used by all of these (as in
+``pyro.contrib.epidemiology``):
+
+* **sequential / vectorised sampling** -- call the model under ``poutine.trace``
+  (``num_samples`` gives ``K`` independent futures per pedestrian); see
+  :func:`sample_paths`. Conditioning (``poutine.condition``) on any of ``v_t``,
+  ``r_t``, ``q_t`` works because every site is an ordinary ``pyro.sample``.
+* **enumerated** -- under ``TraceEnum_ELBO(max_plate_nesting=1)`` (2 with
+  ``num_samples``) the ``r_t``, ``q_t`` sites (``infer={"enumerate": "parallel"}``)
+  are summed out exactly, with ``v`` given by a guide or conditioned. Because
+  the observed steps are anchored at ``xhat_{t-1}``, the discrete sites of
+  different steps are conditionally independent given ``v`` and the sum is
+  exact and linear in ``T``. **Enumeration is exact over observed steps only**:
+  on free steps ``x_t`` depends on the whole discrete history, which no finite
+  Markov order captures, so the model raises if it meets an enumerated
+  ``r_t`` on a free step (free steps are for sampling).
+* **SVI** -- ``sample_params=("u", "beta"[, "sigma_v"])`` turns the globals into
+  sample sites with the paper's priors (below) for a guide to fit.
+
+Numerical conventions
+---------------------
+* Impossible categories get the finite logit ``-BIG_LOGIT`` (``BIG_LOGIT = 1e4``)
+  instead of ``-inf``: a vehicle not in ``R_t``, the "none" category when
+  ``R_t`` is non-empty, and ``q_t = 0`` given ``r_t = none`` (continue is forced).
+  ``exp(-1e4)`` is exactly 0 in float32 and float64, so the probabilities are
+  the paper's, while enumeration, ``log_softmax`` and their gradients stay finite
+  (an all ``-inf`` row or ``0 * inf`` would give NaN).
+* ``mask`` hides *observations* only (missing data). Latent sites keep their
+  densities so that the model stays a proper distribution and enumerated sums
+  stay exact (masking an enumerated site would add ``log(V + 1)`` per step).
+* Priors (paper eq. 5): ``-log p(u) = alpha_u |u|^2`` with ``u`` restricted to
+  ``[-1, 1]`` is a Normal(0, 1/sqrt(2 alpha_u)) truncated to ``[-1, 1]``: the
+  :class:`TruncatedNormal` below, a proper normalised density whose support
+  ``interval(-1, 1)`` autoguides map to the reals with a sigmoid bijection.
+  ``beta ~ Normal(0, 1/sqrt(2 alpha_beta))``. The paper puts no prior on
+  ``sigma_v``; when it is sampled we use ``LogNormal(log params.sigma_v, 1)``
+  (weak, centred on the given value). ``priors={"u": ..., ...}`` overrides any.
+* Globals are sampled outside all plates and are shared by the ``num_samples``
+  futures (``interaction`` takes one ``u``/``beta`` vector). Do not wrap the
+  model in an outer plate (or ``vectorize_particles=True``) *and* sample the
+  globals.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Iterable, Mapping, NamedTuple
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+from pyro.distributions import TorchDistribution, constraints
+from pyro.ops.indexing import Vindex
+from torch import Tensor
+from torch.distributions.utils import broadcast_all
+
+from .geometry import vehicle_velocities
+from .interaction import Interaction, interaction
+from .params import OSPParams
+
+BIG_LOGIT = 1e4          # stands in for +-inf in logits (see module docstring)
+V0_SCALE = 2.0           # m/s, sd of the broad prior on the first desired velocity
+GLOBALS = ("u", "beta", "sigma_v")
+
+__all__ = ["BIG_LOGIT", "GLOBALS", "Paths", "TruncatedNormal", "attention_logits", "continue_logits",
+           "default_priors", "osp_model", "sample_paths", "transition", "velocity_data", "velocity_factors"]
+
+
+# --------------------------------------------------------------------------------------------------
+# The bounded prior of u
+# --------------------------------------------------------------------------------------------------
+class TruncatedNormal(TorchDistribution):
+    """Normal(loc, scale) restricted to ``[low, high]`` and renormalised (reparameterised sampling).
+
+    ``log p(x) = log N(x; loc, scale) - log(Phi(b) - Phi(a))`` on the interval, with
+    ``a, b = (low - loc) / scale, (high - loc) / scale``; sampling by the inverse CDF.
+    Meant for the weak prior on ``u`` (scale ~14, interval [-1, 1]); far tails
+    (``a`` beyond ~ 8 sd) lose precision.
+    """
+
+    arg_constraints = {"loc": constraints.real, "scale": constraints.positive}
+    has_rsample = True
+
+    def __init__(self, loc, scale, low: float = -1.0, high: float = 1.0, validate_args=None):
+        self.loc, self.scale = broadcast_all(loc, scale)
+        self.low, self.high = float(low), float(high)
+        super().__init__(self.loc.shape, validate_args=validate_args)
+
+    @constraints.dependent_property(is_discrete=False, event_dim=0)
+    def support(self):
+        return constraints.interval(self.low, self.high)
+
+    def _cdf_bounds(self) -> tuple[Tensor, Tensor]:
+        a = torch.special.ndtr((self.low - self.loc) / self.scale)
+        b = torch.special.ndtr((self.high - self.loc) / self.scale)
+        return a, b
+
+    def expand(self, batch_shape, _instance=None):
+        new = self._get_checked_instance(TruncatedNormal, _instance)
+        batch_shape = torch.Size(batch_shape)
+        new.loc, new.scale = self.loc.expand(batch_shape), self.scale.expand(batch_shape)
+        new.low, new.high = self.low, self.high
+        super(TruncatedNormal, new).__init__(batch_shape, validate_args=False)
+        new._validate_args = self._validate_args
+        return new
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        if self._validate_args:
+            self._validate_sample(value)
+        a, b = self._cdf_bounds()
+        z = (value - self.loc) / self.scale
+        lp = -0.5 * z * z - self.scale.log() - 0.5 * math.log(2 * math.pi) - (b - a).log()
+        inside = (value >= self.low) & (value <= self.high)
+        return torch.where(inside, lp, torch.full_like(lp, -math.inf))
+
+    def rsample(self, sample_shape=torch.Size()) -> Tensor:
+        shape = self._extended_shape(sample_shape)
+        a, b = self._cdf_bounds()
+        p = a + torch.rand(shape, dtype=self.loc.dtype, device=self.loc.device) * (b - a)
+        return (self.loc + self.scale * torch.special.ndtri(p)).clamp(self.low, self.high)
+
+    @property
+    def mean(self) -> Tensor:
+        a, b = self._cdf_bounds()
+        za, zb = (self.low - self.loc) / self.scale, (self.high - self.loc) / self.scale
+        phi = lambda z: torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)  # noqa: E731
+        return self.loc + self.scale * (phi(za) - phi(zb)) / (b - a)
+
+
+def default_priors(params: OSPParams, dtype=torch.float64) -> dict[str, dist.Distribution]:
+    """The paper's priors on ``u`` and ``beta`` (eq. 5) and our weak prior on ``sigma_v``."""
+    zero = torch.zeros((), dtype=dtype)
+    return {
+        "u": TruncatedNormal(zero, 1 / math.sqrt(2 * params.alpha_u), -1.0, 1.0).expand([params.n_u]).to_event(1),
+        "beta": dist.Normal(zero, 1 / math.sqrt(2 * params.alpha_beta)).expand([len(params.beta)]).to_event(1),
+        "sigma_v": dist.LogNormal(zero + math.log(params.sigma_v), 1.0),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# The three categorical tables of one step, over r in {vehicle 0, ..., vehicle V-1, none}
+# --------------------------------------------------------------------------------------------------
+def attention_logits(inter: Interaction) -> Tensor:
+    """Logits of ``r_t`` over V vehicles + "none": [..., V + 1].
+
+    ``log softmax_{R_t}(risk)`` on candidates, ``-BIG_LOGIT`` elsewhere; "none" (last) gets 0 when
+    ``R_t`` is empty (so all mass is there) and ``-BIG_LOGIT`` otherwise.
+    """
+    log_att = inter.log_attention.clamp_min(-BIG_LOGIT)                        # [..., V]
+    none = torch.where(inter.any_candidate, 0.0, -BIG_LOGIT).to(log_att.dtype)  # [...]
+    return torch.cat([log_att, none.unsqueeze(-1)], -1)
+
+
+def continue_logits(inter: Interaction) -> Tensor:
+    """``logit P(q_t = 1 | r_t)`` = ``beta . z^{r}`` for each vehicle, ``+BIG_LOGIT`` for "none": [..., V + 1]."""
+    logit = inter.log_continue - inter.log_yield                               # = beta . z (logsigmoid identity)
+    return torch.cat([logit, logit.new_full((*logit.shape[:-1], 1), BIG_LOGIT)], -1)   # (V may be 0)
+
+
+def velocity_factors(inter: Interaction) -> Tensor:
+    """``f_u(x_perp^{r})`` when yielding to each vehicle, 1 for "none": [..., V + 1]."""
+    f = inter.influence
+    return torch.cat([f, f.new_ones((*f.shape[:-1], 1))], -1)
+
+
+# --------------------------------------------------------------------------------------------------
+# One transition, written once
+# --------------------------------------------------------------------------------------------------
+class StepContext(NamedTuple):
+    """Everything a step needs besides the state: data of the (sub)sampled batch and the globals."""
+    observed: Tensor          # [b, T_obs, 2]  xhat (the anchors of observed steps)
+    y: Tensor                 # [b, V, >= T, 2] vehicle positions
+    y_v: Tensor               # [b, V, >= T, 2] vehicle velocities (geometry.vehicle_velocities)
+    vehicle_mask: Tensor      # [b, V] bool
+    obs_mask: Tensor | None   # [b, T_obs] bool, or None (all observed)
+    params: OSPParams
+    u: Tensor                 # [n_u]
+    beta: Tensor              # [1 + n_b^2]
+    sigma_v: Tensor           # []
+    n_obs: int                # T_obs
+    n_total: int              # T = T_obs + n_free
+
+
+def _batch_dims() -> int:
+    """Number of (vectorised) plate dims currently active: values with more dims are enumerated."""
+    dims = [-f.dim for f in poutine.runtime.get_plates() if f.vectorized and f.dim is not None]
+    return max(dims, default=0)
+
+
+def transition(ctx: StepContext, t: int, state: dict[str, Tensor]) -> None:
+    """Frame t-1 -> t for every pedestrian (and sample): sample ``r_t``, ``q_t``, observe or move, then ``v_t``.
+
+    ``state = {"x": x_{t-1}, "v": v_{t-1}}``, both ``[*, b, 2]``, is updated in place to
+    ``x_t``, ``v_t``. Shapes below are for plain sampling; under enumeration ``r``
+    has shape ``[V+1, 1.., 1]`` and ``q`` ``[2, 1.., 1]`` to the left of the batch dims,
+    and everything downstream of them broadcasts accordingly.
+    """
+    p = ctx.params
+    x, v = state["x"], state["v"]                                    # [*, b, 2]
+    inter = interaction(x, v, ctx.y[:, :, t - 1], ctx.y_v[:, :, t - 1], ctx.vehicle_mask, p,
+                        u=ctx.u, beta=ctx.beta)                      # fields [*, b, V]
+
+    r = pyro.sample(f"r_{t}", dist.Categorical(logits=attention_logits(inter)),
+                    infer={"enumerate": "parallel"})                 # [*, b] in 0..V (V = none)
+    q = pyro.sample(f"q_{t}", dist.Bernoulli(logits=Vindex(continue_logits(inter))[..., r]),
+                    infer={"enumerate": "parallel"})                 # [*, b], 1 = continue
+    g = torch.where(q > 0.5, 1.0, Vindex(velocity_factors(inter))[..., r])   # [*, b]
+    mean = x + g.unsqueeze(-1) * v * p.dt                            # [*, b, 2]
+
+    if t < ctx.n_obs:
+        # Anchored observation: xhat_t ~ N(xhat_{t-1} + g v dt, sigma_x^2 I); the next anchor is xhat_t.
+        obs = ctx.observed[:, t]                                     # [b, 2]
+        step_mask = True if ctx.obs_mask is None else ctx.obs_mask[:, t] & ctx.obs_mask[:, t - 1]  # [b]
+        with poutine.mask(mask=step_mask):
+            pyro.sample(f"xhat_{t}", dist.Normal(mean, p.sigma_x).to_event(1), obs=obs)
+        state["x"] = obs
+    else:
+        if r.dim() > _batch_dims():
+            raise NotImplementedError(
+                f"r_{t} is enumerated on a free step: positions of free steps depend on the whole discrete "
+                "history, so enumeration is exact over observed steps only; sample free steps instead")
+        state["x"] = pyro.deterministic(f"x_{t}", mean, event_dim=1)
+
+    if t < ctx.n_total - 1:                                          # v_{T-1} would never be used
+        state["v"] = pyro.sample(f"v_{t}", dist.Normal(v, ctx.sigma_v).to_event(1))
+
+
+# --------------------------------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------------------------------
+def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams, *,
+              n_free: int = 0, x0: Tensor | None = None, mask: Tensor | None = None,
+              sample_params: Iterable[str] = (), u: Tensor | None = None, beta: Tensor | None = None,
+              sigma_v: Tensor | float | None = None, priors: Mapping[str, dist.Distribution] | None = None,
+              num_samples: int | None = None, subsample_size: int | None = None,
+              subsample: Tensor | None = None) -> Tensor | None:
+    """The OSP model over ``B`` pedestrian-windows; returns the free positions ``[*, b, n_free, 2]`` (or None).
+
+    Args:
+        observed: ``[B, T_obs, 2]`` observed positions ``xhat_0 .. xhat_{T_obs-1}`` (any ``T_obs >= 1``;
+            ``T_obs = 1`` is pure forward simulation from ``xhat_0``). None: start at ``x0``.
+        vehicles: ``[B, V, T', 2]`` vehicle positions with ``T' >= T_obs + n_free`` (frame 0 aligned with
+            ``xhat_0``); velocities come from ``geometry.vehicle_velocities``. ``V`` may be 0.
+        vehicle_mask: ``[B, V]`` bool, vehicles that exist (padding and dropped vehicles are False).
+        params: ``OSPParams`` (``sigma_x``, ``dt``, grids, priors, and ``u``/``beta``/``sigma_v`` defaults).
+        n_free: number of free (unobserved, simulated) steps after the last observation.
+        x0: ``[B, 2]`` start positions when ``observed`` is None.
+        mask: ``[B]`` or ``[B, T_obs]`` bool; observation factors of masked pedestrians / frames are
+            dropped (an anchored increment ``xhat_t`` needs frames ``t-1`` and ``t``; a masked frame must
+            still hold a finite position, which then serves as the next step's anchor).
+        sample_params: any of ``"u"``, ``"beta"``, ``"sigma_v"``: sample sites with priors
+            (``default_priors`` or ``priors``); the others are fixed.
+        u, beta, sigma_v: fixed values overriding ``params`` (e.g. ``pyro.param`` tensors).
+        num_samples: ``K`` independent futures per pedestrian in a ``pyro.plate("samples", K, dim=-2)``.
+        subsample_size, subsample: mini-batching of the ``"pedestrians"`` plate (log densities are
+            scaled by ``B / b``; conditioned values must then match the subsample).
+
+    Use ``TraceEnum_ELBO(max_plate_nesting=1)`` (2 with ``num_samples``) to sum out ``r``, ``q``.
+    """
+    if observed is None:
+        if x0 is None:
+            raise ValueError("osp_model needs observed positions [B, T_obs, 2] or start positions x0 [B, 2]")
+        observed = x0.unsqueeze(-2)
+    if observed.dim() != 3 or observed.shape[-1] != 2 or observed.shape[1] < 1:
+        raise ValueError(f"observed must be [B, T_obs >= 1, 2], got {tuple(observed.shape)}")
+    B, n_obs = observed.shape[:2]
+    n_total = n_obs + int(n_free)
+    if vehicles.dim() != 4 or vehicles.shape[0] != B or vehicles.shape[2] < n_total:
+        raise ValueError(f"vehicles must be [B={B}, V, T >= {n_total}, 2], got {tuple(vehicles.shape)}")
+    dtype = observed.dtype
+    sample_params = tuple(sample_params)
+    unknown = set(sample_params) - set(GLOBALS)
+    if unknown:
+        raise ValueError(f"sample_params must be among {GLOBALS}, got {sorted(unknown)}")
+
+    # Globals: sampled (outside all plates, shared by every pedestrian and sample) or fixed.
+    prior = {**default_priors(params, dtype), **(priors or {})}
+    fixed = {"u": u, "beta": beta, "sigma_v": sigma_v}
+    defaults = {"u": params.u, "beta": params.beta, "sigma_v": params.sigma_v}
+    value = {}
+    for name in GLOBALS:
+        if name in sample_params:
+            value[name] = pyro.sample(name, prior[name])
+        else:
+            given = defaults[name] if fixed[name] is None else fixed[name]
+            value[name] = torch.as_tensor(given, dtype=dtype)
+
+    vehicles = vehicles[:, :, :n_total].to(dtype)
+    samples = pyro.plate("samples", num_samples, dim=-2) if num_samples else contextlib.nullcontext()
+    with samples, pyro.plate("pedestrians", B, dim=-1, subsample_size=subsample_size,
+                             subsample=subsample) as idx:
+        if subsample_size is not None or subsample is not None:       # index the data of the mini-batch
+            observed, vehicles, vehicle_mask = observed[idx], vehicles[idx], vehicle_mask[idx]
+            mask = None if mask is None else mask[idx]
+        obs_mask = None
+        if mask is not None:
+            obs_mask = mask.bool().reshape(len(observed), -1).expand(len(observed), n_obs)  # [b, T_obs]
+        ctx = StepContext(observed, vehicles, vehicle_velocities(vehicles, params.dt), vehicle_mask.bool(),
+                          obs_mask, params, value["u"], value["beta"], value["sigma_v"], n_obs, n_total)
+
+        state = {"x": observed[:, 0],                                                     # [b, 2]
+                 "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
+                                  .expand([len(observed), 2]).to_event(1))}                # [*, b, 2]
+        free = []
+        for t in pyro.markov(range(1, n_total)):
+            transition(ctx, t, state)
+            if t >= n_obs:
+                free.append(state["x"])
+    return torch.stack(torch.broadcast_tensors(*free), -2) if free else None
+
+
+# --------------------------------------------------------------------------------------------------
+# Conveniences: conditioning data and sampled paths
+# --------------------------------------------------------------------------------------------------
+def velocity_data(v: Tensor, start: int = 0) -> dict[str, Tensor]:
+    """``{"v_{start+k}": v[..., k, :]}`` for ``poutine.condition``; ``v`` is ``[*, B, n, 2]``."""
+    return {f"v_{start + k}": v[..., k, :] for k in range(v.shape[-2])}
+
+
+class Paths(NamedTuple):
+    """Sampled latent paths of one model run, time along dim -2 (or -1 for r, q)."""
+    x: Tensor   # [*, B, n_free, 2]  free positions x_{T_obs} .. x_{T-1}
+    v: Tensor   # [*, B, T-1, 2]     desired velocities v_0 .. v_{T-2}
+    r: Tensor   # [*, B, T-1] long   attention r_1 .. r_{T-1} (V = none)
+    q: Tensor   # [*, B, T-1] long   yield decisions q_1 .. q_{T-1} (1 = continue)
+
+
+def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams, *,
+                 n_free: int, data: Mapping[str, Tensor] | None = None, **kwargs) -> Paths:
+    """Run :func:`osp_model` forward (optionally ``poutine.condition``-ed on ``data``) and stack its sites.
+
+    ``kwargs`` go to the model (``num_samples``, ``x0``, ``u``, ``beta``, ...). Uses the global torch RNG
+    (seed it, e.g. ``pyro.set_rng_seed``, for reproducible draws). Conditioned values that lack the
+    sample dim are broadcast.
+    """
+    model = poutine.condition(osp_model, data=dict(data)) if data else osp_model
+    trace = poutine.trace(model).get_trace(observed, vehicles, vehicle_mask, params, n_free=n_free, **kwargs)
+    n_obs = 1 if observed is None else observed.shape[1]
+    n_total = n_obs + n_free
+    nodes = trace.nodes
+
+    def stack(names, dim):
+        values = torch.broadcast_tensors(*[nodes[n]["value"] for n in names])
+        return torch.stack(values, dim)
+
+    T = range(1, n_total)
+    x = stack([f"x_{t}" for t in range(n_obs, n_total)], -2) if n_free else None
+    v = stack([f"v_{t}" for t in range(n_total - 1)], -2) if n_total > 1 else None
+    r = stack([f"r_{t}" for t in T], -1).long() if n_total > 1 else None
+    q = stack([f"q_{t}" for t in T], -1).long() if n_total > 1 else None
+    if x is not None:                                   # give every field the same leading (sample) shape
+        lead = torch.broadcast_shapes(x.shape[:-2], v.shape[:-2], r.shape[:-1])
+        x, v = x.expand(*lead, *x.shape[-2:]), v.expand(*lead, *v.shape[-2:])
+        r, q = r.expand(*lead, r.shape[-1]), q.expand(*lead, q.shape[-1])
+    return Paths(x, v, r, q)
