@@ -32,3 +32,48 @@ def predict_cv(windows: Windows, params, config: PredictConfig) -> Prediction:
 
 def predict_cv_recent(windows: Windows, params, config: PredictConfig) -> Prediction:
     return deterministic(constant_velocity(windows.observed, windows.n_pred, int(config.options.get("m", 10))))
+
+
+def kalman_cv_sigma_v(windows: Windows, sigma_x: float = 0.05) -> float:
+    """Maximum-likelihood sigma_v of the random-walk velocity model on the *observed* frames only."""
+    from .kalman import fit_sigma_v
+    mask = torch.ones(windows.observed.shape[:2], dtype=torch.bool)
+    return fit_sigma_v(windows.observed, mask, sigma_x, windows.dt).sigma_v
+
+
+def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Prediction:
+    """Kalman constant velocity: filter (x, v) over the observed window, then predict forward.
+
+    The model is OSP's with yielding off (``kalman.position_velocity_model``).
+    ``options``: ``sigma_v`` (default: ``params.sigma_v`` if given, else the ML
+    value on the observed frames of these windows; the CLI fits it once on all
+    windows so that it does not depend on the batch), ``sigma_x`` (0.05 m),
+    ``samples`` (False: the deterministic predictive mean; True:
+    ``config.n_samples`` equally weighted draws of the predictive distribution).
+    """
+    from .kalman import kalman_filter, position_velocity_model
+    from .noise import NoiseBank, window_keys
+    opts = config.options
+    sigma_x = float(opts.get("sigma_x", 0.05))
+    sigma_v = opts.get("sigma_v") or (params.sigma_v if params is not None else kalman_cv_sigma_v(windows, sigma_x))
+    dt, n_pred = windows.dt, windows.n_pred
+    mask = torch.ones(windows.observed.shape[:2], dtype=torch.bool)
+    f = kalman_filter(position_velocity_model(sigma_x, float(sigma_v), dt), windows.observed, mask)
+    x0, v0 = f.mean[:, -1, :, 0], f.mean[:, -1, :, 1]                    # [B, 2]
+    k = torch.arange(1, n_pred + 1, dtype=x0.dtype)
+    mean = x0[:, None] + k[None, :, None] * dt * v0[:, None]             # [B, n_pred, 2]
+    if not opts.get("samples", False):
+        return deterministic(mean)
+    # Draw the filtered state at the last observed frame, then the random walk forward.
+    K = config.n_samples
+    bank = NoiseBank.create(config.seed, n_pred + 2, 2)
+    eps, _ = bank.draw(window_keys(windows.index), K)                   # [B, K, n_pred + 2, 2]
+    cov = f.cov[:, -1]                                                   # [B, 2 axes, 2, 2]
+    chol = torch.linalg.cholesky(cov + 1e-12 * torch.eye(2, dtype=cov.dtype))
+    state = torch.stack([x0, v0], -1)[:, None] + \
+        (chol[:, None] @ eps[:, :, :2].transpose(-1, -2)[..., None]).squeeze(-1)  # [B, K, 2 axes, 2]
+    v = state[..., 1][:, :, None] + float(sigma_v) * eps[:, :, 2:].cumsum(2)      # v_30 .. v_78 path
+    v = torch.cat([state[..., 1][:, :, None], v[:, :, :-1]], 2)         # velocity used by each step
+    samples = state[..., 0][:, :, None] + dt * v.cumsum(2)
+    weights = torch.full(samples.shape[:2], 1.0 / K, dtype=samples.dtype)
+    return Prediction(samples=samples, weights=weights, ess=torch.full((len(windows),), float(K)))

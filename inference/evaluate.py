@@ -14,7 +14,7 @@ from .metrics import WindowMetrics, concat_metrics, select_metrics, summarize, w
 from .predict import PredictConfig, get_predictor
 from .subsets import subset_mask
 
-CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "nll", "nll_sigma",
+CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "nll", "nll_bandwidth", "nll_scott",
                "ade", "fde", "eade", "efde", "min_ade", "min_fde", "seconds"]
 
 

@@ -23,11 +23,12 @@ State ``s_t = (x_t, v_t)``, time step ``dt`` (0.1 s in the OSP data)::
     x_1 ~ N(xhat_first, 100 sigma_x^2),   v_1 ~ N(0, 2.0^2)   (independent)
 
 ``xhat_first`` is the pedestrian's first *observed* position on that axis.  The prior
-sits on the state at frame index 0 even when that frame is masked; it is diffuse enough
-that this does not matter.  Because the prior mean is read from the data, the
-log-likelihood reported here is ``log p(observed xhat | prior)``, computed exactly; the
-first frame always contributes ``log N(0; 0, 101 sigma_x^2)``, which does not depend on
-``sigma_v`` and so does not bias :func:`fit_sigma_v`.
+sits on the state at frame index 0 even when that frame is masked (then the filtered
+moments of the leading masked frames already "know" ``xhat_first``: the anchor is not
+causal).  Because the prior mean is read from the data, the log-likelihood reported is
+``log p(observed xhat | prior)``, computed exactly.  When the first observed frame is
+frame 0 it contributes ``log N(0; 0, 101 sigma_x^2)`` per axis, a constant that does not
+depend on ``sigma_v`` and so does not bias :func:`fit_sigma_v`.
 
 The anchored (velocity-only) model
 ----------------------------------
@@ -55,9 +56,11 @@ a batched matmul over millions of 2x2 matrices.  When ``Q``, ``R`` and the prior
 covariance are the same for both axes (the usual case) the covariance recursion -- which
 never depends on the data, only on the mask -- is run once and shared by the axes.
 
-Speed note: the per-step work is many small batched 2x2 products, which PyTorch's
-intra-op threading does not help and sometimes hurts; ``torch.set_num_threads(1)`` is
-worth trying (we do not change the global setting here).
+Speed note: each time step is ~30 small ops, memory-bound.  For B = 70,000, T = 30 one
+likelihood pass takes ~0.2 s on one core.  Intra-op threading gains at most ~1.7x on two
+idle cores but is 10x *slower* when the cores are shared with other work (OpenMP
+barriers), so callers doing many passes should consider ``torch.set_num_threads(1)``;
+this module does not touch the global setting.
 """
 
 from __future__ import annotations
@@ -275,7 +278,7 @@ class SigmaVFit:
 
     sigma_v: float
     log_likelihood: float  # total over pedestrians, at sigma_v
-    n_iter: int  # golden-section iterations (ml) or EM iterations (em)
+    n_iter: int  # golden-section iterations (ml) or EM steps (em)
     converged: bool
     method: str
     std_error: float  # from the observed information: sigma_v / sqrt(-d^2 L / d(log sigma_v)^2)
@@ -294,12 +297,19 @@ class SigmaVFit:
 
 def _matvec(M: Tensor, x: Tensor) -> Tensor:
     """(M x)_i = sum_k M_ik x_k.   M [n, k, *b], x [..., k, *b] -> [..., n, *b]."""
-    return (M * x.unsqueeze(-M.dim())).sum(-M.dim() + 1)
+    k_dim = -(M.dim() - 1)  # the k index of x, counted from the right
+    out = M[:, 0] * x.select(k_dim, 0).unsqueeze(k_dim)
+    for k in range(1, M.shape[1]):  # n is tiny: unrolled sums beat a broadcast-and-reduce
+        out = out + M[:, k] * x.select(k_dim, k).unsqueeze(k_dim)
+    return out
 
 
 def _matmul(A: Tensor, B: Tensor) -> Tensor:
     """(A B)_ij = sum_k A_ik B_kj.   A [n, k, *b], B [k, m, *b] -> [n, m, *b]."""
-    return (A.unsqueeze(2) * B.unsqueeze(0)).sum(1)
+    out = A[:, 0].unsqueeze(1) * B[0].unsqueeze(0)
+    for k in range(1, A.shape[1]):
+        out = out + A[:, k].unsqueeze(1) * B[k].unsqueeze(0)
+    return out
 
 
 def _mT(A: Tensor) -> Tensor:
@@ -328,10 +338,10 @@ def _solve_spd(A: Tensor, G: Tensor) -> Tensor:
     n = A.shape[0]
     if n == 1:
         return G / A
-    if n == 2:
+    if n == 2:  # Cramer's rule
         a, b, d = A[0, 0], A[0, 1], A[1, 1]
-        inv = torch.stack([torch.stack([d, -b]), torch.stack([-b, a])]) / (a * d - b * b)
-        return _matmul(inv, G)
+        det = a * d - b * b
+        return torch.stack([d * G[0] - b * G[1], a * G[1] - b * G[0]]) / det
     perm = tuple(range(2, A.dim())) + (0, 1)
     inv_perm = (A.dim() - 2, A.dim() - 1) + tuple(range(A.dim() - 2))
     return torch.linalg.solve(A.permute(perm), G.permute(perm)).permute(inv_perm)
@@ -340,8 +350,7 @@ def _solve_spd(A: Tensor, G: Tensor) -> Tensor:
 def _psd_sqrt(C: Tensor) -> Tensor:
     """L with L L^T = C for symmetric PSD C [n, n, *b], tolerating exact singularity.
 
-    The backward-sampling conditional Cov(s_t | s_{t+1}) of the position-velocity model
-    is singular (x_{t+1} = x_t + v_t dt holds exactly), so plain Cholesky would fail.
+    Needed for singular matrices such as the position-velocity Q = diag(0, sigma_v^2).
     For n = 2 this is Cholesky with the pivots clamped at 0 (a PSD matrix with a = 0 has
     b = 0, so dropping b / sqrt(a) there is exact); otherwise an eigendecomposition.
     """
@@ -361,6 +370,27 @@ def _psd_sqrt(C: Tensor) -> Tensor:
     return (evecs * evals.clamp_min(0.0).sqrt()[..., None, :]).permute(inv_perm)
 
 
+def _row_factor(M: Tensor) -> Tensor:
+    """Lower-triangular L [n, n, *b] with L L^T = M M^T, for M [n, k, *b], without forming M M^T.
+
+    Gram-Schmidt on the rows of M (M = L W with orthonormal rows W), i.e. an LQ
+    decomposition.  When M M^T is singular the dependent rows leave residuals of size
+    eps |M| rather than the sqrt(eps) |M| a factorisation of the rounded product gives.
+    """
+    n = M.shape[0]
+    L = M.new_zeros((n, n) + M.shape[2:])
+    basis: list[Tensor] = []
+    for i in range(n):
+        r = M[i]
+        for j, w in enumerate(basis):
+            L[i, j] = (r * w).sum(0)
+            r = r - L[i, j] * w
+        norm = (r * r).sum(0).sqrt()
+        L[i, i] = norm
+        basis.append(torch.where(norm > 0, r / norm, 0.0))
+    return L
+
+
 def _to_internal_matrix(X: Tensor) -> Tensor:
     """User [..., n, n] broadcastable to [B, 2, n, n]  ->  [n, n, A|1, B|1]."""
     X = X.reshape((1,) * (4 - X.dim()) + X.shape)
@@ -373,14 +403,42 @@ def _to_internal_matrix(X: Tensor) -> Tensor:
 
 
 @dataclass
-class _History:
-    """Filter output in the recursion's own layout; A = model.covariance_axes()."""
+class _Dynamics:
+    """The model's transition in the internal layout, prepared once per pass."""
 
+    F: Tensor  # [n, n]
+    FkronF: Tensor  # [n*n, n*n]
+    Q: Tensor  # [n, n, A|1, B|1]
+
+    @staticmethod
+    def of(model: LinearGaussianModel) -> _Dynamics:
+        return _Dynamics(model.F, torch.kron(model.F, model.F), _to_internal_matrix(model.Q))
+
+    def predict(self, m: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
+        """m- = F m,  P- = F P F^T + Q (symmetrised)."""
+        return _const_lmul(self.F, m), _sym(_const_congruence(self.FkronF, P) + self.Q)
+
+
+@dataclass
+class _History:
+    """Filtered moments in the recursion's own layout; A = model.covariance_axes().
+
+    Predictions are not stored: ``predicted(t)`` recomputes them from the filtered
+    moments at t - 1 with the very same operations (so bit-identical), which halves the
+    memory of the backward passes.
+    """
+
+    dynamics: _Dynamics
+    prior_mean: Tensor  # [n, 2, B]
+    prior_cov: Tensor  # [n, n, A, B]
     mean: Tensor  # [T, n, 2, B]
     cov: Tensor  # [T, n, n, A, B]
-    pred_mean: Tensor  # [T, n, 2, B]
-    pred_cov: Tensor  # [T, n, n, A, B]
     log_likelihood: Tensor  # [B]
+
+    def predicted(self, t: int) -> tuple[Tensor, Tensor]:
+        if t == 0:
+            return self.prior_mean, self.prior_cov
+        return self.dynamics.predict(self.mean[t - 1], self.cov[t - 1])
 
 
 def _check_inputs(obs: Tensor, mask: Tensor) -> tuple[int, int]:
@@ -410,20 +468,25 @@ def _run_filter(
         S = H P- H^T + R,   k = P- H^T / S,   e = y - H m-
         m = m- + k e,       P = P- - S k k^T
         log p(y_t | y_{1:t-1}) = -1/2 (log 2 pi S + e^2 / S)
-    The covariance update is the rank-one downdate, symmetric by construction; with the
-    optimal gain it equals the Joseph form, and S >= R > 0 so nothing is ill-conditioned.
+    The covariance update is the rank-one downdate, computed exactly symmetric (and the
+    prediction is symmetrised).  For the optimal gain it equals the Joseph form
+    algebraically; its only cancellation is in the observed direction, where
+    H P H^T = R H P- H^T / S is formed with relative error ~eps S / R, harmless unless
+    R is below ~1e-12 of the predicted observation variance.
     """
     B, T = _check_inputs(obs, mask)
     n, A = model.state_dim, model.covariance_axes()
-    F, h = model.F, model.H  # h [1, n]
-    FkronF = torch.kron(F, F)
+    h = model.H  # [1, n]
+    dynamics = _Dynamics.of(model)
 
-    # Masked frames may hold NaN; zero them so nothing can leak through torch.where.
-    y = torch.where(mask[..., None], obs, 0.0).permute(1, 2, 0).contiguous()  # [T, 2, B]
-    observed = mask.T.contiguous()  # [T, B]: broadcasts against [..., B] for free
+    # Masked frames get a zero gain rather than a torch.where: x + 0 * d == x exactly,
+    # and it is several times cheaper.  Their values may be NaN, so zero them first.
+    observed = mask.T.contiguous()  # [T, B]
+    y = obs.permute(1, 2, 0).contiguous()  # [T, 2, B]
+    y.masked_fill_(~observed[:, None, :], 0.0)
+    obs_weight = observed.to(_DTYPE)  # [T, B]
     R = model.R.reshape((1,) * (3 - model.R.dim()) + model.R.shape)
     R = R.permute(1, 2, 0).contiguous()  # [T|1, A|1, B|1]
-    Q = _to_internal_matrix(model.Q)  # [n, n, A|1, B|1]
 
     y_first = _first_observed(obs, mask).T  # [2, B]
     m = model.prior_mean[:, None, None] + model.prior_obs_gain[:, None, None] * y_first  # [n, 2, B]
@@ -433,30 +496,26 @@ def _run_filter(
     hist = None
     if keep_history:
         hist = _History(
+            dynamics=dynamics,
+            prior_mean=m,
+            prior_cov=P,
             mean=obs.new_empty(T, n, NUM_AXES, B),
             cov=obs.new_empty(T, n, n, A, B),
-            pred_mean=obs.new_empty(T, n, NUM_AXES, B),
-            pred_cov=obs.new_empty(T, n, n, A, B),
             log_likelihood=log_lik,
         )
 
     for t in range(T):
         if t > 0:
-            m = _const_lmul(F, m)
-            P = _const_congruence(FkronF, P) + Q
-        if hist is not None:
-            hist.pred_mean[t] = m
-            hist.pred_cov[t] = P
+            m, P = dynamics.predict(m, P)
 
         PHt = _const_lmul(h, P)[0]  # [n, A, B]  (P symmetric: H P = (P H^T)^T)
         S = _const_lmul(h, PHt)[0] + R[min(t, R.shape[0] - 1)]  # [A, B]
         e = y[t] - _const_lmul(h, m)[0]  # [2, B]
-        k = PHt / S  # [n, A, B]
-
-        o = observed[t]  # [B]
-        m = torch.where(o, m + k * e, m)
-        P = torch.where(o, P - PHt.unsqueeze(1) * k.unsqueeze(0), P)
-        log_lik = log_lik + torch.where(o, -0.5 * (_LOG_2PI + S.log() + e**2 / S), 0.0).sum(0)
+        g = obs_weight[t] / S  # [A, B]: 1/S where observed, 0 where masked
+        m = m + PHt * (g * e)  # m + k e with k = P H^T / S
+        # P - S k k^T, as an outer product scaled once so that it stays exactly symmetric.
+        P = P - (PHt.unsqueeze(1) * PHt.unsqueeze(0)) * g
+        log_lik = log_lik - 0.5 * obs_weight[t] * (_LOG_2PI + S.log() + e**2 / S).sum(0)
 
         if hist is not None:
             hist.mean[t] = m
@@ -486,11 +545,14 @@ def kalman_filter(model: LinearGaussianModel, obs: Tensor, mask: Tensor) -> Filt
     """
     _, f = _run_filter(model, obs, mask, keep_history=True)
     assert f is not None
+    pred_mean, pred_cov = torch.empty_like(f.mean), torch.empty_like(f.cov)
+    for t in range(f.mean.shape[0]):
+        pred_mean[t], pred_cov[t] = f.predicted(t)
     return FilterResult(
         mean=_vectors_out(f.mean),
         cov=_matrices_out(f.cov),
-        pred_mean=_vectors_out(f.pred_mean),
-        pred_cov=_matrices_out(f.pred_cov),
+        pred_mean=_vectors_out(pred_mean),
+        pred_cov=_matrices_out(pred_cov),
         log_likelihood=f.log_likelihood,
     )
 
@@ -527,10 +589,11 @@ def _run_smoother(model: LinearGaussianModel, f: _History) -> tuple[Tensor, Tens
     ms, Ps = f.mean[T - 1], f.cov[T - 1]
     mean[T - 1], cov[T - 1] = ms, Ps
     for t in range(T - 2, -1, -1):
-        J = _smoother_gain(model.F, f.cov[t], f.pred_cov[t + 1])
+        m_pred, P_pred = f.predicted(t + 1)
+        J = _smoother_gain(model.F, f.cov[t], P_pred)
         cross[t] = _matmul(Ps, _mT(J))
-        ms = f.mean[t] + _matvec(J, ms - f.pred_mean[t + 1])
-        Ps = _sym(f.cov[t] + _matmul(_matmul(J, Ps - f.pred_cov[t + 1]), _mT(J)))
+        ms = f.mean[t] + _matvec(J, ms - m_pred)
+        Ps = _sym(f.cov[t] + _matmul(_matmul(J, Ps - P_pred), _mT(J)))
         mean[t], cov[t] = ms, Ps
     return mean, cov, cross
 
@@ -558,13 +621,24 @@ def sample_posterior(
     """Joint posterior samples of the whole state path, [S, B, T, 2, n].
 
     Forward-filter backward-sample: s_T ~ N(m_T, P_T), then for t = T-1 .. 1
-        s_t | s_{t+1} ~ N(m_t + J_t (s_{t+1} - m-_{t+1}),  P_t - J_t F P_t).
-    The conditional covariance does not depend on the sample, so its square root is
-    computed once per step and shared by all S samples.
+        s_t | s_{t+1} ~ N(m_t + J_t (s_{t+1} - m-_{t+1}),  C_t),
+        C_t = P_t - J_t F P_t = (I - J_t F) P_t (I - J_t F)^T + J_t Q J_t^T.
+    The noise factor L_t (L_t L_t^T = C_t) is computed from the right-hand (Joseph)
+    form, as the LQ factor of [(I - J_t F) L_P, J_t L_Q] with L_P L_P^T = P_t and
+    L_Q L_Q^T = Q, never from C_t itself: for the position-velocity model C_t is
+    singular (x_{t+1} = x_t + v_t dt holds exactly), and factorising the rounded C_t
+    would turn O(eps) errors into O(sqrt(eps)) violations of that constraint.  L_t
+    depends only on t, not on the sample, so all S samples share it.
+
+    Cost note: drawing float64 normals dominates for large S (torch's float64 randn
+    runs at a few 1e7 numbers per second per core).
     """
     _, f = _run_filter(model, obs, mask, keep_history=True)
     assert f is not None
     T, n, _, B = f.mean.shape
+    F = model.F
+    eye = torch.eye(n, dtype=_DTYPE)[:, :, None, None]
+    L_Q = _psd_sqrt(f.dynamics.Q)
     out = obs.new_empty(T, num_samples, n, NUM_AXES, B)
 
     def noise() -> Tensor:
@@ -573,9 +647,11 @@ def sample_posterior(
     s = f.mean[T - 1] + _matvec(_psd_sqrt(f.cov[T - 1]), noise())  # [S, n, 2, B]
     out[T - 1] = s
     for t in range(T - 2, -1, -1):
-        J = _smoother_gain(model.F, f.cov[t], f.pred_cov[t + 1])
-        cond_cov = _sym(f.cov[t] - _matmul(J, _const_lmul(model.F, f.cov[t])))
-        s = f.mean[t] + _matvec(J, s - f.pred_mean[t + 1]) + _matvec(_psd_sqrt(cond_cov), noise())
+        m_pred, P_pred = f.predicted(t + 1)
+        J = _smoother_gain(F, f.cov[t], P_pred)
+        I_JF = eye - _matmul(J, F[:, :, None, None])
+        M = torch.cat(torch.broadcast_tensors(_matmul(I_JF, _psd_sqrt(f.cov[t])), _matmul(J, L_Q)), dim=1)
+        s = f.mean[t] + _matvec(J, s - m_pred) + _matvec(_row_factor(M), noise())
         out[t] = s
     return out.permute(1, 4, 0, 3, 2)
 
@@ -601,11 +677,11 @@ def _maximise_log_scale(
     """Maximise f(u) by bracketing then golden-section search.  Returns (u, f(u), iters, ok).
 
     Bracketing walks uphill with steps growing by phi until f drops, giving
-    a < b < c (or reversed) with f(b) >= f(a), f(c).  Golden-section keeps such a
-    triple at every iteration and shrinks |c - a| by 1/phi, so after k iterations a
-    local maximum lies within |c - a| = O(phi^-k) of b: convergence is guaranteed for
-    any continuous f.  ``ok`` is False if the maximum is at a search bound or
-    max_iter ran out.
+    a < b < c (or reversed) with f(b) >= f(a), f(c) and b at the golden point of [a, c].
+    Each golden-section step keeps such a triple (still golden) and shrinks |c - a| by
+    exactly 1/phi, so after k steps a local maximum lies within phi^-k of the initial
+    bracket around b: convergence is guaranteed for any continuous f.  ``ok`` is False
+    if the maximum is at a search bound or max_iter ran out.
     """
     def clamp(u: float) -> float:
         return min(max(u, u_min), u_max)
@@ -675,6 +751,38 @@ def _em_sigma_v_update(model: LinearGaussianModel, obs: Tensor, mask: Tensor) ->
     return math.sqrt(sigma_v2.item()), f.log_likelihood.sum().item()
 
 
+def _iterate_em(
+    em_map, log_lik, u0: float, tol: float, max_iter: int, accelerate: bool
+) -> tuple[float, int, bool]:
+    """Iterate the EM map u -> M(u) (u = log sigma_v).  Returns (u, EM steps, converged).
+
+    Each cycle takes two EM steps u0 -> u1 -> u2, so L(u0) <= L(u1) <= L(u2).  The ratio
+    r = (u2 - u1) / (u1 - u0) estimates EM's linear rate, and the fixed point lies about
+    |u2 - u1| r / (1 - r) beyond u2 (a geometric tail): we stop when that plus the last
+    step, |u2 - u1| / (1 - r), is below tol.  (Once the steps are down at rounding level
+    their ratio is noise; the last sensible rate is kept.)  With ``accelerate`` the next
+    cycle starts from the Aitken extrapolation u2 + (u2 - u1) r / (1 - r) instead of u2,
+    but only if its likelihood is at least L(u1), the last one recorded, so recorded
+    likelihoods never decrease; a rejected jump costs one filter pass.
+    """
+    u, n_steps, rate = u0, 0, None
+    while n_steps + 2 <= max_iter:
+        u1, _ = em_map(u)
+        u2, L1 = em_map(u1)
+        n_steps += 2
+        d1, d2 = u1 - u, u2 - u1
+        if d1 != 0.0 and 0.0 <= d2 / d1 < 1.0:
+            rate = d2 / d1
+        if rate is not None and abs(d2) / (1.0 - rate) < tol:
+            return u2, n_steps, True
+        u = u2
+        if accelerate and rate is not None and rate > 0.0:
+            u_aitken = u2 + d2 * rate / (1.0 - rate)
+            if log_lik(u_aitken) >= L1:
+                u = u_aitken
+    return u, n_steps, False
+
+
 def fit_sigma_v(
     obs: Tensor,
     mask: Tensor,
@@ -686,6 +794,7 @@ def fit_sigma_v(
     max_iter: int = 500,
     prior_pos_var_factor: float = 100.0,
     prior_vel_sd: float = 2.0,
+    accelerate: bool = True,
 ) -> SigmaVFit:
     """Maximum-likelihood sigma_v of the position-velocity model, all pedestrians jointly.
 
@@ -694,9 +803,15 @@ def fit_sigma_v(
     method="ml": bracketed golden-section search over log sigma_v (one batched filter
         pass per evaluation); stops when the bracket is narrower than 2 tol in
         log sigma_v, i.e. sigma_v is known to relative precision ~tol.
-    method="em": EM with the closed-form Q update (see _em_sigma_v_update); stops when
-        |log sigma_v| changes by less than tol.  EM is monotone in L but converges only
-        linearly, so it is slower; it is here as an independent check.
+    method="em": EM with the closed-form Q update (see _em_sigma_v_update).  Plain EM
+        converges only linearly, and slowly here (rate ~0.95 for sigma_v = 0.03,
+        sigma_x = 0.05: most of the information about v is hidden by the position
+        noise), so by default it is Aitken-accelerated with a monotone safeguard (see
+        _iterate_em); ``accelerate=False`` gives textbook EM.  Either way every
+        recorded log-likelihood is >= the previous one, and it stops when the
+        estimated distance to the fixed point is below tol in log sigma_v.  It is here
+        as an independent check on the ML search.
+    ``max_iter`` counts golden-section iterations (ml) or EM steps (em).
 
     ``std_error`` is the observed-information standard error, from a central second
     difference of L in log sigma_v.
@@ -721,17 +836,17 @@ def fit_sigma_v(
         )
         sigma_v = math.exp(u)
     elif method == "em":
-        sigma_v, converged, n_iter = init, False, 0
-        while n_iter < max_iter:
-            model = position_velocity_model(sigma_x, sigma_v, dt, prior_pos_var_factor, prior_vel_sd)
+
+        def em_map(u: float) -> tuple[float, float]:
+            model = position_velocity_model(sigma_x, math.exp(u), dt, prior_pos_var_factor, prior_vel_sd)
             new_sigma_v, log_lik = _em_sigma_v_update(model, obs, mask)
-            history.append((sigma_v, log_lik))
-            n_iter += 1
-            step = abs(math.log(new_sigma_v) - math.log(sigma_v))
-            sigma_v = new_sigma_v
-            if step < tol:
-                converged = True
-                break
+            history.append((math.exp(u), log_lik))
+            return math.log(new_sigma_v), log_lik
+
+        u, n_iter, converged = _iterate_em(
+            em_map, lambda u: total_log_lik(math.exp(u)), math.log(init), tol, max_iter, accelerate
+        )
+        sigma_v = math.exp(u)
         best = total_log_lik(sigma_v)
         history.append((sigma_v, best))
     else:

@@ -60,7 +60,40 @@ class WindowMetrics:
     efde: Tensor      # [B]    expected FDE
     min_ade: Tensor   # [B]    best of K samples
     min_fde: Tensor   # [B]
-    nll: Tensor       # [B, H] negative log density of the truth under the KDE (nats); NaN for K = 1
+    nll: Tensor       # [B, H] -log density of the truth under the Scott's-rule KDE (nats); NaN for K = 1
+    nll_grid: Tensor  # [B, H, G] -log density under the KDE with bandwidth BANDWIDTHS[g] (K = 1: a Gaussian)
+
+
+# Bandwidths (m) over which the best-fitting KDE bandwidth of each horizon is searched.
+BANDWIDTHS = torch.logspace(-2, 1, 64, dtype=torch.float64)
+
+
+def kde_nll_grid(samples: Tensor, weights: Tensor, truth: Tensor, bandwidths: Tensor = BANDWIDTHS) -> Tensor:
+    """-log sum_k w_k N(truth; sample_k, h^2 I_2) for every bandwidth h: [B, T, G] (samples [B, K, T, 2])."""
+    sq = ((samples - truth[:, None]) ** 2).sum(-1)                                # [B, K, T]
+    log_w = weights.clamp_min(1e-300).log()[..., None]                            # [B, K, 1]
+    out = []
+    for h in bandwidths.split(8):                                                 # bounded memory
+        h2 = (h**2).to(sq.dtype)
+        log_k = -sq[..., None] / (2 * h2) - torch.log(2 * math.pi * h2)           # [B, K, T, g]
+        out.append(-torch.logsumexp(log_k + log_w[..., None], dim=1))
+    return torch.cat(out, -1)
+
+
+def best_bandwidth_nll(nll_grid: Tensor, bandwidths: Tensor = BANDWIDTHS) -> tuple[Tensor, Tensor]:
+    """The bandwidth minimising the mean NLL over windows, per horizon: (nll [H], bandwidth [H]).
+
+    Refined by a parabola in log h through the best grid point and its neighbours.
+    """
+    mean = nll_grid.mean(0)                                                       # [H, G]
+    g = mean.argmin(-1).clamp(1, len(bandwidths) - 2)
+    rows = torch.arange(mean.shape[0])
+    f0, f1, f2 = mean[rows, g - 1], mean[rows, g], mean[rows, g + 1]
+    step = math.log(bandwidths[1] / bandwidths[0])
+    denom = f0 - 2 * f1 + f2
+    shift = torch.where(denom > 0, 0.5 * (f0 - f2) / denom, torch.zeros_like(denom)).clamp(-1, 1)
+    nll = torch.where(denom > 0, f1 - 0.25 * (f0 - f2) * shift, f1)
+    return nll, bandwidths[g] * torch.exp(shift * step)
 
 
 def kde_bandwidth(samples: Tensor, weights: Tensor) -> Tensor:
@@ -118,6 +151,7 @@ def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HOR
         min_ade=dist.mean(-1).min(1).values,
         min_fde=dist[..., -1].min(1).values,
         nll=nll,
+        nll_grid=kde_nll_grid(samples[:, :, idx], weights, truth[:, idx]),
     )
 
 
@@ -132,22 +166,29 @@ def select_metrics(m: WindowMetrics, idx: Tensor) -> WindowMetrics:
 def summarize(m: WindowMetrics, horizons=HORIZON_STEPS, dt: float = 0.1, deterministic: bool = False) -> list[dict]:
     """One row per horizon: n, ed, rmse, and the other metrics averaged over pedestrian-windows.
 
-    For a deterministic predictor the NLL is that of an isotropic Gaussian
-    around it with the best-fitting spread per horizon (fitted on these very
-    windows: a favourable figure for the baseline), and ``nll_sigma`` says which.
+    ``nll`` is the same rule for every method: the mean -log density of the
+    truth under an isotropic Gaussian KDE of the weighted samples whose
+    bandwidth (``nll_bandwidth``, one per horizon) best fits these windows.
+    For a deterministic predictor that is the Gaussian around it with the
+    best-fitting spread (closed form); for samples the bandwidth is searched on
+    ``BANDWIDTHS``. ``nll_scott`` is the KDE with Scott's rule per window
+    (samples only). Both fits use the evaluated windows: favourable to every
+    method alike.
     """
     if deterministic:
         sigma = best_gaussian_sigma(m.se)
         nll = (m.se / (2 * sigma**2) + torch.log(2 * math.pi * sigma**2)).mean(0)
+        scott = torch.full((len(horizons),), float("nan"))
     else:
-        sigma = torch.full((len(horizons),), float("nan"))
-        nll = m.nll.mean(0)
+        nll, sigma = best_bandwidth_nll(m.nll_grid)
+        scott = m.nll.mean(0)
     rows = []
     for j, h in enumerate(horizons):
         rows.append({
             "horizon_s": round(h * dt, 6), "n": int(m.ed.shape[0]),
             "ed": float(m.ed[:, j].mean()), "rmse": float(m.se[:, j].mean().sqrt()),
-            "mean_d": float(m.mean_d[:, j].mean()), "nll": float(nll[j]), "nll_sigma": float(sigma[j]),
+            "mean_d": float(m.mean_d[:, j].mean()), "nll": float(nll[j]), "nll_bandwidth": float(sigma[j]),
+            "nll_scott": float(scott[j]),
             "ade": float(m.ade.mean()), "fde": float(m.fde.mean()), "eade": float(m.eade.mean()),
             "efde": float(m.efde.mean()), "min_ade": float(m.min_ade.mean()), "min_fde": float(m.min_fde.mean()),
         })

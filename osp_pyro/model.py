@@ -11,11 +11,14 @@ vehicles at t-1::
     r_t ~ p(r_t = i | x_{t-1}, v_{t-1}) = softmax_{i in R_t} risk^i   (attention)
     q_t ~ p(q_t = 0 | r_t = i) = sigmoid(risk^i)                    (0 = yield, 1 = continue)
     g_t = 1 if q_t = 1 else f_u(x_perp^{r_t}_{t-1})                  (fraction of v kept)
-    x_t = x_{t-1} + g_t v_{t-1} dt                                   (paper eq. 3)
+    x_t = x_{t-1} + g_t v_{t-1} dt                                   (the paper's transition)
     v_t ~ N(v_{t-1}, sigma_v^2 I)                                    (desired-velocity random walk)
 
 with ``risk^i = f_beta(log10 tau^i_{t-1}, log10 d^i_{t-1}) = -beta . z^i`` and the
-candidate set ``R_t`` of ``geometry.candidates``. All of that (one step of the
+candidate set ``R_t`` of ``geometry.candidates``. (The paper's printed transition,
+``x_t = x_{t-1} + [q_t v_{t-1} + (1 - q_t) f_u(x_perp)] dt``, drops the factor
+``v_{t-1}`` of the yield term; its own definition ``v_yield = f_u(x_perp) v`` and
+design.md have the product, which is what we use.) All of that (one step of the
 decision model) is :func:`osp_pyro.interaction.interaction`; this module only
 turns it into Pyro sample sites.
 
@@ -77,7 +80,7 @@ Numerical conventions
 * ``mask`` hides *observations* only (missing data). Latent sites keep their
   densities so that the model stays a proper distribution and enumerated sums
   stay exact (masking an enumerated site would add ``log(V + 1)`` per step).
-* Priors (paper eq. 5): ``-log p(u) = alpha_u |u|^2`` with ``u`` restricted to
+* Priors (the paper's prior equation): ``-log p(u) = alpha_u |u|^2`` with ``u`` restricted to
   ``[-1, 1]`` is a Normal(0, 1/sqrt(2 alpha_u)) truncated to ``[-1, 1]``: the
   :class:`TruncatedNormal` below, a proper normalised density whose support
   ``interval(-1, 1)`` autoguides map to the reals with a sigmoid bijection.
@@ -178,7 +181,7 @@ class TruncatedNormal(TorchDistribution):
 
 
 def default_priors(params: OSPParams, dtype=torch.float64) -> dict[str, dist.Distribution]:
-    """The paper's priors on ``u`` and ``beta`` (eq. 5) and our weak prior on ``sigma_v``."""
+    """The paper's priors on ``u`` and ``beta`` and our weak prior on ``sigma_v`` (module docstring)."""
     zero = torch.zeros((), dtype=dtype)
     return {
         "u": TruncatedNormal(zero, 1 / math.sqrt(2 * params.alpha_u), -1.0, 1.0).expand([params.n_u]).to_event(1),
@@ -197,7 +200,7 @@ def attention_logits(inter: Interaction) -> Tensor:
     ``R_t`` is empty (so all mass is there) and ``-BIG_LOGIT`` otherwise.
     """
     log_att = inter.log_attention.clamp_min(-BIG_LOGIT)                        # [..., V]
-    none = torch.where(inter.any_candidate, 0.0, -BIG_LOGIT).to(log_att.dtype)  # [...]
+    none = torch.where(inter.any_candidate, -BIG_LOGIT, 0.0).to(log_att.dtype)  # [...]
     return torch.cat([log_att, none.unsqueeze(-1)], -1)
 
 
@@ -239,6 +242,12 @@ def _batch_dims() -> int:
 
 def transition(ctx: StepContext, t: int, state: dict[str, Tensor]) -> None:
     """Frame t-1 -> t for every pedestrian (and sample): sample ``r_t``, ``q_t``, observe or move, then ``v_t``.
+
+    ``r_t ~ Categorical(softmax_{R_t} risk)`` (all mass on "none" = V if R_t is empty);
+    ``q_t | r_t = i ~ Bernoulli(sigmoid(beta . z^i))`` (forced to 1 for "none");
+    mean ``x_{t-1} + g_t v_{t-1} dt`` with ``g_t = 1`` or ``f_u(x_perp^i)``; then
+    ``xhat_t ~ N(mean, sigma_x^2 I)`` on observed steps or ``x_t = mean`` on free ones;
+    ``v_t ~ N(v_{t-1}, sigma_v^2 I)``.
 
     ``state = {"x": x_{t-1}, "v": v_{t-1}}``, both ``[*, b, 2]``, is updated in place to
     ``x_t``, ``v_t``. Shapes below are for plain sampling; under enumeration ``r``
@@ -399,7 +408,8 @@ def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor
     r = stack([f"r_{t}" for t in T], -1).long() if n_total > 1 else None
     q = stack([f"q_{t}" for t in T], -1).long() if n_total > 1 else None
     if x is not None:                                   # give every field the same leading (sample) shape
-        lead = torch.broadcast_shapes(x.shape[:-2], v.shape[:-2], r.shape[:-1])
+        # (torch.broadcast_tensors, not torch.broadcast_shapes: the latter's first call imports sympy, ~3 s)
+        lead = torch.broadcast_tensors(x[..., 0, 0], v[..., 0, 0], r[..., 0])[0].shape
         x, v = x.expand(*lead, *x.shape[-2:]), v.expand(*lead, *v.shape[-2:])
         r, q = r.expand(*lead, r.shape[-1]), q.expand(*lead, q.shape[-1])
     return Paths(x, v, r, q)

@@ -18,3 +18,20 @@ def data_root() -> Path:
     for sub in ("dut", "osp_sample_data"):
         assert (root / sub).is_dir(), f"{root / sub} is missing: OSP_DATA_DIR={root} is not the shared data folder"
     return root
+
+
+@pytest.fixture(scope="session")
+def tt_dut(data_root) -> Path:
+    """The 10 Hz DUT copy shipped with the original code."""
+    path = data_root / "osp_sample_data" / "tt_format" / "10hz" / "dut"
+    assert path.is_dir(), f"{path} is missing"
+    return path
+
+
+@pytest.fixture(scope="session")
+def paper_tables() -> dict:
+    """../shared/reference/paper_tables.json (the paper's Tables I and II)."""
+    import json
+    path = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "paper_tables.json"
+    assert path.exists(), f"{path} is missing: the tests compare against the paper's tables"
+    return json.loads(path.read_text())

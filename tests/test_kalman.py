@@ -25,6 +25,16 @@ f64 = torch.float64
 DT = 0.1
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The recursions are many small ops; intra-op threads only add contention (a loaded
+    2-core machine made them 10x slower), so run this module single-threaded."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # --------------------------------------------------------------------------------------
 # Dense reference: build the joint Gaussian of all states and observations, condition.
 # --------------------------------------------------------------------------------------
@@ -35,8 +45,11 @@ def _per_chain(x: torch.Tensor, B: int, tail: tuple[int, ...]) -> torch.Tensor:
     return torch.broadcast_to(x, (B, 2) + tail)
 
 
-def dense_reference(model: LinearGaussianModel, obs: torch.Tensor, mask: torch.Tensor):
+def dense_reference(model: LinearGaussianModel, obs: torch.Tensor, mask: torch.Tensor, y_first=None):
     """Exact log p(observed y), E[s | y], Cov[s | y] by brute-force linear algebra.
+
+    ``y_first`` [B, 2] overrides the value the prior is anchored on (default: the first
+    observed value in ``obs``).
 
     Writes s_t = F^(t-1) s_1 + sum_{k<=t} F^(t-k) w_k as one linear map G of
     z = (s_1, w_2, ..., w_T) ~ N(mu_z, blockdiag(P0, Q, ..., Q)), then conditions the
@@ -60,9 +73,12 @@ def dense_reference(model: LinearGaussianModel, obs: torch.Tensor, mask: torch.T
     for b in range(B):
         idx = torch.nonzero(mask[b]).flatten()
         for a in range(2):
-            y_first = obs[b, idx[0], a] if len(idx) else torch.tensor(0.0, dtype=f64)
+            if y_first is not None:
+                anchor = y_first[b, a]
+            else:
+                anchor = obs[b, idx[0], a] if len(idx) else torch.tensor(0.0, dtype=f64)
             mu_z = torch.zeros(T * n, dtype=f64)
-            mu_z[:n] = model.prior_mean + model.prior_obs_gain * y_first
+            mu_z[:n] = model.prior_mean + model.prior_obs_gain * anchor
             cov_z = torch.block_diag(P0[b, a], *([Q[b, a]] * (T - 1)))
             mu_s, cov_s = G @ mu_z, G @ cov_z @ G.T
             if len(idx):
@@ -91,7 +107,7 @@ def dense_reference(model: LinearGaussianModel, obs: torch.Tensor, mask: torch.T
 
 
 def small_batch(T: int = 6, seed: int = 0):
-    """Five pedestrians that between them hit every masking case, NaN where masked."""
+    """Six pedestrians that between them hit every masking case, NaN where masked."""
     g = torch.Generator().manual_seed(seed)
     B = 6
     obs = torch.randn(B, T, 2, generator=g, dtype=f64).cumsum(1) * 0.3 + 2.0
@@ -114,6 +130,16 @@ MODELS = {
         0.2 + 0.1 * torch.arange(B, dtype=f64)[:, None],
         DT,
     ),
+    # a generic 3-state model (position, velocity, acceleration): the n > 2 code paths
+    "generic_n3": lambda B, T: LinearGaussianModel(
+        F=torch.tensor([[1.0, DT, 0.0], [0.0, 1.0, DT], [0.0, 0.0, 1.0]], dtype=f64),
+        Q=torch.diag(torch.tensor([0.0, 0.01, 0.04], dtype=f64)),
+        H=torch.tensor([[1.0, 0.0, 0.0]], dtype=f64),
+        R=torch.tensor(0.05, dtype=f64),
+        prior_mean=torch.zeros(3, dtype=f64),
+        prior_cov=torch.diag(torch.tensor([4.0, 1.0, 0.25], dtype=f64)),
+        prior_obs_gain=torch.tensor([1.0, 0.0, 0.0], dtype=f64),
+    ),
     # anchored design with time-varying observation noise
     "velocity": lambda B, T: velocity_model(
         0.3 + 0.1 * torch.rand(B, T, 2, generator=torch.Generator().manual_seed(1), dtype=f64),
@@ -130,7 +156,7 @@ def test_filter_and_smoother_match_dense_conditioning(name):
 
     filt = kalman_filter(model, obs, mask)
     smooth = rts_smoother(model, obs, mask)
-    assert filt.mean.shape == (6, 6, 2, model.state_dim)
+    assert filt.mean.shape == filt.pred_mean.shape == (6, 6, 2, model.state_dim)
     assert smooth.cross_cov.shape == (6, 5, 2, model.state_dim, model.state_dim)
     torch.testing.assert_close(filt.log_likelihood, ref_ll, atol=1e-9, rtol=0)
     torch.testing.assert_close(smooth.log_likelihood, ref_ll, atol=1e-9, rtol=0)
@@ -145,14 +171,26 @@ def test_filter_and_smoother_match_dense_conditioning(name):
 
 
 def test_filter_marginals_match_dense_conditioning_on_the_past():
-    """Filtered moments at t are the dense posterior given frames up to t only."""
+    """Filtered moments at t are the dense posterior given frames up to t only.
+
+    The prior is anchored on the first observed position even when that frame comes
+    later, so the reference gets the same anchor rather than re-deriving it from the
+    truncated data."""
     obs, mask = small_batch()
     model = position_velocity_model(0.2, 0.3, DT)
     filt = kalman_filter(model, obs, mask)
+    first = mask.to(torch.int8).argmax(1)
+    y_first = torch.where(mask.any(1)[:, None], obs[torch.arange(len(obs)), first], 0.0)
     for t in range(obs.shape[1]):
-        _, ref_mean, ref_cov, _ = dense_reference(model, obs[:, : t + 1], mask[:, : t + 1])
+        _, ref_mean, ref_cov, _ = dense_reference(model, obs[:, : t + 1], mask[:, : t + 1], y_first)
         torch.testing.assert_close(filt.mean[:, t], ref_mean[:, t], atol=1e-9, rtol=0)
         torch.testing.assert_close(filt.cov[:, t], ref_cov[:, t], atol=1e-9, rtol=0)
+        # The one-step prediction is the same posterior with frame t hidden.
+        hidden = mask[:, : t + 1].clone()
+        hidden[:, t] = False
+        _, pred_mean, pred_cov, _ = dense_reference(model, obs[:, : t + 1], hidden, y_first)
+        torch.testing.assert_close(filt.pred_mean[:, t], pred_mean[:, t], atol=1e-9, rtol=0)
+        torch.testing.assert_close(filt.pred_cov[:, t], pred_cov[:, t], atol=1e-9, rtol=0)
 
 
 def test_first_frame_term_is_the_diffuse_prior_predictive():
@@ -182,7 +220,7 @@ def test_velocity_model_on_finite_differences():
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["pos_vel_shared", "velocity"])
+@pytest.mark.parametrize("name", ["pos_vel_shared", "pos_vel_per_axis", "generic_n3", "velocity"])
 def test_backward_samples_match_smoother_moments(name):
     obs, mask = small_batch(T=5, seed=3)
     B, T = mask.shape
@@ -214,10 +252,11 @@ def test_backward_samples_match_smoother_moments(name):
     assert ((emp_cov - cov).abs() / se_cov).max() < z_crit
     assert ((emp_cross - cross).abs() / se_cross).max() < z_crit
 
-    if name == "pos_vel_shared":
-        # Samples are whole paths: position integrates velocity exactly in every sample.
+    if name.startswith("pos_vel"):
+        # Samples are whole paths: position integrates velocity exactly in every sample
+        # (up to rounding; positions are O(1) m).
         x, v = samples[..., 0], samples[..., 1]
-        assert (x[:, :, 1:] - x[:, :, :-1] - DT * v[:, :, :-1]).abs().max() < 1e-9
+        assert (x[:, :, 1:] - x[:, :, :-1] - DT * v[:, :, :-1]).abs().max() < 1e-11
 
 
 def test_sampler_is_reproducible_with_a_generator():
@@ -274,14 +313,22 @@ def test_ml_recovers_sigma_v(walkers, ml_fit):
         assert marginal_log_likelihood(model, obs, mask).sum().item() < ml_fit.log_likelihood
 
 
-def test_em_converges_monotonically_to_the_ml_estimate(walkers, ml_fit):
-    em = fit_sigma_v(*walkers, sigma_x=SIGMA_X, method="em", init=0.1, tol=1e-7, max_iter=2000)
-    assert em.converged and em.n_iter < 2000
+@pytest.mark.parametrize("accelerate, max_iter", [(True, 200), (False, 20)])
+def test_em_increases_the_likelihood_and_converges_to_the_ml_estimate(walkers, ml_fit, accelerate, max_iter):
+    em = fit_sigma_v(*walkers, sigma_x=SIGMA_X, method="em", init=0.1, accelerate=accelerate, max_iter=max_iter)
     log_liks = [ll for _, ll in em.history]
     steps = torch.diff(torch.tensor(log_liks, dtype=f64))
-    assert (steps >= -1e-9 * abs(log_liks[-1])).all(), "EM must never decrease the likelihood"
-    assert abs(em.sigma_v - ml_fit.sigma_v) < 1e-3 * ml_fit.sigma_v
-    assert abs(em.sigma_v - TRUE_SIGMA_V) < 4 * em.std_error
+    assert (steps >= -1e-10 * abs(log_liks[-1])).all(), "EM must never decrease the likelihood"
+    if accelerate:
+        assert em.converged and em.n_iter < max_iter
+        assert abs(em.sigma_v - ml_fit.sigma_v) < 1e-3 * ml_fit.sigma_v
+        assert abs(em.sigma_v - TRUE_SIGMA_V) < 4 * em.std_error
+    else:
+        # Textbook EM is far too slow to finish here (rate ~0.95), but every step moves
+        # sigma_v monotonically from 0.1 towards the ML estimate without overshooting.
+        sigmas = [sv for sv, _ in em.history]
+        assert all(a > b > ml_fit.sigma_v for a, b in zip(sigmas, sigmas[1:]))
+        assert not em.converged and em.n_iter == max_iter
 
 
 def test_em_fixed_point_needs_the_posterior_covariance(walkers, ml_fit):
@@ -300,7 +347,7 @@ def test_em_fixed_point_needs_the_posterior_covariance(walkers, ml_fit):
     em_update = ((full * counted).sum() / n_terms).sqrt().item()
     plug_in_update = ((dm2 * counted).sum() / n_terms).sqrt().item()
     assert abs(em_update / ml_fit.sigma_v - 1) < 1e-3
-    assert plug_in_update < 0.9 * ml_fit.sigma_v
+    assert plug_in_update < 0.5 * ml_fit.sigma_v
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,155 @@
+"""``osp-pyro fit`` and ``osp-pyro bench fit``: thin wrappers around ``inference.fit.fit``.
+
+``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (block descent by default; ``--method
+svi-map|svi-normal`` dispatches to ``inference.guides:fit_svi``), writes the parameters as JSON
+(``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in ``extra``) and prints a
+summary. ``bench(args)`` fits all of DUT 10 Hz and returns timings and counts for ``bench fit --json``.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_RESTARTS = 5
+
+
+def _load(args):
+    from osp_pyro.data import dut_10hz_path, load
+    path = Path(args.data) if getattr(args, "data", None) else dut_10hz_path()
+    fmt = getattr(args, "format", None) or "tt"
+    return path, fmt, load(path, fmt, getattr(args, "fps", None))
+
+
+def _clips(args):
+    clips = getattr(args, "clips", None)
+    if not clips:
+        return None
+    return [c.strip() for c in clips.split(",") if c.strip()]
+
+
+def format_summary(result, path=None, fmt=None) -> str:
+    """The human-readable report of a block-descent fit."""
+    p, c, t = result.params, result.counts, result.timings
+    lines = []
+    if path is not None:
+        lines.append(f"data: {path} (format {fmt}), {c['clips']} clip(s)")
+    lines.append(f"pedestrians: {c['pedestrians_total']} total, {c['pedestrians_used']} used, "
+                 f"{c['pedestrians_excluded']} excluded")
+    for reason, n in c["excluded_by_reason"].items():
+        if n:
+            lines.append(f"  excluded {n:5d}: {reason}")
+    if c["excluded_no_free_step"]:
+        lines.append(f"    (no interaction-free step: {', '.join(c['excluded_no_free_step'])})")
+    lines.append(f"frames (steps): {c['frames_total']} used, {c['frames_in_Q']} interaction-free (Q), "
+                 f"{c['frames_not_in_Q']} with one candidate vehicle, {c['frames_yielding']} fitted as yielding; "
+                 f"{c['pedestrians_with_interaction']} pedestrians with a candidate vehicle")
+    d = result.diagnostics
+    lines.append(f"sigma_v = {p.sigma_v:.5f} m/s per step (ML, +- {d['sigma_v_std_error']:.5f}; "
+                 f"sigma_x = {p.sigma_x} m fixed; smoother: {d['smoother']})")
+    lines.append("u (f_u at |x_perp| = " + ", ".join(f"{k:g}" for k in range(p.n_u)) + " m):")
+    lines.append("   " + " ".join(f"{x:6.3f}" for x in p.u) +
+                 f"   (active at -1: {d['u_active_lower']}, at +1: {d['u_active_upper']}; "
+                 f"KKT residual {d['u_kkt_residual']:.1e})")
+    n_b = p.n_b
+    nodes = [p.grid_lo + k * (p.grid_hi - p.grid_lo) / (n_b - 1) for k in range(n_b)]
+    lines.append(f"beta: bias {p.beta[0]:.3f}; grid (rows log10 d, columns log10 tau = "
+                 + ", ".join(f"{x:g}" for x in nodes) + "), beta . z = logit P(continue):")
+    for i in range(n_b):
+        row = p.beta[1 + i * n_b: 1 + (i + 1) * n_b]
+        lines.append(f"   {nodes[i]:4.1f} | " + " ".join(f"{x:8.3f}" for x in row))
+    lines.append(f"objective l_c = {d.get('objective', result.objective_history[-1]):.4f} "
+                 f"({d['estimator']}; {result.n_iter} iterations, converged: {result.converged}); restarts: "
+                 + ", ".join(f"{r['objective']:.2f}" for r in result.restarts))
+    lines.append("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
+    return "\n".join(lines)
+
+
+def cmd_fit(args) -> None:
+    method = getattr(args, "method", None) or "block-descent"
+    out = Path(getattr(args, "out", None) or "outputs/params.json")
+    t0 = time.perf_counter()
+    path, fmt, table = _load(args)
+    t_load = time.perf_counter() - t0
+    clips = _clips(args)
+    seed = int(getattr(args, "seed", 0) or 0)
+    if method == "block-descent":
+        from .fit import fit
+        restarts = getattr(args, "restarts", None) or DEFAULT_RESTARTS
+        result = fit(table, restarts=restarts, seed=seed, clips=clips, progress=True)
+        params = result.params
+        params = params.replace(extra={**params.extra, "data": {**params.extra.get("data", {}),
+                                                               "path": str(path), "format": fmt},
+                                       "load_seconds": round(t_load, 3)})
+        out.parent.mkdir(parents=True, exist_ok=True)
+        params.to_json(out)
+        print(format_summary(result, path, fmt))
+    elif method in ("svi-map", "svi-normal"):
+        try:
+            guides = importlib.import_module("inference.guides")
+            fit_svi = guides.fit_svi
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"--method {method} needs inference.guides:fit_svi, which is not available ({e}); "
+                             "use --method block-descent") from None
+        if clips is not None:
+            table = table[table["clip"].isin(clips)]
+        res = fit_svi(table, method=method, seed=seed)
+        params = getattr(res, "params", res)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        params.to_json(out)
+        print(f"sigma_v = {params.sigma_v:.5f}\nu = {[round(x, 4) for x in params.u]}\n"
+              f"beta = {[round(x, 4) for x in params.beta]}")
+    else:
+        raise ValueError(f"unknown --method {method!r}; expected block-descent, svi-map or svi-normal")
+    print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+
+
+def bench(args) -> dict:
+    """Fit on all of DUT 10 Hz (``dut_10hz_path()``, format tt); ``--quick``: the first 4 clips only."""
+    import torch
+
+    from osp_pyro.data import dut_10hz_path, load
+    from .bench import peak_rss_mib, set_threads
+    from .fit import fit
+
+    set_threads(args)
+    threads = getattr(args, "threads", None)
+    t0 = time.perf_counter()
+    table = load(dut_10hz_path(), "tt")
+    t_load = time.perf_counter() - t0
+    clips = sorted(table["clip"].unique())[:4] if getattr(args, "quick", False) else None
+    t1 = time.perf_counter()
+    result = fit(table, restarts=DEFAULT_RESTARTS, seed=0, clips=clips, progress=False, threads=threads or 1)
+    t_fit = time.perf_counter() - t1
+    c = result.counts
+    p = result.params
+    return {
+        "seconds": round(t_load + t_fit, 3),
+        "fit_seconds": round(t_fit, 3),
+        "load_seconds": round(t_load, 3),
+        **{f"{k}_seconds": round(v, 3) for k, v in result.timings.items() if k != "total"},
+        "n_pedestrians": c["pedestrians_total"],
+        "n_pedestrians_used": c["pedestrians_used"],
+        "n_excluded": c["pedestrians_excluded"],
+        "n_excluded_multiple_candidates": c["excluded_by_reason"].get(
+            next(r for r in c["excluded_by_reason"] if r.startswith("more than one")), 0),
+        "n_excluded_no_free_step": len(c["excluded_no_free_step"]),
+        "n_excluded_single_frame": c["excluded_by_reason"].get(
+            next(r for r in c["excluded_by_reason"] if r.startswith("single")), 0),
+        "frames_in_Q": c["frames_in_Q"],
+        "frames_not_in_Q": c["frames_not_in_Q"],
+        "sigma_v": round(p.sigma_v, 6),
+        "u": [round(x, 4) for x in p.u],
+        "objective": round(result.objective_history[-1], 4),
+        "n_iter": result.n_iter,
+        "converged": result.converged,
+        "restarts": len(result.restarts),
+        "threads": threads or 1,
+        "torch_threads_default": torch.get_num_threads(),
+        "peak_rss_mib": round(peak_rss_mib(), 1),
+    }
+
+
+if __name__ == "__main__":      # pragma: no cover
+    sys.exit("use: osp-pyro fit ... / osp-pyro bench fit")

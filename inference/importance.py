@@ -1,0 +1,690 @@
+"""OSP prediction by importance sampling: the default, correct sampler (``osp``, ``osp-av``, ``osp-no-vehicles``).
+
+Target (the anchored model of ``docs/design.md``)
+------------------------------------------------
+For one pedestrian-window with observed positions ``xhat_0..xhat_29`` the
+desired velocities ``v = (v_0, .., v_29)`` have the prior
+``p(v) = N(v_0; 0, 2^2 I) prod_t N(v_t; v_{t-1}, sigma_v^2 I)`` and each observed
+step ``t = 1..29`` contributes, with ``(r_t, q_t)`` summed out exactly,
+
+    L_t(v_{t-1}) = sum_j pi_tj N(dxhat_t; g_tj v_{t-1} dt, sigma_x^2 I),     dxhat_t = xhat_t - xhat_{t-1},
+
+where ``(pi_tj, g_tj)`` is the step's mixture (``osp_pyro.interaction.mixture``)
+at the state ``(xhat_{t-1}, v_{t-1})`` and the vehicles at ``t-1``: V yield
+components ``g = f_u^i`` and one continue component ``g = 1`` (all of the
+weight when ``R_t`` is empty). The target is
+``pi(v) = p(v) prod_t L_t(v_{t-1}) / Z``.
+
+Proposal and weights
+--------------------
+The proposal is the exact posterior of the q = 1 model, the linear-Gaussian
+model ``y_t = v_t + N(0, (sigma_x/dt)^2 I)`` on ``y_t = dxhat_{t+1} / dt``
+(``inference.kalman.velocity_model``, same prior), sampled jointly by
+forward-filter backward-sample:
+``q(v) = p(v) prod_t N_t(v_{t-1}) / Z_q`` with
+``N_t(v) = N(dxhat_t; v dt, sigma_x^2 I)`` (the density of ``y`` differs from
+that of ``dxhat`` by the constant Jacobian ``dt^2`` per step, which cancels).
+
+*Claim.* ``pi(v) / q(v) = (Z_q / Z) prod_t L_t(v_{t-1}) / N_t(v_{t-1})``: the
+prior terms cancel.
+*Proof.* Both densities are the same prior ``p(v)`` times a product of per-step
+factors of ``v_{t-1}``; dividing, ``p(v)`` cancels and the constants
+``Z, Z_q`` do not depend on ``v``, so they disappear under self-normalisation.
+Moreover ``L_t / N_t = sum_j pi_tj exp(delta_tj)`` with
+``delta_tj = [|dxhat_t - v dt|^2 - |dxhat_t - g_tj v dt|^2] / (2 sigma_x^2)
+       = [2 (g - 1) dt dxhat_t.v + (1 - g^2) dt^2 |v|^2] / (2 sigma_x^2)``,
+which is 0 for the continue component; so a step with ``R_t`` empty has ratio
+exactly 1. The log weight of sample k is
+``sum_t logsumexp_j(log pi_tj + delta_tj)`` (finite: the continue component's
+log weight is finite), normalised by a softmax over the K samples. QED.
+
+The effective sample size per window is ``1 / sum_k w_k^2``; windows with
+ESS < 5 % of K are counted in ``Prediction.info["collapsed"]``.
+
+Forward
+-------
+From ``x_29 = xhat_29`` and the sampled ``v_29``, 50 free steps: at step
+``t = 30..79`` the mixture at the *simulated* state ``(x_{t-1}, v_{t-1})`` and the
+vehicles at ``t-1`` is sampled (one uniform per step), ``x_t = x_{t-1} + g v_{t-1} dt``,
+``v_t = v_{t-1} + N(0, sigma_v^2 I)``. Vehicles: ``config.vehicles`` ``"cv"``
+(``geometry.extrapolate_vehicles``), ``"true"`` (the AV scenario) or ``"none"``
+(every vehicle masked: a plain random walk).
+
+Randomness
+----------
+Only from the keyed bank of ``inference.noise`` (``window_keys(windows.index)``,
+``config.seed``): bank row ``r`` supplies the proposal's standard normals
+(frames 0..29), the forward innovations and the forward uniforms, so every
+window's samples depend on its own data and key only, not on batch size,
+chunking or order.
+
+How it is fast (exact shortcuts only)
+-------------------------------------
+* The Kalman covariances are the same for every window (same model, full
+  observation mask), so the FFBS draw is ``v = E[v | y] + A z`` with a fixed
+  matrix ``A`` from the backward recursion: the deviations ``A z`` are
+  computed once per bank row, and ``E[v | y] = S y`` with a fixed smoother
+  matrix ``S`` (both read off ``inference.kalman``'s filter / smoother).
+* The forward random walk and the free (q = 1) positions are prefix sums of
+  bank noise, also precomputed per bank row; interaction only adds a
+  correction ``dt (g - 1) v_{t-1}`` at the steps where a sample yields.
+* Observed steps: ``R_t``'s geometric part (vehicle moving, ``x_par >= -l``,
+  ``|x_perp| <= u_max``) depends on ``xhat_{t-1}`` only, so only the
+  (window, step) pairs with a geometric candidate are evaluated per sample
+  (the sign condition ``v^T z < 0`` is per sample); vehicles are compacted to
+  the geometric candidates and grouped by their number.
+* Forward steps: a window is skipped at a step when a ball that provably
+  contains every sample's position (and a ball for the velocities) cannot
+  meet any vehicle's candidate region; in the remaining windows the exact
+  per-sample candidate test selects the rows that need the mixture.
+* The mixture itself is evaluated by ``_fast_mixture``, the same arithmetic as
+  ``interaction()`` + ``mixture()`` specialised to these inputs (per-pair
+  geometry computed once, bilinear ``f_beta`` by cell lookup instead of a
+  dense 26-column basis); ``options["kernel"] = "reference"`` runs
+  ``interaction()`` + ``mixture()`` instead, and the tests check that both agree.
+
+Options (``config.options``): ``sampler`` (``"compat"`` = the original code's
+heuristics, ``importance_compat.py``), ``dtype`` (``"float32"`` default for the
+hot loop, or ``"float64"``), ``kernel`` (``"fast"`` | ``"reference"``),
+``chunk_size`` (pedestrian-windows per internal chunk), ``collapse_fraction``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+from torch.nn.functional import logsigmoid, softplus
+
+from osp_pyro.data import Windows
+from osp_pyro.functions import influence
+from osp_pyro.geometry import EPS_V, FAR, FLOOR, extrapolate_vehicles, vehicle_velocities
+from osp_pyro.interaction import interaction, mixture
+from osp_pyro.params import OSPParams
+from .kalman import kalman_filter, rts_smoother, velocity_model
+from .noise import NoiseBank, window_keys
+from .predict import Prediction, PredictConfig
+
+PRIOR_VEL_SD = 2.0            # v_0 ~ N(0, 2^2 I), design.md
+LOG10_FAR = math.log10(FAR)
+_MARGIN = 1e-3                # m (and m/s): slack on the forward skip bounds against rounding
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+# ----------------------------------------------------------------------------------------------
+# Bank-level precomputation (once per seed and parameter set)
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Bank:
+    """Per bank row precomputations. Step-major, one tensor per axis, so that a step's gather is one ``take``."""
+    bank: NoiseBank
+    smoother: Tensor     # [n_obs, n_obs - 1] E[v_t | y] = sum_j S[t, j] y_j   (float64)
+    dev: Tensor          # [M, n_obs, 2]  A z: FFBS deviations from the smoothed mean (float64)
+    dev_x: Tensor        # [n_obs * M] flat (t, row) of dev[..., 0] (hot dtype); dev_y likewise
+    dev_y: Tensor
+    cz_x: Tensor         # [n_pred * M]  cz[s] = sum_{i<s} z_f[i]: v_{29+s} = v_29 + sigma_v cz[s]
+    cz_y: Tensor
+    ccz_x: Tensor        # [(n_pred + 1) * M]  ccz[s] = sum_{j<s} cz[j]: free x_{29+s} = x_29 + dt s v_29 + dt sigma_v ccz[s]
+    ccz_y: Tensor
+    path: Tensor         # [M, n_pred, 2] dt sigma_v ccz[1..n_pred] (output dtype source, hot dtype)
+    thr: Tensor          # [n_pred * M] log((1 - u) / u): a single candidate is yielded to iff beta.z < thr
+    uniform: Tensor      # [n_pred * M] the forward decision uniforms
+    max_cz: Tensor       # [n_pred] max over rows of |cz[:, s]|   (float64)
+    max_ccz: Tensor      # [n_pred + 1]
+    rows: int
+
+
+def _kalman_pieces(n_obs: int, obs_sd: float, sigma_v: float, first: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+    """(smoother matrix S [n_obs, n_obs-1], backward gains J [n_obs-1], sqrt conditional variances [n_obs]).
+
+    All windows share the velocity model and the observation mask (the n_obs - 1 velocity observations
+    sit at frames ``first .. first + n_obs - 2``; default 0: y_t = (xhat_{t+1} - xhat_t) / dt observes
+    v_t and v_29 is unobserved), so the filter covariances, the FFBS gains and the smoother's linear map
+    are common to all windows.
+    """
+    model = velocity_model(obs_sd, sigma_v, prior_vel_sd=PRIOR_VEL_SD)
+    m = n_obs - 1
+    # The smoothed mean is linear in y (prior mean 0): column j is the response to a unit y_j.
+    eye = torch.eye(m, dtype=torch.float64)
+    obs = torch.zeros(m, n_obs, 2, dtype=torch.float64)
+    obs[:, first:first + m, 0] = eye
+    mask = torch.zeros(m, n_obs, dtype=torch.bool)
+    mask[:, first:first + m] = True
+    smooth = rts_smoother(model, obs, mask).mean[..., 0, 0]          # [m (impulse j), n_obs (t)]
+    S = smooth.T.contiguous()
+    f = kalman_filter(model, obs[:1], mask[:1])
+    P = f.cov[0, :, 0, 0, 0]                                         # [n_obs] filtered variances
+    Pp = f.pred_cov[0, :, 0, 0, 0]                                   # [n_obs] predicted variances
+    J = P[:-1] / Pp[1:]                                              # F = 1
+    cond = torch.cat([(P[:-1] - J * P[:-1]).clamp_min(0.0), P[-1:]]).sqrt()
+    return S, J, cond
+
+
+@lru_cache(maxsize=8)
+def _bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
+          first: int = 0) -> _Bank:
+    bank = NoiseBank.create(seed, n_obs + n_pred, 2)
+    S, J, cond = _kalman_pieces(n_obs, obs_sd, sigma_v, first)
+    z = bank.normal[:, :n_obs]                                       # proposal normals
+    dev = torch.empty_like(z)
+    dev[:, -1] = cond[-1] * z[:, -1]
+    for t in range(n_obs - 2, -1, -1):                               # e_t = J_t e_{t+1} + sqrt(C_t) z_t
+        dev[:, t] = J[t] * dev[:, t + 1] + cond[t] * z[:, t]
+    zf = bank.normal[:, n_obs:]                                      # forward innovations
+    cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1)           # [M, n_pred, 2]
+    ccz = torch.cat([torch.zeros_like(zf[:, :1]), cz.cumsum(1)], 1)                   # [M, n_pred + 1, 2]
+    u = bank.uniform[:, n_obs:, 0]
+    flat = lambda a, c: a[..., c].T.contiguous().reshape(-1).to(dtype)              # step-major [S * M]
+    return _Bank(bank, S, dev, flat(dev, 0), flat(dev, 1), flat(cz, 0), flat(cz, 1), flat(ccz, 0), flat(ccz, 1),
+                 (dt * sigma_v * ccz[:, 1:]).to(dtype).contiguous(),
+                 torch.log1p(-u).sub(torch.log(u)).T.contiguous().reshape(-1).to(dtype), u.T.contiguous().reshape(-1).to(dtype),
+                 cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# The step's mixture, fast: the arithmetic of interaction() + mixture() for these inputs
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Risk:
+    """f_beta as per-cell bilinear coefficients: beta.z = c0 + c1 fd + (c2 + c3 fd) ft on cell (i_d, i_t).
+
+    ``c0`` includes the bias; fd, ft are the fractional grid positions of log10 d and log10 tau in the
+    cell. Identical to the hat-basis form of ``functions.continue_logit`` (inputs clipped to the grid).
+    """
+    c0: Tensor           # [(n_b - 1)^2] each
+    c1: Tensor
+    c2: Tensor
+    c3: Tensor
+    lo: float
+    inv_step: float
+    top: float           # n_b - 1
+    pos_far: float       # grid position of log10(FAR) (moving apart: tau = d = FAR)
+
+    @classmethod
+    def of(cls, params: OSPParams, dtype) -> "_Risk":
+        nb = params.n_b
+        grid = torch.tensor(params.beta[1:], dtype=torch.float64).reshape(nb, nb)   # rows log10 d, cols log10 tau
+        g00, g10, g01, g11 = grid[:-1, :-1], grid[1:, :-1], grid[:-1, 1:], grid[1:, 1:]
+        cs = [g00 + params.beta[0], g10 - g00, g01 - g00, g11 - g10 - g01 + g00]
+        inv = (nb - 1) / (params.grid_hi - params.grid_lo)
+        pos_far = min(max((LOG10_FAR - params.grid_lo) * inv, 0.0), nb - 1.0)
+        return cls(*[c.reshape(-1).to(dtype) for c in cs], params.grid_lo, inv, float(nb - 1), pos_far)
+
+    def logit(self, px, py, pp, wx, wy) -> Tensor:
+        """beta . z at relative position p = x_ped - x_veh (|p|^2 = pp) and relative velocity w = v_ped - v_veh.
+
+        ``wx``, ``wy`` must be full-size tensors that may be overwritten.
+        """
+        w2 = torch.addcmul(wx * wx, wy, wy).clamp_min_(EPS_V)
+        pw = torch.addcmul(px * wx, py, wy)
+        nt = pw / w2                                                   # -tau
+        d2 = torch.addcmul(pp, pw, nt, value=-1.0).clamp_min_(FLOOR * FLOOR)
+        apart = nt > 0                                                 # tau < 0: moving apart
+        scale, shift = self.inv_step, -self.lo * self.inv_step
+        ft = nt.neg_().clamp_min_(FLOOR).log10_().mul_(scale).add_(shift).clamp_(0.0, self.top)
+        fd = d2.log10_().mul_(0.5 * scale).add_(shift).clamp_(0.0, self.top)   # log10 sqrt(d2)
+        ft = ft.masked_fill_(apart, self.pos_far)
+        fd = fd.masked_fill_(apart, self.pos_far)
+        it = ft.floor().clamp_max_(self.top - 1)
+        idd = fd.floor().clamp_max_(self.top - 1)
+        ft.sub_(it)
+        fd.sub_(idd)
+        cell = it.add_(idd, alpha=self.top).long()
+        z = torch.addcmul(self.c0.take(cell), self.c1.take(cell), fd)
+        return z.addcmul_(torch.addcmul(self.c2.take(cell), self.c3.take(cell), fd), ft)
+
+
+def _fast_mixture(risk: _Risk, u: Tensor, u_max: float, cand: Tensor, px, py, pp, wx, wy, lat) -> tuple[Tensor, Tensor]:
+    """(log weights [..., g + 1], factors [..., g + 1]) of one step, continue last, as ``mixture(interaction())``.
+
+    ``cand`` [..., g] is R_t over the g vehicle slots; p = x_ped - y, w = v_ped - y_v, ``lat`` the
+    signed lateral coordinate (|x_perp|). Broadcasting is allowed between the inputs.
+    """
+    shape = torch.broadcast_shapes(px.shape, wx.shape, cand.shape)
+    z = risk.logit(px, py, pp, wx.expand(shape).clone(), wy.expand(shape).clone())
+    cand = cand.expand(shape)
+    neg_inf = torch.tensor(float("-inf"), dtype=z.dtype)
+    att = torch.where(cand, -z, neg_inf)
+    any_c = cand.any(-1, keepdim=True)
+    if att.shape[-1] == 1:
+        log_att = torch.where(cand, 0.0, neg_inf)
+    else:
+        log_att = torch.where(any_c, att - torch.logsumexp(torch.where(any_c, att, 0.0), -1, keepdim=True), att)
+    log_yield = log_att + logsigmoid(-z)
+    log_cont = torch.logsumexp(log_att + logsigmoid(z), -1, keepdim=True)
+    log_cont = torch.where(any_c, log_cont, 0.0)
+    fu = influence(lat, u, u_max).expand(shape)
+    return torch.cat([log_yield, log_cont], -1), torch.cat([fu, torch.ones_like(fu[..., :1])], -1)
+
+
+def _reference_mixture(params: OSPParams, l: float, cand: Tensor, x, v, y, y_v) -> tuple[Tensor, Tensor]:
+    """The same through ``interaction()`` + ``mixture()`` (x, v [..., 2]; y, y_v [..., g, 2])."""
+    return mixture(interaction(x, v, y, y_v, cand, params, l=l))
+
+
+def _slots(cand: Tensor):
+    """Group rows of ``cand`` [N, V] by their number g >= 1 of candidates: (g, rows, slot index [n, g])."""
+    n = cand.sum(-1)
+    V = cand.shape[-1]
+    for g in range(1, V + 1):
+        rows = (n == g).nonzero().squeeze(-1)
+        if len(rows) == 0:
+            continue
+        if g == V:
+            slots = torch.arange(V).expand(len(rows), V)
+        elif g == 1:
+            slots = cand[rows].to(torch.int8).argmax(-1, keepdim=True)
+        else:
+            slots = torch.sort((~cand[rows]).to(torch.int8), stable=True, dim=-1).indices[:, :g]
+        yield g, rows, slots
+
+
+# ----------------------------------------------------------------------------------------------
+# Vehicles
+# ----------------------------------------------------------------------------------------------
+
+
+def scenario_vehicles(windows: Windows, scenario: str) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-scene vehicle positions [W, V, L, 2], velocities [W, V, L, 2] and mask [W, V] for a scenario.
+
+    ``cv``: observed part kept, then constant velocity from the last observed one-step difference;
+    ``true``: the recorded future (the AV scenario); ``none``: every vehicle masked.
+    """
+    pos, mask = windows.vehicles, windows.vehicle_mask
+    if scenario == "cv":
+        pos = extrapolate_vehicles(pos, windows.n_obs, windows.dt)
+    elif scenario == "none":
+        mask = torch.zeros_like(mask)
+    elif scenario != "true":
+        raise ValueError(f"config.vehicles must be 'cv', 'true' or 'none', got {scenario!r}")
+    return pos, vehicle_velocities(pos, windows.dt), mask
+
+
+@dataclass
+class _Vehicles:
+    """Per pedestrian-window vehicle quantities at frames 0..L-1 (float64): [B, V, L, ...]."""
+    pos: Tensor
+    vel: Tensor
+    heading: Tensor
+    normal: Tensor
+    ok: Tensor           # [B, V, L] mask & has_heading
+
+    @classmethod
+    def of(cls, windows: Windows, scenario: str, min_speed: float) -> "_Vehicles":
+        """``min_speed``: a vehicle slower than this at a frame has no frame there (never a candidate)."""
+        pos, vel, mask = scenario_vehicles(windows, scenario)
+        speed = vel.norm(dim=-1)
+        heading = vel / speed.clamp_min(min_speed).unsqueeze(-1)
+        normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
+        ok = mask[..., None] & (speed > min_speed)
+        s = windows.scene
+        return cls(pos[s], vel[s], heading[s], normal[s], ok[s])
+
+
+# ----------------------------------------------------------------------------------------------
+# The sampler
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Ctx:
+    params: OSPParams
+    l: float
+    dtype: torch.dtype
+    out_dtype: torch.dtype
+    kernel: str
+    risk: _Risk
+    u: Tensor
+    bank: _Bank
+    n_samples: int
+    max_elems: int = 1 << 16      # elements per evaluation block (keeps temporaries in cache)
+
+
+def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Tensor) -> tuple[Tensor, dict]:
+    """sum_t log L_t / N_t per window and sample: [B, K] (zeros where no step has a candidate)."""
+    B, K = rows.shape
+    p, hot, bank = ctx.params, ctx.dtype, ctx.bank
+    M = bank.rows
+    n = obs.shape[1] - 1                                          # observed steps t = 1..n use frames 0..n-1
+    logr = torch.zeros(B, K, dtype=hot)
+    stats = {"obs_pairs": 0, "obs_elements": 0}
+    rel = obs[:, None, :n] - veh.pos[:, :, :n]                    # [B, V, n, 2] xhat_{t-1} - y_{t-1}
+    nrm = veh.normal[:, :, :n]
+    par = (rel * veh.heading[:, :, :n]).sum(-1)
+    lat = (rel * nrm).sum(-1)
+    geo = veh.ok[:, :, :n] & (par >= -ctx.l) & (lat.abs() <= p.u_max)      # [B, V, n]
+    if not geo.any():
+        return logr, stats
+    V = geo.shape[1]
+    pm = lambda a: a.transpose(1, 2).reshape(B * n, V, *a.shape[3:])       # pair-major (b, t) x vehicles
+    geo = pm(geo)
+    rel, vel, nrm, lat = pm(rel).to(hot), pm(veh.vel[:, :, :n]).to(hot), pm(nrm).to(hot), pm(lat).to(hot)
+    dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
+    vm = vmean[:, :n].reshape(B * n, 2).to(hot)
+    dt, sx2 = p.dt, p.sigma_x ** 2
+    for g, pairs, slots in _slots(geo):
+        block = max(1, ctx.max_elems // (K * g))
+        for start in range(0, len(pairs), block):
+            pr = pairs[start:start + block]
+            sl = slots[start:start + block]
+            b, t = pr // n, pr % n
+            idx = (t * M)[:, None] + rows[b]                        # [P, K] into the step-major bank
+            vm_p = vm[pr]
+            vx = bank.dev_x.take(idx).add_(vm_p[:, :1])
+            vy = bank.dev_y.take(idx).add_(vm_p[:, 1:])
+            d = dx[pr]
+            stats["obs_pairs"] += len(pr)
+            stats["obs_elements"] += len(pr) * K * g
+            if g == 1 and ctx.kernel == "fast":
+                i = sl[:, 0]
+                q = lambda a: a[pr, i][:, None]                      # [P, 1] pair quantities
+                px, py = q(rel[..., 0]), q(rel[..., 1])
+                la = lat[pr, i]
+                sgn = torch.sign(la)[:, None]
+                lim = torch.where(la == 0, float("inf"), 0.0).to(hot)[:, None]
+                fu = influence(la, ctx.u, p.u_max)[:, None]
+                a1 = dt * (fu - 1) / sx2                             # delta = a1 dxhat.v + a2 |v|^2
+                a2 = dt * dt * (1 - fu * fu) / (2 * sx2)
+                vn = torch.addcmul(vx * q(nrm[..., 0]), vy, q(nrm[..., 1]))
+                cand = vn.mul_(sgn) < lim                            # v^T z < 0, or on the line
+                z = ctx.risk.logit(px, py, px * px + py * py, vx - q(vel[..., 0]), vy - q(vel[..., 1]))
+                delta = torch.addcmul(vx * d[:, :1], vy, d[:, 1:]).mul_(a1).addcmul_(torch.addcmul(vx * vx, vy, vy), a2)
+                lr = torch.logaddexp(delta, z).sub_(softplus(z))      # log(sigma(-z) e^delta + sigma(z))
+                lr = lr.masked_fill_(~cand, 0.0)
+            else:
+                take = lambda a: a[pr[:, None], sl]                  # [P, g, ...]
+                prel, pvel, pnrm, plat = take(rel), take(vel), take(nrm), take(lat)
+                vxe, vye = vx[..., None], vy[..., None]              # [P, K, 1]
+                lt = plat[:, None]                                   # [P, 1, g]
+                vn = vxe * pnrm[:, None, :, 0] + vye * pnrm[:, None, :, 1]
+                cand = (lt * vn < 0) | (lt == 0)                     # [P, K, g]
+                if ctx.kernel == "reference":
+                    v = torch.stack([vx, vy], -1)
+                    xs = obs[b, t].to(hot)[:, None].expand(-1, K, -1)
+                    ys = (obs[b, t][:, None] - prel.to(torch.float64)).to(hot)[:, None].expand(-1, K, -1, -1)
+                    log_w, fac = _reference_mixture(p, ctx.l, cand, xs, v, ys, pvel[:, None].expand(-1, K, -1, -1))
+                else:
+                    px, py = prel[:, None, :, 0], prel[:, None, :, 1]
+                    log_w, fac = _fast_mixture(ctx.risk, ctx.u, p.u_max, cand, px, py, px * px + py * py,
+                                               vxe - pvel[:, None, :, 0], vye - pvel[:, None, :, 1], lt)
+                dv = (vx * d[:, None, 0] + vy * d[:, None, 1])[..., None]       # [P, K, 1]
+                v2 = (vx * vx + vy * vy)[..., None]
+                delta = (2 * dt * (fac - 1) * dv + dt * dt * (1 - fac * fac) * v2) / (2 * sx2)
+                lr = torch.logsumexp(log_w + delta, -1)              # [P, K]
+            logr.index_add_(0, b, lr)
+    return logr, stats
+
+
+class _Forward:
+    """The free steps of the windows that can meet a vehicle; see ``_forward``."""
+
+    def __init__(self, ctx: _Ctx, origin: Tensor, v29: Tensor, vcenter: Tensor, veh: _Vehicles, rows: Tensor,
+                 wins: Tensor, n_obs: int, n_pred: int):
+        hot = ctx.dtype
+        self.ctx, self.wins, self.K = ctx, wins, rows.shape[1]
+        self.rows = rows[wins]
+        v = v29[wins]
+        self.v29x, self.v29y = v[..., 0].to(hot), v[..., 1].to(hot)
+        self.vc = vcenter[wins]                                             # [Bw, 2] float64
+        self.rho = (v - self.vc[:, None]).norm(dim=-1).amax(1)               # [Bw] radius of the v_29 cloud
+        Bw = len(wins)
+        self.cx = torch.zeros(Bw, self.K, dtype=hot)                         # accumulated dt (g - 1) v
+        self.cy = torch.zeros(Bw, self.K, dtype=hot)
+        self.rcorr = torch.zeros(Bw, dtype=torch.float64)
+        f0 = n_obs - 1
+        sl = slice(f0, f0 + n_pred)
+        self.y64 = veh.pos[wins, :, sl] - origin[wins, None, None]            # [Bw, V, n_pred, 2]
+        self.h64, self.n64 = veh.heading[wins, :, sl], veh.normal[wins, :, sl]
+        self.ok = veh.ok[wins, :, sl]
+        self.y, self.yv = self.y64.to(hot), veh.vel[wins, :, sl].to(hot)
+        self.h, self.n = self.h64.to(hot), self.n64.to(hot)
+        self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
+        self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
+
+    def possible(self, j: int) -> Tensor:
+        """[Bw, V]: could some sample have vehicle i in R_t at this step? (False only if provably not)."""
+        ctx, p, bank = self.ctx, self.ctx.params, self.ctx.bank
+        dt, sv = p.dt, p.sigma_v
+        cx = dt * j * self.vc                                              # centre of the x_{t-1} ball
+        R = (dt * j * self.rho + dt * sv * float(bank.max_ccz[j]) + self.rcorr + _MARGIN)[:, None]
+        Rv = (self.rho + sv * float(bank.max_cz[j]) + _MARGIN)[:, None]
+        q = cx[:, None] - self.y64[:, :, j]
+        par_c = (q * self.h64[:, :, j]).sum(-1)
+        lat_c = (q * self.n64[:, :, j]).sum(-1)
+        vn_c = (self.vc[:, None] * self.n64[:, :, j]).sum(-1)
+        toward = (lat_c.abs() <= R) | (torch.sign(lat_c) * vn_c < Rv)
+        return self.ok[:, :, j] & (par_c + R >= -ctx.l) & (lat_c.abs() - R <= p.u_max) & toward
+
+    def state(self, act: Tensor, j: int):
+        """x_{t-1} (relative to x_29) and v_{t-1} of every sample of windows ``act``: four [a, K] tensors."""
+        p, bank = self.ctx.params, self.ctx.bank
+        dt, sv = p.dt, p.sigma_v
+        idx = self.rows[act] + j * bank.rows
+        xx = bank.ccz_x.take(idx).mul_(dt * sv).add_(self.v29x[act], alpha=dt * j).add_(self.cx[act])
+        xy = bank.ccz_y.take(idx).mul_(dt * sv).add_(self.v29y[act], alpha=dt * j).add_(self.cy[act])
+        vx = bank.cz_x.take(idx).mul_(sv).add_(self.v29x[act])
+        vy = bank.cz_y.take(idx).mul_(sv).add_(self.v29y[act])
+        return idx, xx, xy, vx, vy
+
+    def apply(self, act: Tensor, k: Tensor, j: int, gx: Tensor, vx: Tensor, vy: Tensor) -> None:
+        """Samples (act, k) yield with factor gx at this step: x_t gets dt (g - 1) v_{t-1} less than free."""
+        dt = self.ctx.params.dt
+        ddx, ddy = dt * (gx - 1) * vx, dt * (gx - 1) * vy
+        self.cx.index_put_((act, k), ddx, accumulate=True)
+        self.cy.index_put_((act, k), ddy, accumulate=True)
+        self.deltas.append((self.wins[act] * self.K + k, torch.full_like(k, j), torch.stack([ddx, ddy], -1)))
+        self.stats["fwd_yields"] += len(k)
+
+    def step_single(self, act: Tensor, slot: Tensor, j: int) -> None:
+        """Windows with exactly one possibly-candidate vehicle: a single-candidate mixture per sample."""
+        ctx, p, bank = self.ctx, self.ctx.params, self.ctx.bank
+        idx, xx, xy, vx, vy = self.state(act, j)
+        q = lambda a: a[act, slot, j][:, None]                              # [a, 1]
+        relx, rely = xx.sub_(q(self.y[..., 0])), xy.sub_(q(self.y[..., 1]))
+        nx, ny = q(self.n[..., 0]), q(self.n[..., 1])
+        par = torch.addcmul(relx * q(self.h[..., 0]), rely, q(self.h[..., 1]))
+        lat = torch.addcmul(relx * nx, rely, ny)
+        vn = torch.addcmul(vx * nx, vy, ny)
+        cand = (par >= -ctx.l) & (lat.abs() <= p.u_max) & ((lat * vn < 0) | (lat == 0))
+        z = ctx.risk.logit(relx, rely, torch.addcmul(relx * relx, rely, rely), vx - q(self.yv[..., 0]),
+                           vy - q(self.yv[..., 1]))
+        yld = cand & (z < bank.thr.take(idx))                               # u < P(yield) = sigmoid(-z)
+        a_i, k = yld.nonzero(as_tuple=True)
+        self.stats["fwd_samples"] += xx.numel()
+        if len(k):
+            gx = influence(lat[a_i, k], ctx.u, p.u_max)
+            self.apply(act[a_i], k, j, gx, vx[a_i, k], vy[a_i, k])
+
+    def step_general(self, act: Tensor, j: int) -> None:
+        """Any number of candidates: the per-sample R_t, then the full mixture by inverse CDF."""
+        ctx, p, bank = self.ctx, self.ctx.params, self.ctx.bank
+        K = self.K
+        idx, xx, xy, vx, vy = self.state(act, j)
+        x = torch.stack([xx, xy], -1)                                        # [a, K, 2]
+        v = torch.stack([vx, vy], -1)
+        rel = x[:, :, None] - self.y[act, :, j][:, None]                     # [a, K, V, 2]
+        h_, n_ = self.h[act, :, j][:, None], self.n[act, :, j][:, None]
+        par = (rel * h_).sum(-1)
+        lat = (rel * n_).sum(-1)
+        vn = (v[:, :, None] * n_).sum(-1)
+        cand = self.ok[act, :, j][:, None] & (par >= -ctx.l) & (lat.abs() <= p.u_max) & ((lat * vn < 0) | (lat == 0))
+        cand = cand.reshape(-1, cand.shape[-1])                              # [a K, V]
+        self.stats["fwd_samples"] += cand.shape[0]
+        anyc = cand.any(-1).nonzero().squeeze(-1)
+        if len(anyc) == 0:
+            return
+        rel, lat = rel.reshape(-1, *rel.shape[2:]), lat.reshape(-1, lat.shape[-1])
+        xf, vf = x.reshape(-1, 2), v.reshape(-1, 2)
+        uf = bank.uniform.take(idx.reshape(-1))
+        for g, rr, sl in _slots(cand[anyc]):
+            r = anyc[rr]                                                     # flat rows (a K)
+            wa = act[r // K]
+            prel, plat = rel[r[:, None], sl], lat[r[:, None], sl]            # [n, g, 2], [n, g]
+            pvel = self.yv[wa[:, None], sl, j]
+            vv = vf[r]
+            cg = torch.ones_like(plat, dtype=torch.bool)
+            if ctx.kernel == "reference":
+                log_w, fac = _reference_mixture(p, ctx.l, cg, xf[r], vv, xf[r][:, None] - prel, pvel)
+            else:
+                px, py = prel[..., 0], prel[..., 1]
+                log_w, fac = _fast_mixture(ctx.risk, ctx.u, p.u_max, cg, px, py, px * px + py * py,
+                                           vv[:, None, 0] - pvel[..., 0], vv[:, None, 1] - pvel[..., 1], plat)
+            cdf = log_w.exp().cumsum(-1)
+            comp = (uf[r][:, None] >= cdf[:, :-1]).sum(-1)                   # chosen component (continue = g)
+            yld = (comp < g).nonzero().squeeze(-1)
+            if len(yld):
+                ry = r[yld]
+                gx = fac[yld].gather(-1, comp[yld, None])[:, 0]
+                self.apply(act[ry // K], ry % K, j, gx, vv[yld, 0], vv[yld, 1])
+
+    def run(self, n_pred: int) -> None:
+        for j in range(n_pred):                        # step s = j + 1: state at frame 29 + j, x_{30 + j}
+            poss = self.possible(j)
+            npos = poss.sum(-1)
+            if not bool((npos > 0).any()):
+                continue
+            self.stats["fwd_window_steps"] += int((npos > 0).sum())
+            if self.ctx.kernel == "fast":
+                single = (npos == 1).nonzero().squeeze(-1)
+                if len(single):
+                    self.step_single(single, poss[single].to(torch.int8).argmax(-1), j)
+                multi = (npos > 1).nonzero().squeeze(-1)
+            else:
+                multi = (npos > 0).nonzero().squeeze(-1)
+            if len(multi):
+                self.step_general(multi, j)
+            changed = (poss.any(-1)).nonzero().squeeze(-1)
+            self.rcorr[changed] = torch.hypot(self.cx[changed], self.cy[changed]).amax(1).to(torch.float64)
+
+
+def _forward(ctx: _Ctx, origin: Tensor, v29: Tensor, veh: _Vehicles, rows: Tensor, n_obs: int,
+             n_pred: int, vcenter: Tensor) -> tuple[Tensor, dict]:
+    """Free steps from x_29 = xhat_29: samples [B, K, n_pred, 2] (``ctx.out_dtype``).
+
+    Every sample follows its free (q = 1) path ``x_29 + dt s v_29 + dt sigma_v ccz[s]`` plus the
+    corrections ``dt (g - 1) v_{t-1}`` of the steps where it yielded. Only windows where a vehicle can
+    be a candidate are stepped (``_Forward``); the others are the free path exactly.
+    """
+    B, K = rows.shape
+    out = ctx.out_dtype
+    has_veh = veh.ok[:, :, n_obs - 1:n_obs - 1 + n_pred].flatten(1).any(-1)
+    wins = has_veh.nonzero().squeeze(-1)
+    stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
+    deltas = []
+    if len(wins):
+        fw = _Forward(ctx, origin, v29, vcenter, veh, rows, wins, n_obs, n_pred)
+        fw.run(n_pred)
+        stats, deltas = fw.stats, fw.deltas
+    steps = torch.arange(1, n_pred + 1, dtype=out).mul_(ctx.params.dt)
+    samples = ctx.bank.path.index_select(0, rows.reshape(-1)).to(out).view(B, K, n_pred, 2)
+    samples.addcmul_(steps[None, None, :, None], v29.to(out)[:, :, None, :]).add_(origin.to(out)[:, None, None, :])
+    if deltas:
+        idx = torch.cat([d[0] for d in deltas])
+        stp = torch.cat([d[1] for d in deltas])
+        val = torch.cat([d[2] for d in deltas]).to(out)
+        who, inv = torch.unique(idx, return_inverse=True)
+        jump = torch.zeros(len(who), n_pred, 2, dtype=out)
+        jump.index_put_((inv, stp), val, accumulate=True)          # the step-(j+1) correction enters x_{30+j} on
+        flat = samples.view(B * K, n_pred, 2)
+        flat[who] += jump.cumsum(1)
+    return samples, stats
+
+
+def _predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ctx: _Ctx) -> Prediction:
+    obs = windows.observed.to(torch.float64)
+    B, n_obs, _ = obs.shape
+    K = config.n_samples
+    dt = params.dt
+    bank = ctx.bank
+    rows = bank.bank.rows(window_keys(windows.index), K)          # [B, K]
+    y = (obs[:, 1:] - obs[:, :-1]) / dt                            # [B, n_obs - 1, 2]
+    vmean = torch.einsum("tj,bjc->btc", bank.smoother, y)          # [B, n_obs, 2] E[v_t | y]
+    veh = _Vehicles.of(windows, config.vehicles, params.min_vehicle_speed)
+    logr, st_obs = _observed_log_ratio(ctx, obs, veh, vmean, rows)
+    weights = torch.softmax(logr.to(torch.float64), -1)
+    ess = 1.0 / (weights * weights).sum(-1)
+    v29 = vmean[:, -1][:, None] + bank.dev[rows, n_obs - 1]        # [B, K, 2] float64
+    samples, st_fwd = _forward(ctx, obs[:, -1], v29, veh, rows, n_obs, windows.n_pred, vmean[:, -1])
+    frac = float(config.options.get("collapse_fraction", 0.05))
+    info = {"collapsed": int((ess < frac * K).sum()), "n_windows": B, **st_obs, **st_fwd}
+    return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info)
+
+
+def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: int) -> _Ctx:
+    dtype = _DTYPES[str(config.options.get("dtype", "float32"))]
+    out_dtype = _DTYPES[str(config.options.get("out_dtype", "float32"))]
+    kernel = str(config.options.get("kernel", "fast"))
+    if kernel not in ("fast", "reference"):
+        raise ValueError(f"options['kernel'] must be 'fast' or 'reference', got {kernel!r}")
+    bank = _bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(params.sigma_x / params.dt),
+                 float(params.dt), dtype)
+    u = torch.tensor(params.u, dtype=dtype)
+    l = float(config.options.get("l", params.l))
+    return _Ctx(params, l, dtype, out_dtype, kernel, _Risk.of(params, dtype), u, bank, config.n_samples)
+
+
+def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
+    """Weighted samples [B, K, n_pred, 2] of the OSP posterior predictive (see the module docstring)."""
+    if config.paper_compat or config.options.get("sampler") == "compat":
+        from .importance_compat import predict_osp_compat
+        return predict_osp_compat(windows, params, config)
+    if params is None:
+        raise ValueError("OSP needs parameters")
+    if not torch.isfinite(windows.observed).all():
+        raise ValueError("observed positions must be finite")
+    ctx = make_context(params, config, windows.n_obs, windows.n_pred)
+    chunk = int(config.options.get("chunk_size", 4096))
+    with torch.inference_mode():
+        parts = [_predict_chunk(c, params, config, ctx) for c in windows.chunks(chunk)] if len(windows) > chunk \
+            else [_predict_chunk(windows, params, config, ctx)]
+    if len(parts) == 1:
+        return parts[0]
+    info = {}
+    for part in parts:
+        for k, v in part.info.items():
+            info[k] = info.get(k, 0) + v
+    return Prediction(torch.cat([p.samples for p in parts]), torch.cat([p.weights for p in parts]),
+                      torch.cat([p.ess for p in parts]), None, info)
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmark
+# ----------------------------------------------------------------------------------------------
+
+
+def bench(args) -> dict:
+    """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps."""
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    from .bench import peak_rss_mib, set_threads
+    threads = set_threads(args)
+    windows = make_windows(load(dut_10hz_path(), "tt"))
+    if getattr(args, "quick", False):
+        windows = windows.select(torch.arange(0, len(windows), 20))
+    params = get_params("anderson2020-ind")
+    config = PredictConfig(n_samples=100, options={"dtype": getattr(args, "dtype", None) or "float32"})
+    ctx = make_context(params, config, windows.n_obs, windows.n_pred)   # bank + Kalman pieces, cached
+    chunk = 4096
+    t0 = time.perf_counter()
+    info = {}
+    ess_lo = 0
+    with torch.inference_mode():
+        for c in windows.chunks(chunk):
+            pred = _predict_chunk(c, params, config, ctx)
+            ess_lo += int((pred.ess < 5).sum())
+            for k, v in pred.info.items():
+                info[k] = info.get(k, 0) + v
+            del pred
+    seconds = time.perf_counter() - t0
+    n = len(windows)
+    return {"seconds": round(seconds, 3), "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
+            "peak_rss_mib": round(peak_rss_mib(), 1), "n_windows": int(windows.scene.unique().numel()),
+            "n_pedestrian_windows": n, "n_samples": 100, "threads": threads, "dtype": config.options["dtype"],
+            "chunk_size": chunk, **{k: int(v) for k, v in info.items()}}

@@ -1,0 +1,124 @@
+"""``osp-pyro predict``: weighted future samples of every pedestrian-window, as one long table.
+
+Output (CSV or Parquet, by the extension of ``--out``; default ``outputs/predictions.csv``), one row
+per pedestrian-window x sample x predicted step:
+
+=============  =====================================================================================
+clip           clip name of the window
+start_frame    first (10 Hz) frame of the window; the observed frames are start_frame .. +n_obs-1
+agent_id       the pedestrian
+sample         sample index k = 0..K-1 (K = 1 for deterministic methods such as ``cv``)
+weight         normalised importance weight of the sample (sums to 1 over the samples of a window)
+ess            effective sample size of the window's weights, 1 / sum_k w_k^2
+step           predicted step s = 1..n_pred
+frame          start_frame + n_obs - 1 + step
+t              s dt: seconds after the last observed frame
+x, y           predicted position, m, in the canonical frame of the data table (y up)
+=============  =====================================================================================
+
+With no ``--data`` it runs on the embedded simulated scene (``osp_pyro.simulate.embedded_scene()``)
+with the parameters that scene was simulated with (unless ``--params`` is given). With ``--data`` and
+no ``--params`` it uses the ``anderson2020-ind`` preset and says so.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+COLUMNS = ["clip", "start_frame", "agent_id", "sample", "weight", "ess", "step", "frame", "t", "x", "y"]
+DEFAULT_OUT = Path("outputs") / "predictions.csv"
+
+
+def long_table(windows, pred) -> pd.DataFrame:
+    """The prediction of one chunk of windows as rows of ``COLUMNS``."""
+    B, K, S, _ = pred.samples.shape
+    w = pred.weights.to(torch.float64)
+    ess = pred.ess if pred.ess is not None else 1.0 / (w * w).sum(-1)
+    n = B * K * S
+    rep_b = lambda a: np.repeat(np.asarray(a), K * S)
+    step = np.tile(np.arange(1, S + 1), B * K)
+    start = windows.index["start_frame"].to_numpy()
+    xy = pred.samples.to(torch.float64).reshape(n, 2).numpy()
+    return pd.DataFrame({
+        "clip": rep_b(windows.index["clip"].to_numpy()),
+        "start_frame": rep_b(start),
+        "agent_id": rep_b(windows.index["agent_id"].to_numpy()),
+        "sample": np.tile(np.repeat(np.arange(K), S), B),
+        "weight": np.repeat(w.reshape(-1).numpy(), S),
+        "ess": rep_b(ess.to(torch.float64).numpy()),
+        "step": step,
+        "frame": rep_b(start) + windows.n_obs - 1 + step,
+        "t": np.round(step * windows.dt, 6),
+        "x": xy[:, 0],
+        "y": xy[:, 1],
+    }, columns=COLUMNS)
+
+
+class _Writer:
+    """Append chunks to a CSV or a Parquet file."""
+
+    def __init__(self, path: Path):
+        self.path, self.first, self.pq = path, True, None
+        if path.suffix not in (".csv", ".parquet"):
+            raise ValueError(f"--out must end in .csv or .parquet, got {path}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(self, df: pd.DataFrame) -> None:
+        if self.path.suffix == ".csv":
+            df.to_csv(self.path, mode="w" if self.first else "a", header=self.first, index=False)
+        else:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+            table = pa.Table.from_pandas(df, preserve_index=False)
+            if self.pq is None:
+                self.pq = pq.ParquetWriter(self.path, table.schema)
+            self.pq.write_table(table)
+        self.first = False
+
+    def close(self) -> None:
+        if self.pq is not None:
+            self.pq.close()
+
+
+def cmd_predict(args) -> None:
+    from osp_pyro.params import get_params
+    from .predict import PredictConfig, get_predictor
+    if getattr(args, "data", None):
+        from .cli import load_windows
+        windows = load_windows(args)
+        if args.params:
+            params = get_params(args.params)
+        else:
+            params = get_params("anderson2020-ind")
+            print("no --params: using the anderson2020-ind preset", file=sys.stderr)
+        source = str(args.data)
+    else:
+        from osp_pyro.data import make_windows
+        from osp_pyro.simulate import embedded_scene
+        scene = embedded_scene()
+        windows = make_windows(scene.table)
+        params = get_params(args.params) if getattr(args, "params", None) else scene.params
+        source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
+    config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),
+                           paper_compat=bool(getattr(args, "paper_compat", False)))
+    predictor, cfg, needs_params = get_predictor(getattr(args, "method", None) or "osp", config)
+    out = Path(args.out) if getattr(args, "out", None) else DEFAULT_OUT
+    writer = _Writer(out)
+    chunk = 512
+    n_rows = 0
+    try:
+        for c in tqdm(list(windows.chunks(chunk)), desc="predict", unit="chunk", file=sys.stderr):
+            pred = predictor(c, params if needs_params else None, cfg)
+            df = long_table(c, pred)
+            writer.write(df)
+            n_rows += len(df)
+    finally:
+        writer.close()
+    print(f"predicted {len(windows)} pedestrian-windows of {source} "
+          f"({cfg.n_samples if needs_params else 1} samples x {windows.n_pred} steps each)")
+    print(f"wrote {n_rows} rows to {out}")

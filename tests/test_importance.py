@@ -1,0 +1,290 @@
+"""The OSP samplers (``inference.importance``, ``inference.importance_compat``).
+
+(a) against exact answers: tiny scenes (T_obs = 4, 1-2 vehicles, sigma_v ~ 0 so v is constant) where
+    the posterior over the 2-D v is computed on a dense grid with every (r, q) path enumerated through
+    ``interaction()`` / ``mixture()``; the sampler's weighted predictive means and P(yield) must agree
+    within a Monte Carlo tolerance derived from its own weights (delta-method SNIS variance);
+(b) weights finite, summing to 1, ESS in [1, K]; (c) determinism, batch-size and order independence;
+(d) ``osp-no-vehicles`` == the sampler on the same windows with no vehicle; (e) the compat sampler's
+    CV fallback and ``single_sample`` flags; (f) paper-compat OSP on DUT near the reference (loose here;
+    the full-data figure is a ``slow`` test); plus the fast mixture kernel against ``interaction()``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from inference.baselines import constant_velocity
+from inference.importance import _fast_mixture, _Risk, predict_osp
+from inference.importance_compat import predict_osp_compat
+from inference.metrics import summarize, window_metrics
+from inference.predict import PredictConfig
+from osp_pyro.data import Windows
+from osp_pyro.geometry import vehicle_frame, candidates, vehicle_velocities
+from osp_pyro.interaction import interaction, mixture
+from osp_pyro.params import OSPParams, get_params
+
+DT = 0.1
+
+
+# --------------------------------------------------------------------------- small synthetic scenes
+
+def _beta(bias: float) -> tuple[float, ...]:
+    nodes = np.linspace(0.0, 1.6, 5)
+    grid = 5.0 * nodes[:, None] + 4.0 * nodes[None, :]          # rows log10 d, columns log10 tau
+    return tuple([bias] + [float(g) for g in grid.ravel()])
+
+
+def make_scene(observed, vehicles, n_pred=3, copies=1, vehicle_mask=None):
+    """Windows of one pedestrian track ``observed`` [T, 2] and constant-velocity vehicles [(pos0, vel)]."""
+    observed = torch.as_tensor(observed, dtype=torch.float64)
+    T = observed.shape[0]
+    L = T + n_pred
+    steps = torch.arange(L, dtype=torch.float64)[:, None]
+    if vehicles:
+        veh = torch.stack([torch.tensor(p0, dtype=torch.float64) + steps * DT * torch.tensor(v, dtype=torch.float64)
+                           for p0, v in vehicles])[None]                       # [1, V, L, 2]
+        mask = torch.ones(1, len(vehicles), dtype=torch.bool) if vehicle_mask is None else vehicle_mask
+    else:
+        veh = torch.zeros(1, 0, L, 2, dtype=torch.float64)
+        mask = torch.zeros(1, 0, dtype=torch.bool)
+    last = observed[-1]
+    future = last + DT * torch.arange(1, n_pred + 1, dtype=torch.float64)[:, None] * (observed[-1] - observed[-2]) / DT
+    index = pd.DataFrame({"clip": "synthetic", "start_frame": 0, "agent_id": np.arange(copies), "scene": 0})
+    scenes = pd.DataFrame({"clip": ["synthetic"], "start_frame": [0], "n_pedestrians": [copies],
+                           "n_vehicles": [int(mask.sum())], "n_vehicles_stationary": [0]})
+    return Windows(observed=observed[None].expand(copies, -1, -1).clone(), future=future[None].expand(copies, -1, -1).clone(),
+                   scene=torch.zeros(copies, dtype=torch.long), vehicles=veh, vehicle_mask=mask, index=index,
+                   scenes=scenes)
+
+
+def brute_force(w: Windows, params: OSPParams, n_free: int, half_width=2.5, n_grid=301):
+    """Exact posterior over a constant v on a grid, every (r, q) path enumerated: E[x_{T-1+s}], P(yield at s=1)."""
+    obs = w.observed[0]
+    T = obs.shape[0]
+    veh, mask = w.vehicles[0], w.vehicle_mask[0]                             # [V, L, 2], [V]
+    vel = vehicle_velocities(veh, DT)
+    center = (obs[-1] - obs[0]) / ((T - 1) * DT)
+    g1 = torch.linspace(-half_width, half_width, n_grid, dtype=torch.float64)
+    vg = torch.stack(torch.meshgrid(center[0] + g1, center[1] + g1, indexing="ij"), -1).reshape(-1, 2)   # [G, 2]
+    G = vg.shape[0]
+    logp = -0.5 * (vg**2).sum(-1) / 2.0**2
+    for t in range(1, T):
+        x = obs[t - 1].expand(G, 2)
+        y, yv = veh[:, t - 1].expand(G, -1, -1), vel[:, t - 1].expand(G, -1, -1)
+        log_w, fac = mixture(interaction(x, vg, y, yv, mask.expand(G, -1), params))
+        dx = obs[t] - obs[t - 1]
+        ll = -((dx - fac[..., None] * vg[:, None] * DT) ** 2).sum(-1) / (2 * params.sigma_x**2)
+        logp = logp + torch.logsumexp(log_w + ll, -1)
+    post = torch.softmax(logp, 0)
+    # Enumerate the free steps' branches.
+    x = obs[-1].expand(G, 1, 2)
+    prob = torch.ones(G, 1, dtype=torch.float64)
+    means, p_yield = [], None
+    for s in range(1, n_free + 1):
+        f = T - 1 + s - 1
+        nb = x.shape[1]
+        vv = vg[:, None].expand(G, nb, 2)
+        y, yv = veh[:, f].expand(G, nb, -1, -1), vel[:, f].expand(G, nb, -1, -1)
+        log_w, fac = mixture(interaction(x, vv, y, yv, mask.expand(G, nb, -1), params))
+        if s == 1:
+            p_yield = (post * log_w[:, 0, :-1].exp().sum(-1)).sum()
+        x = (x[:, :, None] + fac[..., None] * vv[:, :, None] * DT).reshape(G, -1, 2)
+        prob = (prob[:, :, None] * log_w.exp()).reshape(G, -1)
+        means.append((post[:, None] * (prob[..., None] * x).sum(1)).sum(0))
+    assert post.reshape(n_grid, n_grid)[[0, -1]].max() < 1e-6 and post.reshape(n_grid, n_grid)[:, [0, -1]].max() < 1e-6
+    return torch.stack(means), p_yield
+
+
+def snis(weights, values):
+    """Self-normalised estimate and its delta-method standard error (``values`` [K, ...])."""
+    w = weights.to(torch.float64)
+    est = (w.reshape(-1, *[1] * (values.dim() - 1)) * values).sum(0)
+    var = (w.reshape(-1, *[1] * (values.dim() - 1)) ** 2 * (values - est) ** 2).sum(0)
+    return est, var.sqrt()
+
+
+SCENE_OBS = [[0.0, -3.3], [0.0, -3.2], [0.02, -3.15], [0.01, -3.14]]      # walking toward y = 0, slowing down
+WALK_OBS = [[0.0, -3.4], [0.01, -3.27], [0.0, -3.14], [0.01, -3.02]]      # walking toward y = 0 at 1.3 m/s
+VEH_LEFT = ((-8.0, 0.0), (5.0, 0.0))                                      # along y = 0, +x, 5 m/s
+VEH_RIGHT = ((9.0, 1.0), (-4.0, 0.0))                                     # along y = 1, -x, 4 m/s
+
+
+@pytest.mark.parametrize("case", ["one-vehicle", "two-vehicles"])
+def test_sampler_matches_exact_posterior(case):
+    K = 16384                                                             # every bank row once
+    if case == "one-vehicle":
+        params = OSPParams(u=(0.0, 0.2, 0.4, 0.5, 0.8, 0.95, 1.0), beta=_beta(-2.0), sigma_v=1e-7)
+        w = make_scene(SCENE_OBS, [VEH_LEFT])
+        n_free = 3
+    else:                       # f_u = 0 (a yield is a full stop); walking, so "yield at every step" is negligible
+        params = OSPParams(u=(0.0,) * 7, beta=_beta(-1.0), sigma_v=1e-7)
+        w = make_scene(WALK_OBS, [VEH_LEFT, VEH_RIGHT])
+        n_free = 2
+    exact_means, exact_py = brute_force(w, params, n_free=n_free)
+    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "out_dtype": "float64"}))
+    assert torch.isfinite(pred.weights).all() and abs(float(pred.weights.sum()) - 1) < 1e-9
+    ess = float(pred.ess[0])
+    assert 50 < ess < K                                                   # the mixture moves the weights
+    est, se = snis(pred.weights[0], pred.samples[0, :, :n_free])          # [n_free, 2] each
+    tol = 4 * se + 1e-6
+    assert ((est - exact_means).abs() <= tol).all(), (est, exact_means, se)
+    if case == "two-vehicles":                                            # f_u = 0: a yield is a full stop
+        first = (pred.samples[0, :, 0] - w.observed[0, -1]).norm(dim=-1)
+        stopped = (first < 1e-9).to(torch.float64)
+        p_est, p_se = snis(pred.weights[0], stopped)
+        assert 0.05 < float(exact_py) < 0.95
+        assert abs(float(p_est - exact_py)) <= 4 * float(p_se) + 1e-6, (p_est, exact_py, p_se)
+
+
+def test_no_candidate_is_the_kalman_posterior():
+    """Far from any vehicle every ratio is 1: uniform weights, samples = Kalman predictive."""
+    params = OSPParams(sigma_v=1e-7)
+    w = make_scene(SCENE_OBS, [((50.0, 40.0), (5.0, 0.0))])
+    pred = predict_osp(w, params, PredictConfig(n_samples=4096, options={"dtype": "float64", "out_dtype": "float64"}))
+    assert torch.allclose(pred.weights, torch.full_like(pred.weights, 1 / 4096))
+    assert float(pred.ess[0]) == pytest.approx(4096)
+
+
+# --------------------------------------------------------------------------- fast kernel == interaction()
+
+def test_fast_mixture_equals_interaction():
+    torch.manual_seed(0)
+    params = get_params("anderson2020-ind")
+    n, V = 20000, 2
+    x = torch.randn(n, 2, dtype=torch.float64) * 3
+    v = torch.randn(n, 2, dtype=torch.float64)
+    y = torch.randn(n, V, 2, dtype=torch.float64) * 3
+    yv = torch.randn(n, V, 2, dtype=torch.float64) * 5
+    yv[::7, 0] = 0.0                                                      # stopped vehicles: no frame
+    x[::11] = y[::11, 1]                                                  # on a vehicle: d = 0
+    fr = vehicle_frame(x[:, None], v[:, None], y, yv, min_speed=params.min_vehicle_speed)
+    cand = candidates(fr, None, l=params.l, u_max=params.u_max)
+    assert cand.any(-1).float().mean() > 0.1
+    ref_w, ref_f = mixture(interaction(x, v, y, yv, torch.ones(n, V, dtype=torch.bool), params))
+    rel = x[:, None] - y
+    speed = yv.norm(dim=-1, keepdim=True).clamp_min(params.min_vehicle_speed)
+    nrm = torch.stack([-yv[..., 1], yv[..., 0]], -1) / speed
+    lat = (rel * nrm).sum(-1)
+    wv = v[:, None] - yv
+    log_w, fac = _fast_mixture(_Risk.of(params, torch.float64), torch.tensor(params.u, dtype=torch.float64),
+                               params.u_max, cand, rel[..., 0], rel[..., 1], (rel * rel).sum(-1), wv[..., 0],
+                               wv[..., 1], lat)
+    fin = torch.isfinite(ref_w)
+    assert torch.equal(fin, torch.isfinite(log_w))
+    assert torch.allclose(log_w[fin], ref_w[fin], atol=1e-9)
+    yielding = torch.cat([cand, torch.ones(n, 1, dtype=torch.bool)], -1)
+    assert torch.allclose(fac[yielding], ref_f[yielding], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- DUT windows
+
+@pytest.fixture(scope="module")
+def dut(data_root):
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    return make_windows(load(dut_10hz_path(), "tt"))
+
+
+@pytest.fixture(scope="module")
+def dut_small(dut):
+    return dut.select(torch.arange(0, len(dut), 233))                    # 301 windows, mixed scenes
+
+
+@pytest.fixture(scope="module")
+def ind():
+    return get_params("anderson2020-ind")
+
+
+def test_weights_valid(dut_small, ind):
+    for opts in ({}, {"sampler": "compat"}):
+        pred = predict_osp(dut_small, ind, PredictConfig(options=opts))
+        K = pred.weights.shape[1]
+        assert pred.samples.shape == (len(dut_small), K, dut_small.n_pred, 2)
+        assert torch.isfinite(pred.weights).all() and torch.isfinite(pred.samples).all()
+        assert (pred.weights >= 0).all()
+        assert torch.allclose(pred.weights.sum(-1), torch.ones(len(dut_small), dtype=pred.weights.dtype), atol=1e-9)
+        assert ((pred.ess >= 1 - 1e-9) & (pred.ess <= K + 1e-9)).all()
+    assert "collapsed" in pred.info
+
+
+def test_reference_kernel_agrees(dut_small, ind):
+    """The fast path and the interaction()-based path give the same samples and weights."""
+    sub = dut_small.select(torch.arange(0, len(dut_small), 3))
+    fast = predict_osp(sub, ind, PredictConfig(options={"dtype": "float64"}))
+    ref = predict_osp(sub, ind, PredictConfig(options={"dtype": "float64", "kernel": "reference"}))
+    assert torch.allclose(fast.weights, ref.weights, atol=1e-9)
+    assert torch.allclose(fast.samples, ref.samples, atol=1e-5)
+    assert fast.info["fwd_yields"] == ref.info["fwd_yields"] > 0
+
+
+def test_deterministic_and_batch_independent(dut_small, ind):
+    cfg = PredictConfig(seed=3)
+    a = predict_osp(dut_small, ind, cfg)
+    b = predict_osp(dut_small, ind, cfg)
+    assert torch.equal(a.samples, b.samples) and torch.equal(a.weights, b.weights)
+    perm = torch.randperm(len(dut_small), generator=torch.Generator().manual_seed(1))
+    c = predict_osp(dut_small.select(perm), ind, cfg.with_options(chunk_size=101))
+    assert torch.allclose(c.samples, a.samples[perm], atol=1e-5, rtol=0)
+    assert torch.allclose(c.weights, a.weights[perm], atol=1e-6, rtol=0)
+    d = predict_osp(dut_small, ind, PredictConfig(seed=4))
+    assert not torch.allclose(d.samples, a.samples)
+
+
+def test_no_vehicles_is_empty_vehicle_set(dut_small, ind):
+    from dataclasses import replace
+    none = predict_osp(dut_small, ind, PredictConfig(vehicles="none"))
+    empty = replace(dut_small, vehicle_mask=torch.zeros_like(dut_small.vehicle_mask))
+    other = predict_osp(empty, ind, PredictConfig())
+    assert torch.equal(none.samples, other.samples) and torch.equal(none.weights, other.weights)
+    assert torch.allclose(none.weights, torch.full_like(none.weights, 1 / none.weights.shape[1]))
+
+
+def test_compat_fallback_flags(ind):
+    K = 50
+    alone = make_scene(SCENE_OBS, [], n_pred=5)
+    with_veh = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5)
+    for w, expect in ((alone, True), (with_veh, False)):
+        pred = predict_osp(w, ind, PredictConfig(n_samples=K, paper_compat=True))
+        assert pred.single_sample.tolist() == [expect]
+        if expect:
+            cv = constant_velocity(w.observed, w.n_pred)
+            assert torch.allclose(pred.samples[0].to(torch.float64), cv.expand(K, -1, -1), atol=1e-5)
+            assert torch.allclose(pred.weights, torch.full_like(pred.weights, 1 / K))
+            m = window_metrics(pred.samples.double(), pred.weights, w.future, horizons=(1, 3, 5), paper_compat=True,
+                               single_sample=pred.single_sample)
+            m0 = window_metrics(pred.samples.double(), pred.weights, w.future, horizons=(1, 3, 5))
+            assert torch.allclose(m.ed, 2 * m0.ed)
+    # the compat sampler is reached both through paper_compat and through options["sampler"]
+    a = predict_osp(with_veh, ind, PredictConfig(n_samples=K, options={"sampler": "compat"}))
+    b = predict_osp_compat(with_veh, ind, PredictConfig(n_samples=K))
+    assert torch.equal(a.samples, b.samples)
+
+
+TABLE1_OSP = {"ed": [0.22, 0.49, 0.78, 1.09, 1.41], "rmse": [0.30, 0.64, 1.01, 1.37, 1.74]}
+
+
+def _compat_summary(windows, params):
+    pred = predict_osp(windows, params, PredictConfig(paper_compat=True))
+    m = window_metrics(pred.samples.double(), pred.weights, windows.future, paper_compat=True,
+                       single_sample=pred.single_sample)
+    return summarize(m)
+
+
+def test_paper_compat_near_reference(dut, ind):
+    sub = dut.select(torch.arange(0, len(dut), 100))                     # 700 pedestrian-windows
+    rows = _compat_summary(sub, ind)
+    for j, r in enumerate(rows):
+        assert abs(r["ed"] - TABLE1_OSP["ed"][j]) < 0.12, rows
+        assert abs(r["rmse"] - TABLE1_OSP["rmse"][j]) < 0.15, rows
+
+
+@pytest.mark.slow
+def test_paper_compat_reproduces_table1(dut, ind):
+    rows = _compat_summary(dut, ind)
+    for j, r in enumerate(rows):
+        assert abs(r["ed"] - TABLE1_OSP["ed"][j]) <= 0.03, rows
+        assert abs(r["rmse"] - TABLE1_OSP["rmse"][j]) <= 0.03, rows
