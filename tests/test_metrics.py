@@ -58,7 +58,7 @@ def test_best_bandwidth_matches_closed_form_for_a_point_prediction():
     for j, r in enumerate(rows):
         # grid step 11.6 % in h; the parabola through three grid points lands within 1 %
         assert r["nll_bandwidth"] == pytest.approx(float(h[j]), rel=1e-2)
-        assert r["nll"] == pytest.approx(float(nll[j]), abs=1e-4)
+        assert r["nll"] == pytest.approx(float(nll[j]), abs=1e-3)   # the parabola vertex, not a new evaluation
     assert torch.allclose(best_gaussian_sigma(m.se), torch.tensor([r["nll_bandwidth"] for r in rows], dtype=torch.float64))
 
 

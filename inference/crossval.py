@@ -1,0 +1,150 @@
+"""Leave-clips-out cross-validation: parameters fitted on other clips, scored on the held-out clips' windows.
+
+Fold assignment (``folds``)
+---------------------------
+Grouped by clip: every clip is in exactly one test fold, so no pedestrian, vehicle or frame of a test clip is
+ever seen by the fit that scores it (windows of one clip overlap heavily and share pedestrians: splitting
+windows would leak). Folds are balanced by the number of pedestrian-windows (the unit every metric averages
+over) with the longest-processing-time rule: clips in decreasing order of pedestrian-windows, each to the fold
+with the fewest so far (ties: the lower fold). ``seed`` shuffles the clips before that (stable) sort, so it
+only breaks ties between clips of equal size, and then permutes the fold labels; the assignment is a pure
+function of (clips, weights, k, seed). On the 10 Hz DUT copy one clip (roundabout_03) holds about a third of
+the pedestrian-windows, so with k = 4 it forms a fold nearly on its own: balance is limited by the largest clip.
+
+``crossval_params(table, k)`` fits ``inference.fit.fit`` once per fold on the other folds' clips (whole
+tracks of those clips) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
+method per fold on the held-out windows with that fold's parameters (``inference.evaluate.run_method``),
+pools the per-window metrics of all folds back into the original window order and summarises them exactly as
+``inference.evaluate.evaluate`` does (same columns, same subsets).
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+
+import numpy as np
+import pandas as pd
+import torch
+
+from osp_pyro.data import Windows, make_windows
+from osp_pyro.params import OSPParams
+from .evaluate import CSV_COLUMNS, run_method
+from .metrics import concat_metrics, select_metrics, summarize
+from .predict import PredictConfig
+from .subsets import subset_mask
+
+
+def clip_weights(table: pd.DataFrame | None = None, windows: Windows | None = None) -> pd.Series:
+    """Pedestrian-windows per clip (every clip of ``table`` listed, 0 if it has no window)."""
+    if windows is None:
+        if table is None:
+            raise ValueError("clip_weights needs a table or windows")
+        windows = make_windows(table)
+    w = windows.index.groupby("clip").size()
+    if table is not None:
+        w = w.reindex(sorted(table["clip"].unique()), fill_value=0)
+    return w.astype(int)
+
+
+def folds(clips, k: int = 4, seed: int = 0, weights=None) -> list[list[str]]:
+    """``k`` lists of clip names (see the module docstring); every clip in exactly one.
+
+    ``clips``: a mapping / ``pd.Series`` clip -> number of pedestrian-windows, a ``Windows`` object, or a
+    sequence of names (with ``weights`` a matching sequence or mapping; default 1 each).
+    """
+    if isinstance(clips, Windows):
+        clips = clip_weights(windows=clips)
+    if isinstance(clips, (Mapping, pd.Series)):
+        names = [str(c) for c in clips.keys()]
+        w = [float(clips[c]) for c in clips.keys()]
+    else:
+        names = [str(c) for c in clips]
+        if weights is None:
+            w = [1.0] * len(names)
+        elif isinstance(weights, (Mapping, pd.Series)):
+            w = [float(weights[c]) for c in names]
+        else:
+            w = [float(x) for x in weights]
+    if len(set(names)) != len(names):
+        raise ValueError("folds: clip names must be unique")
+    if len(w) != len(names):
+        raise ValueError("folds: weights must match the clips")
+    if not 1 <= k <= len(names):
+        raise ValueError(f"folds: k = {k} must be between 1 and the number of clips ({len(names)})")
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(names))
+    order = sorted(order, key=lambda i: -w[i])               # stable: ties keep the shuffled order
+    load = [0.0] * k
+    out: list[list[str]] = [[] for _ in range(k)]
+    for i in order:
+        j = min(range(k), key=lambda f: (load[f], f))
+        out[j].append(names[i])
+        load[j] += w[i]
+    perm = rng.permutation(k)
+    return [sorted(out[j]) for j in perm]
+
+
+def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None = None, seed: int = 0,
+                    fold_list: list[list[str]] | None = None, progress: bool = False,
+                    **fit_kwargs) -> dict[str, OSPParams]:
+    """clip -> parameters fitted (``inference.fit.fit``) on the clips of the other folds."""
+    from .fit import fit
+
+    fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
+    all_clips = sorted(table["clip"].unique())
+    out = {}
+    for i, test in enumerate(fold_list):
+        train = [c for c in all_clips if c not in set(test)]
+        if not train:
+            raise ValueError(f"fold {i} leaves no training clip")
+        res = fit(table, clips=train, progress=progress, seed=seed, **fit_kwargs)
+        p = res.params.replace(extra={**res.params.extra, "crossval": {"fold": i, "k": len(fold_list),
+                                                                       "test_clips": list(test),
+                                                                       "train_clips": train}})
+        for c in test:
+            out[c] = p
+    return out
+
+
+def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4,
+                      config: PredictConfig = PredictConfig(), subsets=("all",), *, seed: int = 0,
+                      chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
+                      **fit_kwargs) -> pd.DataFrame:
+    """Table-I-style metrics (columns ``inference.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
+
+    ``params_by_clip`` (from ``crossval_params``) may be given to reuse fits; otherwise they are fitted here.
+    """
+    methods = [methods] if isinstance(methods, str) else list(methods)
+    fold_list = folds(clip_weights(table, windows), k, seed)
+    if params_by_clip is None:
+        params_by_clip = crossval_params(table, k, fold_list=fold_list, seed=seed, progress=progress, **fit_kwargs)
+    clip_of = windows.index["clip"].to_numpy()
+    missing = sorted(set(clip_of) - set(params_by_clip))
+    if missing:
+        raise ValueError(f"no cross-validated parameters for clip(s) {missing}")
+    # Subsets describe the windows, not the parameters: the fixed geometry settings are the same in every fold.
+    masks = {s: subset_mask(windows, s, next(iter(params_by_clip.values()))) for s in subsets}
+    rows = []
+    for name in methods:
+        parts, order, seconds, deterministic = [], [], 0.0, True
+        for test in fold_list:
+            idx = np.flatnonzero(np.isin(clip_of, test))
+            if len(idx) == 0:
+                continue
+            res = run_method(name, windows.select(torch.from_numpy(idx)), params_by_clip[test[0]], config,
+                             chunk_size, progress)
+            parts.append(res.metrics)
+            order.append(idx)
+            seconds += res.seconds
+            deterministic &= res.deterministic
+        pooled = concat_metrics(parts)
+        inverse = torch.empty(len(windows), dtype=torch.long)
+        inverse[torch.from_numpy(np.concatenate(order))] = torch.arange(len(windows))
+        pooled = select_metrics(pooled, inverse)                 # back in window order
+        for subset, mask in masks.items():
+            if not mask.any():
+                continue
+            m = select_metrics(pooled, mask.nonzero().squeeze(-1))
+            for row in summarize(m, dt=windows.dt, deterministic=deterministic):
+                rows.append({"method": name, "subset": subset, **row, "seconds": round(seconds, 3)})
+    return pd.DataFrame(rows, columns=CSV_COLUMNS)
