@@ -8,8 +8,9 @@ windows would leak). Folds are balanced by the number of pedestrian-windows (the
 over) with the longest-processing-time rule: clips in decreasing order of pedestrian-windows, each to the fold
 with the fewest so far (ties: the lower fold). ``seed`` shuffles the clips before that (stable) sort, so it
 only breaks ties between clips of equal size, and then permutes the fold labels; the assignment is a pure
-function of (clips, weights, k, seed). On the 10 Hz DUT copy one clip (roundabout_03) holds about a third of
-the pedestrian-windows, so with k = 4 it forms a fold nearly on its own: balance is limited by the largest clip.
+function of (clips, weights, k, seed). On the 10 Hz DUT copy one clip (roundabout_03) holds 57 % of
+the pedestrian-windows (39,548 of 69,909), so with k = 4 it is a fold on its own: balance is limited by the
+largest clip.
 
 ``crossval_params(table, k)`` fits ``inference.fit.fit`` once per fold on the other folds' clips (whole
 tracks of those clips) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each

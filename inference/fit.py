@@ -5,8 +5,10 @@ Pipeline (``fit``)
 
 1. **Tracks.** Every pedestrian's whole track from the canonical table (not the
    evaluation windows), padded to ``[P, T, 2]`` with a mask, frame 0 = the
-   pedestrian's first frame. Every vehicle of the same clip is gathered at the
-   same frames: ``[P, V, T, 2]``, present-mask ``[P, V, T]``. Vehicle velocities are
+   pedestrian's first frame. Every vehicle of the same clip is paired with the
+   pedestrian at the same frames (stored as (pedestrian, frame, vehicle) pairs, one per
+   vehicle present; ``Tracks.dense_vehicles`` gives the padded ``[P, V, T, 2]`` view
+   and its present-mask ``[P, V, T]``). Vehicle velocities are
    ``geometry.vehicle_velocities`` on each vehicle's own track (backward one-step
    difference, the first frame repeats the second). A vehicle slower than
    ``params.min_vehicle_speed`` (0.5 m/s) *at a frame* has no heading at that frame
@@ -41,9 +43,9 @@ Pipeline (``fit``)
    about ``v_s`` and the position "re-anchors" at the observation after it (the
    paper: "x̂_t as an unbiased estimate of x_t for t not in Q"). Masking the
    non-Q frames of the plain position-velocity model would *not* do that: positions
-   would have to integrate the desired velocity across every yielding stretch, and
-   the pedestrian who stopped for 2 s forces a huge sigma_v (``smoother=
-   "position-velocity"`` keeps that literal variant for comparison). The exact
+   would have to integrate the desired velocity across every yielding stretch, which
+   drags v down through a stop and pushes sigma_v up (on DUT 0.0454 against 0.0434;
+   ``smoother="position-velocity"`` keeps that literal variant for comparison). The exact
    likelihood of our reading is a linear-Gaussian model on the observed step
    velocities with state ``(v_s, e_s, e_{s+1})`` (``e`` the position noise)::
 
@@ -54,8 +56,8 @@ Pipeline (``fit``)
    (``kalman.position_velocity_model``) up to the diffuse prior of the first position.
    It runs through ``inference.kalman`` (``LinearGaussianModel``,
    ``marginal_log_likelihood``, ``rts_smoother``); sigma_v maximises the summed
-   marginal likelihood of all used pedestrians (golden-section search on
-   log sigma_v), then the RTS smoother gives ``v_s`` for every step (bridged by the
+   marginal likelihood of all used pedestrians (Brent's method on log sigma_v,
+   ``maximise_1d``), then the RTS smoother gives ``v_s`` for every step (bridged by the
    random walk through the non-Q steps) and the smoothed positions
    ``xhat_s - E[e_s]`` for steps in Q. Positions in l_c are observed (all its steps
    are outside Q, where the paper uses ``xhat``).
@@ -76,14 +78,25 @@ Pipeline (``fit``)
    relative change of the objective is below ``tol`` (or after ``max_iter`` sweeps).
    Initial q: random, independently per step (the paper). The paper does not say
    with which probability; the descent has distinct basins depending on the initial
-   fraction of yielding steps (on simulated scenes where 90 % of the interacting
-   steps yield, a fair coin lands in a basin with u ~ 0.1 whose l_c is 3 % worse
-   than the one near the truth), so restart r of R draws q_s = 0 with probability
-   (r + 1/2) / R (R = 5: 0.1, 0.3, 0.5, 0.7, 0.9; R = 1: the fair coin).
+   fraction of yielding steps (on simulated scenes where ~90 % of the interacting
+   steps yield, fair coins often end in a basin with u ~ 0.1 while starts with most
+   steps yielding reach the one near the truth), so restart r of R draws q_s = 0 with probability
+   (r + 1/2) / R (R = 5: 0.1, 0.3, 0.5, 0.7, 0.9; R = 1: the fair coin);
+   ``init="coin"``: a fair coin for every restart.
    ``init="speed"``: the first restart uses the original code's rule (q = 1 where
    the observed speed is at least 0.2 x the smoothed desired speed), the others are
    random as above; ``init="params"``: the first restart starts from the q-step at
    the given parameters. Restarts are seeded; the best final objective wins.
+
+What l_c rewards (measured, not a bug): with q a free label per step, the logistic part
+costs ~0 when every interacting step has the same label, so a "one class" solution (all
+steps yield, f_u ~ the average speed ratio ~0.95, P(continue) ~ 0) competes with any
+genuine split. On the 10 Hz DUT copy with the paper's sigma_x = 5 cm it is the lowest l_c
+found (5691.6 against 5929-6464 for split solutions); with sigma_x at the tracks' own
+jitter (0.5-1 cm, which weights the velocity evidence 25-100x more) the fit is a split
+with ~10 % of the interacting steps yielding and restarts agree. On simulated scenes the
+hard per-step choice also biases f_beta toward P = 0 / 1 where most steps yield and f_u
+down near u_max, by amounts that do not shrink with more data (tests/test_fit.py).
 """
 from __future__ import annotations
 
@@ -178,15 +191,16 @@ def make_tracks(table: pd.DataFrame, dt: float = 0.1) -> Tracks:
         raise ValueError("no pedestrian in the table: nothing to fit")
 
     # Vehicle velocities on each vehicle's own track, left-aligned so vehicle_velocities sees frame 0 first.
-    vkey = veh.groupby(["clip", "agent_id"], sort=True).ngroup().to_numpy()
-    vfirst = veh.groupby(["clip", "agent_id"], sort=True)["frame"].transform("min").to_numpy()
+    vkey = np.array(veh.groupby(["clip", "agent_id"], sort=True).ngroup().to_numpy(), dtype=np.int64)
+    vfirst = np.array(veh.groupby(["clip", "agent_id"], sort=True)["frame"].transform("min").to_numpy(), dtype=np.int64)
     vlen = np.bincount(vkey) if len(veh) else np.zeros(0, dtype=np.int64)
     vel = np.zeros((len(veh), 2))
     if len(veh):
-        k = (veh["frame"].to_numpy() - vfirst)
+        ki = torch.from_numpy(np.array(veh["frame"].to_numpy() - vfirst, dtype=np.int64))
+        vi = torch.from_numpy(vkey)
         aligned = torch.zeros(len(vlen), int(vlen.max()), 2, dtype=DTYPE)
-        aligned[vkey, k] = torch.tensor(veh[["x", "y"]].to_numpy())
-        v = vehicle_velocities(aligned, dt)[vkey, k]
+        aligned[vi, ki] = torch.from_numpy(veh[["x", "y"]].to_numpy(dtype=np.float64, copy=True))
+        v = vehicle_velocities(aligned, dt)[vi, ki]
         v[torch.from_numpy(vlen[vkey] < 2)] = 0.0        # a one-frame track has no velocity (so no heading)
         vel = v.numpy()
     veh = veh.assign(vx=vel[:, 0], vy=vel[:, 1], key=vkey)
@@ -195,15 +209,16 @@ def make_tracks(table: pd.DataFrame, dt: float = 0.1) -> Tracks:
 
     # Pedestrians [P, T, 2], frame 0 = first frame of the track (tracks have no gaps: validated on load).
     g = ped.groupby(["clip", "agent_id"], sort=True)
-    pkey = g.ngroup().to_numpy()
-    pfirst = g["frame"].transform("min").to_numpy()
-    t = ped["frame"].to_numpy() - pfirst
+    pkey = np.array(g.ngroup().to_numpy(), dtype=np.int64)
+    pfirst = np.array(g["frame"].transform("min").to_numpy(), dtype=np.int64)
+    t = np.array(ped["frame"].to_numpy() - pfirst, dtype=np.int64)
     length = np.bincount(pkey)
     P, T = len(length), int(length.max())
     pos = torch.zeros(P, T, 2, dtype=DTYPE)
     mask = torch.zeros(P, T, dtype=torch.bool)
-    pos[pkey, t] = torch.tensor(ped[["x", "y"]].to_numpy())
-    mask[pkey, t] = True
+    pi_, ti_ = torch.from_numpy(pkey), torch.from_numpy(t)
+    pos[pi_, ti_] = torch.from_numpy(ped[["x", "y"]].to_numpy(dtype=np.float64, copy=True))
+    mask[pi_, ti_] = True
     heads = g.head(1)
     index = pd.DataFrame({"clip": heads["clip"].to_numpy(), "agent_id": heads["agent_id"].to_numpy(),
                           "first_frame": heads["frame"].to_numpy(), "length": length})
@@ -253,6 +268,9 @@ def estimate_candidates(tracks: Tracks, params: OSPParams) -> Steps:
     y = torch.where(valid[..., None], (tracks.pos[:, 1:] - tracks.pos[:, :-1]) / dt, 0.0)
     vbar = moving_average(y, valid, round(MA_SECONDS / dt))
     P, S = valid.shape
+    if S == 0:                                                     # every track is a single frame
+        empty = torch.zeros(P, 0, dtype=torch.long)
+        return Steps(y, valid, vbar, empty, empty.clone())
     p, t = tracks.pair_ped, tracks.pair_t
     in_step = t < S
     ps, ts = p.clamp_max(P - 1), t.clamp_max(S - 1)
@@ -742,8 +760,8 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
     """
     from tqdm.auto import tqdm
 
-    if init not in ("random", "speed", "params"):
-        raise ValueError(f"init must be 'random', 'speed' or 'params', got {init!r}")
+    if init not in ("random", "coin", "speed", "params"):
+        raise ValueError(f"init must be 'random', 'coin', 'speed' or 'params', got {init!r}")
     if restarts < 1:
         raise ValueError("restarts must be >= 1")
     params = params or OSPParams()
@@ -785,6 +803,8 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
             elif r == 0 and init == "params":
                 u0, b0 = params.tensors(DTYPE)
                 q0, how = solve_q(design, u0, b0), "params"
+            elif init == "coin":
+                q0, how = torch.rand(len(design), generator=gen, dtype=DTYPE) >= 0.5, "random (P(yield) = 0.50)"
             else:
                 p_yield = (r + 0.5) / restarts
                 q0 = torch.rand(len(design), generator=gen, dtype=DTYPE) >= p_yield

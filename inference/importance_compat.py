@@ -108,7 +108,6 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
     p, hot, bank = ctx.params, ctx.dtype, ctx.bank
     B, K = rows.shape
     T = obs.shape[1]
-    M = bank.rows
     c = 0.5 * (p.dt / p.sigma_x) ** 2
     # The quadratic of q = 1 in every frame: sum_t |v_kt - vo_t|^2, v_kt = vmean_t + dev_kt.
     dev = bank.dev[rows]                                           # [B, K, T, 2] float64
@@ -129,9 +128,9 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
         for start in range(0, len(pairs), block):
             pr, sl = pairs[start:start + block], slots[start:start + block]
             b, t = pr // T, pr % T
-            idx = (t * M)[:, None] + rows[b]
-            vx = bank.dev_x.take(idx).add_(vm[pr][:, :1])[..., None]          # [P, K, 1]
-            vy = bank.dev_y.take(idx).add_(vm[pr][:, 1:])[..., None]
+            key = rows[b, 0]
+            vx = bank.take(bank.dev_x, t, key, K).add_(vm[pr][:, :1])[..., None]   # [P, K, 1]
+            vy = bank.take(bank.dev_y, t, key, K).add_(vm[pr][:, 1:])[..., None]
             take = lambda a: a[pr[:, None], sl]                                # [P, g, ...]
             prel, pvel, pnrm, plat = take(rel), take(vel), take(nrm), take(lat)
             lt = plat[:, None]                                                 # [P, 1, g]

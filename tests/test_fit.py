@@ -1,0 +1,357 @@
+"""Tests for inference.fit (the paper's pseudo-likelihood training) and inference.crossval.
+
+(a) parameter recovery on scenes simulated from known parameters (osp_pyro.simulate); (b) the objective never
+increases across block updates; (c) the box-constrained ridge LS against scipy.optimize.lsq_linear; (d) the
+logistic regression against a scipy.optimize.minimize reference; (e) exclusion counting on a hand-built
+scene; plus the Kalman step against the position-velocity model, the l_c design against osp_pyro.interaction,
+and the cross-validation folds.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from scipy.optimize import lsq_linear, minimize
+
+from inference import kalman
+from inference.crossval import evaluate_crossval, folds
+from inference.fit import (REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, block_descent, box_qp, box_ridge_ls,
+                           estimate_candidates, fit, logistic_objective, logistic_ridge, make_tracks, smooth,
+                           solve_u)
+from osp_pyro.data.table import finish
+from osp_pyro.interaction import interaction
+from osp_pyro.params import OSPParams
+from osp_pyro.simulate import SIMULATION_PARAMS, simulate_scene
+
+f64 = torch.float64
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# --------------------------------------------------------------------------------------
+# (a) parameter recovery
+# --------------------------------------------------------------------------------------
+
+# The simulator's ground truth, with the observation noise at 1 cm (the DUT tracks' own jitter is ~5 mm).
+# At the paper's sigma_x = 5 cm a step's observed velocity has noise sd 0.7 m/s per axis, the per-step yield
+# evidence is weak (SNR ~0.4) and for some seeds the best l_c found is a collapsed basin (u ~ 0), so that
+# regime is not a consistency test of the implementation.
+TRUTH = SIMULATION_PARAMS.replace(sigma_x=0.01)
+START = TRUTH.replace(u=(1.0,) * 7, beta=(0.0,) * 26, sigma_v=0.0027)   # nothing of the truth but the settings
+INNER = slice(0, 5)          # f_u nodes 0-4 m (truth <= 0.8: yielding visibly slows the pedestrian)
+
+
+def true_q(scene, result) -> torch.Tensor:
+    """The simulator's q for every row of the fit's design (step s -> s + 1 is the latent row of frame s + 1)."""
+    d, idx = result.design, result.tracks.index
+    rows = pd.DataFrame({"clip": idx["clip"].to_numpy()[d.ped.numpy()],
+                         "agent_id": idx["agent_id"].to_numpy()[d.ped.numpy()],
+                         "frame": idx["first_frame"].to_numpy()[d.ped.numpy()] + d.step.numpy() + 1})
+    q = rows.merge(scene.latent[["clip", "agent_id", "frame", "q"]], on=["clip", "agent_id", "frame"],
+                   how="left", validate="one_to_one")["q"].to_numpy()
+    return torch.from_numpy(q == 1)
+
+
+def recovery(n_peds: int, seed: int, truth: OSPParams = TRUTH) -> dict:
+    """Simulate ``n_peds`` pedestrians from ``truth``, fit from ``START``, and measure the errors."""
+    scene = simulate_scene(n_clips=max(1, n_peds // 20), pedestrians_per_clip=min(n_peds, 20), params=truth,
+                           seed=seed)
+    res = fit(scene.table, truth.replace(u=(1.0,) * 7, beta=(0.0,) * 26, sigma_v=0.0027), restarts=5, seed=seed,
+              progress=False)
+    u, beta = res.params.tensors()
+    ut, bt = truth.tensors()
+    d = res.design
+    oracle_beta, _ = logistic_ridge(d.Z, true_q(scene, res), truth.alpha_beta)
+    p_true = torch.sigmoid(d.Z @ bt)
+    w = d.Z[:, 1:].sum(0) / len(d)                      # data mass at each grid node
+    node_err = (beta[0] + beta[1:]) - (bt[0] + bt[1:])  # f_beta at the nodes (bias included)
+    return {
+        "res": res,
+        "u_rms": float(((u - ut) ** 2).mean().sqrt()),
+        "u_rms_inner": float(((u - ut)[INNER] ** 2).mean().sqrt()),
+        "u_rms_weighted": float((d.A.sum(0) / len(d) * (u - ut) ** 2).sum().sqrt()),
+        "u_max_err": float((u - ut).abs().max()),
+        "sigma_v_rel": abs(res.params.sigma_v / truth.sigma_v - 1),
+        "beta_logit_rms": float((w * node_err**2).sum().sqrt()),
+        "p_rms": float(((torch.sigmoid(d.Z @ beta) - p_true) ** 2).mean().sqrt()),
+        "p_rms_oracle_q": float(((torch.sigmoid(d.Z @ oracle_beta) - p_true) ** 2).mean().sqrt()),
+    }
+
+
+def _mean(runs, key):
+    return sum(r[key] for r in runs) / len(runs)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return [recovery(40, seed=s) for s in (1, 3)]
+
+
+@pytest.fixture(scope="module")
+def large():
+    return [recovery(320, seed=s) for s in (1, 3)]
+
+
+def test_recovery_improves_with_more_pedestrians(small, large):
+    # sigma_v: the error shrinks with the number of pedestrians (mean over two scenes per size).
+    assert _mean(large, "sigma_v_rel") < _mean(small, "sigma_v_rel")
+    assert all(r["sigma_v_rel"] < 0.03 for r in large), [r["res"].params.sigma_v for r in large]
+    # f_u: where yielding visibly slows the pedestrian (nodes 0-4 m) the fit is close to the truth and does not
+    # get worse with more data; every node within 0.2. (At 5-6 m, f_u ~ 1, yielding and continuing look alike
+    # and the hard per-step choice of q biases f_u down by ~0.1: a floor that more data does not remove.)
+    assert _mean(large, "u_rms_inner") < 0.02
+    assert _mean(large, "u_rms_inner") < _mean(small, "u_rms_inner") + 0.005
+    assert all(r["u_max_err"] < 0.2 for r in large)
+    # f_beta: given the true q, the logistic step on these features recovers the truth, better with more data ...
+    assert _mean(large, "p_rms_oracle_q") < _mean(small, "p_rms_oracle_q")
+    assert all(r["p_rms_oracle_q"] < 0.03 for r in large)
+    # ... but with q chosen by the hard per-step argmin (the paper's block descent) P(continue) is pulled toward
+    # 0 / 1 where most steps yield: a bias that does not shrink with N (reported, not hidden). Bound it.
+    assert all(r["p_rms"] < 0.15 for r in large)
+
+
+def test_recovery_counts_and_result(large):
+    res = large[0]["res"]
+    c = res.counts
+    assert c["pedestrians_used"] + c["pedestrians_excluded"] == c["pedestrians_total"] == 320
+    assert sum(c["excluded_by_reason"].values()) == c["pedestrians_excluded"] == len(res.excluded)
+    assert c["frames_in_Q"] + c["frames_not_in_Q"] == c["frames_total"]
+    assert c["frames_not_in_Q"] == len(res.design) > 0
+    assert res.converged and res.n_iter >= 2
+    assert len(res.restarts) == 5 and res.objective_history[-1] == min(r["objective"] for r in res.restarts)
+    p = res.params
+    assert all(-1.0 <= x <= 1.0 for x in p.u)
+    assert p.extra["counts"] == c and p.extra["objective"] == res.objective_history[-1]
+    assert '"u"' in p.to_json()
+
+
+# --------------------------------------------------------------------------------------
+# (b) the objective never increases
+# --------------------------------------------------------------------------------------
+
+def test_objective_never_increases(small, large):
+    for res in (small[0]["res"], large[0]["res"]):
+        h = res.objective_history
+        assert all(b <= a + 1e-10 * abs(a) for a, b in zip(h, h[1:])), h
+        d = res.design
+        g = torch.Generator().manual_seed(0)
+        for p_yield in (0.2, 0.8):
+            run = block_descent(d, torch.rand(len(d), generator=g, dtype=f64) >= p_yield, TRUTH.alpha_u,
+                                TRUTH.alpha_beta)
+            assert all(b <= a + 1e-10 * abs(a) for a, b in zip(run.history, run.history[1:]))
+            assert run.converged
+
+
+# --------------------------------------------------------------------------------------
+# (c) box-constrained ridge least squares
+# --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(40))
+def test_box_ridge_ls_matches_lsq_linear(seed):
+    g = torch.Generator().manual_seed(seed)
+    n = 7
+    m = int(torch.randint(2, 60, (1,), generator=g))
+    A = torch.randn(m, n, generator=g, dtype=f64) * float(torch.rand(1, generator=g, dtype=f64) * 3 + 0.1)
+    b = torch.randn(m, generator=g, dtype=f64) * [0.3, 3.0, 30.0][seed % 3]      # often outside the box
+    alpha = 1 / 400
+    x, info = box_ridge_ls(A, b, alpha)
+    Aa = np.vstack([A.numpy(), math.sqrt(alpha) * np.eye(n)])
+    ba = np.concatenate([b.numpy(), np.zeros(n)])
+    ref = lsq_linear(Aa, ba, bounds=(-1.0, 1.0), method="bvls", tol=1e-14, lsmr_tol=None)
+    np.testing.assert_allclose(x.numpy(), ref.x, atol=1e-8)
+    assert info.kkt_residual < 1e-10
+    # active bounds exactly +-1
+    active = np.abs(ref.x) > 1 - 1e-7
+    assert set(x.numpy()[active].tolist()) <= {-1.0, 1.0}
+    assert info.n_lower + info.n_upper == int(active.sum())
+    unconstrained = torch.linalg.solve(A.T @ A + alpha * torch.eye(n, dtype=f64), A.T @ b)
+    if (unconstrained.abs() > 1).any():
+        assert info.n_lower + info.n_upper > 0
+
+
+def test_box_qp_kkt_from_any_start():
+    g = torch.Generator().manual_seed(1)
+    M = torch.randn(7, 7, generator=g, dtype=f64)
+    H = M @ M.T + 0.01 * torch.eye(7, dtype=f64)
+    q = torch.randn(7, generator=g, dtype=f64) * 20
+    x_ref, _ = box_qp(H, q)
+    for start in (torch.ones(7, dtype=f64), -torch.ones(7, dtype=f64), torch.randn(7, generator=g, dtype=f64)):
+        x, info = box_qp(H, q, x0=start)
+        assert torch.allclose(x, x_ref, atol=1e-12) and info.kkt_residual < 1e-10
+
+
+# --------------------------------------------------------------------------------------
+# (d) logistic regression
+# --------------------------------------------------------------------------------------
+
+def _numpy_logistic(Z, t, alpha):
+    def f(b):
+        m = Z @ b
+        return float(np.sum(t * np.logaddexp(0, -m) + (1 - t) * np.logaddexp(0, m)) + alpha * b @ b)
+
+    def grad(b):
+        m = Z @ b
+        return Z.T @ (1 / (1 + np.exp(-m)) - t) + 2 * alpha * b
+    return f, grad
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_logistic_ridge_matches_scipy(seed):
+    g = torch.Generator().manual_seed(seed)
+    N = 400
+    from osp_pyro.functions import risk_basis
+    Z = risk_basis(torch.rand(N, generator=g, dtype=f64) * 2.0 - 0.2, torch.rand(N, generator=g, dtype=f64) * 2.0 - 0.2)
+    truth = torch.randn(26, generator=g, dtype=f64) * 3
+    if seed % 2:
+        t = torch.rand(N, generator=g, dtype=f64) < torch.sigmoid(Z @ truth)            # hard labels
+    else:
+        t = torch.rand(N, generator=g, dtype=f64)                                       # soft labels
+    alpha = 1 / 100
+    beta, info = logistic_ridge(Z, t, alpha)
+    f, grad = _numpy_logistic(Z.numpy(), t.double().numpy(), alpha)
+    ref = minimize(f, np.zeros(26), jac=grad, method="BFGS", options={"gtol": 1e-11, "maxiter": 20000})
+    np.testing.assert_allclose(beta.numpy(), ref.x, atol=1e-6)
+    assert info.converged and info.grad_norm < 1e-9
+    assert float(logistic_objective(Z, t, beta, alpha)) <= ref.fun + 1e-9
+
+
+# --------------------------------------------------------------------------------------
+# (e) exclusions on a hand-built scene
+# --------------------------------------------------------------------------------------
+
+def hand_scene(noise: float = 0.01) -> pd.DataFrame:
+    """Vehicles on the line y = 0 heading +x at 5 m/s: #1 for frames 0-60, #2 (10 m behind) for frames 30-60.
+
+    * ped 10 (frames 0-29): at (50, -3) walking +y at 0.2 m/s, always in front of #1 within 6 m and moving
+      toward its line: a candidate at every step, no interaction-free step.
+    * ped 11 (frames 30-59): at (10, -3) walking +y: in front of both vehicles: |R̂| = 2.
+    * ped 12 (frames 0-40): far away, walking parallel: interaction-free throughout.
+    * ped 13 (frames 0-29): from (10, -8) walking +y at 1.4 m/s: free steps, then one candidate.
+    * ped 14: a single frame.
+    """
+    rng = np.random.default_rng(0)
+    dt = 0.1
+    rows = []
+
+    def agent(aid, kind, frames, x0, v):
+        f = np.asarray(frames)
+        xy = np.asarray(x0)[None] + (f - f[0])[:, None] * dt * np.asarray(v)[None]
+        if kind == "pedestrian":
+            xy = xy + noise * rng.standard_normal(xy.shape)
+        rows.append(pd.DataFrame({"clip": "hand", "frame": f, "t": f * dt, "agent_id": aid, "agent_type": kind,
+                                  "x": xy[:, 0], "y": xy[:, 1]}))
+
+    agent(1, "vehicle", range(0, 61), (-30.0, 0.0), (5.0, 0.0))
+    agent(2, "vehicle", range(30, 61), (-25.0, 0.0), (5.0, 0.0))
+    agent(10, "pedestrian", range(0, 30), (50.0, -3.0), (0.0, 0.2))
+    agent(11, "pedestrian", range(30, 60), (10.0, -3.0), (0.0, 0.2))
+    agent(12, "pedestrian", range(0, 41), (0.0, 50.0), (1.3, 0.0))
+    agent(13, "pedestrian", range(0, 30), (10.0, -8.0), (0.0, 1.4))
+    agent(14, "pedestrian", [5], (0.0, 30.0), (0.0, 0.0))
+    return finish(rows, "hand scene")
+
+
+def test_exclusions_counted_on_hand_scene():
+    table = hand_scene()
+    res = fit(table, restarts=2, progress=False)
+    c = res.counts
+    assert c["pedestrians_total"] == 5
+    assert c["pedestrians_used"] == 2 and c["pedestrians_excluded"] == 3
+    assert c["excluded_by_reason"] == {REASON_SINGLE: 1, REASON_MULTI: 1, REASON_NO_FREE: 1}
+    ex = res.excluded.set_index("agent_id")["reason"].to_dict()
+    assert ex == {10: REASON_NO_FREE, 11: REASON_MULTI, 14: REASON_SINGLE}
+    assert c["excluded_no_free_step"] == ["hand:10"]
+    assert sorted(res.tracks.index["agent_id"]) == [12, 13]
+    assert c["pedestrians_with_interaction"] == 1 and c["frames_not_in_Q"] > 0 and c["frames_in_Q"] > 0
+    assert c["frames_total"] == (41 - 1) + (30 - 1)
+    assert math.isfinite(res.params.sigma_v) and res.converged
+
+
+def test_tracks_pair_vehicles_at_the_same_frames():
+    tracks = make_tracks(hand_scene(noise=0.0))
+    pos, vel, present = tracks.dense_vehicles()
+    row = int(np.flatnonzero(tracks.index["agent_id"].to_numpy() == 11)[0])        # frames 30-59
+    assert tracks.index.loc[row, "first_frame"] == 30 and tracks.index.loc[row, "length"] == 30
+    assert present[row, :, :30].all()                         # both vehicles present at every frame of ped 11
+    torch.testing.assert_close(pos[row, 0, 0], torch.tensor([-30.0 + 30 * 0.5, 0.0], dtype=f64))
+    torch.testing.assert_close(pos[row, 1, 0], torch.tensor([-25.0, 0.0], dtype=f64))
+    torch.testing.assert_close(vel[row, 1, 0], torch.tensor([5.0, 0.0], dtype=f64))   # first frame: repeats the second
+    row10 = int(np.flatnonzero(tracks.index["agent_id"].to_numpy() == 10)[0])
+    assert present[row10, 0, :30].all() and not present[row10, 1].any()
+
+
+def test_design_agrees_with_interaction_module():
+    table = hand_scene()
+    res = fit(table, restarts=1, progress=False)
+    d, tracks, p = res.design, res.tracks, res.params
+    u, beta = p.tensors()
+    steps = estimate_candidates(tracks, p)
+    k = steps.cand_pair[d.ped, d.step]
+    inter = interaction(tracks.pos[d.ped, d.step], d.v, tracks.veh_pos[k][:, None], tracks.veh_vel[k][:, None],
+                        torch.ones(len(d), 1, dtype=torch.bool), p)
+    torch.testing.assert_close(inter.log_continue[:, 0], torch.nn.functional.logsigmoid(d.Z @ beta))
+    torch.testing.assert_close(inter.influence[:, 0], d.A @ u)
+
+
+# --------------------------------------------------------------------------------------
+# The Kalman step
+# --------------------------------------------------------------------------------------
+
+def test_differenced_smoother_equals_position_velocity_model_without_interactions():
+    """With every step in Q the differenced model is the position-velocity model: same ML sigma_v."""
+    g = torch.Generator().manual_seed(0)
+    B, T, sv, sx, dt = 60, 80, 0.02, 0.05, 0.1
+    v = torch.cumsum(torch.randn(B, T, 2, generator=g, dtype=f64) * sv, 1) + torch.randn(B, 1, 2, generator=g, dtype=f64)
+    x = torch.cumsum(v * dt, 1)
+    xhat = x + sx * torch.randn(B, T, 2, generator=g, dtype=f64)
+    table = pd.concat([pd.DataFrame({"clip": "rw", "frame": np.arange(T), "t": np.arange(T) * dt, "agent_id": b,
+                                     "agent_type": "pedestrian", "x": xhat[b, :, 0].numpy(),
+                                     "y": xhat[b, :, 1].numpy()}) for b in range(B)])
+    tracks = make_tracks(finish([table], "random walks"))
+    steps = estimate_candidates(tracks, OSPParams())
+    q = steps.valid & (steps.n_cand == 0)
+    assert q.all()
+    ours = smooth(tracks, steps, q, sx)
+    ref = kalman.fit_sigma_v(tracks.pos, tracks.mask, sx, dt, method="ml", tol=1e-7)
+    assert abs(ours.sigma_v / ref.sigma_v - 1) < 1e-3, (ours.sigma_v, ref.sigma_v)
+    sm = kalman.rts_smoother(kalman.position_velocity_model(sx, ours.sigma_v, dt), tracks.pos, tracks.mask)
+    torch.testing.assert_close(ours.v, sm.mean[:, :-1, :, 1], atol=2e-3, rtol=0)
+
+
+# --------------------------------------------------------------------------------------
+# Cross-validation
+# --------------------------------------------------------------------------------------
+
+def test_folds_partition_and_balance():
+    w = pd.Series({f"c{i:02d}": n for i, n in enumerate([500, 40, 300, 300, 120, 80, 60, 10, 0, 220])})
+    for seed in (0, 1, 2):
+        F = folds(w, k=3, seed=seed)
+        flat = [c for f in F for c in f]
+        assert sorted(flat) == sorted(w.index) and len(flat) == len(set(flat))
+        loads = sorted(int(w[f].sum()) for f in F)
+        assert loads[-1] - loads[0] <= 40
+        assert F == folds(w, k=3, seed=seed)                     # deterministic
+    with pytest.raises(ValueError):
+        folds(w, k=11)
+
+
+def test_evaluate_crossval_pools_folds():
+    from osp_pyro.data import make_windows
+    from inference.evaluate import CSV_COLUMNS, evaluate
+    scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
+    windows = make_windows(scene.table)
+    df = evaluate_crossval(scene.table, windows, ["cv"], k=2, restarts=1)
+    assert list(df.columns) == CSV_COLUMNS
+    ref = evaluate(windows, ["cv"], None, progress=False)
+    np.testing.assert_allclose(df["ed"], ref["ed"], rtol=1e-12)            # a parameter-free method: identical
+    assert (df["n"] == len(windows)).all()
