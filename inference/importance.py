@@ -67,26 +67,37 @@ How it is fast (exact shortcuts only)
   matrix ``S`` (both read off ``inference.kalman``'s filter / smoother).
 * The forward random walk and the free (q = 1) positions are prefix sums of
   bank noise, also precomputed per bank row; interaction only adds a
-  correction ``dt (g - 1) v_{t-1}`` at the steps where a sample yields.
+  correction ``dt (g - 1) v_{t-1}`` at the steps where a sample yields
+  (applied at the end, for the samples that ever yielded).
+* Bank quantities are stored step-major and doubled (``_Bank``), so the K
+  consecutive bank rows of a window are one contiguous row copy.
 * Observed steps: ``R_t``'s geometric part (vehicle moving, ``x_par >= -l``,
-  ``|x_perp| <= u_max``) depends on ``xhat_{t-1}`` only, so only the
-  (window, step) pairs with a geometric candidate are evaluated per sample
-  (the sign condition ``v^T z < 0`` is per sample); vehicles are compacted to
-  the geometric candidates and grouped by their number.
+  ``|x_perp| <= u_max``) depends on ``xhat_{t-1}`` only, and the sign
+  condition ``v^T z < 0`` can be excluded for all samples at once with the
+  bound ``|A z| <= max over bank rows``; only the remaining (window, step)
+  pairs are evaluated per sample, vehicles compacted to those candidates and
+  grouped by their number.
 * Forward steps: a window is skipped at a step when a ball that provably
   contains every sample's position (and a ball for the velocities) cannot
-  meet any vehicle's candidate region; in the remaining windows the exact
-  per-sample candidate test selects the rows that need the mixture.
-* The mixture itself is evaluated by ``_fast_mixture``, the same arithmetic as
-  ``interaction()`` + ``mixture()`` specialised to these inputs (per-pair
-  geometry computed once, bilinear ``f_beta`` by cell lookup instead of a
-  dense 26-column basis); ``options["kernel"] = "reference"`` runs
-  ``interaction()`` + ``mixture()`` instead, and the tests check that both agree.
+  meet any vehicle's candidate region (``_Forward.possible``, thresholds for
+  all steps precomputed); the other windows are evaluated per sample with a
+  single-vehicle or a two-vehicle closed form of the mixture (general V:
+  ``_slots`` + ``_fast_mixture``), the decision drawn from the step's uniform.
+* The mixture is evaluated by the arithmetic of ``interaction()`` +
+  ``mixture()`` specialised to these inputs: per-pair geometry computed once,
+  ``f_beta`` by ``grid_sample`` (bilinear, border padding = the clipping)
+  instead of a dense 26-column basis, boolean masks replaced by float
+  indicators (boolean tensors are slow on this CPU build).
+  ``options["kernel"] = "reference"`` evaluates every mixture with
+  ``interaction()`` + ``mixture()`` instead; the tests check that both agree.
 
 Options (``config.options``): ``sampler`` (``"compat"`` = the original code's
-heuristics, ``importance_compat.py``), ``dtype`` (``"float32"`` default for the
-hot loop, or ``"float64"``), ``kernel`` (``"fast"`` | ``"reference"``),
-``chunk_size`` (pedestrian-windows per internal chunk), ``collapse_fraction``.
+heuristics, ``importance_compat.py``), ``dtype`` (hot loop, ``"float32"``
+default, or ``"float64"``), ``out_dtype`` (samples, ``"float32"`` default:
+coordinates are within 100 m, so 1e-5 m resolution), ``kernel``
+(``"fast"`` | ``"reference"``), ``chunk_size`` (pedestrian-windows per
+internal chunk, 4096), ``collapse_fraction`` (0.05), ``l`` (candidate
+half-length, default ``params.l``).
 """
 from __future__ import annotations
 
@@ -136,6 +147,7 @@ class _Bank:
     path: Tensor         # [2M, n_pred * 2] dt sigma_v ccz[1..n_pred] per row, doubled (hot dtype)
     thr: Tensor          # [n_pred, 2M] log((1 - u) / u): a single candidate is yielded to iff beta.z < thr
     uniform: Tensor      # [n_pred, 2M] the forward decision uniforms
+    max_dev: Tensor      # [n_obs] max over rows of |dev[:, t]|  (float64)
     max_cz: Tensor       # [n_pred] max over rows of |cz[:, s]|   (float64)
     max_ccz: Tensor      # [n_pred + 1]
     rows: int            # M
@@ -207,7 +219,7 @@ def _bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt:
     path = (dt * sigma_v * ccz[:, 1:]).reshape(ccz.shape[0], -1)
     return _Bank(bank, S, dev, dbl(dev[..., 0]), dbl(dev[..., 1]), dbl(cz[..., 0]), dbl(cz[..., 1]),
                  dbl(ccz[..., 0]), dbl(ccz[..., 1]), torch.cat([path, path]).to(dtype).contiguous(),
-                 dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
+                 dbl(torch.log1p(-u) - torch.log(u)), dbl(u), dev.norm(dim=-1).amax(0),
                  cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])
 
 
@@ -402,6 +414,9 @@ def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, r
     par = (rel * veh.heading[:, :, :n]).sum(-1)
     lat = (rel * nrm).sum(-1)
     geo = veh.ok[:, :, :n] & (par >= -ctx.l) & (lat.abs() <= p.u_max)      # [B, V, n]
+    # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev (all bank rows).
+    vn_mean = (vmean[:, None, :n] * nrm).sum(-1)
+    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < bank.max_dev[:n] + _MARGIN)
     if not geo.any():
         return logr, stats
     V = geo.shape[1]
@@ -483,11 +498,32 @@ class _Forward:
         self.rcorr = torch.zeros(Bw, dtype=torch.float64)
         f0 = n_obs - 1
         sl = slice(f0, f0 + n_pred)
-        self.y64 = veh.pos[wins, :, sl] - origin[wins, None, None]            # [Bw, V, n_pred, 2]
-        self.h64, self.n64 = veh.heading[wins, :, sl], veh.normal[wins, :, sl]
-        self.ok = veh.ok[wins, :, sl]
-        self.y, self.yv = self.y64.to(hot), veh.vel[wins, :, sl].to(hot)
-        self.h, self.n = self.h64.to(hot), self.n64.to(hot)
+        sub = lambda a: a.index_select(0, wins)[:, :, sl]
+        self.ok = sub(veh.ok)                                                   # [Bw, V, n_pred]
+        self.y = (sub(veh.pos) - origin.index_select(0, wins)[:, None, None]).to(hot)   # [Bw, V, n_pred, 2]
+        self.yv, self.h, self.n = sub(veh.vel).to(hot), sub(veh.heading).to(hot), sub(veh.normal).to(hot)
+        # The skip test of every step at once (see ``possible``): vehicle i can be a candidate of some
+        # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
+        # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
+        p, bank = ctx.params, ctx.bank
+        dt, sv = p.dt, p.sigma_v
+        jj = torch.arange(n_pred, dtype=hot)
+        vc = self.vc.to(hot)
+        cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
+        cxy = (dt * jj)[None, None] * vc[:, None, None, 1] - self.y[..., 1]
+        hx, hy, nx, ny = self.h[..., 0], self.h[..., 1], self.n[..., 0], self.n[..., 1]
+        par_c = cxx * hx + cxy * hy
+        lat_c = cxx * nx + cxy * ny
+        vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
+        rho = self.rho.to(hot)
+        self.R0 = (dt * jj[None] * rho[:, None] + dt * sv * bank.max_ccz[:n_pred].to(hot)[None] + _MARGIN).T.contiguous()
+        Rv = (rho[:, None] + sv * bank.max_cz[:n_pred].to(hot)[None] + _MARGIN)[:, None]       # [Bw, 1, n_pred]
+        alat = lat_c.abs()
+        need = torch.maximum(-ctx.l - par_c, alat - p.u_max)
+        tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
+        thresh = torch.where(self.ok, torch.maximum(need, tw), float("inf"))
+        self.thresh = thresh.permute(2, 0, 1).contiguous()                      # [n_pred, Bw, V]
+        self.rcorr = torch.zeros(Bw, dtype=hot)
         # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]
         self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
@@ -495,18 +531,15 @@ class _Forward:
         self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
 
     def possible(self, j: int) -> Tensor:
-        """[Bw, V]: could some sample have vehicle i in R_t at this step? (False only if provably not)."""
-        ctx, p, bank = self.ctx, self.ctx.params, self.ctx.bank
-        dt, sv = p.dt, p.sigma_v
-        cx = dt * j * self.vc                                              # centre of the x_{t-1} ball
-        R = (dt * j * self.rho + dt * sv * float(bank.max_ccz[j]) + self.rcorr + _MARGIN)[:, None]
-        Rv = (self.rho + sv * float(bank.max_cz[j]) + _MARGIN)[:, None]
-        q = cx[:, None] - self.y64[:, :, j]
-        par_c = (q * self.h64[:, :, j]).sum(-1)
-        lat_c = (q * self.n64[:, :, j]).sum(-1)
-        vn_c = (self.vc[:, None] * self.n64[:, :, j]).sum(-1)
-        toward = (lat_c.abs() <= R) | (torch.sign(lat_c) * vn_c < Rv)
-        return self.ok[:, :, j] & (par_c + R >= -ctx.l) & (lat_c.abs() - R <= p.u_max) & toward
+        """[Bw, V]: could some sample have vehicle i in R_t at this step? (False only if provably not.)
+
+        Every sample's x_{t-1} lies in the ball of centre dt j E[v_29] (relative to x_29) and radius
+        dt j rho + dt sigma_v max|ccz_j| + rcorr (rho: radius of the v_29 cloud, rcorr: bound on the
+        yield corrections so far), and v_{t-1} in the ball of centre E[v_29] and radius
+        rho + sigma_v max|cz_j|; the step's test (x_par >= -l, |x_perp| <= u_max, moving toward the
+        line) is impossible for the whole balls iff R < thresh (precomputed in ``__init__``).
+        """
+        return (self.R0[j] + self.rcorr)[:, None] >= self.thresh[j]
 
     def state(self, act: Tensor, j: int):
         """x_{t-1} (relative to x_29) and v_{t-1} of every sample of windows ``act``: four [a, K] tensors."""
@@ -533,27 +566,64 @@ class _Forward:
         ddx, ddy = dt * (gx - 1) * vx, dt * (gx - 1) * vy
         self.cx.index_put_((act, k), ddx, accumulate=True)
         self.cy.index_put_((act, k), ddy, accumulate=True)
+        # |corr_new| <= |corr_old| + |delta|: keep rcorr an upper bound of max_k |corr| per window.
+        step_max = torch.zeros_like(self.rcorr).scatter_reduce_(0, act, torch.hypot(ddx, ddy).to(self.rcorr.dtype), "amax")
+        self.rcorr += step_max
         self.deltas.append((self.wins[act] * self.K + k, torch.full_like(k, j), torch.stack([ddx, ddy], -1)))
         self.stats["fwd_yields"] += len(k)
 
-    def step_single(self, act: Tensor, slot: Tensor, j: int) -> None:
-        """Windows with exactly one possibly-candidate vehicle: a single-candidate mixture per sample."""
-        ctx, p, bank = self.ctx, self.ctx.params, self.ctx.bank
-        idx, xx, xy, vx, vy = self.state(act, j)
+    def _one_vehicle(self, act: Tensor, slot: Tensor, j: int, xx, xy, vx, vy):
+        """(candidate indicator, beta.z, lateral) [a, K] of vehicle ``slot`` for every sample of ``act``."""
+        ctx, p = self.ctx, self.ctx.params
         y_x, y_y, yv_x, yv_y, h_x, h_y, nx, ny = self.vehicle(act, slot, j)
-        relx, rely = xx.sub_(y_x), xy.sub_(y_y)
+        relx, rely = xx - y_x, xy - y_y
         par = torch.addcmul(relx * h_x, rely, h_y)
         lat = torch.addcmul(relx * nx, rely, ny)
         vn = torch.addcmul(vx * nx, vy, ny)
         z = ctx.risk.logit(relx, rely, torch.addcmul(relx * relx, rely, rely), vx - yv_x, vy - yv_y)
-        # yield iff candidate and u < P(yield) = sigmoid(-z), i.e. z < log((1 - u) / u)
-        yld = _ge(par, -ctx.l).mul_(_ge(-lat.abs(), -p.u_max)).mul_(_toward(lat, vn))
-        yld.mul_(_gt0(bank.take(bank.thr, j, idx, self.K).sub_(z)))
-        a_i, k = yld.nonzero(as_tuple=True)
+        cand = _ge(par, -ctx.l).mul_(_ge(-lat.abs(), -p.u_max)).mul_(_toward(lat, vn))
+        return cand, z, lat
+
+    def _yielders(self, act: Tensor, yld: Tensor, j: int, lat: Tensor, vx: Tensor, vy: Tensor) -> None:
+        """Apply the yields marked by the float indicator ``yld`` [a, K] (factor f_u of ``lat``)."""
+        hit = (yld.amax(1) > 0).nonzero().squeeze(-1)                      # windows with a yield
+        if len(hit) == 0:
+            return
+        a_h, k = yld.index_select(0, hit).nonzero(as_tuple=True)
+        a_i = hit[a_h]
+        gx = influence(lat[a_i, k], self.ctx.u, self.ctx.params.u_max)
+        self.apply(act[a_i], k, j, gx, vx[a_i, k], vy[a_i, k])
+
+    def step_single(self, act: Tensor, slot: Tensor, j: int) -> None:
+        """Windows with exactly one possibly-candidate vehicle: a single-candidate mixture per sample.
+
+        Yield iff the vehicle is in R_t and u < P(yield) = sigmoid(-z), i.e. z < log((1 - u) / u).
+        """
+        key, xx, xy, vx, vy = self.state(act, j)
+        cand, z, lat = self._one_vehicle(act, slot, j, xx, xy, vx, vy)
+        yld = cand.mul_(_gt0(self.ctx.bank.take(self.ctx.bank.thr, j, key, self.K).sub_(z)))
         self.stats["fwd_samples"] += xx.numel()
-        if len(k):
-            gx = influence(lat[a_i, k], ctx.u, p.u_max)
-            self.apply(act[a_i], k, j, gx, vx[a_i, k], vy[a_i, k])
+        self._yielders(act, yld, j, lat, vx, vy)
+
+    def step_pair(self, act: Tensor, j: int) -> None:
+        """Windows whose two vehicles may both be candidates (V = 2): the mixture of ``mixture()``,
+        components (yield to 0, yield to 1, continue), sampled by inverse CDF with the step's uniform:
+        w_i = p(r = i) P(q = 0 | i), p(r = i) the softmax of -z over the candidates."""
+        key, xx, xy, vx, vy = self.state(act, j)
+        zero = torch.zeros_like(act)
+        c0, z0, lat0 = self._one_vehicle(act, zero, j, xx, xy, vx, vy)
+        c1, z1, lat1 = self._one_vehicle(act, zero + 1, j, xx, xy, vx, vy)
+        m = torch.minimum(z0, z1)                                           # stable softmax of -z
+        e0, e1 = (m - z0).exp_().mul_(c0), (m - z1).exp_().mul_(c1)
+        tot = (e0 + e1).clamp_min_(1e-30)
+        w0 = e0.div_(tot).mul_(torch.sigmoid(-z0))                          # 0 when vehicle 0 is not in R_t
+        w1 = e1.div_(tot).mul_(torch.sigmoid(-z1))
+        u = self.ctx.bank.take(self.ctx.bank.uniform, j, key, self.K)
+        y0 = _gt0(w0 - u)                                                    # u < w0
+        y1 = _gt0(w0 + w1 - u).sub_(y0)                                      # w0 <= u < w0 + w1
+        self.stats["fwd_samples"] += xx.numel()
+        self._yielders(act, y0, j, lat0, vx, vy)
+        self._yielders(act, y1, j, lat1, vx, vy)
 
     def step_general(self, act: Tensor, j: int) -> None:
         """Any number of candidates: the per-sample R_t, then the full mixture by inverse CDF."""
@@ -609,12 +679,13 @@ class _Forward:
                 if len(single):
                     self.step_single(single, poss[single].to(torch.int8).argmax(-1), j)
                 multi = (npos > 1).nonzero().squeeze(-1)
+                if len(multi) and self.V == 2:
+                    self.step_pair(multi, j)
+                    multi = multi[:0]
             else:
                 multi = (npos > 0).nonzero().squeeze(-1)
             if len(multi):
                 self.step_general(multi, j)
-            changed = (poss.any(-1)).nonzero().squeeze(-1)
-            self.rcorr[changed] = torch.hypot(self.cx[changed], self.cy[changed]).amax(1).to(torch.float64)
 
 
 def _forward(ctx: _Ctx, origin: Tensor, v29: Tensor, veh: _Vehicles, rows: Tensor, n_obs: int,
@@ -639,14 +710,19 @@ def _forward(ctx: _Ctx, origin: Tensor, v29: Tensor, veh: _Vehicles, rows: Tenso
         stats, deltas = fw.stats, fw.deltas
     # samples = dt sigma_v ccz[s] (bank rows) + origin + dt s v_29: one row gather, then one GEMM pass
     # [B K, 4] @ [4, 2 n_pred] with columns (s, axis) and rows (v_x, v_y, origin_x, origin_y).
-    samples = ctx.bank.paths(rows[:, 0], K, out=None if out is None else out[:B], dtype=odt)
+    samples = torch.empty(B, K, n_pred, 2, dtype=odt) if out is None else out[:B]
     flat = samples.view(B * K, n_pred, 2)
     steps = torch.arange(1, n_pred + 1, dtype=odt) * ctx.params.dt
     A = torch.zeros(4, n_pred, 2, dtype=odt)
     A[0, :, 0] = A[1, :, 1] = steps
     A[2, :, 0] = A[3, :, 1] = 1.0
+    A = A.view(4, 2 * n_pred)
     coef = torch.cat([v29.reshape(B * K, 2), origin[:, None].expand(B, K, 2).reshape(B * K, 2)], 1).to(odt)
-    samples.view(B * K, 2 * n_pred).addmm_(coef, A.view(4, 2 * n_pred))
+    sub = max(1, 256 * 100 // K)                      # windows per block: the block stays in cache for the GEMM
+    for a in range(0, B, sub):
+        b = min(B, a + sub)
+        blk = ctx.bank.paths(rows[a:b, 0], K, out=samples[a:b], dtype=odt)
+        blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
     if deltas:
         idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
         stp = torch.cat([d[1] for d in deltas])
@@ -730,12 +806,14 @@ def bench(args) -> dict:
     Times ``_predict_chunk`` over all windows in chunks (the bank and the Kalman pieces are built once
     before the clock starts, as a long-running predictor would), writing every chunk's samples into one
     reused buffer (fresh memory pages cost more than the arithmetic here). ``OSP_BENCH_DTYPE``
-    (float32 | float64) selects the hot-loop dtype.
+    (float32 | float64) selects the hot-loop dtype. One torch thread unless ``--threads`` is given.
     """
     import os
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
     from .bench import peak_rss_mib, set_threads
+    if getattr(args, "threads", None) is None:
+        torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
     windows = make_windows(load(dut_10hz_path(), "tt"))
     if getattr(args, "quick", False):
@@ -764,4 +842,4 @@ def bench(args) -> dict:
             "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
             "peak_rss_mib": round(peak_rss_mib(), 1), "n_windows": int(windows.scene.unique().numel()),
             "n_pedestrian_windows": n, "n_samples": config.n_samples, "threads": threads, "dtype": dtype,
-            "chunk_size": chunk, **{k: int(v) for k, v in info.items()}}
+            "chunk_size": chunk, **{k: int(v) for k, v in info.items() if k != "n_windows"}}

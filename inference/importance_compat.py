@@ -45,6 +45,23 @@ What the original does (and this module does)
 
 Everything else (noise bank, vehicles scenario, vectorisation and the
 fast mixture kernel) is shared with ``importance.py``.
+
+How close it is (full 10 Hz DUT copy, inD parameters, seed 0)
+-------------------------------------------------------------
+With the metric defect (``--paper-compat``): E[d] 0.243 0.512 0.798 1.093 1.391,
+RMSE 0.307 0.648 1.010 1.378 1.747 at 1..5 s (paper's Table I: 0.22 0.49 0.78
+1.09 1.41 / 0.30 0.64 1.01 1.37 1.74; the notes' re-run of the original: 0.24
+0.51 0.79 1.09 1.39). With correct weights: 0.225 0.473 0.737 1.010 1.285 /
+0.296 0.625 0.974 1.327 1.680 (notes: 0.223 0.470 0.734 1.006 1.281 / 0.292
+0.621 0.969 1.321 1.673). Weights: median ESS 55 (notes: 53), but the 10th
+percentile is about 48, not the notes' 6: some detail of the original's
+weights is not reproduced. ``options["posterior"] = "free"`` (an alternative
+reading: the velocity posterior given only the frames without a candidate,
+which is what would make step 2 necessary) gives a heavier ESS tail (10th
+percentile 18 among sampled windows, 4 counting the CV fallback as 1) but
+metrics further from both references (E[d] 0.245 0.516 0.806 1.105 1.407 /
+RMSE 0.310 0.656 1.022 1.395 1.771 as printed, on every 10th window), so the
+default stays "all".
 """
 from __future__ import annotations
 
@@ -103,15 +120,18 @@ def always_interacting(obs: Tensor, veh: _Vehicles, l: float, u_max: float, dt: 
     return cand.any(1).all(-1)
 
 
-def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Tensor, vo: Tensor) -> Tensor:
-    """nll_k of the original weights, [B, K] float64 (see the module docstring, step 3)."""
+def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Tensor, vo: Tensor,
+                 vs: Tensor | None = None) -> Tensor:
+    """nll_k of the original weights, [B, K] float64 (see the module docstring, step 3).
+
+    The velocity samples are ``vmean + dev[rows]`` (shared FFBS deviations), or ``vs`` [B, K, T, 2].
+    """
     p, hot, bank = ctx.params, ctx.dtype, ctx.bank
     B, K = rows.shape
     T = obs.shape[1]
     c = 0.5 * (p.dt / p.sigma_x) ** 2
     # The quadratic of q = 1 in every frame: sum_t |v_kt - vo_t|^2, v_kt = vmean_t + dev_kt.
-    dev = bank.dev[rows]                                           # [B, K, T, 2] float64
-    resid = (vmean - vo)[:, None] + dev
+    resid = (vmean - vo)[:, None] + bank.dev[rows] if vs is None else vs - vo[:, None]
     nll = c * (resid * resid).sum((-1, -2))
     # Frames with a candidate: add min over (r, q) of the cost minus the q = 1 quadratic.
     rel, lat, geo = _frame_geometry(obs, veh, ctx.l, p.u_max)
@@ -128,9 +148,13 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
         for start in range(0, len(pairs), block):
             pr, sl = pairs[start:start + block], slots[start:start + block]
             b, t = pr // T, pr % T
-            key = rows[b, 0]
-            vx = bank.take(bank.dev_x, t, key, K).add_(vm[pr][:, :1])[..., None]   # [P, K, 1]
-            vy = bank.take(bank.dev_y, t, key, K).add_(vm[pr][:, 1:])[..., None]
+            if vs is None:
+                key = rows[b, 0]
+                vx = bank.take(bank.dev_x, t, key, K).add_(vm[pr][:, :1])[..., None]   # [P, K, 1]
+                vy = bank.take(bank.dev_y, t, key, K).add_(vm[pr][:, 1:])[..., None]
+            else:
+                vpk = vs[b, :, t].to(hot)                                       # [P, K, 2]
+                vx, vy = vpk[..., :1].contiguous(), vpk[..., 1:].contiguous()
             take = lambda a: a[pr[:, None], sl]                                # [P, g, ...]
             prel, pvel, pnrm, plat = take(rel), take(vel), take(nrm), take(lat)
             lt = plat[:, None]                                                 # [P, 1, g]
@@ -162,6 +186,33 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
     return nll + extra.to(torch.float64)
 
 
+def _free_frame_paths(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vo: Tensor, rows: Tensor, params: OSPParams):
+    """(samples [B, K, T, 2], smoothed means [B, T, 2]): the velocity posterior given only the frames
+    without a candidate (experimental reading, ``options["posterior"] = "free"``), keyed FFBS."""
+    from .kalman import kalman_filter, velocity_model
+    T = obs.shape[1]
+    rel, lat, geo = _frame_geometry(obs, veh, ctx.l, params.u_max)
+    vn = (vo[:, None] * veh.normal[:, :, :T]).sum(-1)
+    inter = (geo & ((lat * vn < 0) | (lat == 0))).any(1)                  # [B, T]
+    mask = ~inter
+    mask[:, 0] = False                                                   # vo_0 repeats vo_1
+    model = velocity_model(math.sqrt(2.0) * params.sigma_x / params.dt, params.sigma_v, prior_vel_sd=2.0)
+    f = kalman_filter(model, vo, mask)
+    m, P = f.mean[..., 0], f.cov[:, :, 0, 0, 0]                           # [B, T, 2], [B, T]
+    mp, Pp = f.pred_mean[..., 0], f.pred_cov[:, :, 0, 0, 0]
+    z = ctx.bank.bank.normal[rows][:, :, :T]                              # [B, K, T, 2]
+    out = torch.empty_like(z)
+    out[:, :, -1] = m[:, None, -1] + P[:, -1, None, None].sqrt() * z[:, :, -1]
+    ms = torch.empty_like(m)
+    ms[:, -1] = m[:, -1]
+    for t in range(T - 2, -1, -1):
+        J = (P[:, t] / Pp[:, t + 1])[:, None]
+        cond = (P[:, t] * (1 - J[:, 0])).clamp_min(0).sqrt()[:, None, None]
+        out[:, :, t] = m[:, None, t] + J[..., None] * (out[:, :, t + 1] - mp[:, None, t + 1]) + cond * z[:, :, t]
+        ms[:, t] = m[:, t] + J * (ms[:, t + 1] - mp[:, t + 1])
+    return out, ms
+
+
 def _compat_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ctx: _Ctx) -> Prediction:
     obs = windows.observed.to(torch.float64)
     B, T, _ = obs.shape
@@ -190,13 +241,16 @@ def _compat_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     fixed = always_interacting(obs, veh, ctx.l, params.u_max, dt) & ~fallback
     heading = obs[:, -1] - obs[:, 0]
     heading = heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    vs = None
+    if str(config.options.get("posterior", "all")) == "free":
+        vs, vmean = _free_frame_paths(ctx, obs, veh, vo, rows, params)
     # Step 3: weights.
-    nll = _profile_nll(ctx, obs, veh, vmean, rows, vo)
+    nll = _profile_nll(ctx, obs, veh, vmean, rows, vo, vs)
     weights = torch.softmax(-nll, -1)
     weights[fixed | fallback] = 1.0 / K
     ess = 1.0 / (weights * weights).sum(-1)
     # Step 5: forward from v_29 (the fixed pedestrians: 1.4 m/s, no spread).
-    v29 = vmean[:, -1][:, None] + bank.dev[rows, T - 1]
+    v29 = (vmean[:, -1][:, None] + bank.dev[rows, T - 1]) if vs is None else vs[:, :, -1].clone()
     vcenter = vmean[:, -1].clone()
     v29[fixed] = (COMPAT_SPEED * heading[fixed])[:, None].expand(-1, K, -1)
     vcenter[fixed] = COMPAT_SPEED * heading[fixed]

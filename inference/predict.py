@@ -51,6 +51,7 @@ METHODS: dict[str, tuple[str, dict, bool]] = {
     "osp": ("inference.importance:predict_osp", {}, True),
     "osp-av": ("inference.importance:predict_osp", {"vehicles": "true"}, True),
     "osp-no-vehicles": ("inference.importance:predict_osp", {"vehicles": "none"}, True),
+    "osp-guide": ("inference.guides:predict_guide", {}, True),
 }
 
 

@@ -70,7 +70,7 @@ class _Writer:
 
     def write(self, df: pd.DataFrame) -> None:
         if self.path.suffix == ".csv":
-            df.to_csv(self.path, mode="w" if self.first else "a", header=self.first, index=False)
+            df.to_csv(self.path, mode="w" if self.first else "a", header=self.first, index=False, float_format="%.7g")
         else:
             import pyarrow as pa
             import pyarrow.parquet as pq

@@ -288,3 +288,26 @@ def test_paper_compat_reproduces_table1(dut, ind):
     for j, r in enumerate(rows):
         assert abs(r["ed"] - TABLE1_OSP["ed"][j]) <= 0.03, rows
         assert abs(r["rmse"] - TABLE1_OSP["rmse"][j]) <= 0.03, rows
+
+
+def test_predict_long_table(tmp_path, ind):
+    """``osp-pyro predict``'s table: one row per window x sample x step, weights summing to 1 per window."""
+    import pandas as pd
+    from inference.predict_cmd import COLUMNS, _Writer, long_table
+    w = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5, copies=3)
+    pred = predict_osp(w, ind, PredictConfig(n_samples=7))
+    df = long_table(w, pred)
+    assert list(df.columns) == COLUMNS and len(df) == 3 * 7 * 5
+    assert df.groupby("agent_id")["weight"].sum().div(5).tolist() == pytest.approx([1.0] * 3)
+    assert df["step"].min() == 1 and df["step"].max() == 5
+    assert (df["frame"] == df["start_frame"] + w.n_obs - 1 + df["step"]).all()
+    row = df[(df.agent_id == 1) & (df["sample"] == 4) & (df.step == 3)].iloc[0]
+    assert (row.x, row.y) == pytest.approx(tuple(pred.samples[1, 4, 2].tolist()))
+    for suffix in (".csv", ".parquet"):
+        out = tmp_path / f"p{suffix}"
+        writer = _Writer(out)
+        writer.write(df)
+        writer.write(df)
+        writer.close()
+        back = pd.read_csv(out) if suffix == ".csv" else pd.read_parquet(out)
+        assert len(back) == 2 * len(df) and list(back.columns) == COLUMNS

@@ -1,0 +1,324 @@
+"""``osp-pyro plot risk|influence|prediction|decisions|ess|calibration|all``: figures as PNG files.
+
+Each figure is drawn by ``osp_pyro.plots`` and written to ``--out`` (default ``outputs/figures``) as
+``<name>.png``; every written path is printed.
+
+Data and parameters
+-------------------
+* no ``--data``: the embedded simulated scene (``osp_pyro.simulate.embedded_scene()``, no dataset file
+  and no image from one), with the parameters it was simulated with unless ``--params`` is given;
+  no background image.
+* ``--data`` (``--format``, ``--fps``): that dataset (e.g. one DUT clip,
+  ``../shared/data/osp_sample_data/tt_format/10hz/dut/intersection_05.txt``, or
+  ``../shared/data/dut --format dut``); parameters ``--params`` or the ``anderson2020-ind`` preset (as
+  ``osp-pyro predict``). The prediction figure is drawn over the clip's background when the clip has one
+  (``<data root>/dut/data/backgrounds``, the data root found above ``--data`` or ``$OSP_DATA_DIR``).
+
+What each figure shows
+----------------------
+``risk``         -f_beta over (tau, d) with the decision contour P(yield) = 0.5 (paper Fig. 3 left).
+``influence``    f_u and a yielding pedestrian's velocity for 1 m/s toward the path (Fig. 3 right).
+``prediction``   OSP's predicted densities at 3 s and 5 s for one pedestrian-window (Fig. 4). The window:
+                 among those where a vehicle has the pedestrian in its candidate set during the true
+                 future (``inference.subsets.interacting``), the one whose 5 s prediction is the most
+                 spread out (weighted sd), i.e. where the yield decision matters most.
+``decisions``    posterior attention P(r_t = i) and yield P(q_t = 0) over the whole track of that window's
+                 pedestrian (``decision_marginals``; for a simulated scene with the true decisions).
+``ess``          importance-sampling ESS over the pedestrian-windows (at most ``MAX_WINDOWS``, evenly spaced).
+``calibration``  HDR coverage at 1, 3 and 5 s over the same windows.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+FIGURES = ("risk", "influence", "prediction", "decisions", "ess", "calibration")
+DEFAULT_OUT = Path("outputs") / "figures"
+N_SAMPLES = 100
+DECISION_SAMPLES = 2000    # importance samples of v for the decisions figure (one whole track)
+MAX_WINDOWS = 2000          # ESS / calibration windows (evenly spaced) on large datasets
+DPI = 200
+
+
+# ----------------------------------------------------------------------------------------------
+# Posterior attention and yield over observed steps (anchored model, v by importance sampling)
+# ----------------------------------------------------------------------------------------------
+
+def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, params, n_samples: int = 400,
+                       seed: int = 0, v=None) -> dict:
+    """Posterior P(r_t = i) and P(q_t = 0) at every observed step of one or more tracks (anchored model).
+
+    ``observed`` [B, T, 2]; ``vehicles`` / ``vehicle_velocities`` [B, V, T, 2]; ``vehicle_present``
+    [B, V, T] bool (the vehicle exists, at step t the mask at frame t-1 is used). With (r_t, q_t) summed
+    out exactly, the posterior of the desired velocities is ``p(v) prod_t L_t(v_{t-1})``
+    (``inference.importance``); it is sampled by self-normalised importance sampling with the q = 1
+    Kalman posterior as proposal (the same target and proposal as ``predict_osp``), and
+    ``P(r_t, q_t | data) = sum_k w_k P(r_t, q_t | v^k, data)`` where, given v, the discrete posterior of
+    step t is the step's mixture times the likelihood of the observed increment.
+
+    ``v`` [B, T, 2] (or [B, T-1, 2]): condition on these desired velocities instead (one sample of weight 1:
+    the exact discrete posterior given v, as ``inference.guides.discrete_marginals``).
+
+    Returns ``p_attention`` [B, T-1, V] (step t = 1..T-1), ``p_yield`` [B, T-1], ``p_none`` [B, T-1],
+    ``ess`` [B].
+    """
+    from osp_pyro.interaction import interaction
+    from .kalman import sample_posterior, velocity_model
+    from .importance import PRIOR_VEL_SD
+
+    obs = torch.as_tensor(observed, dtype=torch.float64)
+    veh = torch.as_tensor(vehicles, dtype=torch.float64)
+    vvel = torch.as_tensor(vehicle_velocities, dtype=torch.float64)
+    present = torch.as_tensor(vehicle_present, dtype=torch.bool)
+    B, T, _ = obs.shape
+    dt, sx = params.dt, params.sigma_x
+    y = torch.zeros(B, T, 2, dtype=torch.float64)
+    y[:, :-1] = (obs[:, 1:] - obs[:, :-1]) / dt
+    mask = torch.zeros(B, T, dtype=torch.bool)
+    mask[:, :-1] = True
+    if v is None:
+        model = velocity_model(sx / dt, params.sigma_v, prior_vel_sd=PRIOR_VEL_SD)
+        gen = torch.Generator().manual_seed(int(seed))
+        v = sample_posterior(model, y, mask, n_samples, generator=gen)[..., 0]   # [K, B, T, 2]
+    else:
+        v = torch.as_tensor(v, dtype=torch.float64)[None, :, : T - 1]
+        v = torch.cat([v, v[:, :, -1:]], 2) if v.shape[2] == T - 1 else v      # v_{T-1} is never used
+
+    x_prev = obs[:, :-1]                                                         # [B, S, 2] anchors
+    dx = (obs[:, 1:] - obs[:, :-1])                                              # [B, S, 2]
+    v_prev = v[:, :, :-1]                                                        # [K, B, S, 2]
+    yv = veh[:, :, :-1].permute(0, 2, 1, 3)                                      # [B, S, V, 2]
+    yvv = vvel[:, :, :-1].permute(0, 2, 1, 3)
+    m = present[:, :, :-1].permute(0, 2, 1)                                      # [B, S, V]
+    inter = interaction(x_prev.expand_as(v_prev), v_prev, yv, yvv, m, params)    # fields [K, B, S, V]
+    g = inter.influence                                                          # [K, B, S, V]
+    # log N(dx; g v dt) - log N(dx; v dt), per vehicle (yield) -- continue has 0
+    vdt = v_prev * dt
+    base = ((dx - vdt) ** 2).sum(-1)                                             # [K, B, S]
+    delta = (base[..., None] - ((dx[..., None, :] - g[..., None] * vdt[..., None, :]) ** 2).sum(-1)) / (2 * sx**2)
+    log_y = inter.log_attention + inter.log_yield + delta                        # yield to i
+    log_c = inter.log_attention + inter.log_continue                             # continue, attending i
+    any_c = inter.any_candidate                                                  # [K, B, S]
+    comp = torch.cat([log_y, log_c], -1)                                         # [K, B, S, 2V]
+    log_z = torch.where(any_c, torch.logsumexp(comp, -1), torch.zeros_like(base))
+    logw = log_z.sum(-1)                                                         # [K, B]
+    w = torch.softmax(logw, 0)
+    post = torch.where(any_c[..., None], torch.exp(comp - log_z[..., None]), torch.zeros_like(comp))
+    Vn = g.shape[-1]
+    p_yield_i = (w[..., None, None] * post[..., :Vn]).sum(0)                     # [B, S, V]
+    p_cont_i = (w[..., None, None] * post[..., Vn:]).sum(0)
+    return {"p_attention": (p_yield_i + p_cont_i).numpy(), "p_yield": p_yield_i.sum(-1).numpy(),
+            "p_none": (w[..., None] * (~any_c).to(w.dtype)).sum(0).numpy(), "ess": (1.0 / (w * w).sum(0)).numpy()}
+
+
+def track_arrays(table: pd.DataFrame, clip: str, agent_id: int, dt: float = 0.1):
+    """One pedestrian's whole track and its clip's vehicles at the same frames.
+
+    Returns (frames [T], observed [T, 2], vehicles [V, T, 2], velocities [V, T, 2], present [V, T], vehicle ids).
+    Velocities are ``geometry.vehicle_velocities`` on each vehicle's own track (as ``inference.fit``).
+    """
+    from osp_pyro.geometry import vehicle_velocities
+    ct = table[table["clip"] == clip]
+    ped = ct[(ct["agent_id"] == agent_id) & (ct["agent_type"] == "pedestrian")].sort_values("frame")
+    frames = ped["frame"].to_numpy()
+    obs = ped[["x", "y"]].to_numpy(np.float64)
+    vids = sorted(ct.loc[ct["agent_type"] == "vehicle", "agent_id"].unique())
+    V, T = len(vids), len(frames)
+    pos = np.zeros((V, T, 2))
+    vel = np.zeros((V, T, 2))
+    present = np.zeros((V, T), dtype=bool)
+    for i, vid in enumerate(vids):
+        vt = ct[ct["agent_id"] == vid].sort_values("frame")
+        vp = torch.tensor(vt[["x", "y"]].to_numpy(np.float64))
+        vv = vehicle_velocities(vp, dt).numpy() if len(vt) > 1 else np.zeros((len(vt), 2))
+        idx = pd.Index(vt["frame"].to_numpy())
+        loc = idx.get_indexer(frames)
+        ok = loc >= 0
+        pos[i, ok] = vp.numpy()[loc[ok]]
+        vel[i, ok] = vv[loc[ok]]
+        present[i, ok] = True
+    return frames, obs, pos, vel, present, vids
+
+
+# ----------------------------------------------------------------------------------------------
+# What the figures are drawn from
+# ----------------------------------------------------------------------------------------------
+
+class PlotContext:
+    """Loads the data, parameters and predictions once, lazily, for all figures of one command."""
+
+    def __init__(self, args):
+        from osp_pyro.params import get_params
+        self.args = args
+        self.latent = None
+        if getattr(args, "data", None):
+            from osp_pyro.data import load
+            self.path = Path(args.data)
+            self.table = load(self.path, args.format or "tt", getattr(args, "fps", None))
+            if args.params:
+                self.params = get_params(args.params)
+            else:
+                self.params = get_params("anderson2020-ind")
+                print("no --params: using the anderson2020-ind preset", file=sys.stderr)
+            self.source = self.path.name
+        else:
+            from osp_pyro.simulate import embedded_scene
+            scene = embedded_scene()
+            self.path = None
+            self.table = scene.table
+            self.latent = scene.latent
+            self.params = get_params(args.params) if getattr(args, "params", None) else scene.params
+            self.source = "embedded simulated scene"
+
+    @cached_property
+    def windows(self):
+        from osp_pyro.data import make_windows
+        return make_windows(self.table)
+
+    @cached_property
+    def subset(self):
+        """Windows for ESS and calibration: all, or MAX_WINDOWS evenly spaced."""
+        w = self.windows
+        if len(w) <= MAX_WINDOWS:
+            return w
+        return w.select(torch.from_numpy(np.linspace(0, len(w) - 1, MAX_WINDOWS).round().astype(np.int64)))
+
+    def predict(self, windows):
+        from .importance import predict_osp
+        from .predict import PredictConfig
+        return predict_osp(windows, self.params, PredictConfig(n_samples=N_SAMPLES, seed=0))
+
+    @cached_property
+    def subset_prediction(self):
+        return self.predict(self.subset)
+
+    @cached_property
+    def chosen(self) -> int:
+        """Row of ``subset``: interacting in its true future, most spread-out 5 s prediction."""
+        from .subsets import interacting
+        w = self.subset
+        ok = interacting(w, self.params)
+        if not ok.any():
+            ok = w.vehicle_mask[w.scene].any(-1)
+        if not ok.any():
+            ok = torch.ones(len(w), dtype=torch.bool)
+        pred = self.subset_prediction
+        x = pred.samples[:, :, -1].to(torch.float64)
+        wt = pred.weights.to(torch.float64)[..., None]
+        mean = (wt * x).sum(1, keepdim=True)
+        sd = (wt * (x - mean) ** 2).sum(1).sum(-1).sqrt()
+        return int(torch.where(ok, sd, torch.full_like(sd, -1.0)).argmax())
+
+    def background(self, clip: str):
+        """(image, extent) of a DUT clip, or None (simulated scenes, other datasets, missing files)."""
+        if self.path is None:
+            return None
+        from osp_pyro.data import data_root
+        from osp_pyro.plots import load_background
+        roots = [p for p in [self.path, *self.path.resolve().parents] if (p / "dut" / "data" / "backgrounds").is_dir()
+                 or (p / "data" / "backgrounds").is_dir()]
+        for root in [*roots[:1], data_root()]:
+            try:
+                return load_background(root, clip)
+            except FileNotFoundError:
+                continue
+        print(f"no background image for clip {clip}: drawn without", file=sys.stderr)
+        return None
+
+
+# ----------------------------------------------------------------------------------------------
+# The figures
+# ----------------------------------------------------------------------------------------------
+
+def _params_label(ctx: PlotContext) -> str:
+    given = getattr(ctx.args, "params", None)
+    if given:
+        return Path(given).name
+    return "anderson2020-ind" if ctx.path is not None else "simulation ground truth"
+
+
+def fig_risk(ctx: PlotContext):
+    from osp_pyro.plots import plot_risk
+    return plot_risk(ctx.params, title=f"risk, {_params_label(ctx)}")
+
+
+def fig_influence(ctx: PlotContext):
+    from osp_pyro.plots import plot_influence
+    return plot_influence(ctx.params, title=f"vehicle influence, {_params_label(ctx)}")
+
+
+def fig_prediction(ctx: PlotContext):
+    from osp_pyro.plots import plot_prediction
+    w, pred, i = ctx.subset, ctx.subset_prediction, ctx.chosen
+    veh, vmask = w.vehicle_tracks()
+    row = w.index.iloc[i]
+    return plot_prediction(pred.samples[i], pred.weights[i], w.observed[i], w.future[i], veh[i],
+                           background=ctx.background(row["clip"]), vehicle_mask=vmask[i], dt=w.dt,
+                           title=f"OSP prediction: {row['clip']}, pedestrian {row['agent_id']}, "
+                                 f"frames {row['start_frame']}-{row['start_frame'] + w.n_obs + w.n_pred - 1}")
+
+
+def fig_decisions(ctx: PlotContext):
+    from osp_pyro.plots import plot_decisions
+    row = ctx.subset.index.iloc[ctx.chosen]
+    frames, obs, pos, vel, present, vids = track_arrays(ctx.table, row["clip"], int(row["agent_id"]), ctx.params.dt)
+    dm = decision_marginals(obs[None], pos[None], vel[None], present[None], ctx.params, n_samples=DECISION_SAMPLES)
+    true_yield = None
+    if ctx.latent is not None:
+        lat = ctx.latent[(ctx.latent["clip"] == row["clip"]) & (ctx.latent["agent_id"] == row["agent_id"])]
+        q = lat.set_index("frame").loc[frames[1:], "q"].to_numpy()
+        true_yield = (q == 0).astype(float)
+    keep = dm["p_attention"][0].max(0) > 1e-3                   # vehicles that ever hold the attention
+    if not keep.any():
+        keep[:] = True
+    t0 = frames[0] * ctx.params.dt
+    start = (int(row["start_frame"]) + ctx.subset.n_obs - 1) * ctx.params.dt - t0
+    return plot_decisions(dm["p_attention"][0][:, keep], dm["p_yield"][0], ctx.params.dt,
+                          vehicle_labels=[f"vehicle {v}" for v, k in zip(vids, keep) if k],
+                          true_yield=true_yield, split=start,
+                          title=f"posterior decisions, {row['clip']} pedestrian {row['agent_id']} "
+                                f"(ESS {dm['ess'][0]:.0f} of {DECISION_SAMPLES})")
+
+
+def fig_ess(ctx: PlotContext):
+    from osp_pyro.plots import plot_ess
+    pred = ctx.subset_prediction
+    return plot_ess(pred.ess, N_SAMPLES, title=f"OSP importance weights ({ctx.source})")
+
+
+def fig_calibration(ctx: PlotContext):
+    from osp_pyro.plots import plot_calibration
+    pred = ctx.subset_prediction
+    return plot_calibration(pred.samples, pred.weights, ctx.subset.future, steps=(10, 30, 50), dt=ctx.subset.dt,
+                            title=f"OSP calibration ({ctx.source})")
+
+
+DRAW = {"risk": fig_risk, "influence": fig_influence, "prediction": fig_prediction, "decisions": fig_decisions,
+        "ess": fig_ess, "calibration": fig_calibration}
+
+
+def cmd_plot(args) -> list[Path]:
+    what = getattr(args, "what", None) or "all"
+    names = list(FIGURES) if what == "all" else [w.strip() for w in what.split(",") if w.strip()]
+    unknown = [n for n in names if n not in DRAW]
+    if unknown:
+        raise ValueError(f"unknown figure(s) {unknown}; expected one of {list(FIGURES)} or 'all'")
+    out = Path(getattr(args, "out", None) or DEFAULT_OUT)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = PlotContext(args)
+    written = []
+    for name in names:
+        t0 = time.perf_counter()
+        fig, _ = DRAW[name](ctx)
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=DPI, bbox_inches="tight", pad_inches=0.05)
+        written.append(path)
+        print(f"{path}  ({time.perf_counter() - t0:.1f} s)")
+    return written

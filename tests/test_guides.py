@@ -1,0 +1,310 @@
+"""inference.guides: exact discrete posteriors, infer_discrete, the time-vectorised SVI model, SVI recovery, osp-guide.
+
+1. ``discrete_marginals`` (TraceEnum_ELBO.compute_marginals on osp_model) == brute-force enumeration of every
+   (r, q) path, each path's joint density from an ordinary trace of osp_model (T = 5, 2-3 vehicles, candidates
+   present and the posteriors non-trivial: both asserted);
+2. ``sample_discrete`` (infer_discrete): temperature 1 frequencies match those marginals (binomial tolerance);
+   temperature 0 is the brute-force argmax path;
+3. the time-vectorised model used by SVI == osp_model's enumerated likelihood (and ``step_log_likelihood``);
+4. the SVI data are the block descent's (same pedestrians, sigma_v, smoothed v); SVI-MAP on simulated scenes
+   recovers the truth, better with more data, u inside [-1, 1]; svi-normal quantiles;
+5. the vectorised Pareto-k equals pyro's psis recipe; ``osp-guide`` honours the predictor interface.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import pytest
+import torch
+from pyro import poutine
+from pyro.infer import TraceEnum_ELBO
+from pyro.ops.stats import fit_generalized_pareto
+
+from inference.fit import estimate_candidates, exclusions, make_tracks, smooth
+from inference.guides import (discrete_marginals, fit_svi, kalman_velocity_posterior, pareto_k, predict_guide,
+                              prepare_data, random_walk_scale_tril, sample_discrete, step_data_from_windows,
+                              step_log_likelihood, svi_model)
+from inference.predict import PredictConfig, get_predictor
+from osp_pyro.data import make_windows
+from osp_pyro.geometry import vehicle_velocities
+from osp_pyro.interaction import interaction
+from osp_pyro.model import osp_model, sample_paths, velocity_data
+from osp_pyro.simulate import SIMULATION_PARAMS, simulate_scene
+
+F64 = torch.float64
+DT = 0.1
+PARAMS = SIMULATION_PARAMS.replace(sigma_x=0.1, sigma_v=0.02)   # noisy enough for non-trivial posteriors
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def crossing_scene(n_vehicles: int, n_frames: int, seed: int = 0):
+    """4 pedestrians near up to three vehicle lines: toward two lines, toward all three, between two lines, far
+    away (R_t empty); positions from the model's own forward run."""
+    g = torch.Generator().manual_seed(seed)
+    start = torch.tensor([[-8.0, 0.0], [10.0, 1.5], [1.0, -10.0]], dtype=F64)[:n_vehicles]
+    vel = torch.tensor([[5.0, 0.0], [-4.0, 0.0], [0.0, 6.0]], dtype=F64)[:n_vehicles]
+    steps = torch.arange(n_frames, dtype=F64)
+    veh = (start[:, None] + steps[None, :, None] * DT * vel[:, None]).expand(4, -1, -1, -1).clone()
+    vmask = torch.ones(4, n_vehicles, dtype=torch.bool)
+    x0 = torch.tensor([[0.0, -2.0], [-1.0, -1.0], [0.2, 0.6], [30.0, 30.0]], dtype=F64)
+    v0 = torch.tensor([[0.1, 1.2], [0.5, 1.0], [-0.2, 1.4], [1.0, 0.5]], dtype=F64)
+    v = v0[:, None] + PARAMS.sigma_v * torch.randn(4, n_frames - 1, 2, generator=g, dtype=F64).cumsum(1)
+    v[:, 0] = v0
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        sim = sample_paths(None, veh, vmask, PARAMS, n_free=n_frames - 1, x0=x0, data=velocity_data(v))
+    x = torch.cat([x0[:, None], sim.x], 1)
+    return x + 0.02 * torch.randn(x.shape, generator=g, dtype=F64), veh, vmask, v
+
+
+def brute_force(xhat, veh, vmask, v, params):
+    """Posterior over every joint path (r_1, q_1, ..., r_n, q_n), n = T - 1: ([B, P] probabilities, paths [P, n, 2]).
+
+    Each path's log joint is the sum of the log densities of an ordinary (non-enumerated) trace of osp_model
+    conditioned on the path and on v, all paths at once as a batch of B x P copies of the pedestrians."""
+    B, T, _ = xhat.shape
+    V, n = veh.shape[1], T - 1
+    paths = torch.tensor(list(itertools.product(range(V + 1), range(2), repeat=n))).view(-1, n, 2)   # [P, n, 2]
+    P = len(paths)
+    rep = lambda a: a.repeat_interleave(P, 0)                                                     # noqa: E731
+    data = dict(velocity_data(rep(v[:, :n])))
+    for t in range(1, T):
+        data[f"r_{t}"] = paths[:, t - 1, 0].repeat(B)
+        data[f"q_{t}"] = paths[:, t - 1, 1].repeat(B).to(F64)
+    tr = poutine.trace(poutine.condition(osp_model, data=data)).get_trace(rep(xhat), rep(veh), rep(vmask), params)
+    tr.compute_log_prob()
+    logp = sum(site["log_prob"] for site in tr.nodes.values() if site["type"] == "sample")          # [B P]
+    return torch.softmax(logp.view(B, P), -1), paths
+
+
+@pytest.fixture(scope="module", params=[2, 3], ids=["2 vehicles", "3 vehicles"])
+def exact(request):
+    xhat, veh, vmask, v = crossing_scene(request.param, 5)
+    post, paths = brute_force(xhat, veh, vmask, v, PARAMS)
+    V = request.param
+    r_bf = torch.stack([torch.stack([(post * (paths[:, k, 0] == i)).sum(-1) for i in range(V + 1)], -1)
+                        for k in range(4)], 1)                                                   # [B, 4, V+1]
+    q0_bf = torch.stack([(post * (paths[:, k, 1] == 0)).sum(-1) for k in range(4)], 1)             # [B, 4]
+    return {"data": (xhat, veh, vmask), "v": v, "post": post, "paths": paths, "r": r_bf, "q0": q0_bf, "V": V}
+
+
+def test_the_test_scene_has_candidates_and_uncertain_posteriors(exact):
+    xhat, veh, vmask = exact["data"]
+    yv = vehicle_velocities(veh, DT)[:, :, :4].transpose(1, 2)
+    inter = interaction(xhat[:, :-1], exact["v"][:, :4], veh[:, :, :4].transpose(1, 2), yv, vmask[:, None], PARAMS)
+    n_cand = inter.candidate.sum(-1)                                                             # [B, 4]
+    assert (n_cand >= 2).any() and (n_cand == 0).any() and (n_cand == 1).any()
+    assert int(((exact["r"] > 0.05) & (exact["r"] < 0.95)).sum()) >= 8
+    assert int(((exact["q0"] > 0.05) & (exact["q0"] < 0.95)).sum()) >= 3
+
+
+def test_exact_marginals_match_brute_force(exact):
+    m = discrete_marginals(exact["data"], PARAMS, exact["v"])
+    assert m.r.shape == (4, 4, exact["V"] + 1) and m.q0.shape == (4, 4)
+    torch.testing.assert_close(m.r, exact["r"], atol=1e-10, rtol=0)
+    torch.testing.assert_close(m.q0, exact["q0"], atol=1e-10, rtol=0)
+    torch.testing.assert_close(m.r.sum(-1), torch.ones(4, 4, dtype=F64))
+
+
+def test_infer_discrete_samples_match_marginals(exact):
+    n = 4000
+    r, q = sample_discrete(exact["data"], PARAMS, exact["v"], temperature=1, num_samples=n, seed=1)
+    assert r.shape == q.shape == (n, 4, 4)
+    for freq, p in [(torch.stack([(r == i).double().mean(0) for i in range(exact["V"] + 1)], -1), exact["r"]),
+                    ((q == 0).double().mean(0), exact["q0"])]:
+        tol = 5 * (p * (1 - p) / n).sqrt() + 1e-9
+        assert ((freq - p).abs() <= tol).all(), (freq - p).abs().max()
+    # joint (r_t, q_t) of one step matches too (infer_discrete samples jointly, not from the marginals)
+    k = 2
+    joint = exact["post"].new_zeros(4, exact["V"] + 1, 2)
+    for i in range(exact["V"] + 1):
+        for j in range(2):
+            sel = (exact["paths"][:, k, 0] == i) & (exact["paths"][:, k, 1] == j)
+            joint[:, i, j] = exact["post"][:, sel].sum(-1)
+            f = ((r[:, :, k] == i) & (q[:, :, k] == j)).double().mean(0)
+            assert ((f - joint[:, i, j]).abs() <= 5 * (joint[:, i, j] * (1 - joint[:, i, j]) / n).sqrt() + 1e-9).all()
+
+
+def test_temperature_zero_is_the_map_path(exact):
+    r, q = sample_discrete(exact["data"], PARAMS, exact["v"], temperature=0)
+    best = exact["paths"][exact["post"].argmax(-1)]                                               # [B, 4, 2]
+    assert torch.equal(r, best[..., 0]) and torch.equal(q, best[..., 1])
+
+
+def log_prior_v(v, params):
+    def normal(x, mu, s):
+        return (-0.5 * ((x - mu) / s) ** 2 - math.log(s * math.sqrt(2 * math.pi))).sum(-1)
+    return normal(v[:, 0], 0.0, 2.0) + normal(v[:, 1:], v[:, :-1], params.sigma_v).sum(-1)
+
+
+def test_time_vectorised_model_equals_osp_model():
+    xhat, veh, vmask, v = crossing_scene(3, 6, seed=2)
+    T = xhat.shape[1]
+    ref = -TraceEnum_ELBO(max_plate_nesting=1).loss(poutine.condition(osp_model, data=velocity_data(v[:, :T - 1])),
+                                                    lambda *a, **k: None, xhat, veh, vmask, PARAMS)
+    ref_lik = ref - float(log_prior_v(v[:, :T - 1], PARAMS).sum())
+    sd = step_data_from_windows(xhat, veh, vmask, PARAMS, v)
+    ours = -TraceEnum_ELBO(max_plate_nesting=2).loss(lambda: svi_model(sd, PARAMS, sample_params=()), lambda: None)
+    assert ours == pytest.approx(ref_lik, rel=1e-12, abs=1e-9)
+    assert float(step_log_likelihood(sd, sd.v, PARAMS).sum()) == pytest.approx(ref_lik, rel=1e-12, abs=1e-9)
+    # the "joint" latent-v form: one site v [B, 2, T] with the random-walk prior (one more velocity than osp_model)
+    vj = torch.cat([v[:, :T - 1], v[:, T - 2:T - 1] + 0.01], 1).transpose(1, 2)                   # [B, 2, T]
+    joint = -TraceEnum_ELBO(max_plate_nesting=2).loss(
+        poutine.condition(lambda: svi_model(sd, PARAMS, sample_params=(), v_mode="joint"), data={"v": vj}),
+        lambda: None)
+    extra = float(log_prior_v(vj.transpose(1, 2), PARAMS).sum())
+    assert joint == pytest.approx(ref_lik + extra, rel=1e-12, abs=1e-9)
+    L = random_walk_scale_tril(T, PARAMS.sigma_v)
+    assert torch.allclose(L @ L.T, 4.0 + PARAMS.sigma_v**2 * torch.minimum(*torch.meshgrid(
+        torch.arange(T, dtype=F64), torch.arange(T, dtype=F64), indexing="ij")))
+
+
+# ---------------------------------------------------------------------------------------------------- SVI
+TRUTH = SIMULATION_PARAMS.replace(sigma_x=0.01)
+START = TRUTH.replace(u=(1.0,) * 7, beta=(0.0,) * 26, sigma_v=0.0027)
+
+
+def p_continue_rms(params, data) -> float:
+    """RMS of P(continue | candidate) fitted vs true, over every candidate of the SVI steps (their features)."""
+    sd = data.steps
+    out = []
+    for p in (params, TRUTH):
+        u, beta = p.tensors()
+        inter = interaction(sd.anchor, sd.v, sd.veh_pos, sd.veh_vel, sd.veh_mask, TRUTH, u=u, beta=beta)
+        out.append(inter.log_continue.exp()[inter.candidate])
+    return float(((out[0] - out[1]) ** 2).mean().sqrt())
+
+
+@pytest.fixture(scope="module")
+def svi_runs():
+    runs = {}
+    for n in (40, 320):
+        scene = simulate_scene(n_clips=max(1, n // 20), pedestrians_per_clip=min(n, 20), params=TRUTH, seed=1)
+        data = prepare_data(scene.table, START)
+        res = fit_svi(scene.table, START, data=data, progress=False, seed=0)
+        runs[n] = (scene, data, res)
+    return runs
+
+
+def test_svi_data_are_the_block_descents(svi_runs):
+    scene, data, _ = svi_runs[40]
+    tracks = make_tracks(scene.table, START.dt)
+    steps = estimate_candidates(tracks, START)
+    used, _ = exclusions(tracks, steps)
+    c = data.counts
+    assert c["pedestrians_used"] == int(used.sum()) and c["pedestrians_total"] == len(tracks)
+    sub = tracks.select(used)
+    st = estimate_candidates(sub, START)
+    sm = smooth(sub, st, st.valid & (st.n_cand == 0), START.sigma_x)
+    assert data.sigma_v == pytest.approx(sm.sigma_v, rel=1e-12)
+    sd, m = data.steps, data.steps.step_mask
+    ped, t = sd.ped[None].expand_as(m)[m], sd.t_index[m]
+    torch.testing.assert_close(sd.anchor[m], sub.pos[ped, t])
+    torch.testing.assert_close(sd.obs[m], sub.pos[ped, t + 1])
+    torch.testing.assert_close(sd.v[m], sm.v[ped, t])
+    # every step in the segments has a candidate (model rule at the smoothed v); their number is reported
+    inter = interaction(sd.anchor, sd.v, sd.veh_pos, sd.veh_vel, sd.veh_mask, START)
+    assert inter.any_candidate[m].all() and not inter.any_candidate[~m].any()
+    assert c["frames_in_segments"] == c["frames_model_candidates"] == int(m.sum())
+    # use_all keeps the pedestrians with several candidates, which the pseudo-likelihood drops
+    more = prepare_data(scene.table, START, use_all=True)
+    n_multi = c["excluded_by_reason"].get(next(r for r in c["excluded_by_reason"] if r.startswith("more")), 0) \
+        if c["excluded_by_reason"] else 0
+    assert more.counts["pedestrians_used"] == c["pedestrians_used"] + n_multi
+    assert n_multi > 0 and more.counts["max_vehicles_per_step"] >= 2
+
+
+def test_svi_map_recovers_the_truth_better_with_more_data(svi_runs):
+    ut, _ = TRUTH.tensors()
+    err = {}
+    for n, (_, data, res) in svi_runs.items():
+        u = torch.tensor(res.params.u, dtype=F64)
+        assert all(-1.0 < x < 1.0 for x in res.params.u)
+        err[n] = {"u_inner": float(((u - ut)[:5] ** 2).mean().sqrt()), "u_max": float((u - ut).abs().max()),
+                  "p": p_continue_rms(res.params, data)}
+        rec = res.record
+        assert rec["epochs"] == len(rec["elbo"]) == len(rec["seconds_per_epoch"]) > 0
+        assert rec["counts"]["pedestrians_used"] > 0 and rec["counts"]["frames_in_segments"] > 0
+        assert math.isfinite(rec["final_elbo"]) and rec["final_elbo"] > rec["elbo"][0]
+        json.loads(res.params.to_json())                                  # JSON-savable, provenance included
+        assert res.params.extra["counts"] == rec["counts"]
+    big, small = err[320], err[40]
+    assert big["u_inner"] < 0.02 and big["u_max"] < 0.1 and big["p"] < 0.1, err
+    assert big["u_inner"] < small["u_inner"] and big["p"] < small["p"], err
+
+
+def test_svi_normal_gives_ordered_quantiles_inside_the_box(svi_runs):
+    scene, data, _ = svi_runs[40]
+    res = fit_svi(scene.table, START, data=data, method="svi-normal", epochs=20, progress=False)
+    lo, mid, hi = res.posterior["u"]
+    assert all(-1.0 < a <= b <= c < 1.0 for a, b, c in zip(lo, mid, hi))
+    assert res.params.u == pytest.approx(tuple(mid), abs=1e-12)
+    assert "posterior_quantiles_5_50_95" in res.params.extra
+
+
+def test_latent_v_option_runs(svi_runs):
+    scene, _, _ = svi_runs[40]
+    res = fit_svi(scene.table, START, latent_v=True, epochs=3, batch_size=16, progress=False)
+    assert res.record["latent_v"] and res.record["counts"]["segment_length"] > 16
+    assert all(-1.0 < x < 1.0 for x in res.params.u)
+
+
+# ---------------------------------------------------------------------------------------------------- osp-guide
+def test_vectorised_pareto_k_matches_pyro():
+    g = torch.Generator().manual_seed(0)
+    lw = torch.randn(6, 200, generator=g, dtype=F64) * torch.tensor([0.3, 1.0, 2.0, 3.0, 0.1, 5.0], dtype=F64)[:, None]
+    ours = pareto_k(lw)
+    for b in range(len(lw)):
+        s = torch.sort(lw[b] - lw[b].max()).values
+        cut = max(math.log(1e-15), float(s[-int(math.ceil(min(0.2 * 200, 3 * math.sqrt(200)))) - 1]))
+        tail = s[s > cut]
+        k, _ = fit_generalized_pareto(tail.exp() - math.exp(cut))
+        assert float(ours[b]) == pytest.approx(k, abs=1e-9)
+    assert torch.isnan(pareto_k(torch.zeros(2, 100, dtype=F64))).all()      # equal weights: no tail
+
+
+def test_kalman_velocity_posterior_mean_is_the_smoother():
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=4, clip_seconds=12.0, track_seconds=(9.0, 10.0), seed=3)
+    w = make_windows(scene.table)
+    mean, cov = kalman_velocity_posterior(w.observed, SIMULATION_PARAMS)
+    i = torch.arange(w.n_obs, dtype=F64)
+    C = 4.0 + SIMULATION_PARAMS.sigma_v**2 * torch.minimum(i[:, None], i[None, :])
+    H = torch.eye(w.n_obs, dtype=F64)[:-1]
+    R = (SIMULATION_PARAMS.sigma_x / SIMULATION_PARAMS.dt) ** 2
+    y = (w.observed[:, 1:] - w.observed[:, :-1]).to(F64) / SIMULATION_PARAMS.dt             # [B, T-1, 2]
+    dense = torch.einsum("ij,bjc->bic", C @ H.T @ torch.linalg.inv(H @ C @ H.T + R * torch.eye(w.n_obs - 1, dtype=F64)), y)
+    torch.testing.assert_close(mean, dense, atol=1e-8, rtol=0)
+    torch.testing.assert_close(cov, C - C @ H.T @ torch.linalg.inv(H @ C @ H.T + R * torch.eye(w.n_obs - 1, dtype=F64)) @ H @ C)
+
+
+def test_osp_guide_predictor_interface():
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, clip_seconds=14.0, track_seconds=(9.0, 11.0), seed=4)
+    w = make_windows(scene.table)
+    w = w.select(torch.arange(0, len(w), max(1, len(w) // 24)))
+    fn, cfg, needs = get_predictor("osp-guide", PredictConfig(n_samples=40, options={"guide_steps": 30}))
+    assert fn is predict_guide and needs
+    pred = fn(w, SIMULATION_PARAMS, cfg)
+    B = len(w)
+    assert pred.samples.shape == (B, 40, w.n_pred, 2) and pred.weights.shape == (B, 40)
+    torch.testing.assert_close(pred.weights.sum(-1), torch.ones(B, dtype=pred.weights.dtype))
+    assert torch.isfinite(pred.samples).all() and (pred.ess >= 1 - 1e-9).all() and (pred.ess <= 40 + 1e-9).all()
+    info = pred.info
+    assert info["n_windows"] == B and 0 < info["guide_windows"] <= B
+    k = info["pareto_k"]
+    assert int(torch.isfinite(k).sum()) == info["pareto_k_n"] > 0
+    # windows with no possible candidate: the proposal is the exact posterior, so the weights are equal
+    exact = ~torch.isfinite(k)
+    if exact.any():
+        torch.testing.assert_close(pred.weights[exact], torch.full_like(pred.weights[exact], 1 / 40))
+    # deterministic given the seed
+    again = fn(w, SIMULATION_PARAMS, cfg)
+    assert torch.equal(again.samples, pred.samples) and torch.equal(again.weights, pred.weights)
