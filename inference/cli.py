@@ -36,17 +36,27 @@ def add_data_args(p: argparse.ArgumentParser, required: bool = False) -> None:
     p.add_argument("--fps", type=float, default=None, help="native frame rate (vci format)")
 
 
-def load_windows(args, quiet: bool = False):
-    """Windows of ``--data`` (default: the 10 Hz DUT copy), with what was excluded printed to stderr."""
-    from osp_pyro.data import dut_10hz_path, load, make_windows
+def load_table(args):
+    """The canonical table of ``--data`` (default: the 10 Hz DUT copy)."""
+    from osp_pyro.data import dut_10hz_path, load
     path = Path(args.data) if args.data else dut_10hz_path()
-    fmt = args.format or "tt"
-    windows = make_windows(load(path, fmt, args.fps))
+    return load(path, args.format or "tt", args.fps)
+
+
+def windows_of(table, quiet: bool = False):
+    """The evaluation windows of a table, with what was excluded printed to stderr."""
+    from osp_pyro.data import make_windows
+    windows = make_windows(table)
     if not quiet and len(windows.exclusions):
         ex = windows.exclusions.groupby(["agent_type", "reason"])["n_agents"].sum()
         for (kind, reason), n in ex.items():
             print(f"excluded: {n} {kind}(s): {reason}", file=sys.stderr)
     return windows
+
+
+def load_windows(args, quiet: bool = False):
+    """Windows of ``--data`` (default: the 10 Hz DUT copy)."""
+    return windows_of(load_table(args), quiet)
 
 
 def cmd_data(args) -> None:
@@ -75,14 +85,26 @@ def cmd_evaluate(args) -> None:
     from osp_pyro.params import get_params
     from .evaluate import evaluate, format_table
     from .predict import PredictConfig
-    windows = load_windows(args)
-    params = get_params(args.params) if args.params else None
+    table = load_table(args)
+    windows = windows_of(table)
     options = json.loads(args.options) if args.options else {}
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
     subsets = [s.strip() for s in args.subset.split(",")]
-    df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
-                  progress=not args.no_progress)
+    if "kalman-cv" in methods and "sigma_v" not in options:
+        # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on chunks.
+        from .baselines import kalman_cv_sigma_v
+        options["sigma_v"] = kalman_cv_sigma_v(windows)
+        print(f"kalman-cv: sigma_v = {options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
+    if args.params and args.params.startswith("cv:"):
+        # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips.
+        from .crossval import evaluate_crossval
+        df = evaluate_crossval(table, windows, methods, int(args.params[3:]), config, subsets,
+                               seed=args.seed, chunk_size=args.chunk_size, progress=not args.no_progress)
+    else:
+        params = get_params(args.params) if args.params else None
+        df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
+                      progress=not args.no_progress)
     print(format_table(df))
     if args.paper_compat:
         print("note: --paper-compat reproduces the original evaluation defect (single-sample weights sum to 2)")
@@ -111,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV)")
     add_data_args(p)
     p.add_argument("--method", default="cv", help="comma-separated: cv, cv-recent, kalman-cv, osp, osp-av, osp-no-vehicles")
-    p.add_argument("--params", default=None, help="anderson2020-ind | anderson2020-dut | FILE.json")
+    p.add_argument("--params", default=None,
+                   help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K folds, fitted here)")
     p.add_argument("--paper-compat", action="store_true",
                    help="reproduce the original code: its sampler heuristics and its metric defect")
     p.add_argument("--subset", default="all", help="comma-separated: all, interacting, non-interacting")

@@ -23,11 +23,24 @@ training data** (``inference.fit``'s data preparation, imported, not re-implemen
 estimator with the hard per-step q replaced by the exact sum over (r, q), so the two fits differ only in that
 (the comparison is clean); (2) given v the steps are conditionally independent (anchored observations), so the
 objective is an exact marginal likelihood of (u, beta), deterministic up to mini-batching, and only steps with a
-candidate carry information: ~35 k dense steps on DUT instead of 180 k. Its cost: v is estimated as if nobody
-yielded outside Q and is not refined by the fit. ``latent_v=True`` makes v latent per track segment, with an
-``AutoNormal`` local guide on the non-centred increments ``(v0, dv)``: ``v_0 ~ N(0, 2^2 I)`` at each segment
-start, ``dv ~ N(0, sigma_v^2 I)`` (initialised at the smoothed v); ``learn_sigma_v=True`` then also fits sigma_v
-(with v fixed at a *smoothed* path sigma_v would be biased low, so it is not offered there).
+candidate carry information: ~25 k dense steps on DUT instead of 160 k; (3) measured: it recovers simulated
+truths better than the latent-v option below. Its cost: v is estimated as if nobody yielded outside Q and is not
+refined by the fit (with the true v instead, P(continue) errors drop by ~1/4 on simulated scenes).
+``latent_v=True`` makes v latent with an ``AutoNormal`` local guide on the non-centred increments ``(v0, dv)``:
+``v_0 ~ N(0, 2^2 I)``, ``dv ~ N(0, sigma_v^2 I)``, initialised at the smoothed v, whole tracks per row by default
+(segments shorter than a yielding stretch let v drop to the yielding speed: with 1.6 s segments f_u came out
+0.2-0.3 too low); ``learn_sigma_v=True`` then also fits sigma_v (with v fixed at a *smoothed* path sigma_v would be
+biased low, so it is not offered there). Measured on simulated scenes it is *worse* than v fixed (f_u 0.05-0.1
+too low at 4-6 m, P(continue) rms ~0.1 against 0.07, sigma_v 2-3x too large when learned): the mean-field guide
+on a random walk is a poor posterior. It is an option, not a recommendation.
+
+``obs_noise="differenced"`` (not the default, which is the model as designed): the anchored likelihood says
+``xhat_{s+1} - xhat_s ~ N(g v dt, sigma_x^2)``, but when both positions carry independent noise the difference has
+variance ``2 sigma_x^2``; with the model's ``sigma_x`` the mixture mistakes position noise for yielding. Using
+``sqrt(2) sigma_x`` in the SVI likelihood halves the P(continue) error on simulated scenes at sigma_x = 1 cm and
+turns a failed recovery into a good one at the paper's 5 cm (the numbers are in the report of this module's
+author; ``tests/test_guides.py`` checks the direction). The predictor's weights use the same anchored model, so
+the change belongs in the model (``docs/design.md``), not only here.
 
 Shapes and speed. Exactly because the steps are conditionally independent given v, time is a vectorised
 ``pyro.plate("steps", L, dim=-2)`` (exact, no ``pyro.markov`` loop) inside ``pyro.plate("segments", N, dim=-1,
@@ -52,23 +65,28 @@ posterior samples; 0: the MAP path). v defaults to the Kalman-smoothed mean of t
 
 Prediction from a guide (``predict_guide``, method ``osp-guide``)
 ================================================================
-Proposal: per window a Gaussian over ``v_0 .. v_29``, ``q(v) = N(mu_b, s^2 Sigma)`` with ``Sigma`` the exact
+Proposal: per window a Gaussian over ``v_0 .. v_29``, ``q(v) = N(mu_b, Sigma)`` with ``Sigma`` the exact
 posterior covariance of the q = 1 (no-yield) model (shared by all windows: same model, same mask) and ``mu_b``
-fitted by SVI (``TraceEnum_ELBO``, r/q enumerated, reparameterised particles, Adam on all windows at once -- the
-loss is a sum of per-window terms, so the fits are independent), starting from the Kalman mean. With
-``guide_steps=0`` it *is* the default sampler's proposal (the Kalman posterior) -- which is the honest baseline
-for the diagnostics. Windows with no geometrically possible candidate in the observed frames have the Kalman
-posterior as exact posterior: they are not fitted (and get equal weights). Weights
-``log p(v) + sum_t log sum_{r,q} p(r, q, xhat_t | v_{t-1}) - log q(v)`` (``step_log_likelihood``, the
-enumerated sum, checked against ``TraceEnum_ELBO``), self-normalised over the K samples; ``Prediction.info`` has
-the ESS counts and the PSIS Pareto-k (``pareto_k``, pyro's ``psis_diagnostic`` recipe vectorised over windows).
-The futures: ``osp_model`` forward (``sample_paths``) from ``xhat_29`` with ``v_28, v_29`` conditioned on the
-samples. Randomness comes from the global torch RNG seeded with ``config.seed`` per call (per chunk), not from
-the keyed bank of ``inference.noise``: results depend on the chunking.
+fitted by SVI (``TraceEnum_ELBO``, r/q enumerated, vectorised reparameterised particles, ClippedAdam with a
+decaying rate, on all windows at once -- the loss is a sum of per-window terms, so the fits are independent),
+starting from the Kalman mean and parameterised in whitened coordinates ``mu_b = m_b + chol(Sigma) eta_b``.
+With ``guide_steps=0`` it *is* the default sampler's proposal (the Kalman posterior): the honest baseline for the
+diagnostics. Fitting per-frame scales as well is an option; measured worse (the ELBO shrinks the proposal and
+the weights get heavier tails), so only the mean is fitted by default. Windows with no geometrically possible
+candidate in the observed frames have the Kalman posterior as exact posterior: they are not fitted (equal
+weights, Pareto-k NaN). Weights ``log p(v) + sum_t log sum_{r,q} p(r, q, xhat_t | v_{t-1}) - log q(v)``
+(``step_log_likelihood``, the enumerated sum, checked against ``TraceEnum_ELBO``), self-normalised over the K
+samples; ``Prediction.info`` has the ESS counts and the PSIS Pareto-k (``pareto_k``, pyro's
+``psis_diagnostic`` recipe vectorised over windows; it needs K >= 50). The futures: ``osp_model`` forward
+(``sample_paths``) from ``xhat_29`` with ``v_28, v_29`` conditioned on the samples (the model's own transition;
+vehicles ``config.vehicles`` as in ``importance.py``). Randomness comes from the global torch RNG seeded with
+``config.seed`` per call (per chunk), not from the keyed bank of ``inference.noise``: results depend on the
+chunking. Cost: ~100 SVI steps per chunk of windows; several times slower than ``osp``.
 """
 from __future__ import annotations
 
 import contextlib
+import importlib
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -254,7 +272,6 @@ def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_al
     step_mask[pos_in, row] = True
     t_index = torch.full((L, N), -1, dtype=torch.long)
     t_index[pos_in, row] = stp
-    # padded steps of latent-v segments: anchor = obs = last real position (finite; masked anyway)
     loc = lookup[flat_pair]
     keep_pair = loc >= 0
     loc, yp, yv = loc[keep_pair], yp[keep_pair], yv[keep_pair]
@@ -433,19 +450,24 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
             use_all: bool = False, progress: bool = True, latent_v: bool = False, learn_sigma_v: bool = False,
             segment_length: int | None = None, init: str | OSPParams = "neutral", lr_final: float | None = None,
             threads: int | None = 1, max_seconds: float | None = None, data: PreparedData | None = None,
-            lr_local: float = 0.005) -> SVIResult:
+            lr_local: float = 0.005, obs_noise: str = "model") -> SVIResult:
     """Fit u, beta (and with ``latent_v`` + ``learn_sigma_v`` sigma_v) by SVI, r and q enumerated (module doc).
 
     ``params``: fixed settings (sigma_x, dt, l, u_max, grids, priors; default ``OSPParams()``). ``init``:
     ``"neutral"`` (u = 0.5, beta = 0), ``"params"`` or an ``OSPParams``. ``epochs`` passes over the segments in
     mini-batches of ``batch_size`` segments; ClippedAdam with the learning rate decaying geometrically from
-    ``lr`` to ``lr * lr_final`` over the run (``lr_local`` for the locations of the local v guide). ``max_seconds`` stops after the epoch that exceeds it. ``data``:
+    ``lr`` to ``lr * lr_final`` over the run (``lr_local`` for the locations of the local v guide).
+    ``obs_noise``: ``"model"`` (the anchored model's sd ``sigma_x``) or ``"differenced"`` (``sqrt(2) sigma_x``,
+    the actual sd of ``xhat_{s+1} - xhat_s`` around ``g v dt`` when both positions carry independent noise;
+    the written params keep ``sigma_x``) -- see the module docstring for what it changes. ``max_seconds`` stops after the epoch that exceeds it. ``data``:
     a ``prepare_data`` result to reuse.
     """
     from tqdm.auto import tqdm
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if obs_noise not in ("model", "differenced"):
+        raise ValueError(f"obs_noise must be 'model' or 'differenced', got {obs_noise!r}")
     if learn_sigma_v and not latent_v:
         raise ValueError("learn_sigma_v needs latent_v=True (with v fixed at a smoothed path sigma_v is biased low)")
     params = params or OSPParams()
@@ -461,7 +483,8 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
         sd = data.steps
         N = len(sd)
         sigma_v = data.sigma_v
-        model_params = params.replace(sigma_v=sigma_v)
+        noise = math.sqrt(2.0) if obs_noise == "differenced" else 1.0
+        model_params = params.replace(sigma_v=sigma_v, sigma_x=params.sigma_x * noise)
         sample_params = ("u", "beta", "sigma_v") if learn_sigma_v else ("u", "beta")
         v_mode = "increments" if latent_v else "data"
 
@@ -509,7 +532,10 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
         hist, secs = [], []
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
+            t_setup = time.perf_counter()
             guide(subsample=None)                        # set the guide up on the full data (init values are full size)
+            importlib.import_module("torch._dynamo")    # torch.optim imports it on first use: seconds, once per process
+            setup_seconds = time.perf_counter() - t_setup
             bar = tqdm(range(epochs), desc=method, disable=not progress, leave=False)
             for _ in bar:
                 t0 = time.perf_counter()
@@ -536,16 +562,17 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
     record = {
         "method": method, "elbo": hist, "seconds_per_epoch": secs, "epochs": len(hist),
         "final_elbo": final, "n_batches_per_epoch": n_batches, "batch_size": batch_size, "lr": lr,
-        "lr_final": lr * lr_final, "latent_v": latent_v, "learn_sigma_v": learn_sigma_v, "use_all": use_all,
+        "lr_final": lr * lr_final, "obs_noise": obs_noise, "latent_v": latent_v, "learn_sigma_v": learn_sigma_v, "use_all": use_all,
         "init": init if isinstance(init, str) else "params", "seed": seed,
-        "counts": data.counts, "prepare_seconds": round(data.seconds, 3), "seconds": round(seconds, 3),
+        "counts": data.counts, "prepare_seconds": round(data.seconds, 3), "setup_seconds": round(setup_seconds, 3),
+        "seconds": round(seconds, 3),
         "sigma_v_kalman": sigma_v, "sigma_v_std_error": data.smoothed.std_error,
     }
     extra = {
         "method": f"{method} (Pyro SVI, TraceEnum_ELBO with r, q enumerated; "
                   f"{'latent v, AutoNormal local guide' if latent_v else 'v fixed at the Kalman-smoothed estimates'})",
         "counts": data.counts, "epochs": len(hist), "elbo_last": hist[-1] if hist else None, "final_elbo": final,
-        "seconds": round(seconds, 3), "seed": seed, "use_all": use_all, "latent_v": latent_v,
+        "seconds": round(seconds, 3), "seed": seed, "use_all": use_all, "latent_v": latent_v, "obs_noise": obs_noise,
         "data": {"clips": sorted(data.tracks.index["clip"].unique().tolist()), "rows": int(len(table))},
         "sigma_v_source": "SVI" if learn_sigma_v else "Kalman ML (inference.fit.smooth)",
     }
@@ -696,39 +723,70 @@ def _window_vehicles(windows: Windows, mode: str, params: OSPParams) -> tuple[Te
 
 
 def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams, *, steps: int = 100,
-                     lr: float = 0.05, particles: int = 8, scale: float = 1.0) -> Tensor:
-    """Per-window means ``mu`` [B, 2, T] of the guide ``N(mu_b, scale^2 tril tril')`` by SVI (TraceEnum_ELBO,
-    r/q enumerated, vectorised particles), from ``mean`` [B, 2, T]. Returns the fitted ``mu``."""
+                     lr: float = 0.05, particles: int = 4, learn_scale: bool = False,
+                     lr_final: float = 0.1) -> tuple[Tensor, Tensor]:
+    """Fit the per-window Gaussian guide ``v_b ~ N(mu_b, S_b S_b')`` per axis, ``S_b = diag(exp(d_b)) tril``, by
+    SVI (TraceEnum_ELBO: r, q enumerated; vectorised reparameterised particles; ClippedAdam, the learning rate
+    decaying from ``lr`` to ``lr * lr_final``, so that the SGD noise of the final mean is small), from
+    ``mu = mean`` [B, 2, T] and ``d = 0`` (the q = 1 Kalman posterior when ``tril`` is its Cholesky factor). Returns (mu, d) [B, 2, T]."""
+    d0 = torch.zeros_like(mean)
     if steps <= 0 or len(sd) == 0:
-        return mean
+        return mean, d0
     T = mean.shape[-1]
     prior_tril = random_walk_scale_tril(T, params.sigma_v)
 
     def model():
         svi_model(sd, params, sample_params=(), v_mode="joint", prior_scale_tril=prior_tril)
 
-    def guide():
-        mu = pyro.param("osp_guide_mu", mean.clone())
-        with pyro.plate("segments", len(sd), dim=-1):
-            pyro.sample("v", dist.MultivariateNormal(mu, scale_tril=scale * tril).to_event(1))
+    # The mean is parameterised in whitened coordinates, mu = mean + tril eta: Adam's per-coordinate steps are
+    # then in units of posterior sd along the Kalman factor (steps on mu itself would zig-zag the random walk).
+    def shift(eta):
+        return (tril @ eta.unsqueeze(-1)).squeeze(-1)
 
+    def guide():
+        eta = pyro.param("osp_guide_eta", d0.clone())
+        d = pyro.param("osp_guide_log_scale", d0.clone()) if learn_scale else d0
+        with pyro.plate("segments", len(sd), dim=-1):
+            pyro.sample("v", dist.MultivariateNormal(mean + shift(eta), scale_tril=d.exp().unsqueeze(-1) * tril)
+                        .to_event(1))
+
+    names = ("osp_guide_eta", "osp_guide_log_scale")
     store = pyro.get_param_store()
-    if "osp_guide_mu" in store:
-        del store["osp_guide_mu"]
-    svi = SVI(model, guide, pyro.optim.Adam({"lr": lr}),
-              TraceEnum_ELBO(num_particles=particles, vectorize_particles=True, max_plate_nesting=2))
+    for name in names:
+        if name in store:
+            del store[name]
+    optim = pyro.optim.ClippedAdam({"lr": lr, "lrd": lr_final ** (1.0 / steps), "clip_norm": 1e3})
+    svi = SVI(model, guide, optim, TraceEnum_ELBO(num_particles=particles, vectorize_particles=True,
+                                                  max_plate_nesting=2))
     for _ in range(steps):
         svi.step()
-    mu = pyro.param("osp_guide_mu").detach().clone()
-    del store["osp_guide_mu"]
-    return mu
+    mu = mean + shift(pyro.param("osp_guide_eta").detach())
+    d = pyro.param("osp_guide_log_scale").detach().clone() if learn_scale else d0
+    for name in names:
+        if name in store:
+            del store[name]
+    return mu, d
+
+
+def _compact_vehicles(sd: StepData, keep: Tensor) -> StepData:
+    """Keep per row only the vehicles with ``keep`` [N, V] (moved to the first slots): fewer enumerated values."""
+    order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)                # kept vehicles first
+    V = max(1, int(keep.sum(-1).max()))
+    order = order[:, :V]                                                              # [N, V']
+    kept = torch.gather(keep, 1, order)                                               # [N, V']
+    idx = order[None].expand(sd.length, -1, -1)                                       # [L, N, V']
+    take = lambda a: torch.gather(a, 2, idx.unsqueeze(-1).expand(-1, -1, -1, 2))     # noqa: E731
+    return replace(sd, veh_pos=take(sd.veh_pos), veh_vel=take(sd.veh_vel),
+                   veh_mask=torch.gather(sd.veh_mask, 2, idx) & kept[None])
 
 
 def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """Importance sampling with a per-window SVI-fitted Gaussian guide over v as the proposal (module doc).
 
     Options (``config.options``): ``guide_steps`` (100; 0 = the Kalman posterior itself), ``guide_lr`` (0.05),
-    ``guide_particles`` (8), ``guide_scale`` (1.0: the proposal covariance is ``scale^2`` x the q = 1 posterior's),
+    ``guide_particles`` (4), ``guide_learn_scale`` (False; True also fits per-window, per-axis, per-frame log
+    scales of the Kalman factor -- measured worse: the ELBO shrinks the proposal, heavier weight tails),
+    ``guide_scale`` (1.0: a final inflation of the proposal's factor),
     ``collapse_fraction`` (0.05).
     """
     if params is None:
@@ -736,7 +794,8 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     opt = config.options
     K = config.n_samples
     steps, lr = int(opt.get("guide_steps", 100)), float(opt.get("guide_lr", 0.05))
-    particles, scale = int(opt.get("guide_particles", 8)), float(opt.get("guide_scale", 1.0))
+    particles, scale = int(opt.get("guide_particles", 4)), float(opt.get("guide_scale", 1.0))
+    learn_scale = bool(opt.get("guide_learn_scale", False))
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
     veh, vmask = _window_vehicles(windows, config.vehicles, params)
@@ -752,18 +811,19 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
                            sd_all.veh_pos, sd_all.veh_vel, min_speed=params.min_vehicle_speed)
         geo = sd_all.veh_mask & fr.has_heading & (fr.x_par >= -params.l) & (fr.x_perp.abs() <= params.u_max)
         active = geo.any(-1).any(0).nonzero().squeeze(-1)                   # [A]
-        mu = mean.clone()
+        mu, logd = mean.clone(), torch.zeros_like(mean)
+        sd = _compact_vehicles(sd_all.select(active), geo.any(0)[active]) if len(active) else None
         if len(active):
-            sd = sd_all.select(active)
-            mu[active] = fit_window_guide(sd, mean[active], tril, params, steps=steps, lr=lr, particles=particles,
-                                          scale=scale)
+            mu[active], logd[active] = fit_window_guide(sd, mean[active], tril, params, steps=steps, lr=lr,
+                                                        particles=particles, learn_scale=learn_scale)
         t_fit = time.perf_counter() - t0
         with torch.no_grad():
-            z = torch.randn(K, B, 2, T, dtype=DTYPE)
-            v = mu + scale * (z @ tril.T)                                   # [K, B, 2, T]
+            S = (logd.exp().unsqueeze(-1) * tril) * scale                   # [B, 2, T, T] proposal factors
+            z = torch.randn(K, B, 2, T, 1, dtype=DTYPE)
+            v = mu + (S @ z).squeeze(-1)                                    # [K, B, 2, T]
             log_w = torch.zeros(K, B, dtype=DTYPE)
             if len(active):
-                q = dist.MultivariateNormal(mu[active], scale_tril=scale * tril)
+                q = dist.MultivariateNormal(mu[active], scale_tril=S[active])
                 prior = dist.MultivariateNormal(torch.zeros(T, dtype=DTYPE),
                                                 scale_tril=random_walk_scale_tril(T, params.sigma_v))
                 va = v[:, active]                                           # [K, A, 2, T]
@@ -814,6 +874,7 @@ def bench(args) -> dict:
     return {
         "seconds": round(t_load + rec["seconds"], 3), "fit_seconds": rec["seconds"],
         "load_seconds": round(t_load, 3), "prepare_seconds": rec["prepare_seconds"],
+        "setup_seconds": rec["setup_seconds"], "epoch_seconds_total": round(float(np.sum(spe)), 3),
         "epochs": rec["epochs"], "seconds_per_epoch": round(float(np.median(spe)), 4),
         "seconds_per_epoch_mean": round(float(np.mean(spe)), 4), "batches_per_epoch": rec["n_batches_per_epoch"],
         "batch_size_segments": rec["batch_size"], "segment_length": c["segment_length"],

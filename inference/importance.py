@@ -97,7 +97,12 @@ default, or ``"float64"``), ``out_dtype`` (samples, ``"float32"`` default:
 coordinates are within 100 m, so 1e-5 m resolution), ``kernel``
 (``"fast"`` | ``"reference"``), ``chunk_size`` (pedestrian-windows per
 internal chunk, 4096), ``collapse_fraction`` (0.05), ``l`` (candidate
-half-length, default ``params.l``).
+half-length, default ``params.l``), ``velocity_spread`` (1.0 = the model's
+posterior predictive, the default; 0.0 = a named refinement that plugs in the
+posterior-mean desired velocity and keeps it constant forward, so the samples
+carry the uncertainty of the attention / yield decisions only: sharper, so it
+scores better on E[d] and RMSE, which reward sharpness, and worse on the
+Scott's-rule NLL; values in between scale every velocity normal).
 """
 from __future__ import annotations
 
@@ -108,7 +113,7 @@ from functools import lru_cache
 
 import torch
 from torch import Tensor
-from torch.nn.functional import grid_sample, logsigmoid, softplus
+from torch.nn.functional import grid_sample, logsigmoid
 
 from osp_pyro.data import Windows
 from osp_pyro.functions import influence
@@ -203,8 +208,11 @@ def _kalman_pieces(n_obs: int, obs_sd: float, sigma_v: float, first: int = 0) ->
 
 @lru_cache(maxsize=8)
 def _bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
-          first: int = 0) -> _Bank:
+          first: int = 0, velocity_spread: float = 1.0) -> _Bank:
     bank = NoiseBank.create(seed, n_obs + n_pred, 2)
+    if velocity_spread != 1.0:
+        # Scale every velocity normal (proposal deviations and forward innovations); 0 = plug-in velocity.
+        bank = NoiseBank(bank.normal * velocity_spread, bank.uniform)
     S, J, cond = _kalman_pieces(n_obs, obs_sd, sigma_v, first)
     z = bank.normal[:, :n_obs]                                       # proposal normals
     dev = torch.empty_like(z)
@@ -764,8 +772,11 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     kernel = str(config.options.get("kernel", "fast"))
     if kernel not in ("fast", "reference"):
         raise ValueError(f"options['kernel'] must be 'fast' or 'reference', got {kernel!r}")
+    spread = float(config.options.get("velocity_spread", 1.0))
+    if not 0.0 <= spread <= 1.0:
+        raise ValueError(f"options['velocity_spread'] must lie in [0, 1], got {spread}")
     bank = _bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(params.sigma_x / params.dt),
-                 float(params.dt), dtype)
+                 float(params.dt), dtype, velocity_spread=spread)
     u = torch.tensor(params.u, dtype=dtype)
     l = float(config.options.get("l", params.l))
     return _Ctx(params, l, dtype, out_dtype, kernel, _Risk.of(params, dtype), u, bank, config.n_samples)

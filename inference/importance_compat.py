@@ -75,7 +75,7 @@ from osp_pyro.data import Windows
 from osp_pyro.functions import influence
 from osp_pyro.params import OSPParams
 from .baselines import constant_velocity
-from .importance import _DTYPES, _Ctx, _Risk, _Vehicles, _bank, _forward, _reference_mixture, _slots
+from .importance import _DTYPES, _Ctx, _Risk, _Vehicles, _bank, _forward, _slots
 from .noise import window_keys
 from .predict import Prediction, PredictConfig
 

@@ -29,7 +29,6 @@ What each figure shows
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 from functools import cached_property

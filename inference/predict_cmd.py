@@ -43,7 +43,7 @@ def long_table(windows, pred) -> pd.DataFrame:
     rep_b = lambda a: np.repeat(np.asarray(a), K * S)
     step = np.tile(np.arange(1, S + 1), B * K)
     start = windows.index["start_frame"].to_numpy()
-    xy = pred.samples.to(torch.float64).reshape(n, 2).numpy()
+    xy = pred.samples.reshape(n, 2).numpy()            # the sampler's dtype (float32 by default)
     return pd.DataFrame({
         "clip": rep_b(windows.index["clip"].to_numpy()),
         "start_frame": rep_b(start),
@@ -60,29 +60,42 @@ def long_table(windows, pred) -> pd.DataFrame:
 
 
 class _Writer:
-    """Append chunks to a CSV or a Parquet file."""
+    """Append chunks to a CSV or a Parquet file (pyarrow's writers when available: pandas' CSV writer
+    is ~30x slower on these tables)."""
 
     def __init__(self, path: Path):
-        self.path, self.first, self.pq = path, True, None
+        self.path, self.first, self.writer = path, True, None
         if path.suffix not in (".csv", ".parquet"):
             raise ValueError(f"--out must end in .csv or .parquet, got {path}")
         path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            import pyarrow  # noqa: F401
+            self.arrow = True
+        except ImportError:
+            if path.suffix == ".parquet":
+                raise ValueError("writing Parquet needs pyarrow (pip install osp-pyro[parquet])") from None
+            self.arrow = False
 
     def write(self, df: pd.DataFrame) -> None:
-        if self.path.suffix == ".csv":
+        if not self.arrow:
             df.to_csv(self.path, mode="w" if self.first else "a", header=self.first, index=False, float_format="%.7g")
-        else:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
-            table = pa.Table.from_pandas(df, preserve_index=False)
-            if self.pq is None:
-                self.pq = pq.ParquetWriter(self.path, table.schema)
-            self.pq.write_table(table)
+            self.first = False
+            return
+        import pyarrow as pa
+        table = pa.Table.from_pandas(df, preserve_index=False)
+        if self.writer is None:
+            if self.path.suffix == ".csv":
+                import pyarrow.csv as pacsv
+                self.writer = pacsv.CSVWriter(str(self.path), table.schema)
+            else:
+                import pyarrow.parquet as pq
+                self.writer = pq.ParquetWriter(str(self.path), table.schema)
+        self.writer.write_table(table)
         self.first = False
 
     def close(self) -> None:
-        if self.pq is not None:
-            self.pq.close()
+        if self.writer is not None:
+            self.writer.close()
 
 
 def cmd_predict(args) -> None:
@@ -121,4 +134,4 @@ def cmd_predict(args) -> None:
         writer.close()
     print(f"predicted {len(windows)} pedestrian-windows of {source} "
           f"({cfg.n_samples if needs_params else 1} samples x {windows.n_pred} steps each)")
-    print(f"wrote {n_rows} rows to {out}")
+    print(f"wrote {n_rows} rows to {out.resolve()}")

@@ -44,7 +44,7 @@ from .params import OSPParams
 
 __all__ = ["background_extent", "background_path", "hdr_pvalues", "kde_grid", "load_background",
            "plot_calibration", "plot_decisions", "plot_ess", "plot_influence", "plot_prediction", "plot_risk",
-           "read_ratio"]
+           "read_ratio", "risk_grid", "scott_bandwidth"]
 
 VEHICLE_LENGTH = 4.2      # m, DUT median (README Sec. 1.4), for drawing only
 VEHICLE_WIDTH = 1.7       # m

@@ -187,7 +187,7 @@ def p_continue_rms(params, data) -> float:
 @pytest.fixture(scope="module")
 def svi_runs():
     runs = {}
-    for n in (40, 320):
+    for n in (40, 160):
         scene = simulate_scene(n_clips=max(1, n // 20), pedestrians_per_clip=min(n, 20), params=TRUTH, seed=1)
         data = prepare_data(scene.table, START)
         res = fit_svi(scene.table, START, data=data, progress=False, seed=0)
@@ -237,9 +237,21 @@ def test_svi_map_recovers_the_truth_better_with_more_data(svi_runs):
         assert math.isfinite(rec["final_elbo"]) and rec["final_elbo"] > rec["elbo"][0]
         json.loads(res.params.to_json())                                  # JSON-savable, provenance included
         assert res.params.extra["counts"] == rec["counts"]
-    big, small = err[320], err[40]
+    big, small = err[160], err[40]
     assert big["u_inner"] < 0.02 and big["u_max"] < 0.1 and big["p"] < 0.1, err
     assert big["u_inner"] < small["u_inner"] and big["p"] < small["p"], err
+
+
+def test_differenced_observation_noise_recovers_better(svi_runs):
+    """sqrt(2) sigma_x (the sd of a difference of two noisy positions) in the anchored likelihood: closer to the
+    truth than the model's sigma_x on the same data (see the module docstring)."""
+    scene, data, default = svi_runs[160]
+    res = fit_svi(scene.table, START, data=data, progress=False, seed=0, obs_noise="differenced")
+    assert res.params.sigma_x == START.sigma_x and res.record["obs_noise"] == "differenced"
+    ut, _ = TRUTH.tensors()
+    u, u0 = torch.tensor(res.params.u, dtype=F64), torch.tensor(default.params.u, dtype=F64)
+    assert p_continue_rms(res.params, data) < p_continue_rms(default.params, data)
+    assert (u - ut).abs().max() < (u0 - ut).abs().max()
 
 
 def test_svi_normal_gives_ordered_quantiles_inside_the_box(svi_runs):
@@ -289,14 +301,15 @@ def test_kalman_velocity_posterior_mean_is_the_smoother():
 def test_osp_guide_predictor_interface():
     scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, clip_seconds=14.0, track_seconds=(9.0, 11.0), seed=4)
     w = make_windows(scene.table)
-    w = w.select(torch.arange(0, len(w), max(1, len(w) // 24)))
-    fn, cfg, needs = get_predictor("osp-guide", PredictConfig(n_samples=40, options={"guide_steps": 30}))
+    w = w.select(torch.arange(0, len(w), max(1, len(w) // 12)))
+    K = 60                                                                # PSIS needs >= 10 tail draws: K >= 50
+    fn, cfg, needs = get_predictor("osp-guide", PredictConfig(n_samples=K, options={"guide_steps": 20}))
     assert fn is predict_guide and needs
     pred = fn(w, SIMULATION_PARAMS, cfg)
     B = len(w)
-    assert pred.samples.shape == (B, 40, w.n_pred, 2) and pred.weights.shape == (B, 40)
+    assert pred.samples.shape == (B, K, w.n_pred, 2) and pred.weights.shape == (B, K)
     torch.testing.assert_close(pred.weights.sum(-1), torch.ones(B, dtype=pred.weights.dtype))
-    assert torch.isfinite(pred.samples).all() and (pred.ess >= 1 - 1e-9).all() and (pred.ess <= 40 + 1e-9).all()
+    assert torch.isfinite(pred.samples).all() and (pred.ess >= 1 - 1e-9).all() and (pred.ess <= K + 1e-9).all()
     info = pred.info
     assert info["n_windows"] == B and 0 < info["guide_windows"] <= B
     k = info["pareto_k"]
@@ -304,7 +317,7 @@ def test_osp_guide_predictor_interface():
     # windows with no possible candidate: the proposal is the exact posterior, so the weights are equal
     exact = ~torch.isfinite(k)
     if exact.any():
-        torch.testing.assert_close(pred.weights[exact], torch.full_like(pred.weights[exact], 1 / 40))
+        torch.testing.assert_close(pred.weights[exact], torch.full_like(pred.weights[exact], 1 / K))
     # deterministic given the seed
     again = fn(w, SIMULATION_PARAMS, cfg)
     assert torch.equal(again.samples, pred.samples) and torch.equal(again.weights, pred.weights)

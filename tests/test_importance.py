@@ -11,7 +11,6 @@
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pandas as pd
@@ -284,10 +283,12 @@ def test_paper_compat_near_reference(dut, ind):
 
 @pytest.mark.slow
 def test_paper_compat_reproduces_table1(dut, ind):
-    rows = _compat_summary(dut, ind)
-    for j, r in enumerate(rows):
-        assert abs(r["ed"] - TABLE1_OSP["ed"][j]) <= 0.03, rows
-        assert abs(r["rmse"] - TABLE1_OSP["rmse"][j]) <= 0.03, rows
+    """``osp-pyro evaluate --method osp --params anderson2020-ind --paper-compat`` vs Table I (chunked)."""
+    from inference.evaluate import evaluate
+    df = evaluate(dut, ["osp"], ind, PredictConfig(paper_compat=True), progress=False)
+    for j, r in enumerate(df.itertuples()):
+        assert abs(r.ed - TABLE1_OSP["ed"][j]) <= 0.03, df
+        assert abs(r.rmse - TABLE1_OSP["rmse"][j]) <= 0.03, df
 
 
 def test_predict_long_table(tmp_path, ind):

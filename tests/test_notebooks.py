@@ -6,7 +6,6 @@ Jupyter does). The stored notebooks carry no outputs.
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
