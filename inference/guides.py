@@ -181,7 +181,7 @@ class PreparedData:
 
 
 def _rank_within(key: Tensor) -> tuple[Tensor, Tensor]:
-    """(order, rank): ``order`` sorts ``key`` stably; ``rank[i]`` = position of element ``order[i]`` among equal keys."""
+    """(order, rank): ``order`` sorts ``key`` stably; ``rank[i]``: position of ``key[order[i]]`` among equal keys."""
     order = torch.argsort(key, stable=True)
     ks = key[order]
     if len(ks) == 0:
@@ -459,8 +459,8 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
     ``lr`` to ``lr * lr_final`` over the run (``lr_local`` for the locations of the local v guide).
     ``obs_noise``: ``"model"`` (the anchored model's sd ``sigma_x``) or ``"differenced"`` (``sqrt(2) sigma_x``,
     the actual sd of ``xhat_{s+1} - xhat_s`` around ``g v dt`` when both positions carry independent noise;
-    the written params keep ``sigma_x``) -- see the module docstring for what it changes. ``max_seconds`` stops after the epoch that exceeds it. ``data``:
-    a ``prepare_data`` result to reuse.
+    the written params keep ``sigma_x``) -- see the module docstring for what it changes. ``max_seconds`` stops
+    after the epoch that exceeds it. ``data``: a ``prepare_data`` result to reuse. Clears Pyro's param store.
     """
     from tqdm.auto import tqdm
 
@@ -562,7 +562,8 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
     record = {
         "method": method, "elbo": hist, "seconds_per_epoch": secs, "epochs": len(hist),
         "final_elbo": final, "n_batches_per_epoch": n_batches, "batch_size": batch_size, "lr": lr,
-        "lr_final": lr * lr_final, "obs_noise": obs_noise, "latent_v": latent_v, "learn_sigma_v": learn_sigma_v, "use_all": use_all,
+        "lr_final": lr * lr_final, "obs_noise": obs_noise, "latent_v": latent_v, "learn_sigma_v": learn_sigma_v,
+        "use_all": use_all,
         "init": init if isinstance(init, str) else "params", "seed": seed,
         "counts": data.counts, "prepare_seconds": round(data.seconds, 3), "setup_seconds": round(setup_seconds, 3),
         "seconds": round(seconds, 3),
@@ -602,7 +603,8 @@ class Marginals(tuple):
         return self[1]
 
 
-def kalman_velocity_posterior(observed: Tensor, params: OSPParams, prior_vel_sd: float = V0_SCALE) -> tuple[Tensor, Tensor]:
+def kalman_velocity_posterior(observed: Tensor, params: OSPParams,
+                              prior_vel_sd: float = V0_SCALE) -> tuple[Tensor, Tensor]:
     """Exact posterior of v_0..v_{T-1} in the q = 1 model (``kalman.velocity_model``: y_t = (xhat_{t+1} - xhat_t)/dt
     observes v_t with sd sigma_x / dt, t < T-1): (mean [B, T, 2], per-axis covariance [T, T], shared)."""
     obs = observed.to(DTYPE)
@@ -728,7 +730,8 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
     """Fit the per-window Gaussian guide ``v_b ~ N(mu_b, S_b S_b')`` per axis, ``S_b = diag(exp(d_b)) tril``, by
     SVI (TraceEnum_ELBO: r, q enumerated; vectorised reparameterised particles; ClippedAdam, the learning rate
     decaying from ``lr`` to ``lr * lr_final``, so that the SGD noise of the final mean is small), from
-    ``mu = mean`` [B, 2, T] and ``d = 0`` (the q = 1 Kalman posterior when ``tril`` is its Cholesky factor). Returns (mu, d) [B, 2, T]."""
+    ``mu = mean`` [B, 2, T] and ``d = 0`` (the q = 1 Kalman posterior when ``tril`` is its Cholesky factor).
+    Returns (mu, d) [B, 2, T]."""
     d0 = torch.zeros_like(mean)
     if steps <= 0 or len(sd) == 0:
         return mean, d0

@@ -293,9 +293,9 @@ def test_kalman_velocity_posterior_mean_is_the_smoother():
     H = torch.eye(w.n_obs, dtype=F64)[:-1]
     R = (SIMULATION_PARAMS.sigma_x / SIMULATION_PARAMS.dt) ** 2
     y = (w.observed[:, 1:] - w.observed[:, :-1]).to(F64) / SIMULATION_PARAMS.dt             # [B, T-1, 2]
-    dense = torch.einsum("ij,bjc->bic", C @ H.T @ torch.linalg.inv(H @ C @ H.T + R * torch.eye(w.n_obs - 1, dtype=F64)), y)
-    torch.testing.assert_close(mean, dense, atol=1e-8, rtol=0)
-    torch.testing.assert_close(cov, C - C @ H.T @ torch.linalg.inv(H @ C @ H.T + R * torch.eye(w.n_obs - 1, dtype=F64)) @ H @ C)
+    gain = C @ H.T @ torch.linalg.inv(H @ C @ H.T + R * torch.eye(w.n_obs - 1, dtype=F64))     # [T, T-1]
+    torch.testing.assert_close(mean, torch.einsum("ij,bjc->bic", gain, y), atol=1e-8, rtol=0)
+    torch.testing.assert_close(cov, C - gain @ H @ C)
 
 
 def test_osp_guide_predictor_interface():
