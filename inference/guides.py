@@ -104,7 +104,7 @@ from torch import Tensor
 from torch.nn.functional import logsigmoid
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import candidates, extrapolate_vehicles, vehicle_frame, vehicle_velocities
+from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
 from osp_pyro.interaction import interaction
 from osp_pyro.model import (V0_SCALE, attention_logits, continue_logits, default_priors, osp_model, sample_paths,
                             velocity_data, velocity_factors)
@@ -712,16 +712,11 @@ def pareto_k(log_weights: Tensor) -> Tensor:
     return torch.where(valid, k, torch.full_like(k, math.nan))
 
 
-def _window_vehicles(windows: Windows, mode: str, params: OSPParams) -> tuple[Tensor, Tensor]:
-    veh, vmask = windows.vehicle_tracks()
-    veh = veh.to(DTYPE)
-    if mode == "cv":
-        veh = extrapolate_vehicles(veh, windows.n_obs, params.dt)
-    elif mode == "none":
-        vmask = torch.zeros_like(vmask)
-    elif mode != "true":
-        raise ValueError(f"config.vehicles must be 'cv', 'true' or 'none', got {mode!r}")
-    return veh, vmask.bool()
+def _window_vehicles(windows: Windows, mode: str) -> tuple[Tensor, Tensor]:
+    """Per pedestrian-window vehicle positions [B, V, L, 2] and mask [B, V] of a scenario (cv / true / none)."""
+    from .importance import scenario_vehicles
+    pos, _, mask = scenario_vehicles(windows, mode)
+    return pos[windows.scene].to(DTYPE), mask[windows.scene].bool()
 
 
 def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams, *, steps: int = 100,
@@ -801,7 +796,7 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     learn_scale = bool(opt.get("guide_learn_scale", False))
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
-    veh, vmask = _window_vehicles(windows, config.vehicles, params)
+    veh, vmask = _window_vehicles(windows, config.vehicles)
     t0 = time.perf_counter()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(config.seed))
