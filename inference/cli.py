@@ -177,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--quick", action="store_true", help="a small subset, for smoke tests")
+    p.add_argument("--workers", type=int, default=None,
+                   help="bench predict: worker processes (default: one per core)")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -43,12 +43,26 @@ ESS < 5 % of K are counted in ``Prediction.info["collapsed"]``.
 
 Forward
 -------
-From ``x_29 = xhat_29`` and the sampled ``v_29``, 50 free steps: at step
-``t = 30..79`` the mixture at the *simulated* state ``(x_{t-1}, v_{t-1})`` and the
-vehicles at ``t-1`` is sampled (one uniform per step), ``x_t = x_{t-1} + g v_{t-1} dt``,
-``v_t = v_{t-1} + N(0, sigma_v^2 I)``. Vehicles: ``config.vehicles`` ``"cv"``
-(``geometry.extrapolate_vehicles``), ``"true"`` (the AV scenario) or ``"none"``
-(every vehicle masked: a plain random walk).
+From ``x_29 = xhat_29``, 50 free steps: at step ``t = 30..79`` the mixture at the
+*simulated* state ``(x_{t-1}, v_{t-1})`` and the vehicles at ``t-1`` is sampled
+(one uniform per step) and ``x_t = x_{t-1} + g v_{t-1} dt``. The desired velocity
+has two readings (``options["forward"]``):
+
+* ``"posterior-mean"`` (the default): every sample starts from the importance
+  estimate of ``E[v_29 | data]`` and keeps it (no forward innovations); the K
+  samples differ in their attention / yield decisions only and are equally
+  weighted (the observed-window weights went into the velocity). This is the
+  prediction the project recommends: the E[d] / RMSE metrics of the paper reward
+  sharpness, and the random walk's spread at 5 s (``dt sigma_v sqrt(sum s^2)``,
+  0.9 m per axis with the fitted ``sigma_v``) scores worse than its mean on them.
+  Estimate: ``E_q[v_29] + sum_k (w_k - 1/K) dev_k`` (``dev_k`` the proposal's
+  deviations, mean 0), exact when the weights are uniform.
+* ``"sample"``: the model's full posterior predictive, as the paper samples it:
+  sample k continues from its own ``v_29`` with ``v_t = v_{t-1} + N(0, sigma_v^2 I)``
+  and keeps its weight ``w_k``.
+
+Vehicles: ``config.vehicles`` ``"cv"`` (``geometry.extrapolate_vehicles``),
+``"true"`` (the AV scenario) or ``"none"`` (every vehicle masked).
 
 Randomness
 ----------
@@ -97,12 +111,8 @@ default, or ``"float64"``), ``out_dtype`` (samples, ``"float32"`` default:
 coordinates are within 100 m, so 1e-5 m resolution), ``kernel``
 (``"fast"`` | ``"reference"``), ``chunk_size`` (pedestrian-windows per
 internal chunk, 4096), ``collapse_fraction`` (0.05), ``l`` (candidate
-half-length, default ``params.l``), ``velocity_spread`` (1.0 = the model's
-posterior predictive, the default; 0.0 = a named refinement that plugs in the
-posterior-mean desired velocity and keeps it constant forward, so the samples
-carry the uncertainty of the attention / yield decisions only: sharper, so it
-scores better on E[d] and RMSE, which reward sharpness, and worse on the
-Scott's-rule NLL; values in between scale every velocity normal).
+half-length, default ``params.l``), ``forward`` (``"posterior-mean"`` | ``"sample"``, above),
+``workers`` (forked processes sharing the chunks, default 1; results do not depend on it).
 """
 from __future__ import annotations
 
@@ -128,6 +138,7 @@ PRIOR_VEL_SD = 2.0            # v_0 ~ N(0, 2^2 I), design.md
 LOG10_FAR = math.log10(FAR)
 _MARGIN = 1e-3                # m (and m/s): slack on the forward skip bounds against rounding
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+FORWARD_MODES = ("posterior-mean", "sample")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,11 +219,8 @@ def _kalman_pieces(n_obs: int, obs_sd: float, sigma_v: float, first: int = 0) ->
 
 @lru_cache(maxsize=8)
 def _bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
-          first: int = 0, velocity_spread: float = 1.0) -> _Bank:
+          first: int = 0) -> _Bank:
     bank = NoiseBank.create(seed, n_obs + n_pred, 2)
-    if velocity_spread != 1.0:
-        # Scale every velocity normal (proposal deviations and forward innovations); 0 = plug-in velocity.
-        bank = NoiseBank(bank.normal * velocity_spread, bank.uniform)
     S, J, cond = _kalman_pieces(n_obs, obs_sd, sigma_v, first)
     z = bank.normal[:, :n_obs]                                       # proposal normals
     dev = torch.empty_like(z)
@@ -407,7 +415,13 @@ class _Ctx:
     u: Tensor
     bank: _Bank
     n_samples: int
+    random_walk: bool = True      # forward desired velocity: a random walk (True) or held constant
     max_elems: int = 1 << 16      # elements per evaluation block (keeps temporaries in cache)
+
+    @property
+    def sigma_fwd(self) -> float:
+        """Per-step sd of the forward desired-velocity innovations."""
+        return self.params.sigma_v if self.random_walk else 0.0
 
 
 def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Tensor) -> tuple[Tensor, dict]:
@@ -514,7 +528,7 @@ class _Forward:
         # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
         # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
         p, bank = ctx.params, ctx.bank
-        dt, sv = p.dt, p.sigma_v
+        dt, sv = p.dt, ctx.sigma_fwd
         jj = torch.arange(n_pred, dtype=hot)
         vc = self.vc.to(hot)
         cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
@@ -552,7 +566,7 @@ class _Forward:
     def state(self, act: Tensor, j: int):
         """x_{t-1} (relative to x_29) and v_{t-1} of every sample of windows ``act``: four [a, K] tensors."""
         p, bank, K = self.ctx.params, self.ctx.bank, self.K
-        dt, sv = p.dt, p.sigma_v
+        dt, sv = p.dt, self.ctx.sigma_fwd
         key = self.key.index_select(0, act)
         g = lambda a: bank.take(a, j, key, K)
         r = lambda a: a.index_select(0, act)
@@ -725,12 +739,16 @@ def _forward(ctx: _Ctx, origin: Tensor, v29: Tensor, veh: _Vehicles, rows: Tenso
     A[0, :, 0] = A[1, :, 1] = steps
     A[2, :, 0] = A[3, :, 1] = 1.0
     A = A.view(4, 2 * n_pred)
-    coef = torch.cat([v29.reshape(B * K, 2), origin[:, None].expand(B, K, 2).reshape(B * K, 2)], 1).to(odt)
-    sub = max(1, 256 * 100 // K)                      # windows per block: the block stays in cache for the GEMM
-    for a in range(0, B, sub):
-        b = min(B, a + sub)
-        blk = ctx.bank.paths(rows[a:b, 0], K, out=samples[a:b], dtype=odt)
-        blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
+    if ctx.random_walk:
+        coef = torch.cat([v29.reshape(B * K, 2), origin[:, None].expand(B, K, 2).reshape(B * K, 2)], 1).to(odt)
+        sub = max(1, 256 * 100 // K)                  # windows per block: the block stays in cache for the GEMM
+        for a in range(0, B, sub):
+            b = min(B, a + sub)
+            blk = ctx.bank.paths(rows[a:b, 0], K, out=samples[a:b], dtype=odt)
+            blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
+    else:                                             # one free path per window (v_29 shared, no innovations)
+        free = torch.cat([v29[:, 0], origin], 1).to(odt) @ A                  # [B, 2 n_pred]
+        samples.view(B, K, 2 * n_pred).copy_(free[:, None])
     if deltas:
         idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
         stp = torch.cat([d[1] for d in deltas])
@@ -759,11 +777,20 @@ def _predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, c
     logr, st_obs = _observed_log_ratio(ctx, obs, veh, vmean, rows)
     weights = torch.softmax(logr.to(torch.float64), -1)
     ess = 1.0 / (weights * weights).sum(-1)
-    v29 = vmean[:, -1][:, None] + bank.dev[rows, n_obs - 1]        # [B, K, 2] float64
-    samples, st_fwd = _forward(ctx, obs[:, -1], v29, veh, rows, n_obs, windows.n_pred, vmean[:, -1], out)
+    dev = bank.dev[rows, n_obs - 1]                                # [B, K, 2] proposal deviations of v_29
+    if ctx.random_walk:
+        v29, vcenter = vmean[:, -1][:, None] + dev, vmean[:, -1]
+    else:
+        # E[v_29 | data] = E_q[v_29] + sum_k (w_k - 1/K) dev_k: the proposal's mean is exact (E_q[dev] = 0),
+        # so with uniform weights (no candidate observed) the estimate is exact, not a Monte Carlo mean.
+        vcenter = vmean[:, -1] + ((weights - 1.0 / K)[..., None] * dev).sum(1)
+        v29 = vcenter[:, None].expand(B, K, 2)
+    samples, st_fwd = _forward(ctx, obs[:, -1], v29, veh, rows, n_obs, windows.n_pred, vcenter, out)
     frac = float(config.options.get("collapse_fraction", 0.05))
     info = {"collapsed": int((ess < frac * K).sum()), "n_windows": B, **st_obs, **st_fwd}
-    return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info)
+    # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.
+    out_w = weights if ctx.random_walk else torch.full_like(weights, 1.0 / K)
+    return Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=ess, info=info)
 
 
 def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: int) -> _Ctx:
@@ -772,14 +799,84 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     kernel = str(config.options.get("kernel", "fast"))
     if kernel not in ("fast", "reference"):
         raise ValueError(f"options['kernel'] must be 'fast' or 'reference', got {kernel!r}")
-    spread = float(config.options.get("velocity_spread", 1.0))
-    if not 0.0 <= spread <= 1.0:
-        raise ValueError(f"options['velocity_spread'] must lie in [0, 1], got {spread}")
+    forward = str(config.options.get("forward", "posterior-mean"))
+    if forward not in FORWARD_MODES:
+        raise ValueError(f"options['forward'] must be one of {FORWARD_MODES}, got {forward!r}")
     bank = _bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(params.sigma_x / params.dt),
-                 float(params.dt), dtype, velocity_spread=spread)
+                 float(params.dt), dtype)
     u = torch.tensor(params.u, dtype=dtype)
     l = float(config.options.get("l", params.l))
-    return _Ctx(params, l, dtype, out_dtype, kernel, _Risk.of(params, dtype), u, bank, config.n_samples)
+    return _Ctx(params, l, dtype, out_dtype, kernel, _Risk.of(params, dtype), u, bank, config.n_samples,
+                random_walk=(forward == "sample"))
+
+
+def _run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: _Ctx, chunk: int,
+                workers: int = 1, keep: bool = True) -> tuple[Prediction | None, dict]:
+    """Predict ``windows`` chunk by chunk; ``workers`` > 1 forks that many processes, each taking every
+    ``workers``-th chunk (the chunks are independent: keyed noise, no shared state).
+
+    ``keep``: write samples, weights and ESS into one output (shared memory with workers); otherwise every
+    worker reuses a single chunk buffer and only the diagnostics come back (``bench``: a streaming
+    predictor, whose peak memory is not the 2.8 GB of all of DUT's samples).
+    """
+    B, K, n_pred = len(windows), config.n_samples, windows.n_pred
+    starts = list(range(0, B, chunk))
+    if keep:
+        samples = torch.empty(B, K, n_pred, 2, dtype=ctx.out_dtype)
+        weights = torch.empty(B, K, dtype=windows.observed.dtype)
+        ess = torch.empty(B, dtype=torch.float64)
+        if workers > 1:
+            for t in (samples, weights, ess):
+                t.share_memory_()
+
+    def work(rank: int) -> dict:
+        info: dict = {}
+        buf = None if keep else torch.empty(min(chunk, B), K, n_pred, 2, dtype=ctx.out_dtype).fill_(0.0)
+        with torch.inference_mode():
+            for a in starts[rank::workers]:
+                b = min(a + chunk, B)
+                part = windows.select(torch.arange(a, b))
+                pred = _predict_chunk(part, params, config, ctx, out=samples[a:b] if keep else buf)
+                if keep:
+                    weights[a:b], ess[a:b] = pred.weights, pred.ess
+                for k, v in pred.info.items():
+                    info[k] = info.get(k, 0) + v
+        return info
+
+    if workers <= 1:
+        infos = [work(0)]
+    else:
+        infos = _forked(work, workers)
+    info: dict = {}
+    for part in infos:
+        for k, v in part.items():
+            info[k] = info.get(k, 0) + v
+    return (Prediction(samples, weights, ess, None, info) if keep else None), info
+
+
+def _forked(work, workers: int) -> list:
+    """[work(rank) for rank < workers], each in a forked process with one torch thread."""
+    import multiprocessing as mp
+    mpc = mp.get_context("fork")
+    queue = mpc.SimpleQueue()
+
+    def child(rank):
+        torch.set_num_threads(1)
+        try:
+            queue.put((rank, work(rank), None))
+        except BaseException as err:              # report, never hang the parent
+            queue.put((rank, None, repr(err)))
+
+    procs = [mpc.Process(target=child, args=(r,), daemon=True) for r in range(workers)]
+    for pr in procs:
+        pr.start()
+    results = [queue.get() for _ in procs]
+    for pr in procs:
+        pr.join()
+    errors = [e for _, _, e in results if e is not None]
+    if errors:
+        raise RuntimeError(f"prediction worker failed: {errors[0]}")
+    return [r for _, r, _ in sorted(results, key=lambda x: x[0])]
 
 
 def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
@@ -793,17 +890,9 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
         raise ValueError("observed positions must be finite")
     ctx = make_context(params, config, windows.n_obs, windows.n_pred)
     chunk = int(config.options.get("chunk_size", 4096))
-    with torch.inference_mode():
-        parts = [_predict_chunk(c, params, config, ctx) for c in windows.chunks(chunk)] if len(windows) > chunk \
-            else [_predict_chunk(windows, params, config, ctx)]
-    if len(parts) == 1:
-        return parts[0]
-    info = {}
-    for part in parts:
-        for k, v in part.info.items():
-            info[k] = info.get(k, 0) + v
-    return Prediction(torch.cat([p.samples for p in parts]), torch.cat([p.weights for p in parts]),
-                      torch.cat([p.ess for p in parts]), None, info)
+    workers = int(config.options.get("workers", 1))
+    pred, _ = _run_chunks(windows, params, config, ctx, chunk, workers)
+    return pred
 
 
 # ----------------------------------------------------------------------------------------------
@@ -814,15 +903,17 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
 def bench(args) -> dict:
     """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
 
-    Times ``_predict_chunk`` over all windows in chunks (the bank and the Kalman pieces are built once
-    before the clock starts, as a long-running predictor would), writing every chunk's samples into one
-    reused buffer (fresh memory pages cost more than the arithmetic here). ``OSP_BENCH_DTYPE``
-    (float32 | float64) selects the hot-loop dtype. One torch thread unless ``--threads`` is given.
+    Times ``_run_chunks`` over all windows (the bank and the Kalman pieces are built once before the
+    clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
+    reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
+    (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
+    (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
+    (``posterior-mean``, the default, or ``sample``). The clock includes forking the workers.
     """
     import os
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
-    from .bench import peak_rss_mib, set_threads
+    from .bench import children_cpu_seconds, peak_rss_mib, set_threads
     if getattr(args, "threads", None) is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
@@ -831,26 +922,24 @@ def bench(args) -> dict:
         windows = windows.select(torch.arange(0, len(windows), 20))
     params = get_params("anderson2020-ind")
     dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
-    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype})
+    forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
+    workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
+    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
     ctx = make_context(params, config, windows.n_obs, windows.n_pred)
-    chunk = int(os.environ.get("OSP_BENCH_CHUNK", 8192))
-    buf = torch.empty(min(chunk, len(windows)), config.n_samples, windows.n_pred, 2, dtype=ctx.out_dtype)
-    buf.fill_(0.0)                                                       # touch the pages once
-    parts = list(windows.chunks(chunk))
+    chunk = int(os.environ.get("OSP_BENCH_CHUNK", 4096))
     t0 = time.perf_counter()
-    c0 = time.process_time()
-    info: dict = {}
-    with torch.inference_mode():
-        for c in parts:
-            pred = _predict_chunk(c, params, config, ctx, out=buf)
-            for k, v in pred.info.items():
-                info[k] = info.get(k, 0) + v
-            del pred
+    c0 = time.process_time() + children_cpu_seconds()
+    _, info = _run_chunks(windows, params, config, ctx, chunk, workers, keep=False)
     seconds = time.perf_counter() - t0
-    cpu = time.process_time() - c0
+    cpu = time.process_time() + children_cpu_seconds() - c0
     n = len(windows)
+    rss, rss_child = peak_rss_mib(), peak_rss_mib(children=True)
     return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3),
             "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
-            "peak_rss_mib": round(peak_rss_mib(), 1), "n_windows": int(windows.scene.unique().numel()),
-            "n_pedestrian_windows": n, "n_samples": config.n_samples, "threads": threads, "dtype": dtype,
+            # the largest process; the sum bounds the machine's total (forked pages are shared, counted twice)
+            "peak_rss_mib": round(max(rss, rss_child), 1),
+            "peak_rss_sum_mib": round(rss + (workers * rss_child if workers > 1 else 0.0), 1),
+            "n_windows": int(windows.scene.unique().numel()),
+            "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
+            "threads_per_worker": threads, "dtype": dtype, "forward": forward,
             "chunk_size": chunk, **{k: int(v) for k, v in info.items() if k != "n_windows"}}

@@ -70,14 +70,35 @@ BANDWIDTHS = torch.logspace(-2, 1, 64, dtype=torch.float64)
 
 def kde_nll_grid(samples: Tensor, weights: Tensor, truth: Tensor, bandwidths: Tensor = BANDWIDTHS) -> Tensor:
     """-log sum_k w_k N(truth; sample_k, h^2 I_2) for every bandwidth h: [B, T, G] (samples [B, K, T, 2])."""
-    sq = ((samples - truth[:, None]) ** 2).sum(-1)                                # [B, K, T]
-    log_w = weights.clamp_min(1e-300).log()[..., None]                            # [B, K, 1]
-    out = []
-    for h in bandwidths.split(8):                                                 # bounded memory
-        h2 = (h**2).to(sq.dtype)
-        log_k = -sq[..., None] / (2 * h2) - torch.log(2 * math.pi * h2)           # [B, K, T, g]
-        out.append(-torch.logsumexp(log_k + log_w[..., None], dim=1))
-    return torch.cat(out, -1)
+    # The kernel sums run in float32 with the samples last (contiguous reductions): the bulk of evaluation
+    # time. Squared distances are shifted by their minimum and the weights by their maximum in float64 and
+    # added back there, so the result is accurate to ~1e-5 relative (~1e-6 nats on means over windows).
+    sq = ((samples.double() - truth[:, None].double()) ** 2).sum(-1).transpose(1, 2)   # [B, T, K]
+    m = sq.amin(-1, keepdim=True)                                                 # [B, T, 1]
+    rel = (sq - m).float()[:, :, None]                                            # [B, T, 1, K]
+    log_w = weights.double().clamp_min(1e-300).log()
+    w_max = log_w.amax(-1, keepdim=True)                                          # [B, 1]
+    log_w = (log_w - w_max).float()[:, None, None]                                # [B, 1, 1, K]
+    w_max = w_max[:, :, None]                                                     # [B, 1, 1]
+    inv = 1 / (2 * bandwidths**2)                                                 # [G]
+    inv32 = inv.float()[:, None]
+    const = m * inv + torch.log(2 * math.pi * bandwidths**2) - w_max               # [B, T, G]
+    lse = torch.empty(const.shape, dtype=torch.float32)
+    # Blocks of windows small enough (~8 MB temporaries) to be reused by the allocator: fresh pages cost
+    # more than the arithmetic here.
+    step = max(1, (1 << 21) // max(1, rel.shape[1] * len(bandwidths) * rel.shape[-1]))
+    for a in range(0, len(rel), step):
+        # exponents <= 0; clamping them at -87 keeps exp() off float32 denormals (10x slower) and changes
+        # a sum by < K e^-87, negligible (< 1e-8 relative) wherever the sum is > e^-65; other rows are
+        # recomputed exactly below.
+        expo = torch.addcmul(log_w[a:a + step], rel[a:a + step], inv32, value=-1.0)   # [b, T, G, K]
+        torch.sum(expo.clamp_min_(-87.0).exp_(), -1, out=lse[a:a + step])
+    lse = lse.log_().double()
+    bad = lse < -65.0
+    if bad.any():
+        b, t, g = bad.nonzero(as_tuple=True)
+        lse[bad] = torch.logsumexp(log_w[b, 0, 0].double() - rel[b, t, 0].double() * inv[g, None], -1)
+    return (const - lse).to(truth.dtype)
 
 
 def best_bandwidth_nll(nll_grid: Tensor, bandwidths: Tensor = BANDWIDTHS) -> tuple[Tensor, Tensor]:
@@ -138,7 +159,7 @@ def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HOR
     wd = w[..., None]
     mean_pred = (weights[..., None, None] * samples).sum(1)       # [B, T, 2]
     mean_dist = (mean_pred - truth).norm(dim=-1)                  # [B, T]
-    nll = (kde_nll(samples, weights, truth)[:, idx] if samples.shape[1] > 1
+    nll = (kde_nll(samples[:, :, idx], weights, truth[:, idx]) if samples.shape[1] > 1
            else torch.full((len(truth), len(idx)), float("nan"), dtype=truth.dtype))
     return WindowMetrics(
         ed=(wd * dist).sum(1)[:, idx],

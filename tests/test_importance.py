@@ -125,7 +125,8 @@ def test_sampler_matches_exact_posterior(case):
         w = make_scene(WALK_OBS, [VEH_LEFT, VEH_RIGHT])
         n_free = 2
     exact_means, exact_py = brute_force(w, params, n_free=n_free)
-    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "out_dtype": "float64"}))
+    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "out_dtype": "float64",
+                                                                       "forward": "sample"}))
     assert torch.isfinite(pred.weights).all() and abs(float(pred.weights.sum()) - 1) < 1e-9
     ess = float(pred.ess[0])
     assert 50 < ess < K                                                   # the mixture moves the weights
@@ -140,11 +141,45 @@ def test_sampler_matches_exact_posterior(case):
         assert abs(float(p_est - exact_py)) <= 4 * float(p_se) + 1e-6, (p_est, exact_py, p_se)
 
 
+def test_posterior_mean_forward_uses_the_exact_velocity_mean():
+    """forward="posterior-mean": every sample starts from E[v | data] (brute force on the grid, within the
+    Monte Carlo error of the difference estimator) and the samples are equally weighted."""
+    K = 16384
+    params = OSPParams(u=(0.0, 0.2, 0.4, 0.5, 0.8, 0.95, 1.0), beta=_beta(-2.0), sigma_v=1e-7)
+    w = make_scene(SCENE_OBS, [VEH_LEFT])
+    opts = {"dtype": "float64", "out_dtype": "float64"}
+    full = predict_osp(w, params, PredictConfig(n_samples=K, options={**opts, "forward": "sample"}))
+    pm = predict_osp(w, params, PredictConfig(n_samples=K, options=opts))
+    assert torch.equal(pm.weights, torch.full_like(pm.weights, 1 / K))
+    assert torch.allclose(pm.ess, full.ess)                                # the same observed-window weights
+    # A sample that continues at the first free step moves by v dt exactly; yielding (0 <= f_u < 1) moves less.
+    step = pm.samples[0, :, 0] - w.observed[0, -1]
+    v_est = step[step.norm(dim=-1).argmax()] / DT
+    obs = w.observed[0]
+    vel = vehicle_velocities(w.vehicles[0], DT)
+    center = (obs[-1] - obs[0]) / ((obs.shape[0] - 1) * DT)
+    g1 = torch.linspace(-2.5, 2.5, 301, dtype=torch.float64)
+    vg = torch.stack(torch.meshgrid(center[0] + g1, center[1] + g1, indexing="ij"), -1).reshape(-1, 2)
+    logp = -0.5 * (vg**2).sum(-1) / 2.0**2
+    for t in range(1, obs.shape[0]):
+        G = len(vg)
+        log_w, fac = mixture(interaction(obs[t - 1].expand(G, 2), vg, w.vehicles[0][:, t - 1].expand(G, -1, -1),
+                                         vel[:, t - 1].expand(G, -1, -1), w.vehicle_mask[0].expand(G, -1), params))
+        ll = -((obs[t] - obs[t - 1] - fac[..., None] * vg[:, None] * DT) ** 2).sum(-1) / (2 * params.sigma_x**2)
+        logp = logp + torch.logsumexp(log_w + ll, -1)
+    post = torch.softmax(logp, 0)[:, None]
+    exact = (post * vg).sum(0)
+    # Monte Carlo error of the importance estimate: posterior sd / sqrt(ESS) (the control variate only lowers it).
+    se = ((post * (vg - exact) ** 2).sum(0) / pm.ess[0]).sqrt()
+    assert ((v_est - exact).abs() <= 4 * se + 1e-6).all(), (v_est, exact, se)
+
+
 def test_no_candidate_is_the_kalman_posterior():
     """Far from any vehicle every ratio is 1: uniform weights, samples = Kalman predictive."""
     params = OSPParams(sigma_v=1e-7)
     w = make_scene(SCENE_OBS, [((50.0, 40.0), (5.0, 0.0))])
-    pred = predict_osp(w, params, PredictConfig(n_samples=4096, options={"dtype": "float64", "out_dtype": "float64"}))
+    pred = predict_osp(w, params, PredictConfig(n_samples=4096, options={"dtype": "float64", "out_dtype": "float64",
+                                                                          "forward": "sample"}))
     assert torch.allclose(pred.weights, torch.full_like(pred.weights, 1 / 4096))
     assert float(pred.ess[0]) == pytest.approx(4096)
 
@@ -199,7 +234,7 @@ def ind():
 
 
 def test_weights_valid(dut_small, ind):
-    for opts in ({}, {"sampler": "compat"}):
+    for opts in ({}, {"forward": "sample"}, {"sampler": "compat"}):
         pred = predict_osp(dut_small, ind, PredictConfig(options=opts))
         K = pred.weights.shape[1]
         assert pred.samples.shape == (len(dut_small), K, dut_small.n_pred, 2)
@@ -210,11 +245,12 @@ def test_weights_valid(dut_small, ind):
     assert "collapsed" in pred.info
 
 
-def test_reference_kernel_agrees(dut_small, ind):
+@pytest.mark.parametrize("forward", ["posterior-mean", "sample"])
+def test_reference_kernel_agrees(dut_small, ind, forward):
     """The fast path and the interaction()-based path give the same samples and weights."""
     sub = dut_small.select(torch.arange(0, len(dut_small), 3))
-    fast = predict_osp(sub, ind, PredictConfig(options={"dtype": "float64"}))
-    ref = predict_osp(sub, ind, PredictConfig(options={"dtype": "float64", "kernel": "reference"}))
+    fast = predict_osp(sub, ind, PredictConfig(options={"dtype": "float64", "forward": forward}))
+    ref = predict_osp(sub, ind, PredictConfig(options={"dtype": "float64", "kernel": "reference", "forward": forward}))
     assert torch.allclose(fast.weights, ref.weights, atol=1e-9)
     assert torch.allclose(fast.samples, ref.samples, atol=1e-5)
     assert fast.info["fwd_yields"] == ref.info["fwd_yields"] > 0
@@ -231,6 +267,9 @@ def test_deterministic_and_batch_independent(dut_small, ind):
     assert torch.allclose(c.weights, a.weights[perm], atol=1e-6, rtol=0)
     d = predict_osp(dut_small, ind, PredictConfig(seed=4))
     assert not torch.allclose(d.samples, a.samples)
+    e = predict_osp(dut_small, ind, cfg.with_options(chunk_size=64, workers=2))      # forked workers
+    assert torch.allclose(e.samples, a.samples, atol=1e-5, rtol=0)
+    assert torch.allclose(e.weights, a.weights, atol=1e-6, rtol=0) and torch.allclose(e.ess, a.ess)
 
 
 def test_no_vehicles_is_empty_vehicle_set(dut_small, ind):
