@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 
 @pytest.fixture(scope="session")
@@ -35,3 +36,23 @@ def paper_tables() -> dict:
     path = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "paper_tables.json"
     assert path.exists(), f"{path} is missing: the tests compare against the paper's tables"
     return json.loads(path.read_text())
+
+
+@pytest.fixture
+def float64():
+    """float64 throughout a test, without leaking the default dtype into other test modules.
+    Use per module: ``pytestmark = pytest.mark.usefixtures("float64")``."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module of small-tensor tests: intra-op threads only add synchronisation
+    (badly so on a shared 2-core machine). Use: ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

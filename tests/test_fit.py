@@ -27,15 +27,9 @@ from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams
 from osp_pyro.simulate import SIMULATION_PARAMS, simulate_scene
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 f64 = torch.float64
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 # --------------------------------------------------------------------------------------

@@ -17,20 +17,13 @@ from osp_pyro.geometry import (FAR, FLOOR, candidates, extrapolate_vehicles, ris
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.params import OSPParams, get_params
 
+pytestmark = pytest.mark.usefixtures("float64")
+
 F64 = torch.float64
 
 
 def T(x):
     return torch.tensor(x, dtype=F64)
-
-
-@pytest.fixture(autouse=True)
-def float64():
-    """float64 throughout, without leaking the default dtype into other test modules."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(F64)
-    yield
-    torch.set_default_dtype(old)
 
 
 Y0, YV = T([0.0, 0.0]), T([5.0, 0.0])

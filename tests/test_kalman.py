@@ -21,18 +21,10 @@ from inference.kalman import (
     velocity_model,
 )
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 f64 = torch.float64
 DT = 0.1
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The recursions are many small ops; intra-op threads only add contention (a loaded
-    2-core machine made them 10x slower), so run this module single-threaded."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 # --------------------------------------------------------------------------------------

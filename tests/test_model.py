@@ -28,25 +28,10 @@ from osp_pyro.model import osp_model, sample_paths, velocity_data
 from osp_pyro.params import get_params
 from osp_pyro.simulate import SIMULATION_PARAMS, embedded_scene, simulate_scene
 
+pytestmark = pytest.mark.usefixtures("float64", "one_thread")
+
 F64 = torch.float64
 DT = 0.1
-
-
-@pytest.fixture(autouse=True)
-def float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(F64)
-    yield
-    torch.set_default_dtype(old)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Small tensors: intra-op threads only add synchronisation (badly so on a shared machine)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def empty_guide(*args, **kwargs):
