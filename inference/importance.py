@@ -424,6 +424,17 @@ class _Ctx:
         return self.params.sigma_v if self.random_walk else 0.0
 
 
+def _pair_candidates(pr: Tensor, sl: Tensor, rel: Tensor, vel: Tensor, nrm: Tensor, lat: Tensor,
+                     vx: Tensor, vy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The g vehicle slots ``sl`` [P, g] of pair rows ``pr`` [P] (pair-major tables ``rel, vel, nrm`` [., V, 2],
+    ``lat`` [., V]) and R_t's per-sample sign condition (moving toward the vehicle's line, or on it) for
+    velocities ``vx, vy`` [P, K, 1]: (rel [P, g, 2], vehicle velocity [P, g, 2], lateral [P, 1, g], cand [P, K, g])."""
+    take = lambda a: a[pr[:, None], sl]
+    prel, pvel, pnrm, lt = take(rel), take(vel), take(nrm), take(lat)[:, None]
+    vn = vx * pnrm[:, None, :, 0] + vy * pnrm[:, None, :, 1]
+    return prel, pvel, lt, (lt * vn < 0) | (lt == 0)
+
+
 def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Tensor) -> tuple[Tensor, dict]:
     """sum_t log L_t / N_t per window and sample: [B, K] (zeros where no step has a candidate)."""
     B, K = rows.shape
@@ -479,12 +490,8 @@ def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, r
                 z.neg_()
                 lr = _softplus(delta.mul_(cand).add_(z)).sub_(_softplus(z))
             else:
-                take = lambda a: a[pr[:, None], sl]                  # [P, g, ...]
-                prel, pvel, pnrm, plat = take(rel), take(vel), take(nrm), take(lat)
                 vxe, vye = vx[..., None], vy[..., None]              # [P, K, 1]
-                lt = plat[:, None]                                   # [P, 1, g]
-                vn = vxe * pnrm[:, None, :, 0] + vye * pnrm[:, None, :, 1]
-                cand = (lt * vn < 0) | (lt == 0)                     # [P, K, g]
+                prel, pvel, lt, cand = _pair_candidates(pr, sl, rel, vel, nrm, lat, vxe, vye)
                 if ctx.kernel == "reference":
                     v = torch.stack([vx, vy], -1)
                     xs = obs[b, t].to(hot)[:, None].expand(-1, K, -1)

@@ -75,7 +75,7 @@ from osp_pyro.data import Windows
 from osp_pyro.functions import influence
 from osp_pyro.params import OSPParams
 from .baselines import constant_velocity
-from .importance import _DTYPES, _Ctx, _Risk, _Vehicles, _bank, _forward, _slots
+from .importance import _DTYPES, _Ctx, _Risk, _Vehicles, _bank, _forward, _pair_candidates, _slots
 from .noise import window_keys
 from .predict import Prediction, PredictConfig
 
@@ -155,11 +155,7 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
             else:
                 vpk = vs[b, :, t].to(hot)                                       # [P, K, 2]
                 vx, vy = vpk[..., :1].contiguous(), vpk[..., 1:].contiguous()
-            take = lambda a: a[pr[:, None], sl]                                # [P, g, ...]
-            prel, pvel, pnrm, plat = take(rel), take(vel), take(nrm), take(lat)
-            lt = plat[:, None]                                                 # [P, 1, g]
-            vn = vx * pnrm[:, None, :, 0] + vy * pnrm[:, None, :, 1]
-            cand = (lt * vn < 0) | (lt == 0)                                   # [P, K, g]
+            prel, pvel, lt, cand = _pair_candidates(pr, sl, rel, vel, nrm, lat, vx, vy)   # cand [P, K, g]
             if ctx.kernel == "reference":
                 v = torch.cat([vx, vy], -1)
                 xs = obs[b, t].to(hot)[:, None].expand(-1, K, -1)
