@@ -2,15 +2,25 @@
 
 ``cv`` (the paper's): last observed position plus the *mean* of the 29
 observed one-step displacements, per step. ``cv-recent``: the mean of the
-last ``m`` displacements (``config.options["m"]``, default 10; choose it on
-training clips only).
+last ``m`` displacements (``config.options["m"]``, default 10). ``kalman-cv``:
+a Kalman filter of the random-walk velocity model, then its predictive mean.
+
+``tune(method, windows, config)`` is the one place where a baseline's own
+quantity is chosen from data (``TUNED``): cv-recent's ``m`` minimising the
+mean E[d] over 1..5 s (``cv_recent_errors``), kalman-cv's ML ``sigma_v`` on
+the observed frames. Leave-clips-out evaluation calls it per fold with the
+training clips' windows only (``inference.crossval.fold_config``); an option
+given explicitly is never overridden.
 """
 from __future__ import annotations
 
 import torch
 
 from osp_pyro.data import Windows
+from .metrics import HORIZON_STEPS
 from .predict import Prediction, PredictConfig
+
+TUNED = {"cv-recent": "m", "kalman-cv": "sigma_v"}      # method -> the option ``tune`` chooses
 
 
 def constant_velocity(observed: torch.Tensor, n_pred: int, m: int | None = None) -> torch.Tensor:
@@ -41,13 +51,48 @@ def kalman_cv_sigma_v(windows: Windows, sigma_x: float = 0.05) -> float:
     return fit_sigma_v(windows.observed, mask, sigma_x, windows.dt).sigma_v
 
 
+def cv_recent_errors(windows: Windows, chunk_size: int = 8192) -> torch.Tensor:
+    """[n_obs - 1]: cv-recent's mean E[d] over the horizons 1..5 s for m = 1 .. n_obs - 1 (entry m - 1).
+
+    Every m at once: the mean of the last m displacements is a cumulative sum of the reversed
+    displacements. Each pedestrian-window counts once, as in every metric here.
+    """
+    if len(windows) == 0:
+        raise ValueError("cv_recent_errors: no windows to choose m on")
+    h = torch.tensor([s for s in HORIZON_STEPS if s <= windows.n_pred])
+    total = torch.zeros(windows.n_obs - 1, dtype=torch.float64)
+    for c in windows.chunks(chunk_size):
+        obs, fut = c.observed.to(torch.float64), c.future.to(torch.float64)
+        steps = (obs[:, 1:] - obs[:, :-1]).flip(1)                                   # most recent first
+        vel = steps.cumsum(1) / torch.arange(1, steps.shape[1] + 1, dtype=obs.dtype)[:, None]   # [b, M, 2]
+        pred = obs[:, -1, None, None] + h.to(obs.dtype)[None, None, :, None] * vel[:, :, None]  # [b, M, H, 2]
+        total += (pred - fut[:, None, h - 1]).norm(dim=-1).mean(-1).sum(0)
+    return total / len(windows)
+
+
+def tune(method: str, windows: Windows, config: PredictConfig) -> PredictConfig:
+    """``config`` with ``method``'s own quantity (``TUNED``) chosen on ``windows``; unchanged otherwise.
+
+    Callers pass training windows only: cv-recent's criterion uses their future frames.
+    """
+    key = TUNED.get(method)
+    if key is None or key in config.options:
+        return config
+    if len(windows) == 0:
+        raise ValueError(f"tune({method!r}): no training windows")
+    if method == "cv-recent":
+        return config.with_options(m=int(cv_recent_errors(windows).argmin()) + 1)
+    return config.with_options(sigma_v=kalman_cv_sigma_v(windows, float(config.options.get("sigma_x", 0.05))))
+
+
 def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Prediction:
     """Kalman constant velocity: filter (x, v) over the observed window, then predict forward.
 
     The model is OSP's with yielding off (``kalman.position_velocity_model``).
     ``options``: ``sigma_v`` (default: ``params.sigma_v`` if given, else the ML
-    value on the observed frames of these windows; the CLI fits it once on all
-    windows so that it does not depend on the batch), ``sigma_x`` (0.05 m),
+    value on the observed frames of these windows; the CLI fits it once with
+    ``tune``, on all windows or per fold on the training clips, so that it does
+    not depend on the batch), ``sigma_x`` (0.05 m),
     ``samples`` (False: the deterministic predictive mean; True:
     ``config.n_samples`` equally weighted draws of the predictive distribution).
     """

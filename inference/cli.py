@@ -91,17 +91,19 @@ def cmd_evaluate(args) -> None:
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
     subsets = [s.strip() for s in args.subset.split(",")]
-    if "kalman-cv" in methods and "sigma_v" not in options:
-        # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on chunks.
-        from .baselines import kalman_cv_sigma_v
-        options["sigma_v"] = kalman_cv_sigma_v(windows)
-        print(f"kalman-cv: sigma_v = {options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
     if args.params and args.params.startswith("cv:"):
-        # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips.
+        # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips, and the
+        # baselines' own m / sigma_v are chosen per fold on those clips too (crossval.fold_config).
         from .crossval import evaluate_crossval
         df = evaluate_crossval(table, windows, methods, int(args.params[3:]), config, subsets,
                                seed=args.seed, chunk_size=args.chunk_size, progress=not args.no_progress)
     else:
+        if "kalman-cv" in methods and "sigma_v" not in options:
+            # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on
+            # chunks. cv-recent keeps its default m here: choosing m on these windows would use their futures.
+            from .baselines import tune
+            config = tune("kalman-cv", windows, config)
+            print(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
         params = get_params(args.params) if args.params else None
         df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
                       progress=not args.no_progress)

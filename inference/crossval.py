@@ -16,7 +16,9 @@ largest clip.
 tracks of those clips) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
 method per fold on the held-out windows with that fold's parameters (``inference.evaluate.run_method``),
 pools the per-window metrics of all folds back into the original window order and summarises them exactly as
-``inference.evaluate.evaluate`` does (same columns, same subsets).
+``inference.evaluate.evaluate`` does (same columns, same subsets). A baseline's own tuned quantity (cv-recent's
+``m``, kalman-cv's ``sigma_v``: ``inference.baselines.tune``) is chosen per fold on the training clips' windows
+(``fold_config``), printed, and kept in ``DataFrame.attrs["tuned"]``.
 """
 from __future__ import annotations
 
@@ -107,6 +109,19 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
     return out
 
 
+def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig, fold: int | None = None,
+                verbose: bool = True) -> PredictConfig:
+    """``config`` with ``method``'s tuned options chosen on the windows of every clip *not* in ``test_clips``."""
+    from .baselines import TUNED, tune
+    train = windows.select(torch.from_numpy(np.flatnonzero(~windows.index["clip"].isin(list(test_clips)).to_numpy())))
+    cfg = tune(method, train, config)
+    key = TUNED.get(method)
+    if verbose and key is not None:
+        how = "given" if key in config.options else f"tuned on {len(train)} training pedestrian-windows"
+        print(f"{method} fold {fold}: {key} = {cfg.options[key]:.6g} ({how})")
+    return cfg
+
+
 def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4,
                       config: PredictConfig = PredictConfig(), subsets=("all",), *, seed: int = 0,
                       chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
@@ -125,14 +140,16 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
         raise ValueError(f"no cross-validated parameters for clip(s) {missing}")
     # Subsets describe the windows, not the parameters: the fixed geometry settings are the same in every fold.
     masks = {s: subset_mask(windows, s, next(iter(params_by_clip.values()))) for s in subsets}
-    rows = []
+    rows, tuned = [], {}
     for name in methods:
         parts, order, seconds, deterministic = [], [], 0.0, True
-        for test in fold_list:
+        for i, test in enumerate(fold_list):
             idx = np.flatnonzero(np.isin(clip_of, test))
             if len(idx) == 0:
                 continue
-            res = run_method(name, windows.select(torch.from_numpy(idx)), params_by_clip[test[0]], config,
+            cfg = fold_config(name, windows, test, config, i)
+            tuned.setdefault(name, {})[i] = {k: cfg.options[k] for k in cfg.options.keys() - config.options.keys()}
+            res = run_method(name, windows.select(torch.from_numpy(idx)), params_by_clip[test[0]], cfg,
                              chunk_size, progress)
             parts.append(res.metrics)
             order.append(idx)
@@ -148,4 +165,6 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
             m = select_metrics(pooled, mask.nonzero().squeeze(-1))
             for row in summarize(m, dt=windows.dt, deterministic=deterministic):
                 rows.append({"method": name, "subset": subset, **row, "seconds": round(seconds, 3)})
-    return pd.DataFrame(rows, columns=CSV_COLUMNS)
+    df = pd.DataFrame(rows, columns=CSV_COLUMNS)
+    df.attrs["tuned"] = tuned
+    return df
