@@ -2,7 +2,7 @@
 import pandas as pd
 import torch
 
-from inference.subsets import interacting, subset_mask
+from inference.subsets import SUBSETS, interacting, subset_mask
 from osp_pyro.data import Windows
 
 DT = 0.1
@@ -43,6 +43,49 @@ def test_interacting_on_hand_built_scenes():
     assert interacting(w).tolist() == [True, False, False, False, False]
     assert subset_mask(w, "non-interacting").tolist() == [False, True, True, True, True]
     assert subset_mask(w, "all").all()
+
+
+def test_interacting_only_counts_predicted_steps_of_a_moving_vehicle():
+    cases = [
+        # a car overtakes the slowly approaching pedestrian: a candidate (x_par >= -l) until t = 1.7 s, i.e. only
+        # in the observed frames: not interacting
+        ((10.0, 5.0), (0.0, -0.3), (-5.0, 0.0), (10.0, 0.0)),
+        # the same scene with a slower car, still behind the pedestrian's x_par >= -l line until t = 4.25 s,
+        # i.e. into the predicted steps: interacting
+        ((10.0, 5.0), (0.0, -0.3), (-5.0, 0.0), (4.0, 0.0)),
+        # the pedestrian enters the u_max = 6 m band only at frame 75 (the last 4 predicted steps): interacting
+        ((10.0, 13.5), (0.0, -1.0), (-20.0, 0.0), (2.0, 0.0)),
+        # the same walk starting 0.6 m further off ends 0.2 m outside the band: not interacting
+        ((10.0, 14.1), (0.0, -1.0), (-20.0, 0.0), (2.0, 0.0)),
+        # a parked car (speed 0, no heading) right in the pedestrian's path: not interacting
+        ((10.0, 3.0), (0.0, -1.0), (10.0, 0.0), (0.0, 0.0)),
+        # just above min_vehicle_speed (0.6 m/s against 0.5): interacting, where 0.3 m/s is not (above)
+        ((10.0, 3.0), (0.0, -1.0), (-20.0, 0.0), (0.6, 0.0)),
+    ]
+    assert interacting(windows_of(cases)).tolist() == [False, True, True, False, False, True]
+
+
+def test_subsets_partition_the_windows():
+    w = windows_of([((10.0, 3.0), (0.0, -1.0), (-20.0, 0.0), (5.0, 0.0)),
+                    ((10.0, 3.0), (0.0, 1.0), (-20.0, 0.0), (5.0, 0.0)),
+                    ((10.0, 13.5), (0.0, -1.0), (-20.0, 0.0), (2.0, 0.0))])
+    inter, non, every = (subset_mask(w, s) for s in SUBSETS[1:] + SUBSETS[:1])
+    assert inter.any() and non.any()
+    assert torch.equal(inter | non, every) and not (inter & non).any()
+
+
+def test_subset_rows_add_up_on_dut(tt_dut):
+    """The CSV's subset rows: n and E[d] of "all" are the n-weighted sum of the two halves."""
+    from inference.evaluate import evaluate
+    from osp_pyro.data import load, make_windows
+    windows = make_windows(load(tt_dut, "tt"))
+    windows = windows.select(torch.arange(0, len(windows), 10))
+    df = evaluate(windows, ["cv"], subsets=SUBSETS, progress=False).set_index(["subset", "horizon_s"])
+    a, i, o = (df.xs(s) for s in SUBSETS)
+    assert (i["n"] > 0).all() and (o["n"] > 0).all()
+    assert (a["n"] == i["n"] + o["n"]).all() and (a["n"] == len(windows)).all()
+    assert torch.allclose(torch.tensor((a["ed"] * a["n"]).to_numpy()),
+                          torch.tensor((i["ed"] * i["n"] + o["ed"] * o["n"]).to_numpy()), rtol=1e-9)
 
 
 def test_masked_vehicle_never_interacts():
