@@ -1,4 +1,4 @@
-"""Deterministic baselines: the paper's constant velocity and a recent-velocity variant.
+"""The baselines: the paper's constant velocity, a recent-velocity variant and a Kalman constant velocity.
 
 ``cv`` (the paper's): last observed position plus the *mean* of the 29
 observed one-step displacements, per step. ``cv-recent``: the mean of the
