@@ -21,6 +21,8 @@ from inference.predict import PredictConfig, get_predictor
 from osp_pyro.data import load, make_windows
 from osp_pyro.params import OSPParams, get_params
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 @pytest.fixture(scope="module")
 def table(tt_dut):

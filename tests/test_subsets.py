@@ -1,9 +1,12 @@
-"""The interacting / non-interacting subsets on hand-built scenes."""
+"""The interacting / non-interacting subsets on hand-built scenes, and how their CSV rows add up on DUT."""
 import pandas as pd
+import pytest
 import torch
 
 from inference.subsets import SUBSETS, interacting, subset_mask
 from osp_pyro.data import Windows
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 DT = 0.1
 
