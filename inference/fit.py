@@ -115,6 +115,7 @@ from osp_pyro.geometry import candidates, risk_features, vehicle_frame, vehicle_
 from osp_pyro.params import OSPParams
 
 from . import kalman
+from .threads import torch_threads
 
 DTYPE = torch.float64
 MA_SECONDS = 2.0            # moving average of observed velocities for R̂ (paper)
@@ -736,19 +737,6 @@ class FitResult:
     tracks: Tracks | None = None      # the used pedestrians
 
 
-class _Threads:
-    def __init__(self, n: int | None):
-        self.n = n
-
-    def __enter__(self):
-        self.old = torch.get_num_threads()
-        if self.n:
-            torch.set_num_threads(self.n)
-
-    def __exit__(self, *exc):
-        torch.set_num_threads(self.old)
-
-
 def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int = 5, seed: int = 0,
         init: str = "random", tol: float = 1e-9, max_iter: int = 100, clips=None, progress: bool = True,
         smoother: str = "differenced", threads: int | None = 1) -> FitResult:
@@ -767,7 +755,7 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
     params = params or OSPParams()
     t_start = time.perf_counter()
     timings = {}
-    with _Threads(threads):
+    with torch_threads(threads):
         if clips is not None:
             clips = [clips] if isinstance(clips, str) else list(clips)
             missing = sorted(set(clips) - set(table["clip"].unique()))

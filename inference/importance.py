@@ -112,7 +112,8 @@ coordinates are within 100 m, so 1e-5 m resolution), ``kernel``
 (``"fast"`` | ``"reference"``), ``chunk_size`` (pedestrian-windows per
 internal chunk, 4096), ``collapse_fraction`` (0.05), ``l`` (candidate
 half-length, default ``params.l``), ``forward`` (``"posterior-mean"`` | ``"sample"``, above),
-``workers`` (forked processes sharing the chunks, default 1; results do not depend on it).
+``workers`` (forked processes sharing the chunks, default 1; results do not depend on it), ``threads``
+(torch threads per process, default 1: ``inference.threads``).
 """
 from __future__ import annotations
 
@@ -133,6 +134,7 @@ from osp_pyro.params import OSPParams
 from .kalman import kalman_filter, rts_smoother, velocity_model
 from .noise import NoiseBank, window_keys
 from .predict import Prediction, PredictConfig
+from .threads import torch_threads
 
 PRIOR_VEL_SD = 2.0            # v_0 ~ N(0, 2^2 I), design.md
 LOG10_FAR = math.log10(FAR)
@@ -888,18 +890,19 @@ def _forked(work, workers: int) -> list:
 
 def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """Weighted samples [B, K, n_pred, 2] of the OSP posterior predictive (see the module docstring)."""
-    if config.paper_compat or config.options.get("sampler") == "compat":
-        from .importance_compat import predict_osp_compat
-        return predict_osp_compat(windows, params, config)
-    if params is None:
-        raise ValueError("OSP needs parameters")
-    if not torch.isfinite(windows.observed).all():
-        raise ValueError("observed positions must be finite")
-    ctx = make_context(params, config, windows.n_obs, windows.n_pred)
-    chunk = int(config.options.get("chunk_size", 4096))
-    workers = int(config.options.get("workers", 1))
-    pred, _ = _run_chunks(windows, params, config, ctx, chunk, workers)
-    return pred
+    with torch_threads(int(config.options.get("threads", 1))):
+        if config.paper_compat or config.options.get("sampler") == "compat":
+            from .importance_compat import predict_osp_compat
+            return predict_osp_compat(windows, params, config)
+        if params is None:
+            raise ValueError("OSP needs parameters")
+        if not torch.isfinite(windows.observed).all():
+            raise ValueError("observed positions must be finite")
+        ctx = make_context(params, config, windows.n_obs, windows.n_pred)
+        chunk = int(config.options.get("chunk_size", 4096))
+        workers = int(config.options.get("workers", 1))
+        pred, _ = _run_chunks(windows, params, config, ctx, chunk, workers)
+        return pred
 
 
 # ----------------------------------------------------------------------------------------------
