@@ -79,9 +79,13 @@ weights, Pareto-k NaN). Weights ``log p(v) + sum_t log sum_{r,q} p(r, q, xhat_t 
 samples; ``Prediction.info`` has the ESS counts and the PSIS Pareto-k (``pareto_k``, pyro's
 ``psis_diagnostic`` recipe vectorised over windows; it needs K >= 50). The futures: ``osp_model`` forward
 (``sample_paths``) from ``xhat_29`` with ``v_28, v_29`` conditioned on the samples (the model's own transition;
-vehicles ``config.vehicles`` as in ``importance.py``). Randomness comes from the global torch RNG seeded with
-``config.seed`` per call (per chunk), not from the keyed bank of ``inference.noise``: results depend on the
-chunking. Cost: ~100 SVI steps per chunk of windows; several times slower than ``osp``.
+vehicles ``config.vehicles`` as in ``importance.py``). Randomness: only the keyed bank of ``inference.noise``
+(``window_keys``, ``config.seed``), as the default sampler: a window's bank rows give its proposal normals, its
+forward innovations, its forward (r, q) uniforms (inverse CDF inside ``osp_model``'s own transition,
+``_InverseCDF``) and, in rows disjoint from those, the particles of its guide fit (reparameterised by hand). The
+fit's loss is a sum of per-window terms and ClippedAdam acts per coordinate, so a window's result does not
+depend on the batch, the chunking or the order (up to floating-point summation order; tested). Cost: ~100 SVI
+steps per chunk of windows; several times slower than ``osp``.
 """
 from __future__ import annotations
 
@@ -90,6 +94,7 @@ import importlib
 import math
 import time
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 import pandas as pd
@@ -99,6 +104,7 @@ import torch
 from pyro import poutine
 from pyro.infer import SVI, TraceEnum_ELBO, infer_discrete
 from pyro.infer.autoguide import AutoDelta, AutoGuideList, AutoNormal, init_to_value
+from pyro.poutine.messenger import Messenger
 from pyro.ops.indexing import Vindex
 from torch import Tensor
 from torch.nn.functional import logsigmoid
@@ -112,6 +118,7 @@ from osp_pyro.params import OSPParams
 
 from . import kalman
 from .fit import estimate_candidates, exclusions, make_tracks, smooth
+from .noise import NoiseBank, window_keys
 from .predict import Prediction, PredictConfig
 
 DTYPE = torch.float64
@@ -721,17 +728,21 @@ def _window_vehicles(windows: Windows, mode: str) -> tuple[Tensor, Tensor]:
 
 def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams, *, steps: int = 100,
                      lr: float = 0.05, particles: int = 4, learn_scale: bool = False,
-                     lr_final: float = 0.1) -> tuple[Tensor, Tensor]:
+                     lr_final: float = 0.1, noise=None) -> tuple[Tensor, Tensor]:
     """Fit the per-window Gaussian guide ``v_b ~ N(mu_b, S_b S_b')`` per axis, ``S_b = diag(exp(d_b)) tril``, by
     SVI (TraceEnum_ELBO: r, q enumerated; vectorised reparameterised particles; ClippedAdam, the learning rate
     decaying from ``lr`` to ``lr * lr_final``, so that the SGD noise of the final mean is small), from
     ``mu = mean`` [B, 2, T] and ``d = 0`` (the q = 1 Kalman posterior when ``tril`` is its Cholesky factor).
-    Returns (mu, d) [B, 2, T]."""
+    ``noise(step)``: the standard normals of the particles of SVI step ``step``, [particles, B, 2, T] (default:
+    the global torch RNG). Returns (mu, d) [B, 2, T]."""
     d0 = torch.zeros_like(mean)
     if steps <= 0 or len(sd) == 0:
         return mean, d0
     T = mean.shape[-1]
     prior_tril = random_walk_scale_tril(T, params.sigma_v)
+    if noise is None:
+        def noise(_step):
+            return torch.randn(particles, *mean.shape, dtype=mean.dtype)
 
     def model():
         svi_model(sd, params, sample_params=(), v_mode="joint", prior_scale_tril=prior_tril)
@@ -741,12 +752,19 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
     def shift(eta):
         return (tril @ eta.unsqueeze(-1)).squeeze(-1)
 
+    current = {}
+
+    # The particles are reparameterised by hand from the given normals (a Delta carrying the Gaussian's log
+    # density: the same pathwise estimator as an rsample), so that a window's fit depends on its own noise only.
     def guide():
         eta = pyro.param("osp_guide_eta", d0.clone())
         d = pyro.param("osp_guide_log_scale", d0.clone()) if learn_scale else d0
+        loc, scale = mean + shift(eta), d.exp().unsqueeze(-1) * tril                   # [B, 2, T], [B, 2, T, T]
+        z = current["z"].unsqueeze(1)                                                   # [P, 1, B, 2, T]
+        value = loc + (scale @ z.unsqueeze(-1)).squeeze(-1)
+        log_q = dist.MultivariateNormal(loc, scale_tril=scale).log_prob(value).sum(-1)  # [P, 1, B]
         with pyro.plate("segments", len(sd), dim=-1):
-            pyro.sample("v", dist.MultivariateNormal(mean + shift(eta), scale_tril=d.exp().unsqueeze(-1) * tril)
-                        .to_event(1))
+            pyro.sample("v", dist.Delta(value, log_density=log_q, event_dim=2))
 
     names = ("osp_guide_eta", "osp_guide_log_scale")
     store = pyro.get_param_store()
@@ -756,7 +774,8 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
     optim = pyro.optim.ClippedAdam({"lr": lr, "lrd": lr_final ** (1.0 / steps), "clip_norm": 1e3})
     svi = SVI(model, guide, optim, TraceEnum_ELBO(num_particles=particles, vectorize_particles=True,
                                                   max_plate_nesting=2))
-    for _ in range(steps):
+    for step in range(steps):
+        current["z"] = noise(step)
         svi.step()
     mu = mean + shift(pyro.param("osp_guide_eta").detach())
     d = pyro.param("osp_guide_log_scale").detach().clone() if learn_scale else d0
@@ -778,6 +797,36 @@ def _compact_vehicles(sd: StepData, keep: Tensor) -> StepData:
                    veh_mask=torch.gather(sd.veh_mask, 2, idx) & kept[None])
 
 
+class _InverseCDF(Messenger):
+    """Draw the named Categorical / Bernoulli sites by inverse CDF from given uniforms (shaped like the site's
+    batch) instead of the global RNG: keyed noise for the model's own forward transition."""
+
+    def __init__(self, uniforms: dict[str, Tensor]):
+        super().__init__()
+        self.uniforms = uniforms
+
+    def _pyro_sample(self, msg):
+        u = self.uniforms.get(msg["name"])
+        if u is None or msg["is_observed"] or msg["value"] is not None:
+            return
+        fn = msg["fn"]
+        if isinstance(fn, dist.Bernoulli):
+            value = (u < fn.probs).to(fn.probs.dtype)
+        elif isinstance(fn, dist.Categorical):
+            cdf = fn.probs.cumsum(-1)
+            # u scaled by the total: the draw is the first category whose cdf exceeds it, never a zero-mass one
+            value = (cdf <= (u * cdf[..., -1]).unsqueeze(-1)).sum(-1).clamp_max(cdf.shape[-1] - 1)
+        else:
+            raise TypeError(f"_InverseCDF: site {msg['name']} is a {type(fn).__name__}")
+        msg["value"] = value
+        msg["done"] = True
+
+
+@lru_cache(maxsize=4)
+def _noise_bank(seed: int, steps: int) -> NoiseBank:
+    return NoiseBank.create(seed, steps, 2)
+
+
 def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """Importance sampling with a per-window SVI-fitted Gaussian guide over v as the proposal (module doc).
 
@@ -796,48 +845,71 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     learn_scale = bool(opt.get("guide_learn_scale", False))
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
+    n_pred = windows.n_pred
     veh, vmask = _window_vehicles(windows, config.vehicles)
+    # Keyed noise (inference.noise): bank step s holds the draws that enter frame s. Rows key .. key+K-1: the
+    # proposal normals (steps 0..T-1), forward innovations (T..T+n_pred-2) and forward (r, q) uniforms
+    # (T-1..T+n_pred-1); the next steps * particles rows: the guide fit's particles (disjoint from the proposal's
+    # rows within a window, so the proposal's draws are independent of how its mean was fitted).
+    bank = _noise_bank(int(config.seed), T + n_pred)
+    M = bank.normal.shape[0]
+    if K + max(steps, 0) * particles > M:
+        raise ValueError(f"osp-guide: n_samples + guide_steps * guide_particles must be at most {M}")
+    keys = window_keys(windows.index)                                         # [B]
+    rows = bank.rows(keys, K)                                                 # [B, K]
     t0 = time.perf_counter()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(config.seed))
-        kmean, cov = kalman_velocity_posterior(obs, params)                 # [B, T, 2], [T, T]
-        tril = torch.linalg.cholesky(cov)
-        mean = kmean.transpose(1, 2).contiguous()                           # [B, 2, T]
-        sd_all = step_data_from_windows(obs, veh, vmask, params)
-        # windows where some vehicle is a geometrically possible candidate at some observed step
-        fr = vehicle_frame(sd_all.anchor.unsqueeze(-2), torch.zeros_like(sd_all.anchor).unsqueeze(-2),
-                           sd_all.veh_pos, sd_all.veh_vel, min_speed=params.min_vehicle_speed)
-        geo = sd_all.veh_mask & fr.has_heading & (fr.x_par >= -params.l) & (fr.x_perp.abs() <= params.u_max)
-        active = geo.any(-1).any(0).nonzero().squeeze(-1)                   # [A]
-        mu, logd = mean.clone(), torch.zeros_like(mean)
-        sd = _compact_vehicles(sd_all.select(active), geo.any(0)[active]) if len(active) else None
+    kmean, cov = kalman_velocity_posterior(obs, params)                       # [B, T, 2], [T, T]
+    tril = torch.linalg.cholesky(cov)
+    mean = kmean.transpose(1, 2).contiguous()                                 # [B, 2, T]
+    sd_all = step_data_from_windows(obs, veh, vmask, params)
+    # windows where some vehicle is a geometrically possible candidate at some observed step
+    fr = vehicle_frame(sd_all.anchor.unsqueeze(-2), torch.zeros_like(sd_all.anchor).unsqueeze(-2),
+                       sd_all.veh_pos, sd_all.veh_vel, min_speed=params.min_vehicle_speed)
+    geo = sd_all.veh_mask & fr.has_heading & (fr.x_par >= -params.l) & (fr.x_perp.abs() <= params.u_max)
+    active = geo.any(-1).any(0).nonzero().squeeze(-1)                         # [A]
+    mu, logd = mean.clone(), torch.zeros_like(mean)
+    sd = _compact_vehicles(sd_all.select(active), geo.any(0)[active]) if len(active) else None
+    if len(active):
+        fit_rows = (keys[active, None] + K + torch.arange(particles)) % M    # [A, P] rows of SVI step 0
+
+        def fit_noise(step: int) -> Tensor:                                   # [P, A, 2, T]
+            return bank.normal[(fit_rows + step * particles) % M, :T].permute(1, 0, 3, 2)
+
+        mu[active], logd[active] = fit_window_guide(sd, mean[active], tril, params, steps=steps, lr=lr,
+                                                    particles=particles, learn_scale=learn_scale, noise=fit_noise)
+    t_fit = time.perf_counter() - t0
+    with torch.no_grad():
+        S = (logd.exp().unsqueeze(-1) * tril) * scale                         # [B, 2, T, T] proposal factors
+        z = bank.normal[rows, :T].permute(1, 0, 3, 2).unsqueeze(-1)           # [K, B, 2, T, 1]
+        v = mu + (S @ z).squeeze(-1)                                          # [K, B, 2, T]
+        log_w = torch.zeros(K, B, dtype=DTYPE)
         if len(active):
-            mu[active], logd[active] = fit_window_guide(sd, mean[active], tril, params, steps=steps, lr=lr,
-                                                        particles=particles, learn_scale=learn_scale)
-        t_fit = time.perf_counter() - t0
-        with torch.no_grad():
-            S = (logd.exp().unsqueeze(-1) * tril) * scale                   # [B, 2, T, T] proposal factors
-            z = torch.randn(K, B, 2, T, 1, dtype=DTYPE)
-            v = mu + (S @ z).squeeze(-1)                                    # [K, B, 2, T]
-            log_w = torch.zeros(K, B, dtype=DTYPE)
-            if len(active):
-                q = dist.MultivariateNormal(mu[active], scale_tril=S[active])
-                prior = dist.MultivariateNormal(torch.zeros(T, dtype=DTYPE),
-                                                scale_tril=random_walk_scale_tril(T, params.sigma_v))
-                va = v[:, active]                                           # [K, A, 2, T]
-                ll = step_log_likelihood(sd, va.permute(0, 3, 1, 2)[:, :T - 1], params).sum(-2)   # [K, A]
-                log_w[:, active] = ll + prior.log_prob(va).sum(-1) - q.log_prob(va).sum(-1)
-            log_w = log_w.T                                                 # [B, K]
-            weights = torch.softmax(log_w, -1)
-            ess = 1.0 / (weights * weights).sum(-1)
-            k_hat = torch.full((B,), math.nan, dtype=DTYPE)
-            if len(active):
-                k_hat[active] = pareto_k(log_w[active])
-            # futures: osp_model forward from xhat_{T-1}, v_{T-2} and v_{T-1} conditioned on the samples
-            vt = v.transpose(-1, -2)                                        # [K, B, T, 2]
-            paths = sample_paths(obs[:, T - 2:], veh[:, :, T - 2:], vmask, params, n_free=windows.n_pred,
-                                 num_samples=K, data={"v_0": vt[:, :, T - 2], "v_1": vt[:, :, T - 1]})
-        samples = paths.x.transpose(0, 1).to(windows.observed.dtype)       # [B, K, n_pred, 2]
+            q = dist.MultivariateNormal(mu[active], scale_tril=S[active])
+            prior = dist.MultivariateNormal(torch.zeros(T, dtype=DTYPE),
+                                            scale_tril=random_walk_scale_tril(T, params.sigma_v))
+            va = v[:, active]                                                 # [K, A, 2, T]
+            ll = step_log_likelihood(sd, va.permute(0, 3, 1, 2)[:, :T - 1], params).sum(-2)   # [K, A]
+            log_w[:, active] = ll + prior.log_prob(va).sum(-1) - q.log_prob(va).sum(-1)
+        log_w = log_w.T                                                       # [B, K]
+        weights = torch.softmax(log_w, -1)
+        ess = 1.0 / (weights * weights).sum(-1)
+        k_hat = torch.full((B,), math.nan, dtype=DTYPE)
+        if len(active):
+            k_hat[active] = pareto_k(log_w[active])
+        # futures: osp_model forward from xhat_{T-1} (a call with the last two frames observed, so its site t is
+        # frame T-2+t): v_0, v_1 = the sampled v_{T-2}, v_{T-1}, later v by the random walk on the bank's
+        # innovations, (r_t, q_t) by inverse CDF from the bank's uniforms.
+        vt = v.transpose(-1, -2)                                              # [K, B, T, 2]
+        innov = bank.normal[rows, T:T + n_pred - 1].transpose(0, 1)           # [K, B, n_pred - 1, 2]
+        v_free = vt[:, :, T - 1:T] + params.sigma_v * innov.cumsum(-2)
+        u = bank.uniform[rows, T - 1:T + n_pred].transpose(0, 1)              # [K, B, n_pred + 1, 2]
+        draws = {}
+        for t in range(1, n_pred + 2):
+            draws[f"r_{t}"], draws[f"q_{t}"] = u[:, :, t - 1, 0], u[:, :, t - 1, 1]
+        with _InverseCDF(draws):
+            paths = sample_paths(obs[:, T - 2:], veh[:, :, T - 2:], vmask, params, n_free=n_pred, num_samples=K,
+                                 data=velocity_data(torch.cat([vt[:, :, T - 2:], v_free], -2)))
+        samples = paths.x.transpose(0, 1).to(windows.observed.dtype)         # [B, K, n_pred, 2]
     frac = float(opt.get("collapse_fraction", 0.05))
     finite = torch.isfinite(k_hat)
     info = {"n_windows": B, "guide_windows": int(len(active)), "collapsed": int((ess < frac * K).sum()),

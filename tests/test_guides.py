@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -321,3 +322,30 @@ def test_osp_guide_predictor_interface():
     # deterministic given the seed
     again = fn(w, SIMULATION_PARAMS, cfg)
     assert torch.equal(again.samples, pred.samples) and torch.equal(again.weights, pred.weights)
+
+
+def test_osp_guide_is_keyed_per_window():
+    """A window's samples and weights are the same predicted alone, within a batch or in another order: all its
+    random numbers (proposal, guide-fit particles, forward innovations and decisions) come from its keyed bank
+    rows, and its guide fit does not interact with the other windows'."""
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, clip_seconds=14.0, track_seconds=(9.0, 11.0), seed=4)
+    w = make_windows(scene.table)
+    w = w.select(torch.arange(0, len(w), max(1, len(w) // 10)))
+    cfg = PredictConfig(n_samples=50, options={"guide_steps": 15})
+    batch = predict_guide(w, SIMULATION_PARAMS, cfg)
+    perm = torch.randperm(len(w), generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(perm, torch.arange(len(w)))
+    shuffled = predict_guide(w.select(perm), SIMULATION_PARAMS, cfg)
+    torch.testing.assert_close(shuffled.samples, batch.samples[perm], atol=1e-9, rtol=0)
+    torch.testing.assert_close(shuffled.weights, batch.weights[perm], atol=1e-9, rtol=0)
+    fitted = torch.isfinite(batch.info["pareto_k"]).nonzero().squeeze(-1)
+    assert len(fitted) >= 2                               # the windows below went through the guide fit
+    for i in fitted[:2].tolist():
+        alone = predict_guide(w.select(torch.tensor([i])), SIMULATION_PARAMS, cfg)
+        assert alone.info["guide_windows"] == 1
+        torch.testing.assert_close(alone.samples[0], batch.samples[i], atol=1e-9, rtol=0)
+        torch.testing.assert_close(alone.weights[0], batch.weights[i], atol=1e-9, rtol=0)
+    # the noise does depend on the seed and differs between windows
+    other = predict_guide(w.select(fitted[:1]), SIMULATION_PARAMS, replace(cfg, seed=1))
+    assert (other.samples[0] - batch.samples[fitted[0]]).abs().max() > 1e-3
+    assert not torch.allclose(batch.samples[fitted[0]], batch.samples[fitted[1]])
