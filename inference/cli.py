@@ -86,7 +86,12 @@ def cmd_evaluate(args) -> None:
     from .evaluate import evaluate, format_table
     from .predict import PredictConfig
     table = load_table(args)
-    windows = windows_of(table)
+    windows = all_windows = windows_of(table)
+    if args.every > 1:
+        # every N-th pedestrian-window is scored (the fits still see every track of their training clips)
+        import torch
+        windows = windows.select(torch.arange(0, len(windows), args.every))
+        print(f"scoring every {args.every}th pedestrian-window: {len(windows)}")
     options = json.loads(args.options) if args.options else {}
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
@@ -96,11 +101,31 @@ def cmd_evaluate(args) -> None:
         from .baselines import kalman_cv_sigma_v
         options["sigma_v"] = kalman_cv_sigma_v(windows)
         print(f"kalman-cv: sigma_v = {options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
-    if args.params and args.params.startswith("cv:"):
+    cv = bool(args.params and args.params.startswith("cv:"))
+    if not cv and (args.fit_method != "block-descent" or args.use_all or args.fit_options):
+        raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
+    if cv:
         # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips.
-        from .crossval import evaluate_crossval
-        df = evaluate_crossval(table, windows, methods, int(args.params[3:]), config, subsets,
-                               seed=args.seed, chunk_size=args.chunk_size, progress=not args.no_progress)
+        from .crossval import clip_weights, crossval_params, evaluate_crossval, folds
+        from .routes import fold_summary
+        k = int(args.params[3:])
+        fit_options = json.loads(args.fit_options) if args.fit_options else {}
+        fold_list = folds(clip_weights(table, all_windows), k, args.seed)      # balanced on all windows, always
+        by_clip = crossval_params(table, k, fold_list=fold_list, seed=args.seed, progress=not args.no_progress,
+                                  fit_method=args.fit_method, use_all=args.use_all, **fit_options)
+        fsum = fold_summary(by_clip)
+        print(f"leave-clips-out fits ({args.fit_method}{', use_all' if args.use_all else ''}), per fold:")
+        print(fsum.to_string(index=False))
+        print(f"fit seconds: {fsum['fit_seconds'].sum():.1f} total over {len(fsum)} folds; pedestrians used per "
+              f"fold: {fsum['pedestrians_used'].tolist()} of {fsum['pedestrians_total'].tolist()}")
+        df = evaluate_crossval(table, windows, methods, k, config, subsets, seed=args.seed,
+                               chunk_size=args.chunk_size, progress=not args.no_progress, params_by_clip=by_clip,
+                               fold_list=fold_list)
+        # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
+        df = df.assign(fit_method=args.fit_method + ("+all" if args.use_all else ""),
+                       fit_seconds=round(float(fsum["fit_seconds"].sum()), 3),
+                       fit_pedestrians_used=float(fsum["pedestrians_used"].mean()),
+                       fit_pedestrians_total=float(fsum["pedestrians_total"].mean()))
     else:
         params = get_params(args.params) if args.params else None
         df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
@@ -142,7 +167,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--options", default=None, help='method options as JSON, e.g. \'{"m": 10}\'')
     p.add_argument("--chunk-size", type=int, default=2048)
+    p.add_argument("--every", type=int, default=1, help="score every N-th pedestrian-window only (default 1: all)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--fit-method", default="block-descent", choices=["block-descent", "svi-map", "svi-normal"],
+                   help="with --params cv:K: how each fold is fitted (block descent, or Pyro SVI MAP / mean field)")
+    p.add_argument("--use-all", action="store_true",
+                   help="with an SVI --fit-method: also fit on pedestrians with several candidate vehicles")
+    p.add_argument("--fit-options", default=None, help='with --params cv:K: fit options as JSON, e.g. \'{"epochs": 30}\'')
     p.add_argument("--out", default="outputs/results.csv")
     p.set_defaults(func=cmd_evaluate)
 
@@ -162,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clips", default=None, help="comma-separated clip names to fit on (default: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--restarts", type=int, default=None)
+    p.add_argument("--use-all", action="store_true",
+                   help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", default="outputs/params.json")
     p.set_defaults(func=lambda a: call("inference.fit_cmd:cmd_fit", a))
 

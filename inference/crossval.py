@@ -12,8 +12,9 @@ function of (clips, weights, k, seed). On the 10 Hz DUT copy one clip (roundabou
 the pedestrian-windows (39,548 of 69,909), so with k = 4 it is a fold on its own: balance is limited by the
 largest clip.
 
-``crossval_params(table, k)`` fits ``inference.fit.fit`` once per fold on the other folds' clips (whole
-tracks of those clips) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
+``crossval_params(table, k)`` fits once per fold on the other folds' clips (whole tracks of those clips; by
+``inference.fit.fit``, or with ``fit_method="svi-map"|"svi-normal"`` by ``inference.guides.fit_svi``, via
+``inference.routes.fit_route``) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
 method per fold on the held-out windows with that fold's parameters (``inference.evaluate.run_method``),
 pools the per-window metrics of all folds back into the original window order and summarises them exactly as
 ``inference.evaluate.evaluate`` does (same columns, same subsets).
@@ -87,9 +88,11 @@ def folds(clips, k: int = 4, seed: int = 0, weights=None) -> list[list[str]]:
 
 def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None = None, seed: int = 0,
                     fold_list: list[list[str]] | None = None, progress: bool = False,
-                    **fit_kwargs) -> dict[str, OSPParams]:
-    """clip -> parameters fitted (``inference.fit.fit``) on the clips of the other folds."""
-    from .fit import fit
+                    fit_method: str = "block-descent", use_all: bool = False, **fit_kwargs) -> dict[str, OSPParams]:
+    """clip -> parameters fitted on the clips of the other folds, by ``fit_method`` (``inference.routes``:
+    ``block-descent`` = ``inference.fit.fit``, ``svi-map`` / ``svi-normal`` = ``inference.guides.fit_svi``,
+    ``use_all`` for SVI); each fold's fit seconds and pedestrian counts go to ``extra["crossval"]``."""
+    from .routes import fit_route
 
     fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
     all_clips = sorted(table["clip"].unique())
@@ -98,10 +101,11 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
         train = [c for c in all_clips if c not in set(test)]
         if not train:
             raise ValueError(f"fold {i} leaves no training clip")
-        res = fit(table, clips=train, progress=progress, seed=seed, **fit_kwargs)
-        p = res.params.replace(extra={**res.params.extra, "crossval": {"fold": i, "k": len(fold_list),
-                                                                       "test_clips": list(test),
-                                                                       "train_clips": train}})
+        res = fit_route(table, fit_method, clips=train, progress=progress, seed=seed, use_all=use_all, **fit_kwargs)
+        p = res.params.replace(extra={**res.params.extra, "crossval": {
+            "fold": i, "k": len(fold_list), "test_clips": list(test), "train_clips": train,
+            "fit_method": fit_method, "use_all": use_all, "fit_seconds": round(res.seconds, 3),
+            "pedestrians_used": res.pedestrians_used, "pedestrians_total": res.pedestrians_total}})
         for c in test:
             out[c] = p
     return out
@@ -110,13 +114,15 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
 def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4,
                       config: PredictConfig = PredictConfig(), subsets=("all",), *, seed: int = 0,
                       chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
-                      **fit_kwargs) -> pd.DataFrame:
+                      fold_list: list[list[str]] | None = None, **fit_kwargs) -> pd.DataFrame:
     """Table-I-style metrics (columns ``inference.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
 
     ``params_by_clip`` (from ``crossval_params``) may be given to reuse fits; otherwise they are fitted here.
+    ``fold_list``: the folds of those fits (default ``folds`` of ``windows``' clip weights: give it when
+    ``windows`` is a subset of the windows the folds were balanced on).
     """
     methods = [methods] if isinstance(methods, str) else list(methods)
-    fold_list = folds(clip_weights(table, windows), k, seed)
+    fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
     if params_by_clip is None:
         params_by_clip = crossval_params(table, k, fold_list=fold_list, seed=seed, progress=progress, **fit_kwargs)
     clip_of = windows.index["clip"].to_numpy()

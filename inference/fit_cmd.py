@@ -75,6 +75,9 @@ def cmd_fit(args) -> None:
     clips = _clips(args)
     seed = int(getattr(args, "seed", 0) or 0)
     if method == "block-descent":
+        if getattr(args, "use_all", False):
+            raise ValueError("--use-all needs --method svi-map or svi-normal (the block descent cannot use "
+                             "pedestrians with several candidate vehicles)")
         from .fit import fit
         restarts = getattr(args, "restarts", None) or DEFAULT_RESTARTS
         result = fit(table, restarts=restarts, seed=seed, clips=clips, progress=True)
@@ -94,10 +97,15 @@ def cmd_fit(args) -> None:
                              "use --method block-descent") from None
         if clips is not None:
             table = table[table["clip"].isin(clips)]
-        res = fit_svi(table, method=method, seed=seed)
+        res = fit_svi(table, method=method, seed=seed, use_all=bool(getattr(args, "use_all", False)))
         params = getattr(res, "params", res)
         out.parent.mkdir(parents=True, exist_ok=True)
         params.to_json(out)
+        c = res.record["counts"]
+        print(f"pedestrians: {c['pedestrians_total']} total, {c['pedestrians_used']} used"
+              f"{' (use_all: with several candidate vehicles too)' if res.record['use_all'] else ''}; "
+              f"{c['frames_in_segments']} steps with a candidate; {res.record['epochs']} epochs, "
+              f"{res.record['seconds']:.1f} s")
         print(f"sigma_v = {params.sigma_v:.5f}\nu = {[round(x, 4) for x in params.u]}\n"
               f"beta = {[round(x, 4) for x in params.beta]}")
     else:

@@ -762,6 +762,11 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
         loc, scale = mean + shift(eta), d.exp().unsqueeze(-1) * tril                   # [B, 2, T], [B, 2, T, T]
         z = current["z"].unsqueeze(1)                                                   # [P, 1, B, 2, T]
         value = loc + (scale @ z.unsqueeze(-1)).squeeze(-1)
+        if value.requires_grad:
+            # geometry.risk_features takes sqrt(clamp_min(d2, 0)): where rounding makes d2 <= 0 (relative
+            # position parallel to the relative velocity) its backward is 0 * inf = NaN; the clamp's gradient
+            # there is 0, so NaN entries are zeroed (per particle, window and frame: nothing else is touched)
+            value.register_hook(_finite_gradient)
         log_q = dist.MultivariateNormal(loc, scale_tril=scale).log_prob(value).sum(-1)  # [P, 1, B]
         with pyro.plate("segments", len(sd), dim=-1):
             pyro.sample("v", dist.Delta(value, log_density=log_q, event_dim=2))
@@ -795,6 +800,10 @@ def _compact_vehicles(sd: StepData, keep: Tensor) -> StepData:
     take = lambda a: torch.gather(a, 2, idx.unsqueeze(-1).expand(-1, -1, -1, 2))     # noqa: E731
     return replace(sd, veh_pos=take(sd.veh_pos), veh_vel=take(sd.veh_vel),
                    veh_mask=torch.gather(sd.veh_mask, 2, idx) & kept[None])
+
+
+def _finite_gradient(g: Tensor) -> Tensor:
+    return torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 class _InverseCDF(Messenger):

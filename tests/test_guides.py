@@ -349,3 +349,38 @@ def test_osp_guide_is_keyed_per_window():
     other = predict_guide(w.select(fitted[:1]), SIMULATION_PARAMS, replace(cfg, seed=1))
     assert (other.samples[0] - batch.samples[fitted[0]]).abs().max() > 1e-3
     assert not torch.allclose(batch.samples[fitted[0]], batch.samples[fitted[1]])
+
+
+# ---------------------------------------------------------------------------------------------------- routes / CV
+def test_crossval_fits_each_fold_by_the_chosen_route():
+    """``crossval_params(fit_method=...)``: every fold fitted on the other folds' clips only, by the chosen route,
+    on the block descent's pedestrians (use_all: more), with seconds and counts recorded per fold."""
+    from inference.crossval import crossval_params, folds
+    from inference.routes import fit_route, fold_summary
+    scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
+    w = make_windows(scene.table)
+    fl = folds(w, k=2, seed=0)
+    out = {}
+    for method, use_all in (("block-descent", False), ("svi-map", False), ("svi-map", True)):
+        kw = {"restarts": 1} if method == "block-descent" else {"epochs": 3}
+        out[method, use_all] = crossval_params(scene.table, 2, fold_list=fl, fit_method=method, use_all=use_all, **kw)
+    for (method, use_all), by_clip in out.items():
+        s = fold_summary(by_clip)
+        assert s["fold"].tolist() == [0, 1] and (s["fit_method"] == method).all() and (s["fit_seconds"] > 0).all()
+        for f, test in enumerate(fl):
+            p = by_clip[test[0]]
+            assert all(by_clip[c] is p for c in test)
+            assert set(p.extra["data"]["clips"]).isdisjoint(test)           # the fit never saw a test clip
+            assert p.extra["crossval"]["fold"] == f
+    bd, svi, svi_all = (fold_summary(out[m]) for m in out)
+    # same data preparation: SVI uses exactly the block descent's pedestrians, use_all at least as many
+    assert svi["pedestrians_used"].tolist() == bd["pedestrians_used"].tolist()
+    assert (svi_all["pedestrians_used"] >= svi["pedestrians_used"]).all()
+    assert (svi_all["pedestrians_used"] > svi["pedestrians_used"]).any()
+    assert (svi["pedestrians_total"] == bd["pedestrians_total"]).all()
+    # one fold by hand gives the same parameters (the route is deterministic given the seed)
+    fold0 = out["svi-map", False][fl[0][0]]
+    again = fit_route(scene.table, "svi-map", clips=fold0.extra["crossval"]["train_clips"], epochs=3)
+    assert again.params.u == fold0.u and again.params.beta == fold0.beta
+    with pytest.raises(ValueError, match="use_all needs an SVI route"):
+        fit_route(scene.table, "block-descent", use_all=True)

@@ -1,0 +1,76 @@
+"""One entry point for the three ways of fitting (u, beta, sigma_v): ``block-descent``, ``svi-map``, ``svi-normal``.
+
+``fit_route(table, method, clips=...)`` fits on the whole tracks of ``clips`` by ``inference.fit.fit`` (the
+paper's block descent) or ``inference.guides.fit_svi`` (Pyro SVI, r and q enumerated), both on the same data
+preparation (``fit.make_tracks`` / ``estimate_candidates`` / ``exclusions`` / ``smooth``), and reports the
+wall-clock seconds and how many pedestrians the route could use. ``use_all`` (SVI only) also keeps the
+pedestrians with several candidate vehicles at some step, which the pseudo-likelihood must drop: the block
+descent cannot use them, so asking for it is an error rather than a silent no-op.
+
+Used by the leave-clips-out cross-validation (``inference.crossval.crossval_params(fit_method=...)``,
+``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.recovery``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import pandas as pd
+
+from osp_pyro.params import OSPParams
+
+FIT_METHODS = ("block-descent", "svi-map", "svi-normal")
+
+
+@dataclass
+class RouteFit:
+    params: OSPParams
+    method: str
+    seconds: float                # wall clock of the whole fit, data preparation included
+    pedestrians_used: int
+    pedestrians_total: int
+    use_all: bool
+    result: object                # the route's own result (fit.FitResult or guides.SVIResult)
+
+
+def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPParams | None = None, *,
+              clips=None, seed: int = 0, use_all: bool = False, progress: bool = False, **kwargs) -> RouteFit:
+    """Fit by ``method`` on ``clips`` (default: all clips of ``table``); ``kwargs`` go to the route's function."""
+    if method not in FIT_METHODS:
+        raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
+    if use_all and method == "block-descent":
+        raise ValueError("use_all needs an SVI route: the block descent's pseudo-likelihood cannot use pedestrians "
+                         "with several candidate vehicles at a step")
+    if clips is not None:
+        clips = [clips] if isinstance(clips, str) else list(clips)
+        missing = sorted(set(clips) - set(table["clip"].unique()))
+        if missing:
+            raise ValueError(f"clip(s) {missing} not in the data")
+        table = table[table["clip"].isin(clips)]
+    t0 = time.perf_counter()
+    if method == "block-descent":
+        from .fit import fit
+        res = fit(table, params, seed=seed, progress=progress, **kwargs)
+        counts = res.counts
+    else:
+        from .guides import fit_svi
+        res = fit_svi(table, params, method=method, seed=seed, use_all=use_all, progress=progress, **kwargs)
+        counts = res.record["counts"]
+    seconds = time.perf_counter() - t0
+    return RouteFit(res.params, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
+                    use_all, res)
+
+
+def fold_summary(params_by_clip: dict) -> pd.DataFrame:
+    """One row per cross-validation fold (from the ``extra["crossval"]`` that ``crossval_params`` writes)."""
+    seen, rows = set(), []
+    for p in params_by_clip.values():
+        cv = p.extra.get("crossval", {})
+        if cv.get("fold") is None or cv["fold"] in seen:
+            continue
+        seen.add(cv["fold"])
+        rows.append({"fold": cv["fold"], "fit_method": cv.get("fit_method"), "use_all": cv.get("use_all", False),
+                     "fit_seconds": cv.get("fit_seconds"), "pedestrians_used": cv.get("pedestrians_used"),
+                     "pedestrians_total": cv.get("pedestrians_total"), "train_clips": len(cv["train_clips"]),
+                     "test_clips": len(cv["test_clips"])})
+    return pd.DataFrame(rows).sort_values("fold").reset_index(drop=True)
