@@ -2,7 +2,8 @@
 
 Subcommands: ``data`` (dataset summary), ``evaluate`` (Table-I-style
 metrics per method), ``predict`` (weighted samples to a file), ``fit``
-(parameters to JSON), ``plot`` (figures), ``bench`` (speed; last line JSON).
+(parameters to JSON), ``recovery`` (simulated parameter recovery by fit route),
+``plot`` (figures), ``bench`` (speed; last line JSON).
 Every subcommand is a thin wrapper: the work is in the modules it names.
 """
 from __future__ import annotations
@@ -197,6 +198,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", default="outputs/params.json")
     p.set_defaults(func=lambda a: call("inference.fit_cmd:cmd_fit", a))
+
+    p = sub.add_parser("recovery", help="simulated parameter recovery: block descent vs SVI, errors vs data size")
+    p.add_argument("--sizes", default="40,160,640", help="comma-separated numbers of simulated pedestrians")
+    p.add_argument("--seeds", default="0", help="comma-separated scene seeds (one scene per size and seed)")
+    p.add_argument("--routes", default="block-descent,svi-map,svi-normal")
+    p.add_argument("--sigma-x", type=float, default=0.01, help="position noise of the simulation (known to the fits)")
+    p.add_argument("--use-all", action="store_true", help="SVI routes also fit pedestrians with several candidates")
+    p.add_argument("--fit-options", default=None, help='per route, e.g. \'{"svi-map": {"epochs": 30}}\'')
+    p.add_argument("--json", action="store_true", help="print one JSON object last")
+    p.set_defaults(func=lambda a: call("inference.recovery:cmd_recovery", a))
 
     p = sub.add_parser("plot", help="figures to PNG files")
     p.add_argument("what", nargs="?", default="all")
