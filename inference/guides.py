@@ -78,10 +78,13 @@ weights, Pareto-k NaN). Weights ``log p(v) + sum_t log sum_{r,q} p(r, q, xhat_t 
 (``step_log_likelihood``, the enumerated sum, checked against ``TraceEnum_ELBO``), self-normalised over the K
 samples; ``Prediction.info`` has the ESS counts and the PSIS Pareto-k (``pareto_k``, pyro's
 ``psis_diagnostic`` recipe vectorised over windows; it needs K >= 50). The futures: ``osp_model`` forward
-(``sample_paths``) from ``xhat_29`` with ``v_28, v_29`` conditioned on the samples (the model's own transition;
-vehicles ``config.vehicles`` as in ``importance.py``). Randomness: only the keyed bank of ``inference.noise``
-(``window_keys``, ``config.seed``), as the default sampler: a window's bank rows give its proposal normals, its
-forward innovations, its forward (r, q) uniforms (inverse CDF inside ``osp_model``'s own transition,
+(``sample_paths``) from ``xhat_29``, the model's own transition (vehicles ``config.vehicles`` as in
+``importance.py``), with the same two readings of the desired velocity as ``osp`` (``options["forward"]``):
+``"posterior-mean"`` (default) conditions every sample on the importance estimate of ``E[v_29 | data]``, held
+constant, so the samples differ in their attention / yield decisions only and are equally weighted;
+``"sample"`` conditions ``v_28, v_29`` on each sample and continues the random walk (weighted samples).
+Randomness: only the keyed bank of ``inference.noise`` (``window_keys``, ``config.seed``), as the default
+sampler: a window's bank rows give its proposal normals, its forward innovations, its forward (r, q) uniforms (inverse CDF inside ``osp_model``'s own transition,
 ``_InverseCDF``) and, in rows disjoint from those, the particles of its guide fit (reparameterised by hand). The
 fit's loss is a sum of per-window terms and ClippedAdam acts per coordinate, so a window's result does not
 depend on the batch, the chunking or the order (up to floating-point summation order; tested). Cost: ~100 SVI
@@ -842,8 +845,10 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     Options (``config.options``): ``guide_steps`` (100; 0 = the Kalman posterior itself), ``guide_lr`` (0.05),
     ``guide_particles`` (4), ``guide_learn_scale`` (False; True also fits per-window, per-axis, per-frame log
     scales of the Kalman factor -- measured worse: the ELBO shrinks the proposal, heavier weight tails),
-    ``guide_scale`` (1.0: a final inflation of the proposal's factor),
-    ``collapse_fraction`` (0.05).
+    ``guide_scale`` (1.0: a final inflation of the proposal's factor), ``forward`` (``"posterior-mean"``, the
+    default as for ``osp``: every sample moves with the importance estimate of E[v_{T-1} | data], decisions
+    sampled, equal weights; ``"sample"``: the full posterior predictive, each sample its own v and random walk,
+    its importance weight), ``collapse_fraction`` (0.05). ``Prediction.ess`` is the importance weights' ESS.
     """
     if params is None:
         raise ValueError("osp-guide needs parameters")
@@ -852,6 +857,9 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     steps, lr = int(opt.get("guide_steps", 100)), float(opt.get("guide_lr", 0.05))
     particles, scale = int(opt.get("guide_particles", 4)), float(opt.get("guide_scale", 1.0))
     learn_scale = bool(opt.get("guide_learn_scale", False))
+    forward = str(opt.get("forward", "posterior-mean"))
+    if forward not in ("posterior-mean", "sample"):
+        raise ValueError(f"options['forward'] must be 'posterior-mean' or 'sample', got {forward!r}")
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
     n_pred = windows.n_pred
@@ -906,11 +914,19 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
         if len(active):
             k_hat[active] = pareto_k(log_w[active])
         # futures: osp_model forward from xhat_{T-1} (a call with the last two frames observed, so its site t is
-        # frame T-2+t): v_0, v_1 = the sampled v_{T-2}, v_{T-1}, later v by the random walk on the bank's
-        # innovations, (r_t, q_t) by inverse CDF from the bank's uniforms.
+        # frame T-2+t), (r_t, q_t) by inverse CDF from the bank's uniforms. "sample": v_0, v_1 = the sampled
+        # v_{T-2}, v_{T-1}, later v by the random walk on the bank's innovations. "posterior-mean": every v is the
+        # importance estimate of E[v_{T-1} | data] (as osp's: E_q[v] + sum_k (w_k - 1/K) dev_k, exact for equal
+        # weights), so the samples differ in their decisions only and are equally weighted.
         vt = v.transpose(-1, -2)                                              # [K, B, T, 2]
-        innov = bank.normal[rows, T:T + n_pred - 1].transpose(0, 1)           # [K, B, n_pred - 1, 2]
-        v_free = vt[:, :, T - 1:T] + params.sigma_v * innov.cumsum(-2)
+        if forward == "sample":
+            innov = bank.normal[rows, T:T + n_pred - 1].transpose(0, 1)       # [K, B, n_pred - 1, 2]
+            v_free = vt[:, :, T - 1:T] + params.sigma_v * innov.cumsum(-2)
+        else:
+            dev = vt[:, :, T - 1] - mu[:, :, T - 1]                           # [K, B, 2]
+            vc = mu[:, :, T - 1] + ((weights.T - 1.0 / K)[..., None] * dev).sum(0)   # [B, 2]
+            vt = vc[None, :, None].expand(K, B, T, 2)
+            v_free = vc[None, :, None].expand(K, B, n_pred - 1, 2)
         u = bank.uniform[rows, T - 1:T + n_pred].transpose(0, 1)              # [K, B, n_pred + 1, 2]
         draws = {}
         for t in range(1, n_pred + 2):
@@ -919,6 +935,8 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
             paths = sample_paths(obs[:, T - 2:], veh[:, :, T - 2:], vmask, params, n_free=n_pred, num_samples=K,
                                  data=velocity_data(torch.cat([vt[:, :, T - 2:], v_free], -2)))
         samples = paths.x.transpose(0, 1).to(windows.observed.dtype)         # [B, K, n_pred, 2]
+    if forward != "sample":
+        weights = torch.full_like(weights, 1.0 / K)
     frac = float(opt.get("collapse_fraction", 0.05))
     finite = torch.isfinite(k_hat)
     info = {"n_windows": B, "guide_windows": int(len(active)), "collapsed": int((ess < frac * K).sum()),

@@ -324,14 +324,15 @@ def test_osp_guide_predictor_interface():
     assert torch.equal(again.samples, pred.samples) and torch.equal(again.weights, pred.weights)
 
 
-def test_osp_guide_is_keyed_per_window():
+@pytest.mark.parametrize("forward", ["posterior-mean", "sample"])
+def test_osp_guide_is_keyed_per_window(forward):
     """A window's samples and weights are the same predicted alone, within a batch or in another order: all its
     random numbers (proposal, guide-fit particles, forward innovations and decisions) come from its keyed bank
     rows, and its guide fit does not interact with the other windows'."""
     scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, clip_seconds=14.0, track_seconds=(9.0, 11.0), seed=4)
     w = make_windows(scene.table)
     w = w.select(torch.arange(0, len(w), max(1, len(w) // 10)))
-    cfg = PredictConfig(n_samples=50, options={"guide_steps": 15})
+    cfg = PredictConfig(n_samples=50, options={"guide_steps": 15, "forward": forward})
     batch = predict_guide(w, SIMULATION_PARAMS, cfg)
     perm = torch.randperm(len(w), generator=torch.Generator().manual_seed(0))
     assert not torch.equal(perm, torch.arange(len(w)))
@@ -349,6 +350,12 @@ def test_osp_guide_is_keyed_per_window():
     other = predict_guide(w.select(fitted[:1]), SIMULATION_PARAMS, replace(cfg, seed=1))
     assert (other.samples[0] - batch.samples[fitted[0]]).abs().max() > 1e-3
     assert not torch.allclose(batch.samples[fitted[0]], batch.samples[fitted[1]])
+    if forward == "posterior-mean":       # one velocity per window, equal weights; the ESS is the weights' own
+        torch.testing.assert_close(batch.weights, torch.full_like(batch.weights, 1 / 50))
+        assert (batch.ess[fitted] < 50 - 1e-6).all()
+        # a sample that never yields moves at the shared velocity: its first step is the same for all of them
+        step = batch.samples[:, :, 0] - w.observed[:, -1, None].to(batch.samples.dtype)        # [B, K, 2]
+        assert (step - step.median(1, keepdim=True).values).abs().amax((1, 2)).min() < 1e-12
 
 
 # ---------------------------------------------------------------------------------------------------- routes / CV
