@@ -2,7 +2,8 @@
 
 Subcommands: ``data`` (dataset summary), ``evaluate`` (Table-I-style
 metrics per method), ``predict`` (weighted samples to a file), ``fit``
-(parameters to JSON), ``plot`` (figures), ``bench`` (speed; last line JSON).
+(parameters to JSON), ``recovery`` (simulated parameter recovery by fit route),
+``plot`` (figures), ``bench`` (speed; last line JSON).
 Every subcommand is a thin wrapper: the work is in the modules it names.
 """
 from __future__ import annotations
@@ -86,17 +87,42 @@ def cmd_evaluate(args) -> None:
     from .evaluate import evaluate, format_table
     from .predict import PredictConfig
     table = load_table(args)
-    windows = windows_of(table)
+    windows = all_windows = windows_of(table)
+    if args.every > 1:
+        # every N-th pedestrian-window is scored (the fits still see every track of their training clips)
+        import torch
+        windows = windows.select(torch.arange(0, len(windows), args.every))
+        print(f"scoring every {args.every}th pedestrian-window: {len(windows)}")
     options = json.loads(args.options) if args.options else {}
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
     subsets = [s.strip() for s in args.subset.split(",")]
-    if args.params and args.params.startswith("cv:"):
+    cv = bool(args.params and args.params.startswith("cv:"))
+    if not cv and (args.fit_method != "block-descent" or args.use_all or args.fit_options):
+        raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
+    if cv:
         # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips, and the
         # baselines' own m / sigma_v are chosen per fold on those clips too (crossval.fold_config).
-        from .crossval import evaluate_crossval
-        df = evaluate_crossval(table, windows, methods, int(args.params[3:]), config, subsets,
-                               seed=args.seed, chunk_size=args.chunk_size, progress=not args.no_progress)
+        from .crossval import clip_weights, crossval_params, evaluate_crossval, folds
+        from .routes import fold_summary
+        k = int(args.params[3:])
+        fit_options = json.loads(args.fit_options) if args.fit_options else {}
+        fold_list = folds(clip_weights(table, all_windows), k, args.seed)      # balanced on all windows, always
+        by_clip = crossval_params(table, k, fold_list=fold_list, seed=args.seed, progress=not args.no_progress,
+                                  fit_method=args.fit_method, use_all=args.use_all, **fit_options)
+        fsum = fold_summary(by_clip)
+        print(f"leave-clips-out fits ({args.fit_method}{', use_all' if args.use_all else ''}), per fold:")
+        print(fsum.to_string(index=False))
+        print(f"fit seconds: {fsum['fit_seconds'].sum():.1f} total over {len(fsum)} folds; pedestrians used per "
+              f"fold: {fsum['pedestrians_used'].tolist()} of {fsum['pedestrians_total'].tolist()}")
+        df = evaluate_crossval(table, windows, methods, k, config, subsets, seed=args.seed,
+                               chunk_size=args.chunk_size, progress=not args.no_progress, params_by_clip=by_clip,
+                               fold_list=fold_list)
+        # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
+        df = df.assign(fit_method=args.fit_method + ("+all" if args.use_all else ""),
+                       fit_seconds=round(float(fsum["fit_seconds"].sum()), 3),
+                       fit_pedestrians_used=float(fsum["pedestrians_used"].mean()),
+                       fit_pedestrians_total=float(fsum["pedestrians_total"].mean()))
     else:
         if "kalman-cv" in methods and "sigma_v" not in options:
             # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on
@@ -144,7 +170,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--options", default=None, help='method options as JSON, e.g. \'{"m": 10}\'')
     p.add_argument("--chunk-size", type=int, default=2048)
+    p.add_argument("--every", type=int, default=1, help="score every N-th pedestrian-window only (default 1: all)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--fit-method", default="block-descent", choices=["block-descent", "svi-map", "svi-normal"],
+                   help="with --params cv:K: how each fold is fitted (block descent, or Pyro SVI MAP / mean field)")
+    p.add_argument("--use-all", action="store_true",
+                   help="with an SVI --fit-method: also fit on pedestrians with several candidate vehicles")
+    p.add_argument("--fit-options", default=None, help='with --params cv:K: fit options as JSON, e.g. \'{"epochs": 30}\'')
     p.add_argument("--out", default="outputs/results.csv")
     p.set_defaults(func=cmd_evaluate)
 
@@ -164,8 +196,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clips", default=None, help="comma-separated clip names to fit on (default: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--restarts", type=int, default=None)
+    p.add_argument("--use-all", action="store_true",
+                   help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", default="outputs/params.json")
     p.set_defaults(func=lambda a: call("inference.fit_cmd:cmd_fit", a))
+
+    p = sub.add_parser("recovery", help="simulated parameter recovery: block descent vs SVI, errors vs data size")
+    p.add_argument("--sizes", default="40,160,640", help="comma-separated numbers of simulated pedestrians")
+    p.add_argument("--seeds", default="0", help="comma-separated scene seeds (one scene per size and seed)")
+    p.add_argument("--routes", default="block-descent,svi-map,svi-normal")
+    p.add_argument("--sigma-x", type=float, default=0.01, help="position noise of the simulation (known to the fits)")
+    p.add_argument("--use-all", action="store_true", help="SVI routes also fit pedestrians with several candidates")
+    p.add_argument("--fit-options", default=None, help='per route, e.g. \'{"svi-map": {"epochs": 30}}\'')
+    p.add_argument("--json", action="store_true", help="print one JSON object last")
+    p.set_defaults(func=lambda a: call("inference.recovery:cmd_recovery", a))
 
     p = sub.add_parser("plot", help="figures to PNG files")
     p.add_argument("what", nargs="?", default="all")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -38,12 +39,7 @@ DT = 0.1
 PARAMS = SIMULATION_PARAMS.replace(sigma_x=0.1, sigma_v=0.02)   # noisy enough for non-trivial posteriors
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def crossing_scene(n_vehicles: int, n_frames: int, seed: int = 0):
@@ -321,3 +317,72 @@ def test_osp_guide_predictor_interface():
     # deterministic given the seed
     again = fn(w, SIMULATION_PARAMS, cfg)
     assert torch.equal(again.samples, pred.samples) and torch.equal(again.weights, pred.weights)
+
+
+@pytest.mark.parametrize("forward", ["posterior-mean", "sample"])
+def test_osp_guide_is_keyed_per_window(forward):
+    """A window's samples and weights are the same predicted alone, within a batch or in another order: all its
+    random numbers (proposal, guide-fit particles, forward innovations and decisions) come from its keyed bank
+    rows, and its guide fit does not interact with the other windows'."""
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, clip_seconds=14.0, track_seconds=(9.0, 11.0), seed=4)
+    w = make_windows(scene.table)
+    w = w.select(torch.arange(0, len(w), max(1, len(w) // 10)))
+    cfg = PredictConfig(n_samples=50, options={"guide_steps": 15, "forward": forward})
+    batch = predict_guide(w, SIMULATION_PARAMS, cfg)
+    perm = torch.randperm(len(w), generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(perm, torch.arange(len(w)))
+    shuffled = predict_guide(w.select(perm), SIMULATION_PARAMS, cfg)
+    torch.testing.assert_close(shuffled.samples, batch.samples[perm], atol=1e-9, rtol=0)
+    torch.testing.assert_close(shuffled.weights, batch.weights[perm], atol=1e-9, rtol=0)
+    fitted = torch.isfinite(batch.info["pareto_k"]).nonzero().squeeze(-1)
+    assert len(fitted) >= 2                               # the windows below went through the guide fit
+    for i in fitted[:2].tolist():
+        alone = predict_guide(w.select(torch.tensor([i])), SIMULATION_PARAMS, cfg)
+        assert alone.info["guide_windows"] == 1
+        torch.testing.assert_close(alone.samples[0], batch.samples[i], atol=1e-9, rtol=0)
+        torch.testing.assert_close(alone.weights[0], batch.weights[i], atol=1e-9, rtol=0)
+    # the noise does depend on the seed and differs between windows
+    other = predict_guide(w.select(fitted[:1]), SIMULATION_PARAMS, replace(cfg, seed=1))
+    assert (other.samples[0] - batch.samples[fitted[0]]).abs().max() > 1e-3
+    assert not torch.allclose(batch.samples[fitted[0]], batch.samples[fitted[1]])
+    if forward == "posterior-mean":       # one velocity per window, equal weights; the ESS is the weights' own
+        torch.testing.assert_close(batch.weights, torch.full_like(batch.weights, 1 / 50))
+        assert (batch.ess[fitted] < 50 - 1e-6).all()
+        # a sample that never yields moves at the shared velocity: its first step is the same for all of them
+        step = batch.samples[:, :, 0] - w.observed[:, -1, None].to(batch.samples.dtype)        # [B, K, 2]
+        assert (step - step.median(1, keepdim=True).values).abs().amax((1, 2)).min() < 1e-12
+
+
+# ---------------------------------------------------------------------------------------------------- routes / CV
+def test_crossval_fits_each_fold_by_the_chosen_route():
+    """``crossval_params(fit_method=...)``: every fold fitted on the other folds' clips only, by the chosen route,
+    on the block descent's pedestrians (use_all: more), with seconds and counts recorded per fold."""
+    from inference.crossval import crossval_params, folds
+    from inference.routes import fit_route, fold_summary
+    scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
+    w = make_windows(scene.table)
+    fl = folds(w, k=2, seed=0)
+    out = {}
+    for method, use_all in (("block-descent", False), ("svi-map", False), ("svi-map", True)):
+        kw = {"restarts": 1} if method == "block-descent" else {"epochs": 3}
+        out[method, use_all] = crossval_params(scene.table, 2, fold_list=fl, fit_method=method, use_all=use_all, **kw)
+    for (method, use_all), by_clip in out.items():
+        s = fold_summary(by_clip)
+        assert s["fold"].tolist() == [0, 1] and (s["fit_method"] == method).all() and (s["fit_seconds"] > 0).all()
+        for f, test in enumerate(fl):
+            p = by_clip[test[0]]
+            assert all(by_clip[c] is p for c in test)
+            assert set(p.extra["data"]["clips"]).isdisjoint(test)           # the fit never saw a test clip
+            assert p.extra["crossval"]["fold"] == f
+    bd, svi, svi_all = (fold_summary(out[m]) for m in out)
+    # same data preparation: SVI uses exactly the block descent's pedestrians, use_all at least as many
+    assert svi["pedestrians_used"].tolist() == bd["pedestrians_used"].tolist()
+    assert (svi_all["pedestrians_used"] >= svi["pedestrians_used"]).all()
+    assert (svi_all["pedestrians_used"] > svi["pedestrians_used"]).any()
+    assert (svi["pedestrians_total"] == bd["pedestrians_total"]).all()
+    # one fold by hand gives the same parameters (the route is deterministic given the seed)
+    fold0 = out["svi-map", False][fl[0][0]]
+    again = fit_route(scene.table, "svi-map", clips=fold0.extra["crossval"]["train_clips"], epochs=3)
+    assert again.params.u == fold0.u and again.params.beta == fold0.beta
+    with pytest.raises(ValueError, match="use_all needs an SVI route"):
+        fit_route(scene.table, "block-descent", use_all=True)
