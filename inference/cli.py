@@ -160,12 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV)")
     add_data_args(p)
-    p.add_argument("--method", default="cv", help="comma-separated: cv, cv-recent, kalman-cv, osp, osp-av, osp-no-vehicles")
+    p.add_argument("--method", default="cv", help="comma-separated: cv, cv-recent, kalman-cv, osp, osp-av, osp-no-vehicles, osp-guide")
     p.add_argument("--params", default=None,
                    help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K folds, fitted here)")
     p.add_argument("--paper-compat", action="store_true",
                    help="reproduce the original code: its sampler heuristics and its metric defect")
-    p.add_argument("--subset", default="all", help="comma-separated: all, interacting, non-interacting")
+    p.add_argument("--subset", default="all", help="comma-separated: all, interacting, non-interacting, single-vehicle (Table II: one moving vehicle in the scene)")
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--options", default=None, help='method options as JSON, e.g. \'{"m": 10}\'')

@@ -6,6 +6,10 @@ evaluated on the *true* future positions and their one-step velocities, with
 the vehicles' true future. It describes the windows, not a method, so every
 method is scored on the same windows. On the 10 Hz DUT copy it flags 33.7 % of
 the pedestrian-windows (the method notes' rough flag: 33.5 %).
+
+"single-vehicle": the scene (window of frames) holds exactly one moving vehicle (``Windows.vehicle_mask``:
+present in all 80 frames and moving while observed), the paper's "autonomous vehicle planning scenario" of
+Table II, where that vehicle plays the AV and ``osp-av`` is given its true future.
 """
 from __future__ import annotations
 
@@ -15,7 +19,7 @@ from osp_pyro.data import Windows
 from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
 from osp_pyro.params import OSPParams
 
-SUBSETS = ("all", "interacting", "non-interacting")
+SUBSETS = ("all", "interacting", "non-interacting", "single-vehicle")
 
 
 def interacting(windows: Windows, params: OSPParams | None = None) -> torch.Tensor:
@@ -45,4 +49,6 @@ def subset_mask(windows: Windows, name: str, params: OSPParams | None = None) ->
         return interacting(windows, params)
     if name == "non-interacting":
         return ~interacting(windows, params)
+    if name == "single-vehicle":
+        return windows.vehicle_mask.sum(-1)[windows.scene] == 1
     raise ValueError(f"unknown subset {name!r}; expected one of {SUBSETS}")

@@ -72,7 +72,7 @@ def test_subsets_partition_the_windows():
     w = windows_of([((10.0, 3.0), (0.0, -1.0), (-20.0, 0.0), (5.0, 0.0)),
                     ((10.0, 3.0), (0.0, 1.0), (-20.0, 0.0), (5.0, 0.0)),
                     ((10.0, 13.5), (0.0, -1.0), (-20.0, 0.0), (2.0, 0.0))])
-    inter, non, every = (subset_mask(w, s) for s in SUBSETS[1:] + SUBSETS[:1])
+    inter, non, every = (subset_mask(w, s) for s in ("interacting", "non-interacting", "all"))
     assert inter.any() and non.any()
     assert torch.equal(inter | non, every) and not (inter & non).any()
 
@@ -84,7 +84,8 @@ def test_subset_rows_add_up_on_dut(tt_dut):
     windows = make_windows(load(tt_dut, "tt"))
     windows = windows.select(torch.arange(0, len(windows), 10))
     df = evaluate(windows, ["cv"], subsets=SUBSETS, progress=False).set_index(["subset", "horizon_s"])
-    a, i, o = (df.xs(s) for s in SUBSETS)
+    a, i, o, one = (df.xs(s) for s in SUBSETS)
+    assert 0 < one["n"].iloc[0] < a["n"].iloc[0]
     assert (i["n"] > 0).all() and (o["n"] > 0).all()
     assert (a["n"] == i["n"] + o["n"]).all() and (a["n"] == len(windows)).all()
     assert torch.allclose(torch.tensor((a["ed"] * a["n"]).to_numpy()),
@@ -95,3 +96,17 @@ def test_masked_vehicle_never_interacts():
     w = windows_of([((10.0, 3.0), (0.0, -1.0), (-20.0, 0.0), (5.0, 0.0))])
     masked = Windows(**{**w.__dict__, "vehicle_mask": torch.zeros(1, 1, dtype=torch.bool)})
     assert interacting(w).item() and not interacting(masked).item()
+
+
+def test_single_vehicle_counts_the_moving_vehicles_of_the_scene():
+    """Table II's subset: exactly one moving vehicle in the pedestrian-window's scene (padded or stationary
+    vehicles, masked out, do not count)."""
+    ped, veh = scene((10.0, 3.0), (0.0, -1.0), (-20.0, 0.0), (5.0, 0.0))
+    mask = torch.tensor([[False, False], [True, False], [False, True], [True, True]])
+    w = Windows(observed=ped[:30].expand(6, 30, 2), future=ped[30:].expand(6, 50, 2),
+                scene=torch.tensor([0, 1, 2, 3, 1, 3]), vehicles=torch.stack([veh, veh])[None].expand(4, 2, 80, 2),
+                vehicle_mask=mask,
+                index=pd.DataFrame({"clip": "hand", "start_frame": [0, 1, 2, 3, 1, 3], "agent_id": range(6),
+                                    "scene": [0, 1, 2, 3, 1, 3]}),
+                scenes=pd.DataFrame({"clip": "hand", "start_frame": range(4)}))
+    assert subset_mask(w, "single-vehicle").tolist() == [False, True, True, False, True, False]
