@@ -85,7 +85,7 @@ def cmd_data(args) -> None:
 def cmd_evaluate(args) -> None:
     from osp_pyro.params import get_params
     from .evaluate import evaluate, format_table
-    from .predict import PredictConfig
+    from .predict import PredictConfig, check_options
     table = load_table(args)
     windows = all_windows = windows_of(table)
     if args.every > 1:
@@ -97,6 +97,7 @@ def cmd_evaluate(args) -> None:
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
     subsets = [s.strip() for s in args.subset.split(",")]
+    check_options(methods, options)                  # before any fit: a typo must not cost a cross-validation
     cv = bool(args.params and args.params.startswith("cv:"))
     if not cv and (args.fit_method != "block-descent" or args.use_all or args.fit_options):
         raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")

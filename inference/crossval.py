@@ -34,7 +34,7 @@ from osp_pyro.data import Windows, make_windows
 from osp_pyro.params import OSPParams
 from .evaluate import CSV_COLUMNS, run_method
 from .metrics import concat_metrics, select_metrics, summarize
-from .predict import PredictConfig
+from .predict import PredictConfig, check_options
 from .subsets import subset_mask
 
 
@@ -137,6 +137,7 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
     ``windows`` is a subset of the windows the folds were balanced on).
     """
     methods = [methods] if isinstance(methods, str) else list(methods)
+    check_options(methods, config.options)
     fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
     if params_by_clip is None:
         params_by_clip = crossval_params(table, k, fold_list=fold_list, seed=seed, progress=progress, **fit_kwargs)

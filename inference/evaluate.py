@@ -11,7 +11,7 @@ from tqdm.auto import tqdm
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 from .metrics import WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics
-from .predict import PredictConfig, get_predictor
+from .predict import PredictConfig, check_options, get_predictor
 from .subsets import subset_mask
 
 CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "nll", "nll_bandwidth", "nll_scott",
@@ -50,6 +50,7 @@ def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = No
              config: PredictConfig = PredictConfig(), subsets=("all",), chunk_size: int = 2048,
              progress: bool = True) -> pd.DataFrame:
     """One row per method, subset and horizon (columns ``CSV_COLUMNS``)."""
+    check_options(methods, config.options)
     masks = {s: subset_mask(windows, s, params) for s in subsets}
     rows = []
     for name in methods:

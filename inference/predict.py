@@ -43,22 +43,43 @@ class PredictConfig:
 
 Predictor = Callable[[Windows, "OSPParams | None", PredictConfig], Prediction]
 
-# name -> ("module:function", config overrides, needs params)
-METHODS: dict[str, tuple[str, dict, bool]] = {
-    "cv": ("inference.baselines:predict_cv", {}, False),
-    "cv-recent": ("inference.baselines:predict_cv_recent", {}, False),
-    "kalman-cv": ("inference.baselines:predict_kalman_cv", {}, False),
-    "osp": ("inference.importance:predict_osp", {}, True),
-    "osp-av": ("inference.importance:predict_osp", {"vehicles": "true"}, True),
-    "osp-no-vehicles": ("inference.importance:predict_osp", {"vehicles": "none"}, True),
-    "osp-guide": ("inference.guides:predict_guide", {}, True),
+# The ``config.options`` keys each predictor reads. The same options go to every method of an evaluation run,
+# so a key that none of the requested methods reads is a typo, not a setting: ``check_options`` says so.
+_SAMPLER_OPTIONS = frozenset({"sampler", "forward", "dtype", "out_dtype", "kernel", "collapse_fraction", "l",
+                              "chunk_size", "workers", "threads",
+                              "min_speed", "fallback", "posterior"})     # the last three: importance_compat
+_GUIDE_OPTIONS = frozenset({"guide_steps", "guide_lr", "guide_particles", "guide_learn_scale", "guide_scale",
+                            "forward", "collapse_fraction"})
+
+# name -> ("module:function", config overrides, needs params, option keys)
+METHODS: dict[str, tuple[str, dict, bool, frozenset]] = {
+    "cv": ("inference.baselines:predict_cv", {}, False, frozenset()),
+    "cv-recent": ("inference.baselines:predict_cv_recent", {}, False, frozenset({"m"})),
+    "kalman-cv": ("inference.baselines:predict_kalman_cv", {}, False, frozenset({"sigma_v", "sigma_x", "samples"})),
+    "osp": ("inference.importance:predict_osp", {}, True, _SAMPLER_OPTIONS),
+    "osp-av": ("inference.importance:predict_osp", {"vehicles": "true"}, True, _SAMPLER_OPTIONS),
+    "osp-no-vehicles": ("inference.importance:predict_osp", {"vehicles": "none"}, True, _SAMPLER_OPTIONS),
+    "osp-guide": ("inference.guides:predict_guide", {}, True, _GUIDE_OPTIONS),
 }
+
+
+def check_options(methods, options: dict) -> None:
+    """Raise if an option key is read by none of ``methods`` (unknown methods raise too)."""
+    methods = [methods] if isinstance(methods, str) else list(methods)
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; expected one of {sorted(METHODS)}")
+    known = frozenset().union(*(METHODS[m][3] for m in methods))
+    bad = sorted(set(options) - known)
+    if bad:
+        raise ValueError(f"option(s) {bad} are read by none of the methods {methods}; "
+                         f"they read {sorted(known) or 'no option'}")
 
 
 def get_predictor(name: str, config: PredictConfig) -> tuple[Predictor, PredictConfig, bool]:
     """(function, config with the method's overrides, whether it needs parameters)."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; expected one of {sorted(METHODS)}")
-    target, overrides, needs_params = METHODS[name]
+    target, overrides, needs_params, _ = METHODS[name]
     module, func = target.split(":")
     return getattr(importlib.import_module(module), func), replace(config, **overrides), needs_params

@@ -1,0 +1,40 @@
+"""The method registry: an option no requested method reads is an error, and every option a predictor reads
+is declared."""
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+import inference
+from inference.evaluate import evaluate
+from inference.predict import METHODS, PredictConfig, check_options
+from osp_pyro.simulate import embedded_scene
+from osp_pyro.data import make_windows
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_unknown_option_is_an_error_naming_it():
+    windows = make_windows(embedded_scene().table)
+    with pytest.raises(ValueError, match=r"velocity_spread.*none of the methods \['cv', 'osp'\]"):
+        evaluate(windows, ["cv", "osp"], embedded_scene().params, PredictConfig(options={"velocity_spread": 0}),
+                 progress=False)
+    with pytest.raises(ValueError, match=r"\['m'\].*none of the methods \['osp'\]"):
+        check_options(["osp"], {"m": 10})                # cv-recent's option, but cv-recent is not requested
+    check_options(["cv-recent", "osp"], {"m": 10, "forward": "sample"})
+    with pytest.raises(ValueError, match="unknown method"):
+        check_options(["osp-typo"], {})
+
+
+def test_every_option_a_predictor_reads_is_declared():
+    """Scan each predictor module for ``options.get("key"`` / ``opt(s).get("key"``: each key is declared for
+    a method of that module (so check_options never rejects a real option)."""
+    root = Path(inference.__file__).parent
+    for module in {t.split(":")[0] for t, *_ in METHODS.values()} | {"inference.importance_compat"}:
+        source = (root / (module.split(".")[1] + ".py")).read_text()
+        read = set(re.findall(r"\b(?:options|opts?)\.get\(\"(\w+)\"", source))
+        prefix = "inference.importance" if module == "inference.importance_compat" else module
+        declared = set().union(*(keys for t, _, _, keys in METHODS.values() if t.startswith(prefix + ":")))
+        assert read, module
+        assert read <= declared, (module, read - declared)
