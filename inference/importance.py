@@ -580,6 +580,8 @@ class _Forward:
         g = lambda a: bank.take(a, j, key, K)
         r = lambda a: a.index_select(0, act)
         v29x, v29y = r(self.v29x), r(self.v29y)
+        if sv == 0.0:                  # velocity held constant (forward = "posterior-mean"): no innovations
+            return key, r(self.cx).add_(v29x, alpha=dt * j), r(self.cy).add_(v29y, alpha=dt * j), v29x, v29y
         xx = g(bank.ccz_x).mul_(dt * sv).add_(v29x, alpha=dt * j).add_(r(self.cx))
         xy = g(bank.ccz_y).mul_(dt * sv).add_(v29y, alpha=dt * j).add_(r(self.cy))
         vx = g(bank.cz_x).mul_(sv).add_(v29x)

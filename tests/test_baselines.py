@@ -67,8 +67,8 @@ def test_cv_recent_criterion_is_the_mean_ed_of_each_m(dut):
         pred = constant_velocity(sub.observed.double(), sub.n_pred, m)
         ed = window_metrics(pred[:, None], torch.ones(len(sub), 1, dtype=pred.dtype), sub.future.double()).ed
         assert float(err[m - 1]) == pytest.approx(float(ed.mean()), rel=1e-12)
-    cfg = tune("cv-recent", sub, PredictConfig(options={"velocity_spread": 0}))
-    assert cfg.options == {"velocity_spread": 0, "m": int(err.argmin()) + 1}
+    cfg = tune("cv-recent", sub, PredictConfig(options={"forward": "sample"}))
+    assert cfg.options == {"forward": "sample", "m": int(err.argmin()) + 1}
 
 
 def test_tune_kalman_cv_and_explicit_options(dut):
