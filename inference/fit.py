@@ -110,6 +110,7 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
+from osp_pyro.data import select_clips
 from osp_pyro.functions import influence_basis, risk_basis
 from osp_pyro.geometry import candidates, risk_features, vehicle_frame, vehicle_velocities
 from osp_pyro.params import OSPParams
@@ -756,12 +757,7 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
     t_start = time.perf_counter()
     timings = {}
     with torch_threads(threads):
-        if clips is not None:
-            clips = [clips] if isinstance(clips, str) else list(clips)
-            missing = sorted(set(clips) - set(table["clip"].unique()))
-            if missing:
-                raise ValueError(f"clip(s) {missing} not in the data; available: {sorted(table['clip'].unique())}")
-            table = table[table["clip"].isin(clips)]
+        table = select_clips(table, clips)
         t0 = time.perf_counter()
         all_tracks = make_tracks(table, params.dt)
         all_steps = estimate_candidates(all_tracks, params)

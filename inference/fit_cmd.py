@@ -1,13 +1,13 @@
-"""``osp-pyro fit`` and ``osp-pyro bench fit``: thin wrappers around ``inference.fit.fit``.
+"""``osp-pyro fit`` and ``osp-pyro bench fit``: thin wrappers around the fit routes.
 
-``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (block descent by default; ``--method
-svi-map|svi-normal`` dispatches to ``inference.guides:fit_svi``), writes the parameters as JSON
-(``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in ``extra``) and prints a
-summary. ``bench(args)`` fits all of DUT 10 Hz and returns timings and counts for ``bench fit --json``.
+``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (``inference.routes.fit_route``:
+block descent by default, ``--method svi-map|svi-normal`` by ``inference.guides.fit_svi``), writes the
+parameters as JSON (``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in
+``extra``) and prints a summary. ``bench(args)`` fits all of DUT 10 Hz and returns timings and counts for
+``bench fit --json``.
 """
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 from pathlib import Path
@@ -67,49 +67,30 @@ def format_summary(result, path=None, fmt=None) -> str:
 
 
 def cmd_fit(args) -> None:
+    from .routes import fit_route
     method = getattr(args, "method", None) or "block-descent"
     out = Path(getattr(args, "out", None) or "outputs/params.json")
     t0 = time.perf_counter()
     path, fmt, table = _load(args)
     t_load = time.perf_counter() - t0
-    clips = _clips(args)
-    seed = int(getattr(args, "seed", 0) or 0)
+    kwargs = {"restarts": getattr(args, "restarts", None) or DEFAULT_RESTARTS} if method == "block-descent" else {}
+    rf = fit_route(table, method, clips=_clips(args), seed=int(getattr(args, "seed", 0) or 0),
+                   use_all=bool(getattr(args, "use_all", False)), progress=True, **kwargs)
+    params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
+                                                                   "path": str(path), "format": fmt},
+                                      "load_seconds": round(t_load, 3)})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    params.to_json(out)
     if method == "block-descent":
-        if getattr(args, "use_all", False):
-            raise ValueError("--use-all needs --method svi-map or svi-normal (the block descent cannot use "
-                             "pedestrians with several candidate vehicles)")
-        from .fit import fit
-        restarts = getattr(args, "restarts", None) or DEFAULT_RESTARTS
-        result = fit(table, restarts=restarts, seed=seed, clips=clips, progress=True)
-        params = result.params
-        params = params.replace(extra={**params.extra, "data": {**params.extra.get("data", {}),
-                                                               "path": str(path), "format": fmt},
-                                       "load_seconds": round(t_load, 3)})
-        out.parent.mkdir(parents=True, exist_ok=True)
-        params.to_json(out)
-        print(format_summary(result, path, fmt))
-    elif method in ("svi-map", "svi-normal"):
-        try:
-            guides = importlib.import_module("inference.guides")
-            fit_svi = guides.fit_svi
-        except (ImportError, AttributeError) as e:
-            raise ValueError(f"--method {method} needs inference.guides:fit_svi, which is not available ({e}); "
-                             "use --method block-descent") from None
-        if clips is not None:
-            table = table[table["clip"].isin(clips)]
-        res = fit_svi(table, method=method, seed=seed, use_all=bool(getattr(args, "use_all", False)))
-        params = getattr(res, "params", res)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        params.to_json(out)
-        c = res.record["counts"]
-        print(f"pedestrians: {c['pedestrians_total']} total, {c['pedestrians_used']} used"
-              f"{' (use_all: with several candidate vehicles too)' if res.record['use_all'] else ''}; "
-              f"{c['frames_in_segments']} steps with a candidate; {res.record['epochs']} epochs, "
-              f"{res.record['seconds']:.1f} s")
+        print(format_summary(rf.result, path, fmt))
+    else:
+        rec = rf.result.record
+        print(f"pedestrians: {rf.pedestrians_total} total, {rf.pedestrians_used} used"
+              f"{' (use_all: with several candidate vehicles too)' if rf.use_all else ''}; "
+              f"{rec['counts']['frames_in_segments']} steps with a candidate; {rec['epochs']} epochs, "
+              f"{rec['seconds']:.1f} s")
         print(f"sigma_v = {params.sigma_v:.5f}\nu = {[round(x, 4) for x in params.u]}\n"
               f"beta = {[round(x, 4) for x in params.beta]}")
-    else:
-        raise ValueError(f"unknown --method {method!r}; expected block-descent, svi-map or svi-normal")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
+from osp_pyro.data import select_clips
 from osp_pyro.params import OSPParams
 
 FIT_METHODS = ("block-descent", "svi-map", "svi-normal")
@@ -41,12 +42,7 @@ def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPPar
     if use_all and method == "block-descent":
         raise ValueError("use_all needs an SVI route: the block descent's pseudo-likelihood cannot use pedestrians "
                          "with several candidate vehicles at a step")
-    if clips is not None:
-        clips = [clips] if isinstance(clips, str) else list(clips)
-        missing = sorted(set(clips) - set(table["clip"].unique()))
-        if missing:
-            raise ValueError(f"clip(s) {missing} not in the data")
-        table = table[table["clip"].isin(clips)]
+    table = select_clips(table, clips)
     t0 = time.perf_counter()
     if method == "block-descent":
         from .fit import fit

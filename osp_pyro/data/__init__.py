@@ -8,7 +8,7 @@ import pandas as pd
 
 from .dut import DUT_FPS, load_dut
 from .ind import load_ind
-from .table import COLUMNS, DataError, validate
+from .table import COLUMNS, DataError, select_clips, validate
 from .tt import load_tt
 from .vci import load_vci
 from .windows import Windows, make_windows
@@ -46,4 +46,4 @@ def load(path: str | Path, format: str = "tt", fps: float | None = None) -> pd.D
 
 
 __all__ = ["COLUMNS", "DataError", "FORMATS", "Windows", "data_root", "dut_10hz_path", "load", "make_windows",
-           "validate", "load_tt", "load_dut", "load_vci", "load_ind"]
+           "select_clips", "validate", "load_tt", "load_dut", "load_vci", "load_ind"]

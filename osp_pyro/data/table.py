@@ -109,3 +109,14 @@ def finish(parts: list[pd.DataFrame], name: str) -> pd.DataFrame:
     table["agent_type"] = table["agent_type"].astype(str)
     table = table.sort_values(["clip", "frame", "agent_id"], kind="stable").reset_index(drop=True)
     return validate(table, name)
+
+
+def select_clips(table: pd.DataFrame, clips) -> pd.DataFrame:
+    """The rows of ``clips`` (a name or a list; None: all); an unknown clip is an error naming it."""
+    if clips is None:
+        return table
+    clips = [clips] if isinstance(clips, str) else list(clips)
+    missing = sorted(set(clips) - set(table["clip"].unique()))
+    if missing:
+        raise DataError(f"clip(s) {missing} not in the data; available: {sorted(table['clip'].unique())}")
+    return table[table["clip"].isin(clips)]
