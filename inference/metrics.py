@@ -155,22 +155,27 @@ def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HOR
     validate_weights(weights)
     w = compat_weights(weights, single_sample) if paper_compat else weights
     idx = torch.tensor([h - 1 for h in horizons])
-    dist = (samples - truth[:, None]).norm(dim=-1)                # [B, K, T]
-    wd = w[..., None]
-    mean_pred = (weights[..., None, None] * samples).sum(1)       # [B, T, 2]
-    mean_dist = (mean_pred - truth).norm(dim=-1)                  # [B, T]
+    # The [B, K, T] sums run in the samples' dtype (float32 from the samplers: ~1e-5 m resolution at 100 m,
+    # far below any error measured here; float64 samples stay float64). Per-window results: truth's dtype.
+    hot, out = samples.dtype, truth.dtype
+    dist = (samples - truth.to(hot)[:, None]).norm(dim=-1)      # [B, K, T]
+    d_h, d_mean, d_last = dist[..., idx], dist.mean(-1), dist[..., -1]   # [B, K, H], [B, K], [B, K]
+    w_hot = w.to(hot)
+    wd = w_hot[..., None]
+    mean_pred = (weights.to(hot)[..., None, None] * samples).sum(1)   # [B, T, 2]
+    mean_dist = (mean_pred - truth.to(hot)).norm(dim=-1)        # [B, T]
     nll = (kde_nll(samples[:, :, idx], weights, truth[:, idx]) if samples.shape[1] > 1
            else torch.full((len(truth), len(idx)), float("nan"), dtype=truth.dtype))
     return WindowMetrics(
-        ed=(wd * dist).sum(1)[:, idx],
-        se=(wd * dist**2).sum(1)[:, idx],
-        mean_d=mean_dist[:, idx],
-        ade=mean_dist.mean(-1),
-        fde=mean_dist[:, -1],
-        eade=(w * dist.mean(-1)).sum(1),
-        efde=(w * dist[..., -1]).sum(1),
-        min_ade=dist.mean(-1).min(1).values,
-        min_fde=dist[..., -1].min(1).values,
+        ed=(wd * d_h).sum(1).to(out),
+        se=(wd * d_h**2).sum(1).to(out),
+        mean_d=mean_dist[:, idx].to(out),
+        ade=mean_dist.mean(-1).to(out),
+        fde=mean_dist[:, -1].to(out),
+        eade=(w_hot * d_mean).sum(1).to(out),
+        efde=(w_hot * d_last).sum(1).to(out),
+        min_ade=d_mean.min(1).values.to(out),
+        min_fde=d_last.min(1).values.to(out),
         nll=nll,
         nll_grid=kde_nll_grid(samples[:, :, idx], weights, truth[:, idx]),
     )

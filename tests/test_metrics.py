@@ -40,6 +40,18 @@ def test_expected_distance_and_rmse_brute_force():
         assert m.ade[b] == pytest.approx(float((mean - x[b]).norm(dim=-1).mean()), abs=1e-12)
 
 
+def test_float32_samples_match_float64_metrics():
+    """The samplers' float32 samples are scored in float32 sums: on DUT-sized coordinates (tens of metres) the
+    per-window metrics agree with float64 scoring to far below a millimetre, and come back in truth's dtype."""
+    s, w, x = random_case(B=64, K=100)
+    s, x = s + 40.0, x + 40.0
+    m64, m32 = window_metrics(s, w, x), window_metrics(s.float(), w, x)
+    for name in ("ed", "se", "mean_d", "ade", "fde", "eade", "efde", "min_ade", "min_fde"):
+        a, b = getattr(m64, name), getattr(m32, name)
+        assert b.dtype == torch.float64
+        assert torch.allclose(a, b, rtol=0, atol=2e-5), name
+
+
 def test_paper_compat_doubles_single_sample_methods_only():
     s, w, x = random_case(K=1)
     ok, compat = window_metrics(s, w, x), window_metrics(s, w, x, paper_compat=True)
