@@ -1,6 +1,7 @@
 """Evaluation: run methods chunk by chunk over the same windows and tabulate the metrics per subset."""
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 
@@ -43,6 +44,10 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
         for key, value in pred.info.items():
             if isinstance(value, (int, float)):
                 info[key] = info.get(key, 0) + value
+    if info.get("collapsed"):
+        # never silent: these windows are scored like the others, but their weights rest on few samples
+        print(f"{name}: weights collapsed (ESS below the collapse fraction of K) in {info['collapsed']} of "
+              f"{len(windows)} pedestrian-windows", file=sys.stderr)
     return MethodResult(name, concat_metrics(parts), k == 1, time.perf_counter() - t0, info)
 
 

@@ -123,15 +123,18 @@ def cmd_predict(args) -> None:
     out = Path(args.out) if getattr(args, "out", None) else DEFAULT_OUT
     writer = _Writer(out)
     chunk = 512
-    n_rows = 0
+    n_rows, collapsed = 0, 0
     try:
         for c in tqdm(list(windows.chunks(chunk)), desc="predict", unit="chunk", file=sys.stderr):
             pred = predictor(c, params if needs_params else None, cfg)
             df = long_table(c, pred)
             writer.write(df)
             n_rows += len(df)
+            collapsed += int(pred.info.get("collapsed", 0))
     finally:
         writer.close()
     print(f"predicted {len(windows)} pedestrian-windows of {source} "
           f"({cfg.n_samples if needs_params else 1} samples x {windows.n_pred} steps each)")
+    print(f"weights collapsed (ESS below 5 % of K) in {collapsed} pedestrian-windows"
+          + ("; their rows carry the low ess" if collapsed else ""))
     print(f"wrote {n_rows} rows to {out.resolve()}")

@@ -38,3 +38,20 @@ def test_every_option_a_predictor_reads_is_declared():
         declared = set().union(*(keys for t, _, _, keys in METHODS.values() if t.startswith(prefix + ":")))
         assert read, module
         assert read <= declared, (module, read - declared)
+
+
+def test_collapsed_weights_are_reported(capsys):
+    """The embedded scene's strong yielding (sigma_v = 0.01) collapses some windows' weights: the count is
+    reported, and it is the number of windows whose ESS is below 5 % of K."""
+    from inference.evaluate import run_method
+    from inference.importance import predict_osp
+    scene = embedded_scene()
+    windows = make_windows(scene.table)
+    windows = windows.select(torch.arange(0, len(windows), 8))
+    config = PredictConfig(n_samples=100)
+    n_low = int((predict_osp(windows, scene.params, config).ess < 5.0).sum())
+    assert n_low > 0
+    res = run_method("osp", windows, scene.params, config, chunk_size=50, progress=False)
+    assert res.info["collapsed"] == n_low
+    assert f"weights collapsed (ESS below the collapse fraction of K) in {n_low} of {len(windows)}" \
+        in capsys.readouterr().err
