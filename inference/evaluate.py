@@ -48,6 +48,13 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
         # never silent: these windows are scored like the others, but their weights rest on few samples
         print(f"{name}: weights collapsed (ESS below the collapse fraction of K) in {info['collapsed']} of "
               f"{len(windows)} pedestrian-windows", file=sys.stderr)
+    if "ess_sum" in info:
+        line = f"{name}: mean ESS {info['ess_sum'] / max(len(windows), 1):.1f} of K = {k}"
+        if info.get("pareto_k_n"):
+            n = info["pareto_k_n"]
+            line += (f"; Pareto k > 0.5 in {info['pareto_k_gt_0.5'] / n:.1%}, > 0.7 in "
+                     f"{info['pareto_k_gt_0.7'] / n:.1%} of {n} guide windows")
+        print(line, file=sys.stderr)
     return MethodResult(name, concat_metrics(parts), k == 1, time.perf_counter() - t0, info)
 
 

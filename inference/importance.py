@@ -798,7 +798,7 @@ def _predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, c
         v29 = vcenter[:, None].expand(B, K, 2)
     samples, st_fwd = _forward(ctx, obs[:, -1], v29, veh, rows, n_obs, windows.n_pred, vcenter, out)
     frac = float(config.options.get("collapse_fraction", 0.05))
-    info = {"collapsed": int((ess < frac * K).sum()), "n_windows": B, **st_obs, **st_fwd}
+    info = {"collapsed": int((ess < frac * K).sum()), "ess_sum": float(ess.sum()), "n_windows": B, **st_obs, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.
     out_w = weights if ctx.random_walk else torch.full_like(weights, 1.0 / K)
     return Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=ess, info=info)
@@ -954,4 +954,5 @@ def bench(args) -> dict:
             "n_windows": int(windows.scene.unique().numel()),
             "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
             "threads_per_worker": threads, "dtype": dtype, "forward": forward,
-            "chunk_size": chunk, **{k: int(v) for k, v in info.items() if k != "n_windows"}}
+            "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
+            **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")}}
