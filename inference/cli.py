@@ -98,6 +98,10 @@ def cmd_evaluate(args) -> None:
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
     subsets = [s.strip() for s in args.subset.split(",")]
     check_options(methods, options)                  # before any fit: a typo must not cost a cross-validation
+    pair = [m.strip() for m in args.compare.split(",")] if args.compare else None
+    if pair and (len(pair) != 2 or not set(pair) <= set(methods)):
+        raise ValueError(f"--compare needs two of the --method names, got {args.compare!r}")
+    per_window = {} if pair else None
     cv = bool(args.params and args.params.startswith("cv:"))
     if not cv and (args.fit_method != "block-descent" or args.use_all or args.fit_options):
         raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
@@ -118,7 +122,7 @@ def cmd_evaluate(args) -> None:
               f"fold: {fsum['pedestrians_used'].tolist()} of {fsum['pedestrians_total'].tolist()}")
         df = evaluate_crossval(table, windows, methods, k, config, subsets, seed=args.seed,
                                chunk_size=args.chunk_size, progress=not args.no_progress, params_by_clip=by_clip,
-                               fold_list=fold_list)
+                               fold_list=fold_list, per_window=per_window)
         # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
         df = df.assign(fit_method=args.fit_method + ("+all" if args.use_all else ""),
                        fit_seconds=round(float(fsum["fit_seconds"].sum()), 3),
@@ -133,7 +137,7 @@ def cmd_evaluate(args) -> None:
             print(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
         params = get_params(args.params) if args.params else None
         df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, per_window=per_window)
     print(format_table(df))
     if args.paper_compat:
         print("note: --paper-compat reproduces the original evaluation defect (single-sample weights sum to 2)")
@@ -141,6 +145,14 @@ def cmd_evaluate(args) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out, index=False)
     print(f"wrote {out}")
+    if pair:
+        from .evaluate import compare
+        gap = compare(per_window, pair[0], pair[1], windows, subsets, seed=args.seed)
+        print(f"{pair[0]} - {pair[1]}, same windows; 95 % intervals: bootstrap over clips (2000 draws)")
+        print(gap.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
+        gap_out = out.with_name(out.stem + ".compare.csv")
+        gap.to_csv(gap_out, index=False)
+        print(f"wrote {gap_out}")
 
 
 def cmd_bench(args) -> None:
@@ -173,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-size", type=int, default=2048)
     p.add_argument("--every", type=int, default=1, help="score every N-th pedestrian-window only (default 1: all)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--compare", default=None,
+                   help="A,B: paired gap A - B of E[d] and RMSE per subset and horizon, 95 %% bootstrap over clips")
     p.add_argument("--fit-method", default="block-descent", choices=["block-descent", "svi-map", "svi-normal"],
                    help="with --params cv:K: how each fold is fitted (block descent, or Pyro SVI MAP / mean field)")
     p.add_argument("--use-all", action="store_true",

@@ -129,12 +129,14 @@ def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig
 def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4,
                       config: PredictConfig = PredictConfig(), subsets=("all",), *, seed: int = 0,
                       chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
-                      fold_list: list[list[str]] | None = None, **fit_kwargs) -> pd.DataFrame:
+                      fold_list: list[list[str]] | None = None, per_window: dict | None = None,
+                      **fit_kwargs) -> pd.DataFrame:
     """Table-I-style metrics (columns ``inference.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
 
     ``params_by_clip`` (from ``crossval_params``) may be given to reuse fits; otherwise they are fitted here.
     ``fold_list``: the folds of those fits (default ``folds`` of ``windows``' clip weights: give it when
-    ``windows`` is a subset of the windows the folds were balanced on).
+    ``windows`` is a subset of the windows the folds were balanced on). ``per_window``: as for
+    ``inference.evaluate.evaluate``.
     """
     methods = [methods] if isinstance(methods, str) else list(methods)
     check_options(methods, config.options)
@@ -166,6 +168,8 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
         inverse = torch.empty(len(windows), dtype=torch.long)
         inverse[torch.from_numpy(np.concatenate(order))] = torch.arange(len(windows))
         pooled = select_metrics(pooled, inverse)                 # back in window order
+        if per_window is not None:
+            per_window[name] = pooled
         for subset, mask in masks.items():
             if not mask.any():
                 continue

@@ -1,17 +1,19 @@
 """Evaluation: run methods chunk by chunk over the same windows and tabulate the metrics per subset."""
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
-from .metrics import WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics
+from .metrics import HORIZON_STEPS, WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics
 from .predict import PredictConfig, check_options, get_predictor
 from .subsets import subset_mask
 
@@ -60,13 +62,16 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
 
 def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = None,
              config: PredictConfig = PredictConfig(), subsets=("all",), chunk_size: int = 2048,
-             progress: bool = True) -> pd.DataFrame:
-    """One row per method, subset and horizon (columns ``CSV_COLUMNS``)."""
+             progress: bool = True, per_window: dict | None = None) -> pd.DataFrame:
+    """One row per method, subset and horizon (columns ``CSV_COLUMNS``); ``per_window``, if a dict, receives
+    each method's ``WindowMetrics`` in window order (for ``compare``)."""
     check_options(methods, config.options)
     masks = {s: subset_mask(windows, s, params) for s in subsets}
     rows = []
     for name in methods:
         res = run_method(name, windows, params, config, chunk_size, progress)
+        if per_window is not None:
+            per_window[name] = res.metrics
         for subset, mask in masks.items():
             if not mask.any():
                 continue
@@ -74,6 +79,55 @@ def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = No
             for row in summarize(m, dt=windows.dt, deterministic=res.deterministic):
                 rows.append({"method": name, "subset": subset, **row, "seconds": round(res.seconds, 3)})
     return pd.DataFrame(rows, columns=CSV_COLUMNS)
+
+
+def compare(per_window: dict, a: str, b: str, windows: Windows, subsets=("all",), params: OSPParams | None = None,
+            draws: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """Method ``a`` minus method ``b`` on the same windows: E[d] and RMSE gaps per subset and horizon, with 95 %
+    bootstrap intervals over clips.
+
+    Windows of one clip share pedestrians, vehicles and scene, so they are not independent: the bootstrap
+    resamples whole clips with replacement (``draws`` times, numpy seed ``seed``) and recomputes the pooled
+    gap, E[d]: mean_i (ed_a - ed_b), RMSE: sqrt(mean_i se_a) - sqrt(mean_i se_b). ``clips_a_better``: clips
+    (with windows in the subset) where ``a``'s mean E[d] is below ``b``'s.
+    """
+    ma, mb = per_window[a], per_window[b]
+    clip_codes, clip_names = pd.factorize(windows.index["clip"])
+    rng = np.random.default_rng(seed)
+    rows = []
+    for subset in subsets:
+        mask = subset_mask(windows, subset, params).numpy()
+        if not mask.any():
+            continue
+        codes = clip_codes[mask]
+        present = np.unique(codes)
+        local = np.searchsorted(present, codes)                               # clip index among present
+        C = len(present)
+        # per-clip sums [C, H] of the four per-window quantities, and window counts [C]
+        per_clip = lambda x: np.stack([np.bincount(local, weights=x[mask][:, h], minlength=C)
+                                       for h in range(x.shape[1])], 1)
+        ea, eb = per_clip(ma.ed.double().numpy()), per_clip(mb.ed.double().numpy())
+        sa, sb = per_clip(ma.se.double().numpy()), per_clip(mb.se.double().numpy())
+        n = np.bincount(local, minlength=C).astype(float)
+        picks = rng.integers(0, C, (draws, C))
+        times = np.stack([np.bincount(p, minlength=C) for p in picks]).astype(float)   # [draws, C]
+        tot = times @ n                                                        # [draws]
+        ed_gap = (times @ (ea - eb)) / tot[:, None]                            # [draws, H]
+        rmse_gap = np.sqrt((times @ sa) / tot[:, None]) - np.sqrt((times @ sb) / tot[:, None])
+        N = n.sum()
+        for h, step in enumerate(HORIZON_STEPS):
+            rows.append({
+                "a": a, "b": b, "subset": subset, "horizon_s": round(step * windows.dt, 6), "n": int(N),
+                "clips": C, "ed_a": ea[:, h].sum() / N, "ed_b": eb[:, h].sum() / N,
+                "ed_gap": (ea[:, h] - eb[:, h]).sum() / N,
+                "ed_gap_lo": float(np.percentile(ed_gap[:, h], 2.5)), "ed_gap_hi": float(np.percentile(ed_gap[:, h], 97.5)),
+                "rmse_a": math.sqrt(sa[:, h].sum() / N), "rmse_b": math.sqrt(sb[:, h].sum() / N),
+                "rmse_gap": math.sqrt(sa[:, h].sum() / N) - math.sqrt(sb[:, h].sum() / N),
+                "rmse_gap_lo": float(np.percentile(rmse_gap[:, h], 2.5)),
+                "rmse_gap_hi": float(np.percentile(rmse_gap[:, h], 97.5)),
+                "clips_a_better": int((ea[:, h] < eb[:, h]).sum()),
+            })
+    return pd.DataFrame(rows)
 
 
 def format_table(df: pd.DataFrame) -> str:
