@@ -320,7 +320,6 @@ def test_paper_compat_near_reference(dut, ind):
         assert abs(r["rmse"] - TABLE1_OSP["rmse"][j]) < 0.15, rows
 
 
-@pytest.mark.slow
 def test_paper_compat_reproduces_table1(dut, ind):
     """``osp-pyro evaluate --method osp --params anderson2020-ind --paper-compat`` vs Table I (chunked)."""
     from inference.evaluate import evaluate
@@ -328,6 +327,25 @@ def test_paper_compat_reproduces_table1(dut, ind):
     for j, r in enumerate(df.itertuples()):
         assert abs(r.ed - TABLE1_OSP["ed"][j]) <= 0.03, df
         assert abs(r.rmse - TABLE1_OSP["rmse"][j]) <= 0.03, df
+
+
+# Table II (DUT): scenes with a single moving vehicle; OSP extrapolates it, OSP-AV is given its true future.
+TABLE2 = {"osp": {"ed": [0.23, 0.48, 0.74, 1.02, 1.29], "rmse": [0.30, 0.63, 0.99, 1.34, 1.69]},
+          "osp-av": {"ed": [0.22, 0.47, 0.72, 0.98, 1.25], "rmse": [0.29, 0.61, 0.95, 1.30, 1.64]}}
+
+
+def test_paper_compat_reproduces_table2(dut, ind):
+    """``osp-pyro evaluate --method osp,osp-av --params anderson2020-ind --paper-compat --subset single-vehicle``:
+    both rows of Table II within 0.03 m, and its finding (OSP-AV better than OSP at every horizon)."""
+    from inference.evaluate import evaluate
+    df = evaluate(dut, ["osp", "osp-av"], ind, PredictConfig(paper_compat=True), subsets=["single-vehicle"],
+                  progress=False)
+    for method, ref in TABLE2.items():
+        rows = df[df.method == method].sort_values("horizon_s")
+        assert (abs(rows["ed"].to_numpy() - ref["ed"]) <= 0.03).all(), rows
+        assert (abs(rows["rmse"].to_numpy() - ref["rmse"]) <= 0.03).all(), rows
+    osp, av = (df[df.method == m].sort_values("horizon_s") for m in ("osp", "osp-av"))
+    assert (av["ed"].to_numpy() < osp["ed"].to_numpy()).all() and (av["rmse"].to_numpy() < osp["rmse"].to_numpy()).all()
 
 
 def test_predict_long_table(tmp_path, ind):
