@@ -92,7 +92,7 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, subsets=("all",)
     (with windows in the subset) where ``a``'s mean E[d] is below ``b``'s.
     """
     ma, mb = per_window[a], per_window[b]
-    clip_codes, clip_names = pd.factorize(windows.index["clip"])
+    clip_codes, _ = pd.factorize(windows.index["clip"])
     rng = np.random.default_rng(seed)
     rows = []
     for subset in subsets:
