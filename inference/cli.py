@@ -120,6 +120,7 @@ def cmd_evaluate(args) -> None:
         print(fsum.to_string(index=False))
         print(f"fit seconds: {fsum['fit_seconds'].sum():.1f} total over {len(fsum)} folds; pedestrians used per "
               f"fold: {fsum['pedestrians_used'].tolist()} of {fsum['pedestrians_total'].tolist()}")
+        params = next(iter(by_clip.values()))          # the subsets' geometry settings (the same in every fold)
         df = evaluate_crossval(table, windows, methods, k, config, subsets, seed=args.seed,
                                chunk_size=args.chunk_size, progress=not args.no_progress, params_by_clip=by_clip,
                                fold_list=fold_list, per_window=per_window)
@@ -147,7 +148,7 @@ def cmd_evaluate(args) -> None:
     print(f"wrote {out}")
     if pair:
         from .evaluate import compare
-        gap = compare(per_window, pair[0], pair[1], windows, subsets, seed=args.seed)
+        gap = compare(per_window, pair[0], pair[1], windows, subsets, params, seed=args.seed)
         print(f"{pair[0]} - {pair[1]}, same windows; 95 % intervals: bootstrap over clips (2000 draws)")
         print(gap.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
         gap_out = out.with_name(out.stem + ".compare.csv")

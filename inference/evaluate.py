@@ -87,15 +87,15 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, subsets=("all",)
     bootstrap intervals over clips.
 
     Windows of one clip share pedestrians, vehicles and scene, so they are not independent: the bootstrap
-    resamples whole clips with replacement (``draws`` times, numpy seed ``seed``) and recomputes the pooled
+    resamples whole clips with replacement (``draws`` times, numpy seed ``seed`` for each subset) and recomputes the pooled
     gap, E[d]: mean_i (ed_a - ed_b), RMSE: sqrt(mean_i se_a) - sqrt(mean_i se_b). ``clips_a_better``: clips
     (with windows in the subset) where ``a``'s mean E[d] is below ``b``'s.
     """
     ma, mb = per_window[a], per_window[b]
     clip_codes, _ = pd.factorize(windows.index["clip"])
-    rng = np.random.default_rng(seed)
     rows = []
     for subset in subsets:
+        rng = np.random.default_rng(seed)        # per subset: an interval does not depend on the other subsets asked
         mask = subset_mask(windows, subset, params).numpy()
         if not mask.any():
             continue
@@ -104,8 +104,7 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, subsets=("all",)
         local = np.searchsorted(present, codes)                               # clip index among present
         C = len(present)
         # per-clip sums [C, H] of the four per-window quantities, and window counts [C]
-        per_clip = lambda x: np.stack([np.bincount(local, weights=x[mask][:, h], minlength=C)
-                                       for h in range(x.shape[1])], 1)
+        per_clip = lambda x: np.stack([np.bincount(local, weights=col, minlength=C) for col in x[mask].T], 1)
         ea, eb = per_clip(ma.ed.double().numpy()), per_clip(mb.ed.double().numpy())
         sa, sb = per_clip(ma.se.double().numpy()), per_clip(mb.se.double().numpy())
         n = np.bincount(local, minlength=C).astype(float)
