@@ -101,18 +101,23 @@ def cmd_evaluate(args) -> None:
     pair = [m.strip() for m in args.compare.split(",")] if args.compare else None
     if pair and (len(pair) != 2 or not set(pair) <= set(methods)):
         raise ValueError(f"--compare needs two of the --method names, got {args.compare!r}")
-    per_window = {} if pair else None
+    if args.headroom and args.headroom not in methods:
+        raise ValueError(f"--headroom needs one of the --method names, got {args.headroom!r}")
+    per_window = {} if pair or args.headroom else None
     cv = bool(args.params and args.params.startswith("cv:"))
+    from .crossval import clip_weights, folds
+    # clip folds (balanced on all windows, always): the fits' with cv:K, and the headroom learners' folds
+    fold_list = folds(clip_weights(table, all_windows), int(args.params[3:]) if cv else 4, args.seed) \
+        if cv or args.headroom else None
     if not cv and (args.fit_method != "block-descent" or args.use_all or args.fit_options):
         raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
     if cv:
         # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips, and the
         # baselines' own m / sigma_v are chosen per fold on those clips too (crossval.fold_config).
-        from .crossval import clip_weights, crossval_params, evaluate_crossval, folds
+        from .crossval import crossval_params, evaluate_crossval
         from .routes import fold_summary
-        k = int(args.params[3:])
+        k = len(fold_list)
         fit_options = json.loads(args.fit_options) if args.fit_options else {}
-        fold_list = folds(clip_weights(table, all_windows), k, args.seed)      # balanced on all windows, always
         by_clip = crossval_params(table, k, fold_list=fold_list, seed=args.seed, progress=not args.no_progress,
                                   fit_method=args.fit_method, use_all=args.use_all, **fit_options)
         fsum = fold_summary(by_clip)
@@ -154,6 +159,20 @@ def cmd_evaluate(args) -> None:
         gap_out = out.with_name(out.stem + ".compare.csv")
         gap.to_csv(gap_out, index=False)
         print(f"wrote {gap_out}")
+    if args.headroom:
+        from .headroom import fold_of, headroom
+        from .subsets import subset_mask
+        masks = {s: subset_mask(windows, s, params) for s in subsets}
+        room = headroom(windows, per_window[args.headroom].mean_pred, fold_of(windows, fold_list), masks,
+                        seed=args.seed)
+        print(f"headroom of {args.headroom}'s weighted-mean forecast: mean distance (m) by reading; learned "
+              f"corrections trained on {len(fold_list) - 2} other folds' clips and stopped early on one more "
+              f"(inference.headroom)")
+        print(room.pivot_table(index=["subset", "reading"], columns="horizon_s", values="ed", sort=False)
+              .to_string(float_format=lambda x: f"{x:.3f}"))
+        room_out = out.with_name(out.stem + ".headroom.csv")
+        room.to_csv(room_out, index=False)
+        print(f"wrote {room_out}")
 
 
 def cmd_bench(args) -> None:
@@ -188,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--compare", default=None,
                    help="A,B: paired gap A - B of E[d] and RMSE per subset and horizon, 95 %% bootstrap over clips")
+    p.add_argument("--headroom", default=None, metavar="METHOD",
+                   help="how much of METHOD's forecast error is predictable: learned corrections on held-out "
+                        "clips and speed / heading oracles (inference.headroom)")
     p.add_argument("--fit-method", default="block-descent", choices=["block-descent", "svi-map", "svi-normal"],
                    help="with --params cv:K: how each fold is fitted (block descent, or Pyro SVI MAP / mean field)")
     p.add_argument("--use-all", action="store_true",

@@ -54,6 +54,7 @@ class WindowMetrics:
     ed: Tensor        # [B, H] expected distance sum_k w_k |xhat_k - x|
     se: Tensor        # [B, H] expected squared distance (RMSE is sqrt of its mean)
     mean_d: Tensor    # [B, H] distance of the weighted mean prediction
+    mean_pred: Tensor  # [B, H, 2] the weighted mean prediction (for ``inference.headroom``)
     ade: Tensor       # [B]    ADE over the whole horizon of the weighted mean
     fde: Tensor       # [B]    FDE of the weighted mean
     eade: Tensor      # [B]    expected ADE, sum_k w_k ADE_k
@@ -170,6 +171,7 @@ def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HOR
         ed=(wd * d_h).sum(1).to(out),
         se=(wd * d_h**2).sum(1).to(out),
         mean_d=mean_dist[:, idx].to(out),
+        mean_pred=mean_pred[:, idx].to(out),
         ade=mean_dist.mean(-1).to(out),
         fde=mean_dist[:, -1].to(out),
         eade=(w_hot * d_mean).sum(1).to(out),

@@ -12,7 +12,8 @@ from osp_pyro.data import Windows
 def metrics(ed, se):
     B = ed.shape[0]
     z = torch.zeros(B, dtype=torch.float64)
-    return WindowMetrics(ed=ed, se=se, mean_d=ed, ade=z, fde=z, eade=z, efde=z, min_ade=z, min_fde=z,
+    return WindowMetrics(ed=ed, se=se, mean_d=ed, mean_pred=torch.zeros(B, ed.shape[1], 2, dtype=ed.dtype),
+                         ade=z, fde=z, eade=z, efde=z, min_ade=z, min_fde=z,
                          nll=ed, nll_grid=ed[..., None])
 
 
