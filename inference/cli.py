@@ -151,9 +151,12 @@ def cmd_evaluate(args) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out, index=False)
     print(f"wrote {out}")
+    if per_window is not None:
+        from .subsets import subset_mask
+        masks = {s: subset_mask(windows, s, params) for s in subsets}       # once, for --compare and --headroom
     if pair:
         from .evaluate import compare
-        gap = compare(per_window, pair[0], pair[1], windows, subsets, params, seed=args.seed)
+        gap = compare(per_window, pair[0], pair[1], windows, masks, seed=args.seed)
         print(f"{pair[0]} - {pair[1]}, same windows; 95 % intervals: bootstrap over clips (2000 draws)")
         print(gap.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
         gap_out = out.with_name(out.stem + ".compare.csv")
@@ -161,8 +164,6 @@ def cmd_evaluate(args) -> None:
         print(f"wrote {gap_out}")
     if args.headroom:
         from .headroom import fold_of, headroom
-        from .subsets import subset_mask
-        masks = {s: subset_mask(windows, s, params) for s in subsets}
         room = headroom(windows, per_window[args.headroom].mean_pred, fold_of(windows, fold_list), masks,
                         seed=args.seed)
         print(f"headroom of {args.headroom}'s weighted-mean forecast: mean distance (m) by reading; learned "

@@ -81,10 +81,10 @@ def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = No
     return pd.DataFrame(rows, columns=CSV_COLUMNS)
 
 
-def compare(per_window: dict, a: str, b: str, windows: Windows, subsets=("all",), params: OSPParams | None = None,
+def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str, torch.Tensor],
             draws: int = 2000, seed: int = 0) -> pd.DataFrame:
-    """Method ``a`` minus method ``b`` on the same windows: E[d] and RMSE gaps per subset and horizon, with 95 %
-    bootstrap intervals over clips.
+    """Method ``a`` minus method ``b`` on the same windows: E[d] and RMSE gaps per subset (``masks``: name -> [B]
+    bool, as ``subset_mask`` gives) and horizon, with 95 % bootstrap intervals over clips.
 
     Windows of one clip share pedestrians, vehicles and scene, so they are not independent: the bootstrap
     resamples whole clips with replacement (``draws`` times, numpy seed ``seed`` for each subset) and recomputes the pooled
@@ -94,9 +94,9 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, subsets=("all",)
     ma, mb = per_window[a], per_window[b]
     clip_codes, _ = pd.factorize(windows.index["clip"])
     rows = []
-    for subset in subsets:
+    for subset, mask in masks.items():
         rng = np.random.default_rng(seed)        # per subset: an interval does not depend on the other subsets asked
-        mask = subset_mask(windows, subset, params).numpy()
+        mask = mask.numpy()
         if not mask.any():
             continue
         codes = clip_codes[mask]

@@ -32,7 +32,8 @@ def test_gap_and_bootstrap_match_a_direct_computation():
     ed_a, ed_b = torch.from_numpy(rng.random((B, 5))), torch.from_numpy(rng.random((B, 5)))
     se_a, se_b = ed_a**2 + 0.1, ed_b**2 + 0.2
     w = windows_with_clips(clips)
-    out = compare({"A": metrics(ed_a, se_a), "B": metrics(ed_b, se_b)}, "A", "B", w, ["all"], draws=400, seed=3)
+    everything = {"all": torch.ones(B, dtype=torch.bool)}
+    out = compare({"A": metrics(ed_a, se_a), "B": metrics(ed_b, se_b)}, "A", "B", w, everything, draws=400, seed=3)
     assert len(out) == 5 and (out["n"] == B).all() and (out["clips"] == 5).all()
     assert np.allclose(out["ed_gap"], (ed_a - ed_b).mean(0).numpy(), rtol=0, atol=1e-12)
     assert np.allclose(out["rmse_gap"], (se_a.mean(0).sqrt() - se_b.mean(0).sqrt()).numpy(), rtol=0, atol=1e-12)
@@ -52,6 +53,7 @@ def test_identical_methods_have_a_zero_gap():
     clips = np.repeat(["a", "b", "c"], [4, 2, 3])
     ed = torch.rand(len(clips), 5, dtype=torch.float64)
     m = metrics(ed, ed**2)
-    out = compare({"A": m, "B": m}, "A", "B", windows_with_clips(clips), ["all"], draws=100)
+    everything = {"all": torch.ones(len(clips), dtype=torch.bool)}
+    out = compare({"A": m, "B": m}, "A", "B", windows_with_clips(clips), everything, draws=100)
     cols = ["ed_gap", "ed_gap_lo", "ed_gap_hi", "rmse_gap", "rmse_gap_lo", "rmse_gap_hi", "clips_a_better"]
     assert (out[cols].abs().to_numpy() < 1e-12).all()
