@@ -34,6 +34,7 @@ from osp_pyro.simulate import SIMULATION_PARAMS, SimulatedScene, simulate_scene
 
 from .fit import make_tracks
 from .routes import FIT_METHODS, fit_route
+from .threads import torch_threads
 
 DTYPE = torch.float64
 METRICS = ("sigma_v", "sigma_v_rel_err", "u_rms", "u_rms_inner", "u_max_err", "p_continue_rms")
@@ -137,10 +138,10 @@ def cmd_recovery(args) -> None:
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     routes = [r.strip() for r in args.routes.split(",") if r.strip()]
     fit_options = json.loads(args.fit_options) if args.fit_options else {}
-    torch.set_num_threads(1)
     t0 = time.perf_counter()
-    df = recovery(sizes, seeds, routes, sigma_x=args.sigma_x, use_all=args.use_all, fit_options=fit_options,
-                  progress=False)
+    with torch_threads(1):
+        df = recovery(sizes, seeds, routes, sigma_x=args.sigma_x, use_all=args.use_all, fit_options=fit_options,
+                      progress=False)
     seconds = time.perf_counter() - t0
     truth = truth_params(args.sigma_x)
     print(f"simulated recovery, truth = osp_pyro.simulate.SIMULATION_PARAMS with sigma_x = {truth.sigma_x} m "
