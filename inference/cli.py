@@ -210,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="A,B: paired gap A - B of E[d] and RMSE per subset and horizon, 95 %% bootstrap over clips")
     p.add_argument("--headroom", default=None, metavar="METHOD",
                    help="how much of METHOD's forecast error is predictable: learned corrections on held-out "
-                        "clips and speed / heading oracles (inference.headroom)")
+                        "clips, speed / heading oracles and a wait-for-the-vehicle rule (inference.headroom)")
     p.add_argument("--fit-method", default="block-descent", choices=["block-descent", "svi-map", "svi-normal"],
                    help="with --params cv:K: how each fold is fitted (block descent, or Pyro SVI MAP / mean field)")
     p.add_argument("--use-all", action="store_true",

@@ -16,6 +16,11 @@ the last observed position at the last horizon, axis 2 across it), the readings 
   persistent yielding) can do better;
 * ``oracle-heading``: ``m_h`` rotated about the last observed position onto the truth's bearing, its length
   kept. The error left is ``| |x_h - x_0| - |m_h - x_0| |``: the bound of a refinement that only turns.
+* ``rule-wait``: the forecast delayed by the simplest persistent yield (``waiting``): where its path enters a
+  moving vehicle's lane band before that vehicle (extrapolated at constant velocity) has passed, the pedestrian
+  waits at the band's edge until it has, then goes on along the forecast. The band's half-width and how soon the
+  vehicle must arrive are chosen per fold on the other folds' windows (``WAIT_GRID``). If stopping for vehicles
+  were what the forecast misses, this reading would beat it.
 
 The features (``features``), all in the forecast's frame and standardised on the training folds: the observed
 track (every third frame, relative to the last position), the last and the mean one-step velocity of the last
@@ -27,6 +32,7 @@ predictor of this package: it only measures.
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import pandas as pd
@@ -42,6 +48,8 @@ STEPS = 3000             # Adam steps per fold at most, learning rate decayed li
 BATCH = 512
 CHECK = 100              # steps between checks of the held-out loss
 N_VEHICLES = 2           # nearest moving vehicles in the features
+MIN_VEHICLE_SPEED = 0.5  # m/s, a vehicle slower than this has no lane to wait for (the model's default)
+WAIT_GRID = [(w, T) for w in (1.0, 2.0, 3.0) for T in (1.0, 2.0, 3.0, 5.0)]   # (half-width m, arrival within s)
 
 
 def forecast_frame(x0: Tensor, forecast: Tensor) -> Tensor:
@@ -148,6 +156,73 @@ def learned_correction(X: Tensor, forecast: Tensor, truth: Tensor, fold: Tensor,
     return out
 
 
+def waiting(windows: Windows, forecast: Tensor, horizons=HORIZON_STEPS, grid=WAIT_GRID,
+            chunk_size: int = 4096) -> Tensor:
+    """[G, B, H, 2]: ``forecast`` [B, H, 2] (at ``horizons``) delayed by waiting for vehicles, per ``grid`` point.
+
+    The forecast's path ``p(t)`` is piecewise linear through ``x_0`` (time 0) and the horizons; every moving vehicle
+    keeps its last observed velocity (``osp_pyro.geometry.extrapolate_vehicles``), so its lane is the line through
+    its last position along that velocity. With grid point (``w``, ``T``): the path, starting more than ``w`` from
+    the lane, first comes within ``w`` of it at ``t_in`` (on the dt grid); the vehicle reaches that point's
+    along-lane coordinate at ``t_v`` (in front of it: ``t_v > 0``). If ``t_in < t_v <= T`` the pedestrian waits
+    there from ``t_in`` to ``t_v`` (the earliest such vehicle counts); the prediction at horizon ``h`` is
+    ``p(min(h, t_in) + max(0, h - t_v))``.
+    """
+    dt, n = windows.dt, windows.n_obs - 1
+    hz = torch.tensor([0] + list(horizons), dtype=forecast.dtype) * dt             # [H + 1] knot times
+    t = torch.arange(1, max(horizons) + 1, dtype=forecast.dtype) * dt               # [S] the dt grid
+    out = forecast.new_empty((len(grid), *forecast.shape))
+
+    def path(knots: Tensor, times: Tensor) -> Tensor:
+        """knots [b, H + 1, 2] at ``hz``, times [b, ...] -> positions [b, ..., 2] by linear interpolation."""
+        j = (torch.searchsorted(hz, times.reshape(len(knots), -1).contiguous()) - 1).clamp(0, len(hz) - 2)
+        frac = ((times.reshape(len(knots), -1) - hz[j]) / (hz[j + 1] - hz[j]))[..., None]
+        a, b = (torch.gather(knots, 1, i[..., None].expand(-1, -1, 2)) for i in (j, j + 1))
+        return (a + frac * (b - a)).reshape(*times.shape, 2)
+
+    for lo in range(0, len(forecast), chunk_size):
+        sl = slice(lo, lo + chunk_size)
+        scene = windows.scene[sl]
+        knots = torch.cat([windows.observed[sl, -1:].to(forecast.dtype), forecast[sl]], 1)   # [b, H + 1, 2]
+        p = path(knots, t.expand(len(knots), -1))                                  # [b, S, 2]
+        veh = windows.vehicles[scene][:, :, n - 1:n + 1].to(forecast.dtype)        # [b, V, 2 frames, 2]
+        vel = (veh[:, :, 1] - veh[:, :, 0]) / dt
+        speed = vel.norm(dim=-1)                                                   # [b, V]
+        moving = windows.vehicle_mask[scene] & (speed > MIN_VEHICLE_SPEED)
+        heading = vel / speed.clamp_min(MIN_VEHICLE_SPEED)[..., None]
+        normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
+        rel = p[:, None] - veh[:, :, None, 1]                                      # [b, V, S, 2]
+        lateral = (rel * normal[:, :, None]).sum(-1).abs()                         # [b, V, S]
+        arrive = (rel * heading[:, :, None]).sum(-1) / speed.clamp_min(MIN_VEHICLE_SPEED)[..., None]
+        lateral0 = ((knots[:, None, 0] - veh[:, :, 1]) * normal).sum(-1).abs()   # [b, V]
+        for gi, (w, T) in enumerate(grid):
+            inside = lateral <= w
+            k = torch.where(inside.any(-1), inside.to(torch.int8).argmax(-1), len(t) - 1)   # first step in the band
+            t_in = t[k]
+            t_v = torch.gather(arrive, 2, k[..., None]).squeeze(-1)
+            wait = moving & (lateral0 > w) & inside.any(-1) & (t_v > t_in) & (t_v <= T)
+            start = torch.where(wait, t_in, torch.full_like(t_in, math.inf))       # [b, V]
+            first = start.argmin(-1, keepdim=True)
+            t_in, t_v = start.gather(1, first), torch.where(wait, t_v, torch.zeros_like(t_v)).gather(1, first)
+            h = hz[1:][None]                                                       # [1, H]
+            walked = torch.where(t_in.isfinite(), torch.minimum(h, t_in) + (h - t_v).clamp_min(0), h)
+            out[gi, sl] = path(knots, walked)
+    return out
+
+
+def wait_rule(windows: Windows, forecast: Tensor, truth: Tensor, fold: Tensor, horizons=HORIZON_STEPS) -> Tensor:
+    """[B, H, 2]: ``waiting``'s prediction with, for each fold, the grid point of least mean distance over the
+    horizons on the other folds' windows."""
+    pred = waiting(windows, forecast, horizons)                                    # [G, B, H, 2]
+    err = (pred - truth).norm(dim=-1).mean(-1)                                     # [G, B]
+    out = forecast.clone()
+    for f in fold.unique():
+        test = fold == f
+        best = int(err[:, ~test].mean(-1).argmin())
+        out[test] = pred[best, test]
+    return out
+
+
 def headroom(windows: Windows, forecast: Tensor, fold: Tensor, masks: dict[str, Tensor],
              horizons=HORIZON_STEPS, seed: int = 0, threads: int = 1) -> pd.DataFrame:
     """One row per subset, horizon and reading: ``ed`` (mean distance of the point forecast) and ``gain``
@@ -167,7 +242,8 @@ def headroom(windows: Windows, forecast: Tensor, fold: Tensor, masks: dict[str, 
                    for name, hidden in (("learned-linear", 0), ("learned-mlp", MLP_HIDDEN))}
     errors = {"forecast": (local_f - local_t).norm(dim=-1),
               **{name: (pred - local_t).norm(dim=-1) for name, pred in learned.items()},
-              **oracle_errors(x0, forecast, truth)}
+              **oracle_errors(x0, forecast, truth),
+              "rule-wait": (wait_rule(windows, forecast, truth, fold, horizons) - truth).norm(dim=-1)}
     rows = []
     for subset, mask in masks.items():
         base = errors["forecast"][mask].mean(0)

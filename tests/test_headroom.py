@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 import torch
 
-from inference.headroom import features, fold_of, learned_correction, oracle_errors
+from inference.headroom import features, fold_of, learned_correction, oracle_errors, waiting
 from osp_pyro.data import Windows
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -94,14 +94,43 @@ def test_evaluate_headroom_on_dut(tmp_path):
     assert main(["evaluate", "--method", "cv", "--headroom", "cv", "--every", "16", "--subset", "all,interacting",
                  "--no-progress", "--out", str(out)]) == 0
     room = pd.read_csv(tmp_path / "r.headroom.csv")
-    assert set(room["reading"]) == {"forecast", "learned-linear", "learned-mlp", "oracle-speed", "oracle-heading"}
-    assert set(room["subset"]) == {"all", "interacting"} and len(room) == 2 * 5 * 5
+    assert set(room["reading"]) == {"forecast", "learned-linear", "learned-mlp", "oracle-speed", "oracle-heading",
+                                    "rule-wait"}
+    assert set(room["subset"]) == {"all", "interacting"} and len(room) == 2 * 6 * 5
     table = pd.read_csv(out)
     cv = table[table["subset"] == "all"].set_index("horizon_s")["mean_d"]
     base = room[(room["subset"] == "all") & (room["reading"] == "forecast")].set_index("horizon_s")["ed"]
     assert (base - cv).abs().max() < 1e-4                          # the forecast is the evaluated prediction
     for reading in ("oracle-speed", "oracle-heading"):
         assert (room[room["reading"] == reading]["gain"] > 0).all()
+
+
+def crossing(vehicle_start: list[tuple[float, float]], vehicle_speed: list[float]) -> tuple[Windows, torch.Tensor]:
+    """One pedestrian at (0, -5) walking north at 1 m/s (its forecast), one vehicle per window on the lane y = 0,
+    driving east from ``vehicle_start`` at ``vehicle_speed``."""
+    B, dt = len(vehicle_start), 0.1
+    obs = torch.stack([torch.zeros(30), -5.0 + dt * torch.arange(-29, 1)], -1).to(torch.float64)
+    forecast = torch.stack([torch.zeros(5), -5.0 + torch.arange(1, 6)], -1).to(torch.float64)
+    frames = dt * (torch.arange(80, dtype=torch.float64) - 29)
+    vehicles = torch.stack([torch.stack([x + s * frames, y + 0 * frames], -1)
+                            for (x, y), s in zip(vehicle_start, vehicle_speed)])[:, None]       # [B, 1, 80, 2]
+    w = Windows(observed=obs.expand(B, -1, -1), future=obs.new_zeros(B, 50, 2), scene=torch.arange(B),
+                vehicles=vehicles, vehicle_mask=torch.ones(B, 1, dtype=torch.bool),
+                index=pd.DataFrame({"clip": ["c"] * B}), scenes=pd.DataFrame({"clip": ["c"] * B}), dt=dt)
+    return w, forecast.expand(B, -1, -1)
+
+
+def test_waiting_stops_at_the_lane_edge_until_the_vehicle_has_passed():
+    # 0: reaches x = 0 at t = 4.5 s, after the pedestrian enters the 2.05 m band (t = 3 s): it waits there until
+    # then and walks on; 1: arrives at t = 2 s, before the pedestrian: no wait; 2: already past; 3: too slow
+    w, forecast = crossing([(-9.0, 0.0), (-10.0, 0.0), (5.0, 0.0), (-0.2, 0.0)], [2.0, 5.0, 2.0, 0.1])
+    pred = waiting(w, forecast, grid=[(2.05, 5.0), (2.05, 3.0), (6.0, 5.0)])
+    waited = torch.tensor([[0.0, -4.0], [0.0, -3.0], [0.0, -2.0], [0.0, -2.0], [0.0, -1.5]], dtype=torch.float64)
+    assert torch.allclose(pred[0, 0], waited, atol=1e-9)
+    assert torch.allclose(pred[1, 0], forecast[0])                 # the vehicle arrives later than T = 3 s after now
+    assert torch.allclose(pred[2, 0], forecast[0])                 # already inside a 6 m band: nothing to wait at
+    for g in range(3):
+        assert torch.allclose(pred[g, 1:], forecast[1:])
 
 
 def test_fold_of_names_a_clip_in_no_fold():
