@@ -40,6 +40,8 @@ import torch
 from torch import Tensor
 
 from osp_pyro.data import Windows
+from osp_pyro.geometry import vehicle_frame
+from osp_pyro.params import OSPParams
 from .metrics import HORIZON_STEPS
 from .threads import torch_threads
 
@@ -48,7 +50,6 @@ STEPS = 3000             # Adam steps per fold at most, learning rate decayed li
 BATCH = 512
 CHECK = 100              # steps between checks of the held-out loss
 N_VEHICLES = 2           # nearest moving vehicles in the features
-MIN_VEHICLE_SPEED = 0.5  # m/s, a vehicle slower than this has no lane to wait for (the model's default)
 WAIT_GRID = [(w, T) for w in (1.0, 2.0, 3.0) for T in (1.0, 2.0, 3.0, 5.0)]   # (half-width m, arrival within s)
 
 
@@ -160,17 +161,19 @@ def waiting(windows: Windows, forecast: Tensor, horizons=HORIZON_STEPS, grid=WAI
             chunk_size: int = 4096) -> Tensor:
     """[G, B, H, 2]: ``forecast`` [B, H, 2] (at ``horizons``) delayed by waiting for vehicles, per ``grid`` point.
 
-    The forecast's path ``p(t)`` is piecewise linear through ``x_0`` (time 0) and the horizons; every moving vehicle
-    keeps its last observed velocity (``osp_pyro.geometry.extrapolate_vehicles``), so its lane is the line through
-    its last position along that velocity. With grid point (``w``, ``T``): the path, starting more than ``w`` from
+    The forecast's path ``p(t)`` is piecewise linear through ``x_0`` (time 0) and the horizons; every vehicle keeps
+    its last observed velocity (``osp_pyro.geometry.extrapolate_vehicles``) and, if faster than
+    ``OSPParams.min_vehicle_speed``, has a lane: the line through its last position along that velocity, in the
+    frame of ``osp_pyro.geometry.vehicle_frame``. With grid point (``w``, ``T``): the path, starting more than ``w`` from
     the lane, first comes within ``w`` of it at ``t_in`` (on the dt grid); the vehicle reaches that point's
     along-lane coordinate at ``t_v`` (in front of it: ``t_v > 0``). If ``t_in < t_v <= T`` the pedestrian waits
     there from ``t_in`` to ``t_v`` (the earliest such vehicle counts); the prediction at horizon ``h`` is
     ``p(min(h, t_in) + max(0, h - t_v))``.
     """
     dt, n = windows.dt, windows.n_obs - 1
+    min_speed = OSPParams().min_vehicle_speed                                       # slower: no lane to wait for
     hz = torch.tensor([0] + list(horizons), dtype=forecast.dtype) * dt             # [H + 1] knot times
-    t = torch.arange(1, max(horizons) + 1, dtype=forecast.dtype) * dt               # [S] the dt grid
+    t = torch.arange(0, max(horizons) + 1, dtype=forecast.dtype) * dt               # [S + 1] the dt grid from 0
     out = forecast.new_empty((len(grid), *forecast.shape))
 
     def path(knots: Tensor, times: Tensor) -> Tensor:
@@ -184,23 +187,19 @@ def waiting(windows: Windows, forecast: Tensor, horizons=HORIZON_STEPS, grid=WAI
         sl = slice(lo, lo + chunk_size)
         scene = windows.scene[sl]
         knots = torch.cat([windows.observed[sl, -1:].to(forecast.dtype), forecast[sl]], 1)   # [b, H + 1, 2]
-        p = path(knots, t.expand(len(knots), -1))                                  # [b, S, 2]
+        p = path(knots, t.expand(len(knots), -1))[:, None]                         # [b, 1, S + 1, 2]
         veh = windows.vehicles[scene][:, :, n - 1:n + 1].to(forecast.dtype)        # [b, V, 2 frames, 2]
-        vel = (veh[:, :, 1] - veh[:, :, 0]) / dt
-        speed = vel.norm(dim=-1)                                                   # [b, V]
-        moving = windows.vehicle_mask[scene] & (speed > MIN_VEHICLE_SPEED)
-        heading = vel / speed.clamp_min(MIN_VEHICLE_SPEED)[..., None]
-        normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
-        rel = p[:, None] - veh[:, :, None, 1]                                      # [b, V, S, 2]
-        lateral = (rel * normal[:, :, None]).sum(-1).abs()                         # [b, V, S]
-        arrive = (rel * heading[:, :, None]).sum(-1) / speed.clamp_min(MIN_VEHICLE_SPEED)[..., None]
-        lateral0 = ((knots[:, None, 0] - veh[:, :, 1]) * normal).sum(-1).abs()   # [b, V]
+        vel = ((veh[:, :, 1] - veh[:, :, 0]) / dt)[:, :, None]                     # [b, V, 1, 2]
+        speed = vel.norm(dim=-1)                                                   # [b, V, 1]
+        moving = windows.vehicle_mask[scene] & (speed[..., 0] > min_speed)
+        frame = vehicle_frame(p, torch.zeros_like(p), veh[:, :, 1:], vel, min_speed)   # [b, V, S + 1]
+        lateral, arrive = frame.x_perp.abs(), frame.x_par / speed.clamp_min(min_speed)
         for gi, (w, T) in enumerate(grid):
-            inside = lateral <= w
-            k = torch.where(inside.any(-1), inside.to(torch.int8).argmax(-1), len(t) - 1)   # first step in the band
+            inside = lateral[..., 1:] <= w
+            k = torch.where(inside.any(-1), inside.to(torch.int8).argmax(-1) + 1, len(t) - 1)   # first step in the band
             t_in = t[k]
             t_v = torch.gather(arrive, 2, k[..., None]).squeeze(-1)
-            wait = moving & (lateral0 > w) & inside.any(-1) & (t_v > t_in) & (t_v <= T)
+            wait = moving & (lateral[..., 0] > w) & inside.any(-1) & (t_v > t_in) & (t_v <= T)
             start = torch.where(wait, t_in, torch.full_like(t_in, math.inf))       # [b, V]
             first = start.argmin(-1, keepdim=True)
             t_in, t_v = start.gather(1, first), torch.where(wait, t_v, torch.zeros_like(t_v)).gather(1, first)
