@@ -38,6 +38,18 @@ exactly 1. The log weight of sample k is
 ``sum_t logsumexp_j(log pi_tj + delta_tj)`` (finite: the continue component's
 log weight is finite), normalised by a softmax over the K samples. QED.
 
+Weak windows: the gain-h proposals. Where a pedestrian yields while observed, the q = 1 proposal sits
+at the slow observed velocity while the target's desired velocity is faster, and the weights collapse.
+A window whose ESS is below ``refine_fraction`` x K (default 0.1) also tries the proposals
+``q_h(v) = p(v) prod_t N(dxhat_t; h v_{t-1} dt, sigma_x^2 I) / Z_h`` for h in ``GAINS`` (every step
+scaled by h: the same Kalman observing ``y_t / h`` with noise sd ``sigma_x / (h dt)``, same bank
+rows), in that order while its ESS stays below the threshold. By the claim's argument, ``pi / q_h`` is proportional to ``prod_t (N_t / N^h_t)(L_t / N_t)``: the
+q = 1 ratio of the samples times
+``exp sum_t [|dxhat_t - h v_{t-1} dt|^2 - |dxhat_t - v_{t-1} dt|^2] / (2 sigma_x^2)``. It keeps
+the proposal with the largest ESS (h = 1 included), so its estimate is the self-normalised estimate
+of that proposal; the choice, made on the same samples, adds a bias of order 1/K, as self-normalisation
+does. ``Prediction.info["refined"]`` counts the windows that changed proposal.
+
 The effective sample size per window is ``1 / sum_k w_k^2``; windows with
 ESS < 5 % of K are counted in ``Prediction.info["collapsed"]``.
 
@@ -109,7 +121,7 @@ Options (``config.options``): ``sampler`` (``"compat"`` = the original code's
 heuristics, ``importance_compat.py``), ``dtype`` (hot loop, ``"float32"``
 default, or ``"float64"``), ``out_dtype`` (samples, ``"float32"`` default:
 coordinates are within 100 m, so 1e-5 m resolution), ``kernel``
-(``"fast"`` | ``"reference"``), ``chunk_size`` (pedestrian-windows per
+(``"fast"`` | ``"reference"``), ``refine_fraction`` (0.1; 0 keeps the q = 1 proposal only), ``chunk_size`` (pedestrian-windows per
 internal chunk, 4096), ``collapse_fraction`` (0.05), ``l`` (candidate
 half-length, default ``params.l``), ``forward`` (``"posterior-mean"`` | ``"sample"``, above),
 ``workers`` (forked processes sharing the chunks, default 1; results do not depend on it), ``threads``
@@ -119,7 +131,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import torch
@@ -141,6 +153,8 @@ LOG10_FAR = math.log10(FAR)
 _MARGIN = 1e-3                # m (and m/s): slack on the forward skip bounds against rounding
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 FORWARD_MODES = ("posterior-mean", "sample")
+GAINS = (0.8, 0.6, 0.4, 0.25)   # the gain-h proposals a weak window tries (h = 1 is the q = 1 proposal)
+REFINE_FRACTION = 0.1           # a window with ESS below this fraction of K tries them
 
 
 # ----------------------------------------------------------------------------------------------
@@ -149,15 +163,24 @@ FORWARD_MODES = ("posterior-mean", "sample")
 
 
 @dataclass(frozen=True)
+class _Proposal:
+    """The gain-h proposal's Kalman pieces per bank row (``_proposal``; gain 1 is the q = 1 model)."""
+    gain: float
+    smoother: Tensor     # [n_obs, n_obs - 1] E[v_t | y] = sum_j S[t, j] y_j / h   (float64)
+    dev: Tensor          # [M, n_obs, 2]  A z: FFBS deviations from the smoothed mean (float64)
+    dev_x: Tensor        # [n_obs, 2M] dev[..., 0] (hot dtype, doubled as in ``_Bank``); dev_y likewise
+    dev_y: Tensor
+    max_dev: Tensor      # [n_obs] max over rows of |dev[:, t]|  (float64)
+    sq: Tensor           # [1, 2M] sum over t < n_obs - 1 of |dev[:, t]|^2 (hot dtype, doubled)
+
+
+@dataclass(frozen=True)
 class _Bank:
     """Per bank row precomputations, laid out so that gathering the K consecutive rows of a window is
     one row copy: each per-step quantity is stored step-major and doubled, ``[S, 2M]`` with
     ``a[s, M + r] = a[s, r]``, so ``a[s, key : key + K]`` is contiguous for any key < M (``take``)."""
     bank: NoiseBank
-    smoother: Tensor     # [n_obs, n_obs - 1] E[v_t | y] = sum_j S[t, j] y_j   (float64)
-    dev: Tensor          # [M, n_obs, 2]  A z: FFBS deviations from the smoothed mean (float64)
-    dev_x: Tensor        # [n_obs, 2M] dev[..., 0] (hot dtype); dev_y likewise
-    dev_y: Tensor
+    proposal: "_Proposal"   # the q = 1 proposal (gain 1)
     cz_x: Tensor         # [n_pred, 2M]  cz[s] = sum_{i<s} z_f[i]: v_{29+s} = v_29 + sigma_v cz[s]
     cz_y: Tensor
     ccz_x: Tensor        # [n_pred + 1, 2M]  ccz[s] = sum_{j<s} cz[j]: free x_{29+s} = x_29 + dt s v_29 + dt sigma_v ccz[s]
@@ -165,7 +188,6 @@ class _Bank:
     path: Tensor         # [2M, n_pred * 2] dt sigma_v ccz[1..n_pred] per row, doubled (hot dtype)
     thr: Tensor          # [n_pred, 2M] log((1 - u) / u): a single candidate is yielded to iff beta.z < thr
     uniform: Tensor      # [n_pred, 2M] the forward decision uniforms
-    max_dev: Tensor      # [n_obs] max over rows of |dev[:, t]|  (float64)
     max_cz: Tensor       # [n_pred] max over rows of |cz[:, s]|   (float64)
     max_ccz: Tensor      # [n_pred + 1]
     rows: int            # M
@@ -219,25 +241,38 @@ def _kalman_pieces(n_obs: int, obs_sd: float, sigma_v: float, first: int = 0) ->
     return S, J, cond
 
 
-@lru_cache(maxsize=8)
-def _bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
-          first: int = 0) -> _Bank:
-    bank = NoiseBank.create(seed, n_obs + n_pred, 2)
-    S, J, cond = _kalman_pieces(n_obs, obs_sd, sigma_v, first)
+def _doubled(a: Tensor, dtype: torch.dtype) -> Tensor:
+    """[M, S] -> [S, 2M] step-major and doubled (``_Bank``)."""
+    return torch.cat([a.T, a.T], 1).to(dtype).contiguous()
+
+
+def _proposal(bank: NoiseBank, n_obs: int, sigma_v: float, obs_sd: float, gain: float, dtype: torch.dtype,
+              first: int = 0) -> _Proposal:
+    """The FFBS deviations of every bank row under the gain-``gain`` proposal: the velocity model observed
+    through ``y_t / h`` with noise sd ``obs_sd / h`` (``N(dxhat_t; h v dt, sigma_x^2 I)`` as a density of v)."""
+    S, J, cond = _kalman_pieces(n_obs, obs_sd / gain, sigma_v, first)
     z = bank.normal[:, :n_obs]                                       # proposal normals
     dev = torch.empty_like(z)
     dev[:, -1] = cond[-1] * z[:, -1]
     for t in range(n_obs - 2, -1, -1):                               # e_t = J_t e_{t+1} + sqrt(C_t) z_t
         dev[:, t] = J[t] * dev[:, t + 1] + cond[t] * z[:, t]
+    return _Proposal(gain, S / gain, dev, _doubled(dev[..., 0], dtype), _doubled(dev[..., 1], dtype),
+                     dev.norm(dim=-1).amax(0), _doubled(dev[:, :-1].square().sum((1, 2))[:, None], dtype))
+
+
+@lru_cache(maxsize=8)
+def _bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
+          first: int = 0) -> _Bank:
+    bank = NoiseBank.create(seed, n_obs + n_pred, 2)
     zf = bank.normal[:, n_obs:]                                      # forward innovations
     cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1)           # [M, n_pred, 2]
     ccz = torch.cat([torch.zeros_like(zf[:, :1]), cz.cumsum(1)], 1)                   # [M, n_pred + 1, 2]
     u = bank.uniform[:, n_obs:, 0]
-    dbl = lambda a: torch.cat([a.T, a.T], 1).to(dtype).contiguous()        # [M, S] -> [S, 2M]
+    dbl = lambda a: _doubled(a, dtype)
     path = (dt * sigma_v * ccz[:, 1:]).reshape(ccz.shape[0], -1)
-    return _Bank(bank, S, dev, dbl(dev[..., 0]), dbl(dev[..., 1]), dbl(cz[..., 0]), dbl(cz[..., 1]),
-                 dbl(ccz[..., 0]), dbl(ccz[..., 1]), torch.cat([path, path]).to(dtype).contiguous(),
-                 dbl(torch.log1p(-u) - torch.log(u)), dbl(u), dev.norm(dim=-1).amax(0),
+    return _Bank(bank, _proposal(bank, n_obs, sigma_v, obs_sd, 1.0, dtype, first),
+                 dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
+                 torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
                  cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])
 
 
@@ -389,6 +424,9 @@ class _Vehicles:
     normal: Tensor
     ok: Tensor           # [B, V, L] mask & has_heading
 
+    def select(self, idx: Tensor) -> "_Vehicles":
+        return _Vehicles(self.pos[idx], self.vel[idx], self.heading[idx], self.normal[idx], self.ok[idx])
+
     @classmethod
     def of(cls, windows: Windows, scenario: str, min_speed: float) -> "_Vehicles":
         """``min_speed``: a vehicle slower than this at a frame has no frame there (never a candidate)."""
@@ -418,7 +456,18 @@ class _Ctx:
     bank: _Bank
     n_samples: int
     random_walk: bool = True      # forward desired velocity: a random walk (True) or held constant
+    refine: float = REFINE_FRACTION   # windows with ESS below this fraction of K try the other gains
     max_elems: int = 1 << 16      # elements per evaluation block (keeps temporaries in cache)
+    proposals: dict = field(default_factory=dict)   # gain -> _Proposal, built when first needed
+
+    def proposal(self, gain: float) -> _Proposal:
+        if gain == 1.0:
+            return self.bank.proposal
+        if gain not in self.proposals:
+            p = self.params
+            self.proposals[gain] = _proposal(self.bank.bank, self.bank.proposal.dev.shape[1], float(p.sigma_v),
+                                             float(p.sigma_x / p.dt), gain, self.dtype)
+        return self.proposals[gain]
 
     @property
     def sigma_fwd(self) -> float:
@@ -437,8 +486,10 @@ def _pair_candidates(pr: Tensor, sl: Tensor, rel: Tensor, vel: Tensor, nrm: Tens
     return prel, pvel, lt, (lt * vn < 0) | (lt == 0)
 
 
-def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Tensor) -> tuple[Tensor, dict]:
-    """sum_t log L_t / N_t per window and sample: [B, K] (zeros where no step has a candidate)."""
+def _observed_log_ratio(ctx: _Ctx, prop: _Proposal, obs: Tensor, veh: _Vehicles, vmean: Tensor,
+                        rows: Tensor) -> tuple[Tensor, dict]:
+    """sum_t log L_t / N_t per window and sample: [B, K] (zeros where no step has a candidate), for the samples
+    ``vmean + dev`` of proposal ``prop``."""
     B, K = rows.shape
     p, hot, bank = ctx.params, ctx.dtype, ctx.bank
     n = obs.shape[1] - 1                                          # observed steps t = 1..n use frames 0..n-1
@@ -451,7 +502,7 @@ def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, r
     geo = veh.ok[:, :, :n] & (par >= -ctx.l) & (lat.abs() <= p.u_max)      # [B, V, n]
     # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev (all bank rows).
     vn_mean = (vmean[:, None, :n] * nrm).sum(-1)
-    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < bank.max_dev[:n] + _MARGIN)
+    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < prop.max_dev[:n] + _MARGIN)
     if not geo.any():
         return logr, stats
     V = geo.shape[1]
@@ -469,8 +520,8 @@ def _observed_log_ratio(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, r
             b, t = pr // n, pr % n
             key = rows[b, 0]
             vm_p = vm[pr]
-            vx = bank.take(bank.dev_x, t, key, K).add_(vm_p[:, :1])       # [P, K] sample velocities v_{t-1}
-            vy = bank.take(bank.dev_y, t, key, K).add_(vm_p[:, 1:])
+            vx = bank.take(prop.dev_x, t, key, K).add_(vm_p[:, :1])       # [P, K] sample velocities v_{t-1}
+            vy = bank.take(prop.dev_y, t, key, K).add_(vm_p[:, 1:])
             d = dx[pr]
             stats["obs_pairs"] += len(pr)
             stats["obs_elements"] += len(pr) * K * g
@@ -774,6 +825,57 @@ def _forward(ctx: _Ctx, origin: Tensor, v29: Tensor, veh: _Vehicles, rows: Tenso
     return samples, stats
 
 
+def _ess(logr: Tensor) -> Tensor:
+    """[B]: 1 / sum_k w_k^2 of the self-normalised weights of log ratios [B, K]."""
+    w = torch.softmax(logr, -1)
+    return 1.0 / (w * w).sum(-1)
+
+
+def _gain_log_ratio(ctx: _Ctx, prop: _Proposal, obs: Tensor, vmean: Tensor, rows: Tensor) -> Tensor:
+    """[B, K]: sum_t log N_t / N^h_t = sum_t [|dxhat_t - h v_{t-1} dt|^2 - |dxhat_t - v_{t-1} dt|^2] / (2 sigma_x^2)
+    for the samples ``v = vmean + dev`` of proposal ``prop`` (gain h), up to a constant per window.
+
+    Expanded: (h^2 - 1) dt^2 sum_t |v_{t-1}|^2 - 2 (h - 1) dt sum_t dxhat_t . v_{t-1}; in v = vmean + dev, the part
+    that varies with the sample is sum_t c_t . dev_{t-1} + (h^2 - 1) dt^2 sum_t |dev_{t-1}|^2 with
+    c_t = 2 (h^2 - 1) dt^2 vmean_{t-1} - 2 (h - 1) dt dxhat_t (a window constant cancels in the weights).
+    """
+    h, dt, K = prop.gain, ctx.params.dt, rows.shape[1]
+    a = (h * h - 1) * dt * dt
+    c = (2 * a * vmean[:, :-1] - 2 * (h - 1) * dt * (obs[:, 1:] - obs[:, :-1])).to(ctx.dtype)   # [B, n, 2]
+    key = rows[:, 0]
+    out = ctx.bank.take(prop.sq, 0, key, K).mul_(a)                               # [B, K]
+    for t in range(c.shape[1]):
+        out.addcmul_(ctx.bank.take(prop.dev_x, t, key, K), c[:, t, :1])
+        out.addcmul_(ctx.bank.take(prop.dev_y, t, key, K), c[:, t, 1:])
+    return out.div_(2 * ctx.params.sigma_x ** 2)
+
+
+def _refine(ctx: _Ctx, obs: Tensor, y: Tensor, veh: _Vehicles, rows: Tensor, weak: Tensor,
+            logr: Tensor, ess: Tensor, vmean: Tensor, dev: Tensor) -> int:
+    """The windows ``weak`` [W] (their ``obs``, ``y``, ``veh``, ``rows``) through the gain-h proposals, same bank
+    rows: in the order of ``GAINS``, while a window's ESS stays below ``ctx.refine`` x K it tries the next one and
+    keeps the proposal with the largest ESS so far, written into ``logr`` [B, K], ``ess`` [B], ``vmean``
+    [B, n_obs, 2] and ``dev`` [B, K, 2] (v_29) at its row. Returns how many windows changed proposal."""
+    K, n_obs = rows.shape[1], obs.shape[1]
+    changed = torch.zeros(len(weak), dtype=torch.bool)
+    todo = torch.arange(len(weak))                                           # positions in ``weak`` still weak
+    for gain in GAINS:
+        prop = ctx.proposal(gain)
+        o, r = obs[todo], rows[todo]
+        vm = torch.einsum("tj,bjc->btc", prop.smoother, y[todo])               # [W', n_obs, 2]
+        lr, _ = _observed_log_ratio(ctx, prop, o, veh.select(todo), vm, r)
+        lr = (lr + _gain_log_ratio(ctx, prop, o, vm, r)).to(torch.float64)
+        e = _ess(lr)
+        better = e > ess[weak[todo]]
+        i, w = todo[better], weak[todo[better]]
+        logr[w], ess[w], vmean[w], dev[w] = lr[better], e[better], vm[better], prop.dev[r[better], n_obs - 1]
+        changed[i] = True
+        todo = todo[ess[weak[todo]] < ctx.refine * K]
+        if not len(todo):
+            break
+    return int(changed.sum())
+
+
 def _predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ctx: _Ctx,
                    out: Tensor | None = None) -> Prediction:
     obs = windows.observed.to(torch.float64)
@@ -783,12 +885,17 @@ def _predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, c
     bank = ctx.bank
     rows = bank.bank.rows(window_keys(windows.index), K)          # [B, K]
     y = (obs[:, 1:] - obs[:, :-1]) / dt                            # [B, n_obs - 1, 2]
-    vmean = torch.einsum("tj,bjc->btc", bank.smoother, y)          # [B, n_obs, 2] E[v_t | y]
     veh = _Vehicles.of(windows, config.vehicles, params.min_vehicle_speed)
-    logr, st_obs = _observed_log_ratio(ctx, obs, veh, vmean, rows)
-    weights = torch.softmax(logr.to(torch.float64), -1)
-    ess = 1.0 / (weights * weights).sum(-1)
-    dev = bank.dev[rows, n_obs - 1]                                # [B, K, 2] proposal deviations of v_29
+    prop = ctx.proposal(1.0)
+    vmean = torch.einsum("tj,bjc->btc", prop.smoother, y)          # [B, n_obs, 2] E_q[v_t | y]
+    logr, st_obs = _observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
+    logr = logr.to(torch.float64)
+    ess = _ess(logr)
+    dev = prop.dev[rows, n_obs - 1]                                # [B, K, 2] proposal deviations of v_29
+    weak = (ess < ctx.refine * K).nonzero().squeeze(-1)
+    refined = _refine(ctx, obs[weak], y[weak], veh.select(weak), rows[weak], weak, logr, ess, vmean, dev) \
+        if len(weak) else 0
+    weights = torch.softmax(logr, -1)
     if ctx.random_walk:
         v29, vcenter = vmean[:, -1][:, None] + dev, vmean[:, -1]
     else:
@@ -798,7 +905,8 @@ def _predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, c
         v29 = vcenter[:, None].expand(B, K, 2)
     samples, st_fwd = _forward(ctx, obs[:, -1], v29, veh, rows, n_obs, windows.n_pred, vcenter, out)
     frac = float(config.options.get("collapse_fraction", 0.05))
-    info = {"collapsed": int((ess < frac * K).sum()), "ess_sum": float(ess.sum()), "n_windows": B, **st_obs, **st_fwd}
+    info = {"collapsed": int((ess < frac * K).sum()), "ess_sum": float(ess.sum()), "n_windows": B,
+            "refined": refined, **st_obs, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.
     out_w = weights if ctx.random_walk else torch.full_like(weights, 1.0 / K)
     return Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=ess, info=info)
@@ -818,7 +926,8 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     u = torch.tensor(params.u, dtype=dtype)
     l = float(config.options.get("l", params.l))
     return _Ctx(params, l, dtype, out_dtype, kernel, _Risk.of(params, dtype), u, bank, config.n_samples,
-                random_walk=(forward == "sample"))
+                random_walk=(forward == "sample"),
+                refine=float(config.options.get("refine_fraction", REFINE_FRACTION)))
 
 
 def _run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: _Ctx, chunk: int,

@@ -131,7 +131,7 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
     T = obs.shape[1]
     c = 0.5 * (p.dt / p.sigma_x) ** 2
     # The quadratic of q = 1 in every frame: sum_t |v_kt - vo_t|^2, v_kt = vmean_t + dev_kt.
-    resid = (vmean - vo)[:, None] + bank.dev[rows] if vs is None else vs - vo[:, None]
+    resid = (vmean - vo)[:, None] + bank.proposal.dev[rows] if vs is None else vs - vo[:, None]
     nll = c * (resid * resid).sum((-1, -2))
     # Frames with a candidate: add min over (r, q) of the cost minus the q = 1 quadratic.
     rel, lat, geo = _frame_geometry(obs, veh, ctx.l, p.u_max)
@@ -150,8 +150,8 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
             b, t = pr // T, pr % T
             if vs is None:
                 key = rows[b, 0]
-                vx = bank.take(bank.dev_x, t, key, K).add_(vm[pr][:, :1])[..., None]   # [P, K, 1]
-                vy = bank.take(bank.dev_y, t, key, K).add_(vm[pr][:, 1:])[..., None]
+                vx = bank.take(bank.proposal.dev_x, t, key, K).add_(vm[pr][:, :1])[..., None]   # [P, K, 1]
+                vy = bank.take(bank.proposal.dev_y, t, key, K).add_(vm[pr][:, 1:])[..., None]
             else:
                 vpk = vs[b, :, t].to(hot)                                       # [P, K, 2]
                 vx, vy = vpk[..., :1].contiguous(), vpk[..., 1:].contiguous()
@@ -217,7 +217,7 @@ def _compat_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     bank = ctx.bank
     rows = bank.bank.rows(window_keys(windows.index), K)
     vo = _backward_velocities(obs, dt)                            # [B, T, 2]
-    vmean = torch.einsum("tj,bjc->btc", bank.smoother, vo[:, 1:])  # E[v_t | vo_1..vo_29]
+    vmean = torch.einsum("tj,bjc->btc", bank.proposal.smoother, vo[:, 1:])  # E[v_t | vo_1..vo_29]
     min_speed = float(config.options.get("min_speed", 1e-6))
     veh = _Vehicles.of(windows, config.vehicles, min_speed)
     # Step 4: windows without any vehicle fall back to CV.
@@ -246,7 +246,7 @@ def _compat_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     weights[fixed | fallback] = 1.0 / K
     ess = 1.0 / (weights * weights).sum(-1)
     # Step 5: forward from v_29 (the fixed pedestrians: 1.4 m/s, no spread).
-    v29 = (vmean[:, -1][:, None] + bank.dev[rows, T - 1]) if vs is None else vs[:, :, -1].clone()
+    v29 = (vmean[:, -1][:, None] + bank.proposal.dev[rows, T - 1]) if vs is None else vs[:, :, -1].clone()
     vcenter = vmean[:, -1].clone()
     v29[fixed] = (COMPAT_SPEED * heading[fixed])[:, None].expand(-1, K, -1)
     vcenter[fixed] = COMPAT_SPEED * heading[fixed]

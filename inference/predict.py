@@ -46,6 +46,7 @@ Predictor = Callable[[Windows, "OSPParams | None", PredictConfig], Prediction]
 # The ``config.options`` keys each predictor reads. The same options go to every method of an evaluation run,
 # so a key that none of the requested methods reads is a typo, not a setting: ``check_options`` says so.
 _SAMPLER_OPTIONS = frozenset({"sampler", "forward", "dtype", "out_dtype", "kernel", "collapse_fraction", "l",
+                              "refine_fraction",
                               "chunk_size", "workers", "threads",
                               "min_speed", "fallback", "posterior"})     # the last three: importance_compat
 _GUIDE_OPTIONS = frozenset({"guide_steps", "guide_lr", "guide_particles", "guide_learn_scale", "guide_scale",

@@ -18,7 +18,9 @@ import pytest
 import torch
 
 from inference.baselines import constant_velocity
-from inference.importance import _fast_mixture, _Risk, predict_osp
+from inference.importance import (GAINS, _fast_mixture, _gain_log_ratio, _observed_log_ratio, _Risk, _Vehicles,
+                                  make_context, predict_osp)
+from inference.noise import window_keys
 from inference.importance_compat import predict_osp_compat
 from inference.metrics import summarize, window_metrics
 from inference.predict import PredictConfig
@@ -61,25 +63,31 @@ def make_scene(observed, vehicles, n_pred=3, copies=1, vehicle_mask=None):
                    scenes=scenes)
 
 
+def velocity_posterior(w: Windows, params: OSPParams, half_width=2.5, n_grid=301):
+    """The exact posterior of a constant v given the observed window, on a grid: (grid [G, 2], probabilities [G, 1])."""
+    obs = w.observed[0]
+    vel = vehicle_velocities(w.vehicles[0], DT)
+    center = (obs[-1] - obs[0]) / ((obs.shape[0] - 1) * DT)
+    g1 = torch.linspace(-half_width, half_width, n_grid, dtype=torch.float64)
+    vg = torch.stack(torch.meshgrid(center[0] + g1, center[1] + g1, indexing="ij"), -1).reshape(-1, 2)
+    logp = -0.5 * (vg**2).sum(-1) / 2.0**2
+    for t in range(1, obs.shape[0]):
+        G = len(vg)
+        log_w, fac = mixture(interaction(obs[t - 1].expand(G, 2), vg, w.vehicles[0][:, t - 1].expand(G, -1, -1),
+                                         vel[:, t - 1].expand(G, -1, -1), w.vehicle_mask[0].expand(G, -1), params))
+        ll = -((obs[t] - obs[t - 1] - fac[..., None] * vg[:, None] * DT) ** 2).sum(-1) / (2 * params.sigma_x**2)
+        logp = logp + torch.logsumexp(log_w + ll, -1)
+    return vg, torch.softmax(logp, 0)[:, None]
+
+
 def brute_force(w: Windows, params: OSPParams, n_free: int, half_width=2.5, n_grid=301):
     """Exact posterior over a constant v on a grid, every (r, q) path enumerated: E[x_{T-1+s}], P(yield at s=1)."""
     obs = w.observed[0]
     T = obs.shape[0]
     veh, mask = w.vehicles[0], w.vehicle_mask[0]                             # [V, L, 2], [V]
     vel = vehicle_velocities(veh, DT)
-    center = (obs[-1] - obs[0]) / ((T - 1) * DT)
-    g1 = torch.linspace(-half_width, half_width, n_grid, dtype=torch.float64)
-    vg = torch.stack(torch.meshgrid(center[0] + g1, center[1] + g1, indexing="ij"), -1).reshape(-1, 2)   # [G, 2]
-    G = vg.shape[0]
-    logp = -0.5 * (vg**2).sum(-1) / 2.0**2
-    for t in range(1, T):
-        x = obs[t - 1].expand(G, 2)
-        y, yv = veh[:, t - 1].expand(G, -1, -1), vel[:, t - 1].expand(G, -1, -1)
-        log_w, fac = mixture(interaction(x, vg, y, yv, mask.expand(G, -1), params))
-        dx = obs[t] - obs[t - 1]
-        ll = -((dx - fac[..., None] * vg[:, None] * DT) ** 2).sum(-1) / (2 * params.sigma_x**2)
-        logp = logp + torch.logsumexp(log_w + ll, -1)
-    post = torch.softmax(logp, 0)
+    vg, post = velocity_posterior(w, params, half_width, n_grid)
+    post, G = post[:, 0], len(vg)
     # Enumerate the free steps' branches.
     x = obs[-1].expand(G, 1, 2)
     prob = torch.ones(G, 1, dtype=torch.float64)
@@ -141,6 +149,49 @@ def test_sampler_matches_exact_posterior(case):
         assert abs(float(p_est - exact_py)) <= 4 * float(p_se) + 1e-6, (p_est, exact_py, p_se)
 
 
+@pytest.mark.parametrize("gain", (1.0,) + GAINS)
+def test_every_gain_proposal_weighs_to_the_exact_velocity_posterior(gain):
+    """Each proposal of the family (``_proposal``: the model with every step scaled by ``gain``), weighted by
+    ``_observed_log_ratio`` + ``_gain_log_ratio``, estimates E[v | data] of the brute-force grid posterior; and
+    ``_gain_log_ratio`` equals its definition up to a constant per window."""
+    K = 16384
+    params = OSPParams(u=(0.0, 0.2, 0.4, 0.5, 0.8, 0.95, 1.0), beta=_beta(-2.0), sigma_v=1e-7)
+    w = make_scene(SCENE_OBS, [VEH_LEFT])
+    ctx = make_context(params, PredictConfig(n_samples=K, options={"dtype": "float64"}), w.n_obs, w.n_pred)
+    prop = ctx.proposal(gain)
+    obs = w.observed.to(torch.float64)
+    rows = ctx.bank.bank.rows(window_keys(w.index), K)
+    vmean = torch.einsum("tj,bjc->btc", prop.smoother, (obs[:, 1:] - obs[:, :-1]) / DT)
+    v = vmean[:, None] + prop.dev[rows]                                   # [1, K, T, 2] the proposal's paths
+    logr, _ = _observed_log_ratio(ctx, prop, obs, _Vehicles.of(w, "cv", params.min_vehicle_speed), vmean, rows)
+    logr = logr + _gain_log_ratio(ctx, prop, obs, vmean, rows)
+    direct = (((obs[:, 1:] - obs[:, :-1])[:, None] - gain * DT * v[:, :, :-1]).square().sum(-1)
+              - ((obs[:, 1:] - obs[:, :-1])[:, None] - DT * v[:, :, :-1]).square().sum(-1)).sum(-1) / (2 * params.sigma_x**2)
+    gap = _gain_log_ratio(ctx, prop, obs, vmean, rows) - direct
+    assert float(gap.max() - gap.min()) < 1e-8
+    weights = torch.softmax(logr[0], -1)
+    est, se = snis(weights, v[0, :, -1])
+    vg, post = velocity_posterior(w, params)
+    exact = (post * vg).sum(0)
+    assert 1.0 / float((weights**2).sum()) > 20                           # a usable proposal at every gain
+    assert ((est - exact).abs() <= 4 * se + 1e-6).all(), (gain, est, exact, se)
+
+
+def test_refinement_rescues_collapsed_windows():
+    """On the embedded scene (strong yielding, f_u down to 0) the q = 1 proposal alone collapses on many windows;
+    the gain proposals (the default) leave far fewer, and never lower a window's ESS."""
+    from osp_pyro.data import make_windows
+    from osp_pyro.simulate import embedded_scene
+    scene = embedded_scene()
+    w = make_windows(scene.table)
+    w = w.select(torch.arange(0, len(w), 4))
+    alone = predict_osp(w, scene.params, PredictConfig(options={"refine_fraction": 0.0}))
+    refined = predict_osp(w, scene.params, PredictConfig())
+    assert alone.info["refined"] == 0 and refined.info["refined"] > 0
+    assert (refined.ess >= alone.ess - 1e-9).all()
+    assert refined.info["collapsed"] < alone.info["collapsed"] / 4, (refined.info, alone.info)
+
+
 def test_posterior_mean_forward_uses_the_exact_velocity_mean():
     """forward="posterior-mean": every sample starts from E[v | data] (brute force on the grid, within the
     Monte Carlo error of the difference estimator) and the samples are equally weighted."""
@@ -155,19 +206,7 @@ def test_posterior_mean_forward_uses_the_exact_velocity_mean():
     # A sample that continues at the first free step moves by v dt exactly; yielding (0 <= f_u < 1) moves less.
     step = pm.samples[0, :, 0] - w.observed[0, -1]
     v_est = step[step.norm(dim=-1).argmax()] / DT
-    obs = w.observed[0]
-    vel = vehicle_velocities(w.vehicles[0], DT)
-    center = (obs[-1] - obs[0]) / ((obs.shape[0] - 1) * DT)
-    g1 = torch.linspace(-2.5, 2.5, 301, dtype=torch.float64)
-    vg = torch.stack(torch.meshgrid(center[0] + g1, center[1] + g1, indexing="ij"), -1).reshape(-1, 2)
-    logp = -0.5 * (vg**2).sum(-1) / 2.0**2
-    for t in range(1, obs.shape[0]):
-        G = len(vg)
-        log_w, fac = mixture(interaction(obs[t - 1].expand(G, 2), vg, w.vehicles[0][:, t - 1].expand(G, -1, -1),
-                                         vel[:, t - 1].expand(G, -1, -1), w.vehicle_mask[0].expand(G, -1), params))
-        ll = -((obs[t] - obs[t - 1] - fac[..., None] * vg[:, None] * DT) ** 2).sum(-1) / (2 * params.sigma_x**2)
-        logp = logp + torch.logsumexp(log_w + ll, -1)
-    post = torch.softmax(logp, 0)[:, None]
+    vg, post = velocity_posterior(w, params)
     exact = (post * vg).sum(0)
     # Monte Carlo error of the importance estimate: posterior sd / sqrt(ESS) (the control variate only lowers it).
     se = ((post * (vg - exact) ** 2).sum(0) / pm.ess[0]).sqrt()

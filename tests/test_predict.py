@@ -41,14 +41,14 @@ def test_every_option_a_predictor_reads_is_declared():
 
 
 def test_collapsed_weights_are_reported(capsys):
-    """The embedded scene's strong yielding (sigma_v = 0.01) collapses some windows' weights: the count is
-    reported, and it is the number of windows whose ESS is below 5 % of K."""
+    """With the q = 1 proposal alone (``refine_fraction`` 0), the embedded scene's strong yielding collapses some
+    windows' weights: the count is reported, and it is the number of windows whose ESS is below 5 % of K."""
     from inference.evaluate import run_method
     from inference.importance import predict_osp
     scene = embedded_scene()
     windows = make_windows(scene.table)
     windows = windows.select(torch.arange(0, len(windows), 8))
-    config = PredictConfig(n_samples=100)
+    config = PredictConfig(n_samples=100, options={"refine_fraction": 0.0})
     n_low = int((predict_osp(windows, scene.params, config).ess < 5.0).sum())
     assert n_low > 0
     res = run_method("osp", windows, scene.params, config, chunk_size=50, progress=False)
