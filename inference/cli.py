@@ -226,6 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--paper-compat", action="store_true")
+    p.add_argument("--options", default=None, help='method options as JSON, e.g. \'{"refine_fraction": 0}\'')
     p.add_argument("--out", default=None, help="predictions.parquet or .csv (default outputs/predictions.csv)")
     p.set_defaults(func=lambda a: call("inference.predict_cmd:cmd_predict", a))
 

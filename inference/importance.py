@@ -1024,8 +1024,8 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
 def bench(args) -> dict:
     """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
 
-    Times ``_run_chunks`` over all windows (the bank and the Kalman pieces are built once before the
-    clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
+    Times ``_run_chunks`` over all windows (the bank, the Kalman pieces and the gain-h proposals are built
+    once before the clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
     reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
@@ -1047,6 +1047,8 @@ def bench(args) -> dict:
     workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
     config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
     ctx = make_context(params, config, windows.n_obs, windows.n_pred)
+    for gain in GAINS:
+        ctx.proposal(gain)
     chunk = int(os.environ.get("OSP_BENCH_CHUNK", 4096))
     t0 = time.perf_counter()
     c0 = time.process_time() + children_cpu_seconds()

@@ -18,10 +18,12 @@ x, y           predicted position, m, in the canonical frame of the data table (
 
 With no ``--data`` it runs on the embedded simulated scene (``osp_pyro.simulate.embedded_scene()``)
 with the parameters that scene was simulated with (unless ``--params`` is given). With ``--data`` and
-no ``--params`` it uses the ``anderson2020-ind`` preset and says so.
+no ``--params`` it uses the ``anderson2020-ind`` preset and says so. ``--options`` passes the method's options
+(JSON), as ``evaluate --options`` does.
 """
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -100,7 +102,7 @@ class _Writer:
 
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from .predict import PredictConfig, get_predictor
+    from .predict import PredictConfig, check_options, get_predictor
     if getattr(args, "data", None):
         from .cli import load_windows
         windows = load_windows(args)
@@ -117,9 +119,12 @@ def cmd_predict(args) -> None:
         windows = make_windows(scene.table)
         params = get_params(args.params) if getattr(args, "params", None) else scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
+    method = getattr(args, "method", None) or "osp"
+    options = json.loads(args.options) if getattr(args, "options", None) else {}
+    check_options([method], options)
     config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),
-                           paper_compat=bool(getattr(args, "paper_compat", False)))
-    predictor, cfg, needs_params = get_predictor(getattr(args, "method", None) or "osp", config)
+                           paper_compat=bool(getattr(args, "paper_compat", False)), options=options)
+    predictor, cfg, needs_params = get_predictor(method, config)
     out = Path(args.out) if getattr(args, "out", None) else DEFAULT_OUT
     writer = _Writer(out)
     chunk = 512

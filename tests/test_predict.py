@@ -55,3 +55,18 @@ def test_collapsed_weights_are_reported(capsys):
     assert res.info["collapsed"] == n_low
     assert f"weights collapsed (ESS below the collapse fraction of K) in {n_low} of {len(windows)}" \
         in capsys.readouterr().err
+
+
+def test_predict_cli_passes_the_method_options(tmp_path, capsys):
+    """``osp-pyro predict --options``: the q = 1 proposal alone (``refine_fraction`` 0) leaves more collapsed
+    windows on the embedded scene than the default; an option the method does not read is an error naming it."""
+    from inference.cli import main
+
+    def collapsed(*extra):
+        assert main(["predict", "--out", str(tmp_path / "p.parquet"), *extra]) == 0
+        return int(re.search(r"collapsed \(ESS below 5 % of K\) in (\d+)", capsys.readouterr().out).group(1))
+
+    alone, refined = collapsed("--options", '{"refine_fraction": 0}'), collapsed()
+    assert refined < alone
+    assert main(["predict", "--options", '{"velocity_spread": 1}', "--out", str(tmp_path / "q.csv")]) == 2
+    assert "velocity_spread" in capsys.readouterr().err
