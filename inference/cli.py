@@ -55,6 +55,15 @@ def windows_of(table, quiet: bool = False):
     return windows
 
 
+def method_options(args, methods: list[str]) -> dict:
+    """``--options`` (JSON) as a dict, checked against ``methods``: a key none of them reads is an error."""
+    from .predict import check_options
+    raw = getattr(args, "options", None)
+    options = json.loads(raw) if raw else {}
+    check_options(methods, options)
+    return options
+
+
 def load_windows(args, quiet: bool = False):
     """Windows of ``--data`` (default: the 10 Hz DUT copy)."""
     return windows_of(load_table(args), quiet)
@@ -85,7 +94,7 @@ def cmd_data(args) -> None:
 def cmd_evaluate(args) -> None:
     from osp_pyro.params import get_params
     from .evaluate import evaluate, format_table
-    from .predict import PredictConfig, check_options
+    from .predict import PredictConfig
     table = load_table(args)
     windows = all_windows = windows_of(table)
     if args.every > 1:
@@ -93,11 +102,10 @@ def cmd_evaluate(args) -> None:
         import torch
         windows = windows.select(torch.arange(0, len(windows), args.every))
         print(f"scoring every {args.every}th pedestrian-window: {len(windows)}")
-    options = json.loads(args.options) if args.options else {}
-    config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     methods = [m.strip() for m in args.method.split(",") if m.strip()]
+    options = method_options(args, methods)          # before any fit: a typo must not cost a cross-validation
+    config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
     subsets = [s.strip() for s in args.subset.split(",")]
-    check_options(methods, options)                  # before any fit: a typo must not cost a cross-validation
     pair = [m.strip() for m in args.compare.split(",")] if args.compare else None
     if pair and (len(pair) != 2 or not set(pair) <= set(methods)):
         raise ValueError(f"--compare needs two of the --method names, got {args.compare!r}")

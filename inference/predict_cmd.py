@@ -23,7 +23,6 @@ no ``--params`` it uses the ``anderson2020-ind`` preset and says so. ``--options
 """
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -102,7 +101,7 @@ class _Writer:
 
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from .predict import PredictConfig, check_options, get_predictor
+    from .predict import PredictConfig, get_predictor
     if getattr(args, "data", None):
         from .cli import load_windows
         windows = load_windows(args)
@@ -119,9 +118,9 @@ def cmd_predict(args) -> None:
         windows = make_windows(scene.table)
         params = get_params(args.params) if getattr(args, "params", None) else scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
+    from .cli import method_options
     method = getattr(args, "method", None) or "osp"
-    options = json.loads(args.options) if getattr(args, "options", None) else {}
-    check_options([method], options)
+    options = method_options(args, [method])
     config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),
                            paper_compat=bool(getattr(args, "paper_compat", False)), options=options)
     predictor, cfg, needs_params = get_predictor(method, config)
