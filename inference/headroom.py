@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import vehicle_frame
+from osp_pyro.geometry import vehicle_frame, vehicle_velocities
 from osp_pyro.params import OSPParams
 from .metrics import HORIZON_STEPS
 from .threads import torch_threads
@@ -80,6 +80,14 @@ def oracle_errors(x0: Tensor, forecast: Tensor, truth: Tensor) -> dict[str, Tens
     return {"oracle-speed": err[..., 1].abs(), "oracle-heading": reach.abs()}
 
 
+def last_vehicle_state(windows: Windows, scene: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Position and velocity [b, V, 2] of the vehicles of scenes ``scene`` [b] at the last observed frame; the
+    velocity is the last one-step difference, as ``osp_pyro.geometry.extrapolate_vehicles`` continues it."""
+    n = windows.n_obs - 1
+    veh = windows.vehicles[scene][:, :, n - 1:n + 1].to(dtype)                  # [b, V, 2 frames, 2]
+    return veh[:, :, 1], vehicle_velocities(veh, windows.dt)[:, :, 1]
+
+
 def features(windows: Windows, forecast: Tensor) -> Tensor:
     """[B, F] the learners' inputs for the point forecasts ``forecast`` [B, H, 2] (see the module docstring)."""
     obs = windows.observed.to(forecast.dtype)
@@ -87,11 +95,10 @@ def features(windows: Windows, forecast: Tensor) -> Tensor:
     frame = forecast_frame(x0, forecast)
     steps = (obs[:, 1:] - obs[:, :-1]) / windows.dt
     velocity = torch.stack([steps[:, -1], steps[:, -10:].mean(1)], 1)            # [B, 2, 2]
-    n = windows.n_obs - 1
-    veh = windows.vehicles[:, :, n - 1:n + 1][windows.scene].to(forecast.dtype)  # [B, V, 2 frames, 2]
+    pos, vel = last_vehicle_state(windows, windows.scene, forecast.dtype)       # [B, V, 2] each
     mask = windows.vehicle_mask[windows.scene]                                  # [B, V]
-    v_pos = to_frame(frame, x0, veh[:, :, 1])                                    # [B, V, 2]
-    v_vel = torch.einsum("bij,bvj->bvi", frame, (veh[:, :, 1] - veh[:, :, 0]) / windows.dt)
+    v_pos = to_frame(frame, x0, pos)                                             # [B, V, 2]
+    v_vel = torch.einsum("bij,bvj->bvi", frame, vel)
     dist = torch.where(mask, v_pos.norm(dim=-1), torch.full(mask.shape, float("inf"), dtype=forecast.dtype))
     nearest = dist.argsort(-1)[:, :N_VEHICLES]                                   # [B, <=N]
     present = torch.gather(dist, 1, nearest).isfinite()[..., None]
@@ -170,7 +177,7 @@ def waiting(windows: Windows, forecast: Tensor, horizons=HORIZON_STEPS, grid=WAI
     there from ``t_in`` to ``t_v`` (the earliest such vehicle counts); the prediction at horizon ``h`` is
     ``p(min(h, t_in) + max(0, h - t_v))``.
     """
-    dt, n = windows.dt, windows.n_obs - 1
+    dt = windows.dt
     min_speed = OSPParams().min_vehicle_speed                                       # slower: no lane to wait for
     hz = torch.tensor([0] + list(horizons), dtype=forecast.dtype) * dt             # [H + 1] knot times
     t = torch.arange(0, max(horizons) + 1, dtype=forecast.dtype) * dt               # [S + 1] the dt grid from 0
@@ -188,11 +195,10 @@ def waiting(windows: Windows, forecast: Tensor, horizons=HORIZON_STEPS, grid=WAI
         scene = windows.scene[sl]
         knots = torch.cat([windows.observed[sl, -1:].to(forecast.dtype), forecast[sl]], 1)   # [b, H + 1, 2]
         p = path(knots, t.expand(len(knots), -1))[:, None]                         # [b, 1, S + 1, 2]
-        veh = windows.vehicles[scene][:, :, n - 1:n + 1].to(forecast.dtype)        # [b, V, 2 frames, 2]
-        vel = ((veh[:, :, 1] - veh[:, :, 0]) / dt)[:, :, None]                     # [b, V, 1, 2]
+        pos, vel = (a[:, :, None] for a in last_vehicle_state(windows, scene, forecast.dtype))   # [b, V, 1, 2]
         speed = vel.norm(dim=-1)                                                   # [b, V, 1]
         moving = windows.vehicle_mask[scene] & (speed[..., 0] > min_speed)
-        frame = vehicle_frame(p, torch.zeros_like(p), veh[:, :, 1:], vel, min_speed)   # [b, V, S + 1]
+        frame = vehicle_frame(p, torch.zeros_like(p), pos, vel, min_speed)        # [b, V, S + 1]
         lateral, arrive = frame.x_perp.abs(), frame.x_par / speed.clamp_min(min_speed)
         for gi, (w, T) in enumerate(grid):
             inside = lateral[..., 1:] <= w
