@@ -17,8 +17,8 @@ from __future__ import annotations
 import torch
 
 from osp_pyro.data import Windows
-from .metrics import HORIZON_STEPS
-from .predict import Prediction, PredictConfig
+from inference.types import HORIZON_STEPS
+from inference.types import Prediction, PredictConfig
 
 TUNED = {"cv-recent": "m", "kalman-cv": "sigma_v"}      # method -> the option ``tune`` chooses
 
@@ -46,7 +46,7 @@ def predict_cv_recent(windows: Windows, params, config: PredictConfig) -> Predic
 
 def kalman_cv_sigma_v(windows: Windows, sigma_x: float = 0.05) -> float:
     """Maximum-likelihood sigma_v of the random-walk velocity model on the *observed* frames only."""
-    from .kalman import fit_sigma_v
+    from inference.kalman import fit_sigma_v
     mask = torch.ones(windows.observed.shape[:2], dtype=torch.bool)
     return fit_sigma_v(windows.observed, mask, sigma_x, windows.dt).sigma_v
 
@@ -96,8 +96,8 @@ def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Predic
     ``samples`` (False: the deterministic predictive mean; True:
     ``config.n_samples`` equally weighted draws of the predictive distribution).
     """
-    from .kalman import kalman_filter, position_velocity_model
-    from .noise import NoiseBank, window_keys
+    from inference.kalman import kalman_filter, position_velocity_model
+    from inference.util.noise import NoiseBank, window_keys
     opts = config.options
     sigma_x = float(opts.get("sigma_x", 0.05))
     sigma_v = opts.get("sigma_v") or (params.sigma_v if params is not None else kalman_cv_sigma_v(windows, sigma_x))

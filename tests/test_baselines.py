@@ -15,9 +15,10 @@ import pytest
 import torch
 
 from inference.baselines import TUNED, constant_velocity, cv_recent_errors, kalman_cv_sigma_v, tune
-from inference.crossval import clip_weights, evaluate_crossval, folds
-from inference.metrics import window_metrics
-from inference.predict import PredictConfig, get_predictor
+from inference.evaluation.crossval import clip_weights, evaluate_crossval, folds
+from inference.evaluation.metrics import window_metrics
+from inference.types import PredictConfig
+from inference.evaluation.methods import get_predictor
 from osp_pyro.data import load, make_windows
 from osp_pyro.params import OSPParams, get_params
 

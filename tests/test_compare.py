@@ -4,8 +4,8 @@ import pandas as pd
 import pytest
 import torch
 
-from inference.evaluate import compare
-from inference.metrics import WindowMetrics
+from inference.evaluation.evaluate import compare
+from inference.evaluation.metrics import WindowMetrics
 from osp_pyro.data import Windows
 
 

@@ -1,8 +1,8 @@
 """The evaluation protocol on the 10 Hz DUT copy: CV's correct figures, the paper's printed row, cv-recent."""
 import pytest
 
-from inference.evaluate import evaluate
-from inference.predict import PredictConfig
+from inference.evaluation.evaluate import evaluate
+from inference.types import PredictConfig
 from osp_pyro.data import load, make_windows
 
 CV_ED = [0.197, 0.419, 0.657, 0.904, 1.154]          # method_notes.md, measured on the original code

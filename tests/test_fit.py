@@ -18,10 +18,8 @@ import torch
 from scipy.optimize import lsq_linear, minimize
 
 from inference import kalman
-from inference.crossval import evaluate_crossval, folds
-from inference.fit import (REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, block_descent, box_qp, box_ridge_ls,
-                           estimate_candidates, fit, logistic_objective, logistic_ridge, make_tracks, smooth,
-                           solve_u)
+from inference.evaluation.crossval import evaluate_crossval, folds
+from inference.fit.block_descent import (REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, block_descent, box_qp, box_ridge_ls, estimate_candidates, fit, logistic_objective, logistic_ridge, make_tracks, smooth, solve_u)
 from osp_pyro.data.table import finish
 from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams
@@ -341,7 +339,7 @@ def test_folds_partition_and_balance():
 
 def test_evaluate_crossval_pools_folds():
     from osp_pyro.data import make_windows
-    from inference.evaluate import CSV_COLUMNS, evaluate
+    from inference.evaluation.evaluate import CSV_COLUMNS, evaluate
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     windows = make_windows(scene.table)
     df = evaluate_crossval(scene.table, windows, ["cv"], k=2, restarts=1)

@@ -23,11 +23,10 @@ from pyro import poutine
 from pyro.infer import TraceEnum_ELBO
 from pyro.ops.stats import fit_generalized_pareto
 
-from inference.fit import estimate_candidates, exclusions, make_tracks, smooth
-from inference.guides import (discrete_marginals, fit_svi, kalman_velocity_posterior, pareto_k, predict_guide,
-                              prepare_data, random_walk_scale_tril, sample_discrete, step_data_from_windows,
-                              step_log_likelihood, svi_model)
-from inference.predict import PredictConfig, get_predictor
+from inference.fit.block_descent import estimate_candidates, exclusions, make_tracks, smooth
+from inference.fit.svi import (discrete_marginals, fit_svi, kalman_velocity_posterior, pareto_k, predict_guide, prepare_data, random_walk_scale_tril, sample_discrete, step_data_from_windows, step_log_likelihood, svi_model)
+from inference.types import PredictConfig
+from inference.evaluation.methods import get_predictor
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_velocities
 from osp_pyro.interaction import interaction
@@ -357,8 +356,8 @@ def test_osp_guide_is_keyed_per_window(forward):
 def test_crossval_fits_each_fold_by_the_chosen_route():
     """``crossval_params(fit_method=...)``: every fold fitted on the other folds' clips only, by the chosen route,
     on the block descent's pedestrians (use_all: more), with seconds and counts recorded per fold."""
-    from inference.crossval import crossval_params, folds
-    from inference.routes import fit_route, fold_summary
+    from inference.evaluation.crossval import crossval_params, folds
+    from inference.fit.routes import fit_route, fold_summary
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     w = make_windows(scene.table)
     fl = folds(w, k=2, seed=0)

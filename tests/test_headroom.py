@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 import torch
 
-from inference.headroom import features, fold_of, learned_correction, oracle_errors, waiting
+from inference.evaluation.headroom import features, fold_of, learned_correction, oracle_errors, waiting
 from osp_pyro.data import Windows
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -89,7 +89,7 @@ def test_features_do_not_depend_on_the_scene_frame():
 
 
 def test_evaluate_headroom_on_dut(tmp_path):
-    from inference.cli import main
+    from inference.cli.main import main
     out = tmp_path / "r.csv"
     assert main(["evaluate", "--method", "cv", "--headroom", "cv", "--every", "16", "--subset", "all,interacting",
                  "--no-progress", "--out", str(out)]) == 0

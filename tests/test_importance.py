@@ -18,12 +18,11 @@ import pytest
 import torch
 
 from inference.baselines import constant_velocity
-from inference.importance import (GAINS, _fast_mixture, _gain_log_ratio, _observed_log_ratio, _Risk, _Vehicles,
-                                  make_context, predict_osp)
-from inference.noise import window_keys
-from inference.importance_compat import predict_osp_compat
-from inference.metrics import summarize, window_metrics
-from inference.predict import PredictConfig
+from inference.sampling.importance import (GAINS, _fast_mixture, _gain_log_ratio, _observed_log_ratio, _Risk, _Vehicles, make_context, predict_osp)
+from inference.util.noise import window_keys
+from inference.sampling.compat import predict_osp_compat
+from inference.evaluation.metrics import summarize, window_metrics
+from inference.types import PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_frame, candidates, vehicle_velocities
 from osp_pyro.interaction import interaction, mixture
@@ -361,7 +360,7 @@ def test_paper_compat_near_reference(dut, ind):
 
 def test_paper_compat_reproduces_table1(dut, ind):
     """``osp-pyro evaluate --method osp --params anderson2020-ind --paper-compat`` vs Table I (chunked)."""
-    from inference.evaluate import evaluate
+    from inference.evaluation.evaluate import evaluate
     df = evaluate(dut, ["osp"], ind, PredictConfig(paper_compat=True), progress=False)
     for j, r in enumerate(df.itertuples()):
         assert abs(r.ed - TABLE1_OSP["ed"][j]) <= 0.03, df
@@ -376,7 +375,7 @@ TABLE2 = {"osp": {"ed": [0.23, 0.48, 0.74, 1.02, 1.29], "rmse": [0.30, 0.63, 0.9
 def test_paper_compat_reproduces_table2(dut, ind):
     """``osp-pyro evaluate --method osp,osp-av --params anderson2020-ind --paper-compat --subset single-vehicle``:
     both rows of Table II within 0.03 m, and its finding (OSP-AV better than OSP at every horizon)."""
-    from inference.evaluate import evaluate
+    from inference.evaluation.evaluate import evaluate
     df = evaluate(dut, ["osp", "osp-av"], ind, PredictConfig(paper_compat=True), subsets=["single-vehicle"],
                   progress=False)
     for method, ref in TABLE2.items():
@@ -390,7 +389,7 @@ def test_paper_compat_reproduces_table2(dut, ind):
 def test_predict_long_table(tmp_path, ind):
     """``osp-pyro predict``'s table: one row per window x sample x step, weights summing to 1 per window."""
     import pandas as pd
-    from inference.predict_cmd import COLUMNS, _Writer, long_table
+    from inference.cli.predict import COLUMNS, _Writer, long_table
     w = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5, copies=3)
     pred = predict_osp(w, ind, PredictConfig(n_samples=7))
     df = long_table(w, pred)

@@ -5,8 +5,7 @@ import pytest
 import torch
 
 from inference.baselines import constant_velocity
-from inference.metrics import (BANDWIDTHS, best_bandwidth_nll, best_gaussian_sigma, kde_nll, kde_nll_grid,
-                               summarize, validate_weights, window_metrics)
+from inference.evaluation.metrics import (BANDWIDTHS, best_bandwidth_nll, best_gaussian_sigma, kde_nll, kde_nll_grid, summarize, validate_weights, window_metrics)
 
 torch.manual_seed(0)
 

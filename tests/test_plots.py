@@ -305,8 +305,8 @@ def test_decision_marginals_given_v_match_enumeration(tt_dut):
     which ``inference.guides.discrete_marginals`` computes by enumeration on ``osp_model``."""
     from osp_pyro.data import load, make_windows
     from osp_pyro.geometry import vehicle_velocities
-    from inference.guides import discrete_marginals, kalman_velocity_posterior
-    from inference.plot_cmd import decision_marginals
+    from inference.fit.svi import discrete_marginals, kalman_velocity_posterior
+    from inference.cli.plot import decision_marginals
 
     w = make_windows(load(tt_dut / "intersection_05.txt", "tt"))
     w = w.select(torch.arange(0, len(w), 60))
@@ -335,7 +335,7 @@ def _args(**kw):
 
 
 def test_cmd_plot_embedded_scene(tmp_path, monkeypatch, capsys):
-    from inference import plot_cmd
+    from inference.cli import plot as plot_cmd
     monkeypatch.setattr(plot_cmd, "MAX_WINDOWS", 120)              # keep the test short
     written = plot_cmd.cmd_plot(_args(out=str(tmp_path)))
     names = [p.name for p in written]
@@ -348,7 +348,7 @@ def test_cmd_plot_embedded_scene(tmp_path, monkeypatch, capsys):
 
 
 def test_cmd_plot_dut_clip_draws_the_background(tmp_path, monkeypatch, tt_dut, data_root):
-    from inference import plot_cmd
+    from inference.cli import plot as plot_cmd
     monkeypatch.setattr(plot_cmd, "MAX_WINDOWS", 100)
     args = _args(what="prediction", data=str(tt_dut / "intersection_05.txt"), out=str(tmp_path))
     ctx = plot_cmd.PlotContext(args)
@@ -361,6 +361,6 @@ def test_cmd_plot_dut_clip_draws_the_background(tmp_path, monkeypatch, tt_dut, d
 
 
 def test_cli_plot_risk(tmp_path):
-    from inference.cli import main
+    from inference.cli.main import main
     assert main(["plot", "risk", "--params", "anderson2020-dut", "--out", str(tmp_path)]) == 0
     assert (tmp_path / "risk.png").exists()

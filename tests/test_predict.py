@@ -7,8 +7,9 @@ import pytest
 import torch
 
 import inference
-from inference.evaluate import evaluate
-from inference.predict import METHODS, PredictConfig, check_options
+from inference.evaluation.evaluate import evaluate
+from inference.evaluation.methods import METHODS, check_options
+from inference.types import PredictConfig
 from osp_pyro.simulate import embedded_scene
 from osp_pyro.data import make_windows
 
@@ -31,10 +32,10 @@ def test_every_option_a_predictor_reads_is_declared():
     """Scan each predictor module for ``options.get("key"`` / ``opt(s).get("key"``: each key is declared for
     a method of that module (so check_options never rejects a real option)."""
     root = Path(inference.__file__).parent
-    for module in {t.split(":")[0] for t, *_ in METHODS.values()} | {"inference.importance_compat"}:
-        source = (root / (module.split(".")[1] + ".py")).read_text()
+    for module in {t.split(":")[0] for t, *_ in METHODS.values()} | {"inference.sampling.compat"}:
+        source = (root.parent / (module.replace(".", "/") + ".py")).read_text()
         read = set(re.findall(r"\b(?:options|opts?)\.get\(\"(\w+)\"", source))
-        prefix = "inference.importance" if module == "inference.importance_compat" else module
+        prefix = "inference.sampling.importance" if module == "inference.sampling.compat" else module
         declared = set().union(*(keys for t, _, _, keys in METHODS.values() if t.startswith(prefix + ":")))
         assert read, module
         assert read <= declared, (module, read - declared)
@@ -43,8 +44,8 @@ def test_every_option_a_predictor_reads_is_declared():
 def test_collapsed_weights_are_reported(capsys):
     """With the q = 1 proposal alone (``refine_fraction`` 0), the embedded scene's strong yielding collapses some
     windows' weights: the count is reported, and it is the number of windows whose ESS is below 5 % of K."""
-    from inference.evaluate import run_method
-    from inference.importance import predict_osp
+    from inference.evaluation.evaluate import run_method
+    from inference.sampling.importance import predict_osp
     scene = embedded_scene()
     windows = make_windows(scene.table)
     windows = windows.select(torch.arange(0, len(windows), 8))
@@ -60,7 +61,7 @@ def test_collapsed_weights_are_reported(capsys):
 def test_predict_cli_passes_the_method_options(tmp_path, capsys):
     """``osp-pyro predict --options``: the q = 1 proposal alone (``refine_fraction`` 0) leaves more collapsed
     windows on the embedded scene than the default; an option the method does not read is an error naming it."""
-    from inference.cli import main
+    from inference.cli.main import main
 
     def collapsed(*extra):
         assert main(["predict", "--out", str(tmp_path / "p.parquet"), *extra]) == 0

@@ -6,9 +6,8 @@ import json
 import pytest
 import torch
 
-from inference.cli import main
-from inference.recovery import (METRICS, errors, p_continue, recovery, scene_of_size, summary, true_candidates,
-                                truth_params)
+from inference.cli.main import main
+from inference.evaluation.recovery import (METRICS, errors, p_continue, recovery, scene_of_size, summary, true_candidates, truth_params)
 
 
 @pytest.fixture(scope="module", autouse=True)

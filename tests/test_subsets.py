@@ -3,7 +3,7 @@ import pandas as pd
 import pytest
 import torch
 
-from inference.subsets import SUBSETS, interacting, subset_mask
+from inference.evaluation.subsets import SUBSETS, interacting, subset_mask
 from osp_pyro.data import Windows
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -79,7 +79,7 @@ def test_subsets_partition_the_windows():
 
 def test_subset_rows_add_up_on_dut(tt_dut):
     """The CSV's subset rows: n and E[d] of "all" are the n-weighted sum of the two halves."""
-    from inference.evaluate import evaluate
+    from inference.evaluation.evaluate import evaluate
     from osp_pyro.data import load, make_windows
     windows = make_windows(load(tt_dut, "tt"))
     windows = windows.select(torch.arange(0, len(windows), 10))

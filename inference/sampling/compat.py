@@ -74,10 +74,10 @@ from torch.nn.functional import logsigmoid
 from osp_pyro.data import Windows
 from osp_pyro.functions import influence
 from osp_pyro.params import OSPParams
-from .baselines import constant_velocity
-from .importance import _DTYPES, _Ctx, _Risk, _Vehicles, _bank, _forward, _pair_candidates, _slots
-from .noise import window_keys
-from .predict import Prediction, PredictConfig
+from inference.baselines import constant_velocity
+from inference.sampling.importance import _DTYPES, _Ctx, _Risk, _Vehicles, _bank, _forward, _pair_candidates, _slots
+from inference.util.noise import window_keys
+from inference.types import Prediction, PredictConfig
 
 COMPAT_SPEED = 1.4           # m/s, the desired speed given to always-interacting pedestrians
 COMPAT_L = 0.0               # candidates have x_par >= 0 in the original predictor
@@ -185,7 +185,7 @@ def _profile_nll(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vmean: Tensor, rows: Te
 def _free_frame_paths(ctx: _Ctx, obs: Tensor, veh: _Vehicles, vo: Tensor, rows: Tensor, params: OSPParams):
     """(samples [B, K, T, 2], smoothed means [B, T, 2]): the velocity posterior given only the frames
     without a candidate (experimental reading, ``options["posterior"] = "free"``), keyed FFBS."""
-    from .kalman import kalman_filter, velocity_model
+    from inference.kalman import kalman_filter, velocity_model
     T = obs.shape[1]
     rel, lat, geo = _frame_geometry(obs, veh, ctx.l, params.u_max)
     vn = (vo[:, None] * veh.normal[:, :, :T]).sum(-1)

@@ -1,47 +1,11 @@
-"""The prediction interface every method implements, and the registry of methods.
-
-A predictor maps a batch of pedestrian-windows to weighted future samples::
-
-    predictor(windows: Windows, params: OSPParams | None, config: PredictConfig) -> Prediction
-
-with ``samples`` [B, K, n_pred, 2] and ``weights`` [B, K] summing to 1 per
-row. Deterministic methods return K = 1. Methods are looked up by name
-(``METHODS``) and imported lazily, so the CLI starts fast.
-"""
+"""The registry of prediction methods: name -> implementation, config overrides, whether it needs parameters,
+and the option keys it reads. Implementations are imported lazily, so the CLI starts fast."""
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field, replace
-from typing import Callable
+from dataclasses import replace
 
-from torch import Tensor
-
-from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams
-
-
-@dataclass
-class Prediction:
-    samples: Tensor                 # [B, K, n_pred, 2]
-    weights: Tensor                 # [B, K], rows sum to 1
-    ess: Tensor | None = None       # [B] effective sample size of the weights
-    single_sample: Tensor | None = None  # [B] bool: window predicted deterministically (K copies of one path)
-    info: dict = field(default_factory=dict)   # method-specific diagnostics (counts, flags)
-
-
-@dataclass(frozen=True)
-class PredictConfig:
-    n_samples: int = 100
-    seed: int = 0
-    vehicles: str = "cv"            # "cv": extrapolated at constant velocity; "true": given (the AV scenario)
-    paper_compat: bool = False      # the original code's sampler heuristics (see importance_compat.py)
-    options: dict = field(default_factory=dict)
-
-    def with_options(self, **options) -> "PredictConfig":
-        return replace(self, options={**self.options, **options})
-
-
-Predictor = Callable[[Windows, "OSPParams | None", PredictConfig], Prediction]
+from inference.types import PredictConfig, Predictor
 
 # The ``config.options`` keys each predictor reads. The same options go to every method of an evaluation run,
 # so a key that none of the requested methods reads is a typo, not a setting: ``check_options`` says so.
@@ -57,10 +21,10 @@ METHODS: dict[str, tuple[str, dict, bool, frozenset]] = {
     "cv": ("inference.baselines:predict_cv", {}, False, frozenset()),
     "cv-recent": ("inference.baselines:predict_cv_recent", {}, False, frozenset({"m"})),
     "kalman-cv": ("inference.baselines:predict_kalman_cv", {}, False, frozenset({"sigma_v", "sigma_x", "samples"})),
-    "osp": ("inference.importance:predict_osp", {}, True, _SAMPLER_OPTIONS),
-    "osp-av": ("inference.importance:predict_osp", {"vehicles": "true"}, True, _SAMPLER_OPTIONS),
-    "osp-no-vehicles": ("inference.importance:predict_osp", {"vehicles": "none"}, True, _SAMPLER_OPTIONS),
-    "osp-guide": ("inference.guides:predict_guide", {}, True, _GUIDE_OPTIONS),
+    "osp": ("inference.sampling.importance:predict_osp", {}, True, _SAMPLER_OPTIONS),
+    "osp-av": ("inference.sampling.importance:predict_osp", {"vehicles": "true"}, True, _SAMPLER_OPTIONS),
+    "osp-no-vehicles": ("inference.sampling.importance:predict_osp", {"vehicles": "none"}, True, _SAMPLER_OPTIONS),
+    "osp-guide": ("inference.fit.svi:predict_guide", {}, True, _GUIDE_OPTIONS),
 }
 
 

@@ -67,7 +67,7 @@ def format_summary(result, path=None, fmt=None) -> str:
 
 
 def cmd_fit(args) -> None:
-    from .routes import fit_route
+    from inference.fit.routes import fit_route
     method = getattr(args, "method", None) or "block-descent"
     out = Path(getattr(args, "out", None) or "outputs/params.json")
     t0 = time.perf_counter()
@@ -92,52 +92,6 @@ def cmd_fit(args) -> None:
         print(f"sigma_v = {params.sigma_v:.5f}\nu = {[round(x, 4) for x in params.u]}\n"
               f"beta = {[round(x, 4) for x in params.beta]}")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
-
-
-def bench(args) -> dict:
-    """Fit on all of DUT 10 Hz (``dut_10hz_path()``, format tt); ``--quick``: the first 4 clips only."""
-    import torch
-
-    from osp_pyro.data import dut_10hz_path, load
-    from .bench import peak_rss_mib, set_threads
-    from .fit import fit
-
-    set_threads(args)
-    threads = getattr(args, "threads", None)
-    t0 = time.perf_counter()
-    table = load(dut_10hz_path(), "tt")
-    t_load = time.perf_counter() - t0
-    clips = sorted(table["clip"].unique())[:4] if getattr(args, "quick", False) else None
-    t1 = time.perf_counter()
-    result = fit(table, restarts=DEFAULT_RESTARTS, seed=0, clips=clips, progress=False, threads=threads or 1)
-    t_fit = time.perf_counter() - t1
-    c = result.counts
-    p = result.params
-    return {
-        "seconds": round(t_load + t_fit, 3),
-        "fit_seconds": round(t_fit, 3),
-        "load_seconds": round(t_load, 3),
-        **{f"{k}_seconds": round(v, 3) for k, v in result.timings.items() if k != "total"},
-        "n_pedestrians": c["pedestrians_total"],
-        "n_pedestrians_used": c["pedestrians_used"],
-        "n_excluded": c["pedestrians_excluded"],
-        "n_excluded_multiple_candidates": c["excluded_by_reason"].get(
-            next(r for r in c["excluded_by_reason"] if r.startswith("more than one")), 0),
-        "n_excluded_no_free_step": len(c["excluded_no_free_step"]),
-        "n_excluded_single_frame": c["excluded_by_reason"].get(
-            next(r for r in c["excluded_by_reason"] if r.startswith("single")), 0),
-        "frames_in_Q": c["frames_in_Q"],
-        "frames_not_in_Q": c["frames_not_in_Q"],
-        "sigma_v": round(p.sigma_v, 6),
-        "u": [round(x, 4) for x in p.u],
-        "objective": round(result.objective_history[-1], 4),
-        "n_iter": result.n_iter,
-        "converged": result.converged,
-        "restarts": len(result.restarts),
-        "threads": threads or 1,
-        "torch_threads_default": torch.get_num_threads(),
-        "peak_rss_mib": round(peak_rss_mib(), 1),
-    }
 
 
 if __name__ == "__main__":      # pragma: no cover

@@ -45,11 +45,11 @@ def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPPar
     table = select_clips(table, clips)
     t0 = time.perf_counter()
     if method == "block-descent":
-        from .fit import fit
+        from inference.fit.block_descent import fit
         res = fit(table, params, seed=seed, progress=progress, **kwargs)
         counts = res.counts
     else:
-        from .guides import fit_svi
+        from inference.fit.svi import fit_svi
         res = fit_svi(table, params, method=method, seed=seed, use_all=use_all, progress=progress, **kwargs)
         counts = res.record["counts"]
     seconds = time.perf_counter() - t0

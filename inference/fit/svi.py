@@ -119,11 +119,11 @@ from osp_pyro.model import (V0_SCALE, attention_logits, continue_logits, default
                             velocity_data, velocity_factors)
 from osp_pyro.params import OSPParams
 
-from . import kalman
-from .fit import estimate_candidates, exclusions, make_tracks, smooth
-from .noise import NoiseBank, window_keys
-from .predict import Prediction, PredictConfig
-from .threads import torch_threads
+from inference import kalman
+from inference.fit.block_descent import estimate_candidates, exclusions, make_tracks, smooth
+from inference.util.noise import NoiseBank, window_keys
+from inference.types import Prediction, PredictConfig
+from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 METHODS = ("svi-map", "svi-normal")
@@ -714,7 +714,7 @@ def pareto_k(log_weights: Tensor) -> Tensor:
 
 def _window_vehicles(windows: Windows, mode: str) -> tuple[Tensor, Tensor]:
     """Per pedestrian-window vehicle positions [B, V, L, 2] and mask [B, V] of a scenario (cv / true / none)."""
-    from .importance import scenario_vehicles
+    from inference.sampling.importance import scenario_vehicles
     pos, _, mask = scenario_vehicles(windows, mode)
     return pos[windows.scene].to(DTYPE), mask[windows.scene].bool()
 
@@ -935,41 +935,3 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
             "ess_sum": float(ess.sum()), "guide_seconds": round(t_fit, 3),
             "pareto_k": k_hat, "log_weights": log_w}
     return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info)
-
-
-# --------------------------------------------------------------------------------------------------
-# Benchmark
-# --------------------------------------------------------------------------------------------------
-def bench(args) -> dict:
-    """``osp-pyro bench svi``: SVI-MAP (v fixed) on every DUT track of the 10 Hz copy (``--quick``: 4 clips)."""
-    import os
-    from osp_pyro.data import dut_10hz_path, load
-    from .bench import peak_rss_mib
-
-    threads = getattr(args, "threads", None) or 1
-    quick = bool(getattr(args, "quick", False))
-    t0 = time.perf_counter()
-    table = load(dut_10hz_path(), "tt")
-    t_load = time.perf_counter() - t0
-    if quick:
-        table = table[table["clip"].isin(sorted(table["clip"].unique())[:4])]
-    epochs = int(os.environ.get("OSP_BENCH_SVI_EPOCHS", 10 if quick else DEFAULTS["epochs"]))
-    max_seconds = float(os.environ.get("OSP_BENCH_SVI_SECONDS", 120 if quick else 600))
-    res = fit_svi(table, method="svi-map", epochs=epochs, progress=False, threads=threads, max_seconds=max_seconds)
-    rec, c = res.record, res.record["counts"]
-    spe = rec["seconds_per_epoch"]
-    return {
-        "seconds": round(t_load + rec["seconds"], 3), "fit_seconds": rec["seconds"],
-        "load_seconds": round(t_load, 3), "prepare_seconds": rec["prepare_seconds"],
-        "setup_seconds": rec["setup_seconds"], "epoch_seconds_total": round(float(np.sum(spe)), 3),
-        "epochs": rec["epochs"], "seconds_per_epoch": round(float(np.median(spe)), 4),
-        "seconds_per_epoch_mean": round(float(np.mean(spe)), 4), "batches_per_epoch": rec["n_batches_per_epoch"],
-        "batch_size_segments": rec["batch_size"], "segment_length": c["segment_length"],
-        "n_pedestrians": c["pedestrians_total"], "n_pedestrians_used": c["pedestrians_used"],
-        "n_frames": c["frames_total"], "n_frames_in_segments": c["frames_in_segments"],
-        "n_segments": c["segments"], "max_vehicles_per_step": c["max_vehicles_per_step"],
-        "elbo_first": round(rec["elbo"][0], 3), "elbo_last": round(rec["elbo"][-1], 3),
-        "final_elbo": round(rec["final_elbo"], 3) if rec["final_elbo"] is not None else None,
-        "sigma_v": round(res.params.sigma_v, 6), "u": [round(x, 4) for x in res.params.u],
-        "threads": threads, "quick": quick, "peak_rss_mib": round(peak_rss_mib(), 1),
-    }

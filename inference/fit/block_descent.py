@@ -115,8 +115,8 @@ from osp_pyro.functions import influence_basis, risk_basis
 from osp_pyro.geometry import candidates, risk_features, vehicle_frame, vehicle_velocities
 from osp_pyro.params import OSPParams
 
-from . import kalman
-from .threads import torch_threads
+from inference import kalman
+from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 MA_SECONDS = 2.0            # moving average of observed velocities for R̂ (paper)

@@ -143,10 +143,10 @@ from osp_pyro.functions import influence
 from osp_pyro.geometry import EPS_V, FAR, FLOOR, extrapolate_vehicles, vehicle_velocities
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.params import OSPParams
-from .kalman import kalman_filter, rts_smoother, velocity_model
-from .noise import NoiseBank, window_keys
-from .predict import Prediction, PredictConfig
-from .threads import torch_threads
+from inference.kalman import kalman_filter, rts_smoother, velocity_model
+from inference.util.noise import NoiseBank, window_keys
+from inference.types import Prediction, PredictConfig
+from inference.util.threads import torch_threads
 
 PRIOR_VEL_SD = 2.0            # v_0 ~ N(0, 2^2 I), design.md
 LOG10_FAR = math.log10(FAR)
@@ -1003,7 +1003,7 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
     """Weighted samples [B, K, n_pred, 2] of the OSP posterior predictive (see the module docstring)."""
     with torch_threads(int(config.options.get("threads", 1))):
         if config.paper_compat or config.options.get("sampler") == "compat":
-            from .importance_compat import predict_osp_compat
+            from inference.sampling.compat import predict_osp_compat
             return predict_osp_compat(windows, params, config)
         if params is None:
             raise ValueError("OSP needs parameters")
@@ -1014,56 +1014,3 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
         workers = int(config.options.get("workers", 1))
         pred, _ = _run_chunks(windows, params, config, ctx, chunk, workers)
         return pred
-
-
-# ----------------------------------------------------------------------------------------------
-# Benchmark
-# ----------------------------------------------------------------------------------------------
-
-
-def bench(args) -> dict:
-    """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
-
-    Times ``_run_chunks`` over all windows (the bank, the Kalman pieces and the gain-h proposals are built
-    once before the clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
-    reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
-    (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
-    (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
-    (``posterior-mean``, the default, or ``sample``). The clock includes forking the workers.
-    """
-    import os
-    from osp_pyro.data import dut_10hz_path, load, make_windows
-    from osp_pyro.params import get_params
-    from .bench import children_cpu_seconds, peak_rss_mib, set_threads
-    if getattr(args, "threads", None) is None:
-        torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
-    threads = set_threads(args)
-    windows = make_windows(load(dut_10hz_path(), "tt"))
-    if getattr(args, "quick", False):
-        windows = windows.select(torch.arange(0, len(windows), 20))
-    params = get_params("anderson2020-ind")
-    dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
-    forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
-    workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
-    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
-    ctx = make_context(params, config, windows.n_obs, windows.n_pred)
-    for gain in GAINS:
-        ctx.proposal(gain)
-    chunk = int(os.environ.get("OSP_BENCH_CHUNK", 4096))
-    t0 = time.perf_counter()
-    c0 = time.process_time() + children_cpu_seconds()
-    _, info = _run_chunks(windows, params, config, ctx, chunk, workers, keep=False)
-    seconds = time.perf_counter() - t0
-    cpu = time.process_time() + children_cpu_seconds() - c0
-    n = len(windows)
-    rss, rss_child = peak_rss_mib(), peak_rss_mib(children=True)
-    return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3),
-            "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
-            # the largest process; the sum bounds the machine's total (forked pages are shared, counted twice)
-            "peak_rss_mib": round(max(rss, rss_child), 1),
-            "peak_rss_sum_mib": round(rss + (workers * rss_child if workers > 1 else 0.0), 1),
-            "n_windows": int(windows.scene.unique().numel()),
-            "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
-            "threads_per_worker": threads, "dtype": dtype, "forward": forward,
-            "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
-            **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")}}

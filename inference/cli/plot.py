@@ -69,8 +69,8 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
     ``ess`` [B].
     """
     from osp_pyro.interaction import interaction
-    from .kalman import sample_posterior, velocity_model
-    from .importance import PRIOR_VEL_SD
+    from inference.kalman import sample_posterior, velocity_model
+    from inference.sampling.importance import PRIOR_VEL_SD
 
     obs = torch.as_tensor(observed, dtype=torch.float64)
     veh = torch.as_tensor(vehicles, dtype=torch.float64)
@@ -190,8 +190,8 @@ class PlotContext:
         return w.select(torch.from_numpy(np.linspace(0, len(w) - 1, MAX_WINDOWS).round().astype(np.int64)))
 
     def predict(self, windows):
-        from .importance import predict_osp
-        from .predict import PredictConfig
+        from inference.sampling.importance import predict_osp
+        from inference.types import PredictConfig
         return predict_osp(windows, self.params, PredictConfig(n_samples=N_SAMPLES, seed=0))
 
     @cached_property
@@ -201,7 +201,7 @@ class PlotContext:
     @cached_property
     def chosen(self) -> int:
         """Row of ``subset``: interacting in its true future, most spread-out 5 s prediction."""
-        from .subsets import interacting
+        from inference.evaluation.subsets import interacting
         w = self.subset
         ok = interacting(w, self.params)
         if not ok.any():

@@ -31,7 +31,7 @@ from osp_pyro.data import dut_10hz_path, load, make_windows
 from osp_pyro.model import osp_model, sample_paths, velocity_data
 from osp_pyro.params import get_params
 
-from .bench import peak_rss_mib
+from inference.util.resources import peak_rss_mib
 
 LOGLIK_CHUNK = 8192        # pedestrian-windows per TraceEnum_ELBO call
 FORWARD_CHUNK = 1024       # pedestrian-windows per forward call (x 100 samples)

@@ -32,10 +32,11 @@ import torch
 
 from osp_pyro.data import Windows, make_windows
 from osp_pyro.params import OSPParams
-from .evaluate import CSV_COLUMNS, run_method
-from .metrics import concat_metrics, select_metrics, summarize
-from .predict import PredictConfig, check_options
-from .subsets import subset_mask
+from inference.evaluation.evaluate import CSV_COLUMNS, run_method
+from inference.evaluation.metrics import concat_metrics, select_metrics, summarize
+from inference.types import PredictConfig
+from inference.evaluation.methods import check_options
+from inference.evaluation.subsets import subset_mask
 
 
 def clip_weights(table: pd.DataFrame | None = None, windows: Windows | None = None) -> pd.Series:
@@ -94,7 +95,7 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
     """clip -> parameters fitted on the clips of the other folds, by ``fit_method`` (``inference.routes``:
     ``block-descent`` = ``inference.fit.fit``, ``svi-map`` / ``svi-normal`` = ``inference.guides.fit_svi``,
     ``use_all`` for SVI); each fold's fit seconds and pedestrian counts go to ``extra["crossval"]``."""
-    from .routes import fit_route
+    from inference.fit.routes import fit_route
 
     fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
     all_clips = sorted(table["clip"].unique())
@@ -116,7 +117,7 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
 def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig, fold: int | None = None,
                 verbose: bool = True) -> PredictConfig:
     """``config`` with ``method``'s tuned options chosen on the windows of every clip *not* in ``test_clips``."""
-    from .baselines import TUNED, tune
+    from inference.baselines import TUNED, tune
     train = windows.select(torch.from_numpy(np.flatnonzero(~windows.index["clip"].isin(list(test_clips)).to_numpy())))
     cfg = tune(method, train, config)
     key = TUNED.get(method)

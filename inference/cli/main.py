@@ -16,11 +16,11 @@ import time
 from pathlib import Path
 
 BENCHES = {
-    "data": "inference.bench:bench_data",
-    "model": "inference.bench:bench_model",
-    "fit": "inference.bench:bench_fit",
-    "predict": "inference.bench:bench_predict",
-    "svi": "inference.bench:bench_svi",
+    "data": "inference.cli.bench:bench_data",
+    "model": "inference.cli.bench:bench_model",
+    "fit": "inference.cli.bench:bench_fit",
+    "predict": "inference.cli.bench:bench_predict",
+    "svi": "inference.cli.bench:bench_svi",
 }
 
 
@@ -57,7 +57,7 @@ def windows_of(table, quiet: bool = False):
 
 def method_options(args, methods: list[str]) -> dict:
     """``--options`` (JSON) as a dict, checked against ``methods``: a key none of them reads is an error."""
-    from .predict import check_options
+    from inference.evaluation.methods import check_options
     raw = getattr(args, "options", None)
     options = json.loads(raw) if raw else {}
     check_options(methods, options)
@@ -93,8 +93,8 @@ def cmd_data(args) -> None:
 
 def cmd_evaluate(args) -> None:
     from osp_pyro.params import get_params
-    from .evaluate import evaluate, format_table
-    from .predict import PredictConfig
+    from inference.evaluation.evaluate import evaluate, format_table
+    from inference.types import PredictConfig
     table = load_table(args)
     windows = all_windows = windows_of(table)
     if args.every > 1:
@@ -113,7 +113,7 @@ def cmd_evaluate(args) -> None:
         raise ValueError(f"--headroom needs one of the --method names, got {args.headroom!r}")
     per_window = {} if pair or args.headroom else None
     cv = bool(args.params and args.params.startswith("cv:"))
-    from .crossval import clip_weights, folds
+    from inference.evaluation.crossval import clip_weights, folds
     # clip folds (balanced on all windows, always): the fits' with cv:K, and the headroom learners' folds
     fold_list = folds(clip_weights(table, all_windows), int(args.params[3:]) if cv else 4, args.seed) \
         if cv or args.headroom else None
@@ -122,8 +122,8 @@ def cmd_evaluate(args) -> None:
     if cv:
         # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips, and the
         # baselines' own m / sigma_v are chosen per fold on those clips too (crossval.fold_config).
-        from .crossval import crossval_params, evaluate_crossval
-        from .routes import fold_summary
+        from inference.evaluation.crossval import crossval_params, evaluate_crossval
+        from inference.fit.routes import fold_summary
         k = len(fold_list)
         fit_options = json.loads(args.fit_options) if args.fit_options else {}
         by_clip = crossval_params(table, k, fold_list=fold_list, seed=args.seed, progress=not args.no_progress,
@@ -146,7 +146,7 @@ def cmd_evaluate(args) -> None:
         if "kalman-cv" in methods and "sigma_v" not in options:
             # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on
             # chunks. cv-recent keeps its default m here: choosing m on these windows would use their futures.
-            from .baselines import tune
+            from inference.baselines import tune
             config = tune("kalman-cv", windows, config)
             print(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
         params = get_params(args.params) if args.params else None
@@ -160,10 +160,10 @@ def cmd_evaluate(args) -> None:
     df.to_csv(out, index=False)
     print(f"wrote {out}")
     if per_window is not None:
-        from .subsets import subset_mask
+        from inference.evaluation.subsets import subset_mask
         masks = {s: subset_mask(windows, s, params) for s in subsets}       # once, for --compare and --headroom
     if pair:
-        from .evaluate import compare
+        from inference.evaluation.evaluate import compare
         gap = compare(per_window, pair[0], pair[1], windows, masks, seed=args.seed)
         print(f"{pair[0]} - {pair[1]}, same windows; 95 % intervals: bootstrap over clips (2000 draws)")
         print(gap.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
@@ -171,7 +171,7 @@ def cmd_evaluate(args) -> None:
         gap.to_csv(gap_out, index=False)
         print(f"wrote {gap_out}")
     if args.headroom:
-        from .headroom import fold_of, headroom
+        from inference.evaluation.headroom import fold_of, headroom
         room = headroom(windows, per_window[args.headroom].mean_pred, fold_of(windows, fold_list), masks,
                         seed=args.seed)
         print(f"headroom of {args.headroom}'s weighted-mean forecast: mean distance (m) by reading; learned "
@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-compat", action="store_true")
     p.add_argument("--options", default=None, help='method options as JSON, e.g. \'{"refine_fraction": 0}\'')
     p.add_argument("--out", default=None, help="predictions.parquet or .csv (default outputs/predictions.csv)")
-    p.set_defaults(func=lambda a: call("inference.predict_cmd:cmd_predict", a))
+    p.set_defaults(func=lambda a: call("inference.cli.predict:cmd_predict", a))
 
     p = sub.add_parser("fit", help="fit u, beta, sigma_v and write them as JSON")
     add_data_args(p)
@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--use-all", action="store_true",
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", default="outputs/params.json")
-    p.set_defaults(func=lambda a: call("inference.fit_cmd:cmd_fit", a))
+    p.set_defaults(func=lambda a: call("inference.cli.fit:cmd_fit", a))
 
     p = sub.add_parser("recovery", help="simulated parameter recovery: block descent vs SVI, errors vs data size")
     p.add_argument("--sizes", default="40,160,640", help="comma-separated numbers of simulated pedestrians")
@@ -257,14 +257,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--use-all", action="store_true", help="SVI routes also fit pedestrians with several candidates")
     p.add_argument("--fit-options", default=None, help='per route, e.g. \'{"svi-map": {"epochs": 30}}\'')
     p.add_argument("--json", action="store_true", help="print one JSON object last")
-    p.set_defaults(func=lambda a: call("inference.recovery:cmd_recovery", a))
+    p.set_defaults(func=lambda a: call("inference.evaluation.recovery:cmd_recovery", a))
 
     p = sub.add_parser("plot", help="figures to PNG files")
     p.add_argument("what", nargs="?", default="all")
     add_data_args(p)
     p.add_argument("--params", default=None)
     p.add_argument("--out", default="outputs/figures")
-    p.set_defaults(func=lambda a: call("inference.plot_cmd:cmd_plot", a))
+    p.set_defaults(func=lambda a: call("inference.cli.plot:cmd_plot", a))
 
     p = sub.add_parser("bench", help="speed benchmarks; the last line printed is one JSON object")
     p.add_argument("what", choices=sorted(BENCHES))

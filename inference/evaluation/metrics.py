@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-HORIZON_STEPS = (10, 20, 30, 40, 50)     # 1..5 s at 10 Hz, 1-based predicted steps
+from inference.types import HORIZON_STEPS
+
 
 
 def validate_weights(weights: Tensor, atol: float = 1e-6) -> Tensor:

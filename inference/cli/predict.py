@@ -101,9 +101,10 @@ class _Writer:
 
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from .predict import PredictConfig, get_predictor
+    from inference.types import PredictConfig
+    from inference.evaluation.methods import get_predictor
     if getattr(args, "data", None):
-        from .cli import load_windows
+        from inference.cli.main import load_windows
         windows = load_windows(args)
         if args.params:
             params = get_params(args.params)
@@ -118,7 +119,7 @@ def cmd_predict(args) -> None:
         windows = make_windows(scene.table)
         params = get_params(args.params) if getattr(args, "params", None) else scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
-    from .cli import method_options
+    from inference.cli.main import method_options
     method = getattr(args, "method", None) or "osp"
     options = method_options(args, [method])
     config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),

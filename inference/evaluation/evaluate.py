@@ -13,9 +13,10 @@ from tqdm.auto import tqdm
 
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
-from .metrics import HORIZON_STEPS, WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics
-from .predict import PredictConfig, check_options, get_predictor
-from .subsets import subset_mask
+from inference.evaluation.metrics import (HORIZON_STEPS, WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics)
+from inference.types import PredictConfig
+from inference.evaluation.methods import check_options, get_predictor
+from inference.evaluation.subsets import subset_mask
 
 CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "nll", "nll_bandwidth", "nll_scott",
                "ade", "fde", "eade", "efde", "min_ade", "min_fde", "seconds"]

@@ -42,8 +42,8 @@ from torch import Tensor
 from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_frame, vehicle_velocities
 from osp_pyro.params import OSPParams
-from .metrics import HORIZON_STEPS
-from .threads import torch_threads
+from inference.types import HORIZON_STEPS
+from inference.util.threads import torch_threads
 
 MLP_HIDDEN = 64
 STEPS = 3000             # Adam steps per fold at most, learning rate decayed linearly to 0

@@ -1,0 +1,164 @@
+"""Speed benchmarks (``osp-pyro bench ...``): each returns a dict of figures; the CLI prints it and a JSON line."""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import torch
+
+from inference.util.resources import children_cpu_seconds, peak_rss_mib
+
+
+def set_threads(args) -> int:
+    """``--threads`` (None: torch's choice) applied to this process; the count in force."""
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    return torch.get_num_threads()
+
+
+def bench_data(args) -> dict:
+    """Load all 28 native DUT clips (correct vehicle timing) and the 10 Hz copy, and build every window."""
+    from osp_pyro.data import data_root, dut_10hz_path, load, make_windows
+    set_threads(args)
+    t0 = time.perf_counter()
+    native = make_windows(load(data_root() / "dut", "dut"))
+    t1 = time.perf_counter()
+    copy = make_windows(load(dut_10hz_path(), "tt"))
+    t2 = time.perf_counter()
+    return {"seconds": round(t1 - t0, 3), "dut_native_seconds": round(t1 - t0, 3),
+            "tt_copy_seconds": round(t2 - t1, 3),
+            "dut_native_pedestrian_windows": len(native), "tt_pedestrian_windows": len(copy),
+            "tt_windows": int(len(copy.scenes)), "threads": torch.get_num_threads(),
+            "peak_rss_mib": round(peak_rss_mib(), 1)}
+
+
+def bench_model(args) -> dict:
+    from inference.cli.model_bench import run
+    return run(args)
+
+
+def bench_fit(args) -> dict:
+    """Fit on all of DUT 10 Hz (``dut_10hz_path()``, format tt); ``--quick``: the first 4 clips only."""
+    from osp_pyro.data import dut_10hz_path, load
+    from inference.cli.fit import DEFAULT_RESTARTS
+    from inference.fit.block_descent import fit
+
+    set_threads(args)
+    threads = getattr(args, "threads", None)
+    t0 = time.perf_counter()
+    table = load(dut_10hz_path(), "tt")
+    t_load = time.perf_counter() - t0
+    clips = sorted(table["clip"].unique())[:4] if getattr(args, "quick", False) else None
+    t1 = time.perf_counter()
+    result = fit(table, restarts=DEFAULT_RESTARTS, seed=0, clips=clips, progress=False, threads=threads or 1)
+    t_fit = time.perf_counter() - t1
+    c = result.counts
+    p = result.params
+    return {
+        "seconds": round(t_load + t_fit, 3),
+        "fit_seconds": round(t_fit, 3),
+        "load_seconds": round(t_load, 3),
+        **{f"{k}_seconds": round(v, 3) for k, v in result.timings.items() if k != "total"},
+        "n_pedestrians": c["pedestrians_total"],
+        "n_pedestrians_used": c["pedestrians_used"],
+        "n_excluded": c["pedestrians_excluded"],
+        "n_excluded_multiple_candidates": c["excluded_by_reason"].get(
+            next(r for r in c["excluded_by_reason"] if r.startswith("more than one")), 0),
+        "n_excluded_no_free_step": len(c["excluded_no_free_step"]),
+        "n_excluded_single_frame": c["excluded_by_reason"].get(
+            next(r for r in c["excluded_by_reason"] if r.startswith("single")), 0),
+        "frames_in_Q": c["frames_in_Q"],
+        "frames_not_in_Q": c["frames_not_in_Q"],
+        "sigma_v": round(p.sigma_v, 6),
+        "u": [round(x, 4) for x in p.u],
+        "objective": round(result.objective_history[-1], 4),
+        "n_iter": result.n_iter,
+        "converged": result.converged,
+        "restarts": len(result.restarts),
+        "threads": threads or 1,
+        "torch_threads_default": torch.get_num_threads(),
+        "peak_rss_mib": round(peak_rss_mib(), 1),
+    }
+
+
+def bench_predict(args) -> dict:
+    """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
+
+    Times ``_run_chunks`` over all windows (the bank, the Kalman pieces and the gain-h proposals are built
+    once before the clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
+    reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
+    (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
+    (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
+    (``posterior-mean``, the default, or ``sample``). The clock includes forking the workers.
+    """
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    from inference.sampling.importance import GAINS, _run_chunks, make_context
+    from inference.types import PredictConfig
+    if getattr(args, "threads", None) is None:
+        torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
+    threads = set_threads(args)
+    windows = make_windows(load(dut_10hz_path(), "tt"))
+    if getattr(args, "quick", False):
+        windows = windows.select(torch.arange(0, len(windows), 20))
+    params = get_params("anderson2020-ind")
+    dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
+    forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
+    workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
+    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
+    ctx = make_context(params, config, windows.n_obs, windows.n_pred)
+    for gain in GAINS:
+        ctx.proposal(gain)
+    chunk = int(os.environ.get("OSP_BENCH_CHUNK", 4096))
+    t0 = time.perf_counter()
+    c0 = time.process_time() + children_cpu_seconds()
+    _, info = _run_chunks(windows, params, config, ctx, chunk, workers, keep=False)
+    seconds = time.perf_counter() - t0
+    cpu = time.process_time() + children_cpu_seconds() - c0
+    n = len(windows)
+    rss, rss_child = peak_rss_mib(), peak_rss_mib(children=True)
+    return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3),
+            "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
+            # the largest process; the sum bounds the machine's total (forked pages are shared, counted twice)
+            "peak_rss_mib": round(max(rss, rss_child), 1),
+            "peak_rss_sum_mib": round(rss + (workers * rss_child if workers > 1 else 0.0), 1),
+            "n_windows": int(windows.scene.unique().numel()),
+            "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
+            "threads_per_worker": threads, "dtype": dtype, "forward": forward,
+            "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
+            **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")}}
+
+
+def bench_svi(args) -> dict:
+    """``osp-pyro bench svi``: SVI-MAP (v fixed) on every DUT track of the 10 Hz copy (``--quick``: 4 clips)."""
+    from osp_pyro.data import dut_10hz_path, load
+    from inference.fit.svi import DEFAULTS, fit_svi
+
+    threads = getattr(args, "threads", None) or 1
+    quick = bool(getattr(args, "quick", False))
+    t0 = time.perf_counter()
+    table = load(dut_10hz_path(), "tt")
+    t_load = time.perf_counter() - t0
+    if quick:
+        table = table[table["clip"].isin(sorted(table["clip"].unique())[:4])]
+    epochs = int(os.environ.get("OSP_BENCH_SVI_EPOCHS", 10 if quick else DEFAULTS["epochs"]))
+    max_seconds = float(os.environ.get("OSP_BENCH_SVI_SECONDS", 120 if quick else 600))
+    res = fit_svi(table, method="svi-map", epochs=epochs, progress=False, threads=threads, max_seconds=max_seconds)
+    rec, c = res.record, res.record["counts"]
+    spe = rec["seconds_per_epoch"]
+    return {
+        "seconds": round(t_load + rec["seconds"], 3), "fit_seconds": rec["seconds"],
+        "load_seconds": round(t_load, 3), "prepare_seconds": rec["prepare_seconds"],
+        "setup_seconds": rec["setup_seconds"], "epoch_seconds_total": round(float(np.sum(spe)), 3),
+        "epochs": rec["epochs"], "seconds_per_epoch": round(float(np.median(spe)), 4),
+        "seconds_per_epoch_mean": round(float(np.mean(spe)), 4), "batches_per_epoch": rec["n_batches_per_epoch"],
+        "batch_size_segments": rec["batch_size"], "segment_length": c["segment_length"],
+        "n_pedestrians": c["pedestrians_total"], "n_pedestrians_used": c["pedestrians_used"],
+        "n_frames": c["frames_total"], "n_frames_in_segments": c["frames_in_segments"],
+        "n_segments": c["segments"], "max_vehicles_per_step": c["max_vehicles_per_step"],
+        "elbo_first": round(rec["elbo"][0], 3), "elbo_last": round(rec["elbo"][-1], 3),
+        "final_elbo": round(rec["final_elbo"], 3) if rec["final_elbo"] is not None else None,
+        "sigma_v": round(res.params.sigma_v, 6), "u": [round(x, 4) for x in res.params.u],
+        "threads": threads, "quick": quick, "peak_rss_mib": round(peak_rss_mib(), 1),
+    }
