@@ -714,8 +714,7 @@ def pareto_k(log_weights: Tensor) -> Tensor:
 
 def _window_vehicles(windows: Windows, mode: str) -> tuple[Tensor, Tensor]:
     """Per pedestrian-window vehicle positions [B, V, L, 2] and mask [B, V] of a scenario (cv / true / none)."""
-    from inference.sampling.importance import scenario_vehicles
-    pos, _, mask = scenario_vehicles(windows, mode)
+    pos, _, mask = windows.scenario_vehicles(mode)
     return pos[windows.scene].to(DTYPE), mask[windows.scene].bool()
 
 

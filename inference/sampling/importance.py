@@ -140,7 +140,7 @@ from torch.nn.functional import grid_sample, logsigmoid
 
 from osp_pyro.data import Windows
 from osp_pyro.functions import influence
-from osp_pyro.geometry import EPS_V, FAR, FLOOR, extrapolate_vehicles, vehicle_velocities
+from osp_pyro.geometry import EPS_V, FAR, FLOOR
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.params import OSPParams
 from inference.kalman import kalman_filter, rts_smoother, velocity_model
@@ -399,22 +399,6 @@ def _slots(cand: Tensor):
 # ----------------------------------------------------------------------------------------------
 
 
-def scenario_vehicles(windows: Windows, scenario: str) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-scene vehicle positions [W, V, L, 2], velocities [W, V, L, 2] and mask [W, V] for a scenario.
-
-    ``cv``: observed part kept, then constant velocity from the last observed one-step difference;
-    ``true``: the recorded future (the AV scenario); ``none``: every vehicle masked.
-    """
-    pos, mask = windows.vehicles, windows.vehicle_mask
-    if scenario == "cv":
-        pos = extrapolate_vehicles(pos, windows.n_obs, windows.dt)
-    elif scenario == "none":
-        mask = torch.zeros_like(mask)
-    elif scenario != "true":
-        raise ValueError(f"config.vehicles must be 'cv', 'true' or 'none', got {scenario!r}")
-    return pos, vehicle_velocities(pos, windows.dt), mask
-
-
 @dataclass
 class _Vehicles:
     """Per pedestrian-window vehicle quantities at frames 0..L-1 (float64): [B, V, L, ...]."""
@@ -430,7 +414,7 @@ class _Vehicles:
     @classmethod
     def of(cls, windows: Windows, scenario: str, min_speed: float) -> "_Vehicles":
         """``min_speed``: a vehicle slower than this at a frame has no frame there (never a candidate)."""
-        pos, vel, mask = scenario_vehicles(windows, scenario)
+        pos, vel, mask = windows.scenario_vehicles(scenario)
         speed = vel.norm(dim=-1)
         heading = vel / speed.clamp_min(min_speed).unsqueeze(-1)
         normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)

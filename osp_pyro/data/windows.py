@@ -21,6 +21,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from ..geometry import extrapolate_vehicles, vehicle_velocities
 from .table import DT
 
 
@@ -63,6 +64,21 @@ class Windows:
     def vehicle_tracks(self) -> tuple[Tensor, Tensor]:
         """Per pedestrian-window vehicle positions [B, V, n_obs + n_pred, 2] and mask [B, V]."""
         return self.vehicles[self.scene], self.vehicle_mask[self.scene]
+
+    def scenario_vehicles(self, scenario: str) -> tuple[Tensor, Tensor, Tensor]:
+        """Per-scene vehicle positions [W, V, L, 2], velocities [W, V, L, 2] and mask [W, V] for a scenario.
+
+        ``cv``: observed part kept, then constant velocity from the last observed one-step difference;
+        ``true``: the recorded future (the AV scenario); ``none``: every vehicle masked.
+        """
+        pos, mask = self.vehicles, self.vehicle_mask
+        if scenario == "cv":
+            pos = extrapolate_vehicles(pos, self.n_obs, self.dt)
+        elif scenario == "none":
+            mask = torch.zeros_like(mask)
+        elif scenario != "true":
+            raise ValueError(f"vehicles must be 'cv', 'true' or 'none', got {scenario!r}")
+        return pos, vehicle_velocities(pos, self.dt), mask
 
     def summary(self) -> dict:
         """Counts for reports (``osp-pyro data``)."""
