@@ -357,7 +357,8 @@ def test_crossval_fits_each_fold_by_the_chosen_route():
     """``crossval_params(fit_method=...)``: every fold fitted on the other folds' clips only, by the chosen route,
     on the block descent's pedestrians (use_all: more), with seconds and counts recorded per fold."""
     from inference.evaluation.crossval import crossval_params, folds
-    from inference.fit.routes import fit_route, fold_summary
+    from inference.evaluation.crossval import fold_summary
+    from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     w = make_windows(scene.table)
     fl = folds(w, k=2, seed=0)

@@ -1,14 +1,11 @@
-"""The method registry: an option no requested method reads is an error, and every option a predictor reads
-is declared."""
+"""The method registry: an option no requested method reads is an error; collapsed weights are reported."""
 import re
-from pathlib import Path
 
 import pytest
 import torch
 
-import inference
 from inference.evaluation.evaluate import evaluate
-from inference.evaluation.methods import METHODS, check_options
+from inference.evaluation.methods import check_options
 from inference.types import PredictConfig
 from osp_pyro.simulate import embedded_scene
 from osp_pyro.data import make_windows
@@ -26,19 +23,6 @@ def test_unknown_option_is_an_error_naming_it():
     check_options(["cv-recent", "osp"], {"m": 10, "forward": "sample"})
     with pytest.raises(ValueError, match="unknown method"):
         check_options(["osp-typo"], {})
-
-
-def test_every_option_a_predictor_reads_is_declared():
-    """Scan each predictor module for ``options.get("key"`` / ``opt(s).get("key"``: each key is declared for
-    a method of that module (so check_options never rejects a real option)."""
-    root = Path(inference.__file__).parent
-    for module in {t.split(":")[0] for t, *_ in METHODS.values()} | {"inference.sampling.compat"}:
-        source = (root.parent / (module.replace(".", "/") + ".py")).read_text()
-        read = set(re.findall(r"\b(?:options|opts?)\.get\(\"(\w+)\"", source))
-        prefix = "inference.sampling.importance" if module == "inference.sampling.compat" else module
-        declared = set().union(*(keys for t, _, _, keys in METHODS.values() if t.startswith(prefix + ":")))
-        assert read, module
-        assert read <= declared, (module, read - declared)
 
 
 def test_collapsed_weights_are_reported(capsys):

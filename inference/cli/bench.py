@@ -162,3 +162,12 @@ def bench_svi(args) -> dict:
         "sigma_v": round(res.params.sigma_v, 6), "u": [round(x, 4) for x in res.params.u],
         "threads": threads, "quick": quick, "peak_rss_mib": round(peak_rss_mib(), 1),
     }
+
+
+def cmd_bench(args) -> None:
+    """Run ``bench_<what>``, print its figures, then one JSON line (the last line printed)."""
+    import json
+    result = globals()[f"bench_{args.what}"](args)
+    for k, v in result.items():
+        print(f"{k:36s} {v}")
+    print(json.dumps(result))

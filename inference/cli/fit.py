@@ -1,32 +1,15 @@
-"""``osp-pyro fit`` and ``osp-pyro bench fit``: thin wrappers around the fit routes.
+"""``osp-pyro fit``: a thin wrapper around the fit routes.
 
-``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (``inference.routes.fit_route``:
-block descent by default, ``--method svi-map|svi-normal`` by ``inference.guides.fit_svi``), writes the
-parameters as JSON (``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in
-``extra``) and prints a summary. ``bench(args)`` fits all of DUT 10 Hz and returns timings and counts for
-``bench fit --json``.
+``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (``inference.fit.routes.fit_route``:
+block descent by default, ``--method svi-map|svi-normal`` by Pyro SVI), writes the parameters as JSON
+(``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in ``extra``) and prints a summary.
 """
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 DEFAULT_RESTARTS = 5
-
-
-def _load(args):
-    from osp_pyro.data import dut_10hz_path, load
-    path = Path(args.data) if getattr(args, "data", None) else dut_10hz_path()
-    fmt = getattr(args, "format", None) or "tt"
-    return path, fmt, load(path, fmt, getattr(args, "fps", None))
-
-
-def _clips(args):
-    clips = getattr(args, "clips", None)
-    if not clips:
-        return None
-    return [c.strip() for c in clips.split(",") if c.strip()]
 
 
 def format_summary(result, path=None, fmt=None) -> str:
@@ -67,14 +50,15 @@ def format_summary(result, path=None, fmt=None) -> str:
 
 
 def cmd_fit(args) -> None:
+    from inference.cli.args import check_writable, load_table
     from inference.fit.routes import fit_route
     method = getattr(args, "method", None) or "block-descent"
-    out = Path(getattr(args, "out", None) or "outputs/params.json")
+    out = check_writable(Path(getattr(args, "out", None) or "outputs/params.json"))
     t0 = time.perf_counter()
-    path, fmt, table = _load(args)
+    path, fmt, table = load_table(args)
     t_load = time.perf_counter() - t0
     kwargs = {"restarts": getattr(args, "restarts", None) or DEFAULT_RESTARTS} if method == "block-descent" else {}
-    rf = fit_route(table, method, clips=_clips(args), seed=int(getattr(args, "seed", 0) or 0),
+    rf = fit_route(table, method, clips=getattr(args, "clips", None), seed=int(getattr(args, "seed", 0) or 0),
                    use_all=bool(getattr(args, "use_all", False)), progress=True, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
@@ -93,6 +77,3 @@ def cmd_fit(args) -> None:
               f"beta = {[round(x, 4) for x in params.beta]}")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 
-
-if __name__ == "__main__":      # pragma: no cover
-    sys.exit("use: osp-pyro fit ... / osp-pyro bench fit")

@@ -31,6 +31,8 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
+from inference.cli.args import check_writable, load_table, method_options, windows_of
+
 COLUMNS = ["clip", "start_frame", "agent_id", "sample", "weight", "ess", "step", "frame", "t", "x", "y"]
 DEFAULT_OUT = Path("outputs") / "predictions.csv"
 
@@ -103,9 +105,9 @@ def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
     from inference.types import PredictConfig
     from inference.evaluation.methods import get_predictor
+    out = check_writable(Path(args.out) if getattr(args, "out", None) else DEFAULT_OUT)
     if getattr(args, "data", None):
-        from inference.cli.main import load_windows
-        windows = load_windows(args)
+        windows = windows_of(load_table(args)[2])
         if args.params:
             params = get_params(args.params)
         else:
@@ -119,13 +121,11 @@ def cmd_predict(args) -> None:
         windows = make_windows(scene.table)
         params = get_params(args.params) if getattr(args, "params", None) else scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
-    from inference.cli.main import method_options
     method = getattr(args, "method", None) or "osp"
     options = method_options(args, [method])
     config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),
                            paper_compat=bool(getattr(args, "paper_compat", False)), options=options)
     predictor, cfg, needs_params = get_predictor(method, config)
-    out = Path(args.out) if getattr(args, "out", None) else DEFAULT_OUT
     writer = _Writer(out)
     chunk = 512
     n_rows, collapsed = 0, 0

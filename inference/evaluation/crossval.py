@@ -114,6 +114,21 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
     return out
 
 
+def fold_summary(params_by_clip: dict) -> pd.DataFrame:
+    """One row per cross-validation fold (from the ``extra["crossval"]`` that ``crossval_params`` writes)."""
+    seen, rows = set(), []
+    for p in params_by_clip.values():
+        cv = p.extra.get("crossval", {})
+        if cv.get("fold") is None or cv["fold"] in seen:
+            continue
+        seen.add(cv["fold"])
+        rows.append({"fold": cv["fold"], "fit_method": cv.get("fit_method"), "use_all": cv.get("use_all", False),
+                     "fit_seconds": cv.get("fit_seconds"), "pedestrians_used": cv.get("pedestrians_used"),
+                     "pedestrians_total": cv.get("pedestrians_total"), "train_clips": len(cv["train_clips"]),
+                     "test_clips": len(cv["test_clips"])})
+    return pd.DataFrame(rows).sort_values("fold").reset_index(drop=True)
+
+
 def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig, fold: int | None = None,
                 verbose: bool = True) -> PredictConfig:
     """``config`` with ``method``'s tuned options chosen on the windows of every clip *not* in ``test_clips``."""

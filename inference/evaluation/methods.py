@@ -1,50 +1,60 @@
 """The registry of prediction methods: name -> implementation, config overrides, whether it needs parameters,
-and the option keys it reads. Implementations are imported lazily, so the CLI starts fast."""
+and its options class. Implementations are imported lazily (``"module:function"``), so the CLI starts fast.
+
+``--paper-compat`` keeps the method names (the paper's tables call them OSP and OSP-AV) and swaps each OSP
+method for its twin built on the original code's sampler (``COMPAT``).
+"""
 from __future__ import annotations
 
 import importlib
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
+from inference.options import (CompatOptions, CvRecentOptions, GuideOptions, KalmanCvOptions, NoOptions, Options,
+                               SamplerOptions, parse_options)
 from inference.types import PredictConfig, Predictor
 
-# The ``config.options`` keys each predictor reads. The same options go to every method of an evaluation run,
-# so a key that none of the requested methods reads is a typo, not a setting: ``check_options`` says so.
-_SAMPLER_OPTIONS = frozenset({"sampler", "forward", "dtype", "out_dtype", "kernel", "collapse_fraction", "l",
-                              "refine_fraction",
-                              "chunk_size", "workers", "threads",
-                              "min_speed", "fallback", "posterior"})     # the last three: importance_compat
-_GUIDE_OPTIONS = frozenset({"guide_steps", "guide_lr", "guide_particles", "guide_learn_scale", "guide_scale",
-                            "forward", "collapse_fraction"})
 
-# name -> ("module:function", config overrides, needs params, option keys)
-METHODS: dict[str, tuple[str, dict, bool, frozenset]] = {
-    "cv": ("inference.baselines:predict_cv", {}, False, frozenset()),
-    "cv-recent": ("inference.baselines:predict_cv_recent", {}, False, frozenset({"m"})),
-    "kalman-cv": ("inference.baselines:predict_kalman_cv", {}, False, frozenset({"sigma_v", "sigma_x", "samples"})),
-    "osp": ("inference.sampling.importance:predict_osp", {}, True, _SAMPLER_OPTIONS),
-    "osp-av": ("inference.sampling.importance:predict_osp", {"vehicles": "true"}, True, _SAMPLER_OPTIONS),
-    "osp-no-vehicles": ("inference.sampling.importance:predict_osp", {"vehicles": "none"}, True, _SAMPLER_OPTIONS),
-    "osp-guide": ("inference.fit.svi:predict_guide", {}, True, _GUIDE_OPTIONS),
+@dataclass(frozen=True)
+class Method:
+    target: str                     # "module:function" of the predictor
+    overrides: dict                 # PredictConfig fields this method fixes (its vehicle scenario)
+    needs_params: bool              # OSP parameters required
+    options: type[Options]          # the options it reads
+
+
+_SAMPLER = "inference.sampling.importance:predict_osp"
+_COMPAT = "inference.sampling.compat:predict_osp_compat"
+
+METHODS: dict[str, Method] = {
+    "cv": Method("inference.baselines:predict_cv", {}, False, NoOptions),
+    "cv-recent": Method("inference.baselines:predict_cv_recent", {}, False, CvRecentOptions),
+    "kalman-cv": Method("inference.baselines:predict_kalman_cv", {}, False, KalmanCvOptions),
+    "osp": Method(_SAMPLER, {}, True, SamplerOptions),
+    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions),
+    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions),
+    "osp-compat": Method(_COMPAT, {}, True, CompatOptions),
+    "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
+    "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
+    "osp-guide": Method("inference.fit.svi:predict_guide", {}, True, GuideOptions),
 }
+COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 
 
-def check_options(methods, options: dict) -> None:
-    """Raise if an option key is read by none of ``methods`` (unknown methods raise too)."""
+def resolve(name: str, paper_compat: bool = False) -> Method:
+    """The registry entry behind a method name (its compat twin under ``--paper-compat``)."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; expected one of {sorted(METHODS)}")
+    return METHODS[COMPAT.get(name, name) if paper_compat else name]
+
+
+def check_options(methods, options, paper_compat: bool = False) -> dict[str, Options]:
+    """Each method's parsed options; raises if a key is read by none of ``methods`` or a value is not allowed."""
     methods = [methods] if isinstance(methods, str) else list(methods)
-    unknown = sorted(set(methods) - set(METHODS))
-    if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; expected one of {sorted(METHODS)}")
-    known = frozenset().union(*(METHODS[m][3] for m in methods))
-    bad = sorted(set(options) - known)
-    if bad:
-        raise ValueError(f"option(s) {bad} are read by none of the methods {methods}; "
-                         f"they read {sorted(known) or 'no option'}")
+    return parse_options(options, {m: resolve(m, paper_compat).options for m in methods})
 
 
 def get_predictor(name: str, config: PredictConfig) -> tuple[Predictor, PredictConfig, bool]:
     """(function, config with the method's overrides, whether it needs parameters)."""
-    if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}; expected one of {sorted(METHODS)}")
-    target, overrides, needs_params, _ = METHODS[name]
-    module, func = target.split(":")
-    return getattr(importlib.import_module(module), func), replace(config, **overrides), needs_params
+    method = resolve(name, config.paper_compat)
+    module, func = method.target.split(":")
+    return getattr(importlib.import_module(module), func), replace(config, **method.overrides), method.needs_params

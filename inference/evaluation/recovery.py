@@ -130,26 +130,3 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
     """Means over seeds per (size, route)."""
     cols = ["pedestrians_used", "pedestrians_total", "seconds", *METRICS]
     return df.groupby(["size", "route"], sort=False)[cols].mean().reset_index()
-
-
-def cmd_recovery(args) -> None:
-    import json
-    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    routes = [r.strip() for r in args.routes.split(",") if r.strip()]
-    fit_options = json.loads(args.fit_options) if args.fit_options else {}
-    t0 = time.perf_counter()
-    with torch_threads(1):
-        df = recovery(sizes, seeds, routes, sigma_x=args.sigma_x, use_all=args.use_all, fit_options=fit_options,
-                      progress=False)
-    seconds = time.perf_counter() - t0
-    truth = truth_params(args.sigma_x)
-    print(f"simulated recovery, truth = osp_pyro.simulate.SIMULATION_PARAMS with sigma_x = {truth.sigma_x} m "
-          f"(sigma_v = {truth.sigma_v}); sizes {sizes} pedestrians, seeds {seeds}; means over seeds")
-    with pd.option_context("display.width", 200, "display.max_columns", 20):
-        print(summary(df).round(4).to_string(index=False))
-    print(f"({seconds:.1f} s)")
-    if args.json:
-        print(json.dumps({"sizes": sizes, "seeds": seeds, "routes": routes, "sigma_x": truth.sigma_x,
-                          "use_all": args.use_all, "seconds": round(seconds, 3),
-                          "rows": json.loads(df.to_json(orient="records"))}))

@@ -1,0 +1,28 @@
+"""``osp-pyro data``: what a dataset holds (clips, agents, windows) and what was excluded."""
+from __future__ import annotations
+
+import json
+import time
+
+from inference.cli.args import load_table
+
+
+def cmd_data(args) -> None:
+    from osp_pyro.data import make_windows
+    t0 = time.perf_counter()
+    path, fmt, table = load_table(args)
+    windows = make_windows(table)
+    seconds = time.perf_counter() - t0
+    counts = table.groupby("agent_type")["agent_id"].size()
+    agents = table.groupby(["clip", "agent_type"])["agent_id"].nunique().groupby("agent_type").sum()
+    out = {"path": str(path), "format": fmt, "clips_loaded": int(table["clip"].nunique()),
+           **{f"{k}s": int(v) for k, v in agents.items()}, **{f"{k}_rows": int(v) for k, v in counts.items()},
+           **windows.summary(), "seconds": round(seconds, 3)}
+    exclusions = [{"agent_type": r.agent_type, "n_agents": int(r.n_agents), "reason": r.reason}
+                  for r in windows.exclusions.groupby(["agent_type", "reason"], as_index=False)["n_agents"].sum().itertuples()]
+    for k, v in out.items():
+        print(f"{k:42s} {v}")
+    for e in exclusions:
+        print(f"excluded: {e['n_agents']} {e['agent_type']}(s): {e['reason']}")
+    if args.json:
+        print(json.dumps({**out, "excluded": exclusions}))

@@ -1,0 +1,51 @@
+"""``osp-pyro evaluate``: runs ``inference.evaluation.experiment.run_experiment`` and prints / writes its tables."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from inference.cli.args import check_writable, load_table, method_options, windows_of
+
+
+def cmd_evaluate(args) -> None:
+    from inference.evaluation.evaluate import format_table
+    from inference.evaluation.experiment import FitSettings, run_experiment
+    from inference.types import PredictConfig
+    # before any work: a typo or an unwritable --out must not cost a long cv:K run
+    out = check_writable(Path(args.out))
+    method_options(args, args.method)
+    _, _, table = load_table(args)
+    windows = windows_of(table)
+    config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat,
+                           options=args.options or {})
+    fit = FitSettings(args.fit_method, args.use_all, args.fit_options or {})
+    res = run_experiment(table, windows, args.method, args.params, config, args.subset, fit=fit, every=args.every,
+                         compare_pair=tuple(args.compare) if args.compare else None, headroom_of=args.headroom,
+                         chunk_size=args.chunk_size, progress=not args.no_progress)
+    for note in res.notes:
+        print(note)
+    if res.folds is not None:
+        print(f"leave-clips-out fits ({args.fit_method}{', use_all' if args.use_all else ''}), per fold:")
+        print(res.folds.to_string(index=False))
+        print(f"fit seconds: {res.folds['fit_seconds'].sum():.1f} total over {len(res.folds)} folds; pedestrians "
+              f"used per fold: {res.folds['pedestrians_used'].tolist()} of {res.folds['pedestrians_total'].tolist()}")
+    print(format_table(res.results))
+    if args.paper_compat:
+        print("note: --paper-compat reproduces the original evaluation defect (single-sample weights sum to 2)")
+    written = [(out, res.results)]
+    if res.comparison is not None:
+        a, b = args.compare
+        print(f"{a} - {b}, same windows; 95 % intervals: bootstrap over clips (2000 draws)")
+        print(res.comparison.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
+        written.append((out.with_name(out.stem + ".compare.csv"), res.comparison))
+    if res.headroom is not None:
+        print(f"headroom of {args.headroom}'s weighted-mean forecast: mean distance (m) by reading; learned "
+              f"corrections trained on the other folds' clips and stopped early on one more (inference.evaluation.headroom)")
+        print(res.headroom.pivot_table(index=["subset", "reading"], columns="horizon_s", values="ed", sort=False)
+              .to_string(float_format=lambda x: f"{x:.3f}"))
+        written.append((out.with_name(out.stem + ".headroom.csv"), res.headroom))
+    for path, df in written:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        df.to_csv(path, index=False)
+        print(f"wrote {path}")
+    sys.stdout.flush()

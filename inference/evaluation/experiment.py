@@ -1,0 +1,119 @@
+"""The evaluation workflow behind ``osp-pyro evaluate``: parameters (a preset, a file, or fitted here by
+leave-clips-out cross-validation), every method on the same windows, the paired comparison and the headroom
+study, returned as DataFrames (the CLI only prints and writes them)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import pandas as pd
+import torch
+
+from osp_pyro.data import Windows
+from osp_pyro.params import get_params
+from inference.baselines import tune
+from inference.evaluation.crossval import (clip_weights, crossval_params, evaluate_crossval, fold_summary,
+                                           folds)
+from inference.evaluation.evaluate import compare, evaluate
+from inference.evaluation.headroom import fold_of, headroom
+from inference.evaluation.methods import check_options
+from inference.evaluation.subsets import subset_mask
+from inference.types import PredictConfig
+
+
+@dataclass(frozen=True)
+class ParamsSpec:
+    """What ``--params`` asks for: a preset / JSON file (``source``), or ``cv:K`` leave-clips-out fits."""
+    source: str | None
+    folds: int | None = None
+
+    @classmethod
+    def parse(cls, spec: str | None) -> "ParamsSpec":
+        if spec is None or not spec.startswith("cv:"):
+            return cls(spec)
+        k = spec[3:]
+        if not k.isdigit() or int(k) < 2:
+            raise ValueError(f"--params {spec!r}: a cross-validation spec is cv:K with K >= 2 folds")
+        return cls(None, int(k))
+
+    @property
+    def fitted_here(self) -> bool:
+        return self.folds is not None
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """How the folds' parameters are fitted (only with ``cv:K``)."""
+    method: str = "block-descent"
+    use_all: bool = False
+    options: dict = field(default_factory=dict)
+
+
+@dataclass
+class ExperimentResult:
+    results: pd.DataFrame                     # inference.evaluation.evaluate.CSV_COLUMNS (+ fit columns with cv:K)
+    folds: pd.DataFrame | None = None         # one row per fold's fit (cv:K)
+    comparison: pd.DataFrame | None = None    # compare(A, B): paired gaps with clip-bootstrap intervals
+    headroom: pd.DataFrame | None = None      # headroom(METHOD)
+    notes: list[str] = field(default_factory=list)   # what was chosen on the way (tuned baselines, scoring subset)
+
+
+def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], params: str | None,
+                   config: PredictConfig, subsets: list[str], *, fit: FitSettings = FitSettings(),
+                   every: int = 1, compare_pair: tuple[str, str] | None = None, headroom_of: str | None = None,
+                   chunk_size: int = 2048, progress: bool = False) -> ExperimentResult:
+    """Score ``methods`` on ``windows`` (every ``every``-th) of ``table``; see the module docstring.
+
+    Everything that can be refused is checked before any fit: the options, the spec, the compare pair."""
+    spec = ParamsSpec.parse(params)
+    check_options(methods, config.options, config.paper_compat)
+    if compare_pair and (len(compare_pair) != 2 or not set(compare_pair) <= set(methods)):
+        raise ValueError(f"--compare needs two of the --method names, got {','.join(compare_pair)!r}")
+    if headroom_of and headroom_of not in methods:
+        raise ValueError(f"--headroom needs one of the --method names, got {headroom_of!r}")
+    if not spec.fitted_here and fit != FitSettings():
+        raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
+    notes = []
+    all_windows = windows
+    if every > 1:
+        # every N-th pedestrian-window is scored (the fits still see every track of their training clips)
+        windows = windows.select(torch.arange(0, len(windows), every))
+        notes.append(f"scoring every {every}th pedestrian-window: {len(windows)}")
+    per_window = {} if compare_pair or headroom_of else None
+    # clip folds (balanced on all windows, always): the fits' with cv:K, and the headroom learners' folds
+    fold_list = folds(clip_weights(table, all_windows), spec.folds or 4, config.seed) \
+        if spec.fitted_here or headroom_of else None
+    fsum = None
+    if spec.fitted_here:
+        # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips, and the
+        # baselines' own m / sigma_v are chosen per fold on those clips too (crossval.fold_config).
+        by_clip = crossval_params(table, spec.folds, fold_list=fold_list, seed=config.seed, progress=progress,
+                                  fit_method=fit.method, use_all=fit.use_all, **fit.options)
+        fsum = fold_summary(by_clip)
+        params_used = next(iter(by_clip.values()))      # the subsets' geometry settings (the same in every fold)
+        df = evaluate_crossval(table, windows, methods, spec.folds, config, subsets, seed=config.seed,
+                               chunk_size=chunk_size, progress=progress, params_by_clip=by_clip,
+                               fold_list=fold_list, per_window=per_window)
+        # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
+        df = df.assign(fit_method=fit.method + ("+all" if fit.use_all else ""),
+                       fit_seconds=round(float(fsum["fit_seconds"].sum()), 3),
+                       fit_pedestrians_used=float(fsum["pedestrians_used"].mean()),
+                       fit_pedestrians_total=float(fsum["pedestrians_total"].mean()))
+    else:
+        if "kalman-cv" in methods and "sigma_v" not in config.options:
+            # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on
+            # chunks. cv-recent keeps its default m here: choosing m on these windows would use their futures.
+            config = tune("kalman-cv", windows, config)
+            notes.append(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step "
+                         f"(ML on the observed frames)")
+        params_used = get_params(spec.source) if spec.source else None
+        df = evaluate(windows, methods, params_used, config, subsets=subsets, chunk_size=chunk_size,
+                      progress=progress, per_window=per_window)
+    result = ExperimentResult(df, fsum, notes=notes)
+    if per_window is not None:
+        masks = {s: subset_mask(windows, s, params_used) for s in subsets}    # once, for compare and headroom
+        if compare_pair:
+            result.comparison = compare(per_window, *compare_pair, windows, masks, seed=config.seed)
+        if headroom_of:
+            result.headroom = headroom(windows, per_window[headroom_of].mean_pred, fold_of(windows, fold_list),
+                                       masks, seed=config.seed)
+    return result
