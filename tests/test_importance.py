@@ -389,7 +389,7 @@ def test_paper_compat_reproduces_table2(dut, ind):
 def test_predict_long_table(tmp_path, ind):
     """``osp-pyro predict``'s table: one row per window x sample x step, weights summing to 1 per window."""
     import pandas as pd
-    from inference.cli.predict import COLUMNS, _Writer, long_table
+    from inference.cli.predict import COLUMNS, TableWriter, long_table
     w = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5, copies=3)
     pred = predict_osp(w, ind, PredictConfig(n_samples=7))
     df = long_table(w, pred)
@@ -401,7 +401,7 @@ def test_predict_long_table(tmp_path, ind):
     assert (row.x, row.y) == pytest.approx(tuple(pred.samples[1, 4, 2].tolist()))
     for suffix in (".csv", ".parquet"):
         out = tmp_path / f"p{suffix}"
-        writer = _Writer(out)
+        writer = TableWriter(out, suffix)
         writer.write(df)
         writer.write(df)
         writer.close()

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 from inference.cli.args import check_writable, load_table, method_options, windows_of
+from inference.util.atomic import atomic_path
 
 
 def cmd_evaluate(args) -> None:
@@ -45,7 +46,7 @@ def cmd_evaluate(args) -> None:
               .to_string(float_format=lambda x: f"{x:.3f}"))
         written.append((out.with_name(out.stem + ".headroom.csv"), res.headroom))
     for path, df in written:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        df.to_csv(path, index=False)
+        with atomic_path(path) as tmp:
+            df.to_csv(tmp, index=False)
         print(f"wrote {path}")
     sys.stdout.flush()

@@ -52,6 +52,7 @@ def format_summary(result, path=None, fmt=None) -> str:
 def cmd_fit(args) -> None:
     from inference.cli.args import check_writable, load_table
     from inference.fit.routes import fit_route
+    from inference.util.atomic import atomic_path
     method = getattr(args, "method", None) or "block-descent"
     out = check_writable(Path(getattr(args, "out", None) or "outputs/params.json"))
     t0 = time.perf_counter()
@@ -63,8 +64,8 @@ def cmd_fit(args) -> None:
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})
-    out.parent.mkdir(parents=True, exist_ok=True)
-    params.to_json(out)
+    with atomic_path(out) as tmp:
+        params.to_json(tmp)
     if method == "block-descent":
         print(format_summary(rf.result, path, fmt))
     else:

@@ -32,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from inference.cli.args import check_writable, load_table, method_options, windows_of
+from inference.util.atomic import atomic_path
 
 COLUMNS = ["clip", "start_frame", "agent_id", "sample", "weight", "ess", "step", "frame", "t", "x", "y"]
 DEFAULT_OUT = Path("outputs") / "predictions.csv"
@@ -62,20 +63,17 @@ def long_table(windows, pred) -> pd.DataFrame:
     }, columns=COLUMNS)
 
 
-class _Writer:
+class TableWriter:
     """Append chunks to a CSV or a Parquet file (pyarrow's writers when available: pandas' CSV writer
     is ~30x slower on these tables)."""
 
-    def __init__(self, path: Path):
-        self.path, self.first, self.writer = path, True, None
-        if path.suffix not in (".csv", ".parquet"):
-            raise ValueError(f"--out must end in .csv or .parquet, got {path}")
-        path.parent.mkdir(parents=True, exist_ok=True)
+    def __init__(self, path: Path, suffix: str):
+        self.path, self.suffix, self.first, self.writer = path, suffix, True, None
         try:
             import pyarrow  # noqa: F401
             self.arrow = True
         except ImportError:
-            if path.suffix == ".parquet":
+            if suffix == ".parquet":
                 raise ValueError("writing Parquet needs pyarrow (pip install osp-pyro[parquet])") from None
             self.arrow = False
 
@@ -87,7 +85,7 @@ class _Writer:
         import pyarrow as pa
         table = pa.Table.from_pandas(df, preserve_index=False)
         if self.writer is None:
-            if self.path.suffix == ".csv":
+            if self.suffix == ".csv":
                 import pyarrow.csv as pacsv
                 self.writer = pacsv.CSVWriter(str(self.path), table.schema)
             else:
@@ -106,6 +104,10 @@ def cmd_predict(args) -> None:
     from inference.types import PredictConfig
     from inference.evaluation.methods import get_predictor
     out = check_writable(Path(args.out) if getattr(args, "out", None) else DEFAULT_OUT)
+    if out.suffix not in (".csv", ".parquet"):
+        raise ValueError(f"--out must end in .csv or .parquet, got {out}")
+    method = getattr(args, "method", None) or "osp"
+    options = method_options(args, [method])
     if getattr(args, "data", None):
         windows = windows_of(load_table(args)[2])
         if args.params:
@@ -121,23 +123,22 @@ def cmd_predict(args) -> None:
         windows = make_windows(scene.table)
         params = get_params(args.params) if getattr(args, "params", None) else scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
-    method = getattr(args, "method", None) or "osp"
-    options = method_options(args, [method])
     config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),
                            paper_compat=bool(getattr(args, "paper_compat", False)), options=options)
     predictor, cfg, needs_params = get_predictor(method, config)
-    writer = _Writer(out)
     chunk = 512
     n_rows, collapsed = 0, 0
-    try:
-        for c in tqdm(list(windows.chunks(chunk)), desc="predict", unit="chunk", file=sys.stderr):
-            pred = predictor(c, params if needs_params else None, cfg)
-            df = long_table(c, pred)
-            writer.write(df)
-            n_rows += len(df)
-            collapsed += int(pred.info.get("collapsed", 0))
-    finally:
-        writer.close()
+    with atomic_path(out) as tmp:           # an interrupted run leaves no partial file and keeps an earlier one
+        writer = TableWriter(tmp, out.suffix)
+        try:
+            for c in tqdm(list(windows.chunks(chunk)), desc="predict", unit="chunk", file=sys.stderr):
+                pred = predictor(c, params if needs_params else None, cfg)
+                df = long_table(c, pred)
+                writer.write(df)
+                n_rows += len(df)
+                collapsed += int(pred.info.get("collapsed", 0))
+        finally:
+            writer.close()
     print(f"predicted {len(windows)} pedestrian-windows of {source} "
           f"({cfg.n_samples if needs_params else 1} samples x {windows.n_pred} steps each)")
     print(f"weights collapsed (ESS below 5 % of K) in {collapsed} pedestrian-windows"
