@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from .table import DataError, finish, where
+from .table import DataError, check_finite, finish, read_csv, where
 from .tt import read_tt_file
-from .vci import VEH_SUFFIX, clip_files, read_csv, read_native_pedestrians, read_native_vehicles, resample_native
+from .vci import VEH_SUFFIX, clip_files, read_native_pedestrians, read_native_vehicles, resample_native
 
 DUT_FPS = 23.98
 
@@ -38,7 +38,7 @@ def load_dut(path: str | Path, tt_path: str | Path | None = None, fps: float = D
         if "veh" not in f:
             raise DataError(f"{where(native / 'trajectories_filtered')}: clip {clip} has no {clip}{VEH_SUFFIX}")
         raw = native / "trajectories" / f"{clip}_traj_ped.csv"
-        first_frames = [read_csv(f["veh"])["frame"].min()]
+        first_frames = []
         if "ped" in f:
             peds = read_native_pedestrians(f["ped"], clip)
             first_frames.append(peds["frame"].min())
@@ -48,11 +48,14 @@ def load_dut(path: str | Path, tt_path: str | Path | None = None, fps: float = D
                 raise DataError(f"{where(f['veh'])}: clip {clip} has no native pedestrian file and no 10 Hz copy {tt_file}")
             tt = read_tt_file(tt_file, clip)
             peds = tt[tt["agent_type"] == "pedestrian"]
-            if raw.exists():
-                first_frames.append(read_csv(raw)["frame"].min())
-        f0 = min(first_frames)
-        offset = int(peds["agent_id"].max()) + 1
-        vehs = read_native_vehicles(f["veh"], clip, offset)
+            if peds.empty:
+                raise DataError(f"{where(tt_file)}: no pedestrians (type_id 0) for clip {clip}")
+            if raw.exists():                # only its first frame is used: the time base (module docstring)
+                raw_peds = read_csv(raw, ["id", "frame"], integer=["id", "frame"])
+                check_finite(raw_peds, ["id", "frame"], raw, "id", "frame")
+                first_frames.append(raw_peds["frame"].min())
+        vehs = read_native_vehicles(f["veh"], clip, int(peds["agent_id"].max()) + 1)
+        f0 = min(first_frames + [vehs["frame"].min()])
         if "ped" in f:
             parts.append(resample_native(peds, vehs, fps, f["ped"], f0=f0))
         else:

@@ -11,9 +11,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .resample import resample_clip
-from .table import DataError, check_finite, finish, require_columns, where
-from .vci import read_csv
+from .resample import check_fps, resample_clip
+from .table import DataError, check_finite, file_line, finish, read_csv, where
 
 CLASSES = {"car": "vehicle", "truck_bus": "vehicle", "truck": "vehicle", "bus": "vehicle", "van": "vehicle",
            "pedestrian": "pedestrian", "bicycle": "bicycle"}
@@ -26,15 +25,18 @@ def read_recording(tracks_file: Path) -> pd.DataFrame:
     for f in (meta_file, rec_file):
         if not f.exists():
             raise DataError(f"{where(f)}: missing (needed beside {tracks_file.name})")
-    rec = read_csv(rec_file)
-    require_columns(rec, ["frameRate"], rec_file)
+    rec = read_csv(rec_file, ["frameRate"], numeric=["frameRate"])
     fps = float(rec["frameRate"].iloc[0])
-    if not np.isfinite(fps) or fps <= 0:
-        raise DataError(f"{where(rec_file)}: frameRate must be positive, got {fps}")
-    meta = read_csv(meta_file)
-    require_columns(meta, ["trackId", "class"], meta_file)
-    tracks = read_csv(tracks_file)
-    require_columns(tracks, ["trackId", "frame", "xCenter", "yCenter"], tracks_file)
+    check_fps(fps, rec_file, "frameRate")
+    meta = read_csv(meta_file, ["trackId", "class"], integer=["trackId"])
+    twice = meta["trackId"].duplicated(keep=False)
+    if twice.any():
+        first = meta["trackId"][twice].iloc[0]
+        lines = [file_line(meta_file, r) for r in np.flatnonzero(meta["trackId"].isin([first]).to_numpy())]
+        raise DataError(f"{where(meta_file)}, line {lines[1]}, column 'trackId': track {first:g} is listed "
+                        f"more than once (lines {', '.join(map(str, lines))}); each track needs one class")
+    tracks = read_csv(tracks_file, ["trackId", "frame", "xCenter", "yCenter"],
+                      numeric=["xCenter", "yCenter", "heading", "xVelocity", "yVelocity"], integer=["trackId", "frame"])
     check_finite(tracks, ["trackId", "frame", "xCenter", "yCenter"], tracks_file, "trackId", "frame")
     cls = meta.set_index("trackId")["class"].astype(str).str.lower()
     unknown = sorted(set(cls) - set(CLASSES))

@@ -14,6 +14,17 @@ import pandas as pd
 
 from .table import DT, DataError, check_tracks, where
 
+# Native frame rates accepted, in Hz. Below 10 Hz each native frame becomes several 10 Hz rows (20 at the
+# lower bound), so a rate near 0 would ask for unbounded memory; no camera records faster than the upper one.
+# An 8 s window (30 + 50 steps) then spans 4 to 8000 native frames.
+FPS_MIN, FPS_MAX = 0.5, 1000.0
+
+
+def check_fps(fps: float, file, name: str = "frame rate") -> None:
+    if not FPS_MIN <= fps <= FPS_MAX:                              # NaN fails too
+        raise DataError(f"{where(file)}: {name} must be positive, in [{FPS_MIN:g}, {FPS_MAX:g}] Hz "
+                        f"(an 8 s window then spans at most {8 * FPS_MAX:.0f} native frames), got {fps}")
+
 
 def resample_clip(native: pd.DataFrame, fps: float, file, f0: float | None = None) -> pd.DataFrame:
     """Interpolate one clip's native tracks to 10 Hz.
@@ -21,8 +32,7 @@ def resample_clip(native: pd.DataFrame, fps: float, file, f0: float | None = Non
     ``native`` has columns clip, frame (native integer frames), agent_id,
     agent_type, x, y, heading, speed, source_id. Vectorised over agents.
     """
-    if not np.isfinite(fps) or fps <= 0:
-        raise DataError(f"{where(file)}: frame rate must be positive, got {fps}")
+    check_fps(fps, file)
     check_tracks(native, file, "agent_id", "frame")
     native = native.sort_values(["agent_id", "frame"], kind="stable").reset_index(drop=True)
     frames = native["frame"].to_numpy(np.int64)

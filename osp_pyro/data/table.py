@@ -18,6 +18,10 @@ source_id int64  the agent's id in the source file (for error messages)
 """
 from __future__ import annotations
 
+import codecs
+import re
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
@@ -27,7 +31,7 @@ DT = 0.1
 
 
 class DataError(ValueError):
-    """Bad input: the message names the file, agent and frame concerned."""
+    """Bad input: the message names the file and, where there is one, the line and column or the agent and frame."""
 
 
 def where(file=None, agent=None, frame=None) -> str:
@@ -39,6 +43,118 @@ def where(file=None, agent=None, frame=None) -> str:
              f"agent {agent}" if agent is not None else None,
              f"frame {frame}" if frame is not None else None]
     return ", ".join(p for p in parts if p) or "input"
+
+
+# Integers beyond 2^53 are not exact once read as floats (pandas reads a column with a blank cell as float),
+# and frames that large are no recording: refuse them rather than round them.
+MAX_INTEGER = 2**53
+
+
+def read_csv(path: Path, required, numeric=(), integer=()) -> pd.DataFrame:
+    """The one reader of every loader: a comma-separated text file as a DataFrame, or a DataError naming the file.
+
+    ``required``: columns that must be present (and at least one row); ``numeric``: columns (required or
+    optional) whose cells must all be numbers; ``integer``: columns whose cells must be whole numbers.
+    Errors name the file and, where there is one, the line and column. Missing values (blank, NaN) pass
+    here: the loaders' ``check_finite`` reports them with the agent and frame.
+    """
+    check_text(path)
+    try:
+        df = pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{where(path)}: empty file") from None
+    except pd.errors.ParserError as e:
+        # pandas says e.g. "Error tokenizing data. C error: Expected 5 fields in line 3, saw 6".
+        detail = str(e).strip().removeprefix("Error tokenizing data. C error: ")
+        line = re.search(r"\bline (\d+)", detail)
+        at = f", line {line.group(1)}" if line else ""
+        raise DataError(f"{where(path)}{at}: not a valid CSV table ({detail})") from None
+    except OSError as e:
+        raise DataError(f"{where(path)}: cannot read ({e.strerror or e})") from None
+    require_columns(df, required, path)
+    present = [c for c in df.columns if c in set(numeric) | set(integer)]
+    check_numbers(df, present, [c for c in present if c in integer], path)
+    return df
+
+
+def check_text(path: Path, chunk_size: int = 1 << 20) -> None:
+    """Refuse a binary (NUL bytes) or non-UTF-8 file by name and line, before pandas misreads it.
+
+    pandas reads NUL bytes as part of a cell, and reports bad UTF-8 with an offset into its own buffer;
+    one pass over the bytes here gives the line instead.
+    """
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    lines_before = 0                                         # newlines in the chunks already checked
+    try:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(chunk_size), b""):
+                nul = chunk.find(b"\0")
+                if nul >= 0:
+                    line = lines_before + chunk.count(b"\n", 0, nul) + 1
+                    raise DataError(f"{where(path)}, line {line}: binary data (a NUL byte), not a CSV text file")
+                try:
+                    decoder.decode(chunk)
+                except UnicodeDecodeError as e:
+                    # e.start counts at most 3 bytes held over from the last chunk: never a newline.
+                    line = lines_before + chunk.count(b"\n", 0, max(e.start, 0)) + 1
+                    raise DataError(f"{where(path)}, line {line}: not UTF-8 text (byte 0x{e.object[e.start]:02x}); "
+                                    "save the file as UTF-8") from None
+                lines_before += chunk.count(b"\n")
+            decoder.decode(b"", final=True)
+    except UnicodeDecodeError:
+        raise DataError(f"{where(path)}: not UTF-8 text (the file ends inside a character); save it as UTF-8") from None
+    except OSError as e:
+        raise DataError(f"{where(path)}: cannot read ({e.strerror or e})") from None
+
+
+def check_numbers(df: pd.DataFrame, numeric, integer, file) -> None:
+    """Every cell of ``numeric`` a number (bools are not), of ``integer`` (a subset) a whole one.
+
+    Else a DataError naming the line and column of the first bad cell. A column that pandas left as text
+    but whose cells all convert is converted in place.
+    """
+    first_bad = []                                           # (row, column, message) of each bad column
+    for col in numeric:
+        s = df[col]
+        if pd.api.types.is_bool_dtype(s):
+            bad = s.notna().to_numpy()
+        elif pd.api.types.is_numeric_dtype(s):
+            bad = None
+        else:
+            values = pd.to_numeric(s, errors="coerce")
+            bad = (values.isna() & s.notna()).to_numpy()
+            if not bad.any():
+                df[col] = values
+        if bad is not None and bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            first_bad.append((row, col, f"{s.iloc[row]!r} is not a number"))
+    for col in integer:
+        if col in {c for _, c, _ in first_bad}:
+            continue
+        v = df[col].to_numpy(dtype=float)
+        with np.errstate(invalid="ignore"):
+            bad = np.isfinite(v) & ((v != np.round(v)) | (np.abs(v) > MAX_INTEGER))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            first_bad.append((row, col, f"{v[row]:g} is not a whole number in [-2^53, 2^53]"))
+    if first_bad:
+        row, col, message = min(first_bad, key=lambda b: (b[0], list(df.columns).index(b[1])))
+        raise DataError(f"{where(file)}, line {file_line(file, row)}, column {col!r}: {message}")
+
+
+def file_line(path: Path, row: int) -> int:
+    """The 1-based line of data row ``row`` (0-based, below the header) in a CSV file read by pandas.
+
+    pandas skips blank lines, so count only non-blank ones (the error path only: it re-reads the file).
+    """
+    seen = 0
+    with open(path, "rb") as f:
+        for number, line in enumerate(f, 1):
+            if line.strip():
+                if seen == row + 1:                          # non-blank line 0 is the header
+                    return number
+                seen += 1
+    return row + 2
 
 
 def require_columns(df: pd.DataFrame, columns, file) -> None:

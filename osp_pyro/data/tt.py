@@ -12,18 +12,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .table import DT, DataError, check_finite, check_tracks, finish, require_columns, where
+from .table import DT, DataError, check_finite, check_tracks, finish, read_csv, where
 
 TYPE_IDS = {0: "pedestrian", 1: "vehicle", 2: "bicycle"}
 
 
 def read_tt_file(path: Path, clip: str | None = None, flip_y: bool = True) -> pd.DataFrame:
     """One clip file to canonical rows (not yet validated as a whole)."""
-    try:
-        df = pd.read_csv(path)
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{where(path)}: empty file") from None
-    require_columns(df, ["frame_id", "agent_id", "x", "y", "type_id"], path)
+    df = read_csv(path, ["frame_id", "agent_id", "x", "y", "type_id"], numeric=["x", "y"],
+                  integer=["frame_id", "agent_id", "type_id"])
     check_finite(df, ["frame_id", "agent_id", "x", "y", "type_id"], path, "agent_id", "frame_id")
     unknown = ~df["type_id"].isin(list(TYPE_IDS))
     if unknown.any():
@@ -45,7 +42,8 @@ def read_tt_file(path: Path, clip: str | None = None, flip_y: bool = True) -> pd
 def load_tt(path: str | Path, flip_y: bool = True) -> pd.DataFrame:
     """A file or a folder (searched recursively for ``*.txt``/``*.csv``) of tt-format clips."""
     path = Path(path)
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.suffix in (".txt", ".csv"))
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.suffix in (".txt", ".csv")
+                                                 and p.is_file())
     if not files:
         raise DataError(f"{where(path)}: no tt-format files (*.txt, *.csv) found")
     return finish([read_tt_file(f, flip_y=flip_y) for f in files], str(path))

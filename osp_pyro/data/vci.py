@@ -15,22 +15,14 @@ import numpy as np
 import pandas as pd
 
 from .resample import resample_clip
-from .table import DataError, check_finite, check_tracks, finish, require_columns, where
+from .table import DataError, check_finite, check_tracks, finish, read_csv, where
 
 PED_SUFFIX = "_traj_ped_filtered.csv"
 VEH_SUFFIX = "_traj_veh_filtered.csv"
 
 
-def read_csv(path: Path) -> pd.DataFrame:
-    try:
-        return pd.read_csv(path)
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{where(path)}: empty file") from None
-
-
 def read_native_pedestrians(path: Path, clip: str, flip_y: bool = True) -> pd.DataFrame:
-    df = read_csv(path)
-    require_columns(df, ["id", "frame", "x_est", "y_est"], path)
+    df = read_csv(path, ["id", "frame", "x_est", "y_est"], numeric=["x_est", "y_est"], integer=["id", "frame"])
     check_finite(df, ["id", "frame", "x_est", "y_est"], path, "id", "frame")
     check_tracks(df, path, "id", "frame")  # per file, so errors name this file and the id in it
     return pd.DataFrame({"clip": clip, "frame": df["frame"].astype(np.int64), "agent_id": df["id"].astype(np.int64),
@@ -40,8 +32,8 @@ def read_native_pedestrians(path: Path, clip: str, flip_y: bool = True) -> pd.Da
 
 def read_native_vehicles(path: Path, clip: str, id_offset: int, flip_y: bool = True) -> pd.DataFrame:
     """Vehicle rows; their agent ids are shifted by ``id_offset`` so they never collide with pedestrians."""
-    df = read_csv(path)
-    require_columns(df, ["id", "frame", "x_est", "y_est", "psi_est", "vel_est"], path)
+    df = read_csv(path, ["id", "frame", "x_est", "y_est", "psi_est", "vel_est"],
+                  numeric=["x_est", "y_est", "psi_est", "vel_est"], integer=["id", "frame"])
     check_finite(df, ["id", "frame", "x_est", "y_est", "psi_est", "vel_est"], path, "id", "frame")
     check_tracks(df, path, "id", "frame")  # per file, so errors name this file and the id in it
     rank = df["id"].rank(method="dense").astype(np.int64) - 1
@@ -55,7 +47,7 @@ def read_native_vehicles(path: Path, clip: str, id_offset: int, flip_y: bool = T
 def clip_files(root: Path) -> dict[str, dict[str, Path]]:
     """{clip: {"ped": path, "veh": path}} for every filtered file under ``root``."""
     files: dict[str, dict[str, Path]] = {}
-    for p in sorted(root.rglob("*_filtered.csv")):
+    for p in sorted(p for p in root.rglob("*_filtered.csv") if p.is_file()):
         for kind, suffix in (("ped", PED_SUFFIX), ("veh", VEH_SUFFIX)):
             if p.name.endswith(suffix):
                 files.setdefault(p.name[: -len(suffix)], {})[kind] = p
