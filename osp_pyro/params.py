@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -30,6 +31,41 @@ _REFERENCE = {
 }
 _SOURCE = ("original OSP implementation (Anderson et al., MIT licence, 2020), hard-coded values; "
            "see ../shared/reference/osp_reference_params.json")
+_CONVENTIONS = {"dt": 0.1, "sigma_x": 0.05}      # the reference file's "conventions" (dt_s, sigma_x_m)
+
+# Unit, allowed range and meaning of every scalar field: (unit, lowest value, lowest allowed?, meaning).
+# Every range is open at the top: values must be finite. u and beta are unitless (fractions, logit weights).
+_SCALARS = {
+    "sigma_v": ("m/s", 0.0, False, "per-step sd of the desired-velocity random walk"),
+    "sigma_x": ("m", 0.0, False, "observation noise sd"),
+    "dt": ("s", 0.0, False, "time step, must equal the data's"),
+    "u_max": ("m", 0.0, False, "range of f_u and of the candidate set"),
+    "l": ("m", 0.0, True, "vehicle half length"),
+    "min_vehicle_speed": ("m/s", 0.0, True, "slower vehicles are never candidates"),
+    "grid_lo": ("log10 units", -math.inf, False, "low end of the f_beta grid"),
+    "grid_hi": ("log10 units", -math.inf, False, "high end of the f_beta grid"),
+    "alpha_u": ("", 0.0, False, "prior strength, -log p(u) = alpha_u |u|^2"),
+    "alpha_beta": ("", 0.0, False, "prior strength, -log p(beta) = alpha_beta |beta|^2"),
+}
+# Fields a parameter file must give: the fitted parameters and the settings they were fitted under, which
+# have no value valid for every data set. The other fields are the paper's constants (documented
+# defaults, stated in the error; docs/errors.md).
+REQUIRED = ("u", "beta", "sigma_v", "sigma_x", "dt")
+
+
+def _with_unit(text: str, name: str) -> str:
+    unit = _SCALARS[name][0]
+    return f"{text} {unit}" if unit else text
+
+
+def _range(name: str) -> str:
+    _, low, closed, _ = _SCALARS[name]
+    return _with_unit(f"{'[' if closed else '('}{low:g}, inf)", name)
+
+
+def _is_number(x) -> bool:
+    """A real number; bools are not (JSON ``true`` would otherwise pass as 1)."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 @dataclass(frozen=True)
@@ -50,8 +86,29 @@ class OSPParams:
     extra: dict = field(default_factory=dict)    # provenance of fitted parameters (not used by the model)
 
     def __post_init__(self):
-        object.__setattr__(self, "u", tuple(float(x) for x in self.u))
-        object.__setattr__(self, "beta", tuple(float(x) for x in self.beta))
+        # Type checks first (naming the field), then store plain floats, then the ranges.
+        problems = []
+        for name, what in (("u", "f_u at |x_perp| = 0 .. u_max, each in [-1, 1]"),
+                           ("beta", "1 + n_b^2 logit weights: bias, then the n_b x n_b grid")):
+            value = getattr(self, name)
+            items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
+            if items is None or not all(_is_number(x) for x in items):
+                problems.append(f"{name} must be a list of numbers ({what}), got {value!r}")
+            else:
+                object.__setattr__(self, name, tuple(float(x) for x in items))
+        for name in _SCALARS:
+            value = getattr(self, name)
+            if _is_number(value):
+                object.__setattr__(self, name, float(value))
+            else:
+                problems.append(f"{name} must be a number in {_range(name)} ({_SCALARS[name][3]}), "
+                                f"got {value!r} ({type(value).__name__})")
+        if not isinstance(self.source, str):
+            problems.append(f"source must be a string, got {self.source!r}")
+        if not isinstance(self.extra, dict):
+            problems.append(f"extra must be a dict (a JSON object), got {self.extra!r}")
+        if problems:
+            raise ValueError("invalid OSPParams: " + "; ".join(problems))
         self.validate()
 
     @property
@@ -60,26 +117,38 @@ class OSPParams:
 
     @property
     def n_b(self) -> int:
-        return round(math.sqrt(len(self.beta) - 1))
+        return round(math.sqrt(max(len(self.beta) - 1, 0)))
 
     def validate(self) -> None:
+        """Every field in its range; the message names each bad field, its value, unit and allowed range."""
         problems = []
         if self.n_u < 2:
-            problems.append(f"u needs at least 2 nodes, got {self.n_u}")
-        if any(not -1.0 <= x <= 1.0 for x in self.u):
-            problems.append(f"u must lie in [-1, 1], got {self.u}")
+            problems.append(f"u needs at least 2 nodes (f_u at |x_perp| = 0 .. u_max), got {self.n_u}")
+        bad_u = [(i, x) for i, x in enumerate(self.u) if not -1.0 <= x <= 1.0]
+        if bad_u:
+            problems.append(f"u[{bad_u[0][0]}] = {bad_u[0][1]} is out of range: every u (a fraction of the "
+                            "velocity kept, unitless) must be in [-1, 1]")
         if self.n_b < 2 or self.n_b**2 + 1 != len(self.beta):
-            problems.append(f"beta must have 1 + n_b^2 entries, got {len(self.beta)}")
-        if any(not math.isfinite(x) for x in self.u + self.beta):
-            problems.append("u and beta must be finite")
-        for name in ("sigma_v", "sigma_x", "dt", "u_max"):
+            problems.append(f"beta must have 1 + n_b^2 entries with n_b >= 2 (bias, then the n_b x n_b grid "
+                            f"row-major), got {len(self.beta)}")
+        bad_beta = [(i, x) for i, x in enumerate(self.beta) if not math.isfinite(x)]
+        if bad_beta:
+            problems.append(f"beta[{bad_beta[0][0]}] = {bad_beta[0][1]} is not finite (logit weights, unitless)")
+        for name, (unit, low, closed, meaning) in _SCALARS.items():
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                problems.append(f"{name} must be positive, got {value}")
+            if not (math.isfinite(value) and (value >= low if closed else value > low)):
+                problems.append(f"{name} = {value} is out of range: must be in {_range(name)} ({meaning})")
         if not self.grid_hi > self.grid_lo:
-            problems.append("grid_hi must exceed grid_lo")
+            problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
         if problems:
             raise ValueError("invalid OSPParams: " + "; ".join(problems))
+
+    def check_dt(self, dt: float, what: str = "the data") -> None:
+        """Raise unless ``dt`` (s, e.g. ``Windows.dt``) is the parameters' step: ``sigma_v`` is per step and
+        the velocities behind ``u``, ``beta`` were measured at that step, so they do not carry over."""
+        if not math.isclose(self.dt, dt, rel_tol=1e-9, abs_tol=0.0):
+            raise ValueError(f"parameters have dt = {self.dt:g} s but {what} has dt = {dt:g} s: parameters "
+                             f"hold at the step they were fitted at; fit them on {dt:g} s data")
 
     def tensors(self, dtype=torch.float64) -> tuple[Tensor, Tensor]:
         """(u [n_u], beta [1 + n_b^2]) as tensors."""
@@ -96,27 +165,57 @@ class OSPParams:
 
     @classmethod
     def from_dict(cls, d: dict) -> "OSPParams":
+        """Parameters as in a JSON file: every field of ``REQUIRED``; the others default (message lists them)."""
         d = dict(d)
         if "beta" not in d and "beta_bias" in d:              # the reference file's layout
-            d["beta"] = [d.pop("beta_bias")] + [x for row in d.pop("beta_grid") for x in row]
+            grid = d.pop("beta_grid", None)
+            if not isinstance(grid, list) or not all(isinstance(row, list) for row in grid):
+                raise ValueError(f"beta_bias needs beta_grid, a list of rows of numbers; got {grid!r}")
+            d["beta"] = [d.pop("beta_bias")] + [x for row in grid for x in row]
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown parameter field(s) {unknown}; expected some of {sorted(known)}")
+        missing = [name for name in REQUIRED if name not in d]
+        if missing:
+            defaults = ", ".join(_with_unit(f"{name} = {cls.__dataclass_fields__[name].default:g}", name)
+                                 for name in _SCALARS if name not in REQUIRED)
+            raise ValueError(f"missing field(s) {missing}: a parameter file must give {list(REQUIRED)} "
+                             f"(no default fits every data set); the others default to {defaults}")
         return cls(**d)
 
     @classmethod
     def load(cls, path: str | Path) -> "OSPParams":
+        """A JSON object file as written by ``to_json``; every error names the file (and line, column)."""
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"file {path}: is a folder, not a JSON parameter file")
         try:
-            return cls.from_dict(json.loads(path.read_text()))
-        except (ValueError, TypeError) as e:
+            text = path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"file {path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}), "
+                             "not a JSON parameter file") from None
+        except OSError as e:
+            raise ValueError(f"file {path}: cannot read ({e.strerror or e})") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"file {path}, line {e.lineno}, column {e.colno}: not valid JSON ({e.msg})") from None
+        if not isinstance(d, dict):
+            kind = {list: "an array", str: "a string", bool: "a boolean", type(None): "null"}.get(type(d), "a number")
+            raise ValueError(f"file {path}: expected a JSON object of parameter fields "
+                             f'({{"u": [...], "beta": [...], ...}}), got {kind}')
+        try:
+            return cls.from_dict(d)
+        except ValueError as e:
             raise ValueError(f"file {path}: {e}") from None
 
 
 PRESETS = {
-    "anderson2020-ind": lambda: OSPParams.from_dict({**_REFERENCE["ind"], "source": "inD-trained: " + _SOURCE}),
-    "anderson2020-dut": lambda: OSPParams.from_dict({**_REFERENCE["dut"], "source": "DUT-trained: " + _SOURCE}),
+    "anderson2020-ind": lambda: OSPParams.from_dict({**_REFERENCE["ind"], **_CONVENTIONS,
+                                                     "source": "inD-trained: " + _SOURCE}),
+    "anderson2020-dut": lambda: OSPParams.from_dict({**_REFERENCE["dut"], **_CONVENTIONS,
+                                                     "source": "DUT-trained: " + _SOURCE}),
 }
 
 
