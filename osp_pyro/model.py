@@ -96,6 +96,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import numbers
 from typing import Iterable, Mapping, NamedTuple
 
 import pyro
@@ -316,16 +317,31 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
 
     Use ``TraceEnum_ELBO(max_plate_nesting=1)`` (2 with ``num_samples``) to sum out ``r``, ``q``.
     """
+    # Entry checks: shapes only (no pass over the values), so that the model stays cheap to call in a loop.
+    if not isinstance(params, OSPParams):
+        raise TypeError(f"osp_model: params must be an OSPParams, got {type(params).__name__}")
+    for name, value, low in (("n_free", n_free, 0), ("num_samples", num_samples, 1)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low):
+            raise ValueError(f"osp_model: {name} must be a whole number >= {low}, got {value!r}")
     if observed is None:
         if x0 is None:
             raise ValueError("osp_model needs observed positions [B, T_obs, 2] or start positions x0 [B, 2]")
+        _check_tensor("x0", x0, "[B, 2] (float)", isinstance(x0, Tensor) and x0.dim() == 2 and x0.shape[1] == 2)
         observed = x0.unsqueeze(-2)
-    if observed.dim() != 3 or observed.shape[-1] != 2 or observed.shape[1] < 1:
-        raise ValueError(f"observed must be [B, T_obs >= 1, 2], got {tuple(observed.shape)}")
+    _check_tensor("observed", observed, "[B, T_obs >= 1, 2] (float)", isinstance(observed, Tensor) and
+                  observed.dim() == 3 and observed.shape[1] >= 1 and observed.shape[2] == 2
+                  and observed.is_floating_point())
     B, n_obs = observed.shape[:2]
     n_total = n_obs + int(n_free)
-    if vehicles.dim() != 4 or vehicles.shape[0] != B or vehicles.shape[2] < n_total:
-        raise ValueError(f"vehicles must be [B={B}, V, T >= {n_total}, 2], got {tuple(vehicles.shape)}")
+    _check_tensor("vehicles", vehicles, f"[B={B}, V, T >= T_obs + n_free = {n_total}, 2]",
+                  isinstance(vehicles, Tensor) and vehicles.dim() == 4 and vehicles.shape[0] == B
+                  and vehicles.shape[2] >= n_total and vehicles.shape[3] == 2)
+    V = vehicles.shape[1]
+    _check_tensor("vehicle_mask", vehicle_mask, f"[B={B}, V={V}] (bool)",
+                  isinstance(vehicle_mask, Tensor) and tuple(vehicle_mask.shape) == (B, V))
+    if mask is not None:
+        _check_tensor("mask", mask, f"[B={B}] or [B={B}, T_obs={n_obs}] (bool)",
+                      isinstance(mask, Tensor) and tuple(mask.shape) in ((B,), (B, n_obs)))
     dtype = observed.dtype
     sample_params = tuple(sample_params)
     unknown = set(sample_params) - set(GLOBALS)
@@ -366,6 +382,15 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             if t >= n_obs:
                 free.append(state["x"])
     return torch.stack(torch.broadcast_tensors(*free), -2) if free else None
+
+
+def _check_tensor(name: str, value, expected: str, ok: bool) -> None:
+    """Raise naming the argument, the expected shape and what was given, unless ``ok``."""
+    if ok:
+        return
+    got = f"shape {tuple(value.shape)}, {value.dtype}" if isinstance(value, Tensor) else type(value).__name__
+    error = ValueError if isinstance(value, Tensor) else TypeError
+    raise error(f"osp_model: {name} must be a tensor {expected}, got {got}")
 
 
 # --------------------------------------------------------------------------------------------------

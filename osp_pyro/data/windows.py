@@ -14,6 +14,8 @@ vehicles of a scene are stored once however many pedestrians share it.
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -21,7 +23,11 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from .table import DT
+from .table import DT, DataError, require_columns
+
+# make_windows holds each clip as a dense [agents, frames, 2] float64 array (16 bytes a cell): refuse a
+# clip larger than this many agent-frames (1.6 GB) instead of exhausting memory. The largest DUT clip has 3e5.
+MAX_AGENT_FRAMES = 10**8
 
 
 @dataclass(frozen=True)
@@ -88,13 +94,26 @@ def track_spans(table: pd.DataFrame) -> pd.DataFrame:
 
 def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride: int = 1,
                  min_vehicle_speed: float = 0.5) -> Windows:
-    """Every window of the protocol, for all clips of a canonical table."""
+    """Every window of the protocol, for all clips of a canonical table (``load``, or checked by ``validate``)."""
+    for name, value in (("n_obs", n_obs), ("n_pred", n_pred), ("stride", stride)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"make_windows: {name} must be a whole number of 10 Hz frames >= 1, got {value!r}")
+    if (isinstance(min_vehicle_speed, bool) or not isinstance(min_vehicle_speed, numbers.Real)
+            or not 0 <= min_vehicle_speed < math.inf):
+        raise ValueError(f"make_windows: min_vehicle_speed must be a number in [0, inf) m/s, got {min_vehicle_speed!r}")
+    if not isinstance(table, pd.DataFrame):
+        raise TypeError(f"make_windows: table must be a canonical table (a pandas DataFrame from osp_pyro.data.load), "
+                        f"got {type(table).__name__}")
+    require_columns(table, ["clip", "frame", "agent_id", "agent_type", "x", "y"], "table")
     length = n_obs + n_pred
     peds, ped_pos, scene_rows, veh_blocks, exclusions = [], [], [], [], []
     for clip, ct in table.groupby("clip", sort=True):
         spans = track_spans(ct)
         f_min = int(ct["frame"].min())
         n_frames = int(ct["frame"].max()) - f_min + 1
+        if len(spans) * n_frames > MAX_AGENT_FRAMES:
+            raise DataError(f"table clip {clip}: {len(spans)} agents over {n_frames} frames is more than "
+                            f"{MAX_AGENT_FRAMES:.0e} agent-frames; split it into shorter clips")
         ids = spans.index.to_numpy()
         row_of = pd.Series(np.arange(len(ids)), index=ids)
         dense = np.full((len(ids), n_frames, 2), np.nan)
