@@ -71,6 +71,11 @@ def read_csv(path: Path, required, numeric=(), integer=()) -> pd.DataFrame:
         raise DataError(f"{where(path)}{at}: not a valid CSV table ({detail})") from None
     except OSError as e:
         raise DataError(f"{where(path)}: cannot read ({e.strerror or e})") from None
+    if not isinstance(df.index, pd.RangeIndex):
+        # pandas takes the extra leading fields of rows wider than the header as an index, shifting every
+        # column: refuse (a trailing comma on every line does this too).
+        raise DataError(f"{where(path)}, line {file_line(path, 0)}: more fields than the {len(df.columns)} "
+                        "of the header (a trailing comma?)")
     require_columns(df, required, path)
     present = [c for c in df.columns if c in set(numeric) | set(integer)]
     check_numbers(df, present, [c for c in present if c in integer], path)
@@ -127,7 +132,9 @@ def check_numbers(df: pd.DataFrame, numeric, integer, file) -> None:
                 df[col] = values
         if bad is not None and bad.any():
             row = int(np.flatnonzero(bad)[0])
-            first_bad.append((row, col, f"{s.iloc[row]!r} is not a number"))
+            cell = s.iloc[row]
+            first_bad.append((row, col, f"{cell!r} is not a number" if isinstance(cell, str) else
+                              f"{cell} is not a number"))
     for col in integer:
         if col in {c for _, c, _ in first_bad}:
             continue
