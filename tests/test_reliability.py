@@ -132,7 +132,15 @@ def test_tt_ragged_row(tmp_path):
     lines = tt_lines()
     lines[4] = "4,0,1.4,2.0,0,99"
     path = write_tt(tmp_path, lines)
-    raises(DataError, lambda: load(path, "tt"), re.escape(f"file {path}, line 6:"), "Expected 5 fields")
+    raises(DataError, lambda: load(path, "tt"),
+           re.escape(f"file {path}, line 6: not a valid CSV table (Expected 5 fields, saw 6)"))
+
+
+def test_tt_trailing_comma(tmp_path):
+    """Rows wider than the header: pandas would take the first field as an index and shift every column."""
+    path = write(tmp_path / "clip.txt", TT_HEADER + "".join(line + ",\n" for line in tt_lines()))
+    raises(DataError, lambda: load(path, "tt"),
+           re.escape(f"file {path}, line 2: more fields than the 5 of the header"))
 
 
 def test_binary_file_renamed_csv(tmp_path):

@@ -64,10 +64,13 @@ def read_csv(path: Path, required, numeric=(), integer=()) -> pd.DataFrame:
     except pd.errors.EmptyDataError:
         raise DataError(f"{where(path)}: empty file") from None
     except pd.errors.ParserError as e:
-        # pandas says e.g. "Error tokenizing data. C error: Expected 5 fields in line 3, saw 6".
+        # pandas says e.g. "Error tokenizing data. C error: Expected 5 fields in line 3, saw 6": move the line
+        # to the front, where every error has it.
         detail = str(e).strip().removeprefix("Error tokenizing data. C error: ")
-        line = re.search(r"\bline (\d+)", detail)
-        at = f", line {line.group(1)}" if line else ""
+        line = re.search(r" in line (\d+)", detail)
+        at = ""
+        if line:
+            at, detail = f", line {line.group(1)}", detail.replace(line.group(0), "")
         raise DataError(f"{where(path)}{at}: not a valid CSV table ({detail})") from None
     except OSError as e:
         raise DataError(f"{where(path)}: cannot read ({e.strerror or e})") from None
