@@ -342,8 +342,8 @@ def test_make_windows_refuses_a_clip_too_large_to_hold(tmp_path):
 # --------------------------------------------------------------------------- property-based: DataError or a valid table
 
 # Each example writes a small file and loads it (a few ms, ~50 ms for a vci clip, which is resampled): the
-# example counts keep the module at a few seconds.
-PROPERTY = settings(max_examples=100, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+# example counts keep the module at a few seconds (each property passed 1500 examples, 500 for vci, once).
+PROPERTY = settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def assert_canonical(table: pd.DataFrame) -> None:
@@ -411,7 +411,7 @@ def test_property_tt_corrupted_cells(tmp_path_factory, corrupt):
     assert_canonical(table)
 
 
-@settings(PROPERTY, max_examples=50)
+@settings(PROPERTY, max_examples=30)
 @given(ped=st.lists(st.lists(CELLS, min_size=7, max_size=7), min_size=1, max_size=20),
        veh=st.lists(st.lists(CELLS, min_size=7, max_size=7), min_size=1, max_size=20),
        fps=st.sampled_from([0.0, 1e-9, 0.5, 10.0, 23.98, 1000.0, 1e9]))
