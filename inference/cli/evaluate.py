@@ -10,11 +10,15 @@ from inference.util.atomic import atomic_path
 
 def cmd_evaluate(args) -> None:
     from inference.evaluation.evaluate import format_table
-    from inference.evaluation.experiment import FitSettings, run_experiment
+    from osp_pyro.params import get_params
+    from inference.evaluation.experiment import FitSettings, ParamsSpec, run_experiment
     from inference.types import PredictConfig
     # before any work: a typo or an unwritable --out must not cost a long cv:K run
     out = check_writable(Path(args.out))
     method_options(args, args.method)
+    spec = ParamsSpec.parse(args.params)
+    if spec.source:
+        get_params(spec.source)                       # a bad parameter file is refused before the data loads
     _, _, table = load_table(args)
     windows = windows_of(table)
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat,

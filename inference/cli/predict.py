@@ -123,6 +123,7 @@ def cmd_predict(args) -> None:
         windows = make_windows(scene.table)
         params = get_params(args.params) if getattr(args, "params", None) else scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
+    params.check_dt(windows.dt, "the data")
     config = PredictConfig(n_samples=getattr(args, "samples", 100), seed=getattr(args, "seed", 0),
                            paper_compat=bool(getattr(args, "paper_compat", False)), options=options)
     predictor, cfg, needs_params = get_predictor(method, config)

@@ -72,6 +72,9 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         raise ValueError(f"--headroom needs one of the --method names, got {headroom_of!r}")
     if not spec.fitted_here and fit != FitSettings():
         raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
+    params_given = get_params(spec.source) if spec.source else None
+    if params_given is not None:
+        params_given.check_dt(windows.dt, "the data")
     notes = []
     all_windows = windows
     if every > 1:
@@ -105,7 +108,7 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
             config = tune("kalman-cv", windows, config)
             notes.append(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step "
                          f"(ML on the observed frames)")
-        params_used = get_params(spec.source) if spec.source else None
+        params_used = params_given
         df = evaluate(windows, methods, params_used, config, subsets=subsets, chunk_size=chunk_size,
                       progress=progress, per_window=per_window)
     result = ExperimentResult(df, fsum, notes=notes)
