@@ -20,7 +20,7 @@ State ``s_t = (x_t, v_t)``, time step ``dt`` (0.1 s in the OSP data)::
     x_t    = x_{t-1} + v_{t-1} dt                       (position integrates velocity)
     v_t    = v_{t-1} + w_t,        w_t ~ N(0, sigma_v^2) (sigma_v in m/s per step)
     xhat_t = x_t + e_t,            e_t ~ N(0, sigma_x^2) (only where mask[b, t])
-    x_1 ~ N(xhat_first, 100 sigma_x^2),   v_1 ~ N(0, 2.0^2)   (independent)
+    x_1 ~ N(xhat_first, 100 sigma_x^2),   v_1 ~ N(0, V0_SCALE^2)   (independent; osp_pyro.model.V0_SCALE = 2 m/s)
 
 ``xhat_first`` is the pedestrian's first *observed* position on that axis.  The prior
 sits on the state at frame index 0 even when that frame is masked (then the filtered
@@ -35,7 +35,7 @@ The anchored (velocity-only) model
 The importance sampler conditions on positions and works with finite-difference
 velocities ``y_t = (xhat_{t+1} - xhat_t) / dt``.  Since ``x_{t+1} - x_t = v_t dt``
 exactly, ``y_t = v_t + noise``, which we model as ``v_t = v_{t-1} + N(0, sigma_v^2)``,
-``y_t = v_t + N(0, r^2)``, ``v_1 ~ N(0, 2.0^2)``.  (The true differencing noise has
+``y_t = v_t + N(0, r^2)``, ``v_1 ~ N(0, V0_SCALE^2)``.  (The true differencing noise has
 variance ``2 sigma_x^2 / dt^2`` and lag-one correlation -1/2; treating it as white is
 the approximation this design makes.  See :func:`finite_difference_velocities`.)
 
@@ -71,6 +71,10 @@ from typing import Literal
 
 import torch
 from torch import Tensor
+
+from osp_pyro.model import V0_SCALE
+
+from inference.optim import maximise_1d
 
 __all__ = [
     "LinearGaussianModel",
@@ -168,7 +172,7 @@ def position_velocity_model(
     sigma_v: float | Tensor,
     dt: float = 0.1,
     prior_pos_var_factor: float = 100.0,
-    prior_vel_sd: float = 2.0,
+    prior_vel_sd: float = V0_SCALE,
 ) -> LinearGaussianModel:
     """OSP's pedestrian model with yielding off: state (x, v), observe x.
 
@@ -203,7 +207,7 @@ def position_velocity_model(
 def velocity_model(
     obs_sd: float | Tensor,
     sigma_v: float | Tensor,
-    prior_vel_sd: float = 2.0,
+    prior_vel_sd: float = V0_SCALE,
     prior_vel_mean: float = 0.0,
 ) -> LinearGaussianModel:
     """The anchored design: state v only, observe ``y_t = v_t + N(0, obs_sd^2)``.
@@ -278,7 +282,7 @@ class SigmaVFit:
 
     sigma_v: float
     log_likelihood: float  # total over pedestrians, at sigma_v
-    n_iter: int  # golden-section iterations (ml) or EM steps (em)
+    n_iter: int  # likelihood evaluations (ml) or EM steps (em)
     converged: bool
     method: str
     std_error: float  # from the observed information: sigma_v / sqrt(-d^2 L / d(log sigma_v)^2)
@@ -660,66 +664,11 @@ def sample_posterior(
 # Estimating sigma_v (Section III-C)
 # --------------------------------------------------------------------------------------
 
-_INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...: golden-section shrink factor
-_PHI = 1.0 + _INV_PHI  # 1.618...: bracket growth factor (keeps the middle point golden)
-
-
 def _last_observed(mask: Tensor) -> Tensor:
     """[B] index of each pedestrian's last observed frame, -1 if never observed."""
     T = mask.shape[1]
     last = T - 1 - mask.flip(1).to(torch.int8).argmax(dim=1)
     return torch.where(mask.any(dim=1), last, -1)
-
-
-def _maximise_log_scale(
-    f, u0: float, step: float, tol: float, max_iter: int, u_min: float, u_max: float
-) -> tuple[float, float, int, bool]:
-    """Maximise f(u) by bracketing then golden-section search.  Returns (u, f(u), iters, ok).
-
-    Bracketing walks uphill with steps growing by phi until f drops, giving
-    a < b < c (or reversed) with f(b) >= f(a), f(c) and b at the golden point of [a, c].
-    Each golden-section step keeps such a triple (still golden) and shrinks |c - a| by
-    exactly 1/phi, so after k steps a local maximum lies within phi^-k of the initial
-    bracket around b: convergence is guaranteed for any continuous f.  ``ok`` is False
-    if the maximum is at a search bound or max_iter ran out.
-    """
-    def clamp(u: float) -> float:
-        return min(max(u, u_min), u_max)
-
-    a, b = u0, clamp(u0 + step)
-    fa, fb = f(a), f(b)
-    if fb < fa:  # walk in the uphill direction
-        a, b, fa, fb = b, a, fb, fa
-    while True:
-        c = clamp(b + _PHI * (b - a))
-        fc = f(c)
-        if fc <= fb:
-            break
-        if c in (u_min, u_max):  # still rising at a bound: the maximum is on it
-            return c, fc, 0, False
-        a, b, fa, fb = b, c, fb, fc
-    if c == b:  # b sits on a bound and c could not move past it
-        return b, fb, 0, False
-
-    it = 0
-    while abs(c - a) > 2.0 * tol and it < max_iter:
-        it += 1
-        # Probe the larger of the two sub-intervals at its golden point.
-        if abs(c - b) > abs(b - a):
-            x = b + (1.0 - _INV_PHI) * (c - b)
-            fx = f(x)
-            if fx > fb:
-                a, b, fb = b, x, fx
-            else:
-                c = x
-        else:
-            x = b - (1.0 - _INV_PHI) * (b - a)
-            fx = f(x)
-            if fx > fb:
-                c, b, fb = b, x, fx
-            else:
-                a = x
-    return b, fb, it, abs(c - a) <= 2.0 * tol
 
 
 def _em_sigma_v_update(model: LinearGaussianModel, obs: Tensor, mask: Tensor) -> tuple[float, float]:
@@ -793,16 +742,16 @@ def fit_sigma_v(
     tol: float = 1e-6,
     max_iter: int = 500,
     prior_pos_var_factor: float = 100.0,
-    prior_vel_sd: float = 2.0,
+    prior_vel_sd: float = V0_SCALE,
     accelerate: bool = True,
 ) -> SigmaVFit:
     """Maximum-likelihood sigma_v of the position-velocity model, all pedestrians jointly.
 
     The objective is L(sigma_v) = sum_b log p(observed xhat_b | sigma_v, sigma_x).
 
-    method="ml": bracketed golden-section search over log sigma_v (one batched filter
-        pass per evaluation); stops when the bracket is narrower than 2 tol in
-        log sigma_v, i.e. sigma_v is known to relative precision ~tol.
+    method="ml": bracketing then Brent's method over log sigma_v (``optim.maximise_1d``,
+        one batched filter pass per evaluation); stops when the bracket is narrower
+        than ~2 tol in log sigma_v, i.e. sigma_v is known to relative precision ~tol.
     method="em": EM with the closed-form Q update (see _em_sigma_v_update).  Plain EM
         converges only linearly, and slowly here (rate ~0.95 for sigma_v = 0.03,
         sigma_x = 0.05: most of the information about v is hidden by the position
@@ -811,7 +760,7 @@ def fit_sigma_v(
         recorded log-likelihood is >= the previous one, and it stops when the
         estimated distance to the fixed point is below tol in log sigma_v.  It is here
         as an independent check on the ML search.
-    ``max_iter`` counts golden-section iterations (ml) or EM steps (em).
+    ``max_iter`` counts likelihood evaluations (ml) or EM steps (em).
 
     ``std_error`` is the observed-information standard error, from a central second
     difference of L in log sigma_v.
@@ -830,9 +779,8 @@ def fit_sigma_v(
             history.append((math.exp(u), val))
             return val
 
-        u, best, n_iter, converged = _maximise_log_scale(
-            f, math.log(init), step=0.5, tol=tol, max_iter=max_iter,
-            u_min=math.log(1e-8), u_max=math.log(1e3),
+        u, best, n_iter, converged = maximise_1d(
+            f, math.log(init), step=0.5, tol=tol, max_eval=max_iter, lo=math.log(1e-8), hi=math.log(1e3)
         )
         sigma_v = math.exp(u)
     elif method == "em":

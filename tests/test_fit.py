@@ -19,7 +19,9 @@ from scipy.optimize import lsq_linear, minimize
 
 from inference import kalman
 from inference.evaluation.crossval import evaluate_crossval, folds
-from inference.fit.block_descent import (REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, block_descent, box_qp, box_ridge_ls, estimate_candidates, fit, logistic_objective, logistic_ridge, make_tracks, smooth, solve_u)
+from inference.fit.block_descent import block_descent, fit, solve_u
+from inference.optim import box_qp, box_ridge_ls, logistic_objective, logistic_ridge
+from inference.tracks import REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, estimate_candidates, make_tracks, smooth
 from osp_pyro.data.table import finish
 from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams

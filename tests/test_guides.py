@@ -23,7 +23,7 @@ from pyro import poutine
 from pyro.infer import TraceEnum_ELBO
 from pyro.ops.stats import fit_generalized_pareto
 
-from inference.fit.block_descent import estimate_candidates, exclusions, make_tracks, smooth
+from inference.tracks import estimate_candidates, exclusions, make_tracks, smooth
 from inference.fit.svi import (discrete_marginals, fit_svi, kalman_velocity_posterior, pareto_k, predict_guide, prepare_data, random_walk_scale_tril, sample_discrete, step_data_from_windows, step_log_likelihood, svi_model)
 from inference.types import PredictConfig
 from inference.evaluation.methods import get_predictor

@@ -120,7 +120,7 @@ from osp_pyro.model import (V0_SCALE, attention_logits, continue_logits, default
 from osp_pyro.params import OSPParams
 
 from inference import kalman
-from inference.fit.block_descent import estimate_candidates, exclusions, make_tracks, smooth
+from inference.tracks import estimate_candidates, exclusions, make_tracks, smooth
 from inference.util.noise import NoiseBank, window_keys
 from inference.types import Prediction, PredictConfig
 from inference.util.threads import torch_threads
