@@ -9,14 +9,34 @@ velocity ``v``) and the vehicles at t-1, it returns
   with risk^i = -beta . z^i, so P(q = 0 | i) = sigmoid(risk^i);
 * ``influence``  f_u(x_perp^i), the fraction of v kept when yielding to i.
 
-Because the velocity does not depend on ``r`` when ``q = 1``, one step is a
+Over r in {vehicle 0, ..., vehicle V-1, "none"} (none last) these become the
+three tables of the Pyro model's sample sites (``attention_logits``,
+``continue_logits``, ``velocity_factors``, ``[..., V + 1]``), and with the
+anchored observation ``xhat_t ~ N(xhat_{t-1} + g v_{t-1} dt, sigma_x^2 I)`` the
+step's likelihood (the paper's eq. x_transition, attention and yield summed out)::
+
+    L_t = sum_{r, q} p(r_t, q_t | xhat_{t-1}, v_{t-1}) N(xhat_t; xhat_{t-1} + g(r, q) v_{t-1} dt, sigma_x^2 I)
+
+``step_log_joint`` gives its ``(V + 1) x 2`` terms (the discrete posterior of the
+step given v is their softmax) and ``step_log_likelihood`` their log-sum: the
+one L_t that the enumerated model, the SVI fit, the guide proposal's weights
+and the posterior marginals compute.
+
+Because the velocity does not depend on ``r`` when ``q = 1``, one step is also a
 mixture of V + 1 velocity factors: ``g = 1`` (continue, any vehicle, or no
 candidate) and ``g = f_u^i`` (yield to vehicle i). ``mixture`` returns that
 mixture's log weights and factors, ``[..., V + 1]`` with the continue
 component last; the transition is ``x_t = x_{t-1} + g v_{t-1} dt``.
 
 Shapes: ``x``, ``v`` [..., 2]; vehicles ``y``, ``y_v`` [..., V, 2]; ``mask``
-[..., V]; outputs [..., V] (``mixture``: [..., V + 1]).
+[..., V]; outputs [..., V] (``mixture`` and the tables: [..., V + 1]).
+
+Impossible categories get the finite logit ``-BIG_LOGIT`` (``BIG_LOGIT = 1e4``)
+instead of ``-inf``: a vehicle not in ``R_t``, the "none" category when ``R_t``
+is non-empty, and ``q_t = 0`` given ``r_t = none`` (continue is forced).
+``exp(-1e4)`` is exactly 0 in float32 and float64, so the probabilities are the
+paper's, while enumeration, ``log_softmax`` and their gradients stay finite (an
+all ``-inf`` row or ``0 * inf`` would give NaN).
 """
 from __future__ import annotations
 
@@ -24,6 +44,7 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+from torch.distributions import Normal
 from torch.nn.functional import logsigmoid
 
 from .functions import continue_logit, influence
@@ -31,6 +52,7 @@ from .geometry import candidates, risk_features, vehicle_frame
 from .params import OSPParams
 
 NEG_INF = float("-inf")
+BIG_LOGIT = 1e4          # stands in for +-inf in the tables' logits (module docstring)
 
 
 class Interaction(NamedTuple):
@@ -78,3 +100,61 @@ def mixture(inter: Interaction) -> tuple[Tensor, Tensor]:
     log_w = torch.cat([log_yield, log_cont], -1)
     factor = torch.cat([inter.influence, inter.influence.new_ones((*inter.influence.shape[:-1], 1))], -1)  # V may be 0
     return log_w, factor
+
+
+# --------------------------------------------------------------------------------------------------
+# The three tables of one step over r in {vehicle 0, ..., vehicle V-1, none}, and its likelihood
+# --------------------------------------------------------------------------------------------------
+def attention_logits(inter: Interaction) -> Tensor:
+    """Logits of ``r_t`` over V vehicles + "none": [..., V + 1].
+
+    ``log softmax_{R_t}(risk)`` on candidates, ``-BIG_LOGIT`` elsewhere; "none" (last) gets 0 when
+    ``R_t`` is empty (so all mass is there) and ``-BIG_LOGIT`` otherwise.
+    """
+    log_att = inter.log_attention.clamp_min(-BIG_LOGIT)                        # [..., V]
+    none = torch.where(inter.any_candidate, -BIG_LOGIT, 0.0).to(log_att.dtype)  # [...]
+    return torch.cat([log_att, none.unsqueeze(-1)], -1)
+
+
+def continue_logits(inter: Interaction) -> Tensor:
+    """``logit P(q_t = 1 | r_t)`` = ``beta . z^{r}`` for each vehicle, ``+BIG_LOGIT`` for "none": [..., V + 1]."""
+    logit = inter.log_continue - inter.log_yield                               # = beta . z (logsigmoid identity)
+    return torch.cat([logit, logit.new_full((*logit.shape[:-1], 1), BIG_LOGIT)], -1)   # (V may be 0)
+
+
+def velocity_factors(inter: Interaction) -> Tensor:
+    """``f_u(x_perp^{r})`` when yielding to each vehicle, 1 for "none": [..., V + 1]."""
+    f = inter.influence
+    return torch.cat([f, f.new_ones((*f.shape[:-1], 1))], -1)
+
+
+def step_mean(x_prev: Tensor, g: Tensor, v: Tensor, dt: float) -> Tensor:
+    """``x_{t-1} + g v_{t-1} dt`` (eq. x_transition): x_prev, v [..., 2], g [...] -> [..., 2]."""
+    return x_prev + g.unsqueeze(-1) * v * dt
+
+
+def step_log_joint(x_prev: Tensor, x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, mask: Tensor, params: OSPParams,
+                   u: Tensor | None = None, beta: Tensor | None = None) -> Tensor:
+    """``log p(r_t = i, q_t = j | xhat_{t-1}, v_{t-1}) + log N(xhat_t; xhat_{t-1} + g(i, j) v_{t-1} dt, sigma_x^2 I)``.
+
+    ``x_prev`` = xhat_{t-1}, ``x`` = xhat_t, ``v`` = v_{t-1} [..., 2]; vehicles at t-1 ``y``, ``y_v`` [..., V, 2],
+    ``mask`` [..., V]. Returns [..., V + 1, 2]: i = V is "none", j = 0 yield / 1 continue (the values of the
+    model's ``q_t``). ``u``/``beta`` tensors override ``params``.
+    """
+    inter = interaction(x_prev, v, y, y_v, mask, params, u=u, beta=beta)
+    cont = continue_logits(inter)                                              # [..., V+1]
+    log_q = torch.stack([logsigmoid(-cont), logsigmoid(cont)], -1)             # [..., V+1, 2]
+    g = torch.stack([velocity_factors(inter), torch.ones_like(cont)], -1)      # [..., V+1, 2]
+    mean = step_mean(x_prev[..., None, None, :], g, v[..., None, None, :], params.dt)   # [..., V+1, 2, 2]
+    log_obs = Normal(mean, params.sigma_x).log_prob(x[..., None, None, :]).sum(-1)      # [..., V+1, 2]
+    return attention_logits(inter).unsqueeze(-1) + log_q + log_obs
+
+
+def step_log_likelihood(x_prev: Tensor, x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, mask: Tensor,
+                        params: OSPParams, u: Tensor | None = None, beta: Tensor | None = None) -> Tensor:
+    """``log L_t = log sum_{r,q} p(r_t, q_t | xhat_{t-1}, v_{t-1}) N(xhat_t; xhat_{t-1} + g(r,q) v_{t-1} dt, sigma_x^2 I)``.
+
+    The anchored observation's likelihood of one step with attention and yield summed out (eq. x_transition);
+    arguments as ``step_log_joint``; returns [...].
+    """
+    return torch.logsumexp(step_log_joint(x_prev, x, v, y, y_v, mask, params, u, beta), (-2, -1))

@@ -108,15 +108,15 @@ from torch import Tensor
 from torch.distributions.utils import broadcast_all
 
 from .geometry import vehicle_velocities
-from .interaction import Interaction, interaction
+from .interaction import attention_logits, continue_logits, interaction, step_mean, velocity_factors
 from .params import OSPParams
 
-BIG_LOGIT = 1e4          # stands in for +-inf in logits (see module docstring)
 V0_SCALE = 2.0           # m/s, sd of the broad prior on the first desired velocity
 GLOBALS = ("u", "beta", "sigma_v")
+ENUM = {"enumerate": "parallel"}
 
-__all__ = ["BIG_LOGIT", "GLOBALS", "Paths", "TruncatedNormal", "attention_logits", "continue_logits",
-           "default_priors", "osp_model", "sample_paths", "transition", "velocity_data", "velocity_factors"]
+__all__ = ["GLOBALS", "Paths", "V0_SCALE", "TruncatedNormal", "default_priors", "osp_model", "osp_steps_model",
+           "random_walk_covariance", "sample_globals", "sample_paths", "transition", "velocity_data"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -190,47 +190,48 @@ def default_priors(params: OSPParams, dtype=torch.float64) -> dict[str, dist.Dis
     }
 
 
-# --------------------------------------------------------------------------------------------------
-# The three categorical tables of one step, over r in {vehicle 0, ..., vehicle V-1, none}
-# --------------------------------------------------------------------------------------------------
-def attention_logits(inter: Interaction) -> Tensor:
-    """Logits of ``r_t`` over V vehicles + "none": [..., V + 1].
+def sample_globals(params: OSPParams, dtype, sample_params: Iterable[str] = (),
+                   priors: Mapping[str, dist.Distribution] | None = None, **fixed) -> dict[str, Tensor]:
+    """The globals ``u``, ``beta``, ``sigma_v``: sample sites (outside all plates, shared by every pedestrian and
+    sample) for those in ``sample_params``, else the ``fixed`` value (``u=``, ``beta=``, ``sigma_v=``) or the
+    one of ``params``."""
+    sample_params = tuple(sample_params)
+    unknown = set(sample_params) - set(GLOBALS)
+    if unknown:
+        raise ValueError(f"sample_params must be among {GLOBALS}, got {sorted(unknown)}")
+    prior = {**default_priors(params, dtype), **(priors or {})}
+    defaults = {"u": params.u, "beta": params.beta, "sigma_v": params.sigma_v}
+    value = {}
+    for name in GLOBALS:
+        if name in sample_params:
+            value[name] = pyro.sample(name, prior[name])
+        else:
+            given = defaults[name] if fixed.get(name) is None else fixed[name]
+            value[name] = torch.as_tensor(given, dtype=dtype)
+    return value
 
-    ``log softmax_{R_t}(risk)`` on candidates, ``-BIG_LOGIT`` elsewhere; "none" (last) gets 0 when
-    ``R_t`` is empty (so all mass is there) and ``-BIG_LOGIT`` otherwise.
-    """
-    log_att = inter.log_attention.clamp_min(-BIG_LOGIT)                        # [..., V]
-    none = torch.where(inter.any_candidate, -BIG_LOGIT, 0.0).to(log_att.dtype)  # [...]
-    return torch.cat([log_att, none.unsqueeze(-1)], -1)
 
-
-def continue_logits(inter: Interaction) -> Tensor:
-    """``logit P(q_t = 1 | r_t)`` = ``beta . z^{r}`` for each vehicle, ``+BIG_LOGIT`` for "none": [..., V + 1]."""
-    logit = inter.log_continue - inter.log_yield                               # = beta . z (logsigmoid identity)
-    return torch.cat([logit, logit.new_full((*logit.shape[:-1], 1), BIG_LOGIT)], -1)   # (V may be 0)
-
-
-def velocity_factors(inter: Interaction) -> Tensor:
-    """``f_u(x_perp^{r})`` when yielding to each vehicle, 1 for "none": [..., V + 1]."""
-    f = inter.influence
-    return torch.cat([f, f.new_ones((*f.shape[:-1], 1))], -1)
+def random_walk_covariance(T: int, sigma_v: float, dtype=torch.float64) -> Tensor:
+    """Prior covariance of v_0 .. v_{T-1} per axis: ``V0_SCALE^2 + sigma_v^2 min(i, j)`` [T, T]."""
+    i = torch.arange(T, dtype=dtype)
+    return V0_SCALE**2 + sigma_v**2 * torch.minimum(i[:, None], i[None, :])
 
 
 # --------------------------------------------------------------------------------------------------
 # One transition, written once
 # --------------------------------------------------------------------------------------------------
 class StepContext(NamedTuple):
-    """Everything a step needs besides the state: data of the (sub)sampled batch and the globals."""
-    observed: Tensor          # [b, T_obs, 2]  xhat (the anchors of observed steps)
-    y: Tensor                 # [b, V, >= T, 2] vehicle positions
-    y_v: Tensor               # [b, V, >= T, 2] vehicle velocities (geometry.vehicle_velocities)
-    vehicle_mask: Tensor      # [b, V] bool
-    obs_mask: Tensor | None   # [b, T_obs] bool, or None (all observed)
+    """Per-step data, time-major (index k is step t = k + 1, frame k -> k + 1), and the globals."""
+    y: Tensor                 # [S, b, V, 2] vehicle positions at the step's first frame
+    y_v: Tensor               # [S, b, V, 2] vehicle velocities (geometry.vehicle_velocities)
+    vehicle_mask: Tensor      # [S, b, V] bool
+    target: Tensor            # [S_obs, b, 2] xhat_t, the observation of each observed step
+    step_mask: Tensor | None  # [S_obs, b] bool (observation factors kept), or None (all)
     params: OSPParams
     u: Tensor                 # [n_u]
     beta: Tensor              # [1 + n_b^2]
     sigma_v: Tensor           # []
-    n_obs: int                # T_obs
+    n_obs: int                # T_obs: steps t < T_obs are observed
     n_total: int              # T = T_obs + n_free
 
 
@@ -240,7 +241,12 @@ def _batch_dims() -> int:
     return max(dims, default=0)
 
 
-def transition(ctx: StepContext, t: int, state: dict[str, Tensor]) -> None:
+def _site(name: str, t: int | slice) -> str:
+    """``r_3`` for step 3 of the sequential model; ``r`` for all steps at once (time as a plate)."""
+    return name if isinstance(t, slice) else f"{name}_{t}"
+
+
+def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> None:
     """Frame t-1 -> t for every pedestrian (and sample): sample ``r_t``, ``q_t``, observe or move, then ``v_t``.
 
     ``r_t ~ Categorical(softmax_{R_t} risk)`` (all mass on "none" = V if R_t is empty);
@@ -249,30 +255,29 @@ def transition(ctx: StepContext, t: int, state: dict[str, Tensor]) -> None:
     ``xhat_t ~ N(mean, sigma_x^2 I)`` on observed steps or ``x_t = mean`` on free ones;
     ``v_t ~ N(v_{t-1}, sigma_v^2 I)``.
 
-    ``state = {"x": x_{t-1}, "v": v_{t-1}}``, both ``[*, b, 2]``, is updated in place to
-    ``x_t``, ``v_t``. Shapes below are for plain sampling; under enumeration ``r``
-    has shape ``[V+1, 1.., 1]`` and ``q`` ``[2, 1.., 1]`` to the left of the batch dims,
-    and everything downstream of them broadcasts accordingly.
+    ``t`` is a step (``osp_model``: ``state = {"x": x_{t-1}, "v": v_{t-1}}``, both ``[*, b, 2]``, updated in
+    place to ``x_t``, ``v_t``) or a ``slice`` of observed steps inside a time plate (``osp_steps_model``:
+    ``state`` holds every step's anchor and velocity, ``[*, L, b, 2]``; the velocities are a whole path
+    drawn beforehand, so no ``v_t`` site). Shapes below are for plain sampling; under enumeration ``r``
+    has shape ``[V+1, 1.., 1]`` and ``q`` ``[2, 1.., 1]`` to the left of the batch dims, and everything
+    downstream of them broadcasts accordingly.
     """
     p = ctx.params
+    k = slice(t.start - 1, t.stop - 1) if isinstance(t, slice) else t - 1   # the steps' first frames
     x, v = state["x"], state["v"]                                    # [*, b, 2]
-    inter = interaction(x, v, ctx.y[:, :, t - 1], ctx.y_v[:, :, t - 1], ctx.vehicle_mask, p,
-                        u=ctx.u, beta=ctx.beta)                      # fields [*, b, V]
+    inter = interaction(x, v, ctx.y[k], ctx.y_v[k], ctx.vehicle_mask[k], p, u=ctx.u, beta=ctx.beta)  # [*, b, V]
 
-    r = pyro.sample(f"r_{t}", dist.Categorical(logits=attention_logits(inter)),
-                    infer={"enumerate": "parallel"})                 # [*, b] in 0..V (V = none)
-    q = pyro.sample(f"q_{t}", dist.Bernoulli(logits=Vindex(continue_logits(inter))[..., r]),
-                    infer={"enumerate": "parallel"})                 # [*, b], 1 = continue
+    r = pyro.sample(_site("r", t), dist.Categorical(logits=attention_logits(inter)), infer=ENUM)   # [*, b], V = none
+    q = pyro.sample(_site("q", t), dist.Bernoulli(logits=Vindex(continue_logits(inter))[..., r]),
+                    infer=ENUM)                                      # [*, b], 1 = continue
     g = torch.where(q > 0.5, 1.0, Vindex(velocity_factors(inter))[..., r])   # [*, b]
-    mean = x + g.unsqueeze(-1) * v * p.dt                            # [*, b, 2]
+    mean = step_mean(x, g, v, p.dt)                                  # [*, b, 2]
 
-    if t < ctx.n_obs:
+    if isinstance(t, slice) or t < ctx.n_obs:
         # Anchored observation: xhat_t ~ N(xhat_{t-1} + g v dt, sigma_x^2 I); the next anchor is xhat_t.
-        obs = ctx.observed[:, t]                                     # [b, 2]
-        step_mask = True if ctx.obs_mask is None else ctx.obs_mask[:, t] & ctx.obs_mask[:, t - 1]  # [b]
-        with poutine.mask(mask=step_mask):
-            pyro.sample(f"xhat_{t}", dist.Normal(mean, p.sigma_x).to_event(1), obs=obs)
-        state["x"] = obs
+        with poutine.mask(mask=True if ctx.step_mask is None else ctx.step_mask[k]):
+            pyro.sample(_site("xhat", t), dist.Normal(mean, p.sigma_x).to_event(1), obs=ctx.target[k])
+        state["x"] = ctx.target[k]
     else:
         if r.dim() > _batch_dims():
             raise NotImplementedError(
@@ -280,12 +285,12 @@ def transition(ctx: StepContext, t: int, state: dict[str, Tensor]) -> None:
                 "history, so enumeration is exact over observed steps only; sample free steps instead")
         state["x"] = pyro.deterministic(f"x_{t}", mean, event_dim=1)
 
-    if t < ctx.n_total - 1:                                          # v_{T-1} would never be used
+    if not isinstance(t, slice) and t < ctx.n_total - 1:            # v_{T-1} would never be used
         state["v"] = pyro.sample(f"v_{t}", dist.Normal(v, ctx.sigma_v).to_event(1))
 
 
 # --------------------------------------------------------------------------------------------------
-# The model
+# The model, sequential: one transition per step under pyro.markov
 # --------------------------------------------------------------------------------------------------
 def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams, *,
               n_free: int = 0, x0: Tensor | None = None, mask: Tensor | None = None,
@@ -327,22 +332,7 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
     if vehicles.dim() != 4 or vehicles.shape[0] != B or vehicles.shape[2] < n_total:
         raise ValueError(f"vehicles must be [B={B}, V, T >= {n_total}, 2], got {tuple(vehicles.shape)}")
     dtype = observed.dtype
-    sample_params = tuple(sample_params)
-    unknown = set(sample_params) - set(GLOBALS)
-    if unknown:
-        raise ValueError(f"sample_params must be among {GLOBALS}, got {sorted(unknown)}")
-
-    # Globals: sampled (outside all plates, shared by every pedestrian and sample) or fixed.
-    prior = {**default_priors(params, dtype), **(priors or {})}
-    fixed = {"u": u, "beta": beta, "sigma_v": sigma_v}
-    defaults = {"u": params.u, "beta": params.beta, "sigma_v": params.sigma_v}
-    value = {}
-    for name in GLOBALS:
-        if name in sample_params:
-            value[name] = pyro.sample(name, prior[name])
-        else:
-            given = defaults[name] if fixed[name] is None else fixed[name]
-            value[name] = torch.as_tensor(given, dtype=dtype)
+    value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
 
     vehicles = vehicles[:, :, :n_total].to(dtype)
     samples = pyro.plate("samples", num_samples, dim=-2) if num_samples else contextlib.nullcontext()
@@ -351,21 +341,88 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
         if subsample_size is not None or subsample is not None:       # index the data of the mini-batch
             observed, vehicles, vehicle_mask = observed[idx], vehicles[idx], vehicle_mask[idx]
             mask = None if mask is None else mask[idx]
-        obs_mask = None
+        b = len(observed)
+        step_mask = None
         if mask is not None:
-            obs_mask = mask.bool().reshape(len(observed), -1).expand(len(observed), n_obs)  # [b, T_obs]
-        ctx = StepContext(observed, vehicles, vehicle_velocities(vehicles, params.dt), vehicle_mask.bool(),
-                          obs_mask, params, value["u"], value["beta"], value["sigma_v"], n_obs, n_total)
+            obs_mask = mask.bool().reshape(b, -1).expand(b, n_obs)                         # [b, T_obs]
+            step_mask = (obs_mask[:, 1:] & obs_mask[:, :-1]).T                             # [T_obs-1, b]
+        frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
+        ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
+                          vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
+                          observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
+                          value["sigma_v"], n_obs, n_total)
 
         state = {"x": observed[:, 0],                                                     # [b, 2]
                  "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
-                                  .expand([len(observed), 2]).to_event(1))}                # [*, b, 2]
+                                  .expand([b, 2]).to_event(1))}                            # [*, b, 2]
         free = []
         for t in pyro.markov(range(1, n_total)):
             transition(ctx, t, state)
             if t >= n_obs:
                 free.append(state["x"])
     return torch.stack(torch.broadcast_tensors(*free), -2) if free else None
+
+
+# --------------------------------------------------------------------------------------------------
+# The same transition with time as a plate: observed steps only, exact given v
+# --------------------------------------------------------------------------------------------------
+def _steps_layout(v: Tensor) -> Tensor:
+    """[..., b, L, 2] -> [..., L, b, 2] (a singleton left of ``b`` -- the steps dim of a site outside the
+    steps plate, under vectorised particles -- is dropped)."""
+    if v.dim() > 3 and v.shape[-4] == 1:
+        v = v.squeeze(-4)
+    return v.transpose(-3, -2)
+
+
+def osp_steps_model(anchor: Tensor, observed: Tensor, vehicles: Tensor, vehicle_vel: Tensor,
+                    vehicle_mask: Tensor, params: OSPParams, *, step_mask: Tensor | None = None,
+                    v: Tensor | None = None, v_mode: str = "data", sample_params: Iterable[str] = (),
+                    subsample: Tensor | None = None, u: Tensor | None = None, beta: Tensor | None = None,
+                    sigma_v: Tensor | float | None = None, priors: Mapping[str, dist.Distribution] | None = None,
+                    prior_scale_tril: Tensor | None = None) -> None:
+    """OSP's observed steps with time as a plate: ``transition`` once, for ``t = slice(1, L + 1)``.
+
+    Because every observed step is anchored at ``xhat_{t-1}``, the discrete sites of different steps are
+    independent given v, so the steps need no ``pyro.markov`` order: N rows of L steps (segments of tracks or
+    windows), time-major: ``anchor`` xhat_{t-1} and ``observed`` xhat_t [L, N, 2], vehicles at t-1 and their
+    velocities [L, N, V, 2], ``vehicle_mask`` [L, N, V], ``step_mask`` [L, N] (padding steps False).
+
+    ``v_mode``: ``"data"`` (v fixed at ``v`` [L, N, 2]), ``"increments"`` (latent: sites ``v0`` [b, 2] ~
+    N(0, V0_SCALE^2 I) and ``dv`` [b, L-1, 2] ~ N(0, sigma_v^2 I), v = v0 + cumsum dv), ``"joint"`` (latent: one
+    site ``v`` [b, 2, L + 1] with the random-walk prior as a per-axis MultivariateNormal; the last velocity is
+    that of the first free step). Sites: the globals as in ``osp_model``; ``r`` [L, b], ``q`` [L, b], ``xhat``
+    [L, b, 2] observed, in ``plate("segments", dim=-1)`` x ``plate("steps", dim=-2)``;
+    ``TraceEnum_ELBO(max_plate_nesting=2)``.
+    """
+    dtype = anchor.dtype
+    value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
+    L, N = anchor.shape[:2]
+    with pyro.plate("segments", N, dim=-1, subsample=subsample) as idx:
+        if subsample is not None:
+            anchor, observed, vehicles, vehicle_vel, vehicle_mask = (
+                a[:, idx] for a in (anchor, observed, vehicles, vehicle_vel, vehicle_mask))
+            step_mask = None if step_mask is None else step_mask[:, idx]
+            v = None if v is None else v[:, idx]
+        b = anchor.shape[1]
+        if v_mode == "data":
+            pass
+        elif v_mode == "increments":
+            v0 = pyro.sample("v0", dist.Normal(anchor.new_zeros(()), V0_SCALE).expand([b, 2]).to_event(1))
+            dv = pyro.sample("dv", dist.Normal(anchor.new_zeros(()), value["sigma_v"]).expand([b, L - 1, 2])
+                             .to_event(2))
+            v = _steps_layout(torch.cat([v0.unsqueeze(-2), v0.unsqueeze(-2) + dv.cumsum(-2)], -2))
+        elif v_mode == "joint":
+            tril = prior_scale_tril if prior_scale_tril is not None else torch.linalg.cholesky(
+                random_walk_covariance(L + 1, float(value["sigma_v"]), dtype))
+            vj = pyro.sample("v", dist.MultivariateNormal(anchor.new_zeros(L + 1), scale_tril=tril)
+                             .expand([b, 2]).to_event(1))                                 # [*, b, 2, L + 1]
+            v = _steps_layout(vj.transpose(-1, -2)[..., :L, :])
+        else:
+            raise ValueError(f"v_mode must be 'data', 'increments' or 'joint', got {v_mode!r}")
+        ctx = StepContext(vehicles, vehicle_vel, vehicle_mask, observed, step_mask, params, value["u"],
+                          value["beta"], value["sigma_v"], L + 1, L + 1)
+        with pyro.plate("steps", L, dim=-2):
+            transition(ctx, slice(1, L + 1), {"x": anchor, "v": v})
 
 
 # --------------------------------------------------------------------------------------------------

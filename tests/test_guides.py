@@ -1,11 +1,13 @@
-"""inference.guides: exact discrete posteriors, infer_discrete, the time-vectorised SVI model, SVI recovery, osp-guide.
+"""inference.posterior and inference.fit.svi: exact discrete posteriors, infer_discrete, the time-plated model, SVI
+recovery, osp-guide.
 
-1. ``discrete_marginals`` (TraceEnum_ELBO.compute_marginals on osp_model) == brute-force enumeration of every
-   (r, q) path, each path's joint density from an ordinary trace of osp_model (T = 5, 2-3 vehicles, candidates
-   present and the posteriors non-trivial: both asserted);
+1. ``decision_marginals`` given v (the softmax of ``step_log_joint``) == ``TraceEnum_ELBO.compute_marginals`` on
+   osp_model == brute-force enumeration of every (r, q) path, each path's joint density from an ordinary trace
+   of osp_model (T = 5, 2-3 vehicles, candidates present and the posteriors non-trivial: both asserted);
 2. ``sample_discrete`` (infer_discrete): temperature 1 frequencies match those marginals (binomial tolerance);
    temperature 0 is the brute-force argmax path;
-3. the time-vectorised model used by SVI == osp_model's enumerated likelihood (and ``step_log_likelihood``);
+3. the time-plated model (``osp_steps_model``) == osp_model's enumerated likelihood == the sum of
+   ``step_log_likelihood``;
 4. the SVI data are the block descent's (same pedestrians, sigma_v, smoothed v); SVI-MAP on simulated scenes
    recovers the truth, better with more data, u inside [-1, 1]; svi-normal quantiles;
 5. the vectorised Pareto-k equals pyro's psis recipe; ``osp-guide`` honours the predictor interface.
@@ -23,14 +25,17 @@ from pyro import poutine
 from pyro.infer import TraceEnum_ELBO
 from pyro.ops.stats import fit_generalized_pareto
 
-from inference.tracks import estimate_candidates, exclusions, make_tracks, smooth
-from inference.fit.svi import (discrete_marginals, fit_svi, kalman_velocity_posterior, pareto_k, predict_guide, prepare_data, random_walk_scale_tril, sample_discrete, step_data_from_windows, step_log_likelihood, svi_model)
-from inference.types import PredictConfig
 from inference.evaluation.methods import get_predictor
+from inference.fit.svi import fit_svi
+from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior, sample_discrete
+from inference.posterior.guide_proposal import pareto_k, predict_guide
+from inference.steps import prepare_data, step_data_from_windows, steps_model
+from inference.tracks import estimate_candidates, exclusions, make_tracks, smooth
+from inference.types import PredictConfig
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_velocities
-from osp_pyro.interaction import interaction
-from osp_pyro.model import osp_model, sample_paths, velocity_data
+from osp_pyro.interaction import interaction, step_log_likelihood
+from osp_pyro.model import osp_model, random_walk_covariance, sample_paths, velocity_data
 from osp_pyro.simulate import SIMULATION_PARAMS, simulate_scene
 
 F64 = torch.float64
@@ -103,11 +108,22 @@ def test_the_test_scene_has_candidates_and_uncertain_posteriors(exact):
 
 
 def test_exact_marginals_match_brute_force(exact):
-    m = discrete_marginals(exact["data"], PARAMS, exact["v"])
-    assert m.r.shape == (4, 4, exact["V"] + 1) and m.q0.shape == (4, 4)
-    torch.testing.assert_close(m.r, exact["r"], atol=1e-10, rtol=0)
-    torch.testing.assert_close(m.q0, exact["q0"], atol=1e-10, rtol=0)
-    torch.testing.assert_close(m.r.sum(-1), torch.ones(4, 4, dtype=F64))
+    xhat, veh, vmask = exact["data"]
+    T = xhat.shape[1]
+    present = vmask[..., None].expand(-1, -1, T)
+    m = decision_marginals(xhat, veh, vehicle_velocities(veh, DT), present, PARAMS, v=exact["v"])
+    V = exact["V"]
+    assert m.p_attention.shape == (4, 4, V) and m.p_none.shape == m.p_yield.shape == (4, 4)
+    torch.testing.assert_close(m.p_attention, exact["r"][..., :V], atol=1e-10, rtol=0)
+    torch.testing.assert_close(m.p_none, exact["r"][..., V], atol=1e-10, rtol=0)
+    torch.testing.assert_close(m.p_yield, exact["q0"], atol=1e-10, rtol=0)
+    torch.testing.assert_close(m.p_attention.sum(-1) + m.p_none, torch.ones(4, 4, dtype=F64))
+    torch.testing.assert_close(m.ess, torch.ones(4, dtype=F64))
+    # Pyro's own enumeration on osp_model (compute_marginals) gives the same posterior
+    model = poutine.condition(osp_model, data=velocity_data(exact["v"][:, :T - 1]))
+    marg = TraceEnum_ELBO(max_plate_nesting=1).compute_marginals(model, lambda *a: None, xhat, veh, vmask, PARAMS)
+    r = torch.stack([marg[f"r_{t}"].probs for t in range(1, T)], 1)
+    torch.testing.assert_close(r, exact["r"], atol=1e-10, rtol=0)
 
 
 def test_infer_discrete_samples_match_marginals(exact):
@@ -141,26 +157,25 @@ def log_prior_v(v, params):
     return normal(v[:, 0], 0.0, 2.0) + normal(v[:, 1:], v[:, :-1], params.sigma_v).sum(-1)
 
 
-def test_time_vectorised_model_equals_osp_model():
+def test_time_plated_model_equals_osp_model():
     xhat, veh, vmask, v = crossing_scene(3, 6, seed=2)
     T = xhat.shape[1]
     ref = -TraceEnum_ELBO(max_plate_nesting=1).loss(poutine.condition(osp_model, data=velocity_data(v[:, :T - 1])),
                                                     lambda *a, **k: None, xhat, veh, vmask, PARAMS)
     ref_lik = ref - float(log_prior_v(v[:, :T - 1], PARAMS).sum())
     sd = step_data_from_windows(xhat, veh, vmask, PARAMS, v)
-    ours = -TraceEnum_ELBO(max_plate_nesting=2).loss(lambda: svi_model(sd, PARAMS, sample_params=()), lambda: None)
+    ours = -TraceEnum_ELBO(max_plate_nesting=2).loss(lambda: steps_model(sd, PARAMS), lambda: None)
     assert ours == pytest.approx(ref_lik, rel=1e-12, abs=1e-9)
-    assert float(step_log_likelihood(sd, sd.v, PARAMS).sum()) == pytest.approx(ref_lik, rel=1e-12, abs=1e-9)
+    ll = step_log_likelihood(sd.anchor, sd.obs, sd.v, sd.veh_pos, sd.veh_vel, sd.veh_mask, PARAMS)      # [T-1, B]
+    assert float(ll.sum()) == pytest.approx(ref_lik, rel=1e-12, abs=1e-9)
     # the "joint" latent-v form: one site v [B, 2, T] with the random-walk prior (one more velocity than osp_model)
     vj = torch.cat([v[:, :T - 1], v[:, T - 2:T - 1] + 0.01], 1).transpose(1, 2)                   # [B, 2, T]
     joint = -TraceEnum_ELBO(max_plate_nesting=2).loss(
-        poutine.condition(lambda: svi_model(sd, PARAMS, sample_params=(), v_mode="joint"), data={"v": vj}),
-        lambda: None)
+        poutine.condition(lambda: steps_model(sd, PARAMS, v_mode="joint"), data={"v": vj}), lambda: None)
     extra = float(log_prior_v(vj.transpose(1, 2), PARAMS).sum())
     assert joint == pytest.approx(ref_lik + extra, rel=1e-12, abs=1e-9)
-    L = random_walk_scale_tril(T, PARAMS.sigma_v)
-    assert torch.allclose(L @ L.T, 4.0 + PARAMS.sigma_v**2 * torch.minimum(*torch.meshgrid(
-        torch.arange(T, dtype=F64), torch.arange(T, dtype=F64), indexing="ij")))
+    assert torch.allclose(random_walk_covariance(T, PARAMS.sigma_v), 4.0 + PARAMS.sigma_v**2 * torch.minimum(
+        *torch.meshgrid(torch.arange(T, dtype=F64), torch.arange(T, dtype=F64), indexing="ij")))
 
 
 # ---------------------------------------------------------------------------------------------------- SVI

@@ -297,36 +297,41 @@ def test_calibration_figure_data():
 
 
 # ----------------------------------------------------------------------------------------------
-# inference.plot_cmd
+# inference.posterior.discrete.decision_marginals and inference.cli.plot
 # ----------------------------------------------------------------------------------------------
 
 def test_decision_marginals_given_v_match_enumeration(tt_dut):
-    """With v fixed, the importance-sampling estimator reduces to the exact discrete posterior given v,
-    which ``inference.guides.discrete_marginals`` computes by enumeration on ``osp_model``."""
+    """With v fixed, the importance-sampling estimator reduces to the exact discrete posterior given v, which
+    ``TraceEnum_ELBO.compute_marginals`` computes by enumeration on ``osp_model``."""
+    from pyro import poutine
+    from pyro.infer import TraceEnum_ELBO
     from osp_pyro.data import load, make_windows
     from osp_pyro.geometry import vehicle_velocities
-    from inference.fit.svi import discrete_marginals, kalman_velocity_posterior
-    from inference.cli.plot import decision_marginals
+    from osp_pyro.model import osp_model, velocity_data
+    from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior
 
     w = make_windows(load(tt_dut / "intersection_05.txt", "tt"))
     w = w.select(torch.arange(0, len(w), 60))
     p = get_params("anderson2020-ind")
     veh, vm = w.vehicle_tracks()
     veh = veh[:, :, :w.n_obs].double()
+    obs = w.observed.double()
     v = kalman_velocity_posterior(w.observed, p)[0]
-    m = discrete_marginals((w.observed, veh, vm), p, v=v)
-    d = decision_marginals(w.observed, veh, vehicle_velocities(veh, p.dt), vm[..., None].expand(-1, -1, w.n_obs), p,
-                           v=v)
-    assert float(m.q0.max()) > 0.5                               # some step does yield
-    np.testing.assert_allclose(d["p_attention"], m.r[..., :-1].numpy(), atol=1e-10)
-    np.testing.assert_allclose(d["p_none"], m.r[..., -1].numpy(), atol=1e-10)
-    np.testing.assert_allclose(d["p_yield"], m.q0.numpy(), atol=1e-10)
+    model = poutine.condition(osp_model, data=velocity_data(v[:, :w.n_obs - 1]))
+    marg = TraceEnum_ELBO(max_plate_nesting=1).compute_marginals(model, lambda *a: None, obs, veh, vm, p)
+    r = torch.stack([marg[f"r_{t}"].probs for t in range(1, w.n_obs)], 1)                     # [B, T-1, V+1]
+    q0 = torch.stack([1 - marg[f"q_{t}"].probs for t in range(1, w.n_obs)], 1)
+    present = vm[..., None].expand(-1, -1, w.n_obs)
+    d = decision_marginals(w.observed, veh, vehicle_velocities(veh, p.dt), present, p, v=v)
+    assert float(q0.max()) > 0.5                                  # some step does yield
+    torch.testing.assert_close(d.p_attention, r[..., :-1], atol=1e-10, rtol=0)
+    torch.testing.assert_close(d.p_none, r[..., -1], atol=1e-10, rtol=0)
+    torch.testing.assert_close(d.p_yield, q0, atol=1e-10, rtol=0)
     # integrated over v by importance sampling: still probabilities
-    d = decision_marginals(w.observed, veh, vehicle_velocities(veh, p.dt), vm[..., None].expand(-1, -1, w.n_obs), p,
-                           n_samples=200)
-    np.testing.assert_allclose(d["p_attention"].sum(-1) + d["p_none"], 1.0, atol=1e-9)
-    assert np.all(d["p_yield"] <= d["p_attention"].sum(-1) + 1e-12)
-    assert np.all((d["ess"] >= 1) & (d["ess"] <= 200))
+    d = decision_marginals(w.observed, veh, vehicle_velocities(veh, p.dt), present, p, n_samples=200)
+    torch.testing.assert_close(d.p_attention.sum(-1) + d.p_none, torch.ones_like(d.p_none), atol=1e-9, rtol=0)
+    assert bool((d.p_yield <= d.p_attention.sum(-1) + 1e-12).all())
+    assert bool(((d.ess >= 1) & (d.ess <= 200)).all())
 
 
 def _args(**kw):

@@ -46,77 +46,6 @@ MAX_WINDOWS = 2000          # ESS / calibration windows (evenly spaced) on large
 DPI = 200
 
 
-# ----------------------------------------------------------------------------------------------
-# Posterior attention and yield over observed steps (anchored model, v by importance sampling)
-# ----------------------------------------------------------------------------------------------
-
-def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, params, n_samples: int = 400,
-                       seed: int = 0, v=None) -> dict:
-    """Posterior P(r_t = i) and P(q_t = 0) at every observed step of one or more tracks (anchored model).
-
-    ``observed`` [B, T, 2]; ``vehicles`` / ``vehicle_velocities`` [B, V, T, 2]; ``vehicle_present``
-    [B, V, T] bool (the vehicle exists, at step t the mask at frame t-1 is used). With (r_t, q_t) summed
-    out exactly, the posterior of the desired velocities is ``p(v) prod_t L_t(v_{t-1})``
-    (``inference.importance``); it is sampled by self-normalised importance sampling with the q = 1
-    Kalman posterior as proposal (the same target and proposal as ``predict_osp``), and
-    ``P(r_t, q_t | data) = sum_k w_k P(r_t, q_t | v^k, data)`` where, given v, the discrete posterior of
-    step t is the step's mixture times the likelihood of the observed increment.
-
-    ``v`` [B, T, 2] (or [B, T-1, 2]): condition on these desired velocities instead (one sample of weight 1:
-    the exact discrete posterior given v, as ``inference.guides.discrete_marginals``).
-
-    Returns ``p_attention`` [B, T-1, V] (step t = 1..T-1), ``p_yield`` [B, T-1], ``p_none`` [B, T-1],
-    ``ess`` [B].
-    """
-    from osp_pyro.interaction import interaction
-    from inference.kalman import sample_posterior, velocity_model
-    from inference.sampling.importance import PRIOR_VEL_SD
-
-    obs = torch.as_tensor(observed, dtype=torch.float64)
-    veh = torch.as_tensor(vehicles, dtype=torch.float64)
-    vvel = torch.as_tensor(vehicle_velocities, dtype=torch.float64)
-    present = torch.as_tensor(vehicle_present, dtype=torch.bool)
-    B, T, _ = obs.shape
-    dt, sx = params.dt, params.sigma_x
-    y = torch.zeros(B, T, 2, dtype=torch.float64)
-    y[:, :-1] = (obs[:, 1:] - obs[:, :-1]) / dt
-    mask = torch.zeros(B, T, dtype=torch.bool)
-    mask[:, :-1] = True
-    if v is None:
-        model = velocity_model(sx / dt, params.sigma_v, prior_vel_sd=PRIOR_VEL_SD)
-        gen = torch.Generator().manual_seed(int(seed))
-        v = sample_posterior(model, y, mask, n_samples, generator=gen)[..., 0]   # [K, B, T, 2]
-    else:
-        v = torch.as_tensor(v, dtype=torch.float64)[None, :, : T - 1]
-        v = torch.cat([v, v[:, :, -1:]], 2) if v.shape[2] == T - 1 else v      # v_{T-1} is never used
-
-    x_prev = obs[:, :-1]                                                         # [B, S, 2] anchors
-    dx = (obs[:, 1:] - obs[:, :-1])                                              # [B, S, 2]
-    v_prev = v[:, :, :-1]                                                        # [K, B, S, 2]
-    yv = veh[:, :, :-1].permute(0, 2, 1, 3)                                      # [B, S, V, 2]
-    yvv = vvel[:, :, :-1].permute(0, 2, 1, 3)
-    m = present[:, :, :-1].permute(0, 2, 1)                                      # [B, S, V]
-    inter = interaction(x_prev.expand_as(v_prev), v_prev, yv, yvv, m, params)    # fields [K, B, S, V]
-    g = inter.influence                                                          # [K, B, S, V]
-    # log N(dx; g v dt) - log N(dx; v dt), per vehicle (yield) -- continue has 0
-    vdt = v_prev * dt
-    base = ((dx - vdt) ** 2).sum(-1)                                             # [K, B, S]
-    delta = (base[..., None] - ((dx[..., None, :] - g[..., None] * vdt[..., None, :]) ** 2).sum(-1)) / (2 * sx**2)
-    log_y = inter.log_attention + inter.log_yield + delta                        # yield to i
-    log_c = inter.log_attention + inter.log_continue                             # continue, attending i
-    any_c = inter.any_candidate                                                  # [K, B, S]
-    comp = torch.cat([log_y, log_c], -1)                                         # [K, B, S, 2V]
-    log_z = torch.where(any_c, torch.logsumexp(comp, -1), torch.zeros_like(base))
-    logw = log_z.sum(-1)                                                         # [K, B]
-    w = torch.softmax(logw, 0)
-    post = torch.where(any_c[..., None], torch.exp(comp - log_z[..., None]), torch.zeros_like(comp))
-    Vn = g.shape[-1]
-    p_yield_i = (w[..., None, None] * post[..., :Vn]).sum(0)                     # [B, S, V]
-    p_cont_i = (w[..., None, None] * post[..., Vn:]).sum(0)
-    return {"p_attention": (p_yield_i + p_cont_i).numpy(), "p_yield": p_yield_i.sum(-1).numpy(),
-            "p_none": (w[..., None] * (~any_c).to(w.dtype)).sum(0).numpy(), "ess": (1.0 / (w * w).sum(0)).numpy()}
-
-
 def track_arrays(table: pd.DataFrame, clip: str, agent_id: int, dt: float = 0.1):
     """One pedestrian's whole track and its clip's vehicles at the same frames.
 
@@ -266,6 +195,7 @@ def fig_prediction(ctx: PlotContext):
 
 def fig_decisions(ctx: PlotContext):
     from osp_pyro.plots import plot_decisions
+    from inference.posterior.discrete import decision_marginals
     row = ctx.subset.index.iloc[ctx.chosen]
     frames, obs, pos, vel, present, vids = track_arrays(ctx.table, row["clip"], int(row["agent_id"]), ctx.params.dt)
     dm = decision_marginals(obs[None], pos[None], vel[None], present[None], ctx.params, n_samples=DECISION_SAMPLES)
@@ -274,16 +204,17 @@ def fig_decisions(ctx: PlotContext):
         lat = ctx.latent[(ctx.latent["clip"] == row["clip"]) & (ctx.latent["agent_id"] == row["agent_id"])]
         q = lat.set_index("frame").loc[frames[1:], "q"].to_numpy()
         true_yield = (q == 0).astype(float)
-    keep = dm["p_attention"][0].max(0) > 1e-3                   # vehicles that ever hold the attention
+    p_attention, p_yield = dm.p_attention[0].numpy(), dm.p_yield[0].numpy()
+    keep = p_attention.max(0) > 1e-3                           # vehicles that ever hold the attention
     if not keep.any():
         keep[:] = True
     t0 = frames[0] * ctx.params.dt
     start = (int(row["start_frame"]) + ctx.subset.n_obs - 1) * ctx.params.dt - t0
-    return plot_decisions(dm["p_attention"][0][:, keep], dm["p_yield"][0], ctx.params.dt,
+    return plot_decisions(p_attention[:, keep], p_yield, ctx.params.dt,
                           vehicle_labels=[f"vehicle {v}" for v, k in zip(vids, keep) if k],
                           true_yield=true_yield, split=start,
                           title=f"posterior decisions, {row['clip']} pedestrian {row['agent_id']} "
-                                f"(ESS {dm['ess'][0]:.0f} of {DECISION_SAMPLES})")
+                                f"(ESS {float(dm.ess[0]):.0f} of {DECISION_SAMPLES})")
 
 
 def fig_ess(ctx: PlotContext):

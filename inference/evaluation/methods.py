@@ -24,7 +24,7 @@ METHODS: dict[str, tuple[str, dict, bool, frozenset]] = {
     "osp": ("inference.sampling.importance:predict_osp", {}, True, _SAMPLER_OPTIONS),
     "osp-av": ("inference.sampling.importance:predict_osp", {"vehicles": "true"}, True, _SAMPLER_OPTIONS),
     "osp-no-vehicles": ("inference.sampling.importance:predict_osp", {"vehicles": "none"}, True, _SAMPLER_OPTIONS),
-    "osp-guide": ("inference.fit.svi:predict_guide", {}, True, _GUIDE_OPTIONS),
+    "osp-guide": ("inference.posterior.guide_proposal:predict_guide", {}, True, _GUIDE_OPTIONS),
 }
 
 

@@ -1,14 +1,15 @@
 """One entry point for the three ways of fitting (u, beta, sigma_v): ``block-descent``, ``svi-map``, ``svi-normal``.
 
-``fit_route(table, method, clips=...)`` fits on the whole tracks of ``clips`` by ``inference.fit.fit`` (the
-paper's block descent) or ``inference.guides.fit_svi`` (Pyro SVI, r and q enumerated), both on the same data
-preparation (``fit.make_tracks`` / ``estimate_candidates`` / ``exclusions`` / ``smooth``), and reports the
+``fit_route(table, method, clips=...)`` fits on the whole tracks of ``clips`` by ``inference.fit.block_descent.fit``
+(the paper's block descent) or ``inference.fit.svi.fit_svi`` (Pyro SVI, r and q enumerated), both on the same data
+preparation (``inference.tracks``: ``make_tracks`` / ``estimate_candidates`` / ``exclusions`` / ``smooth``), and reports the
 wall-clock seconds and how many pedestrians the route could use. ``use_all`` (SVI only) also keeps the
 pedestrians with several candidate vehicles at some step, which the pseudo-likelihood must drop: the block
 descent cannot use them, so asking for it is an error rather than a silent no-op.
 
-Used by the leave-clips-out cross-validation (``inference.crossval.crossval_params(fit_method=...)``,
-``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.recovery``.
+Used by the leave-clips-out cross-validation (``inference.evaluation.crossval.crossval_params(fit_method=...)``,
+``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.evaluation.recovery``. The route names
+are ``inference.fit.FIT_METHODS``.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import pandas as pd
 from osp_pyro.data import select_clips
 from osp_pyro.params import OSPParams
 
-FIT_METHODS = ("block-descent", "svi-map", "svi-normal")
+from inference.fit import FIT_METHODS
 
 
 @dataclass
@@ -31,7 +32,7 @@ class RouteFit:
     pedestrians_used: int
     pedestrians_total: int
     use_all: bool
-    result: object                # the route's own result (fit.FitResult or guides.SVIResult)
+    result: object                # the route's own result (block_descent.FitResult or svi.SVIResult)
 
 
 def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPParams | None = None, *,

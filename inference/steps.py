@@ -1,0 +1,230 @@
+"""Observed steps packed for the time-plated model (``osp_pyro.model.osp_steps_model``): the SVI fit's segments
+of whole tracks and the guide proposal's windows.
+
+``prepare_data`` turns **the block descent's training data** (``inference.tracks``: ``make_tracks``,
+``estimate_candidates``, ``exclusions``; with ``use_all=False`` exactly the pedestrians the block descent uses;
+``use_all=True`` also keeps those with several candidate vehicles at some step, which the pseudo-likelihood
+must drop and enumeration over r handles; sigma_v and the desired velocities ``v_s`` from ``tracks.smooth``)
+into dense rows of L steps, time-major ``[L, N, ...]``. Every observed step ``s -> s + 1`` of those tracks is a
+factor ``xhat_{s+1} ~ N(xhat_s + g v_s dt, sigma_x^2 I)`` with ``(r, q)`` enumerated at ``(xhat_s, v_s)`` and
+the vehicles at ``s``. The candidate set of a step is the *model's* R_t at the smoothed v (not the block
+descent's R̂ from a 2 s moving average): SVI fits the model as written, the one the predictors use;
+``counts`` reports both.
+
+v fixed (the default): a row is L consecutive *candidate* steps of one pedestrian (given v the steps are
+independent, and only steps with a candidate carry information about u and beta), vehicles compacted per step
+to the candidates. Latent v: L consecutive steps of one pedestrian (whole tracks by default, the random walk
+restarting at each row), vehicles compacted to those that are geometrically possible candidates.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import pandas as pd
+import torch
+from torch import Tensor
+
+from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
+from osp_pyro.model import osp_steps_model
+from osp_pyro.params import OSPParams
+
+from inference.tracks import DTYPE, Smoothed, Tracks, estimate_candidates, exclusions, make_tracks, smooth
+
+SEGMENT_LENGTH = 16          # steps per row with v fixed
+
+
+@dataclass
+class StepData:
+    """Observed steps ``s -> s + 1`` packed into N rows of L steps, time-major (the model's plate layout)."""
+    anchor: Tensor            # [L, N, 2] xhat_s (geometry and anchor of the step)
+    obs: Tensor               # [L, N, 2] xhat_{s+1}
+    v: Tensor | None          # [L, N, 2] desired velocity v_s (fixed data, or the initial value when latent)
+    veh_pos: Tensor           # [L, N, V, 2] vehicles at frame s
+    veh_vel: Tensor           # [L, N, V, 2]
+    veh_mask: Tensor          # [L, N, V] bool (vehicle usable at this step)
+    step_mask: Tensor         # [L, N] bool (real step, not padding)
+    ped: Tensor | None = None     # [N] pedestrian row (of the used tracks) of each segment
+    start: Tensor | None = None   # [N] first step index of the segment (latent v: contiguous steps)
+    t_index: Tensor | None = None  # [L, N] step index s within the pedestrian's track (-1: padding)
+
+    def __len__(self) -> int:
+        return self.anchor.shape[1]
+
+    @property
+    def length(self) -> int:
+        return self.anchor.shape[0]
+
+    def select(self, idx: Tensor | None) -> "StepData":
+        if idx is None:
+            return self
+        take = lambda a: None if a is None else a[:, idx]  # noqa: E731
+        return StepData(take(self.anchor), take(self.obs), take(self.v), take(self.veh_pos), take(self.veh_vel),
+                        take(self.veh_mask), take(self.step_mask),
+                        None if self.ped is None else self.ped[idx], None if self.start is None else self.start[idx],
+                        take(self.t_index))
+
+
+@dataclass
+class PreparedData:
+    steps: StepData
+    sigma_v: float                # Kalman ML (tracks.smooth)
+    counts: dict
+    tracks: Tracks                # the used pedestrians
+    smoothed: Smoothed
+    excluded: pd.DataFrame
+    seconds: float
+
+
+def _rank_within(key: Tensor) -> tuple[Tensor, Tensor]:
+    """(order, rank): ``order`` sorts ``key`` stably; ``rank[i]``: position of ``key[order[i]]`` among equal keys."""
+    order = torch.argsort(key, stable=True)
+    ks = key[order]
+    if len(ks) == 0:
+        return order, ks.clone()
+    new = torch.ones_like(ks, dtype=torch.bool)
+    new[1:] = ks[1:] != ks[:-1]
+    first = torch.cummax(torch.where(new, torch.arange(len(ks)), 0), 0).values
+    return order, torch.arange(len(ks)) - first
+
+
+def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_all: bool = False,
+                 latent_v: bool = False, learn_sigma_v: bool = False,
+                 segment_length: int | None = None) -> PreparedData:
+    """The block descent's data (tracks, R̂, exclusions, sigma_v, smoothed v) as dense segments (module doc).
+
+    ``segment_length``: steps per row; default 16 with v fixed, the longest track with latent v (whole tracks:
+    segments shorter than a yielding stretch let v drop to the yielding speed).
+    """
+    t0 = time.perf_counter()
+    params = params or OSPParams()
+    all_tracks = make_tracks(table, params.dt)
+    all_steps = estimate_candidates(all_tracks, params)
+    used, excluded = exclusions(all_tracks, all_steps)
+    if use_all:        # keep |R̂| > 1; a track needs a step, and (v fixed) a Q step to identify v
+        has_step = all_steps.valid.any(1)
+        has_free = (all_steps.valid & (all_steps.n_cand == 0)).any(1)
+        used = has_step & (has_free | latent_v)
+        flags = all_tracks.index[["clip", "agent_id"]].assign(_used=used.numpy())
+        excluded = excluded.merge(flags, on=["clip", "agent_id"], how="left")
+        excluded = excluded[~excluded["_used"]].drop(columns="_used").reset_index(drop=True)
+    if not used.any():
+        raise ValueError("no pedestrian left to fit on")
+    tracks = all_tracks.select(used)
+    st = estimate_candidates(tracks, params)
+    in_q = st.valid & (st.n_cand == 0)
+    # (Q empty for a pedestrian: only possible with latent_v; its smoothed v is the prior's, a poor start only.)
+    sm = smooth(tracks, st, in_q, params.sigma_x)
+    P, S = st.valid.shape
+    L = int(segment_length or (S if latent_v else SEGMENT_LENGTH))
+
+    # (pedestrian, step, vehicle) pairs of valid steps, with the model's candidate rule at (xhat_s, v_s)
+    p, t = tracks.pair_ped, tracks.pair_t
+    ok = t < S
+    ok[ok.clone()] = st.valid[p[ok], t[ok]]
+    p, t, yp, yv = p[ok], t[ok], tracks.veh_pos[ok], tracks.veh_vel[ok]
+    frame = vehicle_frame(tracks.pos[p, t], sm.v[p, t], yp, yv, min_speed=params.min_vehicle_speed)
+    model_cand = candidates(frame, None, l=params.l, u_max=params.u_max)
+    n_model_steps = int(torch.unique((p * S + t)[model_cand]).numel())
+    if latent_v:       # geometrically possible (the sign of v . normal is decided by the latent v)
+        sel = frame.has_heading & (frame.x_par >= -params.l) & (frame.x_perp.abs() <= params.u_max)
+    else:
+        sel = model_cand
+    p, t, yp, yv = p[sel], t[sel], yp[sel], yv[sel]
+    flat_pair = p * S + t
+
+    # the steps that go into the segments, and their (row, position)
+    if latent_v:
+        seg_of_step = torch.arange(P)[:, None] * ((S + L - 1) // L) + torch.arange(S)[None, :] // L   # [P, S]
+        wanted = torch.zeros(P * ((S + L - 1) // L), dtype=torch.bool)
+        if learn_sigma_v:
+            wanted[seg_of_step[st.valid]] = True
+        else:
+            wanted[seg_of_step.reshape(-1)[flat_pair]] = True
+        inc = st.valid & wanted[seg_of_step]
+        sp, stp = inc.nonzero(as_tuple=True)
+        seg_key = seg_of_step[sp, stp]
+        pos_in = stp % L
+    else:
+        step_flat = torch.unique(flat_pair)                         # sorted by (p, t)
+        sp, stp = step_flat // S, step_flat % S
+        _, rank = _rank_within(sp)                                  # sp already sorted: order is the identity
+        seg_key = sp * (S + 1) + rank // L
+        pos_in = rank % L
+    uniq, row = torch.unique(seg_key, return_inverse=True)
+    N = len(uniq)
+    if N == 0:
+        raise ValueError("no step with a candidate vehicle: u and beta are not identified by these data")
+    lookup = torch.full((P * S,), -1, dtype=torch.long)
+    lookup[sp * S + stp] = row * L + pos_in
+
+    anchor = torch.zeros(L, N, 2, dtype=DTYPE)
+    obs = torch.zeros_like(anchor)
+    v = torch.zeros_like(anchor)
+    step_mask = torch.zeros(L, N, dtype=torch.bool)
+    anchor[pos_in, row] = tracks.pos[sp, stp]
+    obs[pos_in, row] = tracks.pos[sp, stp + 1]
+    v[pos_in, row] = sm.v[sp, stp]
+    step_mask[pos_in, row] = True
+    t_index = torch.full((L, N), -1, dtype=torch.long)
+    t_index[pos_in, row] = stp
+    loc = lookup[flat_pair]
+    keep_pair = loc >= 0
+    loc, yp, yv = loc[keep_pair], yp[keep_pair], yv[keep_pair]
+    order, slot = _rank_within(loc)
+    V = max(1, int(slot.max()) + 1 if len(slot) else 1)
+    veh_pos = torch.zeros(L, N, V, 2, dtype=DTYPE)
+    veh_vel = torch.zeros_like(veh_pos)
+    veh_mask = torch.zeros(L, N, V, dtype=torch.bool)
+    lr_, lp_ = loc[order] // L, loc[order] % L
+    veh_pos[lp_, lr_, slot] = yp[order]
+    veh_vel[lp_, lr_, slot] = yv[order]
+    veh_mask[lp_, lr_, slot] = True
+    seg_ped = torch.zeros(N, dtype=torch.long)
+    seg_start = torch.full((N,), S, dtype=torch.long)
+    seg_ped[row] = sp
+    seg_start.scatter_reduce_(0, row, stp, reduce="amin")
+    if latent_v:       # fill the padding with the last position of the segment, v with the last v
+        last = torch.zeros(N, dtype=torch.long).scatter_reduce_(0, row, pos_in, reduce="amax")
+        idx = torch.arange(L)[:, None].minimum(last[None, :])                     # [L, N]
+        cols = torch.arange(N)[None, :].expand(L, N)
+        anchor, obs, v = anchor[idx, cols], obs[idx, cols], v[idx, cols]
+        obs = torch.where(step_mask[..., None], obs, anchor)
+
+    counts = {
+        "pedestrians_total": len(all_tracks), "pedestrians_used": int(used.sum()),
+        "pedestrians_excluded": int((~used).sum()),
+        "excluded_by_reason": {r: int((excluded["reason"] == r).sum()) for r in excluded["reason"].unique()}
+        if len(excluded) else {},
+        "pedestrians_with_candidate": int(torch.unique(p).numel()),
+        "frames_total": int(st.valid.sum()), "frames_in_Q": int(in_q.sum()),
+        "frames_rhat_nonempty": int((st.valid & (st.n_cand > 0)).sum()),
+        "frames_model_candidates": n_model_steps,
+        "frames_in_segments": int(step_mask.sum()), "segments": N, "segment_length": L, "max_vehicles_per_step": V,
+        "padding_fraction": round(1 - float(step_mask.float().mean()), 4),
+    }
+    data = StepData(anchor, obs, v, veh_pos, veh_vel, veh_mask, step_mask, seg_ped, seg_start, t_index)
+    return PreparedData(data, sm.sigma_v, counts, tracks, sm, excluded, time.perf_counter() - t0)
+
+
+def step_data_from_windows(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams,
+                           v: Tensor | None = None) -> StepData:
+    """The T-1 observed steps of B windows as StepData (vehicle velocities by the model's rule,
+    ``geometry.vehicle_velocities`` on the window's vehicle tracks). ``v``: [B, >= T-1, 2] or None."""
+    obs = observed.to(DTYPE)
+    B, T, _ = obs.shape
+    veh = vehicles[:, :, :T].to(DTYPE)
+    vel = vehicle_velocities(veh, params.dt)
+    L = T - 1
+    tm = lambda a: a.transpose(0, 1).contiguous()                         # noqa: E731  [B, L, ...] -> [L, B, ...]
+    return StepData(tm(obs[:, :-1]), tm(obs[:, 1:]), None if v is None else tm(v[:, :L].to(DTYPE)),
+                    veh[:, :, :L].permute(2, 0, 1, 3).contiguous(), vel[:, :, :L].permute(2, 0, 1, 3).contiguous(),
+                    vehicle_mask.bool()[None].expand(L, B, vehicle_mask.shape[-1]).contiguous(),
+                    torch.ones(L, B, dtype=torch.bool))
+
+
+def steps_model(data: StepData, params: OSPParams, **kwargs) -> None:
+    """``osp_steps_model`` on ``data`` (v fixed at ``data.v`` unless ``v_mode`` makes it latent; ``kwargs``:
+    ``v_mode``, ``sample_params``, ``subsample``, ``u``, ``beta``, ``sigma_v``, ``priors``, ``prior_scale_tril``)."""
+    osp_steps_model(data.anchor, data.obs, data.veh_pos, data.veh_vel, data.veh_mask, params,
+                    step_mask=data.step_mask, v=data.v, **kwargs)
