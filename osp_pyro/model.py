@@ -48,10 +48,91 @@ site           value shape (no enum)       meaning
 With ``num_samples=K`` (or an outer ``pyro.plate(..., dim=-2)``) every local site
 gains a leading ``[K]``.
 
+Shapes, as printed by ``trace.format_shapes()`` (as ``pyro/examples/hmm.py``) for B = 2 pedestrians,
+V = 3 vehicles, T_obs = 3 observed frames. Plain, with ``n_free=1``
+(``poutine.trace(osp_model).get_trace(observed, vehicles, vehicle_mask, params, n_free=1)``)::
+
+       Trace Shapes:
+        Param Sites:
+       Sample Sites:
+    pedestrians dist   |
+               value 2 |
+            log_prob   |
+            v_0 dist 2 | 2
+               value 2 | 2
+            log_prob 2 |
+            r_1 dist 2 |
+               value 2 |
+            log_prob 2 |
+            q_1 dist 2 |
+               value 2 |
+            log_prob 2 |
+         xhat_1 dist 2 | 2
+               value 2 | 2
+            log_prob 2 |
+            v_1 dist 2 | 2
+               value 2 | 2
+            log_prob 2 |
+            r_2 dist 2 |
+               value 2 |
+            log_prob 2 |
+            q_2 dist 2 |
+               value 2 |
+            log_prob 2 |
+         xhat_2 dist 2 | 2
+               value 2 | 2
+            log_prob 2 |
+            v_2 dist 2 | 2
+               value 2 | 2
+            log_prob 2 |
+            r_3 dist 2 |
+               value 2 |
+            log_prob 2 |
+            q_3 dist 2 |
+               value 2 |
+            log_prob 2 |
+            x_3 dist 2 | 2
+               value 2 | 2
+            log_prob 2 |
+
+Enumerated (``n_free=0``; ``poutine.trace(poutine.enum(osp_model, first_available_dim=-2))``; ``r_t`` has
+V + 1 = 4 values, ``q_t`` 2, each step's on its own dims, recycled by ``pyro.markov``)::
+
+       Trace Shapes:
+        Param Sites:
+       Sample Sites:
+    pedestrians dist           |
+               value         2 |
+            log_prob           |
+            v_0 dist         2 | 2
+               value         2 | 2
+            log_prob         2 |
+            r_1 dist         2 |
+               value       4 1 |
+            log_prob       4 2 |
+            q_1 dist       4 2 |
+               value     2 1 1 |
+            log_prob     2 4 2 |
+         xhat_1 dist     2 4 2 | 2
+               value         2 | 2
+            log_prob     2 4 2 |
+            v_1 dist         2 | 2
+               value         2 | 2
+            log_prob         2 |
+            r_2 dist         2 |
+               value   4 1 1 1 |
+            log_prob   4 1 1 2 |
+            q_2 dist   4 1 1 2 |
+               value 2 1 1 1 1 |
+            log_prob 2 4 1 1 2 |
+         xhat_2 dist 2 4 1 1 2 | 2
+               value         2 | 2
+            log_prob 2 4 1 1 2 |
+
 Three ways to run the one transition
 ------------------------------------
 :func:`transition` is written once and used by all of these (as in
-``pyro.contrib.epidemiology``):
+``pyro.contrib.epidemiology.compartmental``):
 
 * **sequential / vectorised sampling** -- call the model under ``poutine.trace``
   (``num_samples`` gives ``K`` independent futures per pedestrian); see
@@ -66,17 +147,20 @@ Three ways to run the one transition
   on free steps ``x_t`` depends on the whole discrete history, which no finite
   Markov order captures, so the model raises if it meets an enumerated
   ``r_t`` on a free step (free steps are for sampling).
+* **time as a plate** -- :func:`osp_steps_model` calls :func:`transition` once with
+  ``t = slice(1, L + 1)`` inside ``pyro.plate("steps", L, dim=-2)`` (as
+  ``compartmental.py``'s vectorised models): the observed steps only, exact
+  given ``v`` (fixed, or a whole path drawn first), sites ``r``, ``q``, ``xhat``
+  [L, b]; this is what SVI fits. Summed over ``r``, ``q``, each step's factor is
+  :func:`osp_pyro.interaction.step_log_likelihood` (the one L_t).
 * **SVI** -- ``sample_params=("u", "beta"[, "sigma_v"])`` turns the globals into
-  sample sites with the paper's priors (below) for a guide to fit.
+  sample sites with the paper's priors (below) for a guide to fit
+  (:func:`sample_globals`, shared by both models).
 
 Numerical conventions
 ---------------------
-* Impossible categories get the finite logit ``-BIG_LOGIT`` (``BIG_LOGIT = 1e4``)
-  instead of ``-inf``: a vehicle not in ``R_t``, the "none" category when
-  ``R_t`` is non-empty, and ``q_t = 0`` given ``r_t = none`` (continue is forced).
-  ``exp(-1e4)`` is exactly 0 in float32 and float64, so the probabilities are
-  the paper's, while enumeration, ``log_softmax`` and their gradients stay finite
-  (an all ``-inf`` row or ``0 * inf`` would give NaN).
+* Impossible categories get the finite logit ``-BIG_LOGIT`` instead of ``-inf``
+  (``osp_pyro.interaction``: the three tables of a step live there, next to L_t).
 * ``mask`` hides *observations* only (missing data). Latent sites keep their
   densities so that the model stays a proper distribution and enumerated sums
   stay exact (masking an enumerated site would add ``log(V + 1)`` per step).

@@ -23,7 +23,7 @@ from pyro.infer import TraceEnum_ELBO
 from osp_pyro.data import make_windows, validate
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_frame, vehicle_velocities
-from osp_pyro.interaction import interaction, mixture
+from osp_pyro.interaction import interaction, mixture, step_log_likelihood
 from osp_pyro.model import osp_model, sample_paths, velocity_data
 from osp_pyro.params import get_params
 from osp_pyro.simulate import SIMULATION_PARAMS, embedded_scene, simulate_scene
@@ -135,6 +135,24 @@ def test_enumerated_likelihood_equals_brute_force(n_vehicles, n_frames):
                 pyro.sample(f"v_{t}", dist.Delta(v[:, t]).to_event(1))
     loss = TraceEnum_ELBO(max_plate_nesting=1).loss(osp_model, delta_guide, xhat, veh, vmask, params)
     assert -loss == pytest.approx(exact.sum().item(), abs=1e-8, rel=0)
+
+
+@pytest.mark.parametrize("n_vehicles, n_frames", [(2, 5), (3, 6)])
+def test_step_log_likelihood_is_the_enumerated_model(n_vehicles, n_frames):
+    """The one L_t: each step's ``step_log_likelihood`` is the sum over (r_t, q_t) of the direct tables, the
+    enumerated model's log-likelihood given v (TraceEnum_ELBO less the prior of v) is their sum over t, and with
+    the prior it is the brute-force sum over every (r, q) path."""
+    xhat, veh, vmask, v, params = crossing_scene(n_vehicles, n_frames)
+    at_steps = lambda a: a[:, :, :n_frames - 1].transpose(1, 2)                   # noqa: E731  [B, T-1, V, 2]
+    ll = step_log_likelihood(xhat[:, :-1], xhat[:, 1:], v, at_steps(veh), at_steps(vehicle_velocities(veh, DT)),
+                             vmask[:, None], params)                                 # [B, T-1]
+    table, _ = step_tables(xhat, veh, vmask, v, params)
+    torch.testing.assert_close(ll, table.flatten(-2).logsumexp(-1), atol=1e-10, rtol=0)
+    prior = log_prior_v(v, params)
+    assert float(ll.sum()) == pytest.approx(elbo_loglik(xhat, veh, vmask, params, v=v) - float(prior.sum()),
+                                            abs=1e-8, rel=0)
+    exact, _, _ = brute_force(xhat, veh, vmask, v, params)
+    torch.testing.assert_close(ll.sum(-1) + prior, exact, atol=1e-8, rtol=0)
 
 
 def test_enumerated_likelihood_with_masks_and_subsampling():
