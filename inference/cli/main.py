@@ -15,7 +15,7 @@ import sys
 from inference.cli.args import (add_data_args, comma_list, int_list, json_object, positive_float, positive_int,
                                 seed)
 
-FIT_METHODS = ["block-descent", "svi-map", "svi-normal"]        # inference.fit.routes.FIT_METHODS (tested equal)
+from inference.fit import FIT_METHODS
 BENCHES = ["data", "model", "fit", "predict", "svi"]
 
 

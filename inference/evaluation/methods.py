@@ -35,7 +35,7 @@ METHODS: dict[str, Method] = {
     "osp-compat": Method(_COMPAT, {}, True, CompatOptions),
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
-    "osp-guide": Method("inference.fit.svi:predict_guide", {}, True, GuideOptions),
+    "osp-guide": Method("inference.posterior.guide_proposal:predict_guide", {}, True, GuideOptions),
 }
 COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 
