@@ -21,11 +21,15 @@ from osp_pyro.params import OSPParams
 
 @dataclass
 class Prediction:
+    """Weighted future paths of a batch of pedestrian-windows: p(x_future | data) ~ sum_k w_k delta(x - X_k)."""
     samples: Tensor                 # [B, K, n_pred, 2]
     weights: Tensor                 # [B, K], rows sum to 1
-    ess: Tensor | None = None       # [B] effective sample size of the weights
+    ess: Tensor | None = None       # [B] effective sample size of the importance weights behind the prediction
     single_sample: Tensor | None = None  # [B] bool: window predicted deterministically (K copies of one path)
     info: dict = field(default_factory=dict)   # method-specific diagnostics (counts, flags)
+    log_weights: Tensor | None = None    # [B, K] unnormalised log importance weights (for PSIS / Pareto k)
+    p_attention: Tensor | None = None    # [B, n_obs - 1, V] P(r_t = vehicle | observed track), observed steps
+    p_yield: Tensor | None = None        # [B, n_obs - 1] P(q_t = 0 | observed track)
 
 
 @dataclass(frozen=True)
@@ -33,7 +37,7 @@ class PredictConfig:
     n_samples: int = 100
     seed: int = 0
     vehicles: str = "cv"            # "cv": extrapolated at constant velocity; "true": given (the AV scenario)
-    paper_compat: bool = False      # the original code's sampler heuristics (see importance_compat.py)
+    paper_compat: bool = False      # the original code's sampler heuristics (inference.sampling.compat)
     options: dict = field(default_factory=dict)
 
     def with_options(self, **options) -> "PredictConfig":

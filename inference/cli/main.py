@@ -86,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-compat", action="store_true")
     p.add_argument("--options", type=json_object, default=None,
                    help='method options as JSON, e.g. \'{"refine_fraction": 0}\'')
-    p.add_argument("--out", default=None, help="predictions.parquet or .csv (default outputs/predictions.csv)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", default=None,
+                   help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default outputs/predictions.zarr")
     p.set_defaults(func=run("inference.cli.predict:cmd_predict"))
 
     p = sub.add_parser("fit", help="fit u, beta, sigma_v and write them as JSON")

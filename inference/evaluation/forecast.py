@@ -1,0 +1,201 @@
+"""A forecast as arrays: every pedestrian-window's prediction as an ``xarray.Dataset``, streamed to zarr.
+
+Dimensions ``window``, ``sample``, ``step`` (predicted steps 1..n_pred), ``xy``; with decision posteriors also
+``obs_step`` (the observed transitions t = 1..n_obs-1) and ``vehicle`` (the scene's vehicle slots). Variables:
+
+==============  ==========================  =====================================================================
+samples         [window, sample, step, xy]  predicted positions X_k, m, in the data's frame
+weight          [window, sample]            w_k, summing to 1 per window
+log_weight      [window, sample]            log w_k up to a constant per window (the importance log-ratios)
+ess             [window]                    1 / sum_k w_k^2 of ``weight``
+proposal_ess    [window]                    ESS of the importance weights behind the prediction (the same as
+                                            ``ess`` when the samples carry them; with ``forward =
+                                            "posterior-mean"`` the samples are equally weighted decision draws)
+p_attention     [window, obs_step, vehicle] P(r_t = vehicle | observed track), where the method has decisions
+p_yield         [window, obs_step]          P(q_t = 0 | observed track)
+==============  ==========================  =====================================================================
+
+Coordinates: ``clip``, ``start_frame``, ``agent_id`` (window), ``t`` (step, seconds after the last observed
+frame). Positions are float32 where every coordinate of the data is within ``FLOAT32_SAFE_M`` of the origin
+(float32 resolves better than 1 mm there) and float64 otherwise (map-projected coordinates).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams, get_params
+from inference.evaluation.methods import check_options, get_predictor
+from inference.types import Prediction, PredictConfig
+
+FLOAT32_SAFE_M = 1.0e4
+
+
+def position_dtype(windows: Windows) -> np.dtype:
+    """float32 when it resolves every position of these windows to better than 1 mm, else float64."""
+    big = float(windows.observed.abs().max()) if len(windows) else 0.0
+    return np.dtype(np.float32 if big < FLOAT32_SAFE_M else np.float64)
+
+
+def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None):
+    """The Dataset of one batch of windows (module docstring)."""
+    import xarray as xr
+    dtype = dtype or position_dtype(windows)
+    decisions = (pred.p_attention, pred.p_yield) if pred.p_yield is not None else None
+    B, K, S, _ = pred.samples.shape
+    w = pred.weights.double()
+    log_w = pred.log_weights.double() if pred.log_weights is not None else torch.log(w)
+    log_w = log_w - torch.logsumexp(log_w, -1, keepdim=True)          # normalised: log w_k exactly
+    data = {
+        "samples": (("window", "sample", "step", "xy"), pred.samples.numpy().astype(dtype)),
+        "weight": (("window", "sample"), w.numpy()),
+        "log_weight": (("window", "sample"), log_w.numpy()),
+        "ess": (("window",), (1.0 / (w * w).sum(-1)).numpy()),
+        "proposal_ess": (("window",), (pred.ess if pred.ess is not None else 1.0 / (w * w).sum(-1)).double().numpy()),
+    }
+    if decisions is not None:
+        p_att, p_yield = decisions
+        data["p_attention"] = (("window", "obs_step", "vehicle"), p_att.double().numpy())
+        data["p_yield"] = (("window", "obs_step"), p_yield.double().numpy())
+    index = windows.index
+    coords = {
+        "clip": ("window", index["clip"].to_numpy(dtype=object)),
+        "start_frame": ("window", index["start_frame"].to_numpy(np.int64)),
+        "agent_id": ("window", index["agent_id"].to_numpy(np.int64)),
+        "step": np.arange(1, S + 1),
+        "t": ("step", np.arange(1, S + 1) * windows.dt),
+        "xy": ["x", "y"],
+    }
+    if decisions is not None:
+        coords["obs_step"] = np.arange(1, decisions[1].shape[1] + 1)
+    return xr.Dataset(data, coords=coords, attrs={"method": method, "n_obs": windows.n_obs, "dt": windows.dt})
+
+
+def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
+                     config: PredictConfig = PredictConfig(), chunk_size: int = 512):
+    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all)."""
+    check_options([method], config.options, config.paper_compat)
+    predictor, cfg, needs_params = get_predictor(method, config)
+    if needs_params and params is None:
+        raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
+    dtype = position_dtype(windows)
+    for batch in windows.chunks(chunk_size):
+        yield to_dataset(batch, predictor(batch, params if needs_params else None, cfg), method=method, dtype=dtype)
+
+
+def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),
+             *, at: int | str | None = None, chunk_size: int = 512):
+    """The forecast of every pedestrian in ``data`` (a canonical table or ``Windows``) as one Dataset.
+
+    ``at``: predict live from the 3 s ending at that frame (``"last"``: each clip's last frame), needing no
+    future; None: every evaluation window of the table."""
+    import xarray as xr
+    from osp_pyro.data import make_windows
+    if isinstance(params, str):
+        params = get_params(params)
+    if isinstance(data, Windows):
+        windows = data
+    elif at is None:
+        windows = make_windows(data)
+    else:
+        from osp_pyro.data import make_live_windows
+        windows = make_live_windows(data, at=at)
+    return xr.concat(list(forecast_batches(windows, params, method, config, chunk_size)), dim="window")
+
+
+COLUMNS = ["clip", "start_frame", "agent_id", "sample", "weight", "log_weight", "ess", "proposal_ess", "step",
+           "frame", "t", "x", "y"]
+
+
+def long_table(ds):
+    """The Dataset as one row per window x sample x step (``COLUMNS``), for CSV / Parquet."""
+    import pandas as pd
+    B, K, S = ds.sizes["window"], ds.sizes["sample"], ds.sizes["step"]
+    per_window = lambda name: np.repeat(ds[name].values, K * S)
+    per_sample = lambda name: np.repeat(ds[name].values.reshape(-1), S)
+    step = np.tile(ds["step"].values, B * K)
+    xy = ds["samples"].values.reshape(B * K * S, 2)
+    return pd.DataFrame({
+        "clip": per_window("clip"), "start_frame": per_window("start_frame"), "agent_id": per_window("agent_id"),
+        "sample": np.tile(np.repeat(np.arange(K), S), B), "weight": per_sample("weight"),
+        "log_weight": per_sample("log_weight"), "ess": per_window("ess"), "proposal_ess": per_window("proposal_ess"),
+        "step": step, "frame": per_window("start_frame") + int(ds.attrs["n_obs"]) - 1 + step,
+        "t": np.tile(np.round(ds["t"].values, 6), B * K), "x": xy[:, 0], "y": xy[:, 1],
+    }, columns=COLUMNS)
+
+
+class TableWriter:
+    """Append batches to a CSV or a Parquet file as long tables (pyarrow's writers: pandas' CSV writer is ~30x
+    slower on these tables)."""
+
+    def __init__(self, path: Path, suffix: str):
+        import pyarrow  # noqa: F401  (a core dependency; imported here so the module loads without it)
+        self.path, self.suffix, self.writer, self.n = Path(path), suffix, None, 0
+
+    def write(self, ds) -> None:
+        import pyarrow as pa
+        table = pa.Table.from_pandas(long_table(ds), preserve_index=False)
+        if self.writer is None:
+            if self.suffix == ".csv":
+                import pyarrow.csv as pacsv
+                self.writer = pacsv.CSVWriter(str(self.path), table.schema)
+            else:
+                import pyarrow.parquet as pq
+                self.writer = pq.ParquetWriter(str(self.path), table.schema)
+        self.writer.write_table(table)
+        self.n += ds.sizes["window"]
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+class ZarrWriter:
+    """Append batches of windows to one zarr store along ``window`` (memory does not grow with the number of
+    windows); the store is complete only once ``close`` has run (the caller renames it into place)."""
+
+    def __init__(self, path: Path):
+        self.path, self.n = Path(path), 0
+
+    def write(self, ds) -> None:
+        if self.n == 0:
+            ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=True)
+        else:
+            ds.to_zarr(self.path, append_dim="window", zarr_format=2, consolidated=True)
+        self.n += ds.sizes["window"]
+
+    def close(self) -> None:
+        pass
+
+
+WRITERS = {".zarr": ZarrWriter, ".parquet": TableWriter, ".csv": TableWriter}
+
+
+def writer_for(path: Path, target: Path):
+    """The writer of ``target``'s format (by its suffix) writing to ``path`` (a temporary path beside it)."""
+    suffix = Path(target).suffix
+    if suffix not in WRITERS:
+        raise ValueError(f"--out {target}: expected a .zarr, .parquet or .csv path")
+    return ZarrWriter(path) if suffix == ".zarr" else TableWriter(path, suffix)
+
+
+def to_inference_data(ds):
+    """The forecast as an ArviZ ``InferenceData`` (``pip install osp-pyro[arviz]``): the weighted samples as
+    ``posterior_predictive`` (chain 1, draw = sample) and ``sample_stats`` with the log weights, the ESS and the
+    PSIS Pareto k of each window's importance weights (k > 0.7: the weights are not to be trusted)."""
+    import arviz as az
+    import xarray as xr
+    from inference.posterior.guide_proposal import pareto_k
+    k_hat = pareto_k(torch.as_tensor(ds["log_weight"].values)).numpy()              # [window]
+    draws = {"chain": [0], "draw": ds["sample"].values if "sample" in ds.coords else np.arange(ds.sizes["sample"])}
+    window = {c: ds[c] for c in ("clip", "start_frame", "agent_id")}
+    pp = xr.Dataset({"position": (("chain", "draw", "window", "step", "xy"),
+                                  ds["samples"].transpose("sample", "window", "step", "xy").values[None])},
+                    coords={**draws, **window, "step": ds["step"], "t": ds["t"], "xy": ds["xy"]})
+    stats = xr.Dataset({"log_weight": (("chain", "draw", "window"), ds["log_weight"].values.T[None]),
+                        "ess": ("window", ds["ess"].values), "pareto_k": ("window", k_hat)},
+                       coords={**draws, **window})
+    return az.InferenceData(posterior_predictive=pp, sample_stats=stats)
