@@ -84,6 +84,9 @@ __all__ = [
     "marginal_log_likelihood",
     "rts_smoother",
     "sample_posterior",
+    "BackwardGains",
+    "backward_gains",
+    "backward_deviations",
     "fit_sigma_v",
 ]
 
@@ -654,6 +657,48 @@ def sample_posterior(
         s = f.mean[t] + _matvec(J, s - m_pred) + _matvec(_row_factor(M), noise())
         out[t] = s
     return out.permute(1, 4, 0, 3, 2)
+
+
+@dataclass(frozen=True)
+class BackwardGains:
+    """The backward pass of forward-filter backward-sample for a scalar state (``velocity_model``):
+
+        s_t | s_{t+1}, y_{1:t} ~ N(m_t + J_t (s_{t+1} - m-_{t+1}), C_t),   J_t = F P_t / P-_{t+1},   C_t = P_t - J_t F P_t.
+
+    The covariance recursion reads the mask, never the data, so the gains are computed once per mask and
+    shared by every data set, sample and axis observed through it (:func:`backward_gains`).
+    """
+
+    gain: Tensor  # [B, T-1] J_t
+    cond_sd: Tensor  # [B, T]   sqrt(C_t); the last entry is sqrt(P_T)
+
+
+def backward_gains(model: LinearGaussianModel, mask: Tensor) -> BackwardGains:
+    """FFBS gains of a scalar-state model under ``mask`` [B, T] (one filter run on zeros: covariances only)."""
+    if model.state_dim != 1:
+        raise ValueError("backward_gains needs a scalar state (velocity_model)")
+    f = kalman_filter(model, torch.zeros(*mask.shape, NUM_AXES, dtype=_DTYPE), mask)
+    P, P_pred = f.cov[:, :, 0, 0, 0], f.pred_cov[:, :, 0, 0, 0]  # [B, T]: the axes share them
+    F = float(model.F[0, 0])
+    J = F * P[:, :-1] / P_pred[:, 1:]
+    cond = torch.cat([(P[:, :-1] - J * F * P[:, :-1]).clamp_min(0.0), P[:, -1:]], 1).sqrt()
+    return BackwardGains(J, cond)
+
+
+def backward_deviations(gains: BackwardGains, z: Tensor) -> Tensor:
+    """[..., T, 2]: the deviations e = s - E[s | y] of FFBS draws from standard normals ``z`` [..., T, 2],
+
+        e_T = sqrt(C_T) z_T,   e_t = J_t e_{t+1} + sqrt(C_t) z_t,
+
+    linear in z and free of the data: a draw is the smoothed mean (``rts_smoother``) plus e. The gains'
+    leading dimensions broadcast against z's (``gain`` [..., T-1], ``cond_sd`` [..., T]).
+    """
+    J, c = gains.gain[..., None], gains.cond_sd[..., None]
+    e = torch.empty(torch.broadcast_shapes(c.shape, z.shape), dtype=z.dtype)
+    e[..., -1, :] = c[..., -1, :] * z[..., -1, :]
+    for t in range(z.shape[-2] - 2, -1, -1):
+        e[..., t, :] = J[..., t, :] * e[..., t + 1, :] + c[..., t, :] * z[..., t, :]
+    return e
 
 
 # --------------------------------------------------------------------------------------
