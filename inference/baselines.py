@@ -17,19 +17,11 @@ from __future__ import annotations
 import torch
 
 from osp_pyro.data import Windows
+from osp_pyro.geometry import constant_velocity
 from inference.types import HORIZON_STEPS
 from inference.types import Prediction, PredictConfig
 
 TUNED = {"cv-recent": "m", "kalman-cv": "sigma_v"}      # method -> the option ``tune`` chooses
-
-
-def constant_velocity(observed: torch.Tensor, n_pred: int, m: int | None = None) -> torch.Tensor:
-    """[B, n_obs, 2] -> [B, n_pred, 2]: extrapolate the mean of the last ``m`` one-step displacements."""
-    steps = observed[:, 1:] - observed[:, :-1]
-    if m is not None:
-        steps = steps[:, -m:]
-    k = torch.arange(1, n_pred + 1, dtype=observed.dtype)
-    return observed[:, -1:] + k[None, :, None] * steps.mean(1, keepdim=True)
 
 
 def deterministic(pred: torch.Tensor) -> Prediction:

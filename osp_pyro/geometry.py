@@ -102,3 +102,12 @@ def extrapolate_vehicles(positions: Tensor, n_obs: int, dt: float) -> Tensor:
     steps = torch.arange(1, positions.shape[-2] - n_obs + 1, dtype=positions.dtype, device=positions.device)
     future = last.unsqueeze(-2) + steps.unsqueeze(-1) * (vel * dt).unsqueeze(-2)
     return torch.cat([positions[..., :n_obs, :], future], -2)
+
+
+def constant_velocity(observed: Tensor, n_pred: int, m: int | None = None) -> Tensor:
+    """[B, n_obs, 2] -> [B, n_pred, 2]: extrapolate the mean of the last ``m`` one-step displacements."""
+    steps = observed[:, 1:] - observed[:, :-1]
+    if m is not None:
+        steps = steps[:, -m:]
+    k = torch.arange(1, n_pred + 1, dtype=observed.dtype)
+    return observed[:, -1:] + k[None, :, None] * steps.mean(1, keepdim=True)
