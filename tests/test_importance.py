@@ -1,4 +1,4 @@
-"""The OSP samplers (``inference.importance``, ``inference.importance_compat``).
+"""The OSP samplers (``inference.sampling``: the importance sampler and the original code's, ``compat``).
 
 (a) against exact answers: tiny scenes (T_obs = 4, 1-2 vehicles, sigma_v ~ 0 so v is constant) where
     the posterior over the 2-D v is computed on a dense grid with every (r, q) path enumerated through
@@ -7,7 +7,9 @@
 (b) weights finite, summing to 1, ESS in [1, K]; (c) determinism, batch-size and order independence;
 (d) ``osp-no-vehicles`` == the sampler on the same windows with no vehicle; (e) the compat sampler's
     CV fallback and ``single_sample`` flags; (f) paper-compat OSP on DUT near the reference (loose here;
-    the full-data figure is a ``slow`` test); plus the fast mixture kernel against ``interaction()``.
+    the full-data figure is a ``slow`` test); (g) the same numbers 1e9 m from the origin, and an error
+    naming the windows instead of non-finite output; plus both kernels against ``interaction()`` and the
+    shared-covariance FFBS against dense Gaussian conditioning.
 """
 from __future__ import annotations
 
@@ -17,10 +19,14 @@ import pandas as pd
 import pytest
 import torch
 
-from inference.baselines import constant_velocity
-from inference.sampling.importance import (GAINS, _fast_mixture, _gain_log_ratio, _observed_log_ratio, _Risk, _Vehicles, make_context, predict_osp)
+from inference.kalman import backward_deviations, backward_gains, rts_smoother, velocity_model
+from inference.sampling import GAINS, INTERACTIONS, make_context, predict_osp, predict_osp_compat
+from inference.sampling.kernel import Kernel
+from inference.sampling.sampler import relative_observations
+from inference.sampling.vehicles import Vehicles
+from inference.sampling.weights import gain_log_ratio, observed_log_ratio
 from inference.util.noise import window_keys
-from inference.sampling.compat import predict_osp_compat
+from osp_pyro.geometry import constant_velocity
 from inference.evaluation.metrics import summarize, window_metrics
 from inference.types import PredictConfig
 from osp_pyro.data import Windows
@@ -132,8 +138,7 @@ def test_sampler_matches_exact_posterior(case):
         w = make_scene(WALK_OBS, [VEH_LEFT, VEH_RIGHT])
         n_free = 2
     exact_means, exact_py = brute_force(w, params, n_free=n_free)
-    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "out_dtype": "float64",
-                                                                       "forward": "sample"}))
+    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "forward": "sample"}))
     assert torch.isfinite(pred.weights).all() and abs(float(pred.weights.sum()) - 1) < 1e-9
     ess = float(pred.ess[0])
     assert 50 < ess < K                                                   # the mixture moves the weights
@@ -150,23 +155,24 @@ def test_sampler_matches_exact_posterior(case):
 
 @pytest.mark.parametrize("gain", (1.0,) + GAINS)
 def test_every_gain_proposal_weighs_to_the_exact_velocity_posterior(gain):
-    """Each proposal of the family (``_proposal``: the model with every step scaled by ``gain``), weighted by
-    ``_observed_log_ratio`` + ``_gain_log_ratio``, estimates E[v | data] of the brute-force grid posterior; and
-    ``_gain_log_ratio`` equals its definition up to a constant per window."""
+    """Each proposal of the family (``make_proposal``: the model with every step scaled by ``gain``), weighted by
+    ``observed_log_ratio`` + ``gain_log_ratio``, estimates E[v | data] of the brute-force grid posterior; and
+    ``gain_log_ratio`` equals its definition up to a constant per window."""
     K = 16384
     params = OSPParams(u=(0.0, 0.2, 0.4, 0.5, 0.8, 0.95, 1.0), beta=_beta(-2.0), sigma_v=1e-7)
     w = make_scene(SCENE_OBS, [VEH_LEFT])
     ctx = make_context(params, PredictConfig(n_samples=K, options={"dtype": "float64"}), w.n_obs, w.n_pred)
     prop = ctx.proposal(gain)
-    obs = w.observed.to(torch.float64)
+    origin, obs = relative_observations(w)
     rows = ctx.bank.bank.rows(window_keys(w.index), K)
-    vmean = torch.einsum("tj,bjc->btc", prop.smoother, (obs[:, 1:] - obs[:, :-1]) / DT)
+    vmean = prop.mean((obs[:, 1:] - obs[:, :-1]) / DT)
     v = vmean[:, None] + prop.dev[rows]                                   # [1, K, T, 2] the proposal's paths
-    logr, _ = _observed_log_ratio(ctx, prop, obs, _Vehicles.of(w, "cv", params.min_vehicle_speed), vmean, rows)
-    logr = logr + _gain_log_ratio(ctx, prop, obs, vmean, rows)
+    veh = Vehicles.of(w, "cv", params.min_vehicle_speed, origin)
+    logr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows).log_ratio
+    logr = logr + gain_log_ratio(ctx, prop, obs, vmean, rows)
     direct = (((obs[:, 1:] - obs[:, :-1])[:, None] - gain * DT * v[:, :, :-1]).square().sum(-1)
               - ((obs[:, 1:] - obs[:, :-1])[:, None] - DT * v[:, :, :-1]).square().sum(-1)).sum(-1) / (2 * params.sigma_x**2)
-    gap = _gain_log_ratio(ctx, prop, obs, vmean, rows) - direct
+    gap = gain_log_ratio(ctx, prop, obs, vmean, rows) - direct
     assert float(gap.max() - gap.min()) < 1e-8
     weights = torch.softmax(logr[0], -1)
     est, se = snis(weights, v[0, :, -1])
@@ -197,7 +203,7 @@ def test_posterior_mean_forward_uses_the_exact_velocity_mean():
     K = 16384
     params = OSPParams(u=(0.0, 0.2, 0.4, 0.5, 0.8, 0.95, 1.0), beta=_beta(-2.0), sigma_v=1e-7)
     w = make_scene(SCENE_OBS, [VEH_LEFT])
-    opts = {"dtype": "float64", "out_dtype": "float64"}
+    opts = {"dtype": "float64"}
     full = predict_osp(w, params, PredictConfig(n_samples=K, options={**opts, "forward": "sample"}))
     pm = predict_osp(w, params, PredictConfig(n_samples=K, options=opts))
     assert torch.equal(pm.weights, torch.full_like(pm.weights, 1 / K))
@@ -216,15 +222,77 @@ def test_no_candidate_is_the_kalman_posterior():
     """Far from any vehicle every ratio is 1: uniform weights, samples = Kalman predictive."""
     params = OSPParams(sigma_v=1e-7)
     w = make_scene(SCENE_OBS, [((50.0, 40.0), (5.0, 0.0))])
-    pred = predict_osp(w, params, PredictConfig(n_samples=4096, options={"dtype": "float64", "out_dtype": "float64",
-                                                                          "forward": "sample"}))
+    pred = predict_osp(w, params, PredictConfig(n_samples=4096, options={"dtype": "float64", "forward": "sample"}))
     assert torch.allclose(pred.weights, torch.full_like(pred.weights, 1 / 4096))
     assert float(pred.ess[0]) == pytest.approx(4096)
 
 
-# --------------------------------------------------------------------------- fast kernel == interaction()
+# --------------------------------------------------------------------------- shared-covariance FFBS
 
-def test_fast_mixture_equals_interaction():
+@pytest.mark.parametrize("per_window_mask", [False, True])
+def test_backward_deviations_are_the_dense_posterior(per_window_mask):
+    """smoothed mean + ``backward_deviations`` is an exact posterior draw: the deviations are A z with
+    A A^T = the posterior covariance of dense Gaussian conditioning, for a shared or a per-window mask."""
+    T, sd, sv, v0 = 7, 0.3, 0.2, 2.0
+    masks = torch.tensor([[0, 1, 1, 1, 1, 1, 0], [1, 0, 0, 1, 1, 0, 1]], dtype=torch.bool)
+    mask = masks if per_window_mask else masks[:1].expand(2, T)
+    model = velocity_model(sd, sv, prior_vel_sd=v0)
+    gains = backward_gains(model, mask)
+    z = torch.eye(T, dtype=torch.float64)[:, None].expand(T, 2, T).transpose(1, 2)       # [T (unit), T, 2]
+    y = torch.randn(2, T, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    mean = rts_smoother(model, y, mask).mean[..., 0]                                      # [2, T, 2]
+    t = torch.arange(T, dtype=torch.float64)
+    prior = v0**2 + sv**2 * torch.minimum(t[:, None], t[None])                            # random-walk covariance
+    for b in range(2):
+        A = backward_deviations(type(gains)(gains.gain[b], gains.cond_sd[b]), z)[..., 0].T   # [T, T] column = unit z
+        m = mask[b]
+        H = torch.eye(T, dtype=torch.float64)[m]
+        post = torch.linalg.inv(torch.linalg.inv(prior) + H.T @ H / sd**2)
+        assert torch.allclose(A @ A.T, post, atol=1e-12)
+        assert torch.allclose(mean[b, :, 0], post @ H.T @ y[b, m, 0] / sd**2, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- far from the origin
+
+def _shifted(w: Windows, offset: float) -> Windows:
+    from dataclasses import replace
+    return replace(w, observed=w.observed + offset, future=w.future + offset, vehicles=w.vehicles + offset)
+
+
+def test_same_prediction_1e9_m_from_the_origin():
+    """float32 hot loops: the embedded scene shifted by 1e9 m in x and y gives the same ESS, weights and samples
+    relative to the shift (within float32 rounding of the relative quantities), for both samplers."""
+    from osp_pyro.data import make_windows
+    from osp_pyro.simulate import embedded_scene
+    scene = embedded_scene()
+    w = make_windows(scene.table)
+    w = w.select(torch.arange(0, len(w), 4))
+    far = _shifted(w, 1e9)
+    for predictor, opts in ((predict_osp, {}), (predict_osp, {"forward": "sample"}), (predict_osp_compat, {})):
+        a = predictor(w, scene.params, PredictConfig(options=opts))
+        b = predictor(far, scene.params, PredictConfig(options=opts))
+        assert b.samples.dtype == torch.float64
+        assert torch.allclose(a.ess, b.ess, rtol=1e-3, atol=1e-3), (predictor, opts)
+        assert torch.allclose(a.weights, b.weights, atol=1e-4), (predictor, opts)
+        assert ((b.samples - 1e9) - a.samples).abs().max() < 1e-3, (predictor, opts)
+
+
+def test_non_finite_output_is_an_error_naming_the_windows():
+    """Coordinates of 1e300 overflow the arithmetic: a ValueError naming the windows, never NaN samples."""
+    params = get_params("anderson2020-ind")
+    w = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5, copies=7)
+    from dataclasses import replace
+    huge = replace(w, observed=w.observed * 1e300, vehicles=w.vehicles * 1e300)
+    with pytest.raises(ValueError, match=r"7 pedestrian-window\(s\) \(clip synthetic, start_frame 0, agent_id 0;.*; \.\.\.\)"):
+        predict_osp(huge, params, PredictConfig(n_samples=20))
+    with pytest.raises(ValueError, match="finite"):
+        predict_osp(replace(w, observed=w.observed * float("inf")), params, PredictConfig(n_samples=20))
+
+
+# --------------------------------------------------------------------------- the kernels == interaction()
+
+def test_both_kernels_equal_interaction():
+    """``fast_interaction`` and ``reference_interaction`` (same signature) give ``mixture(interaction())``."""
     torch.manual_seed(0)
     params = get_params("anderson2020-ind")
     n, V = 20000, 2
@@ -242,15 +310,15 @@ def test_fast_mixture_equals_interaction():
     speed = yv.norm(dim=-1, keepdim=True).clamp_min(params.min_vehicle_speed)
     nrm = torch.stack([-yv[..., 1], yv[..., 0]], -1) / speed
     lat = (rel * nrm).sum(-1)
-    wv = v[:, None] - yv
-    log_w, fac = _fast_mixture(_Risk.of(params, torch.float64), torch.tensor(params.u, dtype=torch.float64),
-                               params.u_max, cand, rel[..., 0], rel[..., 1], (rel * rel).sum(-1), wv[..., 0],
-                               wv[..., 1], lat)
-    fin = torch.isfinite(ref_w)
-    assert torch.equal(fin, torch.isfinite(log_w))
-    assert torch.allclose(log_w[fin], ref_w[fin], atol=1e-9)
+    kernel = Kernel.of(params, params.l, torch.float64)
     yielding = torch.cat([cand, torch.ones(n, 1, dtype=torch.bool)], -1)
-    assert torch.allclose(fac[yielding], ref_f[yielding], atol=1e-12)
+    fin = torch.isfinite(ref_w)
+    for name, interact in INTERACTIONS.items():
+        log_w, fac = mixture(interact(kernel, cand, rel[..., 0], rel[..., 1], v[:, :1], v[:, 1:], yv[..., 0],
+                                      yv[..., 1], lat))
+        assert torch.equal(fin, torch.isfinite(log_w)), name
+        assert torch.allclose(log_w[fin], ref_w[fin], atol=1e-9), name
+        assert torch.allclose(fac[yielding], ref_f[yielding], atol=1e-12), name
 
 
 # --------------------------------------------------------------------------- DUT windows
@@ -272,8 +340,8 @@ def ind():
 
 
 def test_weights_valid(dut_small, ind):
-    for opts in ({}, {"forward": "sample"}, {"sampler": "compat"}):
-        pred = predict_osp(dut_small, ind, PredictConfig(options=opts))
+    for predictor, opts in ((predict_osp, {}), (predict_osp, {"forward": "sample"}), (predict_osp_compat, {})):
+        pred = predictor(dut_small, ind, PredictConfig(options=opts))
         K = pred.weights.shape[1]
         assert pred.samples.shape == (len(dut_small), K, dut_small.n_pred, 2)
         assert torch.isfinite(pred.weights).all() and torch.isfinite(pred.samples).all()
@@ -324,7 +392,7 @@ def test_compat_fallback_flags(ind):
     alone = make_scene(SCENE_OBS, [], n_pred=5)
     with_veh = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5)
     for w, expect in ((alone, True), (with_veh, False)):
-        pred = predict_osp(w, ind, PredictConfig(n_samples=K, paper_compat=True))
+        pred = predict_osp_compat(w, ind, PredictConfig(n_samples=K, paper_compat=True))
         assert pred.single_sample.tolist() == [expect]
         if expect:
             cv = constant_velocity(w.observed, w.n_pred)
@@ -334,17 +402,21 @@ def test_compat_fallback_flags(ind):
                                single_sample=pred.single_sample)
             m0 = window_metrics(pred.samples.double(), pred.weights, w.future, horizons=(1, 3, 5))
             assert torch.allclose(m.ed, 2 * m0.ed)
-    # the compat sampler is reached both through paper_compat and through options["sampler"]
-    a = predict_osp(with_veh, ind, PredictConfig(n_samples=K, options={"sampler": "compat"}))
+    # --paper-compat runs the compat twin of osp (registry), not predict_osp itself
+    from inference.evaluation.methods import get_predictor
+    predictor, cfg, _ = get_predictor("osp", PredictConfig(n_samples=K, paper_compat=True))
+    assert predictor is predict_osp_compat
+    a = predictor(with_veh, ind, cfg)
     b = predict_osp_compat(with_veh, ind, PredictConfig(n_samples=K))
     assert torch.equal(a.samples, b.samples)
+    assert get_predictor("osp-av", cfg)[1].vehicles == "true"
 
 
 TABLE1_OSP = {"ed": [0.22, 0.49, 0.78, 1.09, 1.41], "rmse": [0.30, 0.64, 1.01, 1.37, 1.74]}
 
 
 def _compat_summary(windows, params):
-    pred = predict_osp(windows, params, PredictConfig(paper_compat=True))
+    pred = predict_osp_compat(windows, params, PredictConfig(paper_compat=True))
     m = window_metrics(pred.samples.double(), pred.weights, windows.future, paper_compat=True,
                        single_sample=pred.single_sample)
     return summarize(m)

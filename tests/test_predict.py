@@ -30,13 +30,16 @@ def test_unknown_option_is_an_error_naming_it():
 
 def test_every_option_a_predictor_reads_is_declared():
     """Scan each predictor module for ``options.get("key"`` / ``opt(s).get("key"``: each key is declared for
-    a method of that module (so check_options never rejects a real option)."""
+    a method of that module (so check_options never rejects a real option). The samplers read their options in
+    one place of their subpackage (``inference.sampling.context``): scan the subpackage."""
     root = Path(inference.__file__).parent
-    for module in {t.split(":")[0] for t, *_ in METHODS.values()} | {"inference.sampling.compat"}:
-        source = (root.parent / (module.replace(".", "/") + ".py")).read_text()
-        read = set(re.findall(r"\b(?:options|opts?)\.get\(\"(\w+)\"", source))
-        prefix = "inference.sampling.importance" if module == "inference.sampling.compat" else module
-        declared = set().union(*(keys for t, _, _, keys in METHODS.values() if t.startswith(prefix + ":")))
+    for module in {t.split(":")[0] for t, *_ in METHODS.values()}:
+        prefix = "inference.sampling" if module.startswith("inference.sampling.") else module
+        files = sorted((root.parent / "inference/sampling").glob("*.py")) if prefix == "inference.sampling" \
+            else [root.parent / (module.replace(".", "/") + ".py")]
+        read = set(re.findall(r"\b(?:options|opts?)\.get\(\"(\w+)\"", "".join(f.read_text() for f in files)))
+        sep = "." if prefix == "inference.sampling" else ":"
+        declared = set().union(*(keys for t, _, _, keys in METHODS.values() if t.startswith(prefix + sep)))
         assert read, module
         assert read <= declared, (module, read - declared)
 
@@ -45,7 +48,7 @@ def test_collapsed_weights_are_reported(capsys):
     """With the q = 1 proposal alone (``refine_fraction`` 0), the embedded scene's strong yielding collapses some
     windows' weights: the count is reported, and it is the number of windows whose ESS is below 5 % of K."""
     from inference.evaluation.evaluate import run_method
-    from inference.sampling.importance import predict_osp
+    from inference.sampling import predict_osp
     scene = embedded_scene()
     windows = make_windows(scene.table)
     windows = windows.select(torch.arange(0, len(windows), 8))

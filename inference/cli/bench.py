@@ -94,7 +94,7 @@ def bench_predict(args) -> dict:
     """
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
-    from inference.sampling.importance import GAINS, _run_chunks, make_context
+    from inference.sampling import GAINS, make_context, run_chunks as _run_chunks
     from inference.types import PredictConfig
     if getattr(args, "threads", None) is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine

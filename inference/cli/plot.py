@@ -70,7 +70,7 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
     """
     from osp_pyro.interaction import interaction
     from inference.kalman import sample_posterior, velocity_model
-    from inference.sampling.importance import PRIOR_VEL_SD
+    from osp_pyro.model import V0_SCALE as PRIOR_VEL_SD
 
     obs = torch.as_tensor(observed, dtype=torch.float64)
     veh = torch.as_tensor(vehicles, dtype=torch.float64)
@@ -190,7 +190,7 @@ class PlotContext:
         return w.select(torch.from_numpy(np.linspace(0, len(w) - 1, MAX_WINDOWS).round().astype(np.int64)))
 
     def predict(self, windows):
-        from inference.sampling.importance import predict_osp
+        from inference.sampling import predict_osp
         from inference.types import PredictConfig
         return predict_osp(windows, self.params, PredictConfig(n_samples=N_SAMPLES, seed=0))
 

@@ -1,0 +1,291 @@
+"""The 50 free steps of every sample (t = 30..79), from ``x_29 = xhat_29``.
+
+At step t the mixture at the *simulated* state ``(x_{t-1}, v_{t-1})`` and the vehicles at t-1 is sampled with the
+step's bank uniform and ``x_t = x_{t-1} + g v_{t-1} dt``. The desired velocity has two readings
+(``options["forward"]``):
+
+* ``"posterior-mean"`` (default): every sample starts from the importance estimate of ``E[v_29 | data]`` and
+  keeps it; the K samples differ in their attention / yield decisions only and are equally weighted (the
+  observed-window weights went into the velocity). The paper's E[d] / RMSE reward sharpness, and the random
+  walk's spread at 5 s scores worse than its mean on them.
+* ``"sample"``: the model's posterior predictive, as the paper samples it: sample k continues from its own
+  ``v_29`` with ``v_t = v_{t-1} + N(0, sigma_v^2 I)`` and keeps its weight ``w_k``.
+
+How it is fast (exact shortcuts). The free random walk and positions are prefix sums of bank noise
+(``proposal.Bank``); interaction only adds a correction ``dt (g - 1) v_{t-1}`` at the steps where a sample
+yields, applied at the end. A window is skipped at a step when a ball that provably contains every sample's
+position (and one for the velocities) cannot meet any vehicle's candidate region (``Forward.possible``); the
+others are evaluated per sample with a one- or two-vehicle closed form of the mixture, or the general kernel.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from osp_pyro.functions import influence
+from osp_pyro.interaction import mixture
+from inference.sampling.context import Context
+from inference.sampling.kernel import ge, gt0, toward
+from inference.sampling.vehicles import MARGIN, Vehicles, slots
+
+OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
+
+
+class Forward:
+    """The free steps of the windows that can meet a vehicle; see ``forward``."""
+
+    def __init__(self, ctx: Context, v29: Tensor, vcenter: Tensor, veh: Vehicles, rows: Tensor, wins: Tensor,
+                 n_obs: int, n_pred: int):
+        hot = ctx.dtype
+        self.ctx, self.wins, self.K = ctx, wins, rows.shape[1]
+        self.key = rows[wins, 0]
+        v = v29[wins]
+        self.v29x, self.v29y = v[..., 0].to(hot), v[..., 1].to(hot)
+        self.vc = vcenter[wins]                                             # [Bw, 2] float64
+        self.rho = (v - self.vc[:, None]).norm(dim=-1).amax(1)               # [Bw] radius of the v_29 cloud
+        Bw = len(wins)
+        self.cx = torch.zeros(Bw, self.K, dtype=hot)                         # accumulated dt (g - 1) v
+        self.cy = torch.zeros(Bw, self.K, dtype=hot)
+        self.rcorr = torch.zeros(Bw, dtype=torch.float64)
+        f0 = n_obs - 1
+        sl = slice(f0, f0 + n_pred)
+        sub = lambda a: a.index_select(0, wins)[:, :, sl]
+        self.ok = sub(veh.ok)                                                   # [Bw, V, n_pred]
+        self.y = sub(veh.pos).to(hot)                                          # [Bw, V, n_pred, 2] relative to x_29
+        self.yv, self.h, self.n = sub(veh.vel).to(hot), sub(veh.heading).to(hot), sub(veh.normal).to(hot)
+        # The skip test of every step at once (see ``possible``): vehicle i can be a candidate of some
+        # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
+        # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
+        p, bank = ctx.params, ctx.bank
+        dt, sv = p.dt, ctx.sigma_fwd
+        jj = torch.arange(n_pred, dtype=hot)
+        vc = self.vc.to(hot)
+        cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
+        cxy = (dt * jj)[None, None] * vc[:, None, None, 1] - self.y[..., 1]
+        hx, hy, nx, ny = self.h[..., 0], self.h[..., 1], self.n[..., 0], self.n[..., 1]
+        par_c = cxx * hx + cxy * hy
+        lat_c = cxx * nx + cxy * ny
+        vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
+        rho = self.rho.to(hot)
+        self.R0 = (dt * jj[None] * rho[:, None] + dt * sv * bank.max_ccz[:n_pred].to(hot)[None] + MARGIN).T.contiguous()
+        Rv = (rho[:, None] + sv * bank.max_cz[:n_pred].to(hot)[None] + MARGIN)[:, None]       # [Bw, 1, n_pred]
+        alat = lat_c.abs()
+        need = torch.maximum(-ctx.kernel.l - par_c, alat - p.u_max)
+        tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
+        thresh = torch.where(self.ok, torch.maximum(need, tw), float("inf"))
+        self.thresh = thresh.permute(2, 0, 1).contiguous()                      # [n_pred, Bw, V]
+        self.rcorr = torch.zeros(Bw, dtype=hot)
+        # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
+        self.V = self.y.shape[1]
+        self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
+        self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
+        self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
+
+    def possible(self, j: int) -> Tensor:
+        """[Bw, V]: could some sample have vehicle i in R_t at this step? (False only if provably not.)
+
+        Every sample's x_{t-1} lies in the ball of centre dt j E[v_29] (relative to x_29) and radius
+        dt j rho + dt sigma_v max|ccz_j| + rcorr (rho: radius of the v_29 cloud, rcorr: bound on the
+        yield corrections so far), and v_{t-1} in the ball of centre E[v_29] and radius
+        rho + sigma_v max|cz_j|; the step's test (x_par >= -l, |x_perp| <= u_max, moving toward the
+        line) is impossible for the whole balls iff R < thresh (precomputed in ``__init__``).
+        """
+        return (self.R0[j] + self.rcorr)[:, None] >= self.thresh[j]
+
+    def state(self, act: Tensor, j: int):
+        """x_{t-1} (relative to x_29) and v_{t-1} of every sample of windows ``act``: four [a, K] tensors."""
+        p, bank, K = self.ctx.params, self.ctx.bank, self.K
+        dt, sv = p.dt, self.ctx.sigma_fwd
+        key = self.key.index_select(0, act)
+        g = lambda a: bank.take(a, j, key, K)
+        r = lambda a: a.index_select(0, act)
+        v29x, v29y = r(self.v29x), r(self.v29y)
+        if sv == 0.0:                  # velocity held constant (forward = "posterior-mean"): no innovations
+            return key, r(self.cx).add_(v29x, alpha=dt * j), r(self.cy).add_(v29y, alpha=dt * j), v29x, v29y
+        xx = g(bank.ccz_x).mul_(dt * sv).add_(v29x, alpha=dt * j).add_(r(self.cx))
+        xy = g(bank.ccz_y).mul_(dt * sv).add_(v29y, alpha=dt * j).add_(r(self.cy))
+        vx = g(bank.cz_x).mul_(sv).add_(v29x)
+        vy = g(bank.cz_y).mul_(sv).add_(v29y)
+        return key, xx, xy, vx, vy
+
+    def vehicle(self, act: Tensor, slot: Tensor, j: int) -> list[Tensor]:
+        """[a, 1] columns y_x, y_y, v_x, v_y, h_x, h_y, n_x, n_y of vehicle ``slot`` of windows ``act``."""
+        rows = self.table.index_select(0, (act * self.table.shape[0] // len(self.key)) + j * self.V + slot)
+        return [c[:, None] for c in rows.unbind(1)]
+
+    def apply(self, act: Tensor, k: Tensor, j: int, gx: Tensor, vx: Tensor, vy: Tensor) -> None:
+        """Samples (act, k) yield with factor gx at this step: x_t gets dt (g - 1) v_{t-1} less than free."""
+        dt = self.ctx.params.dt
+        ddx, ddy = dt * (gx - 1) * vx, dt * (gx - 1) * vy
+        self.cx.index_put_((act, k), ddx, accumulate=True)
+        self.cy.index_put_((act, k), ddy, accumulate=True)
+        # |corr_new| <= |corr_old| + |delta|: keep rcorr an upper bound of max_k |corr| per window.
+        step_max = torch.zeros_like(self.rcorr).scatter_reduce_(0, act, torch.hypot(ddx, ddy).to(self.rcorr.dtype), "amax")
+        self.rcorr += step_max
+        self.deltas.append((self.wins[act] * self.K + k, torch.full_like(k, j), torch.stack([ddx, ddy], -1)))
+        self.stats["fwd_yields"] += len(k)
+
+    def _one_vehicle(self, act: Tensor, slot: Tensor, j: int, xx, xy, vx, vy):
+        """(candidate indicator, beta.z, lateral) [a, K] of vehicle ``slot`` for every sample of ``act``."""
+        ctx, p = self.ctx, self.ctx.params
+        risk, l = ctx.kernel.risk, ctx.kernel.l
+        y_x, y_y, yv_x, yv_y, h_x, h_y, nx, ny = self.vehicle(act, slot, j)
+        relx, rely = xx - y_x, xy - y_y
+        par = torch.addcmul(relx * h_x, rely, h_y)
+        lat = torch.addcmul(relx * nx, rely, ny)
+        vn = torch.addcmul(vx * nx, vy, ny)
+        z = risk.logit(relx, rely, torch.addcmul(relx * relx, rely, rely), vx - yv_x, vy - yv_y)
+        cand = ge(par, -l).mul_(ge(-lat.abs(), -p.u_max)).mul_(toward(lat, vn))
+        return cand, z, lat
+
+    def _yielders(self, act: Tensor, yld: Tensor, j: int, lat: Tensor, vx: Tensor, vy: Tensor) -> None:
+        """Apply the yields marked by the float indicator ``yld`` [a, K] (factor f_u of ``lat``)."""
+        hit = (yld.amax(1) > 0).nonzero().squeeze(-1)                      # windows with a yield
+        if len(hit) == 0:
+            return
+        a_h, k = yld.index_select(0, hit).nonzero(as_tuple=True)
+        a_i = hit[a_h]
+        gx = influence(lat[a_i, k], self.ctx.kernel.u, self.ctx.params.u_max)
+        self.apply(act[a_i], k, j, gx, vx[a_i, k], vy[a_i, k])
+
+    def step_single(self, act: Tensor, slot: Tensor, j: int) -> None:
+        """Windows with exactly one possibly-candidate vehicle: a single-candidate mixture per sample.
+
+        Yield iff the vehicle is in R_t and u < P(yield) = sigmoid(-z), i.e. z < log((1 - u) / u).
+        """
+        key, xx, xy, vx, vy = self.state(act, j)
+        cand, z, lat = self._one_vehicle(act, slot, j, xx, xy, vx, vy)
+        yld = cand.mul_(gt0(self.ctx.bank.take(self.ctx.bank.thr, j, key, self.K).sub_(z)))
+        self.stats["fwd_samples"] += xx.numel()
+        self._yielders(act, yld, j, lat, vx, vy)
+
+    def step_pair(self, act: Tensor, j: int) -> None:
+        """Windows whose two vehicles may both be candidates (V = 2): the mixture of ``mixture()``,
+        components (yield to 0, yield to 1, continue), sampled by inverse CDF with the step's uniform:
+        w_i = p(r = i) P(q = 0 | i), p(r = i) the softmax of -z over the candidates."""
+        key, xx, xy, vx, vy = self.state(act, j)
+        zero = torch.zeros_like(act)
+        c0, z0, lat0 = self._one_vehicle(act, zero, j, xx, xy, vx, vy)
+        c1, z1, lat1 = self._one_vehicle(act, zero + 1, j, xx, xy, vx, vy)
+        m = torch.minimum(z0, z1)                                           # stable softmax of -z
+        e0, e1 = (m - z0).exp_().mul_(c0), (m - z1).exp_().mul_(c1)
+        tot = (e0 + e1).clamp_min_(1e-30)
+        w0 = e0.div_(tot).mul_(torch.sigmoid(-z0))                          # 0 when vehicle 0 is not in R_t
+        w1 = e1.div_(tot).mul_(torch.sigmoid(-z1))
+        u = self.ctx.bank.take(self.ctx.bank.uniform, j, key, self.K)
+        y0 = gt0(w0 - u)                                                    # u < w0
+        y1 = gt0(w0 + w1 - u).sub_(y0)                                      # w0 <= u < w0 + w1
+        self.stats["fwd_samples"] += xx.numel()
+        self._yielders(act, y0, j, lat0, vx, vy)
+        self._yielders(act, y1, j, lat1, vx, vy)
+
+    def step_general(self, act: Tensor, j: int) -> None:
+        """Any number of candidates: the per-sample R_t, then the full mixture by inverse CDF."""
+        ctx, p, bank = self.ctx, self.ctx.params, self.ctx.bank
+        K = self.K
+        idx, xx, xy, vx, vy = self.state(act, j)
+        x = torch.stack([xx, xy], -1)                                        # [a, K, 2]
+        v = torch.stack([vx, vy], -1)
+        rel = x[:, :, None] - self.y[act, :, j][:, None]                     # [a, K, V, 2]
+        h_, n_ = self.h[act, :, j][:, None], self.n[act, :, j][:, None]
+        par = (rel * h_).sum(-1)
+        lat = (rel * n_).sum(-1)
+        vn = (v[:, :, None] * n_).sum(-1)
+        cand = self.ok[act, :, j][:, None] & (par >= -ctx.kernel.l) & (lat.abs() <= p.u_max) & ((lat * vn < 0) | (lat == 0))
+        cand = cand.reshape(-1, cand.shape[-1])                              # [a K, V]
+        self.stats["fwd_samples"] += cand.shape[0]
+        anyc = cand.any(-1).nonzero().squeeze(-1)
+        if len(anyc) == 0:
+            return
+        rel, lat = rel.reshape(-1, *rel.shape[2:]), lat.reshape(-1, lat.shape[-1])
+        xf, vf = x.reshape(-1, 2), v.reshape(-1, 2)
+        uf = bank.take(bank.uniform, j, idx, K).reshape(-1)
+        for g, rr, sl in slots(cand[anyc]):
+            r = anyc[rr]                                                     # flat rows (a K)
+            wa = act[r // K]
+            prel, plat = rel[r[:, None], sl], lat[r[:, None], sl]            # [n, g, 2], [n, g]
+            pvel = self.yv[wa[:, None], sl, j]
+            vv = vf[r]
+            cg = torch.ones_like(plat, dtype=torch.bool)
+            log_w, fac = mixture(ctx.interaction(ctx.kernel, cg, prel[..., 0], prel[..., 1], vv[:, None, 0],
+                                                 vv[:, None, 1], pvel[..., 0], pvel[..., 1], plat))
+            cdf = log_w.exp().cumsum(-1)
+            comp = (uf[r][:, None] >= cdf[:, :-1]).sum(-1)                   # chosen component (continue = g)
+            yld = (comp < g).nonzero().squeeze(-1)
+            if len(yld):
+                ry = r[yld]
+                gx = fac[yld].gather(-1, comp[yld, None])[:, 0]
+                self.apply(act[ry // K], ry % K, j, gx, vv[yld, 0], vv[yld, 1])
+
+    def run(self, n_pred: int) -> None:
+        for j in range(n_pred):                        # step s = j + 1: state at frame 29 + j, x_{30 + j}
+            poss = self.possible(j)
+            npos = poss.sum(-1)
+            if not bool((npos > 0).any()):
+                continue
+            self.stats["fwd_window_steps"] += int((npos > 0).sum())
+            if self.ctx.fast:
+                single = (npos == 1).nonzero().squeeze(-1)
+                if len(single):
+                    self.step_single(single, poss[single].to(torch.int8).argmax(-1), j)
+                multi = (npos > 1).nonzero().squeeze(-1)
+                if len(multi) and self.V == 2:
+                    self.step_pair(multi, j)
+                    multi = multi[:0]
+            else:
+                multi = (npos > 0).nonzero().squeeze(-1)
+            if len(multi):
+                self.step_general(multi, j)
+
+
+def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,
+             n_pred: int, vcenter: Tensor, out: Tensor | None = None) -> tuple[Tensor, dict]:
+    """Free steps from x_29 = xhat_29: absolute samples [B, K, n_pred, 2], float64.
+
+    Every sample follows its free (q = 1) path ``x_29 + dt s v_29 + dt sigma_v ccz[s]`` plus the
+    corrections ``dt (g - 1) v_{t-1}`` of the steps where it yielded. Only windows where a vehicle can
+    be a candidate are stepped (``Forward``, relative to x_29: ``veh`` is relative to the same ``origin``
+    [B, 2] = x_29); the others are the free path exactly. The output is the float64 origin plus the
+    displacement from it computed in the hot dtype (exact to float32 relative + float64 origin). ``out``: an optional preallocated [>= B, K, n_pred, 2] float64 buffer to write into (fresh pages
+    cost more than the arithmetic on this machine; ``bench`` reuses one buffer for all chunks).
+    """
+    B, K = rows.shape
+    has_veh = veh.ok[:, :, n_obs - 1:n_obs - 1 + n_pred].flatten(1).any(-1)
+    wins = has_veh.nonzero().squeeze(-1)
+    stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
+    deltas = []
+    if len(wins):
+        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred)
+        fw.run(n_pred)
+        stats, deltas = fw.stats, fw.deltas
+    # samples = origin + rel, rel = dt s v_29 + dt sigma_v ccz[s] (bank rows) + yield corrections, rel in the
+    # hot dtype: a displacement it cannot hold is inf, which ``sampler.check_prediction`` reports.
+    hot = ctx.dtype
+    samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE) if out is None else out[:B]
+    A = torch.zeros(2, n_pred, 2, dtype=hot)                  # [2, 2 n_pred]: rows v_x, v_y; columns (s, axis)
+    A[0, :, 0] = A[1, :, 1] = torch.arange(1, n_pred + 1, dtype=hot) * ctx.params.dt
+    A = A.view(2, 2 * n_pred)
+    if ctx.random_walk:                               # one row gather, then one GEMM pass per block
+        coef = v29.reshape(B * K, 2).to(hot)
+        sub = max(1, 256 * 100 // K)                  # windows per block: the block stays in cache for the GEMM
+        rel = torch.empty(min(sub, B), K, n_pred, 2, dtype=hot)
+        for a in range(0, B, sub):
+            b = min(B, a + sub)
+            blk = ctx.bank.paths(rows[a:b, 0], K, rel[:b - a])
+            blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
+            torch.add(blk, origin[a:b, None, None], out=samples[a:b])
+    else:                                             # one free path per window (v_29 shared, no innovations)
+        free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
+        samples.copy_(free.expand(B, K, n_pred, 2))
+    if deltas:
+        idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
+        stp = torch.cat([d[1] for d in deltas])
+        val = torch.cat([d[2] for d in deltas])
+        mark = torch.zeros(B * K, dtype=torch.int64)
+        mark[idx] = 1
+        who = mark.nonzero().squeeze(-1)                                       # samples that ever yielded
+        pos = mark.cumsum(0).sub_(1)                                           # their rank
+        jump = torch.zeros(len(who) * n_pred, 2, dtype=hot)
+        jump.index_add_(0, pos[idx] * n_pred + stp, val)                       # step-(j+1) correction enters x_{30+j}
+        samples.view(B * K, n_pred, 2).index_add_(0, who, jump.view(len(who), n_pred, 2).cumsum(1).to(OUT_DTYPE))
+    return samples, stats

@@ -1,0 +1,121 @@
+"""The proposals over the desired velocities v_0..v_29 of a window, and the keyed noise bank they draw from.
+
+The q = 1 proposal is the exact posterior of the linear-Gaussian model ``y_t = v_t + N(0, (sigma_x / dt)^2 I)``
+on ``y_t = dxhat_{t+1} / dt`` (``inference.kalman.velocity_model``, prior ``v_0 ~ N(0, V0_SCALE^2 I)``):
+
+    q(v) = p(v) prod_t N(dxhat_t; v_{t-1} dt, sigma_x^2 I) / Z_q.
+
+The gain-h proposal scales every step by h: ``q_h(v) = p(v) prod_t N(dxhat_t; h v_{t-1} dt, sigma_x^2 I) / Z_h``,
+the same Kalman observing ``y_t / h`` with noise sd ``sigma_x / (h dt)``.
+
+Every window shares the model and the observation mask, so the covariances, the FFBS gains and the smoother's
+linear map are common to all of them: a draw is ``v = S y / h + A z`` with a fixed smoother matrix S and fixed
+deviations ``A z`` (``kalman.backward_deviations``), computed once per bank row. Randomness comes only from the
+keyed bank of ``inference.util.noise``: row r supplies the proposal's normals (frames 0..29), the forward
+innovations and the forward uniforms, so a window's samples depend on its own data and key only.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+
+from osp_pyro.model import V0_SCALE
+from inference.kalman import backward_deviations, backward_gains, rts_smoother, velocity_model
+from inference.util.noise import NoiseBank
+
+GAINS = (0.8, 0.6, 0.4, 0.25)   # the gain-h proposals a weak window tries (h = 1 is the q = 1 proposal)
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """The gain-h proposal's Kalman pieces per bank row (gain 1 is the q = 1 model)."""
+    gain: float
+    smoother: Tensor     # [n_obs, n_obs - 1] E[v_t | y] = sum_j S[t, j] y_j / h   (float64)
+    dev: Tensor          # [M, n_obs, 2]  A z: FFBS deviations from the smoothed mean (float64)
+    dev_x: Tensor        # [n_obs, 2M] dev[..., 0] (hot dtype, doubled as in ``Bank``); dev_y likewise
+    dev_y: Tensor
+    max_dev: Tensor      # [n_obs] max over rows of |dev[:, t]|  (float64)
+    sq: Tensor           # [1, 2M] sum over t < n_obs - 1 of |dev[:, t]|^2 (hot dtype, doubled)
+
+    def mean(self, y: Tensor) -> Tensor:
+        """[B, n_obs, 2]: E_q[v_t | y] of observed velocities ``y`` [B, n_obs - 1, 2]."""
+        return torch.einsum("tj,bjc->btc", self.smoother, y)
+
+
+@dataclass(frozen=True)
+class Bank:
+    """Per bank row precomputations, laid out so that gathering the K consecutive rows of a window is
+    one row copy: each per-step quantity is stored step-major and doubled, ``[S, 2M]`` with
+    ``a[s, M + r] = a[s, r]``, so ``a[s, key : key + K]`` is contiguous for any key < M (``take``)."""
+    bank: NoiseBank
+    proposal: Proposal   # the q = 1 proposal (gain 1)
+    cz_x: Tensor         # [n_pred, 2M]  cz[s] = sum_{i<s} z_f[i]: v_{29+s} = v_29 + sigma_v cz[s]
+    cz_y: Tensor
+    ccz_x: Tensor        # [n_pred + 1, 2M]  ccz[s] = sum_{j<s} cz[j]: free x_{29+s} = x_29 + dt s v_29 + dt sigma_v ccz[s]
+    ccz_y: Tensor
+    path: Tensor         # [2M, n_pred * 2] dt sigma_v ccz[1..n_pred] per row, doubled (hot dtype)
+    thr: Tensor          # [n_pred, 2M] log((1 - u) / u): a single candidate is yielded to iff beta.z < thr
+    uniform: Tensor      # [n_pred, 2M] the forward decision uniforms
+    max_cz: Tensor       # [n_pred] max over rows of |cz[:, s]|   (float64)
+    max_ccz: Tensor      # [n_pred + 1]
+    rows: int            # M
+
+    @staticmethod
+    def take(a: Tensor, step, key: Tensor, K: int) -> Tensor:
+        """[P, K]: a[step_p, key_p + k] for k < K (``step`` an int or [P]); one row copy per p."""
+        flat = a.reshape(-1)
+        view = flat.as_strided((flat.numel() - K + 1, K), (1, 1))
+        return view.index_select(0, step * a.shape[1] + key)
+
+    def paths(self, key: Tensor, K: int, out: Tensor) -> Tensor:
+        """``out`` [B, K, n_pred, 2] (hot dtype) := the free random-walk part dt sigma_v ccz[1..n_pred] of every sample."""
+        W = self.path.shape[1]
+        view = self.path.as_strided((self.rows, K, W), (W, W, 1))
+        torch.index_select(view, 0, key, out=out.view(len(key), K, W))
+        return out
+
+
+def doubled(a: Tensor, dtype: torch.dtype) -> Tensor:
+    """[M, S] -> [S, 2M] step-major and doubled (``Bank``)."""
+    return torch.cat([a.T, a.T], 1).to(dtype).contiguous()
+
+
+def make_proposal(bank: NoiseBank, n_obs: int, sigma_v: float, obs_sd: float, gain: float, dtype: torch.dtype,
+                  first: int = 0) -> Proposal:
+    """The gain-``gain`` proposal of every bank row: the velocity model observed through ``y_t / h`` with noise
+    sd ``obs_sd / h`` (``N(dxhat_t; h v dt, sigma_x^2 I)`` as a density of v).
+
+    The n_obs - 1 velocity observations sit at frames ``first .. first + n_obs - 2`` (default 0:
+    y_t = (xhat_{t+1} - xhat_t) / dt observes v_t and v_29 is unobserved).
+    """
+    model = velocity_model(obs_sd / gain, sigma_v, prior_vel_sd=V0_SCALE)
+    m = n_obs - 1
+    mask = torch.zeros(m, n_obs, dtype=torch.bool)
+    mask[:, first:first + m] = True
+    # The smoothed mean is linear in y (prior mean 0): column j is the response to a unit y_j.
+    obs = torch.zeros(m, n_obs, 2, dtype=torch.float64)
+    obs[:, first:first + m, 0] = torch.eye(m, dtype=torch.float64)
+    S = rts_smoother(model, obs, mask).mean[..., 0, 0].T.contiguous()              # [n_obs (t), m (impulse j)]
+    dev = backward_deviations(backward_gains(model, mask[:1]), bank.normal[:, :n_obs])   # [M, n_obs, 2]
+    return Proposal(gain, S / gain, dev, doubled(dev[..., 0], dtype), doubled(dev[..., 1], dtype),
+                    dev.norm(dim=-1).amax(0), doubled(dev[:, :-1].square().sum((1, 2))[:, None], dtype))
+
+
+@lru_cache(maxsize=8)
+def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
+               first: int = 0) -> Bank:
+    """The bank of ``seed`` with its q = 1 proposal and forward prefix sums (once per seed and parameter set)."""
+    bank = NoiseBank.create(seed, n_obs + n_pred, 2)
+    zf = bank.normal[:, n_obs:]                                      # forward innovations
+    cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1)           # [M, n_pred, 2]
+    ccz = torch.cat([torch.zeros_like(zf[:, :1]), cz.cumsum(1)], 1)                   # [M, n_pred + 1, 2]
+    u = bank.uniform[:, n_obs:, 0]
+    dbl = lambda a: doubled(a, dtype)
+    path = (dt * sigma_v * ccz[:, 1:]).reshape(ccz.shape[0], -1)
+    return Bank(bank, make_proposal(bank, n_obs, sigma_v, obs_sd, 1.0, dtype, first),
+                dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
+                torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
+                cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])

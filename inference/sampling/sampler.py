@@ -1,0 +1,172 @@
+"""OSP prediction by importance sampling (``osp``, ``osp-av``, ``osp-no-vehicles``): the default, correct sampler.
+
+One chunk of pedestrian-windows goes ``proposal`` (q = 1 and gain-h draws of v_0..v_29) -> ``weights`` (the
+observed window's importance weights) -> ``forward`` (50 free steps), everything relative to each window's
+origin ``xhat_29`` and shifted back in float64 at the end. ``run_chunks`` runs the chunks, optionally in forked
+workers (keyed noise: results do not depend on chunking, order or workers); ``predict_osp`` is the predictor.
+Vehicles: ``config.vehicles`` ``"cv"`` (``geometry.extrapolate_vehicles``), ``"true"`` (the AV scenario) or
+``"none"``. Options: ``context.SamplerOptions``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
+from inference.sampling.context import Context, make_context, read_options
+from inference.sampling.forward import OUT_DTYPE, forward
+from inference.sampling.vehicles import Vehicles
+from inference.sampling.weights import observed_weights
+from inference.types import Prediction, PredictConfig
+from inference.util.noise import window_keys
+from inference.util.threads import torch_threads
+
+
+def relative_observations(windows: Windows) -> tuple[Tensor, Tensor]:
+    """(origin [B, 2] = xhat_29, observed positions relative to it [B, n_obs, 2]), float64."""
+    obs = windows.observed.to(torch.float64)
+    origin = obs[:, -1].clone()
+    return origin, obs - origin[:, None]
+
+
+def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ctx: Context,
+                  out: Tensor | None = None) -> Prediction:
+    """The OSP importance sampler on one chunk (``out``: optional float64 buffer for the samples)."""
+    origin, obs = relative_observations(windows)
+    B, n_obs, _ = obs.shape
+    K = config.n_samples
+    rows = ctx.bank.bank.rows(window_keys(windows.index), K)                # [B, K]
+    veh = Vehicles.of(windows, config.vehicles, params.min_vehicle_speed, origin)
+    w = observed_weights(ctx, obs, veh, rows)
+    weights = torch.softmax(w.log_ratio, -1)
+    if ctx.random_walk:
+        v29, vcenter = w.vmean[:, -1][:, None] + w.dev29, w.vmean[:, -1]
+    else:
+        # E[v_29 | data] = E_q[v_29] + sum_k (w_k - 1/K) dev_k: the proposal's mean is exact (E_q[dev] = 0),
+        # so with uniform weights (no candidate observed) the estimate is exact, not a Monte Carlo mean.
+        vcenter = w.vmean[:, -1] + ((weights - 1.0 / K)[..., None] * w.dev29).sum(1)
+        v29 = vcenter[:, None].expand(B, K, 2)
+    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out)
+    info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
+            "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}
+    # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.
+    out_w = weights if ctx.random_walk else torch.full_like(weights, 1.0 / K)
+    return Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=w.ess, info=info)
+
+
+def add_info(total: dict, part: dict) -> dict:
+    """Sum the diagnostics of ``part`` into ``total``."""
+    for k, v in part.items():
+        total[k] = total.get(k, 0) + v
+    return total
+
+
+def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: Context, chunk: int,
+               workers: int = 1, keep: bool = True, chunk_fn: Callable = predict_chunk,
+               single_sample: bool = False) -> tuple[Prediction | None, dict]:
+    """``chunk_fn`` (a ``predict_chunk``) over ``windows`` chunk by chunk; ``workers`` > 1 forks that many
+    processes, each taking every ``workers``-th chunk (the chunks are independent: keyed noise, no shared state).
+
+    ``keep``: write samples, weights, ESS (and ``single_sample`` flags) into one output (shared memory with
+    workers); otherwise every worker reuses a single chunk buffer and only the diagnostics come back
+    (``bench``: a streaming predictor, whose peak memory is not that of all of DUT's samples).
+    """
+    B, K, n_pred = len(windows), config.n_samples, windows.n_pred
+    starts = list(range(0, B, chunk))
+    if keep:
+        samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE)
+        weights = torch.empty(B, K, dtype=windows.observed.dtype)
+        ess = torch.empty(B, dtype=torch.float64)
+        single = torch.zeros(B, dtype=torch.bool)
+        if workers > 1:
+            for t in (samples, weights, ess, single):
+                t.share_memory_()
+
+    def work(rank: int) -> dict:
+        info: dict = {}
+        buf = None if keep else torch.empty(min(chunk, B), K, n_pred, 2, dtype=OUT_DTYPE).fill_(0.0)
+        with torch.inference_mode():
+            for a in starts[rank::workers]:
+                b = min(a + chunk, B)
+                part = windows.select(torch.arange(a, b))
+                pred = chunk_fn(part, params, config, ctx, out=samples[a:b] if keep else buf)
+                if keep:
+                    weights[a:b], ess[a:b] = pred.weights, pred.ess
+                    if pred.single_sample is not None:
+                        single[a:b] = pred.single_sample
+                add_info(info, pred.info)
+        return info
+
+    info: dict = {}
+    for part in ([work(0)] if workers <= 1 else forked(work, workers)):
+        add_info(info, part)
+    if not keep:
+        return None, info
+    return Prediction(samples, weights, ess, single if single_sample else None, info), info
+
+
+def forked(work, workers: int) -> list:
+    """[work(rank) for rank < workers], each in a forked process with one torch thread."""
+    import multiprocessing as mp
+    mpc = mp.get_context("fork")
+    queue = mpc.SimpleQueue()
+
+    def child(rank):
+        torch.set_num_threads(1)
+        try:
+            queue.put((rank, work(rank), None))
+        except BaseException as err:              # report, never hang the parent
+            queue.put((rank, None, repr(err)))
+
+    procs = [mpc.Process(target=child, args=(r,), daemon=True) for r in range(workers)]
+    for pr in procs:
+        pr.start()
+    results = [queue.get() for _ in procs]
+    for pr in procs:
+        pr.join()
+    errors = [e for _, _, e in results if e is not None]
+    if errors:
+        raise RuntimeError(f"prediction worker failed: {errors[0]}")
+    return [r for _, r, _ in sorted(results, key=lambda x: x[0])]
+
+
+def _name(windows: Windows, bad: Tensor) -> str:
+    """'N pedestrian-window(s) (clip c, start_frame f, agent_id a; ...)' for the flags ``bad`` [B], up to 5 named."""
+    idx = bad.nonzero().squeeze(-1)
+    rows = windows.index.iloc[idx[:5].numpy()]
+    named = "; ".join(f"clip {r.clip}, start_frame {r.start_frame}, agent_id {r.agent_id}" for r in rows.itertuples())
+    return f"{len(idx)} pedestrian-window(s) ({named}{'; ...' if len(idx) > 5 else ''})"
+
+
+def check_observed(windows: Windows, params: OSPParams | None) -> None:
+    """The samplers' inputs: parameters given, observed positions finite."""
+    if params is None:
+        raise ValueError("OSP needs parameters")
+    bad = ~torch.isfinite(windows.observed).flatten(1).all(-1)
+    if bad.any():
+        raise ValueError(f"observed positions must be finite: {_name(windows, bad)}")
+
+
+def check_prediction(windows: Windows, pred: Prediction) -> Prediction:
+    """``pred`` if its samples, weights and ESS are finite; otherwise a ValueError naming the windows."""
+    ok = torch.isfinite(pred.samples).flatten(1).all(-1) & torch.isfinite(pred.weights).all(-1)
+    if pred.ess is not None:
+        ok &= torch.isfinite(pred.ess)
+    if not ok.all():
+        raise ValueError(f"non-finite samples, weights or ESS in {_name(windows, ~ok)}: coordinates or "
+                         "displacements too large for the arithmetic (overflow)?")
+    return pred
+
+
+def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
+    """Weighted samples [B, K, n_pred, 2] of the OSP posterior predictive: float64 absolute positions, exact to
+    the hot dtype relative to each window's origin xhat_29 (the module docstring)."""
+    check_observed(windows, params)
+    opts = read_options(config)
+    with torch_threads(opts.threads):
+        ctx = make_context(params, config, windows.n_obs, windows.n_pred, options=opts)
+        pred, _ = run_chunks(windows, params, config, ctx, opts.chunk_size, opts.workers)
+    return check_prediction(windows, pred)

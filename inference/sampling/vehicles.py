@@ -1,0 +1,101 @@
+"""The vehicles of each pedestrian-window, relative to its origin, and the candidate pairs of the observed steps.
+
+Positions are relative to a per-window origin (``xhat_29``, the last observed position): the hot loops run
+in float32, whose resolution at 1e9 m is 64 m but at the few metres of a window's extent is 1e-7 m.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from osp_pyro.data import Windows
+from osp_pyro.geometry import candidates, vehicle_frame
+
+MARGIN = 1e-3                 # m (and m/s): slack on the bounds that rule candidates out, against rounding
+
+
+class PairGeometry(NamedTuple):
+    """Pedestrian x_t against vehicle y_t per (window, vehicle, frame), [B, V, T]: R_t's geometric part
+    ``geo = moving & x_par >= -l & |x_perp| <= u_max`` (the sign condition needs a velocity)."""
+    rel: Tensor          # [B, V, T, 2] x_t - y_t
+    lat: Tensor          # [B, V, T] signed lateral coordinate (rel . normal)
+    geo: Tensor          # [B, V, T] bool
+
+
+@dataclass
+class Vehicles:
+    """Per pedestrian-window vehicle quantities at frames 0..L-1 (float64): [B, V, L, ...]."""
+    pos: Tensor          # relative to the window's origin
+    vel: Tensor
+    heading: Tensor
+    normal: Tensor
+    ok: Tensor           # [B, V, L] mask & has_heading
+    mask: Tensor         # [B, V] present in the scenario
+    min_speed: float     # slower than this at a frame: no heading there
+
+    def select(self, idx: Tensor) -> "Vehicles":
+        return Vehicles(self.pos[idx], self.vel[idx], self.heading[idx], self.normal[idx], self.ok[idx], self.mask[idx],
+                        self.min_speed)
+
+    @classmethod
+    def of(cls, windows: Windows, scenario: str, min_speed: float, origin: Tensor) -> "Vehicles":
+        """``origin`` [B, 2] float64: subtracted from every position. ``min_speed``: a vehicle slower than this
+        at a frame has no frame there (never a candidate)."""
+        pos, vel, mask = windows.scenario_vehicles(scenario)
+        speed = vel.norm(dim=-1)
+        heading = vel / speed.clamp_min(min_speed).unsqueeze(-1)      # as geometry.vehicle_frame's
+        normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
+        ok = mask[..., None] & (speed > min_speed)
+        s = windows.scene
+        return cls(pos[s] - origin[:, None, None], vel[s], heading[s], normal[s], ok[s], mask[s], min_speed)
+
+    def geometry(self, obs: Tensor, l: float, u_max: float) -> PairGeometry:
+        """The pair geometry of positions ``obs`` [B, T, 2] (T <= L) against the vehicles at the same frames."""
+        T = obs.shape[1]
+        rel = obs[:, None] - self.pos[:, :, :T]                       # [B, V, T, 2]
+        par = (rel * self.heading[:, :, :T]).sum(-1)
+        lat = (rel * self.normal[:, :, :T]).sum(-1)
+        return PairGeometry(rel, lat, self.ok[:, :, :T] & (par >= -l) & (lat.abs() <= u_max))
+
+    def candidates(self, obs: Tensor, v: Tensor, l: float, u_max: float) -> Tensor:
+        """[B, V, T] bool: R_t of positions ``obs`` and velocities ``v`` [B, T, 2] (``geometry.candidates``)."""
+        T = obs.shape[1]
+        frame = vehicle_frame(obs[:, None], v[:, None], self.pos[:, :, :T], self.vel[:, :, :T], self.min_speed)
+        return candidates(frame, self.mask[:, :, None], l=l, u_max=u_max)
+
+
+def pair_major(a: Tensor) -> Tensor:
+    """[B, V, T, ...] -> [B T, V, ...]: one row per (window, step) pair."""
+    B, V, T = a.shape[:3]
+    return a.transpose(1, 2).reshape(B * T, V, *a.shape[3:])
+
+
+def slots(cand: Tensor):
+    """Group rows of ``cand`` [N, V] by their number g >= 1 of candidates: (g, rows, slot index [n, g])."""
+    n = cand.sum(-1)
+    V = cand.shape[-1]
+    for g in range(1, V + 1):
+        rows = (n == g).nonzero().squeeze(-1)
+        if len(rows) == 0:
+            continue
+        if g == V:
+            idx = torch.arange(V).expand(len(rows), V)
+        elif g == 1:
+            idx = cand[rows].to(torch.int8).argmax(-1, keepdim=True)
+        else:
+            idx = torch.sort((~cand[rows]).to(torch.int8), stable=True, dim=-1).indices[:, :g]
+        yield g, rows, idx
+
+
+def pair_candidates(pr: Tensor, sl: Tensor, rel: Tensor, vel: Tensor, nrm: Tensor, lat: Tensor,
+                    vx: Tensor, vy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The g vehicle slots ``sl`` [P, g] of pair rows ``pr`` [P] (pair-major tables ``rel, vel, nrm`` [., V, 2],
+    ``lat`` [., V]) and R_t's per-sample sign condition (moving toward the vehicle's line, or on it) for
+    velocities ``vx, vy`` [P, K, 1]: (rel [P, g, 2], vehicle velocity [P, g, 2], lateral [P, 1, g], cand [P, K, g])."""
+    take = lambda a: a[pr[:, None], sl]
+    prel, pvel, pnrm, lt = take(rel), take(vel), take(nrm), take(lat)[:, None]
+    vn = vx * pnrm[:, None, :, 0] + vy * pnrm[:, None, :, 1]
+    return prel, pvel, lt, (lt * vn < 0) | (lt == 0)

@@ -1,0 +1,191 @@
+"""The importance weights of the observed window (the anchored model of ``docs/design.md``).
+
+Target. With ``dxhat_t = xhat_t - xhat_{t-1}`` and ``(r_t, q_t)`` summed out, observed step t = 1..29 contributes
+
+    L_t(v_{t-1}) = sum_j pi_tj N(dxhat_t; g_tj v_{t-1} dt, sigma_x^2 I),
+
+``(pi_tj, g_tj)`` the step's mixture at ``(xhat_{t-1}, v_{t-1})`` (V yield components ``g = f_u^i``, one continue
+component ``g = 1``); the target is ``pi(v) = p(v) prod_t L_t(v_{t-1}) / Z``.
+
+Claim. Against the q = 1 proposal ``q(v) = p(v) prod_t N_t(v_{t-1}) / Z_q``, ``N_t(v) = N(dxhat_t; v dt, sigma_x^2 I)``
+(``proposal.py``), ``pi / q`` is proportional to ``prod_t L_t / N_t``: the prior cancels, the constants vanish
+under self-normalisation, and
+
+    log L_t / N_t = logsumexp_j (log pi_tj + delta_tj),
+    delta_tj = [|dxhat_t - v dt|^2 - |dxhat_t - g_tj v dt|^2] / (2 sigma_x^2)
+             = [2 (g - 1) dt dxhat_t . v + (1 - g^2) dt^2 |v|^2] / (2 sigma_x^2),
+
+0 for the continue component, so a step with R_t empty has ratio exactly 1 and every log weight is finite.
+
+Weak windows. Where a pedestrian yields while observed, the q = 1 proposal sits at the slow observed velocity
+and the weights collapse. A window whose ESS is below ``refine_fraction`` x K also tries the gain-h proposals
+(``proposal.GAINS``, in order, while its ESS stays low), weighted by the same argument with
+``pi / q_h`` proportional to ``prod_t (N_t / N^h_t)(L_t / N_t)``, and keeps the proposal with the largest ESS
+(h = 1 included). The choice, made on the same samples, adds a bias of order 1/K, as self-normalisation does.
+
+How it is fast (exact shortcuts). R_t's geometric part depends on ``xhat_{t-1}`` only, and the sign condition
+``v . z < 0`` is excluded for all samples at once with the bound ``|A z| <= max over bank rows``; only the
+remaining (window, step) pairs are evaluated per sample, grouped by their number of candidate vehicles.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from osp_pyro.functions import influence
+from osp_pyro.interaction import mixture
+from inference.sampling.context import Context
+from inference.sampling.kernel import softplus
+from inference.sampling.proposal import GAINS, Proposal
+from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
+
+
+class LogRatio(NamedTuple):
+    """``log_ratio`` [B, K] = sum_t log L_t / N_t (v^k_{t-1}) per window and sample (hot dtype), and counts."""
+    log_ratio: Tensor
+    stats: dict
+
+
+class ObservedWeights(NamedTuple):
+    """The chosen proposal of each window and its weights ``w_k = softmax_k(log_ratio)``, ESS = 1 / sum_k w_k^2."""
+    log_ratio: Tensor    # [B, K] float64
+    ess: Tensor          # [B]
+    vmean: Tensor        # [B, n_obs, 2] E_q[v_t | y] of the chosen proposal
+    dev29: Tensor        # [B, K, 2] its deviations of v_29 (mean 0 under q)
+    refined: int         # windows that changed proposal
+    stats: dict
+
+
+def ess(logr: Tensor) -> Tensor:
+    """[B]: 1 / sum_k w_k^2 of the self-normalised weights of log ratios [B, K]."""
+    w = torch.softmax(logr, -1)
+    return 1.0 / (w * w).sum(-1)
+
+
+def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles, vmean: Tensor,
+                       rows: Tensor) -> LogRatio:
+    """sum_t log L_t / N_t for the samples ``vmean + dev`` of proposal ``prop`` (zeros where no step has a
+    candidate); ``obs`` [B, n_obs, 2] relative to the window's origin, as ``veh``."""
+    B, K = rows.shape
+    p, hot, bank, kn = ctx.params, ctx.dtype, ctx.bank, ctx.kernel
+    n = obs.shape[1] - 1                                          # observed steps t = 1..n use frames 0..n-1
+    logr = torch.zeros(B, K, dtype=hot)
+    stats = {"obs_pairs": 0, "obs_elements": 0}
+    rel, lat, geo = veh.geometry(obs[:, :n], kn.l, p.u_max)       # [B, V, n, ...] xhat_{t-1} - y_{t-1}
+    nrm = veh.normal[:, :, :n]
+    # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev (all bank rows).
+    vn_mean = (vmean[:, None, :n] * nrm).sum(-1)
+    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < prop.max_dev[:n] + MARGIN)
+    if not geo.any():
+        return LogRatio(logr, stats)
+    geo = pair_major(geo)
+    rel, vel, nrm, lat = (pair_major(a).to(hot) for a in (rel, veh.vel[:, :, :n], nrm, lat))
+    dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
+    vm = vmean[:, :n].reshape(B * n, 2).to(hot)
+    dt, sx2 = p.dt, p.sigma_x ** 2
+    for g, pairs, sls in slots(geo):
+        block = max(1, ctx.max_elems // (K * g))
+        for start in range(0, len(pairs), block):
+            pr = pairs[start:start + block]
+            sl = sls[start:start + block]
+            b, t = pr // n, pr % n
+            key = rows[b, 0]
+            vm_p = vm[pr]
+            vx = bank.take(prop.dev_x, t, key, K).add_(vm_p[:, :1])       # [P, K] sample velocities v_{t-1}
+            vy = bank.take(prop.dev_y, t, key, K).add_(vm_p[:, 1:])
+            d = dx[pr]
+            stats["obs_pairs"] += len(pr)
+            stats["obs_elements"] += len(pr) * K * g
+            if g == 1 and ctx.fast:
+                lr = _single_log_ratio(ctx, pr, sl[:, 0], rel, vel, nrm, lat, vx, vy, d)
+            else:
+                vxe, vye = vx[..., None], vy[..., None]              # [P, K, 1]
+                prel, pvel, lt, cand = pair_candidates(pr, sl, rel, vel, nrm, lat, vxe, vye)
+                log_w, fac = mixture(ctx.interaction(kn, cand, prel[:, None, :, 0], prel[:, None, :, 1], vxe, vye,
+                                                     pvel[:, None, :, 0], pvel[:, None, :, 1], lt))
+                dv = (vx * d[:, None, 0] + vy * d[:, None, 1])[..., None]       # [P, K, 1]
+                v2 = (vx * vx + vy * vy)[..., None]
+                delta = (2 * dt * (fac - 1) * dv + dt * dt * (1 - fac * fac) * v2) / (2 * sx2)
+                lr = torch.logsumexp(log_w + delta, -1)              # [P, K]
+            logr.index_add_(0, b, lr)
+    return LogRatio(logr, stats)
+
+
+def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> Tensor:
+    """[P, K] log L_t / N_t of pairs with one candidate vehicle (slot ``i``) in closed form:
+    log(sigma(z) + sigma(-z) e^delta) = softplus(delta - z) - softplus(-z), delta -> 0 off R_t."""
+    p, kn = ctx.params, ctx.kernel
+    dt, sx2 = p.dt, p.sigma_x ** 2
+    q = lambda a: a[pr, i][:, None]                                  # [P, 1] pair quantities
+    px, py = q(rel[..., 0]), q(rel[..., 1])
+    la = lat[pr, i]
+    sgn = torch.sign(la)[:, None]
+    on_line = (1.0 - sgn.abs())
+    fu = influence(la, kn.u, p.u_max)[:, None]
+    a1 = dt * (fu - 1) / sx2                                         # delta = a1 dxhat.v + a2 |v|^2
+    a2 = dt * dt * (1 - fu * fu) / (2 * sx2)
+    vn = torch.addcmul(vx * q(nrm[..., 0]), vy, q(nrm[..., 1]))
+    cand = vn.mul_(sgn).neg_().sign_().add_(on_line).clamp_(0.0, 1.0)   # v . z < 0, or on the line
+    z = kn.risk.logit(px, py, px * px + py * py, vx - q(vel[..., 0]), vy - q(vel[..., 1]))
+    delta = torch.addcmul(vx * d[:, :1], vy, d[:, 1:]).mul_(a1).addcmul_(torch.addcmul(vx * vx, vy, vy), a2)
+    z.neg_()
+    return softplus(delta.mul_(cand).add_(z)).sub_(softplus(z))
+
+
+def gain_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, vmean: Tensor, rows: Tensor) -> Tensor:
+    """[B, K]: sum_t log N_t / N^h_t = sum_t [|dxhat_t - h v_{t-1} dt|^2 - |dxhat_t - v_{t-1} dt|^2] / (2 sigma_x^2)
+    for the samples ``v = vmean + dev`` of proposal ``prop`` (gain h), up to a constant per window.
+
+    In v = vmean + dev the part that varies with the sample is sum_t c_t . dev_{t-1} + (h^2 - 1) dt^2 sum_t |dev_{t-1}|^2
+    with c_t = 2 (h^2 - 1) dt^2 vmean_{t-1} - 2 (h - 1) dt dxhat_t.
+    """
+    h, dt, K = prop.gain, ctx.params.dt, rows.shape[1]
+    a = (h * h - 1) * dt * dt
+    c = (2 * a * vmean[:, :-1] - 2 * (h - 1) * dt * (obs[:, 1:] - obs[:, :-1])).to(ctx.dtype)   # [B, n, 2]
+    key = rows[:, 0]
+    out = ctx.bank.take(prop.sq, 0, key, K).mul_(a)                               # [B, K]
+    for t in range(c.shape[1]):
+        out.addcmul_(ctx.bank.take(prop.dev_x, t, key, K), c[:, t, :1])
+        out.addcmul_(ctx.bank.take(prop.dev_y, t, key, K), c[:, t, 1:])
+    return out.div_(2 * ctx.params.sigma_x ** 2)
+
+
+def refine(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, weak: Tensor, w: ObservedWeights) -> int:
+    """The windows ``weak`` [W] (their ``obs``, ``y``, ``veh``, ``rows``) through the gain-h proposals, same bank
+    rows: while a window's ESS stays below ``refine_fraction`` x K it tries the next gain and keeps the proposal
+    with the largest ESS so far, written into ``w``'s tensors at its row. Returns how many changed proposal."""
+    K, n_obs = rows.shape[1], obs.shape[1]
+    changed = torch.zeros(len(weak), dtype=torch.bool)
+    todo = torch.arange(len(weak))                                           # positions in ``weak`` still weak
+    for gain in GAINS:
+        prop = ctx.proposal(gain)
+        o, r = obs[todo], rows[todo]
+        vm = prop.mean(y[todo])                                              # [W', n_obs, 2]
+        lr = observed_log_ratio(ctx, prop, o, veh.select(todo), vm, r).log_ratio
+        lr = (lr + gain_log_ratio(ctx, prop, o, vm, r)).to(torch.float64)
+        e = ess(lr)
+        better = e > w.ess[weak[todo]]
+        i, b = todo[better], weak[todo[better]]
+        w.log_ratio[b], w.ess[b], w.vmean[b], w.dev29[b] = lr[better], e[better], vm[better], prop.dev[r[better], n_obs - 1]
+        changed[i] = True
+        todo = todo[w.ess[weak[todo]] < ctx.options.refine_fraction * K]
+        if not len(todo):
+            break
+    return int(changed.sum())
+
+
+def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
+    """The q = 1 proposal's weights, then the gain-h proposals for the weak windows (``refine``)."""
+    K, n_obs = rows.shape[1], obs.shape[1]
+    y = (obs[:, 1:] - obs[:, :-1]) / ctx.params.dt                  # [B, n_obs - 1, 2]
+    prop = ctx.proposal(1.0)
+    vmean = prop.mean(y)
+    lr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
+    logr = lr.log_ratio.to(torch.float64)
+    w = ObservedWeights(logr, ess(logr), vmean, prop.dev[rows, n_obs - 1], 0, lr.stats)
+    weak = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
+    if len(weak):
+        w = w._replace(refined=refine(ctx, obs[weak], y[weak], veh.select(weak), rows[weak], weak, w))
+    return w
