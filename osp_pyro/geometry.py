@@ -1,4 +1,5 @@
-"""Pedestrian-vehicle geometry: the vehicle frame, the candidate set R_t, and the risk features (tau, d).
+"""Pedestrian-vehicle geometry: the vehicle frame, the candidate set R_t, the risk features (tau, d), and
+constant-velocity extrapolation (vehicles, and the pedestrians' CV baseline).
 
 Everything broadcasts: pedestrian tensors ``[..., 2]`` against vehicle tensors
 ``[..., 2]`` (typically pedestrians x samples x vehicles x time), with a
