@@ -123,8 +123,8 @@ class SamplerOptions(Options):
     """``osp``, ``osp-av``, ``osp-no-vehicles``: the importance sampler (``inference.sampling``)."""
     forward: str = option("posterior-mean", "the future: 'posterior-mean' (every sample moves with E[v | data], "
                           "decisions sampled) or 'sample' (the full posterior predictive)", choices=FORWARD_MODES)
-    dtype: str = option("float32", "hot-loop dtype", choices=DTYPES)
-    out_dtype: str = option("float32", "dtype of the returned samples", choices=DTYPES)
+    dtype: str = option("float32", "hot-loop dtype (positions relative to each window's last observed position; "
+                        "samples are returned in float64)", choices=DTYPES)
     kernel: str = option("fast", "mixture kernel: 'fast' (closed forms) or 'reference' (interaction())",
                          choices=("fast", "reference"))
     collapse_fraction: float = option(0.05, "a window whose ESS is below this fraction of K counts as collapsed",
@@ -140,14 +140,15 @@ class SamplerOptions(Options):
 @dataclass(frozen=True)
 class CompatOptions(Options):
     """The original code's sampler (``--paper-compat``; ``inference.sampling.compat``)."""
-    dtype: str = option("float32", "hot-loop dtype", choices=DTYPES)
-    out_dtype: str = option("float32", "dtype of the returned samples", choices=DTYPES)
+    dtype: str = option("float32", "hot-loop dtype (positions relative to each window's last observed position; "
+                        "samples are returned in float64)", choices=DTYPES)
     kernel: str = option("fast", "mixture kernel", choices=("fast", "reference"))
     collapse_fraction: float = option(0.05, "collapsed-weights threshold, fraction of K", lo=0.0, hi=1.0)
     l: float | None = option(None, "candidate-set half length, m (null: the original code's 0)", lo=0.0,
                              optional=True)
     chunk_size: int = option(4096, "pedestrian-windows per chunk", lo=1)
-    threads: int = option(1, "torch threads", lo=1, hi=MAX_WORKERS)
+    workers: int = option(1, "forked worker processes", lo=1, hi=MAX_WORKERS)
+    threads: int = option(1, "torch threads per process", lo=1, hi=MAX_WORKERS)
     min_speed: float = option(1e-6, "vehicles slower than this are points at rest, m/s", lo=0.0)
     fallback: str = option("no-vehicle", "windows predicted by CV: without any vehicle, without a moving one, "
                            "or none", choices=("no-vehicle", "no-moving", "none"))

@@ -29,7 +29,7 @@ def test_collapsed_weights_are_reported(capsys):
     """With the q = 1 proposal alone (``refine_fraction`` 0), the embedded scene's strong yielding collapses some
     windows' weights: the count is reported, and it is the number of windows whose ESS is below 5 % of K."""
     from inference.evaluation.evaluate import run_method
-    from inference.sampling.importance import predict_osp
+    from inference.sampling import predict_osp
     scene = embedded_scene()
     windows = make_windows(scene.table)
     windows = windows.select(torch.arange(0, len(windows), 8))

@@ -85,7 +85,7 @@ def bench_fit(args) -> dict:
 def bench_predict(args) -> dict:
     """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
 
-    Times ``_run_chunks`` over all windows (the bank, the Kalman pieces and the gain-h proposals are built
+    Times ``run_chunks`` over all windows (the bank, the Kalman pieces and the gain-h proposals are built
     once before the clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
     reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
@@ -94,7 +94,7 @@ def bench_predict(args) -> dict:
     """
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
-    from inference.sampling.importance import GAINS, _run_chunks, make_context
+    from inference.sampling import GAINS, make_context, run_chunks
     from inference.types import PredictConfig
     if getattr(args, "threads", None) is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
@@ -106,14 +106,14 @@ def bench_predict(args) -> dict:
     dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
     forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
     workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
-    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
+    config = PredictConfig(n_samples=100, options={"dtype": dtype, "forward": forward})
     ctx = make_context(params, config, windows.n_obs, windows.n_pred)
     for gain in GAINS:
         ctx.proposal(gain)
     chunk = int(os.environ.get("OSP_BENCH_CHUNK", 4096))
     t0 = time.perf_counter()
     c0 = time.process_time() + children_cpu_seconds()
-    _, info = _run_chunks(windows, params, config, ctx, chunk, workers, keep=False)
+    _, info = run_chunks(windows, params, config, ctx, chunk, workers, keep=False)
     seconds = time.perf_counter() - t0
     cpu = time.process_time() + children_cpu_seconds() - c0
     n = len(windows)

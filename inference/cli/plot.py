@@ -119,7 +119,7 @@ class PlotContext:
         return w.select(torch.from_numpy(np.linspace(0, len(w) - 1, MAX_WINDOWS).round().astype(np.int64)))
 
     def predict(self, windows):
-        from inference.sampling.importance import predict_osp
+        from inference.sampling import predict_osp
         from inference.types import PredictConfig
         return predict_osp(windows, self.params, PredictConfig(n_samples=N_SAMPLES, seed=0))
 

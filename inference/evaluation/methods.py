@@ -22,7 +22,7 @@ class Method:
     options: type[Options]          # the options it reads
 
 
-_SAMPLER = "inference.sampling.importance:predict_osp"
+_SAMPLER = "inference.sampling.sampler:predict_osp"
 _COMPAT = "inference.sampling.compat:predict_osp_compat"
 
 METHODS: dict[str, Method] = {

@@ -1,0 +1,79 @@
+"""The samplers' context: the one place that reads ``PredictConfig.options`` (as the typed
+``inference.options.SamplerOptions`` / ``CompatOptions``); ``make_context`` builds what every chunk shares: the
+keyed bank with its proposals, the mixture kernel, the options.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from osp_pyro.params import OSPParams
+from inference.sampling.kernel import INTERACTIONS, Kernel
+from inference.sampling.proposal import Bank, Proposal, make_proposal, noise_bank
+from inference.options import CompatOptions, SamplerOptions
+from inference.types import PredictConfig
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+COMPAT_L = 0.0               # the original predictor's candidates have x_par >= 0
+
+
+def read_options(config: PredictConfig, compat: bool = False) -> SamplerOptions | CompatOptions:
+    """The typed options of ``osp*`` (``SamplerOptions``) or of the original code's sampler (``CompatOptions``);
+    keys of other methods are left to ``evaluation.methods.check_options``."""
+    return (CompatOptions if compat else SamplerOptions).of(config)
+
+
+@dataclass
+class Context:
+    """What every chunk of one prediction shares."""
+    params: OSPParams
+    options: SamplerOptions | CompatOptions
+    random_walk: bool                # forward desired velocity: a random walk, or held at its posterior mean
+    kernel: Kernel
+    interaction: Callable            # ``kernel.INTERACTIONS[options.kernel]``
+    bank: Bank
+    n_samples: int
+    obs_sd: float                    # sd of the proposal's velocity observations
+    first: int = 0                   # frame of the first velocity observation (``proposal.make_proposal``)
+    max_elems: int = 1 << 16         # elements per evaluation block (keeps temporaries in cache)
+    proposals: dict = field(default_factory=dict)   # gain -> Proposal, built when first needed
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return DTYPES[self.options.dtype]
+
+    @property
+    def fast(self) -> bool:
+        """The fast kernel, with its closed forms for one and two candidates."""
+        return self.options.kernel == "fast"
+
+    @property
+    def sigma_fwd(self) -> float:
+        """Per-step sd of the forward desired-velocity innovations."""
+        return self.params.sigma_v if self.random_walk else 0.0
+
+    def proposal(self, gain: float) -> Proposal:
+        if gain == 1.0:
+            return self.bank.proposal
+        if gain not in self.proposals:
+            self.proposals[gain] = make_proposal(self.bank.bank, self.bank.proposal.dev.shape[1],
+                                                 float(self.params.sigma_v), self.obs_sd, gain, self.dtype, self.first)
+        return self.proposals[gain]
+
+
+def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: int, compat: bool = False,
+                 options: SamplerOptions | CompatOptions | None = None) -> Context:
+    """The context of ``osp*`` or (``compat``) of the original code's sampler, whose proposal observes the
+    backward differences of frames 1..29 with the differencing noise sd sqrt(2) sigma_x / dt."""
+    opts = read_options(config, compat) if options is None else options
+    random_walk = compat or opts.forward == "sample"          # the original code's forward is the random walk
+    obs_sd = (math.sqrt(2.0) if compat else 1.0) * params.sigma_x / params.dt
+    first = 1 if compat else 0
+    bank = noise_bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(obs_sd), float(params.dt),
+                      DTYPES[opts.dtype], first)
+    l = opts.l if opts.l is not None else (COMPAT_L if compat else params.l)
+    return Context(params, opts, random_walk, Kernel.of(params, float(l), DTYPES[opts.dtype]),
+                   INTERACTIONS[opts.kernel], bank, config.n_samples, float(obs_sd), first)
