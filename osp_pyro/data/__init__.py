@@ -9,11 +9,12 @@ import pandas as pd
 from .dut import DUT_FPS, load_dut
 from .ind import load_ind
 from .table import COLUMNS, DataError, select_clips, validate
+from .table_format import load_table
 from .tt import load_tt
 from .vci import load_vci
 from .windows import Windows, make_windows
 
-FORMATS = ("tt", "dut", "vci", "ind")
+FORMATS = ("tt", "dut", "vci", "ind", "table")
 
 
 def data_root() -> Path:
@@ -42,8 +43,13 @@ def load(path: str | Path, format: str = "tt", fps: float | None = None) -> pd.D
         return load_vci(path, fps)
     if format == "ind":
         return load_ind(path)
+    if format == "table":
+        if fps is None:
+            raise DataError(f"file {path}: the table format needs --fps, the rate of its frame column "
+                            "(10 if the frames are already 10 Hz steps)")
+        return load_table(path, fps)
     raise DataError(f"file {path}: unknown format {format!r}; expected one of {FORMATS}")
 
 
 __all__ = ["COLUMNS", "DataError", "FORMATS", "Windows", "data_root", "dut_10hz_path", "load", "make_windows",
-           "select_clips", "validate", "load_tt", "load_dut", "load_vci", "load_ind"]
+           "select_clips", "validate", "load_tt", "load_dut", "load_vci", "load_ind", "load_table"]

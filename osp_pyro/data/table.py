@@ -115,12 +115,14 @@ def check_text(path: Path, chunk_size: int = 1 << 20) -> None:
         raise DataError(f"{where(path)}: cannot read ({e.strerror or e})") from None
 
 
-def check_numbers(df: pd.DataFrame, numeric, integer, file) -> None:
+def check_numbers(df: pd.DataFrame, numeric, integer, file, place=None) -> None:
     """Every cell of ``numeric`` a number (bools are not), of ``integer`` (a subset) a whole one.
 
     Else a DataError naming the line and column of the first bad cell. A column that pandas left as text
-    but whose cells all convert is converted in place.
+    but whose cells all convert is converted in place. ``place(row)`` says where data row ``row`` is
+    (default ``"line L"`` of a CSV file; a Parquet file has rows, not lines).
     """
+    place = place or (lambda row: f"line {file_line(file, row)}")
     first_bad = []                                           # (row, column, message) of each bad column
     for col in numeric:
         s = df[col]
@@ -149,7 +151,7 @@ def check_numbers(df: pd.DataFrame, numeric, integer, file) -> None:
             first_bad.append((row, col, f"{v[row]:g} is not a whole number in [-2^53, 2^53]"))
     if first_bad:
         row, col, message = min(first_bad, key=lambda b: (b[0], list(df.columns).index(b[1])))
-        raise DataError(f"{where(file)}, line {file_line(file, row)}, column {col!r}: {message}")
+        raise DataError(f"{where(file)}, {place(row)}, column {col!r}: {message}")
 
 
 def file_line(path: Path, row: int) -> int:
