@@ -1,4 +1,5 @@
-"""Data layer: loaders for every supported format into one canonical table, and the evaluation windows."""
+"""Data layer: loaders for every supported format into one canonical table, the evaluation windows and the
+live windows (forecasts from the last frame, no future recorded)."""
 from __future__ import annotations
 
 import os
@@ -8,6 +9,7 @@ import pandas as pd
 
 from .dut import DUT_FPS, load_dut
 from .ind import load_ind
+from .live import make_live_windows
 from .table import COLUMNS, DataError, select_clips, validate
 from .table_format import load_table
 from .tt import load_tt
@@ -51,5 +53,5 @@ def load(path: str | Path, format: str = "tt", fps: float | None = None) -> pd.D
     raise DataError(f"file {path}: unknown format {format!r}; expected one of {FORMATS}")
 
 
-__all__ = ["COLUMNS", "DataError", "FORMATS", "Windows", "data_root", "dut_10hz_path", "load", "make_windows",
+__all__ = ["COLUMNS", "DataError", "FORMATS", "Windows", "data_root", "dut_10hz_path", "load", "make_live_windows", "make_windows",
            "select_clips", "validate", "load_tt", "load_dut", "load_vci", "load_ind", "load_table"]

@@ -11,6 +11,12 @@ pedestrian-windows and 1004 distinct pedestrians.
 
 Pedestrian-windows index into per-window ("scene") vehicle arrays, so the
 vehicles of a scene are stored once however many pedestrians share it.
+
+Live windows (``live.py``) have the same layout but no recorded future:
+``has_future`` is False and ``future`` is NaN, so a score computed from them
+is NaN, never a number; ``has_vehicle_future`` says whether the vehicles'
+predicted frames were given (else they are NaN and only the ``cv`` and
+``none`` scenarios exist).
 """
 from __future__ import annotations
 
@@ -42,6 +48,8 @@ class Windows:
     scenes: pd.DataFrame   # W rows: clip, start_frame, n_pedestrians, n_vehicles, n_vehicles_stationary
     exclusions: pd.DataFrame = field(default_factory=pd.DataFrame)  # clip, agent_type, n_agents, n_pairs, reason
     dt: float = DT
+    has_future: bool = True          # False: live windows, ``future`` is NaN (nothing to score against)
+    has_vehicle_future: bool = True  # False: the vehicles' predicted frames are NaN (not given)
 
     @property
     def n_obs(self) -> int:
@@ -75,15 +83,21 @@ class Windows:
         """Per-scene vehicle positions [W, V, L, 2], velocities [W, V, L, 2] and mask [W, V] for a scenario.
 
         ``cv``: observed part kept, then constant velocity from the last observed one-step difference;
-        ``true``: the recorded future (the AV scenario); ``none``: every vehicle masked.
+        ``true``: the recorded (or, for live windows, given) future: the AV scenario; ``none``: every
+        vehicle masked. Only ``cv`` and ``none`` exist without a vehicle future (``has_vehicle_future``).
         """
         pos, mask = self.vehicles, self.vehicle_mask
-        if scenario == "cv":
-            pos = extrapolate_vehicles(pos, self.n_obs, self.dt)
-        elif scenario == "none":
-            mask = torch.zeros_like(mask)
-        elif scenario != "true":
+        if scenario not in ("cv", "true", "none"):
             raise ValueError(f"vehicles must be 'cv', 'true' or 'none', got {scenario!r}")
+        if scenario == "true" and not self.has_vehicle_future:
+            raise ValueError("vehicles 'true' (the AV scenario) needs the vehicles' future, and these live windows "
+                             "have none: give it (make_live_windows(vehicle_future=...), --vehicle-future) "
+                             "or predict with vehicles 'cv'")
+        # Without a given future the predicted frames are NaN: 'none' masks them but they must stay finite.
+        if scenario == "cv" or not self.has_vehicle_future:
+            pos = extrapolate_vehicles(pos, self.n_obs, self.dt)
+        if scenario == "none":
+            mask = torch.zeros_like(mask)
         return pos, vehicle_velocities(pos, self.dt), mask
 
     def summary(self) -> dict:
@@ -108,19 +122,27 @@ def track_spans(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"first": g["frame"].min(), "last": g["frame"].max(), "type": g["agent_type"].first()})
 
 
+BICYCLE_REASON = "bicycles are neither pedestrians nor vehicles in OSP: ignored"
+
+
+def check_window_arguments(caller: str, table, min_vehicle_speed, **frames) -> None:
+    """The entry checks of ``make_windows`` and ``make_live_windows``; ``frames``: name -> a count of frames."""
+    for name, value in frames.items():
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"{caller}: {name} must be a whole number of 10 Hz frames >= 1, got {value!r}")
+    if (isinstance(min_vehicle_speed, bool) or not isinstance(min_vehicle_speed, numbers.Real)
+            or not 0 <= min_vehicle_speed < math.inf):
+        raise ValueError(f"{caller}: min_vehicle_speed must be a number in [0, inf) m/s, got {min_vehicle_speed!r}")
+    if not isinstance(table, pd.DataFrame):
+        raise TypeError(f"{caller}: table must be a canonical table (a pandas DataFrame from osp_pyro.data.load), "
+                        f"got {type(table).__name__}")
+    require_columns(table, ["clip", "frame", "agent_id", "agent_type", "x", "y"], "table")
+
+
 def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride: int = 1,
                  min_vehicle_speed: float = 0.5) -> Windows:
     """Every window of the protocol, for all clips of a canonical table (``load``, or checked by ``validate``)."""
-    for name, value in (("n_obs", n_obs), ("n_pred", n_pred), ("stride", stride)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-            raise ValueError(f"make_windows: {name} must be a whole number of 10 Hz frames >= 1, got {value!r}")
-    if (isinstance(min_vehicle_speed, bool) or not isinstance(min_vehicle_speed, numbers.Real)
-            or not 0 <= min_vehicle_speed < math.inf):
-        raise ValueError(f"make_windows: min_vehicle_speed must be a number in [0, inf) m/s, got {min_vehicle_speed!r}")
-    if not isinstance(table, pd.DataFrame):
-        raise TypeError(f"make_windows: table must be a canonical table (a pandas DataFrame from osp_pyro.data.load), "
-                        f"got {type(table).__name__}")
-    require_columns(table, ["clip", "frame", "agent_id", "agent_type", "x", "y"], "table")
+    check_window_arguments("make_windows", table, min_vehicle_speed, n_obs=n_obs, n_pred=n_pred, stride=stride)
     length = n_obs + n_pred
     peds, ped_pos, scene_rows, veh_blocks, exclusions = [], [], [], [], []
     for clip, ct in table.groupby("clip", sort=True):
@@ -151,7 +173,7 @@ def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride:
                                "reason": f"track shorter than {length} frames ({length * DT:.1f} s): in no window"})
         if (spans["type"] == "bicycle").any():
             exclusions.append({"clip": clip, "agent_type": "bicycle", "n_agents": int((spans["type"] == "bicycle").sum()),
-                               "reason": "bicycles are neither pedestrians nor vehicles in OSP: ignored"})
+                               "reason": BICYCLE_REASON})
         if len(start) == 0:
             continue
         starts = np.unique(start)
