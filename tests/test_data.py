@@ -785,3 +785,101 @@ def test_select_and_chunks(tt_windows):
     assert torch.equal(torch.cat([c.future for c in chunks]), w.future)
     assert torch.equal(torch.cat([c.scene for c in chunks]), w.scene)
     pd.testing.assert_frame_equal(pd.concat([c.index for c in chunks], ignore_index=True), w.index)
+
+
+# --------------------------------------------------------------------------- 8. the table format (your own data)
+
+TABLE_COLUMNS = ["clip", "frame", "agent_id", "agent_type", "x", "y"]
+
+
+def test_table_format_round_trip(tt_dut, tmp_path):
+    """A canonical table saved as CSV or Parquet (one file, or a folder of them) reads back unchanged at 10 Hz."""
+    a, b = (load(tt_dut / f"{c}.txt", "tt") for c in ("intersection_05", "roundabout_02"))
+    a.to_csv(tmp_path / "a.csv", index=False)
+    pd.testing.assert_frame_equal(load(tmp_path / "a.csv", "table", fps=10), a)
+    b.to_parquet(tmp_path / "b.parquet")
+    pd.testing.assert_frame_equal(load(tmp_path / "b.parquet", "table", fps=10), b)
+    both = pd.concat([a, b], ignore_index=True).sort_values(["clip", "frame", "agent_id"]).reset_index(drop=True)
+    pd.testing.assert_frame_equal(load(tmp_path, "table", fps=10), both)
+
+
+def test_table_format_resamples_on_frame_zero(tmp_path):
+    """At 25 Hz the one resampler interpolates every track at t = 0.1 k, t = frame / fps (time 0 at frame 0)."""
+    rows = [("s", f, 7, "Pedestrian", 0.3 * f + 0.01 * f * f, -0.2 * f) for f in range(13, 90)] + \
+           [("s", f, 8, "vehicle", 2.0 * f, 5.0) for f in range(0, 61)]
+    pd.DataFrame(rows, columns=TABLE_COLUMNS).to_csv(tmp_path / "s.csv", index=False)
+    table = load(tmp_path / "s.csv", "table", fps=25)
+    ped = agent_rows(table, "s", 7)
+    k, x = ref_resample(range(13, 90), [0.3 * f + 0.01 * f * f for f in range(13, 90)], 0, 25)
+    assert ped["frame"].tolist() == k.tolist() and np.allclose(ped["x"], x, atol=1e-12)
+    assert set(table["agent_type"]) == {"pedestrian", "vehicle"}               # type names in any case
+    assert table["heading"].isna().all() and table["speed"].isna().all()       # optional columns left out
+
+
+def test_table_format_defaults_and_bicycles(tmp_path):
+    """No clip column: the file name is the clip. Bicycles stay in the table and the windows report them."""
+    rows = [(f, 1, "pedestrian", 0.1 * f, 0.0) for f in range(90)] + [(f, 2, "bicycle", 0.5 * f, 1.0) for f in range(90)]
+    pd.DataFrame(rows, columns=TABLE_COLUMNS[1:]).to_csv(tmp_path / "my_scene.csv", index=False)
+    table = load(tmp_path / "my_scene.csv", "table", fps=10)
+    assert set(table["clip"]) == {"my_scene"} and (table["agent_type"] == "bicycle").sum() == 90
+    from osp_pyro.data import make_live_windows
+    for w in (make_windows(table), make_live_windows(table)):
+        bikes = w.exclusions[w.exclusions["agent_type"] == "bicycle"]
+        assert bikes["n_agents"].tolist() == [1] and bikes["reason"].str.contains("neither pedestrians").all()
+
+
+def _table_case(text: str | None = None, frame: pd.DataFrame | None = None, name: str = "t.csv", fps=10.0):
+    """A maker for BAD_TABLE: writes one table file (text, or a DataFrame as CSV / Parquet)."""
+    def make(tmp_path):
+        p = tmp_path / name
+        if text is not None:
+            p.write_text(text)
+        elif name.endswith(".parquet"):
+            frame.to_parquet(p, index=False)
+        else:
+            frame.to_csv(p, index=False)
+        return p, fps
+    return make
+
+
+GOOD_TABLE = "clip,frame,agent_id,agent_type,x,y\n" + "".join(f"c,{f},1,pedestrian,{0.1 * f},0\n" for f in range(5))
+BAD_TABLE = {
+    "missing column": (_table_case(GOOD_TABLE.replace(",x,", ",xx,", 1)), [r"missing column", r"'x'"]),
+    "unknown type": (_table_case(GOOD_TABLE.replace("3,1,pedestrian", "3,1,cyclist")),
+                     [r"line 5, column 'agent_type'", r"'cyclist' is not one of pedestrian, vehicle, bicycle"]),
+    "text in x": (_table_case(GOOD_TABLE.replace(",0.2,", ",abc,")), [r"line 4, column 'x'", r"'abc' is not a number"]),
+    "fractional frame": (_table_case(GOOD_TABLE.replace("c,2,", "c,2.5,")), [r"line 4, column 'frame'", r"whole number"]),
+    "negative frame": (_table_case(GOOD_TABLE.replace("c,0,", "c,-1,")), [r"line 2, column 'frame'", r"negative"]),
+    "nan y": (_table_case(GOOD_TABLE.replace("c,4,1,pedestrian,0.4,0", "c,4,1,pedestrian,0.4,")),
+              [r"agent 1, frame 4\b", r"non-finite y"]),
+    "gap": (_table_case(GOOD_TABLE.replace("c,2,1,pedestrian,0.2,0\n", "")), [r"clip c, agent 1, frame 1\b", r"gap"]),
+    "two types": (_table_case(GOOD_TABLE.replace("4,1,pedestrian", "4,1,vehicle")),
+                  [r"clip c, agent 1\b", r"several agent types \['pedestrian', 'vehicle'\]"]),
+    "parquet text in x": (_table_case(frame=pd.DataFrame({"frame": [0, 1], "agent_id": [1, 1], "agent_type": "vehicle",
+                                                          "x": ["1.0", "zz"], "y": [0.0, 0.0]}), name="t.parquet"),
+                          [r"row 2, column 'x'", r"'zz' is not a number"]),
+    "not parquet": (_table_case("clip,frame\n", name="t.parquet"), [r"not a readable Parquet file"]),
+    "fps 0": (_table_case(GOOD_TABLE, fps=0.0), [r"frame rate must be positive"]),
+    "fps missing": (_table_case(GOOD_TABLE, fps=None), [r"the table format needs --fps"]),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_TABLE))
+def test_bad_table_input(tmp_path, name):
+    maker, patterns = BAD_TABLE[name]
+    path, fps = maker(tmp_path)
+    with pytest.raises(DataError) as info:
+        load(path, "table", fps=fps)
+    msg = str(info.value)
+    assert str(path) in msg, msg
+    for pattern in patterns:
+        assert re.search(pattern, msg), (pattern, msg)
+
+
+def test_bad_table_folder(tmp_path):
+    with pytest.raises(DataError, match=r"no table files \(\*\.csv, \*\.parquet\) found"):
+        load(tmp_path, "table", fps=10)
+    (tmp_path / "a.csv").write_text(GOOD_TABLE)
+    (tmp_path / "b.csv").write_text(GOOD_TABLE)
+    with pytest.raises(DataError, match=r"b\.csv: clip 'c' is also in \S+a\.csv; a clip lives in one file"):
+        load(tmp_path, "table", fps=10)
