@@ -59,20 +59,21 @@ def make_live_windows(table: pd.DataFrame, at: str | int = "last", n_obs: int = 
         is_ped = (spans["type"] == "pedestrian").to_numpy()
         is_veh = (spans["type"] == "vehicle").to_numpy()
         peds, vehs = spans.index[is_ped & whole], spans.index[is_veh & whole]
+        # Reasons name no clip-specific frame, so that reports can sum them over clips.
         note = lambda kind, n, reason, pairs=None: exclusions.append(
             {"clip": clip, "agent_type": kind, "n_agents": int(n), "n_pairs": pairs, "reason": reason})
         if (is_ped & at_end & ~whole).any():
             note("pedestrian", (is_ped & at_end & ~whole).sum(),
-                 f"observed for fewer than {n_obs} frames ({n_obs * DT:.1f} s) up to frame {end}: not predicted")
+                 f"observed for fewer than {n_obs} frames ({n_obs * DT:.1f} s) up to frame at: not predicted")
         if (is_veh & at_end & ~whole).any():
             note("vehicle", (is_veh & at_end & ~whole).sum(),
-                 f"present in fewer than the {n_obs} observed frames up to frame {end}: not used")
-        if (spans["type"] == "bicycle").any():
-            note("bicycle", (spans["type"] == "bicycle").sum(), BICYCLE_REASON)
+                 f"present in fewer than the {n_obs} observed frames: not used")
+        is_bike = (spans["type"] == "bicycle").to_numpy() & at_end
+        if is_bike.any():
+            note("bicycle", is_bike.sum(), BICYCLE_REASON)
         if len(peds) == 0:
             if not (is_ped & at_end).any():
-                note("pedestrian", 0, f"no pedestrian at frame {end} (the clip's frames: "
-                                      f"{int(ct['frame'].min())}..{int(ct['frame'].max())}): no live scene")
+                note("pedestrian", 0, "no pedestrian at frame at: the clip has no live scene")
             continue
 
         obs = ct[(ct["frame"] >= start) & (ct["frame"] <= end)]
