@@ -8,7 +8,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-FORMATS = ["tt", "dut", "vci", "ind"]
 
 
 # -- argument types: a bad value is an argparse error (exit 2, one line naming the argument) -----------------
@@ -82,9 +81,11 @@ def int_list(text: str) -> list[int]:
 def add_data_args(p: argparse.ArgumentParser, required: bool = False) -> None:
     p.add_argument("--data", default=None, required=required,
                    help="dataset file or folder (default: the 10 Hz DUT copy under $OSP_DATA_DIR)")
+    from osp_pyro.data import FORMATS
     p.add_argument("--format", default=None, choices=FORMATS,
-                   help="tt (original 10 Hz), dut (native DUT, correct vehicle timing), vci (filtered CSV), ind")
-    p.add_argument("--fps", type=positive_float, default=None, help="native frame rate (vci format)")
+                   help="tt (original 10 Hz), dut (native DUT, correct vehicle timing), vci (filtered CSV), ind, "
+                        "table (the canonical columns: README, 'Your own data')")
+    p.add_argument("--fps", type=positive_float, default=None, help="native frame rate (vci and table formats)")
 
 
 def load_table(args):
@@ -95,10 +96,11 @@ def load_table(args):
     return path, fmt, load(path, fmt, getattr(args, "fps", None))
 
 
-def windows_of(table, quiet: bool = False):
-    """The evaluation windows of a table, with what was excluded printed to stderr."""
+def windows_of(table, quiet: bool = False, from_windows: bool = False):
+    """The evaluation windows of a table (or, ``from_windows``, windows already made), with what was excluded
+    printed to stderr."""
     from osp_pyro.data import make_windows
-    windows = make_windows(table)
+    windows = table if from_windows else make_windows(table)
     if not quiet and len(windows.exclusions):
         ex = windows.exclusions.groupby(["agent_type", "reason"])["n_agents"].sum()
         for (kind, reason), n in ex.items():

@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-compat", action="store_true")
     p.add_argument("--options", type=json_object, default=None,
                    help='method options as JSON, e.g. \'{"refine_fraction": 0}\'')
+    p.add_argument("--at", default=None, metavar="last|FRAME",
+                   help="predict live from the 30 frames ending at this 10 Hz frame (last: each clip's last frame)")
+    p.add_argument("--vehicle-future", default=None, metavar="FILE",
+                   help="with --at: the vehicles' positions over the next 50 frames (table format; the AV scenario)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", default=None,
                    help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default outputs/predictions.zarr")

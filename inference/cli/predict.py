@@ -24,6 +24,15 @@ from inference.cli.args import check_writable, load_table, method_options, windo
 from inference.util.atomic import atomic_path
 
 DEFAULT_OUT = Path("outputs") / "predictions.zarr"
+
+
+def live_frame(text: str) -> int | str:
+    """``--at``: ``last`` or a whole 10 Hz frame number."""
+    if text == "last":
+        return text
+    if not text.lstrip("-").isdigit() or int(text) < 0:
+        raise ValueError(f"--at {text!r}: expected 'last' or a frame number >= 0")
+    return int(text)
 CHUNK = 512              # windows per batch: bounds memory (a batch of 512 x 100 samples is ~20 MB)
 
 
@@ -36,8 +45,21 @@ def cmd_predict(args) -> None:
     method = args.method
     options = method_options(args, [method])
     params = get_params(args.params) if args.params else None
+    if args.vehicle_future and not args.at:
+        raise ValueError("--vehicle-future needs --at (live prediction): recorded windows carry their vehicles' future")
+    if args.at and not args.data:
+        raise ValueError("--at needs --data: the embedded scene is predicted over its recorded windows")
     if args.data:
-        windows = windows_of(load_table(args)[2])
+        table = load_table(args)[2]
+        if args.at:
+            from osp_pyro.data import load, make_live_windows
+            future = load(args.vehicle_future, "table", args.fps) if args.vehicle_future else None
+            if future is not None and method == "osp":
+                method = "osp-av"                       # the given vehicle future is the AV scenario
+            windows = windows_of(make_live_windows(table, at=live_frame(args.at), vehicle_future=future),
+                                 from_windows=True)
+        else:
+            windows = windows_of(table)
         if params is None:
             params = get_params("anderson2020-ind")
             print("no --params: using the anderson2020-ind preset", file=sys.stderr)

@@ -155,7 +155,7 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
     ``inference.evaluate.evaluate``.
     """
     methods = [methods] if isinstance(methods, str) else list(methods)
-    check_options(methods, config.options)
+    check_options(methods, config.options, config.paper_compat)
     fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
     if params_by_clip is None:
         params_by_clip = crossval_params(table, k, fold_list=fold_list, seed=seed, progress=progress, **fit_kwargs)

@@ -34,6 +34,9 @@ class MethodResult:
 def run_method(name: str, windows: Windows, params: OSPParams | None, config: PredictConfig,
                chunk_size: int = 2048, progress: bool = True) -> MethodResult:
     """Predict every window of ``windows`` with method ``name`` and keep the per-window metrics."""
+    if not windows.has_future:
+        raise ValueError("these are live windows (no recorded future): there is nothing to score them against; "
+                         "evaluate on windows made by make_windows from recorded tracks")
     predictor, cfg, needs_params = get_predictor(name, config)
     if needs_params and params is None:
         raise ValueError(f"method {name} needs --params (a preset or a JSON file)")
@@ -66,7 +69,7 @@ def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = No
              progress: bool = True, per_window: dict | None = None) -> pd.DataFrame:
     """One row per method, subset and horizon (columns ``CSV_COLUMNS``); ``per_window``, if a dict, receives
     each method's ``WindowMetrics`` in window order (for ``compare``)."""
-    check_options(methods, config.options)
+    check_options(methods, config.options, config.paper_compat)
     masks = {s: subset_mask(windows, s, params) for s in subsets}
     rows = []
     for name in methods:
