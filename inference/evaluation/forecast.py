@@ -13,6 +13,7 @@ proposal_ess    [window]                    ESS of the importance weights behind
                                             "posterior-mean"`` the samples are equally weighted decision draws)
 p_attention     [window, obs_step, vehicle] P(r_t = vehicle | observed track), where the method has decisions
 p_yield         [window, obs_step]          P(q_t = 0 | observed track)
+decision_ess    [window]                    ESS of the importance samples of v behind p_attention and p_yield
 ==============  ==========================  =====================================================================
 
 Coordinates: ``clip``, ``start_frame``, ``agent_id`` (window), ``t`` (step, seconds after the last observed
@@ -29,9 +30,11 @@ import torch
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams, get_params
 from inference.evaluation.methods import check_options, get_predictor
+from inference.posterior.discrete import DecisionMarginals, window_decisions
 from inference.types import Prediction, PredictConfig
 
 FLOAT32_SAFE_M = 1.0e4
+DECISION_SAMPLES = 16        # importance samples of v behind p_attention / p_yield (their ESS: decision_ess)
 
 
 def position_dtype(windows: Windows) -> np.dtype:
@@ -40,11 +43,12 @@ def position_dtype(windows: Windows) -> np.dtype:
     return np.dtype(np.float32 if big < FLOAT32_SAFE_M else np.float64)
 
 
-def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None):
-    """The Dataset of one batch of windows (module docstring)."""
+def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None,
+               decisions: DecisionMarginals | None = None):
+    """The Dataset of one batch of windows (module docstring); ``decisions``: the posterior of r_t, q_t over the
+    observed steps (``inference.posterior.discrete.window_decisions``)."""
     import xarray as xr
     dtype = dtype or position_dtype(windows)
-    decisions = (pred.p_attention, pred.p_yield) if pred.p_yield is not None else None
     B, K, S, _ = pred.samples.shape
     w = pred.weights.double()
     log_w = pred.log_weights.double() if pred.log_weights is not None else torch.log(w)
@@ -57,9 +61,9 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
         "proposal_ess": (("window",), (pred.ess if pred.ess is not None else 1.0 / (w * w).sum(-1)).double().numpy()),
     }
     if decisions is not None:
-        p_att, p_yield = decisions
-        data["p_attention"] = (("window", "obs_step", "vehicle"), p_att.double().numpy())
-        data["p_yield"] = (("window", "obs_step"), p_yield.double().numpy())
+        data["p_attention"] = (("window", "obs_step", "vehicle"), decisions.p_attention.numpy())
+        data["p_yield"] = (("window", "obs_step"), decisions.p_yield.numpy())
+        data["decision_ess"] = (("window",), decisions.ess.numpy())
     index = windows.index
     coords = {
         "clip": ("window", index["clip"].to_numpy(dtype=object)),
@@ -70,20 +74,25 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
         "xy": ["x", "y"],
     }
     if decisions is not None:
-        coords["obs_step"] = np.arange(1, decisions[1].shape[1] + 1)
+        coords["obs_step"] = np.arange(1, decisions.p_yield.shape[1] + 1)
     return xr.Dataset(data, coords=coords, attrs={"method": method, "n_obs": windows.n_obs, "dt": windows.dt})
 
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
-                     config: PredictConfig = PredictConfig(), chunk_size: int = 512):
-    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all)."""
+                     config: PredictConfig = PredictConfig(), chunk_size: int = 512,
+                     decision_samples: int = DECISION_SAMPLES):
+    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all), with
+    the decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods."""
     check_options([method], config.options, config.paper_compat)
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
     dtype = position_dtype(windows)
     for batch in windows.chunks(chunk_size):
-        yield to_dataset(batch, predictor(batch, params if needs_params else None, cfg), method=method, dtype=dtype)
+        pred = predictor(batch, params if needs_params else None, cfg)
+        decisions = window_decisions(batch, params, decision_samples, config.seed) \
+            if needs_params and decision_samples else None
+        yield to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
 
 
 def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),

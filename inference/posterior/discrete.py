@@ -26,6 +26,7 @@ from torch import Tensor
 from torch.distributions import Normal
 
 from osp_pyro.data import Windows
+from osp_pyro.geometry import vehicle_velocities
 from osp_pyro.interaction import step_log_joint
 from osp_pyro.model import V0_SCALE, osp_model, random_walk_covariance, velocity_data
 from osp_pyro.params import OSPParams
@@ -69,13 +70,19 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
     (the vehicle exists; step t uses the mask at frame t-1). ``v`` [B, T, 2] or [B, T-1, 2]: condition on these
     desired velocities (the exact discrete posterior given v); None: integrate v out with ``n_samples``
     importance samples (seeded by ``seed``).
-    """
+
+    Only the steps where some vehicle can be a candidate are evaluated (R_t's geometric part, which does not
+    depend on v); at every other step R_t is empty for every v, so P(r_t = none) = 1, P(q_t = 0) = 0 and
+    L_t / N_t = 1 exactly. Positions are taken relative to each track's last observation (precision at any
+    coordinate offset)."""
     obs = torch.as_tensor(observed, dtype=DTYPE)
-    veh = torch.as_tensor(vehicles, dtype=DTYPE)
-    vvel = torch.as_tensor(vehicle_velocities, dtype=DTYPE)
-    present = torch.as_tensor(vehicle_present, dtype=torch.bool)
+    origin = obs[:, -1:].clone()                                                     # [B, 1, 2]
+    obs = obs - origin
+    veh = torch.as_tensor(vehicles, dtype=DTYPE)[:, :, :obs.shape[1]] - origin[:, None]
+    vvel = torch.as_tensor(vehicle_velocities, dtype=DTYPE)[:, :, :obs.shape[1]]
+    present = torch.as_tensor(vehicle_present, dtype=torch.bool)[:, :, :obs.shape[1]]
     B, T, _ = obs.shape
-    dt = params.dt
+    V, S, dt = veh.shape[1], T - 1, params.dt
     sampled = v is None
     if sampled:
         y = torch.zeros(B, T, 2, dtype=DTYPE)
@@ -87,22 +94,51 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
         v = kalman.sample_posterior(model, y, mask, n_samples, generator=gen)[..., 0]   # [K, B, T, 2]
     else:
         v = torch.as_tensor(v, dtype=DTYPE)[None]                                    # [1, B, >= T-1, 2]
-    v_prev = v[:, :, :T - 1]                                                         # [K, B, S, 2]  v_{t-1}
+    K = v.shape[0]
     x_prev, x = obs[:, :-1], obs[:, 1:]                                              # [B, S, 2]
     yv = veh[:, :, :-1].permute(0, 2, 1, 3)                                          # [B, S, V, 2]
     yvv = vvel[:, :, :-1].permute(0, 2, 1, 3)
     m = present[:, :, :-1].permute(0, 2, 1)                                          # [B, S, V]
-    joint = step_log_joint(x_prev, x, v_prev, yv, yvv, m, params)                    # [K, B, S, V+1, 2]
-    log_l = torch.logsumexp(joint, (-2, -1))                                         # [K, B, S]  log L_t
-    if sampled:
-        # w ∝ p(v) prod_t L_t / q(v) with q the q = 1 posterior ∝ p(v) prod_t N(xhat_t; xhat_{t-1} + v dt)
-        log_q1 = Normal(x_prev + v_prev * dt, params.sigma_x).log_prob(x).sum(-1)   # [K, B, S]
-        w = torch.softmax((log_l - log_q1).sum(-1), 0)                               # [K, B]
-    else:
-        w = torch.ones(1, B, dtype=DTYPE)
-    post = (w[..., None, None, None] * torch.exp(joint - log_l[..., None, None])).sum(0)   # [B, S, V+1, 2]
+    # R_t's v-independent part: a moving vehicle with the pedestrian within l behind it and u_max beside its line.
+    speed = yvv.norm(dim=-1)
+    heading = yvv / speed.clamp_min(params.min_vehicle_speed)[..., None]
+    rel = x_prev[:, :, None] - yv
+    x_par = (rel * heading).sum(-1)
+    lat = rel[..., 0] * heading[..., 1] - rel[..., 1] * heading[..., 0]
+    maybe = m & (speed > params.min_vehicle_speed) & (x_par >= -params.l) & (lat.abs() <= params.u_max)
+    b_idx, s_idx = maybe.any(-1).nonzero(as_tuple=True)                              # the steps to evaluate
+    post = torch.zeros(B, S, V + 1, 2, dtype=DTYPE)
+    post[..., V, 1] = 1.0                                                            # no candidate: none, continue
+    log_w = torch.zeros(K, B, dtype=DTYPE)
+    if len(b_idx):
+        vp = v[:, b_idx, s_idx]                                                      # [K, n, 2]  v_{t-1}
+        joint = step_log_joint(x_prev[b_idx, s_idx], x[b_idx, s_idx], vp, yv[b_idx, s_idx], yvv[b_idx, s_idx],
+                               m[b_idx, s_idx], params)                              # [K, n, V+1, 2]
+        log_l = torch.logsumexp(joint, (-2, -1))                                     # [K, n]  log L_t
+        if sampled:
+            # w ∝ p(v) prod_t L_t / q(v), q the q = 1 posterior ∝ p(v) prod_t N(xhat_t; xhat_{t-1} + v dt)
+            log_n = Normal(x_prev[b_idx, s_idx] + vp * dt, params.sigma_x).log_prob(x[b_idx, s_idx]).sum(-1)
+            log_w.index_add_(1, b_idx, log_l - log_n)
+        w = torch.softmax(log_w, 0)                                                  # [K, B]
+        resp = torch.exp(joint - log_l[..., None, None])                             # [K, n, V+1, 2]
+        post[b_idx, s_idx] = (w[:, b_idx, None, None] * resp).sum(0)
+    w = torch.softmax(log_w, 0)
     return DecisionMarginals(post[..., :-1, :].sum(-1), post[..., -1, :].sum(-1), post[..., 0].sum(-1),
                              1.0 / (w * w).sum(0))
+
+
+def window_decisions(windows: Windows, params: OSPParams, n_samples: int = 100, seed: int = 0,
+                     chunk_size: int = 1024) -> DecisionMarginals:
+    """``decision_marginals`` of every pedestrian-window over its observed steps (the vehicles as recorded there),
+    in chunks of windows."""
+    parts = []
+    for c in windows.chunks(chunk_size):
+        veh, mask = c.vehicle_tracks()                                              # [B, V, L, 2], [B, V]
+        veh = veh[:, :, :c.n_obs]
+        vel = vehicle_velocities(veh, c.dt)
+        present = mask[:, :, None].expand(-1, -1, c.n_obs)
+        parts.append(decision_marginals(c.observed, veh, vel, present, params, n_samples=n_samples, seed=seed))
+    return DecisionMarginals(*(torch.cat(f, 0) for f in zip(*parts)))
 
 
 def _conditioned_model(data, params: OSPParams, v: Tensor | None):
