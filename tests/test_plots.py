@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from osp_pyro import plots
+from osp_pyro.data import background
 from osp_pyro.functions import continue_logit, influence
 from osp_pyro.params import OSPParams, get_params
 
@@ -184,19 +185,19 @@ def test_background_extent_is_roi_over_ratio(data_root):
     assert set(ROI) == {p.name.replace("_background_GSOC.png", "")
                         for p in (data_root / "dut" / "data" / "backgrounds").glob("*.png")}
     for clip, (w, h) in ROI.items():
-        image, extent = plots.load_background(data_root, clip)
-        ratio = plots.read_ratio(data_root, clip)
+        image, extent = background.load_background(data_root, clip)
+        ratio = background.read_ratio(data_root, clip)
         assert 20 < ratio < 30
         if clip == "roundabout_02":                                 # the PNG is not the ROI: the pixel rule on the PNG
             w, h = PNG_SIZE_ROUNDABOUT_02
         assert image.shape[:2] == (h, w), clip
         assert extent == pytest.approx((0.0, w / ratio, -h / ratio, 0.0)), clip
     # the data folder may be given as the data root, dut/ or dut/data
-    a = plots.load_background(data_root / "dut", "intersection_05")[1]
-    b = plots.load_background(data_root / "dut" / "data", "intersection_05")[1]
+    a = background.load_background(data_root / "dut", "intersection_05")[1]
+    b = background.load_background(data_root / "dut" / "data", "intersection_05")[1]
     assert a == b
     with pytest.raises(FileNotFoundError):
-        plots.load_background(data_root, "no_such_clip")
+        background.load_background(data_root, "no_such_clip")
 
 
 def test_prediction_over_a_dut_background(data_root, tt_dut):
@@ -210,7 +211,7 @@ def test_prediction_over_a_dut_background(data_root, tt_dut):
     t = np.arange(1, 51)[:, None] * w.dt
     samples = last + vel * t + 0.2 * np.sqrt(t) * rng.standard_normal((100, 50, 2))
     veh, vm = w.vehicle_tracks()
-    bg = plots.load_background(data_root, clip)
+    bg = background.load_background(data_root, clip)
     fig, d = plots.plot_prediction(samples, None, w.observed[i], w.future[i], veh[i], background=bg,
                                    vehicle_mask=vm[i])
     assert d["background_extent"] == bg[1]
@@ -223,7 +224,7 @@ def test_prediction_over_a_dut_background(data_root, tt_dut):
     assert float(x.min()) >= bg[1][0] and float(x.max()) <= bg[1][1]
     assert float(y.min()) >= bg[1][2] and float(y.max()) <= bg[1][3]
     # image + ratio gives the same extent as the pair
-    ratio = plots.read_ratio(data_root, clip)
+    ratio = background.read_ratio(data_root, clip)
     _, d2 = plots.plot_prediction(samples, None, w.observed[i], w.future[i], veh[i], background=bg[0], ratio=ratio,
                                   vehicle_mask=vm[i])
     assert d2["background_extent"] == pytest.approx(bg[1])
@@ -359,7 +360,7 @@ def test_cmd_plot_dut_clip_draws_the_background(tmp_path, monkeypatch, tt_dut, d
     ctx = plot_cmd.PlotContext(args)
     fig, d = plot_cmd.fig_prediction(ctx)
     assert d["background_extent"] is not None
-    assert d["background_extent"][1] == pytest.approx(859 / plots.read_ratio(data_root, "intersection_05"))
+    assert d["background_extent"][1] == pytest.approx(859 / background.read_ratio(data_root, "intersection_05"))
     assert all(abs(dd["mass"] - 1) < 0.02 for dd in d["densities"])
     written = plot_cmd.cmd_plot(args)
     assert [p.name for p in written] == ["prediction.png"]

@@ -149,7 +149,7 @@ class PlotContext:
         if self.path is None:
             return None
         from osp_pyro.data import data_root
-        from osp_pyro.plots import load_background
+        from osp_pyro.data.background import load_background
         roots = [p for p in [self.path, *self.path.resolve().parents] if (p / "dut" / "data" / "backgrounds").is_dir()
                  or (p / "data" / "backgrounds").is_dir()]
         for root in [*roots[:1], data_root()]:
