@@ -16,20 +16,36 @@ Fit and evaluate::
 
 Types: ``PredictConfig``, ``Prediction``, the per-method option classes (``SamplerOptions`` ...), ``METHODS``.
 """
-from inference.evaluation.evaluate import evaluate
-from inference.evaluation.experiment import ExperimentResult, run_experiment
-from inference.evaluation.forecast import forecast, to_inference_data
-from inference.evaluation.methods import METHODS, get_predictor
-from inference.fit.routes import fit_route
-from inference.options import CompatOptions, CvRecentOptions, GuideOptions, KalmanCvOptions, SamplerOptions
-from inference.posterior.discrete import DecisionMarginals, decision_marginals, sample_discrete, window_decisions
-from inference.types import HORIZON_STEPS, PredictConfig, Prediction
+from importlib import import_module
+
+# name -> module: imported when first used (PEP 562), so ``osp-pyro --help`` and the CLI's first lines do not
+# wait for torch and pyro, and Ctrl-C during start-up is handled by the CLI like any other.
+_PUBLIC = {
+    "evaluate": "inference.evaluation.evaluate",
+    "ExperimentResult": "inference.evaluation.experiment", "run_experiment": "inference.evaluation.experiment",
+    "forecast": "inference.evaluation.forecast", "to_inference_data": "inference.evaluation.forecast",
+    "METHODS": "inference.evaluation.methods", "get_predictor": "inference.evaluation.methods",
+    "fit_route": "inference.fit.routes",
+    "CompatOptions": "inference.options", "CvRecentOptions": "inference.options", "GuideOptions": "inference.options",
+    "KalmanCvOptions": "inference.options", "SamplerOptions": "inference.options",
+    "DecisionMarginals": "inference.posterior.discrete", "decision_marginals": "inference.posterior.discrete",
+    "sample_discrete": "inference.posterior.discrete", "window_decisions": "inference.posterior.discrete",
+    "HORIZON_STEPS": "inference.types", "PredictConfig": "inference.types", "Prediction": "inference.types",
+}
 
 
-def predict(method: str, windows, params=None, config: PredictConfig = PredictConfig()) -> Prediction:
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return getattr(import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module 'inference' has no attribute {name!r}")
+
+
+def predict(method: str, windows, params=None, config=None):
     """Weighted future samples of every window by ``method`` (a name of ``METHODS``): p(x_future | data) ~
-    sum_k w_k delta(x - X_k)."""
-    from inference.evaluation.methods import check_options
+    sum_k w_k delta(x - X_k). Returns a ``Prediction``."""
+    from inference.evaluation.methods import check_options, get_predictor
+    from inference.types import PredictConfig
+    config = config or PredictConfig()
     check_options([method], config.options, config.paper_compat)
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
@@ -39,5 +55,5 @@ def predict(method: str, windows, params=None, config: PredictConfig = PredictCo
 
 __all__ = ["CompatOptions", "CvRecentOptions", "DecisionMarginals", "ExperimentResult", "GuideOptions",
            "HORIZON_STEPS", "KalmanCvOptions", "METHODS", "PredictConfig", "Prediction", "SamplerOptions",
-           "decision_marginals", "evaluate", "fit_route", "forecast", "predict", "run_experiment",
+           "decision_marginals", "evaluate", "fit_route", "forecast", "get_predictor", "predict", "run_experiment",
            "sample_discrete", "to_inference_data", "window_decisions"]

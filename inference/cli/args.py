@@ -81,8 +81,9 @@ def int_list(text: str) -> list[int]:
 def add_data_args(p: argparse.ArgumentParser, required: bool = False) -> None:
     p.add_argument("--data", default=None, required=required,
                    help="dataset file or folder (default: the 10 Hz DUT copy under $OSP_DATA_DIR)")
-    from osp_pyro.data import FORMATS
-    p.add_argument("--format", default=None, choices=FORMATS,
+    # no choices= here: the one list is osp_pyro.data.FORMATS, checked by load() before any work (importing it
+    # would load torch for --help)
+    p.add_argument("--format", default=None,
                    help="tt (original 10 Hz), dut (native DUT, correct vehicle timing), vci (filtered CSV), ind, "
                         "table (the canonical columns: README, 'Your own data')")
     p.add_argument("--fps", type=positive_float, default=None, help="native frame rate (vci and table formats)")

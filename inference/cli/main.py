@@ -139,14 +139,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from osp_pyro.data import DataError
     try:
-        args.func(args)
-    except (DataError, ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
-        print(f"osp-pyro {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        from osp_pyro.data import DataError           # inside the try: Ctrl-C while torch loads is handled too
+        try:
+            args.func(args)
+        except (DataError, ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+                PermissionError) as e:
+            print(f"osp-pyro {args.command}: error: {e}", file=sys.stderr)
+            return 2
     except KeyboardInterrupt:
-        print(f"osp-pyro {args.command}: interrupted", file=sys.stderr)
+        print(f"osp-pyro {args.command}: interrupted (no output written)", file=sys.stderr)
         return 130
     return 0
 

@@ -194,7 +194,8 @@ def writer_for(path: Path, target: Path):
 def to_inference_data(ds):
     """The forecast as an ArviZ ``InferenceData`` (``pip install osp-pyro[arviz]``): the weighted samples as
     ``posterior_predictive`` (chain 1, draw = sample) and ``sample_stats`` with the log weights, the ESS and the
-    PSIS Pareto k of each window's importance weights (k > 0.7: the weights are not to be trusted)."""
+    PSIS Pareto k of each window's importance weights (k > 0.7: the weights are not to be trusted; NaN where it
+    is undefined: equal weights, or fewer than 10 draws in the tail, K < 50)."""
     import arviz as az
     import xarray as xr
     from inference.posterior.guide_proposal import pareto_k

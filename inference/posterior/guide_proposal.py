@@ -45,6 +45,7 @@ from osp_pyro.interaction import step_log_likelihood
 from osp_pyro.model import random_walk_covariance, sample_paths, velocity_data
 from osp_pyro.params import OSPParams
 
+from inference.options import GuideOptions
 from inference.posterior.discrete import kalman_velocity_posterior
 from inference.steps import DTYPE, StepData, step_data_from_windows, steps_model
 from inference.types import Prediction, PredictConfig
@@ -208,14 +209,10 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     """
     if params is None:
         raise ValueError("osp-guide needs parameters")
-    opt = config.options
+    opt = GuideOptions.of(config)
     K = config.n_samples
-    steps, lr = int(opt.get("guide_steps", 100)), float(opt.get("guide_lr", 0.05))
-    particles, scale = int(opt.get("guide_particles", 4)), float(opt.get("guide_scale", 1.0))
-    learn_scale = bool(opt.get("guide_learn_scale", False))
-    forward = str(opt.get("forward", "posterior-mean"))
-    if forward not in ("posterior-mean", "sample"):
-        raise ValueError(f"options['forward'] must be 'posterior-mean' or 'sample', got {forward!r}")
+    steps, lr, particles, scale = opt.guide_steps, opt.guide_lr, opt.guide_particles, opt.guide_scale
+    learn_scale, forward = opt.guide_learn_scale, opt.forward
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
     n_pred = windows.n_pred
@@ -295,7 +292,7 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
         samples = paths.x.transpose(0, 1).to(windows.observed.dtype)         # [B, K, n_pred, 2]
     if forward != "sample":
         weights = torch.full_like(weights, 1.0 / K)
-    frac = float(opt.get("collapse_fraction", 0.05))
+    frac = opt.collapse_fraction
     finite = torch.isfinite(k_hat)
     info = {"n_windows": B, "guide_windows": int(len(active)), "collapsed": int((ess < frac * K).sum()),
             "pareto_k_gt_0.5": int((k_hat[finite] > 0.5).sum()), "pareto_k_gt_0.7": int((k_hat[finite] > 0.7).sum()),

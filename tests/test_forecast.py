@@ -1,0 +1,131 @@
+"""The forecast as arrays (inference.evaluation.forecast): the Dataset against the Prediction it comes from, the
+zarr store and the long table written from the same batches, ArviZ, atomic outputs and Ctrl-C."""
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from osp_pyro import embedded_scene, make_windows
+from inference import PredictConfig, forecast, predict, to_inference_data
+from inference.evaluation.forecast import COLUMNS, ZarrWriter, forecast_batches, long_table, writer_for
+from inference.util.atomic import atomic_path
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+CLI = Path(sys.executable).with_name("osp-pyro")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = embedded_scene()
+    w = make_windows(s.table)
+    return s, w.select(torch.arange(0, len(w), 37))             # 30 windows
+
+
+def test_dataset_is_the_prediction(scene):
+    s, w = scene
+    config = PredictConfig(n_samples=20, options={"forward": "sample"})
+    ds = forecast(w, s.params, "osp", config, chunk_size=7)       # several batches, concatenated
+    pred = predict("osp", w, s.params, config)
+    assert {k: ds.sizes[k] for k in ("window", "sample", "step", "xy")} == {"window": len(w), "sample": 20, "step": 50, "xy": 2}
+    np.testing.assert_array_equal(ds["samples"].values, pred.samples.numpy().astype(ds["samples"].dtype))
+    w_ = ds["weight"].values
+    np.testing.assert_allclose(w_.sum(-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(ds["ess"].values, 1.0 / (w_ * w_).sum(-1), rtol=1e-12)
+    np.testing.assert_allclose(np.exp(ds["log_weight"].values), w_, rtol=1e-9, atol=1e-300)
+    np.testing.assert_allclose(ds["proposal_ess"].values, pred.ess.numpy())
+    assert list(ds["clip"].values) == list(w.index["clip"]) and list(ds["agent_id"].values) == list(w.index["agent_id"])
+    # decision posteriors: probabilities over the 29 observed steps, attention + none = 1
+    p_att, p_yield = ds["p_attention"].values, ds["p_yield"].values
+    assert p_att.shape[:2] == p_yield.shape == (len(w), 29)
+    assert ((p_yield >= 0) & (p_yield <= 1 + 1e-12)).all() and (p_att.sum(-1) <= 1 + 1e-9).all()
+
+
+def test_zarr_and_long_table_from_the_same_batches(scene, tmp_path):
+    import xarray as xr
+    s, w = scene
+    batches = list(forecast_batches(w, s.params, "osp", PredictConfig(n_samples=10), chunk_size=11))
+    store, table = ZarrWriter(tmp_path / "f.zarr"), writer_for(tmp_path / "f.parquet", tmp_path / "f.parquet")
+    for ds in batches:
+        store.write(ds)
+        table.write(ds)
+    table.close()
+    whole = xr.concat(batches, dim="window")
+    back = xr.open_zarr(tmp_path / "f.zarr").load()
+    for name in ("samples", "weight", "log_weight", "ess", "p_yield"):
+        np.testing.assert_array_equal(back[name].values, whole[name].values)
+    import pandas as pd
+    rows = pd.read_parquet(tmp_path / "f.parquet")
+    assert list(rows.columns) == COLUMNS and len(rows) == len(w) * 10 * 50
+    pd.testing.assert_frame_equal(rows, long_table(whole), check_dtype=False)
+    one = rows[(rows["agent_id"] == w.index["agent_id"][3]) & (rows["start_frame"] == w.index["start_frame"][3])
+               & (rows["clip"] == w.index["clip"][3]) & (rows["sample"] == 2) & (rows["step"] == 7)]
+    assert tuple(one[["x", "y"]].iloc[0]) == pytest.approx(tuple(whole["samples"].values[3, 2, 6]))
+
+
+def test_positions_keep_their_precision_far_from_the_origin(scene):
+    """Map-projected coordinates: the store switches to float64 positions."""
+    from dataclasses import replace
+    s, w = scene
+    far = replace(w, observed=w.observed + 5e6, future=w.future + 5e6, vehicles=w.vehicles + 5e6)
+    near, shifted = (forecast(x, s.params, "osp", PredictConfig(n_samples=5)) for x in (w, far))
+    assert near["samples"].dtype == np.float32 and shifted["samples"].dtype == np.float64
+    np.testing.assert_allclose(shifted["samples"].values - 5e6, near["samples"].values, atol=1e-3)
+
+
+def test_to_inference_data(scene):
+    s, w = scene
+    ds = forecast(w, s.params, "osp", PredictConfig(n_samples=100, options={"forward": "sample"}))
+    idata = to_inference_data(ds)
+    pp, stats = idata.posterior_predictive, idata.sample_stats
+    assert pp["position"].shape == (1, 100, len(w), 50, 2)
+    np.testing.assert_array_equal(pp["position"].values[0].transpose(1, 0, 2, 3), ds["samples"].values)
+    np.testing.assert_allclose(stats["ess"].values, ds["ess"].values)
+    k = stats["pareto_k"].values
+    unequal = ds["ess"].values < 100 - 1e-6             # k is undefined (NaN) only where all weights are equal
+    assert k.shape == (len(w),) and unequal.any() and np.isfinite(k[unequal]).all() and np.isnan(k[~unequal]).all()
+
+
+def test_atomic_path_keeps_the_old_output_on_failure(tmp_path):
+    target = tmp_path / "out.csv"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("interrupted")
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["out.csv"]
+    with atomic_path(target) as tmp:
+        tmp.write_text("new")
+    assert target.read_text() == "new" and [p.name for p in tmp_path.iterdir()] == ["out.csv"]
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(path.rglob("*")):
+        if f.is_file():
+            h.update(str(f.relative_to(path)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def test_ctrl_c_leaves_an_earlier_store_intact(tmp_path, data_root):
+    env = {**os.environ, "OSP_DATA_DIR": str(data_root)}
+    store = tmp_path / "X.zarr"
+    subprocess.run([str(CLI), "predict", "--out", str(store), "--no-progress"], check=True, env=env, cwd=tmp_path,
+                   capture_output=True, timeout=600)
+    before = _digest(store)
+    proc = subprocess.Popen([str(CLI), "predict", "--out", str(store), "--no-progress"], env=env, cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, (out, err)
+    assert "Traceback" not in out + err and "interrupted" in err
+    assert _digest(store) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X.zarr"]           # no partial store left beside it
