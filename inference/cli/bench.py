@@ -167,7 +167,38 @@ def bench_svi(args) -> dict:
 def cmd_bench(args) -> None:
     """Run ``bench_<what>``, print its figures, then one JSON line (the last line printed)."""
     import json
-    result = globals()[f"bench_{args.what}"](args)
+    result = globals()[f"bench_{args.what.replace('-', '_')}"](args)
     for k, v in result.items():
         print(f"{k:36s} {v}")
     print(json.dumps(result))
+
+
+def bench_predict_e2e(args) -> dict:
+    """``osp-pyro bench predict-e2e``: ``osp-pyro predict`` on every DUT window to a zarr store (load, windows,
+    sampling, decision posteriors, writing; the store deleted afterwards), beside ``bench predict``'s time of
+    the same run (the sampler alone, forked workers)."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    from inference.evaluation.forecast import write_forecast
+    from inference.types import PredictConfig
+    bench = bench_predict(args)
+    set_threads(args)
+    t0 = time.perf_counter()
+    windows = make_windows(load(dut_10hz_path(), "tt"))
+    if getattr(args, "quick", False):
+        windows = windows.select(torch.arange(0, len(windows), 20))
+    workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
+    config = PredictConfig(n_samples=100, options={"workers": workers})
+    with tempfile.TemporaryDirectory(dir=".") as d:
+        out = Path(d) / "dut.zarr"
+        counts = write_forecast(windows, get_params("anderson2020-ind"), "osp", config, out, chunk_size=8192)
+        seconds = time.perf_counter() - t0
+        size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+        shutil.rmtree(out)
+    return {"seconds": round(seconds, 3), "bench_seconds": bench["seconds"],
+            "ratio": round(seconds / bench["seconds"], 2), "bytes": size, "n_pedestrian_windows": counts["windows"],
+            "collapsed": counts["collapsed"], "workers": workers, "peak_rss_mib": round(peak_rss_mib(), 1)}

@@ -21,7 +21,6 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from inference.cli.args import check_writable, load_table, method_options, windows_of
-from inference.util.atomic import atomic_path
 
 DEFAULT_OUT = Path("outputs") / "predictions.zarr"
 
@@ -38,7 +37,7 @@ CHUNK = 512              # windows per batch: bounds memory (a batch of 512 x 10
 
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from inference.evaluation.forecast import forecast_batches, writer_for
+    from inference.evaluation.forecast import write_forecast, writer_for
     from inference.types import PredictConfig
     out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
     writer_for(out, out)                       # refuses an unknown suffix before any work
@@ -73,20 +72,10 @@ def cmd_predict(args) -> None:
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
     params.check_dt(windows.dt, "the data")
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
-    n, collapsed, K = 0, 0, None
-    with atomic_path(out) as tmp:
-        writer = writer_for(tmp, out)
-        try:
-            bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
-            for ds in forecast_batches(windows, params, method, config, CHUNK):
-                writer.write(ds)
-                K = ds.sizes["sample"]
-                collapsed += int((ds["proposal_ess"] < 0.05 * K).sum())
-                n += ds.sizes["window"]
-                bar.update(ds.sizes["window"])
-            bar.close()
-        finally:
-            writer.close()
+    bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
+    counts = write_forecast(windows, params, method, config, out, chunk_size=CHUNK, progress=bar.update)
+    bar.close()
+    n, K, collapsed = counts["windows"], counts["samples"], counts["collapsed"]
     print(f"predicted {n} pedestrian-windows of {source} ({K} samples x {windows.n_pred} steps each)")
     print(f"weights collapsed (ESS below 5 % of K) in {collapsed} pedestrian-windows")
     print(f"wrote {out.resolve()}")

@@ -183,6 +183,27 @@ class ZarrWriter:
 WRITERS = {".zarr": ZarrWriter, ".parquet": TableWriter, ".csv": TableWriter}
 
 
+def write_forecast(windows: Windows, params: OSPParams | None, method: str, config: PredictConfig, out: Path, *,
+                   chunk_size: int = 512, decision_samples: int = DECISION_SAMPLES, progress=None) -> dict:
+    """Stream the forecast of ``windows`` to ``out`` (.zarr, .parquet or .csv), atomically (a temporary path
+    beside it, renamed at the end); ``progress(n)`` is called after each batch. Returns counts for the report."""
+    from inference.util.atomic import atomic_path
+    n, collapsed, K = 0, 0, config.n_samples
+    with atomic_path(out) as tmp:
+        writer = writer_for(tmp, out)
+        try:
+            for ds in forecast_batches(windows, params, method, config, chunk_size, decision_samples):
+                writer.write(ds)
+                K = ds.sizes["sample"]
+                collapsed += int((ds["proposal_ess"] < 0.05 * K).sum())
+                n += ds.sizes["window"]
+                if progress:
+                    progress(ds.sizes["window"])
+        finally:
+            writer.close()
+    return {"windows": n, "samples": K, "collapsed": collapsed}
+
+
 def writer_for(path: Path, target: Path):
     """The writer of ``target``'s format (by its suffix) writing to ``path`` (a temporary path beside it)."""
     suffix = Path(target).suffix
