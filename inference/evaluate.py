@@ -17,8 +17,8 @@ from .metrics import HORIZON_STEPS, WindowMetrics, concat_metrics, select_metric
 from .predict import PredictConfig, check_options, get_predictor
 from .subsets import subset_mask
 
-CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "nll", "nll_bandwidth", "nll_scott",
-               "ade", "fde", "eade", "efde", "min_ade", "min_fde", "seconds"]
+CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "energy", "nll", "cov50", "cov90",
+               "nll_fitted_bw", "nll_fitted_bandwidth", "ade", "fde", "eade", "efde", "min_ade", "min_fde", "seconds"]
 
 
 @dataclass
@@ -134,9 +134,10 @@ def format_table(df: pd.DataFrame) -> str:
     lines = []
     for (subset, method), g in df.groupby(["subset", "method"], sort=False):
         lines.append(f"{method} [{subset}, n={int(g['n'].iloc[0])}]")
-        lines.append("  t(s)   E[d]   RMSE  meanD    NLL")
+        lines.append("  t(s)   E[d]   RMSE  meanD  energy      NLL  cov50  cov90")
         for _, r in g.iterrows():
-            lines.append(f"  {r.horizon_s:4.1f}  {r.ed:5.3f}  {r.rmse:5.3f}  {r.mean_d:5.3f}  {r.nll:6.3f}")
+            lines.append(f"  {r.horizon_s:4.1f}  {r.ed:5.3f}  {r.rmse:5.3f}  {r.mean_d:5.3f}  {r.energy:6.3f}  "
+                         f"{r.nll:7.3f}  {r.cov50:5.3f}  {r.cov90:5.3f}")
         r = g.iloc[0]
         lines.append(f"  ADE {r.ade:.3f} FDE {r.fde:.3f} E[ADE] {r.eade:.3f} E[FDE] {r.efde:.3f} "
                      f"minADE {r.min_ade:.3f} minFDE {r.min_fde:.3f}  ({r.seconds:.1f} s)")

@@ -14,7 +14,7 @@ def metrics(ed, se):
     z = torch.zeros(B, dtype=torch.float64)
     return WindowMetrics(ed=ed, se=se, mean_d=ed, mean_pred=torch.zeros(B, ed.shape[1], 2, dtype=ed.dtype),
                          ade=z, fde=z, eade=z, efde=z, min_ade=z, min_fde=z,
-                         nll=ed, nll_grid=ed[..., None])
+                         energy=ed, nll=ed, hdr=ed, nll_grid=ed[..., None])
 
 
 def windows_with_clips(clips):

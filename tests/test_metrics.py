@@ -1,4 +1,4 @@
-"""Metrics against brute force, the paper-compat defect, the NLL rules, and the CV figures on DUT."""
+"""Metrics against brute force, the paper-compat defect and the fitted-bandwidth NLL (proper scores: test_scores.py)."""
 import math
 
 import pytest
@@ -69,9 +69,10 @@ def test_best_bandwidth_matches_closed_form_for_a_point_prediction():
     nll, h = best_bandwidth_nll(m.nll_grid)        # the grid search used for sampled methods
     for j, r in enumerate(rows):
         # grid step 11.6 % in h; the parabola through three grid points lands within 1 %
-        assert r["nll_bandwidth"] == pytest.approx(float(h[j]), rel=1e-2)
-        assert r["nll"] == pytest.approx(float(nll[j]), abs=1e-3)   # the parabola vertex, not a new evaluation
-    assert torch.allclose(best_gaussian_sigma(m.se), torch.tensor([r["nll_bandwidth"] for r in rows], dtype=torch.float64))
+        assert r["nll_fitted_bandwidth"] == pytest.approx(float(h[j]), rel=1e-2)
+        assert r["nll_fitted_bw"] == pytest.approx(float(nll[j]), abs=1e-3)   # the parabola vertex, not a new evaluation
+    assert torch.allclose(best_gaussian_sigma(m.se),
+                          torch.tensor([r["nll_fitted_bandwidth"] for r in rows], dtype=torch.float64))
 
 
 def test_kde_densities_integrate_to_one():
