@@ -113,10 +113,12 @@ def cmd_evaluate(args) -> None:
         raise ValueError(f"--headroom needs one of the --method names, got {args.headroom!r}")
     per_window = {} if pair or args.headroom else None
     cv = bool(args.params and args.params.startswith("cv:"))
-    from .crossval import clip_weights, folds
-    # clip folds (balanced on all windows, always): the fits' with cv:K, and the headroom learners' folds
-    fold_list = folds(clip_weights(table, all_windows), int(args.params[3:]) if cv else 4, args.seed) \
-        if cv or args.headroom else None
+    from .crossval import clip_weights, cv_folds, folds
+    # clip folds (balanced on all windows, always): the fits' with cv:K or cv:scene, and the headroom learners'
+    # (those need clip folds, not the two scene types: four balanced ones unless cv:K gives them)
+    fold_list = cv_folds(args.params, table, all_windows, args.seed) if cv else None
+    headroom_folds = (fold_list if cv and args.params != "cv:scene" else
+                      folds(clip_weights(table, all_windows), 4, args.seed)) if args.headroom else None
     if not cv and (args.fit_method != "block-descent" or args.use_all or args.fit_options):
         raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
     if cv:
@@ -143,12 +145,15 @@ def cmd_evaluate(args) -> None:
                        fit_pedestrians_used=float(fsum["pedestrians_used"].mean()),
                        fit_pedestrians_total=float(fsum["pedestrians_total"].mean()))
     else:
-        if "kalman-cv" in methods and "sigma_v" not in options:
+        random_walk = {"kalman-cv", "cv-gauss", "cv-recent-gauss"} & set(methods)
+        if random_walk and "sigma_v" not in options:
             # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on
-            # chunks. cv-recent keeps its default m here: choosing m on these windows would use their futures.
+            # chunks; the Gaussian baselines' spread comes from it too (baselines.gauss_sigma). cv-recent keeps
+            # its default m here: choosing m, or fitting a spread to the errors, would use these windows' futures.
             from .baselines import tune
             config = tune("kalman-cv", windows, config)
-            print(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step (ML on the observed frames)")
+            print(f"{', '.join(sorted(random_walk))}: sigma_v = {config.options['sigma_v']:.4f} m/s per step "
+                  f"(ML on the observed frames)")
         params = get_params(args.params) if args.params else None
         df = evaluate(windows, methods, params, config, subsets=subsets, chunk_size=args.chunk_size,
                       progress=not args.no_progress, per_window=per_window)
@@ -172,10 +177,10 @@ def cmd_evaluate(args) -> None:
         print(f"wrote {gap_out}")
     if args.headroom:
         from .headroom import fold_of, headroom
-        room = headroom(windows, per_window[args.headroom].mean_pred, fold_of(windows, fold_list), masks,
+        room = headroom(windows, per_window[args.headroom].mean_pred, fold_of(windows, headroom_folds), masks,
                         seed=args.seed)
         print(f"headroom of {args.headroom}'s weighted-mean forecast: mean distance (m) by reading; learned "
-              f"corrections trained on {len(fold_list) - 2} other folds' clips and stopped early on one more "
+              f"corrections trained on {len(headroom_folds) - 2} other folds' clips and stopped early on one more "
               f"(inference.headroom)")
         print(room.pivot_table(index=["subset", "reading"], columns="horizon_s", values="ed", sort=False)
               .to_string(float_format=lambda x: f"{x:.3f}"))
@@ -202,9 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV)")
     add_data_args(p)
-    p.add_argument("--method", default="cv", help="comma-separated: cv, cv-recent, kalman-cv, osp, osp-av, osp-no-vehicles, osp-guide")
+    p.add_argument("--method", default="cv", help="comma-separated: cv, cv-recent, cv-gauss, cv-recent-gauss, "
+                   "kalman-cv, osp, osp-av, osp-no-vehicles, osp-guide")
     p.add_argument("--params", default=None,
-                   help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K folds, fitted here)")
+                   help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K >= 2 folds, "
+                        "fitted here) | cv:scene (leave-scene-type-out: each scene type fitted on the others)")
     p.add_argument("--paper-compat", action="store_true",
                    help="reproduce the original code: its sampler heuristics and its metric defect")
     p.add_argument("--subset", default="all", help="comma-separated: all, interacting, non-interacting, single-vehicle (Table II: one moving vehicle in the scene)")

@@ -12,6 +12,11 @@ function of (clips, weights, k, seed). On the 10 Hz DUT copy one clip (roundabou
 the pedestrian-windows (39,548 of 69,909), so with k = 4 it is a fold on its own: balance is limited by the
 largest clip.
 
+Leave-scene-type-out (``scene_folds``): one fold per scene type, the clip name without its trailing number
+(``intersection_05`` -> ``intersection``), so every type is predicted with parameters fitted on the other
+types' clips only (DUT: intersection clips fitted on the roundabouts, and the reverse). ``cv_folds`` reads the
+``--params`` spec: ``cv:K`` (K >= 2) or ``cv:scene``.
+
 ``crossval_params(table, k)`` fits once per fold on the other folds' clips (whole tracks of those clips; by
 ``inference.fit.fit``, or with ``fit_method="svi-map"|"svi-normal"`` by ``inference.guides.fit_svi``, via
 ``inference.routes.fit_route``) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
@@ -88,6 +93,34 @@ def folds(clips, k: int = 4, seed: int = 0, weights=None) -> list[list[str]]:
     return [sorted(out[j]) for j in perm]
 
 
+def scene_type(clip: str) -> str:
+    """The scene type of a clip: its name without a trailing ``_<number>`` (``roundabout_03`` -> ``roundabout``)."""
+    head, _, tail = str(clip).rpartition("_")
+    return head if head and tail.isdigit() else str(clip)
+
+
+def scene_folds(clips) -> list[list[str]]:
+    """One fold per scene type (sorted by type), each the sorted clips of that type; needs two types or more."""
+    by_type: dict[str, list[str]] = {}
+    for c in sorted(str(c) for c in clips):
+        by_type.setdefault(scene_type(c), []).append(c)
+    if len(by_type) < 2:
+        raise ValueError(f"cv:scene needs clips of at least two scene types; found {sorted(by_type) or 'no clip'}")
+    return [by_type[t] for t in sorted(by_type)]
+
+
+def cv_folds(spec: str, table: pd.DataFrame, windows: Windows | None = None, seed: int = 0) -> list[list[str]]:
+    """The folds of a ``--params`` spec: ``cv:K`` -> ``folds`` (K >= 2, balanced on ``windows``' clip weights),
+    ``cv:scene`` -> ``scene_folds``; anything else is a ValueError naming the spec."""
+    kind = spec[3:] if spec.startswith("cv:") else None
+    if kind == "scene":
+        return scene_folds(table["clip"].unique())
+    if kind is None or not kind.isdigit() or int(kind) < 2:
+        raise ValueError(f"unknown cross-validation spec {spec!r}: expected cv:K with K >= 2 folds of clips "
+                         "(e.g. cv:4) or cv:scene (leave one scene type out)")
+    return folds(clip_weights(table, windows), int(kind), seed)
+
+
 def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None = None, seed: int = 0,
                     fold_list: list[list[str]] | None = None, progress: bool = False,
                     fit_method: str = "block-descent", use_all: bool = False, **fit_kwargs) -> dict[str, OSPParams]:
@@ -119,11 +152,23 @@ def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig
     from .baselines import TUNED, tune
     train = windows.select(torch.from_numpy(np.flatnonzero(~windows.index["clip"].isin(list(test_clips)).to_numpy())))
     cfg = tune(method, train, config)
-    key = TUNED.get(method)
-    if verbose and key is not None:
-        how = "given" if key in config.options else f"tuned on {len(train)} training pedestrian-windows"
-        print(f"{method} fold {fold}: {key} = {cfg.options[key]:.6g} ({how})")
+    keys = TUNED.get(method, ())
+    if verbose and keys:
+        told = []
+        for key in keys:
+            how = "given" if key in config.options else f"tuned on {len(train)} training pedestrian-windows"
+            told.append(f"{key} = {_show(cfg.options[key])} ({how})")
+        print(f"{method} fold {fold}: " + "; ".join(told))
     return cfg
+
+
+def _show(value) -> str:
+    """A tuned option for the log: a number, or a per-step list shown at the horizons 1..5 s."""
+    if isinstance(value, (list, tuple)):
+        from .metrics import HORIZON_STEPS
+        at = [value[s - 1] for s in HORIZON_STEPS if s <= len(value)]
+        return "[" + ", ".join(f"{v:.3g}" for v in at) + "] at 1..5 s"
+    return f"{value:.6g}"
 
 
 def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4,

@@ -56,6 +56,9 @@ _GUIDE_OPTIONS = frozenset({"guide_steps", "guide_lr", "guide_particles", "guide
 METHODS: dict[str, tuple[str, dict, bool, frozenset]] = {
     "cv": ("inference.baselines:predict_cv", {}, False, frozenset()),
     "cv-recent": ("inference.baselines:predict_cv_recent", {}, False, frozenset({"m"})),
+    "cv-gauss": ("inference.baselines:predict_cv_gauss", {}, False, frozenset({"sigma", "sigma_v", "sigma_x"})),
+    "cv-recent-gauss": ("inference.baselines:predict_cv_recent_gauss", {}, False,
+                        frozenset({"m", "sigma", "sigma_v", "sigma_x"})),
     "kalman-cv": ("inference.baselines:predict_kalman_cv", {}, False, frozenset({"sigma_v", "sigma_x", "samples"})),
     "osp": ("inference.importance:predict_osp", {}, True, _SAMPLER_OPTIONS),
     "osp-av": ("inference.importance:predict_osp", {"vehicles": "true"}, True, _SAMPLER_OPTIONS),
