@@ -246,3 +246,6 @@ def logistic_ridge(Z: Tensor, q: Tensor, alpha: float, beta0: Tensor | None = No
     return beta, NewtonInfo(it, float(grad.norm()), converged)
 
 
+def best_gaussian_sigma(se: Tensor) -> Tensor:
+    """The maximum-likelihood isotropic spread of a deterministic predictor: sqrt(mean |err|^2 / 2), [H]."""
+    return (se.mean(0) / 2).sqrt()

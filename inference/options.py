@@ -31,7 +31,8 @@ def _allowed(f) -> str:
     if m["choices"]:
         text = " | ".join(repr(c) for c in m["choices"])
     else:
-        kind = {"int": "an integer", "float": "a number", "bool": "true or false"}[_kind(f)]
+        kind = {"int": "an integer", "float": "a number", "bool": "true or false",
+                "list": "a positive number or a list of them"}[_kind(f)]
         lo = "" if m["lo"] is None else f"{m['lo']} {'<' if m['lo_open'] else '<='} "
         hi = "" if m["hi"] is None else f" <= {m['hi']}"
         text = f"{lo}{kind}{hi}" if (lo or hi) else kind
@@ -52,6 +53,12 @@ def _check(cls_name: str, f, value: Any):
             return None
         raise bad
     kind = _kind(f)
+    if kind == "list":                                     # a list of finite positive numbers (or one number)
+        items = value if isinstance(value, list) else [value]
+        if not items or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+                            or x <= 0 for x in items):
+            raise bad
+        return [float(x) for x in items]
     if kind == "bool":
         if not isinstance(value, bool):
             raise bad
@@ -105,17 +112,38 @@ class NoOptions(Options):
     """A method that reads no option (``cv``)."""
 
 
+RECENT_M = 10             # cv-recent's m when not tuned (the original code's)
+SIGMA_X = 0.05            # the random-walk baselines' position noise (m), as OSP's
+
+
 @dataclass(frozen=True)
 class CvRecentOptions(Options):
-    m: int = option(10, "number of most recent observed displacements averaged", lo=1, hi=29)
+    m: int = option(RECENT_M, "number of most recent observed displacements averaged", lo=1, hi=29)
 
 
 @dataclass(frozen=True)
 class KalmanCvOptions(Options):
     sigma_v: float | None = option(None, "random-walk sd per step, m/s (null: params.sigma_v, else the ML value "
                                          "on the observed frames)", lo=0.0, lo_open=True, optional=True)
-    sigma_x: float = option(0.05, "position noise sd, m", lo=0.0, lo_open=True)
-    samples: bool = option(False, "false: the predictive mean (one path); true: n_samples draws of the predictive")
+    sigma_x: float = option(SIGMA_X, "position noise sd, m", lo=0.0, lo_open=True)
+    samples: bool = option(True, "true: n_samples draws of the posterior predictive; false: its mean (one path)")
+
+
+@dataclass(frozen=True)
+class CvGaussOptions(Options):
+    """``cv-gauss``: cv's forecast with an isotropic Gaussian spread per predicted step."""
+    sigma: list | None = option(None, "sd per predicted step, m: one number or one per step (null: the random-walk "
+                                      "model's on the observed frames; cv:K fits it on the training clips)",
+                                optional=True)
+    sigma_v: float | None = option(None, "random-walk sd per step behind the default sigma, m/s (null: ML on the "
+                                         "observed frames)", lo=0.0, lo_open=True, optional=True)
+    sigma_x: float = option(SIGMA_X, "position noise sd of that model, m", lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class CvRecentGaussOptions(CvGaussOptions):
+    """``cv-recent-gauss``: cv-recent's forecast with the same spread."""
+    m: int = option(RECENT_M, "number of most recent observed displacements averaged", lo=1, hi=29)
 
 
 @dataclass(frozen=True)

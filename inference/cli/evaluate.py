@@ -30,7 +30,7 @@ def cmd_evaluate(args) -> None:
     for note in res.notes:
         print(note)
     if res.folds is not None:
-        print(f"leave-clips-out fits ({args.fit_method}{', use_all' if args.use_all else ''}), per fold:")
+        print(f"cross-validated fits ({args.params}, {args.fit_method}{', use_all' if args.use_all else ''}), per fold:")
         print(res.folds.to_string(index=False))
         print(f"fit seconds: {res.folds['fit_seconds'].sum():.1f} total over {len(res.folds)} folds; pedestrians "
               f"used per fold: {res.folds['pedestrians_used'].tolist()} of {res.folds['pedestrians_total'].tolist()}")

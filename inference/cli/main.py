@@ -46,10 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV)")
     add_data_args(p)
     p.add_argument("--method", type=comma_list, default=["cv"],
-                   help="comma-separated: cv, cv-recent, kalman-cv, osp, osp-av, osp-no-vehicles, osp-compat, "
-                        "osp-guide")
+                   help="comma-separated: cv, cv-recent, cv-gauss, cv-recent-gauss, kalman-cv, osp, osp-av, "
+                        "osp-no-vehicles, osp-compat, osp-guide")
     p.add_argument("--params", default=None,
-                   help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K folds, fitted here)")
+                   help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K >= 2 folds, "
+                        "fitted here) | cv:scene (leave-scene-type-out: each scene type fitted on the others)")
     p.add_argument("--paper-compat", action="store_true",
                    help="reproduce the original code: its sampler heuristics and its metric defect")
     p.add_argument("--subset", type=comma_list, default=["all"],

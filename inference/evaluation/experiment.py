@@ -11,8 +11,8 @@ import torch
 from osp_pyro.data import Windows
 from osp_pyro.params import get_params
 from inference.baselines import tune
-from inference.evaluation.crossval import (clip_weights, crossval_params, evaluate_crossval, fold_summary,
-                                           folds)
+from inference.evaluation.crossval import (clip_weights, crossval_params, cv_folds, evaluate_crossval,
+                                           fold_summary, folds)
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options
@@ -22,22 +22,24 @@ from inference.types import PredictConfig
 
 @dataclass(frozen=True)
 class ParamsSpec:
-    """What ``--params`` asks for: a preset / JSON file (``source``), or ``cv:K`` leave-clips-out fits."""
+    """What ``--params`` asks for: a preset / JSON file (``source``), or parameters fitted here by
+    cross-validation (``cv``: ``cv:K`` leave-clips-out folds or ``cv:scene`` leave-scene-type-out)."""
     source: str | None
-    folds: int | None = None
+    cv: str | None = None
 
     @classmethod
     def parse(cls, spec: str | None) -> "ParamsSpec":
         if spec is None or not spec.startswith("cv:"):
             return cls(spec)
-        k = spec[3:]
-        if not k.isdigit() or int(k) < 2:
-            raise ValueError(f"--params {spec!r}: a cross-validation spec is cv:K with K >= 2 folds")
-        return cls(None, int(k))
+        kind = spec[3:]
+        if kind != "scene" and (not kind.isdigit() or int(kind) < 2):
+            raise ValueError(f"unknown cross-validation spec {spec!r}: expected cv:K with K >= 2 folds of clips "
+                             "(e.g. cv:4) or cv:scene (leave one scene type out)")
+        return cls(None, spec)
 
     @property
     def fitted_here(self) -> bool:
-        return self.folds is not None
+        return self.cv is not None
 
 
 @dataclass(frozen=True)
@@ -82,18 +84,20 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         windows = windows.select(torch.arange(0, len(windows), every))
         notes.append(f"scoring every {every}th pedestrian-window: {len(windows)}")
     per_window = {} if compare_pair or headroom_of else None
-    # clip folds (balanced on all windows, always): the fits' with cv:K, and the headroom learners' folds
-    fold_list = folds(clip_weights(table, all_windows), spec.folds or 4, config.seed) \
-        if spec.fitted_here or headroom_of else None
+    # The fits' folds (cv:K: clip folds balanced on all windows; cv:scene: one per scene type), and the headroom
+    # learners' (clip folds: cv:K's, else four balanced ones: two scene types are too few to train and stop on)
+    fold_list = cv_folds(spec.cv, table, all_windows, config.seed) if spec.fitted_here else None
+    headroom_folds = (fold_list if spec.fitted_here and spec.cv != "cv:scene" else
+                      folds(clip_weights(table, all_windows), 4, config.seed)) if headroom_of else None
     fsum = None
     if spec.fitted_here:
-        # Leave-clips-out: every window is predicted with parameters fitted on the other folds' clips, and the
-        # baselines' own m / sigma_v are chosen per fold on those clips too (crossval.fold_config).
-        by_clip = crossval_params(table, spec.folds, fold_list=fold_list, seed=config.seed, progress=progress,
+        # Every window is predicted with parameters fitted on the other folds' clips, and the baselines' own
+        # m / sigma_v / spreads are chosen per fold on those clips too (crossval.fold_config).
+        by_clip = crossval_params(table, len(fold_list), fold_list=fold_list, seed=config.seed, progress=progress,
                                   fit_method=fit.method, use_all=fit.use_all, **fit.options)
         fsum = fold_summary(by_clip)
         params_used = next(iter(by_clip.values()))      # the subsets' geometry settings (the same in every fold)
-        df = evaluate_crossval(table, windows, methods, spec.folds, config, subsets, seed=config.seed,
+        df = evaluate_crossval(table, windows, methods, len(fold_list), config, subsets, seed=config.seed,
                                chunk_size=chunk_size, progress=progress, params_by_clip=by_clip,
                                fold_list=fold_list, per_window=per_window)
         # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
@@ -102,12 +106,14 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
                        fit_pedestrians_used=float(fsum["pedestrians_used"].mean()),
                        fit_pedestrians_total=float(fsum["pedestrians_total"].mean()))
     else:
-        if "kalman-cv" in methods and "sigma_v" not in config.options:
+        random_walk = {"kalman-cv", "cv-gauss", "cv-recent-gauss"} & set(methods)
+        if random_walk and "sigma_v" not in config.options:
             # One ML sigma_v from the observed frames of all windows (no future frame), so it does not depend on
-            # chunks. cv-recent keeps its default m here: choosing m on these windows would use their futures.
+            # chunks; the Gaussian baselines' spread comes from it too (baselines.gauss_sigma). cv-recent keeps
+            # its default m here: choosing m, or fitting a spread to the errors, would use these windows' futures.
             config = tune("kalman-cv", windows, config)
-            notes.append(f"kalman-cv: sigma_v = {config.options['sigma_v']:.4f} m/s per step "
-                         f"(ML on the observed frames)")
+            notes.append(f"{', '.join(sorted(random_walk))}: sigma_v = {config.options['sigma_v']:.4f} m/s per "
+                         f"step (ML on the observed frames)")
         params_used = params_given
         df = evaluate(windows, methods, params_used, config, subsets=subsets, chunk_size=chunk_size,
                       progress=progress, per_window=per_window)
@@ -117,6 +123,6 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         if compare_pair:
             result.comparison = compare(per_window, *compare_pair, windows, masks, seed=config.seed)
         if headroom_of:
-            result.headroom = headroom(windows, per_window[headroom_of].mean_pred, fold_of(windows, fold_list),
-                                       masks, seed=config.seed)
+            result.headroom = headroom(windows, per_window[headroom_of].mean_pred,
+                                       fold_of(windows, headroom_folds), masks, seed=config.seed)
     return result

@@ -9,8 +9,8 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, replace
 
-from inference.options import (CompatOptions, CvRecentOptions, GuideOptions, KalmanCvOptions, NoOptions, Options,
-                               SamplerOptions, parse_options)
+from inference.options import (CompatOptions, CvGaussOptions, CvRecentGaussOptions, CvRecentOptions, GuideOptions,
+                               KalmanCvOptions, NoOptions, Options, SamplerOptions, parse_options)
 from inference.types import PredictConfig, Predictor
 
 
@@ -28,6 +28,8 @@ _COMPAT = "inference.sampling.compat:predict_osp_compat"
 METHODS: dict[str, Method] = {
     "cv": Method("inference.baselines:predict_cv", {}, False, NoOptions),
     "cv-recent": Method("inference.baselines:predict_cv_recent", {}, False, CvRecentOptions),
+    "cv-gauss": Method("inference.baselines:predict_cv_gauss", {}, False, CvGaussOptions),
+    "cv-recent-gauss": Method("inference.baselines:predict_cv_recent_gauss", {}, False, CvRecentGaussOptions),
     "kalman-cv": Method("inference.baselines:predict_kalman_cv", {}, False, KalmanCvOptions),
     "osp": Method(_SAMPLER, {}, True, SamplerOptions),
     "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions),
