@@ -146,13 +146,13 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
                       config: PredictConfig = PredictConfig(), subsets=("all",), *, seed: int = 0,
                       chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
                       fold_list: list[list[str]] | None = None, per_window: dict | None = None,
-                      **fit_kwargs) -> pd.DataFrame:
+                      runner=None, **fit_kwargs) -> pd.DataFrame:
     """Table-I-style metrics (columns ``inference.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
 
     ``params_by_clip`` (from ``crossval_params``) may be given to reuse fits; otherwise they are fitted here.
     ``fold_list``: the folds of those fits (default ``folds`` of ``windows``' clip weights: give it when
     ``windows`` is a subset of the windows the folds were balanced on). ``per_window``: as for
-    ``inference.evaluate.evaluate``.
+    ``inference.evaluate.evaluate``; ``runner``: as for ``evaluate`` (each fold's windows are one call).
     """
     methods = [methods] if isinstance(methods, str) else list(methods)
     check_options(methods, config.options)
@@ -174,8 +174,8 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
                 continue
             cfg = fold_config(name, windows, test, config, i)
             tuned.setdefault(name, {})[i] = {k: cfg.options[k] for k in cfg.options.keys() - config.options.keys()}
-            res = run_method(name, windows.select(torch.from_numpy(idx)), params_by_clip[test[0]], cfg,
-                             chunk_size, progress)
+            res = (runner or run_method)(name, windows.select(torch.from_numpy(idx)), params_by_clip[test[0]], cfg,
+                                         chunk_size, progress)
             parts.append(res.metrics)
             order.append(idx)
             seconds += res.seconds

@@ -63,14 +63,15 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
 
 def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = None,
              config: PredictConfig = PredictConfig(), subsets=("all",), chunk_size: int = 2048,
-             progress: bool = True, per_window: dict | None = None) -> pd.DataFrame:
+             progress: bool = True, per_window: dict | None = None, runner=None) -> pd.DataFrame:
     """One row per method, subset and horizon (columns ``CSV_COLUMNS``); ``per_window``, if a dict, receives
-    each method's ``WindowMetrics`` in window order (for ``compare``)."""
+    each method's ``WindowMetrics`` in window order (for ``compare``). ``runner``: called as ``run_method``
+    (default), e.g. ``inference.evaluation.distributed.ShardedRunner`` to predict on a Dask cluster."""
     check_options(methods, config.options)
     masks = {s: subset_mask(windows, s, params) for s in subsets}
     rows = []
     for name in methods:
-        res = run_method(name, windows, params, config, chunk_size, progress)
+        res = (runner or run_method)(name, windows, params, config, chunk_size, progress)
         if per_window is not None:
             per_window[name] = res.metrics
         for subset, mask in masks.items():

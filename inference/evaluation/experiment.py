@@ -60,8 +60,11 @@ class ExperimentResult:
 def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], params: str | None,
                    config: PredictConfig, subsets: list[str], *, fit: FitSettings = FitSettings(),
                    every: int = 1, compare_pair: tuple[str, str] | None = None, headroom_of: str | None = None,
-                   chunk_size: int = 2048, progress: bool = False) -> ExperimentResult:
+                   chunk_size: int = 2048, progress: bool = False, runner=None) -> ExperimentResult:
     """Score ``methods`` on ``windows`` (every ``every``-th) of ``table``; see the module docstring.
+
+    ``runner``: how each method's windows are predicted and scored, called as ``evaluate.run_method`` (the
+    default); ``inference.evaluation.distributed.ShardedRunner`` runs them on a Dask cluster.
 
     Everything that can be refused is checked before any fit: the options, the spec, the compare pair."""
     spec = ParamsSpec.parse(params)
@@ -95,7 +98,7 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         params_used = next(iter(by_clip.values()))      # the subsets' geometry settings (the same in every fold)
         df = evaluate_crossval(table, windows, methods, spec.folds, config, subsets, seed=config.seed,
                                chunk_size=chunk_size, progress=progress, params_by_clip=by_clip,
-                               fold_list=fold_list, per_window=per_window)
+                               fold_list=fold_list, per_window=per_window, runner=runner)
         # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
         df = df.assign(fit_method=fit.method + ("+all" if fit.use_all else ""),
                        fit_seconds=round(float(fsum["fit_seconds"].sum()), 3),
@@ -110,7 +113,7 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
                          f"(ML on the observed frames)")
         params_used = params_given
         df = evaluate(windows, methods, params_used, config, subsets=subsets, chunk_size=chunk_size,
-                      progress=progress, per_window=per_window)
+                      progress=progress, per_window=per_window, runner=runner)
     result = ExperimentResult(df, fsum, notes=notes)
     if per_window is not None:
         masks = {s: subset_mask(windows, s, params_used) for s in subsets}    # once, for compare and headroom

@@ -75,13 +75,14 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
 
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
-                     config: PredictConfig = PredictConfig(), chunk_size: int = 512):
-    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all)."""
+                     config: PredictConfig = PredictConfig(), chunk_size: int = 512, dtype: np.dtype | None = None):
+    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
+    ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's)."""
     check_options([method], config.options, config.paper_compat)
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
-    dtype = position_dtype(windows)
+    dtype = dtype or position_dtype(windows)
     for batch in windows.chunks(chunk_size):
         yield to_dataset(batch, predictor(batch, params if needs_params else None, cfg), method=method, dtype=dtype)
 
