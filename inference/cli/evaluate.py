@@ -1,7 +1,12 @@
-"""``osp-pyro evaluate``: runs ``inference.evaluation.experiment.run_experiment`` and prints / writes its tables."""
+"""``osp-pyro evaluate``: runs ``inference.evaluation.experiment.run_experiment`` and prints / writes its tables.
+
+``--scheduler ADDRESS | local:N``: each method's windows are scored shard by shard on a Dask cluster
+(``inference.evaluation.distributed.ShardedRunner``); fits, tuning and every reduction stay here, so the
+tables are the same."""
 from __future__ import annotations
 
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
 from inference.cli.args import check_writable, load_table, method_options, windows_of
@@ -19,14 +24,16 @@ def cmd_evaluate(args) -> None:
     spec = ParamsSpec.parse(args.params)
     if spec.source:
         get_params(spec.source)                       # a bad parameter file is refused before the data loads
-    _, _, table = load_table(args)
+    data_path, fmt, table = load_table(args)
     windows = windows_of(table)
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat,
                            options=args.options or {})
     fit = FitSettings(args.fit_method, args.use_all, args.fit_options or {})
-    res = run_experiment(table, windows, args.method, args.params, config, args.subset, fit=fit, every=args.every,
-                         compare_pair=tuple(args.compare) if args.compare else None, headroom_of=args.headroom,
-                         chunk_size=args.chunk_size, progress=not args.no_progress)
+    with cluster(args, data_path, fmt, windows) as runner:
+        res = run_experiment(table, windows, args.method, args.params, config, args.subset, fit=fit,
+                             every=args.every, compare_pair=tuple(args.compare) if args.compare else None,
+                             headroom_of=args.headroom, chunk_size=args.chunk_size, progress=not args.no_progress,
+                             runner=runner)
     for note in res.notes:
         print(note)
     if res.folds is not None:
@@ -54,3 +61,11 @@ def cmd_evaluate(args) -> None:
             df.to_csv(tmp, index=False)
         print(f"wrote {path}")
     sys.stdout.flush()
+
+
+def cluster(args, data_path, fmt, windows):
+    """With ``--scheduler``: a context giving the runner that scores shards on that cluster; else None."""
+    if not getattr(args, "scheduler", None):
+        return nullcontext(None)
+    from inference.evaluation.distributed import Source, sharded_runner
+    return sharded_runner(args.scheduler, Source(str(Path(data_path).resolve()), fmt, args.fps), windows)

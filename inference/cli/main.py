@@ -27,6 +27,21 @@ def run(target: str):
     return call
 
 
+def scheduler(text: str) -> str:
+    """``--scheduler``: ``local:N`` (N >= 1) or a scheduler address such as ``tcp://host:8786``."""
+    if text.startswith("local:"):
+        positive_int(text.removeprefix("local:"))
+    elif "://" not in text:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected local:N or a scheduler address (tcp://host:8786)")
+    return text
+
+
+def add_scheduler_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", type=scheduler, default=None, metavar="ADDRESS|local:N",
+                   help="run the shards on a Dask cluster: a running scheduler (tcp://host:8786) or local:N, N "
+                        "worker processes here (pip install 'osp-pyro[distributed]'); the same numbers as without")
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``osp-pyro evaluate: error: argument --samples: ...``), exit 2."""
 
@@ -74,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit-options", type=json_object, default=None,
                    help='with --params cv:K: fit options as JSON, e.g. \'{"epochs": 30}\'')
     p.add_argument("--out", default="outputs/results.csv")
+    add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.evaluate:cmd_evaluate"))
 
     p = sub.add_parser("predict", help="weighted future samples for every pedestrian-window")
@@ -89,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", default=None,
                    help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default outputs/predictions.zarr")
+    add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.predict:cmd_predict"))
 
     p = sub.add_parser("fit", help="fit u, beta, sigma_v and write them as JSON")
@@ -129,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small subset, for smoke tests")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="bench predict: worker processes (default: one per core)")
+    add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
     return parser
 

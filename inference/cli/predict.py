@@ -7,6 +7,10 @@ decisions); the long table has one row per window x sample x step (``forecast.CO
 a temporary path beside ``--out`` and renamed into place at the end: an interrupted run leaves no partial
 output and keeps an earlier one.
 
+``--scheduler ADDRESS | local:N`` predicts the same windows with the same noise on a Dask cluster, each worker
+writing its shards straight into the store (``inference.evaluation.distributed``): .zarr or .parquet (a
+dataset folder) only.
+
 With no ``--data`` it runs on the embedded simulated scene (``osp_pyro.simulate.embedded_scene()``) with the
 parameters that scene was simulated with (unless ``--params`` is given). With ``--data`` and no ``--params``
 it uses the ``anderson2020-ind`` preset and says so. ``--at last | FRAME`` predicts live: every pedestrian with
@@ -33,11 +37,15 @@ def cmd_predict(args) -> None:
     from inference.types import PredictConfig
     out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
     writer_for(out, out)                       # refuses an unknown suffix before any work
+    if getattr(args, "scheduler", None):
+        from inference.evaluation.distributed import check_output
+        check_output(out)
     method = args.method
     options = method_options(args, [method])
     params = get_params(args.params) if args.params else None
     if args.data:
-        windows = windows_of(load_table(args)[2])
+        path, fmt, table = load_table(args)
+        windows = windows_of(table)
         if params is None:
             params = get_params("anderson2020-ind")
             print("no --params: using the anderson2020-ind preset", file=sys.stderr)
@@ -51,6 +59,13 @@ def cmd_predict(args) -> None:
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
     params.check_dt(windows.dt, "the data")
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
+    if getattr(args, "scheduler", None):       # the same forecast, its shards predicted and written by Dask workers
+        from inference.evaluation.distributed import Source, connect, predict
+        data = Source(str(path.resolve()), fmt, args.fps) if args.data else Source()
+        with connect(args.scheduler) as client:
+            n, collapsed, K = predict(client, data, windows, params, method, config, out, chunk_size=CHUNK,
+                                      progress=not args.no_progress)
+        return report(n, collapsed, K, source, windows, out)
     n, collapsed, K = 0, 0, None
     with atomic_path(out) as tmp:
         writer = writer_for(tmp, out)
@@ -65,6 +80,10 @@ def cmd_predict(args) -> None:
             bar.close()
         finally:
             writer.close()
+    report(n, collapsed, K, source, windows, out)
+
+
+def report(n: int, collapsed: int, K: int, source: str, windows, out: Path) -> None:
     print(f"predicted {n} pedestrian-windows of {source} ({K} samples x {windows.n_pred} steps each)")
     print(f"weights collapsed (ESS below 5 % of K) in {collapsed} pedestrian-windows")
     print(f"wrote {out.resolve()}")
