@@ -82,6 +82,37 @@ def bench_fit(args) -> dict:
     }
 
 
+def predict_state(quick: bool = False) -> tuple:
+    """What bench predict builds before its clock starts: every DUT pedestrian-window (``quick``: every 20th),
+    the anderson2020-ind parameters, the config, the sampler context (bank, Kalman pieces, gain-h proposals)
+    and the chunk size. The forked workers inherit it; each Dask worker builds its own (``--scheduler``)."""
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    from inference.sampling.importance import GAINS, make_context
+    from inference.types import PredictConfig
+    windows = make_windows(load(dut_10hz_path(), "tt"))
+    if quick:
+        windows = windows.select(torch.arange(0, len(windows), 20))
+    params = get_params("anderson2020-ind")
+    dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
+    forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
+    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
+    ctx = make_context(params, config, windows.n_obs, windows.n_pred)
+    for gain in GAINS:
+        ctx.proposal(gain)
+    return windows, params, config, ctx, int(os.environ.get("OSP_BENCH_CHUNK", 4096))
+
+
+def predict_chunks(state: tuple, a: int = 0, b: int | None = None, workers: int = 1) -> dict:
+    """The one call into the sampler that bench predict times: windows [a, b) of ``state`` chunk by chunk,
+    streamed (no samples kept), in ``workers`` forked processes; its diagnostics."""
+    from inference.sampling.importance import _run_chunks
+    windows, params, config, ctx, chunk = state
+    if (a, b) != (0, None):
+        windows = windows.select(torch.arange(a, min(b, len(windows))))
+    return _run_chunks(windows, params, config, ctx, chunk, workers, keep=False)[1]
+
+
 def bench_predict(args) -> dict:
     """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
 
@@ -91,29 +122,21 @@ def bench_predict(args) -> dict:
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
     (``posterior-mean``, the default, or ``sample``). The clock includes forking the workers.
+
+    ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
+    ``forked_seconds`` the forked run's, measured first in the same command.
     """
-    from osp_pyro.data import dut_10hz_path, load, make_windows
-    from osp_pyro.params import get_params
-    from inference.sampling.importance import GAINS, _run_chunks, make_context
-    from inference.types import PredictConfig
     if getattr(args, "threads", None) is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
-    windows = make_windows(load(dut_10hz_path(), "tt"))
-    if getattr(args, "quick", False):
-        windows = windows.select(torch.arange(0, len(windows), 20))
-    params = get_params("anderson2020-ind")
-    dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
-    forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
+    quick = bool(getattr(args, "quick", False))
+    state = predict_state(quick)
+    windows, params, config, ctx, chunk = state
+    dtype, forward = config.options["dtype"], config.options["forward"]
     workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
-    config = PredictConfig(n_samples=100, options={"dtype": dtype, "out_dtype": dtype, "forward": forward})
-    ctx = make_context(params, config, windows.n_obs, windows.n_pred)
-    for gain in GAINS:
-        ctx.proposal(gain)
-    chunk = int(os.environ.get("OSP_BENCH_CHUNK", 4096))
     t0 = time.perf_counter()
     c0 = time.process_time() + children_cpu_seconds()
-    _, info = _run_chunks(windows, params, config, ctx, chunk, workers, keep=False)
+    info = predict_chunks(state, workers=workers)
     seconds = time.perf_counter() - t0
     cpu = time.process_time() + children_cpu_seconds() - c0
     n = len(windows)
@@ -127,7 +150,31 @@ def bench_predict(args) -> dict:
             "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
             "threads_per_worker": threads, "dtype": dtype, "forward": forward,
             "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
-            **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")}}
+            **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")},
+            **(bench_predict_dask(args.scheduler, quick, len(windows), chunk, seconds, info)
+               if getattr(args, "scheduler", None) else {})}
+
+
+def bench_predict_dask(spec: str, quick: bool, n: int, chunk: int, forked_seconds: float, forked_info: dict) -> dict:
+    """Bench predict's chunks as Dask tasks on ``spec``, one chunk a task, on warm workers: the cluster is
+    started and every worker has built its own ``predict_state`` (read the data, made the windows and the
+    sampler context) before the clock, as the forked run builds its state before forking. The clock: from
+    submitting the first chunk to the last diagnostics back (the same diagnostics as the forked run's)."""
+    from inference.evaluation.distributed import connect, run_warm
+    t0 = time.perf_counter()
+    with connect(spec) as client:
+        ranges = [(a, a + chunk) for a in range(0, n, chunk)]
+        infos, seconds, warm_seconds = run_warm(client, predict_state, (quick,), predict_chunks, ranges)
+        n_workers = len(client.scheduler_info()["workers"])
+    total = {k: sum(i[k] for i in infos) for k in forked_info}
+    # the same windows and noise give the same counts (ess_sum: a float sum, in another order)
+    if any(total[k] != v for k, v in forked_info.items() if k != "ess_sum") or \
+            not np.isclose(total["ess_sum"], forked_info["ess_sum"], rtol=1e-9):
+        raise RuntimeError(f"bench predict: the Dask run's diagnostics {total} differ from the forked run's")
+    return {"seconds": round(seconds, 3), "forked_seconds": round(forked_seconds, 3), "cpu_seconds": None,
+            "us_per_pedestrian_window": round(1e6 * seconds / n, 1), "scheduler": spec,
+            "dask_workers": n_workers, "dask_tasks": len(ranges), "dask_warm_seconds": round(warm_seconds, 3),
+            "dask_setup_seconds": round(time.perf_counter() - t0 - seconds, 3)}
 
 
 def bench_svi(args) -> dict:
@@ -167,6 +214,8 @@ def bench_svi(args) -> dict:
 def cmd_bench(args) -> None:
     """Run ``bench_<what>``, print its figures, then one JSON line (the last line printed)."""
     import json
+    if getattr(args, "scheduler", None) and args.what != "predict":
+        raise ValueError(f"--scheduler: only bench predict runs on a cluster, not bench {args.what}")
     result = globals()[f"bench_{args.what}"](args)
     for k, v in result.items():
         print(f"{k:36s} {v}")
