@@ -287,6 +287,8 @@ def predict_shard(shard: Shard, job: PredictJob) -> dict:
         n, collapsed, K = 0, 0, None
         if job.suffix == ".zarr":
             for ds in batches:
+                if not Path(job.store).exists():         # the run failed and removed it: write no stray chunks
+                    raise ShardError(f"shard of {shard.describe()}: the run stopped (its store is gone)")
                 a = shard.start + n
                 region(ds).to_zarr(job.store, region={"window": slice(a, a + ds.sizes["window"])}, mode="r+",
                                    zarr_format=2, consolidated=False)
