@@ -56,7 +56,7 @@ from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
 
 RETRIES = 1            # re-runs of a shard that raised (a lost worker's shards are re-run by the scheduler)
-SHARD_BATCHES = 4      # predict: batches per shard (4 x 512 windows, a few seconds of work)
+SHARD_BATCHES = 4      # predict: at most this many batches per shard (4 x 512 windows, a few seconds of work)
 OUTPUTS = (".zarr", ".parquet")
 KEY = ["clip", "start_frame", "agent_id"]     # a pedestrian-window's identity
 # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which also turns off glibc's adaptive mmap
@@ -334,12 +334,19 @@ def create_zarr(path: Path, first, windows: Windows, chunk_size: int) -> None:
 
 
 def predict(client, source: Source, windows: Windows, params: OSPParams | None, method: str, config: PredictConfig,
-            out: Path, *, chunk_size: int = 512, shard_batches: int = SHARD_BATCHES,
+            out: Path, *, chunk_size: int = 512, shard_batches: int | None = None,
             progress: bool = True) -> tuple[int, int, int]:
     """``osp-pyro predict --scheduler``: the forecast of ``windows`` (all windows of ``source``) written to
-    ``out`` by the workers; returns (windows predicted, weight collapses, samples per window)."""
+    ``out`` by the workers; returns (windows predicted, weight collapses, samples per window).
+
+    ``shard_batches``: batches of ``chunk_size`` per shard; default up to ``SHARD_BATCHES``, fewer when that
+    would leave fewer than 4 shards per worker (the numbers do not depend on it: shards are whole batches)."""
     out = Path(out).resolve()                    # the workers' current folders may differ from ours
     check_output(out)
+    if shard_batches is None:
+        batches = -(-len(windows) // chunk_size)
+        workers = max(1, len(client.scheduler_info()["workers"]))
+        shard_batches = max(1, min(SHARD_BATCHES, batches // (4 * workers)))
     shards = plan(windows, windows, chunk_size * shard_batches)
     job = PredictJob(source, int(windows.vehicle_mask.shape[1]), method, params, config, chunk_size,
                      position_dtype(windows).str, "", out.suffix)
