@@ -186,7 +186,7 @@ def test_a_worker_killed_mid_run(client, scene, tmp_path):
     assert killed and killed[0] < done, "the worker was not killed during the run"
     assert n == len(windows)
     got = xr.open_zarr(out).load()
-    assert len(got.indexes["window"]) if "window" in got.indexes else got.sizes["window"] == len(windows)
+    assert got.sizes["window"] == len(windows)
     keys = pd.MultiIndex.from_arrays([got["clip"].values, got["start_frame"].values, got["agent_id"].values])
     assert keys.is_unique and len(keys) == len(windows)
     assert_same_forecast(got, ref)
