@@ -50,9 +50,9 @@ def dut_subset(tt_dut, tmp_path_factory) -> Path:
     return d
 
 
-def single_process(windows, params, method="osp", chunk_size=512):
+def single_process(windows, params, method="osp", chunk_size=512, config=CONFIG):
     import xarray as xr
-    return xr.concat(list(forecast_batches(windows, params, method, CONFIG, chunk_size)), dim="window")
+    return xr.concat(list(forecast_batches(windows, params, method, config, chunk_size)), dim="window")
 
 
 def assert_same_forecast(got, ref):
@@ -83,9 +83,10 @@ def test_shards_are_the_windows_in_order(dut_subset):
 def test_predict_embedded_scene_equals_single_process(client, scene, tmp_path):
     import xarray as xr
     s, windows = scene
-    ref = single_process(windows, s.params)
-    n, _, K = predict(client, Source(), windows, s.params, "osp", CONFIG, tmp_path / "f.zarr", progress=False)
-    assert (n, K) == (len(windows), CONFIG.n_samples) == (1097, 50)
+    config = PredictConfig(n_samples=20)                   # the scene's 1097 windows: kept short
+    ref = single_process(windows, s.params, config=config)
+    n, _, K = predict(client, Source(), windows, s.params, "osp", config, tmp_path / "f.zarr", progress=False)
+    assert (n, K) == (len(windows), 20) and n == 1097
     assert_same_forecast(xr.open_zarr(tmp_path / "f.zarr").load(), ref)
     assert [p.name for p in tmp_path.iterdir()] == ["f.zarr"]                # no temporary left beside it
 
@@ -159,12 +160,13 @@ def test_bad_data_fails_the_run_naming_the_clip(client, dut_subset, tmp_path):
     assert not (tmp_path / "x.zarr").exists()
 
 
-def test_a_worker_killed_mid_run(client, scene, tmp_path):
+def test_a_worker_killed_mid_run(client, dut_subset, tmp_path):
     """SIGKILL one worker process once the first shard is in the store: its shards run again (the nanny
     restarts it), the run finishes, and the store holds every window once, equal to one process's."""
     import xarray as xr
-    s, windows = scene
-    ref = single_process(windows, s.params, chunk_size=64)
+    windows = make_windows(load(dut_subset, "tt"))
+    params = get_params("anderson2020-ind")
+    ref = single_process(windows, params, chunk_size=16)
     pids = list(client.run(os.getpid).values())
     out = tmp_path / "k.zarr"
     killed = []
@@ -172,15 +174,15 @@ def test_a_worker_killed_mid_run(client, scene, tmp_path):
     def kill_when_a_shard_is_in():
         deadline = time.time() + 40
         while time.time() < deadline and not killed:
-            if any(tmp_path.glob(".k.zarr.*.partial/samples/0.*")):
+            if any(tmp_path.glob(".k.zarr.*.partial/samples/[0-9]*")):      # a shard is in
                 os.kill(pids[0], signal.SIGKILL)
                 killed.append(time.time())
             time.sleep(0.05)
 
     watcher = threading.Thread(target=kill_when_a_shard_is_in, daemon=True)
     watcher.start()
-    n, _, _ = predict(client, Source(), windows, s.params, "osp", CONFIG, out, chunk_size=64, shard_batches=1,
-                      progress=False)
+    n, _, _ = predict(client, Source(str(dut_subset)), windows, params, "osp", CONFIG, out, chunk_size=16,
+                      shard_batches=1, progress=False)
     done = time.time()
     watcher.join()
     assert killed and killed[0] < done, "the worker was not killed during the run"
