@@ -124,7 +124,7 @@ def check_writable(path: Path, what: str = "--out") -> Path:
     a nearest existing folder in which a file cannot be created (tried with a temporary file, so permissions,
     read-only mounts and pseudo file systems all count)."""
     path = Path(path)
-    if path.is_dir():
+    if path.is_dir() and path.suffix != ".zarr":        # an earlier zarr store is a folder, replaced on success
         raise ValueError(f"{what} {path}: is a directory (expected a file path)")
     nearest = next(p for p in [path.parent, *path.parent.parents] if p.exists())
     if not nearest.is_dir():

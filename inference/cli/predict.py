@@ -7,6 +7,10 @@ decisions); the long table has one row per window x sample x step (``forecast.CO
 a temporary path beside ``--out`` and renamed into place at the end: an interrupted run leaves no partial
 output and keeps an earlier one.
 
+``--scheduler ADDRESS | local:N`` predicts the same windows with the same noise on a Dask cluster, each worker
+writing its shards straight into the store (``inference.evaluation.distributed``): .zarr or .parquet (a
+dataset folder) only.
+
 With no ``--data`` it runs on the embedded simulated scene (``osp_pyro.simulate.embedded_scene()``) with the
 parameters that scene was simulated with (unless ``--params`` is given). With ``--data`` and no ``--params``
 it uses the ``anderson2020-ind`` preset and says so. ``--at last | FRAME`` predicts live: every pedestrian with
@@ -41,6 +45,9 @@ def cmd_predict(args) -> None:
     from inference.types import PredictConfig
     out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
     writer_for(out, out)                       # refuses an unknown suffix before any work
+    if getattr(args, "scheduler", None):
+        from inference.evaluation.distributed import check_output
+        check_output(out)
     method = args.method
     options = method_options(args, [method])
     params = get_params(args.params) if args.params else None
@@ -49,8 +56,10 @@ def cmd_predict(args) -> None:
     if args.at and not args.data:
         raise ValueError("--at needs --data: the embedded scene is predicted over its recorded windows")
     if args.data:
-        table = load_table(args)[2]
+        path, fmt, table = load_table(args)
         if args.at:
+            if getattr(args, "scheduler", None):
+                raise ValueError("--at with --scheduler: a live scene is one small table; predict it in one process")
             from osp_pyro.data import load, make_live_windows
             future = load(args.vehicle_future, "table", args.fps) if args.vehicle_future else None
             if future is not None and method == "osp":
@@ -72,10 +81,20 @@ def cmd_predict(args) -> None:
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
     params.check_dt(windows.dt, "the data")
     config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
+    if getattr(args, "scheduler", None):       # the same forecast, its shards predicted and written by Dask workers
+        from inference.evaluation.distributed import Source, connect, predict
+        data = Source(str(path.resolve()), fmt, args.fps) if args.data else Source()
+        with connect(args.scheduler) as client:
+            n, collapsed, K = predict(client, data, windows, params, method, config, out, chunk_size=CHUNK,
+                                      progress=not args.no_progress)
+        return report(n, collapsed, K, source, windows, out)
     bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
     counts = write_forecast(windows, params, method, config, out, chunk_size=CHUNK, progress=bar.update)
     bar.close()
-    n, K, collapsed = counts["windows"], counts["samples"], counts["collapsed"]
+    report(counts["windows"], counts["collapsed"], counts["samples"], source, windows, out)
+
+
+def report(n: int, collapsed: int, K: int, source: str, windows, out: Path) -> None:
     print(f"predicted {n} pedestrian-windows of {source} ({K} samples x {windows.n_pred} steps each)")
     print(f"weights collapsed (ESS below 5 % of K) in {collapsed} pedestrian-windows")
     print(f"wrote {out.resolve()}")

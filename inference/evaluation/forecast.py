@@ -80,14 +80,15 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
                      config: PredictConfig = PredictConfig(), chunk_size: int = 512,
-                     decision_samples: int = DECISION_SAMPLES):
-    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all), with
-    the decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods."""
+                     decision_samples: int = DECISION_SAMPLES, dtype: np.dtype | None = None):
+    """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
+    ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
+    decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods."""
     check_options([method], config.options, config.paper_compat)
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
-    dtype = position_dtype(windows)
+    dtype = dtype or position_dtype(windows)
     for batch in windows.chunks(chunk_size):
         pred = predictor(batch, params if needs_params else None, cfg)
         decisions = window_decisions(batch, params, decision_samples, config.seed) \

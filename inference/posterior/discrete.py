@@ -32,6 +32,7 @@ from osp_pyro.model import V0_SCALE, osp_model, random_walk_covariance, velocity
 from osp_pyro.params import OSPParams
 
 from inference import kalman
+from inference.util.noise import NoiseBank, window_keys
 
 DTYPE = torch.float64
 
@@ -63,13 +64,14 @@ def kalman_velocity_posterior(observed: Tensor, params: OSPParams) -> tuple[Tens
 
 
 def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, params: OSPParams,
-                       n_samples: int = 400, seed: int = 0, v=None) -> DecisionMarginals:
+                       n_samples: int = 400, seed: int = 0, v=None, keys: Tensor | None = None) -> DecisionMarginals:
     """Posterior P(r_t = i) and P(q_t = 0) at every observed step of one or more tracks (module docstring).
 
     ``observed`` [B, T, 2]; ``vehicles`` / ``vehicle_velocities`` [B, V, T, 2]; ``vehicle_present`` [B, V, T] bool
     (the vehicle exists; step t uses the mask at frame t-1). ``v`` [B, T, 2] or [B, T-1, 2]: condition on these
     desired velocities (the exact discrete posterior given v); None: integrate v out with ``n_samples``
-    importance samples (seeded by ``seed``).
+    importance samples (seeded by ``seed``; with ``keys`` [B], each track's draws are rows of the keyed noise bank,
+    so they do not depend on the batch: ``inference.util.noise``).
 
     Only the steps where some vehicle can be a candidate are evaluated (R_t's geometric part, which does not
     depend on v); at every other step R_t is empty for every v, so P(r_t = none) = 1, P(q_t = 0) = 0 and
@@ -90,8 +92,16 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
         mask = torch.zeros(B, T, dtype=torch.bool)
         mask[:, :-1] = True
         model = kalman.velocity_model(params.sigma_x / dt, params.sigma_v, prior_vel_sd=V0_SCALE)
-        gen = torch.Generator().manual_seed(int(seed))
-        v = kalman.sample_posterior(model, y, mask, n_samples, generator=gen)[..., 0]   # [K, B, T, 2]
+        if keys is None:
+            gen = torch.Generator().manual_seed(int(seed))
+            v = kalman.sample_posterior(model, y, mask, n_samples, generator=gen)[..., 0]   # [K, B, T, 2]
+        else:
+            # FFBS draws = smoothed mean + backward deviations of keyed normals (the gains read the mask only)
+            mean = kalman.rts_smoother(model, y, mask).mean[..., 0]                      # [B, T, 2]
+            g = kalman.backward_gains(model, mask[:1])
+            z, _ = NoiseBank.create(int(seed), T, 2).draw(keys, n_samples)                # [B, K, T, 2]
+            dev = kalman.backward_deviations(kalman.BackwardGains(g.gain[0], g.cond_sd[0]), z.to(DTYPE))
+            v = (mean[:, None] + dev).transpose(0, 1)                                    # [K, B, T, 2]
     else:
         v = torch.as_tensor(v, dtype=DTYPE)[None]                                    # [1, B, >= T-1, 2]
     K = v.shape[0]
@@ -130,14 +140,15 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
 def window_decisions(windows: Windows, params: OSPParams, n_samples: int = 100, seed: int = 0,
                      chunk_size: int = 1024) -> DecisionMarginals:
     """``decision_marginals`` of every pedestrian-window over its observed steps (the vehicles as recorded there),
-    in chunks of windows."""
+    in chunks of windows, with keyed draws (a window's result does not depend on its batch)."""
     parts = []
     for c in windows.chunks(chunk_size):
         veh, mask = c.vehicle_tracks()                                              # [B, V, L, 2], [B, V]
         veh = veh[:, :, :c.n_obs]
         vel = vehicle_velocities(veh, c.dt)
         present = mask[:, :, None].expand(-1, -1, c.n_obs)
-        parts.append(decision_marginals(c.observed, veh, vel, present, params, n_samples=n_samples, seed=seed))
+        parts.append(decision_marginals(c.observed, veh, vel, present, params, n_samples=n_samples, seed=seed,
+                                        keys=window_keys(c.index)))
     return DecisionMarginals(*(torch.cat(f, 0) for f in zip(*parts)))
 
 
