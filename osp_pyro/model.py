@@ -7,15 +7,19 @@ are observed positions ``xhat_t``, the remaining ``n_free`` are free (simulated)
 The transition from frame t-1 to frame t uses the state at t-1 and the
 vehicles at t-1::
 
+    c ~ Categorical(pi)                                            (scale class, once per window)
     v_0 ~ N(0, 2^2 I)                                              (broad prior, m/s)
     r_t ~ p(r_t = i | x_{t-1}, v_{t-1}) = softmax_{i in R_t} risk^i   (attention)
     q_t ~ p(q_t = 0 | r_t = i) = sigmoid(risk^i)                    (0 = yield, 1 = continue)
     g_t = 1 if q_t = 1 else f_u(x_perp^{r_t}_{t-1})                  (fraction of v kept)
     x_t = x_{t-1} + g_t v_{t-1} dt                                   (the paper's transition)
-    v_t ~ N(v_{t-1}, sigma_v^2 I)                                    (desired-velocity random walk)
+    v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)                              (desired-velocity random walk)
 
 with ``risk^i = f_beta(log10 tau^i_{t-1}, log10 d^i_{t-1}) = -beta . z^i`` and the
-candidate set ``R_t`` of ``geometry.candidates``. (The paper's printed transition,
+candidate set ``R_t`` of ``geometry.candidates``. The scale class ``c`` (``params.velocity_scales`` = s,
+``params.scale_probs`` = pi, J classes) makes the random walk a per-window scale mixture: calm windows
+(s_c < 1) and manoeuvring ones (s_c > 1) share one model. With the default J = 1 (s_1 = 1) there is no
+``scale`` site and the model is the paper's. (The paper's printed transition,
 ``x_t = x_{t-1} + [q_t v_{t-1} + (1 - q_t) f_u(x_perp)] dt``, drops the factor
 ``v_{t-1}`` of the yield term; its own definition ``v_yield = f_u(x_perp) v`` and
 design.md have the product, which is what we use.) All of that (one step of the
@@ -37,12 +41,13 @@ site           value shape (no enum)       meaning
 ``u``          [n_u]                       only if ``"u" in sample_params``
 ``beta``       [1 + n_b^2]                 only if ``"beta" in sample_params``
 ``sigma_v``    []                          only if ``"sigma_v" in sample_params``
+``scale``      [B] long in 0..J-1          scale class c ~ Cat(pi); only if J = len(velocity_scales) > 1
 ``v_0``        [B, 2]                      ``N(0, 2^2 I)``, ``to_event(1)``
 ``r_t``        [B] long in 0..V            attention; ``V`` = "none" (R_t empty), t = 1..T-1
 ``q_t``        [B] float in {0, 1}         1 = continue, 0 = yield, t = 1..T-1
 ``xhat_t``     [B, 2] observed             t = 1..T_obs-1
 ``x_t``        [B, 2] deterministic        t = T_obs..T-1
-``v_t``        [B, 2]                      t = 1..T-2 (the last velocity is never used)
+``v_t``        [B, 2]                      ``N(v_{t-1}, (s_c sigma_v)^2 I)``, t = 1..T-2 (the last one is unused)
 =============  ==========================  ============================================
 
 With ``num_samples=K`` (or an outer ``pyro.plate(..., dim=-2)``) every local site
@@ -153,6 +158,10 @@ Three ways to run the one transition
   given ``v`` (fixed, or a whole path drawn first), sites ``r``, ``q``, ``xhat``
   [L, b]; this is what SVI fits. Summed over ``r``, ``q``, each step's factor is
   :func:`osp_pyro.interaction.step_log_likelihood` (the one L_t).
+* **the scale class** ``scale`` (J > 1) is enumerable like ``r_t``, ``q_t`` (``infer={"enumerate": "parallel"}``)
+  and sampled before the time loop, outside ``pyro.markov``: every ``v_t`` depends on it, so under
+  enumeration it keeps its own dim and the sum over it is exact. (The shapes printed above are J = 1's.)
+  :func:`osp_steps_model` (fixed or latent whole paths) has no scale class: its latent modes need J = 1.
 * **SVI** -- ``sample_params=("u", "beta"[, "sigma_v"])`` turns the globals into
   sample sites with the paper's priors (below) for a guide to fit
   (:func:`sample_globals`, shared by both models).
@@ -315,7 +324,7 @@ class StepContext(NamedTuple):
     params: OSPParams
     u: Tensor                 # [n_u]
     beta: Tensor              # [1 + n_b^2]
-    sigma_v: Tensor           # []
+    sigma_v: Tensor           # [] or [*, b, 1]: sd of the v_t innovations, s_c sigma_v (per scale class c)
     n_obs: int                # T_obs: steps t < T_obs are observed
     n_total: int              # T = T_obs + n_free
 
@@ -338,7 +347,7 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
     ``q_t | r_t = i ~ Bernoulli(sigmoid(beta . z^i))`` (forced to 1 for "none");
     mean ``x_{t-1} + g_t v_{t-1} dt`` with ``g_t = 1`` or ``f_u(x_perp^i)``; then
     ``xhat_t ~ N(mean, sigma_x^2 I)`` on observed steps or ``x_t = mean`` on free ones;
-    ``v_t ~ N(v_{t-1}, sigma_v^2 I)``.
+    ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)`` (``ctx.sigma_v`` holds s_c sigma_v).
 
     ``t`` is a step (``osp_model``: ``state = {"x": x_{t-1}, "v": v_{t-1}}``, both ``[*, b, 2]``, updated in
     place to ``x_t``, ``v_t``) or a ``slice`` of observed steps inside a time plate (``osp_steps_model``:
@@ -447,10 +456,14 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             obs_mask = mask.bool().reshape(b, -1).expand(b, n_obs)                         # [b, T_obs]
             step_mask = (obs_mask[:, 1:] & obs_mask[:, :-1]).T                             # [T_obs-1, b]
         frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
+        innovation_sd = value["sigma_v"]
+        if params.n_scales > 1:        # the window's scale class c: v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)
+            c = pyro.sample("scale", dist.Categorical(torch.tensor(params.scale_probs, dtype=dtype)), infer=ENUM)
+            innovation_sd = (value["sigma_v"] * torch.tensor(params.velocity_scales, dtype=dtype)[c]).unsqueeze(-1)
         ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
                           vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
                           observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                          value["sigma_v"], n_obs, n_total)
+                          innovation_sd, n_obs, n_total)
 
         state = {"x": observed[:, 0],                                                     # [b, 2]
                  "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
@@ -504,6 +517,9 @@ def osp_steps_model(anchor: Tensor, observed: Tensor, vehicles: Tensor, vehicle_
     ``TraceEnum_ELBO(max_plate_nesting=2)``.
     """
     dtype = anchor.dtype
+    if params.n_scales > 1 and v_mode != "data":
+        raise NotImplementedError(f"osp_steps_model: v_mode {v_mode!r} has no scale class; with "
+                                  f"J = {params.n_scales} velocity scales use v_mode='data' or osp_model")
     value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
     L, N = anchor.shape[:2]
     with pyro.plate("segments", N, dim=-1, subsample=subsample) as idx:
@@ -548,6 +564,7 @@ class Paths(NamedTuple):
     v: Tensor   # [*, B, T-1, 2]     desired velocities v_0 .. v_{T-2}
     r: Tensor   # [*, B, T-1] long   attention r_1 .. r_{T-1} (V = none)
     q: Tensor   # [*, B, T-1] long   yield decisions q_1 .. q_{T-1} (1 = continue)
+    c: Tensor | None = None   # [*, B] long  scale class of each window (0 if J = 1: no ``scale`` site)
 
 
 def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams, *,
@@ -578,4 +595,7 @@ def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor
         lead = torch.broadcast_tensors(x[..., 0, 0], v[..., 0, 0], r[..., 0])[0].shape
         x, v = x.expand(*lead, *x.shape[-2:]), v.expand(*lead, *v.shape[-2:])
         r, q = r.expand(*lead, r.shape[-1]), q.expand(*lead, q.shape[-1])
-    return Paths(x, v, r, q)
+    c = nodes["scale"]["value"].long() if "scale" in nodes else None
+    if x is not None:
+        c = torch.zeros(lead, dtype=torch.long) if c is None else c.expand(*lead)
+    return Paths(x, v, r, q, c)

@@ -4,6 +4,9 @@ Units: meters, seconds; ``sigma_v`` is the per-step (dt) standard deviation
 of the desired-velocity random walk in m/s; ``sigma_x`` the observation noise
 in m. ``u`` holds f_u at |x_perp| = 0, 1, ..., u_max (``functions.py``);
 ``beta`` is ``[bias, 5x5 grid row-major (rows log10 d, columns log10 tau)]``.
+``velocity_scales`` ``(s_1, .., s_J)`` and ``scale_probs`` ``(pi_1, .., pi_J)`` are the per-window scale class
+of the desired-velocity random walk (``model.py``: ``c ~ Cat(pi)``, innovations of sd ``s_c sigma_v``); the
+defaults ``(1.0,)``, ``(1.0,)`` (J = 1) are the paper's single random walk.
 """
 from __future__ import annotations
 
@@ -82,6 +85,8 @@ class OSPParams:
     grid_hi: float = 1.6
     alpha_u: float = 1 / 20**2                   # prior strength, -log p(u) = alpha_u |u|^2
     alpha_beta: float = 1 / 10**2
+    velocity_scales: tuple[float, ...] = (1.0,)  # s_c: class c's random walk has sd s_c sigma_v per step
+    scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
     source: str = "default"
     extra: dict = field(default_factory=dict)    # provenance of fitted parameters (not used by the model)
 
@@ -89,7 +94,9 @@ class OSPParams:
         # Type checks first (naming the field), then store plain floats, then the ranges.
         problems = []
         for name, what in (("u", "f_u at |x_perp| = 0 .. u_max, each in [-1, 1]"),
-                           ("beta", "1 + n_b^2 logit weights: bias, then the n_b x n_b grid")):
+                           ("beta", "1 + n_b^2 logit weights: bias, then the n_b x n_b grid"),
+                           ("velocity_scales", "s_c, the random-walk sd of scale class c in units of sigma_v"),
+                           ("scale_probs", "pi_c, the prior probability of scale class c")):
             value = getattr(self, name)
             items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
             if items is None or not all(_is_number(x) for x in items):
@@ -134,6 +141,21 @@ class OSPParams:
         bad_beta = [(i, x) for i, x in enumerate(self.beta) if not math.isfinite(x)]
         if bad_beta:
             problems.append(f"beta[{bad_beta[0][0]}] = {bad_beta[0][1]} is not finite (logit weights, unitless)")
+        J = len(self.velocity_scales)
+        if J < 1 or len(self.scale_probs) != J:
+            problems.append(f"velocity_scales and scale_probs must be non-empty and of the same length (one entry "
+                            f"per scale class), got {len(self.velocity_scales)} and {len(self.scale_probs)}")
+        bad_s = [(i, x) for i, x in enumerate(self.velocity_scales) if not (math.isfinite(x) and x > 0)]
+        if bad_s:
+            problems.append(f"velocity_scales[{bad_s[0][0]}] = {bad_s[0][1]} is out of range: every scale (a factor "
+                            "on sigma_v, unitless) must be in (0, inf)")
+        bad_p = [(i, x) for i, x in enumerate(self.scale_probs) if not (math.isfinite(x) and x >= 0)]
+        if bad_p:
+            problems.append(f"scale_probs[{bad_p[0][0]}] = {bad_p[0][1]} is out of range: every probability must "
+                            "be in [0, 1]")
+        elif self.scale_probs and not math.isclose(sum(self.scale_probs), 1.0, rel_tol=0.0, abs_tol=1e-6):
+            problems.append(f"scale_probs must sum to 1 (a distribution over the scale classes), got "
+                            f"{sum(self.scale_probs):.6g}")
         for name, (unit, low, closed, meaning) in _SCALARS.items():
             value = getattr(self, name)
             if not (math.isfinite(value) and (value >= low if closed else value > low)):
@@ -149,6 +171,11 @@ class OSPParams:
         if not math.isclose(self.dt, dt, rel_tol=1e-9, abs_tol=0.0):
             raise ValueError(f"parameters have dt = {self.dt:g} s but {what} has dt = {dt:g} s: parameters "
                              f"hold at the step they were fitted at; fit them on {dt:g} s data")
+
+    @property
+    def n_scales(self) -> int:
+        """J, the number of scale classes of the desired-velocity random walk (1: the paper's model)."""
+        return len(self.velocity_scales)
 
     def tensors(self, dtype=torch.float64) -> tuple[Tensor, Tensor]:
         """(u [n_u], beta [1 + n_b^2]) as tensors."""

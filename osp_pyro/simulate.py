@@ -30,7 +30,8 @@ pedestrians and vehicles, vehicles with heading and speed; passes ``validate``),
 truth: ``x_true, y_true`` (x_t), ``v_x, v_y`` (v_t), ``r`` (agent_id of the
 attended vehicle for the transition into this frame, -1 for "none", i.e. R_t
 empty), ``q`` (1 continue, 0 yield) -- both -1 on a track's first frame, which
-no transition enters.
+no transition enters -- and ``scale``, the track's scale class c of the
+desired-velocity random walk (``params.velocity_scales``; always 0 when J = 1).
 
 Everything is seeded and deterministic (numpy ``default_rng(seed)`` for the
 layout, a forked torch RNG seeded with ``seed`` for the model's draws and the
@@ -176,7 +177,9 @@ def simulate_scene(n_clips: int = 2, pedestrians_per_clip: int = 20, vehicles_pe
         x_true=x_true[b_of, t_of, 0], y_true=x_true[b_of, t_of, 1], v_x=v[b_of, t_of, 0], v_y=v[b_of, t_of, 1],
         # vehicle k of a clip has agent_id k + 1; r = V (or beyond the clip's vehicles) is "none"
         r=np.where(t_of == 0, -1, np.where(r_row < n_veh, r_row + 1, -1)).astype(np.int64),
-        q=np.where(t_of == 0, -1, q[b_of, prev]).astype(np.int64))
+        q=np.where(t_of == 0, -1, q[b_of, prev]).astype(np.int64),
+        # the track's scale class c (params.velocity_scales; 0 when J = 1)
+        scale=(np.zeros(B, dtype=np.int64) if sim.c is None else sim.c.numpy().astype(np.int64))[b_of])
     vehicle_parts = []
     frames_clip = np.arange(n_frames)
     for c, paths in enumerate(clips):

@@ -461,3 +461,43 @@ def test_truncated_normal_prior_of_u():
     x = d.sample((20000,))
     assert ((x >= -1) & (x <= 1)).all() and abs(x.mean().item()) < 0.03 and x.std().item() == pytest.approx(
         2 / math.sqrt(12), rel=0.03)                                          # nearly uniform at this width
+
+
+# ------------------------------------------------------------------------------------------ the scale class
+def test_scale_class_is_a_mixture_of_random_walks_summed_exactly():
+    """J = 2: the enumerated model (scale and r, q summed out, v conditioned) is
+    log sum_c pi_c p(xhat, v | c), p(. | c) the J = 1 model with sigma_v -> s_c sigma_v (brute force per class)."""
+    xhat, veh, vmask, v, params = crossing_scene(2, 5)
+    mixed = params.replace(velocity_scales=(1.0, 3.0), scale_probs=(0.3, 0.7))
+    per_class = torch.stack([brute_force(xhat, veh, vmask, v, params.replace(sigma_v=s * params.sigma_v))[0]
+                             + math.log(p) for s, p in zip(mixed.velocity_scales, mixed.scale_probs)], -1)
+    exact = per_class.logsumexp(-1)
+    assert elbo_loglik(xhat, veh, vmask, mixed, v=v) == pytest.approx(exact.sum().item(), abs=1e-8, rel=0)
+    tr = poutine.trace(osp_model).get_trace(xhat, veh, vmask, mixed)
+    assert tr.nodes["scale"]["value"].shape == (4,)
+    # J = 1 has no scale site: the paper's model, trace for trace
+    assert "scale" not in poutine.trace(osp_model).get_trace(xhat, veh, vmask, params).nodes
+
+
+def test_scale_class_forward_draws_and_default_is_todays_model():
+    xhat, veh, vmask, v, params = crossing_scene(1, 30)
+    obs = xhat[:, :3]
+    pyro.set_rng_seed(5)
+    a = sample_paths(obs, veh, vmask, params, n_free=20, num_samples=6)
+    pyro.set_rng_seed(5)
+    b = sample_paths(obs, veh, vmask, params.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), n_free=20,
+                     num_samples=6)
+    assert all(torch.equal(p, q) for p, q in zip(a, b)) and (a.c == 0).all()
+    mixed = params.replace(sigma_v=0.05, velocity_scales=(0.01, 10.0), scale_probs=(0.5, 0.5))
+    pyro.set_rng_seed(6)
+    d = sample_paths(obs, veh, vmask, mixed, n_free=20, num_samples=400)
+    assert d.c.shape == (400, 4) and 0.4 < d.c.float().mean() < 0.6
+    step = (d.v[..., 3:, :] - d.v[..., 2:-1, :]).std(dim=(-1, -2))                   # [400, 4] per-sample sd
+    assert (step[d.c == 0] < 0.01).all() and (step[d.c == 1] > 0.3).all()
+
+
+def test_simulated_scene_records_the_scale_class():
+    mixed = SIMULATION_PARAMS.replace(velocity_scales=(0.5, 2.0), scale_probs=(0.5, 0.5))
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, params=mixed, seed=3)
+    per_track = scene.latent.groupby("agent_id")["scale"].agg(["min", "max"])
+    assert (per_track["min"] == per_track["max"]).all() and set(per_track["min"]) == {0, 1}
