@@ -349,3 +349,66 @@ def test_evaluate_crossval_pools_folds():
     ref = evaluate(windows, ["cv"], None, progress=False)
     np.testing.assert_allclose(df["ed"], ref["ed"], rtol=1e-12)            # a parameter-free method: identical
     assert (df["n"] == len(windows)).all()
+
+
+# ---------------------------------------------------------------------------------------------- scale classes
+def simulated_windows(params: OSPParams, n: int, seed: int, n_obs: int = 30, n_pred: int = 50):
+    """(y, z) of ``n`` windows drawn from ``osp_model`` itself with no vehicle (q = 1 throughout): the window's
+    scale class and random walk from the model, the anchored observations xhat_t = xhat_{t-1} + v_{t-1} dt +
+    N(0, sigma_x^2 I) for t < n_obs, then the free positions."""
+    import pyro
+    from osp_pyro.model import sample_paths
+    from inference.fit.scales import HORIZON_STEPS
+    pyro.set_rng_seed(seed)
+    T = n_obs + n_pred
+    veh = torch.zeros(n, 0, T, 2, dtype=torch.float64)
+    paths = sample_paths(None, veh, torch.zeros(n, 0, dtype=torch.bool), params, n_free=T - 1,
+                         x0=torch.zeros(n, 2, dtype=torch.float64))
+    v = paths.v                                                                       # [n, T - 1, 2]
+    y = v[:, :n_obs - 1] + params.sigma_x / params.dt * torch.randn(n, n_obs - 1, 2, dtype=torch.float64)
+    steps = torch.tensor(HORIZON_STEPS)
+    z = params.dt * v[:, n_obs - 1:].cumsum(1)[:, steps - 1]
+    return y, z, paths.c
+
+
+def test_scale_classes_recovered_from_the_model():
+    """(pi, s, sigma_v) of a J = 2 model, by the composite predictive fit on windows drawn from the model."""
+    from inference.fit.scales import fit_scales
+    truth = OSPParams(sigma_v=0.04, sigma_x=0.05, velocity_scales=(1.0, 3.0), scale_probs=(0.35, 0.65))
+    y, z, c = simulated_windows(truth, 4000, seed=1)
+    assert 0.6 < c.double().mean() < 0.7
+    start = OSPParams(sigma_v=0.08, sigma_x=0.05)
+    fitted, info = fit_scales(y, z, start, n_classes=2, iters=400)
+    assert info["loss"] < info["loss_start"]
+    assert fitted.sigma_v == pytest.approx(0.04, rel=0.15)
+    assert fitted.velocity_scales[0] == 1.0 and fitted.velocity_scales[1] == pytest.approx(3.0, rel=0.15)
+    assert fitted.scale_probs[1] == pytest.approx(0.65, abs=0.08)
+    # J = 1 on J = 1 data: sigma_v alone
+    one, _ = fit_scales(*simulated_windows(truth.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), 2000, 2)[:2],
+                        start, n_classes=1, iters=300)
+    assert one.n_scales == 1 and one.sigma_v == pytest.approx(0.04, rel=0.1)
+
+
+def test_class_evidence_is_the_dense_gaussian():
+    """log N(y; 0, C_c + r^2 I) of ``class_log_evidence`` against torch's MultivariateNormal, both axes."""
+    from inference.fit.scales import class_covariance, class_log_evidence
+    g = torch.Generator().manual_seed(0)
+    y = torch.randn(5, 7, 2, generator=g, dtype=torch.float64)
+    sig = torch.tensor([0.05, 0.3], dtype=torch.float64)
+    got = class_log_evidence(y, sig, 0.5)
+    for j, s in enumerate(sig):
+        mvn = torch.distributions.MultivariateNormal(torch.zeros(7, dtype=torch.float64),
+                                                     class_covariance(7, s) + 0.25 * torch.eye(7, dtype=torch.float64))
+        want = mvn.log_prob(y.transpose(1, 2)).sum(-1)
+        assert torch.allclose(got[:, j], want, atol=1e-9)
+
+
+def test_fit_route_fits_scale_classes_on_the_training_clips_only():
+    from inference.fit.routes import fit_route
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
+    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)
+    p = res.params
+    assert p.n_scales == 3 and p.velocity_scales[0] == 1.0 and abs(sum(p.scale_probs) - 1) < 1e-6
+    assert p.extra["scale_classes"]["windows"] > 0 and p.extra["data"]["clips"] == ["sim_00"]
+    same = fit_route(scene.table, "svi-map", SIMULATION_PARAMS, clips=["sim_00"], epochs=2)   # J = 1 given: no step
+    assert same.params.n_scales == 1 and "scale_classes" not in same.params.extra

@@ -7,6 +7,12 @@ wall-clock seconds and how many pedestrians the route could use. ``use_all`` (SV
 pedestrians with several candidate vehicles at some step, which the pseudo-likelihood must drop: the block
 descent cannot use them, so asking for it is an error rather than a silent no-op.
 
+Then the scale class of the desired-velocity random walk (``OSPParams.velocity_scales``, ``scale_probs`` and
+``sigma_v`` with it) is fitted on the same clips by ``inference.fit.scales.fit_scale_classes`` (the composite
+predictive likelihood at 1..5 s under q = 1): ``scale_classes`` J classes, by default ``params.n_scales`` when
+``params`` are given (so J = 1 parameters keep the route's Kalman ML sigma_v, as the recovery study expects) and
+``DEFAULT_CLASSES`` = 3 otherwise (``--params cv:K``, ``osp-pyro fit``); J = 1 skips the step.
+
 Used by the leave-clips-out cross-validation (``inference.evaluation.crossval.crossval_params(fit_method=...)``,
 ``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.evaluation.recovery``. The route names
 are ``inference.fit.FIT_METHODS``.
@@ -22,6 +28,7 @@ from osp_pyro.data import select_clips
 from osp_pyro.params import OSPParams
 
 from inference.fit import FIT_METHODS
+from inference.fit.scales import DEFAULT_CLASSES, fit_scale_classes
 
 
 @dataclass
@@ -36,8 +43,10 @@ class RouteFit:
 
 
 def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPParams | None = None, *,
-              clips=None, seed: int = 0, use_all: bool = False, progress: bool = False, **kwargs) -> RouteFit:
-    """Fit by ``method`` on ``clips`` (default: all clips of ``table``); ``kwargs`` go to the route's function."""
+              clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
+              scale_classes: int | None = None, **kwargs) -> RouteFit:
+    """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes (module docstring);
+    ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -53,6 +62,11 @@ def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPPar
         from inference.fit.svi import fit_svi
         res = fit_svi(table, params, method=method, seed=seed, use_all=use_all, progress=progress, **kwargs)
         counts = res.record["counts"]
+    fitted = res.params
+    J = scale_classes if scale_classes is not None else (params.n_scales if params is not None else DEFAULT_CLASSES)
+    if int(J) > 1:
+        sf = fit_scale_classes(table, fitted, int(J))
+        fitted = sf.params.replace(extra={**fitted.extra, "scale_classes": sf.record})
     seconds = time.perf_counter() - t0
-    return RouteFit(res.params, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
+    return RouteFit(fitted, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
                     use_all, res)

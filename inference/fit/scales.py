@@ -1,0 +1,164 @@
+"""The scale class of the desired-velocity random walk: (pi, s, sigma_v) by maximum composite predictive likelihood.
+
+The model (``osp_pyro.model``): per window a class ``c ~ Cat(pi)`` and ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)``,
+``s_1 = 1``. Under q = 1 (no yield) the window is linear-Gaussian per axis: with ``y_t = (xhat_{t+1} - xhat_t) / dt``
+(t = 0..T_obs-2), ``y_t = v_t + N(0, r^2)``, ``r = sigma_x / dt``, and the future displacement
+``z_h = x_{T_obs-1+h} - xhat_{T_obs-1} = dt sum_{j=T_obs-1}^{T_obs-2+h} v_j``. Per class, ``v_0..v_{T-2}`` has the
+covariance ``C_c[i, j] = V0_SCALE^2 + (s_c sigma_v)^2 min(i, j)``, so in closed form
+
+    p(c | y) ∝ pi_c N(y; 0, C_c[obs] + r^2 I)                       (per axis, the two axes multiply)
+    p(z_h | y) = sum_c p(c | y) N(z_h; G_{c,h} y, var_{c,h} I),     G, var the Gaussian conditioning of z_h on y.
+
+Objective: the composite predictive log likelihood ``sum_windows sum_{h in horizons} log p(z_h | y)`` over the
+TRAINING windows (horizons 1..5 s by default), maximised by Adam over (log sigma_v, log s_2.., logits pi). Why
+this and not EM on whole tracks: the class is per *window* in the model (a track's windows may differ) and
+what the class must get right is the 1..5 s predictive spread, which the 10 Hz one-step likelihood of whole
+tracks hardly sees (it is dominated by the observation noise); the composite objective is the predictive
+likelihood of exactly the quantity the evaluation scores, and needs no latent-class bookkeeping. u and beta
+do not enter (q = 1), so this step follows the route's fit of u, beta unchanged.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pandas as pd
+import torch
+from torch import Tensor
+
+from osp_pyro.data import make_windows
+from osp_pyro.model import V0_SCALE
+from osp_pyro.params import OSPParams
+
+DEFAULT_CLASSES = 3
+HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
+
+
+@dataclass
+class ScaleFit:
+    params: OSPParams         # the input with sigma_v, velocity_scales, scale_probs replaced
+    loss: float               # mean over windows of -sum_h log p(z_h | y) at the optimum (2-D densities, m)
+    loss_start: float         # the same at the start (s, pi of the initialisation)
+    windows: int
+    record: dict
+
+
+def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
+    """(y [B, T_obs - 1, 2] observed velocities, z [B, H, 2] future displacements from xhat_{T_obs-1}), float64."""
+    obs = windows.observed.to(torch.float64)
+    dt = windows.dt
+    y = (obs[:, 1:] - obs[:, :-1]) / dt
+    z = windows.future.to(torch.float64)[:, torch.tensor(horizons) - 1] - obs[:, -1:]
+    return y, z
+
+
+def class_covariance(n_v: int, sigma: Tensor) -> Tensor:
+    """[n_v, n_v] prior covariance of v_0..v_{n_v-1} per axis with random-walk sd ``sigma`` (a tensor)."""
+    i = torch.arange(n_v, dtype=torch.float64)
+    return V0_SCALE ** 2 + sigma ** 2 * torch.minimum(i[:, None], i[None, :])
+
+
+def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, outer: Tensor | None = None) -> Tensor:
+    """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, for the random-walk sds ``sigmas`` [J] (y [B, m, 2]).
+
+    ``outer``: optional [B, m * m] flattened sum over axes of y y^T (the quadratic forms are then one matvec)."""
+    B, m, _ = y.shape
+    if outer is None:
+        outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
+    out = []
+    for sigma in sigmas:
+        L = torch.linalg.cholesky(class_covariance(m, sigma) + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
+        quad = outer @ torch.cholesky_inverse(L).reshape(-1)
+        out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
+    return torch.stack(out, -1)
+
+
+def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: float, dt: float, horizons=HORIZON_STEPS,
+               outer: Tensor | None = None):
+    """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model."""
+    B, m = y.shape[:2]
+    yt = y.transpose(1, 2).reshape(2 * B, m)
+    n_v = m + max(horizons)
+    A = torch.zeros(len(horizons), n_v, dtype=torch.float64)
+    for i, h in enumerate(horizons):
+        A[i, m:m + h] = dt                                                     # v_{T_obs-1} .. v_{T_obs-2+h}
+    means, variances = [], []
+    for sigma in sigmas:
+        C = class_covariance(n_v, sigma)
+        L = torch.linalg.cholesky(C[:m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
+        Czy = A @ C[:, :m]                                                     # [H, m]
+        G = torch.cholesky_solve(Czy.T, L).T
+        means.append((yt @ G.T).view(B, 2, -1).transpose(1, 2))
+        variances.append(torch.diagonal(A @ C @ A.T) - (G * Czy).sum(-1))
+    ll = class_log_evidence(y, sigmas, obs_sd, outer) + log_pi
+    return ll - ll.logsumexp(-1, keepdim=True), torch.stack(means, 1), torch.stack(variances, 0)
+
+
+def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: float, dt: float,
+                  horizons=HORIZON_STEPS, outer: Tensor | None = None) -> Tensor:
+    """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
+    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer)
+    d2 = (z[:, None] - mean).square().sum(-1)                                  # [B, J, H]
+    lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
+    return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+
+
+def _unpack(theta: dict) -> tuple[Tensor, Tensor]:
+    scales = torch.cat([torch.zeros(1, dtype=torch.float64), theta["log_s"]]).exp()
+    return theta["log_sigma"].exp() * scales, torch.log_softmax(theta["logit_pi"], 0)
+
+
+def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT_CLASSES, iters: int = 200,
+               lr: float = 0.05, horizons=HORIZON_STEPS) -> tuple[OSPParams, dict]:
+    """Maximise the composite predictive likelihood of (y, z) over sigma_v, s_2..s_J (s_1 = 1) and pi."""
+    if n_classes < 1:
+        raise ValueError(f"n_classes must be >= 1, got {n_classes}")
+    obs_sd, dt = params.sigma_x / params.dt, params.dt
+    d = torch.float64
+    theta = {"log_sigma": torch.tensor(math.log(params.sigma_v), dtype=d),
+             "log_s": torch.linspace(-0.7, 0.7, n_classes - 1, dtype=d) if n_classes > 2
+             else torch.full((n_classes - 1,), 0.7, dtype=d),
+             "logit_pi": torch.zeros(n_classes, dtype=d)}
+    theta = {k: v.clone().requires_grad_(True) for k, v in theta.items()}
+    opt = torch.optim.Adam(list(theta.values()), lr=lr)
+    outer = torch.einsum("bic,bjc->bij", y, y).reshape(len(y), -1)
+
+    def loss_of() -> Tensor:
+        sigmas, log_pi = _unpack(theta)
+        return composite_nll(y, z, sigmas, log_pi, obs_sd, dt, horizons, outer).mean()
+
+    with torch.no_grad():
+        start = float(loss_of())
+    for _ in range(iters):
+        opt.zero_grad()
+        loss = loss_of()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        final = float(loss_of())
+        sigmas, log_pi = _unpack(theta)
+    sigma_v = float(sigmas[0])
+    scales = tuple(float(s / sigmas[0]) for s in sigmas)
+    probs = log_pi.exp().double()
+    probs = tuple(float(p) for p in probs / probs.sum())
+    fitted = params.replace(sigma_v=sigma_v, velocity_scales=scales, scale_probs=probs)
+    return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons)}
+
+
+def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
+                      iters: int = 200, lr: float = 0.05) -> ScaleFit:
+    """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
+    them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
+    returned with J = 1 and the reason in the record."""
+    windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
+    params.check_dt(windows.dt, "the fitting windows")
+    idx = torch.arange(0, len(windows), max(1, int(every)))
+    if len(idx) == 0:
+        record = {"method": "composite predictive, q = 1", "skipped": "no window (tracks shorter than a window)",
+                  "windows": 0}
+        return ScaleFit(params.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), math.nan, math.nan, 0, record)
+    y, z = window_data(windows.select(idx))
+    fitted, info = fit_scales(y, z, params, n_classes, iters, lr)
+    record = {"method": "composite predictive likelihood of x at 1..5 s under q = 1 (inference.fit.scales)",
+              "windows": int(len(idx)), "every": int(every), "sigma_v_before": params.sigma_v, **info}
+    return ScaleFit(fitted, info["loss"], info["loss_start"], int(len(idx)), record)
