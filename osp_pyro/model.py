@@ -158,10 +158,8 @@ Three ways to run the one transition
   given ``v`` (fixed, or a whole path drawn first), sites ``r``, ``q``, ``xhat``
   [L, b]; this is what SVI fits. Summed over ``r``, ``q``, each step's factor is
   :func:`osp_pyro.interaction.step_log_likelihood` (the one L_t).
-* **the scale class** ``scale`` (J > 1) is enumerable like ``r_t``, ``q_t`` (``infer={"enumerate": "parallel"}``)
-  and sampled before the time loop, outside ``pyro.markov``: every ``v_t`` depends on it, so under
-  enumeration it keeps its own dim and the sum over it is exact. (The shapes printed above are J = 1's.)
-  :func:`osp_steps_model` (fixed or latent whole paths) has no scale class: its latent modes need J = 1.
+* **the scale class** ``scale`` (J > 1; enumerable) is sampled before, outside ``pyro.markov``: under enumeration
+  it keeps its own dim, the sum is exact. :func:`osp_steps_model`'s latent-v modes need J = 1.
 * **SVI** -- ``sample_params=("u", "beta"[, "sigma_v"])`` turns the globals into
   sample sites with the paper's priors (below) for a guide to fit
   (:func:`sample_globals`, shared by both models).
