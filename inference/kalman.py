@@ -92,6 +92,8 @@ __all__ = [
     "backward_gains",
     "backward_deviations",
     "fit_sigma_v",
+    "class_covariance",
+    "class_log_evidence",
 ]
 
 NUM_AXES = 2
@@ -857,3 +859,27 @@ def fit_sigma_v(
         std_error=std_error,
         history=history,
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# The random-walk velocity model in dense form, per scale class (inference.fit.scales, inference.sampling)
+# --------------------------------------------------------------------------------------------------
+def class_covariance(n_v: int, sigma: Tensor) -> Tensor:
+    """[n_v, n_v] prior covariance of v_0..v_{n_v-1} per axis with random-walk sd ``sigma`` (a tensor)."""
+    i = torch.arange(n_v, dtype=torch.float64)
+    return V0_SCALE ** 2 + sigma ** 2 * torch.minimum(i[:, None], i[None, :])
+
+
+def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, outer: Tensor | None = None) -> Tensor:
+    """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, for the random-walk sds ``sigmas`` [J] (y [B, m, 2]).
+
+    ``outer``: optional [B, m * m] flattened sum over axes of y y^T (the quadratic forms are then one matvec)."""
+    B, m, _ = y.shape
+    if outer is None:
+        outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
+    out = []
+    for sigma in sigmas:
+        L = torch.linalg.cholesky(class_covariance(m, sigma) + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
+        quad = outer @ torch.cholesky_inverse(L).reshape(-1)
+        out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
+    return torch.stack(out, -1)

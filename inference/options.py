@@ -121,8 +121,9 @@ class KalmanCvOptions(Options):
 @dataclass(frozen=True)
 class SamplerOptions(Options):
     """``osp``, ``osp-av``, ``osp-no-vehicles``: the importance sampler (``inference.sampling``)."""
-    forward: str = option("posterior-mean", "the future: 'posterior-mean' (every sample moves with E[v | data], "
-                          "decisions sampled) or 'sample' (the full posterior predictive)", choices=FORWARD_MODES)
+    forward: str = option("sample", "the future: 'sample' (the model's posterior predictive: each sample's own "
+                          "v_29 and random walk) or 'posterior-mean' (every sample moves with E[v | data], "
+                          "decisions sampled)", choices=FORWARD_MODES)
     dtype: str = option("float32", "hot-loop dtype (positions relative to each window's last observed position; "
                         "samples are returned in float64)", choices=DTYPES)
     kernel: str = option("fast", "mixture kernel: 'fast' (closed forms) or 'reference' (interaction())",

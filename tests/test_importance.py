@@ -205,7 +205,7 @@ def test_posterior_mean_forward_uses_the_exact_velocity_mean():
     w = make_scene(SCENE_OBS, [VEH_LEFT])
     opts = {"dtype": "float64"}
     full = predict_osp(w, params, PredictConfig(n_samples=K, options={**opts, "forward": "sample"}))
-    pm = predict_osp(w, params, PredictConfig(n_samples=K, options=opts))
+    pm = predict_osp(w, params, PredictConfig(n_samples=K, options={**opts, "forward": "posterior-mean"}))
     assert torch.equal(pm.weights, torch.full_like(pm.weights, 1 / K))
     assert torch.allclose(pm.ess, full.ess)                                # the same observed-window weights
     # A sample that continues at the first free step moves by v dt exactly; yielding (0 <= f_u < 1) moves less.

@@ -27,8 +27,8 @@ import torch
 from torch import Tensor
 
 from osp_pyro.data import make_windows
-from osp_pyro.model import V0_SCALE
 from osp_pyro.params import OSPParams
+from inference.kalman import class_covariance, class_log_evidence
 
 DEFAULT_CLASSES = 3
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
@@ -50,27 +50,6 @@ def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
     y = (obs[:, 1:] - obs[:, :-1]) / dt
     z = windows.future.to(torch.float64)[:, torch.tensor(horizons) - 1] - obs[:, -1:]
     return y, z
-
-
-def class_covariance(n_v: int, sigma: Tensor) -> Tensor:
-    """[n_v, n_v] prior covariance of v_0..v_{n_v-1} per axis with random-walk sd ``sigma`` (a tensor)."""
-    i = torch.arange(n_v, dtype=torch.float64)
-    return V0_SCALE ** 2 + sigma ** 2 * torch.minimum(i[:, None], i[None, :])
-
-
-def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, outer: Tensor | None = None) -> Tensor:
-    """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, for the random-walk sds ``sigmas`` [J] (y [B, m, 2]).
-
-    ``outer``: optional [B, m * m] flattened sum over axes of y y^T (the quadratic forms are then one matvec)."""
-    B, m, _ = y.shape
-    if outer is None:
-        outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
-    out = []
-    for sigma in sigmas:
-        L = torch.linalg.cholesky(class_covariance(m, sigma) + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
-        quad = outer @ torch.cholesky_inverse(L).reshape(-1)
-        out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
-    return torch.stack(out, -1)
 
 
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: float, dt: float, horizons=HORIZON_STEPS,

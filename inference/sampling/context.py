@@ -55,6 +55,22 @@ class Context:
         """Per-step sd of the forward desired-velocity innovations."""
         return self.params.sigma_v if self.random_walk else 0.0
 
+    @property
+    def scales(self) -> tuple[float, ...]:
+        """s_c of the scale classes (``OSPParams.velocity_scales``; ``(1.0,)``: the paper's single random walk)."""
+        return self.params.velocity_scales
+
+    def class_proposal(self, gain: float, c: int) -> Proposal:
+        """The gain-h proposal of scale class c: the q = 1 Kalman pieces with random-walk sd s_c sigma_v."""
+        if self.params.n_scales == 1:
+            return self.proposal(gain)
+        key = (gain, c)
+        if key not in self.proposals:
+            self.proposals[key] = make_proposal(self.bank.bank, self.bank.proposal.dev.shape[1],
+                                                float(self.params.sigma_v * self.scales[c]), self.obs_sd, gain,
+                                                self.dtype, self.first)
+        return self.proposals[key]
+
     def proposal(self, gain: float) -> Proposal:
         if gain == 1.0:
             return self.bank.proposal

@@ -4,12 +4,13 @@ At step t the mixture at the *simulated* state ``(x_{t-1}, v_{t-1})`` and the ve
 step's bank uniform and ``x_t = x_{t-1} + g v_{t-1} dt``. The desired velocity has two readings
 (``options["forward"]``):
 
-* ``"posterior-mean"`` (default): every sample starts from the importance estimate of ``E[v_29 | data]`` and
+* ``"posterior-mean"``: every sample starts from the importance estimate of ``E[v_29 | data]`` and
   keeps it; the K samples differ in their attention / yield decisions only and are equally weighted (the
   observed-window weights went into the velocity). The paper's E[d] / RMSE reward sharpness, and the random
   walk's spread at 5 s scores worse than its mean on them.
-* ``"sample"``: the model's posterior predictive, as the paper samples it: sample k continues from its own
-  ``v_29`` with ``v_t = v_{t-1} + N(0, sigma_v^2 I)`` and keeps its weight ``w_k``.
+* ``"sample"`` (default): the model's posterior predictive, as the paper samples it: sample k continues from its
+  own ``v_29`` with ``v_t = v_{t-1} + N(0, (s_c sigma_v)^2 I)`` (``s_c`` its scale class's, 1 when J = 1) and
+  keeps its weight ``w_k``.
 
 How it is fast (exact shortcuts). The free random walk and positions are prefix sums of bank noise
 (``proposal.Bank``); interaction only adds a correction ``dt (g - 1) v_{t-1}`` at the steps where a sample
@@ -35,8 +36,9 @@ class Forward:
     """The free steps of the windows that can meet a vehicle; see ``forward``."""
 
     def __init__(self, ctx: Context, v29: Tensor, vcenter: Tensor, veh: Vehicles, rows: Tensor, wins: Tensor,
-                 n_obs: int, n_pred: int):
+                 n_obs: int, n_pred: int, scale: Tensor | None = None):
         hot = ctx.dtype
+        self.scale = None if scale is None else scale[wins].to(hot)               # [Bw, K] s_c per sample
         self.ctx, self.wins, self.K = ctx, wins, rows.shape[1]
         self.key = rows[wins, 0]
         v = v29[wins]
@@ -57,7 +59,7 @@ class Forward:
         # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
         # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
         p, bank = ctx.params, ctx.bank
-        dt, sv = p.dt, ctx.sigma_fwd
+        dt, sv = p.dt, ctx.sigma_fwd * (1.0 if scale is None else float(scale.max()))   # the widest class
         jj = torch.arange(n_pred, dtype=hot)
         vc = self.vc.to(hot)
         cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
@@ -102,10 +104,14 @@ class Forward:
         v29x, v29y = r(self.v29x), r(self.v29y)
         if sv == 0.0:                  # velocity held constant (forward = "posterior-mean"): no innovations
             return key, r(self.cx).add_(v29x, alpha=dt * j), r(self.cy).add_(v29y, alpha=dt * j), v29x, v29y
-        xx = g(bank.ccz_x).mul_(dt * sv).add_(v29x, alpha=dt * j).add_(r(self.cx))
-        xy = g(bank.ccz_y).mul_(dt * sv).add_(v29y, alpha=dt * j).add_(r(self.cy))
-        vx = g(bank.cz_x).mul_(sv).add_(v29x)
-        vy = g(bank.cz_y).mul_(sv).add_(v29y)
+        cx_, cy_, zx, zy = g(bank.ccz_x), g(bank.ccz_y), g(bank.cz_x), g(bank.cz_y)
+        if self.scale is not None:                  # innovations of sd s_c sigma_v
+            s = r(self.scale)
+            cx_, cy_, zx, zy = cx_.mul_(s), cy_.mul_(s), zx.mul_(s), zy.mul_(s)
+        xx = cx_.mul_(dt * sv).add_(v29x, alpha=dt * j).add_(r(self.cx))
+        xy = cy_.mul_(dt * sv).add_(v29y, alpha=dt * j).add_(r(self.cy))
+        vx = zx.mul_(sv).add_(v29x)
+        vy = zy.mul_(sv).add_(v29y)
         return key, xx, xy, vx, vy
 
     def vehicle(self, act: Tensor, slot: Tensor, j: int) -> list[Tensor]:
@@ -239,7 +245,8 @@ class Forward:
 
 
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,
-             n_pred: int, vcenter: Tensor, out: Tensor | None = None) -> tuple[Tensor, dict]:
+             n_pred: int, vcenter: Tensor, out: Tensor | None = None,
+             scale: Tensor | None = None) -> tuple[Tensor, dict]:
     """Free steps from x_29 = xhat_29: absolute samples [B, K, n_pred, 2], float64.
 
     Every sample follows its free (q = 1) path ``x_29 + dt s v_29 + dt sigma_v ccz[s]`` plus the
@@ -255,7 +262,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
     deltas = []
     if len(wins):
-        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred)
+        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale)
         fw.run(n_pred)
         stats, deltas = fw.stats, fw.deltas
     # samples = origin + rel, rel = dt s v_29 + dt sigma_v ccz[s] (bank rows) + yield corrections, rel in the
@@ -272,6 +279,8 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         for a in range(0, B, sub):
             b = min(B, a + sub)
             blk = ctx.bank.paths(rows[a:b, 0], K, rel[:b - a])
+            if scale is not None:                     # sample k's class: innovations s_c sigma_v
+                blk.mul_(scale[a:b, :, None, None].to(hot))
             blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
             torch.add(blk, origin[a:b, None, None], out=samples[a:b])
     else:                                             # one free path per window (v_29 shared, no innovations)

@@ -56,6 +56,7 @@ class ObservedWeights(NamedTuple):
     dev29: Tensor        # [B, K, 2] its deviations of v_29 (mean 0 under q)
     refined: int         # windows that changed proposal
     stats: dict
+    scale: Tensor | None = None   # [B, K] s_c of each sample's scale class (None: J = 1)
 
 
 def ess(logr: Tensor) -> Tensor:
@@ -177,9 +178,12 @@ def refine(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, we
 
 
 def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
-    """The q = 1 proposal's weights, then the gain-h proposals for the weak windows (``refine``)."""
+    """The q = 1 proposal's weights, then the gain-h proposals for the weak windows (``refine``); with J > 1
+    scale classes, ``class_weights``."""
     K, n_obs = rows.shape[1], obs.shape[1]
     y = (obs[:, 1:] - obs[:, :-1]) / ctx.params.dt                  # [B, n_obs - 1, 2]
+    if ctx.params.n_scales > 1:
+        return class_weights(ctx, obs, y, veh, rows)
     prop = ctx.proposal(1.0)
     vmean = prop.mean(y)
     lr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
@@ -189,3 +193,98 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
     if len(weak):
         w = w._replace(refined=refine(ctx, obs[weak], y[weak], veh.select(weak), rows[weak], weak, w))
     return w
+
+
+# --------------------------------------------------------------------------------------------------
+# J > 1 scale classes (osp_pyro.model's ``scale`` site)
+# --------------------------------------------------------------------------------------------------
+# Proposal q_h(c, v) = p_h(c | y) q_h(v | c, y), q_h(v | c, y) the gain-h Kalman posterior of class c (random-walk
+# sd s_c sigma_v) and p_h(c | y) ∝ pi_c Z_{h,c}(y) its closed-form evidence (``kalman.class_log_evidence``). Since
+# q_h(v | c, y) = p(v | c) prod_t N^h_t / Z_{h,c}(y), q_h(c, v) = p(c) p(v | c) prod_t N^h_t / Z_h(y): the ratio to
+# the target p(c) p(v | c) prod_t L_t is prod_t L_t / N^h_t up to a window constant -- today's weights. The K
+# samples are allocated to the classes by stratified inverse CDF of p_h(c | y) (u_k = (k + 1/2) / K: deterministic
+# given the window's data, so independent of batching); sample k then takes the class's FFBS deviation of its
+# own bank row.
+def class_log_posterior(ctx: Context, y: Tensor, gain: float) -> Tensor:
+    """[B, J] log p_h(c | y): the gain-h model observes y / h with noise sd obs_sd / h."""
+    from inference.kalman import class_log_evidence
+    p = ctx.params
+    sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
+    ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + torch.tensor(p.scale_probs, dtype=torch.float64).log()
+    return ll - ll.logsumexp(-1, keepdim=True)
+
+
+def allocate(log_post: Tensor, K: int) -> Tensor:
+    """[B, K] long: the classes of the K samples, stratified by p(c | y) (classes in order along k)."""
+    cdf = log_post.exp().cumsum(-1)
+    cdf[:, -1] = 1.0 + 1e-9
+    u = (torch.arange(K, dtype=torch.float64) + 0.5) / K
+    return torch.searchsorted(cdf.contiguous(), u.expand(len(cdf), K).contiguous()).clamp_max_(cdf.shape[1] - 1)
+
+
+def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float) -> tuple[Tensor, Tensor, Tensor]:
+    """(v [B, K, n_obs, 2] float64, classes [B, K], centre [B, n_obs, 2]): every sample of the mixture
+    proposal and the allocation-weighted mean of the classes' proposal means (E_q[v | allocation])."""
+    B, K = rows.shape
+    cls = allocate(class_log_posterior(ctx, y, gain), K)
+    n_obs = y.shape[1] + 1
+    V = torch.empty(B, K, n_obs, 2, dtype=torch.float64)
+    centre = torch.zeros(B, n_obs, 2, dtype=torch.float64)
+    for c in range(ctx.params.n_scales):
+        sel = cls == c
+        frac = sel.double().mean(1)                                              # [B]
+        if not bool(frac.any()):
+            continue
+        prop = ctx.class_proposal(gain, c)
+        mean = prop.mean(y)                                                      # [B, n_obs, 2]
+        centre += frac[:, None, None] * mean
+        b, k = sel.nonzero(as_tuple=True)
+        V[b, k] = mean[b] + prop.dev[rows[b, k]]
+    return V, cls, centre
+
+
+def explicit_proposal(ctx: Context, V: Tensor, centre: Tensor, gain: float) -> tuple[Proposal, Tensor]:
+    """A ``Proposal`` whose "bank" holds the samples ``V`` themselves (window b's K samples at columns b K ..
+    b K + K - 1), for ``observed_log_ratio``; and the rows [B, K] that address them."""
+    B, K, n_obs, _ = V.shape
+    dev = (V - centre[:, None]).reshape(B * K, n_obs, 2)
+    hot = ctx.dtype
+    col = lambda a: a.T.contiguous().to(hot)                                     # noqa: E731  [n_obs, B K]
+    prop = Proposal(gain, None, dev, col(dev[..., 0]), col(dev[..., 1]), dev.norm(dim=-1).amax(0), None)
+    return prop, torch.arange(B * K).view(B, K)
+
+
+def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float):
+    """(log ratio [B, K] float64, V, classes, centre, stats) of the gain-h mixture proposal."""
+    V, cls, centre = class_draws(ctx, y, rows, gain)
+    prop, rows_e = explicit_proposal(ctx, V, centre, gain)
+    lr = observed_log_ratio(ctx, prop, obs, veh, centre, rows_e)
+    logr = lr.log_ratio.to(torch.float64)
+    if gain != 1.0:          # sum_t log N_t / N^h_t = sum_t [|dx - h v dt|^2 - |dx - v dt|^2] / (2 sigma_x^2)
+        dt, sx2 = ctx.params.dt, ctx.params.sigma_x ** 2
+        dx = (obs[:, 1:] - obs[:, :-1])[:, None]
+        v = V[:, :, :-1]
+        logr = logr + ((dx - gain * dt * v).square() - (dx - dt * v).square()).sum((-1, -2)) / (2 * sx2)
+    return logr, V, cls, centre, lr.stats
+
+
+def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
+    """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
+    K, n_obs = rows.shape[1], obs.shape[1]
+    scales = torch.tensor(ctx.params.velocity_scales, dtype=torch.float64)
+    logr, V, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
+    w = ObservedWeights(logr, ess(logr), centre, V[:, :, -1] - centre[:, None, -1], 0, stats, scales[cls])
+    todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
+    changed = torch.zeros(len(obs), dtype=torch.bool)
+    for gain in GAINS if len(todo) else ():
+        lr, Vh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain)
+        e = ess(lr)
+        better = e > w.ess[todo]
+        b = todo[better]
+        w.log_ratio[b], w.ess[b], w.vmean[b] = lr[better], e[better], ce[better]
+        w.dev29[b], w.scale[b] = Vh[better, :, -1] - ce[better][:, None, -1], scales[ch[better]]
+        changed[b] = True
+        todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
+        if not len(todo):
+            break
+    return w._replace(refined=int(changed.sum()))

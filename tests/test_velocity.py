@@ -1,0 +1,92 @@
+"""The per-window scale class of the desired-velocity random walk in the importance sampler (J > 1).
+
+Class posterior p(c | y) against the dense Gaussian marginal likelihood; the sampler's weighted E[v_29 | data]
+against the brute-force grid posterior (one vehicle, J = 2) and against the closed-form mixture of Kalman
+posteriors (no candidate); J = 2 with equal classes is J = 1; the forward spread follows the class scale."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from osp_pyro.model import random_walk_covariance
+from osp_pyro.params import OSPParams
+from inference.sampling import make_context, predict_osp
+from inference.sampling.weights import allocate, class_log_posterior
+from inference.types import PredictConfig
+from tests.test_importance import SCENE_OBS, VEH_LEFT, _beta, brute_force, dut, dut_small, ind, make_scene, snis  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+F64 = torch.float64
+
+
+def test_class_posterior_is_the_dense_gaussian_evidence():
+    g = torch.Generator().manual_seed(0)
+    params = OSPParams(sigma_v=0.05, velocity_scales=(1.0, 0.1, 3.0), scale_probs=(0.2, 0.3, 0.5))
+    n_obs = 8
+    ctx = make_context(params, PredictConfig(n_samples=16), n_obs, 3)
+    y = torch.randn(6, n_obs - 1, 2, generator=g, dtype=F64) + 1.0
+    for gain in (1.0, 0.4):
+        got = class_log_posterior(ctx, y, gain)
+        dense = []
+        for s, p in zip(params.velocity_scales, params.scale_probs):
+            C = random_walk_covariance(n_obs - 1, s * params.sigma_v) + (ctx.obs_sd / gain) ** 2 * torch.eye(n_obs - 1)
+            mvn = torch.distributions.MultivariateNormal(torch.zeros(n_obs - 1, dtype=F64), C)
+            dense.append(mvn.log_prob((y / gain).transpose(1, 2)).sum(-1) + math.log(p))
+        dense = torch.stack(dense, -1)
+        assert torch.allclose(got, dense - dense.logsumexp(-1, keepdim=True), atol=1e-9)
+    cls = allocate(got, 16)                                                  # stratified: counts within 1 of K p
+    counts = torch.stack([(cls == c).sum(1) for c in range(3)], 1).double()
+    assert ((counts - 16 * got.exp()).abs() <= 1.0 + 1e-9).all()
+    assert (cls[:, 1:] >= cls[:, :-1]).all()
+
+
+def test_weighted_v29_matches_the_grid_posterior_with_two_classes():
+    """One vehicle, J = 2 (v near-constant over the few frames in both classes): E[x_{T-1+s} | data] of the grid
+    posterior (every (r, q) path enumerated), as in test_importance."""
+    K = 16384
+    params = OSPParams(u=(0.0, 0.2, 0.4, 0.5, 0.8, 0.95, 1.0), beta=_beta(-2.0), sigma_v=1e-7,
+                       velocity_scales=(1.0, 4.0), scale_probs=(0.4, 0.6))
+    w = make_scene(SCENE_OBS, [VEH_LEFT])
+    exact_means, _ = brute_force(w, params.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), n_free=3)
+    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "forward": "sample"}))
+    assert 50 < float(pred.ess[0]) < K
+    est, se = snis(pred.weights[0], pred.samples[0])
+    assert ((est - exact_means).abs() <= 4 * se + 1e-6).all(), (est, exact_means, se)
+
+
+def test_no_candidate_is_the_mixture_of_kalman_posteriors():
+    """No vehicle: uniform weights and E[v_29 | y] = sum_c p(c | y) E[v_29 | y, c], checked through the forward
+    (posterior-mean: x_{T+s} = xhat_{T-1} + dt s E[v_29]) against dense Gaussian conditioning per class."""
+    g = torch.Generator().manual_seed(2)
+    obs = torch.cumsum(torch.randn(12, 2, generator=g, dtype=F64) * 0.05 + torch.tensor([0.12, 0.03]), 0)
+    params = OSPParams(sigma_v=0.08, velocity_scales=(1.0, 0.2, 3.0), scale_probs=(0.3, 0.3, 0.4))
+    w = make_scene(obs.tolist(), [], n_pred=2)
+    pred = predict_osp(w, params, PredictConfig(n_samples=4096, options={"dtype": "float64",
+                                                                          "forward": "posterior-mean"}))
+    v29 = (pred.samples[0, :, 0] - obs[-1]).mean(0) / params.dt
+    y = (obs[1:] - obs[:-1]) / params.dt
+    m, r2 = len(y), (params.sigma_x / params.dt) ** 2
+    ll, means = [], []
+    for s, p in zip(params.velocity_scales, params.scale_probs):
+        C = random_walk_covariance(m + 1, s * params.sigma_v)
+        Kc = C[:m, :m] + r2 * torch.eye(m, dtype=F64)
+        means.append(C[m, :m] @ torch.linalg.solve(Kc, y))
+        mvn = torch.distributions.MultivariateNormal(torch.zeros(m, dtype=F64), Kc)
+        ll.append(mvn.log_prob(y.T).sum() + math.log(p))
+    post = torch.softmax(torch.stack(ll), 0)
+    exact = (post[:, None] * torch.stack(means)).sum(0)
+    assert torch.allclose(v29, exact, atol=2e-3 * (1 + exact.norm())), (v29, exact)
+
+
+def test_equal_classes_are_one_class_and_spread_follows_the_scale(dut_small, ind):
+    cfg = PredictConfig(n_samples=64, options={"dtype": "float64"})
+    w = dut_small.select(torch.arange(40))
+    one = predict_osp(w, ind, cfg)
+    two = predict_osp(w, ind.replace(velocity_scales=(1.0, 1.0), scale_probs=(0.5, 0.5)), cfg)
+    assert torch.allclose(one.samples, two.samples, atol=1e-6) and torch.allclose(one.weights, two.weights, atol=1e-6)
+    wide = predict_osp(w, ind.replace(sigma_v=0.05, velocity_scales=(1.0, 3.0), scale_probs=(0.5, 0.5)), cfg)
+    narrow = predict_osp(w, ind.replace(sigma_v=0.05), cfg)
+    spread = lambda p: (p.samples[:, :, -1] - p.samples[:, :, -1].mean(1, keepdim=True)).norm(dim=-1).mean()  # noqa
+    assert spread(wide) > 1.05 * spread(narrow)          # the s = 3 class widens the 5 s cloud
