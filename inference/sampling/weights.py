@@ -222,67 +222,71 @@ def allocate(log_post: Tensor, K: int) -> Tensor:
     return torch.searchsorted(cdf.contiguous(), u.expand(len(cdf), K).contiguous()).clamp_max_(cdf.shape[1] - 1)
 
 
-def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float) -> tuple[Tensor, Tensor, Tensor]:
-    """(v [B, K, n_obs, 2] float64, classes [B, K], centre [B, n_obs, 2]): every sample of the mixture
-    proposal and the allocation-weighted mean of the classes' proposal means (E_q[v | allocation])."""
+def class_tables(ctx: Context, gain: float) -> tuple[Tensor, Tensor]:
+    """The classes' FFBS deviations stacked row-major, ``[J M, n_obs]`` per axis (hot dtype): class c, row r at
+    c M + r (cached in the context with the proposals)."""
+    key = ("tables", gain)
+    if key not in ctx.proposals:
+        devs = [ctx.class_proposal(gain, c).dev for c in range(ctx.params.n_scales)]     # [M, n_obs, 2] each
+        cat = torch.cat(devs, 0)
+        ctx.proposals[key] = (cat[..., 0].to(ctx.dtype).contiguous(), cat[..., 1].to(ctx.dtype).contiguous())
+    return ctx.proposals[key]
+
+
+def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(vx, vy [B K, n_obs] hot dtype: every sample of the mixture proposal relative to ``centre``; classes [B, K];
+    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation])."""
     B, K = rows.shape
+    J, M = ctx.params.n_scales, ctx.bank.rows
     cls = allocate(class_log_posterior(ctx, y, gain), K)
-    n_obs = y.shape[1] + 1
-    V = torch.empty(B, K, n_obs, 2, dtype=torch.float64)
-    centre = torch.zeros(B, n_obs, 2, dtype=torch.float64)
-    for c in range(ctx.params.n_scales):
-        sel = cls == c
-        frac = sel.double().mean(1)                                              # [B]
-        if not bool(frac.any()):
-            continue
-        prop = ctx.class_proposal(gain, c)
-        mean = prop.mean(y)                                                      # [B, n_obs, 2]
-        centre += frac[:, None, None] * mean
-        b, k = sel.nonzero(as_tuple=True)
-        V[b, k] = mean[b] + prop.dev[rows[b, k]]
-    return V, cls, centre
-
-
-def explicit_proposal(ctx: Context, V: Tensor, centre: Tensor, gain: float) -> tuple[Proposal, Tensor]:
-    """A ``Proposal`` whose "bank" holds the samples ``V`` themselves (window b's K samples at columns b K ..
-    b K + K - 1), for ``observed_log_ratio``; and the rows [B, K] that address them."""
-    B, K, n_obs, _ = V.shape
-    dev = (V - centre[:, None]).reshape(B * K, n_obs, 2)
-    hot = ctx.dtype
-    col = lambda a: a.T.contiguous().to(hot)                                     # noqa: E731  [n_obs, B K]
-    prop = Proposal(gain, None, dev, col(dev[..., 0]), col(dev[..., 1]), dev.norm(dim=-1).amax(0), None)
-    return prop, torch.arange(B * K).view(B, K)
+    frac = torch.stack([(cls == c).double().mean(1) for c in range(J)], 0)          # [J, B]
+    means = torch.stack([ctx.class_proposal(gain, c).mean(y) for c in range(J)], 0)  # [J, B, n_obs, 2]
+    centre = (frac[..., None, None] * means).sum(0)
+    rel = (means - centre).to(ctx.dtype).reshape(J * B, -1, 2)                        # [J B, n_obs, 2]
+    b = torch.arange(B)[:, None].expand(B, K)
+    mean_row = (cls * B + b).reshape(-1)
+    dev_row = (cls * M + rows).reshape(-1)
+    tx, ty = class_tables(ctx, gain)
+    vx = tx.index_select(0, dev_row).add_(rel[..., 0].index_select(0, mean_row))
+    vy = ty.index_select(0, dev_row).add_(rel[..., 1].index_select(0, mean_row))
+    return vx, vy, cls, centre
 
 
 def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float):
-    """(log ratio [B, K] float64, V, classes, centre, stats) of the gain-h mixture proposal."""
-    V, cls, centre = class_draws(ctx, y, rows, gain)
-    prop, rows_e = explicit_proposal(ctx, V, centre, gain)
-    lr = observed_log_ratio(ctx, prop, obs, veh, centre, rows_e)
+    """(log ratio [B, K] float64, v_29 - centre [B, K, 2], classes, centre, stats) of the gain-h mixture proposal.
+
+    ``observed_log_ratio`` reads the samples through a ``Proposal`` whose "bank" holds them (window b's K samples
+    at columns b K .. b K + K - 1, addressed by rows ``arange(B K)``)."""
+    B, K = rows.shape
+    vx, vy, cls, centre = class_draws(ctx, y, rows, gain)
+    prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
+                    torch.hypot(vx, vy).amax(0).to(torch.float64), None)
+    lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
     logr = lr.log_ratio.to(torch.float64)
     if gain != 1.0:          # sum_t log N_t / N^h_t = sum_t [|dx - h v dt|^2 - |dx - v dt|^2] / (2 sigma_x^2)
         dt, sx2 = ctx.params.dt, ctx.params.sigma_x ** 2
         dx = (obs[:, 1:] - obs[:, :-1])[:, None]
-        v = V[:, :, :-1]
+        v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, -1, 2)[:, :, :-1] + centre[:, None, :-1]
         logr = logr + ((dx - gain * dt * v).square() - (dx - dt * v).square()).sum((-1, -2)) / (2 * sx2)
-    return logr, V, cls, centre, lr.stats
+    d29 = torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(B, K, 2)
+    return logr, d29, cls, centre, lr.stats
 
 
 def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
     """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
     K, n_obs = rows.shape[1], obs.shape[1]
     scales = torch.tensor(ctx.params.velocity_scales, dtype=torch.float64)
-    logr, V, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
-    w = ObservedWeights(logr, ess(logr), centre, V[:, :, -1] - centre[:, None, -1], 0, stats, scales[cls])
+    logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
+    w = ObservedWeights(logr, ess(logr), centre, d29, 0, stats, scales[cls])
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(len(obs), dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
-        lr, Vh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain)
+        lr, dh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain)
         e = ess(lr)
         better = e > w.ess[todo]
         b = todo[better]
         w.log_ratio[b], w.ess[b], w.vmean[b] = lr[better], e[better], ce[better]
-        w.dev29[b], w.scale[b] = Vh[better, :, -1] - ce[better][:, None, -1], scales[ch[better]]
+        w.dev29[b], w.scale[b] = dh[better], scales[ch[better]]
         changed[b] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
