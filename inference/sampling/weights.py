@@ -56,6 +56,7 @@ class ObservedWeights(NamedTuple):
     dev29: Tensor        # [B, K, 2] its deviations of v_29 (mean 0 under q)
     refined: int         # windows that changed proposal
     stats: dict
+    scale: Tensor | None = None   # [B, K] s_c of each sample's scale class (None: J = 1)
 
 
 def ess(logr: Tensor) -> Tensor:
@@ -177,9 +178,12 @@ def refine(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, we
 
 
 def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
-    """The q = 1 proposal's weights, then the gain-h proposals for the weak windows (``refine``)."""
+    """The q = 1 proposal's weights, then the gain-h proposals for the weak windows (``refine``); with J > 1
+    scale classes, ``class_weights``."""
     K, n_obs = rows.shape[1], obs.shape[1]
     y = (obs[:, 1:] - obs[:, :-1]) / ctx.params.dt                  # [B, n_obs - 1, 2]
+    if ctx.params.n_scales > 1:
+        return class_weights(ctx, obs, y, veh, rows)
     prop = ctx.proposal(1.0)
     vmean = prop.mean(y)
     lr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
@@ -189,3 +193,102 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
     if len(weak):
         w = w._replace(refined=refine(ctx, obs[weak], y[weak], veh.select(weak), rows[weak], weak, w))
     return w
+
+
+# --------------------------------------------------------------------------------------------------
+# J > 1 scale classes (osp_pyro.model's ``scale`` site)
+# --------------------------------------------------------------------------------------------------
+# Proposal q_h(c, v) = p_h(c | y) q_h(v | c, y), q_h(v | c, y) the gain-h Kalman posterior of class c (random-walk
+# sd s_c sigma_v) and p_h(c | y) ∝ pi_c Z_{h,c}(y) its closed-form evidence (``kalman.class_log_evidence``). Since
+# q_h(v | c, y) = p(v | c) prod_t N^h_t / Z_{h,c}(y), q_h(c, v) = p(c) p(v | c) prod_t N^h_t / Z_h(y): the ratio to
+# the target p(c) p(v | c) prod_t L_t is prod_t L_t / N^h_t up to a window constant -- today's weights. The K
+# samples are allocated to the classes by stratified inverse CDF of p_h(c | y) (u_k = (k + 1/2) / K: deterministic
+# given the window's data, so independent of batching); sample k then takes the class's FFBS deviation of its
+# own bank row.
+def class_log_posterior(ctx: Context, y: Tensor, gain: float) -> Tensor:
+    """[B, J] log p_h(c | y): the gain-h model observes y / h with noise sd obs_sd / h."""
+    from inference.kalman import class_log_evidence
+    p = ctx.params
+    sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
+    ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + torch.tensor(p.scale_probs, dtype=torch.float64).log()
+    return ll - ll.logsumexp(-1, keepdim=True)
+
+
+def allocate(log_post: Tensor, K: int) -> Tensor:
+    """[B, K] long: the classes of the K samples, stratified by p(c | y) (classes in order along k)."""
+    cdf = log_post.exp().cumsum(-1)
+    cdf[:, -1] = 1.0 + 1e-9
+    u = (torch.arange(K, dtype=torch.float64) + 0.5) / K
+    return torch.searchsorted(cdf.contiguous(), u.expand(len(cdf), K).contiguous()).clamp_max_(cdf.shape[1] - 1)
+
+
+def class_tables(ctx: Context, gain: float) -> tuple[Tensor, Tensor]:
+    """The classes' FFBS deviations stacked row-major, ``[J M, n_obs]`` per axis (hot dtype): class c, row r at
+    c M + r (cached in the context with the proposals)."""
+    key = ("tables", gain)
+    if key not in ctx.proposals:
+        devs = [ctx.class_proposal(gain, c).dev for c in range(ctx.params.n_scales)]     # [M, n_obs, 2] each
+        cat = torch.cat(devs, 0)
+        ctx.proposals[key] = (cat[..., 0].to(ctx.dtype).contiguous(), cat[..., 1].to(ctx.dtype).contiguous())
+    return ctx.proposals[key]
+
+
+def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(vx, vy [B K, n_obs] hot dtype: every sample of the mixture proposal relative to ``centre``; classes [B, K];
+    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation])."""
+    B, K = rows.shape
+    J, M = ctx.params.n_scales, ctx.bank.rows
+    cls = allocate(class_log_posterior(ctx, y, gain), K)
+    frac = torch.stack([(cls == c).double().mean(1) for c in range(J)], 0)          # [J, B]
+    means = torch.stack([ctx.class_proposal(gain, c).mean(y) for c in range(J)], 0)  # [J, B, n_obs, 2]
+    centre = (frac[..., None, None] * means).sum(0)
+    rel = (means - centre).to(ctx.dtype).reshape(J * B, -1, 2)                        # [J B, n_obs, 2]
+    b = torch.arange(B)[:, None].expand(B, K)
+    mean_row = (cls * B + b).reshape(-1)
+    dev_row = (cls * M + rows).reshape(-1)
+    tx, ty = class_tables(ctx, gain)
+    vx = tx.index_select(0, dev_row).add_(rel[..., 0].index_select(0, mean_row))
+    vy = ty.index_select(0, dev_row).add_(rel[..., 1].index_select(0, mean_row))
+    return vx, vy, cls, centre
+
+
+def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float):
+    """(log ratio [B, K] float64, v_29 - centre [B, K, 2], classes, centre, stats) of the gain-h mixture proposal.
+
+    ``observed_log_ratio`` reads the samples through a ``Proposal`` whose "bank" holds them (window b's K samples
+    at columns b K .. b K + K - 1, addressed by rows ``arange(B K)``)."""
+    B, K = rows.shape
+    vx, vy, cls, centre = class_draws(ctx, y, rows, gain)
+    prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
+                    torch.hypot(vx, vy).amax(0).to(torch.float64), None)
+    lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
+    logr = lr.log_ratio.to(torch.float64)
+    if gain != 1.0:          # sum_t log N_t / N^h_t = sum_t [|dx - h v dt|^2 - |dx - v dt|^2] / (2 sigma_x^2)
+        dt, sx2 = ctx.params.dt, ctx.params.sigma_x ** 2
+        dx = (obs[:, 1:] - obs[:, :-1])[:, None]
+        v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, -1, 2)[:, :, :-1] + centre[:, None, :-1]
+        logr = logr + ((dx - gain * dt * v).square() - (dx - dt * v).square()).sum((-1, -2)) / (2 * sx2)
+    d29 = torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(B, K, 2)
+    return logr, d29, cls, centre, lr.stats
+
+
+def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
+    """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
+    K, n_obs = rows.shape[1], obs.shape[1]
+    scales = torch.tensor(ctx.params.velocity_scales, dtype=torch.float64)
+    logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
+    w = ObservedWeights(logr, ess(logr), centre, d29, 0, stats, scales[cls])
+    todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
+    changed = torch.zeros(len(obs), dtype=torch.bool)
+    for gain in GAINS if len(todo) else ():
+        lr, dh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain)
+        e = ess(lr)
+        better = e > w.ess[todo]
+        b = todo[better]
+        w.log_ratio[b], w.ess[b], w.vmean[b] = lr[better], e[better], ce[better]
+        w.dev29[b], w.scale[b] = dh[better], scales[ch[better]]
+        changed[b] = True
+        todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
+        if not len(todo):
+            break
+    return w._replace(refined=int(changed.sum()))
