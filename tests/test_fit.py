@@ -406,9 +406,11 @@ def test_class_evidence_is_the_dense_gaussian():
 def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=2, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
-    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)
+    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)
     p = res.params
     assert p.n_scales == 3 and p.velocity_scales[0] == 1.0 and abs(sum(p.scale_probs) - 1) < 1e-6
     assert p.extra["scale_classes"]["windows"] > 0 and p.extra["data"]["clips"] == ["sim_00"]
     same = fit_route(scene.table, "svi-map", SIMULATION_PARAMS, clips=["sim_00"], epochs=2)   # J = 1 given: no step
     assert same.params.n_scales == 1 and "scale_classes" not in same.params.extra
+    plain = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)         # the default: one class
+    assert plain.params.n_scales == 1 and "scale_classes" not in plain.params.extra

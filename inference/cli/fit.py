@@ -60,7 +60,8 @@ def cmd_fit(args) -> None:
     t_load = time.perf_counter() - t0
     kwargs = {"restarts": getattr(args, "restarts", None) or DEFAULT_RESTARTS} if method == "block-descent" else {}
     rf = fit_route(table, method, clips=getattr(args, "clips", None), seed=int(getattr(args, "seed", 0) or 0),
-                   use_all=bool(getattr(args, "use_all", False)), progress=True, **kwargs)
+                   use_all=bool(getattr(args, "use_all", False)), progress=True,
+                   scale_classes=getattr(args, "scale_classes", 1), **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})

@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clips", type=comma_list, default=None, help="comma-separated clip names to fit on (default: all)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--restarts", type=positive_int, default=None, help="block descent: restarts (default 5)")
+    p.add_argument("--scale-classes", type=positive_int, default=1,
+                   help="J per-window scale classes of the velocity random walk, fitted after the route (1: none)")
     p.add_argument("--use-all", action="store_true",
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", default="outputs/params.json")

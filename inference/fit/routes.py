@@ -10,8 +10,8 @@ descent cannot use them, so asking for it is an error rather than a silent no-op
 Then the scale class of the desired-velocity random walk (``OSPParams.velocity_scales``, ``scale_probs`` and
 ``sigma_v`` with it) is fitted on the same clips by ``inference.fit.scales.fit_scale_classes`` (the composite
 predictive likelihood at 1..5 s under q = 1): ``scale_classes`` J classes, by default ``params.n_scales`` when
-``params`` are given (so J = 1 parameters keep the route's Kalman ML sigma_v, as the recovery study expects) and
-``DEFAULT_CLASSES`` = 3 otherwise (``--params cv:K``, ``osp-pyro fit``); J = 1 skips the step.
+``params`` are given and 1 otherwise (the paper's single random walk; ``osp-pyro fit --scale-classes 3``,
+``evaluate --params cv:K --fit-options '{"scale_classes": 3}'``); J = 1 skips the step.
 
 Used by the leave-clips-out cross-validation (``inference.evaluation.crossval.crossval_params(fit_method=...)``,
 ``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.evaluation.recovery``. The route names
@@ -28,7 +28,7 @@ from osp_pyro.data import select_clips
 from osp_pyro.params import OSPParams
 
 from inference.fit import FIT_METHODS
-from inference.fit.scales import DEFAULT_CLASSES, fit_scale_classes
+from inference.fit.scales import fit_scale_classes
 
 
 @dataclass
@@ -63,7 +63,7 @@ def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPPar
         res = fit_svi(table, params, method=method, seed=seed, use_all=use_all, progress=progress, **kwargs)
         counts = res.record["counts"]
     fitted = res.params
-    J = scale_classes if scale_classes is not None else (params.n_scales if params is not None else DEFAULT_CLASSES)
+    J = scale_classes if scale_classes is not None else (params.n_scales if params is not None else 1)
     if int(J) > 1:
         sf = fit_scale_classes(table, fitted, int(J))
         fitted = sf.params.replace(extra={**fitted.extra, "scale_classes": sf.record})
