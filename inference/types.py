@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
+import torch
 from torch import Tensor
 
 from osp_pyro.data import Windows
@@ -47,3 +48,22 @@ class PredictConfig:
 Predictor = Callable[[Windows, "OSPParams | None", PredictConfig], Prediction]
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)     # 1..5 s at 10 Hz, 1-based predicted steps: where forecasts are scored
+
+
+def name_windows(windows: Windows, bad: Tensor) -> str:
+    """'N pedestrian-window(s) (clip c, start_frame f, agent_id a; ...)' for the flags ``bad`` [B], up to 5 named."""
+    idx = bad.nonzero().squeeze(-1)
+    rows = windows.index.iloc[idx[:5].numpy()]
+    named = "; ".join(f"clip {r.clip}, start_frame {r.start_frame}, agent_id {r.agent_id}" for r in rows.itertuples())
+    return f"{len(idx)} pedestrian-window(s) ({named}{'; ...' if len(idx) > 5 else ''})"
+
+
+def check_prediction(windows: Windows, pred: Prediction) -> Prediction:
+    """``pred`` if its samples, weights and ESS are finite; otherwise a ValueError naming the windows."""
+    ok = torch.isfinite(pred.samples).flatten(1).all(-1) & torch.isfinite(pred.weights).all(-1)
+    if pred.ess is not None:
+        ok &= torch.isfinite(pred.ess)
+    if not ok.all():
+        raise ValueError(f"non-finite samples, weights or ESS in {name_windows(windows, ~ok)}: coordinates or "
+                         "displacements too large for the arithmetic (overflow)?")
+    return pred

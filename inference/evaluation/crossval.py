@@ -37,7 +37,7 @@ import torch
 
 from osp_pyro.data import Windows, make_windows
 from osp_pyro.params import OSPParams
-from inference.evaluation.evaluate import CSV_COLUMNS, run_method
+from inference.evaluation.evaluate import CSV_COLUMNS, check_results, run_method
 from inference.evaluation.metrics import concat_metrics, select_metrics, summarize
 from inference.types import PredictConfig
 from inference.evaluation.methods import check_options
@@ -237,6 +237,6 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
             m = select_metrics(pooled, mask.nonzero().squeeze(-1))
             for row in summarize(m, dt=windows.dt, deterministic=deterministic):
                 rows.append({"method": name, "subset": subset, **row, "seconds": round(seconds, 3)})
-    df = pd.DataFrame(rows, columns=CSV_COLUMNS)
+    df = check_results(pd.DataFrame(rows, columns=CSV_COLUMNS))
     df.attrs["tuned"] = tuned
     return df

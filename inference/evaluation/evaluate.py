@@ -14,7 +14,7 @@ from tqdm.auto import tqdm
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 from inference.evaluation.metrics import (HORIZON_STEPS, WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics)
-from inference.types import PredictConfig
+from inference.types import PredictConfig, check_prediction
 from inference.evaluation.methods import check_options, get_predictor
 from inference.evaluation.subsets import subset_mask
 
@@ -43,7 +43,7 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
     parts, info, k = [], {}, 1
     t0 = time.perf_counter()
     for chunk in tqdm(list(windows.chunks(chunk_size)), desc=name, disable=not progress, leave=False):
-        pred = predictor(chunk, params, cfg)
+        pred = check_prediction(chunk, predictor(chunk, params, cfg))       # every method: never a NaN result
         k = pred.weights.shape[1]
         parts.append(window_metrics(pred.samples, pred.weights, chunk.future, paper_compat=config.paper_compat,
                                     single_sample=pred.single_sample))
@@ -62,6 +62,19 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
                      f"{info['pareto_k_gt_0.7'] / n:.1%} of {n} guide windows")
         print(line, file=sys.stderr)
     return MethodResult(name, concat_metrics(parts), k == 1, time.perf_counter() - t0, info)
+
+
+def check_results(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` if every number in it is finite; otherwise a ValueError naming the rows and columns (a NaN or an
+    infinity is never a result)."""
+    num = df.select_dtypes("number")
+    bad = ~np.isfinite(num.to_numpy(dtype=float))
+    if bad.any():
+        rows, cols = np.nonzero(bad)
+        where = sorted({f"{df['method'].iloc[r]} {df['subset'].iloc[r]} {df['horizon_s'].iloc[r]} s {num.columns[c]}"
+                        for r, c in zip(rows[:5], cols[:5])})
+        raise ValueError(f"non-finite results in {int(bad.sum())} cell(s): {'; '.join(where)}")
+    return df
 
 
 def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = None,
@@ -83,7 +96,7 @@ def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = No
             m = select_metrics(res.metrics, mask.nonzero().squeeze(-1))
             for row in summarize(m, dt=windows.dt, deterministic=res.deterministic):
                 rows.append({"method": name, "subset": subset, **row, "seconds": round(res.seconds, 3)})
-    return pd.DataFrame(rows, columns=CSV_COLUMNS)
+    return check_results(pd.DataFrame(rows, columns=CSV_COLUMNS))
 
 
 def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str, torch.Tensor],

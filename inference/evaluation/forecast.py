@@ -31,7 +31,7 @@ from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams, get_params
 from inference.evaluation.methods import check_options, get_predictor
 from inference.posterior.discrete import DecisionMarginals, window_decisions
-from inference.types import Prediction, PredictConfig
+from inference.types import Prediction, PredictConfig, check_prediction
 
 FLOAT32_SAFE_M = 1.0e4
 DECISION_SAMPLES = 16        # importance samples of v behind p_attention / p_yield (their ESS: decision_ess)
@@ -90,7 +90,7 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
     dtype = dtype or position_dtype(windows)
     for batch in windows.chunks(chunk_size):
-        pred = predictor(batch, params if needs_params else None, cfg)
+        pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
         decisions = window_decisions(batch, params, decision_samples, config.seed) \
             if needs_params and decision_samples else None
         yield to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)

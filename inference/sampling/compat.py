@@ -40,7 +40,8 @@ from osp_pyro.params import OSPParams
 from inference.kalman import BackwardGains, backward_deviations, backward_gains, rts_smoother, velocity_model
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import forward
-from inference.sampling.sampler import check_observed, check_prediction, relative_observations, run_chunks
+from inference.sampling.sampler import check_observed, relative_observations, run_chunks
+from inference.types import check_prediction
 from inference.sampling.vehicles import Vehicles, pair_candidates, pair_major, slots
 from inference.types import Prediction, PredictConfig
 from inference.util.noise import window_keys

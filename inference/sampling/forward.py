@@ -266,7 +266,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         fw.run(n_pred)
         stats, deltas = fw.stats, fw.deltas
     # samples = origin + rel, rel = dt s v_29 + dt sigma_v ccz[s] (bank rows) + yield corrections, rel in the
-    # hot dtype: a displacement it cannot hold is inf, which ``sampler.check_prediction`` reports.
+    # hot dtype: a displacement it cannot hold is inf, which ``types.check_prediction`` reports.
     hot = ctx.dtype
     samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE) if out is None else out[:B]
     A = torch.zeros(2, n_pred, 2, dtype=hot)                  # [2, 2 n_pred]: rows v_x, v_y; columns (s, axis)

@@ -20,7 +20,7 @@ from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import OUT_DTYPE, forward
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import observed_weights
-from inference.types import Prediction, PredictConfig
+from inference.types import Prediction, PredictConfig, check_prediction, name_windows
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
 
@@ -134,32 +134,13 @@ def forked(work, workers: int) -> list:
     return [r for _, r, _ in sorted(results, key=lambda x: x[0])]
 
 
-def _name(windows: Windows, bad: Tensor) -> str:
-    """'N pedestrian-window(s) (clip c, start_frame f, agent_id a; ...)' for the flags ``bad`` [B], up to 5 named."""
-    idx = bad.nonzero().squeeze(-1)
-    rows = windows.index.iloc[idx[:5].numpy()]
-    named = "; ".join(f"clip {r.clip}, start_frame {r.start_frame}, agent_id {r.agent_id}" for r in rows.itertuples())
-    return f"{len(idx)} pedestrian-window(s) ({named}{'; ...' if len(idx) > 5 else ''})"
-
-
 def check_observed(windows: Windows, params: OSPParams | None) -> None:
     """The samplers' inputs: parameters given, observed positions finite."""
     if params is None:
         raise ValueError("OSP needs parameters")
     bad = ~torch.isfinite(windows.observed).flatten(1).all(-1)
     if bad.any():
-        raise ValueError(f"observed positions must be finite: {_name(windows, bad)}")
-
-
-def check_prediction(windows: Windows, pred: Prediction) -> Prediction:
-    """``pred`` if its samples, weights and ESS are finite; otherwise a ValueError naming the windows."""
-    ok = torch.isfinite(pred.samples).flatten(1).all(-1) & torch.isfinite(pred.weights).all(-1)
-    if pred.ess is not None:
-        ok &= torch.isfinite(pred.ess)
-    if not ok.all():
-        raise ValueError(f"non-finite samples, weights or ESS in {_name(windows, ~ok)}: coordinates or "
-                         "displacements too large for the arithmetic (overflow)?")
-    return pred
+        raise ValueError(f"observed positions must be finite: {name_windows(windows, bad)}")
 
 
 def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
