@@ -443,3 +443,75 @@ def test_property_params_files(tmp_path_factory, edits, drop):
         assert str(e).startswith(f"file {path}"), str(e)
         return
     assert isinstance(params, OSPParams)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The command line: every bad argument is exit 2 with one line naming it, before any work, and no output file
+# ------------------------------------------------------------------------------------------------------------
+
+def _cli(argv, capsys):
+    from inference.cli.main import main
+    try:
+        code = main(argv)
+    except SystemExit as e:                     # argparse's own errors exit through SystemExit
+        code = e.code
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, err
+
+
+CLIP = "intersection_12.txt"
+
+
+@pytest.mark.parametrize("args, names", [
+    (["--samples", "0"], "--samples"), (["--samples", "-5"], "--samples"), (["--every", "0"], "--every"),
+    (["--every", "-3"], "--every"), (["--chunk-size", "0"], "--chunk-size"), (["--seed", str(2 ** 70)], "--seed"),
+    (["--options", "null"], "--options"), (["--options", "{bad"], "--options"), (["--method", ""], "--method"),
+    (["--options", '{"dtype": "float16"}', "--method", "osp"], "dtype"),
+    (["--options", '{"sampler": "nope"}', "--method", "osp"], "sampler"),
+    (["--options", '{"m": -1}', "--method", "cv-recent"], "'m'"),
+    (["--options", '{"refine_fraction": 5}', "--method", "osp"], "refine_fraction"),
+    (["--options", '{"workers": 0}', "--method", "osp"], "workers"),
+    (["--params", "cv:1"], "cv:1"), (["--params", "cv:foo"], "cv:foo"), (["--format", "nope"], "nope"),
+])
+def test_cli_refuses_bad_arguments(args, names, tmp_path, tt_dut, capsys):
+    out = tmp_path / "r.csv"
+    code, err = _cli(["evaluate", "--data", str(tt_dut / CLIP), "--no-progress", "--out", str(out), *args], capsys)
+    assert code == 2 and len(err) == 1 and names in err[0] and "Traceback" not in err[0], err
+    assert not out.exists()
+
+
+def test_cli_bounds_the_frame_rate(tmp_path, data_root, capsys):
+    out = tmp_path / "r.csv"
+    code, err = _cli(["evaluate", "--data", str(data_root / "dut"), "--format", "dut", "--fps", "1e-9",
+                      "--out", str(out)], capsys)
+    assert code == 2 and len(err) == 1 and "frame rate" in err[0] and not out.exists(), err
+
+
+@pytest.mark.parametrize("target", ["/proc/nope/x.csv", "DIR", "FILE/x.csv"])
+def test_cli_refuses_an_unwritable_out_before_any_work(target, tmp_path, tt_dut, capsys):
+    (tmp_path / "FILE").write_text("a file")
+    out = {"DIR": str(tmp_path), "FILE/x.csv": str(tmp_path / "FILE" / "x.csv")}.get(target, target)
+    code, err = _cli(["evaluate", "--method", "cv", "--data", str(tt_dut / CLIP), "--out", out], capsys)
+    assert code == 2 and len(err) == 1 and "--out" in err[0], err
+
+
+def test_cli_refuses_bad_parameter_files_and_folders(tmp_path, tt_dut, capsys):
+    (tmp_path / "p.json").write_text("{}")
+    for params in (str(tmp_path / "p.json"), str(tmp_path)):
+        code, err = _cli(["evaluate", "--method", "osp", "--data", str(tt_dut / CLIP), "--params", params,
+                          "--out", str(tmp_path / "r.csv")], capsys)
+        assert code == 2 and len(err) == 1 and str(tmp_path) in err[0], err
+    code, err = _cli(["fit", "--restarts", "0", "--out", str(tmp_path / "f.json")], capsys)
+    assert code == 2 and "--restarts" in err[0] and not (tmp_path / "f.json").exists()
+
+
+def test_cli_huge_coordinates_are_an_error_not_nan(tmp_path, tt_dut, capsys):
+    lines = (tt_dut / CLIP).read_text().splitlines()
+    rows = [lines[0]] + [",".join(f[:2] + [repr(float(f[2]) * 1e300), repr(float(f[3]) * 1e300), f[4]])
+                         for f in (line.split(",") for line in lines[1:])]
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / CLIP).write_text("\n".join(rows) + "\n")
+    out = tmp_path / "r.csv"
+    code, err = _cli(["evaluate", "--method", "osp", "--params", "anderson2020-ind", "--data", str(tmp_path / "d"),
+                      "--no-progress", "--out", str(out)], capsys)
+    assert code == 2 and "non-finite" in err[-1] and not out.exists(), err
