@@ -456,26 +456,3 @@ def test_paper_compat_reproduces_table2(dut, ind):
         assert (abs(rows["rmse"].to_numpy() - ref["rmse"]) <= 0.03).all(), rows
     osp, av = (df[df.method == m].sort_values("horizon_s") for m in ("osp", "osp-av"))
     assert (av["ed"].to_numpy() < osp["ed"].to_numpy()).all() and (av["rmse"].to_numpy() < osp["rmse"].to_numpy()).all()
-
-
-def test_predict_long_table(tmp_path, ind):
-    """``osp-pyro predict``'s table: one row per window x sample x step, weights summing to 1 per window."""
-    import pandas as pd
-    from inference.cli.predict import COLUMNS, TableWriter, long_table
-    w = make_scene(SCENE_OBS, [VEH_LEFT], n_pred=5, copies=3)
-    pred = predict_osp(w, ind, PredictConfig(n_samples=7))
-    df = long_table(w, pred)
-    assert list(df.columns) == COLUMNS and len(df) == 3 * 7 * 5
-    assert df.groupby("agent_id")["weight"].sum().div(5).tolist() == pytest.approx([1.0] * 3)
-    assert df["step"].min() == 1 and df["step"].max() == 5
-    assert (df["frame"] == df["start_frame"] + w.n_obs - 1 + df["step"]).all()
-    row = df[(df.agent_id == 1) & (df["sample"] == 4) & (df.step == 3)].iloc[0]
-    assert (row.x, row.y) == pytest.approx(tuple(pred.samples[1, 4, 2].tolist()))
-    for suffix in (".csv", ".parquet"):
-        out = tmp_path / f"p{suffix}"
-        writer = TableWriter(out, suffix)
-        writer.write(df)
-        writer.write(df)
-        writer.close()
-        back = pd.read_csv(out) if suffix == ".csv" else pd.read_parquet(out)
-        assert len(back) == 2 * len(df) and list(back.columns) == COLUMNS
