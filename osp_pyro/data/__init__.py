@@ -20,9 +20,14 @@ FORMATS = ("tt", "dut", "vci", "ind", "table")
 
 
 def data_root() -> Path:
-    """``$OSP_DATA_DIR``, default ``../shared/data`` relative to the project root."""
-    default = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-    return Path(os.environ.get("OSP_DATA_DIR", default)).resolve()
+    """``$OSP_DATA_DIR``, else ``../shared/data`` beside a source checkout; a DataError naming ``OSP_DATA_DIR``
+    when neither exists (an installed package has no checkout to look beside)."""
+    if os.environ.get("OSP_DATA_DIR"):
+        return Path(os.environ["OSP_DATA_DIR"]).resolve()
+    default = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data").resolve()
+    if not default.is_dir():
+        raise DataError(f"no data root: set OSP_DATA_DIR to the shared data folder (not found at {default})")
+    return default
 
 
 def dut_10hz_path() -> Path:
