@@ -12,26 +12,21 @@ from pathlib import Path
 
 # -- argument types: a bad value is an argparse error (exit 2, one line naming the argument) -----------------
 
-def positive_int(text: str) -> int:
-    """An integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (expected an integer >= 1)") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is not allowed (expected an integer >= 1)")
-    return value
+def integer_in(lo: int, hi: int | None, allowed: str):
+    """An argparse type: a whole number in [lo, hi) (``hi`` None: unbounded), ``allowed`` saying which."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer (expected {allowed})") from None
+        if value < lo or (hi is not None and value >= hi):
+            raise argparse.ArgumentTypeError(f"{value} is not allowed (expected {allowed})")
+        return value
+    return parse
 
 
-def seed(text: str) -> int:
-    """A seed torch accepts: 0 <= seed < 2**63."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (expected 0 <= seed < 2**63)") from None
-    if not 0 <= value < 2 ** 63:
-        raise argparse.ArgumentTypeError(f"{value} is out of range (expected 0 <= seed < 2**63)")
-    return value
+positive_int = integer_in(1, None, "an integer >= 1")
+seed = integer_in(0, 2 ** 63, "0 <= seed < 2**63")             # what torch's generators accept
 
 
 def positive_float(text: str) -> float:
