@@ -28,7 +28,6 @@ pools the per-window metrics of all folds back into the original window order an
 """
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 
 import numpy as np

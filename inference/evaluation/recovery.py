@@ -34,7 +34,6 @@ from osp_pyro.simulate import SIMULATION_PARAMS, SimulatedScene, simulate_scene
 
 from inference.tracks import make_tracks
 from inference.fit.routes import FIT_METHODS, fit_route
-from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 METRICS = ("sigma_v", "sigma_v_rel_err", "u_rms", "u_rms_inner", "u_max_err", "p_continue_rms")

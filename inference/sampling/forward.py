@@ -204,7 +204,7 @@ class Forward:
         if len(anyc) == 0:
             return
         rel, lat = rel.reshape(-1, *rel.shape[2:]), lat.reshape(-1, lat.shape[-1])
-        xf, vf = x.reshape(-1, 2), v.reshape(-1, 2)
+        vf = v.reshape(-1, 2)
         uf = bank.take(bank.uniform, j, idx, K).reshape(-1)
         for g, rr, sl in slots(cand[anyc]):
             r = anyc[rr]                                                     # flat rows (a K)

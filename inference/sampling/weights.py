@@ -274,7 +274,7 @@ def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
 
 def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
     """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
-    K, n_obs = rows.shape[1], obs.shape[1]
+    K = rows.shape[1]
     scales = torch.tensor(ctx.params.velocity_scales, dtype=torch.float64)
     logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
     w = ObservedWeights(logr, ess(logr), centre, d29, 0, stats, scales[cls])
