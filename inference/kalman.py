@@ -69,6 +69,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -699,12 +700,15 @@ def backward_deviations(gains: BackwardGains, z: Tensor) -> Tensor:
     linear in z and free of the data: a draw is the smoothed mean (``rts_smoother``) plus e. The gains'
     leading dimensions broadcast against z's (``gain`` [..., T-1], ``cond_sd`` [..., T]).
     """
-    J, c = gains.gain[..., None], gains.cond_sd[..., None]
-    e = torch.empty(torch.broadcast_shapes(c.shape, z.shape), dtype=z.dtype)
-    e[..., -1, :] = c[..., -1, :] * z[..., -1, :]
-    for t in range(z.shape[-2] - 2, -1, -1):
-        e[..., t, :] = J[..., t, :] * e[..., t + 1, :] + c[..., t, :] * z[..., t, :]
-    return e
+    # Time-major, so each step of the recursion reads and writes contiguous memory; numpy's broadcast_shapes,
+    # since torch's imports sympy on first use (0.6 s of every process's start).
+    lead = lambda a: a[(None,) * (z.dim() - a.dim() - 1) + (..., None)].movedim(-2, 0)     # [T-1 | T, ..., 1]
+    J, c, zt = lead(gains.gain), lead(gains.cond_sd), z.movedim(-2, 0)                      # zt [T, ..., 2]
+    e = torch.empty(np.broadcast_shapes(c.shape, zt.shape), dtype=z.dtype)
+    torch.mul(c[-1], zt[-1], out=e[-1])
+    for t in range(zt.shape[0] - 2, -1, -1):
+        torch.add(J[t] * e[t + 1], c[t] * zt[t], out=e[t])
+    return e.movedim(0, -2).contiguous()
 
 
 # --------------------------------------------------------------------------------------

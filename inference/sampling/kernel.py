@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.nn.functional import grid_sample, logsigmoid
@@ -90,7 +91,7 @@ class Kernel:
 def fast_interaction(k: Kernel, cand: Tensor, px, py, vx, vy, yvx, yvy, lat) -> Interaction:
     """``interaction()`` restricted to the candidates ``cand``: log p(r = i) = log softmax_{i in R_t} (-beta . z^i),
     log P(q = 1 | i) = log sigmoid(beta . z^i), f_u(|x_perp^i|)."""
-    shape = torch.broadcast_shapes(px.shape, vx.shape, yvx.shape, cand.shape)
+    shape = np.broadcast_shapes(px.shape, vx.shape, yvx.shape, cand.shape)     # torch's imports sympy (0.6 s)
     z = k.risk.logit(px, py, px * px + py * py, (vx - yvx).expand(shape).clone(), (vy - yvy).expand(shape).clone())
     cand = cand.expand(shape)
     neg_inf = torch.tensor(float("-inf"), dtype=z.dtype)
