@@ -25,6 +25,15 @@ def hat_basis(s: Tensor, lo: float, hi: float, n: int) -> Tensor:
     return (1.0 - (pos.unsqueeze(-1) - nodes).abs()).clamp_min(0.0)
 
 
+def cell(s: Tensor, lo: float, hi: float, n: int) -> tuple[Tensor, Tensor]:
+    """The grid cell of ``s`` on ``hat_basis``'s nodes: (lower node i [...] long, fraction f [...] in [0, 1]), so
+    the interpolant of node values a is a_i (1 - f) + a_{i+1} f, the same as ``hat_basis(s) @ a`` without the
+    dense basis (the models evaluate it on every sample, step and vehicle)."""
+    pos = ((s - lo) / ((hi - lo) / (n - 1))).clamp(0.0, n - 1)
+    i = pos.detach().nan_to_num(0.0).floor_().clamp_(max=n - 2)    # a NaN input stays NaN (in f), never an index
+    return i.long(), pos - i
+
+
 def influence_basis(x_perp: Tensor, u_max: float = 6.0, n_u: int = 7) -> Tensor:
     """Design matrix of ``f_u`` at lateral distances ``x_perp`` (any sign: f_u is symmetric): [..., n_u]."""
     return hat_basis(x_perp.abs(), 0.0, u_max, n_u)
@@ -32,7 +41,8 @@ def influence_basis(x_perp: Tensor, u_max: float = 6.0, n_u: int = 7) -> Tensor:
 
 def influence(x_perp: Tensor, u: Tensor, u_max: float = 6.0) -> Tensor:
     """``f_u(x_perp)``: the fraction of desired velocity kept while yielding. [...]"""
-    return influence_basis(x_perp, u_max, u.shape[-1]) @ u
+    i, f = cell(x_perp.abs(), 0.0, u_max, u.shape[-1])
+    return torch.lerp(u[i], u[i + 1], f)                  # = influence_basis(x_perp) @ u
 
 
 def risk_basis(log_tau: Tensor, log_d: Tensor, b0: float = 0.0, b1: float = 1.6, n_b: int = 5) -> Tensor:
@@ -46,4 +56,9 @@ def risk_basis(log_tau: Tensor, log_d: Tensor, b0: float = 0.0, b1: float = 1.6,
 def continue_logit(log_tau: Tensor, log_d: Tensor, beta: Tensor, b0: float = 0.0, b1: float = 1.6) -> Tensor:
     """``beta . z``: logit of P(q = 1, continue); the paper's risk is its negative. [...]"""
     n_b = round((beta.shape[-1] - 1) ** 0.5)
-    return risk_basis(log_tau, log_d, b0, b1, n_b) @ beta
+    grid = beta[1:].reshape(n_b, n_b)                     # rows log10 d, columns log10 tau
+    i, fd = cell(log_d, b0, b1, n_b)
+    j, ft = cell(log_tau, b0, b1, n_b)
+    low = torch.lerp(grid[i, j], grid[i, j + 1], ft)
+    high = torch.lerp(grid[i + 1, j], grid[i + 1, j + 1], ft)
+    return torch.lerp(low, high, fd) + beta[0]            # = risk_basis(log_tau, log_d) @ beta

@@ -40,11 +40,11 @@ all ``-inf`` row or ``0 * inf`` would give NaN).
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
-from torch.distributions import Normal
 from torch.nn.functional import logsigmoid
 
 from .functions import continue_logit, influence
@@ -145,8 +145,12 @@ def step_log_joint(x_prev: Tensor, x: Tensor, v: Tensor, y: Tensor, y_v: Tensor,
     cont = continue_logits(inter)                                              # [..., V+1]
     log_q = torch.stack([logsigmoid(-cont), logsigmoid(cont)], -1)             # [..., V+1, 2]
     g = torch.stack([velocity_factors(inter), torch.ones_like(cont)], -1)      # [..., V+1, 2]
-    mean = step_mean(x_prev[..., None, None, :], g, v[..., None, None, :], params.dt)   # [..., V+1, 2, 2]
-    log_obs = Normal(mean, params.sigma_x).log_prob(x[..., None, None, :]).sum(-1)      # [..., V+1, 2]
+    # log N(x; step_mean(x_prev, g, v), sigma_x^2 I) in closed form, as a quadratic in the factor g:
+    # |d - g v dt|^2 = |d|^2 - 2 g dt d.v + g^2 dt^2 |v|^2 with d = x - x_prev (no [..., V+1, 2, xy] tensor).
+    d, dt, sx = x - x_prev, params.dt, params.sigma_x
+    dd, dv, vv = ((a * b).sum(-1)[..., None, None] for a, b in ((d, d), (d, v), (v, v)))    # [..., 1, 1]
+    sq = dd - (2.0 * dt) * g * dv + (dt * dt) * g * g * vv                                    # [..., V+1, 2]
+    log_obs = sq * (-0.5 / sx ** 2) - 2.0 * math.log(sx * math.sqrt(2.0 * math.pi))
     return attention_logits(inter).unsqueeze(-1) + log_q + log_obs
 
 

@@ -185,6 +185,26 @@ def test_f_beta_clipping_and_basis():
     assert torch.equal(hat_basis(T([-1.0, 0.0]), 0.0, 1.6, 5), hat_basis(T([0.0, 0.0]), 0.0, 1.6, 5))
 
 
+def test_functions_equal_their_design_matrices_with_gradients():
+    """f_u and f_beta are evaluated from their grid cell (``functions.cell``); the design matrices the block
+    descent solves with must give the same values and the same parameter gradients, clipped regions and nodes
+    included, and a NaN input stays NaN (never an index)."""
+    g = torch.Generator().manual_seed(3)
+    s = torch.cat([torch.rand(400, generator=g, dtype=F64) * 16 - 8, T([0.0, 6.0, -6.0, 1.0, 9.0])])
+    lt = torch.cat([torch.rand(400, generator=g, dtype=F64) * 2.4 - 0.4, T([0.0, 1.6, 0.4, 2.0, -1.0])])
+    ld = torch.cat([torch.rand(400, generator=g, dtype=F64) * 2.4 - 0.4, T([1.6, 0.0, 0.8, -1.0, 2.0])])
+    u = torch.rand(7, generator=g, dtype=F64).requires_grad_()
+    beta = torch.randn(26, generator=g, dtype=F64).requires_grad_()
+    for fast, dense, param in ((influence(s, u), influence_basis(s) @ u, u),
+                               (continue_logit(lt, ld, beta), risk_basis(lt, ld) @ beta, beta)):
+        assert torch.allclose(fast, dense, atol=1e-12, rtol=0)
+        w = torch.rand(len(fast), generator=g, dtype=F64)
+        (g_fast,), (g_dense,) = (torch.autograd.grad((f * w).sum(), param) for f in (fast, dense))
+        assert torch.allclose(g_fast, g_dense, atol=1e-12, rtol=0)
+    nan = T([float("nan")])
+    assert influence(nan, U).isnan().all() and continue_logit(nan, T([0.5]), B26).isnan().all()
+
+
 # ------------------------------------------------------------------------------------------ interaction
 def scene(n: int = 64, seed: int = 0):
     """Random pedestrians around three vehicles, one of them masked out; many candidates, some empty rows."""
