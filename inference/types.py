@@ -58,9 +58,20 @@ def name_windows(windows: Windows, bad: Tensor) -> str:
     return f"{len(idx)} pedestrian-window(s) ({named}{'; ...' if len(idx) > 5 else ''})"
 
 
+def finite_rows(a: Tensor) -> Tensor:
+    """[B] bool: every element of ``a[b]`` is finite. A sum is finite iff all its terms are (or it overflowed), so
+    the element-wise test runs only on rows whose sum is not (a sum reads the samples ~20x faster here)."""
+    flat = a.flatten(1)
+    ok = torch.isfinite(flat.sum(-1))
+    if not ok.all():
+        bad = (~ok).nonzero().squeeze(-1)
+        ok[bad] = torch.isfinite(flat[bad]).all(-1)
+    return ok
+
+
 def check_prediction(windows: Windows, pred: Prediction) -> Prediction:
     """``pred`` if its samples, weights and ESS are finite; otherwise a ValueError naming the windows."""
-    ok = torch.isfinite(pred.samples).flatten(1).all(-1) & torch.isfinite(pred.weights).all(-1)
+    ok = finite_rows(pred.samples) & finite_rows(pred.weights)
     if pred.ess is not None:
         ok &= torch.isfinite(pred.ess)
     if not ok.all():
