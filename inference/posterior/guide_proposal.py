@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
-from functools import lru_cache
 
 import pyro
 import pyro.distributions as dist
@@ -191,11 +190,6 @@ class _InverseCDF(Messenger):
         msg["done"] = True
 
 
-@lru_cache(maxsize=4)
-def _noise_bank(seed: int, steps: int) -> NoiseBank:
-    return NoiseBank.create(seed, steps, 2)
-
-
 def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """Importance sampling with a per-window SVI-fitted Gaussian guide over v as the proposal (module doc).
 
@@ -221,7 +215,7 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     # proposal normals (steps 0..T-1), forward innovations (T..T+n_pred-2) and forward (r, q) uniforms
     # (T-1..T+n_pred-1); the next steps * particles rows: the guide fit's particles (disjoint from the proposal's
     # rows within a window, so the proposal's draws are independent of how its mean was fitted).
-    bank = _noise_bank(int(config.seed), T + n_pred)
+    bank = NoiseBank.create(int(config.seed), T + n_pred, 2)
     M = bank.normal.shape[0]
     if K + max(steps, 0) * particles > M:
         raise ValueError(f"osp-guide: n_samples + guide_steps * guide_particles must be at most {M}")

@@ -12,7 +12,7 @@ import torch
 
 from osp_pyro.params import OSPParams
 from inference.sampling.kernel import INTERACTIONS, Kernel
-from inference.sampling.proposal import Bank, Proposal, make_proposal, noise_bank
+from inference.sampling.proposal import Bank, Proposal, bank_proposal, noise_bank
 from inference.options import CompatOptions, SamplerOptions
 from inference.types import PredictConfig
 
@@ -38,8 +38,9 @@ class Context:
     n_samples: int
     obs_sd: float                    # sd of the proposal's velocity observations
     first: int = 0                   # frame of the first velocity observation (``proposal.make_proposal``)
+    seed: int = 0                    # of the bank (``proposal.bank_proposal``)
     max_elems: int = 1 << 16         # elements per evaluation block (keeps temporaries in cache)
-    proposals: dict = field(default_factory=dict)   # gain -> Proposal, built when first needed
+    proposals: dict = field(default_factory=dict)   # per-run tables built when first needed (scale classes)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -64,20 +65,16 @@ class Context:
         """The gain-h proposal of scale class c: the q = 1 Kalman pieces with random-walk sd s_c sigma_v."""
         if self.params.n_scales == 1:
             return self.proposal(gain)
-        key = (gain, c)
-        if key not in self.proposals:
-            self.proposals[key] = make_proposal(self.bank.bank, self.bank.proposal.dev.shape[1],
-                                                float(self.params.sigma_v * self.scales[c]), self.obs_sd, gain,
-                                                self.dtype, self.first)
-        return self.proposals[key]
+        return self._proposal(gain, float(self.params.sigma_v * self.scales[c]))
 
     def proposal(self, gain: float) -> Proposal:
         if gain == 1.0:
             return self.bank.proposal
-        if gain not in self.proposals:
-            self.proposals[gain] = make_proposal(self.bank.bank, self.bank.proposal.dev.shape[1],
-                                                 float(self.params.sigma_v), self.obs_sd, gain, self.dtype, self.first)
-        return self.proposals[gain]
+        return self._proposal(gain, float(self.params.sigma_v))
+
+    def _proposal(self, gain: float, sigma_v: float) -> Proposal:
+        return bank_proposal(self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1], sigma_v,
+                             self.obs_sd, gain, self.dtype, self.first)
 
 
 def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: int, compat: bool = False,
@@ -92,4 +89,4 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
                       DTYPES[opts.dtype], first)
     l = opts.l if opts.l is not None else (COMPAT_L if compat else params.l)
     return Context(params, opts, random_walk, Kernel.of(params, float(l), DTYPES[opts.dtype]),
-                   INTERACTIONS[opts.kernel], bank, config.n_samples, float(obs_sd), first)
+                   INTERACTIONS[opts.kernel], bank, config.n_samples, float(obs_sd), first, int(config.seed))

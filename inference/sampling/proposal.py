@@ -104,6 +104,14 @@ def make_proposal(bank: NoiseBank, n_obs: int, sigma_v: float, obs_sd: float, ga
                     dev.norm(dim=-1).amax(0), doubled(dev[:, :-1].square().sum((1, 2))[:, None], dtype))
 
 
+@lru_cache(maxsize=16)
+def bank_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd: float, gain: float,
+                  dtype: torch.dtype, first: int = 0) -> Proposal:
+    """``make_proposal`` on the bank of ``seed`` with ``steps`` steps, once per process and arguments (read-only):
+    every prediction call of a run reuses the gain-h proposals instead of rebuilding them per batch."""
+    return make_proposal(NoiseBank.create(seed, steps, 2), n_obs, sigma_v, obs_sd, gain, dtype, first)
+
+
 @lru_cache(maxsize=8)
 def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
                first: int = 0) -> Bank:
@@ -115,7 +123,7 @@ def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float
     u = bank.uniform[:, n_obs:, 0]
     dbl = lambda a: doubled(a, dtype)
     path = (dt * sigma_v * ccz[:, 1:]).reshape(ccz.shape[0], -1)
-    return Bank(bank, make_proposal(bank, n_obs, sigma_v, obs_sd, 1.0, dtype, first),
+    return Bank(bank, bank_proposal(seed, n_obs + n_pred, n_obs, sigma_v, obs_sd, 1.0, dtype, first),
                 dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
                 torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
                 cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])

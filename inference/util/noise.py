@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import pandas as pd
@@ -40,7 +41,9 @@ class NoiseBank:
     uniform: Tensor
 
     @classmethod
+    @lru_cache(maxsize=8)
     def create(cls, seed: int, steps: int, dims: int, rows: int = BANK_ROWS, dtype=torch.float64) -> "NoiseBank":
+        """The bank of ``seed`` (once per process and arguments: a pure function of them, read-only)."""
         g = torch.Generator().manual_seed(int(seed))
         return cls(torch.randn(rows, steps, dims, generator=g, dtype=dtype),
                    torch.rand(rows, steps, dims, generator=g, dtype=dtype))
