@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="predict live from the 30 frames ending at this 10 Hz frame (last: each clip's last frame)")
     p.add_argument("--vehicle-future", default=None, metavar="FILE",
                    help="with --at: the vehicles' positions over the next 50 frames (table format; the AV scenario)")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="forked processes predicting whole batches (osp methods; default: one per core)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", default=None,
                    help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default outputs/predictions.zarr")
@@ -162,6 +164,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         from osp_pyro.data import DataError           # inside the try: Ctrl-C while torch loads is handled too
+        from inference.util.resources import reuse_freed_memory
+        reuse_freed_memory()
         try:
             args.func(args)
         except (DataError, ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
