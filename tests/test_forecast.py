@@ -47,6 +47,38 @@ def test_dataset_is_the_prediction(scene):
     assert ((p_yield >= 0) & (p_yield <= 1 + 1e-12)).all() and (p_att.sum(-1) <= 1 + 1e-9).all()
 
 
+def test_forked_workers_give_the_same_forecast(scene):
+    """``workers`` > 1 predicts whole batches in forked processes: the same samples and weights, bit for bit, as
+    one process with other batches (keyed noise); the decision posteriors to rounding (their batched sums add in
+    another order)."""
+    s, w = scene
+    one = forecast(w, s.params, "osp", PredictConfig(n_samples=20), chunk_size=30)
+    two = forecast(w, s.params, "osp", PredictConfig(n_samples=20, options={"workers": 2}), chunk_size=7)
+    decisions = ["p_attention", "p_yield", "decision_ess"]
+    assert one.drop_vars(decisions).identical(two.drop_vars(decisions))
+    for name in decisions:
+        np.testing.assert_allclose(one[name].values, two[name].values, rtol=0, atol=1e-12)
+
+
+def test_forked_map_keeps_order_and_raises_worker_errors():
+    from inference.util.forked import forked_map
+    assert list(forked_map(lambda i: i * i, range(9), 3)) == [i * i for i in range(9)]
+
+    def fails_at_5(i):
+        if i == 5:
+            raise ValueError("item 5 is bad")
+        return i
+    with pytest.raises(ValueError, match="item 5 is bad"):
+        list(forked_map(fails_at_5, range(9), 2))
+
+    def dies_at_2(i):
+        if i == 2:
+            os._exit(3)
+        return i
+    with pytest.raises(RuntimeError, match="died"):
+        list(forked_map(dies_at_2, range(6), 2))
+
+
 def test_zarr_and_long_table_from_the_same_batches(scene, tmp_path):
     import xarray as xr
     s, w = scene

@@ -50,6 +50,8 @@ def cmd_predict(args) -> None:
         check_output(out)
     method = args.method
     options = method_options(args, [method])
+    if not getattr(args, "scheduler", None):
+        options = with_workers(method, options, getattr(args, "workers", None), args.paper_compat)
     params = get_params(args.params) if args.params else None
     if args.vehicle_future and not args.at:
         raise ValueError("--vehicle-future needs --at (live prediction): recorded windows carry their vehicles' future")
@@ -92,6 +94,22 @@ def cmd_predict(args) -> None:
     counts = write_forecast(windows, params, method, config, out, chunk_size=CHUNK, progress=bar.update)
     bar.close()
     report(counts["windows"], counts["collapsed"], counts["samples"], source, windows, out)
+
+
+def with_workers(method: str, options: dict, workers: int | None, paper_compat: bool) -> dict:
+    """``options`` with the forked workers of ``--workers`` (default one per core) for a method that reads the
+    ``workers`` option (the samplers), unless ``--options`` sets it."""
+    import os
+    from dataclasses import fields
+    from inference.evaluation.methods import resolve
+    if "workers" not in {f.name for f in fields(resolve(method, paper_compat).options)}:
+        if workers not in (None, 1):
+            raise ValueError(f"--workers {workers}: method {method!r} runs in one process")
+        return options
+    if "workers" in options:
+        return options
+    from inference.options import MAX_WORKERS
+    return {**options, "workers": workers or min(os.cpu_count() or 1, MAX_WORKERS)}
 
 
 def report(n: int, collapsed: int, K: int, source: str, windows, out: Path) -> None:

@@ -22,6 +22,7 @@ frame). Positions are float32 where every coordinate of the data is within ``FLO
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,7 @@ from osp_pyro.params import OSPParams, get_params
 from inference.evaluation.methods import check_options, get_predictor
 from inference.posterior.discrete import DecisionMarginals, window_decisions
 from inference.types import Prediction, PredictConfig, check_prediction
+from inference.util.forked import forked_map
 
 FLOAT32_SAFE_M = 1.0e4
 DECISION_SAMPLES = 16        # importance samples of v behind p_attention / p_yield (their ESS: decision_ess)
@@ -84,16 +86,25 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
     decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods."""
-    check_options([method], config.options, config.paper_compat)
+    options = check_options([method], config.options, config.paper_compat)[method]
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
     dtype = dtype or position_dtype(windows)
-    for batch in windows.chunks(chunk_size):
+    # ``workers`` > 1 (the samplers' option): whole batches in forked workers -- sampling, decision posteriors
+    # and arrays alike -- each running the sampler in-process; keyed noise makes the batches independent.
+    workers = getattr(options, "workers", 1)
+    if workers > 1:
+        cfg = replace(cfg, options={**cfg.options, "workers": 1})
+
+    def batch_dataset(start: int):
+        batch = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
         pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
         decisions = window_decisions(batch, params, decision_samples, config.seed) \
             if needs_params and decision_samples else None
-        yield to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
+        return to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
+
+    yield from forked_map(batch_dataset, range(0, len(windows), chunk_size), workers)
 
 
 def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),

@@ -21,6 +21,7 @@ from inference.sampling.forward import OUT_DTYPE, forward
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import observed_weights
 from inference.types import Prediction, PredictConfig, check_prediction, name_windows
+from inference.util.forked import forked_map
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
 
@@ -102,36 +103,11 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
         return info
 
     info: dict = {}
-    for part in ([work(0)] if workers <= 1 else forked(work, workers)):
+    for part in forked_map(work, range(max(workers, 1)), workers):
         add_info(info, part)
     if not keep:
         return None, info
     return Prediction(samples, weights, ess, single if single_sample else None, info), info
-
-
-def forked(work, workers: int) -> list:
-    """[work(rank) for rank < workers], each in a forked process with one torch thread."""
-    import multiprocessing as mp
-    mpc = mp.get_context("fork")
-    queue = mpc.SimpleQueue()
-
-    def child(rank):
-        torch.set_num_threads(1)
-        try:
-            queue.put((rank, work(rank), None))
-        except BaseException as err:              # report, never hang the parent
-            queue.put((rank, None, repr(err)))
-
-    procs = [mpc.Process(target=child, args=(r,), daemon=True) for r in range(workers)]
-    for pr in procs:
-        pr.start()
-    results = [queue.get() for _ in procs]
-    for pr in procs:
-        pr.join()
-    errors = [e for _, _, e in results if e is not None]
-    if errors:
-        raise RuntimeError(f"prediction worker failed: {errors[0]}")
-    return [r for _, r, _ in sorted(results, key=lambda x: x[0])]
 
 
 def check_observed(windows: Windows, params: OSPParams | None) -> None:
