@@ -88,6 +88,7 @@ def predict_state(quick: bool = False) -> tuple:
     and the chunk size. The forked workers inherit it; each Dask worker builds its own (``--scheduler``)."""
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
+    from inference.options import SamplerOptions
     from inference.sampling import GAINS, make_context
     from inference.types import PredictConfig
     windows = make_windows(load(dut_10hz_path(), "tt"))
@@ -95,7 +96,7 @@ def predict_state(quick: bool = False) -> tuple:
         windows = windows.select(torch.arange(0, len(windows), 20))
     params = get_params("anderson2020-ind")
     dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
-    forward = os.environ.get("OSP_BENCH_FORWARD", "posterior-mean")
+    forward = os.environ.get("OSP_BENCH_FORWARD", SamplerOptions.forward)     # the osp default unless told
     config = PredictConfig(n_samples=100, options={"dtype": dtype, "forward": forward})
     ctx = make_context(params, config, windows.n_obs, windows.n_pred)
     for gain in GAINS:
@@ -121,7 +122,7 @@ def bench_predict(args) -> dict:
     reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
-    (``posterior-mean``, the default, or ``sample``). The clock includes forking the workers.
+    (``sample``, osp's default, or ``posterior-mean``). The clock includes forking the workers.
 
     ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
     ``forked_seconds`` the forked run's, measured first in the same command.
