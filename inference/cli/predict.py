@@ -77,7 +77,9 @@ def cmd_predict(args) -> None:
     else:
         from osp_pyro.data import make_windows
         from osp_pyro.simulate import embedded_scene
-        scene = embedded_scene()
+        from inference.util.threads import torch_threads
+        with torch_threads(1):                 # a simulation of small tensors: one thread (util.threads)
+            scene = embedded_scene()
         windows = make_windows(scene.table)
         params = params or scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"

@@ -34,6 +34,7 @@ from inference.evaluation.methods import check_options, get_predictor
 from inference.posterior.discrete import DecisionMarginals, window_decisions
 from inference.types import Prediction, PredictConfig, check_prediction
 from inference.util.forked import forked_map
+from inference.util.threads import torch_threads
 
 FLOAT32_SAFE_M = 1.0e4
 DECISION_SAMPLES = 16        # importance samples of v behind p_attention / p_yield (their ESS: decision_ess)
@@ -93,15 +94,18 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     dtype = dtype or position_dtype(windows)
     # ``workers`` > 1 (the samplers' option): whole batches in forked workers -- sampling, decision posteriors
     # and arrays alike -- each running the sampler in-process; keyed noise makes the batches independent.
-    workers = getattr(options, "workers", 1)
+    # The decision posteriors run with the sampler's ``threads`` too (default 1: on a shared CPU their small
+    # tensors are several times slower on two threads).
+    workers, threads = getattr(options, "workers", 1), getattr(options, "threads", None)
     if workers > 1:
         cfg = replace(cfg, options={**cfg.options, "workers": 1})
 
     def batch_dataset(start: int):
         batch = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
-        pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
-        decisions = window_decisions(batch, params, decision_samples, config.seed) \
-            if needs_params and decision_samples else None
+        with torch_threads(threads):
+            pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
+            decisions = window_decisions(batch, params, decision_samples, config.seed) \
+                if needs_params and decision_samples else None
         return to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
 
     yield from forked_map(batch_dataset, range(0, len(windows), chunk_size), workers)

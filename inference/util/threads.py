@@ -3,7 +3,7 @@
 The samplers and fits here run many operations on small tensors (tens of thousands of elements), where
 intra-op threads only add synchronisation: on the shared 2-core machine one thread is measured 2-4x faster
 than two for the importance sampler (``osp-pyro bench predict --workers 1 --threads 2``), and far worse
-under load. Parallelism comes from forked workers over chunks instead (``inference.importance``).
+under load. Parallelism comes from forked workers over chunks instead (``inference.util.forked``).
 """
 from __future__ import annotations
 
