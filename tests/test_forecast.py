@@ -83,13 +83,17 @@ def test_zarr_and_long_table_from_the_same_batches(scene, tmp_path):
     import xarray as xr
     s, w = scene
     batches = list(forecast_batches(w, s.params, "osp", PredictConfig(n_samples=10), chunk_size=11))
-    store, table = ZarrWriter(tmp_path / "f.zarr"), writer_for(tmp_path / "f.parquet", tmp_path / "f.parquet")
+    # appended two batches at a time (22 windows), one zarr chunk per batch
+    store = ZarrWriter(tmp_path / "f.zarr", group_windows=22)
+    table = writer_for(tmp_path / "f.parquet", tmp_path / "f.parquet")
     for ds in batches:
         store.write(ds)
         table.write(ds)
+    store.close()
     table.close()
     whole = xr.concat(batches, dim="window")
     back = xr.open_zarr(tmp_path / "f.zarr").load()
+    assert xr.open_zarr(tmp_path / "f.zarr")["samples"].encoding["chunks"] == (11, 10, 50, 2)
     for name in ("samples", "weight", "log_weight", "ess", "p_yield"):
         np.testing.assert_array_equal(back[name].values, whole[name].values)
     import pandas as pd

@@ -180,20 +180,38 @@ class TableWriter:
 
 class ZarrWriter:
     """Append batches of windows to one zarr store along ``window`` (memory does not grow with the number of
-    windows); the store is complete only once ``close`` has run (the caller renames it into place)."""
+    windows); the store is complete only once ``close`` has run (the caller renames it into place).
 
-    def __init__(self, path: Path):
-        self.path, self.n = Path(path), 0
+    One zarr chunk per batch and variable (whole along every other dimension: the default chunking would cut
+    a batch's samples into hundreds of small files), and batches appended ``group_windows`` at a time (each
+    append re-reads and rewrites the store's metadata)."""
+
+    def __init__(self, path: Path, group_windows: int = 4096):
+        self.path, self.n, self.group_windows = Path(path), 0, group_windows
+        self.pending: list = []
 
     def write(self, ds) -> None:
+        self.pending.append(ds)
+        if sum(d.sizes["window"] for d in self.pending) >= self.group_windows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        import xarray as xr
+        ds = self.pending[0] if len(self.pending) == 1 else xr.concat(self.pending, dim="window")
         if self.n == 0:
-            ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=True)
+            batch = self.pending[0].sizes["window"]
+            encoding = {v: {"chunks": tuple(batch if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
+                        for v in ds.data_vars}
+            ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=True, encoding=encoding)
         else:
             ds.to_zarr(self.path, append_dim="window", zarr_format=2, consolidated=True)
         self.n += ds.sizes["window"]
+        self.pending = []
 
     def close(self) -> None:
-        pass
+        self.flush()
 
 
 WRITERS = {".zarr": ZarrWriter, ".parquet": TableWriter, ".csv": TableWriter}
