@@ -73,9 +73,10 @@ def int_list(text: str) -> list[int]:
 
 # -- data ------------------------------------------------------------------------------------------------------
 
-def add_data_args(p: argparse.ArgumentParser, required: bool = False) -> None:
+def add_data_args(p: argparse.ArgumentParser, required: bool = False,
+                  default: str = "the 10 Hz DUT copy under $OSP_DATA_DIR") -> None:
     p.add_argument("--data", default=None, required=required,
-                   help="dataset file or folder (default: the 10 Hz DUT copy under $OSP_DATA_DIR)")
+                   help=f"dataset file or folder (default: {default})")
     # no choices= here: the one list is osp_pyro.data.FORMATS, checked by load() before any work (importing it
     # would load torch for --help)
     p.add_argument("--format", default=None,

@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=run("inference.cli.evaluate:cmd_evaluate"))
 
     p = sub.add_parser("predict", help="weighted future samples for every pedestrian-window")
-    add_data_args(p)
+    add_data_args(p, default="the embedded simulated scene, osp_pyro.simulate.embedded_scene()")
     p.add_argument("--params", default=None, help="preset or JSON (default: the embedded scene's own parameters "
                                                   "without --data, the anderson2020-ind preset with it)")
     p.add_argument("--method", default="osp")
@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plot", help="figures to PNG files")
     p.add_argument("what", nargs="?", default="all")
-    add_data_args(p)
+    add_data_args(p, default="the embedded simulated scene, osp_pyro.simulate.embedded_scene()")
     p.add_argument("--params", default=None)
     p.add_argument("--out", default="outputs/figures")
     p.set_defaults(func=run("inference.cli.plot:cmd_plot"))
