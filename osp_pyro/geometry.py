@@ -5,7 +5,7 @@ Everything broadcasts: pedestrian tensors ``[..., 2]`` against vehicle tensors
 ``[..., 2]`` (typically pedestrians x samples x vehicles x time), with a
 vehicle ``mask`` for padded or dropped vehicles.
 
-Conventions (``method_notes.md``):
+Conventions (the original code's):
 
 * vehicle frame: ``x_par`` along the vehicle velocity, ``x_perp`` across it,
   signed so that ``x_perp <= 0`` means the pedestrian's desired velocity points

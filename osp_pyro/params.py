@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 # Parameter values hard-coded in the original authors' public OSP implementation (MIT licence, 2020),
-# as listed in ../shared/reference/osp_reference_params.json. "ind" was trained on inD and produced the
+# copied from its source. "ind" was trained on inD and produced the
 # paper's DUT results; "dut" was trained on DUT.
 _REFERENCE = {
     "ind": {"sigma_v": 0.0027, "u": [-0.39, 1.0, 0.0, 0.34, 0.46, 0.7, 0.06], "beta_bias": 5.62,
@@ -32,8 +32,7 @@ _REFERENCE = {
                           [24.54, 5.11, 2.13, 1.83, 0.21], [0.0, 0.06, 0.74, 0.53, 0.04],
                           [0.0, 0.0, 0.0, 0.0, 1.54]]},
 }
-_SOURCE = ("original OSP implementation (Anderson et al., MIT licence, 2020), hard-coded values; "
-           "see ../shared/reference/osp_reference_params.json")
+_SOURCE = "original OSP implementation (Anderson et al., MIT licence, 2020), hard-coded values"
 _CONVENTIONS = {"dt": 0.1, "sigma_x": 0.05}      # the reference file's "conventions" (dt_s, sigma_x_m)
 
 # Unit, allowed range and meaning of every scalar field: (unit, lowest value, lowest allowed?, meaning).

@@ -31,9 +31,9 @@ def tt_dut(data_root) -> Path:
 
 @pytest.fixture(scope="session")
 def paper_tables() -> dict:
-    """../shared/reference/paper_tables.json (the paper's Tables I and II)."""
+    """tests/data/paper_tables.json: the paper's Tables I and II (arXiv:2006.00962), as published."""
     import json
-    path = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "paper_tables.json"
+    path = Path(__file__).resolve().parent / "data" / "paper_tables.json"
     assert path.exists(), f"{path} is missing: the tests compare against the paper's tables"
     return json.loads(path.read_text())
 

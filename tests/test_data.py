@@ -1,8 +1,8 @@
 """The data layer (``osp_pyro.data``): loaders, resampling, windows, errors.
 
 Expected values are computed here independently of the package (plain loops and
-``np.interp`` on the source files) or taken from ``../shared/data/README.md`` and
-``method_notes.md``. Tests on the shared data fail (never skip) when it is missing
+``np.interp`` on the source files) or taken from the data root's ``README.md`` (the dataset's own
+description). Tests on the shared data fail (never skip) when it is missing
 (``data_root`` fixture in ``conftest.py``).
 """
 from __future__ import annotations

@@ -5,7 +5,7 @@ from inference.evaluation.evaluate import evaluate
 from inference.types import PredictConfig
 from osp_pyro.data import load, make_windows
 
-CV_ED = [0.197, 0.419, 0.657, 0.904, 1.154]          # method_notes.md, measured on the original code
+CV_ED = [0.197, 0.419, 0.657, 0.904, 1.154]          # the original code's output on DUT
 CV_RMSE = [0.271, 0.577, 0.902, 1.235, 1.573]
 CV_RECENT10_ED = [0.155, 0.360, 0.592, 0.841, 1.099]
 
@@ -29,6 +29,6 @@ def test_cv_paper_compat_reproduces_table_1(windows, paper_tables):
     assert df["rmse"].tolist() == pytest.approx(printed["rmse"], abs=0.006)
 
 
-def test_cv_recent_reproduces_method_notes(windows):
+def test_cv_recent_reproduces_the_original_figures(windows):
     df = evaluate(windows, ["cv-recent"], config=PredictConfig(options={"m": 10}), progress=False)
     assert df["ed"].tolist() == pytest.approx(CV_RECENT10_ED, abs=0.002)

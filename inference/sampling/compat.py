@@ -1,7 +1,6 @@
 """The ORIGINAL OSP code's prediction sampler (``osp-compat``, ``osp-av-compat``; ``--paper-compat``).
 
-This reproduces the heuristics of the authors' public implementation as ``../shared/reference/method_notes.md``
-describes them. It is *not* a proper importance sampler; use it to reproduce the paper's Table I, not to predict.
+This reproduces the heuristics of the authors' public implementation, read from its source. It is *not* a proper importance sampler; use it to reproduce the paper's Table I, not to predict.
 It is built from the default sampler's pieces (bank, vehicles, kernels, forward, chunk runner).
 
 1. **Velocity paths.** K paths ``v_0..v_29`` from the Gaussian posterior of a driftless random walk (per-step

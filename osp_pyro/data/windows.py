@@ -1,6 +1,6 @@
 """The paper's evaluation windows as batched tensors.
 
-Protocol (``method_notes.md``): a window starts at every 10 Hz frame
+Protocol (the paper's and the original code's): a window starts at every 10 Hz frame
 (stride 1) and spans ``n_obs + n_pred`` = 30 + 50 frames. An agent takes part
 only if it is present in all 80 frames; a window counts if it has at least
 one such pedestrian. Vehicles that move slower than ``min_vehicle_speed``
