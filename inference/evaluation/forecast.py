@@ -97,18 +97,22 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     # The decision posteriors run with the sampler's ``threads`` too (default 1: on a shared CPU their small
     # tensors are several times slower on two threads).
     workers, threads = getattr(options, "workers", 1), getattr(options, "threads", None)
-    if workers > 1:
-        cfg = replace(cfg, options={**cfg.options, "workers": 1})
 
-    def batch_dataset(start: int):
-        batch = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
+    def dataset(batch: Windows):
         with torch_threads(threads):
             pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
             decisions = window_decisions(batch, params, decision_samples, config.seed) \
                 if needs_params and decision_samples else None
         return to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
 
-    yield from forked_map(batch_dataset, range(0, len(windows), chunk_size), workers)
+    if workers > 1 and len(windows) > chunk_size:
+        cfg = replace(cfg, options={**cfg.options, "workers": 1})
+        # One window here first: what every process builds on first use (the sampler's noise bank, xarray's
+        # import of dask) is then built once, before the fork, and inherited by the workers.
+        dataset(windows.select(torch.arange(1)))
+    yield from forked_map(lambda start: dataset(windows.select(torch.arange(start, min(start + chunk_size,
+                                                                                        len(windows))))),
+                          range(0, len(windows), chunk_size), workers)
 
 
 def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),
