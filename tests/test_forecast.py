@@ -14,7 +14,7 @@ import torch
 
 from osp_pyro import embedded_scene, make_windows
 from inference import PredictConfig, forecast, predict, to_inference_data
-from inference.evaluation.forecast import COLUMNS, ZarrWriter, forecast_batches, long_table, writer_for
+from inference.evaluation.forecast import COLUMNS, TableWriter, ZarrStore, forecast_batches, long_table
 from inference.util.atomic import atomic_path
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -83,11 +83,13 @@ def test_zarr_and_long_table_from_the_same_batches(scene, tmp_path):
     import xarray as xr
     s, w = scene
     batches = list(forecast_batches(w, s.params, "osp", PredictConfig(n_samples=10), chunk_size=11))
-    # appended two batches at a time (22 windows), one zarr chunk per batch
-    store = ZarrWriter(tmp_path / "f.zarr", group_windows=22)
-    table = writer_for(tmp_path / "f.parquet", tmp_path / "f.parquet")
+    # each batch into its region, the last one first (any order: one zarr chunk per batch)
+    store = ZarrStore(tmp_path / "f.zarr", len(w))
+    table = TableWriter(tmp_path / "f.parquet", ".parquet")
+    store.write(batches[0], 0)
+    for i in reversed(range(1, len(batches))):
+        store.write(batches[i], 11 * i)
     for ds in batches:
-        store.write(ds)
         table.write(ds)
     store.close()
     table.close()

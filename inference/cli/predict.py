@@ -41,10 +41,10 @@ CHUNK = 512              # windows per batch: bounds memory (a batch of 512 x 10
 
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from inference.evaluation.forecast import write_forecast, writer_for
+    from inference.evaluation.forecast import check_suffix, write_forecast
     from inference.types import PredictConfig
     out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
-    writer_for(out, out)                       # refuses an unknown suffix before any work
+    check_suffix(out)                          # refuses an unknown suffix before any work
     if getattr(args, "scheduler", None):
         from inference.evaluation.distributed import check_output
         check_output(out)

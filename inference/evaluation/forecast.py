@@ -83,10 +83,14 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
                      config: PredictConfig = PredictConfig(), chunk_size: int = 512,
-                     decision_samples: int = DECISION_SAMPLES, dtype: np.dtype | None = None):
+                     decision_samples: int = DECISION_SAMPLES, dtype: np.dtype | None = None, sink=None):
     """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
-    decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods."""
+    decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods.
+
+    ``sink(dataset, start)``: called on each batch where it is computed (the first batch here, the others in
+    the forked workers when there are any), its result yielded instead of the Dataset (``ZarrStore.write``:
+    every batch written by the process that computed it)."""
     options = check_options([method], config.options, config.paper_compat)[method]
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
@@ -105,14 +109,18 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
                 if needs_params and decision_samples else None
         return to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
 
-    if workers > 1 and len(windows) > chunk_size:
+    def batch(start: int):
+        ds = dataset(windows.select(torch.arange(start, min(start + chunk_size, len(windows)))))
+        return sink(ds, start) if sink else ds
+
+    starts = range(0, len(windows), chunk_size)
+    if workers > 1 and len(starts) > 1:
         cfg = replace(cfg, options={**cfg.options, "workers": 1})
-        # One window here first: what every process builds on first use (the sampler's noise bank, xarray's
-        # import of dask) is then built once, before the fork, and inherited by the workers.
-        dataset(windows.select(torch.arange(1)))
-    yield from forked_map(lambda start: dataset(windows.select(torch.arange(start, min(start + chunk_size,
-                                                                                        len(windows))))),
-                          range(0, len(windows), chunk_size), workers)
+        # The first batch here: what every process builds on first use (the sampler's noise bank, xarray's
+        # import of dask; a sink's output) is then built once, before the fork, and inherited by the workers.
+        yield batch(0)
+        starts = starts[1:]
+    yield from forked_map(batch, starts, workers)
 
 
 def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),
@@ -182,72 +190,82 @@ class TableWriter:
             self.writer.close()
 
 
-class ZarrWriter:
-    """Append batches of windows to one zarr store along ``window`` (memory does not grow with the number of
-    windows); the store is complete only once ``close`` has run (the caller renames it into place).
+class ZarrStore:
+    """One zarr store written batch by batch, each batch into its final place: the first batch (start 0)
+    creates the store with every window variable sized for all ``n_windows``, every later batch writes its
+    own region ``window = [start, start + n)``, whichever process computed it (no two batches share a chunk:
+    one zarr chunk per batch and variable, whole along the other dimensions). Memory does not grow with the
+    number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
+    then renames it into place)."""
 
-    One zarr chunk per batch and variable (whole along every other dimension: the default chunking would cut
-    a batch's samples into hundreds of small files), and batches appended ``group_windows`` at a time (each
-    append re-reads and rewrites the store's metadata)."""
+    def __init__(self, path: Path, n_windows: int):
+        self.path, self.n_windows = Path(path), n_windows
 
-    def __init__(self, path: Path, group_windows: int = 4096):
-        self.path, self.n, self.group_windows = Path(path), 0, group_windows
-        self.pending: list = []
-
-    def write(self, ds) -> None:
-        self.pending.append(ds)
-        if sum(d.sizes["window"] for d in self.pending) >= self.group_windows:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self.pending:
-            return
-        import xarray as xr
-        ds = self.pending[0] if len(self.pending) == 1 else xr.concat(self.pending, dim="window")
-        if self.n == 0:
-            batch = self.pending[0].sizes["window"]
-            encoding = {v: {"chunks": tuple(batch if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
+    def write(self, ds, start: int) -> dict:
+        n = ds.sizes["window"]
+        if start == 0:
+            encoding = {v: {"chunks": tuple(n if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
                         for v in ds.data_vars}
-            ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=True, encoding=encoding)
+            ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
+            if self.n_windows > n:
+                import zarr
+                for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
+                    dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
+                    if "window" in dims:
+                        arr.resize(tuple(self.n_windows if d == "window" else k for d, k in zip(dims, arr.shape)))
         else:
-            ds.to_zarr(self.path, append_dim="window", zarr_format=2, consolidated=True)
-        self.n += ds.sizes["window"]
-        self.pending = []
+            fixed = [v for v in ds.variables if "window" not in ds[v].dims]      # step, t, xy, obs_step: written
+            ds.drop_vars(fixed).to_zarr(self.path, region={"window": slice(start, start + n)}, zarr_format=2,
+                                        consolidated=False)
+        return batch_counts(ds)
 
     def close(self) -> None:
-        self.flush()
+        import zarr
+        zarr.consolidate_metadata(str(self.path), zarr_format=2)
 
 
-WRITERS = {".zarr": ZarrWriter, ".parquet": TableWriter, ".csv": TableWriter}
+def batch_counts(ds) -> dict:
+    """What the run's report counts of one batch: windows, samples per window, collapsed weights (ESS < 5 %)."""
+    K = ds.sizes["sample"]
+    return {"windows": ds.sizes["window"], "samples": K, "collapsed": int((ds["proposal_ess"] < 0.05 * K).sum())}
 
 
 def write_forecast(windows: Windows, params: OSPParams | None, method: str, config: PredictConfig, out: Path, *,
                    chunk_size: int = 512, decision_samples: int = DECISION_SAMPLES, progress=None) -> dict:
     """Stream the forecast of ``windows`` to ``out`` (.zarr, .parquet or .csv), atomically (a temporary path
-    beside it, renamed at the end); ``progress(n)`` is called after each batch. Returns counts for the report."""
+    beside it, renamed at the end); ``progress(n)`` is called after each batch. Returns counts for the report.
+    A zarr store is written by the processes that compute the batches (``ZarrStore``), a table by this one."""
     from inference.util.atomic import atomic_path
-    n, collapsed, K = 0, 0, config.n_samples
+    check_suffix(out)
+    total = {"windows": 0, "samples": config.n_samples, "collapsed": 0}
     with atomic_path(out) as tmp:
-        writer = writer_for(tmp, out)
+        if Path(out).suffix == ".zarr":
+            writer = ZarrStore(tmp, len(windows))
+            sink = writer.write
+        else:
+            writer = TableWriter(tmp, Path(out).suffix)
+            sink = None
         try:
-            for ds in forecast_batches(windows, params, method, config, chunk_size, decision_samples):
-                writer.write(ds)
-                K = ds.sizes["sample"]
-                collapsed += int((ds["proposal_ess"] < 0.05 * K).sum())
-                n += ds.sizes["window"]
+            for r in forecast_batches(windows, params, method, config, chunk_size, decision_samples, sink=sink):
+                if sink is None:
+                    writer.write(r)
+                    r = batch_counts(r)
+                total = {"windows": total["windows"] + r["windows"], "samples": r["samples"],
+                         "collapsed": total["collapsed"] + r["collapsed"]}
                 if progress:
-                    progress(ds.sizes["window"])
+                    progress(r["windows"])
         finally:
-            writer.close()
-    return {"windows": n, "samples": K, "collapsed": collapsed}
+            if sink is None:
+                writer.close()          # the table's file, complete or not (atomic_path removes it on failure)
+        if sink is not None and len(windows):
+            writer.close()              # the store's consolidated metadata: complete
+    return total
 
 
-def writer_for(path: Path, target: Path):
-    """The writer of ``target``'s format (by its suffix) writing to ``path`` (a temporary path beside it)."""
-    suffix = Path(target).suffix
-    if suffix not in WRITERS:
+def check_suffix(target: Path) -> None:
+    """``--out``'s format from its suffix: .zarr, .parquet or .csv, else a ValueError (before any work)."""
+    if Path(target).suffix not in (".zarr", ".parquet", ".csv"):
         raise ValueError(f"--out {target}: expected a .zarr, .parquet or .csv path")
-    return ZarrWriter(path) if suffix == ".zarr" else TableWriter(path, suffix)
 
 
 def to_inference_data(ds):

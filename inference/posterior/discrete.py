@@ -116,7 +116,15 @@ def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, 
     x_par = (rel * heading).sum(-1)
     lat = rel[..., 0] * heading[..., 1] - rel[..., 1] * heading[..., 0]
     maybe = m & (speed > params.min_vehicle_speed) & (x_par >= -params.l) & (lat.abs() <= params.u_max)
-    b_idx, s_idx = maybe.any(-1).nonzero(as_tuple=True)                              # the steps to evaluate
+    b_idx, s_idx = maybe.any(-1).nonzero(as_tuple=True)
+    # ... and some draw of v_{t-1} moves toward the vehicle's line (geometry.vehicle_frame's test), else R_t is
+    # empty for every draw: the steps to evaluate.
+    normal = torch.stack([-heading[b_idx, s_idx, ..., 1], heading[b_idx, s_idx, ..., 0]], -1)     # [n, V, 2]
+    lateral = (rel[b_idx, s_idx] * normal).sum(-1)                                              # [n, V]
+    vn = (v[:, b_idx, s_idx, None] * normal).sum(-1)                                            # [K, n, V]
+    toward = ((lateral * vn < 0) | (lateral == 0)) & maybe[b_idx, s_idx]
+    some = toward.any(-1).any(0)
+    b_idx, s_idx = b_idx[some], s_idx[some]                                          # the steps to evaluate
     post = torch.zeros(B, S, V + 1, 2, dtype=DTYPE)
     post[..., V, 1] = 1.0                                                            # no candidate: none, continue
     log_w = torch.zeros(K, B, dtype=DTYPE)
