@@ -233,7 +233,7 @@ def bench_predict_e2e(args) -> dict:
 
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
-    from inference.cli.predict import CHUNK
+    from inference.cli.predict import batch_size
     from inference.evaluation.forecast import write_forecast
     from inference.types import PredictConfig
     bench = bench_predict(args)
@@ -246,12 +246,13 @@ def bench_predict_e2e(args) -> dict:
     config = PredictConfig(n_samples=100, options={"workers": workers})
     with tempfile.TemporaryDirectory(dir=".") as d:
         out = Path(d) / "dut.zarr"
-        counts = write_forecast(windows, get_params("anderson2020-ind"), "osp", config, out, chunk_size=CHUNK)
+        chunk = batch_size(len(windows), workers)
+        counts = write_forecast(windows, get_params("anderson2020-ind"), "osp", config, out, chunk_size=chunk)
         seconds = time.perf_counter() - t0
         size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
         shutil.rmtree(out)
     return {"seconds": round(seconds, 3), "bench_seconds": bench["seconds"],
             "ratio": round(seconds / bench["seconds"], 2), "bytes": size, "n_pedestrian_windows": counts["windows"],
-            "collapsed": counts["collapsed"], "workers": workers, "chunk_size": CHUNK,
+            "collapsed": counts["collapsed"], "workers": workers, "chunk_size": chunk,
             # this process (it writes the store) and the largest worker (each predicts whole batches)
             "peak_rss_mib": round(peak_rss_mib(), 1), "peak_rss_worker_mib": round(peak_rss_mib(children=True), 1)}

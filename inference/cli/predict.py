@@ -36,7 +36,13 @@ def live_frame(text: str) -> int | str:
     if not text.lstrip("-").isdigit() or int(text) < 0:
         raise ValueError(f"--at {text!r}: expected 'last' or a frame number >= 0")
     return int(text)
-CHUNK = 512              # windows per batch: bounds memory (a batch of 512 x 100 samples is ~20 MB)
+CHUNK = 2048             # most windows per batch: bounds memory (a batch's samples, 2048 x 100 x 50 steps, are
+                         # 82 MB as float32, a few times that while predicted) and is one zarr chunk
+
+
+def batch_size(n_windows: int, workers: int) -> int:
+    """``CHUNK`` windows per batch, or fewer so that every worker has one."""
+    return max(1, min(CHUNK, -(-n_windows // max(workers, 1))))
 
 
 def cmd_predict(args) -> None:
@@ -93,7 +99,9 @@ def cmd_predict(args) -> None:
                                       progress=not args.no_progress)
         return report(n, collapsed, K, source, windows, out)
     bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
-    counts = write_forecast(windows, params, method, config, out, chunk_size=CHUNK, progress=bar.update)
+    workers = options.get("workers", 1)           # set by with_workers for the samplers; others: one process
+    counts = write_forecast(windows, params, method, config, out, chunk_size=batch_size(len(windows), workers),
+                            progress=bar.update)
     bar.close()
     report(counts["windows"], counts["collapsed"], counts["samples"], source, windows, out)
 
