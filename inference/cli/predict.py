@@ -99,7 +99,8 @@ def cmd_predict(args) -> None:
                                       progress=not args.no_progress)
         return report(n, collapsed, K, source, windows, out)
     bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
-    workers = options.get("workers", 1)           # set by with_workers for the samplers; others: one process
+    from inference.evaluation.methods import check_options
+    workers = getattr(check_options([method], options, args.paper_compat)[method], "workers", 1)   # samplers only
     counts = write_forecast(windows, params, method, config, out, chunk_size=batch_size(len(windows), workers),
                             progress=bar.update)
     bar.close()
