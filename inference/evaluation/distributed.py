@@ -54,6 +54,7 @@ from inference.evaluation.forecast import TableWriter, forecast_batches, positio
 from inference.evaluation.metrics import concat_metrics
 from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
+from inference.util.resources import reuse_freed_memory
 
 RETRIES = 1            # re-runs of a shard that raised (a lost worker's shards are re-run by the scheduler)
 SHARD_BATCHES = 4      # predict: at most this many batches per shard (4 x 512 windows, a few seconds of work)
@@ -100,6 +101,7 @@ def connect(spec: str, wait_seconds: float = 60.0):
         except TimeoutError:
             raise ValueError(f"--scheduler {spec}: no worker joined in {wait_seconds:.0f} s "
                              f"(start some with `dask worker {client.scheduler.address}`)") from None
+        client.run(reuse_freed_memory)      # as the CLI does in its own process (forked workers inherit it)
         link = dashboard_link(client)
         if link and (cluster is None or importlib.util.find_spec("bokeh")):   # a local one needs bokeh here
             print(f"Dask dashboard: {link}", file=sys.stderr)

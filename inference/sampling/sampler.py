@@ -9,6 +9,7 @@ Vehicles: ``config.vehicles`` ``"cv"`` (``geometry.extrapolate_vehicles``), ``"t
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Callable
 
 import torch
@@ -66,6 +67,13 @@ def add_info(total: dict, part: dict) -> dict:
     return total
 
 
+@lru_cache(maxsize=1)
+def stream_buffer(shape: tuple) -> Tensor:
+    """The one reused sample buffer of ``run_chunks(keep=False)`` in this process, touched once (a long-running
+    worker, such as a Dask worker running one chunk per task, then pays for fresh pages once, not per call)."""
+    return torch.empty(shape, dtype=OUT_DTYPE).fill_(0.0)
+
+
 def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: Context, chunk: int,
                workers: int = 1, keep: bool = True, chunk_fn: Callable = predict_chunk,
                single_sample: bool = False) -> tuple[Prediction | None, dict]:
@@ -89,7 +97,7 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
 
     def work(rank: int) -> dict:
         info: dict = {}
-        buf = None if keep else torch.empty(min(chunk, B), K, n_pred, 2, dtype=OUT_DTYPE).fill_(0.0)
+        buf = None if keep else stream_buffer((min(chunk, B), K, n_pred, 2))
         with torch.inference_mode():
             for a in starts[rank::workers]:
                 b = min(a + chunk, B)
