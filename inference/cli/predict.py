@@ -56,8 +56,9 @@ def cmd_predict(args) -> None:
         check_output(out)
     method = args.method
     options = method_options(args, [method])
+    workers = 1
     if not getattr(args, "scheduler", None):
-        options = with_workers(method, options, getattr(args, "workers", None), args.paper_compat)
+        options, workers = with_workers(method, options, getattr(args, "workers", None), args.paper_compat)
     params = get_params(args.params) if args.params else None
     if args.vehicle_future and not args.at:
         raise ValueError("--vehicle-future needs --at (live prediction): recorded windows carry their vehicles' future")
@@ -99,28 +100,27 @@ def cmd_predict(args) -> None:
                                       progress=not args.no_progress)
         return report(n, collapsed, K, source, windows, out)
     bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
-    from inference.evaluation.methods import check_options
-    workers = getattr(check_options([method], options, args.paper_compat)[method], "workers", 1)   # samplers only
     counts = write_forecast(windows, params, method, config, out, chunk_size=batch_size(len(windows), workers),
                             progress=bar.update)
     bar.close()
     report(counts["windows"], counts["collapsed"], counts["samples"], source, windows, out)
 
 
-def with_workers(method: str, options: dict, workers: int | None, paper_compat: bool) -> dict:
-    """``options`` with the forked workers of ``--workers`` (default one per core) for a method that reads the
-    ``workers`` option (the samplers), unless ``--options`` sets it."""
+def with_workers(method: str, options: dict, workers: int | None, paper_compat: bool) -> tuple[dict, int]:
+    """(``options`` with the forked workers of ``--workers``, default one per core, for a method that reads the
+    ``workers`` option (the samplers) unless ``--options`` sets it; that worker count, 1 for other methods)."""
     import os
     from dataclasses import fields
     from inference.evaluation.methods import resolve
     if "workers" not in {f.name for f in fields(resolve(method, paper_compat).options)}:
         if workers not in (None, 1):
             raise ValueError(f"--workers {workers}: method {method!r} runs in one process")
-        return options
+        return options, 1
     if "workers" in options:
-        return options
+        return options, options["workers"]
     from inference.options import MAX_WORKERS
-    return {**options, "workers": workers or min(os.cpu_count() or 1, MAX_WORKERS)}
+    workers = workers or min(os.cpu_count() or 1, MAX_WORKERS)
+    return {**options, "workers": workers}, workers
 
 
 def report(n: int, collapsed: int, K: int, source: str, windows, out: Path) -> None:

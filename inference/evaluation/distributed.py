@@ -57,7 +57,7 @@ from inference.util.atomic import atomic_path
 from inference.util.resources import reuse_freed_memory
 
 RETRIES = 1            # re-runs of a shard that raised (a lost worker's shards are re-run by the scheduler)
-SHARD_BATCHES = 4      # predict: at most this many batches per shard (4 x 512 windows, a few seconds of work)
+SHARD_BATCHES = 4      # predict: at most this many batches per shard (4 x 2048 windows, some seconds of work)
 OUTPUTS = (".zarr", ".parquet")
 KEY = ["clip", "start_frame", "agent_id"]     # a pedestrian-window's identity
 # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which also turns off glibc's adaptive mmap
