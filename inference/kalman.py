@@ -868,10 +868,14 @@ def fit_sigma_v(
 # --------------------------------------------------------------------------------------------------
 # The random-walk velocity model in dense form, per scale class (inference.fit.scales, inference.sampling)
 # --------------------------------------------------------------------------------------------------
-def class_covariance(n_v: int, sigma: Tensor) -> Tensor:
-    """[n_v, n_v] prior covariance of v_0..v_{n_v-1} per axis with random-walk sd ``sigma`` (a tensor)."""
+def class_covariance(n_v: int, sigma: Tensor, free_sigma: Tensor | None = None, switch: int | None = None) -> Tensor:
+    """[n_v, n_v] prior covariance of v_0..v_{n_v-1} per axis with random-walk sd ``sigma`` (a tensor); with
+    ``free_sigma`` the innovations of v_k, k > ``switch``, have that sd instead (a class's free steps)."""
     i = torch.arange(n_v, dtype=torch.float64)
-    return V0_SCALE ** 2 + sigma ** 2 * torch.minimum(i[:, None], i[None, :])
+    lo = torch.minimum(i[:, None], i[None, :])
+    if free_sigma is None:
+        return V0_SCALE ** 2 + sigma ** 2 * lo
+    return V0_SCALE ** 2 + sigma ** 2 * lo.clamp_max(switch) + free_sigma ** 2 * (lo - switch).clamp_min(0)
 
 
 def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, outer: Tensor | None = None) -> Tensor:

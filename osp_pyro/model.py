@@ -13,18 +13,17 @@ vehicles at t-1::
     q_t ~ p(q_t = 0 | r_t = i) = sigmoid(risk^i)                    (0 = yield, 1 = continue)
     g_t = 1 if q_t = 1 else f_u(x_perp^{r_t}_{t-1})                  (fraction of v kept)
     x_t = x_{t-1} + g_t v_{t-1} dt                                   (the paper's transition)
-    v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)                              (desired-velocity random walk)
+    v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)                              (desired-velocity random walk; f_c on free steps)
 
 with ``risk^i = f_beta(log10 tau^i_{t-1}, log10 d^i_{t-1}) = -beta . z^i`` and the
 candidate set ``R_t`` of ``geometry.candidates``. The scale class ``c`` (``params.velocity_scales`` = s,
 ``params.scale_probs`` = pi, J classes) makes the random walk a per-window scale mixture: calm windows
-(s_c < 1) and manoeuvring ones (s_c > 1) share one model. With the default J = 1 (s_1 = 1) there is no
-``scale`` site and the model is the paper's. (The paper's printed transition,
-``x_t = x_{t-1} + [q_t v_{t-1} + (1 - q_t) f_u(x_perp)] dt``, drops the factor
-``v_{t-1}`` of the yield term; its own definition ``v_yield = f_u(x_perp) v`` and
-design.md have the product, which is what we use.) All of that (one step of the
-decision model) is :func:`osp_pyro.interaction.interaction`; this module only
-turns it into Pyro sample sites.
+(s_c < 1) and manoeuvring ones (s_c > 1) share one model; ``params.future_scales`` = f gives class c the sd
+f_c sigma_v on the free steps. With J = 1 (``OSPParams()``, the presets) there is no ``scale`` site: the paper's.
+(The paper's printed transition, ``x_t = x_{t-1} + [q_t v_{t-1} + (1 - q_t) f_u(x_perp)] dt``, drops the factor
+``v_{t-1}`` of the yield term; its own definition ``v_yield = f_u(x_perp) v`` and design.md have the product, which
+is what we use.) All of that (one step of the decision model) is :func:`osp_pyro.interaction.interaction`; this
+module only turns it into Pyro sample sites.
 
 Observation model (the paper's anchored pseudo-likelihood, design.md):
 
@@ -323,6 +322,7 @@ class StepContext(NamedTuple):
     u: Tensor                 # [n_u]
     beta: Tensor              # [1 + n_b^2]
     sigma_v: Tensor           # [] or [*, b, 1]: sd of the v_t innovations, s_c sigma_v (per scale class c)
+    sigma_free: Tensor        # the same on the free steps t >= T_obs, f_c sigma_v
     n_obs: int                # T_obs: steps t < T_obs are observed
     n_total: int              # T = T_obs + n_free
 
@@ -378,7 +378,8 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
         state["x"] = pyro.deterministic(f"x_{t}", mean, event_dim=1)
 
     if not isinstance(t, slice) and t < ctx.n_total - 1:            # v_{T-1} would never be used
-        state["v"] = pyro.sample(f"v_{t}", dist.Normal(v, ctx.sigma_v).to_event(1))
+        sd = ctx.sigma_v if t < ctx.n_obs else ctx.sigma_free        # s_c sigma_v while observed, f_c sigma_v after
+        state["v"] = pyro.sample(f"v_{t}", dist.Normal(v, sd).to_event(1))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -401,15 +402,14 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
         params: ``OSPParams`` (``sigma_x``, ``dt``, grids, priors, and ``u``/``beta``/``sigma_v`` defaults).
         n_free: number of free (unobserved, simulated) steps after the last observation.
         x0: ``[B, 2]`` start positions when ``observed`` is None.
-        mask: ``[B]`` or ``[B, T_obs]`` bool; observation factors of masked pedestrians / frames are
-            dropped (an anchored increment ``xhat_t`` needs frames ``t-1`` and ``t``; a masked frame must
-            still hold a finite position, which then serves as the next step's anchor).
+        mask: ``[B]`` or ``[B, T_obs]`` bool; observation factors of masked pedestrians / frames are dropped
+            (``xhat_t`` needs frames t-1 and t; a masked frame still holds a finite position: the next anchor).
         sample_params: any of ``"u"``, ``"beta"``, ``"sigma_v"``: sample sites with priors
             (``default_priors`` or ``priors``); the others are fixed.
         u, beta, sigma_v: fixed values overriding ``params`` (e.g. ``pyro.param`` tensors).
         num_samples: ``K`` independent futures per pedestrian in a ``pyro.plate("samples", K, dim=-2)``.
-        subsample_size, subsample: mini-batching of the ``"pedestrians"`` plate (log densities are
-            scaled by ``B / b``; conditioned values must then match the subsample).
+        subsample_size, subsample: mini-batching of the ``"pedestrians"`` plate (log densities scaled by
+            ``B / b``; conditioned values must match the subsample).
 
     Use ``TraceEnum_ELBO(max_plate_nesting=1)`` (2 with ``num_samples``) to sum out ``r``, ``q``.
     """
@@ -454,14 +454,15 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             obs_mask = mask.bool().reshape(b, -1).expand(b, n_obs)                         # [b, T_obs]
             step_mask = (obs_mask[:, 1:] & obs_mask[:, :-1]).T                             # [T_obs-1, b]
         frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
-        innovation_sd = value["sigma_v"]
+        innovation_sd = free_sd = value["sigma_v"]
         if params.n_scales > 1:        # the window's scale class c: v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)
             c = pyro.sample("scale", dist.Categorical(torch.tensor(params.scale_probs, dtype=dtype)), infer=ENUM)
             innovation_sd = (value["sigma_v"] * torch.tensor(params.velocity_scales, dtype=dtype)[c]).unsqueeze(-1)
+            free_sd = (value["sigma_v"] * torch.tensor(params.free_scales, dtype=dtype)[c]).unsqueeze(-1)
         ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
                           vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
                           observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                          innovation_sd, n_obs, n_total)
+                          innovation_sd, free_sd, n_obs, n_total)
 
         state = {"x": observed[:, 0],                                                     # [b, 2]
                  "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
@@ -543,7 +544,7 @@ def osp_steps_model(anchor: Tensor, observed: Tensor, vehicles: Tensor, vehicle_
         else:
             raise ValueError(f"v_mode must be 'data', 'increments' or 'joint', got {v_mode!r}")
         ctx = StepContext(vehicles, vehicle_vel, vehicle_mask, observed, step_mask, params, value["u"],
-                          value["beta"], value["sigma_v"], L + 1, L + 1)
+                          value["beta"], value["sigma_v"], value["sigma_v"], L + 1, L + 1)
         with pyro.plate("steps", L, dim=-2):
             transition(ctx, slice(1, L + 1), {"x": anchor, "v": v})
 

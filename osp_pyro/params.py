@@ -6,7 +6,9 @@ in m. ``u`` holds f_u at |x_perp| = 0, 1, ..., u_max (``functions.py``);
 ``beta`` is ``[bias, 5x5 grid row-major (rows log10 d, columns log10 tau)]``.
 ``velocity_scales`` ``(s_1, .., s_J)`` and ``scale_probs`` ``(pi_1, .., pi_J)`` are the per-window scale class
 of the desired-velocity random walk (``model.py``: ``c ~ Cat(pi)``, innovations of sd ``s_c sigma_v``); the
-defaults ``(1.0,)``, ``(1.0,)`` (J = 1) are the paper's single random walk.
+defaults ``(1.0,)``, ``(1.0,)`` (J = 1) are the paper's single random walk. ``future_scales`` ``(f_1, .., f_J)``
+(optional) gives class c another sd ``f_c sigma_v`` on the free steps after the last observed frame, so that a
+class pairs how a pedestrian moved in the observed window with how they move next (empty: f = s).
 """
 from __future__ import annotations
 
@@ -86,6 +88,7 @@ class OSPParams:
     alpha_beta: float = 1 / 10**2
     velocity_scales: tuple[float, ...] = (1.0,)  # s_c: class c's random walk has sd s_c sigma_v per step
     scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
+    future_scales: tuple[float, ...] = ()        # f_c: class c's sd on the free steps, f_c sigma_v (empty: s_c)
     source: str = "default"
     extra: dict = field(default_factory=dict)    # provenance of fitted parameters (not used by the model)
 
@@ -95,7 +98,8 @@ class OSPParams:
         for name, what in (("u", "f_u at |x_perp| = 0 .. u_max, each in [-1, 1]"),
                            ("beta", "1 + n_b^2 logit weights: bias, then the n_b x n_b grid"),
                            ("velocity_scales", "s_c, the random-walk sd of scale class c in units of sigma_v"),
-                           ("scale_probs", "pi_c, the prior probability of scale class c")):
+                           ("scale_probs", "pi_c, the prior probability of scale class c"),
+                           ("future_scales", "f_c, the free steps' random-walk sd of class c in units of sigma_v")):
             value = getattr(self, name)
             items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
             if items is None or not all(_is_number(x) for x in items):
@@ -148,6 +152,13 @@ class OSPParams:
         if bad_s:
             problems.append(f"velocity_scales[{bad_s[0][0]}] = {bad_s[0][1]} is out of range: every scale (a factor "
                             "on sigma_v, unitless) must be in (0, inf)")
+        if self.future_scales and len(self.future_scales) != J:
+            problems.append(f"future_scales must be empty or have one entry per scale class ({J}), got "
+                            f"{len(self.future_scales)}")
+        bad_f = [(i, x) for i, x in enumerate(self.future_scales) if not (math.isfinite(x) and x > 0)]
+        if bad_f:
+            problems.append(f"future_scales[{bad_f[0][0]}] = {bad_f[0][1]} is out of range: every scale (a factor "
+                            "on sigma_v, unitless) must be in (0, inf)")
         bad_p = [(i, x) for i, x in enumerate(self.scale_probs) if not (math.isfinite(x) and x >= 0)]
         if bad_p:
             problems.append(f"scale_probs[{bad_p[0][0]}] = {bad_p[0][1]} is out of range: every probability must "
@@ -175,6 +186,11 @@ class OSPParams:
     def n_scales(self) -> int:
         """J, the number of scale classes of the desired-velocity random walk (1: the paper's model)."""
         return len(self.velocity_scales)
+
+    @property
+    def free_scales(self) -> tuple[float, ...]:
+        """f_c, the classes' random-walk sd on the free steps in units of sigma_v (``velocity_scales`` unless given)."""
+        return self.future_scales or self.velocity_scales
 
     def tensors(self, dtype=torch.float64) -> tuple[Tensor, Tensor]:
         """(u [n_u], beta [1 + n_b^2]) as tensors."""

@@ -24,7 +24,8 @@ Functions
                        over the clip's background, with the observed track, the truth and the vehicles.
 ``plot_decisions``     attention P(r_t = i) and yield P(q_t = 0) over time for one pedestrian.
 ``plot_ess``           distribution of the importance-sampling effective sample size.
-``plot_calibration``   coverage of the predicted highest-density regions against their nominal level.
+``plot_calibration``   coverage of the predicted highest-density regions against their nominal level;
+``plot_coverage``      the same curves from given HDR masses (one per method, say).
 ``load_background``    a DUT clip's background image and its extent in canonical meters.
 """
 from __future__ import annotations
@@ -43,7 +44,7 @@ from .data.background import background_extent
 from .params import OSPParams
 
 __all__ = ["background_extent", "background_path", "hdr_pvalues", "kde_grid", "load_background",
-           "plot_calibration", "plot_decisions", "plot_ess", "plot_influence", "plot_prediction", "plot_risk",
+           "plot_calibration", "plot_coverage", "plot_decisions", "plot_ess", "plot_influence", "plot_prediction", "plot_risk",
            "read_ratio", "risk_grid", "scott_bandwidth"]
 
 VEHICLE_LENGTH = 4.2      # m, DUT median (README Sec. 1.4), for drawing only
@@ -553,31 +554,40 @@ def plot_calibration(samples, weights, truth, steps=(10, 30, 50), levels=None, d
 
     ``samples`` [B, K, n_pred, 2], ``weights`` [B, K], ``truth`` [B, n_pred, 2]; ``steps`` 1-based
     predicted steps. For each window and step ``hdr_pvalues`` gives the predicted mass denser than the
-    truth; the empirical coverage at level alpha is the fraction of windows with ``p <= alpha``. On the
-    diagonal: calibrated; below: over-confident (regions too small); above: under-confident.
+    truth; ``plot_coverage`` draws the share of windows with ``p <= alpha`` per level.
     data: ``levels`` [L], ``coverage`` {step: [L]}, ``pvalues`` {step: [B]}, ``n_windows``.
     """
     x = _np(samples)
     w = _np(weights) if weights is not None else np.full(x.shape[:2], 1.0 / x.shape[1])
     y = _np(truth)
     levels = np.r_[np.linspace(0.05, 0.95, 19), 0.99] if levels is None else _np(levels)
+    pv = {s: hdr_pvalues(x[:, :, s - 1], w, y[:, s - 1], bandwidth) for s in steps}
+    cover = {s: (pv[s][:, None] <= levels[None, :] + 1e-12).mean(0) for s in steps}
+    fig, _ = plot_coverage({f"t + {s * dt:g} s": cover[s] for s in steps}, levels, ax, title, n_windows=len(y))
+    return _finish(fig, {"levels": levels, "coverage": cover, "pvalues": pv, "n_windows": len(y)})
+
+
+def plot_coverage(coverage: dict, levels, ax=None, title: str | None = None,
+                  n_windows: int | None = None) -> tuple[Figure, dict]:
+    """One curve per entry of ``coverage`` (label -> [L] share of windows whose truth lies in the level-alpha
+    highest-density region, as ``plot_calibration`` or the evaluation's ``coverage_table`` give it) against the
+    nominal levels ``levels`` [L]. On the diagonal: calibrated; below: over-confident (regions too small);
+    above: under-confident. data: ``levels``, ``coverage``."""
+    levels = _np(levels)
     fig, ax = _new_axes(ax, (3.9, 3.7))
     ax.plot([0, 1], [0, 1], color="0.6", lw=1.0, ls="--", label="calibrated")
     from matplotlib import colormaps
     cmap = colormaps["viridis"]
-    cover, pv = {}, {}
-    for i, s in enumerate(steps):
-        p = hdr_pvalues(x[:, :, s - 1], w, y[:, s - 1], bandwidth)
-        c = (p[:, None] <= levels[None, :] + 1e-12).mean(0)
-        cover[s], pv[s] = c, p
-        ax.plot(levels, c, "-o", ms=2.5, lw=1.5, color=cmap(i / max(len(steps) - 1, 1) * 0.85),
-                label=f"t + {s * dt:g} s")
+    cover = {label: _np(c) for label, c in coverage.items()}
+    for i, (label, c) in enumerate(cover.items()):
+        ax.plot(levels, c, "-o", ms=2.5, lw=1.5, color=cmap(i / max(len(cover) - 1, 1) * 0.85), label=label)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_aspect("equal")
     ax.set_xlabel("nominal HDR level")
     ax.set_ylabel("empirical coverage of the truth")
-    ax.legend(fontsize=7, loc="upper left", title=f"{len(y)} windows", title_fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", title=None if n_windows is None else f"{n_windows} windows",
+              title_fontsize=7)
     if title:
         ax.set_title(title)
-    return _finish(fig, {"levels": levels, "coverage": cover, "pvalues": pv, "n_windows": len(y)})
+    return _finish(fig, {"levels": levels, "coverage": cover})

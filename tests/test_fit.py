@@ -344,7 +344,7 @@ def test_evaluate_crossval_pools_folds():
     from inference.evaluation.evaluate import CSV_COLUMNS, evaluate
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     windows = make_windows(scene.table)
-    df = evaluate_crossval(scene.table, windows, ["cv"], k=2, restarts=1)
+    df = evaluate_crossval(scene.table, windows, ["cv"], k=2, fit_method="block-descent", restarts=1)
     assert list(df.columns) == CSV_COLUMNS
     ref = evaluate(windows, ["cv"], None, progress=False)
     np.testing.assert_allclose(df["ed"], ref["ed"], rtol=1e-12)            # a parameter-free method: identical
@@ -378,15 +378,48 @@ def test_scale_classes_recovered_from_the_model():
     y, z, c = simulated_windows(truth, 4000, seed=1)
     assert 0.6 < c.double().mean() < 0.7
     start = OSPParams(sigma_v=0.08, sigma_x=0.05)
-    fitted, info = fit_scales(y, z, start, n_classes=2, iters=400)
+    fitted, info = fit_scales(y, z, start, n_classes=2, iters=400, past_classes=None)
     assert info["loss"] < info["loss_start"]
     assert fitted.sigma_v == pytest.approx(0.04, rel=0.15)
     assert fitted.velocity_scales[0] == 1.0 and fitted.velocity_scales[1] == pytest.approx(3.0, rel=0.15)
     assert fitted.scale_probs[1] == pytest.approx(0.65, abs=0.08)
+    assert fitted.sigma_x == pytest.approx(0.05, rel=0.1)          # fitted too (started at the truth's)
+    wrong = fit_scales(y, z, start.replace(sigma_x=0.02), n_classes=2, iters=400, past_classes=None)[0]
+    assert wrong.sigma_x == pytest.approx(0.05, rel=0.1)             # ... and found from a wrong start
+    kept = fit_scales(y, z, start.replace(sigma_x=0.02), n_classes=2, iters=50, fit_sigma_x=False,
+                      past_classes=None)[0]
+    assert kept.sigma_x == 0.02
     # J = 1 on J = 1 data: sigma_v alone
     one, _ = fit_scales(*simulated_windows(truth.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), 2000, 2)[:2],
-                        start, n_classes=1, iters=300)
+                        start, n_classes=1, iters=300, past_classes=None)
     assert one.n_scales == 1 and one.sigma_v == pytest.approx(0.04, rel=0.1)
+
+
+def test_paired_scale_classes_recovered():
+    """Classes pairing an observed-window sd with a free-step sd (``past_classes``): windows drawn class by class
+    from a known table, v moving with sd s_p sigma_v up to v_{T_obs - 1} and f_j sigma_v after; the fit finds the
+    sds and the table (the free sd of a window is partly told by its observed steps, through the table)."""
+    from inference.fit.scales import HORIZON_STEPS, fit_scales
+    g = torch.Generator().manual_seed(3)
+    n, n_obs, n_pred, dt, sx = 6000, 30, 50, 0.1, 0.02
+    past, free = torch.tensor([0.02, 0.08], dtype=torch.float64), torch.tensor([0.01, 0.1], dtype=torch.float64)
+    table = torch.tensor([[0.45, 0.15], [0.1, 0.3]], dtype=torch.float64)           # p(past class, free class)
+    k = torch.multinomial(table.reshape(-1), n, replacement=True, generator=g)
+    sd = torch.cat([past[k // 2, None].expand(n, n_obs - 1), free[k % 2, None].expand(n, n_pred - 1)], 1)
+    v = torch.cat([2.0 * torch.randn(n, 1, 2, generator=g, dtype=torch.float64),
+                   sd[..., None] * torch.randn(n, n_obs + n_pred - 2, 2, generator=g, dtype=torch.float64)], 1).cumsum(1)
+    y = v[:, :n_obs - 1] + sx / dt * torch.randn(n, n_obs - 1, 2, generator=g, dtype=torch.float64)
+    z = dt * v[:, n_obs - 1:].cumsum(1)[:, torch.tensor(HORIZON_STEPS) - 1]
+    fitted, info = fit_scales(y, z, OSPParams(sigma_v=0.05, sigma_x=0.05), n_classes=2, past_classes=2, iters=600)
+    assert info["loss"] < info["loss_start"] and fitted.sigma_x == pytest.approx(sx, rel=0.1)
+    s = [fitted.sigma_v * x for x in fitted.velocity_scales]
+    f = [fitted.sigma_v * x for x in fitted.free_scales]
+    order_p, order_f = sorted(set(s)), sorted(set(f))
+    assert order_p == pytest.approx(past.tolist(), rel=0.15) and order_f == pytest.approx(free.tolist(), rel=0.15)
+    got = torch.zeros(2, 2, dtype=torch.float64)
+    for si, fi, p in zip(s, f, fitted.scale_probs):
+        got[order_p.index(si), order_f.index(fi)] += p
+    assert torch.allclose(got, table, atol=0.08)          # 6000 windows: the table is the least determined part
 
 
 def test_class_evidence_is_the_dense_gaussian():
@@ -404,13 +437,19 @@ def test_class_evidence_is_the_dense_gaussian():
 
 
 def test_fit_route_fits_scale_classes_on_the_training_clips_only():
+    from inference.fit import DEFAULT_CLASSES
     from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=2, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)
     p = res.params
-    assert p.n_scales == 3 and p.velocity_scales[0] == 1.0 and abs(sum(p.scale_probs) - 1) < 1e-6
+    assert p.n_scales == 3 * 2 and p.velocity_scales[0] == 1.0 and abs(sum(p.scale_probs) - 1) < 1e-6
+    assert len(set(p.velocity_scales)) == 2 and len(set(p.free_scales)) == 3      # (observed sd, free sd) pairs
     assert p.extra["scale_classes"]["windows"] > 0 and p.extra["data"]["clips"] == ["sim_00"]
     same = fit_route(scene.table, "svi-map", SIMULATION_PARAMS, clips=["sim_00"], epochs=2)   # J = 1 given: no step
     assert same.params.n_scales == 1 and "scale_classes" not in same.params.extra
-    plain = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)         # the default: one class
+    plain = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=1)   # the paper's one walk
     assert plain.params.n_scales == 1 and "scale_classes" not in plain.params.extra
+    default = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)       # no params given: DEFAULT_CLASSES
+    assert default.params.n_scales == DEFAULT_CLASSES * 2 == 6
+    tied = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, past_classes=None)
+    assert tied.params.n_scales == 3 and tied.params.future_scales == ()

@@ -496,6 +496,20 @@ def test_scale_class_forward_draws_and_default_is_todays_model():
     assert (step[d.c == 0] < 0.01).all() and (step[d.c == 1] > 0.3).all()
 
 
+def test_free_steps_move_with_the_classes_future_scales():
+    """``future_scales``: v_t of the observed steps (t < T_obs) moves with s_c sigma_v, of the free steps with f_c."""
+    xhat, veh, vmask, v, params = crossing_scene(1, 30)
+    obs = xhat[:, :3]
+    swapped = params.replace(sigma_v=0.05, velocity_scales=(0.01, 10.0), future_scales=(10.0, 0.01),
+                             scale_probs=(0.5, 0.5))
+    pyro.set_rng_seed(6)
+    d = sample_paths(obs, veh, vmask, swapped, n_free=20, num_samples=400)
+    past = (d.v[..., 1:3, :] - d.v[..., 0:2, :]).abs().amax(dim=(-1, -2))             # v_1, v_2: observed steps
+    free = (d.v[..., 3:, :] - d.v[..., 2:-1, :]).std(dim=(-1, -2))                    # v_3 ..: free steps
+    assert (past[d.c == 0] < 0.01).all() and (free[d.c == 0] > 0.3).all()
+    assert (past[d.c == 1] > 0.05).all() and (free[d.c == 1] < 0.01).all()
+
+
 def test_simulated_scene_records_the_scale_class():
     mixed = SIMULATION_PARAMS.replace(velocity_scales=(0.5, 2.0), scale_probs=(0.5, 0.5))
     scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, params=mixed, seed=3)

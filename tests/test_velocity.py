@@ -90,3 +90,37 @@ def test_equal_classes_are_one_class_and_spread_follows_the_scale(dut_small, ind
     narrow = predict_osp(w, ind.replace(sigma_v=0.05), cfg)
     spread = lambda p: (p.samples[:, :, -1] - p.samples[:, :, -1].mean(1, keepdim=True)).norm(dim=-1).mean()  # noqa
     assert spread(wide) > 1.05 * spread(narrow)          # the s = 3 class widens the 5 s cloud
+
+
+def test_free_step_scales_give_the_fits_closed_form_predictive():
+    """Classes pairing an observed-window sd s_c with a free-step sd f_c (``future_scales``), no vehicle: the
+    sampler's weighted mean and variance of x at 1, 2, 3 s are the mixture that ``inference.fit.scales.predictive``
+    (the fit's objective) gives in closed form -- the fit and the sampler are one model."""
+    from inference.fit.scales import predictive
+    g = torch.Generator().manual_seed(5)
+    obs = torch.cumsum(torch.randn(30, 2, generator=g, dtype=F64) * 0.03 + torch.tensor([0.12, 0.03]), 0)
+    params = OSPParams(sigma_v=0.03, sigma_x=0.03, velocity_scales=(1.0, 1.0, 4.0, 4.0),
+                       future_scales=(0.3, 3.0, 0.3, 3.0), scale_probs=(0.4, 0.2, 0.1, 0.3))
+    w = make_scene(obs.tolist(), [], n_pred=30)
+    pred = predict_osp(w, params, PredictConfig(n_samples=16384, options={"dtype": "float64", "forward": "sample"}))
+    steps = (10, 20, 30)
+    z = pred.samples[0][:, torch.tensor(steps) - 1] - obs[-1]                        # [K, H, 2]
+    wts = pred.weights[0].double()
+    mean = (wts[:, None, None] * z).sum(0)
+    var = (wts[:, None, None] * (z - mean) ** 2).sum(0)
+    y = ((obs[1:] - obs[:-1]) / params.dt)[None]
+    sig = torch.tensor(params.velocity_scales, dtype=F64) * params.sigma_v
+    free = torch.tensor(params.free_scales, dtype=F64) * params.sigma_v
+    lpc, m_c, v_c = predictive(y, sig, torch.tensor(params.scale_probs, dtype=F64).log(), params.sigma_x / params.dt,
+                               params.dt, steps, free_sigmas=free)
+    p = lpc[0].exp()
+    exact_mean = (p[:, None, None] * m_c[0]).sum(0)                                   # [H, 2]
+    exact_var = (p[:, None, None] * (v_c[:, :, None] + m_c[0] ** 2)).sum(0) - exact_mean ** 2
+    ess = 1 / (wts ** 2).sum()
+    assert torch.allclose(mean, exact_mean, atol=float(4 * (exact_var.max() / ess).sqrt())), (mean, exact_mean)
+    assert torch.allclose(var, exact_var, rtol=0.08), (var, exact_var)
+    same = params.replace(future_scales=())                                          # f = s: the tied classes
+    tied = predict_osp(w, same, PredictConfig(n_samples=256, options={"dtype": "float64", "forward": "sample"}))
+    again = predict_osp(w, same.replace(future_scales=same.velocity_scales),
+                        PredictConfig(n_samples=256, options={"dtype": "float64", "forward": "sample"}))
+    assert torch.equal(tied.samples, again.samples) and torch.equal(tied.weights, again.weights)

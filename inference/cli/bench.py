@@ -84,7 +84,8 @@ def bench_fit(args) -> dict:
 
 def predict_state(quick: bool = False) -> tuple:
     """What bench predict builds before its clock starts: every DUT pedestrian-window (``quick``: every 20th),
-    the anderson2020-ind parameters, the config, the sampler context (bank, Kalman pieces, gain-h proposals)
+    the anderson2020-ind parameters (``OSP_BENCH_PARAMS``: another preset or a JSON file, e.g. a fit with scale
+    classes), the config, the sampler context (bank, Kalman pieces, gain-h proposals)
     and the chunk size. The forked workers inherit it; each Dask worker builds its own (``--scheduler``)."""
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
@@ -94,7 +95,7 @@ def predict_state(quick: bool = False) -> tuple:
     windows = make_windows(load(dut_10hz_path(), "tt"))
     if quick:
         windows = windows.select(torch.arange(0, len(windows), 20))
-    params = get_params("anderson2020-ind")
+    params = get_params(os.environ.get("OSP_BENCH_PARAMS", "anderson2020-ind"))
     dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
     forward = os.environ.get("OSP_BENCH_FORWARD", SamplerOptions.forward)     # the osp default unless told
     config = PredictConfig(n_samples=100, options={"dtype": dtype, "forward": forward})
@@ -122,7 +123,8 @@ def bench_predict(args) -> dict:
     reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
-    (``sample``, osp's default, or ``posterior-mean``). The clock includes forking the workers.
+    (``sample``, osp's default, or ``posterior-mean``), ``OSP_BENCH_PARAMS`` the parameters (``predict_state``).
+    The clock includes forking the workers.
 
     ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
     ``forked_seconds`` the forked run's, measured first in the same command.

@@ -33,7 +33,7 @@ def cmd_evaluate(args) -> None:
         res = run_experiment(table, windows, args.method, args.params, config, args.subset, fit=fit,
                              every=args.every, compare_pair=tuple(args.compare) if args.compare else None,
                              headroom_of=args.headroom, chunk_size=args.chunk_size, progress=not args.no_progress,
-                             runner=runner)
+                             runner=runner, coverage=bool(getattr(args, "calibration", None)))
     for note in res.notes:
         print(note)
     if res.folds is not None:
@@ -46,8 +46,8 @@ def cmd_evaluate(args) -> None:
         print("note: --paper-compat reproduces the original evaluation defect (single-sample weights sum to 2)")
     written = [(out, res.results)]
     if res.comparison is not None:
-        a, b = args.compare
-        print(f"{a} - {b}, same windows; 95 % intervals: bootstrap over clips (2000 draws)")
+        print(f"{args.compare[0]} - {', '.join(args.compare[1:])}, same windows; 95 % intervals: bootstrap over clips "
+              f"(2000 draws; BCa for energy and nll)")
         print(res.comparison.to_string(index=False, float_format=lambda x: f"{x:.4f}"))
         written.append((out.with_name(out.stem + ".compare.csv"), res.comparison))
     if res.headroom is not None:
@@ -56,11 +56,36 @@ def cmd_evaluate(args) -> None:
         print(res.headroom.pivot_table(index=["subset", "reading"], columns="horizon_s", values="ed", sort=False)
               .to_string(float_format=lambda x: f"{x:.3f}"))
         written.append((out.with_name(out.stem + ".headroom.csv"), res.headroom))
+    if res.coverage is not None:
+        written.append((out.with_name(out.stem + ".calibration.csv"), res.coverage))
     for path, df in written:
         with atomic_path(path) as tmp:
             df.to_csv(tmp, index=False)
         print(f"wrote {path}")
+    if res.coverage is not None:
+        fig = calibration_figure(res.coverage, f"{args.params or 'given parameters'}")
+        with atomic_path(Path(args.calibration)) as tmp:
+            fig.savefig(tmp, dpi=150, format="png")
+        print(f"wrote {args.calibration}")
     sys.stdout.flush()
+
+
+def calibration_figure(coverage, label: str, horizons=(1.0, 3.0, 5.0)):
+    """Coverage against nominal HDR level: a panel per (subset, horizon), a curve per method."""
+    import numpy as np
+    from matplotlib.figure import Figure
+    from osp_pyro.plots import plot_coverage
+    subsets = list(dict.fromkeys(coverage["subset"]))
+    fig = Figure(figsize=(3.2 * len(horizons), 3.3 * len(subsets)), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(subsets), len(horizons), squeeze=False))
+    for i, subset in enumerate(subsets):
+        for j, h in enumerate(horizons):
+            part = coverage[(coverage["subset"] == subset) & (coverage["horizon_s"] == h)]
+            curves = {m: g.sort_values("level") for m, g in part.groupby("method", sort=False)}
+            levels = next(iter(curves.values()))["level"].to_numpy()
+            plot_coverage({m: g["coverage"].to_numpy() for m, g in curves.items()}, levels, ax=axes[i, j],
+                          title=f"{subset}, t + {h:g} s ({label})", n_windows=int(part["n"].iloc[0]))
+    return fig
 
 
 def cluster(args, data_path, fmt, windows):

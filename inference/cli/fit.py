@@ -1,7 +1,8 @@
 """``osp-pyro fit``: a thin wrapper around the fit routes.
 
 ``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (``inference.fit.routes.fit_route``:
-block descent by default, ``--method svi-map|svi-normal`` by Pyro SVI), writes the parameters as JSON
+Pyro SVI-MAP by default (``inference.fit.DEFAULT_FIT_METHOD``), ``--method block-descent`` the paper's, then the
+``--scale-classes`` step), writes the parameters as JSON
 (``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in ``extra``) and prints a summary.
 """
 from __future__ import annotations
@@ -51,9 +52,10 @@ def format_summary(result, path=None, fmt=None) -> str:
 
 def cmd_fit(args) -> None:
     from inference.cli.args import check_writable, load_table
+    from inference.fit import DEFAULT_FIT_METHOD
     from inference.fit.routes import fit_route
     from inference.util.atomic import atomic_path
-    method = getattr(args, "method", None) or "block-descent"
+    method = getattr(args, "method", None) or DEFAULT_FIT_METHOD
     out = check_writable(Path(getattr(args, "out", None) or "outputs/params.json"))
     t0 = time.perf_counter()
     path, fmt, table = load_table(args)
@@ -61,7 +63,7 @@ def cmd_fit(args) -> None:
     kwargs = {"restarts": getattr(args, "restarts", None) or DEFAULT_RESTARTS} if method == "block-descent" else {}
     rf = fit_route(table, method, clips=getattr(args, "clips", None), seed=int(getattr(args, "seed", 0) or 0),
                    use_all=bool(getattr(args, "use_all", False)), progress=True,
-                   scale_classes=getattr(args, "scale_classes", 1), **kwargs)
+                   scale_classes=getattr(args, "scale_classes", None), **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})
@@ -77,5 +79,9 @@ def cmd_fit(args) -> None:
               f"{rec['seconds']:.1f} s")
         print(f"sigma_v = {params.sigma_v:.5f}\nu = {[round(x, 4) for x in params.u]}\n"
               f"beta = {[round(x, 4) for x in params.beta]}")
+    if params.n_scales > 1:
+        print(f"scale classes: observed-window s = {[round(x, 3) for x in params.velocity_scales]}, free-step "
+              f"f = {[round(x, 3) for x in params.free_scales]} (x sigma_v), pi = "
+              f"{[round(x, 3) for x in params.scale_probs]}, sigma_x = {params.sigma_x:.4f} m")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 

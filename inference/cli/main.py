@@ -15,7 +15,7 @@ import sys
 from inference.cli.args import (add_data_args, comma_list, int_list, json_object, positive_float, positive_int,
                                 seed)
 
-from inference.fit import FIT_METHODS
+from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, FIT_METHODS
 BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi"]
 
 
@@ -79,12 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score every N-th pedestrian-window only (default 1: all)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--compare", type=comma_list, default=None,
-                   help="A,B: paired gap A - B of E[d] and RMSE per subset and horizon, 95 %% bootstrap over clips")
+                   help="A,B[,C..]: paired gaps A - B (and A - C ..) of E[d], RMSE, energy and NLL per subset and "
+                        "horizon, 95 %% bootstrap over clips")
+    p.add_argument("--calibration", default=None, metavar="PNG",
+                   help="also write every method's HDR coverage at nominal levels 0.05..0.99 (<out>.calibration.csv) "
+                        "and its calibration curves to PNG")
     p.add_argument("--headroom", default=None, metavar="METHOD",
                    help="how much of METHOD's forecast error is predictable: learned corrections on held-out "
                         "clips, speed / heading oracles and a wait-for-the-vehicle rule (inference.evaluation.headroom)")
-    p.add_argument("--fit-method", default="block-descent", choices=FIT_METHODS,
-                   help="with --params cv:K: how each fold is fitted (block descent, or Pyro SVI MAP / mean field)")
+    p.add_argument("--fit-method", default=DEFAULT_FIT_METHOD, choices=FIT_METHODS,
+                   help="with --params cv:K: how each fold is fitted (default %(default)s: Pyro SVI MAP; "
+                        "block-descent: the paper's; svi-normal: mean field)")
     p.add_argument("--use-all", action="store_true",
                    help="with an SVI --fit-method: also fit on pedestrians with several candidate vehicles")
     p.add_argument("--fit-options", type=json_object, default=None,
@@ -117,12 +122,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit u, beta, sigma_v and write them as JSON")
     add_data_args(p)
-    p.add_argument("--method", default="block-descent", choices=FIT_METHODS)
+    p.add_argument("--method", default=DEFAULT_FIT_METHOD, choices=FIT_METHODS,
+                   help="fit route (default %(default)s; block-descent: the paper's)")
     p.add_argument("--clips", type=comma_list, default=None, help="comma-separated clip names to fit on (default: all)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--restarts", type=positive_int, default=None, help="block descent: restarts (default 5)")
-    p.add_argument("--scale-classes", type=positive_int, default=1,
-                   help="J per-window scale classes of the velocity random walk, fitted after the route (1: none)")
+    p.add_argument("--scale-classes", type=positive_int, default=DEFAULT_CLASSES,
+                   help="J per-window scale classes of the velocity random walk, fitted after the route "
+                        "(default %(default)s; 1: the paper's single random walk)")
     p.add_argument("--use-all", action="store_true",
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", default="outputs/params.json")

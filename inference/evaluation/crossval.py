@@ -35,6 +35,7 @@ import pandas as pd
 import torch
 
 from osp_pyro.data import Windows, make_windows
+from inference.fit import DEFAULT_FIT_METHOD
 from osp_pyro.params import OSPParams
 from inference.evaluation.evaluate import CSV_COLUMNS, check_results, run_method
 from inference.evaluation.metrics import concat_metrics, select_metrics, summarize
@@ -123,7 +124,7 @@ def cv_folds(spec: str, table: pd.DataFrame, windows: Windows | None = None, see
 
 def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None = None, seed: int = 0,
                     fold_list: list[list[str]] | None = None, progress: bool = False,
-                    fit_method: str = "block-descent", use_all: bool = False, **fit_kwargs) -> dict[str, OSPParams]:
+                    fit_method: str = DEFAULT_FIT_METHOD, use_all: bool = False, **fit_kwargs) -> dict[str, OSPParams]:
     """clip -> parameters fitted on the clips of the other folds, by ``fit_method`` (``inference.routes``:
     ``block-descent`` = ``inference.fit.fit``, ``svi-map`` / ``svi-normal`` = ``inference.guides.fit_svi``,
     ``use_all`` for SVI); each fold's fit seconds and pedestrian counts go to ``extra["crossval"]``."""

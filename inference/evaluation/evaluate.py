@@ -99,15 +99,37 @@ def evaluate(windows: Windows, methods: list[str], params: OSPParams | None = No
     return check_results(pd.DataFrame(rows, columns=CSV_COLUMNS))
 
 
+def clip_bca(gap_sums: np.ndarray, counts: np.ndarray, draws: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95 % BCa interval (scipy.stats.bootstrap, clips resampled) of the pooled gap sum_c g_c / sum_c n_c per column:
+    ``gap_sums`` [C, H] per-clip sums of a per-window gap, ``counts`` [C] windows per clip. (lo [H], hi [H]); a
+    single clip, or a gap that is the same in every resample, gives the point value at both ends."""
+    from scipy.stats import bootstrap
+    point = gap_sums.sum(0) / counts.sum()
+    if len(counts) < 2:
+        return point.copy(), point.copy()
+    lo, hi = np.empty_like(point), np.empty_like(point)
+    for h in range(gap_sums.shape[1]):
+        g = gap_sums[:, h]
+        if np.allclose(g * counts.sum(), counts * g.sum(), rtol=0, atol=1e-12):    # g_c / n_c constant: no spread
+            lo[h] = hi[h] = point[h]
+            continue
+        res = bootstrap((g, counts), lambda g, n, axis=-1: g.sum(axis) / n.sum(axis), paired=True, vectorized=True,
+                        n_resamples=draws, method="BCa", random_state=np.random.default_rng(seed))
+        lo[h], hi[h] = res.confidence_interval
+    return lo, hi
+
+
 def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str, torch.Tensor],
             draws: int = 2000, seed: int = 0) -> pd.DataFrame:
-    """Method ``a`` minus method ``b`` on the same windows: E[d] and RMSE gaps per subset (``masks``: name -> [B]
-    bool, as ``subset_mask`` gives) and horizon, with 95 % bootstrap intervals over clips.
+    """Method ``a`` minus method ``b`` on the same windows: E[d], RMSE, energy-score and NLL gaps per subset
+    (``masks``: name -> [B] bool, as ``subset_mask`` gives) and horizon, with 95 % bootstrap intervals over clips.
 
     Windows of one clip share pedestrians, vehicles and scene, so they are not independent: the bootstrap
     resamples whole clips with replacement (``draws`` times, numpy seed ``seed`` for each subset) and recomputes the pooled
-    gap, E[d]: mean_i (ed_a - ed_b), RMSE: sqrt(mean_i se_a) - sqrt(mean_i se_b). ``clips_a_better``: clips
-    (with windows in the subset) where ``a``'s mean E[d] is below ``b``'s.
+    gap, E[d]: mean_i (ed_a - ed_b), RMSE: sqrt(mean_i se_a) - sqrt(mean_i se_b) (percentile intervals).
+    The energy and NLL gaps, mean_i (x_a - x_b), get BCa intervals (``clip_bca``): with 16-28 clips of very
+    unequal sizes a percentile interval of a pooled mean is skewed. ``clips_a_better`` (E[d]) and
+    ``clips_a_better_energy``: clips (with windows in the subset) where ``a``'s mean is below ``b``'s.
     """
     ma, mb = per_window[a], per_window[b]
     clip_codes, _ = pd.factorize(windows.index["clip"])
@@ -126,6 +148,9 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str,
         ea, eb = per_clip(ma.ed.double().numpy()), per_clip(mb.ed.double().numpy())
         sa, sb = per_clip(ma.se.double().numpy()), per_clip(mb.se.double().numpy())
         n = np.bincount(local, minlength=C).astype(float)
+        gy = per_clip(ma.energy.double().numpy() - mb.energy.double().numpy())
+        gn = per_clip(ma.nll.double().numpy() - mb.nll.double().numpy())
+        energy_ci, nll_ci = clip_bca(gy, n, draws, seed), clip_bca(gn, n, draws, seed)
         picks = rng.integers(0, C, (draws, C))
         times = np.stack([np.bincount(p, minlength=C) for p in picks]).astype(float)   # [draws, C]
         tot = times @ n                                                        # [draws]
@@ -143,6 +168,9 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str,
                 "rmse_gap_lo": float(np.percentile(rmse_gap[:, h], 2.5)),
                 "rmse_gap_hi": float(np.percentile(rmse_gap[:, h], 97.5)),
                 "clips_a_better": int((ea[:, h] < eb[:, h]).sum()),
+                "energy_gap": gy[:, h].sum() / N, "energy_gap_lo": energy_ci[0][h], "energy_gap_hi": energy_ci[1][h],
+                "nll_gap": gn[:, h].sum() / N, "nll_gap_lo": nll_ci[0][h], "nll_gap_hi": nll_ci[1][h],
+                "clips_a_better_energy": int((gy[:, h] < 0).sum()),
             })
     return pd.DataFrame(rows)
 

@@ -16,8 +16,9 @@ from inference.evaluation.crossval import (clip_weights, crossval_params, cv_fol
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options
+from inference.fit import DEFAULT_FIT_METHOD
 from inference.evaluation.subsets import subset_mask
-from inference.types import PredictConfig
+from inference.types import HORIZON_STEPS, PredictConfig
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,7 @@ class ParamsSpec:
 @dataclass(frozen=True)
 class FitSettings:
     """How the folds' parameters are fitted (only with ``cv:K``)."""
-    method: str = "block-descent"
+    method: str = DEFAULT_FIT_METHOD
     use_all: bool = False
     options: dict = field(default_factory=dict)
 
@@ -54,7 +55,8 @@ class FitSettings:
 class ExperimentResult:
     results: pd.DataFrame                     # inference.evaluation.evaluate.CSV_COLUMNS (+ fit columns with cv:K)
     folds: pd.DataFrame | None = None         # one row per fold's fit (cv:K)
-    comparison: pd.DataFrame | None = None    # compare(A, B): paired gaps with clip-bootstrap intervals
+    comparison: pd.DataFrame | None = None    # compare(A, B) for each B: paired gaps with clip-bootstrap intervals
+    coverage: pd.DataFrame | None = None      # coverage_table: HDR coverage per method, subset, horizon and level
     headroom: pd.DataFrame | None = None      # headroom(METHOD)
     notes: list[str] = field(default_factory=list)   # what was chosen on the way (tuned baselines, scoring subset)
 
@@ -62,17 +64,20 @@ class ExperimentResult:
 def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], params: str | None,
                    config: PredictConfig, subsets: list[str], *, fit: FitSettings = FitSettings(),
                    every: int = 1, compare_pair: tuple[str, str] | None = None, headroom_of: str | None = None,
-                   chunk_size: int = 2048, progress: bool = False, runner=None) -> ExperimentResult:
+                   chunk_size: int = 2048, progress: bool = False, runner=None,
+                   coverage: bool = False) -> ExperimentResult:
     """Score ``methods`` on ``windows`` (every ``every``-th) of ``table``; see the module docstring.
 
     ``runner``: how each method's windows are predicted and scored, called as ``evaluate.run_method`` (the
-    default); ``inference.evaluation.distributed.ShardedRunner`` runs them on a Dask cluster.
+    default); ``inference.evaluation.distributed.ShardedRunner`` runs them on a Dask cluster. ``coverage``: also
+    the HDR coverage of every method at nominal levels 0.05..0.99 (``coverage_table``), for calibration curves.
 
     Everything that can be refused is checked before any fit: the options, the spec, the compare pair."""
     spec = ParamsSpec.parse(params)
     check_options(methods, config.options, config.paper_compat)
-    if compare_pair and (len(compare_pair) != 2 or not set(compare_pair) <= set(methods)):
-        raise ValueError(f"--compare needs two of the --method names, got {','.join(compare_pair)!r}")
+    if compare_pair and (len(compare_pair) < 2 or not set(compare_pair) <= set(methods)):
+        raise ValueError(f"--compare needs two or more of the --method names (A,B[,C..]: A against each), got "
+                         f"{','.join(compare_pair)!r}")
     if headroom_of and headroom_of not in methods:
         raise ValueError(f"--headroom needs one of the --method names, got {headroom_of!r}")
     if not spec.fitted_here and fit != FitSettings():
@@ -86,7 +91,7 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         # every N-th pedestrian-window is scored (the fits still see every track of their training clips)
         windows = windows.select(torch.arange(0, len(windows), every))
         notes.append(f"scoring every {every}th pedestrian-window: {len(windows)}")
-    per_window = {} if compare_pair or headroom_of else None
+    per_window = {} if compare_pair or headroom_of or coverage else None
     # The fits' folds (cv:K: clip folds balanced on all windows; cv:scene: one per scene type), and the headroom
     # learners' (clip folds: cv:K's, else four balanced ones: two scene types are too few to train and stop on)
     fold_list = cv_folds(spec.cv, table, all_windows, config.seed) if spec.fitted_here else None
@@ -124,8 +129,31 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
     if per_window is not None:
         masks = {s: subset_mask(windows, s, params_used) for s in subsets}    # once, for compare and headroom
         if compare_pair:
-            result.comparison = compare(per_window, *compare_pair, windows, masks, seed=config.seed)
+            a = compare_pair[0]
+            result.comparison = pd.concat([compare(per_window, a, b, windows, masks, seed=config.seed)
+                                           for b in compare_pair[1:]], ignore_index=True)
+        if coverage:
+            result.coverage = coverage_table(per_window, masks, windows.dt)
         if headroom_of:
             result.headroom = headroom(windows, per_window[headroom_of].mean_pred,
                                        fold_of(windows, headroom_folds), masks, seed=config.seed)
     return result
+
+
+COVERAGE_LEVELS = tuple(round(0.05 * i, 2) for i in range(1, 20)) + (0.99,)
+
+
+def coverage_table(per_window: dict, masks: dict, dt: float, levels=COVERAGE_LEVELS) -> pd.DataFrame:
+    """Share of windows whose truth lies in each method's level-a HDR (per-window HDR mass <= a), per subset and
+    horizon: columns method, subset, horizon_s, level, coverage, n. At a = 0.5, 0.9 it is the results' cov50, cov90."""
+    rows = []
+    lv = torch.tensor(levels, dtype=torch.float64)
+    for method, m in per_window.items():
+        for subset, mask in masks.items():
+            hdr = m.hdr[mask].double()                                                    # [n, H]
+            cover = (hdr[..., None] <= lv + 1e-9).double().mean(0)                         # [H, L] (as summarize)
+            for h, step in enumerate(HORIZON_STEPS):
+                rows += [{"method": method, "subset": subset, "horizon_s": round(step * dt, 6), "level": float(a),
+                          "coverage": float(cover[h, i]), "n": int(mask.sum())} for i, a in enumerate(levels)]
+    return pd.DataFrame(rows)
+

@@ -7,11 +7,18 @@ wall-clock seconds and how many pedestrians the route could use. ``use_all`` (SV
 pedestrians with several candidate vehicles at some step, which the pseudo-likelihood must drop: the block
 descent cannot use them, so asking for it is an error rather than a silent no-op.
 
-Then the scale class of the desired-velocity random walk (``OSPParams.velocity_scales``, ``scale_probs`` and
-``sigma_v`` with it) is fitted on the same clips by ``inference.fit.scales.fit_scale_classes`` (the composite
-predictive likelihood at 1..5 s under q = 1): ``scale_classes`` J classes, by default ``params.n_scales`` when
-``params`` are given and 1 otherwise (the paper's single random walk; ``osp-pyro fit --scale-classes 3``,
-``evaluate --params cv:K --fit-options '{"scale_classes": 3}'``); J = 1 skips the step.
+Then the scale class of the desired-velocity random walk (``OSPParams.velocity_scales``, ``future_scales``,
+``scale_probs``, and ``sigma_v`` and ``sigma_x`` with them) is fitted on the same clips by ``inference.fit.scales.fit_scale_classes`` (the composite
+predictive likelihood at 1..5 s under q = 1): J = ``scale_classes`` free-step sds, each paired with one of
+``past_classes`` P observed-window sds (P J classes with a joint prior; ``past_classes=None``: J classes whose
+free-step sd is their observed one), by default J = ``DEFAULT_CLASSES`` (3) and P = 2, or J = 1 when the given
+``params`` have one class. J = 1 skips the step and keeps the paper's single random walk
+(``osp-pyro fit --scale-classes 1``, ``evaluate --params cv:K --fit-options '{"scale_classes": 1}'``).
+Why 3 by default: one Gaussian random walk is too wide in the core of the 1..5 s errors and too narrow in their
+tails (its 50 % regions held the truth in 71-75 % of DUT windows); the class mixture is the model's own account of
+calm and manoeuvring windows (README, "The predictive distribution"). When that step moves sigma_x
+(``fit_sigma_x``), the route fits u and beta once more at the new sigma_x (``refit``): measured on DUT, u and beta
+fitted at the paper's 0.05 m and predicted with a fitted 0.02 m made the vehicles hurt the predictive.
 
 Used by the leave-clips-out cross-validation (``inference.evaluation.crossval.crossval_params(fit_method=...)``,
 ``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.evaluation.recovery``. The route names
@@ -27,7 +34,7 @@ import pandas as pd
 from osp_pyro.data import select_clips
 from osp_pyro.params import OSPParams
 
-from inference.fit import FIT_METHODS
+from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, FIT_METHODS
 from inference.fit.scales import fit_scale_classes
 
 
@@ -42,11 +49,13 @@ class RouteFit:
     result: object                # the route's own result (block_descent.FitResult or svi.SVIResult)
 
 
-def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPParams | None = None, *,
+def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSPParams | None = None, *,
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
-              scale_classes: int | None = None, **kwargs) -> RouteFit:
-    """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes (module docstring);
-    ``kwargs`` go to the route's function."""
+              scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
+              fit_sigma_x: bool = True, refit: bool = True, **kwargs) -> RouteFit:
+    """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
+    (``fit_sigma_x``), then, with ``refit`` and a new sigma_x, u and beta again (module docstring); ``kwargs`` go
+    to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -54,19 +63,32 @@ def fit_route(table: pd.DataFrame, method: str = "block-descent", params: OSPPar
                          "with several candidate vehicles at a step")
     table = select_clips(table, clips)
     t0 = time.perf_counter()
-    if method == "block-descent":
-        from inference.fit.block_descent import fit
-        res = fit(table, params, seed=seed, progress=progress, **kwargs)
-        counts = res.counts
-    else:
+
+    def route(start: OSPParams | None):
+        if method == "block-descent":
+            from inference.fit.block_descent import fit
+            res = fit(table, start, seed=seed, progress=progress, **kwargs)
+            return res, res.counts
         from inference.fit.svi import fit_svi
-        res = fit_svi(table, params, method=method, seed=seed, use_all=use_all, progress=progress, **kwargs)
-        counts = res.record["counts"]
+        res = fit_svi(table, start, method=method, seed=seed, use_all=use_all, progress=progress, **kwargs)
+        return res, res.record["counts"]
+
+    J = scale_classes if scale_classes is not None else (
+        1 if params is not None and params.n_scales == 1 else DEFAULT_CLASSES)
+    one_class = None if params is None else params.replace(velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=())
+    res, counts = route(one_class)
     fitted = res.params
-    J = scale_classes if scale_classes is not None else (params.n_scales if params is not None else 1)
     if int(J) > 1:
-        sf = fit_scale_classes(table, fitted, int(J))
-        fitted = sf.params.replace(extra={**fitted.extra, "scale_classes": sf.record})
+        sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x)
+        record = sf.record
+        if refit and sf.params.sigma_x != fitted.sigma_x:
+            # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
+            # of an observed step is a difference of its Gaussians (sigma_x), so u, beta fitted at another one
+            # mistake noise for yielding or miss it.
+            res, counts = route(fitted.replace(sigma_x=sf.params.sigma_x))
+            record = {**record, "route_refitted_at_sigma_x": sf.params.sigma_x}
+        fitted = sf.params.replace(u=res.params.u, beta=res.params.beta,
+                                   extra={**res.params.extra, "scale_classes": record})
     seconds = time.perf_counter() - t0
     return RouteFit(fitted, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
                     use_all, res)

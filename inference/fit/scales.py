@@ -1,4 +1,4 @@
-"""The scale class of the desired-velocity random walk: (pi, s, sigma_v) by maximum composite predictive likelihood.
+"""The scale class of the desired-velocity random walk: (pi, s, sigma_v, sigma_x) by maximum composite predictive likelihood.
 
 The model (``osp_pyro.model``): per window a class ``c ~ Cat(pi)`` and ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)``,
 ``s_1 = 1``. Under q = 1 (no yield) the window is linear-Gaussian per axis: with ``y_t = (xhat_{t+1} - xhat_t) / dt``
@@ -10,7 +10,10 @@ covariance ``C_c[i, j] = V0_SCALE^2 + (s_c sigma_v)^2 min(i, j)``, so in closed 
     p(z_h | y) = sum_c p(c | y) N(z_h; G_{c,h} y, var_{c,h} I),     G, var the Gaussian conditioning of z_h on y.
 
 Objective: the composite predictive log likelihood ``sum_windows sum_{h in horizons} log p(z_h | y)`` over the
-TRAINING windows (horizons 1..5 s by default), maximised by Adam over (log sigma_v, log s_2.., logits pi). Why
+TRAINING windows (horizons 1..5 s by default), maximised by Adam over (log sigma_v, log s_2.., logits pi) and, by
+default, log sigma_x: the observation noise sets how closely the velocity estimate follows the last observed
+steps, so it is a source of predictive spread like the others and is fitted on the same objective
+(``fit_sigma_x=False`` keeps the given one). Why
 this and not EM on whole tracks: the class is per *window* in the model (a track's windows may differ) and
 what the class must get right is the 1..5 s predictive spread, which the 10 Hz one-step likelihood of whole
 tracks hardly sees (it is dominated by the observation noise); the composite objective is the predictive
@@ -28,9 +31,9 @@ from torch import Tensor
 
 from osp_pyro.data import make_windows
 from osp_pyro.params import OSPParams
+from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
 from inference.kalman import class_covariance, class_log_evidence
 
-DEFAULT_CLASSES = 3
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
 
 
@@ -52,18 +55,21 @@ def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
     return y, z
 
 
-def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: float, dt: float, horizons=HORIZON_STEPS,
-               outer: Tensor | None = None):
-    """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model."""
+def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
+               outer: Tensor | None = None, free_sigmas: Tensor | None = None):
+    """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model; ``free_sigmas``
+    [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``."""
     B, m = y.shape[:2]
     yt = y.transpose(1, 2).reshape(2 * B, m)
     n_v = m + max(horizons)
     A = torch.zeros(len(horizons), n_v, dtype=torch.float64)
     for i, h in enumerate(horizons):
         A[i, m:m + h] = dt                                                     # v_{T_obs-1} .. v_{T_obs-2+h}
+    free_sigmas = sigmas if free_sigmas is None else free_sigmas
     means, variances = [], []
-    for sigma in sigmas:
-        C = class_covariance(n_v, sigma)
+    for sigma, free in zip(sigmas, free_sigmas):
+        # v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
+        C = class_covariance(n_v, sigma, free, switch=m)
         L = torch.linalg.cholesky(C[:m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
         Czy = A @ C[:, :m]                                                     # [H, m]
         G = torch.cholesky_solve(Czy.T, L).T
@@ -73,38 +79,60 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: float, dt: flo
     return ll - ll.logsumexp(-1, keepdim=True), torch.stack(means, 1), torch.stack(variances, 0)
 
 
-def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: float, dt: float,
-                  horizons=HORIZON_STEPS, outer: Tensor | None = None) -> Tensor:
+def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float,
+                  horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None) -> Tensor:
     """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
-    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer)
+    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas)
     d2 = (z[:, None] - mean).square().sum(-1)                                  # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
 
 
-def _unpack(theta: dict) -> tuple[Tensor, Tensor]:
-    scales = torch.cat([torch.zeros(1, dtype=torch.float64), theta["log_s"]]).exp()
-    return theta["log_sigma"].exp() * scales, torch.log_softmax(theta["logit_pi"], 0)
+def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(observed-window sds [P J], free-step sds [P J], log pi [P J], velocity observation sd sigma_x / dt []).
+
+    Class k = (p, j), p = k // J: the observed window's sd, one of P; j = k % J: the free steps', one of J. With
+    no ``log_p`` (tied classes) P = 1 and a class's free-step sd is its observed one."""
+    one = torch.zeros(1, dtype=torch.float64)
+    free = torch.cat([one, theta["log_s"]]).exp() * theta["log_sigma"].exp()             # [J]
+    log_pi = torch.log_softmax(theta["logit_pi"], 0)
+    if "log_p" not in theta:
+        return free, free, log_pi, theta["log_obs"].exp()
+    past = torch.cat([one, theta["log_p"]]).exp() * theta["log_past"].exp()              # [P]
+    return past.repeat_interleave(J), free.repeat(len(past)), log_pi, theta["log_obs"].exp()
 
 
 def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT_CLASSES, iters: int = 200,
-               lr: float = 0.05, horizons=HORIZON_STEPS) -> tuple[OSPParams, dict]:
-    """Maximise the composite predictive likelihood of (y, z) over sigma_v, s_2..s_J (s_1 = 1) and pi."""
-    if n_classes < 1:
-        raise ValueError(f"n_classes must be >= 1, got {n_classes}")
-    obs_sd, dt = params.sigma_x / params.dt, params.dt
+               lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
+               past_classes: int | None = DEFAULT_PAST_CLASSES) -> tuple[OSPParams, dict]:
+    """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
+    sigma_x.
+
+    ``past_classes`` P: the classes are the pairs (observed-window sd, one of P) x (free-step sd, one of
+    ``n_classes``), with a joint prior table pi; the free-step sd of a window is then inferred from its observed
+    steps only as far as the table ties the two (``OSPParams.future_scales``). ``None``: ``n_classes`` classes whose
+    free-step sd is their observed one."""
+    if n_classes < 1 or (past_classes is not None and past_classes < 1):
+        raise ValueError(f"n_classes and past_classes must be >= 1, got {n_classes} and {past_classes}")
+    dt = params.dt
     d = torch.float64
+    P = past_classes or 1
     theta = {"log_sigma": torch.tensor(math.log(params.sigma_v), dtype=d),
              "log_s": torch.linspace(-0.7, 0.7, n_classes - 1, dtype=d) if n_classes > 2
              else torch.full((n_classes - 1,), 0.7, dtype=d),
-             "logit_pi": torch.zeros(n_classes, dtype=d)}
-    theta = {k: v.clone().requires_grad_(True) for k, v in theta.items()}
-    opt = torch.optim.Adam(list(theta.values()), lr=lr)
+             "logit_pi": torch.zeros(P * n_classes, dtype=d),
+             "log_obs": torch.tensor(math.log(params.sigma_x / dt), dtype=d)}
+    if past_classes is not None:
+        theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
+        theta["log_p"] = torch.full((P - 1,), 0.7, dtype=d)
+    free = [k for k in theta if fit_sigma_x or k != "log_obs"]
+    theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
+    opt = torch.optim.Adam([theta[k] for k in free], lr=lr)
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(len(y), -1)
 
     def loss_of() -> Tensor:
-        sigmas, log_pi = _unpack(theta)
-        return composite_nll(y, z, sigmas, log_pi, obs_sd, dt, horizons, outer).mean()
+        past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
+        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut).mean()
 
     with torch.no_grad():
         start = float(loss_of())
@@ -115,17 +143,20 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         opt.step()
     with torch.no_grad():
         final = float(loss_of())
-        sigmas, log_pi = _unpack(theta)
-    sigma_v = float(sigmas[0])
-    scales = tuple(float(s / sigmas[0]) for s in sigmas)
+        past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
+    sigma_v = float(past[0])
     probs = log_pi.exp().double()
-    probs = tuple(float(p) for p in probs / probs.sum())
-    fitted = params.replace(sigma_v=sigma_v, velocity_scales=scales, scale_probs=probs)
-    return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons)}
+    fitted = params.replace(sigma_v=sigma_v, velocity_scales=tuple(float(s / past[0]) for s in past),
+                            future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
+                            scale_probs=tuple(float(p) for p in probs / probs.sum()), sigma_x=float(obs_sd) * dt)
+    return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
+                    "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
+                    "past_classes": past_classes, "free_classes": n_classes}
 
 
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
-                      iters: int = 200, lr: float = 0.05) -> ScaleFit:
+                      iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
+                      past_classes: int | None = DEFAULT_PAST_CLASSES) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record."""
@@ -137,7 +168,7 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
                   "windows": 0}
         return ScaleFit(params.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), math.nan, math.nan, 0, record)
     y, z = window_data(windows.select(idx))
-    fitted, info = fit_scales(y, z, params, n_classes, iters, lr)
+    fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes)
     record = {"method": "composite predictive likelihood of x at 1..5 s under q = 1 (inference.fit.scales)",
               "windows": int(len(idx)), "every": int(every), "sigma_v_before": params.sigma_v, **info}
     return ScaleFit(fitted, info["loss"], info["loss_start"], int(len(idx)), record)

@@ -51,7 +51,7 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
         # so with uniform weights (no candidate observed) the estimate is exact, not a Monte Carlo mean.
         vcenter = w.vmean[:, -1] + ((weights - 1.0 / K)[..., None] * w.dev29).sum(1)
         v29 = vcenter[:, None].expand(B, K, 2)
-    scale = w.scale if ctx.random_walk else None                       # each sample's s_c (J > 1)
+    scale = w.scale if ctx.random_walk else None                       # each sample's f_c (J > 1)
     samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale)
     info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
             "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}

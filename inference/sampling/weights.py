@@ -56,7 +56,7 @@ class ObservedWeights(NamedTuple):
     dev29: Tensor        # [B, K, 2] its deviations of v_29 (mean 0 under q)
     refined: int         # windows that changed proposal
     stats: dict
-    scale: Tensor | None = None   # [B, K] s_c of each sample's scale class (None: J = 1)
+    scale: Tensor | None = None   # [B, K] f_c of each sample's scale class, the free steps' (None: J = 1)
 
 
 def ess(logr: Tensor) -> Tensor:
@@ -275,7 +275,7 @@ def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
 def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
     """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
     K = rows.shape[1]
-    scales = torch.tensor(ctx.params.velocity_scales, dtype=torch.float64)
+    scales = torch.tensor(ctx.params.free_scales, dtype=torch.float64)          # f_c: the free steps' sd factor
     logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
     w = ObservedWeights(logr, ess(logr), centre, d29, 0, stats, scales[cls])
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
