@@ -148,17 +148,14 @@ class OSPParams:
         if J < 1 or len(self.scale_probs) != J:
             problems.append(f"velocity_scales and scale_probs must be non-empty and of the same length (one entry "
                             f"per scale class), got {len(self.velocity_scales)} and {len(self.scale_probs)}")
-        bad_s = [(i, x) for i, x in enumerate(self.velocity_scales) if not (math.isfinite(x) and x > 0)]
-        if bad_s:
-            problems.append(f"velocity_scales[{bad_s[0][0]}] = {bad_s[0][1]} is out of range: every scale (a factor "
-                            "on sigma_v, unitless) must be in (0, inf)")
         if self.future_scales and len(self.future_scales) != J:
             problems.append(f"future_scales must be empty or have one entry per scale class ({J}), got "
                             f"{len(self.future_scales)}")
-        bad_f = [(i, x) for i, x in enumerate(self.future_scales) if not (math.isfinite(x) and x > 0)]
-        if bad_f:
-            problems.append(f"future_scales[{bad_f[0][0]}] = {bad_f[0][1]} is out of range: every scale (a factor "
-                            "on sigma_v, unitless) must be in (0, inf)")
+        for name in ("velocity_scales", "future_scales"):
+            bad = [(i, x) for i, x in enumerate(getattr(self, name)) if not (math.isfinite(x) and x > 0)]
+            if bad:
+                problems.append(f"{name}[{bad[0][0]}] = {bad[0][1]} is out of range: every scale (a factor on "
+                                "sigma_v, unitless) must be in (0, inf)")
         bad_p = [(i, x) for i, x in enumerate(self.scale_probs) if not (math.isfinite(x) and x >= 0)]
         if bad_p:
             problems.append(f"scale_probs[{bad_p[0][0]}] = {bad_p[0][1]} is out of range: every probability must "

@@ -25,7 +25,7 @@ Functions
 ``plot_decisions``     attention P(r_t = i) and yield P(q_t = 0) over time for one pedestrian.
 ``plot_ess``           distribution of the importance-sampling effective sample size.
 ``plot_calibration``   coverage of the predicted highest-density regions against their nominal level;
-``plot_coverage``      the same curves from given HDR masses (one per method, say).
+``plot_coverage``      the same curves from given coverage values (one per method, say).
 ``load_background``    a DUT clip's background image and its extent in canonical meters.
 """
 from __future__ import annotations

@@ -8,8 +8,8 @@ pedestrians with several candidate vehicles at some step, which the pseudo-likel
 descent cannot use them, so asking for it is an error rather than a silent no-op.
 
 Then the scale class of the desired-velocity random walk (``OSPParams.velocity_scales``, ``future_scales``,
-``scale_probs``, and ``sigma_v`` and ``sigma_x`` with them) is fitted on the same clips by ``inference.fit.scales.fit_scale_classes`` (the composite
-predictive likelihood at 1..5 s under q = 1): J = ``scale_classes`` free-step sds, each paired with one of
+``scale_probs``, and ``sigma_v`` and ``sigma_x`` with them) is fitted on the same clips by
+``inference.fit.scales.fit_scale_classes`` (the composite predictive likelihood at 1..5 s under q = 1): J = ``scale_classes`` free-step sds, each paired with one of
 ``past_classes`` P observed-window sds (P J classes with a joint prior; ``past_classes=None``: J classes whose
 free-step sd is their observed one), by default J = ``DEFAULT_CLASSES`` (3) and P = 2, or J = 1 when the given
 ``params`` have one class. J = 1 skips the step and keeps the paper's single random walk

@@ -1,10 +1,12 @@
-"""The scale class of the desired-velocity random walk: (pi, s, sigma_v, sigma_x) by maximum composite predictive likelihood.
+"""The scale classes of the desired-velocity random walk: (pi, s, f, sigma_v, sigma_x) by maximum composite predictive
+likelihood.
 
-The model (``osp_pyro.model``): per window a class ``c ~ Cat(pi)`` and ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)``,
-``s_1 = 1``. Under q = 1 (no yield) the window is linear-Gaussian per axis: with ``y_t = (xhat_{t+1} - xhat_t) / dt``
+The model (``osp_pyro.model``): per window a class ``c ~ Cat(pi)`` and ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)`` while
+observed, ``(f_c sigma_v)^2 I`` on the free steps (``future_scales``; f = s for tied classes), ``s_1 = 1``. Under q = 1 (no yield) the window is linear-Gaussian per axis: with ``y_t = (xhat_{t+1} - xhat_t) / dt``
 (t = 0..T_obs-2), ``y_t = v_t + N(0, r^2)``, ``r = sigma_x / dt``, and the future displacement
 ``z_h = x_{T_obs-1+h} - xhat_{T_obs-1} = dt sum_{j=T_obs-1}^{T_obs-2+h} v_j``. Per class, ``v_0..v_{T-2}`` has the
-covariance ``C_c[i, j] = V0_SCALE^2 + (s_c sigma_v)^2 min(i, j)``, so in closed form
+covariance ``C_c[i, j] = V0_SCALE^2 + (s_c sigma_v)^2 min(i, j, T_obs-1) + (f_c sigma_v)^2 max(0, min(i, j) - T_obs + 1)``,
+so in closed form
 
     p(c | y) ∝ pi_c N(y; 0, C_c[obs] + r^2 I)                       (per axis, the two axes multiply)
     p(z_h | y) = sum_c p(c | y) N(z_h; G_{c,h} y, var_{c,h} I),     G, var the Gaussian conditioning of z_h on y.
@@ -39,7 +41,7 @@ HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
 
 @dataclass
 class ScaleFit:
-    params: OSPParams         # the input with sigma_v, velocity_scales, scale_probs replaced
+    params: OSPParams         # the input with sigma_v, sigma_x, velocity_scales, future_scales, scale_probs replaced
     loss: float               # mean over windows of -sum_h log p(z_h | y) at the optimum (2-D densities, m)
     loss_start: float         # the same at the start (s, pi of the initialisation)
     windows: int
