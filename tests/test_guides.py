@@ -331,6 +331,9 @@ def test_osp_guide_predictor_interface():
     # deterministic given the seed
     again = fn(w, SIMULATION_PARAMS, cfg)
     assert torch.equal(again.samples, pred.samples) and torch.equal(again.weights, pred.weights)
+    classes = SIMULATION_PARAMS.replace(velocity_scales=(1.0, 2.0), scale_probs=(0.5, 0.5))   # no scale class there
+    with pytest.raises(ValueError, match="osp-guide: the per-window guide .* 2 scale classes; use osp"):
+        fn(w, classes, cfg)
 
 
 @pytest.mark.parametrize("forward", ["posterior-mean", "sample"])

@@ -203,6 +203,10 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     """
     if params is None:
         raise ValueError("osp-guide needs parameters")
+    if params.n_scales > 1:      # refused before any work: the guide's latent-v model has no scale class
+        raise ValueError(f"osp-guide: the per-window guide is fitted to the one-random-walk model, but the parameters "
+                         f"have {params.n_scales} scale classes; use osp, or parameters fitted with scale_classes=1 "
+                         f"(osp-pyro fit --scale-classes 1, evaluate --fit-options '{{\"scale_classes\": 1}}')")
     opt = GuideOptions.of(config)
     K = config.n_samples
     steps, lr, particles, scale = opt.guide_steps, opt.guide_lr, opt.guide_particles, opt.guide_scale
