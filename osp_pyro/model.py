@@ -49,8 +49,7 @@ site           value shape (no enum)       meaning
 ``v_t``        [B, 2]                      ``N(v_{t-1}, (s_c sigma_v)^2 I)``, t = 1..T-2 (the last one is unused)
 =============  ==========================  ============================================
 
-With ``num_samples=K`` (or an outer ``pyro.plate(..., dim=-2)``) every local site
-gains a leading ``[K]``.
+With ``num_samples=K`` (or an outer ``pyro.plate(..., dim=-2)``) every local site gains a leading ``[K]``.
 
 Shapes, as printed by ``trace.format_shapes()`` (as ``pyro/examples/hmm.py``) for B = 2 pedestrians,
 V = 3 vehicles, T_obs = 3 observed frames. Plain, with ``n_free=1``
