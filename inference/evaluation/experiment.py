@@ -16,6 +16,7 @@ from inference.evaluation.crossval import (clip_weights, crossval_params, cv_fol
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options
+from inference.evaluation.metrics import hdr_coverage
 from inference.fit import DEFAULT_FIT_METHOD
 from inference.evaluation.subsets import subset_mask
 from inference.types import HORIZON_STEPS, PredictConfig
@@ -147,11 +148,9 @@ def coverage_table(per_window: dict, masks: dict, dt: float, levels=COVERAGE_LEV
     """Share of windows whose truth lies in each method's level-a HDR (per-window HDR mass <= a), per subset and
     horizon: columns method, subset, horizon_s, level, coverage, n. At a = 0.5, 0.9 it is the results' cov50, cov90."""
     rows = []
-    lv = torch.tensor(levels, dtype=torch.float64)
     for method, m in per_window.items():
         for subset, mask in masks.items():
-            hdr = m.hdr[mask].double()                                                    # [n, H]
-            cover = (hdr[..., None] <= lv + 1e-9).double().mean(0)                         # [H, L] (as summarize)
+            cover = hdr_coverage(m.hdr[mask], levels)                                        # [H, L]
             for h, step in enumerate(HORIZON_STEPS):
                 rows += [{"method": method, "subset": subset, "horizon_s": round(step * dt, 6), "level": float(a),
                           "coverage": float(cover[h, i]), "n": int(mask.sum())} for i, a in enumerate(levels)]

@@ -245,6 +245,14 @@ def predictive_scores(samples: Tensor, weights: Tensor, truth: Tensor, block_ele
     return PredictiveScores(energy=(e_truth - 0.5 * spread).to(out), nll=nll.to(out), hdr=hdr.to(out))
 
 
+def hdr_coverage(hdr: Tensor, levels) -> Tensor:
+    """[..., L]: share of windows (dim 0 of ``hdr`` [n, ...]) whose truth lies in the level-a HDR, hdr <= a.
+
+    + 1e-9: a mass of exactly a (50 of 100 equal weights) must not fail on the float sum's last bit."""
+    lv = torch.as_tensor(levels, dtype=torch.float64)
+    return (hdr.double()[..., None] <= lv + 1e-9).double().mean(0)
+
+
 def gaussian_nll(pred: Tensor, truth: Tensor, sigma: Tensor) -> Tensor:
     """-log N(truth; pred, sigma^2 I_2) for a deterministic prediction [B, T, 2], sigma [T]: [B, T]."""
     sq = ((pred - truth) ** 2).sum(-1)
@@ -320,8 +328,7 @@ def summarize(m: WindowMetrics, horizons=HORIZON_STEPS, dt: float = 0.1, determi
             "ed": float(m.ed[:, j].mean()), "rmse": float(m.se[:, j].mean().sqrt()),
             "mean_d": float(m.mean_d[:, j].mean()), "energy": float(m.energy[:, j].mean()),
             "nll": float(m.nll[:, j].mean()),
-            # + 1e-9: a mass of exactly a (50 of 100 equal weights) must not fail on the float sum's last bit
-            **{f"cov{round(100 * a)}": float((m.hdr[:, j] <= a + 1e-9).double().mean()) for a in HDR_LEVELS},
+            **{f"cov{round(100 * a)}": float(c) for a, c in zip(HDR_LEVELS, hdr_coverage(m.hdr[:, j], HDR_LEVELS))},
             "nll_fitted_bw": float(fitted[j]), "nll_fitted_bandwidth": float(sigma[j]),
             "ade": float(m.ade.mean()), "fde": float(m.fde.mean()), "eade": float(m.eade.mean()),
             "efde": float(m.efde.mean()), "min_ade": float(m.min_ade.mean()), "min_fde": float(m.min_fde.mean()),
