@@ -1,5 +1,6 @@
-"""Pedestrian-vehicle geometry: the vehicle frame, the candidate set R_t, the risk features (tau, d), and
-constant-velocity extrapolation (vehicles, and the pedestrians' CV baseline).
+"""Pedestrian-vehicle geometry: the vehicle frame, the candidate set R_t, the risk features (tau, d),
+constant-velocity extrapolation (vehicles, and the pedestrians' CV baseline), and whether a path meets a vehicle
+(the "interacting" subset on the true future, the ``vehicle_ahead`` covariate on the constant-velocity path).
 
 Everything broadcasts: pedestrian tensors ``[..., 2]`` against vehicle tensors
 ``[..., 2]`` (typically pedestrians x samples x vehicles x time), with a
@@ -112,3 +113,37 @@ def constant_velocity(observed: Tensor, n_pred: int, m: int | None = None) -> Te
         steps = steps[:, -m:]
     k = torch.arange(1, n_pred + 1, dtype=observed.dtype)
     return observed[:, -1:] + k[None, :, None] * steps.mean(1, keepdim=True)
+
+
+AHEAD_STEPS = 10     # vehicle_ahead extrapolates the mean of the last 10 observed steps (1 s at 10 Hz)
+
+
+def meets_vehicles(path: Tensor, vehicles: Tensor, vehicle_mask: Tensor, first: int, dt: float, l: float,
+                   u_max: float, min_speed: float) -> Tensor:
+    """[B] bool: some moving vehicle has the pedestrian in its candidate set R_t at some step of ``path``.
+
+    ``path`` [B, 1 + n, 2]: positions at frames ``first`` .. ``first + n``; step t goes from frame t to t + 1, with
+    its one-step velocity, against the vehicle at frame t (``vehicles`` [B, V, >= first + n, 2], ``vehicle_mask``
+    [B, V])."""
+    n = path.shape[1] - 1
+    if n < 1:
+        return torch.zeros(len(path), dtype=torch.bool)
+    x, v = path[:, None, :-1], (path[:, None, 1:] - path[:, None, :-1]) / dt              # [B, 1, n, 2]
+    y = vehicles[:, :, first:first + n]                                                   # [B, V, n, 2]
+    y_v = vehicle_velocities(vehicles, dt)[:, :, first:first + n]
+    frame = vehicle_frame(x, v, y, y_v, min_speed=min_speed)
+    return candidates(frame, vehicle_mask[..., None], l=l, u_max=u_max).flatten(1).any(-1)
+
+
+def vehicle_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params) -> Tensor:
+    """[B] bool, a window's vehicle context: ``meets_vehicles`` on the pedestrian's constant-velocity path (the mean
+    of the last ``AHEAD_STEPS`` observed steps) over every frame ``vehicles`` [B, V, L, 2] holds after the last of
+    ``observed`` [B, T_obs, 2]. Inputs only, so it can set a prior (``OSPParams.scale_prior``); ``params`` gives
+    dt, l, u_max and min_vehicle_speed. No velocity (T_obs < 2) or no later frame: False."""
+    n_obs = observed.shape[1]
+    n = vehicles.shape[2] - n_obs            # steps from frame T_obs - 1 to the vehicles' last frame
+    if n_obs < 2 or n < 1:
+        return torch.zeros(len(observed), dtype=torch.bool)
+    path = torch.cat([observed[:, -1:], constant_velocity(observed, n, AHEAD_STEPS)], 1)   # [B, 1 + n, 2]
+    return meets_vehicles(path.to(vehicles.dtype), vehicles, vehicle_mask.bool(), n_obs - 1, params.dt, params.l,
+                          params.u_max, params.min_vehicle_speed)

@@ -7,7 +7,7 @@ are observed positions ``xhat_t``, the remaining ``n_free`` are free (simulated)
 The transition from frame t-1 to frame t uses the state at t-1 and the
 vehicles at t-1::
 
-    c ~ Categorical(pi)                                            (scale class, once per window)
+    c ~ Categorical(pi(a))                                         (scale class, once per window)
     v_0 ~ N(0, 2^2 I)                                              (broad prior, m/s)
     r_t ~ p(r_t = i | x_{t-1}, v_{t-1}) = softmax_{i in R_t} risk^i   (attention)
     q_t ~ p(q_t = 0 | r_t = i) = sigmoid(risk^i)                    (0 = yield, 1 = continue)
@@ -19,7 +19,8 @@ with ``risk^i = f_beta(log10 tau^i_{t-1}, log10 d^i_{t-1}) = -beta . z^i`` and t
 candidate set ``R_t`` of ``geometry.candidates``. The scale class ``c`` (``params.velocity_scales`` = s,
 ``params.scale_probs`` = pi, J classes) makes the random walk a per-window scale mixture: calm windows
 (s_c < 1) and manoeuvring ones (s_c > 1) share one model; ``params.future_scales`` = f gives class c the sd
-f_c sigma_v on the free steps. With J = 1 (``OSPParams()``, the presets) there is no ``scale`` site: the paper's.
+f_c sigma_v on the free steps; the prior ``pi(a)`` (``params.scale_prior``) may depend on ``a = geometry.vehicle_ahead``,
+a covariate of the inputs as the vehicles are. With J = 1 (``OSPParams()``, the presets) there is no ``scale`` site.
 (The paper's printed transition, ``x_t = x_{t-1} + [q_t v_{t-1} + (1 - q_t) f_u(x_perp)] dt``, drops the factor
 ``v_{t-1}`` of the yield term; its own definition ``v_yield = f_u(x_perp) v`` and design.md have the product, which
 is what we use.) All of that (one step of the decision model) is :func:`osp_pyro.interaction.interaction`; this
@@ -40,7 +41,7 @@ site           value shape (no enum)       meaning
 ``u``          [n_u]                       only if ``"u" in sample_params``
 ``beta``       [1 + n_b^2]                 only if ``"beta" in sample_params``
 ``sigma_v``    []                          only if ``"sigma_v" in sample_params``
-``scale``      [B] long in 0..J-1          scale class c ~ Cat(pi); only if J = len(velocity_scales) > 1
+``scale``      [B] long in 0..J-1          scale class c ~ Cat(pi(a)); only if J = len(velocity_scales) > 1
 ``v_0``        [B, 2]                      ``N(0, 2^2 I)``, ``to_event(1)``
 ``r_t``        [B] long in 0..V            attention; ``V`` = "none" (R_t empty), t = 1..T-1
 ``q_t``        [B] float in {0, 1}         1 = continue, 0 = yield, t = 1..T-1
@@ -176,10 +177,9 @@ Numerical conventions
   ``beta ~ Normal(0, 1/sqrt(2 alpha_beta))``. The paper puts no prior on
   ``sigma_v``; when it is sampled we use ``LogNormal(log params.sigma_v, 1)``
   (weak, centred on the given value). ``priors={"u": ..., ...}`` overrides any.
-* Globals are sampled outside all plates and are shared by the ``num_samples``
-  futures (``interaction`` takes one ``u``/``beta`` vector). Do not wrap the
-  model in an outer plate (or ``vectorize_particles=True``) *and* sample the
-  globals.
+* Globals are sampled outside all plates and are shared by the ``num_samples`` futures (``interaction`` takes
+  one ``u``/``beta`` vector). Do not wrap the model in an outer plate (or ``vectorize_particles=True``) *and*
+  sample the globals.
 """
 from __future__ import annotations
 
@@ -197,7 +197,7 @@ from pyro.ops.indexing import Vindex
 from torch import Tensor
 from torch.distributions.utils import broadcast_all
 
-from .geometry import vehicle_velocities
+from .geometry import vehicle_ahead, vehicle_velocities
 from .interaction import attention_logits, continue_logits, interaction, step_mean, velocity_factors
 from .params import OSPParams
 
@@ -439,14 +439,14 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
                       isinstance(mask, Tensor) and tuple(mask.shape) in ((B,), (B, n_obs)))
     dtype = observed.dtype
     value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
-
+    ahead = vehicle_ahead(observed, vehicles.to(dtype), vehicle_mask, params) if params.ahead_scale_probs else None
     vehicles = vehicles[:, :, :n_total].to(dtype)
     samples = pyro.plate("samples", num_samples, dim=-2) if num_samples else contextlib.nullcontext()
     with samples, pyro.plate("pedestrians", B, dim=-1, subsample_size=subsample_size,
                              subsample=subsample) as idx:
         if subsample_size is not None or subsample is not None:       # index the data of the mini-batch
             observed, vehicles, vehicle_mask = observed[idx], vehicles[idx], vehicle_mask[idx]
-            mask = None if mask is None else mask[idx]
+            mask, ahead = (None if a is None else a[idx] for a in (mask, ahead))
         b = len(observed)
         step_mask = None
         if mask is not None:
@@ -455,7 +455,7 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
         frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
         innovation_sd = free_sd = value["sigma_v"]
         if params.n_scales > 1:        # the window's scale class c: v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)
-            c = pyro.sample("scale", dist.Categorical(torch.tensor(params.scale_probs, dtype=dtype)), infer=ENUM)
+            c = pyro.sample("scale", dist.Categorical(params.scale_prior(ahead, dtype)), infer=ENUM)
             innovation_sd = (value["sigma_v"] * torch.tensor(params.velocity_scales, dtype=dtype)[c]).unsqueeze(-1)
             free_sd = (value["sigma_v"] * torch.tensor(params.free_scales, dtype=dtype)[c]).unsqueeze(-1)
         ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),

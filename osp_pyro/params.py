@@ -9,6 +9,9 @@ of the desired-velocity random walk (``model.py``: ``c ~ Cat(pi)``, innovations 
 defaults ``(1.0,)``, ``(1.0,)`` (J = 1) are the paper's single random walk. ``future_scales`` ``(f_1, .., f_J)``
 (optional) gives class c another sd ``f_c sigma_v`` on the free steps after the last observed frame, so that a
 class pairs how a pedestrian moved in the observed window with how they move next (empty: f = s).
+``ahead_scale_probs`` (optional) is the classes' prior for windows with a vehicle ahead
+(``geometry.vehicle_ahead``: a vehicle's candidate region on the pedestrian's constant-velocity path), which
+``scale_probs`` then serves only for the others (empty: one prior for every window).
 """
 from __future__ import annotations
 
@@ -89,6 +92,7 @@ class OSPParams:
     velocity_scales: tuple[float, ...] = (1.0,)  # s_c: class c's random walk has sd s_c sigma_v per step
     scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
     future_scales: tuple[float, ...] = ()        # f_c: class c's sd on the free steps, f_c sigma_v (empty: s_c)
+    ahead_scale_probs: tuple[float, ...] = ()    # p(c | a vehicle ahead) (empty: scale_probs for every window)
     source: str = "default"
     extra: dict = field(default_factory=dict)    # provenance of fitted parameters (not used by the model)
 
@@ -99,7 +103,8 @@ class OSPParams:
                            ("beta", "1 + n_b^2 logit weights: bias, then the n_b x n_b grid"),
                            ("velocity_scales", "s_c, the random-walk sd of scale class c in units of sigma_v"),
                            ("scale_probs", "pi_c, the prior probability of scale class c"),
-                           ("future_scales", "f_c, the free steps' random-walk sd of class c in units of sigma_v")):
+                           ("future_scales", "f_c, the free steps' random-walk sd of class c in units of sigma_v"),
+                           ("ahead_scale_probs", "p(c | a vehicle ahead), the scale classes' prior there")):
             value = getattr(self, name)
             items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
             if items is None or not all(_is_number(x) for x in items):
@@ -148,21 +153,24 @@ class OSPParams:
         if J < 1 or len(self.scale_probs) != J:
             problems.append(f"velocity_scales and scale_probs must be non-empty and of the same length (one entry "
                             f"per scale class), got {len(self.velocity_scales)} and {len(self.scale_probs)}")
-        if self.future_scales and len(self.future_scales) != J:
-            problems.append(f"future_scales must be empty or have one entry per scale class ({J}), got "
-                            f"{len(self.future_scales)}")
+        for name in ("future_scales", "ahead_scale_probs"):
+            if getattr(self, name) and len(getattr(self, name)) != J:
+                problems.append(f"{name} must be empty or have one entry per scale class ({J}), got "
+                                f"{len(getattr(self, name))}")
         for name in ("velocity_scales", "future_scales"):
             bad = [(i, x) for i, x in enumerate(getattr(self, name)) if not (math.isfinite(x) and x > 0)]
             if bad:
                 problems.append(f"{name}[{bad[0][0]}] = {bad[0][1]} is out of range: every scale (a factor on "
                                 "sigma_v, unitless) must be in (0, inf)")
-        bad_p = [(i, x) for i, x in enumerate(self.scale_probs) if not (math.isfinite(x) and x >= 0)]
-        if bad_p:
-            problems.append(f"scale_probs[{bad_p[0][0]}] = {bad_p[0][1]} is out of range: every probability must "
-                            "be in [0, 1]")
-        elif self.scale_probs and not math.isclose(sum(self.scale_probs), 1.0, rel_tol=0.0, abs_tol=1e-6):
-            problems.append(f"scale_probs must sum to 1 (a distribution over the scale classes), got "
-                            f"{sum(self.scale_probs):.6g}")
+        for name in ("scale_probs", "ahead_scale_probs"):
+            probs = getattr(self, name)
+            bad_p = [(i, x) for i, x in enumerate(probs) if not (math.isfinite(x) and x >= 0)]
+            if bad_p:
+                problems.append(f"{name}[{bad_p[0][0]}] = {bad_p[0][1]} is out of range: every probability must "
+                                "be in [0, 1]")
+            elif probs and not math.isclose(sum(probs), 1.0, rel_tol=0.0, abs_tol=1e-6):
+                problems.append(f"{name} must sum to 1 (a distribution over the scale classes), got "
+                                f"{sum(probs):.6g}")
         for name, (unit, low, closed, meaning) in _SCALARS.items():
             value = getattr(self, name)
             if not (math.isfinite(value) and (value >= low if closed else value > low)):
@@ -188,6 +196,14 @@ class OSPParams:
     def free_scales(self) -> tuple[float, ...]:
         """f_c, the classes' random-walk sd on the free steps in units of sigma_v (``velocity_scales`` unless given)."""
         return self.future_scales or self.velocity_scales
+
+    def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
+        """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``), or p(c) [J] without ``ahead``
+        or ``ahead_scale_probs``."""
+        pi = torch.tensor(self.scale_probs, dtype=dtype)
+        if ahead is None or not self.ahead_scale_probs:
+            return pi
+        return torch.where(ahead[..., None], torch.tensor(self.ahead_scale_probs, dtype=dtype), pi)
 
     def tensors(self, dtype=torch.float64) -> tuple[Tensor, Tensor]:
         """(u [n_u], beta [1 + n_b^2]) as tensors."""

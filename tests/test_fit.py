@@ -422,6 +422,33 @@ def test_paired_scale_classes_recovered():
     assert torch.allclose(got, table, atol=0.08)          # 6000 windows: the table is the least determined part
 
 
+def test_scale_prior_where_a_vehicle_is_ahead_recovered():
+    """``ahead``: windows draw their class from one table where a vehicle is ahead and from another elsewhere (the
+    sds shared); the fit finds both tables and the sds, and one table fitted to the same windows lies between."""
+    from inference.fit.scales import HORIZON_STEPS, fit_scales
+    g = torch.Generator().manual_seed(4)
+    n, n_obs, n_pred, dt, sx = 6000, 30, 50, 0.1, 0.02
+    sds = torch.tensor([0.02, 0.1], dtype=torch.float64)
+    tables = torch.tensor([[0.8, 0.2], [0.3, 0.7]], dtype=torch.float64)          # rows: no vehicle ahead, ahead
+    ahead = torch.rand(n, generator=g) < 0.3
+    k = torch.multinomial(tables[ahead.long()], 1, generator=g).squeeze(-1)
+    v = torch.cat([2.0 * torch.randn(n, 1, 2, generator=g, dtype=torch.float64),
+                   sds[k, None, None] * torch.randn(n, n_obs + n_pred - 2, 2, generator=g, dtype=torch.float64)],
+                  1).cumsum(1)
+    y = v[:, :n_obs - 1] + sx / dt * torch.randn(n, n_obs - 1, 2, generator=g, dtype=torch.float64)
+    z = dt * v[:, n_obs - 1:].cumsum(1)[:, torch.tensor(HORIZON_STEPS) - 1]
+    start = OSPParams(sigma_v=0.05, sigma_x=sx)
+    fitted, info = fit_scales(y, z, start, n_classes=2, past_classes=None, iters=400, fit_sigma_x=False, ahead=ahead)
+    order = sorted(range(2), key=lambda c: fitted.velocity_scales[c])
+    assert [fitted.sigma_v * fitted.velocity_scales[c] for c in order] == pytest.approx(sds.tolist(), rel=0.15)
+    got = torch.tensor([[fitted.scale_probs[c] for c in order], [fitted.ahead_scale_probs[c] for c in order]])
+    assert torch.allclose(got, tables.float(), atol=0.06), got
+    assert info["windows_ahead"] == int(ahead.sum())
+    one, _ = fit_scales(y, z, start, n_classes=2, past_classes=None, iters=400, fit_sigma_x=False)
+    calm = min(one.scale_probs[c] for c in range(2) if one.velocity_scales[c] == min(one.velocity_scales))
+    assert float(got[1, 0]) + 0.05 < calm < float(got[0, 0]) - 0.05
+
+
 def test_class_evidence_is_the_dense_gaussian():
     """log N(y; 0, C_c + r^2 I) of ``class_log_evidence`` against torch's MultivariateNormal, both axes."""
     from inference.fit.scales import class_covariance, class_log_evidence

@@ -12,14 +12,15 @@ import pytest
 import torch
 
 from osp_pyro.functions import continue_logit, hat_basis, influence, influence_basis, risk_basis
-from osp_pyro.geometry import (FAR, FLOOR, candidates, extrapolate_vehicles, risk_features, vehicle_frame,
-                               vehicle_velocities)
+from osp_pyro.geometry import (AHEAD_STEPS, FAR, FLOOR, candidates, extrapolate_vehicles, risk_features,
+                               vehicle_ahead, vehicle_frame, vehicle_velocities)
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.params import OSPParams, get_params
 
 pytestmark = pytest.mark.usefixtures("float64")
 
 F64 = torch.float64
+DT = 0.1
 
 
 def T(x):
@@ -262,3 +263,36 @@ def test_mixture_with_no_vehicles():
     log_w, factor = mixture(inter)
     assert log_w.shape == factor.shape == (5, 1)
     assert torch.equal(log_w, torch.zeros(5, 1)) and torch.equal(factor, torch.ones(5, 1))
+
+
+def test_vehicle_ahead_is_the_candidate_test_along_the_constant_velocity_path():
+    """``vehicle_ahead`` against a plain loop: step t of the constant-velocity path (the mean of the last 10
+    observed steps) from x_{T_obs-1} + t v dt, judged by ``candidates`` against each vehicle at frame T_obs-1+t."""
+    g = torch.Generator().manual_seed(0)
+    B, V, n_obs, L = 60, 3, 12, 30
+    params = OSPParams()
+    heading = torch.rand(B, 1, generator=g, dtype=F64) * 2 * math.pi
+    speed = torch.rand(B, 1, generator=g, dtype=F64) * 2.0
+    vel = torch.cat([heading.cos(), heading.sin()], -1) * speed                              # [B, 2]
+    steps = torch.arange(n_obs, dtype=F64)[None, :, None]
+    observed = vel[:, None] * DT * steps + 0.02 * torch.randn(B, n_obs, 2, generator=g, dtype=F64)
+    start = (torch.rand(B, V, 2, generator=g, dtype=F64) - 0.5) * 30
+    car_v = torch.randn(B, V, 2, generator=g, dtype=F64) * 4
+    car_v[:, 0] = 0.2                                                                 # slower than min speed: never
+    frames = torch.arange(L, dtype=F64)[None, None, :, None]
+    vehicles = start[:, :, None] + car_v[:, :, None] * DT * frames                     # [B, V, L, 2]
+    mask = torch.rand(B, V, generator=g) < 0.9
+    got = vehicle_ahead(observed, vehicles, mask, params)
+    v_cv = (observed[:, -1] - observed[:, -1 - AHEAD_STEPS]) / (AHEAD_STEPS * DT)
+    want = torch.zeros(B, dtype=torch.bool)
+    y_v = vehicle_velocities(vehicles, DT)
+    for b in range(B):
+        for t in range(L - n_obs):
+            x = observed[b, -1] + t * DT * v_cv[b]
+            for j in range(V):
+                f = vehicle_frame(x, v_cv[b], vehicles[b, j, n_obs - 1 + t], y_v[b, j, n_obs - 1 + t],
+                                  min_speed=params.min_vehicle_speed)
+                want[b] |= bool(candidates(f, l=params.l, u_max=params.u_max)) and bool(mask[b, j])
+    assert torch.equal(got, want) and 5 < int(want.sum()) < B - 5
+    assert not vehicle_ahead(observed[:, :1], vehicles, mask, params).any()            # no velocity: no context
+    assert not vehicle_ahead(observed, vehicles[:, :, :n_obs], mask, params).any()     # no later frame

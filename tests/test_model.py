@@ -510,6 +510,22 @@ def test_free_steps_move_with_the_classes_future_scales():
     assert (past[d.c == 1] > 0.05).all() and (free[d.c == 1] < 0.01).all()
 
 
+def test_scale_prior_follows_the_vehicle_ahead():
+    """``ahead_scale_probs``: the ``scale`` site's prior is that table for the windows ``vehicle_ahead`` flags and
+    ``scale_probs`` for the others; the same windows with every vehicle masked all take ``scale_probs``."""
+    from osp_pyro.geometry import vehicle_ahead
+    xhat, veh, vmask, v, params = crossing_scene(3, 30)
+    ctx = params.replace(velocity_scales=(1.0, 3.0), scale_probs=(0.9, 0.1), ahead_scale_probs=(0.2, 0.8))
+    obs = xhat[:, :20]
+    ahead = vehicle_ahead(obs, veh, vmask, ctx)
+    assert ahead.any() and not ahead.all()
+    for mask, flags in ((vmask, ahead), (torch.zeros_like(vmask), torch.zeros_like(ahead))):
+        tr = poutine.trace(osp_model).get_trace(obs, veh, mask, ctx, n_free=10)
+        probs = tr.nodes["scale"]["fn"].probs
+        want = torch.where(flags[:, None], torch.tensor([0.2, 0.8]), torch.tensor([0.9, 0.1])).to(probs.dtype)
+        assert torch.allclose(probs, want)
+
+
 def test_simulated_scene_records_the_scale_class():
     mixed = SIMULATION_PARAMS.replace(velocity_scales=(0.5, 2.0), scale_probs=(0.5, 0.5))
     scene = simulate_scene(n_clips=1, pedestrians_per_clip=12, params=mixed, seed=3)

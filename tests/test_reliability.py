@@ -235,6 +235,13 @@ PARAMS_FILE_CASES = {
     "future_scales wrong length": (setting(velocity_scales=[1.0, 3.0], scale_probs=[0.5, 0.5], future_scales=[1.0]),
                                    [re.escape("future_scales must be empty or have one entry per scale class (2), got 1")]),
     "future_scales zero": (setting(future_scales=[0.0]), [re.escape("future_scales[0] = 0.0 is out of range")]),
+    "ahead_scale_probs wrong length": (setting(velocity_scales=[1.0, 3.0], scale_probs=[0.5, 0.5],
+                                               ahead_scale_probs=[1.0]),
+                                       [re.escape("ahead_scale_probs must be empty or have one entry per scale class "
+                                                  "(2), got 1")]),
+    "ahead_scale_probs not a distribution": (setting(velocity_scales=[1.0, 3.0], scale_probs=[0.5, 0.5],
+                                                     ahead_scale_probs=[0.5, 0.6]),
+                                             [re.escape("ahead_scale_probs must sum to 1"), "got 1.1"]),
     "a JSON array": ("[0.1, 0.2]", [r"expected a JSON object", "got an array"]),
     "a JSON number": ("0.1", [r"expected a JSON object", "got a number"]),
     "not JSON": ('{"u": [1, 2,\n  "beta": }', [r", line 2, column 9: not valid JSON"]),

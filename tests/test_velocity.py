@@ -28,7 +28,7 @@ def test_class_posterior_is_the_dense_gaussian_evidence():
     ctx = make_context(params, PredictConfig(n_samples=16), n_obs, 3)
     y = torch.randn(6, n_obs - 1, 2, generator=g, dtype=F64) + 1.0
     for gain in (1.0, 0.4):
-        got = class_log_posterior(ctx, y, gain)
+        got = class_log_posterior(ctx, y, gain, params.scale_prior().log().expand(6, 3))
         dense = []
         for s, p in zip(params.velocity_scales, params.scale_probs):
             C = random_walk_covariance(n_obs - 1, s * params.sigma_v) + (ctx.obs_sd / gain) ** 2 * torch.eye(n_obs - 1)
@@ -124,3 +124,39 @@ def test_free_step_scales_give_the_fits_closed_form_predictive():
     again = predict_osp(w, same.replace(future_scales=same.velocity_scales),
                         PredictConfig(n_samples=256, options={"dtype": "float64", "forward": "sample"}))
     assert torch.equal(tied.samples, again.samples) and torch.equal(tied.weights, again.weights)
+
+
+def test_vehicle_ahead_prior_gives_the_fits_closed_form_predictive():
+    """A car crossing the pedestrian's path ahead (``vehicle_ahead`` True) with f_u = 1 (yielding keeps the whole
+    velocity, so the vehicle moves nothing): the sampler's predictive is the closed-form mixture of
+    ``inference.fit.scales.predictive`` under the ``ahead_scale_probs`` prior, and visibly not under ``scale_probs``."""
+    from osp_pyro.geometry import vehicle_ahead
+    from inference.fit.scales import predictive
+    g = torch.Generator().manual_seed(7)
+    obs = torch.cumsum(torch.randn(30, 2, generator=g, dtype=F64) * 0.03 + torch.tensor([0.12, 0.0]), 0)
+    params = OSPParams(u=(1.0,) * 7, sigma_v=0.03, sigma_x=0.03, velocity_scales=(1.0, 4.0),
+                       future_scales=(0.3, 3.0), scale_probs=(0.9, 0.1), ahead_scale_probs=(0.2, 0.8))
+    car = ((float(obs[-1, 0]) + 4.0, -20.0), (0.0, 5.0))                            # crossing 4 m ahead, +y
+    w = make_scene(obs.tolist(), [car], n_pred=30)
+    assert bool(vehicle_ahead(w.observed, w.vehicles, w.vehicle_mask, params)[0])
+    pred = predict_osp(w, params, PredictConfig(n_samples=16384, options={"dtype": "float64", "forward": "sample"}))
+    steps = (10, 20, 30)
+    z = pred.samples[0][:, torch.tensor(steps) - 1] - obs[-1]
+    wts = pred.weights[0].double()
+    mean = (wts[:, None, None] * z).sum(0)
+    var = (wts[:, None, None] * (z - mean) ** 2).sum(0)
+    y = ((obs[1:] - obs[:-1]) / params.dt)[None]
+    sig = torch.tensor(params.velocity_scales, dtype=F64) * params.sigma_v
+    free = torch.tensor(params.free_scales, dtype=F64) * params.sigma_v
+    exact = {}
+    for name, prior in (("ahead", params.ahead_scale_probs), ("other", params.scale_probs)):
+        lpc, m_c, v_c = predictive(y, sig, torch.tensor(prior, dtype=F64).log(), params.sigma_x / params.dt,
+                                   params.dt, steps, free_sigmas=free)
+        p = lpc[0].exp()
+        m = (p[:, None, None] * m_c[0]).sum(0)
+        exact[name] = (m, (p[:, None, None] * (v_c[:, :, None] + m_c[0] ** 2)).sum(0) - m ** 2)
+    ess = 1 / (wts ** 2).sum()
+    exact_mean, exact_var = exact["ahead"]
+    assert torch.allclose(mean, exact_mean, atol=float(4 * (exact_var.max() / ess).sqrt())), (mean, exact_mean)
+    assert torch.allclose(var, exact_var, rtol=0.08), (var, exact_var)
+    assert not torch.allclose(var, exact["other"][1], rtol=0.3)                      # the prior made the difference

@@ -82,6 +82,8 @@ def cmd_fit(args) -> None:
     if params.n_scales > 1:
         print(f"scale classes: observed-window s = {[round(x, 3) for x in params.velocity_scales]}, free-step "
               f"f = {[round(x, 3) for x in params.free_scales]} (x sigma_v), pi = "
-              f"{[round(x, 3) for x in params.scale_probs]}, sigma_x = {params.sigma_x:.4f} m")
+              f"{[round(x, 3) for x in params.scale_probs]}"
+              + (f", pi with a vehicle ahead = {[round(x, 3) for x in params.ahead_scale_probs]}"
+                 if params.ahead_scale_probs else "") + f", sigma_x = {params.sigma_x:.4f} m")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
+from osp_pyro.geometry import meets_vehicles
 from osp_pyro.params import OSPParams
 
 SUBSETS = ("all", "interacting", "non-interacting", "single-vehicle")
@@ -25,20 +25,13 @@ SUBSETS = ("all", "interacting", "non-interacting", "single-vehicle")
 def interacting(windows: Windows, params: OSPParams | None = None) -> torch.Tensor:
     """[B] bool: some moving vehicle has the pedestrian among its candidates at some predicted step."""
     params = params or OSPParams()
-    n_obs = windows.n_obs
     path = torch.cat([windows.observed[:, -1:], windows.future], 1)           # [B, 1 + n_pred, 2]
-    x = path[:, :-1]                                                          # position before each step
-    v = (path[:, 1:] - path[:, :-1]) / windows.dt                              # velocity of each step
     out = torch.zeros(len(windows), dtype=torch.bool)
     for chunk_start in range(0, len(windows), 8192):
         sl = slice(chunk_start, chunk_start + 8192)
-        veh = windows.vehicles[windows.scene[sl]]                             # [b, V, L, 2]
-        mask = windows.vehicle_mask[windows.scene[sl]]                        # [b, V]
-        y = veh[:, :, n_obs - 1:-1]                                           # vehicle at the same frames as x
-        y_v = vehicle_velocities(veh, windows.dt)[:, :, n_obs - 1:-1]
-        frame = vehicle_frame(x[sl, None], v[sl, None], y, y_v, min_speed=params.min_vehicle_speed)
-        cand = candidates(frame, mask[..., None], l=params.l, u_max=params.u_max)
-        out[sl] = cand.flatten(1).any(-1)
+        s = windows.scene[sl]
+        out[sl] = meets_vehicles(path[sl], windows.vehicles[s], windows.vehicle_mask[s], windows.n_obs - 1,
+                                 windows.dt, params.l, params.u_max, params.min_vehicle_speed)
     return out
 
 

@@ -16,7 +16,8 @@ free-step sd is their observed one), by default J = ``DEFAULT_CLASSES`` (3) and 
 (``osp-pyro fit --scale-classes 1``, ``evaluate --params cv:K --fit-options '{"scale_classes": 1}'``).
 Why 3 by default: one Gaussian random walk is too wide in the core of the 1..5 s errors and too narrow in their
 tails (its 50 % regions held the truth in 71-75 % of DUT windows); the class mixture is the model's own account of
-calm and manoeuvring windows (README, "The predictive distribution"). When that step moves sigma_x
+calm and manoeuvring windows (README, "The predictive distribution"). With ``ahead_prior`` (the default) the classes'
+prior has a second table for the windows with a vehicle ahead (``OSPParams.ahead_scale_probs``). When that step moves sigma_x
 (``fit_sigma_x``), the route fits u and beta once more at the new sigma_x (``refit``): measured on DUT, u and beta
 fitted at the paper's 0.05 m and predicted with a fitted 0.02 m made the vehicles hurt the predictive.
 
@@ -52,10 +53,10 @@ class RouteFit:
 def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSPParams | None = None, *,
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
-              fit_sigma_x: bool = True, refit: bool = True, **kwargs) -> RouteFit:
+              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
-    (``fit_sigma_x``), then, with ``refit`` and a new sigma_x, u and beta again (module docstring); ``kwargs`` go
-    to the route's function."""
+    (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
+    new sigma_x, u and beta again (module docstring); ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -75,11 +76,13 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
 
     J = scale_classes if scale_classes is not None else (
         1 if params is not None and params.n_scales == 1 else DEFAULT_CLASSES)
-    one_class = None if params is None else params.replace(velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=())
+    one_class = None if params is None else params.replace(velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(),
+                                                           ahead_scale_probs=())
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
-        sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x)
+        sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x,
+                               ahead_prior=ahead_prior)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence

@@ -8,7 +8,7 @@ observed, ``(f_c sigma_v)^2 I`` on the free steps (``future_scales``; f = s for 
 covariance ``C_c[i, j] = V0_SCALE^2 + (s_c sigma_v)^2 min(i, j, T_obs-1) + (f_c sigma_v)^2 max(0, min(i, j) - T_obs + 1)``,
 so in closed form
 
-    p(c | y) ∝ pi_c N(y; 0, C_c[obs] + r^2 I)                       (per axis, the two axes multiply)
+    p(c | y) ∝ pi_c(a) N(y; 0, C_c[obs] + r^2 I)                    (per axis, the two axes multiply)
     p(z_h | y) = sum_c p(c | y) N(z_h; G_{c,h} y, var_{c,h} I),     G, var the Gaussian conditioning of z_h on y.
 
 Objective: the composite predictive log likelihood ``sum_windows sum_{h in horizons} log p(z_h | y)`` over the
@@ -21,6 +21,12 @@ what the class must get right is the 1..5 s predictive spread, which the 10 Hz o
 tracks hardly sees (it is dominated by the observation noise); the composite objective is the predictive
 likelihood of exactly the quantity the evaluation scores, and needs no latent-class bookkeeping. u and beta
 do not enter (q = 1), so this step follows the route's fit of u, beta unchanged.
+
+The prior pi(a) (``ahead``, ``OSPParams.ahead_scale_probs``) is one table for the windows with a vehicle ahead
+(``geometry.vehicle_ahead`` with the vehicles' constant-velocity future, the default prediction's) and one for the
+others, with the sds shared. Why: under q = 1 one prior for all windows, calibrated over all of them, is
+over-confident where a vehicle is in the way (people there stop, wait and swerve more) and a little wide
+elsewhere; the test is of the inputs only, and flags most of those windows (README, "The predictive distribution").
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ import torch
 from torch import Tensor
 
 from osp_pyro.data import make_windows
+from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
 from inference.kalman import class_covariance, class_log_evidence
@@ -41,7 +48,7 @@ HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
 
 @dataclass
 class ScaleFit:
-    params: OSPParams         # the input with sigma_v, sigma_x, velocity_scales, future_scales, scale_probs replaced
+    params: OSPParams         # the input with sigma_v, sigma_x and the scale classes (s, f, pi, pi(ahead)) replaced
     loss: float               # mean over windows of -sum_h log p(z_h | y) at the optimum (2-D densities, m)
     loss_start: float         # the same at the start (s, pi of the initialisation)
     windows: int
@@ -91,13 +98,14 @@ def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: 
 
 
 def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """(observed-window sds [P J], free-step sds [P J], log pi [P J], velocity observation sd sigma_x / dt []).
+    """(observed-window sds [P J], free-step sds [P J], log pi [P J] or [2, P J] (rows: no vehicle ahead, one
+    ahead), velocity observation sd sigma_x / dt []).
 
     Class k = (p, j), p = k // J: the observed window's sd, one of P; j = k % J: the free steps', one of J. With
     no ``log_p`` (tied classes) P = 1 and a class's free-step sd is its observed one."""
     one = torch.zeros(1, dtype=torch.float64)
     free = torch.cat([one, theta["log_s"]]).exp() * theta["log_sigma"].exp()             # [J]
-    log_pi = torch.log_softmax(theta["logit_pi"], 0)
+    log_pi = torch.log_softmax(theta["logit_pi"], -1)
     if "log_p" not in theta:
         return free, free, log_pi, theta["log_obs"].exp()
     past = torch.cat([one, theta["log_p"]]).exp() * theta["log_past"].exp()              # [P]
@@ -106,9 +114,12 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT_CLASSES, iters: int = 200,
                lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
-               past_classes: int | None = DEFAULT_PAST_CLASSES) -> tuple[OSPParams, dict]:
+               past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
     sigma_x.
+
+    ``ahead`` [B] bool (``geometry.vehicle_ahead`` of each window): one prior table for the windows with a vehicle
+    ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); None: one table.
 
     ``past_classes`` P: the classes are the pairs (observed-window sd, one of P) x (free-step sd, one of
     ``n_classes``), with a joint prior table pi; the free-step sd of a window is then inferred from its observed
@@ -122,7 +133,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     theta = {"log_sigma": torch.tensor(math.log(params.sigma_v), dtype=d),
              "log_s": torch.linspace(-0.7, 0.7, n_classes - 1, dtype=d) if n_classes > 2
              else torch.full((n_classes - 1,), 0.7, dtype=d),
-             "logit_pi": torch.zeros(P * n_classes, dtype=d),
+             "logit_pi": torch.zeros((P * n_classes,) if ahead is None else (2, P * n_classes), dtype=d),
              "log_obs": torch.tensor(math.log(params.sigma_x / dt), dtype=d)}
     if past_classes is not None:
         theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
@@ -131,9 +142,11 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = torch.optim.Adam([theta[k] for k in free], lr=lr)
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(len(y), -1)
+    row = None if ahead is None else ahead.long()
 
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
+        log_pi = log_pi if row is None else log_pi[row]                                  # [P J] or [B, P J]
         return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut).mean()
 
     with torch.no_grad():
@@ -147,30 +160,43 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         final = float(loss_of())
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
     sigma_v = float(past[0])
-    probs = log_pi.exp().double()
+    probs = log_pi.exp().double().view(-1, P * n_classes)
+    probs = [tuple(float(p) for p in row / row.sum()) for row in probs]
     fitted = params.replace(sigma_v=sigma_v, velocity_scales=tuple(float(s / past[0]) for s in past),
                             future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
-                            scale_probs=tuple(float(p) for p in probs / probs.sum()), sigma_x=float(obs_sd) * dt)
+                            scale_probs=probs[0], ahead_scale_probs=() if ahead is None else probs[1],
+                            sigma_x=float(obs_sd) * dt)
     return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
                     "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
-                    "past_classes": past_classes, "free_classes": n_classes}
+                    "past_classes": past_classes, "free_classes": n_classes,
+                    "windows_ahead": None if ahead is None else int(ahead.sum())}
 
 
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
-                      past_classes: int | None = DEFAULT_PAST_CLASSES) -> ScaleFit:
+                      past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
-    returned with J = 1 and the reason in the record."""
+    returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
+    vehicle ahead (``fit_scales(ahead=...)``), unless none or all of the windows have one (then one table, said in
+    the record)."""
     windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
     params.check_dt(windows.dt, "the fitting windows")
     idx = torch.arange(0, len(windows), max(1, int(every)))
     if len(idx) == 0:
         record = {"method": "composite predictive, q = 1", "skipped": "no window (tracks shorter than a window)",
                   "windows": 0}
-        return ScaleFit(params.replace(velocity_scales=(1.0,), scale_probs=(1.0,)), math.nan, math.nan, 0, record)
-    y, z = window_data(windows.select(idx))
-    fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes)
+        return ScaleFit(params.replace(velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(),
+                                       ahead_scale_probs=()), math.nan, math.nan, 0, record)
+    chosen = windows.select(idx)
+    y, z = window_data(chosen)
+    ahead = None
+    if ahead_prior:
+        pos, _, mask = chosen.scenario_vehicles("cv")
+        ahead = vehicle_ahead(chosen.observed.double(), pos[chosen.scene].double(), mask[chosen.scene], params)
+        ahead = ahead if 0 < int(ahead.sum()) < len(ahead) else None
+    fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
+                              ahead=ahead)
     record = {"method": "composite predictive likelihood of x at 1..5 s under q = 1 (inference.fit.scales)",
               "windows": int(len(idx)), "every": int(every), "sigma_v_before": params.sigma_v, **info}
     return ScaleFit(fitted, info["loss"], info["loss_start"], int(len(idx)), record)

@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from osp_pyro.functions import influence
+from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.interaction import mixture
 from inference.sampling.context import Context
 from inference.sampling.kernel import softplus
@@ -199,18 +200,18 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
 # J > 1 scale classes (osp_pyro.model's ``scale`` site)
 # --------------------------------------------------------------------------------------------------
 # Proposal q_h(c, v) = p_h(c | y) q_h(v | c, y), q_h(v | c, y) the gain-h Kalman posterior of class c (random-walk
-# sd s_c sigma_v) and p_h(c | y) ∝ pi_c Z_{h,c}(y) its closed-form evidence (``kalman.class_log_evidence``). Since
+# sd s_c sigma_v) and p_h(c | y) ∝ pi_c(a) Z_{h,c}(y) its closed-form evidence (``kalman.class_log_evidence``). Since
 # q_h(v | c, y) = p(v | c) prod_t N^h_t / Z_{h,c}(y), q_h(c, v) = p(c) p(v | c) prod_t N^h_t / Z_h(y): the ratio to
 # the target p(c) p(v | c) prod_t L_t is prod_t L_t / N^h_t up to a window constant -- today's weights. The K
 # samples are allocated to the classes by stratified inverse CDF of p_h(c | y) (u_k = (k + 1/2) / K: deterministic
 # given the window's data, so independent of batching); sample k then takes the class's FFBS deviation of its
 # own bank row.
-def class_log_posterior(ctx: Context, y: Tensor, gain: float) -> Tensor:
-    """[B, J] log p_h(c | y): the gain-h model observes y / h with noise sd obs_sd / h."""
+def class_log_posterior(ctx: Context, y: Tensor, gain: float, log_prior: Tensor) -> Tensor:
+    """[B, J] log p_h(c | y): the gain-h model observes y / h with noise sd obs_sd / h; ``log_prior`` [B, J]."""
     from inference.kalman import class_log_evidence
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
-    ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + torch.tensor(p.scale_probs, dtype=torch.float64).log()
+    ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + log_prior
     return ll - ll.logsumexp(-1, keepdim=True)
 
 
@@ -233,12 +234,13 @@ def class_tables(ctx: Context, gain: float) -> tuple[Tensor, Tensor]:
     return ctx.proposals[key]
 
 
-def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
+                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(vx, vy [B K, n_obs] hot dtype: every sample of the mixture proposal relative to ``centre``; classes [B, K];
     centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation])."""
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
-    cls = allocate(class_log_posterior(ctx, y, gain), K)
+    cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
     frac = torch.stack([(cls == c).double().mean(1) for c in range(J)], 0)          # [J, B]
     means = torch.stack([ctx.class_proposal(gain, c).mean(y) for c in range(J)], 0)  # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
@@ -252,13 +254,14 @@ def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float) -> tuple[Ten
     return vx, vy, cls, centre
 
 
-def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float):
+def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
+                    log_prior: Tensor):
     """(log ratio [B, K] float64, v_29 - centre [B, K, 2], classes, centre, stats) of the gain-h mixture proposal.
 
     ``observed_log_ratio`` reads the samples through a ``Proposal`` whose "bank" holds them (window b's K samples
     at columns b K .. b K + K - 1, addressed by rows ``arange(B K)``)."""
     B, K = rows.shape
-    vx, vy, cls, centre = class_draws(ctx, y, rows, gain)
+    vx, vy, cls, centre = class_draws(ctx, y, rows, gain, log_prior)
     prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
                     torch.hypot(vx, vy).amax(0).to(torch.float64), None)
     lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
@@ -275,13 +278,17 @@ def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
 def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
     """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
     K = rows.shape[1]
-    scales = torch.tensor(ctx.params.free_scales, dtype=torch.float64)          # f_c: the free steps' sd factor
-    logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0)
+    p = ctx.params
+    scales = torch.tensor(p.free_scales, dtype=torch.float64)                   # f_c: the free steps' sd factor
+    ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
+    log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)         # [B, J] log pi_c(a)
+    logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0, log_prior)
     w = ObservedWeights(logr, ess(logr), centre, d29, 0, stats, scales[cls])
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(len(obs), dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
-        lr, dh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain)
+        lr, dh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain,
+                                            log_prior[todo])
         e = ess(lr)
         better = e > w.ess[todo]
         b = todo[better]
