@@ -464,7 +464,7 @@ def test_class_evidence_is_the_dense_gaussian():
 
 
 def test_fit_route_fits_scale_classes_on_the_training_clips_only():
-    from inference.fit import DEFAULT_CLASSES
+    from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
     from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=2, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)
@@ -477,6 +477,7 @@ def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     plain = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=1)   # the paper's one walk
     assert plain.params.n_scales == 1 and "scale_classes" not in plain.params.extra
     default = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)       # no params given: DEFAULT_CLASSES
-    assert default.params.n_scales == DEFAULT_CLASSES * 2 == 6
+    assert default.params.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES == 8
+    assert "windows_ahead" in default.params.extra["scale_classes"]
     tied = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, past_classes=None)
     assert tied.params.n_scales == 3 and tied.params.future_scales == ()

@@ -137,7 +137,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
              "log_obs": torch.tensor(math.log(params.sigma_x / dt), dtype=d)}
     if past_classes is not None:
         theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
-        theta["log_p"] = torch.full((P - 1,), 0.7, dtype=d)
+        theta["log_p"] = torch.linspace(0.7, 1.4, P - 1, dtype=d)       # distinct: equal classes would stay equal
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = torch.optim.Adam([theta[k] for k in free], lr=lr)
