@@ -92,33 +92,45 @@ def test_equal_classes_are_one_class_and_spread_follows_the_scale(dut_small, ind
     assert spread(wide) > 1.05 * spread(narrow)          # the s = 3 class widens the 5 s cloud
 
 
+def sampler_moments(w, params, steps, K=16384):
+    """The sampler's weighted mean and variance of x_{T_obs-1+h} - xhat_{T_obs-1} [H, 2] at ``steps``, and its ESS."""
+    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64", "forward": "sample"}))
+    z = pred.samples[0][:, torch.tensor(steps) - 1] - w.observed[0, -1]               # [K, H, 2]
+    wts = pred.weights[0].double()
+    mean = (wts[:, None, None] * z).sum(0)
+    return mean, (wts[:, None, None] * (z - mean) ** 2).sum(0), 1 / (wts ** 2).sum()
+
+
+def closed_form_moments(params, obs, steps, probs):
+    """The same moments from the fit's closed-form q = 1 mixture (``inference.fit.scales.predictive``), prior ``probs``."""
+    from inference.fit.scales import predictive
+    y = ((obs[1:] - obs[:-1]) / params.dt)[None]
+    sig = torch.tensor(params.velocity_scales, dtype=F64) * params.sigma_v
+    free = torch.tensor(params.free_scales, dtype=F64) * params.sigma_v
+    lpc, m_c, v_c = predictive(y, sig, torch.tensor(probs, dtype=F64).log(), params.sigma_x / params.dt,
+                               params.dt, steps, free_sigmas=free)
+    p = lpc[0].exp()
+    mean = (p[:, None, None] * m_c[0]).sum(0)                                         # [H, 2]
+    return mean, (p[:, None, None] * (v_c[:, :, None] + m_c[0] ** 2)).sum(0) - mean ** 2
+
+
+def assert_moments_match(got, exact):
+    (mean, var, ess), (exact_mean, exact_var) = got, exact
+    assert torch.allclose(mean, exact_mean, atol=float(4 * (exact_var.max() / ess).sqrt())), (mean, exact_mean)
+    assert torch.allclose(var, exact_var, rtol=0.08), (var, exact_var)
+
+
 def test_free_step_scales_give_the_fits_closed_form_predictive():
     """Classes pairing an observed-window sd s_c with a free-step sd f_c (``future_scales``), no vehicle: the
     sampler's weighted mean and variance of x at 1, 2, 3 s are the mixture that ``inference.fit.scales.predictive``
     (the fit's objective) gives in closed form -- the fit and the sampler are one model."""
-    from inference.fit.scales import predictive
     g = torch.Generator().manual_seed(5)
     obs = torch.cumsum(torch.randn(30, 2, generator=g, dtype=F64) * 0.03 + torch.tensor([0.12, 0.03]), 0)
     params = OSPParams(sigma_v=0.03, sigma_x=0.03, velocity_scales=(1.0, 1.0, 4.0, 4.0),
                        future_scales=(0.3, 3.0, 0.3, 3.0), scale_probs=(0.4, 0.2, 0.1, 0.3))
     w = make_scene(obs.tolist(), [], n_pred=30)
-    pred = predict_osp(w, params, PredictConfig(n_samples=16384, options={"dtype": "float64", "forward": "sample"}))
     steps = (10, 20, 30)
-    z = pred.samples[0][:, torch.tensor(steps) - 1] - obs[-1]                        # [K, H, 2]
-    wts = pred.weights[0].double()
-    mean = (wts[:, None, None] * z).sum(0)
-    var = (wts[:, None, None] * (z - mean) ** 2).sum(0)
-    y = ((obs[1:] - obs[:-1]) / params.dt)[None]
-    sig = torch.tensor(params.velocity_scales, dtype=F64) * params.sigma_v
-    free = torch.tensor(params.free_scales, dtype=F64) * params.sigma_v
-    lpc, m_c, v_c = predictive(y, sig, torch.tensor(params.scale_probs, dtype=F64).log(), params.sigma_x / params.dt,
-                               params.dt, steps, free_sigmas=free)
-    p = lpc[0].exp()
-    exact_mean = (p[:, None, None] * m_c[0]).sum(0)                                   # [H, 2]
-    exact_var = (p[:, None, None] * (v_c[:, :, None] + m_c[0] ** 2)).sum(0) - exact_mean ** 2
-    ess = 1 / (wts ** 2).sum()
-    assert torch.allclose(mean, exact_mean, atol=float(4 * (exact_var.max() / ess).sqrt())), (mean, exact_mean)
-    assert torch.allclose(var, exact_var, rtol=0.08), (var, exact_var)
+    assert_moments_match(sampler_moments(w, params, steps), closed_form_moments(params, obs, steps, params.scale_probs))
     same = params.replace(future_scales=())                                          # f = s: the tied classes
     tied = predict_osp(w, same, PredictConfig(n_samples=256, options={"dtype": "float64", "forward": "sample"}))
     again = predict_osp(w, same.replace(future_scales=same.velocity_scales),
@@ -131,7 +143,6 @@ def test_vehicle_ahead_prior_gives_the_fits_closed_form_predictive():
     velocity, so the vehicle moves nothing): the sampler's predictive is the closed-form mixture of
     ``inference.fit.scales.predictive`` under the ``ahead_scale_probs`` prior, and visibly not under ``scale_probs``."""
     from osp_pyro.geometry import vehicle_ahead
-    from inference.fit.scales import predictive
     g = torch.Generator().manual_seed(7)
     obs = torch.cumsum(torch.randn(30, 2, generator=g, dtype=F64) * 0.03 + torch.tensor([0.12, 0.0]), 0)
     params = OSPParams(u=(1.0,) * 7, sigma_v=0.03, sigma_x=0.03, velocity_scales=(1.0, 4.0),
@@ -139,24 +150,8 @@ def test_vehicle_ahead_prior_gives_the_fits_closed_form_predictive():
     car = ((float(obs[-1, 0]) + 4.0, -20.0), (0.0, 5.0))                            # crossing 4 m ahead, +y
     w = make_scene(obs.tolist(), [car], n_pred=30)
     assert bool(vehicle_ahead(w.observed, w.vehicles, w.vehicle_mask, params)[0])
-    pred = predict_osp(w, params, PredictConfig(n_samples=16384, options={"dtype": "float64", "forward": "sample"}))
     steps = (10, 20, 30)
-    z = pred.samples[0][:, torch.tensor(steps) - 1] - obs[-1]
-    wts = pred.weights[0].double()
-    mean = (wts[:, None, None] * z).sum(0)
-    var = (wts[:, None, None] * (z - mean) ** 2).sum(0)
-    y = ((obs[1:] - obs[:-1]) / params.dt)[None]
-    sig = torch.tensor(params.velocity_scales, dtype=F64) * params.sigma_v
-    free = torch.tensor(params.free_scales, dtype=F64) * params.sigma_v
-    exact = {}
-    for name, prior in (("ahead", params.ahead_scale_probs), ("other", params.scale_probs)):
-        lpc, m_c, v_c = predictive(y, sig, torch.tensor(prior, dtype=F64).log(), params.sigma_x / params.dt,
-                                   params.dt, steps, free_sigmas=free)
-        p = lpc[0].exp()
-        m = (p[:, None, None] * m_c[0]).sum(0)
-        exact[name] = (m, (p[:, None, None] * (v_c[:, :, None] + m_c[0] ** 2)).sum(0) - m ** 2)
-    ess = 1 / (wts ** 2).sum()
-    exact_mean, exact_var = exact["ahead"]
-    assert torch.allclose(mean, exact_mean, atol=float(4 * (exact_var.max() / ess).sqrt())), (mean, exact_mean)
-    assert torch.allclose(var, exact_var, rtol=0.08), (var, exact_var)
-    assert not torch.allclose(var, exact["other"][1], rtol=0.3)                      # the prior made the difference
+    got = sampler_moments(w, params, steps)
+    assert_moments_match(got, closed_form_moments(params, obs, steps, params.ahead_scale_probs))
+    other_var = closed_form_moments(params, obs, steps, params.scale_probs)[1]
+    assert not torch.allclose(got[1], other_var, rtol=0.3)                           # the prior made the difference
