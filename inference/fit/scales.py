@@ -161,7 +161,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
     sigma_v = float(past[0])
     probs = log_pi.exp().double().view(-1, P * n_classes)
-    probs = [tuple(float(p) for p in row / row.sum()) for row in probs]
+    probs = [tuple(float(p) for p in table / table.sum()) for table in probs]
     fitted = params.replace(sigma_v=sigma_v, velocity_scales=tuple(float(s / past[0]) for s in past),
                             future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
                             scale_probs=probs[0], ahead_scale_probs=() if ahead is None else probs[1],
@@ -198,5 +198,6 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
                               ahead=ahead)
     record = {"method": "composite predictive likelihood of x at 1..5 s under q = 1 (inference.fit.scales)",
-              "windows": int(len(idx)), "every": int(every), "sigma_v_before": params.sigma_v, **info}
+              "windows": int(len(idx)), "every": int(every), "sigma_v_before": params.sigma_v,
+              "ahead_prior": bool(ahead_prior), **info}
     return ScaleFit(fitted, info["loss"], info["loss_start"], int(len(idx)), record)
