@@ -480,4 +480,4 @@ def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     assert default.params.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES == 8
     assert "windows_ahead" in default.params.extra["scale_classes"]
     tied = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, past_classes=None)
-    assert tied.params.n_scales == 3 and tied.params.future_scales == ()
+    assert tied.params.n_scales == DEFAULT_CLASSES and tied.params.future_scales == ()
