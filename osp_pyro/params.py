@@ -197,6 +197,10 @@ class OSPParams:
         """f_c, the classes' random-walk sd on the free steps in units of sigma_v (``velocity_scales`` unless given)."""
         return self.future_scales or self.velocity_scales
 
+    def single_walk(self) -> "OSPParams":
+        """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
+        return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=())
+
     def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
         """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``), or p(c) [J] without ``ahead``
         or ``ahead_scale_probs``."""

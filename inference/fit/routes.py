@@ -77,8 +77,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
 
     J = scale_classes if scale_classes is not None else (
         1 if params is not None and params.n_scales == 1 else DEFAULT_CLASSES)
-    one_class = None if params is None else params.replace(velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(),
-                                                           ahead_scale_probs=())
+    one_class = None if params is None else params.single_walk()
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:

@@ -186,8 +186,7 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
     if len(idx) == 0:
         record = {"method": "composite predictive, q = 1", "skipped": "no window (tracks shorter than a window)",
                   "windows": 0}
-        return ScaleFit(params.replace(velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(),
-                                       ahead_scale_probs=()), math.nan, math.nan, 0, record)
+        return ScaleFit(params.single_walk(), math.nan, math.nan, 0, record)
     chosen = windows.select(idx)
     y, z = window_data(chosen)
     ahead = None
