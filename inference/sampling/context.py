@@ -74,7 +74,7 @@ class Context:
 
     def _proposal(self, gain: float, sigma_v: float) -> Proposal:
         return bank_proposal(self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1], sigma_v,
-                             self.obs_sd, gain, self.dtype, self.first)
+                             self.obs_sd, gain, self.dtype, self.first, self.bank.bank.antithetic)
 
 
 def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: int, compat: bool = False,
@@ -85,8 +85,9 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     random_walk = compat or opts.forward == "sample"          # the original code's forward is the random walk
     obs_sd = (math.sqrt(2.0) if compat else 1.0) * params.sigma_x / params.dt
     first = 1 if compat else 0
+    antithetic = not compat and opts.antithetic         # the original code draws its samples independently
     bank = noise_bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(obs_sd), float(params.dt),
-                      DTYPES[opts.dtype], first)
+                      DTYPES[opts.dtype], first, antithetic)
     l = opts.l if opts.l is not None else (COMPAT_L if compat else params.l)
     return Context(params, opts, random_walk, Kernel.of(params, float(l), DTYPES[opts.dtype]),
                    INTERACTIONS[opts.kernel], bank, config.n_samples, float(obs_sd), first, int(config.seed))

@@ -106,24 +106,27 @@ def make_proposal(bank: NoiseBank, n_obs: int, sigma_v: float, obs_sd: float, ga
 
 @lru_cache(maxsize=16)
 def bank_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd: float, gain: float,
-                  dtype: torch.dtype, first: int = 0) -> Proposal:
+                  dtype: torch.dtype, first: int = 0, antithetic: bool = False) -> Proposal:
     """``make_proposal`` on the bank of ``seed`` with ``steps`` steps, once per process and arguments (read-only):
     every prediction call of a run reuses the gain-h proposals instead of rebuilding them per batch."""
-    return make_proposal(NoiseBank.create(seed, steps, 2), n_obs, sigma_v, obs_sd, gain, dtype, first)
+    return make_proposal(NoiseBank.create(seed, steps, 2, antithetic=antithetic), n_obs, sigma_v, obs_sd, gain,
+                         dtype, first)
 
 
 @lru_cache(maxsize=8)
 def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
-               first: int = 0) -> Bank:
-    """The bank of ``seed`` with its q = 1 proposal and forward prefix sums (once per seed and parameter set)."""
-    bank = NoiseBank.create(seed, n_obs + n_pred, 2)
+               first: int = 0, antithetic: bool = False) -> Bank:
+    """The bank of ``seed`` with its q = 1 proposal and forward prefix sums (once per seed and parameter set);
+    ``antithetic``: ``NoiseBank``'s paired rows (the deviations and prefix sums are linear in the normals, so a
+    pair's are negatives of each other)."""
+    bank = NoiseBank.create(seed, n_obs + n_pred, 2, antithetic=antithetic)
     zf = bank.normal[:, n_obs:]                                      # forward innovations
     cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1)           # [M, n_pred, 2]
     ccz = torch.cat([torch.zeros_like(zf[:, :1]), cz.cumsum(1)], 1)                   # [M, n_pred + 1, 2]
     u = bank.uniform[:, n_obs:, 0]
     dbl = lambda a: doubled(a, dtype)
     path = (dt * sigma_v * ccz[:, 1:]).reshape(ccz.shape[0], -1)
-    return Bank(bank, bank_proposal(seed, n_obs + n_pred, n_obs, sigma_v, obs_sd, 1.0, dtype, first),
+    return Bank(bank, bank_proposal(seed, n_obs + n_pred, n_obs, sigma_v, obs_sd, 1.0, dtype, first, antithetic),
                 dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
                 torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
                 cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])

@@ -9,6 +9,21 @@ samples use distinct rows, so they are independent; different windows may
 share rows, which leaves every window's draws exactly distributed (only
 across-window Monte Carlo errors are correlated, as with common random
 numbers).
+
+An *antithetic* bank balances its normals in aligned blocks of 4 rows: at
+every step the block's rows form two pairs (z, -z), and the pairing changes
+with the step ((01)(23), (02)(13), (03)(12), then again), so the block's
+normals sum to zero at every step while no two of its rows are mirror images
+over a whole path. A window's rows start at a multiple of 4, so its K samples
+are K / 4 such blocks. Every sample is still an exact draw (each row's normals
+are iid standard normals: a negated standard normal is one); what changes is
+the Monte Carlo error of the window's averages. A weighted mean of K samples of
+a Gaussian random walk carries the walk's spread / sqrt(K) as noise, which the
+blocks cancel wherever a sample is linear in its normals (the observed-window
+proposal, the free steps). Pairs that mirrored whole paths would cancel it too
+but halve the directions the K samples explore, which costs the density
+estimates of the tails (``evaluation.metrics``' NLL and HDR coverage);
+changing the pairing step by step keeps them. Uniforms stay iid.
 """
 from __future__ import annotations
 
@@ -22,6 +37,7 @@ import torch
 from torch import Tensor
 
 BANK_ROWS = 1 << 14
+PAIRINGS = torch.tensor([[1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])   # step t's partner of row r: PAIRINGS[t % 3, r]
 
 
 def window_keys(index: pd.DataFrame) -> Tensor:
@@ -36,23 +52,36 @@ def window_keys(index: pd.DataFrame) -> Tensor:
 
 @dataclass(frozen=True)
 class NoiseBank:
-    """``normal`` [M, T, D] standard normals and ``uniform`` [M, T, D] uniforms, drawn from ``seed``."""
+    """``normal`` [M, T, D] standard normals and ``uniform`` [M, T, D] uniforms, drawn from ``seed``;
+    ``antithetic``: normals balanced in blocks of 4 rows (the module's docstring)."""
     normal: Tensor
     uniform: Tensor
+    antithetic: bool = False
 
     @classmethod
     @lru_cache(maxsize=8)
-    def create(cls, seed: int, steps: int, dims: int, rows: int = BANK_ROWS, dtype=torch.float64) -> "NoiseBank":
+    def create(cls, seed: int, steps: int, dims: int, rows: int = BANK_ROWS, dtype=torch.float64,
+               antithetic: bool = False) -> "NoiseBank":
         """The bank of ``seed`` (once per process and arguments: a pure function of them, read-only)."""
         g = torch.Generator().manual_seed(int(seed))
-        return cls(torch.randn(rows, steps, dims, generator=g, dtype=dtype),
-                   torch.rand(rows, steps, dims, generator=g, dtype=dtype))
+        normal = torch.randn(rows, steps, dims, generator=g, dtype=dtype)
+        uniform = torch.rand(rows, steps, dims, generator=g, dtype=dtype)
+        if antithetic:
+            if rows % 4:
+                raise ValueError(f"an antithetic bank needs a multiple of 4 rows, not {rows}")
+            q = normal.view(rows // 4, 4, steps, dims)
+            for t in range(steps):                       # row r < partner(r) keeps its draw, its partner negates it
+                partner = PAIRINGS[t % 3]
+                lead = torch.arange(4) < partner
+                q[:, ~lead, t] = -q[:, partner[~lead], t]
+        return cls(normal, uniform, antithetic)
 
     def rows(self, keys: Tensor, n_samples: int) -> Tensor:
-        """Bank rows of each window's samples: [B, K] long."""
+        """Bank rows of each window's samples: [B, K] long (from a multiple of 4 if the bank is antithetic)."""
         if n_samples > self.normal.shape[0]:
             raise ValueError(f"at most {self.normal.shape[0]} samples per window")
-        return (keys[:, None] + torch.arange(n_samples)) % self.normal.shape[0]
+        start = keys - keys % 4 if self.antithetic else keys
+        return (start[:, None] + torch.arange(n_samples)) % self.normal.shape[0]
 
     def draw(self, keys: Tensor, n_samples: int) -> tuple[Tensor, Tensor]:
         """(normals, uniforms) for each window and sample: [B, K, T, D] each."""
