@@ -113,12 +113,11 @@ def gaussian_samples(mean: torch.Tensor, sigma: torch.Tensor, windows: Windows, 
     One standard normal 2-vector z per sample for the whole path: each draw is a forecast off by a fixed
     direction that grows with sigma_t (as a velocity error does), so every step's marginal is N(mean_t,
     sigma_t^2 I) and the paths stay smooth. z is keyed by window (``inference.noise``): a window's samples do
-    not depend on the batch it is predicted in. They are antithetic, as the OSP sampler's are
-    (``inference.util.noise``: blocks of 4 whose z sum to zero), so the samples' mean is the point forecast.
+    not depend on the batch it is predicted in.
     """
     from inference.util.noise import NoiseBank, window_keys
     K = config.n_samples
-    z, _ = NoiseBank.create(config.seed, 1, 2, antithetic=True).draw(window_keys(windows.index), K)   # [B, K, 1, 2]
+    z, _ = NoiseBank.create(config.seed, 1, 2).draw(window_keys(windows.index), K)     # [B, K, 1, 2]
     samples = mean[:, None] + sigma.to(mean.dtype)[None, None, :, None] * z.to(mean.dtype)
     weights = torch.full(samples.shape[:2], 1.0 / K, dtype=torch.float64)
     return Prediction(samples=samples, weights=weights, ess=torch.full((len(windows),), float(K)))
@@ -215,7 +214,7 @@ def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Predic
         return deterministic(mean)
     # Draw the filtered state at the last observed frame, then the random walk forward, then the recording noise.
     K = config.n_samples
-    bank = NoiseBank.create(config.seed, 2 * n_pred + 2, 2, antithetic=True)       # balanced, as the OSP sampler's
+    bank = NoiseBank.create(config.seed, 2 * n_pred + 2, 2)
     eps, _ = bank.draw(window_keys(windows.index), K)                   # [B, K, 2 n_pred + 2, 2]
     cov = f.cov[:, -1]                                                   # [B, 2 axes, 2, 2]
     chol = torch.linalg.cholesky(cov + 1e-12 * torch.eye(2, dtype=cov.dtype))

@@ -152,9 +152,10 @@ class SamplerOptions(Options):
     forward: str = option("sample", "the future: 'sample' (the model's posterior predictive: each sample's own "
                           "v_29 and random walk) or 'posterior-mean' (every sample moves with E[v | data], "
                           "decisions sampled)", choices=FORWARD_MODES)
-    antithetic: bool = option(True, "antithetic normals (blocks of 4 samples whose normals sum to zero at every "
-                              "step; inference.util.noise): every sample an exact draw, the weighted means' Monte "
-                              "Carlo error smaller")
+    antithetic: bool = option(False, "antithetic normals (blocks of 4 samples whose normals sum to zero at every "
+                              "step; inference.util.noise): every sample an exact draw and the weighted mean's "
+                              "Monte Carlo error smaller, but the samples are no longer independent, which the "
+                              "HDR coverage test assumes")
     dtype: str = option("float32", "hot-loop dtype (positions relative to each window's last observed position; "
                         "samples are returned in float64)", choices=DTYPES)
     kernel: str = option("fast", "mixture kernel: 'fast' (closed forms) or 'reference' (interaction())",

@@ -24,6 +24,11 @@ proposal, the free steps). Pairs that mirrored whole paths would cancel it too
 but halve the directions the K samples explore, which costs the density
 estimates of the tails (``evaluation.metrics``' NLL and HDR coverage);
 changing the pairing step by step keeps them. Uniforms stay iid.
+
+Predictions draw iid by default (``SamplerOptions.antithetic``): the HDR coverage test
+(``evaluation.metrics.predictive_scores``) is exact because a calibrated sampler's
+truth and K samples are exchangeable, and dependent samples are not exchangeable
+with an independent truth (measured in the README, "The predictive distribution").
 """
 from __future__ import annotations
 
