@@ -158,8 +158,11 @@ def test_ctrl_c_leaves_an_earlier_store_intact(tmp_path, data_root):
     subprocess.run([str(CLI), "predict", "--out", str(store), "--no-progress"], check=True, env=env, cwd=tmp_path,
                    capture_output=True, timeout=600)
     before = _digest(store)
+    # A shell's background job (``cmd &``, nohup) inherits SIGINT ignored, and Python then installs no Ctrl-C
+    # handler at all; a terminal's Ctrl-C reaches a process with the default disposition, so give it that.
     proc = subprocess.Popen([str(CLI), "predict", "--out", str(store), "--no-progress"], env=env, cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(2.0)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=300)
