@@ -117,8 +117,8 @@ def bank_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd: flo
 def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
                first: int = 0, antithetic: bool = False) -> Bank:
     """The bank of ``seed`` with its q = 1 proposal and forward prefix sums (once per seed and parameter set);
-    ``antithetic``: ``NoiseBank``'s paired rows (the deviations and prefix sums are linear in the normals, so a
-    pair's are negatives of each other)."""
+    ``antithetic``: ``NoiseBank``'s balanced blocks of 4 rows (the deviations and prefix sums are linear in the
+    normals, so a block's sum to zero too)."""
     bank = NoiseBank.create(seed, n_obs + n_pred, 2, antithetic=antithetic)
     zf = bank.normal[:, n_obs:]                                      # forward innovations
     cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1)           # [M, n_pred, 2]

@@ -21,9 +21,9 @@ the Monte Carlo error of the window's averages. A weighted mean of K samples of
 a Gaussian random walk carries the walk's spread / sqrt(K) as noise, which the
 blocks cancel wherever a sample is linear in its normals (the observed-window
 proposal, the free steps). Pairs that mirrored whole paths would cancel it too
-but halve the directions the K samples explore, which costs the density
-estimates of the tails (``evaluation.metrics``' NLL and HDR coverage);
-changing the pairing step by step keeps them. Uniforms stay iid.
+but halve the directions the K samples explore, and the KDE's NLL
+(``evaluation.metrics``) was measured worse for them (README, "The predictive
+distribution"). Uniforms stay iid.
 
 Predictions draw iid by default (``SamplerOptions.antithetic``): the HDR coverage test
 (``evaluation.metrics.predictive_scores``) is exact because a calibrated sampler's
