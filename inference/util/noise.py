@@ -5,7 +5,8 @@ per-window generators would need a Python loop over windows. Instead one bank
 of iid standard normals and uniforms is drawn from the seed, and window ``b``
 with key ``key_b`` (a hash of clip, start frame and agent) uses the K
 consecutive bank rows starting at ``key_b mod M``. Within a window the K
-samples use distinct rows, so they are independent; different windows may
+samples use distinct rows, so they are independent (unless the bank is
+antithetic, below); different windows may
 share rows, which leaves every window's draws exactly distributed (only
 across-window Monte Carlo errors are correlated, as with common random
 numbers).
