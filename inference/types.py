@@ -10,6 +10,7 @@ row. Deterministic methods return K = 1. Methods are looked up by name in
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -18,6 +19,7 @@ from torch import Tensor
 
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
+from inference.util.noise import BANK_ROWS
 
 
 @dataclass
@@ -33,13 +35,40 @@ class Prediction:
     p_yield: Tensor | None = None        # [B, n_obs - 1] P(q_t = 0 | observed track)
 
 
+MAX_SAMPLES = BANK_ROWS         # samples per window: the rows of the keyed noise bank (inference.util.noise)
+MAX_SEED = 2 ** 63              # torch's generators take a seed in [0, 2**63)
+VEHICLE_SCENARIOS = ("cv", "true", "none")
+
+
+def check_whole(owner: str, name: str, value, lo: int, hi: int, allowed: str) -> None:
+    """A TypeError unless ``value`` is a whole number (not a bool), a ValueError unless lo <= value < hi;
+    both name ``owner``'s argument ``name`` and say what is ``allowed``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{owner}: {name} must be a whole number ({allowed}), got {value!r} ({type(value).__name__})")
+    if not lo <= value < hi:
+        raise ValueError(f"{owner}: {name} = {value} is not allowed (expected {allowed})")
+
+
 @dataclass(frozen=True)
 class PredictConfig:
+    """How a method predicts: K = ``n_samples`` per window (1 ..``MAX_SAMPLES``), the noise ``seed``
+    (0 <= seed < 2**63), the vehicles' future (``vehicles``), the original code's heuristics and the method's
+    ``options``. Checked on construction: a bad value is a TypeError or ValueError naming the field."""
     n_samples: int = 100
     seed: int = 0
     vehicles: str = "cv"            # "cv": extrapolated at constant velocity; "true": given (the AV scenario)
     paper_compat: bool = False      # the original code's sampler heuristics (inference.sampling.compat)
     options: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_whole("PredictConfig", "n_samples", self.n_samples, 1, MAX_SAMPLES + 1, f"1 <= n_samples <= {MAX_SAMPLES}")
+        check_whole("PredictConfig", "seed", self.seed, 0, MAX_SEED, "0 <= seed < 2**63")
+        if self.vehicles not in VEHICLE_SCENARIOS:
+            raise ValueError(f"PredictConfig: vehicles must be one of {VEHICLE_SCENARIOS}, got {self.vehicles!r}")
+        if not isinstance(self.paper_compat, bool):
+            raise TypeError(f"PredictConfig: paper_compat must be True or False, got {self.paper_compat!r}")
+        if not isinstance(self.options, dict):
+            raise TypeError(f"PredictConfig: options must be a dict, got {type(self.options).__name__}")
 
     def with_options(self, **options) -> "PredictConfig":
         return replace(self, options={**self.options, **options})
