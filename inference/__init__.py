@@ -23,7 +23,7 @@ from importlib import import_module
 _PUBLIC = {
     "evaluate": "inference.evaluation.evaluate",
     "ExperimentResult": "inference.evaluation.experiment", "run_experiment": "inference.evaluation.experiment",
-    "forecast": "inference.evaluation.forecast", "to_inference_data": "inference.evaluation.forecast",
+    "forecast": "inference.prediction.forecast", "to_inference_data": "inference.prediction.forecast",
     "METHODS": "inference.evaluation.methods", "get_predictor": "inference.evaluation.methods",
     "fit_route": "inference.fit.routes",
     "CompatOptions": "inference.options", "CvRecentOptions": "inference.options", "GuideOptions": "inference.options",

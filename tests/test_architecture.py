@@ -13,6 +13,8 @@ LAYERS = [
     ("shared", ("inference.types", "inference.options", "inference.util", "inference.optim", "inference.kalman",
                 "inference.tracks", "inference.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
+    # the method registry and the forecast built on it: what predict, evaluate and the CLI all stand on
+    ("prediction", ("inference.prediction", "inference.evaluation.methods")),
     ("evaluation", ("inference.evaluation",)),
     ("cli", ("inference.cli",)),
     ("api", ("inference",)),           # inference/__init__.py: the public API re-exports
@@ -85,7 +87,8 @@ def test_every_import_goes_down_a_layer():
             if m.startswith(target + ".") or target.startswith(m + "."):
                 continue                                   # a package and its own submodules
             same_package = subpackage(m) == subpackage(target) and subpackage(m) not in ("", "inference")
-            shared = lm == lt and lm <= 1               # the model and the shared pieces: any acyclic import
+            # the model, the shared pieces and the prediction layer (forecast over the registry): any acyclic import
+            shared = lm == lt and LAYERS[lm][0] in ("model", "shared", "prediction")
             if lt > lm or (lt == lm and not (same_package or shared)):
                 bad.append(f"{m}:{line} imports {target} ({LAYERS[lt][0]} from {LAYERS[lm][0]})")
     assert not bad, "\n".join(bad)
@@ -132,5 +135,6 @@ def test_modules_stay_small():
 def test_the_checker_sees_what_it_should():
     """The rules bite: a made-up upward import and a private one are found (guards against a vacuous pass)."""
     assert layer("inference.cli.main") > layer("inference.evaluation.evaluate") > layer("inference.sampling")
+    assert layer("inference.evaluation.evaluate") > layer("inference.prediction.forecast") > layer("inference.fit")
     assert layer("inference.fit.svi") > layer("inference.kalman") > layer("osp_pyro.model")
     assert ("inference.types", "Prediction") in {(t, n) for t, n, _ in imports("inference.baselines")}

@@ -1,4 +1,4 @@
-"""The forecast as arrays (inference.evaluation.forecast): the Dataset against the Prediction it comes from, the
+"""The forecast as arrays (inference.prediction.forecast): the Dataset against the Prediction it comes from, the
 zarr store and the long table written from the same batches, ArviZ, atomic outputs and Ctrl-C."""
 import hashlib
 import os
@@ -14,7 +14,7 @@ import torch
 
 from osp_pyro import embedded_scene, make_windows
 from inference import PredictConfig, forecast, predict, to_inference_data
-from inference.evaluation.forecast import COLUMNS, TableWriter, ZarrStore, forecast_batches, long_table
+from inference.prediction.forecast import COLUMNS, TableWriter, ZarrStore, forecast_batches, long_table
 from inference.util.atomic import atomic_path
 
 pytestmark = pytest.mark.usefixtures("one_thread")

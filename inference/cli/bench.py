@@ -236,7 +236,7 @@ def bench_predict_e2e(args) -> dict:
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
     from inference.cli.predict import batch_size
-    from inference.evaluation.forecast import write_forecast
+    from inference.prediction.forecast import write_forecast
     from inference.types import PredictConfig
     bench = bench_predict(args)
     set_threads(args)

@@ -1,5 +1,5 @@
 """``osp-pyro predict``: the forecast of every pedestrian-window, written as a zarr store (default) or a long
-table (``--out X.parquet | X.csv``), from the same batches (``inference.evaluation.forecast``).
+table (``--out X.parquet | X.csv``), from the same batches (``inference.prediction.forecast``).
 
 The zarr store is an ``xarray.Dataset`` (``xr.open_zarr``) with dims window, sample, step, xy and the
 variables samples, weight, log_weight, ess, proposal_ess (and p_attention, p_yield where the method has
@@ -47,7 +47,7 @@ def batch_size(n_windows: int, workers: int) -> int:
 
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from inference.evaluation.forecast import check_suffix, write_forecast
+    from inference.prediction.forecast import check_suffix, write_forecast
     from inference.types import PredictConfig
     out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
     check_suffix(out)                          # refuses an unknown suffix before any work

@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 from osp_pyro.data import DataError, Windows, load, make_windows, select_clips
 from osp_pyro.params import OSPParams
 from inference.evaluation.evaluate import MethodResult, run_method
-from inference.evaluation.forecast import TableWriter, forecast_batches, position_dtype
+from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype
 from inference.evaluation.metrics import concat_metrics
 from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
