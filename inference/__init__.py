@@ -42,14 +42,21 @@ def __getattr__(name: str):
 
 def predict(method: str, windows, params=None, config=None):
     """Weighted future samples of every window by ``method`` (a name of ``METHODS``): p(x_future | data) ~
-    sum_k w_k delta(x - X_k). Returns a ``Prediction``."""
+    sum_k w_k delta(x - X_k). Returns a ``Prediction``. ``params``: OSPParams, a preset name or a JSON file;
+    ``config``: a ``PredictConfig`` (None: the default). Every argument is checked first (TypeError /
+    ValueError naming it)."""
     from inference.evaluation.methods import check_options, get_predictor
-    from inference.types import PredictConfig
-    config = config or PredictConfig()
+    from inference.prediction.checks import check_config, check_method, check_params, check_windows
+    method = check_method("predict", method)
+    windows = check_windows("predict", windows)
+    params = check_params("predict", params)
+    config = check_config("predict", config)
     check_options([method], config.options, config.paper_compat)
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (e.g. osp_pyro.get_params('anderson2020-ind'))")
+    if needs_params:
+        params.check_dt(windows.dt, "the windows")
     return predictor(windows, params if needs_params else None, cfg)
 
 

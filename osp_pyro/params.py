@@ -280,6 +280,9 @@ PRESETS = {
 
 def get_params(name_or_path: str | Path) -> OSPParams:
     """A preset name (``anderson2020-ind``, ``anderson2020-dut``) or a JSON file written by ``to_json``."""
+    if not isinstance(name_or_path, (str, Path)):
+        raise TypeError(f"get_params: name_or_path must be a preset name {sorted(PRESETS)} or a JSON file path, "
+                        f"got {type(name_or_path).__name__}")
     if str(name_or_path) in PRESETS:
         return PRESETS[str(name_or_path)]()
     path = Path(name_or_path)

@@ -26,10 +26,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams, get_params
+from osp_pyro.params import OSPParams
 from inference.evaluation.methods import check_options, get_predictor
 from inference.posterior.discrete import DecisionMarginals, window_decisions
 from inference.types import Prediction, PredictConfig, check_prediction
@@ -128,11 +129,18 @@ def forecast(data, params: OSPParams | str | None, method: str = "osp", config: 
     """The forecast of every pedestrian in ``data`` (a canonical table or ``Windows``) as one Dataset.
 
     ``at``: predict live from the 3 s ending at that frame (``"last"``: each clip's last frame), needing no
-    future; None: every evaluation window of the table."""
+    future; None: every evaluation window of the table. A table is checked as ``load`` checks one
+    (``osp_pyro.data.validate``), every other argument too, before any work (TypeError / ValueError naming it)."""
     import xarray as xr
     from osp_pyro.data import make_windows
-    if isinstance(params, str):
-        params = get_params(params)
+    from inference.prediction.checks import check_config, check_count, check_method, check_params
+    method = check_method("forecast", method)
+    params = check_params("forecast", params)
+    config = check_config("forecast", config)
+    chunk_size = check_count("forecast", "chunk_size", chunk_size)
+    if not isinstance(data, (Windows, pd.DataFrame)):
+        raise TypeError(f"forecast: data must be a canonical table (a pandas DataFrame) or Windows, got "
+                        f"{type(data).__name__}")
     if isinstance(data, Windows):
         windows = data
     elif at is None:
@@ -140,6 +148,8 @@ def forecast(data, params: OSPParams | str | None, method: str = "osp", config: 
     else:
         from osp_pyro.data import make_live_windows
         windows = make_live_windows(data, at=at)
+    if params is not None:
+        params.check_dt(windows.dt, "the data")
     return xr.concat(list(forecast_batches(windows, params, method, config, chunk_size)), dim="window")
 
 

@@ -187,38 +187,80 @@ def check_finite(df: pd.DataFrame, columns, file, id_col: str, frame_col: str) -
         raise DataError(f"{where(file, r[id_col], r[frame_col])}: non-finite {columns[col]} ({values[row, col]})")
 
 
-def check_tracks(df: pd.DataFrame, file, id_col: str, frame_col: str) -> None:
-    """Each agent: no duplicate frames and no gaps (consecutive frames)."""
-    dup = df.duplicated([id_col, frame_col])
+def check_tracks(df: pd.DataFrame, file, id_col: str, frame_col: str, clip_col: str | None = None,
+                 gaps: bool = False) -> None:
+    """Each agent (of each clip, with ``clip_col``): no duplicate frames and (unless ``gaps``) no gaps."""
+    keys = [clip_col, id_col] if clip_col else [id_col]
+    dup = df.duplicated([*keys, frame_col])
     if dup.any():
         r = df[dup].iloc[0]
-        raise DataError(f"{where(file, r[id_col], r[frame_col])}: duplicate (agent, frame) row")
-    s = df.sort_values([id_col, frame_col])
-    ids = s[id_col].to_numpy()
+        raise DataError(f"{where(in_clip(file, r, clip_col), r[id_col], r[frame_col])}: duplicate (agent, frame) "
+                        "row (each agent has one position per frame)")
+    if gaps:
+        return
+    s = df.sort_values([*keys, frame_col], kind="stable")
+    same = np.ones(len(s) - 1, dtype=bool) if len(s) else np.zeros(0, dtype=bool)
+    for k in keys:
+        v = s[k].to_numpy()
+        same &= v[1:] == v[:-1]
     frames = s[frame_col].to_numpy()
-    same = ids[1:] == ids[:-1]
-    step = np.diff(frames)
-    gap = same & (step != 1)
+    gap = same & (np.diff(frames) != 1)
     if gap.any():
-        i = np.flatnonzero(gap)[0]
-        raise DataError(f"{where(file, ids[i], frames[i])}: track has a gap (next frame {frames[i + 1]}); "
-                        "split the track or interpolate it before loading")
+        i = int(np.flatnonzero(gap)[0])
+        r = s.iloc[i]
+        raise DataError(f"{where(in_clip(file, r, clip_col), r[id_col], frames[i])}: track has a gap of "
+                        f"{frames[i + 1] - frames[i] - 1:g} frame(s) after frame {frames[i]:g} (next frame "
+                        f"{frames[i + 1]:g}); split the track into two agents or interpolate it before loading")
 
 
-def validate(table: pd.DataFrame, name: str = "table") -> pd.DataFrame:
-    """Check a canonical table; return it unchanged or raise DataError."""
-    require_columns(table, COLUMNS, name)
-    bad_type = ~table["agent_type"].isin(AGENT_TYPES)
+def in_clip(file, row, clip_col: str | None) -> str:
+    return f"{file} clip {row[clip_col]}" if clip_col else str(file)
+
+
+# What an API entry taking a table needs (make_windows, make_live_windows, forecast); ``load`` gives all COLUMNS.
+CORE_COLUMNS = ["clip", "frame", "agent_id", "agent_type", "x", "y"]
+
+
+def validate(table: pd.DataFrame, name: str = "table", columns=COLUMNS, gaps: bool = False) -> pd.DataFrame:
+    """Check a canonical table; return it unchanged or raise DataError (a ValueError) naming the clip, agent and
+    frame, or a TypeError when ``table`` is not a DataFrame. The one check of every table: ``load`` runs it on
+    what it read (``columns`` = ``COLUMNS``), and every API entry taking a DataFrame on what it is given
+    (``CORE_COLUMNS``): columns, numbers, whole frames and ids, known agent types (lower case), finite
+    positions, frames >= 0, one row per (clip, agent, frame), no gaps (``gaps``: allowed, e.g. in a vehicle plan
+    whose use checks the frames it needs), one type per agent."""
+    if not isinstance(table, pd.DataFrame):
+        raise TypeError(f"{name} must be a canonical table (a pandas DataFrame, e.g. from osp_pyro.data.load), "
+                        f"got {type(table).__name__}")
+    require_columns(table, columns, name)
+    present = [c for c in ("frame", "agent_id", "x", "y", "t", "heading", "speed", "source_id") if c in table]
+    for col in present:
+        if pd.api.types.is_bool_dtype(table[col]) or not pd.api.types.is_numeric_dtype(table[col]):
+            raise DataError(f"{where(name)}: column {col!r} holds {table[col].dtype} values, not numbers")
+    if table["clip"].isna().any():
+        raise DataError(f"{where(name)}, row {int(np.flatnonzero(table['clip'].isna())[0])}: blank clip name")
+    clip_of = lambda r: f"{name} clip {r['clip']}"
+    bad_type = ~table["agent_type"].isin(AGENT_TYPES) if "agent_type" in table else np.zeros(len(table), bool)
     if bad_type.any():
         r = table[bad_type].iloc[0]
-        raise DataError(f"{where(name + ' clip ' + str(r.clip), r.agent_id, r.frame)}: unknown agent_type {r.agent_type!r}")
-    check_finite(table, ["x", "y", "t"], name, "agent_id", "frame")
-    for clip, g in table.groupby("clip", sort=False):
-        check_tracks(g, f"{name} clip {clip}", "agent_id", "frame")
-        if g.groupby("agent_id")["agent_type"].nunique().max() > 1:
-            raise DataError(f"{where(name + ' clip ' + str(clip))}: an agent_id has several agent types")
+        raise DataError(f"{where(clip_of(r), r.agent_id, r.frame)}: unknown agent_type {r.agent_type!r} in "
+                        f"{int(bad_type.sum())} row(s) (expected one of {', '.join(AGENT_TYPES)}, lower case)")
+    check_finite(table, ["x", "y", "frame", "agent_id", *(["t"] if "t" in table else [])], name, "agent_id", "frame")
+    for col in ("frame", "agent_id"):
+        v = table[col].to_numpy(dtype=float)
+        bad = (v != np.round(v)) | (np.abs(v) > MAX_INTEGER)
+        if bad.any():
+            r = table[bad].iloc[0]
+            raise DataError(f"{where(clip_of(r), r.agent_id, r.frame)}: {col} {v[bad][0]:g} is not a whole number")
     if (table["frame"] < 0).any():
-        raise DataError(f"{where(name)}: negative frame")
+        r = table[table["frame"] < 0].iloc[0]
+        raise DataError(f"{where(clip_of(r), r.agent_id, r.frame)}: negative frame")
+    check_tracks(table, name, "agent_id", "frame", clip_col="clip", gaps=gaps)
+    if "agent_type" not in table:
+        return table
+    types = table.groupby(["clip", "agent_id"], sort=False)["agent_type"].nunique()
+    if (types > 1).any():
+        clip, agent = types[types > 1].index[0]
+        raise DataError(f"{where(f'{name} clip {clip}', agent)}: has several agent types; give each agent one type")
     return table
 
 

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import extrapolate_vehicles, vehicle_velocities
-from .table import DT, DataError, require_columns
+from .table import CORE_COLUMNS, DT, DataError, validate
 
 # make_windows holds each clip as a dense [agents, frames, 2] float64 array (16 bytes a cell): refuse a
 # clip larger than this many agent-frames (1.6 GB) instead of exhausting memory. The largest DUT clip has 3e5.
@@ -125,106 +125,128 @@ def track_spans(table: pd.DataFrame) -> pd.DataFrame:
 BICYCLE_REASON = "bicycles are neither pedestrians nor vehicles in OSP: ignored"
 
 
+class NoWindows(DataError):
+    """A table in which no pedestrian fills a window (too short, or live data: ``make_live_windows``)."""
+
+
 def check_window_arguments(caller: str, table, min_vehicle_speed, **frames) -> None:
-    """The entry checks of ``make_windows`` and ``make_live_windows``; ``frames``: name -> a count of frames."""
+    """The entry checks of ``make_windows`` and ``make_live_windows``, before any work: the table by ``validate``
+    (the one table check, as ``load`` runs it), ``frames``: name -> a count of frames, the speed threshold."""
+    if not isinstance(table, pd.DataFrame):
+        raise TypeError(f"{caller}: table must be a canonical table (a pandas DataFrame from osp_pyro.data.load), "
+                        f"got {type(table).__name__}")
     for name, value in frames.items():
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
             raise ValueError(f"{caller}: {name} must be a whole number of 10 Hz frames >= 1, got {value!r}")
     if (isinstance(min_vehicle_speed, bool) or not isinstance(min_vehicle_speed, numbers.Real)
             or not 0 <= min_vehicle_speed < math.inf):
         raise ValueError(f"{caller}: min_vehicle_speed must be a number in [0, inf) m/s, got {min_vehicle_speed!r}")
-    if not isinstance(table, pd.DataFrame):
-        raise TypeError(f"{caller}: table must be a canonical table (a pandas DataFrame from osp_pyro.data.load), "
-                        f"got {type(table).__name__}")
-    require_columns(table, ["clip", "frame", "agent_id", "agent_type", "x", "y"], "table")
+    validate(table, "table", CORE_COLUMNS)
 
 
 def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride: int = 1,
                  min_vehicle_speed: float = 0.5) -> Windows:
-    """Every window of the protocol, for all clips of a canonical table (``load``, or checked by ``validate``)."""
+    """Every window of the protocol, for all clips of a canonical table (checked by ``validate`` first)."""
     check_window_arguments("make_windows", table, min_vehicle_speed, n_obs=n_obs, n_pred=n_pred, stride=stride)
-    length = n_obs + n_pred
-    peds, ped_pos, scene_rows, veh_blocks, exclusions = [], [], [], [], []
+    parts, exclusions = [], []
     for clip, ct in table.groupby("clip", sort=True):
-        spans = track_spans(ct)
-        f_min = int(ct["frame"].min())
-        n_frames = int(ct["frame"].max()) - f_min + 1
-        if len(spans) * n_frames > MAX_AGENT_FRAMES:
-            raise DataError(f"table clip {clip}: {len(spans)} agents over {n_frames} frames is more than "
-                            f"{MAX_AGENT_FRAMES:.0e} agent-frames; split it into shorter clips")
-        ids = spans.index.to_numpy()
-        row_of = pd.Series(np.arange(len(ids)), index=ids)
-        dense = np.full((len(ids), n_frames, 2), np.nan)
-        dense[row_of[ct["agent_id"]].to_numpy(), ct["frame"].to_numpy() - f_min] = ct[["x", "y"]].to_numpy()
-        first = spans["first"].to_numpy() - f_min
-        last = spans["last"].to_numpy() - f_min
-        is_ped = (spans["type"] == "pedestrian").to_numpy()
-        is_veh = (spans["type"] == "vehicle").to_numpy()
-
-        # Each pedestrian contributes the starts s with first <= s and s + length - 1 <= last.
-        n_starts = np.where(is_ped, np.maximum(last - first - length + 2, 0), 0)
-        n_starts = (n_starts + stride - 1) // stride
-        agent = np.repeat(np.arange(len(ids)), n_starts)
-        offset = np.arange(n_starts.sum()) - np.repeat(np.cumsum(n_starts) - n_starts, n_starts)
-        start = first[agent] + stride * offset
-        short = is_ped & (n_starts == 0)
-        if short.any():
-            exclusions.append({"clip": clip, "agent_type": "pedestrian", "n_agents": int(short.sum()),
-                               "reason": f"track shorter than {length} frames ({length * DT:.1f} s): in no window"})
-        if (spans["type"] == "bicycle").any():
-            exclusions.append({"clip": clip, "agent_type": "bicycle", "n_agents": int((spans["type"] == "bicycle").sum()),
-                               "reason": BICYCLE_REASON})
-        if len(start) == 0:
-            continue
-        starts = np.unique(start)
-        frames = starts[:, None] + np.arange(length)                    # [W_c, L]
-        # Vehicles present in all frames of a window, and moving in at least one observed frame.
-        veh = np.flatnonzero(is_veh)
-        present = (first[veh][None, :] <= starts[:, None]) & (last[veh][None, :] >= starts[:, None] + length - 1)
-        vpos = dense[veh][:, frames] if len(veh) else np.zeros((0, len(starts), length, 2))  # [Vc, W_c, L, 2]
-        vpos = np.transpose(vpos, (1, 0, 2, 3))                          # [W_c, Vc, L, 2]
-        speed = np.linalg.norm(np.diff(vpos[:, :, :n_obs], axis=2), axis=-1) / DT
-        moving = present & (np.nan_to_num(speed, nan=0.0) > min_vehicle_speed).any(-1)
-        stationary = present & ~moving
-        vpos = np.where(moving[..., None, None], vpos, 0.0)
-        scene_base = sum(len(b[0]) for b in veh_blocks)
-        veh_blocks.append((vpos, moving))
-        w_of = np.searchsorted(starts, start)
-        peds.append(pd.DataFrame({"clip": clip, "start_frame": start + f_min, "agent_id": ids[agent],
-                                  "scene": scene_base + w_of}))
-        ped_pos.append(dense[agent[:, None], start[:, None] + np.arange(length)])
-        scene_rows.append(pd.DataFrame({"clip": clip, "start_frame": starts + f_min,
-                                        "n_pedestrians": np.bincount(w_of, minlength=len(starts)),
-                                        "n_vehicles": moving.sum(1), "n_vehicles_stationary": stationary.sum(1)}))
-        n_stat = int(stationary.sum())
-        if n_stat:
-            exclusions.append({"clip": clip, "agent_type": "vehicle", "n_agents": int(stationary.any(0).sum()),
-                               "n_pairs": n_stat,
-                               "reason": f"slower than {min_vehicle_speed} m/s in every observed frame of a window: "
-                                         "dropped from those windows"})
-
-    if not peds:
-        raise ValueError(f"no pedestrian is present in {length} consecutive frames: no windows")
-    v_max = max(b[0].shape[1] for b in veh_blocks)
-    # Put each scene's moving vehicles first, then pad to the largest count.
-    vehicles, masks = [], []
-    for vpos, moving in veh_blocks:
-        order = np.argsort(~moving, axis=1, kind="stable")
-        vpos = np.take_along_axis(vpos, order[:, :, None, None], axis=1)
-        moving = np.take_along_axis(moving, order, axis=1)
-        pad = v_max - vpos.shape[1]
-        vehicles.append(np.pad(vpos, ((0, 0), (0, pad), (0, 0), (0, 0))))
-        masks.append(np.pad(moving, ((0, 0), (0, pad))))
-    v_used = max(int(m.sum(1).max()) if m.size else 0 for m in masks)
-    positions = np.concatenate(ped_pos)
-    index = pd.concat(peds, ignore_index=True)
+        part = clip_windows(clip, ct, n_obs, n_pred, stride, min_vehicle_speed, exclusions)
+        if part is not None:
+            parts.append(part)
+    if not parts:
+        raise NoWindows(f"no pedestrian is present in {n_obs + n_pred} consecutive frames: no windows (a live "
+                        "table? make_live_windows / predict --at predict from the last frames)")
+    base, index = 0, []
+    for part in parts:                                   # scene numbers run on over the clips
+        index.append(part["index"].assign(scene=part["index"]["scene"] + base))
+        base += len(part["scenes"])
+    vehicles, masks = pad_scenes([p["vehicles"] for p in parts], [p["moving"] for p in parts])
+    positions = np.concatenate([p["positions"] for p in parts])
+    index = pd.concat(index, ignore_index=True)
     return Windows(
         observed=torch.from_numpy(np.ascontiguousarray(positions[:, :n_obs])),
         future=torch.from_numpy(np.ascontiguousarray(positions[:, n_obs:])),
         scene=torch.tensor(index["scene"].to_numpy(np.int64)),
-        vehicles=torch.from_numpy(np.ascontiguousarray(np.concatenate(vehicles)[:, :v_used])),
-        vehicle_mask=torch.from_numpy(np.concatenate(masks)[:, :v_used]),
+        vehicles=torch.from_numpy(np.ascontiguousarray(vehicles)),
+        vehicle_mask=torch.from_numpy(masks),
         index=index,
-        scenes=pd.concat(scene_rows, ignore_index=True),
+        scenes=pd.concat([p["scenes"] for p in parts], ignore_index=True),
         exclusions=pd.DataFrame(exclusions, columns=["clip", "agent_type", "n_agents", "n_pairs", "reason"]),
     )
+
+
+def clip_windows(clip, ct: pd.DataFrame, n_obs: int, n_pred: int, stride: int, min_vehicle_speed: float,
+                 exclusions: list) -> dict | None:
+    """One clip's windows: pedestrian positions [B_c, L, 2], index (scene numbered within the clip), scenes,
+    vehicles [W_c, Vc, L, 2] and their moving mask [W_c, Vc]; what it excludes appended to ``exclusions``."""
+    length = n_obs + n_pred
+    spans = track_spans(ct)
+    f_min = int(ct["frame"].min())
+    n_frames = int(ct["frame"].max()) - f_min + 1
+    if len(spans) * n_frames > MAX_AGENT_FRAMES:
+        raise DataError(f"table clip {clip}: {len(spans)} agents over {n_frames} frames is more than "
+                        f"{MAX_AGENT_FRAMES:.0e} agent-frames; split it into shorter clips")
+    ids = spans.index.to_numpy()
+    row_of = pd.Series(np.arange(len(ids)), index=ids)
+    dense = np.full((len(ids), n_frames, 2), np.nan)
+    dense[row_of[ct["agent_id"]].to_numpy(), ct["frame"].to_numpy(np.int64) - f_min] = ct[["x", "y"]].to_numpy()
+    first = spans["first"].to_numpy(np.int64) - f_min
+    last = spans["last"].to_numpy(np.int64) - f_min
+    is_ped = (spans["type"] == "pedestrian").to_numpy()
+    is_veh = (spans["type"] == "vehicle").to_numpy()
+
+    # Each pedestrian contributes the starts s with first <= s and s + length - 1 <= last.
+    n_starts = np.where(is_ped, np.maximum(last - first - length + 2, 0), 0)
+    n_starts = (n_starts + stride - 1) // stride
+    agent = np.repeat(np.arange(len(ids)), n_starts)
+    offset = np.arange(n_starts.sum()) - np.repeat(np.cumsum(n_starts) - n_starts, n_starts)
+    start = first[agent] + stride * offset
+    short = is_ped & (n_starts == 0)
+    if short.any():
+        exclusions.append({"clip": clip, "agent_type": "pedestrian", "n_agents": int(short.sum()),
+                           "reason": f"track shorter than {length} frames ({length * DT:.1f} s): in no window"})
+    if (spans["type"] == "bicycle").any():
+        exclusions.append({"clip": clip, "agent_type": "bicycle", "n_agents": int((spans["type"] == "bicycle").sum()),
+                           "reason": BICYCLE_REASON})
+    if len(start) == 0:
+        return None
+    starts = np.unique(start)
+    frames = starts[:, None] + np.arange(length)                    # [W_c, L]
+    # Vehicles present in all frames of a window, and moving in at least one observed frame.
+    veh = np.flatnonzero(is_veh)
+    present = (first[veh][None, :] <= starts[:, None]) & (last[veh][None, :] >= starts[:, None] + length - 1)
+    vpos = dense[veh][:, frames] if len(veh) else np.zeros((0, len(starts), length, 2))  # [Vc, W_c, L, 2]
+    vpos = np.transpose(vpos, (1, 0, 2, 3))                          # [W_c, Vc, L, 2]
+    speed = np.linalg.norm(np.diff(vpos[:, :, :n_obs], axis=2), axis=-1) / DT
+    moving = present & (np.nan_to_num(speed, nan=0.0) > min_vehicle_speed).any(-1)
+    stationary = present & ~moving
+    n_stat = int(stationary.sum())
+    if n_stat:
+        exclusions.append({"clip": clip, "agent_type": "vehicle", "n_agents": int(stationary.any(0).sum()),
+                           "n_pairs": n_stat,
+                           "reason": f"slower than {min_vehicle_speed} m/s in every observed frame of a window: "
+                                     "dropped from those windows"})
+    w_of = np.searchsorted(starts, start)
+    return {"positions": dense[agent[:, None], start[:, None] + np.arange(length)],
+            "index": pd.DataFrame({"clip": clip, "start_frame": start + f_min, "agent_id": ids[agent],
+                                   "scene": w_of}),
+            "scenes": pd.DataFrame({"clip": clip, "start_frame": starts + f_min,
+                                    "n_pedestrians": np.bincount(w_of, minlength=len(starts)),
+                                    "n_vehicles": moving.sum(1), "n_vehicles_stationary": stationary.sum(1)}),
+            "vehicles": np.where(moving[..., None, None], vpos, 0.0), "moving": moving}
+
+
+def pad_scenes(blocks: list[np.ndarray], moving: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The clips' scene vehicles [W_c, Vc, L, 2] as one [W, V, L, 2] array and mask [W, V]: each scene's moving
+    vehicles first, padded (zeros, masked) to the largest count of moving vehicles in a scene."""
+    v_max = max(b.shape[1] for b in blocks)
+    vehicles, masks = [], []
+    for vpos, mov in zip(blocks, moving):
+        order = np.argsort(~mov, axis=1, kind="stable")
+        vpos = np.take_along_axis(vpos, order[:, :, None, None], axis=1)
+        mov = np.take_along_axis(mov, order, axis=1)
+        pad = v_max - vpos.shape[1]
+        vehicles.append(np.pad(vpos, ((0, 0), (0, pad), (0, 0), (0, 0))))
+        masks.append(np.pad(mov, ((0, 0), (0, pad))))
+    v_used = max(int(m.sum(1).max()) if m.size else 0 for m in masks)
+    return np.concatenate(vehicles)[:, :v_used], np.concatenate(masks)[:, :v_used]
