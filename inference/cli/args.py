@@ -1,5 +1,6 @@
 """What every subcommand shares: the data arguments and the one table loader, argument types that refuse bad
-values at parse time, the ``--options`` parser and the check that ``--out`` can be written before any work."""
+values at parse time, the ``--options`` parser and the checks of ``--out`` before any work (writable, not an
+input, and replacing nothing but an earlier output of the same kind)."""
 from __future__ import annotations
 
 import argparse
@@ -8,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-
+MAX_SAMPLES = 1 << 14     # = inference.types.MAX_SAMPLES (the noise bank's rows), here without torch; tested equal
 
 # -- argument types: a bad value is an argparse error (exit 2, one line naming the argument) -----------------
 
@@ -26,6 +27,7 @@ def integer_in(lo: int, hi: int | None, allowed: str):
 
 
 positive_int = integer_in(1, None, "an integer >= 1")
+samples = integer_in(1, MAX_SAMPLES + 1, f"1 <= K <= {MAX_SAMPLES}, the samples per window")
 seed = integer_in(0, 2 ** 63, "0 <= seed < 2**63")             # what torch's generators accept
 
 
@@ -52,10 +54,13 @@ def json_object(text: str) -> dict:
 
 
 def comma_list(text: str) -> list[str]:
-    """Comma-separated names, at least one."""
+    """Comma-separated names, at least one, none twice (a name given twice would double its rows)."""
     items = [s.strip() for s in text.split(",") if s.strip()]
     if not items:
         raise argparse.ArgumentTypeError(f"{text!r} names nothing (expected comma-separated names)")
+    twice = sorted({s for s in items if items.count(s) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"{text!r} names {', '.join(twice)} more than once")
     return items
 
 
@@ -85,12 +90,18 @@ def add_data_args(p: argparse.ArgumentParser, required: bool = False,
     p.add_argument("--fps", type=positive_float, default=None, help="native frame rate (vci and table formats)")
 
 
+FPS_FORMATS = ("dut", "vci", "table")        # the formats whose frame rate --fps gives (tt and ind carry theirs)
+
+
 def load_table(args):
     """(path, format, canonical table) of ``--data`` (default: the 10 Hz DUT copy)."""
     from osp_pyro.data import dut_10hz_path, load
-    path = Path(args.data) if getattr(args, "data", None) else dut_10hz_path()
-    fmt = getattr(args, "format", None) or "tt"
-    return path, fmt, load(path, fmt, getattr(args, "fps", None))
+    path = Path(args.data) if args.data else dut_10hz_path()
+    fmt = args.format or "tt"
+    if args.fps is not None and fmt not in FPS_FORMATS:
+        raise ValueError(f"--fps {args.fps:g} with --format {fmt}: the {fmt} format carries its own frame rate; "
+                         f"--fps is for the {', '.join(FPS_FORMATS)} formats")
+    return path, fmt, load(path, fmt, args.fps)
 
 
 def windows_of(table, quiet: bool = False, from_windows: bool = False):
@@ -108,19 +119,94 @@ def windows_of(table, quiet: bool = False, from_windows: bool = False):
 def method_options(args, methods: list[str]) -> dict:
     """``--options`` checked against ``methods`` (keys none of them reads, values not allowed: ValueError)."""
     from inference.evaluation.methods import check_options
-    options = getattr(args, "options", None) or {}
-    check_options(methods, options, bool(getattr(args, "paper_compat", False)))
+    options = args.options or {}
+    check_options(methods, options, args.paper_compat)
     return options
 
 
+def predict_config(args, options: dict):
+    """The ``PredictConfig`` of ``--samples``, ``--seed``, ``--paper-compat`` and the options, before any work."""
+    from inference.types import PredictConfig
+    return PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
+
+
+def check_scheduler(address: str | None, timeout: float = 5.0) -> None:
+    """A ``tcp://host:port`` scheduler that refuses or does not answer within ``timeout`` s: a ValueError now,
+    not after the client's own retries (a minute)."""
+    if not address or address.startswith("local:"):
+        return
+    import socket
+    from urllib.parse import urlsplit
+    parts = urlsplit(address)
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        raise ValueError(f"--scheduler {address}: not host:port") from None
+    if not host or not port:
+        return                                   # another protocol: the client checks it
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as e:
+        raise ValueError(f"--scheduler {address}: cannot connect ({e.strerror or e}); is the scheduler "
+                         "running (dask scheduler), or use --scheduler local:N") from None
+
+
 # -- outputs ---------------------------------------------------------------------------------------------------
+
+# What an earlier output of each kind looks like: --out replaces only such a file (or store), never anything else.
+def is_zarr_store(path: Path) -> bool:
+    return any((path / name).exists() for name in (".zgroup", ".zmetadata", "zarr.json"))
+
+
+def looks_like(path: Path, kind: str) -> bool:
+    """``path`` (existing) is an earlier output of ``kind``: 'zarr', 'csv:<first column>', 'parquet', 'json:<key>'
+    or 'png'."""
+    if kind == "zarr":
+        return path.is_dir() and is_zarr_store(path)
+    if path.is_dir():                                   # a Parquet dataset written by --scheduler: its parts
+        parts = [f for f in path.rglob("*") if f.is_file()]
+        return kind == "parquet" and bool(parts) and all(f.suffix == ".parquet" for f in parts)
+    head = path.read_bytes()[:4096] if path.stat().st_size else b""
+    if kind == "png":
+        return head.startswith(b"\x89PNG")
+    if kind == "parquet":
+        return head.startswith(b"PAR1")
+    if kind.startswith("csv:"):                         # pyarrow quotes the header's names, pandas does not
+        return head.split(b"\n", 1)[0].split(b",", 1)[0].strip(b'"') == kind[4:].encode()
+    if kind.startswith("json:"):
+        try:
+            return kind[5:] in json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError, TypeError):
+            return False
+    raise AssertionError(kind)
+
+
+def check_output(path, kind: str, inputs=(), what: str = "--out") -> Path:
+    """``check_writable``, and: ``path`` is none of ``inputs`` (files or folders read by this run) nor inside
+    an input folder, and if it exists it is an earlier output of ``kind`` (``looks_like``), so that replacing
+    it loses nothing of the user's."""
+    path = check_writable(path, what)
+    target = path.resolve()
+    for given in inputs:
+        if given is None:
+            continue
+        source = Path(given).resolve()
+        if target == source or source in target.parents:
+            raise ValueError(f"{what} {path}: is {'the input' if target == source else 'inside the input folder'} "
+                             f"{given}; write the output elsewhere")
+    if path.exists() and not looks_like(path, kind):
+        shown = "an existing folder that is not a zarr store" if path.is_dir() else "an existing file that is not " \
+                f"an earlier osp-pyro output of this kind"
+        raise ValueError(f"{what} {path}: {shown}; it would be replaced: choose another path or remove it yourself")
+    return path
+
 
 def check_writable(path: Path, what: str = "--out") -> Path:
     """Refuse an output path that cannot be written, before any work: a directory, a parent that is a file, or
     a nearest existing folder in which a file cannot be created (tried with a temporary file, so permissions,
     read-only mounts and pseudo file systems all count)."""
     path = Path(path)
-    if path.is_dir() and path.suffix != ".zarr":        # an earlier zarr store is a folder, replaced on success
+    if path.is_dir() and path.suffix not in (".zarr", ".parquet"):   # a zarr store, a Parquet dataset: folders
         raise ValueError(f"{what} {path}: is a directory (expected a file path)")
     nearest = next(p for p in [path.parent, *path.parent.parents] if p.exists())
     if not nearest.is_dir():

@@ -10,7 +10,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-DEFAULT_RESTARTS = 5
+from inference.cli.config import FitArgs
+
+DEFAULT_RESTARTS = FitArgs.restarts      # the CLI's one default, also bench fit's
 
 
 def format_summary(result, path=None, fmt=None) -> str:
@@ -51,19 +53,17 @@ def format_summary(result, path=None, fmt=None) -> str:
 
 
 def cmd_fit(args) -> None:
-    from inference.cli.args import check_writable, load_table
-    from inference.fit import DEFAULT_FIT_METHOD
+    from inference.cli.args import check_output, load_table
     from inference.fit.routes import fit_route
     from inference.util.atomic import atomic_path
-    method = getattr(args, "method", None) or DEFAULT_FIT_METHOD
-    out = check_writable(Path(getattr(args, "out", None) or "outputs/params.json"))
+    method = args.method                                  # args: inference.cli.config.FitArgs (every default there)
+    out = check_output(Path(args.out), "json:sigma_v", inputs=[args.data])   # replaces only an earlier params file
     t0 = time.perf_counter()
     path, fmt, table = load_table(args)
     t_load = time.perf_counter() - t0
-    kwargs = {"restarts": getattr(args, "restarts", None) or DEFAULT_RESTARTS} if method == "block-descent" else {}
-    rf = fit_route(table, method, clips=getattr(args, "clips", None), seed=int(getattr(args, "seed", 0) or 0),
-                   use_all=bool(getattr(args, "use_all", False)), progress=True,
-                   scale_classes=getattr(args, "scale_classes", None), **kwargs)
+    kwargs = {"restarts": args.restarts} if method == "block-descent" else {}
+    rf = fit_route(table, method, clips=args.clips, seed=args.seed, use_all=args.use_all, progress=True,
+                   scale_classes=args.scale_classes, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})

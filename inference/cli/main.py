@@ -3,27 +3,35 @@
 Subcommands: ``data`` (dataset summary), ``evaluate`` (Table-I-style metrics per method), ``predict``
 (weighted samples to a file), ``fit`` (parameters to JSON), ``recovery`` (simulated parameter recovery by fit
 route), ``plot`` (figures), ``bench`` (speed; last line JSON). Every subcommand is a thin wrapper over the
-``inference`` package, imported lazily so that ``--help`` and argument errors come at once. Errors in the
-input are one line on stderr and exit 2; Ctrl-C is one line and exit 130.
+``inference`` package, imported lazily so that ``--help`` and argument errors come at once. Each receives
+its typed configuration (``inference.cli.config``: one dataclass per command, every default there). Errors in
+the input, a full disk or another failed write are one line on stderr and exit 2; Ctrl-C is one line and exit
+130, SIGTERM the same and exit 143 (an earlier output kept, no temporary path left).
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import logging
+import signal
 import sys
 
-from inference.cli.args import (add_data_args, comma_list, int_list, json_object, positive_float, positive_int,
+from inference.cli.args import (add_data_args, comma_list, int_list, json_object, positive_float, positive_int, samples,
                                 seed)
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, FIT_METHODS
+from inference.cli.config import COMMANDS, defaults, parse
+from inference.fit import FIT_METHODS
+
 BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi"]
 
 
 def run(target: str):
-    """A subcommand's ``cmd_*`` function by "module:function", imported only when it runs."""
-    def call(args):
+    """A subcommand's ``cmd_*`` function by "module:function", imported only when it runs, called with the
+    command's typed configuration (``inference.cli.config``)."""
+    def call(namespace):
         module, func = target.split(":")
-        return getattr(importlib.import_module(module), func)(args)
+        return getattr(importlib.import_module(module), func)(parse(COMMANDS[namespace.command], namespace))
     return call
 
 
@@ -49,126 +57,192 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError, version as installed
+    try:
+        return installed("osp-pyro")
+    except PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="osp-pyro", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"osp-pyro {version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    for add in (add_data, add_evaluate, add_predict, add_fit, add_recovery, add_plot, add_bench):
+        p = add(sub)
+        p.set_defaults(**defaults(COMMANDS[p.prog.split()[-1]]))       # the one place of every default
+    return parser
 
-    p = sub.add_parser("data", help="summarise a dataset: clips, agents, windows, exclusions")
+
+def add_data(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("data", help="summarise a dataset: clips, agents, windows (or live windows), exclusions")
     add_data_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object last")
     p.set_defaults(func=run("inference.cli.data:cmd_data"))
+    return p
 
-    p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV)")
+
+def add_prediction_args(p: argparse.ArgumentParser) -> None:
+    """The sampler's flags, shared by evaluate and predict."""
+    p.add_argument("--samples", type=samples, metavar="K",
+                   help="samples per pedestrian-window, K (1..16384; default %(default)s)")
+    p.add_argument("--seed", type=seed, help="seed of the keyed noise, 0 <= seed < 2**63 (default %(default)s): the "
+                                             "same seed gives the same samples whatever the batching")
+    p.add_argument("--paper-compat", action="store_true",
+                   help="reproduce the original code: its sampler heuristics (and, in evaluate, its metric defect)")
+    p.add_argument("--options", type=json_object, help='method options as JSON, e.g. \'{"refine_fraction": 0}\'')
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_scheduler_arg(p)
+
+
+def add_evaluate(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("evaluate", help="metrics at 1..5 s for one or more methods (CSV or Parquet)")
     add_data_args(p)
-    p.add_argument("--method", type=comma_list, default=["cv"],
+    p.add_argument("--method", type=comma_list,
                    help="comma-separated: cv, cv-recent, cv-gauss, cv-recent-gauss, kalman-cv, osp, osp-av, "
                         "osp-no-vehicles, osp-compat, osp-guide")
-    p.add_argument("--params", default=None,
+    p.add_argument("--params",
                    help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K >= 2 folds, "
                         "fitted here) | cv:scene (leave-scene-type-out: each scene type fitted on the others)")
-    p.add_argument("--paper-compat", action="store_true",
-                   help="reproduce the original code: its sampler heuristics and its metric defect")
-    p.add_argument("--subset", type=comma_list, default=["all"],
+    p.add_argument("--subset", type=comma_list,
                    help="comma-separated: all, interacting, non-interacting, single-vehicle (Table II: one moving "
                         "vehicle in the scene)")
-    p.add_argument("--samples", type=positive_int, default=100)
-    p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--options", type=json_object, default=None, help='method options as JSON, e.g. \'{"m": 10}\'')
-    p.add_argument("--chunk-size", type=positive_int, default=2048)
-    p.add_argument("--every", type=positive_int, default=1,
-                   help="score every N-th pedestrian-window only (default 1: all)")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--compare", type=comma_list, default=None,
+    add_prediction_args(p)
+    p.add_argument("--chunk-size", type=positive_int)
+    p.add_argument("--every", type=positive_int, help="score every N-th pedestrian-window only (default 1: all)")
+    p.add_argument("--compare", type=comma_list,
                    help="A,B[,C..]: paired gaps A - B (and A - C ..) of E[d], RMSE, energy and NLL per subset and "
-                        "horizon, 95 %% bootstrap over clips")
-    p.add_argument("--calibration", default=None, metavar="PNG",
+                        "horizon, 95 %% bootstrap over clips (n/a with fewer than 5 clips)")
+    p.add_argument("--calibration", metavar="PNG",
                    help="also write every method's HDR coverage at nominal levels 0.05..0.99 (<out>.calibration.csv) "
                         "and its calibration curves to PNG")
-    p.add_argument("--headroom", default=None, metavar="METHOD",
+    p.add_argument("--headroom", metavar="METHOD",
                    help="how much of METHOD's forecast error is predictable: learned corrections on held-out "
                         "clips, speed / heading oracles and a wait-for-the-vehicle rule (inference.evaluation.headroom)")
-    p.add_argument("--fit-method", default=DEFAULT_FIT_METHOD, choices=FIT_METHODS,
+    p.add_argument("--fit-method", choices=FIT_METHODS,
                    help="with --params cv:K: how each fold is fitted (default %(default)s: Pyro SVI MAP; "
                         "block-descent: the paper's; svi-normal: mean field)")
     p.add_argument("--use-all", action="store_true",
                    help="with an SVI --fit-method: also fit on pedestrians with several candidate vehicles")
-    p.add_argument("--fit-options", type=json_object, default=None,
+    p.add_argument("--fit-options", type=json_object,
                    help='with --params cv:K: fit options as JSON, e.g. \'{"epochs": 30}\'')
-    p.add_argument("--out", default="outputs/results.csv")
-    add_scheduler_arg(p)
+    p.add_argument("--out", help="X.csv or X.parquet (default %(default)s); --compare, --headroom and "
+                                 "--calibration write beside it (X.compare.csv ...)")
     p.set_defaults(func=run("inference.cli.evaluate:cmd_evaluate"))
+    return p
 
+
+def add_predict(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="weighted future samples for every pedestrian-window")
     add_data_args(p, default="the embedded simulated scene, osp_pyro.simulate.embedded_scene()")
-    p.add_argument("--params", default=None, help="preset or JSON (default: the embedded scene's own parameters "
-                                                  "without --data, the anderson2020-ind preset with it)")
-    p.add_argument("--method", default="osp")
-    p.add_argument("--samples", type=positive_int, default=100)
-    p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--paper-compat", action="store_true")
-    p.add_argument("--options", type=json_object, default=None,
-                   help='method options as JSON, e.g. \'{"refine_fraction": 0}\'')
-    p.add_argument("--at", default=None, metavar="last|FRAME",
+    p.add_argument("--params", help="preset or JSON (default: the embedded scene's own parameters without --data, "
+                                    "the anderson2020-ind preset with it)")
+    p.add_argument("--method", help="one of cv, cv-recent, cv-gauss, cv-recent-gauss, kalman-cv, osp, osp-av (the "
+                                    "vehicles' given future: --vehicle-future), osp-no-vehicles, osp-compat, "
+                                    "osp-guide (default %(default)s)")
+    add_prediction_args(p)
+    p.add_argument("--at", metavar="last|FRAME",
                    help="predict live from the 30 frames ending at this 10 Hz frame (last: each clip's last frame)")
-    p.add_argument("--vehicle-future", default=None, metavar="FILE",
-                   help="with --at: the vehicles' positions over the next 50 frames (table format; the AV scenario)")
-    p.add_argument("--workers", type=positive_int, default=None,
+    p.add_argument("--vehicle-future", metavar="FILE",
+                   help="with --at: the vehicles' positions over the next 50 frames (table format; the AV "
+                        "scenario: method osp becomes osp-av, and says so)")
+    p.add_argument("--workers", type=positive_int,
                    help="forked processes predicting whole batches (osp methods; default: one per core)")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--out", default=None,
-                   help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default outputs/predictions.zarr")
-    add_scheduler_arg(p)
+    p.add_argument("--out", help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default %(default)s")
     p.set_defaults(func=run("inference.cli.predict:cmd_predict"))
+    return p
 
+
+def add_fit(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit u, beta, sigma_v and write them as JSON")
     add_data_args(p)
-    p.add_argument("--method", default=DEFAULT_FIT_METHOD, choices=FIT_METHODS,
-                   help="fit route (default %(default)s; block-descent: the paper's)")
-    p.add_argument("--clips", type=comma_list, default=None, help="comma-separated clip names to fit on (default: all)")
-    p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--restarts", type=positive_int, default=None, help="block descent: restarts (default 5)")
-    p.add_argument("--scale-classes", type=positive_int, default=DEFAULT_CLASSES,
+    p.add_argument("--method", choices=FIT_METHODS, help="fit route (default %(default)s; block-descent: the paper's)")
+    p.add_argument("--clips", type=comma_list, help="comma-separated clip names to fit on (default: all)")
+    p.add_argument("--seed", type=seed)
+    p.add_argument("--restarts", type=positive_int, help="block descent: restarts (default %(default)s)")
+    p.add_argument("--scale-classes", type=positive_int,
                    help="J per-window scale classes of the velocity random walk, fitted after the route "
                         "(default %(default)s; 1: the paper's single random walk)")
     p.add_argument("--use-all", action="store_true",
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
-    p.add_argument("--out", default="outputs/params.json")
+    p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
+    return p
 
+
+def add_recovery(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("recovery", help="simulated parameter recovery: block descent vs SVI, errors vs data size")
-    p.add_argument("--sizes", type=int_list, default=[40, 160, 640],
-                   help="comma-separated numbers of simulated pedestrians")
-    p.add_argument("--seeds", type=int_list, default=[0], help="comma-separated scene seeds (one scene per size and seed)")
-    p.add_argument("--routes", type=comma_list, default=FIT_METHODS)
-    p.add_argument("--sigma-x", type=positive_float, default=0.01,
-                   help="position noise of the simulation (known to the fits)")
+    p.add_argument("--sizes", type=int_list, help="comma-separated numbers of simulated pedestrians")
+    p.add_argument("--seeds", type=int_list, help="comma-separated scene seeds (one scene per size and seed)")
+    p.add_argument("--routes", type=comma_list)
+    p.add_argument("--sigma-x", type=positive_float, help="position noise of the simulation (known to the fits)")
     p.add_argument("--use-all", action="store_true", help="SVI routes also fit pedestrians with several candidates")
-    p.add_argument("--fit-options", type=json_object, default=None,
-                   help='per route, e.g. \'{"svi-map": {"epochs": 30}}\'')
+    p.add_argument("--fit-options", type=json_object, help='per route, e.g. \'{"svi-map": {"epochs": 30}}\'')
     p.add_argument("--json", action="store_true", help="print one JSON object last")
     p.set_defaults(func=run("inference.cli.recovery:cmd_recovery"))
+    return p
 
+
+def add_plot(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="figures to PNG files")
-    p.add_argument("what", nargs="?", default="all")
+    p.add_argument("what", nargs="?", help="a figure name, comma-separated names or all (default %(default)s)")
     add_data_args(p, default="the embedded simulated scene, osp_pyro.simulate.embedded_scene()")
-    p.add_argument("--params", default=None)
-    p.add_argument("--out", default="outputs/figures")
+    p.add_argument("--params")
+    p.add_argument("--out", help="a folder (default %(default)s), or X.png for one figure")
     p.set_defaults(func=run("inference.cli.plot:cmd_plot"))
+    return p
 
+
+def add_bench(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="speed benchmarks; the last line printed is one JSON object")
     p.add_argument("what", choices=BENCHES)
     p.add_argument("--json", action="store_true", help="(the JSON line is always printed last)")
-    p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--threads", type=positive_int, help="torch threads (default: torch's choice)")
     p.add_argument("--quick", action="store_true", help="a small subset, for smoke tests")
-    p.add_argument("--workers", type=positive_int, default=None,
-                   help="bench predict: worker processes (default: one per core)")
+    p.add_argument("--workers", type=positive_int, help="bench predict: worker processes (default: one per core)")
     add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
-    return parser
+    return p
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, so that it unwinds as Ctrl-C does (temporary outputs removed)."""
+
+
+def on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def write_failure(e: OSError, out) -> str:
+    """A failed write in one line: the path, and for a full disk the free space there."""
+    import shutil
+    from pathlib import Path
+    path = e.filename or out or "the output"
+    text = f"{e.strerror or e}".strip()
+    if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):
+        near = next((p for p in [Path(path), *Path(path).parents] if p.exists()), Path("."))
+        free = shutil.disk_usage(near).free
+        text = f"no space left on the device writing {path} ({free / 2 ** 20:.1f} MiB free there); free some " \
+               "space or write elsewhere (--out)"
+        return text
+    return f"{path}: {text}"
+
+
+def show_notes() -> None:
+    """The library's notes (``logging`` under ``inference``: collapsed weights, ESS ...) as lines on stderr."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logger = logging.getLogger("inference")
+    logger.handlers[:] = [handler]
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, on_sigterm)
+    show_notes()
     try:
         from osp_pyro.data import DataError           # inside the try: Ctrl-C while torch loads is handled too
         from inference.util.resources import reuse_freed_memory
@@ -179,6 +253,12 @@ def main(argv=None) -> int:
                 PermissionError) as e:
             print(f"osp-pyro {args.command}: error: {e}", file=sys.stderr)
             return 2
+        except OSError as e:                          # a full disk, a vanished folder ...: one line
+            print(f"osp-pyro {args.command}: error: {write_failure(e, vars(args).get('out'))}", file=sys.stderr)
+            return 2
+    except Terminated:
+        print(f"osp-pyro {args.command}: terminated (SIGTERM; no output written, an earlier one kept)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"osp-pyro {args.command}: interrupted (no output written)", file=sys.stderr)
         return 130

@@ -86,10 +86,9 @@ class PlotContext:
         from osp_pyro.params import get_params
         self.args = args
         self.latent = None
-        if getattr(args, "data", None):
-            from osp_pyro.data import load
-            self.path = Path(args.data)
-            self.table = load(self.path, args.format or "tt", getattr(args, "fps", None))
+        if args.data:
+            from inference.cli.args import load_table
+            self.path, _, self.table = load_table(args)
             if args.params:
                 self.params = get_params(args.params)
             else:
@@ -102,7 +101,7 @@ class PlotContext:
             self.path = None
             self.table = scene.table
             self.latent = scene.latent
-            self.params = get_params(args.params) if getattr(args, "params", None) else scene.params
+            self.params = get_params(args.params) if args.params else scene.params
             self.source = "embedded simulated scene"
 
     @cached_property
@@ -234,21 +233,38 @@ DRAW = {"risk": fig_risk, "influence": fig_influence, "prediction": fig_predicti
         "ess": fig_ess, "calibration": fig_calibration}
 
 
+def figure_paths(names: list[str], out: Path) -> dict[str, Path]:
+    """Where each figure goes: ``out/<name>.png`` in the folder ``out``, or ``out`` itself, X.png, for one
+    figure; each checked before any work (writable, and replacing only an earlier PNG)."""
+    from inference.cli.args import check_output
+    if out.suffix.lower() == ".png":
+        if len(names) > 1:
+            raise ValueError(f"--out {out}: one PNG file holds one figure, not {len(names)}; give a folder")
+        paths = {names[0]: out}
+    else:
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out}: a file, not a folder (for one figure, name it X.png)")
+        paths = {n: out / f"{n}.png" for n in names}
+    for path in paths.values():
+        check_output(path, "png")
+    return paths
+
+
 def cmd_plot(args) -> list[Path]:
-    what = getattr(args, "what", None) or "all"
+    from inference.util.atomic import atomic_path
+    what = args.what or "all"
     names = list(FIGURES) if what == "all" else [w.strip() for w in what.split(",") if w.strip()]
     unknown = [n for n in names if n not in DRAW]
     if unknown:
         raise ValueError(f"unknown figure(s) {unknown}; expected one of {list(FIGURES)} or 'all'")
-    out = Path(getattr(args, "out", None) or DEFAULT_OUT)
-    out.mkdir(parents=True, exist_ok=True)
+    paths = figure_paths(names, Path(args.out or DEFAULT_OUT))
     ctx = PlotContext(args)
     written = []
-    for name in names:
+    for name, path in paths.items():
         t0 = time.perf_counter()
         fig, _ = DRAW[name](ctx)
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=DPI, bbox_inches="tight", pad_inches=0.05)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=DPI, bbox_inches="tight", pad_inches=0.05, format="png")
         written.append(path)
         print(f"{path}  ({time.perf_counter() - t0:.1f} s)")
     return written

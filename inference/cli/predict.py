@@ -24,9 +24,11 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from inference.cli.args import check_writable, load_table, method_options, windows_of
+from inference.cli.args import (check_output, check_scheduler, load_table, method_options, predict_config,
+                                windows_of)
 
-DEFAULT_OUT = Path("outputs") / "predictions.zarr"
+SUFFIX_KIND = {".zarr": "zarr", ".parquet": "parquet", ".csv": "csv:clip"}   # what an earlier forecast looks like
+VEHICLE_FUTURE_METHODS = ("osp", "osp-av", "osp-av-compat")          # the methods that read a given vehicle future
 
 
 def live_frame(text: str) -> int | str:
@@ -36,6 +38,8 @@ def live_frame(text: str) -> int | str:
     if not text.lstrip("-").isdigit() or int(text) < 0:
         raise ValueError(f"--at {text!r}: expected 'last' or a frame number >= 0")
     return int(text)
+
+
 CHUNK = 2048             # most windows per batch: bounds memory (a batch's samples, 2048 x 100 x 50 steps, are
                          # 82 MB as float32, a few times that while predicted) and is one zarr chunk
 
@@ -45,38 +49,40 @@ def batch_size(n_windows: int, workers: int) -> int:
     return max(1, min(CHUNK, -(-n_windows // max(workers, 1))))
 
 
+def check_arguments(args) -> None:
+    """The flag combinations that cannot work, or would be ignored, refused before any work."""
+    if args.vehicle_future and not args.at:
+        raise ValueError("--vehicle-future needs --at (live prediction): recorded windows carry their vehicles' future")
+    if args.vehicle_future and args.method not in VEHICLE_FUTURE_METHODS:
+        raise ValueError(f"--vehicle-future with --method {args.method}: that method does not use the vehicles' "
+                         f"future; use one of {', '.join(VEHICLE_FUTURE_METHODS)}")
+    if args.at and not args.data:
+        raise ValueError("--at needs --data: the embedded scene is predicted over its recorded windows")
+    if args.at and args.scheduler:
+        raise ValueError("--at with --scheduler: a live scene is one small table; predict it in one process")
+
+
 def cmd_predict(args) -> None:
     from osp_pyro.params import get_params
-    from inference.prediction.forecast import check_suffix, write_forecast
-    from inference.types import PredictConfig
-    out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
-    check_suffix(out)                          # refuses an unknown suffix before any work
-    if getattr(args, "scheduler", None):
-        from inference.evaluation.distributed import check_output
-        check_output(out)
+    from inference.prediction.forecast import check_suffix
+    check_suffix(Path(args.out))               # refuses an unknown suffix before any work
+    out = check_output(Path(args.out), SUFFIX_KIND[Path(args.out).suffix],
+                       inputs=[args.data, args.vehicle_future, args.params if args.params and Path(args.params).exists()
+                               else None])
+    check_arguments(args)
+    if args.scheduler:
+        from inference.evaluation.distributed import check_output as check_cluster_output
+        check_cluster_output(out)
+        check_scheduler(args.scheduler)
     method = args.method
     options = method_options(args, [method])
     workers = 1
-    if not getattr(args, "scheduler", None):
-        options, workers = with_workers(method, options, getattr(args, "workers", None), args.paper_compat)
+    if not args.scheduler:
+        options, workers = with_workers(method, options, args.workers, args.paper_compat)
+    config = predict_config(args, options)
     params = get_params(args.params) if args.params else None
-    if args.vehicle_future and not args.at:
-        raise ValueError("--vehicle-future needs --at (live prediction): recorded windows carry their vehicles' future")
-    if args.at and not args.data:
-        raise ValueError("--at needs --data: the embedded scene is predicted over its recorded windows")
     if args.data:
-        path, fmt, table = load_table(args)
-        if args.at:
-            if getattr(args, "scheduler", None):
-                raise ValueError("--at with --scheduler: a live scene is one small table; predict it in one process")
-            from osp_pyro.data import load, make_live_windows
-            future = load(args.vehicle_future, "table", args.fps) if args.vehicle_future else None
-            if future is not None and method == "osp":
-                method = "osp-av"                       # the given vehicle future is the AV scenario
-            windows = windows_of(make_live_windows(table, at=live_frame(args.at), vehicle_future=future),
-                                 from_windows=True)
-        else:
-            windows = windows_of(table)
+        windows, method = data_windows(args, method)
         if params is None:
             params = get_params("anderson2020-ind")
             print("no --params: using the anderson2020-ind preset", file=sys.stderr)
@@ -91,19 +97,35 @@ def cmd_predict(args) -> None:
         params = params or scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
     params.check_dt(windows.dt, "the data")
-    config = PredictConfig(n_samples=args.samples, seed=args.seed, paper_compat=args.paper_compat, options=options)
-    if getattr(args, "scheduler", None):       # the same forecast, its shards predicted and written by Dask workers
+    if args.scheduler:                         # the same forecast, its shards predicted and written by Dask workers
         from inference.evaluation.distributed import Source, connect, predict
-        data = Source(str(path.resolve()), fmt, args.fps) if args.data else Source()
+        data = Source(str(Path(args.data).resolve()), args.format or "tt", args.fps) if args.data else Source()
         with connect(args.scheduler) as client:
             n, collapsed, K = predict(client, data, windows, params, method, config, out, chunk_size=CHUNK,
                                       progress=not args.no_progress)
         return report(n, collapsed, K, source, windows, out)
+    from inference.prediction.forecast import write_forecast
     bar = tqdm(total=len(windows), desc="predict", unit="window", file=sys.stderr, disable=args.no_progress)
     counts = write_forecast(windows, params, method, config, out, chunk_size=batch_size(len(windows), workers),
                             progress=bar.update)
     bar.close()
     report(counts["windows"], counts["collapsed"], counts["samples"], source, windows, out)
+
+
+def data_windows(args, method: str):
+    """(windows of ``--data``: evaluation windows, or live ones with ``--at``; the method, osp-av where a vehicle
+    future is given to osp, said on stderr)."""
+    path, fmt, table = load_table(args)
+    if not args.at:
+        return windows_of(table), method
+    from osp_pyro.data import load, make_live_windows
+    future = load(args.vehicle_future, "table", args.fps) if args.vehicle_future else None
+    if future is not None and method == "osp":
+        method = "osp-av"                       # the given vehicle future is the AV scenario
+        print("--vehicle-future: predicting with osp-av (osp with the vehicles' given future); the store's "
+              "method attribute says so", file=sys.stderr)
+    return windows_of(make_live_windows(table, at=live_frame(args.at), vehicle_future=future),
+                      from_windows=True), method
 
 
 def with_workers(method: str, options: dict, workers: int | None, paper_compat: bool) -> tuple[dict, int]:

@@ -1,8 +1,8 @@
 """Evaluation: run methods chunk by chunk over the same windows and tabulate the metrics per subset."""
 from __future__ import annotations
 
+import logging
 import math
-import sys
 import time
 from dataclasses import dataclass
 
@@ -17,6 +17,10 @@ from inference.evaluation.metrics import (HORIZON_STEPS, WindowMetrics, concat_m
 from inference.types import PredictConfig, check_prediction
 from inference.evaluation.methods import check_options, get_predictor
 from inference.evaluation.subsets import subset_mask
+
+log = logging.getLogger(__name__)        # the CLI shows these lines on stderr; a library user configures logging
+
+MIN_CLIPS = 5        # a clip bootstrap from fewer clips gives no interval: with 1 clip every resample is that clip
 
 CSV_COLUMNS = ["method", "subset", "horizon_s", "n", "ed", "rmse", "mean_d", "energy", "nll", "cov50", "cov90",
                "nll_fitted_bw", "nll_fitted_bandwidth", "ade", "fde", "eade", "efde", "min_ade", "min_fde", "seconds"]
@@ -52,15 +56,15 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
                 info[key] = info.get(key, 0) + value
     if info.get("collapsed"):
         # never silent: these windows are scored like the others, but their weights rest on few samples
-        print(f"{name}: weights collapsed (ESS below the collapse fraction of K) in {info['collapsed']} of "
-              f"{len(windows)} pedestrian-windows", file=sys.stderr)
+        log.warning(f"{name}: weights collapsed (ESS below the collapse fraction of K) in {info['collapsed']} of "
+                    f"{len(windows)} pedestrian-windows")
     if "ess_sum" in info:
         line = f"{name}: mean ESS {info['ess_sum'] / max(len(windows), 1):.1f} of K = {k}"
         if info.get("pareto_k_n"):
             n = info["pareto_k_n"]
             line += (f"; Pareto k > 0.5 in {info['pareto_k_gt_0.5'] / n:.1%}, > 0.7 in "
                      f"{info['pareto_k_gt_0.7'] / n:.1%} of {n} guide windows")
-        print(line, file=sys.stderr)
+        log.info(line)
     return MethodResult(name, concat_metrics(parts), k == 1, time.perf_counter() - t0, info)
 
 
@@ -130,6 +134,9 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str,
     The energy and NLL gaps, mean_i (x_a - x_b), get BCa intervals (``clip_bca``): with 16-28 clips of very
     unequal sizes a percentile interval of a pooled mean is skewed. ``clips_a_better`` (E[d]) and
     ``clips_a_better_energy``: clips (with windows in the subset) where ``a``'s mean is below ``b``'s.
+    With fewer than ``MIN_CLIPS`` clips in a subset its intervals are NaN (no interval: a bootstrap over one or
+    a few clips has no spread to show, and a zero-width interval would read as significant); ``format_comparison``
+    prints them "n/a (k clips)".
     """
     ma, mb = per_window[a], per_window[b]
     clip_codes, _ = pd.factorize(windows.index["clip"])
@@ -172,7 +179,25 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str,
                 "nll_gap": gn[:, h].sum() / N, "nll_gap_lo": nll_ci[0][h], "nll_gap_hi": nll_ci[1][h],
                 "clips_a_better_energy": int((gy[:, h] < 0).sum()),
             })
+            if C < MIN_CLIPS:
+                rows[-1].update({k: math.nan for k in rows[-1] if k.endswith(("_lo", "_hi"))})
     return pd.DataFrame(rows)
+
+
+def format_comparison(df: pd.DataFrame, names) -> str:
+    """The comparison table as text, an interval that could not be computed as "n/a (k clips)", and why."""
+    head = (f"{names[0]} - {', '.join(names[1:])}, same windows; 95 % intervals: bootstrap over clips "
+            f"(2000 draws; BCa for energy and nll)")
+    shown = df.copy()
+    few = shown["clips"] < MIN_CLIPS
+    for col in [c for c in shown.columns if c.endswith(("_lo", "_hi"))]:
+        shown[col] = [f"n/a ({c} clip{'s' * (c != 1)})" if f else f"{v:.4f}"
+                      for v, c, f in zip(shown[col], shown["clips"], few)]
+    lines = [head, shown.to_string(index=False, float_format=lambda x: f"{x:.4f}")]
+    if few.any():
+        lines.append(f"intervals n/a: a clip bootstrap needs at least {MIN_CLIPS} clips (windows of one clip "
+                     f"share pedestrians, vehicles and scene: they are not independent draws)")
+    return "\n".join(lines)
 
 
 def format_table(df: pd.DataFrame) -> str:

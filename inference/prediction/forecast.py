@@ -255,8 +255,9 @@ def write_forecast(windows: Windows, params: OSPParams | None, method: str, conf
         else:
             writer = TableWriter(tmp, Path(out).suffix)
             sink = None
+        batches = forecast_batches(windows, params, method, config, chunk_size, decision_samples, sink=sink)
         try:
-            for r in forecast_batches(windows, params, method, config, chunk_size, decision_samples, sink=sink):
+            for r in batches:
                 if sink is None:
                     writer.write(r)
                     r = batch_counts(r)
@@ -265,6 +266,7 @@ def write_forecast(windows: Windows, params: OSPParams | None, method: str, conf
                 if progress:
                     progress(r["windows"])
         finally:
+            batches.close()             # the forked workers stopped before atomic_path removes what they wrote
             if sink is None:
                 writer.close()          # the table's file, complete or not (atomic_path removes it on failure)
         if sink is not None and len(windows):

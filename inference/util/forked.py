@@ -9,6 +9,7 @@ grow with the number of items.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 from typing import Callable, Iterator, Sequence, TypeVar
 
 import torch
@@ -29,6 +30,9 @@ def forked_map(fn: Callable[[T], R], items: Sequence[T], workers: int) -> Iterat
     pipes = [ctx.Pipe(duplex=False) for _ in range(workers)]          # (reader, writer) per worker
 
     def child(rank: int) -> None:
+        # the parent's SIGTERM handler (the CLI's: unwind like Ctrl-C) is not for the workers, which the parent
+        # stops by SIGTERM when it ends (``terminate``): they die at once, quietly
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
         torch.set_num_threads(1)
         send = pipes[rank][1].send
         for i in range(rank, len(items), workers):
