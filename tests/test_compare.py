@@ -50,7 +50,7 @@ def test_gap_and_bootstrap_match_a_direct_computation():
 
 
 def test_identical_methods_have_a_zero_gap():
-    clips = np.repeat(["a", "b", "c"], [4, 2, 3])
+    clips = np.repeat(["a", "b", "c", "d", "e"], [4, 2, 3, 1, 2])
     ed = torch.rand(len(clips), 5, dtype=torch.float64)
     m = metrics(ed, ed**2)
     everything = {"all": torch.ones(len(clips), dtype=torch.bool)}
@@ -114,3 +114,22 @@ def test_coverage_table_counts_hdr_masses_and_draws_per_method_curves():
     assert (half["coverage"] == 1.0).all() and (half["n"] == n // 2).all()
     fig = calibration_figure(table, "test")
     assert len(fig.axes) == 2 * 3 and all(len(ax.lines) == 3 for ax in fig.axes)        # diagonal + A + B
+
+
+@pytest.mark.parametrize("n_clips", [1, 4])
+def test_fewer_than_five_clips_give_no_interval(n_clips):
+    """A clip bootstrap over one clip resamples that clip every time: its 'interval' has zero width and reads as
+    significant. Below MIN_CLIPS clips every interval is NaN, printed "n/a (k clips)" with the reason."""
+    from inference.evaluation.evaluate import MIN_CLIPS, format_comparison
+    assert MIN_CLIPS == 5
+    clips = np.repeat([f"c{i}" for i in range(n_clips)], 6)
+    rng = np.random.default_rng(1)
+    a = metrics(torch.as_tensor(rng.random((len(clips), 5))), torch.as_tensor(rng.random((len(clips), 5))))
+    b = metrics(torch.as_tensor(rng.random((len(clips), 5))), torch.as_tensor(rng.random((len(clips), 5))))
+    out = compare({"A": a, "B": b}, "A", "B", windows_with_clips(clips), {"all": torch.ones(len(clips), dtype=torch.bool)},
+                  draws=100)
+    bounds = [c for c in out.columns if c.endswith(("_lo", "_hi"))]
+    assert len(bounds) == 8 and out[bounds].isna().all().all()
+    assert np.isfinite(out["ed_gap"]).all()                      # the point gap is still given
+    text = format_comparison(out, ["A", "B"])
+    assert f"n/a ({n_clips} clip" in text and "at least 5 clips" in text

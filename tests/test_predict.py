@@ -25,7 +25,7 @@ def test_unknown_option_is_an_error_naming_it():
         check_options(["osp-typo"], {})
 
 
-def test_collapsed_weights_are_reported(capsys):
+def test_collapsed_weights_are_reported(caplog):
     """With the q = 1 proposal alone (``refine_fraction`` 0), the embedded scene's strong yielding collapses some
     windows' weights: the count is reported, and it is the number of windows whose ESS is below 5 % of K."""
     from inference.evaluation.evaluate import run_method
@@ -39,7 +39,7 @@ def test_collapsed_weights_are_reported(capsys):
     res = run_method("osp", windows, scene.params, config, chunk_size=50, progress=False)
     assert res.info["collapsed"] == n_low
     assert f"weights collapsed (ESS below the collapse fraction of K) in {n_low} of {len(windows)}" \
-        in capsys.readouterr().err
+        in caplog.text                                   # a logging note (the CLI shows it on stderr)
 
 
 def test_predict_cli_passes_the_method_options(tmp_path, capsys):
