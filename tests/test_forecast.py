@@ -117,17 +117,41 @@ def test_positions_keep_their_precision_far_from_the_origin(scene):
     np.testing.assert_allclose(shifted["samples"].values - 5e6, near["samples"].values, atol=1e-3)
 
 
-def test_to_inference_data(scene):
+def test_to_inference_data_resamples_by_weight(scene):
+    """ArviZ reads draws as equally weighted: the export resamples each window by its weights, so a draw's
+    frequency follows its weight, and keeps the importance diagnostics (ESS, Pareto k where defined)."""
     s, w = scene
     ds = forecast(w, s.params, "osp", PredictConfig(n_samples=100, options={"forward": "sample"}))
     idata = to_inference_data(ds)
     pp, stats = idata.posterior_predictive, idata.sample_stats
     assert pp["position"].shape == (1, 100, len(w), 50, 2)
-    np.testing.assert_array_equal(pp["position"].values[0].transpose(1, 0, 2, 3), ds["samples"].values)
     np.testing.assert_allclose(stats["ess"].values, ds["ess"].values)
     k = stats["pareto_k"].values
     unequal = ds["ess"].values < 100 - 1e-6             # k is undefined (NaN) only where all weights are equal
     assert k.shape == (len(w),) and unequal.any() and np.isfinite(k[unequal]).all() and np.isnan(k[~unequal]).all()
+    # the resampled draws' mean is the weighted mean, to within the systematic resampling's error (1/K per draw)
+    weighted = (ds["weight"].values[:, :, None, None] * ds["samples"].values).sum(1)
+    drawn = pp["position"].values[0].mean(0)
+    spread = ds["samples"].values.std(1).max()
+    assert np.abs(drawn - weighted).max() <= 2 * spread / np.sqrt(100) + 1e-9
+    # every drawn path is one of the window's samples, and a sample of weight w is drawn floor/ceil(K w) times
+    from inference.prediction.forecast import resample_by_weight
+    idx = resample_by_weight(ds["weight"].values)
+    counts = np.stack([np.bincount(r, minlength=100) for r in idx])
+    assert (np.abs(counts - 100 * ds["weight"].values) < 1 + 1e-9).all()
+
+
+def test_to_inference_data_has_no_all_nan_pareto_k(scene):
+    """With K < 50 draws (no tail of 10 to fit) no window has a Pareto k: the export leaves it out rather than
+    hand ArviZ an all-NaN variable; equally weighted draws go to ArviZ as they are."""
+    s, w = scene
+    ds = forecast(w, s.params, "osp", PredictConfig(n_samples=20))
+    assert "pareto_k" not in to_inference_data(ds).sample_stats
+    equal = ds.assign(weight=ds["weight"] * 0 + 1 / 20, log_weight=ds["log_weight"] * 0 - np.log(20))
+    idata = to_inference_data(equal)
+    assert "pareto_k" not in idata.sample_stats
+    np.testing.assert_array_equal(idata.posterior_predictive["position"].values[0].transpose(1, 0, 2, 3),
+                                  ds["samples"].values)
 
 
 def test_atomic_path_keeps_the_old_output_on_failure(tmp_path):

@@ -59,6 +59,8 @@ def pareto_k(log_weights: Tensor) -> Tensor:
     B, K = lw.shape
     lw = torch.sort(lw - lw.max(-1, keepdim=True).values, -1).values
     M = int(math.ceil(min(0.2 * K, 3.0 * math.sqrt(K))))
+    if M < 10:                                    # a tail of fewer than 10 draws (K < 50): no fit, k undefined
+        return torch.full((B,), math.nan, dtype=lw.dtype)
     cutoff = lw[:, -M - 1].clamp_min(math.log(1e-15))
     tail = lw[:, -M:]                                                        # [B, M] ascending
     X = tail.exp() - cutoff.exp()[:, None]

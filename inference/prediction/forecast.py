@@ -280,21 +280,40 @@ def check_suffix(target: Path) -> None:
         raise ValueError(f"--out {target}: expected a .zarr, .parquet or .csv path")
 
 
-def to_inference_data(ds):
-    """The forecast as an ArviZ ``InferenceData`` (``pip install osp-pyro[arviz]``): the weighted samples as
-    ``posterior_predictive`` (chain 1, draw = sample) and ``sample_stats`` with the log weights, the ESS and the
-    PSIS Pareto k of each window's importance weights (k > 0.7: the weights are not to be trusted; NaN where it
-    is undefined: equal weights, or fewer than 10 draws in the tail, K < 50)."""
+def resample_by_weight(weights: np.ndarray, seed: int = 0) -> np.ndarray:
+    """[B, K] indices of K equally weighted draws from each row's weighted samples: systematic resampling
+    (one uniform per row, numpy seed ``seed``; each sample kept about K w_k times)."""
+    B, K = weights.shape
+    u = (np.random.default_rng(seed).random(B)[:, None] + np.arange(K)) / K          # [B, K] ascending
+    cw = np.cumsum(weights / weights.sum(-1, keepdims=True), -1)
+    cw[:, -1] = 1.0                                                                  # rounding: end exactly at 1
+    return np.stack([np.searchsorted(c, row, side="right") for c, row in zip(cw, u)]).clip(0, K - 1)
+
+
+def to_inference_data(ds, seed: int = 0):
+    """The forecast as an ArviZ ``InferenceData`` (``pip install osp-pyro[arviz]``), **resampled by weight**:
+    ArviZ treats draws as equally weighted, so each window's ``posterior_predictive`` draws (chain 1, draw =
+    sample) are K draws from its weighted samples (``resample_by_weight``, systematic, numpy seed ``seed``;
+    equally weighted samples are kept as they are). ArviZ's summaries (means, HDIs) then describe the forecast
+    distribution. ``sample_stats`` holds the importance diagnostics of each window: ``ess`` (1 / sum_k w_k^2)
+    and ``pareto_k`` (the PSIS tail index of its weights; k > 0.7: not to be trusted), the latter only where
+    the forecast's weights are unequal and K >= 50 (a tail of 10 draws): NaN for a window with equal weights,
+    and left out when no window has a k (e.g. the default posterior-mean forward, whose draws are unweighted)."""
     import arviz as az
     import xarray as xr
     from inference.posterior.guide_proposal import pareto_k
-    k_hat = pareto_k(torch.as_tensor(ds["log_weight"].values)).numpy()              # [window]
-    draws = {"chain": [0], "draw": ds["sample"].values if "sample" in ds.coords else np.arange(ds.sizes["sample"])}
+    w = ds["weight"].values                                                          # [window, sample]
+    equal = np.allclose(w, w[:, :1], rtol=1e-9, atol=0)
+    samples = ds["samples"].values                                                   # [window, sample, step, xy]
+    if not equal:
+        idx = resample_by_weight(w, seed)
+        samples = np.take_along_axis(samples, idx[:, :, None, None], axis=1)
+    draws = {"chain": [0], "draw": np.arange(ds.sizes["sample"])}
     window = {c: ds[c] for c in ("clip", "start_frame", "agent_id")}
-    pp = xr.Dataset({"position": (("chain", "draw", "window", "step", "xy"),
-                                  ds["samples"].transpose("sample", "window", "step", "xy").values[None])},
+    pp = xr.Dataset({"position": (("chain", "draw", "window", "step", "xy"), samples.transpose(1, 0, 2, 3)[None])},
                     coords={**draws, **window, "step": ds["step"], "t": ds["t"], "xy": ds["xy"]})
-    stats = xr.Dataset({"log_weight": (("chain", "draw", "window"), ds["log_weight"].values.T[None]),
-                        "ess": ("window", ds["ess"].values), "pareto_k": ("window", k_hat)},
-                       coords={**draws, **window})
-    return az.InferenceData(posterior_predictive=pp, sample_stats=stats)
+    stats = {"ess": ("window", ds["ess"].values)}
+    k_hat = pareto_k(torch.as_tensor(ds["log_weight"].values)).numpy()              # [window], NaN: undefined
+    if np.isfinite(k_hat).any():
+        stats["pareto_k"] = ("window", k_hat)
+    return az.InferenceData(posterior_predictive=pp, sample_stats=xr.Dataset(stats, coords=window))
