@@ -183,9 +183,9 @@ class OSPParams:
     def check_dt(self, dt: float, what: str = "the data") -> None:
         """Raise unless ``dt`` (s, e.g. ``Windows.dt``) is the parameters' step: ``sigma_v`` is per step and
         the velocities behind ``u``, ``beta`` were measured at that step, so they do not carry over."""
-        if not math.isclose(self.dt, dt, rel_tol=1e-9, abs_tol=0.0):
-            raise ValueError(f"parameters have dt = {self.dt:g} s but {what} has dt = {dt:g} s: parameters "
-                             f"hold at the step they were fitted at; fit them on {dt:g} s data")
+        if not math.isclose(self.dt, dt, rel_tol=1e-6, abs_tol=0.0):     # float noise of a rate is no mismatch
+            raise ValueError(f"parameters have dt = {self.dt!r} s but {what} has dt = {dt!r} s: parameters "
+                             f"hold at the step they were fitted at; fit them on {dt:.6g} s data")
 
     @property
     def n_scales(self) -> int:
@@ -250,16 +250,18 @@ class OSPParams:
         if path.is_dir():
             raise ValueError(f"file {path}: is a folder, not a JSON parameter file")
         try:
-            text = path.read_bytes().decode("utf-8")
+            text = path.read_bytes().decode("utf-8-sig")        # a byte-order mark is read past, as in CSV files
         except UnicodeDecodeError as e:
             raise ValueError(f"file {path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}), "
                              "not a JSON parameter file") from None
         except OSError as e:
             raise ValueError(f"file {path}: cannot read ({e.strerror or e})") from None
         try:
-            d = json.loads(text)
+            d = json.loads(text, object_pairs_hook=unique_keys)
         except json.JSONDecodeError as e:
             raise ValueError(f"file {path}, line {e.lineno}, column {e.colno}: not valid JSON ({e.msg})") from None
+        except ValueError as e:                                 # unique_keys
+            raise ValueError(f"file {path}: {e}") from None
         if not isinstance(d, dict):
             kind = {list: "an array", str: "a string", bool: "a boolean", type(None): "null"}.get(type(d), "a number")
             raise ValueError(f"file {path}: expected a JSON object of parameter fields "
@@ -276,6 +278,15 @@ PRESETS = {
     "anderson2020-dut": lambda: OSPParams.from_dict({**_REFERENCE["dut"], **_CONVENTIONS,
                                                      "source": "DUT-trained: " + _SOURCE}),
 }
+
+
+def unique_keys(pairs: list) -> dict:
+    """A JSON object's pairs as a dict, or a ValueError naming a key given twice (json keeps the last silently)."""
+    keys = [k for k, _ in pairs]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise ValueError(f"key(s) {twice} given more than once in one JSON object")
+    return dict(pairs)
 
 
 def get_params(name_or_path: str | Path) -> OSPParams:

@@ -16,6 +16,7 @@ import importlib
 import logging
 import signal
 import sys
+from contextlib import contextmanager
 
 from inference.cli.args import (add_data_args, comma_list, int_list, json_object, positive_float, positive_int, samples,
                                 seed)
@@ -229,20 +230,35 @@ def write_failure(e: OSError, out) -> str:
     return f"{path}: {text}"
 
 
-def show_notes() -> None:
-    """The library's notes (``logging`` under ``inference``: collapsed weights, ESS ...) as lines on stderr."""
+@contextmanager
+def command_session():
+    """While a command runs: SIGTERM unwinds like Ctrl-C, and the library's notes (``logging`` under
+    ``inference``: collapsed weights, ESS ...) are lines on stderr; both restored after (``main`` may be called
+    in-process, by tests)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(message)s"))
     logger = logging.getLogger("inference")
-    logger.handlers[:] = [handler]
+    saved = logger.handlers[:], logger.level, logger.propagate
+    logger.handlers[:], logger.propagate = [handler], False
     logger.setLevel(logging.INFO)
-    logger.propagate = False
+    old = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        logger.handlers[:], logger.propagate = saved[0], saved[2]
+        logger.setLevel(saved[1])
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, on_sigterm)
-    show_notes()
+    with command_session():
+        return run_command(args)
+
+
+def run_command(args) -> int:
+    """``args.func(args)``, every expected failure one line on stderr: exit 2 (bad input, a failed write),
+    130 (Ctrl-C), 143 (SIGTERM)."""
     try:
         from osp_pyro.data import DataError           # inside the try: Ctrl-C while torch loads is handled too
         from inference.util.resources import reuse_freed_memory

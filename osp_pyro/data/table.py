@@ -169,10 +169,17 @@ def file_line(path: Path, row: int) -> int:
     return row + 2
 
 
+# columns that say which format a file is in, for the hint of a missing-column error
+FORMAT_HINTS = {"table": {"frame", "agent_type"}, "tt": {"frame_id", "type_id"}}
+
+
 def require_columns(df: pd.DataFrame, columns, file) -> None:
     missing = [c for c in columns if c not in df.columns]
     if missing:
-        raise DataError(f"{where(file)}: missing column(s) {missing}; found {list(df.columns)}")
+        hint = next((f" (its columns are those of the {fmt} format: --format {fmt}"
+                     f"{' --fps N' if fmt == 'table' else ''})" for fmt, cols in FORMAT_HINTS.items()
+                     if cols <= set(df.columns) and not cols <= set(columns)), "")
+        raise DataError(f"{where(file)}: missing column(s) {missing}; found {list(df.columns)}{hint}")
     if len(df) == 0:
         raise DataError(f"{where(file)}: no rows")
 
