@@ -215,9 +215,10 @@ def check_tracks(df: pd.DataFrame, file, id_col: str, frame_col: str, clip_col: 
     if gap.any():
         i = int(np.flatnonzero(gap)[0])
         r = s.iloc[i]
-        raise DataError(f"{where(in_clip(file, r, clip_col), r[id_col], frames[i])}: track has a gap of "
-                        f"{frames[i + 1] - frames[i] - 1:g} frame(s) after frame {frames[i]:g} (next frame "
-                        f"{frames[i + 1]:g}); split the track into two agents or interpolate it before loading")
+        a, b = (int(v) if float(v).is_integer() else float(v) for v in (frames[i], frames[i + 1]))
+        raise DataError(f"{where(in_clip(file, r, clip_col), r[id_col], a)}: track has a gap of {b - a - 1} "
+                        f"frame(s) after frame {a} (next frame {b}); split the track into two agents or "
+                        "interpolate it before loading")
 
 
 def in_clip(file, row, clip_col: str | None) -> str:
