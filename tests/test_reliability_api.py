@@ -178,7 +178,7 @@ def test_a_duplicate_json_key_is_refused_and_a_bom_read_past(tmp_path):
 
 def test_a_near_equal_dt_is_no_mismatch():
     P = get_params("anderson2020-ind")
-    P.check_dt(0.1 * (1 + 1e-12))
+    P.check_dt(0.1 * (1 + 1e-8))                         # float noise of a frame rate: accepted
     msg = raises(ValueError, lambda: P.check_dt(0.1 + 1e-3), r"dt = 0.1 s but the data has dt = 0.101 s")
     assert "0.1 s but the data has dt = 0.1 s" not in msg
 
