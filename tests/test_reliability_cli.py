@@ -254,3 +254,27 @@ def test_functions_of_the_cli_and_data_layers_stay_short():
 def test_no_print_in_evaluate_below_the_cli():
     text = (ROOT / "inference" / "evaluation" / "evaluate.py").read_text()
     assert not [n for n in ast.walk(ast.parse(text)) if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "print"]
+
+
+def test_a_second_run_replaces_its_own_outputs(tmp_path, tt_dut, capsys):
+    """The earlier-output rule recognises each output this run writes: results, comparison, calibration, PNG."""
+    out = tmp_path / "r.csv"
+    args = ["evaluate", "--data", tt_dut / CLIP, "--method", "cv,cv-recent", "--compare", "cv,cv-recent",
+            "--calibration", tmp_path / "cal.png", "--no-progress", "--out", out]
+    for _ in range(2):
+        code, err, stdout = cli(args, capsys)
+        assert code == 0, err
+    assert "n/a (1 clip)" in stdout and "at least 5 clips" in stdout
+    compared = pd.read_csv(tmp_path / "r.compare.csv")
+    assert compared.filter(regex="_(lo|hi)$").isna().all().all()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.png", "r.calibration.csv", "r.compare.csv", "r.csv"]
+
+
+def test_pareto_k_of_too_few_draws_is_undefined_not_an_index_error():
+    """``predict --method osp-guide --samples 1`` ended in an IndexError in pareto_k: K < 50 has no tail to fit."""
+    import math
+    import torch
+    from inference.posterior.guide_proposal import pareto_k
+    for K in (1, 2, 40):                                  # a tail of M = ceil(0.2 K) < 10 draws
+        assert all(math.isnan(k) for k in pareto_k(torch.randn(3, K)).tolist())
+    assert torch.isfinite(pareto_k(torch.randn(3, 100))).all()
