@@ -219,7 +219,7 @@ def write_failure(e: OSError, out) -> str:
     """A failed write in one line: the path, and for a full disk the free space there."""
     import shutil
     from pathlib import Path
-    path = e.filename or out or "the output"
+    path = out or e.filename or "the output"          # --out, not the temporary path beside it (removed)
     text = f"{e.strerror or e}".strip()
     if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):
         near = next((p for p in [Path(path), *Path(path).parents] if p.exists()), Path("."))
