@@ -89,7 +89,7 @@ def test_a_duplicate_row_is_refused_not_overwritten():
     t = scene_table()
     moved = pd.concat([t, t.iloc[[5]].assign(x=t.iloc[5].x + 50)]).reset_index(drop=True)
     for entry in (make_windows, lambda d: make_live_windows(d, at="last"), lambda d: validate(d, "t", CORE_COLUMNS)):
-        raises(DataError, lambda: entry(moved), r"clip c, agent \d+, frame \d+: duplicate \(agent, frame\) row")
+        raises(DataError, lambda entry=entry: entry(moved), r"clip c, agent \d+, frame \d+: duplicate \(agent, frame\) row")
 
 
 @pytest.mark.parametrize("kind", ["Pedestrian", "car", "ped"])

@@ -196,7 +196,7 @@ def check_output(path, kind: str, inputs=(), what: str = "--out") -> Path:
                              f"{given}; write the output elsewhere")
     if path.exists() and not looks_like(path, kind):
         shown = "an existing folder that is not a zarr store" if path.is_dir() else "an existing file that is not " \
-                f"an earlier osp-pyro output of this kind"
+                "an earlier osp-pyro output of this kind"
         raise ValueError(f"{what} {path}: {shown}; it would be replaced: choose another path or remove it yourself")
     return path
 

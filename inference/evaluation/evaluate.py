@@ -192,7 +192,7 @@ def format_comparison(df: pd.DataFrame, names) -> str:
     few = shown["clips"] < MIN_CLIPS
     for col in [c for c in shown.columns if c.endswith(("_lo", "_hi"))]:
         shown[col] = [f"n/a ({c} clip{'s' * (c != 1)})" if f else f"{v:.4f}"
-                      for v, c, f in zip(shown[col], shown["clips"], few)]
+                      for v, c, f in zip(shown[col], shown["clips"], few, strict=True)]
     lines = [head, shown.to_string(index=False, float_format=lambda x: f"{x:.4f}")]
     if few.any():
         lines.append(f"intervals n/a: a clip bootstrap needs at least {MIN_CLIPS} clips (windows of one clip "

@@ -287,7 +287,7 @@ def resample_by_weight(weights: np.ndarray, seed: int = 0) -> np.ndarray:
     u = (np.random.default_rng(seed).random(B)[:, None] + np.arange(K)) / K          # [B, K] ascending
     cw = np.cumsum(weights / weights.sum(-1, keepdims=True), -1)
     cw[:, -1] = 1.0                                                                  # rounding: end exactly at 1
-    return np.stack([np.searchsorted(c, row, side="right") for c, row in zip(cw, u)]).clip(0, K - 1)
+    return np.stack([np.searchsorted(c, row, side="right") for c, row in zip(cw, u, strict=True)]).clip(0, K - 1)
 
 
 def to_inference_data(ds, seed: int = 0):

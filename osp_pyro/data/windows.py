@@ -241,7 +241,7 @@ def pad_scenes(blocks: list[np.ndarray], moving: list[np.ndarray]) -> tuple[np.n
     vehicles first, padded (zeros, masked) to the largest count of moving vehicles in a scene."""
     v_max = max(b.shape[1] for b in blocks)
     vehicles, masks = [], []
-    for vpos, mov in zip(blocks, moving):
+    for vpos, mov in zip(blocks, moving, strict=True):
         order = np.argsort(~mov, axis=1, kind="stable")
         vpos = np.take_along_axis(vpos, order[:, :, None, None], axis=1)
         mov = np.take_along_axis(mov, order, axis=1)
