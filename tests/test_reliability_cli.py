@@ -90,9 +90,9 @@ def test_evaluate_calibration_onto_a_folder_is_refused_before_any_work(tmp_path,
     assert not out.exists() and not out.with_name("r.calibration.csv").exists() and not leftovers(tmp_path)
 
 
-def test_plot_out_png_is_a_file(tmp_path, capsys):
+def test_plot_out_png_is_a_file(tmp_path, tt_dut, capsys):
     png = tmp_path / "r.png"
-    code, err, _ = cli(["plot", "risk", "--out", png], capsys)
+    code, err, _ = cli(["plot", "risk", "--data", tt_dut / CLIP, "--params", "anderson2020-ind", "--out", png], capsys)
     assert code == 0 and png.is_file() and png.read_bytes()[:4] == b"\x89PNG", err
     code, err, _ = cli(["plot", "risk,influence", "--out", png], capsys)
     assert code == 2 and "one PNG file holds one figure" in err[0]
@@ -134,11 +134,12 @@ def test_osp_with_a_vehicle_future_says_it_becomes_osp_av(tmp_path, tt_dut, caps
 
 # -- faults: SIGTERM and a full disk, like Ctrl-C -------------------------------------------------------------------
 
-def test_sigterm_keeps_the_old_store_and_removes_the_partial(tmp_path, capsys, monkeypatch):
+def test_sigterm_keeps_the_old_store_and_removes_the_partial(tmp_path, tt_dut, capsys, monkeypatch):
     """A real SIGTERM to this process while the second batch is predicted: the handler unwinds like Ctrl-C."""
     import inference.prediction.forecast as fc
     out = tmp_path / "X.zarr"
-    code, err, _ = cli(["predict", "--samples", "4", "--workers", "1", "--no-progress", "--out", out], capsys)
+    run = ["predict", "--data", tt_dut / CLIP, "--samples", "4", "--workers", "1", "--no-progress", "--out", out]
+    code, err, _ = cli(run, capsys)
     assert code == 0, err
     before = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
     real = fc.to_dataset
@@ -151,10 +152,10 @@ def test_sigterm_keeps_the_old_store_and_removes_the_partial(tmp_path, capsys, m
         return real(*a, **k)
 
     monkeypatch.setattr(fc, "to_dataset", to_dataset)
-    monkeypatch.setattr("inference.cli.predict.CHUNK", 64)          # several batches
-    code, err, _ = cli(["predict", "--seed", "2", "--samples", "4", "--workers", "1", "--no-progress", "--out", out],
-                       capsys)
-    assert code == 143 and len(err) == 1 and "terminated (SIGTERM" in err[0], err
+    monkeypatch.setattr("inference.cli.predict.CHUNK", 8)           # several batches
+    code, err, _ = cli([*run, "--seed", "2"], capsys)
+    errors = [line for line in err if line.startswith("osp-pyro")]      # the others: notes (exclusions ...)
+    assert code == 143 and len(errors) == 1 and "terminated (SIGTERM" in err[-1], err
     assert sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file()) == before
     assert not leftovers(tmp_path)
     assert signal.getsignal(signal.SIGTERM) is not None and len(calls) == 2
