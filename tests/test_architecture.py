@@ -14,6 +14,7 @@ LAYERS = [
                 "inference.tracks", "inference.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
     ("evaluation", ("inference.evaluation",)),
+    ("lab", ("inference.lab",)),       # validation of the routes (SBC, evidence): over the registry of methods
     ("cli", ("inference.cli",)),
     ("api", ("inference",)),           # inference/__init__.py: the public API re-exports
 ]

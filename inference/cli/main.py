@@ -2,9 +2,9 @@
 
 Subcommands: ``data`` (dataset summary), ``evaluate`` (Table-I-style metrics per method), ``predict``
 (weighted samples to a file), ``fit`` (parameters to JSON), ``recovery`` (simulated parameter recovery by fit
-route), ``plot`` (figures), ``bench`` (speed; last line JSON). Every subcommand is a thin wrapper over the
-``inference`` package, imported lazily so that ``--help`` and argument errors come at once. Errors in the
-input are one line on stderr and exit 2; Ctrl-C is one line and exit 130.
+route), ``plot`` (figures), ``bench`` (speed; last line JSON), ``validate`` (SBC of a route; last line JSON).
+Every subcommand is a thin wrapper over the ``inference`` package, imported lazily so that ``--help`` and argument
+errors come at once. Errors in the input are one line on stderr and exit 2; Ctrl-C is one line and exit 130.
 """
 from __future__ import annotations
 
@@ -164,6 +164,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench predict: worker processes (default: one per core)")
     add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
+
+    p = sub.add_parser("validate", help="validate a prediction route: simulation-based calibration (SBC)")
+    p.add_argument("what", choices=["sbc"])
+    p.add_argument("--method", default="osp", help="the route (default %(default)s)")
+    p.add_argument("--windows", type=positive_int, default=500, help="windows from the model's prior predictive")
+    p.add_argument("--params", default="anderson2020-ind", help="preset or JSON (default %(default)s)")
+    p.add_argument("--samples", type=positive_int, default=100, help="K, the route's draws per window")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--control", choices=["wide"], default=None,
+                   help="wide: every draw moved 1.5x away from the weighted mean (a wrong route SBC must fail)")
+    p.add_argument("--scenes", choices=["vehicles", "none"], default="vehicles",
+                   help="none: no vehicle (the model is linear-Gaussian and osp's proposal exact)")
+    p.add_argument("--figure", default=None, metavar="PNG", help="write the rank histograms here")
+    p.add_argument("--json", action="store_true", help="print one JSON object last")
+    p.set_defaults(func=run("inference.cli.validate:cmd_validate"))
     return parser
 
 

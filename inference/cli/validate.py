@@ -1,0 +1,40 @@
+"""``osp-pyro validate sbc``: simulation-based calibration of a prediction route (``inference.lab.sbc``).
+
+Prints one line per statistic (its p-value and the rank histogram's counts), and with ``--json`` one JSON object
+last: ``{"p_values": {statistic: p}, "min_p": .., "windows": .., ...}``. ``--figure F.png``: the rank histograms.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from inference.cli.args import check_writable
+
+
+def cmd_validate(args) -> None:
+    from osp_pyro.params import get_params
+    from inference.lab.sbc import rank_figure, run_sbc
+    from inference.types import PredictConfig
+    from inference.util.atomic import atomic_path
+
+    figure = check_writable(Path(args.figure), "--figure") if args.figure else None
+    if figure is not None and figure.suffix.lower() != ".png":
+        raise ValueError(f"--figure {args.figure}: expected a .png file name")
+    params = get_params(args.params)
+    config = PredictConfig(n_samples=args.samples, seed=args.seed)
+    result = run_sbc(params, args.windows, seed=args.seed, method=args.method, control=args.control,
+                     config=config, scenes=args.scenes)
+    info = result.info
+    print(f"SBC {args.method}{' (control ' + args.control + ')' if args.control else ''}: {args.windows} windows "
+          f"from the model's prior predictive (scenes: {args.scenes}), params {args.params}, K = {args.samples}, "
+          f"ranks among {result.draws} resampled draws, {result.n_bins} bins; mean ESS {info['ess_mean']:.1f}, "
+          f"{info['refined']} windows on a gain-h proposal, {info['seconds']:.1f} s")
+    for name, p in result.p_values.items():
+        print(f"  {name:7s} chi-square p = {p:.3g}")
+    if figure is not None:
+        with atomic_path(figure) as tmp:
+            rank_figure(result, tmp)
+        print(f"rank histograms: {figure}")
+    if args.json:
+        print(json.dumps({**info, "params": args.params, "n_bins": result.n_bins, "rank_draws": result.draws,
+                          "min_p": min(result.p_values.values()), "p_values": result.p_values}))

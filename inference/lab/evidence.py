@@ -1,0 +1,143 @@
+"""The evidence log p(observed window) = log p(xhat_1 .. xhat_29 | xhat_0, vehicles): a route's estimate and a
+large-sample reference.
+
+    p(xhat) = E_q[ p(v) prod_t L_t(v_{t-1}) / q(v) ],   log Z_hat = log mean_k exp(log w_k)
+
+for draws v^k ~ q of v_0 .. v_29 (``docs/design.md``: ``L_t`` the anchored step likelihood with (r_t, q_t) summed
+out, ``osp_pyro.interaction.step_log_likelihood``; ``p(v)`` the random-walk prior; everything in float64 and
+normalised, so Z_hat is a density of the observed positions). ``log_weights`` evaluates ``log w`` for any draws
+and Gaussian proposal mixture; ``route_log_evidence`` uses the ``osp`` route's own draws and the proposal each
+window kept (q = 1 or gain h: the Kalman posterior of ``N(dxhat_t; h v dt, sigma_x^2 I)``), and
+``reference_log_evidence`` draws 100,000 fresh v from the defensive mixture of all five gain proposals, which
+covers the yield-while-observed mode the q = 1 proposal misses. J = 1 (one random walk) only, for now.
+
+``log Z_hat`` is unbiased in Z, and biased down in log Z by about var(w) / (2 K mean(w)^2).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from osp_pyro.data import Windows
+from osp_pyro.geometry import vehicle_velocities
+from osp_pyro.interaction import step_log_likelihood
+from osp_pyro.model import random_walk_covariance
+from osp_pyro.params import OSPParams
+from inference.lab.draws import osp_draws
+from inference.sampling.proposal import GAINS
+from inference.types import PredictConfig
+
+DTYPE = torch.float64
+REFERENCE_DRAWS = 100_000
+
+
+class GaussianProposal(NamedTuple):
+    """The gain-h Kalman posterior of v_0 .. v_{T-1} per axis, for a batch of windows: N(mean, cov) per axis."""
+    mean: Tensor      # [B, T, 2]
+    tril: Tensor      # [T, T] Cholesky factor of the per-axis covariance (shared by the windows)
+    log_det: Tensor   # [] log det of the per-axis covariance
+
+
+def gain_proposal(observed: Tensor, params: OSPParams, gain: float) -> GaussianProposal:
+    """q_h(v) ∝ p(v) prod_t N(dxhat_t; h v_{t-1} dt, sigma_x^2 I) in closed form (dense, T = n_obs): precision
+    C^-1 + (h dt / sigma_x)^2 H^T H, H the first T - 1 of T velocities."""
+    obs = observed.to(DTYPE)
+    B, T, _ = obs.shape
+    a = (gain * params.dt / params.sigma_x) ** 2
+    H = torch.eye(T, dtype=DTYPE)[:-1]
+    prec = torch.linalg.inv(random_walk_covariance(T, params.sigma_v, DTYPE)) + a * H.T @ H
+    cov = torch.linalg.inv(prec)
+    cov = 0.5 * (cov + cov.T)
+    dx = obs[:, 1:] - obs[:, :-1]                                          # [B, T-1, 2]
+    mean = torch.einsum("st,btc->bsc", cov @ H.T, dx) * (gain * params.dt / params.sigma_x ** 2)
+    L = torch.linalg.cholesky(cov)
+    return GaussianProposal(mean, L, 2 * torch.log(torch.diagonal(L)).sum())
+
+
+def gaussian_log_pdf(v: Tensor, mean: Tensor, tril: Tensor, log_det: Tensor) -> Tensor:
+    """[B, K]: log N(v; mean, cov) summed over both axes; v [B, K, T, 2], mean [B, T, 2] (or [T, 2]), cov = L L^T."""
+    diff = (v - mean.unsqueeze(-3)).transpose(-1, -2)                      # [B, K, 2, T]
+    z = torch.linalg.solve_triangular(tril, diff.reshape(-1, diff.shape[-1]).T, upper=False).T
+    quad = z.square().sum(-1).view(*diff.shape[:-1]).sum(-1)               # [B, K]
+    T = v.shape[-2]
+    return -0.5 * quad - log_det - T * math.log(2 * math.pi)
+
+
+def log_likelihood(windows: Windows, v: Tensor, params: OSPParams) -> Tensor:
+    """[B, K] sum_t log L_t(v_{t-1}) over the observed steps t = 1 .. n_obs - 1 (positions relative to xhat_29)."""
+    n = windows.n_obs - 1
+    origin = windows.observed[:, -1].to(DTYPE)
+    obs = windows.observed.to(DTYPE) - origin[:, None]
+    veh, mask = windows.vehicle_tracks()
+    veh = veh[:, :, :windows.n_obs].to(DTYPE)
+    vel = vehicle_velocities(veh, params.dt)[:, :, :n].permute(0, 2, 1, 3)          # [B, n, V, 2]
+    rel = (veh - origin[:, None, None])[:, :, :n].permute(0, 2, 1, 3)
+    m = mask[:, None, :].expand(-1, n, -1)
+    ll = step_log_likelihood(obs[:, None, :-1], obs[:, None, 1:], v[:, :, :n].to(DTYPE), rel[:, None], vel[:, None],
+                             m[:, None], params)                                       # [B, K, n]
+    return ll.sum(-1)
+
+
+def log_weights(windows: Windows, v: Tensor, params: OSPParams, proposals: list[GaussianProposal],
+                mix: Tensor | None = None) -> Tensor:
+    """[B, K] log p(v) + sum_t log L_t - log q(v), q = sum_j mix_j q_j (``mix`` [J] or [B, J]; default equal)."""
+    if params.n_scales != 1:
+        raise NotImplementedError("inference.lab.evidence: J > 1 scale classes are not handled yet")
+    T = v.shape[-2]
+    C = torch.linalg.cholesky(random_walk_covariance(T, params.sigma_v, DTYPE))
+    log_prior = gaussian_log_pdf(v, v.new_zeros(T, 2), C, 2 * torch.log(torch.diagonal(C)).sum())
+    J = len(proposals)
+    mix = torch.full((J,), 1.0 / J, dtype=DTYPE) if mix is None else mix.to(DTYPE)
+    comps = torch.stack([gaussian_log_pdf(v, q.mean, q.tril, q.log_det) for q in proposals], -1)   # [B, K, J]
+    log_q = torch.logsumexp(comps + mix.log().unsqueeze(-2), -1)
+    return log_prior + log_likelihood(windows, v, params) - log_q
+
+
+def log_mean_exp(a: Tensor) -> Tensor:
+    return torch.logsumexp(a, -1) - math.log(a.shape[-1])
+
+
+def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfig | None = None) -> Tensor:
+    """[B] the ``osp`` route's log p(observed window): log mean of its K draws' weights under the proposal each
+    window kept (module docstring). Its log weights differ from the route's by a constant per window."""
+    d = osp_draws(windows, params, config)
+    out = torch.empty(len(windows), dtype=DTYPE)
+    for h in d.gain.unique().tolist():
+        idx = (d.gain == h).nonzero().squeeze(-1)
+        w = windows.select(idx)
+        lw = log_weights(w, d.v[idx], params, [gain_proposal(w.observed, params, h)])
+        out[idx] = log_mean_exp(lw)
+    return out
+
+
+def reference_log_evidence(windows: Windows, params: OSPParams, n_draws: int = REFERENCE_DRAWS, seed: int = 0,
+                           chunk: int = 10_000) -> tuple[Tensor, Tensor]:
+    """([B] log Z from ``n_draws`` iid draws of the equal mixture of the q = 1 and gain-h proposals, [B] its ESS)."""
+    gen = torch.Generator().manual_seed(int(seed))
+    gains = (1.0, *GAINS)
+    out, ess = [], []
+    for b in range(len(windows)):
+        w = windows.select([b])
+        props = [gain_proposal(w.observed, params, h) for h in gains]
+        parts = []
+        for a in range(0, n_draws, chunk):
+            k = min(chunk, n_draws - a)
+            comp = torch.randint(len(gains), (k,), generator=gen)
+            z = torch.randn(k, w.n_obs, 2, generator=gen, dtype=DTYPE)
+            v = torch.empty(1, k, w.n_obs, 2, dtype=DTYPE)
+            for j, q in enumerate(props):
+                sel = comp == j
+                v[0, sel] = q.mean[0] + torch.einsum("st,ktc->ksc", q.tril, z[sel])
+            parts.append(log_weights(w, v, params, props)[0])
+        lw = torch.cat(parts)
+        out.append(log_mean_exp(lw))
+        p = torch.softmax(lw, 0)
+        ess.append(1.0 / (p * p).sum())
+    return torch.stack(out), torch.stack(ess)
+
+
+__all__ = ["GaussianProposal", "REFERENCE_DRAWS", "gain_proposal", "gaussian_log_pdf", "log_likelihood",
+           "log_mean_exp", "log_weights", "reference_log_evidence", "route_log_evidence"]
