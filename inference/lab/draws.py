@@ -30,6 +30,7 @@ from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import class_draws, observed_weights
 from inference.types import PredictConfig
 from inference.util.noise import window_keys
+from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 ROUTES = ("osp",)
@@ -100,9 +101,10 @@ def osp_draws(windows: Windows, params: OSPParams, config: PredictConfig | None 
     if opts.forward != "sample":
         raise ValueError(f"osp_draws needs forward 'sample' (the model's posterior predictive), got {opts.forward!r}")
     pred = predictor(windows, params, cfg)
-    ctx = make_context(params, cfg, windows.n_obs, windows.n_pred, options=opts)
-    parts = [chunk_draws(ctx, windows.select(torch.arange(a, min(a + chunk, len(windows)))), cfg)
-             for a in range(0, len(windows), chunk)]
+    with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
+        ctx = make_context(params, cfg, windows.n_obs, windows.n_pred, options=opts)
+        parts = [chunk_draws(ctx, windows.select(torch.arange(a, min(a + chunk, len(windows)))), cfg)
+                 for a in range(0, len(windows), chunk)]
     logw, v, cls, gain, ess = (torch.cat(f) for f in zip(*parts))
     if not torch.allclose(torch.softmax(logw, -1), pred.weights.to(DTYPE), rtol=1e-6, atol=1e-9):
         raise RuntimeError("inference.lab.draws: the re-derived weights are not the Prediction's; the sampler "
@@ -118,6 +120,14 @@ def observed_yields(windows: Windows, v: Tensor, generator: torch.Generator, par
     B, K = v.shape[:2]
     n = windows.n_obs - 1
     out = torch.empty(B, K, dtype=torch.long)
+    with torch_threads(1):
+        return yields_into(out, windows, v, generator, params, chunk)
+
+
+def yields_into(out: Tensor, windows: Windows, v: Tensor, generator: torch.Generator, params: OSPParams,
+                chunk: int) -> Tensor:
+    """``observed_yields`` chunk by chunk of windows, into ``out`` [B, K]."""
+    B, n = len(windows), windows.n_obs - 1
     for a in range(0, B, chunk):
         b = min(a + chunk, B)
         w = windows.select(torch.arange(a, b))

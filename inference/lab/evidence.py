@@ -29,6 +29,7 @@ from osp_pyro.params import OSPParams
 from inference.lab.draws import osp_draws
 from inference.sampling.proposal import GAINS
 from inference.types import PredictConfig
+from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 REFERENCE_DRAWS = 100_000
@@ -60,25 +61,41 @@ def gain_proposal(observed: Tensor, params: OSPParams, gain: float) -> GaussianP
 def gaussian_log_pdf(v: Tensor, mean: Tensor, tril: Tensor, log_det: Tensor) -> Tensor:
     """[B, K]: log N(v; mean, cov) summed over both axes; v [B, K, T, 2], mean [B, T, 2] (or [T, 2]), cov = L L^T."""
     diff = (v - mean.unsqueeze(-3)).transpose(-1, -2)                      # [B, K, 2, T]
-    z = torch.linalg.solve_triangular(tril, diff.reshape(-1, diff.shape[-1]).T, upper=False).T
-    quad = z.square().sum(-1).view(*diff.shape[:-1]).sum(-1)               # [B, K]
+    z = diff @ torch.linalg.inv(tril).T                                     # L^-1 (v - mean) per axis
+    quad = z.square().sum((-1, -2))                                         # [B, K]
     T = v.shape[-2]
     return -0.5 * quad - log_det - T * math.log(2 * math.pi)
 
 
 def log_likelihood(windows: Windows, v: Tensor, params: OSPParams) -> Tensor:
-    """[B, K] sum_t log L_t(v_{t-1}) over the observed steps t = 1 .. n_obs - 1 (positions relative to xhat_29)."""
-    n = windows.n_obs - 1
+    """[B, K] sum_t log L_t(v_{t-1}) over the observed steps t = 1 .. n_obs - 1 (positions relative to xhat_29).
+
+    A step where no vehicle can be a candidate for any v (R_t's v-free part: moving, x_par >= -l, |x_perp| <=
+    u_max) has r_t = none, q_t = 1, so L_t = N(dxhat_t; v_{t-1} dt, sigma_x^2 I) in closed form; the others go
+    through ``step_log_likelihood``."""
+    n, dt, sx = windows.n_obs - 1, params.dt, params.sigma_x
     origin = windows.observed[:, -1].to(DTYPE)
     obs = windows.observed.to(DTYPE) - origin[:, None]
     veh, mask = windows.vehicle_tracks()
     veh = veh[:, :, :windows.n_obs].to(DTYPE)
-    vel = vehicle_velocities(veh, params.dt)[:, :, :n].permute(0, 2, 1, 3)          # [B, n, V, 2]
+    vel = vehicle_velocities(veh, dt)[:, :, :n].permute(0, 2, 1, 3)                  # [B, n, V, 2] at frames t-1
     rel = (veh - origin[:, None, None])[:, :, :n].permute(0, 2, 1, 3)
     m = mask[:, None, :].expand(-1, n, -1)
-    ll = step_log_likelihood(obs[:, None, :-1], obs[:, None, 1:], v[:, :, :n].to(DTYPE), rel[:, None], vel[:, None],
-                             m[:, None], params)                                       # [B, K, n]
-    return ll.sum(-1)
+    vt = v[:, :, :n].to(DTYPE)                                                     # [B, K, n, 2]
+    d = (obs[:, 1:] - obs[:, :-1])[:, None]                                       # [B, 1, n, 2]
+    out = ((d - vt * dt).square().sum(-1) * (-0.5 / sx ** 2) - 2 * math.log(sx * math.sqrt(2 * math.pi)))
+    speed = vel.norm(dim=-1)
+    head = vel / speed.clamp_min(params.min_vehicle_speed)[..., None]
+    off = obs[:, :-1, None] - rel                                                 # [B, n, V, 2] x_{t-1} - y_{t-1}
+    par = (off * head).sum(-1)
+    lat = off[..., 0] * head[..., 1] - off[..., 1] * head[..., 0]
+    maybe = (m & (speed > params.min_vehicle_speed) & (par >= -params.l) & (lat.abs() <= params.u_max)).any(-1)
+    b, t = maybe.nonzero(as_tuple=True)
+    if len(b):
+        ll = step_log_likelihood(obs[b, t][:, None], obs[b, t + 1][:, None], vt[b, :, t], rel[b, t][:, None],
+                                 vel[b, t][:, None], m[b, t][:, None], params)        # [P, K]
+        out[b, :, t] = ll
+    return out.sum(-1)
 
 
 def log_weights(windows: Windows, v: Tensor, params: OSPParams, proposals: list[GaussianProposal],
@@ -105,11 +122,11 @@ def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfi
     window kept (module docstring). Its log weights differ from the route's by a constant per window."""
     d = osp_draws(windows, params, config)
     out = torch.empty(len(windows), dtype=DTYPE)
-    for h in d.gain.unique().tolist():
-        idx = (d.gain == h).nonzero().squeeze(-1)
-        w = windows.select(idx)
-        lw = log_weights(w, d.v[idx], params, [gain_proposal(w.observed, params, h)])
-        out[idx] = log_mean_exp(lw)
+    with torch_threads(1):
+        for h in d.gain.unique().tolist():
+            idx = (d.gain == h).nonzero().squeeze(-1)
+            w = windows.select(idx)
+            out[idx] = log_mean_exp(log_weights(w, d.v[idx], params, [gain_proposal(w.observed, params, h)]))
     return out
 
 
@@ -117,27 +134,30 @@ def reference_log_evidence(windows: Windows, params: OSPParams, n_draws: int = R
                            chunk: int = 10_000) -> tuple[Tensor, Tensor]:
     """([B] log Z from ``n_draws`` iid draws of the equal mixture of the q = 1 and gain-h proposals, [B] its ESS)."""
     gen = torch.Generator().manual_seed(int(seed))
+    out = [reference_window(windows.select([b]), params, n_draws, chunk, gen) for b in range(len(windows))]
+    return tuple(torch.stack(f) for f in zip(*out))
+
+
+def reference_window(w: Windows, params: OSPParams, n_draws: int, chunk: int,
+                     generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """(log Z, ESS) of one window ``w`` by ``reference_log_evidence``'s mixture, in chunks of draws."""
     gains = (1.0, *GAINS)
-    out, ess = [], []
-    for b in range(len(windows)):
-        w = windows.select([b])
-        props = [gain_proposal(w.observed, params, h) for h in gains]
-        parts = []
+    props = [gain_proposal(w.observed, params, h) for h in gains]
+    parts = []
+    with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
         for a in range(0, n_draws, chunk):
             k = min(chunk, n_draws - a)
-            comp = torch.randint(len(gains), (k,), generator=gen)
-            z = torch.randn(k, w.n_obs, 2, generator=gen, dtype=DTYPE)
+            comp = torch.randint(len(gains), (k,), generator=generator)
+            z = torch.randn(k, w.n_obs, 2, generator=generator, dtype=DTYPE)
             v = torch.empty(1, k, w.n_obs, 2, dtype=DTYPE)
             for j, q in enumerate(props):
                 sel = comp == j
                 v[0, sel] = q.mean[0] + torch.einsum("st,ktc->ksc", q.tril, z[sel])
             parts.append(log_weights(w, v, params, props)[0])
-        lw = torch.cat(parts)
-        out.append(log_mean_exp(lw))
-        p = torch.softmax(lw, 0)
-        ess.append(1.0 / (p * p).sum())
-    return torch.stack(out), torch.stack(ess)
+    lw = torch.cat(parts)
+    p = torch.softmax(lw, 0)
+    return log_mean_exp(lw), 1.0 / (p * p).sum()
 
 
 __all__ = ["GaussianProposal", "REFERENCE_DRAWS", "gain_proposal", "gaussian_log_pdf", "log_likelihood",
-           "log_mean_exp", "log_weights", "reference_log_evidence", "route_log_evidence"]
+           "log_mean_exp", "log_weights", "reference_log_evidence", "reference_window", "route_log_evidence"]

@@ -34,6 +34,7 @@ from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_ahead, vehicle_velocities
 from osp_pyro.model import ENUM, V0_SCALE, StepContext, sample_globals, transition
 from osp_pyro.params import OSPParams
+from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 CLIP = "prior-predictive"
@@ -125,7 +126,7 @@ def prior_windows(params: OSPParams, n: int, seed: int = 0, n_obs: int = 30, n_p
     gen = torch.Generator().manual_seed(int(seed))
     parts = []
     kept = 0
-    with torch.random.fork_rng(devices=[]), torch.no_grad():
+    with torch.random.fork_rng(devices=[]), torch.no_grad(), torch_threads(1):
         torch.manual_seed(int(seed))
         while kept < n:
             m = max(2 * (n - kept), 8)

@@ -10,7 +10,7 @@ chi-square (scipy.stats.chisquare).
 
 Statistics (index conventions of ``docs/design.md``): ``v_x``, ``v_y`` the desired velocity v_29 at the last
 observed frame (it moves x_29 to x_30); ``x1_x`` .. ``x5_y`` the position 1 s and 5 s ahead; ``scale`` the
-window's scale class; ``yields`` the number of yielding steps (q_t = 0) among the observed steps 1 .. 29.
+window's scale class (only with J > 1 classes); ``yields`` the number of yielding steps (q_t = 0) among the observed steps 1 .. 29.
 
 ``control="wide"`` moves every draw 1.5x away from its weighted mean before resampling: a posterior that is too
 wide, which a working SBC must reject (a hump in the ranks).
@@ -30,6 +30,7 @@ from osp_pyro.params import OSPParams
 from inference.lab.draws import RouteDraws, observed_yields, osp_draws
 from inference.lab.prior import Truth, prior_windows, yield_count
 from inference.types import HORIZON_STEPS, PredictConfig
+from inference.util.threads import torch_threads
 
 STATISTICS = ("v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y", "scale", "yields")
 CONTROLS = ("wide",)
@@ -57,7 +58,8 @@ def statistics(windows: Windows, truth: Truth, draws: RouteDraws, params: OSPPar
     for name, s in (("x1", s1), ("x5", s5)):
         for axis, a in (("x", 0), ("y", 1)):
             out[f"{name}_{axis}"] = (windows.future[:, s, a], draws.samples[:, :, s, a])
-    out["scale"] = (truth.scale, draws.scale)
+    if params.n_scales > 1:                      # J = 1: no scale class, a constant (no test)
+        out["scale"] = (truth.scale, draws.scale)
     out["yields"] = (yield_count(truth.q, windows.n_obs), yields)
     return {k: (t.to(torch.float64), d.to(torch.float64)) for k, (t, d) in out.items()}
 
@@ -100,16 +102,17 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
         raise ValueError(f"validate sbc: control must be one of {CONTROLS}, got {control!r}")
     config = config or PredictConfig(seed=seed)
     start = time.perf_counter()
-    windows, truth = prior_windows(params, n_windows, seed=seed, with_vehicles=scenes == "vehicles")
-    t_sim = time.perf_counter() - start
-    draws = osp_draws(windows, params, config)
-    gen = torch.Generator().manual_seed(int(seed) + 1)
-    weights = draws.weights
-    ranks, p_values = {}, {}
-    n_bins = n_bins_for(n_windows)
-    for name, (true, d) in statistics(windows, truth, draws, params, gen).items():
-        r = ranks_of(true, d, weights, gen, RANK_DRAWS, control).numpy()
-        ranks[name], p_values[name] = r, uniformity_p(r, RANK_DRAWS, n_bins)
+    with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
+        windows, truth = prior_windows(params, n_windows, seed=seed, with_vehicles=scenes == "vehicles")
+        t_sim = time.perf_counter() - start
+        draws = osp_draws(windows, params, config)
+        gen = torch.Generator().manual_seed(int(seed) + 1)
+        weights = draws.weights
+        ranks, p_values = {}, {}
+        n_bins = n_bins_for(n_windows)
+        for name, (true, d) in statistics(windows, truth, draws, params, gen).items():
+            r = ranks_of(true, d, weights, gen, RANK_DRAWS, control).numpy()
+            ranks[name], p_values[name] = r, uniformity_p(r, RANK_DRAWS, n_bins)
     info = {"method": method, "windows": n_windows, "seed": seed, "control": control, "scenes": scenes,
             "samples": config.n_samples, "ess_mean": float(draws.ess.mean()),
             "refined": int((draws.gain != 1.0).sum()), "seconds_simulate": round(t_sim, 2),
