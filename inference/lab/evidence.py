@@ -16,6 +16,7 @@ covers the yield-while-observed mode the q = 1 proposal misses. J = 1 (one rando
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import NamedTuple
 
 import torch
@@ -159,5 +160,19 @@ def reference_window(w: Windows, params: OSPParams, n_draws: int, chunk: int,
     return log_mean_exp(lw), 1.0 / (p * p).sum()
 
 
-__all__ = ["GaussianProposal", "REFERENCE_DRAWS", "gain_proposal", "gaussian_log_pdf", "log_likelihood",
+def evidence_bias(windows: Windows, params: OSPParams, seeds=range(10), n_reference: int = REFERENCE_DRAWS,
+                  config: PredictConfig | None = None) -> dict:
+    """The ``osp`` route's log-evidence against the reference on every window, over ``seeds`` (the route's noise
+    bank): per window the reference, its ESS, the mean and sd over seeds of ``route - reference``; overall
+    ``logz_bias`` (mean over windows of the per-window bias) and ``logz_sd`` (mean over windows of the sd)."""
+    config = config or PredictConfig()
+    ref, ref_ess = reference_log_evidence(windows, params, n_reference)
+    est = torch.stack([route_log_evidence(windows, params, replace(config, seed=int(s))) for s in seeds])  # [S, B]
+    err = est - ref
+    return {"reference": ref, "reference_ess": ref_ess, "bias": err.mean(0), "sd": err.std(0),
+            "logz_bias": float(err.mean()), "logz_sd": float(err.std(0).mean()), "windows": len(windows),
+            "seeds": len(est)}
+
+
+__all__ = ["evidence_bias", "GaussianProposal", "REFERENCE_DRAWS", "gain_proposal", "gaussian_log_pdf", "log_likelihood",
            "log_mean_exp", "log_weights", "reference_log_evidence", "reference_window", "route_log_evidence"]
