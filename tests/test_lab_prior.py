@@ -3,12 +3,12 @@ import pytest
 import torch
 from pyro import poutine
 
-from osp_pyro.geometry import vehicle_ahead, vehicle_velocities
+from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.model import osp_model
 from osp_pyro.params import get_params
 from inference.lab.draws import observed_yields, osp_draws
 from inference.lab.prior import prior_windows, yield_count
-from inference.posterior.discrete import decision_marginals
+from inference.posterior.discrete import sample_discrete
 
 IND = get_params("anderson2020-ind")
 # Two scale classes, their free-step factors, and the vehicle-ahead prior: every branch of the prior's sampling.
@@ -49,8 +49,8 @@ def test_prior_windows_interact_and_are_reproducible():
 
 def test_route_draws_are_the_predictions_and_yields_are_exact_given_v():
     """osp_draws checks its weights against the Prediction's; its v_29 are what the forecast moves on (with
-    no vehicle the first free step is x_29 + v_29 dt exactly). observed_yields draws q from p(q | v, data): its
-    mean over many draws of one v is sum_t P(q_t = 0 | v, data) of decision_marginals (another code path)."""
+    no vehicle the first free step is x_29 + v_29 dt exactly). observed_yields draws q from p(q | v, data): over
+    many draws of one v its mean is that of pyro's infer_discrete on osp_model conditioned on v (another path)."""
     w, _ = prior_windows(IND, 40, seed=2)
     d = osp_draws(w, IND)
     assert d.v.shape == (40, 100, 30, 2) and torch.isfinite(d.v).all()
@@ -62,9 +62,9 @@ def test_route_draws_are_the_predictions_and_yields_are_exact_given_v():
     copies = d.v[b:b + 1, :1].expand(1, 4000, 30, 2)
     draws = observed_yields(w.select([b]), copies, torch.Generator().manual_seed(1), IND).double()
     veh, mask = w.vehicle_tracks()
-    veh = veh[b:b + 1, :, :30]
-    m = decision_marginals(w.observed[b:b + 1], veh, vehicle_velocities(veh, IND.dt),
-                           mask[b:b + 1, :, None].expand(-1, -1, 30), IND, v=d.v[b:b + 1, 0])
-    expected = m.p_yield.sum()
-    assert expected > 0.5
-    assert (draws.mean() - expected).abs() < 4 * draws.std() / 4000 ** 0.5
+    _, q = sample_discrete((w.observed[b:b + 1], veh[b:b + 1], mask[b:b + 1]), IND, v=d.v[b:b + 1, 0],
+                           num_samples=4000, seed=0)                                 # [4000, 1, 29]
+    other = (q == 0).sum(-1).double().flatten()
+    assert other.mean() > 0.5
+    se = (draws.var() / 4000 + other.var() / 4000).sqrt()
+    assert (draws.mean() - other.mean()).abs() < 4 * se
