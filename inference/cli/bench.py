@@ -7,6 +7,7 @@ import time
 import numpy as np
 import torch
 
+from inference.cli.validate import bench_inference  # noqa: F401  (the lab's table, issue 28: cmd_bench finds it by name)
 from inference.util.resources import children_cpu_seconds, peak_rss_mib
 
 

@@ -38,3 +38,23 @@ def cmd_validate(args) -> None:
     if args.json:
         print(json.dumps({**info, "params": args.params, "n_bins": result.n_bins, "rank_draws": result.draws,
                           "min_p": min(result.p_values.values()), "p_values": result.p_values}))
+
+
+def bench_inference(args) -> dict:
+    """``osp-pyro bench inference``: the routes' comparison table (``inference.lab.table``) on every 64th DUT window
+    and 500 prior-predictive windows (``--quick``: every 640th, 50, evidence on 2 windows x 3 seeds against a
+    20,000-draw reference), anderson2020-ind parameters. ``{"rows": [...]}``."""
+    import torch
+
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    from inference.lab.prior import prior_windows
+    from inference.lab.table import inference_table
+    quick = bool(getattr(args, "quick", False))
+    params = get_params("anderson2020-ind")
+    dut = make_windows(load(dut_10hz_path(), "tt"))
+    dut = dut.select(torch.arange(0, len(dut), 640 if quick else 64))
+    sim, _ = prior_windows(params, 50 if quick else 500, seed=0)
+    rows = inference_table({"dut": dut, "simulated": sim}, params, n_evidence=2 if quick else 8,
+                           evidence_seeds=3 if quick else 10, n_reference=20_000 if quick else 100_000)
+    return {"rows": rows, "params": "anderson2020-ind", "quick": quick}

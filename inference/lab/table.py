@@ -1,0 +1,92 @@
+"""The comparison table of the prediction routes (``osp-pyro bench inference``): one row per route on the same
+windows. A first cut: the routes that exist (``osp``, ``osp-guide``), DUT windows and prior-predictive ones.
+
+Columns: ``ess`` (mean Kish ESS of the importance weights), ``ess_per_s`` (mean ESS / wall seconds per window),
+``khat_over_07`` (share of windows whose PSIS k-hat, ArviZ's ``psislw``, is above 0.7; windows with equal weights,
+where the proposal is exact, have no tail and count as below), ``energy_5s`` (energy score at 5 s, m),
+``seconds_per_window`` (the route's wall time over the windows / their number), ``logz_bias`` and ``logz_sd``
+(``inference.lab.evidence.evidence_bias`` on the first ``n_evidence`` windows with a vehicle; None for a route that
+gives no evidence estimate yet).
+"""
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
+from inference.evaluation.methods import get_predictor
+from inference.evaluation.metrics import predictive_scores
+from inference.lab.draws import osp_draws
+from inference.lab.evidence import evidence_bias
+from inference.types import HORIZON_STEPS, PredictConfig
+
+TABLE_ROUTES = ("osp", "osp-guide")
+
+
+def khat_share(log_weights: torch.Tensor) -> float:
+    """Share of rows of ``log_weights`` [B, K] with PSIS k-hat > 0.7 (ArviZ); rows of equal weights count as below."""
+    import arviz as az
+    lw = log_weights.double().numpy()
+    flat = np.ptp(lw, axis=-1) < 1e-9
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")              # ArviZ warns on every k-hat > 0.7: that is what is counted
+        _, k = az.psislw(lw - lw.max(-1, keepdims=True))
+    k = np.where(flat, 0.0, np.nan_to_num(np.asarray(k), nan=0.0))
+    return float((k > 0.7).mean())
+
+
+def route_row(route: str, windows: Windows, params: OSPParams, config: PredictConfig, n_evidence: int,
+              evidence_seeds: int, n_reference: int) -> dict:
+    """One row of the table for ``route`` on ``windows`` (module docstring)."""
+    predictor, cfg, _ = get_predictor(route, config)
+    t0 = time.perf_counter()
+    pred = predictor(windows, params, cfg)
+    seconds = (time.perf_counter() - t0) / len(windows)
+    samples, weights, ess = pred.samples, pred.weights, pred.ess
+    logw = pred.log_weights if pred.log_weights is not None else pred.info.get("log_weights")
+    if route == "osp" and logw is None:            # the sampler's log weights, re-derived (untimed)
+        logw = osp_draws(windows, params, config).log_weights
+    s5 = HORIZON_STEPS[-1] - 1
+    energy = predictive_scores(samples[:, :, s5:s5 + 1], weights.double(), windows.future[:, s5:s5 + 1]).energy
+    row = {"route": route, "windows": len(windows), "ess": float(ess.mean()),
+           "ess_per_s": float(ess.mean()) / seconds, "khat_over_07": None if logw is None else khat_share(logw),
+           "energy_5s": float(energy.mean()), "seconds_per_window": seconds, "logz_bias": None, "logz_sd": None}
+    if route == "osp" and n_evidence:
+        with_vehicle = windows.vehicle_mask[windows.scene].any(-1).nonzero().squeeze(-1)[:n_evidence]
+        ev = evidence_bias(windows.select(with_vehicle), params, range(evidence_seeds), n_reference, config)
+        row.update(logz_bias=ev["logz_bias"], logz_sd=ev["logz_sd"], logz_windows=ev["windows"])
+    return row
+
+
+def combine(parts: dict[str, dict]) -> dict:
+    """One row from the rows of the same route on several window sets: window-weighted means (the evidence
+    columns weighted by their evidence windows), the parts kept under their names."""
+    first = next(iter(parts.values()))
+    n = {k: r["windows"] for k, r in parts.items()}
+    total = sum(n.values())
+    row = {"route": first["route"], "windows": total}
+    for col in ("ess", "khat_over_07", "energy_5s", "seconds_per_window"):
+        vals = [r[col] for r in parts.values()]
+        row[col] = None if None in vals else sum(r[col] * n[k] for k, r in parts.items()) / total
+    row["ess_per_s"] = row["ess"] / row["seconds_per_window"]
+    ev = {k: r for k, r in parts.items() if r.get("logz_bias") is not None}
+    m = sum(r["logz_windows"] for r in ev.values())
+    row["logz_bias"] = sum(r["logz_bias"] * r["logz_windows"] for r in ev.values()) / m if ev else None
+    row["logz_sd"] = sum(r["logz_sd"] * r["logz_windows"] for r in ev.values()) / m if ev else None
+    return {**row, **parts}
+
+
+def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=TABLE_ROUTES,
+                    config: PredictConfig | None = None, n_evidence: int = 8, evidence_seeds: int = 10,
+                    n_reference: int = 100_000) -> list[dict]:
+    """One row per route in ``routes``, over the same named window sets (``combine``)."""
+    config = config or PredictConfig()
+    return [combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference)
+                     for name, w in window_sets.items()}) for r in routes]
+
+
+__all__ = ["TABLE_ROUTES", "combine", "inference_table", "khat_share", "route_row"]
