@@ -31,6 +31,9 @@ def cmd_validate(args) -> None:
           f"{info['refined']} windows on a gain-h proposal, {info['seconds']:.1f} s")
     for name, p in result.p_values.items():
         print(f"  {name:7s} chi-square p = {p:.3g}")
+    for label, part in info["by_ess"].items():
+        ps = ", ".join(f"{k} {p:.2g}" for k, p in part["p_values"].items())
+        print(f"  windows with {label} ({part['windows']}): {ps}")
     if figure is not None:
         with atomic_path(figure) as tmp:
             rank_figure(result, tmp)

@@ -14,6 +14,10 @@ window's scale class (only with J > 1 classes); ``yields`` the number of yieldin
 
 ``control="wide"`` moves every draw 1.5x away from its weighted mean before resampling: a posterior that is too
 wide, which a working SBC must reject (a hump in the ranks).
+
+The result also splits the same ranks by the route's ESS, a function of the data (so each part is uniform under
+a correct posterior): windows whose weights are all but uniform, where the q = 1 proposal is the posterior, and
+the others, where the decisions shape it.
 """
 from __future__ import annotations
 
@@ -36,6 +40,7 @@ STATISTICS = ("v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y", "scale", "yields")
 CONTROLS = ("wide",)
 WIDE = 1.5                      # --control wide: draws moved this many times their distance from the weighted mean
 RANK_DRAWS = 99                 # L: ranks 0 .. 99, 100 values, so 5, 10, 20 bins are equal
+FLAT_ESS = 0.99                 # windows with ESS >= this x K: weights all but uniform (the decisions barely matter)
 
 
 @dataclass
@@ -113,11 +118,19 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
         for name, (true, d) in statistics(windows, truth, draws, params, gen).items():
             r = ranks_of(true, d, weights, gen, RANK_DRAWS, control).numpy()
             ranks[name], p_values[name] = r, uniformity_p(r, RANK_DRAWS, n_bins)
+    # The same ranks split by a function of the data only (conditioning on data keeps them uniform under a correct
+    # posterior; a split on the latents would not): windows whose weights are all but uniform, and the others.
+    flat = (draws.ess >= FLAT_ESS * config.n_samples).numpy()
+    by_ess = {}
+    for label, sel in ((f"ess>={FLAT_ESS:g}K", flat), (f"ess<{FLAT_ESS:g}K", ~flat)):
+        if sel.sum() >= 10:
+            by_ess[label] = {"windows": int(sel.sum()), "p_values": {
+                k: uniformity_p(r[sel], RANK_DRAWS, n_bins_for(int(sel.sum()))) for k, r in ranks.items()}}
     info = {"method": method, "windows": n_windows, "seed": seed, "control": control, "scenes": scenes,
             "samples": config.n_samples, "ess_mean": float(draws.ess.mean()),
             "refined": int((draws.gain != 1.0).sum()), "seconds_simulate": round(t_sim, 2),
             "seconds": round(time.perf_counter() - start, 2)}
-    return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, info)
+    return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, {**info, "by_ess": by_ess})
 
 
 def rank_figure(result: SBCResult, path) -> None:
