@@ -1,5 +1,13 @@
-"""The inference lab: validation of the prediction routes against the model itself.
+"""The inference lab: the prediction routes validated against the model itself (issue 28).
 
-``prior`` (windows from the model's prior predictive), ``draws`` (a route's weighted posterior draws of the
-latents), ``sbc`` (simulation-based calibration), ``evidence`` (log p(observed window) against a large reference).
+Layers within the lab, bottom up:
+
+* ``prior``: windows drawn from the prior predictive of ``osp_model`` (its one transition, its anchored
+  observation model), with the latents behind them;
+* ``draws``: a route's weighted posterior draws of the latents (v, scale class, observed yields) beside its
+  Prediction;
+* ``sbc``: simulation-based calibration (``osp-pyro validate sbc``);
+* ``evidence``: log p(observed window), the route's estimate against a 100,000-draw reference;
+* ``nuts``: ``osp-nuts``, Pyro NUTS on one window's v with the decisions summed out, a slow reference;
+* ``table``: the routes' comparison table (``osp-pyro bench inference``).
 """
