@@ -60,3 +60,14 @@ def test_route_evidence_near_reference_on_interacting_windows():
     est = torch.stack([route_log_evidence(w, IND, PredictConfig(seed=s)) for s in range(4)])    # [4, b]
     ref, _ = reference_log_evidence(w, IND, n_draws=20_000, seed=1)
     assert ((est.mean(0) - ref).abs() < 0.05 + 4 * est.std(0) / 2).all(), (est, ref)
+
+
+def test_validate_evidence_cli(capsys):
+    """One window per set, 2 seeds, a small reference: a row per set with finite bias and sd, JSON last."""
+    import json
+    import math
+    from inference.cli.main import main
+    assert main(["validate", "evidence", "--windows", "1", "--seeds", "2", "--reference", "2000", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [r["windows_from"] for r in out["rows"]] == ["simulated", "dut"]
+    assert all(r["windows"] == 1 and r["seeds"] == 2 and math.isfinite(r["logz_bias"]) for r in out["rows"])

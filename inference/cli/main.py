@@ -165,10 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
 
-    p = sub.add_parser("validate", help="validate a prediction route: simulation-based calibration (SBC)")
-    p.add_argument("what", choices=["sbc"])
+    p = sub.add_parser("validate", help="validate a prediction route: simulation-based calibration (SBC), evidence")
+    p.add_argument("what", choices=["sbc", "evidence"])
     p.add_argument("--method", default="osp", help="the route (default %(default)s)")
-    p.add_argument("--windows", type=positive_int, default=500, help="windows from the model's prior predictive")
+    p.add_argument("--windows", type=positive_int, default=None,
+                   help="sbc: windows from the model's prior predictive (default 500); evidence: windows with a "
+                        "vehicle per set, simulated and DUT (default 8)")
     p.add_argument("--params", default="anderson2020-ind", help="preset or JSON (default %(default)s)")
     p.add_argument("--samples", type=positive_int, default=100, help="K, the route's draws per window")
     p.add_argument("--seed", type=seed, default=0)
@@ -177,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", choices=["vehicles", "none"], default="vehicles",
                    help="none: no vehicle (the model is linear-Gaussian and osp's proposal exact)")
     p.add_argument("--figure", default=None, metavar="PNG", help="write the rank histograms here")
+    p.add_argument("--seeds", type=positive_int, default=10, help="evidence: seeds of the route (default %(default)s)")
+    p.add_argument("--reference", type=positive_int, default=100_000,
+                   help="evidence: draws of the reference estimate (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object last")
     p.set_defaults(func=run("inference.cli.validate:cmd_validate"))
     return parser

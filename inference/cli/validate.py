@@ -1,4 +1,5 @@
-"""``osp-pyro validate sbc``: simulation-based calibration of a prediction route (``inference.lab.sbc``).
+"""``osp-pyro validate sbc``: simulation-based calibration of a prediction route (``inference.lab.sbc``);
+``osp-pyro validate evidence``: osp's log-evidence against a large reference (``inference.lab.evidence``).
 
 Prints one line per statistic (its p-value and the rank histogram's counts), and with ``--json`` one JSON object
 last: ``{"p_values": {statistic: p}, "min_p": .., "windows": .., ...}``. ``--figure F.png``: the rank histograms.
@@ -12,6 +13,40 @@ from inference.cli.args import check_writable
 
 
 def cmd_validate(args) -> None:
+    (validate_evidence if args.what == "evidence" else validate_sbc)(args)
+
+
+def validate_evidence(args) -> None:
+    """``validate evidence``: osp's log p(observed window) against the reference (``inference.lab.evidence``) on
+    the first ``--windows`` prior-predictive windows with a vehicle and as many of every 64th DUT window with one,
+    over ``--seeds`` seeds of the route; one line per set and the JSON ``{"rows": [...]}`` with ``--json``."""
+    import torch
+
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    from inference.lab.evidence import evidence_bias
+    from inference.lab.prior import prior_windows
+    from inference.types import PredictConfig
+    params = get_params(args.params)
+    n = args.windows or 8
+    sim, _ = prior_windows(params, 4 * n, seed=args.seed)
+    dut = make_windows(load(dut_10hz_path(), "tt"))
+    dut = dut.select(torch.arange(0, len(dut), 64))
+    rows = []
+    for name, w in (("simulated", sim), ("dut", dut)):
+        w = w.select(w.vehicle_mask[w.scene].any(-1).nonzero().squeeze(-1)[:n])
+        r = evidence_bias(w, params, range(args.seeds), args.reference, PredictConfig(n_samples=args.samples))
+        rows.append({"windows_from": name, **{k: r[k] for k in ("windows", "seeds", "logz_bias", "logz_sd")},
+                     "bias": [float(x) for x in r["bias"]], "sd": [float(x) for x in r["sd"]],
+                     "reference_ess": [float(x) for x in r["reference_ess"]]})
+        print(f"{name}: {r['windows']} windows with a vehicle, {r['seeds']} seeds, reference {args.reference} draws: "
+              f"log Z bias {r['logz_bias']:+.4f}, sd {r['logz_sd']:.4f}; per window bias "
+              + " ".join(f"{x:+.3f}" for x in rows[-1]["bias"]))
+    if args.json:
+        print(json.dumps({"rows": rows, "params": args.params, "samples": args.samples}))
+
+
+def validate_sbc(args) -> None:
     from osp_pyro.params import get_params
     from inference.lab.sbc import rank_figure, run_sbc
     from inference.types import PredictConfig
@@ -22,6 +57,7 @@ def cmd_validate(args) -> None:
         raise ValueError(f"--figure {args.figure}: expected a .png file name")
     params = get_params(args.params)
     config = PredictConfig(n_samples=args.samples, seed=args.seed)
+    args.windows = args.windows or 500
     result = run_sbc(params, args.windows, seed=args.seed, method=args.method, control=args.control,
                      config=config, scenes=args.scenes)
     info = result.info
