@@ -117,9 +117,7 @@ def observed_yields(windows: Windows, v: Tensor, generator: torch.Generator, par
     """[B, K] long: the number of yielding steps among t = 1 .. n_obs - 1, one exact draw from
     p(q | v, data) per draw of ``v`` [B, K, >= n_obs - 1, 2] (each step's (r_t, q_t) given v_{t-1}: the softmax of
     ``step_log_joint``; steps are independent given v)."""
-    B, K = v.shape[:2]
-    n = windows.n_obs - 1
-    out = torch.empty(B, K, dtype=torch.long)
+    out = torch.empty(v.shape[:2], dtype=torch.long)
     with torch_threads(1):
         return yields_into(out, windows, v, generator, params, chunk)
 

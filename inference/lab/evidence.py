@@ -47,7 +47,7 @@ def gain_proposal(observed: Tensor, params: OSPParams, gain: float) -> GaussianP
     """q_h(v) ∝ p(v) prod_t N(dxhat_t; h v_{t-1} dt, sigma_x^2 I) in closed form (dense, T = n_obs): precision
     C^-1 + (h dt / sigma_x)^2 H^T H, H the first T - 1 of T velocities."""
     obs = observed.to(DTYPE)
-    B, T, _ = obs.shape
+    T = obs.shape[1]
     a = (gain * params.dt / params.sigma_x) ** 2
     H = torch.eye(T, dtype=DTYPE)[:-1]
     prec = torch.linalg.inv(random_walk_covariance(T, params.sigma_v, DTYPE)) + a * H.T @ H
@@ -174,5 +174,16 @@ def evidence_bias(windows: Windows, params: OSPParams, seeds=range(10), n_refere
             "seeds": len(est)}
 
 
-__all__ = ["evidence_bias", "GaussianProposal", "REFERENCE_DRAWS", "gain_proposal", "gaussian_log_pdf", "log_likelihood",
-           "log_mean_exp", "log_weights", "reference_log_evidence", "reference_window", "route_log_evidence"]
+__all__ = [
+    "REFERENCE_DRAWS",
+    "GaussianProposal",
+    "evidence_bias",
+    "gain_proposal",
+    "gaussian_log_pdf",
+    "log_likelihood",
+    "log_mean_exp",
+    "log_weights",
+    "reference_log_evidence",
+    "reference_window",
+    "route_log_evidence",
+]

@@ -45,7 +45,7 @@ def potential(window: Windows, params: OSPParams):
     q = gain_proposal(window.observed, params, 1.0)
     C = torch.linalg.cholesky(random_walk_covariance(T, params.sigma_v, DTYPE))
     log_det_c = 2 * torch.log(torch.diagonal(C)).sum()
-    to_v = lambda z: q.mean[0] + q.tril @ z                                      # noqa: E731  [T, 2]
+    to_v = lambda z: q.mean[0] + q.tril @ z                                      # z [T, 2] -> v [T, 2]
 
     def fn(p: dict) -> torch.Tensor:
         v = to_v(p["z"])[None, None]                                            # [1, 1, T, 2]
@@ -77,7 +77,7 @@ def nuts_window(window: Windows, params: OSPParams, num_samples: int = 500, warm
             draws.append(torch.stack([to_v(zi)[-1] for zi in z]))
     v = torch.stack(draws).detach().numpy()                                     # [chains, S, 2]
     ds = az.convert_to_dataset({"v": v})
-    pick = lambda f, **kw: np.asarray(f(ds, **kw)["v"].values)   # noqa: E731
+    pick = lambda f, **kw: np.asarray(f(ds, **kw)["v"].values)
     return NutsResult(v, pick(az.rhat), pick(az.ess, method="bulk"), v.reshape(-1, 2).mean(0),
                       v.reshape(-1, 2).std(0, ddof=1), pick(az.mcse, method="mean"), pick(az.mcse, method="sd"))
 

@@ -53,7 +53,7 @@ def random_scenes(n: int, n_frames: int, dt: float, generator: torch.Generator) 
     """(pedestrian starts [n, 2], vehicles [n, 2, n_frames, 2], mask [n, 2]): lanes along x at y = 0 and y = 3.5 m
     (opposite directions), speeds 3..10 m/s, passing the start at a random time in the window; the second vehicle is
     present in half the scenes, and a tenth of the scenes have none."""
-    u = lambda *shape: torch.rand(*shape, generator=generator, dtype=DTYPE)  # noqa: E731
+    u = lambda *shape: torch.rand(*shape, generator=generator, dtype=DTYPE)
     start = torch.stack([u(n) * 20 - 10, u(n) * 14 - 5.25], -1)                # lanes at y = 0, 3.5
     speed = 3 + 7 * u(n, 2)
     sign = torch.tensor([1.0, -1.0], dtype=DTYPE)

@@ -161,5 +161,14 @@ def rank_figure(result: SBCResult, path) -> None:
     plt.close(fig)
 
 
-__all__ = ["CONTROLS", "SBCResult", "STATISTICS", "n_bins_for", "rank_figure", "ranks_of", "run_sbc",
-           "statistics", "uniformity_p"]
+__all__ = [
+    "CONTROLS",
+    "STATISTICS",
+    "SBCResult",
+    "n_bins_for",
+    "rank_figure",
+    "ranks_of",
+    "run_sbc",
+    "statistics",
+    "uniformity_p",
+]
