@@ -59,7 +59,9 @@ def test_validate_sbc_cli_passes_the_exact_route_and_fails_the_wide_control(tmp_
     assert main(args + ["--figure", str(fig)]) == 0
     out = capsys.readouterr().out
     ok = json.loads(out.strip().splitlines()[-1])
-    assert set(ok["p_values"]) == set(STATISTICS) - {"scale"} and ok["windows"] == 60     # J = 1: no class
+    # J = 1: no scale class; no vehicle: no yield, truth and draws all 0, so no test of them either
+    assert set(ok["p_values"]) == set(STATISTICS) - {"scale", "yields"} and ok["constant"] == ["yields"]
+    assert ok["windows"] == 60
     assert min(ok["p_values"].values()) >= 0.001, ok["p_values"]
     assert fig.stat().st_size > 1000 and "chi-square p =" in out
     assert main(args + ["--control", "wide"]) == 0

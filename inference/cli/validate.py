@@ -67,6 +67,8 @@ def validate_sbc(args) -> None:
           f"{info['refined']} windows on a gain-h proposal, {info['seconds']:.1f} s")
     for name, p in result.p_values.items():
         print(f"  {name:7s} chi-square p = {p:.3g}")
+    for name in info["constant"]:
+        print(f"  {name:7s} no test: every true value and draw is the same")
     for label, part in info["by_ess"].items():
         ps = ", ".join(f"{k} {p:.2g}" for k, p in part["p_values"].items())
         print(f"  windows with {label} ({part['windows']}): {ps}")

@@ -115,7 +115,11 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
         weights = draws.weights
         ranks, p_values = {}, {}
         n_bins = n_bins_for(n_windows)
+        constant = []
         for name, (true, d) in statistics(windows, truth, draws, params, gen).items():
+            if bool((d == true[:, None]).all()):    # every truth and draw equal (no yield without vehicles): no test
+                constant.append(name)
+                continue
             r = ranks_of(true, d, weights, gen, RANK_DRAWS, control).numpy()
             ranks[name], p_values[name] = r, uniformity_p(r, RANK_DRAWS, n_bins)
     # The same ranks split by a function of the data only (conditioning on data keeps them uniform under a correct
@@ -129,7 +133,7 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
     info = {"method": method, "windows": n_windows, "seed": seed, "control": control, "scenes": scenes,
             "samples": config.n_samples, "ess_mean": float(draws.ess.mean()),
             "refined": int((draws.gain != 1.0).sum()), "seconds_simulate": round(t_sim, 2),
-            "seconds": round(time.perf_counter() - start, 2)}
+            "seconds": round(time.perf_counter() - start, 2), "constant": constant}
     return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, {**info, "by_ess": by_ess})
 
 
