@@ -16,6 +16,7 @@ LAYERS = [
     # the method registry and the forecast built on it: what predict, evaluate and the CLI all stand on
     ("prediction", ("inference.prediction", "inference.evaluation.methods")),
     ("evaluation", ("inference.evaluation",)),
+    ("lab", ("inference.lab",)),       # validation of the routes (SBC, evidence): over the registry of methods
     ("cli", ("inference.cli",)),
     ("api", ("inference",)),           # inference/__init__.py: the public API re-exports
 ]

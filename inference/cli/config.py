@@ -101,8 +101,25 @@ class BenchArgs:
     scheduler: str | None = None
 
 
+@dataclass
+class ValidateArgs:
+    what: str = "sbc"
+    method: str = "osp"
+    windows: int | None = None              # None: 500 for sbc, 8 for evidence
+    params: str = "anderson2020-ind"
+    samples: int = 100
+    seed: int = 0
+    control: str | None = None
+    scenes: str = "vehicles"
+    figure: str | None = None
+    seeds: int = 10
+    reference: int = 100_000
+    json: bool = False
+
+
 COMMANDS = {"data": DataCmdArgs, "evaluate": EvaluateArgs, "predict": PredictArgs, "fit": FitArgs,
-            "recovery": RecoveryArgs, "plot": PlotArgs, "bench": BenchArgs}
+            "recovery": RecoveryArgs, "plot": PlotArgs, "bench": BenchArgs,
+            "validate": ValidateArgs}
 
 
 def defaults(cls) -> dict:

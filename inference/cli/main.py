@@ -2,7 +2,8 @@
 
 Subcommands: ``data`` (dataset summary), ``evaluate`` (Table-I-style metrics per method), ``predict``
 (weighted samples to a file), ``fit`` (parameters to JSON), ``recovery`` (simulated parameter recovery by fit
-route), ``plot`` (figures), ``bench`` (speed; last line JSON). Every subcommand is a thin wrapper over the
+route), ``plot`` (figures), ``bench`` (speed; last line JSON), ``validate`` (SBC and evidence of a route; last line
+JSON). Every subcommand is a thin wrapper over the
 ``inference`` package, imported lazily so that ``--help`` and argument errors come at once. Each receives
 its typed configuration (``inference.cli.config``: one dataclass per command, every default there). Errors in
 the input, a full disk or another failed write are one line on stderr and exit 2; Ctrl-C is one line and exit
@@ -24,7 +25,7 @@ from inference.cli.args import (add_data_args, comma_list, int_list, json_object
 from inference.cli.config import COMMANDS, defaults, parse
 from inference.fit import FIT_METHODS
 
-BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi"]
+BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference"]
 
 
 def run(target: str):
@@ -70,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="osp-pyro", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"osp-pyro {version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for add in (add_data, add_evaluate, add_predict, add_fit, add_recovery, add_plot, add_bench):
+    for add in (add_data, add_evaluate, add_predict, add_fit, add_recovery, add_plot, add_bench,
+                add_validate):
         p = add(sub)
         p.set_defaults(**defaults(COMMANDS[p.prog.split()[-1]]))       # the one place of every default
     return parser
@@ -204,6 +206,28 @@ def add_bench(sub) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=positive_int, help="bench predict: worker processes (default: one per core)")
     add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
+    return p
+
+
+def add_validate(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("validate", help="validate a prediction route: simulation-based calibration (SBC), evidence")
+    p.add_argument("what", choices=["sbc", "evidence"])
+    p.add_argument("--method", help="the route (default %(default)s)")
+    p.add_argument("--windows", type=positive_int,
+                   help="sbc: windows from the model's prior predictive (default 500); evidence: windows with a "
+                        "vehicle per set, simulated and DUT (default 8)")
+    p.add_argument("--params", help="preset or JSON (default %(default)s)")
+    p.add_argument("--samples", type=samples, metavar="K", help="the route's draws per window (default %(default)s)")
+    p.add_argument("--seed", type=seed, help="seed (default %(default)s)")
+    p.add_argument("--control", choices=["wide"],
+                   help="wide: every draw moved 1.5x away from the weighted mean (a wrong route SBC must fail)")
+    p.add_argument("--scenes", choices=["vehicles", "none"],
+                   help="none: no vehicle (the model is linear-Gaussian and osp's proposal exact)")
+    p.add_argument("--figure", metavar="PNG", help="write the rank histograms here")
+    p.add_argument("--seeds", type=positive_int, help="evidence: seeds of the route (default %(default)s)")
+    p.add_argument("--reference", type=positive_int, help="evidence: draws of the reference estimate (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="print one JSON object last")
+    p.set_defaults(func=run("inference.cli.validate:cmd_validate"))
     return p
 
 
