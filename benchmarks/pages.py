@@ -1,0 +1,239 @@
+"""The results pages: which script's JSON each page renders from, and the renderers shared by several pages.
+
+``render_all()`` writes every page of ``docs/results/`` and the README's headline block from the committed
+JSON; ``tests/test_docs.py`` checks that the committed files equal what it writes.
+"""
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+HORIZONS = [1.0, 2.0, 3.0, 4.0, 5.0]
+LABEL = {"cv": "CV (the paper's)", "cv-gauss": "CV + Gaussian", "cv-recent": "cv-recent",
+         "cv-recent-gauss": "cv-recent + Gaussian", "kalman-cv": "kalman-cv", "osp-no-vehicles": "OSP, no vehicles",
+         "osp": "**OSP**", "osp-av": "OSP-AV (true vehicle future)", "osp-compat": "OSP, original sampler"}
+PROBABILISTIC = ["cv-gauss", "cv-recent-gauss", "kalman-cv", "osp-no-vehicles", "osp"]
+
+
+def cell(results, method, subset, metric, horizon=None, **match):
+    rows = [r for r in results if r["method"] == method and r["subset"] == subset
+            and all(r.get(k) == v for k, v in match.items())]
+    if horizon is not None:
+        return next(r[metric] for r in rows if r["horizon_s"] == horizon)
+    return [next(r[metric] for r in rows if r["horizon_s"] == h) for h in HORIZONS]
+
+
+def n_of(results, subset):
+    return next(r["n"] for r in results if r["subset"] == subset)
+
+
+def gap(compare, a, b, subset, metric, horizon=5.0):
+    row = next(r for r in compare if r["a"] == a and r["b"] == b and r["subset"] == subset
+               and r["horizon_s"] == horizon)
+    return row[f"{metric}_gap"], row[f"{metric}_gap_lo"], row[f"{metric}_gap_hi"], row
+
+
+def interval(value, lo, hi, digits=3):
+    return f"{value:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+
+
+def methods_in(results):
+    seen = []
+    for r in results:
+        if r["method"] not in seen:
+            seen.append(r["method"])
+    return seen
+
+
+# -- dut_cv4: the headline, correct metrics, the ablation, the predictive distribution ---------------------------
+
+def headline_table(data) -> list[str]:
+    """One row per method at 5 s on all and interacting windows: point (E[d], RMSE) and probabilistic (energy,
+    NLL, cov50, cov90) scores. Shared by the README and the headline page."""
+    res = data["results"]
+    lines = ["| method | E[d] 5 s, all / interacting (m) | RMSE 5 s | energy 5 s | NLL 5 s | cov50 | cov90 |",
+             "|---|---|---|---|---|---|---|"]
+    for m in ["cv", "cv-gauss", "cv-recent-gauss", "kalman-cv", "osp"]:
+        if m not in methods_in(res):
+            continue
+        c = lambda metric, s: cell(res, m, s, metric, 5.0)
+        both = lambda metric, f: f"{c(metric, 'all'):{f}} / {c(metric, 'interacting'):{f}}"
+        cov = (lambda metric: both(metric, ".3f")) if m != "cv" else (lambda metric: "– (a point)")
+        lines.append(f"| {LABEL[m]} | {both('ed', '.3f')} | {both('rmse', '.3f')} | {both('energy', '.3f')} | "
+                     f"{both('nll', '.2f')} | {cov('cov50')} | {cov('cov90')} |")
+    return lines
+
+
+def headline_sentence(data) -> str:
+    res, cmp_ = data["results"], data["compare"]
+    ed, lo, hi, row = gap(cmp_, "osp", "cv", "all", "ed")
+    edi, loi, hii, rowi = gap(cmp_, "osp", "cv", "interacting", "ed")
+    cv5, osp5 = cell(res, "cv", "all", "ed", 5.0), cell(res, "osp", "all", "ed", 5.0)
+    return (f"At 5 s on all {n_of(res, 'all'):,} pedestrian-windows OSP's E[d] is {osp5:.3f} m against CV's "
+            f"{cv5:.3f} m ({100 * (osp5 - cv5) / cv5:+.1f} %; gap {interval(ed, lo, hi)} m, 95 % bootstrap over "
+            f"clips, OSP better in {row['clips_a_better']} of {row['clips']} clips); on the "
+            f"{n_of(res, 'interacting'):,} interacting ones the gap is {interval(edi, loi, hii)} m "
+            f"({rowi['clips_a_better']} of {rowi['clips']} clips).")
+
+
+def render_headline(data) -> str:
+    return "\n".join([
+        "The correct metrics, leave-clips-out (`--params cv:4`: each of 4 folds of clips predicted with "
+        "parameters fitted on the other three), at 5 s. Point scores (E[d], RMSE) and scores of the whole "
+        "predictive distribution (energy, NLL, the coverage of its 50 % and 90 % regions: "
+        "[metrics](../metrics.md)).", "",
+        common.provenance(data), "", *headline_table(data), "", headline_sentence(data), ""])
+
+
+def render_correct_metrics(data) -> str:
+    res, cmp_ = data["results"], data["compare"]
+    out = ["Every method under the correct metrics, leave-clips-out (`--params cv:4`). E[d] and RMSE in m at "
+           "1..5 s; ADE / FDE of the weighted mean; minADE / minFDE the best of the 100 samples.", "",
+           common.provenance(data), ""]
+    for subset in ["all", "interacting", "non-interacting", "single-vehicle"]:
+        out += [f"**{subset}** ({n_of(res, subset):,} pedestrian-windows)", "",
+                "| method | E[d] 1..5 s | RMSE 1..5 s | ADE / FDE | minADE / minFDE |", "|---|---|---|---|---|"]
+        for m in methods_in(res):
+            one = lambda metric: cell(res, m, subset, metric, 5.0)
+            out.append(f"| {LABEL[m]} | {common.row(cell(res, m, subset, 'ed'))} | "
+                       f"{common.row(cell(res, m, subset, 'rmse'))} | {one('ade'):.3f} / {one('fde'):.3f} | "
+                       f"{one('min_ade'):.3f} / {one('min_fde'):.3f} |")
+        out.append("")
+    out += ["OSP minus CV, E[d] (m), 95 % bootstrap intervals over clips:", "",
+            "| subset | 1 s | 2 s | 3 s | 4 s | 5 s |", "|---|---|---|---|---|---|"]
+    for subset in ["all", "interacting"]:
+        out.append(f"| {subset} | " + " | ".join(interval(*gap(cmp_, "osp", "cv", subset, "ed", h)[:3])
+                                                  for h in HORIZONS) + " |")
+    return "\n".join(out + ["", headline_sentence(data), ""])
+
+
+def render_ablation(data) -> str:
+    res, cmp_ = data["results"], data["compare"]
+    out = ["Do the vehicles help? `osp` against `osp-no-vehicles`: the same sampler, parameters and windows with "
+           "every vehicle removed, and `osp-av`, given the vehicles' true future. Leave-clips-out "
+           "(`--params cv:4`).", "", common.provenance(data), "",
+           "| subset (n) | method | E[d] 1..5 s | RMSE 1..5 s | NLL 1..5 s |", "|---|---|---|---|---|"]
+    for subset in ["all", "interacting", "non-interacting", "single-vehicle"]:
+        for m in ["osp-no-vehicles", "osp", "osp-av"]:
+            out.append(f"| {subset} ({n_of(res, subset):,}) | {LABEL[m]} | {common.row(cell(res, m, subset, 'ed'))} "
+                       f"| {common.row(cell(res, m, subset, 'rmse'))} | {common.row(cell(res, m, subset, 'nll'), 2)} |")
+    out += ["", "OSP minus OSP without vehicles at 5 s, 95 % bootstrap intervals over clips (BCa for energy and NLL):",
+            "", "| subset | E[d] (m) | energy (m) | NLL (nats) | clips where OSP has the lower E[d] |",
+            "|---|---|---|---|---|"]
+    for subset in ["all", "interacting"]:
+        ed = gap(cmp_, "osp", "osp-no-vehicles", subset, "ed")
+        out.append(f"| {subset} | {interval(*ed[:3])} | "
+                   f"{interval(*gap(cmp_, 'osp', 'osp-no-vehicles', subset, 'energy')[:3])} | "
+                   f"{interval(*gap(cmp_, 'osp', 'osp-no-vehicles', subset, 'nll')[:3], digits=2)} | "
+                   f"{ed[3]['clips_a_better']} of {ed[3]['clips']} |")
+    lo, hi = gap(cmp_, "osp", "osp-no-vehicles", "interacting", "ed")[1:3]
+    verdict = ("excludes zero" if hi < 0 or lo > 0 else "includes zero: the gain is not significant across clips")
+    return "\n".join(out + ["", f"On interacting windows the interval of the E[d] gap at 5 s {verdict}.", ""])
+
+
+def predictive_tables(data, methods, subsets) -> list[str]:
+    res = data["results"]
+    out = []
+    for subset in subsets:
+        out += [f"**{subset}** ({n_of(res, subset):,} pedestrian-windows), at 1..5 s", "",
+                "| method | energy (m) | cov50 | cov90 | NLL (nats) | mean_d (m) |", "|---|---|---|---|---|---|"]
+        for m in methods:
+            out.append(f"| {LABEL[m]} | {common.row(cell(res, m, subset, 'energy'))} | "
+                       f"{common.row(cell(res, m, subset, 'cov50'))} | {common.row(cell(res, m, subset, 'cov90'))} | "
+                       f"{common.row(cell(res, m, subset, 'nll'), 2)} | {common.row(cell(res, m, subset, 'mean_d'))} |")
+        out.append("")
+    if "compare" in data:
+        others = [r["b"] for r in data["compare"] if r["subset"] == subsets[0] and r["horizon_s"] == 5.0]
+        out += ["OSP minus each other method at 5 s, 95 % BCa intervals over clips:", "",
+                "| subset | other | energy (m) | NLL (nats) | clips where OSP has the lower energy |",
+                "|---|---|---|---|---|"]
+        for subset in subsets:
+            for b in others:
+                en = gap(data["compare"], "osp", b, subset, "energy")
+                out.append(f"| {subset} | {b} | {interval(*en[:3])} | "
+                           f"{interval(*gap(data['compare'], 'osp', b, subset, 'nll')[:3], digits=2)} | "
+                           f"{en[3]['clips_a_better_energy']} of {en[3]['clips']} |")
+        out.append("")
+    return out
+
+
+def render_predictive(data) -> str:
+    return "\n".join([
+        "The whole predictive distribution, leave-clips-out (`--params cv:4`): the energy score and the NLL "
+        "(proper scores), the coverage of the 50 % and 90 % highest-density regions (calibrated: 0.50 and "
+        "0.90) and `mean_d`, the distance of the samples' weighted mean. `cv-gauss` and `cv-recent-gauss` are "
+        "the point forecasts plus an isotropic Gaussian whose sd per step is fitted on the training clips; "
+        "`kalman-cv` samples its own posterior predictive.", "",
+        common.provenance(data), "", *predictive_tables(data, PROBABILISTIC, ["all", "interacting"])])
+
+
+# -- presets: the published parameter sets under correct metrics --------------------------------------------------
+
+def render_presets(data) -> str:
+    res = data["results"]
+    out = ["The original code's parameter sets (no fitting here) under the correct metrics, with this "
+           "project's sampler (`osp`) and the original one (`osp-compat`), against CV.", "",
+           common.provenance(data), "",
+           "| subset (n) | method | parameters | E[d] 1..5 s | RMSE 1..5 s | energy 5 s | NLL 5 s |",
+           "|---|---|---|---|---|---|---|"]
+    for subset in ["all", "interacting"]:
+        for r in [r for r in res if r["subset"] == subset and r["horizon_s"] == 5.0]:
+            m, p = r["method"], r["params"]
+            params = "–" if m == "cv" else p
+            out.append(f"| {subset} ({r['n']:,}) | {LABEL[m]} | {params} | "
+                       f"{common.row(cell(res, m, subset, 'ed', params=p))} | "
+                       f"{common.row(cell(res, m, subset, 'rmse', params=p))} | {r['energy']:.3f} | {r['nll']:.2f} |")
+    cv5, ind5 = cell(res, "cv", "all", "ed", 5.0), cell(res, "osp", "all", "ed", 5.0, params="anderson2020-ind")
+    word = "worse" if ind5 > cv5 else "better"
+    return "\n".join(out + ["", f"With the inD preset, OSP's E[d] at 5 s on all windows is {ind5:.3f} m, {word} "
+                                f"than CV's {cv5:.3f} m: the published parameters alone do not beat CV "
+                                "once the metric is correct." if word == "worse" else
+                            f"With the inD preset, OSP's E[d] at 5 s on all windows is {ind5:.3f} m, better than "
+                            f"CV's {cv5:.3f} m.", ""])
+
+
+# -- the registry ------------------------------------------------------------------------------------------------
+
+def registry() -> dict:
+    """script (JSON name) -> {page: (title, render)}."""
+    import paper_tables
+    import places
+    import speed
+    return {
+        paper_tables.NAME: paper_tables.PAGES,
+        "presets": {"presets": ("The published parameters, measured correctly", render_presets)},
+        "dut_cv4": {"headline": ("Headline: OSP against CV", render_headline),
+                    "correct_metrics": ("Correct metrics", render_correct_metrics),
+                    "ablation": ("The ablation: do the vehicles help?", render_ablation),
+                    "predictive": ("The predictive distribution", render_predictive)},
+        places.NAME: places.PAGES,
+        speed.NAME: speed.PAGES,
+    }
+
+
+README_START, README_END = "<!-- headline: benchmarks/pages.py writes this table from docs/results/dut_cv4.json -->", \
+    "<!-- headline end -->"
+
+
+def readme_headline(readme: str) -> str:
+    """The README with its headline block re-rendered from ``dut_cv4.json``."""
+    data = common.read("dut_cv4")
+    body = (["Not yet measured: run `.venv/bin/python benchmarks/dut_cv4.py`."] if data is None else
+            [*headline_table(data), "", headline_sentence(data),
+             f"(`benchmarks/dut_cv4.py` at commit `{data['version']}`; the command is on the results page.)"])
+    block = "\n".join([README_START, "", *body, "", README_END])
+    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
+    return pattern.sub(lambda _: block, readme) if pattern.search(readme) else readme
+
+
+def render_all() -> list[Path]:
+    written = []
+    for json_name, pages in registry().items():
+        written += common.render_pages(pages, json_name)
+    readme = common.ROOT / "README.md"
+    readme.write_text(readme_headline(readme.read_text()))
+    return written + [readme]

@@ -1,0 +1,61 @@
+"""Speed of the sampler: ``osp-pyro bench predict`` (all DUT pedestrian-windows x 100 samples x 50 steps),
+with the default workers (one per core) and with one, alternately, so that the ratio is measured in one
+sitting (a shared machine's speed varies by a third from hour to hour: read the ratios, not the seconds)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+NAME = "speed"
+SETTINGS = {"default workers": ["bench", "predict", "--json"],
+            "one worker": ["bench", "predict", "--workers", "1", "--json"]}
+ROUNDS = 2
+
+
+def bench(args: list[str]) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(common.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    out = subprocess.run([*common.CLI, *args], cwd=common.ROOT, env=env, check=True, capture_output=True,
+                         text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def measure() -> dict:
+    runs = []
+    for round_ in range(ROUNDS):
+        for setting, args in SETTINGS.items():
+            runs.append({"setting": setting, "round": round_, "load_before": os.getloadavg()[0],
+                         "bench": bench(args)})
+    commands = ["osp-pyro " + " ".join(args) for args in SETTINGS.values()]
+    return common.stamp(commands, {"runs": runs})
+
+
+def render(data: dict) -> str:
+    lines = ["| setting | round | seconds | load average before |", "|---|---|---|---|"]
+    for run in data["runs"]:
+        lines.append(f"| {run['setting']} | {run['round'] + 1} | {run['bench']['seconds']:.2f} | "
+                     f"{run['load_before']:.1f} |")
+    seconds = {s: [r["bench"]["seconds"] for r in data["runs"] if r["setting"] == s] for s in SETTINGS}
+    ratios = [one / default for one, default in zip(seconds["one worker"], seconds["default workers"])]
+    keys = sorted(set(data["runs"][0]["bench"]) - {"seconds"})
+    return "\n".join([
+        "`bench predict` times the sampler alone on all DUT pedestrian-windows x 100 samples x 50 steps "
+        "(weights, ESS and the forward samples; the bank and proposals built before the clock), with the "
+        "default workers (one forked process per core) and with one, alternately. The machine is shared: "
+        "the load average before each run is given, and the ratio of a pair is the figure to read.", "",
+        common.provenance(data), "", *lines, "",
+        "One worker over the default, per round: " + ", ".join(f"{r:.2f}x" for r in ratios) + ".", "",
+        "The bench's JSON line also reports: " + ", ".join(f"`{k}`" for k in keys) + ".", ""])
+
+
+PAGES = {NAME: ("Speed", render)}
+
+if __name__ == "__main__":
+    common.write(NAME, measure())
+    from pages import render_all
+    render_all()
