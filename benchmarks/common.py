@@ -78,18 +78,16 @@ def provenance(data: dict) -> str:
             f"machine:\n\n```bash\n{commands}\n```")
 
 
-def render_pages(pages: dict, json_name: str) -> list[Path]:
-    """Write ``docs/results/<page>.md`` for each page of a results script, ``pages = {page: (title, render)}``,
-    from its JSON; with no JSON yet, a page that says so and names the command that measures it."""
+def page_texts(pages: dict, json_name: str) -> dict[Path, str]:
+    """The Markdown of each page of a results script, ``pages = {page: (title, render)}``, rendered from its
+    JSON; with no JSON yet, a page that says so and names the command that measures it."""
     data = read(json_name)
-    written = []
+    texts = {}
     for page, (title, render) in pages.items():
         if data is None:
             body = (f"Not yet measured by this script: run `.venv/bin/python benchmarks/{json_name}.py` to "
                     "measure it and write this page.\n")
         else:
             body = render(data).replace("{script}", f"{json_name}.py")
-        path = RESULTS / f"{page}.md"
-        path.write_text(f"# {title}\n\n{body}")
-        written.append(path)
-    return written
+        texts[RESULTS / f"{page}.md"] = f"# {title}\n\n{body}"
+    return texts

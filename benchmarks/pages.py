@@ -57,14 +57,13 @@ def headline_table(data) -> list[str]:
     res = data["results"]
     lines = ["| method | E[d] 5 s, all / interacting (m) | RMSE 5 s | energy 5 s | NLL 5 s | cov50 | cov90 |",
              "|---|---|---|---|---|---|---|"]
-    for m in ["cv", "cv-gauss", "cv-recent-gauss", "kalman-cv", "osp"]:
-        if m not in methods_in(res):
-            continue
-        c = lambda metric, s: cell(res, m, s, metric, 5.0)
-        both = lambda metric, f: f"{c(metric, 'all'):{f}} / {c(metric, 'interacting'):{f}}"
-        cov = (lambda metric: both(metric, ".3f")) if m != "cv" else (lambda metric: "– (a point)")
-        lines.append(f"| {LABEL[m]} | {both('ed', '.3f')} | {both('rmse', '.3f')} | {both('energy', '.3f')} | "
-                     f"{both('nll', '.2f')} | {cov('cov50')} | {cov('cov90')} |")
+    def both(m, metric, f):
+        return f"{cell(res, m, 'all', metric, 5.0):{f}} / {cell(res, m, 'interacting', metric, 5.0):{f}}"
+
+    for m in [m for m in ["cv", "cv-gauss", "cv-recent-gauss", "kalman-cv", "osp"] if m in methods_in(res)]:
+        cov = [both(m, metric, ".3f") if m != "cv" else "– (a point)" for metric in ("cov50", "cov90")]
+        lines.append(f"| {LABEL[m]} | {both(m, 'ed', '.3f')} | {both(m, 'rmse', '.3f')} | "
+                     f"{both(m, 'energy', '.3f')} | {both(m, 'nll', '.2f')} | {cov[0]} | {cov[1]} |")
     return lines
 
 
@@ -98,10 +97,10 @@ def render_correct_metrics(data) -> str:
         out += [f"**{subset}** ({n_of(res, subset):,} pedestrian-windows)", "",
                 "| method | E[d] 1..5 s | RMSE 1..5 s | ADE / FDE | minADE / minFDE |", "|---|---|---|---|---|"]
         for m in methods_in(res):
-            one = lambda metric: cell(res, m, subset, metric, 5.0)
+            ade, fde, min_ade, min_fde = (cell(res, m, subset, k, 5.0) for k in ("ade", "fde", "min_ade", "min_fde"))
             out.append(f"| {LABEL[m]} | {common.row(cell(res, m, subset, 'ed'))} | "
-                       f"{common.row(cell(res, m, subset, 'rmse'))} | {one('ade'):.3f} / {one('fde'):.3f} | "
-                       f"{one('min_ade'):.3f} / {one('min_fde'):.3f} |")
+                       f"{common.row(cell(res, m, subset, 'rmse'))} | {ade:.3f} / {fde:.3f} | "
+                       f"{min_ade:.3f} / {min_fde:.3f} |")
         out.append("")
     out += ["OSP minus CV, E[d] (m), 95 % bootstrap intervals over clips:", "",
             "| subset | 1 s | 2 s | 3 s | 4 s | 5 s |", "|---|---|---|---|---|---|"]
@@ -230,10 +229,21 @@ def readme_headline(readme: str) -> str:
     return pattern.sub(lambda _: block, readme) if pattern.search(readme) else readme
 
 
-def render_all() -> list[Path]:
-    written = []
+def rendered() -> dict[Path, str]:
+    """Every generated file and its text: the results pages and the README (its headline block re-rendered)."""
+    texts = {}
     for json_name, pages in registry().items():
-        written += common.render_pages(pages, json_name)
+        texts.update(common.page_texts(pages, json_name))
     readme = common.ROOT / "README.md"
-    readme.write_text(readme_headline(readme.read_text()))
-    return written + [readme]
+    texts[readme] = readme_headline(readme.read_text())
+    return texts
+
+
+def render_all() -> list[Path]:
+    """Write every generated file (only those whose text changed)."""
+    written = []
+    for path, text in rendered().items():
+        if not path.exists() or path.read_text() != text:
+            path.write_text(text)
+            written.append(path)
+    return written

@@ -9,5 +9,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pages import render_all  # noqa: E402
 
 if __name__ == "__main__":
-    for path in render_all():
+    written = render_all()
+    for path in written:
         print(f"wrote {path.relative_to(Path(__file__).resolve().parent.parent)}")
+    if not written:
+        print("every page is up to date")
