@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One command sets up: a virtual environment in .venv/ with the CPU build of torch and every extra.
+# One command sets up: a virtual environment in .venv/ with the CPU build of torch and every extra
+# (arviz, distributed, test with ruff, notebooks, docs with Sphinx and myst-nb).
 set -euo pipefail
 cd "$(dirname "$0")"
 python3 -m venv .venv

@@ -79,14 +79,31 @@ def api_script() -> str:
     return FENCE.search(text[text.index("## Python API"):]).group(2)
 
 
-@pytest.mark.parametrize("path", [p for p in PAGES_WITH_CODE if blocks(p, "python")], ids=name)
-def test_python_examples_run(path, workdir, data_root):
+# One process runs every page's script, each in a fresh namespace, so torch and pyro are imported once.
+DRIVER = """
+import json, sys, traceback
+failures = {}
+for page, script in json.loads(sys.stdin.read()).items():
+    try:
+        exec(compile(script, page, "exec"), {"__name__": "__main__"})
+    except BaseException:
+        failures[page] = traceback.format_exc()[-3000:]
+print("FAILURES" + json.dumps(failures))
+"""
+
+
+def test_python_examples_run(workdir, data_root):
     """Each page's Python blocks, in order, as one script (a later block may use a file an earlier one wrote)."""
-    script = "\n".join(b for b in blocks(path, "python") if b != api_script())
-    if not script.strip():
-        pytest.fail(f"{name(path)}: only the API script, which tests/test_public_api.py runs")  # never reached now
-    run = run_python(script, workdir, data_root)
-    assert run.returncode == 0, f"{name(path)}:\n{run.stderr[-3000:]}"
+    import json
+    scripts = {name(p): "\n".join(b for b in blocks(p, "python") if b != api_script()) for p in PAGES_WITH_CODE}
+    scripts = {page: script for page, script in scripts.items() if script.strip()}
+    assert len(scripts) >= 6, sorted(scripts)
+    env = {**os.environ, "OSP_DATA_DIR": str(data_root), "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+    run = subprocess.run([sys.executable, "-c", DRIVER], input=json.dumps(scripts), cwd=workdir, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0 and "FAILURES" in run.stdout, run.stderr[-3000:]
+    failures = json.loads(run.stdout.rsplit("FAILURES", 1)[1])
+    assert not failures, "\n\n".join(f"{page}:\n{tb}" for page, tb in failures.items())
 
 
 def test_shown_output_is_produced(workdir, data_root):
@@ -132,9 +149,8 @@ def test_cli_commands_parse(page, command):
         assert params in osp_pyro.PRESETS, f"{page}: unknown preset {params}"
 
 
-def test_the_pages_have_commands_and_examples():
+def test_the_pages_have_commands():
     assert len(ALL_COMMANDS) >= 20
-    assert sum(bool(blocks(p, "python")) for p in PAGES_WITH_CODE) >= 6
 
 
 # -- results that cannot drift --------------------------------------------------------------------------------------
