@@ -201,6 +201,7 @@ def registry() -> dict:
     """script (JSON name) -> {page: (title, render)}."""
     import paper_tables
     import places
+    import recovery
     import speed
     return {
         paper_tables.NAME: paper_tables.PAGES,
@@ -210,6 +211,7 @@ def registry() -> dict:
                     "ablation": ("The ablation: do the vehicles help?", render_ablation),
                     "predictive": ("The predictive distribution", render_predictive)},
         places.NAME: places.PAGES,
+        recovery.NAME: recovery.PAGES,
         speed.NAME: speed.PAGES,
     }
 
