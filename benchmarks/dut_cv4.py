@@ -20,13 +20,19 @@ ARGS = ["--method", ",".join(METHODS), "--params", "cv:4",
         "--compare", "osp,cv,cv-recent-gauss,kalman-cv,osp-no-vehicles"]
 
 
-def measure() -> dict:
-    command, tables = common.evaluate(ARGS)
+# ``--quick``: the same methods, subsets and comparisons on every 10th pedestrian-window, each fold fitted with
+# the paper's model (one random walk) by the paper's block descent, which is minutes instead of hours. The pages
+# say so (``pages.protocol_note``); a full run overwrites the JSON.
+QUICK = ["--fit-method", "block-descent", "--fit-options", '{"scale_classes": 1}', "--every", "10"]
+
+
+def measure(quick: bool = False) -> dict:
+    command, tables = common.evaluate(ARGS + (QUICK if quick else []))
     return common.stamp([command], {"results": common.records(tables["results"]),
                                     "compare": common.records(tables["compare"])})
 
 
 if __name__ == "__main__":
-    common.write(NAME, measure())
+    common.write(NAME, measure(quick="--quick" in sys.argv))
     from pages import render_all
     render_all()

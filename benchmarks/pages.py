@@ -51,6 +51,24 @@ def methods_in(results):
 
 # -- dut_cv4: the headline, correct metrics, the ablation, the predictive distribution ---------------------------
 
+def protocol_note(data) -> str:
+    """What the stamped command measured, when it is not the default fit on every window: said on every page
+    and in the README, so that a quick run is never read as the default model's figures."""
+    command = data["commands"][0]
+    notes = []
+    if "--fit-method block-descent" in command:
+        notes.append("each fold fitted by the paper's block descent, not the default SVI-MAP route")
+    if '"scale_classes": 1' in command:
+        notes.append("the paper's model with one random walk, not the default scale classes")
+    every = re.search(r"--every (\d+)", command)
+    if every and every.group(1) != "1":
+        notes.append(f"scored on every {every.group(1)}th pedestrian-window only")
+    if not notes:
+        return ""
+    return ("**Protocol of this run:** " + "; ".join(notes) + ". The default model's figures come from "
+            "`.venv/bin/python benchmarks/dut_cv4.py` without `--quick`.")
+
+
 def headline_table(data) -> list[str]:
     """One row per method at 5 s on all and interacting windows: point (E[d], RMSE) and probabilistic (energy,
     NLL, cov50, cov90) scores. Shared by the README and the headline page."""
@@ -85,14 +103,14 @@ def render_headline(data) -> str:
         "parameters fitted on the other three), at 5 s. Point scores (E[d], RMSE) and scores of the whole "
         "predictive distribution (energy, NLL, the coverage of its 50 % and 90 % regions: "
         "[metrics](../metrics.md)).", "",
-        common.provenance(data), "", *headline_table(data), "", headline_sentence(data), ""])
+        common.provenance(data), "", protocol_note(data), "", *headline_table(data), "", headline_sentence(data), ""])
 
 
 def render_correct_metrics(data) -> str:
     res, cmp_ = data["results"], data["compare"]
     out = ["Every method under the correct metrics, leave-clips-out (`--params cv:4`). E[d] and RMSE in m at "
            "1..5 s; ADE / FDE of the weighted mean; minADE / minFDE the best of the 100 samples.", "",
-           common.provenance(data), ""]
+           common.provenance(data), "", protocol_note(data), ""]
     for subset in ["all", "interacting", "non-interacting", "single-vehicle"]:
         out += [f"**{subset}** ({n_of(res, subset):,} pedestrian-windows)", "",
                 "| method | E[d] 1..5 s | RMSE 1..5 s | ADE / FDE | minADE / minFDE |", "|---|---|---|---|---|"]
@@ -114,7 +132,7 @@ def render_ablation(data) -> str:
     res, cmp_ = data["results"], data["compare"]
     out = ["Do the vehicles help? `osp` against `osp-no-vehicles`: the same sampler, parameters and windows with "
            "every vehicle removed, and `osp-av`, given the vehicles' true future. Leave-clips-out "
-           "(`--params cv:4`).", "", common.provenance(data), "",
+           "(`--params cv:4`).", "", common.provenance(data), "", protocol_note(data), "",
            "| subset (n) | method | E[d] 1..5 s | RMSE 1..5 s | NLL 1..5 s |", "|---|---|---|---|---|"]
     for subset in ["all", "interacting", "non-interacting", "single-vehicle"]:
         for m in ["osp-no-vehicles", "osp", "osp-av"]:
@@ -167,7 +185,8 @@ def render_predictive(data) -> str:
         "0.90) and `mean_d`, the distance of the samples' weighted mean. `cv-gauss` and `cv-recent-gauss` are "
         "the point forecasts plus an isotropic Gaussian whose sd per step is fitted on the training clips; "
         "`kalman-cv` samples its own posterior predictive.", "",
-        common.provenance(data), "", *predictive_tables(data, PROBABILISTIC, ["all", "interacting"])])
+        common.provenance(data), "", protocol_note(data), "",
+        *predictive_tables(data, PROBABILISTIC, ["all", "interacting"])])
 
 
 # -- presets: the published parameter sets under correct metrics --------------------------------------------------
@@ -224,7 +243,7 @@ def readme_headline(readme: str) -> str:
     """The README with its headline block re-rendered from ``dut_cv4.json``."""
     data = common.read("dut_cv4")
     body = (["Not yet measured: run `.venv/bin/python benchmarks/dut_cv4.py`."] if data is None else
-            [*headline_table(data), "", headline_sentence(data),
+            [*headline_table(data), "", headline_sentence(data), protocol_note(data),
              f"(`benchmarks/dut_cv4.py` at commit `{data['version']}`; the command is on the results page.)"])
     block = "\n".join([README_START, "", *body, "", README_END])
     pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
