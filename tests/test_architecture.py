@@ -134,3 +134,25 @@ def test_the_checker_sees_what_it_should():
     assert layer("inference.cli.main") > layer("inference.evaluation.evaluate") > layer("inference.sampling")
     assert layer("inference.fit.svi") > layer("inference.kalman") > layer("osp_pyro.model")
     assert ("inference.types", "Prediction") in {(t, n) for t, n, _ in imports("inference.baselines")}
+
+
+def long_functions(limit: int = 80) -> dict[str, int]:
+    """Every function or method of both packages over ``limit`` lines (decorators excluded, docstring included)."""
+    out = {}
+    for m, f in MODULES.items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > limit:
+                    out[f"{m}:{node.name}"] = n
+    return out
+
+
+def test_functions_stay_short():
+    """No function over 80 lines: a newcomer reads each one top to bottom (issue 29)."""
+    assert not long_functions(), long_functions()
+
+
+def test_the_length_checker_counts_lines():
+    assert long_functions(limit=1), "the checker finds no function at all"
+    assert all(n > 1 for n in long_functions(limit=1).values())
