@@ -184,10 +184,12 @@ def test_no_measured_figure_in_the_hand_written_pages():
     """The guide, model, inference and metrics pages state settings (10 Hz, 100 samples), not measurements: no
     decimal number of metres, seconds or nats outside code blocks and equations."""
     measured = re.compile(r"\b\d+\.\d+\s*(m|s|nats|%|x)\b")
-    for path in DOC_PAGES:
+    for path in DOC_PAGES + [ROOT / "README.md"]:
         if "results" in path.parts or "_build" in path.parts or path.name in ("errors.md", "design.md"):
             continue
-        prose = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.S | re.M)
+        text = re.sub(re.escape(pages.README_START) + ".*?" + re.escape(pages.README_END), "", path.read_text(),
+                      flags=re.S)                                          # the README's rendered headline
+        prose = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
         prose = re.sub(r"\$\$.*?\$\$|\$[^$]*\$|`[^`]*`", "", prose, flags=re.S)
         hits = [m.group(0) for m in measured.finditer(prose) if m.group(0) not in ("0.1 s", "0.5 m")]
         assert not hits, f"{name(path)}: {hits}"
