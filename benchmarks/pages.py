@@ -70,40 +70,51 @@ def protocol_note(data) -> str:
 
 
 def headline_table(data) -> list[str]:
-    """One row per method at 5 s on all and interacting windows: point (E[d], RMSE) and probabilistic (energy,
-    NLL, cov50, cov90) scores. Shared by the README and the headline page."""
+    """One row per method at 5 s on all and interacting windows: the point forecast's error (the distance of
+    the samples' weighted mean; for CV its one path), the paper's E[d], and the scores of the whole predictive
+    (energy, NLL, cov50, cov90). Shared by the README and the headline page."""
     res = data["results"]
-    lines = ["| method | E[d] 5 s, all / interacting (m) | RMSE 5 s | energy 5 s | NLL 5 s | cov50 | cov90 |",
-             "|---|---|---|---|---|---|---|"]
+
     def both(m, metric, f):
         return f"{cell(res, m, 'all', metric, 5.0):{f}} / {cell(res, m, 'interacting', metric, 5.0):{f}}"
 
+    lines = ["| method | mean path's error (m) | E[d] (m) | energy (m) | NLL (nats) | cov50 | cov90 |",
+             "|---|---|---|---|---|---|---|"]
     for m in [m for m in ["cv", "cv-gauss", "cv-recent-gauss", "kalman-cv", "osp"] if m in methods_in(res)]:
-        cov = [both(m, metric, ".3f") if m != "cv" else "– (a point)" for metric in ("cov50", "cov90")]
-        lines.append(f"| {LABEL[m]} | {both(m, 'ed', '.3f')} | {both(m, 'rmse', '.3f')} | "
-                     f"{both(m, 'energy', '.3f')} | {both(m, 'nll', '.2f')} | {cov[0]} | {cov[1]} |")
+        point = m == "cv"
+        cov = ["0 / 0 (a point)" if point else both(m, metric, ".3f") for metric in ("cov50", "cov90")]
+        lines.append(f"| {LABEL[m]} | {both(m, 'mean_d', '.3f')} | {both(m, 'ed', '.3f')} | "
+                     f"{both(m, 'energy', '.3f')} | {both(m, 'nll', '.0f' if point else '.2f')} | {cov[0]} | {cov[1]} |")
     return lines
 
 
 def headline_sentence(data) -> str:
     res, cmp_ = data["results"], data["compare"]
-    ed, lo, hi, row = gap(cmp_, "osp", "cv", "all", "ed")
-    edi, loi, hii, rowi = gap(cmp_, "osp", "cv", "interacting", "ed")
-    cv5, osp5 = cell(res, "cv", "all", "ed", 5.0), cell(res, "osp", "all", "ed", 5.0)
-    return (f"At 5 s on all {n_of(res, 'all'):,} pedestrian-windows OSP's E[d] is {osp5:.3f} m against CV's "
-            f"{cv5:.3f} m ({100 * (osp5 - cv5) / cv5:+.1f} %; gap {interval(ed, lo, hi)} m, 95 % bootstrap over "
-            f"clips, OSP better in {row['clips_a_better']} of {row['clips']} clips); on the "
-            f"{n_of(res, 'interacting'):,} interacting ones the gap is {interval(edi, loi, hii)} m "
-            f"({rowi['clips_a_better']} of {rowi['clips']} clips).")
+    at5 = lambda m, metric, s="all": cell(res, m, s, metric, 5.0)                      # noqa: E731
+    baselines = [m for m in ["cv-gauss", "cv-recent-gauss", "kalman-cv"] if m in methods_in(res)]
+    best = min(baselines, key=lambda m: at5(m, "energy"))
+    text = (f"At 5 s on all {n_of(res, 'all'):,} pedestrian-windows ({n_of(res, 'interacting'):,} interacting), "
+            f"OSP's mean path is {at5('osp', 'mean_d'):.3f} m from the truth against CV's "
+            f"{at5('cv', 'mean_d'):.3f} m ({at5('osp', 'mean_d', 'interacting'):.3f} against "
+            f"{at5('cv', 'mean_d', 'interacting'):.3f} m on interacting windows). As a distribution, its energy "
+            f"score is {at5('osp', 'energy'):.3f} m against {at5(best, 'energy'):.3f} m for the best probabilistic "
+            f"baseline, {best}")
+    if any(r["b"] == best for r in cmp_):
+        e, lo, hi, row = gap(cmp_, "osp", best, "all", "energy")
+        text += (f" (gap {interval(e, lo, hi)} m, 95 % BCa interval over clips; OSP lower in "
+                 f"{row['clips_a_better_energy']} of {row['clips']} clips)")
+    return text + (". E[d] rewards a forecast for collapsing to a point ([metrics](docs/metrics.md)): CV's one "
+                   f"path scores {at5('cv', 'ed'):.3f} m on it and OSP's samples {at5('osp', 'ed'):.3f} m.")
 
 
 def render_headline(data) -> str:
     return "\n".join([
         "The correct metrics, leave-clips-out (`--params cv:4`: each of 4 folds of clips predicted with "
-        "parameters fitted on the other three), at 5 s. Point scores (E[d], RMSE) and scores of the whole "
-        "predictive distribution (energy, NLL, the coverage of its 50 % and 90 % regions: "
-        "[metrics](../metrics.md)).", "",
-        common.provenance(data), "", protocol_note(data), "", *headline_table(data), "", headline_sentence(data), ""])
+        "parameters fitted on the other three), at 5 s, all / interacting windows. The point forecast's error "
+        "(the distance of the samples' weighted mean), the paper's E[d], and the scores of the whole predictive "
+        "distribution: energy, NLL and the coverage of its 50 % and 90 % regions ([metrics](../metrics.md)).", "",
+        common.provenance(data), "", protocol_note(data), "", *headline_table(data), "",
+        headline_sentence(data).replace("(docs/metrics.md)", "(../metrics.md)"), ""])
 
 
 def render_correct_metrics(data) -> str:
@@ -125,7 +136,7 @@ def render_correct_metrics(data) -> str:
     for subset in ["all", "interacting"]:
         out.append(f"| {subset} | " + " | ".join(interval(*gap(cmp_, "osp", "cv", subset, "ed", h)[:3])
                                                   for h in HORIZONS) + " |")
-    return "\n".join(out + ["", headline_sentence(data), ""])
+    return "\n".join(out + ["", headline_sentence(data).replace("(docs/metrics.md)", "(../metrics.md)"), ""])
 
 
 def render_ablation(data) -> str:
@@ -147,9 +158,15 @@ def render_ablation(data) -> str:
                    f"{interval(*gap(cmp_, 'osp', 'osp-no-vehicles', subset, 'energy')[:3])} | "
                    f"{interval(*gap(cmp_, 'osp', 'osp-no-vehicles', subset, 'nll')[:3], digits=2)} | "
                    f"{ed[3]['clips_a_better']} of {ed[3]['clips']} |")
-    lo, hi = gap(cmp_, "osp", "osp-no-vehicles", "interacting", "ed")[1:3]
-    verdict = ("excludes zero" if hi < 0 or lo > 0 else "includes zero: the gain is not significant across clips")
-    return "\n".join(out + ["", f"On interacting windows the interval of the E[d] gap at 5 s {verdict}.", ""])
+    def verdict(metric):
+        lo, hi = gap(cmp_, "osp", "osp-no-vehicles", "interacting", metric)[1:3]
+        if hi < 0:
+            return "lower with the vehicles, and the interval excludes zero"
+        if lo > 0:
+            return "higher with the vehicles (they hurt), and the interval excludes zero"
+        return "not significantly different across clips (the interval includes zero)"
+    return "\n".join(out + ["", f"On interacting windows at 5 s, OSP's E[d] is {verdict('ed')}; its energy score "
+                                 f"is {verdict('energy')}; its NLL is {verdict('nll')}.", ""])
 
 
 def predictive_tables(data, methods, subsets) -> list[str]:
