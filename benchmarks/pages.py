@@ -211,24 +211,25 @@ def render_predictive(data) -> str:
 def render_presets(data) -> str:
     res = data["results"]
     out = ["The original code's parameter sets (no fitting here) under the correct metrics, with this "
-           "project's sampler (`osp`) and the original one (`osp-compat`), against CV.", "",
+           "project's sampler (`osp`, the posterior predictive) and the original one (`osp-compat`), against CV. "
+           "The mean path's error is the distance of the samples' weighted mean to the truth.", "",
            common.provenance(data), "",
-           "| subset (n) | method | parameters | E[d] 1..5 s | RMSE 1..5 s | energy 5 s | NLL 5 s |",
-           "|---|---|---|---|---|---|---|"]
+           "| subset (n) | method | parameters | E[d] 1..5 s | RMSE 1..5 s | mean path's error 5 s | energy 5 s | "
+           "NLL 5 s |", "|---|---|---|---|---|---|---|---|"]
     for subset in ["all", "interacting"]:
         for r in [r for r in res if r["subset"] == subset and r["horizon_s"] == 5.0]:
             m, p = r["method"], r["params"]
-            params = "–" if m == "cv" else p
-            out.append(f"| {subset} ({r['n']:,}) | {LABEL[m]} | {params} | "
+            out.append(f"| {subset} ({r['n']:,}) | {LABEL[m]} | {'–' if m == 'cv' else p} | "
                        f"{common.row(cell(res, m, subset, 'ed', params=p))} | "
-                       f"{common.row(cell(res, m, subset, 'rmse', params=p))} | {r['energy']:.3f} | {r['nll']:.2f} |")
-    cv5, ind5 = cell(res, "cv", "all", "ed", 5.0), cell(res, "osp", "all", "ed", 5.0, params="anderson2020-ind")
-    word = "worse" if ind5 > cv5 else "better"
-    return "\n".join(out + ["", f"With the inD preset, OSP's E[d] at 5 s on all windows is {ind5:.3f} m, {word} "
-                                f"than CV's {cv5:.3f} m: the published parameters alone do not beat CV "
-                                "once the metric is correct." if word == "worse" else
-                            f"With the inD preset, OSP's E[d] at 5 s on all windows is {ind5:.3f} m, better than "
-                            f"CV's {cv5:.3f} m.", ""])
+                       f"{common.row(cell(res, m, subset, 'rmse', params=p))} | {r['mean_d']:.3f} | "
+                       f"{r['energy']:.3f} | {r['nll']:.2f} |")
+    at5 = lambda m, metric: cell(res, m, "all", metric, 5.0, params="anderson2020-ind")      # noqa: E731
+    than = lambda a, b: "worse than" if a > b else "better than"                              # noqa: E731
+    cv, compat, osp = at5("cv", "ed"), at5("osp-compat", "ed"), at5("osp", "mean_d")
+    return "\n".join(out + ["", f"On all windows at 5 s with the inD preset, the original sampler (the paper's "
+                                 f"OSP) has E[d] {compat:.3f} m, {than(compat, cv)} CV's {cv:.3f} m once the "
+                                 f"metric is correct; with this project's sampler the mean path is {osp:.3f} m from "
+                                 f"the truth, {than(osp, cv)} CV.", ""])
 
 
 # -- the registry ------------------------------------------------------------------------------------------------
