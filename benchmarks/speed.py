@@ -36,20 +36,27 @@ def measure() -> dict:
 
 
 def render(data: dict) -> str:
-    lines = ["| setting | round | seconds | load average before |", "|---|---|---|---|"]
+    lines = ["| setting | round | wall seconds | CPU seconds (all processes) | load average before |",
+             "|---|---|---|---|---|"]
     for run in data["runs"]:
+        cpu = run["bench"].get("cpu_seconds")
         lines.append(f"| {run['setting']} | {run['round'] + 1} | {run['bench']['seconds']:.2f} | "
-                     f"{run['load_before']:.1f} |")
+                     f"{'–' if cpu is None else f'{cpu:.2f}'} | {run['load_before']:.1f} |")
     seconds = {s: [r["bench"]["seconds"] for r in data["runs"] if r["setting"] == s] for s in SETTINGS}
     ratios = [one / default for one, default in zip(seconds["one worker"], seconds["default workers"])]
-    keys = sorted(set(data["runs"][0]["bench"]) - {"seconds"})
+    keys = sorted(set(data["runs"][0]["bench"]) - {"seconds", "cpu_seconds"})
+    busy = min(r["load_before"] for r in data["runs"]) > data["cores"]
+    caveat = (f"The load average was above the machine's {data['cores']} cores before every run: the wall-clock "
+              "seconds and their ratios measure the machine's contention more than the code. Re-run "
+              "`benchmarks/speed.py` on a quiet machine before reading them as the sampler's speed." if busy else "")
     return "\n".join([
         "`bench predict` times the sampler alone on all DUT pedestrian-windows x 100 samples x 50 steps "
         "(weights, ESS and the forward samples; the bank and proposals built before the clock), with the "
         "default workers (one forked process per core) and with one, alternately. The machine is shared: "
         "the load average before each run is given, and the ratio of a pair is the figure to read.", "",
         common.provenance(data), "", *lines, "",
-        "One worker over the default, per round: " + ", ".join(f"{r:.2f}x" for r in ratios) + ".", "",
+        "One worker over the default, wall clock, per round: " + ", ".join(f"{r:.2f}x" for r in ratios) + ".",
+        "", caveat, "",
         "The bench's JSON line also reports: " + ", ".join(f"`{k}`" for k in keys) + ".", ""])
 
 
