@@ -29,11 +29,11 @@ from __future__ import annotations
 
 import torch
 
-from osp_pyro.data import Windows
-from osp_pyro.geometry import constant_velocity
 from inference.optim import best_gaussian_sigma
 from inference.options import SIGMA_X, CvGaussOptions, CvRecentGaussOptions, CvRecentOptions, KalmanCvOptions
-from inference.types import HORIZON_STEPS, Prediction, PredictConfig
+from inference.types import HORIZON_STEPS, PredictConfig, Prediction
+from osp_pyro.data import Windows
+from osp_pyro.geometry import constant_velocity
 
 # method -> the options ``tune`` chooses, in order (cv-recent-gauss: m first, then the spread of that m's errors)
 TUNED = {"cv-recent": ("m",), "kalman-cv": ("sigma_v",), "cv-gauss": ("sigma",), "cv-recent-gauss": ("m", "sigma")}
@@ -112,7 +112,7 @@ def gaussian_samples(mean: torch.Tensor, sigma: torch.Tensor, windows: Windows, 
 
     One standard normal 2-vector z per sample for the whole path: each draw is a forecast off by a fixed
     direction that grows with sigma_t (as a velocity error does), so every step's marginal is N(mean_t,
-    sigma_t^2 I) and the paths stay smooth. z is keyed by window (``inference.noise``): a window's samples do
+    sigma_t^2 I) and the paths stay smooth. z is keyed by window (``inference.util.noise``): a window's samples do
     not depend on the batch it is predicted in.
     """
     from inference.util.noise import NoiseBank, window_keys
@@ -197,7 +197,7 @@ def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Predic
     A draw: the filtered (x, v) at the last observed frame, the velocity's random
     walk forward, and the recording noise N(0, sigma_x^2) of each future position
     (the truths are recordings, which the model says carry that noise). Keyed by
-    window (``inference.noise``), so independent of the batch.
+    window (``inference.util.noise``), so independent of the batch.
     """
     from inference.kalman import kalman_filter, position_velocity_model
     from inference.util.noise import NoiseBank, window_keys

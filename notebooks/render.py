@@ -91,7 +91,7 @@ def copy_prose(src: Path) -> None:
     shape = [(c.cell_type, c.source if c.cell_type == "code" else None) for c in source.cells]
     if shape != [(c.cell_type, c.source if c.cell_type == "code" else None) for c in rendered.cells]:
         raise SystemExit(f"render.py: {src.name}: the code cells differ from the rendered copy's; render it in full")
-    for a, b in zip(source.cells, rendered.cells):
+    for a, b in zip(source.cells, rendered.cells, strict=True):
         if a.cell_type == "markdown":
             b.source = a.source
     size = write_atomic(rendered, OUT / src.name)

@@ -1,6 +1,6 @@
 """The layers of the code (docs/design.md): every import, at top level or inside a function, goes down a layer
 (or stays inside its own subpackage), no import cycle, no module imports another module's private name, and no
-module is over 600 lines (the Kalman module excepted). Reads the sources only."""
+module is over 600 lines (the Kalman module excepted), no function over 80. Reads the sources only."""
 import ast
 from pathlib import Path
 
@@ -134,3 +134,15 @@ def test_the_checker_sees_what_it_should():
     assert layer("inference.cli.main") > layer("inference.evaluation.evaluate") > layer("inference.sampling")
     assert layer("inference.fit.svi") > layer("inference.kalman") > layer("osp_pyro.model")
     assert ("inference.types", "Prediction") in {(t, n) for t, n, _ in imports("inference.baselines")}
+
+
+def test_functions_stay_short():
+    """No function or method over 80 lines (docstring included): a longer one is split into named pieces."""
+    long = []
+    for m, f in MODULES.items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > 80:
+                    long.append(f"{m}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, "\n".join(long)

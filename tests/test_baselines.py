@@ -15,15 +15,21 @@ from __future__ import annotations
 from dataclasses import replace
 
 import pandas as pd
-
 import pytest
 import torch
 
-from inference.baselines import (TUNED, constant_velocity, cv_recent_errors, cv_step_sd, kalman_cv_sigma_v,
-                                  random_walk_position_sd, tune)
+from inference.baselines import (
+    TUNED,
+    constant_velocity,
+    cv_recent_errors,
+    cv_step_sd,
+    kalman_cv_sigma_v,
+    random_walk_position_sd,
+    tune,
+)
 from inference.evaluation.crossval import clip_weights, cv_folds, evaluate_crossval, folds, scene_folds
-from inference.evaluation.metrics import best_gaussian_sigma, window_metrics
 from inference.evaluation.methods import get_predictor
+from inference.evaluation.metrics import best_gaussian_sigma, window_metrics
 from inference.types import PredictConfig
 from osp_pyro.data import load, make_windows
 from osp_pyro.params import OSPParams, get_params
@@ -41,7 +47,10 @@ def dut(table):
     return make_windows(table)
 
 
-def _predict(name, windows, params, config=PredictConfig()):
+DEFAULT_CONFIG = PredictConfig()
+
+
+def _predict(name, windows, params, config=DEFAULT_CONFIG):
     predictor, cfg, _ = get_predictor(name, config)
     return predictor(windows, params, cfg)
 

@@ -16,12 +16,12 @@ import torch
 
 pytest.importorskip("dask.distributed")
 
+from inference.evaluation.distributed import ShardedRunner, ShardError, Source, connect, plan, predict, shard_windows
+from inference.evaluation.forecast import forecast_batches, long_table
+from inference.types import PredictConfig
 from osp_pyro.data import load, make_windows
 from osp_pyro.params import get_params
 from osp_pyro.simulate import embedded_scene
-from inference.evaluation.distributed import ShardError, ShardedRunner, Source, connect, plan, predict, shard_windows
-from inference.evaluation.forecast import forecast_batches, long_table
-from inference.types import PredictConfig
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -1,4 +1,4 @@
-"""inference.headroom: the oracles against their geometric definitions, the learned correction against a bias it
+"""inference.evaluation.headroom: the oracles against their geometric definitions, the learned correction against a bias it
 must find and noise it must not, the features' frame invariance, and the CLI on DUT."""
 import math
 
@@ -113,7 +113,7 @@ def crossing(vehicle_start: list[tuple[float, float]], vehicle_speed: list[float
     forecast = torch.stack([torch.zeros(5), -5.0 + torch.arange(1, 6)], -1).to(torch.float64)
     frames = dt * (torch.arange(80, dtype=torch.float64) - 29)
     vehicles = torch.stack([torch.stack([x + s * frames, y + 0 * frames], -1)
-                            for (x, y), s in zip(vehicle_start, vehicle_speed)])[:, None]       # [B, 1, 80, 2]
+                            for (x, y), s in zip(vehicle_start, vehicle_speed, strict=True)])[:, None]       # [B, 1, 80, 2]
     w = Windows(observed=obs.expand(B, -1, -1), future=obs.new_zeros(B, 50, 2), scene=torch.arange(B),
                 vehicles=vehicles, vehicle_mask=torch.ones(B, 1, dtype=torch.bool),
                 index=pd.DataFrame({"clip": ["c"] * B}), scenes=pd.DataFrame({"clip": ["c"] * B}), dt=dt)

@@ -5,7 +5,16 @@ import pytest
 import torch
 
 from inference.baselines import constant_velocity
-from inference.evaluation.metrics import (BANDWIDTHS, best_bandwidth_nll, best_gaussian_sigma, kde_nll, kde_nll_grid, summarize, validate_weights, window_metrics)
+from inference.evaluation.metrics import (
+    BANDWIDTHS,
+    best_bandwidth_nll,
+    best_gaussian_sigma,
+    kde_nll,
+    kde_nll_grid,
+    summarize,
+    validate_weights,
+    window_metrics,
+)
 
 torch.manual_seed(0)
 
@@ -30,8 +39,8 @@ def test_expected_distance_and_rmse_brute_force():
     for b in range(s.shape[0]):
         for j, step in enumerate((10, 20, 30, 40, 50)):
             d = [math.dist(s[b, k, step - 1].tolist(), x[b, step - 1].tolist()) for k in range(s.shape[1])]
-            assert m.ed[b, j] == pytest.approx(sum(wk * dk for wk, dk in zip(w[b].tolist(), d)), abs=1e-12)
-            assert m.se[b, j] == pytest.approx(sum(wk * dk**2 for wk, dk in zip(w[b].tolist(), d)), abs=1e-12)
+            assert m.ed[b, j] == pytest.approx(sum(wk * dk for wk, dk in zip(w[b].tolist(), d, strict=True)), abs=1e-12)
+            assert m.se[b, j] == pytest.approx(sum(wk * dk**2 for wk, dk in zip(w[b].tolist(), d, strict=True)), abs=1e-12)
         dist = (s[b] - x[b]).norm(dim=-1)          # [K, T]
         assert m.min_ade[b] == pytest.approx(float(dist.mean(-1).min()), abs=1e-12)
         assert m.min_fde[b] == pytest.approx(float(dist[:, -1].min()), abs=1e-12)

@@ -1,4 +1,4 @@
-"""Figures checked at the level of their data (osp_pyro.plots, inference.plot_cmd), and rendered with Agg."""
+"""Figures checked at the level of their data (osp_pyro.plots, inference.cli.plot), and rendered with Agg."""
 from __future__ import annotations
 
 import io
@@ -181,6 +181,20 @@ def test_prediction_view_given_and_uniform_weights():
         plots.plot_prediction(samples, None, observed, None, None, steps=(0, 51))
 
 
+def test_prediction_legend_names_every_contour_and_the_off_image_area():
+    samples, weights, observed, truth, vehicles = _toy_prediction()
+    fig, d = plots.plot_prediction(samples, weights, observed, truth, vehicles, levels=(0.5, 0.9))
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "50% highest-density region" in labels and "90% highest-density region" in labels
+    assert "outside the drone image" not in labels                      # no image, nothing outside it
+    image = np.ones((40, 60, 3))
+    extent = (0.0, 6.0, -1.0, 3.0)                                      # smaller than the view
+    fig, d = plots.plot_prediction(samples, weights, observed, truth, vehicles, background=(image, extent))
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "outside the drone image" in labels
+    render(fig)
+
+
 def test_background_extent_is_roi_over_ratio(data_root):
     assert set(ROI) == {p.name.replace("_background_GSOC.png", "")
                         for p in (data_root / "dut" / "data" / "backgrounds").glob("*.png")}
@@ -236,6 +250,18 @@ def test_prediction_over_a_dut_background(data_root, tt_dut):
 # ----------------------------------------------------------------------------------------------
 # decisions, ESS, calibration
 # ----------------------------------------------------------------------------------------------
+
+def test_coverage_curves_keep_one_distinct_colour_per_method():
+    levels = np.linspace(0.05, 0.95, 19)
+    methods = ["cv-gauss", "cv-recent-gauss", "kalman-cv", "osp-no-vehicles", "osp"]
+    _, d = plots.plot_coverage({m: levels for m in methods}, levels)
+    assert len(set(d["colors"].values())) == len(methods)
+    assert all(d["colors"][m] == plots.METHOD_COLORS[m] for m in methods)
+    # the same method keeps its colour in another figure, whatever else is drawn with it
+    _, d2 = plots.plot_coverage({m: levels for m in ["osp", "cv", "osp-compat", "t + 1 s"]}, levels)
+    assert d2["colors"]["osp"] == d["colors"]["osp"]
+    assert len(set(d2["colors"].values())) == 4
+
 
 def test_decisions_data():
     T = 40
@@ -306,10 +332,11 @@ def test_decision_marginals_given_v_match_enumeration(tt_dut):
     ``TraceEnum_ELBO.compute_marginals`` computes by enumeration on ``osp_model``."""
     from pyro import poutine
     from pyro.infer import TraceEnum_ELBO
+
+    from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior
     from osp_pyro.data import load, make_windows
     from osp_pyro.geometry import vehicle_velocities
     from osp_pyro.model import osp_model, velocity_data
-    from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior
 
     w = make_windows(load(tt_dut / "intersection_05.txt", "tt"))
     w = w.select(torch.arange(0, len(w), 60))

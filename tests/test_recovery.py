@@ -1,4 +1,4 @@
-"""inference.recovery: simulated parameter recovery by fit route (tiny sizes; the real run is ``osp-pyro recovery``)."""
+"""inference.evaluation.recovery: simulated parameter recovery by fit route (tiny sizes; the real run is ``osp-pyro recovery``)."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,16 @@ import pytest
 import torch
 
 from inference.cli.main import main
-from inference.evaluation.recovery import (METRICS, errors, p_continue, recovery, scene_of_size, summary, true_candidates, truth_params)
+from inference.evaluation.recovery import (
+    METRICS,
+    errors,
+    p_continue,
+    recovery,
+    scene_of_size,
+    summary,
+    true_candidates,
+    truth_params,
+)
 
 
 @pytest.fixture(scope="module", autouse=True)

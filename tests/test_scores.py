@@ -1,4 +1,4 @@
-"""The proper scores (``inference.metrics.predictive_scores``) against their definitions and closed forms.
+"""The proper scores (``inference.evaluation.metrics.predictive_scores``) against their definitions and closed forms.
 
 Energy score: brute force on small weighted sets, E[d] for a point, and the Gaussian closed form
 (E|X - y| a Rice mean, E|X - X'| a Rayleigh mean, both from scipy). NLL: scipy's ``gaussian_kde`` with
@@ -13,8 +13,15 @@ import pytest
 import torch
 from scipy import stats
 
-from inference.evaluation.metrics import (HDR_LEVELS, MIN_BANDWIDTH, kde_bandwidth, kde_nll, predictive_scores, summarize,
-                               window_metrics)
+from inference.evaluation.metrics import (
+    HDR_LEVELS,
+    MIN_BANDWIDTH,
+    kde_bandwidth,
+    kde_nll,
+    predictive_scores,
+    summarize,
+    window_metrics,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

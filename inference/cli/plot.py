@@ -20,7 +20,7 @@ What each figure shows
 ``influence``    f_u and a yielding pedestrian's velocity for 1 m/s toward the path (Fig. 3 right).
 ``prediction``   OSP's predicted densities at 3 s and 5 s for one pedestrian-window (Fig. 4). The window:
                  among those where a vehicle has the pedestrian in its candidate set during the true
-                 future (``inference.subsets.interacting``), the one whose 5 s prediction is the most
+                 future (``inference.evaluation.subsets.interacting``), the one whose 5 s prediction is the most
                  spread out (weighted sd), i.e. where the yield decision matters most.
 ``decisions``    posterior attention P(r_t = i) and yield P(q_t = 0) over the whole track of that window's
                  pedestrian (``decision_marginals``; for a simulated scene with the true decisions).
@@ -194,8 +194,8 @@ def fig_prediction(ctx: PlotContext):
 
 
 def fig_decisions(ctx: PlotContext):
-    from osp_pyro.plots import plot_decisions
     from inference.posterior.discrete import decision_marginals
+    from osp_pyro.plots import plot_decisions
     row = ctx.subset.index.iloc[ctx.chosen]
     frames, obs, pos, vel, present, vids = track_arrays(ctx.table, row["clip"], int(row["agent_id"]), ctx.params.dt)
     dm = decision_marginals(obs[None], pos[None], vel[None], present[None], ctx.params, n_samples=DECISION_SAMPLES)
@@ -211,7 +211,7 @@ def fig_decisions(ctx: PlotContext):
     t0 = frames[0] * ctx.params.dt
     start = (int(row["start_frame"]) + ctx.subset.n_obs - 1) * ctx.params.dt - t0
     return plot_decisions(p_attention[:, keep], p_yield, ctx.params.dt,
-                          vehicle_labels=[f"vehicle {v}" for v, k in zip(vids, keep) if k],
+                          vehicle_labels=[f"vehicle {v}" for v, k in zip(vids, keep, strict=True) if k],
                           true_yield=true_yield, split=start,
                           title=f"posterior decisions, {row['clip']} pedestrian {row['agent_id']} "
                                 f"(ESS {float(dm.ess[0]):.0f} of {DECISION_SAMPLES})")

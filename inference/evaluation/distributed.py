@@ -47,22 +47,23 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
-from osp_pyro.data import DataError, Windows, load, make_windows, select_clips
-from osp_pyro.params import OSPParams
 from inference.evaluation.evaluate import MethodResult, run_method
 from inference.evaluation.forecast import TableWriter, forecast_batches, position_dtype
 from inference.evaluation.metrics import concat_metrics
 from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
 from inference.util.resources import reuse_freed_memory
+from osp_pyro.data import DataError, Windows, load, make_windows, select_clips
+from osp_pyro.params import OSPParams
 
 RETRIES = 1            # re-runs of a shard that raised (a lost worker's shards are re-run by the scheduler)
 SHARD_BATCHES = 4      # predict: at most this many batches per shard (4 x 2048 windows, some seconds of work)
 OUTPUTS = (".zarr", ".parquet")
 KEY = ["clip", "start_frame", "agent_id"]     # a pedestrian-window's identity
 # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which also turns off glibc's adaptive mmap
-# threshold: every large temporary of the sampler is then fresh pages from the kernel (measured 2-2.5x slower
-# on bench predict). Local clusters start without it; for `dask worker` see the README.
+# threshold: every large temporary of the sampler is then fresh pages from the kernel, which costs more than
+# the arithmetic (``osp-pyro bench predict`` shows it). Local clusters start without it; a `dask worker`
+# needs the same setting in its Dask config (distributed.nanny.pre-spawn-environ).
 NANNY_ENV = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
@@ -229,7 +230,7 @@ def shard_windows(source: Source, shard: Shard, n_vehicles: int) -> Windows:
     """The shard's windows as the single-process run has them (vehicle slots padded to ``n_vehicles``)."""
     w = clip_windows(source, shard.clips)
     got = w.index.groupby("clip").size()
-    for clip, n in zip(shard.clips, shard.counts):
+    for clip, n in zip(shard.clips, shard.counts, strict=True):
         if int(got.get(clip, 0)) != n:
             raise DataError(f"clip {clip}: {int(got.get(clip, 0))} pedestrian-windows on this worker, {n} on the "
                             f"driver: do they read the same data ({source.path or 'embedded scene'})?")
@@ -397,7 +398,7 @@ class ShardedRunner:
         parts = run_shards(self.client, score_shard, shards, self.source, int(self.all_windows.vehicle_mask.shape[1]),
                            name, params, config, chunk_size, desc=name, progress=progress)
         info: dict = {}
-        for shard, (res, notes) in zip(shards, parts):
+        for shard, (res, notes) in zip(shards, parts, strict=True):
             for k, v in res.info.items():
                 info[k] = info.get(k, 0) + v
             for line in notes.splitlines():              # run_method's notes, per shard (of its windows only)

@@ -1,6 +1,6 @@
 """Headroom: how much of a point forecast's error the window's own inputs could still remove.
 
-A diagnostic for a method that misses a target (issue 5's interacting floor): before refining the model, ask
+A diagnostic for a method that misses a target (on the interacting windows, say): before refining the model, ask
 whether its errors are predictable at all. For the weighted-mean forecast ``m_h`` of every pedestrian-window at
 the horizons and the truth ``x_h``, in the forecast's own frame (axis 1 along the forecast's displacement from
 the last observed position at the last horizon, axis 2 across it), the readings are the mean distance
@@ -8,7 +8,7 @@ the last observed position at the last horizon, axis 2 across it), the readings 
 
 * ``forecast``: ``m_h`` itself;
 * ``learned-linear`` / ``learned-mlp``: ``m_h + r(features)``, the correction ``r`` learned on the windows of
-  the other folds (whole clips, ``inference.crossval.folds``: no clip is both trained and scored) by minimising
+  the other folds (whole clips, ``inference.evaluation.crossval.folds``: no clip is both trained and scored) by minimising
   that same mean distance over the horizons, stopped early on one of those folds (``learned_correction``); a
   linear map and a one-hidden-layer MLP (``MLP_HIDDEN`` units);
 * ``oracle-speed``: ``m_h`` moved along axis 1 to the truth's along-track coordinate. The error left is the
@@ -39,11 +39,11 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from inference.types import HORIZON_STEPS
+from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_frame, vehicle_velocities
 from osp_pyro.params import OSPParams
-from inference.types import HORIZON_STEPS
-from inference.util.threads import torch_threads
 
 MLP_HIDDEN = 64
 STEPS = 3000             # Adam steps per fold at most, learning rate decayed linearly to 0

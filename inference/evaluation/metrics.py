@@ -66,7 +66,7 @@ class WindowMetrics:
     ed: Tensor        # [B, H] expected distance sum_k w_k |xhat_k - x|
     se: Tensor        # [B, H] expected squared distance (RMSE is sqrt of its mean)
     mean_d: Tensor    # [B, H] distance of the weighted mean prediction
-    mean_pred: Tensor  # [B, H, 2] the weighted mean prediction (for ``inference.headroom``)
+    mean_pred: Tensor  # [B, H, 2] the weighted mean prediction (for ``inference.evaluation.headroom``)
     ade: Tensor       # [B]    ADE over the whole horizon of the weighted mean
     fde: Tensor       # [B]    FDE of the weighted mean
     eade: Tensor      # [B]    expected ADE, sum_k w_k ADE_k
@@ -111,7 +111,7 @@ def kde_nll_grid(samples: Tensor, weights: Tensor, truth: Tensor, bandwidths: Te
     # more than the arithmetic here.
     step = max(1, (1 << 21) // max(1, rel.shape[1] * len(bandwidths) * rel.shape[-1]))
     for a in range(0, len(rel), step):
-        # exponents <= 0; clamping them at -87 keeps exp() off float32 denormals (10x slower) and changes
+        # exponents <= 0; clamping them at -87 keeps exp() off float32 denormals (slow paths) and changes
         # a sum by < K e^-87, negligible (< 1e-8 relative) wherever the sum is > e^-65; other rows are
         # recomputed exactly below.
         expo = torch.addcmul(log_w[a:a + step], rel[a:a + step], inv32, value=-1.0)   # [b, T, G, K]
@@ -231,8 +231,8 @@ def predictive_scores(samples: Tensor, weights: Tensor, truth: Tensor, block_ele
     log_loo = torch.empty(B, T, K, dtype=torch.float64)                            # log p_-k(x_k) + log(2 pi h^2)
     step = max(1, block_elements // (T * K * K))
     # Two [step, T, K, K] buffers reused by every block: fresh pages per block would cost more than the
-    # arithmetic. One torch thread: two intra-op threads on these blocks are measured 5x slower on the shared
-    # 2-core machine (see ``inference.threads``).
+    # arithmetic. One torch thread: intra-op threads only add synchronisation to blocks this small
+    # (``inference.util.threads``).
     buffers = torch.empty(2, min(step, B), T, K, K)
     with torch_threads(1):
         for a in range(0, B, step):
@@ -276,8 +276,8 @@ def window_metrics(samples: Tensor, weights: Tensor, truth: Tensor, horizons=HOR
     mean_dist = (mean_pred - truth.to(hot)).norm(dim=-1)        # [B, T]
     # proper scores with the method's own weights (never the paper-compat doubling)
     scores = predictive_scores(samples[:, :, idx], weights, truth[:, idx])
-    with torch_threads(1):          # measured 1.8x faster than two threads on the shared machine (8.3 -> 4.5 s
-        grid = kde_nll_grid(samples[:, :, idx], weights, truth[:, idx])   # per 2048 windows x 100 samples)
+    with torch_threads(1):          # small blocks: intra-op threads only add synchronisation
+        grid = kde_nll_grid(samples[:, :, idx], weights, truth[:, idx])
     return WindowMetrics(
         ed=(wd * d_h).sum(1).to(out),
         se=(wd * d_h**2).sum(1).to(out),
@@ -328,7 +328,7 @@ def summarize(m: WindowMetrics, horizons=HORIZON_STEPS, dt: float = 0.1, determi
             "ed": float(m.ed[:, j].mean()), "rmse": float(m.se[:, j].mean().sqrt()),
             "mean_d": float(m.mean_d[:, j].mean()), "energy": float(m.energy[:, j].mean()),
             "nll": float(m.nll[:, j].mean()),
-            **{f"cov{round(100 * a)}": float(c) for a, c in zip(HDR_LEVELS, hdr_coverage(m.hdr[:, j], HDR_LEVELS))},
+            **{f"cov{round(100 * a)}": float(c) for a, c in zip(HDR_LEVELS, hdr_coverage(m.hdr[:, j], HDR_LEVELS), strict=True)},
             "nll_fitted_bw": float(fitted[j]), "nll_fitted_bandwidth": float(sigma[j]),
             "ade": float(m.ade.mean()), "fde": float(m.fde.mean()), "eade": float(m.eade.mean()),
             "efde": float(m.efde.mean()), "min_ade": float(m.min_ade.mean()), "min_fde": float(m.min_fde.mean()),

@@ -2,7 +2,7 @@
 
 ``recovery(sizes, seeds)`` draws, for every size n (pedestrians) and seed, one scene from known parameters
 (``osp_pyro.simulate.simulate_scene``: clips of 20 pedestrians, 2-3 vehicles, the model's own forward run),
-fits it by every route of ``inference.routes`` (the same scene for all routes, the truth's fixed settings --
+fits it by every route of ``inference.fit.routes`` (the same scene for all routes, the truth's fixed settings --
 sigma_x, dt, l, u_max, grids, priors -- known to every fit, u / beta / sigma_v not) and scores each fit against
 the truth:
 
@@ -28,12 +28,11 @@ import numpy as np
 import pandas as pd
 import torch
 
+from inference.fit.routes import FIT_METHODS, fit_route
+from inference.tracks import make_tracks
 from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams
 from osp_pyro.simulate import SIMULATION_PARAMS, SimulatedScene, simulate_scene
-
-from inference.tracks import make_tracks
-from inference.fit.routes import FIT_METHODS, fit_route
 
 DTYPE = torch.float64
 METRICS = ("sigma_v", "sigma_v_rel_err", "u_rms", "u_rms_inner", "u_max_err", "p_continue_rms")
@@ -62,8 +61,8 @@ def true_candidates(scene: SimulatedScene) -> dict:
     truth_table.loc[ped, "x"] = lat["x_true"].to_numpy()
     truth_table.loc[ped, "y"] = lat["y_true"].to_numpy()
     tracks = make_tracks(truth_table, scene.params.dt)
-    row = {k: i for i, k in enumerate(zip(tracks.index["clip"], tracks.index["agent_id"]))}
-    p = torch.tensor([row[k] for k in zip(lat["clip"], lat["agent_id"])], dtype=torch.long)
+    row = {k: i for i, k in enumerate(zip(tracks.index["clip"], tracks.index["agent_id"], strict=True))}
+    p = torch.tensor([row[k] for k in zip(lat["clip"], lat["agent_id"], strict=True)], dtype=torch.long)
     first = torch.tensor(tracks.index["first_frame"].to_numpy(np.int64))
     t = torch.tensor(lat["frame"].to_numpy(np.int64)) - first[p]
     v = torch.zeros(*tracks.pos.shape, dtype=DTYPE)

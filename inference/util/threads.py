@@ -1,9 +1,9 @@
 """Torch's intra-op thread count for a block of work.
 
 The samplers and fits here run many operations on small tensors (tens of thousands of elements), where
-intra-op threads only add synchronisation: on the shared 2-core machine one thread is measured 2-4x faster
-than two for the importance sampler (``osp-pyro bench predict --workers 1 --threads 2``), and far worse
-under load. Parallelism comes from forked workers over chunks instead (``inference.util.forked``).
+intra-op threads only add synchronisation, and on a loaded machine they wait for each other; so these blocks
+run on one thread, and parallelism comes from forked workers over chunks instead (``inference.util.forked``).
+``osp-pyro bench predict --workers 1 --threads 2`` measures the difference on a given machine.
 """
 from __future__ import annotations
 
