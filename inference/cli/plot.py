@@ -174,7 +174,7 @@ def _params_label(ctx: PlotContext) -> str:
 
 def fig_risk(ctx: PlotContext):
     from osp_pyro.plots import plot_risk
-    return plot_risk(ctx.params, title=f"risk, {_params_label(ctx)}")
+    return plot_risk(ctx.params, title=f"learned risk of yielding, {_params_label(ctx)}")
 
 
 def fig_influence(ctx: PlotContext):

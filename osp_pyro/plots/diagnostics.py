@@ -57,7 +57,7 @@ def plot_decisions(p_attention, p_yield, dt: float = 0.1, times=None, vehicle_la
                  label="simulated yield")
     ax1.set_ylim(0, 1.05)
     ax1.set_ylabel("P(yield)")
-    ax1.set_xlabel("time (s)")
+    ax1.set_xlabel("time from the first observed frame (s)" if times is None else "time (s)")
     ax1.legend(loc="upper left", fontsize=7, framealpha=0.8)
     if split is not None:
         for a in (ax0, ax1):
@@ -179,8 +179,8 @@ def plot_coverage(coverage: dict, levels, ax=None, title: str | None = None,
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_aspect("equal")
-    ax.set_xlabel("nominal HDR level")
-    ax.set_ylabel("empirical coverage of the truth")
+    ax.set_xlabel("nominal level of the highest-density region")
+    ax.set_ylabel("share of windows with the truth inside")
     ax.legend(fontsize=7, loc="upper left", title=None if n_windows is None else f"{n_windows} windows",
               title_fontsize=7)
     if title:

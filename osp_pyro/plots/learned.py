@@ -9,15 +9,7 @@ from matplotlib.figure import Figure
 
 from ..functions import continue_logit, influence
 from ..params import OSPParams
-from .style import (
-    COLORS,
-    VEHICLE_LENGTH,
-    as_array,
-    finish,
-    log_ticks,
-    new_axes,
-    vehicle_patch,
-)
+from .style import COLORS, VEHICLE_LENGTH, WIDE_EDGE, as_array, finish, log_ticks, new_axes, vehicle_patch
 
 # ----------------------------------------------------------------------------------------------
 # Fig. 3 left: the risk function
@@ -40,7 +32,8 @@ def risk_grid(params: OSPParams, n: int | None = None) -> dict:
 def plot_risk(params: OSPParams, kind: str = "risk", n: int | None = None, points=None, ax=None,
               title: str | None = None, show_nodes: bool = True) -> tuple[Figure, dict]:
     """Heat map of the risk ``-f_beta = logit P(q = 0)`` (``kind="risk"``) or of ``P(q = 0)`` (``"p_yield"``)
-    over (log10 tau, log10 d), with the decision contour P(q = 0) = 0.5 in white (the paper's Fig. 3 left).
+    over (log10 tau, log10 d), with the decision contour P(q = 0) = 0.5 in white (the paper's Fig. 3 left); the
+    legend names the contour, the grid nodes of the bilinear f_beta and the points.
 
     Rows of the grid are log10 d, columns log10 tau, exactly ``functions.continue_logit`` (the grid
     contains the n_b x n_b nodes, where the plotted value is ``-(bias + grid node)``).
@@ -66,6 +59,8 @@ def plot_risk(params: OSPParams, kind: str = "risk", n: int | None = None, point
     p = g["p_yield"]
     if p.min() < 0.5 < p.max():
         cs = ax.contour(g["log_tau"], g["log_d"], p, levels=[0.5], colors=COLORS["contour"], linewidths=1.8)
+        cs.set_path_effects(WIDE_EDGE)
+        ax.plot([], [], color=COLORS["contour"], lw=1.8, path_effects=WIDE_EDGE, label="P(yield) = 0.5")
         contour = [seg for seg in cs.allsegs[0] if len(seg)]
         if kind == "p_yield":
             cbar.ax.axhline(0.5, color=COLORS["contour"], lw=1.8)
@@ -84,10 +79,12 @@ def plot_risk(params: OSPParams, kind: str = "risk", n: int | None = None, point
             y = pts[2].astype(bool)
             ax.scatter(lt[~y], ld[~y], s=3, c="white", edgecolors="none", alpha=0.5, label="continued")
             ax.scatter(lt[y], ld[y], s=3, c="#d62728", edgecolors="none", alpha=0.5, label="yielded")
-            ax.legend(loc="upper left", fontsize=7, framealpha=0.7, markerscale=2)
         else:
             ax.scatter(lt, ld, s=6, c="white", edgecolors="none", alpha=0.6)
         drawn_points = (lt, ld)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=7, framealpha=0.5, facecolor="0.35", labelcolor="white",
+                  markerscale=2)
     lo, hi = params.grid_lo, params.grid_hi
     ax.set_xlim(lo, hi)
     ax.set_ylim(lo, hi)

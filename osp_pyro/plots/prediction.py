@@ -4,11 +4,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from matplotlib import patheffects
 from matplotlib.figure import Figure
 
 from ..data.background import background_extent
-from .style import COLORS, OUTLINE, as_array, finish, vehicle_patch
+from .style import COLORS, EDGE, OUTLINE, as_array, finish, vehicle_patch
 
 # ----------------------------------------------------------------------------------------------
 # Fig. 4: predicted densities
@@ -137,14 +136,11 @@ def plot_prediction(samples, weights, observed, truth, vehicles, background=None
     axes[0].legend(handles=_legend_handles(axes[0], levels, image is not None and not _inside(view, extent)),
                    loc="lower right", fontsize=7, framealpha=0.85)
     fig.colorbar(ScalarMappable(norm=norm, cmap=colormaps[cmap]), ax=list(axes), shrink=0.85, pad=0.01,
-                 label=f"predicted density (1/m$^2$): weighted KDE of the {K} samples")
+                 label=f"predicted density (1/m$^2$)\nweighted KDE of the {K} samples")
     if title:
         fig.suptitle(title, fontsize=10)
     return finish(fig, {"steps": steps, "view": view, "background_extent": extent, "densities": dens,
                          "vehicles": veh})
-
-
-_HDR_EDGE = [patheffects.withStroke(linewidth=1.9, foreground="0.15")]     # white contours readable on white
 
 
 def _real_vehicles(vehicles, vehicle_mask, n_frames: int) -> np.ndarray:
@@ -219,7 +215,7 @@ def _draw_hdr(ax, dd: dict, levels) -> None:
         if thr > 0 and dd["density"].max() > thr:
             cs = ax.contour(dd["x"], dd["y"], dd["density"], levels=[thr], colors="white", linewidths=0.9,
                             linestyles="--" if lv == widest else "-", zorder=3)
-            cs.set_path_effects(_HDR_EDGE)
+            cs.set_path_effects(EDGE)
 
 
 def _draw_tracks(ax, observed, truth, veh, step: int) -> None:
@@ -248,7 +244,7 @@ def _legend_handles(ax, levels, off_image: bool) -> list:
     widest = max(levels)
     for lv in sorted(levels):
         handles.append(Line2D([], [], color="white", lw=0.9, ls="--" if lv == widest else "-",
-                              path_effects=_HDR_EDGE, label=f"{lv:.0%} highest-density region"))
+                              path_effects=EDGE, label=f"{lv:.0%} highest-density region"))
     if off_image:
         handles.append(Patch(facecolor="#d9d9d9", edgecolor="#bdbdbd", hatch="///", lw=0,
                              label="outside the drone image"))

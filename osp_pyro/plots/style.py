@@ -21,7 +21,9 @@ METHOD_COLORS = {"osp": "#D55E00", "osp-no-vehicles": "#E69F00", "osp-guide": "#
                  "kalman-cv": "#0072B2", "cv-gauss": "#56B4E9", "cv-recent-gauss": "#009E73", "cv": "#000000",
                  "cv-recent": "#999999"}
 BASELINES = ("cv", "cv-recent", "cv-gauss", "cv-recent-gauss", "kalman-cv")
-OUTLINE = [patheffects.withStroke(linewidth=3.2, foreground="white")]
+OUTLINE = [patheffects.withStroke(linewidth=3.2, foreground="white")]       # dark lines readable on an image
+EDGE = [patheffects.withStroke(linewidth=1.9, foreground="0.15")]           # thin white lines readable on white
+WIDE_EDGE = [patheffects.withStroke(linewidth=3.0, foreground="0.15")]      # the same for 1.8-wide lines
 
 
 def as_array(x, dtype=np.float64) -> np.ndarray | None:
