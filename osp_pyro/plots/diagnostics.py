@@ -179,10 +179,10 @@ def plot_coverage(coverage: dict, levels, ax=None, title: str | None = None,
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_aspect("equal")
-    ax.set_xlabel("nominal level of the highest-density region")
-    ax.set_ylabel("share of windows with the truth inside")
-    ax.legend(fontsize=7, loc="upper left", title=None if n_windows is None else f"{n_windows} windows",
-              title_fontsize=7)
+    ax.set_xlabel("nominal level of the HDR")
+    ax.set_ylabel("share of truths inside the HDR")
+    ax.legend(fontsize=7, loc="best", title_fontsize=7, title="HDR: highest-density region" +
+              ("" if n_windows is None else f"\n{n_windows} windows"))
     if title:
         ax.set_title(title)
     return finish(fig, {"levels": levels, "coverage": cover, "colors": colors})
