@@ -5,7 +5,8 @@ Predict and forecast::
     predict(method, windows, params, config) -> Prediction            weighted samples [B, K, n_pred, 2]
     forecast(table | windows, params, at=None) -> xarray.Dataset      the same as arrays, with decision posteriors
     to_inference_data(dataset) -> arviz.InferenceData                 (the ``arviz`` extra)
-    window_decisions(windows, params) -> DecisionMarginals            P(r_t = i | data), P(q_t = 0 | data)
+    window_decisions(windows, params) -> DecisionMarginals            P(r_t = i), P(q_t = 0), P(c) | data: the sampler's
+    decisions_given_draws(..., v, log_weights) -> DecisionMarginals   the same for given weighted draws of v
     sample_discrete(windows, params, v=None)                          infer_discrete draws / the MAP path of (r, q)
 
 Fit and evaluate::
@@ -28,8 +29,8 @@ _PUBLIC = {
     "fit_route": "inference.fit.routes",
     "CompatOptions": "inference.options", "CvRecentOptions": "inference.options", "GuideOptions": "inference.options",
     "KalmanCvOptions": "inference.options", "SamplerOptions": "inference.options",
-    "DecisionMarginals": "inference.posterior.discrete", "decision_marginals": "inference.posterior.discrete",
-    "sample_discrete": "inference.posterior.discrete", "window_decisions": "inference.posterior.discrete",
+    "DecisionMarginals": "inference.importance", "decisions_given_draws": "inference.posterior.discrete",
+    "sample_discrete": "inference.posterior.discrete", "window_decisions": "inference.sampling.sampler",
     "HORIZON_STEPS": "inference.types", "PredictConfig": "inference.types", "Prediction": "inference.types",
 }
 
@@ -55,5 +56,5 @@ def predict(method: str, windows, params=None, config=None):
 
 __all__ = ["CompatOptions", "CvRecentOptions", "DecisionMarginals", "ExperimentResult", "GuideOptions",
            "HORIZON_STEPS", "KalmanCvOptions", "METHODS", "PredictConfig", "Prediction", "SamplerOptions",
-           "decision_marginals", "evaluate", "fit_route", "forecast", "get_predictor", "predict", "run_experiment",
+           "decisions_given_draws", "evaluate", "fit_route", "forecast", "get_predictor", "predict", "run_experiment",
            "sample_discrete", "to_inference_data", "window_decisions"]

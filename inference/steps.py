@@ -25,7 +25,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
+from osp_pyro.geometry import candidates, possible_candidate, vehicle_frame, vehicle_velocities
 from osp_pyro.model import osp_steps_model
 from osp_pyro.params import OSPParams
 
@@ -127,7 +127,7 @@ def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_al
     model_cand = candidates(frame, None, l=params.l, u_max=params.u_max)
     n_model_steps = int(torch.unique((p * S + t)[model_cand]).numel())
     if latent_v:       # geometrically possible (the sign of v . normal is decided by the latent v)
-        sel = frame.has_heading & (frame.x_par >= -params.l) & (frame.x_perp.abs() <= params.u_max)
+        sel = possible_candidate(frame.has_heading, frame.x_par, frame.x_perp, params.l, params.u_max)
     else:
         sel = model_cand
     p, t, yp, yv = p[sel], t[sel], yp[sel], yv[sel]

@@ -31,6 +31,8 @@ class Prediction:
     log_weights: Tensor | None = None    # [B, K] unnormalised log importance weights (for PSIS / Pareto k)
     p_attention: Tensor | None = None    # [B, n_obs - 1, V] P(r_t = vehicle | observed track), observed steps
     p_yield: Tensor | None = None        # [B, n_obs - 1] P(q_t = 0 | observed track)
+    p_none: Tensor | None = None         # [B, n_obs - 1] P(r_t = none | observed track)
+    p_scale: Tensor | None = None        # [B, J] P(scale class c | observed track)
 
 
 @dataclass(frozen=True)

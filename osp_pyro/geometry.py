@@ -63,9 +63,18 @@ def vehicle_frame(x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, min_speed: float
     return VehicleFrame(torch.where(has_heading, x_par, torch.zeros_like(x_par)), x_perp, has_heading)
 
 
+def possible_candidate(moving: Tensor, x_par: Tensor, lateral: Tensor, l: float = 2.0, u_max: float = 6.0) -> Tensor:
+    """R_t's part that does not depend on the desired velocity: a moving vehicle (``moving``: has a heading, and
+    present), the pedestrian at most l behind it (x_par >= -l) and at most u_max beside its line (|lateral| <=
+    u_max, ``lateral`` signed or not). The one pre-test of the fit, the samplers, the guide and the decisions:
+    where it fails, R_t excludes the vehicle for every v."""
+    return moving & (x_par >= -l) & (lateral.abs() <= u_max)
+
+
 def candidates(frame: VehicleFrame, mask: Tensor | None = None, l: float = 2.0, u_max: float = 6.0) -> Tensor:
-    """The candidate set R_t as a boolean tensor over vehicles: [...]."""
-    in_set = frame.has_heading & (frame.x_par >= -l) & (frame.x_perp <= 0) & (frame.x_perp >= -u_max)
+    """The candidate set R_t as a boolean tensor over vehicles: [...] (``possible_candidate`` and moving toward
+    the vehicle's line, x_perp <= 0)."""
+    in_set = possible_candidate(frame.has_heading, frame.x_par, frame.x_perp, l, u_max) & (frame.x_perp <= 0)
     return in_set if mask is None else in_set & mask
 
 

@@ -54,7 +54,7 @@ def test_forked_workers_give_the_same_forecast(scene):
     s, w = scene
     one = forecast(w, s.params, "osp", PredictConfig(n_samples=20), chunk_size=30)
     two = forecast(w, s.params, "osp", PredictConfig(n_samples=20, options={"workers": 2}), chunk_size=7)
-    decisions = ["p_attention", "p_yield", "decision_ess"]
+    decisions = ["p_attention", "p_none", "p_yield", "p_scale"]
     assert one.drop_vars(decisions).identical(two.drop_vars(decisions))
     for name in decisions:
         np.testing.assert_allclose(one[name].values, two[name].values, rtol=0, atol=1e-12)

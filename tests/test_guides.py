@@ -1,7 +1,7 @@
 """inference.posterior and inference.fit.svi: exact discrete posteriors, infer_discrete, the time-plated model, SVI
 recovery, osp-guide.
 
-1. ``decision_marginals`` given v (the softmax of ``step_log_joint``) == ``TraceEnum_ELBO.compute_marginals`` on
+1. ``decisions_given_draws`` given v (the softmax of ``step_log_joint``) == ``TraceEnum_ELBO.compute_marginals`` on
    osp_model == brute-force enumeration of every (r, q) path, each path's joint density from an ordinary trace
    of osp_model (T = 5, 2-3 vehicles, candidates present and the posteriors non-trivial: both asserted);
 2. ``sample_discrete`` (infer_discrete): temperature 1 frequencies match those marginals (binomial tolerance);
@@ -27,7 +27,7 @@ from pyro.ops.stats import fit_generalized_pareto
 
 from inference.evaluation.methods import get_predictor
 from inference.fit.svi import fit_svi
-from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior, sample_discrete
+from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior, sample_discrete
 from inference.posterior.guide_proposal import pareto_k, predict_guide
 from inference.steps import prepare_data, step_data_from_windows, steps_model
 from inference.tracks import estimate_candidates, exclusions, make_tracks, smooth
@@ -111,7 +111,7 @@ def test_exact_marginals_match_brute_force(exact):
     xhat, veh, vmask = exact["data"]
     T = xhat.shape[1]
     present = vmask[..., None].expand(-1, -1, T)
-    m = decision_marginals(xhat, veh, vehicle_velocities(veh, DT), present, PARAMS, v=exact["v"])
+    m = decisions_given_draws(xhat, veh, vehicle_velocities(veh, DT), present, PARAMS, v=exact["v"])
     V = exact["V"]
     assert m.p_attention.shape == (4, 4, V) and m.p_none.shape == m.p_yield.shape == (4, 4)
     torch.testing.assert_close(m.p_attention, exact["r"][..., :V], atol=1e-10, rtol=0)

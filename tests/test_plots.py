@@ -298,18 +298,19 @@ def test_calibration_figure_data():
 
 
 # ----------------------------------------------------------------------------------------------
-# inference.posterior.discrete.decision_marginals and inference.cli.plot
+# inference.posterior.discrete.decisions_given_draws, the sampler's track_decisions and inference.cli.plot
 # ----------------------------------------------------------------------------------------------
 
 def test_decision_marginals_given_v_match_enumeration(tt_dut):
-    """With v fixed, the importance-sampling estimator reduces to the exact discrete posterior given v, which
+    """With v fixed, the decisions reduce to the exact discrete posterior given v, which
     ``TraceEnum_ELBO.compute_marginals`` computes by enumeration on ``osp_model``."""
     from pyro import poutine
     from pyro.infer import TraceEnum_ELBO
     from osp_pyro.data import load, make_windows
     from osp_pyro.geometry import vehicle_velocities
     from osp_pyro.model import osp_model, velocity_data
-    from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior
+    from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior
+    from inference.sampling.sampler import track_decisions
 
     w = make_windows(load(tt_dut / "intersection_05.txt", "tt"))
     w = w.select(torch.arange(0, len(w), 60))
@@ -323,13 +324,13 @@ def test_decision_marginals_given_v_match_enumeration(tt_dut):
     r = torch.stack([marg[f"r_{t}"].probs for t in range(1, w.n_obs)], 1)                     # [B, T-1, V+1]
     q0 = torch.stack([1 - marg[f"q_{t}"].probs for t in range(1, w.n_obs)], 1)
     present = vm[..., None].expand(-1, -1, w.n_obs)
-    d = decision_marginals(w.observed, veh, vehicle_velocities(veh, p.dt), present, p, v=v)
+    d = decisions_given_draws(w.observed, veh, vehicle_velocities(veh, p.dt), present, p, v=v)
     assert float(q0.max()) > 0.5                                  # some step does yield
     torch.testing.assert_close(d.p_attention, r[..., :-1], atol=1e-10, rtol=0)
     torch.testing.assert_close(d.p_none, r[..., -1], atol=1e-10, rtol=0)
     torch.testing.assert_close(d.p_yield, q0, atol=1e-10, rtol=0)
-    # integrated over v by importance sampling: still probabilities
-    d = decision_marginals(w.observed, veh, vehicle_velocities(veh, p.dt), present, p, n_samples=200)
+    # integrated over v by the sampler's weighted draws: still probabilities
+    d = track_decisions(w.observed, veh, vehicle_velocities(veh, p.dt), present, p, n_samples=200)
     torch.testing.assert_close(d.p_attention.sum(-1) + d.p_none, torch.ones_like(d.p_none), atol=1e-9, rtol=0)
     assert bool((d.p_yield <= d.p_attention.sum(-1) + 1e-12).all())
     assert bool(((d.ess >= 1) & (d.ess <= 200)).all())

@@ -41,7 +41,7 @@ import torch
 FIGURES = ("risk", "influence", "prediction", "decisions", "ess", "calibration")
 DEFAULT_OUT = Path("outputs") / "figures"
 N_SAMPLES = 100
-DECISION_SAMPLES = 2000    # importance samples of v for the decisions figure (one whole track)
+DECISION_SAMPLES = 2000    # the sampler's draws of v for the decisions figure (one whole track)
 MAX_WINDOWS = 2000          # ESS / calibration windows (evenly spaced) on large datasets
 DPI = 200
 
@@ -195,10 +195,10 @@ def fig_prediction(ctx: PlotContext):
 
 def fig_decisions(ctx: PlotContext):
     from osp_pyro.plots import plot_decisions
-    from inference.posterior.discrete import decision_marginals
+    from inference.sampling.decisions import track_decisions
     row = ctx.subset.index.iloc[ctx.chosen]
     frames, obs, pos, vel, present, vids = track_arrays(ctx.table, row["clip"], int(row["agent_id"]), ctx.params.dt)
-    dm = decision_marginals(obs[None], pos[None], vel[None], present[None], ctx.params, n_samples=DECISION_SAMPLES)
+    dm = track_decisions(obs[None], pos[None], vel[None], present[None], ctx.params, n_samples=DECISION_SAMPLES)
     true_yield = None
     if ctx.latent is not None:
         lat = ctx.latent[(ctx.latent["clip"] == row["clip"]) & (ctx.latent["agent_id"] == row["agent_id"])]

@@ -1,7 +1,7 @@
 """A forecast as arrays: every pedestrian-window's prediction as an ``xarray.Dataset``, streamed to zarr.
 
 Dimensions ``window``, ``sample``, ``step`` (predicted steps 1..n_pred), ``xy``; with decision posteriors also
-``obs_step`` (the observed transitions t = 1..n_obs-1) and ``vehicle`` (the scene's vehicle slots). Variables:
+``obs_step`` (the observed transitions t = 1..n_obs-1), ``vehicle`` (the scene's vehicle slots) and ``scale_class``. Variables:
 
 ==============  ==========================  =====================================================================
 samples         [window, sample, step, xy]  predicted positions X_k, m, in the data's frame
@@ -12,9 +12,13 @@ proposal_ess    [window]                    ESS of the importance weights behind
                                             ``ess`` when the samples carry them; with ``forward =
                                             "posterior-mean"`` the samples are equally weighted decision draws)
 p_attention     [window, obs_step, vehicle] P(r_t = vehicle | observed track), where the method has decisions
+p_none          [window, obs_step]          P(r_t = none | observed track): no candidate vehicle
 p_yield         [window, obs_step]          P(q_t = 0 | observed track)
-decision_ess    [window]                    ESS of the importance samples of v behind p_attention and p_yield
+p_scale         [window, scale_class]       P(c | observed track), the scale class of the velocity random walk
 ==============  ==========================  =====================================================================
+
+The decisions are the sampler's own: the exact discrete posterior given each of the prediction's draws of v,
+averaged with the draws' importance weights (``inference.sampling.decisions``; their ESS is ``proposal_ess``).
 
 Coordinates: ``clip``, ``start_frame``, ``agent_id`` (window), ``t`` (step, seconds after the last observed
 frame). Positions are float32 where every coordinate of the data is within ``FLOAT32_SAFE_M`` of the origin
@@ -31,13 +35,11 @@ import torch
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams, get_params
 from inference.evaluation.methods import check_options, get_predictor
-from inference.posterior.discrete import DecisionMarginals, window_decisions
 from inference.types import Prediction, PredictConfig, check_prediction
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads
 
 FLOAT32_SAFE_M = 1.0e4
-DECISION_SAMPLES = 16        # importance samples of v behind p_attention / p_yield (their ESS: decision_ess)
 
 
 def position_dtype(windows: Windows) -> np.dtype:
@@ -46,10 +48,8 @@ def position_dtype(windows: Windows) -> np.dtype:
     return np.dtype(np.float32 if big < FLOAT32_SAFE_M else np.float64)
 
 
-def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None,
-               decisions: DecisionMarginals | None = None):
-    """The Dataset of one batch of windows (module docstring); ``decisions``: the posterior of r_t, q_t over the
-    observed steps (``inference.posterior.discrete.window_decisions``)."""
+def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None):
+    """The Dataset of one batch of windows (module docstring), with the prediction's decisions where it has them."""
     import xarray as xr
     dtype = dtype or position_dtype(windows)
     B, K, S, _ = pred.samples.shape
@@ -63,10 +63,12 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
         "ess": (("window",), (1.0 / (w * w).sum(-1)).numpy()),
         "proposal_ess": (("window",), (pred.ess if pred.ess is not None else 1.0 / (w * w).sum(-1)).double().numpy()),
     }
-    if decisions is not None:
-        data["p_attention"] = (("window", "obs_step", "vehicle"), decisions.p_attention.numpy())
-        data["p_yield"] = (("window", "obs_step"), decisions.p_yield.numpy())
-        data["decision_ess"] = (("window",), decisions.ess.numpy())
+    decisions = pred.p_attention is not None
+    if decisions:
+        data["p_attention"] = (("window", "obs_step", "vehicle"), pred.p_attention.numpy())
+        data["p_none"] = (("window", "obs_step"), pred.p_none.numpy())
+        data["p_yield"] = (("window", "obs_step"), pred.p_yield.numpy())
+        data["p_scale"] = (("window", "scale_class"), pred.p_scale.numpy())
     index = windows.index
     coords = {
         "clip": ("window", index["clip"].to_numpy(dtype=object)),
@@ -76,17 +78,17 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
         "t": ("step", np.arange(1, S + 1) * windows.dt),
         "xy": ["x", "y"],
     }
-    if decisions is not None:
-        coords["obs_step"] = np.arange(1, decisions.p_yield.shape[1] + 1)
+    if decisions:
+        coords["obs_step"] = np.arange(1, pred.p_yield.shape[1] + 1)
     return xr.Dataset(data, coords=coords, attrs={"method": method, "n_obs": windows.n_obs, "dt": windows.dt})
 
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
                      config: PredictConfig = PredictConfig(), chunk_size: int = 512,
-                     decision_samples: int = DECISION_SAMPLES, dtype: np.dtype | None = None, sink=None):
+                     dtype: np.dtype | None = None, sink=None):
     """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
-    decision posteriors (``decision_samples`` importance samples of v; 0: none) for the OSP methods.
+    decision posteriors where the method gives them.
 
     ``sink(dataset, start)``: called on each batch where it is computed (the first batch here, the others in
     the forked workers when there are any), its result yielded instead of the Dataset (``ZarrStore.write``:
@@ -96,18 +98,14 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
     dtype = dtype or position_dtype(windows)
-    # ``workers`` > 1 (the samplers' option): whole batches in forked workers -- sampling, decision posteriors
-    # and arrays alike -- each running the sampler in-process; keyed noise makes the batches independent.
-    # The decision posteriors run with the sampler's ``threads`` too (default 1: on a shared CPU their small
-    # tensors are several times slower on two threads).
+    # ``workers`` > 1 (the samplers' option): whole batches in forked workers -- sampling and arrays alike --
+    # each running the sampler in-process; keyed noise makes the batches independent.
     workers, threads = getattr(options, "workers", 1), getattr(options, "threads", None)
 
     def dataset(batch: Windows):
         with torch_threads(threads):
             pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
-            decisions = window_decisions(batch, params, decision_samples, config.seed) \
-                if needs_params and decision_samples else None
-        return to_dataset(batch, pred, method=method, dtype=dtype, decisions=decisions)
+        return to_dataset(batch, pred, method=method, dtype=dtype)
 
     def batch(start: int):
         ds = dataset(windows.select(torch.arange(start, min(start + chunk_size, len(windows)))))
@@ -231,7 +229,7 @@ def batch_counts(ds) -> dict:
 
 
 def write_forecast(windows: Windows, params: OSPParams | None, method: str, config: PredictConfig, out: Path, *,
-                   chunk_size: int = 512, decision_samples: int = DECISION_SAMPLES, progress=None) -> dict:
+                   chunk_size: int = 512, progress=None) -> dict:
     """Stream the forecast of ``windows`` to ``out`` (.zarr, .parquet or .csv), atomically (a temporary path
     beside it, renamed at the end); ``progress(n)`` is called after each batch. Returns counts for the report.
     A zarr store is written by the processes that compute the batches (``ZarrStore``), a table by this one."""
@@ -246,7 +244,7 @@ def write_forecast(windows: Windows, params: OSPParams | None, method: str, conf
             writer = TableWriter(tmp, Path(out).suffix)
             sink = None
         try:
-            for r in forecast_batches(windows, params, method, config, chunk_size, decision_samples, sink=sink):
+            for r in forecast_batches(windows, params, method, config, chunk_size, sink=sink):
                 if sink is None:
                     writer.write(r)
                     r = batch_counts(r)

@@ -1,14 +1,15 @@
-"""The posterior of the discrete decisions (attention r_t, yield q_t) at the observed steps.
+"""The posterior of the discrete decisions (attention r_t, yield q_t, the scale class c) given draws of v.
 
 Under the anchored model (``docs/design.md``) the steps' decisions are conditionally independent given the
 desired velocities v, so given v the posterior of step t is exact and cheap: the softmax of its ``(V + 1) x 2``
 terms ``log p(r_t, q_t | xhat_{t-1}, v_{t-1}) + log N(xhat_t; xhat_{t-1} + g v_{t-1} dt, sigma_x^2 I)``
-(``osp_pyro.interaction.step_log_joint``; their log-sum is the step's likelihood L_t).
+(``osp_pyro.interaction.step_log_joint``; their log-sum is the step's likelihood L_t); and the scale class's is
+``P(c | v) ∝ pi_c(a) p(v | c)``.
 
-* ``decision_marginals``: ``P(r_t = i | data)`` and ``P(q_t = 0 | data)``, given v or with v integrated out by
-  self-normalised importance sampling: target ``p(v) prod_t L_t(v_{t-1})``, proposal the q = 1 Kalman posterior
-  (the same target and proposal as ``predict_osp``), so
-  ``P(r_t, q_t | data) = sum_k w_k P(r_t, q_t | v^k, data)``.
+* ``decisions_given_draws``: ``sum_k w_k P(r_t, q_t, c | v^k, data)`` for given weighted draws of v, written with
+  the model's own functions: the decisions of ``osp-guide`` (its own draws), and the reference the sampler's fast
+  path (``inference.sampling.decisions``) is tested against. The OSP sampler returns its decisions with its
+  samples (``Prediction.p_attention`` ...; ``inference.sampling.decisions.window_decisions``).
 * ``sample_discrete``: joint draws or the MAP path of (r, q) given v, by ``pyro.infer.infer_discrete`` on
   ``osp_model`` itself (``poutine.condition`` on v; temperature 1: joint posterior samples, 0: the MAP path).
 * ``kalman_velocity_posterior``: the default v (the exact posterior of the q = 1 model, ``kalman.velocity_model``,
@@ -17,32 +18,22 @@ terms ``log p(r_t, q_t | xhat_{t-1}, v_{t-1}) + log N(xhat_t; xhat_{t-1} + g v_{
 from __future__ import annotations
 
 import contextlib
-from typing import NamedTuple
 
 import torch
 from pyro import poutine
 from pyro.infer import infer_discrete
 from torch import Tensor
-from torch.distributions import Normal
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import vehicle_velocities
+from osp_pyro.geometry import possible_candidate
 from osp_pyro.interaction import step_log_joint
 from osp_pyro.model import V0_SCALE, osp_model, random_walk_covariance, velocity_data
 from osp_pyro.params import OSPParams
 
 from inference import kalman
-from inference.util.noise import NoiseBank, window_keys
+from inference.importance import DecisionMarginals, ess_of
 
 DTYPE = torch.float64
-
-
-class DecisionMarginals(NamedTuple):
-    """Posterior decisions at the observed steps t = 1 .. T-1 (index k is step t = k + 1)."""
-    p_attention: Tensor   # [B, T-1, V] P(r_t = i | data), vehicle i
-    p_none: Tensor        # [B, T-1]    P(r_t = none | data) (no candidate vehicle)
-    p_yield: Tensor       # [B, T-1]    P(q_t = 0 | data)
-    ess: Tensor           # [B]         effective sample size of the v draws (1 given v)
 
 
 def kalman_velocity_posterior(observed: Tensor, params: OSPParams) -> tuple[Tensor, Tensor]:
@@ -63,101 +54,60 @@ def kalman_velocity_posterior(observed: Tensor, params: OSPParams) -> tuple[Tens
     return mean, 0.5 * (cov + cov.T)
 
 
-def decision_marginals(observed, vehicles, vehicle_velocities, vehicle_present, params: OSPParams,
-                       n_samples: int = 400, seed: int = 0, v=None, keys: Tensor | None = None) -> DecisionMarginals:
-    """Posterior P(r_t = i) and P(q_t = 0) at every observed step of one or more tracks (module docstring).
+def decisions_given_draws(observed, vehicles, vehicle_velocities, vehicle_present, params: OSPParams, v,
+                          log_weights: Tensor | None = None, log_prior: Tensor | None = None,
+                          block: int = 256) -> DecisionMarginals:
+    """``sum_k w_k P(. | v^k, data)`` at every observed step of one or more tracks, exact given each draw.
 
-    ``observed`` [B, T, 2]; ``vehicles`` / ``vehicle_velocities`` [B, V, T, 2]; ``vehicle_present`` [B, V, T] bool
-    (the vehicle exists; step t uses the mask at frame t-1). ``v`` [B, T, 2] or [B, T-1, 2]: condition on these
-    desired velocities (the exact discrete posterior given v); None: integrate v out with ``n_samples``
-    importance samples (seeded by ``seed``; with ``keys`` [B], each track's draws are rows of the keyed noise bank,
-    so they do not depend on the batch: ``inference.util.noise``).
-
-    Only the steps where some vehicle can be a candidate are evaluated (R_t's geometric part, which does not
-    depend on v); at every other step R_t is empty for every v, so P(r_t = none) = 1, P(q_t = 0) = 0 and
-    L_t / N_t = 1 exactly. Positions are taken relative to each track's last observation (precision at any
-    coordinate offset)."""
+    ``observed`` [B, T, 2]; ``vehicles`` / ``vehicle_velocities`` [B, V, >= T, 2]; ``vehicle_present`` [B, V, >= T]
+    bool (step t uses frame t-1); ``v`` [B, K, >= T-1, 2] draws of v_0.. (or [B, >= T-1, 2]: one draw);
+    ``log_weights`` [B, K] their unnormalised log importance weights (None: equal). ``p_scale``: with J > 1 scale
+    classes and v_0..v_{T-1} given, sum_k w_k P(c | v^k) with prior ``log_prior`` [B, J] (default: log pi, no
+    vehicle-ahead covariate); else ones. Steps where ``geometry.possible_candidate`` fails for every vehicle have
+    R_t empty for every draw: none, continue. Draws are evaluated ``block`` at a time."""
     obs = torch.as_tensor(observed, dtype=DTYPE)
     origin = obs[:, -1:].clone()                                                     # [B, 1, 2]
-    obs = obs - origin
-    veh = torch.as_tensor(vehicles, dtype=DTYPE)[:, :, :obs.shape[1]] - origin[:, None]
-    vvel = torch.as_tensor(vehicle_velocities, dtype=DTYPE)[:, :, :obs.shape[1]]
-    present = torch.as_tensor(vehicle_present, dtype=torch.bool)[:, :, :obs.shape[1]]
+    obs = obs - origin                                       # relative to the last observation: any coordinates
     B, T, _ = obs.shape
-    V, S, dt = veh.shape[1], T - 1, params.dt
-    sampled = v is None
-    if sampled:
-        y = torch.zeros(B, T, 2, dtype=DTYPE)
-        y[:, :-1] = (obs[:, 1:] - obs[:, :-1]) / dt
-        mask = torch.zeros(B, T, dtype=torch.bool)
-        mask[:, :-1] = True
-        model = kalman.velocity_model(params.sigma_x / dt, params.sigma_v, prior_vel_sd=V0_SCALE)
-        if keys is None:
-            gen = torch.Generator().manual_seed(int(seed))
-            v = kalman.sample_posterior(model, y, mask, n_samples, generator=gen)[..., 0]   # [K, B, T, 2]
-        else:
-            # FFBS draws = smoothed mean + backward deviations of keyed normals (the gains read the mask only)
-            mean = kalman.rts_smoother(model, y, mask).mean[..., 0]                      # [B, T, 2]
-            g = kalman.backward_gains(model, mask[:1])
-            z, _ = NoiseBank.create(int(seed), T, 2).draw(keys, n_samples)                # [B, K, T, 2]
-            dev = kalman.backward_deviations(kalman.BackwardGains(g.gain[0], g.cond_sd[0]), z.to(DTYPE))
-            v = (mean[:, None] + dev).transpose(0, 1)                                    # [K, B, T, 2]
-    else:
-        v = torch.as_tensor(v, dtype=DTYPE)[None]                                    # [1, B, >= T-1, 2]
-    K = v.shape[0]
+    S = T - 1
+    veh = torch.as_tensor(vehicles, dtype=DTYPE)[:, :, :S] - origin[:, None]         # [B, V, S, 2] frames t-1
+    vvel = torch.as_tensor(vehicle_velocities, dtype=DTYPE)[:, :, :S]
+    present = torch.as_tensor(vehicle_present, dtype=torch.bool)[:, :, :S]
+    v = torch.as_tensor(v, dtype=DTYPE)
+    if v.dim() == 3:
+        v = v[:, None]
+    K, V = v.shape[1], veh.shape[1]
+    lw = torch.zeros(B, K, dtype=DTYPE) if log_weights is None else torch.as_tensor(log_weights, dtype=DTYPE)
+    w = torch.softmax(lw, -1)                                                        # [B, K]
     x_prev, x = obs[:, :-1], obs[:, 1:]                                              # [B, S, 2]
-    yv = veh[:, :, :-1].permute(0, 2, 1, 3)                                          # [B, S, V, 2]
-    yvv = vvel[:, :, :-1].permute(0, 2, 1, 3)
-    m = present[:, :, :-1].permute(0, 2, 1)                                          # [B, S, V]
-    # R_t's v-independent part: a moving vehicle with the pedestrian within l behind it and u_max beside its line.
+    yv, yvv, m = veh.transpose(1, 2), vvel.transpose(1, 2), present.transpose(1, 2)  # [B, S, V, ...]
     speed = yvv.norm(dim=-1)
     heading = yvv / speed.clamp_min(params.min_vehicle_speed)[..., None]
     rel = x_prev[:, :, None] - yv
     x_par = (rel * heading).sum(-1)
     lat = rel[..., 0] * heading[..., 1] - rel[..., 1] * heading[..., 0]
-    maybe = m & (speed > params.min_vehicle_speed) & (x_par >= -params.l) & (lat.abs() <= params.u_max)
-    b_idx, s_idx = maybe.any(-1).nonzero(as_tuple=True)
-    # ... and some draw of v_{t-1} moves toward the vehicle's line (geometry.vehicle_frame's test), else R_t is
-    # empty for every draw: the steps to evaluate.
-    normal = torch.stack([-heading[b_idx, s_idx, ..., 1], heading[b_idx, s_idx, ..., 0]], -1)     # [n, V, 2]
-    lateral = (rel[b_idx, s_idx] * normal).sum(-1)                                              # [n, V]
-    vn = (v[:, b_idx, s_idx, None] * normal).sum(-1)                                            # [K, n, V]
-    toward = ((lateral * vn < 0) | (lateral == 0)) & maybe[b_idx, s_idx]
-    some = toward.any(-1).any(0)
-    b_idx, s_idx = b_idx[some], s_idx[some]                                          # the steps to evaluate
+    maybe = possible_candidate(m & (speed > params.min_vehicle_speed), x_par, lat, params.l, params.u_max)
+    b_idx, s_idx = maybe.any(-1).nonzero(as_tuple=True)                              # the steps to evaluate
     post = torch.zeros(B, S, V + 1, 2, dtype=DTYPE)
     post[..., V, 1] = 1.0                                                            # no candidate: none, continue
-    log_w = torch.zeros(K, B, dtype=DTYPE)
     if len(b_idx):
-        vp = v[:, b_idx, s_idx]                                                      # [K, n, 2]  v_{t-1}
-        joint = step_log_joint(x_prev[b_idx, s_idx], x[b_idx, s_idx], vp, yv[b_idx, s_idx], yvv[b_idx, s_idx],
-                               m[b_idx, s_idx], params)                              # [K, n, V+1, 2]
-        log_l = torch.logsumexp(joint, (-2, -1))                                     # [K, n]  log L_t
-        if sampled:
-            # w ∝ p(v) prod_t L_t / q(v), q the q = 1 posterior ∝ p(v) prod_t N(xhat_t; xhat_{t-1} + v dt)
-            log_n = Normal(x_prev[b_idx, s_idx] + vp * dt, params.sigma_x).log_prob(x[b_idx, s_idx]).sum(-1)
-            log_w.index_add_(1, b_idx, log_l - log_n)
-        w = torch.softmax(log_w, 0)                                                  # [K, B]
-        resp = torch.exp(joint - log_l[..., None, None])                             # [K, n, V+1, 2]
-        post[b_idx, s_idx] = (w[:, b_idx, None, None] * resp).sum(0)
-    w = torch.softmax(log_w, 0)
-    return DecisionMarginals(post[..., :-1, :].sum(-1), post[..., -1, :].sum(-1), post[..., 0].sum(-1),
-                             1.0 / (w * w).sum(0))
-
-
-def window_decisions(windows: Windows, params: OSPParams, n_samples: int = 100, seed: int = 0,
-                     chunk_size: int = 1024) -> DecisionMarginals:
-    """``decision_marginals`` of every pedestrian-window over its observed steps (the vehicles as recorded there),
-    in chunks of windows, with keyed draws (a window's result does not depend on its batch)."""
-    parts = []
-    for c in windows.chunks(chunk_size):
-        veh, mask = c.vehicle_tracks()                                              # [B, V, L, 2], [B, V]
-        veh = veh[:, :, :c.n_obs]
-        vel = vehicle_velocities(veh, c.dt)
-        present = mask[:, :, None].expand(-1, -1, c.n_obs)
-        parts.append(decision_marginals(c.observed, veh, vel, present, params, n_samples=n_samples, seed=seed,
-                                        keys=window_keys(c.index)))
-    return DecisionMarginals(*(torch.cat(f, 0) for f in zip(*parts)))
+        acc = torch.zeros(len(b_idx), V + 1, 2, dtype=DTYPE)
+        for k0 in range(0, K, block):
+            vp = v[b_idx, k0:k0 + block, s_idx].transpose(0, 1)                     # [k, n, 2] v_{t-1}
+            joint = step_log_joint(x_prev[b_idx, s_idx], x[b_idx, s_idx], vp, yv[b_idx, s_idx], yvv[b_idx, s_idx],
+                                   m[b_idx, s_idx], params)                          # [k, n, V+1, 2]
+            resp = torch.softmax(joint.flatten(-2), -1).view_as(joint)
+            acc += (w[b_idx, k0:k0 + block].T[..., None, None] * resp).sum(0)
+        post[b_idx, s_idx] = acc
+    p_scale = torch.ones(B, 1, dtype=DTYPE)
+    if params.n_scales > 1 and v.shape[2] >= T:
+        sig = torch.tensor(params.velocity_scales, dtype=DTYPE) * params.sigma_v
+        d = v[:, :, 1:T] - v[:, :, :T - 1]
+        ll = -0.5 * d.square().sum((-1, -2))[..., None] / sig.square() - d.shape[2] * d.shape[3] * sig.log()
+        prior = params.scale_prior().log().expand(B, -1) if log_prior is None else log_prior
+        p_scale = (w[..., None] * torch.softmax(ll + prior[:, None], -1)).sum(1)
+    return DecisionMarginals(post[..., :-1, :].sum(-1), post[..., -1, :].sum(-1), post[..., 0].sum(-1), p_scale,
+                             ess_of(w))
 
 
 def _conditioned_model(data, params: OSPParams, v: Tensor | None):

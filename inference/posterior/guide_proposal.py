@@ -39,7 +39,7 @@ from pyro.poutine.messenger import Messenger
 from torch import Tensor
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import vehicle_frame
+from osp_pyro.geometry import possible_candidate, vehicle_frame
 from osp_pyro.interaction import step_log_likelihood
 from osp_pyro.model import random_walk_covariance, sample_paths, velocity_data
 from osp_pyro.params import OSPParams
@@ -233,7 +233,7 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     # windows where some vehicle is a geometrically possible candidate at some observed step
     fr = vehicle_frame(sd_all.anchor.unsqueeze(-2), torch.zeros_like(sd_all.anchor).unsqueeze(-2),
                        sd_all.veh_pos, sd_all.veh_vel, min_speed=params.min_vehicle_speed)
-    geo = sd_all.veh_mask & fr.has_heading & (fr.x_par >= -params.l) & (fr.x_perp.abs() <= params.u_max)
+    geo = possible_candidate(sd_all.veh_mask & fr.has_heading, fr.x_par, fr.x_perp, params.l, params.u_max)
     active = geo.any(-1).any(0).nonzero().squeeze(-1)                         # [A]
     mu, logd = mean.clone(), torch.zeros_like(mean)
     sd = _compact_vehicles(sd_all.select(active), geo.any(0)[active]) if len(active) else None

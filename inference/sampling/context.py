@@ -40,6 +40,7 @@ class Context:
     first: int = 0                   # frame of the first velocity observation (``proposal.make_proposal``)
     seed: int = 0                    # of the bank (``proposal.bank_proposal``)
     max_elems: int = 1 << 16         # elements per evaluation block (keeps temporaries in cache)
+    decisions: bool = True           # keep the observed steps' decision posteriors (``sampling.decisions``)
     proposals: dict = field(default_factory=dict)   # per-run tables built when first needed (scale classes)
 
     @property

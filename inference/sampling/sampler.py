@@ -21,6 +21,7 @@ from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import OUT_DTYPE, forward
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import observed_weights
+from inference.importance import DecisionMarginals
 from inference.types import Prediction, PredictConfig, check_prediction, name_windows
 from inference.util.forked import forked_map
 from inference.util.noise import window_keys
@@ -56,8 +57,13 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
             "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.
+    # The observed steps' decisions are those of the weighted draws of v either way (``w.decisions``).
     out_w = weights if ctx.random_walk else torch.full_like(weights, 1.0 / K)
-    return Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=w.ess, info=info)
+    pred = Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=w.ess, info=info)
+    if w.decisions is not None:
+        d = w.decisions
+        pred.p_attention, pred.p_none, pred.p_yield, pred.p_scale = d.p_attention, d.p_none, d.p_yield, d.p_scale
+    return pred
 
 
 def add_info(total: dict, part: dict) -> dict:
@@ -86,13 +92,17 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
     """
     B, K, n_pred = len(windows), config.n_samples, windows.n_pred
     starts = list(range(0, B, chunk))
+    decide = keep and ctx.decisions and chunk_fn is predict_chunk
     if keep:
         samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE)
         weights = torch.empty(B, K, dtype=windows.observed.dtype)
         ess = torch.empty(B, dtype=torch.float64)
         single = torch.zeros(B, dtype=torch.bool)
+        n, V = windows.n_obs - 1, windows.vehicle_mask.shape[1]
+        dec = [torch.empty(*s, dtype=torch.float64) for s in ((B, n, V), (B, n), (B, n), (B, params.n_scales))] \
+            if decide else []
         if workers > 1:
-            for t in (samples, weights, ess, single):
+            for t in (samples, weights, ess, single, *dec):
                 t.share_memory_()
 
     def work(rank: int) -> dict:
@@ -107,6 +117,8 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
                     weights[a:b], ess[a:b] = pred.weights, pred.ess
                     if pred.single_sample is not None:
                         single[a:b] = pred.single_sample
+                    for t, part in zip(dec, (pred.p_attention, pred.p_none, pred.p_yield, pred.p_scale)):
+                        t[a:b] = part
                 add_info(info, pred.info)
         return info
 
@@ -115,7 +127,10 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
         add_info(info, part)
     if not keep:
         return None, info
-    return Prediction(samples, weights, ess, single if single_sample else None, info), info
+    pred = Prediction(samples, weights, ess, single if single_sample else None, info)
+    if decide:
+        pred.p_attention, pred.p_none, pred.p_yield, pred.p_scale = dec
+    return pred, info
 
 
 def check_observed(windows: Windows, params: OSPParams | None) -> None:
@@ -136,3 +151,31 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
         ctx = make_context(params, config, windows.n_obs, windows.n_pred, options=opts)
         pred, _ = run_chunks(windows, params, config, ctx, opts.chunk_size, opts.workers)
     return check_prediction(windows, pred)
+
+
+def window_decisions(windows: Windows, params: OSPParams, n_samples: int = 100, seed: int = 0,
+                     config: PredictConfig | None = None) -> DecisionMarginals:
+    """The decisions of every pedestrian-window as ``predict_osp`` returns them with its samples: a reading of
+    the one sampler's prediction (``config``, default ``PredictConfig(n_samples, seed)``)."""
+    return DecisionMarginals.of(predict_osp(windows, params, config or PredictConfig(n_samples=n_samples, seed=seed)))
+
+
+def track_decisions(observed: Tensor, vehicles: Tensor, vehicle_velocities: Tensor, vehicle_present: Tensor, params,
+                    n_samples: int = 100, seed: int = 0) -> DecisionMarginals:
+    """The decisions of whole tracks of any length T (``observed`` [B, T, 2]; ``vehicles``, ``vehicle_velocities``
+    [B, V, T, 2]; ``vehicle_present`` [B, V, T] bool) by the sampler's observed-window weights with ``n_samples``
+    draws of v (bank ``seed``; row 0 for every track): the decisions figure of ``osp-pyro plot``."""
+    obs = observed.to(torch.float64)
+    B, T, _ = obs.shape
+    origin = obs[:, -1].clone()
+    ms = params.min_vehicle_speed
+    vel = vehicle_velocities.to(torch.float64)
+    speed = vel.norm(dim=-1)
+    heading = vel / speed.clamp_min(ms)[..., None]
+    normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
+    present = vehicle_present.bool()
+    veh = Vehicles(vehicles.to(torch.float64) - origin[:, None, None], vel, heading, normal, present & (speed > ms),
+                   present.any(-1), ms)
+    ctx = make_context(params, PredictConfig(n_samples=n_samples, seed=seed), T, 2)
+    rows = ctx.bank.bank.rows(torch.zeros(B, dtype=torch.long), n_samples)
+    return observed_weights(ctx, obs - origin[:, None], veh, rows).decisions

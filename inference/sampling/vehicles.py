@@ -12,14 +12,14 @@ import torch
 from torch import Tensor
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import candidates, vehicle_frame
+from osp_pyro.geometry import candidates, possible_candidate, vehicle_frame
 
 MARGIN = 1e-3                 # m (and m/s): slack on the bounds that rule candidates out, against rounding
 
 
 class PairGeometry(NamedTuple):
     """Pedestrian x_t against vehicle y_t per (window, vehicle, frame), [B, V, T]: R_t's geometric part
-    ``geo = moving & x_par >= -l & |x_perp| <= u_max`` (the sign condition needs a velocity)."""
+    ``geo = geometry.possible_candidate`` (the sign condition needs a velocity)."""
     rel: Tensor          # [B, V, T, 2] x_t - y_t
     lat: Tensor          # [B, V, T] signed lateral coordinate (rel . normal)
     geo: Tensor          # [B, V, T] bool
@@ -58,7 +58,7 @@ class Vehicles:
         rel = obs[:, None] - self.pos[:, :, :T]                       # [B, V, T, 2]
         par = (rel * self.heading[:, :, :T]).sum(-1)
         lat = (rel * self.normal[:, :, :T]).sum(-1)
-        return PairGeometry(rel, lat, self.ok[:, :, :T] & (par >= -l) & (lat.abs() <= u_max))
+        return PairGeometry(rel, lat, possible_candidate(self.ok[:, :, :T], par, lat, l, u_max))
 
     def candidates(self, obs: Tensor, v: Tensor, l: float, u_max: float) -> Tensor:
         """[B, V, T] bool: R_t of positions ``obs`` and velocities ``v`` [B, T, 2] (``geometry.candidates``)."""

@@ -37,16 +37,20 @@ from torch import Tensor
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.interaction import mixture
+from inference.importance import DecisionMarginals, Step, importance_step
 from inference.sampling.context import Context
+from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Proposal
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 
 
 class LogRatio(NamedTuple):
-    """``log_ratio`` [B, K] = sum_t log L_t / N_t (v^k_{t-1}) per window and sample (hot dtype), and counts."""
+    """``log_ratio`` [B, K] = sum_t log L_t / N_t (v^k_{t-1}) per window and sample (hot dtype), counts, and (with
+    ``ctx.decisions``) the evaluated steps' decision responsibilities given each draw."""
     log_ratio: Tensor
     stats: dict
+    blocks: list
 
 
 class ObservedWeights(NamedTuple):
@@ -58,12 +62,7 @@ class ObservedWeights(NamedTuple):
     refined: int         # windows that changed proposal
     stats: dict
     scale: Tensor | None = None   # [B, K] f_c of each sample's scale class, the free steps' (None: J = 1)
-
-
-def ess(logr: Tensor) -> Tensor:
-    """[B]: 1 / sum_k w_k^2 of the self-normalised weights of log ratios [B, K]."""
-    w = torch.softmax(logr, -1)
-    return 1.0 / (w * w).sum(-1)
+    decisions: DecisionMarginals | None = None   # the functional of the chosen proposal's draws (ctx.decisions)
 
 
 def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles, vmean: Tensor,
@@ -75,13 +74,14 @@ def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles,
     n = obs.shape[1] - 1                                          # observed steps t = 1..n use frames 0..n-1
     logr = torch.zeros(B, K, dtype=hot)
     stats = {"obs_pairs": 0, "obs_elements": 0}
+    blocks: list[Responsibilities] = []
     rel, lat, geo = veh.geometry(obs[:, :n], kn.l, p.u_max)       # [B, V, n, ...] xhat_{t-1} - y_{t-1}
     nrm = veh.normal[:, :, :n]
     # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev (all bank rows).
     vn_mean = (vmean[:, None, :n] * nrm).sum(-1)
     geo &= (lat == 0) | (torch.sign(lat) * vn_mean < prop.max_dev[:n] + MARGIN)
     if not geo.any():
-        return LogRatio(logr, stats)
+        return LogRatio(logr, stats, blocks)
     geo = pair_major(geo)
     rel, vel, nrm, lat = (pair_major(a).to(hot) for a in (rel, veh.vel[:, :, :n], nrm, lat))
     dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
@@ -101,23 +101,33 @@ def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles,
             stats["obs_pairs"] += len(pr)
             stats["obs_elements"] += len(pr) * K * g
             if g == 1 and ctx.fast:
-                lr = _single_log_ratio(ctx, pr, sl[:, 0], rel, vel, nrm, lat, vx, vy, d)
+                lr, att, yld = _single_log_ratio(ctx, pr, sl[:, 0], rel, vel, nrm, lat, vx, vy, d)
             else:
                 vxe, vye = vx[..., None], vy[..., None]              # [P, K, 1]
                 prel, pvel, lt, cand = pair_candidates(pr, sl, rel, vel, nrm, lat, vxe, vye)
-                log_w, fac = mixture(ctx.interaction(kn, cand, prel[:, None, :, 0], prel[:, None, :, 1], vxe, vye,
-                                                     pvel[:, None, :, 0], pvel[:, None, :, 1], lt))
+                inter = ctx.interaction(kn, cand, prel[:, None, :, 0], prel[:, None, :, 1], vxe, vye,
+                                        pvel[:, None, :, 0], pvel[:, None, :, 1], lt)
+                log_w, fac = mixture(inter)
                 dv = (vx * d[:, None, 0] + vy * d[:, None, 1])[..., None]       # [P, K, 1]
                 v2 = (vx * vx + vy * vy)[..., None]
                 delta = (2 * dt * (fac - 1) * dv + dt * dt * (1 - fac * fac) * v2) / (2 * sx2)
-                lr = torch.logsumexp(log_w + delta, -1)              # [P, K]
+                terms = log_w + delta                                # [P, K, g + 1]: yield to each slot, continue
+                lr = torch.logsumexp(terms, -1)                      # [P, K]
+                if ctx.decisions:                                    # P(r = i, q = 0 | v), P(r = i, q = 1 | v)
+                    held = (terms[..., :-1] - lr[..., None]).exp_()
+                    att = (inter.log_attention + inter.log_continue - lr[..., None]).exp_().add_(held)
+                    yld = held.sum(-1)
             logr.index_add_(0, b, lr)
-    return LogRatio(logr, stats)
+            if ctx.decisions:
+                blocks.append(Responsibilities(b, t, sl, att, yld))
+    return LogRatio(logr, stats, blocks)
 
 
-def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> Tensor:
+def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """[P, K] log L_t / N_t of pairs with one candidate vehicle (slot ``i``) in closed form:
-    log(sigma(z) + sigma(-z) e^delta) = softplus(delta - z) - softplus(-z), delta -> 0 off R_t."""
+    log(sigma(z) + sigma(-z) e^delta) = softplus(delta - z) - softplus(-z), delta -> 0 off R_t; with
+    ``ctx.decisions`` also P(r = i | v) [P, K, 1] (the candidate indicator) and P(q = 0 | v) = sigmoid(delta - z)
+    on R_t [P, K] (else None, None)."""
     p, kn = ctx.params, ctx.kernel
     dt, sx2 = p.dt, p.sigma_x ** 2
     q = lambda a: a[pr, i][:, None]                                  # [P, 1] pair quantities
@@ -133,7 +143,11 @@ def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> Ten
     z = kn.risk.logit(px, py, px * px + py * py, vx - q(vel[..., 0]), vy - q(vel[..., 1]))
     delta = torch.addcmul(vx * d[:, :1], vy, d[:, 1:]).mul_(a1).addcmul_(torch.addcmul(vx * vx, vy, vy), a2)
     z.neg_()
-    return softplus(delta.mul_(cand).add_(z)).sub_(softplus(z))
+    x = delta.mul_(cand).add_(z)
+    lr = softplus(x).sub_(softplus(z))
+    if not ctx.decisions:
+        return lr, None, None
+    return lr, cand[..., None], torch.sigmoid(x).mul_(cand)
 
 
 def gain_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, vmean: Tensor, rows: Tensor) -> Tensor:
@@ -154,6 +168,46 @@ def gain_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, vmean: Tensor, row
     return out.div_(2 * ctx.params.sigma_x ** 2)
 
 
+def decisions(ctx: Context, lr: LogRatio, weights: Tensor, n_vehicles: int, n_obs: int,
+              p_scale: Tensor | None = None) -> DecisionMarginals | None:
+    """The functional of one importance step: the decisions of its draws (``sampling.decisions``), or None
+    without ``ctx.decisions``."""
+    if not ctx.decisions:
+        return None
+    return reduce_decisions(lr.blocks, weights, n_obs - 1, n_vehicles, p_scale)
+
+
+def kalman_step(ctx: Context, prop: Proposal, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> Step:
+    """The importance step of the gain-h Kalman proposal ``prop`` (h = 1: the q = 1 proposal): particles
+    ``vmean + dev[rows]`` (the bank's), log ratio ``sum_t log L_t / N_t`` (+ ``gain_log_ratio`` for h != 1),
+    normalise, the decisions."""
+    n_obs, V = obs.shape[1], veh.pos.shape[1]
+
+    def log_ratio(vmean: Tensor):
+        lr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
+        if prop.gain == 1.0:
+            return lr.log_ratio.to(torch.float64), lr
+        return (lr.log_ratio + gain_log_ratio(ctx, prop, obs, vmean, rows)).to(torch.float64), lr
+
+    return importance_step(lambda: prop.mean(y), log_ratio, lambda _, lr, w: decisions(ctx, lr, w, V, n_obs))
+
+
+def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev29: Tensor,
+                scale: Tensor | None = None) -> Tensor:
+    """Where ``step`` (the windows ``idx`` [W]) has a larger ESS than ``w``'s proposal, make it theirs, in place
+    (weights, particles' centre and v_29 deviations ``vmean`` [W, n_obs, 2], ``dev29`` [W, K, 2], classes'
+    ``scale``, decisions); returns the [W] bool of the windows that changed."""
+    better = step.weighted.ess > w.ess[idx]
+    b = idx[better]
+    w.log_ratio[b], w.ess[b], w.vmean[b], w.dev29[b] = (step.weighted.log_ratio[better], step.weighted.ess[better],
+                                                        vmean[better], dev29[better])
+    if scale is not None:
+        w.scale[b] = scale[better]
+    if w.decisions is not None:
+        w.decisions.put(b, step.functionals.select(better))
+    return better
+
+
 def refine(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, weak: Tensor, w: ObservedWeights) -> int:
     """The windows ``weak`` [W] (their ``obs``, ``y``, ``veh``, ``rows``) through the gain-h proposals, same bank
     rows: while a window's ESS stays below ``refine_fraction`` x K it tries the next gain and keeps the proposal
@@ -163,15 +217,9 @@ def refine(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, we
     todo = torch.arange(len(weak))                                           # positions in ``weak`` still weak
     for gain in GAINS:
         prop = ctx.proposal(gain)
-        o, r = obs[todo], rows[todo]
-        vm = prop.mean(y[todo])                                              # [W', n_obs, 2]
-        lr = observed_log_ratio(ctx, prop, o, veh.select(todo), vm, r).log_ratio
-        lr = (lr + gain_log_ratio(ctx, prop, o, vm, r)).to(torch.float64)
-        e = ess(lr)
-        better = e > w.ess[weak[todo]]
-        i, b = todo[better], weak[todo[better]]
-        w.log_ratio[b], w.ess[b], w.vmean[b], w.dev29[b] = lr[better], e[better], vm[better], prop.dev[r[better], n_obs - 1]
-        changed[i] = True
+        r = rows[todo]
+        step = kalman_step(ctx, prop, obs[todo], y[todo], veh.select(todo), r)
+        changed[todo[keep_better(w, weak[todo], step, step.particles, prop.dev[r, n_obs - 1])]] = True
         todo = todo[w.ess[weak[todo]] < ctx.options.refine_fraction * K]
         if not len(todo):
             break
@@ -186,10 +234,10 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
     if ctx.params.n_scales > 1:
         return class_weights(ctx, obs, y, veh, rows)
     prop = ctx.proposal(1.0)
-    vmean = prop.mean(y)
-    lr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
-    logr = lr.log_ratio.to(torch.float64)
-    w = ObservedWeights(logr, ess(logr), vmean, prop.dev[rows, n_obs - 1], 0, lr.stats)
+    step = kalman_step(ctx, prop, obs, y, veh, rows)
+    wt = step.weighted
+    w = ObservedWeights(wt.log_ratio, wt.ess, step.particles, prop.dev[rows, n_obs - 1], 0, step.aux.stats, None,
+                        step.functionals)
     weak = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     if len(weak):
         w = w._replace(refined=refine(ctx, obs[weak], y[weak], veh.select(weak), rows[weak], weak, w))
@@ -254,47 +302,62 @@ def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
     return vx, vy, cls, centre
 
 
-def class_log_ratio(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
-                    log_prior: Tensor):
-    """(log ratio [B, K] float64, v_29 - centre [B, K, 2], classes, centre, stats) of the gain-h mixture proposal.
+def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
+               log_prior: Tensor) -> Step:
+    """The importance step of the gain-h mixture proposal: particles ``class_draws`` (vx, vy, classes, centre),
+    log ratio ``sum_t log L_t / N^h_t`` float64, normalise, the decisions with the scale class's posterior.
 
     ``observed_log_ratio`` reads the samples through a ``Proposal`` whose "bank" holds them (window b's K samples
     at columns b K .. b K + K - 1, addressed by rows ``arange(B K)``)."""
     B, K = rows.shape
-    vx, vy, cls, centre = class_draws(ctx, y, rows, gain, log_prior)
-    prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
-                    torch.hypot(vx, vy).amax(0).to(torch.float64), None)
-    lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
-    logr = lr.log_ratio.to(torch.float64)
-    if gain != 1.0:          # sum_t log N_t / N^h_t = sum_t [|dx - h v dt|^2 - |dx - v dt|^2] / (2 sigma_x^2)
-        dt, sx2 = ctx.params.dt, ctx.params.sigma_x ** 2
-        dx = (obs[:, 1:] - obs[:, :-1])[:, None]
-        v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, -1, 2)[:, :, :-1] + centre[:, None, :-1]
-        logr = logr + ((dx - gain * dt * v).square() - (dx - dt * v).square()).sum((-1, -2)) / (2 * sx2)
-    d29 = torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(B, K, 2)
-    return logr, d29, cls, centre, lr.stats
+    n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
+
+    def log_ratio(particles):
+        vx, vy, _, centre = particles
+        prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
+                        torch.hypot(vx, vy).amax(0).to(torch.float64), None)
+        lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
+        logr = lr.log_ratio.to(torch.float64)
+        if gain != 1.0:          # sum_t log N_t / N^h_t = sum_t [|dx - h v dt|^2 - |dx - v dt|^2] / (2 sigma_x^2)
+            dt, sx2 = p.dt, p.sigma_x ** 2
+            dx = (obs[:, 1:] - obs[:, :-1])[:, None]
+            v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, -1, 2)[:, :, :-1] + centre[:, None, :-1]
+            logr = logr + ((dx - gain * dt * v).square() - (dx - dt * v).square()).sum((-1, -2)) / (2 * sx2)
+        return logr, lr
+
+    def functionals(particles, lr: LogRatio, w: Tensor):
+        if not ctx.decisions:
+            return None
+        vx, vy, _, centre = particles
+        v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, n_obs, 2) + centre[:, None]
+        sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
+        return decisions(ctx, lr, w, V, n_obs, scale_posterior(v, sigmas, log_prior, w))
+
+    return importance_step(lambda: class_draws(ctx, y, rows, gain, log_prior), log_ratio, functionals)
 
 
 def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
     """``observed_weights`` with the scale-class mixture proposals (q = 1, then gain h for weak windows)."""
-    K = rows.shape[1]
+    B, K = rows.shape
     p = ctx.params
     scales = torch.tensor(p.free_scales, dtype=torch.float64)                   # f_c: the free steps' sd factor
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
     log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)         # [B, J] log pi_c(a)
-    logr, d29, cls, centre, stats = class_log_ratio(ctx, obs, y, veh, rows, 1.0, log_prior)
-    w = ObservedWeights(logr, ess(logr), centre, d29, 0, stats, scales[cls])
+
+    def v29(step: Step) -> Tensor:                                              # [W, K, 2] v_29 - centre
+        vx, vy = step.particles[:2]
+        return torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(-1, K, 2)
+
+    step = class_step(ctx, obs, y, veh, rows, 1.0, log_prior)
+    cls, centre = step.particles[2:]
+    w = ObservedWeights(step.weighted.log_ratio, step.weighted.ess, centre, v29(step), 0, step.aux.stats, scales[cls],
+                        step.functionals)
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
-    changed = torch.zeros(len(obs), dtype=torch.bool)
+    changed = torch.zeros(B, dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
-        lr, dh, ch, ce, _ = class_log_ratio(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain,
-                                            log_prior[todo])
-        e = ess(lr)
-        better = e > w.ess[todo]
-        b = todo[better]
-        w.log_ratio[b], w.ess[b], w.vmean[b] = lr[better], e[better], ce[better]
-        w.dev29[b], w.scale[b] = dh[better], scales[ch[better]]
-        changed[b] = True
+        step = class_step(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain, log_prior[todo])
+        cls, centre = step.particles[2:]
+        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls])]] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
             break

@@ -1,0 +1,73 @@
+"""The decisions of the observed window from the sampler's own weighted draws of v (a functional of the
+importance step, ``inference.importance``).
+
+Given a draw v^k the steps' decisions are independent and exact: the evaluation of the step's likelihood
+``L_t = sum_{r, q} p(r_t, q_t | xhat_{t-1}, v_{t-1}) N(xhat_t; xhat_{t-1} + g v_{t-1} dt, sigma_x^2 I)`` already has
+every term of it, so ``weights.observed_log_ratio`` keeps their responsibilities (``Responsibilities``: the
+attention P(r_t = i | v^k, data) and the yield P(q_t = 0 | v^k, data) of each evaluated (window, step) pair and
+draw); a step it does not evaluate has R_t empty for every draw (none, continue). Given v the scale class is
+independent of the positions: P(c | v, data) ∝ pi_c(a) prod_t N(v_t - v_{t-1}; 0, (s_c sigma_v)^2 I)
+(``scale_posterior``). Averaged with the draws' normalised importance weights these are the posterior marginals
+of the model that made the samples (scale classes, vehicle-ahead prior, the chosen gain-h proposal included).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from inference.importance import DecisionMarginals, ess_of
+
+DTYPE = torch.float64
+
+
+class Responsibilities(NamedTuple):
+    """One block of evaluated (window, step) pairs with g candidate slots each, per draw (hot dtype)."""
+    b: Tensor            # [P] window
+    t: Tensor            # [P] observed step index (step t + 1)
+    slot: Tensor         # [P, g] the pairs' vehicle slots
+    attention: Tensor    # [P, K, g] P(r_t = slot | v^k, data) (0 for every slot: R_t empty for this draw)
+    yield_: Tensor       # [P, K] P(q_t = 0 | v^k, data)
+
+
+def reduce_decisions(blocks: list[Responsibilities], weights: Tensor, n: int, V: int,
+                     p_scale: Tensor | None = None) -> DecisionMarginals:
+    """``sum_k w_k P(. | v^k, data)`` of every window (``weights`` [B, K]) at its ``n`` observed steps over ``V``
+    vehicle slots, float64; ``p_scale`` [B, J] (None: J = 1). Each draw's attention is renormalised in float64 so
+    that attention and none sum to 1 to rounding."""
+    w = weights.to(DTYPE)
+    B = w.shape[0]
+    p_att = torch.zeros(B, n, V, dtype=DTYPE)
+    p_none = torch.ones(B, n, dtype=DTYPE)
+    p_yield = torch.zeros(B, n, dtype=DTYPE)
+    for r in blocks:
+        att = r.attention.to(DTYPE)
+        total = att.sum(-1)                                            # [P, K] 1, or 0: no candidate
+        some = (total > 0).to(DTYPE)
+        norm = torch.where(total > 0, total, 1.0)
+        wk = w[r.b]                                                    # [P, K]
+        p_att[r.b[:, None], r.t[:, None], r.slot] = torch.einsum("pk,pkg->pg", wk, att / norm[..., None])
+        p_none[r.b, r.t] = (wk * (1.0 - some)).sum(-1)
+        p_yield[r.b, r.t] = (wk * r.yield_.to(DTYPE) / norm).sum(-1)
+    if p_scale is None:
+        p_scale = torch.ones(B, 1, dtype=DTYPE)
+    return DecisionMarginals(p_att, p_none, p_yield, p_scale, ess_of(w))
+
+
+def scale_log_likelihood(v: Tensor, sigmas: Tensor) -> Tensor:
+    """[..., J]: log prod_t N(v_t - v_{t-1}; 0, sigma_j^2 I) of velocity paths ``v`` [..., T, 2] (float64) for the
+    classes' random-walk sds ``sigmas`` [J]."""
+    d = v[..., 1:, :] - v[..., :-1, :]
+    ss = d.square().sum((-1, -2))[..., None]                          # [..., 1]
+    m = d.shape[-2] * d.shape[-1]
+    return -0.5 * ss / sigmas.square() - m * (sigmas.log() + 0.5 * math.log(2 * math.pi))
+
+
+def scale_posterior(v: Tensor, sigmas: Tensor, log_prior: Tensor, weights: Tensor) -> Tensor:
+    """[B, J]: sum_k w_k P(c | v^k), P(c | v) ∝ pi_c(a) p(v | c), for draws ``v`` [B, K, T, 2], the classes' sds
+    ``sigmas`` [J], ``log_prior`` [B, J] log pi_c(a) and ``weights`` [B, K]."""
+    post = torch.softmax(scale_log_likelihood(v.to(DTYPE), sigmas.to(DTYPE)) + log_prior[:, None], -1)   # [B, K, J]
+    return torch.einsum("bk,bkj->bj", weights.to(DTYPE), post)
+
