@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = [
     ("model", ("osp_pyro",)),
     ("shared", ("inference.types", "inference.options", "inference.util", "inference.optim", "inference.kalman",
-                "inference.tracks", "inference.steps")),
+                "inference.importance", "inference.tracks", "inference.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
     ("evaluation", ("inference.evaluation",)),
     ("cli", ("inference.cli",)),
@@ -125,7 +125,7 @@ def test_osp_pyro_never_imports_inference():
 
 def test_modules_stay_small():
     big = {m: f.read_text().count("\n") for m, f in MODULES.items()}
-    big = {m: n for m, n in big.items() if n > 600 and m != "inference.kalman"}
+    big = {m: n for m, n in big.items() if n > 600}
     assert not big, big
 
 
