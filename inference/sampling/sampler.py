@@ -160,11 +160,11 @@ def window_decisions(windows: Windows, params: OSPParams, n_samples: int = 100, 
     return DecisionMarginals.of(predict_osp(windows, params, config or PredictConfig(n_samples=n_samples, seed=seed)))
 
 
-def track_decisions(observed: Tensor, vehicles: Tensor, vehicle_velocities: Tensor, vehicle_present: Tensor, params,
-                    n_samples: int = 100, seed: int = 0) -> DecisionMarginals:
-    """The decisions of whole tracks of any length T (``observed`` [B, T, 2]; ``vehicles``, ``vehicle_velocities``
-    [B, V, T, 2]; ``vehicle_present`` [B, V, T] bool) by the sampler's observed-window weights with ``n_samples``
-    draws of v (bank ``seed``; row 0 for every track): the decisions figure of ``osp-pyro plot``."""
+def track_context(observed: Tensor, vehicles: Tensor, vehicle_velocities: Tensor, vehicle_present: Tensor,
+                  params: OSPParams, config: PredictConfig) -> tuple[Context, Tensor, Vehicles, Tensor]:
+    """The sampler's inputs for whole tracks of any length T (``observed`` [B, T, 2]; ``vehicles``,
+    ``vehicle_velocities`` [B, V, >= T, 2]; ``vehicle_present`` [B, V, >= T] bool): (context, positions relative
+    to each track's last one [B, T, 2], vehicles, bank rows [B, K] from row 0)."""
     obs = observed.to(torch.float64)
     B, T, _ = obs.shape
     origin = obs[:, -1].clone()
@@ -176,6 +176,15 @@ def track_decisions(observed: Tensor, vehicles: Tensor, vehicle_velocities: Tens
     present = vehicle_present.bool()
     veh = Vehicles(vehicles.to(torch.float64) - origin[:, None, None], vel, heading, normal, present & (speed > ms),
                    present.any(-1), ms)
-    ctx = make_context(params, PredictConfig(n_samples=n_samples, seed=seed), T, 2)
-    rows = ctx.bank.bank.rows(torch.zeros(B, dtype=torch.long), n_samples)
-    return observed_weights(ctx, obs - origin[:, None], veh, rows).decisions
+    ctx = make_context(params, config, T, 2)
+    return ctx, obs - origin[:, None], veh, ctx.bank.bank.rows(torch.zeros(B, dtype=torch.long), config.n_samples)
+
+
+def track_decisions(observed: Tensor, vehicles: Tensor, vehicle_velocities: Tensor, vehicle_present: Tensor,
+                    params: OSPParams, n_samples: int = 100, seed: int = 0,
+                    config: PredictConfig | None = None) -> DecisionMarginals:
+    """The decisions of whole tracks (``track_context``) by the sampler's observed-window weights with
+    ``n_samples`` draws of v (bank ``seed``, or ``config``): the decisions figure of ``osp-pyro plot``."""
+    config = config or PredictConfig(n_samples=n_samples, seed=seed)
+    ctx, obs, veh, rows = track_context(observed, vehicles, vehicle_velocities, vehicle_present, params, config)
+    return observed_weights(ctx, obs, veh, rows).decisions
