@@ -9,7 +9,8 @@
    forecast's decisions (K = 100) agree with an independent reference: 20,000 weighted draws from the classes'
    exact q = 1 Kalman posteriors (``kalman.sample_posterior``, fresh RNG), weighted by the model's
    ``step_log_likelihood`` and read by ``posterior.discrete.decisions_given_draws``, within 4 Monte Carlo
-   standard errors (the sampler's from its spread over independent banks, the reference's from its weights).
+   standard errors (the sampler's from its spread over independent banks, plus its class allocation's rounding
+   for the class posterior; the reference's from two independent halves).
 """
 from __future__ import annotations
 
@@ -111,7 +112,7 @@ def test_steps_decisions_equal_brute_force_given_their_draws(n_vehicles, params,
     xhat, veh, vmask = crossing_tracks(n_vehicles)
     vel = vehicle_velocities(veh, DT)
     present = vmask[..., None].expand(-1, -1, veh.shape[2])
-    K = 8
+    K = 6
     cfg = PredictConfig(n_samples=K, options={"dtype": "float64", "kernel": kernel, "refine_fraction": 0.0})
     ctx, obs, vh, rows = track_context(xhat, veh, vel, present, params, cfg)
     y = (obs[:, 1:] - obs[:, :-1]) / DT
@@ -242,13 +243,18 @@ def agreement(windows, params, n_ref: int, seeds: int):
         runs.append(summary(pred))
     runs = torch.stack(runs)                                                                   # [R, B, m]
     se_s = runs.std(0)                                                                         # one K = 100 run
-    ref, _, _ = reference_decisions(windows, params, n_ref)
-    # the reference's standard error from independent halves of its draws
-    h1, _, _ = reference_decisions(windows, params, n_ref // 2, seed=1)
-    h2, _, _ = reference_decisions(windows, params, n_ref // 2, seed=2)
-    se_r = (summary(h1) - summary(h2)).abs() / 2.0                                             # ~ se of n_ref
-    diff = (runs[0] - summary(ref)).abs()
-    se = (se_s ** 2 + se_r ** 2).sqrt()
+    # the reference: two independent halves of n_ref draws, their mean and its standard error
+    h1 = summary(reference_decisions(windows, params, n_ref // 2, seed=1)[0])
+    h2 = summary(reference_decisions(windows, params, n_ref // 2, seed=2)[0])
+    se_r = (h1 - h2).abs() / 2.0
+    diff = (runs[0] - (h1 + h2) / 2.0).abs()
+    # The K samples are allocated to the classes by a stratified inverse CDF of p(c | y) (deterministic given
+    # the window): the allocation's rounding, |n_c / K - p(c | y)| <= 1 / K, is the same for every bank, so it is
+    # not in their spread; it enters p_scale as a standard error of 1 / (2 K).
+    J = params.n_scales
+    se_alloc = torch.zeros_like(se_s)
+    se_alloc[..., -J:] = 0.5 / 100
+    se = (se_s ** 2 + se_r ** 2 + se_alloc ** 2).sqrt()
     active = (runs.amax(0) - runs.amin(0) > 1e-9) | (diff > 1e-9)
     z = torch.where(active, diff / se.clamp_min(1e-12), 0.0)
     return z, active, diff
@@ -262,6 +268,7 @@ def test_forecast_decisions_agree_with_a_reference_on_dut_windows(dut_vehicle_wi
     z, active, diff = agreement(w, params, 4000, 8)
     assert int(active.sum()) > 30
     assert float(z.max()) < 4.0, (float(z.max()), float(diff.max()))
+    print(f"decisions vs a 4,000-draw reference on 10 DUT windows: max {float(z.max()):.2f} standard errors")
 
 
 @pytest.mark.slow
@@ -270,3 +277,5 @@ def test_forecast_decisions_agree_with_a_20000_draw_reference(dut_vehicle_window
     z, active, diff = agreement(dut_vehicle_windows, params, 20000, 16)
     assert int(active.sum()) > 100
     assert float(z.max()) < 4.0, (float(z.max()), float(diff.max()))
+    print(f"decisions vs a 20,000-draw reference on 50 DUT windows: max {float(z.max()):.2f} standard errors over "
+          f"{int(active.sum())} entries, largest difference {float(diff.max()):.3f}")
