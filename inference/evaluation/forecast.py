@@ -35,6 +35,7 @@ import torch
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams, get_params
 from inference.evaluation.methods import check_options, get_predictor
+from inference.importance import ess_of
 from inference.types import Prediction, PredictConfig, check_prediction
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads
@@ -60,8 +61,8 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
         "samples": (("window", "sample", "step", "xy"), pred.samples.numpy().astype(dtype)),
         "weight": (("window", "sample"), w.numpy()),
         "log_weight": (("window", "sample"), log_w.numpy()),
-        "ess": (("window",), (1.0 / (w * w).sum(-1)).numpy()),
-        "proposal_ess": (("window",), (pred.ess if pred.ess is not None else 1.0 / (w * w).sum(-1)).double().numpy()),
+        "ess": (("window",), ess_of(w).numpy()),
+        "proposal_ess": (("window",), (pred.ess if pred.ess is not None else ess_of(w)).double().numpy()),
     }
     decisions = pred.p_attention is not None
     if decisions:

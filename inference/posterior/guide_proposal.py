@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from typing import NamedTuple
 
 import pyro
 import pyro.distributions as dist
@@ -39,13 +40,14 @@ from pyro.poutine.messenger import Messenger
 from torch import Tensor
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import possible_candidate, vehicle_frame
+from osp_pyro.geometry import possible_candidate, vehicle_frame, vehicle_velocities
 from osp_pyro.interaction import step_log_likelihood
 from osp_pyro.model import random_walk_covariance, sample_paths, velocity_data
 from osp_pyro.params import OSPParams
 
+from inference.importance import DecisionMarginals, Step, importance_step
 from inference.options import GuideOptions
-from inference.posterior.discrete import kalman_velocity_posterior
+from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior
 from inference.steps import DTYPE, StepData, step_data_from_windows, steps_model
 from inference.types import Prediction, PredictConfig
 from inference.util.noise import NoiseBank, window_keys
@@ -190,6 +192,111 @@ class _InverseCDF(Messenger):
         msg["done"] = True
 
 
+class GuideFit(NamedTuple):
+    """The per-window proposals of one batch: ``q_b(v) = N(mu_b, S_b S_b')`` per axis."""
+    mu: Tensor           # [B, 2, T]
+    factor: Tensor       # [B, 2, T, T] S_b (the Kalman factor, scaled)
+    active: Tensor       # [A] windows with a geometrically possible candidate at some observed step
+    steps: object        # StepData of the active windows (their candidate vehicles only), or None
+    seconds: float       # wall clock of the fits
+
+
+def fit_guides(obs: Tensor, veh: Tensor, vmask: Tensor, params: OSPParams, opt: GuideOptions, bank: NoiseBank,
+               keys: Tensor, K: int) -> GuideFit:
+    """The Kalman posterior of every window, then the SVI fit of its mean (``fit_window_guide``) where some
+    vehicle passes ``geometry.possible_candidate`` at some observed step; the fit's particles from the bank rows
+    after the window's K proposal rows (disjoint from them)."""
+    T = obs.shape[1]
+    M = bank.normal.shape[0]
+    t0 = time.perf_counter()
+    kmean, cov = kalman_velocity_posterior(obs, params)                       # [B, T, 2], [T, T]
+    tril = torch.linalg.cholesky(cov)
+    mean = kmean.transpose(1, 2).contiguous()                                 # [B, 2, T]
+    sd_all = step_data_from_windows(obs, veh, vmask, params)
+    fr = vehicle_frame(sd_all.anchor.unsqueeze(-2), torch.zeros_like(sd_all.anchor).unsqueeze(-2),
+                       sd_all.veh_pos, sd_all.veh_vel, min_speed=params.min_vehicle_speed)
+    geo = possible_candidate(sd_all.veh_mask & fr.has_heading, fr.x_par, fr.x_perp, params.l, params.u_max)
+    active = geo.any(-1).any(0).nonzero().squeeze(-1)                         # [A]
+    mu, logd = mean.clone(), torch.zeros_like(mean)
+    sd = _compact_vehicles(sd_all.select(active), geo.any(0)[active]) if len(active) else None
+    if len(active):
+        P = opt.guide_particles
+        fit_rows = (keys[active, None] + K + torch.arange(P)) % M            # [A, P] rows of SVI step 0
+
+        def fit_noise(step: int) -> Tensor:                                   # [P, A, 2, T]
+            return bank.normal[(fit_rows + step * P) % M, :T].permute(1, 0, 3, 2)
+
+        mu[active], logd[active] = fit_window_guide(sd, mean[active], tril, params, steps=opt.guide_steps,
+                                                    lr=opt.guide_lr, particles=P, learn_scale=opt.guide_learn_scale,
+                                                    noise=fit_noise)
+    factor = (logd.exp().unsqueeze(-1) * tril) * opt.guide_scale
+    return GuideFit(mu, factor, active, sd, time.perf_counter() - t0)
+
+
+def guide_step(fit: GuideFit, bank: NoiseBank, rows: Tensor, params: OSPParams) -> Step:
+    """The importance step of the guide proposals: particles ``v = mu + S z`` [K, B, 2, T] (bank normals), log
+    ratio ``log p(v) + sum_t log L_t(v_{t-1}) - log q(v)`` [B, K] (0 for the inactive windows, whose proposal is
+    their exact posterior), normalise."""
+    K = rows.shape[1]
+    B, _, T = fit.mu.shape
+    active, sd = fit.active, fit.steps
+
+    def propose() -> Tensor:
+        z = bank.normal[rows, :T].permute(1, 0, 3, 2).unsqueeze(-1)           # [K, B, 2, T, 1]
+        return fit.mu + (fit.factor @ z).squeeze(-1)                          # [K, B, 2, T]
+
+    def log_ratio(v: Tensor):
+        log_w = torch.zeros(K, B, dtype=DTYPE)
+        if len(active):
+            q = dist.MultivariateNormal(fit.mu[active], scale_tril=fit.factor[active])
+            prior = dist.MultivariateNormal(torch.zeros(T, dtype=DTYPE), scale_tril=torch.linalg.cholesky(
+                random_walk_covariance(T, params.sigma_v, DTYPE)))
+            va = v[:, active]                                                 # [K, A, 2, T]
+            v_steps = va.permute(0, 3, 1, 2)[:, :T - 1]                      # [K, T-1, A, 2] v_{t-1}
+            ll = step_log_likelihood(sd.anchor, sd.obs, v_steps, sd.veh_pos, sd.veh_vel, sd.veh_mask, params)
+            ll = torch.where(sd.step_mask, ll, 0.0).sum(-2)                   # [K, A]
+            log_w[:, active] = ll + prior.log_prob(va).sum(-1) - q.log_prob(va).sum(-1)
+        return log_w.T, None
+
+    return importance_step(propose, log_ratio)
+
+
+def guide_decisions(obs: Tensor, veh: Tensor, vmask: Tensor, params: OSPParams, step: Step) -> DecisionMarginals:
+    """The decisions of the guide's own weighted draws (``discrete.decisions_given_draws``)."""
+    T = obs.shape[1]
+    v = step.particles.permute(1, 0, 3, 2)                                    # [B, K, T, 2]
+    present = vmask[..., None].expand(-1, -1, T)
+    return decisions_given_draws(obs, veh[:, :, :T], vehicle_velocities(veh, params.dt)[:, :, :T], present, params,
+                                 v, step.weighted.log_ratio)
+
+
+def guide_futures(obs: Tensor, veh: Tensor, vmask: Tensor, params: OSPParams, fit: GuideFit, step: Step,
+                  bank: NoiseBank, rows: Tensor, n_pred: int, forward: str) -> Tensor:
+    """[K, B, n_pred, 2] futures: ``osp_model`` forward from xhat_{T-1} (a call with the last two frames observed,
+    so its site t is frame T-2+t), (r_t, q_t) by inverse CDF from the bank's uniforms. ``"sample"``: v_0, v_1 =
+    the sampled v_{T-2}, v_{T-1}, later v by the random walk on the bank's innovations. ``"posterior-mean"``:
+    every v is the importance estimate of E[v_{T-1} | data] (as osp's: E_q[v] + sum_k (w_k - 1/K) dev_k, exact
+    for equal weights), so the samples differ in their decisions only."""
+    K, (B, T, _) = rows.shape[1], obs.shape
+    vt = step.particles.transpose(-1, -2)                                     # [K, B, T, 2]
+    if forward == "sample":
+        innov = bank.normal[rows, T:T + n_pred - 1].transpose(0, 1)           # [K, B, n_pred - 1, 2]
+        v_free = vt[:, :, T - 1:T] + params.sigma_v * innov.cumsum(-2)
+    else:
+        dev = vt[:, :, T - 1] - fit.mu[:, :, T - 1]                           # [K, B, 2]
+        vc = fit.mu[:, :, T - 1] + ((step.weighted.weights.T - 1.0 / K)[..., None] * dev).sum(0)   # [B, 2]
+        vt = vc[None, :, None].expand(K, B, T, 2)
+        v_free = vc[None, :, None].expand(K, B, n_pred - 1, 2)
+    u = bank.uniform[rows, T - 1:T + n_pred].transpose(0, 1)                  # [K, B, n_pred + 1, 2]
+    draws = {}
+    for t in range(1, n_pred + 2):
+        draws[f"r_{t}"], draws[f"q_{t}"] = u[:, :, t - 1, 0], u[:, :, t - 1, 1]
+    with _InverseCDF(draws):
+        paths = sample_paths(obs[:, T - 2:], veh[:, :, T - 2:], vmask, params, n_free=n_pred, num_samples=K,
+                             data=velocity_data(torch.cat([vt[:, :, T - 2:], v_free], -2)))
+    return paths.x
+
+
 def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """Importance sampling with a per-window SVI-fitted Gaussian guide over v as the proposal (module doc).
 
@@ -199,7 +306,8 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     ``guide_scale`` (1.0: a final inflation of the proposal's factor), ``forward`` (``"posterior-mean"``, the
     default as for ``osp``: every sample moves with the importance estimate of E[v_{T-1} | data], decisions
     sampled, equal weights; ``"sample"``: the full posterior predictive, each sample its own v and random walk,
-    its importance weight), ``collapse_fraction`` (0.05). ``Prediction.ess`` is the importance weights' ESS.
+    its importance weight), ``collapse_fraction`` (0.05). ``Prediction.ess`` is the importance weights' ESS;
+    the decisions (``p_attention`` ...) are those of the guide's own weighted draws.
     """
     if params is None:
         raise ValueError("osp-guide needs parameters")
@@ -209,92 +317,37 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
                          f"(osp-pyro fit --scale-classes 1, evaluate --fit-options '{{\"scale_classes\": 1}}')")
     opt = GuideOptions.of(config)
     K = config.n_samples
-    steps, lr, particles, scale = opt.guide_steps, opt.guide_lr, opt.guide_particles, opt.guide_scale
-    learn_scale, forward = opt.guide_learn_scale, opt.forward
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
-    n_pred = windows.n_pred
     veh, vmask = _window_vehicles(windows, config.vehicles)
     # Keyed noise (inference.noise): bank step s holds the draws that enter frame s. Rows key .. key+K-1: the
     # proposal normals (steps 0..T-1), forward innovations (T..T+n_pred-2) and forward (r, q) uniforms
     # (T-1..T+n_pred-1); the next steps * particles rows: the guide fit's particles (disjoint from the proposal's
     # rows within a window, so the proposal's draws are independent of how its mean was fitted).
-    bank = NoiseBank.create(int(config.seed), T + n_pred, 2)
+    bank = NoiseBank.create(int(config.seed), T + windows.n_pred, 2)
     M = bank.normal.shape[0]
-    if K + max(steps, 0) * particles > M:
+    if K + max(opt.guide_steps, 0) * opt.guide_particles > M:
         raise ValueError(f"osp-guide: n_samples + guide_steps * guide_particles must be at most {M}")
     keys = window_keys(windows.index)                                         # [B]
     rows = bank.rows(keys, K)                                                 # [B, K]
-    t0 = time.perf_counter()
-    kmean, cov = kalman_velocity_posterior(obs, params)                       # [B, T, 2], [T, T]
-    tril = torch.linalg.cholesky(cov)
-    mean = kmean.transpose(1, 2).contiguous()                                 # [B, 2, T]
-    sd_all = step_data_from_windows(obs, veh, vmask, params)
-    # windows where some vehicle is a geometrically possible candidate at some observed step
-    fr = vehicle_frame(sd_all.anchor.unsqueeze(-2), torch.zeros_like(sd_all.anchor).unsqueeze(-2),
-                       sd_all.veh_pos, sd_all.veh_vel, min_speed=params.min_vehicle_speed)
-    geo = possible_candidate(sd_all.veh_mask & fr.has_heading, fr.x_par, fr.x_perp, params.l, params.u_max)
-    active = geo.any(-1).any(0).nonzero().squeeze(-1)                         # [A]
-    mu, logd = mean.clone(), torch.zeros_like(mean)
-    sd = _compact_vehicles(sd_all.select(active), geo.any(0)[active]) if len(active) else None
-    if len(active):
-        fit_rows = (keys[active, None] + K + torch.arange(particles)) % M    # [A, P] rows of SVI step 0
-
-        def fit_noise(step: int) -> Tensor:                                   # [P, A, 2, T]
-            return bank.normal[(fit_rows + step * particles) % M, :T].permute(1, 0, 3, 2)
-
-        mu[active], logd[active] = fit_window_guide(sd, mean[active], tril, params, steps=steps, lr=lr,
-                                                    particles=particles, learn_scale=learn_scale, noise=fit_noise)
-    t_fit = time.perf_counter() - t0
+    fit = fit_guides(obs, veh, vmask, params, opt, bank, keys, K)
     with torch.no_grad():
-        S = (logd.exp().unsqueeze(-1) * tril) * scale                         # [B, 2, T, T] proposal factors
-        z = bank.normal[rows, :T].permute(1, 0, 3, 2).unsqueeze(-1)           # [K, B, 2, T, 1]
-        v = mu + (S @ z).squeeze(-1)                                          # [K, B, 2, T]
-        log_w = torch.zeros(K, B, dtype=DTYPE)
-        if len(active):
-            q = dist.MultivariateNormal(mu[active], scale_tril=S[active])
-            prior = dist.MultivariateNormal(torch.zeros(T, dtype=DTYPE),
-                                            scale_tril=torch.linalg.cholesky(random_walk_covariance(T, params.sigma_v, DTYPE)))
-            va = v[:, active]                                                 # [K, A, 2, T]
-            v_steps = va.permute(0, 3, 1, 2)[:, :T - 1]                      # [K, T-1, A, 2] v_{t-1}
-            ll = step_log_likelihood(sd.anchor, sd.obs, v_steps, sd.veh_pos, sd.veh_vel, sd.veh_mask, params)
-            ll = torch.where(sd.step_mask, ll, 0.0).sum(-2)                   # [K, A]
-            log_w[:, active] = ll + prior.log_prob(va).sum(-1) - q.log_prob(va).sum(-1)
-        log_w = log_w.T                                                       # [B, K]
-        weights = torch.softmax(log_w, -1)
-        ess = 1.0 / (weights * weights).sum(-1)
+        step = guide_step(fit, bank, rows, params)
+        log_w, weights, ess = step.weighted
         k_hat = torch.full((B,), math.nan, dtype=DTYPE)
-        if len(active):
-            k_hat[active] = pareto_k(log_w[active])
-        # futures: osp_model forward from xhat_{T-1} (a call with the last two frames observed, so its site t is
-        # frame T-2+t), (r_t, q_t) by inverse CDF from the bank's uniforms. "sample": v_0, v_1 = the sampled
-        # v_{T-2}, v_{T-1}, later v by the random walk on the bank's innovations. "posterior-mean": every v is the
-        # importance estimate of E[v_{T-1} | data] (as osp's: E_q[v] + sum_k (w_k - 1/K) dev_k, exact for equal
-        # weights), so the samples differ in their decisions only and are equally weighted.
-        vt = v.transpose(-1, -2)                                              # [K, B, T, 2]
-        if forward == "sample":
-            innov = bank.normal[rows, T:T + n_pred - 1].transpose(0, 1)       # [K, B, n_pred - 1, 2]
-            v_free = vt[:, :, T - 1:T] + params.sigma_v * innov.cumsum(-2)
-        else:
-            dev = vt[:, :, T - 1] - mu[:, :, T - 1]                           # [K, B, 2]
-            vc = mu[:, :, T - 1] + ((weights.T - 1.0 / K)[..., None] * dev).sum(0)   # [B, 2]
-            vt = vc[None, :, None].expand(K, B, T, 2)
-            v_free = vc[None, :, None].expand(K, B, n_pred - 1, 2)
-        u = bank.uniform[rows, T - 1:T + n_pred].transpose(0, 1)              # [K, B, n_pred + 1, 2]
-        draws = {}
-        for t in range(1, n_pred + 2):
-            draws[f"r_{t}"], draws[f"q_{t}"] = u[:, :, t - 1, 0], u[:, :, t - 1, 1]
-        with _InverseCDF(draws):
-            paths = sample_paths(obs[:, T - 2:], veh[:, :, T - 2:], vmask, params, n_free=n_pred, num_samples=K,
-                                 data=velocity_data(torch.cat([vt[:, :, T - 2:], v_free], -2)))
-        samples = paths.x.transpose(0, 1).to(windows.observed.dtype)         # [B, K, n_pred, 2]
-    if forward != "sample":
+        if len(fit.active):
+            k_hat[fit.active] = pareto_k(log_w[fit.active])
+        paths = guide_futures(obs, veh, vmask, params, fit, step, bank, rows, windows.n_pred, opt.forward)
+        samples = paths.transpose(0, 1).to(windows.observed.dtype)           # [B, K, n_pred, 2]
+        d = guide_decisions(obs, veh, vmask, params, step)
+    if opt.forward != "sample":
         weights = torch.full_like(weights, 1.0 / K)
     frac = opt.collapse_fraction
     finite = torch.isfinite(k_hat)
-    info = {"n_windows": B, "guide_windows": int(len(active)), "collapsed": int((ess < frac * K).sum()),
+    info = {"n_windows": B, "guide_windows": int(len(fit.active)), "collapsed": int((ess < frac * K).sum()),
             "pareto_k_gt_0.5": int((k_hat[finite] > 0.5).sum()), "pareto_k_gt_0.7": int((k_hat[finite] > 0.7).sum()),
             "pareto_k_sum": float(k_hat[finite].sum()), "pareto_k_n": int(finite.sum()),
-            "ess_sum": float(ess.sum()), "guide_seconds": round(t_fit, 3),
+            "ess_sum": float(ess.sum()), "guide_seconds": round(fit.seconds, 3),
             "pareto_k": k_hat, "log_weights": log_w}
-    return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info)
+    return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info,
+                      p_attention=d.p_attention, p_yield=d.p_yield, p_none=d.p_none, p_scale=d.p_scale)

@@ -36,6 +36,7 @@ from osp_pyro.data import Windows
 from osp_pyro.geometry import constant_velocity, vehicle_velocities
 from osp_pyro.model import V0_SCALE
 from osp_pyro.params import OSPParams
+from inference.importance import ess_of, normalise
 from inference.kalman import BackwardGains, backward_deviations, backward_gains, rts_smoother, velocity_model
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import forward
@@ -148,9 +149,10 @@ def compat_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ctx
     if opts.posterior == "free":
         vs, vmean = free_frame_paths(ctx, obs, veh, vo, rows)
     # Step 3: weights.
-    weights = torch.softmax(-profile_nll(ctx, obs, veh, vmean, rows, vo, vs), -1)
+    # The importance step with the profile likelihood as its "log ratio" (not an importance ratio: module doc).
+    weights = normalise(-profile_nll(ctx, obs, veh, vmean, rows, vo, vs)).weights
     weights[fixed | fallback] = 1.0 / K
-    ess = 1.0 / (weights * weights).sum(-1)
+    ess = ess_of(weights)
     # Step 5: forward from v_29 (the fixed pedestrians: 1.4 m/s, no spread).
     v29 = (vmean[:, -1][:, None] + bank.proposal.dev[rows, T - 1]) if vs is None else vs[:, :, -1].clone()
     vcenter = vmean[:, -1].clone()
