@@ -57,7 +57,8 @@ def importance_step(propose: Callable[[], Any], log_ratio: Callable[[Any], tuple
     particles = propose()
     logr, aux = log_ratio(particles)
     weighted = normalise(logr)
-    return Step(particles, weighted, aux, None if functionals is None else functionals(particles, aux, weighted.weights))
+    values = None if functionals is None else functionals(particles, aux, weighted.weights)
+    return Step(particles, weighted, aux, values)
 
 
 class DecisionMarginals(NamedTuple):

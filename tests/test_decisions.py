@@ -133,7 +133,8 @@ def test_steps_decisions_equal_brute_force_given_their_draws(n_vehicles, params,
         torch.testing.assert_close(d.p_yield, mean(q0), atol=1e-9, rtol=0)
         torch.testing.assert_close(d.p_scale, mean(pc), atol=1e-9, rtol=0)
         # the test bites: uncertain attention and yield, an informative class posterior, both vehicle counts
-        assert ((d.p_yield > 0.02) & (d.p_yield < 0.98)).any() and ((d.p_attention > 0.02) & (d.p_attention < 0.98)).any()
+        assert ((d.p_yield > 0.02) & (d.p_yield < 0.98)).any()
+        assert ((d.p_attention > 0.02) & (d.p_attention < 0.98)).any()
         checked += 1
         if gain == 1.0:
             # the sampler's own route (q = 1 only: refine_fraction 0) is this step
@@ -150,7 +151,8 @@ def test_float32_decisions_are_the_float64_ones():
     vel = vehicle_velocities(veh, DT)
     present = vmask[..., None].expand(-1, -1, veh.shape[2])
     a = track_decisions(xhat, veh, vel, present, CLASSES, config=PredictConfig(n_samples=64))
-    b = track_decisions(xhat, veh, vel, present, CLASSES, config=PredictConfig(n_samples=64, options={"dtype": "float64"}))
+    b = track_decisions(xhat, veh, vel, present, CLASSES,
+                        config=PredictConfig(n_samples=64, options={"dtype": "float64"}))
     for x, y in zip(a, b):
         torch.testing.assert_close(x, y, atol=2e-4, rtol=0)
     torch.testing.assert_close(a.p_attention.sum(-1) + a.p_none, torch.ones_like(a.p_none), atol=1e-12, rtol=0)

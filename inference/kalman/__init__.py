@@ -63,13 +63,15 @@ barriers), so callers doing many passes should consider ``torch.set_num_threads(
 this module does not touch the global setting.
 
 Modules (as dynamax's ``linear_gaussian_ssm``): ``model`` (the models and result types), ``algebra`` (the
-batch-last small-matrix helpers), ``filter``, ``smoother`` (RTS, FFBS, backward gains / deviations), ``em``
-(sigma_v), ``classes`` (the scale classes' dense covariances and evidence).
+batch-last small-matrix helpers), ``filter``, ``smoother`` (RTS, FFBS, backward gains / deviations), ``posterior``
+(the q = 1 / gain-h proposal's pieces), ``em`` (sigma_v), ``classes`` (the scale classes' dense covariances and evidence).
 """
 from inference.kalman.model import NUM_AXES  # noqa: F401  (re-exported: kalman.NUM_AXES)
-from inference.kalman.model import LinearGaussianModel, FilterResult, SmootherResult, SigmaVFit, position_velocity_model, velocity_model, finite_difference_velocities
+from inference.kalman.model import (FilterResult, LinearGaussianModel, SigmaVFit, SmootherResult,
+                                    finite_difference_velocities, position_velocity_model, velocity_model)
 from inference.kalman.filter import kalman_filter, marginal_log_likelihood
-from inference.kalman.smoother import rts_smoother, sample_posterior, BackwardGains, backward_gains, backward_deviations
+from inference.kalman.smoother import BackwardGains, backward_deviations, backward_gains, rts_smoother, sample_posterior
+from inference.kalman.posterior import VelocityPosterior, velocity_posterior
 from inference.kalman.em import fit_sigma_v
 from inference.kalman.classes import class_covariance, class_log_evidence
 
@@ -88,6 +90,8 @@ __all__ = [
     "BackwardGains",
     "backward_gains",
     "backward_deviations",
+    "VelocityPosterior",
+    "velocity_posterior",
     "fit_sigma_v",
     "class_covariance",
     "class_log_evidence",

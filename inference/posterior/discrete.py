@@ -27,7 +27,7 @@ from torch import Tensor
 from osp_pyro.data import Windows
 from osp_pyro.geometry import possible_candidate
 from osp_pyro.interaction import step_log_joint
-from osp_pyro.model import V0_SCALE, osp_model, random_walk_covariance, velocity_data
+from osp_pyro.model import osp_model, velocity_data
 from osp_pyro.params import OSPParams
 
 from inference import kalman
@@ -37,21 +37,11 @@ DTYPE = torch.float64
 
 
 def kalman_velocity_posterior(observed: Tensor, params: OSPParams) -> tuple[Tensor, Tensor]:
-    """Exact posterior of v_0..v_{T-1} in the q = 1 model (``kalman.velocity_model``: y_t = (xhat_{t+1} - xhat_t)/dt
-    observes v_t with sd sigma_x / dt, t < T-1): (mean [B, T, 2], per-axis covariance [T, T], shared)."""
+    """Exact posterior of v_0..v_{T-1} in the q = 1 model (``kalman.velocity_posterior``: y_t = (xhat_{t+1} -
+    xhat_t)/dt observes v_t with sd sigma_x / dt, t < T-1): (mean [B, T, 2], per-axis covariance [T, T], shared)."""
     obs = observed.to(DTYPE)
-    B, T, _ = obs.shape
-    y = torch.zeros(B, T, 2, dtype=DTYPE)
-    y[:, :-1] = (obs[:, 1:] - obs[:, :-1]) / params.dt
-    mask = torch.zeros(B, T, dtype=torch.bool)
-    mask[:, :-1] = True
-    model = kalman.velocity_model(params.sigma_x / params.dt, params.sigma_v, prior_vel_sd=V0_SCALE)
-    mean = kalman.rts_smoother(model, y, mask).mean[..., 0]                   # [B, T, 2]
-    C = random_walk_covariance(T, params.sigma_v, DTYPE)
-    H = torch.eye(T, dtype=DTYPE)[:-1]
-    prec = torch.linalg.inv(C) + H.T @ H / (params.sigma_x / params.dt) ** 2
-    cov = torch.linalg.inv(prec)
-    return mean, 0.5 * (cov + cov.T)
+    post = kalman.velocity_posterior(obs.shape[1], float(params.sigma_v), float(params.sigma_x / params.dt))
+    return post.mean((obs[:, 1:] - obs[:, :-1]) / params.dt), post.covariance
 
 
 def decisions_given_draws(observed, vehicles, vehicle_velocities, vehicle_present, params: OSPParams, v,

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from osp_pyro.functions import influence
+from osp_pyro.geometry import possible_candidate
 from osp_pyro.interaction import mixture
 from inference.sampling.context import Context
 from inference.sampling.kernel import ge, gt0, toward
@@ -197,7 +198,8 @@ class Forward:
         par = (rel * h_).sum(-1)
         lat = (rel * n_).sum(-1)
         vn = (v[:, :, None] * n_).sum(-1)
-        cand = self.ok[act, :, j][:, None] & (par >= -ctx.kernel.l) & (lat.abs() <= p.u_max) & ((lat * vn < 0) | (lat == 0))
+        cand = possible_candidate(self.ok[act, :, j][:, None], par, lat, ctx.kernel.l, p.u_max) & \
+            ((lat * vn < 0) | (lat == 0))
         cand = cand.reshape(-1, cand.shape[-1])                              # [a K, V]
         self.stats["fwd_samples"] += cand.shape[0]
         anyc = cand.any(-1).nonzero().squeeze(-1)

@@ -22,8 +22,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from osp_pyro.model import V0_SCALE
-from inference.kalman import backward_deviations, backward_gains, rts_smoother, velocity_model
+from inference.kalman import backward_deviations, velocity_posterior
 from inference.util.noise import NoiseBank
 
 GAINS = (0.8, 0.6, 0.4, 0.25)   # the gain-h proposals a weak window tries (h = 1 is the q = 1 proposal)
@@ -91,16 +90,9 @@ def make_proposal(bank: NoiseBank, n_obs: int, sigma_v: float, obs_sd: float, ga
     The n_obs - 1 velocity observations sit at frames ``first .. first + n_obs - 2`` (default 0:
     y_t = (xhat_{t+1} - xhat_t) / dt observes v_t and v_29 is unobserved).
     """
-    model = velocity_model(obs_sd / gain, sigma_v, prior_vel_sd=V0_SCALE)
-    m = n_obs - 1
-    mask = torch.zeros(m, n_obs, dtype=torch.bool)
-    mask[:, first:first + m] = True
-    # The smoothed mean is linear in y (prior mean 0): column j is the response to a unit y_j.
-    obs = torch.zeros(m, n_obs, 2, dtype=torch.float64)
-    obs[:, first:first + m, 0] = torch.eye(m, dtype=torch.float64)
-    S = rts_smoother(model, obs, mask).mean[..., 0, 0].T.contiguous()              # [n_obs (t), m (impulse j)]
-    dev = backward_deviations(backward_gains(model, mask[:1]), bank.normal[:, :n_obs])   # [M, n_obs, 2]
-    return Proposal(gain, S / gain, dev, doubled(dev[..., 0], dtype), doubled(dev[..., 1], dtype),
+    post = velocity_posterior(n_obs, sigma_v, obs_sd, gain, first)
+    dev = backward_deviations(post.gains, bank.normal[:, :n_obs])                    # [M, n_obs, 2]
+    return Proposal(gain, post.smoother, dev, doubled(dev[..., 0], dtype), doubled(dev[..., 1], dtype),
                     dev.norm(dim=-1).amax(0), doubled(dev[:, :-1].square().sum((1, 2))[:, None], dtype))
 
 

@@ -23,6 +23,12 @@ and the weights collapse. A window whose ESS is below ``refine_fraction`` x K al
 ``pi / q_h`` proportional to ``prod_t (N_t / N^h_t)(L_t / N_t)``, and keeps the proposal with the largest ESS
 (h = 1 included). The choice, made on the same samples, adds a bias of order 1/K, as self-normalisation does.
 
+One importance step per proposal (``inference.importance``): its particles, the log ratio above, the
+normalised weights, and the functional the prediction carries besides its samples: the decisions
+(``sampling.decisions``), from the responsibilities of the same mixture terms, ``exp(log pi_tj + delta_tj -
+log L_t / N_t)``, that the log ratio sums (``Context.decisions``; a window keeps the decisions of the proposal it
+keeps).
+
 How it is fast (exact shortcuts). R_t's geometric part depends on ``xhat_{t-1}`` only, and the sign condition
 ``v . z < 0`` is excluded for all samples at once with the bound ``|A z| <= max over bank rows``; only the
 remaining (window, step) pairs are evaluated per sample, grouped by their number of candidate vehicles.
@@ -123,7 +129,8 @@ def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles,
     return LogRatio(logr, stats, blocks)
 
 
-def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> tuple[Tensor, Tensor | None, Tensor | None]:
+def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> tuple[Tensor, Tensor | None,
+                                                                                  Tensor | None]:
     """[P, K] log L_t / N_t of pairs with one candidate vehicle (slot ``i``) in closed form:
     log(sigma(z) + sigma(-z) e^delta) = softplus(delta - z) - softplus(-z), delta -> 0 off R_t; with
     ``ctx.decisions`` also P(r = i | v) [P, K, 1] (the candidate indicator) and P(q = 0 | v) = sigmoid(delta - z)
