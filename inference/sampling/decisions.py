@@ -12,7 +12,6 @@ of the model that made the samples (scale classes, vehicle-ahead prior, the chos
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
@@ -56,18 +55,10 @@ def reduce_decisions(blocks: list[Responsibilities], weights: Tensor, n: int, V:
     return DecisionMarginals(p_att, p_none, p_yield, p_scale, ess_of(w))
 
 
-def scale_log_likelihood(v: Tensor, sigmas: Tensor) -> Tensor:
-    """[..., J]: log prod_t N(v_t - v_{t-1}; 0, sigma_j^2 I) of velocity paths ``v`` [..., T, 2] (float64) for the
-    classes' random-walk sds ``sigmas`` [J]."""
-    d = v[..., 1:, :] - v[..., :-1, :]
-    ss = d.square().sum((-1, -2))[..., None]                          # [..., 1]
-    m = d.shape[-2] * d.shape[-1]
-    return -0.5 * ss / sigmas.square() - m * (sigmas.log() + 0.5 * math.log(2 * math.pi))
-
-
-def scale_posterior(v: Tensor, sigmas: Tensor, log_prior: Tensor, weights: Tensor) -> Tensor:
-    """[B, J]: sum_k w_k P(c | v^k), P(c | v) ∝ pi_c(a) p(v | c), for draws ``v`` [B, K, T, 2], the classes' sds
-    ``sigmas`` [J], ``log_prior`` [B, J] log pi_c(a) and ``weights`` [B, K]."""
-    post = torch.softmax(scale_log_likelihood(v.to(DTYPE), sigmas.to(DTYPE)) + log_prior[:, None], -1)   # [B, K, J]
+def scale_posterior(ss: Tensor, m: int, sigmas: Tensor, log_prior: Tensor, weights: Tensor) -> Tensor:
+    """[B, J]: sum_k w_k P(c | v^k), P(c | v) ∝ pi_c(a) prod_t N(v_t - v_{t-1}; 0, sigma_c^2 I), from each draw's
+    sum of squared increments ``ss`` [B, K] over ``m`` increment coordinates (2 per step), the classes' sds
+    ``sigmas`` [J], ``log_prior`` [B, J] log pi_c(a) and ``weights`` [B, K] (float64)."""
+    ll = -0.5 * ss[..., None] / sigmas.square() - m * sigmas.log()                   # [B, K, J] (+ a constant)
+    post = torch.softmax(ll + log_prior[:, None], -1)
     return torch.einsum("bk,bkj->bj", weights.to(DTYPE), post)
-

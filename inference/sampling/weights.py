@@ -336,9 +336,13 @@ def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor
         if not ctx.decisions:
             return None
         vx, vy, _, centre = particles
-        v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, n_obs, 2) + centre[:, None]
+        dc = (centre[:, 1:] - centre[:, :-1]).to(ctx.dtype)[:, None]                  # [B, 1, n_obs - 1, 2]
+        ss = torch.zeros(B, K, dtype=ctx.dtype)                                     # sum_t |v_t - v_{t-1}|^2
+        for a, axis in ((vx, 0), (vy, 1)):
+            ss += torch.diff(a, dim=1).view(B, K, -1).add_(dc[..., axis]).square_().sum(-1)
         sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
-        return decisions(ctx, lr, w, V, n_obs, scale_posterior(v, sigmas, log_prior, w))
+        return decisions(ctx, lr, w, V, n_obs, scale_posterior(ss.to(torch.float64), 2 * (n_obs - 1), sigmas,
+                                                               log_prior, w))
 
     return importance_step(lambda: class_draws(ctx, y, rows, gain, log_prior), log_ratio, functionals)
 
