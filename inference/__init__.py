@@ -30,6 +30,7 @@ _PUBLIC = {
     "CompatOptions": "inference.options", "CvRecentOptions": "inference.options", "GuideOptions": "inference.options",
     "KalmanCvOptions": "inference.options", "SamplerOptions": "inference.options",
     "DecisionMarginals": "inference.importance", "decisions_given_draws": "inference.posterior.discrete",
+    "decision_marginals": "inference.posterior.discrete",
     "sample_discrete": "inference.posterior.discrete", "window_decisions": "inference.sampling.sampler",
     "HORIZON_STEPS": "inference.types", "PredictConfig": "inference.types", "Prediction": "inference.types",
 }
@@ -56,5 +57,5 @@ def predict(method: str, windows, params=None, config=None):
 
 __all__ = ["CompatOptions", "CvRecentOptions", "DecisionMarginals", "ExperimentResult", "GuideOptions",
            "HORIZON_STEPS", "KalmanCvOptions", "METHODS", "PredictConfig", "Prediction", "SamplerOptions",
-           "decisions_given_draws", "evaluate", "fit_route", "forecast", "get_predictor", "predict", "run_experiment",
-           "sample_discrete", "to_inference_data", "window_decisions"]
+           "decision_marginals", "decisions_given_draws", "evaluate", "fit_route", "forecast", "get_predictor",
+           "predict", "run_experiment", "sample_discrete", "to_inference_data", "window_decisions"]

@@ -100,6 +100,11 @@ def decisions_given_draws(observed, vehicles, vehicle_velocities, vehicle_presen
                              ess_of(w))
 
 
+# The name notebooks/02_posterior_inspection.ipynb calls (given v: ``decision_marginals(..., v=v)``); the old
+# second sampler behind its ``n_samples`` form is gone: the sampler's own decisions are ``window_decisions``.
+decision_marginals = decisions_given_draws
+
+
 def _conditioned_model(data, params: OSPParams, v: Tensor | None):
     """``osp_model`` conditioned on v (default: the Kalman mean) for ``data`` = ``Windows`` or ``(observed [B, T, 2],
     vehicles [B, V, >= T, 2], vehicle_mask [B, V])``: (model, its arguments, T)."""
