@@ -194,10 +194,11 @@ def fig_prediction(ctx: PlotContext):
 
 def fig_decisions(ctx: PlotContext):
     from osp_pyro.plots import plot_decisions
-    from inference.sampling.decisions import track_decisions
+    from inference.sampling.sampler import track_decisions
     row = ctx.subset.index.iloc[ctx.chosen]
     frames, obs, pos, vel, present, vids = track_arrays(ctx.table, row["clip"], int(row["agent_id"]), ctx.params.dt)
-    dm = track_decisions(obs[None], pos[None], vel[None], present[None], ctx.params, n_samples=DECISION_SAMPLES)
+    dm = track_decisions(*(torch.as_tensor(a)[None] for a in (obs, pos, vel, present)), ctx.params,
+                         n_samples=DECISION_SAMPLES)
     true_yield = None
     if ctx.latent is not None:
         lat = ctx.latent[(ctx.latent["clip"] == row["clip"]) & (ctx.latent["agent_id"] == row["agent_id"])]
