@@ -1,7 +1,7 @@
 """Small exact solvers: a 1-D maximiser (Brent), a box-constrained QP, box ridge least squares and L2 logistic
 regression.
 
-Used by the track smoother (``inference.tracks.smooth``: sigma_v on log scale), the Kalman module's sigma_v fit
+Used by the track smoother (``inference.fit.tracks.smooth``: sigma_v on log scale), the Kalman module's sigma_v fit
 (``kalman.fit_sigma_v``) and the block descent's (u, beta) blocks (``inference.fit.block_descent``).
 """
 from __future__ import annotations

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = [
     ("model", ("osp_pyro",)),
     ("shared", ("inference.types", "inference.options", "inference.util", "inference.optim", "inference.kalman",
-                "inference.tracks", "inference.steps")),
+                "inference.fit.tracks", "inference.fit.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
     ("evaluation", ("inference.evaluation",)),
     ("cli", ("inference.cli",)),

@@ -21,7 +21,7 @@ from inference import kalman
 from inference.evaluation.crossval import evaluate_crossval, folds
 from inference.fit.block_descent import block_descent, fit, solve_u
 from inference.optim import box_qp, box_ridge_ls, logistic_objective, logistic_ridge
-from inference.tracks import REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, estimate_candidates, make_tracks, smooth
+from inference.fit.tracks import REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, estimate_candidates, make_tracks, smooth
 from osp_pyro.data.table import finish
 from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams

@@ -29,8 +29,8 @@ from inference.evaluation.methods import get_predictor
 from inference.fit.svi import fit_svi
 from inference.posterior.discrete import decision_marginals, kalman_velocity_posterior, sample_discrete
 from inference.posterior.guide_proposal import pareto_k, predict_guide
-from inference.steps import prepare_data, step_data_from_windows, steps_model
-from inference.tracks import estimate_candidates, exclusions, make_tracks, smooth
+from inference.fit.steps import prepare_data, step_data_from_windows, steps_model
+from inference.fit.tracks import estimate_candidates, exclusions, make_tracks, smooth
 from inference.types import PredictConfig
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_velocities

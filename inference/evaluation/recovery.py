@@ -32,7 +32,7 @@ from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams
 from osp_pyro.simulate import SIMULATION_PARAMS, SimulatedScene, simulate_scene
 
-from inference.tracks import make_tracks
+from inference.fit.tracks import make_tracks
 from inference.fit.routes import FIT_METHODS, fit_route
 
 DTYPE = torch.float64

@@ -3,7 +3,7 @@
 Pipeline (``fit``)
 ==================
 
-1-3. **Tracks, estimated candidates, exclusions, Kalman smoothing** (``inference.tracks``: ``make_tracks``,
+1-3. **Tracks, estimated candidates, exclusions, Kalman smoothing** (``inference.fit.tracks``: ``make_tracks``,
    ``estimate_candidates``, ``exclusions``, ``smooth``; the SVI fit uses the same data). Every pedestrian
    excluded is counted in ``FitResult.counts`` and listed in ``FitResult.excluded``. Positions in l_c are
    observed (all its steps are outside Q, where the paper uses ``xhat``).
@@ -58,7 +58,7 @@ from osp_pyro.geometry import risk_features, vehicle_frame
 from osp_pyro.params import OSPParams
 
 from inference.optim import NewtonInfo, QPInfo, box_qp, logistic_ridge
-from inference.tracks import (DTYPE, REASON_NO_FREE, REASONS, Smoothed, Steps, Tracks, estimate_candidates,
+from inference.fit.tracks import (DTYPE, REASON_NO_FREE, REASONS, Smoothed, Steps, Tracks, estimate_candidates,
                               exclusions, make_tracks, smooth)
 from inference.util.threads import torch_threads
 

@@ -2,7 +2,7 @@
 
 ``fit_route(table, method, clips=...)`` fits on the whole tracks of ``clips`` by ``inference.fit.block_descent.fit``
 (the paper's block descent) or ``inference.fit.svi.fit_svi`` (Pyro SVI, r and q enumerated), both on the same data
-preparation (``inference.tracks``: ``make_tracks`` / ``estimate_candidates`` / ``exclusions`` / ``smooth``), and reports the
+preparation (``inference.fit.tracks``: ``make_tracks`` / ``estimate_candidates`` / ``exclusions`` / ``smooth``), and reports the
 wall-clock seconds and how many pedestrians the route could use. ``use_all`` (SVI only) also keeps the
 pedestrians with several candidate vehicles at some step, which the pseudo-likelihood must drop: the block
 descent cannot use them, so asking for it is an error rather than a silent no-op.

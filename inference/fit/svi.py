@@ -4,8 +4,8 @@ What is fitted
 ==============
 The globals ``u`` (f_u nodes, prior: the model's truncated normal on [-1, 1]) and ``beta`` (risk grid, Normal
 prior) -- optionally ``sigma_v`` -- of the anchored OSP model (``docs/design.md``), on **the block descent's
-training data** (``inference.steps.prepare_data``: the tracks, exclusions, sigma_v and smoothed v of
-``inference.tracks``), by the time-plated form of the model's one transition
+training data** (``inference.fit.steps.prepare_data``: the tracks, exclusions, sigma_v and smoothed v of
+``inference.fit.tracks``), by the time-plated form of the model's one transition
 (``osp_pyro.model.osp_steps_model``: ``plate("steps", L, dim=-2)`` inside ``plate("segments", N, dim=-1,
 subsample=...)``; no Python loop over pedestrians or time, one ``r``, one ``q`` and one observation site per
 model call, ``TraceEnum_ELBO(max_plate_nesting=2)``). Mini-batches are segments (chunks of pedestrians'
@@ -55,7 +55,7 @@ from torch import Tensor
 from osp_pyro.params import OSPParams
 
 from inference.fit import FIT_METHODS
-from inference.steps import DTYPE, PreparedData, prepare_data, steps_model
+from inference.fit.steps import DTYPE, PreparedData, prepare_data, steps_model
 from inference.util.threads import torch_threads
 
 METHODS = tuple(m for m in FIT_METHODS if m.startswith("svi-"))     # the SVI routes: svi-map, svi-normal
@@ -213,7 +213,7 @@ def fit_svi(table: pd.DataFrame, params: OSPParams | None = None, *, method: str
         "counts": data.counts, "epochs": len(hist), "elbo_last": hist[-1] if hist else None, "final_elbo": final,
         "seconds": round(seconds, 3), "seed": seed, "use_all": use_all, "latent_v": latent_v, "obs_noise": obs_noise,
         "data": {"clips": sorted(data.tracks.index["clip"].unique().tolist()), "rows": int(len(table))},
-        "sigma_v_source": "SVI" if learn_sigma_v else "Kalman ML (inference.tracks.smooth)",
+        "sigma_v_source": "SVI" if learn_sigma_v else "Kalman ML (inference.fit.tracks.smooth)",
     }
     if posterior:
         extra["posterior_quantiles_5_50_95"] = posterior

@@ -46,7 +46,7 @@ from osp_pyro.params import OSPParams
 
 from inference.options import GuideOptions
 from inference.posterior.discrete import kalman_velocity_posterior
-from inference.steps import DTYPE, StepData, step_data_from_windows, steps_model
+from inference.fit.steps import DTYPE, StepData, step_data_from_windows, steps_model
 from inference.types import Prediction, PredictConfig
 from inference.util.noise import NoiseBank, window_keys
 

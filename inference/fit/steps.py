@@ -1,7 +1,7 @@
 """Observed steps packed for the time-plated model (``osp_pyro.model.osp_steps_model``): the SVI fit's segments
 of whole tracks and the guide proposal's windows.
 
-``prepare_data`` turns **the block descent's training data** (``inference.tracks``: ``make_tracks``,
+``prepare_data`` turns **the block descent's training data** (``inference.fit.tracks``: ``make_tracks``,
 ``estimate_candidates``, ``exclusions``; with ``use_all=False`` exactly the pedestrians the block descent uses;
 ``use_all=True`` also keeps those with several candidate vehicles at some step, which the pseudo-likelihood
 must drop and enumeration over r handles; sigma_v and the desired velocities ``v_s`` from ``tracks.smooth``)
@@ -29,7 +29,7 @@ from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
 from osp_pyro.model import osp_steps_model
 from osp_pyro.params import OSPParams
 
-from inference.tracks import DTYPE, Smoothed, Tracks, estimate_candidates, exclusions, make_tracks, smooth
+from inference.fit.tracks import DTYPE, Smoothed, Tracks, estimate_candidates, exclusions, make_tracks, smooth
 
 SEGMENT_LENGTH = 16          # steps per row with v fixed
 
