@@ -1,5 +1,5 @@
 """Small exact solvers: a 1-D maximiser (Brent), a box-constrained QP, box ridge least squares and L2 logistic
-regression.
+regression; and Adam (``ClippedAdam``) for the fits that descend by gradient steps.
 
 Used by the track smoother (``inference.fit.tracks.smooth``: sigma_v on log scale), the Kalman module's sigma_v fit
 (``kalman.fit_sigma_v``) and the block descent's (u, beta) blocks (``inference.fit.block_descent``).
@@ -12,6 +12,36 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 from torch.nn.functional import softplus
+
+
+# --------------------------------------------------------------------------------------
+# Adam
+# --------------------------------------------------------------------------------------
+
+class ClippedAdam:
+    """Adam with element-wise gradient clipping at ``clip_norm`` and the learning rate multiplied by ``lrd`` before
+    every step: the update of ``pyro.optim.ClippedAdam`` (``p -= lr_t sqrt(1 - b2^t) / (1 - b1^t) m / (sqrt(v) +
+    eps)``), written out because ``torch.optim`` imports ``torch._dynamo`` on first use (seconds per process).
+    ``step(grads)`` takes the gradients (``torch.autograd.grad``) in the order of ``params``."""
+
+    def __init__(self, params: list[Tensor], lr: float, lrd: float = 1.0, betas: tuple = (0.9, 0.999),
+                 eps: float = 1e-8, clip_norm: float = math.inf):
+        self.params, self.lr, self.lrd, self.betas, self.eps, self.clip_norm = list(params), lr, lrd, betas, eps, clip_norm
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads) -> None:
+        b1, b2 = self.betas
+        self.t += 1
+        self.lr *= self.lrd
+        size = self.lr * math.sqrt(1 - b2 ** self.t) / (1 - b1 ** self.t)
+        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+            g = g.clamp(-self.clip_norm, self.clip_norm)
+            m.mul_(b1).add_(g, alpha=1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            p.addcdiv_(m, v.sqrt().add_(self.eps), value=-size)
 
 
 # --------------------------------------------------------------------------------------

@@ -481,3 +481,39 @@ def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     assert "windows_ahead" in default.params.extra["scale_classes"]
     tied = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, past_classes=None)
     assert tied.params.n_scales == DEFAULT_CLASSES and tied.params.future_scales == ()
+
+
+def test_svi_map_direct_engine_takes_pyros_steps():
+    """svi-map with v fixed: the direct engine (the model's step likelihood, the same ClippedAdam steps) gives
+    Pyro's SVI result (AutoDelta, TraceEnum_ELBO) to rounding, on mini-batches and with a ragged last batch."""
+    from inference.fit.svi import fit_svi
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=10, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=3)
+    kw = dict(epochs=3, batch_size=7, progress=False, seed=1)
+    pyro_ = fit_svi(scene.table, START, engine="pyro", **kw)
+    direct = fit_svi(scene.table, START, data=pyro_.data, engine="direct", **kw)
+    assert pyro_.record["engine"] == "pyro" and direct.record["engine"] == "direct"
+    assert pyro_.record["n_batches_per_epoch"] > 1 and len(pyro_.data.steps) % 7 != 0
+    np.testing.assert_allclose(direct.params.u, pyro_.params.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(direct.params.beta, pyro_.params.beta, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(direct.record["elbo"], pyro_.record["elbo"], rtol=1e-10)
+    assert direct.record["final_elbo"] == pytest.approx(pyro_.record["final_elbo"], rel=1e-10)
+    with pytest.raises(ValueError, match="engine"):
+        fit_svi(scene.table, START, engine="jax", **kw)
+
+
+def test_default_route_skips_only_the_first_fit_whose_result_is_replaced():
+    """The default route (SVI, scale classes, refit at the new sigma_x) equals the sequence written out: fit, the
+    scale step from its sigma_v, the fit again at the step's sigma_x (the first fit's u, beta unused)."""
+    from inference.fit.routes import fit_route
+    from inference.fit.scales import fit_scale_classes
+    from inference.fit.svi import fit_svi
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=10, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    got = fit_route(scene.table, "svi-map", epochs=2)
+    first = fit_svi(scene.table, None, epochs=2, progress=False)
+    sf = fit_scale_classes(scene.table, first.params, 4)
+    assert sf.params.sigma_x != first.params.sigma_x                      # the refit happens
+    again = fit_svi(scene.table, first.params.replace(sigma_x=sf.params.sigma_x), epochs=2, progress=False)
+    assert got.params.u == again.params.u and got.params.beta == again.params.beta
+    for name in ("sigma_v", "sigma_x", "velocity_scales", "future_scales", "scale_probs", "ahead_scale_probs"):
+        assert getattr(got.params, name) == getattr(sf.params, name), name
+    assert got.params.extra["scale_classes"]["route_refitted_at_sigma_x"] == sf.params.sigma_x

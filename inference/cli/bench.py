@@ -39,52 +39,53 @@ def bench_model(args) -> dict:
 
 
 def bench_fit(args) -> dict:
-    """Fit on all of DUT 10 Hz (``dut_10hz_path()``, format tt); ``--quick``: the first 4 clips only."""
+    """``osp-pyro bench fit``: the default fit as ``osp-pyro fit`` runs it (``fit_route`` with the CLI's defaults:
+    ``DEFAULT_FIT_METHOD``, ``DEFAULT_CLASSES`` scale classes, seed 0) on all of DUT 10 Hz (``dut_10hz_path()``,
+    format tt), the table's loading included; ``--quick``: the first 4 clips only. ``OSP_BENCH_FIT_METHOD``:
+    another route (``block-descent``: the paper's, with the CLI's restarts)."""
     from osp_pyro.data import dut_10hz_path, load
     from inference.cli.fit import DEFAULT_RESTARTS
-    from inference.fit.block_descent import fit
+    from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD
+    from inference.fit.routes import fit_route
 
-    set_threads(args)
-    threads = getattr(args, "threads", None)
+    threads = set_threads(args) if getattr(args, "threads", None) else None
+    method = os.environ.get("OSP_BENCH_FIT_METHOD", DEFAULT_FIT_METHOD)
     t0 = time.perf_counter()
     table = load(dut_10hz_path(), "tt")
     t_load = time.perf_counter() - t0
     clips = sorted(table["clip"].unique())[:4] if getattr(args, "quick", False) else None
+    kwargs = {"restarts": DEFAULT_RESTARTS} if method == "block-descent" else {}
+    if threads:
+        kwargs["threads"] = threads
     t1 = time.perf_counter()
-    result = fit(table, restarts=DEFAULT_RESTARTS, seed=0, clips=clips, progress=False, threads=threads or 1)
+    rf = fit_route(table, method, clips=clips, seed=0, scale_classes=DEFAULT_CLASSES, progress=False, **kwargs)
     t_fit = time.perf_counter() - t1
-    c = result.counts
-    p = result.params
+    p, scales = rf.params, rf.params.extra.get("scale_classes", {})
+    record = getattr(rf.result, "record", {})
     return {
-        "seconds": round(t_load + t_fit, 3),
-        "fit_seconds": round(t_fit, 3),
-        "load_seconds": round(t_load, 3),
-        **{f"{k}_seconds": round(v, 3) for k, v in result.timings.items() if k != "total"},
-        "n_pedestrians": c["pedestrians_total"],
-        "n_pedestrians_used": c["pedestrians_used"],
-        "n_excluded": c["pedestrians_excluded"],
-        "n_excluded_multiple_candidates": c["excluded_by_reason"].get(
-            next(r for r in c["excluded_by_reason"] if r.startswith("more than one")), 0),
-        "n_excluded_no_free_step": len(c["excluded_no_free_step"]),
-        "n_excluded_single_frame": c["excluded_by_reason"].get(
-            next(r for r in c["excluded_by_reason"] if r.startswith("single")), 0),
-        "frames_in_Q": c["frames_in_Q"],
-        "frames_not_in_Q": c["frames_not_in_Q"],
-        "sigma_v": round(p.sigma_v, 6),
-        "u": [round(x, 4) for x in p.u],
-        "objective": round(result.objective_history[-1], 4),
-        "n_iter": result.n_iter,
-        "converged": result.converged,
-        "restarts": len(result.restarts),
-        "threads": threads or 1,
-        "torch_threads_default": torch.get_num_threads(),
+        "seconds": round(t_load + t_fit, 3), "fit_seconds": round(t_fit, 3), "load_seconds": round(t_load, 3),
+        "method": method, "scale_classes": p.n_scales, "quick": bool(getattr(args, "quick", False)),
+        "route_seconds": round(float(record.get("seconds", getattr(rf.result, "timings", {}).get("total", 0.0))), 3),
+        "prepare_seconds": record.get("prepare_seconds"), "scale_windows": scales.get("windows"),
+        "refitted_at_sigma_x": scales.get("route_refitted_at_sigma_x"),
+        "n_pedestrians": rf.pedestrians_total, "n_pedestrians_used": rf.pedestrians_used,
+        "sigma_v": round(p.sigma_v, 6), "sigma_x": round(p.sigma_x, 6), "u": [round(x, 4) for x in p.u],
+        "threads": threads or 1, "torch_threads_default": torch.get_num_threads(),
         "peak_rss_mib": round(peak_rss_mib(), 1),
     }
 
 
-def predict_state(quick: bool = False) -> tuple:
+DEFAULT_BENCH_PARAMS = "osp-pyro-dut"     # the default fit's preset: the model users run
+
+
+def bench_params(args) -> str:
+    """``--params``, else ``OSP_BENCH_PARAMS``, else ``DEFAULT_BENCH_PARAMS`` (a preset name or a JSON file)."""
+    return getattr(args, "params", None) or os.environ.get("OSP_BENCH_PARAMS") or DEFAULT_BENCH_PARAMS
+
+
+def predict_state(quick: bool = False, params_name: str = DEFAULT_BENCH_PARAMS) -> tuple:
     """What bench predict builds before its clock starts: every DUT pedestrian-window (``quick``: every 20th),
-    the anderson2020-ind parameters (``OSP_BENCH_PARAMS``: another preset or a JSON file, e.g. a fit with scale
+    the parameters ``params_name`` (a preset or a JSON file; default the default fit's preset, with its scale
     classes), the config, the sampler context (bank, Kalman pieces, gain-h proposals)
     and the chunk size. The forked workers inherit it; each Dask worker builds its own (``--scheduler``)."""
     from osp_pyro.data import dut_10hz_path, load, make_windows
@@ -95,7 +96,7 @@ def predict_state(quick: bool = False) -> tuple:
     windows = make_windows(load(dut_10hz_path(), "tt"))
     if quick:
         windows = windows.select(torch.arange(0, len(windows), 20))
-    params = get_params(os.environ.get("OSP_BENCH_PARAMS", "anderson2020-ind"))
+    params = get_params(params_name)
     dtype = os.environ.get("OSP_BENCH_DTYPE", "float32")
     forward = os.environ.get("OSP_BENCH_FORWARD", SamplerOptions.forward)     # the osp default unless told
     config = PredictConfig(n_samples=100, options={"dtype": dtype, "forward": forward})
@@ -123,8 +124,9 @@ def bench_predict(args) -> dict:
     reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
-    (``sample``, osp's default, or ``posterior-mean``), ``OSP_BENCH_PARAMS`` the parameters (``predict_state``).
-    The clock includes forking the workers.
+    (``sample``, osp's default, or ``posterior-mean``), ``--params`` (or ``OSP_BENCH_PARAMS``) the parameters
+    (default ``osp-pyro-dut``; ``anderson2020-ind`` the paper's one walk). The clock includes forking the workers.
+    ``ms_per_window_per_core``: the wall clock x the cores in use (min(workers, cores)) per pedestrian-window.
 
     ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
     ``forked_seconds`` the forked run's, measured first in the same command.
@@ -133,7 +135,8 @@ def bench_predict(args) -> dict:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
     quick = bool(getattr(args, "quick", False))
-    state = predict_state(quick)
+    name = bench_params(args)
+    state = predict_state(quick, name)
     windows, params, config, ctx, chunk = state
     dtype, forward = config.options["dtype"], config.options["forward"]
     workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
@@ -144,8 +147,11 @@ def bench_predict(args) -> dict:
     cpu = time.process_time() + children_cpu_seconds() - c0
     n = len(windows)
     rss, rss_child = peak_rss_mib(), peak_rss_mib(children=True)
-    return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3),
+    cores = min(workers, os.cpu_count() or 1)
+    return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3), "params": name,
+            "scale_classes": params.n_scales,
             "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
+            "ms_per_window_per_core": round(1e3 * seconds * cores / n, 4),
             # the largest process; the sum bounds the machine's total (forked pages are shared, counted twice)
             "peak_rss_mib": round(max(rss, rss_child), 1),
             "peak_rss_sum_mib": round(rss + (workers * rss_child if workers > 1 else 0.0), 1),
@@ -154,11 +160,12 @@ def bench_predict(args) -> dict:
             "threads_per_worker": threads, "dtype": dtype, "forward": forward,
             "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
             **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")},
-            **(bench_predict_dask(args.scheduler, quick, len(windows), chunk, seconds, info)
+            **(bench_predict_dask(args.scheduler, quick, name, len(windows), chunk, seconds, info)
                if getattr(args, "scheduler", None) else {})}
 
 
-def bench_predict_dask(spec: str, quick: bool, n: int, chunk: int, forked_seconds: float, forked_info: dict) -> dict:
+def bench_predict_dask(spec: str, quick: bool, name: str, n: int, chunk: int, forked_seconds: float,
+                       forked_info: dict) -> dict:
     """Bench predict's chunks as Dask tasks on ``spec``, one chunk a task, on warm workers: the cluster is
     started and every worker has built its own ``predict_state`` (read the data, made the windows and the
     sampler context) before the clock, as the forked run builds its state before forking. The clock: from
@@ -167,7 +174,7 @@ def bench_predict_dask(spec: str, quick: bool, n: int, chunk: int, forked_second
     t0 = time.perf_counter()
     with connect(spec) as client:
         ranges = [(a, a + chunk) for a in range(0, n, chunk)]
-        infos, seconds, warm_seconds = run_warm(client, predict_state, (quick,), predict_chunks, ranges)
+        infos, seconds, warm_seconds = run_warm(client, predict_state, (quick, name), predict_chunks, ranges)
         n_workers = len(client.scheduler_info()["workers"])
     total = {k: sum(i[k] for i in infos) for k in forked_info}
     # the same windows and noise give the same counts (ess_sum: a float sum, in another order)
@@ -249,11 +256,11 @@ def bench_predict_e2e(args) -> dict:
     with tempfile.TemporaryDirectory(dir=".") as d:
         out = Path(d) / "dut.zarr"
         chunk = batch_size(len(windows), workers)
-        counts = write_forecast(windows, get_params("anderson2020-ind"), "osp", config, out, chunk_size=chunk)
+        counts = write_forecast(windows, get_params(bench_params(args)), "osp", config, out, chunk_size=chunk)
         seconds = time.perf_counter() - t0
         size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
         shutil.rmtree(out)
-    return {"seconds": round(seconds, 3), "bench_seconds": bench["seconds"],
+    return {"seconds": round(seconds, 3), "bench_seconds": bench["seconds"], "params": bench["params"],
             "ratio": round(seconds / bench["seconds"], 2), "bytes": size, "n_pedestrian_windows": counts["windows"],
             "collapsed": counts["collapsed"], "workers": workers, "chunk_size": chunk,
             # this process (it writes the store) and the largest worker (each predicts whole batches)

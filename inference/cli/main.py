@@ -162,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small subset, for smoke tests")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="bench predict: worker processes (default: one per core)")
+    p.add_argument("--params", default=None, help="bench predict / predict-e2e: the parameters timed (default "
+                   "osp-pyro-dut, the default fit; anderson2020-ind: the paper's one walk; or FILE.json)")
     add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
     return parser

@@ -38,6 +38,7 @@ from osp_pyro.params import OSPParams
 
 from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, FIT_METHODS
 from inference.fit.scales import fit_scale_classes
+from inference.util.threads import torch_threads
 
 
 @dataclass
@@ -64,6 +65,17 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
         raise ValueError("use_all needs an SVI route: the block descent's pseudo-likelihood cannot use pedestrians "
                          "with several candidate vehicles at a step")
     table = select_clips(table, clips)
+    # one torch thread unless told (the routes' own default): the scale step's many small operations on 2 shared
+    # threads took minutes where one thread takes seconds
+    with torch_threads(kwargs.get("threads", 1)):
+        return _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
+                          scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
+                          refit=refit, ahead_prior=ahead_prior, **kwargs)
+
+
+def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
+               progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
+               ahead_prior: bool, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
 
     def route(start: OSPParams | None):
@@ -78,6 +90,10 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     J = scale_classes if scale_classes is not None else (
         1 if params is not None and params.n_scales == 1 else DEFAULT_CLASSES)
     one_class = None if params is None else params.single_walk()
+    if int(J) > 1 and _first_fit_unused(method, kwargs):
+        return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
+                                progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
+                                ahead_prior=ahead_prior, **kwargs)
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
@@ -95,3 +111,37 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     seconds = time.perf_counter() - t0
     return RouteFit(fitted, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
                     use_all, res)
+
+
+def _first_fit_unused(method: str, kwargs: dict) -> bool:
+    """Whether the route's first fit (before the scale classes) only supplies the scale step's starting sigma_v: an
+    SVI route whose sigma_v is the data preparation's Kalman ML one and whose u, beta start neutral, so that the
+    fit at the new sigma_x does not depend on the first one. Then ``_scales_then_fit`` skips it."""
+    return (method != "block-descent" and not kwargs.get("learn_sigma_v")
+            and isinstance(kwargs.get("init", "neutral"), str) and kwargs.get("init", "neutral") == "neutral")
+
+
+def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int, t0: float, *, seed: int,
+                     use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
+                     **kwargs) -> RouteFit:
+    """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
+    scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
+    the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
+    from inference.fit.steps import prepare_data
+    from inference.fit.svi import fit_svi
+    prep = {k: kwargs[k] for k in ("latent_v", "segment_length") if k in kwargs}
+    data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
+    sf = fit_scale_classes(table, start.replace(sigma_v=data.sigma_v), J, past_classes=past_classes,
+                           fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior)
+    record = sf.record
+    again = refit and sf.params.sigma_x != start.sigma_x
+    if again:       # u, beta at the noise the predictions use (see fit_route)
+        record = {**record, "route_refitted_at_sigma_x": sf.params.sigma_x}
+        start = start.replace(sigma_x=sf.params.sigma_x)
+        data = prepare_data(table, start, use_all=use_all, tracks=data.training, **prep)    # smoothed at sigma_x
+    res = fit_svi(table, start, method=method, seed=seed, use_all=use_all, progress=progress, data=data, **kwargs)
+    fitted = sf.params.replace(u=res.params.u, beta=res.params.beta, source=res.params.source,
+                               extra={**res.params.extra, "scale_classes": record})
+    counts = res.record["counts"]
+    return RouteFit(fitted, method, time.perf_counter() - t0, int(counts["pedestrians_used"]),
+                    int(counts["pedestrians_total"]), use_all, res)

@@ -42,6 +42,7 @@ from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
 from inference.kalman import class_covariance, class_log_evidence
+from inference.optim import ClippedAdam
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
 
@@ -65,9 +66,10 @@ def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
 
 
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
-               outer: Tensor | None = None, free_sigmas: Tensor | None = None):
+               outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1):
     """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model; ``free_sigmas``
-    [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``."""
+    [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``; ``shared``: runs of
+    that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence is computed once."""
     B, m = y.shape[:2]
     yt = y.transpose(1, 2).reshape(2 * B, m)
     n_v = m + max(horizons)
@@ -75,23 +77,22 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     for i, h in enumerate(horizons):
         A[i, m:m + h] = dt                                                     # v_{T_obs-1} .. v_{T_obs-2+h}
     free_sigmas = sigmas if free_sigmas is None else free_sigmas
-    means, variances = [], []
-    for sigma, free in zip(sigmas, free_sigmas):
-        # v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
-        C = class_covariance(n_v, sigma, free, switch=m)
-        L = torch.linalg.cholesky(C[:m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
-        Czy = A @ C[:, :m]                                                     # [H, m]
-        G = torch.cholesky_solve(Czy.T, L).T
-        means.append((yt @ G.T).view(B, 2, -1).transpose(1, 2))
-        variances.append(torch.diagonal(A @ C @ A.T) - (G * Czy).sum(-1))
-    ll = class_log_evidence(y, sigmas, obs_sd, outer) + log_pi
-    return ll - ll.logsumexp(-1, keepdim=True), torch.stack(means, 1), torch.stack(variances, 0)
+    # all classes at once: v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
+    C = class_covariance(n_v, sigmas[:, None, None], free_sigmas[:, None, None], switch=m)      # [J, n_v, n_v]
+    L = torch.linalg.cholesky(C[:, :m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
+    Czy = A @ C[:, :, :m]                                                      # [J, H, m]
+    G = torch.cholesky_solve(Czy.transpose(1, 2), L).transpose(1, 2)           # [J, H, m]
+    means = torch.einsum("nm,jhm->njh", yt, G).view(B, 2, len(sigmas), -1).permute(0, 2, 3, 1)   # [B, J, H, 2]
+    variances = torch.diagonal(A @ C @ A.T, dim1=-2, dim2=-1) - (G * Czy).sum(-1)               # [J, H]
+    ll = class_log_evidence(y, sigmas[::shared], obs_sd, outer).repeat_interleave(shared, -1) + log_pi
+    return ll - ll.logsumexp(-1, keepdim=True), means, variances
 
 
 def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float,
-                  horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None) -> Tensor:
+                  horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None,
+                  shared: int = 1) -> Tensor:
     """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
-    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas)
+    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared)
     d2 = (z[:, None] - mean).square().sum(-1)                                  # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
@@ -140,22 +141,20 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         theta["log_p"] = torch.linspace(0.7, 1.4, P - 1, dtype=d)       # distinct: equal classes would stay equal
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
-    opt = torch.optim.Adam([theta[k] for k in free], lr=lr)
+    opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(len(y), -1)
     row = None if ahead is None else ahead.long()
+    shared = n_classes if past_classes is not None else 1              # P J classes: J of them per observed sd
 
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
         log_pi = log_pi if row is None else log_pi[row]                                  # [P J] or [B, P J]
-        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut).mean()
+        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared).mean()
 
     with torch.no_grad():
         start = float(loss_of())
     for _ in range(iters):
-        opt.zero_grad()
-        loss = loss_of()
-        loss.backward()
-        opt.step()
+        opt.step(torch.autograd.grad(loss_of(), [theta[k] for k in free]))
     with torch.no_grad():
         final = float(loss_of())
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)

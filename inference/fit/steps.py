@@ -29,7 +29,8 @@ from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
 from osp_pyro.model import osp_steps_model
 from osp_pyro.params import OSPParams
 
-from inference.fit.tracks import DTYPE, Smoothed, Tracks, estimate_candidates, exclusions, make_tracks, smooth
+from inference.fit.tracks import (DTYPE, Smoothed, Steps, Tracks, estimate_candidates, exclusions, make_tracks,
+                                  smooth)
 
 SEGMENT_LENGTH = 16          # steps per row with v fixed
 
@@ -74,6 +75,7 @@ class PreparedData:
     smoothed: Smoothed
     excluded: pd.DataFrame
     seconds: float
+    training: "TrainingTracks | None" = None    # what it was prepared from (reusable at another sigma_x)
 
 
 def _rank_within(key: Tensor) -> tuple[Tensor, Tensor]:
@@ -88,20 +90,25 @@ def _rank_within(key: Tensor) -> tuple[Tensor, Tensor]:
     return order, torch.arange(len(ks)) - first
 
 
-def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_all: bool = False,
-                 latent_v: bool = False, learn_sigma_v: bool = False,
-                 segment_length: int | None = None) -> PreparedData:
-    """The block descent's data (tracks, R̂, exclusions, sigma_v, smoothed v) as dense segments (module doc).
+@dataclass
+class TrainingTracks:
+    """The block descent's pedestrians (``inference.fit.tracks``): what ``prepare_data`` starts from; it does not
+    depend on sigma_x, so a fit at another sigma_x reuses it (``prepare_data(tracks=...)``)."""
+    all_tracks: Tracks
+    used: Tensor              # [P_all] bool
+    excluded: pd.DataFrame
+    tracks: Tracks            # the used pedestrians
+    steps: Steps              # their steps (R̂)
 
-    ``segment_length``: steps per row; default 16 with v fixed, the longest track with latent v (whole tracks:
-    segments shorter than a yielding stretch let v drop to the yielding speed).
-    """
-    t0 = time.perf_counter()
-    params = params or OSPParams()
+
+def training_tracks(table: pd.DataFrame, params: OSPParams, use_all: bool = False,
+                    latent_v: bool = False) -> TrainingTracks:
+    """Tracks, R̂ and exclusions; ``use_all`` keeps |R̂| > 1 (a track needs a step, and with v fixed a Q step to
+    identify v)."""
     all_tracks = make_tracks(table, params.dt)
     all_steps = estimate_candidates(all_tracks, params)
     used, excluded = exclusions(all_tracks, all_steps)
-    if use_all:        # keep |R̂| > 1; a track needs a step, and (v fixed) a Q step to identify v
+    if use_all:
         has_step = all_steps.valid.any(1)
         has_free = (all_steps.valid & (all_steps.n_cand == 0)).any(1)
         used = has_step & (has_free | latent_v)
@@ -111,37 +118,78 @@ def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_al
     if not used.any():
         raise ValueError("no pedestrian left to fit on")
     tracks = all_tracks.select(used)
-    st = estimate_candidates(tracks, params)
+    return TrainingTracks(all_tracks, used, excluded, tracks, estimate_candidates(tracks, params))
+
+
+def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_all: bool = False,
+                 latent_v: bool = False, learn_sigma_v: bool = False, segment_length: int | None = None,
+                 tracks: TrainingTracks | None = None) -> PreparedData:
+    """The block descent's data (tracks, R̂, exclusions, sigma_v, smoothed v) as dense segments (module doc).
+
+    ``segment_length``: steps per row; default 16 with v fixed, the longest track with latent v (whole tracks:
+    segments shorter than a yielding stretch let v drop to the yielding speed). ``tracks``: a ``training_tracks``
+    result of the same table and options to reuse.
+    """
+    t0 = time.perf_counter()
+    params = params or OSPParams()
+    tt = tracks or training_tracks(table, params, use_all, latent_v)
+    st = tt.steps
     in_q = st.valid & (st.n_cand == 0)
     # (Q empty for a pedestrian: only possible with latent_v; its smoothed v is the prior's, a poor start only.)
-    sm = smooth(tracks, st, in_q, params.sigma_x)
+    sm = smooth(tt.tracks, st, in_q, params.sigma_x)
     P, S = st.valid.shape
     L = int(segment_length or (S if latent_v else SEGMENT_LENGTH))
+    pairs, n_model_steps = _candidate_pairs(tt.tracks, st, sm.v, params, latent_v)
+    sp, stp, row, pos_in, N = _segment_layout(pairs, st.valid, L, latent_v, learn_sigma_v)
+    data = _pack(tt.tracks, sm.v, pairs, sp, stp, row, pos_in, N, L, S, latent_v)
+    counts = {
+        "pedestrians_total": len(tt.all_tracks), "pedestrians_used": int(tt.used.sum()),
+        "pedestrians_excluded": int((~tt.used).sum()),
+        "excluded_by_reason": {r: int((tt.excluded["reason"] == r).sum()) for r in tt.excluded["reason"].unique()}
+        if len(tt.excluded) else {},
+        "pedestrians_with_candidate": int(torch.unique(pairs[0]).numel()),
+        "frames_total": int(st.valid.sum()), "frames_in_Q": int(in_q.sum()),
+        "frames_rhat_nonempty": int((st.valid & (st.n_cand > 0)).sum()),
+        "frames_model_candidates": n_model_steps,
+        "frames_in_segments": int(data.step_mask.sum()), "segments": N, "segment_length": L,
+        "max_vehicles_per_step": data.veh_pos.shape[2],
+        "padding_fraction": round(1 - float(data.step_mask.float().mean()), 4),
+    }
+    return PreparedData(data, sm.sigma_v, counts, tt.tracks, sm, tt.excluded, time.perf_counter() - t0, tt)
 
-    # (pedestrian, step, vehicle) pairs of valid steps, with the model's candidate rule at (xhat_s, v_s)
+
+def _candidate_pairs(tracks: Tracks, st: Steps, v: Tensor, params: OSPParams, latent_v: bool):
+    """((pedestrian, step, vehicle position, vehicle velocity) of the (step, vehicle) pairs that go into the
+    segments, the number of steps with a model candidate): valid steps, the model's candidate rule at
+    (xhat_s, v_s); with latent v the geometrically possible ones (the sign of v . normal is then latent)."""
+    S = st.valid.shape[1]
     p, t = tracks.pair_ped, tracks.pair_t
     ok = t < S
     ok[ok.clone()] = st.valid[p[ok], t[ok]]
     p, t, yp, yv = p[ok], t[ok], tracks.veh_pos[ok], tracks.veh_vel[ok]
-    frame = vehicle_frame(tracks.pos[p, t], sm.v[p, t], yp, yv, min_speed=params.min_vehicle_speed)
+    frame = vehicle_frame(tracks.pos[p, t], v[p, t], yp, yv, min_speed=params.min_vehicle_speed)
     model_cand = candidates(frame, None, l=params.l, u_max=params.u_max)
     n_model_steps = int(torch.unique((p * S + t)[model_cand]).numel())
-    if latent_v:       # geometrically possible (the sign of v . normal is decided by the latent v)
+    if latent_v:
         sel = frame.has_heading & (frame.x_par >= -params.l) & (frame.x_perp.abs() <= params.u_max)
     else:
         sel = model_cand
-    p, t, yp, yv = p[sel], t[sel], yp[sel], yv[sel]
-    flat_pair = p * S + t
+    return (p[sel], t[sel], yp[sel], yv[sel]), n_model_steps
 
-    # the steps that go into the segments, and their (row, position)
+
+def _segment_layout(pairs, valid: Tensor, L: int, latent_v: bool, learn_sigma_v: bool):
+    """The steps that go into the segments and their place: (pedestrian [n], step [n], row [n], position in the
+    row [n], number of rows N). v fixed: runs of L candidate steps of a pedestrian; latent v: L consecutive steps."""
+    P, S = valid.shape
+    flat_pair = pairs[0] * S + pairs[1]
     if latent_v:
         seg_of_step = torch.arange(P)[:, None] * ((S + L - 1) // L) + torch.arange(S)[None, :] // L   # [P, S]
         wanted = torch.zeros(P * ((S + L - 1) // L), dtype=torch.bool)
         if learn_sigma_v:
-            wanted[seg_of_step[st.valid]] = True
+            wanted[seg_of_step[valid]] = True
         else:
             wanted[seg_of_step.reshape(-1)[flat_pair]] = True
-        inc = st.valid & wanted[seg_of_step]
+        inc = valid & wanted[seg_of_step]
         sp, stp = inc.nonzero(as_tuple=True)
         seg_key = seg_of_step[sp, stp]
         pos_in = stp % L
@@ -152,23 +200,28 @@ def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_al
         seg_key = sp * (S + 1) + rank // L
         pos_in = rank % L
     uniq, row = torch.unique(seg_key, return_inverse=True)
-    N = len(uniq)
-    if N == 0:
+    if len(uniq) == 0:
         raise ValueError("no step with a candidate vehicle: u and beta are not identified by these data")
+    return sp, stp, row, pos_in, len(uniq)
+
+
+def _pack(tracks: Tracks, v_s: Tensor, pairs, sp, stp, row, pos_in, N: int, L: int, S: int,
+          latent_v: bool) -> StepData:
+    """The dense time-major StepData of the laid-out steps, vehicles compacted per step (``_rank_within``)."""
+    p, t, yp, yv = pairs
+    P = tracks.pos.shape[0]
     lookup = torch.full((P * S,), -1, dtype=torch.long)
     lookup[sp * S + stp] = row * L + pos_in
-
     anchor = torch.zeros(L, N, 2, dtype=DTYPE)
-    obs = torch.zeros_like(anchor)
-    v = torch.zeros_like(anchor)
+    obs, v = torch.zeros_like(anchor), torch.zeros_like(anchor)
     step_mask = torch.zeros(L, N, dtype=torch.bool)
     anchor[pos_in, row] = tracks.pos[sp, stp]
     obs[pos_in, row] = tracks.pos[sp, stp + 1]
-    v[pos_in, row] = sm.v[sp, stp]
+    v[pos_in, row] = v_s[sp, stp]
     step_mask[pos_in, row] = True
     t_index = torch.full((L, N), -1, dtype=torch.long)
     t_index[pos_in, row] = stp
-    loc = lookup[flat_pair]
+    loc = lookup[p * S + t]
     keep_pair = loc >= 0
     loc, yp, yv = loc[keep_pair], yp[keep_pair], yv[keep_pair]
     order, slot = _rank_within(loc)
@@ -190,21 +243,7 @@ def prepare_data(table: pd.DataFrame, params: OSPParams | None = None, *, use_al
         cols = torch.arange(N)[None, :].expand(L, N)
         anchor, obs, v = anchor[idx, cols], obs[idx, cols], v[idx, cols]
         obs = torch.where(step_mask[..., None], obs, anchor)
-
-    counts = {
-        "pedestrians_total": len(all_tracks), "pedestrians_used": int(used.sum()),
-        "pedestrians_excluded": int((~used).sum()),
-        "excluded_by_reason": {r: int((excluded["reason"] == r).sum()) for r in excluded["reason"].unique()}
-        if len(excluded) else {},
-        "pedestrians_with_candidate": int(torch.unique(p).numel()),
-        "frames_total": int(st.valid.sum()), "frames_in_Q": int(in_q.sum()),
-        "frames_rhat_nonempty": int((st.valid & (st.n_cand > 0)).sum()),
-        "frames_model_candidates": n_model_steps,
-        "frames_in_segments": int(step_mask.sum()), "segments": N, "segment_length": L, "max_vehicles_per_step": V,
-        "padding_fraction": round(1 - float(step_mask.float().mean()), 4),
-    }
-    data = StepData(anchor, obs, v, veh_pos, veh_vel, veh_mask, step_mask, seg_ped, seg_start, t_index)
-    return PreparedData(data, sm.sigma_v, counts, tracks, sm, excluded, time.perf_counter() - t0)
+    return StepData(anchor, obs, v, veh_pos, veh_vel, veh_mask, step_mask, seg_ped, seg_start, t_index)
 
 
 def step_data_from_windows(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams,
