@@ -483,22 +483,54 @@ def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     assert tied.params.n_scales == DEFAULT_CLASSES and tied.params.future_scales == ()
 
 
-def test_svi_map_direct_engine_takes_pyros_steps():
-    """svi-map with v fixed: the direct engine (the model's step likelihood, the same ClippedAdam steps) gives
-    Pyro's SVI result (AutoDelta, TraceEnum_ELBO) to rounding, on mini-batches and with a ragged last batch."""
-    from inference.fit.svi import fit_svi
+def test_svi_map_direct_engine_is_pyros_objective_and_steps():
+    """svi-map with v fixed: the direct engine's objective is Pyro's ``TraceEnum_ELBO`` loss of the AutoDelta guide
+    (full data and a scaled subsample), its gradient is the objective's (central differences), and one epoch of
+    mini-batches from the default start takes Pyro's SVI steps (ClippedAdam, a ragged last batch) to rounding."""
+    import pyro
+    from pyro import poutine
+    from pyro.infer import TraceEnum_ELBO
+    from pyro.infer.autoguide import AutoDelta, init_to_value
+    from inference.fit.steps import prepare_data, steps_model
+    from inference.fit.svi import DTYPE, _map_objective, fit_svi
+    from osp_pyro.model import default_priors
     scene = simulate_scene(n_clips=2, pedestrians_per_clip=10, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=3)
-    kw = dict(epochs=3, batch_size=7, progress=False, seed=1)
-    pyro_ = fit_svi(scene.table, START, engine="pyro", **kw)
-    direct = fit_svi(scene.table, START, data=pyro_.data, engine="direct", **kw)
+    data = prepare_data(scene.table, START)
+    sd, mp = data.steps, START.replace(sigma_v=data.sigma_v)
+    priors = default_priors(mp, DTYPE)
+    to_u = torch.distributions.biject_to(priors["u"].support)
+    gen = torch.Generator().manual_seed(0)
+    u = (torch.rand(7, generator=gen, dtype=f64) - 0.5) * 1.6
+    beta = torch.randn(26, generator=gen, dtype=f64) * 2
+    loss = _map_objective(sd, mp, priors)
+
+    def model(subsample=None):
+        steps_model(sd, mp, sample_params=("u", "beta"), v_mode="data", subsample=subsample)
+
+    pyro.clear_param_store()
+    guide = AutoDelta(poutine.block(model, expose=["u", "beta"]), init_loc_fn=init_to_value(values={"u": u, "beta": beta}),
+                      create_plates=lambda subsample=None: pyro.plate("segments", len(sd), dim=-1, subsample=subsample))
+    guide(subsample=None)
+    for idx in (None, torch.tensor([1, 5, 9, 20, 33])):
+        want = TraceEnum_ELBO(max_plate_nesting=2).loss(model, guide, subsample=idx)
+        assert float(loss(u, beta, idx)) == pytest.approx(want, rel=1e-12)
+    x = to_u.inv(u).requires_grad_(True)
+    grad, = torch.autograd.grad(loss(to_u(x), beta), x)
+    for i in range(7):
+        e = torch.zeros(7, dtype=f64)
+        e[i] = 1e-6
+        fd = (float(loss(to_u(x.detach() + e), beta)) - float(loss(to_u(x.detach() - e), beta))) / 2e-6
+        assert float(grad[i]) == pytest.approx(fd, rel=1e-5, abs=1e-3)
+    kw = dict(epochs=1, batch_size=8, progress=False, seed=1)
+    pyro_ = fit_svi(scene.table, START, data=data, engine="pyro", **kw)
+    direct = fit_svi(scene.table, START, data=data, engine="direct", **kw)
     assert pyro_.record["engine"] == "pyro" and direct.record["engine"] == "direct"
-    assert pyro_.record["n_batches_per_epoch"] > 1 and len(pyro_.data.steps) % 7 != 0
+    assert pyro_.record["n_batches_per_epoch"] > 1 and len(sd) % 8 != 0
     np.testing.assert_allclose(direct.params.u, pyro_.params.u, rtol=0, atol=1e-9)
     np.testing.assert_allclose(direct.params.beta, pyro_.params.beta, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(direct.record["elbo"], pyro_.record["elbo"], rtol=1e-10)
     assert direct.record["final_elbo"] == pytest.approx(pyro_.record["final_elbo"], rel=1e-10)
     with pytest.raises(ValueError, match="engine"):
-        fit_svi(scene.table, START, engine="jax", **kw)
+        fit_svi(scene.table, START, data=data, engine="jax", **kw)
 
 
 def test_default_route_skips_only_the_first_fit_whose_result_is_replaced():
@@ -517,3 +549,18 @@ def test_default_route_skips_only_the_first_fit_whose_result_is_replaced():
     for name in ("sigma_v", "sigma_x", "velocity_scales", "future_scales", "scale_probs", "ahead_scale_probs"):
         assert getattr(got.params, name) == getattr(sf.params, name), name
     assert got.params.extra["scale_classes"]["route_refitted_at_sigma_x"] == sf.params.sigma_x
+
+
+def test_osp_pyro_dut_preset_is_a_default_fit_with_its_provenance():
+    """``--params osp-pyro-dut``: the committed default fit on all of DUT, with the command, version, commit and
+    data that made it, and the default route's shape (svi-map, DEFAULT_CLASSES x DEFAULT_PAST_CLASSES classes)."""
+    from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
+    from osp_pyro.params import PRESET_DIR, PRESETS, get_params
+    p = get_params("osp-pyro-dut")
+    assert "osp-pyro-dut" in PRESETS and (PRESET_DIR / "osp-pyro-dut.json").is_file()
+    prov = p.extra["provenance"]
+    assert prov["command"].startswith("osp-pyro fit ") and prov["regenerate"] == "python benchmarks/make_preset.py"
+    assert prov["package"].startswith("osp-pyro ") and len(prov["commit"].removesuffix("-dirty")) == 40
+    assert prov["data"]["files"] == len(p.extra["data"]["clips"]) == 28 and len(prov["data"]["sha256"]) == 64
+    assert p.extra["method"].startswith("svi-map") and p.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES
+    assert p.ahead_scale_probs and p.extra["scale_classes"]["route_refitted_at_sigma_x"] == p.sigma_x
