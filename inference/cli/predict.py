@@ -41,8 +41,10 @@ CHUNK = 2048             # most windows per batch: bounds memory (a batch's samp
 
 
 def batch_size(n_windows: int, workers: int) -> int:
-    """``CHUNK`` windows per batch, or fewer so that every worker has one."""
-    return max(1, min(CHUNK, -(-n_windows // max(workers, 1))))
+    """``CHUNK`` windows per batch, or fewer so that every worker has one besides the first batch, which
+    ``forecast_batches`` predicts before it forks (what every process builds on first use is then built once)."""
+    parts = workers + 1 if workers > 1 else 1
+    return max(1, min(CHUNK, -(-n_windows // parts)))
 
 
 def cmd_predict(args) -> None:
@@ -51,6 +53,10 @@ def cmd_predict(args) -> None:
     from inference.types import PredictConfig
     out = check_writable(Path(args.out) if args.out else DEFAULT_OUT)
     check_suffix(out)                          # refuses an unknown suffix before any work
+    if not getattr(args, "scheduler", None) and "dask" not in sys.modules:
+        # xarray imports dask, when it is installed, to recognise dask arrays: most of a second of a job of a few
+        # seconds. These forecasts are numpy arrays, so this process does without it (--scheduler needs it).
+        sys.modules["dask"] = None
     if getattr(args, "scheduler", None):
         from inference.evaluation.distributed import check_output
         check_output(out)
