@@ -126,7 +126,8 @@ def bench_predict(args) -> dict:
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
     (``sample``, osp's default, or ``posterior-mean``), ``--params`` (or ``OSP_BENCH_PARAMS``) the parameters
     (default ``osp-pyro-dut``; ``anderson2020-ind`` the paper's one walk). The clock includes forking the workers.
-    ``ms_per_window_per_core``: the wall clock x the cores in use (min(workers, cores)) per pedestrian-window.
+    ``ms_per_window_per_core``: the CPU time of this process and its workers per pedestrian-window (the core time
+    one window costs; on a machine shared with other work the wall clock overstates it, ``us_per_pedestrian_window``).
 
     ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
     ``forked_seconds`` the forked run's, measured first in the same command.
@@ -147,11 +148,10 @@ def bench_predict(args) -> dict:
     cpu = time.process_time() + children_cpu_seconds() - c0
     n = len(windows)
     rss, rss_child = peak_rss_mib(), peak_rss_mib(children=True)
-    cores = min(workers, os.cpu_count() or 1)
     return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3), "params": name,
             "scale_classes": params.n_scales,
             "us_per_pedestrian_window": round(1e6 * seconds / n, 1),
-            "ms_per_window_per_core": round(1e3 * seconds * cores / n, 4),
+            "ms_per_window_per_core": round(1e3 * cpu / n, 4),
             # the largest process; the sum bounds the machine's total (forked pages are shared, counted twice)
             "peak_rss_mib": round(max(rss, rss_child), 1),
             "peak_rss_sum_mib": round(rss + (workers * rss_child if workers > 1 else 0.0), 1),
