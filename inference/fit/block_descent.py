@@ -203,8 +203,6 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
     with ``init="params"``, the starting point. ``clips``: clip names to fit on (default all). ``threads``:
     torch threads during the fit (1 is fastest here: the work is many small operations; None keeps torch's).
     """
-    from tqdm.auto import tqdm
-
     if init not in ("random", "coin", "speed", "params"):
         raise ValueError(f"init must be 'random', 'coin', 'speed' or 'params', got {init!r}")
     if restarts < 1:
@@ -234,28 +232,48 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
         timings["design"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        gen = torch.Generator().manual_seed(int(seed))
-        runs = []
-        bar = tqdm(range(restarts), desc="block descent", disable=not progress, leave=False)
-        for r in bar:
-            if r == 0 and init == "speed":
-                q0, how = design.y.norm(dim=-1) >= SPEED_RULE * design.v.norm(dim=-1), "speed"
-            elif r == 0 and init == "params":
-                u0, b0 = params.tensors(DTYPE)
-                q0, how = solve_q(design, u0, b0), "params"
-            elif init == "coin":
-                q0, how = torch.rand(len(design), generator=gen, dtype=DTYPE) >= 0.5, "random (P(yield) = 0.50)"
-            else:
-                p_yield = (r + 0.5) / restarts
-                q0 = torch.rand(len(design), generator=gen, dtype=DTYPE) >= p_yield
-                how = f"random (P(yield) = {p_yield:.2f})"
-            res = block_descent(design, q0, params.alpha_u, params.alpha_beta, tol, max_iter, how)
-            runs.append(res)
-            bar.set_postfix(objective=f"{min(x.objective for x in runs):.3f}")
+        runs = _restarts(design, params, restarts, seed, init, tol, max_iter, progress)
         timings["block_descent"] = time.perf_counter() - t0
         best = min(runs, key=lambda x: x.objective)
 
     timings["total"] = time.perf_counter() - t_start
+    counts, diagnostics, restart_info, extra = _record(table, all_tracks, used, excluded, tracks, steps, in_q, not_q,
+                                                       design, sm, best, runs, seed, init, smoother, timings)
+    u = best.u.clamp(-1.0, 1.0)
+    fitted = params.replace(u=tuple(u.tolist()), beta=tuple(best.beta.tolist()), sigma_v=sm.sigma_v,
+                            source=f"fitted by osp-pyro block descent on {counts['clips']} clip(s)", extra=extra)
+    return FitResult(fitted, best.history, best.n_iter, best.converged, counts, timings, restart_info, excluded,
+                     diagnostics, design, best.q, sm, tracks)
+
+
+def _restarts(design: Design, params: OSPParams, restarts: int, seed: int, init: str, tol: float, max_iter: int,
+              progress: bool) -> list[DescentResult]:
+    """The block descent from each restart's initial q (module docstring), seeded."""
+    from tqdm.auto import tqdm
+    gen = torch.Generator().manual_seed(int(seed))
+    runs = []
+    bar = tqdm(range(restarts), desc="block descent", disable=not progress, leave=False)
+    for r in bar:
+        if r == 0 and init == "speed":
+            q0, how = design.y.norm(dim=-1) >= SPEED_RULE * design.v.norm(dim=-1), "speed"
+        elif r == 0 and init == "params":
+            u0, b0 = params.tensors(DTYPE)
+            q0, how = solve_q(design, u0, b0), "params"
+        elif init == "coin":
+            q0, how = torch.rand(len(design), generator=gen, dtype=DTYPE) >= 0.5, "random (P(yield) = 0.50)"
+        else:
+            p_yield = (r + 0.5) / restarts
+            q0 = torch.rand(len(design), generator=gen, dtype=DTYPE) >= p_yield
+            how = f"random (P(yield) = {p_yield:.2f})"
+        res = block_descent(design, q0, params.alpha_u, params.alpha_beta, tol, max_iter, how)
+        runs.append(res)
+        bar.set_postfix(objective=f"{min(x.objective for x in runs):.3f}")
+    return runs
+
+
+def _record(table, all_tracks, used, excluded, tracks, steps, in_q, not_q, design, sm, best, runs, seed, init,
+            smoother, timings) -> tuple[dict, dict, list, dict]:
+    """(counts, diagnostics, restarts, extra) of a fit: what was used and excluded, and how the descent went."""
     n_nonq_ped = int(torch.zeros(len(tracks), dtype=torch.long).index_add_(
         0, design.ped, torch.ones_like(design.ped)).gt(0).sum())
     by_reason = {reason: int((excluded["reason"] == reason).sum()) for reason in REASONS}
@@ -274,7 +292,6 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
         "frames_yielding": int((~best.q).sum()),
         "clips": int(tracks.index["clip"].nunique()),
     }
-    u = best.u.clamp(-1.0, 1.0)
     diagnostics = {
         "estimator": "block coordinate descent", "objective": best.objective,
         "sigma_v_std_error": sm.std_error, "sigma_v_log_likelihood": sm.log_likelihood,
@@ -293,7 +310,4 @@ def fit(table: pd.DataFrame, params: OSPParams | None = None, *, restarts: int =
         "restarts": restart_info, "seed": seed, "init": init, "smoother": smoother,
         "sigma_v_std_error": sm.std_error, "seconds": round(timings["total"], 3),
     }
-    fitted = params.replace(u=tuple(u.tolist()), beta=tuple(best.beta.tolist()), sigma_v=sm.sigma_v,
-                            source=f"fitted by osp-pyro block descent on {counts['clips']} clip(s)", extra=extra)
-    return FitResult(fitted, best.history, best.n_iter, best.converged, counts, timings, restart_info, excluded,
-                     diagnostics, design, best.q, sm, tracks)
+    return counts, diagnostics, restart_info, extra

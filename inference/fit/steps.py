@@ -75,7 +75,7 @@ class PreparedData:
     smoothed: Smoothed
     excluded: pd.DataFrame
     seconds: float
-    training: "TrainingTracks | None" = None    # what it was prepared from (reusable at another sigma_x)
+    training: TrainingTracks | None = None      # what it was prepared from (reusable at another sigma_x)
 
 
 def _rank_within(key: Tensor) -> tuple[Tensor, Tensor]:
