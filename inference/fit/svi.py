@@ -31,6 +31,15 @@ variance ``2 sigma_x^2``; with the model's ``sigma_x`` the mixture mistakes posi
 direction). The predictor's weights use the same anchored model, so the change belongs in the model
 (``docs/design.md``), not only here.
 
+Engines (``engine``, svi-map with v fixed only): with v fixed the AutoDelta guide's ELBO is the log joint
+``log p(xhat | u, beta) + log p(u) + log p(beta)`` with (r, q) summed out per step, i.e. the model's one step
+likelihood (``osp_pyro.interaction.step_log_likelihood``) summed over the steps, scaled by N / b on a mini-batch as
+Pyro's plate scales it. ``"direct"`` (the default) takes the same ClippedAdam steps on that sum (AutoDelta's
+coordinates for u, the same seeded batches, clipping and learning-rate decay) without Pyro's tracing, which was
+most of the fit's time (tests/test_fit.py checks the objective against ``TraceEnum_ELBO``, its gradient against
+central differences, and the steps against Pyro's). ``"pyro"``: ``pyro.infer.SVI`` itself. svi-normal and latent
+v always run through Pyro.
+
 Guides: ``svi-map`` = ``AutoDelta`` (MAP in the constrained space: u lives on the prior's support
 ``interval(-1, 1)``, a sigmoid bijection, so it stays strictly inside [-1, 1]); ``svi-normal`` = ``AutoNormal``
 (mean field; the params written are the posterior medians, 5/50/95 % quantiles go to ``extra``). Note that with
