@@ -1,5 +1,7 @@
-"""Fitting (u, beta, sigma_v): the paper's block descent (``block_descent``), Pyro SVI (``svi``) and the one entry
-point for both (``routes.fit_route``)."""
+"""Fitting (u, beta, sigma_v): the paper's block descent (``block_descent``), SVI (``svi``), the scale classes
+(``scales``) and the one entry point (``routes.fit_route``), on the data both fits share (``tracks``: the tracks,
+R-hat, exclusions and the Kalman-smoothed v; ``steps``: the SVI's packed steps; these two sit in the shared layer,
+docs/design.md)."""
 
 FIT_METHODS = ("block-descent", "svi-map", "svi-normal")     # the fit routes, named once
 # The route a fit takes unless told: SVI-MAP, measured better than the paper's block descent on held-out clips for the
