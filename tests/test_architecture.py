@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = [
     ("model", ("osp_pyro",)),
     ("shared", ("inference.types", "inference.options", "inference.util", "inference.optim", "inference.kalman",
-                "inference.importance", "inference.tracks", "inference.steps")),
+                "inference.importance", "inference.fit.tracks", "inference.fit.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
     # the method registry and the forecast built on it: what predict, evaluate and the CLI all stand on
     ("prediction", ("inference.prediction", "inference.evaluation.methods")),

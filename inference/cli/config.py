@@ -98,6 +98,7 @@ class BenchArgs:
     threads: int | None = None
     quick: bool = False
     workers: int | None = None
+    params: str | None = None               # None: osp-pyro-dut, the default fit
     scheduler: str | None = None
 
 

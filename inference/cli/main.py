@@ -204,6 +204,8 @@ def add_bench(sub) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=positive_int, help="torch threads (default: torch's choice)")
     p.add_argument("--quick", action="store_true", help="a small subset, for smoke tests")
     p.add_argument("--workers", type=positive_int, help="bench predict: worker processes (default: one per core)")
+    p.add_argument("--params", help="bench predict / predict-e2e: the parameters timed (default "
+                   "osp-pyro-dut, the default fit; anderson2020-ind: the paper's one walk; or FILE.json)")
     add_scheduler_arg(p)
     p.set_defaults(func=run("inference.cli.bench:cmd_bench"))
     return p

@@ -45,8 +45,10 @@ CHUNK = 2048             # most windows per batch: bounds memory (a batch's samp
 
 
 def batch_size(n_windows: int, workers: int) -> int:
-    """``CHUNK`` windows per batch, or fewer so that every worker has one."""
-    return max(1, min(CHUNK, -(-n_windows // max(workers, 1))))
+    """``CHUNK`` windows per batch, or fewer so that every worker has one besides the first batch, which
+    ``forecast_batches`` predicts before it forks (what every process builds on first use is then built once)."""
+    parts = workers + 1 if workers > 1 else 1
+    return max(1, min(CHUNK, -(-n_windows // parts)))
 
 
 def check_arguments(args) -> None:
@@ -70,6 +72,10 @@ def cmd_predict(args) -> None:
                        inputs=[args.data, args.vehicle_future, args.params if args.params and Path(args.params).exists()
                                else None])
     check_arguments(args)
+    if not args.scheduler and "dask" not in sys.modules:
+        # xarray imports dask, when it is installed, to recognise dask arrays: most of a second of a job of a few
+        # seconds. These forecasts are numpy arrays, so this process does without it (--scheduler needs it).
+        sys.modules["dask"] = None
     if args.scheduler:
         from inference.evaluation.distributed import check_output as check_cluster_output
         check_cluster_output(out)

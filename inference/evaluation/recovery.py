@@ -29,7 +29,7 @@ import pandas as pd
 import torch
 
 from inference.fit.routes import FIT_METHODS, fit_route
-from inference.tracks import make_tracks
+from inference.fit.tracks import make_tracks
 from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams
 from osp_pyro.simulate import SIMULATION_PARAMS, SimulatedScene, simulate_scene

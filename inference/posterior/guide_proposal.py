@@ -47,8 +47,8 @@ from osp_pyro.params import OSPParams
 
 from inference.importance import DecisionMarginals, Step, importance_step
 from inference.options import GuideOptions
+from inference.fit.steps import DTYPE, StepData, step_data_from_windows, steps_model
 from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior
-from inference.steps import DTYPE, StepData, step_data_from_windows, steps_model
 from inference.types import Prediction, PredictConfig
 from inference.util.noise import NoiseBank, window_keys
 
