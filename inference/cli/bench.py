@@ -13,7 +13,7 @@ from inference.util.resources import children_cpu_seconds, peak_rss_mib
 
 def set_threads(args) -> int:
     """``--threads`` (None: torch's choice) applied to this process; the count in force."""
-    if getattr(args, "threads", None):
+    if args.threads:
         torch.set_num_threads(args.threads)
     return torch.get_num_threads()
 
@@ -49,12 +49,12 @@ def bench_fit(args) -> dict:
     from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD
     from inference.fit.routes import fit_route
 
-    threads = set_threads(args) if getattr(args, "threads", None) else None
+    threads = set_threads(args) if args.threads else None
     method = os.environ.get("OSP_BENCH_FIT_METHOD", DEFAULT_FIT_METHOD)
     t0 = time.perf_counter()
     table = load(dut_10hz_path(), "tt")
     t_load = time.perf_counter() - t0
-    clips = sorted(table["clip"].unique())[:4] if getattr(args, "quick", False) else None
+    clips = sorted(table["clip"].unique())[:4] if args.quick else None
     kwargs = {"restarts": DEFAULT_RESTARTS} if method == "block-descent" else {}
     if threads:
         kwargs["threads"] = threads
@@ -65,7 +65,7 @@ def bench_fit(args) -> dict:
     record = getattr(rf.result, "record", {})
     return {
         "seconds": round(t_load + t_fit, 3), "fit_seconds": round(t_fit, 3), "load_seconds": round(t_load, 3),
-        "method": method, "scale_classes": p.n_scales, "quick": bool(getattr(args, "quick", False)),
+        "method": method, "scale_classes": p.n_scales, "quick": args.quick,
         "route_seconds": round(float(record.get("seconds", getattr(rf.result, "timings", {}).get("total", 0.0))), 3),
         "prepare_seconds": record.get("prepare_seconds"), "scale_windows": scales.get("windows"),
         "refitted_at_sigma_x": scales.get("route_refitted_at_sigma_x"),
@@ -81,7 +81,7 @@ DEFAULT_BENCH_PARAMS = "osp-pyro-dut"     # the default fit's preset: the model 
 
 def bench_params(args) -> str:
     """``--params``, else ``OSP_BENCH_PARAMS``, else ``DEFAULT_BENCH_PARAMS`` (a preset name or a JSON file)."""
-    return getattr(args, "params", None) or os.environ.get("OSP_BENCH_PARAMS") or DEFAULT_BENCH_PARAMS
+    return args.params or os.environ.get("OSP_BENCH_PARAMS") or DEFAULT_BENCH_PARAMS
 
 
 def predict_state(quick: bool = False, params_name: str = DEFAULT_BENCH_PARAMS) -> tuple:
@@ -133,15 +133,15 @@ def bench_predict(args) -> dict:
     ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
     ``forked_seconds`` the forked run's, measured first in the same command.
     """
-    if getattr(args, "threads", None) is None:
+    if args.threads is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
-    quick = bool(getattr(args, "quick", False))
+    quick = args.quick
     name = bench_params(args)
     state = predict_state(quick, name)
     windows, params, config, ctx, chunk = state
     dtype, forward = config.options["dtype"], config.options["forward"]
-    workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
+    workers = int(args.workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
     c0 = time.process_time() + children_cpu_seconds()
     info = predict_chunks(state, workers=workers)
@@ -162,7 +162,7 @@ def bench_predict(args) -> dict:
             "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
             **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")},
             **(bench_predict_dask(args.scheduler, quick, name, len(windows), chunk, seconds, info)
-               if getattr(args, "scheduler", None) else {})}
+               if args.scheduler else {})}
 
 
 def bench_predict_dask(spec: str, quick: bool, name: str, n: int, chunk: int, forked_seconds: float,
@@ -193,8 +193,8 @@ def bench_svi(args) -> dict:
     from osp_pyro.data import dut_10hz_path, load
     from inference.fit.svi import DEFAULTS, fit_svi
 
-    threads = getattr(args, "threads", None) or 1
-    quick = bool(getattr(args, "quick", False))
+    threads = args.threads or 1
+    quick = args.quick
     t0 = time.perf_counter()
     table = load(dut_10hz_path(), "tt")
     t_load = time.perf_counter() - t0
@@ -225,7 +225,7 @@ def bench_svi(args) -> dict:
 def cmd_bench(args) -> None:
     """Run ``bench_<what>``, print its figures, then one JSON line (the last line printed)."""
     import json
-    if getattr(args, "scheduler", None) and args.what != "predict":
+    if args.scheduler and args.what != "predict":
         raise ValueError(f"--scheduler: only bench predict runs on a cluster, not bench {args.what}")
     result = globals()[f"bench_{args.what.replace('-', '_')}"](args)
     for k, v in result.items():
@@ -250,9 +250,9 @@ def bench_predict_e2e(args) -> dict:
     set_threads(args)
     t0 = time.perf_counter()
     windows = make_windows(load(dut_10hz_path(), "tt"))
-    if getattr(args, "quick", False):
+    if args.quick:
         windows = windows.select(torch.arange(0, len(windows), 20))
-    workers = int(getattr(args, "workers", None) or os.cpu_count() or 1)
+    workers = int(args.workers or os.cpu_count() or 1)
     config = PredictConfig(n_samples=100, options={"workers": workers})
     with tempfile.TemporaryDirectory(dir=".") as d:
         out = Path(d) / "dut.zarr"

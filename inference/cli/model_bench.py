@@ -92,7 +92,7 @@ def _timed(fn, *args, **kwargs) -> float:
 def run(args) -> dict:
     t0 = time.perf_counter()
     windows = make_windows(load(dut_10hz_path(), "tt"))
-    quick = getattr(args, "quick", False)
+    quick = args.quick
     if quick:
         windows = windows.select(torch.arange(min(QUICK, len(windows))))
     probe = windows.select(torch.randperm(len(windows), generator=torch.Generator().manual_seed(0))
@@ -100,7 +100,7 @@ def run(args) -> dict:
     load_seconds = time.perf_counter() - t0
     params = get_params("anderson2020-ind")
     n, n_probe = len(windows), len(probe)
-    threads = [args.threads] if getattr(args, "threads", None) else [1, 2]
+    threads = [args.threads] if args.threads else [1, 2]
     us = lambda s, k: round(1e6 * s / k, 1)  # noqa: E731  microseconds per pedestrian-window
     out: dict = {"pedestrian_windows": n, "params": "anderson2020-ind", "load_seconds": round(load_seconds, 2),
                  "load_average_1m_start": round(os.getloadavg()[0], 2)}

@@ -91,7 +91,7 @@ def bench_inference(args) -> dict:
     from osp_pyro.params import get_params
     from inference.lab.prior import prior_windows
     from inference.lab.table import inference_table
-    quick = bool(getattr(args, "quick", False))
+    quick = args.quick
     params = get_params("anderson2020-ind")
     dut = make_windows(load(dut_10hz_path(), "tt"))
     dut = dut.select(torch.arange(0, len(dut), 640 if quick else 64))
