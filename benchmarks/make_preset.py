@@ -39,6 +39,7 @@ def data_digest(folder: Path) -> dict:
 def main() -> None:
     sys.path.insert(0, str(ROOT))
     from importlib.metadata import version
+
     from osp_pyro.data import data_root
     root = data_root()
     data = root / DATA_UNDER_ROOT

@@ -12,7 +12,8 @@ functionals: ``DecisionMarginals``, the Rao-Blackwellised posterior of the discr
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -71,20 +72,20 @@ class DecisionMarginals(NamedTuple):
     ess: Tensor           # [B]         ESS of the weighted draws behind them
 
     @classmethod
-    def of(cls, pred) -> "DecisionMarginals":
+    def of(cls, pred) -> DecisionMarginals:
         """The decisions an ``inference.types.Prediction`` carries (a ValueError if its method gives none)."""
         if pred.p_attention is None:
             raise ValueError("this prediction carries no decision posteriors (only the OSP samplers give them)")
         return cls(pred.p_attention, pred.p_none, pred.p_yield, pred.p_scale, pred.ess)
 
-    def select(self, idx: Tensor) -> "DecisionMarginals":
+    def select(self, idx: Tensor) -> DecisionMarginals:
         return DecisionMarginals(*(a[idx] for a in self))
 
-    def put(self, idx: Tensor, other: "DecisionMarginals") -> None:
+    def put(self, idx: Tensor, other: DecisionMarginals) -> None:
         """Write ``other``'s windows into rows ``idx`` in place."""
         for a, b in zip(self, other):
             a[idx] = b.to(a.dtype)
 
     @staticmethod
-    def cat(parts) -> "DecisionMarginals":
+    def cat(parts) -> DecisionMarginals:
         return DecisionMarginals(*(torch.cat(f, 0) for f in zip(*parts)))

@@ -13,7 +13,6 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
-
 # --------------------------------------------------------------------------------------
 # Adam
 # --------------------------------------------------------------------------------------
@@ -156,7 +155,7 @@ def box_qp(H: Tensor, g: Tensor, lo: float = -1.0, hi: float = 1.0, x0: Tensor |
     at_lo, at_hi = x <= lo, x >= hi
     x[at_lo], x[at_hi] = lo, hi
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):      # noqa: B007 (the count is returned after the loop)
         free = ~(at_lo | at_hi)
         target = x.clone()
         if free.any():
@@ -254,7 +253,7 @@ def logistic_ridge(Z: Tensor, q: Tensor, alpha: float, beta0: Tensor | None = No
 
     f = logistic_objective(Z, t, beta, alpha, w)
     converged, it = False, 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):      # noqa: B007 (the count is returned after the loop)
         grad, m = gradient(beta)
         H = (Zt * (w * torch.sigmoid(m) * torch.sigmoid(-m))) @ Z + reg
         L = torch.linalg.cholesky(H)

@@ -91,12 +91,12 @@ class Options:
         return frozenset(f.name for f in fields(cls))
 
     @classmethod
-    def parse(cls, raw: Mapping[str, Any]) -> "Options":
+    def parse(cls, raw: Mapping[str, Any]) -> Options:
         """The options of ``raw`` this class declares, validated; keys it does not declare are left to the others."""
         return cls(**{f.name: _check(cls.__name__, f, raw[f.name]) for f in fields(cls) if f.name in raw})
 
     @classmethod
-    def of(cls, config) -> "Options":
+    def of(cls, config) -> Options:
         """This method's options from a ``PredictConfig`` (its ``options`` mapping)."""
         return cls.parse(config.options)
 

@@ -11,15 +11,15 @@ row. Deterministic methods return K = 1. Methods are looked up by name in
 from __future__ import annotations
 
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import torch
 from torch import Tensor
 
+from inference.util.noise import BANK_ROWS
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
-from inference.util.noise import BANK_ROWS
 
 
 @dataclass
@@ -72,7 +72,7 @@ class PredictConfig:
         if not isinstance(self.options, dict):
             raise TypeError(f"PredictConfig: options must be a dict, got {type(self.options).__name__}")
 
-    def with_options(self, **options) -> "PredictConfig":
+    def with_options(self, **options) -> PredictConfig:
         return replace(self, options={**self.options, **options})
 
 

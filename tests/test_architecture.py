@@ -83,7 +83,7 @@ def subpackage(module: str) -> str:
 def test_every_import_goes_down_a_layer():
     bad = []
     for m in MODULES:
-        for target, name, line in imports(m):
+        for target, _name, line in imports(m):
             lm, lt = layer(m), layer(target)
             if m.startswith(target + ".") or target.startswith(m + "."):
                 continue                                   # a package and its own submodules

@@ -127,7 +127,7 @@ def test_steps_decisions_equal_brute_force_given_their_draws(n_vehicles, params,
         att, none, q0, pc = brute_force(xhat, veh, vmask, v, params)
         w = step.weighted.weights
         d = step.functionals
-        mean = lambda a: torch.einsum("bk,bk...->b...", w, a)                         # noqa: E731
+        mean = lambda a: torch.einsum("bk,bk...->b...", w, a)                 # noqa: E731, B023
         torch.testing.assert_close(d.p_attention, mean(att), atol=1e-9, rtol=0)
         torch.testing.assert_close(d.p_none, mean(none), atol=1e-9, rtol=0)
         torch.testing.assert_close(d.p_yield, mean(q0), atol=1e-9, rtol=0)

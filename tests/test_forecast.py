@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from osp_pyro import embedded_scene, make_windows
 from inference import PredictConfig, forecast, predict, to_inference_data
 from inference.prediction.forecast import COLUMNS, TableWriter, ZarrStore, forecast_batches, long_table
 from inference.util.atomic import atomic_path
+from osp_pyro import embedded_scene, make_windows
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 CLI = Path(sys.executable).with_name("osp-pyro")

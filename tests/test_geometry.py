@@ -12,8 +12,17 @@ import pytest
 import torch
 
 from osp_pyro.functions import continue_logit, hat_basis, influence, influence_basis, risk_basis
-from osp_pyro.geometry import (AHEAD_STEPS, FAR, FLOOR, candidates, extrapolate_vehicles, risk_features,
-                               vehicle_ahead, vehicle_frame, vehicle_velocities)
+from osp_pyro.geometry import (
+    AHEAD_STEPS,
+    FAR,
+    FLOOR,
+    candidates,
+    extrapolate_vehicles,
+    risk_features,
+    vehicle_ahead,
+    vehicle_frame,
+    vehicle_velocities,
+)
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.params import OSPParams, get_params
 

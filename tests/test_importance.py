@@ -13,24 +13,22 @@
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 
+from inference.evaluation.metrics import summarize, window_metrics
 from inference.kalman import backward_deviations, backward_gains, rts_smoother, velocity_model
 from inference.sampling import GAINS, INTERACTIONS, make_context, predict_osp, predict_osp_compat
 from inference.sampling.kernel import Kernel
 from inference.sampling.sampler import relative_observations
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import gain_log_ratio, observed_log_ratio
-from inference.util.noise import window_keys
-from osp_pyro.geometry import constant_velocity
-from inference.evaluation.metrics import summarize, window_metrics
 from inference.types import PredictConfig
+from inference.util.noise import window_keys
 from osp_pyro.data import Windows
-from osp_pyro.geometry import vehicle_frame, candidates, vehicle_velocities
+from osp_pyro.geometry import candidates, constant_velocity, vehicle_frame, vehicle_velocities
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.params import OSPParams, get_params
 

@@ -9,7 +9,17 @@ from statistics import NormalDist
 import pytest
 import torch
 
-from inference.kalman import (LinearGaussianModel, fit_sigma_v, finite_difference_velocities, kalman_filter, marginal_log_likelihood, position_velocity_model, rts_smoother, sample_posterior, velocity_model)
+from inference.kalman import (
+    LinearGaussianModel,
+    finite_difference_velocities,
+    fit_sigma_v,
+    kalman_filter,
+    marginal_log_likelihood,
+    position_velocity_model,
+    rts_smoother,
+    sample_posterior,
+    velocity_model,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

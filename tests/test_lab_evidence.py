@@ -2,13 +2,13 @@
 model's up to a constant per window, and the reference agrees with the route where its proposal is good."""
 import torch
 
-from osp_pyro.model import random_walk_covariance
-from osp_pyro.params import get_params
 from inference.lab.draws import osp_draws
-from inference.lab.evidence import (gain_proposal, log_weights, reference_log_evidence, route_log_evidence)
+from inference.lab.evidence import gain_proposal, log_weights, reference_log_evidence, route_log_evidence
 from inference.lab.prior import prior_windows
 from inference.sampling.context import make_context
 from inference.types import PredictConfig
+from osp_pyro.model import random_walk_covariance
+from osp_pyro.params import get_params
 
 IND = get_params("anderson2020-ind")
 
@@ -66,6 +66,7 @@ def test_validate_evidence_cli(capsys):
     """One window per set, 2 seeds, a small reference: a row per set with finite bias and sd, JSON last."""
     import json
     import math
+
     from inference.cli.main import main
     assert main(["validate", "evidence", "--windows", "1", "--seeds", "2", "--reference", "2000", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

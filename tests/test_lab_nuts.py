@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from osp_pyro.params import get_params
 from inference.lab.draws import osp_draws
 from inference.lab.nuts import nuts_window, potential
 from inference.lab.prior import prior_windows
+from osp_pyro.params import get_params
 
 IND = get_params("anderson2020-ind")
 

@@ -3,12 +3,12 @@ import pytest
 import torch
 from pyro import poutine
 
-from osp_pyro.geometry import vehicle_ahead
-from osp_pyro.model import osp_model
-from osp_pyro.params import get_params
 from inference.lab.draws import observed_yields, osp_draws
 from inference.lab.prior import prior_windows, yield_count
 from inference.posterior.discrete import sample_discrete
+from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.model import osp_model
+from osp_pyro.params import get_params
 
 IND = get_params("anderson2020-ind")
 # Two scale classes, their free-step factors, and the vehicle-ahead prior: every branch of the prior's sampling.

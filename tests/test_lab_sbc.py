@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from osp_pyro.params import get_params
 from inference.cli.main import main
 from inference.lab.sbc import RANK_DRAWS, STATISTICS, n_bins_for, ranks_of, run_sbc, uniformity_p
+from osp_pyro.params import get_params
 
 IND = get_params("anderson2020-ind")
 CLASSES = IND.replace(velocity_scales=(0.5, 3.0), scale_probs=(0.7, 0.3), future_scales=(0.8, 2.0),

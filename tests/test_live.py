@@ -1,7 +1,6 @@
 """Live windows (``osp_pyro.data.live``): a scene cut at frame t forecasts exactly like the evaluation window
 ending at t, never reads a frame after t, and carries no fabricated truth."""
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 

@@ -324,7 +324,7 @@ def transitions(scene):
         tracks[clip] = torch.tensor(vt[["x", "y"]].to_numpy()).reshape(vt["agent_id"].nunique(), -1, 2)
         assert (vt.groupby("agent_id")["frame"].min() == 0).all()
     out = []
-    for (clip, aid), g in lat.groupby(["clip", "agent_id"], sort=False):
+    for (clip, _aid), g in lat.groupby(["clip", "agent_id"], sort=False):
         rows = g.index.to_numpy()
         frames = g["frame"].to_numpy()
         y = tracks[clip][:, torch.from_numpy(frames.copy())]              # [V, n, 2]

@@ -13,10 +13,10 @@ import pytest
 import torch
 from scipy import stats
 
-from osp_pyro.params import OSPParams
 from inference.sampling import predict_osp
 from inference.types import PredictConfig
 from inference.util.noise import NoiseBank
+from osp_pyro.params import OSPParams
 from tests.test_importance import make_scene
 from tests.test_velocity import closed_form_moments
 

@@ -7,8 +7,8 @@ import torch
 from inference.evaluation.evaluate import evaluate
 from inference.evaluation.methods import check_options
 from inference.types import PredictConfig
-from osp_pyro.simulate import embedded_scene
 from osp_pyro.data import make_windows
+from osp_pyro.simulate import embedded_scene
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

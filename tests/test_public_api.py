@@ -5,8 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import osp_pyro
 import inference
+import osp_pyro
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -338,7 +338,7 @@ def test_make_windows_arguments(tmp_path):
                             ({"min_vehicle_speed": -1.0},
                              re.escape("min_vehicle_speed must be a number in [0, inf) m/s")),
                             ({"min_vehicle_speed": True}, r"min_vehicle_speed .* got True")]:
-        raises(ValueError, lambda: make_windows(table, **kwargs), "^make_windows: ", pattern)
+        raises(ValueError, lambda: make_windows(table, **kwargs), "^make_windows: ", pattern)  # noqa: B023
     raises(DataError, lambda: make_windows(table.drop(columns="agent_type")), r"missing column.*'agent_type'")
     raises(TypeError, lambda: make_windows(table.to_numpy()), r"table must be a canonical table .* got ndarray")
 

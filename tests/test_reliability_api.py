@@ -13,10 +13,10 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from inference import PredictConfig, forecast, predict
 from osp_pyro.data import DataError, Windows, load, make_live_windows, make_windows, validate
 from osp_pyro.data.table import CORE_COLUMNS
 from osp_pyro.params import OSPParams, get_params
-from inference import PredictConfig, forecast, predict
 
 
 def scene_table(n_frames: int = 100, vehicle_frames=None) -> pd.DataFrame:

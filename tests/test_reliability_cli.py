@@ -274,7 +274,9 @@ def test_a_second_run_replaces_its_own_outputs(tmp_path, tt_dut, capsys):
 def test_pareto_k_of_too_few_draws_is_undefined_not_an_index_error():
     """``predict --method osp-guide --samples 1`` ended in an IndexError in pareto_k: K < 50 has no tail to fit."""
     import math
+
     import torch
+
     from inference.posterior.guide_proposal import pareto_k
     for K in (1, 2, 40):                                  # a tail of M = ceil(0.2 K) < 10 draws
         assert all(math.isnan(k) for k in pareto_k(torch.randn(3, K)).tolist())

@@ -10,11 +10,11 @@ import math
 import pytest
 import torch
 
-from osp_pyro.model import random_walk_covariance
-from osp_pyro.params import OSPParams
 from inference.sampling import make_context, predict_osp
 from inference.sampling.weights import allocate, class_log_posterior
 from inference.types import PredictConfig
+from osp_pyro.model import random_walk_covariance
+from osp_pyro.params import OSPParams
 from tests.test_importance import SCENE_OBS, VEH_LEFT, _beta, brute_force, dut, dut_small, ind, make_scene, snis  # noqa: F401
 
 pytestmark = pytest.mark.usefixtures("one_thread")

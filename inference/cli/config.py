@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, field, fields
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, FIT_METHODS      # constants only: no torch
+from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, FIT_METHODS  # constants only: no torch
 
 
 @dataclass

@@ -9,8 +9,7 @@ import sys
 from contextlib import nullcontext
 from pathlib import Path
 
-from inference.cli.args import (check_output, check_scheduler, load_table, method_options,
-                                predict_config, windows_of)
+from inference.cli.args import check_output, check_scheduler, load_table, method_options, predict_config, windows_of
 from inference.util.atomic import atomic_path
 
 OUT_SUFFIXES = (".csv", ".parquet")
@@ -55,9 +54,9 @@ def write_table(df, path: Path) -> None:
 
 
 def cmd_evaluate(args) -> None:
-    from osp_pyro.params import get_params
     from inference.evaluation.evaluate import format_comparison, format_table
     from inference.evaluation.experiment import FitSettings, ParamsSpec, run_experiment
+    from osp_pyro.params import get_params
     # before any work: a typo, a bad value or an unwritable --out must not cost a long cv:K run
     paths = check_outputs(args)
     method_options(args, args.method)
@@ -111,6 +110,7 @@ def calibration_figure(coverage, label: str, horizons=(1.0, 3.0, 5.0)):
     """Coverage against nominal HDR level: a panel per (subset, horizon), a curve per method."""
     import numpy as np
     from matplotlib.figure import Figure
+
     from osp_pyro.plots import plot_coverage
     subsets = list(dict.fromkeys(coverage["subset"]))
     fig = Figure(figsize=(3.2 * len(horizons), 3.3 * len(subsets)), layout="constrained")

@@ -27,11 +27,10 @@ import torch
 from pyro import poutine
 from pyro.infer import TraceEnum_ELBO
 
+from inference.util.resources import peak_rss_mib
 from osp_pyro.data import dut_10hz_path, load, make_windows
 from osp_pyro.model import osp_model, sample_paths, velocity_data
 from osp_pyro.params import get_params
-
-from inference.util.resources import peak_rss_mib
 
 LOGLIK_CHUNK = 8192        # pedestrian-windows per TraceEnum_ELBO call
 FORWARD_CHUNK = 1024       # pedestrian-windows per forward call (x 100 samples)

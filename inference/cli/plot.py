@@ -193,8 +193,8 @@ def fig_prediction(ctx: PlotContext):
 
 
 def fig_decisions(ctx: PlotContext):
-    from osp_pyro.plots import plot_decisions
     from inference.sampling.sampler import track_decisions
+    from osp_pyro.plots import plot_decisions
     row = ctx.subset.index.iloc[ctx.chosen]
     frames, obs, pos, vel, present, vids = track_arrays(ctx.table, row["clip"], int(row["agent_id"]), ctx.params.dt)
     dm = track_decisions(*(torch.as_tensor(a)[None] for a in (obs, pos, vel, present)), ctx.params,

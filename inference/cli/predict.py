@@ -24,8 +24,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from inference.cli.args import (check_output, check_scheduler, load_table, method_options, predict_config,
-                                windows_of)
+from inference.cli.args import check_output, check_scheduler, load_table, method_options, predict_config, windows_of
 
 SUFFIX_KIND = {".zarr": "zarr", ".parquet": "parquet", ".csv": "csv:clip"}   # what an earlier forecast looks like
 VEHICLE_FUTURE_METHODS = ("osp", "osp-av", "osp-av-compat")          # the methods that read a given vehicle future
@@ -65,8 +64,8 @@ def check_arguments(args) -> None:
 
 
 def cmd_predict(args) -> None:
-    from osp_pyro.params import get_params
     from inference.prediction.forecast import check_suffix
+    from osp_pyro.params import get_params
     check_suffix(Path(args.out))               # refuses an unknown suffix before any work
     out = check_output(Path(args.out), SUFFIX_KIND[Path(args.out).suffix],
                        inputs=[args.data, args.vehicle_future, args.params if args.params and Path(args.params).exists()
@@ -94,9 +93,9 @@ def cmd_predict(args) -> None:
             print("no --params: using the anderson2020-ind preset", file=sys.stderr)
         source = str(args.data)
     else:
+        from inference.util.threads import torch_threads
         from osp_pyro.data import make_windows
         from osp_pyro.simulate import embedded_scene
-        from inference.util.threads import torch_threads
         with torch_threads(1):                 # a simulation of small tensors: one thread (util.threads)
             scene = embedded_scene()
         windows = make_windows(scene.table)
@@ -139,6 +138,7 @@ def with_workers(method: str, options: dict, workers: int | None, paper_compat: 
     ``workers`` option (the samplers) unless ``--options`` sets it; that worker count, 1 for other methods)."""
     import os
     from dataclasses import fields
+
     from inference.evaluation.methods import resolve
     if "workers" not in {f.name for f in fields(resolve(method, paper_compat).options)}:
         if workers not in (None, 1):

@@ -22,11 +22,11 @@ def validate_evidence(args) -> None:
     over ``--seeds`` seeds of the route; one line per set and the JSON ``{"rows": [...]}`` with ``--json``."""
     import torch
 
-    from osp_pyro.data import dut_10hz_path, load, make_windows
-    from osp_pyro.params import get_params
     from inference.lab.evidence import evidence_bias
     from inference.lab.prior import prior_windows
     from inference.types import PredictConfig
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
     params = get_params(args.params)
     n = args.windows or 8
     sim, _ = prior_windows(params, 4 * n, seed=args.seed)
@@ -47,10 +47,10 @@ def validate_evidence(args) -> None:
 
 
 def validate_sbc(args) -> None:
-    from osp_pyro.params import get_params
     from inference.lab.sbc import rank_figure, run_sbc
     from inference.types import PredictConfig
     from inference.util.atomic import atomic_path
+    from osp_pyro.params import get_params
 
     figure = check_writable(Path(args.figure), "--figure") if args.figure else None
     if figure is not None and figure.suffix.lower() != ".png":
@@ -87,10 +87,10 @@ def bench_inference(args) -> dict:
     20,000-draw reference), anderson2020-ind parameters. ``{"rows": [...]}``."""
     import torch
 
-    from osp_pyro.data import dut_10hz_path, load, make_windows
-    from osp_pyro.params import get_params
     from inference.lab.prior import prior_windows
     from inference.lab.table import inference_table
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
     quick = args.quick
     params = get_params("anderson2020-ind")
     dut = make_windows(load(dut_10hz_path(), "tt"))

@@ -48,8 +48,8 @@ import torch
 from tqdm.auto import tqdm
 
 from inference.evaluation.evaluate import MethodResult, run_method
-from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype
 from inference.evaluation.metrics import concat_metrics
+from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype
 from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
 from inference.util.resources import reuse_freed_memory

@@ -11,12 +11,19 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
+from inference.evaluation.methods import check_options, get_predictor
+from inference.evaluation.metrics import (
+    HORIZON_STEPS,
+    WindowMetrics,
+    concat_metrics,
+    select_metrics,
+    summarize,
+    window_metrics,
+)
+from inference.evaluation.subsets import subset_mask
+from inference.types import PredictConfig, check_prediction
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
-from inference.evaluation.metrics import (HORIZON_STEPS, WindowMetrics, concat_metrics, select_metrics, summarize, window_metrics)
-from inference.types import PredictConfig, check_prediction
-from inference.evaluation.methods import check_options, get_predictor
-from inference.evaluation.subsets import subset_mask
 
 log = logging.getLogger(__name__)        # the CLI shows these lines on stderr; a library user configures logging
 
@@ -151,7 +158,7 @@ def compare(per_window: dict, a: str, b: str, windows: Windows, masks: dict[str,
         local = np.searchsorted(present, codes)                               # clip index among present
         C = len(present)
         # per-clip sums [C, H] of the four per-window quantities, and window counts [C]
-        per_clip = lambda x: np.stack([np.bincount(local, weights=col, minlength=C) for col in x[mask].T], 1)
+        per_clip = lambda x: np.stack([np.bincount(local, weights=col, minlength=C) for col in x[mask].T], 1)  # noqa: B023, E731 (used in this iteration only)
         ea, eb = per_clip(ma.ed.double().numpy()), per_clip(mb.ed.double().numpy())
         sa, sb = per_clip(ma.se.double().numpy()), per_clip(mb.se.double().numpy())
         n = np.bincount(local, minlength=C).astype(float)

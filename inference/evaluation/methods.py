@@ -9,8 +9,18 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, replace
 
-from inference.options import (CompatOptions, CvGaussOptions, CvRecentGaussOptions, CvRecentOptions, GuideOptions,
-                               KalmanCvOptions, NoOptions, Options, SamplerOptions, parse_options)
+from inference.options import (
+    CompatOptions,
+    CvGaussOptions,
+    CvRecentGaussOptions,
+    CvRecentOptions,
+    GuideOptions,
+    KalmanCvOptions,
+    NoOptions,
+    Options,
+    SamplerOptions,
+    parse_options,
+)
 from inference.types import PredictConfig, Predictor
 
 

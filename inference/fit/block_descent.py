@@ -52,15 +52,24 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
+from inference.fit.tracks import (
+    DTYPE,
+    REASON_NO_FREE,
+    REASONS,
+    Smoothed,
+    Steps,
+    Tracks,
+    estimate_candidates,
+    exclusions,
+    make_tracks,
+    smooth,
+)
+from inference.optim import NewtonInfo, QPInfo, box_qp, logistic_ridge
+from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
 from osp_pyro.functions import influence_basis, risk_basis
 from osp_pyro.geometry import risk_features, vehicle_frame
 from osp_pyro.params import OSPParams
-
-from inference.optim import NewtonInfo, QPInfo, box_qp, logistic_ridge
-from inference.fit.tracks import (DTYPE, REASON_NO_FREE, REASONS, Smoothed, Steps, Tracks, estimate_candidates,
-                              exclusions, make_tracks, smooth)
-from inference.util.threads import torch_threads
 
 SPEED_RULE = 0.2            # init="speed": q = 1 where observed speed >= 0.2 x desired speed
 
@@ -158,7 +167,7 @@ def block_descent(d: Design, q0: Tensor, alpha_u: float, alpha_beta: float, tol:
     u = beta = None
     history, converged, it = [], False, 0
     qp = newton = None
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):      # noqa: B007 (the count is reported after the loop)
         u, qp = solve_u(d, (~q).to(d.A.dtype), alpha_u, u)
         beta, newton = logistic_ridge(d.Z, q, alpha_beta, beta)
         history.append(objective(d, q, u, beta, alpha_u, alpha_beta))

@@ -37,12 +37,12 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from osp_pyro.data import make_windows
-from osp_pyro.geometry import vehicle_ahead
-from osp_pyro.params import OSPParams
 from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
 from inference.kalman import class_covariance, class_log_evidence
 from inference.optim import ClippedAdam
+from osp_pyro.data import make_windows
+from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.params import OSPParams
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
 

@@ -25,12 +25,10 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from inference.fit.tracks import DTYPE, Smoothed, Steps, Tracks, estimate_candidates, exclusions, make_tracks, smooth
 from osp_pyro.geometry import candidates, possible_candidate, vehicle_frame, vehicle_velocities
 from osp_pyro.model import osp_steps_model
 from osp_pyro.params import OSPParams
-
-from inference.fit.tracks import (DTYPE, Smoothed, Steps, Tracks, estimate_candidates, exclusions, make_tracks,
-                                  smooth)
 
 SEGMENT_LENGTH = 16          # steps per row with v fixed
 
@@ -56,7 +54,7 @@ class StepData:
     def length(self) -> int:
         return self.anchor.shape[0]
 
-    def select(self, idx: Tensor | None) -> "StepData":
+    def select(self, idx: Tensor | None) -> StepData:
         if idx is None:
             return self
         take = lambda a: None if a is None else a[:, idx]  # noqa: E731

@@ -57,13 +57,12 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from osp_pyro.interaction import step_log_likelihood
-from osp_pyro.params import OSPParams
-
 from inference.fit import FIT_METHODS
 from inference.fit.steps import DTYPE, PreparedData, StepData, prepare_data, steps_model
 from inference.optim import ClippedAdam
 from inference.util.threads import torch_threads
+from osp_pyro.interaction import step_log_likelihood
+from osp_pyro.params import OSPParams
 
 METHODS = tuple(m for m in FIT_METHODS if m.startswith("svi-"))     # the SVI routes: svi-map, svi-normal
 DEFAULTS = {"epochs": 60, "batch_size": 256, "lr": 0.2, "lr_final": 0.05}
@@ -193,6 +192,7 @@ def _run_direct(sd: StepData, params: OSPParams, init_values: dict, schedule: di
     """svi-map with v fixed: AutoDelta's ClippedAdam steps (same unconstrained coordinates, seeded batches, clipping,
     learning-rate decay) on ``_map_objective``, without Pyro's trace machinery (module docstring)."""
     from tqdm.auto import tqdm
+
     from osp_pyro.model import default_priors
     priors = default_priors(params, DTYPE)
     to_u = torch.distributions.biject_to(priors["u"].support)         # AutoDelta's coordinates for u

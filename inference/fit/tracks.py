@@ -69,12 +69,11 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from inference import kalman
+from inference.optim import maximise_1d
 from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
 from osp_pyro.model import V0_SCALE
 from osp_pyro.params import OSPParams
-
-from inference import kalman
-from inference.optim import maximise_1d
 
 DTYPE = torch.float64
 MA_SECONDS = 2.0            # moving average of observed velocities for R̂ (paper)
@@ -112,7 +111,7 @@ class Tracks:
     def __len__(self) -> int:
         return self.pos.shape[0]
 
-    def select(self, idx) -> "Tracks":
+    def select(self, idx) -> Tracks:
         """The pedestrians ``idx`` (bool mask or indices), with their vehicle pairs."""
         idx = torch.as_tensor(idx)
         if idx.dtype == torch.bool:

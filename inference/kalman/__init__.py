@@ -66,14 +66,21 @@ Modules (as dynamax's ``linear_gaussian_ssm``): ``model`` (the models and result
 batch-last small-matrix helpers), ``filter``, ``smoother`` (RTS, FFBS, backward gains / deviations), ``posterior``
 (the q = 1 / gain-h proposal's pieces), ``em`` (sigma_v), ``classes`` (the scale classes' dense covariances and evidence).
 """
-from inference.kalman.model import NUM_AXES  # noqa: F401  (re-exported: kalman.NUM_AXES)
-from inference.kalman.model import (FilterResult, LinearGaussianModel, SigmaVFit, SmootherResult,
-                                    finite_difference_velocities, position_velocity_model, velocity_model)
-from inference.kalman.filter import kalman_filter, marginal_log_likelihood
-from inference.kalman.smoother import BackwardGains, backward_deviations, backward_gains, rts_smoother, sample_posterior
-from inference.kalman.posterior import VelocityPosterior, velocity_posterior
-from inference.kalman.em import fit_sigma_v
 from inference.kalman.classes import class_covariance, class_log_evidence
+from inference.kalman.em import fit_sigma_v
+from inference.kalman.filter import kalman_filter, marginal_log_likelihood
+from inference.kalman.model import (
+                                    NUM_AXES,  # noqa: F401  (re-exported: kalman.NUM_AXES)
+                                    FilterResult,
+                                    LinearGaussianModel,
+                                    SigmaVFit,
+                                    SmootherResult,
+                                    finite_difference_velocities,
+                                    position_velocity_model,
+                                    velocity_model,
+)
+from inference.kalman.posterior import VelocityPosterior, velocity_posterior
+from inference.kalman.smoother import BackwardGains, backward_deviations, backward_gains, rts_smoother, sample_posterior
 
 __all__ = [
     "LinearGaussianModel",

@@ -1,10 +1,8 @@
 """Small-matrix algebra in the batch-last layout of the recursions (state indices first, batch last)."""
 from __future__ import annotations
 
-
 import torch
 from torch import Tensor
-
 
 # --------------------------------------------------------------------------------------
 # Small-matrix algebra in the batch-last layout

@@ -7,13 +7,11 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from osp_pyro.model import V0_SCALE
-
-from inference.optim import maximise_1d
-from inference.kalman.model import DTYPE, LinearGaussianModel, NUM_AXES, SigmaVFit, position_velocity_model
 from inference.kalman.filter import check_inputs, marginal_log_likelihood, run_filter
+from inference.kalman.model import DTYPE, NUM_AXES, LinearGaussianModel, SigmaVFit, position_velocity_model
 from inference.kalman.smoother import run_smoother
-
+from inference.optim import maximise_1d
+from osp_pyro.model import V0_SCALE
 
 # --------------------------------------------------------------------------------------
 # Estimating sigma_v (Section III-C)

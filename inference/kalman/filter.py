@@ -6,9 +6,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from inference.kalman.model import DTYPE, FilterResult, LOG_2PI, LinearGaussianModel, NUM_AXES
 from inference.kalman.algebra import const_congruence, const_lmul, sym, to_internal_matrix
-
+from inference.kalman.model import DTYPE, LOG_2PI, NUM_AXES, FilterResult, LinearGaussianModel
 
 # --------------------------------------------------------------------------------------
 # The one filter

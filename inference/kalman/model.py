@@ -10,7 +10,6 @@ from torch import Tensor
 
 from osp_pyro.model import V0_SCALE
 
-
 NUM_AXES = 2
 LOG_2PI = math.log(2.0 * math.pi)
 DTYPE = torch.float64

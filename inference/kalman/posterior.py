@@ -17,10 +17,9 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from osp_pyro.model import V0_SCALE, random_walk_covariance
-
 from inference.kalman.model import velocity_model
 from inference.kalman.smoother import BackwardGains, backward_gains, rts_smoother
+from osp_pyro.model import V0_SCALE, random_walk_covariance
 
 
 @dataclass(frozen=True)

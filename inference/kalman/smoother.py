@@ -8,10 +8,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from inference.kalman.model import DTYPE, LinearGaussianModel, NUM_AXES, SmootherResult
-from inference.kalman.algebra import const_lmul, mT, matmul, matvec, psd_sqrt, row_factor, solve_spd, sym
+from inference.kalman.algebra import const_lmul, matmul, matvec, mT, psd_sqrt, row_factor, solve_spd, sym
 from inference.kalman.filter import History, kalman_filter, matrices_out, run_filter, vectors_out
-
+from inference.kalman.model import DTYPE, NUM_AXES, LinearGaussianModel, SmootherResult
 
 # --------------------------------------------------------------------------------------
 # Backward passes: RTS smoother and forward-filter backward-sample

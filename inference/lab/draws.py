@@ -18,10 +18,6 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from osp_pyro.data import Windows
-from osp_pyro.geometry import vehicle_ahead, vehicle_velocities
-from osp_pyro.interaction import step_log_joint
-from osp_pyro.params import OSPParams
 from inference.evaluation.methods import get_predictor
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.proposal import GAINS
@@ -31,6 +27,10 @@ from inference.sampling.weights import class_draws, observed_weights
 from inference.types import PredictConfig
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
+from osp_pyro.data import Windows
+from osp_pyro.geometry import vehicle_ahead, vehicle_velocities
+from osp_pyro.interaction import step_log_joint
+from osp_pyro.params import OSPParams
 
 DTYPE = torch.float64
 ROUTES = ("osp",)

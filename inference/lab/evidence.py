@@ -22,15 +22,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from inference.lab.draws import osp_draws
+from inference.sampling.proposal import GAINS
+from inference.types import PredictConfig
+from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_velocities
 from osp_pyro.interaction import step_log_likelihood
 from osp_pyro.model import random_walk_covariance
 from osp_pyro.params import OSPParams
-from inference.lab.draws import osp_draws
-from inference.sampling.proposal import GAINS
-from inference.types import PredictConfig
-from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 REFERENCE_DRAWS = 100_000

@@ -19,11 +19,11 @@ import pyro
 import torch
 from pyro.infer import MCMC, NUTS
 
+from inference.lab.evidence import gain_proposal, gaussian_log_pdf, log_likelihood
+from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
 from osp_pyro.model import random_walk_covariance
 from osp_pyro.params import OSPParams
-from inference.lab.evidence import gain_proposal, gaussian_log_pdf, log_likelihood
-from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 

@@ -30,11 +30,11 @@ import torch
 from pyro import poutine
 from torch import Tensor
 
+from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_ahead, vehicle_velocities
 from osp_pyro.model import ENUM, V0_SCALE, StepContext, sample_globals, transition
 from osp_pyro.params import OSPParams
-from inference.util.threads import torch_threads
 
 DTYPE = torch.float64
 CLIP = "prior-predictive"

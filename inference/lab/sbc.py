@@ -29,12 +29,12 @@ import torch
 from scipy import stats
 from torch import Tensor
 
-from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams
 from inference.lab.draws import RouteDraws, observed_yields, osp_draws
 from inference.lab.prior import Truth, prior_windows, yield_count
 from inference.types import HORIZON_STEPS, PredictConfig
 from inference.util.threads import torch_threads
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
 
 STATISTICS = ("v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y", "scale", "yields")
 CONTROLS = ("wide",)

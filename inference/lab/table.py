@@ -16,13 +16,13 @@ import warnings
 import numpy as np
 import torch
 
-from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams
 from inference.evaluation.methods import get_predictor
 from inference.evaluation.metrics import predictive_scores
 from inference.lab.draws import osp_draws
 from inference.lab.evidence import evidence_bias
 from inference.types import HORIZON_STEPS, PredictConfig
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
 
 TABLE_ROUTES = ("osp", "osp-guide")
 

@@ -24,14 +24,13 @@ from pyro import poutine
 from pyro.infer import infer_discrete
 from torch import Tensor
 
+from inference import kalman
+from inference.importance import DecisionMarginals, ess_of
 from osp_pyro.data import Windows
 from osp_pyro.geometry import possible_candidate
 from osp_pyro.interaction import step_log_joint
 from osp_pyro.model import osp_model, velocity_data
 from osp_pyro.params import OSPParams
-
-from inference import kalman
-from inference.importance import DecisionMarginals, ess_of
 
 DTYPE = torch.float64
 

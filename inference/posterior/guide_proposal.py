@@ -39,18 +39,17 @@ from pyro.infer import SVI, TraceEnum_ELBO
 from pyro.poutine.messenger import Messenger
 from torch import Tensor
 
+from inference.fit.steps import DTYPE, StepData, step_data_from_windows, steps_model
+from inference.importance import DecisionMarginals, Step, importance_step
+from inference.options import GuideOptions
+from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior
+from inference.types import PredictConfig, Prediction
+from inference.util.noise import NoiseBank, window_keys
 from osp_pyro.data import Windows
 from osp_pyro.geometry import possible_candidate, vehicle_frame, vehicle_velocities
 from osp_pyro.interaction import step_log_likelihood
 from osp_pyro.model import random_walk_covariance, sample_paths, velocity_data
 from osp_pyro.params import OSPParams
-
-from inference.importance import DecisionMarginals, Step, importance_step
-from inference.options import GuideOptions
-from inference.fit.steps import DTYPE, StepData, step_data_from_windows, steps_model
-from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior
-from inference.types import Prediction, PredictConfig
-from inference.util.noise import NoiseBank, window_keys
 
 
 def pareto_k(log_weights: Tensor) -> Tensor:

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numbers
 from pathlib import Path
 
-from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams, get_params
 from inference.evaluation.methods import METHODS
 from inference.types import PredictConfig
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams, get_params
 
 
 def check_method(caller: str, method) -> str:

@@ -33,13 +33,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams
 from inference.evaluation.methods import check_options, get_predictor
 from inference.importance import ess_of
-from inference.types import Prediction, PredictConfig, check_prediction
+from inference.types import PredictConfig, Prediction, check_prediction
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
 
 FLOAT32_SAFE_M = 1.0e4
 
@@ -131,8 +131,9 @@ def forecast(data, params: OSPParams | str | None, method: str = "osp", config: 
     future; None: every evaluation window of the table. A table is checked as ``load`` checks one
     (``osp_pyro.data.validate``), every other argument too, before any work (TypeError / ValueError naming it)."""
     import xarray as xr
-    from osp_pyro.data import make_windows
+
     from inference.prediction.checks import check_config, check_count, check_method, check_params
+    from osp_pyro.data import make_windows
     method = check_method("forecast", method)
     params = check_params("forecast", params)
     config = check_config("forecast", config)
@@ -300,6 +301,7 @@ def to_inference_data(ds, seed: int = 0):
     and left out when no window has a k (e.g. the default posterior-mean forward, whose draws are unweighted)."""
     import arviz as az
     import xarray as xr
+
     from inference.posterior.guide_proposal import pareto_k
     w = ds["weight"].values                                                          # [window, sample]
     equal = np.allclose(w, w[:, :1], rtol=1e-9, atol=0)

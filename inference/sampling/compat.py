@@ -32,20 +32,19 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from osp_pyro.data import Windows
-from osp_pyro.geometry import constant_velocity, vehicle_velocities
-from osp_pyro.model import V0_SCALE
-from osp_pyro.params import OSPParams
 from inference.importance import ess_of, normalise
 from inference.kalman import BackwardGains, backward_deviations, backward_gains, rts_smoother, velocity_model
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import forward
 from inference.sampling.sampler import check_observed, relative_observations, run_chunks
-from inference.types import check_prediction
 from inference.sampling.vehicles import Vehicles, pair_candidates, pair_major, slots
-from inference.types import Prediction, PredictConfig
+from inference.types import PredictConfig, Prediction, check_prediction
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
+from osp_pyro.data import Windows
+from osp_pyro.geometry import constant_velocity, vehicle_velocities
+from osp_pyro.model import V0_SCALE
+from osp_pyro.params import OSPParams
 
 COMPAT_SPEED = 1.4           # m/s, the desired speed given to always-interacting pedestrians
 

@@ -5,16 +5,16 @@ keyed bank with its proposals, the mixture kernel, the options.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 
-from osp_pyro.params import OSPParams
+from inference.options import CompatOptions, SamplerOptions
 from inference.sampling.kernel import INTERACTIONS, Kernel
 from inference.sampling.proposal import Bank, Proposal, bank_proposal, noise_bank
-from inference.options import CompatOptions, SamplerOptions
 from inference.types import PredictConfig
+from osp_pyro.params import OSPParams
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 COMPAT_L = 0.0               # the original predictor's candidates have x_par >= 0

@@ -23,12 +23,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from osp_pyro.functions import influence
-from osp_pyro.geometry import possible_candidate
-from osp_pyro.interaction import mixture
 from inference.sampling.context import Context
 from inference.sampling.kernel import ge, gt0, toward
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
+from osp_pyro.functions import influence
+from osp_pyro.geometry import possible_candidate
+from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
 

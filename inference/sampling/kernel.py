@@ -40,7 +40,7 @@ class Risk:
     far: float           # normalised coordinate of log10(FAR) (moving apart: tau = d = FAR)
 
     @classmethod
-    def of(cls, params: OSPParams, dtype) -> "Risk":
+    def of(cls, params: OSPParams, dtype) -> Risk:
         nb = params.n_b
         grid = torch.tensor(params.beta[1:], dtype=dtype).reshape(1, 1, nb, nb)
         scale = 2.0 / (params.grid_hi - params.grid_lo)
@@ -84,7 +84,7 @@ class Kernel:
     u: Tensor            # [7] the influence nodes, hot dtype
 
     @classmethod
-    def of(cls, params: OSPParams, l: float, dtype) -> "Kernel":
+    def of(cls, params: OSPParams, l: float, dtype) -> Kernel:
         return cls(params, l, Risk.of(params, dtype), torch.tensor(params.u, dtype=dtype))
 
 

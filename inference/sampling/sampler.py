@@ -9,23 +9,23 @@ Vehicles: ``config.vehicles`` ``"cv"`` (``geometry.extrapolate_vehicles``), ``"t
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
-from typing import Callable
 
 import torch
 from torch import Tensor
 
-from osp_pyro.data import Windows
-from osp_pyro.params import OSPParams
+from inference.importance import DecisionMarginals
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import OUT_DTYPE, forward
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import observed_weights
-from inference.importance import DecisionMarginals
-from inference.types import Prediction, PredictConfig, check_prediction, name_windows
+from inference.types import PredictConfig, Prediction, check_prediction, name_windows
 from inference.util.forked import forked_map
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
+from osp_pyro.data import Windows
+from osp_pyro.params import OSPParams
 
 
 def relative_observations(windows: Windows) -> tuple[Tensor, Tensor]:

@@ -36,12 +36,12 @@ class Vehicles:
     mask: Tensor         # [B, V] present in the scenario
     min_speed: float     # slower than this at a frame: no heading there
 
-    def select(self, idx: Tensor) -> "Vehicles":
+    def select(self, idx: Tensor) -> Vehicles:
         return Vehicles(self.pos[idx], self.vel[idx], self.heading[idx], self.normal[idx], self.ok[idx], self.mask[idx],
                         self.min_speed)
 
     @classmethod
-    def of(cls, windows: Windows, scenario: str, min_speed: float, origin: Tensor) -> "Vehicles":
+    def of(cls, windows: Windows, scenario: str, min_speed: float, origin: Tensor) -> Vehicles:
         """``origin`` [B, 2] float64: subtracted from every position. ``min_speed``: a vehicle slower than this
         at a frame has no frame there (never a candidate)."""
         pos, vel, mask = windows.scenario_vehicles(scenario)

@@ -40,15 +40,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from osp_pyro.functions import influence
-from osp_pyro.geometry import vehicle_ahead
-from osp_pyro.interaction import mixture
 from inference.importance import DecisionMarginals, Step, importance_step
 from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Proposal
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
+from osp_pyro.functions import influence
+from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.interaction import mixture
 
 
 class LogRatio(NamedTuple):

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
-from typing import Callable, Iterator, Sequence, TypeVar
+from collections.abc import Callable, Iterator, Sequence
+from typing import TypeVar
 
 import torch
 

@@ -67,7 +67,7 @@ class NoiseBank:
     @classmethod
     @lru_cache(maxsize=8)
     def create(cls, seed: int, steps: int, dims: int, rows: int = BANK_ROWS, dtype=torch.float64,
-               antithetic: bool = False) -> "NoiseBank":
+               antithetic: bool = False) -> NoiseBank:
         """The bank of ``seed`` (once per process and arguments: a pure function of them, read-only)."""
         g = torch.Generator().manual_seed(int(seed))
         normal = torch.randn(rows, steps, dims, generator=g, dtype=dtype)
