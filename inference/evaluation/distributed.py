@@ -34,6 +34,7 @@ Faults
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import sys
 import threading
@@ -56,6 +57,7 @@ from inference.util.resources import reuse_freed_memory
 from osp_pyro.data import DataError, Windows, load, make_windows, select_clips
 from osp_pyro.params import OSPParams
 
+log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 RETRIES = 1            # re-runs of a shard that raised (a lost worker's shards are re-run by the scheduler)
 SHARD_BATCHES = 4      # predict: at most this many batches per shard (4 x 2048 windows, some seconds of work)
 OUTPUTS = (".zarr", ".parquet")
@@ -105,7 +107,7 @@ def connect(spec: str, wait_seconds: float = 60.0):
         client.run(reuse_freed_memory)      # as the CLI does in its own process (forked workers inherit it)
         link = dashboard_link(client)
         if link and (cluster is None or importlib.util.find_spec("bokeh")):   # a local one needs bokeh here
-            print(f"Dask dashboard: {link}", file=sys.stderr)
+            log.info(f"Dask dashboard: {link}")
         yield client
     finally:
         client.close()
@@ -402,7 +404,7 @@ class ShardedRunner:
             for k, v in res.info.items():
                 info[k] = info.get(k, 0) + v
             for line in notes.splitlines():              # run_method's notes, per shard (of its windows only)
-                print(f"[windows {shard.start}..{shard.start + len(shard.rows) - 1}] {line}", file=sys.stderr)
+                log.info(f"[windows {shard.start}..{shard.start + len(shard.rows) - 1}] {line}")
         results = [res for res, _ in parts]
         return MethodResult(name, concat_metrics([r.metrics for r in results]), all(r.deterministic for r in results),
                             time.perf_counter() - t0, info)
