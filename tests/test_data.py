@@ -883,3 +883,49 @@ def test_bad_table_folder(tmp_path):
     (tmp_path / "b.csv").write_text(GOOD_TABLE)
     with pytest.raises(DataError, match=r"b\.csv: clip 'c' is also in \S+a\.csv; a clip lives in one file"):
         load(tmp_path, "table", fps=10)
+
+
+# --------------------------------------------------------------------------- 9. the place of each window (site)
+
+def test_site_defaults_to_the_dut_scene_type_else_the_clip(tt_dut):
+    """Without a site column: the DUT scene type from the clip name, else the clip name itself."""
+    from osp_pyro.data.table import default_site
+    assert default_site("roundabout_03") == "roundabout" and default_site("intersection_12") == "intersection"
+    assert default_site("back_interaction_01") == "back_interaction_01" and default_site("my_scene") == "my_scene"
+    w = make_windows(load(tt_dut / "intersection_05.txt", "tt"))
+    assert set(w.sites) == {"intersection"} and len(w.sites) == len(w)
+
+
+def test_site_column_reaches_the_windows(tmp_path):
+    """A table's site column is kept (one value per clip) and every window of the clip carries it."""
+    rows = [("a", f, 1, "pedestrian", 0.1 * f, 0.0, "plaza") for f in range(90)] + \
+           [("b", f, 1, "pedestrian", 0.1 * f, 1.0, "crossing") for f in range(90)]
+    pd.DataFrame(rows, columns=TABLE_COLUMNS + ["site"]).to_csv(tmp_path / "s.csv", index=False)
+    table = load(tmp_path / "s.csv", "table", fps=10)
+    assert table.groupby("clip")["site"].first().to_dict() == {"a": "plaza", "b": "crossing"}
+    w = make_windows(table)
+    assert dict(zip(w.index["clip"], w.sites)) == {"a": "plaza", "b": "crossing"}
+    assert (w.select(torch.tensor([0])).sites == w.sites[:1]).all()
+
+
+@pytest.mark.parametrize("bad", ["", None, float("nan")])
+def test_site_column_with_empty_or_nan_values_is_an_error(tmp_path, bad):
+    rows = [("a", f, 1, "pedestrian", 0.1 * f, 0.0, "plaza" if f != 40 else bad) for f in range(90)]
+    pd.DataFrame(rows, columns=TABLE_COLUMNS + ["site"]).to_csv(tmp_path / "s.csv", index=False)
+    with pytest.raises(DataError, match=r"s\.csv, line 42, column 'site': empty or NaN"):
+        load(tmp_path / "s.csv", "table", fps=10)
+
+
+def test_cli_site_column_with_nan_exits_2(tmp_path, capsys):
+    from inference.cli.main import main
+    rows = [("a", f, 1, "pedestrian", 0.1 * f, 0.0, "plaza" if f else None) for f in range(90)]
+    pd.DataFrame(rows, columns=TABLE_COLUMNS + ["site"]).to_csv(tmp_path / "s.csv", index=False)
+    assert main(["data", "--data", str(tmp_path / "s.csv"), "--format", "table", "--fps", "10"]) == 2
+    assert "column 'site': empty or NaN" in capsys.readouterr().err
+
+
+def test_site_column_with_two_sites_in_one_clip_is_an_error(tmp_path):
+    rows = [("a", f, 1, "pedestrian", 0.1 * f, 0.0, "plaza" if f < 45 else "street") for f in range(90)]
+    pd.DataFrame(rows, columns=TABLE_COLUMNS + ["site"]).to_csv(tmp_path / "s.csv", index=False)
+    with pytest.raises(DataError, match="several values"):
+        load(tmp_path / "s.csv", "table", fps=10)

@@ -110,3 +110,13 @@ def test_single_vehicle_counts_the_moving_vehicles_of_the_scene():
                                     "scene": [0, 1, 2, 3, 1, 3]}),
                 scenes=pd.DataFrame({"clip": "hand", "start_frame": range(4)}))
     assert subset_mask(w, "single-vehicle").tolist() == [False, True, True, False, True, False]
+
+
+def test_site_subsets_select_each_scene_type(tt_dut):
+    """intersection / roundabout: the windows of each DUT scene type, from the site of each window."""
+    from osp_pyro.data import load, make_windows
+    w = make_windows(pd.concat([load(tt_dut / f"{c}.txt", "tt") for c in ("intersection_05", "roundabout_02")]))
+    inter, rb = subset_mask(w, "intersection"), subset_mask(w, "roundabout")
+    assert "intersection" in SUBSETS and "roundabout" in SUBSETS
+    assert (inter == torch.from_numpy((w.index["clip"] == "intersection_05").to_numpy())).all()
+    assert (inter ^ rb).all() and inter.any() and rb.any()

@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-compat", action="store_true",
                    help="reproduce the original code: its sampler heuristics and its metric defect")
     p.add_argument("--subset", type=comma_list, default=["all"],
-                   help="comma-separated: all, interacting, non-interacting, single-vehicle (Table II: one moving "
+                   help="comma-separated: all, interacting, non-interacting, intersection, roundabout, single-vehicle (Table II: one moving "
                         "vehicle in the scene)")
     p.add_argument("--samples", type=positive_int, default=100)
     p.add_argument("--seed", type=seed, default=0)

@@ -10,16 +10,21 @@ the pedestrian-windows (the method notes' rough flag: 33.5 %).
 "single-vehicle": the scene (window of frames) holds exactly one moving vehicle (``Windows.vehicle_mask``:
 present in all 80 frames and moving while observed), the paper's "autonomous vehicle planning scenario" of
 Table II, where that vehicle plays the AV and ``osp-av`` is given its true future.
+
+"intersection", "roundabout": the windows at that site (``Windows.sites``: the ``site`` column, by default the DUT
+scene type of the clip name), so that each DUT scene type is scored on its own.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from osp_pyro.data import Windows
 from osp_pyro.geometry import meets_vehicles
 from osp_pyro.params import OSPParams
 
-SUBSETS = ("all", "interacting", "non-interacting", "single-vehicle")
+SUBSETS = ("all", "interacting", "non-interacting", "single-vehicle", "intersection", "roundabout")
+SITE_SUBSETS = ("intersection", "roundabout")
 
 
 def interacting(windows: Windows, params: OSPParams | None = None) -> torch.Tensor:
@@ -44,4 +49,6 @@ def subset_mask(windows: Windows, name: str, params: OSPParams | None = None) ->
         return ~interacting(windows, params)
     if name == "single-vehicle":
         return windows.vehicle_mask.sum(-1)[windows.scene] == 1
+    if name in SITE_SUBSETS:
+        return torch.from_numpy(np.asarray(windows.sites == name).copy())
     raise ValueError(f"unknown subset {name!r}; expected one of {SUBSETS}")

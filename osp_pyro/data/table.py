@@ -15,6 +15,9 @@ heading  float64 vehicle heading in rad (from +x toward +y), NaN when unknown
 speed    float64 vehicle speed in m/s, NaN when unknown
 source_id int64  the agent's id in the source file (for error messages)
 ======== ======= ==============================================================
+
+An optional ``site`` column (str, one value per clip) names the place a clip was recorded at; without it a
+clip's site is ``default_site(clip)`` (the DUT scene type, else the clip itself).
 """
 from __future__ import annotations
 
@@ -222,19 +225,50 @@ def validate(table: pd.DataFrame, name: str = "table") -> pd.DataFrame:
     return table
 
 
+DUT_SCENE_TYPES = ("intersection", "roundabout")
+
+
+def default_site(clip: str) -> str:
+    """The site of a clip without a ``site`` column: its DUT scene type (``roundabout_03`` -> ``roundabout``), else
+    the clip name itself (each clip its own place)."""
+    head, _, tail = str(clip).rpartition("_")
+    return head if head in DUT_SCENE_TYPES and tail.isdigit() else str(clip)
+
+
+def check_sites(table: pd.DataFrame, name: str) -> None:
+    """The optional ``site`` column: a non-empty name on every row, one site per clip; else a DataError."""
+    site = table["site"]
+    blank = (site.isna() | site.astype(str).str.strip().isin(["", "nan", "NaN", "None"])).to_numpy()
+    if blank.any():
+        r = table.iloc[int(np.flatnonzero(blank)[0])]
+        raise DataError(f"{where(name + ' clip ' + str(r['clip']), r['agent_id'], r['frame'])}: column 'site' is "
+                        "empty or NaN (give every row its site's name, or drop the column)")
+    several = table.groupby("clip")["site"].nunique()
+    if (several > 1).any():
+        clip = several[several > 1].index[0]
+        raise DataError(f"{where(name + ' clip ' + str(clip))}: column 'site' has several values "
+                        f"{sorted(table.loc[table['clip'] == clip, 'site'].astype(str).unique())}; a clip is at one site")
+
+
 def finish(parts: list[pd.DataFrame], name: str) -> pd.DataFrame:
-    """Concatenate per-clip tables into one validated canonical table, sorted by clip, frame, agent."""
+    """Concatenate per-clip tables into one validated canonical table, sorted by clip, frame, agent (and the
+    optional ``site`` column kept after the others)."""
     table = pd.concat(parts, ignore_index=True)
+    has_site = "site" in table.columns
     for col in ("heading", "speed"):
         if col not in table:
             table[col] = np.nan
     if "source_id" not in table:
         table["source_id"] = table["agent_id"]
-    table = table[COLUMNS].astype({"frame": "int64", "agent_id": "int64", "source_id": "int64",
+    if has_site:
+        check_sites(table, name)
+    table = table[COLUMNS + (["site"] if has_site else [])].astype({"frame": "int64", "agent_id": "int64", "source_id": "int64",
                                    "x": "float64", "y": "float64", "t": "float64",
                                    "heading": "float64", "speed": "float64"})
     table["clip"] = table["clip"].astype(str)
     table["agent_type"] = table["agent_type"].astype(str)
+    if has_site:
+        table["site"] = table["site"].astype(str).str.strip()
     table = table.sort_values(["clip", "frame", "agent_id"], kind="stable").reset_index(drop=True)
     return validate(table, name)
 

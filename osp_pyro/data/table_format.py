@@ -13,6 +13,8 @@ agent_type yes      ``pedestrian`` | ``vehicle`` | ``bicycle`` (any case)
 x, y       yes      position in m, right-handed with y up (negate y of an image's y-down axis)
 heading    no       vehicle heading in rad, from +x toward +y
 speed      no       vehicle speed in m/s
+site       no       the place the clip was recorded at, one name per clip (default: the DUT scene
+                    type of the clip name, else the clip); empty or NaN cells are an error
 ========== ======== ==========================================================================
 
 ``t`` and ``source_id`` (written by ``load``, so a saved table reads back) are ignored: ``t`` follows from
@@ -82,6 +84,11 @@ def native_rows(path: Path) -> pd.DataFrame:
         blank = df["clip"].isna().to_numpy()
         if blank.any():
             raise DataError(f"{where(path)}, {place(int(np.flatnonzero(blank)[0]))}, column 'clip': blank clip name")
+    if "site" in df.columns:
+        blank = (df["site"].isna() | df["site"].astype(str).str.strip().isin(["", "nan", "NaN"])).to_numpy()
+        if blank.any():
+            raise DataError(f"{where(path)}, {place(int(np.flatnonzero(blank)[0]))}, column 'site': empty or NaN "
+                            "(give every row its site's name, or drop the column)")
     check_finite(df, ["frame", "agent_id", "x", "y"], path, "agent_id", "frame")
     negative = (df["frame"] < 0).to_numpy()
     if negative.any():
@@ -99,6 +106,7 @@ def native_rows(path: Path) -> pd.DataFrame:
         "heading": df["heading"].astype(float) if "heading" in df.columns else np.full(n, np.nan),
         "speed": df["speed"].astype(float) if "speed" in df.columns else np.full(n, np.nan),
         "source_id": df["agent_id"].astype(np.int64),
+        **({"site": df["site"].astype(str).str.strip()} if "site" in df.columns else {}),
     })
 
 
@@ -124,5 +132,11 @@ def load_table(path: str | Path, fps: float) -> pd.DataFrame:
             if len(mixed):
                 raise DataError(f"{where(name, mixed.index[0])}: has several agent types {sorted(mixed.iloc[0])}; "
                                 "give each agent one type (and other agents their own ids)")
-            parts.append(resample_clip(rows, fps, name, f0=0))
+            part = resample_clip(rows, fps, name, f0=0)
+            if "site" in rows.columns:          # the resampler keeps the canonical columns only
+                sites = sorted(rows["site"].unique())
+                if len(sites) > 1:
+                    raise DataError(f"{where(name)}: column 'site' has several values {sites}; a clip is at one site")
+                part["site"] = sites[0]
+            parts.append(part)
     return finish(parts, str(path))

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import extrapolate_vehicles, vehicle_velocities
-from .table import DT, DataError, require_columns
+from .table import DT, DataError, default_site, require_columns
 
 # make_windows holds each clip as a dense [agents, frames, 2] float64 array (16 bytes a cell): refuse a
 # clip larger than this many agent-frames (1.6 GB) instead of exhausting memory. The largest DUT clip has 3e5.
@@ -44,7 +44,7 @@ class Windows:
     scene: Tensor          # [B] long        row of the scene arrays below
     vehicles: Tensor       # [W, V, n_obs + n_pred, 2] vehicle positions (zeros where padded)
     vehicle_mask: Tensor   # [W, V] bool     present in all frames and moving while observed
-    index: pd.DataFrame    # B rows: clip, start_frame, agent_id, scene
+    index: pd.DataFrame    # B rows: clip, start_frame, agent_id, scene, site (the place: ``table.default_site``)
     scenes: pd.DataFrame   # W rows: clip, start_frame, n_pedestrians, n_vehicles, n_vehicles_stationary
     exclusions: pd.DataFrame = field(default_factory=pd.DataFrame)  # clip, agent_type, n_agents, n_pairs, reason
     dt: float = DT
@@ -69,6 +69,14 @@ class Windows:
             idx = idx.nonzero().squeeze(-1)
         return replace(self, observed=self.observed[idx], future=self.future[idx], scene=self.scene[idx],
                        index=self.index.iloc[idx.numpy()].reset_index(drop=True))
+
+    @property
+    def sites(self) -> np.ndarray:
+        """[B] str: the site (place) of each pedestrian-window (the table's ``site`` column, else
+        ``table.default_site`` of its clip)."""
+        if "site" in self.index.columns:
+            return self.index["site"].astype(str).to_numpy()
+        return np.array([default_site(c) for c in self.index["clip"]], dtype=object).astype(str)
 
     def chunks(self, size: int):
         """Consecutive chunks of at most ``size`` pedestrian-windows."""
@@ -190,8 +198,9 @@ def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride:
         scene_base = sum(len(b[0]) for b in veh_blocks)
         veh_blocks.append((vpos, moving))
         w_of = np.searchsorted(starts, start)
+        site = str(ct["site"].iloc[0]) if "site" in ct.columns else default_site(clip)
         peds.append(pd.DataFrame({"clip": clip, "start_frame": start + f_min, "agent_id": ids[agent],
-                                  "scene": scene_base + w_of}))
+                                  "scene": scene_base + w_of, "site": site}))
         ped_pos.append(dense[agent[:, None], start[:, None] + np.arange(length)])
         scene_rows.append(pd.DataFrame({"clip": clip, "start_frame": starts + f_min,
                                         "n_pedestrians": np.bincount(w_of, minlength=len(starts)),
