@@ -78,14 +78,15 @@ def test_subsets_partition_the_windows():
 
 
 def test_subset_rows_add_up_on_dut(tt_dut):
-    """The CSV's subset rows: n and E[d] of "all" are the n-weighted sum of the two halves."""
+    """The CSV's subset rows: n and E[d] of "all" are the n-weighted sum of the two halves (and the scene types' n add up)."""
     from inference.evaluation.evaluate import evaluate
     from osp_pyro.data import load, make_windows
     windows = make_windows(load(tt_dut, "tt"))
     windows = windows.select(torch.arange(0, len(windows), 10))
     df = evaluate(windows, ["cv"], subsets=SUBSETS, progress=False).set_index(["subset", "horizon_s"])
-    a, i, o, one = (df.xs(s) for s in SUBSETS)
+    a, i, o, one, inter, rb = (df.xs(s) for s in SUBSETS)
     assert 0 < one["n"].iloc[0] < a["n"].iloc[0]
+    assert (a["n"] == inter["n"] + rb["n"]).all() and (inter["n"] > 0).all()
     assert (i["n"] > 0).all() and (o["n"] > 0).all()
     assert (a["n"] == i["n"] + o["n"]).all() and (a["n"] == len(windows)).all()
     assert torch.allclose(torch.tensor((a["ed"] * a["n"]).to_numpy()),
