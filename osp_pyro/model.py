@@ -1,185 +1,14 @@
 """The OSP generative model (Anderson et al. 2020, Sec. III-B) as a Pyro model over a batch of pedestrian-windows.
 
-The story, per pedestrian (``docs/design.md`` fixes the indices)
------------------------------------------------------------------
-Frames ``t = 0 .. T-1`` with ``T = T_obs + n_free``: the first ``T_obs`` frames
-are observed positions ``xhat_t``, the remaining ``n_free`` are free (simulated).
-The transition from frame t-1 to frame t uses the state at t-1 and the
-vehicles at t-1::
-
-    c ~ Categorical(pi(a))                                         (scale class, once per window)
-    v_0 ~ N(0, 2^2 I)                                              (broad prior, m/s)
-    r_t ~ p(r_t = i | x_{t-1}, v_{t-1}) = softmax_{i in R_t} risk^i   (attention)
-    q_t ~ p(q_t = 0 | r_t = i) = sigmoid(risk^i)                    (0 = yield, 1 = continue)
-    g_t = 1 if q_t = 1 else f_u(x_perp^{r_t}_{t-1})                  (fraction of v kept)
-    x_t = x_{t-1} + g_t v_{t-1} dt                                   (the paper's transition)
-    v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)                              (desired-velocity random walk; f_c on free steps)
-
-with ``risk^i = f_beta(log10 tau^i_{t-1}, log10 d^i_{t-1}) = -beta . z^i`` and the
-candidate set ``R_t`` of ``geometry.candidates``. The scale class ``c`` (``params.velocity_scales`` = s,
-``params.scale_probs`` = pi, J classes) makes the random walk a per-window scale mixture: calm windows
-(s_c < 1) and manoeuvring ones (s_c > 1) share one model; ``params.future_scales`` = f gives class c the sd
-f_c sigma_v on the free steps; the prior ``pi(a)`` (``params.scale_prior``) may depend on ``a = geometry.vehicle_ahead``,
-a covariate of the inputs as the vehicles are. With J = 1 (``OSPParams()``, the presets) there is no ``scale`` site.
-(The paper's printed transition, ``x_t = x_{t-1} + [q_t v_{t-1} + (1 - q_t) f_u(x_perp)] dt``, drops the factor
-``v_{t-1}`` of the yield term; its own definition ``v_yield = f_u(x_perp) v`` and design.md have the product, which
-is what we use.) All of that (one step of the decision model) is :func:`osp_pyro.interaction.interaction`; this
-module only turns it into Pyro sample sites.
-
-Observation model (the paper's anchored pseudo-likelihood, design.md):
-
-* observed steps ``1 <= t < T_obs``: ``xhat_t ~ N(xhat_{t-1} + g_t v_{t-1} dt, sigma_x^2 I)``,
-  with the geometry (candidates, risk, f_u) evaluated at the *observed* ``xhat_{t-1}``;
-* free steps ``t >= T_obs``: ``x_t = x_{t-1} + g_t v_{t-1} dt`` (a ``pyro.deterministic``
-  site ``x_t``), starting from ``x_{T_obs-1} = xhat_{T_obs-1}``.
-
-Sites (``B`` pedestrians in plate ``"pedestrians"`` at dim -1, ``V`` vehicles)
-------------------------------------------------------------------------------
-=============  ==========================  ============================================
-site           value shape (no enum)       meaning
-=============  ==========================  ============================================
-``u``          [n_u]                       only if ``"u" in sample_params``
-``beta``       [1 + n_b^2]                 only if ``"beta" in sample_params``
-``sigma_v``    []                          only if ``"sigma_v" in sample_params``
-``scale``      [B] long in 0..J-1          scale class c ~ Cat(pi(a)); only if J = len(velocity_scales) > 1
-``v_0``        [B, 2]                      ``N(0, 2^2 I)``, ``to_event(1)``
-``r_t``        [B] long in 0..V            attention; ``V`` = "none" (R_t empty), t = 1..T-1
-``q_t``        [B] float in {0, 1}         1 = continue, 0 = yield, t = 1..T-1
-``xhat_t``     [B, 2] observed             t = 1..T_obs-1
-``x_t``        [B, 2] deterministic        t = T_obs..T-1
-``v_t``        [B, 2]                      ``N(v_{t-1}, (s_c sigma_v)^2 I)``, t = 1..T-2 (the last one is unused)
-=============  ==========================  ============================================
-
-With ``num_samples=K`` (or an outer ``pyro.plate(..., dim=-2)``) every local site gains a leading ``[K]``.
-
-Shapes, as printed by ``trace.format_shapes()`` (as ``pyro/examples/hmm.py``) for B = 2 pedestrians,
-V = 3 vehicles, T_obs = 3 observed frames. Plain, with ``n_free=1``
-(``poutine.trace(osp_model).get_trace(observed, vehicles, vehicle_mask, params, n_free=1)``)::
-
-       Trace Shapes:
-        Param Sites:
-       Sample Sites:
-    pedestrians dist   |
-               value 2 |
-            log_prob   |
-            v_0 dist 2 | 2
-               value 2 | 2
-            log_prob 2 |
-            r_1 dist 2 |
-               value 2 |
-            log_prob 2 |
-            q_1 dist 2 |
-               value 2 |
-            log_prob 2 |
-         xhat_1 dist 2 | 2
-               value 2 | 2
-            log_prob 2 |
-            v_1 dist 2 | 2
-               value 2 | 2
-            log_prob 2 |
-            r_2 dist 2 |
-               value 2 |
-            log_prob 2 |
-            q_2 dist 2 |
-               value 2 |
-            log_prob 2 |
-         xhat_2 dist 2 | 2
-               value 2 | 2
-            log_prob 2 |
-            v_2 dist 2 | 2
-               value 2 | 2
-            log_prob 2 |
-            r_3 dist 2 |
-               value 2 |
-            log_prob 2 |
-            q_3 dist 2 |
-               value 2 |
-            log_prob 2 |
-            x_3 dist 2 | 2
-               value 2 | 2
-            log_prob 2 |
-
-Enumerated (``n_free=0``; ``poutine.trace(poutine.enum(osp_model, first_available_dim=-2))``; ``r_t`` has
-V + 1 = 4 values, ``q_t`` 2, each step's on its own dims, recycled by ``pyro.markov``)::
-
-       Trace Shapes:
-        Param Sites:
-       Sample Sites:
-    pedestrians dist           |
-               value         2 |
-            log_prob           |
-            v_0 dist         2 | 2
-               value         2 | 2
-            log_prob         2 |
-            r_1 dist         2 |
-               value       4 1 |
-            log_prob       4 2 |
-            q_1 dist       4 2 |
-               value     2 1 1 |
-            log_prob     2 4 2 |
-         xhat_1 dist     2 4 2 | 2
-               value         2 | 2
-            log_prob     2 4 2 |
-            v_1 dist         2 | 2
-               value         2 | 2
-            log_prob         2 |
-            r_2 dist         2 |
-               value   4 1 1 1 |
-            log_prob   4 1 1 2 |
-            q_2 dist   4 1 1 2 |
-               value 2 1 1 1 1 |
-            log_prob 2 4 1 1 2 |
-         xhat_2 dist 2 4 1 1 2 | 2
-               value         2 | 2
-            log_prob 2 4 1 1 2 |
-
-Three ways to run the one transition
-------------------------------------
-:func:`transition` is written once and used by all of these (as in
-``pyro.contrib.epidemiology.compartmental``):
-
-* **sequential / vectorised sampling** -- call the model under ``poutine.trace``
-  (``num_samples`` gives ``K`` independent futures per pedestrian); see
-  :func:`sample_paths`. Conditioning (``poutine.condition``) on any of ``v_t``,
-  ``r_t``, ``q_t`` works because every site is an ordinary ``pyro.sample``.
-* **enumerated** -- under ``TraceEnum_ELBO(max_plate_nesting=1)`` (2 with
-  ``num_samples``) the ``r_t``, ``q_t`` sites (``infer={"enumerate": "parallel"}``)
-  are summed out exactly, with ``v`` given by a guide or conditioned. Because
-  the observed steps are anchored at ``xhat_{t-1}``, the discrete sites of
-  different steps are conditionally independent given ``v`` and the sum is
-  exact and linear in ``T``. **Enumeration is exact over observed steps only**:
-  on free steps ``x_t`` depends on the whole discrete history, which no finite
-  Markov order captures, so the model raises if it meets an enumerated
-  ``r_t`` on a free step (free steps are for sampling).
-* **time as a plate** -- :func:`osp_steps_model` calls :func:`transition` once with
-  ``t = slice(1, L + 1)`` inside ``pyro.plate("steps", L, dim=-2)`` (as
-  ``compartmental.py``'s vectorised models): the observed steps only, exact
-  given ``v`` (fixed, or a whole path drawn first), sites ``r``, ``q``, ``xhat``
-  [L, b]; this is what SVI fits. Summed over ``r``, ``q``, each step's factor is
-  :func:`osp_pyro.interaction.step_log_likelihood` (the one L_t).
-* **the scale class** ``scale`` (J > 1; enumerable) is sampled before, outside ``pyro.markov``: under enumeration
-  it keeps its own dim, the sum is exact. :func:`osp_steps_model`'s latent-v modes need J = 1.
-* **SVI** -- ``sample_params=("u", "beta"[, "sigma_v"])`` turns the globals into
-  sample sites with the paper's priors (below) for a guide to fit
-  (:func:`sample_globals`, shared by both models).
-
-Numerical conventions
----------------------
-* Impossible categories get the finite logit ``-BIG_LOGIT`` instead of ``-inf``
-  (``osp_pyro.interaction``: the three tables of a step live there, next to L_t).
-* ``mask`` hides *observations* only (missing data). Latent sites keep their
-  densities so that the model stays a proper distribution and enumerated sums
-  stay exact (masking an enumerated site would add ``log(V + 1)`` per step).
-* Priors (the paper's prior equation): ``-log p(u) = alpha_u |u|^2`` with ``u`` restricted to
-  ``[-1, 1]`` is a Normal(0, 1/sqrt(2 alpha_u)) truncated to ``[-1, 1]``: the
-  :class:`TruncatedNormal` below, a proper normalised density whose support
-  ``interval(-1, 1)`` autoguides map to the reals with a sigmoid bijection.
-  ``beta ~ Normal(0, 1/sqrt(2 alpha_beta))``. The paper puts no prior on
-  ``sigma_v``; when it is sampled we use ``LogNormal(log params.sigma_v, 1)``
-  (weak, centred on the given value). ``priors={"u": ..., ...}`` overrides any.
-* Globals are sampled outside all plates and are shared by the ``num_samples`` futures (``interaction`` takes
-  one ``u``/``beta`` vector). Do not wrap the model in an outer plate (or ``vectorize_particles=True``) *and*
-  sample the globals.
+Per window: a scale class ``c ~ Cat(pi(a))`` (J > 1), ``v_0 ~ N(0, 2^2 I)``, then per step the attention
+``r_t`` (softmax over the candidates' risk), the yield ``q_t`` (sigmoid of the risk), ``x_t = x_{t-1} + g_t v_{t-1}
+dt`` (``g_t = f_u(x_perp)`` when yielding, else 1) and the desired-velocity random walk ``v_t ~ N(v_{t-1}, (s_c
+sigma_v)^2 I)`` (``f_c`` on the free steps); observed frames ``xhat_t ~ N(xhat_{t-1} + g_t v_{t-1} dt, sigma_x^2 I)``
+(the paper's anchored form). With ``place``, a ``places`` plate draws each place's effect on the classes from the
+population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
+``osp_pyro.interaction``), run by :func:`osp_model` (sequential, ``pyro.markov``; r, q, c enumerable over the
+observed steps) and :func:`osp_steps_model` (time as a plate, observed steps only: what SVI fits). The full story,
+the site table and the numerical conventions are in ``docs/model.md``.
 """
 from __future__ import annotations
 
@@ -200,6 +29,7 @@ from torch.distributions.utils import broadcast_all
 from .geometry import vehicle_ahead, vehicle_velocities
 from .interaction import attention_logits, continue_logits, interaction, step_mean, velocity_factors
 from .params import OSPParams
+from .place import Population, class_logits, place_sites, population_of
 
 V0_SCALE = 2.0           # m/s, sd of the broad prior on the first desired velocity
 GLOBALS = ("u", "beta", "sigma_v")
@@ -389,7 +219,7 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
               sample_params: Iterable[str] = (), u: Tensor | None = None, beta: Tensor | None = None,
               sigma_v: Tensor | float | None = None, priors: Mapping[str, dist.Distribution] | None = None,
               num_samples: int | None = None, subsample_size: int | None = None,
-              subsample: Tensor | None = None) -> Tensor | None:
+              subsample: Tensor | None = None, place: Tensor | None = None) -> Tensor | None:
     """The OSP model over ``B`` pedestrian-windows; returns the free positions ``[*, b, n_free, 2]`` (or None).
 
     Args:
@@ -409,10 +239,79 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
         num_samples: ``K`` independent futures per pedestrian in a ``pyro.plate("samples", K, dim=-2)``.
         subsample_size, subsample: mini-batching of the ``"pedestrians"`` plate (log densities scaled by
             ``B / b``; conditioned values must match the subsample).
+        place: ``[B]`` long, each window's place 0..P-1: the place effects are sample sites of a ``places``
+            plate from ``params.population`` (``osp_pyro.place``; per sample under ``num_samples``). None: the
+            class fields of ``params`` (the table at one place).
 
     Use ``TraceEnum_ELBO(max_plate_nesting=1)`` (2 with ``num_samples``) to sum out ``r``, ``q``.
     """
-    # Entry checks: shapes only (no pass over the values), so that the model stays cheap to call in a loop.
+    observed, n_obs, n_total = _check_inputs(observed, x0, vehicles, vehicle_mask, mask, params, n_free, num_samples)
+    B, dtype = len(observed), observed.dtype
+    value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
+    ahead = vehicle_ahead(observed, vehicles.to(dtype), vehicle_mask, params) if (
+        params.ahead_scale_probs or place is not None) else None
+    vehicles = vehicles[:, :, :n_total].to(dtype)
+    samples = pyro.plate("samples", num_samples, dim=-2) if num_samples else contextlib.nullcontext()
+    with samples:
+        effects = None if place is None else place_effects(params, place, dtype)
+        with pyro.plate("pedestrians", B, dim=-1, subsample_size=subsample_size, subsample=subsample) as idx:
+            if subsample_size is not None or subsample is not None:       # index the data of the mini-batch
+                observed, vehicles, vehicle_mask = observed[idx], vehicles[idx], vehicle_mask[idx]
+                mask, ahead, place = (None if a is None else a[idx] for a in (mask, ahead, place))
+            b = len(observed)
+            step_mask = None
+            if mask is not None:
+                obs_mask = mask.bool().reshape(b, -1).expand(b, n_obs)                         # [b, T_obs]
+                step_mask = (obs_mask[:, 1:] & obs_mask[:, :-1]).T                             # [T_obs-1, b]
+            frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
+            innovation_sd, free_sd = scale_class(params, value["sigma_v"], ahead, dtype, effects, place)
+            ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
+                              vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
+                              observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
+                              innovation_sd, free_sd, n_obs, n_total)
+            state = {"x": observed[:, 0],                                                     # [b, 2]
+                     "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
+                                      .expand([b, 2]).to_event(1))}                            # [*, b, 2]
+            free = []
+            for t in pyro.markov(range(1, n_total)):
+                transition(ctx, t, state)
+                if t >= n_obs:
+                    free.append(state["x"])
+    return torch.stack(torch.broadcast_tensors(*free), -2) if free else None
+
+
+def place_effects(params: OSPParams, place: Tensor, dtype) -> tuple[Population, Tensor, Tensor]:
+    """(population, delta [*, P, J], eta [*, P]): the place effects of ``place`` [B] long, sampled from the
+    population prior (``osp_pyro.place.place_sites``)."""
+    pop = population_of(params)
+    if pop is None:
+        raise ValueError("osp_model: place needs parameters with a population (osp_pyro.place)")
+    delta, eta = place_sites(pop, int(place.max()) + 1, dtype)
+    return pop, delta, eta
+
+
+def scale_class(params: OSPParams, sigma_v: Tensor, ahead: Tensor | None, dtype, effects=None,
+                place: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The window's scale class c (site ``scale``; J > 1): the sds (s_c sigma_v, f_c sigma_v) of its observed-window
+    and free-step innovations, ``[*, b, 1]`` (or ``sigma_v`` twice with J = 1). With ``effects``
+    (``place_effects``) the class prior and f_c are those of each window's place: logit pi(a) + delta_p, f_c exp(eta_p)."""
+    if effects is not None:
+        pop, delta, eta = effects
+        logits = class_logits(pop, delta[..., place, :], ahead, dtype)                      # [*, b, J]
+        c = pyro.sample("scale", dist.Categorical(logits=logits), infer=ENUM)
+        s = torch.tensor(pop.velocity_scales, dtype=dtype)[c]
+        f = torch.tensor(pop.future_scales, dtype=dtype)[c] * eta[..., place].exp()
+        return (sigma_v * s).unsqueeze(-1), (sigma_v * f).unsqueeze(-1)
+    if params.n_scales == 1:
+        return sigma_v, sigma_v
+    c = pyro.sample("scale", dist.Categorical(params.scale_prior(ahead, dtype)), infer=ENUM)
+    return ((sigma_v * torch.tensor(params.velocity_scales, dtype=dtype)[c]).unsqueeze(-1),
+            (sigma_v * torch.tensor(params.free_scales, dtype=dtype)[c]).unsqueeze(-1))
+
+
+def _check_inputs(observed, x0, vehicles, vehicle_mask, mask, params, n_free, num_samples):
+    """``osp_model``'s entry checks, shapes only (no pass over the values, so that the model stays cheap to call
+    in a loop); returns (observed [B, T_obs, 2], T_obs, T)."""
     if not isinstance(params, OSPParams):
         raise TypeError(f"osp_model: params must be an OSPParams, got {type(params).__name__}")
     for name, value, low in (("n_free", n_free, 0), ("num_samples", num_samples, 1)):
@@ -437,41 +336,7 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
     if mask is not None:
         _check_tensor("mask", mask, f"[B={B}] or [B={B}, T_obs={n_obs}] (bool)",
                       isinstance(mask, Tensor) and tuple(mask.shape) in ((B,), (B, n_obs)))
-    dtype = observed.dtype
-    value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
-    ahead = vehicle_ahead(observed, vehicles.to(dtype), vehicle_mask, params) if params.ahead_scale_probs else None
-    vehicles = vehicles[:, :, :n_total].to(dtype)
-    samples = pyro.plate("samples", num_samples, dim=-2) if num_samples else contextlib.nullcontext()
-    with samples, pyro.plate("pedestrians", B, dim=-1, subsample_size=subsample_size,
-                             subsample=subsample) as idx:
-        if subsample_size is not None or subsample is not None:       # index the data of the mini-batch
-            observed, vehicles, vehicle_mask = observed[idx], vehicles[idx], vehicle_mask[idx]
-            mask, ahead = (None if a is None else a[idx] for a in (mask, ahead))
-        b = len(observed)
-        step_mask = None
-        if mask is not None:
-            obs_mask = mask.bool().reshape(b, -1).expand(b, n_obs)                         # [b, T_obs]
-            step_mask = (obs_mask[:, 1:] & obs_mask[:, :-1]).T                             # [T_obs-1, b]
-        frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
-        innovation_sd = free_sd = value["sigma_v"]
-        if params.n_scales > 1:        # the window's scale class c: v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)
-            c = pyro.sample("scale", dist.Categorical(params.scale_prior(ahead, dtype)), infer=ENUM)
-            innovation_sd = (value["sigma_v"] * torch.tensor(params.velocity_scales, dtype=dtype)[c]).unsqueeze(-1)
-            free_sd = (value["sigma_v"] * torch.tensor(params.free_scales, dtype=dtype)[c]).unsqueeze(-1)
-        ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
-                          vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
-                          observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                          innovation_sd, free_sd, n_obs, n_total)
-
-        state = {"x": observed[:, 0],                                                     # [b, 2]
-                 "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
-                                  .expand([b, 2]).to_event(1))}                            # [*, b, 2]
-        free = []
-        for t in pyro.markov(range(1, n_total)):
-            transition(ctx, t, state)
-            if t >= n_obs:
-                free.append(state["x"])
-    return torch.stack(torch.broadcast_tensors(*free), -2) if free else None
+    return observed, n_obs, n_total
 
 
 def _check_tensor(name: str, value, expected: str, ok: bool) -> None:

@@ -12,6 +12,9 @@ class pairs how a pedestrian moved in the observed window with how they move nex
 ``ahead_scale_probs`` (optional) is the classes' prior for windows with a vehicle ahead
 (``geometry.vehicle_ahead``: a vehicle's candidate region on the pedestrian's constant-velocity path), which
 ``scale_probs`` then serves only for the others (empty: one prior for every window).
+``population`` (optional) is the place level's population (``osp_pyro.place.Population``: the base class table,
+the spread of the place effects, the places seen); the class fields then hold the table at one place
+(``osp_pyro.place.at_place``), which ``place`` names (``{"site": None}``: an unseen place). Empty: no place level.
 """
 from __future__ import annotations
 
@@ -93,6 +96,8 @@ class OSPParams:
     scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
     future_scales: tuple[float, ...] = ()        # f_c: class c's sd on the free steps, f_c sigma_v (empty: s_c)
     ahead_scale_probs: tuple[float, ...] = ()    # p(c | a vehicle ahead) (empty: scale_probs for every window)
+    population: dict = field(default_factory=dict)   # osp_pyro.place.Population.to_dict() (empty: no place level)
+    place: dict = field(default_factory=dict)        # the place the class fields are for (osp_pyro.place.at_place)
     source: str = "default"
     extra: dict = field(default_factory=dict)    # provenance of fitted parameters (not used by the model)
 
@@ -120,8 +125,9 @@ class OSPParams:
                                 f"got {value!r} ({type(value).__name__})")
         if not isinstance(self.source, str):
             problems.append(f"source must be a string, got {self.source!r}")
-        if not isinstance(self.extra, dict):
-            problems.append(f"extra must be a dict (a JSON object), got {self.extra!r}")
+        for name in ("extra", "population", "place"):
+            if not isinstance(getattr(self, name), dict):
+                problems.append(f"{name} must be a dict (a JSON object), got {getattr(self, name)!r}")
         if problems:
             raise ValueError("invalid OSPParams: " + "; ".join(problems))
         self.validate()
@@ -199,7 +205,8 @@ class OSPParams:
 
     def single_walk(self) -> "OSPParams":
         """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
-        return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=())
+        return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=(),
+                       population={}, place={})
 
     def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
         """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``), or p(c) [J] without ``ahead``

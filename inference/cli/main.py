@@ -135,6 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="outputs/params.json")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
 
+    p = sub.add_parser("adapt", help="adapt fitted parameters to a new place from its tracks (population fixed)")
+    add_data_args(p)
+    p.add_argument("--params", required=True, help="a parameter file with a population (osp-pyro fit)")
+    p.add_argument("--site", default=None, help="the new place's name (default: the data's site)")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=run("inference.cli.adapt:cmd_adapt"))
+
     p = sub.add_parser("recovery", help="simulated parameter recovery: block descent vs SVI, errors vs data size")
     p.add_argument("--sizes", type=int_list, default=[40, 160, 640],
                    help="comma-separated numbers of simulated pedestrians")

@@ -25,6 +25,12 @@ pools the per-window metrics of all folds back into the original window order an
 ``inference.evaluate.evaluate`` does (same columns, same subsets). A baseline's own tuned quantity (cv-recent's
 ``m``, kalman-cv's ``sigma_v``: ``inference.baselines.tune``) is chosen per fold on the training clips' windows
 (``fold_config``), printed, and kept in ``DataFrame.attrs["tuned"]``.
+
+Places (``osp_pyro.place``): a fold's fit holds the population; each held-out clip is predicted at its site
+(``Windows.sites``), with the site's posterior if the fit has seen the site, else as an unseen place. Adaptation
+(``adapt_plan``: ``--params adapt:P.json``; ``scene_adapt_plan``: ``--params cv:scene-adapt``): the clips to score
+are cut into 4 folds as ``cv:4`` cuts them; fold f is scored with the population adapted (``inference.fit.place.adapt``)
+on the clips of fold (f + 1) mod 4, and the baselines' spreads are tuned on those same clips (never on a scored one).
 """
 from __future__ import annotations
 
@@ -35,6 +41,8 @@ import pandas as pd
 import torch
 
 from osp_pyro.data import Windows, make_windows
+from osp_pyro.data.table import default_site
+from osp_pyro.place import at_place, population_of
 from inference.fit import DEFAULT_FIT_METHOD
 from osp_pyro.params import OSPParams
 from inference.evaluation.evaluate import CSV_COLUMNS, check_results, run_method
@@ -106,7 +114,8 @@ def scene_folds(clips) -> list[list[str]]:
     for c in sorted(str(c) for c in clips):
         by_type.setdefault(scene_type(c), []).append(c)
     if len(by_type) < 2:
-        raise ValueError(f"cv:scene needs clips of at least two scene types; found {sorted(by_type) or 'no clip'}")
+        raise ValueError(f"cv:scene and cv:scene-adapt need clips of at least two scene types; found "
+                         f"{sorted(by_type) or 'no clip'}")
     return [by_type[t] for t in sorted(by_type)]
 
 
@@ -142,9 +151,68 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
             "fold": i, "k": len(fold_list), "test_clips": list(test), "train_clips": train,
             "fit_method": fit_method, "use_all": use_all, "fit_seconds": round(res.seconds, 3),
             "pedestrians_used": res.pedestrians_used, "pedestrians_total": res.pedestrians_total}})
+        sites = clip_sites(table)
         for c in test:
-            out[c] = p
+            out[c] = at_place(p, sites[c]) if population_of(p) is not None else p
     return out
+
+
+def clip_sites(table: pd.DataFrame) -> dict[str, str]:
+    """clip -> its site (the ``site`` column, else ``default_site``)."""
+    if "site" in table.columns:
+        return {str(c): str(s) for c, s in table.groupby("clip")["site"].first().items()}
+    return {str(c): default_site(c) for c in table["clip"].unique()}
+
+
+def _adapted(params: OSPParams, table: pd.DataFrame, test: list[str], adapt_clips: list[str], fold: int, k: int,
+             seed: int) -> OSPParams:
+    """``params`` adapted on ``adapt_clips`` (one new place), for scoring ``test``; the fold's record in extra."""
+    from osp_pyro.data import select_clips
+    from inference.fit.place import adapt
+    res = adapt(params, select_clips(table, adapt_clips), seed=seed)
+    return res.params.replace(extra={**res.params.extra, "crossval": {
+        "fold": fold, "k": k, "test_clips": list(test), "train_clips": list(adapt_clips), "fit_method": "adapt",
+        "use_all": False, "fit_seconds": res.seconds, "pedestrians_used": res.record["windows"],
+        "pedestrians_total": res.record["windows"]}})
+
+
+def adapt_plan(table: pd.DataFrame, windows: Windows, params: OSPParams, *, seed: int = 0, k: int = 4,
+               fold_offset: int = 0) -> tuple[list[list[str]], dict, list[list[str]]]:
+    """(folds, clip -> parameters, adaptation clips of each fold) of ``--params adapt:P``: the data's clips in ``k``
+    folds (``folds``), fold f scored with ``params`` adapted on fold (f + 1) mod k (the baselines tuned there too)."""
+    if population_of(params) is None:
+        raise ValueError("adapt: needs parameters with a population (the place level): these have none (an older "
+                         "file, or fitted with places off); fit them again with `osp-pyro fit`")
+    fold_list = folds(clip_weights(table, windows), k, seed)
+    by_clip, tune = {}, []
+    for f, test in enumerate(fold_list):
+        adapt_clips = fold_list[(f + 1) % k]
+        p = _adapted(params, table, test, adapt_clips, fold_offset + f, k, seed)
+        by_clip.update({c: p for c in test})
+        tune.append(adapt_clips)
+    return fold_list, by_clip, tune
+
+
+def scene_adapt_plan(table: pd.DataFrame, windows: Windows, *, seed: int = 0, progress: bool = False,
+                     fit_method: str = DEFAULT_FIT_METHOD, use_all: bool = False,
+                     **fit_kwargs) -> tuple[list[list[str]], dict, list[list[str]]]:
+    """``--params cv:scene-adapt``: for each scene type T the population fitted on the other types' clips, then
+    ``adapt_plan`` on T's clips (4 folds of T's clips, adapt on fold f + 1, score fold f)."""
+    from osp_pyro.data import select_clips
+    from inference.fit.routes import fit_route
+    by_type = scene_folds(table["clip"].unique())
+    fold_list, by_clip, tune = [], {}, []
+    for clips in by_type:
+        others = [c for c in sorted(table["clip"].unique()) if c not in set(clips)]
+        res = fit_route(table, fit_method, clips=others, progress=progress, seed=seed, use_all=use_all, **fit_kwargs)
+        sub = select_clips(table, clips)
+        keep = np.flatnonzero(windows.index["clip"].isin(clips).to_numpy())
+        f, b, t = adapt_plan(sub, windows.select(torch.from_numpy(keep)), res.params, seed=seed,
+                             fold_offset=len(fold_list))
+        fold_list += f
+        by_clip.update(b)
+        tune += t
+    return fold_list, by_clip, tune
 
 
 def fold_summary(params_by_clip: dict) -> pd.DataFrame:
@@ -163,10 +231,13 @@ def fold_summary(params_by_clip: dict) -> pd.DataFrame:
 
 
 def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig, fold: int | None = None,
-                verbose: bool = True) -> PredictConfig:
-    """``config`` with ``method``'s tuned options chosen on the windows of every clip *not* in ``test_clips``."""
+                verbose: bool = True, train_clips=None) -> PredictConfig:
+    """``config`` with ``method``'s tuned options chosen on the windows of every clip *not* in ``test_clips`` (or,
+    given, of ``train_clips``: the adaptation clips)."""
     from inference.baselines import TUNED, tune
-    train = windows.select(torch.from_numpy(np.flatnonzero(~windows.index["clip"].isin(list(test_clips)).to_numpy())))
+    clip = windows.index["clip"]
+    chosen = clip.isin(list(train_clips)) if train_clips is not None else ~clip.isin(list(test_clips))
+    train = windows.select(torch.from_numpy(np.flatnonzero(chosen.to_numpy())))
     cfg = tune(method, train, config)
     keys = TUNED.get(method, ())
     if verbose and keys:
@@ -191,13 +262,14 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
                       config: PredictConfig = PredictConfig(), subsets=("all",), *, seed: int = 0,
                       chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
                       fold_list: list[list[str]] | None = None, per_window: dict | None = None,
-                      runner=None, **fit_kwargs) -> pd.DataFrame:
+                      runner=None, tune_clips: list[list[str]] | None = None, **fit_kwargs) -> pd.DataFrame:
     """Table-I-style metrics (columns ``inference.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
 
     ``params_by_clip`` (from ``crossval_params``) may be given to reuse fits; otherwise they are fitted here.
     ``fold_list``: the folds of those fits (default ``folds`` of ``windows``' clip weights: give it when
     ``windows`` is a subset of the windows the folds were balanced on). ``per_window``: as for
-    ``inference.evaluate.evaluate``; ``runner``: as for ``evaluate`` (each fold's windows are one call).
+    ``inference.evaluate.evaluate``; ``runner``: as for ``evaluate`` (each fold's windows with one parameter set
+    are one call). ``tune_clips``: per fold, the clips the baselines are tuned on (default: the other folds').
     """
     methods = [methods] if isinstance(methods, str) else list(methods)
     check_options(methods, config.options, config.paper_compat)
@@ -217,14 +289,19 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
             idx = np.flatnonzero(np.isin(clip_of, test))
             if len(idx) == 0:
                 continue
-            cfg = fold_config(name, windows, test, config, i)
+            cfg = fold_config(name, windows, test, config, i, train_clips=None if tune_clips is None else tune_clips[i])
             tuned.setdefault(name, {})[i] = {k: cfg.options[k] for k in cfg.options.keys() - config.options.keys()}
-            res = (runner or run_method)(name, windows.select(torch.from_numpy(idx)), params_by_clip[test[0]], cfg,
-                                         chunk_size, progress)
-            parts.append(res.metrics)
-            order.append(idx)
-            seconds += res.seconds
-            deterministic &= res.deterministic
+            groups: dict[int, list] = {}          # the fold's windows by parameter set (one per site)
+            for j in idx:
+                groups.setdefault(id(params_by_clip[clip_of[j]]), []).append(j)
+            for members in groups.values():
+                sel = np.asarray(members)
+                res = (runner or run_method)(name, windows.select(torch.from_numpy(sel)), params_by_clip[clip_of[sel[0]]],
+                                             cfg, chunk_size, progress)
+                parts.append(res.metrics)
+                order.append(sel)
+                seconds += res.seconds
+                deterministic &= res.deterministic
         pooled = concat_metrics(parts)
         inverse = torch.empty(len(windows), dtype=torch.long)
         inverse[torch.from_numpy(np.concatenate(order))] = torch.arange(len(windows))

@@ -11,8 +11,9 @@ import torch
 from osp_pyro.data import Windows
 from osp_pyro.params import get_params
 from inference.baselines import tune
-from inference.evaluation.crossval import (clip_weights, crossval_params, cv_folds, evaluate_crossval,
-                                           fold_summary, folds)
+from inference.evaluation.crossval import (adapt_plan, clip_weights, crossval_params, cv_folds, evaluate_crossval,
+                                           fold_summary, folds, scene_adapt_plan, scene_folds)
+from osp_pyro.place import population_of
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options
@@ -24,24 +25,33 @@ from inference.types import HORIZON_STEPS, PredictConfig
 
 @dataclass(frozen=True)
 class ParamsSpec:
-    """What ``--params`` asks for: a preset / JSON file (``source``), or parameters fitted here by
-    cross-validation (``cv``: ``cv:K`` leave-clips-out folds or ``cv:scene`` leave-scene-type-out)."""
+    """What ``--params`` asks for: a preset / JSON file (``source``), parameters fitted here by cross-validation
+    (``cv``: ``cv:K`` leave-clips-out folds or ``cv:scene`` leave-scene-type-out), or adapted here to the data's
+    place (``adapt``: ``adapt:P.json`` keeps P's population, ``cv:scene-adapt`` fits it on the other scene type;
+    ``inference.evaluation.crossval.adapt_plan``)."""
     source: str | None
     cv: str | None = None
+    adapt: str | None = None
 
     @classmethod
     def parse(cls, spec: str | None) -> "ParamsSpec":
+        if spec is not None and spec.startswith("adapt:"):
+            if not spec[6:]:
+                raise ValueError("adapt: needs a parameter file with a population: --params adapt:P.json")
+            return cls(None, None, spec[6:])
+        if spec == "cv:scene-adapt":
+            return cls(None, None, spec)
         if spec is None or not spec.startswith("cv:"):
             return cls(spec)
         kind = spec[3:]
         if kind != "scene" and (not kind.isdigit() or int(kind) < 2):
             raise ValueError(f"unknown cross-validation spec {spec!r}: expected cv:K with K >= 2 folds of clips "
-                             "(e.g. cv:4) or cv:scene (leave one scene type out)")
+                             "(e.g. cv:4), cv:scene (leave one scene type out), cv:scene-adapt or adapt:P.json")
         return cls(None, spec)
 
     @property
     def fitted_here(self) -> bool:
-        return self.cv is not None
+        return self.cv is not None or self.adapt is not None
 
 
 @dataclass(frozen=True)
@@ -81,9 +91,18 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
                          f"{','.join(compare_pair)!r}")
     if headroom_of and headroom_of not in methods:
         raise ValueError(f"--headroom needs one of the --method names, got {headroom_of!r}")
-    if not spec.fitted_here and fit != FitSettings():
-        raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K (parameters fitted here)")
+    if not (spec.cv or spec.adapt == "cv:scene-adapt") and fit != FitSettings():
+        raise ValueError("--fit-method, --use-all and --fit-options need --params cv:K or cv:scene-adapt "
+                         "(parameters fitted here)")
     params_given = get_params(spec.source) if spec.source else None
+    adapt_from = get_params(spec.adapt) if spec.adapt and spec.adapt != "cv:scene-adapt" else None
+    if adapt_from is not None:
+        adapt_from.check_dt(windows.dt, "the data")
+        if population_of(adapt_from) is None:
+            raise ValueError(f"--params adapt:{spec.adapt}: these parameters have no population (an older file, or "
+                             "fitted without the place level); fit them again with `osp-pyro fit`")
+    if spec.adapt == "cv:scene-adapt":
+        scene_folds(table["clip"].unique())          # two scene types, or a clear error before any fit
     if params_given is not None:
         params_given.check_dt(windows.dt, "the data")
     notes = []
@@ -95,20 +114,29 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
     per_window = {} if compare_pair or headroom_of or coverage else None
     # The fits' folds (cv:K: clip folds balanced on all windows; cv:scene: one per scene type), and the headroom
     # learners' (clip folds: cv:K's, else four balanced ones: two scene types are too few to train and stop on)
-    fold_list = cv_folds(spec.cv, table, all_windows, config.seed) if spec.fitted_here else None
-    headroom_folds = (fold_list if spec.fitted_here and spec.cv != "cv:scene" else
+    fold_list = cv_folds(spec.cv, table, all_windows, config.seed) if spec.cv else None
+    headroom_folds = (fold_list if spec.cv and spec.cv != "cv:scene" else
                       folds(clip_weights(table, all_windows), 4, config.seed)) if headroom_of else None
     fsum = None
     if spec.fitted_here:
-        # Every window is predicted with parameters fitted on the other folds' clips, and the baselines' own
-        # m / sigma_v / spreads are chosen per fold on those clips too (crossval.fold_config).
-        by_clip = crossval_params(table, len(fold_list), fold_list=fold_list, seed=config.seed, progress=progress,
-                                  fit_method=fit.method, use_all=fit.use_all, **fit.options)
+        # Every window is predicted with parameters fitted on the other folds' clips (or adapted on another fold's
+        # clips), and the baselines' own m / sigma_v / spreads are chosen per fold on those clips too
+        # (crossval.fold_config).
+        tune_clips = None
+        if spec.cv:
+            by_clip = crossval_params(table, len(fold_list), fold_list=fold_list, seed=config.seed, progress=progress,
+                                      fit_method=fit.method, use_all=fit.use_all, **fit.options)
+        elif adapt_from is not None:
+            fold_list, by_clip, tune_clips = adapt_plan(table, all_windows, adapt_from, seed=config.seed)
+        else:
+            fold_list, by_clip, tune_clips = scene_adapt_plan(table, all_windows, seed=config.seed, progress=progress,
+                                                              fit_method=fit.method, use_all=fit.use_all,
+                                                              **fit.options)
         fsum = fold_summary(by_clip)
         params_used = next(iter(by_clip.values()))      # the subsets' geometry settings (the same in every fold)
         df = evaluate_crossval(table, windows, methods, len(fold_list), config, subsets, seed=config.seed,
                                chunk_size=chunk_size, progress=progress, params_by_clip=by_clip,
-                               fold_list=fold_list, per_window=per_window, runner=runner)
+                               fold_list=fold_list, per_window=per_window, runner=runner, tune_clips=tune_clips)
         # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
         df = df.assign(fit_method=fit.method + ("+all" if fit.use_all else ""),
                        fit_seconds=round(float(fsum["fit_seconds"].sum()), 3),

@@ -54,10 +54,13 @@ class RouteFit:
 def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSPParams | None = None, *,
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
-              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, **kwargs) -> RouteFit:
+              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = True,
+              **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
-    new sigma_x, u and beta again (module docstring); ``kwargs`` go to the route's function."""
+    new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
+    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``kwargs`` go to
+    the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -92,6 +95,9 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
             record = {**record, "route_refitted_at_sigma_x": sf.params.sigma_x}
         fitted = sf.params.replace(u=res.params.u, beta=res.params.beta,
                                    extra={**res.params.extra, "scale_classes": record})
+        if places:      # the place level on top of the classes (inference.fit.place; the places helper's edit)
+            from inference.fit.place import fit_population
+            fitted = fit_population(table, fitted, seed=seed).params
     seconds = time.perf_counter() - t0
     return RouteFit(fitted, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
                     use_all, res)

@@ -1,0 +1,235 @@
+"""The place level fitted: the population of places by Pyro SVI, and adaptation to a new place with the population fixed.
+
+Both maximise the ELBO of one Pyro model, ``place_model``: the place effects (``osp_pyro.place.place_sites``: delta_p,
+eta_p in a ``places`` plate) with a mean-field normal guide (``AutoNormal``) over them, and each window's composite
+predictive likelihood at 1..5 s under q = 1 (``inference.fit.scales``, the likelihood the scale classes are fitted
+on) as a ``pyro.factor``, with its class prior and free-step sds those of its place. Per window the terms are
+precomputed once (``PlaceData``): the classes' log evidence of the observed steps, the squared distance of each
+horizon's truth from the class's predictive mean, and the predictive variance without the free steps; a place's
+scale effect only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to the variance (``Q_h = sum_{j<h} j^2``: the free
+increments are independent of the observed steps, so they move neither the evidence nor the mean).
+
+``fit_population`` (on the training clips, after the route's scale classes): the base logits and the spread (tau,
+omega) are ``pyro.param`` (type-II maximum likelihood), the places' effects latent. The places are the sites
+(``Windows.sites``) when there are ``MIN_SITES`` or more, else the clips (sub-places: DUT has two scene types, too
+few to learn a spread from). Then each training site's posterior is fitted as ``adapt`` fits a new place, and the
+returned parameters hold the table of an unseen place (``osp_pyro.place.at_place``), with the population kept.
+
+``adapt`` (a new place's tracks): the population fixed, only that place's posterior (one guide over its delta and
+eta); the returned parameters hold its table (an ordinary parameter file). A window's composite likelihood
+counts once (its H horizons share a weight 1/H).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.infer import SVI, Trace_ELBO
+from pyro.infer.autoguide import AutoNormal
+from torch import Tensor
+
+from osp_pyro.data import DataError, Windows, make_windows
+from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.params import OSPParams
+from osp_pyro.place import PlaceEffect, Population, at_place, place_sites, population_of
+from inference.fit.scales import HORIZON_STEPS, predictive, window_data
+
+SITE_PRIOR = (1.0, 0.5)   # HalfNormal scales of the sites' spread (tau_s on logits, omega_s on log sds): a prior
+POPULATION_ITERS = 300
+ADAPT_ITERS = 150
+
+
+class PlaceData:
+    """The windows' precomputed composite-likelihood terms (module docstring); ``place`` [B] long, ``ahead`` [B]."""
+
+    def __init__(self, windows: Windows, params: OSPParams, pop: Population, place: Tensor,
+                 horizons=HORIZON_STEPS):
+        y, z = window_data(windows, horizons)
+        obs_sd = params.sigma_x / params.dt
+        sigmas = torch.tensor(pop.velocity_scales, dtype=torch.float64) * params.sigma_v
+        zero = torch.zeros_like(sigmas)
+        lpc, mean, var0 = predictive(y, sigmas, torch.zeros(pop.n_classes, dtype=torch.float64), obs_sd, params.dt,
+                                     horizons, free_sigmas=zero)
+        from inference.kalman import class_log_evidence
+        self.evidence = class_log_evidence(y, sigmas, obs_sd)                       # [B, J]
+        self.d2 = (z[:, None] - mean).square().sum(-1)                              # [B, J, H]
+        self.var0 = var0                                                            # [J, H]
+        h = torch.tensor(horizons, dtype=torch.float64)
+        self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
+        self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * params.sigma_v   # [J]
+        self.place = place
+        self.ahead = None
+        if pop.ahead_logits:
+            pos, _, mask = windows.scenario_vehicles("cv")
+            self.ahead = vehicle_ahead(windows.observed.double(), pos[windows.scene].double(), mask[windows.scene],
+                                       params)
+        self.weight = 1.0 / len(horizons)
+
+    def __len__(self) -> int:
+        return len(self.place)
+
+    def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor) -> Tensor:
+        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, J], ``eta`` [P] of the places."""
+        base = logits.expand(len(self), -1)
+        if ahead_logits is not None and self.ahead is not None:
+            base = torch.where(self.ahead[:, None], ahead_logits, base)
+        log_pi = torch.log_softmax(base + delta[self.place], -1)                    # [B, J]
+        lpc = self.evidence + log_pi
+        lpc = lpc - lpc.logsumexp(-1, keepdim=True)
+        free = self.free * eta[self.place, None].exp()                              # [B, J]
+        var = self.var0 + free[..., None].square() * self.q                          # [B, J, H]
+        lg = -0.5 * self.d2 / var - torch.log(2 * math.pi * var)
+        return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+
+
+def place_model(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool) -> None:
+    """Site effects, clip effects around them, and every window's composite likelihood (``osp_pyro.place``).
+    ``learn``: the base logits and the clips' spread are ``pyro.param`` and the site effects have the weak prior
+    N(0, SITE_PRIOR^2) (population fit; their spread follows by ``site_spread``); else all fixed at ``pop``
+    (adaptation: the new site's prior is the population's)."""
+    d = torch.float64
+    positive = dist.constraints.positive
+    if learn:
+        clip_sd = (pyro.param("clip_logit_sd", torch.tensor(0.2, dtype=d), constraint=positive),
+                   pyro.param("clip_scale_sd", torch.tensor(0.1, dtype=d), constraint=positive))
+        site_sd = tuple(torch.tensor(x, dtype=d) for x in SITE_PRIOR)
+        logits = pyro.param("logits", torch.tensor(pop.logits, dtype=d))
+        ahead = pyro.param("ahead_logits", torch.tensor(pop.ahead_logits, dtype=d)) if pop.ahead_logits else None
+    else:
+        clip_sd = (torch.tensor(pop.clip_logit_sd, dtype=d), torch.tensor(pop.clip_scale_sd, dtype=d))
+        site_sd = tuple(torch.tensor(math.sqrt(max(t ** 2 - c ** 2, 0.0)), dtype=d) for t, c in
+                        ((pop.logit_sd, pop.clip_logit_sd), (pop.scale_sd, pop.clip_scale_sd)))
+        logits = torch.tensor(pop.logits, dtype=d)
+        ahead = torch.tensor(pop.ahead_logits, dtype=d) if pop.ahead_logits else None
+    d_s, e_s = place_sites(pop, n_sites, d, *site_sd, name="site")
+    d_c, e_c = place_sites(pop, len(site_of_clip), d, *clip_sd, loc=(d_s[..., site_of_clip, :], e_s[..., site_of_clip]),
+                           name="clip")
+    with pyro.plate("windows", len(data)):
+        pyro.factor("composite", -data.weight * data.nll(logits, ahead, d_c, e_c))
+
+
+def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool, iters: int, seed: int):
+    """Run SVI; returns (guide, mean loss per window over the last 20 steps)."""
+    pyro.clear_param_store()
+    pyro.set_rng_seed(seed)
+    model = lambda: place_model(data, pop, n_sites, site_of_clip, learn)        # noqa: E731
+    guide = AutoNormal(model, init_scale=0.02)
+    svi = SVI(model, guide, pyro.optim.ClippedAdam({"lr": 0.05, "lrd": 0.995}), Trace_ELBO())
+    losses = [svi.step() for _ in range(iters)]
+    return guide, float(np.mean(losses[-20:])) / len(data)
+
+
+def _effect(guide, k: int, windows: int) -> PlaceEffect:
+    """Site k's posterior (the guide's normal)."""
+    loc, scale = guide.locs, guide.scales
+    return PlaceEffect(tuple(float(x) for x in loc.site_logits[k].detach()),
+                       tuple(float(x) for x in scale.site_logits[k].detach()),
+                       float(loc.site_scale[k].detach()), float(scale.site_scale[k].detach()), int(windows))
+
+
+def site_spread(effects: Tensor, prior_sd: float) -> float:
+    """E[tau_s^2 | effects]: the sites' spread from their effects ``effects`` [S, D] (D per site), under
+    tau_s ~ HalfNormal(prior_sd) and effects ~ N(mu, tau_s^2 I) around a free mean (the base is fitted: S - 1 sites'
+    worth of spread), on a fine grid (exact up to the grid). One site: the prior, E = prior_sd^2."""
+    S, D = effects.shape
+    r2 = float((effects - effects.mean(0)).square().sum())
+    tau = torch.linspace(1e-4, 6 * prior_sd, 6000, dtype=torch.float64)
+    logp = -0.5 * (tau / prior_sd).square() - (S - 1) * D * tau.log() - r2 / (2 * tau.square())
+    w = torch.softmax(logp, 0)
+    return float((w * tau.square()).sum())
+
+
+def _units(windows: Windows) -> tuple[np.ndarray, Tensor, Tensor]:
+    """(site names, clip index of each window [B], site index of each clip [C])."""
+    sites = windows.sites
+    clips = windows.index["clip"].to_numpy().astype(str)
+    names, site_idx = np.unique(sites, return_inverse=True)
+    clip_names, clip_idx = np.unique(clips, return_inverse=True)
+    site_of_clip = np.zeros(len(clip_names), dtype=np.int64)
+    site_of_clip[clip_idx] = site_idx
+    return names, torch.from_numpy(clip_idx.astype(np.int64)), torch.from_numpy(site_of_clip)
+
+
+@dataclass
+class PlaceFit:
+    params: OSPParams      # with ``population``; class fields at the place (``osp_pyro.place.at_place``)
+    seconds: float
+    record: dict
+
+
+def base_population(params: OSPParams) -> Population:
+    """The population at zero spread around the route's fitted class table (the start of ``fit_population``)."""
+    logit = lambda p: tuple(math.log(max(x, 1e-12)) for x in p)   # noqa: E731
+    return Population(params.velocity_scales, params.free_scales, logit(params.scale_probs),
+                      logit(params.ahead_scale_probs) if params.ahead_scale_probs else (), 0.0, 0.0)
+
+
+def _windows(table: pd.DataFrame, params: OSPParams, every: int, what: str) -> Windows:
+    try:
+        windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
+    except ValueError as e:
+        raise DataError(f"{what}: {e}: no pedestrian track long enough (8 s) to learn a place from") from None
+    params.check_dt(windows.dt, what)
+    return windows.select(torch.arange(0, len(windows), max(1, int(every))))
+
+
+def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, iters: int = POPULATION_ITERS,
+                   seed: int = 0) -> PlaceFit:
+    """The population (base logits, the clips' spread, the sites' spread and effects) on the training ``table``;
+    ``params``: the route's fit with its scale classes (J > 1). Returns the table of an unseen place."""
+    t0 = time.perf_counter()
+    if params.n_scales < 2:
+        raise ValueError("the place level acts on the scale classes: fit them first (scale_classes > 1)")
+    start = base_population(params)
+    windows = _windows(table, params, every, "the population's training data")
+    names, clip, site_of_clip = _units(windows)
+    data = PlaceData(windows, params, start, clip)
+    guide, loss = _svi(data, start, len(names), site_of_clip, True, iters, seed)
+    store = pyro.get_param_store()
+    tau, omega = float(store["clip_logit_sd"].detach()), float(store["clip_scale_sd"].detach())
+    sites = windows.sites
+    places = {str(n): _effect(guide, k, int((sites == n).sum())) for k, n in enumerate(names)}
+    # A new site: its effect ~ N(mean, tau_s^2) around the sites' mean, which S sites know to tau_s^2 / S.
+    grow = 1 + 1 / len(names)
+    tau_s2 = site_spread(guide.locs.site_logits.detach(), SITE_PRIOR[0]) * grow
+    omega_s2 = site_spread(guide.locs.site_scale.detach()[:, None], SITE_PRIOR[1]) * grow
+    pop = Population(start.velocity_scales, start.future_scales,
+                     tuple(float(x) for x in store["logits"].detach()),
+                     tuple(float(x) for x in store["ahead_logits"].detach()) if start.ahead_logits else (),
+                     math.sqrt(tau_s2 + tau ** 2), math.sqrt(omega_s2 + omega ** 2), tau, omega, places)
+    fitted = at_place(params.replace(population=pop.to_dict()))
+    record = {"method": "Pyro SVI (AutoNormal over the site and clip effects and the sites' spread; base logits and "
+                        "the clips' spread type-II ML)", "sites": len(names), "clips": len(site_of_clip),
+              "windows": len(windows), "every": every, "iters": iters, "loss": loss,
+              "logit_sd": pop.logit_sd, "scale_sd": pop.scale_sd, "clip_logit_sd": tau, "clip_scale_sd": omega,
+              "seconds": round(time.perf_counter() - t0, 3)}
+    return PlaceFit(fitted.replace(extra={**fitted.extra, "population_fit": record}), record["seconds"], record)
+
+
+def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, every: int = 8,
+          iters: int = ADAPT_ITERS, seed: int = 0) -> PlaceFit:
+    """``params`` at a new place learned from ``table`` (its tracks, all taken as one new site): the population
+    fixed, only the place's posterior fitted (its effect and its clips' around it); ``site`` names it (default:
+    the data's site if it has one, else "adapted")."""
+    t0 = time.perf_counter()
+    pop = population_of(params)
+    if pop is None:
+        raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
+                         "file, or fitted with places off); fit them again with `osp-pyro fit`")
+    windows = _windows(table, params, every, "the adaptation data")
+    sites = sorted(set(windows.sites))
+    name = site or (sites[0] if len(sites) == 1 else "adapted")
+    _, clip, site_of_clip = _units(windows)
+    data = PlaceData(windows, params, pop, clip)
+    guide, loss = _svi(data, pop, 1, torch.zeros_like(site_of_clip), False, iters, seed)
+    pop = Population(**{**pop.__dict__, "places": {**pop.places, name: _effect(guide, 0, len(windows))}})
+    out = at_place(params.replace(population=pop.to_dict()), name)
+    record = {"site": name, "windows": len(windows), "every": every, "iters": iters, "loss": loss,
+              "clips": sorted(set(windows.index["clip"])), "seconds": round(time.perf_counter() - t0, 3)}
+    return PlaceFit(out.replace(extra={**out.extra, "adapt": record}), record["seconds"], record)

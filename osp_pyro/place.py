@@ -1,0 +1,158 @@
+"""The place level: what a place changes in the model, the population prior over places, and the class table at a place.
+
+A place (a site: ``Windows.sites``) shifts the scale classes of the desired-velocity random walk, which is what
+differs between places in DUT (the spread of the futures; README, "New places"). Sites hold clips (sub-places):
+
+    delta_s ~ N(0, tau_s^2 I_J),  eta_s ~ N(0, omega_s^2)        site s's effect (tau_s, omega_s ~ HalfNormal)
+    delta_k ~ N(delta_s, tau^2 I_J),  eta_k ~ N(eta_s, omega^2)   clip k at site s
+    c | k   ~ Cat(softmax(logit pi_c(a) + delta_k)),   free steps v_t ~ N(v_{t-1}, (f_c exp(eta_k) sigma_v)^2 I)
+
+delta shifts the classes' prior logits (both tables, pi and pi(ahead)); eta is a log factor on the free-step sds.
+``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
+clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
+clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen
+(``PlaceEffect``, clip spread not included). ``place_sites`` draws the effects as Pyro
+sample sites in a ``places`` plate (``osp_model(place=...)``, ``inference.fit.place``). ``at_place`` gives the
+model's own class table at one place as ordinary ``OSPParams`` fields, integrating over the place effect: at an
+unseen place over the population (so the table is wider where places differ), at a seen one over its posterior.
+The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
+by a fixed-seed Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
+(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+from torch import Tensor
+
+from .params import OSPParams
+
+NODES = 3                 # Gauss-Hermite points over a place's log scale effect
+DRAWS = 4096              # Monte Carlo draws of the logit shift (fixed seed: the table is a function of its inputs)
+
+
+@dataclass(frozen=True)
+class PlaceEffect:
+    """The posterior of one place's effect (mean-field normal: ``inference.fit.place``)."""
+    logits: tuple[float, ...]         # posterior mean of delta [J]
+    logits_sd: tuple[float, ...]      # posterior sd of delta [J]
+    log_scale: float                  # posterior mean of eta
+    log_scale_sd: float               # posterior sd of eta
+    windows: int = 0                  # pedestrian-windows it was fitted on
+
+
+@dataclass(frozen=True)
+class Population:
+    """The population of places: the base class table, the spread of the place effects and the places seen."""
+    velocity_scales: tuple[float, ...]    # s_c (observed window), as OSPParams.velocity_scales
+    future_scales: tuple[float, ...]      # f_c (free steps) at eta = 0
+    logits: tuple[float, ...]             # logit pi_c at delta = 0 (no vehicle ahead)
+    ahead_logits: tuple[float, ...]       # logit pi_c(ahead) at delta = 0 (empty: one table)
+    logit_sd: float                       # sd of a new clip's delta at a new site: sqrt(E tau_s^2 + tau^2)
+    scale_sd: float                       # sd of its eta: sqrt(E omega_s^2 + omega^2)
+    clip_logit_sd: float = 0.0            # tau: clips around their site
+    clip_scale_sd: float = 0.0            # omega
+    places: dict = field(default_factory=dict)   # site -> PlaceEffect of the sites seen
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.logits)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["places"] = {k: asdict(v) if isinstance(v, PlaceEffect) else dict(v) for k, v in self.places.items()}
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Population":
+        d = dict(d)
+        try:
+            places = {str(k): PlaceEffect(**{**v, "logits": tuple(v["logits"]), "logits_sd": tuple(v["logits_sd"])})
+                      for k, v in dict(d.pop("places", {})).items()}
+            pop = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, places=places)
+        except (TypeError, KeyError) as e:
+            raise ValueError(f"invalid population in the parameters ({e}); expected the fields of "
+                             f"osp_pyro.place.Population") from None
+        J = pop.n_classes
+        if J < 1 or len(pop.velocity_scales) != J or len(pop.future_scales) != J or len(pop.ahead_logits) not in (0, J):
+            raise ValueError(f"invalid population: velocity_scales, future_scales, logits (and ahead_logits) need one "
+                             f"entry per scale class, got {len(pop.velocity_scales)}, {len(pop.future_scales)}, {J}, "
+                             f"{len(pop.ahead_logits)}")
+        sds = (pop.logit_sd, pop.scale_sd, pop.clip_logit_sd, pop.clip_scale_sd)
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in sds):
+            raise ValueError(f"invalid population: logit_sd, scale_sd, clip_logit_sd and clip_scale_sd must be finite "
+                             f"and >= 0, got {sds}")
+        return pop
+
+
+def population_of(params: OSPParams) -> Population | None:
+    """The parameters' population (None for a file fitted without the place level)."""
+    return Population.from_dict(params.population) if params.population else None
+
+
+def place_sites(pop: Population, n_places: int, dtype=torch.float64, logit_sd: Tensor | None = None,
+                scale_sd: Tensor | None = None, loc: tuple[Tensor, Tensor] | None = None,
+                name: str = "place") -> tuple[Tensor, Tensor]:
+    """Sample sites ``{name}_logits`` [*, P, J] (delta) and ``{name}_scale`` [*, P] (eta) in a ``{name}s`` plate:
+    N(loc, sd^2) with ``loc`` (delta [*, P, J], eta [*, P]; default 0) and the sds ``logit_sd``, ``scale_sd``
+    (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site)."""
+    tau = torch.as_tensor(pop.logit_sd if logit_sd is None else logit_sd, dtype=dtype).clamp_min(1e-6)
+    omega = torch.as_tensor(pop.scale_sd if scale_sd is None else scale_sd, dtype=dtype).clamp_min(1e-6)
+    if loc is None:
+        loc = (torch.zeros(n_places, pop.n_classes, dtype=dtype), torch.zeros(n_places, dtype=dtype))
+    with pyro.plate(f"{name}s", n_places, dim=-1):
+        delta = pyro.sample(f"{name}_logits", dist.Normal(loc[0], tau).to_event(1))     # [*, P, J]
+        eta = pyro.sample(f"{name}_scale", dist.Normal(loc[1], omega))                  # [*, P]
+    return delta, eta
+
+
+def class_logits(pop: Population, delta: Tensor, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
+    """[*, B, J] logits of p(c | window, place): logit pi(a) + delta (``delta`` [*, B, J], ``ahead`` [B] bool)."""
+    base = torch.tensor(pop.logits, dtype=dtype)
+    if ahead is not None and pop.ahead_logits:
+        base = torch.where(ahead[..., None], torch.tensor(pop.ahead_logits, dtype=dtype), base)
+    return base + delta
+
+
+def _mean_softmax(logits: tuple[float, ...], sd) -> tuple[float, ...]:
+    """E[softmax(logits + delta)], delta ~ N(0, diag sd^2): a fixed-seed Monte Carlo average over ``DRAWS`` draws."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(DRAWS, len(logits), generator=g, dtype=torch.float64)
+    p = torch.softmax(torch.tensor(logits, dtype=torch.float64) + z * torch.as_tensor(sd, dtype=torch.float64), -1)
+    p = p.mean(0)
+    return tuple(float(x) for x in p / p.sum())
+
+
+def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | None = None) -> OSPParams:
+    """``params`` with the class table (s, f, pi, pi(ahead)) of a new clip at one place, integrated over its effect:
+    around ``effect`` (a site's posterior) if given, else the posterior of ``site`` if the population has seen it
+    (with the clips' spread around it), else the population prior (an unseen place). ``params.place`` records which."""
+    pop = population_of(params)
+    if pop is None:
+        raise ValueError("these parameters have no population (fitted without the place level, or an older file): "
+                         "fit them again with `osp-pyro fit`")
+    if effect is None and site is not None:
+        effect = pop.places.get(site)
+    if effect is None:
+        mean_logits, logit_sd, m, s = (0.0,) * pop.n_classes, pop.logit_sd, 0.0, pop.scale_sd
+    else:
+        mean_logits, m = effect.logits, effect.log_scale
+        logit_sd = tuple(math.hypot(x, pop.clip_logit_sd) for x in effect.logits_sd)
+        s = math.hypot(effect.log_scale_sd, pop.clip_scale_sd)
+    x, w = np.polynomial.hermite.hermgauss(NODES)
+    w = w / w.sum()
+    factors = [math.exp(m + math.sqrt(2.0) * s * xk) for xk in x]
+    shifted = lambda base: _mean_softmax(tuple(b + d for b, d in zip(base, mean_logits)), logit_sd)  # noqa: E731
+    expand = lambda probs: tuple(float(p * wk) for p in probs for wk in w)                          # noqa: E731
+    return params.replace(
+        velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
+        future_scales=tuple(f_c * fk for f_c in pop.future_scales for fk in factors),
+        scale_probs=expand(shifted(pop.logits)),
+        ahead_scale_probs=expand(shifted(pop.ahead_logits)) if pop.ahead_logits else (),
+        place={"site": site, "seen": effect is not None, "nodes": NODES,
+               "effect": None if effect is None else asdict(effect)})
