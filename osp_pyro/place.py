@@ -7,7 +7,8 @@ differs between places in DUT (the spread of the futures; README, "New places").
     delta_k ~ N(delta_s, tau^2 I_J),  eta_k ~ N(eta_s, omega^2)   clip k at site s
     c | k   ~ Cat(softmax(logit pi_c(a) + delta_k)),   free steps v_t ~ N(v_{t-1}, (f_c exp(eta_k) sigma_v)^2 I)
 
-delta shifts the classes' prior logits (both tables, pi and pi(ahead)); eta is a log factor on the free-step sds.
+delta shifts the classes' prior logits (one shift per class and table: [pi, pi(ahead)]); eta is a log factor on
+the free-step sds.
 ``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
 clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
 clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen
@@ -16,11 +17,12 @@ sample sites in a ``places`` plate (``osp_model(place=...)``, ``inference.fit.pl
 model's own class table at one place as ordinary ``OSPParams`` fields, integrating over the place effect: at an
 unseen place over the population (so the table is wider where places differ), at a seen one over its posterior.
 The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
-by a fixed-seed Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
+by a fixed-seed antithetic Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
 (c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi).
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -33,7 +35,8 @@ from torch import Tensor
 from .params import OSPParams
 
 NODES = 3                 # Gauss-Hermite points over a place's log scale effect
-DRAWS = 4096              # Monte Carlo draws of the logit shift (fixed seed: the table is a function of its inputs)
+DRAWS = 1 << 15           # Monte Carlo draws of the logit shift, in antithetic pairs (fixed seed: the table is a
+                          # function of its inputs)
 
 
 @dataclass(frozen=True)
@@ -63,10 +66,16 @@ class Population:
     def n_classes(self) -> int:
         return len(self.logits)
 
+    @property
+    def n_logits(self) -> int:
+        """Entries of delta: one shift per class of each prior table (pi, and pi(ahead) if there is one)."""
+        return self.n_classes * (2 if self.ahead_logits else 1)
+
     def to_dict(self) -> dict:
+        """The JSON form (lists, not tuples: a file read back compares equal)."""
         d = asdict(self)
         d["places"] = {k: asdict(v) if isinstance(v, PlaceEffect) else dict(v) for k, v in self.places.items()}
-        return d
+        return json.loads(json.dumps(d))
 
     @classmethod
     def from_dict(cls, d: dict) -> "Population":
@@ -98,31 +107,38 @@ def population_of(params: OSPParams) -> Population | None:
 def place_sites(pop: Population, n_places: int, dtype=torch.float64, logit_sd: Tensor | None = None,
                 scale_sd: Tensor | None = None, loc: tuple[Tensor, Tensor] | None = None,
                 name: str = "place") -> tuple[Tensor, Tensor]:
-    """Sample sites ``{name}_logits`` [*, P, J] (delta) and ``{name}_scale`` [*, P] (eta) in a ``{name}s`` plate:
+    """Sample sites ``{name}_logits`` [*, P, n_logits] (delta) and ``{name}_scale`` [*, P] (eta) in a ``{name}s`` plate:
     N(loc, sd^2) with ``loc`` (delta [*, P, J], eta [*, P]; default 0) and the sds ``logit_sd``, ``scale_sd``
     (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site)."""
     tau = torch.as_tensor(pop.logit_sd if logit_sd is None else logit_sd, dtype=dtype).clamp_min(1e-6)
     omega = torch.as_tensor(pop.scale_sd if scale_sd is None else scale_sd, dtype=dtype).clamp_min(1e-6)
     if loc is None:
-        loc = (torch.zeros(n_places, pop.n_classes, dtype=dtype), torch.zeros(n_places, dtype=dtype))
+        loc = (torch.zeros(n_places, pop.n_logits, dtype=dtype), torch.zeros(n_places, dtype=dtype))
     with pyro.plate(f"{name}s", n_places, dim=-1):
         delta = pyro.sample(f"{name}_logits", dist.Normal(loc[0], tau).to_event(1))     # [*, P, J]
         eta = pyro.sample(f"{name}_scale", dist.Normal(loc[1], omega))                  # [*, P]
     return delta, eta
 
 
-def class_logits(pop: Population, delta: Tensor, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
-    """[*, B, J] logits of p(c | window, place): logit pi(a) + delta (``delta`` [*, B, J], ``ahead`` [B] bool)."""
-    base = torch.tensor(pop.logits, dtype=dtype)
-    if ahead is not None and pop.ahead_logits:
-        base = torch.where(ahead[..., None], torch.tensor(pop.ahead_logits, dtype=dtype), base)
-    return base + delta
+def class_logits(pop: Population, delta: Tensor, ahead: Tensor | None = None, dtype=torch.float64,
+                 logits: Tensor | None = None, ahead_logits: Tensor | None = None) -> Tensor:
+    """[*, B, J] logits of p(c | window, place): logit pi(a) + delta(a) (``delta`` [*, B, n_logits], ``ahead`` [B]
+    bool; ``logits``, ``ahead_logits``: tensors overriding the population's base, e.g. ``pyro.param``)."""
+    J = pop.n_classes
+    base = torch.tensor(pop.logits, dtype=dtype) if logits is None else logits
+    out = base + delta[..., :J]
+    if pop.ahead_logits:
+        ahead_base = torch.tensor(pop.ahead_logits, dtype=dtype) if ahead_logits is None else ahead_logits
+        if ahead is not None:
+            out = torch.where(ahead[..., None], ahead_base + delta[..., J:], out)
+    return out
 
 
 def _mean_softmax(logits: tuple[float, ...], sd) -> tuple[float, ...]:
     """E[softmax(logits + delta)], delta ~ N(0, diag sd^2): a fixed-seed Monte Carlo average over ``DRAWS`` draws."""
     g = torch.Generator().manual_seed(0)
-    z = torch.randn(DRAWS, len(logits), generator=g, dtype=torch.float64)
+    z = torch.randn(DRAWS // 2, len(logits), generator=g, dtype=torch.float64)
+    z = torch.cat([z, -z])
     p = torch.softmax(torch.tensor(logits, dtype=torch.float64) + z * torch.as_tensor(sd, dtype=torch.float64), -1)
     p = p.mean(0)
     return tuple(float(x) for x in p / p.sum())
@@ -138,8 +154,9 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
                          "fit them again with `osp-pyro fit`")
     if effect is None and site is not None:
         effect = pop.places.get(site)
+    J = pop.n_classes
     if effect is None:
-        mean_logits, logit_sd, m, s = (0.0,) * pop.n_classes, pop.logit_sd, 0.0, pop.scale_sd
+        mean_logits, logit_sd, m, s = (0.0,) * pop.n_logits, (pop.logit_sd,) * pop.n_logits, 0.0, pop.scale_sd
     else:
         mean_logits, m = effect.logits, effect.log_scale
         logit_sd = tuple(math.hypot(x, pop.clip_logit_sd) for x in effect.logits_sd)
@@ -147,12 +164,13 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     x, w = np.polynomial.hermite.hermgauss(NODES)
     w = w / w.sum()
     factors = [math.exp(m + math.sqrt(2.0) * s * xk) for xk in x]
-    shifted = lambda base: _mean_softmax(tuple(b + d for b, d in zip(base, mean_logits)), logit_sd)  # noqa: E731
+    shifted = lambda base, k: _mean_softmax(tuple(b + d for b, d in zip(base, mean_logits[k * J:(k + 1) * J])),  # noqa: E731
+                                            logit_sd[k * J:(k + 1) * J])
     expand = lambda probs: tuple(float(p * wk) for p in probs for wk in w)                          # noqa: E731
     return params.replace(
         velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
         future_scales=tuple(f_c * fk for f_c in pop.future_scales for fk in factors),
-        scale_probs=expand(shifted(pop.logits)),
-        ahead_scale_probs=expand(shifted(pop.ahead_logits)) if pop.ahead_logits else (),
-        place={"site": site, "seen": effect is not None, "nodes": NODES,
-               "effect": None if effect is None else asdict(effect)})
+        scale_probs=expand(shifted(pop.logits, 0)),
+        ahead_scale_probs=expand(shifted(pop.ahead_logits, 1)) if pop.ahead_logits else (),
+        place=json.loads(json.dumps({"site": site, "seen": effect is not None, "nodes": NODES,
+                                     "effect": None if effect is None else asdict(effect)})))

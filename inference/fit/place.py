@@ -37,7 +37,7 @@ from torch import Tensor
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
-from osp_pyro.place import PlaceEffect, Population, at_place, place_sites, population_of
+from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
 from inference.fit.scales import HORIZON_STEPS, predictive, window_data
 
 SITE_PRIOR = (1.0, 0.5)   # HalfNormal scales of the sites' spread (tau_s on logits, omega_s on log sds): a prior
@@ -63,7 +63,7 @@ class PlaceData:
         h = torch.tensor(horizons, dtype=torch.float64)
         self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
         self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * params.sigma_v   # [J]
-        self.place = place
+        self.place, self.pop = place, pop
         self.ahead = None
         if pop.ahead_logits:
             pos, _, mask = windows.scenario_vehicles("cv")
@@ -75,11 +75,9 @@ class PlaceData:
         return len(self.place)
 
     def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor) -> Tensor:
-        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, J], ``eta`` [P] of the places."""
-        base = logits.expand(len(self), -1)
-        if ahead_logits is not None and self.ahead is not None:
-            base = torch.where(self.ahead[:, None], ahead_logits, base)
-        log_pi = torch.log_softmax(base + delta[self.place], -1)                    # [B, J]
+        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, n_logits], ``eta`` [P] of the places."""
+        log_pi = torch.log_softmax(class_logits(self.pop, delta[self.place], self.ahead, logits=logits,
+                                                ahead_logits=ahead_logits), -1)    # [B, J]
         lpc = self.evidence + log_pi
         lpc = lpc - lpc.logsumexp(-1, keepdim=True)
         free = self.free * eta[self.place, None].exp()                              # [B, J]
@@ -186,8 +184,15 @@ def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, i
     t0 = time.perf_counter()
     if params.n_scales < 2:
         raise ValueError("the place level acts on the scale classes: fit them first (scale_classes > 1)")
+    return population_of_windows(_windows(table, params, every, "the population's training data"), params,
+                                 iters=iters, seed=seed, every=every, t0=t0)
+
+
+def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = POPULATION_ITERS, seed: int = 0,
+                          every: int = 1, t0: float | None = None) -> PlaceFit:
+    """``fit_population`` on evaluation windows (their ``sites`` and clips are the units)."""
+    t0 = time.perf_counter() if t0 is None else t0
     start = base_population(params)
-    windows = _windows(table, params, every, "the population's training data")
     names, clip, site_of_clip = _units(windows)
     data = PlaceData(windows, params, start, clip)
     guide, loss = _svi(data, start, len(names), site_of_clip, True, iters, seed)
@@ -218,11 +223,18 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
     fixed, only the place's posterior fitted (its effect and its clips' around it); ``site`` names it (default:
     the data's site if it has one, else "adapted")."""
     t0 = time.perf_counter()
-    pop = population_of(params)
-    if pop is None:
+    if population_of(params) is None:
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
                          "file, or fitted with places off); fit them again with `osp-pyro fit`")
-    windows = _windows(table, params, every, "the adaptation data")
+    return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,
+                         seed=seed, every=every, t0=t0)
+
+
+def adapt_windows(windows: Windows, params: OSPParams, *, site: str | None = None, iters: int = ADAPT_ITERS,
+                  seed: int = 0, every: int = 1, t0: float | None = None) -> PlaceFit:
+    """``adapt`` on evaluation windows."""
+    t0 = time.perf_counter() if t0 is None else t0
+    pop = population_of(params)
     sites = sorted(set(windows.sites))
     name = site or (sites[0] if len(sites) == 1 else "adapted")
     _, clip, site_of_clip = _units(windows)

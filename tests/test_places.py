@@ -1,0 +1,180 @@
+"""The place level: the class table at a place against closed forms, the places plate of the Pyro model, recovery of
+a population's spread on simulated places, adaptation toward a new place's truth, and the protocols' refusals."""
+import math
+
+import numpy as np
+import pandas as pd
+import pyro
+import pyro.distributions as dist
+import pytest
+import torch
+from pyro import poutine
+
+from osp_pyro.data import Windows
+from osp_pyro.model import osp_model
+from osp_pyro.params import OSPParams
+from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, population_of
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+BASE = dict(u=[1.0] * 7, beta=[0.0] * 26, sigma_v=0.01, sigma_x=0.02, dt=0.1)
+
+
+def with_population(logit_sd=0.0, scale_sd=0.0, places=None, ahead=False):
+    pop = Population((1.0, 1.0), (1.0, 3.0), (math.log(0.6), math.log(0.4)),
+                     (math.log(0.3), math.log(0.7)) if ahead else (), logit_sd, scale_sd, 0.0, 0.0, places or {})
+    return OSPParams(**BASE, velocity_scales=(1.0, 1.0), scale_probs=(0.6, 0.4), future_scales=(1.0, 3.0),
+                     population=pop.to_dict())
+
+
+def test_at_place_without_spread_is_the_base_table():
+    p = at_place(with_population())
+    J = len(p.scale_probs)
+    assert J == 2 * 3                                          # 2 classes x 3 quadrature nodes
+    probs = torch.tensor(p.scale_probs, dtype=torch.float64).view(2, 3).sum(1)
+    assert torch.allclose(probs, torch.tensor([0.6, 0.4], dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(torch.tensor(p.future_scales, dtype=torch.float64).view(2, 3), torch.tensor([[1.0] * 3, [3.0] * 3],
+                                                                                dtype=torch.float64))
+    assert p.place == {"site": None, "seen": False, "nodes": 3, "effect": None}
+
+
+def test_at_place_integrates_the_scale_effect_in_closed_form():
+    """E[(f exp(eta))^2] under eta ~ N(m, s^2) is f^2 exp(2m + 2s^2): the quadrature's free-step variance."""
+    s, m = 0.3, 0.2
+    eff = PlaceEffect((0.0, 0.0), (0.0, 0.0), m, s)
+    p = at_place(with_population(places={"here": eff}), "here")
+    w = torch.tensor(p.scale_probs, dtype=torch.float64).view(2, 3)
+    f2 = torch.tensor(p.future_scales, dtype=torch.float64).view(2, 3).square()
+    for c, f in enumerate((1.0, 3.0)):
+        second = float((w[c] * f2[c]).sum() / w[c].sum())
+        assert second == pytest.approx(f * f * math.exp(2 * m + 2 * s * s), rel=2e-3)
+    assert p.place["seen"] and p.place["site"] == "here"
+
+
+def test_at_place_logit_spread_matches_the_mean_of_softmax():
+    """The class prior at an unseen place is E[softmax(logit pi + delta)] (checked against a larger Monte Carlo)."""
+    p = at_place(with_population(logit_sd=1.5))
+    probs = torch.tensor(p.scale_probs, dtype=torch.float64).view(2, 3).sum(1)
+    g = torch.Generator().manual_seed(7)
+    d = 1.5 * torch.randn(400000, 2, generator=g, dtype=torch.float64)
+    ref = torch.softmax(torch.tensor([math.log(0.6), math.log(0.4)], dtype=torch.float64) + d, -1).mean(0)
+    assert torch.allclose(probs, ref, atol=0.01)
+    assert float(probs[0]) < 0.6
+
+
+def test_old_files_have_no_population_and_at_place_refuses_them():
+    p = OSPParams(**BASE)
+    assert population_of(p) is None
+    with pytest.raises(ValueError, match="no population"):
+        at_place(p)
+
+
+def test_population_round_trips_through_json(tmp_path):
+    p = at_place(with_population(0.4, 0.2, places={"x": PlaceEffect((0.1, -0.1), (0.05, 0.05), 0.3, 0.02, 10)}))
+    p.to_json(tmp_path / "p.json")
+    q = OSPParams.load(tmp_path / "p.json")
+    assert q.population == p.population and population_of(q).places["x"].log_scale == 0.3
+    assert q.scale_probs == p.scale_probs
+
+
+def test_osp_model_places_plate_sets_each_windows_class_prior():
+    """With ``place``, the scale site's logits are logit pi(a) + delta[place], and f_c exp(eta[place]) the free sd."""
+    p = with_population(0.5, 0.3, ahead=True)
+    B = 5
+    obs = torch.cumsum(0.1 * torch.ones(B, 4, 2, dtype=torch.float64), 1)
+    veh, vm = torch.zeros(B, 0, 8, 2, dtype=torch.float64), torch.zeros(B, 0, dtype=torch.bool)
+    place = torch.tensor([0, 1, 1, 2, 0])
+    pyro.set_rng_seed(0)
+    tr = poutine.trace(osp_model).get_trace(obs, veh, vm, p, n_free=4, place=place)
+    delta, eta = tr.nodes["place_logits"]["value"], tr.nodes["place_scale"]["value"]
+    assert delta.shape == (3, 4) and eta.shape == (3,)                   # 2 classes x 2 tables, 3 places
+    pop = population_of(p)
+    want = class_logits(pop, delta[place], torch.zeros(B, dtype=torch.bool))
+    got = tr.nodes["scale"]["fn"].logits
+    assert torch.allclose(got, torch.log_softmax(want, -1), atol=1e-12)
+    lp = tr.nodes["place_scale"]["fn"].log_prob(eta)
+    assert torch.allclose(lp, dist.Normal(0.0, 0.3).log_prob(eta).double())
+
+
+def simulated_windows(etas, n=150, seed=0, classes=((1.0, 0.6), (3.0, 0.4)), sigma=0.01, sx=0.02):
+    """Independent windows of a scale-class random walk (no vehicle); clip k's free-step sds are f_c exp(eta_k)."""
+    g = torch.Generator().manual_seed(seed)
+    obs, fut, clips = [], [], []
+    f = torch.tensor([c[0] for c in classes], dtype=torch.float64)
+    pi = torch.tensor([c[1] for c in classes], dtype=torch.float64)
+    for k, eta in enumerate(etas):
+        c = torch.multinomial(pi, n, True, generator=g)
+        v0 = 1.2 * torch.randn(n, 1, 2, generator=g, dtype=torch.float64)
+        dv_obs = sigma * torch.randn(n, 29, 2, generator=g, dtype=torch.float64)
+        dv_free = sigma * (f[c] * math.exp(eta))[:, None, None] * torch.randn(n, 50, 2, generator=g, dtype=torch.float64)
+        v = v0 + torch.cat([torch.zeros(n, 1, 2, dtype=torch.float64), dv_obs, dv_free], 1).cumsum(1)  # [n, 80, 2]
+        x = torch.cat([torch.zeros(n, 1, 2, dtype=torch.float64), 0.1 * v[:, :-1].cumsum(1)], 1)
+        obs.append(x[:, :30] + sx * torch.randn(n, 30, 2, generator=g, dtype=torch.float64))
+        fut.append(x[:, 30:])
+        clips += [f"c{k:02d}"] * n
+    B = len(clips)
+    return Windows(observed=torch.cat(obs), future=torch.cat(fut), scene=torch.arange(B),
+                   vehicles=torch.zeros(B, 0, 80, 2, dtype=torch.float64), vehicle_mask=torch.zeros(B, 0, dtype=torch.bool),
+                   index=pd.DataFrame({"clip": clips, "start_frame": range(B), "agent_id": 0, "scene": range(B),
+                                       "site": "sim"}),
+                   scenes=pd.DataFrame({"clip": clips, "start_frame": range(B)}))
+
+
+def sim_params():
+    return OSPParams(**BASE, velocity_scales=(1.0, 1.0), future_scales=(1.0, 3.0), scale_probs=(0.6, 0.4))
+
+
+def test_population_fit_recovers_the_clips_spread_and_adapt_moves_toward_the_truth():
+    from inference.fit.place import adapt_windows, population_of_windows
+    rng = np.random.default_rng(1)
+    etas = rng.normal(0.0, 0.4, 12)
+    fit = population_of_windows(simulated_windows(etas), sim_params(), iters=300)
+    pop = population_of(fit.params)
+    assert pop.clip_scale_sd == pytest.approx(float(np.std(etas)), abs=0.15)
+    assert pop.scale_sd >= pop.clip_scale_sd                      # a new site adds the sites' spread
+    new = simulated_windows([0.6], n=200, seed=5)
+    q = adapt_windows(new, fit.params, site="new").params
+    eff = population_of(q).places["new"]
+    assert eff.log_scale == pytest.approx(0.6, abs=0.2)
+    assert q.place["site"] == "new" and q.place["seen"]
+
+
+def test_adapt_refuses_parameters_without_a_population():
+    from inference.fit.place import adapt
+    with pytest.raises(ValueError, match="population"):
+        adapt(sim_params(), pd.DataFrame())
+
+
+def test_adapt_refuses_data_without_a_long_enough_track(tmp_path):
+    from osp_pyro.data import DataError, load
+    from inference.fit.place import adapt
+    rows = [("a", f, 1, "pedestrian", 0.1 * f, 0.0) for f in range(30)]
+    pd.DataFrame(rows, columns=["clip", "frame", "agent_id", "agent_type", "x", "y"]).to_csv(tmp_path / "s.csv",
+                                                                                          index=False)
+    p = at_place(with_population())
+    with pytest.raises(DataError, match="no pedestrian track long enough"):
+        adapt(p, load(tmp_path / "s.csv", "table", fps=10))
+
+
+def test_site_spread_is_the_prior_with_one_site_and_learns_from_several():
+    from inference.fit.place import site_spread
+    assert site_spread(torch.zeros(1, 8, dtype=torch.float64), 1.0) == pytest.approx(1.0, rel=0.01)
+    wide = torch.tensor([[-1.0] * 8, [1.0] * 8, [0.5] * 8, [-0.5] * 8], dtype=torch.float64)
+    narrow = 0.01 * wide
+    assert site_spread(narrow, 1.0) < 0.01 < site_spread(wide, 1.0)
+
+
+def test_cli_adapt_exits_2_on_an_old_parameter_file(tmp_path, capsys, tt_dut):
+    from inference.cli.main import main
+    OSPParams(**BASE).to_json(tmp_path / "old.json")
+    code = main(["adapt", "--params", str(tmp_path / "old.json"), "--data", str(tt_dut / "intersection_05.txt"),
+                 "--format", "tt", "--out", str(tmp_path / "q.json")])
+    assert code == 2 and "no population" in capsys.readouterr().err
+    assert not (tmp_path / "q.json").exists()
+
+
+def test_cv_scene_adapt_on_one_scene_type_exits_2(tmp_path, capsys, tt_dut):
+    from inference.cli.main import main
+    code = main(["evaluate", "--data", str(tt_dut / "intersection_05.txt"), "--format", "tt", "--method", "cv",
+                 "--params", "cv:scene-adapt", "--out", str(tmp_path / "r.csv")])
+    assert code == 2 and "two scene types" in capsys.readouterr().err
