@@ -280,26 +280,27 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
     return torch.stack(torch.broadcast_tensors(*free), -2) if free else None
 
 
-def place_effects(params: OSPParams, place: Tensor, dtype) -> tuple[Population, Tensor, Tensor]:
-    """(population, delta [*, P, J], eta [*, P]): the place effects of ``place`` [B] long, sampled from the
-    population prior (``osp_pyro.place.place_sites``)."""
+def place_effects(params: OSPParams, place: Tensor, dtype) -> tuple[Population, Tensor, Tensor, Tensor]:
+    """(population, delta [*, P, n_logits], eta [*, P], zeta [*, P]): the place effects of ``place`` [B] long,
+    sampled from the population prior (``osp_pyro.place.place_sites``)."""
     pop = population_of(params)
     if pop is None:
         raise ValueError("osp_model: place needs parameters with a population (osp_pyro.place)")
-    delta, eta = place_sites(pop, int(place.max()) + 1, dtype)
-    return pop, delta, eta
+    return (pop, *place_sites(pop, int(place.max()) + 1, dtype))
 
 
 def scale_class(params: OSPParams, sigma_v: Tensor, ahead: Tensor | None, dtype, effects=None,
                 place: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The window's scale class c (site ``scale``; J > 1): the sds (s_c sigma_v, f_c sigma_v) of its observed-window
     and free-step innovations, ``[*, b, 1]`` (or ``sigma_v`` twice with J = 1). With ``effects``
-    (``place_effects``) the class prior and f_c are those of each window's place: logit pi(a) + delta_p, f_c exp(eta_p)."""
+    (``place_effects``) the class prior and sds are those of each window's place: logit pi(a) + delta_p,
+    s_c exp(zeta_p), f_c exp(eta_p) (the population's sigma_v: ``osp_pyro.place.pop_sigma_v``)."""
     if effects is not None:
-        pop, delta, eta = effects
+        pop, delta, eta, zeta = effects
+        sigma_v = sigma_v / math.exp((params.place.get("effect") or {}).get("log_past_scale", 0.0))
         logits = class_logits(pop, delta[..., place, :], ahead, dtype)                      # [*, b, J]
         c = pyro.sample("scale", dist.Categorical(logits=logits), infer=ENUM)
-        s = torch.tensor(pop.velocity_scales, dtype=dtype)[c]
+        s = torch.tensor(pop.velocity_scales, dtype=dtype)[c] * zeta[..., place].exp()
         f = torch.tensor(pop.future_scales, dtype=dtype)[c] * eta[..., place].exp()
         return (sigma_v * s).unsqueeze(-1), (sigma_v * f).unsqueeze(-1)
     if params.n_scales == 1:

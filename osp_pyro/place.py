@@ -8,7 +8,8 @@ differs between places in DUT (the spread of the futures; README, "New places").
     c | k   ~ Cat(softmax(logit pi_c(a) + delta_k)),   free steps v_t ~ N(v_{t-1}, (f_c exp(eta_k) sigma_v)^2 I)
 
 delta shifts the classes' prior logits (one shift per class and table: [pi, pi(ahead)]); eta is a log factor on
-the free-step sds.
+the free-step sds; zeta (``{name}_past``, the same two levels) a log factor on the observed-window sds s_c sigma_v,
+which tells the classes apart in a place's observed steps.
 ``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
 clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
 clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen
@@ -18,7 +19,9 @@ model's own class table at one place as ordinary ``OSPParams`` fields, integrati
 unseen place over the population (so the table is wider where places differ), at a seen one over its posterior.
 The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
 by a fixed-seed antithetic Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
-(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi).
+(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta enters at its
+posterior mean (``sigma_v exp(zeta)``); at an unseen place at the population's, 0: integrating it too would triple
+the classes again (a limitation, said in the README).
 """
 from __future__ import annotations
 
@@ -47,6 +50,8 @@ class PlaceEffect:
     log_scale: float                  # posterior mean of eta
     log_scale_sd: float               # posterior sd of eta
     windows: int = 0                  # pedestrian-windows it was fitted on
+    log_past_scale: float = 0.0       # posterior mean of zeta (the observed-window sds' log factor)
+    log_past_scale_sd: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,8 @@ class Population:
     clip_logit_sd: float = 0.0            # tau: clips around their site
     clip_scale_sd: float = 0.0            # omega
     places: dict = field(default_factory=dict)   # site -> PlaceEffect of the sites seen
+    past_scale_sd: float = 0.0            # sd of a new clip's zeta at a new site (site and clip spread combined)
+    clip_past_scale_sd: float = 0.0       # its clips' spread
 
     @property
     def n_classes(self) -> int:
@@ -92,7 +99,8 @@ class Population:
             raise ValueError(f"invalid population: velocity_scales, future_scales, logits (and ahead_logits) need one "
                              f"entry per scale class, got {len(pop.velocity_scales)}, {len(pop.future_scales)}, {J}, "
                              f"{len(pop.ahead_logits)}")
-        sds = (pop.logit_sd, pop.scale_sd, pop.clip_logit_sd, pop.clip_scale_sd)
+        sds = (pop.logit_sd, pop.scale_sd, pop.clip_logit_sd, pop.clip_scale_sd, pop.past_scale_sd,
+               pop.clip_past_scale_sd)
         if not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in sds):
             raise ValueError(f"invalid population: logit_sd, scale_sd, clip_logit_sd and clip_scale_sd must be finite "
                              f"and >= 0, got {sds}")
@@ -105,19 +113,21 @@ def population_of(params: OSPParams) -> Population | None:
 
 
 def place_sites(pop: Population, n_places: int, dtype=torch.float64, logit_sd: Tensor | None = None,
-                scale_sd: Tensor | None = None, loc: tuple[Tensor, Tensor] | None = None,
-                name: str = "place") -> tuple[Tensor, Tensor]:
-    """Sample sites ``{name}_logits`` [*, P, n_logits] (delta) and ``{name}_scale`` [*, P] (eta) in a ``{name}s`` plate:
-    N(loc, sd^2) with ``loc`` (delta [*, P, J], eta [*, P]; default 0) and the sds ``logit_sd``, ``scale_sd``
-    (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site)."""
-    tau = torch.as_tensor(pop.logit_sd if logit_sd is None else logit_sd, dtype=dtype).clamp_min(1e-6)
-    omega = torch.as_tensor(pop.scale_sd if scale_sd is None else scale_sd, dtype=dtype).clamp_min(1e-6)
+                scale_sd: Tensor | None = None, past_sd: Tensor | None = None,
+                loc: tuple[Tensor, Tensor, Tensor] | None = None,
+                name: str = "place") -> tuple[Tensor, Tensor, Tensor]:
+    """Sample sites ``{name}_logits`` [*, P, n_logits] (delta), ``{name}_scale`` [*, P] (eta) and ``{name}_past``
+    [*, P] (zeta) in a ``{name}s`` plate: N(loc, sd^2) with ``loc`` (default 0) and the sds ``logit_sd``,
+    ``scale_sd``, ``past_sd`` (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site)."""
+    sd = lambda given, default: torch.as_tensor(default if given is None else given, dtype=dtype).clamp_min(1e-6)  # noqa: E731
     if loc is None:
-        loc = (torch.zeros(n_places, pop.n_logits, dtype=dtype), torch.zeros(n_places, dtype=dtype))
+        zero = torch.zeros(n_places, dtype=dtype)
+        loc = (torch.zeros(n_places, pop.n_logits, dtype=dtype), zero, zero)
     with pyro.plate(f"{name}s", n_places, dim=-1):
-        delta = pyro.sample(f"{name}_logits", dist.Normal(loc[0], tau).to_event(1))     # [*, P, J]
-        eta = pyro.sample(f"{name}_scale", dist.Normal(loc[1], omega))                  # [*, P]
-    return delta, eta
+        delta = pyro.sample(f"{name}_logits", dist.Normal(loc[0], sd(logit_sd, pop.logit_sd)).to_event(1))
+        eta = pyro.sample(f"{name}_scale", dist.Normal(loc[1], sd(scale_sd, pop.scale_sd)))
+        zeta = pyro.sample(f"{name}_past", dist.Normal(loc[2], sd(past_sd, pop.past_scale_sd)))
+    return delta, eta, zeta
 
 
 def class_logits(pop: Population, delta: Tensor, ahead: Tensor | None = None, dtype=torch.float64,
@@ -144,6 +154,12 @@ def _mean_softmax(logits: tuple[float, ...], sd) -> tuple[float, ...]:
     return tuple(float(x) for x in p / p.sum())
 
 
+def pop_sigma_v(params: OSPParams) -> float:
+    """The population's sigma_v (the parameters' own, unless ``at_place`` moved it by a place's zeta)."""
+    eff = (params.place or {}).get("effect") or {}
+    return params.sigma_v / math.exp(eff.get("log_past_scale", 0.0))
+
+
 def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | None = None) -> OSPParams:
     """``params`` with the class table (s, f, pi, pi(ahead)) of a new clip at one place, integrated over its effect:
     around ``effect`` (a site's posterior) if given, else the posterior of ``site`` if the population has seen it
@@ -155,10 +171,11 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     if effect is None and site is not None:
         effect = pop.places.get(site)
     J = pop.n_classes
+    zeta = 0.0            # an unseen place's observed-window sds at the population's (not integrated: module doc)
     if effect is None:
         mean_logits, logit_sd, m, s = (0.0,) * pop.n_logits, (pop.logit_sd,) * pop.n_logits, 0.0, pop.scale_sd
     else:
-        mean_logits, m = effect.logits, effect.log_scale
+        mean_logits, m, zeta = effect.logits, effect.log_scale, effect.log_past_scale
         logit_sd = tuple(math.hypot(x, pop.clip_logit_sd) for x in effect.logits_sd)
         s = math.hypot(effect.log_scale_sd, pop.clip_scale_sd)
     x, w = np.polynomial.hermite.hermgauss(NODES)
@@ -167,9 +184,12 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     shifted = lambda base, k: _mean_softmax(tuple(b + d for b, d in zip(base, mean_logits[k * J:(k + 1) * J])),  # noqa: E731
                                             logit_sd[k * J:(k + 1) * J])
     expand = lambda probs: tuple(float(p * wk) for p in probs for wk in w)                          # noqa: E731
+    # s_c sigma_v exp(zeta) while observed: sigma_v carries exp(zeta), so the free-step factors divide it out
+    sigma_v = pop_sigma_v(params) * math.exp(zeta)
     return params.replace(
+        sigma_v=sigma_v,
         velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
-        future_scales=tuple(f_c * fk for f_c in pop.future_scales for fk in factors),
+        future_scales=tuple(f_c * fk / math.exp(zeta) for f_c in pop.future_scales for fk in factors),
         scale_probs=expand(shifted(pop.logits, 0)),
         ahead_scale_probs=expand(shifted(pop.ahead_logits, 1)) if pop.ahead_logits else (),
         place=json.loads(json.dumps({"site": site, "seen": effect is not None, "nodes": NODES,

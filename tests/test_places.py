@@ -87,6 +87,7 @@ def test_osp_model_places_plate_sets_each_windows_class_prior():
     pyro.set_rng_seed(0)
     tr = poutine.trace(osp_model).get_trace(obs, veh, vm, p, n_free=4, place=place)
     delta, eta = tr.nodes["place_logits"]["value"], tr.nodes["place_scale"]["value"]
+    assert tr.nodes["place_past"]["value"].shape == (3,)
     assert delta.shape == (3, 4) and eta.shape == (3,)                   # 2 classes x 2 tables, 3 places
     pop = population_of(p)
     want = class_logits(pop, delta[place], torch.zeros(B, dtype=torch.bool))
@@ -178,3 +179,26 @@ def test_cv_scene_adapt_on_one_scene_type_exits_2(tmp_path, capsys, tt_dut):
     code = main(["evaluate", "--data", str(tt_dut / "intersection_05.txt"), "--format", "tt", "--method", "cv",
                  "--params", "cv:scene-adapt", "--out", str(tmp_path / "r.csv")])
     assert code == 2 and "two scene types" in capsys.readouterr().err
+
+
+def test_place_data_terms_equal_the_scale_fits_closed_form():
+    """PlaceData's evidence, means and variances (closed form, z_h = h dt v_m without free steps) equal
+    inference.fit.scales.predictive's Gaussian conditioning, at zeta = 0 and with the sds scaled by exp(zeta)."""
+    from inference.fit.place import PlaceData, base_population
+    from inference.fit.scales import predictive, window_data
+    from inference.kalman import class_log_evidence
+    w = simulated_windows([0.0, 0.3], n=20)
+    p = sim_params()
+    place = torch.tensor([0] * 20 + [1] * 20)
+    data = PlaceData(w, p, base_population(p), place)
+    zeta = torch.tensor([0.0, 0.4], dtype=torch.float64)
+    ev, d2, var0 = data.observed_terms(zeta)
+    y, z = window_data(w)
+    for k in (0, 1):
+        sig = torch.tensor([1.0, 1.0], dtype=torch.float64) * p.sigma_v * math.exp(float(zeta[k]))
+        sel = place == k
+        _, mean, var = predictive(y[sel], sig, torch.zeros(2, dtype=torch.float64), p.sigma_x / p.dt, p.dt,
+                                  free_sigmas=torch.zeros(2, dtype=torch.float64))
+        assert torch.allclose(ev[sel], class_log_evidence(y[sel], sig, p.sigma_x / p.dt), rtol=1e-9, atol=1e-6)
+        assert torch.allclose(d2[sel], (z[sel][:, None] - mean).square().sum(-1), rtol=1e-7, atol=1e-9)
+        assert torch.allclose(var0[sel], var.expand_as(var0[sel]), rtol=1e-7, atol=1e-12)

@@ -34,3 +34,36 @@ def cmd_adapt(args) -> None:
           f"{len(res.record['clips'])} clip(s): log scale {eff['log_scale']:+.3f} (sd {eff['log_scale_sd']:.3f}), "
           f"logit shift {[round(x, 2) for x in eff['logits']]}")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+
+
+def bench_adapt(args) -> dict:
+    """``osp-pyro bench adapt``: ``adapt`` on DUT's intersection clips (10 Hz copy), from a population fitted on the
+    roundabout clips before the clock (``OSP_BENCH_PARAMS``: a parameter file with a population instead). The clock
+    covers what ``osp-pyro adapt`` does: load the clips, make the windows, fit the place, build its table."""
+    import os
+    import torch
+    from osp_pyro.data import dut_10hz_path, load, select_clips
+    from osp_pyro.params import get_params
+    from inference.evaluation.crossval import scene_type
+    from inference.fit.place import adapt, fit_population
+    from inference.fit.scales import fit_scale_classes
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    path = dut_10hz_path()
+    if os.environ.get("OSP_BENCH_PARAMS"):
+        params = get_params(os.environ["OSP_BENCH_PARAMS"])
+    else:
+        table = load(path, "tt")
+        rb = [c for c in sorted(table["clip"].unique()) if scene_type(c) == "roundabout"]
+        base = fit_scale_classes(select_clips(table, rb), get_params("anderson2020-dut")).params
+        params = fit_population(select_clips(table, rb), base).params
+    t0 = time.perf_counter()
+    table = load(path, "tt")
+    clips = [c for c in sorted(table["clip"].unique()) if scene_type(c) == "intersection"]
+    if getattr(args, "quick", False):
+        clips = clips[:4]
+    res = adapt(params, select_clips(table, clips))
+    seconds = time.perf_counter() - t0
+    return {"bench": "adapt", "seconds": round(seconds, 3), "clips": len(clips), "windows": res.record["windows"],
+            "every": res.record["every"], "iters": res.record["iters"], "adapt_seconds": res.seconds,
+            "threads": torch.get_num_threads()}

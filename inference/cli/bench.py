@@ -214,6 +214,12 @@ def bench_svi(args) -> dict:
     }
 
 
+def bench_adapt(args) -> dict:
+    """``osp-pyro bench adapt`` (the places helper's: ``inference.cli.adapt.bench_adapt``)."""
+    from inference.cli.adapt import bench_adapt as run
+    return run(args)
+
+
 def cmd_bench(args) -> None:
     """Run ``bench_<what>``, print its figures, then one JSON line (the last line printed)."""
     import json

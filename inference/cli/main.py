@@ -16,7 +16,7 @@ from inference.cli.args import (add_data_args, comma_list, int_list, json_object
                                 seed)
 
 from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, FIT_METHODS
-BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi"]
+BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "adapt"]
 
 
 def run(target: str):

@@ -122,16 +122,8 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         # Every window is predicted with parameters fitted on the other folds' clips (or adapted on another fold's
         # clips), and the baselines' own m / sigma_v / spreads are chosen per fold on those clips too
         # (crossval.fold_config).
-        tune_clips = None
-        if spec.cv:
-            by_clip = crossval_params(table, len(fold_list), fold_list=fold_list, seed=config.seed, progress=progress,
-                                      fit_method=fit.method, use_all=fit.use_all, **fit.options)
-        elif adapt_from is not None:
-            fold_list, by_clip, tune_clips = adapt_plan(table, all_windows, adapt_from, seed=config.seed)
-        else:
-            fold_list, by_clip, tune_clips = scene_adapt_plan(table, all_windows, seed=config.seed, progress=progress,
-                                                              fit_method=fit.method, use_all=fit.use_all,
-                                                              **fit.options)
+        fold_list, by_clip, tune_clips = fold_plan(spec, table, all_windows, fold_list, adapt_from, fit, config.seed,
+                                                   progress)
         fsum = fold_summary(by_clip)
         params_used = next(iter(by_clip.values()))      # the subsets' geometry settings (the same in every fold)
         df = evaluate_crossval(table, windows, methods, len(fold_list), config, subsets, seed=config.seed,
@@ -167,6 +159,19 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
             result.headroom = headroom(windows, per_window[headroom_of].mean_pred,
                                        fold_of(windows, headroom_folds), masks, seed=config.seed)
     return result
+
+
+def fold_plan(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, fold_list, adapt_from, fit: FitSettings,
+              seed: int, progress: bool):
+    """(folds, clip -> parameters, the clips each fold's baselines are tuned on or None: the other folds') of a
+    spec fitted here: cv:K / cv:scene (``crossval_params``), adapt:P.json (``adapt_plan``), cv:scene-adapt."""
+    if spec.cv:
+        return fold_list, crossval_params(table, len(fold_list), fold_list=fold_list, seed=seed, progress=progress,
+                                          fit_method=fit.method, use_all=fit.use_all, **fit.options), None
+    if adapt_from is not None:
+        return adapt_plan(table, windows, adapt_from, seed=seed)
+    return scene_adapt_plan(table, windows, seed=seed, progress=progress, fit_method=fit.method,
+                            use_all=fit.use_all, **fit.options)
 
 
 COVERAGE_LEVELS = tuple(round(0.05 * i, 2) for i in range(1, 20)) + (0.99,)

@@ -38,31 +38,39 @@ from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
-from inference.fit.scales import HORIZON_STEPS, predictive, window_data
+from inference.fit.scales import HORIZON_STEPS, window_data
 
-SITE_PRIOR = (1.0, 0.5)   # HalfNormal scales of the sites' spread (tau_s on logits, omega_s on log sds): a prior
-POPULATION_ITERS = 300
-ADAPT_ITERS = 150
+SITE_PRIOR = (1.0, 0.5, 0.5)   # HalfNormal scales of the sites' spread (logits, free and observed log sds): a prior
+POPULATION_ITERS = 200
+ADAPT_ITERS = 120
 
 
 class PlaceData:
-    """The windows' precomputed composite-likelihood terms (module docstring); ``place`` [B] long, ``ahead`` [B]."""
+    """The windows' data for the composite likelihood (module docstring); ``place`` [B] long, ``ahead`` [B] bool."""
 
     def __init__(self, windows: Windows, params: OSPParams, pop: Population, place: Tensor,
                  horizons=HORIZON_STEPS):
-        y, z = window_data(windows, horizons)
-        obs_sd = params.sigma_x / params.dt
-        sigmas = torch.tensor(pop.velocity_scales, dtype=torch.float64) * params.sigma_v
-        zero = torch.zeros_like(sigmas)
-        lpc, mean, var0 = predictive(y, sigmas, torch.zeros(pop.n_classes, dtype=torch.float64), obs_sd, params.dt,
-                                     horizons, free_sigmas=zero)
-        from inference.kalman import class_log_evidence
-        self.evidence = class_log_evidence(y, sigmas, obs_sd)                       # [B, J]
-        self.d2 = (z[:, None] - mean).square().sum(-1)                              # [B, J, H]
-        self.var0 = var0                                                            # [J, H]
+        from osp_pyro.model import V0_SCALE
+        from osp_pyro.place import pop_sigma_v
+        self.y, self.z = window_data(windows, horizons)                            # [B, m, 2], [B, H, 2]
+        B, m = self.y.shape[:2]
+        # K = V0^2 11' + s^2 M + r^2 I with M = min(i, j) = U diag(lam) U': rotate once, then every K^-1 is a
+        # diagonal plus a rank-one (Sherman-Morrison) correction, for any s, in matrix products over the windows.
+        i = torch.arange(m, dtype=torch.float64)
+        self.lam, U = torch.linalg.eigh(torch.minimum(i[:, None], i[None, :]))
+        yh = torch.einsum("mk,bmc->bkc", U, self.y)                                 # [B, m, 2] U'y per axis
+        self.uh, self.ih = U.sum(0), U.T @ i                                        # U'1, U'i [m]
+        self.yy = yh.square().sum(-1)                                               # [B, m]
+        self.yu = yh * self.uh[:, None]                                             # [B, m, 2]
+        self.yi = yh * self.ih[:, None]
+        self.v0, self.m = V0_SCALE ** 2, m
+        self.obs_var = (params.sigma_x / params.dt) ** 2
+        self.h = torch.tensor(horizons, dtype=torch.float64) * params.dt              # [H] h dt
         h = torch.tensor(horizons, dtype=torch.float64)
         self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
-        self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * params.sigma_v   # [J]
+        sigma_v = pop_sigma_v(params)
+        self.past = torch.tensor(pop.velocity_scales, dtype=torch.float64) * sigma_v   # [J]
+        self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * sigma_v     # [J]
         self.place, self.pop = place, pop
         self.ahead = None
         if pop.ahead_logits:
@@ -74,15 +82,46 @@ class PlaceData:
     def __len__(self) -> int:
         return len(self.place)
 
-    def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor) -> Tensor:
-        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, n_logits], ``eta`` [P] of the places."""
+    def observed_terms(self, zeta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(log evidence [B, J], squared distance of each horizon's truth from the class mean [B, J, H], predictive
+        variance without the free steps [B, J, H]) with place k's observed-window sds s_c sigma_v exp(zeta_k).
+
+        Without free innovations z_h = h dt v_m (v_m one step past the last observed velocity), so with
+        K = V0^2 + s^2 min(i, j) + r^2 I and c_i = V0^2 + s^2 i: mean h dt c' K^-1 y, variance (h dt)^2
+        (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis."""
+        s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, J]
+        inv = 1.0 / (s2[..., None] * self.lam + self.obs_var)                      # [P, J, m] D^-1
+        a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, J]
+        logdet = -inv.log().sum(-1) + a.log()
+        ci = (inv * self.uh * self.ih).sum(-1)                                     # u' D^-1 i
+        ii = (inv * self.ih.square()).sum(-1)                                      # i' D^-1 i
+        uu = (inv * self.uh.square()).sum(-1)
+        # c' K^-1 c with c = V0^2 u + s^2 i (rotated)
+        cc = (self.v0 ** 2 * uu + 2 * self.v0 * s2 * ci + s2.square() * ii
+              - self.v0 * (self.v0 * uu + s2 * ci).square() / a)                  # [P, J]
+        var_vm = self.v0 + s2 * self.m - cc                                        # [P, J]
+        invw = inv[self.place]                                                     # [B, J, m]
+        yu = torch.einsum("bmc,bjm->bjc", self.yu, invw)                          # [B, J, 2] u' D^-1 y
+        yi = torch.einsum("bmc,bjm->bjc", self.yi, invw)                          # i' D^-1 y
+        p = self.place
+        quad = torch.einsum("bm,bjm->bj", self.yy, invw) - self.v0 * yu.square().sum(-1) / a[p]
+        ev = -0.5 * quad - logdet[p] - self.m * math.log(2 * math.pi)
+        cy = self.v0 * yu + s2[p][..., None] * yi                                  # c' D^-1 y
+        mu = cy - self.v0 * (self.v0 * uu[p] + s2[p] * ci[p])[..., None] * yu / a[p][..., None]   # [B, J, 2]
+        d2 = (self.z[:, None] - self.h[None, None, :, None] * mu[:, :, None]).square().sum(-1)
+        var0 = self.h.square() * var_vm[p][..., None]                              # [B, J, H]
+        return ev, d2, var0
+
+    def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor) -> Tensor:
+        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, n_logits], ``eta``, ``zeta`` [P] of the places."""
+        ev, d2, var0 = self.observed_terms(zeta)
         log_pi = torch.log_softmax(class_logits(self.pop, delta[self.place], self.ahead, logits=logits,
                                                 ahead_logits=ahead_logits), -1)    # [B, J]
-        lpc = self.evidence + log_pi
+        lpc = ev + log_pi
         lpc = lpc - lpc.logsumexp(-1, keepdim=True)
         free = self.free * eta[self.place, None].exp()                              # [B, J]
-        var = self.var0 + free[..., None].square() * self.q                          # [B, J, H]
-        lg = -0.5 * self.d2 / var - torch.log(2 * math.pi * var)
+        var = var0 + free[..., None].square() * self.q                               # [B, J, H]
+        lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
         return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
 
 
@@ -95,21 +134,23 @@ def place_model(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Te
     positive = dist.constraints.positive
     if learn:
         clip_sd = (pyro.param("clip_logit_sd", torch.tensor(0.2, dtype=d), constraint=positive),
-                   pyro.param("clip_scale_sd", torch.tensor(0.1, dtype=d), constraint=positive))
+                   pyro.param("clip_scale_sd", torch.tensor(0.1, dtype=d), constraint=positive),
+                   pyro.param("clip_past_sd", torch.tensor(0.1, dtype=d), constraint=positive))
         site_sd = tuple(torch.tensor(x, dtype=d) for x in SITE_PRIOR)
         logits = pyro.param("logits", torch.tensor(pop.logits, dtype=d))
         ahead = pyro.param("ahead_logits", torch.tensor(pop.ahead_logits, dtype=d)) if pop.ahead_logits else None
     else:
-        clip_sd = (torch.tensor(pop.clip_logit_sd, dtype=d), torch.tensor(pop.clip_scale_sd, dtype=d))
+        clip_sd = tuple(torch.tensor(x, dtype=d) for x in (pop.clip_logit_sd, pop.clip_scale_sd, pop.clip_past_scale_sd))
         site_sd = tuple(torch.tensor(math.sqrt(max(t ** 2 - c ** 2, 0.0)), dtype=d) for t, c in
-                        ((pop.logit_sd, pop.clip_logit_sd), (pop.scale_sd, pop.clip_scale_sd)))
+                        ((pop.logit_sd, pop.clip_logit_sd), (pop.scale_sd, pop.clip_scale_sd),
+                         (pop.past_scale_sd, pop.clip_past_scale_sd)))
         logits = torch.tensor(pop.logits, dtype=d)
         ahead = torch.tensor(pop.ahead_logits, dtype=d) if pop.ahead_logits else None
-    d_s, e_s = place_sites(pop, n_sites, d, *site_sd, name="site")
-    d_c, e_c = place_sites(pop, len(site_of_clip), d, *clip_sd, loc=(d_s[..., site_of_clip, :], e_s[..., site_of_clip]),
-                           name="clip")
+    d_s, e_s, z_s = place_sites(pop, n_sites, d, *site_sd, name="site")
+    d_c, e_c, z_c = place_sites(pop, len(site_of_clip), d, *clip_sd, name="clip",
+                                loc=(d_s[..., site_of_clip, :], e_s[..., site_of_clip], z_s[..., site_of_clip]))
     with pyro.plate("windows", len(data)):
-        pyro.factor("composite", -data.weight * data.nll(logits, ahead, d_c, e_c))
+        pyro.factor("composite", -data.weight * data.nll(logits, ahead, d_c, e_c, z_c))
 
 
 def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool, iters: int, seed: int):
@@ -128,7 +169,8 @@ def _effect(guide, k: int, windows: int) -> PlaceEffect:
     loc, scale = guide.locs, guide.scales
     return PlaceEffect(tuple(float(x) for x in loc.site_logits[k].detach()),
                        tuple(float(x) for x in scale.site_logits[k].detach()),
-                       float(loc.site_scale[k].detach()), float(scale.site_scale[k].detach()), int(windows))
+                       float(loc.site_scale[k].detach()), float(scale.site_scale[k].detach()), int(windows),
+                       float(loc.site_past[k].detach()), float(scale.site_past[k].detach()))
 
 
 def site_spread(effects: Tensor, prior_sd: float) -> float:
@@ -197,22 +239,25 @@ def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = P
     data = PlaceData(windows, params, start, clip)
     guide, loss = _svi(data, start, len(names), site_of_clip, True, iters, seed)
     store = pyro.get_param_store()
-    tau, omega = float(store["clip_logit_sd"].detach()), float(store["clip_scale_sd"].detach())
+    tau, omega, kappa = (float(store[k].detach()) for k in ("clip_logit_sd", "clip_scale_sd", "clip_past_sd"))
     sites = windows.sites
     places = {str(n): _effect(guide, k, int((sites == n).sum())) for k, n in enumerate(names)}
     # A new site: its effect ~ N(mean, tau_s^2) around the sites' mean, which S sites know to tau_s^2 / S.
     grow = 1 + 1 / len(names)
     tau_s2 = site_spread(guide.locs.site_logits.detach(), SITE_PRIOR[0]) * grow
     omega_s2 = site_spread(guide.locs.site_scale.detach()[:, None], SITE_PRIOR[1]) * grow
+    kappa_s2 = site_spread(guide.locs.site_past.detach()[:, None], SITE_PRIOR[2]) * grow
     pop = Population(start.velocity_scales, start.future_scales,
                      tuple(float(x) for x in store["logits"].detach()),
                      tuple(float(x) for x in store["ahead_logits"].detach()) if start.ahead_logits else (),
-                     math.sqrt(tau_s2 + tau ** 2), math.sqrt(omega_s2 + omega ** 2), tau, omega, places)
+                     math.sqrt(tau_s2 + tau ** 2), math.sqrt(omega_s2 + omega ** 2), tau, omega, places,
+                     math.sqrt(kappa_s2 + kappa ** 2), kappa)
     fitted = at_place(params.replace(population=pop.to_dict()))
     record = {"method": "Pyro SVI (AutoNormal over the site and clip effects and the sites' spread; base logits and "
                         "the clips' spread type-II ML)", "sites": len(names), "clips": len(site_of_clip),
               "windows": len(windows), "every": every, "iters": iters, "loss": loss,
               "logit_sd": pop.logit_sd, "scale_sd": pop.scale_sd, "clip_logit_sd": tau, "clip_scale_sd": omega,
+              "past_scale_sd": pop.past_scale_sd, "clip_past_scale_sd": kappa,
               "seconds": round(time.perf_counter() - t0, 3)}
     return PlaceFit(fitted.replace(extra={**fitted.extra, "population_fit": record}), record["seconds"], record)
 
