@@ -389,7 +389,8 @@ def test_crossval_fits_each_fold_by_the_chosen_route():
         assert s["fold"].tolist() == [0, 1] and (s["fit_method"] == method).all() and (s["fit_seconds"] > 0).all()
         for f, test in enumerate(fl):
             p = by_clip[test[0]]
-            assert all(by_clip[c] is p for c in test)
+            # one fit per fold (each clip then at its own site's table: simulated clips are their own sites)
+            assert all(by_clip[c].u == p.u and by_clip[c].beta == p.beta for c in test)
             assert set(p.extra["data"]["clips"]).isdisjoint(test)           # the fit never saw a test clip
             assert p.extra["crossval"]["fold"] == f
     bd, svi, svi_all = (fold_summary(out[m]) for m in out)

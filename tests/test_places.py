@@ -202,3 +202,23 @@ def test_place_data_terms_equal_the_scale_fits_closed_form():
         assert torch.allclose(ev[sel], class_log_evidence(y[sel], sig, p.sigma_x / p.dt), rtol=1e-9, atol=1e-6)
         assert torch.allclose(d2[sel], (z[sel][:, None] - mean).square().sum(-1), rtol=1e-7, atol=1e-9)
         assert torch.allclose(var0[sel], var.expand_as(var0[sel]), rtol=1e-7, atol=1e-12)
+
+
+def test_adapt_plan_never_scores_a_window_of_an_adaptation_clip():
+    """adapt:P: 4 folds of the data's clips; fold f scored with P adapted on fold (f + 1) mod 4, whose clips the
+    baselines are tuned on too; no scored clip was adapted on."""
+    from osp_pyro.data import make_windows
+    from osp_pyro.simulate import simulate_scene
+    from inference.evaluation.crossval import adapt_plan
+    scene = simulate_scene(n_clips=4, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=3)
+    w = make_windows(scene.table)
+    P = at_place(with_population(0.5, 0.3))
+    fold_list, by_clip, tune = adapt_plan(scene.table, w, P.replace(dt=w.dt), seed=0)
+    assert len(fold_list) == 4 and sorted(c for f in fold_list for c in f) == sorted(scene.table["clip"].unique())
+    for f, test in enumerate(fold_list):
+        assert tune[f] == fold_list[(f + 1) % 4] and set(tune[f]).isdisjoint(test)
+        for c in test:
+            q = by_clip[c]
+            assert set(q.extra["crossval"]["train_clips"]) == set(tune[f]) and q.place["seen"]
+    with pytest.raises(ValueError, match="population"):
+        adapt_plan(scene.table, w, sim_params(), seed=0)

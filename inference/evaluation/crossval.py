@@ -151,9 +151,9 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
             "fold": i, "k": len(fold_list), "test_clips": list(test), "train_clips": train,
             "fit_method": fit_method, "use_all": use_all, "fit_seconds": round(res.seconds, 3),
             "pedestrians_used": res.pedestrians_used, "pedestrians_total": res.pedestrians_total}})
-        sites = clip_sites(table)
+        sites, tables = clip_sites(table), {}          # one table per site of the fold (its windows one call)
         for c in test:
-            out[c] = at_place(p, sites[c]) if population_of(p) is not None else p
+            out[c] = tables.setdefault(sites[c], at_place(p, sites[c]) if population_of(p) is not None else p)
     return out
 
 

@@ -1,23 +1,25 @@
 """The place level fitted: the population of places by Pyro SVI, and adaptation to a new place with the population fixed.
 
-Both maximise the ELBO of one Pyro model, ``place_model``: the place effects (``osp_pyro.place.place_sites``: delta_p,
-eta_p in a ``places`` plate) with a mean-field normal guide (``AutoNormal``) over them, and each window's composite
-predictive likelihood at 1..5 s under q = 1 (``inference.fit.scales``, the likelihood the scale classes are fitted
-on) as a ``pyro.factor``, with its class prior and free-step sds those of its place. Per window the terms are
-precomputed once (``PlaceData``): the classes' log evidence of the observed steps, the squared distance of each
-horizon's truth from the class's predictive mean, and the predictive variance without the free steps; a place's
-scale effect only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to the variance (``Q_h = sum_{j<h} j^2``: the free
-increments are independent of the observed steps, so they move neither the evidence nor the mean).
+Both maximise the ELBO of one Pyro model, ``place_model``: site effects, clip effects around them (``osp_pyro.place``:
+delta, eta, zeta, each in its plate, from ``place_sites``) with a mean-field normal guide (``AutoNormal``) over them,
+and each window's composite predictive likelihood at 1..5 s under q = 1 (the likelihood ``inference.fit.scales``
+fits the classes on) as a ``pyro.factor``, with its class prior and sds those of its clip. ``PlaceData`` rotates
+each window's observed velocities once into the eigenbasis of the random walk's min(i, j) covariance, so that the
+evidence, the predictive mean and variance of every class at every place are matrix products
+(``PlaceData.observed_terms``); eta only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to a variance
+(``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
 
-``fit_population`` (on the training clips, after the route's scale classes): the base logits and the spread (tau,
-omega) are ``pyro.param`` (type-II maximum likelihood), the places' effects latent. The places are the sites
-(``Windows.sites``) when there are ``MIN_SITES`` or more, else the clips (sub-places: DUT has two scene types, too
-few to learn a spread from). Then each training site's posterior is fitted as ``adapt`` fits a new place, and the
-returned parameters hold the table of an unseen place (``osp_pyro.place.at_place``), with the population kept.
+``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, the default):
+the base logits and the clips' spread (tau, omega, kappa) are ``pyro.param`` (type-II maximum likelihood); the site
+effects have a weak N(0, SITE_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2 under
+tau_s ~ HalfNormal(SITE_PRIOR) given the fitted site effects (``site_spread``, a 1-D grid), times (1 + 1/S) for a
+new site's effect around S sites' mean: with DUT's two scene types it is learned from their difference; with one
+site (cv:scene) it is the prior, since one site says nothing about how sites differ. The returned parameters hold
+an unseen place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
 
-``adapt`` (a new place's tracks): the population fixed, only that place's posterior (one guide over its delta and
-eta); the returned parameters hold its table (an ordinary parameter file). A window's composite likelihood
-counts once (its H horizons share a weight 1/H).
+``adapt`` (a new place's tracks, one new site): the population fixed; the new site's effect (and its clips' around
+it) fitted; the returned parameters hold that site's table for a new clip there (an ordinary parameter file).
+A window's composite likelihood counts once (its H horizons share a weight 1/H).
 """
 from __future__ import annotations
 
