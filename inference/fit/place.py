@@ -41,6 +41,7 @@ from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
 from inference.fit.scales import HORIZON_STEPS, window_data
+from inference.util.threads import torch_threads
 
 SITE_PRIOR = (1.0, 0.5, 0.5)   # HalfNormal scales of the sites' spread (logits, free and observed log sds): a prior
 POPULATION_ITERS = 200
@@ -162,7 +163,8 @@ def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, l
     model = lambda: place_model(data, pop, n_sites, site_of_clip, learn)        # noqa: E731
     guide = AutoNormal(model, init_scale=0.02)
     svi = SVI(model, guide, pyro.optim.ClippedAdam({"lr": 0.05, "lrd": 0.995}), Trace_ELBO())
-    losses = [svi.step() for _ in range(iters)]
+    with torch_threads(1):      # small tensors: one thread measured 6x faster than two (bench adapt)
+        losses = [svi.step() for _ in range(iters)]
     return guide, float(np.mean(losses[-20:])) / len(data)
 
 
