@@ -78,14 +78,15 @@ def test_subsets_partition_the_windows():
 
 
 def test_subset_rows_add_up_on_dut(tt_dut):
-    """The CSV's subset rows: n and E[d] of "all" are the n-weighted sum of the two halves."""
+    """The CSV's subset rows: n and E[d] of "all" are the n-weighted sum of the two halves (and the scene types' n add up)."""
     from inference.evaluation.evaluate import evaluate
     from osp_pyro.data import load, make_windows
     windows = make_windows(load(tt_dut, "tt"))
     windows = windows.select(torch.arange(0, len(windows), 10))
     df = evaluate(windows, ["cv"], subsets=SUBSETS, progress=False).set_index(["subset", "horizon_s"])
-    a, i, o, one = (df.xs(s) for s in SUBSETS)
+    a, i, o, one, inter, rb = (df.xs(s) for s in SUBSETS)
     assert 0 < one["n"].iloc[0] < a["n"].iloc[0]
+    assert (a["n"] == inter["n"] + rb["n"]).all() and (inter["n"] > 0).all()
     assert (i["n"] > 0).all() and (o["n"] > 0).all()
     assert (a["n"] == i["n"] + o["n"]).all() and (a["n"] == len(windows)).all()
     assert torch.allclose(torch.tensor((a["ed"] * a["n"]).to_numpy()),
@@ -110,3 +111,13 @@ def test_single_vehicle_counts_the_moving_vehicles_of_the_scene():
                                     "scene": [0, 1, 2, 3, 1, 3]}),
                 scenes=pd.DataFrame({"clip": "hand", "start_frame": range(4)}))
     assert subset_mask(w, "single-vehicle").tolist() == [False, True, True, False, True, False]
+
+
+def test_site_subsets_select_each_scene_type(tt_dut):
+    """intersection / roundabout: the windows of each DUT scene type, from the site of each window."""
+    from osp_pyro.data import load, make_windows
+    w = make_windows(pd.concat([load(tt_dut / f"{c}.txt", "tt") for c in ("intersection_05", "roundabout_02")]))
+    inter, rb = subset_mask(w, "intersection"), subset_mask(w, "roundabout")
+    assert "intersection" in SUBSETS and "roundabout" in SUBSETS
+    assert (inter == torch.from_numpy((w.index["clip"] == "intersection_05").to_numpy())).all()
+    assert (inter ^ rb).all() and inter.any() and rb.any()

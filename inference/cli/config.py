@@ -118,9 +118,17 @@ class ValidateArgs:
     json: bool = False
 
 
+@dataclass
+class AdaptArgs(DataArgs):
+    params: str = ""                        # required on the command line
+    site: str | None = None                 # None: the data's own site
+    seed: int = 0
+    out: str = ""                           # required on the command line
+
+
 COMMANDS = {"data": DataCmdArgs, "evaluate": EvaluateArgs, "predict": PredictArgs, "fit": FitArgs,
             "recovery": RecoveryArgs, "plot": PlotArgs, "bench": BenchArgs,
-            "validate": ValidateArgs}
+            "validate": ValidateArgs, "adapt": AdaptArgs}
 
 
 def defaults(cls) -> dict:

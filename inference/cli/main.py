@@ -25,7 +25,7 @@ from inference.cli.args import (add_data_args, comma_list, int_list, json_object
 from inference.cli.config import COMMANDS, defaults, parse
 from inference.fit import FIT_METHODS
 
-BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference"]
+BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt"]
 
 
 def run(target: str):
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"osp-pyro {version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for add in (add_data, add_evaluate, add_predict, add_fit, add_recovery, add_plot, add_bench,
-                add_validate):
+                add_validate, add_adapt):
         p = add(sub)
         p.set_defaults(**defaults(COMMANDS[p.prog.split()[-1]]))       # the one place of every default
     return parser
@@ -107,9 +107,11 @@ def add_evaluate(sub) -> argparse.ArgumentParser:
                         "osp-no-vehicles, osp-compat, osp-guide")
     p.add_argument("--params",
                    help="anderson2020-ind | anderson2020-dut | FILE.json | cv:K (leave-clips-out, K >= 2 folds, "
-                        "fitted here) | cv:scene (leave-scene-type-out: each scene type fitted on the others)")
+                        "fitted here) | cv:scene (leave-scene-type-out: each scene type fitted on the others) | "
+                        "cv:scene-adapt (cv:scene, adapted on one fold of the scored type) | adapt:FILE.json (FILE's "
+                        "population adapted on one fold of the data's clips, scored on another)")
     p.add_argument("--subset", type=comma_list,
-                   help="comma-separated: all, interacting, non-interacting, single-vehicle (Table II: one moving "
+                   help="comma-separated: all, interacting, non-interacting, intersection, roundabout, single-vehicle (Table II: one moving "
                         "vehicle in the scene)")
     add_prediction_args(p)
     p.add_argument("--chunk-size", type=positive_int)
@@ -171,6 +173,18 @@ def add_fit(sub) -> argparse.ArgumentParser:
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
+    return p
+
+
+
+def add_adapt(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("adapt", help="adapt fitted parameters to a new place from its tracks (population fixed)")
+    add_data_args(p)
+    p.add_argument("--params", required=True, help="a parameter file with a population (osp-pyro fit)")
+    p.add_argument("--site", help="the new place's name (default: the data's site)")
+    p.add_argument("--seed", type=seed, help="seed (default %(default)s)")
+    p.add_argument("--out", required=True, help="the adapted parameter file (JSON)")
+    p.set_defaults(func=run("inference.cli.adapt:cmd_adapt"))
     return p
 
 

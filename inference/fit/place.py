@@ -1,0 +1,296 @@
+"""The place level fitted: the population of places by Pyro SVI, and adaptation to a new place with the population fixed.
+
+Both maximise the ELBO of one Pyro model, ``place_model``: site effects, clip effects around them (``osp_pyro.place``:
+delta, eta, zeta, each in its plate, from ``place_sites``) with a mean-field normal guide (``AutoNormal``) over them,
+and each window's composite predictive likelihood at 1..5 s under q = 1 (the likelihood ``inference.fit.scales``
+fits the classes on) as a ``pyro.factor``, with its class prior and sds those of its clip. ``PlaceData`` rotates
+each window's observed velocities once into the eigenbasis of the random walk's min(i, j) covariance, so that the
+evidence, the predictive mean and variance of every class at every place are matrix products
+(``PlaceData.observed_terms``); eta only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to a variance
+(``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
+
+``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, the default):
+the base logits and the clips' spread (tau, omega, kappa) are ``pyro.param`` (type-II maximum likelihood); the site
+effects have a weak N(0, SITE_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2 under
+tau_s ~ HalfNormal(SITE_PRIOR) given the fitted site effects (``site_spread``, a 1-D grid), times (1 + 1/S) for a
+new site's effect around S sites' mean: with DUT's two scene types it is learned from their difference; with one
+site (cv:scene) it is the prior, since one site says nothing about how sites differ. The returned parameters hold
+an unseen place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
+
+``adapt`` (a new place's tracks, one new site): the population fixed; the new site's effect (and its clips' around
+it) fitted; the returned parameters hold that site's table for a new clip there (an ordinary parameter file).
+A window's composite likelihood counts once (its H horizons share a weight 1/H).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.infer import SVI, Trace_ELBO
+from pyro.infer.autoguide import AutoNormal
+from torch import Tensor
+
+from osp_pyro.data import DataError, Windows, make_windows
+from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.params import OSPParams
+from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
+from inference.fit.scales import HORIZON_STEPS, window_data
+from inference.util.threads import torch_threads
+
+SITE_PRIOR = (1.0, 0.5, 0.5)   # HalfNormal scales of the sites' spread (logits, free and observed log sds): a prior
+POPULATION_ITERS = 200
+ADAPT_ITERS = 120
+
+
+class PlaceData:
+    """The windows' data for the composite likelihood (module docstring); ``place`` [B] long, ``ahead`` [B] bool."""
+
+    def __init__(self, windows: Windows, params: OSPParams, pop: Population, place: Tensor,
+                 horizons=HORIZON_STEPS):
+        from osp_pyro.model import V0_SCALE
+        from osp_pyro.place import pop_sigma_v
+        self.y, self.z = window_data(windows, horizons)                            # [B, m, 2], [B, H, 2]
+        B, m = self.y.shape[:2]
+        # K = V0^2 11' + s^2 M + r^2 I with M = min(i, j) = U diag(lam) U': rotate once, then every K^-1 is a
+        # diagonal plus a rank-one (Sherman-Morrison) correction, for any s, in matrix products over the windows.
+        i = torch.arange(m, dtype=torch.float64)
+        self.lam, U = torch.linalg.eigh(torch.minimum(i[:, None], i[None, :]))
+        yh = torch.einsum("mk,bmc->bkc", U, self.y)                                 # [B, m, 2] U'y per axis
+        self.uh, self.ih = U.sum(0), U.T @ i                                        # U'1, U'i [m]
+        self.yy = yh.square().sum(-1)                                               # [B, m]
+        self.yu = yh * self.uh[:, None]                                             # [B, m, 2]
+        self.yi = yh * self.ih[:, None]
+        self.v0, self.m = V0_SCALE ** 2, m
+        self.obs_var = (params.sigma_x / params.dt) ** 2
+        self.h = torch.tensor(horizons, dtype=torch.float64) * params.dt              # [H] h dt
+        h = torch.tensor(horizons, dtype=torch.float64)
+        self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
+        sigma_v = pop_sigma_v(params)
+        self.past = torch.tensor(pop.velocity_scales, dtype=torch.float64) * sigma_v   # [J]
+        self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * sigma_v     # [J]
+        self.place, self.pop = place, pop
+        self.ahead = None
+        if pop.ahead_logits:
+            pos, _, mask = windows.scenario_vehicles("cv")
+            self.ahead = vehicle_ahead(windows.observed.double(), pos[windows.scene].double(), mask[windows.scene],
+                                       params)
+        self.weight = 1.0 / len(horizons)
+
+    def __len__(self) -> int:
+        return len(self.place)
+
+    def observed_terms(self, zeta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(log evidence [B, J], squared distance of each horizon's truth from the class mean [B, J, H], predictive
+        variance without the free steps [B, J, H]) with place k's observed-window sds s_c sigma_v exp(zeta_k).
+
+        Without free innovations z_h = h dt v_m (v_m one step past the last observed velocity), so with
+        K = V0^2 + s^2 min(i, j) + r^2 I and c_i = V0^2 + s^2 i: mean h dt c' K^-1 y, variance (h dt)^2
+        (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis."""
+        s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, J]
+        inv = 1.0 / (s2[..., None] * self.lam + self.obs_var)                      # [P, J, m] D^-1
+        a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, J]
+        logdet = -inv.log().sum(-1) + a.log()
+        ci = (inv * self.uh * self.ih).sum(-1)                                     # u' D^-1 i
+        ii = (inv * self.ih.square()).sum(-1)                                      # i' D^-1 i
+        uu = (inv * self.uh.square()).sum(-1)
+        # c' K^-1 c with c = V0^2 u + s^2 i (rotated)
+        cc = (self.v0 ** 2 * uu + 2 * self.v0 * s2 * ci + s2.square() * ii
+              - self.v0 * (self.v0 * uu + s2 * ci).square() / a)                  # [P, J]
+        var_vm = self.v0 + s2 * self.m - cc                                        # [P, J]
+        invw = inv[self.place]                                                     # [B, J, m]
+        yu = torch.einsum("bmc,bjm->bjc", self.yu, invw)                          # [B, J, 2] u' D^-1 y
+        yi = torch.einsum("bmc,bjm->bjc", self.yi, invw)                          # i' D^-1 y
+        p = self.place
+        quad = torch.einsum("bm,bjm->bj", self.yy, invw) - self.v0 * yu.square().sum(-1) / a[p]
+        ev = -0.5 * quad - logdet[p] - self.m * math.log(2 * math.pi)
+        cy = self.v0 * yu + s2[p][..., None] * yi                                  # c' D^-1 y
+        mu = cy - self.v0 * (self.v0 * uu[p] + s2[p] * ci[p])[..., None] * yu / a[p][..., None]   # [B, J, 2]
+        d2 = (self.z[:, None] - self.h[None, None, :, None] * mu[:, :, None]).square().sum(-1)
+        var0 = self.h.square() * var_vm[p][..., None]                              # [B, J, H]
+        return ev, d2, var0
+
+    def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor) -> Tensor:
+        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, n_logits], ``eta``, ``zeta`` [P] of the places."""
+        ev, d2, var0 = self.observed_terms(zeta)
+        log_pi = torch.log_softmax(class_logits(self.pop, delta[self.place], self.ahead, logits=logits,
+                                                ahead_logits=ahead_logits), -1)    # [B, J]
+        lpc = ev + log_pi
+        lpc = lpc - lpc.logsumexp(-1, keepdim=True)
+        free = self.free * eta[self.place, None].exp()                              # [B, J]
+        var = var0 + free[..., None].square() * self.q                               # [B, J, H]
+        lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
+        return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+
+
+def place_model(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool) -> None:
+    """Site effects, clip effects around them, and every window's composite likelihood (``osp_pyro.place``).
+    ``learn``: the base logits and the clips' spread are ``pyro.param`` and the site effects have the weak prior
+    N(0, SITE_PRIOR^2) (population fit; their spread follows by ``site_spread``); else all fixed at ``pop``
+    (adaptation: the new site's prior is the population's)."""
+    d = torch.float64
+    positive = dist.constraints.positive
+    if learn:
+        clip_sd = (pyro.param("clip_logit_sd", torch.tensor(0.2, dtype=d), constraint=positive),
+                   pyro.param("clip_scale_sd", torch.tensor(0.1, dtype=d), constraint=positive),
+                   pyro.param("clip_past_sd", torch.tensor(0.1, dtype=d), constraint=positive))
+        site_sd = tuple(torch.tensor(x, dtype=d) for x in SITE_PRIOR)
+        logits = pyro.param("logits", torch.tensor(pop.logits, dtype=d))
+        ahead = pyro.param("ahead_logits", torch.tensor(pop.ahead_logits, dtype=d)) if pop.ahead_logits else None
+    else:
+        clip_sd = tuple(torch.tensor(x, dtype=d) for x in (pop.clip_logit_sd, pop.clip_scale_sd, pop.clip_past_scale_sd))
+        site_sd = tuple(torch.tensor(math.sqrt(max(t ** 2 - c ** 2, 0.0)), dtype=d) for t, c in
+                        ((pop.logit_sd, pop.clip_logit_sd), (pop.scale_sd, pop.clip_scale_sd),
+                         (pop.past_scale_sd, pop.clip_past_scale_sd)))
+        logits = torch.tensor(pop.logits, dtype=d)
+        ahead = torch.tensor(pop.ahead_logits, dtype=d) if pop.ahead_logits else None
+    d_s, e_s, z_s = place_sites(pop, n_sites, d, *site_sd, name="site")
+    d_c, e_c, z_c = place_sites(pop, len(site_of_clip), d, *clip_sd, name="clip",
+                                loc=(d_s[..., site_of_clip, :], e_s[..., site_of_clip], z_s[..., site_of_clip]))
+    with pyro.plate("windows", len(data)):
+        pyro.factor("composite", -data.weight * data.nll(logits, ahead, d_c, e_c, z_c))
+
+
+def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool, iters: int, seed: int):
+    """Run SVI; returns (guide, mean loss per window over the last 20 steps)."""
+    pyro.clear_param_store()
+    pyro.set_rng_seed(seed)
+    model = lambda: place_model(data, pop, n_sites, site_of_clip, learn)        # noqa: E731
+    guide = AutoNormal(model, init_scale=0.02)
+    svi = SVI(model, guide, pyro.optim.ClippedAdam({"lr": 0.05, "lrd": 0.995}), Trace_ELBO())
+    with torch_threads(1):      # small tensors: one thread measured 6x faster than two (bench adapt)
+        losses = [svi.step() for _ in range(iters)]
+    return guide, float(np.mean(losses[-20:])) / len(data)
+
+
+def _effect(guide, k: int, windows: int) -> PlaceEffect:
+    """Site k's posterior (the guide's normal)."""
+    loc, scale = guide.locs, guide.scales
+    return PlaceEffect(tuple(float(x) for x in loc.site_logits[k].detach()),
+                       tuple(float(x) for x in scale.site_logits[k].detach()),
+                       float(loc.site_scale[k].detach()), float(scale.site_scale[k].detach()), int(windows),
+                       float(loc.site_past[k].detach()), float(scale.site_past[k].detach()))
+
+
+def site_spread(effects: Tensor, prior_sd: float) -> float:
+    """E[tau_s^2 | effects]: the sites' spread from their effects ``effects`` [S, D] (D per site), under
+    tau_s ~ HalfNormal(prior_sd) and effects ~ N(mu, tau_s^2 I) around a free mean (the base is fitted: S - 1 sites'
+    worth of spread), on a fine grid (exact up to the grid). One site: the prior, E = prior_sd^2."""
+    S, D = effects.shape
+    r2 = float((effects - effects.mean(0)).square().sum())
+    tau = torch.linspace(1e-4, 6 * prior_sd, 6000, dtype=torch.float64)
+    logp = -0.5 * (tau / prior_sd).square() - (S - 1) * D * tau.log() - r2 / (2 * tau.square())
+    w = torch.softmax(logp, 0)
+    return float((w * tau.square()).sum())
+
+
+def _units(windows: Windows) -> tuple[np.ndarray, Tensor, Tensor]:
+    """(site names, clip index of each window [B], site index of each clip [C])."""
+    sites = windows.sites
+    clips = windows.index["clip"].to_numpy().astype(str)
+    names, site_idx = np.unique(sites, return_inverse=True)
+    clip_names, clip_idx = np.unique(clips, return_inverse=True)
+    site_of_clip = np.zeros(len(clip_names), dtype=np.int64)
+    site_of_clip[clip_idx] = site_idx
+    return names, torch.from_numpy(clip_idx.astype(np.int64)), torch.from_numpy(site_of_clip)
+
+
+@dataclass
+class PlaceFit:
+    params: OSPParams      # with ``population``; class fields at the place (``osp_pyro.place.at_place``)
+    seconds: float
+    record: dict
+
+
+def base_population(params: OSPParams) -> Population:
+    """The population at zero spread around the route's fitted class table (the start of ``fit_population``)."""
+    logit = lambda p: tuple(math.log(max(x, 1e-12)) for x in p)   # noqa: E731
+    return Population(params.velocity_scales, params.free_scales, logit(params.scale_probs),
+                      logit(params.ahead_scale_probs) if params.ahead_scale_probs else (), 0.0, 0.0)
+
+
+def _windows(table: pd.DataFrame, params: OSPParams, every: int, what: str) -> Windows:
+    try:
+        windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
+    except ValueError as e:
+        raise DataError(f"{what}: {e}: no pedestrian track long enough (8 s) to learn a place from") from None
+    params.check_dt(windows.dt, what)
+    return windows.select(torch.arange(0, len(windows), max(1, int(every))))
+
+
+def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, iters: int = POPULATION_ITERS,
+                   seed: int = 0) -> PlaceFit:
+    """The population (base logits, the clips' spread, the sites' spread and effects) on the training ``table``;
+    ``params``: the route's fit with its scale classes (J > 1). Returns the table of an unseen place."""
+    t0 = time.perf_counter()
+    if params.n_scales < 2:
+        raise ValueError("the place level acts on the scale classes: fit them first (scale_classes > 1)")
+    return population_of_windows(_windows(table, params, every, "the population's training data"), params,
+                                 iters=iters, seed=seed, every=every, t0=t0)
+
+
+def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = POPULATION_ITERS, seed: int = 0,
+                          every: int = 1, t0: float | None = None) -> PlaceFit:
+    """``fit_population`` on evaluation windows (their ``sites`` and clips are the units)."""
+    t0 = time.perf_counter() if t0 is None else t0
+    start = base_population(params)
+    names, clip, site_of_clip = _units(windows)
+    data = PlaceData(windows, params, start, clip)
+    guide, loss = _svi(data, start, len(names), site_of_clip, True, iters, seed)
+    store = pyro.get_param_store()
+    tau, omega, kappa = (float(store[k].detach()) for k in ("clip_logit_sd", "clip_scale_sd", "clip_past_sd"))
+    sites = windows.sites
+    places = {str(n): _effect(guide, k, int((sites == n).sum())) for k, n in enumerate(names)}
+    # A new site: its effect ~ N(mean, tau_s^2) around the sites' mean, which S sites know to tau_s^2 / S.
+    grow = 1 + 1 / len(names)
+    tau_s2 = site_spread(guide.locs.site_logits.detach(), SITE_PRIOR[0]) * grow
+    omega_s2 = site_spread(guide.locs.site_scale.detach()[:, None], SITE_PRIOR[1]) * grow
+    kappa_s2 = site_spread(guide.locs.site_past.detach()[:, None], SITE_PRIOR[2]) * grow
+    pop = Population(start.velocity_scales, start.future_scales,
+                     tuple(float(x) for x in store["logits"].detach()),
+                     tuple(float(x) for x in store["ahead_logits"].detach()) if start.ahead_logits else (),
+                     math.sqrt(tau_s2 + tau ** 2), math.sqrt(omega_s2 + omega ** 2), tau, omega, places,
+                     math.sqrt(kappa_s2 + kappa ** 2), kappa)
+    fitted = at_place(params.replace(population=pop.to_dict()))
+    record = {"method": "Pyro SVI (AutoNormal over the site and clip effects and the sites' spread; base logits and "
+                        "the clips' spread type-II ML)", "sites": len(names), "clips": len(site_of_clip),
+              "windows": len(windows), "every": every, "iters": iters, "loss": loss,
+              "logit_sd": pop.logit_sd, "scale_sd": pop.scale_sd, "clip_logit_sd": tau, "clip_scale_sd": omega,
+              "past_scale_sd": pop.past_scale_sd, "clip_past_scale_sd": kappa,
+              "seconds": round(time.perf_counter() - t0, 3)}
+    return PlaceFit(fitted.replace(extra={**fitted.extra, "population_fit": record}), record["seconds"], record)
+
+
+def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, every: int = 8,
+          iters: int = ADAPT_ITERS, seed: int = 0) -> PlaceFit:
+    """``params`` at a new place learned from ``table`` (its tracks, all taken as one new site): the population
+    fixed, only the place's posterior fitted (its effect and its clips' around it); ``site`` names it (default:
+    the data's site if it has one, else "adapted")."""
+    t0 = time.perf_counter()
+    if population_of(params) is None:
+        raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
+                         "file, or fitted with places off); fit them again with `osp-pyro fit`")
+    return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,
+                         seed=seed, every=every, t0=t0)
+
+
+def adapt_windows(windows: Windows, params: OSPParams, *, site: str | None = None, iters: int = ADAPT_ITERS,
+                  seed: int = 0, every: int = 1, t0: float | None = None) -> PlaceFit:
+    """``adapt`` on evaluation windows."""
+    t0 = time.perf_counter() if t0 is None else t0
+    pop = population_of(params)
+    sites = sorted(set(windows.sites))
+    name = site or (sites[0] if len(sites) == 1 else "adapted")
+    _, clip, site_of_clip = _units(windows)
+    data = PlaceData(windows, params, pop, clip)
+    guide, loss = _svi(data, pop, 1, torch.zeros_like(site_of_clip), False, iters, seed)
+    pop = Population(**{**pop.__dict__, "places": {**pop.places, name: _effect(guide, 0, len(windows))}})
+    out = at_place(params.replace(population=pop.to_dict()), name)
+    record = {"site": name, "windows": len(windows), "every": every, "iters": iters, "loss": loss,
+              "clips": sorted(set(windows.index["clip"])), "seconds": round(time.perf_counter() - t0, 3)}
+    return PlaceFit(out.replace(extra={**out.extra, "adapt": record}), record["seconds"], record)

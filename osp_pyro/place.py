@@ -1,0 +1,196 @@
+"""The place level: what a place changes in the model, the population prior over places, and the class table at a place.
+
+A place (a site: ``Windows.sites``) shifts the scale classes of the desired-velocity random walk, which is what
+differs between places in DUT (the spread of the futures; README, "New places"). Sites hold clips (sub-places):
+
+    delta_s ~ N(0, tau_s^2 I_J),  eta_s ~ N(0, omega_s^2)        site s's effect (tau_s, omega_s ~ HalfNormal)
+    delta_k ~ N(delta_s, tau^2 I_J),  eta_k ~ N(eta_s, omega^2)   clip k at site s
+    c | k   ~ Cat(softmax(logit pi_c(a) + delta_k)),   free steps v_t ~ N(v_{t-1}, (f_c exp(eta_k) sigma_v)^2 I)
+
+delta shifts the classes' prior logits (one shift per class and table: [pi, pi(ahead)]); eta is a log factor on
+the free-step sds; zeta (``{name}_past``, the same two levels) a log factor on the observed-window sds s_c sigma_v,
+which tells the classes apart in a place's observed steps.
+``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
+clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
+clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen
+(``PlaceEffect``, clip spread not included). ``place_sites`` draws the effects as Pyro
+sample sites in a ``places`` plate (``osp_model(place=...)``, ``inference.fit.place``). ``at_place`` gives the
+model's own class table at one place as ordinary ``OSPParams`` fields, integrating over the place effect: at an
+unseen place over the population (so the table is wider where places differ), at a seen one over its posterior.
+The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
+by a fixed-seed antithetic Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
+(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta enters at its
+posterior mean (``sigma_v exp(zeta)``); at an unseen place at the population's, 0: integrating it too would triple
+the classes again (a limitation, said in the README).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+from torch import Tensor
+
+from .params import OSPParams
+
+NODES = 3                 # Gauss-Hermite points over a place's log scale effect
+DRAWS = 1 << 15           # Monte Carlo draws of the logit shift, in antithetic pairs (fixed seed: the table is a
+                          # function of its inputs)
+
+
+@dataclass(frozen=True)
+class PlaceEffect:
+    """The posterior of one place's effect (mean-field normal: ``inference.fit.place``)."""
+    logits: tuple[float, ...]         # posterior mean of delta [J]
+    logits_sd: tuple[float, ...]      # posterior sd of delta [J]
+    log_scale: float                  # posterior mean of eta
+    log_scale_sd: float               # posterior sd of eta
+    windows: int = 0                  # pedestrian-windows it was fitted on
+    log_past_scale: float = 0.0       # posterior mean of zeta (the observed-window sds' log factor)
+    log_past_scale_sd: float = 0.0
+
+
+@dataclass(frozen=True)
+class Population:
+    """The population of places: the base class table, the spread of the place effects and the places seen."""
+    velocity_scales: tuple[float, ...]    # s_c (observed window), as OSPParams.velocity_scales
+    future_scales: tuple[float, ...]      # f_c (free steps) at eta = 0
+    logits: tuple[float, ...]             # logit pi_c at delta = 0 (no vehicle ahead)
+    ahead_logits: tuple[float, ...]       # logit pi_c(ahead) at delta = 0 (empty: one table)
+    logit_sd: float                       # sd of a new clip's delta at a new site: sqrt(E tau_s^2 + tau^2)
+    scale_sd: float                       # sd of its eta: sqrt(E omega_s^2 + omega^2)
+    clip_logit_sd: float = 0.0            # tau: clips around their site
+    clip_scale_sd: float = 0.0            # omega
+    places: dict = field(default_factory=dict)   # site -> PlaceEffect of the sites seen
+    past_scale_sd: float = 0.0            # sd of a new clip's zeta at a new site (site and clip spread combined)
+    clip_past_scale_sd: float = 0.0       # its clips' spread
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.logits)
+
+    @property
+    def n_logits(self) -> int:
+        """Entries of delta: one shift per class of each prior table (pi, and pi(ahead) if there is one)."""
+        return self.n_classes * (2 if self.ahead_logits else 1)
+
+    def to_dict(self) -> dict:
+        """The JSON form (lists, not tuples: a file read back compares equal)."""
+        d = asdict(self)
+        d["places"] = {k: asdict(v) if isinstance(v, PlaceEffect) else dict(v) for k, v in self.places.items()}
+        return json.loads(json.dumps(d))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Population":
+        d = dict(d)
+        try:
+            places = {str(k): PlaceEffect(**{**v, "logits": tuple(v["logits"]), "logits_sd": tuple(v["logits_sd"])})
+                      for k, v in dict(d.pop("places", {})).items()}
+            pop = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, places=places)
+        except (TypeError, KeyError) as e:
+            raise ValueError(f"invalid population in the parameters ({e}); expected the fields of "
+                             f"osp_pyro.place.Population") from None
+        J = pop.n_classes
+        if J < 1 or len(pop.velocity_scales) != J or len(pop.future_scales) != J or len(pop.ahead_logits) not in (0, J):
+            raise ValueError(f"invalid population: velocity_scales, future_scales, logits (and ahead_logits) need one "
+                             f"entry per scale class, got {len(pop.velocity_scales)}, {len(pop.future_scales)}, {J}, "
+                             f"{len(pop.ahead_logits)}")
+        sds = (pop.logit_sd, pop.scale_sd, pop.clip_logit_sd, pop.clip_scale_sd, pop.past_scale_sd,
+               pop.clip_past_scale_sd)
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in sds):
+            raise ValueError(f"invalid population: logit_sd, scale_sd, clip_logit_sd and clip_scale_sd must be finite "
+                             f"and >= 0, got {sds}")
+        return pop
+
+
+def population_of(params: OSPParams) -> Population | None:
+    """The parameters' population (None for a file fitted without the place level)."""
+    return Population.from_dict(params.population) if params.population else None
+
+
+def place_sites(pop: Population, n_places: int, dtype=torch.float64, logit_sd: Tensor | None = None,
+                scale_sd: Tensor | None = None, past_sd: Tensor | None = None,
+                loc: tuple[Tensor, Tensor, Tensor] | None = None,
+                name: str = "place") -> tuple[Tensor, Tensor, Tensor]:
+    """Sample sites ``{name}_logits`` [*, P, n_logits] (delta), ``{name}_scale`` [*, P] (eta) and ``{name}_past``
+    [*, P] (zeta) in a ``{name}s`` plate: N(loc, sd^2) with ``loc`` (default 0) and the sds ``logit_sd``,
+    ``scale_sd``, ``past_sd`` (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site)."""
+    sd = lambda given, default: torch.as_tensor(default if given is None else given, dtype=dtype).clamp_min(1e-6)  # noqa: E731
+    if loc is None:
+        zero = torch.zeros(n_places, dtype=dtype)
+        loc = (torch.zeros(n_places, pop.n_logits, dtype=dtype), zero, zero)
+    with pyro.plate(f"{name}s", n_places, dim=-1):
+        delta = pyro.sample(f"{name}_logits", dist.Normal(loc[0], sd(logit_sd, pop.logit_sd)).to_event(1))
+        eta = pyro.sample(f"{name}_scale", dist.Normal(loc[1], sd(scale_sd, pop.scale_sd)))
+        zeta = pyro.sample(f"{name}_past", dist.Normal(loc[2], sd(past_sd, pop.past_scale_sd)))
+    return delta, eta, zeta
+
+
+def class_logits(pop: Population, delta: Tensor, ahead: Tensor | None = None, dtype=torch.float64,
+                 logits: Tensor | None = None, ahead_logits: Tensor | None = None) -> Tensor:
+    """[*, B, J] logits of p(c | window, place): logit pi(a) + delta(a) (``delta`` [*, B, n_logits], ``ahead`` [B]
+    bool; ``logits``, ``ahead_logits``: tensors overriding the population's base, e.g. ``pyro.param``)."""
+    J = pop.n_classes
+    base = torch.tensor(pop.logits, dtype=dtype) if logits is None else logits
+    out = base + delta[..., :J]
+    if pop.ahead_logits:
+        ahead_base = torch.tensor(pop.ahead_logits, dtype=dtype) if ahead_logits is None else ahead_logits
+        if ahead is not None:
+            out = torch.where(ahead[..., None], ahead_base + delta[..., J:], out)
+    return out
+
+
+def _mean_softmax(logits: tuple[float, ...], sd) -> tuple[float, ...]:
+    """E[softmax(logits + delta)], delta ~ N(0, diag sd^2): a fixed-seed Monte Carlo average over ``DRAWS`` draws."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(DRAWS // 2, len(logits), generator=g, dtype=torch.float64)
+    z = torch.cat([z, -z])
+    p = torch.softmax(torch.tensor(logits, dtype=torch.float64) + z * torch.as_tensor(sd, dtype=torch.float64), -1)
+    p = p.mean(0)
+    return tuple(float(x) for x in p / p.sum())
+
+
+def pop_sigma_v(params: OSPParams) -> float:
+    """The population's sigma_v (the parameters' own, unless ``at_place`` moved it by a place's zeta)."""
+    eff = (params.place or {}).get("effect") or {}
+    return params.sigma_v / math.exp(eff.get("log_past_scale", 0.0))
+
+
+def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | None = None) -> OSPParams:
+    """``params`` with the class table (s, f, pi, pi(ahead)) of a new clip at one place, integrated over its effect:
+    around ``effect`` (a site's posterior) if given, else the posterior of ``site`` if the population has seen it
+    (with the clips' spread around it), else the population prior (an unseen place). ``params.place`` records which."""
+    pop = population_of(params)
+    if pop is None:
+        raise ValueError("these parameters have no population (fitted without the place level, or an older file): "
+                         "fit them again with `osp-pyro fit`")
+    if effect is None and site is not None:
+        effect = pop.places.get(site)
+    J = pop.n_classes
+    zeta = 0.0            # an unseen place's observed-window sds at the population's (not integrated: module doc)
+    if effect is None:
+        mean_logits, logit_sd, m, s = (0.0,) * pop.n_logits, (pop.logit_sd,) * pop.n_logits, 0.0, pop.scale_sd
+    else:
+        mean_logits, m, zeta = effect.logits, effect.log_scale, effect.log_past_scale
+        logit_sd = tuple(math.hypot(x, pop.clip_logit_sd) for x in effect.logits_sd)
+        s = math.hypot(effect.log_scale_sd, pop.clip_scale_sd)
+    x, w = np.polynomial.hermite.hermgauss(NODES)
+    w = w / w.sum()
+    factors = [math.exp(m + math.sqrt(2.0) * s * xk) for xk in x]
+    shifted = lambda base, k: _mean_softmax(tuple(b + d for b, d in zip(base, mean_logits[k * J:(k + 1) * J])),  # noqa: E731
+                                            logit_sd[k * J:(k + 1) * J])
+    expand = lambda probs: tuple(float(p * wk) for p in probs for wk in w)                          # noqa: E731
+    # s_c sigma_v exp(zeta) while observed: sigma_v carries exp(zeta), so the free-step factors divide it out
+    sigma_v = pop_sigma_v(params) * math.exp(zeta)
+    return params.replace(
+        sigma_v=sigma_v,
+        velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
+        future_scales=tuple(f_c * fk / math.exp(zeta) for f_c in pop.future_scales for fk in factors),
+        scale_probs=expand(shifted(pop.logits, 0)),
+        ahead_scale_probs=expand(shifted(pop.ahead_logits, 1)) if pop.ahead_logits else (),
+        place=json.loads(json.dumps({"site": site, "seen": effect is not None, "nodes": NODES,
+                                     "effect": None if effect is None else asdict(effect)})))
