@@ -15,7 +15,8 @@ from __future__ import annotations
 import contextlib
 import math
 import numbers
-from typing import Iterable, Mapping, NamedTuple
+from collections.abc import Iterable, Mapping
+from typing import NamedTuple
 
 import pyro
 import pyro.distributions as dist

@@ -177,7 +177,7 @@ class OSPParams:
             elif probs and not math.isclose(sum(probs), 1.0, rel_tol=0.0, abs_tol=1e-6):
                 problems.append(f"{name} must sum to 1 (a distribution over the scale classes), got "
                                 f"{sum(probs):.6g}")
-        for name, (unit, low, closed, meaning) in _SCALARS.items():
+        for name, (_unit, low, closed, meaning) in _SCALARS.items():
             value = getattr(self, name)
             if not (math.isfinite(value) and (value >= low if closed else value > low)):
                 problems.append(f"{name} = {value} is out of range: must be in {_range(name)} ({meaning})")
@@ -203,7 +203,7 @@ class OSPParams:
         """f_c, the classes' random-walk sd on the free steps in units of sigma_v (``velocity_scales`` unless given)."""
         return self.future_scales or self.velocity_scales
 
-    def single_walk(self) -> "OSPParams":
+    def single_walk(self) -> OSPParams:
         """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
         return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=(),
                        population={}, place={})
@@ -220,7 +220,7 @@ class OSPParams:
         """(u [n_u], beta [1 + n_b^2]) as tensors."""
         return torch.tensor(self.u, dtype=dtype), torch.tensor(self.beta, dtype=dtype)
 
-    def replace(self, **changes) -> "OSPParams":
+    def replace(self, **changes) -> OSPParams:
         return replace(self, **changes)
 
     def to_json(self, path: str | Path | None = None) -> str:
@@ -230,7 +230,7 @@ class OSPParams:
         return text
 
     @classmethod
-    def from_dict(cls, d: dict) -> "OSPParams":
+    def from_dict(cls, d: dict) -> OSPParams:
         """Parameters as in a JSON file: every field of ``REQUIRED``; the others default (message lists them)."""
         d = dict(d)
         if "beta" not in d and "beta_bias" in d:              # the reference file's layout
@@ -251,7 +251,7 @@ class OSPParams:
         return cls(**d)
 
     @classmethod
-    def load(cls, path: str | Path) -> "OSPParams":
+    def load(cls, path: str | Path) -> OSPParams:
         """A JSON object file as written by ``to_json``; every error names the file (and line, column)."""
         path = Path(path)
         if path.is_dir():

@@ -85,7 +85,7 @@ class Population:
         return json.loads(json.dumps(d))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Population":
+    def from_dict(cls, d: dict) -> Population:
         d = dict(d)
         try:
             places = {str(k): PlaceEffect(**{**v, "logits": tuple(v["logits"]), "logits_sd": tuple(v["logits_sd"])})

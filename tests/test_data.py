@@ -376,7 +376,7 @@ def test_vci_synthetic_exact(vci_case):
     assert sorted(table["clip"].unique()) == ["cam_a", "cam_b"]       # the nested clip is found
     ratio = fps / 10
     crossings = 0
-    for clip, (sub, f0, peds, vehs) in VCI_CLIPS.items():
+    for clip, (_sub, f0, peds, vehs) in VCI_CLIPS.items():
         ct = table[table["clip"] == clip]
         ped_ids = set(ct.loc[ct["agent_type"] == "pedestrian", "agent_id"])
         veh_ids = set(ct.loc[ct["agent_type"] == "vehicle", "agent_id"])

@@ -1,4 +1,4 @@
-"""Tests for inference.fit (the paper's pseudo-likelihood training) and inference.crossval.
+"""Tests for inference.fit (the paper's pseudo-likelihood training) and inference.evaluation.crossval.
 
 (a) parameter recovery on scenes simulated from known parameters (osp_pyro.simulate); (b) the objective never
 increases across block updates; (c) the box-constrained ridge LS against scipy.optimize.lsq_linear; (d) the
@@ -8,7 +8,6 @@ and the cross-validation folds.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -19,9 +18,9 @@ from scipy.optimize import lsq_linear, minimize
 
 from inference import kalman
 from inference.evaluation.crossval import evaluate_crossval, folds
-from inference.fit.block_descent import block_descent, fit, solve_u
-from inference.optim import box_qp, box_ridge_ls, logistic_objective, logistic_ridge
+from inference.fit.block_descent import block_descent, fit
 from inference.fit.tracks import REASON_MULTI, REASON_NO_FREE, REASON_SINGLE, estimate_candidates, make_tracks, smooth
+from inference.optim import box_qp, box_ridge_ls, logistic_objective, logistic_ridge
 from osp_pyro.data.table import finish
 from osp_pyro.interaction import interaction
 from osp_pyro.params import OSPParams
@@ -340,8 +339,8 @@ def test_folds_partition_and_balance():
 
 
 def test_evaluate_crossval_pools_folds():
-    from osp_pyro.data import make_windows
     from inference.evaluation.evaluate import CSV_COLUMNS, evaluate
+    from osp_pyro.data import make_windows
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     windows = make_windows(scene.table)
     df = evaluate_crossval(scene.table, windows, ["cv"], k=2, fit_method="block-descent", restarts=1)
@@ -357,8 +356,9 @@ def simulated_windows(params: OSPParams, n: int, seed: int, n_obs: int = 30, n_p
     scale class and random walk from the model, the anchored observations xhat_t = xhat_{t-1} + v_{t-1} dt +
     N(0, sigma_x^2 I) for t < n_obs, then the free positions."""
     import pyro
-    from osp_pyro.model import sample_paths
+
     from inference.fit.scales import HORIZON_STEPS
+    from osp_pyro.model import sample_paths
     pyro.set_rng_seed(seed)
     T = n_obs + n_pred
     veh = torch.zeros(n, 0, T, 2, dtype=torch.float64)
@@ -498,6 +498,7 @@ def test_svi_map_direct_engine_is_pyros_objective_and_steps():
     from pyro import poutine
     from pyro.infer import TraceEnum_ELBO
     from pyro.infer.autoguide import AutoDelta, init_to_value
+
     from inference.fit.steps import prepare_data, steps_model
     from inference.fit.svi import DTYPE, _map_objective, fit_svi
     from osp_pyro.model import default_priors

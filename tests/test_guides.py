@@ -26,11 +26,11 @@ from pyro.infer import TraceEnum_ELBO
 from pyro.ops.stats import fit_generalized_pareto
 
 from inference.evaluation.methods import get_predictor
+from inference.fit.steps import prepare_data, step_data_from_windows, steps_model
 from inference.fit.svi import fit_svi
+from inference.fit.tracks import estimate_candidates, exclusions, make_tracks, smooth
 from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior, sample_discrete
 from inference.posterior.guide_proposal import pareto_k, predict_guide
-from inference.fit.steps import prepare_data, step_data_from_windows, steps_model
-from inference.fit.tracks import estimate_candidates, exclusions, make_tracks, smooth
 from inference.types import PredictConfig
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_velocities
@@ -374,8 +374,7 @@ def test_osp_guide_is_keyed_per_window(forward):
 def test_crossval_fits_each_fold_by_the_chosen_route():
     """``crossval_params(fit_method=...)``: every fold fitted on the other folds' clips only, by the chosen route,
     on the block descent's pedestrians (use_all: more), with seconds and counts recorded per fold."""
-    from inference.evaluation.crossval import crossval_params, folds
-    from inference.evaluation.crossval import fold_summary
+    from inference.evaluation.crossval import crossval_params, fold_summary, folds
     from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
     w = make_windows(scene.table)
@@ -384,7 +383,7 @@ def test_crossval_fits_each_fold_by_the_chosen_route():
     for method, use_all in (("block-descent", False), ("svi-map", False), ("svi-map", True)):
         kw = {"restarts": 1} if method == "block-descent" else {"epochs": 3}
         out[method, use_all] = crossval_params(scene.table, 2, fold_list=fl, fit_method=method, use_all=use_all, **kw)
-    for (method, use_all), by_clip in out.items():
+    for (method, _use_all), by_clip in out.items():
         s = fold_summary(by_clip)
         assert s["fold"].tolist() == [0, 1] and (s["fit_method"] == method).all() and (s["fit_seconds"] > 0).all()
         for f, test in enumerate(fl):

@@ -147,8 +147,8 @@ def test_adapt_refuses_parameters_without_a_population():
 
 
 def test_adapt_refuses_data_without_a_long_enough_track(tmp_path):
-    from osp_pyro.data import DataError, load
     from inference.fit.place import adapt
+    from osp_pyro.data import DataError, load
     rows = [("a", f, 1, "pedestrian", 0.1 * f, 0.0) for f in range(30)]
     pd.DataFrame(rows, columns=["clip", "frame", "agent_id", "agent_type", "x", "y"]).to_csv(tmp_path / "s.csv",
                                                                                           index=False)
@@ -207,9 +207,9 @@ def test_place_data_terms_equal_the_scale_fits_closed_form():
 def test_adapt_plan_never_scores_a_window_of_an_adaptation_clip():
     """adapt:P: 4 folds of the data's clips; fold f scored with P adapted on fold (f + 1) mod 4, whose clips the
     baselines are tuned on too; no scored clip was adapted on."""
+    from inference.evaluation.crossval import adapt_plan
     from osp_pyro.data import make_windows
     from osp_pyro.simulate import simulate_scene
-    from inference.evaluation.crossval import adapt_plan
     scene = simulate_scene(n_clips=4, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=3)
     w = make_windows(scene.table)
     P = at_place(with_population(0.5, 0.3))

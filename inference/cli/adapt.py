@@ -22,7 +22,7 @@ def cmd_adapt(args) -> None:
     params = get_params(args.params)
     if population_of(params) is None:
         raise ValueError(f"--params {args.params}: these parameters have no population (an older file, or fitted "
-                         "without the place level): adapt needs one; fit them again with `osp-pyro fit`")
+                         "without the place level): adapt needs one; fit them again with `osp-pyro fit --places`")
     path, fmt, table = load_table(args)
     res = adapt(params, table, site=args.site, seed=args.seed)
     q = res.params.replace(extra={**res.params.extra, "adapt": {**res.record, "data": str(path), "format": fmt,
@@ -41,12 +41,14 @@ def bench_adapt(args) -> dict:
     roundabout clips before the clock (``OSP_BENCH_PARAMS``: a parameter file with a population instead). The clock
     covers what ``osp-pyro adapt`` does: load the clips, make the windows, fit the place, build its table."""
     import os
+
     import torch
-    from osp_pyro.data import dut_10hz_path, load, select_clips
-    from osp_pyro.params import get_params
+
     from inference.evaluation.crossval import scene_type
     from inference.fit.place import adapt, fit_population
     from inference.fit.scales import fit_scale_classes
+    from osp_pyro.data import dut_10hz_path, load, select_clips
+    from osp_pyro.params import get_params
     if args.threads:
         torch.set_num_threads(args.threads)
     path = dut_10hz_path()

@@ -44,10 +44,10 @@ def bench_fit(args) -> dict:
     ``DEFAULT_FIT_METHOD``, ``DEFAULT_CLASSES`` scale classes, seed 0) on all of DUT 10 Hz (``dut_10hz_path()``,
     format tt), the table's loading included; ``--quick``: the first 4 clips only. ``OSP_BENCH_FIT_METHOD``:
     another route (``block-descent``: the paper's, with the CLI's restarts)."""
-    from osp_pyro.data import dut_10hz_path, load
     from inference.cli.fit import DEFAULT_RESTARTS
     from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD
     from inference.fit.routes import fit_route
+    from osp_pyro.data import dut_10hz_path, load
 
     threads = set_threads(args) if args.threads else None
     method = os.environ.get("OSP_BENCH_FIT_METHOD", DEFAULT_FIT_METHOD)
@@ -89,11 +89,11 @@ def predict_state(quick: bool = False, params_name: str = DEFAULT_BENCH_PARAMS) 
     the parameters ``params_name`` (a preset or a JSON file; default the default fit's preset, with its scale
     classes), the config, the sampler context (bank, Kalman pieces, gain-h proposals)
     and the chunk size. The forked workers inherit it; each Dask worker builds its own (``--scheduler``)."""
-    from osp_pyro.data import dut_10hz_path, load, make_windows
-    from osp_pyro.params import get_params
     from inference.options import SamplerOptions
     from inference.sampling import GAINS, make_context
     from inference.types import PredictConfig
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
     windows = make_windows(load(dut_10hz_path(), "tt"))
     if quick:
         windows = windows.select(torch.arange(0, len(windows), 20))
@@ -190,8 +190,8 @@ def bench_predict_dask(spec: str, quick: bool, name: str, n: int, chunk: int, fo
 
 def bench_svi(args) -> dict:
     """``osp-pyro bench svi``: SVI-MAP (v fixed) on every DUT track of the 10 Hz copy (``--quick``: 4 clips)."""
-    from osp_pyro.data import dut_10hz_path, load
     from inference.fit.svi import DEFAULTS, fit_svi
+    from osp_pyro.data import dut_10hz_path, load
 
     threads = args.threads or 1
     quick = args.quick
@@ -247,11 +247,11 @@ def bench_predict_e2e(args) -> dict:
     import tempfile
     from pathlib import Path
 
-    from osp_pyro.data import dut_10hz_path, load, make_windows
-    from osp_pyro.params import get_params
     from inference.cli.predict import batch_size
     from inference.prediction.forecast import write_forecast
     from inference.types import PredictConfig
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
     bench = bench_predict(args)
     set_threads(args)
     t0 = time.perf_counter()

@@ -70,6 +70,7 @@ class FitArgs(DataArgs):
     restarts: int = 5                       # block descent only
     scale_classes: int = DEFAULT_CLASSES
     use_all: bool = False
+    places: bool = False                    # the place level's population (experimental; osp-pyro adapt needs it)
     out: str = "outputs/params.json"
 
 

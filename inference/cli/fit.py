@@ -63,7 +63,7 @@ def cmd_fit(args) -> None:
     t_load = time.perf_counter() - t0
     kwargs = {"restarts": args.restarts} if method == "block-descent" else {}
     rf = fit_route(table, method, clips=args.clips, seed=args.seed, use_all=args.use_all, progress=True,
-                   scale_classes=args.scale_classes, **kwargs)
+                   scale_classes=args.scale_classes, places=args.places, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})

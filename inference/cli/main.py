@@ -19,9 +19,16 @@ import signal
 import sys
 from contextlib import contextmanager
 
-from inference.cli.args import (add_data_args, comma_list, int_list, json_object, positive_float, positive_int, samples,
-                                seed)
-
+from inference.cli.args import (
+    add_data_args,
+    comma_list,
+    int_list,
+    json_object,
+    positive_float,
+    positive_int,
+    samples,
+    seed,
+)
 from inference.cli.config import COMMANDS, defaults, parse
 from inference.fit import FIT_METHODS
 
@@ -60,7 +67,8 @@ class Parser(argparse.ArgumentParser):
 
 
 def version() -> str:
-    from importlib.metadata import PackageNotFoundError, version as installed
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
     try:
         return installed("osp-pyro")
     except PackageNotFoundError:
@@ -171,6 +179,9 @@ def add_fit(sub) -> argparse.ArgumentParser:
                         "(default %(default)s; 1: the paper's single random walk)")
     p.add_argument("--use-all", action="store_true",
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
+    p.add_argument("--places", action="store_true",
+                   help="also fit the place level's population over the sites and clips (experimental; what "
+                        "osp-pyro adapt and --params adapt:FILE need)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p
@@ -300,8 +311,8 @@ def run_command(args) -> int:
     """``args.func(args)``, every expected failure one line on stderr: exit 2 (bad input, a failed write),
     130 (Ctrl-C), 143 (SIGTERM)."""
     try:
-        from osp_pyro.data import DataError           # inside the try: Ctrl-C while torch loads is handled too
         from inference.util.resources import reuse_freed_memory
+        from osp_pyro.data import DataError  # inside the try: Ctrl-C while torch loads is handled too
         reuse_freed_memory()
         try:
             args.func(args)

@@ -18,15 +18,15 @@ types' clips only (DUT: intersection clips fitted on the roundabouts, and the re
 ``--params`` spec: ``cv:K`` (K >= 2) or ``cv:scene``.
 
 ``crossval_params(table, k)`` fits once per fold on the other folds' clips (whole tracks of those clips; by
-``inference.fit.fit``, or with ``fit_method="svi-map"|"svi-normal"`` by ``inference.guides.fit_svi``, via
-``inference.routes.fit_route``) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
-method per fold on the held-out windows with that fold's parameters (``inference.evaluate.run_method``),
+``inference.fit.block_descent.fit``, or with ``fit_method="svi-map"|"svi-normal"`` by ``inference.fit.svi.fit_svi``, via
+``inference.fit.routes.fit_route``) and returns the parameters to use for every clip. ``evaluate_crossval`` runs each
+method per fold on the held-out windows with that fold's parameters (``inference.evaluation.evaluate.run_method``),
 pools the per-window metrics of all folds back into the original window order and summarises them exactly as
-``inference.evaluate.evaluate`` does (same columns, same subsets). A baseline's own tuned quantity (cv-recent's
+``inference.evaluation.evaluate.evaluate`` does (same columns, same subsets). A baseline's own tuned quantity (cv-recent's
 ``m``, kalman-cv's ``sigma_v``: ``inference.baselines.tune``) is chosen per fold on the training clips' windows
-(``fold_config``), printed, and kept in ``DataFrame.attrs["tuned"]``.
+(``fold_config``), logged, and kept in ``DataFrame.attrs["tuned"]``.
 
-Places (``osp_pyro.place``): a fold's fit holds the population; each held-out clip is predicted at its site
+Places (``osp_pyro.place``): when a fold's fit holds a population (``--fit-options '{"places": true}'``), each held-out clip is predicted at its site
 (``Windows.sites``), with the site's posterior if the fit has seen the site, else as an unseen place. Adaptation
 (``adapt_plan``: ``--params adapt:P.json``; ``scene_adapt_plan``: ``--params cv:scene-adapt``): the clips to score
 are cut into 4 folds as ``cv:4`` cuts them; fold f is scored with the population adapted (``inference.fit.place.adapt``)
@@ -34,22 +34,25 @@ on the clips of fold (f + 1) mod 4, and the baselines' spreads are tuned on thos
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 
 import numpy as np
 import pandas as pd
 import torch
 
+from inference.evaluation.evaluate import CSV_COLUMNS, check_results, run_method
+from inference.evaluation.methods import check_options
+from inference.evaluation.metrics import concat_metrics, select_metrics, summarize
+from inference.evaluation.subsets import subset_mask
+from inference.fit import DEFAULT_FIT_METHOD
+from inference.types import PredictConfig
 from osp_pyro.data import Windows, make_windows
 from osp_pyro.data.table import default_site
-from osp_pyro.place import at_place, population_of
-from inference.fit import DEFAULT_FIT_METHOD
 from osp_pyro.params import OSPParams
-from inference.evaluation.evaluate import CSV_COLUMNS, check_results, run_method
-from inference.evaluation.metrics import concat_metrics, select_metrics, summarize
-from inference.types import PredictConfig
-from inference.evaluation.methods import check_options
-from inference.evaluation.subsets import subset_mask
+from osp_pyro.place import at_place, population_of
+
+log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 
 
 def clip_weights(table: pd.DataFrame | None = None, windows: Windows | None = None) -> pd.Series:
@@ -134,8 +137,8 @@ def cv_folds(spec: str, table: pd.DataFrame, windows: Windows | None = None, see
 def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None = None, seed: int = 0,
                     fold_list: list[list[str]] | None = None, progress: bool = False,
                     fit_method: str = DEFAULT_FIT_METHOD, use_all: bool = False, **fit_kwargs) -> dict[str, OSPParams]:
-    """clip -> parameters fitted on the clips of the other folds, by ``fit_method`` (``inference.routes``:
-    ``block-descent`` = ``inference.fit.fit``, ``svi-map`` / ``svi-normal`` = ``inference.guides.fit_svi``,
+    """clip -> parameters fitted on the clips of the other folds, by ``fit_method`` (``inference.fit.routes``:
+    ``block-descent`` = ``inference.fit.block_descent.fit``, ``svi-map`` / ``svi-normal`` = ``inference.fit.svi.fit_svi``,
     ``use_all`` for SVI); each fold's fit seconds and pedestrian counts go to ``extra["crossval"]``."""
     from inference.fit.routes import fit_route
 
@@ -167,8 +170,8 @@ def clip_sites(table: pd.DataFrame) -> dict[str, str]:
 def _adapted(params: OSPParams, table: pd.DataFrame, test: list[str], adapt_clips: list[str], fold: int, k: int,
              seed: int) -> OSPParams:
     """``params`` adapted on ``adapt_clips`` (one new place), for scoring ``test``; the fold's record in extra."""
-    from osp_pyro.data import select_clips
     from inference.fit.place import adapt
+    from osp_pyro.data import select_clips
     res = adapt(params, select_clips(table, adapt_clips), seed=seed)
     return res.params.replace(extra={**res.params.extra, "crossval": {
         "fold": fold, "k": k, "test_clips": list(test), "train_clips": list(adapt_clips), "fit_method": "adapt",
@@ -182,7 +185,7 @@ def adapt_plan(table: pd.DataFrame, windows: Windows, params: OSPParams, *, seed
     folds (``folds``), fold f scored with ``params`` adapted on fold (f + 1) mod k (the baselines tuned there too)."""
     if population_of(params) is None:
         raise ValueError("adapt: needs parameters with a population (the place level): these have none (an older "
-                         "file, or fitted with places off); fit them again with `osp-pyro fit`")
+                         "file, or fitted without the place level); fit them again with `osp-pyro fit --places`")
     fold_list = folds(clip_weights(table, windows), k, seed)
     by_clip, tune = {}, []
     for f, test in enumerate(fold_list):
@@ -198,13 +201,14 @@ def scene_adapt_plan(table: pd.DataFrame, windows: Windows, *, seed: int = 0, pr
                      **fit_kwargs) -> tuple[list[list[str]], dict, list[list[str]]]:
     """``--params cv:scene-adapt``: for each scene type T the population fitted on the other types' clips, then
     ``adapt_plan`` on T's clips (4 folds of T's clips, adapt on fold f + 1, score fold f)."""
-    from osp_pyro.data import select_clips
     from inference.fit.routes import fit_route
+    from osp_pyro.data import select_clips
     by_type = scene_folds(table["clip"].unique())
     fold_list, by_clip, tune = [], {}, []
     for clips in by_type:
         others = [c for c in sorted(table["clip"].unique()) if c not in set(clips)]
-        res = fit_route(table, fit_method, clips=others, progress=progress, seed=seed, use_all=use_all, **fit_kwargs)
+        res = fit_route(table, fit_method, clips=others, progress=progress, seed=seed, use_all=use_all,
+                        **{"places": True, **fit_kwargs})          # the population the scored type adapts
         sub = select_clips(table, clips)
         keep = np.flatnonzero(windows.index["clip"].isin(clips).to_numpy())
         f, b, t = adapt_plan(sub, windows.select(torch.from_numpy(keep)), res.params, seed=seed,
@@ -245,7 +249,7 @@ def fold_config(method: str, windows: Windows, test_clips, config: PredictConfig
         for key in keys:
             how = "given" if key in config.options else f"tuned on {len(train)} training pedestrian-windows"
             told.append(f"{key} = {_show(cfg.options[key])} ({how})")
-        print(f"{method} fold {fold}: " + "; ".join(told))
+        log.info(f"{method} fold {fold}: " + "; ".join(told))
     return cfg
 
 
@@ -263,12 +267,12 @@ def evaluate_crossval(table: pd.DataFrame, windows: Windows, methods, k: int = 4
                       chunk_size: int = 2048, progress: bool = False, params_by_clip: dict | None = None,
                       fold_list: list[list[str]] | None = None, per_window: dict | None = None,
                       runner=None, tune_clips: list[list[str]] | None = None, **fit_kwargs) -> pd.DataFrame:
-    """Table-I-style metrics (columns ``inference.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
+    """Table-I-style metrics (columns ``inference.evaluation.evaluate.CSV_COLUMNS``) with leave-clips-out parameters.
 
     ``params_by_clip`` (from ``crossval_params``) may be given to reuse fits; otherwise they are fitted here.
     ``fold_list``: the folds of those fits (default ``folds`` of ``windows``' clip weights: give it when
     ``windows`` is a subset of the windows the folds were balanced on). ``per_window``: as for
-    ``inference.evaluate.evaluate``; ``runner``: as for ``evaluate`` (each fold's windows with one parameter set
+    ``inference.evaluation.evaluate.evaluate``; ``runner``: as for ``evaluate`` (each fold's windows with one parameter set
     are one call). ``tune_clips``: per fold, the clips the baselines are tuned on (default: the other folds').
     """
     methods = [methods] if isinstance(methods, str) else list(methods)

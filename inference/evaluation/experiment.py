@@ -8,19 +8,28 @@ from dataclasses import dataclass, field
 import pandas as pd
 import torch
 
-from osp_pyro.data import Windows
-from osp_pyro.params import get_params
 from inference.baselines import tune
-from inference.evaluation.crossval import (adapt_plan, clip_weights, crossval_params, cv_folds, evaluate_crossval,
-                                           fold_summary, folds, scene_adapt_plan, scene_folds)
-from osp_pyro.place import population_of
+from inference.evaluation.crossval import (
+    adapt_plan,
+    clip_weights,
+    crossval_params,
+    cv_folds,
+    evaluate_crossval,
+    fold_summary,
+    folds,
+    scene_adapt_plan,
+    scene_folds,
+)
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options
 from inference.evaluation.metrics import hdr_coverage
-from inference.fit import DEFAULT_FIT_METHOD
 from inference.evaluation.subsets import subset_mask
+from inference.fit import DEFAULT_FIT_METHOD
 from inference.types import HORIZON_STEPS, PredictConfig
+from osp_pyro.data import Windows
+from osp_pyro.params import get_params
+from osp_pyro.place import population_of
 
 
 @dataclass(frozen=True)
@@ -34,7 +43,7 @@ class ParamsSpec:
     adapt: str | None = None
 
     @classmethod
-    def parse(cls, spec: str | None) -> "ParamsSpec":
+    def parse(cls, spec: str | None) -> ParamsSpec:
         if spec is not None and spec.startswith("adapt:"):
             if not spec[6:]:
                 raise ValueError("adapt: needs a parameter file with a population: --params adapt:P.json")
@@ -72,19 +81,10 @@ class ExperimentResult:
     notes: list[str] = field(default_factory=list)   # what was chosen on the way (tuned baselines, scoring subset)
 
 
-def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], params: str | None,
-                   config: PredictConfig, subsets: list[str], *, fit: FitSettings = FitSettings(),
-                   every: int = 1, compare_pair: tuple[str, str] | None = None, headroom_of: str | None = None,
-                   chunk_size: int = 2048, progress: bool = False, runner=None,
-                   coverage: bool = False) -> ExperimentResult:
-    """Score ``methods`` on ``windows`` (every ``every``-th) of ``table``; see the module docstring.
-
-    ``runner``: how each method's windows are predicted and scored, called as ``evaluate.run_method`` (the
-    default); ``inference.evaluation.distributed.ShardedRunner`` runs them on a Dask cluster. ``coverage``: also
-    the HDR coverage of every method at nominal levels 0.05..0.99 (``coverage_table``), for calibration curves.
-
-    Everything that can be refused is checked before any fit: the options, the spec, the compare pair."""
-    spec = ParamsSpec.parse(params)
+def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, methods: list[str],
+                  config: PredictConfig, fit: FitSettings, compare_pair, headroom_of) -> tuple:
+    """Everything ``run_experiment`` can refuse, before any fit: the options, the spec, the compare pair, the
+    parameters' dt and population. Returns (the given parameters or None, the parameters to adapt or None)."""
     check_options(methods, config.options, config.paper_compat)
     if compare_pair and (len(compare_pair) < 2 or not set(compare_pair) <= set(methods)):
         raise ValueError(f"--compare needs two or more of the --method names (A,B[,C..]: A against each), got "
@@ -100,11 +100,28 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         adapt_from.check_dt(windows.dt, "the data")
         if population_of(adapt_from) is None:
             raise ValueError(f"--params adapt:{spec.adapt}: these parameters have no population (an older file, or "
-                             "fitted without the place level); fit them again with `osp-pyro fit`")
+                             "fitted without the place level); fit them again with `osp-pyro fit --places`")
     if spec.adapt == "cv:scene-adapt":
         scene_folds(table["clip"].unique())          # two scene types, or a clear error before any fit
     if params_given is not None:
         params_given.check_dt(windows.dt, "the data")
+    return params_given, adapt_from
+
+
+def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], params: str | None,
+                   config: PredictConfig, subsets: list[str], *, fit: FitSettings = FitSettings(),
+                   every: int = 1, compare_pair: tuple[str, str] | None = None, headroom_of: str | None = None,
+                   chunk_size: int = 2048, progress: bool = False, runner=None,
+                   coverage: bool = False) -> ExperimentResult:
+    """Score ``methods`` on ``windows`` (every ``every``-th) of ``table``; see the module docstring.
+
+    ``runner``: how each method's windows are predicted and scored, called as ``evaluate.run_method`` (the
+    default); ``inference.evaluation.distributed.ShardedRunner`` runs them on a Dask cluster. ``coverage``: also
+    the HDR coverage of every method at nominal levels 0.05..0.99 (``coverage_table``), for calibration curves.
+
+    Everything that can be refused is checked before any fit: the options, the spec, the compare pair."""
+    spec = ParamsSpec.parse(params)
+    params_given, adapt_from = check_request(spec, table, windows, methods, config, fit, compare_pair, headroom_of)
     notes = []
     all_windows = windows
     if every > 1:

@@ -9,7 +9,7 @@ evidence, the predictive mean and variance of every class at every place are mat
 (``PlaceData.observed_terms``); eta only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to a variance
 (``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
 
-``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, the default):
+``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, ``osp-pyro fit --places``):
 the base logits and the clips' spread (tau, omega, kappa) are ``pyro.param`` (type-II maximum likelihood); the site
 effects have a weak N(0, SITE_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2 under
 tau_s ~ HalfNormal(SITE_PRIOR) given the fitted site effects (``site_spread``, a 1-D grid), times (1 + 1/S) for a
@@ -36,12 +36,12 @@ from pyro.infer import SVI, Trace_ELBO
 from pyro.infer.autoguide import AutoNormal
 from torch import Tensor
 
+from inference.fit.scales import HORIZON_STEPS, window_data
+from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
-from inference.fit.scales import HORIZON_STEPS, window_data
-from inference.util.threads import torch_threads
 
 SITE_PRIOR = (1.0, 0.5, 0.5)   # HalfNormal scales of the sites' spread (logits, free and observed log sds): a prior
 POPULATION_ITERS = 200

@@ -29,16 +29,15 @@ are ``inference.fit.FIT_METHODS``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import pandas as pd
-
-from osp_pyro.data import select_clips
-from osp_pyro.params import OSPParams
 
 from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, FIT_METHODS
 from inference.fit.scales import fit_scale_classes
 from inference.util.threads import torch_threads
+from osp_pyro.data import select_clips
+from osp_pyro.params import OSPParams
 
 
 @dataclass
@@ -55,7 +54,7 @@ class RouteFit:
 def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSPParams | None = None, *,
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
-              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = True,
+              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = False,
               **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
@@ -71,9 +70,15 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     # one torch thread unless told (the routes' own default): the scale step's many small operations on 2 shared
     # threads took minutes where one thread takes seconds
     with torch_threads(kwargs.get("threads", 1)):
-        return _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
-                          scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                          refit=refit, ahead_prior=ahead_prior, **kwargs)
+        rf = _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
+                        scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
+                        refit=refit, ahead_prior=ahead_prior, **kwargs)
+        if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
+            from inference.fit.place import fit_population
+            t0 = time.perf_counter()
+            rf = replace(rf, params=fit_population(table, rf.params, seed=seed).params,
+                         seconds=rf.seconds + time.perf_counter() - t0)
+        return rf
 
 
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
@@ -111,9 +116,6 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
             record = {**record, "route_refitted_at_sigma_x": sf.params.sigma_x}
         fitted = sf.params.replace(u=res.params.u, beta=res.params.beta,
                                    extra={**res.params.extra, "scale_classes": record})
-        if places:      # the place level on top of the classes (inference.fit.place; the places helper's edit)
-            from inference.fit.place import fit_population
-            fitted = fit_population(table, fitted, seed=seed).params
     seconds = time.perf_counter() - t0
     return RouteFit(fitted, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
                     use_all, res)

@@ -14,7 +14,7 @@ the Kalman posterior as exact posterior: they are not fitted (equal weights, Par
 over the K samples; ``Prediction.info`` has the ESS counts and the PSIS Pareto-k (``pareto_k``, pyro's
 ``psis_diagnostic`` recipe vectorised over windows; it needs K >= 50). The futures: ``osp_model`` forward
 (``sample_paths``) from ``xhat_29``, the model's own transition (vehicles ``config.vehicles`` as in
-``inference.sampling.importance``), with the same two readings of the desired velocity as ``osp``
+``inference.sampling.sampler``), with the same two readings of the desired velocity as ``osp``
 (``options["forward"]``): ``"posterior-mean"`` (default) conditions every sample on the importance estimate of
 ``E[v_29 | data]``, held constant, so the samples differ in their attention / yield decisions only and are
 equally weighted; ``"sample"`` conditions ``v_28, v_29`` on each sample and continues the random walk (weighted
@@ -321,7 +321,7 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     obs = windows.observed.to(DTYPE)
     B, T, _ = obs.shape
     veh, vmask = _window_vehicles(windows, config.vehicles)
-    # Keyed noise (inference.noise): bank step s holds the draws that enter frame s. Rows key .. key+K-1: the
+    # Keyed noise (inference.util.noise): bank step s holds the draws that enter frame s. Rows key .. key+K-1: the
     # proposal normals (steps 0..T-1), forward innovations (T..T+n_pred-2) and forward (r, q) uniforms
     # (T-1..T+n_pred-1); the next steps * particles rows: the guide fit's particles (disjoint from the proposal's
     # rows within a window, so the proposal's draws are independent of how its mean was fitted).

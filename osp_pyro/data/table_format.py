@@ -30,15 +30,24 @@ vehicles, so the windows ignore them and count them in ``Windows.exclusions``.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pandas as pd
 
 from .resample import check_fps, resample_clip
-from .table import (AGENT_TYPES, DataError, check_finite, check_numbers, file_line, finish, read_csv,
-                    require_columns, where)
+from .table import (
+    AGENT_TYPES,
+    DataError,
+    check_finite,
+    check_numbers,
+    file_line,
+    finish,
+    read_csv,
+    require_columns,
+    where,
+)
 
 REQUIRED = ["frame", "agent_id", "agent_type", "x", "y"]
 NUMERIC = ["frame", "agent_id", "x", "y", "heading", "speed"]       # heading, speed: when present

@@ -62,7 +62,7 @@ class Windows:
     def __len__(self) -> int:
         return self.observed.shape[0]
 
-    def select(self, idx) -> "Windows":
+    def select(self, idx) -> Windows:
         """The pedestrian-windows ``idx`` (index tensor, array or boolean mask); scene arrays are shared."""
         idx = torch.as_tensor(idx)
         if idx.dtype == torch.bool:
