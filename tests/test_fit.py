@@ -572,3 +572,24 @@ def test_osp_pyro_dut_preset_is_a_default_fit_with_its_provenance():
     assert prov["data"]["files"] == len(p.extra["data"]["clips"]) == 28 and len(prov["data"]["sha256"]) == 64
     assert p.extra["method"].startswith("svi-map") and p.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES
     assert p.ahead_scale_probs and p.extra["scale_classes"]["route_refitted_at_sigma_x"] == p.sigma_x
+
+
+def test_a_degenerate_scale_class_is_a_warning(monkeypatch, caplog):
+    """A class at 189 x sigma_v (the one-clip fit of the reliability review) is said, with the windows it had; an
+    ordinary fit says nothing. The fit itself is kept (a warning, not an error)."""
+    import logging
+
+    from inference.fit import scales
+    ordinary = OSPParams(velocity_scales=(1.0, 2.3), scale_probs=(0.5, 0.5), future_scales=(1.8, 5.1))
+    assert scales.degenerate_classes(ordinary, 500) == []
+    wild = ordinary.replace(future_scales=(1.8, 189.0))
+    lines = scales.degenerate_classes(wild, 24)
+    assert len(lines) == 1 and "scale class 2 of 2" in lines[0] and "189 x sigma_v" in lines[0] and "24 windows" in lines[0]
+
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=2)
+    monkeypatch.setattr(scales, "fit_scales", lambda *a, **k: (wild, {"loss": 1.0, "loss_start": 2.0}))
+    with caplog.at_level(logging.INFO, logger="inference"):
+        sf = scales.fit_scale_classes(scene.table, OSPParams(), 2)
+    assert sf.params is wild and sf.record["warnings"] == scales.degenerate_classes(wild, sf.windows)
+    assert any(r.levelno == logging.WARNING and "189 x sigma_v" in r.getMessage() for r in caplog.records)
+    assert any("fitting 2 scale classes on" in r.getMessage() for r in caplog.records)

@@ -30,6 +30,7 @@ elsewhere; the test is of the inputs only, and flags most of those windows (READ
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -45,6 +46,10 @@ from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
+# A class whose random-walk sd exceeds this many sigma_v fits a handful of odd windows, not a kind of walker: a
+# pedestrian's velocity changing by more than this in 0.1 s is no gait (said as a warning, the fit is kept).
+DEGENERATE_SCALE = 25.0
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -193,9 +198,26 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
         pos, _, mask = chosen.scenario_vehicles("cv")
         ahead = vehicle_ahead(chosen.observed.double(), pos[chosen.scene].double(), mask[chosen.scene], params)
         ahead = ahead if 0 < int(ahead.sum()) < len(ahead) else None
+    log.info(f"fitting {n_classes} scale classes on {len(idx)} windows (every {every}th of {len(windows)})")
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
                               ahead=ahead)
+    info = {**info, "warnings": degenerate_classes(fitted, len(idx))}
+    for line in info["warnings"]:
+        log.warning(line)
     record = {"method": "composite predictive likelihood of x at 1..5 s under q = 1 (inference.fit.scales)",
               "windows": int(len(idx)), "every": int(every), "sigma_v_before": params.sigma_v,
               "ahead_prior": bool(ahead_prior), **info}
     return ScaleFit(fitted, info["loss"], info["loss_start"], int(len(idx)), record)
+
+
+def degenerate_classes(params: OSPParams, n_windows: int, limit: float = DEGENERATE_SCALE) -> list[str]:
+    """One line per scale class whose observed-window or free-step sd is over ``limit`` x sigma_v (a degenerate
+    fit: too few or too odd windows for that many classes)."""
+    out = []
+    for c, (s, f) in enumerate(zip(params.velocity_scales, params.free_scales, strict=True)):
+        worst = max(s, f)
+        if worst > limit:
+            out.append(f"scale class {c + 1} of {params.n_scales} has a random-walk sd of {worst:.0f} x sigma_v "
+                       f"(over {limit:.0f} x): a degenerate fit on {n_windows} windows; give more clips, or fewer "
+                       "classes (--scale-classes)")
+    return out
