@@ -12,6 +12,7 @@
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 import pandas as pd
@@ -111,14 +112,15 @@ def _accelerating(windows, rows):
     return replace(windows, observed=observed, future=future)
 
 
-def test_fold_tuning_uses_training_clips_only(table, dut, capsys):
+def test_fold_tuning_uses_training_clips_only(table, dut, caplog):
     sub = dut.select(torch.arange(0, len(dut), 10))
     fold_list = folds(clip_weights(table, sub), 4, 0)
     params = {c: OSPParams() for c in table["clip"].unique()}
     few = PredictConfig(n_samples=8)                # the tuned options are the point here, not the scores
     run = lambda w: evaluate_crossval(table, w, list(TUNED), 4, few, params_by_clip=params).attrs["tuned"]
-    before = run(sub)
-    out = capsys.readouterr().out
+    with caplog.at_level(logging.INFO, logger="inference"):
+        before = run(sub)
+    out = caplog.text                               # each fold's tuned value is said (logging, as the CLI shows it)
     assert all(f"{m} fold {i}: {TUNED[m][0]} = " in out for m in TUNED for i in range(4))
     held = next(i for i, f in enumerate(fold_list) if "roundabout_05" in f)
     rows = torch.tensor(sub.index["clip"].isin(fold_list[held]).to_numpy()).nonzero().squeeze(-1)
