@@ -53,7 +53,7 @@ def check_whole(owner: str, name: str, value, lo: int, hi: int, allowed: str) ->
 
 @dataclass(frozen=True)
 class PredictConfig:
-    """How a method predicts: K = ``n_samples`` per window (1 ..``MAX_SAMPLES``), the noise ``seed``
+    """How a method predicts: K = ``n_samples`` per window (1 .. ``MAX_SAMPLES``), the noise ``seed``
     (0 <= seed < 2**63), the vehicles' future (``vehicles``), the original code's heuristics and the method's
     ``options``. Checked on construction: a bad value is a TypeError or ValueError naming the field."""
     n_samples: int = 100
