@@ -1,7 +1,7 @@
 """The place level: what a place changes in the model, the population prior over places, and the class table at a place.
 
 A place (a site: ``Windows.sites``) shifts the scale classes of the desired-velocity random walk, which is what
-differs between places in DUT (the spread of the futures; README, "New places"). Sites hold clips (sub-places):
+differs between places in DUT (the spread of the futures; docs/results, new places). Sites hold clips (sub-places):
 
     delta_s ~ N(0, tau_s^2 I_J),  eta_s ~ N(0, omega_s^2)        site s's effect (tau_s, omega_s ~ HalfNormal)
     delta_k ~ N(delta_s, tau^2 I_J),  eta_k ~ N(eta_s, omega^2)   clip k at site s
@@ -21,7 +21,7 @@ The logit shift is integrated exactly per window (the class prior of one window 
 by a fixed-seed antithetic Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
 (c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta enters at its
 posterior mean (``sigma_v exp(zeta)``); at an unseen place at the population's, 0: integrating it too would triple
-the classes again (a limitation, said in the README).
+the classes again (a limitation).
 """
 from __future__ import annotations
 

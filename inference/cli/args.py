@@ -86,7 +86,7 @@ def add_data_args(p: argparse.ArgumentParser, required: bool = False,
     # would load torch for --help)
     p.add_argument("--format", default=None,
                    help="tt (original 10 Hz), dut (native DUT, correct vehicle timing), vci (filtered CSV), ind, "
-                        "table (the canonical columns: README, 'Your own data')")
+                        "table (the canonical columns: docs/guide/own_data.md)")
     p.add_argument("--fps", type=positive_float, default=None, help="native frame rate (vci and table formats)")
 
 

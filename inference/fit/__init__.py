@@ -5,7 +5,7 @@ docs/design.md)."""
 
 FIT_METHODS = ("block-descent", "svi-map", "svi-normal")     # the fit routes, named once
 # The route a fit takes unless told: SVI-MAP, measured better than the paper's block descent on held-out clips for the
-# point forecast and the predictive (README, sections 4 and "The predictive distribution").
+# point forecast and the predictive (docs/results: correct metrics, the predictive distribution).
 DEFAULT_FIT_METHOD = "svi-map"
 DEFAULT_CLASSES = 4       # free-step sds of the velocity random walk's scale classes (``scales``); 1: the paper's
 DEFAULT_PAST_CLASSES = 2  # observed-window sds, paired with each of them (``scales.fit_scales``)

@@ -16,8 +16,8 @@ or J = 1 when the given ``params`` have one class. J = 1 skips the step and keep
 (``osp-pyro fit --scale-classes 1``, ``evaluate --params cv:K --fit-options '{"scale_classes": 1}'``).
 Why classes: one Gaussian random walk is too wide in the core of the 1..5 s errors and too narrow in their
 tails (its 50 % regions held the truth in 71-75 % of DUT windows); the class mixture is the model's own account of
-calm and manoeuvring windows, and 2 x 4 pairs with the vehicle-ahead prior are the table measured calibrated best under cv:4 (README, "The
-predictive distribution"). With ``ahead_prior`` (the default) the classes' prior has a second table for the
+calm and manoeuvring windows, and 2 x 4 pairs with the vehicle-ahead prior are the table measured calibrated best under cv:4 (docs/results, the
+predictive distribution). With ``ahead_prior`` (the default) the classes' prior has a second table for the
 windows with a vehicle ahead (``OSPParams.ahead_scale_probs``). When that step moves sigma_x
 (``fit_sigma_x``), the route fits u and beta once more at the new sigma_x (``refit``): measured on DUT, u and beta
 fitted at the paper's 0.05 m and predicted with a fitted 0.02 m made the vehicles hurt the predictive.

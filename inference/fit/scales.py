@@ -26,7 +26,7 @@ The prior pi(a) (``ahead``, ``OSPParams.ahead_scale_probs``) is one table for th
 (``geometry.vehicle_ahead`` with the vehicles' constant-velocity future, the default prediction's) and one for the
 others, with the sds shared. Why: under q = 1 one prior for all windows, calibrated over all of them, is
 over-confident where a vehicle is in the way (people there stop, wait and swerve more) and a little wide
-elsewhere; the test is of the inputs only, and flags most of those windows (README, "The predictive distribution").
+elsewhere; the test is of the inputs only, and flags most of those windows (docs/results, the predictive distribution).
 """
 from __future__ import annotations
 

@@ -56,11 +56,9 @@ a batched matmul over millions of 2x2 matrices.  When ``Q``, ``R`` and the prior
 covariance are the same for both axes (the usual case) the covariance recursion -- which
 never depends on the data, only on the mask -- is run once and shared by the axes.
 
-Speed note: each time step is ~30 small ops, memory-bound.  For B = 70,000, T = 30 one
-likelihood pass takes ~0.2 s on one core.  Intra-op threading gains at most ~1.7x on two
-idle cores but is 10x *slower* when the cores are shared with other work (OpenMP
-barriers), so callers doing many passes should consider ``torch.set_num_threads(1)``;
-this module does not touch the global setting.
+Each time step is a few dozen small, memory-bound ops: intra-op threading gains little on idle
+cores and costs much when the cores are shared (OpenMP barriers), so callers doing many passes should
+consider ``torch.set_num_threads(1)``; this module does not touch the global setting.
 
 Modules (as dynamax's ``linear_gaussian_ssm``): ``model`` (the models and result types), ``algebra`` (the
 batch-last small-matrix helpers), ``filter``, ``smoother`` (RTS, FFBS, backward gains / deviations), ``posterior``

@@ -23,13 +23,12 @@ a Gaussian random walk carries the walk's spread / sqrt(K) as noise, which the
 blocks cancel wherever a sample is linear in its normals (the observed-window
 proposal, the free steps). Pairs that mirrored whole paths would cancel it too
 but halve the directions the K samples explore, and the KDE's NLL
-(``evaluation.metrics``) was measured worse for them (README, "The predictive
-distribution"). Uniforms stay iid.
+(``evaluation.metrics``) was measured worse for them (the predictive distribution's results page). Uniforms stay iid.
 
 Predictions draw iid by default (``SamplerOptions.antithetic``): the HDR coverage test
 (``evaluation.metrics.predictive_scores``) is exact because a calibrated sampler's
 truth and K samples are exchangeable, and dependent samples are not exchangeable
-with an independent truth (measured in the README, "The predictive distribution").
+with an independent truth (CHANGELOG: "Predictions draw iid again").
 """
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ def reuse_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
 
     glibc maps every allocation above its mmap threshold (at most 32 MiB by default) to fresh pages and unmaps
     it when freed, so a batch's sample tensors (a 2048-window batch's float64 samples are ~160 MB) are faulted in and zeroed page
-    by page every time (README, Speed). Raising the threshold, and the trim threshold with it, keeps freed
+    by page every time (the speed results page). Raising the threshold, and the trim threshold with it, keeps freed
     blocks in the heap for the next batch. The CLI calls this once at start-up.
     """
     import ctypes
