@@ -173,6 +173,24 @@ def _batches(N: int, schedule: dict):
             return
 
 
+def _epochs(step, N: int, schedule: dict, desc: str) -> tuple[list[float], list[float]]:
+    """Run ``step(batch) -> loss`` over ``_batches``; (ELBO per epoch, the mean of its batches' -loss; seconds per
+    epoch), with a progress bar."""
+    from tqdm.auto import tqdm
+    bar = tqdm(total=schedule["epochs"], desc=desc, disable=not schedule["progress"], leave=False)
+    hist, secs, losses, t0 = [], [], [], time.perf_counter()
+    for last, batch in _batches(N, schedule):
+        losses.append(step(batch))
+        if last:
+            hist.append(-float(np.mean(losses)))
+            secs.append(time.perf_counter() - t0)
+            losses, t0 = [], time.perf_counter()
+            bar.update()
+            bar.set_postfix(elbo=f"{hist[-1]:.2f}")
+    bar.close()
+    return hist, secs
+
+
 def _map_objective(sd: StepData, params: OSPParams, priors: dict):
     """``-log p(xhat, u, beta)`` of the v-fixed steps model with (r, q) summed out, on a subsample scaled by
     N / b as Pyro's plate does: exactly what ``TraceEnum_ELBO`` gives for the AutoDelta guide (tests/test_guides.py)."""
@@ -191,7 +209,6 @@ def _map_objective(sd: StepData, params: OSPParams, priors: dict):
 def _run_direct(sd: StepData, params: OSPParams, init_values: dict, schedule: dict) -> _Run:
     """svi-map with v fixed: AutoDelta's ClippedAdam steps (same unconstrained coordinates, seeded batches, clipping,
     learning-rate decay) on ``_map_objective``, without Pyro's trace machinery (module docstring)."""
-    from tqdm.auto import tqdm
 
     from osp_pyro.model import default_priors
     priors = default_priors(params, DTYPE)
@@ -201,19 +218,13 @@ def _run_direct(sd: StepData, params: OSPParams, init_values: dict, schedule: di
         x.requires_grad_(True)
     loss_of = _map_objective(sd, params, priors)
     adam = ClippedAdam(theta, schedule["lr"], schedule["lrd"], **ADAM)
-    bar = tqdm(total=schedule["epochs"], desc="svi-map", disable=not schedule["progress"], leave=False)
-    hist, secs, losses, t0 = [], [], [], time.perf_counter()
-    for last, batch in _batches(len(sd), schedule):
+
+    def step(batch) -> float:
         loss = loss_of(to_u(theta[0]), theta[1], batch)
         adam.step(torch.autograd.grad(loss, theta))
-        losses.append(float(loss.detach()))
-        if last:
-            hist.append(-float(np.mean(losses)))
-            secs.append(time.perf_counter() - t0)
-            losses, t0 = [], time.perf_counter()
-            bar.update()
-            bar.set_postfix(elbo=f"{hist[-1]:.2f}")
-    bar.close()
+        return float(loss.detach())
+
+    hist, secs = _epochs(step, len(sd), schedule, "svi-map")
     with torch.no_grad():
         u, beta = to_u(theta[0]), theta[1].detach().clone()
         final = -float(loss_of(u, beta))
@@ -228,7 +239,6 @@ def _run_pyro(data: PreparedData, params: OSPParams, init_values: dict, schedule
     from pyro import poutine
     from pyro.infer import SVI, TraceEnum_ELBO
     from pyro.infer.autoguide import AutoDelta, AutoGuideList, AutoNormal, init_to_value
-    from tqdm.auto import tqdm
     sd, N = data.steps, len(data.steps)
     sample_params = ("u", "beta", "sigma_v") if learn_sigma_v else ("u", "beta")
 
@@ -264,24 +274,13 @@ def _run_pyro(data: PreparedData, params: OSPParams, init_values: dict, schedule
 
     elbo = TraceEnum_ELBO(max_plate_nesting=2)
     svi = SVI(model, guide, pyro.optim.ClippedAdam(optim_args), elbo)
-    hist, secs, losses = [], [], []
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(schedule["seed"])
         t_setup = time.perf_counter()
         guide(subsample=None)                        # set the guide up on the full data (init values are full size)
         importlib.import_module("torch._dynamo")    # torch.optim imports it on first use: seconds, once per process
         setup_seconds = time.perf_counter() - t_setup
-        bar = tqdm(total=schedule["epochs"], desc=method, disable=not schedule["progress"], leave=False)
-        t0 = time.perf_counter()
-        for last, batch in _batches(N, schedule):
-            losses.append(svi.step(subsample=batch))
-            if last:
-                hist.append(-float(np.mean(losses)))
-                secs.append(time.perf_counter() - t0)
-                losses, t0 = [], time.perf_counter()
-                bar.update()
-                bar.set_postfix(elbo=f"{hist[-1]:.2f}")
-        bar.close()
+        hist, secs = _epochs(lambda batch: svi.step(subsample=batch), N, schedule, method)
         with torch.no_grad():
             final = -elbo.loss(model, guide) if method == "svi-map" and not latent_v else None
         some = torch.arange(min(N, schedule["batch_size"]))
