@@ -46,7 +46,7 @@ def kalman_velocity_posterior(observed: Tensor, params: OSPParams) -> tuple[Tens
 def decisions_given_draws(observed, vehicles, vehicle_velocities, vehicle_present, params: OSPParams, v,
                           log_weights: Tensor | None = None, log_prior: Tensor | None = None,
                           block: int = 256) -> DecisionMarginals:
-    """``sum_k w_k P(. | v^k, data)`` at every observed step of one or more tracks, exact given each draw.
+    """The decisions ``sum_k w_k P(r_t, q_t | v^k, data)`` at every observed step of one or more tracks, exact per draw.
 
     ``observed`` [B, T, 2]; ``vehicles`` / ``vehicle_velocities`` [B, V, >= T, 2]; ``vehicle_present`` [B, V, >= T]
     bool (step t uses frame t-1); ``v`` [B, K, >= T-1, 2] draws of v_0.. (or [B, >= T-1, 2]: one draw);
