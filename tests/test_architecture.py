@@ -13,8 +13,9 @@ LAYERS = [
     ("shared", ("inference.types", "inference.options", "inference.util", "inference.optim", "inference.kalman",
                 "inference.importance", "inference.fit.tracks", "inference.fit.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
+    ("routes", ("inference.smc",)),    # algorithms built on the sampler's pieces (osp-smc: filter, then its forward)
     # the method registry and the forecast built on it: what predict, evaluate and the CLI all stand on
-    ("prediction", ("inference.prediction", "inference.evaluation.methods")),
+    ("prediction", ("inference.prediction", "inference.evaluation.methods", "inference.stream")),
     ("evaluation", ("inference.evaluation",)),
     ("lab", ("inference.lab",)),       # validation of the routes (SBC, evidence): over the registry of methods
     ("cli", ("inference.cli",)),
