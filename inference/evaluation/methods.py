@@ -48,6 +48,8 @@ METHODS: dict[str, Method] = {
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
     "osp-guide": Method("inference.posterior.guide_proposal:predict_guide", {}, True, GuideOptions),
+    # the Rao-Blackwellised particle filter, then the sampler's forward (its forward / dtype / kernel options)
+    "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions),
 }
 COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 
