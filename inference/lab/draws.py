@@ -33,7 +33,7 @@ from osp_pyro.interaction import step_log_joint
 from osp_pyro.params import OSPParams
 
 DTYPE = torch.float64
-ROUTES = ("osp",)
+ROUTES = ("osp", "osp-smc")
 
 
 class RouteDraws(NamedTuple):
@@ -112,6 +112,20 @@ def osp_draws(windows: Windows, params: OSPParams, config: PredictConfig | None 
     return RouteDraws(logw, v, cls, gain, pred.samples, ess)
 
 
+def smc_draws(windows: Windows, params: OSPParams, config: PredictConfig | None = None) -> RouteDraws:
+    """The ``osp-smc`` route's weighted draws: the particle filter exposes them (``inference.smc.run_smc``)."""
+    from inference.smc.route import run_smc
+    pred, d = run_smc(windows, params, config or PredictConfig())
+    return RouteDraws(d.log_weights, d.v, d.scale, torch.ones(len(windows), dtype=DTYPE), pred.samples, d.ess)
+
+
+def route_draws(method: str, windows: Windows, params: OSPParams, config: PredictConfig | None = None) -> RouteDraws:
+    """The weighted draws of route ``method`` (one of ``ROUTES``)."""
+    if method not in ROUTES:
+        raise ValueError(f"no draws for method {method!r}; routes: {', '.join(ROUTES)}")
+    return (smc_draws if method == "osp-smc" else osp_draws)(windows, params, config)
+
+
 def observed_yields(windows: Windows, v: Tensor, generator: torch.Generator, params: OSPParams,
                     chunk: int = 64) -> Tensor:
     """[B, K] long: the number of yielding steps among t = 1 .. n_obs - 1, one exact draw from
@@ -145,4 +159,4 @@ def yields_into(out: Tensor, windows: Windows, v: Tensor, generator: torch.Gener
     return out
 
 
-__all__ = ["ROUTES", "RouteDraws", "observed_yields", "osp_draws", "proposal_paths"]
+__all__ = ["ROUTES", "RouteDraws", "observed_yields", "osp_draws", "proposal_paths", "route_draws", "smc_draws"]
