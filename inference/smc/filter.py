@@ -40,6 +40,7 @@ import torch
 from torch import Tensor
 
 from inference.smc.keyed import normals, uniforms
+from osp_pyro.geometry import possible_candidate
 from osp_pyro.interaction import interaction, mixture
 from osp_pyro.model import V0_SCALE
 from osp_pyro.params import OSPParams
@@ -64,6 +65,21 @@ class StepInputs(NamedTuple):
 
     def select(self, idx: Tensor) -> StepInputs:
         return StepInputs(*(a[idx] for a in self))
+
+
+def step_inputs(x_prev: Tensor, x: Tensor, y: Tensor, y_next: Tensor, present: Tensor, params: OSPParams,
+                l: float | None = None) -> StepInputs:
+    """The inputs of one step from positions: the pedestrians at t-1 and t (``x_prev``, ``x`` [P, 2]), the vehicles
+    at t-1 and t (``y``, ``y_next`` [P, V, 2], ``present`` [P, V]); vehicle velocities (y_t - y_{t-1}) / dt, as
+    ``geometry.vehicle_velocities``; ``l``: R_t's half length (default ``params.l``)."""
+    y_v = (y_next - y) / params.dt
+    speed = y_v.norm(dim=-1)
+    heading = y_v / speed.clamp_min(params.min_vehicle_speed)[..., None]
+    rel = x_prev[:, None] - y
+    lat = rel[..., 0] * heading[..., 1] - rel[..., 1] * heading[..., 0]
+    moving = present & (speed > params.min_vehicle_speed)
+    possible = possible_candidate(moving, (rel * heading).sum(-1), lat, params.l if l is None else l, params.u_max)
+    return StepInputs(x_prev, x - x_prev, y, y_v, present, possible)
 
 
 class Record(NamedTuple):
@@ -355,5 +371,5 @@ class Particles:
         return Draws(log_w, v, self.scale.clone(), log_z, 1.0 / (2 * log_w).exp().sum(-1), self.resamples.clone())
 
 
-__all__ = ["DEFENSIVE", "Draws", "Particles", "RESAMPLE_ESS", "Record", "StepInputs", "allocate",
-           "class_systematic"]
+__all__ = ["DEFENSIVE", "Draws", "LOOKS", "Particles", "RESAMPLE_ESS", "Record", "StepInputs", "allocate",
+           "class_systematic", "step_inputs"]

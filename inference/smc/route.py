@@ -43,7 +43,7 @@ def log_class_prior(params: OSPParams, obs: Tensor, veh: Vehicles) -> Tensor:
     return params.scale_prior(ahead).log().expand(len(obs), params.n_scales)
 
 
-def step_inputs(obs: Tensor, veh: Vehicles, params: OSPParams, l: float) -> list[StepInputs]:
+def window_steps(obs: Tensor, veh: Vehicles, params: OSPParams, l: float) -> list[StepInputs]:
     """The observed steps t = 1 .. n_obs - 1 of windows ``obs`` [B, n_obs, 2] (relative, as ``veh``)."""
     n = obs.shape[1] - 1
     geo = veh.geometry(obs[:, :n], l, params.u_max).geo                                # [B, V, n]
@@ -58,7 +58,7 @@ def filter_windows(windows: Windows, params: OSPParams, config: PredictConfig, l
     log_prior = log_class_prior(params, obs, veh)
     keys = window_keys(windows.index)
     state = Particles.new(params, config.seed, torch.arange(len(windows)), keys, config.n_samples, log_prior)
-    for inp in step_inputs(obs, veh, params, params.l if l is None else l):
+    for inp in window_steps(obs, veh, params, params.l if l is None else l):
         state.step(inp)
     return WindowFilter(state.finish(), origin, veh, log_prior)
 
@@ -145,4 +145,4 @@ def predict_smc(windows: Windows, params: OSPParams, config: PredictConfig) -> P
     return check_prediction(windows, pred)
 
 
-__all__ = ["WindowFilter", "decisions", "filter_windows", "predict_smc", "run_smc", "step_inputs"]
+__all__ = ["WindowFilter", "decisions", "filter_windows", "predict_smc", "run_smc", "window_steps"]
