@@ -143,7 +143,7 @@ def class_systematic(log_w: Tensor, cls: Tensor, counts: Tensor, u: Tensor) -> T
 @dataclass
 class Particles:
     """The filter's state of P rows x K particles (module docstring); ``new`` builds it, ``step`` advances it by
-    one observed step, ``add`` / ``keep`` change its rows, ``finish`` draws the weighted posterior."""
+    one observed step, ``add`` / ``select`` change its rows, ``finish`` draws the weighted posterior."""
     params: OSPParams
     seed: int
     uid: Tensor          # [P] long the rows' identities (records refer to them)
@@ -178,7 +178,7 @@ class Particles:
                    log_prior.to(DTYPE), {}, column)
 
     def add(self, other: Particles) -> None:
-        """Append the rows of ``other`` (a ``new`` at this state's column), in place."""
+        """Append the rows of ``other`` (a ``new`` at this state's column, other uids), in place."""
         for name in (*ROW_STATE, "log_prior"):
             setattr(self, name, torch.cat([getattr(self, name), getattr(other, name)]))
         for name, h in self.history.items():
@@ -187,17 +187,16 @@ class Particles:
                 pad[:] = torch.arange(h.shape[1]).view(1, -1, 1)
             self.history[name] = torch.cat([h, pad])
 
-    def keep(self, rows: Tensor) -> None:
-        """Keep only ``rows`` [P'] (indices), in place; the records of dropped rows are dropped with them."""
-        for name in (*ROW_STATE, "log_prior"):
-            setattr(self, name, getattr(self, name)[rows])
-        self.history = {k: h[rows] for k, h in self.history.items()}
-        kept = []
+    def select(self, rows: Tensor) -> Particles:
+        """A new state of ``rows`` [P'] (indices) only, with their records."""
+        out = Particles(**{**self.__dict__, **{n: getattr(self, n)[rows] for n in (*ROW_STATE, "log_prior")}})
+        out.history = {k: h[rows] for k, h in self.history.items()}
+        out.records = []
         for r in self.records:
-            hit = torch.isin(r.uid, self.uid)
+            hit = torch.isin(r.uid, out.uid)
             if hit.any():
-                kept.append(Record(r.uid[hit], r.column, r.inputs.select(hit)))
-        self.records = kept
+                out.records.append(Record(r.uid[hit], r.column, r.inputs.select(hit)))
+        return out
 
     def _write(self, **values: Tensor) -> None:
         """History column ``self.column`` := ``values`` (grown by doubling)."""
@@ -229,8 +228,10 @@ class Particles:
         rows = inp.possible.any(-1).nonzero().squeeze(-1)
         if not len(rows):
             return log_pi, fac
-        sub = inp.select(rows)
-        R = len(rows)
+        # only the vehicles some row may attend to: the others are outside every R_t, so the mixture is the same
+        cols = inp.possible[rows].any(0).nonzero().squeeze(-1)
+        sub = StepInputs(*(a[rows] for a in inp[:2]), *(a[rows][:, cols] for a in inp[2:]))
+        R, Vr = len(rows), len(cols)
         m, var = self.mean[rows, :, None], self.var[rows, :, None]                       # [R, K, 1(, 2)]
         at = lambda v: mixture(interaction(sub.x_prev[:, None, None], v, sub.y[:, None, None],  # noqa: E731
                                            sub.y_v[:, None, None], sub.present[:, None, None], p))
@@ -238,16 +239,24 @@ class Particles:
         z = normals(self.seed, self.key[rows], self.column - self.start[rows], K * LOOKS, "anchor").view(
             R, K, LOOKS, 2)
         allowed = torch.cat([sub.possible, torch.ones(R, 1, dtype=torch.bool)], -1)
-        lp = torch.full((R, K, V + 1), -math.inf, dtype=DTYPE)
-        for o in allowed.any(0).nonzero().squeeze(-1).tolist():
-            g = f[..., o, None]                                                          # [R, K, 1]
-            s = p.sigma_x ** 2 + (g * dt) ** 2 * var
-            post = m + (var * g * dt / s)[..., None] * (sub.dx[:, None, None] - (g * dt)[..., None] * m)
-            looks = post + (var * p.sigma_x ** 2 / s).sqrt()[..., None] * z              # [R, K, LOOKS, 2]
-            lp[..., o] = torch.logsumexp(at(looks)[0][..., o], -1) - math.log(LOOKS)
-        even = (allowed / allowed.sum(-1, keepdim=True)).to(DTYPE)[:, None]             # [R, 1, V + 1]
-        log_pi[rows] = torch.log((1 - DEFENSIVE) * lp.exp() * allowed[:, None] + DEFENSIVE * even)
-        fac[rows] = torch.where(allowed[:, None], f, 1.0)
+        # every option o at once along dim 2: its Kalman posterior of v_{t-1} given xhat_t under g_o, LOOKS draws
+        g = f[:, :, :, None]                                                             # [R, K, Vr + 1, 1]
+        s = p.sigma_x ** 2 + (g * dt) ** 2 * var[..., None]
+        post = m[:, :, None] + (var[..., None] * g * dt / s)[..., None] * (
+            sub.dx[:, None, None, None] - (g * dt)[..., None] * m[:, :, None])          # [R, K, Vr + 1, 1, 2]
+        looks = post + (var[..., None] * p.sigma_x ** 2 / s).sqrt()[..., None] * z[:, :, None]
+        lw = mixture(interaction(sub.x_prev[:, None, None, None], looks, sub.y[:, None, None, None],
+                                 sub.y_v[:, None, None, None], sub.present[:, None, None, None], p))[0]
+        diag = torch.arange(Vr + 1)
+        lp = torch.logsumexp(lw[:, :, diag, :, diag].permute(1, 2, 0, 3), -1) - math.log(LOOKS)   # [R, K, Vr + 1]
+        even = (allowed / allowed.sum(-1, keepdim=True)).to(DTYPE)[:, None]             # [R, 1, Vr + 1]
+        idx = torch.cat([cols, torch.tensor([V])])
+        full = torch.full((R, K, V + 1), -math.inf, dtype=DTYPE)
+        full[..., idx] = torch.log((1 - DEFENSIVE) * lp.exp() * allowed[:, None] + DEFENSIVE * even)
+        log_pi[rows] = full
+        full = torch.ones(R, K, V + 1, dtype=DTYPE)
+        full[..., idx] = torch.where(allowed[:, None], f, 1.0)
+        fac[rows] = full
         self.records.append(Record(self.uid[rows], self.column, sub))
         return log_pi, fac
 
