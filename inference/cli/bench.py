@@ -79,6 +79,19 @@ def bench_fit(args) -> dict:
 DEFAULT_BENCH_PARAMS = "osp-pyro-dut"     # the default fit's preset: the model users run
 
 
+def bench_stream(args) -> dict:
+    """``osp-pyro bench stream``: ``inference.stream`` replaying DUT 10 Hz clips frame by frame (the first 4
+    clips; ``--quick``: 1), one torch thread: ``ms_per_pedestrian_frame`` of the filters' update."""
+    from inference.stream import bench
+    from osp_pyro.data import dut_10hz_path, load
+    from osp_pyro.params import get_params
+    table = load(dut_10hz_path(), "tt")
+    clips = sorted(table["clip"].unique())[:1 if args.quick else 4]
+    params = get_params(args.params or DEFAULT_BENCH_PARAMS)
+    return {**bench(table[table["clip"].isin(clips)], params), "clips": len(clips),
+            "params": args.params or DEFAULT_BENCH_PARAMS}
+
+
 def bench_params(args) -> str:
     """``--params``, else ``OSP_BENCH_PARAMS``, else ``DEFAULT_BENCH_PARAMS`` (a preset name or a JSON file)."""
     return args.params or os.environ.get("OSP_BENCH_PARAMS") or DEFAULT_BENCH_PARAMS

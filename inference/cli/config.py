@@ -59,6 +59,7 @@ class PredictArgs(PredictionArgs):
     at: str | None = None
     vehicle_future: str | None = None
     workers: int | None = None
+    stream: bool = False                    # replay --data frame by frame through osp-smc's live filters
     out: str = "outputs/predictions.zarr"
 
 

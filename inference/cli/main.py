@@ -32,7 +32,7 @@ from inference.cli.args import (
 from inference.cli.config import COMMANDS, defaults, parse
 from inference.fit import FIT_METHODS
 
-BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt"]
+BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt", "stream"]
 
 
 def run(target: str):
@@ -162,6 +162,9 @@ def add_predict(sub) -> argparse.ArgumentParser:
                         "scenario: method osp becomes osp-av, and says so)")
     p.add_argument("--workers", type=positive_int,
                    help="forked processes predicting whole batches (osp methods; default: one per core)")
+    p.add_argument("--stream", action="store_true",
+                   help="replay --data frame by frame through live filters (osp-smc, inference.stream): every "
+                        "frame's forecast, appended in one .zarr store")
     p.add_argument("--out", help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default %(default)s")
     p.set_defaults(func=run("inference.cli.predict:cmd_predict"))
     return p

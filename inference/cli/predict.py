@@ -61,6 +61,12 @@ def check_arguments(args) -> None:
         raise ValueError("--at needs --data: the embedded scene is predicted over its recorded windows")
     if args.at and args.scheduler:
         raise ValueError("--at with --scheduler: a live scene is one small table; predict it in one process")
+    if args.stream and (not args.data or args.at or args.scheduler or args.vehicle_future):
+        raise ValueError("--stream replays a recorded table (--data) frame by frame in one process: it takes no "
+                         "--at, --scheduler or --vehicle-future")
+    if args.stream and (args.method not in ("osp", "osp-smc") or Path(args.out).suffix != ".zarr"):
+        raise ValueError(f"--stream predicts with osp-smc's live filters into a .zarr store, not --method "
+                         f"{args.method} into {Path(args.out).suffix or args.out}")
 
 
 def cmd_predict(args) -> None:
@@ -71,6 +77,8 @@ def cmd_predict(args) -> None:
                        inputs=[args.data, args.vehicle_future, args.params if args.params and Path(args.params).exists()
                                else None])
     check_arguments(args)
+    if args.stream:
+        return cmd_stream(args, out)
     if not args.scheduler and "dask" not in sys.modules:
         # xarray imports dask, when it is installed, to recognise dask arrays: most of a second of a job of a few
         # seconds. These forecasts are numpy arrays, so this process does without it (--scheduler needs it).
@@ -115,6 +123,26 @@ def cmd_predict(args) -> None:
                             progress=bar.update)
     bar.close()
     report(counts["windows"], counts["collapsed"], counts["samples"], source, windows, out)
+
+
+def cmd_stream(args, out: Path) -> None:
+    """``--stream``: the table of ``--data`` replayed frame by frame (``inference.stream.write_stream``)."""
+    from inference.stream import write_stream
+    from osp_pyro.params import get_params
+    _, _, table = load_table(args)
+    params = get_params(args.params or "anderson2020-ind")
+    if not args.params:
+        print("no --params: using the anderson2020-ind preset", file=sys.stderr)
+    params.check_dt(0.1, "the data")
+    n_frames = int(table.groupby("clip")["frame"].nunique().sum())
+    bar = tqdm(total=n_frames, desc="stream", unit="frame", file=sys.stderr, disable=args.no_progress)
+    counts = write_stream(table, params, predict_config(args, method_options(args, ["osp-smc"])), out,
+                          progress=lambda: bar.update(1))
+    bar.close()
+    print(f"streamed {counts['frames']} frames of {args.data}: {counts['windows']} live pedestrian-windows "
+          f"({counts['samples']} samples x 50 steps each, osp-smc)")
+    print(f"weights collapsed (ESS below 5 % of K) in {counts['collapsed']} pedestrian-windows")
+    print(f"wrote {out.resolve()}")
 
 
 def data_windows(args, method: str):
