@@ -72,13 +72,17 @@ class Stream:
                  n_pred: int = 50):
         self.params, self.config, self.n_obs, self.n_pred = params, config, n_obs, n_pred
         self.ctx = make_context(params, config, n_obs, n_pred)
+        self.reset()
+
+    def reset(self) -> None:
+        """End every filter (a gap in the frames, another clip)."""
         self.state: Particles | None = None
         self.agents = np.zeros(0, dtype=np.int64)       # agent_id of each row of ``state``
         self.pos = torch.zeros(0, 2, dtype=DTYPE)        # their positions at the last frame
         self.vehicles: dict[int, np.ndarray] = {}        # vehicle id -> position at the last frame
         self.frame: int | None = None
         self.clip = None
-        self.recent: deque = deque(maxlen=n_obs)          # the last n_obs frames' rows (for the live windows)
+        self.recent: deque = deque(maxlen=self.n_obs)     # the last n_obs frames' rows (for the live windows)
         self.next_uid = 0
 
     def update(self, rows: pd.DataFrame | Frame) -> None:
@@ -86,7 +90,7 @@ class Stream:
         or their ``Frame``)."""
         fr = rows if isinstance(rows, Frame) else Frame.of(rows)
         if self.frame is not None and (fr.frame != self.frame + 1 or fr.clip != self.clip):
-            self.__init__(self.params, self.config, self.n_obs, self.n_pred)      # a gap: every filter ends
+            self.reset()
         ids, xy = fr.ids[fr.is_ped], torch.as_tensor(fr.xy[fr.is_ped])
         vehicles = dict(zip(fr.ids[fr.is_veh].tolist(), fr.xy[fr.is_veh]))
         with torch_threads(1), torch.inference_mode():
@@ -234,27 +238,30 @@ def write_stream(table: pd.DataFrame, params: OSPParams, config: PredictConfig, 
 def bench(table: pd.DataFrame, params: OSPParams, config: PredictConfig = PredictConfig(),
           forecast_every: int = 10) -> dict:
     """Time ``Stream.update`` over every frame of ``table`` (the frames' arrays built beforehand, untimed), one
-    torch thread: ms per pedestrian-frame (each pedestrian present at a frame); and ``forecast`` at every
-    ``forecast_every``-th frame: ms per forecast window."""
+    torch thread: ms per pedestrian-frame (each pedestrian present at a frame) of this process's CPU time (the
+    cost on one core; a loaded machine stretches the wall time beside it, not the CPU time), and of
+    ``forecast`` at every ``forecast_every``-th frame, per forecast window."""
     import time
     frames = list(frames_of(table))
     stream = Stream(params, config)
-    t_update = t_forecast = 0.0
+    cpu = {"update": 0.0, "forecast": 0.0}
+    wall = 0.0
     ped_frames = windows = 0
     for i, fr in enumerate(frames):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         stream.update(fr)
-        t_update += time.perf_counter() - t0
+        cpu["update"] += time.process_time() - c0
+        wall += time.perf_counter() - t0
         ped_frames += int(fr.is_ped.sum())
         if forecast_every and i % forecast_every == forecast_every - 1:
-            t0 = time.perf_counter()
-            ds = stream.forecast()
-            t_forecast += time.perf_counter() - t0
-            windows += ds.sizes["window"]
-    return {"ms_per_pedestrian_frame": round(1000 * t_update / max(ped_frames, 1), 4),
-            "pedestrian_frames": ped_frames, "frames": len(frames), "update_seconds": round(t_update, 3),
-            "ms_per_forecast_window": round(1000 * t_forecast / max(windows, 1), 3), "forecast_windows": windows,
-            "samples": config.n_samples, "threads": 1}
+            c0 = time.process_time()
+            windows += stream.forecast().sizes["window"]
+            cpu["forecast"] += time.process_time() - c0
+    return {"ms_per_pedestrian_frame": round(1000 * cpu["update"] / max(ped_frames, 1), 4),
+            "wall_ms_per_pedestrian_frame": round(1000 * wall / max(ped_frames, 1), 4),
+            "pedestrian_frames": ped_frames, "frames": len(frames), "update_cpu_seconds": round(cpu["update"], 3),
+            "ms_per_forecast_window": round(1000 * cpu["forecast"] / max(windows, 1), 3),
+            "forecast_windows": windows, "samples": config.n_samples, "threads": 1, "clock": "process_time"}
 
 
 __all__ = ["METHOD", "Frame", "Stream", "bench", "empty_forecast", "frames_of", "replay", "write_stream"]

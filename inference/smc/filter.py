@@ -188,14 +188,18 @@ class Particles:
             self.history[name] = torch.cat([h, pad])
 
     def select(self, rows: Tensor) -> Particles:
-        """A new state of ``rows`` [P'] (indices) only, with their records."""
+        """A new state of ``rows`` [P'] (indices) only, with their records; the history columns before the
+        earliest kept row's first are dropped (columns counted from there: the noise keys count each row's own
+        steps, so nothing else changes)."""
         out = Particles(**{**self.__dict__, **{n: getattr(self, n)[rows] for n in (*ROW_STATE, "log_prior")}})
-        out.history = {k: h[rows] for k, h in self.history.items()}
+        c0 = int(out.start.min()) if len(rows) else self.column
+        out.start, out.column = out.start - c0, self.column - c0
+        out.history = {k: h[:, :, c0:][rows] for k, h in self.history.items()}
         out.records = []
         for r in self.records:
             hit = torch.isin(r.uid, out.uid)
             if hit.any():
-                out.records.append(Record(r.uid[hit], r.column, r.inputs.select(hit)))
+                out.records.append(Record(r.uid[hit], r.column - c0, r.inputs.select(hit)))
         return out
 
     def _write(self, **values: Tensor) -> None:
@@ -266,6 +270,8 @@ class Particles:
         p, dt = self.params, self.params.dt
         P, K = self.log_w.shape
         sx2 = p.sigma_x ** 2
+        cols = inp.possible.any(0).nonzero().squeeze(-1)     # a vehicle no row may attend to changes nothing
+        inp = StepInputs(inp.x_prev, inp.dx, *(a[:, cols] for a in inp[2:]))
         log_pi, fac = self.decision_probabilities(inp)
         # Z_d = N(dx; g m dt, (sigma_x^2 + g^2 dt^2 var) I), both axes
         S = sx2 + (fac * dt) ** 2 * self.var[..., None]                                  # [P, K, V + 1]
