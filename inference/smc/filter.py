@@ -158,7 +158,9 @@ class Particles:
     resamples: Tensor    # [P] long
     counts: Tensor       # [P, J] long particles per class
     log_prior: Tensor    # [P, J] log pi_c
-    history: dict = field(default_factory=dict)   # name -> [P, K, capacity] (mean: [P, K, capacity, 2])
+    hrow: Tensor         # [P] long each row's row of the history pool
+    hnext: int = 0       # the pool's next free row
+    history: dict = field(default_factory=dict)   # name -> [rows, K, columns] (mean: [.., 2]): the pool
     column: int = 0
     records: list = field(default_factory=list)
 
@@ -175,48 +177,49 @@ class Particles:
         return cls(params, int(seed), uid.long(), key.long(), torch.zeros(P, K, 2, dtype=DTYPE),
                    torch.full((P, K), V0_SCALE ** 2, dtype=DTYPE), sds[scale] ** 2, scale, zeros, zeros.clone(),
                    torch.full((P,), column, dtype=torch.long), torch.zeros(P, dtype=torch.long), counts,
-                   log_prior.to(DTYPE), {}, column)
+                   log_prior.to(DTYPE), torch.arange(P), P, {}, column)
 
     def add(self, other: Particles) -> None:
-        """Append the rows of ``other`` (a ``new`` at this state's column, other uids), in place."""
-        for name in (*ROW_STATE, "log_prior"):
+        """Append the rows of ``other`` (a ``new`` at this state's column, other uids), in place; their history
+        rows are the next free ones of the pool."""
+        other.hrow = torch.arange(len(other.uid)) + self.hnext
+        self.hnext += len(other.uid)
+        for name in (*ROW_STATE, "log_prior", "hrow"):
             setattr(self, name, torch.cat([getattr(self, name), getattr(other, name)]))
-        for name, h in self.history.items():
-            pad = torch.zeros(len(other.uid), *h.shape[1:], dtype=h.dtype)
-            if name == "ancestor":
-                pad[:] = torch.arange(h.shape[1]).view(1, -1, 1)
-            self.history[name] = torch.cat([h, pad])
 
     def select(self, rows: Tensor) -> Particles:
-        """A new state of ``rows`` [P'] (indices) only, with their records; the history columns before the
-        earliest kept row's first are dropped (columns counted from there: the noise keys count each row's own
-        steps, so nothing else changes)."""
-        out = Particles(**{**self.__dict__, **{n: getattr(self, n)[rows] for n in (*ROW_STATE, "log_prior")}})
-        c0 = int(out.start.min()) if len(rows) else self.column
-        out.start, out.column = out.start - c0, self.column - c0
-        out.history = {k: h[:, :, c0:][rows] for k, h in self.history.items()}
-        out.records = []
-        for r in self.records:
-            hit = torch.isin(r.uid, out.uid)
-            if hit.any():
-                out.records.append(Record(r.uid[hit], r.column - c0, r.inputs.select(hit)))
+        """A new state of ``rows`` [P'] (indices) only. It shares the history pool and the records (``finish``
+        reads those of its rows); the next growth of the pool drops what no row uses any more."""
+        out = Particles(**{**self.__dict__, **{n: getattr(self, n)[rows] for n in (*ROW_STATE, "log_prior", "hrow")}})
+        out.records = list(self.records)
         return out
 
-    def _write(self, **values: Tensor) -> None:
-        """History column ``self.column`` := ``values`` (grown by doubling)."""
+    def _grow(self) -> None:
+        """A new history pool: the live rows' columns from the earliest live row's first on, with room for as many
+        again of both (columns are counted from there on: the noise keys count each row's own steps)."""
         P, K = self.log_w.shape
-        if not self.history or self.history["var"].shape[2] <= self.column:
-            cap = max(32, 2 * self.column)
-            for name in HISTORY:
-                dtype = torch.long if name == "ancestor" else DTYPE
-                h = torch.zeros((P, K, cap, 2) if name == "mean" else (P, K, cap), dtype=dtype)
-                if name == "ancestor":
-                    h[:] = torch.arange(K).view(1, K, 1)
-                if name in self.history:
-                    h[:, :, :self.history[name].shape[2]] = self.history[name]
-                self.history[name] = h
+        c0 = int(self.start.min()) if P else self.column
+        rows, cols = max(32, 2 * P), max(32, 2 * (self.column - c0 + 1))
+        pool = {}
+        for name in HISTORY:
+            dtype = torch.long if name == "ancestor" else DTYPE
+            h = torch.zeros((rows, K, cols, 2) if name == "mean" else (rows, K, cols), dtype=dtype)
+            if name == "ancestor":
+                h[:] = torch.arange(K).view(1, K, 1)
+            if name in self.history:
+                h[:P, :, :self.column - c0] = self.history[name][self.hrow, :, c0:self.column]
+            pool[name] = h
+        self.history, self.hrow, self.hnext = pool, torch.arange(P), P
+        self.start, self.column = self.start - c0, self.column - c0
+        self.records = [Record(r.uid, r.column - c0, r.inputs) for r in self.records if r.column >= c0]
+
+    def _write(self, **values: Tensor) -> None:
+        """History column ``self.column`` of every row := ``values`` (the pool grown when full)."""
+        if not self.history or self.history["var"].shape[2] <= self.column or \
+                self.history["var"].shape[0] < self.hnext:
+            self._grow()
         for name, value in values.items():
-            self.history[name][:, :, self.column] = value
+            self.history[name][self.hrow, :, self.column] = value
 
     # ---------------------------------------------------------------------------- one step
     def decision_probabilities(self, inp: StepInputs) -> tuple[Tensor, Tensor]:
@@ -312,7 +315,7 @@ class Particles:
             a[low] = a[low].gather(1, anc.view(*anc.shape, *([1] * (a.dim() - 2))).expand(a[low].shape))
         self.log_w[low] = (lse[low] - torch.log(self.counts[low].to(DTYPE))).gather(1, self.scale[low])
         if not every:
-            self.history["ancestor"][low, :, self.column] = anc
+            self.history["ancestor"][self.hrow[low], :, self.column] = anc
             self.resamples[low] += 1
         return anc
 
@@ -324,9 +327,9 @@ class Particles:
         out = {n: torch.empty(*idx.shape, L, *((2,) if n == "mean" else ()), dtype=DTYPE)
                for n in HISTORY if n != "ancestor"}
         for c in range(L - 1, -1, -1):
-            idx = self.history["ancestor"][:, :, c].gather(1, idx)
+            idx = self.history["ancestor"][self.hrow, :, c].gather(1, idx)
             for n in out:
-                h = self.history[n][:, :, c]
+                h = self.history[n][self.hrow, :, c]
                 out[n][:, :, c] = h.gather(1, idx[..., None].expand(h.shape)) if h.dim() == 3 else h.gather(1, idx)
         return out
 
@@ -358,8 +361,11 @@ class Particles:
         a1 = lambda g: (g - 1) * dt / sx2                                                 # noqa: E731
         a2 = lambda g: (1 - g * g) * dt * dt / (2 * sx2)                                  # noqa: E731
         for rec in self.records:
-            rows = order[torch.searchsorted(self.uid[order], rec.uid)]
-            c, inp = rec.column, rec.inputs
+            hit = torch.isin(rec.uid, self.uid)
+            if not hit.any():
+                continue
+            rows = order[torch.searchsorted(self.uid[order], rec.uid[hit])]
+            c, inp = rec.column, rec.inputs.select(hit)
             vk = v[rows, :, c]                                                           # [R, K, 2] v_{t-1}
             dv, vv = (vk * inp.dx[:, None]).sum(-1), vk.square().sum(-1)                 # [R, K]
             lw, f = mixture(interaction(inp.x_prev[:, None], vk, inp.y[:, None], inp.y_v[:, None],
