@@ -164,3 +164,17 @@ def test_classes_keep_their_blocks():
             expect = counts[b, c] * w[b, idx] / w[b, idx].sum()
             kept = torch.bincount(anc[b], minlength=20)[idx].to(F64)
             assert ((kept - expect).abs() < 1 + 1e-9).all()
+
+
+def test_the_route_is_registered_and_calibrated_on_a_small_budget():
+    from inference import predict
+    from inference.lab.sbc import run_sbc
+    params = get_params("anderson2020-ind")
+    windows, _ = prior_windows(params, 6, seed=8)
+    pred = predict("osp-smc", windows, params, PredictConfig(n_samples=40))
+    assert pred.samples.shape == (6, 40, 50, 2) and torch.isfinite(pred.samples).all()
+    torch.testing.assert_close(pred.weights.sum(-1), torch.ones(6, dtype=pred.weights.dtype))
+    assert pred.p_yield.shape == (6, 29) and pred.p_scale.shape == (6, 1) and pred.log_weights is not None
+    # SBC through the lab (inference.lab.sbc routes osp-smc): 50 windows, every p-value >= 0.001 (a smoke test)
+    result = run_sbc(params, 50, seed=3, method="osp-smc", config=PredictConfig(n_samples=40, seed=3))
+    assert len(result.p_values) >= 5 and min(result.p_values.values()) >= 1e-3, result.p_values
