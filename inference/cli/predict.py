@@ -15,7 +15,8 @@ With no ``--data`` it runs on the embedded simulated scene (``osp_pyro.simulate.
 parameters that scene was simulated with (unless ``--params`` is given). With ``--data`` and no ``--params``
 it uses the ``anderson2020-ind`` preset and says so. ``--at last | FRAME`` predicts live: every pedestrian with
 the 30 observed frames ending there, no future needed (vehicles extrapolated at constant velocity, or given by
-``--vehicle-future`` for the AV scenario).
+``--vehicle-future`` for the AV scenario). ``--stream`` replays ``--data`` frame by frame through live filters
+(``inference.stream``, osp-smc): every frame's forecast, one group ``{clip}/{frame:06d}`` of the zarr store.
 """
 from __future__ import annotations
 
