@@ -164,7 +164,7 @@ def add_predict(sub) -> argparse.ArgumentParser:
                    help="forked processes predicting whole batches (osp methods; default: one per core)")
     p.add_argument("--stream", action="store_true",
                    help="replay --data frame by frame through live filters (osp-smc, inference.stream): every "
-                        "frame's forecast, appended in one .zarr store")
+                        "frame's forecast, a group {clip}/{frame:06d} of one .zarr store")
     p.add_argument("--out", help="X.zarr (an xarray Dataset), X.parquet or X.csv (a long table); default %(default)s")
     p.set_defaults(func=run("inference.cli.predict:cmd_predict"))
     return p
