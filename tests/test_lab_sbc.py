@@ -70,7 +70,7 @@ def test_validate_sbc_cli_passes_the_exact_route_and_fails_the_wide_control(tmp_
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--method", "osp-smc"], "not available"),
+    (["--method", "osp-guide"], "not available"),
     (["--figure", "out.txt"], "png"),
 ])
 def test_validate_sbc_bad_arguments_exit_2(argv, message, capsys):
