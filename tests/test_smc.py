@@ -178,3 +178,15 @@ def test_the_route_is_registered_and_calibrated_on_a_small_budget():
     # SBC through the lab (inference.lab.sbc routes osp-smc): 50 windows, every p-value >= 0.001 (a smoke test)
     result = run_sbc(params, 50, seed=3, method="osp-smc", config=PredictConfig(n_samples=40, seed=3))
     assert len(result.p_values) >= 5 and min(result.p_values.values()) >= 1e-3, result.p_values
+
+
+def test_any_seed_and_one_sample():
+    from inference.smc.keyed import uniforms
+    keys = torch.arange(4)
+    for seed in (0, 2 ** 63 - 1):
+        u = uniforms(seed, keys, 5, "anchor_b", 3)
+        assert ((u > 0) & (u < 1)).all()
+    params = get_params("anderson2020-ind")
+    windows, _ = prior_windows(params, 2, seed=1)
+    d = filter_windows(windows, params, PredictConfig(n_samples=1, seed=2 ** 63 - 1)).draws
+    assert torch.isfinite(d.v).all() and torch.allclose(d.ess, torch.ones(2, dtype=F64))

@@ -108,6 +108,8 @@ def allocate(log_prior: Tensor, K: int) -> tuple[Tensor, Tensor]:
     """(classes [P, K] long, sorted: one block per class; particles per class [P, J]): one particle per class,
     the other K - J stratified by the prior (u = (k + 1/2) / (K - J))."""
     P, J = log_prior.shape
+    if J == 1:
+        return torch.zeros(P, K, dtype=torch.long), torch.full((P, 1), K, dtype=torch.long)
     if K < 2 * J:
         raise ValueError(f"osp-smc: K = {K} particles for J = {J} scale classes: K must be at least 2 J")
     cdf = log_prior.exp().cumsum(-1).contiguous()

@@ -23,6 +23,12 @@ _PARTICLE = 0x165667B19E3779F9
 STREAMS = {"decision": 1, "resample": 2, "normal_a": 3, "normal_b": 4, "anchor_a": 5, "anchor_b": 6}
 
 
+def _word(x: int) -> int:
+    """A Python integer as the signed int64 of its low 64 bits (what torch's wrapping arithmetic would hold)."""
+    x &= (1 << 64) - 1
+    return x - (1 << 64) if x >= 1 << 63 else x
+
+
 def _shr(x: Tensor, n: int) -> Tensor:
     """Logical right shift of int64 ``x`` by ``n`` bits."""
     return (x >> n) & ((1 << (64 - n)) - 1)
@@ -39,7 +45,7 @@ def mix(x: Tensor) -> Tensor:
 def uniforms(seed: int, keys: Tensor, step: Tensor | int, stream: str, n: int) -> Tensor:
     """[P, n] float64 uniforms in (0, 1) of rows ``keys`` [P] at ``step`` (an int or [P]) for particles 0..n-1."""
     step = torch.as_tensor(step, dtype=torch.int64).expand(len(keys))
-    base = mix(mix(keys.to(torch.int64) + int(seed) * _STREAM) + step * _STEP + STREAMS[stream] * _STREAM)
+    base = mix(mix(keys.to(torch.int64) + _word(int(seed) * _STREAM)) + step * _STEP + _word(STREAMS[stream] * _STREAM))
     x = mix(base[:, None] + torch.arange(n, dtype=torch.int64) * _PARTICLE)
     return (_shr(x, 11).to(torch.float64) + 0.5) * 2.0 ** -53
 
