@@ -26,7 +26,7 @@ from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 
-CHUNK = 256                 # windows per filter batch
+CHUNK = 256                 # most windows per filter batch (its mixture weights hold K x K numbers per window)
 
 
 class WindowFilter(NamedTuple):
@@ -111,14 +111,18 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
 
 
 def run_smc(windows: Windows, params: OSPParams, config: PredictConfig) -> tuple[Prediction, Draws]:
-    """(Prediction, draws) of every window, ``CHUNK`` windows per batch, one torch thread."""
+    """(Prediction, draws) of every window, batches of ``chunk_size`` (at most ``CHUNK``) windows, ``threads``
+    torch threads (the sampler's options; default one)."""
     check_observed(windows, params)
+    if not len(windows):
+        raise ValueError("osp-smc: no windows to predict")
     opts = read_options(config)
+    chunk = min(opts.chunk_size, CHUNK)
     preds, draws = [], []
     with torch_threads(opts.threads), torch.inference_mode():
         ctx = make_context(params, config, windows.n_obs, windows.n_pred, options=opts)
-        for a in range(0, len(windows), CHUNK):
-            part = windows.select(torch.arange(a, min(a + CHUNK, len(windows))))
+        for a in range(0, len(windows), chunk):
+            part = windows.select(torch.arange(a, min(a + chunk, len(windows))))
             p, d = predict_chunk(part, params, config, ctx)
             preds.append(p)
             draws.append(d)
@@ -140,7 +144,7 @@ def join(preds: list[Prediction]) -> Prediction:
 
 def predict_smc(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """``osp-smc``: weighted samples [B, K, n_pred, 2] of the posterior predictive by the particle filter (module
-    docstring); ``info["log_evidence"]`` is not summed across batches, so it is left to ``run_smc``'s draws."""
+    docstring); the log-evidence of each window is in ``run_smc``'s draws (``Draws.log_evidence``)."""
     pred, _ = run_smc(windows, params, config)
     return check_prediction(windows, pred)
 
