@@ -22,8 +22,9 @@ from inference.evaluation.methods import get_predictor
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.proposal import GAINS
 from inference.sampling.sampler import relative_observations
+from inference.sampling.stepgain import step_gain_weights
 from inference.sampling.vehicles import Vehicles
-from inference.sampling.weights import class_draws, observed_weights
+from inference.sampling.weights import class_draws
 from inference.types import PredictConfig
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
@@ -34,6 +35,7 @@ from osp_pyro.params import OSPParams
 
 DTYPE = torch.float64
 ROUTES = ("osp",)
+STEP_GAIN = 0.0          # RouteDraws.gain of a window on the step-gain mixture proposal (sampling.stepgain)
 
 
 class RouteDraws(NamedTuple):
@@ -41,7 +43,7 @@ class RouteDraws(NamedTuple):
     log_weights: Tensor   # [B, K] float64 the route's log importance weights (up to a constant per window)
     v: Tensor             # [B, K, n_obs, 2] float64 v_0 .. v_{n_obs-1} of each draw, m/s
     scale: Tensor         # [B, K] long scale class of each draw (0 if J = 1)
-    gain: Tensor          # [B] float64 the gain h of the proposal the window kept (1: the q = 1 proposal)
+    gain: Tensor          # [B] float64 the gain h of the proposal the window kept (1: q = 1; STEP_GAIN: the mixture)
     samples: Tensor       # [B, K, n_pred, 2] the future positions (Prediction.samples)
     ess: Tensor           # [B]
 
@@ -72,11 +74,13 @@ def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig) -> tuple[
     B, K = len(windows), config.n_samples
     rows = ctx.bank.bank.rows(window_keys(windows.index), K)
     veh = Vehicles.of(windows, config.vehicles, p.min_vehicle_speed, origin)
-    w = observed_weights(ctx, obs, veh, rows)
+    w, mixed = step_gain_weights(ctx, obs, veh, rows)
     v29 = w.vmean[:, -1][:, None] + w.dev29                                       # what predict_chunk moves on
     v = torch.full((B, K, obs.shape[1], 2), float("nan"), dtype=DTYPE)
     cls = torch.zeros(B, K, dtype=torch.long)
     gain = torch.full((B,), float("nan"), dtype=DTYPE)
+    if mixed is not None:                         # the step-gain mixture's windows: its own draws (gain 0 marks it)
+        v[mixed.idx], cls[mixed.idx], gain[mixed.idx] = mixed.v, mixed.cls, STEP_GAIN
     for h in (1.0, *GAINS):
         todo = gain.isnan().nonzero().squeeze(-1)
         if not len(todo):
@@ -145,4 +149,4 @@ def yields_into(out: Tensor, windows: Windows, v: Tensor, generator: torch.Gener
     return out
 
 
-__all__ = ["ROUTES", "RouteDraws", "observed_yields", "osp_draws", "proposal_paths"]
+__all__ = ["ROUTES", "STEP_GAIN", "RouteDraws", "observed_yields", "osp_draws", "proposal_paths"]

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from inference.lab.draws import osp_draws
+from inference.lab.draws import STEP_GAIN, osp_draws
 from inference.sampling.proposal import GAINS
 from inference.types import PredictConfig
 from inference.util.threads import torch_threads
@@ -127,8 +127,27 @@ def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfi
         for h in d.gain.unique().tolist():
             idx = (d.gain == h).nonzero().squeeze(-1)
             w = windows.select(idx)
-            out[idx] = log_mean_exp(log_weights(w, d.v[idx], params, [gain_proposal(w.observed, params, h)]))
+            if h == STEP_GAIN:      # the mixture's log weights are sum_t log L_t / N_t - log(q_mix / q_1): + log Z_1
+                out[idx] = log_mean_exp(d.log_weights[idx] + q1_log_evidence(w.observed, params)[:, None])
+            else:
+                out[idx] = log_mean_exp(log_weights(w, d.v[idx], params, [gain_proposal(w.observed, params, h)]))
     return out
+
+
+def q1_log_evidence(observed: Tensor, params: OSPParams) -> Tensor:
+    """[B] log Z_1 = log of the integral of p(v) prod_t N(dxhat_t; v_{t-1} dt, sigma_x^2 I) over v (the q = 1 model's
+    evidence): log p(v) + sum_t log N_t(v) - log q_1(v) at q_1's mean, where it is the same for every v."""
+    obs = observed.to(DTYPE)
+    T = obs.shape[1]
+    q = gain_proposal(obs, params, 1.0)
+    v = q.mean[:, None]                                                    # [B, 1, T, 2]
+    C = torch.linalg.cholesky(random_walk_covariance(T, params.sigma_v, DTYPE))
+    log_prior = gaussian_log_pdf(v, v.new_zeros(T, 2), C, 2 * torch.log(torch.diagonal(C)).sum())
+    d = (obs[:, 1:] - obs[:, :-1])[:, None]
+    sx = params.sigma_x
+    log_n = ((d - v[:, :, :-1] * params.dt).square().sum(-1) * (-0.5 / sx ** 2)
+             - 2 * math.log(sx * math.sqrt(2 * math.pi))).sum(-1)
+    return (log_prior + log_n - gaussian_log_pdf(v, q.mean, q.tril, q.log_det))[:, 0]
 
 
 def reference_log_evidence(windows: Windows, params: OSPParams, n_draws: int = REFERENCE_DRAWS, seed: int = 0,
@@ -183,6 +202,7 @@ __all__ = [
     "log_likelihood",
     "log_mean_exp",
     "log_weights",
+    "q1_log_evidence",
     "reference_log_evidence",
     "reference_window",
     "route_log_evidence",

@@ -132,7 +132,8 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
                 k: uniformity_p(r[sel], RANK_DRAWS, n_bins_for(int(sel.sum()))) for k, r in ranks.items()}}
     info = {"method": method, "windows": n_windows, "seed": seed, "control": control, "scenes": scenes,
             "samples": config.n_samples, "ess_mean": float(draws.ess.mean()),
-            "refined": int((draws.gain != 1.0).sum()), "seconds_simulate": round(t_sim, 2),
+            "refined": int(((draws.gain != 1.0) & (draws.gain != 0.0)).sum()),
+            "step_gain": int((draws.gain == 0.0).sum()), "seconds_simulate": round(t_sim, 2),
             "seconds": round(time.perf_counter() - start, 2), "constant": constant}
     return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, {**info, "by_ess": by_ess})
 

@@ -16,6 +16,7 @@ innovations and the forward uniforms, so a window's samples depend on its own da
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -122,3 +123,53 @@ def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float
                 dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
                 torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
                 cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# The per-step-gain proposal (``inference.sampling.stepgain``): the velocity model observed through gains g_t
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StepGainGaussian:
+    """The per-step-gain Kalman posterior of v_0..v_{n_obs-1} of W windows under U prior covariances (the distinct
+    random-walk sds of the scale classes), per axis ``N(mean, P^-1)``, ``P = L L^T``.
+
+    It is the Gaussian of ``p(v) prod_t exp E_g[log N(dxhat_t; g v_{t-1} dt, sigma_x^2 I)]`` for a per-step gain
+    g_t with moments ``E[g_t]``, ``E[g_t^2]``: precision ``C^-1 + E[g_t^2] / r^2`` at the observed v_t,
+    linear term ``E[g_t] y_t / r^2`` (r the velocity observations' sd). Gains 1: the q = 1 proposal."""
+    mean: Tensor         # [W, U, n_obs, 2]
+    chol: Tensor         # [W, U, n_obs, n_obs] lower Cholesky factor L of the precision
+    log_det: Tensor      # [W, U] log det P = 2 sum log diag L (per axis)
+
+    def draw(self, z: Tensor, u: Tensor) -> Tensor:
+        """[W, K, n_obs, 2]: ``mean + L^-T z`` of standard normals ``z`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
+        out = torch.empty_like(z)
+        for c in u.unique().tolist():
+            sel = u == c
+            x = torch.linalg.solve_triangular(self.chol[:, c].mT[:, None], z, upper=True) + self.mean[:, c, None]
+            out[sel] = x[sel]
+        return out
+
+    def log_prob(self, v: Tensor, u: Tensor) -> Tensor:
+        """[W, K]: log N(v; mean, P^-1) over both axes of ``v`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
+        out = torch.empty(u.shape, dtype=v.dtype)
+        n = v.shape[-2]
+        for c in u.unique().tolist():
+            sel = u == c
+            r = torch.einsum("wji,wkjc->wkic", self.chol[:, c], v - self.mean[:, c, None])     # L^T (v - mean)
+            lp = -0.5 * r.square().sum((-1, -2)) + self.log_det[:, c, None] - n * math.log(2 * math.pi)
+            out[sel] = lp[sel]
+        return out
+
+
+def step_gain_gaussian(prior_precision: Tensor, y: Tensor, g1: Tensor, g2: Tensor, obs_sd: float) -> StepGainGaussian:
+    """The ``StepGainGaussian`` of observed velocities ``y`` [W, n_obs - 1, 2] (y_t observes v_t) with gain moments
+    ``g1 = E[g_t]``, ``g2 = E[g_t^2]`` [W, n_obs - 1] and prior precisions ``prior_precision`` [U, n_obs, n_obs]."""
+    W, m, _ = y.shape
+    a = torch.zeros(W, m + 1, dtype=torch.float64)
+    a[:, :m] = g2 / obs_sd ** 2
+    prec = prior_precision[None] + torch.diag_embed(a)[:, None]                       # [W, U, n, n]
+    b = torch.zeros(W, m + 1, 2, dtype=torch.float64)
+    b[:, :m] = g1[..., None] * y / obs_sd ** 2
+    L = torch.linalg.cholesky(prec)
+    mean = torch.cholesky_solve(b[:, None].expand(W, len(prior_precision), m + 1, 2), L)
+    return StepGainGaussian(mean, L, 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1))

@@ -18,8 +18,8 @@ from torch import Tensor
 from inference.importance import DecisionMarginals
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import OUT_DTYPE, forward
+from inference.sampling.stepgain import step_gain_weights
 from inference.sampling.vehicles import Vehicles
-from inference.sampling.weights import observed_weights
 from inference.types import PredictConfig, Prediction, check_prediction, name_windows
 from inference.util.forked import forked_map
 from inference.util.noise import window_keys
@@ -43,7 +43,7 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     K = config.n_samples
     rows = ctx.bank.bank.rows(window_keys(windows.index), K)                # [B, K]
     veh = Vehicles.of(windows, config.vehicles, params.min_vehicle_speed, origin)
-    w = observed_weights(ctx, obs, veh, rows)
+    w, _ = step_gain_weights(ctx, obs, veh, rows)          # observed_weights + the mixture where yields were likely
     weights = torch.softmax(w.log_ratio, -1)
     if ctx.random_walk:
         v29, vcenter = w.vmean[:, -1][:, None] + w.dev29, w.vmean[:, -1]
@@ -187,4 +187,4 @@ def track_decisions(observed: Tensor, vehicles: Tensor, vehicle_velocities: Tens
     ``n_samples`` draws of v (bank ``seed``, or ``config``): the decisions figure of ``osp-pyro plot``."""
     config = config or PredictConfig(n_samples=n_samples, seed=seed)
     ctx, obs, veh, rows = track_context(observed, vehicles, vehicle_velocities, vehicle_present, params, config)
-    return observed_weights(ctx, obs, veh, rows).decisions
+    return step_gain_weights(ctx, obs, veh, rows)[0].decisions
