@@ -38,12 +38,11 @@ from inference.kalman import class_covariance
 from inference.sampling.context import Context
 from inference.sampling.decisions import reduce_decisions, scale_posterior
 from inference.sampling.kernel import Kernel
-from inference.sampling.proposal import Proposal, StepGainGaussian, step_gain_gaussian
+from inference.sampling.proposal import GAINS, Proposal, StepGainGaussian, step_gain_gaussian
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import (
     ObservedWeights,
     allocate,
-    class_draws,
     class_log_posterior,
     observed_log_ratio,
     observed_weights,
@@ -87,43 +86,81 @@ def class_priors(ctx: Context, n_obs: int) -> tuple[Tensor, Tensor]:
     return 0.5 * (prec + prec.mT), index
 
 
-def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor,
-                  q_g: StepGainGaussian, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(v [W, K, n_obs, 2] float64, classes [W, K], centre [W, n_obs, 2] = E_q[v]) of the mixture proposal: the
-    q = 1 class mixture on rows[:, :K/2], q_g on the normals of rows[:, K/2:] (module docstring)."""
+def sample_log_ratio(ctx: Context, obs: Tensor, veh: Vehicles, v: Tensor, centre: Tensor):
+    """``weights.observed_log_ratio`` of arbitrary draws ``v`` [W, K, n_obs, 2] (float64) about ``centre``
+    [W, n_obs, 2]: a ``Proposal`` whose tables hold the draws (window w's at columns w K .. w K + K - 1)."""
+    W, K, n_obs, _ = v.shape
+    dev = (v - centre[:, None]).reshape(W * K, n_obs, 2)
+    prop = Proposal(1.0, None, None, dev[..., 0].T.to(ctx.dtype).contiguous(), dev[..., 1].T.to(ctx.dtype).contiguous(),
+                    dev.norm(dim=-1).amax(0), None)
+    return observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(W * K).view(W, K))
+
+
+def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: Tensor, u: Tensor) -> Tensor:
+    """[W] the gain h in (1, ``proposal.GAINS``) whose proposal's mean m_h has the largest one-point evidence
+    estimate ``log pi(m_h) - log q_h(m_h)`` (exact if pi were q_h's shape; Laplace-like), a function of the data
+    only: the mixture's whole-window component (the class ``u`` [W]'s prior for every window)."""
+    gains = (1.0, *GAINS)
+    ones = torch.ones(y.shape[:2], dtype=DTYPE)
+    comps = [step_gain_gaussian(prior_prec, y, h * ones, h * h * ones, ctx.obs_sd) for h in gains]
+    pick = lambda q: q.mean[torch.arange(len(u)), u]                                # [W, n_obs, 2]
+    m = torch.stack([pick(q) for q in comps], 1)                                    # [W, H, n_obs, 2]
+    lr = sample_log_ratio(ctx, obs, veh, m, pick(comps[0])).log_ratio.to(DTYPE)     # [W, H]
+    uu = u[:, None].expand(len(u), len(gains))
+    score = torch.stack([lr[:, j] + comps[0].log_prob(m, uu)[:, j] - q.log_prob(m, uu)[:, j]
+                         for j, q in enumerate(comps)], 1)
+    return torch.tensor(gains, dtype=DTYPE)[score.argmax(1)]
+
+
+def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor, comps: list[StepGainGaussian],
+                  index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(v [W, K, n_obs, 2] float64, classes [W, K], component [K], centre [W, n_obs, 2] = E_q[v]) of the mixture
+    of ``comps``: component j draws ``share(K)[j]`` samples from the normals of its block of the window's rows,
+    their classes stratified by the q = 1 class posterior (module docstring)."""
     W, K = rows.shape
-    K1 = K // 2
     n_obs = y.shape[1] + 1
-    vx, vy, cls1, centre1 = class_draws(ctx, y, rows[:, :K1], 1.0, log_prior)
-    v1 = centre1[:, None] + torch.stack([vx, vy], -1).to(DTYPE).view(W, K1, n_obs, 2)
-    cls2 = allocate(class_log_posterior(ctx, y, 1.0, log_prior), K - K1)
-    v2 = q_g.draw(ctx.bank.bank.normal[rows[:, K1:], :n_obs].to(DTYPE), index[cls2])
-    frac = torch.stack([(cls2 == c).double().mean(1) for c in range(len(index))], 1)      # [W, J]
-    centre2 = torch.einsum("wj,wjtc->wtc", frac, q_g.mean[:, index])
-    centre = (K1 * centre1 + (K - K1) * centre2) / K
-    return torch.cat([v1, v2], 1), torch.cat([cls1, cls2], 1), centre
+    log_post = class_log_posterior(ctx, y, 1.0, log_prior)
+    vs, classes, centre, start = [], [], 0.0, 0
+    sizes = shares(K, len(comps))
+    for q, k in zip(comps, sizes):
+        cls = allocate(log_post, k)
+        vs.append(q.draw(ctx.bank.bank.normal[rows[:, start:start + k], :n_obs].to(DTYPE), index[cls]))
+        classes.append(cls)
+        frac = torch.stack([(cls == c).double().mean(1) for c in range(len(index))], 1)       # [W, J]
+        centre = centre + (k / K) * torch.einsum("wj,wjtc->wtc", frac, q.mean[:, index])
+        start += k
+    comp = torch.repeat_interleave(torch.arange(len(comps)), torch.tensor(sizes))
+    return torch.cat(vs, 1), torch.cat(classes, 1), comp, centre
+
+
+def shares(K: int, n: int) -> list[int]:
+    """The sample counts of ``n`` components among K (as equal as can be, the first ones larger)."""
+    return [K // n + (j < K % n) for j in range(n)]
+
+
+def mixture_log_density(comps: list[StepGainGaussian], v: Tensor, u: Tensor, K: int) -> Tensor:
+    """[W, K] log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u`` [W, K] (the class
+    probabilities are the same in every component and cancel against q_1's)."""
+    logs = [q.log_prob(v, u) + math.log(k / K) for q, k in zip(comps, shares(K, len(comps)))]
+    return torch.logsumexp(torch.stack(logs, -1), -1)
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
-                    dec: DecisionMarginals) -> tuple[ObservedWeights, MixedDraws]:
-    """The importance step of the mixture proposal for windows ``obs`` [W, n_obs, 2] whose first pass gave the
-    decisions ``dec`` (module docstring): their ``ObservedWeights`` and draws."""
+                    dec: DecisionMarginals, kept: Tensor) -> tuple[ObservedWeights, MixedDraws]:
+    """The importance step of the mixture proposal for windows ``obs`` [W, n_obs, 2] with the whole-window gain
+    ``kept`` [W] (``best_gains``) whose previous pass gave the decisions ``dec`` (module docstring): their
+    ``ObservedWeights`` and draws."""
     W, K = rows.shape
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
     prior_prec, index = class_priors(ctx, n_obs)
     g1, g2 = expected_gains(ctx, obs, veh, dec)
-    q_g = step_gain_gaussian(prior_prec, y, g1, g2, ctx.obs_sd)
     ones = torch.ones_like(g1)
-    q_1 = step_gain_gaussian(prior_prec, y, ones, ones, ctx.obs_sd)
-    v, cls, centre = mixture_draws(ctx, y, rows, log_prior, q_g, index)
-    dev = (v - centre[:, None]).reshape(W * K, n_obs, 2)
-    prop = Proposal(1.0, None, None, dev[..., 0].T.to(ctx.dtype).contiguous(), dev[..., 1].T.to(ctx.dtype).contiguous(),
-                    dev.norm(dim=-1).amax(0), None)
-    lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(W * K).view(W, K))
-    K1 = K // 2
-    d = q_g.log_prob(v, index[cls]) - q_1.log_prob(v, index[cls])               # log q_g(c, v) - log q_1(c, v)
-    mix = torch.logaddexp(torch.full_like(d, math.log(K1 / K)), d + math.log((K - K1) / K))
-    wt = normalise(lr.log_ratio.to(DTYPE) - mix)
+    h = kept[:, None].expand_as(g1)
+    comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in ((ones, ones), (h, h * h), (g1, g2))]
+    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
+    lr = sample_log_ratio(ctx, obs, veh, v, centre)
+    u = index[cls]
+    wt = normalise(lr.log_ratio.to(DTYPE) + comps[0].log_prob(v, u) - mixture_log_density(comps, v, u, K))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
@@ -166,8 +203,11 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) ->
     else:
         log_prior = torch.zeros(len(trig), 1, dtype=DTYPE)
     dec = w.decisions.select(trig)
+    exact = exact_context(ctx)
+    prior_prec, index = class_priors(ctx, obs.shape[1])
+    kept = best_gains(exact, obs[trig], y, sub, prior_prec, index[class_log_posterior(ctx, y, 1.0, log_prior).argmax(1)])
     for _ in range(ROUNDS):                 # each round's gains from the previous round's decisions (EM-like)
-        m, draws = mixture_weights(exact_context(ctx), obs[trig], y, sub, rows[trig], log_prior, dec)
+        m, draws = mixture_weights(exact, obs[trig], y, sub, rows[trig], log_prior, dec, kept)
         dec = m.decisions
     w.log_ratio[trig], w.ess[trig], w.vmean[trig], w.dev29[trig] = m.log_ratio, m.ess, m.vmean, m.dev29
     if w.scale is not None:
