@@ -130,46 +130,80 @@ def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class StepGainGaussian:
-    """The per-step-gain Kalman posterior of v_0..v_{n_obs-1} of W windows under U prior covariances (the distinct
-    random-walk sds of the scale classes), per axis ``N(mean, P^-1)``, ``P = L L^T``.
+    """The per-step-gain Kalman posterior of v_0..v_{n_obs-1} of W windows under U random-walk priors (the distinct
+    random-walk sds of the scale classes), per axis ``N(mean, P^-1)``.
 
     It is the Gaussian of ``p(v) prod_t exp E_g[log N(dxhat_t; g v_{t-1} dt, sigma_x^2 I)]`` for a per-step gain
     g_t with moments ``E[g_t]``, ``E[g_t^2]``: precision ``C^-1 + E[g_t^2] / r^2`` at the observed v_t,
-    linear term ``E[g_t] y_t / r^2`` (r the velocity observations' sd). Gains 1: the q = 1 proposal."""
+    linear term ``E[g_t] y_t / r^2`` (r the velocity observations' sd). Gains 1: the q = 1 proposal. The random
+    walk is Markov, so P is tridiagonal and its Cholesky factor ``L`` (``P = L L^T``) bidiagonal: every operation
+    is O(n_obs) per draw."""
     mean: Tensor         # [W, U, n_obs, 2]
-    chol: Tensor         # [W, U, n_obs, n_obs] lower Cholesky factor L of the precision
-    log_det: Tensor      # [W, U] log det P = 2 sum log diag L (per axis)
+    diag: Tensor         # [W, U, n_obs]      P_tt
+    off: Tensor          # [W, U, n_obs - 1]  P_{t,t+1}
+    l_diag: Tensor       # [W, U, n_obs]      L_tt
+    l_sub: Tensor        # [W, U, n_obs - 1]  L_{t+1,t}
+
+    @property
+    def log_det(self) -> Tensor:
+        """[W, U] log det P per axis."""
+        return 2 * self.l_diag.log().sum(-1)
 
     def draw(self, z: Tensor, u: Tensor) -> Tensor:
         """[W, K, n_obs, 2]: ``mean + L^-T z`` of standard normals ``z`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
-        out = torch.empty_like(z)
-        for c in u.unique().tolist():
-            sel = u == c
-            x = torch.linalg.solve_triangular(self.chol[:, c].mT[:, None], z, upper=True) + self.mean[:, c, None]
-            out[sel] = x[sel]
-        return out
+        take = lambda a: a.gather(1, u[..., None].expand(*u.shape, a.shape[-1]))[..., None]   # [W, K, ., 1]
+        ld, ls = take(self.l_diag), take(self.l_sub)
+        x = torch.empty_like(z)
+        n = z.shape[-2]
+        x[:, :, n - 1] = z[:, :, n - 1] / ld[:, :, n - 1]
+        for t in range(n - 2, -1, -1):                                # back substitution L^T x = z
+            x[:, :, t] = (z[:, :, t] - ls[:, :, t] * x[:, :, t + 1]) / ld[:, :, t]
+        mean = self.mean.gather(1, u[..., None, None].expand(*u.shape, n, 2))
+        return x + mean
 
     def log_prob(self, v: Tensor, u: Tensor) -> Tensor:
         """[W, K]: log N(v; mean, P^-1) over both axes of ``v`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
-        out = torch.empty(u.shape, dtype=v.dtype)
         n = v.shape[-2]
-        for c in u.unique().tolist():
-            sel = u == c
-            r = torch.einsum("wji,wkjc->wkic", self.chol[:, c], v - self.mean[:, c, None])     # L^T (v - mean)
-            lp = -0.5 * r.square().sum((-1, -2)) + self.log_det[:, c, None] - n * math.log(2 * math.pi)
-            out[sel] = lp[sel]
-        return out
+        take = lambda a: a.gather(1, u[..., None].expand(*u.shape, a.shape[-1]))            # [W, K, .]
+        d = v - self.mean.gather(1, u[..., None, None].expand(*u.shape, n, 2))
+        quad = (take(self.diag)[..., None] * d * d).sum((-1, -2)) \
+            + 2 * (take(self.off)[..., None] * d[:, :, :-1] * d[:, :, 1:]).sum((-1, -2))
+        return -0.5 * quad + self.log_det.gather(1, u) - n * math.log(2 * math.pi)
 
 
-def step_gain_gaussian(prior_precision: Tensor, y: Tensor, g1: Tensor, g2: Tensor, obs_sd: float) -> StepGainGaussian:
+def random_walk_precision(n: int, sds: Tensor, v0_sd: float) -> tuple[Tensor, Tensor]:
+    """(diagonal [U, n], off-diagonal [U, n - 1]) of the tridiagonal precision of v_0 ~ N(0, v0_sd^2),
+    v_t = v_{t-1} + N(0, sd^2), for each random-walk sd in ``sds`` [U]."""
+    a = 1.0 / sds.to(torch.float64)[:, None] ** 2                                    # [U, 1]
+    diag = (2 * a).expand(len(sds), n).clone()
+    diag[:, 0] = 1.0 / v0_sd ** 2 + a[:, 0]
+    diag[:, -1] = a[:, 0]
+    return diag, (-a).expand(len(sds), n - 1).clone()
+
+
+def step_gain_gaussian(prior: tuple[Tensor, Tensor], y: Tensor, g1: Tensor, g2: Tensor,
+                       obs_sd: float) -> StepGainGaussian:
     """The ``StepGainGaussian`` of observed velocities ``y`` [W, n_obs - 1, 2] (y_t observes v_t) with gain moments
-    ``g1 = E[g_t]``, ``g2 = E[g_t^2]`` [W, n_obs - 1] and prior precisions ``prior_precision`` [U, n_obs, n_obs]."""
+    ``g1 = E[g_t]``, ``g2 = E[g_t^2]`` [W, n_obs - 1] and tridiagonal prior precisions ``prior``
+    (``random_walk_precision``: [U, n_obs], [U, n_obs - 1])."""
     W, m, _ = y.shape
-    a = torch.zeros(W, m + 1, dtype=torch.float64)
-    a[:, :m] = g2 / obs_sd ** 2
-    prec = prior_precision[None] + torch.diag_embed(a)[:, None]                       # [W, U, n, n]
-    b = torch.zeros(W, m + 1, 2, dtype=torch.float64)
-    b[:, :m] = g1[..., None] * y / obs_sd ** 2
-    L = torch.linalg.cholesky(prec)
-    mean = torch.cholesky_solve(b[:, None].expand(W, len(prior_precision), m + 1, 2), L)
-    return StepGainGaussian(mean, L, 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1))
+    pd, po = prior
+    U = len(pd)
+    zero = y.new_zeros(W, 1)
+    diag = pd[None] + (torch.cat([g2, zero], 1) / obs_sd ** 2)[:, None]             # [W, U, n]
+    off = po[None].expand(W, U, m)
+    b = (torch.cat([g1[..., None] * y, y.new_zeros(W, 1, 2)], 1) / obs_sd ** 2)[:, None].expand(W, U, m + 1, 2)
+    l_d, l_s, fw = [], [], []                                  # Cholesky of the tridiagonal P, and L w = b
+    for t in range(m + 1):
+        if t == 0:
+            l_d.append(diag[:, :, 0].sqrt())
+            fw.append(b[:, :, 0] / l_d[0][..., None])
+            continue
+        l_s.append(off[:, :, t - 1] / l_d[t - 1])
+        l_d.append((diag[:, :, t] - l_s[t - 1] ** 2).sqrt())
+        fw.append((b[:, :, t] - l_s[t - 1][..., None] * fw[t - 1]) / l_d[t][..., None])
+    mean = [None] * (m + 1)                                    # L^T mean = w
+    mean[m] = fw[m] / l_d[m][..., None]
+    for t in range(m - 1, -1, -1):
+        mean[t] = (fw[t] - l_s[t][..., None] * mean[t + 1]) / l_d[t][..., None]
+    return StepGainGaussian(torch.stack(mean, 2), diag, off, torch.stack(l_d, -1), torch.stack(l_s, -1))

@@ -34,11 +34,10 @@ import torch
 from torch import Tensor
 
 from inference.importance import DecisionMarginals, normalise
-from inference.kalman import class_covariance
 from inference.sampling.context import Context
 from inference.sampling.decisions import reduce_decisions, scale_posterior
 from inference.sampling.kernel import Kernel
-from inference.sampling.proposal import GAINS, Proposal, StepGainGaussian, step_gain_gaussian
+from inference.sampling.proposal import GAINS, Proposal, StepGainGaussian, random_walk_precision, step_gain_gaussian
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import (
     ObservedWeights,
@@ -49,6 +48,7 @@ from inference.sampling.weights import (
 )
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.model import V0_SCALE
 
 DTYPE = torch.float64
 ROUNDS = 2             # EM-like refinements of the gains (chosen on SBC seeds 1 and 2, not the reported seed 0)
@@ -76,14 +76,13 @@ def expected_gains(ctx: Context, obs: Tensor, veh: Vehicles, dec: DecisionMargin
     return 1.0 - py * (1.0 - fbar), 1.0 - py * (1.0 - f2bar)
 
 
-def class_priors(ctx: Context, n_obs: int) -> tuple[Tensor, Tensor]:
-    """(prior precisions [U, n_obs, n_obs] of the distinct observed random-walk sds, [J] long class -> its index)."""
+def class_priors(ctx: Context, n_obs: int) -> tuple[tuple[Tensor, Tensor], Tensor]:
+    """(the tridiagonal prior precisions of the distinct observed random-walk sds, ``proposal.random_walk_precision``;
+    [J] long class -> its index)."""
     p = ctx.params
     sds = sorted(set(p.velocity_scales))
     index = torch.tensor([sds.index(s) for s in p.velocity_scales])
-    prec = torch.stack([torch.linalg.inv(class_covariance(n_obs, torch.tensor(s * p.sigma_v, dtype=DTYPE)))
-                        for s in sds])
-    return 0.5 * (prec + prec.mT), index
+    return random_walk_precision(n_obs, torch.tensor(sds, dtype=DTYPE) * p.sigma_v, V0_SCALE), index
 
 
 def sample_log_ratio(ctx: Context, obs: Tensor, veh: Vehicles, v: Tensor, centre: Tensor):
@@ -96,7 +95,8 @@ def sample_log_ratio(ctx: Context, obs: Tensor, veh: Vehicles, v: Tensor, centre
     return observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(W * K).view(W, K))
 
 
-def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: Tensor, u: Tensor) -> Tensor:
+def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: tuple[Tensor, Tensor],
+               u: Tensor) -> Tensor:
     """[W] the gain h in (1, ``proposal.GAINS``) whose proposal's mean m_h has the largest one-point evidence
     estimate ``log pi(m_h) - log q_h(m_h)`` (exact if pi were q_h's shape; Laplace-like), a function of the data
     only: the mixture's whole-window component (the class ``u`` [W]'s prior for every window)."""
@@ -146,14 +146,14 @@ def mixture_log_density(comps: list[StepGainGaussian], v: Tensor, u: Tensor, K: 
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
-                    dec: DecisionMarginals, kept: Tensor) -> tuple[ObservedWeights, MixedDraws]:
+                    gains: tuple[Tensor, Tensor], kept: Tensor) -> tuple[ObservedWeights, MixedDraws]:
     """The importance step of the mixture proposal for windows ``obs`` [W, n_obs, 2] with the whole-window gain
-    ``kept`` [W] (``best_gains``) whose previous pass gave the decisions ``dec`` (module docstring): their
-    ``ObservedWeights`` and draws."""
+    ``kept`` [W] (``best_gains``) and the per-step gain moments ``gains`` (E[g_t], E[g_t^2]) [W, n_obs - 1]
+    (module docstring): their ``ObservedWeights`` and draws."""
     W, K = rows.shape
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
     prior_prec, index = class_priors(ctx, n_obs)
-    g1, g2 = expected_gains(ctx, obs, veh, dec)
+    g1, g2 = gains
     ones = torch.ones_like(g1)
     h = kept[:, None].expand_as(g1)
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in ((ones, ones), (h, h * h), (g1, g2))]
@@ -183,6 +183,35 @@ def exact_context(ctx: Context) -> Context:
     return ctx.proposals["float64"]
 
 
+def window_inputs(ctx: Context, obs: Tensor, veh: Vehicles, idx: Tensor) -> tuple[Tensor, Vehicles, Tensor, Tensor]:
+    """(observed velocities y [W, n_obs - 1, 2], vehicles, log pi_c(a) [W, J], the whole-window gain [W]) of the
+    windows ``idx`` (``best_gains`` under the class the q = 1 pass finds likeliest)."""
+    p = ctx.params
+    y = (obs[idx, 1:] - obs[idx, :-1]) / p.dt
+    sub = veh.select(idx)
+    if p.n_scales > 1:
+        ahead = vehicle_ahead(obs[idx], sub.pos, sub.mask, p) if p.ahead_scale_probs else None
+        log_prior = p.scale_prior(ahead).log().expand(len(idx), p.n_scales)
+    else:
+        log_prior = torch.zeros(len(idx), 1, dtype=DTYPE)
+    prior_prec, index = class_priors(ctx, obs.shape[1])
+    u = index[class_log_posterior(ctx, y, 1.0, log_prior).argmax(1)]
+    return y, sub, log_prior, best_gains(exact_context(ctx), obs[idx], y, sub, prior_prec, u)
+
+
+def merge(w: ObservedWeights, idx: Tensor, m: ObservedWeights, draws: MixedDraws) -> tuple[ObservedWeights,
+                                                                                           MixedDraws]:
+    """``m``'s windows written into ``w`` at rows ``idx``, in place (and the counts summed); their draws."""
+    w.log_ratio[idx], w.ess[idx], w.vmean[idx], w.dev29[idx] = m.log_ratio, m.ess, m.vmean, m.dev29
+    if w.scale is not None:
+        w.scale[idx] = m.scale
+    if w.decisions is not None:
+        w.decisions.put(idx, m.decisions)
+    stats = {**w.stats, "step_gain": w.stats.get("step_gain", 0) + len(idx),
+             **{k: w.stats.get(k, 0) + m.stats[k] for k in ("obs_pairs", "obs_elements")}}
+    return w._replace(stats=stats), draws._replace(idx=idx)
+
+
 def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> tuple[ObservedWeights,
                                                                                         MixedDraws | None]:
     """``weights.observed_weights``, then the mixture proposal (module docstring) for the windows whose first pass
@@ -194,28 +223,13 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) ->
     trig = (w.decisions.p_yield.amax(-1) > TRIGGER).nonzero().squeeze(-1)
     if not len(trig):
         return w, None
-    p = ctx.params
-    y = (obs[trig, 1:] - obs[trig, :-1]) / p.dt
-    sub = veh.select(trig)
-    if p.n_scales > 1:
-        ahead = vehicle_ahead(obs[trig], sub.pos, sub.mask, p) if p.ahead_scale_probs else None
-        log_prior = p.scale_prior(ahead).log().expand(len(trig), p.n_scales)
-    else:
-        log_prior = torch.zeros(len(trig), 1, dtype=DTYPE)
+    y, sub, log_prior, kept = window_inputs(ctx, obs, veh, trig)
     dec = w.decisions.select(trig)
-    exact = exact_context(ctx)
-    prior_prec, index = class_priors(ctx, obs.shape[1])
-    kept = best_gains(exact, obs[trig], y, sub, prior_prec, index[class_log_posterior(ctx, y, 1.0, log_prior).argmax(1)])
     for _ in range(ROUNDS):                 # each round's gains from the previous round's decisions (EM-like)
-        m, draws = mixture_weights(exact, obs[trig], y, sub, rows[trig], log_prior, dec, kept)
+        m, draws = mixture_weights(exact_context(ctx), obs[trig], y, sub, rows[trig], log_prior,
+                                   expected_gains(ctx, obs[trig], sub, dec), kept)
         dec = m.decisions
-    w.log_ratio[trig], w.ess[trig], w.vmean[trig], w.dev29[trig] = m.log_ratio, m.ess, m.vmean, m.dev29
-    if w.scale is not None:
-        w.scale[trig] = m.scale
-    w.decisions.put(trig, m.decisions)
-    stats = {**w.stats, "step_gain": len(trig), "obs_pairs": w.stats["obs_pairs"] + m.stats["obs_pairs"],
-             "obs_elements": w.stats["obs_elements"] + m.stats["obs_elements"]}
-    return w._replace(stats=stats), draws._replace(idx=trig)
+    return merge(w, trig, m, draws)
 
 
 __all__ = ["TRIGGER", "MixedDraws", "expected_gains", "mixture_weights", "step_gain_weights"]

@@ -1,0 +1,83 @@
+"""The per-step-gain mixture proposal (``inference.sampling.stepgain``): its Gaussians are the closed-form Kalman
+posteriors, its weights do not depend on chunking, and the route's evidence on yielding windows, where the q = 1
+and gain-h proposals miss a mode, is the reference's."""
+import math
+
+import torch
+
+from inference.lab.draws import STEP_GAIN, osp_draws
+from inference.lab.evidence import gain_proposal, reference_log_evidence, route_log_evidence
+from inference.lab.prior import prior_windows
+from inference.sampling.context import make_context
+from inference.sampling.proposal import step_gain_gaussian
+from inference.sampling.stepgain import class_priors, mixture_log_density, shares
+from inference.types import PredictConfig
+from osp_pyro.params import get_params
+
+IND = get_params("anderson2020-ind")
+
+
+def test_constant_gains_are_the_gain_h_closed_form():
+    """E[g] = h, E[g^2] = h^2 at every step is the gain-h proposal: the same mean and covariance as the dense
+    closed form (``evidence.gain_proposal``), and log_prob is torch's MultivariateNormal on each axis."""
+    w, _ = prior_windows(IND, 3, seed=5)
+    ctx = make_context(IND, PredictConfig(), 30, 50)
+    prec, index = class_priors(ctx, 30)
+    y = (w.observed[:, 1:] - w.observed[:, :-1]).double() / IND.dt
+    for h in (1.0, 0.4):
+        g = torch.full(y.shape[:2], h, dtype=torch.float64)
+        q = step_gain_gaussian(prec, y, g, g * g, ctx.obs_sd)
+        ref = gain_proposal(w.observed, IND, h)
+        torch.testing.assert_close(q.mean[:, 0], ref.mean, rtol=0, atol=1e-9)
+        P = torch.diag(q.diag[0, 0]) + torch.diag(q.off[0, 0], 1) + torch.diag(q.off[0, 0], -1)
+        torch.testing.assert_close(torch.linalg.inv(P), ref.tril @ ref.tril.T, rtol=1e-7, atol=1e-10)
+        L = torch.diag(q.l_diag[0, 0]) + torch.diag(q.l_sub[0, 0], -1)
+        torch.testing.assert_close(L @ L.T, P)
+        z = torch.randn(3, 5, 30, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        u = torch.zeros(3, 5, dtype=torch.long)
+        v = q.draw(z, u)
+        mvn = torch.distributions.MultivariateNormal(ref.mean[:, None].transpose(-1, -2), ref.tril @ ref.tril.T)
+        expected = mvn.log_prob(v.transpose(-1, -2)).sum(-1)                     # [3, 5], both axes
+        torch.testing.assert_close(q.log_prob(v, u), expected, rtol=0, atol=1e-8)
+        # a draw is mean + L^-T z: its whitening L^T (v - mean) gives z back
+        d = v - q.mean[:, 0, None]
+        Lt = q.l_diag[:, 0, None, :, None] * d
+        Lt[:, :, :-1] += q.l_sub[:, 0, None, :, None] * d[:, :, 1:]
+        torch.testing.assert_close(Lt, z)
+
+
+def test_mixture_density_of_equal_components_is_the_component():
+    w, _ = prior_windows(IND, 2, seed=6)
+    ctx = make_context(IND, PredictConfig(), 30, 50)
+    prec, _ = class_priors(ctx, 30)
+    y = (w.observed[:, 1:] - w.observed[:, :-1]).double() / IND.dt
+    g = torch.ones(y.shape[:2], dtype=torch.float64)
+    q = step_gain_gaussian(prec, y, g, g, ctx.obs_sd)
+    v = q.draw(torch.randn(2, 7, 30, 2, dtype=torch.float64), torch.zeros(2, 7, dtype=torch.long))
+    u = torch.zeros(2, 7, dtype=torch.long)
+    torch.testing.assert_close(mixture_log_density([q, q, q], v, u, 100), q.log_prob(v, u))
+    assert shares(100, 3) == [34, 33, 33] and sum(shares(7, 3)) == 7
+
+
+def test_weights_do_not_depend_on_chunking():
+    """The mixture runs in float64: the same weights whether the windows come in one chunk or in chunks of 7."""
+    w, _ = prior_windows(IND, 40, seed=3)
+    whole = osp_draws(w, IND, chunk=256)
+    parts = osp_draws(w, IND, chunk=7)
+    assert (whole.gain == STEP_GAIN).any()
+    torch.testing.assert_close(whole.weights, parts.weights, rtol=1e-8, atol=1e-12)
+
+
+def test_evidence_on_a_window_that_yielded_throughout():
+    """The first prior window of seed 0 with a vehicle yields at all 29 observed steps (desired speed about
+    4.7 m/s, observed about 1.2): before the mixture the route's log Z was 5 nats below the reference's (the
+    q = 1 and gain-h proposals missed that mode). Now it is within 0.05 nats, and the window took the mixture."""
+    sim, truth = prior_windows(IND, 32, seed=0)
+    b = int(sim.vehicle_mask[sim.scene].any(-1).nonzero()[0])
+    assert int((truth.q[b, :29] == 0).sum()) == 29
+    w = sim.select([b])
+    assert float(osp_draws(w, IND).gain[0]) == STEP_GAIN
+    est = torch.stack([route_log_evidence(w, IND, PredictConfig(seed=s)) for s in range(3)])
+    ref, ess = reference_log_evidence(w, IND, n_draws=20_000)
+    assert math.isfinite(float(ref)) and ess > 200
+    assert (est.mean() - ref).abs() < 0.05, (est, ref)
