@@ -38,7 +38,8 @@ def test_constant_gains_are_the_gain_h_closed_form():
         v = q.draw(z, u)
         mvn = torch.distributions.MultivariateNormal(ref.mean[:, None].transpose(-1, -2), ref.tril @ ref.tril.T)
         expected = mvn.log_prob(v.transpose(-1, -2)).sum(-1)                     # [3, 5], both axes
-        torch.testing.assert_close(q.log_prob(v, u), expected, rtol=0, atol=1e-8)
+        # (log_prob expands the quadratic form: terms of 1e6 nats cancel to a few hundred, so 1e-10 relative)
+        torch.testing.assert_close(q.log_prob(v, u), expected, rtol=1e-10, atol=1e-7)
         # a draw is mean + L^-T z: its whitening L^T (v - mean) gives z back
         d = v - q.mean[:, 0, None]
         Lt = q.l_diag[:, 0, None, :, None] * d

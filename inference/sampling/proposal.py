@@ -143,32 +143,52 @@ class StepGainGaussian:
     off: Tensor          # [W, U, n_obs - 1]  P_{t,t+1}
     l_diag: Tensor       # [W, U, n_obs]      L_tt
     l_sub: Tensor        # [W, U, n_obs - 1]  L_{t+1,t}
+    gain_precision: Tensor   # [W, n_obs]     P - C^-1 = E[g_t^2] / r^2 (0 at the last step)
+    linear: Tensor           # [W, n_obs, 2]  P mean = E[g_t] y_t / r^2
+    prior: tuple             # (diagonal [U, n_obs], off-diagonal [U, n_obs - 1]) of C^-1
 
     @property
     def log_det(self) -> Tensor:
         """[W, U] log det P per axis."""
         return 2 * self.l_diag.log().sum(-1)
 
+    def per_draw(self, a: Tensor, u: Tensor) -> Tensor:
+        """``a`` [W, U, ...] at each draw's prior ``u`` [W, K]: [W, K, ...] (a view when U = 1)."""
+        if a.shape[1] == 1:
+            return a[:, :1].expand(a.shape[0], u.shape[1], *a.shape[2:])
+        return a[torch.arange(len(u))[:, None], u]
+
     def draw(self, z: Tensor, u: Tensor) -> Tensor:
         """[W, K, n_obs, 2]: ``mean + L^-T z`` of standard normals ``z`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
-        take = lambda a: a.gather(1, u[..., None].expand(*u.shape, a.shape[-1]))[..., None]   # [W, K, ., 1]
-        ld, ls = take(self.l_diag), take(self.l_sub)
+        ld, ls = self.per_draw(self.l_diag, u)[..., None], self.per_draw(self.l_sub, u)[..., None]
         x = torch.empty_like(z)
         n = z.shape[-2]
         x[:, :, n - 1] = z[:, :, n - 1] / ld[:, :, n - 1]
         for t in range(n - 2, -1, -1):                                # back substitution L^T x = z
             x[:, :, t] = (z[:, :, t] - ls[:, :, t] * x[:, :, t + 1]) / ld[:, :, t]
-        mean = self.mean.gather(1, u[..., None, None].expand(*u.shape, n, 2))
-        return x + mean
+        return x.add_(self.per_draw(self.mean, u))
 
-    def log_prob(self, v: Tensor, u: Tensor) -> Tensor:
-        """[W, K]: log N(v; mean, P^-1) over both axes of ``v`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
-        n = v.shape[-2]
-        take = lambda a: a.gather(1, u[..., None].expand(*u.shape, a.shape[-1]))            # [W, K, .]
-        d = v - self.mean.gather(1, u[..., None, None].expand(*u.shape, n, 2))
-        quad = (take(self.diag)[..., None] * d * d).sum((-1, -2)) \
-            + 2 * (take(self.off)[..., None] * d[:, :, :-1] * d[:, :, 1:]).sum((-1, -2))
-        return -0.5 * quad + self.log_det.gather(1, u) - n * math.log(2 * math.pi)
+    def prior_quad(self, v: Tensor, u: Tensor) -> Tensor:
+        """[W, K]: v^T C_u^-1 v over both axes (the part of every component's quadratic form that its gains leave)."""
+        pd, po = self.prior
+        dd = v.square().sum(-1)                                              # [W, K, n]
+        cross = (v[:, :, :-1] * v[:, :, 1:]).sum(-1)                         # [W, K, n - 1]
+        if len(pd) == 1:
+            return dd @ pd[0] + 2 * (cross @ po[0])
+        return (pd[u] * dd).sum(-1) + 2 * (po[u] * cross).sum(-1)
+
+    def log_prob(self, v: Tensor, u: Tensor, prior_quad: Tensor | None = None) -> Tensor:
+        """[W, K]: log N(v; mean, P^-1) over both axes of ``v`` [W, K, n_obs, 2] under prior ``u`` [W, K], from
+        (v - m)^T P (v - m) = v^T C^-1 v + sum_t a_t |v_t|^2 - 2 b . v + b . m (b = P m, ``linear``)
+        (``prior_quad``: the first term, shared by components with the same priors)."""
+        W, K, n, _ = v.shape
+        pq = self.prior_quad(v, u) if prior_quad is None else prior_quad
+        gq = torch.bmm(v.square().sum(-1), self.gain_precision[..., None])[..., 0]          # [W, K]
+        bv = torch.bmm(v.reshape(W, K, 2 * n), self.linear.reshape(W, 2 * n, 1))[..., 0]
+        bm = (self.per_draw(self.mean, u).reshape(W, K, 2 * n) * self.linear.reshape(W, 1, 2 * n)).sum(-1) \
+            if self.mean.shape[1] > 1 else (self.mean[:, 0] * self.linear).sum((-1, -2))[:, None]
+        quad = pq + gq - 2 * bv + bm
+        return -0.5 * quad + self.per_draw(self.log_det, u) - n * math.log(2 * math.pi)
 
 
 def random_walk_precision(n: int, sds: Tensor, v0_sd: float) -> tuple[Tensor, Tensor]:
@@ -206,4 +226,5 @@ def step_gain_gaussian(prior: tuple[Tensor, Tensor], y: Tensor, g1: Tensor, g2: 
     mean[m] = fw[m] / l_d[m][..., None]
     for t in range(m - 1, -1, -1):
         mean[t] = (fw[t] - l_s[t][..., None] * mean[t + 1]) / l_d[t][..., None]
-    return StepGainGaussian(torch.stack(mean, 2), diag, off, torch.stack(l_d, -1), torch.stack(l_s, -1))
+    return StepGainGaussian(torch.stack(mean, 2), diag, off, torch.stack(l_d, -1), torch.stack(l_s, -1),
+                            torch.cat([g2, zero], 1) / obs_sd ** 2, b[:, 0], prior)

@@ -36,14 +36,15 @@ def relative_observations(windows: Windows) -> tuple[Tensor, Tensor]:
 
 
 def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ctx: Context,
-                  out: Tensor | None = None) -> Prediction:
-    """The OSP importance sampler on one chunk (``out``: optional float64 buffer for the samples)."""
+                  out: Tensor | None = None, weights_fn: Callable = step_gain_weights) -> Prediction:
+    """The OSP importance sampler on one chunk (``out``: optional float64 buffer for the samples; ``weights_fn``:
+    the observed window's importance step, ``stepgain.step_gain_weights`` or ``csis.csis_weights``)."""
     origin, obs = relative_observations(windows)
     B, n_obs, _ = obs.shape
     K = config.n_samples
     rows = ctx.bank.bank.rows(window_keys(windows.index), K)                # [B, K]
     veh = Vehicles.of(windows, config.vehicles, params.min_vehicle_speed, origin)
-    w, _ = step_gain_weights(ctx, obs, veh, rows)          # observed_weights + the mixture where yields were likely
+    w, _ = weights_fn(ctx, obs, veh, rows)          # observed_weights + the mixture where yields were likely
     weights = torch.softmax(w.log_ratio, -1)
     if ctx.random_walk:
         v29, vcenter = w.vmean[:, -1][:, None] + w.dev29, w.vmean[:, -1]
@@ -92,7 +93,7 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
     """
     B, K, n_pred = len(windows), config.n_samples, windows.n_pred
     starts = list(range(0, B, chunk))
-    decide = keep and ctx.decisions and chunk_fn is predict_chunk
+    decide = keep and ctx.decisions and getattr(chunk_fn, "func", chunk_fn) is predict_chunk   # (a partial of it)
     if keep:
         samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE)
         weights = torch.empty(B, K, dtype=windows.observed.dtype)

@@ -138,10 +138,13 @@ def shares(K: int, n: int) -> list[int]:
     return [K // n + (j < K % n) for j in range(n)]
 
 
-def mixture_log_density(comps: list[StepGainGaussian], v: Tensor, u: Tensor, K: int) -> Tensor:
+def mixture_log_density(comps: list[StepGainGaussian], v: Tensor, u: Tensor, K: int,
+                        first: Tensor | None = None) -> Tensor:
     """[W, K] log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u`` [W, K] (the class
-    probabilities are the same in every component and cancel against q_1's)."""
-    logs = [q.log_prob(v, u) + math.log(k / K) for q, k in zip(comps, shares(K, len(comps)))]
+    probabilities are the same in every component and cancel against q_1's); ``first``: comps[0]'s log density."""
+    pq = comps[0].prior_quad(v, u)                               # the components share their priors
+    logs = [(first if j == 0 and first is not None else q.log_prob(v, u, pq)) + math.log(k / K)
+            for j, (q, k) in enumerate(zip(comps, shares(K, len(comps))))]
     return torch.logsumexp(torch.stack(logs, -1), -1)
 
 
@@ -160,7 +163,8 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
     u = index[cls]
-    wt = normalise(lr.log_ratio.to(DTYPE) + comps[0].log_prob(v, u) - mixture_log_density(comps, v, u, K))
+    log_q1 = comps[0].log_prob(v, u)
+    wt = normalise(lr.log_ratio.to(DTYPE) + log_q1 - mixture_log_density(comps, v, u, K, log_q1))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
