@@ -116,6 +116,7 @@ class ValidateArgs:
     figure: str | None = None
     seeds: int = 10
     reference: int = 100_000
+    steps: int = 400                        # csis-train: Adam steps
     json: bool = False
 
 

@@ -238,7 +238,8 @@ def add_bench(sub) -> argparse.ArgumentParser:
 
 def add_validate(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("validate", help="validate a prediction route: simulation-based calibration (SBC), evidence")
-    p.add_argument("what", choices=["sbc", "evidence"])
+    p.add_argument("what", choices=["sbc", "evidence", "csis-train"],
+                   help="csis-train: train osp-csis's network for --params and save it beside them")
     p.add_argument("--method", help="the route (default %(default)s)")
     p.add_argument("--windows", type=positive_int,
                    help="sbc: windows from the model's prior predictive (default 500); evidence: windows with a "
@@ -253,6 +254,7 @@ def add_validate(sub) -> argparse.ArgumentParser:
     p.add_argument("--figure", metavar="PNG", help="write the rank histograms here")
     p.add_argument("--seeds", type=positive_int, help="evidence: seeds of the route (default %(default)s)")
     p.add_argument("--reference", type=positive_int, help="evidence: draws of the reference estimate (default %(default)s)")
+    p.add_argument("--steps", type=positive_int, help="csis-train: Adam steps (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object last")
     p.set_defaults(func=run("inference.cli.validate:cmd_validate"))
     return p

@@ -13,7 +13,19 @@ from inference.cli.args import check_writable
 
 
 def cmd_validate(args) -> None:
-    (validate_evidence if args.what == "evidence" else validate_sbc)(args)
+    {"evidence": validate_evidence, "csis-train": validate_csis_train}.get(args.what, validate_sbc)(args)
+
+
+def validate_csis_train(args) -> None:
+    """``validate csis-train``: train ``osp-csis``'s network for ``--params`` (``inference.lab.csis``) on every
+    5th DUT window with a vehicle (``--windows N``: every N-th) and save it beside the parameters."""
+    from inference.lab.csis import train_and_save
+    info = train_and_save(args.params, every=args.windows or 5, steps=args.steps, seed=args.seed)
+    print(f"osp-csis network for {args.params}: {info['weights']} weights, {info['windows']} simulated windows with "
+          f"a candidate step, CSIS loss {info['loss_before']:.2f} -> {info['loss_after']:.2f} nats per window, "
+          f"{info['seconds']} s; saved to {info['path']}")
+    if args.json:
+        print(json.dumps(info))
 
 
 def validate_evidence(args) -> None:

@@ -48,6 +48,7 @@ METHODS: dict[str, Method] = {
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
     "osp-guide": Method("inference.posterior.guide_proposal:predict_guide", {}, True, GuideOptions),
+    "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions),   # issue 28 (csis)
 }
 COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 

@@ -13,6 +13,7 @@ the same guide); Adam on it, features standardised by the training set's moments
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -118,5 +119,26 @@ def train_csis(data: TrainingSet, params: OSPParams, steps: int = 400, batch: in
     return net.eval(), info
 
 
+def train_and_save(name: str, every: int = 5, steps: int = 400, seed: int = 0) -> dict:
+    """Train the network of the parameters ``name`` (a preset or a JSON file) on every ``every``-th DUT window with
+    a vehicle (the training clips' geometry, ``simulated_windows``) and write it beside them (``net_path``,
+    atomically); returns the training record."""
+    from inference.sampling.csis import net_path
+    from inference.util.atomic import atomic_path
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    from osp_pyro.params import get_params
+    params = get_params(name)
+    dut = make_windows(load(dut_10hz_path(), "tt"))
+    geometry = dut.select(dut.vehicle_mask[dut.scene].any(-1).nonzero().squeeze(-1)[::every])
+    sim, truth = simulated_windows(geometry, params, seed)
+    net, info = train_csis(training_set(sim, truth, params), params, steps=steps, seed=seed)
+    info = {**info, "params": str(name), "geometry": f"every {every}th DUT window with a vehicle",
+            "geometry_windows": len(geometry)}
+    path = net_path(str(name))
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(net.to_json(info["fingerprint"], info))
+    return {**info, "path": str(path)}
+
+
 __all__ = ["TrainingSet", "csis_loss", "guide_distribution", "simulated_windows", "standardise", "train_csis",
-           "training_set"]
+           "train_and_save", "training_set"]

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from inference.evaluation.methods import get_predictor
 from inference.sampling.context import Context, make_context, read_options
+from inference.sampling.csis import csis_weights, find_net
 from inference.sampling.proposal import GAINS
 from inference.sampling.sampler import relative_observations
 from inference.sampling.stepgain import step_gain_weights
@@ -34,7 +35,7 @@ from osp_pyro.interaction import step_log_joint
 from osp_pyro.params import OSPParams
 
 DTYPE = torch.float64
-ROUTES = ("osp",)
+ROUTES = ("osp", "osp-csis")
 STEP_GAIN = 0.0          # RouteDraws.gain of a window on the step-gain mixture proposal (sampling.stepgain)
 
 
@@ -67,14 +68,16 @@ def proposal_paths(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor, gain:
     return centre[:, None] + dev, cls
 
 
-def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """(log weights, v, classes, gain, ess) of one chunk: the sampler's observed step and the proposal it kept."""
+def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig,
+                weigh=step_gain_weights) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """(log weights, v, classes, gain, ess) of one chunk: the sampler's observed step ``weigh`` (``osp``'s, or
+    ``osp-csis``'s ``csis_weights``) and the proposal it kept."""
     p = ctx.params
     origin, obs = relative_observations(windows)
     B, K = len(windows), config.n_samples
     rows = ctx.bank.bank.rows(window_keys(windows.index), K)
     veh = Vehicles.of(windows, config.vehicles, p.min_vehicle_speed, origin)
-    w, mixed = step_gain_weights(ctx, obs, veh, rows)
+    w, mixed = weigh(ctx, obs, veh, rows)
     v29 = w.vmean[:, -1][:, None] + w.dev29                                       # what predict_chunk moves on
     v = torch.full((B, K, obs.shape[1], 2), float("nan"), dtype=DTYPE)
     cls = torch.zeros(B, K, dtype=torch.long)
@@ -96,18 +99,24 @@ def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig) -> tuple[
 
 
 def osp_draws(windows: Windows, params: OSPParams, config: PredictConfig | None = None,
-              chunk: int = 256) -> RouteDraws:
-    """The ``osp`` route's weighted draws (module docstring); ``config.options["forward"]`` must be ``"sample"``
-    (the model's posterior predictive; ``"posterior-mean"`` is no posterior of the future)."""
+              chunk: int = 256, method: str = "osp") -> RouteDraws:
+    """The ``osp`` (or ``osp-csis``) route's weighted draws (module docstring); ``config.options["forward"]`` must
+    be ``"sample"`` (the model's posterior predictive; ``"posterior-mean"`` is no posterior of the future)."""
+    if method not in ROUTES:
+        raise ValueError(f"route draws: method {method!r} is not available; routes: {', '.join(ROUTES)}")
     config = config or PredictConfig()
-    predictor, cfg, _ = get_predictor("osp", config)
+    predictor, cfg, _ = get_predictor(method, config)
+    weigh = step_gain_weights
+    if method == "osp-csis":
+        net = find_net(params)
+        weigh = lambda c, o, v, r: csis_weights(c, o, v, r, net)
     opts = read_options(cfg)
     if opts.forward != "sample":
         raise ValueError(f"osp_draws needs forward 'sample' (the model's posterior predictive), got {opts.forward!r}")
     pred = predictor(windows, params, cfg)
     with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
         ctx = make_context(params, cfg, windows.n_obs, windows.n_pred, options=opts)
-        parts = [chunk_draws(ctx, windows.select(torch.arange(a, min(a + chunk, len(windows)))), cfg)
+        parts = [chunk_draws(ctx, windows.select(torch.arange(a, min(a + chunk, len(windows)))), cfg, weigh)
                  for a in range(0, len(windows), chunk)]
     logw, v, cls, gain, ess = (torch.cat(f) for f in zip(*parts))
     if not torch.allclose(torch.softmax(logw, -1), pred.weights.to(DTYPE), rtol=1e-6, atol=1e-9):

@@ -29,7 +29,7 @@ import torch
 from scipy import stats
 from torch import Tensor
 
-from inference.lab.draws import RouteDraws, observed_yields, osp_draws
+from inference.lab.draws import ROUTES, RouteDraws, observed_yields, osp_draws
 from inference.lab.prior import Truth, prior_windows, yield_count
 from inference.types import HORIZON_STEPS, PredictConfig
 from inference.util.threads import torch_threads
@@ -101,8 +101,8 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
             config: PredictConfig | None = None, scenes: str = "vehicles") -> SBCResult:
     """SBC of ``method`` over ``n_windows`` prior-predictive windows (``scenes``: ``"vehicles"``, or ``"none"``:
     no vehicle, where the model is linear-Gaussian and the route's proposal is its exact posterior)."""
-    if method != "osp":
-        raise ValueError(f"validate sbc: method {method!r} is not available; routes: osp")
+    if method not in ROUTES:
+        raise ValueError(f"validate sbc: method {method!r} is not available; routes: {', '.join(ROUTES)}")
     if control not in (None, *CONTROLS):
         raise ValueError(f"validate sbc: control must be one of {CONTROLS}, got {control!r}")
     config = config or PredictConfig(seed=seed)
@@ -110,7 +110,7 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
     with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
         windows, truth = prior_windows(params, n_windows, seed=seed, with_vehicles=scenes == "vehicles")
         t_sim = time.perf_counter() - start
-        draws = osp_draws(windows, params, config)
+        draws = osp_draws(windows, params, config, method=method)
         gen = torch.Generator().manual_seed(int(seed) + 1)
         weights = draws.weights
         ranks, p_values = {}, {}

@@ -12,17 +12,19 @@ The proposal. From the first pass's decision marginals (``DecisionMarginals``, t
 ``fbar_t``, ``fbar2_t`` the attention-weighted f_u, f_u^2 of the candidates at xhat_{t-1}; the velocity model
 observed through these per-step gains (``proposal.step_gain_gaussian``: the Gaussian of the expected complete-data
 log-likelihood, an EM-like refinement) is ``q_g``, refined ``ROUNDS`` times, each from the previous mixture's
-decisions. Each window triggered (some observed step with ``P(q_t = 0) > TRIGGER``) draws K/2 samples from the
-q = 1 proposal (its class mixture with J > 1) and K/2 from ``q_g`` (same class probabilities), and weighs them all
-against the deterministic mixture (the balance heuristic, Veach and Guibas 1995; Owen and Zhou 2000):
+decisions. Each window triggered (some observed step with ``P(q_t = 0) > TRIGGER``) draws a third of its K
+samples from each of three components, q_1 (the q = 1 proposal), q_h (the gain-h proposal whose mean has the best
+one-point evidence, ``best_gains``: the whole-window yield a local refinement cannot reach) and q_g, their classes
+from the q = 1 class posterior, and weighs them all against the deterministic mixture (the balance heuristic,
+Veach and Guibas 1995; Owen and Zhou 2000):
 
-    w_k ∝ p(c, v^k, data) / (q_1(c, v^k) / 2 + q_g(c, v^k) / 2)
-        ∝ exp(sum_t log L_t / N_t) / (1/2 + exp(log q_g - log q_1) / 2),
+    w_k ∝ p(c, v^k, data) / sum_j (n_j / K) q_j(c, v^k)
+        ∝ exp(sum_t log L_t / N_t) q_1(c, v^k) / sum_j (n_j / K) q_j(c, v^k),
 
 since ``p(c, v, data) / q_1(c, v)`` is ``prod_t L_t / N_t`` up to a window constant (``weights``' claim). Every
 draw of either half is weighed by the same mixture density, so the estimator is consistent whatever q_g is: no
-choice is made on the samples. The proposal's randomness is the bank's: the q = 1 half reads rows 0 .. K/2 - 1 of
-the window's rows, q_g the normals of the other K/2.
+choice is made on the samples. The proposal's randomness is the bank's: component j reads the normals of its
+block of the window's rows. The step runs in float64 (``exact_context``).
 """
 from __future__ import annotations
 
@@ -52,7 +54,8 @@ from osp_pyro.model import V0_SCALE
 
 DTYPE = torch.float64
 ROUNDS = 2             # EM-like refinements of the gains (chosen on SBC seeds 1 and 2, not the reported seed 0)
-TRIGGER = 0.1          # a window is refined if the first pass gives some observed step P(q_t = 0) above this
+TRIGGER = 0.3          # refine a window if its first pass gives some observed step P(q_t = 0) above this (seeds 1, 2
+#                        pass at 0.1, 0.2, 0.3 alike; 0.3 triggers 140 of every 10th DUT window, 0.1 455)
 
 
 class MixedDraws(NamedTuple):

@@ -1,0 +1,91 @@
+"""``osp-csis`` (``inference.sampling.csis``, ``inference.lab.csis``): the training objective is Pyro CSIS's loss,
+training lowers it on held-out windows, the route equals ``osp`` where its network flags nothing, and it finds
+its network by the parameters' fingerprint."""
+import pyro
+import pyro.distributions as dist
+import pytest
+import torch
+from pyro import poutine
+from pyro.infer import CSIS
+
+from inference.evaluation.methods import get_predictor
+from inference.lab.csis import csis_loss, guide_distribution, train_csis, training_set
+from inference.lab.prior import prior_windows
+from inference.sampling.csis import YieldNet, find_net, fingerprint
+from inference.types import PredictConfig
+from osp_pyro.params import get_params
+
+IND = get_params("anderson2020-ind")
+
+
+def one_window(data, i):
+    return type(data)(type(data.features)(*(a[i:i + 1] for a in data.features)), data.y[i:i + 1], data.v[i:i + 1],
+                      data.u[i:i + 1], data.prior, data.obs_sd)
+
+
+def test_csis_loss_is_pyro_csis_loss():
+    """The same guide, q_net(v | data) as a Pyro MultivariateNormal (per axis, precision from the tridiagonal),
+    scored by ``pyro.infer.CSIS`` at a model trace whose latent v is the window's truth: -log q(v | data), as
+    ``csis_loss`` computes it in closed form."""
+    w, truth = prior_windows(IND, 12, seed=7)
+    data = training_set(w, truth, IND)
+    assert len(data.y) >= 2
+    torch.manual_seed(0)
+    net = YieldNet()
+    torch.nn.init.normal_(net.mlp[-1].weight, std=0.5)      # a network that says something
+    for i in range(2):
+        d = one_window(data, i)
+        q = guide_distribution(net, d)
+        P = torch.diag(q.diag[0, 0]) + torch.diag(q.off[0, 0], 1) + torch.diag(q.off[0, 0], -1)
+        n = P.shape[0]
+
+        def model(observations={"y": None}):
+            v = pyro.sample("v", dist.Normal(torch.zeros(2, n, dtype=torch.float64), 1.0).to_event(2))
+            pyro.sample("y", dist.Normal(v[:, :-1], 1.0).to_event(2), obs=observations["y"])
+
+        def guide(observations={"y": None}):
+            pyro.sample("v", dist.MultivariateNormal(q.mean[0, 0].T, precision_matrix=P).to_event(1))
+
+        csis = CSIS(model, guide, pyro.optim.Adam({"lr": 1e-3}), training_batch_size=1)
+        trace = csis._sample_from_joint(observations={"y": d.y[0].T})
+        trace.nodes["v"]["value"] = d.v[0].T
+        with torch.no_grad():
+            pyro_loss = csis.loss_and_grads(False, [trace], observations={"y": d.y[0].T})
+            ours = float(csis_loss(net, d))
+        assert abs(pyro_loss - ours) < 1e-8 * abs(ours), (pyro_loss, ours)
+
+
+def test_training_lowers_the_loss_on_held_out_windows():
+    w, truth = prior_windows(IND, 400, seed=8)
+    train = training_set(*(x for x in (w.select(torch.arange(300)),)), type(truth)(*(a[:300] for a in truth)), IND)
+    held = training_set(w.select(torch.arange(300, 400)), type(truth)(*(a[300:] for a in truth)), IND)
+    net, info = train_csis(train, IND, steps=60, batch=256, lr=1e-2)
+    assert info["loss_after"] < info["loss_before"]
+    untrained, _ = train_csis(train, IND, steps=0)
+    with torch.no_grad():
+        assert float(csis_loss(net, held)) < float(csis_loss(untrained, held))
+
+
+def test_osp_csis_is_osp_without_vehicles_and_needs_its_network():
+    """No vehicle, no candidate step: the network flags nothing and osp-csis's weights and samples are osp's."""
+    w, _ = prior_windows(IND, 6, seed=9, with_vehicles=False)
+    preds = {}
+    for m in ("osp", "osp-csis"):
+        fn, cfg, _ = get_predictor(m, PredictConfig())
+        preds[m] = fn(w, IND, cfg)
+    torch.testing.assert_close(preds["osp-csis"].weights, preds["osp"].weights, rtol=0, atol=0)
+    torch.testing.assert_close(preds["osp-csis"].samples, preds["osp"].samples, rtol=0, atol=0)
+    other = IND.replace(sigma_x=0.051)
+    assert fingerprint(other) != fingerprint(IND)
+    with pytest.raises(ValueError, match="csis-train"):
+        find_net(other)
+
+
+def test_validate_sbc_osp_csis_small(capsys):
+    """SBC of osp-csis on 100 prior windows (CI's small budget; the full 500 in the report): every p >= 0.001."""
+    import json
+
+    from inference.cli.main import main
+    assert main(["validate", "sbc", "--method", "osp-csis", "--windows", "100", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["method"] == "osp-csis" and out["min_p"] >= 1e-3, out["p_values"]
