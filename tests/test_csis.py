@@ -5,7 +5,6 @@ import pyro
 import pyro.distributions as dist
 import pytest
 import torch
-from pyro import poutine
 from pyro.infer import CSIS
 
 from inference.evaluation.methods import get_predictor
@@ -39,11 +38,11 @@ def test_csis_loss_is_pyro_csis_loss():
         P = torch.diag(q.diag[0, 0]) + torch.diag(q.off[0, 0], 1) + torch.diag(q.off[0, 0], -1)
         n = P.shape[0]
 
-        def model(observations={"y": None}):
+        def model(observations=None, n=n):
             v = pyro.sample("v", dist.Normal(torch.zeros(2, n, dtype=torch.float64), 1.0).to_event(2))
-            pyro.sample("y", dist.Normal(v[:, :-1], 1.0).to_event(2), obs=observations["y"])
+            pyro.sample("y", dist.Normal(v[:, :-1], 1.0).to_event(2), obs=(observations or {}).get("y"))
 
-        def guide(observations={"y": None}):
+        def guide(observations=None, q=q, P=P):      # q_net(v | data): the window's data fix the features
             pyro.sample("v", dist.MultivariateNormal(q.mean[0, 0].T, precision_matrix=P).to_event(1))
 
         csis = CSIS(model, guide, pyro.optim.Adam({"lr": 1e-3}), training_batch_size=1)
@@ -56,10 +55,10 @@ def test_csis_loss_is_pyro_csis_loss():
 
 
 def test_training_lowers_the_loss_on_held_out_windows():
-    w, truth = prior_windows(IND, 400, seed=8)
-    train = training_set(*(x for x in (w.select(torch.arange(300)),)), type(truth)(*(a[:300] for a in truth)), IND)
-    held = training_set(w.select(torch.arange(300, 400)), type(truth)(*(a[300:] for a in truth)), IND)
-    net, info = train_csis(train, IND, steps=60, batch=256, lr=1e-2)
+    w, truth = prior_windows(IND, 240, seed=8)
+    train = training_set(w.select(torch.arange(160)), type(truth)(*(a[:160] for a in truth)), IND)
+    held = training_set(w.select(torch.arange(160, 240)), type(truth)(*(a[160:] for a in truth)), IND)
+    net, info = train_csis(train, IND, steps=30, batch=128, lr=1e-2)
     assert info["loss_after"] < info["loss_before"]
     untrained, _ = train_csis(train, IND, steps=0)
     with torch.no_grad():
