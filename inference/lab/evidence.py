@@ -118,10 +118,11 @@ def log_mean_exp(a: Tensor) -> Tensor:
     return torch.logsumexp(a, -1) - math.log(a.shape[-1])
 
 
-def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfig | None = None) -> Tensor:
-    """[B] the ``osp`` route's log p(observed window): log mean of its K draws' weights under the proposal each
-    window kept (module docstring). Its log weights differ from the route's by a constant per window."""
-    d = osp_draws(windows, params, config)
+def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfig | None = None,
+                       method: str = "osp") -> Tensor:
+    """[B] the ``osp`` (or ``osp-csis``) route's log p(observed window): log mean of its K draws' weights under the
+    proposal each window kept (module docstring). Its log weights differ from the route's by a constant per window."""
+    d = osp_draws(windows, params, config, method=method)
     out = torch.empty(len(windows), dtype=DTYPE)
     with torch_threads(1):
         for h in d.gain.unique().tolist():
@@ -180,13 +181,14 @@ def reference_window(w: Windows, params: OSPParams, n_draws: int, chunk: int,
 
 
 def evidence_bias(windows: Windows, params: OSPParams, seeds=range(10), n_reference: int = REFERENCE_DRAWS,
-                  config: PredictConfig | None = None) -> dict:
+                  config: PredictConfig | None = None, method: str = "osp") -> dict:
     """The ``osp`` route's log-evidence against the reference on every window, over ``seeds`` (the route's noise
     bank): per window the reference, its ESS, the mean and sd over seeds of ``route - reference``; overall
     ``logz_bias`` (mean over windows of the per-window bias) and ``logz_sd`` (mean over windows of the sd)."""
     config = config or PredictConfig()
     ref, ref_ess = reference_log_evidence(windows, params, n_reference)
-    est = torch.stack([route_log_evidence(windows, params, replace(config, seed=int(s))) for s in seeds])  # [S, B]
+    est = torch.stack([route_log_evidence(windows, params, replace(config, seed=int(s)), method)
+                       for s in seeds])                                                              # [S, B]
     err = est - ref
     return {"reference": ref, "reference_ess": ref_ess, "bias": err.mean(0), "sd": err.std(0),
             "logz_bias": float(err.mean()), "logz_sd": float(err.std(0).mean()), "windows": len(windows),

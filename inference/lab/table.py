@@ -1,5 +1,5 @@
 """The comparison table of the prediction routes (``osp-pyro bench inference``): one row per route on the same
-windows. A first cut: the routes that exist (``osp``, ``osp-guide``), DUT windows and prior-predictive ones.
+windows. The routes that exist (``osp``, ``osp-guide``, ``osp-csis``), DUT windows and prior-predictive ones.
 
 Columns: ``ess`` (mean Kish ESS of the importance weights), ``ess_per_s`` (mean ESS / wall seconds per window),
 ``khat_over_07`` (share of windows whose PSIS k-hat, ArviZ's ``psislw``, is above 0.7; windows with equal weights,
@@ -18,13 +18,13 @@ import torch
 
 from inference.evaluation.methods import get_predictor
 from inference.evaluation.metrics import predictive_scores
-from inference.lab.draws import osp_draws
+from inference.lab.draws import ROUTES, osp_draws
 from inference.lab.evidence import evidence_bias
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
-TABLE_ROUTES = ("osp", "osp-guide")
+TABLE_ROUTES = ("osp", "osp-guide", "osp-csis")
 
 
 def khat_share(log_weights: torch.Tensor) -> float:
@@ -48,16 +48,16 @@ def route_row(route: str, windows: Windows, params: OSPParams, config: PredictCo
     seconds = (time.perf_counter() - t0) / len(windows)
     samples, weights, ess = pred.samples, pred.weights, pred.ess
     logw = pred.log_weights if pred.log_weights is not None else pred.info.get("log_weights")
-    if route == "osp" and logw is None:            # the sampler's log weights, re-derived (untimed)
-        logw = osp_draws(windows, params, config).log_weights
+    if route in ROUTES and logw is None:           # the sampler's log weights, re-derived (untimed)
+        logw = osp_draws(windows, params, config, method=route).log_weights
     s5 = HORIZON_STEPS[-1] - 1
     energy = predictive_scores(samples[:, :, s5:s5 + 1], weights.double(), windows.future[:, s5:s5 + 1]).energy
     row = {"route": route, "windows": len(windows), "ess": float(ess.mean()),
            "ess_per_s": float(ess.mean()) / seconds, "khat_over_07": None if logw is None else khat_share(logw),
            "energy_5s": float(energy.mean()), "seconds_per_window": seconds, "logz_bias": None, "logz_sd": None}
-    if route == "osp" and n_evidence:
+    if route in ROUTES and n_evidence:
         with_vehicle = windows.vehicle_mask[windows.scene].any(-1).nonzero().squeeze(-1)[:n_evidence]
-        ev = evidence_bias(windows.select(with_vehicle), params, range(evidence_seeds), n_reference, config)
+        ev = evidence_bias(windows.select(with_vehicle), params, range(evidence_seeds), n_reference, config, route)
         row.update(logz_bias=ev["logz_bias"], logz_sd=ev["logz_sd"], logz_windows=ev["windows"])
     return row
 

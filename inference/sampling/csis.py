@@ -38,7 +38,7 @@ from osp_pyro.params import OSPParams
 
 FEATURES = ("yield_logit", "influence", "lateral", "progress", "progress_5", "speed", "candidate")
 HIDDEN = 32
-NET_TRIGGER = 0.05       # a window takes the mixture if the network gives some observed step P(q_t = 0) above this
+NET_TRIGGER = 0.3        # a window takes the mixture if the network gives some observed step P(q_t = 0) above this
 PRESETS = Path(__file__).resolve().parents[2] / "osp_pyro" / "presets"
 
 
