@@ -219,15 +219,34 @@ def merge(w: ObservedWeights, idx: Tensor, m: ObservedWeights, draws: MixedDraws
     return w._replace(stats=stats), draws._replace(idx=idx)
 
 
+def q1_context(ctx: Context) -> Context:
+    """``ctx`` without the gain-h refinement (cached in it): the trigger and the E-step read the q = 1 pass, so
+    a triggered window's result does not depend on ``refine_fraction``."""
+    if "q1" not in ctx.proposals:
+        ctx.proposals["q1"] = replace(ctx, options=replace(ctx.options, refine_fraction=0.0))
+    return ctx.proposals["q1"]
+
+
 def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> tuple[ObservedWeights,
                                                                                         MixedDraws | None]:
-    """``weights.observed_weights``, then the mixture proposal (module docstring) for the windows whose first pass
-    says some observed step was likely yielded, written into the result at their rows; and their draws (None:
-    no window triggered)."""
-    w = observed_weights(ctx, obs, veh, rows)
+    """The q = 1 pass (``weights.observed_weights`` without refinement); the mixture proposal (module docstring)
+    for the windows whose q = 1 pass says some observed step was likely yielded; ``observed_weights``' gain-h
+    refinement for the other weak windows; all written into one result at their rows, and the mixture's draws
+    (None: no window triggered)."""
+    w = observed_weights(q1_context(ctx), obs, veh, rows)
     if w.decisions is None:
         raise ValueError("the step-gain proposal reads the first pass's decisions (Context.decisions)")
-    trig = (w.decisions.p_yield.amax(-1) > TRIGGER).nonzero().squeeze(-1)
+    # refine_fraction 0: no refinement at all, the q = 1 proposal alone (SamplerOptions: "0: never")
+    hit = (w.decisions.p_yield.amax(-1) > TRIGGER) & (ctx.options.refine_fraction > 0)
+    weak = ((w.ess < ctx.options.refine_fraction * rows.shape[1]) & ~hit).nonzero().squeeze(-1)
+    if len(weak):                                   # the gain-h refinement, as observed_weights does it
+        r = observed_weights(ctx, obs[weak], veh.select(weak), rows[weak])
+        w.log_ratio[weak], w.ess[weak], w.vmean[weak], w.dev29[weak] = r.log_ratio, r.ess, r.vmean, r.dev29
+        if w.scale is not None:
+            w.scale[weak] = r.scale
+        w.decisions.put(weak, r.decisions)
+        w = w._replace(refined=r.refined)
+    trig = hit.nonzero().squeeze(-1)
     if not len(trig):
         return w, None
     y, sub, log_prior, kept = window_inputs(ctx, obs, veh, trig)
