@@ -4,8 +4,9 @@ Why. The q = 1 and gain-h proposals observe every step through one gain. Where t
 observed steps and walked at others, the posterior of v has a "slowed by yielding" part that neither covers:
 no draw lands there, the weights look healthy and the posterior is too narrow (SBC, ``inference.lab.sbc``).
 
-The proposal. From the first pass's decision marginals (``DecisionMarginals``, the weighted draws'
-``P(r_t, q_t | data)``) each observed step gets the moments of its velocity factor,
+The proposal. From the q = 1 pass's decision marginals (``DecisionMarginals``, the weighted draws'
+``P(r_t, q_t | data)``; the gain-h refinement runs only on the weak windows not triggered, and ``refine_fraction``
+0 means the q = 1 proposal alone) each observed step gets the moments of its velocity factor,
 
     E[g_t] = 1 - P(q_t = 0) (1 - fbar_t),   E[g_t^2] = 1 - P(q_t = 0) (1 - fbar2_t),
 
