@@ -190,8 +190,7 @@ def test_refinement_rescues_collapsed_windows():
     w = w.select(torch.arange(0, len(w), 4))
     alone = predict_osp(w, scene.params, PredictConfig(options={"refine_fraction": 0.0}))
     refined = predict_osp(w, scene.params, PredictConfig())
-    # (the refinement is the gain-h proposals or, where a step was likely yielded, the step-gain mixture: issue 28)
-    assert alone.info["refined"] == 0 and refined.info["refined"] + refined.info.get("step_gain", 0) > 0
+    assert alone.info["refined"] == 0 and refined.info["refined"] > 0
     assert (refined.ess >= alone.ess - 1e-9).all()
     assert refined.info["collapsed"] < alone.info["collapsed"] / 4, (refined.info, alone.info)
 
