@@ -50,6 +50,7 @@ METHODS: dict[str, Method] = {
     "osp-guide": Method("inference.posterior.guide_proposal:predict_guide", {}, True, GuideOptions),
     # the Rao-Blackwellised particle filter, then the sampler's forward (its forward / dtype / kernel options)
     "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions),
+    "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions),   # issue 28 (csis)
 }
 COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 

@@ -20,10 +20,12 @@ from torch import Tensor
 
 from inference.evaluation.methods import get_predictor
 from inference.sampling.context import Context, make_context, read_options
+from inference.sampling.csis import csis_weights, find_net
 from inference.sampling.proposal import GAINS
 from inference.sampling.sampler import relative_observations
+from inference.sampling.stepgain import step_gain_weights
 from inference.sampling.vehicles import Vehicles
-from inference.sampling.weights import class_draws, observed_weights
+from inference.sampling.weights import class_draws
 from inference.types import PredictConfig
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
@@ -33,7 +35,8 @@ from osp_pyro.interaction import step_log_joint
 from osp_pyro.params import OSPParams
 
 DTYPE = torch.float64
-ROUTES = ("osp", "osp-smc")
+ROUTES = ("osp", "osp-csis", "osp-smc")
+STEP_GAIN = 0.0          # RouteDraws.gain of a window on the step-gain mixture proposal (sampling.stepgain)
 
 
 class RouteDraws(NamedTuple):
@@ -41,7 +44,7 @@ class RouteDraws(NamedTuple):
     log_weights: Tensor   # [B, K] float64 the route's log importance weights (up to a constant per window)
     v: Tensor             # [B, K, n_obs, 2] float64 v_0 .. v_{n_obs-1} of each draw, m/s
     scale: Tensor         # [B, K] long scale class of each draw (0 if J = 1)
-    gain: Tensor          # [B] float64 the gain h of the proposal the window kept (1: the q = 1 proposal)
+    gain: Tensor          # [B] float64 the gain h of the proposal the window kept (1: q = 1; STEP_GAIN: the mixture)
     samples: Tensor       # [B, K, n_pred, 2] the future positions (Prediction.samples)
     ess: Tensor           # [B]
 
@@ -65,18 +68,22 @@ def proposal_paths(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor, gain:
     return centre[:, None] + dev, cls
 
 
-def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """(log weights, v, classes, gain, ess) of one chunk: the sampler's observed step and the proposal it kept."""
+def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig,
+                weigh=step_gain_weights) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """(log weights, v, classes, gain, ess) of one chunk: the sampler's observed step ``weigh`` (``osp``'s, or
+    ``osp-csis``'s ``csis_weights``) and the proposal it kept."""
     p = ctx.params
     origin, obs = relative_observations(windows)
     B, K = len(windows), config.n_samples
     rows = ctx.bank.bank.rows(window_keys(windows.index), K)
     veh = Vehicles.of(windows, config.vehicles, p.min_vehicle_speed, origin)
-    w = observed_weights(ctx, obs, veh, rows)
+    w, mixed = weigh(ctx, obs, veh, rows)
     v29 = w.vmean[:, -1][:, None] + w.dev29                                       # what predict_chunk moves on
     v = torch.full((B, K, obs.shape[1], 2), float("nan"), dtype=DTYPE)
     cls = torch.zeros(B, K, dtype=torch.long)
     gain = torch.full((B,), float("nan"), dtype=DTYPE)
+    if mixed is not None:                         # the step-gain mixture's windows: its own draws (gain 0 marks it)
+        v[mixed.idx], cls[mixed.idx], gain[mixed.idx] = mixed.v, mixed.cls, STEP_GAIN
     for h in (1.0, *GAINS):
         todo = gain.isnan().nonzero().squeeze(-1)
         if not len(todo):
@@ -92,18 +99,25 @@ def chunk_draws(ctx: Context, windows: Windows, config: PredictConfig) -> tuple[
 
 
 def osp_draws(windows: Windows, params: OSPParams, config: PredictConfig | None = None,
-              chunk: int = 256) -> RouteDraws:
-    """The ``osp`` route's weighted draws (module docstring); ``config.options["forward"]`` must be ``"sample"``
-    (the model's posterior predictive; ``"posterior-mean"`` is no posterior of the future)."""
+              chunk: int = 256, method: str = "osp") -> RouteDraws:
+    """The ``osp`` (or ``osp-csis``) route's weighted draws (module docstring); ``config.options["forward"]`` must
+    be ``"sample"`` (the model's posterior predictive; ``"posterior-mean"`` is no posterior of the future)."""
+    if method not in ("osp", "osp-csis"):
+        raise ValueError(f"route draws: method {method!r} is not an importance-sampling route; routes: "
+                         f"{', '.join(ROUTES)}")
     config = config or PredictConfig()
-    predictor, cfg, _ = get_predictor("osp", config)
+    predictor, cfg, _ = get_predictor(method, config)
+    weigh = step_gain_weights
+    if method == "osp-csis":
+        net = find_net(params)
+        weigh = lambda c, o, v, r: csis_weights(c, o, v, r, net)
     opts = read_options(cfg)
     if opts.forward != "sample":
         raise ValueError(f"osp_draws needs forward 'sample' (the model's posterior predictive), got {opts.forward!r}")
     pred = predictor(windows, params, cfg)
     with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
         ctx = make_context(params, cfg, windows.n_obs, windows.n_pred, options=opts)
-        parts = [chunk_draws(ctx, windows.select(torch.arange(a, min(a + chunk, len(windows)))), cfg)
+        parts = [chunk_draws(ctx, windows.select(torch.arange(a, min(a + chunk, len(windows)))), cfg, weigh)
                  for a in range(0, len(windows), chunk)]
     logw, v, cls, gain, ess = (torch.cat(f) for f in zip(*parts))
     if not torch.allclose(torch.softmax(logw, -1), pred.weights.to(DTYPE), rtol=1e-6, atol=1e-9):
@@ -123,7 +137,9 @@ def route_draws(method: str, windows: Windows, params: OSPParams, config: Predic
     """The weighted draws of route ``method`` (one of ``ROUTES``)."""
     if method not in ROUTES:
         raise ValueError(f"no draws for method {method!r}; routes: {', '.join(ROUTES)}")
-    return (smc_draws if method == "osp-smc" else osp_draws)(windows, params, config)
+    if method == "osp-smc":
+        return smc_draws(windows, params, config)
+    return osp_draws(windows, params, config, method=method)
 
 
 def observed_yields(windows: Windows, v: Tensor, generator: torch.Generator, params: OSPParams,
@@ -159,4 +175,5 @@ def yields_into(out: Tensor, windows: Windows, v: Tensor, generator: torch.Gener
     return out
 
 
-__all__ = ["ROUTES", "RouteDraws", "observed_yields", "osp_draws", "proposal_paths", "route_draws", "smc_draws"]
+__all__ = ["ROUTES", "STEP_GAIN", "RouteDraws", "observed_yields", "osp_draws", "proposal_paths", "route_draws",
+           "smc_draws"]

@@ -16,6 +16,7 @@ innovations and the forward uniforms, so a window's samples depend on its own da
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -122,3 +123,108 @@ def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float
                 dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
                 torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
                 cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# The per-step-gain proposal (``inference.sampling.stepgain``): the velocity model observed through gains g_t
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StepGainGaussian:
+    """The per-step-gain Kalman posterior of v_0..v_{n_obs-1} of W windows under U random-walk priors (the distinct
+    random-walk sds of the scale classes), per axis ``N(mean, P^-1)``.
+
+    It is the Gaussian of ``p(v) prod_t exp E_g[log N(dxhat_t; g v_{t-1} dt, sigma_x^2 I)]`` for a per-step gain
+    g_t with moments ``E[g_t]``, ``E[g_t^2]``: precision ``C^-1 + E[g_t^2] / r^2`` at the observed v_t,
+    linear term ``E[g_t] y_t / r^2`` (r the velocity observations' sd). Gains 1: the q = 1 proposal. The random
+    walk is Markov, so P is tridiagonal and its Cholesky factor ``L`` (``P = L L^T``) bidiagonal: every operation
+    is O(n_obs) per draw."""
+    mean: Tensor         # [W, U, n_obs, 2]
+    diag: Tensor         # [W, U, n_obs]      P_tt
+    off: Tensor          # [W, U, n_obs - 1]  P_{t,t+1}
+    l_diag: Tensor       # [W, U, n_obs]      L_tt
+    l_sub: Tensor        # [W, U, n_obs - 1]  L_{t+1,t}
+    gain_precision: Tensor   # [W, n_obs]     P - C^-1 = E[g_t^2] / r^2 (0 at the last step)
+    linear: Tensor           # [W, n_obs, 2]  P mean = E[g_t] y_t / r^2
+    prior: tuple             # (diagonal [U, n_obs], off-diagonal [U, n_obs - 1]) of C^-1
+
+    @property
+    def log_det(self) -> Tensor:
+        """[W, U] log det P per axis."""
+        return 2 * self.l_diag.log().sum(-1)
+
+    def per_draw(self, a: Tensor, u: Tensor) -> Tensor:
+        """``a`` [W, U, ...] at each draw's prior ``u`` [W, K]: [W, K, ...] (a view when U = 1)."""
+        if a.shape[1] == 1:
+            return a[:, :1].expand(a.shape[0], u.shape[1], *a.shape[2:])
+        return a[torch.arange(len(u))[:, None], u]
+
+    def draw(self, z: Tensor, u: Tensor) -> Tensor:
+        """[W, K, n_obs, 2]: ``mean + L^-T z`` of standard normals ``z`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
+        ld, ls = self.per_draw(self.l_diag, u)[..., None], self.per_draw(self.l_sub, u)[..., None]
+        x = torch.empty_like(z)
+        n = z.shape[-2]
+        x[:, :, n - 1] = z[:, :, n - 1] / ld[:, :, n - 1]
+        for t in range(n - 2, -1, -1):                                # back substitution L^T x = z
+            x[:, :, t] = (z[:, :, t] - ls[:, :, t] * x[:, :, t + 1]) / ld[:, :, t]
+        return x.add_(self.per_draw(self.mean, u))
+
+    def prior_quad(self, v: Tensor, u: Tensor) -> Tensor:
+        """[W, K]: v^T C_u^-1 v over both axes (the part of every component's quadratic form that its gains leave)."""
+        pd, po = self.prior
+        dd = v.square().sum(-1)                                              # [W, K, n]
+        cross = (v[:, :, :-1] * v[:, :, 1:]).sum(-1)                         # [W, K, n - 1]
+        if len(pd) == 1:
+            return dd @ pd[0] + 2 * (cross @ po[0])
+        return (pd[u] * dd).sum(-1) + 2 * (po[u] * cross).sum(-1)
+
+    def log_prob(self, v: Tensor, u: Tensor, prior_quad: Tensor | None = None) -> Tensor:
+        """[W, K]: log N(v; mean, P^-1) over both axes of ``v`` [W, K, n_obs, 2] under prior ``u`` [W, K], from
+        (v - m)^T P (v - m) = v^T C^-1 v + sum_t a_t |v_t|^2 - 2 b . v + b . m (b = P m, ``linear``)
+        (``prior_quad``: the first term, shared by components with the same priors)."""
+        W, K, n, _ = v.shape
+        pq = self.prior_quad(v, u) if prior_quad is None else prior_quad
+        gq = torch.bmm(v.square().sum(-1), self.gain_precision[..., None])[..., 0]          # [W, K]
+        bv = torch.bmm(v.reshape(W, K, 2 * n), self.linear.reshape(W, 2 * n, 1))[..., 0]
+        bm = (self.per_draw(self.mean, u).reshape(W, K, 2 * n) * self.linear.reshape(W, 1, 2 * n)).sum(-1) \
+            if self.mean.shape[1] > 1 else (self.mean[:, 0] * self.linear).sum((-1, -2))[:, None]
+        quad = pq + gq - 2 * bv + bm
+        return -0.5 * quad + self.per_draw(self.log_det, u) - n * math.log(2 * math.pi)
+
+
+def random_walk_precision(n: int, sds: Tensor, v0_sd: float) -> tuple[Tensor, Tensor]:
+    """(diagonal [U, n], off-diagonal [U, n - 1]) of the tridiagonal precision of v_0 ~ N(0, v0_sd^2),
+    v_t = v_{t-1} + N(0, sd^2), for each random-walk sd in ``sds`` [U]."""
+    a = 1.0 / sds.to(torch.float64)[:, None] ** 2                                    # [U, 1]
+    diag = (2 * a).expand(len(sds), n).clone()
+    diag[:, 0] = 1.0 / v0_sd ** 2 + a[:, 0]
+    diag[:, -1] = a[:, 0]
+    return diag, (-a).expand(len(sds), n - 1).clone()
+
+
+def step_gain_gaussian(prior: tuple[Tensor, Tensor], y: Tensor, g1: Tensor, g2: Tensor,
+                       obs_sd: float) -> StepGainGaussian:
+    """The ``StepGainGaussian`` of observed velocities ``y`` [W, n_obs - 1, 2] (y_t observes v_t) with gain moments
+    ``g1 = E[g_t]``, ``g2 = E[g_t^2]`` [W, n_obs - 1] and tridiagonal prior precisions ``prior``
+    (``random_walk_precision``: [U, n_obs], [U, n_obs - 1])."""
+    W, m, _ = y.shape
+    pd, po = prior
+    U = len(pd)
+    zero = y.new_zeros(W, 1)
+    diag = pd[None] + (torch.cat([g2, zero], 1) / obs_sd ** 2)[:, None]             # [W, U, n]
+    off = po[None].expand(W, U, m)
+    b = (torch.cat([g1[..., None] * y, y.new_zeros(W, 1, 2)], 1) / obs_sd ** 2)[:, None].expand(W, U, m + 1, 2)
+    l_d, l_s, fw = [], [], []                                  # Cholesky of the tridiagonal P, and L w = b
+    for t in range(m + 1):
+        if t == 0:
+            l_d.append(diag[:, :, 0].sqrt())
+            fw.append(b[:, :, 0] / l_d[0][..., None])
+            continue
+        l_s.append(off[:, :, t - 1] / l_d[t - 1])
+        l_d.append((diag[:, :, t] - l_s[t - 1] ** 2).sqrt())
+        fw.append((b[:, :, t] - l_s[t - 1][..., None] * fw[t - 1]) / l_d[t][..., None])
+    mean = [None] * (m + 1)                                    # L^T mean = w
+    mean[m] = fw[m] / l_d[m][..., None]
+    for t in range(m - 1, -1, -1):
+        mean[t] = (fw[t] - l_s[t][..., None] * mean[t + 1]) / l_d[t][..., None]
+    return StepGainGaussian(torch.stack(mean, 2), diag, off, torch.stack(l_d, -1), torch.stack(l_s, -1),
+                            torch.cat([g2, zero], 1) / obs_sd ** 2, b[:, 0], prior)
