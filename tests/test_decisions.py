@@ -101,8 +101,8 @@ def draws_of(step, ctx, rows, gain, J):
     B, K = rows.shape
     if J == 1:
         return step.particles[:, None] + ctx.proposal(gain).dev[rows]
-    vx, vy, _, centre = step.particles
-    return torch.stack([vx, vy], -1).to(F64).view(B, K, -1, 2) + centre[:, None]
+    vx, vy = step.particles.dense()
+    return torch.stack([vx, vy], -1).to(F64).view(B, K, -1, 2) + step.particles.centre[:, None]
 
 
 @pytest.mark.parametrize("n_vehicles", [2, 3])

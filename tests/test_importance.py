@@ -24,7 +24,7 @@ from inference.sampling import GAINS, INTERACTIONS, make_context, predict_osp, p
 from inference.sampling.kernel import Kernel
 from inference.sampling.sampler import relative_observations
 from inference.sampling.vehicles import Vehicles
-from inference.sampling.weights import gain_log_ratio, observed_log_ratio
+from inference.sampling.weights import BankDraws, gain_log_ratio, observed_log_ratio
 from inference.types import PredictConfig
 from inference.util.noise import window_keys
 from osp_pyro.data import Windows
@@ -166,7 +166,7 @@ def test_every_gain_proposal_weighs_to_the_exact_velocity_posterior(gain):
     vmean = prop.mean((obs[:, 1:] - obs[:, :-1]) / DT)
     v = vmean[:, None] + prop.dev[rows]                                   # [1, K, T, 2] the proposal's paths
     veh = Vehicles.of(w, "cv", params.min_vehicle_speed, origin)
-    logr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows).log_ratio
+    logr = observed_log_ratio(ctx, BankDraws(prop, rows), obs, veh, vmean).log_ratio
     logr = logr + gain_log_ratio(ctx, prop, obs, vmean, rows)
     direct = (((obs[:, 1:] - obs[:, :-1])[:, None] - gain * DT * v[:, :, :-1]).square().sum(-1)
               - ((obs[:, 1:] - obs[:, :-1])[:, None] - DT * v[:, :, :-1]).square().sum(-1)).sum(-1) / (2 * params.sigma_x**2)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
@@ -41,7 +41,6 @@ class Context:
     seed: int = 0                    # of the bank (``proposal.bank_proposal``)
     max_elems: int = 1 << 16         # elements per evaluation block (keeps temporaries in cache)
     decisions: bool = True           # keep the observed steps' decision posteriors (``sampling.decisions``)
-    proposals: dict = field(default_factory=dict)   # per-run tables built when first needed (scale classes)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -74,8 +73,13 @@ class Context:
         return self._proposal(gain, float(self.params.sigma_v))
 
     def _proposal(self, gain: float, sigma_v: float) -> Proposal:
-        return bank_proposal(self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1], sigma_v,
-                             self.obs_sd, gain, self.dtype, self.first, self.bank.bank.antithetic)
+        return bank_proposal(*self.proposal_args(gain, sigma_v))
+
+    def proposal_args(self, gain: float, sigma_v: float) -> tuple:
+        """What the gain-h proposal with random-walk sd ``sigma_v`` is a function of (``proposal.bank_proposal``'s
+        arguments): a key for what is built from it once per process."""
+        return (self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1], sigma_v, self.obs_sd,
+                gain, self.dtype, self.first, self.bank.bank.antithetic)
 
 
 def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: int, compat: bool = False,

@@ -59,6 +59,8 @@ def scale_posterior(ss: Tensor, m: int, sigmas: Tensor, log_prior: Tensor, weigh
     """[B, J]: sum_k w_k P(c | v^k), P(c | v) ∝ pi_c(a) prod_t N(v_t - v_{t-1}; 0, sigma_c^2 I), from each draw's
     sum of squared increments ``ss`` [B, K] over ``m`` increment coordinates (2 per step), the classes' sds
     ``sigmas`` [J], ``log_prior`` [B, J] log pi_c(a) and ``weights`` [B, K] (float64)."""
-    ll = -0.5 * ss[..., None] / sigmas.square() - m * sigmas.log()                   # [B, K, J] (+ a constant)
-    post = torch.softmax(ll + log_prior[:, None], -1)
-    return torch.einsum("bk,bkj->bj", weights.to(DTYPE), post)
+    # [B, J, K] (+ a constant): the softmax over J runs along rows of K (over a last dim of J it is several times
+    # slower), and the normalisation of each draw's posterior folds into its weight
+    ll = torch.addcmul((log_prior - m * sigmas.log())[..., None], (-0.5 / sigmas.square())[:, None], ss[:, None])
+    e = ll.sub_(ll.amax(1, keepdim=True)).exp_()
+    return torch.bmm(e, (weights.to(DTYPE) / e.sum(1))[..., None])[..., 0]

@@ -278,13 +278,16 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         coef = v29.reshape(B * K, 2).to(hot)
         sub = max(1, 256 * 100 // K)                  # windows per block: the block stays in cache for the GEMM
         rel = torch.empty(min(sub, B), K, n_pred, 2, dtype=hot)
+        # the origin tiled along (s, axis), so that adding it runs along contiguous rows of 2 n_pred (a broadcast
+        # over the last dim of 2, or a mixed-dtype add, is several times slower; the sums are the same)
+        tile = origin[:, None, :].expand(B, n_pred, 2).reshape(B, 1, 2 * n_pred)
         for a in range(0, B, sub):
             b = min(B, a + sub)
             blk = ctx.bank.paths(rows[a:b, 0], K, rel[:b - a])
             if scale is not None:                     # sample k's class: innovations s_c sigma_v
                 blk.mul_(scale[a:b, :, None, None].to(hot))
             blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
-            torch.add(blk, origin[a:b, None, None], out=samples[a:b])
+            samples[a:b].copy_(blk).view(b - a, K, 2 * n_pred).add_(tile[a:b])
     else:                                             # one free path per window (v_29 shared, no innovations)
         free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
         samples.copy_(free.expand(B, K, n_pred, 2))

@@ -44,7 +44,7 @@ from inference.importance import DecisionMarginals, Step, importance_step
 from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
-from inference.sampling.proposal import GAINS, Proposal
+from inference.sampling.proposal import GAINS, Bank, Proposal
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
@@ -71,21 +71,38 @@ class ObservedWeights(NamedTuple):
     decisions: DecisionMarginals | None = None   # the functional of the chosen proposal's draws (ctx.decisions)
 
 
-def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles, vmean: Tensor,
-                       rows: Tensor) -> LogRatio:
-    """sum_t log L_t / N_t for the samples ``vmean + dev`` of proposal ``prop`` (zeros where no step has a
-    candidate); ``obs`` [B, n_obs, 2] relative to the window's origin, as ``veh``."""
-    B, K = rows.shape
-    p, hot, bank, kn = ctx.params, ctx.dtype, ctx.bank, ctx.kernel
+class BankDraws(NamedTuple):
+    """The K draws ``vmean + dev[rows]`` of a gain-h Kalman proposal ``prop`` (the bank's rows ``rows`` [B, K]), read
+    per (window, step) pair by ``observed_log_ratio``."""
+    prop: Proposal
+    rows: Tensor
+
+    @property
+    def max_dev(self) -> Tensor:
+        """[n_obs] float64: |dev_k| at step t is at most this for every draw (the max over all bank rows)."""
+        return self.prop.max_dev
+
+    def at(self, b: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """(dev_x, dev_y) [P, K] hot dtype of windows ``b`` [P] at steps ``t`` [P]."""
+        key, K = self.rows[b, 0], self.rows.shape[1]
+        return Bank.take(self.prop.dev_x, t, key, K), Bank.take(self.prop.dev_y, t, key, K)
+
+
+def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor, veh: Vehicles,
+                       vmean: Tensor) -> LogRatio:
+    """sum_t log L_t / N_t for the samples ``vmean + dev`` of the proposal's ``draws`` (zeros where no step has
+    a candidate); ``obs`` [B, n_obs, 2] relative to the window's origin, as ``veh``."""
+    B, K = draws.rows.shape
+    p, hot, kn = ctx.params, ctx.dtype, ctx.kernel
     n = obs.shape[1] - 1                                          # observed steps t = 1..n use frames 0..n-1
     logr = torch.zeros(B, K, dtype=hot)
     stats = {"obs_pairs": 0, "obs_elements": 0}
     blocks: list[Responsibilities] = []
     rel, lat, geo = veh.geometry(obs[:, :n], kn.l, p.u_max)       # [B, V, n, ...] xhat_{t-1} - y_{t-1}
     nrm = veh.normal[:, :, :n]
-    # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev (all bank rows).
+    # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev.
     vn_mean = (vmean[:, None, :n] * nrm).sum(-1)
-    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < prop.max_dev[:n] + MARGIN)
+    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < draws.max_dev[..., :n] + MARGIN)
     if not geo.any():
         return LogRatio(logr, stats, blocks)
     geo = pair_major(geo)
@@ -99,10 +116,9 @@ def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles,
             pr = pairs[start:start + block]
             sl = sls[start:start + block]
             b, t = pr // n, pr % n
-            key = rows[b, 0]
             vm_p = vm[pr]
-            vx = bank.take(prop.dev_x, t, key, K).add_(vm_p[:, :1])       # [P, K] sample velocities v_{t-1}
-            vy = bank.take(prop.dev_y, t, key, K).add_(vm_p[:, 1:])
+            vx, vy = draws.at(b, t)
+            vx, vy = vx.add_(vm_p[:, :1]), vy.add_(vm_p[:, 1:])        # [P, K] sample velocities v_{t-1}
             d = dx[pr]
             stats["obs_pairs"] += len(pr)
             stats["obs_elements"] += len(pr) * K * g
@@ -191,7 +207,7 @@ def kalman_step(ctx: Context, prop: Proposal, obs: Tensor, y: Tensor, veh: Vehic
     n_obs, V = obs.shape[1], veh.pos.shape[1]
 
     def log_ratio(vmean: Tensor):
-        lr = observed_log_ratio(ctx, prop, obs, veh, vmean, rows)
+        lr = observed_log_ratio(ctx, BankDraws(prop, rows), obs, veh, vmean)
         if prop.gain == 1.0:
             return lr.log_ratio.to(torch.float64), lr
         return (lr.log_ratio + gain_log_ratio(ctx, prop, obs, vmean, rows)).to(torch.float64), lr
@@ -278,73 +294,139 @@ def allocate(log_post: Tensor, K: int) -> Tensor:
     return torch.searchsorted(cdf.contiguous(), u.expand(len(cdf), K).contiguous()).clamp_max_(cdf.shape[1] - 1)
 
 
-def class_tables(ctx: Context, gain: float) -> tuple[Tensor, Tensor]:
-    """The classes' FFBS deviations stacked row-major, ``[J M, n_obs]`` per axis (hot dtype): class c, row r at
-    c M + r (cached in the context with the proposals)."""
-    key = ("tables", gain)
-    if key not in ctx.proposals:
-        devs = [ctx.class_proposal(gain, c).dev for c in range(ctx.params.n_scales)]     # [M, n_obs, 2] each
-        cat = torch.cat(devs, 0)
-        ctx.proposals[key] = (cat[..., 0].to(ctx.dtype).contiguous(), cat[..., 1].to(ctx.dtype).contiguous())
-    return ctx.proposals[key]
+class ClassTables(NamedTuple):
+    """The classes' FFBS deviations of one gain, step-major (hot dtype): class c, bank row r at column c M + r."""
+    dev_x: Tensor        # [n_obs, J M]
+    dev_y: Tensor
+    diff: Tensor         # [J M, 2 (n_obs - 1)] the increments dev_t - dev_{t-1}, (t, axis) per row
+    max_dev: Tensor      # [J, n_obs] float64 max over rows of |dev_c[r, t]|
 
 
-def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
-                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """(vx, vy [B K, n_obs] hot dtype: every sample of the mixture proposal relative to ``centre``; classes [B, K];
-    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation])."""
+TABLES: dict[tuple, ClassTables] = {}      # class_tables of this process, by the classes' proposal arguments
+MAX_TABLES = len(GAINS) + 1                # one parameter set's gains (about 60 MB each with 8 classes)
+
+
+def class_tables(ctx: Context, gain: float) -> ClassTables:
+    """The gain's ``ClassTables``, built once per process and parameter set (every batch's context reuses them;
+    forked workers inherit them)."""
+    p = ctx.params
+    key = tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales)
+    if key not in TABLES:
+        props = [ctx.class_proposal(gain, c) for c in range(p.n_scales)]
+        cat = torch.cat([q.dev for q in props], 0)                                   # [J M, n_obs, 2] float64
+        inc = torch.diff(cat, dim=1).reshape(len(cat), -1)
+        while len(TABLES) >= MAX_TABLES:
+            TABLES.pop(next(iter(TABLES)))
+        TABLES[key] = ClassTables(cat[..., 0].T.to(ctx.dtype).contiguous(), cat[..., 1].T.to(ctx.dtype).contiguous(),
+                                  inc.to(ctx.dtype).contiguous(), torch.stack([q.max_dev for q in props]))
+    return TABLES[key]
+
+
+class ClassDraws(NamedTuple):
+    """The K draws of B windows from the scale-class mixture proposal, ``centre + rel_c + dev_c[r]`` (class c, bank
+    row r of each draw), read where they are needed rather than written out: ``at`` the (window, step) pairs that
+    ``observed_log_ratio`` evaluates, ``column`` for v_29, ``sum_sq_increments`` for the scale posterior."""
+    tables: ClassTables
+    rel_x: Tensor        # [n_obs, J B] hot: mean of class c minus centre, window b at column c B + b
+    rel_y: Tensor
+    rel_diff: Tensor     # [J B, 2 (n_obs - 1)] hot: the class means' increments
+    dev_row: Tensor      # [B, K] c M + r of each draw
+    mean_row: Tensor     # [B, K] c B + b
+    cls: Tensor          # [B, K] the draws' classes
+    centre: Tensor       # [B, n_obs, 2] float64
+    max_dev: Tensor      # [B, 1, n_obs] float64: |v_t - centre_t| of every draw of the window is at most this
+
+    @property
+    def rows(self) -> Tensor:
+        return self.dev_row
+
+    def at(self, b: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """(v_x, v_y) - centre, [P, K] hot dtype, of windows ``b`` [P] at steps ``t`` [P]."""
+        JM, JB = self.tables.dev_x.shape[1], self.rel_x.shape[1]
+        dev, rel = self.dev_row[b].add_(t[:, None] * JM).view(-1), self.mean_row[b].add_(t[:, None] * JB).view(-1)
+        shape = (len(b), self.dev_row.shape[1])
+        return tuple(d.view(-1).index_select(0, dev).view(shape).add_(r.view(-1).index_select(0, rel).view(shape))
+                     for d, r in ((self.tables.dev_x, self.rel_x), (self.tables.dev_y, self.rel_y)))
+
+    def column(self, t: int) -> Tensor:
+        """[B, K, 2] float64: v_t - centre_t of every draw."""
+        d, r = self.dev_row.view(-1), self.mean_row.view(-1)
+        return torch.stack([a[t].index_select(0, d).add_(c[t].index_select(0, r))
+                            for a, c in ((self.tables.dev_x, self.rel_x), (self.tables.dev_y, self.rel_y))],
+                           -1).to(torch.float64).view(*self.dev_row.shape, 2)
+
+    def dense(self) -> tuple[Tensor, Tensor]:
+        """(vx, vy) [B K, n_obs] hot dtype: every draw relative to the centre, written out."""
+        d, r = self.dev_row.view(-1), self.mean_row.view(-1)
+        return tuple(a.index_select(1, d).add_(c.index_select(1, r)).T.contiguous()
+                     for a, c in ((self.tables.dev_x, self.rel_x), (self.tables.dev_y, self.rel_y)))
+
+    def sum_sq_increments(self, block: int = 2048) -> Tensor:
+        """[B, K] float64: sum_t |v_t - v_{t-1}|^2 of every draw (the increments of its class mean plus those of
+        its deviation), computed ``block`` draws at a time so that the temporaries stay in cache."""
+        d, r = self.dev_row.view(-1), self.mean_row.view(-1)
+        out = torch.empty(len(d), dtype=self.rel_diff.dtype)
+        for a in range(0, len(d), block):
+            inc = self.tables.diff.index_select(0, d[a:a + block]).add_(self.rel_diff.index_select(0, r[a:a + block]))
+            torch.sum(inc.square_(), -1, out=out[a:a + block])
+        return out.to(torch.float64).view(self.dev_row.shape)
+
+
+def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior: Tensor) -> ClassDraws:
+    """The ``ClassDraws`` of the gain-h mixture proposal for observed velocities ``y`` [B, n_obs - 1, 2], bank rows
+    ``rows`` [B, K]: classes by ``allocate``, centre the allocation-weighted mean of the classes' proposal means
+    (E_q[v | allocation])."""
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
     cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
     frac = torch.stack([(cls == c).double().mean(1) for c in range(J)], 0)          # [J, B]
     means = torch.stack([ctx.class_proposal(gain, c).mean(y) for c in range(J)], 0)  # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
-    rel = (means - centre).to(ctx.dtype).reshape(J * B, -1, 2)                        # [J B, n_obs, 2]
-    b = torch.arange(B)[:, None].expand(B, K)
-    mean_row = (cls * B + b).reshape(-1)
-    dev_row = (cls * M + rows).reshape(-1)
-    tx, ty = class_tables(ctx, gain)
-    vx = tx.index_select(0, dev_row).add_(rel[..., 0].index_select(0, mean_row))
-    vy = ty.index_select(0, dev_row).add_(rel[..., 1].index_select(0, mean_row))
-    return vx, vy, cls, centre
+    rel64 = means - centre
+    rel = rel64.to(ctx.dtype).reshape(J * B, -1, 2)                                  # [J B, n_obs, 2]
+    tables = class_tables(ctx, gain)
+    # |v - centre| <= |rel_c| + max_r |dev_c[r]| over the classes the window's draws have
+    bound = torch.where(frac[..., None] > 0, torch.linalg.vector_norm(rel64, dim=-1) + tables.max_dev[:, None], 0.0)
+    mean_row = cls * B + torch.arange(B)[:, None]
+    inc = torch.diff(means, dim=2).reshape(J * B, -1).to(ctx.dtype)
+    return ClassDraws(tables, rel[..., 0].T.contiguous(), rel[..., 1].T.contiguous(), inc, cls * M + rows, mean_row,
+                      cls, centre, bound.amax(0)[:, None])
+
+
+def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
+                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``mixture_draws`` written out: (vx, vy [B K, n_obs] hot dtype, every draw relative to the centre; classes
+    [B, K]; centre [B, n_obs, 2] float64)."""
+    d = mixture_draws(ctx, y, rows, gain, log_prior)
+    return (*d.dense(), d.cls, d.centre)
 
 
 def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
                log_prior: Tensor) -> Step:
-    """The importance step of the gain-h mixture proposal: particles ``class_draws`` (vx, vy, classes, centre),
-    log ratio ``sum_t log L_t / N^h_t`` float64, normalise, the decisions with the scale class's posterior.
-
-    ``observed_log_ratio`` reads the samples through a ``Proposal`` whose "bank" holds them (window b's K samples
-    at columns b K .. b K + K - 1, addressed by rows ``arange(B K)``)."""
+    """The importance step of the gain-h mixture proposal: particles ``mixture_draws``, log ratio
+    ``sum_t log L_t / N^h_t`` float64, normalise, the decisions with the scale class's posterior."""
     B, K = rows.shape
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
 
-    def log_ratio(particles):
-        vx, vy, _, centre = particles
-        prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
-                        torch.hypot(vx, vy).amax(0).to(torch.float64), None)
-        lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
+    def log_ratio(draws: ClassDraws):
+        lr = observed_log_ratio(ctx, draws, obs, veh, draws.centre)
         logr = lr.log_ratio.to(torch.float64)
         if gain != 1.0:          # sum_t log N_t / N^h_t = sum_t [|dx - h v dt|^2 - |dx - v dt|^2] / (2 sigma_x^2)
             dt, sx2 = p.dt, p.sigma_x ** 2
             dx = (obs[:, 1:] - obs[:, :-1])[:, None]
-            v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, -1, 2)[:, :, :-1] + centre[:, None, :-1]
+            vx, vy = draws.dense()
+            v = torch.stack([vx, vy], -1).to(torch.float64).view(B, K, -1, 2)[:, :, :-1] + draws.centre[:, None, :-1]
             logr = logr + ((dx - gain * dt * v).square() - (dx - dt * v).square()).sum((-1, -2)) / (2 * sx2)
         return logr, lr
 
-    def functionals(particles, lr: LogRatio, w: Tensor):
+    def functionals(draws: ClassDraws, lr: LogRatio, w: Tensor):
         if not ctx.decisions:
             return None
-        vx, vy, _, centre = particles
-        dc = (centre[:, 1:] - centre[:, :-1]).to(ctx.dtype)[:, None]                  # [B, 1, n_obs - 1, 2]
-        ss = torch.zeros(B, K, dtype=ctx.dtype)                                     # sum_t |v_t - v_{t-1}|^2
-        for a, axis in ((vx, 0), (vy, 1)):
-            ss += torch.diff(a, dim=1).view(B, K, -1).add_(dc[..., axis]).square_().sum(-1)
         sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
-        return decisions(ctx, lr, w, V, n_obs, scale_posterior(ss.to(torch.float64), 2 * (n_obs - 1), sigmas,
+        return decisions(ctx, lr, w, V, n_obs, scale_posterior(draws.sum_sq_increments(), 2 * (n_obs - 1), sigmas,
                                                                log_prior, w))
 
-    return importance_step(lambda: class_draws(ctx, y, rows, gain, log_prior), log_ratio, functionals)
+    return importance_step(lambda: mixture_draws(ctx, y, rows, gain, log_prior), log_ratio, functionals)
 
 
 def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor) -> ObservedWeights:
@@ -356,18 +438,17 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
     log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)         # [B, J] log pi_c(a)
 
     def v29(step: Step) -> Tensor:                                              # [W, K, 2] v_29 - centre
-        vx, vy = step.particles[:2]
-        return torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(-1, K, 2)
+        return step.particles.column(-1)
 
     step = class_step(ctx, obs, y, veh, rows, 1.0, log_prior)
-    cls, centre = step.particles[2:]
+    cls, centre = step.particles.cls, step.particles.centre
     w = ObservedWeights(step.weighted.log_ratio, step.weighted.ess, centre, v29(step), 0, step.aux.stats, scales[cls],
                         step.functionals)
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(B, dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
         step = class_step(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain, log_prior[todo])
-        cls, centre = step.particles[2:]
+        cls, centre = step.particles.cls, step.particles.centre
         changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls])]] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
