@@ -25,12 +25,52 @@ from torch import Tensor
 
 from inference.sampling.context import Context
 from inference.sampling.kernel import ge, gt0, toward
+from inference.sampling.proposal import Bank
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import possible_candidate
 from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
+
+
+NORMS: dict[int, tuple] = {}       # norm_tables of the banks of this process, by id (with the bank, kept alive)
+
+
+def norm_tables(bank: Bank) -> tuple[Tensor, Tensor]:
+    """(|cz[s, r]|, |ccz[s, r]|) [n_pred, 2M] of every step s < n_pred and bank row r, laid out as ``Bank``'s
+    tables (hot dtype), once per bank."""
+    if id(bank) not in NORMS:
+        while len(NORMS) >= 4:
+            NORMS.pop(next(iter(NORMS)))
+        n_pred = bank.cz_x.shape[0]
+        NORMS[id(bank)] = (bank, torch.hypot(bank.cz_x, bank.cz_y), torch.hypot(bank.ccz_x[:n_pred], bank.ccz_y[:n_pred]))
+    return NORMS[id(bank)][1:]
+
+
+def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: int,
+          block: int = 64) -> tuple[Tensor, Tensor]:
+    """[n_pred, Bw] each: radii of balls around the centre dt j E[v_29] (relative to x_29) and E[v_29] that hold
+    every sample's free x_{29+j} and v_{29+j}: the max over the window's own samples k (rows ``key + k``, v_29
+    deviations ``dv`` [Bw, K] from E[v_29], class factors ``scale`` [Bw, K] or None) of dt j dv_k + dt sigma_v
+    s_k |ccz_j| and dv_k + sigma_v s_k |cz_j|, plus ``MARGIN`` against rounding; ``block`` windows at a time
+    (the [n_pred, block, K] temporaries stay in cache)."""
+    bank, dt, sv = ctx.bank, ctx.params.dt, ctx.sigma_fwd
+    Bw, K = dv.shape
+    ncz_t, nccz_t = norm_tables(bank)
+    s = torch.full_like(dv, sv) if scale is None else scale * sv
+    jdt = (torch.arange(n_pred, dtype=dv.dtype) * dt)[:, None, None]
+    steps = torch.arange(n_pred)[:, None]
+    R0, Rv = torch.empty(n_pred, Bw, dtype=dv.dtype), torch.empty(n_pred, Bw, dtype=dv.dtype)
+    for a in range(0, Bw, block):
+        b = min(a + block, Bw)
+        st = steps.expand(n_pred, b - a).reshape(-1)
+        k = key[a:b].repeat(n_pred)
+        ncz, nccz = (Bank.take(t, st, k, K).view(n_pred, b - a, K) for t in (ncz_t, nccz_t))
+        d, sk = dv[a:b], s[a:b]
+        torch.amax(torch.addcmul(nccz.mul_(sk).mul_(dt), d, jdt), -1, out=R0[:, a:b])
+        torch.amax(ncz.mul_(sk).add_(d), -1, out=Rv[:, a:b])
+    return R0.add_(MARGIN), Rv.add_(MARGIN)
 
 
 class Forward:
@@ -45,7 +85,6 @@ class Forward:
         v = v29[wins]
         self.v29x, self.v29y = v[..., 0].to(hot), v[..., 1].to(hot)
         self.vc = vcenter[wins]                                             # [Bw, 2] float64
-        self.rho = (v - self.vc[:, None]).norm(dim=-1).amax(1)               # [Bw] radius of the v_29 cloud
         Bw = len(wins)
         self.cx = torch.zeros(Bw, self.K, dtype=hot)                         # accumulated dt (g - 1) v
         self.cy = torch.zeros(Bw, self.K, dtype=hot)
@@ -59,8 +98,8 @@ class Forward:
         # The skip test of every step at once (see ``possible``): vehicle i can be a candidate of some
         # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
         # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
-        p, bank = ctx.params, ctx.bank
-        dt, sv = p.dt, ctx.sigma_fwd * (1.0 if scale is None else float(scale.max()))   # the widest class
+        p = ctx.params
+        dt = p.dt
         jj = torch.arange(n_pred, dtype=hot)
         vc = self.vc.to(hot)
         cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
@@ -69,9 +108,8 @@ class Forward:
         par_c = cxx * hx + cxy * hy
         lat_c = cxx * nx + cxy * ny
         vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
-        rho = self.rho.to(hot)
-        self.R0 = (dt * jj[None] * rho[:, None] + dt * sv * bank.max_ccz[:n_pred].to(hot)[None] + MARGIN).T.contiguous()
-        Rv = (rho[:, None] + sv * bank.max_cz[:n_pred].to(hot)[None] + MARGIN)[:, None]       # [Bw, 1, n_pred]
+        R0, Rv = radii(ctx, (v - self.vc[:, None]).norm(dim=-1).to(hot), self.key, self.scale, n_pred)
+        self.R0, Rv = R0, Rv.T[:, None]                                     # [n_pred, Bw], [Bw, 1, n_pred]
         alat = lat_c.abs()
         need = torch.maximum(-ctx.kernel.l - par_c, alat - p.u_max)
         tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
@@ -88,9 +126,8 @@ class Forward:
         """[Bw, V]: could some sample have vehicle i in R_t at this step? (False only if provably not.)
 
         Every sample's x_{t-1} lies in the ball of centre dt j E[v_29] (relative to x_29) and radius
-        dt j rho + dt sigma_v max|ccz_j| + rcorr (rho: radius of the v_29 cloud, rcorr: bound on the
-        yield corrections so far), and v_{t-1} in the ball of centre E[v_29] and radius
-        rho + sigma_v max|cz_j|; the step's test (x_par >= -l, |x_perp| <= u_max, moving toward the
+        R0_j + rcorr (``radii``; rcorr: a bound on the yield corrections so far), and v_{t-1} in the ball of
+        centre E[v_29] and radius Rv_j; the step's test (x_par >= -l, |x_perp| <= u_max, moving toward the
         line) is impossible for the whole balls iff R < thresh (precomputed in ``__init__``).
         """
         return (self.R0[j] + self.rcorr)[:, None] >= self.thresh[j]
@@ -160,11 +197,27 @@ class Forward:
 
         Yield iff the vehicle is in R_t and u < P(yield) = sigmoid(-z), i.e. z < log((1 - u) / u).
         """
+        ctx, p, K = self.ctx, self.ctx.params, self.K
         key, xx, xy, vx, vy = self.state(act, j)
-        cand, z, lat = self._one_vehicle(act, slot, j, xx, xy, vx, vy)
-        yld = cand.mul_(gt0(self.ctx.bank.take(self.ctx.bank.thr, j, key, self.K).sub_(z)))
+        y_x, y_y, yv_x, yv_y, h_x, h_y, nx, ny = self.vehicle(act, slot, j)
+        relx, rely = xx - y_x, xy - y_y
+        lat = torch.addcmul(relx * nx, rely, ny)
+        cand = ge(torch.addcmul(relx * h_x, rely, h_y), -ctx.kernel.l).mul_(ge(-lat.abs(), -p.u_max))
+        cand.mul_(toward(lat, torch.addcmul(vx * nx, vy, ny)))
         self.stats["fwd_samples"] += xx.numel()
-        self._yielders(act, yld, j, lat, vx, vy)
+        # beta.z only where the vehicle is in R_t (fewer than half the samples evaluated): elsewhere no yield
+        at = cand.view(-1).nonzero().squeeze(-1)                             # flat a K + k
+        if len(at) == 0:
+            return
+        row = at // K
+        g = lambda a: a.reshape(-1).index_select(0, at)                      # noqa: E731
+        px, py = g(relx), g(rely)
+        z = ctx.kernel.risk.logit(px, py, torch.addcmul(px * px, py, py), g(vx) - yv_x[row, 0], g(vy) - yv_y[row, 0])
+        yes = at[gt0(g(ctx.bank.take(ctx.bank.thr, j, key, K)).sub_(z)).nonzero().squeeze(-1)]
+        if len(yes):
+            a_i, k = yes // K, yes % K
+            gx = influence(lat[a_i, k], ctx.kernel.u, p.u_max)
+            self.apply(act[a_i], k, j, gx, vx[a_i, k], vy[a_i, k])
 
     def step_pair(self, act: Tensor, j: int) -> None:
         """Windows whose two vehicles may both be candidates (V = 2): the mixture of ``mixture()``,
