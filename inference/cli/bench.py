@@ -87,10 +87,11 @@ def bench_params(args) -> str:
 def predict_state(quick: bool = False, params_name: str = DEFAULT_BENCH_PARAMS) -> tuple:
     """What bench predict builds before its clock starts: every DUT pedestrian-window (``quick``: every 20th),
     the parameters ``params_name`` (a preset or a JSON file; default the default fit's preset, with its scale
-    classes), the config, the sampler context (bank, Kalman pieces, gain-h proposals)
+    classes), the config, the sampler context (bank, Kalman pieces, gain-h proposals and their class tables)
     and the chunk size. The forked workers inherit it; each Dask worker builds its own (``--scheduler``)."""
     from inference.options import SamplerOptions
-    from inference.sampling import GAINS, make_context
+    from inference.sampling import make_context
+    from inference.sampling.weights import prepare
     from inference.types import PredictConfig
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
@@ -102,8 +103,7 @@ def predict_state(quick: bool = False, params_name: str = DEFAULT_BENCH_PARAMS) 
     forward = os.environ.get("OSP_BENCH_FORWARD", SamplerOptions.forward)     # the osp default unless told
     config = PredictConfig(n_samples=100, options={"dtype": dtype, "forward": forward})
     ctx = make_context(params, config, windows.n_obs, windows.n_pred)
-    for gain in GAINS:
-        ctx.proposal(gain)
+    prepare(ctx)
     return windows, params, config, ctx, int(os.environ.get("OSP_BENCH_CHUNK", 4096))
 
 

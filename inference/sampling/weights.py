@@ -300,6 +300,7 @@ class ClassTables(NamedTuple):
     dev_y: Tensor
     diff: Tensor         # [J M, 2 (n_obs - 1)] the increments dev_t - dev_{t-1}, (t, axis) per row
     max_dev: Tensor      # [J, n_obs] float64 max over rows of |dev_c[r, t]|
+    smoother: Tensor     # [J, n_obs, n_obs - 1] float64: E_q[v | y, c] = S_c y / h (``Proposal.mean``)
 
 
 TABLES: dict[tuple, ClassTables] = {}      # class_tables of this process, by the classes' proposal arguments
@@ -318,7 +319,8 @@ def class_tables(ctx: Context, gain: float) -> ClassTables:
         while len(TABLES) >= MAX_TABLES:
             TABLES.pop(next(iter(TABLES)))
         TABLES[key] = ClassTables(cat[..., 0].T.to(ctx.dtype).contiguous(), cat[..., 1].T.to(ctx.dtype).contiguous(),
-                                  inc.to(ctx.dtype).contiguous(), torch.stack([q.max_dev for q in props]))
+                                  inc.to(ctx.dtype).contiguous(), torch.stack([q.max_dev for q in props]),
+                                  torch.stack([q.smoother for q in props]))
     return TABLES[key]
 
 
@@ -380,17 +382,26 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior:
     J, M = ctx.params.n_scales, ctx.bank.rows
     cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
     frac = torch.stack([(cls == c).double().mean(1) for c in range(J)], 0)          # [J, B]
-    means = torch.stack([ctx.class_proposal(gain, c).mean(y) for c in range(J)], 0)  # [J, B, n_obs, 2]
+    tables = class_tables(ctx, gain)
+    means = torch.stack([torch.einsum("tj,bjc->btc", sm, y) for sm in tables.smoother], 0)   # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
     rel64 = means - centre
     rel = rel64.to(ctx.dtype).reshape(J * B, -1, 2)                                  # [J B, n_obs, 2]
-    tables = class_tables(ctx, gain)
     # |v - centre| <= |rel_c| + max_r |dev_c[r]| over the classes the window's draws have
     bound = torch.where(frac[..., None] > 0, torch.linalg.vector_norm(rel64, dim=-1) + tables.max_dev[:, None], 0.0)
     mean_row = cls * B + torch.arange(B)[:, None]
     inc = torch.diff(means, dim=2).reshape(J * B, -1).to(ctx.dtype)
     return ClassDraws(tables, rel[..., 0].T.contiguous(), rel[..., 1].T.contiguous(), inc, cls * M + rows, mean_row,
                       cls, centre, bound.amax(0)[:, None])
+
+
+def prepare(ctx: Context) -> None:
+    """Build what the context's predictions build on first use, once per process: the gain-h proposals and, with
+    scale classes, their ``class_tables`` (``bench predict`` before its clock, as a long-running predictor has)."""
+    for gain in (1.0, *GAINS):
+        ctx.proposal(gain)
+        if ctx.params.n_scales > 1:
+            class_tables(ctx, gain)
 
 
 def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
