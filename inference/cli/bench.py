@@ -247,13 +247,14 @@ def bench_predict_e2e(args) -> dict:
     import tempfile
     from pathlib import Path
 
-    from inference.cli.predict import batch_size
+    from inference.cli.predict import batch_size, without_dask
     from inference.prediction.forecast import write_forecast
     from inference.types import PredictConfig
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
     bench = bench_predict(args)
     set_threads(args)
+    without_dask()                           # as osp-pyro predict runs without --scheduler
     t0 = time.perf_counter()
     windows = make_windows(load(dut_10hz_path(), "tt"))
     if args.quick:

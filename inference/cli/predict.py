@@ -63,6 +63,14 @@ def check_arguments(args) -> None:
         raise ValueError("--at with --scheduler: a live scene is one small table; predict it in one process")
 
 
+def without_dask() -> None:
+    """Keep xarray from importing dask in this process (unless it is imported already): xarray imports dask, when
+    it is installed, to recognise dask arrays, most of a second of a job of a few seconds, and these forecasts are
+    numpy arrays (``--scheduler`` needs dask and does not call this)."""
+    if "dask" not in sys.modules:
+        sys.modules["dask"] = None
+
+
 def cmd_predict(args) -> None:
     from inference.prediction.forecast import check_suffix
     from osp_pyro.params import get_params
@@ -71,10 +79,8 @@ def cmd_predict(args) -> None:
                        inputs=[args.data, args.vehicle_future, args.params if args.params and Path(args.params).exists()
                                else None])
     check_arguments(args)
-    if not args.scheduler and "dask" not in sys.modules:
-        # xarray imports dask, when it is installed, to recognise dask arrays: most of a second of a job of a few
-        # seconds. These forecasts are numpy arrays, so this process does without it (--scheduler needs it).
-        sys.modules["dask"] = None
+    if not args.scheduler:
+        without_dask()
     if args.scheduler:
         from inference.evaluation.distributed import check_output as check_cluster_output
         check_cluster_output(out)
