@@ -37,7 +37,8 @@ GLOBALS = ("u", "beta", "sigma_v")
 ENUM = {"enumerate": "parallel"}
 
 __all__ = ["GLOBALS", "Paths", "V0_SCALE", "TruncatedNormal", "default_priors", "osp_model", "osp_steps_model",
-           "random_walk_covariance", "sample_globals", "sample_paths", "transition", "velocity_data"]
+           "random_walk_covariance", "sample_globals", "sample_paths", "transient_covariance", "transition",
+           "velocity_data"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -138,6 +139,18 @@ def random_walk_covariance(T: int, sigma_v: float, dtype=torch.float64) -> Tenso
     return V0_SCALE**2 + sigma_v**2 * torch.minimum(i[:, None], i[None, :])
 
 
+def transient_covariance(n_v: int, scale, rho, switch: int) -> Tensor:
+    """[n_v, n_v] covariance of the transient e_0..e_{n_v-1} per axis: stationary AR(1) while observed (k <= switch),
+    ``Cov = scale^2 rho^|i-j| / (1 - rho^2)``, then a deterministic decay ``e_k = rho e_{k-1}`` (k > switch), so
+    ``Cov = scale^2 rho^(|i-j| + 2 max(0, min(i, j) - switch)) / (1 - rho^2)``; ``scale``, ``rho`` numbers or
+    0-d tensors (for gradients)."""
+    i = torch.arange(n_v, dtype=torch.float64)
+    lo = torch.minimum(i[:, None], i[None, :])
+    power = (i[:, None] - i[None, :]).abs() + 2 * (lo - switch).clamp_min(0)
+    rho = torch.as_tensor(rho, dtype=torch.float64)
+    return torch.as_tensor(scale, dtype=torch.float64) ** 2 * rho ** power / (1 - rho ** 2)
+
+
 # --------------------------------------------------------------------------------------------------
 # One transition, written once
 # --------------------------------------------------------------------------------------------------
@@ -186,7 +199,8 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
     """
     p = ctx.params
     k = slice(t.start - 1, t.stop - 1) if isinstance(t, slice) else t - 1   # the steps' first frames
-    x, v = state["x"], state["v"]                                    # [*, b, 2]
+    x = state["x"]                                                   # [*, b, 2]
+    v = state["v"] + state["e"] if "e" in state else state["v"]      # the transient moves the pedestrian too
     inter = interaction(x, v, ctx.y[k], ctx.y_v[k], ctx.vehicle_mask[k], p, u=ctx.u, beta=ctx.beta)  # [*, b, V]
 
     r = pyro.sample(_site("r", t), dist.Categorical(logits=attention_logits(inter)), infer=ENUM)   # [*, b], V = none
@@ -209,7 +223,11 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
 
     if not isinstance(t, slice) and t < ctx.n_total - 1:            # v_{T-1} would never be used
         sd = ctx.sigma_v if t < ctx.n_obs else ctx.sigma_free        # s_c sigma_v while observed, f_c sigma_v after
-        state["v"] = pyro.sample(f"v_{t}", dist.Normal(v, sd).to_event(1))
+        state["v"] = pyro.sample(f"v_{t}", dist.Normal(state["v"], sd).to_event(1))
+        if "e" in state:                                             # the transient: AR(1) observed, decays after
+            e = p.transient_rho * state["e"]
+            state["e"] = pyro.sample(f"e_{t}", dist.Normal(e, p.transient_scale).to_event(1)) if t < ctx.n_obs \
+                else pyro.deterministic(f"e_{t}", e, event_dim=1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -273,6 +291,9 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             state = {"x": observed[:, 0],                                                     # [b, 2]
                      "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
                                       .expand([b, 2]).to_event(1))}                            # [*, b, 2]
+            if params.transient_scale > 0:                   # e_0 from the transient's stationary law
+                sd0 = params.transient_scale / math.sqrt(1 - params.transient_rho ** 2)
+                state["e"] = pyro.sample("e_0", dist.Normal(observed.new_zeros(()), sd0).expand([b, 2]).to_event(1))
             free = []
             for t in pyro.markov(range(1, n_total)):
                 transition(ctx, t, state)
@@ -430,6 +451,7 @@ class Paths(NamedTuple):
     r: Tensor   # [*, B, T-1] long   attention r_1 .. r_{T-1} (V = none)
     q: Tensor   # [*, B, T-1] long   yield decisions q_1 .. q_{T-1} (1 = continue)
     c: Tensor | None = None   # [*, B] long  scale class of each window (0 if J = 1: no ``scale`` site)
+    e: Tensor | None = None   # [*, B, T-1, 2]  the transient e_0 .. e_{T-2} (None: no transient)
 
 
 def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams, *,
@@ -461,6 +483,8 @@ def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor
         x, v = x.expand(*lead, *x.shape[-2:]), v.expand(*lead, *v.shape[-2:])
         r, q = r.expand(*lead, r.shape[-1]), q.expand(*lead, q.shape[-1])
     c = nodes["scale"]["value"].long() if "scale" in nodes else None
+    e = stack([f"e_{t}" for t in range(n_total - 1)], -2) if "e_0" in nodes and n_total > 1 else None
     if x is not None:
         c = torch.zeros(lead, dtype=torch.long) if c is None else c.expand(*lead)
-    return Paths(x, v, r, q, c)
+        e = None if e is None else e.expand(*lead, *e.shape[-2:])
+    return Paths(x, v, r, q, c, e)

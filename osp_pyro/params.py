@@ -15,6 +15,10 @@ class pairs how a pedestrian moved in the observed window with how they move nex
 ``population`` (optional) is the place level's population (``osp_pyro.place.Population``: the base class table,
 the spread of the place effects, the places seen); the class fields then hold the table at one place
 (``osp_pyro.place.at_place``), which ``place`` names (``{"site": None}``: an unseen place). Empty: no place level.
+``transient_scale`` and ``transient_rho`` (optional, 0: the paper's form) add a transient to the desired velocity:
+the pedestrian moves at ``v_t + e_t`` with ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` while observed, a
+stationary AR(1) deviation (a sway, a step aside, a brief slowdown) that decays, ``e_t = rho e_{t-1}``, once the
+forecast starts (``osp_pyro.model``).
 """
 from __future__ import annotations
 
@@ -56,6 +60,8 @@ _SCALARS = {
     "grid_hi": ("log10 units", -math.inf, False, "high end of the f_beta grid"),
     "alpha_u": ("", 0.0, False, "prior strength, -log p(u) = alpha_u |u|^2"),
     "alpha_beta": ("", 0.0, False, "prior strength, -log p(beta) = alpha_beta |beta|^2"),
+    "transient_scale": ("m/s", 0.0, True, "per-step sd of the transient's innovations (0: no transient)"),
+    "transient_rho": ("", 0.0, True, "per-step decay of the transient, in [0, 1)"),
 }
 # Fields a parameter file must give: the fitted parameters and the settings they were fitted under, which
 # have no value valid for every data set. The other fields are the paper's constants (documented
@@ -96,6 +102,8 @@ class OSPParams:
     scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
     future_scales: tuple[float, ...] = ()        # f_c: class c's sd on the free steps, f_c sigma_v (empty: s_c)
     ahead_scale_probs: tuple[float, ...] = ()    # p(c | a vehicle ahead) (empty: scale_probs for every window)
+    transient_scale: float = 0.0                 # m/s per step, sd of the transient's innovations (0: the paper's form)
+    transient_rho: float = 0.0                   # per-step decay of the transient e_t = rho e_{t-1} + ...
     population: dict = field(default_factory=dict)   # osp_pyro.place.Population.to_dict() (empty: no place level)
     place: dict = field(default_factory=dict)        # the place the class fields are for (osp_pyro.place.at_place)
     source: str = "default"
@@ -181,6 +189,9 @@ class OSPParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and (value >= low if closed else value > low)):
                 problems.append(f"{name} = {value} is out of range: must be in {_range(name)} ({meaning})")
+        if not self.transient_rho < 1.0:
+            problems.append(f"transient_rho = {self.transient_rho} is out of range: must be in [0, 1) (the "
+                            "transient's per-step decay; 1 would be a second random walk)")
         if not self.grid_hi > self.grid_lo:
             problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
         if problems:

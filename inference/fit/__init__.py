@@ -9,3 +9,6 @@ FIT_METHODS = ("block-descent", "svi-map", "svi-normal")     # the fit routes, n
 DEFAULT_FIT_METHOD = "svi-map"
 DEFAULT_CLASSES = 4       # free-step sds of the velocity random walk's scale classes (``scales``); 1: the paper's
 DEFAULT_PAST_CLASSES = 2  # observed-window sds, paired with each of them (``scales.fit_scales``)
+# The transient of the desired velocity (OSPParams.transient_scale / transient_rho), fitted with the scale classes
+# (``scales.fit_scales(transient=True)``); False: the paper's random walk alone.
+DEFAULT_TRANSIENT = False

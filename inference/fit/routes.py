@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 
 import pandas as pd
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, FIT_METHODS
+from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, DEFAULT_TRANSIENT, FIT_METHODS
 from inference.fit.scales import fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
@@ -55,7 +55,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
               fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = False,
-              **kwargs) -> RouteFit:
+              transient: bool = DEFAULT_TRANSIENT, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
@@ -72,7 +72,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     with torch_threads(kwargs.get("threads", 1)):
         rf = _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                        refit=refit, ahead_prior=ahead_prior, **kwargs)
+                        refit=refit, ahead_prior=ahead_prior, transient=transient, **kwargs)
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
             from inference.fit.place import fit_population
             t0 = time.perf_counter()
@@ -83,7 +83,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
 
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
-               ahead_prior: bool, **kwargs) -> RouteFit:
+               ahead_prior: bool, transient: bool = False, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
 
     def route(start: OSPParams | None):
@@ -101,12 +101,12 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
     if int(J) > 1 and _first_fit_unused(method, kwargs):
         return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
                                 progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
-                                ahead_prior=ahead_prior, **kwargs)
+                                ahead_prior=ahead_prior, transient=transient, **kwargs)
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
         sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                               ahead_prior=ahead_prior)
+                               ahead_prior=ahead_prior, transient=transient)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
@@ -131,7 +131,7 @@ def _first_fit_unused(method: str, kwargs: dict) -> bool:
 
 def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int, t0: float, *, seed: int,
                      use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
-                     **kwargs) -> RouteFit:
+                     transient: bool = False, **kwargs) -> RouteFit:
     """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
     scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
     the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
@@ -140,7 +140,7 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     prep = {k: kwargs[k] for k in ("latent_v", "segment_length") if k in kwargs}
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
     sf = fit_scale_classes(table, start.replace(sigma_v=data.sigma_v), J, past_classes=past_classes,
-                           fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior)
+                           fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
     if again:       # u, beta at the noise the predictions use (see fit_route)

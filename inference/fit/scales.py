@@ -43,6 +43,7 @@ from inference.kalman import class_covariance, class_log_evidence
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.model import transient_covariance
 from osp_pyro.params import OSPParams
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
@@ -71,10 +72,12 @@ def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
 
 
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
-               outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1):
+               outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1,
+               transient: tuple | None = None):
     """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model; ``free_sigmas``
     [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``; ``shared``: runs of
-    that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence is computed once."""
+    that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence is computed once;
+    ``transient`` (scale, rho): the velocity is v + e with the transient e (``osp_pyro.model.transient_covariance``)."""
     B, m = y.shape[:2]
     yt = y.transpose(1, 2).reshape(2 * B, m)
     n_v = m + max(horizons)
@@ -84,20 +87,29 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     free_sigmas = sigmas if free_sigmas is None else free_sigmas
     # all classes at once: v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
     C = class_covariance(n_v, sigmas[:, None, None], free_sigmas[:, None, None], switch=m)      # [J, n_v, n_v]
+    if transient is not None:
+        C = C + transient_covariance(n_v, *transient, switch=m)
     L = torch.linalg.cholesky(C[:, :m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
     Czy = A @ C[:, :, :m]                                                      # [J, H, m]
     G = torch.cholesky_solve(Czy.transpose(1, 2), L).transpose(1, 2)           # [J, H, m]
     means = torch.einsum("nm,jhm->njh", yt, G).view(B, 2, len(sigmas), -1).permute(0, 2, 3, 1)   # [B, J, H, 2]
     variances = torch.diagonal(A @ C @ A.T, dim1=-2, dim2=-1) - (G * Czy).sum(-1)               # [J, H]
-    ll = class_log_evidence(y, sigmas[::shared], obs_sd, outer).repeat_interleave(shared, -1) + log_pi
+    if transient is None:
+        ll = class_log_evidence(y, sigmas[::shared], obs_sd, outer).repeat_interleave(shared, -1) + log_pi
+    else:                                   # the evidence N(y; 0, C_c[obs] + r^2 I) from the Cholesky factors above
+        outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m) if outer is None else outer
+        Ls = L[::shared]
+        quad = outer @ torch.cholesky_inverse(Ls).reshape(len(Ls), -1).T                              # [B, J / shared]
+        logdet = 2 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
+        ll = (-0.5 * quad - logdet - m * math.log(2 * math.pi)).repeat_interleave(shared, -1) + log_pi
     return ll - ll.logsumexp(-1, keepdim=True), means, variances
 
 
 def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float,
                   horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None,
-                  shared: int = 1) -> Tensor:
+                  shared: int = 1, transient: tuple | None = None) -> Tensor:
     """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
-    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared)
+    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared, transient)
     d2 = (z[:, None] - mean).square().sum(-1)                                  # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
@@ -120,7 +132,8 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT_CLASSES, iters: int = 200,
                lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
-               past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None) -> tuple[OSPParams, dict]:
+               past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None,
+               transient: bool = False) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
     sigma_x.
 
@@ -144,6 +157,9 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     if past_classes is not None:
         theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
         theta["log_p"] = torch.linspace(0.7, 1.4, P - 1, dtype=d)       # distinct: equal classes would stay equal
+    if transient:             # start: a transient of sd 0.05 m/s per step decaying by 0.9 per step (a priori)
+        theta["log_transient"] = torch.tensor(math.log(0.05), dtype=d)
+        theta["logit_rho"] = torch.tensor(math.log(0.9 / 0.1), dtype=d)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -151,10 +167,13 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     row = None if ahead is None else ahead.long()
     shared = n_classes if past_classes is not None else 1              # P J classes: J of them per observed sd
 
+    def transient_of():
+        return (theta["log_transient"].exp(), torch.sigmoid(theta["logit_rho"])) if transient else None
+
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
         log_pi = log_pi if row is None else log_pi[row]                                  # [P J] or [B, P J]
-        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared).mean()
+        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared, transient_of()).mean()
 
     with torch.no_grad():
         start = float(loss_of())
@@ -170,15 +189,20 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
                             future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
                             scale_probs=probs[0], ahead_scale_probs=() if ahead is None else probs[1],
                             sigma_x=float(obs_sd) * dt)
+    with torch.no_grad():
+        tr = transient_of()
+    fitted = fitted.replace(transient_scale=0.0 if tr is None else float(tr[0]),
+                            transient_rho=0.0 if tr is None else float(tr[1]))
     return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
                     "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
                     "past_classes": past_classes, "free_classes": n_classes,
-                    "windows_ahead": None if ahead is None else int(ahead.sum())}
+                    "windows_ahead": None if ahead is None else int(ahead.sum()), "transient": bool(transient)}
 
 
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
-                      past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True) -> ScaleFit:
+                      past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True,
+                      transient: bool = False) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
@@ -200,7 +224,7 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
         ahead = ahead if 0 < int(ahead.sum()) < len(ahead) else None
     log.info(f"fitting {n_classes} scale classes on {len(idx)} windows (every {every}th of {len(windows)})")
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
-                              ahead=ahead)
+                              ahead=ahead, transient=transient)
     info = {**info, "warnings": degenerate_classes(fitted, len(idx))}
     for line in info["warnings"]:
         log.warning(line)
