@@ -13,6 +13,7 @@ import torch
 from inference.options import CompatOptions, SamplerOptions
 from inference.sampling.kernel import INTERACTIONS, Kernel
 from inference.sampling.proposal import Bank, Proposal, bank_proposal, noise_bank
+from inference.sampling.transient import TransientProposal, transient_proposal
 from inference.types import PredictConfig
 from osp_pyro.params import OSPParams
 
@@ -62,8 +63,18 @@ class Context:
         """s_c of the scale classes (``OSPParams.velocity_scales``; ``(1.0,)``: the paper's single random walk)."""
         return self.params.velocity_scales
 
+    def transient(self, gain: float, c: int = 0) -> TransientProposal:
+        """The gain-h proposal of scale class c with the desired velocity's transient (``sampling.transient``)."""
+        p = self.params
+        return transient_proposal(self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1],
+                                  float(p.sigma_v * self.scales[c]), self.obs_sd, gain, self.dtype,
+                                  float(p.transient_scale), float(p.transient_rho), self.first,
+                                  self.bank.bank.antithetic)
+
     def class_proposal(self, gain: float, c: int) -> Proposal:
         """The gain-h proposal of scale class c: the q = 1 Kalman pieces with random-walk sd s_c sigma_v."""
+        if self.params.transient_scale > 0:
+            return self.transient(gain, c).proposal
         if self.params.n_scales == 1:
             return self.proposal(gain)
         return self._proposal(gain, float(self.params.sigma_v * self.scales[c]))

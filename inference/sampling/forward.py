@@ -25,6 +25,7 @@ from torch import Tensor
 
 from inference.sampling.context import Context
 from inference.sampling.kernel import ge, gt0, toward
+from inference.sampling.transient import decay_tables
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import possible_candidate
@@ -37,7 +38,7 @@ class Forward:
     """The free steps of the windows that can meet a vehicle; see ``forward``."""
 
     def __init__(self, ctx: Context, v29: Tensor, vcenter: Tensor, veh: Vehicles, rows: Tensor, wins: Tensor,
-                 n_obs: int, n_pred: int, scale: Tensor | None = None):
+                 n_obs: int, n_pred: int, scale: Tensor | None = None, e29: Tensor | None = None):
         hot = ctx.dtype
         self.scale = None if scale is None else scale[wins].to(hot)               # [Bw, K] s_c per sample
         self.ctx, self.wins, self.K = ctx, wins, rows.shape[1]
@@ -46,6 +47,13 @@ class Forward:
         self.v29x, self.v29y = v[..., 0].to(hot), v[..., 1].to(hot)
         self.vc = vcenter[wins]                                             # [Bw, 2] float64
         self.rho = (v - self.vc[:, None]).norm(dim=-1).amax(1)               # [Bw] radius of the v_29 cloud
+        self.e29 = None
+        if e29 is not None:      # the transient's decay moves every velocity by at most |e_29|: a wider cloud
+            e = e29[wins]
+            self.e29 = (e[..., 0].to(hot), e[..., 1].to(hot))
+            self.rho = self.rho + e.norm(dim=-1).amax(1)
+            lost, xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)
+            self.lost, self.xlost = lost.tolist(), xlost.tolist()
         Bw = len(wins)
         self.cx = torch.zeros(Bw, self.K, dtype=hot)                         # accumulated dt (g - 1) v
         self.cy = torch.zeros(Bw, self.K, dtype=hot)
@@ -103,16 +111,22 @@ class Forward:
         g = lambda a: bank.take(a, j, key, K)
         r = lambda a: a.index_select(0, act)
         v29x, v29y = r(self.v29x), r(self.v29y)
+        cx, cy = r(self.cx), r(self.cy)                     # the yield corrections so far
+        ux, uy = v29x, v29y                                 # the velocity of this step without innovations
+        if self.e29 is not None:       # the transient decays: v_29 - (1 - rho^j) e_29, and x loses dt sum of it
+            ex, ey = r(self.e29[0]), r(self.e29[1])
+            cx, cy = cx.add_(ex, alpha=-self.xlost[j]), cy.add_(ey, alpha=-self.xlost[j])
+            ux, uy = v29x.add(ex, alpha=-self.lost[j]), v29y.add(ey, alpha=-self.lost[j])
         if sv == 0.0:                  # velocity held constant (forward = "posterior-mean"): no innovations
-            return key, r(self.cx).add_(v29x, alpha=dt * j), r(self.cy).add_(v29y, alpha=dt * j), v29x, v29y
+            return key, cx.add_(v29x, alpha=dt * j), cy.add_(v29y, alpha=dt * j), ux, uy
         cx_, cy_, zx, zy = g(bank.ccz_x), g(bank.ccz_y), g(bank.cz_x), g(bank.cz_y)
         if self.scale is not None:                  # innovations of sd s_c sigma_v
             s = r(self.scale)
             cx_, cy_, zx, zy = cx_.mul_(s), cy_.mul_(s), zx.mul_(s), zy.mul_(s)
-        xx = cx_.mul_(dt * sv).add_(v29x, alpha=dt * j).add_(r(self.cx))
-        xy = cy_.mul_(dt * sv).add_(v29y, alpha=dt * j).add_(r(self.cy))
-        vx = zx.mul_(sv).add_(v29x)
-        vy = zy.mul_(sv).add_(v29y)
+        xx = cx_.mul_(dt * sv).add_(v29x, alpha=dt * j).add_(cx)
+        xy = cy_.mul_(dt * sv).add_(v29y, alpha=dt * j).add_(cy)
+        vx = zx.mul_(sv).add_(ux)
+        vy = zy.mul_(sv).add_(uy)
         return key, xx, xy, vx, vy
 
     def vehicle(self, act: Tensor, slot: Tensor, j: int) -> list[Tensor]:
@@ -248,7 +262,7 @@ class Forward:
 
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,
              n_pred: int, vcenter: Tensor, out: Tensor | None = None,
-             scale: Tensor | None = None) -> tuple[Tensor, dict]:
+             scale: Tensor | None = None, e29: Tensor | None = None) -> tuple[Tensor, dict]:
     """Free steps from x_29 = xhat_29: absolute samples [B, K, n_pred, 2], float64.
 
     Every sample follows its free (q = 1) path ``x_29 + dt s v_29 + dt sigma_v ccz[s]`` plus the
@@ -264,7 +278,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
     deltas = []
     if len(wins):
-        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale)
+        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale, e29)
         fw.run(n_pred)
         stats, deltas = fw.stats, fw.deltas
     # samples = origin + rel, rel = dt s v_29 + dt sigma_v ccz[s] (bank rows) + yield corrections, rel in the
@@ -288,6 +302,9 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     else:                                             # one free path per window (v_29 shared, no innovations)
         free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
         samples.copy_(free.expand(B, K, n_pred, 2))
+    if e29 is not None:                               # the transient's decay: x_{29+s} loses dt sum_{i<s} (1 - rho^i) e_29
+        xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)[1][1:]              # [n_pred]
+        samples.sub_(xlost[None, None, :, None] * e29.to(OUT_DTYPE)[:, :, None])
     if deltas:
         idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
         stp = torch.cat([d[1] for d in deltas])

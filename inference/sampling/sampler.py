@@ -53,7 +53,10 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
         vcenter = w.vmean[:, -1] + ((weights - 1.0 / K)[..., None] * w.dev29).sum(1)
         v29 = vcenter[:, None].expand(B, K, 2)
     scale = w.scale if ctx.random_walk else None                       # each sample's f_c (J > 1)
-    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale)
+    e29 = w.transient                                                   # each sample's transient (sampling.transient)
+    if e29 is not None and not ctx.random_walk:                         # held at the weighted mean, as v_29
+        e29 = (weights[..., None] * e29).sum(1, keepdim=True).expand(B, K, 2)
+    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale, e29)
     info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
             "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.

@@ -45,6 +45,7 @@ from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Proposal
+from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
@@ -69,6 +70,7 @@ class ObservedWeights(NamedTuple):
     stats: dict
     scale: Tensor | None = None   # [B, K] f_c of each sample's scale class, the free steps' (None: J = 1)
     decisions: DecisionMarginals | None = None   # the functional of the chosen proposal's draws (ctx.decisions)
+    transient: Tensor | None = None  # [B, K, 2] e_29 of each sample (``sampling.transient``; None: no transient)
 
 
 def observed_log_ratio(ctx: Context, prop: Proposal, obs: Tensor, veh: Vehicles, vmean: Tensor,
@@ -200,7 +202,7 @@ def kalman_step(ctx: Context, prop: Proposal, obs: Tensor, y: Tensor, veh: Vehic
 
 
 def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev29: Tensor,
-                scale: Tensor | None = None) -> Tensor:
+                scale: Tensor | None = None, transient: Tensor | None = None) -> Tensor:
     """Where ``step`` (the windows ``idx`` [W]) has a larger ESS than ``w``'s proposal, make it theirs, in place
     (weights, particles' centre and v_29 deviations ``vmean`` [W, n_obs, 2], ``dev29`` [W, K, 2], classes'
     ``scale``, decisions); returns the [W] bool of the windows that changed."""
@@ -210,6 +212,8 @@ def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev2
                                                         vmean[better], dev29[better])
     if scale is not None:
         w.scale[b] = scale[better]
+    if transient is not None:
+        w.transient[b] = transient[better]
     if w.decisions is not None:
         w.decisions.put(b, step.functionals.select(better))
     return better
@@ -238,7 +242,7 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
     scale classes, ``class_weights``."""
     K, n_obs = rows.shape[1], obs.shape[1]
     y = (obs[:, 1:] - obs[:, :-1]) / ctx.params.dt                  # [B, n_obs - 1, 2]
-    if ctx.params.n_scales > 1:
+    if ctx.params.n_scales > 1 or ctx.params.transient_scale > 0:
         return class_weights(ctx, obs, y, veh, rows)
     prop = ctx.proposal(1.0)
     step = kalman_step(ctx, prop, obs, y, veh, rows)
@@ -266,6 +270,9 @@ def class_log_posterior(ctx: Context, y: Tensor, gain: float, log_prior: Tensor)
     from inference.kalman import class_log_evidence
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
+    if p.transient_scale > 0:
+        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, p.transient_scale, p.transient_rho) + log_prior
+        return ll - ll.logsumexp(-1, keepdim=True)
     ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + log_prior
     return ll - ll.logsumexp(-1, keepdim=True)
 
@@ -290,9 +297,10 @@ def class_tables(ctx: Context, gain: float) -> tuple[Tensor, Tensor]:
 
 
 def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
-                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
     """(vx, vy [B K, n_obs] hot dtype: every sample of the mixture proposal relative to ``centre``; classes [B, K];
-    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation])."""
+    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation];
+    with the transient, each sample's e_29 [B, K, 2] float64, else None)."""
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
     cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
@@ -306,7 +314,13 @@ def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
     tx, ty = class_tables(ctx, gain)
     vx = tx.index_select(0, dev_row).add_(rel[..., 0].index_select(0, mean_row))
     vy = ty.index_select(0, dev_row).add_(rel[..., 1].index_select(0, mean_row))
-    return vx, vy, cls, centre
+    e29 = None
+    if ctx.params.transient_scale > 0:          # e_29 = e_gain_c . (mean_c + dev_c[row]) of each sample's class c
+        tp = [ctx.transient(gain, c) for c in range(J)]
+        em = torch.stack([torch.einsum("t,btc->bc", t.e_gain, means[c]) for c, t in enumerate(tp)], 0)   # [J, B, 2]
+        ed = torch.cat([t.e_dev for t in tp], 0)                                                       # [J M, 2]
+        e29 = (em.reshape(J * B, 2)[mean_row] + ed[dev_row]).view(B, K, 2)
+    return vx, vy, cls, centre, e29
 
 
 def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
@@ -320,7 +334,7 @@ def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
 
     def log_ratio(particles):
-        vx, vy, _, centre = particles
+        vx, vy, _, centre = particles[:4]
         prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
                         torch.hypot(vx, vy).amax(0).to(torch.float64), None)
         lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
@@ -335,7 +349,7 @@ def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor
     def functionals(particles, lr: LogRatio, w: Tensor):
         if not ctx.decisions:
             return None
-        vx, vy, _, centre = particles
+        vx, vy, _, centre = particles[:4]
         dc = (centre[:, 1:] - centre[:, :-1]).to(ctx.dtype)[:, None]                  # [B, 1, n_obs - 1, 2]
         ss = torch.zeros(B, K, dtype=ctx.dtype)                                     # sum_t |v_t - v_{t-1}|^2
         for a, axis in ((vx, 0), (vy, 1)):
@@ -360,15 +374,15 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
         return torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(-1, K, 2)
 
     step = class_step(ctx, obs, y, veh, rows, 1.0, log_prior)
-    cls, centre = step.particles[2:]
+    cls, centre, e29 = step.particles[2:]
     w = ObservedWeights(step.weighted.log_ratio, step.weighted.ess, centre, v29(step), 0, step.aux.stats, scales[cls],
-                        step.functionals)
+                        step.functionals, e29)
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(B, dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
         step = class_step(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain, log_prior[todo])
-        cls, centre = step.particles[2:]
-        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls])]] = True
+        cls, centre, e29 = step.particles[2:]
+        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls], e29)]] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
             break
