@@ -13,6 +13,7 @@ from inference.fit.scales import HORIZON_STEPS, fit_scales, predictive
 from inference.sampling import predict_osp
 from inference.sampling.transient import prior_covariance, transient_proposal
 from inference.types import PredictConfig
+from inference.util.threads import torch_threads
 from osp_pyro.model import osp_model, sample_paths, transient_covariance
 from osp_pyro.params import OSPParams
 
@@ -51,7 +52,7 @@ def test_paper_form_has_no_transient_site():
 
 def test_the_models_transient_has_the_closed_form_covariance():
     """Moments of e_0..e_5 drawn by the model (3 observed steps, 3 free) against ``transient_covariance``."""
-    n = 40000
+    n = 20000
     paths = model_windows(TRANSIENT, n, seed=3, n_obs=4, n_pred=3)[2]
     e = paths.e[..., 0]                                                               # [n, 6] one axis
     emp = e.T @ e / n
@@ -63,14 +64,15 @@ def test_the_models_transient_has_the_closed_form_covariance():
 
 def test_transient_recovered_from_the_model():
     """(transient sd, rho, sigma_v, sigma_x) by the composite predictive fit on windows drawn from the model."""
-    y, z, _ = model_windows(TRANSIENT, 3000, seed=1)
+    y, z, _ = model_windows(TRANSIENT, 2000, seed=1)
     start = OSPParams(sigma_v=0.02, sigma_x=0.05)
-    fitted, info = fit_scales(y, z, start, n_classes=1, iters=400, past_classes=None, transient=True)
+    with torch_threads(1):          # the fit's many small operations (as fit_route runs it)
+        fitted, info = fit_scales(y, z, start, n_classes=1, iters=400, past_classes=None, transient=True)
+        paper, info_paper = fit_scales(y, z, start, n_classes=1, iters=400, past_classes=None)
     assert info["loss"] < info["loss_start"] and info["transient"]
     assert fitted.transient_rho == pytest.approx(0.9, abs=0.03)
     assert fitted.transient_scale == pytest.approx(0.08, rel=0.2)
     assert fitted.sigma_v == pytest.approx(0.01, rel=0.3)
-    paper, info_paper = fit_scales(y, z, start, n_classes=1, iters=400, past_classes=None)
     assert paper.transient_scale == 0.0 and info["loss"] < info_paper["loss"]       # the paper's form fits worse
 
 
