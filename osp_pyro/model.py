@@ -4,7 +4,10 @@ Per window: a scale class ``c ~ Cat(pi(a))`` (J > 1), ``v_0 ~ N(0, 2^2 I)``, the
 ``r_t`` (softmax over the candidates' risk), the yield ``q_t`` (sigmoid of the risk), ``x_t = x_{t-1} + g_t v_{t-1}
 dt`` (``g_t = f_u(x_perp)`` when yielding, else 1) and the desired-velocity random walk ``v_t ~ N(v_{t-1}, (s_c
 sigma_v)^2 I)`` (``f_c`` on the free steps); observed frames ``xhat_t ~ N(xhat_{t-1} + g_t v_{t-1} dt, sigma_x^2 I)``
-(the paper's anchored form). With ``place``, a ``places`` plate draws each place's effect on the classes from the
+(the paper's anchored form). With ``OSPParams.transient_scale`` > 0 the pedestrian moves at ``v_t + e_t``: the
+transient ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` (sites ``e_t``, stationary from ``e_0``) while observed,
+``e_t = rho e_{t-1}`` once the forecast starts (a sway or step aside that fades; ``transient_covariance``); the
+yield factor ``g_t`` scales ``v_t + e_t``. With ``place``, a ``places`` plate draws each place's effect on the classes from the
 population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
 ``osp_pyro.interaction``), run by :func:`osp_model` (sequential, ``pyro.markov``; r, q, c enumerable over the
 observed steps) and :func:`osp_steps_model` (time as a plate, observed steps only: what SVI fits). The full story,
@@ -451,7 +454,7 @@ class Paths(NamedTuple):
     r: Tensor   # [*, B, T-1] long   attention r_1 .. r_{T-1} (V = none)
     q: Tensor   # [*, B, T-1] long   yield decisions q_1 .. q_{T-1} (1 = continue)
     c: Tensor | None = None   # [*, B] long  scale class of each window (0 if J = 1: no ``scale`` site)
-    e: Tensor | None = None   # [*, B, T-1, 2]  the transient e_0 .. e_{T-2} (None: no transient)
+    e: Tensor | None = None   # [*, B, T-1, 2]  the transient e_0 .. e_{T-2} (zeros without one); v + e moves x
 
 
 def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, params: OSPParams, *,
@@ -483,7 +486,8 @@ def sample_paths(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor
         x, v = x.expand(*lead, *x.shape[-2:]), v.expand(*lead, *v.shape[-2:])
         r, q = r.expand(*lead, r.shape[-1]), q.expand(*lead, q.shape[-1])
     c = nodes["scale"]["value"].long() if "scale" in nodes else None
-    e = stack([f"e_{t}" for t in range(n_total - 1)], -2) if "e_0" in nodes and n_total > 1 else None
+    e = stack([f"e_{t}" for t in range(n_total - 1)], -2) if "e_0" in nodes and n_total > 1 else (
+        None if v is None else torch.zeros_like(v))                  # the paper's form: no transient, e = 0
     if x is not None:
         c = torch.zeros(lead, dtype=torch.long) if c is None else c.expand(*lead)
         e = None if e is None else e.expand(*lead, *e.shape[-2:])

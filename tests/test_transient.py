@@ -17,6 +17,7 @@ from inference.util.threads import torch_threads
 from osp_pyro.model import osp_model, sample_paths, transient_covariance
 from osp_pyro.params import OSPParams
 
+pytestmark = pytest.mark.usefixtures("one_thread")          # many small torch operations
 TRANSIENT = OSPParams(sigma_v=0.01, sigma_x=0.02, transient_scale=0.08, transient_rho=0.9)
 
 
@@ -144,3 +145,29 @@ def test_sampler_predictive_is_the_closed_form_without_vehicles(classes):
     assert ((est - m).abs() <= 4 * sd[:, None] / math.sqrt(K) + 1e-9).all(), (est, m)
     emp_var = (wt[:, None, None] * (x - est).square()).sum(0).mean(-1)
     torch.testing.assert_close(emp_var, sd.square(), rtol=0.08, atol=1e-9)
+
+
+@pytest.mark.usefixtures("float64")                  # the scene's (test_model's) dtype conventions
+def test_enumerated_model_with_the_transient_is_brute_force_over_decisions():
+    """v and e conditioned, r and q enumerated: log p(xhat, v, e) = brute force over every (r, q) path of the
+    paper's model moving at v + e (``test_model.brute_force``, which adds v's prior), plus e's AR(1) prior."""
+    import sys
+    from pathlib import Path
+
+    from pyro.infer import TraceEnum_ELBO
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_model import brute_force, crossing_scene, empty_guide, log_prior_v
+
+    from osp_pyro.model import velocity_data
+    xhat, veh, vmask, v, params = crossing_scene(2, 5)
+    p = params.replace(transient_scale=0.05, transient_rho=0.8)
+    g = torch.Generator().manual_seed(4)
+    e = 0.1 * torch.randn(v.shape, generator=g)                                    # float32, as v
+    data = {**velocity_data(v), **{f"e_{t}": e[:, t] for t in range(e.shape[1])}}
+    model = poutine.condition(osp_model, data=data)
+    got = -TraceEnum_ELBO(max_plate_nesting=1).loss(model, empty_guide, xhat, veh, vmask, p)
+    exact = brute_force(xhat, veh, vmask, v + e, params)[0] - log_prior_v(v + e, params) + log_prior_v(v, params)
+    sd0 = p.transient_scale / math.sqrt(1 - p.transient_rho ** 2)
+    e_prior = torch.distributions.Normal(0.0, sd0).log_prob(e[:, 0]).sum(-1) + torch.distributions.Normal(
+        p.transient_rho * e[:, :-1], p.transient_scale).log_prob(e[:, 1:]).sum((-1, -2))
+    assert got == pytest.approx(float((exact + e_prior).sum()), abs=1e-8, rel=1e-10)
