@@ -297,10 +297,9 @@ def class_tables(ctx: Context, gain: float) -> tuple[Tensor, Tensor]:
 
 
 def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
-                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+                log_prior: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(vx, vy [B K, n_obs] hot dtype: every sample of the mixture proposal relative to ``centre``; classes [B, K];
-    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation];
-    with the transient, each sample's e_29 [B, K, 2] float64, else None)."""
+    centre [B, n_obs, 2] float64, the allocation-weighted mean of the classes' proposal means, E_q[v | allocation])."""
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
     cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
@@ -314,13 +313,20 @@ def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
     tx, ty = class_tables(ctx, gain)
     vx = tx.index_select(0, dev_row).add_(rel[..., 0].index_select(0, mean_row))
     vy = ty.index_select(0, dev_row).add_(rel[..., 1].index_select(0, mean_row))
-    e29 = None
-    if ctx.params.transient_scale > 0:          # e_29 = e_gain_c . (mean_c + dev_c[row]) of each sample's class c
-        tp = [ctx.transient(gain, c) for c in range(J)]
-        em = torch.stack([torch.einsum("t,btc->bc", t.e_gain, means[c]) for c, t in enumerate(tp)], 0)   # [J, B, 2]
-        ed = torch.cat([t.e_dev for t in tp], 0)                                                       # [J M, 2]
-        e29 = (em.reshape(J * B, 2)[mean_row] + ed[dev_row]).view(B, K, 2)
-    return vx, vy, cls, centre, e29
+    return vx, vy, cls, centre
+
+
+def transient_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, cls: Tensor) -> Tensor | None:
+    """[B, K, 2] float64: e_29 of each sample of ``class_draws`` (its class ``cls`` [B, K] and bank row),
+    ``e_gain_c . (mean_c + dev_c[row]) + sd z`` (``sampling.transient``); None without the transient."""
+    if ctx.params.transient_scale <= 0:
+        return None
+    B, K = rows.shape
+    J, M = ctx.params.n_scales, ctx.bank.rows
+    tp = [ctx.transient(gain, c) for c in range(J)]
+    em = torch.stack([torch.einsum("t,btc->bc", t.e_gain, t.proposal.mean(y)) for t in tp], 0)      # [J, B, 2]
+    ed = torch.cat([t.e_dev for t in tp], 0)                                                       # [J M, 2]
+    return em[cls, torch.arange(B)[:, None]] + ed[cls * M + rows]
 
 
 def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
@@ -334,7 +340,7 @@ def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
 
     def log_ratio(particles):
-        vx, vy, _, centre = particles[:4]
+        vx, vy, _, centre = particles
         prop = Proposal(gain, None, None, vx.T.contiguous(), vy.T.contiguous(),
                         torch.hypot(vx, vy).amax(0).to(torch.float64), None)
         lr = observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(B * K).view(B, K))
@@ -349,7 +355,7 @@ def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor
     def functionals(particles, lr: LogRatio, w: Tensor):
         if not ctx.decisions:
             return None
-        vx, vy, _, centre = particles[:4]
+        vx, vy, _, centre = particles
         dc = (centre[:, 1:] - centre[:, :-1]).to(ctx.dtype)[:, None]                  # [B, 1, n_obs - 1, 2]
         ss = torch.zeros(B, K, dtype=ctx.dtype)                                     # sum_t |v_t - v_{t-1}|^2
         for a, axis in ((vx, 0), (vy, 1)):
@@ -374,14 +380,16 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
         return torch.stack([vx[:, -1], vy[:, -1]], -1).to(torch.float64).view(-1, K, 2)
 
     step = class_step(ctx, obs, y, veh, rows, 1.0, log_prior)
-    cls, centre, e29 = step.particles[2:]
+    cls, centre = step.particles[2:]
+    e29 = transient_draws(ctx, y, rows, 1.0, cls)
     w = ObservedWeights(step.weighted.log_ratio, step.weighted.ess, centre, v29(step), 0, step.aux.stats, scales[cls],
                         step.functionals, e29)
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(B, dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
         step = class_step(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain, log_prior[todo])
-        cls, centre, e29 = step.particles[2:]
+        cls, centre = step.particles[2:]
+        e29 = transient_draws(ctx, y[todo], rows[todo], gain, cls)
         changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls], e29)]] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
