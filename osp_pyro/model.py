@@ -409,6 +409,9 @@ def osp_steps_model(anchor: Tensor, observed: Tensor, vehicles: Tensor, vehicle_
     if params.n_scales > 1 and v_mode != "data":
         raise NotImplementedError(f"osp_steps_model: v_mode {v_mode!r} has no scale class; with "
                                   f"J = {params.n_scales} velocity scales use v_mode='data' or osp_model")
+    if params.transient_scale > 0 and v_mode != "data":
+        raise NotImplementedError(f"osp_steps_model: v_mode {v_mode!r} has no transient; with transient_scale = "
+                                  f"{params.transient_scale} use v_mode='data' (v the velocities that move x) or osp_model")
     value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
     L, N = anchor.shape[:2]
     with pyro.plate("segments", N, dim=-1, subsample=subsample) as idx:

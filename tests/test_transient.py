@@ -49,6 +49,11 @@ def test_paper_form_has_no_transient_site():
     assert nodes["e_4"]["infer"].get("_deterministic")                              # decays on the free steps
     with pytest.raises(ValueError, match="transient_rho"):
         OSPParams(transient_rho=1.0)
+    from osp_pyro.model import osp_steps_model
+    a = torch.zeros(3, 2, 2, dtype=torch.float64)
+    with pytest.raises(NotImplementedError, match="no transient"):          # a latent v there is the walk alone
+        osp_steps_model(a, a, torch.zeros(3, 2, 0, 2, dtype=torch.float64), torch.zeros(3, 2, 0, 2, dtype=torch.float64),
+                        torch.zeros(3, 2, 0, dtype=torch.bool), TRANSIENT, v_mode="increments")
 
 
 def test_the_models_transient_has_the_closed_form_covariance():
