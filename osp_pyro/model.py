@@ -7,8 +7,8 @@ sigma_v)^2 I)`` (``f_c`` on the free steps); observed frames ``xhat_t ~ N(xhat_{
 (the paper's anchored form). With ``OSPParams.transient_scale`` > 0 the pedestrian moves at ``v_t + e_t``: the
 transient ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` (sites ``e_t``, stationary from ``e_0``) while observed,
 ``e_t = rho e_{t-1}`` once the forecast starts (a sway or step aside that fades; ``transient_covariance``); the
-yield factor ``g_t`` scales ``v_t + e_t``. With ``place``, a ``places`` plate draws each place's effect on the classes from the
-population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
+yield factor ``g_t`` scales ``v_t + e_t``. With ``place``, a ``places`` plate draws each place's effect on the classes
+from the population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
 ``osp_pyro.interaction``), run by :func:`osp_model` (sequential, ``pyro.markov``; r, q, c enumerable over the
 observed steps) and :func:`osp_steps_model` (time as a plate, observed steps only: what SVI fits). The full story,
 the site table and the numerical conventions are in ``docs/model.md``.
@@ -411,7 +411,8 @@ def osp_steps_model(anchor: Tensor, observed: Tensor, vehicles: Tensor, vehicle_
                                   f"J = {params.n_scales} velocity scales use v_mode='data' or osp_model")
     if params.transient_scale > 0 and v_mode != "data":
         raise NotImplementedError(f"osp_steps_model: v_mode {v_mode!r} has no transient; with transient_scale = "
-                                  f"{params.transient_scale} use v_mode='data' (v the velocities that move x) or osp_model")
+                                  f"{params.transient_scale} use v_mode='data' (the velocities that move x) "
+                                  "or osp_model")
     value = sample_globals(params, dtype, sample_params, priors, u=u, beta=beta, sigma_v=sigma_v)
     L, N = anchor.shape[:2]
     with pyro.plate("segments", N, dim=-1, subsample=subsample) as idx:

@@ -52,8 +52,8 @@ def test_paper_form_has_no_transient_site():
     from osp_pyro.model import osp_steps_model
     a = torch.zeros(3, 2, 2, dtype=torch.float64)
     with pytest.raises(NotImplementedError, match="no transient"):          # a latent v there is the walk alone
-        osp_steps_model(a, a, torch.zeros(3, 2, 0, 2, dtype=torch.float64), torch.zeros(3, 2, 0, 2, dtype=torch.float64),
-                        torch.zeros(3, 2, 0, dtype=torch.bool), TRANSIENT, v_mode="increments")
+        none = torch.zeros(3, 2, 0, 2, dtype=torch.float64)
+        osp_steps_model(a, a, none, none, torch.zeros(3, 2, 0, dtype=torch.bool), TRANSIENT, v_mode="increments")
 
 
 def test_the_models_transient_has_the_closed_form_covariance():
