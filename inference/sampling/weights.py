@@ -45,6 +45,7 @@ from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Bank, Proposal
+from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
@@ -69,6 +70,7 @@ class ObservedWeights(NamedTuple):
     stats: dict
     scale: Tensor | None = None   # [B, K] f_c of each sample's scale class, the free steps' (None: J = 1)
     decisions: DecisionMarginals | None = None   # the functional of the chosen proposal's draws (ctx.decisions)
+    transient: Tensor | None = None  # [B, K, 2] e_29 of each sample (``sampling.transient``; None: no transient)
 
 
 class BankDraws(NamedTuple):
@@ -216,7 +218,7 @@ def kalman_step(ctx: Context, prop: Proposal, obs: Tensor, y: Tensor, veh: Vehic
 
 
 def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev29: Tensor,
-                scale: Tensor | None = None) -> Tensor:
+                scale: Tensor | None = None, transient: Tensor | None = None) -> Tensor:
     """Where ``step`` (the windows ``idx`` [W]) has a larger ESS than ``w``'s proposal, make it theirs, in place
     (weights, particles' centre and v_29 deviations ``vmean`` [W, n_obs, 2], ``dev29`` [W, K, 2], classes'
     ``scale``, decisions); returns the [W] bool of the windows that changed."""
@@ -226,6 +228,8 @@ def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev2
                                                         vmean[better], dev29[better])
     if scale is not None:
         w.scale[b] = scale[better]
+    if transient is not None:
+        w.transient[b] = transient[better]
     if w.decisions is not None:
         w.decisions.put(b, step.functionals.select(better))
     return better
@@ -254,7 +258,7 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
     scale classes, ``class_weights``."""
     K, n_obs = rows.shape[1], obs.shape[1]
     y = (obs[:, 1:] - obs[:, :-1]) / ctx.params.dt                  # [B, n_obs - 1, 2]
-    if ctx.params.n_scales > 1:
+    if ctx.params.n_scales > 1 or ctx.params.transient_scale > 0:
         return class_weights(ctx, obs, y, veh, rows)
     prop = ctx.proposal(1.0)
     step = kalman_step(ctx, prop, obs, y, veh, rows)
@@ -282,6 +286,9 @@ def class_log_posterior(ctx: Context, y: Tensor, gain: float, log_prior: Tensor)
     from inference.kalman import class_log_evidence
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
+    if p.transient_scale > 0:
+        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, p.transient_scale, p.transient_rho) + log_prior
+        return ll - ll.logsumexp(-1, keepdim=True)
     ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + log_prior
     return ll - ll.logsumexp(-1, keepdim=True)
 
@@ -311,7 +318,9 @@ def class_tables(ctx: Context, gain: float) -> ClassTables:
     """The gain's ``ClassTables``, built once per process and parameter set (every batch's context reuses them;
     forked workers inherit them)."""
     p = ctx.params
-    key = tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales)
+    # the transient's class proposals differ from the random walk's at the same arguments (``Context.class_proposal``)
+    key = (tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales),
+           float(p.transient_scale), float(p.transient_rho))
     if key not in TABLES:
         props = [ctx.class_proposal(gain, c) for c in range(p.n_scales)]
         cat = torch.cat([q.dev for q in props], 0)                                   # [J M, n_obs, 2] float64
@@ -412,6 +421,19 @@ def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
     return (*d.dense(), d.cls, d.centre)
 
 
+def transient_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, cls: Tensor) -> Tensor | None:
+    """[B, K, 2] float64: e_29 of each sample of ``class_draws`` (its class ``cls`` [B, K] and bank row),
+    ``e_gain_c . (mean_c + dev_c[row]) + sd z`` (``sampling.transient``); None without the transient."""
+    if ctx.params.transient_scale <= 0:
+        return None
+    B, K = rows.shape
+    J, M = ctx.params.n_scales, ctx.bank.rows
+    tp = [ctx.transient(gain, c) for c in range(J)]
+    em = torch.stack([torch.einsum("t,btc->bc", t.e_gain, t.proposal.mean(y)) for t in tp], 0)      # [J, B, 2]
+    ed = torch.cat([t.e_dev for t in tp], 0)                                                       # [J M, 2]
+    return em[cls, torch.arange(B)[:, None]] + ed[cls * M + rows]
+
+
 def class_step(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, gain: float,
                log_prior: Tensor) -> Step:
     """The importance step of the gain-h mixture proposal: particles ``mixture_draws``, log ratio
@@ -453,14 +475,16 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
 
     step = class_step(ctx, obs, y, veh, rows, 1.0, log_prior)
     cls, centre = step.particles.cls, step.particles.centre
+    e29 = transient_draws(ctx, y, rows, 1.0, cls)
     w = ObservedWeights(step.weighted.log_ratio, step.weighted.ess, centre, v29(step), 0, step.aux.stats, scales[cls],
-                        step.functionals)
+                        step.functionals, e29)
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(B, dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
         step = class_step(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain, log_prior[todo])
         cls, centre = step.particles.cls, step.particles.centre
-        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls])]] = True
+        e29 = transient_draws(ctx, y[todo], rows[todo], gain, cls)
+        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls], e29)]] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
             break
