@@ -182,7 +182,9 @@ def test_every_gain_proposal_weighs_to_the_exact_velocity_posterior(gain):
 
 def test_refinement_rescues_collapsed_windows():
     """On the embedded scene (strong yielding, f_u down to 0) the q = 1 proposal alone collapses on many windows;
-    the gain proposals (the default) leave far fewer, and never lower a window's ESS."""
+    the refinements (the default: the step-gain mixture where a yield was likely, the gain proposals for the other
+    weak windows) leave far fewer and raise the mean ESS. The mixture weighs every draw against all its components
+    (consistent, not a pick by ESS), so a single window's ESS may fall slightly."""
     from osp_pyro.data import make_windows
     from osp_pyro.simulate import embedded_scene
     scene = embedded_scene()
@@ -190,8 +192,9 @@ def test_refinement_rescues_collapsed_windows():
     w = w.select(torch.arange(0, len(w), 4))
     alone = predict_osp(w, scene.params, PredictConfig(options={"refine_fraction": 0.0}))
     refined = predict_osp(w, scene.params, PredictConfig())
-    assert alone.info["refined"] == 0 and refined.info["refined"] > 0
-    assert (refined.ess >= alone.ess - 1e-9).all()
+    assert alone.info["refined"] == 0 and alone.info.get("step_gain", 0) == 0
+    assert refined.info["refined"] + refined.info.get("step_gain", 0) > 0
+    assert refined.ess.mean() > alone.ess.mean()
     assert refined.info["collapsed"] < alone.info["collapsed"] / 4, (refined.info, alone.info)
 
 
@@ -272,7 +275,10 @@ def test_same_prediction_1e9_m_from_the_origin():
         assert b.samples.dtype == torch.float64
         assert torch.allclose(a.ess, b.ess, rtol=1e-3, atol=1e-3), (predictor, opts)
         assert torch.allclose(a.weights, b.weights, atol=1e-4), (predictor, opts)
-        assert ((b.samples - 1e9) - a.samples).abs().max() < 1e-3, (predictor, opts)
+        # The shift's float64 rounding (about 1e-7 m at 1e9 m) may flip a forward yield decision that sits at its
+        # float32 threshold: allow one sample in 10,000 to take the other branch; every other one agrees to 1 mm.
+        off = ((b.samples - 1e9) - a.samples).abs().amax((-2, -1))                  # [B, K]
+        assert (off >= 1e-3).sum() <= max(1, off.numel() // 10_000), (predictor, opts, off.max())
 
 
 def test_non_finite_output_is_an_error_naming_the_windows():

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -42,6 +42,7 @@ class Context:
     seed: int = 0                    # of the bank (``proposal.bank_proposal``)
     max_elems: int = 1 << 16         # elements per evaluation block (keeps temporaries in cache)
     decisions: bool = True           # keep the observed steps' decision posteriors (``sampling.decisions``)
+    derived: dict = field(default_factory=dict)   # contexts derived from this one, built once (``sampling.stepgain``)
 
     @property
     def dtype(self) -> torch.dtype:

@@ -43,6 +43,7 @@ from inference.sampling.kernel import Kernel
 from inference.sampling.proposal import GAINS, Proposal, StepGainGaussian, random_walk_precision, step_gain_gaussian
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import (
+    BankDraws,
     ObservedWeights,
     allocate,
     class_log_posterior,
@@ -96,7 +97,7 @@ def sample_log_ratio(ctx: Context, obs: Tensor, veh: Vehicles, v: Tensor, centre
     dev = (v - centre[:, None]).reshape(W * K, n_obs, 2)
     prop = Proposal(1.0, None, None, dev[..., 0].T.to(ctx.dtype).contiguous(), dev[..., 1].T.to(ctx.dtype).contiguous(),
                     dev.norm(dim=-1).amax(0), None)
-    return observed_log_ratio(ctx, prop, obs, veh, centre, torch.arange(W * K).view(W, K))
+    return observed_log_ratio(ctx, BankDraws(prop, torch.arange(W * K).view(W, K)), obs, veh, centre)
 
 
 def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: tuple[Tensor, Tensor],
@@ -184,11 +185,11 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
 def exact_context(ctx: Context) -> Context:
     """``ctx`` in float64 (cached in it): the mixture's log ratios are differences of terms of tens of nats, which
     float32 would leave at 1e-5 and at the mercy of how the pairs fall into blocks (chunking)."""
-    if "float64" not in ctx.proposals:
+    if "float64" not in ctx.derived:
         opts = replace(ctx.options, dtype="float64")
-        ctx.proposals["float64"] = replace(ctx, options=opts, kernel=Kernel.of(ctx.params, ctx.kernel.l, DTYPE),
-                                           proposals={})
-    return ctx.proposals["float64"]
+        ctx.derived["float64"] = replace(ctx, options=opts, kernel=Kernel.of(ctx.params, ctx.kernel.l, DTYPE),
+                                           derived={})
+    return ctx.derived["float64"]
 
 
 def window_inputs(ctx: Context, obs: Tensor, veh: Vehicles, idx: Tensor) -> tuple[Tensor, Vehicles, Tensor, Tensor]:
@@ -223,9 +224,9 @@ def merge(w: ObservedWeights, idx: Tensor, m: ObservedWeights, draws: MixedDraws
 def q1_context(ctx: Context) -> Context:
     """``ctx`` without the gain-h refinement (cached in it): the trigger and the E-step read the q = 1 pass, so
     a triggered window's result does not depend on ``refine_fraction``."""
-    if "q1" not in ctx.proposals:
-        ctx.proposals["q1"] = replace(ctx, options=replace(ctx.options, refine_fraction=0.0))
-    return ctx.proposals["q1"]
+    if "q1" not in ctx.derived:
+        ctx.derived["q1"] = replace(ctx, options=replace(ctx.options, refine_fraction=0.0))
+    return ctx.derived["q1"]
 
 
 def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> tuple[ObservedWeights,
