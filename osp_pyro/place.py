@@ -9,7 +9,9 @@ differs between places in DUT (the spread of the futures; docs/results, new plac
 
 delta shifts the classes' prior logits (one shift per class and table: [pi, pi(ahead)]); eta is a log factor on
 the free-step sds; zeta (``{name}_past``, the same two levels) a log factor on the observed-window sds s_c sigma_v,
-which tells the classes apart in a place's observed steps.
+which tells the classes apart in a place's observed steps; xi (``{name}_noise``, in the fit's model) a log factor on
+the observation noise sigma_x, which differs between recordings more than the walk does and sets how closely the
+velocity estimate follows a window's last steps.
 ``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
 clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
 clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen
@@ -17,11 +19,13 @@ clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the po
 sample sites in a ``places`` plate (``osp_model(place=...)``, ``inference.fit.place``). ``at_place`` gives the
 model's own class table at one place as ordinary ``OSPParams`` fields, integrating over the place effect: at an
 unseen place over the population (so the table is wider where places differ), at a seen one over its posterior.
-The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
+An unseen place is centred on the sites' mean effect (``Population.log_scale``, ``log_past_scale``, ``log_noise``; the
+base logits carry delta's). The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
 by a fixed-seed antithetic Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
-(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta enters at its
-posterior mean (``sigma_v exp(zeta)``); at an unseen place at the population's, 0: integrating it too would triple
-the classes again (a limitation).
+(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta and xi enter at their
+posterior means (``sigma_v exp(zeta)``, ``sigma_x exp(xi)``; an unseen place's at the sites' mean): integrating zeta
+would triple the classes again, and sigma_x is one number of the sampler (limitations: their spread does not widen
+the predictive).
 """
 from __future__ import annotations
 
@@ -52,6 +56,8 @@ class PlaceEffect:
     windows: int = 0                  # pedestrian-windows it was fitted on
     log_past_scale: float = 0.0       # posterior mean of zeta (the observed-window sds' log factor)
     log_past_scale_sd: float = 0.0
+    log_noise: float = 0.0            # posterior mean of xi (the observation noise sigma_x's log factor)
+    log_noise_sd: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +74,12 @@ class Population:
     places: dict = field(default_factory=dict)   # site -> PlaceEffect of the sites seen
     past_scale_sd: float = 0.0            # sd of a new clip's zeta at a new site (site and clip spread combined)
     clip_past_scale_sd: float = 0.0       # its clips' spread
+    noise_sd: float = 0.0                 # sd of a new clip's xi at a new site
+    clip_noise_sd: float = 0.0            # its clips' spread
+    # the sites' mean effect (eta, zeta, xi): where a new site is centred (the base logits carry delta's mean)
+    log_scale: float = 0.0
+    log_past_scale: float = 0.0
+    log_noise: float = 0.0
 
     @property
     def n_classes(self) -> int:
@@ -100,10 +112,10 @@ class Population:
                              f"entry per scale class, got {len(pop.velocity_scales)}, {len(pop.future_scales)}, {J}, "
                              f"{len(pop.ahead_logits)}")
         sds = (pop.logit_sd, pop.scale_sd, pop.clip_logit_sd, pop.clip_scale_sd, pop.past_scale_sd,
-               pop.clip_past_scale_sd)
+               pop.clip_past_scale_sd, pop.noise_sd, pop.clip_noise_sd)
         if not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in sds):
-            raise ValueError(f"invalid population: logit_sd, scale_sd, clip_logit_sd and clip_scale_sd must be finite "
-                             f"and >= 0, got {sds}")
+            raise ValueError(f"invalid population: the spreads (logit_sd, scale_sd, past_scale_sd, noise_sd and their "
+                             f"clip_ forms) must be finite and >= 0, got {sds}")
         return pop
 
 
@@ -114,20 +126,24 @@ def population_of(params: OSPParams) -> Population | None:
 
 def place_sites(pop: Population, n_places: int, dtype=torch.float64, logit_sd: Tensor | None = None,
                 scale_sd: Tensor | None = None, past_sd: Tensor | None = None,
-                loc: tuple[Tensor, Tensor, Tensor] | None = None,
-                name: str = "place") -> tuple[Tensor, Tensor, Tensor]:
+                loc: tuple[Tensor, ...] | None = None, name: str = "place",
+                noise_sd: Tensor | None = None) -> tuple[Tensor, ...]:
     """Sample sites ``{name}_logits`` [*, P, n_logits] (delta), ``{name}_scale`` [*, P] (eta) and ``{name}_past``
     [*, P] (zeta) in a ``{name}s`` plate: N(loc, sd^2) with ``loc`` (default 0) and the sds ``logit_sd``,
-    ``scale_sd``, ``past_sd`` (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site)."""
+    ``scale_sd``, ``past_sd`` (tensors, e.g. ``pyro.param``; default the population's: a new clip at a new site).
+    With ``noise_sd`` also ``{name}_noise`` [*, P] (xi, the log factor on sigma_x; ``loc[3]``), returned fourth."""
     sd = lambda given, default: torch.as_tensor(default if given is None else given, dtype=dtype).clamp_min(1e-6)  # noqa: E731
+    zero = torch.zeros(n_places, dtype=dtype)
     if loc is None:
-        zero = torch.zeros(n_places, dtype=dtype)
-        loc = (torch.zeros(n_places, pop.n_logits, dtype=dtype), zero, zero)
+        loc = (torch.zeros(n_places, pop.n_logits, dtype=dtype), zero, zero, zero)
     with pyro.plate(f"{name}s", n_places, dim=-1):
         delta = pyro.sample(f"{name}_logits", dist.Normal(loc[0], sd(logit_sd, pop.logit_sd)).to_event(1))
         eta = pyro.sample(f"{name}_scale", dist.Normal(loc[1], sd(scale_sd, pop.scale_sd)))
         zeta = pyro.sample(f"{name}_past", dist.Normal(loc[2], sd(past_sd, pop.past_scale_sd)))
-    return delta, eta, zeta
+        if noise_sd is None:
+            return delta, eta, zeta
+        xi = pyro.sample(f"{name}_noise", dist.Normal(loc[3] if len(loc) > 3 else zero, sd(noise_sd, pop.noise_sd)))
+    return delta, eta, zeta, xi
 
 
 def class_logits(pop: Population, delta: Tensor, ahead: Tensor | None = None, dtype=torch.float64,
@@ -160,6 +176,12 @@ def pop_sigma_v(params: OSPParams) -> float:
     return params.sigma_v / math.exp(eff.get("log_past_scale", 0.0))
 
 
+def pop_sigma_x(params: OSPParams) -> float:
+    """The population's sigma_x (the parameters' own, unless ``at_place`` moved it by a place's xi)."""
+    eff = (params.place or {}).get("effect") or {}
+    return params.sigma_x / math.exp(eff.get("log_noise", 0.0))
+
+
 def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | None = None) -> OSPParams:
     """``params`` with the class table (s, f, pi, pi(ahead)) of a new clip at one place, integrated over its effect:
     around ``effect`` (a site's posterior) if given, else the posterior of ``site`` if the population has seen it
@@ -170,14 +192,16 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
                          "fit them again with `osp-pyro fit`")
     if effect is None and site is not None:
         effect = pop.places.get(site)
-    J = pop.n_classes
-    zeta = 0.0            # an unseen place's observed-window sds at the population's (not integrated: module doc)
-    if effect is None:
-        mean_logits, logit_sd, m, s = (0.0,) * pop.n_logits, (pop.logit_sd,) * pop.n_logits, 0.0, pop.scale_sd
-    else:
-        mean_logits, m, zeta = effect.logits, effect.log_scale, effect.log_past_scale
+    seen = effect is not None
+    if effect is None:      # a new site: around the sites' mean effect, with the population's spread
+        effect = PlaceEffect((0.0,) * pop.n_logits, (pop.logit_sd,) * pop.n_logits, pop.log_scale, pop.scale_sd, 0,
+                             pop.log_past_scale, pop.past_scale_sd, pop.log_noise, pop.noise_sd)
+        logit_sd, s = effect.logits_sd, effect.log_scale_sd
+    else:                   # a new clip at a seen site: its posterior and the clips' spread around it
         logit_sd = tuple(math.hypot(x, pop.clip_logit_sd) for x in effect.logits_sd)
         s = math.hypot(effect.log_scale_sd, pop.clip_scale_sd)
+    J = pop.n_classes
+    mean_logits, m, zeta, xi = effect.logits, effect.log_scale, effect.log_past_scale, effect.log_noise
     x, w = np.polynomial.hermite.hermgauss(NODES)
     w = w / w.sum()
     factors = [math.exp(m + math.sqrt(2.0) * s * xk) for xk in x]
@@ -187,10 +211,9 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     # s_c sigma_v exp(zeta) while observed: sigma_v carries exp(zeta), so the free-step factors divide it out
     sigma_v = pop_sigma_v(params) * math.exp(zeta)
     return params.replace(
-        sigma_v=sigma_v,
+        sigma_v=sigma_v, sigma_x=pop_sigma_x(params) * math.exp(xi),
         velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
         future_scales=tuple(f_c * fk / math.exp(zeta) for f_c in pop.future_scales for fk in factors),
         scale_probs=expand(shifted(pop.logits, 0)),
         ahead_scale_probs=expand(shifted(pop.ahead_logits, 1)) if pop.ahead_logits else (),
-        place=json.loads(json.dumps({"site": site, "seen": effect is not None, "nodes": NODES,
-                                     "effect": None if effect is None else asdict(effect)})))
+        place=json.loads(json.dumps({"site": site, "seen": seen, "nodes": NODES, "effect": asdict(effect)})))

@@ -35,7 +35,8 @@ def test_at_place_without_spread_is_the_base_table():
     assert torch.allclose(probs, torch.tensor([0.6, 0.4], dtype=torch.float64), atol=1e-12)
     assert torch.allclose(torch.tensor(p.future_scales, dtype=torch.float64).view(2, 3), torch.tensor([[1.0] * 3, [3.0] * 3],
                                                                                 dtype=torch.float64))
-    assert p.place == {"site": None, "seen": False, "nodes": 3, "effect": None}
+    assert {k: p.place[k] for k in ("site", "seen", "nodes")} == {"site": None, "seen": False, "nodes": 3}
+    assert p.place["effect"]["log_noise"] == 0.0 and p.sigma_x == BASE["sigma_x"]
 
 
 def test_at_place_integrates_the_scale_effect_in_closed_form():
@@ -60,6 +61,22 @@ def test_at_place_logit_spread_matches_the_mean_of_softmax():
     ref = torch.softmax(torch.tensor([math.log(0.6), math.log(0.4)], dtype=torch.float64) + d, -1).mean(0)
     assert torch.allclose(probs, ref, atol=0.01)
     assert float(probs[0]) < 0.6
+
+
+def test_at_place_moves_sigma_x_by_the_places_noise_effect_and_back():
+    """A place's xi sets sigma_x = sigma_x(population) exp(xi); a second at_place starts from the population's again,
+    and an unseen place sits at the sites' mean effect."""
+    from osp_pyro.place import pop_sigma_v, pop_sigma_x
+    eff = PlaceEffect((0.0, 0.0), (0.0, 0.0), 0.0, 0.0, 10, 0.2, 0.0, 0.4, 0.0)
+    p = at_place(with_population(places={"x": eff}), "x")
+    assert p.sigma_x == pytest.approx(BASE["sigma_x"] * math.exp(0.4), rel=1e-12)
+    assert p.sigma_v == pytest.approx(BASE["sigma_v"] * math.exp(0.2), rel=1e-12)
+    assert pop_sigma_x(p) == pytest.approx(BASE["sigma_x"]) and pop_sigma_v(p) == pytest.approx(BASE["sigma_v"])
+    q = at_place(p)                                                 # unseen, from the table at "x"
+    assert q.sigma_x == pytest.approx(BASE["sigma_x"]) and not q.place["seen"]
+    pop = Population(**{**population_of(p).__dict__, "log_noise": -0.3})
+    u = at_place(p.replace(population=pop.to_dict()))
+    assert u.sigma_x == pytest.approx(BASE["sigma_x"] * math.exp(-0.3), rel=1e-12)
 
 
 def test_old_files_have_no_population_and_at_place_refuses_them():
@@ -133,7 +150,11 @@ def test_population_fit_recovers_the_clips_spread_and_adapt_moves_toward_the_tru
     pop = population_of(fit.params)
     assert pop.clip_scale_sd == pytest.approx(float(np.std(etas)), abs=0.15)
     assert pop.scale_sd >= pop.clip_scale_sd                      # a new site adds the sites' spread
-    new = simulated_windows([0.6], n=200, seed=5)
+    # one site: tau_s ~ HalfNormal(the clips' spread), E tau_s^2 = c^2, known to (1 + 1/1) of it, plus a clip's c^2
+    for total, clip in ((pop.scale_sd, pop.clip_scale_sd), (pop.noise_sd, pop.clip_noise_sd),
+                        (pop.logit_sd, pop.clip_logit_sd)):
+        assert total == pytest.approx(math.sqrt(3) * clip, rel=0.01)
+    new = simulated_windows([0.6] * 4, n=100, seed=5)       # four clips of a new site: its effect, not one clip's
     q = adapt_windows(new, fit.params, site="new").params
     eff = population_of(q).places["new"]
     assert eff.log_scale == pytest.approx(0.6, abs=0.2)
@@ -192,14 +213,16 @@ def test_place_data_terms_equal_the_scale_fits_closed_form():
     place = torch.tensor([0] * 20 + [1] * 20)
     data = PlaceData(w, p, base_population(p), place)
     zeta = torch.tensor([0.0, 0.4], dtype=torch.float64)
-    ev, d2, var0 = data.observed_terms(zeta)
+    xi = torch.tensor([0.3, -0.2], dtype=torch.float64)
+    ev, d2, var0 = data.observed_terms(zeta, xi)
     y, z = window_data(w)
     for k in (0, 1):
         sig = torch.tensor([1.0, 1.0], dtype=torch.float64) * p.sigma_v * math.exp(float(zeta[k]))
         sel = place == k
-        _, mean, var = predictive(y[sel], sig, torch.zeros(2, dtype=torch.float64), p.sigma_x / p.dt, p.dt,
+        r = p.sigma_x / p.dt * math.exp(float(xi[k]))
+        _, mean, var = predictive(y[sel], sig, torch.zeros(2, dtype=torch.float64), r, p.dt,
                                   free_sigmas=torch.zeros(2, dtype=torch.float64))
-        assert torch.allclose(ev[sel], class_log_evidence(y[sel], sig, p.sigma_x / p.dt), rtol=1e-9, atol=1e-6)
+        assert torch.allclose(ev[sel], class_log_evidence(y[sel], sig, r), rtol=1e-9, atol=1e-6)
         assert torch.allclose(d2[sel], (z[sel][:, None] - mean).square().sum(-1), rtol=1e-7, atol=1e-9)
         assert torch.allclose(var0[sel], var.expand_as(var0[sel]), rtol=1e-7, atol=1e-12)
 

@@ -10,12 +10,14 @@ evidence, the predictive mean and variance of every class at every place are mat
 (``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
 
 ``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, ``osp-pyro fit --places``):
-the base logits and the clips' spread (tau, omega, kappa) are ``pyro.param`` (type-II maximum likelihood); the site
-effects have a weak N(0, SITE_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2 under
-tau_s ~ HalfNormal(SITE_PRIOR) given the fitted site effects (``site_spread``, a 1-D grid), times (1 + 1/S) for a
-new site's effect around S sites' mean: with DUT's two scene types it is learned from their difference; with one
-site (cv:scene) it is the prior, since one site says nothing about how sites differ. The returned parameters hold
-an unseen place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
+the base logits and the clips' spread of each effect (delta, eta, zeta and xi, the log factor on sigma_x) are
+``pyro.param`` (type-II maximum likelihood over the training clips: clips are the sub-places the data has many of); the
+site effects have a weak N(0, SITE_EFFECT_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2
+under tau_s ~ HalfNormal(the clips' spread) given the fitted site effects (``site_spread``), times (1 + 1/S) for a new
+site's effect around S sites' mean: with one site (cv:scene) a new site is taken to differ from it as a clip does, the
+only spread the training data shows; no spread is set by hand. A new site is centred on the sites' mean effect
+(``Population.log_scale`` .., the base logits plus the sites' mean shift). The returned parameters hold an unseen
+place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
 
 ``adapt`` (a new place's tracks, one new site): the population fixed; the new site's effect (and its clips' around
 it) fitted; the returned parameters hold that site's table for a new clip there (an ordinary parameter file).
@@ -43,7 +45,7 @@ from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
 from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
 
-SITE_PRIOR = (1.0, 0.5, 0.5)   # HalfNormal scales of the sites' spread (logits, free and observed log sds): a prior
+SITE_EFFECT_PRIOR = 3.0    # a weak N(0, 3^2) on each site's effects in the population fit: keeps them proper, no spread
 POPULATION_ITERS = 200
 ADAPT_ITERS = 120
 
@@ -54,7 +56,7 @@ class PlaceData:
     def __init__(self, windows: Windows, params: OSPParams, pop: Population, place: Tensor,
                  horizons=HORIZON_STEPS):
         from osp_pyro.model import V0_SCALE
-        from osp_pyro.place import pop_sigma_v
+        from osp_pyro.place import pop_sigma_v, pop_sigma_x
         self.y, self.z = window_data(windows, horizons)                            # [B, m, 2], [B, H, 2]
         B, m = self.y.shape[:2]
         # K = V0^2 11' + s^2 M + r^2 I with M = min(i, j) = U diag(lam) U': rotate once, then every K^-1 is a
@@ -67,7 +69,7 @@ class PlaceData:
         self.yu = yh * self.uh[:, None]                                             # [B, m, 2]
         self.yi = yh * self.ih[:, None]
         self.v0, self.m = V0_SCALE ** 2, m
-        self.obs_var = (params.sigma_x / params.dt) ** 2
+        self.obs_var = (pop_sigma_x(params) / params.dt) ** 2
         self.h = torch.tensor(horizons, dtype=torch.float64) * params.dt              # [H] h dt
         h = torch.tensor(horizons, dtype=torch.float64)
         self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
@@ -85,15 +87,17 @@ class PlaceData:
     def __len__(self) -> int:
         return len(self.place)
 
-    def observed_terms(self, zeta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def observed_terms(self, zeta: Tensor, xi: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """(log evidence [B, J], squared distance of each horizon's truth from the class mean [B, J, H], predictive
-        variance without the free steps [B, J, H]) with place k's observed-window sds s_c sigma_v exp(zeta_k).
+        variance without the free steps [B, J, H]) with place k's observed-window sds s_c sigma_v exp(zeta_k) and
+        observation noise sigma_x exp(xi_k) (``xi`` [P], default 0).
 
         Without free innovations z_h = h dt v_m (v_m one step past the last observed velocity), so with
         K = V0^2 + s^2 min(i, j) + r^2 I and c_i = V0^2 + s^2 i: mean h dt c' K^-1 y, variance (h dt)^2
         (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis."""
         s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, J]
-        inv = 1.0 / (s2[..., None] * self.lam + self.obs_var)                      # [P, J, m] D^-1
+        r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
+        inv = 1.0 / (s2[..., None] * self.lam + r2[:, None, None])                 # [P, J, m] D^-1
         a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, J]
         logdet = -inv.log().sum(-1) + a.log()
         ci = (inv * self.uh * self.ih).sum(-1)                                     # u' D^-1 i
@@ -115,9 +119,10 @@ class PlaceData:
         var0 = self.h.square() * var_vm[p][..., None]                              # [B, J, H]
         return ev, d2, var0
 
-    def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor) -> Tensor:
-        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, n_logits], ``eta``, ``zeta`` [P] of the places."""
-        ev, d2, var0 = self.observed_terms(zeta)
+    def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor,
+            xi: Tensor | None = None) -> Tensor:
+        """[B] -sum_h log p(z_h | y, place): ``delta`` [P, n_logits], ``eta``, ``zeta``, ``xi`` [P] of the places."""
+        ev, d2, var0 = self.observed_terms(zeta, xi)
         log_pi = torch.log_softmax(class_logits(self.pop, delta[self.place], self.ahead, logits=logits,
                                                 ahead_logits=ahead_logits), -1)    # [B, J]
         lpc = ev + log_pi
@@ -131,29 +136,34 @@ class PlaceData:
 def place_model(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool) -> None:
     """Site effects, clip effects around them, and every window's composite likelihood (``osp_pyro.place``).
     ``learn``: the base logits and the clips' spread are ``pyro.param`` and the site effects have the weak prior
-    N(0, SITE_PRIOR^2) (population fit; their spread follows by ``site_spread``); else all fixed at ``pop``
-    (adaptation: the new site's prior is the population's)."""
+    N(0, SITE_EFFECT_PRIOR^2) (population fit; their spread follows by ``site_spread``); else all fixed at ``pop``
+    (adaptation: the new site's prior is the population's, centred on the sites' mean)."""
     d = torch.float64
     positive = dist.constraints.positive
+    full = lambda x: torch.full((n_sites,), float(x), dtype=d)               # noqa: E731
     if learn:
-        clip_sd = (pyro.param("clip_logit_sd", torch.tensor(0.2, dtype=d), constraint=positive),
-                   pyro.param("clip_scale_sd", torch.tensor(0.1, dtype=d), constraint=positive),
-                   pyro.param("clip_past_sd", torch.tensor(0.1, dtype=d), constraint=positive))
-        site_sd = tuple(torch.tensor(x, dtype=d) for x in SITE_PRIOR)
+        clip_sd = tuple(pyro.param(f"clip_{k}_sd", torch.tensor(x, dtype=d), constraint=positive)
+                        for k, x in (("logit", 0.2), ("scale", 0.1), ("past", 0.1), ("noise", 0.1)))
+        site_sd = (torch.tensor(SITE_EFFECT_PRIOR, dtype=d),) * 4
+        site_loc = (torch.zeros(n_sites, pop.n_logits, dtype=d), full(0.0), full(0.0), full(0.0))
         logits = pyro.param("logits", torch.tensor(pop.logits, dtype=d))
         ahead = pyro.param("ahead_logits", torch.tensor(pop.ahead_logits, dtype=d)) if pop.ahead_logits else None
     else:
-        clip_sd = tuple(torch.tensor(x, dtype=d) for x in (pop.clip_logit_sd, pop.clip_scale_sd, pop.clip_past_scale_sd))
+        clip_sd = tuple(torch.tensor(x, dtype=d) for x in (pop.clip_logit_sd, pop.clip_scale_sd,
+                                                            pop.clip_past_scale_sd, pop.clip_noise_sd))
         site_sd = tuple(torch.tensor(math.sqrt(max(t ** 2 - c ** 2, 0.0)), dtype=d) for t, c in
                         ((pop.logit_sd, pop.clip_logit_sd), (pop.scale_sd, pop.clip_scale_sd),
-                         (pop.past_scale_sd, pop.clip_past_scale_sd)))
+                         (pop.past_scale_sd, pop.clip_past_scale_sd), (pop.noise_sd, pop.clip_noise_sd)))
+        site_loc = (torch.zeros(n_sites, pop.n_logits, dtype=d), full(pop.log_scale), full(pop.log_past_scale),
+                    full(pop.log_noise))
         logits = torch.tensor(pop.logits, dtype=d)
         ahead = torch.tensor(pop.ahead_logits, dtype=d) if pop.ahead_logits else None
-    d_s, e_s, z_s = place_sites(pop, n_sites, d, *site_sd, name="site")
-    d_c, e_c, z_c = place_sites(pop, len(site_of_clip), d, *clip_sd, name="clip",
-                                loc=(d_s[..., site_of_clip, :], e_s[..., site_of_clip], z_s[..., site_of_clip]))
+    d_s, e_s, z_s, x_s = place_sites(pop, n_sites, d, *site_sd[:3], loc=site_loc, name="site", noise_sd=site_sd[3])
+    k = site_of_clip
+    d_c, e_c, z_c, x_c = place_sites(pop, len(k), d, *clip_sd[:3], name="clip", noise_sd=clip_sd[3],
+                                     loc=(d_s[..., k, :], e_s[..., k], z_s[..., k], x_s[..., k]))
     with pyro.plate("windows", len(data)):
-        pyro.factor("composite", -data.weight * data.nll(logits, ahead, d_c, e_c, z_c))
+        pyro.factor("composite", -data.weight * data.nll(logits, ahead, d_c, e_c, z_c, x_c))
 
 
 def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, learn: bool, iters: int, seed: int):
@@ -174,7 +184,8 @@ def _effect(guide, k: int, windows: int) -> PlaceEffect:
     return PlaceEffect(tuple(float(x) for x in loc.site_logits[k].detach()),
                        tuple(float(x) for x in scale.site_logits[k].detach()),
                        float(loc.site_scale[k].detach()), float(scale.site_scale[k].detach()), int(windows),
-                       float(loc.site_past[k].detach()), float(scale.site_past[k].detach()))
+                       float(loc.site_past[k].detach()), float(scale.site_past[k].detach()),
+                       float(loc.site_noise[k].detach()), float(scale.site_noise[k].detach()))
 
 
 def site_spread(effects: Tensor, prior_sd: float) -> float:
@@ -243,25 +254,35 @@ def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = P
     data = PlaceData(windows, params, start, clip)
     guide, loss = _svi(data, start, len(names), site_of_clip, True, iters, seed)
     store = pyro.get_param_store()
-    tau, omega, kappa = (float(store[k].detach()) for k in ("clip_logit_sd", "clip_scale_sd", "clip_past_sd"))
+    clip_sd = [float(store[f"clip_{k}_sd"].detach()) for k in ("logit", "scale", "past", "noise")]
     sites = windows.sites
     places = {str(n): _effect(guide, k, int((sites == n).sum())) for k, n in enumerate(names)}
-    # A new site: its effect ~ N(mean, tau_s^2) around the sites' mean, which S sites know to tau_s^2 / S.
+    # A new site: its effect ~ N(mean, tau_s^2) around the sites' mean, which S sites know to tau_s^2 / S. tau_s's
+    # prior scale is the clips' spread (a new site differs from those seen at least as their clips differ): with one
+    # site that is all the data can say about how sites differ.
     grow = 1 + 1 / len(names)
-    tau_s2 = site_spread(guide.locs.site_logits.detach(), SITE_PRIOR[0]) * grow
-    omega_s2 = site_spread(guide.locs.site_scale.detach()[:, None], SITE_PRIOR[1]) * grow
-    kappa_s2 = site_spread(guide.locs.site_past.detach()[:, None], SITE_PRIOR[2]) * grow
-    pop = Population(start.velocity_scales, start.future_scales,
-                     tuple(float(x) for x in store["logits"].detach()),
-                     tuple(float(x) for x in store["ahead_logits"].detach()) if start.ahead_logits else (),
-                     math.sqrt(tau_s2 + tau ** 2), math.sqrt(omega_s2 + omega ** 2), tau, omega, places,
-                     math.sqrt(kappa_s2 + kappa ** 2), kappa)
+    locs = guide.locs
+    effects = (locs.site_logits.detach(), locs.site_scale.detach()[:, None], locs.site_past.detach()[:, None],
+               locs.site_noise.detach()[:, None])
+    total = [math.sqrt(site_spread(e, c) * grow + c ** 2) for e, c in zip(effects, clip_sd)]
+    # the base logits carry the sites' mean shift (one site's shift and the base are the same thing)
+    shift = effects[0].mean(0)
+    base = torch.cat([store["logits"].detach()] + ([store["ahead_logits"].detach()] if start.ahead_logits else []))
+    base = base + shift
+    J = start.n_classes
+    places = {n: PlaceEffect(**{**e.__dict__, "logits": tuple(x - float(m) for x, m in zip(e.logits, shift))})
+              for n, e in places.items()}
+    pop = Population(start.velocity_scales, start.future_scales, tuple(float(x) for x in base[:J]),
+                     tuple(float(x) for x in base[J:]), total[0], total[1], clip_sd[0], clip_sd[1], places, total[2],
+                     clip_sd[2], total[3], clip_sd[3], *(float(e.mean()) for e in effects[1:]))
     fitted = at_place(params.replace(population=pop.to_dict()))
     record = {"method": "Pyro SVI (AutoNormal over the site and clip effects and the sites' spread; base logits and "
                         "the clips' spread type-II ML)", "sites": len(names), "clips": len(site_of_clip),
               "windows": len(windows), "every": every, "iters": iters, "loss": loss,
-              "logit_sd": pop.logit_sd, "scale_sd": pop.scale_sd, "clip_logit_sd": tau, "clip_scale_sd": omega,
-              "past_scale_sd": pop.past_scale_sd, "clip_past_scale_sd": kappa,
+              "logit_sd": pop.logit_sd, "scale_sd": pop.scale_sd, "past_scale_sd": pop.past_scale_sd,
+              "noise_sd": pop.noise_sd, "clip_logit_sd": clip_sd[0], "clip_scale_sd": clip_sd[1],
+              "clip_past_scale_sd": clip_sd[2], "clip_noise_sd": clip_sd[3], "log_scale": pop.log_scale,
+              "log_past_scale": pop.log_past_scale, "log_noise": pop.log_noise,
               "seconds": round(time.perf_counter() - t0, 3)}
     return PlaceFit(fitted.replace(extra={**fitted.extra, "population_fit": record}), record["seconds"], record)
 
