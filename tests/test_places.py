@@ -245,3 +245,20 @@ def test_adapt_plan_never_scores_a_window_of_an_adaptation_clip():
             assert set(q.extra["crossval"]["train_clips"]) == set(tune[f]) and q.place["seen"]
     with pytest.raises(ValueError, match="population"):
         adapt_plan(scene.table, w, sim_params(), seed=0)
+
+
+def test_refit_place_fits_the_places_own_table_and_keeps_the_population():
+    """adapt(refit=True): the place's class table is inference.fit.scales' fit on its tracks alone (the same numbers
+    as calling it directly), u and beta the population's, the population kept, and its sigma_v / sigma_x found again."""
+    from inference.fit.place import adapt
+    from inference.fit.scales import fit_scale_classes
+    from osp_pyro.place import pop_sigma_v, pop_sigma_x
+    from osp_pyro.simulate import simulate_scene
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    P = at_place(with_population()).replace(dt=0.1)
+    q = adapt(P, scene.table, site="new", refit=True).params
+    ref = fit_scale_classes(scene.table, P.single_walk(), 2, every=8, past_classes=1, ahead_prior=False).params
+    assert q.velocity_scales == ref.velocity_scales and q.scale_probs == ref.scale_probs
+    assert q.sigma_x == ref.sigma_x and q.u == P.u and q.population == P.population
+    assert pop_sigma_v(q) == pytest.approx(BASE["sigma_v"]) and pop_sigma_x(q) == pytest.approx(BASE["sigma_x"])
+    assert q.place["site"] == "new" and q.place["seen"] and q.place["refit"]

@@ -48,6 +48,7 @@ from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, plac
 SITE_EFFECT_PRIOR = 3.0    # a weak N(0, 3^2) on each site's effects in the population fit: keeps them proper, no spread
 POPULATION_ITERS = 200
 ADAPT_ITERS = 120
+ADAPT_REFIT = False        # adapt's default: the place's effect on the population (False) or its own table (True)
 
 
 class PlaceData:
@@ -288,14 +289,17 @@ def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = P
 
 
 def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, every: int = 8,
-          iters: int = ADAPT_ITERS, seed: int = 0) -> PlaceFit:
+          iters: int = ADAPT_ITERS, seed: int = 0, refit: bool | None = None) -> PlaceFit:
     """``params`` at a new place learned from ``table`` (its tracks, all taken as one new site): the population
     fixed, only the place's posterior fitted (its effect and its clips' around it); ``site`` names it (default:
-    the data's site if it has one, else "adapted")."""
+    the data's site if it has one, else "adapted"). ``refit`` (default ``ADAPT_REFIT``): the place's whole class
+    table fitted on its tracks instead (``refit_place``)."""
     t0 = time.perf_counter()
     if population_of(params) is None:
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
                          "file, or fitted with places off); fit them again with `osp-pyro fit`")
+    if ADAPT_REFIT if refit is None else refit:
+        return refit_place(params, table, site=site, every=every, t0=t0)
     return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,
                          seed=seed, every=every, t0=t0)
 
@@ -314,4 +318,32 @@ def adapt_windows(windows: Windows, params: OSPParams, *, site: str | None = Non
     out = at_place(params.replace(population=pop.to_dict()), name)
     record = {"site": name, "windows": len(windows), "every": every, "iters": iters, "loss": loss,
               "clips": sorted(set(windows.index["clip"])), "seconds": round(time.perf_counter() - t0, 3)}
+    return PlaceFit(out.replace(extra={**out.extra, "adapt": record}), record["seconds"], record)
+
+
+def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, every: int = 8,
+                t0: float | None = None) -> PlaceFit:
+    """The new place's own class table (sigma_v, sigma_x, s, f, pi, pi(ahead): ``inference.fit.scales``, the
+    population's numbers of classes) fitted on its tracks alone, with the population's u and beta; the population
+    kept, and the place's sigma_v, sigma_x recorded as its effect (``pop_sigma_v`` / ``pop_sigma_x`` find the
+    population's again)."""
+    from inference.fit.scales import fit_scale_classes
+    from osp_pyro.place import pop_sigma_v, pop_sigma_x
+    t0 = time.perf_counter() if t0 is None else t0
+    pop = population_of(params)
+    P = len(set(pop.velocity_scales))
+    start = params.single_walk().replace(sigma_v=pop_sigma_v(params), sigma_x=pop_sigma_x(params))
+    windows = _windows(table, params, 1, "the adaptation data")
+    sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
+                           ahead_prior=bool(pop.ahead_logits))
+    sites = sorted(set(windows.sites))
+    name = site or (sites[0] if len(sites) == 1 else "adapted")
+    J = pop.n_logits
+    effect = PlaceEffect((0.0,) * J, (0.0,) * J, 0.0, 0.0, sf.windows,
+                         math.log(sf.params.sigma_v / start.sigma_v), 0.0, math.log(sf.params.sigma_x / start.sigma_x))
+    out = sf.params.replace(population=params.population,
+                            place={"site": name, "seen": True, "refit": True, "effect": effect.__dict__})
+    record = {"site": name, "windows": sf.windows, "every": every, "iters": sf.record.get("iters"), "refit": True,
+              "loss": sf.loss, "clips": sorted(set(windows.index["clip"])),
+              "seconds": round(time.perf_counter() - t0, 3)}
     return PlaceFit(out.replace(extra={**out.extra, "adapt": record}), record["seconds"], record)
