@@ -262,3 +262,14 @@ def test_refit_place_fits_the_places_own_table_and_keeps_the_population():
     assert q.sigma_x == ref.sigma_x and q.u == P.u and q.population == P.population
     assert pop_sigma_v(q) == pytest.approx(BASE["sigma_v"]) and pop_sigma_x(q) == pytest.approx(BASE["sigma_x"])
     assert q.place["site"] == "new" and q.place["seen"] and q.place["refit"]
+
+
+def test_cv_scene_fits_the_place_level_unless_told_not_to(monkeypatch):
+    """cv:scene predicts each scene type as an unseen place (its fits hold the population); cv:K does not."""
+    import inference.evaluation.experiment as ex
+    seen = []
+    monkeypatch.setattr(ex, "crossval_params", lambda *a, **k: seen.append(k) or {})
+    for spec, options in (("cv:scene", {}), ("cv:scene", {"places": False}), ("cv:4", {})):
+        ex.fold_plan(ex.ParamsSpec(None, spec), None, None, [["a"], ["b"]], None, ex.FitSettings(options=options), 0,
+                     False)
+    assert [k.get("places") for k in seen] == [True, False, None]

@@ -31,6 +31,10 @@ from osp_pyro.data import Windows
 from osp_pyro.params import get_params
 from osp_pyro.place import population_of
 
+# cv:scene fits the place level: a scored scene type is predicted as an unseen place of the population, whose spread
+# the training clips give (osp_pyro.place); measured better calibrated there than the route's table alone
+SCENE_PLACES = True
+
 
 @dataclass(frozen=True)
 class ParamsSpec:
@@ -183,8 +187,11 @@ def fold_plan(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, fold_list
     """(folds, clip -> parameters, the clips each fold's baselines are tuned on or None: the other folds') of a
     spec fitted here: cv:K / cv:scene (``crossval_params``), adapt:P.json (``adapt_plan``), cv:scene-adapt."""
     if spec.cv:
+        # cv:scene scores a place no fit saw: its fits hold the place level, so that each scored type is predicted
+        # as an unseen place (``SCENE_PLACES``; --fit-options '{"places": false}' for the route alone)
+        options = {"places": True, **fit.options} if spec.cv == "cv:scene" and SCENE_PLACES else fit.options
         return fold_list, crossval_params(table, len(fold_list), fold_list=fold_list, seed=seed, progress=progress,
-                                          fit_method=fit.method, use_all=fit.use_all, **fit.options), None
+                                          fit_method=fit.method, use_all=fit.use_all, **options), None
     if adapt_from is not None:
         return adapt_plan(table, windows, adapt_from, seed=seed)
     return scene_adapt_plan(table, windows, seed=seed, progress=progress, fit_method=fit.method,
