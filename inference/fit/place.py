@@ -19,8 +19,11 @@ only spread the training data shows; no spread is set by hand. A new site is cen
 (``Population.log_scale`` .., the base logits plus the sites' mean shift). The returned parameters hold an unseen
 place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
 
-``adapt`` (a new place's tracks, one new site): the population fixed; the new site's effect (and its clips' around
-it) fitted; the returned parameters hold that site's table for a new clip there (an ordinary parameter file).
+``adapt`` (a new place's tracks, one new site): by default (``ADAPT_REFIT``) the place's own class table, fitted
+on its tracks by ``inference.fit.scales`` (``refit_place``: a place's sigma_x, walk sds and class prior all differ,
+and a few minutes of tracks pin them down), u and beta the population's; with ``refit=False`` only the place's
+effects (delta, eta, zeta, xi), the population fixed: its site effect and its clips' around it are fitted, and
+the returned parameters hold that site's table for a new clip there. Either is an ordinary parameter file.
 A window's composite likelihood counts once (its H horizons share a weight 1/H).
 """
 from __future__ import annotations
@@ -48,7 +51,9 @@ from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, plac
 SITE_EFFECT_PRIOR = 3.0    # a weak N(0, 3^2) on each site's effects in the population fit: keeps them proper, no spread
 POPULATION_ITERS = 200
 ADAPT_ITERS = 120
-ADAPT_REFIT = False        # adapt's default: the place's effect on the population (False) or its own table (True)
+# adapt's default: the place's own class table (True: ``refit_place``) or only its effect on the population's (False);
+# under cv:scene-adapt on DUT the refit was measured the better calibrated of the two
+ADAPT_REFIT = True
 
 
 class PlaceData:
@@ -334,8 +339,9 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     P = len(set(pop.velocity_scales))
     start = params.single_walk().replace(sigma_v=pop_sigma_v(params), sigma_x=pop_sigma_x(params))
     windows = _windows(table, params, 1, "the adaptation data")
-    sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
-                           ahead_prior=bool(pop.ahead_logits))
+    with torch_threads(1):      # many small operations: one thread, as the route's scale step (fit.routes)
+        sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
+                               ahead_prior=bool(pop.ahead_logits))
     sites = sorted(set(windows.sites))
     name = site or (sites[0] if len(sites) == 1 else "adapted")
     J = pop.n_logits
