@@ -1,9 +1,9 @@
 """``osp-pyro adapt``: a parameter file at a new place, learned from that place's own tracks.
 
 ``cmd_adapt(args)`` loads ``--params`` (a file with a population: ``osp-pyro fit``) and ``--data``, refuses both
-before any work if they cannot be used (no population; no pedestrian track long enough for a window), fits only the
-new place's posterior with the population fixed (``inference.fit.place.adapt``) and writes ``--out`` atomically:
-an ordinary parameter file that ``predict`` and ``evaluate`` take.
+before any work if they cannot be used (no population; no pedestrian track long enough for a window), fits the new
+place's own class table (``inference.fit.place.adapt``; with ``refit=False`` only its effects, the population fixed)
+and writes ``--out`` atomically: an ordinary parameter file that ``predict`` and ``evaluate`` take.
 """
 from __future__ import annotations
 
@@ -30,9 +30,11 @@ def cmd_adapt(args) -> None:
     with atomic_path(out) as tmp:
         q.to_json(tmp)
     eff = q.place["effect"]
+    what = (f"its own class table, sigma_v {q.sigma_v:.4f} m/s, sigma_x {q.sigma_x:.4f} m" if res.record.get("refit")
+            else f"log scale {eff['log_scale']:+.3f} (sd {eff['log_scale_sd']:.3f}), logit shift "
+                 f"{[round(x, 2) for x in eff['logits']]}")
     print(f"adapted to place {res.record['site']!r} on {res.record['windows']} pedestrian-windows of "
-          f"{len(res.record['clips'])} clip(s): log scale {eff['log_scale']:+.3f} (sd {eff['log_scale_sd']:.3f}), "
-          f"logit shift {[round(x, 2) for x in eff['logits']]}")
+          f"{len(res.record['clips'])} clip(s): {what}")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 
 
