@@ -26,11 +26,12 @@ pools the per-window metrics of all folds back into the original window order an
 ``m``, kalman-cv's ``sigma_v``: ``inference.baselines.tune``) is chosen per fold on the training clips' windows
 (``fold_config``), logged, and kept in ``DataFrame.attrs["tuned"]``.
 
-Places (``osp_pyro.place``): when a fold's fit holds a population (``--fit-options '{"places": true}'``), each held-out clip is predicted at its site
+Places (``osp_pyro.place``): when a fold's fit holds a population (``cv:scene`` by default,
+``inference.evaluation.experiment.SCENE_PLACES``; else ``--fit-options '{"places": true}'``), each held-out clip is predicted at its site
 (``Windows.sites``), with the site's posterior if the fit has seen the site, else as an unseen place. Adaptation
 (``adapt_plan``: ``--params adapt:P.json``; ``scene_adapt_plan``: ``--params cv:scene-adapt``): the clips to score
-are cut into 4 folds as ``cv:4`` cuts them; fold f is scored with the population adapted (``inference.fit.place.adapt``)
-on the clips of fold (f + 1) mod 4, and the baselines' spreads are tuned on those same clips (never on a scored one).
+are cut into 4 folds as ``cv:4`` cuts them; fold f is scored with the population adapted (``inference.fit.place.adapt``: by
+default the place's own class table fitted there) on the clips of fold (f + 1) mod 4, and the baselines' spreads are tuned on those same clips (never on a scored one).
 """
 from __future__ import annotations
 
