@@ -88,3 +88,13 @@ def test_validate_sbc_osp_csis_small(capsys):
     assert main(["validate", "sbc", "--method", "osp-csis", "--windows", "100", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["method"] == "osp-csis" and out["min_p"] >= 1e-3, out["p_values"]
+
+
+@pytest.mark.parametrize("preset", ["anderson2020-ind", "osp-pyro-dut"])
+def test_shipped_networks_match_their_presets(preset):
+    """Each preset's shipped network is found for it: its fingerprint is the preset's as this version writes it (a
+    new parameter field changes every fingerprint, and the networks must then be trained again)."""
+    from inference.sampling.csis import net_path
+    net, d = YieldNet.from_json(net_path(preset).read_text())
+    assert d["fingerprint"] == fingerprint(get_params(preset))
+    assert isinstance(find_net(get_params(preset)), YieldNet)

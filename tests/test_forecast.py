@@ -48,16 +48,16 @@ def test_dataset_is_the_prediction(scene):
 
 
 def test_forked_workers_give_the_same_forecast(scene):
-    """``workers`` > 1 predicts whole batches in forked processes: the same samples and weights, bit for bit, as
-    one process with other batches (keyed noise); the decision posteriors to rounding (their batched sums add in
-    another order)."""
+    """``workers`` > 1 predicts whole batches in forked processes: the same samples, bit for bit, as one process
+    with other batches (keyed noise); the weights and the decision posteriors to rounding (the batched sums of the
+    step-gain mixture and of the decisions add in another order with other batch shapes)."""
     s, w = scene
     one = forecast(w, s.params, "osp", PredictConfig(n_samples=20), chunk_size=30)
     two = forecast(w, s.params, "osp", PredictConfig(n_samples=20, options={"workers": 2}), chunk_size=7)
-    decisions = ["p_attention", "p_none", "p_yield", "p_scale"]
-    assert one.drop_vars(decisions).identical(two.drop_vars(decisions))
-    for name in decisions:
-        np.testing.assert_allclose(one[name].values, two[name].values, rtol=0, atol=1e-12)
+    rounded = ["p_attention", "p_none", "p_yield", "p_scale", "weight", "log_weight", "ess", "proposal_ess"]
+    assert one.drop_vars(rounded).identical(two.drop_vars(rounded))
+    for name in rounded:
+        np.testing.assert_allclose(one[name].values, two[name].values, rtol=1e-12, atol=1e-12)
 
 
 def test_forked_map_keeps_order_and_raises_worker_errors():
