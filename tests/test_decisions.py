@@ -27,9 +27,10 @@ from inference.sampling.weights import class_step, kalman_step
 from inference.types import PredictConfig
 from osp_pyro.geometry import vehicle_ahead, vehicle_velocities
 from osp_pyro.interaction import step_log_likelihood
-from osp_pyro.model import V0_SCALE, osp_model, sample_paths, velocity_data
+from osp_pyro.model import V0_SCALE, osp_model, velocity_data
 from osp_pyro.params import get_params
 from osp_pyro.simulate import SIMULATION_PARAMS
+from tests.test_guides import crossing_scene
 
 F64 = torch.float64
 DT = 0.1
@@ -42,24 +43,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def crossing_tracks(n_vehicles: int, seed: int = 0):
-    """4 pedestrians near up to three vehicle lines (toward two lines, toward all three, between two lines, far
-    away), positions from the model's own forward run; vehicles over T + 10 frames (the ahead covariate)."""
-    g = torch.Generator().manual_seed(seed)
-    n_frames = T + 10
-    start = torch.tensor([[-8.0, 0.0], [10.0, 1.5], [1.0, -10.0]], dtype=F64)[:n_vehicles]
-    vel = torch.tensor([[5.0, 0.0], [-4.0, 0.0], [0.0, 6.0]], dtype=F64)[:n_vehicles]
-    veh = (start[:, None] + torch.arange(n_frames, dtype=F64)[None, :, None] * DT * vel[:, None])
-    veh = veh.expand(4, -1, -1, -1).clone()
-    vmask = torch.ones(4, n_vehicles, dtype=torch.bool)
-    x0 = torch.tensor([[0.0, -2.0], [-1.0, -1.0], [0.2, 0.6], [30.0, 30.0]], dtype=F64)
-    v0 = torch.tensor([[0.1, 1.2], [0.5, 1.0], [-0.2, 1.4], [1.0, 0.5]], dtype=F64)
-    v = v0[:, None] + PARAMS.sigma_v * torch.randn(4, T - 1, 2, generator=g, dtype=F64).cumsum(1)
-    v[:, 0] = v0
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        sim = sample_paths(None, veh, vmask, PARAMS, n_free=T - 1, x0=x0, data=velocity_data(v))
-    x = torch.cat([x0[:, None], sim.x], 1)
-    return x + 0.03 * torch.randn(x.shape, generator=g, dtype=F64), veh, vmask
+    """``test_guides.crossing_scene`` over T frames, vehicles over T + 10 frames (the ahead covariate), 3 cm noise."""
+    x, veh, vmask, _ = crossing_scene(n_vehicles, T, seed, vehicle_frames=T + 10, noise=0.03)
+    return x, veh, vmask
 
 
 def brute_force(xhat, veh, vmask, v, params):

@@ -46,13 +46,15 @@ PARAMS = SIMULATION_PARAMS.replace(sigma_x=0.1, sigma_v=0.02)   # noisy enough f
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def crossing_scene(n_vehicles: int, n_frames: int, seed: int = 0):
+def crossing_scene(n_vehicles: int, n_frames: int, seed: int = 0, vehicle_frames: int | None = None,
+                   noise: float = 0.02):
     """4 pedestrians near up to three vehicle lines: toward two lines, toward all three, between two lines, far
-    away (R_t empty); positions from the model's own forward run."""
+    away (R_t empty); positions over ``n_frames`` from the model's own forward run, observed with sd ``noise``;
+    vehicles over ``vehicle_frames`` (default ``n_frames``; more give the vehicle-ahead covariate its future)."""
     g = torch.Generator().manual_seed(seed)
     start = torch.tensor([[-8.0, 0.0], [10.0, 1.5], [1.0, -10.0]], dtype=F64)[:n_vehicles]
     vel = torch.tensor([[5.0, 0.0], [-4.0, 0.0], [0.0, 6.0]], dtype=F64)[:n_vehicles]
-    steps = torch.arange(n_frames, dtype=F64)
+    steps = torch.arange(vehicle_frames or n_frames, dtype=F64)
     veh = (start[:, None] + steps[None, :, None] * DT * vel[:, None]).expand(4, -1, -1, -1).clone()
     vmask = torch.ones(4, n_vehicles, dtype=torch.bool)
     x0 = torch.tensor([[0.0, -2.0], [-1.0, -1.0], [0.2, 0.6], [30.0, 30.0]], dtype=F64)
@@ -63,7 +65,7 @@ def crossing_scene(n_vehicles: int, n_frames: int, seed: int = 0):
         torch.manual_seed(seed)
         sim = sample_paths(None, veh, vmask, PARAMS, n_free=n_frames - 1, x0=x0, data=velocity_data(v))
     x = torch.cat([x0[:, None], sim.x], 1)
-    return x + 0.02 * torch.randn(x.shape, generator=g, dtype=F64), veh, vmask, v
+    return x + noise * torch.randn(x.shape, generator=g, dtype=F64), veh, vmask, v
 
 
 def brute_force(xhat, veh, vmask, v, params):
