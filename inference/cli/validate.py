@@ -96,11 +96,12 @@ def validate_sbc(args) -> None:
 def bench_inference(args) -> dict:
     """``osp-pyro bench inference``: the routes' comparison table (``inference.lab.table``) on every 64th DUT window
     and 500 prior-predictive windows (``--quick``: every 640th, 50, evidence on 2 windows x 3 seeds against a
-    20,000-draw reference), anderson2020-ind parameters. ``{"rows": [...]}``."""
+    20,000-draw reference; osp-nuts on the first 4 windows of each set, ``--quick`` 1 with 2 short chains),
+    anderson2020-ind parameters. ``{"rows": [...]}``."""
     import torch
 
     from inference.lab.prior import prior_windows
-    from inference.lab.table import inference_table
+    from inference.lab.table import NUTS_FULL, NUTS_QUICK, inference_table
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
     quick = args.quick
@@ -109,5 +110,6 @@ def bench_inference(args) -> dict:
     dut = dut.select(torch.arange(0, len(dut), 640 if quick else 64))
     sim, _ = prior_windows(params, 50 if quick else 500, seed=0)
     rows = inference_table({"dut": dut, "simulated": sim}, params, n_evidence=2 if quick else 8,
-                           evidence_seeds=3 if quick else 10, n_reference=20_000 if quick else 100_000)
+                           evidence_seeds=3 if quick else 10, n_reference=20_000 if quick else 100_000,
+                           nuts=NUTS_QUICK if quick else NUTS_FULL)
     return {"rows": rows, "params": "anderson2020-ind", "quick": quick}

@@ -121,7 +121,11 @@ def log_mean_exp(a: Tensor) -> Tensor:
 def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfig | None = None,
                        method: str = "osp") -> Tensor:
     """[B] the ``osp`` (or ``osp-csis``) route's log p(observed window): log mean of its K draws' weights under the
-    proposal each window kept (module docstring). Its log weights differ from the route's by a constant per window."""
+    proposal each window kept (module docstring). Its log weights differ from the route's by a constant per window.
+    ``osp-smc``: the particle filter's own estimate (``Draws.log_evidence``, the log of its weights' sum)."""
+    if method == "osp-smc":
+        from inference.smc.route import run_smc
+        return run_smc(windows, params, config or PredictConfig())[1].log_evidence.to(DTYPE)
     d = osp_draws(windows, params, config, method=method)
     out = torch.empty(len(windows), dtype=DTYPE)
     with torch_threads(1):

@@ -1,17 +1,21 @@
 """The comparison table of the prediction routes (``osp-pyro bench inference``): one row per route on the same
-windows. The routes that exist (``osp``, ``osp-guide``, ``osp-csis``), DUT windows and prior-predictive ones.
+windows. The routes that exist (``osp``, ``osp-guide``, ``osp-csis``, ``osp-smc``, ``osp-nuts``), DUT windows and
+prior-predictive ones. ``osp-nuts`` (``lab.nuts_route``, not in the registry: it sits in the lab) runs on the first
+``nuts_windows`` windows of each set only, so its energy and timing are of those windows.
 
 Columns: ``ess`` (mean Kish ESS of the importance weights), ``ess_per_s`` (mean ESS / wall seconds per window),
 ``khat_over_07`` (share of windows whose PSIS k-hat, ArviZ's ``psislw``, is above 0.7; windows with equal weights,
 where the proposal is exact, have no tail and count as below), ``energy_5s`` (energy score at 5 s, m),
 ``seconds_per_window`` (the route's wall time over the windows / their number), ``logz_bias`` and ``logz_sd``
 (``inference.lab.evidence.evidence_bias`` on the first ``n_evidence`` windows with a vehicle; None for a route that
-gives no evidence estimate yet).
+gives no evidence estimate, with a ``note`` saying why). ``osp-nuts``' ``ess`` is ArviZ's bulk ESS of its NUTS
+draws of v_29 (the smaller axis), and it has no importance weights, so no k-hat and no evidence.
 """
 from __future__ import annotations
 
 import time
 import warnings
+from functools import partial
 
 import numpy as np
 import torch
@@ -20,11 +24,19 @@ from inference.evaluation.methods import get_predictor
 from inference.evaluation.metrics import predictive_scores
 from inference.lab.draws import ROUTES, osp_draws
 from inference.lab.evidence import evidence_bias
+from inference.lab.nuts_route import predict_nuts
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
-TABLE_ROUTES = ("osp", "osp-guide", "osp-csis")
+TABLE_ROUTES = ("osp", "osp-guide", "osp-csis", "osp-smc", "osp-nuts")
+NUTS_FULL = {"windows": 4}                                            # per window set, predict_nuts' defaults
+NUTS_QUICK = {"windows": 1, "num_samples": 100, "warmup": 100, "chains": 2}
+NOTES = {
+    "osp-guide": "logz: the guide route gives no evidence estimate yet",
+    "osp-nuts": "khat, logz: MCMC draws carry no importance weights and no normalising constant; ess: ArviZ bulk "
+                "ESS of the NUTS draws of v_29; only the first nuts_windows windows of each set",
+}
 
 
 def khat_share(log_weights: torch.Tensor) -> float:
@@ -39,10 +51,23 @@ def khat_share(log_weights: torch.Tensor) -> float:
     return float((k > 0.7).mean())
 
 
-def route_row(route: str, windows: Windows, params: OSPParams, config: PredictConfig, n_evidence: int,
-              evidence_seeds: int, n_reference: int) -> dict:
-    """One row of the table for ``route`` on ``windows`` (module docstring)."""
+def route_predictor(route: str, config: PredictConfig, nuts: dict):
+    """(predictor, config) of ``route``: the registry's, or the lab's ``osp-nuts`` with NUTS settings ``nuts``."""
+    if route == "osp-nuts":
+        return partial(predict_nuts, **nuts), config
     predictor, cfg, _ = get_predictor(route, config)
+    return predictor, cfg
+
+
+def route_row(route: str, windows: Windows, params: OSPParams, config: PredictConfig, n_evidence: int,
+              evidence_seeds: int, n_reference: int, nuts: dict | None = None) -> dict:
+    """One row of the table for ``route`` on ``windows`` (module docstring); ``nuts``: ``windows`` (how many) and
+    the ``predict_nuts`` settings for ``osp-nuts``."""
+    nuts = dict(nuts or {})
+    n_nuts = nuts.pop("windows", 2)
+    if route == "osp-nuts":
+        windows = windows.select(torch.arange(min(n_nuts, len(windows))))
+    predictor, cfg = route_predictor(route, config, nuts)
     t0 = time.perf_counter()
     pred = predictor(windows, params, cfg)
     seconds = (time.perf_counter() - t0) / len(windows)
@@ -55,6 +80,8 @@ def route_row(route: str, windows: Windows, params: OSPParams, config: PredictCo
     row = {"route": route, "windows": len(windows), "ess": float(ess.mean()),
            "ess_per_s": float(ess.mean()) / seconds, "khat_over_07": None if logw is None else khat_share(logw),
            "energy_5s": float(energy.mean()), "seconds_per_window": seconds, "logz_bias": None, "logz_sd": None}
+    if route in NOTES:
+        row["note"] = NOTES[route]
     if route in ROUTES and n_evidence:
         with_vehicle = windows.vehicle_mask[windows.scene].any(-1).nonzero().squeeze(-1)[:n_evidence]
         ev = evidence_bias(windows.select(with_vehicle), params, range(evidence_seeds), n_reference, config, route)
@@ -77,16 +104,18 @@ def combine(parts: dict[str, dict]) -> dict:
     m = sum(r["logz_windows"] for r in ev.values())
     row["logz_bias"] = sum(r["logz_bias"] * r["logz_windows"] for r in ev.values()) / m if ev else None
     row["logz_sd"] = sum(r["logz_sd"] * r["logz_windows"] for r in ev.values()) / m if ev else None
+    if "note" in first:
+        row["note"] = first["note"]
     return {**row, **parts}
 
 
 def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=TABLE_ROUTES,
                     config: PredictConfig | None = None, n_evidence: int = 8, evidence_seeds: int = 10,
-                    n_reference: int = 100_000) -> list[dict]:
-    """One row per route in ``routes``, over the same named window sets (``combine``)."""
+                    n_reference: int = 100_000, nuts: dict | None = None) -> list[dict]:
+    """One row per route in ``routes``, over the same named window sets (``combine``); ``nuts`` as ``route_row``."""
     config = config or PredictConfig()
-    return [combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference)
+    return [combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference, nuts)
                      for name, w in window_sets.items()}) for r in routes]
 
 
-__all__ = ["TABLE_ROUTES", "combine", "inference_table", "khat_share", "route_row"]
+__all__ = ["NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "inference_table", "khat_share", "route_predictor", "route_row"]

@@ -1,0 +1,56 @@
+"""osp against the NUTS reference (issue 28 Must-show): on every 64th DUT window with a vehicle (the first 20),
+anderson2020-ind, osp's posterior mean and sd of v_29 against NUTS's (4 chains) in combined MC standard errors
+(``inference.lab.agreement``). Writes docs/results/nuts_agreement.json after every window.
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py [--windows 20] [--samples 500] [--warmup 500]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+NAME = "nuts_agreement"
+
+
+def dut_windows(n: int):
+    """The first ``n`` of every 64th DUT window with a vehicle."""
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    dut = make_windows(load(dut_10hz_path(), "tt"))
+    with_vehicle = dut.vehicle_mask[dut.scene].any(-1).nonzero().squeeze(-1)
+    return dut.select(with_vehicle[::64][:n])
+
+
+def main(argv=None) -> None:
+    from inference.lab.agreement import nuts_agreement
+    from osp_pyro.params import get_params
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--windows", type=int, default=20)
+    ap.add_argument("--samples", type=int, default=500)
+    ap.add_argument("--warmup", type=int, default=500)
+    args = ap.parse_args(argv)
+    windows = dut_windows(args.windows)
+    command = "benchmarks/nuts_agreement.py " + " ".join(argv if argv is not None else sys.argv[1:])
+
+    def save(rows):
+        agree = sum(r["agree"] for r in rows)
+        rhat_ok = sum(r["rhat_ok"] for r in rows)
+        common.write(NAME, common.stamp([command], {
+            "params": "anderson2020-ind", "chains": 4, "samples": args.samples, "warmup": args.warmup,
+            "windows_planned": len(windows), "windows_done": len(rows), "agree": agree, "rhat_ok": rhat_ok,
+            "max_z_mean": max(max(r["z_mean"]) for r in rows), "max_z_sd": max(max(r["z_sd"]) for r in rows),
+            "rows": [{**r, "clip": str(windows.index["clip"].iloc[r["window"]]),
+                      "agent_id": int(windows.index["agent_id"].iloc[r["window"]]),
+                      "start_frame": int(windows.index["start_frame"].iloc[r["window"]])} for r in rows]}))
+    torch.set_num_threads(1)
+    nuts_agreement(windows, get_params("anderson2020-ind"), num_samples=args.samples, warmup=args.warmup,
+                   on_row=save)
+
+
+if __name__ == "__main__":
+    main()
