@@ -31,7 +31,7 @@ from osp_pyro.params import OSPParams
 
 TABLE_ROUTES = ("osp", "osp-guide", "osp-csis", "osp-smc", "osp-nuts")
 NUTS_FULL = {"windows": 4}                                            # per window set, predict_nuts' defaults
-NUTS_QUICK = {"windows": 1, "num_samples": 100, "warmup": 100, "chains": 2}
+NUTS_QUICK = {"windows": 1, "num_samples": 50, "warmup": 50, "chains": 2}   # a smoke run, not a reference
 NOTES = {
     "osp-guide": "logz: the guide route gives no evidence estimate yet",
     "osp-nuts": "khat, logz: MCMC draws carry no importance weights and no normalising constant; ess: ArviZ bulk "
@@ -118,4 +118,5 @@ def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=T
                      for name, w in window_sets.items()}) for r in routes]
 
 
-__all__ = ["NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "inference_table", "khat_share", "route_predictor", "route_row"]
+__all__ = ["NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "inference_table", "khat_share",
+           "route_predictor", "route_row"]
