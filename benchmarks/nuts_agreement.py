@@ -35,7 +35,8 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=int, default=500)
     args = ap.parse_args(argv)
     windows = dut_windows(args.windows)
-    command = "benchmarks/nuts_agreement.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py " + " ".join(
+        argv if argv is not None else sys.argv[1:])
 
     def save(rows):
         agree = sum(r["agree"] for r in rows)
@@ -50,6 +51,28 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     nuts_agreement(windows, get_params("anderson2020-ind"), num_samples=args.samples, warmup=args.warmup,
                    on_row=save)
+
+
+def render(data: dict) -> str:
+    """The agreement table: each window's largest |z| of the mean and sd of v_29, R-hat, osp's ESS."""
+    lines = [
+        "osp's posterior mean and sd of v at the last observed step against Pyro NUTS's (4 chains, the discrete "
+        "sites summed out: `inference.lab.nuts`), in combined Monte Carlo standard errors, on single DUT windows "
+        f"with a vehicle, parameters `{data['params']}`, {data['samples']} draws after {data['warmup']} warm-up "
+        "steps per chain. The Must-show asks |z| <= 3 with R-hat < 1.01 on 20 windows.", "",
+        common.provenance(data), "",
+        f"Windows done: {data['windows_done']} of {data['windows_planned']}; within 3 MC standard errors: "
+        f"{data['agree']}; R-hat < 1.01: {data['rhat_ok']}; largest |z|: mean {data['max_z_mean']:.2f}, "
+        f"sd {data['max_z_sd']:.2f}.", "",
+        "| clip | agent | start frame | max z mean | max z sd | max R-hat | osp ESS | agree |",
+        "|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['clip']} | {r['agent_id']} | {r['start_frame']} | {max(r['z_mean']):.2f} | "
+                     f"{max(r['z_sd']):.2f} | {max(r['nuts_rhat']):.3f} | {r['osp_ess']:.0f} | {r['agree']} |")
+    return "\n".join(lines + [""])
+
+
+PAGES = {NAME: ("osp against NUTS", render)}
 
 
 if __name__ == "__main__":

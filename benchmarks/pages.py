@@ -236,6 +236,7 @@ def render_presets(data) -> str:
 
 def registry() -> dict:
     """script (JSON name) -> {page: (title, render)}."""
+    import nuts_agreement
     import paper_tables
     import places
     import recovery
@@ -250,6 +251,7 @@ def registry() -> dict:
         places.NAME: places.PAGES,
         recovery.NAME: recovery.PAGES,
         speed.NAME: speed.PAGES,
+        nuts_agreement.NAME: nuts_agreement.PAGES,
     }
 
 

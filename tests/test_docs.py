@@ -169,7 +169,9 @@ def test_results_pages_equal_their_rendering():
 def test_results_json_is_stamped():
     for path in (ROOT / "docs" / "results").glob("*.json"):
         data = pages.common.read(path.stem)
-        assert data["commands"] and all(c.startswith("osp-pyro ") for c in data["commands"]), path.name
+        # the command that reproduces it: the CLI, or the script itself where no CLI command measures it
+        assert data["commands"] and all(c.startswith(("osp-pyro ", f"PYTHONPATH=$PWD .venv/bin/python benchmarks/{path.stem}.py"))
+                                        for c in data["commands"]), path.name
         assert re.fullmatch(r"[0-9a-f]{7,40}(-dirty)?", data["version"]) and data["cores"] >= 1, path.name
         assert path.stem in pages.registry(), f"{path.name} is rendered by no page"
 
