@@ -180,6 +180,36 @@ def test_time_plated_model_equals_osp_model():
         *torch.meshgrid(torch.arange(T, dtype=F64), torch.arange(T, dtype=F64), indexing="ij")))
 
 
+
+def test_guide_fit_model_is_the_enumerated_time_plated_model():
+    """The guide's fit runs Trace_ELBO on ``collapsed_model`` (r, q summed out by ``step_log_likelihood``): for the
+    same guide draws its ELBO and its gradient are TraceEnum_ELBO's on ``osp_steps_model`` with r, q enumerated."""
+    import pyro
+    import pyro.distributions as dist
+    from pyro.infer import Trace_ELBO
+
+    from inference.posterior.guide_proposal import collapsed_model
+    xhat, veh, vmask, v = crossing_scene(3, 6, seed=2)
+    T = xhat.shape[1]
+    sd = step_data_from_windows(xhat, veh, vmask, PARAMS)
+    tril = torch.linalg.cholesky(random_walk_covariance(T, PARAMS.sigma_v))
+    loc = torch.cat([v, v[:, -1:]], 1).transpose(1, 2).clone().requires_grad_()               # [B, 2, T]
+    z = torch.randn(3, *loc.shape, generator=torch.Generator().manual_seed(0), dtype=F64)      # 3 particles
+    values = []
+    for elbo, model in ((TraceEnum_ELBO(max_plate_nesting=2), lambda: steps_model(sd, PARAMS, v_mode="joint",
+                                                                                   prior_scale_tril=tril)),
+                        (Trace_ELBO(max_plate_nesting=1), lambda: collapsed_model(sd, PARAMS, tril))):
+        def guide(k=0):
+            value = loc + 0.01 * z[k]
+            with pyro.plate("segments", len(sd), dim=-1):
+                pyro.sample("v", dist.Delta(value, event_dim=2))
+        loss = sum(elbo.differentiable_loss(model, lambda k=k: guide(k)) for k in range(3))
+        values.append((loss, torch.autograd.grad(loss, loc)[0]))
+    (a, ga), (b, gb) = values
+    assert float(a.detach()) == pytest.approx(float(b.detach()), rel=1e-12, abs=1e-9)
+    assert ga.abs().max() > 1.0                                                 # the likelihood pulls on v
+    torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-9)
+
 # ---------------------------------------------------------------------------------------------------- SVI
 TRUTH = SIMULATION_PARAMS.replace(sigma_x=0.01)
 START = TRUTH.replace(u=(1.0,) * 7, beta=(0.0,) * 26, sigma_v=0.0027)

@@ -1,9 +1,17 @@
 """The evidence log p(observed window): exact without vehicles (closed form), the route's log weights are the
 model's up to a constant per window, and the reference agrees with the route where its proposal is good."""
+from dataclasses import replace
+
 import torch
 
 from inference.lab.draws import STEP_GAIN, osp_draws
-from inference.lab.evidence import gain_proposal, log_weights, reference_log_evidence, route_log_evidence
+from inference.lab.evidence import (
+    gain_proposal,
+    guide_log_evidence,
+    log_weights,
+    reference_log_evidence,
+    route_log_evidence,
+)
 from inference.lab.prior import prior_windows
 from inference.sampling.context import make_context
 from inference.types import PredictConfig
@@ -63,6 +71,20 @@ def test_route_evidence_near_reference_on_interacting_windows():
     est = torch.stack([route_log_evidence(w, IND, PredictConfig(seed=s)) for s in range(4)])    # [4, b]
     ref, _ = reference_log_evidence(w, IND, n_draws=20_000, seed=1)
     assert ((est.mean(0) - ref).abs() < 0.05 + 4 * est.std(0) / 2).all(), (est, ref)
+
+
+def test_guide_evidence_is_exact_without_vehicles_and_near_reference_with_them():
+    """``osp-guide``'s log mean weight: the closed form where it fits nothing (no candidate), and within its Monte
+    Carlo error of a 20,000-draw reference where it fits (a short fit: the estimator is unbiased for any guide)."""
+    cfg = PredictConfig(options={"guide_steps": 10})
+    w, _ = prior_windows(IND, 2, seed=2, with_vehicles=False)
+    torch.testing.assert_close(guide_log_evidence(w, IND, cfg), closed_form_log_evidence(w.observed, IND),
+                               rtol=0, atol=1e-8)
+    w, _ = prior_windows(IND, 12, seed=4)
+    w = w.select(w.vehicle_mask.any(-1).nonzero().squeeze(-1)[:2])
+    est = torch.stack([route_log_evidence(w, IND, replace(cfg, seed=s), "osp-guide") for s in range(2)])   # [2, 2]
+    ref, _ = reference_log_evidence(w, IND, n_draws=20_000, seed=1)
+    assert ((est.mean(0) - ref).abs() < 0.05 + 4 * est.std(0)).all(), (est, ref)
 
 
 def test_validate_evidence_cli(capsys):

@@ -122,7 +122,10 @@ def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfi
                        method: str = "osp") -> Tensor:
     """[B] the ``osp`` (or ``osp-csis``) route's log p(observed window): log mean of its K draws' weights under the
     proposal each window kept (module docstring). Its log weights differ from the route's by a constant per window.
-    ``osp-smc``: the particle filter's own estimate (``Draws.log_evidence``, the log of its weights' sum)."""
+    ``osp-smc``: the particle filter's own estimate (``Draws.log_evidence``, the log of its weights' sum).
+    ``osp-guide``: ``guide_log_evidence``."""
+    if method == "osp-guide":
+        return guide_log_evidence(windows, params, config)
     if method == "osp-smc":
         from inference.smc.route import run_smc
         return run_smc(windows, params, config or PredictConfig())[1].log_evidence.to(DTYPE)
@@ -136,6 +139,22 @@ def route_log_evidence(windows: Windows, params: OSPParams, config: PredictConfi
                 out[idx] = log_mean_exp(d.log_weights[idx] + q1_log_evidence(w.observed, params)[:, None])
             else:
                 out[idx] = log_mean_exp(log_weights(w, d.v[idx], params, [gain_proposal(w.observed, params, h)]))
+    return out
+
+
+def guide_log_evidence(windows: Windows, params: OSPParams, config: PredictConfig | None = None) -> Tensor:
+    """[B] the ``osp-guide`` route's log p(observed window): log mean of its K weights. They are full importance
+    weights against the exact model, ``log p(v) + sum_t log L_t(v_{t-1}) - log q_b(v)``, and the guide q_b is
+    fitted on bank rows disjoint from its proposal draws, so given q_b their mean is unbiased for p(xhat). A window
+    the guide does not fit (no possible candidate at any observed step) has weights 0 on the q = 1 Kalman
+    posterior, its exact posterior: its evidence is ``q1_log_evidence``."""
+    from inference.evaluation.methods import get_predictor
+    predictor, cfg, _ = get_predictor("osp-guide", config or PredictConfig())
+    info = predictor(windows, params, cfg).info
+    out = log_mean_exp(info["log_weights"].to(DTYPE))
+    fitted = info["fitted"]
+    if (~fitted).any():
+        out[~fitted] = q1_log_evidence(windows.observed[~fitted], params)
     return out
 
 
@@ -185,12 +204,15 @@ def reference_window(w: Windows, params: OSPParams, n_draws: int, chunk: int,
 
 
 def evidence_bias(windows: Windows, params: OSPParams, seeds=range(10), n_reference: int = REFERENCE_DRAWS,
-                  config: PredictConfig | None = None, method: str = "osp") -> dict:
+                  config: PredictConfig | None = None, method: str = "osp",
+                  reference: tuple[Tensor, Tensor] | None = None) -> dict:
     """The ``osp`` route's log-evidence against the reference on every window, over ``seeds`` (the route's noise
     bank): per window the reference, its ESS, the mean and sd over seeds of ``route - reference``; overall
-    ``logz_bias`` (mean over windows of the per-window bias) and ``logz_sd`` (mean over windows of the sd)."""
+    ``logz_bias`` (mean over windows of the per-window bias) and ``logz_sd`` (mean over windows of the sd).
+    ``reference``: (log Z, ESS) of ``reference_log_evidence(windows, params, n_reference)`` if already computed
+    (the table compares every route on the same windows against one reference)."""
     config = config or PredictConfig()
-    ref, ref_ess = reference_log_evidence(windows, params, n_reference)
+    ref, ref_ess = reference if reference is not None else reference_log_evidence(windows, params, n_reference)
     est = torch.stack([route_log_evidence(windows, params, replace(config, seed=int(s)), method)
                        for s in seeds])                                                              # [S, B]
     err = est - ref
@@ -205,6 +227,7 @@ __all__ = [
     "evidence_bias",
     "gain_proposal",
     "gaussian_log_pdf",
+    "guide_log_evidence",
     "log_likelihood",
     "log_mean_exp",
     "log_weights",

@@ -1,15 +1,19 @@
 """The comparison table of the prediction routes (``osp-pyro bench inference``): one row per route on the same
 windows. The routes that exist (``osp``, ``osp-guide``, ``osp-csis``, ``osp-smc``, ``osp-nuts``), DUT windows and
-prior-predictive ones. ``osp-nuts`` (``lab.nuts_route``, not in the registry: it sits in the lab) runs on the first
-``nuts_windows`` windows of each set only, so its energy and timing are of those windows.
+prior-predictive ones; every route predicts the posterior predictive (``osp-guide`` with ``forward: "sample"``,
+osp's default, instead of its own point reading). ``osp-nuts`` (``lab.nuts_route``, not in the registry: it sits in
+the lab) runs on the first ``nuts_windows`` windows of each set only (``NUTS_FULL``, said in its row), so its
+energy and timing are of those windows.
 
 Columns: ``ess`` (mean Kish ESS of the importance weights), ``ess_per_s`` (mean ESS / wall seconds per window),
 ``khat_over_07`` (share of windows whose PSIS k-hat, ArviZ's ``psislw``, is above 0.7; windows with equal weights,
 where the proposal is exact, have no tail and count as below), ``energy_5s`` (energy score at 5 s, m),
 ``seconds_per_window`` (the route's wall time over the windows / their number), ``logz_bias`` and ``logz_sd``
-(``inference.lab.evidence.evidence_bias`` on the first ``n_evidence`` windows with a vehicle; None for a route that
-gives no evidence estimate, with a ``note`` saying why). ``osp-nuts``' ``ess`` is ArviZ's bulk ESS of its NUTS
-draws of v_29 (the smaller axis), and it has no importance weights, so no k-hat and no evidence.
+(``inference.lab.evidence.evidence_bias`` on the first ``n_evidence`` windows with a vehicle, one reference per
+window set shared by the routes; ``osp-guide``'s from its full importance weights, ``evidence.guide_log_evidence``;
+None for a route that gives no evidence estimate, with a ``note`` saying why). ``osp-nuts``' ``ess`` is ArviZ's
+bulk ESS of its NUTS draws of v_29 (the smaller axis), and it has no importance weights, so no k-hat and no
+evidence.
 """
 from __future__ import annotations
 
@@ -23,17 +27,19 @@ import torch
 from inference.evaluation.methods import get_predictor
 from inference.evaluation.metrics import predictive_scores
 from inference.lab.draws import ROUTES, osp_draws
-from inference.lab.evidence import evidence_bias
+from inference.lab.evidence import evidence_bias, reference_log_evidence
 from inference.lab.nuts_route import predict_nuts
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
 TABLE_ROUTES = ("osp", "osp-guide", "osp-csis", "osp-smc", "osp-nuts")
-NUTS_FULL = {"windows": 4}                                            # per window set, predict_nuts' defaults
+# per window set: NUTS costs minutes per window on 2 cores (predict_nuts' default 500 + 500 would take hours), so the
+# table's reference runs 4 chains of 150 + 150 on the first window of each set (declared in its row)
+NUTS_FULL = {"windows": 1, "num_samples": 150, "warmup": 150, "chains": 4}
 NUTS_QUICK = {"windows": 1, "num_samples": 50, "warmup": 50, "chains": 2}   # a smoke run, not a reference
+EVIDENCE_ROUTES = (*ROUTES, "osp-guide")     # the routes with an evidence estimate (``evidence.route_log_evidence``)
 NOTES = {
-    "osp-guide": "logz: the guide route gives no evidence estimate yet",
     "osp-nuts": "khat, logz: MCMC draws carry no importance weights and no normalising constant; ess: ArviZ bulk "
                 "ESS of the NUTS draws of v_29; only the first nuts_windows windows of each set",
 }
@@ -56,13 +62,21 @@ def route_predictor(route: str, config: PredictConfig, nuts: dict):
     if route == "osp-nuts":
         return partial(predict_nuts, **nuts), config
     predictor, cfg, _ = get_predictor(route, config)
+    if route == "osp-guide":          # the posterior predictive, as osp's default (its own default is the point one)
+        cfg = cfg.with_options(forward="sample")
     return predictor, cfg
 
 
+def evidence_windows(windows: Windows, n: int) -> Windows:
+    """The first ``n`` windows of ``windows`` with a vehicle: those the evidence columns are measured on."""
+    return windows.select(windows.vehicle_mask[windows.scene].any(-1).nonzero().squeeze(-1)[:n])
+
+
 def route_row(route: str, windows: Windows, params: OSPParams, config: PredictConfig, n_evidence: int,
-              evidence_seeds: int, n_reference: int, nuts: dict | None = None) -> dict:
+              evidence_seeds: int, n_reference: int, nuts: dict | None = None, reference=None) -> dict:
     """One row of the table for ``route`` on ``windows`` (module docstring); ``nuts``: ``windows`` (how many) and
-    the ``predict_nuts`` settings for ``osp-nuts``."""
+    the ``predict_nuts`` settings for ``osp-nuts``; ``reference``: the evidence windows' reference (log Z, ESS) if
+    already computed (``evidence_bias``)."""
     nuts = dict(nuts or {})
     n_nuts = nuts.pop("windows", 2)
     if route == "osp-nuts":
@@ -82,9 +96,11 @@ def route_row(route: str, windows: Windows, params: OSPParams, config: PredictCo
            "energy_5s": float(energy.mean()), "seconds_per_window": seconds, "logz_bias": None, "logz_sd": None}
     if route in NOTES:
         row["note"] = NOTES[route]
-    if route in ROUTES and n_evidence:
-        with_vehicle = windows.vehicle_mask[windows.scene].any(-1).nonzero().squeeze(-1)[:n_evidence]
-        ev = evidence_bias(windows.select(with_vehicle), params, range(evidence_seeds), n_reference, config, route)
+    if route == "osp-nuts":
+        row["nuts"] = {"windows_per_set": n_nuts, **nuts}
+    if route in EVIDENCE_ROUTES and n_evidence:
+        ev = evidence_bias(evidence_windows(windows, n_evidence), params, range(evidence_seeds), n_reference, config,
+                           route, reference)
         row.update(logz_bias=ev["logz_bias"], logz_sd=ev["logz_sd"], logz_windows=ev["windows"])
     return row
 
@@ -112,11 +128,16 @@ def combine(parts: dict[str, dict]) -> dict:
 def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=TABLE_ROUTES,
                     config: PredictConfig | None = None, n_evidence: int = 8, evidence_seeds: int = 10,
                     n_reference: int = 100_000, nuts: dict | None = None) -> list[dict]:
-    """One row per route in ``routes``, over the same named window sets (``combine``); ``nuts`` as ``route_row``."""
+    """One row per route in ``routes``, over the same named window sets (``combine``); ``nuts`` as ``route_row``.
+    Every route's evidence is measured against one reference per window set (the same windows, the same draws)."""
     config = config or PredictConfig()
-    return [combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference, nuts)
-                     for name, w in window_sets.items()}) for r in routes]
+    refs = {}
+    if n_evidence and any(r in EVIDENCE_ROUTES for r in routes):
+        refs = {name: reference_log_evidence(evidence_windows(w, n_evidence), params, n_reference)
+                for name, w in window_sets.items()}
+    return [combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference, nuts,
+                                     refs.get(name)) for name, w in window_sets.items()}) for r in routes]
 
 
-__all__ = ["NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "inference_table", "khat_share",
-           "route_predictor", "route_row"]
+__all__ = ["EVIDENCE_ROUTES", "NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "evidence_windows",
+           "inference_table", "khat_share", "route_predictor", "route_row"]

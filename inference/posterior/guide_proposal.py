@@ -2,9 +2,10 @@
 
 Proposal: per window a Gaussian over ``v_0 .. v_29``, ``q(v) = N(mu_b, Sigma)`` with ``Sigma`` the exact
 posterior covariance of the q = 1 (no-yield) model (shared by all windows: same model, same mask) and ``mu_b``
-fitted by SVI on the time-plated model (``osp_pyro.model.osp_steps_model``, ``v_mode="joint"``; ``TraceEnum_ELBO``,
-r/q enumerated, vectorised reparameterised particles, ClippedAdam with a decaying rate, on all windows at once --
-the loss is a sum of per-window terms, so the fits are independent), starting from the Kalman mean and
+fitted by SVI on the time-plated model with r/q summed out (``collapsed_model``: the ELBO of ``TraceEnum_ELBO`` on
+``osp_pyro.model.osp_steps_model``, ``v_mode="joint"``, r/q enumerated; vectorised reparameterised particles,
+ClippedAdam with a decaying rate, on all windows at once -- the loss is a sum of per-window terms, so the fits are
+independent), starting from the Kalman mean and
 parameterised in whitened coordinates ``mu_b = m_b + chol(Sigma) eta_b``. With ``guide_steps=0`` it *is* the
 default sampler's proposal (the Kalman posterior): the honest baseline for the diagnostics. Fitting per-frame
 scales as well is an option; it does worse (the ELBO shrinks the proposal and the weights get heavier tails), so
@@ -12,9 +13,10 @@ only the mean is fitted by default. Windows with no geometrically possible candi
 the Kalman posterior as exact posterior: they are not fitted (equal weights, Pareto-k NaN). Weights
 ``log p(v) + sum_t log L_t(v_{t-1}) - log q(v)`` (``osp_pyro.interaction.step_log_likelihood``), self-normalised
 over the K samples; ``Prediction.info`` has the ESS counts and the PSIS Pareto-k (``pareto_k``, pyro's
-``psis_diagnostic`` recipe vectorised over windows; it needs K >= 50). The futures: ``osp_model`` forward
-(``sample_paths``) from ``xhat_29``, the model's own transition (vehicles ``config.vehicles`` as in
-``inference.sampling.sampler``), with the same two readings of the desired velocity as ``osp``
+``psis_diagnostic`` recipe vectorised over windows; it needs K >= 50), the full log weights (``log_weights``: their
+log mean is the evidence, ``inference.lab.evidence.guide_log_evidence``) and which windows were fitted (``fitted``).
+The futures: ``osp_model`` forward (``sample_paths``) from ``xhat_29``, the model's own transition (vehicles
+``config.vehicles`` as in ``inference.sampling.sampler``), with the same two readings of the desired velocity as ``osp``
 (``options["forward"]``): ``"posterior-mean"`` (default) conditions every sample on the importance estimate of
 ``E[v_29 | data]``, held constant, so the samples differ in their attention / yield decisions only and are
 equally weighted; ``"sample"`` conditions ``v_28, v_29`` on each sample and continues the random walk (weighted
@@ -35,16 +37,17 @@ from typing import NamedTuple
 import pyro
 import pyro.distributions as dist
 import torch
-from pyro.infer import SVI, TraceEnum_ELBO
+from pyro.infer import SVI, Trace_ELBO
 from pyro.poutine.messenger import Messenger
 from torch import Tensor
 
-from inference.fit.steps import DTYPE, StepData, step_data_from_windows, steps_model
+from inference.fit.steps import DTYPE, StepData, step_data_from_windows
 from inference.importance import DecisionMarginals, Step, importance_step
 from inference.options import GuideOptions
 from inference.posterior.discrete import decisions_given_draws, kalman_velocity_posterior
 from inference.types import PredictConfig, Prediction
 from inference.util.noise import NoiseBank, window_keys
+from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
 from osp_pyro.geometry import possible_candidate, vehicle_frame, vehicle_velocities
 from osp_pyro.interaction import step_log_likelihood
@@ -92,11 +95,12 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
                      lr: float = 0.05, particles: int = 4, learn_scale: bool = False,
                      lr_final: float = 0.1, noise=None) -> tuple[Tensor, Tensor]:
     """Fit the per-window Gaussian guide ``v_b ~ N(mu_b, S_b S_b')`` per axis, ``S_b = diag(exp(d_b)) tril``, by
-    SVI (TraceEnum_ELBO: r, q enumerated; vectorised reparameterised particles; ClippedAdam, the learning rate
-    decaying from ``lr`` to ``lr * lr_final``, so that the SGD noise of the final mean is small), from
-    ``mu = mean`` [B, 2, T] and ``d = 0`` (the q = 1 Kalman posterior when ``tril`` is its Cholesky factor).
-    ``noise(step)``: the standard normals of the particles of SVI step ``step``, [particles, B, 2, T] (default:
-    the global torch RNG). Returns (mu, d) [B, 2, T]."""
+    SVI (Trace_ELBO on ``collapsed_model``: v's random-walk prior and the steps' likelihood with r, q summed out,
+    the ELBO of ``TraceEnum_ELBO`` on ``osp_steps_model`` with r, q enumerated; vectorised reparameterised
+    particles; ClippedAdam, the learning rate decaying from ``lr`` to ``lr * lr_final``, so that the SGD noise of
+    the final mean is small), from ``mu = mean`` [B, 2, T] and ``d = 0`` (the q = 1 Kalman posterior when ``tril``
+    is its Cholesky factor). ``noise(step)``: the standard normals of the particles of SVI step ``step``,
+    [particles, B, 2, T] (default: the global torch RNG). Returns (mu, d) [B, 2, T]."""
     d0 = torch.zeros_like(mean)
     if steps <= 0 or len(sd) == 0:
         return mean, d0
@@ -107,7 +111,7 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
             return torch.randn(particles, *mean.shape, dtype=mean.dtype)
 
     def model():
-        steps_model(sd, params, v_mode="joint", prior_scale_tril=prior_tril)
+        collapsed_model(sd, params, prior_tril)
 
     # The mean is parameterised in whitened coordinates, mu = mean + tril eta: Adam's per-coordinate steps are
     # then in units of posterior sd along the Kalman factor (steps on mu itself would zig-zag the random walk).
@@ -122,14 +126,14 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
         eta = pyro.param("osp_guide_eta", d0.clone())
         d = pyro.param("osp_guide_log_scale", d0.clone()) if learn_scale else d0
         loc, scale = mean + shift(eta), d.exp().unsqueeze(-1) * tril                   # [B, 2, T], [B, 2, T, T]
-        z = current["z"].unsqueeze(1)                                                   # [P, 1, B, 2, T]
+        z = current["z"]                                                                # [P, B, 2, T]
         value = loc + (scale @ z.unsqueeze(-1)).squeeze(-1)
         if value.requires_grad:
             # geometry.risk_features takes sqrt(clamp_min(d2, 0)): where rounding makes d2 <= 0 (relative
             # position parallel to the relative velocity) its backward is 0 * inf = NaN; the clamp's gradient
             # there is 0, so NaN entries are zeroed (per particle, window and frame: nothing else is touched)
             value.register_hook(_finite_gradient)
-        log_q = dist.MultivariateNormal(loc, scale_tril=scale).log_prob(value).sum(-1)  # [P, 1, B]
+        log_q = dist.MultivariateNormal(loc, scale_tril=scale).log_prob(value).sum(-1)  # [P, B]
         with pyro.plate("segments", len(sd), dim=-1):
             pyro.sample("v", dist.Delta(value, log_density=log_q, event_dim=2))
 
@@ -139,8 +143,7 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
         if name in store:
             del store[name]
     optim = pyro.optim.ClippedAdam({"lr": lr, "lrd": lr_final ** (1.0 / steps), "clip_norm": 1e3})
-    svi = SVI(model, guide, optim, TraceEnum_ELBO(num_particles=particles, vectorize_particles=True,
-                                                  max_plate_nesting=2))
+    svi = SVI(model, guide, optim, Trace_ELBO(num_particles=particles, vectorize_particles=True, max_plate_nesting=1))
     for step in range(steps):
         current["z"] = noise(step)
         svi.step()
@@ -150,6 +153,20 @@ def fit_window_guide(sd: StepData, mean: Tensor, tril: Tensor, params: OSPParams
         if name in store:
             del store[name]
     return mu, d
+
+
+def collapsed_model(sd: StepData, params: OSPParams, prior_tril: Tensor) -> None:
+    """The time-plated model with the decisions summed out: ``v`` [*, B, 2, T] ~ the random-walk prior per axis,
+    then ``factor(sum_t log L_t(v_{t-1}))`` (``step_log_likelihood``, the observed steps of ``sd``). Its ELBO for
+    any guide over v is ``TraceEnum_ELBO``'s on ``osp_steps_model`` with r, q enumerated (``tests/test_guides.py``),
+    at the cost of one batched likelihood instead of the enumeration's contraction."""
+    T = prior_tril.shape[-1]
+    with pyro.plate("segments", len(sd), dim=-1):
+        v = pyro.sample("v", dist.MultivariateNormal(sd.anchor.new_zeros(T), scale_tril=prior_tril)
+                        .expand([len(sd), 2]).to_event(1))                                # [*, B, 2, T]
+        steps = v.transpose(-1, -2)[..., :T - 1, :].movedim(-2, -3)                        # [*, T-1, B, 2]
+        ll = step_log_likelihood(sd.anchor, sd.obs, steps, sd.veh_pos, sd.veh_vel, sd.veh_mask, params)
+        pyro.factor("steps", torch.where(sd.step_mask, ll, 0.0).sum(-2))                  # [*, B]
 
 
 def _compact_vehicles(sd: StepData, keep: Tensor) -> StepData:
@@ -331,8 +348,10 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
         raise ValueError(f"osp-guide: n_samples + guide_steps * guide_particles must be at most {M}")
     keys = window_keys(windows.index)                                         # [B]
     rows = bank.rows(keys, K)                                                 # [B, K]
-    fit = fit_guides(obs, veh, vmask, params, opt, bank, keys, K)
-    with torch.no_grad():
+    # small tensors: one torch thread (inference.util.threads); two threads were ~9x slower on a loaded 2-core machine
+    with torch_threads(1):
+        fit = fit_guides(obs, veh, vmask, params, opt, bank, keys, K)
+    with torch.no_grad(), torch_threads(1):
         step = guide_step(fit, bank, rows, params)
         log_w, weights, ess = step.weighted
         k_hat = torch.full((B,), math.nan, dtype=DTYPE)
@@ -343,12 +362,14 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
         d = guide_decisions(obs, veh, vmask, params, step)
     if opt.forward != "sample":
         weights = torch.full_like(weights, 1.0 / K)
+    fitted = torch.zeros(B, dtype=torch.bool)
+    fitted[fit.active] = True                    # the others: log weights 0 on their exact posterior (module doc)
     frac = opt.collapse_fraction
     finite = torch.isfinite(k_hat)
     info = {"n_windows": B, "guide_windows": int(len(fit.active)), "collapsed": int((ess < frac * K).sum()),
             "pareto_k_gt_0.5": int((k_hat[finite] > 0.5).sum()), "pareto_k_gt_0.7": int((k_hat[finite] > 0.7).sum()),
             "pareto_k_sum": float(k_hat[finite].sum()), "pareto_k_n": int(finite.sum()),
             "ess_sum": float(ess.sum()), "guide_seconds": round(fit.seconds, 3),
-            "pareto_k": k_hat, "log_weights": log_w}
+            "pareto_k": k_hat, "log_weights": log_w, "fitted": fitted}
     return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info,
                       p_attention=d.p_attention, p_yield=d.p_yield, p_none=d.p_none, p_scale=d.p_scale)
