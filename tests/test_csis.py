@@ -8,7 +8,7 @@ import torch
 from pyro.infer import CSIS
 
 from inference.evaluation.methods import get_predictor
-from inference.lab.csis import csis_loss, guide_distribution, train_csis, training_set
+from inference.lab.csis import csis_loss, proposal, train_csis, training_set
 from inference.lab.prior import prior_windows
 from inference.sampling.csis import YieldNet, find_net, fingerprint
 from inference.types import PredictConfig
@@ -19,13 +19,13 @@ IND = get_params("anderson2020-ind")
 
 def one_window(data, i):
     return type(data)(type(data.features)(*(a[i:i + 1] for a in data.features)), data.y[i:i + 1], data.v[i:i + 1],
-                      data.u[i:i + 1], data.prior, data.obs_sd)
+                      data.u[i:i + 1], data.prior, data.obs_sd, data.gain[i:i + 1])
 
 
 def test_csis_loss_is_pyro_csis_loss():
-    """The same guide, q_net(v | data) as a Pyro MultivariateNormal (per axis, precision from the tridiagonal),
-    scored by ``pyro.infer.CSIS`` at a model trace whose latent v is the window's truth: -log q(v | data), as
-    ``csis_loss`` computes it in closed form."""
+    """The same guide, the route's proposal mixture {q_1, q_h, q_net} with the network's shares (each component a
+    Pyro MultivariateNormal per axis, precision from the tridiagonal), scored by ``pyro.infer.CSIS`` at a model
+    trace whose latent v is the window's truth: -log q(v | data), as ``csis_loss`` computes it in closed form."""
     w, truth = prior_windows(IND, 12, seed=7)
     data = training_set(w, truth, IND)
     assert len(data.y) >= 2
@@ -34,16 +34,20 @@ def test_csis_loss_is_pyro_csis_loss():
     torch.nn.init.normal_(net.mlp[-1].weight, std=0.5)      # a network that says something
     for i in range(2):
         d = one_window(data, i)
-        q = guide_distribution(net, d)
-        P = torch.diag(q.diag[0, 0]) + torch.diag(q.off[0, 0], 1) + torch.diag(q.off[0, 0], -1)
-        n = P.shape[0]
+        comps, shares = proposal(net, d)
+        assert (shares > 0).all() and torch.allclose(shares.sum(-1), torch.ones(1, dtype=shares.dtype))
+        P = torch.stack([torch.diag(q.diag[0, 0]) + torch.diag(q.off[0, 0], 1) + torch.diag(q.off[0, 0], -1)
+                         for q in comps])                                                  # [3, n, n]
+        loc = torch.stack([q.mean[0, 0].T for q in comps])                                 # [3, 2, n]
+        n = P.shape[-1]
 
         def model(observations=None, n=n):
             v = pyro.sample("v", dist.Normal(torch.zeros(2, n, dtype=torch.float64), 1.0).to_event(2))
             pyro.sample("y", dist.Normal(v[:, :-1], 1.0).to_event(2), obs=(observations or {}).get("y"))
 
-        def guide(observations=None, q=q, P=P):      # q_net(v | data): the window's data fix the features
-            pyro.sample("v", dist.MultivariateNormal(q.mean[0, 0].T, precision_matrix=P).to_event(1))
+        def guide(observations=None, loc=loc, P=P, shares=shares):   # the window's data fix the features
+            parts = dist.MultivariateNormal(loc, precision_matrix=P[:, None]).to_event(1)   # batch [3], event [2, n]
+            pyro.sample("v", dist.MixtureSameFamily(dist.Categorical(shares[0]), parts))
 
         csis = CSIS(model, guide, pyro.optim.Adam({"lr": 1e-3}), training_batch_size=1)
         trace = csis._sample_from_joint(observations={"y": d.y[0].T})
@@ -98,3 +102,13 @@ def test_shipped_networks_match_their_presets(preset):
     net, d = YieldNet.from_json(net_path(preset).read_text())
     assert d["fingerprint"] == fingerprint(get_params(preset))
     assert isinstance(find_net(get_params(preset)), YieldNet)
+
+
+def test_mixture_sizes_follow_the_network_and_keep_every_component():
+    """q_net's draws grow with the network's P(some step yielded); each component keeps at least a tenth."""
+    from inference.sampling.csis import mixture_sizes, net_share
+    p = torch.tensor([0.0, 0.31, 0.5, 0.74, 0.96, 1.0], dtype=torch.float64)
+    sizes = mixture_sizes(p, 100)
+    assert (sizes.sum(-1) == 100).all() and (sizes >= 10).all()
+    assert (sizes[:, 1] == 10).all() and (torch.diff(sizes[:, 2]) >= 0).all() and sizes[-1, 2] == 80
+    torch.testing.assert_close(sizes[:, 2].double() / 100, net_share((p * 10).round() / 10))

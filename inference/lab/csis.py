@@ -5,8 +5,12 @@ CSIS fits a guide q(v | data) by minimising ``E_{p(v, data)}[-log q(v | data)]``
 up to a constant: mass-covering, which an importance proposal needs. Here the pairs (v, data) are drawn from the
 prior predictive of ``osp_model`` (``inference.lab.prior.simulate_model``) with the pedestrians' starts and the
 vehicles of the training clips' windows (the scenes' geometry; the clips' recorded pedestrian paths are not used),
-and q is the network's per-step-gain Gaussian ``q_net(v | c, data)`` at the window's true scale class c (the
-proposal's classes are drawn from the q = 1 class posterior, so only q(v | c) is learnt). ``csis_loss`` is that
+and q is the proposal the route draws from (``proposal``): the mixture of the q = 1 proposal, the whole-window
+gain-h one and the network's per-step-gain Gaussian ``q_net(v | c, data)``, with the network's own share
+``sampling.csis.net_share``, at the window's true scale class c (the proposal's classes are drawn from the q = 1
+class posterior, so only q(v | c) is learnt). Training the mixture, not q_net alone, teaches the network how
+much of the K draws its component deserves: a network trained for q_net alone may say "yield" wherever that
+costs q_net nothing (f_u near 1), and then takes draws from a q_1 that was good. ``csis_loss`` is that
 objective written directly over a batch (``tests/test_csis.py`` checks it equals ``pyro.infer.CSIS``'s loss with
 the same guide); Adam on it, features standardised by the training set's moments.
 """
@@ -21,10 +25,18 @@ from torch import Tensor
 
 from inference.lab.prior import Truth, simulate_model, windows_of
 from inference.sampling.context import make_context
-from inference.sampling.csis import StepFeatures, YieldNet, fingerprint, step_features
+from inference.sampling.csis import (
+    MIN_SHARE,
+    StepFeatures,
+    YieldNet,
+    fingerprint,
+    net_share,
+    step_features,
+    window_yield,
+)
 from inference.sampling.proposal import StepGainGaussian, step_gain_gaussian
 from inference.sampling.sampler import relative_observations
-from inference.sampling.stepgain import class_priors
+from inference.sampling.stepgain import class_priors, window_inputs
 from inference.sampling.vehicles import Vehicles
 from inference.types import PredictConfig
 from inference.util.threads import torch_threads
@@ -42,6 +54,7 @@ class TrainingSet(NamedTuple):
     u: Tensor            # [N] long index of the true class's random-walk prior (``stepgain.class_priors``)
     prior: tuple         # the priors' tridiagonal precisions
     obs_sd: float
+    gain: Tensor         # [N] the whole-window gain h of q_h (``stepgain.best_gains``, a function of the data)
 
 
 def simulated_windows(geometry: Windows, params: OSPParams, seed: int = 0) -> tuple[Windows, Truth]:
@@ -64,21 +77,35 @@ def training_set(windows: Windows, truth: Truth, params: OSPParams) -> TrainingS
         f = step_features(ctx, obs, veh)
     keep = f.candidate.any(-1)
     prior, index = class_priors(ctx, windows.n_obs)
-    y = (obs[:, 1:] - obs[:, :-1]) / params.dt
-    return TrainingSet(StepFeatures(*(a[keep] for a in f)), y[keep], truth.v[keep, :windows.n_obs].to(DTYPE),
-                       index[truth.scale[keep]], prior, ctx.obs_sd)
+    idx = keep.nonzero().squeeze(-1)
+    y, _, _, kept = window_inputs(ctx, obs, veh, idx)
+    return TrainingSet(StepFeatures(*(a[idx] for a in f)), y, truth.v[idx, :windows.n_obs].to(DTYPE),
+                       index[truth.scale[idx]], prior, ctx.obs_sd, kept)
 
 
-def guide_distribution(net: YieldNet, data: TrainingSet) -> StepGainGaussian:
-    """q_net(v | data) of every window of ``data``."""
-    _, g1, g2 = net.gains(data.features)
-    return step_gain_gaussian(data.prior, data.y, g1, g2, data.obs_sd)
+def proposal(net: YieldNet, data: TrainingSet) -> tuple[list[StepGainGaussian], Tensor]:
+    """The route's proposal for the windows of ``data``: its components (q_1, q_h, q_net) and their shares [N, 3],
+    (1 - MIN_SHARE - a, MIN_SHARE, a) with ``a = net_share(P)`` the network's own share
+    (``sampling.csis.mixture_sizes`` without its rounding)."""
+    p_yield, g1, g2 = net.gains(data.features)
+    a = net_share(window_yield(p_yield))                                                          # [N]
+    ones, h = torch.ones_like(g1), data.gain[:, None].expand_as(g1)
+    comps = [step_gain_gaussian(data.prior, data.y, e1, e2, data.obs_sd) for e1, e2 in ((ones, ones), (h, h * h),
+                                                                                        (g1, g2))]
+    return comps, torch.stack([1.0 - MIN_SHARE - a, torch.full_like(a, MIN_SHARE), a], -1)
+
+
+def proposal_log_density(net: YieldNet, data: TrainingSet) -> Tensor:
+    """[N] log q(v | data) of the true v under the route's proposal mixture (``proposal``)."""
+    comps, shares = proposal(net, data)
+    logs = torch.cat([q.log_prob(data.v[:, None], data.u[:, None]) for q in comps], -1)          # [N, 3]
+    return torch.logsumexp(logs + shares.log(), -1)
 
 
 def csis_loss(net: YieldNet, data: TrainingSet) -> Tensor:
-    """[]: mean over the windows of -log q_net(v | data), v the true velocities (the CSIS objective)."""
-    q = guide_distribution(net, data)
-    return -q.log_prob(data.v[:, None], data.u[:, None]).mean()
+    """[]: mean over the windows of -log q(v | data), v the true velocities, q the proposal the network makes
+    (``proposal_log_density``): the CSIS objective, which also trains the mixture weight the network sets."""
+    return -proposal_log_density(net, data).mean()
 
 
 def standardise(net: YieldNet, f: StepFeatures) -> None:
@@ -100,7 +127,7 @@ def train_csis(data: TrainingSet, params: OSPParams, steps: int = 400, batch: in
     gen = torch.Generator().manual_seed(int(seed))
     N = len(data.y)
     pick = lambda idx: TrainingSet(StepFeatures(*(a[idx] for a in data.features)), data.y[idx], data.v[idx],
-                                   data.u[idx], data.prior, data.obs_sd)
+                                   data.u[idx], data.prior, data.obs_sd, data.gain[idx])
     start = time.perf_counter()
     with torch.no_grad():
         before = float(csis_loss(net, data))
@@ -140,5 +167,5 @@ def train_and_save(name: str, every: int = 5, steps: int = 400, seed: int = 0) -
     return {**info, "path": str(path)}
 
 
-__all__ = ["TrainingSet", "csis_loss", "guide_distribution", "simulated_windows", "standardise", "train_csis",
-           "train_and_save", "training_set"]
+__all__ = ["TrainingSet", "csis_loss", "proposal", "proposal_log_density", "simulated_windows", "standardise",
+           "train_csis", "train_and_save", "training_set"]

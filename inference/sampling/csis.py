@@ -1,18 +1,23 @@
 """``osp-csis``: an amortised proposal, one small network for all windows (compiled importance sampling, issue 28).
 
-The proposal is the per-step-gain mixture of ``inference.sampling.stepgain`` with the gains read off the data by a
-network instead of a first pass: per observed step t, features of the window at xhat_{t-1} (the most yield-prone
-candidate vehicle's prior yield logit ``-beta . z`` at the q = 1 posterior mean velocity, its f_u and lateral
-distance, the step's progress against that velocity and its 5-step average, the speed, whether any vehicle can be
-a candidate) go through a two-layer perceptron (``YieldNet``, about 1,400 weights) to ``P(q_t = 0)``, hence
-``E[g_t] = 1 - P (1 - f_u)``, ``E[g_t^2] = 1 - P (1 - f_u^2)`` and the Gaussian ``q_net``. A window where the
-network gives some observed step ``P(q_t = 0) > NET_TRIGGER`` draws from the balance-heuristic mixture of q = 1,
-the best whole-window gain and ``q_net`` (``stepgain.mixture_weights``, consistent whatever the network says);
-the others keep the q = 1 proposal's weights (``weights.observed_weights``), as ``osp`` does.
+The proposal is ``osp``'s (``stepgain.step_gain_weights``) with a network's mixture in the place of the windows it
+flags. Per observed step t, features of the window at xhat_{t-1} (the most yield-prone candidate vehicle's prior
+yield logit ``-beta . z`` at the q = 1 posterior mean velocity, its f_u and lateral distance, the step's progress
+against that velocity and its 5-step average, the speed, whether any vehicle can be a candidate) go through a
+two-layer perceptron (``YieldNet``, about 1,400 weights) to ``P(q_t = 0)``, hence ``E[g_t] = 1 - P (1 - f_u)``,
+``E[g_t^2] = 1 - P (1 - f_u^2)`` and the per-step-gain Gaussian ``q_net``. A window where the network gives some
+observed step ``P(q_t = 0) > NET_TRIGGER`` draws from the balance-heuristic mixture of q = 1, the best
+whole-window gain and ``q_net`` (``stepgain.mixture_weights``), q_net's share of the K draws set by the network
+itself (``net_share``: ``NET_SHARE`` x its P(some step yielded), rounded to a tenth, between a tenth and 0.8; q_h a
+tenth), so a window the network is sure of spends most draws on q_net and one it doubts few. Every share is a
+function of the data only, so the estimator is consistent whatever the network says. The other windows keep
+``osp``'s own step (its q = 1 pass, its decisions-triggered mixture, its gain-h refinement).
 
-Training (``inference.lab.csis``) minimises Pyro ``CSIS``'s objective ``E_{p(v, data)}[-log q_net(v | data)]``
-over windows drawn from the model's prior predictive at the training clips' geometries; the network is saved as
-JSON beside the parameters (``net_path``) with a fingerprint of them, and ``predict_osp_csis`` finds it there.
+Training (``inference.lab.csis``) minimises Pyro ``CSIS``'s objective ``E_{p(v, data)}[-log q(v | data)]`` for
+that mixture (so the network learns its share as well as its gains) over windows drawn from the model's prior
+predictive at the training clips' geometries; the network is saved as JSON beside the parameters (``net_path``)
+with a fingerprint of them, and ``predict_osp_csis`` finds it there. ``NET_SHARE`` and the mixture's form were
+chosen on held-out prior-predictive windows, never on the DUT windows it is scored on.
 """
 from __future__ import annotations
 
@@ -27,9 +32,17 @@ from torch import Tensor
 
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.sampler import check_observed, predict_chunk, run_chunks
-from inference.sampling.stepgain import DTYPE, MixedDraws, exact_context, merge, mixture_weights, window_inputs
+from inference.sampling.stepgain import (
+    DTYPE,
+    MixedDraws,
+    exact_context,
+    merge,
+    mixture_weights,
+    step_gain_weights,
+    window_inputs,
+)
 from inference.sampling.vehicles import Vehicles
-from inference.sampling.weights import ObservedWeights, observed_weights
+from inference.sampling.weights import ObservedWeights
 from inference.types import PredictConfig, Prediction, check_prediction
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
@@ -39,6 +52,8 @@ from osp_pyro.params import OSPParams
 FEATURES = ("yield_logit", "influence", "lateral", "progress", "progress_5", "speed", "candidate")
 HIDDEN = 32
 NET_TRIGGER = 0.3        # a window takes the mixture if the network gives some observed step P(q_t = 0) above this
+NET_SHARE = 0.8          # q_net's share of the draws: NET_SHARE x the network's P(some step yielded), at least
+MIN_SHARE = 0.1          # MIN_SHARE (and q_h's share, and q_1's at least)
 PRESETS = Path(__file__).resolve().parents[2] / "osp_pyro" / "presets"
 
 
@@ -127,19 +142,49 @@ def step_features(ctx: Context, obs: Tensor, veh: Vehicles) -> StepFeatures:
     return StepFeatures(x.to(DTYPE), f.to(DTYPE), some)
 
 
+def net_share(p_window: Tensor) -> Tensor:
+    """q_net's share of the mixture from the network's P(some observed step yielded) ``p_window``: ``NET_SHARE`` x
+    P, between ``MIN_SHARE`` and ``1 - 2 MIN_SHARE`` (q_h keeps ``MIN_SHARE``, q_1 the rest)."""
+    return (NET_SHARE * p_window).clamp(MIN_SHARE, 1.0 - 2 * MIN_SHARE)
+
+
+def mixture_sizes(p_window: Tensor, K: int) -> Tensor:
+    """[W, 3] long: the draws of (q_1, q_h, q_net) of each window, ``net_share`` at P rounded to a tenth (a few
+    distinct mixtures per chunk); a function of the data only, so the mixture stays consistent."""
+    n_h = max(1, round(K * MIN_SHARE))
+    n_net = (K * net_share((p_window * 10).round() / 10)).round().long().clamp(n_h, K - 2 * n_h)
+    return torch.stack([K - n_h - n_net, torch.full_like(n_net, n_h), n_net], -1)
+
+
+def window_yield(p_yield: Tensor) -> Tensor:
+    """[W] the network's P(some observed step yielded): its largest per-step P(q_t = 0)."""
+    return p_yield.amax(-1)
+
+
 def csis_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor, net: YieldNet) -> tuple[ObservedWeights,
                                                                                                  MixedDraws | None]:
-    """The q = 1 weights, then the network's mixture (module docstring) for the windows it flags."""
-    w = observed_weights(ctx, obs, veh, rows)
-    feats = step_features(ctx, obs, veh)
+    """``osp``'s importance step (``stepgain.step_gain_weights``), then for the windows the network flags the
+    mixture {q_1, q_h, q_net} of ``mixture_sizes`` in its place (module docstring)."""
+    w, mixed = step_gain_weights(ctx, obs, veh, rows)
     with torch.no_grad():
-        p_yield, g1, g2 = net.gains(feats)
-    idx = (p_yield.amax(-1) > NET_TRIGGER).nonzero().squeeze(-1)
-    if not len(idx):
-        return w, None
-    y, sub, log_prior, kept = window_inputs(ctx, obs, veh, idx)
-    m, draws = mixture_weights(exact_context(ctx), obs[idx], y, sub, rows[idx], log_prior, (g1[idx], g2[idx]), kept)
-    return merge(w, idx, m, draws)
+        p_yield, g1, g2 = net.gains(step_features(ctx, obs, veh))
+    p_window = window_yield(p_yield)
+    flag = p_window > NET_TRIGGER
+    if not flag.any():
+        return w, mixed
+    sizes = mixture_sizes(p_window, rows.shape[1])
+    parts = []
+    if mixed is not None:                         # osp's mixture windows that the network does not take
+        keep = ~flag[mixed.idx]
+        parts.append(MixedDraws(*(a[keep] for a in mixed)))
+    for size in sizes[flag].unique(dim=0):
+        idx = (flag & (sizes == size).all(-1)).nonzero().squeeze(-1)
+        y, sub, log_prior, kept = window_inputs(ctx, obs, veh, idx)
+        m, draws = mixture_weights(exact_context(ctx), obs[idx], y, sub, rows[idx], log_prior, (g1[idx], g2[idx]),
+                                   kept, size.tolist())
+        w, draws = merge(w, idx, m, draws)
+        parts.append(draws)
+    return w, MixedDraws(*(torch.cat(f) for f in zip(*parts)))
 
 
 def predict_osp_csis(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
@@ -155,5 +200,5 @@ def predict_osp_csis(windows: Windows, params: OSPParams, config: PredictConfig)
     return check_prediction(windows, pred)
 
 
-__all__ = ["FEATURES", "NET_TRIGGER", "StepFeatures", "YieldNet", "csis_weights", "find_net", "fingerprint",
-           "net_path", "predict_osp_csis", "step_features"]
+__all__ = ["FEATURES", "MIN_SHARE", "NET_SHARE", "NET_TRIGGER", "StepFeatures", "YieldNet", "csis_weights", "find_net",
+           "fingerprint", "mixture_sizes", "net_path", "net_share", "predict_osp_csis", "step_features", "window_yield"]

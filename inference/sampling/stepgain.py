@@ -118,15 +118,15 @@ def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: 
 
 
 def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor, comps: list[StepGainGaussian],
-                  index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                  index: Tensor, sizes: list[int] | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(v [W, K, n_obs, 2] float64, classes [W, K], component [K], centre [W, n_obs, 2] = E_q[v]) of the mixture
-    of ``comps``: component j draws ``share(K)[j]`` samples from the normals of its block of the window's rows,
-    their classes stratified by the q = 1 class posterior (module docstring)."""
+    of ``comps``: component j draws ``sizes[j]`` (default ``shares(K)[j]``) samples from the normals of its block
+    of the window's rows, their classes stratified by the q = 1 class posterior (module docstring)."""
     W, K = rows.shape
     n_obs = y.shape[1] + 1
     log_post = class_log_posterior(ctx, y, 1.0, log_prior)
     vs, classes, centre, start = [], [], 0.0, 0
-    sizes = shares(K, len(comps))
+    sizes = shares(K, len(comps)) if sizes is None else sizes
     for q, k in zip(comps, sizes):
         cls = allocate(log_post, k)
         vs.append(q.draw(ctx.bank.bank.normal[rows[:, start:start + k], :n_obs].to(DTYPE), index[cls]))
@@ -144,20 +144,24 @@ def shares(K: int, n: int) -> list[int]:
 
 
 def mixture_log_density(comps: list[StepGainGaussian], v: Tensor, u: Tensor, K: int,
-                        first: Tensor | None = None) -> Tensor:
+                        first: Tensor | None = None, sizes: list[int] | None = None) -> Tensor:
     """[W, K] log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u`` [W, K] (the class
-    probabilities are the same in every component and cancel against q_1's); ``first``: comps[0]'s log density."""
+    probabilities are the same in every component and cancel against q_1's); ``first``: comps[0]'s log density;
+    ``sizes``: the n_j (default ``shares``; a component of no draws has no mass)."""
     pq = comps[0].prior_quad(v, u)                               # the components share their priors
+    sizes = shares(K, len(comps)) if sizes is None else sizes
     logs = [(first if j == 0 and first is not None else q.log_prob(v, u, pq)) + math.log(k / K)
-            for j, (q, k) in enumerate(zip(comps, shares(K, len(comps))))]
+            for j, (q, k) in enumerate(zip(comps, sizes)) if k > 0]
     return torch.logsumexp(torch.stack(logs, -1), -1)
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
-                    gains: tuple[Tensor, Tensor], kept: Tensor) -> tuple[ObservedWeights, MixedDraws]:
+                    gains: tuple[Tensor, Tensor], kept: Tensor,
+                    sizes: list[int] | None = None) -> tuple[ObservedWeights, MixedDraws]:
     """The importance step of the mixture proposal for windows ``obs`` [W, n_obs, 2] with the whole-window gain
     ``kept`` [W] (``best_gains``) and the per-step gain moments ``gains`` (E[g_t], E[g_t^2]) [W, n_obs - 1]
-    (module docstring): their ``ObservedWeights`` and draws."""
+    (module docstring): their ``ObservedWeights`` and draws. ``sizes``: the draws of (q_1, q_h, q_g), summing to K
+    (default ``shares``: a third each)."""
     W, K = rows.shape
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
     prior_prec, index = class_priors(ctx, n_obs)
@@ -165,11 +169,11 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     ones = torch.ones_like(g1)
     h = kept[:, None].expand_as(g1)
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in ((ones, ones), (h, h * h), (g1, g2))]
-    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
+    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index, sizes)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
     u = index[cls]
     log_q1 = comps[0].log_prob(v, u)
-    wt = normalise(lr.log_ratio.to(DTYPE) + log_q1 - mixture_log_density(comps, v, u, K, log_q1))
+    wt = normalise(lr.log_ratio.to(DTYPE) + log_q1 - mixture_log_density(comps, v, u, K, log_q1, sizes))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
