@@ -236,6 +236,7 @@ def render_presets(data) -> str:
 
 def registry() -> dict:
     """script (JSON name) -> {page: (title, render)}."""
+    import inference_table
     import nuts_agreement
     import paper_tables
     import places
@@ -252,6 +253,7 @@ def registry() -> dict:
         recovery.NAME: recovery.PAGES,
         speed.NAME: speed.PAGES,
         nuts_agreement.NAME: nuts_agreement.PAGES,
+        inference_table.NAME: inference_table.PAGES,
     }
 
 

@@ -1,0 +1,101 @@
+"""The inference lab's comparison table (issue 28): one row per prediction route (osp, osp-guide, osp-csis, osp-smc,
+osp-nuts) on the same windows, from ``osp-pyro bench inference --json`` (``inference.lab.table``). Writes
+docs/results/inference_table.json and renders docs/results/inference_table.md.
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/inference_table.py [--quick] [--from BENCH.json]
+
+``--from`` reads the last JSON line of a saved ``osp-pyro bench inference --json`` run instead of running it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+NAME = "inference_table"
+SETS = {"dut": "DUT windows (every 64th)", "simulated": "Prior-predictive windows"}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="the bench's --quick window set")
+    ap.add_argument("--from", dest="source", type=Path, help="a saved `osp-pyro bench inference --json` output")
+    args = ap.parse_args(argv)
+    if args.source is not None:
+        lines = [ln for ln in args.source.read_text().splitlines() if ln.strip().startswith("{")]
+        data = json.loads(lines[-1])
+    else:
+        from inference.cli.validate import bench_inference
+        data = bench_inference(SimpleNamespace(quick=args.quick))
+    command = "osp-pyro bench inference --json" + (" --quick" if data.get("quick") else "")
+    path = common.write(NAME, common.stamp([command], data))
+    print(f"wrote {path}")
+    from pages import render_all
+    render_all()
+
+
+def fmt(value, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
+
+
+def table(rows: list[dict], label=lambda r: f"`{r['route']}`") -> list[str]:
+    """The Markdown table of ``rows`` (the bench's row objects)."""
+    lines = ["| route | windows | mean ESS | ESS / s | k-hat > 0.7 | log Z bias | log Z sd | energy 5 s (m) | "
+             "s / window |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {label(r)} | {r['windows']} | {fmt(r['ess'], '.2f')} | {fmt(r['ess_per_s'], '.0f')} | "
+                     f"{fmt(r['khat_over_07'], '.3f')} | {fmt(r['logz_bias'], '+.4f')} | {fmt(r['logz_sd'], '.4f')} | "
+                     f"{fmt(r['energy_5s'], '.3f')} | {fmt(r['seconds_per_window'], '.4f')} |")
+    return lines
+
+
+def render(data: dict) -> str:
+    """The table over both window sets, then each set's rows, the Must-show comparisons and the rows' notes."""
+    rows = {r["route"]: r for r in data["rows"]}
+    lines = [
+        "Every prediction route at K = 100 on the same windows: every 64th DUT window and 500 windows from the "
+        "model's prior predictive (`inference.lab.prior`), parameters "
+        f"`{data['params']}`. Mean ESS is the importance weights' Kish ESS (for `osp-nuts` ArviZ's bulk ESS of "
+        "its NUTS draws of v_29); k-hat > 0.7 the share of windows whose PSIS k-hat (ArviZ) is above 0.7; the "
+        "log-evidence bias and sd are each route's log p(observed window) against one large-draw importance "
+        "reference per window set (`inference.lab.evidence`), over seeds, on the first windows with a vehicle of "
+        "each set; energy at 5 s is the energy score of the predicted positions (m); time is the route's wall "
+        "clock per window on a shared machine. A dash: the route gives no such figure (see the notes).", "",
+        common.provenance(data), ""]
+    if data.get("quick"):
+        lines += ["**Protocol of this run:** `--quick`, a smoke run on a small window set; not the table's "
+                  "figures.", ""]
+    lines += ["## Both window sets", ""] + table(data["rows"]) + [""]
+    for name, title in SETS.items():
+        parts = [r[name] for r in data["rows"] if name in r]
+        if parts:
+            lines += [f"## {title}", ""] + table(parts) + [""]
+    if "osp" in rows and "osp-csis" in rows:
+        o, c = rows["osp"], rows["osp-csis"]
+        lines += ["## The Must-show comparisons", "",
+                  f"- `osp`'s log-evidence bias: {o['logz_bias']:+.4f} nats (the floor is 0.05 in absolute value).",
+                  f"- `osp-csis` against `osp`: mean ESS {c['ess']:.2f} against {o['ess']:.2f}; time per window "
+                  f"{c['seconds_per_window'] / o['seconds_per_window']:.2f}x `osp`'s (at most 2x asked).", ""]
+    notes = [(r["route"], r["note"]) for r in data["rows"] if r.get("note")]
+    nuts = next((r["nuts"] for r in data["rows"] if r.get("nuts")), None)
+    if nuts:
+        notes.append(("osp-nuts", f"the first {nuts['windows_per_set']} window(s) of each set, "
+                      f"{nuts.get('chains', 4)} chains of {nuts.get('num_samples', 500)} draws after "
+                      f"{nuts.get('warmup', 500)} warm-up steps"))
+    notes.append(("osp", "the first row: its time includes the process's first-call costs (imports, caches), "
+                  "which the later rows do not pay"))
+    if notes:
+        lines += ["## Notes", ""] + [f"- `{route}`: {note}" for route, note in notes] + [""]
+    return "\n".join(lines)
+
+
+PAGES = {NAME: ("The inference routes compared", render)}
+
+
+if __name__ == "__main__":
+    main()
