@@ -4,7 +4,9 @@ docs/results/inference_table.json and renders docs/results/inference_table.md.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/inference_table.py [--quick] [--from BENCH.json]
 
-``--from`` reads the last JSON line of a saved ``osp-pyro bench inference --json`` run instead of running it.
+It runs the bench's table itself (``inference.cli.validate.inference_bench_setup``, the same windows and
+settings) and saves the JSON and the page after every route; ``--from`` reads the last JSON line of a saved
+``osp-pyro bench inference --json`` run instead.
 """
 from __future__ import annotations
 
@@ -12,7 +14,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
@@ -26,17 +27,26 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="the bench's --quick window set")
     ap.add_argument("--from", dest="source", type=Path, help="a saved `osp-pyro bench inference --json` output")
     args = ap.parse_args(argv)
+    from pages import render_all
     if args.source is not None:
         lines = [ln for ln in args.source.read_text().splitlines() if ln.strip().startswith("{")]
         data = json.loads(lines[-1])
-    else:
-        from inference.cli.validate import bench_inference
-        data = bench_inference(SimpleNamespace(quick=args.quick))
-    command = "osp-pyro bench inference --json" + (" --quick" if data.get("quick") else "")
-    path = common.write(NAME, common.stamp([command], data))
-    print(f"wrote {path}")
-    from pages import render_all
-    render_all()
+        command = "osp-pyro bench inference --json" + (" --quick" if data.get("quick") else "")
+        common.write(NAME, common.stamp([command], {**data, "routes_done": len(data["rows"])}))
+        render_all()
+        return
+    # the same table as `osp-pyro bench inference --json`, saved after every route (a long run on a shared machine)
+    from inference.cli.validate import inference_bench_setup
+    from inference.lab.table import TABLE_ROUTES, inference_table
+    command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/inference_table.py" + (" --quick" if args.quick else "")
+    sets, params, settings = inference_bench_setup(args.quick)
+
+    def save(rows):
+        common.write(NAME, common.stamp([command], {"rows": rows, "params": "anderson2020-ind", "quick": args.quick,
+                                                    "routes_done": len(rows), "routes_planned": len(TABLE_ROUTES)}))
+        render_all()
+        print(f"{rows[-1]['route']} done", flush=True)
+    inference_table(sets, params, **settings, on_row=save)
 
 
 def fmt(value, spec: str) -> str:
@@ -67,6 +77,9 @@ def render(data: dict) -> str:
         "each set; energy at 5 s is the energy score of the predicted positions (m); time is the route's wall "
         "clock per window on a shared machine. A dash: the route gives no such figure (see the notes).", "",
         common.provenance(data), ""]
+    if data.get("routes_planned", 0) > data["routes_done"]:
+        lines += [f"**Partial run:** {data['routes_done']} of {data['routes_planned']} routes were measured before "
+                  "the run was stopped.", ""]
     if data.get("quick"):
         lines += ["**Protocol of this run:** `--quick`, a smoke run on a small window set; not the table's "
                   "figures.", ""]

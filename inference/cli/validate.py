@@ -96,20 +96,27 @@ def validate_sbc(args) -> None:
 def bench_inference(args) -> dict:
     """``osp-pyro bench inference``: the routes' comparison table (``inference.lab.table``) on every 64th DUT window
     and 500 prior-predictive windows (``--quick``: every 640th, 50, evidence on 2 windows x 3 seeds against a
-    20,000-draw reference; osp-nuts on the first 4 windows of each set, ``--quick`` 1 with 2 short chains),
-    anderson2020-ind parameters. ``{"rows": [...]}``."""
+    20,000-draw reference), osp-nuts on the first window of each set (``table.NUTS_FULL``; ``--quick`` 2 short
+    chains), anderson2020-ind parameters. ``{"rows": [...]}``."""
+    from inference.lab.table import inference_table
+    sets, params, settings = inference_bench_setup(args.quick)
+    rows = inference_table(sets, params, **settings)
+    return {"rows": rows, "params": "anderson2020-ind", "quick": args.quick}
+
+
+def inference_bench_setup(quick: bool) -> tuple[dict, object, dict]:
+    """(window sets, parameters, ``inference_table`` settings) of ``bench inference`` (``benchmarks/
+    inference_table.py`` runs the same table, saving each row as it is done)."""
     import torch
 
     from inference.lab.prior import prior_windows
-    from inference.lab.table import NUTS_FULL, NUTS_QUICK, inference_table
+    from inference.lab.table import NUTS_FULL, NUTS_QUICK
     from osp_pyro.data import dut_10hz_path, load, make_windows
     from osp_pyro.params import get_params
-    quick = args.quick
     params = get_params("anderson2020-ind")
     dut = make_windows(load(dut_10hz_path(), "tt"))
     dut = dut.select(torch.arange(0, len(dut), 640 if quick else 64))
     sim, _ = prior_windows(params, 50 if quick else 500, seed=0)
-    rows = inference_table({"dut": dut, "simulated": sim}, params, n_evidence=2 if quick else 8,
-                           evidence_seeds=3 if quick else 10, n_reference=20_000 if quick else 100_000,
-                           nuts=NUTS_QUICK if quick else NUTS_FULL)
-    return {"rows": rows, "params": "anderson2020-ind", "quick": quick}
+    settings = {"n_evidence": 2 if quick else 8, "evidence_seeds": 3 if quick else 10,
+                "n_reference": 20_000 if quick else 100_000, "nuts": NUTS_QUICK if quick else NUTS_FULL}
+    return {"dut": dut, "simulated": sim}, params, settings

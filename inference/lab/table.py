@@ -127,16 +127,22 @@ def combine(parts: dict[str, dict]) -> dict:
 
 def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=TABLE_ROUTES,
                     config: PredictConfig | None = None, n_evidence: int = 8, evidence_seeds: int = 10,
-                    n_reference: int = 100_000, nuts: dict | None = None) -> list[dict]:
+                    n_reference: int = 100_000, nuts: dict | None = None, on_row=None) -> list[dict]:
     """One row per route in ``routes``, over the same named window sets (``combine``); ``nuts`` as ``route_row``.
-    Every route's evidence is measured against one reference per window set (the same windows, the same draws)."""
+    Every route's evidence is measured against one reference per window set (the same windows, the same draws).
+    ``on_row(rows)``: called with the rows so far after each route (to save a long run as it goes)."""
     config = config or PredictConfig()
     refs = {}
     if n_evidence and any(r in EVIDENCE_ROUTES for r in routes):
         refs = {name: reference_log_evidence(evidence_windows(w, n_evidence), params, n_reference)
                 for name, w in window_sets.items()}
-    return [combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference, nuts,
-                                     refs.get(name)) for name, w in window_sets.items()}) for r in routes]
+    rows = []
+    for r in routes:
+        rows.append(combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference, nuts,
+                                             refs.get(name)) for name, w in window_sets.items()}))
+        if on_row is not None:
+            on_row(list(rows))
+    return rows
 
 
 __all__ = ["EVIDENCE_ROUTES", "NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "evidence_windows",
