@@ -78,8 +78,8 @@ def render(data: dict) -> str:
         "clock per window on a shared machine. A dash: the route gives no such figure (see the notes).", "",
         common.provenance(data), ""]
     if data.get("routes_planned", 0) > data["routes_done"]:
-        lines += [f"**Partial run:** {data['routes_done']} of {data['routes_planned']} routes were measured before "
-                  "the run was stopped.", ""]
+        lines += [f"**Partial run:** {data['routes_done']} of {data['routes_planned']} routes measured (the script "
+                  "saves after every route; the others had not finished).", ""]
     if data.get("quick"):
         lines += ["**Protocol of this run:** `--quick`, a smoke run on a small window set; not the table's "
                   "figures.", ""]
@@ -95,7 +95,8 @@ def render(data: dict) -> str:
                   f"- `osp-csis` against `osp`: mean ESS {c['ess']:.2f} against {o['ess']:.2f}; time per window "
                   f"{c['seconds_per_window'] / o['seconds_per_window']:.2f}x `osp`'s (at most 2x asked).", ""]
     notes = [(r["route"], r["note"]) for r in data["rows"] if r.get("note")]
-    nuts = next((r["nuts"] for r in data["rows"] if r.get("nuts")), None)
+    nuts = next((part["nuts"] for r in data["rows"] for part in (r.get(name) for name in SETS)
+                 if isinstance(part, dict) and part.get("nuts")), None)
     if nuts:
         notes.append(("osp-nuts", f"the first {nuts['windows_per_set']} window(s) of each set, "
                       f"{nuts.get('chains', 4)} chains of {nuts.get('num_samples', 500)} draws after "
