@@ -71,6 +71,7 @@ from torch import Tensor
 
 from inference import kalman
 from inference.optim import maximise_1d
+from osp_pyro.data import index_tensor
 from osp_pyro.geometry import candidates, vehicle_frame, vehicle_velocities
 from osp_pyro.model import V0_SCALE
 from osp_pyro.params import OSPParams
@@ -113,9 +114,7 @@ class Tracks:
 
     def select(self, idx) -> Tracks:
         """The pedestrians ``idx`` (bool mask or indices), with their vehicle pairs."""
-        idx = torch.as_tensor(idx)
-        if idx.dtype == torch.bool:
-            idx = idx.nonzero().squeeze(-1)
+        idx = index_tensor(idx)
         new_row = torch.full((len(self),), -1, dtype=torch.long)
         new_row[idx] = torch.arange(len(idx))
         keep = new_row[self.pair_ped] >= 0

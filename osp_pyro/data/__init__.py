@@ -14,7 +14,7 @@ from .table import COLUMNS, DataError, select_clips, validate
 from .table_format import load_table
 from .tt import load_tt
 from .vci import load_vci
-from .windows import NoWindows, Windows, make_windows
+from .windows import NoWindows, Windows, index_tensor, make_windows
 
 FORMATS = ("tt", "dut", "vci", "ind", "table")
 
@@ -58,5 +58,5 @@ def load(path: str | Path, format: str = "tt", fps: float | None = None) -> pd.D
     raise DataError(f"file {path}: unknown format {format!r}; expected one of {FORMATS}")
 
 
-__all__ = ["COLUMNS", "DataError", "FORMATS", "NoWindows", "Windows", "data_root", "dut_10hz_path", "load", "make_live_windows", "make_windows",
+__all__ = ["COLUMNS", "DataError", "FORMATS", "NoWindows", "Windows", "data_root", "dut_10hz_path", "index_tensor", "load", "make_live_windows", "make_windows",
            "select_clips", "validate", "load_tt", "load_dut", "load_vci", "load_ind", "load_table"]

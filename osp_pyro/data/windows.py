@@ -37,6 +37,12 @@ from .table import CORE_COLUMNS, DT, DataError, default_site, validate
 MAX_AGENT_FRAMES = 10**8
 
 
+def index_tensor(idx) -> torch.Tensor:
+    """``idx`` (a boolean mask, an index array or tensor) as a 1-d tensor of indices."""
+    idx = torch.as_tensor(idx)
+    return idx.nonzero().squeeze(-1) if idx.dtype == torch.bool else idx
+
+
 @dataclass(frozen=True)
 class Windows:
     observed: Tensor       # [B, n_obs, 2]   pedestrian positions, m
@@ -64,9 +70,7 @@ class Windows:
 
     def select(self, idx) -> Windows:
         """The pedestrian-windows ``idx`` (index tensor, array or boolean mask); scene arrays are shared."""
-        idx = torch.as_tensor(idx)
-        if idx.dtype == torch.bool:
-            idx = idx.nonzero().squeeze(-1)
+        idx = index_tensor(idx)
         return replace(self, observed=self.observed[idx], future=self.future[idx], scene=self.scene[idx],
                        index=self.index.iloc[idx.numpy()].reset_index(drop=True))
 
