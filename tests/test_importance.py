@@ -434,6 +434,7 @@ def test_paper_compat_near_reference(dut, ind):
         assert abs(r["rmse"] - TABLE1_OSP["rmse"][j]) < 0.15, rows
 
 
+@pytest.mark.slow
 def test_paper_compat_reproduces_table1(dut, ind):
     """``osp-pyro evaluate --method osp --params anderson2020-ind --paper-compat`` vs Table I (chunked)."""
     from inference.evaluation.evaluate import evaluate
@@ -448,6 +449,20 @@ TABLE2 = {"osp": {"ed": [0.23, 0.48, 0.74, 1.02, 1.29], "rmse": [0.30, 0.63, 0.9
           "osp-av": {"ed": [0.22, 0.47, 0.72, 0.98, 1.25], "rmse": [0.29, 0.61, 0.95, 1.30, 1.64]}}
 
 
+def test_paper_compat_table2_near_reference(dut, ind):
+    """Table II's rows on every 10th pedestrian-window (CI's representative of the slow full run below): within the
+    loose tolerance of ``test_paper_compat_near_reference``."""
+    from inference.evaluation.evaluate import evaluate
+    sub = dut.select(torch.arange(0, len(dut), 10))
+    df = evaluate(sub, ["osp", "osp-av"], ind, PredictConfig(paper_compat=True), subsets=["single-vehicle"],
+                  progress=False)
+    for method, ref in TABLE2.items():
+        rows = df[df.method == method].sort_values("horizon_s")
+        assert (abs(rows["ed"].to_numpy() - ref["ed"]) < 0.12).all(), rows
+        assert (abs(rows["rmse"].to_numpy() - ref["rmse"]) < 0.15).all(), rows
+
+
+@pytest.mark.slow
 def test_paper_compat_reproduces_table2(dut, ind):
     """``osp-pyro evaluate --method osp,osp-av --params anderson2020-ind --paper-compat --subset single-vehicle``:
     both rows of Table II within 0.03 m, and its finding (OSP-AV better than OSP at every horizon)."""
