@@ -107,6 +107,34 @@ def test_zarr_and_long_table_from_the_same_batches(scene, tmp_path):
     assert tuple(one[["x", "y"]].iloc[0]) == pytest.approx(tuple(whole["samples"].values[3, 2, 6]))
 
 
+def test_a_store_written_batch_by_batch_reusing_memory_is_the_forecast(scene, tmp_path):
+    """``write_forecast`` to zarr writes each batch before computing the next and reuses its large arrays
+    (``util.scratch``): every batch's samples still land intact, as ``forecast`` returns them."""
+    import xarray as xr
+
+    from inference.prediction.forecast import write_forecast
+    s, w = scene
+    config = PredictConfig(n_samples=10)
+    write_forecast(w, s.params, "osp", config, tmp_path / "f.zarr", chunk_size=8)          # 4 batches
+    back = xr.open_zarr(tmp_path / "f.zarr").load()
+    whole = forecast(w, s.params, "osp", config, chunk_size=8)
+    for name in ("samples", "weight", "log_weight", "p_yield"):
+        np.testing.assert_array_equal(back[name].values, whole[name].values)
+
+
+def test_scratch_buffers_are_reused_only_inside_reusing():
+    from inference.util import scratch
+    a, b = scratch.empty("t", (3, 4), torch.float64), scratch.empty("t", (3, 4), torch.float64)
+    assert a.data_ptr() != b.data_ptr()                            # outside: fresh tensors
+    with scratch.reusing():
+        c = scratch.empty("t", (3, 4), torch.float64)
+        d = scratch.empty("t", (2, 5), torch.float64)
+        assert c.data_ptr() == d.data_ptr() and d.shape == (2, 5)
+        e = scratch.empty("t", (50,), torch.float64)                # larger: a new buffer
+        assert e.numel() == 50 and scratch.empty("t", (4,), torch.float64).data_ptr() == e.data_ptr()
+        assert scratch.empty("u", (4,), torch.float64).data_ptr() != e.data_ptr()     # one buffer per name
+
+
 def test_positions_keep_their_precision_far_from_the_origin(scene):
     """Map-projected coordinates: the store switches to float64 positions."""
     from dataclasses import replace

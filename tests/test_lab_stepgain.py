@@ -10,7 +10,7 @@ from inference.lab.evidence import gain_proposal, reference_log_evidence, route_
 from inference.lab.prior import prior_windows
 from inference.sampling.context import make_context
 from inference.sampling.proposal import step_gain_gaussian
-from inference.sampling.stepgain import class_priors, mixture_log_density, shares
+from inference.sampling.stepgain import class_priors, mixture_log_ratio, shares
 from inference.types import PredictConfig
 from osp_pyro.params import get_params
 
@@ -47,16 +47,25 @@ def test_constant_gains_are_the_gain_h_closed_form():
         torch.testing.assert_close(Lt, z)
 
 
-def test_mixture_density_of_equal_components_is_the_component():
+def test_mixture_log_ratio_is_that_of_the_full_densities():
+    """``mixture_log_ratio`` (relative densities, the prior term left out) is log q_1 - log sum_j (n_j / K) q_j of
+    the full densities (``log_prob``), for distinct components and two scale classes' priors; 0 for equal ones."""
     w, _ = prior_windows(IND, 2, seed=6)
     ctx = make_context(IND, PredictConfig(), 30, 50)
     prec, _ = class_priors(ctx, 30)
+    prec = tuple(torch.cat([a, 4 * a]) for a in prec)                                # U = 2 random-walk priors
     y = (w.observed[:, 1:] - w.observed[:, :-1]).double() / IND.dt
     g = torch.ones(y.shape[:2], dtype=torch.float64)
-    q = step_gain_gaussian(prec, y, g, g, ctx.obs_sd)
-    v = q.draw(torch.randn(2, 7, 30, 2, dtype=torch.float64), torch.zeros(2, 7, dtype=torch.long))
-    u = torch.zeros(2, 7, dtype=torch.long)
-    torch.testing.assert_close(mixture_log_density([q, q, q], v, u, 100), q.log_prob(v, u))
+    gen = torch.Generator().manual_seed(1)
+    h = 0.3 + 0.7 * torch.rand(y.shape[:2], dtype=torch.float64, generator=gen)
+    comps = [step_gain_gaussian(prec, y, a, b, ctx.obs_sd) for a, b in ((g, g), (0.5 * g, 0.25 * g), (h, h * h))]
+    u = torch.randint(0, 2, (2, 7), generator=gen)
+    v = comps[2].draw(torch.randn(2, 7, 30, 2, dtype=torch.float64, generator=gen), u)
+    full = torch.stack([q.log_prob(v, u) + math.log(k / 7) for q, k in zip(comps, shares(7, 3))], -1)
+    torch.testing.assert_close(mixture_log_ratio(comps, v, u), comps[0].log_prob(v, u) - full.logsumexp(-1),
+                               rtol=0, atol=1e-8)
+    same = mixture_log_ratio([comps[0]] * 3, v, u)
+    torch.testing.assert_close(same, torch.zeros_like(same), rtol=0, atol=1e-10)
     assert shares(100, 3) == [34, 33, 33] and sum(shares(7, 3)) == 7
 
 

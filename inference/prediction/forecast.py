@@ -32,10 +32,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from torch import Tensor
 
 from inference.evaluation.methods import check_options, get_predictor
 from inference.importance import ess_of
 from inference.types import PredictConfig, Prediction, check_prediction
+from inference.util import scratch
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
@@ -50,6 +52,16 @@ def position_dtype(windows: Windows) -> np.dtype:
     return np.dtype(np.float32 if big < FLOAT32_SAFE_M else np.float64)
 
 
+def positions(samples: Tensor, dtype: np.dtype) -> np.ndarray:
+    """``samples`` as a numpy array of ``dtype`` (float64: the samples' own memory; float32: a copy, into a reused
+    buffer inside ``util.scratch.reusing()``)."""
+    if dtype == np.float64:
+        return samples.numpy()
+    out = scratch.empty("positions", tuple(samples.shape), torch.from_numpy(np.empty(0, dtype)).dtype).numpy()
+    np.copyto(out, samples.numpy(), casting="same_kind")
+    return out
+
+
 def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None):
     """The Dataset of one batch of windows (module docstring), with the prediction's decisions where it has them."""
     import xarray as xr
@@ -59,7 +71,7 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
     log_w = pred.log_weights.double() if pred.log_weights is not None else torch.log(w)
     log_w = log_w - torch.logsumexp(log_w, -1, keepdim=True)          # normalised: log w_k exactly
     data = {
-        "samples": (("window", "sample", "step", "xy"), pred.samples.numpy().astype(dtype)),
+        "samples": (("window", "sample", "step", "xy"), positions(pred.samples, dtype)),
         "weight": (("window", "sample"), w.numpy()),
         "log_weight": (("window", "sample"), log_w.numpy()),
         "ess": (("window",), ess_of(w).numpy()),
@@ -110,8 +122,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
         return to_dataset(batch, pred, method=method, dtype=dtype)
 
     def batch(start: int):
-        ds = dataset(windows.select(torch.arange(start, min(start + chunk_size, len(windows)))))
-        return sink(ds, start) if sink else ds
+        part = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
+        if sink is None:
+            return dataset(part)
+        with scratch.reusing():            # each batch written before the next: its large arrays reuse memory
+            return sink(dataset(part), start)
 
     starts = range(0, len(windows), chunk_size)
     if workers > 1 and len(starts) > 1:

@@ -191,6 +191,21 @@ class StepGainGaussian:
         return -0.5 * quad + self.per_draw(self.log_det, u) - n * math.log(2 * math.pi)
 
 
+def relative_log_densities(comps: list[StepGainGaussian], v: Tensor, u: Tensor) -> Tensor:
+    """[W, K, C]: log q_j(v | u) of each of the C components (``v`` [W, K, n_obs, 2], priors ``u`` [W, K]) up to a
+    term common to components with the same priors, ``-(1/2) v^T C_u^-1 v - n_obs log 2 pi``: ``log_prob``'s
+    expanded form without ``prior_quad``, every component's gains' part and linear term in one matrix product."""
+    W, K, n, _ = v.shape
+    gains = torch.stack([q.gain_precision for q in comps], -1)                       # [W, n, C]
+    linear = torch.stack([q.linear.reshape(W, 2 * n) for q in comps], -1)            # [W, 2 n, C]
+    gq = torch.bmm(v.square().sum(-1), gains)                                        # [W, K, C]
+    bv = torch.bmm(v.reshape(W, K, 2 * n), linear)
+    # log det P - b . m / 2 per window and prior: [W, U, C]
+    const = torch.stack([q.log_det - 0.5 * (q.mean * q.linear[:, None]).sum((-1, -2)) for q in comps], -1)
+    per_draw = const[:, :1].expand(W, K, len(comps)) if const.shape[1] == 1 else const[torch.arange(W)[:, None], u]
+    return bv.sub_(gq, alpha=0.5).add_(per_draw)
+
+
 def random_walk_precision(n: int, sds: Tensor, v0_sd: float) -> tuple[Tensor, Tensor]:
     """(diagonal [U, n], off-diagonal [U, n - 1]) of the tridiagonal precision of v_0 ~ N(0, v0_sd^2),
     v_t = v_{t-1} + N(0, sd^2), for each random-walk sd in ``sds`` [U]."""

@@ -21,6 +21,7 @@ from inference.sampling.forward import OUT_DTYPE, forward
 from inference.sampling.stepgain import step_gain_weights
 from inference.sampling.vehicles import Vehicles
 from inference.types import PredictConfig, Prediction, check_prediction, name_windows
+from inference.util import scratch
 from inference.util.forked import forked_map
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
@@ -98,7 +99,9 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
     starts = list(range(0, B, chunk))
     decide = keep and ctx.decisions and getattr(chunk_fn, "func", chunk_fn) is predict_chunk   # (a partial of it)
     if keep:
-        samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE)
+        # (forked workers write into shared memory; one process may reuse its buffer: ``util.scratch``)
+        samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE) if workers > 1 else \
+            scratch.empty("samples", (B, K, n_pred, 2), OUT_DTYPE)
         weights = torch.empty(B, K, dtype=windows.observed.dtype)
         ess = torch.empty(B, dtype=torch.float64)
         single = torch.zeros(B, dtype=torch.bool)

@@ -40,7 +40,14 @@ from inference.importance import DecisionMarginals, normalise
 from inference.sampling.context import Context
 from inference.sampling.decisions import reduce_decisions, scale_posterior
 from inference.sampling.kernel import Kernel
-from inference.sampling.proposal import GAINS, Proposal, StepGainGaussian, random_walk_precision, step_gain_gaussian
+from inference.sampling.proposal import (
+    GAINS,
+    Proposal,
+    StepGainGaussian,
+    random_walk_precision,
+    relative_log_densities,
+    step_gain_gaussian,
+)
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import (
     BankDraws,
@@ -95,8 +102,9 @@ def sample_log_ratio(ctx: Context, obs: Tensor, veh: Vehicles, v: Tensor, centre
     [W, n_obs, 2]: a ``Proposal`` whose tables hold the draws (window w's at columns w K .. w K + K - 1)."""
     W, K, n_obs, _ = v.shape
     dev = (v - centre[:, None]).reshape(W * K, n_obs, 2)
+    # max_dev per window [W, 1, n_obs] (its own K draws): fewer (window, step) pairs pass the skip test
     prop = Proposal(1.0, None, None, dev[..., 0].T.to(ctx.dtype).contiguous(), dev[..., 1].T.to(ctx.dtype).contiguous(),
-                    dev.norm(dim=-1).amax(0), None)
+                    dev.norm(dim=-1).view(W, K, n_obs).amax(1)[:, None], None)
     return observed_log_ratio(ctx, BankDraws(prop, torch.arange(W * K).view(W, K)), obs, veh, centre)
 
 
@@ -111,9 +119,8 @@ def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: 
     pick = lambda q: q.mean[torch.arange(len(u)), u]                                # [W, n_obs, 2]
     m = torch.stack([pick(q) for q in comps], 1)                                    # [W, H, n_obs, 2]
     lr = sample_log_ratio(ctx, obs, veh, m, pick(comps[0])).log_ratio.to(DTYPE)     # [W, H]
-    uu = u[:, None].expand(len(u), len(gains))
-    score = torch.stack([lr[:, j] + comps[0].log_prob(m, uu)[:, j] - q.log_prob(m, uu)[:, j]
-                         for j, q in enumerate(comps)], 1)
+    rel = relative_log_densities(comps, m, u[:, None].expand(len(u), len(gains)))  # [W, H (mean), H (component)]
+    score = lr + rel[..., 0] - rel.diagonal(dim1=1, dim2=2)                          # log q_1(m_h) - log q_h(m_h)
     return torch.tensor(gains, dtype=DTYPE)[score.argmax(1)]
 
 
@@ -143,14 +150,14 @@ def shares(K: int, n: int) -> list[int]:
     return [K // n + (j < K % n) for j in range(n)]
 
 
-def mixture_log_density(comps: list[StepGainGaussian], v: Tensor, u: Tensor, K: int,
-                        first: Tensor | None = None) -> Tensor:
-    """[W, K] log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u`` [W, K] (the class
-    probabilities are the same in every component and cancel against q_1's); ``first``: comps[0]'s log density."""
-    pq = comps[0].prior_quad(v, u)                               # the components share their priors
-    logs = [(first if j == 0 and first is not None else q.log_prob(v, u, pq)) + math.log(k / K)
-            for j, (q, k) in enumerate(zip(comps, shares(K, len(comps))))]
-    return torch.logsumexp(torch.stack(logs, -1), -1)
+def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor) -> Tensor:
+    """[W, K] log q_1(v | c) - log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u``
+    [W, K] (the class probabilities are the same in every component and cancel, and so does the components'
+    shared prior term: ``proposal.relative_log_densities``)."""
+    K = v.shape[1]
+    rel = relative_log_densities(comps, v, u)                                        # [W, K, C]
+    log_share = torch.tensor([math.log(k / K) for k in shares(K, len(comps))], dtype=rel.dtype)
+    return rel[..., 0] - torch.logsumexp(rel + log_share, -1)
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
@@ -167,9 +174,7 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in ((ones, ones), (h, h * h), (g1, g2))]
     v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
-    u = index[cls]
-    log_q1 = comps[0].log_prob(v, u)
-    wt = normalise(lr.log_ratio.to(DTYPE) + log_q1 - mixture_log_density(comps, v, u, K, log_q1))
+    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls]))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
