@@ -160,13 +160,15 @@ class StepGainGaussian:
 
     def draw(self, z: Tensor, u: Tensor) -> Tensor:
         """[W, K, n_obs, 2]: ``mean + L^-T z`` of standard normals ``z`` [W, K, n_obs, 2] under prior ``u`` [W, K]."""
-        ld, ls = self.per_draw(self.l_diag, u)[..., None], self.per_draw(self.l_sub, u)[..., None]
-        x = torch.empty_like(z)
-        n = z.shape[-2]
-        x[:, :, n - 1] = z[:, :, n - 1] / ld[:, :, n - 1]
+        # time-major [n, W, K, ...], so that each step of the recursion reads and writes contiguous memory
+        tm = lambda a: a.movedim(2, 0).contiguous()                                       # noqa: E731
+        ld, ls, zt = tm(self.per_draw(self.l_diag, u)[..., None]), tm(self.per_draw(self.l_sub, u)[..., None]), tm(z)
+        x = torch.empty_like(zt)
+        n = zt.shape[0]
+        torch.div(zt[n - 1], ld[n - 1], out=x[n - 1])
         for t in range(n - 2, -1, -1):                                # back substitution L^T x = z
-            x[:, :, t] = (z[:, :, t] - ls[:, :, t] * x[:, :, t + 1]) / ld[:, :, t]
-        return x.add_(self.per_draw(self.mean, u))
+            torch.div(zt[t] - ls[t] * x[t + 1], ld[t], out=x[t])
+        return x.movedim(0, 2).add(self.per_draw(self.mean, u))
 
     def prior_quad(self, v: Tensor, u: Tensor) -> Tensor:
         """[W, K]: v^T C_u^-1 v over both axes (the part of every component's quadratic form that its gains leave)."""
@@ -196,10 +198,12 @@ def relative_log_densities(comps: list[StepGainGaussian], v: Tensor, u: Tensor) 
     term common to components with the same priors, ``-(1/2) v^T C_u^-1 v - n_obs log 2 pi``: ``log_prob``'s
     expanded form without ``prior_quad``, every component's gains' part and linear term in one matrix product."""
     W, K, n, _ = v.shape
-    gains = torch.stack([q.gain_precision for q in comps], -1)                       # [W, n, C]
+    # (t, axis) flattened: the gains' precision repeated for both axes, so that both terms are matrix products
+    gains = torch.stack([q.gain_precision for q in comps], -1).repeat_interleave(2, 1)   # [W, 2 n, C]
     linear = torch.stack([q.linear.reshape(W, 2 * n) for q in comps], -1)            # [W, 2 n, C]
-    gq = torch.bmm(v.square().sum(-1), gains)                                        # [W, K, C]
-    bv = torch.bmm(v.reshape(W, K, 2 * n), linear)
+    flat = v.reshape(W, K, 2 * n)
+    gq = torch.bmm(flat * flat, gains)                                               # [W, K, C]
+    bv = torch.bmm(flat, linear)
     # log det P - b . m / 2 per window and prior: [W, U, C]
     const = torch.stack([q.log_det - 0.5 * (q.mean * q.linear[:, None]).sum((-1, -2)) for q in comps], -1)
     per_draw = const[:, :1].expand(W, K, len(comps)) if const.shape[1] == 1 else const[torch.arange(W)[:, None], u]

@@ -101,10 +101,12 @@ def sample_log_ratio(ctx: Context, obs: Tensor, veh: Vehicles, v: Tensor, centre
     """``weights.observed_log_ratio`` of arbitrary draws ``v`` [W, K, n_obs, 2] (float64) about ``centre``
     [W, n_obs, 2]: a ``Proposal`` whose tables hold the draws (window w's at columns w K .. w K + K - 1)."""
     W, K, n_obs, _ = v.shape
-    dev = (v - centre[:, None]).reshape(W * K, n_obs, 2)
+    dev = torch.empty(2, n_obs, W, K, dtype=v.dtype)                                # written axis- and step-major
+    torch.sub(v.permute(3, 2, 0, 1), centre.permute(2, 1, 0)[..., None], out=dev)
+    dev_x, dev_y = (a.to(ctx.dtype).view(n_obs, W * K) for a in dev)                 # [n_obs, W K] contiguous
     # max_dev per window [W, 1, n_obs] (its own K draws): fewer (window, step) pairs pass the skip test
-    prop = Proposal(1.0, None, None, dev[..., 0].T.to(ctx.dtype).contiguous(), dev[..., 1].T.to(ctx.dtype).contiguous(),
-                    dev.norm(dim=-1).view(W, K, n_obs).amax(1)[:, None], None)
+    max_dev = torch.hypot(dev_x, dev_y).to(torch.float64).view(n_obs, W, K).amax(-1).T[:, None]
+    prop = Proposal(1.0, None, None, dev_x, dev_y, max_dev, None)
     return observed_log_ratio(ctx, BankDraws(prop, torch.arange(W * K).view(W, K)), obs, veh, centre)
 
 
@@ -136,7 +138,7 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor, comp
     sizes = shares(K, len(comps))
     for q, k in zip(comps, sizes):
         cls = allocate(log_post, k)
-        vs.append(q.draw(ctx.bank.bank.normal[rows[:, start:start + k], :n_obs].to(DTYPE), index[cls]))
+        vs.append(q.draw(ctx.bank.bank.normal[:, :n_obs][rows[:, start:start + k]].to(DTYPE), index[cls]))
         classes.append(cls)
         frac = torch.stack([(cls == c).double().mean(1) for c in range(len(index))], 1)       # [W, J]
         centre = centre + (k / K) * torch.einsum("wj,wjtc->wtc", frac, q.mean[:, index])
