@@ -230,7 +230,8 @@ class Forward:
         g = lambda a: a.reshape(-1).index_select(0, at)                      # noqa: E731
         px, py = g(relx), g(rely)
         z = ctx.kernel.risk.logit(px, py, torch.addcmul(px * px, py, py), g(vx) - yv_x[row, 0], g(vy) - yv_y[row, 0])
-        yes = at[gt0(g(ctx.bank.take(ctx.bank.thr, j, key, K)).sub_(z)).nonzero().squeeze(-1)]
+        thr = ctx.bank.thr[j].index_select(0, key.index_select(0, row).add_(at - row * K))    # the samples' thresholds
+        yes = at[gt0(thr.sub_(z)).nonzero().squeeze(-1)]
         if len(yes):
             a_i, k = yes // K, yes % K
             gx = influence(lat[a_i, k], ctx.kernel.u, p.u_max)
