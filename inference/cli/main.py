@@ -75,9 +75,22 @@ def version() -> str:
         return "unknown (not installed: pip install -e .)"
 
 
+class VersionAction(argparse.Action):
+    """``--version``: the installed version, looked up only when asked (importlib.metadata costs every command
+    tens of milliseconds of start-up otherwise)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=default,
+                         help=help or "show the program's version number and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"osp-pyro {version()}")               # on stdout, as argparse's version action
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="osp-pyro", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"osp-pyro {version()}")
+    parser.add_argument("--version", action=VersionAction)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for add in (add_data, add_evaluate, add_predict, add_fit, add_recovery, add_plot, add_bench,
                 add_validate, add_adapt):
