@@ -402,6 +402,62 @@ def test_osp_guide_is_keyed_per_window(forward):
         assert (step - step.median(1, keepdim=True).values).abs().amax((1, 2)).min() < 1e-12
 
 
+@pytest.mark.parametrize("forward", ["sample", "posterior-mean"])
+def test_osp_guide_futures_are_the_kalman_predictive_without_vehicles(forward):
+    """Without vehicles the model is linear-Gaussian: osp-guide's futures must be the closed-form Kalman
+    predictive of ``x_{29+s} = xhat_29 + dt (s v_29 + sigma_v sum_{m<s} (s - m) eps_m)``, i.e. mean
+    ``xhat_29 + dt s m_29`` and per-axis variance ``dt^2 (s^2 P_29 + sigma_v^2 sum_{m=1}^{s-1} m^2)`` for
+    ``"sample"``, and every sample at that mean for ``"posterior-mean"`` (the estimate is exact with equal
+    weights). Guards the route's forward (time origin, start, v at the last observed step, the walk's sd)."""
+    from inference.lab.prior import prior_windows
+    params = SIMULATION_PARAMS.replace(sigma_v=0.05)        # the walk's spread comparable to v_29's posterior's
+    w, _ = prior_windows(params, 3, seed=1, with_vehicles=False)
+    K = 4000
+    pred = predict_guide(w, params, PredictConfig(n_samples=K, options={"forward": forward}))
+    torch.testing.assert_close(pred.weights, torch.full_like(pred.weights, 1 / K))
+    mean, cov = kalman_velocity_posterior(w.observed, params)                      # [B, T, 2], [T, T]
+    dt, sv = params.dt, params.sigma_v
+    s = torch.arange(1, w.n_pred + 1, dtype=F64)                                    # [n_pred]
+    exact_mean = w.observed[:, -1, None].to(F64) + dt * s[:, None] * mean[:, None, -1]   # [B, n_pred, 2]
+    walk = torch.cat([torch.zeros(1, dtype=F64), (torch.arange(1, w.n_pred, dtype=F64) ** 2).cumsum(0)])
+    exact_var = dt**2 * (s**2 * cov[-1, -1] + sv**2 * walk)                          # [n_pred]
+    x = pred.samples.to(F64)                                                        # [B, K, n_pred, 2]
+    if forward == "posterior-mean":
+        torch.testing.assert_close(x, exact_mean[:, None].expand_as(x), atol=1e-9, rtol=0)
+        return
+    se = (exact_var / K).sqrt()[None, :, None]
+    z = (x.mean(1) - exact_mean) / se
+    assert z.abs().max() < 4.5, z.abs().max()                # 3 windows x 50 steps x 2 axes, correlated in s
+    ratio = x.var(1) / exact_var[None, :, None]                                     # sd of the ratio ~ sqrt(2 / K)
+    assert (ratio - 1).abs().max() < 5 * math.sqrt(2 / K), ratio
+
+
+def test_osp_guide_without_fit_is_osp_without_refinement():
+    """With ``guide_steps: 0`` osp-guide is osp's q = 1 Kalman proposal without osp's gain-h refinement
+    (``refine_fraction: 0``): on prior-predictive windows with vehicles, where both keep a good ESS, their
+    weighted predictive means at 5 s agree within the Monte Carlo error (mean z^2 ~ 1), and so do their spreads:
+    the two forwards (``osp_model`` run forward, ``sampling.forward``) are one model's."""
+    from inference.lab.prior import prior_windows
+    from osp_pyro.params import get_params
+    params = get_params("anderson2020-ind")
+    w, _ = prior_windows(params, 20, seed=0)
+    cfg = PredictConfig(n_samples=1000)
+    moments = []
+    for route, opts in (("osp", {"refine_fraction": 0.0}), ("osp-guide", {"forward": "sample", "guide_steps": 0})):
+        fn, c, _ = get_predictor(route, cfg)
+        pred = fn(w, params, c.with_options(**opts))
+        x, wt = pred.samples[:, :, -1].to(F64), pred.weights.to(F64)[..., None]      # [B, K, 2], [B, K, 1]
+        m = (wt * x).sum(1)
+        moments.append((m, (wt * (x - m[:, None]) ** 2).sum(1), pred.ess.to(F64)))
+    (m0, v0, e0), (m1, v1, e1) = moments
+    ok = (e0 > 300) & (e1 > 300) & w.vehicle_mask[w.scene].any(-1)
+    assert int(ok.sum()) >= 10
+    z = (m0 - m1)[ok] / (v0 / e0[:, None] + v1 / e1[:, None])[ok].sqrt()
+    assert float((z**2).mean()) < 2.0 and z.abs().max() < 4.5, z
+    sd_ratio = (v1[ok] / v0[ok]).sqrt()
+    assert (sd_ratio - 1).abs().max() < 0.25 and abs(float(sd_ratio.mean()) - 1) < 0.05, sd_ratio
+
+
 # ---------------------------------------------------------------------------------------------------- routes / CV
 def test_crossval_fits_each_fold_by_the_chosen_route():
     """``crossval_params(fit_method=...)``: every fold fitted on the other folds' clips only, by the chosen route,

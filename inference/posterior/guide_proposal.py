@@ -322,9 +322,11 @@ def predict_guide(windows: Windows, params: OSPParams, config: PredictConfig) ->
     ``guide_particles`` (4), ``guide_learn_scale`` (False; True also fits per-window, per-axis, per-frame log
     scales of the Kalman factor -- measured worse: the ELBO shrinks the proposal, heavier weight tails),
     ``guide_scale`` (1.0: a final inflation of the proposal's factor), ``forward`` (``"posterior-mean"``, the
-    default as for ``osp``: every sample moves with the importance estimate of E[v_{T-1} | data], decisions
-    sampled, equal weights; ``"sample"``: the full posterior predictive, each sample its own v and random walk,
-    its importance weight), ``collapse_fraction`` (0.05). ``Prediction.ess`` is the importance weights' ESS;
+    default here, not ``osp``'s, whose default is ``"sample"``: every sample moves with the importance estimate
+    of E[v_{T-1} | data], decisions sampled, equal weights; ``"sample"``: the full posterior predictive, each
+    sample its own v and random walk, its importance weight), ``collapse_fraction`` (0.05). Unlike ``osp`` there
+    is no gain-h refinement of low-ESS windows: where the pedestrian yielded at many observed steps, the one
+    Gaussian proposal (fitted or not) can collapse to a few draws. ``Prediction.ess`` is the importance weights' ESS;
     the decisions (``p_attention`` ...) are those of the guide's own weighted draws.
     """
     if params is None:
