@@ -197,7 +197,8 @@ class GuideOptions(Options):
     guide_particles: int = option(4, "ELBO particles per step", lo=1)
     guide_learn_scale: bool = option(False, "also fit per-window log scales of the Kalman factor")
     guide_scale: float = option(1.0, "final inflation of the proposal's factor", lo=0.0, lo_open=True)
-    forward: str = option("posterior-mean", "as for osp", choices=FORWARD_MODES)
+    forward: str = option("posterior-mean", "the future, as osp's option of that name (whose default is 'sample')",
+                          choices=FORWARD_MODES)
     collapse_fraction: float = option(0.05, "collapsed-weights threshold, fraction of K", lo=0.0, hi=1.0)
 
 
