@@ -22,10 +22,12 @@ unseen place over the population (so the table is wider where places differ), at
 An unseen place is centred on the sites' mean effect (``Population.log_scale``, ``log_past_scale``, ``log_noise``; the
 base logits carry delta's). The logit shift is integrated exactly per window (the class prior of one window is E[softmax(logit pi + delta)],
 by a fixed-seed antithetic Monte Carlo average), the scale effect by Gauss-Hermite quadrature (``NODES`` points): class
-(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta and xi enter at their
-posterior means (``sigma_v exp(zeta)``, ``sigma_x exp(xi)``; an unseen place's at the sites' mean): integrating zeta
-would triple the classes again, and sigma_x is one number of the sampler (limitations: their spread does not widen
-the predictive).
+(c, k) has free-step sd f_c exp(m + sqrt(2) s x_k) and prior weight w_k / sqrt(pi). A place's zeta enters at its
+posterior mean (``sigma_v exp(zeta)``; an unseen place's at the sites' mean: integrating it would triple the classes
+again, so its spread does not widen the predictive). xi's table is at its mean (``sigma_x exp(xi)``), and the place
+records xi's spread (``noise_sd``: an unseen place's the population's, a seen one's its posterior and the clips'
+spread) with ``NOISE_NODES``: ``noise_nodes`` gives the Gauss-Hermite nodes of sigma_x over it, which the sampler
+mixes per window by each node's evidence (``inference.sampling.noise``); sigma_x is one number of a parameter set.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ from torch import Tensor
 from .params import OSPParams
 
 NODES = 3                 # Gauss-Hermite points over a place's log scale effect
+NOISE_NODES = 5           # Gauss-Hermite points over its log noise effect xi (the sampler's mixture over sigma_x)
 DRAWS = 1 << 15           # Monte Carlo draws of the logit shift, in antithetic pairs (fixed seed: the table is a
                           # function of its inputs)
 
@@ -196,10 +199,11 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     if effect is None:      # a new site: around the sites' mean effect, with the population's spread
         effect = PlaceEffect((0.0,) * pop.n_logits, (pop.logit_sd,) * pop.n_logits, pop.log_scale, pop.scale_sd, 0,
                              pop.log_past_scale, pop.past_scale_sd, pop.log_noise, pop.noise_sd)
-        logit_sd, s = effect.logits_sd, effect.log_scale_sd
+        logit_sd, s, noise_sd = effect.logits_sd, effect.log_scale_sd, effect.log_noise_sd
     else:                   # a new clip at a seen site: its posterior and the clips' spread around it
         logit_sd = tuple(math.hypot(x, pop.clip_logit_sd) for x in effect.logits_sd)
         s = math.hypot(effect.log_scale_sd, pop.clip_scale_sd)
+        noise_sd = math.hypot(effect.log_noise_sd, pop.clip_noise_sd)
     J = pop.n_classes
     mean_logits, m, zeta, xi = effect.logits, effect.log_scale, effect.log_past_scale, effect.log_noise
     x, w = np.polynomial.hermite.hermgauss(NODES)
@@ -216,4 +220,27 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
         future_scales=tuple(f_c * fk / math.exp(zeta) for f_c in pop.future_scales for fk in factors),
         scale_probs=expand(shifted(pop.logits, 0)),
         ahead_scale_probs=expand(shifted(pop.ahead_logits, 1)) if pop.ahead_logits else (),
-        place=json.loads(json.dumps({"site": site, "seen": seen, "nodes": NODES, "effect": asdict(effect)})))
+        place=json.loads(json.dumps({"site": site, "seen": seen, "nodes": NODES, "effect": asdict(effect),
+                                     "noise_nodes": NOISE_NODES, "noise_sd": noise_sd})))
+
+
+def noise_nodes(params: OSPParams) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(sigma_x of each node, its prior weight): Gauss-Hermite nodes of ``sigma_x exp(x)``, x ~ N(0, noise_sd^2),
+    over the place's xi spread (``params.place``: ``noise_nodes`` points, ``noise_sd``; ``at_place``); one node,
+    ``params.sigma_x`` itself, without a spread or for parameters not at a place."""
+    place = params.place or {}
+    n, sd = int(place.get("noise_nodes", 1)), float(place.get("noise_sd", 0.0))
+    if n <= 1 or not sd > 0:
+        return (params.sigma_x,), (1.0,)
+    x, w = np.polynomial.hermite.hermgauss(n)
+    return (tuple(params.sigma_x * math.exp(math.sqrt(2.0) * sd * float(xk)) for xk in x),
+            tuple(float(wk) for wk in w / w.sum()))
+
+
+def at_noise_node(params: OSPParams, sigma_x: float) -> OSPParams:
+    """``params`` at one node of ``noise_nodes``: observation noise ``sigma_x``, a place of one node (so that
+    ``pop_sigma_x`` still finds the population's)."""
+    place = dict(params.place or {})
+    eff = dict(place.get("effect") or {})
+    eff["log_noise"] = eff.get("log_noise", 0.0) + math.log(sigma_x / params.sigma_x)
+    return params.replace(sigma_x=sigma_x, place={**place, "effect": eff, "noise_nodes": 1})

@@ -18,6 +18,7 @@ from torch import Tensor
 from inference.importance import DecisionMarginals
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import OUT_DTYPE, forward
+from inference.sampling.noise import noise_mixture
 from inference.sampling.stepgain import step_gain_weights
 from inference.sampling.vehicles import Vehicles
 from inference.types import PredictConfig, Prediction, check_prediction, name_windows
@@ -153,7 +154,10 @@ def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> P
     opts = read_options(config)
     with torch_threads(opts.threads):
         ctx = make_context(params, config, windows.n_obs, windows.n_pred, options=opts)
-        pred, _ = run_chunks(windows, params, config, ctx, opts.chunk_size, opts.workers)
+        # a place's sigma_x over its spread: the mixture over its nodes (sampling.noise; one node: None)
+        mixture = noise_mixture(params, config, windows, opts, predict_chunk)
+        pred, _ = run_chunks(windows, params, config, ctx, opts.chunk_size, opts.workers,
+                             chunk_fn=mixture or predict_chunk)
     return check_prediction(windows, pred)
 
 
