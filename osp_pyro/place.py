@@ -27,7 +27,8 @@ posterior mean (``sigma_v exp(zeta)``; an unseen place's at the sites' mean: int
 again, so its spread does not widen the predictive). xi's table is at its mean (``sigma_x exp(xi)``), and the place
 records xi's spread (``noise_sd``: an unseen place's the population's, a seen one's its posterior and the clips'
 spread) with ``NOISE_NODES``: ``noise_nodes`` gives the Gauss-Hermite nodes of sigma_x over it, which the sampler
-mixes per window by each node's evidence (``inference.sampling.noise``); sigma_x is one number of a parameter set.
+mixes (``inference.sampling.noise``; sigma_x is one number of a parameter set) with the population's weights, or
+(``NOISE_EVIDENCE``) each window's posterior weights by its observed evidence.
 """
 from __future__ import annotations
 
@@ -45,6 +46,11 @@ from .params import OSPParams
 
 NODES = 3                 # Gauss-Hermite points over a place's log scale effect
 NOISE_NODES = 5           # Gauss-Hermite points over its log noise effect xi (the sampler's mixture over sigma_x)
+# The mixture's node weights: the population's (False: xi's likelihood from the observed window is cut, Plummer 2015)
+# or each window's posterior by its observed evidence (True). On the training clips themselves the observed
+# evidence puts sigma_x at 0.5-0.7 x the fitted one (the composite predictive likelihood fits it; DUT's tracks are
+# smoother at 0.1 s than iid noise): weighted by it, the predictive there was far too wide.
+NOISE_EVIDENCE = False
 DRAWS = 1 << 15           # Monte Carlo draws of the logit shift, in antithetic pairs (fixed seed: the table is a
                           # function of its inputs)
 
@@ -221,7 +227,8 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
         scale_probs=expand(shifted(pop.logits, 0)),
         ahead_scale_probs=expand(shifted(pop.ahead_logits, 1)) if pop.ahead_logits else (),
         place=json.loads(json.dumps({"site": site, "seen": seen, "nodes": NODES, "effect": asdict(effect),
-                                     "noise_nodes": NOISE_NODES, "noise_sd": noise_sd})))
+                                     "noise_nodes": NOISE_NODES, "noise_sd": noise_sd,
+                                     "noise_evidence": NOISE_EVIDENCE})))
 
 
 def noise_nodes(params: OSPParams) -> tuple[tuple[float, ...], tuple[float, ...]]:

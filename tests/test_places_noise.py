@@ -36,8 +36,9 @@ def walk(seed: int = 0, n_obs: int = 30, n_pred: int = 50, vehicles=(), jitter: 
     return make_scene(obs, list(vehicles), n_pred=n_pred)
 
 
-def spread(params: OSPParams, n: int, sd: float) -> OSPParams:
-    return params.replace(place={"site": None, "seen": False, "noise_nodes": n, "noise_sd": sd})
+def spread(params: OSPParams, n: int, sd: float, evidence: bool = True) -> OSPParams:
+    return params.replace(place={"site": None, "seen": False, "noise_nodes": n, "noise_sd": sd,
+                                 "noise_evidence": evidence})
 
 
 def test_nodes_are_gauss_hermite_over_the_log_noise_and_one_node_is_the_table():
@@ -54,13 +55,16 @@ def test_nodes_are_gauss_hermite_over_the_log_noise_and_one_node_is_the_table():
 
 
 def test_at_place_records_the_noise_spread_of_an_unseen_place():
-    from osp_pyro.place import NOISE_NODES, Population, population_of
+    from osp_pyro.place import NOISE_EVIDENCE, NOISE_NODES, PlaceEffect, Population, population_of
     base = with_population()
     pop = population_of(base)
     pop = Population(**{**pop.__dict__, "noise_sd": 0.35, "clip_noise_sd": 0.2})
     p = at_place(base.replace(population=pop.to_dict()))
     assert p.place["noise_nodes"] == NOISE_NODES and p.place["noise_sd"] == pytest.approx(0.35)
-    assert len(noise_nodes(p)[0]) == NOISE_NODES
+    seen = at_place(base.replace(population=pop.to_dict()), effect=PlaceEffect((0.0, 0.0), (0.0, 0.0), 0.0, 0.0,
+                                                                               log_noise_sd=0.15))
+    assert seen.place["noise_sd"] == pytest.approx(math.hypot(0.15, 0.2))     # a new clip at a seen site
+    assert len(noise_nodes(p)[0]) == NOISE_NODES and p.place["noise_evidence"] is NOISE_EVIDENCE
 
 
 def test_node_slots_are_stratified_and_spread_over_each_nodes_draws():
@@ -112,10 +116,12 @@ def test_node_evidence_is_the_dense_gaussians_without_vehicles():
     assert np.allclose(np.diff(got), np.diff(exact), atol=1e-8)
 
 
-def test_mixture_predictive_is_the_closed_form_kalman_mixture_without_vehicles():
+@pytest.mark.parametrize("evidence", [True, False])
+def test_mixture_predictive_is_the_closed_form_kalman_mixture_without_vehicles(evidence):
     """No vehicle, 3 nodes x 2 classes: the weighted samples' mean and variance at 1..5 s are those of the mixture of
-    the nodes' closed-form predictives (``scales.predictive``) under p(n, c | y) from the dense evidence."""
-    params = spread(TWO, 3, 0.6)
+    the nodes' closed-form predictives (``scales.predictive``) under p(n | y) from the dense evidence (or the
+    population's weights: the evidence cut) and each node's p(c | y, n)."""
+    params = spread(TWO, 3, 0.6, evidence)
     w = walk(0, jitter=0.02)                     # between the nodes at 0.020 and 0.057 m (p(n | y) .85, .15)
     K = 16384
     pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64"}))
@@ -126,8 +132,8 @@ def test_mixture_predictive_is_the_closed_form_kalman_mixture_without_vehicles()
     free = torch.tensor(params.free_scales, dtype=F64) * params.sigma_v
     sigmas, prior = noise_nodes(params)
     logz = torch.tensor([math.log(pw) + dense_log_evidence(w, params.replace(sigma_x=s)) for s, pw in zip(sigmas, prior)])
-    pn = torch.softmax(logz, 0)
-    assert int((pn > 0.05).sum()) == 2                                # the case mixes two nodes
+    pn = torch.softmax(logz, 0) if evidence else torch.tensor(prior, dtype=F64)
+    assert int((pn > 0.05).sum()) >= 2                                # the case mixes two nodes or more
     m, second = 0.0, 0.0
     for s, p_n in zip(sigmas, pn):
         lpc, mean, var = predictive(y, sig, torch.tensor(params.scale_probs, dtype=F64).log(), s / params.dt,

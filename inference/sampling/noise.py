@@ -6,8 +6,10 @@ Gauss-Hermite points sigma_x^n with prior weights w_n (``osp_pyro.place.noise_no
 
     p(x_future | y) = sum_n p(n | y) p(x_future | y, sigma_x^n),   p(n | y) = w_n p(y | sigma_x^n) / sum_n' (..),
 
-each window's node posterior from its own observed window (never its future), as the scale classes' posterior is.
-The evidence of node n is the q = 1 proposal's, exact up to the Monte Carlo mean of its importance ratios
+p(n | y) either the population's weights w_n (the default: xi's likelihood from the observed window cut, as the
+place records with ``noise_evidence`` false; ``osp_pyro.place.NOISE_EVIDENCE`` says why) or each window's node
+posterior from its own observed window (never its future), as the scale classes' posterior is. The evidence of
+node n is then the q = 1 proposal's, exact up to the Monte Carlo mean of its importance ratios
 (``weights``' claim: ``pi(v) = q(v) Z_q prod_t L_t / N_t``):
 
     log p(y | sigma_x^n) = log sum_c pi_c(a) N(y; 0, C_c + r_n^2 I) + log mean_k prod_t L_t / N_t (v^k)
@@ -78,6 +80,7 @@ class NoiseMixture:
     contexts: list[Context]
     log_weights: Tensor          # [N]
     chunk_fn: Callable
+    evidence: bool = True        # weigh the nodes by each window's observed evidence (else by ``log_weights`` alone)
     decisions: bool = False      # ``sampler.run_chunks`` reads it: a mixture prediction carries no decisions
 
 
@@ -90,7 +93,8 @@ def noise_mixture(params: OSPParams, config: PredictConfig, windows: Windows, op
         return None
     contexts = [make_context(at_noise_node(params, s), config, windows.n_obs, windows.n_pred, options=options)
                 for s in sigmas]
-    mix = NoiseMixture(contexts, torch.tensor(weights, dtype=torch.float64).log(), chunk_fn)
+    mix = NoiseMixture(contexts, torch.tensor(weights, dtype=torch.float64).log(), chunk_fn,
+                       bool((params.place or {}).get("noise_evidence", False)))
 
     def chunk(part: Windows, params_: OSPParams, config_: PredictConfig, ctx_, out: Tensor | None = None):
         return mixture_chunk(part, config_, mix, out)
@@ -104,11 +108,11 @@ def mixture_chunk(windows: Windows, config: PredictConfig, mix: NoiseMixture, ou
     obs = obs - origin[:, None]
     B, K = len(windows), config.n_samples
     keys = window_keys(windows.index)
-    veh = Vehicles.of(windows, config.vehicles, mix.contexts[0].params.min_vehicle_speed, origin)
-    logz = []
-    for ctx in mix.contexts:
-        logz.append(log_evidence(ctx, obs, veh, ctx.bank.bank.rows(keys, K)))
-    log_post = torch.stack(logz, 1) + mix.log_weights                              # [B, N]
+    log_post = mix.log_weights.expand(B, len(mix.contexts))                        # [B, N]
+    if mix.evidence:
+        veh = Vehicles.of(windows, config.vehicles, mix.contexts[0].params.min_vehicle_speed, origin)
+        log_post = log_post + torch.stack([log_evidence(ctx, obs, veh, ctx.bank.bank.rows(keys, K))
+                                           for ctx in mix.contexts], 1)
     log_post = log_post - log_post.logsumexp(1, keepdim=True)
     node, draw = node_slots(log_post, K)
     samples = torch.empty(B, K, windows.n_pred, 2, dtype=torch.float64) if out is None else out
