@@ -146,3 +146,23 @@ def test_mixture_predictive_is_the_closed_form_kalman_mixture_without_vehicles(e
     assert ((est - m).abs() <= 4 * sd[:, None] / math.sqrt(K) + 1e-9).all(), (est, m)
     emp_var = (wt[:, None, None] * (x - est).square()).sum(0).mean(-1)
     torch.testing.assert_close(emp_var, sd.square(), rtol=0.08, atol=1e-9)
+
+
+def test_mixture_does_not_depend_on_chunking():
+    """Two windows (one near a vehicle) predicted together or one per chunk: the same samples and weights, with the
+    nodes weighed by each window's evidence (keyed noise; the evidence is per window)."""
+    import pandas as pd
+
+    from osp_pyro.data import Windows
+    a, b = walk(5, vehicles=[((3.5, -6.0), (0.0, 4.0))]), walk(6, vehicles=[((3.5, -6.0), (0.0, 4.0))])
+    index = pd.concat([a.index, b.index.assign(agent_id=1)], ignore_index=True)
+    scenes = a.scenes.assign(n_pedestrians=2)
+    both = Windows(observed=torch.cat([a.observed, b.observed]), future=torch.cat([a.future, b.future]),
+                   scene=torch.zeros(2, dtype=torch.long), vehicles=a.vehicles, vehicle_mask=a.vehicle_mask,
+                   index=index, scenes=scenes)
+    params = spread(TWO, 3, 0.5)
+    opts = {"dtype": "float64"}
+    whole = predict_osp(both, params, PredictConfig(n_samples=48, seed=2, options=opts))
+    split = predict_osp(both, params, PredictConfig(n_samples=48, seed=2, options={**opts, "chunk_size": 1}))
+    torch.testing.assert_close(whole.samples, split.samples, rtol=0, atol=1e-12)
+    torch.testing.assert_close(whole.weights.double(), split.weights.double(), rtol=0, atol=1e-12)

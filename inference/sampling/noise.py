@@ -4,13 +4,14 @@ At a place the model never saw, sigma_x = sigma_x(pop) exp(xi) with xi ~ N(m, s^
 spread, from the training clips). sigma_x is one number of a parameter set, so the sampler takes it at nodes:
 Gauss-Hermite points sigma_x^n with prior weights w_n (``osp_pyro.place.noise_nodes``), and
 
-    p(x_future | y) = sum_n p(n | y) p(x_future | y, sigma_x^n),   p(n | y) = w_n p(y | sigma_x^n) / sum_n' (..),
+    p(x_future | y) = sum_n p(n | y) p(x_future | y, sigma_x^n),
 
-p(n | y) either the population's weights w_n (the default: xi's likelihood from the observed window cut, as the
-place records with ``noise_evidence`` false; ``osp_pyro.place.NOISE_EVIDENCE`` says why) or each window's node
-posterior from its own observed window (never its future), as the scale classes' posterior is. The evidence of
-node n is then the q = 1 proposal's, exact up to the Monte Carlo mean of its importance ratios
-(``weights``' claim: ``pi(v) = q(v) Z_q prod_t L_t / N_t``):
+each node's predictive the sampler's at its sigma_x (its classes' posterior from the window as ever). The node
+weights p(n | y) are the population's w_n by default (xi's likelihood from the observed window cut, Plummer 2015:
+the place records ``noise_evidence`` false; ``osp_pyro.place.NOISE_EVIDENCE`` says why), or, with ``noise_evidence``,
+each window's posterior w_n p(y | sigma_x^n) / sum_n' (..) from its own observed window (never its future), as the
+scale classes' is. The evidence of node n is the q = 1 proposal's, exact up to the Monte Carlo mean of its
+importance ratios (``weights``' claim: ``pi(v) = q(v) Z_q prod_t L_t / N_t``):
 
     log p(y | sigma_x^n) = log sum_c pi_c(a) N(y; 0, C_c + r_n^2 I) + log mean_k prod_t L_t / N_t (v^k)
 
