@@ -166,3 +166,27 @@ def test_mixture_does_not_depend_on_chunking():
     split = predict_osp(both, params, PredictConfig(n_samples=48, seed=2, options={**opts, "chunk_size": 1}))
     torch.testing.assert_close(whole.samples, split.samples, rtol=0, atol=1e-12)
     torch.testing.assert_close(whole.weights.double(), split.weights.double(), rtol=0, atol=1e-12)
+
+
+def test_mixture_decisions_are_the_nodes_own_mixed_by_their_weights():
+    """Near a vehicle, nodes weighed by the population's weights (the default): the mixture's p_attention, p_none, p_yield
+    and p_scale are sum_n p(n | y) times node n's own decisions (the sampler at sigma_x^n, keyed noise, so the same
+    whichever windows share its call), and the forecast's zarr variables carry them."""
+    from inference.prediction.forecast import to_dataset
+    w = walk(7, vehicles=[((3.5, -6.0), (0.0, 4.0))])
+    params = spread(TWO, 3, 0.5, evidence=False)
+    cfg = PredictConfig(n_samples=64, seed=3, options={"dtype": "float64"})
+    mixed = predict_osp(w, params, cfg)
+    sigmas, prior = noise_nodes(params)
+    log_post = torch.tensor(prior, dtype=F64).log()[None]                       # [1, 3]: the population's
+    node, _ = node_slots(log_post - log_post.logsumexp(1, keepdim=True), 64)
+    post = torch.where(torch.nn.functional.one_hot(node, 3).sum(1) > 0, log_post.exp(), 0.0)
+    post = post / post.sum(1, keepdim=True)                                       # [1, 3]
+    nodes = [predict_osp(w, at_noise_node(params, s), cfg) for s in sigmas]
+    assert mixed.p_attention is not None and (post > 0).sum() == 3
+    assert (nodes[0].p_scale - nodes[2].p_scale).abs().max() > 1e-3         # the nodes' posteriors differ
+    for name in ("p_attention", "p_none", "p_yield", "p_scale"):
+        ref = sum(post[0, n] * getattr(p, name).double() for n, p in enumerate(nodes))
+        torch.testing.assert_close(getattr(mixed, name).double(), ref, rtol=0, atol=1e-10)
+    ds = to_dataset(w, mixed, method="osp")
+    assert {"p_attention", "p_none", "p_yield", "p_scale"} <= set(ds.data_vars)

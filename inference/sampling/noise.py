@@ -20,7 +20,8 @@ are allocated to the nodes by stratified inverse CDF of p(n | y) (``weights.allo
 K_n are the evenly spaced draws ``floor((i + 1/2) K / K_n)`` of its own K-sample prediction (the sampler at sigma_x^n,
 run only on the windows that give it a sample; results do not depend on which windows share a call), weighed by their
 importance weights renormalised within the node, times p(n | y) (renormalised over the nodes that have samples). With
-one node the prediction is the sampler's own. Decisions are not mixed (a mixture prediction carries none).
+one node the prediction is the sampler's own. The decisions (and ``p_scale``) are the nodes' own Rao-Blackwellised
+ones mixed by the same node weights, p(r_t | y) = sum_n p(n | y) p(r_t | y, sigma_x^n).
 """
 from __future__ import annotations
 
@@ -77,12 +78,16 @@ def node_slots(log_post: Tensor, K: int) -> tuple[Tensor, Tensor]:
 @dataclass
 class NoiseMixture:
     """What every chunk of a mixture prediction shares: one context per node, the nodes' log prior weights, the
-    sampler's chunk function (``sampler.predict_chunk``)."""
+    sampler's chunk function (``sampler.predict_chunk``). Called as ``chunk_fn`` is (``sampler.run_chunks``)."""
     contexts: list[Context]
     log_weights: Tensor          # [N]
     chunk_fn: Callable
     evidence: bool = True        # weigh the nodes by each window's observed evidence (else by ``log_weights`` alone)
-    decisions: bool = False      # ``sampler.run_chunks`` reads it: a mixture prediction carries no decisions
+    decisions: bool = True       # ``sampler.run_chunks`` reads it: a mixture prediction carries the mixed decisions
+
+    def __call__(self, part: Windows, params: OSPParams, config: PredictConfig, ctx: Context,
+                 out: Tensor | None = None) -> Prediction:
+        return mixture_chunk(part, config, self, out)
 
 
 def noise_mixture(params: OSPParams, config: PredictConfig, windows: Windows, options,
@@ -94,12 +99,8 @@ def noise_mixture(params: OSPParams, config: PredictConfig, windows: Windows, op
         return None
     contexts = [make_context(at_noise_node(params, s), config, windows.n_obs, windows.n_pred, options=options)
                 for s in sigmas]
-    mix = NoiseMixture(contexts, torch.tensor(weights, dtype=torch.float64).log(), chunk_fn,
-                       bool((params.place or {}).get("noise_evidence", False)))
-
-    def chunk(part: Windows, params_: OSPParams, config_: PredictConfig, ctx_, out: Tensor | None = None):
-        return mixture_chunk(part, config_, mix, out)
-    return chunk
+    return NoiseMixture(contexts, torch.tensor(weights, dtype=torch.float64).log(), chunk_fn,
+                        bool((params.place or {}).get("noise_evidence", False)))
 
 
 def mixture_chunk(windows: Windows, config: PredictConfig, mix: NoiseMixture, out: Tensor | None = None) -> Prediction:
@@ -116,9 +117,13 @@ def mixture_chunk(windows: Windows, config: PredictConfig, mix: NoiseMixture, ou
                                            for ctx in mix.contexts], 1)
     log_post = log_post - log_post.logsumexp(1, keepdim=True)
     node, draw = node_slots(log_post, K)
+    onehot = torch.nn.functional.one_hot(node, len(mix.contexts)).to(torch.float64)        # [B, K, N]
+    post = torch.where(onehot.sum(1) > 0, log_post.exp(), 0.0)     # p(n | y) over the nodes that have samples
+    post = post / post.sum(1, keepdim=True)                                       # [B, N]
     samples = torch.empty(B, K, windows.n_pred, 2, dtype=torch.float64) if out is None else out
     raw = torch.zeros(B, K, dtype=torch.float64)
     info: dict = {}
+    decisions: list[Tensor] | None = None      # p_attention [B, n, V], p_none, p_yield [B, n], p_scale [B, J]
     for n, ctx in enumerate(mix.contexts):
         wins = (node == n).any(1).nonzero().squeeze(-1)
         if not len(wins):
@@ -128,21 +133,35 @@ def mixture_chunk(windows: Windows, config: PredictConfig, mix: NoiseMixture, ou
         src = draw[wins][b, k]
         samples[wins[b], k] = pred.samples[b, src].to(samples.dtype)
         raw[wins[b], k] = pred.weights[b, src].to(torch.float64)
+        decisions = mix_decisions(decisions, pred, wins, post[wins, n], B)
         for key, value in pred.info.items():
             info[key] = info.get(key, 0) + value
         info["noise_node_windows"] = info.get("noise_node_windows", 0) + len(wins)
     # within each node its draws' weights renormalised, times p(n | y) over the nodes that have samples
-    onehot = torch.nn.functional.one_hot(node, len(mix.contexts)).to(torch.float64)        # [B, K, N]
     node_sum = torch.einsum("bk,bkn->bn", raw, onehot)
     raw = torch.where(node_sum.gather(1, node) > 0, raw, 1.0)     # a node whose draws all underflowed: equal weights
     node_sum = torch.einsum("bk,bkn->bn", raw, onehot)
-    has = onehot.sum(1) > 0
-    post = torch.where(has, log_post.exp(), 0.0)
-    post = post / post.sum(1, keepdim=True)
     scale = torch.where(node_sum > 0, post / node_sum.clamp_min(1e-300), 0.0)     # [B, N]
     weights = raw * scale.gather(1, node)
     weights = weights / weights.sum(1, keepdim=True)
     ess = 1.0 / weights.square().sum(1)
     opts = mix.contexts[0].options
     info.update(collapsed=int((ess < opts.collapse_fraction * K).sum()), ess_sum=float(ess.sum()), n_windows=B)
-    return Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info)
+    pred = Prediction(samples=samples, weights=weights.to(windows.observed.dtype), ess=ess, info=info)
+    if decisions is not None:
+        pred.p_attention, pred.p_none, pred.p_yield, pred.p_scale = decisions
+    return pred
+
+
+def mix_decisions(total: list[Tensor] | None, pred: Prediction, wins: Tensor, weight: Tensor,
+                  B: int) -> list[Tensor] | None:
+    """``total`` plus node ``pred``'s decisions on windows ``wins`` weighed by that node's p(n | y) ``weight`` [W]
+    (None while no node gave decisions, or when a node gives none)."""
+    if pred.p_attention is None:
+        return None
+    parts = (pred.p_attention, pred.p_none, pred.p_yield, pred.p_scale)
+    if total is None:
+        total = [torch.zeros(B, *p.shape[1:], dtype=torch.float64) for p in parts]
+    for t, p in zip(total, parts):
+        t[wins] += weight.view(-1, *[1] * (p.dim() - 1)) * p.to(torch.float64)
+    return total

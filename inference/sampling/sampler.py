@@ -98,7 +98,9 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
     """
     B, K, n_pred = len(windows), config.n_samples, windows.n_pred
     starts = list(range(0, B, chunk))
-    decide = keep and ctx.decisions and getattr(chunk_fn, "func", chunk_fn) is predict_chunk   # (a partial of it)
+    # predict_chunk (or a partial of it) and the sigma_x mixture (``noise.NoiseMixture``) give decisions
+    decide = keep and ctx.decisions and (getattr(chunk_fn, "func", chunk_fn) is predict_chunk
+                                         or getattr(chunk_fn, "decisions", False))
     if keep:
         # (forked workers write into shared memory; one process may reuse its buffer: ``util.scratch``)
         samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE) if workers > 1 else \
