@@ -3,6 +3,7 @@ anderson2020-ind, osp's posterior mean and sd of v_29 against NUTS's (4 chains) 
 (``inference.lab.agreement``). Writes docs/results/nuts_agreement.json after every window.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py [--windows 20] [--samples 500] [--warmup 500]
+        [--workers 1]
 """
 from __future__ import annotations
 
@@ -28,11 +29,14 @@ def dut_windows(n: int):
 
 def main(argv=None) -> None:
     from inference.lab.agreement import nuts_agreement
+    from inference.lab.nuts import MAX_TREE_DEPTH, TARGET_ACCEPT
     from osp_pyro.params import get_params
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=20)
     ap.add_argument("--samples", type=int, default=500)
     ap.add_argument("--warmup", type=int, default=500)
+    ap.add_argument("--workers", type=int, default=1, help="forked processes for each window's chains (the same "
+                    "draws)")
     args = ap.parse_args(argv)
     windows = dut_windows(args.windows)
     command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py " + " ".join(
@@ -43,6 +47,8 @@ def main(argv=None) -> None:
         rhat_ok = sum(r["rhat_ok"] for r in rows)
         common.write(NAME, common.stamp([command], {
             "params": "anderson2020-ind", "chains": 4, "samples": args.samples, "warmup": args.warmup,
+            "target_accept": TARGET_ACCEPT, "max_tree_depth": MAX_TREE_DEPTH,
+            "nuts_seconds": round(sum(r["nuts_seconds"] for r in rows), 1),
             "windows_planned": len(windows), "windows_done": len(rows), "agree": agree, "rhat_ok": rhat_ok,
             "max_z_mean": max(max(r["z_mean"]) for r in rows), "max_z_sd": max(max(r["z_sd"]) for r in rows),
             "rows": [{**r, "clip": str(windows.index["clip"].iloc[r["window"]]),
@@ -50,7 +56,7 @@ def main(argv=None) -> None:
                       "start_frame": int(windows.index["start_frame"].iloc[r["window"]])} for r in rows]}))
     torch.set_num_threads(1)
     nuts_agreement(windows, get_params("anderson2020-ind"), num_samples=args.samples, warmup=args.warmup,
-                   on_row=save)
+                   on_row=save, workers=args.workers)
 
 
 def render(data: dict) -> str:
@@ -59,16 +65,22 @@ def render(data: dict) -> str:
         "osp's posterior mean and sd of v at the last observed step against Pyro NUTS's (4 chains, the discrete "
         "sites summed out: `inference.lab.nuts`), in combined Monte Carlo standard errors, on single DUT windows "
         f"with a vehicle, parameters `{data['params']}`, {data['samples']} draws after {data['warmup']} warm-up "
-        "steps per chain. The Must-show asks |z| <= 3 with R-hat < 1.01 on 20 windows.", "",
+        "steps per chain" + (f" (identity mass matrix in the q = 1 posterior's whitened coordinates, target "
+                             f"acceptance {data['target_accept']}, tree depth at most {data['max_tree_depth']}; "
+                             f"NUTS's wall time {data['nuts_seconds']:.0f} s in all, on a shared machine)"
+                             if "target_accept" in data else "") +
+        ". R-hat is ArviZ's rank-normalised split R-hat (the larger of bulk and folded). "
+        "The Must-show asks |z| <= 3 with R-hat < 1.01 on 20 windows.", "",
         common.provenance(data), "",
         f"Windows done: {data['windows_done']} of {data['windows_planned']}; within 3 MC standard errors: "
         f"{data['agree']}; R-hat < 1.01: {data['rhat_ok']}; largest |z|: mean {data['max_z_mean']:.2f}, "
         f"sd {data['max_z_sd']:.2f}.", "",
-        "| clip | agent | start frame | max z mean | max z sd | max R-hat | osp ESS | agree |",
-        "|---|---|---|---|---|---|---|---|"]
+        "| clip | agent | start frame | max z mean | max z sd | max R-hat | NUTS bulk ESS | osp ESS | agree |",
+        "|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         lines.append(f"| {r['clip']} | {r['agent_id']} | {r['start_frame']} | {max(r['z_mean']):.2f} | "
-                     f"{max(r['z_sd']):.2f} | {max(r['nuts_rhat']):.3f} | {r['osp_ess']:.0f} | {r['agree']} |")
+                     f"{max(r['z_sd']):.2f} | {max(r['nuts_rhat']):.3f} | {min(r['nuts_ess_bulk']):.0f} | "
+                     f"{r['osp_ess']:.0f} | {r['agree']} |")
     return "\n".join(lines + [""])
 
 

@@ -77,3 +77,23 @@ def test_window_agreement_z_scores():
     np.testing.assert_allclose(row["z_mean"], [1.0, 1.0])
     np.testing.assert_allclose(row["z_sd"], [2 ** 0.5, 2 ** 0.5])
     assert row["agree"] and row["rhat_ok"]
+
+
+def test_osp_nuts_runs_in_sbc_and_gives_p_values(monkeypatch, capsys):
+    """``validate sbc --method osp-nuts`` end to end on 2 windows without vehicles (the potential is then exactly
+    standard normal: short trees) and a short NUTS budget: every statistic gets a rank in 0 .. 99 and a p-value;
+    the route's K draws behind it are NUTS's whole paths of v, equally weighted."""
+    import json
+
+    import inference.lab.sbc as sbc
+    from inference.cli.main import main
+    monkeypatch.setattr(sbc, "NUTS_SBC", {"num_samples": 50, "warmup": 20, "chains": 2})
+    w, _ = prior_windows(IND, 2, seed=0, with_vehicles=False)
+    d = sbc.nuts_draws(w, IND, PredictConfig(n_samples=10))
+    assert d.v.shape == (2, 10, w.n_obs, 2) and torch.isfinite(d.v).all() and (d.ess == 10).all()
+    torch.testing.assert_close(d.weights, torch.full((2, 10), 0.1, dtype=torch.float64))
+    assert main(["validate", "sbc", "--method", "osp-nuts", "--windows", "2", "--scenes", "none", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["method"] == "osp-nuts" and out["windows"] == 2 and out["constant"] == ["yields"]
+    assert set(out["p_values"]) == {"v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y"}
+    assert all(0 <= p <= 1 for p in out["p_values"].values())

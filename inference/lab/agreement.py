@@ -4,6 +4,8 @@ standard errors: osp's ``sd / sqrt(ESS)`` (mean) and ``sd / sqrt(2 ESS)`` (sd), 
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
@@ -34,13 +36,17 @@ def window_agreement(osp_w: torch.Tensor, osp_v: torch.Tensor, osp_ess: float, n
 
 
 def nuts_agreement(windows: Windows, params: OSPParams, config: PredictConfig | None = None,
-                   num_samples: int = 500, warmup: int = 500, chains: int = 4, on_row=None) -> list[dict]:
-    """One ``window_agreement`` row per window of ``windows`` (``on_row(rows)`` after each, for partial output)."""
+                   num_samples: int = 500, warmup: int = 500, chains: int = 4, on_row=None,
+                   workers: int = 1) -> list[dict]:
+    """One ``window_agreement`` row per window of ``windows`` and NUTS's wall time (``on_row(rows)`` after each, for
+    partial output); ``workers``: forked processes for the chains (the same draws)."""
     d = osp_draws(windows, params, config)
     rows = []
     for b in range(len(windows)):
-        r = nuts_window(windows.select([b]), params, num_samples, warmup, chains, seed=b)
-        rows.append({"window": b, **window_agreement(d.weights[b], d.v[b, :, -1], float(d.ess[b]), r)})
+        start = time.perf_counter()
+        r = nuts_window(windows.select([b]), params, num_samples, warmup, chains, seed=b, workers=workers)
+        rows.append({"window": b, **window_agreement(d.weights[b], d.v[b, :, -1], float(d.ess[b]), r),
+                     "nuts_seconds": round(time.perf_counter() - start, 1)})
         if on_row is not None:
             on_row(rows)
     return rows

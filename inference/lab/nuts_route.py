@@ -3,11 +3,12 @@ observed window's posterior (4 chains, the decisions summed out), then the osp s
 (``sampling.forward``) runs from K of those draws of v_29, evenly spaced over the pooled chains, equally weighted.
 
 Slow by design (seconds to a minute per window: every NUTS step costs tens of gradient evaluations), for small
-window counts: more than ``MAX_WINDOWS`` windows is refused. J = 1 only (``lab.nuts``).
+window counts: more than ``MAX_WINDOWS`` windows is refused. J = 1 only (``lab.nuts``). ``nuts_paths`` also returns
+the kept draws of v_0 .. v_29, for simulation-based calibration (``lab.sbc``), which runs it on more windows.
 
 It lives in the lab, not in the registry of methods (``inference.evaluation.methods``): the registry sits below
 the lab (``tests/test_architecture.py``) and the NUTS potential is built from the lab's evidence pieces
-(``lab.evidence.log_likelihood``), so the lab's table and agreement script call ``predict_nuts`` directly.
+(``lab.evidence.gain_proposal``), so the lab's table and agreement script call ``predict_nuts`` directly.
 """
 from __future__ import annotations
 
@@ -35,15 +36,15 @@ def window_seed(config: PredictConfig, key: int) -> int:
     return (int(config.seed) * 1_000_003 + int(key)) % 4_000_000
 
 
-def thin(v_last: np.ndarray, k: int) -> torch.Tensor:
-    """[k, 2] of the pooled draws ``v_last`` [chains, S, 2], evenly spaced (all chains equally)."""
-    pooled = v_last.reshape(-1, 2)
+def thin(draws: np.ndarray, k: int) -> torch.Tensor:
+    """[k, ...] of the pooled ``draws`` [chains, S, ...], evenly spaced (all chains equally)."""
+    pooled = draws.reshape(-1, *draws.shape[2:])
     idx = np.linspace(0, len(pooled) - 1, k).round().astype(int)
     return torch.as_tensor(pooled[idx], dtype=DTYPE)
 
 
 def predict_nuts(windows: Windows, params: OSPParams, config: PredictConfig, num_samples: int = 500,
-                 warmup: int = 500, chains: int = 4) -> Prediction:
+                 warmup: int = 500, chains: int = 4, workers: int = 1) -> Prediction:
     """``osp-nuts``: equally weighted samples [B, K, n_pred, 2] of the posterior predictive (module docstring).
 
     ``Prediction.ess`` is ArviZ's bulk ESS of the NUTS draws of v_29 (the smaller of x and y, over all
@@ -51,14 +52,24 @@ def predict_nuts(windows: Windows, params: OSPParams, config: PredictConfig, num
     if len(windows) > MAX_WINDOWS:
         raise ValueError(f"osp-nuts is a slow reference for small window counts: at most {MAX_WINDOWS} windows, "
                          f"got {len(windows)} (select fewer, e.g. every 64th)")
+    return nuts_paths(windows, params, config, num_samples, warmup, chains, workers)[0]
+
+
+def nuts_paths(windows: Windows, params: OSPParams, config: PredictConfig, num_samples: int = 500,
+               warmup: int = 500, chains: int = 4, workers: int = 1) -> tuple[Prediction, torch.Tensor]:
+    """(``predict_nuts``'s Prediction, the K kept NUTS draws [B, K, n_obs, 2] of v_0 .. v_29 behind its samples),
+    for any number of windows (simulation-based calibration runs it on hundreds); ``workers``: forked processes
+    for each window's chains (the same draws)."""
     if not len(windows):
         raise ValueError("osp-nuts: no windows to predict")
     check_observed(windows, params)
     K = config.n_samples
     keys = window_keys(windows.index)
     results: list[NutsResult] = [nuts_window(windows.select([b]), params, num_samples, warmup, chains,
-                                             window_seed(config, int(keys[b]))) for b in range(len(windows))]
-    v29 = torch.stack([thin(r.v_last, K) for r in results])                             # [B, K, 2]
+                                             window_seed(config, int(keys[b])), workers)
+                                 for b in range(len(windows))]
+    paths = torch.stack([thin(r.v, K) for r in results])                                # [B, K, n_obs, 2]
+    v29 = paths[:, :, -1]                                                                # [B, K, 2]
     opts = read_options(config)
     with torch_threads(opts.threads), torch.inference_mode():
         ctx = make_context(params, config, windows.n_obs, windows.n_pred, options=opts)
@@ -73,7 +84,7 @@ def predict_nuts(windows: Windows, params: OSPParams, config: PredictConfig, num
             "chains": chains, "num_samples": num_samples, "warmup": warmup}
     pred = Prediction(samples=samples, weights=torch.full((len(windows), K), 1.0 / K, dtype=windows.observed.dtype),
                       ess=ess, info=info)
-    return check_prediction(windows, pred)
+    return check_prediction(windows, pred), paths
 
 
-__all__ = ["MAX_WINDOWS", "predict_nuts"]
+__all__ = ["MAX_WINDOWS", "nuts_paths", "predict_nuts"]

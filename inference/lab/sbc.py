@@ -30,12 +30,17 @@ from scipy import stats
 from torch import Tensor
 
 from inference.lab.draws import ROUTES, RouteDraws, observed_yields, route_draws
+from inference.lab.nuts_route import nuts_paths
 from inference.lab.prior import Truth, prior_windows, yield_count
 from inference.types import HORIZON_STEPS, PredictConfig
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
+SBC_ROUTES = (*ROUTES, "osp-nuts")
+# osp-nuts: per window 2 chains of 100 warm-up steps and 100 draws; K = 100 of the 200 draws, evenly spaced (every
+# other draw: NUTS draws of this target are nearly uncorrelated, and SBC needs nearly independent draws)
+NUTS_SBC = {"num_samples": 100, "warmup": 100, "chains": 2}
 STATISTICS = ("v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y", "scale", "yields")
 CONTROLS = ("wide",)
 WIDE = 1.5                      # --control wide: draws moved this many times their distance from the weighted mean
@@ -101,8 +106,8 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
             config: PredictConfig | None = None, scenes: str = "vehicles") -> SBCResult:
     """SBC of ``method`` over ``n_windows`` prior-predictive windows (``scenes``: ``"vehicles"``, or ``"none"``:
     no vehicle, where the model is linear-Gaussian and the route's proposal is its exact posterior)."""
-    if method not in ROUTES:
-        raise ValueError(f"validate sbc: method {method!r} is not available; routes: {', '.join(ROUTES)}")
+    if method not in SBC_ROUTES:
+        raise ValueError(f"validate sbc: method {method!r} is not available; routes: {', '.join(SBC_ROUTES)}")
     if control not in (None, *CONTROLS):
         raise ValueError(f"validate sbc: control must be one of {CONTROLS}, got {control!r}")
     config = config or PredictConfig(seed=seed)
@@ -110,7 +115,8 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
     with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
         windows, truth = prior_windows(params, n_windows, seed=seed, with_vehicles=scenes == "vehicles")
         t_sim = time.perf_counter() - start
-        draws = route_draws(method, windows, params, config)
+        draws = nuts_draws(windows, params, config) if method == "osp-nuts" else route_draws(
+            method, windows, params, config)
         gen = torch.Generator().manual_seed(int(seed) + 1)
         weights = draws.weights
         ranks, p_values = {}, {}
@@ -136,6 +142,15 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
             "step_gain": int((draws.gain == 0.0).sum()), "seconds_simulate": round(t_sim, 2),
             "seconds": round(time.perf_counter() - start, 2), "constant": constant}
     return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, {**info, "by_ess": by_ess})
+
+
+def nuts_draws(windows: Windows, params: OSPParams, config: PredictConfig, nuts: dict | None = None) -> RouteDraws:
+    """``osp-nuts``'s draws as ``RouteDraws`` (``NUTS_SBC`` or ``nuts``: chains, warm-up, draws): K kept NUTS draws
+    of v with equal weights (so their weights' ESS is K), J = 1, the future from each draw's forward run."""
+    pred, v = nuts_paths(windows, params, config, **(nuts or NUTS_SBC))
+    B, K = pred.weights.shape
+    return RouteDraws(torch.zeros(B, K, dtype=torch.float64), v, torch.zeros(B, K, dtype=torch.long),
+                      torch.ones(B, dtype=torch.float64), pred.samples, torch.full((B,), float(K)))
 
 
 def rank_figure(result: SBCResult, path) -> None:
@@ -168,9 +183,12 @@ def rank_figure(result: SBCResult, path) -> None:
 
 __all__ = [
     "CONTROLS",
+    "NUTS_SBC",
+    "SBC_ROUTES",
     "STATISTICS",
     "SBCResult",
     "n_bins_for",
+    "nuts_draws",
     "rank_figure",
     "ranks_of",
     "run_sbc",
