@@ -38,9 +38,10 @@ from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
 SBC_ROUTES = (*ROUTES, "osp-nuts")
-# osp-nuts: per window 2 chains of 100 warm-up steps and 100 draws; K = 100 of the 200 draws, evenly spaced (every
-# other draw: NUTS draws of this target are nearly uncorrelated, and SBC needs nearly independent draws)
-NUTS_SBC = {"num_samples": 100, "warmup": 100, "chains": 2}
+# osp-nuts: per window 2 chains (in 2 forked processes: the same draws) of 50 warm-up steps (the step size only: the
+# mass matrix is fixed, lab.nuts) and 50 draws each, all kept at K = 100 (NUTS draws of this target are nearly
+# uncorrelated, and SBC needs nearly independent draws; with another K they are evenly spaced over the chains)
+NUTS_SBC = {"num_samples": 50, "warmup": 50, "chains": 2, "workers": 2}
 STATISTICS = ("v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y", "scale", "yields")
 CONTROLS = ("wide",)
 WIDE = 1.5                      # --control wide: draws moved this many times their distance from the weighted mean
@@ -140,7 +141,8 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
             "samples": config.n_samples, "ess_mean": float(draws.ess.mean()),
             "refined": int(((draws.gain != 1.0) & (draws.gain != 0.0)).sum()),
             "step_gain": int((draws.gain == 0.0).sum()), "seconds_simulate": round(t_sim, 2),
-            "seconds": round(time.perf_counter() - start, 2), "constant": constant}
+            "seconds": round(time.perf_counter() - start, 2), "constant": constant,
+            "nuts": NUTS_SBC if method == "osp-nuts" else None}
     return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, {**info, "by_ess": by_ess})
 
 
