@@ -3,11 +3,13 @@ anderson2020-ind, osp's posterior mean and sd of v_29 against NUTS's (4 chains) 
 (``inference.lab.agreement``). Writes docs/results/nuts_agreement.json after every window.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py [--windows 20] [--samples 500] [--warmup 500]
-        [--workers 1]
+        [--workers 1] [--first N --part PART.json]
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py --merge PART.json ...
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -29,7 +31,6 @@ def dut_windows(n: int):
 
 def main(argv=None) -> None:
     from inference.lab.agreement import nuts_agreement
-    from inference.lab.nuts import MAX_TREE_DEPTH, TARGET_ACCEPT
     from osp_pyro.params import get_params
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=20)
@@ -37,26 +38,63 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=int, default=500)
     ap.add_argument("--workers", type=int, default=1, help="forked processes for each window's chains (the same "
                     "draws)")
+    ap.add_argument("--first", type=int, default=0, help="start at this window of the set (a part of a run)")
+    ap.add_argument("--part", help="write this part's JSON here instead of the results page's")
+    ap.add_argument("--merge", nargs="+", metavar="PART", help="merge parts' rows into the results JSON, no run")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args.merge)
     windows = dut_windows(args.windows)
     command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py " + " ".join(
         argv if argv is not None else sys.argv[1:])
 
     def save(rows):
-        agree = sum(r["agree"] for r in rows)
-        rhat_ok = sum(r["rhat_ok"] for r in rows)
-        common.write(NAME, common.stamp([command], {
-            "params": "anderson2020-ind", "chains": 4, "samples": args.samples, "warmup": args.warmup,
-            "target_accept": TARGET_ACCEPT, "max_tree_depth": MAX_TREE_DEPTH,
-            "nuts_seconds": round(sum(r["nuts_seconds"] for r in rows), 1),
-            "windows_planned": len(windows), "windows_done": len(rows), "agree": agree, "rhat_ok": rhat_ok,
-            "max_z_mean": max(max(r["z_mean"]) for r in rows), "max_z_sd": max(max(r["z_sd"]) for r in rows),
-            "rows": [{**r, "clip": str(windows.index["clip"].iloc[r["window"]]),
-                      "agent_id": int(windows.index["agent_id"].iloc[r["window"]]),
-                      "start_frame": int(windows.index["start_frame"].iloc[r["window"]])} for r in rows]}))
+        rows = [{**r, "clip": str(windows.index["clip"].iloc[r["window"]]),
+                 "agent_id": int(windows.index["agent_id"].iloc[r["window"]]),
+                 "start_frame": int(windows.index["start_frame"].iloc[r["window"]])} for r in rows]
+        data = common.stamp([command], settings(args, len(windows), rows))
+        if args.part:
+            Path(args.part).write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+        else:
+            common.write(NAME, data)
     torch.set_num_threads(1)
     nuts_agreement(windows, get_params("anderson2020-ind"), num_samples=args.samples, warmup=args.warmup,
-                   on_row=save, workers=args.workers)
+                   on_row=save, workers=args.workers, first=args.first)
+
+
+def settings(args, planned: int, rows: list[dict]) -> dict:
+    """The JSON's numbers: the run's settings and the summary of ``rows``."""
+    from inference.lab.nuts import MAX_TREE_DEPTH, TARGET_ACCEPT
+    return {"params": "anderson2020-ind", "chains": 4, "samples": args.samples, "warmup": args.warmup,
+            "target_accept": TARGET_ACCEPT, "max_tree_depth": MAX_TREE_DEPTH, "windows_planned": planned,
+            **summary(rows)}
+
+
+def summary(rows: list[dict]) -> dict:
+    return {"nuts_seconds": round(sum(r["nuts_seconds"] for r in rows), 1), "windows_done": len(rows),
+            "agree": sum(r["agree"] for r in rows), "rhat_ok": sum(r["rhat_ok"] for r in rows),
+            "max_z_mean": max(max(r["z_mean"]) for r in rows), "max_z_sd": max(max(r["z_sd"]) for r in rows),
+            "rows": rows}
+
+
+def merge(parts: list[str]) -> None:
+    """The results JSON with the rows of ``parts`` (runs with ``--first``, same settings) added by window; a window
+    in both must have the same row (the same seed), NUTS's time aside."""
+    data = common.read(NAME)
+    rows = {r["window"]: r for r in data["rows"]}
+    commands = list(data["commands"])
+    for path in parts:
+        part = json.loads(Path(path).read_text())
+        if any(part[k] != data[k] for k in ("samples", "warmup", "windows_planned", "version")):
+            raise ValueError(f"{path}: another run's settings or commit; not merged")
+        for r in part["rows"]:
+            old = rows.setdefault(r["window"], r)
+            strip = lambda x: {k: v for k, v in x.items() if k != "nuts_seconds"}  # noqa: E731
+            if strip(old) != strip(r):
+                raise ValueError(f"{path}: window {r['window']} differs from the results' row")
+        commands += part["commands"]
+    data.update(summary([rows[b] for b in sorted(rows)]), commands=commands)
+    common.write(NAME, data)
 
 
 def render(data: dict) -> str:

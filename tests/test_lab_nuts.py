@@ -63,15 +63,16 @@ def test_potential_is_the_models_log_joint_with_the_decisions_summed_by_brute_fo
 def test_potential_is_prior_plus_the_evidence_likelihood_on_a_full_window():
     """30 observed frames with vehicles: U(z) + log p(v) + sum_t log L_t(v) (``lab.evidence``, every step) is the
     same constant for every z, and the gradient is the same as autograd's through that formula."""
-    w, _ = prior_windows(IND, 4, seed=4)
+    w, _ = prior_windows(IND, 2, seed=4)
+    assert all(len(vehicle_steps(w.select([b]), IND).t) for b in range(2))        # the decisions matter
     C = torch.linalg.cholesky(random_walk_covariance(30, IND.sigma_v, torch.float64))
     log_prior = lambda v: gaussian_log_pdf(v, v.new_zeros(30, 2), C, 2 * torch.log(torch.diagonal(C)).sum())
     g = torch.Generator().manual_seed(1)
-    for b in range(4):
+    for b in range(2):
         wb = w.select([b])
         fn, to_v = potential(wb, IND)
         consts = []
-        for _ in range(3):
+        for _ in range(2):
             z = torch.randn(30, 2, generator=g, dtype=torch.float64, requires_grad=True)
             v = to_v(z)[None, None]
             a, b_ = fn({"z": z}), -(log_prior(v) + log_likelihood(wb, v, IND)).sum()

@@ -37,12 +37,13 @@ def window_agreement(osp_w: torch.Tensor, osp_v: torch.Tensor, osp_ess: float, n
 
 def nuts_agreement(windows: Windows, params: OSPParams, config: PredictConfig | None = None,
                    num_samples: int = 500, warmup: int = 500, chains: int = 4, on_row=None,
-                   workers: int = 1) -> list[dict]:
+                   workers: int = 1, first: int = 0) -> list[dict]:
     """One ``window_agreement`` row per window of ``windows`` and NUTS's wall time (``on_row(rows)`` after each, for
-    partial output); ``workers``: forked processes for the chains (the same draws)."""
+    partial output); ``workers``: forked processes for the chains (the same draws); ``first``: start at that window
+    (window b's NUTS seed is b, so runs over parts of ``windows`` give the rows one run would)."""
     d = osp_draws(windows, params, config)
     rows = []
-    for b in range(len(windows)):
+    for b in range(first, len(windows)):
         start = time.perf_counter()
         r = nuts_window(windows.select([b]), params, num_samples, warmup, chains, seed=b, workers=workers)
         rows.append({"window": b, **window_agreement(d.weights[b], d.v[b, :, -1], float(d.ess[b]), r),
