@@ -3,8 +3,8 @@
 The target is the observed window's posterior of the anchored model (``docs/design.md``) over v_0 .. v_29:
 ``p(v) prod_t L_t(v_{t-1})``, ``L_t`` the step likelihood with (r_t, q_t) summed out by enumeration
 (``osp_pyro.interaction.step_log_likelihood``: the sum ``TraceEnum_ELBO`` and NUTS-with-enumeration compute on
-``osp_model``, written as one torch expression so that a gradient costs a fraction of a millisecond instead of a
-Pyro trace). NUTS runs on ``z`` with ``v = m + L z`` per axis, ``m, L`` the q = 1 Kalman posterior's mean and
+``osp_model``, written as one torch expression so that a gradient is one small autograd graph instead of a Pyro
+trace). NUTS runs on ``z`` with ``v = m + L z`` per axis, ``m, L`` the q = 1 Kalman posterior's mean and
 Cholesky factor (``lab.evidence.gain_proposal``): a linear change of variables (constant Jacobian, the target is
 unchanged). Since that posterior is ``p(v) prod_t N_t(v_{t-1}) / Z_1`` with ``N_t = N(dxhat_t; v_{t-1} dt,
 sigma_x^2 I)``, the potential is, up to a constant,
@@ -13,15 +13,14 @@ sigma_x^2 I)``, the potential is, up to a constant,
 
 with S the steps where some vehicle passes R_t's v-free test (``geometry.possible_candidate``); on every other
 step L_t = N_t exactly (r_t = none, q_t = 1). So a gradient touches only those few steps, and the posterior is
-standard normal where the q = 1 model holds. So the mass matrix stays the identity (in z, that is the q = 1
-posterior's covariance in v, correlations along time included) and warm-up adapts the step size only: Pyro's
-diagonal or dense adaptation, estimated from a few hundred warm-up draws, gives a smaller step and deeper trees
+standard normal where the q = 1 model holds. The mass matrix therefore stays the identity (in z; in v it is the
+q = 1 posterior's covariance, correlations along time included) and warm-up adapts the step size only: Pyro's
+diagonal or dense adaptation, estimated from a few hundred warm-up draws, gives no larger step and deeper trees
 than the identity, even on an exactly standard normal target. The target acceptance is Pyro's default 0.8 and the
-trees are capped at depth 8 (both change the cost per draw, not the target). Chains run one after another, or
-in forked worker processes (``workers``), each from its own seed and a start drawn from the q = 1 posterior
-(dispersed); ArviZ gives
-R-hat (rank-normalised split R-hat, the larger of bulk and folded), bulk ESS and the Monte Carlo standard errors.
-J = 1 only (one random walk).
+trees are capped at depth 8 (both change the cost per draw, not the target). Chains run one after another, or in
+forked worker processes (``workers``), each from its own seed and a start drawn from the q = 1 posterior
+(dispersed); ArviZ gives R-hat (rank-normalised split R-hat, the larger of bulk and folded), bulk ESS and the
+Monte Carlo standard errors. J = 1 only (one random walk).
 """
 from __future__ import annotations
 
