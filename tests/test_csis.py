@@ -1,5 +1,5 @@
 """``osp-csis`` (``inference.sampling.csis``, ``inference.lab.csis``): the training objective is Pyro CSIS's loss,
-training lowers it on held-out windows, the route equals ``osp`` where its network flags nothing, and it finds
+training lowers it on held-out windows, the route equals ``osp`` where osp does not mix, and it finds
 its network by the parameters' fingerprint."""
 import pyro
 import pyro.distributions as dist
@@ -104,11 +104,25 @@ def test_shipped_networks_match_their_presets(preset):
     assert isinstance(find_net(get_params(preset)), YieldNet)
 
 
-def test_mixture_sizes_follow_the_network_and_keep_every_component():
-    """q_net's draws grow with the network's P(some step yielded); each component keeps at least a tenth."""
-    from inference.sampling.csis import mixture_sizes, net_share
-    p = torch.tensor([0.0, 0.31, 0.5, 0.74, 0.96, 1.0], dtype=torch.float64)
-    sizes = mixture_sizes(p, 100)
-    assert (sizes.sum(-1) == 100).all() and (sizes >= 10).all()
-    assert (sizes[:, 1] == 10).all() and (torch.diff(sizes[:, 2]) >= 0).all() and sizes[-1, 2] == 80
-    torch.testing.assert_close(sizes[:, 2].double() / 100, net_share((p * 10).round() / 10))
+def test_osp_csis_keeps_osp_weights_where_osp_does_not_mix():
+    """The network joins only the windows osp's own trigger takes (and changes their weights): elsewhere the
+    weights are osp's to the bit."""
+    from inference.sampling.context import make_context, read_options
+    from inference.sampling.csis import csis_weights
+    from inference.sampling.sampler import relative_observations
+    from inference.sampling.stepgain import step_gain_weights
+    from inference.sampling.vehicles import Vehicles
+    from inference.util.noise import window_keys
+    w, _ = prior_windows(IND, 60, seed=3)
+    cfg = PredictConfig()
+    ctx = make_context(IND, cfg, w.n_obs, w.n_pred, options=read_options(cfg))
+    origin, obs = relative_observations(w)
+    rows = ctx.bank.bank.rows(window_keys(w.index), 100)
+    veh = Vehicles.of(w, "cv", IND.min_vehicle_speed, origin)
+    osp, osp_mixed = step_gain_weights(ctx, obs, veh, rows)
+    new, mixed = csis_weights(ctx, obs, veh, rows, find_net(IND))
+    assert osp_mixed is not None and torch.equal(mixed.idx, osp_mixed.idx)
+    rest = torch.ones(len(obs), dtype=torch.bool)
+    rest[mixed.idx] = False
+    assert rest.any() and torch.equal(new.log_ratio[rest], osp.log_ratio[rest])
+    assert not torch.equal(new.log_ratio[mixed.idx], osp.log_ratio[mixed.idx])

@@ -5,12 +5,13 @@ CSIS fits a guide q(v | data) by minimising ``E_{p(v, data)}[-log q(v | data)]``
 up to a constant: mass-covering, which an importance proposal needs. Here the pairs (v, data) are drawn from the
 prior predictive of ``osp_model`` (``inference.lab.prior.simulate_model``) with the pedestrians' starts and the
 vehicles of the training clips' windows (the scenes' geometry; the clips' recorded pedestrian paths are not used),
-and q is the proposal the route draws from (``proposal``): the mixture of the q = 1 proposal, the whole-window
+and q (``proposal``) is the mixture of the q = 1 proposal, the whole-window
 gain-h one and the network's per-step-gain Gaussian ``q_net(v | c, data)``, with the network's own share
 ``sampling.csis.net_share``, at the window's true scale class c (the proposal's classes are drawn from the q = 1
 class posterior, so only q(v | c) is learnt). Training the mixture, not q_net alone, teaches the network how
 much of the K draws its component deserves: a network trained for q_net alone may say "yield" wherever that
-costs q_net nothing (f_u near 1), and then takes draws from a q_1 that was good. ``csis_loss`` is that
+costs q_net nothing (f_u near 1), and then takes draws from a q_1 that was good. The route (``sampling.csis``) adds
+q_net to osp's own mixture as a fourth component instead, where no share is the network's. ``csis_loss`` is that
 objective written directly over a batch (``tests/test_csis.py`` checks it equals ``pyro.infer.CSIS``'s loss with
 the same guide); Adam on it, features standardised by the training set's moments.
 """

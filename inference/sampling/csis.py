@@ -1,23 +1,25 @@
 """``osp-csis``: an amortised proposal, one small network for all windows (compiled importance sampling, issue 28).
 
-The proposal is ``osp``'s (``stepgain.step_gain_weights``) with a network's mixture in the place of the windows it
-flags. Per observed step t, features of the window at xhat_{t-1} (the most yield-prone candidate vehicle's prior
+The proposal is ``osp``'s with a network's per-step-gain component added where osp mixes. Per observed step t, features of the window at xhat_{t-1} (the most yield-prone candidate vehicle's prior
 yield logit ``-beta . z`` at the q = 1 posterior mean velocity, its f_u and lateral distance, the step's progress
 against that velocity and its 5-step average, the speed, whether any vehicle can be a candidate) go through a
 two-layer perceptron (``YieldNet``, about 1,400 weights) to ``P(q_t = 0)``, hence ``E[g_t] = 1 - P (1 - f_u)``,
-``E[g_t^2] = 1 - P (1 - f_u^2)`` and the per-step-gain Gaussian ``q_net``. A window where the network gives some
-observed step ``P(q_t = 0) > NET_TRIGGER`` draws from the balance-heuristic mixture of q = 1, the best
-whole-window gain and ``q_net`` (``stepgain.mixture_weights``), q_net's share of the K draws set by the network
-itself (``net_share``: ``NET_SHARE`` x its P(some step yielded), rounded to a tenth, between a tenth and 0.8; q_h a
-tenth), so a window the network is sure of spends most draws on q_net and one it doubts few. Every share is a
-function of the data only, so the estimator is consistent whatever the network says. The other windows keep
-``osp``'s own step (its q = 1 pass, its decisions-triggered mixture, its gain-h refinement).
+``E[g_t^2] = 1 - P (1 - f_u^2)`` and the per-step-gain Gaussian ``q_net``. The proposal is ``osp``'s exactly
+(``stepgain.step_gain_weights``: its q = 1 pass, its trigger, its gain-h refinement), except that on the windows
+osp's own trigger takes, ``q_net`` joins the last round's balance-heuristic mixture as a fourth component beside
+q_1, the best whole-window gain q_h and osp's EM-derived per-step-gain q_g, a quarter of the K draws each. A
+defensive mixture cannot beat a proposal that is already near exact, so the network is not let to flag windows
+of its own: on the windows osp does not trigger the weights are osp's, and on the ones it does the network's
+information is added to osp's two EM rounds. The shares are constants, so the estimator is consistent whatever
+the network says.
 
 Training (``inference.lab.csis``) minimises Pyro ``CSIS``'s objective ``E_{p(v, data)}[-log q(v | data)]`` for
-that mixture (so the network learns its share as well as its gains) over windows drawn from the model's prior
-predictive at the training clips' geometries; the network is saved as JSON beside the parameters (``net_path``)
-with a fingerprint of them, and ``predict_osp_csis`` finds it there. ``NET_SHARE`` and the mixture's form were
-chosen on held-out prior-predictive windows, never on the DUT windows it is scored on.
+the mixture {q_1, q_h, q_net} with the network's own share (``net_share``; so the network learns how sure to be),
+not for the four-component mixture the route draws from (q_g needs osp's EM rounds inside the training loop),
+over windows drawn from the model's prior predictive at the training clips' geometries; the network is saved as JSON beside the parameters (``net_path``)
+with a fingerprint of them, and ``predict_osp_csis`` finds it there. The route's form (q_net joining
+osp's mixture, against it replacing q_g or the network flagging windows itself) was chosen on held-out
+prior-predictive windows, never on the DUT windows it is scored on.
 """
 from __future__ import annotations
 
@@ -32,15 +34,7 @@ from torch import Tensor
 
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.sampler import check_observed, predict_chunk, run_chunks
-from inference.sampling.stepgain import (
-    DTYPE,
-    MixedDraws,
-    exact_context,
-    merge,
-    mixture_weights,
-    step_gain_weights,
-    window_inputs,
-)
+from inference.sampling.stepgain import DTYPE, MixedDraws, step_gain_weights
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import ObservedWeights
 from inference.types import PredictConfig, Prediction, check_prediction
@@ -51,8 +45,7 @@ from osp_pyro.params import OSPParams
 
 FEATURES = ("yield_logit", "influence", "lateral", "progress", "progress_5", "speed", "candidate")
 HIDDEN = 32
-NET_TRIGGER = 0.3        # a window takes the mixture if the network gives some observed step P(q_t = 0) above this
-NET_SHARE = 0.8          # q_net's share of the draws: NET_SHARE x the network's P(some step yielded), at least
+NET_SHARE = 0.8          # training's q_net share: NET_SHARE x the network's P(some step yielded), at least
 MIN_SHARE = 0.1          # MIN_SHARE (and q_h's share, and q_1's at least)
 PRESETS = Path(__file__).resolve().parents[2] / "osp_pyro" / "presets"
 
@@ -148,14 +141,6 @@ def net_share(p_window: Tensor) -> Tensor:
     return (NET_SHARE * p_window).clamp(MIN_SHARE, 1.0 - 2 * MIN_SHARE)
 
 
-def mixture_sizes(p_window: Tensor, K: int) -> Tensor:
-    """[W, 3] long: the draws of (q_1, q_h, q_net) of each window, ``net_share`` at P rounded to a tenth (a few
-    distinct mixtures per chunk); a function of the data only, so the mixture stays consistent."""
-    n_h = max(1, round(K * MIN_SHARE))
-    n_net = (K * net_share((p_window * 10).round() / 10)).round().long().clamp(n_h, K - 2 * n_h)
-    return torch.stack([K - n_h - n_net, torch.full_like(n_net, n_h), n_net], -1)
-
-
 def window_yield(p_yield: Tensor) -> Tensor:
     """[W] the network's P(some observed step yielded): its largest per-step P(q_t = 0)."""
     return p_yield.amax(-1)
@@ -163,28 +148,13 @@ def window_yield(p_yield: Tensor) -> Tensor:
 
 def csis_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor, net: YieldNet) -> tuple[ObservedWeights,
                                                                                                  MixedDraws | None]:
-    """``osp``'s importance step (``stepgain.step_gain_weights``), then for the windows the network flags the
-    mixture {q_1, q_h, q_net} of ``mixture_sizes`` in its place (module docstring)."""
-    w, mixed = step_gain_weights(ctx, obs, veh, rows)
-    with torch.no_grad():
-        p_yield, g1, g2 = net.gains(step_features(ctx, obs, veh))
-    p_window = window_yield(p_yield)
-    flag = p_window > NET_TRIGGER
-    if not flag.any():
-        return w, mixed
-    sizes = mixture_sizes(p_window, rows.shape[1])
-    parts = []
-    if mixed is not None:                         # osp's mixture windows that the network does not take
-        keep = ~flag[mixed.idx]
-        parts.append(MixedDraws(*(a[keep] for a in mixed)))
-    for size in sizes[flag].unique(dim=0):
-        idx = (flag & (sizes == size).all(-1)).nonzero().squeeze(-1)
-        y, sub, log_prior, kept = window_inputs(ctx, obs, veh, idx)
-        m, draws = mixture_weights(exact_context(ctx), obs[idx], y, sub, rows[idx], log_prior, (g1[idx], g2[idx]),
-                                   kept, size.tolist())
-        w, draws = merge(w, idx, m, draws)
-        parts.append(draws)
-    return w, MixedDraws(*(torch.cat(f) for f in zip(*parts)))
+    """``osp``'s importance step (``stepgain.step_gain_weights``) with the network's per-step-gain Gaussian
+    ``q_net`` joining the last round's mixture of the windows osp's own trigger takes (module docstring)."""
+    def net_gains(trig: Tensor) -> tuple[Tensor, Tensor]:
+        with torch.no_grad():
+            _, g1, g2 = net.gains(step_features(ctx, obs[trig], veh.select(trig)))
+        return g1, g2
+    return step_gain_weights(ctx, obs, veh, rows, extra=net_gains)
 
 
 def predict_osp_csis(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
@@ -200,5 +170,5 @@ def predict_osp_csis(windows: Windows, params: OSPParams, config: PredictConfig)
     return check_prediction(windows, pred)
 
 
-__all__ = ["FEATURES", "MIN_SHARE", "NET_SHARE", "NET_TRIGGER", "StepFeatures", "YieldNet", "csis_weights", "find_net",
-           "fingerprint", "mixture_sizes", "net_path", "net_share", "predict_osp_csis", "step_features", "window_yield"]
+__all__ = ["FEATURES", "MIN_SHARE", "NET_SHARE", "StepFeatures", "YieldNet", "csis_weights", "find_net",
+           "fingerprint", "net_path", "net_share", "predict_osp_csis", "step_features", "window_yield"]

@@ -30,6 +30,7 @@ block of the window's rows. The step runs in float64 (``exact_context``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from typing import NamedTuple
 
@@ -165,19 +166,21 @@ def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor, sizes
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
-                    gains: tuple[Tensor, Tensor], kept: Tensor,
-                    sizes: list[int] | None = None) -> tuple[ObservedWeights, MixedDraws]:
+                    gains: tuple[Tensor, Tensor], kept: Tensor, sizes: list[int] | None = None,
+                    extra: tuple[Tensor, Tensor] | None = None) -> tuple[ObservedWeights, MixedDraws]:
     """The importance step of the mixture proposal for windows ``obs`` [W, n_obs, 2] with the whole-window gain
     ``kept`` [W] (``best_gains``) and the per-step gain moments ``gains`` (E[g_t], E[g_t^2]) [W, n_obs - 1]
     (module docstring): their ``ObservedWeights`` and draws. ``sizes``: the draws of (q_1, q_h, q_g), summing to K
-    (default ``shares``: a third each)."""
+    (default ``shares``: a third each); ``extra``: the gain moments of a fourth per-step-gain component (then
+    ``sizes`` (q_1, q_h, q_g, extra), default a quarter each)."""
     W, K = rows.shape
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
     prior_prec, index = class_priors(ctx, n_obs)
     g1, g2 = gains
     ones = torch.ones_like(g1)
     h = kept[:, None].expand_as(g1)
-    comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in ((ones, ones), (h, h * h), (g1, g2))]
+    moments = [(ones, ones), (h, h * h), (g1, g2)] + ([extra] if extra is not None else [])
+    comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in moments]
     v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index, sizes)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
     wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls], sizes))
@@ -240,12 +243,14 @@ def q1_context(ctx: Context) -> Context:
     return ctx.derived["q1"]
 
 
-def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> tuple[ObservedWeights,
-                                                                                        MixedDraws | None]:
+def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor,
+                      extra: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None) -> tuple[ObservedWeights,
+                                                                                                MixedDraws | None]:
     """The q = 1 pass (``weights.observed_weights`` without refinement); the mixture proposal (module docstring)
     for the windows whose q = 1 pass says some observed step was likely yielded; ``observed_weights``' gain-h
     refinement for the other weak windows; all written into one result at their rows, and the mixture's draws
-    (None: no window triggered)."""
+    (None: no window triggered). ``extra``: the triggered windows' (rows ``trig`` [T]) per-step gain moments of a
+    fourth component that joins the last round's mixture (``osp-csis``'s network, ``sampling.csis``)."""
     w = observed_weights(q1_context(ctx), obs, veh, rows)
     if w.decisions is None:
         raise ValueError("the step-gain proposal reads the first pass's decisions (Context.decisions)")
@@ -264,9 +269,10 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) ->
         return w, None
     y, sub, log_prior, kept = window_inputs(ctx, obs, veh, trig)
     dec = w.decisions.select(trig)
-    for _ in range(ROUNDS):                 # each round's gains from the previous round's decisions (EM-like)
+    for r in range(ROUNDS):                 # each round's gains from the previous round's decisions (EM-like)
+        last = extra(trig) if extra is not None and r == ROUNDS - 1 else None
         m, draws = mixture_weights(exact_context(ctx), obs[trig], y, sub, rows[trig], log_prior,
-                                   expected_gains(ctx, obs[trig], sub, dec), kept)
+                                   expected_gains(ctx, obs[trig], sub, dec), kept, extra=last)
         dec = m.decisions
     return merge(w, trig, m, draws)
 
