@@ -1,6 +1,6 @@
 """The results pages: which script's JSON each page renders from, and the renderers shared by several pages.
 
-``render_all()`` writes every page of ``docs/results/`` and the README's headline block from the committed
+``render_all()`` writes every page of ``docs/results/`` and the README's generated blocks from the committed
 JSON; ``tests/test_docs.py`` checks that the committed files equal what it writes.
 """
 from __future__ import annotations
@@ -259,26 +259,60 @@ def registry() -> dict:
 
 README_START, README_END = "<!-- headline: benchmarks/pages.py writes this table from docs/results/dut_cv4.json -->", \
     "<!-- headline end -->"
+INFERENCE_START, INFERENCE_END = \
+    "<!-- inference: benchmarks/pages.py writes this table from docs/results/inference_table.json -->", \
+    "<!-- inference end -->"
 
 
-def readme_headline(readme: str) -> str:
-    """The README with its headline block re-rendered from ``dut_cv4.json``."""
+def headline_body() -> list[str]:
+    """The README's headline block: ``dut_cv4.json``'s table, its sentence and provenance."""
     data = common.read("dut_cv4")
-    body = (["Not yet measured: run `.venv/bin/python benchmarks/dut_cv4.py`."] if data is None else
+    return (["Not yet measured: run `.venv/bin/python benchmarks/dut_cv4.py`."] if data is None else
             [*headline_table(data), "", headline_sentence(data), protocol_note(data),
              f"(`benchmarks/dut_cv4.py` at commit `{data['version']}`; the command is on the results page.)"])
-    block = "\n".join([README_START, "", *body, "", README_END])
-    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
-    return pattern.sub(lambda _: block, readme) if pattern.search(readme) else readme
+
+
+def inference_body() -> list[str]:
+    """The README's inference block: ``inference_table.json``'s rows over both window sets."""
+    import inference_table
+    data = common.read(inference_table.NAME)
+    if data is None:
+        return ["Not yet measured: run `PYTHONPATH=$PWD .venv/bin/python benchmarks/inference_table.py`."]
+    return [*inference_table.table(data["rows"]), "",
+            f"(`benchmarks/inference_table.py` at commit `{data['version']}`, parameters `{data['params']}`; the "
+            "windows, the columns and the command are on [the results page](docs/results/inference_table.md).)"]
+
+
+README_BLOCKS = ((README_START, README_END, headline_body), (INFERENCE_START, INFERENCE_END, inference_body))
+
+
+def block_pattern(start: str, end: str) -> re.Pattern:
+    return re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
+
+
+def readme_blocks(readme: str) -> str:
+    """The README with its generated blocks (the headline, the inference table) re-rendered from their JSON."""
+    for start, end, body in README_BLOCKS:
+        found = block_pattern(start, end).search(readme)
+        if found:
+            readme = readme[:found.start()] + "\n".join([start, "", *body(), "", end]) + readme[found.end():]
+    return readme
+
+
+def without_blocks(text: str) -> str:
+    """``text`` without the README's generated blocks (their figures are measured, not hand-written)."""
+    for start, end, _ in README_BLOCKS:
+        text = block_pattern(start, end).sub("", text)
+    return text
 
 
 def rendered() -> dict[Path, str]:
-    """Every generated file and its text: the results pages and the README (its headline block re-rendered)."""
+    """Every generated file and its text: the results pages and the README (its generated blocks re-rendered)."""
     texts = {}
     for json_name, pages in registry().items():
         texts.update(common.page_texts(pages, json_name))
     readme = common.ROOT / "README.md"
-    texts[readme] = readme_headline(readme.read_text())
+    texts[readme] = readme_blocks(readme.read_text())
     return texts
 
 

@@ -189,8 +189,7 @@ def test_no_measured_figure_in_the_hand_written_pages():
     for path in DOC_PAGES + [ROOT / "README.md"]:
         if "results" in path.parts or "_build" in path.parts or path.name in ("errors.md", "design.md"):
             continue
-        text = re.sub(re.escape(pages.README_START) + ".*?" + re.escape(pages.README_END), "", path.read_text(),
-                      flags=re.S)                                          # the README's rendered headline
+        text = pages.without_blocks(path.read_text())                   # the README's rendered blocks
         prose = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
         prose = re.sub(r"\$\$.*?\$\$|\$[^$]*\$|`[^`]*`", "", prose, flags=re.S)
         hits = [m.group(0) for m in measured.finditer(prose) if m.group(0) not in ("0.1 s", "0.5 m")]
