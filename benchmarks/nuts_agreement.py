@@ -5,6 +5,11 @@ anderson2020-ind, osp's posterior mean and sd of v_29 against NUTS's (4 chains) 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py [--windows 20] [--samples 500] [--warmup 500]
         [--workers 1] [--first N --part PART.json]
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py --merge PART.json ...
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py --rerun-unconverged 4 [--workers 4]
+
+``--rerun-unconverged F`` runs the results' windows whose chains miss NUTS's own convergence rule
+(``inference.lab.agreement.converged``: R-hat < 1.01 and bulk ESS >= 400; never osp's figures) again with F times
+the draws, same seeds and warm-up, and replaces their rows.
 """
 from __future__ import annotations
 
@@ -41,9 +46,13 @@ def main(argv=None) -> None:
     ap.add_argument("--first", type=int, default=0, help="start at this window of the set (a part of a run)")
     ap.add_argument("--part", help="write this part's JSON here instead of the results page's")
     ap.add_argument("--merge", nargs="+", metavar="PART", help="merge parts' rows into the results JSON, no run")
+    ap.add_argument("--rerun-unconverged", type=int, metavar="F", help="rerun the results' unconverged windows "
+                    "with F times the draws")
     args = ap.parse_args(argv)
     if args.merge:
         return merge(args.merge)
+    if args.rerun_unconverged:
+        return rerun(args.rerun_unconverged, args.workers, argv)
     windows = dut_windows(args.windows)
     command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py " + " ".join(
         argv if argv is not None else sys.argv[1:])
@@ -97,6 +106,31 @@ def merge(parts: list[str]) -> None:
     common.write(NAME, data)
 
 
+def rerun(factor: int, workers: int, argv) -> None:
+    """The results' windows that miss the convergence rule, run again at ``factor`` x the draws (module docstring)."""
+    from inference.lab.agreement import converged, nuts_agreement
+    from osp_pyro.params import get_params
+    data = common.read(NAME)
+    todo = [r["window"] for r in data["rows"] if not converged(r)]
+    if not todo:
+        return
+    windows = dut_windows(data["windows_planned"])
+    samples = data["samples"] * factor
+    torch.set_num_threads(1)
+    new = nuts_agreement(windows, get_params("anderson2020-ind"), num_samples=samples, warmup=data["warmup"],
+                         workers=workers, only=todo)
+    by_window = {r["window"]: r for r in data["rows"]}
+    for r in new:
+        by_window[r["window"]] = {**by_window[r["window"]], **r, "samples": samples, "rerun": True}
+    command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py " + " ".join(
+        argv if argv is not None else sys.argv[1:])
+    data.update(summary([by_window[b] for b in sorted(by_window)]), commands=data["commands"] + [command],
+                rerun={"factor": factor, "windows": todo, "samples": samples, "version": common.git_version()})
+    common.write(NAME, data)
+    from pages import render_all
+    render_all()
+
+
 def render(data: dict) -> str:
     """The agreement table: each window's largest |z| of the mean and sd of v_29, R-hat, osp's ESS."""
     lines = [
@@ -112,7 +146,12 @@ def render(data: dict) -> str:
         common.provenance(data), "",
         f"Windows done: {data['windows_done']} of {data['windows_planned']}; within 3 MC standard errors: "
         f"{data['agree']}; R-hat < 1.01: {data['rhat_ok']}; largest |z|: mean {data['max_z_mean']:.2f}, "
-        f"sd {data['max_z_sd']:.2f}.", "",
+        f"sd {data['max_z_sd']:.2f}." + (
+            f" Windows {', '.join(map(str, data['rerun']['windows']))} missed NUTS's own convergence rule (R-hat < "
+            f"1.01 and bulk ESS >= 400, never osp's figures) and were run again with {data['rerun']['samples']} "
+            f"draws per chain, same seeds, at commit `{data['rerun']['version']}` (`--rerun-unconverged`); their rows "
+            "are the longer runs'."
+            if data.get("rerun") else ""), "",
         "| clip | agent | start frame | max z mean | max z sd | max R-hat | NUTS bulk ESS | osp ESS | agree |",
         "|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
