@@ -125,7 +125,8 @@ def rerun(factor: int, workers: int, argv) -> None:
     command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py " + " ".join(
         argv if argv is not None else sys.argv[1:])
     data.update(summary([by_window[b] for b in sorted(by_window)]), commands=data["commands"] + [command],
-                rerun={"factor": factor, "windows": todo, "samples": samples, "version": common.git_version()})
+                reruns=data.get("reruns", []) + [{"factor": factor, "windows": todo, "samples": samples,
+                                                   "version": common.git_version()}])
     common.write(NAME, data)
     from pages import render_all
     render_all()
@@ -146,12 +147,11 @@ def render(data: dict) -> str:
         common.provenance(data), "",
         f"Windows done: {data['windows_done']} of {data['windows_planned']}; within 3 MC standard errors: "
         f"{data['agree']}; R-hat < 1.01: {data['rhat_ok']}; largest |z|: mean {data['max_z_mean']:.2f}, "
-        f"sd {data['max_z_sd']:.2f}." + (
-            f" Windows {', '.join(map(str, data['rerun']['windows']))} missed NUTS's own convergence rule (R-hat < "
-            f"1.01 and bulk ESS >= 400, never osp's figures) and were run again with {data['rerun']['samples']} "
-            f"draws per chain, same seeds, at commit `{data['rerun']['version']}` (`--rerun-unconverged`); their rows "
-            "are the longer runs'."
-            if data.get("rerun") else ""), "",
+        f"sd {data['max_z_sd']:.2f}." + "".join(
+            f" Windows {', '.join(map(str, r['windows']))} missed NUTS's own convergence rule (R-hat < 1.01 and "
+            f"bulk ESS >= 400, never osp's figures) and were run again with {r['samples']} draws per chain, same "
+            f"seeds, at commit `{r['version']}` (`--rerun-unconverged {r['factor']}`); their rows are the longer "
+            "runs'." for r in data.get("reruns", [])), "",
         "| clip | agent | start frame | max z mean | max z sd | max R-hat | NUTS bulk ESS | osp ESS | agree |",
         "|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
