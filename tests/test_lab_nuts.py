@@ -123,3 +123,13 @@ def test_chains_in_forked_workers_are_the_chains_run_here():
     assert here.v.shape == (2, 6, 30, 2)
     np.testing.assert_array_equal(here.v, forked.v)
     np.testing.assert_array_equal(here.v[:, :, -1], here.v_last)
+
+
+def test_convergence_rule_needs_every_rhat_below_1_01_and_every_bulk_ess_at_least_400():
+    """``agreement.converged`` (the rule ``benchmarks/nuts_agreement.py --rerun-unconverged`` applies) reads NUTS's
+    own diagnostics only, on both axes of v_29."""
+    from inference.lab.agreement import converged
+    ok = {"nuts_rhat": [1.004, 1.0099], "nuts_ess_bulk": [400.0, 3000.0]}
+    assert converged(ok)
+    assert not converged({**ok, "nuts_rhat": [1.004, 1.01]})
+    assert not converged({**ok, "nuts_ess_bulk": [3000.0, 399.9]})
