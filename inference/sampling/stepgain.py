@@ -128,15 +128,15 @@ def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: 
 
 
 def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor, comps: list[StepGainGaussian],
-                  index: Tensor, sizes: list[int] | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                  index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(v [W, K, n_obs, 2] float64, classes [W, K], component [K], centre [W, n_obs, 2] = E_q[v]) of the mixture
-    of ``comps``: component j draws ``sizes[j]`` (default ``shares(K)[j]``) samples from the normals of its block
+    of ``comps``: component j draws ``shares(K)[j]`` samples from the normals of its block
     of the window's rows, their classes stratified by the q = 1 class posterior (module docstring)."""
     W, K = rows.shape
     n_obs = y.shape[1] + 1
     log_post = class_log_posterior(ctx, y, 1.0, log_prior)
     vs, classes, centre, start = [], [], 0.0, 0
-    sizes = shares(K, len(comps)) if sizes is None else sizes
+    sizes = shares(K, len(comps))
     for q, k in zip(comps, sizes):
         cls = allocate(log_post, k)
         vs.append(q.draw(ctx.bank.bank.normal[:, :n_obs][rows[:, start:start + k]].to(DTYPE), index[cls]))
@@ -153,26 +153,25 @@ def shares(K: int, n: int) -> list[int]:
     return [K // n + (j < K % n) for j in range(n)]
 
 
-def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor, sizes: list[int] | None = None) -> Tensor:
+def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor) -> Tensor:
     """[W, K] log q_1(v | c) - log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u``
     [W, K] (the class probabilities are the same in every component and cancel, and so does the components'
-    shared prior term: ``proposal.relative_log_densities``); ``sizes``: the n_j (default ``shares``; a component
-    of no draws has no mass)."""
+    shared prior term: ``proposal.relative_log_densities``); the n_j are ``shares`` (a component of no draws, when
+    K is below their number, has no mass)."""
     K = v.shape[1]
     rel = relative_log_densities(comps, v, u)                                        # [W, K, C]
-    sizes = shares(K, len(comps)) if sizes is None else sizes
+    sizes = shares(K, len(comps))
     log_share = torch.tensor([math.log(k / K) if k > 0 else -math.inf for k in sizes], dtype=rel.dtype)
     return rel[..., 0] - torch.logsumexp(rel + log_share, -1)
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
-                    gains: tuple[Tensor, Tensor], kept: Tensor, sizes: list[int] | None = None,
+                    gains: tuple[Tensor, Tensor], kept: Tensor,
                     extra: tuple[Tensor, Tensor] | None = None) -> tuple[ObservedWeights, MixedDraws]:
     """The importance step of the mixture proposal for windows ``obs`` [W, n_obs, 2] with the whole-window gain
     ``kept`` [W] (``best_gains``) and the per-step gain moments ``gains`` (E[g_t], E[g_t^2]) [W, n_obs - 1]
-    (module docstring): their ``ObservedWeights`` and draws. ``sizes``: the draws of (q_1, q_h, q_g), summing to K
-    (default ``shares``: a third each); ``extra``: the gain moments of a fourth per-step-gain component (then
-    ``sizes`` (q_1, q_h, q_g, extra), default a quarter each)."""
+    (module docstring): their ``ObservedWeights`` and draws, a third of the K draws from each of q_1, q_h, q_g;
+    ``extra``: the gain moments of a fourth per-step-gain component (then a quarter each)."""
     W, K = rows.shape
     n_obs, V, p = obs.shape[1], veh.pos.shape[1], ctx.params
     prior_prec, index = class_priors(ctx, n_obs)
@@ -181,9 +180,9 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     h = kept[:, None].expand_as(g1)
     moments = [(ones, ones), (h, h * h), (g1, g2)] + ([extra] if extra is not None else [])
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in moments]
-    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index, sizes)
+    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
-    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls], sizes))
+    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls]))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
