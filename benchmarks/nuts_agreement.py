@@ -30,7 +30,7 @@ def dut_windows(n: int):
     """The first ``n`` of every 64th DUT window with a vehicle."""
     from osp_pyro.data import dut_10hz_path, load, make_windows
     dut = make_windows(load(dut_10hz_path(), "tt"))
-    with_vehicle = dut.vehicle_mask[dut.scene].any(-1).nonzero().squeeze(-1)
+    with_vehicle = dut.with_vehicle.nonzero().squeeze(-1)
     return dut.select(with_vehicle[::64][:n])
 
 

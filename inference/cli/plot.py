@@ -133,7 +133,7 @@ class PlotContext:
         w = self.subset
         ok = interacting(w, self.params)
         if not ok.any():
-            ok = w.vehicle_mask[w.scene].any(-1)
+            ok = w.with_vehicle
         if not ok.any():
             ok = torch.ones(len(w), dtype=torch.bool)
         pred = self.subset_prediction

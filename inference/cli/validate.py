@@ -46,7 +46,7 @@ def validate_evidence(args) -> None:
     dut = dut.select(torch.arange(0, len(dut), 64))
     rows = []
     for name, w in (("simulated", sim), ("dut", dut)):
-        w = w.select(w.vehicle_mask[w.scene].any(-1).nonzero().squeeze(-1)[:n])
+        w = w.select(w.with_vehicle.nonzero().squeeze(-1)[:n])
         r = evidence_bias(w, params, range(args.seeds), args.reference, PredictConfig(n_samples=args.samples))
         rows.append({"windows_from": name, **{k: r[k] for k in ("windows", "seeds", "logz_bias", "logz_sd")},
                      "bias": [float(x) for x in r["bias"]], "sd": [float(x) for x in r["sd"]],

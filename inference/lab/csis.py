@@ -157,7 +157,7 @@ def train_and_save(name: str, every: int = 5, steps: int = 400, seed: int = 0) -
     from osp_pyro.params import get_params
     params = get_params(name)
     dut = make_windows(load(dut_10hz_path(), "tt"))
-    geometry = dut.select(dut.vehicle_mask[dut.scene].any(-1).nonzero().squeeze(-1)[::every])
+    geometry = dut.select(dut.with_vehicle.nonzero().squeeze(-1)[::every])
     sim, truth = simulated_windows(geometry, params, seed)
     net, info = train_csis(training_set(sim, truth, params), params, steps=steps, seed=seed)
     info = {**info, "params": str(name), "geometry": f"every {every}th DUT window with a vehicle",

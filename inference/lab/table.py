@@ -69,7 +69,7 @@ def route_predictor(route: str, config: PredictConfig, nuts: dict):
 
 def evidence_windows(windows: Windows, n: int) -> Windows:
     """The first ``n`` windows of ``windows`` with a vehicle: those the evidence columns are measured on."""
-    return windows.select(windows.vehicle_mask[windows.scene].any(-1).nonzero().squeeze(-1)[:n])
+    return windows.select(windows.with_vehicle.nonzero().squeeze(-1)[:n])
 
 
 def route_row(route: str, windows: Windows, params: OSPParams, config: PredictConfig, n_evidence: int,

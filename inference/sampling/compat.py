@@ -122,7 +122,7 @@ def fallback_windows(windows: Windows, rule: str) -> Tensor:
         n_veh = torch.tensor((windows.scenes["n_vehicles"] + windows.scenes["n_vehicles_stationary"]).to_numpy())
         return n_veh[windows.scene] == 0
     if rule == "no-moving":
-        return ~windows.vehicle_mask[windows.scene].any(-1)
+        return ~windows.with_vehicle
     return torch.zeros(len(windows), dtype=torch.bool)
 
 

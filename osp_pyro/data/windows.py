@@ -75,6 +75,11 @@ class Windows:
                        index=self.index.iloc[idx.numpy()].reset_index(drop=True))
 
     @property
+    def with_vehicle(self) -> Tensor:
+        """[B] bool: the window's scene has a vehicle present in all frames and moving while observed."""
+        return self.vehicle_mask[self.scene].any(-1)
+
+    @property
     def sites(self) -> np.ndarray:
         """[B] str: the site (place) of each pedestrian-window (the table's ``site`` column, else
         ``table.default_site`` of its clip)."""
