@@ -283,7 +283,23 @@ def inference_body() -> list[str]:
             "windows, the columns and the command are on [the results page](docs/results/inference_table.md).)"]
 
 
-README_BLOCKS = ((README_START, README_END, headline_body), (INFERENCE_START, INFERENCE_END, inference_body))
+PLACES_START, PLACES_END = "<!-- places: benchmarks/pages.py writes this table from docs/results/places.json -->", \
+    "<!-- places end -->"
+
+
+def places_body() -> list[str]:
+    """The README's new-places block: ``places.json``'s summary of OSP per protocol and subset."""
+    import places
+    data = common.read(places.NAME)
+    if data is None or "runs" not in data:
+        return ["Not yet measured with both protocols: run `.venv/bin/python benchmarks/places.py`."]
+    return [*places.summary(data), "", protocol_note(data).replace("dut_cv4.py", "places.py"),
+            f"(`benchmarks/places.py` at commit `{data['version']}`; every method's table, the BCa intervals and the "
+            "calibration figures are on [the results page](docs/results/places.md).)"]
+
+
+README_BLOCKS = ((README_START, README_END, headline_body), (INFERENCE_START, INFERENCE_END, inference_body),
+                 (PLACES_START, PLACES_END, places_body))
 
 
 def block_pattern(start: str, end: str) -> re.Pattern:
