@@ -65,6 +65,9 @@ def protocol_note(data) -> str:
         notes.append(f"scored on every {every.group(1)}th pedestrian-window only")
     if not notes:
         return ""
+    if len(notes) == 1 and every:        # the default model on a subsample of the windows
+        return ("**Protocol of this run:** " + notes[0] + " (the default model and fit). Every window: "
+                "`.venv/bin/python benchmarks/dut_cv4.py` without `--every`.")
     return ("**Protocol of this run:** " + "; ".join(notes) + ". The default model's figures come from "
             "`.venv/bin/python benchmarks/dut_cv4.py` without `--quick`.")
 
