@@ -128,12 +128,12 @@ AHEAD_STEPS = 10     # vehicle_ahead extrapolates the mean of the last 10 observ
 
 
 def meets_vehicles(path: Tensor, vehicles: Tensor, vehicle_mask: Tensor, first: int, dt: float, l: float,
-                   u_max: float, min_speed: float) -> Tensor:
+                   u_max: float, min_speed: float, toward: bool = True) -> Tensor:
     """[B] bool: some moving vehicle has the pedestrian in its candidate set R_t at some step of ``path``.
 
     ``path`` [B, 1 + n, 2]: positions at frames ``first`` .. ``first + n``; step t goes from frame t to t + 1, with
     its one-step velocity, against the vehicle at frame t (``vehicles`` [B, V, >= first + n, 2], ``vehicle_mask``
-    [B, V])."""
+    [B, V]). ``toward=False``: ``possible_candidate`` alone (in the candidate region whichever way the step goes)."""
     n = path.shape[1] - 1
     if n < 1:
         return torch.zeros(len(path), dtype=torch.bool)
@@ -141,6 +141,9 @@ def meets_vehicles(path: Tensor, vehicles: Tensor, vehicle_mask: Tensor, first: 
     y = vehicles[:, :, first:first + n]                                                   # [B, V, n, 2]
     y_v = vehicle_velocities(vehicles, dt)[:, :, first:first + n]
     frame = vehicle_frame(x, v, y, y_v, min_speed=min_speed)
+    if not toward:
+        near = possible_candidate(frame.has_heading, frame.x_par, frame.x_perp, l, u_max) & vehicle_mask[..., None]
+        return near.flatten(1).any(-1)
     return candidates(frame, vehicle_mask[..., None], l=l, u_max=u_max).flatten(1).any(-1)
 
 
@@ -148,11 +151,13 @@ def vehicle_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, para
     """[B] bool, a window's vehicle context: ``meets_vehicles`` on the pedestrian's constant-velocity path (the mean
     of the last ``AHEAD_STEPS`` observed steps) over every frame ``vehicles`` [B, V, L, 2] holds after the last of
     ``observed`` [B, T_obs, 2]. Inputs only, so it can set a prior (``OSPParams.scale_prior``); ``params`` gives
-    dt, l, u_max and min_vehicle_speed. No velocity (T_obs < 2) or no later frame: False."""
+    dt, l, u_max, min_vehicle_speed and ``ahead_rule`` (``"near"``: the region entered whichever way the pedestrian
+    walks, ``meets_vehicles(toward=False)``). No velocity (T_obs < 2) or no later frame: False."""
     n_obs = observed.shape[1]
     n = vehicles.shape[2] - n_obs            # steps from frame T_obs - 1 to the vehicles' last frame
     if n_obs < 2 or n < 1:
         return torch.zeros(len(observed), dtype=torch.bool)
     path = torch.cat([observed[:, -1:], constant_velocity(observed, n, AHEAD_STEPS)], 1)   # [B, 1 + n, 2]
     return meets_vehicles(path.to(vehicles.dtype), vehicles, vehicle_mask.bool(), n_obs - 1, params.dt, params.l,
-                          params.u_max, params.min_vehicle_speed)
+                          params.u_max, params.min_vehicle_speed,
+                          toward=params.ahead_rule == "toward")

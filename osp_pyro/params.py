@@ -11,7 +11,9 @@ defaults ``(1.0,)``, ``(1.0,)`` (J = 1) are the paper's single random walk. ``fu
 class pairs how a pedestrian moved in the observed window with how they move next (empty: f = s).
 ``ahead_scale_probs`` (optional) is the classes' prior for windows with a vehicle ahead
 (``geometry.vehicle_ahead``: a vehicle's candidate region on the pedestrian's constant-velocity path), which
-``scale_probs`` then serves only for the others (empty: one prior for every window).
+``scale_probs`` then serves only for the others (empty: one prior for every window). ``ahead_rule`` says what
+"ahead" means: ``"toward"`` (default) the candidate rule, walking toward the vehicle's line; ``"near"`` the
+candidate region entered whichever way the pedestrian walks (``geometry.meets_vehicles(toward=False)``).
 ``population`` (optional) is the place level's population (``osp_pyro.place.Population``: the base class table,
 the spread of the place effects, the places seen); the class fields then hold the table at one place
 (``osp_pyro.place.at_place``), which ``place`` names (``{"site": None}``: an unseen place). Empty: no place level.
@@ -67,6 +69,7 @@ _SCALARS = {
 # have no value valid for every data set. The other fields are the paper's constants (documented
 # defaults, stated in the error; docs/errors.md).
 REQUIRED = ("u", "beta", "sigma_v", "sigma_x", "dt")
+AHEAD_RULES = ("toward", "near")      # what ``vehicle_ahead`` tests (module docstring)
 
 
 def _with_unit(text: str, name: str) -> str:
@@ -102,6 +105,7 @@ class OSPParams:
     scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
     future_scales: tuple[float, ...] = ()        # f_c: class c's sd on the free steps, f_c sigma_v (empty: s_c)
     ahead_scale_probs: tuple[float, ...] = ()    # p(c | a vehicle ahead) (empty: scale_probs for every window)
+    ahead_rule: str = "toward"                   # what "a vehicle ahead" means (AHEAD_RULES, module docstring)
     transient_scale: float = 0.0                 # m/s per step, sd of the transient's innovations (0: the paper's form)
     transient_rho: float = 0.0                   # per-step decay of the transient e_t = rho e_{t-1} + ...
     population: dict = field(default_factory=dict)   # osp_pyro.place.Population.to_dict() (empty: no place level)
@@ -133,6 +137,9 @@ class OSPParams:
                                 f"got {value!r} ({type(value).__name__})")
         if not isinstance(self.source, str):
             problems.append(f"source must be a string, got {self.source!r}")
+        if self.ahead_rule not in AHEAD_RULES:
+            problems.append(f"ahead_rule must be one of {list(AHEAD_RULES)} (what a vehicle ahead means), got "
+                            f"{self.ahead_rule!r}")
         for name in ("extra", "population", "place"):
             if not isinstance(getattr(self, name), dict):
                 problems.append(f"{name} must be a dict (a JSON object), got {getattr(self, name)!r}")

@@ -55,12 +55,13 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
               fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = False,
-              transient: bool = DEFAULT_TRANSIENT, **kwargs) -> RouteFit:
+              transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
-    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``kwargs`` go to
-    the route's function."""
+    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``ahead_rule``
+    (``OSPParams.ahead_rule``, e.g. ``"near"``) sets what the classes' second prior table calls a vehicle ahead, in
+    the fit and in the parameters it returns; ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -72,7 +73,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     with torch_threads(kwargs.get("threads", 1)):
         rf = _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                        refit=refit, ahead_prior=ahead_prior, transient=transient, **kwargs)
+                        refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, **kwargs)
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
             from inference.fit.place import fit_population
             t0 = time.perf_counter()
@@ -83,8 +84,9 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
 
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
-               ahead_prior: bool, transient: bool = False, **kwargs) -> RouteFit:
+               ahead_prior: bool, transient: bool = False, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
+    rule = {} if ahead_rule is None else {"ahead_rule": ahead_rule}
 
     def route(start: OSPParams | None):
         if method == "block-descent":
@@ -99,11 +101,12 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
         1 if params is not None and params.n_scales == 1 else DEFAULT_CLASSES)
     one_class = None if params is None else params.single_walk()
     if int(J) > 1 and _first_fit_unused(method, kwargs):
-        return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
-                                progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
+        start = (one_class or OSPParams()).replace(**rule)
+        return _scales_then_fit(table, method, start, int(J), t0, seed=seed, use_all=use_all, progress=progress,
+                                past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
                                 ahead_prior=ahead_prior, transient=transient, **kwargs)
     res, counts = route(one_class)
-    fitted = res.params
+    fitted = res.params.replace(**rule)
     if int(J) > 1:
         sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                                ahead_prior=ahead_prior, transient=transient)

@@ -1,0 +1,100 @@
+"""The vehicle-ahead covariate of the scale classes' prior, ``OSPParams.ahead_rule``: "toward" (the candidate rule, the
+default) and "near" (the candidate region entered whichever way the pedestrian walks), against brute force."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from osp_pyro.geometry import meets_vehicles, vehicle_ahead
+from osp_pyro.params import OSPParams
+
+P = OSPParams()
+
+
+def brute_meets(path, vehicles, mask, first, dt, l, u_max, min_speed, toward):
+    """One step, one vehicle at a time in plain Python floats: the paper's vehicle frame and candidate test."""
+    out = []
+    for b in range(path.shape[0]):
+        hit = False
+        for t in range(path.shape[1] - 1):
+            x = [float(c) for c in path[b, t]]
+            v = [float(path[b, t + 1, i] - path[b, t, i]) / dt for i in range(2)]
+            for j in range(vehicles.shape[1]):
+                if not mask[b, j]:
+                    continue
+                k = first + t
+                y = [float(c) for c in vehicles[b, j, k]]
+                prev = vehicles[b, j, max(k - 1, 0)] if k > 0 else vehicles[b, j, 0]
+                nxt = vehicles[b, j, k] if k > 0 else vehicles[b, j, 1]
+                yv = [float(nxt[i] - prev[i]) / dt for i in range(2)]      # backward difference, frame 0 repeats 1
+                speed = math.hypot(*yv)
+                if speed <= min_speed:
+                    continue
+                h = [yv[0] / speed, yv[1] / speed]
+                nrm = [-h[1], h[0]]
+                p = [x[0] - y[0], x[1] - y[1]]
+                par = p[0] * h[0] + p[1] * h[1]
+                lat = p[0] * nrm[0] + p[1] * nrm[1]
+                moving_toward = lat * (v[0] * nrm[0] + v[1] * nrm[1]) < 0 or lat == 0
+                inside = par >= -l and abs(lat) <= u_max
+                if inside and (moving_toward or not toward):
+                    hit = True
+        out.append(hit)
+    return torch.tensor(out)
+
+
+def random_scene(seed, B=300, V=2, n=12):
+    g = torch.Generator().manual_seed(seed)
+    start = 8 * torch.rand(B, 1, 2, generator=g, dtype=torch.float64) - 4
+    vel = torch.randn(B, 1, 2, generator=g, dtype=torch.float64) + 0.3 * torch.randn(B, n + 1, 2, generator=g,
+                                                                                       dtype=torch.float64)
+    path = start + 0.1 * vel.cumsum(1)                                              # [B, 1 + n, 2]
+    y0 = 10 * torch.rand(B, V, 1, 2, generator=g, dtype=torch.float64) - 5
+    yv = 3 * torch.randn(B, V, 1, 2, generator=g, dtype=torch.float64)
+    yv[:, 0] *= 0.1                                                                 # some slower than min speed
+    vehicles = y0 + 0.1 * yv * torch.arange(n + 3, dtype=torch.float64)[None, None, :, None]
+    mask = torch.rand(B, V, generator=g) < 0.85
+    return path, vehicles, mask
+
+
+@pytest.mark.parametrize("toward", [True, False], ids=["toward", "near"])
+def test_meets_vehicles_equals_brute_force(toward):
+    path, vehicles, mask = random_scene(1)
+    got = meets_vehicles(path, vehicles, mask, 2, 0.1, P.l, P.u_max, P.min_vehicle_speed, toward=toward)
+    want = brute_meets(path, vehicles, mask, 2, 0.1, P.l, P.u_max, P.min_vehicle_speed, toward)
+    assert torch.equal(got, want)
+    assert 0 < int(got.sum()) < len(got)                        # both outcomes exercised
+
+
+def test_near_contains_toward_and_is_wider():
+    path, vehicles, mask = random_scene(2)
+    toward = meets_vehicles(path, vehicles, mask, 2, 0.1, P.l, P.u_max, P.min_vehicle_speed)
+    near = meets_vehicles(path, vehicles, mask, 2, 0.1, P.l, P.u_max, P.min_vehicle_speed, toward=False)
+    assert bool((near | ~toward).all()) and int(near.sum()) > int(toward.sum())
+
+
+def test_vehicle_ahead_reads_the_rule():
+    """A pedestrian walking beside a cart's line, drifting away from it, 3 m to its side and in front: no vehicle
+    ahead under the candidate rule, one near it."""
+    T, n = 30, 50
+    t = torch.arange(T + n, dtype=torch.float64)
+    obs = torch.stack([5.0 + 0.12 * t[:T], 3.0 + 0.002 * t[:T]], -1)[None]          # 1.2 m/s along x, drifting +y
+    cart = torch.stack([-2.0 + 0.2 * t, torch.zeros_like(t)], -1)[None, None]        # 2 m/s along x on y = 0
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    assert not bool(vehicle_ahead(obs, cart, mask, P)[0])
+    assert bool(vehicle_ahead(obs, cart, mask, P.replace(ahead_rule="near"))[0])
+
+
+def test_ahead_rule_round_trips_and_is_checked(tmp_path):
+    p = P.replace(ahead_rule="near")
+    path = tmp_path / "p.json"
+    p.to_json(path)
+    assert OSPParams.load(path).ahead_rule == "near"
+    d = json.loads(path.read_text())
+    del d["ahead_rule"]                                            # an older file: the candidate rule
+    assert OSPParams.from_dict(d).ahead_rule == "toward"
+    with pytest.raises(ValueError, match="ahead_rule must be one of"):
+        OSPParams(ahead_rule="sideways")
