@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import math
 
+import pandas as pd
 import pytest
 import torch
 
+from osp_pyro.data import make_windows
 from osp_pyro.geometry import meets_vehicles, vehicle_ahead
 from osp_pyro.params import OSPParams
 
@@ -98,3 +100,32 @@ def test_ahead_rule_round_trips_and_is_checked(tmp_path):
     assert OSPParams.from_dict(d).ahead_rule == "toward"
     with pytest.raises(ValueError, match="ahead_rule must be one of"):
         OSPParams(ahead_rule="sideways")
+
+
+def beside_cart_table(n_frames: int = 100):
+    """Clip c: a cart driving at 2 m/s along y = 0; pedestrians 0, 1 walking beside its line 3 m and 4 m away,
+    drifting away from it (near, not toward), pedestrian 2 walking 20 m away (neither), pedestrian 3 crossing the
+    line in front of the cart at frame 60 (toward, so near too)."""
+    rows = [("c", f, 9, "vehicle", -4.0 + 0.2 * f, 0.0) for f in range(n_frames)]
+    for pid, y0 in ((0, 3.0), (1, 4.0), (2, 20.0)):
+        rows += [("c", f, pid, "pedestrian", 1.0 + 0.12 * f, y0 + 0.002 * f) for f in range(n_frames)]
+    rows += [("c", f, 3, "pedestrian", 25.0, 3.0 - 0.05 * f) for f in range(n_frames)]
+    t = pd.DataFrame(rows, columns=["clip", "frame", "agent_id", "agent_type", "x", "y"])
+    return t.sort_values(["frame", "agent_id"]).reset_index(drop=True)
+
+
+def test_scale_fit_and_route_use_the_rule():
+    """The class fit's second table covers the windows the rule flags (the crossing pedestrian's under "toward", and
+    those of both walking beside the cart under "near"), and the route returns parameters carrying the rule."""
+    from inference.fit.routes import fit_route
+    from inference.fit.scales import fit_scale_classes
+    table = beside_cart_table()
+    windows = make_windows(table)
+    agent = windows.index["agent_id"].to_numpy()
+    start = OSPParams(sigma_v=0.05, sigma_x=0.02)
+    near = fit_scale_classes(table, start.replace(ahead_rule="near"), 2, every=1, iters=2, past_classes=None)
+    toward = fit_scale_classes(table, start, 2, every=1, iters=2, past_classes=None)
+    assert near.record["windows_ahead"] == int((agent != 2).sum()) and near.params.ahead_scale_probs
+    assert toward.record["windows_ahead"] == int((agent == 3).sum()) and toward.params.ahead_scale_probs
+    fitted = fit_route(table, "svi-map", ahead_rule="near", scale_classes=2, past_classes=None, epochs=2)
+    assert fitted.params.ahead_rule == "near" and fitted.params.ahead_scale_probs
