@@ -114,10 +114,9 @@ def beside_cart_table(n_frames: int = 100):
     return t.sort_values(["frame", "agent_id"]).reset_index(drop=True)
 
 
-def test_scale_fit_and_route_use_the_rule():
+def test_scale_fit_uses_the_rule():
     """The class fit's second table covers the windows the rule flags (the crossing pedestrian's under "toward", and
-    those of both walking beside the cart under "near"), and the route returns parameters carrying the rule."""
-    from inference.fit.routes import fit_route
+    those of both walking beside the cart under "near")."""
     from inference.fit.scales import fit_scale_classes
     table = beside_cart_table()
     windows = make_windows(table)
@@ -127,5 +126,11 @@ def test_scale_fit_and_route_use_the_rule():
     toward = fit_scale_classes(table, start, 2, every=1, iters=2, past_classes=None)
     assert near.record["windows_ahead"] == int((agent != 2).sum()) and near.params.ahead_scale_probs
     assert toward.record["windows_ahead"] == int((agent == 3).sum()) and toward.params.ahead_scale_probs
-    fitted = fit_route(table, "svi-map", ahead_rule="near", scale_classes=2, past_classes=None, epochs=2)
+
+
+@pytest.mark.slow
+def test_route_returns_the_rule():
+    """``fit_route(ahead_rule=...)`` fits the classes under the rule and returns parameters carrying it."""
+    from inference.fit.routes import fit_route
+    fitted = fit_route(beside_cart_table(), "svi-map", ahead_rule="near", scale_classes=2, past_classes=None, epochs=2)
     assert fitted.params.ahead_rule == "near" and fitted.params.ahead_scale_probs
