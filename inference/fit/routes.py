@@ -34,10 +34,10 @@ from dataclasses import dataclass, replace
 import pandas as pd
 
 from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, DEFAULT_TRANSIENT, FIT_METHODS
-from inference.fit.scales import fit_scale_classes
+from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
-from osp_pyro.params import OSPParams
+from osp_pyro.params import AHEAD_RULES, OSPParams
 
 
 @dataclass
@@ -60,8 +60,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
     (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``ahead_rule``
-    (``OSPParams.ahead_rule``, e.g. ``"near"``) sets what the classes' second prior table calls a vehicle ahead, in
-    the fit and in the parameters it returns; ``kwargs`` go to the route's function."""
+    (``scale_classes``: ``"toward"``, ``"near"`` or ``"auto"``; None: the one ``params`` has) says what the classes'
+    second prior table calls a vehicle ahead; ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -86,7 +86,6 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
                ahead_prior: bool, transient: bool = False, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
-    rule = {} if ahead_rule is None else {"ahead_rule": ahead_rule}
 
     def route(start: OSPParams | None):
         if method == "block-descent":
@@ -101,15 +100,14 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
         1 if params is not None and params.n_scales == 1 else DEFAULT_CLASSES)
     one_class = None if params is None else params.single_walk()
     if int(J) > 1 and _first_fit_unused(method, kwargs):
-        start = (one_class or OSPParams()).replace(**rule)
-        return _scales_then_fit(table, method, start, int(J), t0, seed=seed, use_all=use_all, progress=progress,
-                                past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
-                                ahead_prior=ahead_prior, transient=transient, **kwargs)
+        return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
+                                progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
+                                ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, **kwargs)
     res, counts = route(one_class)
-    fitted = res.params.replace(**rule)
+    fitted = res.params
     if int(J) > 1:
-        sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                               ahead_prior=ahead_prior, transient=transient)
+        sf = scale_classes(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
+                           ahead_prior=ahead_prior, transient=transient)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
@@ -124,6 +122,22 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
                     use_all, res)
 
 
+def scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
+                  **kwargs) -> ScaleFit:
+    """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: ``params``' own). ``"auto"``: under
+    each rule of ``AHEAD_RULES``, keeping the fit of the lower training loss (the same parameters either way, two prior
+    tables, so the likelihood compares them fairly; a tie keeps the first, the candidate rule); the record gives
+    both losses."""
+    if ahead_rule is not None and ahead_rule not in (*AHEAD_RULES, "auto"):
+        raise ValueError(f"ahead_rule must be one of {[*AHEAD_RULES, 'auto']} or None, got {ahead_rule!r}")
+    rules = AHEAD_RULES if ahead_rule == "auto" else (ahead_rule or params.ahead_rule,)
+    fits = [fit_scale_classes(table, params.replace(ahead_rule=r), n_classes, **kwargs) for r in rules]
+    best = min(fits, key=lambda f: f.loss)
+    if len(fits) > 1:
+        best.record["ahead_rule_loss"] = {r: f.loss for r, f in zip(rules, fits, strict=True)}
+    return best
+
+
 def _first_fit_unused(method: str, kwargs: dict) -> bool:
     """Whether the route's first fit (before the scale classes) only supplies the scale step's starting sigma_v: an
     SVI route whose sigma_v is the data preparation's Kalman ML one and whose u, beta start neutral, so that the
@@ -134,7 +148,7 @@ def _first_fit_unused(method: str, kwargs: dict) -> bool:
 
 def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int, t0: float, *, seed: int,
                      use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
-                     transient: bool = False, **kwargs) -> RouteFit:
+                     transient: bool = False, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
     scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
     the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
@@ -142,8 +156,8 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     from inference.fit.svi import fit_svi
     prep = {k: kwargs[k] for k in ("latent_v", "segment_length") if k in kwargs}
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
-    sf = fit_scale_classes(table, start.replace(sigma_v=data.sigma_v), J, past_classes=past_classes,
-                           fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient)
+    sf = scale_classes(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
+                       fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
     if again:       # u, beta at the noise the predictions use (see fit_route)
