@@ -124,10 +124,11 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
 
 def scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
                   **kwargs) -> ScaleFit:
-    """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: ``params``' own). ``"auto"``: under
-    each rule of ``AHEAD_RULES``, keeping the fit of the lower training loss (the same parameters either way, two prior
-    tables, so the likelihood compares them fairly; a tie keeps the first, the candidate rule); the record gives
-    both losses."""
+    """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
+
+    ``"auto"``: under each rule of ``AHEAD_RULES``, keeping the fit of the lower training loss (the same parameters
+    either way, two prior tables, so the likelihood compares them fairly; a tie keeps the first, the candidate
+    rule); the record gives both losses."""
     if ahead_rule is not None and ahead_rule not in (*AHEAD_RULES, "auto"):
         raise ValueError(f"ahead_rule must be one of {[*AHEAD_RULES, 'auto']} or None, got {ahead_rule!r}")
     rules = AHEAD_RULES if ahead_rule == "auto" else (ahead_rule or params.ahead_rule,)
