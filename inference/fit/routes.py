@@ -34,10 +34,10 @@ from dataclasses import dataclass, replace
 import pandas as pd
 
 from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, DEFAULT_TRANSIENT, FIT_METHODS
-from inference.fit.scales import fit_scale_classes
+from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
-from osp_pyro.params import OSPParams
+from osp_pyro.params import AHEAD_RULES, OSPParams
 
 
 @dataclass
@@ -55,12 +55,13 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
               fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = False,
-              transient: bool = DEFAULT_TRANSIENT, **kwargs) -> RouteFit:
+              transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
-    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``kwargs`` go to
-    the route's function."""
+    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``ahead_rule``
+    (``scale_classes``: ``"toward"``, ``"near"`` or ``"auto"``; None: the one ``params`` has) says what the classes'
+    second prior table calls a vehicle ahead; ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -72,7 +73,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     with torch_threads(kwargs.get("threads", 1)):
         rf = _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                        refit=refit, ahead_prior=ahead_prior, transient=transient, **kwargs)
+                        refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, **kwargs)
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
             from inference.fit.place import fit_population
             t0 = time.perf_counter()
@@ -83,7 +84,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
 
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
-               ahead_prior: bool, transient: bool = False, **kwargs) -> RouteFit:
+               ahead_prior: bool, transient: bool = False, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
 
     def route(start: OSPParams | None):
@@ -101,12 +102,12 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
     if int(J) > 1 and _first_fit_unused(method, kwargs):
         return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
                                 progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
-                                ahead_prior=ahead_prior, transient=transient, **kwargs)
+                                ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, **kwargs)
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
-        sf = fit_scale_classes(table, fitted, int(J), past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                               ahead_prior=ahead_prior, transient=transient)
+        sf = scale_classes(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
+                           ahead_prior=ahead_prior, transient=transient)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
@@ -121,6 +122,23 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
                     use_all, res)
 
 
+def scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
+                  **kwargs) -> ScaleFit:
+    """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
+
+    ``"auto"``: under each rule of ``AHEAD_RULES``, keeping the fit of the lower training loss (the same parameters
+    either way, two prior tables, so the likelihood compares them fairly; a tie keeps the first, the candidate
+    rule); the record gives both losses."""
+    if ahead_rule is not None and ahead_rule not in (*AHEAD_RULES, "auto"):
+        raise ValueError(f"ahead_rule must be one of {[*AHEAD_RULES, 'auto']} or None, got {ahead_rule!r}")
+    rules = AHEAD_RULES if ahead_rule == "auto" else (ahead_rule or params.ahead_rule,)
+    fits = [fit_scale_classes(table, params.replace(ahead_rule=r), n_classes, **kwargs) for r in rules]
+    best = min(fits, key=lambda f: f.loss)
+    if len(fits) > 1:
+        best.record["ahead_rule_loss"] = {r: f.loss for r, f in zip(rules, fits, strict=True)}
+    return best
+
+
 def _first_fit_unused(method: str, kwargs: dict) -> bool:
     """Whether the route's first fit (before the scale classes) only supplies the scale step's starting sigma_v: an
     SVI route whose sigma_v is the data preparation's Kalman ML one and whose u, beta start neutral, so that the
@@ -131,7 +149,7 @@ def _first_fit_unused(method: str, kwargs: dict) -> bool:
 
 def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int, t0: float, *, seed: int,
                      use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
-                     transient: bool = False, **kwargs) -> RouteFit:
+                     transient: bool = False, ahead_rule: str | None = None, **kwargs) -> RouteFit:
     """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
     scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
     the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
@@ -139,8 +157,8 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     from inference.fit.svi import fit_svi
     prep = {k: kwargs[k] for k in ("latent_v", "segment_length") if k in kwargs}
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
-    sf = fit_scale_classes(table, start.replace(sigma_v=data.sigma_v), J, past_classes=past_classes,
-                           fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient)
+    sf = scale_classes(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
+                       fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
     if again:       # u, beta at the noise the predictions use (see fit_route)
