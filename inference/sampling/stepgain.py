@@ -15,14 +15,17 @@ observed through these per-step gains (``proposal.step_gain_gaussian``: the Gaus
 log-likelihood, an EM-like refinement) is ``q_g``, refined ``ROUNDS`` times, each from the previous mixture's
 decisions. Each window triggered (some observed step with ``P(q_t = 0) > TRIGGER``) draws a third of its K
 samples from each of three components, q_1 (the q = 1 proposal), q_h (the gain-h proposal whose mean has the best
-one-point evidence, ``best_gains``: the whole-window yield a local refinement cannot reach) and q_g, their classes
-from the q = 1 class posterior, and weighs them all against the deterministic mixture (the balance heuristic,
-Veach and Guibas 1995; Owen and Zhou 2000):
+one-point evidence, ``best_gains``: the whole-window yield a local refinement cannot reach) and q_g, and weighs them
+all against the deterministic mixture (the balance heuristic, Veach and Guibas 1995; Owen and Zhou 2000):
 
-    w_k ∝ p(c, v^k, data) / sum_j (n_j / K) q_j(c, v^k)
+    w_k ∝ p(c, v^k, data) / sum_j (n_j / K) q_j(c, v^k),   q_j(c, v) = q_j(c | y) q_j(v | c)
         ∝ exp(sum_t log L_t / N_t) q_1(c, v^k) / sum_j (n_j / K) q_j(c, v^k),
 
-since ``p(c, v, data) / q_1(c, v)`` is ``prod_t L_t / N_t`` up to a window constant (``weights``' claim). Every
+since ``p(c, v, data) / q_1(c, v)`` is ``prod_t L_t / N_t`` up to a window constant (``weights``' claim). Each
+component allocates its classes by its own class posterior ``q_j(c | y) ∝ pi_c(a) Z_{j,c}(y)``, Z_{j,c} the
+closed-form evidence of y under its gains (``class_log_posteriors``): a slowdown the q = 1 model explains by a
+rough random walk (a high-sigma class) the yield explains under a low-sigma one, and the q = 1 class posterior,
+given to every component, left that class almost no draws (SBC of ``osp-pyro-dut``, session 14). Every
 draw of either half is weighed by the same mixture density, so the estimator is consistent whatever q_g is: no
 choice is made on the samples. The proposal's randomness is the bank's: component j reads the normals of its
 block of the window's rows. The step runs in float64 (``exact_context``).
@@ -127,18 +130,42 @@ def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: 
     return torch.tensor(gains, dtype=DTYPE)[score.argmax(1)]
 
 
-def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor, comps: list[StepGainGaussian],
+def tridiagonal_log_det(diag: Tensor, off: Tensor) -> Tensor:
+    """[U]: log det of the symmetric tridiagonal matrices of diagonals ``diag`` [U, n], ``off`` [U, n - 1]."""
+    d, out = diag[:, 0], diag[:, 0].log()
+    for t in range(1, diag.shape[1]):                                # LDL^T pivots d_t = a_t - b_{t-1}^2 / d_{t-1}
+        d = diag[:, t] - off[:, t - 1].square() / d
+        out = out + d.log()
+    return out
+
+
+def class_log_posteriors(comps: list[StepGainGaussian], index: Tensor, log_prior: Tensor) -> Tensor:
+    """[W, C, J] log q_j(c | y) ∝ log pi_c(a) + log Z_{j,c}(y) of each component j (``log_prior`` [W, J]).
+
+    Z_{j,c} = int N(v; 0, C_c) exp(-v^T A_j v / 2 + b_j . v) dv, per axis
+    ``(log det C_c^-1 - log det P_jc + b_j . m_jc) / 2`` (P = C^-1 + A, m = P^-1 b): the linear-Gaussian class
+    evidence of y under the component's gains, up to a term free of the class (gains 1:
+    ``weights.class_log_posterior``)."""
+    ld = tridiagonal_log_det(*comps[0].prior)                                        # [U] per axis
+    out = []
+    for q in comps:
+        log_z = ld - q.log_det + 0.5 * (q.mean * q.linear[:, None]).sum((-1, -2))    # [W, U] both axes
+        ll = log_z[:, index] + log_prior
+        out.append(ll - ll.logsumexp(-1, keepdim=True))
+    return torch.stack(out, 1)
+
+
+def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_post: Tensor, comps: list[StepGainGaussian],
                   index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(v [W, K, n_obs, 2] float64, classes [W, K], component [K], centre [W, n_obs, 2] = E_q[v]) of the mixture
-    of ``comps``: component j draws ``shares(K)[j]`` samples from the normals of its block
-    of the window's rows, their classes stratified by the q = 1 class posterior (module docstring)."""
+    of ``comps``: component j draws ``shares(K)[j]`` samples from the normals of its block of the window's rows,
+    their classes stratified by its own class posterior ``log_post[:, j]`` (``class_log_posteriors`` [W, C, J])."""
     W, K = rows.shape
     n_obs = y.shape[1] + 1
-    log_post = class_log_posterior(ctx, y, 1.0, log_prior)
     vs, classes, centre, start = [], [], 0.0, 0
     sizes = shares(K, len(comps))
-    for q, k in zip(comps, sizes):
-        cls = allocate(log_post, k)
+    for j, (q, k) in enumerate(zip(comps, sizes)):
+        cls = allocate(log_post[:, j], k)
         vs.append(q.draw(ctx.bank.bank.normal[:, :n_obs][rows[:, start:start + k]].to(DTYPE), index[cls]))
         classes.append(cls)
         frac = torch.stack([(cls == c).double().mean(1) for c in range(len(index))], 1)       # [W, J]
@@ -153,13 +180,14 @@ def shares(K: int, n: int) -> list[int]:
     return [K // n + (j < K % n) for j in range(n)]
 
 
-def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor) -> Tensor:
-    """[W, K] log q_1(v | c) - log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u``
-    [W, K] (the class probabilities are the same in every component and cancel, and so does the components'
-    shared prior term: ``proposal.relative_log_densities``); the n_j are ``shares`` (a component of no draws, when
-    K is below their number, has no mass)."""
+def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor, log_class: Tensor) -> Tensor:
+    """[W, K] log q_1(c, v) - log sum_j (n_j / K) q_j(c, v) of the draws ``v`` under their classes' priors ``u``
+    [W, K], ``q_j(c, v) = q_j(c | y) q_j(v | c)`` with ``log_class`` [W, K, C] the log q_j(c | y) of each draw's
+    class (``class_log_posteriors``); the components' shared prior term cancels
+    (``proposal.relative_log_densities``); the n_j are ``shares`` (a component of no draws, when K is below their
+    number, has no mass)."""
     K = v.shape[1]
-    rel = relative_log_densities(comps, v, u)                                        # [W, K, C]
+    rel = relative_log_densities(comps, v, u) + log_class                            # [W, K, C]
     sizes = shares(K, len(comps))
     log_share = torch.tensor([math.log(k / K) if k > 0 else -math.inf for k in sizes], dtype=rel.dtype)
     return rel[..., 0] - torch.logsumexp(rel + log_share, -1)
@@ -180,9 +208,11 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     h = kept[:, None].expand_as(g1)
     moments = [(ones, ones), (h, h * h), (g1, g2)] + ([extra] if extra is not None else [])
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in moments]
-    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
+    log_post = class_log_posteriors(comps, index, log_prior)                        # [W, C, J]
+    v, cls, _, centre = mixture_draws(ctx, y, rows, log_post, comps, index)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
-    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls]))
+    log_class = log_post.gather(2, cls[:, None].expand(W, len(comps), K)).transpose(1, 2)   # [W, K, C]
+    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls], log_class))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
