@@ -6,7 +6,13 @@ import torch
 from inference.kalman.classes import class_covariance, class_log_evidence
 from inference.sampling.context import make_context
 from inference.sampling.proposal import step_gain_gaussian
-from inference.sampling.stepgain import class_log_posteriors, class_priors, mixture_draws, mixture_log_ratio
+from inference.sampling.stepgain import (
+    allocation,
+    class_log_posteriors,
+    class_priors,
+    mixture_draws,
+    mixture_log_ratio,
+)
 from inference.sampling.weights import class_log_posterior
 from inference.types import PredictConfig
 from osp_pyro.params import get_params
@@ -69,7 +75,8 @@ def class_estimate(per_component: bool, W: int = 3, K: int = 3000) -> tuple[torc
     known: pi(c, v) ∝ pi_c p(v | c) prod_t N(y_t; g_t v_t, r^2) with the true gains of ``yielding_velocities``,
     so that pi / q_1 = prod_t N(y_t; g_t v_t, r^2) / N(y_t; v_t, r^2) (the role of L_t / N_t) and P(c | y) is
     the dense closed form. Components q_1, q_h (h = 0.6) and q_g (P(yield) = ``P_YIELD`` at the true yield steps);
-    ``per_component``: each allocates by its own class posterior, else all by q_1's (the old proposal)."""
+    ``per_component``: each allocates by its own class posterior (``allocation``: mixed with the prior), else all
+    by q_1's (the old proposal)."""
     ctx = make_context(DUT, PredictConfig(n_samples=K), N_OBS, 50)
     prec, index = class_priors(ctx, N_OBS)
     y, g = yielding_velocities(W, seed=0)
@@ -79,15 +86,15 @@ def class_estimate(per_component: bool, W: int = 3, K: int = 3000) -> tuple[torc
     moments = [(ones, ones), (0.6 * ones, 0.36 * ones), (1 - py * (1 - g), 1 - py * (1 - g * g))]
     comps = [step_gain_gaussian(prec, y, a, b, ctx.obs_sd) for a, b in moments]
     log_post = class_log_posteriors(comps, index, log_prior)                         # [W, C, J]
-    if not per_component:
-        log_post = log_post[:, :1].expand_as(log_post)
+    log_post = allocation(log_post, log_prior) if per_component else log_post[:, :1].expand_as(log_post)
     rows = (torch.arange(W)[:, None] * 7919 + torch.arange(K)) % ctx.bank.rows
     v, cls, _, _ = mixture_draws(ctx, y, rows, log_post, comps, index)
     vo = v[:, :, :-1]
     r2 = 2 * ctx.obs_sd ** 2
     lr = ((y[:, None] - vo).square() - (y[:, None] - g[:, None, :, None] * vo).square()).sum((-1, -2)) / r2
     log_class = log_post.gather(2, cls[:, None].expand(W, len(comps), K)).transpose(1, 2)
-    w = torch.softmax(lr + mixture_log_ratio(comps, v, index[cls], log_class), -1)
+    log_q1 = class_log_posterior(ctx, y, 1.0, log_prior).gather(1, cls)
+    w = torch.softmax(lr + mixture_log_ratio(comps, v, index[cls], log_class, log_q1), -1)
     est = torch.stack([(w * (cls == c)).sum(-1) for c in range(DUT.n_scales)], -1)
     sigmas = [DUT.sigma_v * s for s in DUT.velocity_scales]
     ll = torch.stack([dense_log_evidence(y, g, s, ctx.obs_sd) for s in sigmas], -1) + log_prior
@@ -98,7 +105,7 @@ def test_mixture_recovers_the_exact_class_posterior():
     """The yield makes the q = 1 model explain the slowdown by the rough classes (velocity scale 2.33): its class
     posterior gives the true, smooth classes under 1e-4, so allocated by it no component draws them and the old
     mixture's P(scale 1.0) is 0 where the exact one is 0.3 to 0.9. With each component's own class posterior
-    every class's estimate is the exact one within Monte Carlo error."""
+    (``allocation``) every class's estimate is the exact one within Monte Carlo error."""
     low = torch.tensor(DUT.velocity_scales) == 1.0
     est, exact, ess = class_estimate(per_component=True)
     old, _, _ = class_estimate(per_component=False)

@@ -49,8 +49,8 @@ def test_constant_gains_are_the_gain_h_closed_form():
 
 def test_mixture_log_ratio_is_that_of_the_full_densities():
     """``mixture_log_ratio`` (relative densities, the prior term left out) is log q_1(c, v) - log sum_j (n_j / K)
-    q_j(c, v) of the full densities (``log_prob`` plus the components' class probabilities), for distinct
-    components and two scale classes' priors; 0 for equal ones."""
+    q_j(c, v) of the full densities (``log_prob`` plus the class probabilities: the components' in the sum, the
+    q = 1 proposal's in the numerator), for distinct components and two scale classes' priors; 0 for equal ones."""
     w, _ = prior_windows(IND, 2, seed=6)
     ctx = make_context(IND, PredictConfig(), 30, 50)
     prec, _ = class_priors(ctx, 30)
@@ -65,9 +65,10 @@ def test_mixture_log_ratio_is_that_of_the_full_densities():
     log_class = torch.log_softmax(torch.randn(2, 7, 3, dtype=torch.float64, generator=gen), -1)
     full = torch.stack([q.log_prob(v, u) + log_class[..., j] + math.log(k / 7)
                         for j, (q, k) in enumerate(zip(comps, shares(7, 3)))], -1)
-    torch.testing.assert_close(mixture_log_ratio(comps, v, u, log_class),
-                               comps[0].log_prob(v, u) + log_class[..., 0] - full.logsumexp(-1), rtol=0, atol=1e-8)
-    same = mixture_log_ratio([comps[0]] * 3, v, u, log_class[..., :1].expand(2, 7, 3))
+    log_q1 = torch.randn(2, 7, dtype=torch.float64, generator=gen)                    # the numerator's class term
+    torch.testing.assert_close(mixture_log_ratio(comps, v, u, log_class, log_q1),
+                               comps[0].log_prob(v, u) + log_q1 - full.logsumexp(-1), rtol=0, atol=1e-8)
+    same = mixture_log_ratio([comps[0]] * 3, v, u, log_class[..., :1].expand(2, 7, 3), log_class[..., 0])
     torch.testing.assert_close(same, torch.zeros_like(same), rtol=0, atol=1e-10)
     assert shares(100, 3) == [34, 33, 33] and sum(shares(7, 3)) == 7
 

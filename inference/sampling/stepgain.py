@@ -23,9 +23,10 @@ all against the deterministic mixture (the balance heuristic, Veach and Guibas 1
 
 since ``p(c, v, data) / q_1(c, v)`` is ``prod_t L_t / N_t`` up to a window constant (``weights``' claim). Each
 component allocates its classes by its own class posterior ``q_j(c | y) ∝ pi_c(a) Z_{j,c}(y)``, Z_{j,c} the
-closed-form evidence of y under its gains (``class_log_posteriors``): a slowdown the q = 1 model explains by a
-rough random walk (a high-sigma class) the yield explains under a low-sigma one, and the q = 1 class posterior,
-given to every component, left that class almost no draws (SBC of ``osp-pyro-dut``, session 14). Every
+closed-form evidence of y under its gains (``class_log_posteriors``), mixed with the class prior pi_c(a) at
+``DEFENSIVE`` (``allocation``: a class no component's evidence favours still gets draws): a slowdown the q = 1
+model explains by a rough random walk (a high-sigma class) the yield explains under a low-sigma one, and the q = 1
+class posterior, given to every component, left that class almost no draws (SBC of ``osp-pyro-dut``). Every
 draw of either half is weighed by the same mixture density, so the estimator is consistent whatever q_g is: no
 choice is made on the samples. The proposal's randomness is the bank's: component j reads the normals of its
 block of the window's rows. The step runs in float64 (``exact_context``).
@@ -67,6 +68,8 @@ from osp_pyro.model import V0_SCALE
 
 DTYPE = torch.float64
 ROUNDS = 2             # EM-like refinements of the gains (chosen on SBC seeds 1 and 2, not the reported seed 0)
+DEFENSIVE = 0.1       # share of the class prior in each component's class allocation (seeds 1, 2 of the DUT SBC:
+#                        0.05 to 0.2 alike, 0 leaves a few windows' true class no draw)
 TRIGGER = 0.3          # refine a window if its first pass gives some observed step P(q_t = 0) above this (seeds 1, 2
 #                        pass at 0.1, 0.2, 0.3 alike; 0.3 triggers 140 of every 10th DUT window, 0.1 455)
 
@@ -155,11 +158,19 @@ def class_log_posteriors(comps: list[StepGainGaussian], index: Tensor, log_prior
     return torch.stack(out, 1)
 
 
+def allocation(log_post: Tensor, log_prior: Tensor) -> Tensor:
+    """[W, C, J] the log class probabilities the components draw by: their class posteriors ``log_post`` [W, C, J]
+    mixed with the class prior ``log_prior`` [W, J] at ``DEFENSIVE`` (defensive importance sampling, Hesterberg
+    1995)."""
+    prior = (log_prior - log_prior.logsumexp(-1, keepdim=True))[:, None]
+    return torch.logaddexp(log_post + math.log1p(-DEFENSIVE), prior + math.log(DEFENSIVE))
+
+
 def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_post: Tensor, comps: list[StepGainGaussian],
                   index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(v [W, K, n_obs, 2] float64, classes [W, K], component [K], centre [W, n_obs, 2] = E_q[v]) of the mixture
     of ``comps``: component j draws ``shares(K)[j]`` samples from the normals of its block of the window's rows,
-    their classes stratified by its own class posterior ``log_post[:, j]`` (``class_log_posteriors`` [W, C, J])."""
+    their classes stratified by its class probabilities ``log_post[:, j]`` (``allocation`` [W, C, J])."""
     W, K = rows.shape
     n_obs = y.shape[1] + 1
     vs, classes, centre, start = [], [], 0.0, 0
@@ -180,17 +191,19 @@ def shares(K: int, n: int) -> list[int]:
     return [K // n + (j < K % n) for j in range(n)]
 
 
-def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor, log_class: Tensor) -> Tensor:
+def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor, log_class: Tensor,
+                      log_q1: Tensor) -> Tensor:
     """[W, K] log q_1(c, v) - log sum_j (n_j / K) q_j(c, v) of the draws ``v`` under their classes' priors ``u``
-    [W, K], ``q_j(c, v) = q_j(c | y) q_j(v | c)`` with ``log_class`` [W, K, C] the log q_j(c | y) of each draw's
-    class (``class_log_posteriors``); the components' shared prior term cancels
+    [W, K], ``q_j(c, v) = q_j(c | y) q_j(v | c)``: ``log_class`` [W, K, C] the log q_j(c | y) the components drew
+    each draw's class by, ``log_q1`` [W, K] the q = 1 proposal's own (the numerator is the target's identity,
+    ``weights``' claim, whatever the allocation); the components' shared prior term cancels
     (``proposal.relative_log_densities``); the n_j are ``shares`` (a component of no draws, when K is below their
     number, has no mass)."""
     K = v.shape[1]
-    rel = relative_log_densities(comps, v, u) + log_class                            # [W, K, C]
+    rel = relative_log_densities(comps, v, u)                                        # [W, K, C]
     sizes = shares(K, len(comps))
     log_share = torch.tensor([math.log(k / K) if k > 0 else -math.inf for k in sizes], dtype=rel.dtype)
-    return rel[..., 0] - torch.logsumexp(rel + log_share, -1)
+    return rel[..., 0] + log_q1 - torch.logsumexp(rel + log_class + log_share, -1)
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
@@ -208,11 +221,12 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     h = kept[:, None].expand_as(g1)
     moments = [(ones, ones), (h, h * h), (g1, g2)] + ([extra] if extra is not None else [])
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in moments]
-    log_post = class_log_posteriors(comps, index, log_prior)                        # [W, C, J]
+    log_post = allocation(class_log_posteriors(comps, index, log_prior), log_prior)  # [W, C, J]
     v, cls, _, centre = mixture_draws(ctx, y, rows, log_post, comps, index)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
     log_class = log_post.gather(2, cls[:, None].expand(W, len(comps), K)).transpose(1, 2)   # [W, K, C]
-    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls], log_class))
+    log_q1 = class_log_posterior(ctx, y, 1.0, log_prior).gather(1, cls)             # [W, K]
+    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls], log_class, log_q1))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
@@ -306,4 +320,4 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor,
     return merge(w, trig, m, draws)
 
 
-__all__ = ["TRIGGER", "MixedDraws", "expected_gains", "mixture_weights", "step_gain_weights"]
+__all__ = ["DEFENSIVE", "TRIGGER", "MixedDraws", "expected_gains", "mixture_weights", "step_gain_weights"]
