@@ -15,14 +15,18 @@ observed through these per-step gains (``proposal.step_gain_gaussian``: the Gaus
 log-likelihood, an EM-like refinement) is ``q_g``, refined ``ROUNDS`` times, each from the previous mixture's
 decisions. Each window triggered (some observed step with ``P(q_t = 0) > TRIGGER``) draws a third of its K
 samples from each of three components, q_1 (the q = 1 proposal), q_h (the gain-h proposal whose mean has the best
-one-point evidence, ``best_gains``: the whole-window yield a local refinement cannot reach) and q_g, their classes
-from the q = 1 class posterior, and weighs them all against the deterministic mixture (the balance heuristic,
-Veach and Guibas 1995; Owen and Zhou 2000):
+one-point evidence, ``best_gains``: the whole-window yield a local refinement cannot reach) and q_g, and weighs them
+all against the deterministic mixture (the balance heuristic, Veach and Guibas 1995; Owen and Zhou 2000):
 
-    w_k ∝ p(c, v^k, data) / sum_j (n_j / K) q_j(c, v^k)
+    w_k ∝ p(c, v^k, data) / sum_j (n_j / K) q_j(c, v^k),   q_j(c, v) = q_j(c | y) q_j(v | c)
         ∝ exp(sum_t log L_t / N_t) q_1(c, v^k) / sum_j (n_j / K) q_j(c, v^k),
 
-since ``p(c, v, data) / q_1(c, v)`` is ``prod_t L_t / N_t`` up to a window constant (``weights``' claim). Every
+since ``p(c, v, data) / q_1(c, v)`` is ``prod_t L_t / N_t`` up to a window constant (``weights``' claim). Each
+component allocates its classes by its own class posterior ``q_j(c | y) ∝ pi_c(a) Z_{j,c}(y)``, Z_{j,c} the
+closed-form evidence of y under its gains (``class_log_posteriors``), mixed with the class prior pi_c(a) at
+``DEFENSIVE`` (``allocation``: a class no component's evidence favours still gets draws): a slowdown the q = 1
+model explains by a rough random walk (a high-sigma class) the yield explains under a low-sigma one, and the q = 1
+class posterior, given to every component, left that class almost no draws (SBC of ``osp-pyro-dut``). Every
 draw of either half is weighed by the same mixture density, so the estimator is consistent whatever q_g is: no
 choice is made on the samples. The proposal's randomness is the bank's: component j reads the normals of its
 block of the window's rows. The step runs in float64 (``exact_context``).
@@ -64,6 +68,8 @@ from osp_pyro.model import V0_SCALE
 
 DTYPE = torch.float64
 ROUNDS = 2             # EM-like refinements of the gains (chosen on SBC seeds 1 and 2, not the reported seed 0)
+DEFENSIVE = 0.1       # share of the class prior in each component's class allocation (seeds 1, 2 of the DUT SBC:
+#                        0.05 to 0.2 alike, 0 leaves a few windows' true class no draw)
 TRIGGER = 0.3          # refine a window if its first pass gives some observed step P(q_t = 0) above this (seeds 1, 2
 #                        pass at 0.1, 0.2, 0.3 alike; 0.3 triggers 140 of every 10th DUT window, 0.1 455)
 
@@ -127,18 +133,50 @@ def best_gains(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, prior_prec: 
     return torch.tensor(gains, dtype=DTYPE)[score.argmax(1)]
 
 
-def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_prior: Tensor, comps: list[StepGainGaussian],
+def tridiagonal_log_det(diag: Tensor, off: Tensor) -> Tensor:
+    """[U]: log det of the symmetric tridiagonal matrices of diagonals ``diag`` [U, n], ``off`` [U, n - 1]."""
+    d, out = diag[:, 0], diag[:, 0].log()
+    for t in range(1, diag.shape[1]):                                # LDL^T pivots d_t = a_t - b_{t-1}^2 / d_{t-1}
+        d = diag[:, t] - off[:, t - 1].square() / d
+        out = out + d.log()
+    return out
+
+
+def class_log_posteriors(comps: list[StepGainGaussian], index: Tensor, log_prior: Tensor) -> Tensor:
+    """[W, C, J] log q_j(c | y) ∝ log pi_c(a) + log Z_{j,c}(y) of each component j (``log_prior`` [W, J]).
+
+    Z_{j,c} = int N(v; 0, C_c) exp(-v^T A_j v / 2 + b_j . v) dv, per axis
+    ``(log det C_c^-1 - log det P_jc + b_j . m_jc) / 2`` (P = C^-1 + A, m = P^-1 b): the linear-Gaussian class
+    evidence of y under the component's gains, up to a term free of the class (gains 1:
+    ``weights.class_log_posterior``)."""
+    ld = tridiagonal_log_det(*comps[0].prior)                                        # [U] per axis
+    out = []
+    for q in comps:
+        log_z = ld - q.log_det + 0.5 * (q.mean * q.linear[:, None]).sum((-1, -2))    # [W, U] both axes
+        ll = log_z[:, index] + log_prior
+        out.append(ll - ll.logsumexp(-1, keepdim=True))
+    return torch.stack(out, 1)
+
+
+def allocation(log_post: Tensor, log_prior: Tensor) -> Tensor:
+    """[W, C, J] the log class probabilities the components draw by: their class posteriors ``log_post`` [W, C, J]
+    mixed with the class prior ``log_prior`` [W, J] at ``DEFENSIVE`` (defensive importance sampling, Hesterberg
+    1995)."""
+    prior = (log_prior - log_prior.logsumexp(-1, keepdim=True))[:, None]
+    return torch.logaddexp(log_post + math.log1p(-DEFENSIVE), prior + math.log(DEFENSIVE))
+
+
+def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_post: Tensor, comps: list[StepGainGaussian],
                   index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(v [W, K, n_obs, 2] float64, classes [W, K], component [K], centre [W, n_obs, 2] = E_q[v]) of the mixture
-    of ``comps``: component j draws ``shares(K)[j]`` samples from the normals of its block
-    of the window's rows, their classes stratified by the q = 1 class posterior (module docstring)."""
+    of ``comps``: component j draws ``shares(K)[j]`` samples from the normals of its block of the window's rows,
+    their classes stratified by its class probabilities ``log_post[:, j]`` (``allocation`` [W, C, J])."""
     W, K = rows.shape
     n_obs = y.shape[1] + 1
-    log_post = class_log_posterior(ctx, y, 1.0, log_prior)
     vs, classes, centre, start = [], [], 0.0, 0
     sizes = shares(K, len(comps))
-    for q, k in zip(comps, sizes):
-        cls = allocate(log_post, k)
+    for j, (q, k) in enumerate(zip(comps, sizes)):
+        cls = allocate(log_post[:, j], k)
         vs.append(q.draw(ctx.bank.bank.normal[:, :n_obs][rows[:, start:start + k]].to(DTYPE), index[cls]))
         classes.append(cls)
         frac = torch.stack([(cls == c).double().mean(1) for c in range(len(index))], 1)       # [W, J]
@@ -153,16 +191,19 @@ def shares(K: int, n: int) -> list[int]:
     return [K // n + (j < K % n) for j in range(n)]
 
 
-def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor) -> Tensor:
-    """[W, K] log q_1(v | c) - log sum_j (n_j / K) q_j(v | c) of the draws ``v`` under their classes' priors ``u``
-    [W, K] (the class probabilities are the same in every component and cancel, and so does the components'
-    shared prior term: ``proposal.relative_log_densities``); the n_j are ``shares`` (a component of no draws, when
-    K is below their number, has no mass)."""
+def mixture_log_ratio(comps: list[StepGainGaussian], v: Tensor, u: Tensor, log_class: Tensor,
+                      log_q1: Tensor) -> Tensor:
+    """[W, K] log q_1(c, v) - log sum_j (n_j / K) q_j(c, v) of the draws ``v`` under their classes' priors ``u``
+    [W, K], ``q_j(c, v) = q_j(c | y) q_j(v | c)``: ``log_class`` [W, K, C] the log q_j(c | y) the components drew
+    each draw's class by, ``log_q1`` [W, K] the q = 1 proposal's own (the numerator is the target's identity,
+    ``weights``' claim, whatever the allocation); the components' shared prior term cancels
+    (``proposal.relative_log_densities``); the n_j are ``shares`` (a component of no draws, when K is below their
+    number, has no mass)."""
     K = v.shape[1]
     rel = relative_log_densities(comps, v, u)                                        # [W, K, C]
     sizes = shares(K, len(comps))
     log_share = torch.tensor([math.log(k / K) if k > 0 else -math.inf for k in sizes], dtype=rel.dtype)
-    return rel[..., 0] - torch.logsumexp(rel + log_share, -1)
+    return rel[..., 0] + log_q1 - torch.logsumexp(rel + log_class + log_share, -1)
 
 
 def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Tensor, log_prior: Tensor,
@@ -180,9 +221,12 @@ def mixture_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: T
     h = kept[:, None].expand_as(g1)
     moments = [(ones, ones), (h, h * h), (g1, g2)] + ([extra] if extra is not None else [])
     comps = [step_gain_gaussian(prior_prec, y, a, b, ctx.obs_sd) for a, b in moments]
-    v, cls, _, centre = mixture_draws(ctx, y, rows, log_prior, comps, index)
+    log_post = allocation(class_log_posteriors(comps, index, log_prior), log_prior)  # [W, C, J]
+    v, cls, _, centre = mixture_draws(ctx, y, rows, log_post, comps, index)
     lr = sample_log_ratio(ctx, obs, veh, v, centre)
-    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls]))
+    log_class = log_post.gather(2, cls[:, None].expand(W, len(comps), K)).transpose(1, 2)   # [W, K, C]
+    log_q1 = class_log_posterior(ctx, y, 1.0, log_prior).gather(1, cls)             # [W, K]
+    wt = normalise(lr.log_ratio.to(DTYPE) + mixture_log_ratio(comps, v, index[cls], log_class, log_q1))
     p_scale, scale = None, None
     if p.n_scales > 1:
         ss = torch.diff(v, dim=2).square().sum((-1, -2))                             # [W, K] sum_t |v_t - v_{t-1}|^2
@@ -276,4 +320,4 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor,
     return merge(w, trig, m, draws)
 
 
-__all__ = ["TRIGGER", "MixedDraws", "expected_gains", "mixture_weights", "step_gain_weights"]
+__all__ = ["DEFENSIVE", "TRIGGER", "MixedDraws", "expected_gains", "mixture_weights", "step_gain_weights"]
