@@ -242,7 +242,10 @@ class OSPParams:
         return replace(self, **changes)
 
     def to_json(self, path: str | Path | None = None) -> str:
-        text = json.dumps(asdict(self), indent=2)
+        d = asdict(self)
+        if d["ahead_rule"] == "toward":   # the rule files had before it was a field: written as they were (their
+            del d["ahead_rule"]           # fingerprints, e.g. osp-csis's networks, and older readers unchanged)
+        text = json.dumps(d, indent=2)
         if path is not None:
             Path(path).write_text(text + "\n")
         return text
