@@ -122,6 +122,39 @@ def test_a_store_written_batch_by_batch_reusing_memory_is_the_forecast(scene, tm
         np.testing.assert_array_equal(back[name].values, whole[name].values)
 
 
+def test_a_store_from_a_template_written_by_forked_workers_is_the_one_process_store(scene, tmp_path):
+    """With workers the store is created from the first window's Dataset (``ZarrStore.write(template, None)``)
+    before the fork and every batch, the first included, is written by a worker: the same arrays, chunks and
+    metadata as the store one process writes."""
+    import json
+
+    import zarr
+
+    from inference.prediction.forecast import write_forecast
+    s, w = scene
+    one, two = tmp_path / "one.zarr", tmp_path / "two.zarr"
+    write_forecast(w, s.params, "osp", PredictConfig(n_samples=10), one, chunk_size=8)
+    write_forecast(w, s.params, "osp", PredictConfig(n_samples=10, options={"workers": 2}), two, chunk_size=8)
+    meta = lambda root: {p.relative_to(root): json.loads(p.read_text()) for p in sorted(root.rglob(".z*"))}
+    assert meta(one) == meta(two)
+    a, b = zarr.open_group(str(one), mode="r"), zarr.open_group(str(two), mode="r")
+    assert a["samples"].chunks == (8, 10, 50, 2) and a["clip"].chunks == (8,)
+    for name, arr in a.arrays():
+        np.testing.assert_array_equal(arr[...], b[name][...])
+    # the template alone, then every batch in any order (the first last)
+    batches = list(forecast_batches(w, s.params, "osp", PredictConfig(n_samples=10), chunk_size=8))
+    store = ZarrStore(tmp_path / "three.zarr", len(w), 8)
+    assert store.write(batches[0].isel(window=slice(0, 1)), None) is None
+    for i in reversed(range(len(batches))):
+        store.write(batches[i], 8 * i)
+    store.close()
+    assert meta(one) == meta(tmp_path / "three.zarr")
+    for name, arr in zarr.open_group(str(tmp_path / "three.zarr"), mode="r").arrays():
+        np.testing.assert_array_equal(arr[...], a[name][...])
+    with pytest.raises(ValueError, match="created by a template or the batch at window 0"):
+        ZarrStore(tmp_path / "four.zarr", len(w), 8).write(batches[1], 8)
+
+
 def test_scratch_buffers_are_reused_only_inside_reusing():
     from inference.util import scratch
     a, b = scratch.empty("t", (3, 4), torch.float64), scratch.empty("t", (3, 4), torch.float64)

@@ -104,9 +104,10 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
     decision posteriors where the method gives them.
 
-    ``sink(dataset, start)``: called on each batch where it is computed (the first batch here, the others in
-    the forked workers when there are any), its result yielded instead of the Dataset (``ZarrStore.write``:
-    every batch written by the process that computed it)."""
+    ``sink(dataset, start)``: called on each batch where it is computed (here, or in the forked workers when
+    there are any), its result yielded instead of the Dataset (``ZarrStore.write``: every batch written by the
+    process that computed it); with workers, first ``sink(template, None)`` here, ``template`` the first
+    window's Dataset (``ZarrStore``: the store, created before the workers write into it)."""
     options = check_options([method], config.options, config.paper_compat)[method]
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
@@ -131,10 +132,12 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     starts = range(0, len(windows), chunk_size)
     if workers > 1 and len(starts) > 1:
         cfg = replace(cfg, options={**cfg.options, "workers": 1})
-        # The first batch here: what every process builds on first use (the sampler's noise bank, xarray's
-        # import of dask; a sink's output) is then built once, before the fork, and inherited by the workers.
-        yield batch(0)
-        starts = starts[1:]
+        # The first window here, every batch in the workers: what every process builds on first use (the
+        # sampler's noise bank and proposals, xarray's imports; the sink's store) is then built once, before the
+        # fork, and inherited by the workers, and no batch waits for a serial one (the machine's other cores idle).
+        template = dataset(windows.select(torch.arange(1)))
+        if sink is not None:
+            sink(template, None)
     yield from forked_map(batch, starts, workers)
 
 
@@ -216,28 +219,37 @@ class TableWriter:
 
 
 class ZarrStore:
-    """One zarr store written batch by batch, each batch into its final place: the first batch (start 0)
-    creates the store with every window variable sized for all ``n_windows``, every later batch writes its
-    own region ``window = [start, start + n)``, whichever process computed it (no two batches share a chunk:
-    one zarr chunk per batch and variable, whole along the other dimensions). Memory does not grow with the
+    """One zarr store written batch by batch, each batch into its final place: a template (``write(ds, None)``,
+    the first window's Dataset), else the first batch (start 0), creates the store with every window variable
+    sized for all ``n_windows``, then every batch writes its own region ``window = [start, start + n)``,
+    whichever process computed it (no two batches share a chunk: one zarr chunk of ``chunk`` windows, default
+    the first batch's, per batch and variable, whole along the other dimensions). Memory does not grow with the
     number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
     then renames it into place)."""
 
-    def __init__(self, path: Path, n_windows: int):
-        self.path, self.n_windows = Path(path), n_windows
+    def __init__(self, path: Path, n_windows: int, chunk: int | None = None):
+        self.path, self.n_windows, self.chunk, self.created = Path(path), n_windows, chunk, False
 
-    def write(self, ds, start: int) -> dict:
+    def write(self, ds, start: int | None) -> dict | None:
         n = ds.sizes["window"]
-        if start == 0:
-            encoding = {v: {"chunks": tuple(n if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
-                        for v in ds.data_vars}
+        if not self.created:
+            if start not in (0, None):
+                raise ValueError(f"ZarrStore {self.path}: the store is created by a template or the batch at "
+                                 f"window 0, not by the batch at {start}")
+            chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
+            # the window coordinates too (clip, start_frame, agent_id: one chunk of the whole array by default)
+            encoding = {v: {"chunks": tuple(chunk if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
+                        for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
             ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
+            self.created = True
             if self.n_windows > n:
                 import zarr
                 for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
                     dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
                     if "window" in dims:
                         arr.resize(tuple(self.n_windows if d == "window" else k for d, k in zip(dims, arr.shape)))
+            if start is None:
+                return None
         else:
             fixed = [v for v in ds.variables if "window" not in ds[v].dims]      # step, t, xy, obs_step: written
             ds.drop_vars(fixed).to_zarr(self.path, region={"window": slice(start, start + n)}, zarr_format=2,
@@ -265,7 +277,7 @@ def write_forecast(windows: Windows, params: OSPParams | None, method: str, conf
     total = {"windows": 0, "samples": config.n_samples, "collapsed": 0}
     with atomic_path(out) as tmp:
         if Path(out).suffix == ".zarr":
-            writer = ZarrStore(tmp, len(windows))
+            writer = ZarrStore(tmp, len(windows), chunk_size)
             sink = writer.write
         else:
             writer = TableWriter(tmp, Path(out).suffix)
