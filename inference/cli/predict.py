@@ -45,8 +45,8 @@ CHUNK = 2048             # most windows per batch: bounds memory (a batch's samp
 
 
 def batch_size(n_windows: int, workers: int) -> int:
-    """``CHUNK`` windows per batch, or fewer so that every worker has one besides the first batch, which
-    ``forecast_batches`` predicts before it forks (what every process builds on first use is then built once)."""
+    """``CHUNK`` windows per batch, or fewer: at least ``workers + 1`` batches (the batches, hence the store's
+    chunks and the weights' rounding, of earlier versions, whose first batch was predicted before the fork)."""
     parts = workers + 1 if workers > 1 else 1
     return max(1, min(CHUNK, -(-n_windows // parts)))
 

@@ -178,11 +178,11 @@ def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride:
         index.append(part["index"].assign(scene=part["index"]["scene"] + base))
         base += len(part["scenes"])
     vehicles, masks = pad_scenes([p["vehicles"] for p in parts], [p["moving"] for p in parts])
-    positions = np.concatenate([p["positions"] for p in parts])
+    observed, future = window_positions(parts, n_obs, n_pred)
     index = pd.concat(index, ignore_index=True)
     return Windows(
-        observed=torch.from_numpy(np.ascontiguousarray(positions[:, :n_obs])),
-        future=torch.from_numpy(np.ascontiguousarray(positions[:, n_obs:])),
+        observed=torch.from_numpy(observed),
+        future=torch.from_numpy(future),
         scene=torch.tensor(index["scene"].to_numpy(np.int64)),
         vehicles=torch.from_numpy(np.ascontiguousarray(vehicles)),
         vehicle_mask=torch.from_numpy(masks),
@@ -192,10 +192,26 @@ def make_windows(table: pd.DataFrame, n_obs: int = 30, n_pred: int = 50, stride:
     )
 
 
+def window_positions(parts: list[dict], n_obs: int, n_pred: int) -> tuple[np.ndarray, np.ndarray]:
+    """(observed [B, n_obs, 2], future [B, n_pred, 2]) of the clips' windows, each gathered straight from its
+    clip's dense positions into its place (no [B, L, 2] array to copy apart: a third of make_windows' time)."""
+    B = sum(len(p["first_row"]) for p in parts)
+    observed, future = np.empty((B, n_obs, 2)), np.empty((B, n_pred, 2))
+    a = 0
+    for p in parts:
+        flat, rows = p["dense"].reshape(-1, 2), p["first_row"][:, None]          # [agents frames, 2], [B_c, 1]
+        b = a + len(rows)
+        np.take(flat, rows + np.arange(n_obs), axis=0, out=observed[a:b])
+        np.take(flat, rows + np.arange(n_obs, n_obs + n_pred), axis=0, out=future[a:b])
+        a = b
+    return observed, future
+
+
 def clip_windows(clip, ct: pd.DataFrame, n_obs: int, n_pred: int, stride: int, min_vehicle_speed: float,
                  exclusions: list) -> dict | None:
-    """One clip's windows: pedestrian positions [B_c, L, 2], index (scene numbered within the clip), scenes,
-    vehicles [W_c, Vc, L, 2] and their moving mask [W_c, Vc]; what it excludes appended to ``exclusions``."""
+    """One clip's windows: its dense positions [agents, frames, 2] with each window's first row in them
+    (``window_positions``), index (scene numbered within the clip), scenes, vehicles [W_c, Vc, L, 2] and their
+    moving mask [W_c, Vc]; what it excludes appended to ``exclusions``."""
     length = n_obs + n_pred
     spans = track_spans(ct)
     f_min = int(ct["frame"].min())
@@ -245,7 +261,7 @@ def clip_windows(clip, ct: pd.DataFrame, n_obs: int, n_pred: int, stride: int, m
                                      "dropped from those windows"})
     w_of = np.searchsorted(starts, start)
     site = str(ct["site"].iloc[0]) if "site" in ct.columns else default_site(clip)
-    return {"positions": dense[agent[:, None], start[:, None] + np.arange(length)],
+    return {"dense": dense, "first_row": agent * n_frames + start,
             "index": pd.DataFrame({"clip": clip, "start_frame": start + f_min, "agent_id": ids[agent],
                                    "scene": w_of, "site": site}),
             "scenes": pd.DataFrame({"clip": clip, "start_frame": starts + f_min,
