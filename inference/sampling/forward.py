@@ -24,7 +24,6 @@ import torch
 from torch import Tensor
 
 from inference.sampling.context import Context
-from inference.sampling.kernel import ge, gt0, toward
 from inference.sampling.proposal import Bank
 from inference.sampling.transient import decay_tables
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
@@ -72,6 +71,17 @@ def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: i
         torch.amax(torch.addcmul(nccz.mul_(sk).mul_(dt), d, jdt), -1, out=R0[:, a:b])
         torch.amax(ncz.mul_(sk).add_(d), -1, out=Rv[:, a:b])
     return R0.add_(MARGIN), Rv.add_(MARGIN)
+
+
+def in_region(par: Tensor, lat: Tensor, vn: Tensor, l: float, u_max: float) -> Tensor:
+    """bool R_t of each sample (``geometry.candidates`` of the vehicle frame ``par``, ``lat``, the velocity's
+    normal part ``vn``): x_par >= -l, |x_perp| <= u_max, moving toward the line or on it, by comparisons (half
+    the passes of float 0 / 1 indicators built from signs, and the same set: a difference of nearby floats is
+    exact, so ``a - b > 0`` exactly when ``a > b``)."""
+    m = par >= -l
+    m &= lat.abs() <= u_max
+    m &= (lat * vn < 0) | (lat == 0)
+    return m
 
 
 class Forward:
@@ -196,12 +206,11 @@ class Forward:
         lat = torch.addcmul(relx * nx, rely, ny)
         vn = torch.addcmul(vx * nx, vy, ny)
         z = risk.logit(relx, rely, torch.addcmul(relx * relx, rely, rely), vx - yv_x, vy - yv_y)
-        cand = ge(par, -l).mul_(ge(-lat.abs(), -p.u_max)).mul_(toward(lat, vn))
-        return cand, z, lat
+        return in_region(par, lat, vn, l, p.u_max).to(z.dtype), z, lat
 
     def _yielders(self, act: Tensor, yld: Tensor, j: int, lat: Tensor, vx: Tensor, vy: Tensor) -> None:
-        """Apply the yields marked by the float indicator ``yld`` [a, K] (factor f_u of ``lat``)."""
-        hit = (yld.amax(1) > 0).nonzero().squeeze(-1)                      # windows with a yield
+        """Apply the yields marked by the bool ``yld`` [a, K] (factor f_u of ``lat``)."""
+        hit = yld.any(1).nonzero().squeeze(-1)                             # windows with a yield
         if len(hit) == 0:
             return
         a_h, k = yld.index_select(0, hit).nonzero(as_tuple=True)
@@ -219,8 +228,8 @@ class Forward:
         y_x, y_y, yv_x, yv_y, h_x, h_y, nx, ny = self.vehicle(act, slot, j)
         relx, rely = xx - y_x, xy - y_y
         lat = torch.addcmul(relx * nx, rely, ny)
-        cand = ge(torch.addcmul(relx * h_x, rely, h_y), -ctx.kernel.l).mul_(ge(-lat.abs(), -p.u_max))
-        cand.mul_(toward(lat, torch.addcmul(vx * nx, vy, ny)))
+        cand = in_region(torch.addcmul(relx * h_x, rely, h_y), lat, torch.addcmul(vx * nx, vy, ny), ctx.kernel.l,
+                         p.u_max)
         self.stats["fwd_samples"] += xx.numel()
         # beta.z only where the vehicle is in R_t (fewer than half the samples evaluated): elsewhere no yield
         at = cand.view(-1).nonzero().squeeze(-1)                             # flat a K + k
@@ -229,9 +238,10 @@ class Forward:
         row = at // K
         g = lambda a: a.reshape(-1).index_select(0, at)                      # noqa: E731
         px, py = g(relx), g(rely)
-        z = ctx.kernel.risk.logit(px, py, torch.addcmul(px * px, py, py), g(vx) - yv_x[row, 0], g(vy) - yv_y[row, 0])
+        z = ctx.kernel.risk.logit(px, py, torch.addcmul(px * px, py, py), g(vx) - yv_x.view(-1).index_select(0, row),
+                                  g(vy) - yv_y.view(-1).index_select(0, row))
         thr = ctx.bank.thr[j].index_select(0, key.index_select(0, row).add_(at - row * K))    # the samples' thresholds
-        yes = at[gt0(thr.sub_(z)).nonzero().squeeze(-1)]
+        yes = at[(thr > z).nonzero().squeeze(-1)]                   # thr - z > 0 exactly when thr > z (Sterbenz)
         if len(yes):
             a_i, k = yes // K, yes % K
             gx = influence(lat[a_i, k], ctx.kernel.u, p.u_max)
@@ -251,8 +261,8 @@ class Forward:
         w0 = e0.div_(tot).mul_(torch.sigmoid(-z0))                          # 0 when vehicle 0 is not in R_t
         w1 = e1.div_(tot).mul_(torch.sigmoid(-z1))
         u = self.ctx.bank.take(self.ctx.bank.uniform, j, key, self.K)
-        y0 = gt0(w0 - u)                                                    # u < w0
-        y1 = gt0(w0 + w1 - u).sub_(y0)                                      # w0 <= u < w0 + w1
+        y0 = w0 > u                                                         # u < w0
+        y1 = (w0 + w1 > u) & ~y0                                            # w0 <= u < w0 + w1
         self.stats["fwd_samples"] += xx.numel()
         self._yielders(act, y0, j, lat0, vx, vy)
         self._yielders(act, y1, j, lat1, vx, vy)

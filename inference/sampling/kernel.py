@@ -115,22 +115,6 @@ def reference_interaction(k: Kernel, cand: Tensor, px, py, vx, vy, yvx, yvy, lat
 INTERACTIONS = {"fast": fast_interaction, "reference": reference_interaction}
 
 
-def ge(a: Tensor, b) -> Tensor:
-    """Float indicator [a >= b] (1.0 / 0.0) without boolean tensors (slow here)."""
-    return (a - b).sign_().add_(1.0).clamp_(0.0, 1.0)
-
-
-def gt0(a: Tensor) -> Tensor:
-    """Float indicator [a > 0]."""
-    return a.sign().clamp_min_(0.0)
-
-
-def toward(lat: Tensor, vn: Tensor) -> Tensor:
-    """Float indicator of geometry.vehicle_frame's x_perp <= 0: lat * vn < 0, or on the line (lat == 0)."""
-    on_line = 1.0 - lat.sign().abs_()
-    return (lat * vn).neg_().sign_().add_(on_line).clamp_(0.0, 1.0)
-
-
 def softplus(x: Tensor) -> Tensor:
     """log(1 + e^x), stable: max(x, 0) + log(1 + e^-|x|)."""
     return x.abs().neg_().exp_().add_(1.0).log_().add_(x.clamp_min(0.0))
