@@ -132,6 +132,7 @@ def test_a_store_from_a_template_written_by_forked_workers_is_the_one_process_st
 
     from inference.prediction.forecast import write_forecast
     s, w = scene
+    w = w.select(torch.arange(17))                                  # batches of 8, 8, 1
     one, two = tmp_path / "one.zarr", tmp_path / "two.zarr"
     write_forecast(w, s.params, "osp", PredictConfig(n_samples=10), one, chunk_size=8)
     write_forecast(w, s.params, "osp", PredictConfig(n_samples=10, options={"workers": 2}), two, chunk_size=8)
