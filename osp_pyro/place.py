@@ -231,6 +231,17 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
                                      "noise_evidence": NOISE_EVIDENCE})))
 
 
+def new_clip_noise_sd(pop: Population, clip_windows) -> float:
+    """sd of a new clip's xi at a place whose sigma_x was fitted on clips with ``clip_windows`` windows each:
+    sqrt(omega_x^2 + omega_x^2 sum_k n_k^2 / (sum_k n_k)^2), omega_x the clips' spread (``clip_noise_sd``). The
+    fit weighs every window alike, so the place's sigma_x is the window-weighted mean of its clips' (each the place's
+    plus a clip effect), known to that second term; the new clip adds its own effect."""
+    n = np.asarray([float(k) for k in clip_windows if k > 0])
+    if len(n) == 0:
+        raise ValueError("new_clip_noise_sd: no clip with a window")
+    return pop.clip_noise_sd * math.sqrt(1.0 + float((n ** 2).sum() / n.sum() ** 2))
+
+
 def noise_nodes(params: OSPParams) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """(sigma_x of each node, its prior weight): Gauss-Hermite nodes of ``sigma_x exp(x)``, x ~ N(0, noise_sd^2),
     over the place's xi spread (``params.place``: ``noise_nodes`` points, ``noise_sd``; ``at_place``); one node,

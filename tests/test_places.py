@@ -273,3 +273,42 @@ def test_cv_scene_fits_the_place_level_unless_told_not_to(monkeypatch):
         ex.fold_plan(ex.ParamsSpec(None, spec), None, None, [["a"], ["b"]], None, ex.FitSettings(options=options), 0,
                      False)
     assert [k.get("places") for k in seen] == [True, False, None]
+
+
+def test_new_clip_noise_sd_is_the_clips_spread_around_a_window_weighted_mean_of_clips():
+    """A new clip's xi around a place fitted on clips of n_k windows (each the place's xi plus a clip effect of sd
+    omega): sd omega sqrt(1 + sum n_k^2 / (sum n_k)^2), in closed form and by simulating the two levels."""
+    from osp_pyro.place import new_clip_noise_sd
+    pop = Population((1.0,), (1.0,), (0.0,), (), 0.0, 0.0, clip_noise_sd=0.2)
+    n = np.array([100.0, 300.0, 0.0])                       # a clip without a window does not count
+    assert new_clip_noise_sd(pop, n) == pytest.approx(0.2 * math.sqrt(1 + (100 ** 2 + 300 ** 2) / 400 ** 2), rel=1e-12)
+    assert new_clip_noise_sd(pop, [50]) == pytest.approx(0.2 * math.sqrt(2), rel=1e-12)
+    rng = np.random.default_rng(0)
+    site = rng.normal(0.0, 1.0, 200_000)
+    clips = site[:, None] + rng.normal(0.0, 0.2, (200_000, 2))
+    fitted = clips @ (n[:2] / n[:2].sum())
+    new = site + rng.normal(0.0, 0.2, 200_000)
+    assert float(np.std(new - fitted)) == pytest.approx(new_clip_noise_sd(pop, n), rel=0.01)
+    with pytest.raises(ValueError, match="no clip"):
+        new_clip_noise_sd(pop, [0])
+
+
+def test_refit_place_integrates_a_new_clips_sigma_x_over_the_clips_spread():
+    """The refit adaptation's table is for a new clip at the place: it records ``new_clip_noise_sd`` of its
+    clips, and ``noise_nodes`` are Gauss-Hermite nodes of log sigma_x with that mean and sd (exact moments)."""
+    from inference.fit.place import adapt
+    from osp_pyro.data import make_windows
+    from osp_pyro.place import NOISE_NODES, new_clip_noise_sd, noise_nodes
+    from osp_pyro.simulate import simulate_scene
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    pop = Population((1.0, 1.0), (1.0, 3.0), (math.log(0.6), math.log(0.4)), (), 0.0, 0.0, clip_noise_sd=0.15)
+    P = at_place(OSPParams(**BASE, velocity_scales=(1.0, 1.0), scale_probs=(0.6, 0.4), future_scales=(1.0, 3.0),
+                           population=pop.to_dict()))
+    q = adapt(P, scene.table, site="new", refit=True).params
+    counts = make_windows(scene.table).index.groupby("clip").size().to_numpy()
+    assert len(counts) == 2 and q.place["noise_sd"] == pytest.approx(new_clip_noise_sd(pop, counts), rel=1e-12)
+    xs, ws = noise_nodes(q)
+    logs, w = np.log(np.asarray(xs)), np.asarray(ws)
+    assert len(xs) == NOISE_NODES and w.sum() == pytest.approx(1.0, abs=1e-12)
+    assert float(w @ logs) == pytest.approx(math.log(q.sigma_x), abs=1e-12)
+    assert math.sqrt(float(w @ (logs - math.log(q.sigma_x)) ** 2)) == pytest.approx(q.place["noise_sd"], rel=1e-10)

@@ -46,7 +46,17 @@ from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.params import OSPParams
-from osp_pyro.place import PlaceEffect, Population, at_place, class_logits, place_sites, population_of
+from osp_pyro.place import (
+    NOISE_EVIDENCE,
+    NOISE_NODES,
+    PlaceEffect,
+    Population,
+    at_place,
+    class_logits,
+    new_clip_noise_sd,
+    place_sites,
+    population_of,
+)
 
 SITE_EFFECT_PRIOR = 3.0    # a weak N(0, 3^2) on each site's effects in the population fit: keeps them proper, no spread
 POPULATION_ITERS = 200
@@ -347,8 +357,12 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     J = pop.n_logits
     effect = PlaceEffect((0.0,) * J, (0.0,) * J, 0.0, 0.0, sf.windows,
                          math.log(sf.params.sigma_v / start.sigma_v), 0.0, math.log(sf.params.sigma_x / start.sigma_x))
+    # a new clip there: its sigma_x differs from the place's as clips differ (the population's spread), and the
+    # place's is known from its clips only to their spread; the sampler integrates over it (sampling.noise)
+    noise_sd = new_clip_noise_sd(pop, windows.index.groupby("clip").size().to_numpy())
     out = sf.params.replace(population=params.population,
-                            place={"site": name, "seen": True, "refit": True, "effect": effect.__dict__})
+                            place={"site": name, "seen": True, "refit": True, "effect": effect.__dict__,
+                                   "noise_nodes": NOISE_NODES, "noise_sd": noise_sd, "noise_evidence": NOISE_EVIDENCE})
     record = {"site": name, "windows": sf.windows, "every": every, "iters": sf.record.get("iters"), "refit": True,
               "loss": sf.loss, "clips": sorted(set(windows.index["clip"])),
               "seconds": round(time.perf_counter() - t0, 3)}
