@@ -23,7 +23,10 @@ place's table (``osp_pyro.place.at_place``) and the population with the sites' p
 on its tracks by ``inference.fit.scales`` (``refit_place``: a place's sigma_x, walk sds and class prior all differ,
 and a few minutes of tracks pin them down), u and beta the population's; with ``refit=False`` only the place's
 effects (delta, eta, zeta, xi), the population fixed: its site effect and its clips' around it are fitted, and
-the returned parameters hold that site's table for a new clip there. Either is an ordinary parameter file.
+the returned parameters hold that site's table for a new clip there. The refit's table is for a new clip there too:
+its sigma_x is integrated over the clips' spread around the place's (``osp_pyro.place.new_clip_noise_sd``, the
+sampler's mixture over sigma_x nodes), since clips of one place differ in sigma_x as much as places do. Either is an
+ordinary parameter file.
 A window's composite likelihood counts once (its H horizons share a weight 1/H).
 """
 from __future__ import annotations
