@@ -190,3 +190,15 @@ def test_mixture_decisions_are_the_nodes_own_mixed_by_their_weights():
         torch.testing.assert_close(getattr(mixed, name).double(), ref, rtol=0, atol=1e-10)
     ds = to_dataset(w, mixed, method="osp")
     assert {"p_attention", "p_none", "p_yield", "p_scale"} <= set(ds.data_vars)
+
+
+def test_nodes_draw_from_their_own_noise_streams():
+    """Nodes at (numerically) one sigma_x: the mixture's K samples are K distinct draws, not the same draw taken by two
+    nodes (which share draw indices: ``node_slots``); on one noise stream nodes 0 and 2 of 3 gave exact copies."""
+    from inference.sampling.noise import node_seed
+    params = spread(TWO, 3, 1e-12, evidence=False)
+    pred = predict_osp(walk(3), params, PredictConfig(n_samples=48, seed=7, options={"dtype": "float64"}))
+    x = pred.samples[0, :, -1].double()                                            # [K, 2]
+    d = torch.cdist(x, x) + torch.eye(len(x), dtype=F64)
+    assert float(d.min()) > 1e-6
+    assert len({node_seed(7, n) for n in range(9)}) == 9 and node_seed(0, 0) == 0

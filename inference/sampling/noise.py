@@ -17,7 +17,8 @@ importance ratios (``weights``' claim: ``pi(v) = q(v) Z_q prod_t L_t / N_t``):
 
 (``kalman.class_log_evidence``; the same constant, the Jacobian from dxhat to y, in every node). The K output samples
 are allocated to the nodes by stratified inverse CDF of p(n | y) (``weights.allocate``, as the classes' are): node n's
-K_n are the evenly spaced draws ``floor((i + 1/2) K / K_n)`` of its own K-sample prediction (the sampler at sigma_x^n,
+K_n are the evenly spaced draws ``floor((i + 1/2) K / K_n)`` of its own K-sample prediction (the sampler at sigma_x^n
+on its own noise stream, ``node_seed``,
 run only on the windows that give it a sample; results do not depend on which windows share a call), weighed by their
 importance weights renormalised within the node, times p(n | y) (renormalised over the nodes that have samples). With
 one node the prediction is the sampler's own. The decisions (and ``p_scale``) are the nodes' own Rao-Blackwellised
@@ -27,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -38,7 +39,7 @@ from inference.sampling.stepgain import q1_context
 from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import allocate, observed_weights
-from inference.types import PredictConfig, Prediction
+from inference.types import MAX_SEED, PredictConfig, Prediction
 from inference.util.noise import window_keys
 from osp_pyro.data import Windows
 from osp_pyro.geometry import vehicle_ahead
@@ -97,10 +98,18 @@ def noise_mixture(params: OSPParams, config: PredictConfig, windows: Windows, op
     sigmas, weights = noise_nodes(params)
     if len(sigmas) == 1:
         return None
-    contexts = [make_context(at_noise_node(params, s), config, windows.n_obs, windows.n_pred, options=options)
-                for s in sigmas]
+    contexts = [make_context(at_noise_node(params, s), replace(config, seed=node_seed(config.seed, n)), windows.n_obs,
+                             windows.n_pred, options=options) for n, s in enumerate(sigmas)]
     return NoiseMixture(contexts, torch.tensor(weights, dtype=torch.float64).log(), chunk_fn,
                         bool((params.place or {}).get("noise_evidence", False)))
+
+
+def node_seed(seed: int, node: int) -> int:
+    """The noise seed of node ``node``'s sampler: its own stream. The nodes' output slots take the same draw
+    indices (``node_slots``), so on one stream two nodes' samples would be the same draws at two sigma_x, near
+    copies that make the weighted samples look denser and less spread than independent draws (coverage and the
+    energy score's E|X - X'| too low)."""
+    return (int(seed) + node * 0x9E3779B97F4A7C15) % MAX_SEED
 
 
 def mixture_chunk(windows: Windows, config: PredictConfig, mix: NoiseMixture, out: Tensor | None = None) -> Prediction:
