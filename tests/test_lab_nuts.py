@@ -1,8 +1,9 @@
 """osp-nuts: the potential is the model's posterior of v (exact without vehicles; against the Pyro model's log
 joint with the decisions summed by brute force on a tiny window; against the lab's evidence pieces on a full one),
 and on a single window osp's posterior mean and sd of v_29 agree with NUTS's within 3 Monte Carlo standard errors
-(slow)."""
+(slow); the mode-hop moves keep the target exactly (a bimodal closed form; the tiny window's brute force)."""
 import itertools
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -11,9 +12,20 @@ import torch
 from pyro import poutine
 
 from inference.lab.draws import osp_draws
-from inference.lab.evidence import gaussian_log_pdf, log_likelihood
-from inference.lab.nuts import nuts_window, potential, vehicle_steps
+from inference.lab.evidence import GaussianProposal, gain_proposal, gaussian_log_pdf, log_likelihood
+from inference.lab.nuts import (
+    HopMaps,
+    hop_log_ratio,
+    hop_maps,
+    mode_hop,
+    nuts_window,
+    potential,
+    run_chain,
+    vehicle_steps,
+    whitenings,
+)
 from inference.lab.prior import prior_windows
+from inference.sampling.proposal import GAINS
 from osp_pyro.model import osp_model, random_walk_covariance
 from osp_pyro.params import get_params
 
@@ -133,3 +145,109 @@ def test_convergence_rule_needs_every_rhat_below_1_01_and_every_bulk_ess_at_leas
     assert converged(ok)
     assert not converged({**ok, "nuts_rhat": [1.004, 1.01]})
     assert not converged({**ok, "nuts_ess_bulk": [3000.0, 399.9]})
+
+
+def two_modes():
+    """A closed-form bimodal target on z [2, 2] (T = 2, both axes): 0.3 N(0, I) + 0.7 N(mu, L L^T) per axis, and
+    the whitenings of its two modes (the first is z itself), so a hop maps one mode exactly onto the other."""
+    L = torch.tensor([[0.5, 0.0], [0.3, 0.5]], dtype=torch.float64)
+    mu = torch.tensor([[8.0, 7.0], [8.5, 7.5]], dtype=torch.float64)
+    qs = [GaussianProposal(torch.zeros(1, 2, 2, dtype=torch.float64), torch.eye(2, dtype=torch.float64),
+                           torch.zeros((), dtype=torch.float64)),
+          GaussianProposal(mu[None], L, 2 * torch.log(torch.diagonal(L)).sum())]
+    Linv = torch.linalg.inv(L)
+
+    def fn(p):
+        z = p["z"]
+        a = math.log(0.3) - 0.5 * z.square().sum()
+        b = math.log(0.7) - 0.5 * (Linv @ (z - mu)).square().sum() - float(qs[1].log_det)   # both axes
+        return -torch.logaddexp(a, b)
+    return fn, qs, mu
+
+
+def in_second_mode(z, mu):
+    return float((z - mu).square().sum()) < float(z.square().sum())
+
+
+def without_jacobian(maps: HopMaps) -> HopMaps:
+    return maps._replace(log_det=torch.zeros_like(maps.log_det))
+
+
+def test_a_mode_hop_keeps_a_bimodal_target_with_known_weights_and_fails_without_the_jacobian():
+    """Exact draws of the two-mode target stay distributed as the target after one mode-hop move (the second
+    mode's share stays 0.7); the same move without |det M| moves it to about 0.84."""
+    fn, qs, mu = two_modes()
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    second = torch.rand(n, generator=g) < 0.7
+    e = torch.randn(n, 2, 2, generator=g, dtype=torch.float64)
+    z = torch.where(second[:, None, None], mu + qs[1].tril @ e, e)
+    maps = hop_maps(qs)
+    torch.manual_seed(1)
+    share = {}
+    for name, m in (("exact", maps), ("no jacobian", without_jacobian(maps))):
+        share[name] = np.mean([in_second_mode(mode_hop(fn, zi, fn({"z": zi}), m)[0], mu) for zi in z])
+    se = math.sqrt(0.21 / n)
+    assert abs(share["exact"] - 0.7) < 4 * se, share
+    assert share["no jacobian"] - 0.7 > 0.1, share
+
+
+@pytest.mark.slow
+def test_nuts_with_mode_hops_finds_both_modes_in_their_weights_and_nuts_alone_does_not():
+    """One chain of NUTS + mode hops on the two-mode target spends 0.7 of its draws in the second mode; without
+    the Jacobian it would spend 0.97 (stationary for weights 0.3 : 0.7 x 16); NUTS alone never leaves its mode."""
+    fn, qs, mu = two_modes()
+    maps = hop_maps(qs)
+    share = lambda zs: np.mean([in_second_mode(torch.as_tensor(x), mu) for x in zs])   # noqa: E731
+    draws, rate = run_chain(fn, 2, 400, 100, seed=2, maps=maps, hops=4)
+    assert 0.05 < rate < 0.95
+    assert abs(share(draws) - 0.7) < 0.12, share(draws)
+    wrong, _ = run_chain(fn, 2, 400, 100, seed=2, maps=without_jacobian(maps), hops=4)
+    assert share(wrong) > 0.9, share(wrong)
+    alone, _ = run_chain(fn, 2, 100, 50, seed=2)
+    assert share(alone) in (0.0, 1.0)
+
+
+def test_mode_hop_ratio_is_the_brute_force_posterior_ratio_times_the_maps_jacobian():
+    """On the tiny crossing window, for every pair (a, b) of the q = 1 and gain-h whitenings: the hop's z' is
+    v' = m_b + L_b L_a^{-1} (v - m_a) in z, and its log acceptance ratio is log p(v', xhat) - log p(v, xhat) (the
+    decisions summed by brute force) + log |det dv'/dv| (autograd's Jacobian of that map)."""
+    w = crossing_window()
+    fn, to_v = potential(w, IND)
+    qs = [gain_proposal(w.observed, IND, h) for h in (1.0, *GAINS)]
+    assert [float(q.log_det) for q in whitenings(w, IND)] == [float(q.log_det) for q in qs]
+    maps = hop_maps(qs)
+    pairs = [(a, b) for a in range(5) for b in range(5) if a != b]
+    assert len(maps.log_det) == len(pairs) and maps.log_det.abs().max() > 1.0       # the Jacobian matters
+    z = 0.7 * torch.randn(4, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    v = to_v(z)
+    log_joint = brute_force_log_joint(w, v)
+    def affine(qa, qb):
+        return lambda x: qb.mean[0] + qb.tril @ torch.linalg.solve_triangular(qa.tril, x - qa.mean[0], upper=False)
+
+    for k, (a, b) in enumerate(pairs):
+        hop = affine(qs[a], qs[b])
+        z_new, _, log_ratio = hop_log_ratio(fn, z, fn({"z": z}), maps, k)
+        torch.testing.assert_close(to_v(z_new), hop(v), rtol=0, atol=1e-10)
+        J = torch.autograd.functional.jacobian(hop, v).reshape(8, 8)
+        want = brute_force_log_joint(w, hop(v)) - log_joint + torch.linalg.slogdet(J)[1]
+        torch.testing.assert_close(log_ratio, want, rtol=0, atol=1e-8)
+
+
+def test_without_hops_the_hand_stepped_chain_is_pyros_mcmc():
+    """``run_chain`` steps Pyro's NUTS kernel itself (to interleave the hops); with no hops its draws are Pyro
+    ``MCMC``'s, draw for draw."""
+    import pyro
+    from pyro.infer import MCMC, NUTS
+
+    from inference.lab.nuts import MAX_TREE_DEPTH, TARGET_ACCEPT
+    w, _ = prior_windows(IND, 1, seed=2, with_vehicles=False)
+    fn, _ = potential(w, IND)
+    pyro.set_rng_seed(7)
+    start = {"z": torch.randn(30, 2, dtype=torch.float64)}
+    kernel = NUTS(potential_fn=fn, adapt_mass_matrix=False, target_accept_prob=TARGET_ACCEPT,
+                  max_tree_depth=MAX_TREE_DEPTH)
+    mcmc = MCMC(kernel, num_samples=8, warmup_steps=8, initial_params=start, disable_progbar=True)
+    mcmc.run()
+    draws, _ = run_chain(fn, 30, 8, 8, seed=7)
+    np.testing.assert_array_equal(draws, mcmc.get_samples()["z"].numpy())

@@ -97,3 +97,26 @@ def test_osp_nuts_runs_in_sbc_and_gives_p_values(monkeypatch, capsys):
     assert out["method"] == "osp-nuts" and out["windows"] == 2 and out["constant"] == ["yields"]
     assert set(out["p_values"]) == {"v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y"}
     assert all(0 <= p <= 1 for p in out["p_values"].values())
+
+
+def test_validate_sbc_osp_nuts_gives_the_same_result_whatever_the_workers(monkeypatch, capsys):
+    """``validate sbc --method osp-nuts --workers N`` runs the windows in N forked processes: the same draws for 1
+    and 3 workers (3 windows without vehicles, a short NUTS budget), and the CLI passes the option on; ``--workers``
+    with another route is an error (exit 2) before any work."""
+    import json
+
+    import inference.lab.sbc as sbc
+    from inference.cli.main import main
+    monkeypatch.setattr(sbc, "NUTS_SBC", {"num_samples": 30, "warmup": 20, "chains": 2, "workers": 2})
+    w, _ = prior_windows(IND, 3, seed=0, with_vehicles=False)
+    cfg = PredictConfig(n_samples=20)
+    one, three = (sbc.nuts_draws(w, IND, cfg, workers=n) for n in (1, 3))
+    torch.testing.assert_close(one.v, three.v, rtol=0, atol=0)
+    torch.testing.assert_close(one.samples, three.samples, rtol=0, atol=0)
+    args = ["validate", "sbc", "--method", "osp-nuts", "--windows", "3", "--scenes", "none", "--samples", "20",
+            "--workers", "3", "--json"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["nuts"]["window_workers"] == 3 and out["nuts"]["hops"] > 0 and len(out["p_values"]) == 6
+    assert main(["validate", "sbc", "--method", "osp", "--windows", "3", "--workers", "2"]) == 2
+    assert "only osp-nuts" in capsys.readouterr().err

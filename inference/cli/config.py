@@ -115,6 +115,7 @@ class ValidateArgs:
     control: str | None = None
     scenes: str = "vehicles"
     figure: str | None = None
+    workers: int | None = None              # sbc --method osp-nuts; None: one per core
     seeds: int = 10
     reference: int = 100_000
     steps: int = 400                        # csis-train: Adam steps

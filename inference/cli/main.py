@@ -268,6 +268,8 @@ def add_validate(sub) -> argparse.ArgumentParser:
     p.add_argument("--scenes", choices=["vehicles", "none"],
                    help="none: no vehicle (the model is linear-Gaussian and osp's proposal exact)")
     p.add_argument("--figure", metavar="PNG", help="write the rank histograms here")
+    p.add_argument("--workers", type=positive_int, help="sbc --method osp-nuts: forked processes for the windows "
+                   "(default: one per core; the same draws whatever their number)")
     p.add_argument("--seeds", type=positive_int, help="evidence: seeds of the route (default %(default)s)")
     p.add_argument("--reference", type=positive_int, help="evidence: draws of the reference estimate (default %(default)s)")
     p.add_argument("--steps", type=positive_int, help="csis-train: Adam steps (default %(default)s)")

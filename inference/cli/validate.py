@@ -7,6 +7,7 @@ last: ``{"p_values": {statistic: p}, "min_p": .., "windows": .., ...}``. ``--fig
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from inference.cli.args import check_writable
@@ -67,11 +68,15 @@ def validate_sbc(args) -> None:
     figure = check_writable(Path(args.figure), "--figure") if args.figure else None
     if figure is not None and figure.suffix.lower() != ".png":
         raise ValueError(f"--figure {args.figure}: expected a .png file name")
+    if args.workers is not None and args.method != "osp-nuts":
+        raise ValueError(f"validate sbc --workers: only osp-nuts runs its windows in worker processes, not "
+                         f"{args.method}")
     params = get_params(args.params)
     config = PredictConfig(n_samples=args.samples, seed=args.seed)
     args.windows = args.windows or 500
+    workers = args.workers or os.cpu_count() or 1
     result = run_sbc(params, args.windows, seed=args.seed, method=args.method, control=args.control,
-                     config=config, scenes=args.scenes)
+                     config=config, scenes=args.scenes, workers=workers)
     info = result.info
     print(f"SBC {args.method}{' (control ' + args.control + ')' if args.control else ''}: {args.windows} windows "
           f"from the model's prior predictive (scenes: {args.scenes}), params {args.params}, K = {args.samples}, "

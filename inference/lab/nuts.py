@@ -21,6 +21,21 @@ trees are capped at depth 8 (both change the cost per draw, not the target). Cha
 forked worker processes (``workers``), each from its own seed and a start drawn from the q = 1 posterior
 (dispersed); ArviZ gives R-hat (rank-normalised split R-hat, the larger of bulk and folded), bulk ESS and the
 Monte Carlo standard errors. J = 1 only (one random walk).
+
+NUTS alone does not cross between the posterior's modes: on a window where the pedestrian may be yielding while
+observed, a second, high-speed mode (v ~ observed velocity / f_u) sits far out in z, and chains that find it stay
+there. So each NUTS transition is followed by ``HOPS`` mode-hop Metropolis moves (a reversible deterministic
+proposal, Green 1995; Tjelmeland and Hegstad 2001): pick an ordered pair (a, b) of the whitenings of the q = 1 and
+gain-h Kalman posteriors (``lab.evidence.gain_proposal``, h in ``sampling.proposal.GAINS``: the posterior if the
+pedestrian yielded with influence h at every observed step), each of the 20 pairs with equal probability, map
+
+    v -> v' = m_b + L_b L_a^{-1} (v - m_a)     (per axis; in z an affine map z' = c_ab + M_ab z)
+
+and accept with probability min(1, exp(U(z) - U(z')) |det M_ab|), |det M_ab| = det(L_b)^2 / det(L_a)^2 for the two
+axes. The pair (b, a) is the inverse map, proposed with the same probability, so each move keeps the target
+exactly (detailed balance); so does NUTS, and so does their composition. A move costs one potential evaluation
+(no gradient), so ``HOPS`` moves cost less than a typical transition's gradients; an accepted move invalidates the NUTS kernel's cached
+potential and gradient (``clear_cache``), which it recomputes at the new point.
 """
 from __future__ import annotations
 
@@ -30,10 +45,11 @@ from typing import NamedTuple
 import numpy as np
 import pyro
 import torch
-from pyro.infer import MCMC, NUTS
+from pyro.infer import NUTS
 from torch import Tensor
 
-from inference.lab.evidence import gain_proposal
+from inference.lab.evidence import GaussianProposal, gain_proposal
+from inference.sampling.proposal import GAINS
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
@@ -44,6 +60,7 @@ from osp_pyro.params import OSPParams
 DTYPE = torch.float64
 TARGET_ACCEPT = 0.8      # Pyro's default (0.9, tried, takes a smaller step and deeper trees)
 MAX_TREE_DEPTH = 8       # at most 255 leapfrog steps per draw
+HOPS = 16                # mode-hop moves after each NUTS transition (module docstring)
 
 
 class NutsResult(NamedTuple):
@@ -56,6 +73,7 @@ class NutsResult(NamedTuple):
     mcse_mean: np.ndarray  # [2]
     mcse_sd: np.ndarray    # [2]
     v: np.ndarray | None = None   # [chains, draws, T, 2] the whole paths v_0 .. v_29
+    hop_rate: np.ndarray | None = None   # [chains] share of mode-hop moves accepted (warm-up included)
 
 
 class VehicleSteps(NamedTuple):
@@ -109,38 +127,106 @@ def potential(window: Windows, params: OSPParams):
 
 
 def nuts_window(window: Windows, params: OSPParams, num_samples: int = 500, warmup: int = 500, chains: int = 4,
-                seed: int = 0, workers: int = 1) -> NutsResult:
-    """NUTS on the single window ``window`` (module docstring); chain c from seed ``seed * 1000 + c``, so the draws
-    are the same whether the chains run here or in ``workers`` forked processes."""
+                seed: int = 0, workers: int = 1, hops: int = HOPS) -> NutsResult:
+    """NUTS with ``hops`` mode-hop moves per transition on the single window ``window`` (module docstring); chain c
+    from seed ``seed * 1000 + c``, so the draws are the same whether the chains run here or in ``workers`` forked
+    processes."""
     import arviz as az
     if len(window) != 1:
         raise ValueError(f"nuts_window takes one window, got {len(window)}")
     if params.n_scales != 1:
         raise NotImplementedError("osp-nuts: J > 1 scale classes are not handled yet")
     fn, to_v = potential(window, params)
+    maps = hop_maps(whitenings(window, params))
     # numpy through the workers' pipes: a tensor would travel as shared memory that dies with its worker
-    chain = lambda c: run_chain(fn, window.n_obs, num_samples, warmup, int(seed) * 1000 + c).numpy()   # noqa: E731
+    chain = lambda c: run_chain(fn, window.n_obs, num_samples, warmup, int(seed) * 1000 + c, maps, hops)  # noqa: E731
     with torch_threads(1):
-        z = torch.as_tensor(np.stack(list(forked_map(chain, range(chains), workers))))  # [chains, S, T, 2]
+        out = list(forked_map(chain, range(chains), workers))
+    z = torch.as_tensor(np.stack([o[0] for o in out]))                              # [chains, S, T, 2]
     paths = to_v(z).numpy()                                                         # [chains, S, T, 2]
     v = paths[:, :, -1]                                                          # [chains, S, 2]
     ds = az.convert_to_dataset({"v": v})
     pick = lambda f, **kw: np.asarray(f(ds, **kw)["v"].values)
     return NutsResult(v, pick(az.rhat), pick(az.ess, method="bulk"), v.reshape(-1, 2).mean(0),
                       v.reshape(-1, 2).std(0, ddof=1), pick(az.mcse, method="mean"), pick(az.mcse, method="sd"),
-                      paths)
+                      paths, np.array([o[1] for o in out]))
 
 
-def run_chain(fn, T: int, num_samples: int, warmup: int, seed: int) -> Tensor:
-    """[num_samples, T, 2] draws of z of one NUTS chain on the potential ``fn`` (module docstring), started from
-    a draw of the q = 1 posterior (dispersed)."""
+def whitenings(window: Windows, params: OSPParams) -> list[GaussianProposal]:
+    """The q = 1 and gain-h Kalman posteriors of the single window ``window`` (h in ``GAINS``), q = 1 first."""
+    return [gain_proposal(window.observed, params, h) for h in (1.0, *GAINS)]
+
+
+class HopMaps(NamedTuple):
+    """The mode-hop maps z -> offset[k] + matrix[k] @ z, one per ordered pair of whitenings (module docstring)."""
+    offset: Tensor    # [H, T, 2]
+    matrix: Tensor    # [H, T, T] (both axes)
+    log_det: Tensor   # [H] log |det| of the map on both axes
+
+
+def hop_maps(qs: list[GaussianProposal]) -> HopMaps:
+    """``HopMaps`` for every ordered pair (a, b), a != b, of the whitenings ``qs`` (``qs[0]`` defines z: v = m_0 +
+    L_0 z): v' = m_b + L_b L_a^{-1} (v - m_a), so M_ab = L_0^{-1} L_b L_a^{-1} L_0; pair (b, a) is its inverse."""
+    base = qs[0]
+    inv = [torch.linalg.inv(q.tril) for q in qs]
+    offs, mats, dets = [], [], []
+    for a, qa in enumerate(qs):
+        for b, qb in enumerate(qs):
+            if a == b:
+                continue
+            M = inv[0] @ qb.tril @ inv[a] @ base.tril                                  # [T, T]
+            offs.append(inv[0] @ (qb.mean[0] - base.mean[0] + qb.tril @ inv[a] @ (base.mean[0] - qa.mean[0])))
+            mats.append(M)
+            dets.append(qb.log_det - qa.log_det)          # per-axis log det of cov = 2 log det L; both axes
+    return HopMaps(torch.stack(offs), torch.stack(mats), torch.stack(dets))
+
+
+def hop_log_ratio(fn, z: Tensor, u: Tensor, maps: HopMaps, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """(z' [T, 2], U(z'), the log acceptance ratio U(z) - U(z') + log |det M_k|) of mode-hop map ``k`` from ``z``,
+    ``u`` = U(z)."""
+    z_new = maps.offset[k] + maps.matrix[k] @ z
+    with torch.no_grad():
+        u_new = fn({"z": z_new})
+    return z_new, u_new, u - u_new + maps.log_det[k]
+
+
+def mode_hop(fn, z: Tensor, u: Tensor, maps: HopMaps) -> tuple[Tensor, Tensor, bool]:
+    """One mode-hop Metropolis move from ``z`` [T, 2] (``u`` = U(z)) on the potential ``fn``, its map drawn
+    uniformly (module docstring): (the new z, its U, whether the move was accepted)."""
+    z_new, u_new, log_ratio = hop_log_ratio(fn, z, u, maps, int(torch.randint(len(maps.log_det), ())))
+    if torch.rand((), dtype=DTYPE).log() < log_ratio:
+        return z_new, u_new, True
+    return z, u, False
+
+
+def run_chain(fn, T: int, num_samples: int, warmup: int, seed: int, maps: HopMaps | None = None,
+              hops: int = HOPS) -> tuple[np.ndarray, float]:
+    """([num_samples, T, 2] draws of z of one chain on the potential ``fn``, the share of hops accepted): Pyro's
+    NUTS kernel stepped here, each transition followed by ``hops`` mode-hop moves by ``maps`` (none without
+    ``maps``: Pyro's ``MCMC`` run, draw for draw), started from a draw of the q = 1 posterior (dispersed)."""
     pyro.set_rng_seed(seed)
-    start = {"z": torch.randn(T, 2, dtype=DTYPE)}
+    z = torch.randn(T, 2, dtype=DTYPE)
     kernel = NUTS(potential_fn=fn, adapt_mass_matrix=False, target_accept_prob=TARGET_ACCEPT,
                   max_tree_depth=MAX_TREE_DEPTH)
-    mcmc = MCMC(kernel, num_samples=num_samples, warmup_steps=warmup, initial_params=start, disable_progbar=True)
-    mcmc.run()
-    return mcmc.get_samples()["z"].detach()
+    kernel.initial_params = {"z": z}
+    kernel.setup(warmup)
+    draws, accepted, tried = [], 0, 0
+    for i in range(warmup + num_samples):
+        z = kernel.sample({"z": z})["z"].detach()
+        moved = False
+        if maps is not None and hops:
+            with torch.no_grad():
+                u = fn({"z": z})
+        for _ in range(hops if maps is not None else 0):
+            z, u, ok = mode_hop(fn, z, u, maps)
+            moved, accepted, tried = moved or ok, accepted + ok, tried + 1
+        if moved:                        # the kernel's cached potential and gradient are at the old point
+            kernel.clear_cache()
+        if i >= warmup:
+            draws.append(z)
+    kernel.cleanup()
+    return torch.stack(draws).numpy(), accepted / max(tried, 1)
 
 
-__all__ = ["NutsResult", "VehicleSteps", "nuts_window", "potential", "run_chain", "vehicle_steps"]
+__all__ = ["HOPS", "HopMaps", "NutsResult", "VehicleSteps", "hop_log_ratio", "hop_maps", "mode_hop", "nuts_window", "potential",
+           "run_chain", "vehicle_steps", "whitenings"]

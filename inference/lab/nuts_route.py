@@ -21,6 +21,7 @@ from inference.sampling.forward import forward
 from inference.sampling.sampler import check_observed, relative_observations
 from inference.sampling.vehicles import Vehicles
 from inference.types import PredictConfig, Prediction, check_prediction
+from inference.util.forked import forked_map
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
@@ -56,18 +57,22 @@ def predict_nuts(windows: Windows, params: OSPParams, config: PredictConfig, num
 
 
 def nuts_paths(windows: Windows, params: OSPParams, config: PredictConfig, num_samples: int = 500,
-               warmup: int = 500, chains: int = 4, workers: int = 1) -> tuple[Prediction, torch.Tensor]:
+               warmup: int = 500, chains: int = 4, workers: int = 1,
+               window_workers: int = 1) -> tuple[Prediction, torch.Tensor]:
     """(``predict_nuts``'s Prediction, the K kept NUTS draws [B, K, n_obs, 2] of v_0 .. v_29 behind its samples),
     for any number of windows (simulation-based calibration runs it on hundreds); ``workers``: forked processes
-    for each window's chains (the same draws)."""
+    for each window's chains; ``window_workers`` (> 1): forked processes for the windows instead, each running its
+    windows' chains one after another. The draws are the same either way (each chain's seed is its window's key's
+    and its own number)."""
     if not len(windows):
         raise ValueError("osp-nuts: no windows to predict")
     check_observed(windows, params)
     K = config.n_samples
     keys = window_keys(windows.index)
-    results: list[NutsResult] = [nuts_window(windows.select([b]), params, num_samples, warmup, chains,
-                                             window_seed(config, int(keys[b])), workers)
-                                 for b in range(len(windows))]
+    chain_workers = 1 if window_workers > 1 else workers
+    one = lambda b: nuts_window(windows.select([b]), params, num_samples, warmup, chains,          # noqa: E731
+                                window_seed(config, int(keys[b])), chain_workers)
+    results: list[NutsResult] = list(forked_map(one, range(len(windows)), window_workers))
     paths = torch.stack([thin(r.v, K) for r in results])                                # [B, K, n_obs, 2]
     v29 = paths[:, :, -1]                                                                # [B, K, 2]
     opts = read_options(config)

@@ -30,6 +30,7 @@ from scipy import stats
 from torch import Tensor
 
 from inference.lab.draws import ROUTES, RouteDraws, observed_yields, route_draws
+from inference.lab.nuts import HOPS
 from inference.lab.nuts_route import nuts_paths
 from inference.lab.prior import Truth, prior_windows, yield_count
 from inference.types import HORIZON_STEPS, PredictConfig
@@ -38,9 +39,10 @@ from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
 SBC_ROUTES = (*ROUTES, "osp-nuts")
-# osp-nuts: per window 2 chains (in 2 forked processes: the same draws) of 50 warm-up steps (the step size only: the
-# mass matrix is fixed, lab.nuts) and 50 draws each, all kept at K = 100 (NUTS draws of this target are nearly
-# uncorrelated, and SBC needs nearly independent draws; with another K they are evenly spaced over the chains)
+# osp-nuts: per window 2 chains (in 2 forked processes unless the windows are: the same draws) of 50 warm-up
+# steps (the step size only: the mass matrix is fixed, lab.nuts) and 50 draws each, with lab.nuts's mode hops after
+# every transition, all kept at K = 100 (NUTS draws of this target are nearly uncorrelated, and SBC needs nearly
+# independent draws; with another K they are evenly spaced over the chains)
 NUTS_SBC = {"num_samples": 50, "warmup": 50, "chains": 2, "workers": 2}
 STATISTICS = ("v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y", "scale", "yields")
 CONTROLS = ("wide",)
@@ -104,9 +106,10 @@ def uniformity_p(ranks: np.ndarray, L: int, n_bins: int) -> float:
 
 
 def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp", control: str | None = None,
-            config: PredictConfig | None = None, scenes: str = "vehicles") -> SBCResult:
+            config: PredictConfig | None = None, scenes: str = "vehicles", workers: int = 1) -> SBCResult:
     """SBC of ``method`` over ``n_windows`` prior-predictive windows (``scenes``: ``"vehicles"``, or ``"none"``:
-    no vehicle, where the model is linear-Gaussian and the route's proposal is its exact posterior)."""
+    no vehicle, where the model is linear-Gaussian and the route's proposal is its exact posterior); ``workers``
+    (osp-nuts only): forked processes for the windows, the same draws whatever their number."""
     if method not in SBC_ROUTES:
         raise ValueError(f"validate sbc: method {method!r} is not available; routes: {', '.join(SBC_ROUTES)}")
     if control not in (None, *CONTROLS):
@@ -116,7 +119,7 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
     with torch_threads(1):             # small tensors: one thread is faster, and far faster on a loaded machine
         windows, truth = prior_windows(params, n_windows, seed=seed, with_vehicles=scenes == "vehicles")
         t_sim = time.perf_counter() - start
-        draws = nuts_draws(windows, params, config) if method == "osp-nuts" else route_draws(
+        draws = nuts_draws(windows, params, config, workers=workers) if method == "osp-nuts" else route_draws(
             method, windows, params, config)
         gen = torch.Generator().manual_seed(int(seed) + 1)
         weights = draws.weights
@@ -142,14 +145,16 @@ def run_sbc(params: OSPParams, n_windows: int, seed: int = 0, method: str = "osp
             "refined": int(((draws.gain != 1.0) & (draws.gain != 0.0)).sum()),
             "step_gain": int((draws.gain == 0.0).sum()), "seconds_simulate": round(t_sim, 2),
             "seconds": round(time.perf_counter() - start, 2), "constant": constant,
-            "nuts": NUTS_SBC if method == "osp-nuts" else None}
+            "nuts": {**NUTS_SBC, "hops": HOPS, "window_workers": workers} if method == "osp-nuts" else None}
     return SBCResult(ranks, p_values, n_bins, RANK_DRAWS, {**info, "by_ess": by_ess})
 
 
-def nuts_draws(windows: Windows, params: OSPParams, config: PredictConfig, nuts: dict | None = None) -> RouteDraws:
-    """``osp-nuts``'s draws as ``RouteDraws`` (``NUTS_SBC`` or ``nuts``: chains, warm-up, draws): K kept NUTS draws
-    of v with equal weights (so their weights' ESS is K), J = 1, the future from each draw's forward run."""
-    pred, v = nuts_paths(windows, params, config, **(nuts or NUTS_SBC))
+def nuts_draws(windows: Windows, params: OSPParams, config: PredictConfig, nuts: dict | None = None,
+               workers: int = 1) -> RouteDraws:
+    """``osp-nuts``'s draws as ``RouteDraws`` (``NUTS_SBC`` or ``nuts``: chains, warm-up, draws; ``workers``: forked
+    processes for the windows): K kept NUTS draws of v with equal weights (so their weights' ESS is K), J = 1, the
+    future from each draw's forward run."""
+    pred, v = nuts_paths(windows, params, config, **(nuts or NUTS_SBC), window_workers=workers)
     B, K = pred.weights.shape
     return RouteDraws(torch.zeros(B, K, dtype=torch.float64), v, torch.zeros(B, K, dtype=torch.long),
                       torch.ones(B, dtype=torch.float64), pred.samples, torch.full((B,), float(K)))
