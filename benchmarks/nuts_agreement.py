@@ -3,7 +3,7 @@ anderson2020-ind, osp's posterior mean and sd of v_29 against NUTS's (4 chains) 
 (``inference.lab.agreement``). Writes docs/results/nuts_agreement.json after every window.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py [--windows 20] [--samples 500] [--warmup 500]
-        [--workers 1] [--first N --part PART.json]
+        [--workers 1] [--first N [--last M] --part PART.json]
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py --merge PART.json ...
     PYTHONPATH=$PWD .venv/bin/python benchmarks/nuts_agreement.py --rerun-unconverged 4 [--workers 4]
 
@@ -44,6 +44,7 @@ def main(argv=None) -> None:
     ap.add_argument("--workers", type=int, default=1, help="forked processes for each window's chains (the same "
                     "draws)")
     ap.add_argument("--first", type=int, default=0, help="start at this window of the set (a part of a run)")
+    ap.add_argument("--last", type=int, help="stop before this window of the set (a part of a run)")
     ap.add_argument("--part", help="write this part's JSON here instead of the results page's")
     ap.add_argument("--merge", nargs="+", metavar="PART", help="merge parts' rows into the results JSON, no run")
     ap.add_argument("--rerun-unconverged", type=int, metavar="F", help="rerun the results' unconverged windows "
@@ -68,14 +69,15 @@ def main(argv=None) -> None:
             common.write(NAME, data)
     torch.set_num_threads(1)
     nuts_agreement(windows, get_params("anderson2020-ind"), num_samples=args.samples, warmup=args.warmup,
-                   on_row=save, workers=args.workers, first=args.first)
+                   on_row=save, workers=args.workers, first=args.first,
+                   only=range(args.first, args.last) if args.last is not None else None)
 
 
 def settings(args, planned: int, rows: list[dict]) -> dict:
     """The JSON's numbers: the run's settings and the summary of ``rows``."""
-    from inference.lab.nuts import MAX_TREE_DEPTH, TARGET_ACCEPT
+    from inference.lab.nuts import HOPS, MAX_TREE_DEPTH, TARGET_ACCEPT
     return {"params": "anderson2020-ind", "chains": 4, "samples": args.samples, "warmup": args.warmup,
-            "target_accept": TARGET_ACCEPT, "max_tree_depth": MAX_TREE_DEPTH, "windows_planned": planned,
+            "target_accept": TARGET_ACCEPT, "max_tree_depth": MAX_TREE_DEPTH, "hops": HOPS, "windows_planned": planned,
             **summary(rows)}
 
 
@@ -139,7 +141,9 @@ def render(data: dict) -> str:
         "sites summed out: `inference.lab.nuts`), in combined Monte Carlo standard errors, on single DUT windows "
         f"with a vehicle, parameters `{data['params']}`, {data['samples']} draws after {data['warmup']} warm-up "
         "steps per chain" + (f" (identity mass matrix in the q = 1 posterior's whitened coordinates, target "
-                             f"acceptance {data['target_accept']}, tree depth at most {data['max_tree_depth']}; "
+                             f"acceptance {data['target_accept']}, tree depth at most {data['max_tree_depth']}"
+                             + (f", {data['hops']} mode-hop Metropolis moves between the q = 1 and gain-h "
+                                "whitenings after each transition" if data.get("hops") else "") + "; "
                              f"NUTS's wall time {data['nuts_seconds']:.0f} s in all, on a shared machine)"
                              if "target_accept" in data else "") +
         ". R-hat is ArviZ's rank-normalised split R-hat (the larger of bulk and folded). "
