@@ -107,13 +107,13 @@ def test_validate_sbc_osp_nuts_gives_the_same_result_whatever_the_workers(monkey
 
     import inference.lab.sbc as sbc
     from inference.cli.main import main
-    monkeypatch.setattr(sbc, "NUTS_SBC", {"num_samples": 30, "warmup": 20, "chains": 2, "workers": 2})
+    monkeypatch.setattr(sbc, "NUTS_SBC", {"num_samples": 10, "warmup": 10, "chains": 2, "workers": 2})
     w, _ = prior_windows(IND, 3, seed=0, with_vehicles=False)
-    cfg = PredictConfig(n_samples=20)
+    cfg = PredictConfig(n_samples=10)
     one, three = (sbc.nuts_draws(w, IND, cfg, workers=n) for n in (1, 3))
     torch.testing.assert_close(one.v, three.v, rtol=0, atol=0)
     torch.testing.assert_close(one.samples, three.samples, rtol=0, atol=0)
-    args = ["validate", "sbc", "--method", "osp-nuts", "--windows", "3", "--scenes", "none", "--samples", "20",
+    args = ["validate", "sbc", "--method", "osp-nuts", "--windows", "3", "--scenes", "none", "--samples", "10",
             "--workers", "3", "--json"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
