@@ -75,7 +75,7 @@ def main(argv=None) -> None:
 
 def settings(args, planned: int, rows: list[dict]) -> dict:
     """The JSON's numbers: the run's settings and the summary of ``rows``."""
-    from inference.lab.nuts import HOPS, MAX_TREE_DEPTH, TARGET_ACCEPT
+    from inference.nuts.kernel import HOPS, MAX_TREE_DEPTH, TARGET_ACCEPT
     return {"params": "anderson2020-ind", "chains": 4, "samples": args.samples, "warmup": args.warmup,
             "target_accept": TARGET_ACCEPT, "max_tree_depth": MAX_TREE_DEPTH, "hops": HOPS, "windows_planned": planned,
             **summary(rows)}
@@ -138,7 +138,7 @@ def render(data: dict) -> str:
     """The agreement table: each window's largest |z| of the mean and sd of v_29, R-hat, osp's ESS."""
     lines = [
         "osp's posterior mean and sd of v at the last observed step against Pyro NUTS's (4 chains, the discrete "
-        "sites summed out: `inference.lab.nuts`), in combined Monte Carlo standard errors, on single DUT windows "
+        "sites summed out: `inference.nuts.kernel`), in combined Monte Carlo standard errors, on single DUT windows "
         f"with a vehicle, parameters `{data['params']}`, {data['samples']} draws after {data['warmup']} warm-up "
         "steps per chain" + (f" (identity mass matrix in the q = 1 posterior's whitened coordinates, target "
                              f"acceptance {data['target_accept']}, tree depth at most {data['max_tree_depth']}"

@@ -13,7 +13,8 @@ LAYERS = [
     ("shared", ("inference.types", "inference.options", "inference.util", "inference.optim", "inference.kalman",
                 "inference.importance", "inference.fit.tracks", "inference.fit.steps")),
     ("algorithms", ("inference.fit", "inference.sampling", "inference.posterior", "inference.baselines")),
-    ("routes", ("inference.smc",)),    # algorithms built on the sampler's pieces (osp-smc: filter, then its forward)
+    # algorithms built on the sampler's pieces (osp-smc: filter, then its forward; osp-nuts: NUTS, then its forward)
+    ("routes", ("inference.smc", "inference.nuts")),
     # the method registry and the forecast built on it: what predict, evaluate and the CLI all stand on
     ("prediction", ("inference.prediction", "inference.evaluation.methods", "inference.stream")),
     ("evaluation", ("inference.evaluation",)),

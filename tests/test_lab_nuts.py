@@ -13,7 +13,8 @@ from pyro import poutine
 
 from inference.lab.draws import osp_draws
 from inference.lab.evidence import GaussianProposal, gain_proposal, gaussian_log_pdf, log_likelihood
-from inference.lab.nuts import (
+from inference.lab.prior import prior_windows
+from inference.nuts.kernel import (
     HopMaps,
     hop_log_ratio,
     hop_maps,
@@ -24,7 +25,6 @@ from inference.lab.nuts import (
     vehicle_steps,
     whitenings,
 )
-from inference.lab.prior import prior_windows
 from inference.sampling.proposal import GAINS
 from osp_pyro.model import osp_model, random_walk_covariance
 from osp_pyro.params import get_params
@@ -240,7 +240,7 @@ def test_without_hops_the_hand_stepped_chain_is_pyros_mcmc():
     import pyro
     from pyro.infer import MCMC, NUTS
 
-    from inference.lab.nuts import MAX_TREE_DEPTH, TARGET_ACCEPT
+    from inference.nuts.kernel import MAX_TREE_DEPTH, TARGET_ACCEPT
     w, _ = prior_windows(IND, 1, seed=2, with_vehicles=False)
     fn, _ = potential(w, IND)
     pyro.set_rng_seed(7)

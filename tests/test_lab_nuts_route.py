@@ -8,10 +8,10 @@ import torch
 from inference.evaluation.methods import resolve
 from inference.lab.agreement import window_agreement
 from inference.lab.evidence import q1_log_evidence, route_log_evidence
-from inference.lab.nuts import NutsResult
-from inference.lab.nuts_route import MAX_WINDOWS, predict_nuts, thin
 from inference.lab.prior import prior_windows
 from inference.lab.table import route_row
+from inference.nuts.kernel import NutsResult
+from inference.nuts.route import MAX_WINDOWS, predict_nuts, thin
 from inference.types import PredictConfig
 from osp_pyro.params import get_params
 
@@ -30,9 +30,15 @@ def test_predict_nuts_refuses_many_windows_before_any_work():
         predict_nuts(w.select(torch.zeros(MAX_WINDOWS + 1, dtype=torch.long)), IND, PredictConfig())
 
 
-def test_osp_nuts_is_named_by_the_registry_as_a_lab_route():
-    with pytest.raises(ValueError, match="inference.lab.nuts_route"):
-        resolve("osp-nuts")
+def test_osp_nuts_is_in_the_registry_of_methods():
+    """``--method osp-nuts`` resolves to ``predict_nuts`` (parameters needed, no options), which refuses more than
+    ``MAX_WINDOWS`` windows before any work."""
+    from inference.evaluation.methods import get_predictor
+    predictor, _, needs_params = get_predictor("osp-nuts", PredictConfig())
+    assert predictor is predict_nuts and needs_params and resolve("osp-nuts").target == "inference.nuts.route:predict_nuts"
+    w, _ = prior_windows(IND, 1, seed=0, with_vehicles=False)
+    with pytest.raises(ValueError, match="at most 64 windows"):
+        predictor(w.select(torch.zeros(MAX_WINDOWS + 1, dtype=torch.long)), IND, PredictConfig())
 
 
 def test_predict_nuts_is_reproducible_and_independent_of_batch_order():

@@ -51,16 +51,14 @@ METHODS: dict[str, Method] = {
     # the Rao-Blackwellised particle filter, then the sampler's forward (its forward / dtype / kernel options)
     "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions),
     "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions),   # issue 28 (csis)
+    # Pyro NUTS per window, then the sampler's forward: a slow reference, at most 64 windows (issue 28)
+    "osp-nuts": Method("inference.nuts.route:predict_nuts", {}, True, NoOptions),
 }
-# routes that live above the registry (tests/test_architecture.py: the lab sits over it), named for a clear error
-ABOVE = {"osp-nuts": "the lab's NUTS reference, inference.lab.nuts_route.predict_nuts (osp-pyro bench inference)"}
 COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 
 
 def resolve(name: str, paper_compat: bool = False) -> Method:
     """The registry entry behind a method name (its compat twin under ``--paper-compat``)."""
-    if name in ABOVE:
-        raise ValueError(f"method {name!r} is not in the registry of prediction methods: it is {ABOVE[name]}")
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; expected one of {sorted(METHODS)}")
     return METHODS[COMPAT.get(name, name) if paper_compat else name]

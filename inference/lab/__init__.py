@@ -8,9 +8,6 @@ Layers within the lab, bottom up:
   Prediction;
 * ``sbc``: simulation-based calibration (``osp-pyro validate sbc``);
 * ``evidence``: log p(observed window), the route's estimate against a 100,000-draw reference;
-* ``nuts``: Pyro NUTS on one window's v with the decisions summed out, a slow reference;
-* ``nuts_route``: ``osp-nuts``, that reference as a prediction route (NUTS, then the sampler's forward); here and
-  not in the registry of methods, which sits below the lab;
-* ``agreement``: osp's posterior mean and sd of v_29 against NUTS's, in Monte Carlo standard errors;
+* ``agreement``: osp's posterior mean and sd of v_29 against NUTS's (``inference.nuts``, the slow reference), in Monte Carlo standard errors;
 * ``table``: the routes' comparison table (``osp-pyro bench inference``).
 """

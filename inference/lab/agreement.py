@@ -1,5 +1,5 @@
 """osp against the NUTS reference (issue 28): on single windows, the posterior mean and sd of v_29 (v at the last
-observed step) from ``osp``'s weighted draws and from ``lab.nuts``, and their differences in combined Monte Carlo
+observed step) from ``osp``'s weighted draws and from ``nuts.kernel``, and their differences in combined Monte Carlo
 standard errors: osp's ``sd / sqrt(ESS)`` (mean) and ``sd / sqrt(2 ESS)`` (sd), NUTS's ArviZ ``mcse``.
 """
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from inference.lab.draws import osp_draws
-from inference.lab.nuts import nuts_window
+from inference.nuts.kernel import nuts_window
 from inference.types import PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams

@@ -30,9 +30,9 @@ from scipy import stats
 from torch import Tensor
 
 from inference.lab.draws import ROUTES, RouteDraws, observed_yields, route_draws
-from inference.lab.nuts import HOPS
-from inference.lab.nuts_route import nuts_paths
 from inference.lab.prior import Truth, prior_windows, yield_count
+from inference.nuts.kernel import HOPS
+from inference.nuts.route import nuts_paths
 from inference.types import HORIZON_STEPS, PredictConfig
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
@@ -40,7 +40,7 @@ from osp_pyro.params import OSPParams
 
 SBC_ROUTES = (*ROUTES, "osp-nuts")
 # osp-nuts: per window 2 chains (in 2 forked processes unless the windows are: the same draws) of 50 warm-up
-# steps (the step size only: the mass matrix is fixed, lab.nuts) and 50 draws each, with lab.nuts's mode hops after
+# steps (the step size only: the mass matrix is fixed, nuts.kernel) and 50 draws each, with its mode hops after
 # every transition, all kept at K = 100 (NUTS draws of this target are nearly uncorrelated, and SBC needs nearly
 # independent draws; with another K they are evenly spaced over the chains)
 NUTS_SBC = {"num_samples": 50, "warmup": 50, "chains": 2, "workers": 2}

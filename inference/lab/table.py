@@ -1,7 +1,7 @@
 """The comparison table of the prediction routes (``osp-pyro bench inference``): one row per route on the same
 windows. The routes that exist (``osp``, ``osp-guide``, ``osp-csis``, ``osp-smc``, ``osp-nuts``), DUT windows and
 prior-predictive ones; every route predicts the posterior predictive (``osp-guide`` with ``forward: "sample"``,
-osp's default, instead of its own point reading). ``osp-nuts`` (``lab.nuts_route``, not in the registry: it sits in
+osp's default, instead of its own point reading). ``osp-nuts`` (``inference.nuts.route``, not in the registry: it sits in
 the lab) runs on the first ``nuts_windows`` windows of each set only (``NUTS_FULL``, said in its row), so its
 energy and timing are of those windows.
 
@@ -28,7 +28,7 @@ from inference.evaluation.methods import get_predictor
 from inference.evaluation.metrics import predictive_scores
 from inference.lab.draws import ROUTES, osp_draws
 from inference.lab.evidence import evidence_bias, reference_log_evidence
-from inference.lab.nuts_route import predict_nuts
+from inference.nuts.route import predict_nuts
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams

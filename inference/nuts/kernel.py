@@ -5,7 +5,7 @@ The target is the observed window's posterior of the anchored model (``docs/desi
 (``osp_pyro.interaction.step_log_likelihood``: the sum ``TraceEnum_ELBO`` and NUTS-with-enumeration compute on
 ``osp_model``, written as one torch expression so that a gradient is one small autograd graph instead of a Pyro
 trace). NUTS runs on ``z`` with ``v = m + L z`` per axis, ``m, L`` the q = 1 Kalman posterior's mean and
-Cholesky factor (``lab.evidence.gain_proposal``): a linear change of variables (constant Jacobian, the target is
+Cholesky factor (``nuts.whitening.gain_proposal``): a linear change of variables (constant Jacobian, the target is
 unchanged). Since that posterior is ``p(v) prod_t N_t(v_{t-1}) / Z_1`` with ``N_t = N(dxhat_t; v_{t-1} dt,
 sigma_x^2 I)``, the potential is, up to a constant,
 
@@ -26,7 +26,7 @@ NUTS alone does not cross between the posterior's modes: on a window where the p
 observed, a second, high-speed mode (v ~ observed velocity / f_u) sits far out in z, and chains that find it stay
 there. So each NUTS transition is followed by ``HOPS`` mode-hop Metropolis moves (a reversible deterministic
 proposal, Green 1995; Tjelmeland and Hegstad 2001): pick an ordered pair (a, b) of the whitenings of the q = 1 and
-gain-h Kalman posteriors (``lab.evidence.gain_proposal``, h in ``sampling.proposal.GAINS``: the posterior if the
+gain-h Kalman posteriors (``nuts.whitening.gain_proposal``, h in ``sampling.proposal.GAINS``: the posterior if the
 pedestrian yielded with influence h at every observed step), each of the 20 pairs with equal probability, map
 
     v -> v' = m_b + L_b L_a^{-1} (v - m_a)     (per axis; in z an affine map z' = c_ab + M_ab z)
@@ -48,7 +48,7 @@ import torch
 from pyro.infer import NUTS
 from torch import Tensor
 
-from inference.lab.evidence import GaussianProposal, gain_proposal
+from inference.nuts.whitening import GaussianProposal, gain_proposal
 from inference.sampling.proposal import GAINS
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads

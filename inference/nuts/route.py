@@ -1,21 +1,19 @@
-"""``osp-nuts``: the NUTS reference as a prediction route. Per window, ``lab.nuts`` draws v_0 .. v_29 from the
+"""``osp-nuts``: the NUTS reference as a prediction route. Per window, ``nuts.kernel`` draws v_0 .. v_29 from the
 observed window's posterior (4 chains, the decisions summed out), then the osp sampler's forward sampling
 (``sampling.forward``) runs from K of those draws of v_29, evenly spaced over the pooled chains, equally weighted.
 
 Slow by design (seconds to a minute per window: every NUTS step costs tens of gradient evaluations), for small
-window counts: more than ``MAX_WINDOWS`` windows is refused. J = 1 only (``lab.nuts``). ``nuts_paths`` also returns
-the kept draws of v_0 .. v_29, for simulation-based calibration (``lab.sbc``), which runs it on more windows.
-
-It lives in the lab, not in the registry of methods (``inference.evaluation.methods``): the registry sits below
-the lab (``tests/test_architecture.py``) and the NUTS potential is built from the lab's evidence pieces
-(``lab.evidence.gain_proposal``), so the lab's table and agreement script call ``predict_nuts`` directly.
+window counts: more than ``MAX_WINDOWS`` windows is refused. J = 1 only (``nuts.kernel``). ``nuts_paths`` also
+returns the kept draws of v_0 .. v_29, for simulation-based calibration (``lab.sbc``), which runs it on more
+windows. In the registry of methods as ``osp-nuts`` (``inference.evaluation.methods``), at its default budget;
+the lab's table, agreement script and SBC call it with their own.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from inference.lab.nuts import NutsResult, nuts_window
+from inference.nuts.kernel import NutsResult, nuts_window
 from inference.sampling.context import make_context, read_options
 from inference.sampling.forward import forward
 from inference.sampling.sampler import check_observed, relative_observations
