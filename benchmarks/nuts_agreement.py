@@ -9,7 +9,8 @@ anderson2020-ind, osp's posterior mean and sd of v_29 against NUTS's (4 chains) 
 
 ``--rerun-unconverged F`` runs the results' windows whose chains miss NUTS's own convergence rule
 (``inference.lab.agreement.converged``: R-hat < 1.01 and bulk ESS >= 400; never osp's figures) again with F times
-the draws, same seeds and warm-up, and replaces their rows.
+the draws, same seeds and warm-up, and replaces their rows; ``--merge`` does the same with a part run apart at
+F times the draws (``--samples``), only over windows that miss the rule.
 """
 from __future__ import annotations
 
@@ -90,12 +91,15 @@ def summary(rows: list[dict]) -> dict:
 
 def merge(parts: list[str]) -> None:
     """The results JSON with the rows of ``parts`` (runs with ``--first``, same settings) added by window; a window
-    in both must have the same row (the same seed), NUTS's time aside."""
+    in both must have the same row (the same seed), NUTS's time aside. A part run with F times the results' draws
+    (``--samples``) is a rerun computed apart: merged after the others, only over windows whose row misses the
+    convergence rule, as ``--rerun-unconverged F`` would have replaced them."""
     data = common.read(NAME)
     rows = {r["window"]: r for r in data["rows"]}
     commands = list(data["commands"])
-    for path in parts:
-        part = json.loads(Path(path).read_text())
+    loaded = [(path, json.loads(Path(path).read_text())) for path in parts]
+    reruns = [(path, part) for path, part in loaded if part["samples"] != data["samples"]]
+    for path, part in [x for x in loaded if x not in reruns]:
         if any(part[k] != data[k] for k in ("samples", "warmup", "windows_planned", "version")):
             raise ValueError(f"{path}: another run's settings or commit; not merged")
         for r in part["rows"]:
@@ -104,8 +108,29 @@ def merge(parts: list[str]) -> None:
             if strip(old) != strip(r):
                 raise ValueError(f"{path}: window {r['window']} differs from the results' row")
         commands += part["commands"]
+    for path, part in reruns:
+        commands += part["commands"]
+        data["reruns"] = data.get("reruns", []) + [merge_rerun(path, part, data, rows)]
     data.update(summary([rows[b] for b in sorted(rows)]), commands=commands)
     common.write(NAME, data)
+    from pages import render_all
+    render_all()
+
+
+def merge_rerun(path: str, part: dict, data: dict, rows: dict) -> dict:
+    """Replace ``rows``' unconverged windows by the rerun part's (``merge``); its entry of the JSON's reruns."""
+    from inference.lab.agreement import converged
+    factor = part["samples"] // data["samples"]
+    if (factor < 2 or part["samples"] != factor * data["samples"]
+            or any(part[k] != data[k] for k in ("warmup", "windows_planned", "version"))):
+        raise ValueError(f"{path}: not a rerun of these results (F x their draws, same warm-up and commit)")
+    for r in part["rows"]:
+        old = rows.get(r["window"])
+        if old is None or converged(old):
+            raise ValueError(f"{path}: window {r['window']} has no unconverged row to rerun")
+        rows[r["window"]] = {**old, **r, "samples": part["samples"], "rerun": True}
+    return {"factor": factor, "windows": [r["window"] for r in part["rows"]], "samples": part["samples"],
+            "version": part["version"]}
 
 
 def rerun(factor: int, workers: int, argv) -> None:
@@ -154,8 +179,8 @@ def render(data: dict) -> str:
         f"sd {data['max_z_sd']:.2f}." + "".join(
             f" Windows {', '.join(map(str, r['windows']))} missed NUTS's own convergence rule (R-hat < 1.01 and "
             f"bulk ESS >= 400, never osp's figures) and were run again with {r['samples']} draws per chain, same "
-            f"seeds, at commit `{r['version']}` (`--rerun-unconverged {r['factor']}`); their rows are the longer "
-            "runs'." for r in data.get("reruns", [])), "",
+            f"seeds, at commit `{r['version']}` (`--rerun-unconverged {r['factor']}`, or a part with {r['factor']}x "
+            "the draws merged by `--merge`); their rows are the longer runs'." for r in data.get("reruns", [])), "",
         "| clip | agent | start frame | max z mean | max z sd | max R-hat | NUTS bulk ESS | osp ESS | agree |",
         "|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:

@@ -251,3 +251,24 @@ def test_without_hops_the_hand_stepped_chain_is_pyros_mcmc():
     mcmc.run()
     draws, _ = run_chain(fn, 30, 8, 8, seed=7)
     np.testing.assert_array_equal(draws, mcmc.get_samples()["z"].numpy())
+
+
+def test_a_rerun_part_replaces_only_rows_that_miss_the_convergence_rule():
+    """``benchmarks/nuts_agreement.py --merge`` with a part at F x the draws applies ``--rerun-unconverged F``'s rule:
+    an unconverged row is replaced (marked as a rerun), a converged one is refused, as is a part of other settings."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from nuts_agreement import merge_rerun
+    data = {"samples": 400, "warmup": 100, "windows_planned": 20, "version": "abc"}
+    ok = {"nuts_rhat": [1.001, 1.002], "nuts_ess_bulk": [900.0, 900.0]}
+    bad = {"nuts_rhat": [1.02, 1.002], "nuts_ess_bulk": [200.0, 900.0]}
+    rows = {3: {"window": 3, **ok}, 7: {"window": 7, **bad}}
+    part = {**data, "samples": 1600, "rows": [{"window": 7, "nuts_rhat": [1.004, 1.0], "nuts_ess_bulk": [800.0, 2e3]}]}
+    entry = merge_rerun("p.json", part, data, rows)
+    assert entry["factor"] == 4 and entry["windows"] == [7]
+    assert rows[7]["rerun"] and rows[7]["samples"] == 1600 and rows[7]["nuts_rhat"] == [1.004, 1.0]
+    with pytest.raises(ValueError, match="window 3"):
+        merge_rerun("p.json", {**part, "rows": [{"window": 3, **ok}]}, data, rows)
+    with pytest.raises(ValueError, match="not a rerun"):
+        merge_rerun("p.json", {**part, "warmup": 50}, data, {7: {"window": 7, **bad}})
