@@ -108,9 +108,16 @@ def merge(parts: list[str]) -> None:
             if strip(old) != strip(r):
                 raise ValueError(f"{path}: window {r['window']} differs from the results' row")
         commands += part["commands"]
+    grouped: dict[tuple, dict] = {}              # one entry per factor and commit, as one --rerun-unconverged run
     for path, part in reruns:
         commands += part["commands"]
-        data["reruns"] = data.get("reruns", []) + [merge_rerun(path, part, data, rows)]
+        entry = merge_rerun(path, part, data, rows)
+        key = (entry["factor"], entry["version"])
+        if key in grouped:
+            grouped[key]["windows"] = sorted(grouped[key]["windows"] + entry["windows"])
+        else:
+            grouped[key] = entry
+    data["reruns"] = data.get("reruns", []) + list(grouped.values())
     data.update(summary([rows[b] for b in sorted(rows)]), commands=commands)
     common.write(NAME, data)
     from pages import render_all
