@@ -8,10 +8,10 @@ import torch
 from inference.evaluation.methods import resolve
 from inference.lab.agreement import window_agreement
 from inference.lab.evidence import q1_log_evidence, route_log_evidence
-from inference.lab.nuts import NutsResult
-from inference.lab.nuts_route import MAX_WINDOWS, predict_nuts, thin
 from inference.lab.prior import prior_windows
 from inference.lab.table import route_row
+from inference.nuts.kernel import NutsResult
+from inference.nuts.route import MAX_WINDOWS, predict_nuts, thin
 from inference.types import PredictConfig
 from osp_pyro.params import get_params
 
@@ -30,9 +30,15 @@ def test_predict_nuts_refuses_many_windows_before_any_work():
         predict_nuts(w.select(torch.zeros(MAX_WINDOWS + 1, dtype=torch.long)), IND, PredictConfig())
 
 
-def test_osp_nuts_is_named_by_the_registry_as_a_lab_route():
-    with pytest.raises(ValueError, match="inference.lab.nuts_route"):
-        resolve("osp-nuts")
+def test_osp_nuts_is_in_the_registry_of_methods():
+    """``--method osp-nuts`` resolves to ``predict_nuts`` (parameters needed, no options), which refuses more than
+    ``MAX_WINDOWS`` windows before any work."""
+    from inference.evaluation.methods import get_predictor
+    predictor, _, needs_params = get_predictor("osp-nuts", PredictConfig())
+    assert predictor is predict_nuts and needs_params and resolve("osp-nuts").target == "inference.nuts.route:predict_nuts"
+    w, _ = prior_windows(IND, 1, seed=0, with_vehicles=False)
+    with pytest.raises(ValueError, match="at most 64 windows"):
+        predictor(w.select(torch.zeros(MAX_WINDOWS + 1, dtype=torch.long)), IND, PredictConfig())
 
 
 def test_predict_nuts_is_reproducible_and_independent_of_batch_order():
@@ -97,3 +103,26 @@ def test_osp_nuts_runs_in_sbc_and_gives_p_values(monkeypatch, capsys):
     assert out["method"] == "osp-nuts" and out["windows"] == 2 and out["constant"] == ["yields"]
     assert set(out["p_values"]) == {"v_x", "v_y", "x1_x", "x1_y", "x5_x", "x5_y"}
     assert all(0 <= p <= 1 for p in out["p_values"].values())
+
+
+def test_validate_sbc_osp_nuts_gives_the_same_result_whatever_the_workers(monkeypatch, capsys):
+    """``validate sbc --method osp-nuts --workers N`` runs the windows in N forked processes: the same draws for 1
+    and 3 workers (3 windows without vehicles, a short NUTS budget), and the CLI passes the option on; ``--workers``
+    with another route is an error (exit 2) before any work."""
+    import json
+
+    import inference.lab.sbc as sbc
+    from inference.cli.main import main
+    monkeypatch.setattr(sbc, "NUTS_SBC", {"num_samples": 10, "warmup": 10, "chains": 2, "workers": 2})
+    w, _ = prior_windows(IND, 3, seed=0, with_vehicles=False)
+    cfg = PredictConfig(n_samples=10)
+    one, three = (sbc.nuts_draws(w, IND, cfg, workers=n) for n in (1, 3))
+    torch.testing.assert_close(one.v, three.v, rtol=0, atol=0)
+    torch.testing.assert_close(one.samples, three.samples, rtol=0, atol=0)
+    args = ["validate", "sbc", "--method", "osp-nuts", "--windows", "3", "--scenes", "none", "--samples", "10",
+            "--workers", "3", "--json"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["nuts"]["window_workers"] == 3 and out["nuts"]["hops"] > 0 and len(out["p_values"]) == 6
+    assert main(["validate", "sbc", "--method", "osp", "--windows", "3", "--workers", "2"]) == 2
+    assert "only osp-nuts" in capsys.readouterr().err

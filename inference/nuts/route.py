@@ -1,26 +1,25 @@
-"""``osp-nuts``: the NUTS reference as a prediction route. Per window, ``lab.nuts`` draws v_0 .. v_29 from the
+"""``osp-nuts``: the NUTS reference as a prediction route. Per window, ``nuts.kernel`` draws v_0 .. v_29 from the
 observed window's posterior (4 chains, the decisions summed out), then the osp sampler's forward sampling
 (``sampling.forward``) runs from K of those draws of v_29, evenly spaced over the pooled chains, equally weighted.
 
 Slow by design (seconds to a minute per window: every NUTS step costs tens of gradient evaluations), for small
-window counts: more than ``MAX_WINDOWS`` windows is refused. J = 1 only (``lab.nuts``). ``nuts_paths`` also returns
-the kept draws of v_0 .. v_29, for simulation-based calibration (``lab.sbc``), which runs it on more windows.
-
-It lives in the lab, not in the registry of methods (``inference.evaluation.methods``): the registry sits below
-the lab (``tests/test_architecture.py``) and the NUTS potential is built from the lab's evidence pieces
-(``lab.evidence.gain_proposal``), so the lab's table and agreement script call ``predict_nuts`` directly.
+window counts: more than ``MAX_WINDOWS`` windows is refused. J = 1 only (``nuts.kernel``). ``nuts_paths`` also
+returns the kept draws of v_0 .. v_29, for simulation-based calibration (``lab.sbc``), which runs it on more
+windows. In the registry of methods as ``osp-nuts`` (``inference.evaluation.methods``), at its default budget;
+the lab's table, agreement script and SBC call it with their own.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from inference.lab.nuts import NutsResult, nuts_window
+from inference.nuts.kernel import NutsResult, nuts_window
 from inference.sampling.context import make_context, read_options
 from inference.sampling.forward import forward
 from inference.sampling.sampler import check_observed, relative_observations
 from inference.sampling.vehicles import Vehicles
 from inference.types import PredictConfig, Prediction, check_prediction
+from inference.util.forked import forked_map
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
@@ -56,18 +55,22 @@ def predict_nuts(windows: Windows, params: OSPParams, config: PredictConfig, num
 
 
 def nuts_paths(windows: Windows, params: OSPParams, config: PredictConfig, num_samples: int = 500,
-               warmup: int = 500, chains: int = 4, workers: int = 1) -> tuple[Prediction, torch.Tensor]:
+               warmup: int = 500, chains: int = 4, workers: int = 1,
+               window_workers: int = 1) -> tuple[Prediction, torch.Tensor]:
     """(``predict_nuts``'s Prediction, the K kept NUTS draws [B, K, n_obs, 2] of v_0 .. v_29 behind its samples),
     for any number of windows (simulation-based calibration runs it on hundreds); ``workers``: forked processes
-    for each window's chains (the same draws)."""
+    for each window's chains; ``window_workers`` (> 1): forked processes for the windows instead, each running its
+    windows' chains one after another. The draws are the same either way (each chain's seed is its window's key's
+    and its own number)."""
     if not len(windows):
         raise ValueError("osp-nuts: no windows to predict")
     check_observed(windows, params)
     K = config.n_samples
     keys = window_keys(windows.index)
-    results: list[NutsResult] = [nuts_window(windows.select([b]), params, num_samples, warmup, chains,
-                                             window_seed(config, int(keys[b])), workers)
-                                 for b in range(len(windows))]
+    chain_workers = 1 if window_workers > 1 else workers
+    one = lambda b: nuts_window(windows.select([b]), params, num_samples, warmup, chains,          # noqa: E731
+                                window_seed(config, int(keys[b])), chain_workers)
+    results: list[NutsResult] = list(forked_map(one, range(len(windows)), window_workers))
     paths = torch.stack([thin(r.v, K) for r in results])                                # [B, K, n_obs, 2]
     v29 = paths[:, :, -1]                                                                # [B, K, 2]
     opts = read_options(config)
