@@ -53,29 +53,42 @@ def fmt(value, spec: str) -> str:
     return "–" if value is None else format(value, spec)
 
 
-def table(rows: list[dict], label=lambda r: f"`{r['route']}`") -> list[str]:
-    """The Markdown table of ``rows`` (the bench's row objects)."""
-    lines = ["| route | windows | mean ESS | ESS / s | k-hat > 0.7 | log Z bias | log Z sd | energy 5 s (m) | "
-             "s / window |", "|---|---|---|---|---|---|---|---|---|"]
+def table(rows: list[dict], label=lambda r: f"`{r['route']}`", sbc_p: dict | None = None) -> list[str]:
+    """The Markdown table of ``rows`` (the bench's row objects); ``sbc_p``: route -> its SBC run's smallest p-value
+    (``benchmarks/sbc.py``), a column when given."""
+    both = lambda r, m, spec: " / ".join(fmt(r.get(f"{m}_{h}"), spec) for h in ("1s", "5s"))   # noqa: E731
+    sbc = sbc_p is not None
+    lines = ["| route | K | windows | mean ESS | ESS / s | k-hat > 0.7 | log Z bias | log Z sd | energy 1 / 5 s (m) | "
+             "NLL 1 / 5 s | cov50 1 / 5 s | cov90 1 / 5 s | s / window |" + (" SBC min p |" if sbc else ""),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if sbc else "")]
     for r in rows:
-        lines.append(f"| {label(r)} | {r['windows']} | {fmt(r['ess'], '.2f')} | {fmt(r['ess_per_s'], '.0f')} | "
-                     f"{fmt(r['khat_over_07'], '.3f')} | {fmt(r['logz_bias'], '+.4f')} | {fmt(r['logz_sd'], '.4f')} | "
-                     f"{fmt(r['energy_5s'], '.3f')} | {fmt(r['seconds_per_window'], '.4f')} |")
+        p = (sbc_p or {}).get(r["route"]) if r.get("budget", 100) == 100 else None
+        lines.append(f"| {label(r)} | {r.get('budget', 100)} | {r['windows']} | {fmt(r['ess'], '.2f')} | "
+                     f"{fmt(r['ess_per_s'], '.0f')} | {fmt(r['khat_over_07'], '.3f')} | {fmt(r['logz_bias'], '+.4f')} | "
+                     f"{fmt(r['logz_sd'], '.4f')} | {both(r, 'energy', '.3f')} | {both(r, 'nll', '.2f')} | "
+                     f"{both(r, 'cov50', '.3f')} | {both(r, 'cov90', '.3f')} | {fmt(r['seconds_per_window'], '.4f')} |"
+                     + (f" {fmt(p, '.3g')} |" if sbc else ""))
     return lines
 
 
 def render(data: dict) -> str:
     """The table over both window sets, then each set's rows, the Must-show comparisons and the rows' notes."""
-    rows = {r["route"]: r for r in data["rows"]}
+    import sbc
+    rows = {r["route"]: r for r in data["rows"] if r.get("budget", 100) == 100}
+    sbc_p = sbc.min_p(common.read(sbc.NAME)) or None
     lines = [
-        "Every prediction route at K = 100 on the same windows: every 64th DUT window and 500 windows from the "
-        "model's prior predictive (`inference.lab.prior`), parameters "
+        "Every prediction route at K = 100, then each weighted route at its best budget (K = 1000, ten times the "
+        "draws; `osp-nuts` has one budget, in the notes), on the same windows: every 64th DUT window and 500 "
+        "windows from the model's prior predictive (`inference.lab.prior`), parameters "
         f"`{data['params']}`. Mean ESS is the importance weights' Kish ESS (for `osp-nuts` ArviZ's bulk ESS of "
         "its NUTS draws of v_29); k-hat > 0.7 the share of windows whose PSIS k-hat (ArviZ) is above 0.7; the "
         "log-evidence bias and sd are each route's log p(observed window) against one large-draw importance "
         "reference per window set (`inference.lab.evidence`), over seeds, on the first windows with a vehicle of "
-        "each set; energy at 5 s is the energy score of the predicted positions (m); time is the route's wall "
-        "clock per window on a shared machine. A dash: the route gives no such figure (see the notes).", "",
+        "each set; the energy score (m), the NLL (nats, the samples' KDE) and the share of windows whose truth "
+        "lies in the 50 % / 90 % highest-density region (calibrated: 0.50 / 0.90) are at 1 s and 5 s ahead; time "
+        "is the route's wall clock per window on a shared machine; SBC min p is the smallest p-value of the "
+        "route's simulation-based calibration at its full budget ([its page](sbc.md), every one at least 0.001 to "
+        "pass). A dash: the route gives no such figure (see the notes).", "",
         common.provenance(data), ""]
     if data.get("routes_planned", 0) > data["routes_done"]:
         lines += [f"**Partial run:** {data['routes_done']} of {data['routes_planned']} routes measured (the script "
@@ -83,7 +96,7 @@ def render(data: dict) -> str:
     if data.get("quick"):
         lines += ["**Protocol of this run:** `--quick`, a smoke run on a small window set; not the table's "
                   "figures.", ""]
-    lines += ["## Both window sets", ""] + table(data["rows"]) + [""]
+    lines += ["## Both window sets", ""] + table(data["rows"], sbc_p=sbc_p) + [""]
     for name, title in SETS.items():
         parts = [r[name] for r in data["rows"] if name in r]
         if parts:

@@ -241,6 +241,7 @@ def registry() -> dict:
     import paper_tables
     import places
     import recovery
+    import sbc
     import speed
     return {
         paper_tables.NAME: paper_tables.PAGES,
@@ -254,6 +255,7 @@ def registry() -> dict:
         speed.NAME: speed.PAGES,
         nuts_agreement.NAME: nuts_agreement.PAGES,
         inference_table.NAME: inference_table.PAGES,
+        sbc.NAME: sbc.PAGES,
     }
 
 
@@ -278,9 +280,12 @@ def inference_body() -> list[str]:
     data = common.read(inference_table.NAME)
     if data is None:
         return ["Not yet measured: run `PYTHONPATH=$PWD .venv/bin/python benchmarks/inference_table.py`."]
-    return [*inference_table.table(data["rows"]), "",
+    import sbc
+    sbc_data = common.read(sbc.NAME)
+    return [*inference_table.table(data["rows"], sbc_p=sbc.min_p(sbc_data)), "",
             f"(`benchmarks/inference_table.py` at commit `{data['version']}`, parameters `{data['params']}`; the "
-            "windows, the columns and the command are on [the results page](docs/results/inference_table.md).)"]
+            "windows, the columns and the command are on [the results page](docs/results/inference_table.md).)",
+            *([] if sbc_data is None else ["", sbc.sentence(sbc_data)])]
 
 
 PLACES_START, PLACES_END = "<!-- places: benchmarks/pages.py writes this table from docs/results/places.json -->", \

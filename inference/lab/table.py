@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import time
 import warnings
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
 import torch
 
 from inference.evaluation.methods import get_predictor
-from inference.evaluation.metrics import predictive_scores
+from inference.evaluation.metrics import hdr_coverage, predictive_scores
 from inference.lab.draws import ROUTES, osp_draws
 from inference.lab.evidence import evidence_bias, reference_log_evidence
 from inference.lab.nuts_route import predict_nuts
@@ -38,6 +39,10 @@ TABLE_ROUTES = ("osp", "osp-guide", "osp-csis", "osp-smc", "osp-nuts")
 # table's reference runs 4 chains of 150 + 150 on the first window of each set (declared in its row)
 NUTS_FULL = {"windows": 1, "num_samples": 150, "warmup": 150, "chains": 4}
 NUTS_QUICK = {"windows": 1, "num_samples": 50, "warmup": 50, "chains": 2}   # a smoke run, not a reference
+SCORE_COLUMNS = tuple(f"{m}_{h}" for h in ("1s", "5s") for m in ("energy", "nll", "cov50", "cov90"))
+# each weighted route again at its best budget: ten times the draws (declared in its row's "budget"); NUTS's own
+# budget is NUTS_FULL's
+BEST_BUDGET = 1000
 EVIDENCE_ROUTES = (*ROUTES, "osp-guide")     # the routes with an evidence estimate (``evidence.route_log_evidence``)
 NOTES = {
     "osp-nuts": "khat, logz: MCMC draws carry no importance weights and no normalising constant; ess: ArviZ bulk "
@@ -67,6 +72,18 @@ def route_predictor(route: str, config: PredictConfig, nuts: dict):
     return predictor, cfg
 
 
+def horizon_scores(samples, weights, future) -> dict[str, float]:
+    """The predictive's mean energy, NLL, cov50 and cov90 at 1 s and 5 s (``SCORE_COLUMNS``), over the windows."""
+    steps = [HORIZON_STEPS[0] - 1, HORIZON_STEPS[-1] - 1]
+    sc = predictive_scores(samples[:, :, steps], weights.double(), future[:, steps])               # [B, 2] each
+    cover = hdr_coverage(sc.hdr, [0.5, 0.9])                                                       # [2, 2]
+    out = {}
+    for i, h in enumerate(("1s", "5s")):
+        out.update({f"energy_{h}": float(sc.energy[:, i].mean()), f"nll_{h}": float(sc.nll[:, i].mean()),
+                    f"cov50_{h}": float(cover[i, 0]), f"cov90_{h}": float(cover[i, 1])})
+    return out
+
+
 def evidence_windows(windows: Windows, n: int) -> Windows:
     """The first ``n`` windows of ``windows`` with a vehicle: those the evidence columns are measured on."""
     return windows.select(windows.with_vehicle.nonzero().squeeze(-1)[:n])
@@ -89,11 +106,10 @@ def route_row(route: str, windows: Windows, params: OSPParams, config: PredictCo
     logw = pred.log_weights if pred.log_weights is not None else pred.info.get("log_weights")
     if route in ROUTES and logw is None:           # the sampler's log weights, re-derived (untimed)
         logw = osp_draws(windows, params, config, method=route).log_weights
-    s5 = HORIZON_STEPS[-1] - 1
-    energy = predictive_scores(samples[:, :, s5:s5 + 1], weights.double(), windows.future[:, s5:s5 + 1]).energy
-    row = {"route": route, "windows": len(windows), "ess": float(ess.mean()),
+    row = {"route": route, "budget": int(samples.shape[1]), "windows": len(windows), "ess": float(ess.mean()),
            "ess_per_s": float(ess.mean()) / seconds, "khat_over_07": None if logw is None else khat_share(logw),
-           "energy_5s": float(energy.mean()), "seconds_per_window": seconds, "logz_bias": None, "logz_sd": None}
+           **horizon_scores(samples, weights, windows.future), "seconds_per_window": seconds,
+           "logz_bias": None, "logz_sd": None}
     if route in NOTES:
         row["note"] = NOTES[route]
     if route == "osp-nuts":
@@ -111,8 +127,8 @@ def combine(parts: dict[str, dict]) -> dict:
     first = next(iter(parts.values()))
     n = {k: r["windows"] for k, r in parts.items()}
     total = sum(n.values())
-    row = {"route": first["route"], "windows": total}
-    for col in ("ess", "khat_over_07", "energy_5s", "seconds_per_window"):
+    row = {"route": first["route"], "budget": first["budget"], "windows": total}
+    for col in ("ess", "khat_over_07", *SCORE_COLUMNS, "seconds_per_window"):
         vals = [r[col] for r in parts.values()]
         row[col] = None if None in vals else sum(r[col] * n[k] for k, r in parts.items()) / total
     row["ess_per_s"] = row["ess"] / row["seconds_per_window"]
@@ -127,23 +143,29 @@ def combine(parts: dict[str, dict]) -> dict:
 
 def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=TABLE_ROUTES,
                     config: PredictConfig | None = None, n_evidence: int = 8, evidence_seeds: int = 10,
-                    n_reference: int = 100_000, nuts: dict | None = None, on_row=None) -> list[dict]:
-    """One row per route in ``routes``, over the same named window sets (``combine``); ``nuts`` as ``route_row``.
-    Every route's evidence is measured against one reference per window set (the same windows, the same draws).
+                    n_reference: int = 100_000, nuts: dict | None = None, on_row=None,
+                    best_budget: int | None = BEST_BUDGET) -> list[dict]:
+    """One row per route in ``routes`` at ``config``'s K, then each weighted route again at K = ``best_budget``
+    (none if None), over the same named window sets (``combine``); ``nuts`` as ``route_row``. Every route's
+    evidence is measured against one reference per window set (the same windows, the same draws).
     ``on_row(rows)``: called with the rows so far after each route (to save a long run as it goes)."""
     config = config or PredictConfig()
+    runs = [(r, config) for r in routes]
+    if best_budget is not None and best_budget != config.n_samples:
+        runs += [(r, replace(config, n_samples=best_budget)) for r in routes if r != "osp-nuts"]
     refs = {}
     if n_evidence and any(r in EVIDENCE_ROUTES for r in routes):
         refs = {name: reference_log_evidence(evidence_windows(w, n_evidence), params, n_reference)
                 for name, w in window_sets.items()}
     rows = []
-    for r in routes:
-        rows.append(combine({name: route_row(r, w, params, config, n_evidence, evidence_seeds, n_reference, nuts,
+    for r, cfg in runs:
+        rows.append(combine({name: route_row(r, w, params, cfg, n_evidence, evidence_seeds, n_reference, nuts,
                                              refs.get(name)) for name, w in window_sets.items()}))
         if on_row is not None:
             on_row(list(rows))
     return rows
 
 
-__all__ = ["EVIDENCE_ROUTES", "NOTES", "NUTS_FULL", "NUTS_QUICK", "TABLE_ROUTES", "combine", "evidence_windows",
-           "inference_table", "khat_share", "route_predictor", "route_row"]
+__all__ = ["BEST_BUDGET", "EVIDENCE_ROUTES", "NOTES", "NUTS_FULL", "NUTS_QUICK", "SCORE_COLUMNS", "TABLE_ROUTES",
+           "combine", "evidence_windows", "horizon_scores", "inference_table", "khat_share", "route_predictor",
+           "route_row"]
