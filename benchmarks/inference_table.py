@@ -26,6 +26,9 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the bench's --quick window set")
     ap.add_argument("--from", dest="source", type=Path, help="a saved `osp-pyro bench inference --json` output")
+    ap.add_argument("--resume", metavar="WHY",
+                    help="keep the rows of the committed JSON (an interrupted run: WHY, said on the page) and "
+                         "measure the others")
     args = ap.parse_args(argv)
     from pages import render_all
     if args.source is not None:
@@ -37,16 +40,22 @@ def main(argv=None) -> None:
         return
     # the same table as `osp-pyro bench inference --json`, saved after every route (a long run on a shared machine)
     from inference.cli.validate import inference_bench_setup
-    from inference.lab.table import TABLE_ROUTES, inference_table
+    from inference.lab.table import inference_table
     command = "PYTHONPATH=$PWD .venv/bin/python benchmarks/inference_table.py" + (" --quick" if args.quick else "")
     sets, params, settings = inference_bench_setup(args.quick)
 
+    old = common.read(NAME) if args.resume else None
+    keep = {(r["route"], r.get("budget", 100)): r for r in old["rows"]} if old else {}
+    extra = {"resumed_from": old["version"], "rows_kept": len(keep), "resume_reason": args.resume} if old else {}
+
     def save(rows):
-        common.write(NAME, common.stamp([command], {"rows": rows, "params": "anderson2020-ind", "quick": args.quick,
-                                                    "routes_done": len(rows), "routes_planned": len(TABLE_ROUTES)}))
+        common.write(NAME, common.stamp([command], {**extra, "rows": rows, "params": "anderson2020-ind",
+                                                    "quick": args.quick,
+                                                    "routes_done": len(rows),
+                                                    "routes_planned": len(planned({"rows": [{"budget": 100}]}))}))
         render_all()
         print(f"{rows[-1]['route']} done", flush=True)
-    inference_table(sets, params, **settings, on_row=save)
+    inference_table(sets, params, **settings, on_row=save, keep=keep)
 
 
 def fmt(value, spec: str) -> str:
@@ -71,6 +80,16 @@ def table(rows: list[dict], label=lambda r: f"`{r['route']}`", sbc_p: dict | Non
     return lines
 
 
+def planned(data: dict) -> list[tuple[str, int]]:
+    """The (route, K) rows a full run gives: every route at K = 100, then the weighted ones at the best budget
+    (an older JSON, before the best-budget rows, planned the first only)."""
+    from inference.lab.table import BEST_BUDGET, TABLE_ROUTES
+    rows = [(r, 100) for r in TABLE_ROUTES]
+    if any(r.get("budget") for r in data["rows"]):
+        rows += [(r, BEST_BUDGET) for r in TABLE_ROUTES if r != "osp-nuts"]
+    return rows
+
+
 def render(data: dict) -> str:
     """The table over both window sets, then each set's rows, the Must-show comparisons and the rows' notes."""
     import sbc
@@ -90,9 +109,15 @@ def render(data: dict) -> str:
         "route's simulation-based calibration at its full budget ([its page](sbc.md), every one at least 0.001 to "
         "pass). A dash: the route gives no such figure (see the notes).", "",
         common.provenance(data), ""]
-    if data.get("routes_planned", 0) > data["routes_done"]:
-        lines += [f"**Partial run:** {data['routes_done']} of {data['routes_planned']} routes measured (the script "
-                  "saves after every route; the others had not finished).", ""]
+    done = {(r["route"], r.get("budget", 100)) for r in data["rows"]}
+    missing = [f"`{route}` at K = {k}" for route, k in planned(data) if (route, k) not in done]
+    if missing:
+        lines += [f"**Partial run:** {len(done)} of {len(done) + len(missing)} rows measured (the script saves "
+                  f"after every row; not measured: {', '.join(missing)}).", ""]
+    if data.get("resumed_from"):
+        lines += [f"**Resumed run:** the first {data['rows_kept']} rows were measured at commit "
+                  f"`{data['resumed_from']}` before the run was interrupted ({data['resume_reason']}); the others "
+                  "at the commit above.", ""]
     if data.get("quick"):
         lines += ["**Protocol of this run:** `--quick`, a smoke run on a small window set; not the table's "
                   "figures.", ""]

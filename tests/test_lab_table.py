@@ -61,3 +61,15 @@ def test_the_table_gives_each_weighted_route_again_at_its_best_budget():
                            n_evidence=0, best_budget=60)
     assert [(r["route"], r["budget"]) for r in rows] == [("osp", 20), ("osp", 60)]
     assert all(0.0 <= r["cov50_5s"] <= r["cov90_5s"] <= 1.0 for r in rows)
+
+
+def test_a_row_in_chunks_of_windows_has_the_same_figures(monkeypatch):
+    import inference.lab.table as table
+    params = get_params("anderson2020-ind")
+    windows, _ = prior_windows(params, 6, seed=4)
+    cfg = PredictConfig(n_samples=30)
+    whole = table.route_row("osp", windows, params, cfg, 0, 1, 1000)
+    monkeypatch.setattr(table, "DRAWS_PER_CALL", 2 * 30)                  # chunks of two windows
+    parts = table.route_row("osp", windows, params, cfg, 0, 1, 1000)
+    for key in ("ess", "khat_over_07", *SCORE_COLUMNS):
+        assert parts[key] == pytest.approx(whole[key], rel=1e-12, abs=1e-12), key

@@ -43,6 +43,7 @@ SCORE_COLUMNS = tuple(f"{m}_{h}" for h in ("1s", "5s") for m in ("energy", "nll"
 # each weighted route again at its best budget: ten times the draws (declared in its row's "budget"); NUTS's own
 # budget is NUTS_FULL's
 BEST_BUDGET = 1000
+DRAWS_PER_CALL = 256_000     # windows x K per predictor call (at K = 100 one call for either window set)
 EVIDENCE_ROUTES = (*ROUTES, "osp-guide")     # the routes with an evidence estimate (``evidence.route_log_evidence``)
 NOTES = {
     "osp-nuts": "khat, logz: MCMC draws carry no importance weights and no normalising constant; ess: ArviZ bulk "
@@ -99,11 +100,16 @@ def route_row(route: str, windows: Windows, params: OSPParams, config: PredictCo
     if route == "osp-nuts":
         windows = windows.select(torch.arange(min(n_nuts, len(windows))))
     predictor, cfg = route_predictor(route, config, nuts)
+    # in chunks of windows at a large K (osp-guide at K = 1000 on 1,093 windows at once outgrew 14 GB); every
+    # route's draws are keyed per window, so chunks change no figure but the time
+    step = max(1, DRAWS_PER_CALL // config.n_samples)
     t0 = time.perf_counter()
-    pred = predictor(windows, params, cfg)
+    preds = [predictor(windows.select(torch.arange(a, min(a + step, len(windows)))), params, cfg)
+             for a in range(0, len(windows), step)]
     seconds = (time.perf_counter() - t0) / len(windows)
-    samples, weights, ess = pred.samples, pred.weights, pred.ess
-    logw = pred.log_weights if pred.log_weights is not None else pred.info.get("log_weights")
+    samples, weights, ess = (torch.cat([getattr(p, f) for p in preds]) for f in ("samples", "weights", "ess"))
+    logws = [p.log_weights if p.log_weights is not None else p.info.get("log_weights") for p in preds]
+    logw = None if any(lw is None for lw in logws) else torch.cat(logws)
     if route in ROUTES and logw is None:           # the sampler's log weights, re-derived (untimed)
         logw = osp_draws(windows, params, config, method=route).log_weights
     row = {"route": route, "budget": int(samples.shape[1]), "windows": len(windows), "ess": float(ess.mean()),
@@ -144,11 +150,12 @@ def combine(parts: dict[str, dict]) -> dict:
 def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=TABLE_ROUTES,
                     config: PredictConfig | None = None, n_evidence: int = 8, evidence_seeds: int = 10,
                     n_reference: int = 100_000, nuts: dict | None = None, on_row=None,
-                    best_budget: int | None = BEST_BUDGET) -> list[dict]:
+                    best_budget: int | None = BEST_BUDGET, keep: dict | None = None) -> list[dict]:
     """One row per route in ``routes`` at ``config``'s K, then each weighted route again at K = ``best_budget``
     (none if None), over the same named window sets (``combine``); ``nuts`` as ``route_row``. Every route's
     evidence is measured against one reference per window set (the same windows, the same draws).
-    ``on_row(rows)``: called with the rows so far after each route (to save a long run as it goes)."""
+    ``on_row(rows)``: called with the rows so far after each route (to save a long run as it goes); ``keep``:
+    rows already measured, by (route, K), taken as they are (a run resumed after an interruption)."""
     config = config or PredictConfig()
     runs = [(r, config) for r in routes]
     if best_budget is not None and best_budget != config.n_samples:
@@ -158,7 +165,11 @@ def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=T
         refs = {name: reference_log_evidence(evidence_windows(w, n_evidence), params, n_reference)
                 for name, w in window_sets.items()}
     rows = []
+    keep = keep or {}
     for r, cfg in runs:
+        if (r, cfg.n_samples) in keep:
+            rows.append(keep[(r, cfg.n_samples)])
+            continue
         rows.append(combine({name: route_row(r, w, params, cfg, n_evidence, evidence_seeds, n_reference, nuts,
                                              refs.get(name)) for name, w in window_sets.items()}))
         if on_row is not None:
