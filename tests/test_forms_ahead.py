@@ -136,18 +136,27 @@ def test_route_returns_the_rule():
     assert fitted.params.ahead_rule == "near" and fitted.params.ahead_scale_probs
 
 
+def test_block_descent_route_fits_the_classes_under_the_rule():
+    """The route whose first fit is used (block descent) reaches the class step too (its name was once shadowed
+    by the route's ``scale_classes`` argument)."""
+    from inference.fit.routes import fit_route
+    fitted = fit_route(beside_cart_table(), "block-descent", ahead_rule="near", scale_classes=2, past_classes=None,
+                       restarts=1)
+    assert fitted.params.n_scales == 2 and fitted.params.ahead_rule == "near"
+
+
 def test_auto_keeps_the_rule_of_the_lower_training_loss():
-    """``scale_classes(ahead_rule="auto")`` is the fit of whichever rule has the lower training loss, each loss that
+    """``class_step(ahead_rule="auto")`` is the fit of whichever rule has the lower training loss, each loss that
     of the rule's own fit; an unknown rule is an error naming it."""
-    from inference.fit.routes import scale_classes
+    from inference.fit.routes import class_step
     from inference.fit.scales import fit_scale_classes
     table, start = beside_cart_table(), OSPParams(sigma_v=0.05, sigma_x=0.02)
     kw = dict(every=1, iters=5, past_classes=None)
-    auto = scale_classes(table, start, 2, "auto", **kw)
+    auto = class_step(table, start, 2, "auto", **kw)
     each = {r: fit_scale_classes(table, start.replace(ahead_rule=r), 2, **kw) for r in ("toward", "near")}
     assert auto.record["ahead_rule_loss"] == {r: f.loss for r, f in each.items()}
     best = min(each, key=lambda r: each[r].loss)
     assert auto.params == each[best].params and auto.params.ahead_rule == best
-    assert scale_classes(table, start.replace(ahead_rule="near"), 2, **kw).params.ahead_rule == "near"   # None: own
+    assert class_step(table, start.replace(ahead_rule="near"), 2, **kw).params.ahead_rule == "near"   # None: own
     with pytest.raises(ValueError, match="ahead_rule must be one of"):
-        scale_classes(table, start, 2, "sideways", **kw)
+        class_step(table, start, 2, "sideways", **kw)

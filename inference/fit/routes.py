@@ -106,7 +106,7 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
-        sf = scale_classes(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
+        sf = class_step(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                            ahead_prior=ahead_prior, transient=transient)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
@@ -122,7 +122,7 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
                     use_all, res)
 
 
-def scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
+def class_step(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
                   **kwargs) -> ScaleFit:
     """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
 
@@ -157,7 +157,7 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     from inference.fit.svi import fit_svi
     prep = {k: kwargs[k] for k in ("latent_v", "segment_length") if k in kwargs}
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
-    sf = scale_classes(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
+    sf = class_step(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
                        fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
