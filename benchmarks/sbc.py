@@ -139,7 +139,9 @@ def main(argv=None) -> None:
                                                             else "")
         kept[key] = {"key": key, "command": command, "version": commit, "params": params, "result": result}
         only = set()
-    save = lambda: common.write(NAME, {"cores": os.cpu_count(), "runs": [kept[k] for k, *_ in RUNS if k in kept]})
+    def save():          # the stamp's version: the commit the page was assembled at (each run keeps its own)
+        runs = [kept[k] for k, *_ in RUNS if k in kept]
+        common.write(NAME, common.stamp([r["command"] for r in runs], {"runs": runs}))
     for key, method, windows, control, params in RUNS:
         if only is None or key in only:
             kept[key] = measure(key, method, windows, control, params, args.workers)
