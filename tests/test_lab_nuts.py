@@ -12,7 +12,7 @@ import torch
 from pyro import poutine
 
 from inference.lab.draws import osp_draws
-from inference.lab.evidence import GaussianProposal, gain_proposal, gaussian_log_pdf, log_likelihood
+from inference.lab.evidence import gaussian_log_pdf, log_likelihood
 from inference.lab.prior import prior_windows
 from inference.nuts.kernel import (
     HopMaps,
@@ -25,6 +25,7 @@ from inference.nuts.kernel import (
     vehicle_steps,
     whitenings,
 )
+from inference.nuts.whitening import GaussianProposal, gain_proposal
 from inference.sampling.proposal import GAINS
 from osp_pyro.model import osp_model, random_walk_covariance
 from osp_pyro.params import get_params

@@ -6,8 +6,9 @@ import math
 import torch
 
 from inference.lab.draws import STEP_GAIN, osp_draws
-from inference.lab.evidence import gain_proposal, reference_log_evidence, route_log_evidence
+from inference.lab.evidence import reference_log_evidence, route_log_evidence
 from inference.lab.prior import prior_windows
+from inference.nuts.whitening import gain_proposal
 from inference.sampling.context import make_context
 from inference.sampling.proposal import step_gain_gaussian
 from inference.sampling.stepgain import class_priors, mixture_log_ratio, shares
@@ -19,7 +20,7 @@ IND = get_params("anderson2020-ind")
 
 def test_constant_gains_are_the_gain_h_closed_form():
     """E[g] = h, E[g^2] = h^2 at every step is the gain-h proposal: the same mean and covariance as the dense
-    closed form (``evidence.gain_proposal``), and log_prob is torch's MultivariateNormal on each axis."""
+    closed form (``nuts.whitening.gain_proposal``), and log_prob is torch's MultivariateNormal on each axis."""
     w, _ = prior_windows(IND, 3, seed=5)
     ctx = make_context(IND, PredictConfig(), 30, 50)
     prec, index = class_priors(ctx, 30)

@@ -200,9 +200,7 @@ def evidence_bias(windows: Windows, params: OSPParams, seeds=range(10), n_refere
 
 __all__ = [
     "REFERENCE_DRAWS",
-    "GaussianProposal",
     "evidence_bias",
-    "gain_proposal",
     "gaussian_log_pdf",
     "guide_log_evidence",
     "log_likelihood",

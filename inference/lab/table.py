@@ -1,9 +1,9 @@
 """The comparison table of the prediction routes (``osp-pyro bench inference``): one row per route on the same
 windows. The routes that exist (``osp``, ``osp-guide``, ``osp-csis``, ``osp-smc``, ``osp-nuts``), DUT windows and
 prior-predictive ones; every route predicts the posterior predictive (``osp-guide`` with ``forward: "sample"``,
-osp's default, instead of its own point reading). ``osp-nuts`` (``inference.nuts.route``, not in the registry: it sits in
-the lab) runs on the first ``nuts_windows`` windows of each set only (``NUTS_FULL``, said in its row), so its
-energy and timing are of those windows.
+osp's default, instead of its own point reading). ``osp-nuts`` (``inference.nuts.route``, called here with the
+table's own NUTS settings) runs on the first ``nuts_windows`` windows of each set only (``NUTS_FULL``, said in its
+row), so its energy and timing are of those windows.
 
 Columns: ``ess`` (mean Kish ESS of the importance weights), ``ess_per_s`` (mean ESS / wall seconds per window),
 ``khat_over_07`` (share of windows whose PSIS k-hat, ArviZ's ``psislw``, is above 0.7; windows with equal weights,
