@@ -35,7 +35,7 @@ def main(argv=None) -> None:
         lines = [ln for ln in args.source.read_text().splitlines() if ln.strip().startswith("{")]
         data = json.loads(lines[-1])
         command = "osp-pyro bench inference --json" + (" --quick" if data.get("quick") else "")
-        common.write(NAME, common.stamp([command], {**data, "routes_done": len(data["rows"])}))
+        common.write(NAME, common.stamp([command], data))
         render_all()
         return
     # the same table as `osp-pyro bench inference --json`, saved after every route (a long run on a shared machine)
@@ -49,10 +49,9 @@ def main(argv=None) -> None:
     extra = {"resumed_from": old["version"], "rows_kept": len(keep), "resume_reason": args.resume} if old else {}
 
     def save(rows):
+        # what a partial run misses is derived from its rows (``planned``), so no count is written
         common.write(NAME, common.stamp([command], {**extra, "rows": rows, "params": "anderson2020-ind",
-                                                    "quick": args.quick,
-                                                    "routes_done": len(rows),
-                                                    "routes_planned": len(planned({"rows": [{"budget": 100}]}))}))
+                                                    "quick": args.quick}))
         render_all()
         print(f"{rows[-1]['route']} done", flush=True)
     inference_table(sets, params, **settings, on_row=save, keep=keep)
