@@ -171,6 +171,8 @@ class StepContext(NamedTuple):
     sigma_free: Tensor        # the same on the free steps t >= T_obs, f_c sigma_v
     n_obs: int                # T_obs: steps t < T_obs are observed
     n_total: int              # T = T_obs + n_free
+    e_scale: Tensor | None = None   # [*, b, 1] the transient's scale of each window's class (None: params')
+    e_rho: Tensor | None = None     # [*, b, 1] its rho (OSPParams.class_transient)
 
 
 def _batch_dims() -> int:
@@ -228,8 +230,9 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
         sd = ctx.sigma_v if t < ctx.n_obs else ctx.sigma_free        # s_c sigma_v while observed, f_c sigma_v after
         state["v"] = pyro.sample(f"v_{t}", dist.Normal(state["v"], sd).to_event(1))
         if "e" in state:                                             # the transient: AR(1) observed, decays after
-            e = p.transient_rho * state["e"]
-            state["e"] = pyro.sample(f"e_{t}", dist.Normal(e, p.transient_scale).to_event(1)) if t < ctx.n_obs \
+            rho, scale = (p.transient_rho, p.transient_scale) if ctx.e_rho is None else (ctx.e_rho, ctx.e_scale)
+            e = rho * state["e"]
+            state["e"] = pyro.sample(f"e_{t}", dist.Normal(e, scale).to_event(1)) if t < ctx.n_obs \
                 else pyro.deterministic(f"e_{t}", e, event_dim=1)
 
 
@@ -286,17 +289,20 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
                 obs_mask = mask.bool().reshape(b, -1).expand(b, n_obs)                         # [b, T_obs]
                 step_mask = (obs_mask[:, 1:] & obs_mask[:, :-1]).T                             # [T_obs-1, b]
             frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
-            innovation_sd, free_sd = scale_class(params, value["sigma_v"], ahead, dtype, effects, place)
+            innovation_sd, free_sd, c = scale_class(params, value["sigma_v"], ahead, dtype, effects, place)
+            e_scale, e_rho = class_transients(params, c, dtype)
             ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
                               vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
                               observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                              innovation_sd, free_sd, n_obs, n_total)
+                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho)
             state = {"x": observed[:, 0],                                                     # [b, 2]
                      "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
                                       .expand([b, 2]).to_event(1))}                            # [*, b, 2]
-            if params.transient_scale > 0:                   # e_0 from the transient's stationary law
-                sd0 = params.transient_scale / math.sqrt(1 - params.transient_rho ** 2)
-                state["e"] = pyro.sample("e_0", dist.Normal(observed.new_zeros(()), sd0).expand([b, 2]).to_event(1))
+            if params.has_transient:                         # e_0 from the transient's stationary law
+                sd0 = params.transient_scale / math.sqrt(1 - params.transient_rho ** 2) if e_rho is None \
+                    else e_scale / (1 - e_rho ** 2).sqrt()
+                state["e"] = pyro.sample("e_0", dist.Normal(observed.new_zeros(()), sd0).expand(
+                    torch.broadcast_shapes(torch.Size([b, 2]), torch.as_tensor(sd0).shape)).to_event(1))
             free = []
             for t in pyro.markov(range(1, n_total)):
                 transition(ctx, t, state)
@@ -314,10 +320,22 @@ def place_effects(params: OSPParams, place: Tensor, dtype) -> tuple[Population, 
     return (pop, *place_sites(pop, int(place.max()) + 1, dtype))
 
 
+def class_transients(params: OSPParams, c: Tensor | None, dtype) -> tuple[Tensor | None, Tensor | None]:
+    """(scale, rho) ``[*, b, 1]`` of the transient of each window's scale class ``c`` (``OSPParams.class_transient``),
+    or (None, None): every class has the shared one (or none)."""
+    if not params.class_transient_scales:
+        return None, None
+    if c is None:                                                    # J = 1: the one class's
+        return tuple(torch.tensor(vals[0], dtype=dtype) for vals in (params.class_transient_scales,
+                                                                      params.class_transient_rhos))
+    return tuple(torch.tensor(vals, dtype=dtype)[c].unsqueeze(-1)
+                 for vals in (params.class_transient_scales, params.class_transient_rhos))
+
+
 def scale_class(params: OSPParams, sigma_v: Tensor, ahead: Tensor | None, dtype, effects=None,
-                place: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                place: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
     """The window's scale class c (site ``scale``; J > 1): the sds (s_c sigma_v, f_c sigma_v) of its observed-window
-    and free-step innovations, ``[*, b, 1]`` (or ``sigma_v`` twice with J = 1). With ``effects``
+    and free-step innovations, ``[*, b, 1]`` (or ``sigma_v`` twice with J = 1), and c (None with J = 1). With ``effects``
     (``place_effects``) the class prior and sds are those of each window's place: logit pi(a) + delta_p,
     s_c exp(zeta_p), f_c exp(eta_p) (the population's sigma_v: ``osp_pyro.place.pop_sigma_v``)."""
     if effects is not None:
@@ -327,12 +345,12 @@ def scale_class(params: OSPParams, sigma_v: Tensor, ahead: Tensor | None, dtype,
         c = pyro.sample("scale", dist.Categorical(logits=logits), infer=ENUM)
         s = torch.tensor(pop.velocity_scales, dtype=dtype)[c] * zeta[..., place].exp()
         f = torch.tensor(pop.future_scales, dtype=dtype)[c] * eta[..., place].exp()
-        return (sigma_v * s).unsqueeze(-1), (sigma_v * f).unsqueeze(-1)
+        return (sigma_v * s).unsqueeze(-1), (sigma_v * f).unsqueeze(-1), c
     if params.n_scales == 1:
-        return sigma_v, sigma_v
+        return sigma_v, sigma_v, None
     c = pyro.sample("scale", dist.Categorical(params.scale_prior(ahead, dtype)), infer=ENUM)
     return ((sigma_v * torch.tensor(params.velocity_scales, dtype=dtype)[c]).unsqueeze(-1),
-            (sigma_v * torch.tensor(params.free_scales, dtype=dtype)[c]).unsqueeze(-1))
+            (sigma_v * torch.tensor(params.free_scales, dtype=dtype)[c]).unsqueeze(-1), c)
 
 
 def _check_inputs(observed, x0, vehicles, vehicle_mask, mask, params, n_free, num_samples):
@@ -409,7 +427,7 @@ def osp_steps_model(anchor: Tensor, observed: Tensor, vehicles: Tensor, vehicle_
     if params.n_scales > 1 and v_mode != "data":
         raise NotImplementedError(f"osp_steps_model: v_mode {v_mode!r} has no scale class; with "
                                   f"J = {params.n_scales} velocity scales use v_mode='data' or osp_model")
-    if params.transient_scale > 0 and v_mode != "data":
+    if params.has_transient and v_mode != "data":
         raise NotImplementedError(f"osp_steps_model: v_mode {v_mode!r} has no transient; with transient_scale = "
                                   f"{params.transient_scale} use v_mode='data' (the velocities that move x) "
                                   "or osp_model")

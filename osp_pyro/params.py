@@ -20,7 +20,10 @@ the spread of the place effects, the places seen); the class fields then hold th
 ``transient_scale`` and ``transient_rho`` (optional, 0: the paper's form) add a transient to the desired velocity:
 the pedestrian moves at ``v_t + e_t`` with ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` while observed, a
 stationary AR(1) deviation (a sway, a step aside, a brief slowdown) that decays, ``e_t = rho e_{t-1}``, once the
-forecast starts (``osp_pyro.model``).
+forecast starts (``osp_pyro.model``). ``class_transient_scales`` and ``class_transient_rhos`` (optional, one entry per
+scale class; empty: every class has ``transient_scale``, ``transient_rho``) give each scale class its own transient,
+e.g. a calm class whose sway fades in half a second and a manoeuvring one whose slowdown or swerve fades over
+seconds, toward a velocity the window's whole track shows (``class_transient``).
 """
 from __future__ import annotations
 
@@ -108,6 +111,8 @@ class OSPParams:
     ahead_rule: str = "toward"                   # what "a vehicle ahead" means (AHEAD_RULES, module docstring)
     transient_scale: float = 0.0                 # m/s per step, sd of the transient's innovations (0: the paper's form)
     transient_rho: float = 0.0                   # per-step decay of the transient e_t = rho e_{t-1} + ...
+    class_transient_scales: tuple[float, ...] = ()   # class c's transient_scale (empty: transient_scale for every c)
+    class_transient_rhos: tuple[float, ...] = ()     # class c's transient_rho (empty: transient_rho for every c)
     population: dict = field(default_factory=dict)   # osp_pyro.place.Population.to_dict() (empty: no place level)
     place: dict = field(default_factory=dict)        # the place the class fields are for (osp_pyro.place.at_place)
     source: str = "default"
@@ -121,7 +126,9 @@ class OSPParams:
                            ("velocity_scales", "s_c, the random-walk sd of scale class c in units of sigma_v"),
                            ("scale_probs", "pi_c, the prior probability of scale class c"),
                            ("future_scales", "f_c, the free steps' random-walk sd of class c in units of sigma_v"),
-                           ("ahead_scale_probs", "p(c | a vehicle ahead), the scale classes' prior there")):
+                           ("ahead_scale_probs", "p(c | a vehicle ahead), the scale classes' prior there"),
+                           ("class_transient_scales", "class c's transient_scale, m/s per step"),
+                           ("class_transient_rhos", "class c's transient_rho, per step")):
             value = getattr(self, name)
             items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
             if items is None or not all(_is_number(x) for x in items):
@@ -199,10 +206,34 @@ class OSPParams:
         if not self.transient_rho < 1.0:
             problems.append(f"transient_rho = {self.transient_rho} is out of range: must be in [0, 1) (the "
                             "transient's per-step decay; 1 would be a second random walk)")
+        problems += self._class_transient_problems()
         if not self.grid_hi > self.grid_lo:
             problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
         if problems:
             raise ValueError("invalid OSPParams: " + "; ".join(problems))
+
+    def _class_transient_problems(self) -> list[str]:
+        scales, rhos = self.class_transient_scales, self.class_transient_rhos
+        if not scales and not rhos:
+            return []
+        if len(scales) != self.n_scales or len(rhos) != self.n_scales:
+            return [f"class_transient_scales and class_transient_rhos must both be empty or have one entry per scale "
+                    f"class ({self.n_scales}), got {len(scales)} and {len(rhos)}"]
+        bad = [f"class_transient_scales[{c}] = {s} is out of range: must be in (0, inf) m/s"
+               for c, s in enumerate(scales) if not (math.isfinite(s) and s > 0)]
+        return bad + [f"class_transient_rhos[{c}] = {r} is out of range: must be in [0, 1) (class c's per-step decay)"
+                      for c, r in enumerate(rhos) if not 0.0 <= r < 1.0]
+
+    @property
+    def has_transient(self) -> bool:
+        """Some scale class has a transient (``class_transient``): the model has the ``e_t`` sites."""
+        return bool(self.class_transient_scales) or self.transient_scale > 0
+
+    def class_transient(self, c: int) -> tuple[float, float]:
+        """(scale, rho) of scale class c's transient: ``class_transient_*[c]``, else the shared fields."""
+        if self.class_transient_scales:
+            return self.class_transient_scales[c], self.class_transient_rhos[c]
+        return self.transient_scale, self.transient_rho
 
     def check_dt(self, dt: float, what: str = "the data") -> None:
         """Raise unless ``dt`` (s, e.g. ``Windows.dt``) is the parameters' step: ``sigma_v`` is per step and
@@ -224,7 +255,7 @@ class OSPParams:
     def single_walk(self) -> OSPParams:
         """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
         return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=(),
-                       population={}, place={})
+                       population={}, place={}, class_transient_scales=(), class_transient_rhos=())
 
     def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
         """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``), or p(c) [J] without ``ahead``
@@ -245,6 +276,9 @@ class OSPParams:
         d = asdict(self)
         if d["ahead_rule"] == "toward":   # the rule files had before it was a field: written as they were (their
             del d["ahead_rule"]           # fingerprints, e.g. osp-csis's networks, and older readers unchanged)
+        for name in ("class_transient_scales", "class_transient_rhos"):
+            if not d[name]:               # the same: files without class transients are written as before
+                del d[name]
         text = json.dumps(d, indent=2)
         if path is not None:
             Path(path).write_text(text + "\n")

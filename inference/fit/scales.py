@@ -157,9 +157,13 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     if past_classes is not None:
         theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
         theta["log_p"] = torch.linspace(0.7, 1.4, P - 1, dtype=d)       # distinct: equal classes would stay equal
+    if transient not in (False, True, "class"):
+        raise ValueError(f"transient must be False, True or 'class', got {transient!r}")
+    # "class": one transient per observed-window sd (P of them; tied classes: one per class), OSPParams.class_transient
+    shape = (P if past_classes is not None else n_classes,) if transient == "class" else ()
     if transient:             # start: a transient of sd 0.05 m/s per step decaying by 0.9 per step (a priori)
-        theta["log_transient"] = torch.tensor(math.log(0.05), dtype=d)
-        theta["logit_rho"] = torch.tensor(math.log(0.9 / 0.1), dtype=d)
+        theta["log_transient"] = torch.full(shape, math.log(0.05), dtype=d)
+        theta["logit_rho"] = torch.full(shape, math.log(0.9 / 0.1), dtype=d)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -168,7 +172,13 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     shared = n_classes if past_classes is not None else 1              # P J classes: J of them per observed sd
 
     def transient_of():
-        return (theta["log_transient"].exp(), torch.sigmoid(theta["logit_rho"])) if transient else None
+        if not transient:
+            return None
+        scale, rho = theta["log_transient"].exp(), torch.sigmoid(theta["logit_rho"])
+        if transient == "class":              # [P J, 1, 1]: class k = (p, j) has transient p (tied classes: k)
+            reps = n_classes if past_classes is not None else 1
+            scale, rho = (a.repeat_interleave(reps)[:, None, None] for a in (scale, rho))
+        return scale, rho
 
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
@@ -191,12 +201,19 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
                             sigma_x=float(obs_sd) * dt)
     with torch.no_grad():
         tr = transient_of()
-    fitted = fitted.replace(transient_scale=0.0 if tr is None else float(tr[0]),
-                            transient_rho=0.0 if tr is None else float(tr[1]))
+    if transient == "class":
+        fitted = fitted.replace(transient_scale=0.0, transient_rho=0.0,
+                                class_transient_scales=tuple(float(a) for a in tr[0].flatten()),
+                                class_transient_rhos=tuple(float(a) for a in tr[1].flatten()))
+    else:
+        fitted = fitted.replace(transient_scale=0.0 if tr is None else float(tr[0]),
+                                transient_rho=0.0 if tr is None else float(tr[1]), class_transient_scales=(),
+                                class_transient_rhos=())
     return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
                     "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
                     "past_classes": past_classes, "free_classes": n_classes,
-                    "windows_ahead": None if ahead is None else int(ahead.sum()), "transient": bool(transient)}
+                    "windows_ahead": None if ahead is None else int(ahead.sum()),
+                    "transient": transient if transient == "class" else bool(transient)}
 
 
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,

@@ -66,14 +66,15 @@ class Context:
     def transient(self, gain: float, c: int = 0) -> TransientProposal:
         """The gain-h proposal of scale class c with the desired velocity's transient (``sampling.transient``)."""
         p = self.params
+        scale, rho = p.class_transient(c)
         return transient_proposal(self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1],
                                   float(p.sigma_v * self.scales[c]), self.obs_sd, gain, self.dtype,
-                                  float(p.transient_scale), float(p.transient_rho), self.first,
+                                  float(scale), float(rho), self.first,
                                   self.bank.bank.antithetic)
 
     def class_proposal(self, gain: float, c: int) -> Proposal:
         """The gain-h proposal of scale class c: the q = 1 Kalman pieces with random-walk sd s_c sigma_v."""
-        if self.params.transient_scale > 0:
+        if self.params.has_transient:
             return self.transient(gain, c).proposal
         if self.params.n_scales == 1:
             return self.proposal(gain)

@@ -88,7 +88,8 @@ class Forward:
     """The free steps of the windows that can meet a vehicle; see ``forward``."""
 
     def __init__(self, ctx: Context, v29: Tensor, vcenter: Tensor, veh: Vehicles, rows: Tensor, wins: Tensor,
-                 n_obs: int, n_pred: int, scale: Tensor | None = None, e29: Tensor | None = None):
+                 n_obs: int, n_pred: int, scale: Tensor | None = None, e29: Tensor | None = None,
+                 e_rho: Tensor | None = None):
         hot = ctx.dtype
         self.scale = None if scale is None else scale[wins].to(hot)               # [Bw, K] s_c per sample
         self.ctx, self.wins, self.K = ctx, wins, rows.shape[1]
@@ -104,8 +105,12 @@ class Forward:
             e = e29[wins]
             self.e29 = (e[..., 0].to(hot), e[..., 1].to(hot))
             dv = dv + e.norm(dim=-1)
-            lost, xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)
-            self.lost, self.xlost = lost.tolist(), xlost.tolist()
+            if e_rho is None:
+                lost, xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)
+                self.lost, self.xlost = lost.tolist(), xlost.tolist()
+            else:                      # each sample's class decays at its own rate: [n_pred + 1] tables of [Bw, K]
+                lost, xlost = decay_tables(e_rho[wins], n_pred, ctx.params.dt)
+                self.lost, self.xlost = lost.to(hot).unbind(-1), xlost.to(hot).unbind(-1)
         Bw = len(wins)
         self.cx = torch.zeros(Bw, self.K, dtype=hot)                         # accumulated dt (g - 1) v
         self.cy = torch.zeros(Bw, self.K, dtype=hot)
@@ -165,8 +170,13 @@ class Forward:
         ux, uy = v29x, v29y                                 # the velocity of this step without innovations
         if self.e29 is not None:       # the transient decays: v_29 - (1 - rho^j) e_29, and x loses dt sum of it
             ex, ey = r(self.e29[0]), r(self.e29[1])
-            cx, cy = cx.add_(ex, alpha=-self.xlost[j]), cy.add_(ey, alpha=-self.xlost[j])
-            ux, uy = v29x.add(ex, alpha=-self.lost[j]), v29y.add(ey, alpha=-self.lost[j])
+            if isinstance(self.xlost, list):
+                cx, cy = cx.add_(ex, alpha=-self.xlost[j]), cy.add_(ey, alpha=-self.xlost[j])
+                ux, uy = v29x.add(ex, alpha=-self.lost[j]), v29y.add(ey, alpha=-self.lost[j])
+            else:
+                xl, lo = r(self.xlost[j]), r(self.lost[j])
+                cx, cy = cx.sub_(ex * xl), cy.sub_(ey * xl)
+                ux, uy = v29x - ex * lo, v29y - ey * lo
         if sv == 0.0:                  # velocity held constant (forward = "posterior-mean"): no innovations
             return key, cx.add_(v29x, alpha=dt * j), cy.add_(v29y, alpha=dt * j), ux, uy
         cx_, cy_, zx, zy = g(bank.ccz_x), g(bank.ccz_y), g(bank.cz_x), g(bank.cz_y)
@@ -329,8 +339,10 @@ class Forward:
 
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,
              n_pred: int, vcenter: Tensor, out: Tensor | None = None,
-             scale: Tensor | None = None, e29: Tensor | None = None) -> tuple[Tensor, dict]:
-    """Free steps from x_29 = xhat_29: absolute samples [B, K, n_pred, 2], float64.
+             scale: Tensor | None = None, e29: Tensor | None = None,
+             e_rho: Tensor | None = None) -> tuple[Tensor, dict]:
+    """Free steps from x_29 = xhat_29: absolute samples [B, K, n_pred, 2], float64 (``e29`` [B, K, 2] the transient,
+    decaying at ``e_rho`` [B, K], each sample's class's rate, or None: ``transient_rho``).
 
     Every sample follows its free (q = 1) path ``x_29 + dt s v_29 + dt sigma_v ccz[s]`` plus the
     corrections ``dt (g - 1) v_{t-1}`` of the steps where it yielded. Only windows where a vehicle can
@@ -345,7 +357,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
     deltas = []
     if len(wins):
-        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale, e29)
+        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale, e29, e_rho)
         fw.run(n_pred)
         stats, deltas = fw.stats, fw.deltas
     # samples = origin + rel, rel = dt s v_29 + dt sigma_v ccz[s] (bank rows) + yield corrections, rel in the
@@ -373,8 +385,12 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
         samples.copy_(free.expand(B, K, n_pred, 2))
     if e29 is not None:                               # the transient's decay: x_{29+s} loses dt sum_{i<s} (1 - rho^i) e_29
-        xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)[1][1:]              # [n_pred]
-        samples.sub_(xlost[None, None, :, None] * e29.to(OUT_DTYPE)[:, :, None])
+        if e_rho is None:
+            xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)[1][1:]          # [n_pred]
+            samples.sub_(xlost[None, None, :, None] * e29.to(OUT_DTYPE)[:, :, None])
+        else:
+            xlost = decay_tables(e_rho, n_pred, ctx.params.dt)[1][..., 1:]                      # [B, K, n_pred]
+            samples.sub_(xlost[..., None] * e29.to(OUT_DTYPE)[:, :, None])
     if deltas:
         idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
         stp = torch.cat([d[1] for d in deltas])

@@ -57,14 +57,16 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
         v29 = vcenter[:, None].expand(B, K, 2)
     scale = w.scale if ctx.random_walk else None                       # each sample's f_c (J > 1)
     e29 = w.transient                                                   # each sample's transient (sampling.transient)
-    if e29 is not None and not ctx.random_walk:                         # held at the weighted mean, as v_29
+    # one rho: e_29 held at the weighted mean, as v_29; each class its own rho (w.e_rho): every sample keeps its
+    # e_29 and decays at its class's rate, so the samples keep their importance weights
+    if e29 is not None and not ctx.random_walk and w.e_rho is None:
         e29 = (weights[..., None] * e29).sum(1, keepdim=True).expand(B, K, 2)
-    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale, e29)
+    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale, e29, w.e_rho)
     info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
             "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.
     # The observed steps' decisions are those of the weighted draws of v either way (``w.decisions``).
-    out_w = weights if ctx.random_walk else torch.full_like(weights, 1.0 / K)
+    out_w = weights if ctx.random_walk or w.e_rho is not None else torch.full_like(weights, 1.0 / K)
     pred = Prediction(samples=samples, weights=out_w.to(windows.observed.dtype), ess=w.ess, info=info)
     if w.decisions is not None:
         d = w.decisions

@@ -305,6 +305,9 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor,
         w.log_ratio[weak], w.ess[weak], w.vmean[weak], w.dev29[weak] = r.log_ratio, r.ess, r.vmean, r.dev29
         if w.scale is not None:
             w.scale[weak] = r.scale
+        for name in ("transient", "e_rho"):         # the refined draws' transients, with their draws
+            if getattr(w, name) is not None:
+                getattr(w, name)[weak] = getattr(r, name)
         w.decisions.put(weak, r.decisions)
         w = w._replace(refined=r.refined)
     trig = hit.nonzero().squeeze(-1)

@@ -65,23 +65,35 @@ def transient_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd
     return TransientProposal(prop, e_gain, e_dev)
 
 
-def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scale: float, rho: float) -> Tensor:
+def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scale, rho) -> Tensor:
     """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, with ``C_c`` the class's random walk (sd ``sigmas[c]``) plus
-    the transient (y [B, m, 2]); the q = 1 class evidence the proposal allocates by."""
+    the transient (y [B, m, 2]; ``scale``, ``rho`` numbers, or one per class: ``class_transients``); the q = 1 class
+    evidence the proposal allocates by."""
     B, m, _ = y.shape
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
+    J = len(sigmas)
+    scales, rhos = (scale, rho) if isinstance(scale, (tuple, list)) else ((scale,) * J, (rho,) * J)
     out = []
-    for sigma in sigmas:
-        C = prior_covariance(m, float(sigma), scale, rho)   # u_0..u_{m-1}: the observed ones
+    for sigma, sc, r in zip(sigmas, scales, rhos, strict=True):
+        C = prior_covariance(m, float(sigma), sc, r)         # u_0..u_{m-1}: the observed ones
         L = torch.linalg.cholesky(C + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
         quad = outer @ torch.cholesky_inverse(L).reshape(-1)
         out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
     return torch.stack(out, -1)
 
 
-def decay_tables(rho: float, n_pred: int, dt: float) -> tuple[Tensor, Tensor]:
+def class_transients(params) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(scales, rhos), one per scale class (``OSPParams.class_transient``)."""
+    pairs = [params.class_transient(c) for c in range(params.n_scales)]
+    return tuple(float(a) for a, _ in pairs), tuple(float(b) for _, b in pairs)
+
+
+def decay_tables(rho, n_pred: int, dt: float) -> tuple[Tensor, Tensor]:
     """(1 - rho^j, dt (j - (1 - rho^j) / (1 - rho))) for j = 0..n_pred: how much of e_29 the velocity of free step
-    j + 1 has lost, and the position x_{29+j} lost by it, per unit e_29 (float64)."""
+    j + 1 has lost, and the position x_{29+j} lost by it, per unit e_29 (float64; ``rho`` a number, [n_pred + 1], or
+    a tensor [...] of each sample's, [..., n_pred + 1])."""
     j = torch.arange(n_pred + 1, dtype=torch.float64)
+    if torch.is_tensor(rho):
+        rho = rho.to(torch.float64)[..., None]
     lost = 1 - rho ** j
     return lost, dt * (j - lost / (1 - rho))

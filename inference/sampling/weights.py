@@ -45,7 +45,7 @@ from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Bank, Proposal
-from inference.sampling.transient import transient_log_evidence
+from inference.sampling.transient import class_transients, transient_log_evidence
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
@@ -71,6 +71,7 @@ class ObservedWeights(NamedTuple):
     scale: Tensor | None = None   # [B, K] f_c of each sample's scale class, the free steps' (None: J = 1)
     decisions: DecisionMarginals | None = None   # the functional of the chosen proposal's draws (ctx.decisions)
     transient: Tensor | None = None  # [B, K, 2] e_29 of each sample (``sampling.transient``; None: no transient)
+    e_rho: Tensor | None = None      # [B, K] the transient's rho of each sample's class (None: one for all classes)
 
 
 class BankDraws(NamedTuple):
@@ -218,7 +219,7 @@ def kalman_step(ctx: Context, prop: Proposal, obs: Tensor, y: Tensor, veh: Vehic
 
 
 def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev29: Tensor,
-                scale: Tensor | None = None, transient: Tensor | None = None) -> Tensor:
+                scale: Tensor | None = None, transient: Tensor | None = None, e_rho: Tensor | None = None) -> Tensor:
     """Where ``step`` (the windows ``idx`` [W]) has a larger ESS than ``w``'s proposal, make it theirs, in place
     (weights, particles' centre and v_29 deviations ``vmean`` [W, n_obs, 2], ``dev29`` [W, K, 2], classes'
     ``scale``, decisions); returns the [W] bool of the windows that changed."""
@@ -230,6 +231,8 @@ def keep_better(w: ObservedWeights, idx: Tensor, step: Step, vmean: Tensor, dev2
         w.scale[b] = scale[better]
     if transient is not None:
         w.transient[b] = transient[better]
+    if e_rho is not None:
+        w.e_rho[b] = e_rho[better]
     if w.decisions is not None:
         w.decisions.put(b, step.functionals.select(better))
     return better
@@ -258,7 +261,7 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
     scale classes, ``class_weights``."""
     K, n_obs = rows.shape[1], obs.shape[1]
     y = (obs[:, 1:] - obs[:, :-1]) / ctx.params.dt                  # [B, n_obs - 1, 2]
-    if ctx.params.n_scales > 1 or ctx.params.transient_scale > 0:
+    if ctx.params.n_scales > 1 or ctx.params.has_transient:
         return class_weights(ctx, obs, y, veh, rows)
     prop = ctx.proposal(1.0)
     step = kalman_step(ctx, prop, obs, y, veh, rows)
@@ -286,8 +289,8 @@ def class_log_posterior(ctx: Context, y: Tensor, gain: float, log_prior: Tensor)
     from inference.kalman import class_log_evidence
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
-    if p.transient_scale > 0:
-        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, p.transient_scale, p.transient_rho) + log_prior
+    if p.has_transient:
+        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *class_transients(p)) + log_prior
         return ll - ll.logsumexp(-1, keepdim=True)
     ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + log_prior
     return ll - ll.logsumexp(-1, keepdim=True)
@@ -320,7 +323,7 @@ def class_tables(ctx: Context, gain: float) -> ClassTables:
     p = ctx.params
     # the transient's class proposals differ from the random walk's at the same arguments (``Context.class_proposal``)
     key = (tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales),
-           float(p.transient_scale), float(p.transient_rho))
+           float(p.transient_scale), float(p.transient_rho), class_transients(p))
     if key not in TABLES:
         props = [ctx.class_proposal(gain, c) for c in range(p.n_scales)]
         cat = torch.cat([q.dev for q in props], 0)                                   # [J M, n_obs, 2] float64
@@ -424,7 +427,7 @@ def class_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float,
 def transient_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, cls: Tensor) -> Tensor | None:
     """[B, K, 2] float64: e_29 of each sample of ``class_draws`` (its class ``cls`` [B, K] and bank row),
     ``e_gain_c . (mean_c + dev_c[row]) + sd z`` (``sampling.transient``); None without the transient."""
-    if ctx.params.transient_scale <= 0:
+    if not ctx.params.has_transient:
         return None
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
@@ -469,6 +472,7 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
     scales = torch.tensor(p.free_scales, dtype=torch.float64)                   # f_c: the free steps' sd factor
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
     log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)         # [B, J] log pi_c(a)
+    rhos = torch.tensor(class_transients(p)[1], dtype=torch.float64) if p.class_transient_scales else None
 
     def v29(step: Step) -> Tensor:                                              # [W, K, 2] v_29 - centre
         return step.particles.column(-1)
@@ -477,14 +481,15 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
     cls, centre = step.particles.cls, step.particles.centre
     e29 = transient_draws(ctx, y, rows, 1.0, cls)
     w = ObservedWeights(step.weighted.log_ratio, step.weighted.ess, centre, v29(step), 0, step.aux.stats, scales[cls],
-                        step.functionals, e29)
+                        step.functionals, e29, None if rhos is None else rhos[cls])
     todo = (w.ess < ctx.options.refine_fraction * K).nonzero().squeeze(-1)
     changed = torch.zeros(B, dtype=torch.bool)
     for gain in GAINS if len(todo) else ():
         step = class_step(ctx, obs[todo], y[todo], veh.select(todo), rows[todo], gain, log_prior[todo])
         cls, centre = step.particles.cls, step.particles.centre
         e29 = transient_draws(ctx, y[todo], rows[todo], gain, cls)
-        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls], e29)]] = True
+        changed[todo[keep_better(w, todo, step, centre, v29(step), scales[cls], e29,
+                                 None if rhos is None else rhos[cls])]] = True
         todo = todo[w.ess[todo] < ctx.options.refine_fraction * K]
         if not len(todo):
             break
