@@ -298,7 +298,9 @@ def step_gain_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor,
     if w.decisions is None:
         raise ValueError("the step-gain proposal reads the first pass's decisions (Context.decisions)")
     # refine_fraction 0: no refinement at all, the q = 1 proposal alone (SamplerOptions: "0: never")
-    hit = (w.decisions.p_yield.amax(-1) > TRIGGER) & (ctx.options.refine_fraction > 0)
+    # the mixture's components have the random walk's prior, not the transient's (class_priors): with a transient
+    # the gain-h class proposals, which have it exactly, refine the weak windows instead
+    hit = (w.decisions.p_yield.amax(-1) > TRIGGER) & (ctx.options.refine_fraction > 0) & (not ctx.params.has_transient)
     weak = ((w.ess < ctx.options.refine_fraction * rows.shape[1]) & ~hit).nonzero().squeeze(-1)
     if len(weak):                                   # the gain-h refinement, as observed_weights does it
         r = observed_weights(ctx, obs[weak], veh.select(weak), rows[weak])
