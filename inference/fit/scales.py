@@ -201,19 +201,24 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
                             sigma_x=float(obs_sd) * dt)
     with torch.no_grad():
         tr = transient_of()
-    if transient == "class":
-        fitted = fitted.replace(transient_scale=0.0, transient_rho=0.0,
-                                class_transient_scales=tuple(float(a) for a in tr[0].flatten()),
-                                class_transient_rhos=tuple(float(a) for a in tr[1].flatten()))
-    else:
-        fitted = fitted.replace(transient_scale=0.0 if tr is None else float(tr[0]),
-                                transient_rho=0.0 if tr is None else float(tr[1]), class_transient_scales=(),
-                                class_transient_rhos=())
+    fitted = with_transient(fitted, tr, transient == "class")
     return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
                     "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
                     "past_classes": past_classes, "free_classes": n_classes,
                     "windows_ahead": None if ahead is None else int(ahead.sum()),
                     "transient": transient if transient == "class" else bool(transient)}
+
+
+def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPParams:
+    """``params`` with the fitted transient ``tr`` (scale, rho; None: none): one shared, or one per class
+    (``OSPParams.class_transient_scales``, the [P J, 1, 1] tensors of ``fit_scales``' ``transient_of``)."""
+    if per_class:
+        return params.replace(transient_scale=0.0, transient_rho=0.0,
+                              class_transient_scales=tuple(float(a) for a in tr[0].flatten()),
+                              class_transient_rhos=tuple(float(a) for a in tr[1].flatten()))
+    return params.replace(transient_scale=0.0 if tr is None else float(tr[0]),
+                          transient_rho=0.0 if tr is None else float(tr[1]), class_transient_scales=(),
+                          class_transient_rhos=())
 
 
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
