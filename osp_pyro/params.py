@@ -229,6 +229,12 @@ class OSPParams:
         """Some scale class has a transient (``class_transient``): the model has the ``e_t`` sites."""
         return bool(self.class_transient_scales) or self.transient_scale > 0
 
+    @property
+    def transients(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(scales, rhos) of the scale classes' transients, one per class (``class_transient``)."""
+        pairs = [self.class_transient(c) for c in range(self.n_scales)]
+        return tuple(a for a, _ in pairs), tuple(b for _, b in pairs)
+
     def class_transient(self, c: int) -> tuple[float, float]:
         """(scale, rho) of scale class c's transient: ``class_transient_*[c]``, else the shared fields."""
         if self.class_transient_scales:

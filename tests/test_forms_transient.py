@@ -25,6 +25,7 @@ CLASSES = OSPParams(sigma_v=0.01, sigma_x=0.02, velocity_scales=(1.0, 3.0), scal
 
 def test_class_transients_are_validated_and_round_trip():
     assert CLASSES.has_transient and CLASSES.class_transient(1) == (0.12, 0.95)
+    assert CLASSES.transients == ((0.03, 0.12), (0.6, 0.95))
     assert OSPParams.from_dict(json.loads(CLASSES.to_json())) == CLASSES
     assert "class_transient" not in OSPParams().to_json()              # files without them are written as before
     assert not OSPParams().has_transient and OSPParams(transient_scale=0.1, transient_rho=0.5).class_transient(3) \

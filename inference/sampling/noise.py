@@ -36,7 +36,7 @@ from torch import Tensor
 from inference.kalman import class_log_evidence
 from inference.sampling.context import Context, make_context
 from inference.sampling.stepgain import q1_context
-from inference.sampling.transient import class_transients, transient_log_evidence
+from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import Vehicles
 from inference.sampling.weights import allocate, observed_weights
 from inference.types import MAX_SEED, PredictConfig, Prediction
@@ -55,7 +55,7 @@ def log_evidence(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> Tens
     y = (obs[:, 1:] - obs[:, :-1]) / p.dt                                        # [B, n_obs - 1, 2]
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
     if p.has_transient:
-        ll = transient_log_evidence(y, sigmas, ctx.obs_sd, *class_transients(p))
+        ll = transient_log_evidence(y, sigmas, ctx.obs_sd, *p.transients)
     else:
         ll = class_log_evidence(y, sigmas, ctx.obs_sd)                            # [B, J]
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None

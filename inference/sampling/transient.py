@@ -67,8 +67,8 @@ def transient_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd
 
 def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scale, rho) -> Tensor:
     """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, with ``C_c`` the class's random walk (sd ``sigmas[c]``) plus
-    the transient (y [B, m, 2]; ``scale``, ``rho`` numbers, or one per class: ``class_transients``); the q = 1 class
-    evidence the proposal allocates by."""
+    the transient (y [B, m, 2]; ``scale``, ``rho`` numbers, or one per class: ``OSPParams.transients``); the q = 1
+    class evidence the proposal allocates by."""
     B, m, _ = y.shape
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
     J = len(sigmas)
@@ -80,12 +80,6 @@ def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scale, rho)
         quad = outer @ torch.cholesky_inverse(L).reshape(-1)
         out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
     return torch.stack(out, -1)
-
-
-def class_transients(params) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """(scales, rhos), one per scale class (``OSPParams.class_transient``)."""
-    pairs = [params.class_transient(c) for c in range(params.n_scales)]
-    return tuple(float(a) for a, _ in pairs), tuple(float(b) for _, b in pairs)
 
 
 def decay_tables(rho, n_pred: int, dt: float) -> tuple[Tensor, Tensor]:

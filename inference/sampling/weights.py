@@ -45,7 +45,7 @@ from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Bank, Proposal
-from inference.sampling.transient import class_transients, transient_log_evidence
+from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import vehicle_ahead
@@ -290,7 +290,7 @@ def class_log_posterior(ctx: Context, y: Tensor, gain: float, log_prior: Tensor)
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
     if p.has_transient:
-        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *class_transients(p)) + log_prior
+        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *p.transients) + log_prior
         return ll - ll.logsumexp(-1, keepdim=True)
     ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + log_prior
     return ll - ll.logsumexp(-1, keepdim=True)
@@ -323,7 +323,7 @@ def class_tables(ctx: Context, gain: float) -> ClassTables:
     p = ctx.params
     # the transient's class proposals differ from the random walk's at the same arguments (``Context.class_proposal``)
     key = (tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales),
-           float(p.transient_scale), float(p.transient_rho), class_transients(p))
+           float(p.transient_scale), float(p.transient_rho), p.transients)
     if key not in TABLES:
         props = [ctx.class_proposal(gain, c) for c in range(p.n_scales)]
         cat = torch.cat([q.dev for q in props], 0)                                   # [J M, n_obs, 2] float64
@@ -472,7 +472,7 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
     scales = torch.tensor(p.free_scales, dtype=torch.float64)                   # f_c: the free steps' sd factor
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
     log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)         # [B, J] log pi_c(a)
-    rhos = torch.tensor(class_transients(p)[1], dtype=torch.float64) if p.class_transient_scales else None
+    rhos = torch.tensor(p.transients[1], dtype=torch.float64) if p.class_transient_scales else None
 
     def v29(step: Step) -> Tensor:                                              # [W, K, 2] v_29 - centre
         return step.particles.column(-1)
