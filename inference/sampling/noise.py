@@ -54,8 +54,8 @@ def log_evidence(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> Tens
     p = ctx.params
     y = (obs[:, 1:] - obs[:, :-1]) / p.dt                                        # [B, n_obs - 1, 2]
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
-    if p.transient_scale > 0:
-        ll = transient_log_evidence(y, sigmas, ctx.obs_sd, p.transient_scale, p.transient_rho)
+    if p.has_transient:
+        ll = transient_log_evidence(y, sigmas, ctx.obs_sd, *p.transients)
     else:
         ll = class_log_evidence(y, sigmas, ctx.obs_sd)                            # [B, J]
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
