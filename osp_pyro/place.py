@@ -231,6 +231,25 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
                                      "noise_evidence": NOISE_EVIDENCE})))
 
 
+def for_sites(params: OSPParams, sites) -> OSPParams:
+    """The parameters that predict windows at ``sites`` (their ``Windows.sites``): ``params`` themselves unless they
+    hold a population and are at no place (the default fit's file), and then their own table where the population
+    has seen every site (the places they were fitted on) and ``at_place``'s unseen-place table where it has seen
+    none (named by the site if there is one); windows at both kinds of site at once are an error (predict them
+    apart). A file already at a place (adapted, or an unseen place's) is its place's table everywhere."""
+    pop = population_of(params)
+    if pop is None or params.place:
+        return params
+    names = sorted({str(s) for s in sites})
+    unseen = [s for s in names if s not in pop.places]
+    if not unseen:
+        return params
+    if len(unseen) < len(names):
+        raise ValueError(f"the data's sites {[s for s in names if s in pop.places]} were seen by the parameters' "
+                         f"population and {unseen} were not: predict the two kinds of place separately")
+    return at_place(params, unseen[0] if len(unseen) == 1 else None)
+
+
 def new_clip_noise_sd(pop: Population, clip_windows) -> float:
     """sd of a new clip's xi at a place whose sigma_x was fitted on clips with ``clip_windows`` windows each:
     sqrt(omega_x^2 + omega_x^2 sum_k n_k^2 / (sum_k n_k)^2), omega_x the clips' spread (``clip_noise_sd``). The

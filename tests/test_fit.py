@@ -467,24 +467,27 @@ def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
     from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=2, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
-    from osp_pyro.place import NODES, population_of
-    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3, places=True)
+    from osp_pyro.place import NODES, at_place, population_of
+    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)    # the default: places on
     p, pop = res.params, population_of(res.params)
-    # the classes fitted (the population's base table), then the unseen place's table: each class x NODES
-    assert pop.n_classes == 3 * 2 and pop.velocity_scales[0] == 1.0 and p.n_scales == 3 * 2 * NODES
-    assert abs(sum(p.scale_probs) - 1) < 1e-6 and p.place["site"] is None
+    # the classes fitted (the population's base table), and the file keeps them as its own table (no place)
+    assert pop.n_classes == 3 * 2 and pop.velocity_scales[0] == 1.0 and p.n_scales == 3 * 2 and p.place == {}
+    assert abs(sum(p.scale_probs) - 1) < 1e-6 and at_place(p).n_scales == 3 * 2 * NODES   # a new place's table
     assert len(set(pop.velocity_scales)) == 2 and len(set(pop.future_scales)) == 3   # (observed sd, free sd) pairs
     assert "population_fit" in p.extra
-    off = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)   # the default: no place level
-    assert off.params.n_scales == 3 * 2 and not off.params.population
-    assert off.params.velocity_scales == pop.velocity_scales
+    off = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3, places=False)
+    assert off.params.n_scales == 3 * 2 and not off.params.population and "population_fit" not in off.params.extra
+    assert off.params.replace(extra={}) == p.replace(population={}, extra={})       # the same table, u, beta
+    # the default rule is "auto": both fitted, the lower training loss kept
+    losses = p.extra["scale_classes"]["ahead_rule_loss"]
+    assert set(losses) == {"toward", "near"} and p.ahead_rule == min(losses, key=losses.get)
     assert p.extra["scale_classes"]["windows"] > 0 and p.extra["data"]["clips"] == ["sim_00"]
     same = fit_route(scene.table, "svi-map", SIMULATION_PARAMS, clips=["sim_00"], epochs=2)   # J = 1 given: no step
     assert same.params.n_scales == 1 and "scale_classes" not in same.params.extra
     plain = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=1)   # the paper's one walk
     assert plain.params.n_scales == 1 and "scale_classes" not in plain.params.extra
     default = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)       # no params given: DEFAULT_CLASSES
-    assert default.params.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES == 8 and population_of(default.params) is None
+    assert default.params.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES == 8 and population_of(default.params)
     assert "windows_ahead" in default.params.extra["scale_classes"]
     tied = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, past_classes=None)
     assert tied.params.n_scales == DEFAULT_CLASSES and tied.params.future_scales == ()

@@ -265,14 +265,15 @@ def test_refit_place_fits_the_places_own_table_and_keeps_the_population():
 
 
 def test_cv_scene_fits_the_place_level_unless_told_not_to(monkeypatch):
-    """cv:scene predicts each scene type as an unseen place (its fits hold the population); cv:K does not."""
+    """cv:scene predicts each scene type as an unseen place (its fits hold the population); cv:K does not
+    (tests/test_places_default.py: what cv:K passes)."""
     import inference.evaluation.experiment as ex
     seen = []
     monkeypatch.setattr(ex, "crossval_params", lambda *a, **k: seen.append(k) or {})
     for spec, options in (("cv:scene", {}), ("cv:scene", {"places": False}), ("cv:4", {})):
         ex.fold_plan(ex.ParamsSpec(None, spec), None, None, [["a"], ["b"]], None, ex.FitSettings(options=options), 0,
                      False)
-    assert [k.get("places") for k in seen] == [True, False, None]
+    assert [k.get("places") for k in seen] == [True, False, False]
 
 
 def test_new_clip_noise_sd_is_the_clips_spread_around_a_window_weighted_mean_of_clips():

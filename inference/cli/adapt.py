@@ -22,7 +22,7 @@ def cmd_adapt(args) -> None:
     params = get_params(args.params)
     if population_of(params) is None:
         raise ValueError(f"--params {args.params}: these parameters have no population (an older file, or fitted "
-                         "without the place level): adapt needs one; fit them again with `osp-pyro fit --places`")
+                         "with --no-places): adapt needs one; fit them again with `osp-pyro fit`")
     path, fmt, table = load_table(args)
     res = adapt(params, table, site=args.site, seed=args.seed)
     q = res.params.replace(extra={**res.params.extra, "adapt": {**res.record, "data": str(path), "format": fmt,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, field, fields
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, FIT_METHODS  # constants only: no torch
+from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PLACES, FIT_METHODS  # constants only: no torch
 
 
 @dataclass
@@ -71,7 +71,7 @@ class FitArgs(DataArgs):
     restarts: int = 5                       # block descent only
     scale_classes: int = DEFAULT_CLASSES
     use_all: bool = False
-    places: bool = False                    # the place level's population (experimental; osp-pyro adapt needs it)
+    places: bool = DEFAULT_PLACES           # the place level's population (what osp-pyro adapt and a new place need)
     out: str = "outputs/params.json"
 
 

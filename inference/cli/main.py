@@ -195,9 +195,9 @@ def add_fit(sub) -> argparse.ArgumentParser:
                         "(default %(default)s; 1: the paper's single random walk)")
     p.add_argument("--use-all", action="store_true",
                    help="svi-map / svi-normal: also fit on pedestrians with several candidate vehicles at a step")
-    p.add_argument("--places", action="store_true",
-                   help="also fit the place level's population over the sites and clips (experimental; what "
-                        "osp-pyro adapt and --params adapt:FILE need)")
+    p.add_argument("--places", action=argparse.BooleanOptionalAction,
+                   help="also fit the place level's population over the sites and clips, what osp-pyro adapt, "
+                        "--params adapt:FILE and a new place need (default on; --no-places: the route's table only)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p

@@ -28,7 +28,8 @@ pools the per-window metrics of all folds back into the original window order an
 
 Places (``osp_pyro.place``): when a fold's fit holds a population (``cv:scene`` by default,
 ``inference.evaluation.experiment.SCENE_PLACES``; else ``--fit-options '{"places": true}'``), each held-out clip is predicted at its site
-(``Windows.sites``), with the site's posterior if the fit has seen the site, else as an unseen place. Adaptation
+(``Windows.sites``): with the fit's own table if the fit has seen the site, else as an unseen place
+(``osp_pyro.place.for_sites``). Adaptation
 (``adapt_plan``: ``--params adapt:P.json``; ``scene_adapt_plan``: ``--params cv:scene-adapt``): the clips to score
 are cut into 4 folds as ``cv:4`` cuts them; fold f is scored with the population adapted (``inference.fit.place.adapt``: by
 default the place's own class table fitted there) on the clips of fold (f + 1) mod 4, and the baselines' spreads are tuned on those same clips (never on a scored one).
@@ -51,7 +52,7 @@ from inference.types import PredictConfig
 from osp_pyro.data import Windows, make_windows
 from osp_pyro.data.table import default_site
 from osp_pyro.params import OSPParams
-from osp_pyro.place import at_place, population_of
+from osp_pyro.place import for_sites, population_of
 
 log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 
@@ -137,10 +138,12 @@ def cv_folds(spec: str, table: pd.DataFrame, windows: Windows | None = None, see
 
 def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None = None, seed: int = 0,
                     fold_list: list[list[str]] | None = None, progress: bool = False,
-                    fit_method: str = DEFAULT_FIT_METHOD, use_all: bool = False, **fit_kwargs) -> dict[str, OSPParams]:
+                    fit_method: str = DEFAULT_FIT_METHOD, use_all: bool = False, places: bool = False,
+                    **fit_kwargs) -> dict[str, OSPParams]:
     """clip -> parameters fitted on the clips of the other folds, by ``fit_method`` (``inference.fit.routes``:
     ``block-descent`` = ``inference.fit.block_descent.fit``, ``svi-map`` / ``svi-normal`` = ``inference.fit.svi.fit_svi``,
-    ``use_all`` for SVI); each fold's fit seconds and pedestrian counts go to ``extra["crossval"]``."""
+    ``use_all`` for SVI; ``places``: with the place level, so that a clip at a site no training clip has is
+    predicted as an unseen place); each fold's fit seconds and pedestrian counts go to ``extra["crossval"]``."""
     from inference.fit.routes import fit_route
 
     fold_list = fold_list or folds(clip_weights(table, windows), k, seed)
@@ -150,14 +153,15 @@ def crossval_params(table: pd.DataFrame, k: int = 4, *, windows: Windows | None 
         train = [c for c in all_clips if c not in set(test)]
         if not train:
             raise ValueError(f"fold {i} leaves no training clip")
-        res = fit_route(table, fit_method, clips=train, progress=progress, seed=seed, use_all=use_all, **fit_kwargs)
+        res = fit_route(table, fit_method, clips=train, progress=progress, seed=seed, use_all=use_all, places=places,
+                        **fit_kwargs)
         p = res.params.replace(extra={**res.params.extra, "crossval": {
             "fold": i, "k": len(fold_list), "test_clips": list(test), "train_clips": train,
             "fit_method": fit_method, "use_all": use_all, "fit_seconds": round(res.seconds, 3),
             "pedestrians_used": res.pedestrians_used, "pedestrians_total": res.pedestrians_total}})
         sites, tables = clip_sites(table), {}          # one table per site of the fold (its windows one call)
         for c in test:
-            out[c] = tables.setdefault(sites[c], at_place(p, sites[c]) if population_of(p) is not None else p)
+            out[c] = tables.setdefault(sites[c], for_sites(p, [sites[c]]))
     return out
 
 
@@ -186,7 +190,7 @@ def adapt_plan(table: pd.DataFrame, windows: Windows, params: OSPParams, *, seed
     folds (``folds``), fold f scored with ``params`` adapted on fold (f + 1) mod k (the baselines tuned there too)."""
     if population_of(params) is None:
         raise ValueError("adapt: needs parameters with a population (the place level): these have none (an older "
-                         "file, or fitted without the place level); fit them again with `osp-pyro fit --places`")
+                         "file, or fitted with --no-places); fit them again with `osp-pyro fit`")
     fold_list = folds(clip_weights(table, windows), k, seed)
     by_clip, tune = {}, []
     for f, test in enumerate(fold_list):

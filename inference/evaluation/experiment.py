@@ -29,7 +29,7 @@ from inference.fit import DEFAULT_FIT_METHOD
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import get_params
-from osp_pyro.place import population_of
+from osp_pyro.place import for_sites, population_of
 
 # cv:scene fits the place level: a scored scene type is predicted as an unseen place of the population, whose spread
 # the training clips give (osp_pyro.place); measured better calibrated there than the route's table alone
@@ -104,11 +104,13 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
         adapt_from.check_dt(windows.dt, "the data")
         if population_of(adapt_from) is None:
             raise ValueError(f"--params adapt:{spec.adapt}: these parameters have no population (an older file, or "
-                             "fitted without the place level); fit them again with `osp-pyro fit --places`")
+                             "fitted with --no-places); fit them again with `osp-pyro fit`")
     if spec.adapt == "cv:scene-adapt":
         scene_folds(table["clip"].unique())          # two scene types, or a clear error before any fit
     if params_given is not None:
         params_given.check_dt(windows.dt, "the data")
+        # a file with a population predicts a place it never saw as the population's new place (osp_pyro.place)
+        params_given = for_sites(params_given, windows.sites)
     return params_given, adapt_from
 
 
@@ -188,8 +190,10 @@ def fold_plan(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, fold_list
     spec fitted here: cv:K / cv:scene (``crossval_params``), adapt:P.json (``adapt_plan``), cv:scene-adapt."""
     if spec.cv:
         # cv:scene scores a place no fit saw: its fits hold the place level, so that each scored type is predicted
-        # as an unseen place (``SCENE_PLACES``; --fit-options '{"places": false}' for the route alone)
-        options = {"places": True, **fit.options} if spec.cv == "cv:scene" and SCENE_PLACES else fit.options
+        # as an unseen place (``SCENE_PLACES``; --fit-options '{"places": false}' for the route alone). cv:K scores
+        # clips of the places its fits saw, with their own table: the population would go unused on DUT, and where
+        # every clip is its own site (citr_dev) it would make each scored clip a new place ('{"places": true}').
+        options = {"places": spec.cv == "cv:scene" and SCENE_PLACES, **fit.options}
         return fold_list, crossval_params(table, len(fold_list), fold_list=fold_list, seed=seed, progress=progress,
                                           fit_method=fit.method, use_all=fit.use_all, **options), None
     if adapt_from is not None:

@@ -12,3 +12,9 @@ DEFAULT_PAST_CLASSES = 2  # observed-window sds, paired with each of them (``sca
 # The transient of the desired velocity (OSPParams.transient_scale / transient_rho), fitted with the scale classes
 # (``scales.fit_scales(transient=True)``); False: the paper's random walk alone.
 DEFAULT_TRANSIENT = False
+# The place level's population (``place.fit_population``) on top of the classes: the default fit's file then holds
+# what ``osp-pyro adapt`` and an unseen place need (``osp_pyro.place.for_sites``); its own table is unchanged.
+DEFAULT_PLACES = True
+# What the classes' second prior table calls a vehicle ahead (``routes.class_step``): "auto" fits it under each of
+# ``osp_pyro.params.AHEAD_RULES`` and keeps the lower training loss.
+DEFAULT_AHEAD_RULE = "auto"

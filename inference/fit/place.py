@@ -9,15 +9,17 @@ evidence, the predictive mean and variance of every class at every place are mat
 (``PlaceData.observed_terms``); eta only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to a variance
 (``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
 
-``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, ``osp-pyro fit --places``):
+``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, the default
+``osp-pyro fit``):
 the base logits and the clips' spread of each effect (delta, eta, zeta and xi, the log factor on sigma_x) are
 ``pyro.param`` (type-II maximum likelihood over the training clips: clips are the sub-places the data has many of); the
 site effects have a weak N(0, SITE_EFFECT_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2
 under tau_s ~ HalfNormal(the clips' spread) given the fitted site effects (``site_spread``), times (1 + 1/S) for a new
 site's effect around S sites' mean: with one site (cv:scene) a new site is taken to differ from it as a clip does, the
 only spread the training data shows; no spread is set by hand. A new site is centred on the sites' mean effect
-(``Population.log_scale`` .., the base logits plus the sites' mean shift). The returned parameters hold an unseen
-place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
+(``Population.log_scale`` .., the base logits plus the sites' mean shift). The returned parameters keep the route's
+own table (for the places they were fitted on) and hold the population with the sites' posteriors, from which
+``osp_pyro.place.at_place`` gives an unseen place's table (``osp_pyro.place.for_sites`` picks which).
 
 ``adapt`` (a new place's tracks, one new site): by default (``ADAPT_REFIT``) the place's own class table, fitted
 on its tracks by ``inference.fit.scales`` (``refit_place``: a place's sigma_x, walk sds and class prior all differ,
@@ -232,7 +234,7 @@ def _units(windows: Windows) -> tuple[np.ndarray, Tensor, Tensor]:
 
 @dataclass
 class PlaceFit:
-    params: OSPParams      # with ``population``; class fields at the place (``osp_pyro.place.at_place``)
+    params: OSPParams      # with ``population``; class fields: the route's (fit_population) or the place's (adapt)
     seconds: float
     record: dict
 
@@ -256,7 +258,8 @@ def _windows(table: pd.DataFrame, params: OSPParams, every: int, what: str) -> W
 def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, iters: int = POPULATION_ITERS,
                    seed: int = 0) -> PlaceFit:
     """The population (base logits, the clips' spread, the sites' spread and effects) on the training ``table``;
-    ``params``: the route's fit with its scale classes (J > 1). Returns the table of an unseen place."""
+    ``params``: the route's fit with its scale classes (J > 1). Returns ``params`` with the population (their own
+    table kept: ``osp_pyro.place.for_sites`` picks an unseen place's)."""
     t0 = time.perf_counter()
     if params.n_scales < 2:
         raise ValueError("the place level acts on the scale classes: fit them first (scale_classes > 1)")
@@ -294,7 +297,9 @@ def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = P
     pop = Population(start.velocity_scales, start.future_scales, tuple(float(x) for x in base[:J]),
                      tuple(float(x) for x in base[J:]), total[0], total[1], clip_sd[0], clip_sd[1], places, total[2],
                      clip_sd[2], total[3], clip_sd[3], *(float(e.mean()) for e in effects[1:]))
-    fitted = at_place(params.replace(population=pop.to_dict()))
+    # the route's own table stays the file's (the places it was fitted on: osp_pyro.place.for_sites); the population
+    # gives a new place's (at_place)
+    fitted = params.replace(population=pop.to_dict(), place={})
     record = {"method": "Pyro SVI (AutoNormal over the site and clip effects and the sites' spread; base logits and "
                         "the clips' spread type-II ML)", "sites": len(names), "clips": len(site_of_clip),
               "windows": len(windows), "every": every, "iters": iters, "loss": loss,
@@ -315,7 +320,7 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
     t0 = time.perf_counter()
     if population_of(params) is None:
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
-                         "file, or fitted with places off); fit them again with `osp-pyro fit`")
+                         "file, or fitted with --no-places); fit them again with `osp-pyro fit`")
     if ADAPT_REFIT if refit is None else refit:
         return refit_place(params, table, site=site, every=every, t0=t0)
     return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,

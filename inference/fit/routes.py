@@ -33,7 +33,15 @@ from dataclasses import dataclass, replace
 
 import pandas as pd
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, DEFAULT_TRANSIENT, FIT_METHODS
+from inference.fit import (
+    DEFAULT_AHEAD_RULE,
+    DEFAULT_CLASSES,
+    DEFAULT_FIT_METHOD,
+    DEFAULT_PAST_CLASSES,
+    DEFAULT_PLACES,
+    DEFAULT_TRANSIENT,
+    FIT_METHODS,
+)
 from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
@@ -54,12 +62,13 @@ class RouteFit:
 def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSPParams | None = None, *,
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
-              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = False,
-              transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = None, **kwargs) -> RouteFit:
+              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = DEFAULT_PLACES,
+              transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
-    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``ahead_rule``
+    (``inference.fit.place.fit_population``: the parameters keep their own table and hold the population too);
+    ``ahead_rule``
     (``scale_classes``: ``"toward"``, ``"near"`` or ``"auto"``; None: the one ``params`` has) says what the classes'
     second prior table calls a vehicle ahead; ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:

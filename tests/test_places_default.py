@@ -1,0 +1,77 @@
+"""The default fit's file holds the place level: which table it predicts a seen site, a new place and a mixture with,
+how ``evaluate --params FILE`` and cv:K route them, and the CLI's ``--places`` / ``--no-places``."""
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from osp_pyro.params import OSPParams
+from osp_pyro.place import PlaceEffect, Population, at_place, for_sites
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+BASE = dict(u=[1.0] * 7, beta=[0.0] * 26, sigma_v=0.01, sigma_x=0.02, dt=0.1)
+
+
+def default_file() -> OSPParams:
+    """A file as the default fit writes it: its own (route's) table, a population that has seen two sites, no place."""
+    seen = PlaceEffect((0.1, -0.1), (0.05, 0.05), 0.2, 0.03, 10)
+    pop = Population((1.0, 1.0), (1.0, 3.0), (math.log(0.5), math.log(0.5)), (), 0.4, 0.3, 0.2, 0.1,
+                     {"intersection": seen, "roundabout": seen}, noise_sd=0.2, clip_noise_sd=0.1)
+    return OSPParams(**BASE, velocity_scales=(1.0, 1.0), scale_probs=(0.6, 0.4), future_scales=(1.0, 3.0),
+                     population=pop.to_dict())
+
+
+def test_a_seen_site_keeps_the_files_own_table_and_a_new_place_gets_the_populations():
+    p = default_file()
+    assert for_sites(p, np.array(["roundabout", "intersection", "roundabout"])) is p
+    new = for_sites(p, np.array(["vci_back", "p2p_bi"]))              # citr_dev: every clip its own site, none seen
+    want = at_place(p)
+    assert new.place["site"] is None and not new.place["seen"]
+    assert new.scale_probs == want.scale_probs and new.future_scales == want.future_scales
+    assert new.n_scales > p.n_scales and new.place["noise_nodes"] > 1     # integrated over the place effect
+    one = for_sites(p, ["vci_back"])
+    assert one.place["site"] == "vci_back" and not one.place["seen"] and one.scale_probs == want.scale_probs
+
+
+def test_seen_and_new_sites_at_once_are_an_error_and_files_at_a_place_or_without_a_population_are_kept():
+    p = default_file()
+    with pytest.raises(ValueError, match=r"\['roundabout'\] were seen .* \['vci_back'\] were not"):
+        for_sites(p, ["roundabout", "vci_back"])
+    placed = at_place(p, "roundabout")                  # an adapted or a place's file: its table everywhere
+    assert for_sites(placed, ["vci_back"]) is placed
+    old = OSPParams(**BASE)
+    assert for_sites(old, ["vci_back"]) is old
+
+
+def test_evaluate_with_a_file_predicts_a_new_place_as_the_populations(tmp_path):
+    import inference.evaluation.experiment as ex
+    from inference.types import PredictConfig
+    default_file().to_json(tmp_path / "p.json")
+    spec = ex.ParamsSpec.parse(str(tmp_path / "p.json"))
+    for sites, seen in ((["vci_back", "p2p_bi"], False), (["roundabout"], None)):
+        windows = SimpleNamespace(sites=np.array(sites), dt=0.1)
+        given, _ = ex.check_request(spec, None, windows, ["osp"], PredictConfig(), ex.FitSettings(), None, None)
+        assert (given.place or {}).get("seen") is seen
+
+
+def test_cv_k_fits_without_the_place_level_unless_told(monkeypatch):
+    """cv:K scores clips of the places its fits saw (their own table: the population would go unused, or make
+    every citr_dev clip a new place); cv:scene fits it, as before."""
+    import inference.evaluation.experiment as ex
+    seen = []
+    monkeypatch.setattr(ex, "crossval_params", lambda *a, **k: seen.append(k) or {})
+    for spec, options in (("cv:4", {}), ("cv:4", {"places": True}), ("cv:scene", {})):
+        ex.fold_plan(ex.ParamsSpec(None, spec), None, None, [["a"], ["b"]], None, ex.FitSettings(options=options), 0,
+                     False)
+    assert [k["places"] for k in seen] == [False, True, True]
+
+
+def test_the_fit_command_fits_the_place_level_unless_told_not_to():
+    from inference.cli.config import FitArgs, parse
+    from inference.cli.main import build_parser
+    parser = build_parser()
+    assert parse(FitArgs, parser.parse_args(["fit"])).places is True
+    assert parse(FitArgs, parser.parse_args(["fit", "--no-places"])).places is False
+    assert parse(FitArgs, parser.parse_args(["fit", "--places"])).places is True
