@@ -75,3 +75,28 @@ def test_the_fit_command_fits_the_place_level_unless_told_not_to():
     assert parse(FitArgs, parser.parse_args(["fit"])).places is True
     assert parse(FitArgs, parser.parse_args(["fit", "--no-places"])).places is False
     assert parse(FitArgs, parser.parse_args(["fit", "--places"])).places is True
+
+
+def test_predict_with_a_default_file_predicts_a_site_it_never_saw_as_a_new_place(tmp_path, monkeypatch, tt_dut):
+    import inference.prediction.forecast as forecast
+    from inference.cli.main import main
+    from osp_pyro.data import load
+    default_file().to_json(tmp_path / "p.json")
+    table = load(tt_dut / "intersection_05.txt", "tt")
+    table.assign(site="elsewhere").to_csv(tmp_path / "new.csv", index=False)
+    used = []
+
+    class Stop(Exception):
+        pass
+
+    def capture(windows, params, *a, **k):          # the forecast's parameters, before any prediction
+        used.append(params)
+        raise Stop
+
+    monkeypatch.setattr(forecast, "write_forecast", capture)
+    for data in (["--data", str(tt_dut / "intersection_05.txt")],
+                 ["--data", str(tmp_path / "new.csv"), "--format", "table", "--fps", "10"]):
+        with pytest.raises(Stop):
+            main(["predict", *data, "--params", str(tmp_path / "p.json"), "--method", "cv",
+                  "--out", str(tmp_path / "f.zarr"), "--no-progress"])
+    assert used[0].place == {} and used[1].place["site"] == "elsewhere" and not used[1].place["seen"]

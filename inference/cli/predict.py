@@ -117,6 +117,8 @@ def cmd_predict(args) -> None:
         params = params or scene.params
         source = "the embedded simulated scene (osp_pyro.simulate.embedded_scene())"
     params.check_dt(windows.dt, "the data")
+    from osp_pyro.place import for_sites
+    params = for_sites(params, windows.sites)  # a file with a population: a place it never saw is a new place of it
     if args.scheduler:                         # the same forecast, its shards predicted and written by Dask workers
         from inference.evaluation.distributed import Source, connect, predict
         data = Source(str(Path(args.data).resolve()), args.format or "tt", args.fps) if args.data else Source()
