@@ -15,8 +15,10 @@ class pairs how a pedestrian moved in the observed window with how they move nex
 "ahead" means: ``"toward"`` (default) the candidate rule, walking toward the vehicle's line; ``"near"`` the
 candidate region entered whichever way the pedestrian walks (``geometry.meets_vehicles(toward=False)``).
 ``population`` (optional) is the place level's population (``osp_pyro.place.Population``: the base class table,
-the spread of the place effects, the places seen); the class fields then hold the table at one place
-(``osp_pyro.place.at_place``), which ``place`` names (``{"site": None}``: an unseen place). Empty: no place level.
+the spread of the place effects, the places seen). With an empty ``place`` (the default fit's file) the class
+fields are the fit's own table, for the places it was fitted on, and ``osp_pyro.place.for_sites`` gives a place the
+population never saw its table; else they hold the table at one place (``osp_pyro.place.at_place``), which
+``place`` names (``{"site": None}``: an unseen place). Empty: no place level.
 ``transient_scale`` and ``transient_rho`` (optional, 0: the paper's form) add a transient to the desired velocity:
 the pedestrian moves at ``v_t + e_t`` with ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` while observed, a
 stationary AR(1) deviation (a sway, a step aside, a brief slowdown) that decays, ``e_t = rho e_{t-1}``, once the

@@ -12,6 +12,8 @@ the free-step sds; zeta (``{name}_past``, the same two levels) a log factor on t
 which tells the classes apart in a place's observed steps; xi (``{name}_noise``, in the fit's model) a log factor on
 the observation noise sigma_x, which differs between recordings more than the walk does and sets how closely the
 velocity estimate follows a window's last steps.
+A parameter file with a population and no place (the default ``osp-pyro fit``) keeps the fit's own table for the
+places it was fitted on; ``for_sites`` gives windows at sites the population never saw ``at_place``'s table.
 ``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
 clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
 clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen

@@ -2,7 +2,7 @@
 
 ``cmd_fit(args)`` loads ``--data`` (default: the 10 Hz DUT copy), fits (``inference.fit.routes.fit_route``:
 Pyro SVI-MAP by default (``inference.fit.DEFAULT_FIT_METHOD``), ``--method block-descent`` the paper's, then the
-``--scale-classes`` step), writes the parameters as JSON
+``--scale-classes`` step, then by default the place level's population: ``--places``), writes the parameters as JSON
 (``OSPParams.to_json``: top-level ``u``, ``beta``, ``sigma_v``, ..., provenance in ``extra``) and prints a summary.
 """
 from __future__ import annotations
@@ -85,5 +85,10 @@ def cmd_fit(args) -> None:
               f"{[round(x, 3) for x in params.scale_probs]}"
               + (f", pi with a vehicle ahead = {[round(x, 3) for x in params.ahead_scale_probs]}"
                  if params.ahead_scale_probs else "") + f", sigma_x = {params.sigma_x:.4f} m")
+    if params.population:
+        rec = params.extra.get("population_fit", {})
+        print(f"place level: a population over the sites {sorted(params.population['places'])} and "
+              f"{rec.get('clips', '?')} clips (what `osp-pyro adapt` and a place it never saw use; --no-places: "
+              f"without); vehicle-ahead rule {params.ahead_rule!r}")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 

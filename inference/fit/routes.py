@@ -22,6 +22,12 @@ windows with a vehicle ahead (``OSPParams.ahead_scale_probs``). When that step m
 (``fit_sigma_x``), the route fits u and beta once more at the new sigma_x (``refit``): measured on DUT, u and beta
 fitted at the paper's 0.05 m and predicted with a fitted 0.02 m made the vehicles hurt the predictive.
 
+By default (``DEFAULT_PLACES``) the route then fits the place level's population (``inference.fit.place``) and adds
+it to the parameters, whose own table is unchanged: what ``osp-pyro adapt`` and a place the fit never saw need
+(``osp_pyro.place.for_sites``). ``ahead_rule`` ``"auto"`` (``DEFAULT_AHEAD_RULE``) fits the classes under both
+rules of what a vehicle ahead is and keeps the lower training loss (``class_step``): on DUT and on each of its
+cv:4 folds that is the candidate rule, so its fits are those of that rule.
+
 Used by the leave-clips-out cross-validation (``inference.evaluation.crossval.crossval_params(fit_method=...)``,
 ``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.evaluation.recovery``. The route names
 are ``inference.fit.FIT_METHODS``.
