@@ -209,22 +209,25 @@ def test_place_data_terms_equal_the_scale_fits_closed_form():
     from inference.fit.scales import predictive, window_data
     from inference.kalman import class_log_evidence
     w = simulated_windows([0.0, 0.3], n=20)
-    p = sim_params()
     place = torch.tensor([0] * 20 + [1] * 20)
-    data = PlaceData(w, p, base_population(p), place)
     zeta = torch.tensor([0.0, 0.4], dtype=torch.float64)
     xi = torch.tensor([0.3, -0.2], dtype=torch.float64)
-    ev, d2, var0 = data.observed_terms(zeta, xi)
     y, z = window_data(w)
-    for k in (0, 1):
-        sig = torch.tensor([1.0, 1.0], dtype=torch.float64) * p.sigma_v * math.exp(float(zeta[k]))
-        sel = place == k
-        r = p.sigma_x / p.dt * math.exp(float(xi[k]))
-        _, mean, var = predictive(y[sel], sig, torch.zeros(2, dtype=torch.float64), r, p.dt,
-                                  free_sigmas=torch.zeros(2, dtype=torch.float64))
-        assert torch.allclose(ev[sel], class_log_evidence(y[sel], sig, r), rtol=1e-9, atol=1e-6)
-        assert torch.allclose(d2[sel], (z[sel][:, None] - mean).square().sum(-1), rtol=1e-7, atol=1e-9)
-        assert torch.allclose(var0[sel], var.expand_as(var0[sel]), rtol=1e-7, atol=1e-12)
+    # tied observed-window sds (computed once for both classes) and distinct ones, in the (past, free) pairs' layout
+    for scales in ((1.0, 1.0), (1.0, 2.5, 1.0, 2.5), (1.0, 1.0, 2.5, 2.5)):
+        J = len(scales)
+        p = sim_params().replace(velocity_scales=scales, future_scales=(1.0, 3.0) * (J // 2),
+                                 scale_probs=(1.0 / J,) * J)
+        ev, d2, var0 = PlaceData(w, p, base_population(p), place).observed_terms(zeta, xi)
+        for k in (0, 1):
+            sig = torch.tensor(scales, dtype=torch.float64) * p.sigma_v * math.exp(float(zeta[k]))
+            sel = place == k
+            r = p.sigma_x / p.dt * math.exp(float(xi[k]))
+            _, mean, var = predictive(y[sel], sig, torch.zeros(J, dtype=torch.float64), r, p.dt,
+                                      free_sigmas=torch.zeros(J, dtype=torch.float64))
+            assert torch.allclose(ev[sel], class_log_evidence(y[sel], sig, r), rtol=1e-9, atol=1e-6)
+            assert torch.allclose(d2[sel], (z[sel][:, None] - mean).square().sum(-1), rtol=1e-7, atol=1e-9)
+            assert torch.allclose(var0[sel], var.expand_as(var0[sel]), rtol=1e-7, atol=1e-12)
 
 
 def test_adapt_plan_never_scores_a_window_of_an_adaptation_clip():

@@ -95,7 +95,11 @@ class PlaceData:
         h = torch.tensor(horizons, dtype=torch.float64)
         self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
         sigma_v = pop_sigma_v(params)
-        self.past = torch.tensor(pop.velocity_scales, dtype=torch.float64) * sigma_v   # [J]
+        # the classes pair P observed-window sds with the free-step ones (inference.fit.scales): the observed terms
+        # are computed once per distinct sd [U] and given to its classes by ``self.of_class`` [J]
+        scales, self.of_class = torch.unique(torch.tensor(pop.velocity_scales, dtype=torch.float64),
+                                             return_inverse=True)
+        self.past = scales * sigma_v                                                   # [U]
         self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * sigma_v     # [J]
         self.place, self.pop = place, pop
         self.ahead = None
@@ -116,29 +120,30 @@ class PlaceData:
         Without free innovations z_h = h dt v_m (v_m one step past the last observed velocity), so with
         K = V0^2 + s^2 min(i, j) + r^2 I and c_i = V0^2 + s^2 i: mean h dt c' K^-1 y, variance (h dt)^2
         (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis."""
-        s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, J]
+        s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, U] (J below: of_class)
         r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
-        inv = 1.0 / (s2[..., None] * self.lam + r2[:, None, None])                 # [P, J, m] D^-1
-        a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, J]
+        inv = 1.0 / (s2[..., None] * self.lam + r2[:, None, None])                 # [P, U, m] D^-1
+        a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, U]
         logdet = -inv.log().sum(-1) + a.log()
         ci = (inv * self.uh * self.ih).sum(-1)                                     # u' D^-1 i
         ii = (inv * self.ih.square()).sum(-1)                                      # i' D^-1 i
         uu = (inv * self.uh.square()).sum(-1)
         # c' K^-1 c with c = V0^2 u + s^2 i (rotated)
         cc = (self.v0 ** 2 * uu + 2 * self.v0 * s2 * ci + s2.square() * ii
-              - self.v0 * (self.v0 * uu + s2 * ci).square() / a)                  # [P, J]
-        var_vm = self.v0 + s2 * self.m - cc                                        # [P, J]
-        invw = inv[self.place]                                                     # [B, J, m]
-        yu = torch.einsum("bmc,bjm->bjc", self.yu, invw)                          # [B, J, 2] u' D^-1 y
+              - self.v0 * (self.v0 * uu + s2 * ci).square() / a)                  # [P, U]
+        var_vm = self.v0 + s2 * self.m - cc                                        # [P, U]
+        invw = inv[self.place]                                                     # [B, U, m]
+        yu = torch.einsum("bmc,bjm->bjc", self.yu, invw)                          # [B, U, 2] u' D^-1 y
         yi = torch.einsum("bmc,bjm->bjc", self.yi, invw)                          # i' D^-1 y
         p = self.place
         quad = torch.einsum("bm,bjm->bj", self.yy, invw) - self.v0 * yu.square().sum(-1) / a[p]
         ev = -0.5 * quad - logdet[p] - self.m * math.log(2 * math.pi)
         cy = self.v0 * yu + s2[p][..., None] * yi                                  # c' D^-1 y
-        mu = cy - self.v0 * (self.v0 * uu[p] + s2[p] * ci[p])[..., None] * yu / a[p][..., None]   # [B, J, 2]
+        mu = cy - self.v0 * (self.v0 * uu[p] + s2[p] * ci[p])[..., None] * yu / a[p][..., None]   # [B, U, 2]
         d2 = (self.z[:, None] - self.h[None, None, :, None] * mu[:, :, None]).square().sum(-1)
-        var0 = self.h.square() * var_vm[p][..., None]                              # [B, J, H]
-        return ev, d2, var0
+        var0 = self.h.square() * var_vm[p][..., None]                              # [B, U, H]
+        c = self.of_class
+        return ev[:, c], d2[:, c], var0[:, c]
 
     def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor,
             xi: Tensor | None = None) -> Tensor:
