@@ -451,7 +451,7 @@ def test_scale_prior_where_a_vehicle_is_ahead_recovered():
 
 def test_class_evidence_is_the_dense_gaussian():
     """log N(y; 0, C_c + r^2 I) of ``class_log_evidence`` against torch's MultivariateNormal, both axes."""
-    from inference.fit.scales import class_covariance, class_log_evidence
+    from inference.kalman import class_covariance, class_log_evidence
     g = torch.Generator().manual_seed(0)
     y = torch.randn(5, 7, 2, generator=g, dtype=torch.float64)
     sig = torch.tensor([0.05, 0.3], dtype=torch.float64)
@@ -461,6 +461,36 @@ def test_class_evidence_is_the_dense_gaussian():
                                                      class_covariance(7, s) + 0.25 * torch.eye(7, dtype=torch.float64))
         want = mvn.log_prob(y.transpose(1, 2)).sum(-1)
         assert torch.allclose(got[:, j], want, atol=1e-9)
+
+
+def test_the_class_predictive_is_the_dense_gaussian_conditioning_with_shared_observed_sds():
+    """``scales.predictive`` (evidence and means once per observed-window sd) against the prior times
+    ``class_log_evidence`` and the dense Gaussian conditioning of z_h on y per class, tied and untied, and
+    ``composite_nll`` against the mixture written out."""
+    from inference.fit.scales import composite_nll, predictive
+    from inference.kalman import class_covariance, class_log_evidence
+    g = torch.Generator().manual_seed(1)
+    B, m, dt, hs = 6, 9, 0.1, (2, 5)
+    y = 0.3 * torch.randn(B, m, 2, generator=g, dtype=torch.float64)
+    z = 0.2 * torch.randn(B, 2, 2, generator=g, dtype=torch.float64)
+    past = torch.tensor([0.05, 0.05, 0.4, 0.4], dtype=torch.float64)       # two observed sds, each with two free
+    free = torch.tensor([0.1, 0.7, 0.1, 0.7], dtype=torch.float64)
+    log_pi = torch.log_softmax(torch.randn(4, generator=g, dtype=torch.float64), -1)
+    lpc, mean, var = predictive(y, past, log_pi, 0.2, dt, hs, free_sigmas=free, shared=2)
+    assert torch.allclose(lpc, torch.log_softmax(class_log_evidence(y, past, 0.2) + log_pi, -1), atol=1e-10)
+    n_v = m + max(hs)
+    A = torch.zeros(len(hs), n_v, dtype=torch.float64)
+    for i, h in enumerate(hs):
+        A[i, m:m + h] = dt
+    for c in range(4):
+        C = class_covariance(n_v, past[c], free[c], switch=m)
+        K = C[:m, :m] + 0.04 * torch.eye(m, dtype=torch.float64)
+        G = A @ C[:, :m] @ torch.linalg.inv(K)                                  # E[z | y] = G y, per axis
+        assert torch.allclose(mean[:, c], torch.einsum("hm,bmc->bhc", G, y), atol=1e-10)
+        assert torch.allclose(var[c], torch.diagonal(A @ C @ A.T - G @ C[:m] @ A.T), atol=1e-10)
+    lg = -0.5 * (z[:, None] - mean).square().sum(-1) / var - torch.log(2 * math.pi * var)
+    want = -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+    assert torch.allclose(composite_nll(y, z, past, log_pi, 0.2, dt, hs, free_sigmas=free, shared=2), want, atol=1e-10)
 
 
 def test_fit_route_fits_scale_classes_on_the_training_clips_only():

@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
-from inference.kalman import class_covariance, class_log_evidence
+from inference.kalman import class_covariance
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_ahead
@@ -73,10 +73,11 @@ def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
 
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
                outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1,
-               transient: tuple | None = None):
+               transient: tuple | None = None, expand: bool = True):
     """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model; ``free_sigmas``
     [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``; ``shared``: runs of
-    that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence is computed once;
+    that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence and means are
+    computed once (``expand=False``: the means [B, J / shared, H, 2] of each run);
     ``transient`` (scale, rho): the velocity is v + e with the transient e (``osp_pyro.model.transient_covariance``)."""
     B, m = y.shape[:2]
     yt = y.transpose(1, 2).reshape(2 * B, m)
@@ -92,16 +93,18 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     L = torch.linalg.cholesky(C[:, :m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
     Czy = A @ C[:, :, :m]                                                      # [J, H, m]
     G = torch.cholesky_solve(Czy.transpose(1, 2), L).transpose(1, 2)           # [J, H, m]
-    means = torch.einsum("nm,jhm->njh", yt, G).view(B, 2, len(sigmas), -1).permute(0, 2, 3, 1)   # [B, J, H, 2]
+    # the mean depends on the observed-window sd only (the free steps' innovations are independent of the past)
+    Gs = G[::shared]                                                           # [J / shared, H, m]
+    means = torch.einsum("nm,jhm->njh", yt, Gs).view(B, 2, len(Gs), -1).permute(0, 2, 3, 1)   # [B, J / shared, H, 2]
+    means = means.repeat_interleave(shared, 1) if expand else means
     variances = torch.diagonal(A @ C @ A.T, dim1=-2, dim2=-1) - (G * Czy).sum(-1)               # [J, H]
-    if transient is None:
-        ll = class_log_evidence(y, sigmas[::shared], obs_sd, outer).repeat_interleave(shared, -1) + log_pi
-    else:                                   # the evidence N(y; 0, C_c[obs] + r^2 I) from the Cholesky factors above
-        outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m) if outer is None else outer
-        Ls = L[::shared]
-        quad = outer @ torch.cholesky_inverse(Ls).reshape(len(Ls), -1).T                              # [B, J / shared]
-        logdet = 2 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
-        ll = (-0.5 * quad - logdet - m * math.log(2 * math.pi)).repeat_interleave(shared, -1) + log_pi
+    # the evidence N(y; 0, C_c[obs] + r^2 I) (inference.kalman.class_log_evidence) from the Cholesky factors above:
+    # one matrix product over the [B, m^2] outer products for every observed-window sd
+    outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m) if outer is None else outer
+    Ls = L[::shared]
+    quad = outer @ torch.cholesky_inverse(Ls).reshape(len(Ls), -1).T                                  # [B, J / shared]
+    logdet = 2 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
+    ll = (-0.5 * quad - logdet - m * math.log(2 * math.pi)).repeat_interleave(shared, -1) + log_pi
     return ll - ll.logsumexp(-1, keepdim=True), means, variances
 
 
@@ -109,8 +112,9 @@ def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: 
                   horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None,
                   shared: int = 1, transient: tuple | None = None) -> Tensor:
     """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
-    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared, transient)
-    d2 = (z[:, None] - mean).square().sum(-1)                                  # [B, J, H]
+    lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared, transient,
+                                expand=False)
+    d2 = (z[:, None] - mean).square().sum(-1).repeat_interleave(shared, 1)     # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
 
