@@ -100,3 +100,29 @@ def test_predict_with_a_default_file_predicts_a_site_it_never_saw_as_a_new_place
             main(["predict", *data, "--params", str(tmp_path / "p.json"), "--method", "cv",
                   "--out", str(tmp_path / "f.zarr"), "--no-progress"])
     assert used[0].place == {} and used[1].place["site"] == "elsewhere" and not used[1].place["seen"]
+
+
+def test_a_diverging_place_fit_is_said_and_leaves_the_routes_fit_without_a_population(monkeypatch, caplog):
+    """The place level's SVI on a degenerate table (here: a likelihood of NaN) is a ``PlaceFitError`` naming the
+    step; the default route then keeps its own fit, says so, and records why (adapt refuses such a file)."""
+    import torch
+
+    import inference.fit.place as place
+    from inference.fit.routes import RouteFit, with_population
+    p = default_file().replace(population={})
+    data = place.PlaceData.__new__(place.PlaceData)
+    data.place, data.weight = torch.zeros(3, dtype=torch.long), 0.2
+    monkeypatch.setattr(place.PlaceData, "nll", lambda self, *a: torch.full((3,), float("nan"), dtype=torch.float64))
+    pop = place.base_population(p)
+    with pytest.raises(place.PlaceFitError, match="diverged at step 1 of 5 on 3 windows"):
+        place._svi(data, pop, 1, torch.zeros(1, dtype=torch.long), True, 5, 0)
+
+    def diverge(*a, **k):
+        raise place.PlaceFitError("the place level's SVI diverged at step 3")
+
+    monkeypatch.setattr(place, "fit_population", diverge)
+    rf = RouteFit(p, "svi-map", 1.0, 5, 5, False, None)
+    with caplog.at_level("WARNING"):
+        out = with_population(rf, None, 0)
+    assert not out.params.population and "diverged at step 3" in out.params.extra["population_fit"]["skipped"]
+    assert "no population fitted" in caplog.text

@@ -199,9 +199,19 @@ def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, l
     model = lambda: place_model(data, pop, n_sites, site_of_clip, learn)        # noqa: E731
     guide = AutoNormal(model, init_scale=0.02)
     svi = SVI(model, guide, pyro.optim.ClippedAdam({"lr": 0.05, "lrd": 0.995}), Trace_ELBO())
+    losses = []
     with torch_threads(1):      # small tensors: one thread measured 6x faster than two (bench adapt)
-        losses = [svi.step() for _ in range(iters)]
+        for i in range(iters):
+            try:
+                losses.append(svi.step())
+            except ValueError as e:      # Pyro's check of a distribution's arguments: the ELBO's steps diverged
+                raise PlaceFitError(f"the place level's SVI diverged at step {i + 1} of {iters} on {len(data)} "
+                                    f"windows ({str(e).splitlines()[0]})") from None
     return guide, float(np.mean(losses[-20:])) / len(data)
+
+
+class PlaceFitError(ValueError):
+    """The place level's SVI did not give finite values (e.g. a degenerate class table: noise-free tracks)."""
 
 
 def _effect(guide, k: int, windows: int) -> PlaceEffect:

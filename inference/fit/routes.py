@@ -34,6 +34,7 @@ are ``inference.fit.FIT_METHODS``.
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, replace
 
@@ -52,6 +53,8 @@ from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
 from osp_pyro.params import AHEAD_RULES, OSPParams
+
+log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 
 
 @dataclass
@@ -90,11 +93,22 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                         refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, **kwargs)
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
-            from inference.fit.place import fit_population
-            t0 = time.perf_counter()
-            rf = replace(rf, params=fit_population(table, rf.params, seed=seed).params,
-                         seconds=rf.seconds + time.perf_counter() - t0)
+            rf = with_population(rf, table, seed)
         return rf
+
+
+def with_population(rf: RouteFit, table: pd.DataFrame, seed: int) -> RouteFit:
+    """``rf`` with the place level's population (``inference.fit.place.fit_population``); if its fit diverges (a
+    degenerate class table, e.g. noise-free tracks), the route's fit without it, said in a warning and in
+    ``extra["population_fit"]["skipped"]`` (``osp-pyro adapt`` then refuses the file, naming the reason)."""
+    from inference.fit.place import PlaceFitError, fit_population
+    t0 = time.perf_counter()
+    try:
+        params = fit_population(table, rf.params, seed=seed).params
+    except PlaceFitError as e:
+        log.warning(f"no population fitted: {e}")
+        params = rf.params.replace(extra={**rf.params.extra, "population_fit": {"skipped": str(e)}})
+    return replace(rf, params=params, seconds=rf.seconds + time.perf_counter() - t0)
 
 
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
