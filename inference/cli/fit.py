@@ -90,5 +90,8 @@ def cmd_fit(args) -> None:
         print(f"place level: a population over the sites {sorted(params.population['places'])} and "
               f"{rec.get('clips', '?')} clips (what `osp-pyro adapt` and a place it never saw use; --no-places: "
               f"without); vehicle-ahead rule {params.ahead_rule!r}")
+    elif args.places:
+        why = params.extra.get("population_fit", {}).get("skipped") or "it acts on the scale classes (J = 1 has none)"
+        print(f"no place level: {why}; osp-pyro adapt will refuse this file")
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
 
