@@ -12,6 +12,8 @@ the free-step sds; zeta (``{name}_past``, the same two levels) a log factor on t
 which tells the classes apart in a place's observed steps; xi (``{name}_noise``, in the fit's model) a log factor on
 the observation noise sigma_x, which differs between recordings more than the walk does and sets how closely the
 velocity estimate follows a window's last steps.
+A parameter file with a population and no place (the default ``osp-pyro fit``) keeps the fit's own table for the
+places it was fitted on; ``for_sites`` gives windows at sites the population never saw ``at_place``'s table.
 ``Population`` holds the population mean (the base table: s, f, logit pi, logit pi(ahead)), the spread of a new
 clip's effect at a new site (``logit_sd``, ``scale_sd``: tau_s and tau combined, omega_s and omega), the spread of
 clips within a site (``clip_logit_sd`` tau, ``clip_scale_sd`` omega), and the posteriors of the sites it has seen
@@ -229,6 +231,25 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
         place=json.loads(json.dumps({"site": site, "seen": seen, "nodes": NODES, "effect": asdict(effect),
                                      "noise_nodes": NOISE_NODES, "noise_sd": noise_sd,
                                      "noise_evidence": NOISE_EVIDENCE})))
+
+
+def for_sites(params: OSPParams, sites) -> OSPParams:
+    """The parameters that predict windows at ``sites`` (their ``Windows.sites``): ``params`` themselves unless they
+    hold a population and are at no place (the default fit's file), and then their own table where the population
+    has seen every site (the places they were fitted on) and ``at_place``'s unseen-place table where it has seen
+    none (named by the site if there is one); windows at both kinds of site at once are an error (predict them
+    apart). A file already at a place (adapted, or an unseen place's) is its place's table everywhere."""
+    pop = population_of(params)
+    if pop is None or params.place:
+        return params
+    names = sorted({str(s) for s in sites})
+    unseen = [s for s in names if s not in pop.places]
+    if not unseen:
+        return params
+    if len(unseen) < len(names):
+        raise ValueError(f"the data's sites {[s for s in names if s in pop.places]} were seen by the parameters' "
+                         f"population and {unseen} were not: predict the two kinds of place separately")
+    return at_place(params, unseen[0] if len(unseen) == 1 else None)
 
 
 def new_clip_noise_sd(pop: Population, clip_windows) -> float:

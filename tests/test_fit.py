@@ -451,7 +451,7 @@ def test_scale_prior_where_a_vehicle_is_ahead_recovered():
 
 def test_class_evidence_is_the_dense_gaussian():
     """log N(y; 0, C_c + r^2 I) of ``class_log_evidence`` against torch's MultivariateNormal, both axes."""
-    from inference.fit.scales import class_covariance, class_log_evidence
+    from inference.kalman import class_covariance, class_log_evidence
     g = torch.Generator().manual_seed(0)
     y = torch.randn(5, 7, 2, generator=g, dtype=torch.float64)
     sig = torch.tensor([0.05, 0.3], dtype=torch.float64)
@@ -463,28 +463,61 @@ def test_class_evidence_is_the_dense_gaussian():
         assert torch.allclose(got[:, j], want, atol=1e-9)
 
 
+def test_the_class_predictive_is_the_dense_gaussian_conditioning_with_shared_observed_sds():
+    """``scales.predictive`` (evidence and means once per observed-window sd) against the prior times
+    ``class_log_evidence`` and the dense Gaussian conditioning of z_h on y per class, tied and untied, and
+    ``composite_nll`` against the mixture written out."""
+    from inference.fit.scales import composite_nll, predictive
+    from inference.kalman import class_covariance, class_log_evidence
+    g = torch.Generator().manual_seed(1)
+    B, m, dt, hs = 6, 9, 0.1, (2, 5)
+    y = 0.3 * torch.randn(B, m, 2, generator=g, dtype=torch.float64)
+    z = 0.2 * torch.randn(B, 2, 2, generator=g, dtype=torch.float64)
+    past = torch.tensor([0.05, 0.05, 0.4, 0.4], dtype=torch.float64)       # two observed sds, each with two free
+    free = torch.tensor([0.1, 0.7, 0.1, 0.7], dtype=torch.float64)
+    log_pi = torch.log_softmax(torch.randn(4, generator=g, dtype=torch.float64), -1)
+    lpc, mean, var = predictive(y, past, log_pi, 0.2, dt, hs, free_sigmas=free, shared=2)
+    assert torch.allclose(lpc, torch.log_softmax(class_log_evidence(y, past, 0.2) + log_pi, -1), atol=1e-10)
+    n_v = m + max(hs)
+    A = torch.zeros(len(hs), n_v, dtype=torch.float64)
+    for i, h in enumerate(hs):
+        A[i, m:m + h] = dt
+    for c in range(4):
+        C = class_covariance(n_v, past[c], free[c], switch=m)
+        K = C[:m, :m] + 0.04 * torch.eye(m, dtype=torch.float64)
+        G = A @ C[:, :m] @ torch.linalg.inv(K)                                  # E[z | y] = G y, per axis
+        assert torch.allclose(mean[:, c], torch.einsum("hm,bmc->bhc", G, y), atol=1e-10)
+        assert torch.allclose(var[c], torch.diagonal(A @ C @ A.T - G @ C[:m] @ A.T), atol=1e-10)
+    lg = -0.5 * (z[:, None] - mean).square().sum(-1) / var - torch.log(2 * math.pi * var)
+    want = -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+    assert torch.allclose(composite_nll(y, z, past, log_pi, 0.2, dt, hs, free_sigmas=free, shared=2), want, atol=1e-10)
+
+
 def test_fit_route_fits_scale_classes_on_the_training_clips_only():
     from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
     from inference.fit.routes import fit_route
     scene = simulate_scene(n_clips=2, pedestrians_per_clip=8, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=5)
-    from osp_pyro.place import NODES, population_of
-    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3, places=True)
+    from osp_pyro.place import NODES, at_place, population_of
+    res = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)    # the default: places on
     p, pop = res.params, population_of(res.params)
-    # the classes fitted (the population's base table), then the unseen place's table: each class x NODES
-    assert pop.n_classes == 3 * 2 and pop.velocity_scales[0] == 1.0 and p.n_scales == 3 * 2 * NODES
-    assert abs(sum(p.scale_probs) - 1) < 1e-6 and p.place["site"] is None
+    # the classes fitted (the population's base table), and the file keeps them as its own table (no place)
+    assert pop.n_classes == 3 * 2 and pop.velocity_scales[0] == 1.0 and p.n_scales == 3 * 2 and p.place == {}
+    assert abs(sum(p.scale_probs) - 1) < 1e-6 and at_place(p).n_scales == 3 * 2 * NODES   # a new place's table
     assert len(set(pop.velocity_scales)) == 2 and len(set(pop.future_scales)) == 3   # (observed sd, free sd) pairs
     assert "population_fit" in p.extra
-    off = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3)   # the default: no place level
-    assert off.params.n_scales == 3 * 2 and not off.params.population
-    assert off.params.velocity_scales == pop.velocity_scales
+    off = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=3, places=False)
+    assert off.params.n_scales == 3 * 2 and not off.params.population and "population_fit" not in off.params.extra
+    assert off.params.replace(extra={}) == p.replace(population={}, extra={})       # the same table, u, beta
+    # the default rule is "auto": both fitted, the lower training loss kept
+    losses = p.extra["scale_classes"]["ahead_rule_loss"]
+    assert set(losses) == {"toward", "near"} and p.ahead_rule == min(losses, key=losses.get)
     assert p.extra["scale_classes"]["windows"] > 0 and p.extra["data"]["clips"] == ["sim_00"]
     same = fit_route(scene.table, "svi-map", SIMULATION_PARAMS, clips=["sim_00"], epochs=2)   # J = 1 given: no step
     assert same.params.n_scales == 1 and "scale_classes" not in same.params.extra
     plain = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, scale_classes=1)   # the paper's one walk
     assert plain.params.n_scales == 1 and "scale_classes" not in plain.params.extra
     default = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2)       # no params given: DEFAULT_CLASSES
-    assert default.params.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES == 8 and population_of(default.params) is None
+    assert default.params.n_scales == DEFAULT_CLASSES * DEFAULT_PAST_CLASSES == 8 and population_of(default.params)
     assert "windows_ahead" in default.params.extra["scale_classes"]
     tied = fit_route(scene.table, "svi-map", clips=["sim_00"], epochs=2, past_classes=None)
     assert tied.params.n_scales == DEFAULT_CLASSES and tied.params.future_scales == ()

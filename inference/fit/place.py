@@ -9,15 +9,17 @@ evidence, the predictive mean and variance of every class at every place are mat
 (``PlaceData.observed_terms``); eta only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to a variance
 (``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
 
-``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, ``osp-pyro fit --places``):
+``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, the default
+``osp-pyro fit``):
 the base logits and the clips' spread of each effect (delta, eta, zeta and xi, the log factor on sigma_x) are
 ``pyro.param`` (type-II maximum likelihood over the training clips: clips are the sub-places the data has many of); the
 site effects have a weak N(0, SITE_EFFECT_PRIOR^2) prior. The sites' spread is then the posterior mean of tau_s^2
 under tau_s ~ HalfNormal(the clips' spread) given the fitted site effects (``site_spread``), times (1 + 1/S) for a new
 site's effect around S sites' mean: with one site (cv:scene) a new site is taken to differ from it as a clip does, the
 only spread the training data shows; no spread is set by hand. A new site is centred on the sites' mean effect
-(``Population.log_scale`` .., the base logits plus the sites' mean shift). The returned parameters hold an unseen
-place's table (``osp_pyro.place.at_place``) and the population with the sites' posteriors.
+(``Population.log_scale`` .., the base logits plus the sites' mean shift). The returned parameters keep the route's
+own table (for the places they were fitted on) and hold the population with the sites' posteriors, from which
+``osp_pyro.place.at_place`` gives an unseen place's table (``osp_pyro.place.for_sites`` picks which).
 
 ``adapt`` (a new place's tracks, one new site): by default (``ADAPT_REFIT``) the place's own class table, fitted
 on its tracks by ``inference.fit.scales`` (``refit_place``: a place's sigma_x, walk sds and class prior all differ,
@@ -93,7 +95,11 @@ class PlaceData:
         h = torch.tensor(horizons, dtype=torch.float64)
         self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
         sigma_v = pop_sigma_v(params)
-        self.past = torch.tensor(pop.velocity_scales, dtype=torch.float64) * sigma_v   # [J]
+        # the classes pair P observed-window sds with the free-step ones (inference.fit.scales): the observed terms
+        # are computed once per distinct sd [U] and given to its classes by ``self.of_class`` [J]
+        scales, self.of_class = torch.unique(torch.tensor(pop.velocity_scales, dtype=torch.float64),
+                                             return_inverse=True)
+        self.past = scales * sigma_v                                                   # [U]
         self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * sigma_v     # [J]
         self.place, self.pop = place, pop
         self.ahead = None
@@ -114,29 +120,30 @@ class PlaceData:
         Without free innovations z_h = h dt v_m (v_m one step past the last observed velocity), so with
         K = V0^2 + s^2 min(i, j) + r^2 I and c_i = V0^2 + s^2 i: mean h dt c' K^-1 y, variance (h dt)^2
         (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis."""
-        s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, J]
+        s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, U] (J below: of_class)
         r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
-        inv = 1.0 / (s2[..., None] * self.lam + r2[:, None, None])                 # [P, J, m] D^-1
-        a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, J]
+        inv = 1.0 / (s2[..., None] * self.lam + r2[:, None, None])                 # [P, U, m] D^-1
+        a = 1.0 + self.v0 * (inv * self.uh.square()).sum(-1)                       # [P, U]
         logdet = -inv.log().sum(-1) + a.log()
         ci = (inv * self.uh * self.ih).sum(-1)                                     # u' D^-1 i
         ii = (inv * self.ih.square()).sum(-1)                                      # i' D^-1 i
         uu = (inv * self.uh.square()).sum(-1)
         # c' K^-1 c with c = V0^2 u + s^2 i (rotated)
         cc = (self.v0 ** 2 * uu + 2 * self.v0 * s2 * ci + s2.square() * ii
-              - self.v0 * (self.v0 * uu + s2 * ci).square() / a)                  # [P, J]
-        var_vm = self.v0 + s2 * self.m - cc                                        # [P, J]
-        invw = inv[self.place]                                                     # [B, J, m]
-        yu = torch.einsum("bmc,bjm->bjc", self.yu, invw)                          # [B, J, 2] u' D^-1 y
+              - self.v0 * (self.v0 * uu + s2 * ci).square() / a)                  # [P, U]
+        var_vm = self.v0 + s2 * self.m - cc                                        # [P, U]
+        invw = inv[self.place]                                                     # [B, U, m]
+        yu = torch.einsum("bmc,bjm->bjc", self.yu, invw)                          # [B, U, 2] u' D^-1 y
         yi = torch.einsum("bmc,bjm->bjc", self.yi, invw)                          # i' D^-1 y
         p = self.place
         quad = torch.einsum("bm,bjm->bj", self.yy, invw) - self.v0 * yu.square().sum(-1) / a[p]
         ev = -0.5 * quad - logdet[p] - self.m * math.log(2 * math.pi)
         cy = self.v0 * yu + s2[p][..., None] * yi                                  # c' D^-1 y
-        mu = cy - self.v0 * (self.v0 * uu[p] + s2[p] * ci[p])[..., None] * yu / a[p][..., None]   # [B, J, 2]
+        mu = cy - self.v0 * (self.v0 * uu[p] + s2[p] * ci[p])[..., None] * yu / a[p][..., None]   # [B, U, 2]
         d2 = (self.z[:, None] - self.h[None, None, :, None] * mu[:, :, None]).square().sum(-1)
-        var0 = self.h.square() * var_vm[p][..., None]                              # [B, J, H]
-        return ev, d2, var0
+        var0 = self.h.square() * var_vm[p][..., None]                              # [B, U, H]
+        c = self.of_class
+        return ev[:, c], d2[:, c], var0[:, c]
 
     def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor,
             xi: Tensor | None = None) -> Tensor:
@@ -192,9 +199,19 @@ def _svi(data: PlaceData, pop: Population, n_sites: int, site_of_clip: Tensor, l
     model = lambda: place_model(data, pop, n_sites, site_of_clip, learn)        # noqa: E731
     guide = AutoNormal(model, init_scale=0.02)
     svi = SVI(model, guide, pyro.optim.ClippedAdam({"lr": 0.05, "lrd": 0.995}), Trace_ELBO())
+    losses = []
     with torch_threads(1):      # small tensors: one thread measured 6x faster than two (bench adapt)
-        losses = [svi.step() for _ in range(iters)]
+        for i in range(iters):
+            try:
+                losses.append(svi.step())
+            except ValueError as e:      # Pyro's check of a distribution's arguments: the ELBO's steps diverged
+                raise PlaceFitError(f"the place level's SVI diverged at step {i + 1} of {iters} on {len(data)} "
+                                    f"windows ({str(e).splitlines()[0]})") from None
     return guide, float(np.mean(losses[-20:])) / len(data)
+
+
+class PlaceFitError(ValueError):
+    """The place level's SVI did not give finite values (e.g. a degenerate class table: noise-free tracks)."""
 
 
 def _effect(guide, k: int, windows: int) -> PlaceEffect:
@@ -232,7 +249,7 @@ def _units(windows: Windows) -> tuple[np.ndarray, Tensor, Tensor]:
 
 @dataclass
 class PlaceFit:
-    params: OSPParams      # with ``population``; class fields at the place (``osp_pyro.place.at_place``)
+    params: OSPParams      # with ``population``; class fields: the route's (fit_population) or the place's (adapt)
     seconds: float
     record: dict
 
@@ -256,7 +273,8 @@ def _windows(table: pd.DataFrame, params: OSPParams, every: int, what: str) -> W
 def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, iters: int = POPULATION_ITERS,
                    seed: int = 0) -> PlaceFit:
     """The population (base logits, the clips' spread, the sites' spread and effects) on the training ``table``;
-    ``params``: the route's fit with its scale classes (J > 1). Returns the table of an unseen place."""
+    ``params``: the route's fit with its scale classes (J > 1). Returns ``params`` with the population (their own
+    table kept: ``osp_pyro.place.for_sites`` picks an unseen place's)."""
     t0 = time.perf_counter()
     if params.n_scales < 2:
         raise ValueError("the place level acts on the scale classes: fit them first (scale_classes > 1)")
@@ -294,7 +312,9 @@ def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = P
     pop = Population(start.velocity_scales, start.future_scales, tuple(float(x) for x in base[:J]),
                      tuple(float(x) for x in base[J:]), total[0], total[1], clip_sd[0], clip_sd[1], places, total[2],
                      clip_sd[2], total[3], clip_sd[3], *(float(e.mean()) for e in effects[1:]))
-    fitted = at_place(params.replace(population=pop.to_dict()))
+    # the route's own table stays the file's (the places it was fitted on: osp_pyro.place.for_sites); the population
+    # gives a new place's (at_place)
+    fitted = params.replace(population=pop.to_dict(), place={})
     record = {"method": "Pyro SVI (AutoNormal over the site and clip effects and the sites' spread; base logits and "
                         "the clips' spread type-II ML)", "sites": len(names), "clips": len(site_of_clip),
               "windows": len(windows), "every": every, "iters": iters, "loss": loss,
@@ -315,7 +335,7 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
     t0 = time.perf_counter()
     if population_of(params) is None:
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
-                         "file, or fitted with places off); fit them again with `osp-pyro fit`")
+                         "file, or fitted with --no-places); fit them again with `osp-pyro fit`")
     if ADAPT_REFIT if refit is None else refit:
         return refit_place(params, table, site=site, every=every, t0=t0)
     return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,

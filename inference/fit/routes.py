@@ -22,22 +22,39 @@ windows with a vehicle ahead (``OSPParams.ahead_scale_probs``). When that step m
 (``fit_sigma_x``), the route fits u and beta once more at the new sigma_x (``refit``): measured on DUT, u and beta
 fitted at the paper's 0.05 m and predicted with a fitted 0.02 m made the vehicles hurt the predictive.
 
+By default (``DEFAULT_PLACES``) the route then fits the place level's population (``inference.fit.place``) and adds
+it to the parameters, whose own table is unchanged: what ``osp-pyro adapt`` and a place the fit never saw need
+(``osp_pyro.place.for_sites``). ``ahead_rule`` ``"auto"`` (``DEFAULT_AHEAD_RULE``) fits the classes under both
+rules of what a vehicle ahead is and keeps the lower training loss (``class_step``): on DUT and on each of its
+cv:4 folds that is the candidate rule, so its fits are those of that rule.
+
 Used by the leave-clips-out cross-validation (``inference.evaluation.crossval.crossval_params(fit_method=...)``,
 ``osp-pyro evaluate --params cv:4 --fit-method ...``) and by ``inference.evaluation.recovery``. The route names
 are ``inference.fit.FIT_METHODS``.
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, replace
 
 import pandas as pd
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PAST_CLASSES, DEFAULT_TRANSIENT, FIT_METHODS
+from inference.fit import (
+    DEFAULT_AHEAD_RULE,
+    DEFAULT_CLASSES,
+    DEFAULT_FIT_METHOD,
+    DEFAULT_PAST_CLASSES,
+    DEFAULT_PLACES,
+    DEFAULT_TRANSIENT,
+    FIT_METHODS,
+)
 from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
 from osp_pyro.params import AHEAD_RULES, OSPParams
+
+log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 
 
 @dataclass
@@ -54,12 +71,13 @@ class RouteFit:
 def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSPParams | None = None, *,
               clips=None, seed: int = 0, use_all: bool = False, progress: bool = False,
               scale_classes: int | None = None, past_classes: int | None = DEFAULT_PAST_CLASSES,
-              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = False,
-              transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = None, **kwargs) -> RouteFit:
+              fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = DEFAULT_PLACES,
+              transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
-    (``inference.fit.place.fit_population``: the parameters then hold an unseen place's table); ``ahead_rule``
+    (``inference.fit.place.fit_population``: the parameters keep their own table and hold the population too);
+    ``ahead_rule``
     (``scale_classes``: ``"toward"``, ``"near"`` or ``"auto"``; None: the one ``params`` has) says what the classes'
     second prior table calls a vehicle ahead; ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
@@ -75,11 +93,22 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                         refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, **kwargs)
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
-            from inference.fit.place import fit_population
-            t0 = time.perf_counter()
-            rf = replace(rf, params=fit_population(table, rf.params, seed=seed).params,
-                         seconds=rf.seconds + time.perf_counter() - t0)
+            rf = with_population(rf, table, seed)
         return rf
+
+
+def with_population(rf: RouteFit, table: pd.DataFrame, seed: int) -> RouteFit:
+    """``rf`` with the place level's population (``inference.fit.place.fit_population``); if its fit diverges (a
+    degenerate class table, e.g. noise-free tracks), the route's fit without it, said in a warning and in
+    ``extra["population_fit"]["skipped"]`` (``osp-pyro adapt`` then refuses the file, naming the reason)."""
+    from inference.fit.place import PlaceFitError, fit_population
+    t0 = time.perf_counter()
+    try:
+        params = fit_population(table, rf.params, seed=seed).params
+    except PlaceFitError as e:
+        log.warning(f"no population fitted: {e}")
+        params = rf.params.replace(extra={**rf.params.extra, "population_fit": {"skipped": str(e)}})
+    return replace(rf, params=params, seconds=rf.seconds + time.perf_counter() - t0)
 
 
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
