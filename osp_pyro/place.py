@@ -222,7 +222,11 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     expand = lambda probs: tuple(float(p * wk) for p in probs for wk in w)                          # noqa: E731
     # s_c sigma_v exp(zeta) while observed: sigma_v carries exp(zeta), so the free-step factors divide it out
     sigma_v = pop_sigma_v(params) * math.exp(zeta)
+    # each class's transient (an absolute m/s scale and a decay, not a factor of sigma_v) holds at all its nodes
+    per_node = lambda values: tuple(v for v in values for _ in w) if len(values) == J else values  # noqa: E731
     return params.replace(
+        class_transient_scales=per_node(params.class_transient_scales),
+        class_transient_rhos=per_node(params.class_transient_rhos),
         sigma_v=sigma_v, sigma_x=pop_sigma_x(params) * math.exp(xi),
         velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
         future_scales=tuple(f_c * fk / math.exp(zeta) for f_c in pop.future_scales for fk in factors),

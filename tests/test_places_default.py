@@ -35,6 +35,18 @@ def test_a_seen_site_keeps_the_files_own_table_and_a_new_place_gets_the_populati
     assert one.place["site"] == "vci_back" and not one.place["seen"] and one.scale_probs == want.scale_probs
 
 
+def test_each_class_keeps_its_transient_at_every_node_of_a_place():
+    """Class transients (``--fit-options '{"transient": "class"}'``) follow their class into the place's table: each of
+    class c's nodes has class c's scale and rho, and a file without them stays without them."""
+    from dataclasses import replace
+    p = replace(default_file(), class_transient_scales=(0.1, 0.3), class_transient_rhos=(0.5, 0.95))
+    for q in (at_place(p), at_place(p, "roundabout")):
+        nodes = q.n_scales // p.n_scales
+        assert nodes > 1 and q.transients == tuple(
+            tuple(v for v in values for _ in range(nodes)) for values in ((0.1, 0.3), (0.5, 0.95)))
+    assert not at_place(default_file()).class_transient_scales
+
+
 def test_seen_and_new_sites_at_once_are_an_error_and_files_at_a_place_or_without_a_population_are_kept():
     p = default_file()
     with pytest.raises(ValueError, match=r"\['roundabout'\] were seen .* \['vci_back'\] were not"):
