@@ -55,3 +55,23 @@ def test_predict_cli_passes_the_method_options(tmp_path, capsys):
     assert refined < alone
     assert main(["predict", "--options", '{"velocity_spread": 1}', "--out", str(tmp_path / "q.csv")]) == 2
     assert "velocity_spread" in capsys.readouterr().err
+
+
+def test_the_command_line_process_freezes_its_imports_and_main_in_process_does_not(tmp_path, capsys):
+    """``osp-pyro`` (``main()``, this process's command line) imports the model and the command with the garbage
+    collector off, freezes what they made and freezes everything at exit (``one_command_process``); ``main(argv)``
+    called in-process, as here, leaves the collector as it was."""
+    import gc
+    import subprocess
+    import sys
+
+    from inference.cli.main import main
+    frozen = gc.get_freeze_count()
+    assert main(["data", "--data", str(tmp_path / "missing.csv")]) == 2           # a quick failing command
+    assert gc.get_freeze_count() == frozen and gc.isenabled()
+    capsys.readouterr()
+    code = ("import atexit, gc, sys; from inference.cli import main as m; m.one_command_process('inference.cli.data'); "
+            "assert gc.isenabled() and 'torch' in sys.modules and 'inference.cli.data' in sys.modules; "
+            "print(gc.get_freeze_count())")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert int(run.stdout) > 100_000                    # torch's objects, out of every later collection

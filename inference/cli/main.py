@@ -12,7 +12,9 @@ the input, a full disk or another failed write are one line on stderr and exit 2
 from __future__ import annotations
 
 import argparse
+import atexit
 import errno
+import gc
 import importlib
 import logging
 import signal
@@ -41,6 +43,7 @@ def run(target: str):
     def call(namespace):
         module, func = target.split(":")
         return getattr(importlib.import_module(module), func)(parse(COMMANDS[namespace.command], namespace))
+    call.module = target.split(":")[0]
     return call
 
 
@@ -322,16 +325,40 @@ def command_session():
 
 
 def main(argv=None) -> int:
+    """Run the command of ``argv`` (None: this process's own command line, the ``osp-pyro`` script, and the process
+    ends with the command: ``one_command_process``); its exit code."""
     args = build_parser().parse_args(argv)
     with command_session():
-        return run_command(args)
+        return run_command(args, one_command=argv is None)
 
 
-def run_command(args) -> int:
+def one_command_process(module: str) -> None:
+    """Import the model (``osp_pyro``: torch, pyro, pandas) and the command's ``module`` with Python's cyclic
+    garbage collector off, then freeze what they made, and freeze everything at exit: for a process that runs
+    one command and ends.
+
+    Importing torch makes about a million objects, and every full collection walks them all: during the imports
+    that is a few tenths of a second, after them every full collection again (in forked workers, copying the
+    pages it touches), and at exit the interpreter's final collections cost more than half a second of CPU.
+    Frozen objects are never collected: only garbage made before the freeze could leak, and the process ends
+    soon."""
+    gc.disable()
+    try:
+        importlib.import_module("osp_pyro")
+        importlib.import_module(module)
+    finally:
+        gc.freeze()
+        gc.enable()
+        atexit.register(gc.freeze)
+
+
+def run_command(args, one_command: bool = False) -> int:
     """``args.func(args)``, every expected failure one line on stderr: exit 2 (bad input, a failed write),
-    130 (Ctrl-C), 143 (SIGTERM)."""
+    130 (Ctrl-C), 143 (SIGTERM). ``one_command``: this process ends with the command (``one_command_process``)."""
     try:
         from inference.util.resources import reuse_freed_memory
+        if one_command:
+            one_command_process(args.func.module)   # inside the try, as the next line: Ctrl-C while torch loads
         from osp_pyro.data import DataError  # inside the try: Ctrl-C while torch loads is handled too
         reuse_freed_memory()
         try:
