@@ -45,10 +45,10 @@ CHUNK = 2048             # most windows per batch: bounds memory (a batch's samp
 
 
 def batch_size(n_windows: int, workers: int) -> int:
-    """``CHUNK`` windows per batch, or fewer: at least ``workers + 1`` batches (the batches, hence the store's
-    chunks and the weights' rounding, of earlier versions, whose first batch was predicted before the fork)."""
-    parts = workers + 1 if workers > 1 else 1
-    return max(1, min(CHUNK, -(-n_windows // parts)))
+    """``CHUNK`` windows per batch, or fewer: at least one batch per worker, so that a small run (the main job)
+    is one batch per worker and waits for no second one (the batches are the store's chunks; the samples do not
+    depend on them, the weights only to rounding)."""
+    return max(1, min(CHUNK, -(-n_windows // max(workers, 1))))
 
 
 def check_arguments(args) -> None:
