@@ -79,8 +79,12 @@ class Bank:
 
 
 def doubled(a: Tensor, dtype: torch.dtype) -> Tensor:
-    """[M, S] -> [S, 2M] step-major and doubled (``Bank``)."""
-    return torch.cat([a.T, a.T], 1).to(dtype).contiguous()
+    """[M, S] -> [S, 2M] step-major and doubled (``Bank``): the transposing copy once, then its copy."""
+    M = a.shape[0]
+    out = torch.empty(a.shape[1], 2 * M, dtype=dtype)
+    out[:, :M] = a.T
+    out[:, M:] = out[:, :M]
+    return out
 
 
 def make_proposal(bank: NoiseBank, n_obs: int, sigma_v: float, obs_sd: float, gain: float, dtype: torch.dtype,
