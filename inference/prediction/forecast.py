@@ -117,12 +117,10 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     # each running the sampler in-process; keyed noise makes the batches independent.
     workers, threads = getattr(options, "workers", 1), getattr(options, "threads", None)
 
-    def prediction(batch: Windows) -> Prediction:
-        with torch_threads(threads):
-            return check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
-
     def dataset(batch: Windows):
-        return to_dataset(batch, prediction(batch), method=method, dtype=dtype)
+        with torch_threads(threads):
+            pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
+        return to_dataset(batch, pred, method=method, dtype=dtype)
 
     def batch(start: int):
         part = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
@@ -137,23 +135,10 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
         # The first window here, every batch in the workers: what every process builds on first use (the
         # sampler's noise bank and proposals, xarray's imports; the sink's store) is then built once, before the
         # fork, and inherited by the workers, and no batch waits for a serial one (the machine's other cores idle).
-        first = windows.select(torch.arange(1))
-        template = to_dataset(first, beside_imports(lambda: prediction(first)), method=method, dtype=dtype)
+        template = dataset(windows.select(torch.arange(1)))
         if sink is not None:
             sink(template, None)
     yield from forked_map(batch, starts, workers)
-
-
-def beside_imports(fn):
-    """``fn()`` in a thread while this one imports xarray and zarr (the Datasets' and the store's): a sampler's
-    first call builds its noise bank and proposals in large torch operations, which release the GIL, so the two
-    overlap on two cores."""
-    from concurrent.futures import ThreadPoolExecutor
-    with ThreadPoolExecutor(1) as pool:
-        result = pool.submit(fn)
-        import xarray  # noqa: F401
-        import zarr  # noqa: F401
-        return result.result()
 
 
 def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),
