@@ -75,3 +75,12 @@ def test_the_command_line_process_freezes_its_imports_and_main_in_process_does_n
             "print(gc.get_freeze_count())")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     assert int(run.stdout) > 100_000                    # torch's objects, out of every later collection
+
+
+def test_a_small_run_is_one_batch_per_worker_and_a_large_one_chunks_of_chunk():
+    """``osp-pyro predict``'s batches (the store's chunks): the main job's 1,097 windows on 2 workers are 2 batches
+    (no worker waits for a second one), a large run batches of ``CHUNK``, one process one batch up to it."""
+    from inference.cli.predict import CHUNK, batch_size
+    assert batch_size(1097, 2) == 549 and -(-1097 // batch_size(1097, 2)) == 2
+    assert batch_size(10 ** 6, 2) == CHUNK and batch_size(10 ** 6, 1) == CHUNK
+    assert batch_size(1097, 1) == 1097 and batch_size(1, 4) == 1 and batch_size(0, 2) == 1

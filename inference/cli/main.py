@@ -17,6 +17,7 @@ import errno
 import gc
 import importlib
 import logging
+import os
 import signal
 import sys
 from contextlib import contextmanager
@@ -325,11 +326,28 @@ def command_session():
 
 
 def main(argv=None) -> int:
-    """Run the command of ``argv`` (None: this process's own command line, the ``osp-pyro`` script, and the process
-    ends with the command: ``one_command_process``); its exit code."""
+    """Run the command of ``argv``; its exit code. ``argv`` None: this process's own command line (the ``osp-pyro``
+    script), and the process ends with the command (``one_command_process``, ``end_process``)."""
     args = build_parser().parse_args(argv)
     with command_session():
-        return run_command(args, one_command=argv is None)
+        code = run_command(args, one_command=argv is None)
+    if argv is None:
+        end_process(code)
+    return code
+
+
+def end_process(code: int) -> None:
+    """End this process now with exit status ``code``: its exit handlers run (``atexit``: logging, the forked
+    workers, temporary files) and its streams are flushed, but the interpreter does not tear down every module
+    (torch's alone take a few tenths of a second). Every output is complete by now: written, closed and renamed
+    into place before the command returned."""
+    atexit._run_exitfuncs()                  # what os._exit would skip (the interpreter runs these at exit too)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):        # a closed pipe (osp-pyro ... | head): status 120, as Python's own exit
+            code = code or 120
+    os._exit(code)
 
 
 def one_command_process(module: str) -> None:
