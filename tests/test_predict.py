@@ -57,24 +57,28 @@ def test_predict_cli_passes_the_method_options(tmp_path, capsys):
     assert "velocity_spread" in capsys.readouterr().err
 
 
-def test_the_command_line_process_freezes_its_imports_and_main_in_process_does_not(tmp_path, capsys):
+def test_the_command_line_process_freezes_its_imports_and_ends_with_its_handlers_run(tmp_path, capsys):
     """``osp-pyro`` (``main()``, this process's command line) imports the model and the command with the garbage
-    collector off, freezes what they made and freezes everything at exit (``one_command_process``); ``main(argv)``
-    called in-process, as here, leaves the collector as it was."""
+    collector off and freezes what they made (``one_command_process``), then ends at once with the command's exit
+    status, its exit handlers run and its output flushed (``end_process``); ``main(argv)`` called in-process, as
+    here, returns and leaves the collector as it was."""
     import gc
     import subprocess
     import sys
 
     from inference.cli.main import main
+    missing = str(tmp_path / "missing.csv")
     frozen = gc.get_freeze_count()
-    assert main(["data", "--data", str(tmp_path / "missing.csv")]) == 2           # a quick failing command
+    assert main(["data", "--data", missing]) == 2                              # a quick failing command
     assert gc.get_freeze_count() == frozen and gc.isenabled()
     capsys.readouterr()
-    code = ("import atexit, gc, sys; from inference.cli import main as m; m.one_command_process('inference.cli.data'); "
-            "assert gc.isenabled() and 'torch' in sys.modules and 'inference.cli.data' in sys.modules; "
-            "print(gc.get_freeze_count())")
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
-    assert int(run.stdout) > 100_000                    # torch's objects, out of every later collection
+    code = ("import atexit, gc, sys; from inference.cli.main import main; "
+            "atexit.register(lambda: print('frozen', gc.get_freeze_count(), gc.isenabled(), 'torch' in sys.modules)); "
+            f"sys.argv = ['osp-pyro', 'data', '--data', {missing!r}]; main(); print('main returned')")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "osp-pyro data: error:" in run.stderr, run
+    word, count, enabled, torch_loaded = run.stdout.split()       # the handler ran, its line flushed, nothing after
+    assert word == "frozen" and int(count) > 100_000 and enabled == "True" and torch_loaded == "True"
 
 
 def test_a_small_run_is_one_batch_per_worker_and_a_large_one_chunks_of_chunk():
