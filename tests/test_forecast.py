@@ -154,6 +154,23 @@ def test_a_store_from_a_template_written_by_forked_workers_is_the_one_process_st
         np.testing.assert_array_equal(arr[...], a[name][...])
     with pytest.raises(ValueError, match="created by a template or the batch at window 0"):
         ZarrStore(tmp_path / "four.zarr", len(w), 8).write(batches[1], 8)
+    # forked workers wait for the store their parent creates meanwhile (here late: after they have finished)
+    from inference.util.forked import forked_map
+    late = ZarrStore(tmp_path / "late.zarr", len(w), 8)
+
+    def create_late():
+        time.sleep(0.3)
+        late.write(batches[0].isel(window=slice(0, 1)), None)
+    counts = list(forked_map(lambda i: late.write(batches[i], 8 * i), range(len(batches)), 2, create_late))
+    late.close()
+    assert [c["windows"] for c in counts] == [8, 8, 1] and meta(one) == meta(tmp_path / "late.zarr")
+    for name, arr in zarr.open_group(str(tmp_path / "late.zarr"), mode="r").arrays():
+        np.testing.assert_array_equal(arr[...], a[name][...])
+
+    def fails():
+        raise OSError("no space left")
+    with pytest.raises(OSError, match="no space left"):             # raised here, the workers stopped
+        list(forked_map(lambda i: time.sleep(30), range(2), 2, fails))
 
 
 def test_scratch_buffers_are_reused_only_inside_reusing():

@@ -26,7 +26,9 @@ frame). Positions are float32 where every coordinate of the data is within ``FLO
 """
 from __future__ import annotations
 
+import os
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -106,8 +108,8 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
 
     ``sink(dataset, start)``: called on each batch where it is computed (here, or in the forked workers when
     there are any), its result yielded instead of the Dataset (``ZarrStore.write``: every batch written by the
-    process that computed it); with workers, first ``sink(template, None)`` here, ``template`` the first
-    window's Dataset (``ZarrStore``: the store, created before the workers write into it)."""
+    process that computed it); with workers, ``sink(template, None)`` here once they have started, ``template``
+    the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it)."""
     options = check_options([method], config.options, config.paper_compat)[method]
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
@@ -129,16 +131,17 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
         with scratch.reusing():            # each batch written before the next: its large arrays reuse memory
             return sink(dataset(part), start)
 
-    starts = range(0, len(windows), chunk_size)
+    starts, meanwhile = range(0, len(windows), chunk_size), None
     if workers > 1 and len(starts) > 1:
         cfg = replace(cfg, options={**cfg.options, "workers": 1})
         # The first window here, every batch in the workers: what every process builds on first use (the
-        # sampler's noise bank and proposals, xarray's imports; the sink's store) is then built once, before the
-        # fork, and inherited by the workers, and no batch waits for a serial one (the machine's other cores idle).
+        # sampler's noise bank and proposals, xarray's imports) is then built once, before the fork, and
+        # inherited by the workers, and no batch waits for a serial one (the machine's other cores idle). The
+        # sink's store is created from the template here while the workers compute (``ZarrStore``: they wait).
         template = dataset(windows.select(torch.arange(1)))
         if sink is not None:
-            sink(template, None)
-    yield from forked_map(batch, starts, workers)
+            meanwhile = partial(sink, template, None)
+    yield from forked_map(batch, starts, workers, meanwhile)
 
 
 def forecast(data, params: OSPParams | str | None, method: str = "osp", config: PredictConfig = PredictConfig(),
@@ -225,36 +228,54 @@ class ZarrStore:
     whichever process computed it (no two batches share a chunk: one zarr chunk of ``chunk`` windows, default
     the first batch's, per batch and variable, whole along the other dimensions). Memory does not grow with the
     number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
-    then renames it into place)."""
+    then renames it into place).
+
+    The process that makes the ``ZarrStore`` creates the store; a forked worker's batch waits until it exists
+    (``created``, shared with the workers), so that the store can be created while the workers compute."""
 
     def __init__(self, path: Path, n_windows: int, chunk: int | None = None):
-        self.path, self.n_windows, self.chunk, self.created = Path(path), n_windows, chunk, False
+        import multiprocessing as mp
+
+        import zarr  # noqa: F401  (imported here, before any fork: the workers inherit it)
+        self.path, self.n_windows, self.chunk = Path(path), n_windows, chunk
+        self.owner, self.created = os.getpid(), mp.get_context("fork").Event()
 
     def write(self, ds, start: int | None) -> dict | None:
         n = ds.sizes["window"]
-        if not self.created:
+        if os.getpid() != self.owner:
+            self.wait_created()
+        elif not self.created.is_set():
             if start not in (0, None):
                 raise ValueError(f"ZarrStore {self.path}: the store is created by a template or the batch at "
                                  f"window 0, not by the batch at {start}")
-            chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
-            # the window coordinates too (clip, start_frame, agent_id: one chunk of the whole array by default)
-            encoding = {v: {"chunks": tuple(chunk if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
-                        for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
-            ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
-            self.created = True
-            if self.n_windows > n:
-                import zarr
-                for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
-                    dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
-                    if "window" in dims:
-                        arr.resize(tuple(self.n_windows if d == "window" else k for d, k in zip(dims, arr.shape)))
-            if start is None:
-                return None
-        else:
-            fixed = [v for v in ds.variables if "window" not in ds[v].dims]      # step, t, xy, obs_step: written
-            ds.drop_vars(fixed).to_zarr(self.path, region={"window": slice(start, start + n)}, zarr_format=2,
-                                        consolidated=False)
+            self.create(ds)
+            return None if start is None else batch_counts(ds)
+        fixed = [v for v in ds.variables if "window" not in ds[v].dims]      # step, t, xy, obs_step: written
+        ds.drop_vars(fixed).to_zarr(self.path, region={"window": slice(start, start + n)}, zarr_format=2,
+                                    consolidated=False)
         return batch_counts(ds)
+
+    def create(self, ds) -> None:
+        """The store of ``ds``'s variables, every window variable sized for ``n_windows``, with ``ds``'s windows."""
+        import zarr
+        n = ds.sizes["window"]
+        chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
+        # the window coordinates too (clip, start_frame, agent_id: one chunk of the whole array by default)
+        encoding = {v: {"chunks": tuple(chunk if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
+                    for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
+        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
+        if self.n_windows > n:
+            for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
+                dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
+                if "window" in dims:
+                    arr.resize(tuple(self.n_windows if d == "window" else k for d, k in zip(dims, arr.shape)))
+        self.created.set()
+
+    def wait_created(self) -> None:
+        """In a forked worker: until the owner has created the store (a RuntimeError if the owner has ended)."""
+        while not self.created.wait(1.0):
+            if os.getppid() != self.owner:
+                raise RuntimeError(f"ZarrStore {self.path}: the process creating the store ended before creating it")
 
     def close(self) -> None:
         import zarr

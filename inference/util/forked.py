@@ -19,11 +19,15 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
-def forked_map(fn: Callable[[T], R], items: Sequence[T], workers: int) -> Iterator[R]:
+def forked_map(fn: Callable[[T], R], items: Sequence[T], workers: int,
+               meanwhile: Callable[[], None] | None = None) -> Iterator[R]:
     """``fn(item)`` for each of ``items``, in order: here when ``workers`` <= 1, else in ``workers`` forked
-    processes (module docstring). An exception in a worker is raised here (a ``RuntimeError`` naming it when it
-    cannot be pickled); the workers are stopped when the iterator ends, fails or is closed."""
+    processes (module docstring). ``meanwhile()``: called here once, after the workers have started (first,
+    without workers). An exception in a worker is raised here (a ``RuntimeError`` naming it when it cannot be
+    pickled), as is one of ``meanwhile``; the workers are stopped when the iterator ends, fails or is closed."""
     if workers <= 1 or len(items) <= 1:
+        if meanwhile is not None:
+            meanwhile()
         yield from map(fn, items)
         return
     ctx = mp.get_context("fork")
@@ -50,6 +54,8 @@ def forked_map(fn: Callable[[T], R], items: Sequence[T], workers: int) -> Iterat
     for p in procs:
         p.start()
     try:
+        if meanwhile is not None:
+            meanwhile()
         for i in range(len(items)):
             reader, proc = pipes[i % workers][0], procs[i % workers]
             while not reader.poll(0.5):
