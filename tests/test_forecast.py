@@ -173,6 +173,30 @@ def test_a_store_from_a_template_written_by_forked_workers_is_the_one_process_st
         list(forked_map(lambda i: time.sleep(30), range(2), 2, fails))
 
 
+def test_without_posix_semaphores_a_store_is_written_by_one_process_and_workers_say_why_not(scene, tmp_path,
+                                                                                            monkeypatch):
+    """Forked workers wait for the store through a semaphore (``ZarrStore.created``); where there is none (some
+    sandboxes) one process still writes the store, and workers fail with a RuntimeError saying what to do."""
+    import multiprocessing as mp
+
+    import xarray as xr
+
+    from inference.prediction.forecast import write_forecast
+
+    def no_semaphores(self):
+        raise OSError(38, "Function not implemented")
+    monkeypatch.setattr(type(mp.get_context("fork")), "Event", no_semaphores)
+    s, w = scene
+    w = w.select(torch.arange(10))
+    write_forecast(w, s.params, "osp", PredictConfig(n_samples=10), tmp_path / "one.zarr", chunk_size=5)
+    whole = forecast(w, s.params, "osp", PredictConfig(n_samples=10), chunk_size=5)
+    np.testing.assert_array_equal(xr.open_zarr(tmp_path / "one.zarr")["samples"].values, whole["samples"].values)
+    with pytest.raises(RuntimeError, match="--workers 1"):
+        write_forecast(w, s.params, "osp", PredictConfig(n_samples=10, options={"workers": 2}), tmp_path / "two.zarr",
+                       chunk_size=5)
+    assert not (tmp_path / "two.zarr").exists()
+
+
 def test_scratch_buffers_are_reused_only_inside_reusing():
     from inference.util import scratch
     a, b = scratch.empty("t", (3, 4), torch.float64), scratch.empty("t", (3, 4), torch.float64)

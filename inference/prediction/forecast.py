@@ -237,14 +237,18 @@ class ZarrStore:
         import multiprocessing as mp
 
         import zarr  # noqa: F401  (imported here, before any fork: the workers inherit it)
-        self.path, self.n_windows, self.chunk = Path(path), n_windows, chunk
-        self.owner, self.created = os.getpid(), mp.get_context("fork").Event()
+        self.path, self.n_windows, self.chunk, self.exists = Path(path), n_windows, chunk, False
+        self.owner = os.getpid()
+        try:
+            self.created = mp.get_context("fork").Event()       # set once the store exists, seen by the workers
+        except (OSError, ValueError):        # no POSIX semaphores (some sandboxes) or no fork: one process only
+            self.created = None
 
     def write(self, ds, start: int | None) -> dict | None:
         n = ds.sizes["window"]
         if os.getpid() != self.owner:
             self.wait_created()
-        elif not self.created.is_set():
+        elif not self.exists:
             if start not in (0, None):
                 raise ValueError(f"ZarrStore {self.path}: the store is created by a template or the batch at "
                                  f"window 0, not by the batch at {start}")
@@ -269,10 +273,15 @@ class ZarrStore:
                 dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
                 if "window" in dims:
                     arr.resize(tuple(self.n_windows if d == "window" else k for d, k in zip(dims, arr.shape)))
-        self.created.set()
+        self.exists = True
+        if self.created is not None:
+            self.created.set()
 
     def wait_created(self) -> None:
         """In a forked worker: until the owner has created the store (a RuntimeError if the owner has ended)."""
+        if self.created is None:
+            raise RuntimeError(f"ZarrStore {self.path}: forked workers cannot wait for the store on this system (no "
+                               "POSIX semaphores); predict in one process (--workers 1)")
         while not self.created.wait(1.0):
             if os.getppid() != self.owner:
                 raise RuntimeError(f"ZarrStore {self.path}: the process creating the store ended before creating it")
