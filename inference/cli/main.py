@@ -12,9 +12,12 @@ the input, a full disk or another failed write are one line on stderr and exit 2
 from __future__ import annotations
 
 import argparse
+import atexit
 import errno
+import gc
 import importlib
 import logging
+import os
 import signal
 import sys
 from contextlib import contextmanager
@@ -41,6 +44,7 @@ def run(target: str):
     def call(namespace):
         module, func = target.split(":")
         return getattr(importlib.import_module(module), func)(parse(COMMANDS[namespace.command], namespace))
+    call.module = target.split(":")[0]
     return call
 
 
@@ -322,16 +326,57 @@ def command_session():
 
 
 def main(argv=None) -> int:
+    """Run the command of ``argv``; its exit code. ``argv`` None: this process's own command line (the ``osp-pyro``
+    script), and the process ends with the command (``one_command_process``, ``end_process``)."""
     args = build_parser().parse_args(argv)
     with command_session():
-        return run_command(args)
+        code = run_command(args, one_command=argv is None)
+    if argv is None:
+        end_process(code)
+    return code
 
 
-def run_command(args) -> int:
+def end_process(code: int) -> None:
+    """End this process now with exit status ``code``: its exit handlers run (``atexit``: logging, the forked
+    workers, temporary files) and its streams are flushed, but the interpreter does not tear down every module
+    (torch's alone take a few tenths of a second). Every output is complete by now: written, closed and renamed
+    into place before the command returned."""
+    atexit._run_exitfuncs()                  # what os._exit would skip (the interpreter runs these at exit too)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):        # a closed pipe (osp-pyro ... | head): status 120, as Python's own exit
+            code = code or 120
+    os._exit(code)
+
+
+def one_command_process(module: str) -> None:
+    """Import the model (``osp_pyro``: torch, pyro, pandas) and the command's ``module`` with Python's cyclic
+    garbage collector off, then freeze what they made, and freeze everything at exit: for a process that runs
+    one command and ends.
+
+    Importing torch makes about a million objects, and every full collection walks them all: during the imports
+    that is a few tenths of a second, after them every full collection again (in forked workers, copying the
+    pages it touches), and at exit the interpreter's final collections cost more than half a second of CPU.
+    Frozen objects are never collected: only garbage made before the freeze could leak, and the process ends
+    soon."""
+    gc.disable()
+    try:
+        importlib.import_module("osp_pyro")
+        importlib.import_module(module)
+    finally:
+        gc.freeze()
+        gc.enable()
+        atexit.register(gc.freeze)
+
+
+def run_command(args, one_command: bool = False) -> int:
     """``args.func(args)``, every expected failure one line on stderr: exit 2 (bad input, a failed write),
-    130 (Ctrl-C), 143 (SIGTERM)."""
+    130 (Ctrl-C), 143 (SIGTERM). ``one_command``: this process ends with the command (``one_command_process``)."""
     try:
         from inference.util.resources import reuse_freed_memory
+        if one_command:
+            one_command_process(args.func.module)   # inside the try, as the next line: Ctrl-C while torch loads
         from osp_pyro.data import DataError  # inside the try: Ctrl-C while torch loads is handled too
         reuse_freed_memory()
         try:
