@@ -267,6 +267,22 @@ def test_refit_place_fits_the_places_own_table_and_keeps_the_population():
     assert q.place["site"] == "new" and q.place["seen"] and q.place["refit"]
 
 
+def test_refit_place_refits_the_files_class_transients_at_the_place():
+    """A file with class transients (``--fit-options '{"transient": "class"}'``) adapts to a place with its
+    transients refitted there, as the class table is: the same numbers as inference.fit.scales' class-transient fit."""
+    from inference.fit.place import adapt
+    from inference.fit.scales import fit_scale_classes
+    from osp_pyro.simulate import simulate_scene
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    P = at_place(with_population()).replace(dt=0.1)
+    P = P.replace(class_transient_scales=(0.05,) * P.n_scales, class_transient_rhos=(0.9,) * P.n_scales)
+    q = adapt(P, scene.table, site="new", refit=True).params
+    ref = fit_scale_classes(scene.table, P.single_walk(), 2, every=8, past_classes=1, ahead_prior=False,
+                            transient="class").params
+    assert q.has_transient and len(q.class_transient_scales) == q.n_scales
+    assert q.transients == ref.transients and q.velocity_scales == ref.velocity_scales
+
+
 def test_cv_scene_fits_the_place_level_unless_told_not_to(monkeypatch):
     """cv:scene predicts each scene type as an unseen place (its fits hold the population); cv:K does not
     (tests/test_places_default.py: what cv:K passes)."""
