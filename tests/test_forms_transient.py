@@ -9,13 +9,12 @@ import pytest
 import torch
 from pyro import poutine
 
-from inference.fit.scales import HORIZON_STEPS, fit_scales, predictive
-from inference.sampling import predict_osp
+from inference.fit.scales import HORIZON_STEPS, fit_scales
 from inference.sampling.transient import decay_tables
-from inference.types import PredictConfig
 from inference.util.threads import torch_threads
 from osp_pyro.model import osp_model
 from osp_pyro.params import OSPParams
+from tests.test_transient import assert_sampler_is_the_closed_form, closed_form_moments, one_window
 
 pytestmark = pytest.mark.usefixtures("one_thread")          # many small torch operations
 # two classes: a calm one whose sway fades in a few steps, a manoeuvring one whose deviation fades over seconds
@@ -65,53 +64,26 @@ def test_the_models_transient_is_each_windows_class_ar1():
 
 def _walk(params: OSPParams, n_obs: int = 30, n_pred: int = 50):
     """One window without vehicles: a walk at 1.2 m/s along x with a slowdown in its last second."""
-    import numpy as np
-    import pandas as pd
-
-    from osp_pyro.data import Windows
     speed = torch.full((n_obs,), 1.2, dtype=torch.float64)
     speed[-10:] = torch.linspace(1.1, 0.4, 10, dtype=torch.float64)
     obs = torch.zeros(1, n_obs, 2, dtype=torch.float64)
     obs[0, 1:, 0] = params.dt * speed[1:].cumsum(0)
     obs[0, :, 1] = 0.02 * torch.sin(torch.arange(n_obs, dtype=torch.float64))
-    index = pd.DataFrame({"clip": "synthetic", "start_frame": 0, "agent_id": np.arange(1), "scene": 0})
-    scenes = pd.DataFrame({"clip": ["synthetic"], "start_frame": [0], "n_pedestrians": [1], "n_vehicles": [0],
-                           "n_vehicles_stationary": [0]})
-    return Windows(observed=obs, future=torch.zeros(1, n_pred, 2, dtype=torch.float64),
-                   scene=torch.zeros(1, dtype=torch.long), vehicles=torch.zeros(1, 0, n_obs + n_pred, 2,
-                                                                                 dtype=torch.float64),
-                   vehicle_mask=torch.zeros(1, 0, dtype=torch.bool), index=index, scenes=scenes)
+    return one_window(obs, n_pred)
 
 
 def test_sampler_predictive_is_the_closed_form_with_class_transients():
     """No vehicle: the sampler's weighted free positions at 1..5 s have the mean and variance of the closed-form
     class mixture in which each class has its own transient (``scales.predictive``)."""
     params = CLASSES.replace(sigma_v=0.03, future_scales=(2.0, 0.5))
-    w = _walk(params)
-    K = 16384
-    pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64"}))
-    x = pred.samples[0, :, torch.tensor(HORIZON_STEPS) - 1] - w.observed[0, -1]       # [K, H, 2]
-    wt = pred.weights[0].double()
-    assert float(pred.ess[0]) == pytest.approx(K)                                    # q = 1 everywhere: exact draws
-    y = (w.observed[:, 1:] - w.observed[:, :-1]) / params.dt
-    sig = torch.tensor(params.velocity_scales, dtype=torch.float64) * params.sigma_v
-    free = torch.tensor(params.free_scales, dtype=torch.float64) * params.sigma_v
     tr = tuple(torch.tensor(v, dtype=torch.float64)[:, None, None]
                for v in (params.class_transient_scales, params.class_transient_rhos))
-    lpc, mean, var = predictive(y, sig, torch.tensor(params.scale_probs, dtype=torch.float64).log(),
-                                params.sigma_x / params.dt, params.dt, free_sigmas=free, transient=tr)
-    pc = lpc[0].exp()                                                                 # [J]
-    m = (pc[:, None, None] * mean[0]).sum(0)                                          # [H, 2]
-    second = (pc[:, None] * (var + mean[0].square().sum(-1) / 2)).sum(0)              # E|x|^2 / 2 per axis
-    est = (wt[:, None, None] * x).sum(0)
-    sd = ((second - m.square().sum(-1) / 2).clamp_min(1e-12)).sqrt()                  # [H]
-    assert ((est - m).abs() <= 4 * sd[:, None] / math.sqrt(K) + 1e-9).all(), (est, m)
-    emp_var = (wt[:, None, None] * (x - est).square()).sum(0).mean(-1)
-    torch.testing.assert_close(emp_var, sd.square(), rtol=0.08, atol=1e-9)
+    w = _walk(params)
+    assert_sampler_is_the_closed_form(w, params, tr, K=16384)
     # and the classes' transients matter: one shared transient predicts another mean
-    shared = predictive(y, sig, torch.tensor(params.scale_probs, dtype=torch.float64).log(),
-                        params.sigma_x / params.dt, params.dt, free_sigmas=free, transient=(0.12, 0.95))
-    assert ((shared[0][0].exp()[:, None, None] * shared[1][0]).sum(0) - m).abs().max() > 20 * sd.max() / math.sqrt(K)
+    m, sd = closed_form_moments(w, params, tr)
+    shared, _ = closed_form_moments(w, params, (0.12, 0.95))
+    assert (shared - m).abs().max() > 20 * sd.max() / math.sqrt(16384)
 
 
 def test_decay_tables_per_sample_are_the_scalar_ones():

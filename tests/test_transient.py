@@ -107,13 +107,19 @@ def test_proposal_is_the_exact_posterior_of_the_path_and_its_transient():
 
 def _walk(n_obs: int = 30, n_pred: int = 50, seed: int = 0):
     """One window without vehicles, its observed frames drawn from the transient model."""
+    y, _, _ = model_windows(TRANSIENT.replace(sigma_v=0.03), 1, seed=seed, n_obs=n_obs, n_pred=n_pred)
+    obs = torch.cat([torch.zeros(1, 1, 2, dtype=torch.float64), TRANSIENT.dt * y.cumsum(1)], 1)
+    obs = obs + torch.tensor([1.2, 0.0], dtype=torch.float64) * TRANSIENT.dt * torch.arange(n_obs)[None, :, None]
+    return one_window(obs, n_pred)
+
+
+def one_window(obs, n_pred: int = 50):
+    """A Windows of one pedestrian observed at ``obs`` [1, n_obs, 2], no vehicle, an unknown (zero) future."""
     import numpy as np
     import pandas as pd
 
     from osp_pyro.data import Windows
-    y, _, _ = model_windows(TRANSIENT.replace(sigma_v=0.03), 1, seed=seed, n_obs=n_obs, n_pred=n_pred)
-    obs = torch.cat([torch.zeros(1, 1, 2, dtype=torch.float64), TRANSIENT.dt * y.cumsum(1)], 1)
-    obs = obs + torch.tensor([1.2, 0.0], dtype=torch.float64) * TRANSIENT.dt * torch.arange(n_obs)[None, :, None]
+    n_obs = obs.shape[1]
     index = pd.DataFrame({"clip": "synthetic", "start_frame": 0, "agent_id": np.arange(1), "scene": 0})
     scenes = pd.DataFrame({"clip": ["synthetic"], "start_frame": [0], "n_pedestrians": [1], "n_vehicles": [0],
                            "n_vehicles_stationary": [0]})
@@ -130,26 +136,34 @@ def test_sampler_predictive_is_the_closed_form_without_vehicles(classes):
     params = TRANSIENT.replace(sigma_v=0.03)
     if classes == 2:
         params = params.replace(velocity_scales=(1.0, 3.0), scale_probs=(0.4, 0.6), future_scales=(2.0, 0.5))
-    w = _walk()
-    K = 16384
+    assert_sampler_is_the_closed_form(_walk(), params, (params.transient_scale, params.transient_rho))
+
+
+def assert_sampler_is_the_closed_form(w, params, transient, K: int = 16384) -> None:
+    """The sampler's weighted free positions at 1..5 s of one window without vehicles against the closed-form class
+    mixture (``scales.predictive`` with ``transient``): the mean within 4 Monte Carlo sd, the variance to 8 %."""
     pred = predict_osp(w, params, PredictConfig(n_samples=K, options={"dtype": "float64"}))
     x = pred.samples[0, :, torch.tensor(HORIZON_STEPS) - 1] - w.observed[0, -1]       # [K, H, 2]
     wt = pred.weights[0].double()
     assert float(pred.ess[0]) == pytest.approx(K)                                    # q = 1 everywhere: exact draws
+    m, sd = closed_form_moments(w, params, transient)
+    est = (wt[:, None, None] * x).sum(0)
+    assert ((est - m).abs() <= 4 * sd[:, None] / math.sqrt(K) + 1e-9).all(), (est, m)
+    emp_var = (wt[:, None, None] * (x - est).square()).sum(0).mean(-1)
+    torch.testing.assert_close(emp_var, sd.square(), rtol=0.08, atol=1e-9)
+
+
+def closed_form_moments(w, params, transient):
+    """(mean [H, 2], sd per axis [H]) of one window's free positions at 1..5 s under the class mixture."""
     y = (w.observed[:, 1:] - w.observed[:, :-1]) / params.dt
     sig = torch.tensor(params.velocity_scales, dtype=torch.float64) * params.sigma_v
     free = torch.tensor(params.free_scales, dtype=torch.float64) * params.sigma_v
     lpc, mean, var = predictive(y, sig, torch.tensor(params.scale_probs, dtype=torch.float64).log(),
-                                params.sigma_x / params.dt, params.dt, free_sigmas=free,
-                                transient=(params.transient_scale, params.transient_rho))
+                                params.sigma_x / params.dt, params.dt, free_sigmas=free, transient=transient)
     pc = lpc[0].exp()                                                                 # [J]
     m = (pc[:, None, None] * mean[0]).sum(0)                                          # [H, 2]
     second = (pc[:, None] * (var + mean[0].square().sum(-1) / 2)).sum(0)              # E|x|^2 / 2 per axis
-    est = (wt[:, None, None] * x).sum(0)
-    sd = ((second - m.square().sum(-1) / 2).clamp_min(1e-12)).sqrt()                  # [H]
-    assert ((est - m).abs() <= 4 * sd[:, None] / math.sqrt(K) + 1e-9).all(), (est, m)
-    emp_var = (wt[:, None, None] * (x - est).square()).sum(0).mean(-1)
-    torch.testing.assert_close(emp_var, sd.square(), rtol=0.08, atol=1e-9)
+    return m, ((second - m.square().sum(-1) / 2).clamp_min(1e-12)).sqrt()
 
 
 @pytest.mark.usefixtures("float64")                  # the scene's (test_model's) dtype conventions
