@@ -33,12 +33,10 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from inference.kalman import class_log_evidence
 from inference.sampling.context import Context, make_context
 from inference.sampling.stepgain import q1_context
-from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import Vehicles
-from inference.sampling.weights import allocate, observed_weights
+from inference.sampling.weights import allocate, class_evidence, observed_weights
 from inference.types import MAX_SEED, PredictConfig, Prediction
 from inference.util.noise import window_keys
 from osp_pyro.data import Windows
@@ -53,11 +51,7 @@ def log_evidence(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> Tens
     mean of the q = 1 pass's importance ratios on bank rows ``rows`` [B, K] (module docstring)."""
     p = ctx.params
     y = (obs[:, 1:] - obs[:, :-1]) / p.dt                                        # [B, n_obs - 1, 2]
-    sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
-    if p.has_transient:
-        ll = transient_log_evidence(y, sigmas, ctx.obs_sd, *p.transients)
-    else:
-        ll = class_log_evidence(y, sigmas, ctx.obs_sd)                            # [B, J]
+    ll = class_evidence(ctx, y)                                                   # [B, J]
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
     log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)
     first = observed_weights(q1_context(ctx), obs, veh, rows).log_ratio.to(torch.float64)   # [B, K]

@@ -65,14 +65,12 @@ def transient_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd
     return TransientProposal(prop, e_gain, e_dev)
 
 
-def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scale, rho) -> Tensor:
+def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scales, rhos) -> Tensor:
     """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, with ``C_c`` the class's random walk (sd ``sigmas[c]``) plus
-    the transient (y [B, m, 2]; ``scale``, ``rho`` numbers, or one per class: ``OSPParams.transients``); the q = 1
-    class evidence the proposal allocates by."""
+    its transient (y [B, m, 2]; ``scales``, ``rhos`` one per class: ``OSPParams.transients``); the q = 1 class
+    evidence the proposal allocates by."""
     B, m, _ = y.shape
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
-    J = len(sigmas)
-    scales, rhos = (scale, rho) if isinstance(scale, (tuple, list)) else ((scale,) * J, (rho,) * J)
     out = []
     for sigma, sc, r in zip(sigmas, scales, rhos, strict=True):
         C = prior_covariance(m, float(sigma), sc, r)         # u_0..u_{m-1}: the observed ones

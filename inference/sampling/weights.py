@@ -286,14 +286,19 @@ def observed_weights(ctx: Context, obs: Tensor, veh: Vehicles, rows: Tensor) -> 
 # own bank row.
 def class_log_posterior(ctx: Context, y: Tensor, gain: float, log_prior: Tensor) -> Tensor:
     """[B, J] log p_h(c | y): the gain-h model observes y / h with noise sd obs_sd / h; ``log_prior`` [B, J]."""
+    ll = class_evidence(ctx, y, gain) + log_prior
+    return ll - ll.logsumexp(-1, keepdim=True)
+
+
+def class_evidence(ctx: Context, y: Tensor, gain: float = 1.0) -> Tensor:
+    """[B, J] log Z_{h,c}(y): each scale class's closed-form evidence of y / h at noise sd obs_sd / h (the q = 1
+    model at h = 1), with the classes' transients if the model has them (``sampling.transient``)."""
     from inference.kalman import class_log_evidence
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
     if p.has_transient:
-        ll = transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *p.transients) + log_prior
-        return ll - ll.logsumexp(-1, keepdim=True)
-    ll = class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain) + log_prior
-    return ll - ll.logsumexp(-1, keepdim=True)
+        return transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *p.transients)
+    return class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain)
 
 
 def allocate(log_post: Tensor, K: int) -> Tensor:
@@ -322,8 +327,7 @@ def class_tables(ctx: Context, gain: float) -> ClassTables:
     forked workers inherit them)."""
     p = ctx.params
     # the transient's class proposals differ from the random walk's at the same arguments (``Context.class_proposal``)
-    key = (tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales),
-           float(p.transient_scale), float(p.transient_rho), p.transients)
+    key = (tuple(ctx.proposal_args(gain, float(p.sigma_v * s)) for s in ctx.scales), p.transients)
     if key not in TABLES:
         props = [ctx.class_proposal(gain, c) for c in range(p.n_scales)]
         cat = torch.cat([q.dev for q in props], 0)                                   # [J M, n_obs, 2] float64
