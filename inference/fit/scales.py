@@ -180,8 +180,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
             return None
         scale, rho = theta["log_transient"].exp(), torch.sigmoid(theta["logit_rho"])
         if transient == "class":              # [P J, 1, 1]: class k = (p, j) has transient p (tied classes: k)
-            reps = n_classes if past_classes is not None else 1
-            scale, rho = (a.repeat_interleave(reps)[:, None, None] for a in (scale, rho))
+            scale, rho = (a.repeat_interleave(shared)[:, None, None] for a in (scale, rho))
         return scale, rho
 
     def loss_of() -> Tensor:
