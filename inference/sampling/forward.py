@@ -385,12 +385,9 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
         samples.copy_(free.expand(B, K, n_pred, 2))
     if e29 is not None:                               # the transient's decay: x_{29+s} loses dt sum_{i<s} (1 - rho^i) e_29
-        if e_rho is None:
-            xlost = decay_tables(ctx.params.transient_rho, n_pred, ctx.params.dt)[1][1:]          # [n_pred]
-            samples.sub_(xlost[None, None, :, None] * e29.to(OUT_DTYPE)[:, :, None])
-        else:
-            xlost = decay_tables(e_rho, n_pred, ctx.params.dt)[1][..., 1:]                      # [B, K, n_pred]
-            samples.sub_(xlost[..., None] * e29.to(OUT_DTYPE)[:, :, None])
+        rho = ctx.params.transient_rho if e_rho is None else e_rho
+        xlost = decay_tables(rho, n_pred, ctx.params.dt)[1][..., 1:]                  # [n_pred] or [B, K, n_pred]
+        samples.sub_(xlost[..., None] * e29.to(OUT_DTYPE)[:, :, None])
     if deltas:
         idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
         stp = torch.cat([d[1] for d in deltas])
