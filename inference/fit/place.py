@@ -47,9 +47,11 @@ from pyro.infer.autoguide import AutoNormal
 from torch import Tensor
 
 from inference.fit.scales import HORIZON_STEPS, window_data
+from inference.kalman import class_covariance
 from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.model import transient_covariance
 from osp_pyro.params import OSPParams
 from osp_pyro.place import (
     NOISE_EVIDENCE,
@@ -100,6 +102,19 @@ class PlaceData:
         scales, self.of_class = torch.unique(torch.tensor(pop.velocity_scales, dtype=torch.float64),
                                              return_inverse=True)
         self.past = scales * sigma_v                                                   # [U]
+        self.transient = self._transients(params, pop)
+        if self.transient is not None:     # distinct (observed-window sd, transient) triples instead; and y y' [B, m^2]
+            keys = torch.stack([torch.tensor(pop.velocity_scales, dtype=torch.float64), *self.transient], -1)
+            keys, self.of_class = torch.unique(keys, dim=0, return_inverse=True)      # [U, 3]
+            self.past, self.transient = keys[:, 0] * sigma_v, (keys[:, 1], keys[:, 2])
+            # the windows in place order, so that each place's terms are one matrix product over its own windows
+            order = torch.argsort(place, stable=True)
+            self.unsort = torch.argsort(order)
+            self.y_sorted = self.y[order]
+            self.outer = torch.einsum("bic,bjc->bij", self.y_sorted, self.y_sorted).reshape(B, m * m)
+            ends = torch.bincount(place).cumsum(0).tolist()
+            self.segments = [(k, a, b) for k, (a, b) in enumerate(zip([0] + ends[:-1], ends)) if b > a]
+            self.dt, self.steps = params.dt, tuple(horizons)
         self.free = torch.tensor(pop.future_scales, dtype=torch.float64) * sigma_v     # [J]
         self.place, self.pop = place, pop
         self.ahead = None
@@ -108,6 +123,17 @@ class PlaceData:
             self.ahead = vehicle_ahead(windows.observed.double(), pos[windows.scene].double(), mask[windows.scene],
                                        params)
         self.weight = 1.0 / len(horizons)
+
+    @staticmethod
+    def _transients(params: OSPParams, pop: Population) -> tuple[Tensor, Tensor] | None:
+        """The classes' transients (scales [J], rhos [J]; None without): absolute (m/s and a decay), so the place
+        effects move the walk around them. The place's likelihood must hold them, or eta takes up their variance
+        and an unseen place's table (``at_place`` keeps each class's transient) counts it twice."""
+        if not params.has_transient:
+            return None
+        scales, rhos = params.transients
+        step = len(scales) // pop.n_classes          # parameters at a place: each class's transient at its nodes
+        return tuple(torch.tensor(a[::step], dtype=torch.float64) for a in (scales, rhos))
 
     def __len__(self) -> int:
         return len(self.place)
@@ -119,7 +145,10 @@ class PlaceData:
 
         Without free innovations z_h = h dt v_m (v_m one step past the last observed velocity), so with
         K = V0^2 + s^2 min(i, j) + r^2 I and c_i = V0^2 + s^2 i: mean h dt c' K^-1 y, variance (h dt)^2
-        (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis."""
+        (V0^2 + s^2 m - c' K^-1 c); K^-1 = D^-1 - V0^2 D^-1 u u' D^-1 / (1 + V0^2 u' D^-1 u) in U's basis.
+        With the classes' transients the same terms by dense Gaussian conditioning (``_transient_terms``)."""
+        if self.transient is not None:
+            return self._transient_terms(zeta, xi)
         s2 = (self.past * zeta.exp()[:, None]).square()                           # [P, U] (J below: of_class)
         r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
         inv = 1.0 / (s2[..., None] * self.lam + r2[:, None, None])                 # [P, U, m] D^-1
@@ -144,6 +173,34 @@ class PlaceData:
         var0 = self.h.square() * var_vm[p][..., None]                              # [B, U, H]
         c = self.of_class
         return ev[:, c], d2[:, c], var0[:, c]
+
+    def _transient_terms(self, zeta: Tensor, xi: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``observed_terms`` with the transients: their AR(1) covariance is not diagonal in the walk's eigenbasis,
+        so each (place, triple) conditions on the m x m covariance of y (``inference.fit.scales.predictive``'s
+        algebra without the free steps, whose innovations are independent of y and of the transient)."""
+        m, H = self.m, len(self.steps)
+        n_v = m + max(self.steps)
+        A = torch.zeros(H, n_v, dtype=torch.float64)
+        for k, h in enumerate(self.steps):
+            A[k, m:m + h] = self.dt                                                   # z_h = dt (v_m + .. v_{m+h-1})
+        s = self.past * zeta.exp()[:, None]                                           # [P, U]
+        r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
+        C = (class_covariance(n_v, s[..., None, None], torch.zeros(()), switch=m)
+             + transient_covariance(n_v, self.transient[0][:, None, None], self.transient[1][:, None, None], m))
+        L = torch.linalg.cholesky(C[..., :m, :m] + r2[:, None, None, None] * torch.eye(m, dtype=torch.float64))
+        Czy = A @ C[..., :m]                                                          # [P, U, H, m]
+        G = torch.cholesky_solve(Czy.transpose(-1, -2), L).transpose(-1, -2)         # [P, U, H, m]
+        var0 = torch.diagonal(A @ C @ A.T, dim1=-2, dim2=-1) - (G * Czy).sum(-1)     # [P, U, H]
+        inv = torch.cholesky_inverse(L).flatten(-2)                                   # [P, U, m^2]
+        logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)          # [P, U], per axis
+        quad = torch.cat([self.outer[a:b] @ inv[k].T for k, a, b in self.segments])[self.unsort]       # [B, U]
+        mean = torch.cat([torch.einsum("uhm,bmc->buhc", G[k], self.y_sorted[a:b])
+                          for k, a, b in self.segments])[self.unsort]                  # [B, U, H, 2]
+        p = self.place
+        ev = -0.5 * quad - logdet[p] - m * math.log(2 * math.pi)
+        d2 = (self.z[:, None] - mean).square().sum(-1)                                # [B, U, H]
+        c = self.of_class
+        return ev[:, c], d2[:, c], var0[p][:, c]
 
     def nll(self, logits: Tensor, ahead_logits: Tensor | None, delta: Tensor, eta: Tensor, zeta: Tensor,
             xi: Tensor | None = None) -> Tensor:
