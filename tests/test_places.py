@@ -332,3 +332,40 @@ def test_refit_place_integrates_a_new_clips_sigma_x_over_the_clips_spread():
     assert len(xs) == NOISE_NODES and w.sum() == pytest.approx(1.0, abs=1e-12)
     assert float(w @ logs) == pytest.approx(math.log(q.sigma_x), abs=1e-12)
     assert math.sqrt(float(w @ (logs - math.log(q.sigma_x)) ** 2)) == pytest.approx(q.place["noise_sd"], rel=1e-10)
+
+
+def test_clip_table_is_each_clips_own_coverage_which_a_pooled_subset_mixes():
+    """A clip too wide (every HDR mass small) and one too narrow (every mass large) pool to a nominal-looking cov50;
+    ``clip_table`` gives each clip's own share of windows with mass <= 0.5 / 0.9 and its mean energy."""
+    from inference.evaluation.experiment import clip_table
+    from inference.evaluation.metrics import WindowMetrics
+    n = 100
+    hdr = torch.cat([torch.full((n, 5), 0.2), torch.full((n, 5), 0.95)]).double()        # wide clip, narrow clip
+    energy = torch.cat([torch.ones(n, 5), 3 * torch.ones(n, 5)]).double()
+    z = torch.zeros(2 * n, dtype=torch.float64)
+    m = WindowMetrics(ed=energy, se=energy, mean_d=energy, mean_pred=torch.zeros(2 * n, 5, 2), ade=z, fde=z, eade=z,
+                      efde=z, min_ade=z, min_fde=z, energy=energy, nll=energy, hdr=hdr, nll_grid=energy[..., None])
+    clips = np.array(["b_wide"] * n + ["a_narrow"] * n)
+    sites = np.array(["roundabout"] * n + ["intersection"] * n)
+    table = clip_table({"osp": m}, clips, sites, 0.1)
+    assert float((hdr <= 0.5).double().mean()) == 0.5                                     # pooled: looks nominal
+    assert len(table) == 2 * 5 and set(table.columns) == {"method", "clip", "site", "horizon_s", "n", "energy",
+                                                           "cov50", "cov90"}
+    wide, narrow = table[table["clip"] == "b_wide"], table[table["clip"] == "a_narrow"]
+    assert (wide.cov50 == 1).all() and (wide.cov90 == 1).all() and (wide.site == "roundabout").all()
+    assert (narrow.cov50 == 0).all() and (narrow.cov90 == 0).all() and (narrow.site == "intersection").all()
+    assert np.allclose(wide.energy, 1.0) and np.allclose(narrow.energy, 3.0) and (table.n == n).all()
+    assert wide.horizon_s.tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+
+
+def test_evaluate_by_clip_writes_each_clips_rows_beside_the_results(tmp_path, capsys, tt_dut):
+    """``evaluate --by-clip``: <out>.clips.csv; on one clip its rows are the results' own 'all' rows."""
+    from inference.cli.main import main
+    out = tmp_path / "r.csv"
+    code = main(["evaluate", "--data", str(tt_dut / "intersection_05.txt"), "--format", "tt", "--method",
+                 "cv-gauss", "--by-clip", "--every", "5", "--no-progress", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    res, clips = pd.read_csv(out), pd.read_csv(tmp_path / "r.clips.csv")
+    assert set(clips["clip"]) == {"intersection_05"} and len(clips) == 5
+    for col in ("energy", "cov50", "cov90", "n"):
+        assert np.allclose(clips[col], res[res.subset == "all"][col]), col

@@ -47,6 +47,7 @@ class EvaluateArgs(PredictionArgs):
     compare: list[str] | None = None
     calibration: str | None = None
     headroom: str | None = None
+    by_clip: bool = False
     fit_method: str = DEFAULT_FIT_METHOD
     use_all: bool = False
     fit_options: dict | None = None

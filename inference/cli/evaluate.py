@@ -17,7 +17,7 @@ OUT_SUFFIXES = (".csv", ".parquet")
 
 def outputs(args) -> dict[str, Path]:
     """Every file this run writes, by what it holds: the results at ``--out`` and what ``--compare``,
-    ``--headroom`` and ``--calibration`` add beside it, in ``--out``'s format."""
+    ``--headroom``, ``--calibration`` and ``--by-clip`` add beside it, in ``--out``'s format."""
     out = Path(args.out)
     beside = lambda name: out.with_name(f"{out.stem}.{name}{out.suffix}")
     paths = {"results": out}
@@ -28,6 +28,8 @@ def outputs(args) -> dict[str, Path]:
     if args.calibration:
         paths["calibration"] = beside("calibration")
         paths["figure"] = Path(args.calibration)
+    if args.by_clip:
+        paths["clips"] = beside("clips")
     return paths
 
 
@@ -38,7 +40,7 @@ def check_outputs(args) -> dict[str, Path]:
         raise ValueError(f"--out {out}: expected a .csv or .parquet path (the results table)")
     paths = outputs(args)
     inputs = [args.data, args.params if args.params and Path(args.params).exists() else None]
-    first = {"results": "method", "compare": "a", "headroom": "subset", "calibration": "method"}
+    first = {"results": "method", "compare": "a", "headroom": "subset", "calibration": "method", "clips": "method"}
     for name, path in paths.items():
         kind = "png" if name == "figure" else "parquet" if out.suffix == ".parquet" else f"csv:{first[name]}"
         check_output(path, kind, inputs, what="--calibration" if name == "figure" else "--out")
@@ -72,7 +74,7 @@ def cmd_evaluate(args) -> None:
         res = run_experiment(table, windows, args.method, args.params, config, args.subset, fit=fit,
                              every=args.every, compare_pair=tuple(args.compare) if args.compare else None,
                              headroom_of=args.headroom, chunk_size=args.chunk_size, progress=not args.no_progress,
-                             runner=runner, coverage=bool(args.calibration))
+                             runner=runner, coverage=bool(args.calibration), by_clip=args.by_clip)
     for note in res.notes:
         print(note)
     if res.folds is not None:
@@ -95,6 +97,8 @@ def cmd_evaluate(args) -> None:
         written.append((paths["headroom"], res.headroom))
     if res.coverage is not None:
         written.append((paths["calibration"], res.coverage))
+    if res.clips is not None:
+        written.append((paths["clips"], res.clips))
     for path, df in written:
         write_table(df, path)
         print(f"wrote {path}")

@@ -147,6 +147,9 @@ def add_evaluate(sub) -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="PNG",
                    help="also write every method's HDR coverage at nominal levels 0.05..0.99 (<out>.calibration.csv) "
                         "and its calibration curves to PNG")
+    p.add_argument("--by-clip", action="store_true",
+                   help="also write every method's energy, cov50 and cov90 on each clip's windows alone "
+                        "(<out>.clips.csv)")
     p.add_argument("--headroom", metavar="METHOD",
                    help="how much of METHOD's forecast error is predictable: learned corrections on held-out "
                         "clips, speed / heading oracles and a wait-for-the-vehicle rule (inference.evaluation.headroom)")
@@ -157,8 +160,8 @@ def add_evaluate(sub) -> argparse.ArgumentParser:
                    help="with an SVI --fit-method: also fit on pedestrians with several candidate vehicles")
     p.add_argument("--fit-options", type=json_object,
                    help='with --params cv:K: fit options as JSON, e.g. \'{"epochs": 30}\'')
-    p.add_argument("--out", help="X.csv or X.parquet (default %(default)s); --compare, --headroom and "
-                                 "--calibration write beside it (X.compare.csv ...)")
+    p.add_argument("--out", help="X.csv or X.parquet (default %(default)s); --compare, --headroom, "
+                                 "--calibration and --by-clip write beside it (X.compare.csv ...)")
     p.set_defaults(func=run("inference.cli.evaluate:cmd_evaluate"))
     return p
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import pandas as pd
 import torch
 
@@ -23,7 +24,7 @@ from inference.evaluation.crossval import (
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options
-from inference.evaluation.metrics import hdr_coverage
+from inference.evaluation.metrics import HDR_LEVELS, hdr_coverage
 from inference.evaluation.subsets import subset_mask
 from inference.fit import DEFAULT_FIT_METHOD
 from inference.types import HORIZON_STEPS, PredictConfig
@@ -82,6 +83,7 @@ class ExperimentResult:
     comparison: pd.DataFrame | None = None    # compare(A, B) for each B: paired gaps with clip-bootstrap intervals
     coverage: pd.DataFrame | None = None      # coverage_table: HDR coverage per method, subset, horizon and level
     headroom: pd.DataFrame | None = None      # headroom(METHOD)
+    clips: pd.DataFrame | None = None         # clip_table: energy and coverage per method, clip and horizon
     notes: list[str] = field(default_factory=list)   # what was chosen on the way (tuned baselines, scoring subset)
 
 
@@ -118,12 +120,13 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
                    config: PredictConfig, subsets: list[str], *, fit: FitSettings = FitSettings(),
                    every: int = 1, compare_pair: tuple[str, str] | None = None, headroom_of: str | None = None,
                    chunk_size: int = 2048, progress: bool = False, runner=None,
-                   coverage: bool = False) -> ExperimentResult:
+                   coverage: bool = False, by_clip: bool = False) -> ExperimentResult:
     """Score ``methods`` on ``windows`` (every ``every``-th) of ``table``; see the module docstring.
 
     ``runner``: how each method's windows are predicted and scored, called as ``evaluate.run_method`` (the
     default); ``inference.evaluation.distributed.ShardedRunner`` runs them on a Dask cluster. ``coverage``: also
     the HDR coverage of every method at nominal levels 0.05..0.99 (``coverage_table``), for calibration curves.
+    ``by_clip``: also every method's energy and coverage on each clip's windows alone (``clip_table``).
 
     Everything that can be refused is checked before any fit: the options, the spec, the compare pair."""
     spec = ParamsSpec.parse(params)
@@ -134,7 +137,7 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         # every N-th pedestrian-window is scored (the fits still see every track of their training clips)
         windows = windows.select(torch.arange(0, len(windows), every))
         notes.append(f"scoring every {every}th pedestrian-window: {len(windows)}")
-    per_window = {} if compare_pair or headroom_of or coverage else None
+    per_window = {} if compare_pair or headroom_of or coverage or by_clip else None
     # The fits' folds (cv:K: clip folds balanced on all windows; cv:scene: one per scene type), and the headroom
     # learners' (clip folds: cv:K's, else four balanced ones: two scene types are too few to train and stop on)
     fold_list = cv_folds(spec.cv, table, all_windows, config.seed) if spec.cv else None
@@ -178,6 +181,8 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
                                            for b in compare_pair[1:]], ignore_index=True)
         if coverage:
             result.coverage = coverage_table(per_window, masks, windows.dt)
+        if by_clip:
+            result.clips = clip_table(per_window, windows.index["clip"].to_numpy(), windows.sites, windows.dt)
         if headroom_of:
             result.headroom = headroom(windows, per_window[headroom_of].mean_pred,
                                        fold_of(windows, headroom_folds), masks, seed=config.seed)
@@ -217,3 +222,21 @@ def coverage_table(per_window: dict, masks: dict, dt: float, levels=COVERAGE_LEV
                           "coverage": float(cover[h, i]), "n": int(mask.sum())} for i, a in enumerate(levels)]
     return pd.DataFrame(rows)
 
+
+
+def clip_table(per_window: dict, clips, sites, dt: float) -> pd.DataFrame:
+    """Every method's mean energy, cov50 and cov90 on each clip's windows alone (``clips``, ``sites`` [B], one per
+    window): columns method, clip, site, horizon_s, n, energy, cov50, cov90. Why: a pooled coverage is a mixture
+    of the clips' (a clip too narrow and one too wide pool to nominal; a clip holding most windows sets it)."""
+    clips, sites = np.asarray(clips).astype(str), np.asarray(sites).astype(str)
+    rows = []
+    for method, m in per_window.items():
+        for clip in sorted(set(clips)):
+            idx = torch.from_numpy(np.flatnonzero(clips == clip))
+            cover = hdr_coverage(m.hdr[idx], HDR_LEVELS)                                     # [H, 2]
+            energy = m.energy[idx].double().mean(0)                                          # [H]
+            rows += [{"method": method, "clip": clip, "site": sites[int(idx[0])], "horizon_s": round(step * dt, 6),
+                      "n": len(idx), "energy": float(energy[h]),
+                      **{f"cov{round(100 * a)}": float(cover[h, i]) for i, a in enumerate(HDR_LEVELS)}}
+                     for h, step in enumerate(HORIZON_STEPS)]
+    return pd.DataFrame(rows)
