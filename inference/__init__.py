@@ -47,7 +47,7 @@ def predict(method: str, windows, params=None, config=None):
     sum_k w_k delta(x - X_k). Returns a ``Prediction``. ``params``: OSPParams, a preset name or a JSON file;
     ``config``: a ``PredictConfig`` (None: the default). Every argument is checked first (TypeError /
     ValueError naming it)."""
-    from inference.evaluation.methods import check_options, get_predictor
+    from inference.evaluation.methods import check_options, check_transients, get_predictor
     from inference.prediction.checks import check_config, check_method, check_params, check_windows
     method = check_method("predict", method)
     windows = check_windows("predict", windows)
@@ -59,6 +59,7 @@ def predict(method: str, windows, params=None, config=None):
         raise ValueError(f"method {method!r} needs parameters (e.g. osp_pyro.get_params('anderson2020-ind'))")
     if needs_params:
         params.check_dt(windows.dt, "the windows")
+        check_transients(method, params.has_transient, config.paper_compat)
     return predictor(windows, params if needs_params else None, cfg)
 
 

@@ -30,6 +30,7 @@ class Method:
     overrides: dict                 # PredictConfig fields this method fixes (its vehicle scenario)
     needs_params: bool              # OSP parameters required
     options: type[Options]          # the options it reads
+    transients: bool = False        # its model has the classes' transients (OSPParams.has_transient)
 
 
 _SAMPLER = "inference.sampling.sampler:predict_osp"
@@ -41,16 +42,17 @@ METHODS: dict[str, Method] = {
     "cv-gauss": Method("inference.baselines:predict_cv_gauss", {}, False, CvGaussOptions),
     "cv-recent-gauss": Method("inference.baselines:predict_cv_recent_gauss", {}, False, CvRecentGaussOptions),
     "kalman-cv": Method("inference.baselines:predict_kalman_cv", {}, False, KalmanCvOptions),
-    "osp": Method(_SAMPLER, {}, True, SamplerOptions),
-    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions),
-    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions),
+    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True),
+    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions, transients=True),
+    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions, transients=True),
     "osp-compat": Method(_COMPAT, {}, True, CompatOptions),
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
     "osp-guide": Method("inference.posterior.guide_proposal:predict_guide", {}, True, GuideOptions),
     # the Rao-Blackwellised particle filter, then the sampler's forward (its forward / dtype / kernel options)
     "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions),
-    "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions),   # issue 28 (csis)
+    "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions,   # issue 28 (csis)
+                       transients=True),
     # Pyro NUTS per window, then the sampler's forward: a slow reference, at most 64 windows (issue 28)
     "osp-nuts": Method("inference.nuts.route:predict_nuts", {}, True, NoOptions),
 }
@@ -68,6 +70,19 @@ def check_options(methods, options, paper_compat: bool = False) -> dict[str, Opt
     """Each method's parsed options; raises if a key is read by none of ``methods`` or a value is not allowed."""
     methods = [methods] if isinstance(methods, str) else list(methods)
     return parse_options(options, {m: resolve(m, paper_compat).options for m in methods})
+
+
+def check_transients(methods, has_transient: bool, paper_compat: bool = False) -> None:
+    """Raise if parameters with transients (``has_transient``) would go to a method whose model has none: it
+    would predict another model than the file's without a word (the baselines take no parameters)."""
+    methods = [methods] if isinstance(methods, str) else list(methods)
+    blind = [m for m in methods if has_transient and resolve(m, paper_compat).needs_params
+             and not resolve(m, paper_compat).transients]
+    if blind:
+        with_them = sorted(m for m, d in METHODS.items() if d.transients)
+        raise ValueError(f"method(s) {', '.join(blind)}{' (--paper-compat)' if paper_compat else ''}: the model has no "
+                         f"transients, but the parameters have them (the fit option transient); use "
+                         f"{', '.join(with_them)}, or parameters fitted without transients")
 
 
 def get_predictor(name: str, config: PredictConfig) -> tuple[Predictor, PredictConfig, bool]:

@@ -157,6 +157,10 @@ def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=T
     ``on_row(rows)``: called with the rows so far after each route (to save a long run as it goes); ``keep``:
     rows already measured, by (route, K), taken as they are (a run resumed after an interruption)."""
     config = config or PredictConfig()
+    if params.has_transient:      # the references (evidence, NUTS, the SMC and guide routes) have no transients
+        raise ValueError("inference table: the lab's reference evidence and its osp-smc, osp-guide and osp-nuts "
+                         "routes model no transients, but the parameters have them; use parameters fitted "
+                         "without the transient option")
     runs = [(r, config) for r in routes]
     if best_budget is not None and best_budget != config.n_samples:
         runs += [(r, replace(config, n_samples=best_budget)) for r in routes if r != "osp-nuts"]

@@ -1,0 +1,52 @@
+"""Parameters with transients go only to methods whose model has them: every other one refuses them before any
+work (it would predict another model than the file's without a word)."""
+import pytest
+
+import inference
+from inference.cli.main import main
+from inference.evaluation.methods import METHODS, check_transients
+from osp_pyro.data import make_windows
+from osp_pyro.params import OSPParams
+from osp_pyro.simulate import simulate_scene
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+WITH = OSPParams(sigma_v=0.01, sigma_x=0.02, velocity_scales=(1.0, 3.0), scale_probs=(0.4, 0.6),
+                 class_transient_scales=(0.03, 0.12), class_transient_rhos=(0.6, 0.95))
+BLIND = sorted(m for m, d in METHODS.items() if d.needs_params and not d.transients)
+
+
+def test_methods_without_transients_refuse_parameters_with_them():
+    assert {"osp", "osp-av", "osp-no-vehicles", "osp-csis"} == {m for m, d in METHODS.items() if d.transients}
+    for m in BLIND:
+        with pytest.raises(ValueError, match=f"method\\(s\\) {m}: the model has no transients"):
+            check_transients(m, True)
+        check_transients(m, False)                       # no transients: nothing to refuse
+    check_transients(["osp", "cv-gauss"], True)          # the sampler has them; a baseline takes no parameters
+    with pytest.raises(ValueError, match=r"osp \(--paper-compat\)"):
+        check_transients("osp", True, paper_compat=True)   # the original code's sampler has none
+
+
+def test_predict_refuses_a_method_without_transients_before_any_work():
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=2, clip_seconds=12.0, track_seconds=(8.5, 10.0), seed=1)
+    w = make_windows(scene.table)
+    with pytest.raises(ValueError, match="osp-smc: the model has no transients"):
+        inference.predict("osp-smc", w, WITH.replace(dt=w.dt))
+
+
+def test_evaluate_exits_2_before_any_fit_when_the_folds_would_have_transients(tmp_path, capsys, tt_dut):
+    """cv:4 with the transient fit option and osp-guide: refused before the folds are fitted (no fit line)."""
+    code = main(["evaluate", "--data", str(tt_dut), "--format", "tt", "--method", "osp,osp-guide",
+                 "--params", "cv:4", "--fit-options", '{"transient": "class"}', "--no-progress",
+                 "--out", str(tmp_path / "r.csv")])
+    out = capsys.readouterr()
+    assert code == 2 and "osp-guide: the model has no transients" in out.err
+    assert "fitting" not in out.out + out.err and not (tmp_path / "r.csv").exists()
+
+
+def test_evaluate_exits_2_on_a_transient_file_for_osp_smc(tmp_path, capsys, tt_dut):
+    path = tmp_path / "p.json"
+    path.write_text(WITH.to_json())
+    code = main(["evaluate", "--data", str(tt_dut / "intersection_05.txt"), "--format", "tt", "--method", "osp-smc",
+                 "--params", str(path), "--no-progress", "--out", str(tmp_path / "r.csv")])
+    assert code == 2 and "osp-smc: the model has no transients" in capsys.readouterr().err
