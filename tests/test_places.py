@@ -369,3 +369,24 @@ def test_evaluate_by_clip_writes_each_clips_rows_beside_the_results(tmp_path, ca
     assert set(clips["clip"]) == {"intersection_05"} and len(clips) == 5
     for col in ("energy", "cov50", "cov90", "n"):
         assert np.allclose(clips[col], res[res.subset == "all"][col]), col
+
+
+def test_a_cross_validated_evaluate_without_by_clip_writes_no_clip_table(tmp_path, capsys, tt_dut, monkeypatch):
+    """cv:K with --compare and no --by-clip: the results and the comparison, and no clip table (the folds'
+    clip -> parameters map once shadowed the by_clip flag, and the run failed after scoring, writing nothing)."""
+    import inference.evaluation.experiment as ex
+    from inference.cli.main import main
+    from osp_pyro import get_params
+
+    def fitted(table, k, *, fold_list, **kwargs):
+        p = get_params("anderson2020-dut")
+        return {c: p.replace(extra={"crossval": {"fold": f, "fit_method": "none", "fit_seconds": 0.0,
+                                                 "pedestrians_used": 1, "pedestrians_total": 1,
+                                                 "train_clips": [], "test_clips": list(clips)}})
+                for f, clips in enumerate(fold_list) for c in clips}
+    monkeypatch.setattr(ex, "crossval_params", fitted)
+    out = tmp_path / "r.csv"
+    code = main(["evaluate", "--data", str(tt_dut), "--format", "tt", "--method", "cv,cv-gauss", "--params", "cv:2",
+                 "--compare", "cv-gauss,cv", "--every", "50", "--no-progress", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    assert out.exists() and (tmp_path / "r.compare.csv").exists() and not (tmp_path / "r.clips.csv").exists()

@@ -153,12 +153,12 @@ def run_experiment(table: pd.DataFrame, windows: Windows, methods: list[str], pa
         # Every window is predicted with parameters fitted on the other folds' clips (or adapted on another fold's
         # clips), and the baselines' own m / sigma_v / spreads are chosen per fold on those clips too
         # (crossval.fold_config).
-        fold_list, by_clip, tune_clips = fold_plan(spec, table, all_windows, fold_list, adapt_from, fit, config.seed,
-                                                   progress)
-        fsum = fold_summary(by_clip)
-        params_used = next(iter(by_clip.values()))      # the subsets' geometry settings (the same in every fold)
+        fold_list, params_by_clip, tune_clips = fold_plan(spec, table, all_windows, fold_list, adapt_from, fit,
+                                                          config.seed, progress)
+        fsum = fold_summary(params_by_clip)
+        params_used = next(iter(params_by_clip.values()))   # the subsets' geometry settings (the same in every fold)
         df = evaluate_crossval(table, windows, methods, len(fold_list), config, subsets, seed=config.seed,
-                               chunk_size=chunk_size, progress=progress, params_by_clip=by_clip,
+                               chunk_size=chunk_size, progress=progress, params_by_clip=params_by_clip,
                                fold_list=fold_list, per_window=per_window, runner=runner, tune_clips=tune_clips)
         # trailing columns only (the CSV_COLUMNS stay first): the fits behind the rows
         df = df.assign(fit_method=fit.method + ("+all" if fit.use_all else ""),
