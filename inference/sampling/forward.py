@@ -369,7 +369,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     A = A.view(2, 2 * n_pred)
     if ctx.random_walk:                               # one row gather, then one GEMM pass per block
         coef = v29.reshape(B * K, 2).to(hot)
-        sub = max(1, 256 * 100 // K)                  # windows per block: the block stays in cache for the GEMM
+        sub = max(1, 32 * 100 // K)                   # windows per block: the block stays in L2 for the GEMM, copy, add
         rel = torch.empty(min(sub, B), K, n_pred, 2, dtype=hot)
         # the origin tiled along (s, axis), so that adding it runs along contiguous rows of 2 n_pred (a broadcast
         # over the last dim of 2, or a mixed-dtype add, is several times slower; the sums are the same)
