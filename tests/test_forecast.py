@@ -13,7 +13,15 @@ import pytest
 import torch
 
 from inference import PredictConfig, forecast, predict, to_inference_data
-from inference.prediction.forecast import COLUMNS, TableWriter, ZarrStore, forecast_batches, long_table
+from inference.prediction.forecast import (
+    COLUMNS,
+    SAMPLES_CHUNK,
+    TableWriter,
+    ZarrStore,
+    forecast_batches,
+    long_table,
+    samples_chunk,
+)
 from inference.util.atomic import atomic_path
 from osp_pyro import embedded_scene, make_windows
 
@@ -105,6 +113,22 @@ def test_zarr_and_long_table_from_the_same_batches(scene, tmp_path):
     one = rows[(rows["agent_id"] == w.index["agent_id"][3]) & (rows["start_frame"] == w.index["start_frame"][3])
                & (rows["clip"] == w.index["clip"][3]) & (rows["sample"] == 2) & (rows["step"] == 7)]
     assert tuple(one[["x", "y"]].iloc[0]) == pytest.approx(tuple(whole["samples"].values[3, 2, 6]))
+
+
+def test_large_batches_store_their_samples_in_whole_smaller_chunks(scene, tmp_path):
+    import xarray as xr
+    assert [samples_chunk(c) for c in (11, SAMPLES_CHUNK, 549, 2048, 1942)] == [11, SAMPLES_CHUNK, 183, 256, 1942]
+    s, w = scene
+    ds = next(forecast_batches(w.select(torch.arange(3)), s.params, "osp", PredictConfig(n_samples=4), chunk_size=3))
+    big = xr.concat([ds] * 171, dim="window")                              # 513 windows: batches of 342 and 171
+    store = ZarrStore(tmp_path / "f.zarr", len(big.window), 342)
+    store.write(big.isel(window=slice(0, 342)), 0)
+    store.write(big.isel(window=slice(342, None)), 342)
+    store.close()
+    back = xr.open_zarr(tmp_path / "f.zarr")
+    assert back["samples"].encoding["chunks"][0] == 171 and back["weight"].encoding["chunks"][0] == 342
+    np.testing.assert_array_equal(back["samples"].values, big["samples"].values)
+    np.testing.assert_array_equal(back["weight"].values, big["weight"].values)
 
 
 def test_a_store_written_batch_by_batch_reusing_memory_is_the_forecast(scene, tmp_path):

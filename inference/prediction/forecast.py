@@ -221,12 +221,28 @@ class TableWriter:
             self.writer.close()
 
 
+SAMPLES_CHUNK = 256       # most windows per zarr chunk of ``samples`` (10 MB as float32, K = 100)
+
+
+def samples_chunk(chunk: int) -> int:
+    """The windows per zarr chunk of ``samples`` in a store of ``chunk``-window chunks: ``chunk`` itself up to
+    ``SAMPLES_CHUNK``, else its largest divisor of at most ``SAMPLES_CHUNK`` windows (a batch's region is still whole
+    chunks), unless that is below ``SAMPLES_CHUNK / 4`` (then ``chunk``). Why: a 2,048-window chunk of samples is 82 MB,
+    whose encoding buffers the allocator maps and zeroes afresh for every batch (measured: 256-window chunks cut the
+    writer's CPU per batch by about a fifth, the same bytes on disk)."""
+    if chunk <= SAMPLES_CHUNK:
+        return chunk
+    best = max(d for d in range(1, SAMPLES_CHUNK + 1) if chunk % d == 0)
+    return best if 4 * best >= SAMPLES_CHUNK else chunk
+
+
 class ZarrStore:
     """One zarr store written batch by batch, each batch into its final place: a template (``write(ds, None)``,
     the first window's Dataset), else the first batch (start 0), creates the store with every window variable
     sized for all ``n_windows``, then every batch writes its own region ``window = [start, start + n)``,
     whichever process computed it (no two batches share a chunk: one zarr chunk of ``chunk`` windows, default
-    the first batch's, per batch and variable, whole along the other dimensions). Memory does not grow with the
+    the first batch's, per batch and variable, whole along the other dimensions; ``samples`` in whole sub-chunks of
+    it, ``samples_chunk``). Memory does not grow with the
     number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
     then renames it into place).
 
@@ -265,7 +281,8 @@ class ZarrStore:
         n = ds.sizes["window"]
         chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
         # the window coordinates too (clip, start_frame, agent_id: one chunk of the whole array by default)
-        encoding = {v: {"chunks": tuple(chunk if d == "window" else ds[v].sizes[d] for d in ds[v].dims)}
+        encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window"
+                                        else ds[v].sizes[d] for d in ds[v].dims)}
                     for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
         ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
         if self.n_windows > n:
