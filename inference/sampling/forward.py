@@ -38,13 +38,15 @@ NORMS: dict[int, tuple] = {}       # norm_tables of the banks of this process, b
 
 
 def norm_tables(bank: Bank) -> tuple[Tensor, Tensor]:
-    """(|cz[s, r]|, |ccz[s, r]|) [n_pred, 2M] of every step s < n_pred and bank row r, laid out as ``Bank``'s
-    tables (hot dtype), once per bank."""
+    """(|cz[s, r]|, |ccz[s, r]|) as [2M, n_pred] tables, bank row r's steps s < n_pred in its row (hot dtype,
+    doubled as ``Bank``'s tables: the K rows key .. key + K - 1 of a window are one contiguous block), once per
+    bank."""
     if id(bank) not in NORMS:
         while len(NORMS) >= 4:
             NORMS.pop(next(iter(NORMS)))
         n_pred = bank.cz_x.shape[0]
-        NORMS[id(bank)] = (bank, torch.hypot(bank.cz_x, bank.cz_y), torch.hypot(bank.ccz_x[:n_pred], bank.ccz_y[:n_pred]))
+        NORMS[id(bank)] = (bank, torch.hypot(bank.cz_x, bank.cz_y).T.contiguous(),
+                           torch.hypot(bank.ccz_x[:n_pred], bank.ccz_y[:n_pred]).T.contiguous())
     return NORMS[id(bank)][1:]
 
 
@@ -54,23 +56,21 @@ def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: i
     every sample's free x_{29+j} and v_{29+j}: the max over the window's own samples k (rows ``key + k``, v_29
     deviations ``dv`` [Bw, K] from E[v_29], class factors ``scale`` [Bw, K] or None) of dt j dv_k + dt sigma_v
     s_k |ccz_j| and dv_k + sigma_v s_k |cz_j|, plus ``MARGIN`` against rounding; ``block`` windows at a time
-    (the [n_pred, block, K] temporaries stay in cache)."""
-    bank, dt, sv = ctx.bank, ctx.params.dt, ctx.sigma_fwd
+    (the [block, K, n_pred] temporaries stay in cache), each window's K rows of the tables one block copy."""
+    dt, sv = ctx.params.dt, ctx.sigma_fwd
     Bw, K = dv.shape
-    ncz_t, nccz_t = norm_tables(bank)
+    ncz_t, nccz_t = norm_tables(ctx.bank)
+    windows = lambda t: t.as_strided((t.shape[0] - K + 1, K * n_pred), (n_pred, 1))   # row key: rows key .. + K
     s = torch.full_like(dv, sv) if scale is None else scale * sv
-    jdt = (torch.arange(n_pred, dtype=dv.dtype) * dt)[:, None, None]
-    steps = torch.arange(n_pred)[:, None]
-    R0, Rv = torch.empty(n_pred, Bw, dtype=dv.dtype), torch.empty(n_pred, Bw, dtype=dv.dtype)
+    jdt = torch.arange(n_pred, dtype=dv.dtype) * dt
+    R0, Rv = torch.empty(Bw, n_pred, dtype=dv.dtype), torch.empty(Bw, n_pred, dtype=dv.dtype)
     for a in range(0, Bw, block):
         b = min(a + block, Bw)
-        st = steps.expand(n_pred, b - a).reshape(-1)
-        k = key[a:b].repeat(n_pred)
-        ncz, nccz = (Bank.take(t, st, k, K).view(n_pred, b - a, K) for t in (ncz_t, nccz_t))
-        d, sk = dv[a:b], s[a:b]
-        torch.amax(torch.addcmul(nccz.mul_(sk).mul_(dt), d, jdt), -1, out=R0[:, a:b])
-        torch.amax(ncz.mul_(sk).add_(d), -1, out=Rv[:, a:b])
-    return R0.add_(MARGIN), Rv.add_(MARGIN)
+        ncz, nccz = (windows(t).index_select(0, key[a:b]).view(b - a, K, n_pred) for t in (ncz_t, nccz_t))
+        d, sk = dv[a:b, :, None], s[a:b, :, None]
+        torch.amax(torch.addcmul(nccz.mul_(sk).mul_(dt), d, jdt), 1, out=R0[a:b])
+        torch.amax(ncz.mul_(sk).add_(d), 1, out=Rv[a:b])
+    return R0.T.contiguous().add_(MARGIN), Rv.T.add_(MARGIN)
 
 
 def in_region(par: Tensor, lat: Tensor, vn: Tensor, l: float, u_max: float) -> Tensor:
@@ -117,7 +117,7 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=torch.float64)
         f0 = n_obs - 1
         sl = slice(f0, f0 + n_pred)
-        sub = lambda a: a.index_select(0, wins)[:, :, sl]
+        sub = lambda a: a[:, :, sl].index_select(0, wins)                      # the free steps only
         self.ok = sub(veh.ok)                                                   # [Bw, V, n_pred]
         self.y = sub(veh.pos).to(hot)                                          # [Bw, V, n_pred, 2] relative to x_29
         self.yv, self.h, self.n = sub(veh.vel).to(hot), sub(veh.heading).to(hot), sub(veh.normal).to(hot)
@@ -144,7 +144,10 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=hot)
         # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]
-        self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
+        table = torch.empty(Bw, n_pred, self.V, 8, dtype=hot)                 # written in place: one pass each
+        for i, a in enumerate((self.y, self.yv, self.h, self.n)):
+            table.transpose(1, 2)[..., 2 * i:2 * i + 2] = a
+        self.table = table.view(-1, 8)
         self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
         self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
 
