@@ -47,6 +47,12 @@ class VehicleFrame(NamedTuple):
     has_heading: Tensor  # [...] bool, vehicle moving fast enough to define its frame
 
 
+def dot2(a: Tensor, b: Tensor) -> Tensor:
+    """a . b over a last dimension of 2 (broadcasting): ``a_x b_x + a_y b_y``, the same numbers as
+    ``(a * b).sum(-1)`` and several times faster (a reduction over a dimension of 2 is slow in torch)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def vehicle_frame(x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, min_speed: float = 1e-6) -> VehicleFrame:
     """Pedestrian position ``x`` and desired velocity ``v`` in the frame of vehicle (``y``, ``y_v``)."""
     speed = y_v.norm(dim=-1)
@@ -54,10 +60,10 @@ def vehicle_frame(x: Tensor, v: Tensor, y: Tensor, y_v: Tensor, min_speed: float
     heading = y_v / speed.clamp_min(min_speed).unsqueeze(-1)
     normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
     p = x - y
-    x_par = (p * heading).sum(-1)
-    lateral = (p * normal).sum(-1)
+    x_par = dot2(p, heading)
+    lateral = dot2(p, normal)
     # Moving toward the line: lateral offset and lateral velocity of opposite signs (or on the line).
-    toward = (lateral * (v * normal).sum(-1)) < 0
+    toward = (lateral * dot2(v, normal)) < 0
     x_perp = torch.where(toward | (lateral == 0), -lateral.abs(), lateral.abs())
     x_perp = torch.where(has_heading, x_perp, torch.full_like(x_perp, FAR))
     return VehicleFrame(torch.where(has_heading, x_par, torch.zeros_like(x_par)), x_perp, has_heading)

@@ -17,6 +17,7 @@ from osp_pyro.geometry import (
     FAR,
     FLOOR,
     candidates,
+    dot2,
     extrapolate_vehicles,
     risk_features,
     vehicle_ahead,
@@ -305,3 +306,11 @@ def test_vehicle_ahead_is_the_candidate_test_along_the_constant_velocity_path():
     assert torch.equal(got, want) and 5 < int(want.sum()) < B - 5
     assert not vehicle_ahead(observed[:, :1], vehicles, mask, params).any()            # no velocity: no context
     assert not vehicle_ahead(observed, vehicles[:, :, :n_obs], mask, params).any()     # no later frame
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dot2_is_the_sum_of_products_to_the_bit(dtype):
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(300, 1, 7, 2, generator=g, dtype=dtype) * 10, torch.randn(300, 3, 7, 2, generator=g, dtype=dtype)
+    assert torch.equal(dot2(a, b), (a * b).sum(-1))
+    assert dot2(torch.tensor([3.0, 4.0]), torch.tensor([0.5, -1.0])).item() == 3.0 * 0.5 - 4.0

@@ -28,7 +28,7 @@ from inference.sampling.proposal import Bank
 from inference.sampling.transient import decay_tables
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
 from osp_pyro.functions import influence
-from osp_pyro.geometry import possible_candidate
+from osp_pyro.geometry import dot2, possible_candidate
 from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
@@ -289,9 +289,9 @@ class Forward:
         v = torch.stack([vx, vy], -1)
         rel = x[:, :, None] - self.y[act, :, j][:, None]                     # [a, K, V, 2]
         h_, n_ = self.h[act, :, j][:, None], self.n[act, :, j][:, None]
-        par = (rel * h_).sum(-1)
-        lat = (rel * n_).sum(-1)
-        vn = (v[:, :, None] * n_).sum(-1)
+        par = dot2(rel, h_)
+        lat = dot2(rel, n_)
+        vn = dot2(v[:, :, None], n_)
         cand = possible_candidate(self.ok[act, :, j][:, None], par, lat, ctx.kernel.l, p.u_max) & \
             ((lat * vn < 0) | (lat == 0))
         cand = cand.reshape(-1, cand.shape[-1])                              # [a K, V]

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from osp_pyro.data import Windows
-from osp_pyro.geometry import candidates, possible_candidate, vehicle_frame
+from osp_pyro.geometry import candidates, dot2, possible_candidate, vehicle_frame
 
 MARGIN = 1e-3                 # m (and m/s): slack on the bounds that rule candidates out, against rounding
 
@@ -56,8 +56,8 @@ class Vehicles:
         """The pair geometry of positions ``obs`` [B, T, 2] (T <= L) against the vehicles at the same frames."""
         T = obs.shape[1]
         rel = obs[:, None] - self.pos[:, :, :T]                       # [B, V, T, 2]
-        par = (rel * self.heading[:, :, :T]).sum(-1)
-        lat = (rel * self.normal[:, :, :T]).sum(-1)
+        par = dot2(rel, self.heading[:, :, :T])
+        lat = dot2(rel, self.normal[:, :, :T])
         return PairGeometry(rel, lat, possible_candidate(self.ok[:, :, :T], par, lat, l, u_max))
 
     def candidates(self, obs: Tensor, v: Tensor, l: float, u_max: float) -> Tensor:

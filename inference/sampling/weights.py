@@ -48,7 +48,7 @@ from inference.sampling.proposal import GAINS, Bank, Proposal
 from inference.sampling.transient import transient_log_evidence
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
-from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.geometry import dot2, vehicle_ahead
 from osp_pyro.interaction import mixture
 
 
@@ -104,7 +104,7 @@ def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor,
     rel, lat, geo = veh.geometry(obs[:, :n], kn.l, p.u_max)       # [B, V, n, ...] xhat_{t-1} - y_{t-1}
     nrm = veh.normal[:, :, :n]
     # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev.
-    vn_mean = (vmean[:, None, :n] * nrm).sum(-1)
+    vn_mean = dot2(vmean[:, None, :n], nrm)
     geo &= (lat == 0) | (torch.sign(lat) * vn_mean < draws.max_dev[..., :n] + MARGIN)
     if not geo.any():
         return LogRatio(logr, stats, blocks)
