@@ -117,7 +117,7 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=torch.float64)
         f0 = n_obs - 1
         sl = slice(f0, f0 + n_pred)
-        sub = lambda a: a[:, :, sl].index_select(0, wins)                      # the free steps only
+        sub = lambda a: a.index_select(0, wins)[:, :, sl]
         self.ok = sub(veh.ok)                                                   # [Bw, V, n_pred]
         self.y = sub(veh.pos).to(hot)                                          # [Bw, V, n_pred, 2] relative to x_29
         self.yv, self.h, self.n = sub(veh.vel).to(hot), sub(veh.heading).to(hot), sub(veh.normal).to(hot)
@@ -144,10 +144,7 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=hot)
         # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]
-        table = torch.empty(Bw, n_pred, self.V, 8, dtype=hot)                 # written in place: one pass each
-        for i, a in enumerate((self.y, self.yv, self.h, self.n)):
-            table.transpose(1, 2)[..., 2 * i:2 * i + 2] = a
-        self.table = table.view(-1, 8)
+        self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
         self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
         self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
 
