@@ -28,7 +28,7 @@ from inference.sampling.proposal import Bank
 from inference.sampling.transient import decay_tables
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
 from osp_pyro.functions import influence
-from osp_pyro.geometry import possible_candidate
+from osp_pyro.geometry import dot2, possible_candidate
 from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
@@ -38,13 +38,15 @@ NORMS: dict[int, tuple] = {}       # norm_tables of the banks of this process, b
 
 
 def norm_tables(bank: Bank) -> tuple[Tensor, Tensor]:
-    """(|cz[s, r]|, |ccz[s, r]|) [n_pred, 2M] of every step s < n_pred and bank row r, laid out as ``Bank``'s
-    tables (hot dtype), once per bank."""
+    """(|cz[s, r]|, |ccz[s, r]|) as [2M, n_pred] tables, bank row r's steps s < n_pred in its row (hot dtype,
+    doubled as ``Bank``'s tables: the K rows key .. key + K - 1 of a window are one contiguous block), once per
+    bank."""
     if id(bank) not in NORMS:
         while len(NORMS) >= 4:
             NORMS.pop(next(iter(NORMS)))
         n_pred = bank.cz_x.shape[0]
-        NORMS[id(bank)] = (bank, torch.hypot(bank.cz_x, bank.cz_y), torch.hypot(bank.ccz_x[:n_pred], bank.ccz_y[:n_pred]))
+        NORMS[id(bank)] = (bank, torch.hypot(bank.cz_x, bank.cz_y).T.contiguous(),
+                           torch.hypot(bank.ccz_x[:n_pred], bank.ccz_y[:n_pred]).T.contiguous())
     return NORMS[id(bank)][1:]
 
 
@@ -54,23 +56,21 @@ def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: i
     every sample's free x_{29+j} and v_{29+j}: the max over the window's own samples k (rows ``key + k``, v_29
     deviations ``dv`` [Bw, K] from E[v_29], class factors ``scale`` [Bw, K] or None) of dt j dv_k + dt sigma_v
     s_k |ccz_j| and dv_k + sigma_v s_k |cz_j|, plus ``MARGIN`` against rounding; ``block`` windows at a time
-    (the [n_pred, block, K] temporaries stay in cache)."""
-    bank, dt, sv = ctx.bank, ctx.params.dt, ctx.sigma_fwd
+    (the [block, K, n_pred] temporaries stay in cache), each window's K rows of the tables one block copy."""
+    dt, sv = ctx.params.dt, ctx.sigma_fwd
     Bw, K = dv.shape
-    ncz_t, nccz_t = norm_tables(bank)
+    ncz_t, nccz_t = norm_tables(ctx.bank)
+    windows = lambda t: t.as_strided((t.shape[0] - K + 1, K * n_pred), (n_pred, 1))   # row key: rows key .. + K
     s = torch.full_like(dv, sv) if scale is None else scale * sv
-    jdt = (torch.arange(n_pred, dtype=dv.dtype) * dt)[:, None, None]
-    steps = torch.arange(n_pred)[:, None]
-    R0, Rv = torch.empty(n_pred, Bw, dtype=dv.dtype), torch.empty(n_pred, Bw, dtype=dv.dtype)
+    jdt = torch.arange(n_pred, dtype=dv.dtype) * dt
+    R0, Rv = torch.empty(Bw, n_pred, dtype=dv.dtype), torch.empty(Bw, n_pred, dtype=dv.dtype)
     for a in range(0, Bw, block):
         b = min(a + block, Bw)
-        st = steps.expand(n_pred, b - a).reshape(-1)
-        k = key[a:b].repeat(n_pred)
-        ncz, nccz = (Bank.take(t, st, k, K).view(n_pred, b - a, K) for t in (ncz_t, nccz_t))
-        d, sk = dv[a:b], s[a:b]
-        torch.amax(torch.addcmul(nccz.mul_(sk).mul_(dt), d, jdt), -1, out=R0[:, a:b])
-        torch.amax(ncz.mul_(sk).add_(d), -1, out=Rv[:, a:b])
-    return R0.add_(MARGIN), Rv.add_(MARGIN)
+        ncz, nccz = (windows(t).index_select(0, key[a:b]).view(b - a, K, n_pred) for t in (ncz_t, nccz_t))
+        d, sk = dv[a:b, :, None], s[a:b, :, None]
+        torch.amax(torch.addcmul(nccz.mul_(sk).mul_(dt), d, jdt), 1, out=R0[a:b])
+        torch.amax(ncz.mul_(sk).add_(d), 1, out=Rv[a:b])
+    return R0.T.contiguous().add_(MARGIN), Rv.T.add_(MARGIN)
 
 
 def in_region(par: Tensor, lat: Tensor, vn: Tensor, l: float, u_max: float) -> Tensor:
@@ -286,9 +286,9 @@ class Forward:
         v = torch.stack([vx, vy], -1)
         rel = x[:, :, None] - self.y[act, :, j][:, None]                     # [a, K, V, 2]
         h_, n_ = self.h[act, :, j][:, None], self.n[act, :, j][:, None]
-        par = (rel * h_).sum(-1)
-        lat = (rel * n_).sum(-1)
-        vn = (v[:, :, None] * n_).sum(-1)
+        par = dot2(rel, h_)
+        lat = dot2(rel, n_)
+        vn = dot2(v[:, :, None], n_)
         cand = possible_candidate(self.ok[act, :, j][:, None], par, lat, ctx.kernel.l, p.u_max) & \
             ((lat * vn < 0) | (lat == 0))
         cand = cand.reshape(-1, cand.shape[-1])                              # [a K, V]
@@ -369,7 +369,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     A = A.view(2, 2 * n_pred)
     if ctx.random_walk:                               # one row gather, then one GEMM pass per block
         coef = v29.reshape(B * K, 2).to(hot)
-        sub = max(1, 256 * 100 // K)                  # windows per block: the block stays in cache for the GEMM
+        sub = max(1, 32 * 100 // K)                   # windows per block: the block stays in L2 for the GEMM, copy, add
         rel = torch.empty(min(sub, B), K, n_pred, 2, dtype=hot)
         # the origin tiled along (s, axis), so that adding it runs along contiguous rows of 2 n_pred (a broadcast
         # over the last dim of 2, or a mixed-dtype add, is several times slower; the sums are the same)
