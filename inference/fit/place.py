@@ -46,7 +46,7 @@ from pyro.infer import SVI, Trace_ELBO
 from pyro.infer.autoguide import AutoNormal
 from torch import Tensor
 
-from inference.fit.scales import HORIZON_STEPS, window_data
+from inference.fit.scales import HORIZON_STEPS, displacement_map, window_data
 from inference.kalman import class_covariance
 from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
@@ -178,11 +178,9 @@ class PlaceData:
         """``observed_terms`` with the transients: their AR(1) covariance is not diagonal in the walk's eigenbasis,
         so each (place, triple) conditions on the m x m covariance of y (``inference.fit.scales.predictive``'s
         algebra without the free steps, whose innovations are independent of y and of the transient)."""
-        m, H = self.m, len(self.steps)
+        m = self.m
         n_v = m + max(self.steps)
-        A = torch.zeros(H, n_v, dtype=torch.float64)
-        for k, h in enumerate(self.steps):
-            A[k, m:m + h] = self.dt                                                   # z_h = dt (v_m + .. v_{m+h-1})
+        A = displacement_map(m, self.steps, self.dt)                                  # [H, n_v]
         s = self.past * zeta.exp()[:, None]                                           # [P, U]
         r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
         C = (class_covariance(n_v, s[..., None, None], torch.zeros(()), switch=m)

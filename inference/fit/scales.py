@@ -71,6 +71,14 @@ def window_data(windows, horizons=HORIZON_STEPS) -> tuple[Tensor, Tensor]:
     return y, z
 
 
+def displacement_map(m: int, horizons, dt: float) -> Tensor:
+    """[H, m + max(horizons)]: z_h = dt (v_m + .. v_{m+h-1}) as a row over the velocities v_0 .. (m observed)."""
+    A = torch.zeros(len(horizons), m + max(horizons), dtype=torch.float64)
+    for i, h in enumerate(horizons):
+        A[i, m:m + h] = dt                                                     # v_{T_obs-1} .. v_{T_obs-2+h}
+    return A
+
+
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
                outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1,
                transient: tuple | None = None, expand: bool = True):
@@ -82,9 +90,7 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     B, m = y.shape[:2]
     yt = y.transpose(1, 2).reshape(2 * B, m)
     n_v = m + max(horizons)
-    A = torch.zeros(len(horizons), n_v, dtype=torch.float64)
-    for i, h in enumerate(horizons):
-        A[i, m:m + h] = dt                                                     # v_{T_obs-1} .. v_{T_obs-2+h}
+    A = displacement_map(m, horizons, dt)                                      # [H, n_v]
     free_sigmas = sigmas if free_sigmas is None else free_sigmas
     # all classes at once: v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
     C = class_covariance(n_v, sigmas[:, None, None], free_sigmas[:, None, None], switch=m)      # [J, n_v, n_v]
