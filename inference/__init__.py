@@ -47,20 +47,17 @@ def predict(method: str, windows, params=None, config=None):
     sum_k w_k delta(x - X_k). Returns a ``Prediction``. ``params``: OSPParams, a preset name or a JSON file;
     ``config``: a ``PredictConfig`` (None: the default). Every argument is checked first (TypeError /
     ValueError naming it)."""
-    from inference.evaluation.methods import check_options, check_transients, get_predictor
+    from inference.evaluation.methods import check_options, get_predictor
     from inference.prediction.checks import check_config, check_method, check_params, check_windows
     method = check_method("predict", method)
     windows = check_windows("predict", windows)
     params = check_params("predict", params)
     config = check_config("predict", config)
     check_options([method], config.options, config.paper_compat)
-    predictor, cfg, needs_params = get_predictor(method, config)
-    if needs_params and params is None:
-        raise ValueError(f"method {method!r} needs parameters (e.g. osp_pyro.get_params('anderson2020-ind'))")
-    if needs_params:
+    predictor, cfg, params = get_predictor(method, config, params)
+    if params is not None:
         params.check_dt(windows.dt, "the windows")
-        check_transients(method, params.has_transient, config.paper_compat)
-    return predictor(windows, params if needs_params else None, cfg)
+    return predictor(windows, params, cfg)
 
 
 __all__ = ["CompatOptions", "CvRecentOptions", "DecisionMarginals", "ExperimentResult", "GuideOptions",

@@ -186,8 +186,8 @@ def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Predic
     """Kalman constant velocity: filter (x, v) over the observed window, then predict forward.
 
     The model is OSP's with yielding off (``kalman.position_velocity_model``).
-    ``options``: ``sigma_v`` (default: ``params.sigma_v`` if given, else the ML
-    value on the observed frames of these windows; the CLI fits it once with
+    ``options``: ``sigma_v`` (default: the ML value on the observed frames of
+    these windows; it takes no OSP parameters; the CLI fits it once with
     ``tune``, on all windows or per fold on the training clips, so that it does
     not depend on the batch), ``sigma_x`` (0.05 m),
     ``samples`` (default True: ``config.n_samples`` equally weighted draws of the
@@ -203,7 +203,7 @@ def predict_kalman_cv(windows: Windows, params, config: PredictConfig) -> Predic
     from inference.util.noise import NoiseBank, window_keys
     opts = KalmanCvOptions.of(config)
     sigma_x = opts.sigma_x
-    sigma_v = opts.sigma_v or (params.sigma_v if params is not None else kalman_cv_sigma_v(windows, sigma_x))
+    sigma_v = opts.sigma_v or kalman_cv_sigma_v(windows, sigma_x)
     dt, n_pred = windows.dt, windows.n_pred
     mask = torch.ones(windows.observed.shape[:2], dtype=torch.bool)
     f = kalman_filter(position_velocity_model(sigma_x, float(sigma_v), dt), windows.observed, mask)

@@ -52,7 +52,7 @@ DEFAULT_CONFIG = PredictConfig()
 
 
 def _predict(name, windows, params, config=DEFAULT_CONFIG):
-    predictor, cfg, _ = get_predictor(name, config)
+    predictor, cfg, params = get_predictor(name, config, params)
     return predictor(windows, params, cfg)
 
 

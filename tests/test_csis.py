@@ -74,8 +74,8 @@ def test_osp_csis_is_osp_without_vehicles_and_needs_its_network():
     w, _ = prior_windows(IND, 6, seed=9, with_vehicles=False)
     preds = {}
     for m in ("osp", "osp-csis"):
-        fn, cfg, _ = get_predictor(m, PredictConfig())
-        preds[m] = fn(w, IND, cfg)
+        fn, cfg, p = get_predictor(m, PredictConfig(), IND)
+        preds[m] = fn(w, p, cfg)
     torch.testing.assert_close(preds["osp-csis"].weights, preds["osp"].weights, rtol=0, atol=0)
     torch.testing.assert_close(preds["osp-csis"].samples, preds["osp"].samples, rtol=0, atol=0)
     other = IND.replace(sigma_x=0.051)

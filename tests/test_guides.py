@@ -345,9 +345,10 @@ def test_osp_guide_predictor_interface():
     w = make_windows(scene.table)
     w = w.select(torch.arange(0, len(w), max(1, len(w) // 12)))
     K = 60                                                                # PSIS needs >= 10 tail draws: K >= 50
-    fn, cfg, needs = get_predictor("osp-guide", PredictConfig(n_samples=K, options={"guide_steps": 20}))
-    assert fn is predict_guide and needs
-    pred = fn(w, SIMULATION_PARAMS, cfg)
+    fn, cfg, p = get_predictor("osp-guide", PredictConfig(n_samples=K, options={"guide_steps": 20}),
+                           SIMULATION_PARAMS)
+    assert fn is predict_guide and p is SIMULATION_PARAMS
+    pred = fn(w, p, cfg)
     B = len(w)
     assert pred.samples.shape == (B, K, w.n_pred, 2) and pred.weights.shape == (B, K)
     torch.testing.assert_close(pred.weights.sum(-1), torch.ones(B, dtype=pred.weights.dtype))
@@ -444,8 +445,8 @@ def test_osp_guide_without_fit_is_osp_without_refinement():
     cfg = PredictConfig(n_samples=1000)
     moments = []
     for route, opts in (("osp", {"refine_fraction": 0.0}), ("osp-guide", {"forward": "sample", "guide_steps": 0})):
-        fn, c, _ = get_predictor(route, cfg)
-        pred = fn(w, params, c.with_options(**opts))
+        fn, c, p = get_predictor(route, cfg, params)
+        pred = fn(w, p, c.with_options(**opts))
         x, wt = pred.samples[:, :, -1].to(F64), pred.weights.to(F64)[..., None]      # [B, K, 2], [B, K, 1]
         m = (wt * x).sum(1)
         moments.append((m, (wt * (x - m[:, None]) ** 2).sum(1), pred.ess.to(F64)))

@@ -408,12 +408,12 @@ def test_compat_fallback_flags(ind):
             assert torch.allclose(m.ed, 2 * m0.ed)
     # --paper-compat runs the compat twin of osp (registry), not predict_osp itself
     from inference.evaluation.methods import get_predictor
-    predictor, cfg, _ = get_predictor("osp", PredictConfig(n_samples=K, paper_compat=True))
+    predictor, cfg, _ = get_predictor("osp", PredictConfig(n_samples=K, paper_compat=True), ind)
     assert predictor is predict_osp_compat
     a = predictor(with_veh, ind, cfg)
     b = predict_osp_compat(with_veh, ind, PredictConfig(n_samples=K))
     assert torch.equal(a.samples, b.samples)
-    assert get_predictor("osp-av", cfg)[1].vehicles == "true"
+    assert get_predictor("osp-av", cfg, ind)[1].vehicles == "true"
 
 
 TABLE1_OSP = {"ed": [0.22, 0.49, 0.78, 1.09, 1.41], "rmse": [0.30, 0.64, 1.01, 1.37, 1.74]}

@@ -34,8 +34,8 @@ def test_osp_nuts_is_in_the_registry_of_methods():
     """``--method osp-nuts`` resolves to ``predict_nuts`` (parameters needed, no options), which refuses more than
     ``MAX_WINDOWS`` windows before any work."""
     from inference.evaluation.methods import get_predictor
-    predictor, _, needs_params = get_predictor("osp-nuts", PredictConfig())
-    assert predictor is predict_nuts and needs_params and resolve("osp-nuts").target == "inference.nuts.route:predict_nuts"
+    predictor, _, passed = get_predictor("osp-nuts", PredictConfig(), IND)
+    assert predictor is predict_nuts and passed is IND and resolve("osp-nuts").target == "inference.nuts.route:predict_nuts"
     w, _ = prior_windows(IND, 1, seed=0, with_vehicles=False)
     with pytest.raises(ValueError, match="at most 64 windows"):
         predictor(w.select(torch.zeros(MAX_WINDOWS + 1, dtype=torch.long)), IND, PredictConfig())

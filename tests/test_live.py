@@ -86,7 +86,7 @@ def test_live_predictions_equal_evaluation_predictions(scene, live_and_eval, met
         assert live.has_vehicle_future
     keep = torch.zeros(len(live), dtype=torch.bool)
     keep[li] = True                             # predict only the windows with an evaluation twin (saves time)
-    fn, config, _ = get_predictor(method, PredictConfig())
+    fn, config, _ = get_predictor(method, PredictConfig(), scene.params)
     p_live = fn(live.select(keep), scene.params, config)
     p_eval = fn(ev.select(ei), scene.params, config)
     order = torch.argsort(li)                   # live.select(keep) keeps live's order

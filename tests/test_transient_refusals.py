@@ -50,3 +50,23 @@ def test_evaluate_exits_2_on_a_transient_file_for_osp_smc(tmp_path, capsys, tt_d
     code = main(["evaluate", "--data", str(tt_dut / "intersection_05.txt"), "--format", "tt", "--method", "osp-smc",
                  "--params", str(path), "--no-progress", "--out", str(tmp_path / "r.csv")])
     assert code == 2 and "osp-smc: the model has no transients" in capsys.readouterr().err
+
+
+def test_every_entry_refuses_a_method_without_its_parameters_in_the_registry():
+    """One check (``get_predictor``) behind ``inference.predict``, ``forecast_batches`` and ``run_method``: a method
+    that needs parameters and got none, or got a file with parts its model lacks, is refused before any work; a
+    baseline is called without parameters."""
+    from inference.evaluation.evaluate import run_method
+    from inference.evaluation.methods import get_predictor
+    from inference.prediction.forecast import forecast_batches
+    from inference.types import PredictConfig
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=2, clip_seconds=12.0, track_seconds=(8.5, 10.0), seed=1)
+    w = make_windows(scene.table)
+    for call in (lambda: inference.predict("osp", w), lambda: next(iter(forecast_batches(w, None, "osp"))),
+                 lambda: run_method("osp", w, None, PredictConfig(), progress=False)):
+        with pytest.raises(ValueError, match="method 'osp' needs parameters"):
+            call()
+    with pytest.raises(ValueError, match="osp-guide: the model has no transients"):
+        run_method("osp-guide", w, WITH.replace(dt=w.dt), PredictConfig(), progress=False)
+    assert get_predictor("cv", PredictConfig(), WITH)[2] is None
+    assert get_predictor("osp", PredictConfig(), WITH)[2] is WITH

@@ -11,7 +11,7 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
-from inference.evaluation.methods import check_options, check_transients, get_predictor
+from inference.evaluation.methods import check_options, get_predictor
 from inference.evaluation.metrics import (
     HORIZON_STEPS,
     WindowMetrics,
@@ -48,10 +48,7 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
     if not windows.has_future:
         raise ValueError("these are live windows (no recorded future): there is nothing to score them against; "
                          "evaluate on windows made by make_windows from recorded tracks")
-    predictor, cfg, needs_params = get_predictor(name, config)
-    if needs_params and params is None:
-        raise ValueError(f"method {name} needs --params (a preset or a JSON file)")
-    check_transients(name, params is not None and params.has_transient, config.paper_compat)
+    predictor, cfg, params = get_predictor(name, config, params)
     parts, info, k = [], {}, 1
     t0 = time.perf_counter()
     for chunk in tqdm(list(windows.chunks(chunk_size)), desc=name, disable=not progress, leave=False):

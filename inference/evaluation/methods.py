@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from inference.options import (
     CompatOptions,
@@ -22,6 +23,9 @@ from inference.options import (
     parse_options,
 )
 from inference.types import PredictConfig, Predictor
+
+if TYPE_CHECKING:
+    from osp_pyro.params import OSPParams
 
 
 @dataclass(frozen=True)
@@ -85,8 +89,17 @@ def check_transients(methods, has_transient: bool, paper_compat: bool = False) -
                          f"{', '.join(with_them)}, or parameters fitted without transients")
 
 
-def get_predictor(name: str, config: PredictConfig) -> tuple[Predictor, PredictConfig, bool]:
-    """(function, config with the method's overrides, whether it needs parameters)."""
+def get_predictor(name: str, config: PredictConfig, params: OSPParams | None = None
+                  ) -> tuple[Predictor, PredictConfig, OSPParams | None]:
+    """(function, config with the method's overrides, the parameters to call it with: ``params``, or None for a
+    method that takes none). Raises before any work if the method needs parameters and got none, or if their
+    model has parts the method's model lacks (``check_transients``)."""
     method = resolve(name, config.paper_compat)
+    if method.needs_params and params is None:
+        raise ValueError(f"method {name!r} needs parameters (a preset name such as 'osp-pyro-dut', a JSON file or an "
+                         f"OSPParams; the CLI's --params)")
+    if method.needs_params:
+        check_transients(name, params.has_transient, config.paper_compat)
     module, func = method.target.split(":")
-    return getattr(importlib.import_module(module), func), replace(config, **method.overrides), method.needs_params
+    return (getattr(importlib.import_module(module), func), replace(config, **method.overrides),
+            params if method.needs_params else None)

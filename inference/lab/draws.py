@@ -106,7 +106,7 @@ def osp_draws(windows: Windows, params: OSPParams, config: PredictConfig | None 
         raise ValueError(f"route draws: method {method!r} is not an importance-sampling route; routes: "
                          f"{', '.join(ROUTES)}")
     config = config or PredictConfig()
-    predictor, cfg, _ = get_predictor(method, config)
+    predictor, cfg, params = get_predictor(method, config, params)
     weigh = step_gain_weights
     if method == "osp-csis":
         net = find_net(params)

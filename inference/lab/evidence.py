@@ -126,7 +126,7 @@ def guide_log_evidence(windows: Windows, params: OSPParams, config: PredictConfi
     the guide does not fit (no possible candidate at any observed step) has weights 0 on the q = 1 Kalman
     posterior, its exact posterior: its evidence is ``q1_log_evidence``."""
     from inference.evaluation.methods import get_predictor
-    predictor, cfg, _ = get_predictor("osp-guide", config or PredictConfig())
+    predictor, cfg, params = get_predictor("osp-guide", config or PredictConfig(), params)
     info = predictor(windows, params, cfg).info
     out = log_mean_exp(info["log_weights"].to(DTYPE))
     fitted = info["fitted"]

@@ -63,11 +63,12 @@ def khat_share(log_weights: torch.Tensor) -> float:
     return float((k > 0.7).mean())
 
 
-def route_predictor(route: str, config: PredictConfig, nuts: dict):
-    """(predictor, config) of ``route``: the registry's, or the lab's ``osp-nuts`` with NUTS settings ``nuts``."""
+def route_predictor(route: str, config: PredictConfig, nuts: dict, params: OSPParams):
+    """(predictor, config) of ``route`` for ``params``: the registry's, or the lab's ``osp-nuts`` with NUTS settings
+    ``nuts``."""
     if route == "osp-nuts":
         return partial(predict_nuts, **nuts), config
-    predictor, cfg, _ = get_predictor(route, config)
+    predictor, cfg, _ = get_predictor(route, config, params)
     if route == "osp-guide":          # the posterior predictive, as osp's default (its own default is the point one)
         cfg = cfg.with_options(forward="sample")
     return predictor, cfg
@@ -99,7 +100,7 @@ def route_row(route: str, windows: Windows, params: OSPParams, config: PredictCo
     n_nuts = nuts.pop("windows", 2)
     if route == "osp-nuts":
         windows = windows.select(torch.arange(min(n_nuts, len(windows))))
-    predictor, cfg = route_predictor(route, config, nuts)
+    predictor, cfg = route_predictor(route, config, nuts, params)
     # in chunks of windows at a large K (osp-guide at K = 1000 on 1,093 windows at once outgrew 14 GB); every
     # route's draws are keyed per window, so chunks change no figure but the time
     step = max(1, DRAWS_PER_CALL // config.n_samples)

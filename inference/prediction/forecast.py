@@ -36,7 +36,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from inference.evaluation.methods import check_options, check_transients, get_predictor
+from inference.evaluation.methods import check_options, get_predictor
 from inference.importance import ess_of
 from inference.types import PredictConfig, Prediction, check_prediction
 from inference.util import scratch
@@ -111,10 +111,7 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     process that computed it); with workers, ``sink(template, None)`` here once they have started, ``template``
     the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it)."""
     options = check_options([method], config.options, config.paper_compat)[method]
-    predictor, cfg, needs_params = get_predictor(method, config)
-    if needs_params and params is None:
-        raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
-    check_transients(method, needs_params and params.has_transient, config.paper_compat)
+    predictor, cfg, params = get_predictor(method, config, params)
     dtype = dtype or position_dtype(windows)
     # ``workers`` > 1 (the samplers' option): whole batches in forked workers -- sampling and arrays alike --
     # each running the sampler in-process; keyed noise makes the batches independent.
@@ -122,7 +119,7 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
 
     def dataset(batch: Windows):
         with torch_threads(threads):
-            pred = check_prediction(batch, predictor(batch, params if needs_params else None, cfg))
+            pred = check_prediction(batch, predictor(batch, params, cfg))
         return to_dataset(batch, pred, method=method, dtype=dtype)
 
     def batch(start: int):
