@@ -144,13 +144,15 @@ def bench_predict(args) -> dict:
     one window costs; on a machine shared with other work the wall clock overstates it, ``us_per_pedestrian_window``).
 
     ``--scheduler``: then the same chunks as Dask tasks (``bench_predict_dask``); ``seconds`` is that run's,
-    ``forked_seconds`` the forked run's, measured first in the same command.
+    ``forked_seconds`` the forked run's, measured first in the same command. ``--original CHECKOUT``: the original
+    code timed first, in the same sitting (``time_original``), and ``ratio_to_original`` per core.
     """
     if args.threads is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
     quick = args.quick
     name = bench_params(args)
+    original = time_original(args.original, args.original_every) if args.original else None    # first: it checks
     state = predict_state(quick, name)
     windows, params, config, ctx, chunk = state
     dtype, forward = config.options["dtype"], config.options["forward"]
@@ -175,7 +177,30 @@ def bench_predict(args) -> dict:
             "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
             **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")},
             **(bench_predict_dask(args.scheduler, quick, name, len(windows), chunk, seconds, info)
-               if args.scheduler else {})}
+               if args.scheduler else {}),
+            **(beside_original(original, 1e3 * cpu / n) if original else {})}
+
+
+def time_original(checkout: str, every: int) -> dict:
+    """The original code's CPU and wall per pedestrian-window on every ``every``-th DUT scene window, measured now
+    by ``benchmarks/original.py``, which sets up a checkout of umautobots/osp (outside the package)."""
+    import importlib.util
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "original.py"
+    if not script.is_file():
+        raise ValueError(f"--original: {script} is missing (it is in the project's source tree, not the package)")
+    spec = importlib.util.spec_from_file_location("osp_original_bench", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.measure(Path(checkout), every)
+
+
+def beside_original(original: dict, ms_per_window: float) -> dict:
+    """The bench's JSON fields of the original's time (``time_original``) and the speed-up over it per core."""
+    ms = original["ms_per_pedestrian_window_cpu"]
+    return {"original_ms_per_window": ms, "original_wall_ms_per_window": original["ms_per_pedestrian_window_wall"],
+            "original_pedestrian_windows": original["pedestrian_windows"], "original_every": original["every"],
+            "ratio_to_original": round(ms / ms_per_window, 2)}
 
 
 def bench_predict_dask(spec: str, quick: bool, name: str, n: int, chunk: int, forked_seconds: float,
@@ -244,6 +269,8 @@ def bench_adapt(args) -> dict:
 def cmd_bench(args) -> None:
     """Run ``bench_<what>``, print its figures, then one JSON line (the last line printed)."""
     import json
+    if args.original and args.what != "predict":
+        raise ValueError(f"--original: only bench predict times the original code, not bench {args.what}")
     if args.scheduler and args.what != "predict":
         raise ValueError(f"--scheduler: only bench predict runs on a cluster, not bench {args.what}")
     result = globals()[f"bench_{args.what.replace('-', '_')}"](args)

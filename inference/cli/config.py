@@ -103,6 +103,8 @@ class BenchArgs:
     workers: int | None = None
     params: str | None = None               # None: osp-pyro-dut, the default fit
     scheduler: str | None = None
+    original: str | None = None             # a checkout of umautobots/osp, timed beside bench predict
+    original_every: int = 10
 
 
 @dataclass
