@@ -59,7 +59,7 @@ def predict(method: str, windows, params=None, config=None):
         raise ValueError(f"method {method!r} needs parameters (e.g. osp_pyro.get_params('anderson2020-ind'))")
     if needs_params:
         params.check_dt(windows.dt, "the windows")
-        check_transients(method, params.has_transient, config.paper_compat)
+        check_transients(method, params.parts, config.paper_compat)
     return predictor(windows, params if needs_params else None, cfg)
 
 

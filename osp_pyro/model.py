@@ -7,7 +7,9 @@ sigma_v)^2 I)`` (``f_c`` on the free steps); observed frames ``xhat_t ~ N(xhat_{
 (the paper's anchored form). With ``OSPParams.transient_scale`` > 0 the pedestrian moves at ``v_t + e_t``: the
 transient ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` (sites ``e_t``, stationary from ``e_0``) while observed,
 ``e_t = rho e_{t-1}`` once the forecast starts (a sway or step aside that fades; ``transient_covariance``); the
-yield factor ``g_t`` scales ``v_t + e_t``. With ``place``, a ``places`` plate draws each place's effect on the classes
+yield factor ``g_t`` scales ``v_t + e_t``. With ``OSPParams.free_rho`` < 1 the free steps' deviation from the last
+observed-window velocity is damped, ``v_t = v_m + rho (v_{t-1} - v_m) + N(0, (f_c sigma_v)^2 I)`` (``m = T_obs - 1``;
+``free_step_covariance``); 1 is the walk. With ``place``, a ``places`` plate draws each place's effect on the classes
 from the population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
 ``osp_pyro.interaction``), run by :func:`osp_model` (sequential, ``pyro.markov``; r, q, c enumerable over the
 observed steps) and :func:`osp_steps_model` (time as a plate, observed steps only: what SVI fits). The full story,
@@ -40,7 +42,8 @@ GLOBALS = ("u", "beta", "sigma_v")
 ENUM = {"enumerate": "parallel"}
 
 __all__ = ["GLOBALS", "Paths", "V0_SCALE", "TruncatedNormal", "default_priors", "osp_model", "osp_steps_model",
-           "random_walk_covariance", "sample_globals", "sample_paths", "transient_covariance", "transition",
+           "free_step_covariance", "free_step_variance", "random_walk_covariance", "sample_globals", "sample_paths",
+           "transient_covariance", "transition",
            "velocity_data"]
 
 
@@ -154,6 +157,25 @@ def transient_covariance(n_v: int, scale, rho, switch: int) -> Tensor:
     return torch.as_tensor(scale, dtype=torch.float64) ** 2 * rho ** power / (1 - rho ** 2)
 
 
+def free_step_covariance(n: int, rho) -> Tensor:
+    """[n, n] covariance per axis and unit innovation sd of the free steps' deviation ``w_0 = 0``,
+    ``w_j = rho w_{j-1} + eps_j``: ``sum_{i=1}^{min(j,k)} rho^(j-i) rho^(k-i)`` (rho = 1: ``min(j, k)``, the walk);
+    ``rho`` a number or a 0-d tensor (for gradients)."""
+    j = torch.arange(n, dtype=torch.float64)
+    power = j[:, None] - j[None, 1:]                                   # [n, n - 1]: w_j's weight on eps_i, i >= 1
+    rho = torch.as_tensor(rho, dtype=torch.float64)
+    P = torch.where(power >= 0, rho ** power.clamp_min(0), torch.zeros((), dtype=torch.float64))
+    return P @ P.T
+
+
+def free_step_variance(horizons, rho, dt: float) -> Tensor:
+    """[H] ``dt^2 Var(w_0 + .. + w_{h-1})`` per axis and unit innovation sd (``free_step_covariance``): the free steps'
+    share of the displacement's variance at each horizon h (rho = 1: ``dt^2 (h - 1) h (2h - 1) / 6``)."""
+    cs = free_step_covariance(max(horizons), rho).cumsum(0).cumsum(1)
+    idx = torch.tensor(horizons) - 1
+    return dt ** 2 * cs[idx, idx]
+
+
 # --------------------------------------------------------------------------------------------------
 # One transition, written once
 # --------------------------------------------------------------------------------------------------
@@ -193,7 +215,8 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
     ``q_t | r_t = i ~ Bernoulli(sigmoid(beta . z^i))`` (forced to 1 for "none");
     mean ``x_{t-1} + g_t v_{t-1} dt`` with ``g_t = 1`` or ``f_u(x_perp^i)``; then
     ``xhat_t ~ N(mean, sigma_x^2 I)`` on observed steps or ``x_t = mean`` on free ones;
-    ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)`` (``ctx.sigma_v`` holds s_c sigma_v).
+    ``v_t ~ N(v_{t-1}, (s_c sigma_v)^2 I)`` (``ctx.sigma_v`` holds s_c sigma_v); on the free steps with
+    ``free_rho`` < 1, ``v_t ~ N(v_m + rho (v_{t-1} - v_m), (f_c sigma_v)^2 I)``, ``v_m`` the last observed-window one.
 
     ``t`` is a step (``osp_model``: ``state = {"x": x_{t-1}, "v": v_{t-1}}``, both ``[*, b, 2]``, updated in
     place to ``x_t``, ``v_t``) or a ``slice`` of observed steps inside a time plate (``osp_steps_model``:
@@ -228,7 +251,11 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
 
     if not isinstance(t, slice) and t < ctx.n_total - 1:            # v_{T-1} would never be used
         sd = ctx.sigma_v if t < ctx.n_obs else ctx.sigma_free        # s_c sigma_v while observed, f_c sigma_v after
-        state["v"] = pyro.sample(f"v_{t}", dist.Normal(state["v"], sd).to_event(1))
+        loc = state["v"]
+        if t >= ctx.n_obs and p.damped:          # the deviation from v_m = v_{T_obs-1} (the first free step's v) decays
+            anchor = state.setdefault("v_m", loc)
+            loc = anchor + p.free_rho * (loc - anchor)
+        state["v"] = pyro.sample(f"v_{t}", dist.Normal(loc, sd).to_event(1))
         if "e" in state:                                             # the transient: AR(1) observed, decays after
             rho, scale = (p.transient_rho, p.transient_scale) if ctx.e_rho is None else (ctx.e_rho, ctx.e_scale)
             e = rho * state["e"]

@@ -26,6 +26,9 @@ forecast starts (``osp_pyro.model``). ``class_transient_scales`` and ``class_tra
 scale class; empty: every class has ``transient_scale``, ``transient_rho``) give each scale class its own transient,
 e.g. a calm class whose sway fades in half a second and a manoeuvring one whose slowdown or swerve fades over
 seconds, toward a velocity the window's whole track shows (``class_transient``).
+``free_rho`` (default 1: the paper's random walk) damps the desired velocity's free deviation from the last observed
+one: on the free steps ``v_{m+j} = v_m + w_j`` with ``w_j = free_rho w_{j-1} + N(0, (f_c sigma_v)^2 I)``, ``w_0 = 0``,
+an AR(1) that forgets, where the walk's spread grows faster with the horizon than pedestrians' (``osp_pyro.model``).
 """
 from __future__ import annotations
 
@@ -69,6 +72,7 @@ _SCALARS = {
     "alpha_beta": ("", 0.0, False, "prior strength, -log p(beta) = alpha_beta |beta|^2"),
     "transient_scale": ("m/s", 0.0, True, "per-step sd of the transient's innovations (0: no transient)"),
     "transient_rho": ("", 0.0, True, "per-step decay of the transient, in [0, 1)"),
+    "free_rho": ("", 0.0, True, "per-step damping of the free steps' velocity deviation, in [0, 1] (1: the walk)"),
 }
 # Fields a parameter file must give: the fitted parameters and the settings they were fitted under, which
 # have no value valid for every data set. The other fields are the paper's constants (documented
@@ -115,6 +119,7 @@ class OSPParams:
     transient_rho: float = 0.0                   # per-step decay of the transient e_t = rho e_{t-1} + ...
     class_transient_scales: tuple[float, ...] = ()   # class c's transient_scale (empty: transient_scale for every c)
     class_transient_rhos: tuple[float, ...] = ()     # class c's transient_rho (empty: transient_rho for every c)
+    free_rho: float = 1.0                        # damping of the free steps' velocity deviation (1: the random walk)
     population: dict = field(default_factory=dict)   # osp_pyro.place.Population.to_dict() (empty: no place level)
     place: dict = field(default_factory=dict)        # the place the class fields are for (osp_pyro.place.at_place)
     source: str = "default"
@@ -208,6 +213,9 @@ class OSPParams:
         if not self.transient_rho < 1.0:
             problems.append(f"transient_rho = {self.transient_rho} is out of range: must be in [0, 1) (the "
                             "transient's per-step decay; 1 would be a second random walk)")
+        if not self.free_rho <= 1.0:
+            problems.append(f"free_rho = {self.free_rho} is out of range: must be in [0, 1] (the free steps' damping; "
+                            "1 is the random walk)")
         problems += self._class_transient_problems()
         if not self.grid_hi > self.grid_lo:
             problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
@@ -230,6 +238,18 @@ class OSPParams:
     def has_transient(self) -> bool:
         """Some scale class has a transient (``class_transient``): the model has the ``e_t`` sites."""
         return bool(self.class_transient_scales) or self.transient_scale > 0
+
+    @property
+    def damped(self) -> bool:
+        """The free steps' velocity deviation is damped (``free_rho`` < 1), not the paper's random walk."""
+        return self.free_rho < 1.0
+
+    @property
+    def parts(self) -> frozenset[str]:
+        """The optional parts of the model these parameters have (``"transients"``, ``"damped free steps"``): a
+        method whose model lacks one must refuse them (``inference.evaluation.methods.check_transients``)."""
+        return frozenset(name for name, has in (("transients", self.has_transient),
+                                                ("damped free steps", self.damped)) if has)
 
     @property
     def transients(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -287,6 +307,8 @@ class OSPParams:
         for name in ("class_transient_scales", "class_transient_rhos"):
             if not d[name]:               # the same: files without class transients are written as before
                 del d[name]
+        if d["free_rho"] == 1.0:          # and files of the walk
+            del d["free_rho"]
         text = json.dumps(d, indent=2)
         if path is not None:
             Path(path).write_text(text + "\n")

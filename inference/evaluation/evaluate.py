@@ -51,7 +51,7 @@ def run_method(name: str, windows: Windows, params: OSPParams | None, config: Pr
     predictor, cfg, needs_params = get_predictor(name, config)
     if needs_params and params is None:
         raise ValueError(f"method {name} needs --params (a preset or a JSON file)")
-    check_transients(name, params is not None and params.has_transient, config.paper_compat)
+    check_transients(name, () if params is None else params.parts, config.paper_compat)
     parts, info, k = [], {}, 1
     t0 = time.perf_counter()
     for chunk in tqdm(list(windows.chunks(chunk_size)), desc=name, disable=not progress, leave=False):

@@ -26,7 +26,7 @@ from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_options, check_transients
 from inference.evaluation.metrics import HDR_LEVELS, hdr_coverage
 from inference.evaluation.subsets import subset_mask
-from inference.fit import DEFAULT_FIT_METHOD, DEFAULT_TRANSIENT
+from inference.fit import DEFAULT_FIT_METHOD, DEFAULT_FREE_STEPS, DEFAULT_TRANSIENT
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import get_params
@@ -113,11 +113,13 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
         params_given.check_dt(windows.dt, "the data")
         # a file with a population predicts a place it never saw as the population's new place (osp_pyro.place)
         params_given = for_sites(params_given, windows.sites)
-    # parameters with transients (given, adapted from, or the folds' fit option) for a method without them
+    # parameters with transients or damped free steps (given, adapted from, or the folds' fit options) for a method
+    # without them
     given = params_given if params_given is not None else adapt_from
-    fitted = fit.options["transient"] if "transient" in fit.options else DEFAULT_TRANSIENT
-    transient = given.has_transient if given is not None else spec.fitted_here and bool(fitted)
-    check_transients(methods, transient, config.paper_compat)
+    fitted = {"transients": bool(fit.options.get("transient", DEFAULT_TRANSIENT)),
+              "damped free steps": fit.options.get("free_steps", DEFAULT_FREE_STEPS) == "damped"}
+    parts = given.parts if given is not None else {p for p, has in fitted.items() if spec.fitted_here and has}
+    check_transients(methods, parts, config.paper_compat)
     return params_given, adapt_from
 
 

@@ -31,6 +31,12 @@ class Method:
     needs_params: bool              # OSP parameters required
     options: type[Options]          # the options it reads
     transients: bool = False        # its model has the classes' transients (OSPParams.has_transient)
+    damped: bool = False            # its free steps can be damped (OSPParams.free_rho < 1: the sampler's forward)
+
+    @property
+    def parts(self) -> frozenset[str]:
+        """The optional parts of the model it has, named as ``OSPParams.parts``."""
+        return frozenset(n for n, has in (("transients", self.transients), ("damped free steps", self.damped)) if has)
 
 
 _SAMPLER = "inference.sampling.sampler:predict_osp"
@@ -42,19 +48,19 @@ METHODS: dict[str, Method] = {
     "cv-gauss": Method("inference.baselines:predict_cv_gauss", {}, False, CvGaussOptions),
     "cv-recent-gauss": Method("inference.baselines:predict_cv_recent_gauss", {}, False, CvRecentGaussOptions),
     "kalman-cv": Method("inference.baselines:predict_kalman_cv", {}, False, KalmanCvOptions),
-    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True),
-    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions, transients=True),
-    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions, transients=True),
+    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True, damped=True),
+    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions, transients=True, damped=True),
+    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions, transients=True, damped=True),
     "osp-compat": Method(_COMPAT, {}, True, CompatOptions),
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
     "osp-guide": Method("inference.posterior.guide_proposal:predict_guide", {}, True, GuideOptions),
     # the Rao-Blackwellised particle filter, then the sampler's forward (its forward / dtype / kernel options)
-    "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions),
+    "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions, damped=True),
     "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions,   # issue 28 (csis)
-                       transients=True),
+                       transients=True, damped=True),
     # Pyro NUTS per window, then the sampler's forward: a slow reference, at most 64 windows (issue 28)
-    "osp-nuts": Method("inference.nuts.route:predict_nuts", {}, True, NoOptions),
+    "osp-nuts": Method("inference.nuts.route:predict_nuts", {}, True, NoOptions, damped=True),
 }
 COMPAT = {"osp": "osp-compat", "osp-av": "osp-av-compat", "osp-no-vehicles": "osp-no-vehicles-compat"}
 
@@ -72,17 +78,21 @@ def check_options(methods, options, paper_compat: bool = False) -> dict[str, Opt
     return parse_options(options, {m: resolve(m, paper_compat).options for m in methods})
 
 
-def check_transients(methods, has_transient: bool, paper_compat: bool = False) -> None:
-    """Raise if parameters with transients (``has_transient``) would go to a method whose model has none: it
-    would predict another model than the file's without a word (the baselines take no parameters)."""
+def check_transients(methods, parts, paper_compat: bool = False) -> None:
+    """Raise if parameters whose model has optional parts (``parts``: ``OSPParams.parts``, or a bool: transients)
+    would go to a method whose model lacks one: it would predict another model than the file's without a word (the
+    baselines take no parameters)."""
     methods = [methods] if isinstance(methods, str) else list(methods)
-    blind = [m for m in methods if has_transient and resolve(m, paper_compat).needs_params
-             and not resolve(m, paper_compat).transients]
+    parts = ({"transients"} if parts else set()) if isinstance(parts, bool) else set(parts)
+    lacking = sorted({p for m in methods if resolve(m, paper_compat).needs_params
+                      for p in parts - resolve(m, paper_compat).parts})
+    blind = [m for m in methods if resolve(m, paper_compat).needs_params and parts - resolve(m, paper_compat).parts]
     if blind:
-        with_them = sorted(m for m, d in METHODS.items() if d.transients)
+        able = sorted(m for m, d in METHODS.items() if set(lacking) <= d.parts)
+        option = " and ".join({"transients": "transient", "damped free steps": "free_steps"}[p] for p in lacking)
         raise ValueError(f"method(s) {', '.join(blind)}{' (--paper-compat)' if paper_compat else ''}: the model has no "
-                         f"transients, but the parameters have them (the fit option transient); use "
-                         f"{', '.join(with_them)}, or parameters fitted without transients")
+                         f"{' and no '.join(lacking)}, but the parameters have them (the fit option {option}); use "
+                         f"{', '.join(able)}, or parameters fitted without them")
 
 
 def get_predictor(name: str, config: PredictConfig) -> tuple[Predictor, PredictConfig, bool]:

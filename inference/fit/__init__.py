@@ -12,6 +12,10 @@ DEFAULT_PAST_CLASSES = 2  # observed-window sds, paired with each of them (``sca
 # The transient of the desired velocity (OSPParams.transient_scale / transient_rho), fitted with the scale classes
 # (``scales.fit_scales(transient=True)``); False: the paper's random walk alone.
 DEFAULT_TRANSIENT = False
+# The free steps' velocity deviation (OSPParams.free_rho): "walk" the paper's random walk (free_rho = 1), "damped" an
+# AR(1) whose damping is fitted with the scale classes (``scales.fit_scales(damped=True)``).
+FREE_STEPS = ("walk", "damped")
+DEFAULT_FREE_STEPS = "walk"
 # The place level's population (``place.fit_population``) on top of the classes: the default fit's file then holds
 # what ``osp-pyro adapt`` and an unseen place need (``osp_pyro.place.for_sites``); its own table is unchanged.
 DEFAULT_PLACES = True

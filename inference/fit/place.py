@@ -7,7 +7,8 @@ fits the classes on) as a ``pyro.factor``, with its class prior and sds those of
 each window's observed velocities once into the eigenbasis of the random walk's min(i, j) covariance, so that the
 evidence, the predictive mean and variance of every class at every place are matrix products
 (``PlaceData.observed_terms``); eta only adds ``(dt f_c exp(eta) sigma_v)^2 Q_h`` to a variance
-(``Q_h = sum_{j<h} j^2``: free increments are independent of the observed steps).
+(``Q_h = sum_{j<h} j^2``, or with damped free steps the damped deviation's ``osp_pyro.model.free_step_variance``:
+free increments are independent of the observed steps).
 
 ``fit_population`` (the training clips, after the route's scale classes; ``fit_route(places=True)``, the default
 ``osp-pyro fit``):
@@ -51,7 +52,7 @@ from inference.kalman import class_covariance
 from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
-from osp_pyro.model import transient_covariance
+from osp_pyro.model import free_step_variance, transient_covariance
 from osp_pyro.params import OSPParams
 from osp_pyro.place import (
     NOISE_EVIDENCE,
@@ -95,7 +96,9 @@ class PlaceData:
         self.obs_var = (pop_sigma_x(params) / params.dt) ** 2
         self.h = torch.tensor(horizons, dtype=torch.float64) * params.dt              # [H] h dt
         h = torch.tensor(horizons, dtype=torch.float64)
-        self.q = params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                      # [H]
+        # the free steps' variance per unit sd: the walk's sum_{j<h} j^2, or the damped deviation's (OSPParams.free_rho)
+        self.q = free_step_variance(tuple(horizons), params.free_rho, params.dt) if params.damped else \
+            params.dt ** 2 * (h - 1) * h * (2 * h - 1) / 6                             # [H]
         sigma_v = pop_sigma_v(params)
         # the classes pair P observed-window sds with the free-step ones (inference.fit.scales): the observed terms
         # are computed once per distinct sd [U] and given to its classes by ``self.of_class`` [J]
@@ -431,7 +434,7 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     transient = "class" if params.class_transient_scales else params.transient_scale > 0
     with torch_threads(1):      # many small operations: one thread, as the route's scale step (fit.routes)
         sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
-                               ahead_prior=bool(pop.ahead_logits), transient=transient)
+                               ahead_prior=bool(pop.ahead_logits), transient=transient, damped=params.damped)
     sites = sorted(set(windows.sites))
     name = site or (sites[0] if len(sites) == 1 else "adapted")
     J = pop.n_logits

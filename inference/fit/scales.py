@@ -6,7 +6,8 @@ observed, ``(f_c sigma_v)^2 I`` on the free steps (``future_scales``; f = s for 
 (t = 0..T_obs-2), ``y_t = v_t + N(0, r^2)``, ``r = sigma_x / dt``, and the future displacement
 ``z_h = x_{T_obs-1+h} - xhat_{T_obs-1} = dt sum_{j=T_obs-1}^{T_obs-2+h} v_j``. Per class, ``v_0..v_{T-2}`` has the
 covariance ``C_c[i, j] = V0_SCALE^2 + (s_c sigma_v)^2 min(i, j, T_obs-1) + (f_c sigma_v)^2 max(0, min(i, j) - T_obs + 1)``,
-so in closed form
+(with ``free_rho`` < 1 the free part is ``(f_c sigma_v)^2`` times the damped deviation's covariance,
+``osp_pyro.model.free_step_covariance``, instead of ``max(0, min(i, j) - T_obs + 1)``), so in closed form
 
     p(c | y) ∝ pi_c(a) N(y; 0, C_c[obs] + r^2 I)                    (per axis, the two axes multiply)
     p(z_h | y) = sum_c p(c | y) N(z_h; G_{c,h} y, var_{c,h} I),     G, var the Gaussian conditioning of z_h on y.
@@ -43,7 +44,7 @@ from inference.kalman import class_covariance
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
 from osp_pyro.geometry import vehicle_ahead
-from osp_pyro.model import transient_covariance
+from osp_pyro.model import free_step_variance, transient_covariance
 from osp_pyro.params import OSPParams
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
@@ -81,17 +82,22 @@ def displacement_map(m: int, horizons, dt: float) -> Tensor:
 
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
                outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1,
-               transient: tuple | None = None, expand: bool = True):
+               transient: tuple | None = None, expand: bool = True, free_rho: Tensor | float | None = None):
     """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model; ``free_sigmas``
     [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``; ``shared``: runs of
     that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence and means are
     computed once (``expand=False``: the means [B, J / shared, H, 2] of each run);
-    ``transient`` (scale, rho): the velocity is v + e with the transient e (``osp_pyro.model.transient_covariance``)."""
+    ``transient`` (scale, rho): the velocity is v + e with the transient e (``osp_pyro.model.transient_covariance``);
+    ``free_rho`` (None: the walk): the free steps' deviation damped (``OSPParams.free_rho``), whose share of each
+    variance, ``(f_c sigma_v)^2 free_step_variance``, is added to the rest (free innovations are independent of y)."""
     B, m = y.shape[:2]
     yt = y.transpose(1, 2).reshape(2 * B, m)
     n_v = m + max(horizons)
     A = displacement_map(m, horizons, dt)                                      # [H, n_v]
     free_sigmas = sigmas if free_sigmas is None else free_sigmas
+    damped_sigmas = None
+    if free_rho is not None:        # the free steps' variance added below, from the damped covariance
+        damped_sigmas, free_sigmas = free_sigmas, torch.zeros_like(free_sigmas)
     # all classes at once: v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
     C = class_covariance(n_v, sigmas[:, None, None], free_sigmas[:, None, None], switch=m)      # [J, n_v, n_v]
     if transient is not None:
@@ -104,6 +110,8 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     means = torch.einsum("nm,jhm->njh", yt, Gs).view(B, 2, len(Gs), -1).permute(0, 2, 3, 1)   # [B, J / shared, H, 2]
     means = means.repeat_interleave(shared, 1) if expand else means
     variances = torch.diagonal(A @ C @ A.T, dim1=-2, dim2=-1) - (G * Czy).sum(-1)               # [J, H]
+    if damped_sigmas is not None:
+        variances = variances + damped_sigmas[:, None].square() * free_step_variance(horizons, free_rho, dt)
     # the evidence N(y; 0, C_c[obs] + r^2 I) (inference.kalman.class_log_evidence) from the Cholesky factors above:
     # one matrix product over the [B, m^2] outer products for every observed-window sd
     outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m) if outer is None else outer
@@ -116,10 +124,10 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
 
 def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float,
                   horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None,
-                  shared: int = 1, transient: tuple | None = None) -> Tensor:
+                  shared: int = 1, transient: tuple | None = None, free_rho: Tensor | float | None = None) -> Tensor:
     """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
     lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared, transient,
-                                expand=False)
+                                expand=False, free_rho=free_rho)
     d2 = (z[:, None] - mean).square().sum(-1).repeat_interleave(shared, 1)     # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
@@ -140,12 +148,39 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return past.repeat_interleave(J), free.repeat(len(past)), log_pi, theta["log_obs"].exp()
 
 
+def _start(params: OSPParams, n_classes: int, past_classes: int | None, ahead: bool, transient, damped: bool) -> dict:
+    """``fit_scales``' starting values (``_unpack``'s layout; the transient's and the damping's a priori)."""
+    d = torch.float64
+    P = past_classes or 1
+    theta = {"log_sigma": torch.tensor(math.log(params.sigma_v), dtype=d),
+             "log_s": torch.linspace(-0.7, 0.7, n_classes - 1, dtype=d) if n_classes > 2
+             else torch.full((n_classes - 1,), 0.7, dtype=d),
+             "logit_pi": torch.zeros((2, P * n_classes) if ahead else (P * n_classes,), dtype=d),
+             "log_obs": torch.tensor(math.log(params.sigma_x / params.dt), dtype=d)}
+    if past_classes is not None:
+        theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
+        theta["log_p"] = torch.linspace(0.7, 1.4, P - 1, dtype=d)       # distinct: equal classes would stay equal
+    if transient not in (False, True, "class"):
+        raise ValueError(f"transient must be False, True or 'class', got {transient!r}")
+    # "class": one transient per observed-window sd (P of them; tied classes: one per class), OSPParams.class_transient
+    shape = (P if past_classes is not None else n_classes,) if transient == "class" else ()
+    if transient:             # start: a transient of sd 0.05 m/s per step decaying by 0.9 per step (a priori)
+        theta["log_transient"] = torch.full(shape, math.log(0.05), dtype=d)
+        theta["logit_rho"] = torch.full(shape, math.log(0.9 / 0.1), dtype=d)
+    if damped:                # start: a deviation that forgets 3 % per step (a priori; the walk is 1)
+        theta["logit_free_rho"] = torch.tensor(math.log(0.97 / 0.03), dtype=d)
+    return theta
+
+
 def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT_CLASSES, iters: int = 200,
                lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
                past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None,
-               transient: bool = False) -> tuple[OSPParams, dict]:
+               transient: bool = False, damped: bool = False) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
     sigma_x.
+
+    ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
+    else the walk (``free_rho`` = 1).
 
     ``ahead`` [B] bool (``geometry.vehicle_ahead`` of each window): one prior table for the windows with a vehicle
     ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); None: one table.
@@ -157,23 +192,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     if n_classes < 1 or (past_classes is not None and past_classes < 1):
         raise ValueError(f"n_classes and past_classes must be >= 1, got {n_classes} and {past_classes}")
     dt = params.dt
-    d = torch.float64
     P = past_classes or 1
-    theta = {"log_sigma": torch.tensor(math.log(params.sigma_v), dtype=d),
-             "log_s": torch.linspace(-0.7, 0.7, n_classes - 1, dtype=d) if n_classes > 2
-             else torch.full((n_classes - 1,), 0.7, dtype=d),
-             "logit_pi": torch.zeros((P * n_classes,) if ahead is None else (2, P * n_classes), dtype=d),
-             "log_obs": torch.tensor(math.log(params.sigma_x / dt), dtype=d)}
-    if past_classes is not None:
-        theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
-        theta["log_p"] = torch.linspace(0.7, 1.4, P - 1, dtype=d)       # distinct: equal classes would stay equal
-    if transient not in (False, True, "class"):
-        raise ValueError(f"transient must be False, True or 'class', got {transient!r}")
-    # "class": one transient per observed-window sd (P of them; tied classes: one per class), OSPParams.class_transient
-    shape = (P if past_classes is not None else n_classes,) if transient == "class" else ()
-    if transient:             # start: a transient of sd 0.05 m/s per step decaying by 0.9 per step (a priori)
-        theta["log_transient"] = torch.full(shape, math.log(0.05), dtype=d)
-        theta["logit_rho"] = torch.full(shape, math.log(0.9 / 0.1), dtype=d)
+    theta = _start(params, n_classes, past_classes, ahead is not None, transient, damped)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -192,7 +212,9 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
         log_pi = log_pi if row is None else log_pi[row]                                  # [P J] or [B, P J]
-        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared, transient_of()).mean()
+        rho = torch.sigmoid(theta["logit_free_rho"]) if damped else None
+        return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared, transient_of(),
+                             rho).mean()
 
     with torch.no_grad():
         start = float(loss_of())
@@ -207,15 +229,19 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     fitted = params.replace(sigma_v=sigma_v, velocity_scales=tuple(float(s / past[0]) for s in past),
                             future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
                             scale_probs=probs[0], ahead_scale_probs=() if ahead is None else probs[1],
-                            sigma_x=float(obs_sd) * dt)
+                            sigma_x=float(obs_sd) * dt,
+                            free_rho=float(torch.sigmoid(theta["logit_free_rho"]).detach()) if damped else 1.0)
     with torch.no_grad():
         tr = transient_of()
     fitted = with_transient(fitted, tr, transient == "class")
-    return fitted, {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
-                    "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
-                    "past_classes": past_classes, "free_classes": n_classes,
-                    "windows_ahead": None if ahead is None else int(ahead.sum()),
-                    "transient": transient if transient == "class" else bool(transient)}
+    record = {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
+              "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
+              "past_classes": past_classes, "free_classes": n_classes,
+              "windows_ahead": None if ahead is None else int(ahead.sum()),
+              "transient": transient if transient == "class" else bool(transient)}
+    if damped:                # (the walk's record as before: a default fit's file is unchanged)
+        record["free_steps"] = "damped"
+    return fitted, record
 
 
 def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPParams:
@@ -233,12 +259,12 @@ def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPP
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
                       past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True,
-                      transient: bool = False) -> ScaleFit:
+                      transient: bool = False, damped: bool = False) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
     vehicle ahead (``fit_scales(ahead=...)``), unless none or all of the windows have one (then one table, said in
-    the record)."""
+    the record); ``damped``: the free steps' damping too (``fit_scales``)."""
     windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
     params.check_dt(windows.dt, "the fitting windows")
     idx = torch.arange(0, len(windows), max(1, int(every)))
@@ -255,7 +281,7 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
         ahead = ahead if 0 < int(ahead.sum()) < len(ahead) else None
     log.info(f"fitting {n_classes} scale classes on {len(idx)} windows (every {every}th of {len(windows)})")
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
-                              ahead=ahead, transient=transient)
+                              ahead=ahead, transient=transient, damped=damped)
     info = {**info, "warnings": degenerate_classes(fitted, len(idx))}
     for line in info["warnings"]:
         log.warning(line)

@@ -74,6 +74,9 @@ def simulate_model(start: Tensor, vehicles: Tensor, mask: Tensor, params: OSPPar
 
     ``start`` [B, 2] is ``xhat_0``; ``ahead`` [B] bool the assumed vehicle-ahead flag of the scale prior (module
     docstring; None: the model's without it). Uses the global torch RNG (Pyro's)."""
+    if params.damped:     # every step runs as free here (n_obs = 1 in the context): the damping's v_m would be v_0
+        raise ValueError(f"simulate_model: the lab's simulation has the random walk's free steps, but the parameters "
+                         f"damp them (free_rho = {params.free_rho})")
     B, T = len(start), n_obs + n_pred
     dt, sx = params.dt, params.sigma_x
     value = sample_globals(params, DTYPE)

@@ -161,6 +161,10 @@ def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=T
         raise ValueError("inference table: the lab's reference evidence and its osp-smc, osp-guide and osp-nuts "
                          "routes model no transients, but the parameters have them; use parameters fitted "
                          "without the transient option")
+    if params.damped:             # the lab's simulations and osp-guide's futures are the walk's
+        raise ValueError(f"inference table: the lab's simulated windows and its osp-guide route have the random walk's "
+                         f"free steps, but the parameters damp them (free_rho = {params.free_rho}); use parameters "
+                         "fitted without the fit option free_steps")
     runs = [(r, config) for r in routes]
     if best_budget is not None and best_budget != config.n_samples:
         runs += [(r, replace(config, n_samples=best_budget)) for r in routes if r != "osp-nuts"]

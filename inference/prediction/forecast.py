@@ -114,7 +114,7 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     predictor, cfg, needs_params = get_predictor(method, config)
     if needs_params and params is None:
         raise ValueError(f"method {method!r} needs parameters (a preset name, a JSON file or an OSPParams)")
-    check_transients(method, needs_params and params.has_transient, config.paper_compat)
+    check_transients(method, params.parts if needs_params else (), config.paper_compat)
     dtype = dtype or position_dtype(windows)
     # ``workers`` > 1 (the samplers' option): whole batches in forked workers -- sampling and arrays alike --
     # each running the sampler in-process; keyed noise makes the batches independent.

@@ -104,8 +104,12 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     obs_sd = (math.sqrt(2.0) if compat else 1.0) * params.sigma_x / params.dt
     first = 1 if compat else 0
     antithetic = not compat and opts.antithetic         # the original code draws its samples independently
+    if compat and params.damped:        # the original code's forward is the random walk (methods.check_transients)
+        raise ValueError(f"the original code's sampler (osp-compat, --paper-compat) has the random walk's free steps, "
+                         f"but the parameters damp them (free_rho = {params.free_rho}); use osp, or parameters fitted "
+                         "without the fit option free_steps")
     bank = noise_bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(obs_sd), float(params.dt),
-                      DTYPES[opts.dtype], first, antithetic)
+                      DTYPES[opts.dtype], first, antithetic, float(params.free_rho))
     l = opts.l if opts.l is not None else (COMPAT_L if compat else params.l)
     return Context(params, opts, random_walk, Kernel.of(params, float(l), DTYPES[opts.dtype]),
                    INTERACTIONS[opts.kernel], bank, config.n_samples, float(obs_sd), first, int(config.seed))

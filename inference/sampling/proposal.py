@@ -52,7 +52,7 @@ class Bank:
     ``a[s, M + r] = a[s, r]``, so ``a[s, key : key + K]`` is contiguous for any key < M (``take``)."""
     bank: NoiseBank
     proposal: Proposal   # the q = 1 proposal (gain 1)
-    cz_x: Tensor         # [n_pred, 2M]  cz[s] = sum_{i<s} z_f[i]: v_{29+s} = v_29 + sigma_v cz[s]
+    cz_x: Tensor         # [n_pred, 2M]  cz[s] = sum_{i<s} rho^(s-1-i) z_f[i]: v_{29+s} = v_29 + sigma_v cz[s] (rho: free_rho)
     cz_y: Tensor
     ccz_x: Tensor        # [n_pred + 1, 2M]  ccz[s] = sum_{j<s} cz[j]: free x_{29+s} = x_29 + dt s v_29 + dt sigma_v ccz[s]
     ccz_y: Tensor
@@ -112,13 +112,15 @@ def bank_proposal(seed: int, steps: int, n_obs: int, sigma_v: float, obs_sd: flo
 
 @lru_cache(maxsize=8)
 def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float, dt: float, dtype: torch.dtype,
-               first: int = 0, antithetic: bool = False) -> Bank:
+               first: int = 0, antithetic: bool = False, free_rho: float = 1.0) -> Bank:
     """The bank of ``seed`` with its q = 1 proposal and forward prefix sums (once per seed and parameter set);
     ``antithetic``: ``NoiseBank``'s balanced blocks of 4 rows (the deviations and prefix sums are linear in the
-    normals, so a block's sum to zero too)."""
+    normals, so a block's sum to zero too); ``free_rho`` < 1: the free velocity's deviation from v_29 is the damped
+    sum ``cz[s] = rho cz[s-1] + z_f[s-1]`` (``OSPParams.free_rho``; 1: the walk's prefix sums)."""
     bank = NoiseBank.create(seed, n_obs + n_pred, 2, antithetic=antithetic)
     zf = bank.normal[:, n_obs:]                                      # forward innovations
-    cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1)           # [M, n_pred, 2]
+    cz = torch.cat([torch.zeros_like(zf[:, :1]), zf[:, :-1].cumsum(1)], 1) if free_rho == 1.0 \
+        else damped_sums(zf, free_rho)                                                # [M, n_pred, 2]
     ccz = torch.cat([torch.zeros_like(zf[:, :1]), cz.cumsum(1)], 1)                   # [M, n_pred + 1, 2]
     u = bank.uniform[:, n_obs:, 0]
     dbl = lambda a: doubled(a, dtype)
@@ -127,6 +129,15 @@ def noise_bank(seed: int, n_obs: int, n_pred: int, sigma_v: float, obs_sd: float
                 dbl(cz[..., 0]), dbl(cz[..., 1]), dbl(ccz[..., 0]), dbl(ccz[..., 1]),
                 torch.cat([path, path]).to(dtype).contiguous(), dbl(torch.log1p(-u) - torch.log(u)), dbl(u),
                 cz.norm(dim=-1).amax(0), ccz.norm(dim=-1).amax(0), bank.normal.shape[0])
+
+
+def damped_sums(zf: Tensor, rho: float) -> Tensor:
+    """[M, n, 2]: ``c[0] = 0``, ``c[s] = rho c[s-1] + zf[:, s-1]`` of innovations ``zf`` [M, n, 2] (the free steps'
+    damped velocity deviation per unit sd; ``osp_pyro.model.free_step_covariance`` is its covariance)."""
+    out = torch.zeros_like(zf)
+    for s in range(1, zf.shape[1]):
+        out[:, s] = rho * out[:, s - 1] + zf[:, s - 1]
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
