@@ -182,3 +182,46 @@ def test_the_samplers_predictive_variance_is_the_closed_forms_with_damping():
     for h in HORIZON_STEPS:
         assert ratios[0.95, h] == pytest.approx(1.0, abs=0.04), (h, ratios)
     assert ratios[None, 50] < 0.8, ratios
+
+
+DAMPED = OSPParams(sigma_v=0.01, sigma_x=0.02, velocity_scales=(1.0, 3.0), scale_probs=(0.4, 0.6), free_rho=0.97)
+
+
+def test_methods_whose_free_steps_are_the_walk_refuse_damped_parameters():
+    """osp-guide (its futures are the walk's), the original code's sampler and the lab refuse a damped file before any
+    work; the sampler's routes (osp*, osp-smc, osp-nuts, osp-csis: one forward pass) take it."""
+    from inference.evaluation.methods import METHODS, check_transients
+    from inference.lab.table import inference_table
+    from osp_pyro.simulate import simulate_scene
+    able = {m for m, d in METHODS.items() if d.damped}
+    assert able == {"osp", "osp-av", "osp-no-vehicles", "osp-smc", "osp-csis", "osp-nuts"}
+    check_transients(sorted(able) + ["cv-gauss"], DAMPED.parts)
+    for m in sorted(m for m, d in METHODS.items() if d.needs_params and not d.damped):
+        with pytest.raises(ValueError, match=f"method\\(s\\) {m}: the model has no damped free steps"):
+            check_transients(m, DAMPED.parts)
+    with pytest.raises(ValueError, match=r"osp \(--paper-compat\): the model has no damped free steps"):
+        check_transients("osp", DAMPED.parts, paper_compat=True)
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=2, clip_seconds=12.0, track_seconds=(8.5, 10.0), seed=1)
+    w = make_windows(scene.table)
+    for m in ("osp-guide", "osp-compat"):
+        with pytest.raises(ValueError, match=f"{m}: the model has no damped free steps"):
+            inference.predict(m, w, DAMPED.replace(dt=w.dt))
+    with pytest.raises(ValueError, match="damp them"):
+        inference_table({"w": w}, DAMPED.replace(dt=w.dt))
+
+
+def test_evaluate_exits_2_before_any_fit_when_the_folds_would_be_damped(tmp_path, capsys, tt_dut):
+    from inference.cli.main import main
+    code = main(["evaluate", "--data", str(tt_dut), "--format", "tt", "--method", "osp,osp-guide",
+                 "--params", "cv:4", "--fit-options", '{"free_steps": "damped"}', "--no-progress",
+                 "--out", str(tmp_path / "r.csv")])
+    out = capsys.readouterr()
+    assert code == 2 and "osp-guide: the model has no damped free steps" in out.err
+    assert "fitting" not in out.out + out.err and not (tmp_path / "r.csv").exists()
+
+
+def test_a_damped_file_round_trips_and_a_walk_file_is_written_as_before():
+    assert "free_rho" not in OSPParams().to_json() and OSPParams.from_dict(
+        __import__("json").loads(DAMPED.to_json())) == DAMPED
+    with pytest.raises(ValueError, match="free_rho = 1.5 is out of range"):
+        OSPParams(free_rho=1.5)
