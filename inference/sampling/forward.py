@@ -10,7 +10,8 @@ step's bank uniform and ``x_t = x_{t-1} + g v_{t-1} dt``. The desired velocity h
   walk's spread at 5 s scores worse than its mean on them.
 * ``"sample"`` (default): the model's posterior predictive, as the paper samples it: sample k continues from its
   own ``v_29`` with ``v_t = v_{t-1} + N(0, (f_c sigma_v)^2 I)`` (``f_c`` its scale class's free-step factor, 1
-  when J = 1) and keeps its weight ``w_k``.
+  when J = 1) and keeps its weight ``w_k``; with ``OSPParams.free_rho`` < 1 the deviation from v_29 is damped,
+  ``v_t = v_29 + rho (v_{t-1} - v_29) + N(..)`` (the bank's damped sums, ``proposal.noise_bank``: the same code).
 
 How it is fast (exact shortcuts). The free random walk and positions are prefix sums of bank noise
 (``proposal.Bank``); interaction only adds a correction ``dt (g - 1) v_{t-1}`` at the steps where a sample
