@@ -225,3 +225,22 @@ def test_a_damped_file_round_trips_and_a_walk_file_is_written_as_before():
         __import__("json").loads(DAMPED.to_json())) == DAMPED
     with pytest.raises(ValueError, match="free_rho = 1.5 is out of range"):
         OSPParams(free_rho=1.5)
+
+
+def test_osp_smc_takes_the_damped_free_steps_from_the_samplers_forward_pass():
+    """osp-smc's futures come from the sampler's forward pass (the bank's damped sums): its spread at 5 s follows rho
+    as osp's does."""
+    from osp_pyro.simulate import simulate_scene
+    scene = simulate_scene(n_clips=1, pedestrians_per_clip=3, clip_seconds=12.0, track_seconds=(8.5, 10.0), seed=1)
+    w = make_windows(scene.table)
+    p = OSPParams(sigma_v=0.05, sigma_x=0.02, velocity_scales=(1.0, 3.0), scale_probs=(0.4, 0.6), dt=w.dt)
+    spread = {}
+    for m in ("osp", "osp-smc"):
+        for rho in (1.0, 0.9):
+            pred = inference.predict(m, w, p.replace(free_rho=rho), PredictConfig())
+            d, W = pred.samples[:, :, -1].double(), pred.weights.double()
+            mu = (W[..., None] * d).sum(1)
+            spread[m, rho] = float((W * (d - mu[:, None]).square().sum(-1)).sum(1).mean())
+    for rho in (1.0, 0.9):
+        assert spread["osp-smc", rho] == pytest.approx(spread["osp", rho], rel=0.05), spread
+    assert spread["osp", 0.9] < 0.5 * spread["osp", 1.0], spread
