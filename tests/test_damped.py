@@ -210,16 +210,6 @@ def test_methods_whose_free_steps_are_the_walk_refuse_damped_parameters():
         inference_table({"w": w}, DAMPED.replace(dt=w.dt))
 
 
-def test_evaluate_exits_2_before_any_fit_when_the_folds_would_be_damped(tmp_path, capsys, tt_dut):
-    from inference.cli.main import main
-    code = main(["evaluate", "--data", str(tt_dut), "--format", "tt", "--method", "osp,osp-guide",
-                 "--params", "cv:4", "--fit-options", '{"free_steps": "damped"}', "--no-progress",
-                 "--out", str(tmp_path / "r.csv")])
-    out = capsys.readouterr()
-    assert code == 2 and "osp-guide: the model has no damped free steps" in out.err
-    assert "fitting" not in out.out + out.err and not (tmp_path / "r.csv").exists()
-
-
 def test_a_damped_file_round_trips_and_a_walk_file_is_written_as_before():
     assert "free_rho" not in OSPParams().to_json() and OSPParams.from_dict(
         __import__("json").loads(DAMPED.to_json())) == DAMPED

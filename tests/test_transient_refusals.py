@@ -34,13 +34,16 @@ def test_predict_refuses_a_method_without_transients_before_any_work():
         inference.predict("osp-smc", w, WITH.replace(dt=w.dt))
 
 
-def test_evaluate_exits_2_before_any_fit_when_the_folds_would_have_transients(tmp_path, capsys, tt_dut):
-    """cv:4 with the transient fit option and osp-guide: refused before the folds are fitted (no fit line)."""
+@pytest.mark.parametrize("option, part", [('{"transient": "class"}', "transients"),
+                                          ('{"free_steps": "damped"}', "damped free steps")])
+def test_evaluate_exits_2_before_any_fit_when_the_folds_would_have_a_part_the_method_lacks(tmp_path, capsys, tt_dut,
+                                                                                         option, part):
+    """cv:4 with a fit option osp-guide's model lacks (transients, damped free steps): refused before the folds are
+    fitted (no fit line)."""
     code = main(["evaluate", "--data", str(tt_dut), "--format", "tt", "--method", "osp,osp-guide",
-                 "--params", "cv:4", "--fit-options", '{"transient": "class"}', "--no-progress",
-                 "--out", str(tmp_path / "r.csv")])
+                 "--params", "cv:4", "--fit-options", option, "--no-progress", "--out", str(tmp_path / "r.csv")])
     out = capsys.readouterr()
-    assert code == 2 and "osp-guide: the model has no transients" in out.err
+    assert code == 2 and f"osp-guide: the model has no {part}" in out.err
     assert "fitting" not in out.out + out.err and not (tmp_path / "r.csv").exists()
 
 
