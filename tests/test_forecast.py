@@ -197,6 +197,39 @@ def test_a_store_from_a_template_written_by_forked_workers_is_the_one_process_st
         list(forked_map(lambda i: time.sleep(30), range(2), 2, fails))
 
 
+def test_a_store_written_chunk_by_chunk_is_zarrs_own_bytes(scene, tmp_path):
+    """``ZarrStore`` writes each batch's chunks straight to their files (``util.zarr_region``): every file of the
+    store, edge chunks, strings and the fill value's empty chunks included, is the bytes zarr writes for the
+    same Dataset and chunks, with one process and with forked workers."""
+    import xarray as xr
+
+    from inference.prediction.forecast import write_forecast
+    from inference.util.zarr_region import write_region
+    s, w = scene
+    w = w.select(torch.arange(17))                                  # batches of 8, 8, 1: an edge chunk
+    config = PredictConfig(n_samples=10)
+    whole = forecast(w, s.params, "osp", config, chunk_size=8)
+    ref = tmp_path / "ref.zarr"
+    whole.to_zarr(ref, mode="w", zarr_format=2, consolidated=True,
+                  encoding={v: {"chunks": tuple(8 if d == "window" else whole[v].sizes[d] for d in whole[v].dims)}
+                            for v in whole.variables if v in whole.data_vars or "window" in whole[v].dims})
+    files = lambda root: {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.zarr"
+        write_forecast(w, s.params, "osp", PredictConfig(n_samples=10, options={"workers": workers}), out,
+                       chunk_size=8)
+        assert files(out) == files(ref)
+    # a chunk equal to the fill value is left out (zarr's write_empty_chunks=False), removed where it was written
+    empty = tmp_path / "empty.zarr"
+    xr.Dataset({"a": (("window", "x"), np.arange(12.0).reshape(6, 2))}).to_zarr(
+        empty, mode="w", zarr_format=2, encoding={"a": {"chunks": (2, 2)}})
+    write_region(empty / "a", np.full((4, 2), np.nan), 2)
+    assert sorted(p.name for p in (empty / "a").glob("[0-9]*")) == ["0.0"]
+    np.testing.assert_array_equal(xr.open_zarr(empty)["a"].values[2:], np.nan)
+    with pytest.raises(ValueError, match="not whole chunks"):
+        write_region(empty / "a", np.zeros((2, 2)), 1)
+
+
 def test_without_posix_semaphores_a_store_is_written_by_one_process_and_workers_say_why_not(scene, tmp_path,
                                                                                             monkeypatch):
     """Forked workers wait for the store through a semaphore (``ZarrStore.created``); where there is none (some

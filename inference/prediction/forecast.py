@@ -42,6 +42,7 @@ from inference.types import PredictConfig, Prediction, check_prediction
 from inference.util import scratch
 from inference.util.forked import forked_map
 from inference.util.threads import torch_threads
+from inference.util.zarr_region import write_region
 from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 
@@ -262,7 +263,6 @@ class ZarrStore:
             self.created = None
 
     def write(self, ds, start: int | None) -> dict | None:
-        n = ds.sizes["window"]
         if os.getpid() != self.owner:
             self.wait_created()
         elif not self.exists:
@@ -271,9 +271,13 @@ class ZarrStore:
                                  f"window 0, not by the batch at {start}")
             self.create(ds)
             return None if start is None else batch_counts(ds)
-        fixed = [v for v in ds.variables if "window" not in ds[v].dims]      # step, t, xy, obs_step: written
-        ds.drop_vars(fixed).to_zarr(self.path, region={"window": slice(start, start + n)}, zarr_format=2,
-                                    consolidated=False)
+        # straight to the chunks' files (``util.zarr_region``: zarr's bytes at half its cost); step, t, xy,
+        # obs_step are written with the store
+        for name in ds.variables:
+            if "window" in ds[name].dims:
+                if ds[name].dims[0] != "window":
+                    raise ValueError(f"ZarrStore {self.path}: {name} has window as a dimension other than its first")
+                write_region(self.path / str(name), ds[name].values, start)
         return batch_counts(ds)
 
     def create(self, ds) -> None:

@@ -1,0 +1,84 @@
+"""Whole chunks of a zarr (format 2) array written straight to its files, byte for byte as zarr writes them.
+
+Why: a forecast batch's region of a store is whole chunks along its first axis, and zarr's own write of it (the
+codec pipeline: a fresh chunk buffer filled and copied into, a compare with the fill value, thread hand-offs)
+cost about twice the compression itself, on the processes that also sample. Here each chunk is the array's own
+filters and compressor (numcodecs, from ``.zarray``) applied to a contiguous view, written to a temporary file
+and renamed into place (as zarr's local store does). The edge chunk is padded with the fill value, and a chunk
+equal to the fill value is left out (zarr's ``write_empty_chunks=False``), as zarr does: the files are the same
+bytes (``tests/test_forecast.py`` compares them with zarr's).
+"""
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+
+def array_meta(path: Path) -> dict:
+    """The ``.zarray`` of the zarr format 2 array at ``path``, checked to be one this module writes: chunked
+    along the first axis only, C order."""
+    meta = json.loads((Path(path) / ".zarray").read_text())
+    if meta.get("zarr_format") != 2 or meta.get("order") != "C" or list(meta["chunks"][1:]) != list(meta["shape"][1:]):
+        raise ValueError(f"{path}: expected a zarr format 2 array in C order, chunked along its first axis only")
+    return meta
+
+
+def fill_value(meta: dict, dtype: np.dtype):
+    """The value of an unwritten element (zarr's ``fill_value_or_default``: null is the dtype's zero or '')."""
+    fill = meta["fill_value"]
+    if fill is None:
+        return "" if dtype.kind in "OUS" else dtype.type(0)
+    if isinstance(fill, str) and fill in ("NaN", "Infinity", "-Infinity"):
+        return float(fill.replace("Infinity", "inf"))
+    return fill
+
+
+def is_fill(block: np.ndarray, fill) -> bool:
+    """Every element equal to the fill value, as zarr compares (NaN equal to NaN for numbers; a float fill of 0
+    by its bits, so -0.0 is not it). The first element decides most chunks without reading the rest."""
+    if block.dtype.kind == "f" and fill == 0.0:
+        return bool((block.view(np.dtype(f"u{block.dtype.itemsize}")) == 0).all())
+    nan = block.dtype.kind in "fc"
+    first = block.flat[0] if block.size else fill
+    if not (first == fill or (nan and np.isnan(first) and np.isnan(fill))):
+        return False
+    return bool(np.array_equal(block, np.broadcast_to(np.asarray(fill, dtype=block.dtype), block.shape), equal_nan=nan))
+
+
+def write_region(path: Path, values: np.ndarray, start: int) -> None:
+    """Write ``values`` as elements ``[start, start + len(values))`` along the first axis of the array at
+    ``path``: ``start`` on a chunk boundary, the region ending on one or at the array's end (that edge chunk is
+    written afresh, padded with the fill value: zarr would keep what an earlier write left past the end)."""
+    import numcodecs
+    meta = array_meta(path)
+    dtype, c, n_total = np.dtype(meta["dtype"]), int(meta["chunks"][0]), int(meta["shape"][0])
+    n = len(values)
+    if values.shape[1:] != tuple(meta["shape"][1:]) or (values.dtype != dtype and dtype.kind != "O"):
+        raise ValueError(f"{path}: values {values.dtype}{list(values.shape)} do not fit the array "
+                         f"{dtype}{meta['shape']}")
+    if start % c or start + n > n_total or ((start + n) % c and start + n != n_total):
+        raise ValueError(f"{path}: elements [{start}, {start + n}) are not whole chunks of {c} of {n_total}")
+    codecs = [numcodecs.get_codec(f) for f in meta["filters"] or []]
+    if meta["compressor"]:
+        codecs.append(numcodecs.get_codec(meta["compressor"]))
+    fill = fill_value(meta, dtype)
+    rest = "".join(meta.get("dimension_separator", ".") + "0" for _ in meta["shape"][1:])
+    for a in range(0, n, c):
+        block = np.ascontiguousarray(values[a:a + c], dtype=dtype)
+        if len(block) < c:                                  # the array's edge chunk: stored whole, padded
+            block = np.concatenate([block, np.full((c - len(block),) + block.shape[1:], fill, dtype=dtype)])
+        key = Path(path) / f"{(start + a) // c}{rest}"
+        if is_fill(block, fill):
+            key.unlink(missing_ok=True)
+            continue
+        data = block
+        for codec in codecs:
+            data = codec.encode(data)
+        tmp = key.with_name(f".{key.name}.{uuid.uuid4().hex[:8]}.partial")
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, key)
