@@ -202,6 +202,7 @@ def test_a_store_written_chunk_by_chunk_is_zarrs_own_bytes(scene, tmp_path):
     store, edge chunks, strings and the fill value's empty chunks included, is the bytes zarr writes for the
     same Dataset and chunks, with one process and with forked workers."""
     import xarray as xr
+    import zarr
 
     from inference.prediction.forecast import write_forecast
     from inference.util.zarr_region import write_region
@@ -219,6 +220,14 @@ def test_a_store_written_chunk_by_chunk_is_zarrs_own_bytes(scene, tmp_path):
         write_forecast(w, s.params, "osp", PredictConfig(n_samples=10, options={"workers": workers}), out,
                        chunk_size=8)
         assert files(out) == files(ref)
+    # chunks of many blosc blocks: blosc's own threads would order them as they finish (``blosc_one_thread``)
+    big = xr.Dataset({"a": (("window", "x"), np.random.default_rng(0).normal(size=(256, 2 ** 15)).astype(np.float32))})
+    enc = {"a": {"chunks": (32, 2 ** 15)}}
+    big.to_zarr(tmp_path / "big_ref.zarr", mode="w", zarr_format=2, encoding=enc)
+    big.isel(window=slice(0, 32)).to_zarr(tmp_path / "big.zarr", mode="w", zarr_format=2, encoding=enc)
+    zarr.open_array(str(tmp_path / "big.zarr" / "a"), mode="r+", zarr_format=2).resize((256, 2 ** 15))
+    write_region(tmp_path / "big.zarr" / "a", big["a"].values[32:], 32)
+    assert files(tmp_path / "big.zarr" / "a") == files(tmp_path / "big_ref.zarr" / "a")
     # a chunk equal to the fill value is left out (zarr's write_empty_chunks=False), removed where it was written
     empty = tmp_path / "empty.zarr"
     xr.Dataset({"a": (("window", "x"), np.arange(12.0).reshape(6, 2))}).to_zarr(

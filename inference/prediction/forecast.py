@@ -254,7 +254,9 @@ class ZarrStore:
     def __init__(self, path: Path, n_windows: int, chunk: int | None = None):
         import multiprocessing as mp
 
-        import zarr  # noqa: F401  (imported here, before any fork: the workers inherit it)
+        # the workers write chunks with numcodecs, imported here before any fork; zarr (a few tenths of a
+        # second) only where the store is created, while the workers compute
+        import numcodecs  # noqa: F401
         self.path, self.n_windows, self.chunk, self.exists = Path(path), n_windows, chunk, False
         self.owner = os.getpid()
         try:

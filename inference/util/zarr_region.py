@@ -6,13 +6,15 @@ cost about twice the compression itself, on the processes that also sample. Here
 filters and compressor (numcodecs, from ``.zarray``) applied to a contiguous view, written to a temporary file
 and renamed into place (as zarr's local store does). The edge chunk is padded with the fill value, and a chunk
 equal to the fill value is left out (zarr's ``write_empty_chunks=False``), as zarr does: the files are the same
-bytes (``tests/test_forecast.py`` compares them with zarr's).
+bytes (``tests/test_forecast.py`` compares them with zarr's), blosc in one thread (``blosc_one_thread``).
 """
 from __future__ import annotations
 
 import json
 import os
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +51,19 @@ def is_fill(block: np.ndarray, fill) -> bool:
     return bool(np.array_equal(block, np.broadcast_to(np.asarray(fill, dtype=block.dtype), block.shape), equal_nan=nan))
 
 
+@contextmanager
+def blosc_one_thread() -> Iterator[None]:
+    """Blosc compressing in the calling thread only, as zarr runs it (in its pool's threads): with its own
+    threads (numcodecs' default in a main thread) blosc lays out the compressed blocks in the order they finish,
+    other bytes for the same data."""
+    import numcodecs.blosc
+    before, numcodecs.blosc.use_threads = numcodecs.blosc.use_threads, False
+    try:
+        yield
+    finally:
+        numcodecs.blosc.use_threads = before
+
+
 def write_region(path: Path, values: np.ndarray, start: int) -> None:
     """Write ``values`` as elements ``[start, start + len(values))`` along the first axis of the array at
     ``path``: ``start`` on a chunk boundary, the region ending on one or at the array's end (that edge chunk is
@@ -76,8 +91,9 @@ def write_region(path: Path, values: np.ndarray, start: int) -> None:
             key.unlink(missing_ok=True)
             continue
         data = block
-        for codec in codecs:
-            data = codec.encode(data)
+        with blosc_one_thread():
+            for codec in codecs:
+                data = codec.encode(data)
         tmp = key.with_name(f".{key.name}.{uuid.uuid4().hex[:8]}.partial")
         with open(tmp, "wb") as f:
             f.write(data)
