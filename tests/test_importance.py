@@ -382,6 +382,19 @@ def test_deterministic_and_batch_independent(dut_small, ind):
     assert torch.allclose(e.weights, a.weights, atol=1e-6, rtol=0) and torch.allclose(e.ess, a.ess)
 
 
+def test_a_chunks_vehicles_are_those_of_the_whole_run(dut_small):
+    """``Vehicles.of`` computes only the scenes of its windows (a chunk shares the whole run's scene arrays):
+    exactly the values it gives for those windows among all of them, in every scenario."""
+    idx = torch.arange(len(dut_small) - 1, 0, -7)                      # a chunk, out of order
+    part = dut_small.select(idx)
+    assert part.scene.unique().numel() < len(dut_small.scenes)
+    for scenario in ("cv", "true", "none"):
+        whole = Vehicles.of(dut_small, scenario, 0.5, relative_observations(dut_small)[0]).select(idx)
+        chunk = Vehicles.of(part, scenario, 0.5, relative_observations(part)[0])
+        for name in ("pos", "vel", "heading", "normal", "ok", "mask"):
+            assert torch.equal(getattr(chunk, name), getattr(whole, name)), (scenario, name)
+
+
 def test_no_vehicles_is_empty_vehicle_set(dut_small, ind):
     from dataclasses import replace
     none = predict_osp(dut_small, ind, PredictConfig(vehicles="none"))

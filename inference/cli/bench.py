@@ -255,7 +255,7 @@ def cmd_bench(args) -> None:
 def bench_predict_e2e(args) -> dict:
     """``osp-pyro bench predict-e2e``: ``osp-pyro predict`` on every DUT window to a zarr store (load, windows,
     sampling, decision posteriors, writing; the store deleted afterwards), beside ``bench predict``'s time of
-    the same run (the sampler alone, forked workers)."""
+    the same run (the sampler alone, forked workers); ``cpu_ratio``: the same for the CPU time of all processes."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -269,6 +269,7 @@ def bench_predict_e2e(args) -> dict:
     set_threads(args)
     without_dask()                           # as osp-pyro predict runs without --scheduler
     t0 = time.perf_counter()
+    c0 = time.process_time() + children_cpu_seconds()
     windows = make_windows(load(dut_10hz_path(), "tt"))
     if args.quick:
         windows = windows.select(torch.arange(0, len(windows), 20))
@@ -279,10 +280,14 @@ def bench_predict_e2e(args) -> dict:
         chunk = batch_size(len(windows), workers)
         counts = write_forecast(windows, get_params(bench_params(args)), "osp", config, out, chunk_size=chunk)
         seconds = time.perf_counter() - t0
+        cpu = time.process_time() + children_cpu_seconds() - c0
         size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
         shutil.rmtree(out)
     return {"seconds": round(seconds, 3), "bench_seconds": bench["seconds"], "params": bench["params"],
-            "ratio": round(seconds / bench["seconds"], 2), "bytes": size, "n_pedestrian_windows": counts["windows"],
+            "ratio": round(seconds / bench["seconds"], 2),
+            # CPU of this process and its workers, beside the bench's: a ratio the machine's other work moves less
+            "cpu_seconds": round(cpu, 3), "bench_cpu_seconds": bench["cpu_seconds"],
+            "cpu_ratio": round(cpu / bench["cpu_seconds"], 2), "bytes": size, "n_pedestrian_windows": counts["windows"],
             "collapsed": counts["collapsed"], "workers": workers, "chunk_size": chunk,
             # this process (it writes the store) and the largest worker (each predicts whole batches)
             "peak_rss_mib": round(peak_rss_mib(), 1), "peak_rss_worker_mib": round(peak_rss_mib(children=True), 1)}

@@ -5,7 +5,7 @@ in float32, whose resolution at 1e9 m is 64 m but at the few metres of a window'
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import torch
@@ -44,12 +44,14 @@ class Vehicles:
     def of(cls, windows: Windows, scenario: str, min_speed: float, origin: Tensor) -> Vehicles:
         """``origin`` [B, 2] float64: subtracted from every position. ``min_speed``: a vehicle slower than this
         at a frame has no frame there (never a candidate)."""
-        pos, vel, mask = windows.scenario_vehicles(scenario)
+        # only the scenes of these windows (a chunk shares the whole run's scene arrays): the same values, per scene
+        scenes, s = torch.unique(windows.scene, return_inverse=True)
+        pos, vel, mask = replace(windows, vehicles=windows.vehicles[scenes],
+                                 vehicle_mask=windows.vehicle_mask[scenes]).scenario_vehicles(scenario)
         speed = vel.norm(dim=-1)
         heading = vel / speed.clamp_min(min_speed).unsqueeze(-1)      # as geometry.vehicle_frame's
         normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
         ok = mask[..., None] & (speed > min_speed)
-        s = windows.scene
         return cls(pos[s] - origin[:, None, None], vel[s], heading[s], normal[s], ok[s], mask[s], min_speed)
 
     def geometry(self, obs: Tensor, l: float, u_max: float) -> PairGeometry:
