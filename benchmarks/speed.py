@@ -1,6 +1,8 @@
 """Speed of the sampler: ``osp-pyro bench predict`` (all DUT pedestrian-windows x 100 samples x 50 steps),
 with the default workers (one per core) and with one, alternately, so that the ratio is measured in one
-sitting (a shared machine's speed varies by a third from hour to hour: read the ratios, not the seconds)."""
+sitting (a shared machine's speed varies by a third from hour to hour: read the ratios, not the seconds); and
+``osp-pyro bench predict-e2e`` (``osp-pyro predict`` on the same windows to a zarr store, beside its own run of
+``bench predict``) in the same rounds."""
 from __future__ import annotations
 
 import json
@@ -14,7 +16,8 @@ import common  # noqa: E402
 
 NAME = "speed"
 SETTINGS = {"default workers": ["bench", "predict", "--json"],
-            "one worker": ["bench", "predict", "--workers", "1", "--json"]}
+            "one worker": ["bench", "predict", "--workers", "1", "--json"],
+            "end to end": ["bench", "predict-e2e", "--json"]}
 ROUNDS = 2
 
 
@@ -44,6 +47,11 @@ def render(data: dict) -> str:
                      f"{'–' if cpu is None else f'{cpu:.2f}'} | {run['load_before']:.1f} |")
     seconds = {s: [r["bench"]["seconds"] for r in data["runs"] if r["setting"] == s] for s in SETTINGS}
     ratios = [one / default for one, default in zip(seconds["one worker"], seconds["default workers"])]
+    e2e = [r["bench"] for r in data["runs"] if r["setting"] == "end to end"]
+    e2e_line = ("End to end over its own `bench predict` (default workers, the same command), per round: "
+                + ", ".join(f"{e['ratio']:.2f}x wall ({e['seconds']:.2f} s / {e['bench_seconds']:.2f} s)"
+                            + (f", {e['cpu_ratio']:.2f}x CPU" if "cpu_ratio" in e else "") for e in e2e) + "."
+                if e2e else "")
     keys = sorted(set(data["runs"][0]["bench"]) - {"seconds", "cpu_seconds"})
     busy = min(r["load_before"] for r in data["runs"]) > data["cores"]
     caveat = (f"The load average was above the machine's {data['cores']} cores before every run: the wall-clock "
@@ -52,11 +60,13 @@ def render(data: dict) -> str:
     return "\n".join([
         "`bench predict` times the sampler alone on all DUT pedestrian-windows x 100 samples x 50 steps "
         "(weights, ESS and the forward samples; the bank and proposals built before the clock), with the "
-        "default workers (one forked process per core) and with one, alternately. The machine is shared: "
-        "the load average before each run is given, and the ratio of a pair is the figure to read.", "",
+        "default workers (one forked process per core) and with one, alternately; `bench predict-e2e` runs "
+        "`osp-pyro predict` on the same windows to a zarr store (loading, windows, sampling, decisions, "
+        "writing) beside its own run of `bench predict`. The machine is shared: the load average before each "
+        "run is given, and the ratio of a pair is the figure to read.", "",
         common.provenance(data), "", *lines, "",
         "One worker over the default, wall clock, per round: " + ", ".join(f"{r:.2f}x" for r in ratios) + ".",
-        "", caveat, "",
+        "", *([e2e_line, ""] if e2e_line else []), caveat, "",
         "The bench's JSON line also reports: " + ", ".join(f"`{k}`" for k in keys) + ".", ""])
 
 
