@@ -228,6 +228,14 @@ def test_a_store_written_chunk_by_chunk_is_zarrs_own_bytes(scene, tmp_path):
     zarr.open_array(str(tmp_path / "big.zarr" / "a"), mode="r+", zarr_format=2).resize((256, 2 ** 15))
     write_region(tmp_path / "big.zarr" / "a", big["a"].values[32:], 32)
     assert files(tmp_path / "big.zarr" / "a") == files(tmp_path / "big_ref.zarr" / "a")
+    # nested chunk keys (dimension separator "/"), an edge chunk among them
+    a = np.random.default_rng(1).normal(size=(10, 3, 4)).astype(np.float32)
+    for name in ("nested_ref", "nested"):
+        zarr.create_array(str(tmp_path / name), shape=a.shape, chunks=(4, 3, 4), dtype="f4", zarr_format=2,
+                          chunk_key_encoding={"name": "v2", "separator": "/"})
+    zarr.open_array(str(tmp_path / "nested_ref"), mode="r+")[...] = a
+    write_region(tmp_path / "nested", a, 0)
+    assert files(tmp_path / "nested") == files(tmp_path / "nested_ref")
     # a chunk equal to the fill value is left out (zarr's write_empty_chunks=False), removed where it was written
     empty = tmp_path / "empty.zarr"
     xr.Dataset({"a": (("window", "x"), np.arange(12.0).reshape(6, 2))}).to_zarr(

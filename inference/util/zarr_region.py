@@ -81,7 +81,8 @@ def write_region(path: Path, values: np.ndarray, start: int) -> None:
     if meta["compressor"]:
         codecs.append(numcodecs.get_codec(meta["compressor"]))
     fill = fill_value(meta, dtype)
-    rest = "".join(meta.get("dimension_separator", ".") + "0" for _ in meta["shape"][1:])
+    sep = meta.get("dimension_separator") or "."
+    rest = "".join(sep + "0" for _ in meta["shape"][1:])
     for a in range(0, n, c):
         block = np.ascontiguousarray(values[a:a + c], dtype=dtype)
         if len(block) < c:                                  # the array's edge chunk: stored whole, padded
@@ -94,6 +95,8 @@ def write_region(path: Path, values: np.ndarray, start: int) -> None:
         with blosc_one_thread():
             for codec in codecs:
                 data = codec.encode(data)
+        if sep == "/":                                      # nested keys: i/0/0 is a file two folders down
+            key.parent.mkdir(parents=True, exist_ok=True)
         tmp = key.with_name(f".{key.name}.{uuid.uuid4().hex[:8]}.partial")
         with open(tmp, "wb") as f:
             f.write(data)
