@@ -273,8 +273,8 @@ class ZarrStore:
                                  f"window 0, not by the batch at {start}")
             self.create(ds)
             return None if start is None else batch_counts(ds)
-        # straight to the chunks' files (``util.zarr_region``: zarr's bytes at half its cost); step, t, xy,
-        # obs_step are written with the store
+        # straight to the chunks' files (``util.zarr_region``: zarr's bytes without its codec pipeline); step, t,
+        # xy, obs_step are written with the store
         for name in ds.variables:
             if "window" in ds[name].dims:
                 if ds[name].dims[0] != "window":

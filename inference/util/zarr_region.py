@@ -2,7 +2,7 @@
 
 Why: a forecast batch's region of a store is whole chunks along its first axis, and zarr's own write of it (the
 codec pipeline: a fresh chunk buffer filled and copied into, a compare with the fill value, thread hand-offs)
-cost about twice the compression itself, on the processes that also sample. Here each chunk is the array's own
+costs more CPU than the compression itself, on the processes that also sample. Here each chunk is the array's own
 filters and compressor (numcodecs, from ``.zarray``) applied to a contiguous view, written to a temporary file
 and renamed into place (as zarr's local store does). The edge chunk is padded with the fill value, and a chunk
 equal to the fill value is left out (zarr's ``write_empty_chunks=False``), as zarr does: the files are the same
