@@ -116,8 +116,8 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
     # parameters with transients or damped free steps (given, adapted from, or the folds' fit options) for a method
     # without them
     given = params_given if params_given is not None else adapt_from
-    fitted = {"transients": bool(fit.options.get("transient", DEFAULT_TRANSIENT)),
-              "damped free steps": fit.options.get("free_steps", DEFAULT_FREE_STEPS) == "damped"}
+    opts = {"transient": DEFAULT_TRANSIENT, "free_steps": DEFAULT_FREE_STEPS, **fit.options}
+    fitted = {"transients": bool(opts["transient"]), "damped free steps": opts["free_steps"] == "damped"}
     parts = given.parts if given is not None else {p for p, has in fitted.items() if spec.fitted_here and has}
     check_transients(methods, parts, config.paper_compat)
     return params_given, adapt_from
