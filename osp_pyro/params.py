@@ -247,7 +247,7 @@ class OSPParams:
     @property
     def parts(self) -> frozenset[str]:
         """The optional parts of the model these parameters have (``"transients"``, ``"damped free steps"``): a
-        method whose model lacks one must refuse them (``inference.evaluation.methods.check_transients``)."""
+        method whose model lacks one must refuse them (``inference.evaluation.methods.check_model_parts``)."""
         return frozenset(name for name, has in (("transients", self.has_transient),
                                                 ("damped free steps", self.damped)) if has)
 

@@ -190,23 +190,23 @@ DAMPED = OSPParams(sigma_v=0.01, sigma_x=0.02, velocity_scales=(1.0, 3.0), scale
 def test_methods_whose_free_steps_are_the_walk_refuse_damped_parameters():
     """osp-guide (its futures are the walk's), the original code's sampler and the lab refuse a damped file before any
     work; the sampler's routes (osp*, osp-smc, osp-nuts, osp-csis: one forward pass) take it."""
-    from inference.evaluation.methods import METHODS, check_transients
+    from inference.evaluation.methods import METHODS, check_model_parts
     from inference.lab.table import inference_table
     from osp_pyro.simulate import simulate_scene
     able = {m for m, d in METHODS.items() if d.damped}
     assert able == {"osp", "osp-av", "osp-no-vehicles", "osp-smc", "osp-csis", "osp-nuts"}
-    check_transients(sorted(able) + ["cv-gauss"], DAMPED.parts)
+    check_model_parts(sorted(able) + ["cv-gauss"], DAMPED.parts)
     for m in sorted(m for m, d in METHODS.items() if d.needs_params and not d.damped):
         with pytest.raises(ValueError, match=f"method\\(s\\) {m}: the model has no damped free steps"):
-            check_transients(m, DAMPED.parts)
+            check_model_parts(m, DAMPED.parts)
     with pytest.raises(ValueError, match=r"osp \(--paper-compat\): the model has no damped free steps"):
-        check_transients("osp", DAMPED.parts, paper_compat=True)
+        check_model_parts("osp", DAMPED.parts, paper_compat=True)
     scene = simulate_scene(n_clips=1, pedestrians_per_clip=2, clip_seconds=12.0, track_seconds=(8.5, 10.0), seed=1)
     w = make_windows(scene.table)
     for m in ("osp-guide", "osp-compat"):
         with pytest.raises(ValueError, match=f"{m}: the model has no damped free steps"):
             inference.predict(m, w, DAMPED.replace(dt=w.dt))
-    with pytest.raises(ValueError, match="damp them"):
+    with pytest.raises(ValueError, match="inference table: .* the parameters have damped free steps"):
         inference_table({"w": w}, DAMPED.replace(dt=w.dt))
 
 

@@ -4,7 +4,7 @@ import pytest
 
 import inference
 from inference.cli.main import main
-from inference.evaluation.methods import METHODS, check_transients
+from inference.evaluation.methods import METHODS, check_model_parts
 from osp_pyro.data import make_windows
 from osp_pyro.params import OSPParams
 from osp_pyro.simulate import simulate_scene
@@ -20,11 +20,11 @@ def test_methods_without_transients_refuse_parameters_with_them():
     assert {"osp", "osp-av", "osp-no-vehicles", "osp-csis"} == {m for m, d in METHODS.items() if d.transients}
     for m in BLIND:
         with pytest.raises(ValueError, match=f"method\\(s\\) {m}: the model has no transients"):
-            check_transients(m, True)
-        check_transients(m, False)                       # no transients: nothing to refuse
-    check_transients(["osp", "cv-gauss"], True)          # the sampler has them; a baseline takes no parameters
+            check_model_parts(m, {"transients"})
+        check_model_parts(m, ())                          # no optional part: nothing to refuse
+    check_model_parts(["osp", "cv-gauss"], {"transients"})   # the sampler has them; a baseline takes no parameters
     with pytest.raises(ValueError, match=r"osp \(--paper-compat\)"):
-        check_transients("osp", True, paper_compat=True)   # the original code's sampler has none
+        check_model_parts("osp", {"transients"}, paper_compat=True)   # the original code's sampler has none
 
 
 def test_predict_refuses_a_method_without_transients_before_any_work():

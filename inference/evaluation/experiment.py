@@ -23,7 +23,7 @@ from inference.evaluation.crossval import (
 )
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
-from inference.evaluation.methods import check_options, check_transients
+from inference.evaluation.methods import check_model_parts, check_options
 from inference.evaluation.metrics import HDR_LEVELS, hdr_coverage
 from inference.evaluation.subsets import subset_mask
 from inference.fit import DEFAULT_FIT_METHOD, DEFAULT_FREE_STEPS, DEFAULT_TRANSIENT
@@ -119,7 +119,7 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
     opts = {"transient": DEFAULT_TRANSIENT, "free_steps": DEFAULT_FREE_STEPS, **fit.options}
     fitted = {"transients": bool(opts["transient"]), "damped free steps": opts["free_steps"] == "damped"}
     parts = given.parts if given is not None else {p for p, has in fitted.items() if spec.fitted_here and has}
-    check_transients(methods, parts, config.paper_compat)
+    check_model_parts(methods, parts, config.paper_compat)
     return params_given, adapt_from
 
 

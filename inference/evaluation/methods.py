@@ -82,15 +82,14 @@ def check_options(methods, options, paper_compat: bool = False) -> dict[str, Opt
     return parse_options(options, {m: resolve(m, paper_compat).options for m in methods})
 
 
-def check_transients(methods, parts, paper_compat: bool = False) -> None:
-    """Raise if parameters whose model has optional parts (``parts``: ``OSPParams.parts``, or a bool: transients)
-    would go to a method whose model lacks one: it would predict another model than the file's without a word (the
-    baselines take no parameters)."""
+def check_model_parts(methods, parts, paper_compat: bool = False) -> None:
+    """Raise if parameters whose model has optional parts (``parts``, as ``OSPParams.parts`` names them) would go to
+    a method whose model lacks one: it would predict another model than the file's without a word (the baselines
+    take no parameters)."""
     methods = [methods] if isinstance(methods, str) else list(methods)
-    parts = ({"transients"} if parts else set()) if isinstance(parts, bool) else set(parts)
-    lacking = sorted({p for m in methods if resolve(m, paper_compat).needs_params
-                      for p in parts - resolve(m, paper_compat).parts})
-    blind = [m for m in methods if resolve(m, paper_compat).needs_params and parts - resolve(m, paper_compat).parts]
+    missing = {m: set(parts) - resolve(m, paper_compat).parts for m in methods if resolve(m, paper_compat).needs_params}
+    lacking = sorted(set().union(*missing.values()))
+    blind = [m for m, gap in missing.items() if gap]
     if blind:
         able = sorted(m for m, d in METHODS.items() if set(lacking) <= d.parts)
         option = " and ".join({"transients": "transient", "damped free steps": "free_steps"}[p] for p in lacking)
@@ -103,13 +102,13 @@ def get_predictor(name: str, config: PredictConfig, params: OSPParams | None = N
                   ) -> tuple[Predictor, PredictConfig, OSPParams | None]:
     """(function, config with the method's overrides, the parameters to call it with: ``params``, or None for a
     method that takes none). Raises before any work if the method needs parameters and got none, or if their
-    model has parts the method's model lacks (``check_transients``)."""
+    model has parts the method's model lacks (``check_model_parts``)."""
     method = resolve(name, config.paper_compat)
     if method.needs_params and params is None:
         raise ValueError(f"method {name!r} needs parameters (a preset name such as 'osp-pyro-dut', a JSON file or an "
                          f"OSPParams; the CLI's --params)")
     if method.needs_params:
-        check_transients(name, params.parts, config.paper_compat)
+        check_model_parts(name, params.parts, config.paper_compat)
     module, func = method.target.split(":")
     return (getattr(importlib.import_module(module), func), replace(config, **method.overrides),
             params if method.needs_params else None)

@@ -158,14 +158,10 @@ def inference_table(window_sets: dict[str, Windows], params: OSPParams, routes=T
     ``on_row(rows)``: called with the rows so far after each route (to save a long run as it goes); ``keep``:
     rows already measured, by (route, K), taken as they are (a run resumed after an interruption)."""
     config = config or PredictConfig()
-    if params.has_transient:      # the references (evidence, NUTS, the SMC and guide routes) have no transients
-        raise ValueError("inference table: the lab's reference evidence and its osp-smc, osp-guide and osp-nuts "
-                         "routes model no transients, but the parameters have them; use parameters fitted "
-                         "without the transient option")
-    if params.damped:             # the lab's simulations and osp-guide's futures are the walk's
-        raise ValueError(f"inference table: the lab's simulated windows and its osp-guide route have the random walk's "
-                         f"free steps, but the parameters damp them (free_rho = {params.free_rho}); use parameters "
-                         "fitted without the fit option free_steps")
+    if params.parts:              # the simulations, the reference evidence and osp-guide / -smc / -nuts have neither
+        raise ValueError(f"inference table: the lab's simulated windows, reference evidence and routes model neither "
+                         f"transients nor damped free steps, but the parameters have {' and '.join(sorted(params.parts))}"
+                         f"; use parameters fitted without the fit options transient and free_steps")
     runs = [(r, config) for r in routes]
     if best_budget is not None and best_budget != config.n_samples:
         runs += [(r, replace(config, n_samples=best_budget)) for r in routes if r != "osp-nuts"]

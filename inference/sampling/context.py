@@ -104,7 +104,7 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     obs_sd = (math.sqrt(2.0) if compat else 1.0) * params.sigma_x / params.dt
     first = 1 if compat else 0
     antithetic = not compat and opts.antithetic         # the original code draws its samples independently
-    if compat and params.damped:        # the original code's forward is the random walk (methods.check_transients)
+    if compat and params.damped:        # the original code's forward is the random walk (methods.check_model_parts)
         raise ValueError(f"the original code's sampler (osp-compat, --paper-compat) has the random walk's free steps, "
                          f"but the parameters damp them (free_rho = {params.free_rho}); use osp, or parameters fitted "
                          "without the fit option free_steps")
