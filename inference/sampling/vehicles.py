@@ -5,7 +5,7 @@ in float32, whose resolution at 1e9 m is 64 m but at the few metres of a window'
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
@@ -46,8 +46,7 @@ class Vehicles:
         at a frame has no frame there (never a candidate)."""
         # only the scenes of these windows (a chunk shares the whole run's scene arrays): the same values, per scene
         scenes, s = torch.unique(windows.scene, return_inverse=True)
-        pos, vel, mask = replace(windows, vehicles=windows.vehicles[scenes],
-                                 vehicle_mask=windows.vehicle_mask[scenes]).scenario_vehicles(scenario)
+        pos, vel, mask = windows.scenario_vehicles(scenario, scenes)
         speed = vel.norm(dim=-1)
         heading = vel / speed.clamp_min(min_speed).unsqueeze(-1)      # as geometry.vehicle_frame's
         normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)

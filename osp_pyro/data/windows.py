@@ -96,14 +96,17 @@ class Windows:
         """Per pedestrian-window vehicle positions [B, V, n_obs + n_pred, 2] and mask [B, V]."""
         return self.vehicles[self.scene], self.vehicle_mask[self.scene]
 
-    def scenario_vehicles(self, scenario: str) -> tuple[Tensor, Tensor, Tensor]:
-        """Per-scene vehicle positions [W, V, L, 2], velocities [W, V, L, 2] and mask [W, V] for a scenario.
+    def scenario_vehicles(self, scenario: str, scenes: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Per-scene vehicle positions [W, V, L, 2], velocities [W, V, L, 2] and mask [W, V] for a scenario (of the
+        scenes ``scenes`` [W] only, in that order; None: every scene).
 
         ``cv``: observed part kept, then constant velocity from the last observed one-step difference;
         ``true``: the recorded (or, for live windows, given) future: the AV scenario; ``none``: every
         vehicle masked. Only ``cv`` and ``none`` exist without a vehicle future (``has_vehicle_future``).
         """
         pos, mask = self.vehicles, self.vehicle_mask
+        if scenes is not None:
+            pos, mask = pos[scenes], mask[scenes]
         if scenario not in ("cv", "true", "none"):
             raise ValueError(f"vehicles must be 'cv', 'true' or 'none', got {scenario!r}")
         if scenario == "true" and not self.has_vehicle_future:
