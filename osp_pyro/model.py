@@ -9,7 +9,9 @@ transient ``e_t = rho e_{t-1} + N(0, transient_scale^2 I)`` (sites ``e_t``, stat
 ``e_t = rho e_{t-1}`` once the forecast starts (a sway or step aside that fades; ``transient_covariance``); the
 yield factor ``g_t`` scales ``v_t + e_t``. With ``OSPParams.free_rho`` < 1 the free steps' deviation from the last
 observed-window velocity is damped, ``v_t = v_m + rho (v_{t-1} - v_m) + N(0, (f_c sigma_v)^2 I)`` (``m = T_obs - 1``;
-``free_step_covariance``); 1 is the walk. With ``place``, a ``places`` plate draws each place's effect on the classes
+``free_step_covariance``); 1 is the walk. With ``OSPParams.preferred_speed`` the free steps' velocity gains
+``(1 - rho^j) d`` at free step j, a drift toward a preferred speed along the observed heading (``osp_pyro.drift``).
+With ``place``, a ``places`` plate draws each place's effect on the classes
 from the population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
 ``osp_pyro.interaction``), run by :func:`osp_model` (sequential, ``pyro.markov``; r, q, c enumerable over the
 observed steps) and :func:`osp_steps_model` (time as a plate, observed steps only: what SVI fits). The full story,
@@ -32,6 +34,7 @@ from pyro.ops.indexing import Vindex
 from torch import Tensor
 from torch.distributions.utils import broadcast_all
 
+from .drift import preferred_drift
 from .geometry import vehicle_ahead, vehicle_velocities
 from .interaction import attention_logits, continue_logits, interaction, step_mean, velocity_factors
 from .params import OSPParams
@@ -195,6 +198,7 @@ class StepContext(NamedTuple):
     n_total: int              # T = T_obs + n_free
     e_scale: Tensor | None = None   # [*, b, 1] the transient's scale of each window's class (None: params')
     e_rho: Tensor | None = None     # [*, b, 1] its rho (OSPParams.class_transient)
+    drift: Tensor | None = None     # [b, 2] the free steps' preferred-speed drift d (osp_pyro.drift; None: none)
 
 
 def _batch_dims() -> int:
@@ -229,6 +233,8 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
     k = slice(t.start - 1, t.stop - 1) if isinstance(t, slice) else t - 1   # the steps' first frames
     x = state["x"]                                                   # [*, b, 2]
     v = state["v"] + state["e"] if "e" in state else state["v"]      # the transient moves the pedestrian too
+    if ctx.drift is not None and not isinstance(t, slice) and t >= ctx.n_obs:   # free step j = t - T_obs gains
+        v = v + (1 - p.preferred_rho ** (t - ctx.n_obs)) * ctx.drift              # (1 - rho^j) d (osp_pyro.drift)
     inter = interaction(x, v, ctx.y[k], ctx.y_v[k], ctx.vehicle_mask[k], p, u=ctx.u, beta=ctx.beta)  # [*, b, V]
 
     r = pyro.sample(_site("r", t), dist.Categorical(logits=attention_logits(inter)), infer=ENUM)   # [*, b], V = none
@@ -318,10 +324,11 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
             innovation_sd, free_sd, c = scale_class(params, value["sigma_v"], ahead, dtype, effects, place)
             e_scale, e_rho = class_transients(params, c, dtype)
+            drift = preferred_drift(observed, params) if params.drifting and n_total > n_obs else None
             ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
                               vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
                               observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho)
+                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho, drift)
             state = {"x": observed[:, 0],                                                     # [b, 2]
                      "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
                                       .expand([b, 2]).to_event(1))}                            # [*, b, 2]

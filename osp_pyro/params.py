@@ -29,6 +29,10 @@ seconds, toward a velocity the window's whole track shows (``class_transient``).
 ``free_rho`` (default 1: the paper's random walk) damps the desired velocity's free deviation from the last observed
 one: on the free steps ``v_{m+j} = v_m + w_j`` with ``w_j = free_rho w_{j-1} + N(0, (f_c sigma_v)^2 I)``, ``w_0 = 0``,
 an AR(1) that forgets, where the walk's spread grows faster with the horizon than pedestrians' (``osp_pyro.model``).
+``preferred_speed`` (default 0: none, the paper's form) gives the free steps a drift toward a preferred walking
+speed v* along the observed heading: ``v_{m+j}`` gains ``(1 - preferred_rho^j) d`` with ``d = (v* - |vbar|)
+vbar / |vbar|``, vbar the observed velocity over the last observed second (``osp_pyro.model.preferred_drift``),
+so a pedestrian seen slowed (waiting for a vehicle, starting) speeds back up, and one seen hurrying eases off.
 """
 from __future__ import annotations
 
@@ -73,6 +77,8 @@ _SCALARS = {
     "transient_scale": ("m/s", 0.0, True, "per-step sd of the transient's innovations (0: no transient)"),
     "transient_rho": ("", 0.0, True, "per-step decay of the transient, in [0, 1)"),
     "free_rho": ("", 0.0, True, "per-step damping of the free steps' velocity deviation, in [0, 1] (1: the walk)"),
+    "preferred_speed": ("m/s", 0.0, True, "speed the free steps drift toward along the observed heading (0: none)"),
+    "preferred_rho": ("", 0.0, True, "per-step decay of the gap to the preferred speed, in [0, 1]"),
 }
 # Fields a parameter file must give: the fitted parameters and the settings they were fitted under, which
 # have no value valid for every data set. The other fields are the paper's constants (documented
@@ -120,6 +126,8 @@ class OSPParams:
     class_transient_scales: tuple[float, ...] = ()   # class c's transient_scale (empty: transient_scale for every c)
     class_transient_rhos: tuple[float, ...] = ()     # class c's transient_rho (empty: transient_rho for every c)
     free_rho: float = 1.0                        # damping of the free steps' velocity deviation (1: the random walk)
+    preferred_speed: float = 0.0                 # m/s, v* the free steps drift toward (0: no drift, the paper's form)
+    preferred_rho: float = 1.0                   # per-step decay of the gap to v* (1: no drift)
     population: dict = field(default_factory=dict)   # osp_pyro.place.Population.to_dict() (empty: no place level)
     place: dict = field(default_factory=dict)        # the place the class fields are for (osp_pyro.place.at_place)
     source: str = "default"
@@ -216,6 +224,9 @@ class OSPParams:
         if not self.free_rho <= 1.0:
             problems.append(f"free_rho = {self.free_rho} is out of range: must be in [0, 1] (the free steps' damping; "
                             "1 is the random walk)")
+        if not self.preferred_rho <= 1.0:
+            problems.append(f"preferred_rho = {self.preferred_rho} is out of range: must be in [0, 1] (the per-step "
+                            "decay of the gap to the preferred speed)")
         problems += self._class_transient_problems()
         if not self.grid_hi > self.grid_lo:
             problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
@@ -245,11 +256,18 @@ class OSPParams:
         return self.free_rho < 1.0
 
     @property
+    def drifting(self) -> bool:
+        """The free steps drift toward ``preferred_speed`` (``osp_pyro.model.preferred_drift``)."""
+        return self.preferred_speed > 0 and self.preferred_rho < 1.0
+
+    @property
     def parts(self) -> frozenset[str]:
-        """The optional parts of the model these parameters have (``"transients"``, ``"damped free steps"``): a
-        method whose model lacks one must refuse them (``inference.evaluation.methods.check_model_parts``)."""
+        """The optional parts of the model these parameters have (``"transients"``, ``"damped free steps"``,
+        ``"preferred speed"``): a method whose model lacks one must refuse them
+        (``inference.evaluation.methods.check_model_parts``)."""
         return frozenset(name for name, has in (("transients", self.has_transient),
-                                                ("damped free steps", self.damped)) if has)
+                                                ("damped free steps", self.damped),
+                                                ("preferred speed", self.drifting)) if has)
 
     @property
     def transients(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -309,6 +327,8 @@ class OSPParams:
                 del d[name]
         if d["free_rho"] == 1.0:          # and files of the walk
             del d["free_rho"]
+        if d["preferred_speed"] == 0.0 and d["preferred_rho"] == 1.0:    # and files without the drift
+            del d["preferred_speed"], d["preferred_rho"]
         text = json.dumps(d, indent=2)
         if path is not None:
             Path(path).write_text(text + "\n")

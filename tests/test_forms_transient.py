@@ -10,8 +10,8 @@ import torch
 from pyro import poutine
 
 from inference.fit.scales import HORIZON_STEPS, fit_scales
-from inference.sampling.transient import decay_tables
 from inference.util.threads import torch_threads
+from osp_pyro.drift import decay_tables
 from osp_pyro.model import osp_model
 from osp_pyro.params import OSPParams
 from tests.test_transient import assert_sampler_is_the_closed_form, closed_form_moments, one_window

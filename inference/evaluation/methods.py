@@ -36,11 +36,13 @@ class Method:
     options: type[Options]          # the options it reads
     transients: bool = False        # its model has the classes' transients (OSPParams.has_transient)
     damped: bool = False            # its free steps can be damped (OSPParams.free_rho < 1: the sampler's forward)
+    preferred: bool = False         # its free steps drift toward a preferred speed (OSPParams.drifting: predict_chunk)
 
     @property
     def parts(self) -> frozenset[str]:
         """The optional parts of the model it has, named as ``OSPParams.parts``."""
-        return frozenset(n for n, has in (("transients", self.transients), ("damped free steps", self.damped)) if has)
+        return frozenset(n for n, has in (("transients", self.transients), ("damped free steps", self.damped),
+                                          ("preferred speed", self.preferred)) if has)
 
 
 _SAMPLER = "inference.sampling.sampler:predict_osp"
@@ -52,9 +54,11 @@ METHODS: dict[str, Method] = {
     "cv-gauss": Method("inference.baselines:predict_cv_gauss", {}, False, CvGaussOptions),
     "cv-recent-gauss": Method("inference.baselines:predict_cv_recent_gauss", {}, False, CvRecentGaussOptions),
     "kalman-cv": Method("inference.baselines:predict_kalman_cv", {}, False, KalmanCvOptions),
-    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True, damped=True),
-    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions, transients=True, damped=True),
-    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions, transients=True, damped=True),
+    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True, damped=True, preferred=True),
+    "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions, transients=True, damped=True,
+                     preferred=True),
+    "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions, transients=True, damped=True,
+                              preferred=True),
     "osp-compat": Method(_COMPAT, {}, True, CompatOptions),
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
@@ -62,7 +66,7 @@ METHODS: dict[str, Method] = {
     # the Rao-Blackwellised particle filter, then the sampler's forward (its forward / dtype / kernel options)
     "osp-smc": Method("inference.smc.route:predict_smc", {}, True, SamplerOptions, damped=True),
     "osp-csis": Method("inference.sampling.csis:predict_osp_csis", {}, True, SamplerOptions,   # issue 28 (csis)
-                       transients=True, damped=True),
+                       transients=True, damped=True, preferred=True),
     # Pyro NUTS per window, then the sampler's forward: a slow reference, at most 64 windows (issue 28)
     "osp-nuts": Method("inference.nuts.route:predict_nuts", {}, True, NoOptions, damped=True),
 }
@@ -92,7 +96,8 @@ def check_model_parts(methods, parts, paper_compat: bool = False) -> None:
     blind = [m for m, gap in missing.items() if gap]
     if blind:
         able = sorted(m for m, d in METHODS.items() if set(lacking) <= d.parts)
-        option = " and ".join({"transients": "transient", "damped free steps": "free_steps"}[p] for p in lacking)
+        option = " and ".join({"transients": "transient", "damped free steps": "free_steps",
+                               "preferred speed": "preferred_speed"}[p] for p in lacking)
         raise ValueError(f"method(s) {', '.join(blind)}{' (--paper-compat)' if paper_compat else ''}: the model has no "
                          f"{' and no '.join(lacking)}, but the parameters have them (the fit option {option}); use "
                          f"{', '.join(able)}, or parameters fitted without them")

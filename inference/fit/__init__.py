@@ -16,6 +16,9 @@ DEFAULT_TRANSIENT = False
 # AR(1) whose damping is fitted with the scale classes (``scales.fit_scales(damped=True)``).
 FREE_STEPS = ("walk", "damped")
 DEFAULT_FREE_STEPS = "walk"
+# The free steps' drift toward a preferred walking speed along the observed heading (OSPParams.preferred_speed,
+# osp_pyro.drift), fitted with the scale classes (``scales.fit_scales(heading=...)``); False: none, the paper's form.
+DEFAULT_PREFERRED_SPEED = False
 # The place level's population (``place.fit_population``) on top of the classes: the default fit's file then holds
 # what ``osp-pyro adapt`` and an unseen place need (``osp_pyro.place.for_sites``); its own table is unchanged.
 DEFAULT_PLACES = True

@@ -43,6 +43,7 @@ from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
 from inference.kalman import class_covariance
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
+from osp_pyro.drift import decay_tables, observed_heading
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.model import free_step_variance, transient_covariance
 from osp_pyro.params import OSPParams
@@ -124,13 +125,26 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
 
 def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float,
                   horizons=HORIZON_STEPS, outer: Tensor | None = None, free_sigmas: Tensor | None = None,
-                  shared: int = 1, transient: tuple | None = None, free_rho: Tensor | float | None = None) -> Tensor:
-    """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians."""
+                  shared: int = 1, transient: tuple | None = None, free_rho: Tensor | float | None = None,
+                  shift: Tensor | None = None) -> Tensor:
+    """[B]: -sum_h log p(z_h | y), the mixture over classes of isotropic 2-D Gaussians; ``shift`` [B, H, 2]: a
+    displacement every class's mean moves by (``preferred_shift``)."""
     lpc, mean, var = predictive(y, sigmas, log_pi, obs_sd, dt, horizons, outer, free_sigmas, shared, transient,
                                 expand=False, free_rho=free_rho)
+    if shift is not None:
+        mean = mean + shift[:, None]
     d2 = (z[:, None] - mean).square().sum(-1).repeat_interleave(shared, 1)     # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+
+
+def preferred_shift(heading: tuple[Tensor, Tensor], v_star: Tensor, rho: Tensor, dt: float,
+                    horizons=HORIZON_STEPS) -> Tensor:
+    """[B, H, 2] the preferred-speed drift's displacement of z_h (``osp_pyro.drift``): ``xgain_h (v* - |vbar|)
+    vbar / |vbar|``, ``heading`` = (|vbar| [B], unit [B, 2]) from ``osp_pyro.drift.observed_heading``."""
+    speed, unit = heading
+    xgain = decay_tables(rho, max(horizons), dt)[1][torch.tensor(horizons)]             # [H]
+    return (v_star - speed)[:, None, None] * xgain[None, :, None] * unit[:, None]
 
 
 def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -148,7 +162,8 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return past.repeat_interleave(J), free.repeat(len(past)), log_pi, theta["log_obs"].exp()
 
 
-def _start(params: OSPParams, n_classes: int, past_classes: int | None, ahead: bool, transient, damped: bool) -> dict:
+def _start(params: OSPParams, n_classes: int, past_classes: int | None, ahead: bool, transient, damped: bool,
+           preferred: bool = False) -> dict:
     """``fit_scales``' starting values (``_unpack``'s layout; the transient's and the damping's a priori)."""
     d = torch.float64
     P = past_classes or 1
@@ -169,18 +184,23 @@ def _start(params: OSPParams, n_classes: int, past_classes: int | None, ahead: b
         theta["logit_rho"] = torch.full(shape, math.log(0.9 / 0.1), dtype=d)
     if damped:                # start: a deviation that forgets 3 % per step (a priori; the walk is 1)
         theta["logit_free_rho"] = torch.tensor(math.log(0.97 / 0.03), dtype=d)
+    if preferred:             # start: a walking pace of 1.3 m/s, the gap closing by 3 % per step (a priori)
+        theta["log_v_star"] = torch.tensor(math.log(1.3), dtype=d)
+        theta["logit_preferred_rho"] = torch.tensor(math.log(0.97 / 0.03), dtype=d)
     return theta
 
 
 def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT_CLASSES, iters: int = 200,
                lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
                past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None,
-               transient: bool = False, damped: bool = False) -> tuple[OSPParams, dict]:
+               transient: bool = False, damped: bool = False,
+               heading: tuple[Tensor, Tensor] | None = None) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
     sigma_x.
 
     ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
-    else the walk (``free_rho`` = 1).
+    else the walk (``free_rho`` = 1). ``heading`` (|vbar| [B], unit [B, 2], ``osp_pyro.drift.observed_heading``):
+    the preferred-speed drift's v* and rate too (``OSPParams.preferred_speed``, ``preferred_shift``); None: none.
 
     ``ahead`` [B] bool (``geometry.vehicle_ahead`` of each window): one prior table for the windows with a vehicle
     ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); None: one table.
@@ -193,7 +213,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         raise ValueError(f"n_classes and past_classes must be >= 1, got {n_classes} and {past_classes}")
     dt = params.dt
     P = past_classes or 1
-    theta = _start(params, n_classes, past_classes, ahead is not None, transient, damped)
+    theta = _start(params, n_classes, past_classes, ahead is not None, transient, damped, heading is not None)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -213,8 +233,10 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
         log_pi = log_pi if row is None else log_pi[row]                                  # [P J] or [B, P J]
         rho = torch.sigmoid(theta["logit_free_rho"]) if damped else None
+        shift = None if heading is None else preferred_shift(heading, theta["log_v_star"].exp(),
+                                                             torch.sigmoid(theta["logit_preferred_rho"]), dt, horizons)
         return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared, transient_of(),
-                             rho).mean()
+                             rho, shift).mean()
 
     with torch.no_grad():
         start = float(loss_of())
@@ -234,6 +256,9 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     with torch.no_grad():
         tr = transient_of()
     fitted = with_transient(fitted, tr, transient == "class")
+    if heading is not None:
+        fitted = fitted.replace(preferred_speed=float(theta["log_v_star"].detach().exp()),
+                                preferred_rho=float(torch.sigmoid(theta["logit_preferred_rho"]).detach()))
     record = {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
               "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
               "past_classes": past_classes, "free_classes": n_classes,
@@ -241,6 +266,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
               "transient": transient if transient == "class" else bool(transient)}
     if damped:                # (the walk's record as before: a default fit's file is unchanged)
         record["free_steps"] = "damped"
+    if heading is not None:   # (the same)
+        record["preferred_speed"] = True
     return fitted, record
 
 
@@ -259,12 +286,13 @@ def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPP
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
                       past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True,
-                      transient: bool = False, damped: bool = False) -> ScaleFit:
+                      transient: bool = False, damped: bool = False, preferred: bool = False) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
     vehicle ahead (``fit_scales(ahead=...)``), unless none or all of the windows have one (then one table, said in
-    the record); ``damped``: the free steps' damping too (``fit_scales``)."""
+    the record); ``damped``: the free steps' damping too (``fit_scales``); ``preferred``: the preferred-speed drift
+    too (``fit_scales(heading=...)``)."""
     windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
     params.check_dt(windows.dt, "the fitting windows")
     idx = torch.arange(0, len(windows), max(1, int(every)))
@@ -280,8 +308,9 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
         ahead = vehicle_ahead(chosen.observed.double(), pos[chosen.scene].double(), mask[chosen.scene], params)
         ahead = ahead if 0 < int(ahead.sum()) < len(ahead) else None
     log.info(f"fitting {n_classes} scale classes on {len(idx)} windows (every {every}th of {len(windows)})")
+    heading = observed_heading(chosen.observed.double(), windows.dt) if preferred else None
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
-                              ahead=ahead, transient=transient, damped=damped)
+                              ahead=ahead, transient=transient, damped=damped, heading=heading)
     info = {**info, "warnings": degenerate_classes(fitted, len(idx))}
     for line in info["warnings"]:
         log.warning(line)

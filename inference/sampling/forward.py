@@ -26,8 +26,8 @@ from torch import Tensor
 
 from inference.sampling.context import Context
 from inference.sampling.proposal import Bank
-from inference.sampling.transient import decay_tables
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
+from osp_pyro.drift import decay_tables
 from osp_pyro.functions import influence
 from osp_pyro.geometry import dot2, possible_candidate
 from osp_pyro.interaction import mixture
@@ -90,7 +90,7 @@ class Forward:
 
     def __init__(self, ctx: Context, v29: Tensor, vcenter: Tensor, veh: Vehicles, rows: Tensor, wins: Tensor,
                  n_obs: int, n_pred: int, scale: Tensor | None = None, e29: Tensor | None = None,
-                 e_rho: Tensor | None = None):
+                 e_rho: Tensor | None = None, drift: Tensor | None = None):
         hot = ctx.dtype
         self.scale = None if scale is None else scale[wins].to(hot)               # [Bw, K] s_c per sample
         self.ctx, self.wins, self.K = ctx, wins, rows.shape[1]
@@ -112,6 +112,15 @@ class Forward:
             else:                      # each sample's class decays at its own rate: [n_pred + 1] tables of [Bw, K]
                 lost, xlost = decay_tables(e_rho[wins], n_pred, ctx.params.dt)
                 self.lost, self.xlost = lost.to(hot).unbind(-1), xlost.to(hot).unbind(-1)
+        self.drift = None
+        if drift is not None:
+            # The preferred-speed drift (osp_pyro.drift) moves every sample of a window by (1 - rho^j) d in velocity
+            # and by at most dt j |d| in position: each sample's ball grows by |d|, as for the transient.
+            d = drift[wins]                                                   # [Bw, 2]
+            self.drift = (d[:, :1].to(hot), d[:, 1:].to(hot))                 # [Bw, 1] each
+            dv = dv + d.norm(dim=-1, keepdim=True)
+            gain, xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)
+            self.gain, self.xgain = gain.tolist(), xgain.tolist()
         Bw = len(wins)
         self.cx = torch.zeros(Bw, self.K, dtype=hot)                         # accumulated dt (g - 1) v
         self.cy = torch.zeros(Bw, self.K, dtype=hot)
@@ -178,6 +187,10 @@ class Forward:
                 xl, lo = r(self.xlost[j]), r(self.lost[j])
                 cx, cy = cx.sub_(ex * xl), cy.sub_(ey * xl)
                 ux, uy = v29x - ex * lo, v29y - ey * lo
+        if self.drift is not None:     # the drift toward the preferred speed: v_29 + (1 - rho^j) d, x gains dt sum
+            dx, dy = r(self.drift[0]), r(self.drift[1])
+            cx, cy = cx + dx * self.xgain[j], cy + dy * self.xgain[j]
+            ux, uy = ux + dx * self.gain[j], uy + dy * self.gain[j]
         if sv == 0.0:                  # velocity held constant (forward = "posterior-mean"): no innovations
             return key, cx.add_(v29x, alpha=dt * j), cy.add_(v29y, alpha=dt * j), ux, uy
         cx_, cy_, zx, zy = g(bank.ccz_x), g(bank.ccz_y), g(bank.cz_x), g(bank.cz_y)
@@ -341,9 +354,10 @@ class Forward:
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,
              n_pred: int, vcenter: Tensor, out: Tensor | None = None,
              scale: Tensor | None = None, e29: Tensor | None = None,
-             e_rho: Tensor | None = None) -> tuple[Tensor, dict]:
+             e_rho: Tensor | None = None, drift: Tensor | None = None) -> tuple[Tensor, dict]:
     """Free steps from x_29 = xhat_29: absolute samples [B, K, n_pred, 2], float64 (``e29`` [B, K, 2] the transient,
-    decaying at ``e_rho`` [B, K], each sample's class's rate, or None: ``transient_rho``).
+    decaying at ``e_rho`` [B, K], each sample's class's rate, or None: ``transient_rho``; ``drift`` [B, 2] each
+    window's preferred-speed drift ``osp_pyro.drift.preferred_drift``, closing at ``preferred_rho``, or None).
 
     Every sample follows its free (q = 1) path ``x_29 + dt s v_29 + dt sigma_v ccz[s]`` plus the
     corrections ``dt (g - 1) v_{t-1}`` of the steps where it yielded. Only windows where a vehicle can
@@ -358,7 +372,7 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
     deltas = []
     if len(wins):
-        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale, e29, e_rho)
+        fw = Forward(ctx, v29, vcenter, veh, rows, wins, n_obs, n_pred, scale, e29, e_rho, drift)
         fw.run(n_pred)
         stats, deltas = fw.stats, fw.deltas
     # samples = origin + rel, rel = dt s v_29 + dt sigma_v ccz[s] (bank rows) + yield corrections, rel in the
@@ -389,6 +403,9 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         rho = ctx.params.transient_rho if e_rho is None else e_rho
         xlost = decay_tables(rho, n_pred, ctx.params.dt)[1][..., 1:]                  # [n_pred] or [B, K, n_pred]
         samples.sub_(xlost[..., None] * e29.to(OUT_DTYPE)[:, :, None])
+    if drift is not None:                             # the drift: x_{29+s} gains dt sum_{i<s} (1 - rho^i) d
+        xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)[1][1:]   # [n_pred]
+        samples.add_(xgain[None, None, :, None] * drift.to(OUT_DTYPE)[:, None, None, :])
     if deltas:
         idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
         stp = torch.cat([d[1] for d in deltas])

@@ -27,6 +27,7 @@ from inference.util.forked import forked_map
 from inference.util.noise import window_keys
 from inference.util.threads import torch_threads
 from osp_pyro.data import Windows
+from osp_pyro.drift import preferred_drift
 from osp_pyro.params import OSPParams
 
 
@@ -61,7 +62,9 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     # e_29 and decays at its class's rate, so the samples keep their importance weights
     if e29 is not None and not ctx.random_walk and w.e_rho is None:
         e29 = (weights[..., None] * e29).sum(1, keepdim=True).expand(B, K, 2)
-    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale, e29, w.e_rho)
+    drift = preferred_drift(windows.observed.double(), params) if params.drifting else None   # osp_pyro.drift
+    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale, e29, w.e_rho,
+                              drift)
     info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
             "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.

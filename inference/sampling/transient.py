@@ -78,14 +78,3 @@ def transient_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, scales, rho
         quad = outer @ torch.cholesky_inverse(L).reshape(-1)
         out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
     return torch.stack(out, -1)
-
-
-def decay_tables(rho, n_pred: int, dt: float) -> tuple[Tensor, Tensor]:
-    """(1 - rho^j, dt (j - (1 - rho^j) / (1 - rho))) for j = 0..n_pred: how much of e_29 the velocity of free step
-    j + 1 has lost, and the position x_{29+j} lost by it, per unit e_29 (float64; ``rho`` a number, [n_pred + 1], or
-    a tensor [...] of each sample's, [..., n_pred + 1])."""
-    j = torch.arange(n_pred + 1, dtype=torch.float64)
-    if torch.is_tensor(rho):
-        rho = rho.to(torch.float64)[..., None]
-    lost = 1 - rho ** j
-    return lost, dt * (j - lost / (1 - rho))
