@@ -6,7 +6,7 @@ hurrying eases off: on the free steps the desired velocity gains ``(1 - rho^j) d
 last observed-window velocity), with ``d = (v* - |vbar|) vbar / |vbar|`` along the observed heading, vbar the mean
 velocity over the last observed second. The drift is a function of the observed positions only (like
 ``geometry.vehicle_ahead``), so the q = 1 predictive stays linear-Gaussian (``inference.fit.scales``); it moves the
-predictive's mean, not its spread. Measured on citr_dev (docs/results, new places).
+predictive's mean, not its spread.
 """
 from __future__ import annotations
 

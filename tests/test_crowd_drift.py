@@ -131,3 +131,23 @@ def test_fit_recovers_the_preferred_speed_and_its_rate():
     assert record["preferred_speed"] is True
     assert fitted.preferred_speed == pytest.approx(1.25, abs=0.03)
     assert fitted.preferred_rho == pytest.approx(0.96, abs=0.005)
+
+
+def test_without_yield_the_vehicle_changes_no_sample():
+    """``yield_form="none"`` (``routes.without_yield``: f_u = 1): a window with a vehicle crossing its path has the
+    samples and weights of the same window without the vehicle (one prior table, so the classes cannot tell), with
+    and without the drift; the fitted u is kept in ``extra``."""
+    from inference.fit.routes import fit_route, without_yield
+    obs = straight(0.6)
+    for params in (DRIFT, DRIFT.replace(preferred_speed=0.0, preferred_rho=1.0)):
+        p = without_yield(params.replace(u=(0.2,) * 7))
+        assert p.u == (1.0,) * 7 and p.extra["fitted_u"] == [0.2] * 7
+        cfg = PredictConfig(n_samples=64, options={"dtype": "float64"})
+        a, b = predict_osp(window(obs, crossing_vehicle()), p, cfg), predict_osp(window(obs), p, cfg)
+        assert a.info["fwd_window_steps"] > 0
+        torch.testing.assert_close(a.samples, b.samples, rtol=0, atol=1e-9)
+        torch.testing.assert_close(a.weights, b.weights)
+        paper = predict_osp(window(obs, crossing_vehicle()), params.replace(u=(0.2,) * 7), cfg)
+        assert (paper.samples - b.samples).abs().max() > 0.1           # with the paper's yield the vehicle matters
+    with pytest.raises(ValueError, match="yield_form"):
+        fit_route(pd.DataFrame(), yield_form="stop")

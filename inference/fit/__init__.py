@@ -19,6 +19,10 @@ DEFAULT_FREE_STEPS = "walk"
 # The free steps' drift toward a preferred walking speed along the observed heading (OSPParams.preferred_speed,
 # osp_pyro.drift), fitted with the scale classes (``scales.fit_scales(heading=...)``); False: none, the paper's form.
 DEFAULT_PREFERRED_SPEED = False
+# The yield's effect on the step (``osp_pyro.functions.influence``): "scale" the paper's (a yielding pedestrian's step is
+# scaled by the fitted f_u), "none" f_u = 1 (u = 1 at every node: the vehicles enter through the classes' prior only).
+YIELD_FORMS = ("scale", "none")
+DEFAULT_YIELD_FORM = "scale"
 # The place level's population (``place.fit_population``) on top of the classes: the default fit's file then holds
 # what ``osp-pyro adapt`` and an unseen place need (``osp_pyro.place.for_sites``); its own table is unchanged.
 DEFAULT_PLACES = True

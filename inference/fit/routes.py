@@ -49,8 +49,10 @@ from inference.fit import (
     DEFAULT_PLACES,
     DEFAULT_PREFERRED_SPEED,
     DEFAULT_TRANSIENT,
+    DEFAULT_YIELD_FORM,
     FIT_METHODS,
     FREE_STEPS,
+    YIELD_FORMS,
 )
 from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
@@ -77,7 +79,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = DEFAULT_PLACES,
               transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE,
               free_steps: str = DEFAULT_FREE_STEPS, preferred_speed: bool = DEFAULT_PREFERRED_SPEED,
-              **kwargs) -> RouteFit:
+              yield_form: str = DEFAULT_YIELD_FORM, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
@@ -86,8 +88,9 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     (``scale_classes``: ``"toward"``, ``"near"`` or ``"auto"``; None: the one ``params`` has) says what the classes'
     second prior table calls a vehicle ahead; ``free_steps`` (``FREE_STEPS``): ``"damped"`` fits the free steps' damping
     ``free_rho`` with the classes (J > 1), ``"walk"`` keeps the random walk; ``preferred_speed`` fits the free steps'
-    drift toward a preferred speed with the classes (``OSPParams.preferred_speed``, J > 1); ``kwargs`` go to the
-    route's function."""
+    drift toward a preferred speed with the classes (``OSPParams.preferred_speed``, J > 1); ``yield_form``
+    (``YIELD_FORMS``) ``"none"`` sets f_u = 1 after the fit (``without_yield``); ``kwargs`` go to the route's
+    function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -95,6 +98,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
                          "with several candidate vehicles at a step")
     if free_steps not in FREE_STEPS:
         raise ValueError(f"free_steps must be one of {list(FREE_STEPS)}, got {free_steps!r}")
+    if yield_form not in YIELD_FORMS:
+        raise ValueError(f"yield_form must be one of {list(YIELD_FORMS)}, got {yield_form!r}")
     table = select_clips(table, clips)
     # one torch thread unless told (the routes' own default): the scale step's many small operations on 2 shared
     # threads took minutes where one thread takes seconds
@@ -103,9 +108,16 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                         refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule,
                         damped=free_steps == "damped", preferred=bool(preferred_speed), **kwargs)
+        if yield_form == "none":
+            rf = replace(rf, params=without_yield(rf.params))
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
             rf = with_population(rf, table, seed)
         return rf
+
+
+def without_yield(params: OSPParams) -> OSPParams:
+    """``params`` with f_u = 1 at every node: a yield no longer changes the step (the fitted u kept in ``extra``)."""
+    return params.replace(u=(1.0,) * params.n_u, extra={**params.extra, "yield_form": "none", "fitted_u": list(params.u)})
 
 
 def with_population(rf: RouteFit, table: pd.DataFrame, seed: int) -> RouteFit:
