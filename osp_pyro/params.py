@@ -31,7 +31,7 @@ one: on the free steps ``v_{m+j} = v_m + w_j`` with ``w_j = free_rho w_{j-1} + N
 an AR(1) that forgets, where the walk's spread grows faster with the horizon than pedestrians' (``osp_pyro.model``).
 ``preferred_speed`` (default 0: none, the paper's form) gives the free steps a drift toward a preferred walking
 speed v* along the observed heading: ``v_{m+j}`` gains ``(1 - preferred_rho^j) d`` with ``d = (v* - |vbar|)
-vbar / |vbar|``, vbar the observed velocity over the last observed second (``osp_pyro.model.preferred_drift``),
+vbar / |vbar|``, vbar the observed velocity over the last observed second (``osp_pyro.drift.preferred_drift``),
 so a pedestrian seen slowed (waiting for a vehicle, starting) speeds back up, and one seen hurrying eases off.
 """
 from __future__ import annotations
@@ -257,7 +257,7 @@ class OSPParams:
 
     @property
     def drifting(self) -> bool:
-        """The free steps drift toward ``preferred_speed`` (``osp_pyro.model.preferred_drift``)."""
+        """The free steps drift toward ``preferred_speed`` (``osp_pyro.drift.preferred_drift``)."""
         return self.preferred_speed > 0 and self.preferred_rho < 1.0
 
     @property

@@ -28,6 +28,10 @@ The prior pi(a) (``ahead``, ``OSPParams.ahead_scale_probs``) is one table for th
 others, with the sds shared. Why: under q = 1 one prior for all windows, calibrated over all of them, is
 over-confident where a vehicle is in the way (people there stop, wait and swerve more) and a little wide
 elsewhere; the test is of the inputs only, and flags most of those windows (docs/results, the predictive distribution).
+
+With ``heading`` (``fit_scales``) every class's mean also moves by the preferred-speed drift's displacement
+(``preferred_shift``, ``osp_pyro.drift``), a function of the observed positions: its v* and rate are fitted on the
+same objective.
 """
 from __future__ import annotations
 
@@ -141,7 +145,7 @@ def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: 
 def preferred_shift(heading: tuple[Tensor, Tensor], v_star: Tensor, rho: Tensor, dt: float,
                     horizons=HORIZON_STEPS) -> Tensor:
     """[B, H, 2] the preferred-speed drift's displacement of z_h (``osp_pyro.drift``): ``xgain_h (v* - |vbar|)
-    vbar / |vbar|``, ``heading`` = (|vbar| [B], unit [B, 2]) from ``osp_pyro.drift.observed_heading``."""
+    vbar / |vbar|``, ``heading`` = (speed [B], unit [B, 2]) from ``osp_pyro.drift.observed_heading``."""
     speed, unit = heading
     xgain = decay_tables(rho, max(horizons), dt)[1][torch.tensor(horizons)]             # [H]
     return (v_star - speed)[:, None, None] * xgain[None, :, None] * unit[:, None]
@@ -199,7 +203,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     sigma_x.
 
     ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
-    else the walk (``free_rho`` = 1). ``heading`` (|vbar| [B], unit [B, 2], ``osp_pyro.drift.observed_heading``):
+    else the walk (``free_rho`` = 1). ``heading`` (speed [B], unit [B, 2], ``osp_pyro.drift.observed_heading``):
     the preferred-speed drift's v* and rate too (``OSPParams.preferred_speed``, ``preferred_shift``); None: none.
 
     ``ahead`` [B] bool (``geometry.vehicle_ahead`` of each window): one prior table for the windows with a vehicle
