@@ -151,3 +151,20 @@ def test_without_yield_the_vehicle_changes_no_sample():
         assert (paper.samples - b.samples).abs().max() > 0.1           # with the paper's yield the vehicle matters
     with pytest.raises(ValueError, match="yield_form"):
         fit_route(pd.DataFrame(), yield_form="stop")
+
+
+def test_refit_place_refits_the_files_drift_at_the_place():
+    """A file with the drift adapts to a place with v* and its rate refitted there, as the class table is: the same
+    numbers as inference.fit.scales' fit with the drift on the place's tracks."""
+    from inference.fit.place import adapt
+    from inference.fit.scales import fit_scale_classes
+    from osp_pyro.place import at_place
+    from osp_pyro.simulate import simulate_scene
+    from tests.test_places import with_population
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    P = at_place(with_population()).replace(dt=0.1, preferred_speed=1.3, preferred_rho=0.95)
+    q = adapt(P, scene.table, site="new", refit=True).params
+    ref = fit_scale_classes(scene.table, P.single_walk(), 2, every=8, past_classes=1, ahead_prior=False,
+                            preferred=True).params
+    assert q.drifting and (q.preferred_speed, q.preferred_rho) == (ref.preferred_speed, ref.preferred_rho)
+    assert (q.preferred_speed, q.preferred_rho) != (1.3, 0.95)

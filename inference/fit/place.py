@@ -430,11 +430,13 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     P = len(set(pop.velocity_scales))
     start = params.single_walk().replace(sigma_v=pop_sigma_v(params), sigma_x=pop_sigma_x(params))
     windows = _windows(table, params, 1, "the adaptation data")
-    # the file's transient form is part of its class table: refitted at the place too (else silently dropped)
+    # the file's transient form (and its preferred-speed drift) is part of its class table: refitted at the place
+    # too (else silently dropped, or kept unfitted)
     transient = "class" if params.class_transient_scales else params.transient_scale > 0
     with torch_threads(1):      # many small operations: one thread, as the route's scale step (fit.routes)
         sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
-                               ahead_prior=bool(pop.ahead_logits), transient=transient, damped=params.damped)
+                               ahead_prior=bool(pop.ahead_logits), transient=transient, damped=params.damped,
+                               preferred=params.drifting)
     sites = sorted(set(windows.sites))
     name = site or (sites[0] if len(sites) == 1 else "adapted")
     J = pop.n_logits
