@@ -153,7 +153,7 @@ def meets_vehicles(path: Tensor, vehicles: Tensor, vehicle_mask: Tensor, first: 
     return candidates(frame, vehicle_mask[..., None], l=l, u_max=u_max).flatten(1).any(-1)
 
 
-def vehicle_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params) -> Tensor:
+def _meets_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params) -> Tensor:
     """[B] bool, a window's vehicle context: ``meets_vehicles`` on the pedestrian's constant-velocity path (the mean
     of the last ``AHEAD_STEPS`` observed steps) over every frame ``vehicles`` [B, V, L, 2] holds after the last of
     ``observed`` [B, T_obs, 2]. Inputs only, so it can set a prior (``OSPParams.scale_prior``); ``params`` gives
@@ -167,3 +167,30 @@ def vehicle_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, para
     return meets_vehicles(path.to(vehicles.dtype), vehicles, vehicle_mask.bool(), n_obs - 1, params.dt, params.l,
                           params.u_max, params.min_vehicle_speed,
                           toward=params.ahead_rule == "toward")
+
+
+def vehicle_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params) -> Tensor:
+    """[B] a window's vehicle context for the scale classes' prior (``OSPParams.scale_prior``): bool, some vehicle
+    ahead (``_meets_ahead``); with ``params.inline_scale_probs`` the levels of ``vehicle_context``."""
+    if getattr(params, "inline_scale_probs", ()):
+        return vehicle_context(observed, vehicles, vehicle_mask, params)
+    return _meets_ahead(observed, vehicles, vehicle_mask, params)
+
+
+INLINE_COS = 0.7071      # |cos| of the angle between a vehicle's heading and the walking line: within 45 degrees
+
+
+def vehicle_context(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, params) -> Tensor:
+    """[B] long: 0 no vehicle ahead, 1 one ahead crossing the pedestrian's line, 2 one ahead moving along it (from
+    behind or head-on: ``|cos(heading, vbar)| >= INLINE_COS``, the vehicle's velocity at the last observed frame and
+    the pedestrian's mean velocity over the last ``AHEAD_STEPS`` observed steps). Inputs only, as ``vehicle_ahead``."""
+    mask = vehicle_mask.bool()
+    per = torch.stack([_meets_ahead(observed, vehicles[:, i:i + 1], mask[:, i:i + 1], params)
+                       for i in range(vehicles.shape[1])], -1) if vehicles.shape[1] else mask   # [B, V]
+    n_obs = observed.shape[1]
+    m = min(AHEAD_STEPS, n_obs - 1)
+    vbar = (observed[:, -1] - observed[:, -1 - m]).to(vehicles.dtype)                         # [B, 2]
+    hv = vehicle_velocities(vehicles, params.dt)[:, :, n_obs - 1]                               # [B, V, 2]
+    dot = (hv * vbar[:, None]).sum(-1).abs()
+    inline = per & (dot >= INLINE_COS * hv.norm(dim=-1) * vbar.norm(dim=-1)[:, None]) & (dot > 0)
+    return per.any(-1).long() + inline.any(-1).long()

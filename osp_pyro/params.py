@@ -14,6 +14,9 @@ class pairs how a pedestrian moved in the observed window with how they move nex
 ``scale_probs`` then serves only for the others (empty: one prior for every window). ``ahead_rule`` says what
 "ahead" means: ``"toward"`` (default) the candidate rule, walking toward the vehicle's line; ``"near"`` the
 candidate region entered whichever way the pedestrian walks (``geometry.meets_vehicles(toward=False)``).
+``inline_scale_probs`` (optional, with ``ahead_scale_probs``) splits the windows with a vehicle ahead: those whose
+vehicle moves along the pedestrian's walking line (within 45 degrees either way: from behind or head-on,
+``geometry.vehicle_context``), where pedestrians step aside, get this table; ``ahead_scale_probs`` the crossing ones.
 ``population`` (optional) is the place level's population (``osp_pyro.place.Population``: the base class table,
 the spread of the place effects, the places seen). With an empty ``place`` (the default fit's file) the class
 fields are the fit's own table, for the places it was fitted on, and ``osp_pyro.place.for_sites`` gives a place the
@@ -120,6 +123,7 @@ class OSPParams:
     scale_probs: tuple[float, ...] = (1.0,)      # pi_c = p(c), the per-window scale class's prior
     future_scales: tuple[float, ...] = ()        # f_c: class c's sd on the free steps, f_c sigma_v (empty: s_c)
     ahead_scale_probs: tuple[float, ...] = ()    # p(c | a vehicle ahead) (empty: scale_probs for every window)
+    inline_scale_probs: tuple[float, ...] = ()   # p(c | a vehicle ahead along the walking line) (empty: ahead's)
     ahead_rule: str = "toward"                   # what "a vehicle ahead" means (AHEAD_RULES, module docstring)
     transient_scale: float = 0.0                 # m/s per step, sd of the transient's innovations (0: the paper's form)
     transient_rho: float = 0.0                   # per-step decay of the transient e_t = rho e_{t-1} + ...
@@ -142,6 +146,7 @@ class OSPParams:
                            ("scale_probs", "pi_c, the prior probability of scale class c"),
                            ("future_scales", "f_c, the free steps' random-walk sd of class c in units of sigma_v"),
                            ("ahead_scale_probs", "p(c | a vehicle ahead), the scale classes' prior there"),
+                           ("inline_scale_probs", "p(c | a vehicle ahead along the walking line)"),
                            ("class_transient_scales", "class c's transient_scale, m/s per step"),
                            ("class_transient_rhos", "class c's transient_rho, per step")):
             value = getattr(self, name)
@@ -196,7 +201,9 @@ class OSPParams:
         if J < 1 or len(self.scale_probs) != J:
             problems.append(f"velocity_scales and scale_probs must be non-empty and of the same length (one entry "
                             f"per scale class), got {len(self.velocity_scales)} and {len(self.scale_probs)}")
-        for name in ("future_scales", "ahead_scale_probs"):
+        if self.inline_scale_probs and not self.ahead_scale_probs:
+            problems.append("inline_scale_probs splits the windows with a vehicle ahead: it needs ahead_scale_probs")
+        for name in ("future_scales", "ahead_scale_probs", "inline_scale_probs"):
             if getattr(self, name) and len(getattr(self, name)) != J:
                 problems.append(f"{name} must be empty or have one entry per scale class ({J}), got "
                                 f"{len(getattr(self, name))}")
@@ -205,7 +212,7 @@ class OSPParams:
             if bad:
                 problems.append(f"{name}[{bad[0][0]}] = {bad[0][1]} is out of range: every scale (a factor on "
                                 "sigma_v, unitless) must be in (0, inf)")
-        for name in ("scale_probs", "ahead_scale_probs"):
+        for name in ("scale_probs", "ahead_scale_probs", "inline_scale_probs"):
             probs = getattr(self, name)
             bad_p = [(i, x) for i, x in enumerate(probs) if not (math.isfinite(x) and x >= 0)]
             if bad_p:
@@ -301,15 +308,19 @@ class OSPParams:
     def single_walk(self) -> OSPParams:
         """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
         return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=(),
-                       population={}, place={}, class_transient_scales=(), class_transient_rhos=())
+                       inline_scale_probs=(), population={}, place={}, class_transient_scales=(),
+                       class_transient_rhos=())
 
     def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
-        """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``), or p(c) [J] without ``ahead``
-        or ``ahead_scale_probs``."""
+        """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``; with ``inline_scale_probs`` its
+        levels, long: 0 none, 1 crossing, 2 along the line), or p(c) [J] without ``ahead`` or ``ahead_scale_probs``."""
         pi = torch.tensor(self.scale_probs, dtype=dtype)
         if ahead is None or not self.ahead_scale_probs:
             return pi
-        return torch.where(ahead[..., None], torch.tensor(self.ahead_scale_probs, dtype=dtype), pi)
+        if self.inline_scale_probs and ahead.dtype != torch.bool:
+            tables = torch.tensor([self.scale_probs, self.ahead_scale_probs, self.inline_scale_probs], dtype=dtype)
+            return tables[ahead.long()]
+        return torch.where(ahead.bool()[..., None], torch.tensor(self.ahead_scale_probs, dtype=dtype), pi)
 
     def tensors(self, dtype=torch.float64) -> tuple[Tensor, Tensor]:
         """(u [n_u], beta [1 + n_b^2]) as tensors."""
@@ -322,7 +333,7 @@ class OSPParams:
         d = asdict(self)
         if d["ahead_rule"] == "toward":   # the rule files had before it was a field: written as they were (their
             del d["ahead_rule"]           # fingerprints, e.g. osp-csis's networks, and older readers unchanged)
-        for name in ("class_transient_scales", "class_transient_rhos"):
+        for name in ("class_transient_scales", "class_transient_rhos", "inline_scale_probs"):
             if not d[name]:               # the same: files without class transients are written as before
                 del d[name]
         if d["free_rho"] == 1.0:          # and files of the walk

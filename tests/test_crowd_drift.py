@@ -168,3 +168,70 @@ def test_refit_place_refits_the_files_drift_at_the_place():
                             preferred=True).params
     assert q.drifting and (q.preferred_speed, q.preferred_rho) == (ref.preferred_speed, ref.preferred_rho)
     assert (q.preferred_speed, q.preferred_rho) != (1.3, 0.95)
+
+
+# --- the third prior table: a vehicle ahead along the walking line (OSPParams.inline_scale_probs) ---------------------
+def head_on_vehicle(n: int = 80) -> torch.Tensor:
+    """[n, 2] a vehicle at 4 m/s along -y on ``straight``'s walking line (heading (0, 1)), coming head-on."""
+    t = torch.arange(n, dtype=D) * 0.1
+    return torch.stack([torch.full_like(t, 2.0), 14.0 - 4.0 * t], -1)
+
+
+def test_vehicle_context_levels():
+    """0 no vehicle ahead, 1 one crossing the walking line, 2 one along it (head-on); bool ``vehicle_ahead`` as
+    before without the third table, the levels with it."""
+    from osp_pyro.geometry import vehicle_ahead, vehicle_context
+    p = OSPParams(ahead_rule="near")
+    obs = straight(0.6, heading=(0.0, 1.0))
+    veh = torch.stack([crossing_vehicle(), head_on_vehicle()])[None]                          # [1, 2, 80, 2]
+    levels = [int(vehicle_context(obs, veh[:, i:i + 1], torch.ones(1, 1, dtype=torch.bool), p)) for i in (0, 1)]
+    assert levels == [1, 2]
+    assert int(vehicle_context(obs, veh, torch.zeros(1, 2, dtype=torch.bool), p)) == 0
+    assert vehicle_ahead(obs, veh, torch.ones(1, 2, dtype=torch.bool), p).dtype == torch.bool
+    p3 = p.replace(velocity_scales=(1.0, 3.0), scale_probs=(0.5, 0.5), ahead_scale_probs=(0.2, 0.8),
+                   inline_scale_probs=(0.9, 0.1))
+    lev = vehicle_ahead(obs.expand(3, -1, -1), veh.expand(3, -1, -1, -1),
+                        torch.tensor([[False, False], [True, False], [False, True]]), p3)
+    assert lev.tolist() == [0, 1, 2]
+    torch.testing.assert_close(p3.scale_prior(lev), torch.tensor([[0.5, 0.5], [0.2, 0.8], [0.9, 0.1]], dtype=D))
+    assert "inline_scale_probs" not in json.loads(p.to_json())
+    with pytest.raises(ValueError, match="needs ahead_scale_probs"):
+        OSPParams(velocity_scales=(1.0, 3.0), scale_probs=(0.5, 0.5), inline_scale_probs=(0.9, 0.1))
+
+
+def test_sampler_uses_the_in_line_table_for_an_in_line_window():
+    """A window with a head-on vehicle is predicted with the in-line table: the same samples as parameters whose
+    crossing table is that table and that have no third one, whatever the crossing table is."""
+    base = OSPParams(sigma_v=0.03, sigma_x=0.02, ahead_rule="near", velocity_scales=(1.0, 3.0), scale_probs=(0.5, 0.5))
+    w = window(straight(0.6, heading=(0.0, 1.0)), head_on_vehicle())
+    cfg = PredictConfig(n_samples=64, options={"dtype": "float64"})
+    a = predict_osp(w, base.replace(ahead_scale_probs=(0.2, 0.8), inline_scale_probs=(0.9, 0.1)), cfg)
+    b = predict_osp(w, base.replace(ahead_scale_probs=(0.9, 0.1)), cfg)
+    c = predict_osp(w, base.replace(ahead_scale_probs=(0.2, 0.8)), cfg)
+    torch.testing.assert_close(a.samples, b.samples, rtol=0, atol=1e-12)
+    torch.testing.assert_close(a.weights, b.weights)
+    assert (a.samples - c.samples).abs().max() > 1e-6                # the crossing table would predict otherwise
+
+
+def test_fit_gives_the_in_line_windows_their_own_table():
+    """Windows of three levels, the in-line ones (level 2) four times as spread at 1..5 s: the composite fit's third
+    table puts most mass on the wider class, far more than the other two tables."""
+    g = torch.Generator().manual_seed(1)
+    B, dt = 1200, 0.1
+    level = torch.arange(B) % 3
+    y = torch.tensor([0.0, 1.2], dtype=D) + 0.02 * torch.randn(B, 29, 2, generator=g, dtype=D)
+    h = torch.tensor(HORIZON_STEPS, dtype=D)
+    sd = torch.where(level == 2, 0.4, 0.1).to(D)[:, None, None] * (h / 10.0).sqrt()[None, :, None]
+    z = dt * h[None, :, None] * torch.tensor([0.0, 1.2], dtype=D) + sd * torch.randn(B, 5, 2, generator=g, dtype=D)
+    fitted, _ = fit_scales(y, z, OSPParams(sigma_v=0.02, sigma_x=0.02), n_classes=2, past_classes=None, ahead=level)
+    wide = int(torch.tensor(fitted.free_scales).argmax())
+    assert fitted.inline_scale_probs[wide] > 0.8
+    assert fitted.inline_scale_probs[wide] - max(fitted.scale_probs[wide], fitted.ahead_scale_probs[wide]) > 0.3
+
+
+def test_the_place_level_refuses_the_third_table():
+    from inference.fit.place import PlaceFitError, fit_population
+    p = OSPParams(velocity_scales=(1.0, 3.0), scale_probs=(0.5, 0.5), ahead_scale_probs=(0.2, 0.8),
+                  inline_scale_probs=(0.9, 0.1))
+    with pytest.raises(PlaceFitError, match="walking line"):
+        fit_population(pd.DataFrame(), p)

@@ -22,6 +22,9 @@ DEFAULT_PREFERRED_SPEED = False
 # The yield's effect on the step (``osp_pyro.functions.influence``): "scale" the paper's (a yielding pedestrian's step is
 # scaled by the fitted f_u), "none" f_u = 1 (u = 1 at every node: the vehicles enter through the classes' prior only).
 YIELD_FORMS = ("scale", "none")
+# A third prior table of the classes for a vehicle ahead moving along the walking line (OSPParams.inline_scale_probs,
+# geometry.vehicle_context); False: the two tables (none / a vehicle ahead).
+DEFAULT_INLINE_PRIOR = False
 DEFAULT_YIELD_FORM = "scale"
 # The place level's population (``place.fit_population``) on top of the classes: the default fit's file then holds
 # what ``osp-pyro adapt`` and an unseen place need (``osp_pyro.place.for_sites``); its own table is unchanged.

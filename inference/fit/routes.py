@@ -45,6 +45,7 @@ from inference.fit import (
     DEFAULT_CLASSES,
     DEFAULT_FIT_METHOD,
     DEFAULT_FREE_STEPS,
+    DEFAULT_INLINE_PRIOR,
     DEFAULT_PAST_CLASSES,
     DEFAULT_PLACES,
     DEFAULT_PREFERRED_SPEED,
@@ -79,7 +80,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = DEFAULT_PLACES,
               transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE,
               free_steps: str = DEFAULT_FREE_STEPS, preferred_speed: bool = DEFAULT_PREFERRED_SPEED,
-              yield_form: str = DEFAULT_YIELD_FORM, **kwargs) -> RouteFit:
+              yield_form: str = DEFAULT_YIELD_FORM, inline_prior: bool = DEFAULT_INLINE_PRIOR, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
@@ -89,8 +90,9 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     second prior table calls a vehicle ahead; ``free_steps`` (``FREE_STEPS``): ``"damped"`` fits the free steps' damping
     ``free_rho`` with the classes (J > 1), ``"walk"`` keeps the random walk; ``preferred_speed`` fits the free steps'
     drift toward a preferred speed with the classes (``OSPParams.preferred_speed``, J > 1); ``yield_form``
-    (``YIELD_FORMS``) ``"none"`` sets f_u = 1 after the fit (``without_yield``); ``kwargs`` go to the route's
-    function."""
+    (``YIELD_FORMS``) ``"none"`` sets f_u = 1 after the fit (``without_yield``); ``inline_prior`` (with
+    ``ahead_prior``) gives the classes a third prior table for a vehicle ahead along the walking line
+    (``OSPParams.inline_scale_probs``; no place level then); ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -107,7 +109,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
         rf = _fit_route(table, method, params, seed=seed, use_all=use_all, progress=progress,
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                         refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule,
-                        damped=free_steps == "damped", preferred=bool(preferred_speed), **kwargs)
+                        damped=free_steps == "damped", preferred=bool(preferred_speed), inline=bool(inline_prior),
+                        **kwargs)
         if yield_form == "none":
             rf = replace(rf, params=without_yield(rf.params))
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
@@ -137,7 +140,7 @@ def with_population(rf: RouteFit, table: pd.DataFrame, seed: int) -> RouteFit:
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
                ahead_prior: bool, transient: bool = False, ahead_rule: str | None = None, damped: bool = False,
-               preferred: bool = False, **kwargs) -> RouteFit:
+               preferred: bool = False, inline: bool = False, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
 
     def route(start: OSPParams | None):
@@ -160,12 +163,13 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
         return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
                                 progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
                                 ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, damped=damped,
-                                preferred=preferred, **kwargs)
+                                preferred=preferred, inline=inline, **kwargs)
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
         sf = class_step(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
-                           ahead_prior=ahead_prior, transient=transient, damped=damped, preferred=preferred)
+                           ahead_prior=ahead_prior, transient=transient, damped=damped, preferred=preferred,
+                           inline=inline)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
@@ -208,7 +212,7 @@ def _first_fit_unused(method: str, kwargs: dict) -> bool:
 def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int, t0: float, *, seed: int,
                      use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
                      transient: bool = False, ahead_rule: str | None = None, damped: bool = False,
-                     preferred: bool = False, **kwargs) -> RouteFit:
+                     preferred: bool = False, inline: bool = False, **kwargs) -> RouteFit:
     """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
     scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
     the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
@@ -218,7 +222,7 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
     sf = class_step(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
                        fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient, damped=damped,
-                       preferred=preferred)
+                       preferred=preferred, inline=inline)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
     if again:       # u, beta at the noise the predictions use (see fit_route)

@@ -48,7 +48,7 @@ from inference.kalman import class_covariance
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
 from osp_pyro.drift import decay_tables, observed_heading
-from osp_pyro.geometry import vehicle_ahead
+from osp_pyro.geometry import vehicle_ahead, vehicle_context
 from osp_pyro.model import free_step_variance, transient_covariance
 from osp_pyro.params import OSPParams
 
@@ -166,7 +166,7 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return past.repeat_interleave(J), free.repeat(len(past)), log_pi, theta["log_obs"].exp()
 
 
-def _start(params: OSPParams, n_classes: int, past_classes: int | None, ahead: bool, transient, damped: bool,
+def _start(params: OSPParams, n_classes: int, past_classes: int | None, tables: int, transient, damped: bool,
            preferred: bool = False) -> dict:
     """``fit_scales``' starting values (``_unpack``'s layout; the transient's and the damping's a priori)."""
     d = torch.float64
@@ -174,7 +174,7 @@ def _start(params: OSPParams, n_classes: int, past_classes: int | None, ahead: b
     theta = {"log_sigma": torch.tensor(math.log(params.sigma_v), dtype=d),
              "log_s": torch.linspace(-0.7, 0.7, n_classes - 1, dtype=d) if n_classes > 2
              else torch.full((n_classes - 1,), 0.7, dtype=d),
-             "logit_pi": torch.zeros((2, P * n_classes) if ahead else (P * n_classes,), dtype=d),
+             "logit_pi": torch.zeros((tables, P * n_classes) if tables > 1 else (P * n_classes,), dtype=d),
              "log_obs": torch.tensor(math.log(params.sigma_x / params.dt), dtype=d)}
     if past_classes is not None:
         theta["log_past"] = torch.tensor(math.log(params.sigma_v), dtype=d)
@@ -200,14 +200,12 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
                transient: bool = False, damped: bool = False,
                heading: tuple[Tensor, Tensor] | None = None) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
-    sigma_x.
-
-    ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
+    sigma_x. ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
     else the walk (``free_rho`` = 1). ``heading`` (speed [B], unit [B, 2], ``osp_pyro.drift.observed_heading``):
     the preferred-speed drift's v* and rate too (``OSPParams.preferred_speed``, ``preferred_shift``); None: none.
-
     ``ahead`` [B] bool (``geometry.vehicle_ahead`` of each window): one prior table for the windows with a vehicle
-    ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); None: one table.
+    ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); long (``vehicle_context``'s
+    levels): a third for a vehicle along the walking line (``inline_scale_probs``); None: one table.
 
     ``past_classes`` P: the classes are the pairs (observed-window sd, one of P) x (free-step sd, one of
     ``n_classes``), with a joint prior table pi; the free-step sd of a window is then inferred from its observed
@@ -217,7 +215,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         raise ValueError(f"n_classes and past_classes must be >= 1, got {n_classes} and {past_classes}")
     dt = params.dt
     P = past_classes or 1
-    theta = _start(params, n_classes, past_classes, ahead is not None, transient, damped, heading is not None)
+    tables = 1 if ahead is None else 2 if ahead.dtype == torch.bool else 3     # long: vehicle_context's levels
+    theta = _start(params, n_classes, past_classes, tables, transient, damped, heading is not None)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -255,6 +254,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     fitted = params.replace(sigma_v=sigma_v, velocity_scales=tuple(float(s / past[0]) for s in past),
                             future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
                             scale_probs=probs[0], ahead_scale_probs=() if ahead is None else probs[1],
+                            inline_scale_probs=probs[2] if tables == 3 else (),
                             sigma_x=float(obs_sd) * dt,
                             free_rho=float(torch.sigmoid(theta["logit_free_rho"]).detach()) if damped else 1.0)
     with torch.no_grad():
@@ -266,7 +266,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     record = {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
               "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
               "past_classes": past_classes, "free_classes": n_classes,
-              "windows_ahead": None if ahead is None else int(ahead.sum()),
+              "windows_ahead": None if ahead is None else int((ahead > 0).sum()),
               "transient": transient if transient == "class" else bool(transient)}
     if damped:                # (the walk's record as before: a default fit's file is unchanged)
         record["free_steps"] = "damped"
@@ -290,13 +290,15 @@ def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPP
 def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = DEFAULT_CLASSES, every: int = 8,
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
                       past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True,
-                      transient: bool = False, damped: bool = False, preferred: bool = False) -> ScaleFit:
+                      transient: bool = False, damped: bool = False, preferred: bool = False,
+                      inline: bool = False) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
     vehicle ahead (``fit_scales(ahead=...)``), unless none or all of the windows have one (then one table, said in
     the record); ``damped``: the free steps' damping too (``fit_scales``); ``preferred``: the preferred-speed drift
-    too (``fit_scales(heading=...)``)."""
+    too (``fit_scales(heading=...)``); ``inline``: three prior tables (``geometry.vehicle_context``: none, a vehicle
+    ahead crossing, one along the walking line; two if a level has no window)."""
     windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
     params.check_dt(windows.dt, "the fitting windows")
     idx = torch.arange(0, len(windows), max(1, int(every)))
@@ -309,8 +311,11 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
     ahead = None
     if ahead_prior:
         pos, _, mask = chosen.scenario_vehicles("cv")
-        ahead = vehicle_ahead(chosen.observed.double(), pos[chosen.scene].double(), mask[chosen.scene], params)
-        ahead = ahead if 0 < int(ahead.sum()) < len(ahead) else None
+        ahead = (vehicle_context if inline else vehicle_ahead)(chosen.observed.double(), pos[chosen.scene].double(),
+                                                               mask[chosen.scene], params)
+        if inline and not all(bool((ahead == k).any()) for k in range(3)):   # a table no window informs: two
+            ahead = ahead > 0
+        ahead = ahead if 0 < int((ahead > 0).sum()) < len(ahead) else None
     log.info(f"fitting {n_classes} scale classes on {len(idx)} windows (every {every}th of {len(windows)})")
     heading = observed_heading(chosen.observed.double(), windows.dt) if preferred else None
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
