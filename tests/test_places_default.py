@@ -138,3 +138,17 @@ def test_a_diverging_place_fit_is_said_and_leaves_the_routes_fit_without_a_popul
         out = with_population(rf, None, 0)
     assert not out.params.population and "diverged at step 3" in out.params.extra["population_fit"]["skipped"]
     assert "no population fitted" in caplog.text
+
+
+def test_fit_takes_the_transient_and_the_free_steps_by_flag(tt_dut, tmp_path, capsys):
+    """``osp-pyro fit --transient class --free-steps damped`` writes a file with both parts (what evaluate's
+    ``--fit-options '{"transient": "class", "free_steps": "damped"}'`` fits), and says what it fitted."""
+    from inference.cli.main import main
+    out = tmp_path / "p.json"
+    assert main(["fit", "--clips", "intersection_01", "--transient", "class", "--free-steps", "damped",
+                 "--no-places", "--out", str(out)]) == 0
+    p = OSPParams.load(out)
+    assert p.parts == {"transients", "damped free steps"}
+    assert len(set(p.transients[0])) > 1 and 0 < p.free_rho < 1
+    said = capsys.readouterr().out
+    assert "transients: sd" in said and "damped free steps: rho" in said

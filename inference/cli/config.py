@@ -10,7 +10,13 @@ from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, field, fields
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_FIT_METHOD, DEFAULT_PLACES, FIT_METHODS  # constants only: no torch
+from inference.fit import (  # constants only: no torch
+    DEFAULT_CLASSES,
+    DEFAULT_FIT_METHOD,
+    DEFAULT_FREE_STEPS,
+    DEFAULT_PLACES,
+    FIT_METHODS,
+)
 
 
 @dataclass
@@ -73,6 +79,8 @@ class FitArgs(DataArgs):
     scale_classes: int = DEFAULT_CLASSES
     use_all: bool = False
     places: bool = DEFAULT_PLACES           # the place level's population (what osp-pyro adapt and a new place need)
+    transient: str = "none"                 # inference.fit.TRANSIENTS: the desired velocity's transient
+    free_steps: str = DEFAULT_FREE_STEPS    # inference.fit.FREE_STEPS: the random walk or damped free steps
     out: str = "outputs/params.json"
 
 

@@ -54,6 +54,7 @@ def format_summary(result, path=None, fmt=None) -> str:
 
 def cmd_fit(args) -> None:
     from inference.cli.args import check_output, load_table
+    from inference.fit import TRANSIENTS
     from inference.fit.routes import fit_route
     from inference.util.atomic import atomic_path
     method = args.method                                  # args: inference.cli.config.FitArgs (every default there)
@@ -63,7 +64,8 @@ def cmd_fit(args) -> None:
     t_load = time.perf_counter() - t0
     kwargs = {"restarts": args.restarts} if method == "block-descent" else {}
     rf = fit_route(table, method, clips=args.clips, seed=args.seed, use_all=args.use_all, progress=True,
-                   scale_classes=args.scale_classes, places=args.places, **kwargs)
+                   scale_classes=args.scale_classes, places=args.places, transient=TRANSIENTS[args.transient],
+                   free_steps=args.free_steps, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})
@@ -85,6 +87,12 @@ def cmd_fit(args) -> None:
               f"{[round(x, 3) for x in params.scale_probs]}"
               + (f", pi with a vehicle ahead = {[round(x, 3) for x in params.ahead_scale_probs]}"
                  if params.ahead_scale_probs else "") + f", sigma_x = {params.sigma_x:.4f} m")
+    if params.has_transient:
+        scales, rhos = params.transients
+        print(f"transients: sd {[round(x, 4) for x in scales]} m/s per step, decay {[round(x, 3) for x in rhos]} "
+              "per step (one per class)")
+    if params.damped:
+        print(f"damped free steps: rho = {params.free_rho:.4f} per step")
     if params.population:
         rec = params.extra.get("population_fit", {})
         print(f"place level: a population over the sites {sorted(params.population['places'])} and "

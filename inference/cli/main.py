@@ -33,7 +33,7 @@ from inference.cli.args import (
     seed,
 )
 from inference.cli.config import COMMANDS, defaults, parse
-from inference.fit import FIT_METHODS
+from inference.fit import FIT_METHODS, FREE_STEPS, TRANSIENTS
 
 BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt", "stream"]
 
@@ -205,6 +205,12 @@ def add_fit(sub) -> argparse.ArgumentParser:
     p.add_argument("--places", action=argparse.BooleanOptionalAction,
                    help="also fit the place level's population over the sites and clips, what osp-pyro adapt, "
                         "--params adapt:FILE and a new place need (default on; --no-places: the route's table only)")
+    p.add_argument("--transient", choices=list(TRANSIENTS),
+                   help="a decaying transient of the desired velocity, fitted with the scale classes: one shared by "
+                        "every class or one per class (default %(default)s: the paper's random walk alone)")
+    p.add_argument("--free-steps", choices=FREE_STEPS,
+                   help="the predicted steps' velocity: the random walk or damped toward the last observed one, "
+                        "its damping fitted with the scale classes (default %(default)s)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p

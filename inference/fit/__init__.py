@@ -12,6 +12,8 @@ DEFAULT_PAST_CLASSES = 2  # observed-window sds, paired with each of them (``sca
 # The transient of the desired velocity (OSPParams.transient_scale / transient_rho), fitted with the scale classes
 # (``scales.fit_scales(transient=True)``); False: the paper's random walk alone.
 DEFAULT_TRANSIENT = False
+# The transient's forms by name (``osp-pyro fit --transient``): none, one shared by every class, one per class.
+TRANSIENTS = {"none": False, "shared": True, "class": "class"}
 # The free steps' velocity deviation (OSPParams.free_rho): "walk" the paper's random walk (free_rho = 1), "damped" an
 # AR(1) whose damping is fitted with the scale classes (``scales.fit_scales(damped=True)``).
 FREE_STEPS = ("walk", "damped")
