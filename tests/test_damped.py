@@ -208,6 +208,12 @@ def test_methods_whose_free_steps_are_the_walk_refuse_damped_parameters():
             inference.predict(m, w, DAMPED.replace(dt=w.dt))
     with pytest.raises(ValueError, match="inference table: .* the parameters have damped free steps"):
         inference_table({"w": w}, DAMPED.replace(dt=w.dt))
+    # the compat sampler's own context, called directly past the registry, refuses every optional part too
+    from inference.sampling.context import make_context
+    from inference.types import PredictConfig
+    for p in (DAMPED, DAMPED.replace(free_rho=1.0, transient_scale=0.05, transient_rho=0.9)):
+        with pytest.raises(ValueError, match="original code's sampler .* but the parameters have (damped|transients)"):
+            make_context(p.replace(dt=w.dt), PredictConfig(), 30, 50, compat=True)
 
 
 def test_a_damped_file_round_trips_and_a_walk_file_is_written_as_before():

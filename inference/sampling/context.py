@@ -104,10 +104,10 @@ def make_context(params: OSPParams, config: PredictConfig, n_obs: int, n_pred: i
     obs_sd = (math.sqrt(2.0) if compat else 1.0) * params.sigma_x / params.dt
     first = 1 if compat else 0
     antithetic = not compat and opts.antithetic         # the original code draws its samples independently
-    if compat and params.damped:        # the original code's forward is the random walk (methods.check_model_parts)
-        raise ValueError(f"the original code's sampler (osp-compat, --paper-compat) has the random walk's free steps, "
-                         f"but the parameters damp them (free_rho = {params.free_rho}); use osp, or parameters fitted "
-                         "without the fit option free_steps")
+    if compat and params.parts:   # the original code's model is the paper's walk (methods.check_model_parts: entries)
+        raise ValueError(f"the original code's sampler (osp-compat, --paper-compat) has the paper's random walk alone, "
+                         f"but the parameters have {' and '.join(sorted(params.parts))}; use osp, or parameters "
+                         "fitted without them")
     bank = noise_bank(int(config.seed), n_obs, n_pred, float(params.sigma_v), float(obs_sd), float(params.dt),
                       DTYPES[opts.dtype], first, antithetic, float(params.free_rho))
     l = opts.l if opts.l is not None else (COMPAT_L if compat else params.l)
