@@ -239,6 +239,7 @@ def render_presets(data) -> str:
 
 def registry() -> dict:
     """script (JSON name) -> {page: (title, render)}."""
+    import forms
     import inference_table
     import nuts_agreement
     import paper_tables
@@ -254,6 +255,7 @@ def registry() -> dict:
                     "ablation": ("The ablation: do the vehicles help?", render_ablation),
                     "predictive": ("The predictive distribution", render_predictive)},
         places.NAME: places.PAGES,
+        forms.NAME: forms.PAGES,
         recovery.NAME: recovery.PAGES,
         speed.NAME: speed.PAGES,
         nuts_agreement.NAME: nuts_agreement.PAGES,
