@@ -6,8 +6,9 @@ damped free steps, both). The protocols: DUT ``cv:4``, ``cv:scene`` and ``cv:sce
 window scored, named on the page), citr_dev ``cv:4`` (fitted there) and citr_dev ``adapt:P`` (P the form's fit on
 all of DUT by ``osp-pyro fit``, adapted on one fold of citr_dev's clips and scoring another). Each run is
 ``osp-pyro evaluate --method osp-no-vehicles,osp --subset all,interacting --compare osp,osp-no-vehicles``: the gap
-has a 95 % BCa interval over clips. Expensive (about an hour and a half on 2 cores): ``--forms a,b`` and
-``--protocols x,y`` measure a part, which the page then shows alone (the JSON is written after every run).
+has a 95 % BCa interval over clips. Expensive (about 20 minutes a form on 2 cores): ``--forms a,b`` measures those
+forms again and keeps the others' figures, each form stamped with its own commit (the JSON is written after every
+run).
 """
 from __future__ import annotations
 
@@ -70,42 +71,52 @@ def summarise(tables) -> dict:
 
 
 def measure(forms: list[str], protocols: list[str]) -> dict:
-    commands, runs = [], {}
+    """Measure ``forms`` in ``protocols``; each form keeps its own stamp (commands, commit), and the forms not
+    measured now keep theirs from the committed JSON, so that a new form is measured without the others."""
+    data = common.read(NAME) or {"forms": {}, "dut_every": DUT_EVERY}
+    if data.get("dut_every") != DUT_EVERY:
+        data = {"forms": {}, "dut_every": DUT_EVERY}
     with tempfile.TemporaryDirectory() as tmp:
         for form in forms:
             options, flags = FORMS[form]
-            params_file = None
+            commands, runs, params_file = [], {}, None
             if "citr_dev adapt:P" in protocols:
                 params_file = Path(tmp) / "P.json"
                 commands.append(fit_on_dut(flags, params_file))
             for protocol in protocols:
                 command, tables = common.evaluate(arguments(protocol, options, params_file))
                 commands.append(command.replace(str(params_file), "P.json"))
-                runs.setdefault(form, {})[protocol] = summarise(tables)
+                runs[protocol] = summarise(tables)
                 # written after every run, so that a measurement stopped part way keeps (and shows) what it did
-                common.write(NAME, common.stamp(commands, {"runs": runs, "dut_every": DUT_EVERY}))
+                data["forms"][form] = common.stamp(commands, {"runs": runs})
+                common.write(NAME, data)
                 print(f"{form} / {protocol}: done", file=sys.stderr)
-    return common.stamp(commands, {"runs": runs, "dut_every": DUT_EVERY})
+    return data
 
 
 def render(data: dict) -> str:
     from pages import interval
     span = lambda v: f"{min(v):.3f}-{max(v):.3f}"
+    ordered = lambda names, known: sorted(names, key=lambda n: known.index(n) if n in known else len(known))
+    forms = ordered(data["forms"], list(FORMS))             # the JSON's keys are sorted: the page keeps FORMS' order
     out = ["Every form of the model that was fitted and predicted end to end, in every protocol of issue 26's item 4, "
            "on interacting windows (a vehicle in the pedestrian's candidate region on the true future): OSP's "
            "energy and NLL at 5 s against OSP without vehicles (the same fit, its vehicles removed), with 95 % BCa "
            "intervals over clips; a gap below zero means the vehicles help. Coverage at 1..5 s on all and "
            "interacting windows (calibrated: cov50 0.50, cov90 0.90). DUT protocols score every "
-           f"{data['dut_every']}th pedestrian-window; citr_dev every window.", "", common.provenance(data), "",
+           f"{data['dut_every']}th pedestrian-window; citr_dev every window.", "",
            "| form | protocol | energy 5 s, osp / no vehicles (m) | osp - no vehicles, energy (m) | "
            "osp - no vehicles, NLL (nats) | cov50 all | cov50 interacting | cov90 all | cov90 interacting |",
            "|---|---|---|---|---|---|---|---|---|"]
-    for form, runs in data["runs"].items():
-        for protocol, r in runs.items():
-            i, a = r["interacting"], r["all"]
+    for form in forms:
+        runs = data["forms"][form]["runs"]
+        for protocol in ordered(runs, PROTOCOLS):
+            i, a = runs[protocol]["interacting"], runs[protocol]["all"]
             out.append(f"| {form} | {protocol} | {i['energy_5s']:.3f} / {i['energy_5s_no_vehicles']:.3f} | "
                        f"{interval(*i['energy_gap'])} | {interval(*i['nll_gap'], digits=2)} | {span(a['cov50'])} | "
                        f"{span(i['cov50'])} | {span(a['cov90'])} | {span(i['cov90'])} |")
+    for form in forms:
+        out += ["", f"**{form}**: " + common.provenance(data["forms"][form])]
     return "\n".join(out) + "\n"
 
 
@@ -113,7 +124,6 @@ PAGES = {NAME: ("What the model's forms measure", render)}
 
 if __name__ == "__main__":
     pick = lambda flag, every: sys.argv[sys.argv.index(flag) + 1].split(",") if flag in sys.argv else every
-    chosen_forms, chosen_protocols = pick("--forms", list(FORMS)), pick("--protocols", PROTOCOLS)
-    common.write(NAME, measure(chosen_forms, chosen_protocols))
+    measure(pick("--forms", list(FORMS)), PROTOCOLS)
     from pages import render_all
     render_all()
