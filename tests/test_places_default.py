@@ -140,7 +140,7 @@ def test_a_diverging_place_fit_is_said_and_leaves_the_routes_fit_without_a_popul
     assert "no population fitted" in caplog.text
 
 
-def test_fit_takes_the_transient_and_the_free_steps_by_flag(tt_dut, tmp_path, capsys):
+def test_fit_takes_the_model_options_by_flag(tt_dut, tmp_path, capsys):
     """``osp-pyro fit --transient class --free-steps damped`` writes a file with both parts (what evaluate's
     ``--fit-options '{"transient": "class", "free_steps": "damped"}'`` fits), and says what it fitted."""
     from inference.cli.main import main
@@ -152,3 +152,8 @@ def test_fit_takes_the_transient_and_the_free_steps_by_flag(tt_dut, tmp_path, ca
     assert len(set(p.transients[0])) > 1 and 0 < p.free_rho < 1
     said = capsys.readouterr().out
     assert "transients: sd" in said and "damped free steps: rho" in said
+    out2 = tmp_path / "q.json"
+    assert main(["fit", "--clips", "intersection_01", "--preferred-speed", "--yield-form", "none", "--no-places",
+                 "--out", str(out2)]) == 0
+    q = OSPParams.load(out2)
+    assert q.preferred_speed > 0 and all(x == 1.0 for x in q.u) and "preferred speed:" in capsys.readouterr().out

@@ -14,7 +14,10 @@ from inference.fit import (  # constants only: no torch
     DEFAULT_CLASSES,
     DEFAULT_FIT_METHOD,
     DEFAULT_FREE_STEPS,
+    DEFAULT_INLINE_PRIOR,
     DEFAULT_PLACES,
+    DEFAULT_PREFERRED_SPEED,
+    DEFAULT_YIELD_FORM,
     FIT_METHODS,
 )
 
@@ -81,6 +84,9 @@ class FitArgs(DataArgs):
     places: bool = DEFAULT_PLACES           # the place level's population (what osp-pyro adapt and a new place need)
     transient: str = "none"                 # inference.fit.TRANSIENTS: the desired velocity's transient
     free_steps: str = DEFAULT_FREE_STEPS    # inference.fit.FREE_STEPS: the random walk or damped free steps
+    preferred_speed: bool = DEFAULT_PREFERRED_SPEED   # the free steps drift toward a preferred walking speed
+    yield_form: str = DEFAULT_YIELD_FORM    # inference.fit.YIELD_FORMS: the paper's f_u scaling, or none
+    inline_prior: bool = DEFAULT_INLINE_PRIOR         # a third class-prior table for a vehicle ahead in line
     out: str = "outputs/params.json"
 
 

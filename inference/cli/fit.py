@@ -65,7 +65,8 @@ def cmd_fit(args) -> None:
     kwargs = {"restarts": args.restarts} if method == "block-descent" else {}
     rf = fit_route(table, method, clips=args.clips, seed=args.seed, use_all=args.use_all, progress=True,
                    scale_classes=args.scale_classes, places=args.places, transient=TRANSIENTS[args.transient],
-                   free_steps=args.free_steps, **kwargs)
+                   free_steps=args.free_steps, preferred_speed=args.preferred_speed, yield_form=args.yield_form,
+                   inline_prior=args.inline_prior, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})
@@ -93,6 +94,9 @@ def cmd_fit(args) -> None:
               "per step (one per class)")
     if params.damped:
         print(f"damped free steps: rho = {params.free_rho:.4f} per step")
+    if params.preferred_speed:
+        print(f"preferred speed: {params.preferred_speed:.3f} m/s, the gap decaying by {params.preferred_rho:.3f} per "
+              "step")
     if params.population:
         rec = params.extra.get("population_fit", {})
         print(f"place level: a population over the sites {sorted(params.population['places'])} and "

@@ -33,7 +33,7 @@ from inference.cli.args import (
     seed,
 )
 from inference.cli.config import COMMANDS, defaults, parse
-from inference.fit import FIT_METHODS, FREE_STEPS, TRANSIENTS
+from inference.fit import FIT_METHODS, FREE_STEPS, TRANSIENTS, YIELD_FORMS
 
 BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt", "stream"]
 
@@ -211,6 +211,15 @@ def add_fit(sub) -> argparse.ArgumentParser:
     p.add_argument("--free-steps", choices=FREE_STEPS,
                    help="the predicted steps' velocity: the random walk or damped toward the last observed one, "
                         "its damping fitted with the scale classes (default %(default)s)")
+    p.add_argument("--preferred-speed", action="store_true",
+                   help="the predicted steps' velocity drifts toward a fitted preferred walking speed along the "
+                        "observed heading (pedestrians slowed by a vehicle resume walking)")
+    p.add_argument("--yield-form", choices=YIELD_FORMS,
+                   help="scale: the paper's yield, the step scaled by f_u; none: no yield (f_u = 1 after the fit), the "
+                        "vehicles enter through the scale classes' prior only (default %(default)s)")
+    p.add_argument("--inline-prior", action="store_true",
+                   help="a third prior table of the scale classes for a vehicle ahead moving along the walking line "
+                        "(the place level does not take it: no population is written)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p
