@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from inference.evaluation.methods import check_model_parts
 from inference.prediction.forecast import position_dtype, to_dataset
 from inference.sampling.context import make_context
 from inference.sampling.forward import forward
@@ -70,6 +71,7 @@ class Stream:
 
     def __init__(self, params: OSPParams, config: PredictConfig = PredictConfig(), n_obs: int = 30,
                  n_pred: int = 50):
+        check_model_parts(METHOD, params.parts)      # osp-smc's filters: a part they lack would vanish unsaid
         self.params, self.config, self.n_obs, self.n_pred = params, config, n_obs, n_pred
         self.ctx = make_context(params, config, n_obs, n_pred)
         self.reset()

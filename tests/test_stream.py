@@ -98,3 +98,15 @@ def test_a_replayed_dut_clip_round_trips_through_zarr(tt_dut, tmp_path):
     assert counts["frames"] == 30 and counts["windows"] > 0
     back = xr.open_zarr(out, group="intersection_01/000029").load()
     assert back.sizes["window"] > 0 and back.attrs["method"] == "osp-smc"
+
+
+@pytest.mark.parametrize("part", ["transients", "preferred speed"])
+def test_the_stream_refuses_parameters_with_a_part_its_filters_lack(part):
+    """osp-smc's live filters have neither transients nor the preferred-speed drift: a file with one is refused
+    before any frame (it used to be replayed without that part, unsaid)."""
+    p = get_params("osp-pyro-dut")
+    p = p.replace(transient_scale=0.05, transient_rho=0.9) if part == "transients" else \
+        p.replace(preferred_speed=1.3, preferred_rho=0.95)
+    assert part in p.parts
+    with pytest.raises(ValueError, match=f"osp-smc: the model has no {part}"):
+        Stream(p)
