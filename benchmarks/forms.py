@@ -92,6 +92,8 @@ def measure(forms: list[str], protocols: list[str]) -> dict:
                 runs[protocol] = summarise(tables)
                 # written after every run, so that a measurement stopped part way keeps (and shows) what it did
                 data["forms"][form] = common.stamp(commands, {"runs": runs})
+                # the file's own stamp (every results JSON has one): the last write's commit, every form's commands
+                data = {**data, **common.stamp([c for f in data["forms"].values() for c in f["commands"]], {})}
                 common.write(NAME, data)
                 print(f"{form} / {protocol}: done", file=sys.stderr)
     return data
