@@ -371,3 +371,26 @@ def test_ctrl_c_leaves_an_earlier_store_intact(tmp_path, data_root):
     assert "Traceback" not in out + err and "interrupted" in err
     assert _digest(store) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["X.zarr"]           # no partial store left beside it
+
+
+@pytest.mark.parametrize("case", ["sample", "posterior-mean", "classes", "transient"])
+def test_float32_samples_are_the_float64_samples_rounded_once(scene, case):
+    """Inside ``scratch.reusing(positions=torch.float32)`` (the store's sink) the sampler writes its samples in
+    float32: bit for bit the float64 samples rounded once, yield corrections and the transient's decay included."""
+    from inference.sampling import predict_osp
+    from inference.util import scratch
+    from osp_pyro.params import OSPParams, get_params
+    s, w = scene
+    params = {"classes": get_params("osp-pyro-dut"),
+              "transient": OSPParams(sigma_v=0.01, sigma_x=0.02, transient_scale=0.08, transient_rho=0.9)
+              }.get(case, s.params)
+    config = PredictConfig(n_samples=20, options={"forward": "posterior-mean" if case == "posterior-mean" else "sample",
+                                                  "chunk_size": 8})
+    wide = predict_osp(w, params, config)
+    with scratch.reusing(positions=torch.float32):
+        narrow = predict_osp(w, params, config)
+        samples = narrow.samples.clone()
+    assert wide.samples.dtype == torch.float64 and samples.dtype == torch.float32
+    assert wide.info["fwd_yields"] > 0                                 # the yield corrections are exercised
+    assert torch.equal(samples, wide.samples.to(torch.float32))
+    assert torch.equal(narrow.weights, wide.weights) and torch.equal(narrow.p_yield, wide.p_yield)

@@ -122,12 +122,20 @@ def predict_state(quick: bool = False, params_name: str = DEFAULT_BENCH_PARAMS) 
 
 def predict_chunks(state: tuple, a: int = 0, b: int | None = None, workers: int = 1) -> dict:
     """The one call into the sampler that bench predict times: windows [a, b) of ``state`` chunk by chunk,
-    streamed (no samples kept), in ``workers`` forked processes; its diagnostics."""
+    streamed (no samples kept) in the positions' dtype of the forecast's store (``samples_dtype``), in ``workers``
+    forked processes; its diagnostics."""
     from inference.sampling import run_chunks
     windows, params, config, ctx, chunk = state
     if (a, b) != (0, None):
         windows = windows.select(torch.arange(a, min(b, len(windows))))
-    return run_chunks(windows, params, config, ctx, chunk, workers, keep=False)[1]
+    return run_chunks(windows, params, config, ctx, chunk, workers, keep=False, out_dtype=samples_dtype(windows))[1]
+
+
+def samples_dtype(windows) -> torch.dtype:
+    """The dtype ``osp-pyro predict``'s sampler writes these windows' samples in: the zarr store's positions'
+    (``forecast.position_dtype``: float32 within ``FLOAT32_SAFE_M`` of the origin, as all of DUT is)."""
+    from inference.prediction.forecast import position_dtype
+    return torch.float32 if position_dtype(windows) == np.float32 else torch.float64
 
 
 def bench_predict(args) -> dict:
@@ -135,7 +143,8 @@ def bench_predict(args) -> dict:
 
     Times ``run_chunks`` over all windows (the bank, the Kalman pieces and the gain-h proposals are built
     once before the clock starts, as a long-running predictor would), every worker writing its chunks' samples into one
-    reused buffer (fresh memory pages cost more than the arithmetic here). ``--workers`` processes
+    reused buffer (fresh memory pages cost more than the arithmetic here), in the dtype ``osp-pyro predict``'s
+    store has (``samples_dtype``: float32 for DUT). ``--workers`` processes
     (default: one per core), one torch thread each unless ``--threads`` is given; ``OSP_BENCH_DTYPE``
     (float32 | float64) selects the hot-loop dtype, ``OSP_BENCH_FORWARD`` the forward mode
     (``sample``, osp's default, or ``posterior-mean``), ``--params`` (or ``OSP_BENCH_PARAMS``) the parameters
@@ -174,6 +183,7 @@ def bench_predict(args) -> dict:
             "n_windows": int(windows.scene.unique().numel()),
             "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
             "threads_per_worker": threads, "dtype": dtype, "forward": forward,
+            "samples_dtype": str(samples_dtype(windows)).removeprefix("torch."),
             "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
             **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")},
             **(bench_predict_dask(args.scheduler, quick, name, len(windows), chunk, seconds, info)

@@ -56,9 +56,10 @@ def position_dtype(windows: Windows) -> np.dtype:
 
 
 def positions(samples: Tensor, dtype: np.dtype) -> np.ndarray:
-    """``samples`` as a numpy array of ``dtype`` (float64: the samples' own memory; float32: a copy, into a reused
-    buffer inside ``util.scratch.reusing()``)."""
-    if dtype == np.float64:
+    """``samples`` as a numpy array of ``dtype`` (the samples' own memory where they have it, e.g. float32 from a
+    sampler inside ``util.scratch.reusing(positions=torch.float32)``; else a copy, into a reused buffer inside
+    ``reusing()``)."""
+    if samples.numpy().dtype == dtype:
         return samples.numpy()
     out = scratch.empty("positions", tuple(samples.shape), torch.from_numpy(np.empty(0, dtype)).dtype).numpy()
     np.copyto(out, samples.numpy(), casting="same_kind")
@@ -127,7 +128,8 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
         part = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
         if sink is None:
             return dataset(part)
-        with scratch.reusing():            # each batch written before the next: its large arrays reuse memory
+        # each batch written before the next: its large arrays reuse memory, and the sampler writes the store's dtype
+        with scratch.reusing(positions=torch.from_numpy(np.empty(0, dtype)).dtype):
             return sink(dataset(part), start)
 
     starts, meanwhile = range(0, len(windows), chunk_size), None

@@ -349,8 +349,10 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     corrections ``dt (g - 1) v_{t-1}`` of the steps where it yielded. Only windows where a vehicle can
     be a candidate are stepped (``Forward``, relative to x_29: ``veh`` is relative to the same ``origin``
     [B, 2] = x_29); the others are the free path exactly. The output is the float64 origin plus the
-    displacement from it computed in the hot dtype (exact to float32 relative + float64 origin). ``out``: an optional preallocated [>= B, K, n_pred, 2] float64 buffer to write into (fresh pages
-    cost more than the arithmetic on this machine; ``bench`` reuses one buffer for all chunks).
+    displacement from it computed in the hot dtype (exact to float32 relative + float64 origin). ``out``: an
+    optional preallocated [>= B, K, n_pred, 2] buffer to write into (fresh pages cost more than the arithmetic on
+    this machine; ``bench`` reuses one buffer for all chunks), float64, or float32: the same float64 samples
+    rounded once to float32 (what a float32 store of them holds; half the bytes written).
     """
     B, K = rows.shape
     has_veh = veh.ok[:, :, n_obs - 1:n_obs - 1 + n_pred].flatten(1).any(-1)
@@ -368,36 +370,56 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     A = torch.zeros(2, n_pred, 2, dtype=hot)                  # [2, 2 n_pred]: rows v_x, v_y; columns (s, axis)
     A[0, :, 0] = A[1, :, 1] = torch.arange(1, n_pred + 1, dtype=hot) * ctx.params.dt
     A = A.view(2, 2 * n_pred)
+    sub = max(1, 32 * 100 // K)                       # windows per block: the block stays in L2 for the GEMM, copy, add
+    rel = torch.empty(min(sub, B), K, n_pred, 2, dtype=hot)
+    # a float32 ``out``: each block summed in float64 (while in cache), then rounded once into it: the float64
+    # samples' own values, rounded (what a float32 store of them holds), at half the bytes written
+    wide = None if samples.dtype == OUT_DTYPE else torch.empty(min(sub, B), K, n_pred, 2, dtype=OUT_DTYPE)
     if ctx.random_walk:                               # one row gather, then one GEMM pass per block
         coef = v29.reshape(B * K, 2).to(hot)
-        sub = max(1, 32 * 100 // K)                   # windows per block: the block stays in L2 for the GEMM, copy, add
-        rel = torch.empty(min(sub, B), K, n_pred, 2, dtype=hot)
         # the origin tiled along (s, axis), so that adding it runs along contiguous rows of 2 n_pred (a broadcast
         # over the last dim of 2, or a mixed-dtype add, is several times slower; the sums are the same)
         tile = origin[:, None, :].expand(B, n_pred, 2).reshape(B, 1, 2 * n_pred)
-        for a in range(0, B, sub):
-            b = min(B, a + sub)
+    else:                                             # one free path per window (v_29 shared, no innovations)
+        free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
+    if e29 is not None:                               # the transient's decay: x_{29+s} loses dt sum_{i<s} (1 - rho^i) e_29
+        rho = ctx.params.transient_rho if e_rho is None else e_rho
+        xlost = decay_tables(rho, n_pred, ctx.params.dt)[1][..., 1:]                  # [n_pred] or [B, K, n_pred]
+    who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
+    for a in range(0, B, sub):
+        b = min(B, a + sub)
+        blk64 = samples[a:b] if wide is None else wide[:b - a]
+        if ctx.random_walk:
             blk = ctx.bank.paths(rows[a:b, 0], K, rel[:b - a])
             if scale is not None:                     # sample k's class: innovations s_c sigma_v
                 blk.mul_(scale[a:b, :, None, None].to(hot))
             blk.view((b - a) * K, 2 * n_pred).addmm_(coef[a * K:b * K], A)
-            samples[a:b].copy_(blk).view(b - a, K, 2 * n_pred).add_(tile[a:b])
-    else:                                             # one free path per window (v_29 shared, no innovations)
-        free = (v29[:, 0].to(hot) @ A).view(B, 1, n_pred, 2) + origin[:, None, None]     # [B, 1, n_pred, 2] float64
-        samples.copy_(free.expand(B, K, n_pred, 2))
-    if e29 is not None:                               # the transient's decay: x_{29+s} loses dt sum_{i<s} (1 - rho^i) e_29
-        rho = ctx.params.transient_rho if e_rho is None else e_rho
-        xlost = decay_tables(rho, n_pred, ctx.params.dt)[1][..., 1:]                  # [n_pred] or [B, K, n_pred]
-        samples.sub_(xlost[..., None] * e29.to(OUT_DTYPE)[:, :, None])
-    if deltas:
-        idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
-        stp = torch.cat([d[1] for d in deltas])
-        val = torch.cat([d[2] for d in deltas])
-        mark = torch.zeros(B * K, dtype=torch.int64)
-        mark[idx] = 1
-        who = mark.nonzero().squeeze(-1)                                       # samples that ever yielded
-        pos = mark.cumsum(0).sub_(1)                                           # their rank
-        jump = torch.zeros(len(who) * n_pred, 2, dtype=hot)
-        jump.index_add_(0, pos[idx] * n_pred + stp, val)                       # step-(j+1) correction enters x_{30+j}
-        samples.view(B * K, n_pred, 2).index_add_(0, who, jump.view(len(who), n_pred, 2).cumsum(1).to(OUT_DTYPE))
+            blk64.copy_(blk).view(b - a, K, 2 * n_pred).add_(tile[a:b])
+        else:
+            blk64.copy_(free[a:b].expand(b - a, K, n_pred, 2))
+        if e29 is not None:
+            blk64.sub_((xlost if xlost.dim() == 1 else xlost[a:b])[..., None] * e29[a:b].to(OUT_DTYPE)[:, :, None])
+        if who is not None:                           # the block's samples that yielded: rows a K .. b K - 1
+            lo, hi = torch.searchsorted(who, torch.tensor([a * K, b * K])).tolist()
+            blk64.view((b - a) * K, n_pred, 2).index_add_(0, who[lo:hi] - a * K, jumps[lo:hi])
+        if wide is not None:
+            samples[a:b].copy_(blk64)
     return samples, stats
+
+
+def yield_jumps(deltas: list, n: int, n_pred: int, hot: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
+    """(the flat indices b K + k, ascending, of the ``n`` samples that ever yielded [W]; the sum of their yield
+    corrections up to each step [W, n_pred, 2] float64), or (None, None) without any: the step-(j+1) correction
+    enters x_{30+j} and every later position."""
+    if not deltas:
+        return None, None
+    idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
+    stp = torch.cat([d[1] for d in deltas])
+    val = torch.cat([d[2] for d in deltas])
+    mark = torch.zeros(n, dtype=torch.int64)
+    mark[idx] = 1
+    who = mark.nonzero().squeeze(-1)                                       # samples that ever yielded
+    pos = mark.cumsum(0).sub_(1)                                           # their rank
+    jump = torch.zeros(len(who) * n_pred, 2, dtype=hot)
+    jump.index_add_(0, pos[idx] * n_pred + stp, val)                       # step-(j+1) correction enters x_{30+j}
+    return who, jump.view(len(who), n_pred, 2).cumsum(1).to(OUT_DTYPE)

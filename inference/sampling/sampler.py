@@ -82,31 +82,34 @@ def add_info(total: dict, part: dict) -> dict:
 
 
 @lru_cache(maxsize=1)
-def stream_buffer(shape: tuple) -> Tensor:
+def stream_buffer(shape: tuple, dtype: torch.dtype = OUT_DTYPE) -> Tensor:
     """The one reused sample buffer of ``run_chunks(keep=False)`` in this process, touched once (a long-running
     worker, such as a Dask worker running one chunk per task, then pays for fresh pages once, not per call)."""
-    return torch.empty(shape, dtype=OUT_DTYPE).fill_(0.0)
+    return torch.empty(shape, dtype=dtype).fill_(0.0)
 
 
 def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: Context, chunk: int,
                workers: int = 1, keep: bool = True, chunk_fn: Callable = predict_chunk,
-               single_sample: bool = False) -> tuple[Prediction | None, dict]:
+               single_sample: bool = False, out_dtype: torch.dtype | None = None) -> tuple[Prediction | None, dict]:
     """``chunk_fn`` (a ``predict_chunk``) over ``windows`` chunk by chunk; ``workers`` > 1 forks that many
     processes, each taking every ``workers``-th chunk (the chunks are independent: keyed noise, no shared state).
 
     ``keep``: write samples, weights, ESS (and ``single_sample`` flags) into one output (shared memory with
     workers); otherwise every worker reuses a single chunk buffer and only the diagnostics come back
-    (``bench``: a streaming predictor, whose peak memory is not that of all of DUT's samples).
+    (``bench``: a streaming predictor, whose peak memory is not that of all of DUT's samples). ``out_dtype``: the
+    samples' dtype, float64 (None: ``util.scratch.positions_dtype``, float64 unless the caller stores float32), or
+    float32: the float64 samples rounded once (``forward``).
     """
     B, K, n_pred = len(windows), config.n_samples, windows.n_pred
+    out_dtype = out_dtype or scratch.positions_dtype(OUT_DTYPE)
     starts = list(range(0, B, chunk))
     # predict_chunk (or a partial of it) and the sigma_x mixture (``noise.NoiseMixture``) give decisions
     decide = keep and ctx.decisions and (getattr(chunk_fn, "func", chunk_fn) is predict_chunk
                                          or getattr(chunk_fn, "decisions", False))
     if keep:
         # (forked workers write into shared memory; one process may reuse its buffer: ``util.scratch``)
-        samples = torch.empty(B, K, n_pred, 2, dtype=OUT_DTYPE) if workers > 1 else \
-            scratch.empty("samples", (B, K, n_pred, 2), OUT_DTYPE)
+        samples = torch.empty(B, K, n_pred, 2, dtype=out_dtype) if workers > 1 else \
+            scratch.empty("samples", (B, K, n_pred, 2), out_dtype)
         weights = torch.empty(B, K, dtype=windows.observed.dtype)
         ess = torch.empty(B, dtype=torch.float64)
         single = torch.zeros(B, dtype=torch.bool)
@@ -119,7 +122,7 @@ def run_chunks(windows: Windows, params: OSPParams, config: PredictConfig, ctx: 
 
     def work(rank: int) -> dict:
         info: dict = {}
-        buf = None if keep else stream_buffer((min(chunk, B), K, n_pred, 2))
+        buf = None if keep else stream_buffer((min(chunk, B), K, n_pred, 2), out_dtype)
         with torch.inference_mode():
             for a in starts[rank::workers]:
                 b = min(a + chunk, B)
@@ -156,7 +159,8 @@ def check_observed(windows: Windows, params: OSPParams | None) -> None:
 
 def predict_osp(windows: Windows, params: OSPParams, config: PredictConfig) -> Prediction:
     """Weighted samples [B, K, n_pred, 2] of the OSP posterior predictive: float64 absolute positions, exact to
-    the hot dtype relative to each window's origin xhat_29 (the module docstring)."""
+    the hot dtype relative to each window's origin xhat_29 (the module docstring; float32, the same rounded once,
+    inside ``util.scratch.reusing(positions=torch.float32)``)."""
     check_observed(windows, params)
     opts = read_options(config)
     with torch_threads(opts.threads):
