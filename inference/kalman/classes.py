@@ -23,16 +23,19 @@ def class_covariance(n_v: int, sigma: Tensor, free_sigma: Tensor | None = None, 
     return V0_SCALE ** 2 + sigma ** 2 * lo.clamp_max(switch) + free_sigma ** 2 * (lo - switch).clamp_min(0)
 
 
-def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, outer: Tensor | None = None) -> Tensor:
+def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, block: int = 128) -> Tensor:
     """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, for the random-walk sds ``sigmas`` [J] (y [B, m, 2]).
 
-    ``outer``: optional [B, m * m] flattened sum over axes of y y^T (the quadratic forms are then one matvec)."""
+    The quadratic forms are matvecs of the flattened sum over axes of y y^T, ``block`` windows at a time (their
+    [block, m * m] stays in cache for every class; per window the same sums as over all windows at once)."""
     B, m, _ = y.shape
-    if outer is None:
-        outer = torch.einsum("bic,bjc->bij", y, y).reshape(B, m * m)
-    out = []
-    for sigma in sigmas:
-        L = torch.linalg.cholesky(class_covariance(m, sigma) + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
-        quad = outer @ torch.cholesky_inverse(L).reshape(-1)
-        out.append(-0.5 * quad - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi))
-    return torch.stack(out, -1)
+    eye = obs_sd ** 2 * torch.eye(m, dtype=torch.float64)
+    factors = [torch.linalg.cholesky(class_covariance(m, sigma) + eye) for sigma in sigmas]
+    precisions = [torch.cholesky_inverse(L).reshape(-1) for L in factors]
+    quad = torch.empty(len(factors), B, dtype=torch.float64)
+    for a in range(0, B, block):
+        outer = torch.einsum("bic,bjc->bij", y[a:a + block], y[a:a + block]).reshape(-1, m * m)
+        for q, prec in zip(quad, precisions):
+            torch.mv(outer, prec, out=q[a:a + block])
+    return torch.stack([-0.5 * q - 2 * torch.log(torch.diagonal(L)).sum() - m * math.log(2 * math.pi)
+                        for q, L in zip(quad, factors)], -1)
