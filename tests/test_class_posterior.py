@@ -119,3 +119,20 @@ def test_mixture_recovers_the_exact_class_posterior():
     tol = 4 * (exact * (1 - exact) / ess[:, None]).sqrt() + 0.01
     assert (ess > 300).all() and ((est - exact).abs() < tol).all(), (est, exact, ess)
     torch.testing.assert_close(est.sum(-1), torch.ones(3, dtype=torch.float64), rtol=0, atol=1e-9)
+
+
+def test_class_fractions_and_blocked_evidence_are_the_plain_sums():
+    """``class_fractions`` (one scatter) is bit for bit the mean of each class's indicators, and
+    ``class_log_evidence`` computed ``block`` windows at a time (a multiple of 4) is bit for bit the whole batch's
+    at once."""
+    from inference.sampling.weights import class_fractions
+    g = torch.Generator().manual_seed(3)
+    for K in (1, 7, 100, 333):
+        cls = torch.randint(0, 8, (50, K), generator=g).sort(1).values
+        plain = torch.stack([(cls == c).double().mean(1) for c in range(8)], 1)
+        assert torch.equal(class_fractions(cls, 8), plain)
+    y = torch.randn(300, N_OBS - 1, 2, generator=g, dtype=torch.float64)
+    sig = torch.tensor(DUT.velocity_scales, dtype=torch.float64) * DUT.sigma_v
+    whole = class_log_evidence(y, sig, 0.3, block=len(y))
+    for block in (4, 8, 128):
+        assert torch.equal(class_log_evidence(y, sig, 0.3, block=block), whole)

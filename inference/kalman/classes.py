@@ -27,7 +27,9 @@ def class_log_evidence(y: Tensor, sigmas: Tensor, obs_sd: float, block: int = 12
     """[B, J] log N(y; 0, C_c + obs_sd^2 I), both axes, for the random-walk sds ``sigmas`` [J] (y [B, m, 2]).
 
     The quadratic forms are matvecs of the flattened sum over axes of y y^T, ``block`` windows at a time (their
-    [block, m * m] stays in cache for every class; per window the same sums as over all windows at once)."""
+    [block, m * m] stays in cache for every class). Keep ``block`` a multiple of 4: the matvec sums rows in groups
+    of 4 and the last few rows otherwise, so then every window gets the sums of one call over all windows.
+    """
     B, m, _ = y.shape
     eye = obs_sd ** 2 * torch.eye(m, dtype=torch.float64)
     factors = [torch.linalg.cholesky(class_covariance(m, sigma) + eye) for sigma in sigmas]

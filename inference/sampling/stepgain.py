@@ -58,6 +58,7 @@ from inference.sampling.weights import (
     BankDraws,
     ObservedWeights,
     allocate,
+    class_fractions,
     class_log_posterior,
     observed_log_ratio,
     observed_weights,
@@ -179,7 +180,7 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_post: Tensor, comps
         cls = allocate(log_post[:, j], k)
         vs.append(q.draw(ctx.bank.bank.normal[:, :n_obs][rows[:, start:start + k]].to(DTYPE), index[cls]))
         classes.append(cls)
-        frac = torch.stack([(cls == c).double().mean(1) for c in range(len(index))], 1)       # [W, J]
+        frac = class_fractions(cls, len(index))                                            # [W, J]
         centre = centre + (k / K) * torch.einsum("wj,wjtc->wtc", frac, q.mean[:, index])
         start += k
     comp = torch.repeat_interleave(torch.arange(len(comps)), torch.tensor(sizes))

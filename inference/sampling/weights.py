@@ -309,6 +309,13 @@ def allocate(log_post: Tensor, K: int) -> Tensor:
     return torch.searchsorted(cdf.contiguous(), u.expand(len(cdf), K).contiguous()).clamp_max_(cdf.shape[1] - 1)
 
 
+def class_fractions(cls: Tensor, J: int) -> Tensor:
+    """[B, J] float64: the fraction of each window's K draws in each class (``cls`` [B, K] long), counted by one
+    scatter (count / K is exactly the mean of the K indicators)."""
+    counts = torch.zeros(cls.shape[0], J, dtype=torch.float64)
+    return counts.scatter_add_(1, cls, torch.ones(cls.shape, dtype=torch.float64)).div_(cls.shape[1])
+
+
 class ClassTables(NamedTuple):
     """The classes' FFBS deviations of one gain, step-major (hot dtype): class c, bank row r at column c M + r."""
     dev_x: Tensor        # [n_obs, J M]
@@ -397,7 +404,7 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior:
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
     cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
-    frac = torch.stack([(cls == c).double().mean(1) for c in range(J)], 0)          # [J, B]
+    frac = class_fractions(cls, J).T.contiguous()                                    # [J, B]
     tables = class_tables(ctx, gain)
     means = torch.stack([torch.einsum("tj,bjc->btc", sm, y) for sm in tables.smoother], 0)   # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
