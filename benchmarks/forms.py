@@ -32,7 +32,7 @@ FORMS = {
     "damped free steps": ({"free_steps": "damped"}, ["--free-steps", "damped"]),
     "transients + damped": ({"transient": "class", "free_steps": "damped"},
                             ["--transient", "class", "--free-steps", "damped"]),
-    "transients + damped + preferred speed, no yield": (
+    "transients + damped + preferred speed + no yield": (
         {"transient": "class", "free_steps": "damped", "preferred_speed": True, "yield_form": "none"},
         ["--transient", "class", "--free-steps", "damped", "--preferred-speed", "--yield-form", "none"]),
 }
