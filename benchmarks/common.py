@@ -31,14 +31,20 @@ def git_version() -> str:
     return run("rev-parse", "--short=12", "HEAD") + ("-dirty" if dirty else "")
 
 
+def osp_pyro(args: list[str], capture: bool = False) -> str:
+    """Run ``osp-pyro ARGS`` with this checkout's code first on the path, raising if it fails; its standard
+    output with ``capture`` (else it passes through, and "" is returned)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    done = subprocess.run([*CLI, *args], cwd=ROOT, env=env, check=True, capture_output=capture, text=True)
+    return done.stdout if capture else ""
+
+
 def evaluate(args: list[str]) -> tuple[str, dict[str, pd.DataFrame]]:
     """Run ``osp-pyro evaluate ARGS --out <tmp>/results.csv``; return the command as typed and every CSV it
     wrote, by suffix ("results", "compare", "calibration", "headroom")."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "results.csv"
-        env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-        subprocess.run([*CLI, "evaluate", *args, "--no-progress", "--out", str(out)], cwd=ROOT, env=env,
-                       check=True)
+        osp_pyro(["evaluate", *args, "--no-progress", "--out", str(out)])
         tables = {p.stem.split(".", 1)[1] if "." in p.stem else "results": pd.read_csv(p)
                   for p in Path(tmp).glob("results*.csv")}
     return "osp-pyro evaluate " + shlex.join(args), tables

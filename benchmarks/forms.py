@@ -13,8 +13,6 @@ run).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -42,9 +40,7 @@ METHODS = ["--method", "osp-no-vehicles,osp", "--subset", "all,interacting", "--
 
 def fit_on_dut(flags: list[str], out: Path) -> str:
     """P for ``adapt:P``: the form's default ``osp-pyro fit`` on all of DUT."""
-    env = {**os.environ, "PYTHONPATH": str(common.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    subprocess.run([*common.CLI, "fit", *flags, "--out", str(out)], cwd=common.ROOT, env=env, check=True,
-                   stdout=subprocess.DEVNULL)
+    common.osp_pyro(["fit", *flags, "--out", str(out)], capture=True)       # its summary is not the page's
     return "osp-pyro fit " + " ".join([*flags, "--out", "P.json"])
 
 

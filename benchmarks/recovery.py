@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -18,9 +16,7 @@ METRICS = [("sigma_v_rel_err", "sigma_v rel. error"), ("u_rms", "u rms (0..6 m)"
 
 
 def measure() -> dict:
-    env = {**os.environ, "PYTHONPATH": str(common.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    out = subprocess.run([*common.CLI, *ARGS], cwd=common.ROOT, env=env, check=True, capture_output=True,
-                         text=True).stdout
+    out = common.osp_pyro(ARGS, capture=True)
     result = json.loads(out.strip().splitlines()[-1])
     return common.stamp(["osp-pyro " + " ".join(ARGS)], {"rows": result["rows"], "sigma_x": result["sigma_x"]})
 

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 
@@ -52,9 +50,7 @@ def measure(key: str, method: str, windows: int, control: str | None, params: st
         args += ["--params", params]
     if workers and method == "osp-nuts":
         args += ["--workers", str(workers)]
-    env = {**os.environ, "PYTHONPATH": str(common.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    out = subprocess.run([*common.CLI, *args], cwd=common.ROOT, env=env, check=True, capture_output=True,
-                         text=True).stdout
+    out = common.osp_pyro(args, capture=True)
     result = json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
     return {"key": key, "command": "osp-pyro " + shlex.join(args), "version": common.git_version(),
             "params": params, "result": result}

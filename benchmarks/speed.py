@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -22,9 +21,7 @@ ROUNDS = 2
 
 
 def bench(args: list[str]) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(common.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    out = subprocess.run([*common.CLI, *args], cwd=common.ROOT, env=env, check=True, capture_output=True,
-                         text=True).stdout
+    out = common.osp_pyro(args, capture=True)
     return json.loads(out.strip().splitlines()[-1])
 
 
