@@ -21,6 +21,8 @@ from inference.prediction.forecast import (
     forecast_batches,
     long_table,
     samples_chunk,
+    samples_filters,
+    store_encoding,
 )
 from inference.util.atomic import atomic_path
 from osp_pyro import embedded_scene, make_windows
@@ -211,9 +213,7 @@ def test_a_store_written_chunk_by_chunk_is_zarrs_own_bytes(scene, tmp_path):
     config = PredictConfig(n_samples=10)
     whole = forecast(w, s.params, "osp", config, chunk_size=8)
     ref = tmp_path / "ref.zarr"
-    whole.to_zarr(ref, mode="w", zarr_format=2, consolidated=True,
-                  encoding={v: {"chunks": tuple(8 if d == "window" else whole[v].sizes[d] for d in whole[v].dims)}
-                            for v in whole.variables if v in whole.data_vars or "window" in whole[v].dims})
+    whole.to_zarr(ref, mode="w", zarr_format=2, consolidated=True, encoding=store_encoding(whole, 8))
     files = lambda root: {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
     for workers in (1, 2):
         out = tmp_path / f"w{workers}.zarr"
@@ -245,6 +245,37 @@ def test_a_store_written_chunk_by_chunk_is_zarrs_own_bytes(scene, tmp_path):
     np.testing.assert_array_equal(xr.open_zarr(empty)["a"].values[2:], np.nan)
     with pytest.raises(ValueError, match="not whole chunks"):
         write_region(empty / "a", np.zeros((2, 2)), 1)
+
+
+def test_float32_samples_are_stored_as_deltas_and_read_back_bit_for_bit(scene, tmp_path):
+    """A float32 store's ``samples`` carry numcodecs' ``Delta`` over (x, y) pairs as int64 (``samples_filters``):
+    zarr and xarray read back every bit written, the forecast's samples and extreme values alike (NaN, inf,
+    -0.0, the largest and the smallest floats, differences that wrap), and the float64 samples have no filter."""
+    import json
+
+    import xarray as xr
+    import zarr
+
+    from inference.prediction.forecast import write_forecast
+    s, w = scene
+    out = tmp_path / "f.zarr"
+    write_forecast(w, s.params, "osp", PredictConfig(n_samples=10), out, chunk_size=8)
+    meta = json.loads((out / "samples" / ".zarray").read_text())
+    assert meta["dtype"] == "<f4" and meta["filters"] == [{"id": "delta", "dtype": "<i8", "astype": "<i8"}]
+    whole = forecast(w, s.params, "osp", PredictConfig(n_samples=10), chunk_size=8)
+    bits = lambda a: np.asarray(a).view(np.uint32)
+    np.testing.assert_array_equal(bits(xr.open_zarr(out)["samples"].values), bits(whole["samples"].values))
+    extreme = whole["samples"].values.copy()
+    f32 = np.finfo(np.float32)
+    extreme[0, 0, :6, 0] = [np.nan, np.inf, -np.inf, -0.0, f32.max, f32.smallest_subnormal]
+    extreme[0, 0, 6:12, 1] = [-f32.max, f32.max, -f32.max, 0.0, -f32.smallest_subnormal, np.nan]
+    extreme[5] = np.random.default_rng(0).integers(0, 2 ** 32, extreme[5].shape, dtype=np.uint32).view(np.float32)
+    ds = whole.assign(samples=(whole["samples"].dims, extreme))
+    ds.to_zarr(tmp_path / "x.zarr", mode="w", zarr_format=2, encoding=store_encoding(ds, 8))
+    np.testing.assert_array_equal(bits(xr.open_zarr(tmp_path / "x.zarr")["samples"].values), bits(extreme))
+    np.testing.assert_array_equal(bits(zarr.open_group(str(tmp_path / "x.zarr"), mode="r")["samples"][...]),
+                                  bits(extreme))
+    assert samples_filters(np.float64) == []
 
 
 def test_without_posix_semaphores_a_store_is_written_by_one_process_and_workers_say_why_not(scene, tmp_path,

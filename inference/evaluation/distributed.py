@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from inference.evaluation.evaluate import MethodResult, run_method
 from inference.evaluation.metrics import concat_metrics
-from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype
+from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype, samples_filters
 from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
 from inference.util.resources import reuse_freed_memory
@@ -335,8 +335,10 @@ def create_zarr(path: Path, first, windows: Windows, chunk_size: int) -> None:
     coords.update(clip=("window", windows.index["clip"].to_numpy(dtype=object)),
                   start_frame=("window", windows.index["start_frame"].to_numpy(np.int64)),
                   agent_id=("window", windows.index["agent_id"].to_numpy(np.int64)))
+    # the local store's samples filters (``forecast.samples_filters``): the same values in the same format
+    encoding = {"samples": {"filters": samples_filters(first["samples"].dtype)}} if "samples" in first else {}
     xr.Dataset(data, coords=coords, attrs=first.attrs).to_zarr(path, mode="w", compute=False, zarr_format=2,
-                                                              consolidated=True)
+                                                              consolidated=True, encoding=encoding)
 
 
 def predict(client, source: Source, windows: Windows, params: OSPParams | None, method: str, config: PredictConfig,

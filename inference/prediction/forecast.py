@@ -237,13 +237,35 @@ def samples_chunk(chunk: int) -> int:
     return best if 4 * best >= SAMPLES_CHUNK else chunk
 
 
+def samples_filters(dtype: np.dtype) -> list:
+    """The zarr filters of ``samples`` in ``dtype``: for float32, numcodecs' ``Delta`` over each (x, y) pair read as
+    one int64, before the store's blosc compressor; none for float64.
+
+    Why: the steps of one path differ in their low bits only, so the differences leave blosc fewer bytes to write,
+    compressed in less CPU. Exact: integer differences wrap and their cumulative sums give back every bit (NaN,
+    inf and -0.0 included); zarr and xarray read the store with the standard codec."""
+    import numcodecs
+    return [numcodecs.Delta("<i8")] if np.dtype(dtype) == np.float32 else []
+
+
+def store_encoding(ds, chunk: int) -> dict:
+    """The zarr encoding of a forecast store of ``ds``'s variables in ``chunk``-window chunks: every variable along
+    ``window`` (the window coordinates too) one chunk of ``chunk`` windows, whole along the other dimensions,
+    ``samples`` in whole sub-chunks of it (``samples_chunk``) with ``samples_filters``."""
+    encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window"
+                                    else ds[v].sizes[d] for d in ds[v].dims)}
+                for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
+    if "samples" in encoding:
+        encoding["samples"]["filters"] = samples_filters(ds["samples"].dtype)
+    return encoding
+
+
 class ZarrStore:
     """One zarr store written batch by batch, each batch into its final place: a template (``write(ds, None)``,
     the first window's Dataset), else the first batch (start 0), creates the store with every window variable
     sized for all ``n_windows``, then every batch writes its own region ``window = [start, start + n)``,
     whichever process computed it (no two batches share a chunk: one zarr chunk of ``chunk`` windows, default
-    the first batch's, per batch and variable, whole along the other dimensions; ``samples`` in whole sub-chunks of
-    it, ``samples_chunk``). Memory does not grow with the
+    the first batch's, per batch and variable, whole along the other dimensions: ``store_encoding``). Memory does not grow with the
     number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
     then renames it into place).
 
@@ -286,11 +308,7 @@ class ZarrStore:
         import zarr
         n = ds.sizes["window"]
         chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
-        # the window coordinates too (clip, start_frame, agent_id: one chunk of the whole array by default)
-        encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window"
-                                        else ds[v].sizes[d] for d in ds[v].dims)}
-                    for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
-        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
+        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=store_encoding(ds, chunk))
         if self.n_windows > n:
             for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
                 dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
