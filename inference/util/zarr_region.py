@@ -64,6 +64,26 @@ def blosc_one_thread() -> Iterator[None]:
         numcodecs.blosc.use_threads = before
 
 
+def is_integer_delta(codec) -> bool:
+    """A numcodecs ``Delta`` whose differences are integers of its own dtype (they wrap: exact for any bits)."""
+    import numcodecs
+    return type(codec) is numcodecs.Delta and codec.dtype.kind in "iu" and codec.astype == codec.dtype
+
+
+def delta(codec, block: np.ndarray) -> np.ndarray:
+    """``codec.encode(block)`` of an integer ``Delta`` (``is_integer_delta``), the same values, computed into a
+    buffer reused from chunk to chunk inside ``util.scratch.reusing()`` (``Delta.encode`` allocates two chunk-sized
+    arrays per chunk: fresh pages, which cost more than the subtraction)."""
+    import torch
+
+    from inference.util import scratch
+    a = np.ascontiguousarray(block).reshape(-1).view(codec.dtype)
+    out = scratch.empty("zarr_delta", (len(a),), torch.from_numpy(np.empty(0, codec.dtype)).dtype).numpy()
+    out[:1] = a[:1]
+    np.subtract(a[1:], a[:-1], out=out[1:])
+    return out
+
+
 def write_region(path: Path, values: np.ndarray, start: int) -> None:
     """Write ``values`` as elements ``[start, start + len(values))`` along the first axis of the array at
     ``path``: ``start`` on a chunk boundary, the region ending on one or at the array's end (that edge chunk is
@@ -94,7 +114,7 @@ def write_region(path: Path, values: np.ndarray, start: int) -> None:
         data = block
         with blosc_one_thread():
             for codec in codecs:
-                data = codec.encode(data)
+                data = delta(codec, data) if is_integer_delta(codec) else codec.encode(data)
         if sep == "/":                                      # nested keys: i/0/0 is a file two folders down
             key.parent.mkdir(parents=True, exist_ok=True)
         tmp = key.with_name(f".{key.name}.{uuid.uuid4().hex[:8]}.partial")
