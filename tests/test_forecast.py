@@ -278,6 +278,33 @@ def test_float32_samples_are_stored_as_deltas_and_read_back_bit_for_bit(scene, t
     assert samples_filters(np.float64) == []
 
 
+def test_written_chunks_are_released_from_the_page_cache(tmp_path, monkeypatch):
+    """``write_region`` tells the kernel every chunk file it wrote is not needed in memory (``posix_fadvise``
+    DONTNEED): once as it is written (writeback starts), once more after the region (the pages dropped)."""
+    import xarray as xr
+
+    from inference.util.zarr_region import write_region
+    if not hasattr(os, "posix_fadvise"):
+        pytest.skip("no posix_fadvise on this system: write_region leaves the page cache alone")
+    advised = []
+    real = os.posix_fadvise
+
+    def record(fd, offset, length, advice):
+        advised.append((Path(os.readlink(f"/proc/self/fd/{fd}")).name, advice))
+        return real(fd, offset, length, advice)
+    a = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)
+    xr.Dataset({"a": (("window", "x"), a[:4])}).to_zarr(tmp_path / "s.zarr", mode="w", zarr_format=2,
+                                                        encoding={"a": {"chunks": (4, 3)}})
+    import zarr
+    zarr.open_array(str(tmp_path / "s.zarr" / "a"), mode="r+").resize((10, 3))
+    monkeypatch.setattr(os, "posix_fadvise", record)
+    write_region(tmp_path / "s.zarr" / "a", a[4:], 4)                     # chunks 1.0 and the edge chunk 2.0
+    assert {advice for _, advice in advised} == {os.POSIX_FADV_DONTNEED}
+    names = [n if not n.endswith(".partial") else n.split(".")[1] + "." + n.split(".")[2] for n, _ in advised]
+    assert names == ["1.0", "2.0", "1.0", "2.0"]
+    np.testing.assert_array_equal(zarr.open_array(str(tmp_path / "s.zarr" / "a"), mode="r")[...], a)
+
+
 def test_without_posix_semaphores_a_store_is_written_by_one_process_and_workers_say_why_not(scene, tmp_path,
                                                                                             monkeypatch):
     """Forked workers wait for the store through a semaphore (``ZarrStore.created``); where there is none (some

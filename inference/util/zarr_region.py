@@ -7,6 +7,12 @@ filters and compressor (numcodecs, from ``.zarray``) applied to a contiguous vie
 and renamed into place (as zarr's local store does). The edge chunk is padded with the fill value, and a chunk
 equal to the fill value is left out (zarr's ``write_empty_chunks=False``), as zarr does: the files are the same
 bytes (``tests/test_forecast.py`` compares them with zarr's), blosc in one thread (``blosc_one_thread``).
+
+The chunks are written once and read later, if at all, so they are not kept in the page cache
+(``release_pages``): each file's writeback starts as soon as it is written, and its pages are dropped once
+written back (by the end of the region's call, where the disk keeps up). Why: kept, a forecast's gigabytes of
+chunks take as many fresh pages, and a fresh page costs far more system time than one just freed where memory is
+virtualised; dropped, the next chunks reuse the pages just freed.
 """
 from __future__ import annotations
 
@@ -84,6 +90,16 @@ def delta(codec, block: np.ndarray) -> np.ndarray:
     return out
 
 
+def release_pages(fd: int) -> None:
+    """Tell the kernel the file open as ``fd`` is not needed in memory (``posix_fadvise`` ``DONTNEED``): its dirty
+    pages are queued for writeback, its clean ones dropped. Where unsupported, nothing."""
+    if hasattr(os, "posix_fadvise"):
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        except OSError:                         # a file system without it: the pages stay cached, as before
+            pass
+
+
 def write_region(path: Path, values: np.ndarray, start: int) -> None:
     """Write ``values`` as elements ``[start, start + len(values))`` along the first axis of the array at
     ``path``: ``start`` on a chunk boundary, the region ending on one or at the array's end (that edge chunk is
@@ -103,6 +119,7 @@ def write_region(path: Path, values: np.ndarray, start: int) -> None:
     fill = fill_value(meta, dtype)
     sep = meta.get("dimension_separator") or "."
     rest = "".join(sep + "0" for _ in meta["shape"][1:])
+    written = []
     for a in range(0, n, c):
         block = np.ascontiguousarray(values[a:a + c], dtype=dtype)
         if len(block) < c:                                  # the array's edge chunk: stored whole, padded
@@ -120,4 +137,13 @@ def write_region(path: Path, values: np.ndarray, start: int) -> None:
         tmp = key.with_name(f".{key.name}.{uuid.uuid4().hex[:8]}.partial")
         with open(tmp, "wb") as f:
             f.write(data)
+            f.flush()
+            release_pages(f.fileno())                       # writeback starts now
         os.replace(tmp, key)
+        written.append(key)
+    for key in written:                                     # written back by now: dropped (module docstring)
+        fd = os.open(key, os.O_RDONLY)
+        try:
+            release_pages(fd)
+        finally:
+            os.close(fd)
