@@ -103,6 +103,20 @@ def test_predict_dut_subset_equals_single_process(client, dut_subset, tmp_path):
     got = xr.open_zarr(tmp_path / "d.zarr")
     assert got["samples"].chunks[0][0] == 32               # one zarr chunk per batch
     assert_same_forecast(got.load(), ref)
+    # the local store of the same run (one process): the same arrays, bit for bit, in the same format
+    import zarr
+
+    from inference.prediction.forecast import write_forecast
+    write_forecast(windows, params, "osp", CONFIG, tmp_path / "local.zarr", chunk_size=32)
+    dask_store, local = (zarr.open_group(str(tmp_path / n), mode="r") for n in ("d.zarr", "local.zarr"))
+    assert sorted(n for n, _ in dask_store.arrays()) == sorted(n for n, _ in local.arrays())
+    for name, arr in local.arrays():
+        assert dask_store[name].dtype == arr.dtype and dask_store[name].filters == arr.filters, name
+        values = dask_store[name][...]
+        if arr.dtype.kind == "f":
+            assert np.array_equal(values.view(f"u{arr.dtype.itemsize}"), arr[...].view(f"u{arr.dtype.itemsize}")), name
+        else:
+            assert (values == arr[...]).all(), name
     predict(client, Source(str(dut_subset)), windows, params, "osp", CONFIG, tmp_path / "d.parquet", chunk_size=32,
             shard_batches=2, progress=False)
     assert len(list((tmp_path / "d.parquet").glob("part-*.parquet"))) == 4

@@ -288,8 +288,9 @@ def predict_shard(shard: Shard, job: PredictJob) -> dict:
     torch.set_num_threads(1)                     # one thread per worker process (Dask's own setting)
     with naming(shard):
         windows = shard_windows(job.source, shard, job.n_vehicles)
+        # each batch written before the next: memory reused, samples in the store's dtype (as the local store's)
         batches = forecast_batches(windows, job.params, job.method, job.config, job.chunk_size,
-                                   dtype=np.dtype(job.dtype))
+                                   dtype=np.dtype(job.dtype), reuse=True)
         n, collapsed, K = 0, 0, None
         if job.suffix == ".zarr":
             for ds in batches:

@@ -103,7 +103,7 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
                      config: PredictConfig = PredictConfig(), chunk_size: int = 512,
-                     dtype: np.dtype | None = None, sink=None):
+                     dtype: np.dtype | None = None, sink=None, reuse: bool = False):
     """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
     decision posteriors where the method gives them.
@@ -111,7 +111,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     ``sink(dataset, start)``: called on each batch where it is computed (here, or in the forked workers when
     there are any), its result yielded instead of the Dataset (``ZarrStore.write``: every batch written by the
     process that computed it); with workers, ``sink(template, None)`` here once they have started, ``template``
-    the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it)."""
+    the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it).
+
+    ``reuse`` (implied by a ``sink``): the caller is done with each batch's Dataset before it asks for the next,
+    whose large arrays then reuse the same memory (``util.scratch.reusing``), and the sampler writes the samples
+    in the store's dtype (``dtype``) directly (the values of the cast, without the float64 array)."""
     options = check_options([method], config.options, config.paper_compat)[method]
     predictor, cfg, params = get_predictor(method, config, params)
     dtype = dtype or position_dtype(windows)
@@ -126,11 +130,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
 
     def batch(start: int):
         part = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
-        if sink is None:
+        if sink is None and not reuse:
             return dataset(part)
-        # each batch written before the next: its large arrays reuse memory, and the sampler writes the store's dtype
+        # each batch consumed before the next: its large arrays reuse memory, and the sampler writes the store's dtype
         with scratch.reusing(positions=torch.from_numpy(np.empty(0, dtype)).dtype):
-            return sink(dataset(part), start)
+            return dataset(part) if sink is None else sink(dataset(part), start)
 
     starts, meanwhile = range(0, len(windows), chunk_size), None
     if workers > 1 and len(starts) > 1:
