@@ -22,7 +22,8 @@ averaged with the draws' importance weights (``inference.sampling.decisions``; t
 
 Coordinates: ``clip``, ``start_frame``, ``agent_id`` (window), ``t`` (step, seconds after the last observed
 frame). Positions are float32 where every coordinate of the data is within ``FLOAT32_SAFE_M`` of the origin
-(float32 resolves better than 1 mm there) and float64 otherwise (map-projected coordinates).
+(float32 resolves better than 1 mm there) and float64 otherwise (map-projected coordinates). In a zarr store,
+float32 ``samples`` pass numcodecs' ``Delta`` filter before blosc (``samples_filters``: exact, fewer bytes).
 """
 from __future__ import annotations
 
