@@ -270,9 +270,9 @@ class ZarrStore:
     the first window's Dataset), else the first batch (start 0), creates the store with every window variable
     sized for all ``n_windows``, then every batch writes its own region ``window = [start, start + n)``,
     whichever process computed it (no two batches share a chunk: one zarr chunk of ``chunk`` windows, default
-    the first batch's, per batch and variable, whole along the other dimensions: ``store_encoding``). Memory does not grow with the
-    number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
-    then renames it into place).
+    the first batch's, per batch and variable, whole along the other dimensions: ``store_encoding``). Memory does
+    not grow with the number of windows; the store is complete only once ``close`` has consolidated its metadata
+    (the caller then renames it into place).
 
     The process that makes the ``ZarrStore`` creates the store; a forked worker's batch waits until it exists
     (``created``, shared with the workers), so that the store can be created while the workers compute."""
