@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from inference.evaluation.evaluate import MethodResult, run_method
 from inference.evaluation.metrics import concat_metrics
-from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype
+from inference.prediction.forecast import TableWriter, forecast_batches, position_dtype, samples_filters
 from inference.types import PredictConfig
 from inference.util.atomic import atomic_path
 from inference.util.resources import reuse_freed_memory
@@ -288,8 +288,9 @@ def predict_shard(shard: Shard, job: PredictJob) -> dict:
     torch.set_num_threads(1)                     # one thread per worker process (Dask's own setting)
     with naming(shard):
         windows = shard_windows(job.source, shard, job.n_vehicles)
+        # each batch written before the next: memory reused, samples in the store's dtype (as the local store's)
         batches = forecast_batches(windows, job.params, job.method, job.config, job.chunk_size,
-                                   dtype=np.dtype(job.dtype))
+                                   dtype=np.dtype(job.dtype), reuse=True)
         n, collapsed, K = 0, 0, None
         if job.suffix == ".zarr":
             for ds in batches:
@@ -335,8 +336,10 @@ def create_zarr(path: Path, first, windows: Windows, chunk_size: int) -> None:
     coords.update(clip=("window", windows.index["clip"].to_numpy(dtype=object)),
                   start_frame=("window", windows.index["start_frame"].to_numpy(np.int64)),
                   agent_id=("window", windows.index["agent_id"].to_numpy(np.int64)))
+    # the local store's samples filters (``forecast.samples_filters``): the same values in the same format
+    encoding = {"samples": {"filters": samples_filters(first["samples"].dtype)}} if "samples" in first else {}
     xr.Dataset(data, coords=coords, attrs=first.attrs).to_zarr(path, mode="w", compute=False, zarr_format=2,
-                                                              consolidated=True)
+                                                              consolidated=True, encoding=encoding)
 
 
 def predict(client, source: Source, windows: Windows, params: OSPParams | None, method: str, config: PredictConfig,

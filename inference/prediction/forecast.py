@@ -22,7 +22,8 @@ averaged with the draws' importance weights (``inference.sampling.decisions``; t
 
 Coordinates: ``clip``, ``start_frame``, ``agent_id`` (window), ``t`` (step, seconds after the last observed
 frame). Positions are float32 where every coordinate of the data is within ``FLOAT32_SAFE_M`` of the origin
-(float32 resolves better than 1 mm there) and float64 otherwise (map-projected coordinates).
+(float32 resolves better than 1 mm there) and float64 otherwise (map-projected coordinates). In a zarr store,
+float32 ``samples`` pass numcodecs' ``Delta`` filter before blosc (``samples_filters``: exact, fewer bytes).
 """
 from __future__ import annotations
 
@@ -103,7 +104,7 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
                      config: PredictConfig = PredictConfig(), chunk_size: int = 512,
-                     dtype: np.dtype | None = None, sink=None):
+                     dtype: np.dtype | None = None, sink=None, reuse: bool = False):
     """The Dataset of each batch of ``chunk_size`` windows, in window order (one position dtype for all:
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
     decision posteriors where the method gives them.
@@ -111,7 +112,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     ``sink(dataset, start)``: called on each batch where it is computed (here, or in the forked workers when
     there are any), its result yielded instead of the Dataset (``ZarrStore.write``: every batch written by the
     process that computed it); with workers, ``sink(template, None)`` here once they have started, ``template``
-    the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it)."""
+    the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it).
+
+    ``reuse`` (implied by a ``sink``): the caller is done with each batch's Dataset before it asks for the next,
+    whose large arrays then reuse the same memory (``util.scratch.reusing``), and the sampler writes the samples
+    in the store's dtype (``dtype``) directly (the values of the cast, without the float64 array)."""
     options = check_options([method], config.options, config.paper_compat)[method]
     predictor, cfg, params = get_predictor(method, config, params)
     dtype = dtype or position_dtype(windows)
@@ -126,11 +131,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
 
     def batch(start: int):
         part = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
-        if sink is None:
+        if sink is None and not reuse:
             return dataset(part)
-        # each batch written before the next: its large arrays reuse memory, and the sampler writes the store's dtype
+        # each batch consumed before the next: its large arrays reuse memory, and the sampler writes the store's dtype
         with scratch.reusing(positions=torch.from_numpy(np.empty(0, dtype)).dtype):
-            return sink(dataset(part), start)
+            return dataset(part) if sink is None else sink(dataset(part), start)
 
     starts, meanwhile = range(0, len(windows), chunk_size), None
     if workers > 1 and len(starts) > 1:
@@ -237,15 +242,37 @@ def samples_chunk(chunk: int) -> int:
     return best if 4 * best >= SAMPLES_CHUNK else chunk
 
 
+def samples_filters(dtype: np.dtype) -> list:
+    """The zarr filters of ``samples`` in ``dtype``: for float32, numcodecs' ``Delta`` over each (x, y) pair read as
+    one int64, before the store's blosc compressor; none for float64.
+
+    Why: the steps of one path differ in their low bits only, so the differences leave blosc fewer bytes to write,
+    compressed in less CPU. Exact: integer differences wrap and their cumulative sums give back every bit (NaN,
+    inf and -0.0 included); zarr and xarray read the store with the standard codec."""
+    import numcodecs
+    return [numcodecs.Delta("<i8")] if np.dtype(dtype) == np.float32 else []
+
+
+def store_encoding(ds, chunk: int) -> dict:
+    """The zarr encoding of a forecast store of ``ds``'s variables in ``chunk``-window chunks: every variable along
+    ``window`` (the window coordinates too) one chunk of ``chunk`` windows, whole along the other dimensions,
+    ``samples`` in whole sub-chunks of it (``samples_chunk``) with ``samples_filters``."""
+    encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window"
+                                    else ds[v].sizes[d] for d in ds[v].dims)}
+                for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
+    if "samples" in encoding:
+        encoding["samples"]["filters"] = samples_filters(ds["samples"].dtype)
+    return encoding
+
+
 class ZarrStore:
     """One zarr store written batch by batch, each batch into its final place: a template (``write(ds, None)``,
     the first window's Dataset), else the first batch (start 0), creates the store with every window variable
     sized for all ``n_windows``, then every batch writes its own region ``window = [start, start + n)``,
     whichever process computed it (no two batches share a chunk: one zarr chunk of ``chunk`` windows, default
-    the first batch's, per batch and variable, whole along the other dimensions; ``samples`` in whole sub-chunks of
-    it, ``samples_chunk``). Memory does not grow with the
-    number of windows; the store is complete only once ``close`` has consolidated its metadata (the caller
-    then renames it into place).
+    the first batch's, per batch and variable, whole along the other dimensions: ``store_encoding``). Memory does
+    not grow with the number of windows; the store is complete only once ``close`` has consolidated its metadata
+    (the caller then renames it into place).
 
     The process that makes the ``ZarrStore`` creates the store; a forked worker's batch waits until it exists
     (``created``, shared with the workers), so that the store can be created while the workers compute."""
@@ -286,11 +313,7 @@ class ZarrStore:
         import zarr
         n = ds.sizes["window"]
         chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
-        # the window coordinates too (clip, start_frame, agent_id: one chunk of the whole array by default)
-        encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window"
-                                        else ds[v].sizes[d] for d in ds[v].dims)}
-                    for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
-        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
+        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=store_encoding(ds, chunk))
         if self.n_windows > n:
             for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
                 dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
