@@ -11,6 +11,8 @@ yield factor ``g_t`` scales ``v_t + e_t``. With ``OSPParams.free_rho`` < 1 the f
 observed-window velocity is damped, ``v_t = v_m + rho (v_{t-1} - v_m) + N(0, (f_c sigma_v)^2 I)`` (``m = T_obs - 1``;
 ``free_step_covariance``); 1 is the walk. With ``OSPParams.preferred_speed`` the free steps' velocity gains
 ``(1 - rho^j) d`` at free step j, a drift toward a preferred speed along the observed heading (``osp_pyro.drift``).
+With ``OSPParams.transient_along`` the transient's innovations are anisotropic in the observed heading's frame
+(sd ``b_c scale`` along, ``scale / b_c`` across: ``transient_frame``, ``transient_tril``).
 With ``place``, a ``places`` plate draws each place's effect on the classes
 from the population (``osp_pyro.place``). One step is :func:`transition` (the decision model is
 ``osp_pyro.interaction``), run by :func:`osp_model` (sequential, ``pyro.markov``; r, q, c enumerable over the
@@ -34,7 +36,7 @@ from pyro.ops.indexing import Vindex
 from torch import Tensor
 from torch.distributions.utils import broadcast_all
 
-from .drift import preferred_drift
+from .drift import observed_heading, preferred_drift
 from .geometry import vehicle_ahead, vehicle_velocities
 from .interaction import attention_logits, continue_logits, interaction, step_mean, velocity_factors
 from .params import OSPParams
@@ -46,7 +48,7 @@ ENUM = {"enumerate": "parallel"}
 
 __all__ = ["GLOBALS", "Paths", "V0_SCALE", "TruncatedNormal", "default_priors", "osp_model", "osp_steps_model",
            "free_step_covariance", "free_step_variance", "random_walk_covariance", "sample_globals", "sample_paths",
-           "transient_covariance", "transition",
+           "transient_covariance", "transient_frame", "transient_tril", "transition",
            "velocity_data"]
 
 
@@ -199,6 +201,8 @@ class StepContext(NamedTuple):
     e_scale: Tensor | None = None   # [*, b, 1] the transient's scale of each window's class (None: params')
     e_rho: Tensor | None = None     # [*, b, 1] its rho (OSPParams.class_transient)
     drift: Tensor | None = None     # [b, 2] the free steps' preferred-speed drift d (osp_pyro.drift; None: none)
+    e_frame: Tensor | None = None   # [b, 2] the transient's along axis (transient_frame; None: isotropic)
+    e_along: Tensor | None = None   # [*, b, 1] b_c of each window's class (OSPParams.transient_along)
 
 
 def _batch_dims() -> int:
@@ -265,8 +269,34 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
         if "e" in state:                                             # the transient: AR(1) observed, decays after
             rho, scale = (p.transient_rho, p.transient_scale) if ctx.e_rho is None else (ctx.e_rho, ctx.e_scale)
             e = rho * state["e"]
-            state["e"] = pyro.sample(f"e_{t}", dist.Normal(e, scale).to_event(1)) if t < ctx.n_obs \
+            state["e"] = pyro.sample(f"e_{t}", transient_law(e, scale, ctx)) if t < ctx.n_obs \
                 else pyro.deterministic(f"e_{t}", e, event_dim=1)
+
+
+def transient_law(loc: Tensor, scale, ctx: StepContext) -> dist.Distribution:
+    """The law of ``e_t`` given its mean ``loc`` [*, b, 2] and the innovations' sd ``scale``: isotropic, or (with
+    ``ctx.e_frame``) sd ``b_c scale`` along the observed heading and ``scale / b_c`` across it."""
+    if ctx.e_frame is None:
+        return dist.Normal(loc, scale).to_event(1)
+    tril = transient_tril(ctx.e_frame, torch.as_tensor(scale, dtype=loc.dtype), ctx.e_along)
+    return dist.MultivariateNormal(loc, scale_tril=tril)
+
+
+def transient_frame(observed: Tensor, params: OSPParams) -> Tensor:
+    """[B, 2] the unit along axis of each window's transient: the observed heading of the last second
+    (``osp_pyro.drift.observed_heading``), the x axis for a window with no heading."""
+    _, unit = observed_heading(observed, params.dt)
+    still = unit.norm(dim=-1, keepdim=True) == 0
+    return torch.where(still, torch.tensor([1.0, 0.0], dtype=unit.dtype), unit)
+
+
+def transient_tril(frame: Tensor, scale: Tensor, along: Tensor) -> Tensor:
+    """[*, b, 2, 2] Cholesky factor of ``scale^2 (b^2 a a' + b^-2 n n')``, a = ``frame`` [b, 2], n its normal,
+    ``scale`` and b (``along``) broadcasting to [*, b, 1]: the anisotropic transient's innovation covariance."""
+    n = torch.stack([-frame[..., 1], frame[..., 0]], -1)
+    sa, sn = (scale * along)[..., None], (scale / along)[..., None]                       # [*, b, 1, 1]
+    cov = sa.square() * frame[..., :, None] * frame[..., None, :] + sn.square() * n[..., :, None] * n[..., None, :]
+    return torch.linalg.cholesky(cov)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -324,11 +354,16 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             frames = lambda a: a[:, :, :n_total - 1].permute(2, 0, 1, 3)   # noqa: E731  [b, V, T, 2] -> [T-1, b, V, 2]
             innovation_sd, free_sd, c = scale_class(params, value["sigma_v"], ahead, dtype, effects, place)
             e_scale, e_rho = class_transients(params, c, dtype)
+            e_frame, e_along = None, None
+            if params.heading_transient:      # the transient's axes: the observed heading's frame
+                e_frame = transient_frame(observed, params)
+                e_along = torch.tensor(params.transient_along, dtype=dtype)[c].unsqueeze(-1) if c is not None \
+                    else torch.tensor(params.transient_along[0], dtype=dtype)
             drift = preferred_drift(observed, params) if params.drifting and n_total > n_obs else None
             ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
                               vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
                               observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho, drift)
+                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho, drift, e_frame, e_along)
             state = {"x": observed[:, 0],                                                     # [b, 2]
                      "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
                                       .expand([b, 2]).to_event(1))}                            # [*, b, 2]
@@ -336,7 +371,8 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
                 sd0 = params.transient_scale / math.sqrt(1 - params.transient_rho ** 2) if e_rho is None \
                     else e_scale / (1 - e_rho ** 2).sqrt()
                 state["e"] = pyro.sample("e_0", dist.Normal(observed.new_zeros(()), sd0).expand(
-                    torch.broadcast_shapes(torch.Size([b, 2]), torch.as_tensor(sd0).shape)).to_event(1))
+                    torch.broadcast_shapes(torch.Size([b, 2]), torch.as_tensor(sd0).shape)).to_event(1)) \
+                    if e_frame is None else pyro.sample("e_0", transient_law(observed.new_zeros(b, 2), sd0, ctx))
             free = []
             for t in pyro.markov(range(1, n_total)):
                 transition(ctx, t, state)

@@ -36,6 +36,10 @@ an AR(1) that forgets, where the walk's spread grows faster with the horizon tha
 speed v* along the observed heading: ``v_{m+j}`` gains ``(1 - preferred_rho^j) d`` with ``d = (v* - |vbar|)
 vbar / |vbar|``, vbar the observed velocity over the last observed second (``osp_pyro.drift.preferred_drift``),
 so a pedestrian seen slowed (waiting for a vehicle, starting) speeds back up, and one seen hurrying eases off.
+``transient_along`` (optional, one entry b_c per scale class; empty: isotropic, the default) turns the transient
+anisotropic in the frame of the observed heading (``osp_pyro.drift.observed_heading``; a window with no heading
+takes the x axis): class c's innovations have sd ``b_c scale`` along the walk and ``scale / b_c`` across it
+(``osp_pyro.model.transient_frame``); b_c = 1 for every class is the isotropic transient.
 """
 from __future__ import annotations
 
@@ -129,6 +133,7 @@ class OSPParams:
     transient_rho: float = 0.0                   # per-step decay of the transient e_t = rho e_{t-1} + ...
     class_transient_scales: tuple[float, ...] = ()   # class c's transient_scale (empty: transient_scale for every c)
     class_transient_rhos: tuple[float, ...] = ()     # class c's transient_rho (empty: transient_rho for every c)
+    transient_along: tuple[float, ...] = ()      # b_c: class c's transient sd x b_c along the heading, / b_c across
     free_rho: float = 1.0                        # damping of the free steps' velocity deviation (1: the random walk)
     preferred_speed: float = 0.0                 # m/s, v* the free steps drift toward (0: no drift, the paper's form)
     preferred_rho: float = 1.0                   # per-step decay of the gap to v* (1: no drift)
@@ -148,7 +153,8 @@ class OSPParams:
                            ("ahead_scale_probs", "p(c | a vehicle ahead), the scale classes' prior there"),
                            ("inline_scale_probs", "p(c | a vehicle ahead along the walking line)"),
                            ("class_transient_scales", "class c's transient_scale, m/s per step"),
-                           ("class_transient_rhos", "class c's transient_rho, per step")):
+                           ("class_transient_rhos", "class c's transient_rho, per step"),
+                           ("transient_along", "b_c, class c's transient sd factor along the observed heading")):
             value = getattr(self, name)
             items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
             if items is None or not all(_is_number(x) for x in items):
@@ -235,6 +241,7 @@ class OSPParams:
             problems.append(f"preferred_rho = {self.preferred_rho} is out of range: must be in [0, 1] (the per-step "
                             "decay of the gap to the preferred speed)")
         problems += self._class_transient_problems()
+        problems += self._along_problems()
         if not self.grid_hi > self.grid_lo:
             problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
         if problems:
@@ -252,10 +259,25 @@ class OSPParams:
         return bad + [f"class_transient_rhos[{c}] = {r} is out of range: must be in [0, 1) (class c's per-step decay)"
                       for c, r in enumerate(rhos) if not 0.0 <= r < 1.0]
 
+    def _along_problems(self) -> list[str]:
+        b = self.transient_along
+        if not b:
+            return []
+        if len(b) != self.n_scales or not self.has_transient:
+            return [f"transient_along must be empty or have one entry per scale class ({self.n_scales}) of a model "
+                    f"with a transient, got {len(b)} entries (transient: {self.has_transient})"]
+        return [f"transient_along[{c}] = {x} is out of range: must be in (0, inf) (the transient's sd factor along "
+                "the observed heading)" for c, x in enumerate(b) if not (math.isfinite(x) and x > 0)]
+
     @property
     def has_transient(self) -> bool:
         """Some scale class has a transient (``class_transient``): the model has the ``e_t`` sites."""
         return bool(self.class_transient_scales) or self.transient_scale > 0
+
+    @property
+    def heading_transient(self) -> bool:
+        """The transient is anisotropic in the observed heading's frame (some ``transient_along`` b_c != 1)."""
+        return any(b != 1.0 for b in self.transient_along)
 
     @property
     def damped(self) -> bool:
@@ -270,11 +292,12 @@ class OSPParams:
     @property
     def parts(self) -> frozenset[str]:
         """The optional parts of the model these parameters have (``"transients"``, ``"damped free steps"``,
-        ``"preferred speed"``): a method whose model lacks one must refuse them
+        ``"preferred speed"``, ``"heading transients"``): a method whose model lacks one must refuse them
         (``inference.evaluation.methods.check_model_parts``)."""
         return frozenset(name for name, has in (("transients", self.has_transient),
                                                 ("damped free steps", self.damped),
-                                                ("preferred speed", self.drifting)) if has)
+                                                ("preferred speed", self.drifting),
+                                                ("heading transients", self.heading_transient)) if has)
 
     @property
     def transients(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -287,6 +310,10 @@ class OSPParams:
         if self.class_transient_scales:
             return self.class_transient_scales[c], self.class_transient_rhos[c]
         return self.transient_scale, self.transient_rho
+
+    def class_along(self, c: int) -> float:
+        """b_c of scale class c's transient (``transient_along``; 1: isotropic)."""
+        return self.transient_along[c] if self.transient_along else 1.0
 
     def check_dt(self, dt: float, what: str = "the data") -> None:
         """Raise unless ``dt`` (s, e.g. ``Windows.dt``) is the parameters' step: ``sigma_v`` is per step and
@@ -309,7 +336,7 @@ class OSPParams:
         """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
         return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=(),
                        inline_scale_probs=(), population={}, place={}, class_transient_scales=(),
-                       class_transient_rhos=())
+                       class_transient_rhos=(), transient_along=())
 
     def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
         """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``; with ``inline_scale_probs`` its
@@ -333,7 +360,7 @@ class OSPParams:
         d = asdict(self)
         if d["ahead_rule"] == "toward":   # the rule files had before it was a field: written as they were (their
             del d["ahead_rule"]           # fingerprints, e.g. osp-csis's networks, and older readers unchanged)
-        for name in ("class_transient_scales", "class_transient_rhos", "inline_scale_probs"):
+        for name in ("class_transient_scales", "class_transient_rhos", "inline_scale_probs", "transient_along"):
             if not d[name]:               # the same: files without class transients are written as before
                 del d[name]
         if d["free_rho"] == 1.0:          # and files of the walk

@@ -17,6 +17,7 @@ from inference.fit import (  # constants only: no torch
     DEFAULT_INLINE_PRIOR,
     DEFAULT_PLACES,
     DEFAULT_PREFERRED_SPEED,
+    DEFAULT_TRANSIENT_AXES,
     DEFAULT_YIELD_FORM,
     FIT_METHODS,
 )
@@ -87,6 +88,7 @@ class FitArgs(DataArgs):
     preferred_speed: bool = DEFAULT_PREFERRED_SPEED   # the free steps drift toward a preferred walking speed
     yield_form: str = DEFAULT_YIELD_FORM    # inference.fit.YIELD_FORMS: the paper's f_u scaling, or none
     inline_prior: bool = DEFAULT_INLINE_PRIOR         # a third class-prior table for a vehicle ahead in line
+    transient_axes: str = DEFAULT_TRANSIENT_AXES      # inference.fit.TRANSIENT_AXES: the transient's axes
     out: str = "outputs/params.json"
 
 

@@ -33,7 +33,7 @@ from inference.cli.args import (
     seed,
 )
 from inference.cli.config import COMMANDS, defaults, parse
-from inference.fit import FIT_METHODS, FREE_STEPS, TRANSIENTS, YIELD_FORMS
+from inference.fit import FIT_METHODS, FREE_STEPS, TRANSIENT_AXES, TRANSIENTS, YIELD_FORMS
 
 BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt", "stream"]
 
@@ -220,6 +220,10 @@ def add_fit(sub) -> argparse.ArgumentParser:
     p.add_argument("--inline-prior", action="store_true",
                    help="a third prior table of the scale classes for a vehicle ahead moving along the walking line "
                         "(the place level does not take it: no population is written)")
+    p.add_argument("--transient-axes", choices=TRANSIENT_AXES,
+                   help="isotropic: the transient's one sd on both axes; heading: its sd x b along the observed "
+                        "heading and / b across it, b fitted per class (needs --transient; the place level does not "
+                        "take it: no population is written) (default %(default)s)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p

@@ -26,7 +26,13 @@ from inference.evaluation.headroom import fold_of, headroom
 from inference.evaluation.methods import check_model_parts, check_options
 from inference.evaluation.metrics import HDR_LEVELS, hdr_coverage
 from inference.evaluation.subsets import subset_mask
-from inference.fit import DEFAULT_FIT_METHOD, DEFAULT_FREE_STEPS, DEFAULT_PREFERRED_SPEED, DEFAULT_TRANSIENT
+from inference.fit import (
+    DEFAULT_FIT_METHOD,
+    DEFAULT_FREE_STEPS,
+    DEFAULT_PREFERRED_SPEED,
+    DEFAULT_TRANSIENT,
+    DEFAULT_TRANSIENT_AXES,
+)
 from inference.types import HORIZON_STEPS, PredictConfig
 from osp_pyro.data import Windows
 from osp_pyro.params import get_params
@@ -117,9 +123,10 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
     # without them
     given = params_given if params_given is not None else adapt_from
     opts = {"transient": DEFAULT_TRANSIENT, "free_steps": DEFAULT_FREE_STEPS,
-            "preferred_speed": DEFAULT_PREFERRED_SPEED, **fit.options}
+            "preferred_speed": DEFAULT_PREFERRED_SPEED, "transient_axes": DEFAULT_TRANSIENT_AXES, **fit.options}
     fitted = {"transients": bool(opts["transient"]), "damped free steps": opts["free_steps"] == "damped",
-              "preferred speed": bool(opts["preferred_speed"])}
+              "preferred speed": bool(opts["preferred_speed"]),
+              "heading transients": opts["transient_axes"] == "heading"}
     parts = given.parts if given is not None else {p for p, has in fitted.items() if spec.fitted_here and has}
     check_model_parts(methods, parts, config.paper_compat)
     return params_given, adapt_from

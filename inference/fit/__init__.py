@@ -28,6 +28,10 @@ YIELD_FORMS = ("scale", "none")
 # geometry.vehicle_context); False: the two tables (none / a vehicle ahead).
 DEFAULT_INLINE_PRIOR = False
 DEFAULT_YIELD_FORM = "scale"
+# The transient's axes (OSPParams.transient_along): "isotropic" one sd on both axes, "heading" its sd x b along the
+# observed heading and / b across it, b fitted with the scale classes (``scales.fit_scales(frame=...)``).
+TRANSIENT_AXES = ("isotropic", "heading")
+DEFAULT_TRANSIENT_AXES = "isotropic"
 # The place level's population (``place.fit_population``) on top of the classes: the default fit's file then holds
 # what ``osp-pyro adapt`` and an unseen place need (``osp_pyro.place.for_sites``); its own table is unchanged.
 DEFAULT_PLACES = True

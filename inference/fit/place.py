@@ -338,6 +338,8 @@ def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, i
         raise ValueError("the place level acts on the scale classes: fit them first (scale_classes > 1)")
     if params.inline_scale_probs:   # the population has two prior tables (none / a vehicle ahead), not three
         raise PlaceFitError("the place level has no table for a vehicle along the walking line (inline_prior)")
+    if params.heading_transient:    # its closed form (Places.observed_terms) has the isotropic transient only
+        raise PlaceFitError("the place level has no heading-frame transient (transient_axes 'heading')")
     return population_of_windows(_windows(table, params, every, "the population's training data"), params,
                                  iters=iters, seed=seed, every=every, t0=t0)
 

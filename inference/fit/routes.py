@@ -50,9 +50,11 @@ from inference.fit import (
     DEFAULT_PLACES,
     DEFAULT_PREFERRED_SPEED,
     DEFAULT_TRANSIENT,
+    DEFAULT_TRANSIENT_AXES,
     DEFAULT_YIELD_FORM,
     FIT_METHODS,
     FREE_STEPS,
+    TRANSIENT_AXES,
     YIELD_FORMS,
 )
 from inference.fit.scales import ScaleFit, fit_scale_classes
@@ -80,7 +82,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               fit_sigma_x: bool = True, refit: bool = True, ahead_prior: bool = True, places: bool = DEFAULT_PLACES,
               transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE,
               free_steps: str = DEFAULT_FREE_STEPS, preferred_speed: bool = DEFAULT_PREFERRED_SPEED,
-              yield_form: str = DEFAULT_YIELD_FORM, inline_prior: bool = DEFAULT_INLINE_PRIOR, **kwargs) -> RouteFit:
+              yield_form: str = DEFAULT_YIELD_FORM, inline_prior: bool = DEFAULT_INLINE_PRIOR,
+              transient_axes: str = DEFAULT_TRANSIENT_AXES, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
@@ -92,7 +95,9 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     drift toward a preferred speed with the classes (``OSPParams.preferred_speed``, J > 1); ``yield_form``
     (``YIELD_FORMS``) ``"none"`` sets f_u = 1 after the fit (``without_yield``); ``inline_prior`` (with
     ``ahead_prior``) gives the classes a third prior table for a vehicle ahead along the walking line
-    (``OSPParams.inline_scale_probs``; no place level then); ``kwargs`` go to the route's function."""
+    (``OSPParams.inline_scale_probs``; no place level then); ``transient_axes`` (``TRANSIENT_AXES``) ``"heading"``
+    fits the transient anisotropic in the observed heading's frame (``OSPParams.transient_along``; needs a transient
+    and J > 1; no place level then, whose closed form is isotropic); ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -102,6 +107,10 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
         raise ValueError(f"free_steps must be one of {list(FREE_STEPS)}, got {free_steps!r}")
     if yield_form not in YIELD_FORMS:
         raise ValueError(f"yield_form must be one of {list(YIELD_FORMS)}, got {yield_form!r}")
+    if transient_axes not in TRANSIENT_AXES:
+        raise ValueError(f"transient_axes must be one of {list(TRANSIENT_AXES)}, got {transient_axes!r}")
+    if transient_axes == "heading" and not transient:
+        raise ValueError("transient_axes 'heading' needs a transient (transient 'shared' or 'class')")
     table = select_clips(table, clips)
     # one torch thread unless told (the routes' own default): the scale step's many small operations on 2 shared
     # threads took minutes where one thread takes seconds
@@ -110,7 +119,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                         refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule,
                         damped=free_steps == "damped", preferred=bool(preferred_speed), inline=bool(inline_prior),
-                        **kwargs)
+                        axes=transient_axes, **kwargs)
         if yield_form == "none":
             rf = replace(rf, params=without_yield(rf.params))
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
@@ -140,7 +149,8 @@ def with_population(rf: RouteFit, table: pd.DataFrame, seed: int) -> RouteFit:
 def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, seed: int, use_all: bool,
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
                ahead_prior: bool, transient: bool = False, ahead_rule: str | None = None, damped: bool = False,
-               preferred: bool = False, inline: bool = False, **kwargs) -> RouteFit:
+               preferred: bool = False, inline: bool = False, axes: str = DEFAULT_TRANSIENT_AXES,
+               **kwargs) -> RouteFit:
     t0 = time.perf_counter()
 
     def route(start: OSPParams | None):
@@ -158,18 +168,20 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
         raise ValueError("free_steps 'damped' is fitted with the scale classes: it needs scale_classes > 1")
     if preferred and int(J) == 1:  # the same for the drift
         raise ValueError("preferred_speed is fitted with the scale classes: it needs scale_classes > 1")
+    if axes == "heading" and int(J) == 1:     # and for the transient's axes
+        raise ValueError("transient_axes 'heading' is fitted with the scale classes: it needs scale_classes > 1")
     one_class = None if params is None else params.single_walk()
     if int(J) > 1 and _first_fit_unused(method, kwargs):
         return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
                                 progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
                                 ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, damped=damped,
-                                preferred=preferred, inline=inline, **kwargs)
+                                preferred=preferred, inline=inline, axes=axes, **kwargs)
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
         sf = class_step(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                            ahead_prior=ahead_prior, transient=transient, damped=damped, preferred=preferred,
-                           inline=inline)
+                           inline=inline, axes=axes)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
@@ -212,7 +224,8 @@ def _first_fit_unused(method: str, kwargs: dict) -> bool:
 def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int, t0: float, *, seed: int,
                      use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
                      transient: bool = False, ahead_rule: str | None = None, damped: bool = False,
-                     preferred: bool = False, inline: bool = False, **kwargs) -> RouteFit:
+                     preferred: bool = False, inline: bool = False, axes: str = DEFAULT_TRANSIENT_AXES,
+                     **kwargs) -> RouteFit:
     """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
     scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
     the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
@@ -222,7 +235,7 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
     sf = class_step(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
                        fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient, damped=damped,
-                       preferred=preferred, inline=inline)
+                       preferred=preferred, inline=inline, axes=axes)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
     if again:       # u, beta at the noise the predictions use (see fit_route)

@@ -43,13 +43,13 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES
+from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES, TRANSIENT_AXES
 from inference.kalman import class_covariance
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
 from osp_pyro.drift import decay_tables, observed_heading
 from osp_pyro.geometry import vehicle_ahead, vehicle_context
-from osp_pyro.model import free_step_variance, transient_covariance
+from osp_pyro.model import free_step_variance, transient_covariance, transient_frame
 from osp_pyro.params import OSPParams
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
@@ -88,15 +88,16 @@ def displacement_map(m: int, horizons, dt: float) -> Tensor:
 def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float, horizons=HORIZON_STEPS,
                outer: Tensor | None = None, free_sigmas: Tensor | None = None, shared: int = 1,
                transient: tuple | None = None, expand: bool = True, free_rho: Tensor | float | None = None):
-    """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model; ``free_sigmas``
+    """(log p(c | y) [B, J], means [B, J, H, 2], variances [J, H]) of z_h under the q = 1 model (``y`` [B, m, 2]; or
+    [B, m, 1], one axis: means [B, J, H, 1]); ``free_sigmas``
     [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``; ``shared``: runs of
     that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence and means are
     computed once (``expand=False``: the means [B, J / shared, H, 2] of each run);
     ``transient`` (scale, rho): the velocity is v + e with the transient e (``osp_pyro.model.transient_covariance``);
     ``free_rho`` (None: the walk): the free steps' deviation damped (``OSPParams.free_rho``), whose share of each
     variance, ``(f_c sigma_v)^2 free_step_variance``, is added to the rest (free innovations are independent of y)."""
-    B, m = y.shape[:2]
-    yt = y.transpose(1, 2).reshape(2 * B, m)
+    B, m, axes = y.shape                     # axes: 2 (both, one law), or 1 (one axis of ``heading_nll``)
+    yt = y.transpose(1, 2).reshape(axes * B, m)
     n_v = m + max(horizons)
     A = displacement_map(m, horizons, dt)                                      # [H, n_v]
     free_sigmas = sigmas if free_sigmas is None else free_sigmas
@@ -112,7 +113,7 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     G = torch.cholesky_solve(Czy.transpose(1, 2), L).transpose(1, 2)           # [J, H, m]
     # the mean depends on the observed-window sd only (the free steps' innovations are independent of the past)
     Gs = G[::shared]                                                           # [J / shared, H, m]
-    means = torch.einsum("nm,jhm->njh", yt, Gs).view(B, 2, len(Gs), -1).permute(0, 2, 3, 1)   # [B, J / shared, H, 2]
+    means = torch.einsum("nm,jhm->njh", yt, Gs).view(B, axes, len(Gs), -1).permute(0, 2, 3, 1)   # [B, J / s, H, 2]
     means = means.repeat_interleave(shared, 1) if expand else means
     variances = torch.diagonal(A @ C @ A.T, dim1=-2, dim2=-1) - (G * Czy).sum(-1)               # [J, H]
     if damped_sigmas is not None:
@@ -123,7 +124,8 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     Ls = L[::shared]
     quad = outer @ torch.cholesky_inverse(Ls).reshape(len(Ls), -1).T                                  # [B, J / shared]
     logdet = 2 * torch.log(torch.diagonal(Ls, dim1=-2, dim2=-1)).sum(-1)
-    ll = (-0.5 * quad - logdet - m * math.log(2 * math.pi)).repeat_interleave(shared, -1) + log_pi
+    half = axes / 2                          # 1.0 for both axes (exact: the 2-D expression as it was)
+    ll = (-0.5 * quad - half * logdet - half * m * math.log(2 * math.pi)).repeat_interleave(shared, -1) + log_pi
     return ll - ll.logsumexp(-1, keepdim=True), means, variances
 
 
@@ -139,6 +141,31 @@ def composite_nll(y: Tensor, z: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: 
         mean = mean + shift[:, None]
     d2 = (z[:, None] - mean).square().sum(-1).repeat_interleave(shared, 1)     # [B, J, H]
     lg = -0.5 * d2 / var - torch.log(2 * math.pi * var)
+    return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
+
+
+def heading_nll(y: Tensor, z: Tensor, frame: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float, dt: float,
+                horizons=HORIZON_STEPS, free_sigmas: Tensor | None = None, shared: int = 1,
+                transient: tuple | None = None, along: Tensor | None = None, free_rho: Tensor | float | None = None,
+                shift: Tensor | None = None) -> Tensor:
+    """[B]: ``composite_nll`` with the transient anisotropic in each window's heading frame (``frame`` [B, 2], the
+    along axis, ``osp_pyro.model.transient_frame``): the axes are independent given the class, the along one with the
+    transient's scale x ``along`` [J] (b_c), the across one / b_c, so each is ``predictive`` on one axis."""
+    normal = torch.stack([-frame[:, 1], frame[:, 0]], -1)
+    rot = lambda a: torch.stack([(a * frame[:, None]).sum(-1), (a * normal[:, None]).sum(-1)], -1)   # noqa: E731
+    yr, zr = rot(y), rot(z)                                                    # [B, m, 2], [B, H, 2]: (along, across)
+    scale, rho = transient
+    zero = torch.zeros_like(log_pi)          # the prior enters once, below
+    parts = [predictive(yr[..., a:a + 1], sigmas, zero, obs_sd, dt, horizons, None, free_sigmas, shared,
+                        (scale * f[:, None, None], rho), expand=False, free_rho=free_rho)
+             for a, f in ((0, along), (1, 1 / along))]
+    lpc = torch.log_softmax(parts[0][0] + parts[1][0] + log_pi, -1)           # [B, J]
+    mean = torch.cat([parts[0][1], parts[1][1]], -1)                           # [B, J / shared, H, 2]
+    if shift is not None:
+        mean = mean + rot(shift)[:, None]
+    var = torch.stack([parts[0][2], parts[1][2]], -1)                          # [J, H, 2]
+    d2 = ((zr[:, None] - mean).square().repeat_interleave(shared, 1) / var).sum(-1)      # [B, J, H]
+    lg = -0.5 * d2 - 0.5 * torch.log(var).sum(-1) - math.log(2 * math.pi)
     return -torch.logsumexp(lpc[..., None] + lg, 1).sum(-1)
 
 
@@ -198,7 +225,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
                lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
                past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None,
                transient: bool = False, damped: bool = False,
-               heading: tuple[Tensor, Tensor] | None = None) -> tuple[OSPParams, dict]:
+               heading: tuple[Tensor, Tensor] | None = None, frame: Tensor | None = None) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
     sigma_x. ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
     else the walk (``free_rho`` = 1). ``heading`` (speed [B], unit [B, 2], ``osp_pyro.drift.observed_heading``):
@@ -206,6 +233,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     ``ahead`` [B] bool (``geometry.vehicle_ahead`` of each window): one prior table for the windows with a vehicle
     ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); long (``vehicle_context``'s
     levels): a third for a vehicle along the walking line (``inline_scale_probs``); None: one table.
+    ``frame`` [B, 2] (``osp_pyro.model.transient_frame``): the transient anisotropic in that frame, its along factor
+    b per transient fitted too (``OSPParams.transient_along``, ``heading_nll``); needs ``transient``.
 
     ``past_classes`` P: the classes are the pairs (observed-window sd, one of P) x (free-step sd, one of
     ``n_classes``), with a joint prior table pi; the free-step sd of a window is then inferred from its observed
@@ -217,6 +246,10 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     P = past_classes or 1
     tables = 1 if ahead is None else 2 if ahead.dtype == torch.bool else 3     # long: vehicle_context's levels
     theta = _start(params, n_classes, past_classes, tables, transient, damped, heading is not None)
+    if frame is not None:     # start: isotropic (b = 1)
+        if not transient:
+            raise ValueError("a heading-frame transient (frame) needs a transient")
+        theta["log_b"] = torch.zeros_like(theta["log_transient"])
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -232,12 +265,19 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
             scale, rho = (a.repeat_interleave(shared)[:, None, None] for a in (scale, rho))
         return scale, rho
 
+    def along_of() -> Tensor:                 # [P J] b_c of every class
+        b = theta["log_b"].exp()
+        return b.repeat_interleave(shared) if transient == "class" else b.expand(P * n_classes)
+
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
         log_pi = log_pi if row is None else log_pi[row]                                  # [P J] or [B, P J]
         rho = torch.sigmoid(theta["logit_free_rho"]) if damped else None
         shift = None if heading is None else preferred_shift(heading, theta["log_v_star"].exp(),
                                                              torch.sigmoid(theta["logit_preferred_rho"]), dt, horizons)
+        if frame is not None:
+            return heading_nll(y, z, frame, past, log_pi, obs_sd, dt, horizons, fut, shared, transient_of(),
+                               along_of(), rho, shift).mean()
         return composite_nll(y, z, past, log_pi, obs_sd, dt, horizons, outer, fut, shared, transient_of(),
                              rho, shift).mean()
 
@@ -260,6 +300,9 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     with torch.no_grad():
         tr = transient_of()
     fitted = with_transient(fitted, tr, transient == "class")
+    if frame is not None:
+        with torch.no_grad():
+            fitted = fitted.replace(transient_along=tuple(float(b) for b in along_of()))
     if heading is not None:
         fitted = fitted.replace(preferred_speed=float(theta["log_v_star"].detach().exp()),
                                 preferred_rho=float(torch.sigmoid(theta["logit_preferred_rho"]).detach()))
@@ -272,6 +315,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         record["free_steps"] = "damped"
     if heading is not None:   # (the same)
         record["preferred_speed"] = True
+    if frame is not None:     # (the same)
+        record["transient_axes"] = "heading"
     return fitted, record
 
 
@@ -291,14 +336,17 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
                       past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True,
                       transient: bool = False, damped: bool = False, preferred: bool = False,
-                      inline: bool = False) -> ScaleFit:
+                      inline: bool = False, axes: str = "isotropic") -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
     vehicle ahead (``fit_scales(ahead=...)``), unless none or all of the windows have one (then one table, said in
     the record); ``damped``: the free steps' damping too (``fit_scales``); ``preferred``: the preferred-speed drift
     too (``fit_scales(heading=...)``); ``inline``: three prior tables (``geometry.vehicle_context``: none, a vehicle
-    ahead crossing, one along the walking line; two if a level has no window)."""
+    ahead crossing, one along the walking line; two if a level has no window); ``axes`` (``TRANSIENT_AXES``):
+    ``"heading"``, the transient anisotropic in the observed heading's frame (``fit_scales(frame=...)``)."""
+    if axes not in TRANSIENT_AXES:
+        raise ValueError(f"transient_axes must be one of {list(TRANSIENT_AXES)}, got {axes!r}")
     windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
     params.check_dt(windows.dt, "the fitting windows")
     idx = torch.arange(0, len(windows), max(1, int(every)))
@@ -318,8 +366,9 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
         ahead = ahead if 0 < int((ahead > 0).sum()) < len(ahead) else None
     log.info(f"fitting {n_classes} scale classes on {len(idx)} windows (every {every}th of {len(windows)})")
     heading = observed_heading(chosen.observed.double(), windows.dt) if preferred else None
+    frame = transient_frame(chosen.observed.double(), params) if axes == "heading" else None
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
-                              ahead=ahead, transient=transient, damped=damped, heading=heading)
+                              ahead=ahead, transient=transient, damped=damped, heading=heading, frame=frame)
     info = {**info, "warnings": degenerate_classes(fitted, len(idx))}
     for line in info["warnings"]:
         log.warning(line)

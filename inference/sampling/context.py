@@ -70,7 +70,7 @@ class Context:
         return transient_proposal(self.seed, self.bank.bank.normal.shape[1], self.bank.proposal.dev.shape[1],
                                   float(p.sigma_v * self.scales[c]), self.obs_sd, gain, self.dtype,
                                   float(scale), float(rho), self.first,
-                                  self.bank.bank.antithetic)
+                                  self.bank.bank.antithetic, float(p.class_along(c)) if p.heading_transient else None)
 
     def class_proposal(self, gain: float, c: int) -> Proposal:
         """The gain-h proposal of scale class c: the q = 1 Kalman pieces with random-walk sd s_c sigma_v."""

@@ -33,7 +33,7 @@ GAINS = (0.8, 0.6, 0.4, 0.25)   # the gain-h proposals a weak window tries (h = 
 class Proposal:
     """The gain-h proposal's Kalman pieces per bank row (gain 1 is the q = 1 model)."""
     gain: float
-    smoother: Tensor     # [n_obs, n_obs - 1] E[v_t | y] = sum_j S[t, j] y_j / h   (float64)
+    smoother: Tensor     # [n_obs, n_obs - 1] E[v_t | y] = sum_j S[t, j] y_j / h (float64; [.., 2]: per axis, ``smooth``)
     dev: Tensor          # [M, n_obs, 2]  A z: FFBS deviations from the smoothed mean (float64)
     dev_x: Tensor        # [n_obs, 2M] dev[..., 0] (hot dtype, doubled as in ``Bank``); dev_y likewise
     dev_y: Tensor
@@ -42,7 +42,15 @@ class Proposal:
 
     def mean(self, y: Tensor) -> Tensor:
         """[B, n_obs, 2]: E_q[v_t | y] of observed velocities ``y`` [B, n_obs - 1, 2]."""
-        return torch.einsum("tj,bjc->btc", self.smoother, y)
+        return smooth(self.smoother, y)
+
+
+def smooth(smoother: Tensor, y: Tensor) -> Tensor:
+    """[B, n_obs, 2] ``S y``: the smoother [n_obs, n_obs - 1] (both axes), or [n_obs, n_obs - 1, 2] one per axis (the
+    heading frame's anisotropic transient, ``sampling.transient``), applied to ``y`` [B, n_obs - 1, 2]."""
+    if smoother.dim() == 2:
+        return torch.einsum("tj,bjc->btc", smoother, y)
+    return torch.einsum("tjc,bjc->btc", smoother, y)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from torch import Tensor
 from inference.importance import DecisionMarginals
 from inference.sampling.context import Context, make_context, read_options
 from inference.sampling.forward import OUT_DTYPE, forward
+from inference.sampling.heading import from_frame, heading_frame, to_frame, vehicles_to_frame
 from inference.sampling.noise import noise_mixture
 from inference.sampling.stepgain import step_gain_weights
 from inference.sampling.vehicles import Vehicles
@@ -43,10 +44,12 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     """The OSP importance sampler on one chunk (``out``: optional float64 buffer for the samples; ``weights_fn``:
     the observed window's importance step, ``stepgain.step_gain_weights`` or ``csis.csis_weights``)."""
     origin, obs = relative_observations(windows)
+    frame = heading_frame(windows.observed, params)     # None unless the transient is anisotropic (sampling.heading)
+    obs = to_frame(obs, frame)
     B, n_obs, _ = obs.shape
     K = config.n_samples
     rows = ctx.bank.bank.rows(window_keys(windows.index), K)                # [B, K]
-    veh = Vehicles.of(windows, config.vehicles, params.min_vehicle_speed, origin)
+    veh = vehicles_to_frame(Vehicles.of(windows, config.vehicles, params.min_vehicle_speed, origin), frame)
     w, _ = weights_fn(ctx, obs, veh, rows)          # observed_weights + the mixture where yields were likely
     weights = torch.softmax(w.log_ratio, -1)
     if ctx.random_walk:
@@ -63,8 +66,11 @@ def predict_chunk(windows: Windows, params: OSPParams, config: PredictConfig, ct
     if e29 is not None and not ctx.random_walk and w.e_rho is None:
         e29 = (weights[..., None] * e29).sum(1, keepdim=True).expand(B, K, 2)
     drift = preferred_drift(windows.observed.double(), params) if params.drifting else None   # osp_pyro.drift
-    samples, st_fwd = forward(ctx, origin, v29, veh, rows, n_obs, windows.n_pred, vcenter, out, scale, e29, w.e_rho,
-                              drift)
+    drift = None if drift is None else to_frame(drift, frame)
+    samples, st_fwd = forward(ctx, origin if frame is None else torch.zeros_like(origin), v29, veh, rows, n_obs,
+                              windows.n_pred, vcenter, out, scale, e29, w.e_rho, drift)
+    if frame is not None:                              # back to x / y, then the origin
+        samples.copy_(from_frame(samples.to(torch.float64), frame) + origin[:, None, None])
     info = {"collapsed": int((w.ess < ctx.options.collapse_fraction * K).sum()), "ess_sum": float(w.ess.sum()),
             "n_windows": B, "refined": w.refined, **w.stats, **st_fwd}
     # Held-constant forward: every sample is a draw of the decisions given the same velocity, so equally weighted.

@@ -44,8 +44,8 @@ from inference.importance import DecisionMarginals, Step, importance_step
 from inference.sampling.context import Context
 from inference.sampling.decisions import Responsibilities, reduce_decisions, scale_posterior
 from inference.sampling.kernel import softplus
-from inference.sampling.proposal import GAINS, Bank, Proposal
-from inference.sampling.transient import transient_log_evidence
+from inference.sampling.proposal import GAINS, Bank, Proposal, smooth
+from inference.sampling.transient import transient_log_evidence, transient_mean
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from osp_pyro.functions import influence
 from osp_pyro.geometry import dot2, vehicle_ahead
@@ -297,7 +297,7 @@ def class_evidence(ctx: Context, y: Tensor, gain: float = 1.0) -> Tensor:
     p = ctx.params
     sigmas = torch.tensor(p.velocity_scales, dtype=torch.float64) * p.sigma_v
     if p.has_transient:
-        return transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *p.transients)
+        return transient_log_evidence(y / gain, sigmas, ctx.obs_sd / gain, *p.transients, p.transient_along or None)
     return class_log_evidence(y / gain, sigmas, ctx.obs_sd / gain)
 
 
@@ -406,7 +406,7 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior:
     cls = allocate(class_log_posterior(ctx, y, gain, log_prior), K)
     frac = class_fractions(cls, J).T.contiguous()                                    # [J, B]
     tables = class_tables(ctx, gain)
-    means = torch.stack([torch.einsum("tj,bjc->btc", sm, y) for sm in tables.smoother], 0)   # [J, B, n_obs, 2]
+    means = torch.stack([smooth(sm, y) for sm in tables.smoother], 0)                # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
     rel64 = means - centre
     rel = rel64.to(ctx.dtype).reshape(J * B, -1, 2)                                  # [J B, n_obs, 2]
@@ -443,7 +443,7 @@ def transient_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, cls: Ten
     B, K = rows.shape
     J, M = ctx.params.n_scales, ctx.bank.rows
     tp = [ctx.transient(gain, c) for c in range(J)]
-    em = torch.stack([torch.einsum("t,btc->bc", t.e_gain, t.proposal.mean(y)) for t in tp], 0)      # [J, B, 2]
+    em = torch.stack([transient_mean(t.e_gain, t.proposal.mean(y)) for t in tp], 0)                # [J, B, 2]
     ed = torch.cat([t.e_dev for t in tp], 0)                                                       # [J M, 2]
     return em[cls, torch.arange(B)[:, None]] + ed[cls * M + rows]
 
