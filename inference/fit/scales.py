@@ -194,7 +194,7 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 
 def _start(params: OSPParams, n_classes: int, past_classes: int | None, tables: int, transient, damped: bool,
-           preferred: bool = False) -> dict:
+           preferred: bool = False, along: bool = False) -> dict:
     """``fit_scales``' starting values (``_unpack``'s layout; the transient's and the damping's a priori)."""
     d = torch.float64
     P = past_classes or 1
@@ -218,6 +218,10 @@ def _start(params: OSPParams, n_classes: int, past_classes: int | None, tables: 
     if preferred:             # start: a walking pace of 1.3 m/s, the gap closing by 3 % per step (a priori)
         theta["log_v_star"] = torch.tensor(math.log(1.3), dtype=d)
         theta["logit_preferred_rho"] = torch.tensor(math.log(0.97 / 0.03), dtype=d)
+    if along:                 # start: isotropic, b = 1 (the transient's along factor, ``heading_nll``)
+        if not transient:
+            raise ValueError("a heading-frame transient (fit_scales' frame) needs a transient")
+        theta["log_b"] = torch.zeros_like(theta["log_transient"])
     return theta
 
 
@@ -242,14 +246,9 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     free-step sd is their observed one."""
     if n_classes < 1 or (past_classes is not None and past_classes < 1):
         raise ValueError(f"n_classes and past_classes must be >= 1, got {n_classes} and {past_classes}")
-    dt = params.dt
-    P = past_classes or 1
+    dt, P = params.dt, past_classes or 1
     tables = 1 if ahead is None else 2 if ahead.dtype == torch.bool else 3     # long: vehicle_context's levels
-    theta = _start(params, n_classes, past_classes, tables, transient, damped, heading is not None)
-    if frame is not None:     # start: isotropic (b = 1)
-        if not transient:
-            raise ValueError("a heading-frame transient (frame) needs a transient")
-        theta["log_b"] = torch.zeros_like(theta["log_transient"])
+    theta = _start(params, n_classes, past_classes, tables, transient, damped, heading is not None, frame is not None)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -266,8 +265,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         return scale, rho
 
     def along_of() -> Tensor:                 # [P J] b_c of every class
-        b = theta["log_b"].exp()
-        return b.repeat_interleave(shared) if transient == "class" else b.expand(P * n_classes)
+        return theta["log_b"].exp().repeat_interleave(shared if transient == "class" else P * n_classes)
 
     def loss_of() -> Tensor:
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
@@ -288,36 +286,36 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     with torch.no_grad():
         final = float(loss_of())
         past, fut, log_pi, obs_sd = _unpack(theta, n_classes)
-    sigma_v = float(past[0])
     probs = log_pi.exp().double().view(-1, P * n_classes)
     probs = [tuple(float(p) for p in table / table.sum()) for table in probs]
-    fitted = params.replace(sigma_v=sigma_v, velocity_scales=tuple(float(s / past[0]) for s in past),
+    fitted = params.replace(sigma_v=float(past[0]), velocity_scales=tuple(float(s / past[0]) for s in past),
                             future_scales=() if past_classes is None else tuple(float(s / past[0]) for s in fut),
                             scale_probs=probs[0], ahead_scale_probs=() if ahead is None else probs[1],
-                            inline_scale_probs=probs[2] if tables == 3 else (),
-                            sigma_x=float(obs_sd) * dt,
+                            inline_scale_probs=probs[2] if tables == 3 else (), sigma_x=float(obs_sd) * dt,
                             free_rho=float(torch.sigmoid(theta["logit_free_rho"]).detach()) if damped else 1.0)
     with torch.no_grad():
-        tr = transient_of()
-    fitted = with_transient(fitted, tr, transient == "class")
-    if frame is not None:
-        with torch.no_grad():
-            fitted = fitted.replace(transient_along=tuple(float(b) for b in along_of()))
-    if heading is not None:
-        fitted = fitted.replace(preferred_speed=float(theta["log_v_star"].detach().exp()),
-                                preferred_rho=float(torch.sigmoid(theta["logit_preferred_rho"]).detach()))
+        tr, along = transient_of(), along_of() if frame is not None else None
+    fitted = with_shape(with_transient(fitted, tr, transient == "class"), theta, heading is not None, along)
     record = {"loss": final, "loss_start": start, "iters": iters, "lr": lr, "horizons": list(horizons),
               "sigma_x_fitted": bool(fit_sigma_x), "sigma_x_before": params.sigma_x,
               "past_classes": past_classes, "free_classes": n_classes,
               "windows_ahead": None if ahead is None else int((ahead > 0).sum()),
               "transient": transient if transient == "class" else bool(transient)}
-    if damped:                # (the walk's record as before: a default fit's file is unchanged)
-        record["free_steps"] = "damped"
-    if heading is not None:   # (the same)
-        record["preferred_speed"] = True
-    if frame is not None:     # (the same)
-        record["transient_axes"] = "heading"
+    # the options' records only when on (the walk's record as before: a default fit's file is unchanged)
+    record.update({k: v for k, v, on in (("free_steps", "damped", damped), ("preferred_speed", True, heading is not None),
+                                         ("transient_axes", "heading", frame is not None)) if on})
     return fitted, record
+
+
+def with_shape(params: OSPParams, theta: dict, preferred: bool, along: Tensor | None) -> OSPParams:
+    """``params`` with ``fit_scales``' fitted preferred-speed drift (``preferred``: v*, rate from ``theta``) and the
+    transient's along factors ``along`` [P J] (None: isotropic)."""
+    if along is not None:
+        params = params.replace(transient_along=tuple(float(b) for b in along))
+    if preferred:
+        params = params.replace(preferred_speed=float(theta["log_v_star"].detach().exp()),
+                                preferred_rho=float(torch.sigmoid(theta["logit_preferred_rho"]).detach()))
+    return params
 
 
 def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPParams:
