@@ -150,15 +150,21 @@ def random_walk_covariance(T: int, sigma_v: float, dtype=torch.float64) -> Tenso
     return V0_SCALE**2 + sigma_v**2 * torch.minimum(i[:, None], i[None, :])
 
 
-def transient_covariance(n_v: int, scale, rho, switch: int) -> Tensor:
+def transient_covariance(n_v: int, scale, rho, switch: int, free_rho=None) -> Tensor:
     """[n_v, n_v] covariance of the transient e_0..e_{n_v-1} per axis: stationary AR(1) while observed (k <= switch),
     ``Cov = scale^2 rho^|i-j| / (1 - rho^2)``, then a deterministic decay ``e_k = rho e_{k-1}`` (k > switch), so
     ``Cov = scale^2 rho^(|i-j| + 2 max(0, min(i, j) - switch)) / (1 - rho^2)``; ``scale``, ``rho`` numbers or
-    0-d tensors (for gradients)."""
+    0-d tensors (for gradients). ``free_rho`` (None: ``rho``): the decay after the switch, ``e_k = free_rho e_{k-1}``,
+    so ``Cov = scale^2 rho^|i' - j'| free_rho^((i - switch)+ + (j - switch)+) / (1 - rho^2)``, i' = min(i, switch)."""
     i = torch.arange(n_v, dtype=torch.float64)
+    rho = torch.as_tensor(rho, dtype=torch.float64)
+    if free_rho is not None:
+        ic, ex = i.clamp_max(switch), (i - switch).clamp_min(0)
+        decay = torch.as_tensor(free_rho, dtype=torch.float64) ** (ex[:, None] + ex[None, :])
+        return torch.as_tensor(scale, dtype=torch.float64) ** 2 * rho ** (ic[:, None] - ic[None, :]).abs() * decay \
+            / (1 - rho ** 2)
     lo = torch.minimum(i[:, None], i[None, :])
     power = (i[:, None] - i[None, :]).abs() + 2 * (lo - switch).clamp_min(0)
-    rho = torch.as_tensor(rho, dtype=torch.float64)
     return torch.as_tensor(scale, dtype=torch.float64) ** 2 * rho ** power / (1 - rho ** 2)
 
 
@@ -203,6 +209,7 @@ class StepContext(NamedTuple):
     drift: Tensor | None = None     # [b, 2] the free steps' preferred-speed drift d (osp_pyro.drift; None: none)
     e_frame: Tensor | None = None   # [b, 2] the transient's along axis (transient_frame; None: isotropic)
     e_along: Tensor | None = None   # [*, b, 1] b_c of each window's class (OSPParams.transient_along)
+    e_free_rho: Tensor | None = None   # [*, b, 1] its decay on the free steps (OSPParams.class_transient_free_rhos)
 
 
 def _batch_dims() -> int:
@@ -268,6 +275,8 @@ def transition(ctx: StepContext, t: int | slice, state: dict[str, Tensor]) -> No
         state["v"] = pyro.sample(f"v_{t}", dist.Normal(loc, sd).to_event(1))
         if "e" in state:                                             # the transient: AR(1) observed, decays after
             rho, scale = (p.transient_rho, p.transient_scale) if ctx.e_rho is None else (ctx.e_rho, ctx.e_scale)
+            if t >= ctx.n_obs and ctx.e_free_rho is not None:      # its own decay once the forecast starts
+                rho = ctx.e_free_rho
             e = rho * state["e"]
             state["e"] = pyro.sample(f"e_{t}", transient_law(e, scale, ctx)) if t < ctx.n_obs \
                 else pyro.deterministic(f"e_{t}", e, event_dim=1)
@@ -355,6 +364,9 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             innovation_sd, free_sd, c = scale_class(params, value["sigma_v"], ahead, dtype, effects, place)
             e_scale, e_rho = class_transients(params, c, dtype)
             e_frame, e_along = None, None
+            e_free = None if not params.free_transient_decay else (
+                torch.tensor(params.class_transient_free_rhos, dtype=dtype)[c].unsqueeze(-1) if c is not None
+                else torch.tensor(params.class_transient_free_rhos[0], dtype=dtype))
             if params.heading_transient:      # the transient's axes: the observed heading's frame
                 e_frame = transient_frame(observed, params)
                 e_along = torch.tensor(params.transient_along, dtype=dtype)[c].unsqueeze(-1) if c is not None \
@@ -363,7 +375,7 @@ def osp_model(observed: Tensor | None, vehicles: Tensor, vehicle_mask: Tensor, p
             ctx = StepContext(frames(vehicles), frames(vehicle_velocities(vehicles, params.dt)),
                               vehicle_mask.bool().expand(n_total - 1, b, vehicle_mask.shape[-1]),
                               observed[:, 1:].transpose(0, 1), step_mask, params, value["u"], value["beta"],
-                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho, drift, e_frame, e_along)
+                              innovation_sd, free_sd, n_obs, n_total, e_scale, e_rho, drift, e_frame, e_along, e_free)
             state = {"x": observed[:, 0],                                                     # [b, 2]
                      "v": pyro.sample("v_0", dist.Normal(observed.new_zeros(()), V0_SCALE)
                                       .expand([b, 2]).to_event(1))}                            # [*, b, 2]

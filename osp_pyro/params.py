@@ -40,6 +40,9 @@ so a pedestrian seen slowed (waiting for a vehicle, starting) speeds back up, an
 anisotropic in the frame of the observed heading (``osp_pyro.drift.observed_heading``; a window with no heading
 takes the x axis): class c's innovations have sd ``b_c scale`` along the walk and ``scale / b_c`` across it
 (``osp_pyro.model.transient_frame``); b_c = 1 for every class is the isotropic transient.
+``class_transient_free_rhos`` (optional, one per scale class with ``class_transient_scales``; empty: each class's
+``class_transient_rhos``) is the rate the transient decays at once the forecast starts, ``e_t = rho_f e_{t-1}``:
+how long the sway or swerve seen at the last observed frame persists into the forecast.
 """
 from __future__ import annotations
 
@@ -134,6 +137,7 @@ class OSPParams:
     class_transient_scales: tuple[float, ...] = ()   # class c's transient_scale (empty: transient_scale for every c)
     class_transient_rhos: tuple[float, ...] = ()     # class c's transient_rho (empty: transient_rho for every c)
     transient_along: tuple[float, ...] = ()      # b_c: class c's transient sd x b_c along the heading, / b_c across
+    class_transient_free_rhos: tuple[float, ...] = ()   # class c's transient decay on the free steps (empty: its rho)
     free_rho: float = 1.0                        # damping of the free steps' velocity deviation (1: the random walk)
     preferred_speed: float = 0.0                 # m/s, v* the free steps drift toward (0: no drift, the paper's form)
     preferred_rho: float = 1.0                   # per-step decay of the gap to v* (1: no drift)
@@ -154,7 +158,8 @@ class OSPParams:
                            ("inline_scale_probs", "p(c | a vehicle ahead along the walking line)"),
                            ("class_transient_scales", "class c's transient_scale, m/s per step"),
                            ("class_transient_rhos", "class c's transient_rho, per step"),
-                           ("transient_along", "b_c, class c's transient sd factor along the observed heading")):
+                           ("transient_along", "b_c, class c's transient sd factor along the observed heading"),
+                           ("class_transient_free_rhos", "class c's transient decay on the free steps, per step")):
             value = getattr(self, name)
             items = None if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") else list(value)
             if items is None or not all(_is_number(x) for x in items):
@@ -242,6 +247,7 @@ class OSPParams:
                             "decay of the gap to the preferred speed)")
         problems += self._class_transient_problems()
         problems += self._along_problems()
+        problems += self._free_rho_problems()
         if not self.grid_hi > self.grid_lo:
             problems.append(f"grid_hi = {self.grid_hi} must exceed grid_lo = {self.grid_lo} (log10 units)")
         if problems:
@@ -274,6 +280,26 @@ class OSPParams:
         """Some scale class has a transient (``class_transient``): the model has the ``e_t`` sites."""
         return bool(self.class_transient_scales) or self.transient_scale > 0
 
+    def _free_rho_problems(self) -> list[str]:
+        rf = self.class_transient_free_rhos
+        if not rf:
+            return []
+        if len(rf) != len(self.class_transient_scales):
+            return [f"class_transient_free_rhos must be empty or have one entry per class transient "
+                    f"({len(self.class_transient_scales)}), got {len(rf)}"]
+        return [f"class_transient_free_rhos[{c}] = {r} is out of range: must be in [0, 1) (class c's transient decay "
+                "on the free steps)" for c, r in enumerate(rf) if not 0.0 <= r < 1.0]
+
+    @property
+    def free_transient_decay(self) -> bool:
+        """The transient decays at a rate of its own once the forecast starts (``class_transient_free_rhos``)."""
+        return bool(self.class_transient_free_rhos) and self.class_transient_free_rhos != self.class_transient_rhos
+
+    @property
+    def free_transient_rhos(self) -> tuple[float, ...]:
+        """Each class's transient decay on the free steps (``class_transient_free_rhos``, else its rho)."""
+        return self.class_transient_free_rhos or self.transients[1]
+
     @property
     def heading_transient(self) -> bool:
         """The transient is anisotropic in the observed heading's frame (some ``transient_along`` b_c != 1)."""
@@ -297,7 +323,8 @@ class OSPParams:
         return frozenset(name for name, has in (("transients", self.has_transient),
                                                 ("damped free steps", self.damped),
                                                 ("preferred speed", self.drifting),
-                                                ("heading transients", self.heading_transient)) if has)
+                                                ("heading transients", self.heading_transient),
+                                                ("transient free decay", self.free_transient_decay)) if has)
 
     @property
     def transients(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -336,7 +363,7 @@ class OSPParams:
         """The same parameters with the paper's one random walk: J = 1, no scale class (nor its f, pi, pi(ahead))."""
         return replace(self, velocity_scales=(1.0,), scale_probs=(1.0,), future_scales=(), ahead_scale_probs=(),
                        inline_scale_probs=(), population={}, place={}, class_transient_scales=(),
-                       class_transient_rhos=(), transient_along=())
+                       class_transient_rhos=(), transient_along=(), class_transient_free_rhos=())
 
     def scale_prior(self, ahead: Tensor | None = None, dtype=torch.float64) -> Tensor:
         """p(c | window) [B, J] (``ahead`` [B] bool, ``geometry.vehicle_ahead``; with ``inline_scale_probs`` its
@@ -360,7 +387,8 @@ class OSPParams:
         d = asdict(self)
         if d["ahead_rule"] == "toward":   # the rule files had before it was a field: written as they were (their
             del d["ahead_rule"]           # fingerprints, e.g. osp-csis's networks, and older readers unchanged)
-        for name in ("class_transient_scales", "class_transient_rhos", "inline_scale_probs", "transient_along"):
+        for name in ("class_transient_scales", "class_transient_rhos", "inline_scale_probs", "transient_along",
+                     "class_transient_free_rhos"):
             if not d[name]:               # the same: files without class transients are written as before
                 del d[name]
         if d["free_rho"] == 1.0:          # and files of the walk

@@ -123,10 +123,12 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
     # without them
     given = params_given if params_given is not None else adapt_from
     opts = {"transient": DEFAULT_TRANSIENT, "free_steps": DEFAULT_FREE_STEPS,
-            "preferred_speed": DEFAULT_PREFERRED_SPEED, "transient_axes": DEFAULT_TRANSIENT_AXES, **fit.options}
+            "preferred_speed": DEFAULT_PREFERRED_SPEED, "transient_axes": DEFAULT_TRANSIENT_AXES,
+            "transient_free_decay": False, **fit.options}
     fitted = {"transients": bool(opts["transient"]), "damped free steps": opts["free_steps"] == "damped",
               "preferred speed": bool(opts["preferred_speed"]),
-              "heading transients": opts["transient_axes"] == "heading"}
+              "heading transients": opts["transient_axes"] == "heading",
+              "transient free decay": bool(opts["transient_free_decay"])}
     parts = given.parts if given is not None else {p for p, has in fitted.items() if spec.fitted_here and has}
     check_model_parts(methods, parts, config.paper_compat)
     return params_given, adapt_from

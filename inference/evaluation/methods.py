@@ -38,13 +38,14 @@ class Method:
     damped: bool = False            # its free steps can be damped (OSPParams.free_rho < 1: the sampler's forward)
     preferred: bool = False         # its free steps drift toward a preferred speed (OSPParams.drifting: predict_chunk)
     heading: bool = False           # its transient can be anisotropic (OSPParams.heading_transient: predict_chunk)
+    free_decay: bool = False        # its transient can decay at its own rate on the free steps (the sampler's forward)
 
     @property
     def parts(self) -> frozenset[str]:
         """The optional parts of the model it has, named as ``OSPParams.parts``."""
         return frozenset(n for n, has in (("transients", self.transients), ("damped free steps", self.damped),
-                                          ("preferred speed", self.preferred), ("heading transients", self.heading))
-                         if has)
+                                          ("preferred speed", self.preferred), ("heading transients", self.heading),
+                                          ("transient free decay", self.free_decay)) if has)
 
 
 _SAMPLER = "inference.sampling.sampler:predict_osp"
@@ -56,11 +57,12 @@ METHODS: dict[str, Method] = {
     "cv-gauss": Method("inference.baselines:predict_cv_gauss", {}, False, CvGaussOptions),
     "cv-recent-gauss": Method("inference.baselines:predict_cv_recent_gauss", {}, False, CvRecentGaussOptions),
     "kalman-cv": Method("inference.baselines:predict_kalman_cv", {}, False, KalmanCvOptions),
-    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True, damped=True, preferred=True, heading=True),
+    "osp": Method(_SAMPLER, {}, True, SamplerOptions, transients=True, damped=True, preferred=True, heading=True,
+                  free_decay=True),
     "osp-av": Method(_SAMPLER, {"vehicles": "true"}, True, SamplerOptions, transients=True, damped=True,
-                     preferred=True, heading=True),
+                     preferred=True, heading=True, free_decay=True),
     "osp-no-vehicles": Method(_SAMPLER, {"vehicles": "none"}, True, SamplerOptions, transients=True, damped=True,
-                              preferred=True, heading=True),
+                              preferred=True, heading=True, free_decay=True),
     "osp-compat": Method(_COMPAT, {}, True, CompatOptions),
     "osp-av-compat": Method(_COMPAT, {"vehicles": "true"}, True, CompatOptions),
     "osp-no-vehicles-compat": Method(_COMPAT, {"vehicles": "none"}, True, CompatOptions),
@@ -99,7 +101,8 @@ def check_model_parts(methods, parts, paper_compat: bool = False) -> None:
     if blind:
         able = sorted(m for m, d in METHODS.items() if set(lacking) <= d.parts)
         option = " and ".join({"transients": "transient", "damped free steps": "free_steps",
-                               "preferred speed": "preferred_speed", "heading transients": "transient_axes"}[p]
+                               "preferred speed": "preferred_speed", "heading transients": "transient_axes",
+                               "transient free decay": "transient_free_decay"}[p]
                              for p in lacking)
         raise ValueError(f"method(s) {', '.join(blind)}{' (--paper-compat)' if paper_compat else ''}: the model has no "
                          f"{' and no '.join(lacking)}, but the parameters have them (the fit option {option}); use "

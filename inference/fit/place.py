@@ -340,6 +340,8 @@ def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, i
         raise PlaceFitError("the place level has no table for a vehicle along the walking line (inline_prior)")
     if params.heading_transient:    # its closed form (Places.observed_terms) has the isotropic transient only
         raise PlaceFitError("the place level has no heading-frame transient (transient_axes 'heading')")
+    if params.free_transient_decay:    # nor the transient's own decay on the free steps
+        raise PlaceFitError("the place level has no free-step decay of the transient (transient_free_decay)")
     return population_of_windows(_windows(table, params, every, "the population's training data"), params,
                                  iters=iters, seed=seed, every=every, t0=t0)
 

@@ -83,7 +83,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE,
               free_steps: str = DEFAULT_FREE_STEPS, preferred_speed: bool = DEFAULT_PREFERRED_SPEED,
               yield_form: str = DEFAULT_YIELD_FORM, inline_prior: bool = DEFAULT_INLINE_PRIOR,
-              transient_axes: str = DEFAULT_TRANSIENT_AXES, **kwargs) -> RouteFit:
+              transient_axes: str = DEFAULT_TRANSIENT_AXES, transient_free_decay: bool = False, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
@@ -97,7 +97,9 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     ``ahead_prior``) gives the classes a third prior table for a vehicle ahead along the walking line
     (``OSPParams.inline_scale_probs``; no place level then); ``transient_axes`` (``TRANSIENT_AXES``) ``"heading"``
     fits the transient anisotropic in the observed heading's frame (``OSPParams.transient_along``; needs a transient
-    and J > 1; no place level then, whose closed form is isotropic); ``kwargs`` go to the route's function."""
+    and J > 1; no place level then, whose closed form is isotropic); ``transient_free_decay`` fits the class
+    transients' own decay on the free steps (``OSPParams.class_transient_free_rhos``; needs transient ``"class"``, no
+    place level then); ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -111,6 +113,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
         raise ValueError(f"transient_axes must be one of {list(TRANSIENT_AXES)}, got {transient_axes!r}")
     if transient_axes == "heading" and not transient:
         raise ValueError("transient_axes 'heading' needs a transient (transient 'shared' or 'class')")
+    if transient_free_decay and transient != "class":
+        raise ValueError("transient_free_decay needs class transients (transient 'class')")
     table = select_clips(table, clips)
     # one torch thread unless told (the routes' own default): the scale step's many small operations on 2 shared
     # threads took minutes where one thread takes seconds
@@ -119,7 +123,7 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
                         scale_classes=scale_classes, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                         refit=refit, ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule,
                         damped=free_steps == "damped", preferred=bool(preferred_speed), inline=bool(inline_prior),
-                        axes=transient_axes, **kwargs)
+                        axes=transient_axes, free_decay=bool(transient_free_decay), **kwargs)
         if yield_form == "none":
             rf = replace(rf, params=without_yield(rf.params))
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
@@ -150,7 +154,7 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
                progress: bool, scale_classes: int | None, past_classes: int | None, fit_sigma_x: bool, refit: bool,
                ahead_prior: bool, transient: bool = False, ahead_rule: str | None = None, damped: bool = False,
                preferred: bool = False, inline: bool = False, axes: str = DEFAULT_TRANSIENT_AXES,
-               **kwargs) -> RouteFit:
+               free_decay: bool = False, **kwargs) -> RouteFit:
     t0 = time.perf_counter()
 
     def route(start: OSPParams | None):
@@ -175,13 +179,13 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
         return _scales_then_fit(table, method, one_class or OSPParams(), int(J), t0, seed=seed, use_all=use_all,
                                 progress=progress, past_classes=past_classes, fit_sigma_x=fit_sigma_x, refit=refit,
                                 ahead_prior=ahead_prior, transient=transient, ahead_rule=ahead_rule, damped=damped,
-                                preferred=preferred, inline=inline, axes=axes, **kwargs)
+                                preferred=preferred, inline=inline, axes=axes, free_decay=free_decay, **kwargs)
     res, counts = route(one_class)
     fitted = res.params
     if int(J) > 1:
         sf = class_step(table, fitted, int(J), ahead_rule, past_classes=past_classes, fit_sigma_x=fit_sigma_x,
                            ahead_prior=ahead_prior, transient=transient, damped=damped, preferred=preferred,
-                           inline=inline, axes=axes)
+                           inline=inline, axes=axes, free_decay=free_decay)
         record = sf.record
         if refit and sf.params.sigma_x != fitted.sigma_x:
             # u and beta are fitted again at the observation noise the predictions will use: the yield evidence
@@ -225,7 +229,7 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
                      use_all: bool, progress: bool, past_classes, fit_sigma_x: bool, refit: bool, ahead_prior: bool,
                      transient: bool = False, ahead_rule: str | None = None, damped: bool = False,
                      preferred: bool = False, inline: bool = False, axes: str = DEFAULT_TRANSIENT_AXES,
-                     **kwargs) -> RouteFit:
+                     free_decay: bool = False, **kwargs) -> RouteFit:
     """The scale classes from the data preparation's sigma_v, then the one SVI fit whose u, beta are kept (at the
     scale step's sigma_x with ``refit``): the same result as fitting, fitting the classes and refitting, without
     the first fit, whose u and beta would be replaced (``_first_fit_unused``)."""
@@ -235,7 +239,7 @@ def _scales_then_fit(table: pd.DataFrame, method: str, start: OSPParams, J: int,
     data = kwargs.pop("data", None) or prepare_data(table, start, use_all=use_all, **prep)
     sf = class_step(table, start.replace(sigma_v=data.sigma_v), J, ahead_rule, past_classes=past_classes,
                        fit_sigma_x=fit_sigma_x, ahead_prior=ahead_prior, transient=transient, damped=damped,
-                       preferred=preferred, inline=inline, axes=axes)
+                       preferred=preferred, inline=inline, axes=axes, free_decay=free_decay)
     record = sf.record
     again = refit and sf.params.sigma_x != start.sigma_x
     if again:       # u, beta at the noise the predictions use (see fit_route)

@@ -93,7 +93,8 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     [J]: the classes' sd on the free steps (innovations of v_k, k >= T_obs), default ``sigmas``; ``shared``: runs of
     that many consecutive classes have one observed-window sd (``_unpack``'s layout), whose evidence and means are
     computed once (``expand=False``: the means [B, J / shared, H, 2] of each run);
-    ``transient`` (scale, rho): the velocity is v + e with the transient e (``osp_pyro.model.transient_covariance``);
+    ``transient`` (scale, rho[, free_rho]): the velocity is v + e with the transient e
+    (``osp_pyro.model.transient_covariance``; free_rho its decay on the free steps);
     ``free_rho`` (None: the walk): the free steps' deviation damped (``OSPParams.free_rho``), whose share of each
     variance, ``(f_c sigma_v)^2 free_step_variance``, is added to the rest (free innovations are independent of y)."""
     B, m, axes = y.shape                     # axes: 2 (both, one law), or 1 (one axis of ``heading_nll``)
@@ -107,7 +108,8 @@ def predictive(y: Tensor, sigmas: Tensor, log_pi: Tensor, obs_sd: Tensor | float
     # all classes at once: v_0..v_{T_obs-1} move with the class's observed-window sd, v_{T_obs}.. with its free-step sd
     C = class_covariance(n_v, sigmas[:, None, None], free_sigmas[:, None, None], switch=m)      # [J, n_v, n_v]
     if transient is not None:
-        C = C + transient_covariance(n_v, *transient, switch=m)
+        scale, rho, *free = transient          # (scale, rho[, the free steps' decay])
+        C = C + transient_covariance(n_v, scale, rho, m, free[0] if free else None)
     L = torch.linalg.cholesky(C[:, :m, :m] + obs_sd ** 2 * torch.eye(m, dtype=torch.float64))
     Czy = A @ C[:, :, :m]                                                      # [J, H, m]
     G = torch.cholesky_solve(Czy.transpose(1, 2), L).transpose(1, 2)           # [J, H, m]
@@ -154,10 +156,10 @@ def heading_nll(y: Tensor, z: Tensor, frame: Tensor, sigmas: Tensor, log_pi: Ten
     normal = torch.stack([-frame[:, 1], frame[:, 0]], -1)
     rot = lambda a: torch.stack([(a * frame[:, None]).sum(-1), (a * normal[:, None]).sum(-1)], -1)   # noqa: E731
     yr, zr = rot(y), rot(z)                                                    # [B, m, 2], [B, H, 2]: (along, across)
-    scale, rho = transient
+    scale, *rest = transient
     zero = torch.zeros_like(log_pi)          # the prior enters once, below
     parts = [predictive(yr[..., a:a + 1], sigmas, zero, obs_sd, dt, horizons, None, free_sigmas, shared,
-                        (scale * f[:, None, None], rho), expand=False, free_rho=free_rho)
+                        (scale * f[:, None, None], *rest), expand=False, free_rho=free_rho)
              for a, f in ((0, along), (1, 1 / along))]
     lpc = torch.log_softmax(parts[0][0] + parts[1][0] + log_pi, -1)           # [B, J]
     mean = torch.cat([parts[0][1], parts[1][1]], -1)                           # [B, J / shared, H, 2]
@@ -178,6 +180,20 @@ def preferred_shift(heading: tuple[Tensor, Tensor], v_star: Tensor, rho: Tensor,
     return (v_star - speed)[:, None, None] * xgain[None, :, None] * unit[:, None]
 
 
+def _transient_of(theta: dict, transient, shared: int) -> tuple | None:
+    """The transient's (scale, rho[, free-step decay]) of ``theta``: 0-d (shared) or [P J, 1, 1] (class k = (p, j) has
+    transient p; tied classes: k); None without one."""
+    if not transient:
+        return None
+    scale, rho = theta["log_transient"].exp(), torch.sigmoid(theta["logit_rho"])
+    if transient != "class":
+        return scale, rho
+    out = [a.repeat_interleave(shared)[:, None, None] for a in (scale, rho)]
+    if "logit_rho_f" in theta:
+        out.append(torch.sigmoid(theta["logit_rho_f"]).repeat_interleave(shared)[:, None, None])
+    return tuple(out)
+
+
 def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(observed-window sds [P J], free-step sds [P J], log pi [P J] or [2, P J] (rows: no vehicle ahead, one
     ahead), velocity observation sd sigma_x / dt []).
@@ -194,7 +210,7 @@ def _unpack(theta: dict, J: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 
 def _start(params: OSPParams, n_classes: int, past_classes: int | None, tables: int, transient, damped: bool,
-           preferred: bool = False, along: bool = False) -> dict:
+           preferred: bool = False, along: bool = False, free_decay: bool = False) -> dict:
     """``fit_scales``' starting values (``_unpack``'s layout; the transient's and the damping's a priori)."""
     d = torch.float64
     P = past_classes or 1
@@ -222,6 +238,10 @@ def _start(params: OSPParams, n_classes: int, past_classes: int | None, tables: 
         if not transient:
             raise ValueError("a heading-frame transient (fit_scales' frame) needs a transient")
         theta["log_b"] = torch.zeros_like(theta["log_transient"])
+    if free_decay:            # start: the observed rho's a priori value (the model without it)
+        if transient != "class":
+            raise ValueError("the transient's own decay on the free steps (free_decay) needs class transients")
+        theta["logit_rho_f"] = theta["logit_rho"].clone()
     return theta
 
 
@@ -229,7 +249,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
                lr: float = 0.05, horizons=HORIZON_STEPS, fit_sigma_x: bool = True,
                past_classes: int | None = DEFAULT_PAST_CLASSES, ahead: Tensor | None = None,
                transient: bool = False, damped: bool = False,
-               heading: tuple[Tensor, Tensor] | None = None, frame: Tensor | None = None) -> tuple[OSPParams, dict]:
+               heading: tuple[Tensor, Tensor] | None = None, frame: Tensor | None = None,
+               free_decay: bool = False) -> tuple[OSPParams, dict]:
     """Maximise the composite predictive likelihood of (y, z) over the classes' sds, pi and (with ``fit_sigma_x``)
     sigma_x. ``damped``: the free steps' damping ``free_rho`` too (``OSPParams.free_rho``), jointly with the free-step sds;
     else the walk (``free_rho`` = 1). ``heading`` (speed [B], unit [B, 2], ``osp_pyro.drift.observed_heading``):
@@ -238,7 +259,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     ahead and one for the others (``OSPParams.ahead_scale_probs``, ``scale_probs``); long (``vehicle_context``'s
     levels): a third for a vehicle along the walking line (``inline_scale_probs``); None: one table.
     ``frame`` [B, 2] (``osp_pyro.model.transient_frame``): the transient anisotropic in that frame, its along factor
-    b per transient fitted too (``OSPParams.transient_along``, ``heading_nll``); needs ``transient``.
+    b per transient fitted too (``OSPParams.transient_along``, ``heading_nll``); needs ``transient``. ``free_decay``:
+    each class transient's decay on the free steps fitted on its own (``OSPParams.class_transient_free_rhos``).
 
     ``past_classes`` P: the classes are the pairs (observed-window sd, one of P) x (free-step sd, one of
     ``n_classes``), with a joint prior table pi; the free-step sd of a window is then inferred from its observed
@@ -248,7 +270,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
         raise ValueError(f"n_classes and past_classes must be >= 1, got {n_classes} and {past_classes}")
     dt, P = params.dt, past_classes or 1
     tables = 1 if ahead is None else 2 if ahead.dtype == torch.bool else 3     # long: vehicle_context's levels
-    theta = _start(params, n_classes, past_classes, tables, transient, damped, heading is not None, frame is not None)
+    theta = _start(params, n_classes, past_classes, tables, transient, damped, heading is not None, frame is not None,
+                   free_decay)
     free = [k for k in theta if fit_sigma_x or k != "log_obs"]
     theta = {k: v.clone().requires_grad_(k in free) for k, v in theta.items()}
     opt = ClippedAdam([theta[k] for k in free], lr=lr)                # Adam, no clipping, no decay
@@ -256,13 +279,7 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
     row = None if ahead is None else ahead.long()
     shared = n_classes if past_classes is not None else 1              # P J classes: J of them per observed sd
 
-    def transient_of():
-        if not transient:
-            return None
-        scale, rho = theta["log_transient"].exp(), torch.sigmoid(theta["logit_rho"])
-        if transient == "class":              # [P J, 1, 1]: class k = (p, j) has transient p (tied classes: k)
-            scale, rho = (a.repeat_interleave(shared)[:, None, None] for a in (scale, rho))
-        return scale, rho
+    transient_of = lambda: _transient_of(theta, transient, shared)   # noqa: E731
 
     def along_of() -> Tensor:                 # [P J] b_c of every class
         return theta["log_b"].exp().repeat_interleave(shared if transient == "class" else P * n_classes)
@@ -303,7 +320,8 @@ def fit_scales(y: Tensor, z: Tensor, params: OSPParams, n_classes: int = DEFAULT
               "transient": transient if transient == "class" else bool(transient)}
     # the options' records only when on (the walk's record as before: a default fit's file is unchanged)
     record.update({k: v for k, v, on in (("free_steps", "damped", damped), ("preferred_speed", True, heading is not None),
-                                         ("transient_axes", "heading", frame is not None)) if on})
+                                         ("transient_axes", "heading", frame is not None),
+                                         ("transient_free_decay", True, free_decay)) if on})
     return fitted, record
 
 
@@ -320,11 +338,13 @@ def with_shape(params: OSPParams, theta: dict, preferred: bool, along: Tensor | 
 
 def with_transient(params: OSPParams, tr: tuple | None, per_class: bool) -> OSPParams:
     """``params`` with the fitted transient ``tr`` (scale, rho; None: none): one shared, or one per class
-    (``OSPParams.class_transient_scales``, the [P J, 1, 1] tensors of ``fit_scales``' ``transient_of``)."""
+    (``OSPParams.class_transient_scales``, the [P J, 1, 1] tensors of ``fit_scales``' ``transient_of``; a third: the
+    free steps' decay, ``class_transient_free_rhos``)."""
     if per_class:
         return params.replace(transient_scale=0.0, transient_rho=0.0,
                               class_transient_scales=tuple(float(a) for a in tr[0].flatten()),
-                              class_transient_rhos=tuple(float(a) for a in tr[1].flatten()))
+                              class_transient_rhos=tuple(float(a) for a in tr[1].flatten()),
+                              class_transient_free_rhos=tuple(float(a) for a in tr[2].flatten()) if len(tr) > 2 else ())
     return params.replace(transient_scale=0.0 if tr is None else float(tr[0]),
                           transient_rho=0.0 if tr is None else float(tr[1]), class_transient_scales=(),
                           class_transient_rhos=())
@@ -334,7 +354,7 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
                       iters: int = 200, lr: float = 0.05, fit_sigma_x: bool = True,
                       past_classes: int | None = DEFAULT_PAST_CLASSES, ahead_prior: bool = True,
                       transient: bool = False, damped: bool = False, preferred: bool = False,
-                      inline: bool = False, axes: str = "isotropic") -> ScaleFit:
+                      inline: bool = False, axes: str = "isotropic", free_decay: bool = False) -> ScaleFit:
     """Fit (pi, s, sigma_v) on every ``every``-th window of ``table`` (the training clips only: the caller selects
     them); ``params`` gives sigma_x, dt and the starting sigma_v. With no window (tracks too short) the input is
     returned with J = 1 and the reason in the record. ``ahead_prior``: a second prior table for the windows with a
@@ -342,7 +362,8 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
     the record); ``damped``: the free steps' damping too (``fit_scales``); ``preferred``: the preferred-speed drift
     too (``fit_scales(heading=...)``); ``inline``: three prior tables (``geometry.vehicle_context``: none, a vehicle
     ahead crossing, one along the walking line; two if a level has no window); ``axes`` (``TRANSIENT_AXES``):
-    ``"heading"``, the transient anisotropic in the observed heading's frame (``fit_scales(frame=...)``)."""
+    ``"heading"``, the transient anisotropic in the observed heading's frame (``fit_scales(frame=...)``);
+    ``free_decay``: the class transients' own decay on the free steps (``fit_scales(free_decay=True)``)."""
     if axes not in TRANSIENT_AXES:
         raise ValueError(f"transient_axes must be one of {list(TRANSIENT_AXES)}, got {axes!r}")
     windows = make_windows(table, min_vehicle_speed=params.min_vehicle_speed)
@@ -366,7 +387,8 @@ def fit_scale_classes(table: pd.DataFrame, params: OSPParams, n_classes: int = D
     heading = observed_heading(chosen.observed.double(), windows.dt) if preferred else None
     frame = transient_frame(chosen.observed.double(), params) if axes == "heading" else None
     fitted, info = fit_scales(y, z, params, n_classes, iters, lr, fit_sigma_x=fit_sigma_x, past_classes=past_classes,
-                              ahead=ahead, transient=transient, damped=damped, heading=heading, frame=frame)
+                              ahead=ahead, transient=transient, damped=damped, heading=heading, frame=frame,
+                              free_decay=free_decay)
     info = {**info, "warnings": degenerate_classes(fitted, len(idx))}
     for line in info["warnings"]:
         log.warning(line)

@@ -483,7 +483,8 @@ def class_weights(ctx: Context, obs: Tensor, y: Tensor, veh: Vehicles, rows: Ten
     scales = torch.tensor(p.free_scales, dtype=torch.float64)                   # f_c: the free steps' sd factor
     ahead = vehicle_ahead(obs, veh.pos, veh.mask, p) if p.ahead_scale_probs else None
     log_prior = p.scale_prior(ahead).log().expand(len(obs), p.n_scales)         # [B, J] log pi_c(a)
-    rhos = torch.tensor(p.transients[1], dtype=torch.float64) if p.class_transient_scales else None
+    # the forward's decay of each sample's e_29: its class's rate on the free steps (OSPParams.free_transient_rhos)
+    rhos = torch.tensor(p.free_transient_rhos, dtype=torch.float64) if p.class_transient_scales else None
 
     def v29(step: Step) -> Tensor:                                              # [W, K, 2] v_29 - centre
         return step.particles.column(-1)
