@@ -227,6 +227,7 @@ def at_place(params: OSPParams, site: str | None = None, effect: PlaceEffect | N
     return params.replace(
         class_transient_scales=per_node(params.class_transient_scales),
         class_transient_rhos=per_node(params.class_transient_rhos),
+        class_transient_free_rhos=per_node(params.class_transient_free_rhos),
         sigma_v=sigma_v, sigma_x=pop_sigma_x(params) * math.exp(xi),
         velocity_scales=tuple(s_c for s_c in pop.velocity_scales for _ in w),
         future_scales=tuple(f_c * fk / math.exp(zeta) for f_c in pop.future_scales for fk in factors),

@@ -40,14 +40,17 @@ def test_a_vanishing_transient_gives_the_closed_form_likelihood(scales):
     assert torch.allclose(tiny.nll(*args), plain.nll(*args), rtol=1e-9, atol=1e-9)
 
 
-def test_the_likelihood_with_transients_is_gaussian_conditioning_on_the_models_covariance():
+@pytest.mark.parametrize("free", [None, (0.5, 0.9)])
+def test_the_likelihood_with_transients_is_gaussian_conditioning_on_the_models_covariance(free):
     """Each window's -sum_h log sum_c p(c | y) N(z_h; E[z_h | y, c], Var[z_h | y, c] I), written out from the
     velocities' prior covariance (the class's walk and its transient, ``osp_model``'s) with the composite
-    likelihood's iid velocity noise sigma_x exp(xi) / dt, at each window's place."""
+    likelihood's iid velocity noise sigma_x exp(xi) / dt, at each window's place; ``free``: the transients' own decay
+    on the free steps (``OSPParams.class_transient_free_rhos``)."""
     w = simulated_windows([0.0, 0.3], n=4)
     place = torch.tensor([0] * 4 + [1] * 4)
     tr = ((0.05, 0.1), (0.8, 0.95))
-    p = sim_params().replace(velocity_scales=(1.0, 2.5), class_transient_scales=tr[0], class_transient_rhos=tr[1])
+    p = sim_params().replace(velocity_scales=(1.0, 2.5), class_transient_scales=tr[0], class_transient_rhos=tr[1],
+                             class_transient_free_rhos=free or ())
     pop = base_population(p)
     logits, _, delta, eta, zeta, xi = args = place_args(pop, seed=1)
     got = PlaceData(w, p, pop, place).nll(*args)
@@ -65,7 +68,8 @@ def test_the_likelihood_with_transients_is_gaussian_conditioning_on_the_models_c
         for c in range(2):
             s = torch.tensor(p.velocity_scales[c] * p.sigma_v * math.exp(float(zeta[k])), dtype=D)
             f = torch.tensor(p.future_scales[c] * p.sigma_v * math.exp(float(eta[k])), dtype=D)
-            C = class_covariance(n_v, s, f, switch=m) + transient_covariance(n_v, tr[0][c], tr[1][c], switch=m)
+            C = class_covariance(n_v, s, f, switch=m) + transient_covariance(n_v, tr[0][c], tr[1][c], switch=m,
+                                                                             free_rho=free and free[c])
             r2 = (p.sigma_x / p.dt) ** 2 * math.exp(2 * float(xi[k]))
             Syy = C[:m, :m] + r2 * torch.eye(m, dtype=D)
             Szy = A @ C[:, :m]

@@ -1,6 +1,7 @@
 """The transient's own decay on the free steps (``OSPParams.class_transient_free_rhos``, fit option
 ``transient_free_decay``): rho_f = rho is the model without it; the model's free steps, the closed form and the
-sampler's predictive against each other; the fit's recovery of rho_f; the methods and levels that must refuse it."""
+sampler's predictive against each other; the fit's recovery of rho_f, and at a new place; the methods that must refuse
+it (the place level's likelihood with it: tests/test_places_transient.py)."""
 from __future__ import annotations
 
 import json
@@ -83,7 +84,22 @@ def test_fit_recovers_the_free_decay():
     assert info["loss"] < base["loss"]
 
 
-def test_methods_and_levels_without_it_refuse_it():
+def test_adapt_refits_the_files_free_decay_at_the_place():
+    """A file with the free steps' decay adapts to a place with rho_f refitted there, as the class table is."""
+    from inference.fit.place import adapt
+    from osp_pyro.place import at_place
+    from osp_pyro.simulate import simulate_scene
+    from tests.test_places import with_population
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    P = at_place(with_population()).replace(dt=0.1)
+    n = P.n_scales
+    P = P.replace(class_transient_scales=(0.05,) * n, class_transient_rhos=(0.9,) * n,
+                  class_transient_free_rhos=(0.5,) * n)
+    q = adapt(P, scene.table, site="new", refit=True).params
+    assert q.free_transient_decay and q.class_transient_free_rhos != P.class_transient_free_rhos
+
+
+def test_methods_without_it_refuse_it():
     check_model_parts(["osp", "osp-no-vehicles", "osp-av"], FREE.parts)
     for method in ("osp-smc", "osp-nuts", "osp-guide", "osp-compat", "osp-csis"):
         with pytest.raises(ValueError, match="transient_free_decay"):

@@ -109,7 +109,7 @@ class PlaceData:
         if self.transient is not None:     # distinct (observed-window sd, transient) triples instead; and y y' [B, m^2]
             keys = torch.stack([torch.tensor(pop.velocity_scales, dtype=torch.float64), *self.transient], -1)
             keys, self.of_class = torch.unique(keys, dim=0, return_inverse=True)      # [U, 3]
-            self.past, self.transient = keys[:, 0] * sigma_v, (keys[:, 1], keys[:, 2])
+            self.past, self.transient = keys[:, 0] * sigma_v, tuple(keys[:, k] for k in range(1, keys.shape[1]))
             # the windows in place order, so that each place's terms are one matrix product over its own windows
             order = torch.argsort(place, stable=True)
             self.unsort = torch.argsort(order)
@@ -136,7 +136,9 @@ class PlaceData:
             return None
         scales, rhos = params.transients
         step = len(scales) // pop.n_classes          # parameters at a place: each class's transient at its nodes
-        return tuple(torch.tensor(a[::step], dtype=torch.float64) for a in (scales, rhos))
+        # with its own decay on the free steps, a third: (scales, rhos, free-step rhos)
+        values = (scales, rhos, params.free_transient_rhos) if params.free_transient_decay else (scales, rhos)
+        return tuple(torch.tensor(a[::step], dtype=torch.float64) for a in values)
 
     def __len__(self) -> int:
         return len(self.place)
@@ -187,7 +189,8 @@ class PlaceData:
         s = self.past * zeta.exp()[:, None]                                           # [P, U]
         r2 = self.obs_var * (torch.zeros_like(zeta) if xi is None else 2 * xi).exp()   # [P]
         C = (class_covariance(n_v, s[..., None, None], torch.zeros(()), switch=m)
-             + transient_covariance(n_v, self.transient[0][:, None, None], self.transient[1][:, None, None], m))
+             + transient_covariance(n_v, *(t[:, None, None] for t in self.transient[:2]), m,
+                                    self.transient[2][:, None, None] if len(self.transient) > 2 else None))
         L = torch.linalg.cholesky(C[..., :m, :m] + r2[:, None, None, None] * torch.eye(m, dtype=torch.float64))
         Czy = A @ C[..., :m]                                                          # [P, U, H, m]
         G = torch.cholesky_solve(Czy.transpose(-1, -2), L).transpose(-1, -2)         # [P, U, H, m]
@@ -340,8 +343,6 @@ def fit_population(table: pd.DataFrame, params: OSPParams, *, every: int = 16, i
         raise PlaceFitError("the place level has no table for a vehicle along the walking line (inline_prior)")
     if params.heading_transient:    # its closed form (Places.observed_terms) has the isotropic transient only
         raise PlaceFitError("the place level has no heading-frame transient (transient_axes 'heading')")
-    if params.free_transient_decay:    # nor the transient's own decay on the free steps
-        raise PlaceFitError("the place level has no free-step decay of the transient (transient_free_decay)")
     return population_of_windows(_windows(table, params, every, "the population's training data"), params,
                                  iters=iters, seed=seed, every=every, t0=t0)
 
@@ -442,7 +443,7 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     with torch_threads(1):      # many small operations: one thread, as the route's scale step (fit.routes)
         sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
                                ahead_prior=bool(pop.ahead_logits), transient=transient, damped=params.damped,
-                               preferred=params.drifting)
+                               preferred=params.drifting, free_decay=params.free_transient_decay)
     sites = sorted(set(windows.sites))
     name = site or (sites[0] if len(sites) == 1 else "adapted")
     J = pop.n_logits

@@ -98,8 +98,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     (``OSPParams.inline_scale_probs``; no place level then); ``transient_axes`` (``TRANSIENT_AXES``) ``"heading"``
     fits the transient anisotropic in the observed heading's frame (``OSPParams.transient_along``; needs a transient
     and J > 1; no place level then, whose closed form is isotropic); ``transient_free_decay`` fits the class
-    transients' own decay on the free steps (``OSPParams.class_transient_free_rhos``; needs transient ``"class"``, no
-    place level then); ``kwargs`` go to the route's function."""
+    transients' own decay on the free steps (``OSPParams.class_transient_free_rhos``; needs transient ``"class"``);
+    ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
