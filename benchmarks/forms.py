@@ -33,6 +33,14 @@ FORMS = {
     "transients + damped + preferred speed + no yield": (
         {"transient": "class", "free_steps": "damped", "preferred_speed": True, "yield_form": "none"},
         ["--transient", "class", "--free-steps", "damped", "--preferred-speed", "--yield-form", "none"]),
+    "transients + damped + free decay": (
+        {"transient": "class", "free_steps": "damped", "transient_free_decay": True},
+        ["--transient", "class", "--free-steps", "damped", "--transient-free-decay"]),
+    "transients + damped + free decay + preferred speed + no yield": (
+        {"transient": "class", "free_steps": "damped", "transient_free_decay": True, "preferred_speed": True,
+         "yield_form": "none"},
+        ["--transient", "class", "--free-steps", "damped", "--transient-free-decay", "--preferred-speed",
+         "--yield-form", "none"]),
 }
 PROTOCOLS = ["DUT cv:4", "DUT cv:scene", "DUT cv:scene-adapt", "citr_dev cv:4", "citr_dev adapt:P"]
 METHODS = ["--method", "osp-no-vehicles,osp", "--subset", "all,interacting", "--compare", "osp,osp-no-vehicles"]

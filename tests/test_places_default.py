@@ -152,6 +152,12 @@ def test_fit_takes_the_model_options_by_flag(tt_dut, tmp_path, capsys):
     assert len(set(p.transients[0])) > 1 and 0 < p.free_rho < 1
     said = capsys.readouterr().out
     assert "transients: sd" in said and "damped free steps: rho" in said
+    out3 = tmp_path / "r.json"
+    assert main(["fit", "--clips", "intersection_01", "--transient", "class", "--transient-free-decay",
+                 "--no-places", "--out", str(out3)]) == 0
+    r = OSPParams.load(out3)
+    assert "transient free decay" in r.parts and len(r.class_transient_free_rhos) == len(r.class_transient_rhos)
+    assert "transient decay on the predicted steps" in capsys.readouterr().out
     out2 = tmp_path / "q.json"
     assert main(["fit", "--clips", "intersection_01", "--preferred-speed", "--yield-form", "none", "--no-places",
                  "--out", str(out2)]) == 0

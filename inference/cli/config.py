@@ -89,6 +89,7 @@ class FitArgs(DataArgs):
     yield_form: str = DEFAULT_YIELD_FORM    # inference.fit.YIELD_FORMS: the paper's f_u scaling, or none
     inline_prior: bool = DEFAULT_INLINE_PRIOR         # a third class-prior table for a vehicle ahead in line
     transient_axes: str = DEFAULT_TRANSIENT_AXES      # inference.fit.TRANSIENT_AXES: the transient's axes
+    transient_free_decay: bool = False                # each class transient's own decay on the predicted steps
     out: str = "outputs/params.json"
 
 

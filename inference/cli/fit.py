@@ -66,7 +66,8 @@ def cmd_fit(args) -> None:
     rf = fit_route(table, method, clips=args.clips, seed=args.seed, use_all=args.use_all, progress=True,
                    scale_classes=args.scale_classes, places=args.places, transient=TRANSIENTS[args.transient],
                    free_steps=args.free_steps, preferred_speed=args.preferred_speed, yield_form=args.yield_form,
-                   inline_prior=args.inline_prior, transient_axes=args.transient_axes, **kwargs)
+                   inline_prior=args.inline_prior, transient_axes=args.transient_axes,
+                   transient_free_decay=args.transient_free_decay, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})
@@ -95,6 +96,9 @@ def cmd_fit(args) -> None:
     if params.heading_transient:
         print(f"transient axes: sd x {[round(x, 3) for x in params.transient_along]} along the observed heading, "
               "/ the same across it (one per class)")
+    if params.free_transient_decay:
+        print(f"transient decay on the predicted steps: {[round(x, 3) for x in params.class_transient_free_rhos]} per "
+              "step (one per class)")
     if params.damped:
         print(f"damped free steps: rho = {params.free_rho:.4f} per step")
     if params.preferred_speed:

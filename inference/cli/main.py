@@ -224,6 +224,9 @@ def add_fit(sub) -> argparse.ArgumentParser:
                    help="isotropic: the transient's one sd on both axes; heading: its sd x b along the observed "
                         "heading and / b across it, b fitted per class (needs --transient; the place level does not "
                         "take it: no population is written) (default %(default)s)")
+    p.add_argument("--transient-free-decay", action="store_true",
+                   help="each class's transient decays at a fitted rate of its own once the forecast starts, not at "
+                        "its observed one (needs --transient class)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p
