@@ -89,7 +89,7 @@ def test_potential_is_prior_plus_the_evidence_likelihood_on_a_full_window():
             z = torch.randn(30, 2, generator=g, dtype=torch.float64, requires_grad=True)
             v = to_v(z)[None, None]
             a, b_ = fn({"z": z}), -(log_prior(v) + log_likelihood(wb, v, IND)).sum()
-            consts.append(float(a - b_))
+            consts.append(float((a - b_).detach()))
             ga, = torch.autograd.grad(a, z)
             gb, = torch.autograd.grad(b_, z)
             torch.testing.assert_close(ga, gb, rtol=1e-8, atol=1e-8)

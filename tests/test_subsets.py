@@ -119,5 +119,5 @@ def test_site_subsets_select_each_scene_type(tt_dut):
     w = make_windows(pd.concat([load(tt_dut / f"{c}.txt", "tt") for c in ("intersection_05", "roundabout_02")]))
     inter, rb = subset_mask(w, "intersection"), subset_mask(w, "roundabout")
     assert "intersection" in SUBSETS and "roundabout" in SUBSETS
-    assert (inter == torch.from_numpy((w.index["clip"] == "intersection_05").to_numpy())).all()
+    assert (inter == torch.from_numpy((w.index["clip"] == "intersection_05").to_numpy(copy=True))).all()
     assert (inter ^ rb).all() and inter.any() and rb.any()
