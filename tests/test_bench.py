@@ -87,3 +87,18 @@ def test_bench_original_refuses_what_is_not_the_original_before_any_work(tmp_pat
     assert "not a checkout of umautobots/osp" in capsys.readouterr().err
     assert main(["bench", "fit", "--original", str(tmp_path)]) == 2
     assert "only bench predict times the original" in capsys.readouterr().err
+
+
+def test_the_dask_runs_counts_sum_as_run_chunks_does_a_count_only_some_chunks_have_included():
+    """bench predict --scheduler: the tasks' diagnostics summed like ``run_chunks``' (``step_gain``, the windows
+    the gain-h step refined, is in a chunk's info only where one was: a KeyError before), and a real difference is
+    still an error."""
+    forked = {"n_windows": 6, "collapsed": 1, "step_gain": 2, "ess_sum": 300.0}
+    tasks = [{"n_windows": 2, "collapsed": 0, "ess_sum": 100.0},
+             {"n_windows": 2, "collapsed": 1, "step_gain": 2, "ess_sum": 120.0},
+             {"n_windows": 2, "collapsed": 0, "ess_sum": 80.0}]
+    bench.check_same_counts(tasks, forked)
+    with pytest.raises(RuntimeError, match="differ"):
+        bench.check_same_counts(tasks[:2] + [{**tasks[2], "step_gain": 1}], forked)
+    with pytest.raises(RuntimeError, match="differ"):
+        bench.check_same_counts(tasks[:2] + [{**tasks[2], "ess_sum": 81.0}], forked)

@@ -213,6 +213,19 @@ def beside_original(original: dict, ms_per_window: float) -> dict:
             "ratio_to_original": round(ms / ms_per_window, 2)}
 
 
+def check_same_counts(infos: list[dict], forked_info: dict) -> None:
+    """The Dask tasks' diagnostics ``infos``, summed as ``run_chunks`` sums its chunks' (a count only some chunks
+    have, such as ``step_gain``, the windows refined, counts 0 elsewhere), equal the forked run's: the same windows
+    and noise give the same counts (``ess_sum``, a float sum in another order, to 1e-9); else a RuntimeError."""
+    from inference.sampling.sampler import add_info
+    total = {}
+    for info in infos:
+        add_info(total, info)
+    if any(total.get(k, 0) != v for k, v in forked_info.items() if k != "ess_sum") or \
+            not np.isclose(total["ess_sum"], forked_info["ess_sum"], rtol=1e-9):
+        raise RuntimeError(f"bench predict: the Dask run's diagnostics {total} differ from the forked run's")
+
+
 def bench_predict_dask(spec: str, quick: bool, name: str, n: int, chunk: int, forked_seconds: float,
                        forked_info: dict) -> dict:
     """Bench predict's chunks as Dask tasks on ``spec``, one chunk a task, on warm workers: the cluster is
@@ -225,11 +238,7 @@ def bench_predict_dask(spec: str, quick: bool, name: str, n: int, chunk: int, fo
         ranges = [(a, a + chunk) for a in range(0, n, chunk)]
         infos, seconds, warm_seconds = run_warm(client, predict_state, (quick, name), predict_chunks, ranges)
         n_workers = len(client.scheduler_info()["workers"])
-    total = {k: sum(i[k] for i in infos) for k in forked_info}
-    # the same windows and noise give the same counts (ess_sum: a float sum, in another order)
-    if any(total[k] != v for k, v in forked_info.items() if k != "ess_sum") or \
-            not np.isclose(total["ess_sum"], forked_info["ess_sum"], rtol=1e-9):
-        raise RuntimeError(f"bench predict: the Dask run's diagnostics {total} differ from the forked run's")
+    check_same_counts(infos, forked_info)
     return {"seconds": round(seconds, 3), "forked_seconds": round(forked_seconds, 3), "cpu_seconds": None,
             "us_per_pedestrian_window": round(1e6 * seconds / n, 1), "scheduler": spec,
             "dask_workers": n_workers, "dask_tasks": len(ranges), "dask_warm_seconds": round(warm_seconds, 3),
