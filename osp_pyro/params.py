@@ -318,7 +318,7 @@ class OSPParams:
     @property
     def parts(self) -> frozenset[str]:
         """The optional parts of the model these parameters have (``"transients"``, ``"damped free steps"``,
-        ``"preferred speed"``, ``"heading transients"``): a method whose model lacks one must refuse them
+        ``"preferred speed"``, ``"heading transients"``, ``"transient free decay"``): a method whose model lacks one must refuse them
         (``inference.evaluation.methods.check_model_parts``)."""
         return frozenset(name for name, has in (("transients", self.has_transient),
                                                 ("damped free steps", self.damped),

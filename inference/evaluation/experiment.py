@@ -23,7 +23,7 @@ from inference.evaluation.crossval import (
 )
 from inference.evaluation.evaluate import compare, evaluate
 from inference.evaluation.headroom import fold_of, headroom
-from inference.evaluation.methods import check_model_parts, check_options
+from inference.evaluation.methods import check_model_parts, check_options, fitted_parts
 from inference.evaluation.metrics import HDR_LEVELS, hdr_coverage
 from inference.evaluation.subsets import subset_mask
 from inference.fit import (
@@ -123,13 +123,8 @@ def check_request(spec: ParamsSpec, table: pd.DataFrame, windows: Windows, metho
     # without them
     given = params_given if params_given is not None else adapt_from
     opts = {"transient": DEFAULT_TRANSIENT, "free_steps": DEFAULT_FREE_STEPS,
-            "preferred_speed": DEFAULT_PREFERRED_SPEED, "transient_axes": DEFAULT_TRANSIENT_AXES,
-            "transient_free_decay": False, **fit.options}
-    fitted = {"transients": bool(opts["transient"]), "damped free steps": opts["free_steps"] == "damped",
-              "preferred speed": bool(opts["preferred_speed"]),
-              "heading transients": opts["transient_axes"] == "heading",
-              "transient free decay": bool(opts["transient_free_decay"])}
-    parts = given.parts if given is not None else {p for p, has in fitted.items() if spec.fitted_here and has}
+            "preferred_speed": DEFAULT_PREFERRED_SPEED, "transient_axes": DEFAULT_TRANSIENT_AXES, **fit.options}
+    parts = given.parts if given is not None else (fitted_parts(opts) if spec.fitted_here else set())
     check_model_parts(methods, parts, config.paper_compat)
     return params_given, adapt_from
 

@@ -90,6 +90,19 @@ def check_options(methods, options, paper_compat: bool = False) -> dict[str, Opt
     return parse_options(options, {m: resolve(m, paper_compat).options for m in methods})
 
 
+# Each optional part of the model (``OSPParams.parts``): the fit option that makes it and whether a value does.
+PART_OPTIONS = {"transients": ("transient", bool),
+                "damped free steps": ("free_steps", lambda v: v == "damped"),
+                "preferred speed": ("preferred_speed", bool),
+                "heading transients": ("transient_axes", lambda v: v == "heading"),
+                "transient free decay": ("transient_free_decay", bool)}
+
+
+def fitted_parts(options: dict) -> set[str]:
+    """The optional parts of the model a fit with these fit ``options`` has (an option not given: off)."""
+    return {part for part, (key, makes) in PART_OPTIONS.items() if key in options and makes(options[key])}
+
+
 def check_model_parts(methods, parts, paper_compat: bool = False) -> None:
     """Raise if parameters whose model has optional parts (``parts``, as ``OSPParams.parts`` names them) would go to
     a method whose model lacks one: it would predict another model than the file's without a word (the baselines
@@ -100,10 +113,7 @@ def check_model_parts(methods, parts, paper_compat: bool = False) -> None:
     blind = [m for m, gap in missing.items() if gap]
     if blind:
         able = sorted(m for m, d in METHODS.items() if set(lacking) <= d.parts)
-        option = " and ".join({"transients": "transient", "damped free steps": "free_steps",
-                               "preferred speed": "preferred_speed", "heading transients": "transient_axes",
-                               "transient free decay": "transient_free_decay"}[p]
-                             for p in lacking)
+        option = " and ".join(PART_OPTIONS[p][0] for p in lacking)
         raise ValueError(f"method(s) {', '.join(blind)}{' (--paper-compat)' if paper_compat else ''}: the model has no "
                          f"{' and no '.join(lacking)}, but the parameters have them (the fit option {option}); use "
                          f"{', '.join(able)}, or parameters fitted without them")
