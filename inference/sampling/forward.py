@@ -27,9 +27,10 @@ from torch import Tensor
 from inference.sampling.context import Context
 from inference.sampling.proposal import Bank
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
+from inference.util import kernels
 from osp_pyro.drift import decay_tables
 from osp_pyro.functions import influence
-from osp_pyro.geometry import dot2, possible_candidate
+from osp_pyro.geometry import EPS_V, FLOOR, dot2, possible_candidate
 from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
@@ -331,6 +332,10 @@ class Forward:
                 self.apply(act[ry // K], ry % K, j, gx, vv[yld, 0], vv[yld, 1])
 
     def run(self, n_pred: int) -> None:
+        kern = fused_kernel(self)
+        if kern is not None:
+            self.run_fused(kern, n_pred)
+            return
         for j in range(n_pred):                        # step s = j + 1: state at frame 29 + j, x_{30 + j}
             poss = self.possible(j)
             npos = poss.sum(-1)
@@ -349,6 +354,44 @@ class Forward:
                 multi = (npos > 0).nonzero().squeeze(-1)
             if len(multi):
                 self.step_general(multi, j)
+
+
+def fused_kernel(fw: Forward):
+    """The compiled ``forward_step`` (``inference.util.kernels``) where it is the same function as ``run``'s torch
+    path: the fast kernel in float32 with the random walk, without transient or drift; else None."""
+    ctx = fw.ctx
+    if not (ctx.fast and ctx.dtype == torch.float32 and ctx.sigma_fwd != 0.0 and fw.e29 is None
+            and fw.drift is None):
+        return None
+    return kernels.fused()
+
+
+def run_fused(self: Forward, kern, n_pred: int) -> None:
+    """``Forward.run`` with each step's skip test, single- and two-vehicle draws and yields in one compiled call
+    (``fused.cpp``'s ``forward_step``, the same arithmetic); windows with more possible vehicles (V > 2) still go
+    through ``step_general``."""
+    ctx, p, kn, bank, K = self.ctx, self.ctx.params, self.ctx.kernel, self.ctx.bank, self.K
+    c = lambda t: t.contiguous()                                             # noqa: E731
+    scale = torch.empty(0, dtype=ctx.dtype) if self.scale is None else c(self.scale)
+    risk = kn.risk
+    consts = [p.dt, ctx.sigma_fwd, kn.l, p.u_max, risk.bias, risk.scale, risk.shift, risk.far, EPS_V, FLOOR,
+              risk.grid.shape[-1]]
+    args = (c(self.key), c(self.v29x), c(self.v29y), self.cx, self.cy, scale, c(bank.ccz_x), c(bank.ccz_y),
+            c(bank.cz_x), c(bank.cz_y), c(bank.thr), c(bank.uniform), self.table, n_pred, c(risk.grid.reshape(-1)),
+            c(kn.u), consts, self.V == 2)
+    for j in range(n_pred):
+        multi, yw, yk, dd, counts = kern.forward_step(j, self.R0[j], self.rcorr, self.thresh[j], *args)
+        steps, samples = counts.tolist()
+        self.stats["fwd_window_steps"] += steps
+        self.stats["fwd_samples"] += samples
+        if len(yw):
+            self.deltas.append((self.wins[yw] * K + yk, torch.full_like(yk, j), dd))
+            self.stats["fwd_yields"] += len(yw)
+        if len(multi):
+            self.step_general(multi, j)
+
+
+Forward.run_fused = run_fused
 
 
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,

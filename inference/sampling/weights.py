@@ -47,8 +47,9 @@ from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Bank, Proposal, smooth
 from inference.sampling.transient import transient_log_evidence, transient_mean
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
+from inference.util import kernels
 from osp_pyro.functions import influence
-from osp_pyro.geometry import dot2, vehicle_ahead
+from osp_pyro.geometry import EPS_V, FLOOR, dot2, vehicle_ahead
 from osp_pyro.interaction import mixture
 
 
@@ -113,18 +114,24 @@ def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor,
     dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
     vm = vmean[:, :n].reshape(B * n, 2).to(hot)
     dt, sx2 = p.dt, p.sigma_x ** 2
+    fused = fused_single(ctx, draws, n, rel, vel, nrm, lat, dx, vm, logr)
     for g, pairs, sls in slots(geo):
         block = max(1, ctx.max_elems // (K * g))
         for start in range(0, len(pairs), block):
             pr = pairs[start:start + block]
             sl = sls[start:start + block]
             b, t = pr // n, pr % n
+            stats["obs_pairs"] += len(pr)
+            stats["obs_elements"] += len(pr) * K * g
+            if g == 1 and fused is not None:         # the same as the branch below, logr accumulated in C++
+                att, yld = fused(pr, sl[:, 0])
+                if ctx.decisions:
+                    blocks.append(Responsibilities(b, t, sl, att, yld))
+                continue
             vm_p = vm[pr]
             vx, vy = draws.at(b, t)
             vx, vy = vx.add_(vm_p[:, :1]), vy.add_(vm_p[:, 1:])        # [P, K] sample velocities v_{t-1}
             d = dx[pr]
-            stats["obs_pairs"] += len(pr)
-            stats["obs_elements"] += len(pr) * K * g
             if g == 1 and ctx.fast:
                 lr, att, yld = _single_log_ratio(ctx, pr, sl[:, 0], rel, vel, nrm, lat, vx, vy, d)
             else:
@@ -146,6 +153,51 @@ def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor,
             if ctx.decisions:
                 blocks.append(Responsibilities(b, t, sl, att, yld))
     return LogRatio(logr, stats, blocks)
+
+
+ROWS: dict[int, tuple] = {}            # draw_major of the class tables in use, by id (with the tables, kept alive)
+
+
+def draw_major(tables: ClassTables) -> Tensor:
+    """[J M, n_obs, 2]: ``tables``' deviations with draw c M + r's steps and axes in one row (the same values),
+    built on first use by the fused kernel, once per process and gain."""
+    if id(tables.dev_x) not in ROWS:
+        while len(ROWS) >= MAX_TABLES:
+            ROWS.pop(next(iter(ROWS)))
+        ROWS[id(tables.dev_x)] = (tables.dev_x, torch.stack([tables.dev_x.T, tables.dev_y.T], -1).contiguous())
+    return ROWS[id(tables.dev_x)][1]
+
+
+def fused_single(ctx: Context, draws: BankDraws | ClassDraws, n: int, rel: Tensor, vel: Tensor, nrm: Tensor,
+                 lat: Tensor, dx: Tensor, vm: Tensor, logr: Tensor):
+    """``_single_log_ratio`` of a block and its ``logr.index_add_`` in one compiled call (``inference.util.kernels``:
+    the same arithmetic, the draws gathered in it): a function of the block's pairs ``pr`` [P] and slots [P] giving
+    (P(r = i | v) [P, K, 1], P(q = 0 | v) [P, K]) or (None, None); None where the kernel is not the same function
+    (not built, not the fast kernel, not float32)."""
+    kern = kernels.fused()
+    if kern is None or not ctx.fast or ctx.dtype != torch.float32:
+        return None
+    p, kn, K = ctx.params, ctx.kernel, logr.shape[1]
+    if isinstance(draws, ClassDraws):
+        # the deviations draw-major, (step, axis) in a row (``draw_major``): a window's consecutive steps share
+        # cache lines, where the step-major tables cost a cache miss per draw and step
+        rows = draw_major(draws.tables)
+        gather = (rows[..., 0], rows[..., 1], 2, 2 * rows.shape[1], draws.dev_row.contiguous(), draws.rel_x,
+                  draws.rel_y, draws.rel_x.shape[1], draws.mean_row.contiguous())
+    else:                                  # Bank.take: row t of the doubled tables, columns key .. key + K - 1
+        dev = draws.prop
+        empty = torch.empty(0, dtype=ctx.dtype)
+        gather = (dev.dev_x, dev.dev_y, dev.dev_x.shape[1], 1, draws.rows[:, :1] + torch.arange(K), empty, empty, 0,
+                  torch.empty(0, dtype=torch.long))
+    c = [p.dt, p.sigma_x ** 2, p.u_max, kn.risk.bias, kn.risk.scale, kn.risk.shift, kn.risk.far, EPS_V, FLOOR,
+         kn.risk.grid.shape[-1]]
+    tables = (rel.contiguous(), vel.contiguous(), nrm.contiguous(), lat.contiguous(), dx.contiguous(), vm.contiguous())
+    grid, u = kn.risk.grid.reshape(-1).contiguous(), kn.u.contiguous()
+
+    def run(pr: Tensor, slot: Tensor):
+        att, yld = kern.single_log_ratio(pr, slot.contiguous(), n, *tables, *gather, logr, grid, u, c, ctx.decisions)
+        return (att, yld) if ctx.decisions else (None, None)
+    return run
 
 
 def _single_log_ratio(ctx: Context, pr, i, rel, vel, nrm, lat, vx, vy, d) -> tuple[Tensor, Tensor | None,

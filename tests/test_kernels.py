@@ -1,0 +1,158 @@
+"""The fused C++ kernels (``inference.util.kernels``) against the torch code they replace: bit for bit, piece by piece
+and through the sampler (samples, weights, ESS, decisions), on random and DUT inputs. In CI (``CI=true``) the
+kernels must be the ones in use: a missing or stale build fails here instead of timing the torch fallback."""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from inference.util import kernels
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+needs_kernel = pytest.mark.skipif(kernels.load_module() is None and os.environ.get("CI") != "true",
+                                  reason="fused kernels not built (python -m inference.util.kernels build)")
+
+
+def test_ci_runs_the_fused_kernels():
+    """CI builds the kernels in setup.sh; there they must load (and so be what bench predict measures)."""
+    if os.environ.get("CI") != "true":
+        pytest.skip("outside CI the torch fallback is allowed")
+    assert kernels.in_use() == "fused", (
+        f"the fused kernels are not in use: {kernels.BUILD_DIR / (kernels.module_name() + '.so')} missing or not "
+        f"for capability {kernels.capability()}; run python -m inference.util.kernels build")
+
+
+def test_more_threads_use_the_torch_path():
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert kernels.fused() is None
+    finally:
+        torch.set_num_threads(old)
+
+
+@pytest.fixture
+def path(monkeypatch):
+    """Switch between the torch path and the fused one: ``path("torch")`` / ``path("fused")``."""
+    def use(mode: str) -> None:
+        monkeypatch.setenv("OSP_KERNEL", mode)
+        kernels.reload()
+    yield use
+    monkeypatch.delenv("OSP_KERNEL", raising=False)
+    kernels.reload()
+
+
+@needs_kernel
+@pytest.mark.parametrize("n", [1, 5, 16, 31, 32, 33, 100, 1000, 4097, 70001])
+def test_transcendentals_equal_torch(n):
+    """log10_ / exp_ (MKL's VML), sigmoid and hypot (with the scalar tail of torch's vector loop) as torch's."""
+    k = kernels.fused()
+    g = torch.Generator().manual_seed(n)
+    x = torch.rand(n, generator=g) * 20 + 1e-6
+    y = torch.randn(n, generator=g) * 6
+    assert torch.equal(k.log10(x), x.log10())
+    assert torch.equal(k.exp(y), y.exp())
+    assert torch.equal(k.sigmoid(y), torch.sigmoid(y))
+    assert torch.equal(k.hypot(x, y), torch.hypot(x, y))
+
+
+def risk_constants(kn) -> list:
+    from osp_pyro.geometry import EPS_V, FLOOR
+    r = kn.risk
+    return [r.bias, r.scale, r.shift, r.far, EPS_V, FLOOR, r.grid.shape[-1]]
+
+
+@needs_kernel
+@pytest.mark.parametrize("preset", ["osp-pyro-dut", "anderson2020-ind"])
+@pytest.mark.parametrize("n", [1, 7, 33, 5000])
+def test_logit_and_influence_equal_torch(preset, n):
+    """Risk.logit (grid_sample's bilinear sum, the moving-apart case, the floors) and functions.influence."""
+    from inference.sampling.kernel import Kernel
+    from osp_pyro.functions import influence
+    from osp_pyro.params import get_params
+    p = get_params(preset)
+    kn = Kernel.of(p, p.l, torch.float32)
+    k = kernels.fused()
+    g = torch.Generator().manual_seed(n)
+    px, py = torch.randn(n, generator=g) * 10, torch.randn(n, generator=g) * 10
+    wx, wy = torch.randn(n, generator=g) * 3, torch.randn(n, generator=g) * 3
+    wx[::3] = 0.0                                                     # |w|^2 below EPS_V
+    px[::5], py[::5] = 1e-7, 0.0                                      # d below FLOOR
+    pp = torch.addcmul(px * px, py, py)
+    ref = kn.risk.logit(px, py, pp, wx.clone(), wy.clone())
+    assert torch.equal(k.logit(px, py, pp, wx, wy, kn.risk.grid.reshape(-1).contiguous(), risk_constants(kn)), ref)
+    lat = torch.randn(n, generator=g) * 4
+    lat[::4] = 0.0
+    lat[1::9] = 100.0                                                 # past u_max
+    assert torch.equal(k.influence(lat, kn.u, p.u_max), influence(lat, kn.u, p.u_max))
+
+
+@pytest.fixture(scope="module")
+def dut_windows():
+    from osp_pyro.data import dut_10hz_path, load, make_windows
+    return make_windows(load(dut_10hz_path(), "tt"))
+
+
+def both_paths(path, windows, preset: str, config=None) -> tuple:
+    """The sampler's prediction of ``windows`` by the torch path, then the fused one (``run_chunks``, unchecked:
+    one sample per window gives non-finite values on either path)."""
+    from inference.sampling import make_context, run_chunks
+    from inference.types import PredictConfig
+    from osp_pyro.params import get_params
+    params = get_params(preset)
+    config = config or PredictConfig(n_samples=100)
+    out = []
+    for mode in ("torch", "fused"):
+        path(mode)
+        assert kernels.in_use() == mode
+        ctx = make_context(params, config, windows.n_obs, windows.n_pred)
+        out.append(run_chunks(windows, params, config, ctx, 512)[0])
+    return tuple(out)
+
+
+def assert_same(a, b) -> None:
+    """Bit for bit (NaN where the other has NaN)."""
+    for name in ("samples", "weights", "ess", "p_attention", "p_none", "p_yield", "p_scale"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert torch.equal(x.isnan(), y.isnan()), name
+            assert torch.equal(x.nan_to_num(), y.nan_to_num()), f"{name}: max |diff| {float((x - y).abs().max())}"
+
+
+@needs_kernel
+@pytest.mark.parametrize("preset", ["osp-pyro-dut", "anderson2020-ind"])
+def test_sampler_equal_on_dut(path, dut_windows, preset):
+    """Every 40th DUT pedestrian-window plus the ones with the fewest effective samples (collapsed weights, the
+    gain-h refinement): J = 8 scale classes (``ClassDraws``) and J = 1 (``BankDraws``, no class factors)."""
+    w = dut_windows.select(torch.arange(0, len(dut_windows), 40))
+    a, b = both_paths(path, w, preset)
+    assert float(a.ess.min()) < 50.0                                   # some weak windows are in
+    assert_same(a, b)
+
+
+@needs_kernel
+def test_sampler_equal_edge_cases(path, dut_windows):
+    """One sample per window; no vehicles (nothing for the kernels to do); the float64 hot loop (torch path)."""
+    from inference.types import PredictConfig
+    w = dut_windows.select(torch.arange(3, len(dut_windows), 97))
+    assert_same(*both_paths(path, w, "osp-pyro-dut", PredictConfig(n_samples=1)))
+    assert_same(*both_paths(path, w, "osp-pyro-dut", PredictConfig(n_samples=20, vehicles="none")))
+    assert_same(*both_paths(path, w, "osp-pyro-dut", PredictConfig(n_samples=20, options={"dtype": "float64"})))
+
+
+@needs_kernel
+def test_forward_equal_on_simulated_scene(path):
+    """The embedded simulated scene (``osp_pyro.simulate``, strong yielding): the same yields and evaluated steps."""
+    from inference.types import PredictConfig
+    from osp_pyro.data import make_windows
+    from osp_pyro.simulate import embedded_scene
+    w = make_windows(embedded_scene().table)
+    for preset in ("osp-pyro-dut", "anderson2020-ind"):
+        a, b = both_paths(path, w, preset, PredictConfig(n_samples=50))
+        assert_same(a, b)
+        assert a.info["fwd_yields"] == b.info["fwd_yields"] > 0
+        assert a.info["fwd_window_steps"] == b.info["fwd_window_steps"]
