@@ -156,3 +156,26 @@ def test_forward_equal_on_simulated_scene(path):
         assert_same(a, b)
         assert a.info["fwd_yields"] == b.info["fwd_yields"] > 0
         assert a.info["fwd_window_steps"] == b.info["fwd_window_steps"]
+
+
+@needs_kernel
+@pytest.mark.parametrize("K", [1, 100])
+@pytest.mark.parametrize("classes", [True, False])
+def test_radii_equal_torch(path, K, classes):
+    """forward.radii (the skip test's balls) on random deviations, with and without class factors."""
+    from inference.sampling import make_context
+    from inference.sampling.forward import radii
+    from inference.types import PredictConfig
+    from osp_pyro.params import get_params
+    ctx = make_context(get_params("osp-pyro-dut"), PredictConfig(n_samples=K), 30, 50)
+    g = torch.Generator().manual_seed(K)
+    Bw = 77
+    key = torch.randint(0, ctx.bank.rows, (Bw,), generator=g)
+    dv = torch.rand(Bw, K, generator=g)
+    scale = torch.rand(Bw, K, generator=g) * 2 if classes else None
+    out = []
+    for mode in ("torch", "fused"):
+        path(mode)
+        out.append(radii(ctx, dv, key, scale, 50))
+    for a, b in zip(*out):
+        assert torch.equal(a, b)

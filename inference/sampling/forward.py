@@ -62,6 +62,12 @@ def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: i
     dt, sv = ctx.params.dt, ctx.sigma_fwd
     Bw, K = dv.shape
     ncz_t, nccz_t = norm_tables(ctx.bank)
+    kern = kernels.fused() if dv.dtype == torch.float32 else None
+    if kern is not None:                  # the same maxima in one pass per window (fused.cpp's radii)
+        s = torch.full_like(dv, sv) if scale is None else scale * sv
+        R0, Rv = kern.radii(ncz_t, nccz_t, key.contiguous(), dv.contiguous(), s.contiguous(),
+                            torch.arange(n_pred, dtype=dv.dtype) * dt, dt, MARGIN)
+        return R0, Rv.T
     windows = lambda t: t.as_strided((t.shape[0] - K + 1, K * n_pred), (n_pred, 1))   # row key: rows key .. + K
     s = torch.full_like(dv, sv) if scale is None else scale * sv
     jdt = torch.arange(n_pred, dtype=dv.dtype) * dt

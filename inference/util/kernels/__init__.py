@@ -22,7 +22,7 @@ BUILD_DIR = Path(__file__).with_name("_build")
 # the -m flags of torch's own kernels of each capability (at::vec::Vectorized must be the same code as torch's)
 ISA_FLAGS = {"AVX512": ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mfma"],
              "AVX2": ["-mavx2", "-mfma"], "DEFAULT": []}
-CFLAGS = ["-O2", "-ffp-contract=off"]          # fuse nothing the torch code does not (fused.cpp's header)
+CFLAGS = ["-O3", "-ffp-contract=off"]          # fuse nothing the torch code does not (fused.cpp's header)
 
 
 def capability() -> str:

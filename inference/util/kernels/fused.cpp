@@ -15,6 +15,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <vector>
 
 namespace {
@@ -203,15 +204,13 @@ std::vector<at::Tensor> forward_step(
   std::vector<int64_t> slot(Bw, 0), multi;
   int64_t n_single = 0, n_pair = 0, steps = 0;
   for (int64_t w = 0; w < Bw; ++w) {
-    float r = R0[w] + rc[w];
-    int64_t np = 0, first = -1;
-    for (int64_t i = 0; i < V; ++i) {
-      if (r >= th[w * V + i]) {
-        if (first < 0) first = i;
-        ++np;
-      }
-    }
+    const float r = R0[w] + rc[w];
+    const float* tw = th + w * V;
+    int64_t np = 0;
+    for (int64_t i = 0; i < V; ++i) np += r >= tw[i];            // branch-free: most windows have none
     if (np == 0) continue;
+    int64_t first = 0;
+    while (!(r >= tw[first])) ++first;
     ++steps;
     if (np == 1) {
       kind[w] = 1;
@@ -483,6 +482,39 @@ std::vector<at::Tensor> single_log_ratio(
   return {cand_t, yld_t};
 }
 
+// forward.radii: R0[j, w] = max_k fma(dv[w, k], jdt[j], (nccz[key_w + k, j] s[w, k]) dt) + margin and
+// Rv[w, j] = max_k (ncz[key_w + k, j] s[w, k] + dv[w, k]) + margin. ncz, nccz [2M, n_pred]; key [Bw]; dv, s [Bw, K];
+// jdt [n_pred]. Returns (R0 [n_pred, Bw], Rv [Bw, n_pred]).
+std::vector<at::Tensor> radii(at::Tensor ncz, at::Tensor nccz, at::Tensor key, at::Tensor dv, at::Tensor s,
+                              at::Tensor jdt, double dt, double margin) {
+  const int64_t Bw = dv.size(0), K = dv.size(1), n_pred = ncz.size(1);
+  at::Tensor R0 = torch::empty({n_pred, Bw}, torch::kFloat32), Rv = torch::empty({Bw, n_pred}, torch::kFloat32);
+  const float *pz = ncz.data_ptr<float>(), *pzz = nccz.data_ptr<float>(), *pd = dv.data_ptr<float>();
+  const float *ps = s.data_ptr<float>(), *pj = jdt.data_ptr<float>();
+  const int64_t* pk = key.data_ptr<int64_t>();
+  float *r0 = R0.data_ptr<float>(), *rv = Rv.data_ptr<float>();
+  const float f_dt = static_cast<float>(dt), f_m = static_cast<float>(margin);
+  const float ninf = -std::numeric_limits<float>::infinity();
+  std::vector<float> m0(n_pred), mv(n_pred);
+  for (int64_t w = 0; w < Bw; ++w) {
+    std::fill(m0.begin(), m0.end(), ninf);
+    std::fill(mv.begin(), mv.end(), ninf);
+    for (int64_t k = 0; k < K; ++k) {
+      const float d = pd[w * K + k], sk = ps[w * K + k];
+      const float *rz = pz + (pk[w] + k) * n_pred, *rzz = pzz + (pk[w] + k) * n_pred;
+      for (int64_t j = 0; j < n_pred; ++j) {
+        m0[j] = std::max(m0[j], std::fma(d, pj[j], (rzz[j] * sk) * f_dt));
+        mv[j] = std::max(mv[j], rz[j] * sk + d);
+      }
+    }
+    for (int64_t j = 0; j < n_pred; ++j) {
+      r0[j * Bw + w] = m0[j] + f_m;
+      rv[w * n_pred + j] = mv[j] + f_m;
+    }
+  }
+  return {R0, Rv};
+}
+
 // the pieces, for tests/test_kernels.py to compare with torch's ops
 at::Tensor t_log10(at::Tensor a) {
   at::Tensor o = a.clone();
@@ -550,6 +582,7 @@ std::string capability() {       // the vector ISA this file was built for (chec
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward_step", &forward_step, "one free step of Forward.run (fast kernel)");
+  m.def("radii", &radii, "forward.radii");
   m.def("single_log_ratio", &single_log_ratio, "weights._single_log_ratio of one block, accumulated");
   m.def("capability", &capability, "the CPU capability built for");
   m.def("log10", &t_log10);
