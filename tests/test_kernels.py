@@ -96,7 +96,7 @@ def dut_windows():
     return make_windows(load(dut_10hz_path(), "tt"))
 
 
-def both_paths(path, windows, preset: str, config=None) -> tuple:
+def both_paths(path, windows, preset: str, config=None, out_dtype=None) -> tuple:
     """The sampler's prediction of ``windows`` by the torch path, then the fused one (``run_chunks``, unchecked:
     one sample per window gives non-finite values on either path)."""
     from inference.sampling import make_context, run_chunks
@@ -109,7 +109,7 @@ def both_paths(path, windows, preset: str, config=None) -> tuple:
         path(mode)
         assert kernels.in_use() == mode
         ctx = make_context(params, config, windows.n_obs, windows.n_pred)
-        out.append(run_chunks(windows, params, config, ctx, 512)[0])
+        out.append(run_chunks(windows, params, config, ctx, 512, out_dtype=out_dtype)[0])
     return tuple(out)
 
 
@@ -124,12 +124,14 @@ def assert_same(a, b) -> None:
 
 
 @needs_kernel
-@pytest.mark.parametrize("preset", ["osp-pyro-dut", "anderson2020-ind"])
-def test_sampler_equal_on_dut(path, dut_windows, preset):
-    """Every 40th DUT pedestrian-window plus the ones with the fewest effective samples (collapsed weights, the
-    gain-h refinement): J = 8 scale classes (``ClassDraws``) and J = 1 (``BankDraws``, no class factors)."""
+@pytest.mark.parametrize("preset,out_dtype", [("osp-pyro-dut", torch.float64), ("osp-pyro-dut", torch.float32),
+                                              ("anderson2020-ind", torch.float64)])
+def test_sampler_equal_on_dut(path, dut_windows, preset, out_dtype):
+    """Every 40th DUT pedestrian-window, weak ones among them (collapsed weights, the gain-h refinement): J = 8
+    scale classes (``ClassDraws``) and J = 1 (``BankDraws``, no class factors); samples written as float64 and as
+    float32 (the forecast store's, rounded once)."""
     w = dut_windows.select(torch.arange(0, len(dut_windows), 40))
-    a, b = both_paths(path, w, preset)
+    a, b = both_paths(path, w, preset, out_dtype=out_dtype)
     assert float(a.ess.min()) < 50.0                                   # some weak windows are in
     assert_same(a, b)
 

@@ -451,6 +451,16 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     if drift is not None:
         xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)[1][1:]   # [n_pred]
     who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
+    kern = kernels.fused() if (ctx.random_walk and e29 is None and drift is None and hot == torch.float32
+                               and samples.is_contiguous()) else None
+    if kern is not None:                  # the loop below in one pass per sample (fused.cpp's assemble)
+        empty = torch.empty(0, dtype=torch.long)
+        kern.assemble(ctx.bank.path.contiguous(), rows[:, 0].contiguous(),
+                      torch.empty(0, dtype=hot) if scale is None else scale.to(hot).contiguous(),
+                      coef.view(B, K, 2).contiguous(), A[0, 0::2].contiguous(), origin.to(OUT_DTYPE).contiguous(),
+                      empty if who is None else who, torch.empty(0, dtype=OUT_DTYPE) if who is None else jumps,
+                      samples)
+        return samples, stats
     for a in range(0, B, sub):
         b = min(B, a + sub)
         blk64 = samples[a:b] if wide is None else wide[:b - a]
