@@ -451,15 +451,8 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     if drift is not None:
         xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)[1][1:]   # [n_pred]
     who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
-    kern = kernels.fused() if (ctx.random_walk and e29 is None and drift is None and hot == torch.float32
-                               and samples.is_contiguous()) else None
-    if kern is not None:                  # the loop below in one pass per sample (fused.cpp's assemble)
-        empty = torch.empty(0, dtype=torch.long)
-        kern.assemble(ctx.bank.path.contiguous(), rows[:, 0].contiguous(),
-                      torch.empty(0, dtype=hot) if scale is None else scale.to(hot).contiguous(),
-                      coef.view(B, K, 2).contiguous(), A[0, 0::2].contiguous(), origin.to(OUT_DTYPE).contiguous(),
-                      empty if who is None else who, torch.empty(0, dtype=OUT_DTYPE) if who is None else jumps,
-                      samples)
+    if ctx.random_walk and e29 is None and drift is None and assemble_fused(ctx, samples, rows, scale, coef, A[0, 0::2],
+                                                                           origin, who, jumps):
         return samples, stats
     for a in range(0, B, sub):
         b = min(B, a + sub)
@@ -482,6 +475,23 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         if wide is not None:
             samples[a:b].copy_(blk64)
     return samples, stats
+
+
+def assemble_fused(ctx: Context, samples: Tensor, rows: Tensor, scale: Tensor | None, coef: Tensor, a: Tensor,
+                   origin: Tensor, who: Tensor | None, jumps: Tensor | None) -> bool:
+    """``forward``'s block loop (random walk, no transient or drift) in one pass per sample, fused.cpp's
+    ``assemble`` (the same roundings), into ``samples`` [B, K, n_pred, 2]; False (nothing written) where the kernel
+    is not the same function. ``coef`` [B K, 2] v_29, ``a`` [n_pred] (s + 1) dt, ``who``/``jumps``: ``yield_jumps``."""
+    kern = kernels.fused() if ctx.dtype == torch.float32 and samples.is_contiguous() else None
+    if kern is None:
+        return False
+    B, K = rows.shape
+    kern.assemble(ctx.bank.path.contiguous(), rows[:, 0].contiguous(),
+                  torch.empty(0, dtype=ctx.dtype) if scale is None else scale.to(ctx.dtype).contiguous(),
+                  coef.view(B, K, 2).contiguous(), a.contiguous(), origin.to(OUT_DTYPE).contiguous(),
+                  torch.empty(0, dtype=torch.long) if who is None else who,
+                  torch.empty(0, dtype=OUT_DTYPE) if who is None else jumps, samples)
+    return True
 
 
 def yield_jumps(deltas: list, n: int, n_pred: int, hot: torch.dtype) -> tuple[Tensor | None, Tensor | None]:

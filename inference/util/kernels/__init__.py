@@ -32,8 +32,9 @@ def capability() -> str:
 
 
 def module_name(cap: str | None = None) -> str:
-    """The extension's name: source hash and capability (a changed source or ISA is another module)."""
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:12]
+    """The extension's name: a hash of the source, the flags and torch's version, and the capability (a changed
+    source, torch or ISA is another module, never a stale one)."""
+    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS + [torch.__version__]).encode()).hexdigest()[:12]
     return f"osp_fused_{(cap or capability()).lower()}_{digest}"
 
 
@@ -44,8 +45,12 @@ def build(verbose: bool = False):
     BUILD_DIR.mkdir(exist_ok=True)
     flags = CFLAGS + ISA_FLAGS[cap] + ([f"-DCPU_CAPABILITY={cap}", f"-DCPU_CAPABILITY_{cap}"] if cap != "DEFAULT"
                                        else [])
-    return load(module_name(cap), [str(SOURCE)], extra_cflags=flags, build_directory=str(BUILD_DIR),
-                verbose=verbose)
+    module = load(module_name(cap), [str(SOURCE)], extra_cflags=flags, build_directory=str(BUILD_DIR),
+                  verbose=verbose)
+    for old in BUILD_DIR.glob("osp_fused_*.so"):          # earlier builds: never loaded again
+        if old.stem != module_name(cap):
+            old.unlink()
+    return module
 
 
 def fused():
