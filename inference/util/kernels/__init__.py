@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("fused.cpp")
+HEADER = Path(__file__).with_name("numerics.h")      # included by fused.cpp
 BUILD_DIR = Path(__file__).with_name("_build")
 # the -m flags of torch's own kernels of each capability (at::vec::Vectorized must be the same code as torch's)
 ISA_FLAGS = {"AVX512": ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mfma"],
@@ -34,7 +35,8 @@ def capability() -> str:
 def module_name(cap: str | None = None) -> str:
     """The extension's name: a hash of the source, the flags and torch's version, and the capability (a changed
     source, torch or ISA is another module, never a stale one)."""
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS + [torch.__version__]).encode()).hexdigest()[:12]
+    text = SOURCE.read_bytes() + HEADER.read_bytes() + " ".join(CFLAGS + [torch.__version__]).encode()
+    digest = hashlib.sha256(text).hexdigest()[:12]
     return f"osp_fused_{(cap or capability()).lower()}_{digest}"
 
 
