@@ -27,9 +27,10 @@ from torch import Tensor
 from inference.sampling.context import Context
 from inference.sampling.proposal import Bank
 from inference.sampling.vehicles import MARGIN, Vehicles, slots
+from inference.util import kernels
 from osp_pyro.drift import decay_tables
 from osp_pyro.functions import influence
-from osp_pyro.geometry import dot2, possible_candidate
+from osp_pyro.geometry import EPS_V, FLOOR, dot2, possible_candidate
 from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
@@ -61,6 +62,12 @@ def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: i
     dt, sv = ctx.params.dt, ctx.sigma_fwd
     Bw, K = dv.shape
     ncz_t, nccz_t = norm_tables(ctx.bank)
+    kern = kernels.fused() if dv.dtype == torch.float32 else None
+    if kern is not None:                  # the same maxima in one pass per window (fused.cpp's radii)
+        s = torch.full_like(dv, sv) if scale is None else scale * sv
+        R0, Rv = kern.radii(ncz_t, nccz_t, key.contiguous(), dv.contiguous(), s.contiguous(),
+                            torch.arange(n_pred, dtype=dv.dtype) * dt, dt, MARGIN)
+        return R0, Rv.T
     windows = lambda t: t.as_strided((t.shape[0] - K + 1, K * n_pred), (n_pred, 1))   # row key: rows key .. + K
     s = torch.full_like(dv, sv) if scale is None else scale * sv
     jdt = torch.arange(n_pred, dtype=dv.dtype) * dt
@@ -331,6 +338,10 @@ class Forward:
                 self.apply(act[ry // K], ry % K, j, gx, vv[yld, 0], vv[yld, 1])
 
     def run(self, n_pred: int) -> None:
+        kern = fused_kernel(self)
+        if kern is not None:
+            self.run_fused(kern, n_pred)
+            return
         for j in range(n_pred):                        # step s = j + 1: state at frame 29 + j, x_{30 + j}
             poss = self.possible(j)
             npos = poss.sum(-1)
@@ -349,6 +360,44 @@ class Forward:
                 multi = (npos > 0).nonzero().squeeze(-1)
             if len(multi):
                 self.step_general(multi, j)
+
+
+def fused_kernel(fw: Forward):
+    """The compiled ``forward_step`` (``inference.util.kernels``) where it is the same function as ``run``'s torch
+    path: the fast kernel in float32 with the random walk, without transient or drift; else None."""
+    ctx = fw.ctx
+    if not (ctx.fast and ctx.dtype == torch.float32 and ctx.sigma_fwd != 0.0 and fw.e29 is None
+            and fw.drift is None):
+        return None
+    return kernels.fused()
+
+
+def run_fused(self: Forward, kern, n_pred: int) -> None:
+    """``Forward.run`` with each step's skip test, single- and two-vehicle draws and yields in one compiled call
+    (``fused.cpp``'s ``forward_step``, the same arithmetic); windows with more possible vehicles (V > 2) still go
+    through ``step_general``."""
+    ctx, p, kn, bank, K = self.ctx, self.ctx.params, self.ctx.kernel, self.ctx.bank, self.K
+    c = lambda t: t.contiguous()                                             # noqa: E731
+    scale = torch.empty(0, dtype=ctx.dtype) if self.scale is None else c(self.scale)
+    risk = kn.risk
+    consts = [p.dt, ctx.sigma_fwd, kn.l, p.u_max, risk.bias, risk.scale, risk.shift, risk.far, EPS_V, FLOOR,
+              risk.grid.shape[-1]]
+    args = (c(self.key), c(self.v29x), c(self.v29y), self.cx, self.cy, scale, c(bank.ccz_x), c(bank.ccz_y),
+            c(bank.cz_x), c(bank.cz_y), c(bank.thr), c(bank.uniform), self.table, n_pred, c(risk.grid.reshape(-1)),
+            c(kn.u), consts, self.V == 2)
+    for j in range(n_pred):
+        multi, yw, yk, dd, counts = kern.forward_step(j, self.R0[j], self.rcorr, self.thresh[j], *args)
+        steps, samples = counts.tolist()
+        self.stats["fwd_window_steps"] += steps
+        self.stats["fwd_samples"] += samples
+        if len(yw):
+            self.deltas.append((self.wins[yw] * K + yk, torch.full_like(yk, j), dd))
+            self.stats["fwd_yields"] += len(yw)
+        if len(multi):
+            self.step_general(multi, j)
+
+
+Forward.run_fused = run_fused
 
 
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,
@@ -402,6 +451,9 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
     if drift is not None:
         xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)[1][1:]   # [n_pred]
     who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
+    if ctx.random_walk and e29 is None and drift is None and assemble_fused(ctx, samples, rows, scale, coef, A[0, 0::2],
+                                                                           origin, who, jumps):
+        return samples, stats
     for a in range(0, B, sub):
         b = min(B, a + sub)
         blk64 = samples[a:b] if wide is None else wide[:b - a]
@@ -423,6 +475,23 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         if wide is not None:
             samples[a:b].copy_(blk64)
     return samples, stats
+
+
+def assemble_fused(ctx: Context, samples: Tensor, rows: Tensor, scale: Tensor | None, coef: Tensor, a: Tensor,
+                   origin: Tensor, who: Tensor | None, jumps: Tensor | None) -> bool:
+    """``forward``'s block loop (random walk, no transient or drift) in one pass per sample, fused.cpp's
+    ``assemble`` (the same roundings), into ``samples`` [B, K, n_pred, 2]; False (nothing written) where the kernel
+    is not the same function. ``coef`` [B K, 2] v_29, ``a`` [n_pred] (s + 1) dt, ``who``/``jumps``: ``yield_jumps``."""
+    kern = kernels.fused() if ctx.dtype == torch.float32 and samples.is_contiguous() else None
+    if kern is None:
+        return False
+    B, K = rows.shape
+    kern.assemble(ctx.bank.path.contiguous(), rows[:, 0].contiguous(),
+                  torch.empty(0, dtype=ctx.dtype) if scale is None else scale.to(ctx.dtype).contiguous(),
+                  coef.view(B, K, 2).contiguous(), a.contiguous(), origin.to(OUT_DTYPE).contiguous(),
+                  torch.empty(0, dtype=torch.long) if who is None else who,
+                  torch.empty(0, dtype=OUT_DTYPE) if who is None else jumps, samples)
+    return True
 
 
 def yield_jumps(deltas: list, n: int, n_pred: int, hot: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
