@@ -16,12 +16,16 @@ import common  # noqa: E402
 NAME = "speed"
 SETTINGS = {"default workers": ["bench", "predict", "--json"],
             "one worker": ["bench", "predict", "--workers", "1", "--json"],
+            "one worker, torch path": ["bench", "predict", "--workers", "1", "--json"],
             "end to end": ["bench", "predict-e2e", "--json"]}
+# the torch code the fused kernels replace (inference.util.kernels), timed in the same rounds
+ENV = {"one worker, torch path": {"OSP_KERNEL": "torch"}}
 ROUNDS = 2
+ORIGINAL_MS = 5.6      # the original code per pedestrian-window on one core, measured side by side (issue 25)
 
 
-def bench(args: list[str]) -> dict:
-    out = common.osp_pyro(args, capture=True)
+def bench(args: list[str], env: dict | None = None) -> dict:
+    out = common.osp_pyro(args, capture=True, env=env)
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -30,8 +34,9 @@ def measure() -> dict:
     for round_ in range(ROUNDS):
         for setting, args in SETTINGS.items():
             runs.append({"setting": setting, "round": round_, "load_before": os.getloadavg()[0],
-                         "bench": bench(args)})
-    commands = ["osp-pyro " + " ".join(args) for args in SETTINGS.values()]
+                         "bench": bench(args, ENV.get(setting))})
+    commands = [" ".join([*(f"{k}={v}" for k, v in ENV.get(s, {}).items()), "osp-pyro", *args])
+                for s, args in SETTINGS.items()]
     return common.stamp(commands, {"runs": runs})
 
 
@@ -42,8 +47,14 @@ def render(data: dict) -> str:
         cpu = run["bench"].get("cpu_seconds")
         lines.append(f"| {run['setting']} | {run['round'] + 1} | {run['bench']['seconds']:.2f} | "
                      f"{'–' if cpu is None else f'{cpu:.2f}'} | {run['load_before']:.1f} |")
-    seconds = {s: [r["bench"]["seconds"] for r in data["runs"] if r["setting"] == s] for s in SETTINGS}
+    seconds = {s: [r["bench"]["seconds"] for r in data["runs"] if r["setting"] == s] for s in SETTINGS}   # [] if not run
     ratios = [one / default for one, default in zip(seconds["one worker"], seconds["default workers"])]
+    fused = [t / f for t, f in zip(seconds["one worker, torch path"], seconds["one worker"])]
+    per_core = [r["bench"] for r in data["runs"] if r["setting"] == "one worker"]
+    core_line = ("One worker, per pedestrian-window and core: " + ", ".join(
+        f"{b['ms_per_window_per_core']:.3f} ms ({ORIGINAL_MS / b['ms_per_window_per_core']:.0f}x the original's "
+        f"{ORIGINAL_MS} ms, kernel `{b.get('kernel', '?')}`)" for b in per_core) + "; the torch path over the fused "
+        "kernels, one worker, per round: " + ", ".join(f"{r:.2f}x" for r in fused) + ".")
     e2e = [r["bench"] for r in data["runs"] if r["setting"] == "end to end"]
     e2e_line = ("End to end over its own `bench predict` (default workers, the same command), per round: "
                 + ", ".join(f"{e['ratio']:.2f}x wall ({e['seconds']:.2f} s / {e['bench_seconds']:.2f} s)"
@@ -63,7 +74,7 @@ def render(data: dict) -> str:
         "run is given, and the ratio of a pair is the figure to read.", "",
         common.provenance(data), "", *lines, "",
         "One worker over the default, wall clock, per round: " + ", ".join(f"{r:.2f}x" for r in ratios) + ".",
-        "", *([e2e_line, ""] if e2e_line else []), caveat, "",
+        "", core_line, "", *([e2e_line, ""] if e2e_line else []), caveat, "",
         "The bench's JSON line also reports: " + ", ".join(f"`{k}`" for k in keys) + ".", ""])
 
 
