@@ -158,11 +158,15 @@ def _meets_ahead(observed: Tensor, vehicles: Tensor, vehicle_mask: Tensor, param
     of the last ``AHEAD_STEPS`` observed steps) over every frame ``vehicles`` [B, V, L, 2] holds after the last of
     ``observed`` [B, T_obs, 2]. Inputs only, so it can set a prior (``OSPParams.scale_prior``); ``params`` gives
     dt, l, u_max, min_vehicle_speed and ``ahead_rule`` (``"near"``: the region entered whichever way the pedestrian
-    walks, ``meets_vehicles(toward=False)``). No velocity (T_obs < 2) or no later frame: False."""
+    walks, ``meets_vehicles(toward=False)``; ``"scene"``: some vehicle of the mask moving at ``min_vehicle_speed``
+    or faster at the last observed frame, wherever it is). No velocity (T_obs < 2) or no later frame: False."""
     n_obs = observed.shape[1]
     n = vehicles.shape[2] - n_obs            # steps from frame T_obs - 1 to the vehicles' last frame
     if n_obs < 2 or n < 1:
         return torch.zeros(len(observed), dtype=torch.bool)
+    if params.ahead_rule == "scene":
+        speed = (vehicles[:, :, n_obs - 1] - vehicles[:, :, n_obs - 2]).norm(dim=-1) / params.dt    # [B, V]
+        return (vehicle_mask.bool() & (speed >= params.min_vehicle_speed)).any(-1)
     path = torch.cat([observed[:, -1:], constant_velocity(observed, n, AHEAD_STEPS)], 1)   # [B, 1 + n, 2]
     return meets_vehicles(path.to(vehicles.dtype), vehicles, vehicle_mask.bool(), n_obs - 1, params.dt, params.l,
                           params.u_max, params.min_vehicle_speed,

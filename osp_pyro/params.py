@@ -13,7 +13,9 @@ class pairs how a pedestrian moved in the observed window with how they move nex
 (``geometry.vehicle_ahead``: a vehicle's candidate region on the pedestrian's constant-velocity path), which
 ``scale_probs`` then serves only for the others (empty: one prior for every window). ``ahead_rule`` says what
 "ahead" means: ``"toward"`` (default) the candidate rule, walking toward the vehicle's line; ``"near"`` the
-candidate region entered whichever way the pedestrian walks (``geometry.meets_vehicles(toward=False)``).
+candidate region entered whichever way the pedestrian walks (``geometry.meets_vehicles(toward=False)``); ``"scene"``
+some moving vehicle in the window's scene at its last observed frame, wherever it is (not a rule the fits' ``"auto"``
+tries: ``SCENE_RULE``).
 ``inline_scale_probs`` (optional, with ``ahead_scale_probs``) splits the windows with a vehicle ahead: those whose
 vehicle moves along the pedestrian's walking line (within 45 degrees either way: from behind or head-on,
 ``geometry.vehicle_context``), where pedestrians step aside, get this table; ``ahead_scale_probs`` the crossing ones.
@@ -94,7 +96,12 @@ _SCALARS = {
 # have no value valid for every data set. The other fields are the paper's constants (documented
 # defaults, stated in the error; docs/errors.md).
 REQUIRED = ("u", "beta", "sigma_v", "sigma_x", "dt")
-AHEAD_RULES = ("toward", "near")      # what ``vehicle_ahead`` tests (module docstring)
+AHEAD_RULES = ("toward", "near")      # what ``vehicle_ahead`` tests (module docstring); the fits' "auto" tries these
+# A rule only asked for (``ahead_rule`` "scene", or "auto-scene" in the fits): the classes' second prior table for
+# every window whose scene has a moving vehicle. Why: at citr_dev clips with and without the cart differ in spread
+# far more than windows with and without a vehicle ahead do.
+SCENE_RULE = "scene"
+ALL_AHEAD_RULES = (*AHEAD_RULES, SCENE_RULE)
 
 
 def _with_unit(text: str, name: str) -> str:
@@ -175,8 +182,8 @@ class OSPParams:
                                 f"got {value!r} ({type(value).__name__})")
         if not isinstance(self.source, str):
             problems.append(f"source must be a string, got {self.source!r}")
-        if self.ahead_rule not in AHEAD_RULES:
-            problems.append(f"ahead_rule must be one of {list(AHEAD_RULES)} (what a vehicle ahead means), got "
+        if self.ahead_rule not in ALL_AHEAD_RULES:
+            problems.append(f"ahead_rule must be one of {list(ALL_AHEAD_RULES)} (what a vehicle ahead means), got "
                             f"{self.ahead_rule!r}")
         for name in ("extra", "population", "place"):
             if not isinstance(getattr(self, name), dict):

@@ -257,6 +257,34 @@ def for_sites(params: OSPParams, sites) -> OSPParams:
     return at_place(params, unseen[0] if len(unseen) == 1 else None)
 
 
+def around_table(params: OSPParams, logit_sd: float, scale_sd: float) -> OSPParams:
+    """``params`` with the class table of a new clip whose effects are N(0, ``logit_sd``^2) on every class logit
+    (both prior tables) and N(0, ``scale_sd``^2) on the log free-step sds around ``params``' own table (a place's
+    refitted table: ``inference.fit.place.refit_place``), integrated as ``at_place`` integrates a place's effect:
+    the logits by ``_mean_softmax``, the scale by Gauss-Hermite (``NODES`` points, each class's transient at all its
+    nodes). ``params.place`` records the spreads (``clip_logit_sd``, ``clip_scale_sd``, ``clip_nodes``)."""
+    J = len(params.velocity_scales)
+    x, w = np.polynomial.hermite.hermgauss(NODES)
+    w = w / w.sum()
+    factors = [math.exp(math.sqrt(2.0) * scale_sd * xk) for xk in x]
+    logit = lambda probs: tuple(math.log(max(p, 1e-300)) for p in probs)                      # noqa: E731
+    mixed = lambda probs: _mean_softmax(logit(probs), (logit_sd,) * J) if logit_sd > 0 else probs  # noqa: E731
+    expand = lambda probs: tuple(float(p * wk) for p in probs for wk in w)                      # noqa: E731
+    per_node = lambda values: tuple(v for v in values for _ in w) if len(values) == J else values  # noqa: E731
+    free = params.future_scales or params.velocity_scales     # tied classes: the free-step sd is the observed one
+    return params.replace(
+        class_transient_scales=per_node(params.class_transient_scales),
+        class_transient_rhos=per_node(params.class_transient_rhos),
+        class_transient_free_rhos=per_node(params.class_transient_free_rhos),
+        transient_along=per_node(params.transient_along),
+        velocity_scales=tuple(s_c for s_c in params.velocity_scales for _ in w),
+        future_scales=tuple(f_c * fk for f_c in free for fk in factors),
+        scale_probs=expand(mixed(params.scale_probs)),
+        ahead_scale_probs=expand(mixed(params.ahead_scale_probs)) if params.ahead_scale_probs else (),
+        place={**(params.place or {}), "clip_nodes": NODES, "clip_logit_sd": float(logit_sd),
+               "clip_scale_sd": float(scale_sd)})
+
+
 def new_clip_noise_sd(pop: Population, clip_windows) -> float:
     """sd of a new clip's xi at a place whose sigma_x was fitted on clips with ``clip_windows`` windows each:
     sqrt(omega_x^2 + omega_x^2 sum_k n_k^2 / (sum_k n_k)^2), omega_x the clips' spread (``clip_noise_sd``). The

@@ -90,6 +90,8 @@ class FitArgs(DataArgs):
     inline_prior: bool = DEFAULT_INLINE_PRIOR         # a third class-prior table for a vehicle ahead in line
     transient_axes: str = DEFAULT_TRANSIENT_AXES      # inference.fit.TRANSIENT_AXES: the transient's axes
     transient_free_decay: bool = False                # each class transient's own decay on the predicted steps
+    adapt_clip_spread: bool = False                   # adapt: a new clip over the place's clips' spread
+    adapt_ahead_rule: str | None = None               # adapt: the rule its refit chooses the vehicle context by
     out: str = "outputs/params.json"
 
 

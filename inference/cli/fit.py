@@ -67,7 +67,8 @@ def cmd_fit(args) -> None:
                    scale_classes=args.scale_classes, places=args.places, transient=TRANSIENTS[args.transient],
                    free_steps=args.free_steps, preferred_speed=args.preferred_speed, yield_form=args.yield_form,
                    inline_prior=args.inline_prior, transient_axes=args.transient_axes,
-                   transient_free_decay=args.transient_free_decay, **kwargs)
+                   transient_free_decay=args.transient_free_decay, adapt_clip_spread=args.adapt_clip_spread,
+                   adapt_ahead_rule=args.adapt_ahead_rule, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})

@@ -227,6 +227,13 @@ def add_fit(sub) -> argparse.ArgumentParser:
     p.add_argument("--transient-free-decay", action="store_true",
                    help="each class's transient decays at a fitted rate of its own once the forecast starts, not at "
                         "its observed one (needs --transient class)")
+    p.add_argument("--adapt-clip-spread", action="store_true",
+                   help="osp-pyro adapt and --params adapt:FILE then predict a new clip at the place over the spread "
+                        "of the place's clips around its refitted table (learned there; needs the place level)")
+    p.add_argument("--adapt-ahead-rule", choices=("toward", "near", "scene", "auto", "auto-scene"),
+                   help="osp-pyro adapt and --params adapt:FILE refit the place's class table with this vehicle "
+                        "context (auto-scene: the lowest training loss on the place's tracks of toward, near and scene, "
+                        "a moving vehicle anywhere in the scene; default: the file's own rule)")
     p.add_argument("--out", help="JSON file (default %(default)s)")
     p.set_defaults(func=run("inference.cli.fit:cmd_fit"))
     return p

@@ -59,6 +59,7 @@ from osp_pyro.place import (
     NOISE_NODES,
     PlaceEffect,
     Population,
+    around_table,
     at_place,
     class_logits,
     new_clip_noise_sd,
@@ -72,6 +73,10 @@ ADAPT_ITERS = 120
 # adapt's default: the place's own class table (True: ``refit_place``) or only its effect on the population's (False);
 # under cv:scene-adapt on DUT the refit was measured the better calibrated of the two
 ADAPT_REFIT = True
+# the fit option that asks adapt for the clips' spread (``refit_place(clip_spread=True)``): written to the file's
+# ``extra`` only when on (a default fit's file is unchanged)
+ADAPT_OPTIONS = "adapt_options"
+PLACE_EVERY = 16           # every n-th window of the place for its clips' spread (as the population fit's default)
 
 
 class PlaceData:
@@ -392,17 +397,25 @@ def population_of_windows(windows: Windows, params: OSPParams, *, iters: int = P
 
 
 def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, every: int = 8,
-          iters: int = ADAPT_ITERS, seed: int = 0, refit: bool | None = None) -> PlaceFit:
+          iters: int = ADAPT_ITERS, seed: int = 0, refit: bool | None = None,
+          clip_spread: bool | None = None, ahead_rule: str | None = None) -> PlaceFit:
     """``params`` at a new place learned from ``table`` (its tracks, all taken as one new site): the population
     fixed, only the place's posterior fitted (its effect and its clips' around it); ``site`` names it (default:
     the data's site if it has one, else "adapted"). ``refit`` (default ``ADAPT_REFIT``): the place's whole class
-    table fitted on its tracks instead (``refit_place``)."""
+    table fitted on its tracks instead (``refit_place``); ``clip_spread`` (default: the file's fit option,
+    ``adapt_clip_spread``, off unless fitted with it): the refitted table for a new clip there integrated over the
+    spread of the place's clips around it (``refit_place``); ``ahead_rule`` (default: the file's fit option, else
+    the file's rule): the refit's vehicle context, e.g. ``"auto-scene"`` (``inference.fit.routes.class_step``: the
+    rule of the lower training loss on the place's tracks)."""
     t0 = time.perf_counter()
     if population_of(params) is None:
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
                          "file, or fitted with --no-places); fit them again with `osp-pyro fit`")
     if ADAPT_REFIT if refit is None else refit:
-        return refit_place(params, table, site=site, every=every, t0=t0)
+        options = params.extra.get(ADAPT_OPTIONS, {})
+        spread = clip_spread if clip_spread is not None else bool(options.get("clip_spread"))
+        return refit_place(params, table, site=site, every=every, t0=t0, clip_spread=spread, seed=seed,
+                           ahead_rule=ahead_rule if ahead_rule is not None else options.get("ahead_rule"))
     return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,
                          seed=seed, every=every, t0=t0)
 
@@ -425,12 +438,17 @@ def adapt_windows(windows: Windows, params: OSPParams, *, site: str | None = Non
 
 
 def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, every: int = 8,
-                t0: float | None = None) -> PlaceFit:
+                t0: float | None = None, clip_spread: bool = False, seed: int = 0,
+                ahead_rule: str | None = None) -> PlaceFit:
     """The new place's own class table (sigma_v, sigma_x, s, f, pi, pi(ahead): ``inference.fit.scales``, the
     population's numbers of classes) fitted on its tracks alone, with the population's u and beta; the population
     kept, and the place's sigma_v, sigma_x recorded as its effect (``pop_sigma_v`` / ``pop_sigma_x`` find the
-    population's again)."""
-    from inference.fit.scales import fit_scale_classes
+    population's again). ``clip_spread``: the table for a new clip there integrated over the spread of the place's
+    clips around it (``place_clip_spread``; ``osp_pyro.place.around_table``): the refit is the place's clips'
+    average, and a new clip differs from it as they differ from one another. ``ahead_rule`` (None: the file's): the
+    class prior's vehicle context, chosen as the route's class step chooses it (``inference.fit.routes.class_step``;
+    ``"auto-scene"``: the rule of the lower training loss on the place's own tracks, the scene rule among them)."""
+    from inference.fit.routes import class_step
     from osp_pyro.place import pop_sigma_v, pop_sigma_x
     t0 = time.perf_counter() if t0 is None else t0
     pop = population_of(params)
@@ -441,7 +459,7 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     # too (else silently dropped, or kept unfitted)
     transient = "class" if params.class_transient_scales else params.transient_scale > 0
     with torch_threads(1):      # many small operations: one thread, as the route's scale step (fit.routes)
-        sf = fit_scale_classes(table, start, pop.n_classes // P, every=every, past_classes=P,
+        sf = class_step(table, start, pop.n_classes // P, ahead_rule, every=every, past_classes=P,
                                ahead_prior=bool(pop.ahead_logits), transient=transient, damped=params.damped,
                                preferred=params.drifting, free_decay=params.free_transient_decay)
     sites = sorted(set(windows.sites))
@@ -452,10 +470,39 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     # a new clip there: its sigma_x differs from the place's as clips differ (the population's spread), and the
     # place's is known from its clips only to their spread; the sampler integrates over it (sampling.noise)
     noise_sd = new_clip_noise_sd(pop, windows.index.groupby("clip").size().to_numpy())
+    spread = None
+    if clip_spread:
+        spread = place_clip_spread(_windows(table, params, PLACE_EVERY, "the adaptation data"), sf.params, pop,
+                                   seed=seed)
     out = sf.params.replace(population=params.population,
                             place={"site": name, "seen": True, "refit": True, "effect": effect.__dict__,
                                    "noise_nodes": NOISE_NODES, "noise_sd": noise_sd, "noise_evidence": NOISE_EVIDENCE})
+    if spread is not None:
+        out = around_table(out, *spread)
     record = {"site": name, "windows": sf.windows, "every": every, "iters": sf.record.get("iters"), "refit": True,
+              **({"ahead_rule": sf.params.ahead_rule, "ahead_rule_loss": sf.record.get("ahead_rule_loss")}
+                 if ahead_rule is not None else {}),
+              **({"clip_logit_sd": spread[0], "clip_scale_sd": spread[1]} if spread is not None else {}),
               "loss": sf.loss, "clips": sorted(set(windows.index["clip"])),
               "seconds": round(time.perf_counter() - t0, 3)}
     return PlaceFit(out.replace(extra={**out.extra, "adapt": record}), record["seconds"], record)
+
+
+def place_clip_spread(windows: Windows, table_params: OSPParams, pop: Population, *, iters: int = POPULATION_ITERS,
+                      seed: int = 0) -> tuple[float, float]:
+    """(logit sd, log scale sd) of a new clip's effects around a place's refitted table ``table_params`` (no place
+    field: its sigma_v, sigma_x are the table's): the clips' spread of delta and eta fitted on the place's
+    ``windows`` by the population fit's model (``place_model``, one site, its clips the sub-places, the spread
+    type-II ML), times sqrt(1 + sum n_k^2 / (sum n_k)^2) as in ``new_clip_noise_sd`` (the table is the clips'
+    window-weighted mean, known to their spread). With one clip no spread can be learned there: the population's
+    (``pop.clip_logit_sd``, ``clip_scale_sd``), the spread of clips at the places it was fitted on."""
+    names, clip, _ = _units(windows)
+    n = np.bincount(clip.numpy())
+    if int((n > 0).sum()) < 2:
+        return pop.clip_logit_sd, pop.clip_scale_sd
+    start = base_population(table_params)
+    data = PlaceData(windows, table_params, start, clip)
+    _svi(data, start, 1, torch.zeros(len(n), dtype=torch.long), True, iters, seed)
+    store = pyro.get_param_store()
+    grow = math.sqrt(1.0 + float((n.astype(float) ** 2).sum() / float(n.sum()) ** 2))
+    return (float(store["clip_logit_sd"].detach()) * grow, float(store["clip_scale_sd"].detach()) * grow)

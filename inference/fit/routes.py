@@ -60,7 +60,7 @@ from inference.fit import (
 from inference.fit.scales import ScaleFit, fit_scale_classes
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
-from osp_pyro.params import AHEAD_RULES, OSPParams
+from osp_pyro.params import AHEAD_RULES, ALL_AHEAD_RULES, OSPParams
 
 log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 
@@ -83,7 +83,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
               transient: bool = DEFAULT_TRANSIENT, ahead_rule: str | None = DEFAULT_AHEAD_RULE,
               free_steps: str = DEFAULT_FREE_STEPS, preferred_speed: bool = DEFAULT_PREFERRED_SPEED,
               yield_form: str = DEFAULT_YIELD_FORM, inline_prior: bool = DEFAULT_INLINE_PRIOR,
-              transient_axes: str = DEFAULT_TRANSIENT_AXES, transient_free_decay: bool = False, **kwargs) -> RouteFit:
+              transient_axes: str = DEFAULT_TRANSIENT_AXES, transient_free_decay: bool = False,
+              adapt_clip_spread: bool = False, adapt_ahead_rule: str | None = None, **kwargs) -> RouteFit:
     """Fit by ``method`` on ``clips`` (default: all clips of ``table``), then the scale classes and sigma_x
     (``fit_sigma_x``) and, with ``ahead_prior``, their prior where a vehicle is ahead; then, with ``refit`` and a
     new sigma_x, u and beta again (module docstring); with ``places`` (and J > 1) the place level's population
@@ -99,7 +100,10 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     fits the transient anisotropic in the observed heading's frame (``OSPParams.transient_along``; needs a transient
     and J > 1; no place level then, whose closed form is isotropic); ``transient_free_decay`` fits the class
     transients' own decay on the free steps (``OSPParams.class_transient_free_rhos``; needs transient ``"class"``);
-    ``kwargs`` go to the route's function."""
+    ``adapt_clip_spread`` (needs ``places``) records in ``extra`` that ``inference.fit.place.adapt`` integrates a new
+    clip over the spread of the place's clips (``refit_place(clip_spread=True)``), ``adapt_ahead_rule`` (e.g.
+    ``"auto-scene"``; needs ``places``) the rule its refit chooses the vehicle context by
+    (``refit_place(ahead_rule=...)``); ``kwargs`` go to the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -128,6 +132,16 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
             rf = replace(rf, params=without_yield(rf.params))
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
             rf = with_population(rf, table, seed)
+        options = {k: v for k, v in (("clip_spread", bool(adapt_clip_spread)), ("ahead_rule", adapt_ahead_rule)) if v}
+        if options:                 # only when asked: a default fit's file is unchanged
+            if not places:
+                raise ValueError("adapt_clip_spread and adapt_ahead_rule are options of adapt, which needs the place "
+                                 "level (places)")
+            if adapt_ahead_rule is not None:
+                class_step_rules(adapt_ahead_rule)
+            from inference.fit.place import ADAPT_OPTIONS
+            p = rf.params
+            rf = replace(rf, params=p.replace(extra={**p.extra, ADAPT_OPTIONS: options}))
         return rf
 
 
@@ -204,17 +218,24 @@ def class_step(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rul
                   **kwargs) -> ScaleFit:
     """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
 
-    ``"auto"``: under each rule of ``AHEAD_RULES``, keeping the fit of the lower training loss (the same parameters
+    ``"auto"``: under each rule of ``AHEAD_RULES`` (``"auto-scene"``: also the scene rule, ``ALL_AHEAD_RULES``),
+    keeping the fit of the lower training loss (the same parameters
     either way, two prior tables, so the likelihood compares them fairly; a tie keeps the first, the candidate
     rule); the record gives both losses."""
-    if ahead_rule is not None and ahead_rule not in (*AHEAD_RULES, "auto"):
-        raise ValueError(f"ahead_rule must be one of {[*AHEAD_RULES, 'auto']} or None, got {ahead_rule!r}")
-    rules = AHEAD_RULES if ahead_rule == "auto" else (ahead_rule or params.ahead_rule,)
+    rules = class_step_rules(ahead_rule) or (params.ahead_rule,)
     fits = [fit_scale_classes(table, params.replace(ahead_rule=r), n_classes, **kwargs) for r in rules]
     best = min(fits, key=lambda f: f.loss)
     if len(fits) > 1:
         best.record["ahead_rule_loss"] = {r: f.loss for r, f in zip(rules, fits, strict=True)}
     return best
+
+
+def class_step_rules(ahead_rule: str | None) -> tuple[str, ...]:
+    """The rules ``class_step`` fits under for ``ahead_rule`` (None: none given, the parameters' own)."""
+    if ahead_rule is not None and ahead_rule not in (*ALL_AHEAD_RULES, "auto", "auto-scene"):
+        raise ValueError(f"ahead_rule must be one of {[*ALL_AHEAD_RULES, 'auto', 'auto-scene']} or None, got "
+                         f"{ahead_rule!r}")
+    return {"auto": AHEAD_RULES, "auto-scene": ALL_AHEAD_RULES}.get(ahead_rule, (ahead_rule,) if ahead_rule else ())
 
 
 def _first_fit_unused(method: str, kwargs: dict) -> bool:
