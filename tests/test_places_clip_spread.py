@@ -162,3 +162,14 @@ def test_adapt_refits_under_the_rule_of_the_lower_training_loss_when_asked():
         return
     assert set(losses) == {"toward", "near", "scene"}
     assert res.params.ahead_rule == min(losses, key=losses.get) == res.record["ahead_rule"]
+
+
+def test_a_fit_choosing_its_rule_with_the_scene_rule_has_its_adaptation_choose_the_same_way():
+    from inference.fit.place import ADAPT_OPTIONS
+    from inference.fit.routes import fit_route
+    from osp_pyro.simulate import simulate_scene
+    scene = simulate_scene(n_clips=2, pedestrians_per_clip=6, clip_seconds=20.0, track_seconds=(8.5, 10.0), seed=4)
+    p = fit_route(scene.table, "svi-map", scale_classes=2, ahead_rule="auto-scene", places=True, epochs=2).params
+    assert p.extra[ADAPT_OPTIONS] == {"ahead_rule": "auto-scene"}
+    q = fit_route(scene.table, "svi-map", scale_classes=2, ahead_rule="auto-scene", places=False, epochs=2).params
+    assert ADAPT_OPTIONS not in q.extra            # cv:K's fits: no place level, nothing for adapt

@@ -92,6 +92,7 @@ class FitArgs(DataArgs):
     transient_free_decay: bool = False                # each class transient's own decay on the predicted steps
     adapt_clip_spread: bool = False                   # adapt: a new clip over the place's clips' spread
     adapt_ahead_rule: str | None = None               # adapt: the rule its refit chooses the vehicle context by
+    ahead_rule: str = "auto"                          # the classes' vehicle context (fit.DEFAULT_AHEAD_RULE)
     out: str = "outputs/params.json"
 
 

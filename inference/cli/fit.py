@@ -68,7 +68,7 @@ def cmd_fit(args) -> None:
                    free_steps=args.free_steps, preferred_speed=args.preferred_speed, yield_form=args.yield_form,
                    inline_prior=args.inline_prior, transient_axes=args.transient_axes,
                    transient_free_decay=args.transient_free_decay, adapt_clip_spread=args.adapt_clip_spread,
-                   adapt_ahead_rule=args.adapt_ahead_rule, **kwargs)
+                   adapt_ahead_rule=args.adapt_ahead_rule, ahead_rule=args.ahead_rule, **kwargs)
     params = rf.params.replace(extra={**rf.params.extra, "data": {**rf.params.extra.get("data", {}),
                                                                    "path": str(path), "format": fmt},
                                       "load_seconds": round(t_load, 3)})

@@ -230,6 +230,11 @@ def add_fit(sub) -> argparse.ArgumentParser:
     p.add_argument("--adapt-clip-spread", action="store_true",
                    help="osp-pyro adapt and --params adapt:FILE then predict a new clip at the place over the spread "
                         "of the place's clips around its refitted table (learned there; needs the place level)")
+    p.add_argument("--ahead-rule", choices=("toward", "near", "scene", "auto", "auto-scene"),
+                   help="what the scale classes' second prior table calls a vehicle ahead: auto, the rule of the lower "
+                        "training loss of toward and near; auto-scene, of toward, near and scene (a moving vehicle "
+                        "anywhere in the scene), and then adapt chooses its place's rule the same way "
+                        "(default %(default)s)")
     p.add_argument("--adapt-ahead-rule", choices=("toward", "near", "scene", "auto", "auto-scene"),
                    help="osp-pyro adapt and --params adapt:FILE refit the place's class table with this vehicle "
                         "context (auto-scene: the lowest training loss on the place's tracks of toward, near and scene, "

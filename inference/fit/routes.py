@@ -103,7 +103,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
     ``adapt_clip_spread`` (needs ``places``) records in ``extra`` that ``inference.fit.place.adapt`` integrates a new
     clip over the spread of the place's clips (``refit_place(clip_spread=True)``), ``adapt_ahead_rule`` (e.g.
     ``"auto-scene"``; needs ``places``) the rule its refit chooses the vehicle context by
-    (``refit_place(ahead_rule=...)``); ``kwargs`` go to the route's function."""
+    (``refit_place(ahead_rule=...)``; ``ahead_rule`` ``"auto-scene"`` with ``places`` implies it); ``kwargs`` go to
+    the route's function."""
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; expected one of {', '.join(FIT_METHODS)}")
     if use_all and method == "block-descent":
@@ -132,6 +133,8 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
             rf = replace(rf, params=without_yield(rf.params))
         if places and rf.params.n_scales > 1:      # the place level on top of the classes (inference.fit.place)
             rf = with_population(rf, table, seed)
+        if ahead_rule == "auto-scene" and places and adapt_ahead_rule is None:
+            adapt_ahead_rule = ahead_rule      # the file's adaptation chooses its place's rule as this fit chose its own
         options = {k: v for k, v in (("clip_spread", bool(adapt_clip_spread)), ("ahead_rule", adapt_ahead_rule)) if v}
         if options:                 # only when asked: a default fit's file is unchanged
             if not places:
