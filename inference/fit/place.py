@@ -448,7 +448,7 @@ def refit_place(params: OSPParams, table: pd.DataFrame, *, site: str | None = No
     average, and a new clip differs from it as they differ from one another. ``ahead_rule`` (None: the file's): the
     class prior's vehicle context, chosen as the route's class step chooses it (``inference.fit.routes.class_step``;
     ``"auto-scene"``: the rule of the lower training loss on the place's own tracks, the scene rule among them)."""
-    from inference.fit.routes import class_step
+    from inference.fit.scales import class_step
     from osp_pyro.place import pop_sigma_v, pop_sigma_x
     t0 = time.perf_counter() if t0 is None else t0
     pop = population_of(params)

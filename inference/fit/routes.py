@@ -57,10 +57,10 @@ from inference.fit import (
     TRANSIENT_AXES,
     YIELD_FORMS,
 )
-from inference.fit.scales import ScaleFit, fit_scale_classes
+from inference.fit.scales import ScaleFit, class_step, class_step_rules, fit_scale_classes  # noqa: F401
 from inference.util.threads import torch_threads
 from osp_pyro.data import select_clips
-from osp_pyro.params import AHEAD_RULES, ALL_AHEAD_RULES, OSPParams
+from osp_pyro.params import OSPParams
 
 log = logging.getLogger(__name__)        # the CLI shows these lines on stderr
 
@@ -215,30 +215,6 @@ def _fit_route(table: pd.DataFrame, method: str, params: OSPParams | None, *, se
     seconds = time.perf_counter() - t0
     return RouteFit(fitted, method, seconds, int(counts["pedestrians_used"]), int(counts["pedestrians_total"]),
                     use_all, res)
-
-
-def class_step(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
-                  **kwargs) -> ScaleFit:
-    """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
-
-    ``"auto"``: under each rule of ``AHEAD_RULES`` (``"auto-scene"``: also the scene rule, ``ALL_AHEAD_RULES``),
-    keeping the fit of the lower training loss (the same parameters
-    either way, two prior tables, so the likelihood compares them fairly; a tie keeps the first, the candidate
-    rule); the record gives both losses."""
-    rules = class_step_rules(ahead_rule) or (params.ahead_rule,)
-    fits = [fit_scale_classes(table, params.replace(ahead_rule=r), n_classes, **kwargs) for r in rules]
-    best = min(fits, key=lambda f: f.loss)
-    if len(fits) > 1:
-        best.record["ahead_rule_loss"] = {r: f.loss for r, f in zip(rules, fits, strict=True)}
-    return best
-
-
-def class_step_rules(ahead_rule: str | None) -> tuple[str, ...]:
-    """The rules ``class_step`` fits under for ``ahead_rule`` (None: none given, the parameters' own)."""
-    if ahead_rule is not None and ahead_rule not in (*ALL_AHEAD_RULES, "auto", "auto-scene"):
-        raise ValueError(f"ahead_rule must be one of {[*ALL_AHEAD_RULES, 'auto', 'auto-scene']} or None, got "
-                         f"{ahead_rule!r}")
-    return {"auto": AHEAD_RULES, "auto-scene": ALL_AHEAD_RULES}.get(ahead_rule, (ahead_rule,) if ahead_rule else ())
 
 
 def _first_fit_unused(method: str, kwargs: dict) -> bool:

@@ -50,7 +50,7 @@ from osp_pyro.data import make_windows
 from osp_pyro.drift import decay_tables, observed_heading
 from osp_pyro.geometry import vehicle_ahead, vehicle_context
 from osp_pyro.model import free_step_variance, transient_covariance, transient_frame
-from osp_pyro.params import OSPParams
+from osp_pyro.params import AHEAD_RULES, ALL_AHEAD_RULES, OSPParams
 
 HORIZON_STEPS = (10, 20, 30, 40, 50)      # 1..5 s at 10 Hz
 # A class whose random-walk sd exceeds this many sigma_v fits a handful of odd windows, not a kind of walker: a
@@ -409,3 +409,27 @@ def degenerate_classes(params: OSPParams, n_windows: int, limit: float = DEGENER
                        f"(over {limit:.0f} x): a degenerate fit on {n_windows} windows; give more clips, or fewer "
                        "classes (--scale-classes)")
     return out
+
+
+def class_step(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
+                  **kwargs) -> ScaleFit:
+    """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
+
+    ``"auto"``: under each rule of ``AHEAD_RULES`` (``"auto-scene"``: also the scene rule, ``ALL_AHEAD_RULES``),
+    keeping the fit of the lower training loss (the same parameters
+    either way, two prior tables, so the likelihood compares them fairly; a tie keeps the first, the candidate
+    rule); the record gives both losses."""
+    rules = class_step_rules(ahead_rule) or (params.ahead_rule,)
+    fits = [fit_scale_classes(table, params.replace(ahead_rule=r), n_classes, **kwargs) for r in rules]
+    best = min(fits, key=lambda f: f.loss)
+    if len(fits) > 1:
+        best.record["ahead_rule_loss"] = {r: f.loss for r, f in zip(rules, fits, strict=True)}
+    return best
+
+
+def class_step_rules(ahead_rule: str | None) -> tuple[str, ...]:
+    """The rules ``class_step`` fits under for ``ahead_rule`` (None: none given, the parameters' own)."""
+    if ahead_rule is not None and ahead_rule not in (*ALL_AHEAD_RULES, "auto", "auto-scene"):
+        raise ValueError(f"ahead_rule must be one of {[*ALL_AHEAD_RULES, 'auto', 'auto-scene']} or None, got "
+                         f"{ahead_rule!r}")
+    return {"auto": AHEAD_RULES, "auto-scene": ALL_AHEAD_RULES}.get(ahead_rule, (ahead_rule,) if ahead_rule else ())
