@@ -412,10 +412,11 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
                          "file, or fitted with --no-places); fit them again with `osp-pyro fit`")
     if ADAPT_REFIT if refit is None else refit:
-        options = params.extra.get(ADAPT_OPTIONS, {})
-        spread = clip_spread if clip_spread is not None else bool(options.get("clip_spread"))
+        asked = dict(params.extra.get(ADAPT_OPTIONS, {}))         # the fit's adapt options (fit_route)
+        spread = clip_spread if clip_spread is not None else bool(asked.pop("clip_spread", False))
+        rule = ahead_rule if ahead_rule is not None else asked.pop("ahead_rule", None)
         return refit_place(params, table, site=site, every=every, t0=t0, clip_spread=spread, seed=seed,
-                           ahead_rule=ahead_rule if ahead_rule is not None else options.get("ahead_rule"))
+                           ahead_rule=rule)
     return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,
                          seed=seed, every=every, t0=t0)
 
