@@ -2,7 +2,7 @@
 names, by OSP's energy and NLL at 5 s against OSP without vehicles on interacting windows, and its calibration.
 
 A form is a set of fit options (``inference.fit.routes.fit_route``: the paper's random walk, class transients,
-damped free steps, both, and with a preferred-speed drift and no yield). The protocols: DUT ``cv:4``, ``cv:scene`` and ``cv:scene-adapt`` (every ``DUT_EVERY``-th
+damped free steps, both, and with a preferred-speed drift and no yield; the vehicle-ahead rule chosen among three, `auto-scene`, which adapt then chooses on its place too). The protocols: DUT ``cv:4``, ``cv:scene`` and ``cv:scene-adapt`` (every ``DUT_EVERY``-th
 window scored, named on the page), citr_dev ``cv:4`` (fitted there) and citr_dev ``adapt:P`` (P the form's fit on
 all of DUT by ``osp-pyro fit``, adapted on one fold of citr_dev's clips and scoring another). Each run is
 ``osp-pyro evaluate --method osp-no-vehicles,osp --subset all,interacting --compare osp,osp-no-vehicles``: the gap
@@ -41,6 +41,11 @@ FORMS = {
          "yield_form": "none"},
         ["--transient", "class", "--free-steps", "damped", "--transient-free-decay", "--preferred-speed",
          "--yield-form", "none"]),
+    "transients + damped + free decay + preferred speed + no yield + scene rule": (
+        {"transient": "class", "free_steps": "damped", "transient_free_decay": True, "preferred_speed": True,
+         "yield_form": "none", "ahead_rule": "auto-scene"},
+        ["--transient", "class", "--free-steps", "damped", "--transient-free-decay", "--preferred-speed",
+         "--yield-form", "none", "--ahead-rule", "auto-scene"]),
 }
 PROTOCOLS = ["DUT cv:4", "DUT cv:scene", "DUT cv:scene-adapt", "citr_dev cv:4", "citr_dev adapt:P"]
 METHODS = ["--method", "osp-no-vehicles,osp", "--subset", "all,interacting", "--compare", "osp,osp-no-vehicles"]
