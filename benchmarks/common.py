@@ -31,10 +31,10 @@ def git_version() -> str:
     return run("rev-parse", "--short=12", "HEAD") + ("-dirty" if dirty else "")
 
 
-def osp_pyro(args: list[str], capture: bool = False, env: dict | None = None) -> str:
-    """Run ``osp-pyro ARGS`` with this checkout's code first on the path (and ``env``'s variables), raising if it
-    fails; its standard output with ``capture`` (else it passes through, and "" is returned)."""
-    env = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+def osp_pyro(args: list[str], capture: bool = False) -> str:
+    """Run ``osp-pyro ARGS`` with this checkout's code first on the path, raising if it fails; its standard
+    output with ``capture`` (else it passes through, and "" is returned)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     done = subprocess.run([*CLI, *args], cwd=ROOT, env=env, check=True, capture_output=capture, text=True)
     return done.stdout if capture else ""
 

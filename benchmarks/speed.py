@@ -16,16 +16,15 @@ import common  # noqa: E402
 NAME = "speed"
 SETTINGS = {"default workers": ["bench", "predict", "--json"],
             "one worker": ["bench", "predict", "--workers", "1", "--json"],
-            "one worker, torch path": ["bench", "predict", "--workers", "1", "--json"],
+            # the torch code the fused kernels replace (inference.util.kernels), timed in the same rounds
+            "one worker, torch path": ["bench", "predict", "--workers", "1", "--kernel", "torch", "--json"],
             "end to end": ["bench", "predict-e2e", "--json"]}
-# the torch code the fused kernels replace (inference.util.kernels), timed in the same rounds
-ENV = {"one worker, torch path": {"OSP_KERNEL": "torch"}}
 ROUNDS = 2
 ORIGINAL_MS = 5.6      # the original code per pedestrian-window on one core, measured side by side (issue 25)
 
 
-def bench(args: list[str], env: dict | None = None) -> dict:
-    out = common.osp_pyro(args, capture=True, env=env)
+def bench(args: list[str]) -> dict:
+    out = common.osp_pyro(args, capture=True)
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -34,9 +33,8 @@ def measure() -> dict:
     for round_ in range(ROUNDS):
         for setting, args in SETTINGS.items():
             runs.append({"setting": setting, "round": round_, "load_before": os.getloadavg()[0],
-                         "bench": bench(args, ENV.get(setting))})
-    commands = [" ".join([*(f"{k}={v}" for k, v in ENV.get(s, {}).items()), "osp-pyro", *args])
-                for s, args in SETTINGS.items()]
+                         "bench": bench(args)})
+    commands = ["osp-pyro " + " ".join(args) for args in SETTINGS.values()]
     return common.stamp(commands, {"runs": runs})
 
 

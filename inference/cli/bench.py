@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from inference.cli.validate import bench_inference  # noqa: F401  (the lab's table, issue 28: cmd_bench finds it by name)
+from inference.util import kernels
 from inference.util.resources import children_cpu_seconds, peak_rss_mib
 
 
@@ -140,8 +141,7 @@ def samples_dtype(windows) -> torch.dtype:
 
 def kernel_in_use() -> str:
     """``inference.util.kernels.in_use()`` in this process, at the bench's thread count (the forked workers inherit it)."""
-    from inference.util.kernels import in_use
-    return in_use()
+    return kernels.in_use()
 
 
 def bench_predict(args) -> dict:
@@ -165,6 +165,9 @@ def bench_predict(args) -> dict:
     if args.threads is None:
         torch.set_num_threads(1)              # measured faster than 2 on the shared 2-core machine
     threads = set_threads(args)
+    if args.kernel == "torch":                # the reference the kernels replace; the forked workers inherit it
+        os.environ["OSP_KERNEL"] = "torch"
+        kernels.load_module.cache_clear()
     quick = args.quick
     name = bench_params(args)
     original = time_original(args.original, args.original_every) if args.original else None    # first: it checks

@@ -122,6 +122,7 @@ class BenchArgs:
     quick: bool = False
     workers: int | None = None
     params: str | None = None               # None: osp-pyro-dut, the default fit
+    kernel: str = "fused"                   # "torch": time the torch code the fused kernels replace
     scheduler: str | None = None
     original: str | None = None             # a checkout of umautobots/osp, timed beside bench predict
     original_every: int = 10

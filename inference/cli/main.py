@@ -288,6 +288,8 @@ def add_bench(sub) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=positive_int, help="bench predict: worker processes (default: one per core)")
     p.add_argument("--params", help="bench predict / predict-e2e: the parameters timed (default "
                    "osp-pyro-dut, the default fit; anderson2020-ind: the paper's one walk; or FILE.json)")
+    p.add_argument("--kernel", choices=("fused", "torch"), default="fused", help="bench predict: the sampler's fused "
+                   "C++ kernels (default, where built) or the torch code they replace (inference.util.kernels)")
     p.add_argument("--original", metavar="CHECKOUT", help="bench predict: also time the original code (a copy of "
                    "github.com/umautobots/osp) in the same sitting, one thread, by benchmarks/original.py")
     p.add_argument("--original-every", type=positive_int, default=10, metavar="N",
