@@ -5,13 +5,12 @@ options off by default (the file and adapt unchanged) and refused without the pl
 import math
 
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 
-from osp_pyro.data import Windows
 from osp_pyro.params import OSPParams
 from osp_pyro.place import NODES, Population, around_table
+from tests.test_places import simulated_windows
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -20,31 +19,6 @@ BASE = dict(u=[1.0] * 7, beta=[0.0] * 26, sigma_v=0.01, sigma_x=0.02, dt=0.1)
 
 def table(**kw):
     return OSPParams(**BASE, velocity_scales=(1.0, 1.0), future_scales=(1.0, 3.0), scale_probs=(0.6, 0.4), **kw)
-
-
-def windows_of(etas, n=150, seed=0, classes=((1.0, 0.6), (3.0, 0.4)), sigma=0.01, sx=0.02):
-    """Independent windows of a scale-class random walk (no vehicle); clip k's free-step sds are f_c exp(eta_k)
-    (tests/test_places.py's simulation)."""
-    g = torch.Generator().manual_seed(seed)
-    obs, fut, clips = [], [], []
-    f = torch.tensor([c[0] for c in classes], dtype=torch.float64)
-    pi = torch.tensor([c[1] for c in classes], dtype=torch.float64)
-    for k, eta in enumerate(etas):
-        c = torch.multinomial(pi, n, True, generator=g)
-        v0 = 1.2 * torch.randn(n, 1, 2, generator=g, dtype=torch.float64)
-        dv_obs = sigma * torch.randn(n, 29, 2, generator=g, dtype=torch.float64)
-        dv_free = sigma * (f[c] * math.exp(eta))[:, None, None] * torch.randn(n, 50, 2, generator=g, dtype=torch.float64)
-        v = v0 + torch.cat([torch.zeros(n, 1, 2, dtype=torch.float64), dv_obs, dv_free], 1).cumsum(1)  # [n, 80, 2]
-        x = torch.cat([torch.zeros(n, 1, 2, dtype=torch.float64), 0.1 * v[:, :-1].cumsum(1)], 1)
-        obs.append(x[:, :30] + sx * torch.randn(n, 30, 2, generator=g, dtype=torch.float64))
-        fut.append(x[:, 30:])
-        clips += [f"c{k:02d}"] * n
-    B = len(clips)
-    return Windows(observed=torch.cat(obs), future=torch.cat(fut), scene=torch.arange(B),
-                   vehicles=torch.zeros(B, 0, 80, 2, dtype=torch.float64), vehicle_mask=torch.zeros(B, 0, dtype=torch.bool),
-                   index=pd.DataFrame({"clip": clips, "start_frame": range(B), "agent_id": 0, "scene": range(B),
-                                       "site": "sim"}),
-                   scenes=pd.DataFrame({"clip": clips, "start_frame": range(B)}))
 
 
 def test_around_table_without_spread_is_the_table_at_each_node():
@@ -86,12 +60,12 @@ def test_place_clip_spread_learns_how_the_clips_differ():
     etas = np.random.default_rng(1).normal(0.0, 0.4, 10)
     etas = etas - etas.mean()                              # the table is their mean
     grow = math.sqrt(1 + 1 / 10)                           # ten clips of equal size
-    lsd, ssd = place_clip_spread(windows_of(etas), table(), pop, iters=300)
+    lsd, ssd = place_clip_spread(simulated_windows(etas), table(), pop, iters=300)
     assert ssd / grow == pytest.approx(float(np.std(etas)), abs=0.15)
-    _, same = place_clip_spread(windows_of([0.0] * 10), table(), pop, iters=300)
+    _, same = place_clip_spread(simulated_windows([0.0] * 10), table(), pop, iters=300)
     assert same < 0.5 * ssd
     # one clip: no spread to learn there, the population's
-    assert place_clip_spread(windows_of([0.0]), table(), pop) == (0.05, 0.07)
+    assert place_clip_spread(simulated_windows([0.0]), table(), pop) == (0.05, 0.07)
 
 
 def test_adapt_takes_the_clips_spread_only_when_the_file_asks():
