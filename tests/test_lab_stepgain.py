@@ -5,6 +5,7 @@ import math
 
 import torch
 
+from inference import predict
 from inference.lab.draws import STEP_GAIN, osp_draws
 from inference.lab.evidence import reference_log_evidence, route_log_evidence
 from inference.lab.prior import prior_windows
@@ -96,3 +97,16 @@ def test_evidence_on_a_window_that_yielded_throughout():
     ref, ess = reference_log_evidence(w, IND, n_draws=20_000)
     assert math.isfinite(float(ref)) and ess > 200
     assert (est.mean() - ref).abs() < 0.05, (est, ref)
+
+
+def test_fewer_draws_than_mixture_components():
+    """K = 1 and 2 are below the mixture's three components (``shares`` gives one of them no draws): the windows that
+    take the mixture still get finite draws and weights summing to 1, as at K = 3 (a component without draws has no
+    mass; its class fractions were 0 / 0 before)."""
+    sim, _ = prior_windows(IND, 32, seed=0)
+    mixed = osp_draws(sim, IND).gain == STEP_GAIN
+    assert mixed.any()
+    for K in (1, 2, 3):
+        pred = predict("osp", sim, IND, PredictConfig(n_samples=K, seed=0))
+        assert torch.isfinite(pred.samples).all() and pred.samples.shape[1] == K
+        torch.testing.assert_close(pred.weights.sum(-1), torch.ones(len(sim), dtype=pred.weights.dtype))

@@ -177,6 +177,8 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, log_post: Tensor, comps
     vs, classes, centre, start = [], [], 0.0, 0
     sizes = shares(K, len(comps))
     for j, (q, k) in enumerate(zip(comps, sizes)):
+        if k == 0:          # K below the number of components: this one has no draws and no mass (its class
+            continue        # fractions would be 0 / 0)
         cls = allocate(log_post[:, j], k)
         vs.append(q.draw(ctx.bank.bank.normal[:, :n_obs][rows[:, start:start + k]].to(DTYPE), index[cls]))
         classes.append(cls)
