@@ -59,10 +59,6 @@ def test_transcendentals_equal_torch(n):
     assert torch.equal(k.hypot(x, y), torch.hypot(x, y))
 
 
-def risk_constants(kn) -> list:
-    from osp_pyro.geometry import EPS_V, FLOOR
-    r = kn.risk
-    return [r.bias, r.scale, r.shift, r.far, EPS_V, FLOOR, r.grid.shape[-1]]
 
 
 @needs_kernel
@@ -83,7 +79,7 @@ def test_logit_and_influence_equal_torch(preset, n):
     px[::5], py[::5] = 1e-7, 0.0                                      # d below FLOOR
     pp = torch.addcmul(px * px, py, py)
     ref = kn.risk.logit(px, py, pp, wx.clone(), wy.clone())
-    assert torch.equal(k.logit(px, py, pp, wx, wy, kn.risk.grid.reshape(-1).contiguous(), risk_constants(kn)), ref)
+    assert torch.equal(k.logit(px, py, pp, wx, wy, kn.risk.grid.reshape(-1).contiguous(), kn.risk.constants()), ref)
     lat = torch.randn(n, generator=g) * 4
     lat[::4] = 0.0
     lat[1::9] = 100.0                                                 # past u_max

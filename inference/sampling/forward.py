@@ -30,7 +30,7 @@ from inference.sampling.vehicles import MARGIN, Vehicles, slots
 from inference.util import kernels
 from osp_pyro.drift import decay_tables
 from osp_pyro.functions import influence
-from osp_pyro.geometry import EPS_V, FLOOR, dot2, possible_candidate
+from osp_pyro.geometry import dot2, possible_candidate
 from osp_pyro.interaction import mixture
 
 OUT_DTYPE = torch.float64     # absolute positions (float32's resolution is 0.5 m at 5e6 m)
@@ -62,15 +62,13 @@ def radii(ctx: Context, dv: Tensor, key: Tensor, scale: Tensor | None, n_pred: i
     dt, sv = ctx.params.dt, ctx.sigma_fwd
     Bw, K = dv.shape
     ncz_t, nccz_t = norm_tables(ctx.bank)
-    kern = kernels.fused() if dv.dtype == torch.float32 else None
-    if kern is not None:                  # the same maxima in one pass per window (fused.cpp's radii)
-        s = torch.full_like(dv, sv) if scale is None else scale * sv
-        R0, Rv = kern.radii(ncz_t, nccz_t, key.contiguous(), dv.contiguous(), s.contiguous(),
-                            torch.arange(n_pred, dtype=dv.dtype) * dt, dt, MARGIN)
-        return R0, Rv.T
-    windows = lambda t: t.as_strided((t.shape[0] - K + 1, K * n_pred), (n_pred, 1))   # row key: rows key .. + K
     s = torch.full_like(dv, sv) if scale is None else scale * sv
     jdt = torch.arange(n_pred, dtype=dv.dtype) * dt
+    kern = kernels.fused() if dv.dtype == torch.float32 else None
+    if kern is not None:                  # the same maxima in one pass per window (fused.cpp's radii)
+        R0, Rv = kern.radii(ncz_t, nccz_t, key.contiguous(), dv.contiguous(), s.contiguous(), jdt, dt, MARGIN)
+        return R0, Rv.T
+    windows = lambda t: t.as_strided((t.shape[0] - K + 1, K * n_pred), (n_pred, 1))   # row key: rows key .. + K
     R0, Rv = torch.empty(Bw, n_pred, dtype=dv.dtype), torch.empty(Bw, n_pred, dtype=dv.dtype)
     for a in range(0, Bw, block):
         b = min(a + block, Bw)
@@ -340,7 +338,7 @@ class Forward:
     def run(self, n_pred: int) -> None:
         kern = fused_kernel(self)
         if kern is not None:
-            self.run_fused(kern, n_pred)
+            run_fused(self, kern, n_pred)
             return
         for j in range(n_pred):                        # step s = j + 1: state at frame 29 + j, x_{30 + j}
             poss = self.possible(j)
@@ -372,32 +370,28 @@ def fused_kernel(fw: Forward):
     return kernels.fused()
 
 
-def run_fused(self: Forward, kern, n_pred: int) -> None:
+def run_fused(fw: Forward, kern, n_pred: int) -> None:
     """``Forward.run`` with each step's skip test, single- and two-vehicle draws and yields in one compiled call
     (``fused.cpp``'s ``forward_step``, the same arithmetic); windows with more possible vehicles (V > 2) still go
     through ``step_general``."""
-    ctx, p, kn, bank, K = self.ctx, self.ctx.params, self.ctx.kernel, self.ctx.bank, self.K
+    ctx, p, kn, bank, K = fw.ctx, fw.ctx.params, fw.ctx.kernel, fw.ctx.bank, fw.K
     c = lambda t: t.contiguous()                                             # noqa: E731
-    scale = torch.empty(0, dtype=ctx.dtype) if self.scale is None else c(self.scale)
+    scale = torch.empty(0, dtype=ctx.dtype) if fw.scale is None else c(fw.scale)
     risk = kn.risk
-    consts = [p.dt, ctx.sigma_fwd, kn.l, p.u_max, risk.bias, risk.scale, risk.shift, risk.far, EPS_V, FLOOR,
-              risk.grid.shape[-1]]
-    args = (c(self.key), c(self.v29x), c(self.v29y), self.cx, self.cy, scale, c(bank.ccz_x), c(bank.ccz_y),
-            c(bank.cz_x), c(bank.cz_y), c(bank.thr), c(bank.uniform), self.table, n_pred, c(risk.grid.reshape(-1)),
-            c(kn.u), consts, self.V == 2)
+    consts = [p.dt, ctx.sigma_fwd, kn.l, p.u_max, *risk.constants()]
+    args = (c(fw.key), c(fw.v29x), c(fw.v29y), fw.cx, fw.cy, scale, c(bank.ccz_x), c(bank.ccz_y),
+            c(bank.cz_x), c(bank.cz_y), c(bank.thr), c(bank.uniform), fw.table, n_pred, c(risk.grid.reshape(-1)),
+            c(kn.u), consts, fw.V == 2)
     for j in range(n_pred):
-        multi, yw, yk, dd, counts = kern.forward_step(j, self.R0[j], self.rcorr, self.thresh[j], *args)
+        multi, yw, yk, dd, counts = kern.forward_step(j, fw.R0[j], fw.rcorr, fw.thresh[j], *args)
         steps, samples = counts.tolist()
-        self.stats["fwd_window_steps"] += steps
-        self.stats["fwd_samples"] += samples
+        fw.stats["fwd_window_steps"] += steps
+        fw.stats["fwd_samples"] += samples
         if len(yw):
-            self.deltas.append((self.wins[yw] * K + yk, torch.full_like(yk, j), dd))
-            self.stats["fwd_yields"] += len(yw)
+            fw.deltas.append((fw.wins[yw] * K + yk, torch.full_like(yk, j), dd))
+            fw.stats["fwd_yields"] += len(yw)
         if len(multi):
-            self.step_general(multi, j)
-
-
-Forward.run_fused = run_fused
+            fw.step_general(multi, j)
 
 
 def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tensor, n_obs: int,

@@ -47,6 +47,10 @@ class Risk:
         shift = -1.0 - params.grid_lo * scale
         return cls(grid, float(params.beta[0]), scale, shift, LOG10_FAR * scale + shift)
 
+    def constants(self) -> list:
+        """What the fused kernels' ``Risk`` is built from (``inference/util/kernels/numerics.h``'s ``risk_at``)."""
+        return [self.bias, self.scale, self.shift, self.far, EPS_V, FLOOR, self.grid.shape[-1]]
+
     def logit(self, px, py, pp, wx, wy) -> Tensor:
         """beta . z at relative position p = x_ped - x_veh (|p|^2 = pp) and relative velocity w = v_ped - v_veh.
 

@@ -49,7 +49,7 @@ from inference.sampling.transient import transient_log_evidence, transient_mean
 from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
 from inference.util import kernels
 from osp_pyro.functions import influence
-from osp_pyro.geometry import EPS_V, FLOOR, dot2, vehicle_ahead
+from osp_pyro.geometry import dot2, vehicle_ahead
 from osp_pyro.interaction import mixture
 
 
@@ -189,8 +189,7 @@ def fused_single(ctx: Context, draws: BankDraws | ClassDraws, n: int, rel: Tenso
         empty = torch.empty(0, dtype=ctx.dtype)
         gather = (dev.dev_x, dev.dev_y, dev.dev_x.shape[1], 1, draws.rows[:, :1] + torch.arange(K), empty, empty, 0,
                   torch.empty(0, dtype=torch.long))
-    c = [p.dt, p.sigma_x ** 2, p.u_max, kn.risk.bias, kn.risk.scale, kn.risk.shift, kn.risk.far, EPS_V, FLOOR,
-         kn.risk.grid.shape[-1]]
+    c = [p.dt, p.sigma_x ** 2, p.u_max, *kn.risk.constants()]
     tables = (rel.contiguous(), vel.contiguous(), nrm.contiguous(), lat.contiguous(), dx.contiguous(), vm.contiguous())
     grid, u = kn.risk.grid.reshape(-1).contiguous(), kn.u.contiguous()
 

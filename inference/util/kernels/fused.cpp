@@ -24,10 +24,7 @@ std::vector<at::Tensor> forward_step(
   const int64_t Bw = v29x.size(0), K = v29x.size(1), V = thresh_j.size(1), S2 = ccz_x.size(1);
   const double dt = c[0], sv = c[1];
   const float l_neg = static_cast<float>(-c[2]), u_max = static_cast<float>(c[3]);
-  Risk risk{grid.data_ptr<float>(), static_cast<int>(c[10]), static_cast<float>(c[4]), static_cast<float>(c[5]),
-            static_cast<float>(0.5 * c[5]), static_cast<float>(c[6]), static_cast<float>(c[7]),
-            static_cast<float>(4.0 * c[7] + 4.0), c[7] >= 1.0, static_cast<float>(c[8]),
-            static_cast<float>(c[9] * c[9]), static_cast<float>(c[9])};
+  const Risk risk = risk_at(grid.data_ptr<float>(), c, 4);
   const float* up = u.data_ptr<float>();
   const int n_u = static_cast<int>(u.size(0));
   const float ustep = static_cast<float>((c[3] - 0.0) / (n_u - 1));
@@ -232,10 +229,7 @@ std::vector<at::Tensor> single_log_ratio(
     at::Tensor u, std::vector<double> c, bool decide) {
   const int64_t P = pr.size(0), K = logr.size(1), V = lat.size(1);
   const double dt = c[0], sx2 = c[1];
-  Risk risk{grid.data_ptr<float>(), static_cast<int>(c[9]), static_cast<float>(c[3]), static_cast<float>(c[4]),
-            static_cast<float>(0.5 * c[4]), static_cast<float>(c[5]), static_cast<float>(c[6]),
-            static_cast<float>(4.0 * c[6] + 4.0), c[6] >= 1.0, static_cast<float>(c[7]),
-            static_cast<float>(c[8] * c[8]), static_cast<float>(c[8])};
+  const Risk risk = risk_at(grid.data_ptr<float>(), c, 3);
   const float* up = u.data_ptr<float>();
   const int n_u = static_cast<int>(u.size(0));
   const float ustep = static_cast<float>((c[2] - 0.0) / (n_u - 1));
@@ -458,10 +452,7 @@ at::Tensor t_influence(at::Tensor lat, at::Tensor u, double u_max) {
 at::Tensor t_logit(at::Tensor px, at::Tensor py, at::Tensor pp, at::Tensor wx, at::Tensor wy, at::Tensor grid,
                    std::vector<double> c) {
   const int n = static_cast<int>(px.numel());
-  Risk risk{grid.data_ptr<float>(), static_cast<int>(c[6]), static_cast<float>(c[0]), static_cast<float>(c[1]),
-            static_cast<float>(0.5 * c[1]), static_cast<float>(c[2]), static_cast<float>(c[3]),
-            static_cast<float>(4.0 * c[3] + 4.0), c[3] >= 1.0, static_cast<float>(c[4]),
-            static_cast<float>(c[5] * c[5]), static_cast<float>(c[5])};
+  const Risk risk = risk_at(grid.data_ptr<float>(), c, 0);
   at::Tensor z = torch::empty({n}, torch::kFloat32);
   std::vector<float> t1(n), t2(n), ap(n);
   risk.logit(px.data_ptr<float>(), py.data_ptr<float>(), pp.data_ptr<float>(), wx.data_ptr<float>(),

@@ -138,6 +138,14 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
   }
 };
 
+// Risk from the 7 constants at c[o..o+6] (kernel.Risk.constants: bias, scale, shift, far, eps_v, floor, nb)
+Risk risk_at(const float* grid, const std::vector<double>& c, size_t o) {
+  return Risk{grid, static_cast<int>(c[o + 6]), static_cast<float>(c[o]), static_cast<float>(c[o + 1]),
+              static_cast<float>(0.5 * c[o + 1]), static_cast<float>(c[o + 2]), static_cast<float>(c[o + 3]),
+              static_cast<float>(4.0 * c[o + 3] + 4.0), c[o + 3] >= 1.0, static_cast<float>(c[o + 4]),
+              static_cast<float>(c[o + 5] * c[o + 5]), static_cast<float>(c[o + 5])};
+}
+
 // functions.influence: f_u(|x_perp|) by linear interpolation of the n_u nodes on [0, u_max] (torch.lerp's
 // vector form, an FMA; its scalar form is the same FMA when contracted, checked by the tests)
 float influence(float lat, const float* u, int n_u, float step) {
