@@ -73,8 +73,8 @@ ADAPT_ITERS = 120
 # adapt's default: the place's own class table (True: ``refit_place``) or only its effect on the population's (False);
 # under cv:scene-adapt on DUT the refit was measured the better calibrated of the two
 ADAPT_REFIT = True
-# the fit option that asks adapt for the clips' spread (``refit_place(clip_spread=True)``): written to the file's
-# ``extra`` only when on (a default fit's file is unchanged)
+# the key of the adapt options a fit asks for (``clip_spread``, ``ahead_rule``: ``refit_place``'s): written to the
+# file's ``extra`` only when some is on (a default fit's file is unchanged)
 ADAPT_OPTIONS = "adapt_options"
 PLACE_EVERY = 16           # every n-th window of the place for its clips' spread (as the population fit's default)
 

@@ -120,6 +120,11 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
         raise ValueError("transient_axes 'heading' needs a transient (transient 'shared' or 'class')")
     if transient_free_decay and transient != "class":
         raise ValueError("transient_free_decay needs class transients (transient 'class')")
+    if (adapt_clip_spread or adapt_ahead_rule) and not places:      # refused before the fit, not after it
+        raise ValueError("adapt_clip_spread and adapt_ahead_rule are options of adapt, which needs the place "
+                         "level (places)")
+    if adapt_ahead_rule is not None:
+        class_step_rules(adapt_ahead_rule)
     table = select_clips(table, clips)
     # one torch thread unless told (the routes' own default): the scale step's many small operations on 2 shared
     # threads took minutes where one thread takes seconds
@@ -137,11 +142,6 @@ def fit_route(table: pd.DataFrame, method: str = DEFAULT_FIT_METHOD, params: OSP
             adapt_ahead_rule = ahead_rule      # the file's adaptation chooses its place's rule as this fit chose its own
         options = {k: v for k, v in (("clip_spread", bool(adapt_clip_spread)), ("ahead_rule", adapt_ahead_rule)) if v}
         if options:                 # only when asked: a default fit's file is unchanged
-            if not places:
-                raise ValueError("adapt_clip_spread and adapt_ahead_rule are options of adapt, which needs the place "
-                                 "level (places)")
-            if adapt_ahead_rule is not None:
-                class_step_rules(adapt_ahead_rule)
             from inference.fit.place import ADAPT_OPTIONS
             p = rf.params
             rf = replace(rf, params=p.replace(extra={**p.extra, ADAPT_OPTIONS: options}))
