@@ -40,15 +40,17 @@ def cmd_adapt(args) -> None:
 
 def bench_adapt(args) -> dict:
     """``osp-pyro bench adapt``: ``adapt`` on DUT's intersection clips (10 Hz copy), from a population fitted on the
-    roundabout clips before the clock (``OSP_BENCH_PARAMS``: a parameter file with a population instead). The clock
-    covers what ``osp-pyro adapt`` does: load the clips, make the windows, fit the place, build its table."""
+    roundabout clips before the clock, its classes' rule chosen as the default fit chooses it (``OSP_BENCH_PARAMS``:
+    a parameter file with a population instead). The clock covers what ``osp-pyro adapt`` does: load the clips, make
+    the windows, fit the place, build its table."""
     import os
 
     import torch
 
     from inference.evaluation.crossval import scene_type
+    from inference.fit import DEFAULT_AHEAD_RULE, DEFAULT_CLASSES
     from inference.fit.place import adapt, fit_population
-    from inference.fit.scales import fit_scale_classes
+    from inference.fit.scales import class_step
     from osp_pyro.data import dut_10hz_path, load, select_clips
     from osp_pyro.params import get_params
     if args.threads:
@@ -59,7 +61,10 @@ def bench_adapt(args) -> dict:
     else:
         table = load(path, "tt")
         rb = [c for c in sorted(table["clip"].unique()) if scene_type(c) == "roundabout"]
-        base = fit_scale_classes(select_clips(table, rb), get_params("anderson2020-dut")).params
+        # the classes as the default fit's route chooses them (its rule by training loss, recorded: adapt then
+        # chooses the place's rule the same way, inference.fit.place.fitted_rule_choice)
+        sf = class_step(select_clips(table, rb), get_params("anderson2020-dut"), DEFAULT_CLASSES, DEFAULT_AHEAD_RULE)
+        base = sf.params.replace(extra={**sf.params.extra, "scale_classes": sf.record})
         params = fit_population(select_clips(table, rb), base).params
     t0 = time.perf_counter()
     table = load(path, "tt")

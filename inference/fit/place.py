@@ -24,7 +24,8 @@ own table (for the places they were fitted on) and hold the population with the 
 
 ``adapt`` (a new place's tracks, one new site): by default (``ADAPT_REFIT``) the place's own class table, fitted
 on its tracks by ``inference.fit.scales`` (``refit_place``: a place's sigma_x, walk sds and class prior all differ,
-and a few minutes of tracks pin them down), u and beta the population's; with ``refit=False`` only the place's
+and a few minutes of tracks pin them down), u and beta the population's, the vehicle-ahead rule chosen on the
+place's tracks as the file's fit chose its own (``fitted_rule_choice``, ``ADAPT_RULE_AS_FITTED``); with ``refit=False`` only the place's
 effects (delta, eta, zeta, xi), the population fixed: its site effect and its clips' around it are fitted, and
 the returned parameters hold that site's table for a new clip there. The refit's table is for a new clip there too:
 its sigma_x is integrated over the clips' spread around the place's (``osp_pyro.place.new_clip_noise_sd``, the
@@ -53,7 +54,7 @@ from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.model import free_step_variance, transient_covariance
-from osp_pyro.params import OSPParams
+from osp_pyro.params import AHEAD_RULES, ALL_AHEAD_RULES, OSPParams
 from osp_pyro.place import (
     NOISE_EVIDENCE,
     NOISE_NODES,
@@ -77,6 +78,10 @@ ADAPT_REFIT = True
 # file's ``extra`` only when some is on (a default fit's file is unchanged)
 ADAPT_OPTIONS = "adapt_options"
 PLACE_EVERY = 16           # every n-th window of the place for its clips' spread (as the population fit's default)
+# adapt's refit chooses the place's vehicle-ahead rule as the file's fit chose its own (``fitted_rule_choice``: by the
+# lower training loss, on the place's tracks) instead of keeping the rule chosen on the population's clips: the rule
+# is part of the class prior table that the refit fits at the place (False: the file's rule kept, as before)
+ADAPT_RULE_AS_FITTED = True
 
 
 class PlaceData:
@@ -405,8 +410,9 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
     table fitted on its tracks instead (``refit_place``); ``clip_spread`` (default: the file's fit option,
     ``adapt_clip_spread``, off unless fitted with it): the refitted table for a new clip there integrated over the
     spread of the place's clips around it (``refit_place``); ``ahead_rule`` (default: the file's fit option, else
-    the file's rule): the refit's vehicle context, e.g. ``"auto-scene"`` (``inference.fit.routes.class_step``: the
-    rule of the lower training loss on the place's tracks)."""
+    as the file's fit chose its rule, ``fitted_rule_choice`` with ``ADAPT_RULE_AS_FITTED``): the refit's vehicle
+    context, e.g. ``"auto-scene"`` (``inference.fit.routes.class_step``: the rule of the lower training loss on the
+    place's tracks)."""
     t0 = time.perf_counter()
     if population_of(params) is None:
         raise ValueError("adapt needs parameters with a population (the place level): these have none (an older "
@@ -414,11 +420,20 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
     if ADAPT_REFIT if refit is None else refit:
         asked = dict(params.extra.get(ADAPT_OPTIONS, {}))         # the fit's adapt options (fit_route)
         spread = clip_spread if clip_spread is not None else bool(asked.pop("clip_spread", False))
-        rule = ahead_rule if ahead_rule is not None else asked.pop("ahead_rule", None)
+        rule = ahead_rule if ahead_rule is not None else asked.pop(
+            "ahead_rule", fitted_rule_choice(params) if ADAPT_RULE_AS_FITTED else None)
         return refit_place(params, table, site=site, every=every, t0=t0, clip_spread=spread, seed=seed,
                            ahead_rule=rule)
     return adapt_windows(_windows(table, params, every, "the adaptation data"), params, site=site, iters=iters,
                          seed=seed, every=every, t0=t0)
+
+
+def fitted_rule_choice(params: OSPParams) -> str | None:
+    """How the file's class step chose its vehicle-ahead rule (``inference.fit.scales.class_step``): ``"auto"`` or
+    ``"auto-scene"`` when it fitted under every rule of ``AHEAD_RULES`` / ``ALL_AHEAD_RULES`` and kept the lower
+    training loss (its record's ``ahead_rule_loss``), None when it was given one rule (kept at the place too)."""
+    losses = set((params.extra.get("scale_classes") or {}).get("ahead_rule_loss") or ())
+    return {frozenset(AHEAD_RULES): "auto", frozenset(ALL_AHEAD_RULES): "auto-scene"}.get(frozenset(losses))
 
 
 def adapt_windows(windows: Windows, params: OSPParams, *, site: str | None = None, iters: int = ADAPT_ITERS,
