@@ -76,7 +76,8 @@ std::vector<at::Tensor> forward_step(
 
   auto state = [&](int64_t w) {              // Forward.state (scale or not; sigma_v > 0; no transient or drift)
     const int64_t o = kp[w], b = w * K;
-    for (int64_t k = 0; k < K; ++k) {
+#pragma GCC ivdep
+    for (int64_t k = 0; k < K; ++k) {      // ivdep: the outputs (xx, xy, vx, vy) alias no input
       float s = ps ? ps[b + k] : 1.0f;
       float tx = a_cx[o + k], ty = a_cy[o + k], zx = a_zx[o + k], zy = a_zy[o + k];
       if (ps) {
@@ -95,19 +96,24 @@ std::vector<at::Tensor> forward_step(
   auto one_vehicle = [&](const float* veh, float* cand, float* z, float* lat) {
     float *px = buf.data(), *py = px + K, *pp = py + K, *wx = pp + K, *wy = wx + K, *t1 = wy + K, *t2 = t1 + K,
           *ap = t2 + K;
+    // raw pointers and the vehicle's numbers as locals: the loop vectorises
+    const float *X = xx.data(), *Y = xy.data(), *VX = vx.data(), *VY = vy.data();
+    const float h0 = veh[0], h1 = veh[1], h2 = veh[2], h3 = veh[3], h4 = veh[4], h5 = veh[5], h6 = veh[6],
+                h7 = veh[7], ln = l_neg, um = u_max;
+#pragma GCC ivdep
     for (int64_t k = 0; k < K; ++k) {
-      float rx = xx[k] - veh[0], ry = xy[k] - veh[1];
-      float par = std::fma(ry, veh[5], rx * veh[4]);
-      float lt = std::fma(ry, veh[7], rx * veh[6]);
-      float vn = std::fma(vy[k], veh[7], vx[k] * veh[6]);
-      bool in = par >= l_neg && std::fabs(lt) <= u_max && ((lt * vn < 0.0f) || (lt == 0.0f));
+      float rx = X[k] - h0, ry = Y[k] - h1;
+      float par = std::fma(ry, h5, rx * h4);
+      float lt = std::fma(ry, h7, rx * h6);
+      float vn = std::fma(VY[k], h7, VX[k] * h6);
+      bool in = par >= ln && std::fabs(lt) <= um && ((lt * vn < 0.0f) || (lt == 0.0f));
       cand[k] = in ? 1.0f : 0.0f;
       lat[k] = lt;
       px[k] = rx;
       py[k] = ry;
       pp[k] = std::fma(ry, ry, rx * rx);
-      wx[k] = vx[k] - veh[2];
-      wy[k] = vy[k] - veh[3];
+      wx[k] = VX[k] - h2;
+      wy[k] = VY[k] - h3;
     }
     risk.logit(px, py, pp, wx, wy, static_cast<int>(K), z, t1, t2, ap);
   };
@@ -118,20 +124,30 @@ std::vector<at::Tensor> forward_step(
       const float* veh = tab + ((w * n_pred + j) * V + slot[w]) * 8;
       float *px = buf.data(), *py = px + K, *pp = py + K, *wx = pp + K, *wy = wx + K, *t1 = wy + K,
             *t2 = t1 + K, *ap = t2 + K;
-      int n = 0;
+      // every sample's candidate test and pair terms (vectorised), then the candidates packed in order
+      float *qx = c0.data(), *qy = c1.data(), *ql = z1.data(), *qc = lat1.data();
+#pragma GCC ivdep
       for (int64_t k = 0; k < K; ++k) {
         float rx = xx[k] - veh[0], ry = xy[k] - veh[1];
         float lt = std::fma(ry, veh[7], rx * veh[6]);
         float par = std::fma(ry, veh[5], rx * veh[4]);
         float vn = std::fma(vy[k], veh[7], vx[k] * veh[6]);
-        if (par >= l_neg && std::fabs(lt) <= u_max && ((lt * vn < 0.0f) || (lt == 0.0f))) {
+        qc[k] = (par >= l_neg && std::fabs(lt) <= u_max && ((lt * vn < 0.0f) || (lt == 0.0f))) ? 1.0f : 0.0f;
+        qx[k] = rx;
+        qy[k] = ry;
+        ql[k] = lt;
+      }
+      int n = 0;
+      for (int64_t k = 0; k < K; ++k) {
+        if (qc[k] != 0.0f) {
+          const float rx = qx[k], ry = qy[k];
           idx[n] = static_cast<int>(k);
           px[n] = rx;
           py[n] = ry;
           pp[n] = std::fma(ry, ry, rx * rx);
           wx[n] = vx[k] - veh[2];
           wy[n] = vy[k] - veh[3];
-          lat0[n] = lt;
+          lat0[n] = ql[k];
           ++n;
         }
       }
@@ -249,10 +265,10 @@ std::vector<at::Tensor> single_log_ratio(
   at::Tensor yld_t = decide ? torch::empty({P, K}, torch::kFloat32) : torch::empty({0}, torch::kFloat32);
   float* pc = decide ? cand_t.data_ptr<float>() : nullptr;
   float* py_out = decide ? yld_t.data_ptr<float>() : nullptr;
-  std::vector<float> vx(K), vy(K), cd(K), buf(10 * K);
+  std::vector<float> buf(15 * K);          // raw pointers into one buffer: the loops below vectorise
   float *px = buf.data(), *py = px + K, *pp = py + K, *wx = pp + K, *wy = wx + K, *z = wy + K, *t1 = z + K,
-        *t2 = t1 + K, *ap = t2 + K, *x = ap + K;
-  std::vector<float> e1(K), e2(K);
+        *t2 = t1 + K, *ap = t2 + K, *x = ap + K, *vx = x + K, *vy = vx + K, *cd = vy + K, *e1 = cd + K,
+        *e2 = e1 + K;
   const int64_t n_el = P * K;
   for (int64_t q = 0; q < P; ++q) {
     const int64_t r = ppr[q], b = r / n, t = r % n, i = psl[q];
@@ -267,7 +283,7 @@ std::vector<at::Tensor> single_log_ratio(
     const float a2 = (f_dt2 * (1.0f - fu * fu)) / f_2sx2;
     const float ppv = rx * rx + ry * ry;
     const float dxx = pdx[r * 2], dxy = pdx[r * 2 + 1], vmx = pvm[r * 2], vmy = pvm[r * 2 + 1];
-    for (int64_t k = 0; k < K; ++k) {
+    for (int64_t k = 0; k < K; ++k) {        // the draws' gather (scalar), then the arithmetic (vectorised)
       const int64_t dr = t * dev_stride + drow[b * K + k] * row_stride;
       float ux = tdx[dr], uy = tdy[dr];
       if (has_rel) {
@@ -277,6 +293,9 @@ std::vector<at::Tensor> single_log_ratio(
       }
       vx[k] = ux + vmx;
       vy[k] = uy + vmy;
+    }
+#pragma GCC ivdep
+    for (int64_t k = 0; k < K; ++k) {
       float vn = std::fma(vy[k], ny, vx[k] * nx);
       float s = -(vn * sgn);
       float sg = s > 0.0f ? 1.0f : (s < 0.0f ? -1.0f : 0.0f);
@@ -288,6 +307,7 @@ std::vector<at::Tensor> single_log_ratio(
       wy[k] = vy[k] - yvy;
     }
     risk.logit(px, py, pp, wx, wy, static_cast<int>(K), z, t1, t2, ap);
+#pragma GCC ivdep
     for (int64_t k = 0; k < K; ++k) {
       float delta = std::fma(vy[k], dxy, vx[k] * dxx) * a1;
       delta = std::fma(std::fma(vy[k], vy[k], vx[k] * vx[k]), a2, delta);
@@ -298,14 +318,14 @@ std::vector<at::Tensor> single_log_ratio(
       e2[k] = -std::fabs(zn);
     }
     // softplus(a) = log(1 + e^-|a|) + max(a, 0) (kernel.softplus): exp_, + 1, log_ as torch's (MKL's VML)
-    vexp(e1.data(), static_cast<int>(K));
-    vexp(e2.data(), static_cast<int>(K));
+    vexp(e1, static_cast<int>(K));
+    vexp(e2, static_cast<int>(K));
     for (int64_t k = 0; k < K; ++k) {
       e1[k] = e1[k] + 1.0f;
       e2[k] = e2[k] + 1.0f;
     }
-    vln(e1.data(), static_cast<int>(K));
-    vln(e2.data(), static_cast<int>(K));
+    vln(e1, static_cast<int>(K));
+    vln(e2, static_cast<int>(K));
     float* lr_row = plr + b * K;
     for (int64_t k = 0; k < K; ++k) {
       float sp1 = e1[k] + std::max(x[k], 0.0f), sp2 = e2[k] + std::max(z[k], 0.0f);

@@ -89,8 +89,9 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
   float eps_v, floor2, floor1;
 
   // beta.z of n pairs (kernel.Risk.logit); px, py, pp, wx, wy [n]; z [n] out; t1, t2 [n] scratch
-  void logit(const float* px, const float* py, const float* pp, const float* wx, const float* wy, int n,
-             float* z, float* t1, float* t2, float* apart) const {
+  void logit(const float* __restrict__ px, const float* __restrict__ py, const float* __restrict__ pp,
+             const float* __restrict__ wx, const float* __restrict__ wy, int n, float* __restrict__ z,
+             float* __restrict__ t1, float* __restrict__ t2, float* __restrict__ apart) const {
     for (int i = 0; i < n; ++i) {
       float w2 = std::fma(wy[i], wy[i], wx[i] * wx[i]);
       w2 = std::max(w2, eps_v);
@@ -104,11 +105,26 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
     }
     vlog10(t1, n);
     vlog10(t2, n);
+    if (far_past)                  // the branch outside the loop, so that it vectorises
+      sample<true>(t1, t2, apart, n, z);
+    else
+      sample<false>(t1, t2, apart, n, z);
+  }
+
+  // the grid's bilinear value at the clipped coordinates of log10 t1, log10 t2 (apart: 1 where past the far end)
+  template <bool FarPast>
+  void sample(const float* __restrict__ t1, const float* __restrict__ t2, const float* __restrict__ apart, int n,
+              float* __restrict__ z) const {
     const float sf = static_cast<float>(nb - 1) / 2, mx = static_cast<float>(nb - 1);
+    // the members as locals: the stores to z may not alias them, so the loop vectorises (gathers from G)
+    const float* __restrict__ G = grid;
+    const int NB = nb;
+    const float bias = this->bias, scale = this->scale, half_scale = this->half_scale, shift = this->shift;
+    const float far = this->far, far_mul = this->far_mul;
     for (int i = 0; i < n; ++i) {
       float ct = t1[i] * scale + shift;
       float cd = t2[i] * half_scale + shift;
-      if (far_past) {
+      if (FarPast) {
         float a = apart[i] * far_mul;
         ct = ct + a;
         cd = cd + a;
@@ -119,15 +135,22 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
       // grid_sample(bilinear, border, align_corners): x = tau column, y = d row
       float x = std::min(mx, std::max((ct + 1.0f) * sf, 0.0f));
       float y = std::min(mx, std::max((cd + 1.0f) * sf, 0.0f));
-      float xw = std::floor(x), yn = std::floor(y);
+      // floor of x, y in [0, nb - 1] (never NaN: the clamps above): truncation, with floor's sign of -0 (the
+      // loop vectorises; std::floor does not without -fno-trapping-math)
+      float xw = std::copysign(static_cast<float>(static_cast<int>(x)), x);
+      float yn = std::copysign(static_cast<float>(static_cast<int>(y)), y);
       float w = x - xw, e = 1.0f - w, nn = y - yn, s = 1.0f - nn;
       float nw = s * e, ne = s * w, sw = nn * e, se = nn * w;
       int ix = static_cast<int>(xw), iy = static_cast<int>(yn);
-      bool em = ix + 1 < nb, sm = iy + 1 < nb;
-      float v_nw = grid[iy * nb + ix];
-      float v_ne = em ? grid[iy * nb + ix + 1] : 0.0f;
-      float v_sw = sm ? grid[(iy + 1) * nb + ix] : 0.0f;
-      float v_se = (em && sm) ? grid[(iy + 1) * nb + ix + 1] : 0.0f;
+      bool em = ix + 1 < NB, sm = iy + 1 < NB;
+      // the neighbours outside the grid read 0: loaded clamped inside it, then zeroed (unconditional loads, so
+      // the loop vectorises)
+      const int ie = em ? ix + 1 : ix, is = sm ? iy + 1 : iy;
+      const float g_ne = G[iy * NB + ie], g_sw = G[is * NB + ix], g_se = G[is * NB + ie];
+      float v_nw = G[iy * NB + ix];
+      float v_ne = em ? g_ne : 0.0f;
+      float v_sw = sm ? g_sw : 0.0f;
+      float v_se = (em && sm) ? g_se : 0.0f;
 #if 1   // torch's grid sampler's bilinear sum compiles to this FMA chain (tested)
       float r = std::fma(v_se, se, std::fma(v_sw, sw, std::fma(v_ne, ne, v_nw * nw)));
 #else
