@@ -177,3 +177,26 @@ def test_radii_equal_torch(path, K, classes):
         out.append(radii(ctx, dv, key, scale, 50))
     for a, b in zip(*out):
         assert torch.equal(a, b)
+
+
+@needs_kernel
+@pytest.mark.parametrize("n_calls", [1, 7, 60])
+def test_yield_jumps_equal_torch(path, n_calls):
+    """forward.yield_jumps: who yielded and the running sums of the corrections, with a sample yielding at several
+    steps and twice at one step (summed in the calls' order), some calls at the same step, the first and last."""
+    from inference.sampling.forward import yield_jumps
+    g = torch.Generator().manual_seed(n_calls)
+    n, n_pred = 3000, 50
+    deltas = []
+    for c in range(n_calls):
+        Y = int(torch.randint(1, 400, (1,), generator=g))
+        idx = torch.randint(0, n, (Y,), generator=g)
+        j = (0, n_pred - 1)[c % 2] if c < 2 else int(torch.randint(0, n_pred, (1,), generator=g))
+        deltas.append((idx, torch.full_like(idx, j), torch.randn(Y, 2, generator=g) * 0.1))
+    deltas.append((deltas[0][0][:5], deltas[0][1][:5], torch.randn(5, 2, generator=g)))    # same samples, same step
+    out = []
+    for mode in ("torch", "fused"):
+        path(mode)
+        out.append(yield_jumps(deltas, n, n_pred, torch.float32))
+    assert torch.equal(out[0][0], out[1][0])
+    assert out[1][1].dtype == torch.float64 and torch.equal(out[0][1], out[1][1])

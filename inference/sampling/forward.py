@@ -494,6 +494,12 @@ def yield_jumps(deltas: list, n: int, n_pred: int, hot: torch.dtype) -> tuple[Te
     enters x_{30+j} and every later position."""
     if not deltas:
         return None, None
+    kern = kernels.fused() if hot == torch.float32 else None
+    if kern is not None:            # fused.cpp's yield_jumps: the same sums in the same order, without the n-long marks
+        live = [d for d in deltas if len(d[0])]
+        who, jump = kern.yield_jumps([d[0].contiguous() for d in live], [int(d[1][0]) for d in live],
+                                     [d[2].contiguous() for d in live], n, n_pred)
+        return who, jump
     idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
     stp = torch.cat([d[1] for d in deltas])
     val = torch.cat([d[2] for d in deltas])

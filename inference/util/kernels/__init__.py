@@ -1,4 +1,4 @@
-"""Fused C++ kernels of the sampler's hot loops (``fused.cpp``): the same function as the torch code they replace,
+"""Fused C++ kernels of the sampler's hot loops (``fused.cpp``, ``steps.cpp``): the same function as the torch code they replace,
 op for op, tested equal to it (``tests/test_kernels.py``); the torch code stays the reference and the fallback.
 
 Built once by ``python -m inference.util.kernels build`` (``setup.sh`` runs it) into ``_build/`` beside this file, under a
@@ -17,8 +17,9 @@ from pathlib import Path
 
 import torch
 
-SOURCE = Path(__file__).with_name("fused.cpp")
-HEADER = Path(__file__).with_name("numerics.h")      # included by fused.cpp
+HERE = Path(__file__).parent
+SOURCES = [HERE / "fused.cpp", HERE / "steps.cpp"]      # compiled; fused.cpp binds them all (steps.h declares)
+HEADERS = [HERE / "numerics.h", HERE / "steps.h"]       # included: in the build's hash too
 BUILD_DIR = Path(__file__).with_name("_build")
 # the -m flags of torch's own kernels of each capability (at::vec::Vectorized must be the same code as torch's)
 ISA_FLAGS = {"AVX512": ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mfma"],
@@ -35,19 +36,19 @@ def capability() -> str:
 def module_name(cap: str | None = None) -> str:
     """The extension's name: a hash of the source, the flags and torch's version, and the capability (a changed
     source, torch or ISA is another module, never a stale one)."""
-    text = SOURCE.read_bytes() + HEADER.read_bytes() + " ".join(CFLAGS + [torch.__version__]).encode()
+    text = b"".join(f.read_bytes() for f in SOURCES + HEADERS) + " ".join(CFLAGS + [torch.__version__]).encode()
     digest = hashlib.sha256(text).hexdigest()[:12]
     return f"osp_fused_{(cap or capability()).lower()}_{digest}"
 
 
 def build(verbose: bool = False):
-    """Compile ``fused.cpp`` for this machine's capability into ``BUILD_DIR`` (ninja, g++); the loaded module."""
+    """Compile ``SOURCES`` for this machine's capability into ``BUILD_DIR`` (ninja, g++); the loaded module."""
     from torch.utils.cpp_extension import load
     cap = capability()
     BUILD_DIR.mkdir(exist_ok=True)
     flags = CFLAGS + ISA_FLAGS[cap] + ([f"-DCPU_CAPABILITY={cap}", f"-DCPU_CAPABILITY_{cap}"] if cap != "DEFAULT"
                                        else [])
-    module = load(module_name(cap), [str(SOURCE)], extra_cflags=flags, build_directory=str(BUILD_DIR),
+    module = load(module_name(cap), [str(f) for f in SOURCES], extra_cflags=flags, build_directory=str(BUILD_DIR),
                   verbose=verbose)
     for old in BUILD_DIR.glob("osp_fused_*.so"):          # earlier builds: never loaded again
         if old.stem != module_name(cap):

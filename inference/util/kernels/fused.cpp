@@ -10,6 +10,7 @@
 //     n % (2 x lanes) elements of a call (cpu_kernel_vec: sigmoid, hypot), the same elements take std:: here.
 // Shapes are given as comments; every tensor is contiguous (the Python side makes sure).
 #include "numerics.h"
+#include "steps.h"
 
 // One free step j of Forward.run (inference/sampling/forward.py) for the fast kernel without transient or drift:
 // the skip test, then step_single's and step_pair's draws and their yield corrections. Windows with more than
@@ -202,19 +203,27 @@ std::vector<at::Tensor> forward_step(
   int64_t* pk = yk.data_ptr<int64_t>();
   float* pd = dd.data_ptr<float>();
   int64_t q = 0;
-  std::vector<float> step_max(Bw, 0.0f);
+  std::vector<float> step_max(Bw, 0.0f), hx, hy, hh;
   for (const std::vector<Yield>* call : {&ys, &y0s, &y1s}) {
     const int64_t n = static_cast<int64_t>(call->size());
     if (n == 0) continue;
     std::fill(step_max.begin(), step_max.end(), 0.0f);
+    hx.resize(n);
+    hy.resize(n);
     for (int64_t i = 0; i < n; ++i) {
       const Yield& y = (*call)[i];
       float g = influence(y.lat, up, n_u, ustep);
       float a = f_dt * (g - 1.0f);
-      float ddx = a * y.vx, ddy = a * y.vy;
+      hx[i] = a * y.vx;
+      hy[i] = a * y.vy;
+    }
+    hypot_call(hx.data(), hy.data(), hh, n);       // |delta| of the call at once (torch.hypot's vector/tail split)
+    for (int64_t i = 0; i < n; ++i) {
+      const Yield& y = (*call)[i];
+      const float ddx = hx[i], ddy = hy[i];
       pcx[y.w * K + y.k] += ddx;
       pcy[y.w * K + y.k] += ddy;
-      step_max[y.w] = std::max(step_max[y.w], hypot_at(ddx, ddy, i, n));
+      step_max[y.w] = std::max(step_max[y.w], hh[i]);
       pw[q] = y.w;
       pk[q] = y.k;
       pd[2 * q] = ddx;
@@ -454,8 +463,9 @@ at::Tensor t_hypot(at::Tensor a, at::Tensor b) {
   at::Tensor o = a.clone();
   float* p = o.data_ptr<float>();
   const float* q = b.data_ptr<float>();
-  const int64_t n = o.numel();
-  for (int64_t i = 0; i < n; ++i) p[i] = hypot_at(p[i], q[i], i, n);
+  std::vector<float> out;
+  hypot_call(p, q, out, o.numel());
+  std::copy(out.begin(), out.end(), p);
   return o;
 }
 
@@ -495,6 +505,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("radii", &radii, "forward.radii");
   m.def("assemble", &assemble, "forward's samples from the free paths, v_29 and the yield jumps");
   m.def("single_log_ratio", &single_log_ratio, "weights._single_log_ratio of one block, accumulated");
+  m.def("yield_jumps", &yield_jumps, "forward.yield_jumps of the fused forward's corrections");
   m.def("capability", &capability, "the CPU capability built for");
   m.def("log10", &t_log10);
   m.def("exp", &t_exp);

@@ -50,14 +50,6 @@ float vec_exp1(float x) {          // one element through the vector exp (torch'
   return buf[0];
 }
 
-float vec_hypot1(float x, float y) {
-  float a[LANES] = {0}, b[LANES] = {0};
-  a[0] = x;
-  b[0] = y;
-  Vec::loadu(a).hypot(Vec::loadu(b)).store(a);
-  return a[0];
-}
-
 // torch.sigmoid's element i of a call over n elements: the vector form 1 / (1 + exp(0 - a)) in the vector loop,
 // the scalar form 1 / (1 + std::exp(-a)) in its tail
 float sigmoid_at(float a, int64_t i, int64_t n) {
@@ -76,9 +68,13 @@ void sigmoid_row(const float* a, float* out, int64_t start, int64_t cnt, int64_t
   for (int64_t i = std::max<int64_t>(0, tail - start); i < cnt; ++i) out[i] = 1.0f / (1.0f + std::exp(-a[i]));
 }
 
-float hypot_at(float x, float y, int64_t i, int64_t n) {
-  if (i >= n - n % TAIL) return std::hypot(x, y);
-  return vec_hypot1(x, y);
+// torch.hypot of a call over n elements: the vector form in the vector loop, std::hypot in its tail; the vector
+// part 16 (AVX512) lanes at a time (out resized to n)
+void hypot_call(const float* x, const float* y, std::vector<float>& out, int64_t n) {
+  out.resize(n);
+  const int64_t tail = n - n % TAIL;         // a multiple of LANES
+  for (int64_t i = 0; i < tail; i += LANES) Vec::loadu(x + i).hypot(Vec::loadu(y + i)).store(out.data() + i);
+  for (int64_t i = tail; i < n; ++i) out[i] = std::hypot(x[i], y[i]);
 }
 
 struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation of an nb x nb grid (border padding)
