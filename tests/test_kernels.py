@@ -179,24 +179,51 @@ def test_radii_equal_torch(path, K, classes):
         assert torch.equal(a, b)
 
 
+
 @needs_kernel
-@pytest.mark.parametrize("n_calls", [1, 7, 60])
-def test_yield_jumps_equal_torch(path, n_calls):
-    """forward.yield_jumps: who yielded and the running sums of the corrections, with a sample yielding at several
-    steps and twice at one step (summed in the calls' order), some calls at the same step, the first and last."""
-    from inference.sampling.forward import yield_jumps
-    g = torch.Generator().manual_seed(n_calls)
-    n, n_pred = 3000, 50
+@pytest.mark.parametrize("out_dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("classes", [True, False])
+def test_assembly_with_yields_equal_torch(path, monkeypatch, out_dtype, classes):
+    """forward's assembly with the yield corrections (yield_jumps folded into steps.cpp's assemble): samples that
+    yield at one step, at several, twice at one step (summed in the calls' order), at the first and the last step,
+    and none; with and without class factors."""
+    from inference.sampling import forward as fwd
+    from inference.sampling import make_context
+    from inference.sampling.vehicles import Vehicles
+    from inference.types import PredictConfig
+    from osp_pyro.params import get_params
+    B, K, n_obs, n_pred = 9, 20, 30, 50
+    ctx = make_context(get_params("osp-pyro-dut"), PredictConfig(n_samples=K), n_obs, n_pred)
+    g = torch.Generator().manual_seed(K + classes)
+    key = torch.randint(0, ctx.bank.rows, (B,), generator=g)
+    rows = key[:, None] + torch.arange(K)
+    v29 = torch.randn(B, K, 2, generator=g, dtype=torch.float64)
+    origin = torch.randn(B, 2, generator=g, dtype=torch.float64) * 1e3
+    scale = torch.rand(B, K, generator=g, dtype=torch.float64) * 2 if classes else None
     deltas = []
-    for c in range(n_calls):
-        Y = int(torch.randint(1, 400, (1,), generator=g))
-        idx = torch.randint(0, n, (Y,), generator=g)
+    for c in range(40):
+        idx = torch.randint(0, (B - 1) * K, (int(torch.randint(1, 60, (1,), generator=g)),), generator=g).unique()
         j = (0, n_pred - 1)[c % 2] if c < 2 else int(torch.randint(0, n_pred, (1,), generator=g))
-        deltas.append((idx, torch.full_like(idx, j), torch.randn(Y, 2, generator=g) * 0.1))
-    deltas.append((deltas[0][0][:5], deltas[0][1][:5], torch.randn(5, 2, generator=g)))    # same samples, same step
+        deltas.append((idx, torch.full_like(idx, j), torch.randn(len(idx), 2, generator=g) * 0.1))
+    deltas.append((deltas[3][0][:4], deltas[3][1][:4], torch.randn(4, 2, generator=g)))      # same samples, same step
+    L = n_obs + n_pred
+    ones = torch.ones(B, 1, L, 2, dtype=torch.float64)
+    veh = Vehicles(ones, ones, ones, ones, torch.ones(B, 1, L, dtype=torch.bool), torch.ones(B, 1, dtype=torch.bool), 0.1)
+
+    class Stepped:                     # the forward's steps replaced by the corrections above
+        def __init__(self, *args, **kwargs):
+            self.stats, self.deltas = {}, deltas
+
+        def run(self, n):
+            pass
+    monkeypatch.setattr(fwd, "Forward", Stepped)
     out = []
     for mode in ("torch", "fused"):
         path(mode)
-        out.append(yield_jumps(deltas, n, n_pred, torch.float32))
-    assert torch.equal(out[0][0], out[1][0])
-    assert out[1][1].dtype == torch.float64 and torch.equal(out[0][1], out[1][1])
+        buf = torch.zeros(B, K, n_pred, 2, dtype=out_dtype)
+        out.append(fwd.forward(ctx, origin, v29, veh, rows, n_obs, n_pred, v29[:, 0], buf, scale)[0])
+    assert torch.equal(out[0], out[1])
+    deltas.clear()                                          # the corrections did move the samples that yielded
+    free = fwd.forward(ctx, origin, v29, veh, rows, n_obs, n_pred, v29[:, 0], torch.zeros_like(out[1]), scale)[0]
+    moved = (free != out[1]).flatten(2).any(-1)             # [B, K]
+    assert moved[:-1].any() and not moved[-1].any()         # the last window's samples never yield

@@ -444,10 +444,10 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         xlost = decay_tables(rho, n_pred, ctx.params.dt)[1][..., 1:]                  # [n_pred] or [B, K, n_pred]
     if drift is not None:
         xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)[1][1:]   # [n_pred]
-    who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
     if ctx.random_walk and e29 is None and drift is None and assemble_fused(ctx, samples, rows, scale, coef, A[0, 0::2],
-                                                                           origin, who, jumps):
+                                                                           origin, deltas):
         return samples, stats
+    who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
     for a in range(0, B, sub):
         b = min(B, a + sub)
         blk64 = samples[a:b] if wide is None else wide[:b - a]
@@ -472,19 +472,21 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
 
 
 def assemble_fused(ctx: Context, samples: Tensor, rows: Tensor, scale: Tensor | None, coef: Tensor, a: Tensor,
-                   origin: Tensor, who: Tensor | None, jumps: Tensor | None) -> bool:
-    """``forward``'s block loop (random walk, no transient or drift) in one pass per sample, fused.cpp's
-    ``assemble`` (the same roundings), into ``samples`` [B, K, n_pred, 2]; False (nothing written) where the kernel
-    is not the same function. ``coef`` [B K, 2] v_29, ``a`` [n_pred] (s + 1) dt, ``who``/``jumps``: ``yield_jumps``."""
+                   origin: Tensor, deltas: list) -> bool:
+    """``forward``'s block loop (random walk, no transient or drift) and ``yield_jumps`` in one pass per sample,
+    steps.cpp's ``assemble`` (the same roundings and sums in the same order, without yield_jumps' arrays of every
+    yielding sample's steps), into ``samples`` [B, K, n_pred, 2]; False (nothing written) where the kernel is not
+    the same function. ``coef`` [B K, 2] v_29, ``a`` [n_pred] (s + 1) dt, ``deltas``: ``Forward.deltas``."""
     kern = kernels.fused() if ctx.dtype == torch.float32 and samples.is_contiguous() else None
     if kern is None:
         return False
     B, K = rows.shape
+    live = [d for d in deltas if len(d[0])]                   # (samples, their step (one per call), corrections)
     kern.assemble(ctx.bank.path.contiguous(), rows[:, 0].contiguous(),
                   torch.empty(0, dtype=ctx.dtype) if scale is None else scale.to(ctx.dtype).contiguous(),
                   coef.view(B, K, 2).contiguous(), a.contiguous(), origin.to(OUT_DTYPE).contiguous(),
-                  torch.empty(0, dtype=torch.long) if who is None else who,
-                  torch.empty(0, dtype=OUT_DTYPE) if who is None else jumps, samples)
+                  [d[0].contiguous() for d in live], [int(d[1][0]) for d in live],
+                  [d[2].to(ctx.dtype).contiguous() for d in live], samples)
     return True
 
 
@@ -494,12 +496,6 @@ def yield_jumps(deltas: list, n: int, n_pred: int, hot: torch.dtype) -> tuple[Te
     enters x_{30+j} and every later position."""
     if not deltas:
         return None, None
-    kern = kernels.fused() if hot == torch.float32 else None
-    if kern is not None:            # fused.cpp's yield_jumps: the same sums in the same order, without the n-long marks
-        live = [d for d in deltas if len(d[0])]
-        who, jump = kern.yield_jumps([d[0].contiguous() for d in live], [int(d[1][0]) for d in live],
-                                     [d[2].contiguous() for d in live], n, n_pred)
-        return who, jump
     idx = torch.cat([d[0] for d in deltas])                                # flat sample index b K + k
     stp = torch.cat([d[1] for d in deltas])
     val = torch.cat([d[2] for d in deltas])

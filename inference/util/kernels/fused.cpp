@@ -385,58 +385,6 @@ std::vector<at::Tensor> radii(at::Tensor ncz, at::Tensor nccz, at::Tensor key, a
   return {R0, Rv};
 }
 
-// forward's assembly of the samples (random walk, no transient or drift): for window b, sample k, step s, axis a,
-// rel = path[key_b + k][2 s + a] (x s[b, k]) + v29[b, k, a] A[s] (float32, rounded as torch's mul_ and addmm_),
-// out = (double) rel + origin[b, a] (+ the sample's yield jumps[s, a]), written as out's dtype (float32: rounded
-// once). path [2M, 2 n_pred]; key [B]; scale [B, K] or empty; v29 [B, K, 2]; A [n_pred]; origin [B, 2] float64;
-// who [W] ascending b K + k, jumps [W, n_pred, 2] float64 (W may be 0); out [B, K, n_pred, 2].
-void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
-              at::Tensor who, at::Tensor jumps, at::Tensor out) {
-  const int64_t B = v29.size(0), K = v29.size(1), n_pred = A.size(0), W2 = 2 * n_pred;
-  const float *pp = path.data_ptr<float>(), *pv = v29.data_ptr<float>(), *pa = A.data_ptr<float>();
-  const float* ps = scale.numel() ? scale.data_ptr<float>() : nullptr;
-  const int64_t* pk = key.data_ptr<int64_t>();
-  const double* po = origin.data_ptr<double>();
-  const int64_t* pw = who.numel() ? who.data_ptr<int64_t>() : nullptr;
-  const double* pj = who.numel() ? jumps.data_ptr<double>() : nullptr;
-  const int64_t W = who.numel();
-  const bool f32 = out.scalar_type() == torch::kFloat32;
-  float* o32 = f32 ? out.data_ptr<float>() : nullptr;
-  double* o64 = f32 ? nullptr : out.data_ptr<double>();
-  std::vector<double> row(W2);
-  int64_t q = 0;                                  // the next sample that yielded
-  for (int64_t b = 0; b < B; ++b) {
-    const double ox = po[2 * b], oy = po[2 * b + 1];
-    for (int64_t k = 0; k < K; ++k) {
-      const int64_t i = b * K + k;
-      const float* pr = pp + (pk[b] + k) * W2;
-      const float sk = ps ? ps[i] : 1.0f, vx = pv[2 * i], vy = pv[2 * i + 1];
-      for (int64_t t = 0; t < n_pred; ++t) {
-        float rx = pr[2 * t], ry = pr[2 * t + 1];
-        if (ps) {
-          rx = rx * sk;
-          ry = ry * sk;
-        }
-        rx = rx + vx * pa[t];
-        ry = ry + vy * pa[t];
-        row[2 * t] = static_cast<double>(rx) + ox;
-        row[2 * t + 1] = static_cast<double>(ry) + oy;
-      }
-      if (q < W && pw[q] == i) {
-        const double* jr = pj + q * W2;
-        for (int64_t c = 0; c < W2; ++c) row[c] = row[c] + jr[c];
-        ++q;
-      }
-      if (f32) {
-        float* dst = o32 + i * W2;
-        for (int64_t c = 0; c < W2; ++c) dst[c] = static_cast<float>(row[c]);
-      } else {
-        std::copy(row.begin(), row.end(), o64 + i * W2);
-      }
-    }
-  }
-}
-
 // the pieces, for tests/test_kernels.py to compare with torch's ops
 at::Tensor t_log10(at::Tensor a) {
   at::Tensor o = a.clone();
@@ -503,9 +451,8 @@ std::string capability() {       // the vector ISA this file was built for (chec
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward_step", &forward_step, "one free step of Forward.run (fast kernel)");
   m.def("radii", &radii, "forward.radii");
-  m.def("assemble", &assemble, "forward's samples from the free paths, v_29 and the yield jumps");
+  m.def("assemble", &assemble, "forward's samples from the free paths, v_29 and the yield corrections");
   m.def("single_log_ratio", &single_log_ratio, "weights._single_log_ratio of one block, accumulated");
-  m.def("yield_jumps", &yield_jumps, "forward.yield_jumps of the fused forward's corrections");
   m.def("capability", &capability, "the CPU capability built for");
   m.def("log10", &t_log10);
   m.def("exp", &t_exp);

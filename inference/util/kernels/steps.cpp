@@ -1,55 +1,103 @@
-// More fused kernels of the forward's hot path (built with fused.cpp into one module; see fused.cpp's header for how
+// The forward's assembly of the samples (built with fused.cpp into one module; see fused.cpp's header for how
 // equality with torch is kept: -ffp-contract=off, the same roundings in the same order).
 #include "steps.h"
 
 #include <algorithm>
 #include <cstdint>
 
-// forward.yield_jumps for the fused forward: the samples that ever yielded and their corrections' running sums.
-// idx[c] [Y_c] int64 flat sample b K + k and val[c] [Y_c, 2] float32 of call c, all at step step[c] (the calls in
-// forward_step's order). As the torch code: mark -> who (ascending) and ranks; index_add_ of the corrections in
-// float32, in the calls' order (sequential, as torch's index_add_ on one thread); cumsum over the steps with a
-// double accumulator rounded to float32 at each step (torch's cumsum of float32 on CPU); then float64. Returns
-// (who [W] int64, jumps [W, n_pred, 2] float64).
-std::vector<at::Tensor> yield_jumps(std::vector<at::Tensor> idx, std::vector<int64_t> step,
-                                    std::vector<at::Tensor> val, int64_t n, int64_t n_pred) {
-  std::vector<int64_t> rank(n, 0);
-  for (const at::Tensor& t : idx) {
-    const int64_t* p = t.data_ptr<int64_t>();
-    for (int64_t i = 0; i < t.numel(); ++i) rank[p[i]] = 1;
-  }
-  int64_t W = 0;
-  for (int64_t i = 0; i < n; ++i) W += rank[i];
-  at::Tensor who = torch::empty({W}, torch::kInt64);
-  int64_t* pw = who.data_ptr<int64_t>();
-  int64_t r = 0;
-  for (int64_t i = 0; i < n; ++i) {
-    if (rank[i]) {
-      pw[r] = i;
-      rank[i] = r++;
+namespace {
+
+// The yield corrections of the fused forward grouped by sample, each sample's in the calls' order (what
+// forward.yield_jumps' index_add_ sums in order): idx[c] [Y_c] flat sample b K + k and val[c] [Y_c, 2] float32 of
+// call c, at step step[c].
+struct Corrections {
+  std::vector<int64_t> start;     // [n + 1] sample i's entries are start[i] .. start[i + 1] - 1
+  std::vector<int32_t> step;
+  std::vector<float> val;         // [2 entries]
+
+  Corrections(const std::vector<at::Tensor>& idx, const std::vector<int64_t>& steps,
+              const std::vector<at::Tensor>& vals, int64_t n) : start(n + 1, 0) {
+    for (const at::Tensor& t : idx) {
+      const int64_t* p = t.data_ptr<int64_t>();
+      for (int64_t i = 0; i < t.numel(); ++i) ++start[p[i] + 1];
     }
-  }
-  std::vector<float> jump(static_cast<size_t>(W * n_pred * 2), 0.0f);
-  for (size_t c = 0; c < idx.size(); ++c) {
-    const int64_t* p = idx[c].data_ptr<int64_t>();
-    const float* v = val[c].data_ptr<float>();
-    for (int64_t i = 0; i < idx[c].numel(); ++i) {
-      float* dst = jump.data() + (rank[p[i]] * n_pred + step[c]) * 2;
-      dst[0] = dst[0] + v[2 * i];
-      dst[1] = dst[1] + v[2 * i + 1];
-    }
-  }
-  at::Tensor out = torch::empty({W, n_pred, 2}, torch::kFloat64);
-  double* po = out.data_ptr<double>();
-  for (int64_t w = 0; w < W; ++w) {
-    for (int a = 0; a < 2; ++a) {
-      double acc = 0.0;
-      for (int64_t s = 0; s < n_pred; ++s) {
-        const int64_t o = (w * n_pred + s) * 2 + a;
-        acc += static_cast<double>(jump[o]);
-        po[o] = static_cast<double>(static_cast<float>(acc));
+    for (int64_t i = 0; i < n; ++i) start[i + 1] += start[i];
+    step.resize(start[n]);
+    val.resize(2 * start[n]);
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (size_t c = 0; c < idx.size(); ++c) {      // stable: the calls in order, each call's entries in order
+      const int64_t* p = idx[c].data_ptr<int64_t>();
+      const float* v = vals[c].data_ptr<float>();
+      for (int64_t i = 0; i < idx[c].numel(); ++i) {
+        const int64_t e = fill[p[i]]++;
+        step[e] = static_cast<int32_t>(steps[c]);
+        val[2 * e] = v[2 * i];
+        val[2 * e + 1] = v[2 * i + 1];
       }
     }
   }
-  return {who, out};
+};
+
+}  // namespace
+
+// forward's assembly of the samples (random walk, no transient or drift) with forward.yield_jumps folded in: for
+// window b, sample k, step s, axis a, rel = path[key_b + k][2 s + a] (x s[b, k]) + v29[b, k, a] A[s] (float32,
+// rounded as torch's mul_ and addmm_), out = (double) rel + origin[b, a] + jump[s, a], written as out's dtype
+// (float32: rounded once). jump (a sample that yielded): its corrections summed per step in float32 in the calls'
+// order (index_add_), then over the steps with a double accumulator rounded to float32 at each step (torch's
+// cumsum of float32), as double. path [2M, 2 n_pred]; key [B]; scale [B, K] or empty; v29 [B, K, 2]; A [n_pred];
+// origin [B, 2] float64; idx, step, val: the corrections (``Corrections``); out [B, K, n_pred, 2].
+void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
+              std::vector<at::Tensor> idx, std::vector<int64_t> step, std::vector<at::Tensor> val, at::Tensor out) {
+  const int64_t B = v29.size(0), K = v29.size(1), n_pred = A.size(0), W2 = 2 * n_pred;
+  const float *pp = path.data_ptr<float>(), *pv = v29.data_ptr<float>(), *pa = A.data_ptr<float>();
+  const float* ps = scale.numel() ? scale.data_ptr<float>() : nullptr;
+  const int64_t* pk = key.data_ptr<int64_t>();
+  const double* po = origin.data_ptr<double>();
+  const Corrections corr(idx, step, val, B * K);
+  const bool f32 = out.scalar_type() == torch::kFloat32;
+  float* o32 = f32 ? out.data_ptr<float>() : nullptr;
+  double* o64 = f32 ? nullptr : out.data_ptr<double>();
+  std::vector<double> row(W2);
+  std::vector<float> bin(W2);
+  for (int64_t b = 0; b < B; ++b) {
+    const double ox = po[2 * b], oy = po[2 * b + 1];
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t i = b * K + k;
+      const float* pr = pp + (pk[b] + k) * W2;
+      const float sk = ps ? ps[i] : 1.0f, vx = pv[2 * i], vy = pv[2 * i + 1];
+      for (int64_t t = 0; t < n_pred; ++t) {
+        float rx = pr[2 * t], ry = pr[2 * t + 1];
+        if (ps) {
+          rx = rx * sk;
+          ry = ry * sk;
+        }
+        rx = rx + vx * pa[t];
+        ry = ry + vy * pa[t];
+        row[2 * t] = static_cast<double>(rx) + ox;
+        row[2 * t + 1] = static_cast<double>(ry) + oy;
+      }
+      if (corr.start[i + 1] > corr.start[i]) {
+        std::fill(bin.begin(), bin.end(), 0.0f);
+        for (int64_t e = corr.start[i]; e < corr.start[i + 1]; ++e) {
+          float* d = bin.data() + 2 * corr.step[e];
+          d[0] = d[0] + corr.val[2 * e];
+          d[1] = d[1] + corr.val[2 * e + 1];
+        }
+        double ax = 0.0, ay = 0.0;
+        for (int64_t t = 0; t < n_pred; ++t) {
+          ax += static_cast<double>(bin[2 * t]);
+          ay += static_cast<double>(bin[2 * t + 1]);
+          row[2 * t] = row[2 * t] + static_cast<double>(static_cast<float>(ax));
+          row[2 * t + 1] = row[2 * t + 1] + static_cast<double>(static_cast<float>(ay));
+        }
+      }
+      if (f32) {
+        float* dst = o32 + i * W2;
+        for (int64_t c = 0; c < W2; ++c) dst[c] = static_cast<float>(row[c]);
+      } else {
+        std::copy(row.begin(), row.end(), o64 + i * W2);
+      }
+    }
+  }
 }

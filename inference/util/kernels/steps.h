@@ -5,5 +5,5 @@
 
 #include <vector>
 
-std::vector<at::Tensor> yield_jumps(std::vector<at::Tensor> idx, std::vector<int64_t> step,
-                                    std::vector<at::Tensor> val, int64_t n, int64_t n_pred);
+void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
+              std::vector<at::Tensor> idx, std::vector<int64_t> step, std::vector<at::Tensor> val, at::Tensor out);
