@@ -132,10 +132,12 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=torch.float64)
         f0 = n_obs - 1
         sl = slice(f0, f0 + n_pred)
-        sub = lambda a: a.index_select(0, wins)[:, :, sl]
+        # the prediction's frames, rounded to the hot dtype, then the windows (the same values as selecting first:
+        # a contiguous gather of half the bytes)
+        sub = lambda a, dtype=None: a[:, :, sl].to(dtype or a.dtype).index_select(0, wins)
         self.ok = sub(veh.ok)                                                   # [Bw, V, n_pred]
-        self.y = sub(veh.pos).to(hot)                                          # [Bw, V, n_pred, 2] relative to x_29
-        self.yv, self.h, self.n = sub(veh.vel).to(hot), sub(veh.heading).to(hot), sub(veh.normal).to(hot)
+        self.y = sub(veh.pos, hot)                                              # [Bw, V, n_pred, 2] relative to x_29
+        self.yv, self.h, self.n = sub(veh.vel, hot), sub(veh.heading, hot), sub(veh.normal, hot)
         # The skip test of every step at once (see ``possible``): vehicle i can be a candidate of some
         # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
         # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).

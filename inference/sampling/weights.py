@@ -110,7 +110,8 @@ def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor,
     if not geo.any():
         return LogRatio(logr, stats, blocks)
     geo = pair_major(geo)
-    rel, vel, nrm, lat = (pair_major(a).to(hot) for a in (rel, veh.vel[:, :, :n], nrm, lat))
+    # rounded to the hot dtype first, then permuted (the same values; the permuting copy moves half the bytes)
+    rel, vel, nrm, lat = (pair_major(a.to(hot)) for a in (rel, veh.vel[:, :, :n], nrm, lat))
     dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
     vm = vmean[:, :n].reshape(B * n, 2).to(hot)
     dt, sx2 = p.dt, p.sigma_x ** 2
