@@ -161,7 +161,8 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=hot)
         # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]
-        self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
+        # (the inputs transposed into cat: one copy, already step-major)
+        self.table = torch.cat([a.transpose(1, 2) for a in (self.y, self.yv, self.h, self.n)], -1).reshape(-1, 8)
         self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
         self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
 

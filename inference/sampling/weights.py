@@ -461,13 +461,14 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior:
     means = torch.stack([smooth(sm, y) for sm in tables.smoother], 0)                # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
     rel64 = means - centre
-    rel = rel64.to(ctx.dtype).reshape(J * B, -1, 2)                                  # [J B, n_obs, 2]
+    # [2, n_obs, J B] hot: axis- and step-major, window b of class c at column c B + b (one rounding copy)
+    T = means.shape[2]
+    rel = torch.empty(2, T, J, B, dtype=ctx.dtype).copy_(rel64.permute(3, 2, 0, 1)).view(2, T, J * B)
     # |v - centre| <= |rel_c| + max_r |dev_c[r]| over the classes the window's draws have
     bound = torch.where(frac[..., None] > 0, torch.linalg.vector_norm(rel64, dim=-1) + tables.max_dev[:, None], 0.0)
     mean_row = cls * B + torch.arange(B)[:, None]
     inc = torch.diff(means, dim=2).reshape(J * B, -1).to(ctx.dtype)
-    return ClassDraws(tables, rel[..., 0].T.contiguous(), rel[..., 1].T.contiguous(), inc, cls * M + rows, mean_row,
-                      cls, centre, bound.amax(0)[:, None])
+    return ClassDraws(tables, rel[0], rel[1], inc, cls * M + rows, mean_row, cls, centre, bound.amax(0)[:, None])
 
 
 def prepare(ctx: Context) -> None:
