@@ -227,3 +227,29 @@ def test_assembly_with_yields_equal_torch(path, monkeypatch, out_dtype, classes)
     free = fwd.forward(ctx, origin, v29, veh, rows, n_obs, n_pred, v29[:, 0], torch.zeros_like(out[1]), scale)[0]
     moved = (free != out[1]).flatten(2).any(-1)             # [B, K]
     assert moved[:-1].any() and not moved[-1].any()         # the last window's samples never yield
+
+
+@needs_kernel
+@pytest.mark.parametrize("far", [None, 0.3, -1.0])
+def test_logit_grid_edges_equal_torch(far):
+    """Risk.logit at the grid's edges (distances and times far below and above its range: both clamps, the last
+    row and column), exactly on grid nodes, and a far end inside the grid (far < 1: the blend, not the shift)."""
+    from dataclasses import replace
+
+    from inference.sampling.kernel import Kernel
+    from osp_pyro.params import get_params
+    p = get_params("osp-pyro-dut")
+    risk = Kernel.of(p, p.l, torch.float32).risk
+    risk = risk if far is None else replace(risk, far=far)
+    k = kernels.fused()
+    g = torch.Generator().manual_seed(7)
+    n = 4000
+    mag = 10.0 ** torch.randint(-6, 5, (n,), generator=g).float()             # 1e-6 .. 1e4 m
+    px, py = torch.randn(n, generator=g) * mag, torch.randn(n, generator=g) * mag
+    wx = torch.randn(n, generator=g) * 10.0 ** torch.randint(-4, 3, (n,), generator=g).float()
+    wy = torch.randn(n, generator=g)
+    px[:50], py[:50], wx[:50], wy[:50] = 0.0, 0.0, 1.0, 0.0                  # on the vehicle
+    px[50:100], py[50:100], wx[50:100], wy[50:100] = -1.0, 0.0, 1.0, 0.0      # tau = 1, d at its floor
+    pp = torch.addcmul(px * px, py, py)
+    ref = risk.logit(px, py, pp, wx.clone(), wy.clone())
+    assert torch.equal(k.logit(px, py, pp, wx, wy, risk.grid.reshape(-1).contiguous(), risk.constants()), ref)
