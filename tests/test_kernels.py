@@ -253,3 +253,24 @@ def test_logit_grid_edges_equal_torch(far):
     pp = torch.addcmul(px * px, py, py)
     ref = risk.logit(px, py, pp, wx.clone(), wy.clone())
     assert torch.equal(k.logit(px, py, pp, wx, wy, risk.grid.reshape(-1).contiguous(), risk.constants()), ref)
+
+
+@needs_kernel
+@pytest.mark.parametrize("L", [32, 58, 63])
+def test_sum_sq_increments_equal_torch(path, L):
+    """ClassDraws.sum_sq_increments (torch.sum's order over a row of L increments), random draws and tables."""
+    from inference.sampling.weights import ClassDraws
+    g = torch.Generator().manual_seed(L)
+    J, M, B, K = 3, 500, 77, 40
+    diff = torch.randn(J * M, L, generator=g) * torch.rand(J * M, 1, generator=g)
+    rel_diff = torch.randn(J * B, L, generator=g) * 0.3
+    cls = torch.randint(0, J, (B, K), generator=g)
+    dev_row = cls * M + torch.randint(0, M, (B, K), generator=g)
+    mean_row = cls * B + torch.arange(B)[:, None]
+    tables = type("Tables", (), {"diff": diff})()
+    draws = ClassDraws(tables, None, None, rel_diff, dev_row, mean_row, cls, None, None)
+    out = []
+    for mode in ("torch", "fused"):
+        path(mode)
+        out.append(draws.sum_sq_increments(block=256))
+    assert out[1].dtype == torch.float64 and torch.equal(out[0], out[1])

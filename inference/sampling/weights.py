@@ -442,6 +442,11 @@ class ClassDraws(NamedTuple):
         """[B, K] float64: sum_t |v_t - v_{t-1}|^2 of every draw (the increments of its class mean plus those of
         its deviation), computed ``block`` draws at a time so that the temporaries stay in cache."""
         d, r = self.dev_row.view(-1), self.mean_row.view(-1)
+        kern = kernels.fused() if self.rel_diff.dtype == torch.float32 else None
+        if kern is not None and 32 <= self.rel_diff.shape[1] < 64:     # steps.cpp: the same sums (torch's order)
+            out = kern.sum_sq_increments(self.tables.diff.contiguous(), self.rel_diff.contiguous(), d.contiguous(),
+                                         r.contiguous())
+            return out.to(torch.float64).view(self.dev_row.shape)
         out = torch.empty(len(d), dtype=self.rel_diff.dtype)
         for a in range(0, len(d), block):
             inc = self.tables.diff.index_select(0, d[a:a + block]).add_(self.rel_diff.index_select(0, r[a:a + block]))

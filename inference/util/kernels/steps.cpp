@@ -1,5 +1,6 @@
-// The forward's assembly of the samples (built with fused.cpp into one module; see fused.cpp's header for how
-// equality with torch is kept: -ffp-contract=off, the same roundings in the same order).
+// The forward's assembly of the samples and the scale posterior's sums of squared increments (built with fused.cpp
+// into one module; see fused.cpp's header for how equality with torch is kept: -ffp-contract=off, the same
+// roundings in the same order).
 #include "steps.h"
 
 #include <algorithm>
@@ -100,4 +101,41 @@ void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29,
       }
     }
   }
+}
+
+// ClassDraws.sum_sq_increments: for draw i, inc = diff[dev_row[i]] + rel_diff[mean_row[i]] (float32), then
+// torch.sum(inc * inc, -1) as torch sums a contiguous row of L < 64 float32 on one thread (SumKernel's
+// vectorized_inner_sum with its 8-lane AVX2 vectors, torch's dispatch for sum here): vectors 0..3 start four
+// partial sums, vectors 4.. are added to the first, the other three then added to it in order; the scalar tail
+// L - L % 8 .. L - 1 summed from 0, then the first partial's 8 lanes added in order. diff [JM, L], rel_diff [JB, L];
+// dev_row, mean_row [N] int64. Returns [N] float32.
+at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor dev_row, at::Tensor mean_row) {
+  constexpr int LN = 8, ILP = 4;
+  const int64_t N = dev_row.numel(), L = diff.size(1);
+  TORCH_CHECK(L < 2 * LN * ILP && L >= LN * ILP, "sum_sq_increments: rows of 32 .. 63 elements only");
+  const float *pd = diff.data_ptr<float>(), *pr = rel_diff.data_ptr<float>();
+  const int64_t *di = dev_row.data_ptr<int64_t>(), *mi = mean_row.data_ptr<int64_t>();
+  at::Tensor out = torch::empty({N}, torch::kFloat32);
+  float* po = out.data_ptr<float>();
+  const int64_t nv = L / LN;
+  std::vector<float> sq(L);
+  for (int64_t i = 0; i < N; ++i) {
+    const float *a = pd + di[i] * L, *b = pr + mi[i] * L;
+    for (int64_t c = 0; c < L; ++c) {
+      const float x = a[c] + b[c];
+      sq[c] = x * x;
+    }
+    float ps[ILP][LN];
+    for (int k = 0; k < ILP; ++k)
+      for (int l = 0; l < LN; ++l) ps[k][l] = 0.0f + sq[k * LN + l];
+    for (int64_t v = ILP; v < nv; ++v)
+      for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + sq[v * LN + l];
+    for (int k = 1; k < ILP; ++k)
+      for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + ps[k][l];
+    float acc = 0.0f;
+    for (int64_t c = nv * LN; c < L; ++c) acc = acc + sq[c];
+    for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
+    po[i] = acc;
+  }
+  return out;
 }

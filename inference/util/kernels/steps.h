@@ -7,3 +7,5 @@
 
 void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
               std::vector<at::Tensor> idx, std::vector<int64_t> step, std::vector<at::Tensor> val, at::Tensor out);
+
+at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor dev_row, at::Tensor mean_row);
