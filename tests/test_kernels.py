@@ -274,3 +274,30 @@ def test_sum_sq_increments_equal_torch(path, L):
         path(mode)
         out.append(draws.sum_sq_increments(block=256))
     assert out[1].dtype == torch.float64 and torch.equal(out[0], out[1])
+
+
+@needs_kernel
+@pytest.mark.parametrize("V", [1, 5])
+def test_thresholds_equal_torch(V):
+    """Forward's skip-test thresholds: random vehicles, some not ok, some on the ball centre's normal line (lat = 0)
+    and NaN frames."""
+    from inference.sampling import make_context
+    from inference.sampling.forward import thresholds
+    from inference.types import PredictConfig
+    from osp_pyro.params import get_params
+    ctx = make_context(get_params("osp-pyro-dut"), PredictConfig(n_samples=10), 30, 50)
+    g = torch.Generator().manual_seed(V)
+    Bw, n_pred = 33, 50
+    y = torch.randn(Bw, V, n_pred, 2, generator=g) * 20
+    ang = torch.rand(Bw, V, n_pred, generator=g) * 6.3
+    h = torch.stack([ang.cos(), ang.sin()], -1)
+    n = torch.stack([-h[..., 1], h[..., 0]], -1)
+    vc = torch.randn(Bw, 2, generator=g)
+    y[0, :, 0] = 0.0                                            # step 0, window 0: the vehicle at the centre
+    y[1, :, 3, 0] = float("nan")
+    ok = torch.rand(Bw, V, n_pred, generator=g) > 0.2
+    Rv = torch.rand(Bw, n_pred, generator=g) * 3 - 1
+    ref = thresholds(ctx, y, h, n, vc, ok, Rv[:, None], n_pred)
+    out = kernels.fused().thresholds(y, h, n, vc, ok, Rv, ctx.params.dt, ctx.kernel.l, ctx.params.u_max)
+    assert torch.equal(ref.isnan(), out.isnan()) and torch.equal(ref.nan_to_num(), out.nan_to_num())
+    assert ref.isinf().any() and ref.isnan().any()                 # not ok, and the NaN frame

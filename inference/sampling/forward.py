@@ -90,6 +90,26 @@ def in_region(par: Tensor, lat: Tensor, vn: Tensor, l: float, u_max: float) -> T
     return m
 
 
+def thresholds(ctx: Context, y: Tensor, h: Tensor, n: Tensor, vc: Tensor, ok: Tensor, Rv: Tensor,
+               n_pred: int) -> Tensor:
+    """[n_pred, Bw, V] the skip test's thresholds (``Forward.possible``) of the vehicles at ``y`` (headings ``h``,
+    normals ``n``) [Bw, V, n_pred, 2] (``ok`` [Bw, V, n_pred]) against the balls of centres dt j E[v_29] (``vc``
+    [Bw, 2]) and velocity radii ``Rv`` [Bw, 1, n_pred] (hot dtype; steps.cpp's ``thresholds`` the same, fused)."""
+    p, hot = ctx.params, y.dtype
+    jj = torch.arange(n_pred, dtype=hot)
+    cxx = (p.dt * jj)[None, None] * vc[:, None, None, 0] - y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
+    cxy = (p.dt * jj)[None, None] * vc[:, None, None, 1] - y[..., 1]
+    hx, hy, nx, ny = h[..., 0], h[..., 1], n[..., 0], n[..., 1]
+    par_c = cxx * hx + cxy * hy
+    lat_c = cxx * nx + cxy * ny
+    vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
+    alat = lat_c.abs()
+    need = torch.maximum(-ctx.kernel.l - par_c, alat - p.u_max)
+    tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
+    thresh = torch.where(ok, torch.maximum(need, tw), float("inf"))
+    return thresh.permute(2, 0, 1).contiguous()
+
+
 class Forward:
     """The free steps of the windows that can meet a vehicle; see ``forward``."""
 
@@ -143,21 +163,15 @@ class Forward:
         # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
         p = ctx.params
         dt = p.dt
-        jj = torch.arange(n_pred, dtype=hot)
         vc = self.vc.to(hot)
-        cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
-        cxy = (dt * jj)[None, None] * vc[:, None, None, 1] - self.y[..., 1]
-        hx, hy, nx, ny = self.h[..., 0], self.h[..., 1], self.n[..., 0], self.n[..., 1]
-        par_c = cxx * hx + cxy * hy
-        lat_c = cxx * nx + cxy * ny
-        vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
         R0, Rv = radii(ctx, dv.to(hot), self.key, self.scale, n_pred)
-        self.R0, Rv = R0, Rv.T[:, None]                                     # [n_pred, Bw], [Bw, 1, n_pred]
-        alat = lat_c.abs()
-        need = torch.maximum(-ctx.kernel.l - par_c, alat - p.u_max)
-        tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
-        thresh = torch.where(self.ok, torch.maximum(need, tw), float("inf"))
-        self.thresh = thresh.permute(2, 0, 1).contiguous()                      # [n_pred, Bw, V]
+        self.R0 = R0                                                        # [n_pred, Bw]
+        kern = kernels.fused() if hot == torch.float32 else None
+        if kern is not None:          # steps.cpp's thresholds: ``thresholds`` in one pass, written [n_pred, Bw, V]
+            self.thresh = kern.thresholds(self.y, self.h, self.n, vc.contiguous(), self.ok, Rv.T.contiguous(), dt,
+                                          ctx.kernel.l, p.u_max)
+        else:
+            self.thresh = thresholds(ctx, self.y, self.h, self.n, vc, self.ok, Rv.T[:, None], n_pred)
         self.rcorr = torch.zeros(Bw, dtype=hot)
         # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]

@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <limits>
 
 namespace {
 
@@ -136,6 +137,52 @@ at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor de
     for (int64_t c = nv * LN; c < L; ++c) acc = acc + sq[c];
     for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
     po[i] = acc;
+  }
+  return out;
+}
+
+namespace {
+
+float maximum(float a, float b) {      // torch.maximum: NaN if either is (its ties are only compared, never stored)
+  return (a != a || b != b) ? std::numeric_limits<float>::quiet_NaN() : std::max(a, b);
+}
+
+}  // namespace
+
+// Forward.__init__'s skip-test thresholds (float32, op for op as its torch code): for window w, vehicle i, step j,
+// c = dt j E[v_29] - y (the ball's centre minus the vehicle), par = c . h, lat = c . n, vn = E[v_29] . n,
+// need = max(-l - par, |lat| - u_max), tw = -inf if sign(lat) vn < Rv[w, j] else |lat|, thresh = max(need, tw)
+// where ok, else inf. y, h, nrm [Bw, V, n_pred, 2]; vc [Bw, 2]; ok [Bw, V, n_pred] bool; Rv [Bw, n_pred].
+// Returns thresh [n_pred, Bw, V].
+at::Tensor thresholds(at::Tensor y, at::Tensor h, at::Tensor nrm, at::Tensor vc, at::Tensor ok, at::Tensor Rv,
+                      double dt, double l, double u_max) {
+  const int64_t Bw = y.size(0), V = y.size(1), n_pred = y.size(2);
+  at::Tensor out = torch::empty({n_pred, Bw, V}, torch::kFloat32);
+  const float *py = y.data_ptr<float>(), *ph = h.data_ptr<float>(), *pn = nrm.data_ptr<float>();
+  const float *pv = vc.data_ptr<float>(), *pr = Rv.data_ptr<float>();
+  const bool* pok = ok.data_ptr<bool>();
+  float* po = out.data_ptr<float>();
+  const float f_dt = static_cast<float>(dt), neg_l = static_cast<float>(-l), um = static_cast<float>(u_max);
+  const float inf = std::numeric_limits<float>::infinity();
+  for (int64_t w = 0; w < Bw; ++w) {
+    const float vx = pv[2 * w], vy = pv[2 * w + 1];
+    for (int64_t i = 0; i < V; ++i) {
+      const int64_t row = (w * V + i) * n_pred;
+      for (int64_t j = 0; j < n_pred; ++j) {
+        const int64_t e = row + j;
+        const float jdt = f_dt * static_cast<float>(j);
+        const float cxx = jdt * vx - py[2 * e], cxy = jdt * vy - py[2 * e + 1];
+        const float hx = ph[2 * e], hy = ph[2 * e + 1], nx = pn[2 * e], ny = pn[2 * e + 1];
+        const float par = cxx * hx + cxy * hy;
+        const float lat = cxx * nx + cxy * ny;
+        const float vn = vx * nx + vy * ny;
+        const float alat = std::fabs(lat);
+        const float need = maximum(neg_l - par, alat - um);
+        const float sg = static_cast<float>((0.0f < lat) - (lat < 0.0f));
+        const float tw = sg * vn < pr[w * n_pred + j] ? -inf : alat;
+        po[(j * Bw + w) * V + i] = pok[e] ? maximum(need, tw) : inf;
+      }
+    }
   }
   return out;
 }
