@@ -298,6 +298,9 @@ def test_thresholds_equal_torch(V):
     ok = torch.rand(Bw, V, n_pred, generator=g) > 0.2
     Rv = torch.rand(Bw, n_pred, generator=g) * 3 - 1
     ref = thresholds(ctx, y, h, n, vc, ok, Rv[:, None], n_pred)
-    out = kernels.fused().thresholds(y, h, n, vc, ok, Rv, ctx.params.dt, ctx.kernel.l, ctx.params.u_max)
+    yv = torch.randn(Bw, V, n_pred, 2, generator=g)
+    out, table = kernels.fused().thresholds(y, yv, h, n, vc, ok, Rv, ctx.params.dt, ctx.kernel.l, ctx.params.u_max)
     assert torch.equal(ref.isnan(), out.isnan()) and torch.equal(ref.nan_to_num(), out.nan_to_num())
+    ref_table = torch.cat([y, yv, h, n], -1).transpose(1, 2).reshape(-1, 8)
+    assert torch.equal(ref_table.isnan(), table.isnan()) and torch.equal(ref_table.nan_to_num(), table.nan_to_num())
     assert ref.isinf().any() and ref.isnan().any()                 # not ok, and the NaN frame

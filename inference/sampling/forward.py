@@ -167,16 +167,16 @@ class Forward:
         R0, Rv = radii(ctx, dv.to(hot), self.key, self.scale, n_pred)
         self.R0 = R0                                                        # [n_pred, Bw]
         kern = kernels.fused() if hot == torch.float32 else None
-        if kern is not None:          # steps.cpp's thresholds: ``thresholds`` in one pass, written [n_pred, Bw, V]
-            self.thresh = kern.thresholds(self.y, self.h, self.n, vc.contiguous(), self.ok, Rv.T.contiguous(), dt,
-                                          ctx.kernel.l, p.u_max)
+        # with the thresholds, one row per (window, step, vehicle): y, y_v, heading, normal (8 numbers), for
+        # one-gather lookups
+        if kern is not None:          # steps.cpp's thresholds: ``thresholds`` and the table in one pass
+            self.thresh, self.table = kern.thresholds(self.y, self.yv, self.h, self.n, vc.contiguous(), self.ok,
+                                                      Rv.T.contiguous(), dt, ctx.kernel.l, p.u_max)
         else:
             self.thresh = thresholds(ctx, self.y, self.h, self.n, vc, self.ok, Rv.T[:, None], n_pred)
+            self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
         self.rcorr = torch.zeros(Bw, dtype=hot)
-        # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]
-        # (the inputs transposed into cat: one copy, already step-major)
-        self.table = torch.cat([a.transpose(1, 2) for a in (self.y, self.yv, self.h, self.n)], -1).reshape(-1, 8)
         self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
         self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
 

@@ -152,12 +152,16 @@ float maximum(float a, float b) {      // torch.maximum: NaN if either is (its t
 // Forward.__init__'s skip-test thresholds (float32, op for op as its torch code): for window w, vehicle i, step j,
 // c = dt j E[v_29] - y (the ball's centre minus the vehicle), par = c . h, lat = c . n, vn = E[v_29] . n,
 // need = max(-l - par, |lat| - u_max), tw = -inf if sign(lat) vn < Rv[w, j] else |lat|, thresh = max(need, tw)
-// where ok, else inf. y, h, nrm [Bw, V, n_pred, 2]; vc [Bw, 2]; ok [Bw, V, n_pred] bool; Rv [Bw, n_pred].
-// Returns thresh [n_pred, Bw, V].
-at::Tensor thresholds(at::Tensor y, at::Tensor h, at::Tensor nrm, at::Tensor vc, at::Tensor ok, at::Tensor Rv,
-                      double dt, double l, double u_max) {
+// where ok, else inf; and the vehicle table (y, yv, h, n of each window, step and vehicle: 8 numbers, copied).
+// y, yv, h, nrm [Bw, V, n_pred, 2]; vc [Bw, 2]; ok [Bw, V, n_pred] bool; Rv [Bw, n_pred].
+// Returns (thresh [n_pred, Bw, V], table [Bw n_pred V, 8]).
+std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at::Tensor nrm, at::Tensor vc,
+                                   at::Tensor ok, at::Tensor Rv, double dt, double l, double u_max) {
   const int64_t Bw = y.size(0), V = y.size(1), n_pred = y.size(2);
   at::Tensor out = torch::empty({n_pred, Bw, V}, torch::kFloat32);
+  at::Tensor table = torch::empty({Bw * n_pred * V, 8}, torch::kFloat32);
+  float* pt = table.data_ptr<float>();
+  const float* pyv = yv.data_ptr<float>();
   const float *py = y.data_ptr<float>(), *ph = h.data_ptr<float>(), *pn = nrm.data_ptr<float>();
   const float *pv = vc.data_ptr<float>(), *pr = Rv.data_ptr<float>();
   const bool* pok = ok.data_ptr<bool>();
@@ -181,8 +185,17 @@ at::Tensor thresholds(at::Tensor y, at::Tensor h, at::Tensor nrm, at::Tensor vc,
         const float sg = static_cast<float>((0.0f < lat) - (lat < 0.0f));
         const float tw = sg * vn < pr[w * n_pred + j] ? -inf : alat;
         po[(j * Bw + w) * V + i] = pok[e] ? maximum(need, tw) : inf;
+        float* t = pt + ((w * n_pred + j) * V + i) * 8;
+        t[0] = py[2 * e];
+        t[1] = py[2 * e + 1];
+        t[2] = pyv[2 * e];
+        t[3] = pyv[2 * e + 1];
+        t[4] = hx;
+        t[5] = hy;
+        t[6] = nx;
+        t[7] = ny;
       }
     }
   }
-  return out;
+  return {out, table};
 }

@@ -10,5 +10,5 @@ void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29,
 
 at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor dev_row, at::Tensor mean_row);
 
-at::Tensor thresholds(at::Tensor y, at::Tensor h, at::Tensor nrm, at::Tensor vc, at::Tensor ok, at::Tensor Rv,
-                      double dt, double l, double u_max);
+std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at::Tensor nrm, at::Tensor vc,
+                                   at::Tensor ok, at::Tensor Rv, double dt, double l, double u_max);
