@@ -177,3 +177,130 @@ def test_radii_equal_torch(path, K, classes):
         out.append(radii(ctx, dv, key, scale, 50))
     for a, b in zip(*out):
         assert torch.equal(a, b)
+
+
+
+@needs_kernel
+@pytest.mark.parametrize("out_dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("classes", [True, False])
+def test_assembly_with_yields_equal_torch(path, monkeypatch, out_dtype, classes):
+    """forward's assembly with the yield corrections (yield_jumps folded into steps.cpp's assemble): samples that
+    yield at one step, at several, twice at one step (summed in the calls' order), at the first and the last step,
+    and none; with and without class factors."""
+    from inference.sampling import forward as fwd
+    from inference.sampling import make_context
+    from inference.sampling.vehicles import Vehicles
+    from inference.types import PredictConfig
+    from osp_pyro.params import get_params
+    B, K, n_obs, n_pred = 9, 20, 30, 50
+    ctx = make_context(get_params("osp-pyro-dut"), PredictConfig(n_samples=K), n_obs, n_pred)
+    g = torch.Generator().manual_seed(K + classes)
+    key = torch.randint(0, ctx.bank.rows, (B,), generator=g)
+    rows = key[:, None] + torch.arange(K)
+    v29 = torch.randn(B, K, 2, generator=g, dtype=torch.float64)
+    origin = torch.randn(B, 2, generator=g, dtype=torch.float64) * 1e3
+    scale = torch.rand(B, K, generator=g, dtype=torch.float64) * 2 if classes else None
+    deltas = []
+    for c in range(40):
+        idx = torch.randint(0, (B - 1) * K, (int(torch.randint(1, 60, (1,), generator=g)),), generator=g).unique()
+        j = (0, n_pred - 1)[c % 2] if c < 2 else int(torch.randint(0, n_pred, (1,), generator=g))
+        deltas.append((idx, torch.full_like(idx, j), torch.randn(len(idx), 2, generator=g) * 0.1))
+    deltas.append((deltas[3][0][:4], deltas[3][1][:4], torch.randn(4, 2, generator=g)))      # same samples, same step
+    L = n_obs + n_pred
+    ones = torch.ones(B, 1, L, 2, dtype=torch.float64)
+    veh = Vehicles(ones, ones, ones, ones, torch.ones(B, 1, L, dtype=torch.bool), torch.ones(B, 1, dtype=torch.bool), 0.1)
+
+    class Stepped:                     # the forward's steps replaced by the corrections above
+        def __init__(self, *args, **kwargs):
+            self.stats, self.deltas = {}, deltas
+
+        def run(self, n):
+            pass
+    monkeypatch.setattr(fwd, "Forward", Stepped)
+    out = []
+    for mode in ("torch", "fused"):
+        path(mode)
+        buf = torch.zeros(B, K, n_pred, 2, dtype=out_dtype)
+        out.append(fwd.forward(ctx, origin, v29, veh, rows, n_obs, n_pred, v29[:, 0], buf, scale)[0])
+    assert torch.equal(out[0], out[1])
+    deltas.clear()                                          # the corrections did move the samples that yielded
+    free = fwd.forward(ctx, origin, v29, veh, rows, n_obs, n_pred, v29[:, 0], torch.zeros_like(out[1]), scale)[0]
+    moved = (free != out[1]).flatten(2).any(-1)             # [B, K]
+    assert moved[:-1].any() and not moved[-1].any()         # the last window's samples never yield
+
+
+@needs_kernel
+@pytest.mark.parametrize("far", [None, 0.3, -1.0])
+def test_logit_grid_edges_equal_torch(far):
+    """Risk.logit at the grid's edges (distances and times far below and above its range: both clamps, the last
+    row and column), exactly on grid nodes, and a far end inside the grid (far < 1: the blend, not the shift)."""
+    from dataclasses import replace
+
+    from inference.sampling.kernel import Kernel
+    from osp_pyro.params import get_params
+    p = get_params("osp-pyro-dut")
+    risk = Kernel.of(p, p.l, torch.float32).risk
+    risk = risk if far is None else replace(risk, far=far)
+    k = kernels.fused()
+    g = torch.Generator().manual_seed(7)
+    n = 4000
+    mag = 10.0 ** torch.randint(-6, 5, (n,), generator=g).float()             # 1e-6 .. 1e4 m
+    px, py = torch.randn(n, generator=g) * mag, torch.randn(n, generator=g) * mag
+    wx = torch.randn(n, generator=g) * 10.0 ** torch.randint(-4, 3, (n,), generator=g).float()
+    wy = torch.randn(n, generator=g)
+    px[:50], py[:50], wx[:50], wy[:50] = 0.0, 0.0, 1.0, 0.0                  # on the vehicle
+    px[50:100], py[50:100], wx[50:100], wy[50:100] = -1.0, 0.0, 1.0, 0.0      # tau = 1, d at its floor
+    pp = torch.addcmul(px * px, py, py)
+    ref = risk.logit(px, py, pp, wx.clone(), wy.clone())
+    assert torch.equal(k.logit(px, py, pp, wx, wy, risk.grid.reshape(-1).contiguous(), risk.constants()), ref)
+
+
+@needs_kernel
+@pytest.mark.parametrize("L", [32, 58, 63])
+def test_sum_sq_increments_equal_torch(path, L):
+    """ClassDraws.sum_sq_increments (torch.sum's order over a row of L increments), random draws and tables."""
+    from inference.sampling.weights import ClassDraws
+    g = torch.Generator().manual_seed(L)
+    J, M, B, K = 3, 500, 77, 40
+    diff = torch.randn(J * M, L, generator=g) * torch.rand(J * M, 1, generator=g)
+    rel_diff = torch.randn(J * B, L, generator=g) * 0.3
+    cls = torch.randint(0, J, (B, K), generator=g)
+    dev_row = cls * M + torch.randint(0, M, (B, K), generator=g)
+    mean_row = cls * B + torch.arange(B)[:, None]
+    tables = type("Tables", (), {"diff": diff})()
+    draws = ClassDraws(tables, None, None, rel_diff, dev_row, mean_row, cls, None, None)
+    out = []
+    for mode in ("torch", "fused"):
+        path(mode)
+        out.append(draws.sum_sq_increments(block=256))
+    assert out[1].dtype == torch.float64 and torch.equal(out[0], out[1])
+
+
+@needs_kernel
+@pytest.mark.parametrize("V", [1, 5])
+def test_thresholds_equal_torch(V):
+    """Forward's skip-test thresholds: random vehicles, some not ok, some on the ball centre's normal line (lat = 0)
+    and NaN frames."""
+    from inference.sampling import make_context
+    from inference.sampling.forward import thresholds
+    from inference.types import PredictConfig
+    from osp_pyro.params import get_params
+    ctx = make_context(get_params("osp-pyro-dut"), PredictConfig(n_samples=10), 30, 50)
+    g = torch.Generator().manual_seed(V)
+    Bw, n_pred = 33, 50
+    y = torch.randn(Bw, V, n_pred, 2, generator=g) * 20
+    ang = torch.rand(Bw, V, n_pred, generator=g) * 6.3
+    h = torch.stack([ang.cos(), ang.sin()], -1)
+    n = torch.stack([-h[..., 1], h[..., 0]], -1)
+    vc = torch.randn(Bw, 2, generator=g)
+    y[0, :, 0] = 0.0                                            # step 0, window 0: the vehicle at the centre
+    y[1, :, 3, 0] = float("nan")
+    ok = torch.rand(Bw, V, n_pred, generator=g) > 0.2
+    Rv = torch.rand(Bw, n_pred, generator=g) * 3 - 1
+    ref = thresholds(ctx, y, h, n, vc, ok, Rv[:, None], n_pred)
+    yv = torch.randn(Bw, V, n_pred, 2, generator=g)
+    out, table = kernels.fused().thresholds(y, yv, h, n, vc, ok, Rv, ctx.params.dt, ctx.kernel.l, ctx.params.u_max)
+    assert torch.equal(ref.isnan(), out.isnan()) and torch.equal(ref.nan_to_num(), out.nan_to_num())
+    ref_table = torch.cat([y, yv, h, n], -1).transpose(1, 2).reshape(-1, 8)
+    assert torch.equal(ref_table.isnan(), table.isnan()) and torch.equal(ref_table.nan_to_num(), table.nan_to_num())
+    assert ref.isinf().any() and ref.isnan().any()                 # not ok, and the NaN frame

@@ -90,6 +90,26 @@ def in_region(par: Tensor, lat: Tensor, vn: Tensor, l: float, u_max: float) -> T
     return m
 
 
+def thresholds(ctx: Context, y: Tensor, h: Tensor, n: Tensor, vc: Tensor, ok: Tensor, Rv: Tensor,
+               n_pred: int) -> Tensor:
+    """[n_pred, Bw, V] the skip test's thresholds (``Forward.possible``) of the vehicles at ``y`` (headings ``h``,
+    normals ``n``) [Bw, V, n_pred, 2] (``ok`` [Bw, V, n_pred]) against the balls of centres dt j E[v_29] (``vc``
+    [Bw, 2]) and velocity radii ``Rv`` [Bw, 1, n_pred] (hot dtype; steps.cpp's ``thresholds`` the same, fused)."""
+    p, hot = ctx.params, y.dtype
+    jj = torch.arange(n_pred, dtype=hot)
+    cxx = (p.dt * jj)[None, None] * vc[:, None, None, 0] - y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
+    cxy = (p.dt * jj)[None, None] * vc[:, None, None, 1] - y[..., 1]
+    hx, hy, nx, ny = h[..., 0], h[..., 1], n[..., 0], n[..., 1]
+    par_c = cxx * hx + cxy * hy
+    lat_c = cxx * nx + cxy * ny
+    vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
+    alat = lat_c.abs()
+    need = torch.maximum(-ctx.kernel.l - par_c, alat - p.u_max)
+    tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
+    thresh = torch.where(ok, torch.maximum(need, tw), float("inf"))
+    return thresh.permute(2, 0, 1).contiguous()
+
+
 class Forward:
     """The free steps of the windows that can meet a vehicle; see ``forward``."""
 
@@ -132,34 +152,31 @@ class Forward:
         self.rcorr = torch.zeros(Bw, dtype=torch.float64)
         f0 = n_obs - 1
         sl = slice(f0, f0 + n_pred)
-        sub = lambda a: a.index_select(0, wins)[:, :, sl]
+        # the prediction's frames, rounded to the hot dtype, then the windows (the same values as selecting first:
+        # a contiguous gather of half the bytes)
+        sub = lambda a, dtype=None: a[:, :, sl].to(dtype or a.dtype).index_select(0, wins)
         self.ok = sub(veh.ok)                                                   # [Bw, V, n_pred]
-        self.y = sub(veh.pos).to(hot)                                          # [Bw, V, n_pred, 2] relative to x_29
-        self.yv, self.h, self.n = sub(veh.vel).to(hot), sub(veh.heading).to(hot), sub(veh.normal).to(hot)
+        self.y = sub(veh.pos, hot)                                              # [Bw, V, n_pred, 2] relative to x_29
+        self.yv, self.h, self.n = sub(veh.vel, hot), sub(veh.heading, hot), sub(veh.normal, hot)
         # The skip test of every step at once (see ``possible``): vehicle i can be a candidate of some
         # sample at step j only if R_j + rcorr >= thresh[j, b, i], R_j the radius of the x ball without
         # the yield corrections, rcorr a running bound on them (hot dtype: the margin covers rounding).
         p = ctx.params
         dt = p.dt
-        jj = torch.arange(n_pred, dtype=hot)
         vc = self.vc.to(hot)
-        cxx = (dt * jj)[None, None] * vc[:, None, None, 0] - self.y[..., 0]    # centre - vehicle, [Bw, V, n_pred]
-        cxy = (dt * jj)[None, None] * vc[:, None, None, 1] - self.y[..., 1]
-        hx, hy, nx, ny = self.h[..., 0], self.h[..., 1], self.n[..., 0], self.n[..., 1]
-        par_c = cxx * hx + cxy * hy
-        lat_c = cxx * nx + cxy * ny
-        vn_c = vc[:, None, None, 0] * nx + vc[:, None, None, 1] * ny
         R0, Rv = radii(ctx, dv.to(hot), self.key, self.scale, n_pred)
-        self.R0, Rv = R0, Rv.T[:, None]                                     # [n_pred, Bw], [Bw, 1, n_pred]
-        alat = lat_c.abs()
-        need = torch.maximum(-ctx.kernel.l - par_c, alat - p.u_max)
-        tw = torch.where(torch.sign(lat_c) * vn_c < Rv, float("-inf"), alat)
-        thresh = torch.where(self.ok, torch.maximum(need, tw), float("inf"))
-        self.thresh = thresh.permute(2, 0, 1).contiguous()                      # [n_pred, Bw, V]
+        self.R0 = R0                                                        # [n_pred, Bw]
+        kern = kernels.fused() if hot == torch.float32 else None
+        # with the thresholds, one row per (window, step, vehicle): y, y_v, heading, normal (8 numbers), for
+        # one-gather lookups
+        if kern is not None:          # steps.cpp's thresholds: ``thresholds`` and the table in one pass
+            self.thresh, self.table = kern.thresholds(self.y, self.yv, self.h, self.n, vc.contiguous(), self.ok,
+                                                      Rv.T.contiguous(), dt, ctx.kernel.l, p.u_max)
+        else:
+            self.thresh = thresholds(ctx, self.y, self.h, self.n, vc, self.ok, Rv.T[:, None], n_pred)
+            self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
         self.rcorr = torch.zeros(Bw, dtype=hot)
-        # One row per (window, vehicle, step): y, y_v, heading, normal (8 numbers), for one-gather lookups.
         self.V = self.y.shape[1]
-        self.table = torch.cat([self.y, self.yv, self.h, self.n], -1).transpose(1, 2).reshape(-1, 8).contiguous()
         self.deltas: list[tuple[Tensor, Tensor, Tensor]] = []
         self.stats = {"fwd_window_steps": 0, "fwd_samples": 0, "fwd_yields": 0}
 
@@ -444,10 +461,10 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
         xlost = decay_tables(rho, n_pred, ctx.params.dt)[1][..., 1:]                  # [n_pred] or [B, K, n_pred]
     if drift is not None:
         xgain = decay_tables(ctx.params.preferred_rho, n_pred, ctx.params.dt)[1][1:]   # [n_pred]
-    who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
     if ctx.random_walk and e29 is None and drift is None and assemble_fused(ctx, samples, rows, scale, coef, A[0, 0::2],
-                                                                           origin, who, jumps):
+                                                                           origin, deltas):
         return samples, stats
+    who, jumps = yield_jumps(deltas, B * K, n_pred, hot)
     for a in range(0, B, sub):
         b = min(B, a + sub)
         blk64 = samples[a:b] if wide is None else wide[:b - a]
@@ -472,19 +489,21 @@ def forward(ctx: Context, origin: Tensor, v29: Tensor, veh: Vehicles, rows: Tens
 
 
 def assemble_fused(ctx: Context, samples: Tensor, rows: Tensor, scale: Tensor | None, coef: Tensor, a: Tensor,
-                   origin: Tensor, who: Tensor | None, jumps: Tensor | None) -> bool:
-    """``forward``'s block loop (random walk, no transient or drift) in one pass per sample, fused.cpp's
-    ``assemble`` (the same roundings), into ``samples`` [B, K, n_pred, 2]; False (nothing written) where the kernel
-    is not the same function. ``coef`` [B K, 2] v_29, ``a`` [n_pred] (s + 1) dt, ``who``/``jumps``: ``yield_jumps``."""
+                   origin: Tensor, deltas: list) -> bool:
+    """``forward``'s block loop (random walk, no transient or drift) and ``yield_jumps`` in one pass per sample,
+    steps.cpp's ``assemble`` (the same roundings and sums in the same order, without yield_jumps' arrays of every
+    yielding sample's steps), into ``samples`` [B, K, n_pred, 2]; False (nothing written) where the kernel is not
+    the same function. ``coef`` [B K, 2] v_29, ``a`` [n_pred] (s + 1) dt, ``deltas``: ``Forward.deltas``."""
     kern = kernels.fused() if ctx.dtype == torch.float32 and samples.is_contiguous() else None
     if kern is None:
         return False
     B, K = rows.shape
+    live = [d for d in deltas if len(d[0])]                   # (samples, their step (one per call), corrections)
     kern.assemble(ctx.bank.path.contiguous(), rows[:, 0].contiguous(),
                   torch.empty(0, dtype=ctx.dtype) if scale is None else scale.to(ctx.dtype).contiguous(),
                   coef.view(B, K, 2).contiguous(), a.contiguous(), origin.to(OUT_DTYPE).contiguous(),
-                  torch.empty(0, dtype=torch.long) if who is None else who,
-                  torch.empty(0, dtype=OUT_DTYPE) if who is None else jumps, samples)
+                  [d[0].contiguous() for d in live], [int(d[1][0]) for d in live],
+                  [d[2].to(ctx.dtype).contiguous() for d in live], samples)
     return True
 
 

@@ -110,7 +110,8 @@ def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor,
     if not geo.any():
         return LogRatio(logr, stats, blocks)
     geo = pair_major(geo)
-    rel, vel, nrm, lat = (pair_major(a).to(hot) for a in (rel, veh.vel[:, :, :n], nrm, lat))
+    # rounded to the hot dtype first, then permuted (the same values; the permuting copy moves half the bytes)
+    rel, vel, nrm, lat = (pair_major(a.to(hot)) for a in (rel, veh.vel[:, :, :n], nrm, lat))
     dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
     vm = vmean[:, :n].reshape(B * n, 2).to(hot)
     dt, sx2 = p.dt, p.sigma_x ** 2
@@ -441,6 +442,11 @@ class ClassDraws(NamedTuple):
         """[B, K] float64: sum_t |v_t - v_{t-1}|^2 of every draw (the increments of its class mean plus those of
         its deviation), computed ``block`` draws at a time so that the temporaries stay in cache."""
         d, r = self.dev_row.view(-1), self.mean_row.view(-1)
+        kern = kernels.fused() if self.rel_diff.dtype == torch.float32 else None
+        if kern is not None and 32 <= self.rel_diff.shape[1] < 64:     # steps.cpp: the same sums (torch's order)
+            out = kern.sum_sq_increments(self.tables.diff.contiguous(), self.rel_diff.contiguous(), d.contiguous(),
+                                         r.contiguous())
+            return out.to(torch.float64).view(self.dev_row.shape)
         out = torch.empty(len(d), dtype=self.rel_diff.dtype)
         for a in range(0, len(d), block):
             inc = self.tables.diff.index_select(0, d[a:a + block]).add_(self.rel_diff.index_select(0, r[a:a + block]))
@@ -460,13 +466,14 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior:
     means = torch.stack([smooth(sm, y) for sm in tables.smoother], 0)                # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
     rel64 = means - centre
-    rel = rel64.to(ctx.dtype).reshape(J * B, -1, 2)                                  # [J B, n_obs, 2]
+    # [2, n_obs, J B] hot: axis- and step-major, window b of class c at column c B + b (one rounding copy)
+    T = means.shape[2]
+    rel = torch.empty(2, T, J, B, dtype=ctx.dtype).copy_(rel64.permute(3, 2, 0, 1)).view(2, T, J * B)
     # |v - centre| <= |rel_c| + max_r |dev_c[r]| over the classes the window's draws have
     bound = torch.where(frac[..., None] > 0, torch.linalg.vector_norm(rel64, dim=-1) + tables.max_dev[:, None], 0.0)
     mean_row = cls * B + torch.arange(B)[:, None]
     inc = torch.diff(means, dim=2).reshape(J * B, -1).to(ctx.dtype)
-    return ClassDraws(tables, rel[..., 0].T.contiguous(), rel[..., 1].T.contiguous(), inc, cls * M + rows, mean_row,
-                      cls, centre, bound.amax(0)[:, None])
+    return ClassDraws(tables, rel[0], rel[1], inc, cls * M + rows, mean_row, cls, centre, bound.amax(0)[:, None])
 
 
 def prepare(ctx: Context) -> None:

@@ -10,6 +10,7 @@
 //     n % (2 x lanes) elements of a call (cpu_kernel_vec: sigmoid, hypot), the same elements take std:: here.
 // Shapes are given as comments; every tensor is contiguous (the Python side makes sure).
 #include "numerics.h"
+#include "steps.h"
 
 // One free step j of Forward.run (inference/sampling/forward.py) for the fast kernel without transient or drift:
 // the skip test, then step_single's and step_pair's draws and their yield corrections. Windows with more than
@@ -76,7 +77,8 @@ std::vector<at::Tensor> forward_step(
 
   auto state = [&](int64_t w) {              // Forward.state (scale or not; sigma_v > 0; no transient or drift)
     const int64_t o = kp[w], b = w * K;
-    for (int64_t k = 0; k < K; ++k) {
+#pragma GCC ivdep
+    for (int64_t k = 0; k < K; ++k) {      // ivdep: the outputs (xx, xy, vx, vy) alias no input
       float s = ps ? ps[b + k] : 1.0f;
       float tx = a_cx[o + k], ty = a_cy[o + k], zx = a_zx[o + k], zy = a_zy[o + k];
       if (ps) {
@@ -95,19 +97,24 @@ std::vector<at::Tensor> forward_step(
   auto one_vehicle = [&](const float* veh, float* cand, float* z, float* lat) {
     float *px = buf.data(), *py = px + K, *pp = py + K, *wx = pp + K, *wy = wx + K, *t1 = wy + K, *t2 = t1 + K,
           *ap = t2 + K;
+    // raw pointers and the vehicle's numbers as locals: the loop vectorises
+    const float *X = xx.data(), *Y = xy.data(), *VX = vx.data(), *VY = vy.data();
+    const float h0 = veh[0], h1 = veh[1], h2 = veh[2], h3 = veh[3], h4 = veh[4], h5 = veh[5], h6 = veh[6],
+                h7 = veh[7], ln = l_neg, um = u_max;
+#pragma GCC ivdep
     for (int64_t k = 0; k < K; ++k) {
-      float rx = xx[k] - veh[0], ry = xy[k] - veh[1];
-      float par = std::fma(ry, veh[5], rx * veh[4]);
-      float lt = std::fma(ry, veh[7], rx * veh[6]);
-      float vn = std::fma(vy[k], veh[7], vx[k] * veh[6]);
-      bool in = par >= l_neg && std::fabs(lt) <= u_max && ((lt * vn < 0.0f) || (lt == 0.0f));
+      float rx = X[k] - h0, ry = Y[k] - h1;
+      float par = std::fma(ry, h5, rx * h4);
+      float lt = std::fma(ry, h7, rx * h6);
+      float vn = std::fma(VY[k], h7, VX[k] * h6);
+      bool in = par >= ln && std::fabs(lt) <= um && ((lt * vn < 0.0f) || (lt == 0.0f));
       cand[k] = in ? 1.0f : 0.0f;
       lat[k] = lt;
       px[k] = rx;
       py[k] = ry;
       pp[k] = std::fma(ry, ry, rx * rx);
-      wx[k] = vx[k] - veh[2];
-      wy[k] = vy[k] - veh[3];
+      wx[k] = VX[k] - h2;
+      wy[k] = VY[k] - h3;
     }
     risk.logit(px, py, pp, wx, wy, static_cast<int>(K), z, t1, t2, ap);
   };
@@ -118,20 +125,30 @@ std::vector<at::Tensor> forward_step(
       const float* veh = tab + ((w * n_pred + j) * V + slot[w]) * 8;
       float *px = buf.data(), *py = px + K, *pp = py + K, *wx = pp + K, *wy = wx + K, *t1 = wy + K,
             *t2 = t1 + K, *ap = t2 + K;
-      int n = 0;
+      // every sample's candidate test and pair terms (vectorised), then the candidates packed in order
+      float *qx = c0.data(), *qy = c1.data(), *ql = z1.data(), *qc = lat1.data();
+#pragma GCC ivdep
       for (int64_t k = 0; k < K; ++k) {
         float rx = xx[k] - veh[0], ry = xy[k] - veh[1];
         float lt = std::fma(ry, veh[7], rx * veh[6]);
         float par = std::fma(ry, veh[5], rx * veh[4]);
         float vn = std::fma(vy[k], veh[7], vx[k] * veh[6]);
-        if (par >= l_neg && std::fabs(lt) <= u_max && ((lt * vn < 0.0f) || (lt == 0.0f))) {
+        qc[k] = (par >= l_neg && std::fabs(lt) <= u_max && ((lt * vn < 0.0f) || (lt == 0.0f))) ? 1.0f : 0.0f;
+        qx[k] = rx;
+        qy[k] = ry;
+        ql[k] = lt;
+      }
+      int n = 0;
+      for (int64_t k = 0; k < K; ++k) {
+        if (qc[k] != 0.0f) {
+          const float rx = qx[k], ry = qy[k];
           idx[n] = static_cast<int>(k);
           px[n] = rx;
           py[n] = ry;
           pp[n] = std::fma(ry, ry, rx * rx);
           wx[n] = vx[k] - veh[2];
           wy[n] = vy[k] - veh[3];
-          lat0[n] = lt;
+          lat0[n] = ql[k];
           ++n;
         }
       }
@@ -186,19 +203,27 @@ std::vector<at::Tensor> forward_step(
   int64_t* pk = yk.data_ptr<int64_t>();
   float* pd = dd.data_ptr<float>();
   int64_t q = 0;
-  std::vector<float> step_max(Bw, 0.0f);
+  std::vector<float> step_max(Bw, 0.0f), hx, hy, hh;
   for (const std::vector<Yield>* call : {&ys, &y0s, &y1s}) {
     const int64_t n = static_cast<int64_t>(call->size());
     if (n == 0) continue;
     std::fill(step_max.begin(), step_max.end(), 0.0f);
+    hx.resize(n);
+    hy.resize(n);
     for (int64_t i = 0; i < n; ++i) {
       const Yield& y = (*call)[i];
       float g = influence(y.lat, up, n_u, ustep);
       float a = f_dt * (g - 1.0f);
-      float ddx = a * y.vx, ddy = a * y.vy;
+      hx[i] = a * y.vx;
+      hy[i] = a * y.vy;
+    }
+    hypot_call(hx.data(), hy.data(), hh, n);       // |delta| of the call at once (torch.hypot's vector/tail split)
+    for (int64_t i = 0; i < n; ++i) {
+      const Yield& y = (*call)[i];
+      const float ddx = hx[i], ddy = hy[i];
       pcx[y.w * K + y.k] += ddx;
       pcy[y.w * K + y.k] += ddy;
-      step_max[y.w] = std::max(step_max[y.w], hypot_at(ddx, ddy, i, n));
+      step_max[y.w] = std::max(step_max[y.w], hh[i]);
       pw[q] = y.w;
       pk[q] = y.k;
       pd[2 * q] = ddx;
@@ -249,10 +274,10 @@ std::vector<at::Tensor> single_log_ratio(
   at::Tensor yld_t = decide ? torch::empty({P, K}, torch::kFloat32) : torch::empty({0}, torch::kFloat32);
   float* pc = decide ? cand_t.data_ptr<float>() : nullptr;
   float* py_out = decide ? yld_t.data_ptr<float>() : nullptr;
-  std::vector<float> vx(K), vy(K), cd(K), buf(10 * K);
+  std::vector<float> buf(15 * K);          // raw pointers into one buffer: the loops below vectorise
   float *px = buf.data(), *py = px + K, *pp = py + K, *wx = pp + K, *wy = wx + K, *z = wy + K, *t1 = z + K,
-        *t2 = t1 + K, *ap = t2 + K, *x = ap + K;
-  std::vector<float> e1(K), e2(K);
+        *t2 = t1 + K, *ap = t2 + K, *x = ap + K, *vx = x + K, *vy = vx + K, *cd = vy + K, *e1 = cd + K,
+        *e2 = e1 + K;
   const int64_t n_el = P * K;
   for (int64_t q = 0; q < P; ++q) {
     const int64_t r = ppr[q], b = r / n, t = r % n, i = psl[q];
@@ -267,7 +292,7 @@ std::vector<at::Tensor> single_log_ratio(
     const float a2 = (f_dt2 * (1.0f - fu * fu)) / f_2sx2;
     const float ppv = rx * rx + ry * ry;
     const float dxx = pdx[r * 2], dxy = pdx[r * 2 + 1], vmx = pvm[r * 2], vmy = pvm[r * 2 + 1];
-    for (int64_t k = 0; k < K; ++k) {
+    for (int64_t k = 0; k < K; ++k) {        // the draws' gather (scalar), then the arithmetic (vectorised)
       const int64_t dr = t * dev_stride + drow[b * K + k] * row_stride;
       float ux = tdx[dr], uy = tdy[dr];
       if (has_rel) {
@@ -277,6 +302,9 @@ std::vector<at::Tensor> single_log_ratio(
       }
       vx[k] = ux + vmx;
       vy[k] = uy + vmy;
+    }
+#pragma GCC ivdep
+    for (int64_t k = 0; k < K; ++k) {
       float vn = std::fma(vy[k], ny, vx[k] * nx);
       float s = -(vn * sgn);
       float sg = s > 0.0f ? 1.0f : (s < 0.0f ? -1.0f : 0.0f);
@@ -288,6 +316,7 @@ std::vector<at::Tensor> single_log_ratio(
       wy[k] = vy[k] - yvy;
     }
     risk.logit(px, py, pp, wx, wy, static_cast<int>(K), z, t1, t2, ap);
+#pragma GCC ivdep
     for (int64_t k = 0; k < K; ++k) {
       float delta = std::fma(vy[k], dxy, vx[k] * dxx) * a1;
       delta = std::fma(std::fma(vy[k], vy[k], vx[k] * vx[k]), a2, delta);
@@ -298,14 +327,14 @@ std::vector<at::Tensor> single_log_ratio(
       e2[k] = -std::fabs(zn);
     }
     // softplus(a) = log(1 + e^-|a|) + max(a, 0) (kernel.softplus): exp_, + 1, log_ as torch's (MKL's VML)
-    vexp(e1.data(), static_cast<int>(K));
-    vexp(e2.data(), static_cast<int>(K));
+    vexp(e1, static_cast<int>(K));
+    vexp(e2, static_cast<int>(K));
     for (int64_t k = 0; k < K; ++k) {
       e1[k] = e1[k] + 1.0f;
       e2[k] = e2[k] + 1.0f;
     }
-    vln(e1.data(), static_cast<int>(K));
-    vln(e2.data(), static_cast<int>(K));
+    vln(e1, static_cast<int>(K));
+    vln(e2, static_cast<int>(K));
     float* lr_row = plr + b * K;
     for (int64_t k = 0; k < K; ++k) {
       float sp1 = e1[k] + std::max(x[k], 0.0f), sp2 = e2[k] + std::max(z[k], 0.0f);
@@ -356,58 +385,6 @@ std::vector<at::Tensor> radii(at::Tensor ncz, at::Tensor nccz, at::Tensor key, a
   return {R0, Rv};
 }
 
-// forward's assembly of the samples (random walk, no transient or drift): for window b, sample k, step s, axis a,
-// rel = path[key_b + k][2 s + a] (x s[b, k]) + v29[b, k, a] A[s] (float32, rounded as torch's mul_ and addmm_),
-// out = (double) rel + origin[b, a] (+ the sample's yield jumps[s, a]), written as out's dtype (float32: rounded
-// once). path [2M, 2 n_pred]; key [B]; scale [B, K] or empty; v29 [B, K, 2]; A [n_pred]; origin [B, 2] float64;
-// who [W] ascending b K + k, jumps [W, n_pred, 2] float64 (W may be 0); out [B, K, n_pred, 2].
-void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
-              at::Tensor who, at::Tensor jumps, at::Tensor out) {
-  const int64_t B = v29.size(0), K = v29.size(1), n_pred = A.size(0), W2 = 2 * n_pred;
-  const float *pp = path.data_ptr<float>(), *pv = v29.data_ptr<float>(), *pa = A.data_ptr<float>();
-  const float* ps = scale.numel() ? scale.data_ptr<float>() : nullptr;
-  const int64_t* pk = key.data_ptr<int64_t>();
-  const double* po = origin.data_ptr<double>();
-  const int64_t* pw = who.numel() ? who.data_ptr<int64_t>() : nullptr;
-  const double* pj = who.numel() ? jumps.data_ptr<double>() : nullptr;
-  const int64_t W = who.numel();
-  const bool f32 = out.scalar_type() == torch::kFloat32;
-  float* o32 = f32 ? out.data_ptr<float>() : nullptr;
-  double* o64 = f32 ? nullptr : out.data_ptr<double>();
-  std::vector<double> row(W2);
-  int64_t q = 0;                                  // the next sample that yielded
-  for (int64_t b = 0; b < B; ++b) {
-    const double ox = po[2 * b], oy = po[2 * b + 1];
-    for (int64_t k = 0; k < K; ++k) {
-      const int64_t i = b * K + k;
-      const float* pr = pp + (pk[b] + k) * W2;
-      const float sk = ps ? ps[i] : 1.0f, vx = pv[2 * i], vy = pv[2 * i + 1];
-      for (int64_t t = 0; t < n_pred; ++t) {
-        float rx = pr[2 * t], ry = pr[2 * t + 1];
-        if (ps) {
-          rx = rx * sk;
-          ry = ry * sk;
-        }
-        rx = rx + vx * pa[t];
-        ry = ry + vy * pa[t];
-        row[2 * t] = static_cast<double>(rx) + ox;
-        row[2 * t + 1] = static_cast<double>(ry) + oy;
-      }
-      if (q < W && pw[q] == i) {
-        const double* jr = pj + q * W2;
-        for (int64_t c = 0; c < W2; ++c) row[c] = row[c] + jr[c];
-        ++q;
-      }
-      if (f32) {
-        float* dst = o32 + i * W2;
-        for (int64_t c = 0; c < W2; ++c) dst[c] = static_cast<float>(row[c]);
-      } else {
-        std::copy(row.begin(), row.end(), o64 + i * W2);
-      }
-    }
-  }
-}
-
 // the pieces, for tests/test_kernels.py to compare with torch's ops
 at::Tensor t_log10(at::Tensor a) {
   at::Tensor o = a.clone();
@@ -434,8 +411,9 @@ at::Tensor t_hypot(at::Tensor a, at::Tensor b) {
   at::Tensor o = a.clone();
   float* p = o.data_ptr<float>();
   const float* q = b.data_ptr<float>();
-  const int64_t n = o.numel();
-  for (int64_t i = 0; i < n; ++i) p[i] = hypot_at(p[i], q[i], i, n);
+  std::vector<float> out;
+  hypot_call(p, q, out, o.numel());
+  std::copy(out.begin(), out.end(), p);
   return o;
 }
 
@@ -473,8 +451,10 @@ std::string capability() {       // the vector ISA this file was built for (chec
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward_step", &forward_step, "one free step of Forward.run (fast kernel)");
   m.def("radii", &radii, "forward.radii");
-  m.def("assemble", &assemble, "forward's samples from the free paths, v_29 and the yield jumps");
+  m.def("assemble", &assemble, "forward's samples from the free paths, v_29 and the yield corrections");
   m.def("single_log_ratio", &single_log_ratio, "weights._single_log_ratio of one block, accumulated");
+  m.def("sum_sq_increments", &sum_sq_increments, "ClassDraws.sum_sq_increments");
+  m.def("thresholds", &thresholds, "Forward.__init__'s skip-test thresholds");
   m.def("capability", &capability, "the CPU capability built for");
   m.def("log10", &t_log10);
   m.def("exp", &t_exp);

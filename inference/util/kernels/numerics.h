@@ -50,14 +50,6 @@ float vec_exp1(float x) {          // one element through the vector exp (torch'
   return buf[0];
 }
 
-float vec_hypot1(float x, float y) {
-  float a[LANES] = {0}, b[LANES] = {0};
-  a[0] = x;
-  b[0] = y;
-  Vec::loadu(a).hypot(Vec::loadu(b)).store(a);
-  return a[0];
-}
-
 // torch.sigmoid's element i of a call over n elements: the vector form 1 / (1 + exp(0 - a)) in the vector loop,
 // the scalar form 1 / (1 + std::exp(-a)) in its tail
 float sigmoid_at(float a, int64_t i, int64_t n) {
@@ -76,9 +68,13 @@ void sigmoid_row(const float* a, float* out, int64_t start, int64_t cnt, int64_t
   for (int64_t i = std::max<int64_t>(0, tail - start); i < cnt; ++i) out[i] = 1.0f / (1.0f + std::exp(-a[i]));
 }
 
-float hypot_at(float x, float y, int64_t i, int64_t n) {
-  if (i >= n - n % TAIL) return std::hypot(x, y);
-  return vec_hypot1(x, y);
+// torch.hypot of a call over n elements: the vector form in the vector loop, std::hypot in its tail; the vector
+// part 16 (AVX512) lanes at a time (out resized to n)
+void hypot_call(const float* x, const float* y, std::vector<float>& out, int64_t n) {
+  out.resize(n);
+  const int64_t tail = n - n % TAIL;         // a multiple of LANES
+  for (int64_t i = 0; i < tail; i += LANES) Vec::loadu(x + i).hypot(Vec::loadu(y + i)).store(out.data() + i);
+  for (int64_t i = tail; i < n; ++i) out[i] = std::hypot(x[i], y[i]);
 }
 
 struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation of an nb x nb grid (border padding)
@@ -89,8 +85,9 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
   float eps_v, floor2, floor1;
 
   // beta.z of n pairs (kernel.Risk.logit); px, py, pp, wx, wy [n]; z [n] out; t1, t2 [n] scratch
-  void logit(const float* px, const float* py, const float* pp, const float* wx, const float* wy, int n,
-             float* z, float* t1, float* t2, float* apart) const {
+  void logit(const float* __restrict__ px, const float* __restrict__ py, const float* __restrict__ pp,
+             const float* __restrict__ wx, const float* __restrict__ wy, int n, float* __restrict__ z,
+             float* __restrict__ t1, float* __restrict__ t2, float* __restrict__ apart) const {
     for (int i = 0; i < n; ++i) {
       float w2 = std::fma(wy[i], wy[i], wx[i] * wx[i]);
       w2 = std::max(w2, eps_v);
@@ -104,11 +101,26 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
     }
     vlog10(t1, n);
     vlog10(t2, n);
+    if (far_past)                  // the branch outside the loop, so that it vectorises
+      sample<true>(t1, t2, apart, n, z);
+    else
+      sample<false>(t1, t2, apart, n, z);
+  }
+
+  // the grid's bilinear value at the clipped coordinates of log10 t1, log10 t2 (apart: 1 where past the far end)
+  template <bool FarPast>
+  void sample(const float* __restrict__ t1, const float* __restrict__ t2, const float* __restrict__ apart, int n,
+              float* __restrict__ z) const {
     const float sf = static_cast<float>(nb - 1) / 2, mx = static_cast<float>(nb - 1);
+    // the members as locals: the stores to z may not alias them, so the loop vectorises (gathers from G)
+    const float* __restrict__ G = grid;
+    const int NB = nb;
+    const float bias = this->bias, scale = this->scale, half_scale = this->half_scale, shift = this->shift;
+    const float far = this->far, far_mul = this->far_mul;
     for (int i = 0; i < n; ++i) {
       float ct = t1[i] * scale + shift;
       float cd = t2[i] * half_scale + shift;
-      if (far_past) {
+      if (FarPast) {
         float a = apart[i] * far_mul;
         ct = ct + a;
         cd = cd + a;
@@ -119,15 +131,22 @@ struct Risk {                  // kernel.Risk: f_beta by bilinear interpolation 
       // grid_sample(bilinear, border, align_corners): x = tau column, y = d row
       float x = std::min(mx, std::max((ct + 1.0f) * sf, 0.0f));
       float y = std::min(mx, std::max((cd + 1.0f) * sf, 0.0f));
-      float xw = std::floor(x), yn = std::floor(y);
+      // floor of x, y in [0, nb - 1] (never NaN: the clamps above): truncation, with floor's sign of -0 (the
+      // loop vectorises; std::floor does not without -fno-trapping-math)
+      float xw = std::copysign(static_cast<float>(static_cast<int>(x)), x);
+      float yn = std::copysign(static_cast<float>(static_cast<int>(y)), y);
       float w = x - xw, e = 1.0f - w, nn = y - yn, s = 1.0f - nn;
       float nw = s * e, ne = s * w, sw = nn * e, se = nn * w;
       int ix = static_cast<int>(xw), iy = static_cast<int>(yn);
-      bool em = ix + 1 < nb, sm = iy + 1 < nb;
-      float v_nw = grid[iy * nb + ix];
-      float v_ne = em ? grid[iy * nb + ix + 1] : 0.0f;
-      float v_sw = sm ? grid[(iy + 1) * nb + ix] : 0.0f;
-      float v_se = (em && sm) ? grid[(iy + 1) * nb + ix + 1] : 0.0f;
+      bool em = ix + 1 < NB, sm = iy + 1 < NB;
+      // the neighbours outside the grid read 0: loaded clamped inside it, then zeroed (unconditional loads, so
+      // the loop vectorises)
+      const int ie = em ? ix + 1 : ix, is = sm ? iy + 1 : iy;
+      const float g_ne = G[iy * NB + ie], g_sw = G[is * NB + ix], g_se = G[is * NB + ie];
+      float v_nw = G[iy * NB + ix];
+      float v_ne = em ? g_ne : 0.0f;
+      float v_sw = sm ? g_sw : 0.0f;
+      float v_se = (em && sm) ? g_se : 0.0f;
 #if 1   // torch's grid sampler's bilinear sum compiles to this FMA chain (tested)
       float r = std::fma(v_se, se, std::fma(v_sw, sw, std::fma(v_ne, ne, v_nw * nw)));
 #else

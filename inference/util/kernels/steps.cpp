@@ -1,0 +1,201 @@
+// The forward's assembly of the samples and the scale posterior's sums of squared increments (built with fused.cpp
+// into one module; see fused.cpp's header for how equality with torch is kept: -ffp-contract=off, the same
+// roundings in the same order).
+#include "steps.h"
+
+#include <algorithm>
+#include <cstdint>
+#include <limits>
+
+namespace {
+
+// The yield corrections of the fused forward grouped by sample, each sample's in the calls' order (what
+// forward.yield_jumps' index_add_ sums in order): idx[c] [Y_c] flat sample b K + k and val[c] [Y_c, 2] float32 of
+// call c, at step step[c].
+struct Corrections {
+  std::vector<int64_t> start;     // [n + 1] sample i's entries are start[i] .. start[i + 1] - 1
+  std::vector<int32_t> step;
+  std::vector<float> val;         // [2 entries]
+
+  Corrections(const std::vector<at::Tensor>& idx, const std::vector<int64_t>& steps,
+              const std::vector<at::Tensor>& vals, int64_t n) : start(n + 1, 0) {
+    for (const at::Tensor& t : idx) {
+      const int64_t* p = t.data_ptr<int64_t>();
+      for (int64_t i = 0; i < t.numel(); ++i) ++start[p[i] + 1];
+    }
+    for (int64_t i = 0; i < n; ++i) start[i + 1] += start[i];
+    step.resize(start[n]);
+    val.resize(2 * start[n]);
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (size_t c = 0; c < idx.size(); ++c) {      // stable: the calls in order, each call's entries in order
+      const int64_t* p = idx[c].data_ptr<int64_t>();
+      const float* v = vals[c].data_ptr<float>();
+      for (int64_t i = 0; i < idx[c].numel(); ++i) {
+        const int64_t e = fill[p[i]]++;
+        step[e] = static_cast<int32_t>(steps[c]);
+        val[2 * e] = v[2 * i];
+        val[2 * e + 1] = v[2 * i + 1];
+      }
+    }
+  }
+};
+
+}  // namespace
+
+// forward's assembly of the samples (random walk, no transient or drift) with forward.yield_jumps folded in: for
+// window b, sample k, step s, axis a, rel = path[key_b + k][2 s + a] (x s[b, k]) + v29[b, k, a] A[s] (float32,
+// rounded as torch's mul_ and addmm_), out = (double) rel + origin[b, a] + jump[s, a], written as out's dtype
+// (float32: rounded once). jump (a sample that yielded): its corrections summed per step in float32 in the calls'
+// order (index_add_), then over the steps with a double accumulator rounded to float32 at each step (torch's
+// cumsum of float32), as double. path [2M, 2 n_pred]; key [B]; scale [B, K] or empty; v29 [B, K, 2]; A [n_pred];
+// origin [B, 2] float64; idx, step, val: the corrections (``Corrections``); out [B, K, n_pred, 2].
+void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
+              std::vector<at::Tensor> idx, std::vector<int64_t> step, std::vector<at::Tensor> val, at::Tensor out) {
+  const int64_t B = v29.size(0), K = v29.size(1), n_pred = A.size(0), W2 = 2 * n_pred;
+  const float *pp = path.data_ptr<float>(), *pv = v29.data_ptr<float>(), *pa = A.data_ptr<float>();
+  const float* ps = scale.numel() ? scale.data_ptr<float>() : nullptr;
+  const int64_t* pk = key.data_ptr<int64_t>();
+  const double* po = origin.data_ptr<double>();
+  const Corrections corr(idx, step, val, B * K);
+  const bool f32 = out.scalar_type() == torch::kFloat32;
+  float* o32 = f32 ? out.data_ptr<float>() : nullptr;
+  double* o64 = f32 ? nullptr : out.data_ptr<double>();
+  std::vector<double> row(W2);
+  std::vector<float> bin(W2);
+  for (int64_t b = 0; b < B; ++b) {
+    const double ox = po[2 * b], oy = po[2 * b + 1];
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t i = b * K + k;
+      const float* pr = pp + (pk[b] + k) * W2;
+      const float sk = ps ? ps[i] : 1.0f, vx = pv[2 * i], vy = pv[2 * i + 1];
+      for (int64_t t = 0; t < n_pred; ++t) {
+        float rx = pr[2 * t], ry = pr[2 * t + 1];
+        if (ps) {
+          rx = rx * sk;
+          ry = ry * sk;
+        }
+        rx = rx + vx * pa[t];
+        ry = ry + vy * pa[t];
+        row[2 * t] = static_cast<double>(rx) + ox;
+        row[2 * t + 1] = static_cast<double>(ry) + oy;
+      }
+      if (corr.start[i + 1] > corr.start[i]) {
+        std::fill(bin.begin(), bin.end(), 0.0f);
+        for (int64_t e = corr.start[i]; e < corr.start[i + 1]; ++e) {
+          float* d = bin.data() + 2 * corr.step[e];
+          d[0] = d[0] + corr.val[2 * e];
+          d[1] = d[1] + corr.val[2 * e + 1];
+        }
+        double ax = 0.0, ay = 0.0;
+        for (int64_t t = 0; t < n_pred; ++t) {
+          ax += static_cast<double>(bin[2 * t]);
+          ay += static_cast<double>(bin[2 * t + 1]);
+          row[2 * t] = row[2 * t] + static_cast<double>(static_cast<float>(ax));
+          row[2 * t + 1] = row[2 * t + 1] + static_cast<double>(static_cast<float>(ay));
+        }
+      }
+      if (f32) {
+        float* dst = o32 + i * W2;
+        for (int64_t c = 0; c < W2; ++c) dst[c] = static_cast<float>(row[c]);
+      } else {
+        std::copy(row.begin(), row.end(), o64 + i * W2);
+      }
+    }
+  }
+}
+
+// ClassDraws.sum_sq_increments: for draw i, inc = diff[dev_row[i]] + rel_diff[mean_row[i]] (float32), then
+// torch.sum(inc * inc, -1) as torch sums a contiguous row of L < 64 float32 on one thread (SumKernel's
+// vectorized_inner_sum with its 8-lane AVX2 vectors, torch's dispatch for sum here): vectors 0..3 start four
+// partial sums, vectors 4.. are added to the first, the other three then added to it in order; the scalar tail
+// L - L % 8 .. L - 1 summed from 0, then the first partial's 8 lanes added in order. diff [JM, L], rel_diff [JB, L];
+// dev_row, mean_row [N] int64. Returns [N] float32.
+at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor dev_row, at::Tensor mean_row) {
+  constexpr int LN = 8, ILP = 4;
+  const int64_t N = dev_row.numel(), L = diff.size(1);
+  TORCH_CHECK(L < 2 * LN * ILP && L >= LN * ILP, "sum_sq_increments: rows of 32 .. 63 elements only");
+  const float *pd = diff.data_ptr<float>(), *pr = rel_diff.data_ptr<float>();
+  const int64_t *di = dev_row.data_ptr<int64_t>(), *mi = mean_row.data_ptr<int64_t>();
+  at::Tensor out = torch::empty({N}, torch::kFloat32);
+  float* po = out.data_ptr<float>();
+  const int64_t nv = L / LN;
+  std::vector<float> sq(L);
+  for (int64_t i = 0; i < N; ++i) {
+    const float *a = pd + di[i] * L, *b = pr + mi[i] * L;
+    for (int64_t c = 0; c < L; ++c) {
+      const float x = a[c] + b[c];
+      sq[c] = x * x;
+    }
+    float ps[ILP][LN];
+    for (int k = 0; k < ILP; ++k)
+      for (int l = 0; l < LN; ++l) ps[k][l] = 0.0f + sq[k * LN + l];
+    for (int64_t v = ILP; v < nv; ++v)
+      for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + sq[v * LN + l];
+    for (int k = 1; k < ILP; ++k)
+      for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + ps[k][l];
+    float acc = 0.0f;
+    for (int64_t c = nv * LN; c < L; ++c) acc = acc + sq[c];
+    for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
+    po[i] = acc;
+  }
+  return out;
+}
+
+namespace {
+
+float maximum(float a, float b) {      // torch.maximum: NaN if either is (its ties are only compared, never stored)
+  return (a != a || b != b) ? std::numeric_limits<float>::quiet_NaN() : std::max(a, b);
+}
+
+}  // namespace
+
+// Forward.__init__'s skip-test thresholds (float32, op for op as its torch code): for window w, vehicle i, step j,
+// c = dt j E[v_29] - y (the ball's centre minus the vehicle), par = c . h, lat = c . n, vn = E[v_29] . n,
+// need = max(-l - par, |lat| - u_max), tw = -inf if sign(lat) vn < Rv[w, j] else |lat|, thresh = max(need, tw)
+// where ok, else inf; and the vehicle table (y, yv, h, n of each window, step and vehicle: 8 numbers, copied).
+// y, yv, h, nrm [Bw, V, n_pred, 2]; vc [Bw, 2]; ok [Bw, V, n_pred] bool; Rv [Bw, n_pred].
+// Returns (thresh [n_pred, Bw, V], table [Bw n_pred V, 8]).
+std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at::Tensor nrm, at::Tensor vc,
+                                   at::Tensor ok, at::Tensor Rv, double dt, double l, double u_max) {
+  const int64_t Bw = y.size(0), V = y.size(1), n_pred = y.size(2);
+  at::Tensor out = torch::empty({n_pred, Bw, V}, torch::kFloat32);
+  at::Tensor table = torch::empty({Bw * n_pred * V, 8}, torch::kFloat32);
+  float* pt = table.data_ptr<float>();
+  const float* pyv = yv.data_ptr<float>();
+  const float *py = y.data_ptr<float>(), *ph = h.data_ptr<float>(), *pn = nrm.data_ptr<float>();
+  const float *pv = vc.data_ptr<float>(), *pr = Rv.data_ptr<float>();
+  const bool* pok = ok.data_ptr<bool>();
+  float* po = out.data_ptr<float>();
+  const float f_dt = static_cast<float>(dt), neg_l = static_cast<float>(-l), um = static_cast<float>(u_max);
+  const float inf = std::numeric_limits<float>::infinity();
+  for (int64_t w = 0; w < Bw; ++w) {
+    const float vx = pv[2 * w], vy = pv[2 * w + 1];
+    for (int64_t i = 0; i < V; ++i) {
+      const int64_t row = (w * V + i) * n_pred;
+      for (int64_t j = 0; j < n_pred; ++j) {
+        const int64_t e = row + j;
+        const float jdt = f_dt * static_cast<float>(j);
+        const float cxx = jdt * vx - py[2 * e], cxy = jdt * vy - py[2 * e + 1];
+        const float hx = ph[2 * e], hy = ph[2 * e + 1], nx = pn[2 * e], ny = pn[2 * e + 1];
+        const float par = cxx * hx + cxy * hy;
+        const float lat = cxx * nx + cxy * ny;
+        const float vn = vx * nx + vy * ny;
+        const float alat = std::fabs(lat);
+        const float need = maximum(neg_l - par, alat - um);
+        const float sg = static_cast<float>((0.0f < lat) - (lat < 0.0f));
+        const float tw = sg * vn < pr[w * n_pred + j] ? -inf : alat;
+        po[(j * Bw + w) * V + i] = pok[e] ? maximum(need, tw) : inf;
+        float* t = pt + ((w * n_pred + j) * V + i) * 8;
+        t[0] = py[2 * e];
+        t[1] = py[2 * e + 1];
+        t[2] = pyv[2 * e];
+        t[3] = pyv[2 * e + 1];
+        t[4] = hx;
+        t[5] = hy;
+        t[6] = nx;
+        t[7] = ny;
+      }
+    }
+  }
+  return {out, table};
+}

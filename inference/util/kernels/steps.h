@@ -1,0 +1,14 @@
+// The kernels of steps.cpp, bound by fused.cpp's module (see steps.cpp for what each replaces).
+#pragma once
+
+#include <torch/extension.h>
+
+#include <vector>
+
+void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29, at::Tensor A, at::Tensor origin,
+              std::vector<at::Tensor> idx, std::vector<int64_t> step, std::vector<at::Tensor> val, at::Tensor out);
+
+at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor dev_row, at::Tensor mean_row);
+
+std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at::Tensor nrm, at::Tensor vc,
+                                   at::Tensor ok, at::Tensor Rv, double dt, double l, double u_max);
