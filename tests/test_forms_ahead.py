@@ -160,3 +160,11 @@ def test_auto_keeps_the_rule_of_the_lower_training_loss():
     assert class_step(table, start.replace(ahead_rule="near"), 2, **kw).params.ahead_rule == "near"   # None: own
     with pytest.raises(ValueError, match="ahead_rule must be one of"):
         class_step(table, start, 2, "sideways", **kw)
+
+
+def test_ahead_rule_choices_are_the_rules_and_the_two_choices():
+    # the CLI's and class_step's list is written once, without importing the model (fast --help): it must name every
+    # rule of the model and the two loss-based choices among them
+    from inference.fit import AHEAD_RULE_CHOICES
+    from osp_pyro.params import ALL_AHEAD_RULES
+    assert AHEAD_RULE_CHOICES == (*ALL_AHEAD_RULES, "auto", "auto-scene")

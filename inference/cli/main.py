@@ -33,7 +33,7 @@ from inference.cli.args import (
     seed,
 )
 from inference.cli.config import COMMANDS, defaults, parse
-from inference.fit import FIT_METHODS, FREE_STEPS, TRANSIENT_AXES, TRANSIENTS, YIELD_FORMS
+from inference.fit import AHEAD_RULE_CHOICES, FIT_METHODS, FREE_STEPS, TRANSIENT_AXES, TRANSIENTS, YIELD_FORMS
 
 BENCHES = ["data", "model", "fit", "predict", "predict-e2e", "svi", "inference", "adapt", "stream"]
 
@@ -230,12 +230,12 @@ def add_fit(sub) -> argparse.ArgumentParser:
     p.add_argument("--adapt-clip-spread", action="store_true",
                    help="osp-pyro adapt and --params adapt:FILE then predict a new clip at the place over the spread "
                         "of the place's clips around its refitted table (learned there; needs the place level)")
-    p.add_argument("--ahead-rule", choices=("toward", "near", "scene", "auto", "auto-scene"),
+    p.add_argument("--ahead-rule", choices=AHEAD_RULE_CHOICES,
                    help="what the scale classes' second prior table calls a vehicle ahead: auto, the rule of the lower "
                         "training loss of toward and near; auto-scene, of toward, near and scene (a moving vehicle "
                         "anywhere in the scene), and then adapt chooses its place's rule the same way "
                         "(default %(default)s)")
-    p.add_argument("--adapt-ahead-rule", choices=("toward", "near", "scene", "auto", "auto-scene"),
+    p.add_argument("--adapt-ahead-rule", choices=AHEAD_RULE_CHOICES,
                    help="osp-pyro adapt and --params adapt:FILE refit the place's class table with this vehicle "
                         "context (auto-scene: the lowest training loss on the place's tracks of toward, near and scene, "
                         "a moving vehicle anywhere in the scene; default: the file's own rule)")

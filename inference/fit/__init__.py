@@ -38,3 +38,6 @@ DEFAULT_PLACES = True
 # What the classes' second prior table calls a vehicle ahead (``routes.class_step``): "auto" fits it under each of
 # ``osp_pyro.params.AHEAD_RULES`` and keeps the lower training loss.
 DEFAULT_AHEAD_RULE = "auto"
+# The rules a fit or adapt may be given (``--ahead-rule``, ``--adapt-ahead-rule``): each of
+# ``osp_pyro.params.ALL_AHEAD_RULES`` and the two choices among them by training loss ("auto-scene": all three).
+AHEAD_RULE_CHOICES = ("toward", "near", "scene", "auto", "auto-scene")

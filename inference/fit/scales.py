@@ -43,7 +43,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from inference.fit import DEFAULT_CLASSES, DEFAULT_PAST_CLASSES, TRANSIENT_AXES
+from inference.fit import AHEAD_RULE_CHOICES, DEFAULT_CLASSES, DEFAULT_PAST_CLASSES, TRANSIENT_AXES
 from inference.kalman import class_covariance
 from inference.optim import ClippedAdam
 from osp_pyro.data import make_windows
@@ -429,7 +429,6 @@ def class_step(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rul
 
 def class_step_rules(ahead_rule: str | None) -> tuple[str, ...]:
     """The rules ``class_step`` fits under for ``ahead_rule`` (None: none given, the parameters' own)."""
-    if ahead_rule is not None and ahead_rule not in (*ALL_AHEAD_RULES, "auto", "auto-scene"):
-        raise ValueError(f"ahead_rule must be one of {[*ALL_AHEAD_RULES, 'auto', 'auto-scene']} or None, got "
-                         f"{ahead_rule!r}")
+    if ahead_rule is not None and ahead_rule not in AHEAD_RULE_CHOICES:
+        raise ValueError(f"ahead_rule must be one of {list(AHEAD_RULE_CHOICES)} or None, got {ahead_rule!r}")
     return {"auto": AHEAD_RULES, "auto-scene": ALL_AHEAD_RULES}.get(ahead_rule, (ahead_rule,) if ahead_rule else ())
