@@ -9,6 +9,6 @@ python3 -m venv .venv
 .venv/bin/python -m ipykernel install --sys-prefix --name python3 >/dev/null
 # the sampler's fused C++ kernels (inference/util/kernels), compiled once for this machine (g++, ninja; about a
 # minute); without them the sampler runs its torch code, the same results, slower (CI's tests fail then)
-.venv/bin/python -m inference.util.kernels build \
+.venv/bin/python -m inference.cli.kernels build \
     || echo "setup: the fused kernels did not build (g++ and ninja needed); the sampler falls back to its torch code" >&2
 echo "set up: .venv/ ready; try .venv/bin/osp-pyro --help"

@@ -13,7 +13,7 @@ from inference.util import kernels
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 needs_kernel = pytest.mark.skipif(kernels.load_module() is None and os.environ.get("CI") != "true",
-                                  reason="fused kernels not built (python -m inference.util.kernels build)")
+                                  reason="fused kernels not built (python -m inference.cli.kernels build)")
 
 
 def test_ci_runs_the_fused_kernels():
@@ -22,7 +22,7 @@ def test_ci_runs_the_fused_kernels():
         pytest.skip("outside CI the torch fallback is allowed")
     assert kernels.in_use() == "fused", (
         f"the fused kernels are not in use: {kernels.BUILD_DIR / (kernels.module_name() + '.so')} missing or not "
-        f"for capability {kernels.capability()}; run python -m inference.util.kernels build")
+        f"for capability {kernels.capability()}; run python -m inference.cli.kernels build")
 
 
 def test_more_threads_use_the_torch_path():
