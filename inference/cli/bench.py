@@ -139,11 +139,6 @@ def samples_dtype(windows) -> torch.dtype:
     return torch.float32 if position_dtype(windows) == np.float32 else torch.float64
 
 
-def kernel_in_use() -> str:
-    """``inference.util.kernels.in_use()`` in this process, at the bench's thread count (the forked workers inherit it)."""
-    return kernels.in_use()
-
-
 def bench_predict(args) -> dict:
     """``osp-pyro bench predict``: every DUT pedestrian-window x 100 samples, weights + 50 forward steps.
 
@@ -192,7 +187,9 @@ def bench_predict(args) -> dict:
             "n_windows": int(windows.scene.unique().numel()),
             "n_pedestrian_windows": n, "n_samples": config.n_samples, "workers": workers,
             "threads_per_worker": threads, "dtype": dtype, "forward": forward,
-            "kernel": kernel_in_use(),           # "fused": inference.util.kernels' C++ ran; "torch": the fallback
+            # "fused": inference.util.kernels' C++ ran (at the bench's thread count, which the workers inherit);
+            # "torch": the fallback
+            "kernel": kernels.in_use(),
             "samples_dtype": str(samples_dtype(windows)).removeprefix("torch."),
             "chunk_size": chunk, "mean_ess": round(info["ess_sum"] / n, 2),
             **{k: int(v) for k, v in info.items() if k not in ("n_windows", "ess_sum")},

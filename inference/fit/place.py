@@ -48,13 +48,13 @@ from pyro.infer import SVI, Trace_ELBO
 from pyro.infer.autoguide import AutoNormal
 from torch import Tensor
 
-from inference.fit.scales import HORIZON_STEPS, displacement_map, window_data
+from inference.fit.scales import HORIZON_STEPS, RULE_CHOICES, displacement_map, window_data
 from inference.kalman import class_covariance
 from inference.util.threads import torch_threads
 from osp_pyro.data import DataError, Windows, make_windows
 from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.model import free_step_variance, transient_covariance
-from osp_pyro.params import AHEAD_RULES, ALL_AHEAD_RULES, OSPParams
+from osp_pyro.params import OSPParams
 from osp_pyro.place import (
     NOISE_EVIDENCE,
     NOISE_NODES,
@@ -430,10 +430,10 @@ def adapt(params: OSPParams, table: pd.DataFrame, *, site: str | None = None, ev
 
 def fitted_rule_choice(params: OSPParams) -> str | None:
     """How the file's class step chose its vehicle-ahead rule (``inference.fit.scales.class_step``): ``"auto"`` or
-    ``"auto-scene"`` when it fitted under every rule of ``AHEAD_RULES`` / ``ALL_AHEAD_RULES`` and kept the lower
+    ``"auto-scene"`` when it fitted under every rule of that choice (``scales.RULE_CHOICES``) and kept the lower
     training loss (its record's ``ahead_rule_loss``), None when it was given one rule (kept at the place too)."""
     losses = set((params.extra.get("scale_classes") or {}).get("ahead_rule_loss") or ())
-    return {frozenset(AHEAD_RULES): "auto", frozenset(ALL_AHEAD_RULES): "auto-scene"}.get(frozenset(losses))
+    return next((choice for choice, rules in RULE_CHOICES.items() if set(rules) == losses), None)
 
 
 def adapt_windows(windows: Windows, params: OSPParams, *, site: str | None = None, iters: int = ADAPT_ITERS,

@@ -411,6 +411,10 @@ def degenerate_classes(params: OSPParams, n_windows: int, limit: float = DEGENER
     return out
 
 
+# The two choices among the rules by training loss (``class_step``): the rules each fits under
+RULE_CHOICES = {"auto": AHEAD_RULES, "auto-scene": ALL_AHEAD_RULES}
+
+
 def class_step(table: pd.DataFrame, params: OSPParams, n_classes: int, ahead_rule: str | None = None,
                   **kwargs) -> ScaleFit:
     """``fit_scale_classes`` under ``ahead_rule`` (``OSPParams.ahead_rule``; None: the rule ``params`` has).
@@ -431,4 +435,4 @@ def class_step_rules(ahead_rule: str | None) -> tuple[str, ...]:
     """The rules ``class_step`` fits under for ``ahead_rule`` (None: none given, the parameters' own)."""
     if ahead_rule is not None and ahead_rule not in AHEAD_RULE_CHOICES:
         raise ValueError(f"ahead_rule must be one of {list(AHEAD_RULE_CHOICES)} or None, got {ahead_rule!r}")
-    return {"auto": AHEAD_RULES, "auto-scene": ALL_AHEAD_RULES}.get(ahead_rule, (ahead_rule,) if ahead_rule else ())
+    return RULE_CHOICES.get(ahead_rule, (ahead_rule,) if ahead_rule else ())

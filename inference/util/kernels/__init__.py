@@ -1,7 +1,7 @@
 """Fused C++ kernels of the sampler's hot loops (``fused.cpp``, ``steps.cpp``): the same function as the torch code they replace,
 op for op, tested equal to it (``tests/test_kernels.py``); the torch code stays the reference and the fallback.
 
-Built once by ``python -m inference.util.kernels build`` (``setup.sh`` runs it) into ``_build/`` beside this file, under a
+Built once by ``python -m inference.cli.kernels build`` (``setup.sh`` runs it) into ``_build/`` beside this file, under a
 name carrying the source's hash and torch's CPU capability, so a stale or foreign build is never loaded; importing
 never compiles. ``fused()`` is the loaded module, or None (not built, another capability, ``OSP_KERNEL=torch``, or more
 than one torch thread): the callers then run their torch code. ``in_use()`` names the path for ``bench`` and the CI test.
