@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from inference.importance import DecisionMarginals, ess_of
+from inference.util import kernels
 
 DTYPE = torch.float64
 
@@ -36,12 +37,20 @@ def reduce_decisions(blocks: list[Responsibilities], weights: Tensor, n: int, V:
     """``sum_k w_k P(. | v^k, data)`` of every window (``weights`` [B, K]) at its ``n`` observed steps over ``V``
     vehicle slots, float64; ``p_scale`` [B, J] (None: J = 1). Each draw's attention is renormalised in float64 so
     that attention and none sum to 1 to rounding."""
-    w = weights.to(DTYPE)
+    w = weights.to(DTYPE).contiguous()
     B = w.shape[0]
     p_att = torch.zeros(B, n, V, dtype=DTYPE)
     p_none = torch.ones(B, n, dtype=DTYPE)
     p_yield = torch.zeros(B, n, dtype=DTYPE)
+    kern = kernels.fused()
     for r in blocks:
+        _, K, g = r.attention.shape
+        # steps.cpp: the same sums in torch's orders, where they are known (bmm's one-accumulator kernel below 400
+        # multiply-adds, torch.sum's rows below 256 elements)
+        if kern is not None and g < 4 and g * K < 400 and K < 256 and r.yield_.dtype == r.attention.dtype:
+            kern.reduce_block(r.b.contiguous(), r.t.contiguous(), r.slot.contiguous(), r.attention.contiguous(),
+                              r.yield_.contiguous(), w, p_att, p_none, p_yield)
+            continue
         att = r.attention.to(DTYPE)
         total = att.sum(-1)                                            # [P, K] 1, or 0: no candidate
         some = (total > 0).to(DTYPE)

@@ -455,6 +455,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("single_log_ratio", &single_log_ratio, "weights._single_log_ratio of one block, accumulated");
   m.def("sum_sq_increments", &sum_sq_increments, "ClassDraws.sum_sq_increments");
   m.def("thresholds", &thresholds, "Forward.__init__'s skip-test thresholds");
+  m.def("reduce_block", &reduce_block, "decisions.reduce_decisions of one block, in place");
   m.def("capability", &capability, "the CPU capability built for");
   m.def("log10", &t_log10);
   m.def("exp", &t_exp);

@@ -199,3 +199,76 @@ std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at
   }
   return {out, table};
 }
+
+namespace {
+
+// torch.sum of a contiguous float64 row of L < 256 on one thread (SumKernel's vectorized_inner_sum with 4-lane AVX2
+// vectors, torch's dispatch for sum here; sum_sq_increments' order with 4 lanes): four partial sums of vectors
+// 0..3, 4..7, .. in rows of four (no cascade level below 16 rows), the vectors past the last whole row added to the
+// first, the other three then added to it in order; the scalar tail summed from 0, then the first's lanes in order.
+double torch_row_sum(const double* x, int64_t L) {
+  constexpr int LN = 4, ILP = 4;
+  const int64_t nv = L / LN, rows = nv / ILP;
+  double ps[ILP][LN] = {};
+  for (int64_t i = 0; i < rows; ++i)
+    for (int k = 0; k < ILP; ++k)
+      for (int l = 0; l < LN; ++l) ps[k][l] = ps[k][l] + x[(i * ILP + k) * LN + l];
+  for (int64_t v = rows * ILP; v < nv; ++v)
+    for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + x[v * LN + l];
+  for (int k = 1; k < ILP; ++k)
+    for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + ps[k][l];
+  double acc = 0.0;
+  for (int64_t c = nv * LN; c < L; ++c) acc = acc + x[c];
+  for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
+  return acc;
+}
+
+template <typename T>
+void reduce_block_impl(const int64_t* pb, const int64_t* pt, const int64_t* psl, const T* pa, const T* py,
+                       const double* pw, int64_t P, int64_t K, int64_t g, int64_t n, int64_t V, double* p_att,
+                       double* p_none, double* p_yield) {
+  std::vector<double> none(K), yield(K), acc(g);
+  for (int64_t p = 0; p < P; ++p) {
+    const double* w = pw + pb[p] * K;
+    const T* a = pa + p * K * g;
+    for (int64_t i = 0; i < g; ++i) acc[i] = 0.0;
+    for (int64_t k = 0; k < K; ++k) {
+      double total = 0.0;
+      for (int64_t i = 0; i < g; ++i) total = total + static_cast<double>(a[k * g + i]);
+      for (int l = 0; l < 4; ++l) total = total + 0.0;          // the four empty vector lanes of a row of g < 4
+      const bool some = total > 0;
+      const double norm = some ? total : 1.0;
+      for (int64_t i = 0; i < g; ++i) acc[i] = acc[i] + w[k] * (static_cast<double>(a[k * g + i]) / norm);
+      none[k] = w[k] * (1.0 - (some ? 1.0 : 0.0));
+      yield[k] = w[k] * static_cast<double>(py[p * K + k]) / norm;
+    }
+    const int64_t bt = pb[p] * n + pt[p];
+    for (int64_t i = 0; i < g; ++i) p_att[bt * V + psl[p * g + i]] = acc[i];
+    p_none[bt] = torch_row_sum(none.data(), K);
+    p_yield[bt] = torch_row_sum(yield.data(), K);
+  }
+}
+
+}  // namespace
+
+// reduce_decisions of one block of Responsibilities (float64, op for op as its torch code, written in place): for
+// pair p (window b[p], step t[p], slots slot[p, :g]) and draw k, total = sum_i att[p, k, i] (torch.sum of a row of
+// g < 4: from 0, then the empty lanes), norm = total where total > 0 else 1; p_att[b, t, slot_i] = sum_k w[b, k]
+// (att[p, k, i] / norm) from 0 in k order (einsum's bmm: torch's naive kernel below 400 multiply-adds, one
+// accumulator); p_none = sum_k w (1 - [total > 0]) and p_yield = sum_k (w yld) / norm in torch.sum's order
+// (torch_row_sum). att [P, K, g], yld [P, K] float32 or float64; w [B, K], p_att [B, n, V], p_none, p_yield [B, n]
+// float64; b, t [P], slot [P, g] int64.
+void reduce_block(at::Tensor b, at::Tensor t, at::Tensor slot, at::Tensor att, at::Tensor yld, at::Tensor w,
+                  at::Tensor p_att, at::Tensor p_none, at::Tensor p_yield) {
+  const int64_t P = att.size(0), K = att.size(1), g = att.size(2), n = p_att.size(1), V = p_att.size(2);
+  TORCH_CHECK(g * K < 400 && K < 256 && g < 4, "reduce_block: g K < 400, K < 256 and g < 4 only");
+  TORCH_CHECK(att.scalar_type() == yld.scalar_type(), "reduce_block: att and yld of one dtype");
+  const int64_t *pb = b.data_ptr<int64_t>(), *pt = t.data_ptr<int64_t>(), *ps = slot.data_ptr<int64_t>();
+  double *pa = p_att.data_ptr<double>(), *pn = p_none.data_ptr<double>(), *py = p_yield.data_ptr<double>();
+  if (att.scalar_type() == at::kFloat)
+    reduce_block_impl(pb, pt, ps, att.data_ptr<float>(), yld.data_ptr<float>(), w.data_ptr<double>(), P, K, g, n,
+                      V, pa, pn, py);
+  else
+    reduce_block_impl(pb, pt, ps, att.data_ptr<double>(), yld.data_ptr<double>(), w.data_ptr<double>(), P, K, g,
+                      n, V, pa, pn, py);
+}

@@ -12,3 +12,6 @@ at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor de
 
 std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at::Tensor nrm, at::Tensor vc,
                                    at::Tensor ok, at::Tensor Rv, double dt, double l, double u_max);
+
+void reduce_block(at::Tensor b, at::Tensor t, at::Tensor slot, at::Tensor att, at::Tensor yld, at::Tensor w,
+                  at::Tensor p_att, at::Tensor p_none, at::Tensor p_yield);

@@ -1,0 +1,56 @@
+"""The fused reduction of the decisions (``steps.cpp: reduce_block``) against ``sampling.decisions``' torch code,
+bit for bit: blocks of g = 1..3 slots (and g = 4, which stays on the torch path), float32 and float64
+responsibilities, draws with no candidate, K of 1, 100 and 255 (the lengths whose sums' orders the kernel has)."""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from inference.sampling.decisions import Responsibilities, reduce_decisions
+from inference.util import kernels
+
+pytestmark = [pytest.mark.usefixtures("one_thread"),
+              pytest.mark.skipif(kernels.load_module() is None and os.environ.get("CI") != "true",
+                                 reason="fused kernels not built (python -m inference.cli.kernels build)")]
+
+
+def blocks(gen: torch.Generator, B: int, n: int, V: int, K: int, dtype: torch.dtype) -> list[Responsibilities]:
+    """Random blocks of unique (window, step) pairs with distinct slots: some draws have no candidate (every
+    attention 0), g = 1 attention is 0 or 1 (the single-candidate kernel's), g > 1 a probability split."""
+    pairs = torch.randperm(B * n, generator=gen)
+    out, start = [], 0
+    for g, P in ((1, 40), (2, 25), (3, 9), (4, 5), (1, 7)):
+        pr = pairs[start:start + P]
+        start += P
+        slot = torch.stack([torch.randperm(V, generator=gen)[:g] for _ in range(P)])
+        some = (torch.rand(P, K, 1, generator=gen) < 0.7).to(dtype)
+        if g == 1:
+            att = some
+        else:
+            u = torch.rand(P, K, g + 1, generator=gen, dtype=torch.float64)
+            att = (u[..., :g] / u.sum(-1, keepdim=True)).to(dtype) * some       # the rest of the mass: yield
+        yld = torch.rand(P, K, generator=gen).to(dtype) * some[..., 0]
+        out.append(Responsibilities(pr // n, pr % n, slot, att, yld))
+    return out
+
+
+@pytest.mark.parametrize("K", [1, 100, 255])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_reduce_decisions_equal_torch(monkeypatch, K, dtype):
+    gen = torch.Generator().manual_seed(K)
+    B, n, V = 31, 29, 6
+    bl = blocks(gen, B, n, V, K, dtype)
+    w = torch.softmax(torch.randn(B, K, generator=gen, dtype=torch.float64) * 4, -1)
+    out = []
+    for mode in ("torch", "fused"):
+        monkeypatch.setenv("OSP_KERNEL", mode)
+        kernels.reload()
+        assert kernels.in_use() == mode
+        out.append(reduce_decisions(bl, w, n, V))
+    monkeypatch.delenv("OSP_KERNEL")
+    kernels.reload()
+    for a, b in zip(*out):
+        assert a.dtype == b.dtype == torch.float64 and torch.equal(a, b)
+    assert (out[1].p_yield > 0).any() and (out[1].p_attention > 0).any() and (out[1].p_none < 1).any()
