@@ -465,15 +465,27 @@ def mixture_draws(ctx: Context, y: Tensor, rows: Tensor, gain: float, log_prior:
     tables = class_tables(ctx, gain)
     means = torch.stack([smooth(sm, y) for sm in tables.smoother], 0)                # [J, B, n_obs, 2]
     centre = (frac[..., None, None] * means).sum(0)
-    rel64 = means - centre
-    # [2, n_obs, J B] hot: axis- and step-major, window b of class c at column c B + b (one rounding copy)
-    T = means.shape[2]
-    rel = torch.empty(2, T, J, B, dtype=ctx.dtype).copy_(rel64.permute(3, 2, 0, 1)).view(2, T, J * B)
-    # |v - centre| <= |rel_c| + max_r |dev_c[r]| over the classes the window's draws have
-    bound = torch.where(frac[..., None] > 0, torch.linalg.vector_norm(rel64, dim=-1) + tables.max_dev[:, None], 0.0)
+    kern = kernels.fused() if ctx.dtype == torch.float32 else None
+    if kern is not None:             # steps.cpp: the code below in one pass (the same roundings)
+        rel, bound, inc = kern.class_offsets(means, centre, frac, tables.max_dev.contiguous())
+    else:
+        rel, bound, inc = class_offsets(means, centre, frac, tables.max_dev, ctx.dtype)
     mean_row = cls * B + torch.arange(B)[:, None]
-    inc = torch.diff(means, dim=2).reshape(J * B, -1).to(ctx.dtype)
-    return ClassDraws(tables, rel[0], rel[1], inc, cls * M + rows, mean_row, cls, centre, bound.amax(0)[:, None])
+    return ClassDraws(tables, rel[0], rel[1], inc, cls * M + rows, mean_row, cls, centre, bound[:, None])
+
+
+def class_offsets(means: Tensor, centre: Tensor, frac: Tensor, max_dev: Tensor,
+                  dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """(rel [2, n_obs, J B] hot: the class means [J, B, n_obs, 2] minus the centre [B, n_obs, 2], axis- and
+    step-major, window b of class c at column c B + b; the bound [B, n_obs] of |v - centre| over the classes of
+    ``frac`` [J, B] > 0, ``max_dev`` [J, n_obs] each class's largest deviation; the means' increments [J B,
+    2 (n_obs - 1)] hot)."""
+    J, B, T = means.shape[:3]
+    rel64 = means - centre
+    rel = torch.empty(2, T, J, B, dtype=dtype).copy_(rel64.permute(3, 2, 0, 1)).view(2, T, J * B)   # one rounding copy
+    # |v - centre| <= |rel_c| + max_r |dev_c[r]| over the classes the window's draws have
+    bound = torch.where(frac[..., None] > 0, torch.linalg.vector_norm(rel64, dim=-1) + max_dev[:, None], 0.0)
+    return rel, bound.amax(0), torch.diff(means, dim=2).reshape(J * B, -1).to(dtype)
 
 
 def prepare(ctx: Context) -> None:

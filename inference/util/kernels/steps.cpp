@@ -4,6 +4,7 @@
 #include "steps.h"
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <limits>
 
@@ -271,4 +272,44 @@ void reduce_block(at::Tensor b, at::Tensor t, at::Tensor slot, at::Tensor att, a
   else
     reduce_block_impl(pb, pt, ps, att.data_ptr<double>(), yld.data_ptr<double>(), w.data_ptr<double>(), P, K, g,
                       n, V, pa, pn, py);
+}
+
+// weights.mixture_draws' class offsets (op for op as its torch code): rel64 = means - centre; rel [2, T, J B] float32,
+// window b of class j at column j B + b (the rounding permuted copy); bound [B, T] float64 = max_j of
+// (frac[j, b] > 0 ? |rel64[j, b, t]| + max_dev[j, t] : 0), |.| as torch.linalg.vector_norm over a last dim of 2
+// (sqrt(fma(y, y, x x)): its reduction's multiply-add); inc [J B, 2 (T - 1)] float32 = the means' increments,
+// rounded. means [J, B, T, 2], centre [B, T, 2], frac [J, B], max_dev [J, T] float64. Returns (rel, bound, inc).
+std::vector<at::Tensor> class_offsets(at::Tensor means, at::Tensor centre, at::Tensor frac, at::Tensor max_dev) {
+  const int64_t J = means.size(0), B = means.size(1), T = means.size(2);
+  at::Tensor rel = torch::empty({2, T, J * B}, torch::kFloat32);
+  at::Tensor bound = torch::zeros({B, T}, torch::kFloat64);
+  at::Tensor inc = torch::empty({J * B, 2 * (T - 1)}, torch::kFloat32);
+  const double *pm = means.data_ptr<double>(), *pc = centre.data_ptr<double>(), *pf = frac.data_ptr<double>();
+  const double* pd = max_dev.data_ptr<double>();
+  float *pr = rel.data_ptr<float>(), *pi = inc.data_ptr<float>();
+  double* pb = bound.data_ptr<double>();
+  const int64_t JB = J * B;
+  for (int64_t j = 0; j < J; ++j) {
+    for (int64_t b = 0; b < B; ++b) {
+      const double* m = pm + (j * B + b) * T * 2;
+      const double* c = pc + b * T * 2;
+      const bool in = pf[j * B + b] > 0;
+      const int64_t col = j * B + b;
+      double* bb = pb + b * T;
+      for (int64_t t = 0; t < T; ++t) {
+        const double x = m[2 * t] - c[2 * t], y = m[2 * t + 1] - c[2 * t + 1];
+        pr[t * JB + col] = static_cast<float>(x);
+        pr[(T + t) * JB + col] = static_cast<float>(y);
+        const double v = in ? std::sqrt(std::fma(y, y, x * x)) + pd[j * T + t] : 0.0;
+        // torch.amax: NaN wins, else the largest (ties equal: any order)
+        bb[t] = (v != v || bb[t] != bb[t]) ? std::numeric_limits<double>::quiet_NaN() : std::max(bb[t], v);
+      }
+      float* ic = pi + col * 2 * (T - 1);
+      for (int64_t t = 0; t + 1 < T; ++t) {
+        ic[2 * t] = static_cast<float>(m[2 * (t + 1)] - m[2 * t]);
+        ic[2 * t + 1] = static_cast<float>(m[2 * (t + 1) + 1] - m[2 * t + 1]);
+      }
+    }
+  }
+  return {rel, bound, inc};
 }

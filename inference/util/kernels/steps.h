@@ -15,3 +15,5 @@ std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at
 
 void reduce_block(at::Tensor b, at::Tensor t, at::Tensor slot, at::Tensor att, at::Tensor yld, at::Tensor w,
                   at::Tensor p_att, at::Tensor p_none, at::Tensor p_yield);
+
+std::vector<at::Tensor> class_offsets(at::Tensor means, at::Tensor centre, at::Tensor frac, at::Tensor max_dev);

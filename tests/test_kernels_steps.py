@@ -1,6 +1,7 @@
-"""The fused reduction of the decisions (``steps.cpp: reduce_block``) against ``sampling.decisions``' torch code,
-bit for bit: blocks of g = 1..3 slots (and g = 4, which stays on the torch path), float32 and float64
-responsibilities, draws with no candidate, K of 1, 100 and 255 (the lengths whose sums' orders the kernel has)."""
+"""Kernels of ``steps.cpp`` against the torch code they replace, bit for bit: the decisions' reduction
+(``reduce_block`` vs ``sampling.decisions``: blocks of g = 1..3 slots, and g = 4, which stays on the torch path;
+float32 and float64 responsibilities; draws with no candidate; K of 1, 100 and 255, the lengths whose sums'
+orders the kernel has) and the class mixture's offsets (``class_offsets`` vs ``weights.class_offsets``)."""
 from __future__ import annotations
 
 import os
@@ -54,3 +55,23 @@ def test_reduce_decisions_equal_torch(monkeypatch, K, dtype):
     for a, b in zip(*out):
         assert a.dtype == b.dtype == torch.float64 and torch.equal(a, b)
     assert (out[1].p_yield > 0).any() and (out[1].p_attention > 0).any() and (out[1].p_none < 1).any()
+
+
+@pytest.mark.parametrize("B", [1, 37, 500])
+def test_class_offsets_equal_torch(B):
+    """Random class means of several magnitudes (|rel| near 0 too), classes without draws (frac 0)."""
+    from inference.sampling.weights import class_offsets
+    gen = torch.Generator().manual_seed(B)
+    J, T = 8, 30
+    means = torch.randn(J, B, T, 2, generator=gen, dtype=torch.float64) * torch.logspace(-6, 2, J, dtype=torch.float64
+                                                                                        )[:, None, None, None]
+    frac = torch.rand(J, B, generator=gen, dtype=torch.float64) * (torch.rand(J, B, generator=gen) < 0.6)
+    frac[0] = 0.5
+    frac = frac / frac.sum(0)
+    centre = (frac[..., None, None] * means).sum(0)
+    means[1, 0] = centre[0]                                           # a class mean at the centre: |rel| = 0
+    max_dev = torch.rand(J, T, generator=gen, dtype=torch.float64) * 3
+    ref = class_offsets(means, centre, frac, max_dev, torch.float32)
+    got = kernels.fused().class_offsets(means, centre, frac, max_dev)
+    for a, b in zip(ref, got):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
