@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <type_traits>
 
 namespace {
 
@@ -224,29 +225,47 @@ double torch_row_sum(const double* x, int64_t L) {
   return acc;
 }
 
-template <typename T>
+template <typename T, int64_t g>     // g a constant: the per-draw loop vectorises
 void reduce_block_impl(const int64_t* pb, const int64_t* pt, const int64_t* psl, const T* pa, const T* py,
-                       const double* pw, int64_t P, int64_t K, int64_t g, int64_t n, int64_t V, double* p_att,
+                       const double* pw, int64_t P, int64_t K, int64_t n, int64_t V, double* p_att,
                        double* p_none, double* p_yield) {
-  std::vector<double> none(K), yield(K), acc(g);
-  for (int64_t p = 0; p < P; ++p) {
-    const double* w = pw + pb[p] * K;
-    const T* a = pa + p * K * g;
-    for (int64_t i = 0; i < g; ++i) acc[i] = 0.0;
-    for (int64_t k = 0; k < K; ++k) {
-      double total = 0.0;
-      for (int64_t i = 0; i < g; ++i) total = total + static_cast<double>(a[k * g + i]);
-      for (int l = 0; l < 4; ++l) total = total + 0.0;          // the four empty vector lanes of a row of g < 4
-      const bool some = total > 0;
-      const double norm = some ? total : 1.0;
-      for (int64_t i = 0; i < g; ++i) acc[i] = acc[i] + w[k] * (static_cast<double>(a[k * g + i]) / norm);
-      none[k] = w[k] * (1.0 - (some ? 1.0 : 0.0));
-      yield[k] = w[k] * static_cast<double>(py[p * K + k]) / norm;
+  // GROUP pairs at a time: their g attention sums are independent chains, interleaved over k (one chain is
+  // bound by the add's latency); each chain still adds its K terms in k order
+  constexpr int64_t GROUP = 8;
+  std::vector<double> none(K), yield(K), q(GROUP * g * K), acc(GROUP * g);
+  std::vector<const double*> wrow(GROUP * g);
+  for (int64_t p0 = 0; p0 < P; p0 += GROUP) {
+    const int64_t np = std::min(GROUP, P - p0);
+    for (int64_t l = 0; l < np; ++l) {
+      const int64_t p = p0 + l;
+      const double* __restrict__ w = pw + pb[p] * K;
+      const T* __restrict__ a = pa + p * K * g;
+      const T* __restrict__ yp = py + p * K;
+      double* __restrict__ qp = q.data() + l * g * K;
+      double *__restrict__ pn = none.data(), *__restrict__ pyl = yield.data();
+      for (int64_t k = 0; k < K; ++k) {
+        double total = 0.0;
+        for (int64_t i = 0; i < g; ++i) total = total + static_cast<double>(a[k * g + i]);
+        for (int e = 0; e < 4; ++e) total = total + 0.0;       // the four empty vector lanes of a row of g < 4
+        const bool some = total > 0;
+        const double norm = some ? total : 1.0;
+        for (int64_t i = 0; i < g; ++i) qp[i * K + k] = static_cast<double>(a[k * g + i]) / norm;
+        pn[k] = w[k] * (1.0 - (some ? 1.0 : 0.0));
+        pyl[k] = w[k] * static_cast<double>(yp[k]) / norm;
+      }
+      const int64_t bt = pb[p] * n + pt[p];
+      p_none[bt] = torch_row_sum(none.data(), K);
+      p_yield[bt] = torch_row_sum(yield.data(), K);
+      for (int64_t i = 0; i < g; ++i) wrow[l * g + i] = w;
     }
-    const int64_t bt = pb[p] * n + pt[p];
-    for (int64_t i = 0; i < g; ++i) p_att[bt * V + psl[p * g + i]] = acc[i];
-    p_none[bt] = torch_row_sum(none.data(), K);
-    p_yield[bt] = torch_row_sum(yield.data(), K);
+    const int64_t nc = np * g;
+    for (int64_t c = 0; c < nc; ++c) acc[c] = 0.0;
+    for (int64_t k = 0; k < K; ++k)
+      for (int64_t c = 0; c < nc; ++c) acc[c] = acc[c] + wrow[c][k] * q[c * K + k];
+    for (int64_t l = 0; l < np; ++l) {
+      const int64_t p = p0 + l, bt = pb[p] * n + pt[p];
+      for (int64_t i = 0; i < g; ++i) p_att[bt * V + psl[p * g + i]] = acc[l * g + i];
+    }
   }
 }
 
@@ -266,12 +285,20 @@ void reduce_block(at::Tensor b, at::Tensor t, at::Tensor slot, at::Tensor att, a
   TORCH_CHECK(att.scalar_type() == yld.scalar_type(), "reduce_block: att and yld of one dtype");
   const int64_t *pb = b.data_ptr<int64_t>(), *pt = t.data_ptr<int64_t>(), *ps = slot.data_ptr<int64_t>();
   double *pa = p_att.data_ptr<double>(), *pn = p_none.data_ptr<double>(), *py = p_yield.data_ptr<double>();
+  const double* pw = w.data_ptr<double>();
+  auto run = [&](auto* a, auto* y) {
+    using T = std::remove_const_t<std::remove_pointer_t<decltype(a)>>;
+    if (g == 1)
+      reduce_block_impl<T, 1>(pb, pt, ps, a, y, pw, P, K, n, V, pa, pn, py);
+    else if (g == 2)
+      reduce_block_impl<T, 2>(pb, pt, ps, a, y, pw, P, K, n, V, pa, pn, py);
+    else
+      reduce_block_impl<T, 3>(pb, pt, ps, a, y, pw, P, K, n, V, pa, pn, py);
+  };
   if (att.scalar_type() == at::kFloat)
-    reduce_block_impl(pb, pt, ps, att.data_ptr<float>(), yld.data_ptr<float>(), w.data_ptr<double>(), P, K, g, n,
-                      V, pa, pn, py);
+    run(att.data_ptr<float>(), yld.data_ptr<float>());
   else
-    reduce_block_impl(pb, pt, ps, att.data_ptr<double>(), yld.data_ptr<double>(), w.data_ptr<double>(), P, K, g,
-                      n, V, pa, pn, py);
+    run(att.data_ptr<double>(), yld.data_ptr<double>());
 }
 
 // weights.mixture_draws' class offsets (op for op as its torch code): rel64 = means - centre; rel [2, T, J B] float32,
