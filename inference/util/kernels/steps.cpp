@@ -316,22 +316,30 @@ std::vector<at::Tensor> class_offsets(at::Tensor means, at::Tensor centre, at::T
   float *pr = rel.data_ptr<float>(), *pi = inc.data_ptr<float>();
   double* pb = bound.data_ptr<double>();
   const int64_t JB = J * B;
+  constexpr int64_t BLOCK = 16;       // windows at a time: the table's rows are written BLOCK columns at once
   for (int64_t j = 0; j < J; ++j) {
+    for (int64_t b0 = 0; b0 < B; b0 += BLOCK) {
+      const int64_t nb = std::min(BLOCK, B - b0);
+      for (int64_t t = 0; t < T; ++t) {
+        float *rx = pr + t * JB + j * B + b0, *ry = pr + (T + t) * JB + j * B + b0;
+        const double dev = pd[j * T + t];
+        for (int64_t e = 0; e < nb; ++e) {
+          const int64_t b = b0 + e;
+          const double* m = pm + ((j * B + b) * T + t) * 2;
+          const double* c = pc + (b * T + t) * 2;
+          const double x = m[0] - c[0], y = m[1] - c[1];
+          rx[e] = static_cast<float>(x);
+          ry[e] = static_cast<float>(y);
+          const double v = pf[j * B + b] > 0 ? std::sqrt(std::fma(y, y, x * x)) + dev : 0.0;
+          double& bb = pb[b * T + t];
+          // torch.amax: NaN wins, else the largest (ties equal: any order)
+          bb = (v != v || bb != bb) ? std::numeric_limits<double>::quiet_NaN() : std::max(bb, v);
+        }
+      }
+    }
     for (int64_t b = 0; b < B; ++b) {
       const double* m = pm + (j * B + b) * T * 2;
-      const double* c = pc + b * T * 2;
-      const bool in = pf[j * B + b] > 0;
-      const int64_t col = j * B + b;
-      double* bb = pb + b * T;
-      for (int64_t t = 0; t < T; ++t) {
-        const double x = m[2 * t] - c[2 * t], y = m[2 * t + 1] - c[2 * t + 1];
-        pr[t * JB + col] = static_cast<float>(x);
-        pr[(T + t) * JB + col] = static_cast<float>(y);
-        const double v = in ? std::sqrt(std::fma(y, y, x * x)) + pd[j * T + t] : 0.0;
-        // torch.amax: NaN wins, else the largest (ties equal: any order)
-        bb[t] = (v != v || bb[t] != bb[t]) ? std::numeric_limits<double>::quiet_NaN() : std::max(bb[t], v);
-      }
-      float* ic = pi + col * 2 * (T - 1);
+      float* ic = pi + (j * B + b) * 2 * (T - 1);
       for (int64_t t = 0; t + 1 < T; ++t) {
         ic[2 * t] = static_cast<float>(m[2 * (t + 1)] - m[2 * t]);
         ic[2 * t + 1] = static_cast<float>(m[2 * (t + 1) + 1] - m[2 * t + 1]);
