@@ -75,3 +75,39 @@ def test_class_offsets_equal_torch(B):
     got = kernels.fused().class_offsets(means, centre, frac, max_dev)
     for a, b in zip(ref, got):
         assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+
+
+@pytest.mark.parametrize("hot", [torch.float32, torch.float64])
+@pytest.mark.parametrize("bank_bound", [False, True])
+def test_pair_tables_equal_torch(monkeypatch, hot, bank_bound):
+    """Vehicles.pair_tables: random vehicles near the pedestrian (some within the candidate region, some on its
+    normal line, lat = 0), NaN frames, slow and masked vehicles; the draws' bound per window or per step."""
+    from inference.sampling.vehicles import Vehicles
+    gen = torch.Generator().manual_seed(7 + bank_bound)
+    B, V, L, n = 23, 3, 40, 29
+    obs = torch.randn(B, n + 1, 2, generator=gen, dtype=torch.float64) * 3
+    pos = obs[:, None, :1] + torch.randn(B, V, L, 2, generator=gen, dtype=torch.float64) * 5
+    vel = torch.randn(B, V, L, 2, generator=gen, dtype=torch.float64) * 4
+    pos[0, 0, 3] = float("nan")
+    vel[1, 1, 5] = float("nan")
+    vel[2, 2, :] = 0.0
+    speed = vel.norm(dim=-1)
+    heading = vel / speed.clamp_min(0.5)[..., None]
+    normal = torch.stack([-heading[..., 1], heading[..., 0]], -1)
+    pos[3, 0, 4] = obs[3, 4] - 2.0 * heading[3, 0, 4]           # on the vehicle's line: lat = 0
+    mask = torch.rand(B, V, generator=gen) < 0.8
+    veh = Vehicles(pos, vel, heading, normal, mask[..., None] & (speed > 0.5), mask, 0.5)
+    vmean = torch.randn(B, n + 1, 2, generator=gen, dtype=torch.float64)
+    max_dev = (torch.rand(n + 1, generator=gen, dtype=torch.float64) if bank_bound else
+               torch.rand(B, 1, n + 1, generator=gen, dtype=torch.float64)) * 2
+    out = []
+    for mode in ("torch", "fused"):
+        monkeypatch.setenv("OSP_KERNEL", mode)
+        kernels.reload()
+        out.append(veh.pair_tables(obs[:, :n], vmean, max_dev, 2.0, 6.0, hot))
+    monkeypatch.delenv("OSP_KERNEL")
+    kernels.reload()
+    for a, b in zip(*out):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a.isnan(), b.isnan())
+        assert torch.equal(a.nan_to_num(), b.nan_to_num())
+    assert out[0][0].any() and not out[0][0].all()

@@ -11,6 +11,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from inference.util import kernels
 from osp_pyro.data import Windows
 from osp_pyro.geometry import candidates, dot2, possible_candidate, vehicle_frame
 
@@ -60,6 +61,27 @@ class Vehicles:
         par = dot2(rel, self.heading[:, :, :T])
         lat = dot2(rel, self.normal[:, :, :T])
         return PairGeometry(rel, lat, possible_candidate(self.ok[:, :, :T], par, lat, l, u_max))
+
+    def pair_tables(self, obs: Tensor, vmean: Tensor, max_dev: Tensor, l: float, u_max: float,
+                    hot: torch.dtype) -> tuple[Tensor, ...]:
+        """``weights.observed_log_ratio``'s pair-major tables of the observed steps of ``obs`` [B, n, 2]: (geo
+        [B n, V] bool, R_t's geometric part and the sign condition of some draw ``vmean + dev``, |dev| <=
+        ``max_dev`` [B, 1, n] or [n]; rel, vel, normal [B n, V, 2] and lat [B n, V] in ``hot``); the compiled
+        kernel (steps.cpp: pair_tables) where built, the same values."""
+        B, n = obs.shape[:2]
+        kern = kernels.fused()
+        if kern is not None and obs.dtype == vmean.dtype == self.pos.dtype == torch.float64:
+            md = max_dev[..., :n].expand(B, 1, n)[:, 0].contiguous().to(torch.float64)
+            return tuple(kern.pair_tables(obs.contiguous(), *(a.contiguous() for a in (
+                self.pos, self.vel, self.heading, self.normal, self.ok)), vmean[:, :n].contiguous(), md, n, float(l),
+                float(u_max), MARGIN, hot == torch.float32))
+        rel, lat, geo = self.geometry(obs, l, u_max)                   # [B, V, n, ...] xhat_{t-1} - y_{t-1}
+        nrm = self.normal[:, :, :n]
+        # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev.
+        vn_mean = dot2(vmean[:, None, :n], nrm)
+        geo &= (lat == 0) | (torch.sign(lat) * vn_mean < max_dev[..., :n] + MARGIN)
+        # rounded to the hot dtype first, then permuted (the same values; the permuting copy moves half the bytes)
+        return (pair_major(geo), *(pair_major(a.to(hot)) for a in (rel, self.vel[:, :, :n], nrm, lat)))
 
     def candidates(self, obs: Tensor, v: Tensor, l: float, u_max: float) -> Tensor:
         """[B, V, T] bool: R_t of positions ``obs`` and velocities ``v`` [B, T, 2] (``geometry.candidates``)."""

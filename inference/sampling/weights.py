@@ -46,10 +46,10 @@ from inference.sampling.decisions import Responsibilities, reduce_decisions, sca
 from inference.sampling.kernel import softplus
 from inference.sampling.proposal import GAINS, Bank, Proposal, smooth
 from inference.sampling.transient import transient_log_evidence, transient_mean
-from inference.sampling.vehicles import MARGIN, Vehicles, pair_candidates, pair_major, slots
+from inference.sampling.vehicles import Vehicles, pair_candidates, slots
 from inference.util import kernels
 from osp_pyro.functions import influence
-from osp_pyro.geometry import dot2, vehicle_ahead
+from osp_pyro.geometry import vehicle_ahead
 from osp_pyro.interaction import mixture
 
 
@@ -102,16 +102,10 @@ def observed_log_ratio(ctx: Context, draws: BankDraws | ClassDraws, obs: Tensor,
     logr = torch.zeros(B, K, dtype=hot)
     stats = {"obs_pairs": 0, "obs_elements": 0}
     blocks: list[Responsibilities] = []
-    rel, lat, geo = veh.geometry(obs[:, :n], kn.l, p.u_max)       # [B, V, n, ...] xhat_{t-1} - y_{t-1}
-    nrm = veh.normal[:, :, :n]
-    # ... and some sample may move toward the line: v_k = E[v] + dev_k with |dev_k| <= max_dev.
-    vn_mean = dot2(vmean[:, None, :n], nrm)
-    geo &= (lat == 0) | (torch.sign(lat) * vn_mean < draws.max_dev[..., :n] + MARGIN)
+    # [B n, V, ...] pair-major: xhat_{t-1} - y_{t-1}, R_t's geometric part and some draw's sign condition
+    geo, rel, vel, nrm, lat = veh.pair_tables(obs[:, :n], vmean, draws.max_dev, kn.l, p.u_max, hot)
     if not geo.any():
         return LogRatio(logr, stats, blocks)
-    geo = pair_major(geo)
-    # rounded to the hot dtype first, then permuted (the same values; the permuting copy moves half the bytes)
-    rel, vel, nrm, lat = (pair_major(a.to(hot)) for a in (rel, veh.vel[:, :, :n], nrm, lat))
     dx = (obs[:, 1:] - obs[:, :-1]).reshape(B * n, 2).to(hot)
     vm = vmean[:, :n].reshape(B * n, 2).to(hot)
     dt, sx2 = p.dt, p.sigma_x ** 2

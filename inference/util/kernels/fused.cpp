@@ -456,6 +456,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sum_sq_increments", &sum_sq_increments, "ClassDraws.sum_sq_increments");
   m.def("thresholds", &thresholds, "Forward.__init__'s skip-test thresholds");
   m.def("reduce_block", &reduce_block, "decisions.reduce_decisions of one block, in place");
+  m.def("pair_tables", &pair_tables, "observed_log_ratio's pair-major tables and skip test");
   m.def("class_offsets", &class_offsets, "weights.mixture_draws' class offsets, bound and increments");
   m.def("capability", &capability, "the CPU capability built for");
   m.def("log10", &t_log10);

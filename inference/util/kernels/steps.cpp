@@ -348,3 +348,68 @@ std::vector<at::Tensor> class_offsets(at::Tensor means, at::Tensor centre, at::T
   }
   return {rel, bound, inc};
 }
+
+namespace {
+
+template <typename H>
+void pair_tables_impl(const double* po, const double* pp, const double* pv, const double* ph, const double* pn,
+                      const bool* pk, const double* pm, const double* pd, int64_t B, int64_t V, int64_t L,
+                      int64_t n_obs, int64_t n, double l_neg, double u_max, double margin, bool* geo, H* rel,
+                      H* vel, H* nrm, H* lat) {
+  for (int64_t b = 0; b < B; ++b) {
+    for (int64_t t = 0; t < n; ++t) {
+      const double ox = po[(b * n_obs + t) * 2], oy = po[(b * n_obs + t) * 2 + 1];
+      const double mx = pm[(b * n_obs + t) * 2], my = pm[(b * n_obs + t) * 2 + 1];
+      const double bound = pd[b * n + t] + margin;
+      const int64_t row = (b * n + t) * V;                  // pair-major: pair b n + t, slot i
+      for (int64_t i = 0; i < V; ++i) {
+        const int64_t e = (b * V + i) * L + t;
+        const double rx = ox - pp[2 * e], ry = oy - pp[2 * e + 1];
+        const double hx = ph[2 * e], hy = ph[2 * e + 1], nx = pn[2 * e], ny = pn[2 * e + 1];
+        const double par = rx * hx + ry * hy, lt = rx * nx + ry * ny;          // geometry.dot2 (no FMA)
+        const double vn = mx * nx + my * ny;
+        const double sg = lt > 0 ? 1.0 : (lt < 0 ? -1.0 : (lt != lt ? lt : 0.0));   // torch.sign
+        geo[row + i] = pk[e] && par >= l_neg && std::fabs(lt) <= u_max && (lt == 0 || sg * vn < bound);
+        rel[2 * (row + i)] = static_cast<H>(rx);
+        rel[2 * (row + i) + 1] = static_cast<H>(ry);
+        vel[2 * (row + i)] = static_cast<H>(pv[2 * e]);
+        vel[2 * (row + i) + 1] = static_cast<H>(pv[2 * e + 1]);
+        nrm[2 * (row + i)] = static_cast<H>(nx);
+        nrm[2 * (row + i) + 1] = static_cast<H>(ny);
+        lat[row + i] = static_cast<H>(lt);
+      }
+    }
+  }
+}
+
+}  // namespace
+
+// observed_log_ratio's pair tables (op for op as its torch code: Vehicles.geometry, the skip test's sign condition,
+// pair_major of the hot-dtype roundings): for window b, vehicle i, observed step t < n, rel = obs_t - pos_t, par =
+// rel . heading, lat = rel . normal, vn = vmean_t . normal (products and one sum, as geometry.dot2), geo = ok and
+// par >= -l and |lat| <= u_max and (lat == 0 or sign(lat) vn < max_dev[b, t] + margin). obs, vmean [B, n_obs, 2];
+// pos, vel, heading, normal [B, V, L, 2] float64; ok [B, V, L] bool; max_dev [B, n] float64. Returns pair-major
+// (geo [B n, V] bool, rel, vel, nrm [B n, V, 2], lat [B n, V]) in ``dtype`` (float32 or float64).
+std::vector<at::Tensor> pair_tables(at::Tensor obs, at::Tensor pos, at::Tensor vel, at::Tensor heading,
+                                    at::Tensor normal, at::Tensor ok, at::Tensor vmean, at::Tensor max_dev, int64_t n,
+                                    double l, double u_max, double margin, bool hot32) {
+  const int64_t B = pos.size(0), V = pos.size(1), L = pos.size(2), n_obs = obs.size(1);
+  TORCH_CHECK(n <= L && n <= n_obs && vmean.size(1) >= n, "pair_tables: n steps beyond the inputs");
+  const auto dt = hot32 ? torch::kFloat32 : torch::kFloat64;
+  at::Tensor geo = torch::empty({B * n, V}, torch::kBool);
+  at::Tensor rel = torch::empty({B * n, V, 2}, dt), vl = torch::empty({B * n, V, 2}, dt);
+  at::Tensor nr = torch::empty({B * n, V, 2}, dt), lt = torch::empty({B * n, V}, dt);
+  const int64_t nm = vmean.size(1);
+  TORCH_CHECK(nm == n_obs, "pair_tables: vmean and obs of one length");
+  auto run = [&](auto* r, auto* v, auto* q, auto* a) {
+    pair_tables_impl(obs.data_ptr<double>(), pos.data_ptr<double>(), vel.data_ptr<double>(),
+                     heading.data_ptr<double>(), normal.data_ptr<double>(), ok.data_ptr<bool>(),
+                     vmean.data_ptr<double>(), max_dev.data_ptr<double>(), B, V, L, n_obs, n, -l, u_max, margin,
+                     geo.data_ptr<bool>(), r, v, q, a);
+  };
+  if (hot32)
+    run(rel.data_ptr<float>(), vl.data_ptr<float>(), nr.data_ptr<float>(), lt.data_ptr<float>());
+  else
+    run(rel.data_ptr<double>(), vl.data_ptr<double>(), nr.data_ptr<double>(), lt.data_ptr<double>());
+  return {geo, rel, vl, nr, lt};
+}

@@ -17,3 +17,7 @@ void reduce_block(at::Tensor b, at::Tensor t, at::Tensor slot, at::Tensor att, a
                   at::Tensor p_att, at::Tensor p_none, at::Tensor p_yield);
 
 std::vector<at::Tensor> class_offsets(at::Tensor means, at::Tensor centre, at::Tensor frac, at::Tensor max_dev);
+
+std::vector<at::Tensor> pair_tables(at::Tensor obs, at::Tensor pos, at::Tensor vel, at::Tensor heading,
+                                    at::Tensor normal, at::Tensor ok, at::Tensor vmean, at::Tensor max_dev, int64_t n,
+                                    double l, double u_max, double margin, bool hot32);
