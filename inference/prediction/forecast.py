@@ -31,6 +31,7 @@ import os
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -67,9 +68,52 @@ def positions(samples: Tensor, dtype: np.dtype) -> np.ndarray:
     return out
 
 
+class Variable(NamedTuple):
+    """One array of a batch: its dimensions and values (``BatchArrays[name]``, as a Dataset's ``ds[name]``)."""
+    dims: tuple
+    values: np.ndarray
+
+
+class BatchArrays:
+    """One batch's variables and coordinates as ``to_dataset`` lays them out, before (without) the Dataset: what
+    the store's sink writes (``ZarrStore.write``) in the workers, which need no Dataset (``to_dataset``: one per
+    batch, xarray's checks and indexes) and so no xarray. The read API is the Dataset's that ``ZarrStore`` uses:
+    ``sizes``, ``variables``, ``ds[name].dims`` / ``.values``."""
+
+    def __init__(self, data: dict, coords: dict, attrs: dict):
+        self.data, self.coords, self.attrs = data, coords, attrs      # name: (dims, values), as xr.Dataset takes
+        self.sizes = {d: n for dims, values in data.values() for d, n in zip(dims, np.shape(values), strict=True)}
+
+    @property
+    def variables(self) -> list:
+        """The data variables, then the coordinates along ``window`` (the others are written with the store)."""
+        return [*self.data, *(c for c, v in self.coords.items() if isinstance(v, tuple) and "window" in v[0])]
+
+    def __getitem__(self, name: str) -> Variable:
+        dims, values = self.data[name] if name in self.data else self.coords[name]
+        return Variable(tuple(dims) if isinstance(dims, tuple) else (dims,), values)
+
+    def to_dataset(self):
+        import xarray as xr
+        return xr.Dataset(self.data, coords=self.coords, attrs=self.attrs)
+
+    def all_variables(self) -> dict:
+        """{name: (dims, values)} of every variable and coordinate, as the Dataset holds them (a dimension's
+        coordinate given by its values alone: along itself; a list: its numpy array)."""
+        out = {}
+        for name, v in {**self.data, **self.coords}.items():
+            dims, values = v if isinstance(v, tuple) else ((name,), v)
+            out[name] = ((dims,) if isinstance(dims, str) else tuple(dims), np.asarray(values))
+        return out
+
+
 def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None):
     """The Dataset of one batch of windows (module docstring), with the prediction's decisions where it has them."""
-    import xarray as xr
+    return batch_arrays(windows, pred, method=method, dtype=dtype).to_dataset()
+
+
+def batch_arrays(windows: Windows, pred: Prediction, *, method: str, dtype: np.dtype | None = None) -> BatchArrays:
+    """``to_dataset``'s variables, coordinates and attributes, without the Dataset."""
     dtype = dtype or position_dtype(windows)
     B, K, S, _ = pred.samples.shape
     w = pred.weights.double()
@@ -99,7 +143,7 @@ def to_dataset(windows: Windows, pred: Prediction, *, method: str, dtype: np.dty
     }
     if decisions:
         coords["obs_step"] = np.arange(1, pred.p_yield.shape[1] + 1)
-    return xr.Dataset(data, coords=coords, attrs={"method": method, "n_obs": windows.n_obs, "dt": windows.dt})
+    return BatchArrays(data, coords, {"method": method, "n_obs": windows.n_obs, "dt": windows.dt})
 
 
 def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "osp",
@@ -109,10 +153,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     ``dtype``, default ``position_dtype(windows)``; a shard of a larger run passes the whole run's), with the
     decision posteriors where the method gives them.
 
-    ``sink(dataset, start)``: called on each batch where it is computed (here, or in the forked workers when
-    there are any), its result yielded instead of the Dataset (``ZarrStore.write``: every batch written by the
-    process that computed it); with workers, ``sink(template, None)`` here once they have started, ``template``
-    the first window's Dataset (``ZarrStore``: the store, created while the workers compute; they wait for it).
+    ``sink(arrays, start)``: called on each batch where it is computed (here, or in the forked workers when
+    there are any) with its ``BatchArrays`` (the Dataset's arrays, without building it), its result yielded
+    instead of the Dataset (``ZarrStore.write``: every batch written by the process that computed it); with
+    workers, ``sink(template, None)`` here once they have started, ``template`` the first window's
+    ``BatchArrays`` (``ZarrStore``: the store, created while the workers compute; they wait for it).
 
     ``reuse`` (implied by a ``sink``): the caller is done with each batch's Dataset before it asks for the next,
     whose large arrays then reuse the same memory (``util.scratch.reusing``), and the sampler writes the samples
@@ -125,9 +170,11 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     workers, threads = getattr(options, "workers", 1), getattr(options, "threads", None)
 
     def dataset(batch: Windows):
+        """The batch's Dataset, or for the sink its ``BatchArrays`` (the sink needs no Dataset)."""
         with torch_threads(threads):
             pred = check_prediction(batch, predictor(batch, params, cfg))
-        return to_dataset(batch, pred, method=method, dtype=dtype)
+        arrays = batch_arrays(batch, pred, method=method, dtype=dtype)
+        return arrays if sink is not None else arrays.to_dataset()
 
     def batch(start: int):
         part = windows.select(torch.arange(start, min(start + chunk_size, len(windows))))
@@ -141,7 +188,7 @@ def forecast_batches(windows: Windows, params: OSPParams | None, method: str = "
     if workers > 1 and len(starts) > 1:
         cfg = replace(cfg, options={**cfg.options, "workers": 1})
         # The first window here, every batch in the workers: what every process builds on first use (the
-        # sampler's noise bank and proposals, xarray's imports) is then built once, before the fork, and
+        # sampler's noise bank and proposals, a Dataset's imports) is then built once, before the fork, and
         # inherited by the workers, and no batch waits for a serial one (the machine's other cores idle). The
         # sink's store is created from the template here while the workers compute (``ZarrStore``: they wait).
         template = dataset(windows.select(torch.arange(1)))
@@ -257,11 +304,12 @@ def store_encoding(ds, chunk: int) -> dict:
     """The zarr encoding of a forecast store of ``ds``'s variables in ``chunk``-window chunks: every variable along
     ``window`` (the window coordinates too) one chunk of ``chunk`` windows, whole along the other dimensions,
     ``samples`` in whole sub-chunks of it (``samples_chunk``) with ``samples_filters``."""
-    encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window"
-                                    else ds[v].sizes[d] for d in ds[v].dims)}
-                for v in ds.variables if v in ds.data_vars or "window" in ds[v].dims}
+    data_vars = set(ds.data if isinstance(ds, BatchArrays) else ds.data_vars)      # ``ds``: or ``BatchArrays``
+    encoding = {v: {"chunks": tuple((samples_chunk(chunk) if v == "samples" else chunk) if d == "window" else k
+                                    for d, k in zip(ds[v].dims, np.shape(ds[v].values), strict=True))}
+                for v in ds.variables if v in data_vars or "window" in ds[v].dims}
     if "samples" in encoding:
-        encoding["samples"]["filters"] = samples_filters(ds["samples"].dtype)
+        encoding["samples"]["filters"] = samples_filters(ds["samples"].values.dtype)
     return encoding
 
 
@@ -291,6 +339,7 @@ class ZarrStore:
             self.created = None
 
     def write(self, ds, start: int | None) -> dict | None:
+        """Write one batch (a Dataset or ``BatchArrays``) at window ``start`` (None: a template, only creating)."""
         if os.getpid() != self.owner:
             self.wait_created()
         elif not self.exists:
@@ -298,7 +347,8 @@ class ZarrStore:
                 raise ValueError(f"ZarrStore {self.path}: the store is created by a template or the batch at "
                                  f"window 0, not by the batch at {start}")
             self.create(ds)
-            return None if start is None else batch_counts(ds)
+            if start is None:
+                return None
         # straight to the chunks' files (``util.zarr_region``: zarr's bytes without its codec pipeline); step, t,
         # xy, obs_step are written with the store
         for name in ds.variables:
@@ -309,19 +359,40 @@ class ZarrStore:
         return batch_counts(ds)
 
     def create(self, ds) -> None:
-        """The store of ``ds``'s variables, every window variable sized for ``n_windows``, with ``ds``'s windows."""
-        import zarr
+        """The store of ``ds``'s variables (a Dataset or ``BatchArrays``), every window variable sized for
+        ``n_windows``, with ``ds``'s windows where ``ds`` is a batch (``write``: a template's are left to the batch
+        at 0). Its metadata as JSON (``util.zarr_meta``: zarr's files, without importing zarr or xarray in the
+        process that forks the samplers), the arrays along other dimensions than ``window`` written with it;
+        xarray's ``to_zarr`` for a Dataset that module does not reproduce."""
+        from inference.util.zarr_meta import dataset_variables, store_metadata, write_metadata
         n = ds.sizes["window"]
         chunk = n if self.chunk is None else min(self.chunk, self.n_windows)
-        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=store_encoding(ds, chunk))
-        if self.n_windows > n:
+        if isinstance(ds, BatchArrays):
+            variables, data_vars = ds.all_variables(), list(ds.data)
+        else:
+            variables, data_vars = dataset_variables(ds), list(ds.data_vars)
+        encoding = store_encoding(ds, chunk)
+        meta = store_metadata(variables, data_vars, ds.attrs, encoding, {"window": max(self.n_windows, n)})
+        if meta is None:
+            self.create_with_zarr(ds.to_dataset() if isinstance(ds, BatchArrays) else ds, encoding)
+        else:
+            write_metadata(self.path, meta)
+            for name, (dims, values) in variables.items():
+                if "window" not in dims:                    # step, t, xy, obs_step: one chunk each
+                    write_region(self.path / name, values, 0)
+        self.exists = True
+        if self.created is not None:
+            self.created.set()
+
+    def create_with_zarr(self, ds, encoding: dict) -> None:
+        """``create`` by xarray's ``to_zarr`` of ``ds``, then every window variable resized for ``n_windows``."""
+        import zarr
+        ds.to_zarr(self.path, mode="w", zarr_format=2, consolidated=False, encoding=encoding)
+        if self.n_windows > ds.sizes["window"]:
             for _, arr in zarr.open_group(str(self.path), mode="r+", zarr_format=2).arrays():
                 dims = list(arr.attrs["_ARRAY_DIMENSIONS"])
                 if "window" in dims:
                     arr.resize(tuple(self.n_windows if d == "window" else k for d, k in zip(dims, arr.shape)))
-        self.exists = True
-        if self.created is not None:
-            self.created.set()
 
     def wait_created(self) -> None:
         """In a forked worker: until the owner has created the store (a RuntimeError if the owner has ended)."""
@@ -333,14 +404,16 @@ class ZarrStore:
                 raise RuntimeError(f"ZarrStore {self.path}: the process creating the store ended before creating it")
 
     def close(self) -> None:
-        import zarr
-        zarr.consolidate_metadata(str(self.path), zarr_format=2)
+        """The store's consolidated metadata (``util.zarr_meta.consolidate``: zarr's ``.zmetadata``)."""
+        from inference.util.zarr_meta import consolidate
+        consolidate(self.path)
 
 
 def batch_counts(ds) -> dict:
     """What the run's report counts of one batch: windows, samples per window, collapsed weights (ESS < 5 %)."""
     K = ds.sizes["sample"]
-    return {"windows": ds.sizes["window"], "samples": K, "collapsed": int((ds["proposal_ess"] < 0.05 * K).sum())}
+    return {"windows": ds.sizes["window"], "samples": K,
+            "collapsed": int((ds["proposal_ess"].values < 0.05 * K).sum())}
 
 
 def write_forecast(windows: Windows, params: OSPParams | None, method: str, config: PredictConfig, out: Path, *,
