@@ -142,16 +142,16 @@ def test_sigterm_keeps_the_old_store_and_removes_the_partial(tmp_path, tt_dut, c
     code, err, _ = cli(run, capsys)
     assert code == 0, err
     before = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
-    real = fc.to_dataset
+    real = fc.batch_arrays                  # each batch's arrays (the store's sink builds no Dataset)
     calls = []
 
-    def to_dataset(*a, **k):
+    def batch_arrays(*a, **k):
         calls.append(1)
         if len(calls) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
         return real(*a, **k)
 
-    monkeypatch.setattr(fc, "to_dataset", to_dataset)
+    monkeypatch.setattr(fc, "batch_arrays", batch_arrays)
     monkeypatch.setattr("inference.cli.predict.CHUNK", 8)           # several batches
     code, err, _ = cli([*run, "--seed", "2"], capsys)
     errors = [line for line in err if line.startswith("osp-pyro")]      # the others: notes (exclusions ...)
