@@ -106,11 +106,35 @@ void assemble(at::Tensor path, at::Tensor key, at::Tensor scale, at::Tensor v29,
   }
 }
 
+namespace {
+
+// torch.sum of a contiguous row x[0..L) on one thread, in torch's order (SumKernel's vectorized_inner_sum with LN-lane
+// AVX2 vectors, torch's dispatch for sum here; no cascade level below 16 rows of vectors): four partial sums of
+// vectors 0..3, 4..7, .. in rows of four, the vectors past the last whole row added to the first, the other three
+// then added to it in order; the scalar tail summed from 0, then the first's lanes in order. LN: 8 for float32
+// (sum_sq_increments, L < 64), 4 for float64 (reduce_block, L < 256).
+template <typename T, int LN>
+T torch_row_sum(const T* x, int64_t L) {
+  constexpr int ILP = 4;
+  const int64_t nv = L / LN, rows = nv / ILP;
+  T ps[ILP][LN] = {};
+  for (int64_t i = 0; i < rows; ++i)
+    for (int k = 0; k < ILP; ++k)
+      for (int l = 0; l < LN; ++l) ps[k][l] = ps[k][l] + x[(i * ILP + k) * LN + l];
+  for (int64_t v = rows * ILP; v < nv; ++v)
+    for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + x[v * LN + l];
+  for (int k = 1; k < ILP; ++k)
+    for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + ps[k][l];
+  T acc = 0;
+  for (int64_t c = nv * LN; c < L; ++c) acc = acc + x[c];
+  for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
+  return acc;
+}
+
+}  // namespace
+
 // ClassDraws.sum_sq_increments: for draw i, inc = diff[dev_row[i]] + rel_diff[mean_row[i]] (float32), then
-// torch.sum(inc * inc, -1) as torch sums a contiguous row of L < 64 float32 on one thread (SumKernel's
-// vectorized_inner_sum with its 8-lane AVX2 vectors, torch's dispatch for sum here): vectors 0..3 start four
-// partial sums, vectors 4.. are added to the first, the other three then added to it in order; the scalar tail
-// L - L % 8 .. L - 1 summed from 0, then the first partial's 8 lanes added in order. diff [JM, L], rel_diff [JB, L];
+// torch.sum(inc * inc, -1) in torch's order for a float32 row of L < 64 (torch_row_sum, 8 lanes). diff [JM, L], rel_diff [JB, L];
 // dev_row, mean_row [N] int64. Returns [N] float32.
 at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor dev_row, at::Tensor mean_row) {
   constexpr int LN = 8, ILP = 4;
@@ -120,7 +144,6 @@ at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor de
   const int64_t *di = dev_row.data_ptr<int64_t>(), *mi = mean_row.data_ptr<int64_t>();
   at::Tensor out = torch::empty({N}, torch::kFloat32);
   float* po = out.data_ptr<float>();
-  const int64_t nv = L / LN;
   std::vector<float> sq(L);
   for (int64_t i = 0; i < N; ++i) {
     const float *a = pd + di[i] * L, *b = pr + mi[i] * L;
@@ -128,17 +151,7 @@ at::Tensor sum_sq_increments(at::Tensor diff, at::Tensor rel_diff, at::Tensor de
       const float x = a[c] + b[c];
       sq[c] = x * x;
     }
-    float ps[ILP][LN];
-    for (int k = 0; k < ILP; ++k)
-      for (int l = 0; l < LN; ++l) ps[k][l] = 0.0f + sq[k * LN + l];
-    for (int64_t v = ILP; v < nv; ++v)
-      for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + sq[v * LN + l];
-    for (int k = 1; k < ILP; ++k)
-      for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + ps[k][l];
-    float acc = 0.0f;
-    for (int64_t c = nv * LN; c < L; ++c) acc = acc + sq[c];
-    for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
-    po[i] = acc;
+    po[i] = torch_row_sum<float, LN>(sq.data(), L);
   }
   return out;
 }
@@ -204,27 +217,6 @@ std::vector<at::Tensor> thresholds(at::Tensor y, at::Tensor yv, at::Tensor h, at
 
 namespace {
 
-// torch.sum of a contiguous float64 row of L < 256 on one thread (SumKernel's vectorized_inner_sum with 4-lane AVX2
-// vectors, torch's dispatch for sum here; sum_sq_increments' order with 4 lanes): four partial sums of vectors
-// 0..3, 4..7, .. in rows of four (no cascade level below 16 rows), the vectors past the last whole row added to the
-// first, the other three then added to it in order; the scalar tail summed from 0, then the first's lanes in order.
-double torch_row_sum(const double* x, int64_t L) {
-  constexpr int LN = 4, ILP = 4;
-  const int64_t nv = L / LN, rows = nv / ILP;
-  double ps[ILP][LN] = {};
-  for (int64_t i = 0; i < rows; ++i)
-    for (int k = 0; k < ILP; ++k)
-      for (int l = 0; l < LN; ++l) ps[k][l] = ps[k][l] + x[(i * ILP + k) * LN + l];
-  for (int64_t v = rows * ILP; v < nv; ++v)
-    for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + x[v * LN + l];
-  for (int k = 1; k < ILP; ++k)
-    for (int l = 0; l < LN; ++l) ps[0][l] = ps[0][l] + ps[k][l];
-  double acc = 0.0;
-  for (int64_t c = nv * LN; c < L; ++c) acc = acc + x[c];
-  for (int l = 0; l < LN; ++l) acc = acc + ps[0][l];
-  return acc;
-}
-
 template <typename T, int64_t g>     // g a constant: the per-draw loop vectorises
 void reduce_block_impl(const int64_t* pb, const int64_t* pt, const int64_t* psl, const T* pa, const T* py,
                        const double* pw, int64_t P, int64_t K, int64_t n, int64_t V, double* p_att,
@@ -254,8 +246,8 @@ void reduce_block_impl(const int64_t* pb, const int64_t* pt, const int64_t* psl,
         pyl[k] = w[k] * static_cast<double>(yp[k]) / norm;
       }
       const int64_t bt = pb[p] * n + pt[p];
-      p_none[bt] = torch_row_sum(none.data(), K);
-      p_yield[bt] = torch_row_sum(yield.data(), K);
+      p_none[bt] = torch_row_sum<double, 4>(none.data(), K);
+      p_yield[bt] = torch_row_sum<double, 4>(yield.data(), K);
       for (int64_t i = 0; i < g; ++i) wrow[l * g + i] = w;
     }
     const int64_t nc = np * g;
